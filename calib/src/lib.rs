@@ -1,0 +1,6 @@
+//! Parallax calibration: lens models, targets, detection, the least-squares solver, bundle
+//! adjustment with priors, model selection, uncertainty, rectification and file formats.
+
+pub mod lens;
+
+pub use lens::{Lens, LensError, LensModelKind, Projection, MAX_PARAMS};

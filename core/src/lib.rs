@@ -1,0 +1,18 @@
+//! Parallax core: the types every stage shares.
+//!
+//! * [`image`] — owned image buffers (row-major, interleaved channels).
+//! * [`pose`] — rigid transforms `a_from_b` with mrcal's `rt` (Rodrigues + translation) encoding.
+//! * [`time`] — integer-nanosecond timestamps named for their clock.
+//! * [`rng`] — a small seeded PRNG so every synthetic dataset is reproducible bit for bit.
+//!
+//! Conventions (see the README): pixel centres at integer coordinates, camera frame x right,
+//! y down, z forward, metres.
+
+pub mod image;
+pub mod pose;
+pub mod rng;
+pub mod time;
+
+pub use image::{Image, ImageF32, ImageU16, ImageU8};
+pub use pose::Rt;
+pub use rng::Rng;

@@ -1,0 +1,1 @@
+//! Parallax reconstruction: datasets, radiance fields, object removal, inpainting, metrics.
