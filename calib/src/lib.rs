@@ -4,3 +4,6 @@
 pub mod lens;
 
 pub use lens::{Lens, LensError, LensModelKind, Projection, MAX_PARAMS};
+pub mod target;
+
+pub use target::{Target, TargetError};
