@@ -5,12 +5,27 @@
 //! `p = (x, y, z)`, x right, y down, z forward, metres; a pixel is `q = (u, v)` with pixel
 //! centres at integer coordinates.
 //!
-//! SKELETON: only PINHOLE is implemented here; the other models are being added.
+//! One file per model family: [`pinhole`], [`opencv`] (OPENCV4/5/8/12, generic over the
+//! number of coefficients), [`stereographic`], [`kb4`]; [`radial`] holds the shared validity
+//! check and 1-D solver. Dispatch is one `match` per call; the per-point math is
+//! monomorphized, allocation-free and never panics (bad input gives `None`).
+//!
+//! **Valid region.** Every model defines where it is radially monotonic (see
+//! [`Lens::valid_radius`]); `project` returns `None` outside it, so neither the solver nor a
+//! renderer ever uses a fold-over region, and `unproject` only returns rays inside it.
+//! Perspective models (PINHOLE, OPENCV*) need z > 0; the wide models (STEREOGRAPHIC, KB4)
+//! measure validity by the angle θ off the axis and accept points behind the image plane
+//! (z ≤ 0) while θ is inside their region (a 245°-diagonal fisheye sees them).
 
 use serde::{Deserialize, Serialize};
+use std::ops::Range;
 use thiserror::Error;
 
+pub mod kb4;
+pub mod opencv;
 mod pinhole;
+mod radial;
+pub mod stereographic;
 
 /// The largest parameter vector of any model (OPENCV12: 4 core + 12 distortion).
 pub const MAX_PARAMS: usize = 16;
@@ -62,6 +77,22 @@ pub enum LensError {
         index: usize,
         name: &'static str,
     },
+    #[error("cannot convert lens model {from} to {to}")]
+    Conversion {
+        from: &'static str,
+        to: &'static str,
+    },
+}
+
+/// Parameter groups as index ranges into `Lens::params`, so a solver can lock a group.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ParamGroups {
+    /// `fx, fy`
+    pub focal: Range<usize>,
+    /// `cx, cy`
+    pub principal_point: Range<usize>,
+    /// Everything after the core four (empty for PINHOLE and STEREOGRAPHIC).
+    pub distortion: Range<usize>,
 }
 
 impl LensModelKind {
@@ -110,8 +141,8 @@ impl LensModelKind {
                 "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",
             ],
             LensModelKind::OpenCv12 => &[
-                "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1",
-                "s2", "s3", "s4",
+                "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2",
+                "s3", "s4",
             ],
             LensModelKind::Kb4 => &["fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"],
         }
@@ -120,6 +151,38 @@ impl LensModelKind {
     /// Number of parameters.
     pub fn num_params(self) -> usize {
         self.param_names().len()
+    }
+
+    /// Index ranges of the focal, principal-point and distortion parameters.
+    pub fn param_groups(self) -> ParamGroups {
+        ParamGroups {
+            focal: 0..2,
+            principal_point: 2..4,
+            distortion: 4..self.num_params(),
+        }
+    }
+
+    /// True for the models meant for wide fields (fisheyes): STEREOGRAPHIC and KB4. Their
+    /// valid region is an angle θ off the axis and may extend past 90°.
+    pub fn is_wide(self) -> bool {
+        matches!(self, LensModelKind::Stereographic | LensModelKind::Kb4)
+    }
+
+    /// True when `self`'s parameters are a prefix of `bigger`'s with the extra ones neutral at
+    /// zero (the ladder PINHOLE → OPENCV4 → OPENCV5 → OPENCV8 → OPENCV12), so
+    /// [`Lens::expand_to`] is exact. A model expands to itself.
+    pub fn expands_to(self, bigger: LensModelKind) -> bool {
+        fn rung(k: LensModelKind) -> Option<u8> {
+            match k {
+                LensModelKind::Pinhole => Some(0),
+                LensModelKind::OpenCv4 => Some(1),
+                LensModelKind::OpenCv5 => Some(2),
+                LensModelKind::OpenCv8 => Some(3),
+                LensModelKind::OpenCv12 => Some(4),
+                LensModelKind::Stereographic | LensModelKind::Kb4 => None,
+            }
+        }
+        self == bigger || matches!((rung(self), rung(bigger)), (Some(a), Some(b)) if a <= b)
     }
 }
 
@@ -156,19 +219,122 @@ impl Lens {
         self.project_jac(p_in_cam).map(|pr| pr.q)
     }
 
-    /// Projects with analytic Jacobians w.r.t. the point and the parameters.
+    /// Projects with analytic Jacobians w.r.t. the point and the parameters. `None` for
+    /// non-finite input, behind the camera (perspective models), outside the valid region,
+    /// or when `params` has the wrong length (the fields are public).
+    #[inline]
     pub fn project_jac(&self, p_in_cam: [f64; 3]) -> Option<Projection> {
+        let params = self.params.as_slice();
+        if params.len() != self.kind.num_params() {
+            return None;
+        }
         match self.kind {
-            LensModelKind::Pinhole => pinhole::project_jac(&self.params, p_in_cam),
-            _ => todo!("lens model {:?}", self.kind),
+            LensModelKind::Pinhole => pinhole::project_jac(params, p_in_cam),
+            LensModelKind::OpenCv4 => opencv::project_jac::<4>(params, p_in_cam),
+            LensModelKind::OpenCv5 => opencv::project_jac::<5>(params, p_in_cam),
+            LensModelKind::OpenCv8 => opencv::project_jac::<8>(params, p_in_cam),
+            LensModelKind::OpenCv12 => opencv::project_jac::<12>(params, p_in_cam),
+            LensModelKind::Stereographic => stereographic::project_jac(params, p_in_cam),
+            LensModelKind::Kb4 => kb4::project_jac(params, p_in_cam),
         }
     }
 
-    /// Unit ray in the camera frame for a pixel; `None` where the model cannot be inverted.
+    /// Unit ray in the camera frame for a pixel; `None` for non-finite input, a zero focal
+    /// length, a pixel outside the image of the valid region, or (OPENCV*, KB4) when the
+    /// iterative inversion does not converge (see [`opencv::UNPROJECT_MAX_ITERS`],
+    /// [`opencv::UNPROJECT_TOL`], [`kb4::UNPROJECT_TOL_RAD`]). Closed form for PINHOLE and
+    /// STEREOGRAPHIC.
     pub fn unproject(&self, q: [f64; 2]) -> Option<[f64; 3]> {
+        let params = self.params.as_slice();
+        if params.len() != self.kind.num_params() || !q[0].is_finite() || !q[1].is_finite() {
+            return None;
+        }
         match self.kind {
-            LensModelKind::Pinhole => pinhole::unproject(&self.params, q),
-            _ => todo!("lens model {:?}", self.kind),
+            LensModelKind::Pinhole => pinhole::unproject(params, q),
+            LensModelKind::OpenCv4 => opencv::unproject::<4>(params, q),
+            LensModelKind::OpenCv5 => opencv::unproject::<5>(params, q),
+            LensModelKind::OpenCv8 => opencv::unproject::<8>(params, q),
+            LensModelKind::OpenCv12 => opencv::unproject::<12>(params, q),
+            LensModelKind::Stereographic => stereographic::unproject(params, q),
+            LensModelKind::Kb4 => kb4::unproject(params, q),
+        }
+    }
+
+    /// Edge of the valid (radially monotonic) region in the model's own radial variable:
+    /// - PINHOLE: `f64::INFINITY` (normalized radius; any z > 0 is valid);
+    /// - OPENCV*: the normalized radius `r = |(x/z, y/z)|` at the first zero of
+    ///   `d(r·s(r))/dr` or of the rational denominator, found by bisection on the same exact
+    ///   predicate `project` uses; `f64::INFINITY` if none below
+    ///   [`opencv::VALID_RADIUS_SEARCH_CAP`];
+    /// - KB4: the angle θ (radians) at the first zero of `dθ_d/dθ`, at most π;
+    /// - STEREOGRAPHIC: π (radians).
+    ///
+    /// Points strictly inside it project; the edge itself does not.
+    pub fn valid_radius(&self) -> f64 {
+        let params = self.params.as_slice();
+        if params.len() != self.kind.num_params() {
+            return 0.0;
+        }
+        match self.kind {
+            LensModelKind::Pinhole => f64::INFINITY,
+            LensModelKind::OpenCv4 => opencv::valid_radius::<4>(params),
+            LensModelKind::OpenCv5 => opencv::valid_radius::<5>(params),
+            LensModelKind::OpenCv8 => opencv::valid_radius::<8>(params),
+            LensModelKind::OpenCv12 => opencv::valid_radius::<12>(params),
+            LensModelKind::Stereographic => std::f64::consts::PI,
+            LensModelKind::Kb4 => kb4::valid_theta(params),
+        }
+    }
+
+    /// [`Lens::valid_radius`] as an angle θ off the optical axis (radians): `atan(r)` for the
+    /// perspective models, θ itself for the wide ones.
+    pub fn valid_angle_rad(&self) -> f64 {
+        let r = self.valid_radius();
+        if self.kind.is_wide() {
+            r
+        } else {
+            r.atan()
+        }
+    }
+
+    /// True when the camera-frame point lies inside the valid region (the check `project`
+    /// makes; a point there may still project outside the image).
+    pub fn is_in_valid_region(&self, p_in_cam: [f64; 3]) -> bool {
+        self.project(p_in_cam).is_some()
+    }
+
+    /// The same lens in a bigger model of the ladder PINHOLE → OPENCV4 → OPENCV5 → OPENCV8 →
+    /// OPENCV12, the extra coefficients zero (identical projection). Errors for other pairs.
+    pub fn expand_to(&self, bigger: LensModelKind) -> Result<Lens, LensError> {
+        if !self.kind.expands_to(bigger) || self.params.len() != self.kind.num_params() {
+            return Err(LensError::Conversion {
+                from: self.kind.mrcal_name(),
+                to: bigger.mrcal_name(),
+            });
+        }
+        let mut params = self.params.clone();
+        params.resize(bigger.num_params(), 0.0);
+        Lens::new(bigger, params)
+    }
+
+    /// A KB4 seed for a STEREOGRAPHIC lens (same fx fy cx cy): the least-squares fit of
+    /// `θ_d(θ)` to `2 tan(θ/2)` over θ ∈ [0, `theta_max_rad`] (the field the data covers;
+    /// `theta_max_rad` ≤ 2.5 rad keeps the fit monotone). A KB4 lens is returned unchanged.
+    pub fn to_kb4_seed(&self, theta_max_rad: f64) -> Result<Lens, LensError> {
+        let err = || LensError::Conversion {
+            from: self.kind.mrcal_name(),
+            to: LensModelKind::Kb4.mrcal_name(),
+        };
+        match self.kind {
+            LensModelKind::Kb4 => Ok(self.clone()),
+            LensModelKind::Stereographic if self.params.len() == 4 => {
+                let k = kb4::fit_radial(|th| 2.0 * (0.5 * th).tan(), theta_max_rad)
+                    .unwrap_or(stereographic::KB4_TAYLOR);
+                let mut params = self.params.clone();
+                params.extend_from_slice(&k);
+                Lens::new(LensModelKind::Kb4, params)
+            }
+            _ => Err(err()),
         }
     }
 }
