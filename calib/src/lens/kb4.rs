@@ -10,7 +10,7 @@
 //! past 90°.
 //!
 //! **Valid region:** θ below the first zero of `dθ_d/dθ = 1 + 3k1θ² + 5k2θ⁴ + 7k3θ⁶ + 9k4θ⁸`
-//! (checked exactly per point with [`radial::positive_on`] on `[0, θ²]`) and θ < π.
+//! (checked exactly per point with `radial::positive_on` on `[0, θ²]`) and θ < π.
 
 use super::radial::{positive_on, solve_monotone, valid_limit};
 use super::{Projection, MAX_PARAMS};

@@ -5,8 +5,8 @@
 //! `p = (x, y, z)`, x right, y down, z forward, metres; a pixel is `q = (u, v)` with pixel
 //! centres at integer coordinates.
 //!
-//! One file per model family: [`pinhole`], [`opencv`] (OPENCV4/5/8/12, generic over the
-//! number of coefficients), [`stereographic`], [`kb4`]; [`radial`] holds the shared validity
+//! One file per model family: `pinhole`, [`opencv`] (OPENCV4/5/8/12, generic over the
+//! number of coefficients), [`stereographic`], [`kb4`]; `radial` holds the shared validity
 //! check and 1-D solver. Dispatch is one `match` per call; the per-point math is
 //! monomorphized, allocation-free and never panics (bad input gives `None`).
 //!
@@ -16,6 +16,10 @@
 //! Perspective models (PINHOLE, OPENCV*) need z > 0; the wide models (STEREOGRAPHIC, KB4)
 //! measure validity by the angle θ off the axis and accept points behind the image plane
 //! (z ≤ 0) while θ is inside their region (a 245°-diagonal fisheye sees them).
+
+// `!(x > 0.0)` is deliberate throughout: it rejects NaN along with non-positive values.
+// Index loops mirror the formulas (polynomial coefficients, Jacobian columns).
+#![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
 
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
@@ -319,7 +323,9 @@ impl Lens {
 
     /// A KB4 seed for a STEREOGRAPHIC lens (same fx fy cx cy): the least-squares fit of
     /// `θ_d(θ)` to `2 tan(θ/2)` over θ ∈ [0, `theta_max_rad`] (the field the data covers;
-    /// `theta_max_rad` ≤ 2.5 rad keeps the fit monotone). A KB4 lens is returned unchanged.
+    /// `theta_max_rad` ≤ 2.5 rad keeps the fit monotone); when the fit is degenerate
+    /// (`theta_max_rad` ≈ 0 or not finite) the Taylor coefficients of `2 tan(θ/2)` are used,
+    /// which are exact near the axis. A KB4 lens is returned unchanged; other models error.
     pub fn to_kb4_seed(&self, theta_max_rad: f64) -> Result<Lens, LensError> {
         let err = || LensError::Conversion {
             from: self.kind.mrcal_name(),

@@ -15,7 +15,7 @@
 //! positive. With `num(t)`, `den(t)` the two cubics, `d(r s)/dr = M(t) / den(t)²` where
 //! `M(t) = num·den + 2t (num'·den − num·den')` (degree ≤ 6 in `t`). A point is valid when
 //! `M > 0` and `den > 0` on all of `[0, t]`, checked exactly per point with
-//! [`radial::positive_on`]; the valid radius is the first zero of `M` or `den`. Tangential
+//! `radial::positive_on`; the valid radius is the first zero of `M` or `den`. Tangential
 //! and thin-prism terms are not part of the check (they are small by construction); the
 //! unprojection still rejects pixels where the full 2-D map folds (Jacobian determinant ≤ 0).
 
