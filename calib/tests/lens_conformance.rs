@@ -536,3 +536,38 @@ fn every_model_passes_conformance() {
         conformance(c, 1000 + i as u64);
     }
 }
+
+/// Prints the cost of `project_jac` and `unproject` per model (nothing asserted).
+/// `cargo test -p parallax-calib --test lens_conformance -- --ignored --nocapture timing`
+#[test]
+#[ignore]
+fn timing() {
+    for c in cases() {
+        let pts = test_points(&c, 7);
+        let reps = 2000;
+        let t0 = std::time::Instant::now();
+        let mut acc = 0.0;
+        for _ in 0..reps {
+            for p in &pts {
+                if let Some(pr) = c.lens.project_jac(std::hint::black_box(*p)) {
+                    acc += pr.q[0] + pr.dq_dparams[0][4];
+                }
+            }
+        }
+        let ns_proj = t0.elapsed().as_nanos() as f64 / (reps * pts.len()) as f64;
+        let qs: Vec<_> = grid(c.width, c.height).collect();
+        let t0 = std::time::Instant::now();
+        for _ in 0..reps / 10 {
+            for q in &qs {
+                if let Some(r) = c.lens.unproject(std::hint::black_box(*q)) {
+                    acc += r[2];
+                }
+            }
+        }
+        let ns_unproj = t0.elapsed().as_nanos() as f64 / (reps / 10 * qs.len()) as f64;
+        println!(
+            "{:32} project_jac {ns_proj:7.1} ns  unproject {ns_unproj:7.1} ns  ({acc:.0})",
+            c.name
+        );
+    }
+}
