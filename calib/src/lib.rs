@@ -3,7 +3,7 @@
 
 pub mod lens;
 
-pub use lens::{Lens, LensError, LensModelKind, Projection, MAX_PARAMS};
+pub use lens::{Lens, LensError, LensModelKind, ParamGroups, Projection, MAX_PARAMS};
 pub mod target;
 
 pub use target::{Target, TargetError};
