@@ -178,8 +178,9 @@ fn map_de_error(src: &Src<'_>, e: &toml::de::Error) -> RigError {
             .unwrap_or_else(|| "no keys here".to_string());
         if let Some((stem, unit)) = split_unit(&field) {
             let same_stem: Vec<&str> = expected
-                .split(", ")
+                .split([',', ' '])
                 .map(|k| k.trim_matches('`'))
+                .filter(|k| !k.is_empty() && *k != "or")
                 .filter(|k| split_unit(k).is_some_and(|(s, _)| s == stem))
                 .collect();
             if !same_stem.is_empty() {
