@@ -38,42 +38,44 @@ pub enum RigError {
     },
     /// TOML syntax error.
     #[error("{loc}: TOML syntax: {message}")]
-    Syntax { loc: Loc, message: String },
+    Syntax { loc: Box<Loc>, message: String },
     /// A key the schema does not know (typo, or a key from another section).
     #[error("{loc} `{field}`: unknown key; expected one of {expected}")]
     UnknownField {
-        loc: Loc,
+        loc: Box<Loc>,
         field: String,
         expected: String,
     },
     /// A required key is absent.
     #[error("{loc} `{field}`: missing required key")]
-    MissingField { loc: Loc, field: String },
+    MissingField { loc: Box<Loc>, field: String },
     /// A unit the schema does not use: in the key (`translation_cm`) or in a string value
     /// (`"12 cm"`). Units live in key names, values are bare numbers.
     #[error("{loc} `{field}`: wrong unit: {hint}")]
     WrongUnit {
-        loc: Loc,
+        loc: Box<Loc>,
         field: String,
         hint: String,
     },
     /// A value of the wrong type or shape.
     #[error("{loc} `{field}`: {message}")]
     BadValue {
-        loc: Loc,
+        loc: Box<Loc>,
         field: String,
         message: String,
     },
     /// Two cameras with the same id.
     #[error("{loc} `id`: duplicate camera id `{id}` (first defined on line {first_line})")]
     DuplicateCameraId {
-        loc: Loc,
+        loc: Box<Loc>,
         id: String,
         first_line: usize,
     },
     /// A pose tolerance without a nominal pose to be tolerant about.
-    #[error("{loc} `tolerance`: camera `{camera}` gives a tolerance but no nominal `cam_from_rig`")]
-    ToleranceWithoutPose { loc: Loc, camera: String },
+    #[error(
+        "{loc} `tolerance`: camera `{camera}` gives a tolerance but no nominal `cam_from_rig`"
+    )]
+    ToleranceWithoutPose { loc: Box<Loc>, camera: String },
     /// A device match by `/dev/videoN`, which changes with plug order.
     #[error(
         "{loc} `{field}`: camera `{camera}` is matched by `{value}`; /dev/videoN numbers change \
@@ -81,7 +83,7 @@ pub enum RigError {
          (see `ls -l /dev/v4l/by-id/`) or `ip = \"…\"`"
     )]
     DevVideo {
-        loc: Loc,
+        loc: Box<Loc>,
         field: String,
         camera: String,
         value: String,
@@ -89,7 +91,7 @@ pub enum RigError {
     /// A semantic check failed (count of intrinsics, unknown camera in `[[sim.unplug]]`, …).
     #[error("{loc} `{field}`: {message}")]
     Invalid {
-        loc: Loc,
+        loc: Box<Loc>,
         field: String,
         message: String,
     },
@@ -108,7 +110,7 @@ impl RigError {
             | RigError::DuplicateCameraId { loc, .. }
             | RigError::ToleranceWithoutPose { loc, .. }
             | RigError::DevVideo { loc, .. }
-            | RigError::Invalid { loc, .. } => Some(loc),
+            | RigError::Invalid { loc, .. } => Some(loc.as_ref()),
         }
     }
 }

@@ -16,6 +16,9 @@ use super::world::{check_format, World};
 
 /// Backend name, as in `backend = "sim"`.
 const BACKEND_NAME: &str = "sim";
+/// Clock step of `SimTrigger::fire` on a free-run rig (no `rate_hz`): one 30 fps frame, so a
+/// loop of `fire` + `next_frame` still makes progress.
+const FREE_RUN_TICK_NS: i64 = NS_PER_SEC / 30;
 /// Model name the simulated devices report.
 const DEVICE_NAME: &str = "Parallax simulated camera";
 
@@ -159,7 +162,7 @@ fn validate_settings(w: &World, id: &str, s: &CameraSettings) -> Result<(), Capt
             s.pixel_format
         )));
     }
-    if s.width == 0 || s.height == 0 || !(s.fps > 0.0) {
+    if s.width == 0 || s.height == 0 || !(s.fps.is_finite() && s.fps > 0.0) {
         return Err(unsupported(format!(
             "{}x{} at {} fps",
             s.width, s.height, s.fps
@@ -338,7 +341,7 @@ impl TriggerSource for SimTrigger {
         let period = if w.trigger_period_ns > 0 {
             w.trigger_period_ns
         } else {
-            NS_PER_SEC / 30
+            FREE_RUN_TICK_NS
         };
         let t = w.now_ns.saturating_add(period);
         w.advance_to(t);

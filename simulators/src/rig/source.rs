@@ -37,14 +37,14 @@ pub trait FrameSource: Send {
 
 /// Bits in the test-pattern code: 16 camera-index bits then 32 frame-index bits.
 const CODE_BITS: u32 = 48;
-/// Code levels far enough from the 128 threshold to survive σ ≈ 20 DN noise and the centre
-/// row's vignetting (the code sits on the middle row, where vignetting is smallest).
-const CODE_LOW: u8 = 40;
-const CODE_HIGH: u8 = 215;
-const CODE_THRESHOLD: u8 = 128;
+/// Each bit is two cells (Manchester: bright-dark = 1, dark-bright = 0), so decoding compares
+/// neighbours and survives any smooth gain (vignetting, exposure) and moderate noise.
+const CELLS: u32 = 2 * CODE_BITS;
+const CODE_LOW: u8 = 30;
+const CODE_HIGH: u8 = 225;
 
 /// A diagonal gradient moving one step per frame, with camera and frame index written as a
-/// 48-bit black/white code on the three middle rows. Needs `width >= 48` and `height >= 3` for
+/// 48-bit Manchester code on the three middle rows. Needs `width >= 96` and `height >= 3` for
 /// the code; smaller images get only the gradient. Depth formats get a tilted plane
 /// (`1000 mm + frame + x`), no code.
 #[derive(Clone, Copy, Debug, Default)]
@@ -54,15 +54,23 @@ impl TestPattern {
     /// Reads back `(camera_index, frame_index)` from a GREY8 or RGB8 test-pattern image
     /// (channel 0). `None` if the image is too small to hold the code.
     pub fn decode(img: &ImageU8) -> Option<(usize, u64)> {
-        if img.width < CODE_BITS || img.height < 3 || img.channels == 0 {
+        if img.width < CELLS || img.height < 3 || img.channels == 0 {
             return None;
         }
-        let cell = img.width / CODE_BITS;
-        let y = img.height / 2;
+        let cell = img.width / CELLS;
+        let y0 = img.height / 2 - 1;
+        let cell_sum = |c: u32| -> u32 {
+            let mut sum = 0;
+            for y in y0..y0 + 3 {
+                for x in c * cell..(c + 1) * cell {
+                    sum += img.get(x, y, 0) as u32;
+                }
+            }
+            sum
+        };
         let mut code: u64 = 0;
         for bit in 0..CODE_BITS {
-            let x = bit * cell + cell / 2;
-            if img.get(x, y, 0) >= CODE_THRESHOLD {
+            if cell_sum(2 * bit) > cell_sum(2 * bit + 1) {
                 code |= 1 << bit;
             }
         }
@@ -82,13 +90,19 @@ impl TestPattern {
                 }
             }
         }
-        if req.width >= CODE_BITS && req.height >= 3 {
+        if req.width >= CELLS && req.height >= 3 {
             let code = (req.camera_index as u64 & 0xFFFF) | ((req.frame_index & 0xFFFF_FFFF) << 16);
-            let cell = req.width / CODE_BITS;
+            let cell = req.width / CELLS;
             let y0 = req.height / 2 - 1;
-            for bit in 0..CODE_BITS {
-                let v = if code >> bit & 1 == 1 { CODE_HIGH } else { CODE_LOW };
-                for x in bit * cell..(bit + 1) * cell {
+            for k in 0..CELLS {
+                let one = code >> (k / 2) & 1 == 1;
+                let first_half = k % 2 == 0;
+                let v = if one == first_half {
+                    CODE_HIGH
+                } else {
+                    CODE_LOW
+                };
+                for x in k * cell..(k + 1) * cell {
                     for y in y0..y0 + 3 {
                         for c in 0..channels {
                             img.set(x, y, c, v);
