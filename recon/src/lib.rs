@@ -1,1 +1,42 @@
 //! Parallax reconstruction: datasets, radiance fields, object removal, inpainting, metrics.
+//!
+//! * [`dataset`] — nerfstudio / Blender `transforms.json` readers (with Parallax's extension
+//!   fields for object removal) and a nerfstudio writer.
+//! * [`camera`] — posed cameras over `parallax_calib::Lens`; rays through any lens model.
+//! * [`scene`] — an analytic procedural scene with exact ground truth (benchmarks, tests).
+//! * [`field`], [`render`], [`train`] — the dense voxel radiance field, its fused per-ray
+//!   forward/backward kernels, and the trainer (Adam, occupancy skipping, coarse-to-fine).
+//! * [`metrics`] — PSNR, SSIM, depth errors, full-frame and inside a mask.
+//! * [`masks`], [`inpaint`], [`removal`] — object removal after Weder et al.: box masks refined
+//!   by depth, the `Inpainter` trait with a CPU PatchMatch inpainter, confidence-based view
+//!   selection.
+//! * [`bench`] — the `parallax bench recon` measurements.
+
+// pub mod bench;
+pub mod camera;
+pub mod dataset;
+pub mod error;
+pub mod field;
+// pub mod inpaint;
+pub mod io;
+// pub mod masks;
+// pub mod metrics;
+// pub mod removal;
+pub mod render;
+pub mod scene;
+// pub mod train;
+
+pub use error::{ReconError, Result};
+
+#[cfg(test)]
+pub(crate) mod test_util {
+    use std::path::PathBuf;
+
+    /// A fresh, empty folder under the system temp dir, unique per test and process.
+    pub fn temp_dir(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("parallax_recon_{name}_{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+}

@@ -1,0 +1,49 @@
+//! Errors of the reconstruction crate.
+
+use std::path::PathBuf;
+use thiserror::Error;
+
+/// Everything that can fail while reading datasets, training or writing results.
+#[derive(Debug, Error)]
+pub enum ReconError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: bad JSON: {source}")]
+    Json {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{path}: PNG decode: {message}")]
+    PngDecode { path: PathBuf, message: String },
+    #[error("{path}: PNG encode: {message}")]
+    PngEncode { path: PathBuf, message: String },
+    #[error("{path}: {message}")]
+    Dataset { path: PathBuf, message: String },
+    #[error("lens: {0}")]
+    Lens(#[from] parallax_calib::LensError),
+    #[error("invalid configuration: {0}")]
+    Config(String),
+}
+
+impl ReconError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        ReconError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+    pub(crate) fn dataset(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+        ReconError::Dataset {
+            path: path.into(),
+            message: message.into(),
+        }
+    }
+}
+
+/// Result alias for this crate.
+pub type Result<T, E = ReconError> = std::result::Result<T, E>;

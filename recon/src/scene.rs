@@ -1,0 +1,519 @@
+//! A procedural, analytic test scene rendered by exact ray casting, so benchmarks and tests
+//! have ground truth without external data: a textured ground square, textured boxes and a
+//! sphere, and a removable box standing on the ground (the object-removal target). Shading is
+//! Lambertian with a fixed light, so colour is view-independent and an SH-0 field can fit it.
+//!
+//! World frame: z up, metres; the ground is the square `|x|, |y| <= GROUND_HALF_M` at z = 0.
+
+use glam::{DAffine3, DVec3};
+use parallax_core::{ImageF32, Rng};
+use rayon::prelude::*;
+
+use crate::camera::{look_at, Camera};
+use crate::dataset::{Aabb, Dataset, View};
+use crate::error::Result;
+
+/// Half-size of the ground square.
+pub const GROUND_HALF_M: f64 = 1.0;
+
+/// Options of the procedural dataset.
+#[derive(Clone, Debug)]
+pub struct SceneOptions {
+    pub width: u32,
+    pub height: u32,
+    pub train_views: usize,
+    pub test_views: usize,
+    /// Include the removable box in the "with object" images (clean renders never have it).
+    pub with_removable: bool,
+    /// Sub-samples per pixel side (box filter); 1 = point-sampled.
+    pub supersample: u32,
+    /// Horizontal field of view, degrees.
+    pub fov_x_deg: f64,
+    /// Camera distance from the scene centre.
+    pub radius_m: f64,
+    pub seed: u64,
+}
+
+impl Default for SceneOptions {
+    fn default() -> Self {
+        SceneOptions {
+            width: 64,
+            height: 64,
+            train_views: 40,
+            test_views: 10,
+            with_removable: false,
+            supersample: 2,
+            fov_x_deg: 50.0,
+            radius_m: 2.3,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Shape {
+    Box { min: DVec3, max: DVec3 },
+    Sphere { centre: DVec3, radius: f64 },
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Texture {
+    /// 3-D checker of cell size `cell` between two colours, plus a low-frequency tint.
+    Checker { a: [f64; 3], b: [f64; 3], cell: f64 },
+    /// Sinusoidal stripes along `axis` (world direction), period `period`.
+    Stripes { a: [f64; 3], b: [f64; 3], axis: DVec3, period: f64 },
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Object {
+    shape: Shape,
+    texture: Texture,
+    removable: bool,
+}
+
+/// The analytic scene.
+#[derive(Clone, Debug)]
+pub struct ProceduralScene {
+    objects: Vec<Object>,
+    light_dir: DVec3,
+    removable_box: Aabb,
+}
+
+/// Ambient share of the Lambertian shading (keeps faces turned from the light textured).
+const AMBIENT: f64 = 0.45;
+/// Ray offset against self-intersection.
+const EPS_T: f64 = 1e-9;
+
+fn mix(a: [f64; 3], b: [f64; 3], s: f64) -> [f64; 3] {
+    [0, 1, 2].map(|c| a[c] + (b[c] - a[c]) * s)
+}
+
+impl Texture {
+    fn eval(&self, p: DVec3) -> [f64; 3] {
+        match *self {
+            Texture::Checker { a, b, cell } => {
+                let q = (p / cell).floor();
+                let odd = ((q.x + q.y + q.z) as i64).rem_euclid(2) == 1;
+                let tint = 0.85 + 0.15 * (2.1 * p.x + 1.3).sin() * (1.7 * p.y - 0.4).cos();
+                let base = if odd { a } else { b };
+                base.map(|v| (v * tint).clamp(0.0, 1.0))
+            }
+            Texture::Stripes { a, b, axis, period } => {
+                let s = 0.5 + 0.5 * (std::f64::consts::TAU * p.dot(axis) / period).sin();
+                mix(a, b, s)
+            }
+        }
+    }
+}
+
+impl Shape {
+    /// Nearest hit distance and outward normal.
+    fn intersect(&self, o: DVec3, d: DVec3) -> Option<(f64, DVec3)> {
+        match *self {
+            Shape::Box { min, max } => {
+                let b = Aabb {
+                    min: min.to_array(),
+                    max: max.to_array(),
+                };
+                let (t0, _) = b.intersect(o, d)?;
+                if t0 <= EPS_T {
+                    return None;
+                }
+                let p = o + d * t0;
+                let c = (min + max) * 0.5;
+                let h = (max - min) * 0.5;
+                let rel = (p - c) / h;
+                let k = if rel.x.abs() >= rel.y.abs() && rel.x.abs() >= rel.z.abs() {
+                    0
+                } else if rel.y.abs() >= rel.z.abs() {
+                    1
+                } else {
+                    2
+                };
+                let mut n = DVec3::ZERO;
+                n[k] = rel[k].signum();
+                Some((t0, n))
+            }
+            Shape::Sphere { centre, radius } => {
+                let oc = o - centre;
+                let b = oc.dot(d);
+                let c = oc.length_squared() - radius * radius;
+                let disc = b * b - c;
+                if disc < 0.0 {
+                    return None;
+                }
+                let t = -b - disc.sqrt();
+                if t <= EPS_T {
+                    return None;
+                }
+                Some((t, (o + d * t - centre) / radius))
+            }
+        }
+    }
+}
+
+/// What a ray sees.
+#[derive(Clone, Copy, Debug)]
+pub struct Hit {
+    pub t: f64,
+    pub rgb: [f64; 3],
+    pub removable: bool,
+}
+
+impl ProceduralScene {
+    /// The scene; `seed` picks the texture colours.
+    pub fn new(seed: u64) -> Self {
+        let mut rng = Rng::derive(seed, 0x5CE7E);
+        let mut colour = |lo: f64, hi: f64| [0; 3].map(|_| rng.range(lo, hi));
+        let g = GROUND_HALF_M;
+        let ground = Object {
+            shape: Shape::Box {
+                min: DVec3::new(-g, -g, -0.02),
+                max: DVec3::new(g, g, 0.0),
+            },
+            texture: Texture::Checker {
+                a: colour(0.15, 0.45),
+                b: colour(0.6, 0.95),
+                cell: 0.25,
+            },
+            removable: false,
+        };
+        let tall_box = Object {
+            shape: Shape::Box {
+                min: DVec3::new(-0.65, 0.15, 0.0),
+                max: DVec3::new(-0.25, 0.55, 0.55),
+            },
+            texture: Texture::Stripes {
+                a: colour(0.1, 0.5),
+                b: colour(0.5, 1.0),
+                axis: DVec3::new(0.3, 0.2, 1.0).normalize(),
+                period: 0.18,
+            },
+            removable: false,
+        };
+        let sphere = Object {
+            shape: Shape::Sphere {
+                centre: DVec3::new(0.45, 0.4, 0.28),
+                radius: 0.28,
+            },
+            texture: Texture::Checker {
+                a: colour(0.1, 0.4),
+                b: colour(0.5, 0.9),
+                cell: 0.14,
+            },
+            removable: false,
+        };
+        let low_box = Object {
+            shape: Shape::Box {
+                min: DVec3::new(0.35, -0.75, 0.0),
+                max: DVec3::new(0.75, -0.45, 0.2),
+            },
+            texture: Texture::Stripes {
+                a: colour(0.2, 0.6),
+                b: colour(0.4, 0.9),
+                axis: DVec3::new(1.0, -0.5, 0.0).normalize(),
+                period: 0.2,
+            },
+            removable: false,
+        };
+        let removable_box = Aabb {
+            min: [-0.25, -0.45, 0.0],
+            max: [0.05, -0.15, 0.35],
+        };
+        let removable = Object {
+            shape: Shape::Box {
+                min: removable_box.min_v(),
+                max: removable_box.max_v(),
+            },
+            texture: Texture::Checker {
+                a: [0.9, 0.2, 0.1],
+                b: [0.1, 0.2, 0.8],
+                cell: 0.07,
+            },
+            removable: true,
+        };
+        ProceduralScene {
+            objects: vec![ground, tall_box, sphere, low_box, removable],
+            light_dir: DVec3::new(0.4, -0.3, 1.0).normalize(),
+            removable_box,
+        }
+    }
+
+    /// The removable object's box (tight).
+    pub fn removable_box(&self) -> Aabb {
+        self.removable_box
+    }
+
+    /// Bounds of everything in the scene, padded by a few centimetres.
+    pub fn scene_box(&self) -> Aabb {
+        let g = GROUND_HALF_M;
+        Aabb {
+            min: [-g, -g, -0.02],
+            max: [g, g, 0.62],
+        }
+        .padded(0.05)
+    }
+
+    /// Nearest hit along `o + t d` (unit `d`), optionally ignoring the removable object.
+    pub fn cast(&self, o: DVec3, d: DVec3, with_removable: bool) -> Option<Hit> {
+        let mut best: Option<(f64, DVec3, &Object)> = None;
+        for obj in &self.objects {
+            if obj.removable && !with_removable {
+                continue;
+            }
+            if let Some((t, n)) = obj.shape.intersect(o, d) {
+                if best.map_or(true, |b| t < b.0) {
+                    best = Some((t, n, obj));
+                }
+            }
+        }
+        let (t, n, obj) = best?;
+        let p = o + d * t;
+        let shade = AMBIENT + (1.0 - AMBIENT) * n.dot(self.light_dir).max(0.0);
+        Some(Hit {
+            t,
+            rgb: obj.texture.eval(p).map(|v| (v * shade).clamp(0.0, 1.0)),
+            removable: obj.removable,
+        })
+    }
+
+    /// Renders a view: (premultiplied RGB, alpha, z-depth m, removable-object mask). Colour
+    /// and alpha are box-filtered over `ss × ss` sub-samples; depth and mask come from the
+    /// pixel-centre ray (depth 0 where it misses).
+    pub fn render(
+        &self,
+        cam: &Camera,
+        with_removable: bool,
+        ss: u32,
+    ) -> (ImageF32, ImageF32, ImageF32, ImageF32) {
+        let (w, h) = (cam.width, cam.height);
+        let ss = ss.max(1);
+        let rows: Vec<Vec<[f32; 6]>> = (0..h)
+            .into_par_iter()
+            .map(|y| {
+                (0..w)
+                    .map(|x| {
+                        let mut acc = [0.0f64; 4];
+                        for sy in 0..ss {
+                            for sx in 0..ss {
+                                let ox = (sx as f64 + 0.5) / ss as f64 - 0.5;
+                                let oy = (sy as f64 + 0.5) / ss as f64 - 0.5;
+                                let Some(r) = cam.ray(x as f64 + ox, y as f64 + oy) else {
+                                    continue;
+                                };
+                                if let Some(hit) = self.cast(r.origin, r.dir, with_removable) {
+                                    for c in 0..3 {
+                                        acc[c] += hit.rgb[c];
+                                    }
+                                    acc[3] += 1.0;
+                                }
+                            }
+                        }
+                        let n = (ss * ss) as f64;
+                        let (depth, obj) = match cam.ray(x as f64, y as f64) {
+                            Some(r) => match self.cast(r.origin, r.dir, with_removable) {
+                                Some(hit) => (hit.t * r.z_per_t, hit.removable as u8 as f64),
+                                None => (0.0, 0.0),
+                            },
+                            None => (0.0, 0.0),
+                        };
+                        [
+                            (acc[0] / n) as f32,
+                            (acc[1] / n) as f32,
+                            (acc[2] / n) as f32,
+                            (acc[3] / n) as f32,
+                            depth as f32,
+                            obj as f32,
+                        ]
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut rgb = ImageF32::new(w, h, 3);
+        let mut alpha = ImageF32::new(w, h, 1);
+        let mut depth = ImageF32::new(w, h, 1);
+        let mut mask = ImageF32::new(w, h, 1);
+        for (y, row) in rows.iter().enumerate() {
+            for (x, px) in row.iter().enumerate() {
+                let i = y * w as usize + x;
+                rgb.data[3 * i..3 * i + 3].copy_from_slice(&px[..3]);
+                alpha.data[i] = px[3];
+                depth.data[i] = px[4];
+                mask.data[i] = px[5];
+            }
+        }
+        (rgb, alpha, depth, mask)
+    }
+
+    /// Camera poses: a ring around the scene with elevations between 25° and 55°; train and
+    /// test views interleave in azimuth so test views are novel.
+    pub fn cameras(&self, opts: &SceneOptions) -> Result<(Vec<Camera>, Vec<Camera>)> {
+        let n = opts.train_views + opts.test_views;
+        let fx = 0.5 * opts.width as f64 / (0.5 * opts.fov_x_deg.to_radians()).tan();
+        let intr = [
+            fx,
+            fx,
+            (opts.width as f64 - 1.0) * 0.5,
+            (opts.height as f64 - 1.0) * 0.5,
+        ];
+        let target = DVec3::new(0.0, 0.0, 0.12);
+        let mut rng = Rng::derive(opts.seed, 0xCA3);
+        let (mut train, mut test) = (Vec::new(), Vec::new());
+        let test_stride = if opts.test_views > 0 {
+            (n / opts.test_views).max(1)
+        } else {
+            usize::MAX
+        };
+        for i in 0..n {
+            let az = std::f64::consts::TAU * (i as f64 + rng.range(-0.3, 0.3)) / n as f64;
+            // Golden-ratio sequence spreads elevations evenly over the ring.
+            let frac = (i as f64 * 0.618_033_988_75).fract();
+            let el = (25.0 + 30.0 * frac).to_radians();
+            let r = opts.radius_m * rng.range(0.92, 1.08);
+            let eye = target + r * DVec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
+            let pose: DAffine3 = look_at(eye, target, DVec3::Z);
+            let cam = Camera::pinhole(intr, opts.width, opts.height, pose)?;
+            let is_test = test.len() < opts.test_views && i % test_stride == test_stride / 2;
+            if is_test {
+                test.push(cam)
+            } else {
+                train.push(cam)
+            }
+        }
+        Ok((train, test))
+    }
+
+    fn view(&self, name: String, cam: Camera, opts: &SceneOptions) -> View {
+        let (rgb, alpha, depth, mask) = self.render(&cam, opts.with_removable, opts.supersample);
+        let (clean_rgb, clean_depth) = if opts.with_removable {
+            let (crgb, calpha, cdepth, _) = self.render(&cam, false, opts.supersample);
+            // Clean ground truth composited on the white dataset background.
+            let mut c = crgb;
+            for (px, a) in c.data.chunks_exact_mut(3).zip(&calpha.data) {
+                px.iter_mut().for_each(|v| *v += 1.0 - a);
+            }
+            (Some(c), Some(cdepth))
+        } else {
+            (None, None)
+        };
+        View {
+            name,
+            camera: cam,
+            rgb_premul: rgb,
+            alpha: Some(alpha),
+            depth_m: Some(depth),
+            valid: None,
+            object_mask: opts.with_removable.then_some(mask),
+            clean_rgb,
+            clean_depth_m: clean_depth,
+        }
+    }
+
+    /// Renders the whole dataset (white background).
+    pub fn dataset(&self, opts: &SceneOptions) -> Result<Dataset> {
+        let (train_cams, test_cams) = self.cameras(opts)?;
+        let train = train_cams
+            .into_iter()
+            .enumerate()
+            .map(|(i, c)| self.view(format!("train_{i:03}"), c, opts))
+            .collect();
+        let test = test_cams
+            .into_iter()
+            .enumerate()
+            .map(|(i, c)| self.view(format!("test_{i:03}"), c, opts))
+            .collect();
+        Ok(Dataset {
+            train,
+            test,
+            background: [1.0; 3],
+            scene_box: self.scene_box(),
+            removable_box: opts.with_removable.then_some(self.removable_box),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::{load_dataset, write_nerfstudio};
+
+    #[test]
+    fn depth_reprojects_onto_surfaces() {
+        let scene = ProceduralScene::new(0);
+        let opts = SceneOptions {
+            width: 24,
+            height: 24,
+            train_views: 3,
+            test_views: 1,
+            with_removable: true,
+            supersample: 1,
+            ..Default::default()
+        };
+        let ds = scene.dataset(&opts).unwrap();
+        assert_eq!((ds.train.len(), ds.test.len()), (3, 1));
+        let v = &ds.train[0];
+        let d = v.depth_m.as_ref().unwrap();
+        let hits = d.data.iter().filter(|&&z| z > 0.0).count();
+        assert!(hits > d.data.len() * 2 / 5, "only {hits} of {} pixels hit", d.data.len());
+        // Removable box is in view and its mask pixels lie inside the box in 3-D.
+        let m = v.object_mask.as_ref().unwrap();
+        let nm = m.data.iter().filter(|&&x| x > 0.5).count();
+        assert!(nm > 0, "removable object not visible in view 0");
+        let bx = scene.removable_box().padded(1e-6);
+        for y in 0..24 {
+            for x in 0..24 {
+                if m.get(x, y, 0) > 0.5 {
+                    let r = v.camera.ray(x as f64, y as f64).unwrap();
+                    let p = r.origin + r.dir * (d.get(x, y, 0) as f64 / r.z_per_t);
+                    assert!(bx.contains(p), "mask pixel ({x},{y}) at {p} outside {bx:?}");
+                }
+            }
+        }
+    }
+
+    /// Depth PNGs quantise to 1 mm; colour PNGs to 1/255 (half a count after rounding).
+    const DEPTH_TOL_M: f32 = 0.5e-3 + 1e-6;
+    const COLOUR_TOL: f32 = 1.0 / 255.0 + 1e-6;
+
+    #[test]
+    fn nerfstudio_round_trip() {
+        let scene = ProceduralScene::new(1);
+        let opts = SceneOptions {
+            width: 16,
+            height: 12,
+            train_views: 3,
+            test_views: 2,
+            with_removable: true,
+            supersample: 1,
+            ..Default::default()
+        };
+        let ds = scene.dataset(&opts).unwrap();
+        let dir = crate::test_util::temp_dir("ns_rt");
+        write_nerfstudio(&dir, &ds).unwrap();
+        let back = load_dataset(&dir).unwrap();
+        assert_eq!((back.train.len(), back.test.len()), (3, 2));
+        assert_eq!(back.removable_box, ds.removable_box);
+        for (a, b) in ds.train.iter().zip(&back.train) {
+            assert_eq!(a.camera.lens.params.len(), b.camera.lens.params.len());
+            for (p, q) in a.camera.lens.params.iter().zip(&b.camera.lens.params) {
+                assert!((p - q).abs() < 1e-9, "intrinsics {p} vs {q}");
+            }
+            let (ca, cb) = (a.camera.centre(), b.camera.centre());
+            assert!((ca - cb).length() < 1e-9, "centre {ca} vs {cb}");
+            let (fa, fb) = (a.camera.forward(), b.camera.forward());
+            assert!((fa - fb).length() < 1e-9, "forward {fa} vs {fb}");
+            let da = a.depth_m.as_ref().unwrap();
+            let db = b.depth_m.as_ref().unwrap();
+            for (x, y) in da.data.iter().zip(&db.data) {
+                assert!((x - y).abs() <= DEPTH_TOL_M, "depth {x} vs {y} tol {DEPTH_TOL_M}");
+            }
+            let (wa, wb) = (a.composited([1.0; 3]), b.composited([1.0; 3]));
+            for (x, y) in wa.data.iter().zip(&wb.data) {
+                assert!((x - y).abs() <= COLOUR_TOL, "colour {x} vs {y} tol {COLOUR_TOL}");
+            }
+            let (ma, mb) = (a.object_mask.as_ref().unwrap(), b.object_mask.as_ref().unwrap());
+            assert_eq!(ma.data, mb.data);
+            assert!(b.clean_rgb.is_some() && b.clean_depth_m.is_some());
+        }
+    }
+}
