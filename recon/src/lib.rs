@@ -20,11 +20,11 @@ pub mod field;
 // pub mod inpaint;
 pub mod io;
 // pub mod masks;
-// pub mod metrics;
+pub mod metrics;
 // pub mod removal;
 pub mod render;
 pub mod scene;
-// pub mod train;
+pub mod train;
 
 pub use error::{ReconError, Result};
 

@@ -58,7 +58,8 @@ enum Shape {
 
 #[derive(Clone, Copy, Debug)]
 enum Texture {
-    /// 3-D checker of cell size `cell` between two colours, plus a low-frequency tint.
+    /// Soft 3-D checker of cell size `cell` between two colours (edges smoothed by a tanh of
+    /// a product of cosines, so the pattern is band-limited), plus a low-frequency tint.
     Checker { a: [f64; 3], b: [f64; 3], cell: f64 },
     /// Sinusoidal stripes along `axis` (world direction), period `period`.
     Stripes { a: [f64; 3], b: [f64; 3], axis: DVec3, period: f64 },
@@ -81,6 +82,9 @@ pub struct ProceduralScene {
 
 /// Ambient share of the Lambertian shading (keeps faces turned from the light textured).
 const AMBIENT: f64 = 0.45;
+/// Edge sharpness of the soft checker: tanh(3 x) spends about a fifth of each cell in
+/// transition, so a cell of 4 px or more is resolved without aliasing.
+const CHECKER_SHARPNESS: f64 = 3.0;
 /// Ray offset against self-intersection.
 const EPS_T: f64 = 1e-9;
 
@@ -92,11 +96,10 @@ impl Texture {
     fn eval(&self, p: DVec3) -> [f64; 3] {
         match *self {
             Texture::Checker { a, b, cell } => {
-                let q = (p / cell).floor();
-                let odd = ((q.x + q.y + q.z) as i64).rem_euclid(2) == 1;
+                let q = p * (std::f64::consts::PI / cell);
+                let s = 0.5 + 0.5 * (CHECKER_SHARPNESS * q.x.cos() * q.y.cos() * q.z.cos()).tanh();
                 let tint = 0.85 + 0.15 * (2.1 * p.x + 1.3).sin() * (1.7 * p.y - 0.4).cos();
-                let base = if odd { a } else { b };
-                base.map(|v| (v * tint).clamp(0.0, 1.0))
+                mix(a, b, s).map(|v| (v * tint).clamp(0.0, 1.0))
             }
             Texture::Stripes { a, b, axis, period } => {
                 let s = 0.5 + 0.5 * (std::f64::consts::TAU * p.dot(axis) / period).sin();
@@ -228,7 +231,7 @@ impl ProceduralScene {
             texture: Texture::Checker {
                 a: [0.9, 0.2, 0.1],
                 b: [0.1, 0.2, 0.8],
-                cell: 0.07,
+                cell: 0.1,
             },
             removable: true,
         };

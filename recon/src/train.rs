@@ -1,0 +1,762 @@
+//! Training the voxel radiance field: random rays over all training pixels, fused per-ray
+//! forward/backward on every core (one gradient buffer per rayon thread, merged sparsely),
+//! lazy Adam over the touched vertices, occupancy-grid empty-space skipping, coarse-to-fine
+//! upsampling, random background colours.
+//!
+//! Losses per ray (averaged over the batch): photometric `mean_c (C - I)²`; depth
+//! `λ_depth ((z - z_gt) / norm)²` (metric) or with a per-view scale `s_n` refitted every step
+//! (scale-invariant); Mip-NeRF 360 distortion `λ_dist L_d`; optional density TV on touched
+//! vertices. For object removal (Weder et al.), pixels flagged as inpainted supervise only
+//! while their view is in the set P, weighted by the view's confidence `e^{-u_n}`, and train the
+//! view-independent MV colour with `e^{-u_n} mean_c (C_mv - Î)² + λ_reg u_n`.
+
+use parallax_core::{ImageF32, Rng};
+use rayon::prelude::*;
+
+use crate::camera::{Camera, Rays};
+use crate::dataset::{Aabb, View};
+use crate::field::{res_for_box, Field, Occupancy, ShDegree};
+use crate::render::{backward, forward, GradSink, March, RayGrads, Sample};
+
+/// How depth supervises the field.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DepthLoss {
+    /// Squared error of z-depth, metres normalised by the scene diagonal.
+    Metric,
+    /// As metric after a per-view scale fitted to the rendered depth (monocular depth).
+    ScaleInvariant,
+}
+
+/// Training options.
+#[derive(Clone, Debug)]
+pub struct TrainConfig {
+    /// Final vertices along the longest side of the scene box.
+    pub grid_res: usize,
+    /// Starting vertices along the longest side (coarse-to-fine).
+    pub coarse_res: usize,
+    /// Steps at which the grid is upsampled; resolutions grow geometrically from
+    /// `coarse_res` to `grid_res` over these steps.
+    pub upsample_steps: Vec<usize>,
+    pub sh: ShDegree,
+    pub steps: usize,
+    pub batch_rays: usize,
+    pub lr_density: f32,
+    pub lr_colour: f32,
+    /// Learning rates decay exponentially to this share by the last step.
+    pub lr_final_ratio: f32,
+    /// Sample spacing in voxels of the current grid.
+    pub step_ratio: f32,
+    /// Opacity of one final-resolution step in empty space at start.
+    pub alpha_init: f32,
+    pub min_transmittance: f32,
+    /// Steps between occupancy-grid updates (0 = never skip).
+    pub occupancy_every: usize,
+    /// Cells whose largest possible step opacity is below this are skipped.
+    pub occupancy_alpha: f32,
+    /// No skipping before this step (the field starts almost transparent everywhere).
+    pub occupancy_warmup: usize,
+    /// Random background colour per ray where the images have alpha.
+    pub random_background: bool,
+    pub lambda_depth: f32,
+    pub depth_loss: DepthLoss,
+    pub lambda_dist: f32,
+    pub lambda_tv: f32,
+    /// Train the view-independent MV colour (view selection).
+    pub mv_branch: bool,
+    /// Weight of the uncertainty regulariser `λ_reg u_n`.
+    pub lambda_reg: f32,
+    pub lr_uncertainty: f32,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            grid_res: 48,
+            coarse_res: 24,
+            upsample_steps: vec![100],
+            sh: ShDegree::Zero,
+            steps: 600,
+            batch_rays: 4096,
+            lr_density: 0.2,
+            lr_colour: 0.2,
+            lr_final_ratio: 0.2,
+            step_ratio: 0.5,
+            alpha_init: 1e-3,
+            min_transmittance: 1e-3,
+            occupancy_every: 16,
+            occupancy_alpha: 1e-2,
+            occupancy_warmup: 64,
+            random_background: true,
+            lambda_depth: 0.0,
+            depth_loss: DepthLoss::Metric,
+            lambda_dist: 0.0,
+            lambda_tv: 0.0,
+            mv_branch: false,
+            lambda_reg: 1e-3,
+            lr_uncertainty: 0.05,
+            seed: 0,
+        }
+    }
+}
+
+/// One training view in kernel-ready form.
+#[derive(Clone, Debug)]
+pub struct TrainView {
+    pub rays: Rays,
+    /// Premultiplied colour, 3 per pixel (inpainted colour where `inpainted`).
+    pub rgb_premul: Vec<f32>,
+    pub alpha: Option<Vec<f32>>,
+    /// z-depth target, metres, 0 = none.
+    pub depth_z: Option<Vec<f32>>,
+    /// 0 = ignore pixel.
+    pub valid: Option<Vec<f32>>,
+    /// Pixels whose targets come from an inpainter.
+    pub inpainted: Option<Vec<bool>>,
+}
+
+impl TrainView {
+    pub fn from_view(v: &View) -> Self {
+        TrainView {
+            rays: v.camera.rays(),
+            rgb_premul: v.rgb_premul.data.clone(),
+            alpha: v.alpha.as_ref().map(|a| a.data.clone()),
+            depth_z: v.depth_m.as_ref().map(|d| d.data.clone()),
+            valid: v.valid.as_ref().map(|m| m.data.clone()),
+            inpainted: None,
+        }
+    }
+}
+
+/// Running statistics of a step.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepStats {
+    pub rgb_mse: f64,
+    pub rays: usize,
+    pub samples: u64,
+    pub dist_loss: f64,
+}
+
+struct Worker {
+    sink: GradSink,
+    samples: Vec<Sample>,
+    /// ∂L/∂u_n and ray counts per view.
+    du: Vec<f32>,
+    /// Σ z², Σ z z_gt per view (scale-invariant depth).
+    zz: Vec<f64>,
+    zg: Vec<f64>,
+    stats: StepStats,
+}
+
+/// Adam moments.
+struct Adam {
+    m: Vec<f32>,
+    v: Vec<f32>,
+    t: i32,
+}
+
+const ADAM_B1: f32 = 0.9;
+/// DVGO's β2 for grids (faster adaptation than 0.999 on sparse, lazily updated vertices).
+const ADAM_B2: f32 = 0.99;
+const ADAM_EPS: f32 = 1e-8;
+/// Exponential smoothing of the per-view depth-scale statistics.
+const SCALE_EMA: f64 = 0.9;
+/// Attempts per batch slot to find a pixel that supervises (rejection sampling).
+const SAMPLE_TRIES: usize = 8;
+/// Depth targets only on pixels at least this opaque (edge pixels mix depths).
+const DEPTH_MIN_ALPHA: f32 = 0.99;
+
+/// The trainer: field, optimiser, occupancy, removal state.
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    pub field: Field,
+    pub occupancy: Occupancy,
+    pub views: Vec<TrainView>,
+    /// Whether each view's inpainted pixels supervise (the set P).
+    pub in_p: Vec<bool>,
+    /// Weight inpainted pixels by `e^{-u_n}` (view selection on).
+    pub confidence_weighting: bool,
+    /// Per-view uncertainty `u_n ≥ 0`.
+    pub uncertainty: Vec<f32>,
+    u_adam: (Vec<f32>, Vec<f32>),
+    /// Per-view depth scale (scale-invariant loss).
+    pub depth_scale: Vec<f32>,
+    depth_stats: Vec<(f64, f64)>,
+    pub background: [f32; 3],
+    pub step: usize,
+    pub dist_norm_m: f32,
+    adam: Adam,
+    workers: Vec<Worker>,
+    cum_pixels: Vec<usize>,
+    aabb: Aabb,
+}
+
+fn res_schedule(cfg: &TrainConfig) -> Vec<(usize, usize)> {
+    let n = cfg.upsample_steps.len();
+    cfg.upsample_steps
+        .iter()
+        .enumerate()
+        .map(|(i, &s)| {
+            let f = (i + 1) as f64 / n as f64;
+            let r = cfg.coarse_res as f64 * (cfg.grid_res as f64 / cfg.coarse_res as f64).powf(f);
+            (s, r.round() as usize)
+        })
+        .collect()
+}
+
+impl Trainer {
+    pub fn new(cfg: TrainConfig, aabb: Aabb, views: Vec<TrainView>, background: [f32; 3]) -> Self {
+        let start_res = if cfg.upsample_steps.is_empty() {
+            cfg.grid_res
+        } else {
+            cfg.coarse_res
+        };
+        let final_res = res_for_box(&aabb, cfg.grid_res);
+        let ext = [0, 1, 2].map(|k| aabb.max[k] - aabb.min[k]);
+        let final_voxel = ext[0] / (final_res[0] - 1) as f64;
+        let field = Field::new(
+            &aabb,
+            res_for_box(&aabb, start_res),
+            final_voxel,
+            cfg.sh,
+            cfg.mv_branch,
+            cfg.alpha_init as f64,
+            cfg.step_ratio as f64 * final_voxel,
+        );
+        let occupancy = Occupancy::full(&field);
+        let nthreads = rayon::current_num_threads().max(1);
+        let nv = views.len();
+        let workers = (0..nthreads)
+            .map(|_| Worker {
+                sink: GradSink::new(&field),
+                samples: Vec::new(),
+                du: vec![0.0; nv],
+                zz: vec![0.0; nv],
+                zg: vec![0.0; nv],
+                stats: StepStats::default(),
+            })
+            .collect();
+        let mut cum = vec![0usize];
+        for v in &views {
+            cum.push(cum.last().copied().unwrap_or(0) + v.rays.len());
+        }
+        let diag = (DVec3Len::len(ext)) as f32;
+        Trainer {
+            adam: Adam {
+                m: vec![0.0; field.data.len()],
+                v: vec![0.0; field.data.len()],
+                t: 0,
+            },
+            cfg,
+            field,
+            occupancy,
+            in_p: vec![true; nv],
+            confidence_weighting: false,
+            uncertainty: vec![0.0; nv],
+            u_adam: (vec![0.0; nv], vec![0.0; nv]),
+            depth_scale: vec![1.0; nv],
+            depth_stats: vec![(0.0, 0.0); nv],
+            views,
+            background,
+            step: 0,
+            dist_norm_m: diag,
+            workers,
+            cum_pixels: cum,
+            aabb,
+        }
+    }
+
+    /// The sample spacing at the current resolution.
+    pub fn step_m(&self) -> f32 {
+        self.cfg.step_ratio * self.field.min_cell_m()
+    }
+
+    fn lr_scale(&self) -> f32 {
+        let f = self.step as f32 / self.cfg.steps.max(1) as f32;
+        self.cfg.lr_final_ratio.powf(f.min(1.0))
+    }
+
+    /// March parameters for evaluation renders.
+    pub fn eval_march(&self, bg: [f32; 3]) -> March {
+        March {
+            step_m: self.step_m(),
+            near_m: 0.0,
+            min_transmittance: self.cfg.min_transmittance,
+            jitter: 0.5,
+            bg,
+            dist_norm_m: self.dist_norm_m,
+        }
+    }
+
+    fn maybe_upsample(&mut self) {
+        for (s, r) in res_schedule(&self.cfg) {
+            if s == self.step {
+                let res = res_for_box(&self.aabb, r);
+                if res == self.field.res {
+                    continue;
+                }
+                self.field = self.field.resampled(res);
+                self.adam = Adam {
+                    m: vec![0.0; self.field.data.len()],
+                    v: vec![0.0; self.field.data.len()],
+                    t: 0,
+                };
+                for w in &mut self.workers {
+                    w.sink = GradSink::new(&self.field);
+                }
+                self.occupancy = Occupancy::full(&self.field);
+                if self.step >= self.cfg.occupancy_warmup {
+                    self.update_occupancy();
+                }
+            }
+        }
+    }
+
+    /// Recomputes the occupancy grid from the current densities.
+    pub fn update_occupancy(&mut self) {
+        let step = self.step_m();
+        self.occupancy.update(&self.field, step, self.cfg.occupancy_alpha);
+    }
+
+    /// One optimisation step; returns the batch statistics.
+    pub fn train_step(&mut self) -> StepStats {
+        self.maybe_upsample();
+        let march = March {
+            step_m: self.step_m(),
+            near_m: 0.0,
+            min_transmittance: self.cfg.min_transmittance,
+            jitter: 0.0,
+            bg: self.background,
+            dist_norm_m: self.dist_norm_m,
+        };
+        let nthreads = self.workers.len();
+        let per_thread = self.cfg.batch_rays.div_ceil(nthreads);
+        let inv_b = 1.0 / self.cfg.batch_rays as f32;
+        let total_px = self.cum_pixels.last().copied().unwrap_or(0) as u64;
+        let ctx = StepCtx {
+            cfg: &self.cfg,
+            field: &self.field,
+            occ: (self.cfg.occupancy_every > 0).then_some(&self.occupancy),
+            views: &self.views,
+            cum: &self.cum_pixels,
+            in_p: &self.in_p,
+            conf_weight: self.confidence_weighting,
+            u: &self.uncertainty,
+            depth_scale: &self.depth_scale,
+            march,
+            inv_b,
+            total_px,
+            step: self.step,
+        };
+        self.workers
+            .par_iter_mut()
+            .enumerate()
+            .for_each(|(ti, w)| ctx.run(ti, per_thread, w));
+        let mut stats = StepStats::default();
+        for w in &mut self.workers {
+            stats.rgb_mse += w.stats.rgb_mse;
+            stats.rays += w.stats.rays;
+            stats.samples += w.stats.samples;
+            stats.dist_loss += w.stats.dist_loss;
+            w.stats = StepStats::default();
+        }
+        if stats.rays > 0 {
+            stats.rgb_mse /= stats.rays as f64;
+            stats.dist_loss /= stats.rays as f64;
+        }
+        self.merge_and_update();
+        self.update_view_params();
+        self.step += 1;
+        if self.cfg.occupancy_every > 0
+            && self.step >= self.cfg.occupancy_warmup
+            && self.step % self.cfg.occupancy_every == 0
+        {
+            self.update_occupancy();
+        }
+        stats
+    }
+
+    fn update_view_params(&mut self) {
+        let nv = self.views.len();
+        let mut du = vec![0f32; nv];
+        for w in &mut self.workers {
+            for n in 0..nv {
+                du[n] += w.du[n];
+                w.du[n] = 0.0;
+                let (a, b) = (w.zz[n], w.zg[n]);
+                if a > 0.0 {
+                    let s = &mut self.depth_stats[n];
+                    s.0 = SCALE_EMA * s.0 + (1.0 - SCALE_EMA) * a;
+                    s.1 = SCALE_EMA * s.1 + (1.0 - SCALE_EMA) * b;
+                }
+                w.zz[n] = 0.0;
+                w.zg[n] = 0.0;
+            }
+        }
+        if self.cfg.depth_loss == DepthLoss::ScaleInvariant {
+            for n in 0..nv {
+                let (a, b) = self.depth_stats[n];
+                if a > 0.0 {
+                    self.depth_scale[n] = (b / a) as f32;
+                }
+            }
+        }
+        if self.cfg.mv_branch {
+            let t = (self.step + 1) as i32;
+            let (m, v) = &mut self.u_adam;
+            for n in 0..nv {
+                if du[n] == 0.0 {
+                    continue;
+                }
+                m[n] = ADAM_B1 * m[n] + (1.0 - ADAM_B1) * du[n];
+                v[n] = ADAM_B2 * v[n] + (1.0 - ADAM_B2) * du[n] * du[n];
+                let mh = m[n] / (1.0 - ADAM_B1.powi(t));
+                let vh = v[n] / (1.0 - ADAM_B2.powi(t));
+                let u = self.uncertainty[n] - self.cfg.lr_uncertainty * mh / (vh.sqrt() + ADAM_EPS);
+                // u_n ≥ 0 (ReLU in Weder et al.).
+                self.uncertainty[n] = u.max(0.0);
+            }
+        }
+    }
+
+    fn merge_and_update(&mut self) {
+        let lr_scale = self.lr_scale();
+        let slab = self.field.res[0] * self.field.res[1];
+        let stride = self.field.stride;
+        let (first, rest) = self.workers.split_at_mut(1);
+        let s0 = &mut first[0].sink;
+        for w in rest.iter_mut() {
+            let s1 = &mut w.sink;
+            s0.grad
+                .par_chunks_mut(slab * stride)
+                .zip(s0.touched.par_chunks_mut(slab))
+                .zip(s1.grad.par_chunks_mut(slab * stride))
+                .zip(s1.touched.par_chunks_mut(slab))
+                .for_each(|(((g0, t0), g1), t1)| {
+                    for v in 0..t1.len() {
+                        if t1[v] {
+                            for c in 0..stride {
+                                g0[v * stride + c] += g1[v * stride + c];
+                                g1[v * stride + c] = 0.0;
+                            }
+                            t0[v] = true;
+                            t1[v] = false;
+                        }
+                    }
+                });
+        }
+        if self.cfg.lambda_tv > 0.0 {
+            let field = &self.field;
+            let lam = self.cfg.lambda_tv;
+            let [rx, ry, rz] = field.res;
+            s0.grad
+                .par_chunks_mut(slab * stride)
+                .zip(s0.touched.par_chunks(slab))
+                .enumerate()
+                .for_each(|(z, (g, t))| {
+                    for (v, &touched) in t.iter().enumerate() {
+                        if !touched {
+                            continue;
+                        }
+                        let (x, y) = (v % rx, v / rx);
+                        let idx = |x: usize, y: usize, z: usize| ((z * ry + y) * rx + x) * stride;
+                        let c = field.data[idx(x, y, z)];
+                        let mut acc = 0.0;
+                        if x > 0 {
+                            acc += c - field.data[idx(x - 1, y, z)];
+                        }
+                        if x + 1 < rx {
+                            acc += c - field.data[idx(x + 1, y, z)];
+                        }
+                        if y > 0 {
+                            acc += c - field.data[idx(x, y - 1, z)];
+                        }
+                        if y + 1 < ry {
+                            acc += c - field.data[idx(x, y + 1, z)];
+                        }
+                        if z > 0 {
+                            acc += c - field.data[idx(x, y, z - 1)];
+                        }
+                        if z + 1 < rz {
+                            acc += c - field.data[idx(x, y, z + 1)];
+                        }
+                        g[v * stride] += lam * acc;
+                    }
+                });
+        }
+        self.adam.t += 1;
+        let t = self.adam.t;
+        let bc1 = 1.0 - ADAM_B1.powi(t);
+        let bc2 = 1.0 - ADAM_B2.powi(t);
+        let lr_d = self.cfg.lr_density * lr_scale;
+        let lr_c = self.cfg.lr_colour * lr_scale;
+        let Adam { m, v, .. } = &mut self.adam;
+        self.field
+            .data
+            .par_chunks_mut(slab * stride)
+            .zip(m.par_chunks_mut(slab * stride))
+            .zip(v.par_chunks_mut(slab * stride))
+            .zip(s0.grad.par_chunks_mut(slab * stride))
+            .zip(s0.touched.par_chunks_mut(slab))
+            .for_each(|((((x, m), v), g), touched)| {
+                for (vi, t) in touched.iter_mut().enumerate() {
+                    if !*t {
+                        continue;
+                    }
+                    *t = false;
+                    for c in 0..stride {
+                        let i = vi * stride + c;
+                        let gi = g[i];
+                        g[i] = 0.0;
+                        m[i] = ADAM_B1 * m[i] + (1.0 - ADAM_B1) * gi;
+                        v[i] = ADAM_B2 * v[i] + (1.0 - ADAM_B2) * gi * gi;
+                        let lr = if c == 0 { lr_d } else { lr_c };
+                        x[i] -= lr * (m[i] / bc1) / ((v[i] / bc2).sqrt() + ADAM_EPS);
+                    }
+                }
+            });
+    }
+
+    /// Renders colour (on `bg`), z-depth (metres; 0 where opacity < ½) and opacity.
+    pub fn render(&self, cam: &Camera, bg: [f32; 3]) -> Rendered {
+        render_field(&self.field, Some(&self.occupancy), &cam.rays(), cam, &self.eval_march(bg))
+    }
+}
+
+/// Helper: Euclidean length of a 3-array.
+struct DVec3Len;
+impl DVec3Len {
+    fn len(v: [f64; 3]) -> f64 {
+        (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+    }
+}
+
+/// A rendered view.
+#[derive(Clone, Debug)]
+pub struct Rendered {
+    pub rgb: ImageF32,
+    pub depth_m: ImageF32,
+    pub opacity: ImageF32,
+    pub mv_rgb: Option<ImageF32>,
+}
+
+/// Opacity below which a rendered pixel has no depth (it is mostly background).
+const DEPTH_MIN_OPACITY: f32 = 0.5;
+
+/// Renders every pixel of `cam` (its precomputed `rays`).
+pub fn render_field(
+    field: &Field,
+    occ: Option<&Occupancy>,
+    rays: &Rays,
+    cam: &Camera,
+    march: &March,
+) -> Rendered {
+    let (w, h) = (cam.width, cam.height);
+    let px: Vec<[f32; 8]> = (0..rays.len())
+        .into_par_iter()
+        .map_init(Vec::new, |samples, i| {
+            if rays.z_per_t[i] == 0.0 {
+                return [march.bg[0], march.bg[1], march.bg[2], 0.0, 0.0, 0.0, 0.0, 0.0];
+            }
+            let out = forward(field, occ, rays.origins[i], rays.dirs[i], march, samples);
+            let depth = if out.opacity > DEPTH_MIN_OPACITY {
+                out.depth_t / out.opacity * rays.z_per_t[i]
+            } else {
+                0.0
+            };
+            [
+                out.rgb[0],
+                out.rgb[1],
+                out.rgb[2],
+                depth,
+                out.opacity,
+                out.mv_rgb[0],
+                out.mv_rgb[1],
+                out.mv_rgb[2],
+            ]
+        })
+        .collect();
+    let mut rgb = ImageF32::new(w, h, 3);
+    let mut depth = ImageF32::new(w, h, 1);
+    let mut opacity = ImageF32::new(w, h, 1);
+    let mut mv = ImageF32::new(w, h, 3);
+    for (i, p) in px.iter().enumerate() {
+        rgb.data[3 * i..3 * i + 3].copy_from_slice(&p[..3]);
+        depth.data[i] = p[3];
+        opacity.data[i] = p[4];
+        mv.data[3 * i..3 * i + 3].copy_from_slice(&p[5..8]);
+    }
+    Rendered {
+        rgb,
+        depth_m: depth,
+        opacity,
+        mv_rgb: field.mv_branch.then_some(mv),
+    }
+}
+
+struct StepCtx<'a> {
+    cfg: &'a TrainConfig,
+    field: &'a Field,
+    occ: Option<&'a Occupancy>,
+    views: &'a [TrainView],
+    cum: &'a [usize],
+    in_p: &'a [bool],
+    conf_weight: bool,
+    u: &'a [f32],
+    depth_scale: &'a [f32],
+    march: March,
+    inv_b: f32,
+    total_px: u64,
+    step: usize,
+}
+
+impl StepCtx<'_> {
+    fn pick(&self, rng: &mut Rng) -> Option<(usize, usize)> {
+        for _ in 0..SAMPLE_TRIES {
+            let flat = rng.below(self.total_px) as usize;
+            let vi = self.cum.partition_point(|&c| c <= flat) - 1;
+            let pi = flat - self.cum[vi];
+            let v = &self.views[vi];
+            if v.rays.z_per_t[pi] == 0.0 {
+                continue;
+            }
+            if v.valid.as_ref().is_some_and(|m| m[pi] <= 0.0) {
+                continue;
+            }
+            if v.inpainted.as_ref().is_some_and(|m| m[pi]) && !self.in_p[vi] {
+                continue;
+            }
+            return Some((vi, pi));
+        }
+        None
+    }
+
+    fn run(&self, ti: usize, n: usize, w: &mut Worker) {
+        let mut rng = Rng::derive(self.cfg.seed, (self.step as u64) << 8 | ti as u64);
+        let cfg = self.cfg;
+        for _ in 0..n {
+            let Some((vi, pi)) = self.pick(&mut rng) else {
+                continue;
+            };
+            let v = &self.views[vi];
+            let inpainted = v.inpainted.as_ref().is_some_and(|m| m[pi]);
+            let mut march = self.march;
+            march.jitter = rng.uniform() as f32;
+            let a = if inpainted {
+                1.0
+            } else {
+                v.alpha.as_ref().map_or(1.0, |a| a[pi])
+            };
+            let mut target = [
+                v.rgb_premul[3 * pi],
+                v.rgb_premul[3 * pi + 1],
+                v.rgb_premul[3 * pi + 2],
+            ];
+            if cfg.random_background && v.alpha.is_some() {
+                march.bg = [rng.uniform() as f32, rng.uniform() as f32, rng.uniform() as f32];
+            }
+            for c in 0..3 {
+                target[c] += (1.0 - a) * march.bg[c];
+            }
+            let (o, d) = (v.rays.origins[pi], v.rays.dirs[pi]);
+            let out = forward(self.field, self.occ, o, d, &march, &mut w.samples);
+            let conf = if inpainted && self.conf_weight {
+                (-self.u[vi]).exp()
+            } else {
+                1.0
+            };
+            let mut g = RayGrads {
+                lambda_dist: cfg.lambda_dist * self.inv_b,
+                ..Default::default()
+            };
+            let mut se = 0.0;
+            for c in 0..3 {
+                let r = out.rgb[c] - target[c];
+                se += r * r;
+                g.d_rgb[c] = conf * 2.0 * r / 3.0 * self.inv_b;
+            }
+            if cfg.lambda_depth > 0.0 && a >= DEPTH_MIN_ALPHA {
+                if let Some(dz) = &v.depth_z {
+                    let zgt = dz[pi];
+                    if zgt > 0.0 {
+                        let zpt = v.rays.z_per_t[pi];
+                        let z = out.depth_t * zpt;
+                        let s = match cfg.depth_loss {
+                            DepthLoss::Metric => 1.0,
+                            DepthLoss::ScaleInvariant => {
+                                w.zz[vi] += (z * z) as f64;
+                                w.zg[vi] += (z * zgt) as f64;
+                                self.depth_scale[vi]
+                            }
+                        };
+                        let nrm = 1.0 / self.march.dist_norm_m;
+                        let r = (s * z - zgt) * nrm;
+                        g.d_depth_t = conf * cfg.lambda_depth * 2.0 * r * s * nrm * zpt * self.inv_b;
+                    }
+                }
+            }
+            if inpainted && self.field.mv_branch {
+                let eu = (-self.u[vi]).exp();
+                let mut se_mv = 0.0;
+                for c in 0..3 {
+                    let r = out.mv_rgb[c] - target[c];
+                    se_mv += r * r;
+                    g.d_mv[c] = eu * 2.0 * r / 3.0 * self.inv_b;
+                }
+                w.du[vi] += (-eu * se_mv / 3.0 + cfg.lambda_reg) * self.inv_b;
+            }
+            let dl = backward(self.field, o, d, &march, &mut w.samples, &g, &mut w.sink);
+            w.stats.rgb_mse += (se / 3.0) as f64;
+            w.stats.rays += 1;
+            w.stats.samples += out.samples as u64;
+            w.stats.dist_loss += dl as f64;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metrics::psnr;
+    use crate::scene::{ProceduralScene, SceneOptions};
+
+    /// A tiny grid and tiny images reach this held-out PSNR within 150 steps; a broken
+    /// gradient or optimiser stays near the ~11 dB of a grey prediction.
+    const TINY_MIN_PSNR_DB: f64 = 19.0;
+
+    #[test]
+    fn tiny_scene_trains_above_floor() {
+        let scene = ProceduralScene::new(0);
+        let opts = SceneOptions {
+            width: 24,
+            height: 24,
+            train_views: 16,
+            test_views: 2,
+            supersample: 1,
+            ..Default::default()
+        };
+        let ds = scene.dataset(&opts).unwrap();
+        let views = ds.train.iter().map(TrainView::from_view).collect();
+        let cfg = TrainConfig {
+            grid_res: 24,
+            coarse_res: 12,
+            upsample_steps: vec![50],
+            steps: 150,
+            batch_rays: 1024,
+            lambda_dist: 1e-3,
+            ..Default::default()
+        };
+        let mut tr = Trainer::new(cfg, ds.scene_box, views, ds.background);
+        let first = tr.train_step().rgb_mse;
+        let mut last = first;
+        for _ in 1..150 {
+            last = tr.train_step().rgb_mse;
+        }
+        assert!(last < 0.3 * first, "training loss {first} -> {last}");
+        for v in &ds.test {
+            let r = tr.render(&v.camera, ds.background);
+            let p = psnr(&r.rgb, &v.composited(ds.background), None).unwrap();
+            assert!(p > TINY_MIN_PSNR_DB, "held-out PSNR {p} <= {TINY_MIN_PSNR_DB}");
+        }
+    }
+}
