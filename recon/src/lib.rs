@@ -12,7 +12,7 @@
 //!   selection.
 //! * [`bench`] — the `parallax bench recon` measurements.
 
-// pub mod bench;
+pub mod bench;
 pub mod camera;
 pub mod dataset;
 pub mod error;
@@ -21,7 +21,7 @@ pub mod inpaint;
 pub mod io;
 pub mod masks;
 pub mod metrics;
-// pub mod removal;
+pub mod removal;
 pub mod render;
 pub mod scene;
 pub mod train;

@@ -2,6 +2,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod recon;
+
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
 #[derive(Parser, Debug)]
 #[command(name = "parallax", version, about, long_about = None)]
@@ -18,6 +20,11 @@ pub struct Cli {
 pub enum Command {
     /// Print the lens models Parallax knows, with their parameters.
     LensModels,
+    /// Train a radiance field on a dataset; optionally remove an object (`--remove-box`).
+    Recon(recon::ReconArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(recon::BenchCommand),
 }
 
 /// Runs a parsed command line.
@@ -29,5 +36,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Recon(args) => recon::run_recon(&args),
+        Command::Bench(recon::BenchCommand::Recon(args)) => recon::run_bench_recon(&args),
     }
 }

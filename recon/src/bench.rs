@@ -1,0 +1,317 @@
+//! `parallax bench recon`: held-out PSNR/SSIM against training wall time and steps on the
+//! procedural scene (several grid resolutions and sample spacings, 64² and 128² views), the
+//! object-removal comparison (inpaint-only vs all views vs view selection), and
+//! bench/nerf/lego_100 when present. Training time excludes evaluation renders.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::{load_dataset, Dataset};
+use crate::error::Result;
+use crate::field::ShDegree;
+use crate::inpaint::PatchMatchInpainter;
+use crate::metrics::{mean, psnr, ssim};
+use crate::removal::{
+    inpaint_only, prepare, render_test, score, train_removal, RemovalConfig, RemovalMetrics, RemovalMode,
+    SelectionLog,
+};
+use crate::scene::{ProceduralScene, SceneOptions};
+use crate::train::{TrainConfig, TrainView, Trainer};
+
+/// One point of a PSNR-vs-time curve.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CurvePoint {
+    pub step: usize,
+    pub train_secs: f64,
+    pub heldout_psnr_db: f64,
+    pub heldout_ssim: f64,
+}
+
+/// One training run.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunReport {
+    pub name: String,
+    pub dataset: String,
+    pub width: u32,
+    pub height: u32,
+    pub train_views: usize,
+    pub test_views: usize,
+    pub grid_res: usize,
+    pub sh_degree: u8,
+    pub step_ratio: f32,
+    pub batch_rays: usize,
+    pub steps: usize,
+    pub train_secs: f64,
+    pub heldout_psnr_db: f64,
+    pub heldout_ssim: f64,
+    /// Mean samples per ray in the last step (after empty-space skipping).
+    pub samples_per_ray: f64,
+    /// Process peak resident memory after this run (cumulative over the bench), MB.
+    pub peak_rss_mb: Option<f64>,
+    pub curve: Vec<CurvePoint>,
+}
+
+/// The removal comparison (masked PSNR on held-out views vs the object-free ground truth).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RemovalReport {
+    pub inpaint_only_db: Option<f64>,
+    pub all_views_db: Option<f64>,
+    pub view_selection_db: Option<f64>,
+    pub inpaint_only: RemovalMetrics,
+    pub all_views: RemovalMetrics,
+    pub view_selection: RemovalMetrics,
+    pub selection: SelectionLog,
+    pub steps: usize,
+    pub train_secs_all_views: f64,
+    pub train_secs_view_selection: f64,
+    pub inpainter: String,
+}
+
+/// Everything the bench measured. The top-level figures are those of the headline run
+/// (64², 40 views, grid 48).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct BenchReport {
+    pub command: String,
+    pub threads: usize,
+    /// Whether the binary was built with FMA (e.g. `-C target-cpu=native`).
+    pub fma: bool,
+    pub heldout_psnr_db: f64,
+    pub heldout_ssim: f64,
+    pub train_secs: f64,
+    pub steps: usize,
+    pub runs: Vec<RunReport>,
+    pub removal: RemovalReport,
+    pub lego: Option<RunReport>,
+}
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct BenchOptions {
+    /// Small, fast configuration (smoke test).
+    pub quick: bool,
+    pub lego_dir: Option<PathBuf>,
+    /// Held-out evaluation every this many steps.
+    pub eval_every: usize,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        BenchOptions {
+            quick: false,
+            lego_dir: Some(PathBuf::from("/work/shared/bench/nerf/lego_100")),
+            eval_every: 100,
+        }
+    }
+}
+
+/// Process peak resident set (Linux `VmHWM`), MB.
+pub fn peak_rss_mb() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn heldout(tr: &Trainer, ds: &Dataset) -> (f64, f64) {
+    let (mut p, mut s) = (Vec::new(), Vec::new());
+    for v in &ds.test {
+        let r = tr.render(&v.camera, ds.background);
+        let gt = v.composited(ds.background);
+        p.push(psnr(&r.rgb, &gt, None));
+        s.push(ssim(&r.rgb, &gt, None));
+    }
+    (mean(p).unwrap_or(f64::NAN), mean(s).unwrap_or(f64::NAN))
+}
+
+/// Trains `cfg` on `ds`, evaluating every `eval_every` steps.
+pub fn run_one(name: &str, dataset: &str, ds: &Dataset, cfg: TrainConfig, eval_every: usize) -> RunReport {
+    let views = ds.train.iter().map(TrainView::from_view).collect();
+    let mut tr = Trainer::new(cfg.clone(), ds.scene_box, views, ds.background);
+    let mut curve = Vec::new();
+    let mut secs = 0.0;
+    let mut spr = 0.0;
+    for s in 0..cfg.steps {
+        let t0 = Instant::now();
+        let st = tr.train_step();
+        secs += t0.elapsed().as_secs_f64();
+        spr = st.samples as f64 / st.rays.max(1) as f64;
+        if (s + 1) % eval_every == 0 || s + 1 == cfg.steps {
+            let (p, q) = heldout(&tr, ds);
+            curve.push(CurvePoint {
+                step: s + 1,
+                train_secs: secs,
+                heldout_psnr_db: p,
+                heldout_ssim: q,
+            });
+        }
+    }
+    let last = curve.last().cloned().unwrap_or(CurvePoint {
+        step: 0,
+        train_secs: 0.0,
+        heldout_psnr_db: f64::NAN,
+        heldout_ssim: f64::NAN,
+    });
+    let v0 = &ds.train[0].camera;
+    RunReport {
+        name: name.to_string(),
+        dataset: dataset.to_string(),
+        width: v0.width,
+        height: v0.height,
+        train_views: ds.train.len(),
+        test_views: ds.test.len(),
+        grid_res: cfg.grid_res,
+        sh_degree: match cfg.sh {
+            ShDegree::Zero => 0,
+            ShDegree::One => 1,
+        },
+        step_ratio: cfg.step_ratio,
+        batch_rays: cfg.batch_rays,
+        steps: cfg.steps,
+        train_secs: secs,
+        heldout_psnr_db: last.heldout_psnr_db,
+        heldout_ssim: last.heldout_ssim,
+        samples_per_ray: spr,
+        peak_rss_mb: peak_rss_mb(),
+        curve,
+    }
+}
+
+fn grid_cfg(grid: usize, steps: usize, step_ratio: f32) -> TrainConfig {
+    TrainConfig {
+        grid_res: grid,
+        coarse_res: grid / 2,
+        upsample_steps: vec![steps / 6],
+        steps,
+        step_ratio,
+        ..Default::default()
+    }
+}
+
+/// The removal comparison on the procedural scene with its removable box.
+pub fn run_removal(quick: bool, log: &dyn Fn(&str)) -> Result<RemovalReport> {
+    let scene = ProceduralScene::new(0);
+    let size = if quick { 32 } else { 64 };
+    let opts = SceneOptions {
+        width: size,
+        height: size,
+        train_views: if quick { 16 } else { 40 },
+        test_views: if quick { 4 } else { 10 },
+        with_removable: true,
+        ..Default::default()
+    };
+    let ds = scene.dataset(&opts)?;
+    let bx = scene.removable_box().padded(0.01);
+    let inp = PatchMatchInpainter::default();
+    let mut cfg = RemovalConfig::default();
+    cfg.train.grid_res = if quick { 32 } else { 48 };
+    cfg.train.coarse_res = cfg.train.grid_res / 2;
+    cfg.train.steps = if quick { 200 } else { 900 };
+    cfg.train.upsample_steps = vec![cfg.train.steps / 9];
+    log("removal: masks + inpainting");
+    let prep = prepare(&ds, Some(&bx), &inp, &cfg.mask)?;
+    let a = inpaint_only(&ds, &prep.test_masks, &inp)?;
+    let m_a = score(&ds.test, &a, &prep.test_masks)?;
+    let run = |mode: RemovalMode| -> Result<(RemovalMetrics, SelectionLog, f64)> {
+        log(&format!("removal: training {mode:?}"));
+        let t0 = Instant::now();
+        let (tr, sel) = train_removal(&ds, &prep, &cfg, mode);
+        let secs = t0.elapsed().as_secs_f64();
+        let preds: Vec<_> = render_test(&tr, &ds)
+            .into_iter()
+            .map(|r| (r.rgb, Some(r.depth_m)))
+            .collect();
+        Ok((score(&ds.test, &preds, &prep.test_masks)?, sel, secs))
+    };
+    let (m_b, _, secs_b) = run(RemovalMode::AllViews)?;
+    let (m_c, sel, secs_c) = run(RemovalMode::ViewSelection)?;
+    Ok(RemovalReport {
+        inpaint_only_db: m_a.psnr_masked_db,
+        all_views_db: m_b.psnr_masked_db,
+        view_selection_db: m_c.psnr_masked_db,
+        inpaint_only: m_a,
+        all_views: m_b,
+        view_selection: m_c,
+        selection: sel,
+        steps: cfg.train.steps,
+        train_secs_all_views: secs_b,
+        train_secs_view_selection: secs_c,
+        inpainter: "patchmatch".into(),
+    })
+}
+
+/// Runs the whole benchmark; `log` receives progress lines.
+pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport> {
+    let scene = ProceduralScene::new(0);
+    let ev = opts.eval_every.max(1);
+    let mut runs = Vec::new();
+    let configs: Vec<(&str, u32, TrainConfig)> = if opts.quick {
+        vec![("32px_g32", 32, grid_cfg(32, 200, 0.5))]
+    } else {
+        vec![
+            ("64px_g48", 64, grid_cfg(48, 600, 0.5)),
+            ("64px_g32", 64, grid_cfg(32, 600, 0.5)),
+            ("64px_g48_step1", 64, grid_cfg(48, 600, 1.0)),
+            ("64px_g64", 64, grid_cfg(64, 600, 0.5)),
+            ("128px_g64", 128, grid_cfg(64, 800, 0.5)),
+            ("128px_g96", 128, grid_cfg(96, 800, 0.5)),
+        ]
+    };
+    let mut cache: Option<(u32, Dataset)> = None;
+    for (name, size, cfg) in configs {
+        if cache.as_ref().map(|c| c.0) != Some(size) {
+            let so = SceneOptions {
+                width: size,
+                height: size,
+                train_views: 40,
+                test_views: 10,
+                ..Default::default()
+            };
+            cache = Some((size, scene.dataset(&so)?));
+        }
+        let Some((_, ds)) = &cache else { continue };
+        log(&format!("run {name}"));
+        let r = run_one(name, "procedural", ds, cfg, ev);
+        log(&format!(
+            "  {name}: {:.2} dB, SSIM {:.4}, {:.1} s, {} steps",
+            r.heldout_psnr_db, r.heldout_ssim, r.train_secs, r.steps
+        ));
+        runs.push(r);
+    }
+    drop(cache);
+    let removal = run_removal(opts.quick, log)?;
+    let lego = match &opts.lego_dir {
+        Some(dir) if dir.join("transforms_train.json").is_file() => {
+            log("run lego_100");
+            let ds = load_dataset(dir)?;
+            let steps = if opts.quick { 100 } else { 1500 };
+            let cfg = TrainConfig {
+                grid_res: if opts.quick { 48 } else { 128 },
+                coarse_res: if opts.quick { 24 } else { 64 },
+                upsample_steps: vec![steps / 6],
+                steps,
+                sh: ShDegree::One,
+                lambda_dist: 1e-3,
+                ..Default::default()
+            };
+            let r = run_one("lego_100", &dir.display().to_string(), &ds, cfg, ev.max(steps / 6));
+            log(&format!("  lego_100: {:.2} dB, {:.1} s", r.heldout_psnr_db, r.train_secs));
+            Some(r)
+        }
+        _ => None,
+    };
+    let head = runs[0].clone();
+    Ok(BenchReport {
+        command: "cargo run --release -- bench recon --json".into(),
+        threads: rayon::current_num_threads(),
+        fma: cfg!(target_feature = "fma"),
+        heldout_psnr_db: head.heldout_psnr_db,
+        heldout_ssim: head.heldout_ssim,
+        train_secs: head.train_secs,
+        steps: head.steps,
+        runs,
+        removal,
+        lego,
+    })
+}

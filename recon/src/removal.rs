@@ -1,0 +1,303 @@
+//! Object removal (Weder et al., "Removing Objects From Neural Radiance Fields"): masks from a
+//! 3-D box (or user masks), per-view RGB-D inpainting, and a radiance field trained with the
+//! inpainted pixels either from all views (ablation) or with confidence-based view
+//! selection: per-view uncertainty `u_n` trained through the view-independent MV colour,
+//! inpainted pixels weighted by `e^{-u_n}`, and rounds that drop the views whose confidence is
+//! below the median from the inpainted set P (they keep supervising their unmasked pixels).
+//!
+//! Departure from the paper: after each round training continues from the current field
+//! instead of restarting (CPU budget); the optimiser state is kept.
+
+use parallax_core::ImageF32;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::{Aabb, Dataset, View};
+use crate::error::{ReconError, Result};
+use crate::inpaint::Inpainter;
+use crate::masks::{refined_box_masks, MaskOptions};
+use crate::metrics::{depth_errors, mean, psnr, ssim};
+use crate::train::{Rendered, TrainConfig, TrainView, Trainer};
+
+/// How the inpainted pixels supervise the field.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RemovalMode {
+    /// Every view's inpainting supervises its masked pixels (ablation (b)).
+    AllViews,
+    /// Confidence-based view selection (method (c)).
+    ViewSelection,
+}
+
+/// Options of the removal pipeline.
+#[derive(Clone, Debug)]
+pub struct RemovalConfig {
+    pub train: TrainConfig,
+    /// Rounds that drop below-median-confidence views from P.
+    pub rounds: usize,
+    pub mask: MaskOptions,
+}
+
+impl Default for RemovalConfig {
+    fn default() -> Self {
+        RemovalConfig {
+            train: TrainConfig {
+                lambda_depth: 0.1,
+                lambda_dist: 1e-3,
+                ..Default::default()
+            },
+            rounds: 2,
+            mask: MaskOptions::default(),
+        }
+    }
+}
+
+/// Masks and inpaintings of a dataset.
+#[derive(Clone, Debug)]
+pub struct Prepared {
+    pub train_masks: Vec<ImageF32>,
+    pub test_masks: Vec<ImageF32>,
+    /// Per training view: inpainted colour (on the dataset background) and depth.
+    pub inpainted: Vec<(ImageF32, Option<ImageF32>)>,
+}
+
+/// Object masks: refined box masks when a box is given, else the views' user masks.
+pub fn object_masks(views: &[View], bx: Option<&Aabb>, opts: &MaskOptions) -> Result<Vec<ImageF32>> {
+    if let Some(bx) = bx {
+        return Ok(refined_box_masks(views, bx, opts));
+    }
+    views
+        .iter()
+        .map(|v| {
+            v.object_mask.clone().ok_or_else(|| {
+                ReconError::Config(format!(
+                    "view {}: no removal box and no parallax_object_mask_path",
+                    v.name
+                ))
+            })
+        })
+        .collect()
+}
+
+/// Computes masks for all views and inpaints every training view.
+pub fn prepare(
+    ds: &Dataset,
+    bx: Option<&Aabb>,
+    inpainter: &dyn Inpainter,
+    opts: &MaskOptions,
+) -> Result<Prepared> {
+    let train_masks = object_masks(&ds.train, bx, opts)?;
+    let test_masks = object_masks(&ds.test, bx, opts)?;
+    let inpainted = ds
+        .train
+        .par_iter()
+        .zip(&train_masks)
+        .map(|(v, m)| inpainter.inpaint(&v.composited(ds.background), v.depth_m.as_ref(), m))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Prepared {
+        train_masks,
+        test_masks,
+        inpainted,
+    })
+}
+
+/// Training views whose masked pixels carry the inpainted colour and depth.
+pub fn removal_train_views(ds: &Dataset, prep: &Prepared) -> Vec<TrainView> {
+    ds.train
+        .iter()
+        .zip(&prep.train_masks)
+        .zip(&prep.inpainted)
+        .map(|((v, m), (rgb, depth))| {
+            let mut tv = TrainView::from_view(v);
+            let flags: Vec<bool> = m.data.iter().map(|&x| x > 0.5).collect();
+            for (i, &f) in flags.iter().enumerate() {
+                if !f {
+                    continue;
+                }
+                tv.rgb_premul[3 * i..3 * i + 3].copy_from_slice(&rgb.data[3 * i..3 * i + 3]);
+                if let (Some(dz), Some(d)) = (&mut tv.depth_z, depth) {
+                    dz[i] = d.data[i];
+                }
+            }
+            tv.inpainted = Some(flags);
+            tv
+        })
+        .collect()
+}
+
+/// What happened during view selection.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct SelectionLog {
+    /// Per round: views kept in P (indices into the training views).
+    pub kept: Vec<Vec<usize>>,
+    /// Final per-view confidence `e^{-u_n}`.
+    pub confidence: Vec<f32>,
+}
+
+/// Trains a field for removal. `on_step` is called after every step (for curves).
+pub fn train_removal(
+    ds: &Dataset,
+    prep: &Prepared,
+    cfg: &RemovalConfig,
+    mode: RemovalMode,
+) -> (Trainer, SelectionLog) {
+    let mut tcfg = cfg.train.clone();
+    tcfg.mv_branch = mode == RemovalMode::ViewSelection;
+    let views = removal_train_views(ds, prep);
+    let mut tr = Trainer::new(tcfg, ds.scene_box, views, ds.background);
+    tr.confidence_weighting = mode == RemovalMode::ViewSelection;
+    let has_mask: Vec<bool> = prep
+        .train_masks
+        .iter()
+        .map(|m| m.data.iter().any(|&x| x > 0.5))
+        .collect();
+    let mut log = SelectionLog::default();
+    let steps = tr.cfg.steps;
+    let rounds = if mode == RemovalMode::ViewSelection { cfg.rounds } else { 0 };
+    let round_len = steps / (rounds + 1);
+    for s in 0..steps {
+        if rounds > 0 && s > 0 && s % round_len == 0 && s / round_len <= rounds {
+            let mut conf: Vec<f32> = (0..tr.views.len())
+                .filter(|&n| tr.in_p[n] && has_mask[n])
+                .map(|n| (-tr.uncertainty[n]).exp())
+                .collect();
+            if !conf.is_empty() {
+                conf.sort_by(|a, b| a.total_cmp(b));
+                let median = conf[conf.len() / 2];
+                for n in 0..tr.views.len() {
+                    if tr.in_p[n] && has_mask[n] && (-tr.uncertainty[n]).exp() < median {
+                        tr.in_p[n] = false;
+                    }
+                }
+            }
+            log.kept.push((0..tr.views.len()).filter(|&n| tr.in_p[n]).collect());
+        }
+        tr.train_step();
+    }
+    log.confidence = tr.uncertainty.iter().map(|u| (-u).exp()).collect();
+    (tr, log)
+}
+
+/// Removal metrics against the object-free ground truth, averaged over views.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct RemovalMetrics {
+    pub psnr_masked_db: Option<f64>,
+    pub psnr_full_db: Option<f64>,
+    pub ssim_masked: Option<f64>,
+    pub ssim_full: Option<f64>,
+    pub depth_l1_masked_m: Option<f64>,
+    pub depth_l2_masked_m: Option<f64>,
+    pub depth_l1_full_m: Option<f64>,
+    pub depth_l2_full_m: Option<f64>,
+    pub views: usize,
+}
+
+/// Scores predicted colour/depth of `views` against their clean ground truth, full-frame and
+/// inside `masks` (views without a mask pixel count only full-frame).
+pub fn score(
+    views: &[View],
+    preds: &[(ImageF32, Option<ImageF32>)],
+    masks: &[ImageF32],
+) -> Result<RemovalMetrics> {
+    let mut rows = Vec::new();
+    for ((v, (rgb, depth)), m) in views.iter().zip(preds).zip(masks) {
+        let gt = v.clean_rgb.as_ref().ok_or_else(|| {
+            ReconError::Config(format!("view {}: no clean ground truth (parallax_clean_file_path)", v.name))
+        })?;
+        let has = m.data.iter().any(|&x| x > 0.5);
+        let mm = has.then_some(m);
+        let (dm, df) = match (depth, &v.clean_depth_m) {
+            (Some(d), Some(g)) => (mm.and_then(|m| depth_errors(d, g, Some(m))), depth_errors(d, g, None)),
+            _ => (None, None),
+        };
+        rows.push((
+            mm.and_then(|m| psnr(rgb, gt, Some(m))),
+            psnr(rgb, gt, None),
+            mm.and_then(|m| ssim(rgb, gt, Some(m))),
+            ssim(rgb, gt, None),
+            dm,
+            df,
+        ));
+    }
+    Ok(RemovalMetrics {
+        psnr_masked_db: mean(rows.iter().map(|r| r.0)),
+        psnr_full_db: mean(rows.iter().map(|r| r.1)),
+        ssim_masked: mean(rows.iter().map(|r| r.2)),
+        ssim_full: mean(rows.iter().map(|r| r.3)),
+        depth_l1_masked_m: mean(rows.iter().map(|r| r.4.map(|e| e.l1_m))),
+        depth_l2_masked_m: mean(rows.iter().map(|r| r.4.map(|e| e.l2_m))),
+        depth_l1_full_m: mean(rows.iter().map(|r| r.5.map(|e| e.l1_m))),
+        depth_l2_full_m: mean(rows.iter().map(|r| r.5.map(|e| e.l2_m))),
+        views: views.len(),
+    })
+}
+
+/// Renders the test views of a trained field.
+pub fn render_test(tr: &Trainer, ds: &Dataset) -> Vec<Rendered> {
+    ds.test.iter().map(|v| tr.render(&v.camera, ds.background)).collect()
+}
+
+/// Baseline (a): inpaint each test view's own image inside its mask (no 3-D at all).
+pub fn inpaint_only(
+    ds: &Dataset,
+    test_masks: &[ImageF32],
+    inpainter: &dyn Inpainter,
+) -> Result<Vec<(ImageF32, Option<ImageF32>)>> {
+    ds.test
+        .par_iter()
+        .zip(test_masks)
+        .map(|(v, m)| inpainter.inpaint(&v.composited(ds.background), v.depth_m.as_ref(), m))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::inpaint::PatchMatchInpainter;
+    use crate::scene::{ProceduralScene, SceneOptions};
+
+    /// On the tiny scene, removal renders must beat the "object still there" image inside the
+    /// mask by a wide margin (the object's colours are far from the floor's).
+    const MIN_GAIN_OVER_OBJECT_DB: f64 = 3.0;
+
+    #[test]
+    fn tiny_removal_pipeline_removes_the_object() {
+        let scene = ProceduralScene::new(0);
+        let opts = SceneOptions {
+            width: 24,
+            height: 24,
+            train_views: 12,
+            test_views: 2,
+            with_removable: true,
+            supersample: 1,
+            ..Default::default()
+        };
+        let ds = scene.dataset(&opts).unwrap();
+        let bx = scene.removable_box().padded(0.01);
+        let inp = PatchMatchInpainter::default();
+        let prep = prepare(&ds, Some(&bx), &inp, &MaskOptions::default()).unwrap();
+        let cfg = RemovalConfig {
+            train: TrainConfig {
+                grid_res: 24,
+                coarse_res: 12,
+                upsample_steps: vec![40],
+                steps: 120,
+                batch_rays: 1024,
+                lambda_depth: 0.1,
+                ..Default::default()
+            },
+            rounds: 1,
+            mask: MaskOptions::default(),
+        };
+        let (tr, log) = train_removal(&ds, &prep, &cfg, RemovalMode::ViewSelection);
+        assert_eq!(log.kept.len(), 1);
+        assert!(log.kept[0].len() < ds.train.len(), "no view dropped: {:?}", log.kept);
+        let renders = render_test(&tr, &ds);
+        let preds: Vec<_> = renders.iter().map(|r| (r.rgb.clone(), Some(r.depth_m.clone()))).collect();
+        let got = score(&ds.test, &preds, &prep.test_masks).unwrap();
+        let with_obj: Vec<_> = ds.test.iter().map(|v| (v.composited(ds.background), None)).collect();
+        let base = score(&ds.test, &with_obj, &prep.test_masks).unwrap();
+        let (g, b) = (got.psnr_masked_db.unwrap(), base.psnr_masked_db.unwrap());
+        assert!(g >= b + MIN_GAIN_OVER_OBJECT_DB, "removal {g} dB vs object-present {b} dB");
+    }
+}
