@@ -77,12 +77,12 @@ pub struct BenchReport {
     pub threads: usize,
     /// Whether the binary was built with FMA (e.g. `-C target-cpu=native`).
     pub fma: bool,
-    pub heldout_psnr_db: f64,
-    pub heldout_ssim: f64,
-    pub train_secs: f64,
-    pub steps: usize,
+    pub heldout_psnr_db: Option<f64>,
+    pub heldout_ssim: Option<f64>,
+    pub train_secs: Option<f64>,
+    pub steps: Option<usize>,
     pub runs: Vec<RunReport>,
-    pub removal: RemovalReport,
+    pub removal: Option<RemovalReport>,
     pub lego: Option<RunReport>,
 }
 
@@ -94,6 +94,8 @@ pub struct BenchOptions {
     pub lego_dir: Option<PathBuf>,
     /// Held-out evaluation every this many steps.
     pub eval_every: usize,
+    /// Run only these parts (`grid`, `removal`, `lego`); empty = all.
+    pub only: Vec<String>,
 }
 
 impl Default for BenchOptions {
@@ -102,6 +104,7 @@ impl Default for BenchOptions {
             quick: false,
             lego_dir: Some(PathBuf::from("/work/shared/bench/nerf/lego_100")),
             eval_every: 100,
+            only: Vec::new(),
         }
     }
 }
@@ -246,7 +249,10 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
     let scene = ProceduralScene::new(0);
     let ev = opts.eval_every.max(1);
     let mut runs = Vec::new();
-    let configs: Vec<(&str, u32, TrainConfig)> = if opts.quick {
+    let want = |part: &str| opts.only.is_empty() || opts.only.iter().any(|p| p == part);
+    let configs: Vec<(&str, u32, TrainConfig)> = if !want("grid") {
+        Vec::new()
+    } else if opts.quick {
         vec![("32px_g32", 32, grid_cfg(32, 200, 0.5))]
     } else {
         vec![
@@ -280,9 +286,13 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
         runs.push(r);
     }
     drop(cache);
-    let removal = run_removal(opts.quick, log)?;
+    let removal = if want("removal") {
+        Some(run_removal(opts.quick, log)?)
+    } else {
+        None
+    };
     let lego = match &opts.lego_dir {
-        Some(dir) if dir.join("transforms_train.json").is_file() => {
+        Some(dir) if want("lego") && dir.join("transforms_train.json").is_file() => {
             log("run lego_100");
             let ds = load_dataset(dir)?;
             let steps = if opts.quick { 100 } else { 1500 };
@@ -301,15 +311,16 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
         }
         _ => None,
     };
-    let head = runs[0].clone();
+    let head = runs.first().cloned();
+    let pick = |f: fn(&RunReport) -> f64| head.as_ref().map(f);
     Ok(BenchReport {
         command: "cargo run --release -- bench recon --json".into(),
         threads: rayon::current_num_threads(),
         fma: cfg!(target_feature = "fma"),
-        heldout_psnr_db: head.heldout_psnr_db,
-        heldout_ssim: head.heldout_ssim,
-        train_secs: head.train_secs,
-        steps: head.steps,
+        heldout_psnr_db: pick(|r| r.heldout_psnr_db),
+        heldout_ssim: pick(|r| r.heldout_ssim),
+        train_secs: pick(|r| r.train_secs),
+        steps: head.as_ref().map(|r| r.steps),
         runs,
         removal,
         lego,

@@ -2,12 +2,15 @@
 //! inpainter: multi-scale patch-based completion (Wexler et al. style) whose nearest-neighbour
 //! fields come from PatchMatch (Barnes et al.): random initialisation, propagation from scan
 //! neighbours, random search at shrinking radii; hole pixels are then re-estimated by voting
-//! over all overlapping patches. Colour and depth are completed jointly, so the filled depth
-//! follows the filled texture.
+//! over all overlapping patches. Depth guides the patch search (a 4th channel), but the
+//! filled depth itself is the harmonic interpolation of *inverse* depth from the hole's
+//! border: inverse depth of a plane is affine in pixel coordinates, and affine functions are
+//! harmonic, so planar backgrounds (floors, walls) are completed exactly, where copying depth
+//! values from elsewhere in a perspective image would not be.
 
 use parallax_core::{ImageF32, Rng};
 
-use crate::error::{ReconError, Result};
+use crate::error::Result;
 
 /// Fills the masked region of a colour image (and optionally its depth).
 pub trait Inpainter: Send + Sync {
@@ -22,6 +25,10 @@ pub trait Inpainter: Send + Sync {
         mask: &ImageF32,
     ) -> Result<(ImageF32, Option<ImageF32>)>;
 }
+
+/// A pyramid level is only used while its hole covers at most this share of it (otherwise
+/// too few source patches remain to match against).
+const MAX_COARSE_HOLE_SHARE: f64 = 0.3;
 
 /// Options of the PatchMatch inpainter.
 #[derive(Clone, Copy, Debug)]
@@ -209,11 +216,8 @@ impl PatchMatchInpainter {
             }
         }
         if srcs.is_empty() {
-            return Err(ReconError::Config(format!(
-                "inpaint: no {}x{} source patch outside the hole at level {w}x{h}",
-                2 * r + 1,
-                2 * r + 1
-            )));
+            // Nothing to copy from at this scale: keep the coarser (diffused) estimate.
+            return Ok(());
         }
         // Target centres: pixels whose patch touches the hole.
         let near_hole = {
@@ -337,6 +341,60 @@ impl PatchMatchInpainter {
     }
 }
 
+/// Gauss–Seidel sweeps of the inverse-depth Laplace fill; holes here are at most a few
+/// thousand pixels, and the onion-peel start is already close.
+const HARMONIC_SWEEPS: usize = 400;
+/// Over-relaxation factor of the sweeps (1 = plain Gauss–Seidel, < 2 for convergence).
+const SOR_OMEGA: f32 = 1.8;
+
+/// Fills `hole` pixels of a depth map (metres, 0 = invalid) with the harmonic interpolation
+/// of inverse depth; invalid neighbours are treated as absent (natural boundary).
+pub fn harmonic_inverse_depth_fill(depth: &ImageF32, hole: &[bool]) -> ImageF32 {
+    let (w, h) = (depth.width as usize, depth.height as usize);
+    let mut inv = Feat {
+        w,
+        h,
+        c: 1,
+        data: depth.data.iter().map(|&z| if z > 0.0 { 1.0 / z } else { 0.0 }).collect(),
+    };
+    // Unknown: the hole, plus invalid pixels (they do not constrain the fill).
+    let unknown: Vec<bool> = (0..w * h).map(|i| hole[i] || depth.data[i] <= 0.0).collect();
+    diffuse_fill(&mut inv, &unknown);
+    for _ in 0..HARMONIC_SWEEPS {
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if !hole[i] {
+                    continue;
+                }
+                let (mut s, mut n) = (0.0f32, 0.0f32);
+                for (dx, dy) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
+                    let (xx, yy) = (x as i64 + dx, y as i64 + dy);
+                    if xx < 0 || yy < 0 || xx >= w as i64 || yy >= h as i64 {
+                        continue;
+                    }
+                    let j = yy as usize * w + xx as usize;
+                    if !hole[j] && depth.data[j] <= 0.0 {
+                        continue;
+                    }
+                    s += inv.data[j];
+                    n += 1.0;
+                }
+                if n > 0.0 {
+                    inv.data[i] += SOR_OMEGA * (s / n - inv.data[i]);
+                }
+            }
+        }
+    }
+    let mut out = depth.clone();
+    for i in 0..w * h {
+        if hole[i] {
+            out.data[i] = if inv.data[i] > 0.0 { 1.0 / inv.data[i] } else { 0.0 };
+        }
+    }
+    out
+}
+
 impl Inpainter for PatchMatchInpainter {
     fn name(&self) -> &str {
         "patchmatch"
@@ -365,12 +423,17 @@ impl Inpainter for PatchMatchInpainter {
         let weights = [1.0, 1.0, 1.0, self.depth_weight];
         // Pyramid.
         let mut levels = vec![(Feat { w, h, c, data }, hole)];
-        while {
-            let (f, _) = &levels[levels.len() - 1];
-            (f.w.min(f.h) as u32) / 2 >= self.min_level_px
-        } {
+        loop {
             let (f, hh) = &levels[levels.len() - 1];
+            if (f.w.min(f.h) as u32) / 2 < self.min_level_px {
+                break;
+            }
             let next = downsample(f, hh);
+            // Holes grow when downsampled; stop before they swallow the source region.
+            let share = next.1.iter().filter(|&&x| x).count() as f64 / next.1.len() as f64;
+            if share > MAX_COARSE_HOLE_SHARE {
+                break;
+            }
             levels.push(next);
         }
         let mut rng = Rng::derive(self.seed, 0x1A9A);
@@ -400,15 +463,12 @@ impl Inpainter for PatchMatchInpainter {
         }
         let f = &levels[0].0;
         let mut out = rgb.clone();
-        let mut dout = depth.cloned();
         for i in 0..w * h {
             if levels[0].1[i] {
                 out.data[3 * i..3 * i + 3].copy_from_slice(&f.data[i * c..i * c + 3]);
-                if let Some(d) = &mut dout {
-                    d.data[i] = f.data[i * c + 3] * dmax;
-                }
             }
         }
+        let dout = depth.map(|d| harmonic_inverse_depth_fill(d, &levels[0].1));
         Ok((out, dout))
     }
 }

@@ -8,7 +8,8 @@
 //! (scale-invariant); Mip-NeRF 360 distortion `λ_dist L_d`; optional density TV on touched
 //! vertices. For object removal (Weder et al.), pixels flagged as inpainted supervise only
 //! while their view is in the set P, weighted by the view's confidence `e^{-u_n}`, and train the
-//! view-independent MV colour with `e^{-u_n} mean_c (C_mv - Î)² + λ_reg u_n`.
+//! view-independent MV colour with `e^{-u_n} mean_c (C_mv - Î)² + λ_reg u_n` (observed pixels
+//! train it at weight 1; its gradient never reaches density).
 
 use parallax_core::{ImageF32, Rng};
 use rayon::prelude::*;
@@ -695,15 +696,20 @@ impl StepCtx<'_> {
                     }
                 }
             }
-            if inpainted && self.field.mv_branch {
-                let eu = (-self.u[vi]).exp();
+            if self.field.mv_branch {
+                // The MV colour learns observed pixels at full weight and inpainted ones at the
+                // view's confidence, so an inpainting that contradicts what other views saw
+                // keeps a large residual and a large u_n.
+                let eu = if inpainted { (-self.u[vi]).exp() } else { 1.0 };
                 let mut se_mv = 0.0;
                 for c in 0..3 {
                     let r = out.mv_rgb[c] - target[c];
                     se_mv += r * r;
                     g.d_mv[c] = eu * 2.0 * r / 3.0 * self.inv_b;
                 }
-                w.du[vi] += (-eu * se_mv / 3.0 + cfg.lambda_reg) * self.inv_b;
+                if inpainted {
+                    w.du[vi] += (-eu * se_mv / 3.0 + cfg.lambda_reg) * self.inv_b;
+                }
             }
             let dl = backward(self.field, o, d, &march, &mut w.samples, &g, &mut w.sink);
             w.stats.rgb_mse += (se / 3.0) as f64;

@@ -76,6 +76,9 @@ pub struct BenchReconArgs {
     pub lego: PathBuf,
     #[arg(long, default_value_t = 100)]
     pub eval_every: usize,
+    /// Run only these parts: grid, removal, lego (repeatable; default all).
+    #[arg(long)]
+    pub only: Vec<String>,
 }
 
 fn parse_box(s: &str) -> Result<Aabb> {
@@ -230,6 +233,7 @@ pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
         quick: args.quick,
         lego_dir: Some(args.lego.clone()),
         eval_every: args.eval_every,
+        only: args.only.clone(),
     };
     let report = run_bench(&opts, &|s| eprintln!("{s}"))?;
     if args.json {
@@ -241,11 +245,12 @@ pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
                 r.name, r.width, r.height, r.grid_res, r.step_ratio, r.heldout_psnr_db, r.heldout_ssim, r.train_secs, r.steps
             );
         }
-        let rm = &report.removal;
-        println!(
-            "removal (masked PSNR): inpaint-only {:?} dB, all views {:?} dB, view selection {:?} dB",
-            rm.inpaint_only_db, rm.all_views_db, rm.view_selection_db
-        );
+        if let Some(rm) = &report.removal {
+            println!(
+                "removal (masked PSNR): inpaint-only {:?} dB, all views {:?} dB, view selection {:?} dB",
+                rm.inpaint_only_db, rm.all_views_db, rm.view_selection_db
+            );
+        }
     }
     Ok(())
 }
