@@ -189,7 +189,10 @@ mod tests {
         };
         let id = a.compose(&a.inverse());
         for k in 0..3 {
-            assert!(id.r[k].abs() < ROUNDTRIP_TOL && id.t[k].abs() < ROUNDTRIP_TOL, "{id:?}");
+            assert!(
+                id.r[k].abs() < ROUNDTRIP_TOL && id.t[k].abs() < ROUNDTRIP_TOL,
+                "{id:?}"
+            );
         }
         let p = DVec3::new(0.2, -0.4, 3.0);
         let q = a.inverse().transform(a.transform(p));

@@ -122,6 +122,9 @@ mod tests {
         let var = s2 / n as f64 - mean * mean;
         // 5 sigma of the sampling error of the mean (1/sqrt(n)) and of the variance (sqrt(2/n)).
         assert!(mean.abs() < 5.0 / (n as f64).sqrt(), "mean={mean}");
-        assert!((var - 1.0).abs() < 5.0 * (2.0 / n as f64).sqrt(), "var={var}");
+        assert!(
+            (var - 1.0).abs() < 5.0 * (2.0 / n as f64).sqrt(),
+            "var={var}"
+        );
     }
 }

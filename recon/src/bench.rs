@@ -14,8 +14,8 @@ use crate::field::ShDegree;
 use crate::inpaint::PatchMatchInpainter;
 use crate::metrics::{mean, psnr, ssim};
 use crate::removal::{
-    inpaint_only, prepare, render_test, score, train_removal, RemovalConfig, RemovalMetrics, RemovalMode,
-    SelectionLog,
+    inpaint_only, prepare, render_test, score, train_removal, RemovalConfig, RemovalMetrics,
+    RemovalMode, SelectionLog,
 };
 use crate::scene::{ProceduralScene, SceneOptions};
 use crate::train::{TrainConfig, TrainView, Trainer};
@@ -129,7 +129,13 @@ fn heldout(tr: &Trainer, ds: &Dataset) -> (f64, f64) {
 }
 
 /// Trains `cfg` on `ds`, evaluating every `eval_every` steps.
-pub fn run_one(name: &str, dataset: &str, ds: &Dataset, cfg: TrainConfig, eval_every: usize) -> RunReport {
+pub fn run_one(
+    name: &str,
+    dataset: &str,
+    ds: &Dataset,
+    cfg: TrainConfig,
+    eval_every: usize,
+) -> RunReport {
     let views = ds.train.iter().map(TrainView::from_view).collect();
     let mut tr = Trainer::new(cfg.clone(), ds.scene_box, views, ds.background);
     let mut curve = Vec::new();
@@ -305,8 +311,17 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
                 lambda_dist: 1e-3,
                 ..Default::default()
             };
-            let r = run_one("lego_100", &dir.display().to_string(), &ds, cfg, ev.max(steps / 6));
-            log(&format!("  lego_100: {:.2} dB, {:.1} s", r.heldout_psnr_db, r.train_secs));
+            let r = run_one(
+                "lego_100",
+                &dir.display().to_string(),
+                &ds,
+                cfg,
+                ev.max(steps / 6),
+            );
+            log(&format!(
+                "  lego_100: {:.2} dB, {:.1} s",
+                r.heldout_psnr_db, r.train_secs
+            ));
             Some(r)
         }
         _ => None,

@@ -65,8 +65,8 @@ pub fn world_from_cam_from_opengl(m: &[[f64; 4]; 4]) -> DAffine3 {
 
 /// Inverse of [`world_from_cam_from_opengl`].
 pub fn opengl_from_world_from_cam(world_from_cam: &DAffine3) -> [[f64; 4]; 4] {
-    let r = DMat3::from(world_from_cam.matrix3) * GL_FROM_CV;
-    let t = DVec3::from(world_from_cam.translation);
+    let r = world_from_cam.matrix3 * GL_FROM_CV;
+    let t = world_from_cam.translation;
     let mut out = [[0.0; 4]; 4];
     for (i, row) in out.iter_mut().take(3).enumerate() {
         for (j, v) in row.iter_mut().take(3).enumerate() {
@@ -104,19 +104,19 @@ impl Camera {
 
     /// Camera centre in world coordinates.
     pub fn centre(&self) -> DVec3 {
-        DVec3::from(self.world_from_cam.translation)
+        self.world_from_cam.translation
     }
 
     /// Optical axis (camera +z) in world coordinates.
     pub fn forward(&self) -> DVec3 {
-        DVec3::from(self.world_from_cam.matrix3.z_axis).normalize()
+        self.world_from_cam.matrix3.z_axis.normalize()
     }
 
     /// The ray through pixel `(x, y)`; `None` where the lens cannot be inverted.
     pub fn ray(&self, x: f64, y: f64) -> Option<Ray> {
         let d_cam = DVec3::from(self.lens.unproject([x, y])?);
         let n = d_cam.length();
-        if !(n > 0.0) {
+        if n.is_nan() || n <= 0.0 {
             return None;
         }
         let d_cam = d_cam / n;
@@ -164,7 +164,10 @@ impl Camera {
 
     /// Whether a pixel coordinate lies inside the image (pixel centres at integers).
     pub fn in_image(&self, q: [f64; 2]) -> bool {
-        q[0] >= -0.5 && q[1] >= -0.5 && q[0] < self.width as f64 - 0.5 && q[1] < self.height as f64 - 0.5
+        q[0] >= -0.5
+            && q[1] >= -0.5
+            && q[0] < self.width as f64 - 0.5
+            && q[1] < self.height as f64 - 0.5
     }
 }
 
@@ -183,8 +186,15 @@ mod tests {
             let r = cam.ray(x, y).unwrap();
             let p = r.origin + 2.7 * r.dir;
             let (q, z) = cam.project(p).unwrap();
-            assert!((q[0] - x).abs() < TOL && (q[1] - y).abs() < TOL, "q={q:?} vs ({x},{y})");
-            assert!((z - 2.7 * r.z_per_t).abs() < TOL, "z={z} vs {}", 2.7 * r.z_per_t);
+            assert!(
+                (q[0] - x).abs() < TOL && (q[1] - y).abs() < TOL,
+                "q={q:?} vs ({x},{y})"
+            );
+            assert!(
+                (z - 2.7 * r.z_per_t).abs() < TOL,
+                "z={z} vs {}",
+                2.7 * r.z_per_t
+            );
         }
         // look_at: the principal ray hits the target.
         let r = cam.ray(31.5, 23.5).unwrap();
@@ -194,9 +204,13 @@ mod tests {
 
     #[test]
     fn opengl_round_trip() {
-        let pose = look_at(DVec3::new(3.0, 1.0, 2.0), DVec3::new(0.1, 0.0, 0.0), DVec3::Z);
+        let pose = look_at(
+            DVec3::new(3.0, 1.0, 2.0),
+            DVec3::new(0.1, 0.0, 0.0),
+            DVec3::Z,
+        );
         let back = world_from_cam_from_opengl(&opengl_from_world_from_cam(&pose));
-        let d = (DMat3::from(back.matrix3) - DMat3::from(pose.matrix3)).abs_diff_eq(DMat3::ZERO, TOL);
+        let d = (back.matrix3 - pose.matrix3).abs_diff_eq(DMat3::ZERO, TOL);
         assert!(d, "{back:?} vs {pose:?}");
         // OpenGL cameras look down -z: our +z column equals minus the GL z column.
         let gl = opengl_from_world_from_cam(&pose);

@@ -255,7 +255,11 @@ fn lens_from(intr: &IntrinsicsJson, w: u32, h: u32, path: &Path) -> Result<Lens>
     let cx = intr.cx.unwrap_or(w as f64 * 0.5) - 0.5;
     let cy = intr.cy.unwrap_or(h as f64 * 0.5) - 0.5;
     let k = |v: Option<f64>| v.unwrap_or(0.0);
-    let model = intr.camera_model.as_deref().unwrap_or("PINHOLE").to_ascii_uppercase();
+    let model = intr
+        .camera_model
+        .as_deref()
+        .unwrap_or("PINHOLE")
+        .to_ascii_uppercase();
     let lens = match model.as_str() {
         "PINHOLE" | "SIMPLE_PINHOLE" => Lens::new(LensModelKind::Pinhole, vec![fx, fy, cx, cy])?,
         "OPENCV" | "SIMPLE_RADIAL" | "RADIAL" => {
@@ -267,13 +271,32 @@ fn lens_from(intr: &IntrinsicsJson, w: u32, h: u32, path: &Path) -> Result<Lens>
             } else {
                 Lens::new(
                     LensModelKind::OpenCv5,
-                    vec![fx, fy, cx, cy, k(intr.k1), k(intr.k2), k(intr.p1), k(intr.p2), k(intr.k3)],
+                    vec![
+                        fx,
+                        fy,
+                        cx,
+                        cy,
+                        k(intr.k1),
+                        k(intr.k2),
+                        k(intr.p1),
+                        k(intr.p2),
+                        k(intr.k3),
+                    ],
                 )?
             }
         }
         "OPENCV_FISHEYE" => Lens::new(
             LensModelKind::Kb4,
-            vec![fx, fy, cx, cy, k(intr.k1), k(intr.k2), k(intr.k3), k(intr.k4)],
+            vec![
+                fx,
+                fy,
+                cx,
+                cy,
+                k(intr.k1),
+                k(intr.k2),
+                k(intr.k3),
+                k(intr.k4),
+            ],
         )?,
         other => {
             return Err(ReconError::dataset(
@@ -303,7 +326,11 @@ fn channel(img: &ImageF32, c: u32) -> ImageF32 {
         width: img.width,
         height: img.height,
         channels: 1,
-        data: img.data.chunks_exact(img.channels as usize).map(|p| p[c as usize]).collect(),
+        data: img
+            .data
+            .chunks_exact(img.channels as usize)
+            .map(|p| p[c as usize])
+            .collect(),
     }
 }
 
@@ -312,7 +339,13 @@ fn rgb_of(img: &ImageF32) -> ImageF32 {
     let data = img
         .data
         .chunks_exact(n)
-        .flat_map(|p| if n >= 3 { [p[0], p[1], p[2]] } else { [p[0]; 3] })
+        .flat_map(|p| {
+            if n >= 3 {
+                [p[0], p[1], p[2]]
+            } else {
+                [p[0]; 3]
+            }
+        })
         .collect();
     ImageF32 {
         width: img.width,
@@ -448,14 +481,18 @@ fn load_frames(
         let clean_rgb = f
             .parallax_clean_file_path
             .as_ref()
-            .map(|p| read_png(&resolve_image_path(base, p)).map(|i| composite_on(&i.to_unit_f32(), bg)))
+            .map(|p| {
+                read_png(&resolve_image_path(base, p)).map(|i| composite_on(&i.to_unit_f32(), bg))
+            })
             .transpose()?;
         let object_mask = f
             .parallax_object_mask_path
             .as_ref()
             .map(|p| {
                 read_mask(&resolve_image_path(base, p)).map(|mut m| {
-                    m.data.iter_mut().for_each(|v| *v = if *v > 0.0 { 1.0 } else { 0.0 });
+                    m.data
+                        .iter_mut()
+                        .for_each(|v| *v = if *v > 0.0 { 1.0 } else { 0.0 });
                     m
                 })
             })
@@ -529,7 +566,10 @@ pub fn estimate_scene_box(views: &[View]) -> Aabb {
     } else {
         DVec3::ZERO
     };
-    let dist = views.iter().map(|v| (v.camera.centre() - centre).length()).sum::<f64>()
+    let dist = views
+        .iter()
+        .map(|v| (v.camera.centre() - centre).length())
+        .sum::<f64>()
         / views.len().max(1) as f64;
     let half = 0.6 * dist.max(1e-3);
     Aabb {
@@ -639,7 +679,11 @@ pub fn write_nerfstudio(dir: &Path, ds: &Dataset) -> Result<()> {
                     for i in 0..a.data.len() {
                         let av = a.data[i];
                         for c in 0..3 {
-                            let straight = if av > 0.0 { v.rgb_premul.data[3 * i + c] / av } else { 0.0 };
+                            let straight = if av > 0.0 {
+                                v.rgb_premul.data[3 * i + c] / av
+                            } else {
+                                0.0
+                            };
                             rgba.data[4 * i + c] = (straight.clamp(0.0, 1.0) * 255.0).round() as u8;
                         }
                         rgba.data[4 * i + 3] = (av.clamp(0.0, 1.0) * 255.0).round() as u8;
@@ -734,7 +778,10 @@ mod tests {
         assert_eq!(f.parallax_clean_depth_file_path.as_deref(), Some("cd.png"));
         let lens = lens_from(&tj.intrinsics, 64, 48, Path::new("x")).unwrap();
         assert_eq!(lens.kind, LensModelKind::OpenCv5);
-        assert_eq!(lens.params, vec![100.0, 101.0, 31.5, 23.5, 0.1, -0.01, 0.001, 0.0, 0.0]);
+        assert_eq!(
+            lens.params,
+            vec![100.0, 101.0, 31.5, 23.5, 0.1, -0.01, 0.001, 0.0, 0.0]
+        );
     }
 
     #[test]
@@ -744,7 +791,10 @@ mod tests {
             max: [1.0; 3],
         };
         let (t0, t1) = b.intersect(DVec3::new(-3.0, 0.0, 0.0), DVec3::X).unwrap();
-        assert!((t0 - 2.0).abs() < 1e-12 && (t1 - 4.0).abs() < 1e-12, "{t0} {t1}");
+        assert!(
+            (t0 - 2.0).abs() < 1e-12 && (t1 - 4.0).abs() < 1e-12,
+            "{t0} {t1}"
+        );
         assert!(b.intersect(DVec3::new(-3.0, 2.0, 0.0), DVec3::X).is_none());
         let (t0, _) = b.intersect(DVec3::ZERO, DVec3::Y).unwrap();
         assert_eq!(t0, 0.0);
@@ -777,6 +827,9 @@ mod tests {
         // Camera looks at the origin from ~4 units.
         let c = v.camera.centre();
         let miss = (c + v.camera.forward() * c.length()).length();
-        assert!(miss < 0.1 * c.length(), "camera axis misses the origin by {miss}");
+        assert!(
+            miss < 0.1 * c.length(),
+            "camera axis misses the origin by {miss}"
+        );
     }
 }

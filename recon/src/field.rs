@@ -252,7 +252,15 @@ mod tests {
 
     #[test]
     fn upsampling_preserves_linear_fields() {
-        let mut f = Field::new(&unit_box(), [3, 4, 5], 0.1, ShDegree::Zero, false, 0.01, 0.05);
+        let mut f = Field::new(
+            &unit_box(),
+            [3, 4, 5],
+            0.1,
+            ShDegree::Zero,
+            false,
+            0.01,
+            0.05,
+        );
         for z in 0..5 {
             for y in 0..4 {
                 for x in 0..3 {
@@ -267,7 +275,10 @@ mod tests {
                 for x in 0..7 {
                     let want = 0.5 * x as f32 / 6.0 + 2.0 * y as f32 / 4.0 - z as f32 / 8.0;
                     let got = g.data[((z * 5 + y) * 7 + x) * g.stride];
-                    assert!((got - want).abs() < LIN_TOL, "({x},{y},{z}) {got} vs {want}");
+                    assert!(
+                        (got - want).abs() < LIN_TOL,
+                        "({x},{y},{z}) {got} vs {want}"
+                    );
                 }
             }
         }
@@ -280,6 +291,15 @@ mod tests {
         let sigma = (f.density_shift.exp()).ln_1p();
         let alpha = 1.0 - (-sigma * 0.1 * f.density_scale).exp();
         assert!((alpha - 0.01).abs() < 1e-5, "alpha {alpha} vs 0.01");
-        assert_eq!(res_for_box(&Aabb { min: [0.0; 3], max: [2.0, 1.0, 0.5] }, 33), [33, 17, 9]);
+        assert_eq!(
+            res_for_box(
+                &Aabb {
+                    min: [0.0; 3],
+                    max: [2.0, 1.0, 0.5]
+                },
+                33
+            ),
+            [33, 17, 9]
+        );
     }
 }

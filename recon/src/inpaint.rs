@@ -138,7 +138,10 @@ fn diffuse_fill(f: &mut Feat, hole: &[bool]) {
                     }
                 }
                 if n > 0.0 {
-                    changed.push((y * f.w + x, acc.into_iter().map(|a| a / n).collect::<Vec<_>>()));
+                    changed.push((
+                        y * f.w + x,
+                        acc.into_iter().map(|a| a / n).collect::<Vec<_>>(),
+                    ));
                 }
             }
         }
@@ -192,8 +195,17 @@ impl Level<'_> {
 }
 
 impl PatchMatchInpainter {
-    fn solve_level(&self, f: &mut Feat, hole: &[bool], weights: &[f32], rng: &mut Rng) -> Result<()> {
-        let r = self.patch_radius.min(f.w.min(f.h).saturating_sub(1) / 2).max(1);
+    fn solve_level(
+        &self,
+        f: &mut Feat,
+        hole: &[bool],
+        weights: &[f32],
+        rng: &mut Rng,
+    ) -> Result<()> {
+        let r = self
+            .patch_radius
+            .min(f.w.min(f.h).saturating_sub(1) / 2)
+            .max(1);
         let (w, h) = (f.w, f.h);
         // Source centres: whole patch inside the image and outside the hole.
         let mut is_src = vec![false; w * h];
@@ -271,7 +283,8 @@ impl PatchMatchInpainter {
                             }
                             let (qx, qy) = nnf[j];
                             let cand = (qx as i64 - (nx - x as i64), qy as i64 - (ny - y as i64));
-                            if cand.0 < 0 || cand.1 < 0 || cand.0 >= w as i64 || cand.1 >= h as i64 {
+                            if cand.0 < 0 || cand.1 < 0 || cand.0 >= w as i64 || cand.1 >= h as i64
+                            {
                                 continue;
                             }
                             let cand = (cand.0 as usize, cand.1 as usize);
@@ -355,10 +368,16 @@ pub fn harmonic_inverse_depth_fill(depth: &ImageF32, hole: &[bool]) -> ImageF32 
         w,
         h,
         c: 1,
-        data: depth.data.iter().map(|&z| if z > 0.0 { 1.0 / z } else { 0.0 }).collect(),
+        data: depth
+            .data
+            .iter()
+            .map(|&z| if z > 0.0 { 1.0 / z } else { 0.0 })
+            .collect(),
     };
     // Unknown: the hole, plus invalid pixels (they do not constrain the fill).
-    let unknown: Vec<bool> = (0..w * h).map(|i| hole[i] || depth.data[i] <= 0.0).collect();
+    let unknown: Vec<bool> = (0..w * h)
+        .map(|i| hole[i] || depth.data[i] <= 0.0)
+        .collect();
     diffuse_fill(&mut inv, &unknown);
     for _ in 0..HARMONIC_SWEEPS {
         for y in 0..h {
@@ -389,7 +408,11 @@ pub fn harmonic_inverse_depth_fill(depth: &ImageF32, hole: &[bool]) -> ImageF32 
     let mut out = depth.clone();
     for i in 0..w * h {
         if hole[i] {
-            out.data[i] = if inv.data[i] > 0.0 { 1.0 / inv.data[i] } else { 0.0 };
+            out.data[i] = if inv.data[i] > 0.0 {
+                1.0 / inv.data[i]
+            } else {
+                0.0
+            };
         }
     }
     out
@@ -451,8 +474,11 @@ impl Inpainter for PatchMatchInpainter {
                 for y in 0..fine.h {
                     for x in 0..fine.w {
                         if fh[y * fine.w + x] {
-                            let src = coarse.px((x / 2).min(coarse.w - 1), (y / 2).min(coarse.h - 1)).to_vec();
-                            fine.data[(y * fine.w + x) * c..(y * fine.w + x + 1) * c].copy_from_slice(&src);
+                            let src = coarse
+                                .px((x / 2).min(coarse.w - 1), (y / 2).min(coarse.h - 1))
+                                .to_vec();
+                            fine.data[(y * fine.w + x) * c..(y * fine.w + x + 1) * c]
+                                .copy_from_slice(&src);
                         }
                     }
                 }
@@ -518,7 +544,10 @@ mod tests {
             .inpaint(&holed, Some(&d), &mask)
             .unwrap();
         let p = psnr(&out, &img, Some(&mask)).unwrap();
-        assert!(p >= MIN_STRIPE_PSNR_DB, "inpainted stripes PSNR {p} < {MIN_STRIPE_PSNR_DB}");
+        assert!(
+            p >= MIN_STRIPE_PSNR_DB,
+            "inpainted stripes PSNR {p} < {MIN_STRIPE_PSNR_DB}"
+        );
         let dout = dout.unwrap();
         let worst = dout
             .data
@@ -526,7 +555,10 @@ mod tests {
             .zip(&d.data)
             .map(|(a, b)| (a - b).abs())
             .fold(0.0f32, f32::max);
-        assert!(worst < MAX_DEPTH_ERR_M, "depth error {worst} >= {MAX_DEPTH_ERR_M}");
+        assert!(
+            worst < MAX_DEPTH_ERR_M,
+            "depth error {worst} >= {MAX_DEPTH_ERR_M}"
+        );
         // Outside the mask nothing changes.
         for i in 0..mask.data.len() {
             if mask.data[i] < 0.5 {

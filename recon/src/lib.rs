@@ -12,6 +12,10 @@
 //!   selection.
 //! * [`bench`] — the `parallax bench recon` measurements.
 
+// Numeric kernels index several parallel arrays by the same counter; iterator chains there
+// obscure the maths.
+#![allow(clippy::needless_range_loop)]
+
 pub mod bench;
 pub mod camera;
 pub mod dataset;
@@ -34,7 +38,8 @@ pub(crate) mod test_util {
 
     /// A fresh, empty folder under the system temp dir, unique per test and process.
     pub fn temp_dir(name: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("parallax_recon_{name}_{}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("parallax_recon_{name}_{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         dir

@@ -119,7 +119,10 @@ fn morph(m: &ImageF32, r: u32, dil: bool) -> ImageF32 {
 /// the coarse box mask.
 pub fn refined_box_masks(views: &[View], bx: &Aabb, opts: &MaskOptions) -> Vec<ImageF32> {
     let padded = bx.padded(opts.box_margin_m);
-    let cloud: Vec<DVec3> = views.iter().flat_map(|v| points_in_box(v, &padded)).collect();
+    let cloud: Vec<DVec3> = views
+        .iter()
+        .flat_map(|v| points_in_box(v, &padded))
+        .collect();
     views
         .iter()
         .map(|v| {
@@ -130,7 +133,9 @@ pub fn refined_box_masks(views: &[View], bx: &Aabb, opts: &MaskOptions) -> Vec<I
             let cam = &v.camera;
             let mut m = binary(cam.width, cam.height);
             for p in &cloud {
-                let Some((q, z)) = cam.project(*p) else { continue };
+                let Some((q, z)) = cam.project(*p) else {
+                    continue;
+                };
                 if !cam.in_image(q) {
                     continue;
                 }
@@ -210,13 +215,30 @@ mod tests {
             }
             let coarse = iou(&box_mask(v, &loose), gt);
             let refined = iou(m, gt);
-            assert!(refined >= MIN_IOU_REFINED, "{}: refined IoU {refined} < {MIN_IOU_REFINED}", v.name);
-            assert!(refined > coarse, "{}: refined IoU {refined} <= coarse {coarse}", v.name);
+            assert!(
+                refined >= MIN_IOU_REFINED,
+                "{}: refined IoU {refined} < {MIN_IOU_REFINED}",
+                v.name
+            );
+            assert!(
+                refined > coarse,
+                "{}: refined IoU {refined} <= coarse {coarse}",
+                v.name
+            );
             // (Almost) every object pixel is covered.
             let n_obj = gt.data.iter().filter(|g| **g > 0.5).count();
-            let missed = gt.data.iter().zip(&m.data).filter(|(g, m)| **g > 0.5 && **m < 0.5).count();
+            let missed = gt
+                .data
+                .iter()
+                .zip(&m.data)
+                .filter(|(g, m)| **g > 0.5 && **m < 0.5)
+                .count();
             let share = missed as f64 / n_obj as f64;
-            assert!(share <= MAX_MISSED_SHARE, "{}: {missed} of {n_obj} object pixels outside the mask", v.name);
+            assert!(
+                share <= MAX_MISSED_SHARE,
+                "{}: {missed} of {n_obj} object pixels outside the mask",
+                v.name
+            );
         }
     }
 }

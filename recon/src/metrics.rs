@@ -98,7 +98,11 @@ pub fn ssim_map(a: &ImageF32, b: &ImageF32) -> Vec<f64> {
         let yy: Vec<f64> = y.iter().map(|v| v * v).collect();
         let xy: Vec<f64> = x.iter().zip(&y).map(|(p, q)| p * q).collect();
         let (mx, my) = (blur(&x, w, h, &k), blur(&y, w, h, &k));
-        let (sxx, syy, sxy) = (blur(&xx, w, h, &k), blur(&yy, w, h, &k), blur(&xy, w, h, &k));
+        let (sxx, syy, sxy) = (
+            blur(&xx, w, h, &k),
+            blur(&yy, w, h, &k),
+            blur(&xy, w, h, &k),
+        );
         for i in 0..w * h {
             let vx = sxx[i] - mx[i] * mx[i];
             let vy = syy[i] - my[i] * my[i];
@@ -135,7 +139,11 @@ pub struct DepthErrors {
     pub pixels: usize,
 }
 
-pub fn depth_errors(pred: &ImageF32, gt: &ImageF32, mask: Option<&ImageF32>) -> Option<DepthErrors> {
+pub fn depth_errors(
+    pred: &ImageF32,
+    gt: &ImageF32,
+    mask: Option<&ImageF32>,
+) -> Option<DepthErrors> {
     let (mut s1, mut s2, mut n) = (0.0, 0.0, 0usize);
     for i in 0..gt.data.len() {
         if mask.is_some_and(|m| m.data[i] <= 0.5) || gt.data[i] <= 0.0 || pred.data[i] <= 0.0 {
@@ -190,7 +198,10 @@ mod tests {
         let mut m = ImageF32::filled(8, 8, 1, 1.0);
         m.data[0] = 0.0;
         let got_m = psnr(&a, &b, Some(&m)).unwrap();
-        assert!((got_m - got).abs() < DB_TOL + 1e-4, "masked psnr {got_m} vs {got}");
+        assert!(
+            (got_m - got).abs() < DB_TOL + 1e-4,
+            "masked psnr {got_m} vs {got}"
+        );
     }
 
     #[test]
@@ -199,7 +210,10 @@ mod tests {
         let s = ssim(&a, &a, None).unwrap();
         assert!((s - 1.0).abs() < 1e-12, "ssim(a,a) = {s}");
         let mut slight = a.clone();
-        slight.data.iter_mut().for_each(|v| *v = (*v * 0.95 + 0.02).min(1.0));
+        slight
+            .data
+            .iter_mut()
+            .for_each(|v| *v = (*v * 0.95 + 0.02).min(1.0));
         let other = noise_img(2, 24, 20);
         let s1 = ssim(&a, &slight, None).unwrap();
         let s2 = ssim(&a, &other, None).unwrap();
@@ -220,6 +234,9 @@ mod tests {
         };
         let e = depth_errors(&pred, &gt, None).unwrap();
         assert_eq!(e.pixels, 2);
-        assert!((e.l1_m - 0.75).abs() < 1e-6 && (e.l2_m - (0.625f64).sqrt()).abs() < 1e-6, "{e:?}");
+        assert!(
+            (e.l1_m - 0.75).abs() < 1e-6 && (e.l2_m - (0.625f64).sqrt()).abs() < 1e-6,
+            "{e:?}"
+        );
     }
 }

@@ -62,7 +62,11 @@ pub struct Prepared {
 }
 
 /// Object masks: refined box masks when a box is given, else the views' user masks.
-pub fn object_masks(views: &[View], bx: Option<&Aabb>, opts: &MaskOptions) -> Result<Vec<ImageF32>> {
+pub fn object_masks(
+    views: &[View],
+    bx: Option<&Aabb>,
+    opts: &MaskOptions,
+) -> Result<Vec<ImageF32>> {
     if let Some(bx) = bx {
         return Ok(refined_box_masks(views, bx, opts));
     }
@@ -153,7 +157,11 @@ pub fn train_removal(
         .collect();
     let mut log = SelectionLog::default();
     let steps = tr.cfg.steps;
-    let rounds = if mode == RemovalMode::ViewSelection { cfg.rounds } else { 0 };
+    let rounds = if mode == RemovalMode::ViewSelection {
+        cfg.rounds
+    } else {
+        0
+    };
     let round_len = steps / (rounds + 1);
     for s in 0..steps {
         if rounds > 0 && s > 0 && s % round_len == 0 && s / round_len <= rounds {
@@ -170,7 +178,8 @@ pub fn train_removal(
                     }
                 }
             }
-            log.kept.push((0..tr.views.len()).filter(|&n| tr.in_p[n]).collect());
+            log.kept
+                .push((0..tr.views.len()).filter(|&n| tr.in_p[n]).collect());
         }
         tr.train_step();
     }
@@ -202,12 +211,18 @@ pub fn score(
     let mut rows = Vec::new();
     for ((v, (rgb, depth)), m) in views.iter().zip(preds).zip(masks) {
         let gt = v.clean_rgb.as_ref().ok_or_else(|| {
-            ReconError::Config(format!("view {}: no clean ground truth (parallax_clean_file_path)", v.name))
+            ReconError::Config(format!(
+                "view {}: no clean ground truth (parallax_clean_file_path)",
+                v.name
+            ))
         })?;
         let has = m.data.iter().any(|&x| x > 0.5);
         let mm = has.then_some(m);
         let (dm, df) = match (depth, &v.clean_depth_m) {
-            (Some(d), Some(g)) => (mm.and_then(|m| depth_errors(d, g, Some(m))), depth_errors(d, g, None)),
+            (Some(d), Some(g)) => (
+                mm.and_then(|m| depth_errors(d, g, Some(m))),
+                depth_errors(d, g, None),
+            ),
             _ => (None, None),
         };
         rows.push((
@@ -234,7 +249,10 @@ pub fn score(
 
 /// Renders the test views of a trained field.
 pub fn render_test(tr: &Trainer, ds: &Dataset) -> Vec<Rendered> {
-    ds.test.iter().map(|v| tr.render(&v.camera, ds.background)).collect()
+    ds.test
+        .iter()
+        .map(|v| tr.render(&v.camera, ds.background))
+        .collect()
 }
 
 /// Baseline (a): inpaint each test view's own image inside its mask (no 3-D at all).
@@ -291,13 +309,27 @@ mod tests {
         };
         let (tr, log) = train_removal(&ds, &prep, &cfg, RemovalMode::ViewSelection);
         assert_eq!(log.kept.len(), 1);
-        assert!(log.kept[0].len() < ds.train.len(), "no view dropped: {:?}", log.kept);
+        assert!(
+            log.kept[0].len() < ds.train.len(),
+            "no view dropped: {:?}",
+            log.kept
+        );
         let renders = render_test(&tr, &ds);
-        let preds: Vec<_> = renders.iter().map(|r| (r.rgb.clone(), Some(r.depth_m.clone()))).collect();
+        let preds: Vec<_> = renders
+            .iter()
+            .map(|r| (r.rgb.clone(), Some(r.depth_m.clone())))
+            .collect();
         let got = score(&ds.test, &preds, &prep.test_masks).unwrap();
-        let with_obj: Vec<_> = ds.test.iter().map(|v| (v.composited(ds.background), None)).collect();
+        let with_obj: Vec<_> = ds
+            .test
+            .iter()
+            .map(|v| (v.composited(ds.background), None))
+            .collect();
         let base = score(&ds.test, &with_obj, &prep.test_masks).unwrap();
         let (g, b) = (got.psnr_masked_db.unwrap(), base.psnr_masked_db.unwrap());
-        assert!(g >= b + MIN_GAIN_OVER_OBJECT_DB, "removal {g} dB vs object-present {b} dB");
+        assert!(
+            g >= b + MIN_GAIN_OVER_OBJECT_DB,
+            "removal {g} dB vs object-present {b} dB"
+        );
     }
 }

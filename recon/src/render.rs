@@ -544,7 +544,11 @@ mod tests {
         forward(&f, None, o, d, &march(), &mut s);
         let mut sink = GradSink::new(&f);
         backward(&f, o, d, &march(), &mut s, &g, &mut sink);
-        let dens = sink.grad.iter().step_by(f.stride).fold(0f32, |a, b| a.max(b.abs()));
+        let dens = sink
+            .grad
+            .iter()
+            .step_by(f.stride)
+            .fold(0f32, |a, b| a.max(b.abs()));
         assert_eq!(dens, 0.0, "MV loss leaked into density");
     }
 
@@ -572,10 +576,21 @@ mod tests {
             bg: [1.0; 3],
             dist_norm_m: 2.0,
         };
-        let out = forward(&f, None, [-1.0, 0.5, 0.5], [1.0, 0.0, 0.0], &m, &mut Vec::new());
+        let out = forward(
+            &f,
+            None,
+            [-1.0, 0.5, 0.5],
+            [1.0, 0.0, 0.0],
+            &m,
+            &mut Vec::new(),
+        );
         let want = [sigmoid(2.0), sigmoid(-2.0), 0.5];
         for c in 0..3 {
-            assert!((out.rgb[c] - want[c]).abs() < 2e-3, "rgb {:?} vs {want:?}", out.rgb);
+            assert!(
+                (out.rgb[c] - want[c]).abs() < 2e-3,
+                "rgb {:?} vs {want:?}",
+                out.rgb
+            );
         }
         // Density ramps from -20 to 60 between vertices 4 and 5 (x = 0.4..0.5): the surface
         // sits inside that cell, 1.4..1.5 m from the origin.

@@ -62,7 +62,12 @@ enum Texture {
     /// a product of cosines, so the pattern is band-limited), plus a low-frequency tint.
     Checker { a: [f64; 3], b: [f64; 3], cell: f64 },
     /// Sinusoidal stripes along `axis` (world direction), period `period`.
-    Stripes { a: [f64; 3], b: [f64; 3], axis: DVec3, period: f64 },
+    Stripes {
+        a: [f64; 3],
+        b: [f64; 3],
+        axis: DVec3,
+        period: f64,
+    },
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -265,7 +270,7 @@ impl ProceduralScene {
                 continue;
             }
             if let Some((t, n)) = obj.shape.intersect(o, d) {
-                if best.map_or(true, |b| t < b.0) {
+                if best.is_none_or(|b| t < b.0) {
                     best = Some((t, n, obj));
                 }
             }
@@ -362,11 +367,9 @@ impl ProceduralScene {
         let target = DVec3::new(0.0, 0.0, 0.12);
         let mut rng = Rng::derive(opts.seed, 0xCA3);
         let (mut train, mut test) = (Vec::new(), Vec::new());
-        let test_stride = if opts.test_views > 0 {
-            (n / opts.test_views).max(1)
-        } else {
-            usize::MAX
-        };
+        let test_stride = n
+            .checked_div(opts.test_views)
+            .map_or(usize::MAX, |s| s.max(1));
         for i in 0..n {
             let az = std::f64::consts::TAU * (i as f64 + rng.range(-0.3, 0.3)) / n as f64;
             // Golden-ratio sequence spreads elevations evenly over the ring.
@@ -457,7 +460,11 @@ mod tests {
         let v = &ds.train[0];
         let d = v.depth_m.as_ref().unwrap();
         let hits = d.data.iter().filter(|&&z| z > 0.0).count();
-        assert!(hits > d.data.len() * 2 / 5, "only {hits} of {} pixels hit", d.data.len());
+        assert!(
+            hits > d.data.len() * 2 / 5,
+            "only {hits} of {} pixels hit",
+            d.data.len()
+        );
         // Removable box is in view and its mask pixels lie inside the box in 3-D.
         let m = v.object_mask.as_ref().unwrap();
         let nm = m.data.iter().filter(|&&x| x > 0.5).count();
@@ -508,13 +515,22 @@ mod tests {
             let da = a.depth_m.as_ref().unwrap();
             let db = b.depth_m.as_ref().unwrap();
             for (x, y) in da.data.iter().zip(&db.data) {
-                assert!((x - y).abs() <= DEPTH_TOL_M, "depth {x} vs {y} tol {DEPTH_TOL_M}");
+                assert!(
+                    (x - y).abs() <= DEPTH_TOL_M,
+                    "depth {x} vs {y} tol {DEPTH_TOL_M}"
+                );
             }
             let (wa, wb) = (a.composited([1.0; 3]), b.composited([1.0; 3]));
             for (x, y) in wa.data.iter().zip(&wb.data) {
-                assert!((x - y).abs() <= COLOUR_TOL, "colour {x} vs {y} tol {COLOUR_TOL}");
+                assert!(
+                    (x - y).abs() <= COLOUR_TOL,
+                    "colour {x} vs {y} tol {COLOUR_TOL}"
+                );
             }
-            let (ma, mb) = (a.object_mask.as_ref().unwrap(), b.object_mask.as_ref().unwrap());
+            let (ma, mb) = (
+                a.object_mask.as_ref().unwrap(),
+                b.object_mask.as_ref().unwrap(),
+            );
             assert_eq!(ma.data, mb.data);
             assert!(b.clean_rgb.is_some() && b.clean_depth_m.is_some());
         }

@@ -316,7 +316,8 @@ impl Trainer {
     /// Recomputes the occupancy grid from the current densities.
     pub fn update_occupancy(&mut self) {
         let step = self.step_m();
-        self.occupancy.update(&self.field, step, self.cfg.occupancy_alpha);
+        self.occupancy
+            .update(&self.field, step, self.cfg.occupancy_alpha);
     }
 
     /// One optimisation step; returns the batch statistics.
@@ -370,7 +371,7 @@ impl Trainer {
         self.step += 1;
         if self.cfg.occupancy_every > 0
             && self.step >= self.cfg.occupancy_warmup
-            && self.step % self.cfg.occupancy_every == 0
+            && self.step.is_multiple_of(self.cfg.occupancy_every)
         {
             self.update_occupancy();
         }
@@ -520,7 +521,13 @@ impl Trainer {
 
     /// Renders colour (on `bg`), z-depth (metres; 0 where opacity < ½) and opacity.
     pub fn render(&self, cam: &Camera, bg: [f32; 3]) -> Rendered {
-        render_field(&self.field, Some(&self.occupancy), &cam.rays(), cam, &self.eval_march(bg))
+        render_field(
+            &self.field,
+            Some(&self.occupancy),
+            &cam.rays(),
+            cam,
+            &self.eval_march(bg),
+        )
     }
 }
 
@@ -557,7 +564,16 @@ pub fn render_field(
         .into_par_iter()
         .map_init(Vec::new, |samples, i| {
             if rays.z_per_t[i] == 0.0 {
-                return [march.bg[0], march.bg[1], march.bg[2], 0.0, 0.0, 0.0, 0.0, 0.0];
+                return [
+                    march.bg[0],
+                    march.bg[1],
+                    march.bg[2],
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                ];
             }
             let out = forward(field, occ, rays.origins[i], rays.dirs[i], march, samples);
             let depth = if out.opacity > DEPTH_MIN_OPACITY {
@@ -654,7 +670,11 @@ impl StepCtx<'_> {
                 v.rgb_premul[3 * pi + 2],
             ];
             if cfg.random_background && v.alpha.is_some() {
-                march.bg = [rng.uniform() as f32, rng.uniform() as f32, rng.uniform() as f32];
+                march.bg = [
+                    rng.uniform() as f32,
+                    rng.uniform() as f32,
+                    rng.uniform() as f32,
+                ];
             }
             for c in 0..3 {
                 target[c] += (1.0 - a) * march.bg[c];
@@ -692,7 +712,8 @@ impl StepCtx<'_> {
                         };
                         let nrm = 1.0 / self.march.dist_norm_m;
                         let r = (s * z - zgt) * nrm;
-                        g.d_depth_t = conf * cfg.lambda_depth * 2.0 * r * s * nrm * zpt * self.inv_b;
+                        g.d_depth_t =
+                            conf * cfg.lambda_depth * 2.0 * r * s * nrm * zpt * self.inv_b;
                     }
                 }
             }
@@ -762,7 +783,10 @@ mod tests {
         for v in &ds.test {
             let r = tr.render(&v.camera, ds.background);
             let p = psnr(&r.rgb, &v.composited(ds.background), None).unwrap();
-            assert!(p > TINY_MIN_PSNR_DB, "held-out PSNR {p} <= {TINY_MIN_PSNR_DB}");
+            assert!(
+                p > TINY_MIN_PSNR_DB,
+                "held-out PSNR {p} <= {TINY_MIN_PSNR_DB}"
+            );
         }
     }
 }

@@ -116,7 +116,8 @@ fn load(args: &ReconArgs) -> Result<Dataset> {
 }
 
 fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<()> {
-    std::fs::write(path, serde_json::to_string_pretty(v)?).with_context(|| format!("writing {}", path.display()))
+    std::fs::write(path, serde_json::to_string_pretty(v)?)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Runs `parallax recon`.
@@ -129,12 +130,18 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         upsample_steps: vec![args.steps / 9],
         steps: args.steps,
         batch_rays: args.batch,
-        sh: if args.sh >= 1 { ShDegree::One } else { ShDegree::Zero },
+        sh: if args.sh >= 1 {
+            ShDegree::One
+        } else {
+            ShDegree::Zero
+        },
         ..Default::default()
     };
     let bx = match &args.remove_box {
         Some(s) => Some(parse_box(s)?),
-        None if args.remove || args.dataset == "procedural-removal" => ds.removable_box.map(|b| b.padded(0.01)),
+        None if args.remove || args.dataset == "procedural-removal" => {
+            ds.removable_box.map(|b| b.padded(0.01))
+        }
         None => None,
     };
     let removing = bx.is_some() || args.remove;
@@ -160,7 +167,11 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             ps.push(psnr(&r.rgb, &gt, None));
             ss.push(ssim(&r.rgb, &gt, None));
             write_png_unit(&renders_dir.join(format!("{}.png", v.name)), &r.rgb)?;
-            write_depth_png(&renders_dir.join(format!("{}_depth.png", v.name)), &r.depth_m, 1e-3)?;
+            write_depth_png(
+                &renders_dir.join(format!("{}_depth.png", v.name)),
+                &r.depth_m,
+                1e-3,
+            )?;
         }
         let metrics = serde_json::json!({
             "heldout_psnr_db": mean(ps),
@@ -184,11 +195,19 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     let inp = PatchMatchInpainter::default();
     let prep = prepare(&ds, bx.as_ref(), &inp, &cfg.mask)?;
     let masks_dir = args.out.join("masks");
-    for (v, m) in ds.train.iter().chain(&ds.test).zip(prep.train_masks.iter().chain(&prep.test_masks)) {
+    for (v, m) in ds
+        .train
+        .iter()
+        .chain(&ds.test)
+        .zip(prep.train_masks.iter().chain(&prep.test_masks))
+    {
         write_png_unit(&masks_dir.join(format!("{}.png", v.name)), m)?;
     }
     for (v, (rgb, _)) in ds.train.iter().zip(&prep.inpainted) {
-        write_png_unit(&args.out.join("inpainted").join(format!("{}.png", v.name)), rgb)?;
+        write_png_unit(
+            &args.out.join("inpainted").join(format!("{}.png", v.name)),
+            rgb,
+        )?;
     }
     let mode = if args.no_view_selection {
         RemovalMode::AllViews
@@ -200,11 +219,18 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     let renders = render_test(&tr, &ds);
     for (v, r) in ds.test.iter().zip(&renders) {
         write_png_unit(&renders_dir.join(format!("{}.png", v.name)), &r.rgb)?;
-        write_depth_png(&renders_dir.join(format!("{}_depth.png", v.name)), &r.depth_m, 1e-3)?;
+        write_depth_png(
+            &renders_dir.join(format!("{}_depth.png", v.name)),
+            &r.depth_m,
+            1e-3,
+        )?;
     }
     let has_gt = ds.test.iter().all(|v| v.clean_rgb.is_some()) && !ds.test.is_empty();
     let (field_metrics, baseline) = if has_gt {
-        let preds: Vec<_> = renders.iter().map(|r| (r.rgb.clone(), Some(r.depth_m.clone()))).collect();
+        let preds: Vec<_> = renders
+            .iter()
+            .map(|r| (r.rgb.clone(), Some(r.depth_m.clone())))
+            .collect();
         let a = inpaint_only(&ds, &prep.test_masks, &inp)?;
         (
             Some(score(&ds.test, &preds, &prep.test_masks)?),
@@ -242,7 +268,15 @@ pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
         for r in report.runs.iter().chain(report.lego.iter()) {
             println!(
                 "{:<16} {}x{} grid {:>3} step {:.1}: {:6.2} dB  SSIM {:.4}  {:6.1} s  {} steps",
-                r.name, r.width, r.height, r.grid_res, r.step_ratio, r.heldout_psnr_db, r.heldout_ssim, r.train_secs, r.steps
+                r.name,
+                r.width,
+                r.height,
+                r.grid_res,
+                r.step_ratio,
+                r.heldout_psnr_db,
+                r.heldout_ssim,
+                r.train_secs,
+                r.steps
             );
         }
         if let Some(rm) = &report.removal {

@@ -110,8 +110,8 @@ impl LensModelKind {
                 "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",
             ],
             LensModelKind::OpenCv12 => &[
-                "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1",
-                "s2", "s3", "s4",
+                "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2",
+                "s3", "s4",
             ],
             LensModelKind::Kb4 => &["fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"],
         }
