@@ -25,6 +25,8 @@ use crate::train::{TrainConfig, TrainView, Trainer};
 pub struct CurvePoint {
     pub step: usize,
     pub train_secs: f64,
+    /// CPU-seconds (all threads) spent in training steps.
+    pub train_cpu_secs: Option<f64>,
     pub heldout_psnr_db: f64,
     pub heldout_ssim: f64,
 }
@@ -44,6 +46,9 @@ pub struct RunReport {
     pub batch_rays: usize,
     pub steps: usize,
     pub train_secs: f64,
+    pub train_cpu_secs: Option<f64>,
+    /// Wall time when held-out PSNR first reached 27 dB (curve resolution), if it did.
+    pub secs_to_27db: Option<f64>,
     pub heldout_psnr_db: f64,
     pub heldout_ssim: f64,
     /// Mean samples per ray in the last step (after empty-space skipping).
@@ -66,6 +71,8 @@ pub struct RemovalReport {
     pub steps: usize,
     pub train_secs_all_views: f64,
     pub train_secs_view_selection: f64,
+    pub train_cpu_secs_all_views: Option<f64>,
+    pub train_cpu_secs_view_selection: Option<f64>,
     pub inpainter: String,
 }
 
@@ -109,6 +116,21 @@ impl Default for BenchOptions {
     }
 }
 
+/// Linux's USER_HZ for `/proc/self/stat` times (fixed at 100 on every mainstream arch).
+const CLOCK_TICKS_PER_SEC: f64 = 100.0;
+
+/// CPU time (user + system, all threads) of this process so far, seconds; `None` off Linux.
+/// On a shared machine this, not wall time, is the comparable cost.
+pub fn process_cpu_secs() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = s.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ut: f64 = f.get(11)?.parse().ok()?;
+    let st: f64 = f.get(12)?.parse().ok()?;
+    Some((ut + st) / CLOCK_TICKS_PER_SEC)
+}
+
 /// Process peak resident set (Linux `VmHWM`), MB.
 pub fn peak_rss_mb() -> Option<f64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
@@ -140,17 +162,24 @@ pub fn run_one(
     let mut tr = Trainer::new(cfg.clone(), ds.scene_box, views, ds.background);
     let mut curve = Vec::new();
     let mut secs = 0.0;
+    let mut cpu = Some(0.0);
     let mut spr = 0.0;
     for s in 0..cfg.steps {
         let t0 = Instant::now();
+        let c0 = process_cpu_secs();
         let st = tr.train_step();
         secs += t0.elapsed().as_secs_f64();
+        cpu = match (cpu, c0, process_cpu_secs()) {
+            (Some(acc), Some(a), Some(b)) => Some(acc + b - a),
+            _ => None,
+        };
         spr = st.samples as f64 / st.rays.max(1) as f64;
         if (s + 1) % eval_every == 0 || s + 1 == cfg.steps {
             let (p, q) = heldout(&tr, ds);
             curve.push(CurvePoint {
                 step: s + 1,
                 train_secs: secs,
+                train_cpu_secs: cpu,
                 heldout_psnr_db: p,
                 heldout_ssim: q,
             });
@@ -159,6 +188,7 @@ pub fn run_one(
     let last = curve.last().cloned().unwrap_or(CurvePoint {
         step: 0,
         train_secs: 0.0,
+        train_cpu_secs: None,
         heldout_psnr_db: f64::NAN,
         heldout_ssim: f64::NAN,
     });
@@ -179,6 +209,11 @@ pub fn run_one(
         batch_rays: cfg.batch_rays,
         steps: cfg.steps,
         train_secs: secs,
+        train_cpu_secs: cpu,
+        secs_to_27db: curve
+            .iter()
+            .find(|c| c.heldout_psnr_db >= 27.0)
+            .map(|c| c.train_secs),
         heldout_psnr_db: last.heldout_psnr_db,
         heldout_ssim: last.heldout_ssim,
         samples_per_ray: spr,
@@ -222,19 +257,21 @@ pub fn run_removal(quick: bool, log: &dyn Fn(&str)) -> Result<RemovalReport> {
     let prep = prepare(&ds, Some(&bx), &inp, &cfg.mask)?;
     let a = inpaint_only(&ds, &prep.test_masks, &inp)?;
     let m_a = score(&ds.test, &a, &prep.test_masks)?;
-    let run = |mode: RemovalMode| -> Result<(RemovalMetrics, SelectionLog, f64)> {
+    let run = |mode: RemovalMode| -> Result<(RemovalMetrics, SelectionLog, f64, Option<f64>)> {
         log(&format!("removal: training {mode:?}"));
         let t0 = Instant::now();
+        let c0 = process_cpu_secs();
         let (tr, sel) = train_removal(&ds, &prep, &cfg, mode);
         let secs = t0.elapsed().as_secs_f64();
+        let cpu = c0.zip(process_cpu_secs()).map(|(a, b)| b - a);
         let preds: Vec<_> = render_test(&tr, &ds)
             .into_iter()
             .map(|r| (r.rgb, Some(r.depth_m)))
             .collect();
-        Ok((score(&ds.test, &preds, &prep.test_masks)?, sel, secs))
+        Ok((score(&ds.test, &preds, &prep.test_masks)?, sel, secs, cpu))
     };
-    let (m_b, _, secs_b) = run(RemovalMode::AllViews)?;
-    let (m_c, sel, secs_c) = run(RemovalMode::ViewSelection)?;
+    let (m_b, _, secs_b, cpu_b) = run(RemovalMode::AllViews)?;
+    let (m_c, sel, secs_c, cpu_c) = run(RemovalMode::ViewSelection)?;
     Ok(RemovalReport {
         inpaint_only_db: m_a.psnr_masked_db,
         all_views_db: m_b.psnr_masked_db,
@@ -246,6 +283,8 @@ pub fn run_removal(quick: bool, log: &dyn Fn(&str)) -> Result<RemovalReport> {
         steps: cfg.train.steps,
         train_secs_all_views: secs_b,
         train_secs_view_selection: secs_c,
+        train_cpu_secs_all_views: cpu_b,
+        train_cpu_secs_view_selection: cpu_c,
         inpainter: "patchmatch".into(),
     })
 }
