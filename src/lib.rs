@@ -1,4 +1,5 @@
 //! The `parallax` binary's library half: CLI commands, the daemon, the backend registry (the
 //! only place that names concrete capture backends) and the pipeline that chains the stages.
 
+pub mod capture;
 pub mod cli;
