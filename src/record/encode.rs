@@ -1,0 +1,167 @@
+//! Frame payload <-> file bytes. MJPEG is stored exactly as received; 8-bit grey/RGB and 16-bit
+//! depth become PNG (lossless) or raw; everything else is raw (as received, little-endian).
+
+use std::borrow::Cow;
+
+use parallax_core::{Frame, Image, Payload, PixelFormat};
+
+use super::writer::ImageEncoding;
+
+/// PNG zlib effort: the fastest level keeps a 1080p frame under ~10 ms on one core; storage
+/// size is secondary to not falling behind the cameras.
+const PNG_COMPRESSION: png::Compression = png::Compression::Fast;
+
+/// Rig-file spelling of a pixel format.
+pub fn format_name(f: PixelFormat) -> &'static str {
+    match f {
+        PixelFormat::Grey8 => "GREY8",
+        PixelFormat::Rgb8 => "RGB8",
+        PixelFormat::Yuyv => "YUYV",
+        PixelFormat::Mjpeg => "MJPEG",
+        PixelFormat::Depth16Mm => "DEPTH16_MM",
+        PixelFormat::DepthF32M => "DEPTH_F32_M",
+    }
+}
+
+/// Inverse of [`format_name`].
+pub fn parse_format(name: &str) -> Option<PixelFormat> {
+    Some(match name {
+        "GREY8" => PixelFormat::Grey8,
+        "RGB8" => PixelFormat::Rgb8,
+        "YUYV" => PixelFormat::Yuyv,
+        "MJPEG" => PixelFormat::Mjpeg,
+        "DEPTH16_MM" => PixelFormat::Depth16Mm,
+        "DEPTH_F32_M" => PixelFormat::DepthF32M,
+        _ => return None,
+    })
+}
+
+/// File extension and bytes for a frame.
+pub fn encode_frame(frame: &Frame, encoding: ImageEncoding) -> Result<(&'static str, Cow<'_, [u8]>), String> {
+    let (w, h) = (frame.width, frame.height);
+    match (&frame.payload, frame.pixel_format) {
+        (Payload::Bytes(b), PixelFormat::Mjpeg) => Ok(("jpg", Cow::Borrowed(b))),
+        (Payload::Bytes(b), f @ (PixelFormat::Grey8 | PixelFormat::Rgb8))
+            if encoding == ImageEncoding::Png =>
+        {
+            let channels = if f == PixelFormat::Grey8 { 1 } else { 3 };
+            png_u8(w, h, channels, b).map(|v| ("png", Cow::Owned(v)))
+        }
+        (Payload::U8(img), _) if encoding == ImageEncoding::Png && matches!(img.channels, 1 | 3) => {
+            png_u8(img.width, img.height, img.channels, &img.data).map(|v| ("png", Cow::Owned(v)))
+        }
+        (Payload::U16(img), _) if encoding == ImageEncoding::Png && img.channels == 1 => {
+            let be: Vec<u8> = img.data.iter().flat_map(|v| v.to_be_bytes()).collect();
+            png_raw(img.width, img.height, png::ColorType::Grayscale, png::BitDepth::Sixteen, &be)
+                .map(|v| ("png", Cow::Owned(v)))
+        }
+        (Payload::Bytes(b), _) => Ok(("raw", Cow::Borrowed(b))),
+        (Payload::U8(img), _) => Ok(("raw", Cow::Borrowed(&img.data))),
+        (Payload::U16(img), _) => Ok((
+            "raw",
+            Cow::Owned(img.data.iter().flat_map(|v| v.to_le_bytes()).collect()),
+        )),
+        (Payload::F32(img), _) => Ok((
+            "raw",
+            Cow::Owned(img.data.iter().flat_map(|v| v.to_le_bytes()).collect()),
+        )),
+    }
+}
+
+fn png_u8(w: u32, h: u32, channels: u32, data: &[u8]) -> Result<Vec<u8>, String> {
+    let color = match channels {
+        1 => png::ColorType::Grayscale,
+        3 => png::ColorType::Rgb,
+        c => return Err(format!("{c} channels cannot be stored as PNG")),
+    };
+    png_raw(w, h, color, png::BitDepth::Eight, data)
+}
+
+fn png_raw(w: u32, h: u32, color: png::ColorType, depth: png::BitDepth, data: &[u8]) -> Result<Vec<u8>, String> {
+    let mut out = Vec::with_capacity(data.len() / 2 + 1024);
+    {
+        let mut enc = png::Encoder::new(&mut out, w, h);
+        enc.set_color(color);
+        enc.set_depth(depth);
+        enc.set_compression(PNG_COMPRESSION);
+        let mut writer = enc.write_header().map_err(|e| e.to_string())?;
+        writer.write_image_data(data).map_err(|e| e.to_string())?;
+        writer.finish().map_err(|e| e.to_string())?;
+    }
+    Ok(out)
+}
+
+/// A stored frame read back.
+#[derive(Clone, Debug, PartialEq)]
+pub enum StoredImage {
+    /// 8-bit image from PNG or raw GREY8/RGB8.
+    U8(Image<u8>),
+    /// 16-bit image from PNG or raw DEPTH16.
+    U16(Image<u16>),
+    /// JPEG bytes (checked for SOI/EOI markers only: no decoder in the default build).
+    Jpeg(Vec<u8>),
+    /// Raw bytes of another format.
+    Raw(Vec<u8>),
+}
+
+/// Decodes a stored file; `Err` says why it is unreadable (short, truncated PNG, …).
+pub fn decode_file(bytes: &[u8], ext: &str, format: PixelFormat, w: u32, h: u32) -> Result<StoredImage, String> {
+    match ext {
+        "png" => decode_png(bytes),
+        "jpg" => {
+            if bytes.len() >= 4 && bytes[..2] == [0xFF, 0xD8] && bytes[bytes.len() - 2..] == [0xFF, 0xD9] {
+                Ok(StoredImage::Jpeg(bytes.to_vec()))
+            } else {
+                Err("JPEG without SOI/EOI markers".into())
+            }
+        }
+        "raw" => {
+            let want = format.bytes_per_pixel().map(|b| b * w as usize * h as usize);
+            if let Some(want) = want {
+                if bytes.len() != want {
+                    return Err(format!("raw file has {} bytes, want {want}", bytes.len()));
+                }
+            }
+            Ok(match format {
+                PixelFormat::Grey8 | PixelFormat::Rgb8 => StoredImage::U8(Image {
+                    width: w,
+                    height: h,
+                    channels: if format == PixelFormat::Grey8 { 1 } else { 3 },
+                    data: bytes.to_vec(),
+                }),
+                PixelFormat::Depth16Mm => StoredImage::U16(Image {
+                    width: w,
+                    height: h,
+                    channels: 1,
+                    data: bytes.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect(),
+                }),
+                _ => StoredImage::Raw(bytes.to_vec()),
+            })
+        }
+        other => Err(format!("unknown file type `{other}`")),
+    }
+}
+
+fn decode_png(bytes: &[u8]) -> Result<StoredImage, String> {
+    let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    let mut reader = decoder.read_info().map_err(|e| e.to_string())?;
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
+    buf.truncate(info.buffer_size());
+    let channels = info.color_type.samples() as u32;
+    match info.bit_depth {
+        png::BitDepth::Eight => Ok(StoredImage::U8(Image {
+            width: info.width,
+            height: info.height,
+            channels,
+            data: buf,
+        })),
+        png::BitDepth::Sixteen => Ok(StoredImage::U16(Image {
+            width: info.width,
+            height: info.height,
+            channels,
+            data: buf.chunks_exact(2).map(|c| u16::from_be_bytes([c[0], c[1]])).collect(),
+        })),
+        d => Err(format!("unsupported PNG bit depth {d:?}")),
+    }
+}

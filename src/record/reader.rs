@@ -1,0 +1,147 @@
+//! Reading a session back: manifest, rows, frames.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use super::encode::{decode_file, parse_format, StoredImage};
+use super::manifest::{Manifest, FRAMES_FILE};
+use super::rows::{FrameRow, FRAMES_HEADER};
+use super::RecordError;
+
+/// `frames.csv` split into parsed rows, the byte length of the valid prefix and what follows it.
+#[derive(Clone, Debug, Default)]
+pub struct ParsedRows {
+    pub rows: Vec<FrameRow>,
+    /// Bytes of header + complete, parseable lines.
+    pub valid_len: u64,
+    /// Bytes after the valid prefix (a torn last line, or garbage).
+    pub torn_bytes: u64,
+}
+
+/// Parses `frames.csv` text, stopping at the first incomplete or unparseable line.
+pub fn parse_rows(bytes: &[u8], where_: &str) -> Result<ParsedRows, RecordError> {
+    let header = format!("{FRAMES_HEADER}\n");
+    if !bytes.starts_with(header.as_bytes()) {
+        return Err(RecordError::Format {
+            path: where_.to_string(),
+            what: "missing or wrong header".into(),
+        });
+    }
+    let mut out = ParsedRows {
+        valid_len: header.len() as u64,
+        ..Default::default()
+    };
+    let mut pos = header.len();
+    while pos < bytes.len() {
+        let Some(nl) = bytes[pos..].iter().position(|&b| b == b'\n') else {
+            break;
+        };
+        let Ok(line) = std::str::from_utf8(&bytes[pos..pos + nl]) else {
+            break;
+        };
+        match FrameRow::parse(line, where_) {
+            Ok(row) => out.rows.push(row),
+            Err(_) => break,
+        }
+        pos += nl + 1;
+        out.valid_len = pos as u64;
+    }
+    out.torn_bytes = bytes.len() as u64 - out.valid_len;
+    Ok(out)
+}
+
+/// A recorded session opened for reading.
+pub struct SessionReader {
+    dir: PathBuf,
+    manifest: Manifest,
+    rows: Vec<FrameRow>,
+}
+
+impl SessionReader {
+    /// Opens `dir`; needs a readable manifest (run `session check --repair` first after a crash).
+    pub fn open(dir: &Path) -> Result<SessionReader, RecordError> {
+        let manifest = Manifest::load(dir)?;
+        let path = dir.join(FRAMES_FILE);
+        let bytes = std::fs::read(&path).map_err(|e| RecordError::io(&path, e))?;
+        let rows = parse_rows(&bytes, &path.display().to_string())?.rows;
+        Ok(SessionReader {
+            dir: dir.to_path_buf(),
+            manifest,
+            rows,
+        })
+    }
+
+    /// The manifest.
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// Every stored frame, in write order.
+    pub fn rows(&self) -> &[FrameRow] {
+        &self.rows
+    }
+
+    /// Rows grouped by frameset index.
+    pub fn framesets(&self) -> BTreeMap<u64, Vec<&FrameRow>> {
+        let mut m: BTreeMap<u64, Vec<&FrameRow>> = BTreeMap::new();
+        for r in &self.rows {
+            m.entry(r.frameset).or_default().push(r);
+        }
+        m
+    }
+
+    /// Framesets with one unflagged frame from every manifest camera.
+    pub fn complete_framesets(&self) -> Vec<u64> {
+        let n = self.manifest.cameras.len();
+        self.framesets()
+            .into_iter()
+            .filter(|(_, rows)| {
+                rows.len() == n
+                    && rows.iter().all(|r| r.flags & BAD_FLAGS == 0)
+                    && self
+                        .manifest
+                        .cameras
+                        .iter()
+                        .all(|c| rows.iter().any(|r| r.camera == c.id))
+            })
+            .map(|(k, _)| k)
+            .collect()
+    }
+
+    /// Reads and decodes one stored frame, checking its size against the row.
+    pub fn load(&self, row: &FrameRow) -> Result<StoredImage, String> {
+        load_row(&self.dir, row)
+    }
+}
+
+/// `FrameFlags` bits that mark pixels as untrustworthy (ERROR | CORRUPT | INCOMPLETE).
+pub const BAD_FLAGS: u32 = parallax_core::FrameFlags::ERROR.0
+    | parallax_core::FrameFlags::CORRUPT.0
+    | parallax_core::FrameFlags::INCOMPLETE.0;
+
+/// Reads and decodes the file of `row` in session `dir`.
+pub fn load_row(dir: &Path, row: &FrameRow) -> Result<StoredImage, String> {
+    if row.file.contains("..") || row.file.starts_with('/') {
+        return Err(format!("{}: path leaves the session", row.file));
+    }
+    let bytes = std::fs::read(dir.join(&row.file)).map_err(|e| format!("{}: {e}", row.file))?;
+    let ext = Path::new(&row.file)
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("");
+    let format = parse_format(&row.pixel_format)
+        .ok_or_else(|| format!("{}: unknown pixel format {}", row.file, row.pixel_format))?;
+    let img = decode_file(&bytes, ext, format, row.width, row.height)
+        .map_err(|e| format!("{}: {e}", row.file))?;
+    let dims = match &img {
+        StoredImage::U8(i) => Some((i.width, i.height)),
+        StoredImage::U16(i) => Some((i.width, i.height)),
+        _ => None,
+    };
+    if let Some((w, h)) = dims {
+        if (w, h) != (row.width, row.height) {
+            return Err(format!("{}: {w}x{h}, row says {}x{}", row.file, row.width, row.height));
+        }
+    }
+    Ok(img)
+}

@@ -1,0 +1,430 @@
+//! Writes one session directory (layout and crash model: [`super`]).
+
+use std::collections::BTreeMap;
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::os::unix::io::AsRawFd;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use parallax_core::{Frame, Rig};
+use serde::{Deserialize, Serialize};
+
+use super::atomic::{free_bytes, sync_dir, write_atomic};
+use super::encode::{encode_frame, format_name};
+use super::events::{Event, EventRecord};
+use super::manifest::*;
+use super::rows::{FrameRow, FRAMES_HEADER};
+use super::RecordError;
+use crate::capture::{host_mono_now_ns, realtime_now_ns, Frameset};
+
+/// Data is flushed to stable storage (syncfs + frames.csv) and the manifest counts refreshed at
+/// least this often: bounds what a power cut can lose to one second.
+pub const SYNC_INTERVAL_NS: i64 = 1_000_000_000;
+
+/// Space held back in `.reserve` from the start of a session and released when the disk fills,
+/// so the final manifest and the disk-full event can still be written. A manifest of 64 cameras
+/// is ~10 KiB; 128 KiB leaves room for a tmpfs block size and the events line.
+pub const RESERVE_BYTES: usize = 128 * 1024;
+
+const RESERVE_FILE: &str = ".reserve";
+
+/// How uncompressed 8/16-bit frames are stored.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageEncoding {
+    /// Lossless PNG (smaller; costs CPU).
+    #[default]
+    Png,
+    /// Bytes as received (no CPU; largest).
+    Raw,
+}
+
+impl ImageEncoding {
+    /// Manifest spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            ImageEncoding::Png => "png",
+            ImageEncoding::Raw => "raw",
+        }
+    }
+}
+
+/// How to start a session.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SessionOptions {
+    /// Directory name under the storage root; generated from the UTC time when `None`.
+    pub id: Option<String>,
+    #[serde(default)]
+    pub kind: SessionKind,
+    pub calibration_id: Option<String>,
+    #[serde(default)]
+    pub encoding: ImageEncoding,
+}
+
+/// Whether `id` is safe as a single path component and a CSV field.
+pub fn valid_id(id: &str) -> bool {
+    !id.is_empty()
+        && id.len() <= 128
+        && !id.starts_with('.')
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+}
+
+/// UTC `YYYYMMDDTHHMMSSZ` for a realtime ns.
+pub fn utc_stamp(realtime_ns: i64) -> String {
+    let secs = realtime_ns.div_euclid(1_000_000_000);
+    let days = secs.div_euclid(86_400);
+    let sod = secs.rem_euclid(86_400);
+    // Civil date from days since 1970-01-01 (proleptic Gregorian).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z",
+        sod / 3600,
+        sod / 60 % 60,
+        sod % 60
+    )
+}
+
+/// An open session being written.
+pub struct SessionWriter {
+    dir: PathBuf,
+    manifest: Manifest,
+    cameras: Vec<String>,
+    encoding: ImageEncoding,
+    csv: File,
+    csv_len: u64,
+    events: File,
+    reserve: Option<PathBuf>,
+    last_sync: Instant,
+    closed: bool,
+}
+
+impl SessionWriter {
+    /// Creates `root/<id>/` with the rig copy, the reserve, an initial manifest and empty
+    /// `frames.csv` / `events.jsonl`.
+    pub fn create(root: &Path, rig: &Rig, opts: &SessionOptions) -> Result<SessionWriter, RecordError> {
+        let started = realtime_now_ns();
+        let id = match &opts.id {
+            Some(id) if valid_id(id) => id.clone(),
+            Some(id) => return Err(RecordError::Invalid(format!("session id `{id}`: use letters, digits, - _ ."))),
+            None => {
+                let base = utc_stamp(started);
+                let mut id = base.clone();
+                let mut n = 1;
+                while root.join(&id).exists() {
+                    n += 1;
+                    id = format!("{base}-{n}");
+                }
+                id
+            }
+        };
+        if let Some(bad) = rig.cameras.iter().find(|c| !valid_id(&c.id)) {
+            return Err(RecordError::Invalid(format!("camera id `{}` cannot name a directory", bad.id)));
+        }
+        std::fs::create_dir_all(root).map_err(|e| RecordError::io(root, e))?;
+        let dir = root.join(&id);
+        std::fs::create_dir(&dir).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::AlreadyExists {
+                RecordError::Invalid(format!("session `{id}` already exists in {}", root.display()))
+            } else {
+                RecordError::io(&dir, e)
+            }
+        })?;
+        for cam in &rig.cameras {
+            let p = dir.join(CAMS_DIR).join(&cam.id);
+            std::fs::create_dir_all(&p).map_err(|e| RecordError::io(&p, e))?;
+        }
+        let reserve = dir.join(RESERVE_FILE);
+        write_atomic(&reserve, &vec![0u8; RESERVE_BYTES]).map_err(|e| RecordError::io(&reserve, e))?;
+        let rig_path = dir.join(RIG_FILE);
+        write_atomic(&rig_path, rig.source_toml.as_bytes()).map_err(|e| RecordError::io(&rig_path, e))?;
+
+        let manifest = Manifest {
+            format: MANIFEST_FORMAT.to_string(),
+            session_id: id,
+            kind: opts.kind,
+            rig_id: rig.id.clone(),
+            rig_file: RIG_FILE.to_string(),
+            calibration_id: opts.calibration_id.clone(),
+            encoding: opts.encoding.name().to_string(),
+            started_realtime_ns: started,
+            stopped_realtime_ns: None,
+            state: SessionState::Recording,
+            stop_reason: None,
+            cameras: rig
+                .cameras
+                .iter()
+                .map(|c| ManifestCamera {
+                    id: c.id.clone(),
+                    serial: match &c.device {
+                        parallax_core::capture::DeviceMatch::Serial(s) => Some(s.clone()),
+                        _ => None,
+                    },
+                    width: c.settings.width,
+                    height: c.settings.height,
+                    pixel_format: format_name(c.settings.pixel_format).to_string(),
+                })
+                .collect(),
+            counts: SessionCounts::default(),
+        };
+        manifest.store(&dir)?;
+        let open_append = |name: &str| -> Result<File, RecordError> {
+            let p = dir.join(name);
+            OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&p)
+                .map_err(|e| RecordError::io(&p, e))
+        };
+        let mut csv = open_append(FRAMES_FILE)?;
+        let header = format!("{FRAMES_HEADER}\n");
+        csv.write_all(header.as_bytes())
+            .map_err(|e| RecordError::io(&dir.join(FRAMES_FILE), e))?;
+        let events = open_append(EVENTS_FILE)?;
+        sync_dir(&dir).map_err(|e| RecordError::io(&dir, e))?;
+        let mut w = SessionWriter {
+            cameras: rig.cameras.iter().map(|c| c.id.clone()).collect(),
+            encoding: opts.encoding,
+            csv,
+            csv_len: header.len() as u64,
+            events,
+            reserve: Some(reserve),
+            last_sync: Instant::now(),
+            closed: false,
+            manifest,
+            dir,
+        };
+        w.log(Event::Started)?;
+        Ok(w)
+    }
+
+    /// The session directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The manifest as it stands (counts as of the last write).
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// Whether the writer stopped (disk full, error or finish).
+    pub fn is_closed(&self) -> bool {
+        self.closed
+    }
+
+    /// Replaces the drop counters reported in the manifest.
+    pub fn set_dropped(&mut self, dropped: BTreeMap<String, u64>) {
+        self.manifest.counts.frames_dropped = dropped;
+    }
+
+    /// Appends one event line.
+    pub fn log(&mut self, event: Event) -> Result<(), RecordError> {
+        let rec = EventRecord {
+            host_mono_ns: host_mono_now_ns(),
+            realtime_ns: realtime_now_ns(),
+            event,
+        };
+        let mut line = serde_json::to_string(&rec).map_err(|e| RecordError::Invalid(e.to_string()))?;
+        line.push('\n');
+        let r = self.events.write_all(line.as_bytes());
+        r.map_err(|e| RecordError::io(&self.dir.join(EVENTS_FILE), e))
+    }
+
+    /// Stores every frame of a frameset, then its rows. On a full disk the session is closed
+    /// cleanly (state `disk_full`) and [`RecordError::DiskFull`] returned.
+    pub fn write_frameset(&mut self, set: &Frameset<Frame>) -> Result<(), RecordError> {
+        if self.closed {
+            return Err(RecordError::Invalid("session is closed".into()));
+        }
+        match self.write_frameset_inner(set) {
+            Ok(()) => {
+                if self.last_sync.elapsed().as_nanos() as i64 >= SYNC_INTERVAL_NS {
+                    self.sync()?;
+                }
+                Ok(())
+            }
+            Err(e @ RecordError::DiskFull { .. }) => {
+                self.close_disk_full();
+                Err(e)
+            }
+            Err(e) => {
+                let _ = self.log(Event::Error {
+                    camera: None,
+                    message: e.to_string(),
+                });
+                Err(e)
+            }
+        }
+    }
+
+    fn write_frameset_inner(&mut self, set: &Frameset<Frame>) -> Result<(), RecordError> {
+        let mut lines = String::new();
+        let mut bytes = 0u64;
+        let mut written: Vec<PathBuf> = Vec::new();
+        let mut missing = Vec::new();
+        let mut bad = Vec::new();
+        let mut corrupt_events = Vec::new();
+        for (c, slot) in set.members.iter().enumerate() {
+            let cam_id = self.cameras.get(c).cloned().unwrap_or_else(|| format!("cam{c}"));
+            let Some(m) = slot else {
+                missing.push(cam_id);
+                continue;
+            };
+            let frame = &m.item;
+            let (ext, data) = encode_frame(frame, self.encoding)
+                .map_err(|what| RecordError::Invalid(format!("camera `{cam_id}`: {what}")))?;
+            let rel = format!("{CAMS_DIR}/{cam_id}/{:08}.{ext}", set.index);
+            let path = self.dir.join(&rel);
+            if let Err(e) = std::fs::write(&path, &data) {
+                let _ = std::fs::remove_file(&path);
+                for p in &written {
+                    let _ = std::fs::remove_file(p);
+                }
+                return Err(RecordError::io(&path, e));
+            }
+            written.push(path);
+            bytes += data.len() as u64;
+            if frame.flags.is_bad() {
+                bad.push(cam_id.clone());
+                corrupt_events.push(Event::CorruptFrame {
+                    camera: cam_id.clone(),
+                    seq: frame.sequence,
+                    flags: frame.flags.0,
+                });
+            }
+            lines += &FrameRow {
+                frameset: set.index,
+                camera: cam_id,
+                seq: frame.sequence,
+                trigger_seq: frame.trigger_seq,
+                device_ns: frame.device_ns,
+                host_mono_ns: frame.host_mono_ns,
+                realtime_ns: frame.realtime_ns,
+                exposure_us: frame.exposure_us,
+                gain_db: frame.gain_db,
+                flags: frame.flags.0,
+                width: frame.width,
+                height: frame.height,
+                pixel_format: format_name(frame.pixel_format).to_string(),
+                file: rel,
+            }
+            .to_line();
+        }
+        // One write per frameset: a crash tears at most this frameset's rows.
+        if let Err(e) = self.csv.write_all(lines.as_bytes()) {
+            let _ = self.csv.set_len(self.csv_len);
+            for p in &written {
+                let _ = std::fs::remove_file(p);
+            }
+            return Err(RecordError::io(&self.dir.join(FRAMES_FILE), e));
+        }
+        self.csv_len += lines.len() as u64;
+        let counts = &mut self.manifest.counts;
+        counts.frames_written += written.len() as u64;
+        counts.framesets_written += 1;
+        counts.bytes_written += bytes;
+        if set.is_complete() {
+            counts.framesets_complete += 1;
+        } else {
+            counts.framesets_incomplete += 1;
+            self.log(Event::IncompleteFrameset {
+                frameset: set.index,
+                trigger_seq: set.trigger_seq,
+                missing,
+                bad,
+            })?;
+        }
+        for e in corrupt_events {
+            self.log(e)?;
+        }
+        Ok(())
+    }
+
+    /// Flushes data to stable storage and refreshes the manifest.
+    pub fn sync(&mut self) -> Result<(), RecordError> {
+        // syncfs first: image files become durable before the rows that point at them.
+        // SAFETY: the fd is open for the lifetime of `self.csv`.
+        unsafe { libc::syncfs(self.csv.as_raw_fd()) };
+        self.csv
+            .sync_data()
+            .map_err(|e| RecordError::io(&self.dir.join(FRAMES_FILE), e))?;
+        self.last_sync = Instant::now();
+        match self.manifest.store(&self.dir) {
+            Err(e @ RecordError::DiskFull { .. }) => {
+                self.close_disk_full();
+                Err(e)
+            }
+            r => r,
+        }
+    }
+
+    fn close_disk_full(&mut self) {
+        if let Some(r) = self.reserve.take() {
+            let _ = std::fs::remove_file(r);
+        }
+        let free = free_bytes(&self.dir).ok();
+        let _ = self.log(Event::DiskFull { free_bytes: free });
+        let _ = self.close(SessionState::DiskFull, Some("disk full".into()));
+    }
+
+    fn close(&mut self, state: SessionState, reason: Option<String>) -> Result<(), RecordError> {
+        self.closed = true;
+        let _ = self.csv.sync_data();
+        let _ = self.events.sync_data();
+        self.manifest.state = state;
+        self.manifest.stop_reason = reason;
+        self.manifest.stopped_realtime_ns = Some(realtime_now_ns());
+        self.manifest.store(&self.dir)?;
+        if let Some(r) = self.reserve.take() {
+            let _ = std::fs::remove_file(r);
+        }
+        Ok(())
+    }
+
+    /// Stops the session: logs the stop, syncs, writes the final manifest. A session already
+    /// closed by a full disk keeps its `disk_full` state.
+    pub fn finish(mut self, reason: &str) -> Result<Manifest, RecordError> {
+        if !self.closed {
+            self.log(Event::Stopped {
+                reason: reason.to_string(),
+            })?;
+            unsafe { libc::syncfs(self.csv.as_raw_fd()) };
+            self.close(SessionState::Stopped, None)?;
+        }
+        Ok(self.manifest.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn utc_stamp_known_dates() {
+        assert_eq!(utc_stamp(0), "19700101T000000Z");
+        // 2026-12-13 10:15:30 UTC
+        assert_eq!(utc_stamp(1_797_156_930 * 1_000_000_000), "20261213T101530Z");
+        assert_eq!(utc_stamp(951_782_400 * 1_000_000_000), "20000229T000000Z");
+    }
+
+    #[test]
+    fn ids() {
+        assert!(valid_id("cam0"));
+        assert!(valid_id("2026-12-13_a.b"));
+        assert!(!valid_id("../x"));
+        assert!(!valid_id(".hidden"));
+        assert!(!valid_id("a,b"));
+        assert!(!valid_id(""));
+    }
+}
