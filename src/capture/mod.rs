@@ -3,6 +3,8 @@
 
 pub mod clock;
 pub mod frameset;
+pub mod pipeline;
+pub mod registry;
 pub mod skew;
 
 pub use clock::{ClockEstimate, ClockTracker};

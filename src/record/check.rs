@@ -73,7 +73,9 @@ pub fn check_session(dir: &Path, repair: bool) -> Result<CheckReport, RecordErro
     for row in parsed.rows {
         match load_row(dir, &row) {
             Ok(_) => {
-                bytes_written += std::fs::metadata(dir.join(&row.file)).map(|m| m.len()).unwrap_or(0);
+                bytes_written += std::fs::metadata(dir.join(&row.file))
+                    .map(|m| m.len())
+                    .unwrap_or(0);
                 good.push(row);
             }
             Err(why) => report.rows_unreadable.push((row.file.clone(), why)),
@@ -97,7 +99,9 @@ pub fn check_session(dir: &Path, repair: bool) -> Result<CheckReport, RecordErro
     };
     let mut sets: BTreeMap<u64, Vec<(&str, u32)>> = BTreeMap::new();
     for r in &good {
-        sets.entry(r.frameset).or_default().push((&r.camera, r.flags));
+        sets.entry(r.frameset)
+            .or_default()
+            .push((&r.camera, r.flags));
     }
     for rows in sets.values() {
         let complete = rows.len() == cameras.len()
@@ -112,7 +116,11 @@ pub fn check_session(dir: &Path, repair: bool) -> Result<CheckReport, RecordErro
 
     // Files on disk that no row references, and temporaries anywhere in the session.
     let referenced: HashSet<&str> = good.iter().map(|r| r.file.as_str()).collect();
-    let unreadable: HashSet<&str> = report.rows_unreadable.iter().map(|(f, _)| f.as_str()).collect();
+    let unreadable: HashSet<&str> = report
+        .rows_unreadable
+        .iter()
+        .map(|(f, _)| f.as_str())
+        .collect();
     for name in list_files(dir, "") {
         if name.ends_with(TMP_SUFFIX) {
             report.tmp_files.push(name);
@@ -173,7 +181,8 @@ pub fn check_session(dir: &Path, repair: bool) -> Result<CheckReport, RecordErro
             .write(true)
             .open(&events_path)
             .map_err(|e| RecordError::io(&events_path, e))?;
-        f.set_len(events_valid).map_err(|e| RecordError::io(&events_path, e))?;
+        f.set_len(events_valid)
+            .map_err(|e| RecordError::io(&events_path, e))?;
     }
     let mut m = match manifest {
         Some(m) => m,
@@ -181,7 +190,9 @@ pub fn check_session(dir: &Path, repair: bool) -> Result<CheckReport, RecordErro
     };
     if m.state == SessionState::Recording {
         m.state = SessionState::Recovered;
-        m.stop_reason = Some("the recorder stopped without closing the session; recovered by session check".into());
+        m.stop_reason = Some(
+            "the recorder stopped without closing the session; recovered by session check".into(),
+        );
         m.stopped_realtime_ns = good.iter().map(|r| r.realtime_ns).max();
     }
     m.counts = counts;
@@ -202,7 +213,11 @@ pub fn check_session(dir: &Path, repair: bool) -> Result<CheckReport, RecordErro
     if let Ok(mut line) = serde_json::to_string(&rec) {
         line.push('\n');
         use std::io::Write;
-        if let Ok(mut f) = std::fs::OpenOptions::new().append(true).create(true).open(&events_path) {
+        if let Ok(mut f) = std::fs::OpenOptions::new()
+            .append(true)
+            .create(true)
+            .open(&events_path)
+        {
             let _ = f.write_all(line.as_bytes());
         }
     }
@@ -211,7 +226,11 @@ pub fn check_session(dir: &Path, repair: bool) -> Result<CheckReport, RecordErro
     Ok(report)
 }
 
-fn rebuild_manifest(dir: &Path, cameras: &[String], rows: &[super::FrameRow]) -> Result<Manifest, RecordError> {
+fn rebuild_manifest(
+    dir: &Path,
+    cameras: &[String],
+    rows: &[super::FrameRow],
+) -> Result<Manifest, RecordError> {
     let rig = parallax_core::Rig::load(dir.join(RIG_FILE)).ok();
     Ok(Manifest {
         format: MANIFEST_FORMAT.to_string(),
@@ -268,7 +287,11 @@ fn list_files(root: &Path, rel: &str) -> Vec<String> {
     };
     for e in entries.flatten() {
         let name = e.file_name().to_string_lossy().to_string();
-        let p = if rel.is_empty() { name } else { format!("{rel}/{name}") };
+        let p = if rel.is_empty() {
+            name
+        } else {
+            format!("{rel}/{name}")
+        };
         match e.file_type() {
             Ok(t) if t.is_dir() => out.extend(list_files(root, &p)),
             Ok(_) => out.push(p),

@@ -37,7 +37,10 @@ pub fn parse_format(name: &str) -> Option<PixelFormat> {
 }
 
 /// File extension and bytes for a frame.
-pub fn encode_frame(frame: &Frame, encoding: ImageEncoding) -> Result<(&'static str, Cow<'_, [u8]>), String> {
+pub fn encode_frame(
+    frame: &Frame,
+    encoding: ImageEncoding,
+) -> Result<(&'static str, Cow<'_, [u8]>), String> {
     let (w, h) = (frame.width, frame.height);
     match (&frame.payload, frame.pixel_format) {
         (Payload::Bytes(b), PixelFormat::Mjpeg) => Ok(("jpg", Cow::Borrowed(b))),
@@ -47,13 +50,21 @@ pub fn encode_frame(frame: &Frame, encoding: ImageEncoding) -> Result<(&'static 
             let channels = if f == PixelFormat::Grey8 { 1 } else { 3 };
             png_u8(w, h, channels, b).map(|v| ("png", Cow::Owned(v)))
         }
-        (Payload::U8(img), _) if encoding == ImageEncoding::Png && matches!(img.channels, 1 | 3) => {
+        (Payload::U8(img), _)
+            if encoding == ImageEncoding::Png && matches!(img.channels, 1 | 3) =>
+        {
             png_u8(img.width, img.height, img.channels, &img.data).map(|v| ("png", Cow::Owned(v)))
         }
         (Payload::U16(img), _) if encoding == ImageEncoding::Png && img.channels == 1 => {
             let be: Vec<u8> = img.data.iter().flat_map(|v| v.to_be_bytes()).collect();
-            png_raw(img.width, img.height, png::ColorType::Grayscale, png::BitDepth::Sixteen, &be)
-                .map(|v| ("png", Cow::Owned(v)))
+            png_raw(
+                img.width,
+                img.height,
+                png::ColorType::Grayscale,
+                png::BitDepth::Sixteen,
+                &be,
+            )
+            .map(|v| ("png", Cow::Owned(v)))
         }
         (Payload::Bytes(b), _) => Ok(("raw", Cow::Borrowed(b))),
         (Payload::U8(img), _) => Ok(("raw", Cow::Borrowed(&img.data))),
@@ -77,7 +88,13 @@ fn png_u8(w: u32, h: u32, channels: u32, data: &[u8]) -> Result<Vec<u8>, String>
     png_raw(w, h, color, png::BitDepth::Eight, data)
 }
 
-fn png_raw(w: u32, h: u32, color: png::ColorType, depth: png::BitDepth, data: &[u8]) -> Result<Vec<u8>, String> {
+fn png_raw(
+    w: u32,
+    h: u32,
+    color: png::ColorType,
+    depth: png::BitDepth,
+    data: &[u8],
+) -> Result<Vec<u8>, String> {
     let mut out = Vec::with_capacity(data.len() / 2 + 1024);
     {
         let mut enc = png::Encoder::new(&mut out, w, h);
@@ -105,18 +122,29 @@ pub enum StoredImage {
 }
 
 /// Decodes a stored file; `Err` says why it is unreadable (short, truncated PNG, …).
-pub fn decode_file(bytes: &[u8], ext: &str, format: PixelFormat, w: u32, h: u32) -> Result<StoredImage, String> {
+pub fn decode_file(
+    bytes: &[u8],
+    ext: &str,
+    format: PixelFormat,
+    w: u32,
+    h: u32,
+) -> Result<StoredImage, String> {
     match ext {
         "png" => decode_png(bytes),
         "jpg" => {
-            if bytes.len() >= 4 && bytes[..2] == [0xFF, 0xD8] && bytes[bytes.len() - 2..] == [0xFF, 0xD9] {
+            if bytes.len() >= 4
+                && bytes[..2] == [0xFF, 0xD8]
+                && bytes[bytes.len() - 2..] == [0xFF, 0xD9]
+            {
                 Ok(StoredImage::Jpeg(bytes.to_vec()))
             } else {
                 Err("JPEG without SOI/EOI markers".into())
             }
         }
         "raw" => {
-            let want = format.bytes_per_pixel().map(|b| b * w as usize * h as usize);
+            let want = format
+                .bytes_per_pixel()
+                .map(|b| b * w as usize * h as usize);
             if let Some(want) = want {
                 if bytes.len() != want {
                     return Err(format!("raw file has {} bytes, want {want}", bytes.len()));
@@ -133,7 +161,10 @@ pub fn decode_file(bytes: &[u8], ext: &str, format: PixelFormat, w: u32, h: u32)
                     width: w,
                     height: h,
                     channels: 1,
-                    data: bytes.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect(),
+                    data: bytes
+                        .chunks_exact(2)
+                        .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                        .collect(),
                 }),
                 _ => StoredImage::Raw(bytes.to_vec()),
             })
@@ -160,7 +191,10 @@ fn decode_png(bytes: &[u8]) -> Result<StoredImage, String> {
             width: info.width,
             height: info.height,
             channels,
-            data: buf.chunks_exact(2).map(|c| u16::from_be_bytes([c[0], c[1]])).collect(),
+            data: buf
+                .chunks_exact(2)
+                .map(|c| u16::from_be_bytes([c[0], c[1]]))
+                .collect(),
         })),
         d => Err(format!("unsupported PNG bit depth {d:?}")),
     }

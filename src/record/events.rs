@@ -18,25 +18,61 @@ pub struct EventRecord {
 #[serde(tag = "event", rename_all = "snake_case")]
 pub enum Event {
     Started,
-    Stopped { reason: String },
+    Stopped {
+        reason: String,
+    },
     /// Frames a camera's sequence skipped (dropped by device, driver or bus).
-    SequenceGap { camera: String, after_seq: u64, next_seq: u64, missing: u64 },
+    SequenceGap {
+        camera: String,
+        after_seq: u64,
+        next_seq: u64,
+        missing: u64,
+    },
     /// Frames dropped inside Parallax (a full queue, a late frame), with the reason.
-    Dropped { camera: Option<String>, reason: String, count: u64 },
+    Dropped {
+        camera: Option<String>,
+        reason: String,
+        count: u64,
+    },
     /// A frameset closed with missing or bad frames.
-    IncompleteFrameset { frameset: u64, trigger_seq: Option<u64>, missing: Vec<String>, bad: Vec<String> },
+    IncompleteFrameset {
+        frameset: u64,
+        trigger_seq: Option<u64>,
+        missing: Vec<String>,
+        bad: Vec<String>,
+    },
     /// A frame was flagged corrupt or erroneous; stored as received (see the recording policy).
-    CorruptFrame { camera: String, seq: u64, flags: u32 },
+    CorruptFrame {
+        camera: String,
+        seq: u64,
+        flags: u32,
+    },
     /// The camera disappeared.
-    Unplugged { camera: String },
+    Unplugged {
+        camera: String,
+    },
     /// The camera was found again by its stable identity and streams again.
-    Replugged { camera: String, serial: Option<String>, path: String, gap_ns: i64 },
+    Replugged {
+        camera: String,
+        serial: Option<String>,
+        path: String,
+        gap_ns: i64,
+    },
     /// The camera's clock tracker restarted.
-    ClockReset { camera: String },
+    ClockReset {
+        camera: String,
+    },
     /// An error that did not stop the recording.
-    Error { camera: Option<String>, message: String },
+    Error {
+        camera: Option<String>,
+        message: String,
+    },
     /// The disk filled; the recording stopped.
-    DiskFull { free_bytes: Option<u64> },
+    DiskFull {
+        free_bytes: Option<u64>,
+    },
     /// `session check --repair` changed the session.
-    Repaired { what: String },
+    Repaired {
+        what: String,
+    },
 }

@@ -140,7 +140,10 @@ pub fn load_row(dir: &Path, row: &FrameRow) -> Result<StoredImage, String> {
     };
     if let Some((w, h)) = dims {
         if (w, h) != (row.width, row.height) {
-            return Err(format!("{}: {w}x{h}, row says {}x{}", row.file, row.width, row.height));
+            return Err(format!(
+                "{}: {w}x{h}, row says {}x{}",
+                row.file, row.width, row.height
+            ));
         }
     }
     Ok(img)

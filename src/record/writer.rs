@@ -112,11 +112,19 @@ pub struct SessionWriter {
 impl SessionWriter {
     /// Creates `root/<id>/` with the rig copy, the reserve, an initial manifest and empty
     /// `frames.csv` / `events.jsonl`.
-    pub fn create(root: &Path, rig: &Rig, opts: &SessionOptions) -> Result<SessionWriter, RecordError> {
+    pub fn create(
+        root: &Path,
+        rig: &Rig,
+        opts: &SessionOptions,
+    ) -> Result<SessionWriter, RecordError> {
         let started = realtime_now_ns();
         let id = match &opts.id {
             Some(id) if valid_id(id) => id.clone(),
-            Some(id) => return Err(RecordError::Invalid(format!("session id `{id}`: use letters, digits, - _ ."))),
+            Some(id) => {
+                return Err(RecordError::Invalid(format!(
+                    "session id `{id}`: use letters, digits, - _ ."
+                )))
+            }
             None => {
                 let base = utc_stamp(started);
                 let mut id = base.clone();
@@ -129,13 +137,19 @@ impl SessionWriter {
             }
         };
         if let Some(bad) = rig.cameras.iter().find(|c| !valid_id(&c.id)) {
-            return Err(RecordError::Invalid(format!("camera id `{}` cannot name a directory", bad.id)));
+            return Err(RecordError::Invalid(format!(
+                "camera id `{}` cannot name a directory",
+                bad.id
+            )));
         }
         std::fs::create_dir_all(root).map_err(|e| RecordError::io(root, e))?;
         let dir = root.join(&id);
         std::fs::create_dir(&dir).map_err(|e| {
             if e.kind() == std::io::ErrorKind::AlreadyExists {
-                RecordError::Invalid(format!("session `{id}` already exists in {}", root.display()))
+                RecordError::Invalid(format!(
+                    "session `{id}` already exists in {}",
+                    root.display()
+                ))
             } else {
                 RecordError::io(&dir, e)
             }
@@ -145,9 +159,11 @@ impl SessionWriter {
             std::fs::create_dir_all(&p).map_err(|e| RecordError::io(&p, e))?;
         }
         let reserve = dir.join(RESERVE_FILE);
-        write_atomic(&reserve, &vec![0u8; RESERVE_BYTES]).map_err(|e| RecordError::io(&reserve, e))?;
+        write_atomic(&reserve, &vec![0u8; RESERVE_BYTES])
+            .map_err(|e| RecordError::io(&reserve, e))?;
         let rig_path = dir.join(RIG_FILE);
-        write_atomic(&rig_path, rig.source_toml.as_bytes()).map_err(|e| RecordError::io(&rig_path, e))?;
+        write_atomic(&rig_path, rig.source_toml.as_bytes())
+            .map_err(|e| RecordError::io(&rig_path, e))?;
 
         let manifest = Manifest {
             format: MANIFEST_FORMAT.to_string(),
@@ -235,7 +251,8 @@ impl SessionWriter {
             realtime_ns: realtime_now_ns(),
             event,
         };
-        let mut line = serde_json::to_string(&rec).map_err(|e| RecordError::Invalid(e.to_string()))?;
+        let mut line =
+            serde_json::to_string(&rec).map_err(|e| RecordError::Invalid(e.to_string()))?;
         line.push('\n');
         let r = self.events.write_all(line.as_bytes());
         r.map_err(|e| RecordError::io(&self.dir.join(EVENTS_FILE), e))
@@ -276,7 +293,11 @@ impl SessionWriter {
         let mut bad = Vec::new();
         let mut corrupt_events = Vec::new();
         for (c, slot) in set.members.iter().enumerate() {
-            let cam_id = self.cameras.get(c).cloned().unwrap_or_else(|| format!("cam{c}"));
+            let cam_id = self
+                .cameras
+                .get(c)
+                .cloned()
+                .unwrap_or_else(|| format!("cam{c}"));
             let Some(m) = slot else {
                 missing.push(cam_id);
                 continue;

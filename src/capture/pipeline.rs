@@ -1,0 +1,1178 @@
+//! The live capture pipeline: one thread per camera, a trigger thread, a grouping thread and,
+//! while recording, a writer thread, joined by bounded crossbeam queues.
+//!
+//! ```text
+//! trigger ──TriggerId──┐
+//! camera 0 ──Frame──┐  ▼
+//! camera 1 ──Frame──┼─► grouping ──Frameset──► writer (sessions/<id>/)
+//! camera N ──Frame──┘      └── previews, coverage, stats, events
+//! ```
+//!
+//! Backpressure policy: every queue is bounded and every send is `try_send`. A full queue drops
+//! the item and counts it (`frames_dropped_total{reason="queue_full"}` between capture and
+//! grouping, `reason="writer_queue_full"` between grouping and the writer). Nothing upstream
+//! ever waits for the disk, so a slow disk can cost frames on disk but never delays a trigger
+//! or a camera dequeue, and memory is bounded by the queue capacities.
+
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{bounded, select, Receiver, Sender, TrySendError};
+use parallax_core::capture::{Camera, CaptureBackend, CaptureError, TriggerSource};
+use parallax_core::rig::TriggerKind;
+use parallax_core::{Frame, FrameFlags, ImageU8, Payload, PixelFormat, Rig};
+use serde::Serialize;
+
+use super::frameset::{FrameTiming, Frameset, GroupEvent, Grouper, GrouperConfig};
+use super::registry::{CaptureRig, RigClock};
+use super::skew::SkewHistogram;
+use super::{host_mono_now_ns, ClockEstimate};
+use crate::record::{
+    atomic::free_bytes, Event, EventRecord, Manifest, RecordError, SessionKind, SessionOptions,
+    SessionState, SessionWriter,
+};
+
+/// Capture -> grouping queue, in frames per camera: a quarter second at 30 fps absorbs a
+/// grouping-thread hiccup without holding much memory (16 x 2 MB x 8 = 256 MB at 1080p).
+pub const FRAME_QUEUE_PER_CAMERA: usize = 8;
+/// Grouping -> writer queue, in framesets: about a second at 30 fps of disk stall absorbed.
+pub const WRITER_QUEUE_FRAMESETS: usize = 32;
+/// Open framesets in the grouper (see `GrouperConfig::max_pending`): half a second at 30 fps.
+pub const GROUPER_MAX_PENDING: usize = 16;
+/// A camera thread with nothing to read on a virtual clock sleeps this long (real time).
+const IDLE_POLL: Duration = Duration::from_millis(1);
+/// Real cameras block in `next_frame` at most this long, so shutdown is noticed promptly.
+const FRAME_TIMEOUT: Duration = Duration::from_millis(200);
+/// How often a disconnected camera is looked for again (real time).
+const RECONNECT_INTERVAL: Duration = Duration::from_millis(20);
+/// Pause after an unexpected camera error before retrying.
+const ERROR_BACKOFF: Duration = Duration::from_millis(50);
+/// The grouping thread wakes at least this often to close timed-out framesets.
+const GROUPER_TICK: Duration = Duration::from_millis(10);
+/// Free-run virtual clocks are advanced in steps of this much real time.
+const PACER_TICK: Duration = Duration::from_millis(2);
+/// Previews (and calibration coverage) are refreshed at most this often per camera: a
+/// low-rate thumbnail, not a video stream.
+pub const PREVIEW_INTERVAL: Duration = Duration::from_millis(250);
+/// Preview thumbnails are downscaled by an integer factor to at most this width.
+pub const PREVIEW_MAX_WIDTH: u32 = 320;
+/// Trigger-to-complete latencies kept for percentiles (most recent).
+const LATENCY_WINDOW: usize = 4096;
+/// Triggers more than this many periods behind schedule are skipped, not fired in a burst.
+const MAX_TRIGGER_BACKLOG: u32 = 4;
+/// Calibration coverage grid, cells across x down.
+pub const COVERAGE_GRID: (u32, u32) = (8, 6);
+
+/// Settings of a pipeline.
+#[derive(Clone, Debug)]
+pub struct PipelineConfig {
+    /// Where sessions go.
+    pub storage_root: PathBuf,
+    /// Virtual clocks run this many times faster than real time (tests, benchmarks).
+    pub speed: f64,
+    /// Fire the rig trigger at its rate; `false` = only on [`Pipeline::trigger`].
+    pub continuous_trigger: bool,
+    pub frame_queue: usize,
+    pub writer_queue: usize,
+    pub grouper_max_pending: usize,
+}
+
+impl PipelineConfig {
+    /// Defaults for `rig`, storing under `storage_root`.
+    pub fn new(rig: &Rig, storage_root: PathBuf) -> Self {
+        PipelineConfig {
+            storage_root,
+            speed: 1.0,
+            continuous_trigger: true,
+            frame_queue: FRAME_QUEUE_PER_CAMERA * rig.cameras.len().max(1),
+            writer_queue: WRITER_QUEUE_FRAMESETS,
+            grouper_max_pending: GROUPER_MAX_PENDING,
+        }
+    }
+}
+
+/// Finds calibration-target features in an image, for coverage guidance. The built-in
+/// pipeline has no detector; the calibration crate's detectors plug in here.
+pub trait FeatureDetector: Send {
+    /// Feature positions in pixels (any number, possibly none).
+    fn detect(&mut self, camera: usize, image: &ImageU8) -> Vec<[f64; 2]>;
+}
+
+/// Per-camera state for `/status` and `/cameras`.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct CameraStatus {
+    pub id: String,
+    pub connected: bool,
+    pub serial: Option<String>,
+    pub path: Option<String>,
+    pub frames: u64,
+    pub last_seq: Option<u64>,
+    pub last_host_mono_ns: Option<i64>,
+    pub reconnects: u64,
+    pub corrupt: u64,
+    pub clock: Option<ClockEstimate>,
+}
+
+/// One camera's calibration coverage: which cells of the image have held target features.
+#[derive(Clone, Debug, Serialize)]
+pub struct CameraCoverage {
+    pub camera: String,
+    /// Grid size (columns, rows).
+    pub grid: (u32, u32),
+    /// Row-major, `true` = a feature was seen in the cell.
+    pub covered: Vec<bool>,
+    pub fraction: f64,
+    pub images: u64,
+}
+
+/// A low-rate thumbnail.
+#[derive(Clone, Debug)]
+pub enum PreviewImage {
+    /// Downscaled GREY8 (1 channel) or RGB8 (3 channels).
+    Pixels(ImageU8),
+    /// An MJPEG frame as received.
+    Jpeg(Vec<u8>),
+}
+
+/// The latest thumbnail of a camera.
+#[derive(Clone, Debug)]
+pub struct Preview {
+    pub seq: u64,
+    pub host_mono_ns: i64,
+    pub image: PreviewImage,
+}
+
+/// The recording in progress.
+#[derive(Clone, Debug, Serialize)]
+pub struct RecordingStatus {
+    pub session_id: String,
+    pub dir: String,
+    pub kind: SessionKind,
+    pub framesets_queued: u64,
+    pub framesets_written: u64,
+    pub frames_written: u64,
+    pub bytes_written: u64,
+}
+
+/// How the last recording ended.
+#[derive(Clone, Debug, Serialize)]
+pub struct RecordingSummary {
+    pub session_id: String,
+    pub dir: String,
+    pub state: SessionState,
+    pub stop_reason: Option<String>,
+    pub framesets_written: u64,
+    pub framesets_complete: u64,
+    pub frames_written: u64,
+}
+
+impl RecordingSummary {
+    fn from_manifest(m: &Manifest, dir: &Path) -> Self {
+        RecordingSummary {
+            session_id: m.session_id.clone(),
+            dir: dir.display().to_string(),
+            state: m.state,
+            stop_reason: m.stop_reason.clone(),
+            framesets_written: m.counts.framesets_written,
+            framesets_complete: m.counts.framesets_complete,
+            frames_written: m.counts.frames_written,
+        }
+    }
+}
+
+/// Snapshot for `/status`.
+#[derive(Clone, Debug, Serialize)]
+pub struct PipelineStatus {
+    pub rig_id: String,
+    pub uptime_s: f64,
+    pub clock_ns: i64,
+    pub virtual_clock: bool,
+    pub cameras: Vec<CameraStatus>,
+    pub cameras_connected: usize,
+    pub frames_total: u64,
+    pub frames_dropped: BTreeMap<String, u64>,
+    pub framesets_complete: u64,
+    pub framesets_incomplete: u64,
+    pub skew_p50_ns: Option<i64>,
+    pub skew_p99_ns: Option<i64>,
+    pub skew_max_ns: i64,
+    pub latency_p50_ns: Option<i64>,
+    pub latency_p99_ns: Option<i64>,
+    pub frame_queue_depth: usize,
+    pub frame_queue_capacity: usize,
+    pub writer_queue_depth: usize,
+    pub writer_queue_capacity: usize,
+    pub storage_root: String,
+    pub free_disk_bytes: Option<u64>,
+    pub recording: Option<RecordingStatus>,
+    pub last_recording: Option<RecordingSummary>,
+    pub calibration_coverage: Option<Vec<CameraCoverage>>,
+}
+
+enum WriterMsg {
+    Set(Box<Frameset<Frame>>),
+    Event(Event),
+}
+
+struct ActiveRecording {
+    tx: Sender<WriterMsg>,
+    status: Arc<Mutex<RecordingStatus>>,
+    handle: JoinHandle<Result<Manifest, RecordError>>,
+    dir: PathBuf,
+}
+
+struct TriggerMsg {
+    seq: u64,
+    clock_ns: i64,
+    real_ns: i64,
+}
+
+#[derive(Default)]
+struct GroupStats {
+    complete: u64,
+    incomplete: u64,
+    skew: SkewHistogram,
+    latencies_ns: VecDeque<i64>,
+}
+
+struct Coverage {
+    counts: Vec<Vec<u64>>,
+    images: Vec<u64>,
+}
+
+/// State shared by the pipeline's threads and its owner.
+struct Shared {
+    rig: Rig,
+    cfg: PipelineConfig,
+    clock: RigClock,
+    running: AtomicBool,
+    started: Instant,
+    frames_total: AtomicU64,
+    drops: Mutex<BTreeMap<String, u64>>,
+    cams: Vec<Mutex<CameraStatus>>,
+    group: Mutex<GroupStats>,
+    clocks: Mutex<Vec<Option<ClockEstimate>>>,
+    recording: Mutex<Option<ActiveRecording>>,
+    last_recording: Mutex<Option<RecordingSummary>>,
+    previews: Mutex<Vec<Option<Preview>>>,
+    preview_due: Mutex<Vec<Instant>>,
+    coverage: Mutex<Option<Coverage>>,
+    detector: Mutex<Option<Box<dyn FeatureDetector>>>,
+    events: tokio::sync::broadcast::Sender<String>,
+    frame_queue_len: Mutex<Option<Sender<(usize, Frame)>>>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panicked thread leaves counters, not invariants: keep serving.
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+impl Shared {
+    fn count_drop(&self, reason: &str, n: u64) {
+        if n > 0 {
+            *lock(&self.drops).entry(reason.to_string()).or_default() += n;
+        }
+    }
+
+    /// Broadcasts an event (websocket) and logs it into the recording, if any.
+    fn emit(&self, event: Event) {
+        let rec = EventRecord {
+            host_mono_ns: host_mono_now_ns(),
+            realtime_ns: super::realtime_now_ns(),
+            event: event.clone(),
+        };
+        if let Ok(text) = serde_json::to_string(&rec) {
+            let _ = self.events.send(text);
+        }
+        if let Some(r) = lock(&self.recording).as_ref() {
+            if r.tx.try_send(WriterMsg::Event(event)).is_err() {
+                self.count_drop("event_queue_full", 1);
+            }
+        }
+    }
+
+    fn cam_id(&self, c: usize) -> String {
+        self.rig
+            .cameras
+            .get(c)
+            .map_or_else(|| format!("cam{c}"), |s| s.id.clone())
+    }
+}
+
+/// A running capture pipeline. Dropping it stops every thread (finishing any recording).
+pub struct Pipeline {
+    shared: Arc<Shared>,
+    threads: Vec<JoinHandle<()>>,
+    manual_fire: Option<Sender<u32>>,
+}
+
+impl Pipeline {
+    /// Opens every camera of `rig` through `capture` and starts streaming. Cameras that cannot
+    /// be opened now are looked for again continuously (`/readyz` stays false until found).
+    pub fn start(rig: Rig, capture: CaptureRig, cfg: PipelineConfig) -> anyhow::Result<Pipeline> {
+        let n = rig.cameras.len();
+        let (events, _) = tokio::sync::broadcast::channel(1024);
+        let shared = Arc::new(Shared {
+            cams: rig
+                .cameras
+                .iter()
+                .map(|c| {
+                    Mutex::new(CameraStatus {
+                        id: c.id.clone(),
+                        ..Default::default()
+                    })
+                })
+                .collect(),
+            clocks: Mutex::new(vec![None; n]),
+            previews: Mutex::new(vec![None; n]),
+            preview_due: Mutex::new(vec![Instant::now(); n]),
+            clock: capture.clock.clone(),
+            rig,
+            cfg,
+            running: AtomicBool::new(true),
+            started: Instant::now(),
+            frames_total: AtomicU64::new(0),
+            drops: Mutex::new(BTreeMap::new()),
+            group: Mutex::new(GroupStats::default()),
+            recording: Mutex::new(None),
+            last_recording: Mutex::new(None),
+            coverage: Mutex::new(None),
+            detector: Mutex::new(None),
+            events,
+            frame_queue_len: Mutex::new(None),
+        });
+        let (frame_tx, frame_rx) = bounded::<(usize, Frame)>(shared.cfg.frame_queue.max(1));
+        let (trig_tx, trig_rx) = bounded::<TriggerMsg>(1024);
+        *lock(&shared.frame_queue_len) = Some(frame_tx.clone());
+        let backend = Arc::new(Mutex::new(capture.backend));
+
+        let mut threads = Vec::new();
+        for c in 0..n {
+            let first = {
+                let spec = &shared.rig.cameras[c];
+                let mut b = lock(&backend);
+                open_and_start(b.as_mut(), spec)
+            };
+            let cam = match first {
+                Ok(cam) => {
+                    let mut st = lock(&shared.cams[c]);
+                    st.connected = true;
+                    st.serial = cam.info().serial.clone();
+                    st.path = Some(cam.info().path.clone());
+                    Some(cam)
+                }
+                Err(e) => {
+                    shared.emit(Event::Error {
+                        camera: Some(shared.cam_id(c)),
+                        message: e.to_string(),
+                    });
+                    None
+                }
+            };
+            let (sh, b, tx) = (shared.clone(), backend.clone(), frame_tx.clone());
+            threads.push(
+                std::thread::Builder::new()
+                    .name(format!("cam-{c}"))
+                    .spawn(move || camera_loop(sh, b, c, cam, tx))?,
+            );
+        }
+        drop(frame_tx);
+
+        let mut manual_fire = None;
+        match capture.trigger {
+            Some(trigger) => {
+                let (mtx, mrx) = bounded::<u32>(64);
+                manual_fire = Some(mtx);
+                let period = capture.trigger_period_ns;
+                let sh = shared.clone();
+                threads.push(
+                    std::thread::Builder::new()
+                        .name("trigger".into())
+                        .spawn(move || trigger_loop(sh, trigger, period, trig_tx, mrx))?,
+                );
+            }
+            None => {
+                drop(trig_tx);
+                if let RigClock::Virtual { advance, .. } = capture.clock.clone() {
+                    let sh = shared.clone();
+                    threads.push(
+                        std::thread::Builder::new()
+                            .name("pacer".into())
+                            .spawn(move || pacer_loop(sh, advance))?,
+                    );
+                }
+            }
+        }
+        let sh = shared.clone();
+        threads.push(
+            std::thread::Builder::new()
+                .name("grouping".into())
+                .spawn(move || grouping_loop(sh, frame_rx, trig_rx))?,
+        );
+        Ok(Pipeline {
+            shared,
+            threads,
+            manual_fire,
+        })
+    }
+
+    /// The rig being captured.
+    pub fn rig(&self) -> &Rig {
+        &self.shared.rig
+    }
+
+    /// Where sessions go.
+    pub fn storage_root(&self) -> &Path {
+        &self.shared.cfg.storage_root
+    }
+
+    /// Installs the feature detector used for calibration coverage.
+    pub fn set_detector(&self, detector: Box<dyn FeatureDetector>) {
+        *lock(&self.shared.detector) = Some(detector);
+    }
+
+    /// A receiver of every event as a JSON line.
+    pub fn subscribe(&self) -> tokio::sync::broadcast::Receiver<String> {
+        self.shared.events.subscribe()
+    }
+
+    /// Fires `count` extra triggers (or the only ones, with `continuous_trigger = false`).
+    pub fn trigger(&self, count: u32) -> anyhow::Result<()> {
+        match &self.manual_fire {
+            Some(tx) => tx
+                .try_send(count)
+                .map_err(|_| anyhow::anyhow!("trigger queue full; try again")),
+            None => anyhow::bail!(
+                "rig `{}` is free-running: there is no trigger",
+                self.shared.rig.id
+            ),
+        }
+    }
+
+    /// Every rig camera is connected.
+    pub fn ready(&self) -> bool {
+        self.shared.cams.iter().all(|c| lock(c).connected)
+    }
+
+    /// Camera states.
+    pub fn cameras(&self) -> Vec<CameraStatus> {
+        let clocks = lock(&self.shared.clocks).clone();
+        self.shared
+            .cams
+            .iter()
+            .enumerate()
+            .map(|(i, c)| {
+                let mut s = lock(c).clone();
+                s.clock = clocks.get(i).copied().flatten();
+                s
+            })
+            .collect()
+    }
+
+    /// The latest thumbnail of camera `id`.
+    pub fn preview(&self, id: &str) -> Option<Preview> {
+        let i = self.shared.rig.cameras.iter().position(|c| c.id == id)?;
+        lock(&self.shared.previews)[i].clone()
+    }
+
+    /// Skew histogram so far.
+    pub fn skew(&self) -> SkewHistogram {
+        lock(&self.shared.group).skew.clone()
+    }
+
+    /// Drop counters by reason.
+    pub fn drops(&self) -> BTreeMap<String, u64> {
+        lock(&self.shared.drops).clone()
+    }
+
+    /// Frames received from cameras so far.
+    pub fn frames_total(&self) -> u64 {
+        self.shared.frames_total.load(Ordering::Relaxed)
+    }
+
+    /// Everything `/status` shows.
+    pub fn status(&self) -> PipelineStatus {
+        let sh = &self.shared;
+        let cameras = self.cameras();
+        let (complete, incomplete, skew, lat) = {
+            let g = lock(&sh.group);
+            let mut lat: Vec<i64> = g.latencies_ns.iter().copied().collect();
+            lat.sort_unstable();
+            (g.complete, g.incomplete, g.skew.clone(), lat)
+        };
+        let pct = |q: f64| -> Option<i64> {
+            if lat.is_empty() {
+                None
+            } else {
+                Some(lat[((lat.len() - 1) as f64 * q).round() as usize])
+            }
+        };
+        let (frame_depth, frame_cap) = lock(&sh.frame_queue_len)
+            .as_ref()
+            .map_or((0, 0), |t| (t.len(), t.capacity().unwrap_or(0)));
+        let (recording, writer_depth) = match lock(&sh.recording).as_ref() {
+            Some(r) => (Some(lock(&r.status).clone()), r.tx.len()),
+            None => (None, 0),
+        };
+        let coverage = lock(&sh.coverage).as_ref().map(|cov| {
+            cov.counts
+                .iter()
+                .enumerate()
+                .map(|(i, cells)| {
+                    let covered: Vec<bool> = cells.iter().map(|&n| n > 0).collect();
+                    let fraction =
+                        covered.iter().filter(|&&b| b).count() as f64 / covered.len().max(1) as f64;
+                    CameraCoverage {
+                        camera: sh.cam_id(i),
+                        grid: COVERAGE_GRID,
+                        covered,
+                        fraction,
+                        images: cov.images[i],
+                    }
+                })
+                .collect()
+        });
+        PipelineStatus {
+            rig_id: sh.rig.id.clone(),
+            uptime_s: sh.started.elapsed().as_secs_f64(),
+            clock_ns: sh.clock.now_ns(),
+            virtual_clock: sh.clock.is_virtual(),
+            cameras_connected: cameras.iter().filter(|c| c.connected).count(),
+            cameras,
+            frames_total: sh.frames_total.load(Ordering::Relaxed),
+            frames_dropped: self.drops(),
+            framesets_complete: complete,
+            framesets_incomplete: incomplete,
+            skew_p50_ns: skew.quantile_upper_ns(0.5),
+            skew_p99_ns: skew.quantile_upper_ns(0.99),
+            skew_max_ns: skew.max_ns,
+            latency_p50_ns: pct(0.5),
+            latency_p99_ns: pct(0.99),
+            frame_queue_depth: frame_depth,
+            frame_queue_capacity: frame_cap,
+            writer_queue_depth: writer_depth,
+            writer_queue_capacity: sh.cfg.writer_queue,
+            storage_root: sh.cfg.storage_root.display().to_string(),
+            free_disk_bytes: free_bytes(existing_ancestor(&sh.cfg.storage_root)).ok(),
+            recording,
+            last_recording: lock(&sh.last_recording).clone(),
+            calibration_coverage: coverage,
+        }
+    }
+
+    /// Starts recording a session under the storage root.
+    pub fn start_recording(&self, opts: &SessionOptions) -> anyhow::Result<RecordingStatus> {
+        let sh = &self.shared;
+        let mut rec = lock(&sh.recording);
+        if let Some(r) = rec.as_ref() {
+            anyhow::bail!("already recording session `{}`", lock(&r.status).session_id);
+        }
+        let writer = SessionWriter::create(&sh.cfg.storage_root, &sh.rig, opts)?;
+        let dir = writer.dir().to_path_buf();
+        let status = Arc::new(Mutex::new(RecordingStatus {
+            session_id: writer.manifest().session_id.clone(),
+            dir: dir.display().to_string(),
+            kind: opts.kind,
+            framesets_queued: 0,
+            framesets_written: 0,
+            frames_written: 0,
+            bytes_written: 0,
+        }));
+        *lock(&sh.coverage) = (opts.kind == SessionKind::Calibration).then(|| Coverage {
+            counts: vec![
+                vec![0; (COVERAGE_GRID.0 * COVERAGE_GRID.1) as usize];
+                sh.rig.cameras.len()
+            ],
+            images: vec![0; sh.rig.cameras.len()],
+        });
+        let (tx, rx) = bounded(sh.cfg.writer_queue.max(1));
+        let (sh2, st2) = (self.shared.clone(), status.clone());
+        let drops_at_start = self.drops();
+        let handle = std::thread::Builder::new()
+            .name("writer".into())
+            .spawn(move || writer_loop(sh2, writer, rx, st2, drops_at_start))?;
+        let out = lock(&status).clone();
+        *rec = Some(ActiveRecording {
+            tx,
+            status,
+            handle,
+            dir,
+        });
+        drop(rec);
+        Ok(out)
+    }
+
+    /// Stops the recording: queued framesets are written, the session is closed. Returns how
+    /// it ended; an error if nothing was recording.
+    pub fn stop_recording(&self) -> anyhow::Result<RecordingSummary> {
+        let active = lock(&self.shared.recording).take();
+        let Some(active) = active else {
+            if let Some(last) = lock(&self.shared.last_recording).clone() {
+                // Already stopped by itself (disk full, I/O error): report how.
+                if last.state != SessionState::Stopped {
+                    return Ok(last);
+                }
+            }
+            anyhow::bail!("not recording");
+        };
+        drop(active.tx);
+        let result = active
+            .handle
+            .join()
+            .map_err(|_| anyhow::anyhow!("writer thread panicked"))?;
+        let summary = match result {
+            Ok(m) => RecordingSummary::from_manifest(&m, &active.dir),
+            Err(e) => anyhow::bail!("closing session {}: {e}", active.dir.display()),
+        };
+        *lock(&self.shared.last_recording) = Some(summary.clone());
+        *lock(&self.shared.coverage) = None;
+        Ok(summary)
+    }
+
+    /// Stops every thread, finishing a recording in progress.
+    pub fn shutdown(mut self) {
+        self.stop_threads();
+    }
+
+    fn stop_threads(&mut self) {
+        if self
+            .shared
+            .recording
+            .lock()
+            .map(|r| r.is_some())
+            .unwrap_or(false)
+        {
+            let _ = self.stop_recording();
+        }
+        self.shared.running.store(false, Ordering::SeqCst);
+        self.manual_fire = None;
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for Pipeline {
+    fn drop(&mut self) {
+        self.stop_threads();
+    }
+}
+
+/// The nearest existing directory at or above `p` (free space of a root not yet created).
+fn existing_ancestor(p: &Path) -> &Path {
+    let mut cur = p;
+    loop {
+        if cur.exists() {
+            return cur;
+        }
+        match cur.parent() {
+            Some(parent) if !parent.as_os_str().is_empty() => cur = parent,
+            _ => return Path::new("."),
+        }
+    }
+}
+
+fn open_and_start(
+    backend: &mut dyn CaptureBackend,
+    spec: &parallax_core::CameraSpec,
+) -> Result<Box<dyn Camera>, CaptureError> {
+    let mut cam = backend.open(spec)?;
+    cam.start()?;
+    Ok(cam)
+}
+
+fn camera_loop(
+    sh: Arc<Shared>,
+    backend: Arc<Mutex<Box<dyn CaptureBackend>>>,
+    c: usize,
+    mut cam: Option<Box<dyn Camera>>,
+    tx: Sender<(usize, Frame)>,
+) {
+    let spec = sh.rig.cameras[c].clone();
+    let virtual_clock = sh.clock.is_virtual();
+    let poll = if virtual_clock {
+        Duration::ZERO
+    } else {
+        FRAME_TIMEOUT
+    };
+    let mut last_frame_ns: Option<i64> = None;
+    let mut was_connected = cam.is_some();
+    while sh.running.load(Ordering::Relaxed) {
+        let Some(camera) = cam.as_mut() else {
+            std::thread::sleep(RECONNECT_INTERVAL);
+            let opened = {
+                let mut b = lock(&backend);
+                open_and_start(b.as_mut(), &spec)
+            };
+            if let Ok(new_cam) = opened {
+                let info = new_cam.info().clone();
+                {
+                    let mut st = lock(&sh.cams[c]);
+                    st.connected = true;
+                    st.serial = info.serial.clone();
+                    st.path = Some(info.path.clone());
+                    if was_connected {
+                        st.reconnects += 1;
+                    }
+                }
+                let now = sh.clock.now_ns();
+                sh.emit(Event::Replugged {
+                    camera: spec.id.clone(),
+                    serial: info.serial,
+                    path: info.path,
+                    gap_ns: last_frame_ns.map_or(0, |t| now - t),
+                });
+                was_connected = true;
+                cam = Some(new_cam);
+            }
+            continue;
+        };
+        match camera.next_frame(poll) {
+            Ok(frame) => {
+                sh.frames_total.fetch_add(1, Ordering::Relaxed);
+                last_frame_ns = Some(frame.host_mono_ns);
+                {
+                    let mut st = lock(&sh.cams[c]);
+                    st.frames += 1;
+                    st.last_seq = Some(frame.sequence);
+                    st.last_host_mono_ns = Some(frame.host_mono_ns);
+                    if frame.flags.is_bad() {
+                        st.corrupt += 1;
+                    }
+                }
+                match tx.try_send((c, frame)) {
+                    Ok(()) => {}
+                    Err(TrySendError::Full(_)) => sh.count_drop("queue_full", 1),
+                    Err(TrySendError::Disconnected(_)) => break,
+                }
+            }
+            Err(CaptureError::Timeout { .. }) => {
+                if virtual_clock {
+                    std::thread::sleep(IDLE_POLL);
+                }
+            }
+            Err(CaptureError::Disconnected { .. }) => {
+                cam = None;
+                lock(&sh.cams[c]).connected = false;
+                sh.emit(Event::Unplugged {
+                    camera: spec.id.clone(),
+                });
+            }
+            Err(e) => {
+                sh.emit(Event::Error {
+                    camera: Some(spec.id.clone()),
+                    message: e.to_string(),
+                });
+                std::thread::sleep(ERROR_BACKOFF);
+            }
+        }
+    }
+}
+
+fn trigger_loop(
+    sh: Arc<Shared>,
+    mut trigger: Box<dyn TriggerSource>,
+    period_ns: Option<i64>,
+    tx: Sender<TriggerMsg>,
+    manual: Receiver<u32>,
+) {
+    if let Err(e) = trigger.arm() {
+        sh.emit(Event::Error {
+            camera: None,
+            message: format!("trigger: {e}"),
+        });
+        return;
+    }
+    let period_real = period_ns
+        .filter(|&p| p > 0 && sh.cfg.continuous_trigger)
+        .map(|p| Duration::from_secs_f64(p as f64 * 1e-9 / sh.cfg.speed.max(1e-6)));
+    let mut next = Instant::now();
+    let fire = |sh: &Shared, trigger: &mut Box<dyn TriggerSource>| match trigger.fire() {
+        Ok(id) => {
+            let msg = TriggerMsg {
+                seq: id.seq,
+                clock_ns: id.host_mono_ns,
+                real_ns: host_mono_now_ns(),
+            };
+            if tx.try_send(msg).is_err() {
+                sh.count_drop("trigger_queue_full", 1);
+            }
+        }
+        Err(e) => sh.emit(Event::Error {
+            camera: None,
+            message: format!("trigger: {e}"),
+        }),
+    };
+    while sh.running.load(Ordering::Relaxed) {
+        let wait = match period_real {
+            Some(_) => next.saturating_duration_since(Instant::now()),
+            None => GROUPER_TICK,
+        };
+        match manual.recv_timeout(wait) {
+            Ok(n) => {
+                for _ in 0..n {
+                    fire(&sh, &mut trigger);
+                }
+                continue;
+            }
+            Err(crossbeam_channel::RecvTimeoutError::Disconnected) if period_real.is_none() => {
+                break
+            }
+            Err(_) => {}
+        }
+        if let Some(p) = period_real {
+            if Instant::now() >= next {
+                fire(&sh, &mut trigger);
+                next += p;
+                // Far behind (suspended, overloaded): skip, never burst-fire.
+                let now = Instant::now();
+                if now > next + p * MAX_TRIGGER_BACKLOG {
+                    let skipped = ((now - next).as_secs_f64() / p.as_secs_f64()) as u64;
+                    sh.count_drop("trigger_overrun", skipped);
+                    next = now + p;
+                }
+            }
+        }
+    }
+}
+
+fn pacer_loop(sh: Arc<Shared>, advance: Arc<dyn Fn(i64) + Send + Sync>) {
+    let mut last = Instant::now();
+    while sh.running.load(Ordering::Relaxed) {
+        std::thread::sleep(PACER_TICK);
+        let now = Instant::now();
+        let dt = (now - last).as_secs_f64() * sh.cfg.speed;
+        last = now;
+        advance((dt * 1e9).round() as i64);
+    }
+}
+
+fn frame_timing(f: &Frame) -> FrameTiming {
+    FrameTiming {
+        sequence: f.sequence,
+        trigger_seq: f.trigger_seq,
+        device_ns: f.device_ns,
+        host_mono_ns: f.host_mono_ns,
+        bad: f.flags.is_bad(),
+        restarted: f.flags.contains(FrameFlags::RESTARTED),
+    }
+}
+
+/// The grouping config a rig implies: trigger sequence for triggered rigs, timestamps within
+/// half a frame period for free-run.
+pub fn grouper_config(rig: &Rig, max_pending: usize) -> GrouperConfig {
+    let n = rig.cameras.len();
+    let mut cfg = match rig.trigger.kind {
+        TriggerKind::FreeRun => {
+            let fps = rig
+                .cameras
+                .iter()
+                .map(|c| c.settings.fps)
+                .fold(f64::INFINITY, f64::min);
+            GrouperConfig::timestamp(n, if fps.is_finite() { fps } else { 30.0 })
+        }
+        _ => GrouperConfig::trigger(n),
+    };
+    cfg.max_pending = max_pending;
+    cfg
+}
+
+fn grouping_loop(
+    sh: Arc<Shared>,
+    frames: Receiver<(usize, Frame)>,
+    triggers: Receiver<TriggerMsg>,
+) {
+    let mut grouper: Grouper<Frame> =
+        Grouper::new(grouper_config(&sh.rig, sh.cfg.grouper_max_pending));
+    let mut fired_real: HashMap<u64, i64> = HashMap::new();
+    let mut triggers_open = true;
+    loop {
+        let running = sh.running.load(Ordering::Relaxed);
+        if !running {
+            break;
+        }
+        let never = crossbeam_channel::never();
+        let trig_rx = if triggers_open { &triggers } else { &never };
+        select! {
+            recv(frames) -> msg => match msg {
+                Ok((c, frame)) => {
+                    let timing = frame_timing(&frame);
+                    grouper.push(c, timing, frame);
+                }
+                Err(_) => break,
+            },
+            recv(trig_rx) -> msg => match msg {
+                Ok(t) => {
+                    grouper.note_trigger(t.seq, t.clock_ns);
+                    fired_real.insert(t.seq, t.real_ns);
+                    if fired_real.len() > LATENCY_WINDOW {
+                        let min = t.seq.saturating_sub(LATENCY_WINDOW as u64 / 2);
+                        fired_real.retain(|&s, _| s >= min);
+                    }
+                }
+                Err(_) => triggers_open = false,
+            },
+            default(GROUPER_TICK) => {}
+        }
+        grouper.advance(sh.clock.now_ns());
+        drain(&sh, &mut grouper, &mut fired_real);
+    }
+    grouper.flush();
+    drain(&sh, &mut grouper, &mut fired_real);
+}
+
+fn drain(sh: &Shared, grouper: &mut Grouper<Frame>, fired_real: &mut HashMap<u64, i64>) {
+    for ev in grouper.take_events() {
+        let event = match ev {
+            GroupEvent::SequenceGap {
+                camera,
+                after_seq,
+                next_seq,
+                missing,
+            } => {
+                sh.count_drop("device", missing);
+                Event::SequenceGap {
+                    camera: sh.cam_id(camera),
+                    after_seq,
+                    next_seq,
+                    missing,
+                }
+            }
+            GroupEvent::Late { camera, .. } => {
+                sh.count_drop("late", 1);
+                Event::Dropped {
+                    camera: Some(sh.cam_id(camera)),
+                    reason: "late".into(),
+                    count: 1,
+                }
+            }
+            GroupEvent::Duplicate { camera, .. } => {
+                sh.count_drop("duplicate", 1);
+                Event::Dropped {
+                    camera: Some(sh.cam_id(camera)),
+                    reason: "duplicate".into(),
+                    count: 1,
+                }
+            }
+            GroupEvent::Untriggered { camera, .. } => {
+                sh.count_drop("untriggered", 1);
+                Event::Dropped {
+                    camera: Some(sh.cam_id(camera)),
+                    reason: "untriggered".into(),
+                    count: 1,
+                }
+            }
+            GroupEvent::ClockReset { camera } => Event::ClockReset {
+                camera: sh.cam_id(camera),
+            },
+        };
+        sh.emit(event);
+    }
+    let sets: Vec<Frameset<Frame>> = grouper.drain_ready().collect();
+    if sets.is_empty() {
+        return;
+    }
+    *lock(&sh.clocks) = (0..sh.rig.cameras.len())
+        .map(|c| grouper.clock(c))
+        .collect();
+    for set in sets {
+        let complete = set.is_complete();
+        {
+            let mut g = lock(&sh.group);
+            if complete {
+                g.complete += 1;
+            } else {
+                g.incomplete += 1;
+            }
+            if set.present() >= 2 {
+                g.skew.record(set.skew_ns);
+            }
+            if complete {
+                if let Some(real) = set.trigger_seq.and_then(|s| fired_real.remove(&s)) {
+                    g.latencies_ns.push_back(host_mono_now_ns() - real);
+                    if g.latencies_ns.len() > LATENCY_WINDOW {
+                        g.latencies_ns.pop_front();
+                    }
+                }
+            }
+        }
+        update_previews(sh, &set);
+        let rec = lock(&sh.recording);
+        if let Some(r) = rec.as_ref() {
+            let n = set.present() as u64;
+            match r.tx.try_send(WriterMsg::Set(Box::new(set))) {
+                Ok(()) => lock(&r.status).framesets_queued += 1,
+                Err(_) => {
+                    drop(rec);
+                    sh.count_drop("writer_queue_full", n);
+                }
+            }
+        }
+    }
+}
+
+/// 8-bit pixels of a frame, when it has them (GREY8 / RGB8).
+pub fn frame_image(f: &Frame) -> Option<ImageU8> {
+    match (&f.payload, f.pixel_format) {
+        (Payload::U8(img), _) => Some(img.clone()),
+        (Payload::Bytes(b), PixelFormat::Grey8 | PixelFormat::Rgb8) => {
+            let channels = if f.pixel_format == PixelFormat::Grey8 {
+                1
+            } else {
+                3
+            };
+            (b.len() == (f.width * f.height * channels) as usize).then(|| ImageU8 {
+                width: f.width,
+                height: f.height,
+                channels,
+                data: b.clone(),
+            })
+        }
+        _ => None,
+    }
+}
+
+/// Integer-factor box downscale to at most `max_width` pixels across.
+pub fn downscale(img: &ImageU8, max_width: u32) -> ImageU8 {
+    let k = img.width.div_ceil(max_width.max(1)).max(1);
+    if k == 1 {
+        return img.clone();
+    }
+    let (w, h, ch) = (img.width / k, (img.height / k).max(1), img.channels);
+    let mut out = ImageU8::new(w.max(1), h, ch);
+    for y in 0..h {
+        for x in 0..w.max(1) {
+            for c in 0..ch {
+                let mut sum = 0u32;
+                for dy in 0..k {
+                    for dx in 0..k {
+                        sum += img.get(
+                            (x * k + dx).min(img.width - 1),
+                            (y * k + dy).min(img.height - 1),
+                            c,
+                        ) as u32;
+                    }
+                }
+                out.set(x, y, c, (sum / (k * k)) as u8);
+            }
+        }
+    }
+    out
+}
+
+fn update_previews(sh: &Shared, set: &Frameset<Frame>) {
+    let now = Instant::now();
+    for (c, m) in set.members.iter().enumerate() {
+        let Some(m) = m else { continue };
+        {
+            let mut due = lock(&sh.preview_due);
+            if now < due[c] {
+                continue;
+            }
+            due[c] = now + PREVIEW_INTERVAL;
+        }
+        let f = &m.item;
+        let image = match (&f.payload, f.pixel_format) {
+            (Payload::Bytes(b), PixelFormat::Mjpeg) => Some(PreviewImage::Jpeg(b.clone())),
+            _ => frame_image(f).map(|img| {
+                // Coverage guidance while a calibration session records.
+                if !f.flags.is_bad() {
+                    update_coverage(sh, c, &img);
+                }
+                PreviewImage::Pixels(downscale(&img, PREVIEW_MAX_WIDTH))
+            }),
+        };
+        if let Some(image) = image {
+            lock(&sh.previews)[c] = Some(Preview {
+                seq: f.sequence,
+                host_mono_ns: f.host_mono_ns,
+                image,
+            });
+        }
+    }
+}
+
+fn update_coverage(sh: &Shared, c: usize, img: &ImageU8) {
+    if lock(&sh.coverage).is_none() {
+        return;
+    }
+    let points = match lock(&sh.detector).as_mut() {
+        Some(d) => d.detect(c, img),
+        None => return,
+    };
+    let mut cov = lock(&sh.coverage);
+    let Some(cov) = cov.as_mut() else { return };
+    cov.images[c] += 1;
+    let (gx, gy) = COVERAGE_GRID;
+    for [x, y] in points {
+        // Pixel centres at integers: the image spans [-0.5, w - 0.5).
+        let u = (x + 0.5) / img.width as f64;
+        let v = (y + 0.5) / img.height as f64;
+        if !(0.0..1.0).contains(&u) || !(0.0..1.0).contains(&v) {
+            continue;
+        }
+        let cell = (v * gy as f64) as usize * gx as usize + (u * gx as f64) as usize;
+        cov.counts[c][cell] += 1;
+    }
+}
+
+fn writer_loop(
+    sh: Arc<Shared>,
+    mut writer: SessionWriter,
+    rx: Receiver<WriterMsg>,
+    status: Arc<Mutex<RecordingStatus>>,
+    drops_at_start: BTreeMap<String, u64>,
+) -> Result<Manifest, RecordError> {
+    let dir = writer.dir().to_path_buf();
+    let dropped_since_start = |sh: &Shared| -> BTreeMap<String, u64> {
+        lock(&sh.drops)
+            .iter()
+            .map(|(k, v)| (k.clone(), v - drops_at_start.get(k).copied().unwrap_or(0)))
+            .filter(|(_, v)| *v > 0)
+            .collect()
+    };
+    for msg in rx.iter() {
+        match msg {
+            WriterMsg::Set(set) => match writer.write_frameset(&set) {
+                Ok(()) => {
+                    let c = &writer.manifest().counts;
+                    let mut st = lock(&status);
+                    st.framesets_written = c.framesets_written;
+                    st.frames_written = c.frames_written;
+                    st.bytes_written = c.bytes_written;
+                }
+                Err(RecordError::DiskFull { path }) => {
+                    // The writer closed the session (state disk_full). Stop recording now.
+                    let summary = RecordingSummary::from_manifest(writer.manifest(), &dir);
+                    *lock(&sh.last_recording) = Some(summary);
+                    let active = lock(&sh.recording).take();
+                    let _ = sh.events.send(
+                        serde_json::json!({"event": "disk_full", "path": path, "session": writer.manifest().session_id})
+                            .to_string(),
+                    );
+                    drop(active);
+                    return Ok(writer.manifest().clone());
+                }
+                Err(e) => {
+                    sh.emit(Event::Error {
+                        camera: None,
+                        message: e.to_string(),
+                    });
+                    if writer.is_closed() {
+                        break;
+                    }
+                }
+            },
+            WriterMsg::Event(e) => {
+                let _ = writer.log(e);
+            }
+        }
+        writer.set_dropped(dropped_since_start(&sh));
+    }
+    writer.set_dropped(dropped_since_start(&sh));
+    writer.finish("stop requested")
+}
