@@ -2,6 +2,10 @@
 
 use clap::{Parser, Subcommand};
 
+mod ctl;
+mod daemon;
+mod session;
+
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
 #[derive(Parser, Debug)]
 #[command(name = "parallax", version, about, long_about = None)]
@@ -18,6 +22,12 @@ pub struct Cli {
 pub enum Command {
     /// Print the lens models Parallax knows, with their parameters.
     LensModels,
+    /// Run the capture daemon (HTTP API on 127.0.0.1 by default).
+    Daemon(daemon::DaemonArgs),
+    /// Talk to a running daemon.
+    Ctl(ctl::CtlArgs),
+    /// Record a session in the foreground, or check/repair one.
+    Session(session::SessionArgs),
 }
 
 /// Runs a parsed command line.
@@ -29,5 +39,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Daemon(a) => daemon::run(a),
+        Command::Ctl(a) => ctl::run(a),
+        Command::Session(a) => session::run(a),
     }
 }

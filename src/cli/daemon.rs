@@ -1,0 +1,131 @@
+//! `parallax daemon`: runs the capture pipeline and serves the HTTP API.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use clap::Args;
+use crate::capture::pipeline::{Pipeline, PipelineConfig};
+use crate::capture::registry::open_rig;
+use crate::daemon::{check_listen, read_token, serve, AppState, DEFAULT_LISTEN};
+use parallax_core::Rig;
+
+#[derive(Args, Debug)]
+pub struct DaemonArgs {
+    /// Rig file.
+    #[arg(long)]
+    pub rig: PathBuf,
+    /// Address to listen on. Non-loopback addresses need --token-file.
+    #[arg(long, default_value = DEFAULT_LISTEN)]
+    pub listen: SocketAddr,
+    /// File holding the bearer token every request must carry.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// Storage root for sessions (default: the rig's `[storage] root`).
+    #[arg(long)]
+    pub storage: Option<PathBuf>,
+    /// Simulated rigs only: run the virtual clock this many times faster than real time.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Fire the trigger only on POST /trigger instead of at the rig's rate.
+    #[arg(long)]
+    pub manual_trigger: bool,
+    /// Write the bound address here once listening (for --listen with port 0).
+    #[arg(long)]
+    pub port_file: Option<PathBuf>,
+}
+
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// A flag set by SIGINT / SIGTERM.
+pub fn shutdown_flag() -> anyhow::Result<&'static AtomicBool> {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+    Ok(&STOP)
+}
+
+/// systemd readiness / watchdog notification (no-op without `NOTIFY_SOCKET`).
+fn sd_notify(msg: &str) {
+    let Some(path) = std::env::var_os("NOTIFY_SOCKET") else {
+        return;
+    };
+    let Ok(sock) = std::os::unix::net::UnixDatagram::unbound() else {
+        return;
+    };
+    let bytes = path.as_encoded_bytes();
+    if bytes.first() == Some(&b'@') {
+        // Abstract socket namespace.
+        use std::os::linux::net::SocketAddrExt;
+        if let Ok(addr) = std::os::unix::net::SocketAddr::from_abstract_name(&bytes[1..]) {
+            let _ = sock.send_to_addr(msg.as_bytes(), &addr);
+        }
+    } else {
+        let _ = sock.send_to(msg.as_bytes(), &path);
+    }
+}
+
+pub fn run(a: DaemonArgs) -> anyhow::Result<()> {
+    let token = a.token_file.as_deref().map(read_token).transpose()?;
+    check_listen(&a.listen, token.as_deref())?;
+    let rig = Rig::load(&a.rig)?;
+    let storage = a.storage.unwrap_or_else(|| rig.storage.root.clone());
+    let capture = open_rig(&rig, None)?;
+    let mut cfg = PipelineConfig::new(&rig, storage);
+    cfg.speed = a.speed;
+    cfg.continuous_trigger = !a.manual_trigger;
+    let pipeline = Pipeline::start(rig, capture, cfg)?;
+    let state = Arc::new(AppState { pipeline, token });
+    let stop = shutdown_flag()?;
+
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let result = rt.block_on(async {
+        let listener = tokio::net::TcpListener::bind(a.listen).await?;
+        let bound = listener.local_addr()?;
+        tracing::info!("listening on http://{bound}");
+        if let Some(p) = &a.port_file {
+            crate::record::atomic::write_atomic(p, bound.to_string().as_bytes())?;
+        }
+        sd_notify("READY=1");
+        let watchdog_us: Option<u64> = std::env::var("WATCHDOG_USEC").ok().and_then(|v| v.parse().ok());
+        let shutdown = async move {
+            let mut ticks = 0u64;
+            loop {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+                if stop.load(Ordering::SeqCst) {
+                    break;
+                }
+                ticks += 1;
+                if let Some(us) = watchdog_us {
+                    // Ping at half the watchdog period.
+                    if ticks * 100_000 >= us / 2 {
+                        sd_notify("WATCHDOG=1");
+                        ticks = 0;
+                    }
+                }
+            }
+            sd_notify("STOPPING=1");
+        };
+        serve(listener, state.clone(), shutdown).await?;
+        anyhow::Ok(())
+    });
+    // Finish a recording in progress and stop the capture threads.
+    match Arc::try_unwrap(state) {
+        Ok(s) => s.pipeline.shutdown(),
+        Err(s) => {
+            let _ = s.pipeline.stop_recording();
+        }
+    }
+    result
+}

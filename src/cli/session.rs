@@ -1,0 +1,131 @@
+//! `parallax session record|check`: record the rig to disk without the daemon, and verify or
+//! repair a session directory after a crash.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use crate::capture::pipeline::{Pipeline, PipelineConfig};
+use crate::capture::registry::open_rig;
+use crate::record::{check_session, ImageEncoding, SessionKind, SessionOptions};
+use parallax_core::Rig;
+
+/// `parallax session …`.
+#[derive(Args, Debug)]
+pub struct SessionArgs {
+    #[command(subcommand)]
+    pub command: SessionCommand,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum SessionCommand {
+    /// Record a session from the rig in the foreground until the time is up or Ctrl-C.
+    Record(RecordArgs),
+    /// Verify a session directory and repair it (torn rows, unreadable frames, manifest).
+    Check(CheckArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct RecordArgs {
+    /// Rig file.
+    #[arg(long)]
+    pub rig: PathBuf,
+    /// Storage root (default: the rig's `[storage] root`).
+    #[arg(long)]
+    pub storage: Option<PathBuf>,
+    /// Session id (default: UTC time).
+    #[arg(long)]
+    pub id: Option<String>,
+    /// Seconds of rig-clock time to record (default: until interrupted).
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    /// Simulated rigs only: run the virtual clock this many times faster than real time.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Store uncompressed frames as raw bytes instead of PNG.
+    #[arg(long)]
+    pub raw: bool,
+    /// Record as a calibration session.
+    #[arg(long)]
+    pub calibration: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct CheckArgs {
+    /// Session directory (`sessions/<id>`).
+    pub dir: PathBuf,
+    /// Only report; change nothing.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: SessionArgs) -> anyhow::Result<()> {
+    match args.command {
+        SessionCommand::Record(a) => record(a),
+        SessionCommand::Check(a) => check(a),
+    }
+}
+
+fn record(a: RecordArgs) -> anyhow::Result<()> {
+    let rig = Rig::load(&a.rig)?;
+    let storage = a.storage.unwrap_or_else(|| rig.storage.root.clone());
+    let capture = open_rig(&rig, None)?;
+    let mut cfg = PipelineConfig::new(&rig, storage);
+    cfg.speed = a.speed;
+    let pipeline = Pipeline::start(rig, capture, cfg)?;
+    let opts = SessionOptions {
+        id: a.id,
+        kind: if a.calibration { SessionKind::Calibration } else { SessionKind::Scene },
+        calibration_id: None,
+        encoding: if a.raw { ImageEncoding::Raw } else { ImageEncoding::Png },
+    };
+    let rec = pipeline.start_recording(&opts)?;
+    println!("recording {}", rec.dir);
+    let stop = super::daemon::shutdown_flag()?;
+    let t0 = pipeline.status().clock_ns;
+    let start = Instant::now();
+    loop {
+        std::thread::sleep(Duration::from_millis(20));
+        let st = pipeline.status();
+        if st.recording.is_none() {
+            break; // stopped by itself (disk full, I/O error)
+        }
+        let elapsed_s = (st.clock_ns - t0) as f64 * 1e-9;
+        if a.seconds.is_some_and(|s| elapsed_s >= s) || stop.load(std::sync::atomic::Ordering::SeqCst) {
+            break;
+        }
+        if start.elapsed() > Duration::from_secs(24 * 3600) {
+            break;
+        }
+    }
+    let summary = pipeline.stop_recording()?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    pipeline.shutdown();
+    Ok(())
+}
+
+fn check(a: CheckArgs) -> anyhow::Result<()> {
+    let report = check_session(&a.dir, !a.dry_run).with_context(|| format!("checking {}", a.dir.display()))?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("session {}", report.session);
+        println!("  state: {:?} -> {:?}", report.state_before, report.state_after);
+        println!("  rows readable: {}, unreadable: {}", report.rows_ok, report.rows_unreadable.len());
+        for (f, why) in &report.rows_unreadable {
+            println!("    {f}: {why}");
+        }
+        println!("  torn bytes: frames.csv {}, events.jsonl {}", report.torn_csv_bytes, report.torn_events_bytes);
+        println!("  orphan files: {}, temporaries: {}", report.orphan_files.len(), report.tmp_files.len());
+        println!("  framesets complete: {}, incomplete: {}", report.framesets_complete, report.framesets_incomplete);
+        println!("  {}", if report.is_clean() { "clean" } else if report.repaired { "repaired" } else { "needs repair" });
+    }
+    if a.dry_run && !report.is_clean() {
+        std::process::exit(1);
+    }
+    Ok(())
+}

@@ -1,0 +1,75 @@
+//! `/openapi.json`: the API description, written by hand beside the routes in `mod.rs`.
+
+use serde_json::{json, Value};
+
+fn op(summary: &str, ok: &str) -> Value {
+    json!({
+        "summary": summary,
+        "responses": {
+            "200": {"description": ok, "content": {"application/json": {}}},
+            "401": {"description": "Missing or wrong bearer token (only when a token is configured)."}
+        }
+    })
+}
+
+/// The OpenAPI 3.1 document.
+pub fn spec() -> Value {
+    json!({
+        "openapi": "3.1.0",
+        "info": {
+            "title": "Parallax capture daemon",
+            "version": env!("CARGO_PKG_VERSION"),
+            "description": "Control and monitoring of a multi-camera rig. Binds 127.0.0.1 by default; with a token configured every request needs `Authorization: Bearer <token>`."
+        },
+        "components": {"securitySchemes": {"bearer": {"type": "http", "scheme": "bearer"}}},
+        "security": [{"bearer": []}],
+        "paths": {
+            "/healthz": {"get": op("Liveness: the process serves requests.", "`ok`")},
+            "/readyz": {"get": {
+                "summary": "Readiness: every rig camera is connected.",
+                "responses": {"200": {"description": "ready"}, "503": {"description": "`missing` lists absent cameras"}}
+            }},
+            "/cameras": {"get": op("Rig cameras with connection state, counters and clock estimates.", "array of cameras")},
+            "/status": {"get": op("Pipeline status: cameras, drops by reason, frameset counts, skew and latency percentiles, queue depths, free disk, recording, calibration coverage.", "status object")},
+            "/sessions": {"get": op("Sessions under the storage root, newest first.", "array of sessions")},
+            "/record/start": {"post": {
+                "summary": "Start recording a session.",
+                "requestBody": {"required": false, "content": {"application/json": {"schema": {
+                    "type": "object",
+                    "properties": {
+                        "id": {"type": "string", "pattern": "^[A-Za-z0-9_.-]+$"},
+                        "kind": {"enum": ["scene", "calibration"]},
+                        "calibration_id": {"type": "string"},
+                        "encoding": {"enum": ["png", "raw"]}
+                    }
+                }}}},
+                "responses": {"201": {"description": "recording status"}, "409": {"description": "already recording or session exists"}}
+            }},
+            "/record/stop": {"post": {
+                "summary": "Stop the recording; returns how it ended.",
+                "responses": {"200": {"description": "recording summary"}, "409": {"description": "not recording"}}
+            }},
+            "/trigger": {"post": {
+                "summary": "Fire the rig trigger `count` times (default 1).",
+                "requestBody": {"required": false, "content": {"application/json": {"schema": {
+                    "type": "object", "properties": {"count": {"type": "integer", "minimum": 1, "maximum": 1800}}
+                }}}},
+                "responses": {"200": {"description": "queued"}, "409": {"description": "free-running rig"}}
+            }},
+            "/preview/{camera}.jpg": {"get": {
+                "summary": "Low-rate JPEG thumbnail of a camera (MJPEG frames as received). `.png` also works for GREY8/RGB8 cameras.",
+                "parameters": [{"name": "camera", "in": "path", "required": true, "schema": {"type": "string"}}],
+                "responses": {"200": {"description": "image/jpeg"}, "404": {"description": "unknown camera"}, "503": {"description": "no frame yet"}}
+            }},
+            "/events": {"get": {
+                "summary": "WebSocket: one JSON text message per event (drops, unplug, replug, errors, disk full).",
+                "responses": {"101": {"description": "switching protocols"}}
+            }},
+            "/metrics": {"get": {
+                "summary": "Prometheus text: frames_total, frames_dropped_total{reason}, framesets_total, frameset skew histogram, queue depth, free disk, cameras connected, clock offset and drift.",
+                "responses": {"200": {"description": "text/plain; version=0.0.4"}}
+            }},
+            "/openapi.json": {"get": op("This document.", "OpenAPI 3.1")}
+        }
+    })
+}
