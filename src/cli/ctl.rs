@@ -2,9 +2,9 @@
 
 use std::path::PathBuf;
 
-use clap::{Args, Subcommand};
 use crate::daemon::client::Client;
 use crate::daemon::{read_token, DEFAULT_LISTEN};
+use clap::{Args, Subcommand};
 use serde_json::json;
 
 #[derive(Args, Debug)]
@@ -81,7 +81,9 @@ pub fn run(a: CtlArgs) -> anyhow::Result<()> {
             RecordAction::Stop => client.post("/record/stop", None)?,
         },
     };
-    let body = resp.json().map(|v| serde_json::to_string_pretty(&v).unwrap_or_default());
+    let body = resp
+        .json()
+        .map(|v| serde_json::to_string_pretty(&v).unwrap_or_default());
     match body {
         Ok(text) => println!("{text}"),
         Err(_) => println!("{}", resp.text()),

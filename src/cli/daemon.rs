@@ -6,10 +6,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use clap::Args;
 use crate::capture::pipeline::{Pipeline, PipelineConfig};
 use crate::capture::registry::open_rig;
 use crate::daemon::{check_listen, read_token, serve, AppState, DEFAULT_LISTEN};
+use clap::Args;
 use parallax_core::Rig;
 
 #[derive(Args, Debug)]
@@ -98,7 +98,9 @@ pub fn run(a: DaemonArgs) -> anyhow::Result<()> {
             crate::record::atomic::write_atomic(p, bound.to_string().as_bytes())?;
         }
         sd_notify("READY=1");
-        let watchdog_us: Option<u64> = std::env::var("WATCHDOG_USEC").ok().and_then(|v| v.parse().ok());
+        let watchdog_us: Option<u64> = std::env::var("WATCHDOG_USEC")
+            .ok()
+            .and_then(|v| v.parse().ok());
         let shutdown = async move {
             let mut ticks = 0u64;
             loop {

@@ -4,11 +4,11 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
-use clap::{Args, Subcommand};
 use crate::capture::pipeline::{Pipeline, PipelineConfig};
 use crate::capture::registry::open_rig;
 use crate::record::{check_session, ImageEncoding, SessionKind, SessionOptions};
+use anyhow::Context;
+use clap::{Args, Subcommand};
 use parallax_core::Rig;
 
 /// `parallax session …`.
@@ -79,9 +79,17 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
     let pipeline = Pipeline::start(rig, capture, cfg)?;
     let opts = SessionOptions {
         id: a.id,
-        kind: if a.calibration { SessionKind::Calibration } else { SessionKind::Scene },
+        kind: if a.calibration {
+            SessionKind::Calibration
+        } else {
+            SessionKind::Scene
+        },
         calibration_id: None,
-        encoding: if a.raw { ImageEncoding::Raw } else { ImageEncoding::Png },
+        encoding: if a.raw {
+            ImageEncoding::Raw
+        } else {
+            ImageEncoding::Png
+        },
     };
     let rec = pipeline.start_recording(&opts)?;
     println!("recording {}", rec.dir);
@@ -95,7 +103,9 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
             break; // stopped by itself (disk full, I/O error)
         }
         let elapsed_s = (st.clock_ns - t0) as f64 * 1e-9;
-        if a.seconds.is_some_and(|s| elapsed_s >= s) || stop.load(std::sync::atomic::Ordering::SeqCst) {
+        if a.seconds.is_some_and(|s| elapsed_s >= s)
+            || stop.load(std::sync::atomic::Ordering::SeqCst)
+        {
             break;
         }
         if start.elapsed() > Duration::from_secs(24 * 3600) {
@@ -109,20 +119,47 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
 }
 
 fn check(a: CheckArgs) -> anyhow::Result<()> {
-    let report = check_session(&a.dir, !a.dry_run).with_context(|| format!("checking {}", a.dir.display()))?;
+    let report = check_session(&a.dir, !a.dry_run)
+        .with_context(|| format!("checking {}", a.dir.display()))?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!("session {}", report.session);
-        println!("  state: {:?} -> {:?}", report.state_before, report.state_after);
-        println!("  rows readable: {}, unreadable: {}", report.rows_ok, report.rows_unreadable.len());
+        println!(
+            "  state: {:?} -> {:?}",
+            report.state_before, report.state_after
+        );
+        println!(
+            "  rows readable: {}, unreadable: {}",
+            report.rows_ok,
+            report.rows_unreadable.len()
+        );
         for (f, why) in &report.rows_unreadable {
             println!("    {f}: {why}");
         }
-        println!("  torn bytes: frames.csv {}, events.jsonl {}", report.torn_csv_bytes, report.torn_events_bytes);
-        println!("  orphan files: {}, temporaries: {}", report.orphan_files.len(), report.tmp_files.len());
-        println!("  framesets complete: {}, incomplete: {}", report.framesets_complete, report.framesets_incomplete);
-        println!("  {}", if report.is_clean() { "clean" } else if report.repaired { "repaired" } else { "needs repair" });
+        println!(
+            "  torn bytes: frames.csv {}, events.jsonl {}",
+            report.torn_csv_bytes, report.torn_events_bytes
+        );
+        println!(
+            "  orphan files: {}, temporaries: {}",
+            report.orphan_files.len(),
+            report.tmp_files.len()
+        );
+        println!(
+            "  framesets complete: {}, incomplete: {}",
+            report.framesets_complete, report.framesets_incomplete
+        );
+        println!(
+            "  {}",
+            if report.is_clean() {
+                "clean"
+            } else if report.repaired {
+                "repaired"
+            } else {
+                "needs repair"
+            }
+        );
     }
     if a.dry_run && !report.is_clean() {
         std::process::exit(1);

@@ -21,8 +21,13 @@ pub struct HttpResponse {
 impl HttpResponse {
     /// The body as JSON.
     pub fn json(&self) -> anyhow::Result<serde_json::Value> {
-        serde_json::from_slice(&self.body)
-            .map_err(|e| anyhow::anyhow!("HTTP {}: body is not JSON ({e}): {}", self.status, String::from_utf8_lossy(&self.body)))
+        serde_json::from_slice(&self.body).map_err(|e| {
+            anyhow::anyhow!(
+                "HTTP {}: body is not JSON ({e}): {}",
+                self.status,
+                String::from_utf8_lossy(&self.body)
+            )
+        })
     }
 
     /// The body as text.
@@ -50,12 +55,21 @@ impl Client {
         self.request("GET", path, None)
     }
 
-    pub fn post(&self, path: &str, body: Option<&serde_json::Value>) -> anyhow::Result<HttpResponse> {
+    pub fn post(
+        &self,
+        path: &str,
+        body: Option<&serde_json::Value>,
+    ) -> anyhow::Result<HttpResponse> {
         self.request("POST", path, body)
     }
 
     /// Sends one request and reads the whole response.
-    pub fn request(&self, method: &str, path: &str, body: Option<&serde_json::Value>) -> anyhow::Result<HttpResponse> {
+    pub fn request(
+        &self,
+        method: &str,
+        path: &str,
+        body: Option<&serde_json::Value>,
+    ) -> anyhow::Result<HttpResponse> {
         let addr = self
             .addr
             .to_socket_addrs()?
@@ -66,12 +80,18 @@ impl Client {
         s.set_read_timeout(Some(IO_TIMEOUT))?;
         s.set_write_timeout(Some(IO_TIMEOUT))?;
         let body = body.map(|b| b.to_string()).unwrap_or_default();
-        let mut req = format!("{method} {path} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n", self.addr);
+        let mut req = format!(
+            "{method} {path} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n",
+            self.addr
+        );
         if let Some(t) = &self.token {
             req += &format!("Authorization: Bearer {t}\r\n");
         }
         if method != "GET" {
-            req += &format!("Content-Type: application/json\r\nContent-Length: {}\r\n", body.len());
+            req += &format!(
+                "Content-Type: application/json\r\nContent-Length: {}\r\n",
+                body.len()
+            );
         }
         req += "\r\n";
         req += &body;
@@ -113,7 +133,9 @@ fn parse_response(raw: &[u8]) -> anyhow::Result<HttpResponse> {
     let body = if chunked {
         dechunk(rest)?
     } else if let Some(n) = length {
-        rest.get(..n).ok_or_else(|| anyhow::anyhow!("body shorter than Content-Length"))?.to_vec()
+        rest.get(..n)
+            .ok_or_else(|| anyhow::anyhow!("body shorter than Content-Length"))?
+            .to_vec()
     } else {
         rest.to_vec()
     };
@@ -138,7 +160,10 @@ fn dechunk(mut b: &[u8]) -> anyhow::Result<Vec<u8>> {
         if size == 0 {
             return Ok(out);
         }
-        out.extend_from_slice(b.get(..size).ok_or_else(|| anyhow::anyhow!("truncated chunk"))?);
+        out.extend_from_slice(
+            b.get(..size)
+                .ok_or_else(|| anyhow::anyhow!("truncated chunk"))?,
+        );
         b = b.get(size + 2..).unwrap_or(&[]);
     }
 }
@@ -149,7 +174,10 @@ mod tests {
 
     #[test]
     fn parses_plain_and_chunked() {
-        let r = parse_response(b"HTTP/1.1 200 OK\r\ncontent-type: application/json\r\ncontent-length: 2\r\n\r\n{}").unwrap();
+        let r = parse_response(
+            b"HTTP/1.1 200 OK\r\ncontent-type: application/json\r\ncontent-length: 2\r\n\r\n{}",
+        )
+        .unwrap();
         assert_eq!((r.status, r.body.as_slice()), (200, &b"{}"[..]));
         let r = parse_response(b"HTTP/1.1 404 Not Found\r\ntransfer-encoding: chunked\r\n\r\n3\r\nabc\r\n2\r\nde\r\n0\r\n\r\n").unwrap();
         assert_eq!((r.status, r.body.as_slice()), (404, &b"abcde"[..]));

@@ -28,14 +28,22 @@ pub fn render(st: &PipelineStatus, skew: &SkewHistogram) -> String {
     if dropped.is_empty() {
         dropped.push(("{reason=\"device\"}".into(), 0.0));
     }
-    metric("parallax_frames_dropped_total", "counter", "Frames lost, by reason.", dropped);
+    metric(
+        "parallax_frames_dropped_total",
+        "counter",
+        "Frames lost, by reason.",
+        dropped,
+    );
     metric(
         "parallax_framesets_total",
         "counter",
         "Framesets closed, by completeness.",
         vec![
             ("{status=\"complete\"}".into(), st.framesets_complete as f64),
-            ("{status=\"incomplete\"}".into(), st.framesets_incomplete as f64),
+            (
+                "{status=\"incomplete\"}".into(),
+                st.framesets_incomplete as f64,
+            ),
         ],
     );
     metric(
@@ -60,7 +68,10 @@ pub fn render(st: &PipelineStatus, skew: &SkewHistogram) -> String {
         "parallax_free_disk_bytes",
         "gauge",
         "Free bytes on the storage file system.",
-        vec![(String::new(), st.free_disk_bytes.map_or(f64::NAN, |b| b as f64))],
+        vec![(
+            String::new(),
+            st.free_disk_bytes.map_or(f64::NAN, |b| b as f64),
+        )],
     );
     metric(
         "parallax_cameras_connected",
@@ -78,7 +89,10 @@ pub fn render(st: &PipelineStatus, skew: &SkewHistogram) -> String {
         "parallax_recording",
         "gauge",
         "1 while a session records.",
-        vec![(String::new(), if st.recording.is_some() { 1.0 } else { 0.0 })],
+        vec![(
+            String::new(),
+            if st.recording.is_some() { 1.0 } else { 0.0 },
+        )],
     );
     metric(
         "parallax_camera_clock_offset_seconds",
@@ -86,7 +100,14 @@ pub fn render(st: &PipelineStatus, skew: &SkewHistogram) -> String {
         "Estimated host-minus-device clock offset.",
         st.cameras
             .iter()
-            .filter_map(|c| c.clock.map(|k| (format!("{{camera=\"{}\"}}", escape(&c.id)), k.offset_ns as f64 * 1e-9)))
+            .filter_map(|c| {
+                c.clock.map(|k| {
+                    (
+                        format!("{{camera=\"{}\"}}", escape(&c.id)),
+                        k.offset_ns as f64 * 1e-9,
+                    )
+                })
+            })
             .collect(),
     );
     metric(
@@ -95,7 +116,14 @@ pub fn render(st: &PipelineStatus, skew: &SkewHistogram) -> String {
         "Estimated device clock rate error (positive = fast).",
         st.cameras
             .iter()
-            .filter_map(|c| c.clock.map(|k| (format!("{{camera=\"{}\"}}", escape(&c.id)), k.device_fast_ppm)))
+            .filter_map(|c| {
+                c.clock.map(|k| {
+                    (
+                        format!("{{camera=\"{}\"}}", escape(&c.id)),
+                        k.device_fast_ppm,
+                    )
+                })
+            })
             .collect(),
     );
     let mut lat = Vec::new();
@@ -117,5 +145,7 @@ pub fn render(st: &PipelineStatus, skew: &SkewHistogram) -> String {
 }
 
 fn escape(s: &str) -> String {
-    s.replace('\\', "\\\\").replace('"', "\\\"").replace('\n', "\\n")
+    s.replace('\\', "\\\\")
+        .replace('"', "\\\"")
+        .replace('\n', "\\n")
 }

@@ -56,7 +56,10 @@ pub fn read_token(path: &Path) -> anyhow::Result<String> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| anyhow::anyhow!("token file {}: {e}", path.display()))?;
     let token = text.trim();
-    if token.len() < MIN_TOKEN_LEN || token.len() > MAX_TOKEN_LEN || !token.chars().all(|c| c.is_ascii_graphic()) {
+    if token.len() < MIN_TOKEN_LEN
+        || token.len() > MAX_TOKEN_LEN
+        || !token.chars().all(|c| c.is_ascii_graphic())
+    {
         anyhow::bail!(
             "token file {}: want one line of {MIN_TOKEN_LEN}..{MAX_TOKEN_LEN} printable ASCII characters",
             path.display()
@@ -130,7 +133,11 @@ fn error(code: StatusCode, msg: impl std::fmt::Display) -> Response {
 
 async fn readyz(State(st): State<Arc<AppState>>) -> Response {
     let cams = st.pipeline.cameras();
-    let missing: Vec<&str> = cams.iter().filter(|c| !c.connected).map(|c| c.id.as_str()).collect();
+    let missing: Vec<&str> = cams
+        .iter()
+        .filter(|c| !c.connected)
+        .map(|c| c.id.as_str())
+        .collect();
     if missing.is_empty() {
         (StatusCode::OK, Json(json!({"ready": true}))).into_response()
     } else {
@@ -228,16 +235,27 @@ pub fn list_sessions(root: &Path) -> Vec<SessionEntry> {
             }),
         }
     }
-    out.sort_by(|a, b| b.started_realtime_ns.cmp(&a.started_realtime_ns).then(b.id.cmp(&a.id)));
+    out.sort_by(|a, b| {
+        b.started_realtime_ns
+            .cmp(&a.started_realtime_ns)
+            .then(b.id.cmp(&a.id))
+    });
     out
 }
 
 async fn sessions(State(st): State<Arc<AppState>>) -> Json<Vec<SessionEntry>> {
     let root = st.pipeline.storage_root().to_path_buf();
-    Json(tokio::task::spawn_blocking(move || list_sessions(&root)).await.unwrap_or_default())
+    Json(
+        tokio::task::spawn_blocking(move || list_sessions(&root))
+            .await
+            .unwrap_or_default(),
+    )
 }
 
-async fn record_start(State(st): State<Arc<AppState>>, body: Option<Json<SessionOptions>>) -> Response {
+async fn record_start(
+    State(st): State<Arc<AppState>>,
+    body: Option<Json<SessionOptions>>,
+) -> Response {
     let opts = body.map(|Json(o)| o).unwrap_or_default();
     let s = st.clone();
     match tokio::task::spawn_blocking(move || s.pipeline.start_recording(&opts)).await {
@@ -267,7 +285,10 @@ const MAX_TRIGGERS_PER_REQUEST: u32 = 1800;
 async fn trigger(State(st): State<Arc<AppState>>, body: Option<Json<TriggerBody>>) -> Response {
     let count = body.and_then(|Json(b)| b.count).unwrap_or(1);
     if count == 0 || count > MAX_TRIGGERS_PER_REQUEST {
-        return error(StatusCode::BAD_REQUEST, format!("count must be 1..={MAX_TRIGGERS_PER_REQUEST}"));
+        return error(
+            StatusCode::BAD_REQUEST,
+            format!("count must be 1..={MAX_TRIGGERS_PER_REQUEST}"),
+        );
     }
     match st.pipeline.trigger(count) {
         Ok(()) => Json(json!({"queued": count})).into_response(),
@@ -284,7 +305,10 @@ async fn preview(State(st): State<Arc<AppState>>, UrlPath(file): UrlPath<String>
         return error(StatusCode::NOT_FOUND, format!("no camera `{camera}`"));
     }
     let Some(p) = st.pipeline.preview(&camera) else {
-        return error(StatusCode::SERVICE_UNAVAILABLE, format!("no frame from `{camera}` yet"));
+        return error(
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("no frame from `{camera}` yet"),
+        );
     };
     let encoded = tokio::task::spawn_blocking(move || {
         if ext == "png" {
@@ -298,7 +322,10 @@ async fn preview(State(st): State<Arc<AppState>>, UrlPath(file): UrlPath<String>
         Ok(Ok(Some((bytes, mime)))) => {
             let mut h = HeaderMap::new();
             h.insert(header::CONTENT_TYPE, header::HeaderValue::from_static(mime));
-            h.insert(header::CACHE_CONTROL, header::HeaderValue::from_static("no-store"));
+            h.insert(
+                header::CACHE_CONTROL,
+                header::HeaderValue::from_static("no-store"),
+            );
             (h, bytes).into_response()
         }
         Ok(Ok(None)) => error(StatusCode::NOT_FOUND, "MJPEG camera: use .jpg"),
@@ -343,10 +370,16 @@ async fn forward_events(mut socket: WebSocket, mut rx: tokio::sync::broadcast::R
 
 async fn metrics_handler(State(st): State<Arc<AppState>>) -> Response {
     let s = st.clone();
-    let text = tokio::task::spawn_blocking(move || metrics::render(&s.pipeline.status(), &s.pipeline.skew())).await;
+    let text = tokio::task::spawn_blocking(move || {
+        metrics::render(&s.pipeline.status(), &s.pipeline.skew())
+    })
+    .await;
     match text {
         Ok(t) => (
-            [(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")],
+            [(
+                header::CONTENT_TYPE,
+                "text/plain; version=0.0.4; charset=utf-8",
+            )],
             t,
         )
             .into_response(),

@@ -46,7 +46,10 @@ pub fn encode_jpeg(img: &ImageU8) -> Result<Vec<u8>, String> {
     };
     let (w, h) = (u16::try_from(img.width), u16::try_from(img.height));
     let (Ok(w), Ok(h)) = (w, h) else {
-        return Err(format!("{}x{} is too large for JPEG", img.width, img.height));
+        return Err(format!(
+            "{}x{} is too large for JPEG",
+            img.width, img.height
+        ));
     };
     let mut out = Vec::new();
     jpeg_encoder::Encoder::new(&mut out, PREVIEW_JPEG_QUALITY)
