@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_capture;
 mod ctl;
 mod daemon;
 mod session;
@@ -28,6 +29,8 @@ pub enum Command {
     Ctl(ctl::CtlArgs),
     /// Record a session in the foreground, or check/repair one.
     Session(session::SessionArgs),
+    /// Benchmarks (`bench capture`: the capture pipeline on simulated cameras).
+    Bench(bench_capture::BenchArgs),
 }
 
 /// Runs a parsed command line.
@@ -42,5 +45,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Daemon(a) => daemon::run(a),
         Command::Ctl(a) => ctl::run(a),
         Command::Session(a) => session::run(a),
+        Command::Bench(a) => bench_capture::run(a),
     }
 }
