@@ -42,14 +42,12 @@ fn timing(f: &Frame) -> FrameTiming {
     }
 }
 
+/// Framesets (items = true trigger), the grouper after flush, frames delivered.
+type Run = (Vec<Frameset<Option<u64>>>, Grouper<Option<u64>>, u64);
+
 /// Fires `n` triggers; after each, drains every camera into the grouper. Returns the
 /// framesets (with the true trigger of each member as the item) and how many frames arrived.
-fn run(
-    rig: &Rig,
-    cfg: GrouperConfig,
-    n: u64,
-    note_triggers: bool,
-) -> (Vec<Frameset<Option<u64>>>, Grouper<Option<u64>>, u64) {
+fn run(rig: &Rig, cfg: GrouperConfig, n: u64, note_triggers: bool) -> Run {
     let mut backend = SimBackend::from_rig(rig).expect("sim backend");
     let mut cams: Vec<Box<dyn Camera>> = rig
         .cameras

@@ -81,9 +81,17 @@ fn record_over_http_and_verify_the_session_on_disk() {
 
     let r = c.post("/record/start", Some(&json!({"id": "s1"}))).unwrap();
     assert_eq!(r.status, 201, "{}", r.text());
-    assert_eq!(c.post("/record/start", Some(&json!({"id": "s2"}))).unwrap().status, 409);
+    assert_eq!(
+        c.post("/record/start", Some(&json!({"id": "s2"})))
+            .unwrap()
+            .status,
+        409
+    );
     wait_until("framesets on disk", || {
-        c.get("/status").unwrap().json().unwrap()["recording"]["framesets_written"].as_u64().unwrap_or(0) >= 60
+        c.get("/status").unwrap().json().unwrap()["recording"]["framesets_written"]
+            .as_u64()
+            .unwrap_or(0)
+            >= 60
     });
     let st = c.get("/status").unwrap().json().unwrap();
     assert_eq!(st["recording"]["session_id"], "s1");
@@ -100,22 +108,34 @@ fn record_over_http_and_verify_the_session_on_disk() {
     let dir = storage.join("s1");
     let reader = SessionReader::open(&dir).unwrap();
     assert_eq!(reader.manifest().state, SessionState::Stopped);
-    assert_eq!(reader.rows().len() as u64, summary["frames_written"].as_u64().unwrap());
+    assert_eq!(
+        reader.rows().len() as u64,
+        summary["frames_written"].as_u64().unwrap()
+    );
     let complete = reader.complete_framesets();
-    assert!(complete.len() >= 50, "complete framesets {}", complete.len());
+    assert!(
+        complete.len() >= 50,
+        "complete framesets {}",
+        complete.len()
+    );
     for k in complete.iter().take(20) {
         for row in &reader.framesets()[k] {
             reader.load(row).unwrap();
         }
     }
-    assert_eq!(std::fs::read_to_string(dir.join("rig.toml")).unwrap(), rig.source_toml);
+    assert_eq!(
+        std::fs::read_to_string(dir.join("rig.toml")).unwrap(),
+        rig.source_toml
+    );
 
     let sessions = c.get("/sessions").unwrap().json().unwrap();
     assert_eq!(sessions[0]["id"], "s1");
     assert_eq!(sessions[0]["state"], "stopped");
 
     // A client cannot pick a path outside the storage root.
-    let bad = c.post("/record/start", Some(&json!({"id": "../escape"}))).unwrap();
+    let bad = c
+        .post("/record/start", Some(&json!({"id": "../escape"})))
+        .unwrap();
     assert_eq!(bad.status, 409, "path-like ids are refused: {}", bad.text());
     assert!(!tmp.path().join("escape").exists());
 }
@@ -130,7 +150,10 @@ fn previews_metrics_openapi_and_events() {
 
     // Websocket first, so the unplug at trigger 60 (1 s of real time at 2x) is seen live.
     let url = format!("ws://{}/events", server.addr);
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
     let seen: Vec<serde_json::Value> = rt.block_on(async {
         use futures_util::StreamExt;
         let (mut ws, _) = tokio_tungstenite::connect_async(url).await.unwrap();
@@ -149,17 +172,33 @@ fn previews_metrics_openapi_and_events() {
         seen
     });
     assert_eq!(seen[0]["event"], "hello");
-    assert!(seen.iter().any(|e| e["event"] == "unplugged" && e["camera"] == "c0"), "{seen:?}");
-    assert!(seen.iter().any(|e| e["event"] == "replugged" && e["serial"] == "SN0"), "{seen:?}");
+    assert!(
+        seen.iter()
+            .any(|e| e["event"] == "unplugged" && e["camera"] == "c0"),
+        "{seen:?}"
+    );
+    assert!(
+        seen.iter()
+            .any(|e| e["event"] == "replugged" && e["serial"] == "SN0"),
+        "{seen:?}"
+    );
 
-    wait_until("a preview", || c.get("/preview/c1.jpg").unwrap().status == 200);
+    wait_until("a preview", || {
+        c.get("/preview/c1.jpg").unwrap().status == 200
+    });
     let jpg = c.get("/preview/c1.jpg").unwrap();
     assert_eq!(jpg.content_type.as_deref(), Some("image/jpeg"));
     assert_eq!(&jpg.body[..2], &[0xFF, 0xD8]);
     let png = c.get("/preview/c1.png").unwrap();
     assert_eq!(&png.body[1..4], b"PNG");
-    let dec = png::Decoder::new(std::io::Cursor::new(png.body.clone())).read_info().unwrap();
-    assert_eq!((dec.info().width, dec.info().height), (320, 240), "640x480 halved to <= 320 wide");
+    let dec = png::Decoder::new(std::io::Cursor::new(png.body.clone()))
+        .read_info()
+        .unwrap();
+    assert_eq!(
+        (dec.info().width, dec.info().height),
+        (320, 240),
+        "640x480 halved to <= 320 wide"
+    );
     assert_eq!(c.get("/preview/nope.jpg").unwrap().status, 404);
 
     let m = c.get("/metrics").unwrap().text();
@@ -174,11 +213,28 @@ fn previews_metrics_openapi_and_events() {
         assert!(m.contains(name), "metrics lack `{name}`:\n{m}");
     }
     let api = c.get("/openapi.json").unwrap().json().unwrap();
-    for p in ["/status", "/record/start", "/record/stop", "/events", "/metrics", "/preview/{camera}.jpg"] {
+    for p in [
+        "/status",
+        "/record/start",
+        "/record/stop",
+        "/events",
+        "/metrics",
+        "/preview/{camera}.jpg",
+    ] {
         assert!(api["paths"][p].is_object(), "openapi lacks {p}");
     }
-    assert_eq!(c.post("/trigger", Some(&json!({"count": 3}))).unwrap().status, 200);
-    assert_eq!(c.post("/trigger", Some(&json!({"count": 0}))).unwrap().status, 400);
+    assert_eq!(
+        c.post("/trigger", Some(&json!({"count": 3})))
+            .unwrap()
+            .status,
+        200
+    );
+    assert_eq!(
+        c.post("/trigger", Some(&json!({"count": 0})))
+            .unwrap()
+            .status,
+        400
+    );
 }
 
 #[test]
@@ -188,15 +244,32 @@ fn with_a_token_every_request_needs_it() {
     let token = "correct-horse-battery-staple".to_string();
     let server = serve_background(start(&rig, &tmp.path().join("s"), 1.0), Some(token.clone()));
     let anon = Client::new(server.addr.to_string(), None);
-    let wrong = Client::new(server.addr.to_string(), Some("correct-horse-battery-stapl".into()));
+    let wrong = Client::new(
+        server.addr.to_string(),
+        Some("correct-horse-battery-stapl".into()),
+    );
     let good = Client::new(server.addr.to_string(), Some(token));
-    for path in ["/healthz", "/status", "/cameras", "/metrics", "/openapi.json", "/sessions"] {
+    for path in [
+        "/healthz",
+        "/status",
+        "/cameras",
+        "/metrics",
+        "/openapi.json",
+        "/sessions",
+    ] {
         assert_eq!(anon.get(path).unwrap().status, 401, "{path} without token");
-        assert_eq!(wrong.get(path).unwrap().status, 401, "{path} with a wrong token");
+        assert_eq!(
+            wrong.get(path).unwrap().status,
+            401,
+            "{path} with a wrong token"
+        );
         assert_eq!(good.get(path).unwrap().status, 200, "{path} with the token");
     }
     assert_eq!(anon.post("/record/start", None).unwrap().status, 401);
-    assert!(!tmp.path().join("s").exists(), "an unauthenticated start wrote nothing");
+    assert!(
+        !tmp.path().join("s").exists(),
+        "an unauthenticated start wrote nothing"
+    );
 }
 
 /// Reports features on a 4-pixel lattice over the left half of the image (a stand-in for a
@@ -223,16 +296,29 @@ fn calibration_session_reports_coverage_per_camera() {
     let server = serve_background(p, None);
     let c = Client::new(server.addr.to_string(), None);
     assert!(c.get("/status").unwrap().json().unwrap()["calibration_coverage"].is_null());
-    let r = c.post("/record/start", Some(&json!({"id": "cal", "kind": "calibration"}))).unwrap();
+    let r = c
+        .post(
+            "/record/start",
+            Some(&json!({"id": "cal", "kind": "calibration"})),
+        )
+        .unwrap();
     assert_eq!(r.status, 201, "{}", r.text());
     wait_until("coverage", || {
         let st = c.get("/status").unwrap().json().unwrap();
-        st["calibration_coverage"][1]["images"].as_u64().unwrap_or(0) >= 2
+        st["calibration_coverage"][1]["images"]
+            .as_u64()
+            .unwrap_or(0)
+            >= 2
     });
     let st = c.get("/status").unwrap().json().unwrap();
     let (gx, gy) = COVERAGE_GRID;
     for cam in st["calibration_coverage"].as_array().unwrap() {
-        let covered: Vec<bool> = cam["covered"].as_array().unwrap().iter().map(|b| b.as_bool().unwrap()).collect();
+        let covered: Vec<bool> = cam["covered"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|b| b.as_bool().unwrap())
+            .collect();
         assert_eq!(covered.len(), (gx * gy) as usize);
         for (i, &cov) in covered.iter().enumerate() {
             let left = (i as u32 % gx) < gx / 2;
@@ -255,7 +341,11 @@ fn binary_refuses_non_loopback_without_token_and_ctl_drives_it() {
         .output()
         .unwrap();
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("refusing"), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("refusing"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 
     let port_file = tmp.path().join("addr");
     let storage = tmp.path().join("s");
@@ -272,8 +362,15 @@ fn binary_refuses_non_loopback_without_token_and_ctl_drives_it() {
     wait_until("the daemon to listen", || port_file.exists());
     let addr = std::fs::read_to_string(&port_file).unwrap();
     let ctl = |args: &[&str]| {
-        let o = Command::new(exe).args(["ctl", "--addr", &addr]).args(args).output().unwrap();
-        (o.status.success(), String::from_utf8_lossy(&o.stdout).to_string())
+        let o = Command::new(exe)
+            .args(["ctl", "--addr", &addr])
+            .args(args)
+            .output()
+            .unwrap();
+        (
+            o.status.success(),
+            String::from_utf8_lossy(&o.stdout).to_string(),
+        )
     };
     let (ok, text) = ctl(&["record", "start", "--id", "viactl"]);
     assert!(ok, "{text}");
@@ -303,5 +400,11 @@ fn binary_refuses_non_loopback_without_token_and_ctl_drives_it() {
         panic!("daemon did not stop on SIGTERM")
     });
     assert!(status.success(), "{status:?}");
-    assert_eq!(SessionReader::open(&storage.join("viactl")).unwrap().manifest().state, SessionState::Stopped);
+    assert_eq!(
+        SessionReader::open(&storage.join("viactl"))
+            .unwrap()
+            .manifest()
+            .state,
+        SessionState::Stopped
+    );
 }

@@ -260,7 +260,10 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         );
     }
     match peak_rss_bytes() {
-        Some(b) => println!("peak resident memory (VmHWM, whole run): {:.0} MB", b as f64 / 1e6),
+        Some(b) => println!(
+            "peak resident memory (VmHWM, whole run): {:.0} MB",
+            b as f64 / 1e6
+        ),
         None => println!("peak resident memory: unavailable"),
     }
     println!(
