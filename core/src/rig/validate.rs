@@ -75,15 +75,15 @@ impl Src<'_> {
         header
     }
 
-    fn loc(&self, offset: usize) -> Loc {
-        Loc {
+    fn loc(&self, offset: usize) -> Box<Loc> {
+        Box::new(Loc {
             path: self.path.clone(),
             line: self.line_of(offset),
             table: self.table_at(offset),
-        }
+        })
     }
 
-    fn loc_span(&self, span: &Range<usize>) -> Loc {
+    fn loc_span(&self, span: &Range<usize>) -> Box<Loc> {
         self.loc(span.start)
     }
 
@@ -244,7 +244,7 @@ pub(super) fn parse(text: &str, path: &Path) -> Result<Rig, RigError> {
     build(&src, raw, path.to_path_buf())
 }
 
-fn invalid(loc: Loc, field: &str, message: impl Into<String>) -> RigError {
+fn invalid(loc: Box<Loc>, field: &str, message: impl Into<String>) -> RigError {
     RigError::Invalid {
         loc,
         field: field.to_string(),
