@@ -33,6 +33,7 @@ fn assert_complete_framesets_read_back(dir: &Path) -> usize {
     let r = SessionReader::open(dir).unwrap();
     let complete = r.complete_framesets();
     let sets = r.framesets();
+    let mut decoded = 0;
     for k in &complete {
         for row in &sets[k] {
             let img = r.load(row).unwrap_or_else(|e| panic!("frameset {k}: {e}"));
@@ -41,10 +42,15 @@ fn assert_complete_framesets_read_back(dir: &Path) -> usize {
                 if let Some((cam, _)) = TestPattern::decode(&img) {
                     let want: usize = row.camera[1..].parse().unwrap();
                     assert_eq!(cam, want, "{}: pattern says camera {cam}", row.file);
+                    decoded += 1;
                 }
             }
         }
     }
+    assert!(
+        complete.is_empty() || decoded > 0,
+        "no frame carried a readable test pattern"
+    );
     complete.len()
 }
 
@@ -53,7 +59,7 @@ fn unplug_replug_mid_recording_is_found_again_by_serial() {
     let tmp = TempDir::new("unplug");
     let sim = "seed = 1\ntrigger_latency_us = 100.0\ntrigger_jitter_us = 20.0\nhost_latency_us = 2000.0\nhost_jitter_us = 200.0";
     let unplug = "[[sim.unplug]]\ncamera = \"c1\"\nat_frame = 40\ndown_frames = 20\n";
-    let (_, rig) = write_rig(tmp.path(), &rig_text(3, 64, 48, 30.0, sim, unplug));
+    let (_, rig) = write_rig(tmp.path(), &rig_text(3, 96, 64, 30.0, sim, unplug));
     let p = start(&rig, &tmp.path().join("sessions"), 5.0);
     p.start_recording(&opts("u", ImageEncoding::Png)).unwrap();
     run_for(&p, 5.0);
@@ -116,7 +122,7 @@ fn burst_drops_and_corrupt_frames_are_logged_stored_and_flagged() {
     let tmp = TempDir::new("drops");
     let sim = "seed = 9\ndrop_rate = 0.02\nburst_rate = 0.01\nburst_len = 6\ncorrupt_rate = 0.03\n\
                trigger_latency_us = 100.0\ntrigger_jitter_us = 20.0\nhost_latency_us = 2000.0\nhost_jitter_us = 200.0";
-    let (_, rig) = write_rig(tmp.path(), &rig_text(3, 64, 48, 30.0, sim, ""));
+    let (_, rig) = write_rig(tmp.path(), &rig_text(3, 96, 64, 30.0, sim, ""));
     let p = start(&rig, &tmp.path().join("sessions"), 5.0);
     p.start_recording(&opts("d", ImageEncoding::Png)).unwrap();
     run_for(&p, 8.0);
@@ -316,7 +322,7 @@ fn a_slow_writer_costs_frames_on_disk_never_triggers() {
 fn kill_9_mid_recording_then_session_check_repairs() {
     let tmp = TempDir::new("kill");
     let sim = "seed = 8\ntrigger_latency_us = 100.0\ntrigger_jitter_us = 20.0";
-    let (rig_path, _) = write_rig(tmp.path(), &rig_text(3, 64, 48, 30.0, sim, ""));
+    let (rig_path, _) = write_rig(tmp.path(), &rig_text(3, 96, 64, 30.0, sim, ""));
     let storage = tmp.path().join("s");
     let exe = env!("CARGO_BIN_EXE_parallax");
     let mut child = Command::new(exe)

@@ -41,6 +41,9 @@ use crate::record::{
 pub const FRAME_QUEUE_PER_CAMERA: usize = 8;
 /// Grouping -> writer queue, in framesets: about a second at 30 fps of disk stall absorbed.
 pub const WRITER_QUEUE_FRAMESETS: usize = 32;
+/// Events waiting for the writer. Events are small; 4096 covers a burst of drop events from
+/// every camera without touching memory bounds.
+const EVENT_QUEUE: usize = 4096;
 /// Open framesets in the grouper (see `GrouperConfig::max_pending`): half a second at 30 fps.
 pub const GROUPER_MAX_PENDING: usize = 16;
 /// A camera thread with nothing to read on a virtual clock sleeps this long (real time).
@@ -216,10 +219,14 @@ pub struct PipelineStatus {
 enum WriterMsg {
     Set(Box<Frameset<Frame>>),
     Event(Event),
+    /// Drop counters at the moment the recording stopped (the last message).
+    FinalDrops(BTreeMap<String, u64>),
 }
 
 struct ActiveRecording {
     tx: Sender<WriterMsg>,
+    /// Events go on their own queue so a writer behind on framesets still logs every event.
+    events_tx: Sender<Event>,
     status: Arc<Mutex<RecordingStatus>>,
     handle: JoinHandle<Result<Manifest, RecordError>>,
     dir: PathBuf,
@@ -280,6 +287,12 @@ impl Shared {
 
     /// Broadcasts an event (websocket) and logs it into the recording, if any.
     fn emit(&self, event: Event) {
+        self.emit_counted(None, event);
+    }
+
+    /// [`Self::emit`], counting `drop` (reason, frames) under the same recording lock, so a
+    /// session's drop counters and its logged events agree.
+    fn emit_counted(&self, drop: Option<(&str, u64)>, event: Event) {
         let rec = EventRecord {
             host_mono_ns: host_mono_now_ns(),
             realtime_ns: super::realtime_now_ns(),
@@ -288,8 +301,12 @@ impl Shared {
         if let Ok(text) = serde_json::to_string(&rec) {
             let _ = self.events.send(text);
         }
-        if let Some(r) = lock(&self.recording).as_ref() {
-            if r.tx.try_send(WriterMsg::Event(event)).is_err() {
+        let recording = lock(&self.recording);
+        if let Some((reason, n)) = drop {
+            self.count_drop(reason, n);
+        }
+        if let Some(r) = recording.as_ref() {
+            if r.events_tx.try_send(event).is_err() {
                 self.count_drop("event_queue_full", 1);
             }
         }
@@ -590,14 +607,16 @@ impl Pipeline {
             images: vec![0; sh.rig.cameras.len()],
         });
         let (tx, rx) = bounded(sh.cfg.writer_queue.max(1));
+        let (events_tx, events_rx) = bounded(EVENT_QUEUE);
         let (sh2, st2) = (self.shared.clone(), status.clone());
         let drops_at_start = self.drops();
         let handle = std::thread::Builder::new()
             .name("writer".into())
-            .spawn(move || writer_loop(sh2, writer, rx, st2, drops_at_start))?;
+            .spawn(move || writer_loop(sh2, writer, rx, events_rx, st2, drops_at_start))?;
         let out = lock(&status).clone();
         *rec = Some(ActiveRecording {
             tx,
+            events_tx,
             status,
             handle,
             dir,
@@ -609,7 +628,10 @@ impl Pipeline {
     /// Stops the recording: queued framesets are written, the session is closed. Returns how
     /// it ended; an error if nothing was recording.
     pub fn stop_recording(&self) -> anyhow::Result<RecordingSummary> {
-        let active = lock(&self.shared.recording).take();
+        let (active, drops_now) = {
+            let mut rec = lock(&self.shared.recording);
+            (rec.take(), self.drops())
+        };
         let Some(active) = active else {
             if let Some(last) = lock(&self.shared.last_recording).clone() {
                 // Already stopped by itself (disk full, I/O error): report how.
@@ -619,7 +641,10 @@ impl Pipeline {
             }
             anyhow::bail!("not recording");
         };
+        // Blocking is fine here: the writer is draining the queue.
+        let _ = active.tx.send(WriterMsg::FinalDrops(drops_now));
         drop(active.tx);
+        drop(active.events_tx);
         let result = active
             .handle
             .join()
@@ -925,6 +950,21 @@ fn grouping_loop(
     drain(&sh, &mut grouper, &mut fired_real);
 }
 
+fn dropped(
+    sh: &Shared,
+    camera: usize,
+    reason: &'static str,
+) -> (Option<(&'static str, u64)>, Event) {
+    (
+        Some((reason, 1)),
+        Event::Dropped {
+            camera: Some(sh.cam_id(camera)),
+            reason: reason.into(),
+            count: 1,
+        },
+    )
+}
+
 fn drain(sh: &Shared, grouper: &mut Grouper<Frame>, fired_real: &mut HashMap<u64, i64>) {
     for ev in grouper.take_events() {
         let event = match ev {
@@ -933,44 +973,26 @@ fn drain(sh: &Shared, grouper: &mut Grouper<Frame>, fired_real: &mut HashMap<u64
                 after_seq,
                 next_seq,
                 missing,
-            } => {
-                sh.count_drop("device", missing);
+            } => (
+                Some(("device", missing)),
                 Event::SequenceGap {
                     camera: sh.cam_id(camera),
                     after_seq,
                     next_seq,
                     missing,
-                }
-            }
-            GroupEvent::Late { camera, .. } => {
-                sh.count_drop("late", 1);
-                Event::Dropped {
-                    camera: Some(sh.cam_id(camera)),
-                    reason: "late".into(),
-                    count: 1,
-                }
-            }
-            GroupEvent::Duplicate { camera, .. } => {
-                sh.count_drop("duplicate", 1);
-                Event::Dropped {
-                    camera: Some(sh.cam_id(camera)),
-                    reason: "duplicate".into(),
-                    count: 1,
-                }
-            }
-            GroupEvent::Untriggered { camera, .. } => {
-                sh.count_drop("untriggered", 1);
-                Event::Dropped {
-                    camera: Some(sh.cam_id(camera)),
-                    reason: "untriggered".into(),
-                    count: 1,
-                }
-            }
-            GroupEvent::ClockReset { camera } => Event::ClockReset {
-                camera: sh.cam_id(camera),
-            },
+                },
+            ),
+            GroupEvent::Late { camera, .. } => dropped(sh, camera, "late"),
+            GroupEvent::Duplicate { camera, .. } => dropped(sh, camera, "duplicate"),
+            GroupEvent::Untriggered { camera, .. } => dropped(sh, camera, "untriggered"),
+            GroupEvent::ClockReset { camera } => (
+                None,
+                Event::ClockReset {
+                    camera: sh.cam_id(camera),
+                },
+            ),
         };
-        sh.emit(event);
+        sh.emit_counted(event.0, event.1);
     }
     let sets: Vec<Frameset<Frame>> = grouper.drain_ready().collect();
     if sets.is_empty() {
@@ -1124,18 +1146,34 @@ fn writer_loop(
     sh: Arc<Shared>,
     mut writer: SessionWriter,
     rx: Receiver<WriterMsg>,
+    events_rx: Receiver<Event>,
     status: Arc<Mutex<RecordingStatus>>,
     drops_at_start: BTreeMap<String, u64>,
 ) -> Result<Manifest, RecordError> {
     let dir = writer.dir().to_path_buf();
-    let dropped_since_start = |sh: &Shared| -> BTreeMap<String, u64> {
-        lock(&sh.drops)
-            .iter()
+    let since_start = |now: &BTreeMap<String, u64>| -> BTreeMap<String, u64> {
+        now.iter()
             .map(|(k, v)| (k.clone(), v - drops_at_start.get(k).copied().unwrap_or(0)))
             .filter(|(_, v)| *v > 0)
             .collect()
     };
-    for msg in rx.iter() {
+    let mut final_drops = None;
+    let log_pending = |writer: &mut SessionWriter| {
+        for e in events_rx.try_iter() {
+            let _ = writer.log(e);
+        }
+    };
+    loop {
+        let msg = select! {
+            recv(rx) -> m => match m {
+                Ok(m) => m,
+                Err(_) => break,
+            },
+            recv(events_rx) -> e => match e {
+                Ok(e) => WriterMsg::Event(e),
+                Err(_) => continue,
+            },
+        };
         match msg {
             WriterMsg::Set(set) => match writer.write_frameset(&set) {
                 Ok(()) => {
@@ -1170,9 +1208,16 @@ fn writer_loop(
             WriterMsg::Event(e) => {
                 let _ = writer.log(e);
             }
+            WriterMsg::FinalDrops(at_stop) => {
+                // Every event counted in `at_stop` is already queued: log them all now.
+                log_pending(&mut writer);
+                final_drops = Some(since_start(&at_stop));
+                continue;
+            }
         }
-        writer.set_dropped(dropped_since_start(&sh));
+        writer.set_dropped(since_start(&lock(&sh.drops)));
     }
-    writer.set_dropped(dropped_since_start(&sh));
+    log_pending(&mut writer);
+    writer.set_dropped(final_drops.unwrap_or_else(|| since_start(&lock(&sh.drops))));
     writer.finish("stop requested")
 }
