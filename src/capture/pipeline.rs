@@ -84,16 +84,37 @@ pub struct PipelineConfig {
     pub grouper_max_pending: usize,
 }
 
+/// Memory each of the three buffers (capture queue, open framesets, writer queue) may hold
+/// at most, bytes: 256 MB each keeps a 16-camera 1080p rig under ~1 GB of frame buffers.
+pub const QUEUE_BUDGET_BYTES: usize = 256 << 20;
+/// Never fewer than this many framesets per buffer, whatever the budget says.
+const MIN_QUEUE_FRAMESETS: usize = 2;
+
 impl PipelineConfig {
-    /// Defaults for `rig`, storing under `storage_root`.
+    /// Defaults for `rig`, storing under `storage_root`. Queue lengths are the constants above,
+    /// cut down so each buffer stays within [`QUEUE_BUDGET_BYTES`].
     pub fn new(rig: &Rig, storage_root: PathBuf) -> Self {
+        let n = rig.cameras.len().max(1);
+        let frameset_bytes: usize = rig
+            .cameras
+            .iter()
+            .map(|c| {
+                let bpp = c.settings.pixel_format.bytes_per_pixel().unwrap_or(1);
+                c.settings.width as usize * c.settings.height as usize * bpp
+            })
+            .sum::<usize>()
+            .max(1);
+        let fit = |want: usize| {
+            want.min(QUEUE_BUDGET_BYTES / frameset_bytes)
+                .max(MIN_QUEUE_FRAMESETS)
+        };
         PipelineConfig {
             storage_root,
             speed: 1.0,
             continuous_trigger: true,
-            frame_queue: FRAME_QUEUE_PER_CAMERA * rig.cameras.len().max(1),
-            writer_queue: WRITER_QUEUE_FRAMESETS,
-            grouper_max_pending: GROUPER_MAX_PENDING,
+            frame_queue: fit(FRAME_QUEUE_PER_CAMERA) * n,
+            writer_queue: fit(WRITER_QUEUE_FRAMESETS),
+            grouper_max_pending: fit(GROUPER_MAX_PENDING),
         }
     }
 }
@@ -725,6 +746,7 @@ fn camera_loop(
         FRAME_TIMEOUT
     };
     let mut last_frame_ns: Option<i64> = None;
+    let mut last_seq: Option<u64> = None;
     let mut was_connected = cam.is_some();
     while sh.running.load(Ordering::Relaxed) {
         let Some(camera) = cam.as_mut() else {
@@ -760,6 +782,26 @@ fn camera_loop(
             Ok(frame) => {
                 sh.frames_total.fetch_add(1, Ordering::Relaxed);
                 last_frame_ns = Some(frame.host_mono_ns);
+                // Device drops are sequence gaps seen here, before any queue of ours can drop
+                // a frame (which would otherwise look like a device gap downstream).
+                if frame.flags.contains(FrameFlags::RESTARTED) {
+                    last_seq = None;
+                }
+                if let Some(prev) = last_seq {
+                    if frame.sequence > prev + 1 {
+                        let missing = frame.sequence - prev - 1;
+                        sh.emit_counted(
+                            Some(("device", missing)),
+                            Event::SequenceGap {
+                                camera: spec.id.clone(),
+                                after_seq: prev,
+                                next_seq: frame.sequence,
+                                missing,
+                            },
+                        );
+                    }
+                }
+                last_seq = Some(frame.sequence);
                 {
                     let mut st = lock(&sh.cams[c]);
                     st.frames += 1;
@@ -968,20 +1010,9 @@ fn dropped(
 fn drain(sh: &Shared, grouper: &mut Grouper<Frame>, fired_real: &mut HashMap<u64, i64>) {
     for ev in grouper.take_events() {
         let event = match ev {
-            GroupEvent::SequenceGap {
-                camera,
-                after_seq,
-                next_seq,
-                missing,
-            } => (
-                Some(("device", missing)),
-                Event::SequenceGap {
-                    camera: sh.cam_id(camera),
-                    after_seq,
-                    next_seq,
-                    missing,
-                },
-            ),
+            // Counted by the camera thread (see `camera_loop`); here they would include frames
+            // our own capture queue dropped.
+            GroupEvent::SequenceGap { .. } => continue,
             GroupEvent::Late { camera, .. } => dropped(sh, camera, "late"),
             GroupEvent::Duplicate { camera, .. } => dropped(sh, camera, "duplicate"),
             GroupEvent::Untriggered { camera, .. } => dropped(sh, camera, "untriggered"),
@@ -1058,28 +1089,45 @@ pub fn frame_image(f: &Frame) -> Option<ImageU8> {
     }
 }
 
-/// Integer-factor box downscale to at most `max_width` pixels across.
-pub fn downscale(img: &ImageU8, max_width: u32) -> ImageU8 {
-    let k = img.width.div_ceil(max_width.max(1)).max(1);
-    if k == 1 {
-        return img.clone();
+/// Borrowed 8-bit pixels of a frame: (width, height, channels, samples).
+fn frame_pixels(f: &Frame) -> Option<(u32, u32, u32, &[u8])> {
+    match (&f.payload, f.pixel_format) {
+        (Payload::U8(img), _) => Some((img.width, img.height, img.channels, &img.data)),
+        (Payload::Bytes(b), PixelFormat::Grey8 | PixelFormat::Rgb8) => {
+            let ch = if f.pixel_format == PixelFormat::Grey8 {
+                1
+            } else {
+                3
+            };
+            (b.len() == (f.width * f.height * ch) as usize).then_some((
+                f.width,
+                f.height,
+                ch,
+                b.as_slice(),
+            ))
+        }
+        _ => None,
     }
-    let (w, h, ch) = (img.width / k, (img.height / k).max(1), img.channels);
-    let mut out = ImageU8::new(w.max(1), h, ch);
+}
+
+/// Integer-factor downscale to at most `max_width` pixels across, sampling the centre pixel of
+/// each block: a thumbnail costs (w/k)·(h/k) reads, not w·h (a 1080p box filter at 16 cameras
+/// would cost the grouping thread a tenth of a core).
+pub fn downscale(img: &ImageU8, max_width: u32) -> ImageU8 {
+    downscale_raw(img.width, img.height, img.channels, &img.data, max_width)
+}
+
+fn downscale_raw(width: u32, height: u32, ch: u32, data: &[u8], max_width: u32) -> ImageU8 {
+    let k = width.div_ceil(max_width.max(1)).max(1);
+    let (w, h) = ((width / k).max(1), (height / k).max(1));
+    let mut out = ImageU8::new(w, h, ch);
     for y in 0..h {
-        for x in 0..w.max(1) {
-            for c in 0..ch {
-                let mut sum = 0u32;
-                for dy in 0..k {
-                    for dx in 0..k {
-                        sum += img.get(
-                            (x * k + dx).min(img.width - 1),
-                            (y * k + dy).min(img.height - 1),
-                            c,
-                        ) as u32;
-                    }
-                }
-                out.set(x, y, c, (sum / (k * k)) as u8);
+        let sy = (y * k + k / 2).min(height - 1) as usize;
+        for x in 0..w {
+            let sx = (x * k + k / 2).min(width - 1) as usize;
+            for c in 0..ch as usize {
+                out.data[((y * w + x) * ch) as usize + c] =
+                    data[(sy * width as usize + sx) * ch as usize + c];
             }
         }
     }
@@ -1100,12 +1148,14 @@ fn update_previews(sh: &Shared, set: &Frameset<Frame>) {
         let f = &m.item;
         let image = match (&f.payload, f.pixel_format) {
             (Payload::Bytes(b), PixelFormat::Mjpeg) => Some(PreviewImage::Jpeg(b.clone())),
-            _ => frame_image(f).map(|img| {
-                // Coverage guidance while a calibration session records.
-                if !f.flags.is_bad() {
-                    update_coverage(sh, c, &img);
+            _ => frame_pixels(f).map(|(w, h, ch, data)| {
+                // Coverage guidance while a calibration session records (full resolution).
+                if !f.flags.is_bad() && lock(&sh.coverage).is_some() {
+                    if let Some(img) = frame_image(f) {
+                        update_coverage(sh, c, &img);
+                    }
                 }
-                PreviewImage::Pixels(downscale(&img, PREVIEW_MAX_WIDTH))
+                PreviewImage::Pixels(downscale_raw(w, h, ch, data, PREVIEW_MAX_WIDTH))
             }),
         };
         if let Some(image) = image {
