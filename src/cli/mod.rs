@@ -2,7 +2,12 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench;
+mod bench_capture;
+mod ctl;
+mod daemon;
 mod recon;
+mod session;
 
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
 #[derive(Parser, Debug)]
@@ -22,9 +27,15 @@ pub enum Command {
     LensModels,
     /// Train a radiance field on a dataset; optionally remove an object (`--remove-box`).
     Recon(recon::ReconArgs),
-    /// Benchmarks.
+    /// Run the capture daemon (HTTP API on 127.0.0.1 by default).
+    Daemon(daemon::DaemonArgs),
+    /// Talk to a running daemon.
+    Ctl(ctl::CtlArgs),
+    /// Record a session in the foreground, or check/repair one.
+    Session(session::SessionArgs),
+    /// Benchmarks: each prints what it measured beside a reference run.
     #[command(subcommand)]
-    Bench(recon::BenchCommand),
+    Bench(bench::BenchCommand),
 }
 
 /// Runs a parsed command line.
@@ -37,6 +48,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Recon(args) => recon::run_recon(&args),
-        Command::Bench(recon::BenchCommand::Recon(args)) => recon::run_bench_recon(&args),
+        Command::Daemon(a) => daemon::run(a),
+        Command::Ctl(a) => ctl::run(a),
+        Command::Session(a) => session::run(a),
+        Command::Bench(b) => bench::run(b),
     }
 }

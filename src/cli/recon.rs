@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use clap::{Args, Subcommand};
+use clap::Args;
 use parallax_recon::bench::{run_bench, BenchOptions};
 use parallax_recon::dataset::{load_dataset, write_nerfstudio, Aabb, Dataset};
 use parallax_recon::field::ShDegree;
@@ -53,13 +53,6 @@ pub struct ReconArgs {
     /// Also write the procedural dataset as nerfstudio transforms.json under OUT/dataset.
     #[arg(long)]
     pub write_dataset: bool,
-}
-
-/// `parallax bench …` subcommands owned by reconstruction.
-#[derive(Subcommand, Debug)]
-pub enum BenchCommand {
-    /// Radiance-field PSNR vs time, object removal, lego_100.
-    Recon(BenchReconArgs),
 }
 
 /// `parallax bench recon`.

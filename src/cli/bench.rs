@@ -1,0 +1,23 @@
+//! `parallax bench …`: one subcommand per stage. Each prints what it measured beside a
+//! reference run in the same process (ratios), with the command line that reproduces it.
+
+use clap::Subcommand;
+
+use super::{bench_capture, recon};
+
+/// Benchmarks.
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Capture pipeline on simulated cameras (framesets/s, drops, latency, vs `dd`).
+    Capture(bench_capture::BenchCaptureArgs),
+    /// Radiance-field PSNR vs time, object removal, lego_100.
+    Recon(recon::BenchReconArgs),
+}
+
+/// Runs one benchmark.
+pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
+    match cmd {
+        BenchCommand::Capture(a) => bench_capture::run(a),
+        BenchCommand::Recon(a) => recon::run_bench_recon(&a),
+    }
+}
