@@ -7,3 +7,4 @@ pub use lens::{Lens, LensError, LensModelKind, Projection, MAX_PARAMS};
 pub mod target;
 
 pub use target::{Target, TargetError};
+pub mod detect;
