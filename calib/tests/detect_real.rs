@@ -85,6 +85,7 @@ fn chessboard_set(file: &str, image_of: impl Fn(i64, i64) -> String) {
     let top_left = ChessboardDetector::default();
     let colour = ChessboardDetector {
         orientation: ChessboardOrientation::Colour,
+        ..Default::default()
     };
     let (mut ss, mut count, mut worst, mut found, mut total) = (0.0, 0usize, 0.0f64, 0, 0);
     let mut colour_flips: Vec<(i64, bool)> = Vec::new();

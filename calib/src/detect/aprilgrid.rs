@@ -36,13 +36,17 @@ const MIN_LOCAL_CONTRAST_FRAC: f32 = 0.1;
 const THRESHOLD_BIAS_FRAC: f32 = 0.1;
 /// Smallest dark component considered a tag (px): a 10-cell tag below ~12 px across cannot
 /// be decoded.
-const MIN_COMPONENT_PX: usize = 60;
+const MIN_COMPONENT_PX: usize = 40;
 /// A quad must cover this fraction of its component's hull (rejects blobs and L-shapes).
 const MIN_QUAD_FILL: f64 = 0.85;
 /// Edge search half-width as a fraction of the tag side (one cell), bounded in px.
 const EDGE_SEARCH_FRAC: f64 = 0.1;
 const EDGE_SEARCH_MIN_PX: f64 = 1.5;
 const EDGE_SEARCH_MAX_PX: f64 = 6.0;
+/// Edge points scatter about their fitted side by less than this (px) on a real tag side
+/// (noise and a fisheye's bending are ~0.1–0.3 px); a quad that took in a neighbouring
+/// square or a wrong outline scatters by pixels.
+const MAX_EDGE_RMS_PX: f64 = 0.6;
 /// Edge samples avoid this fraction of each side near the corners (corner rounding).
 const EDGE_END_MARGIN: f64 = 0.12;
 /// Largest accepted Hamming distance to a tag36h11 code (the family's minimum distance is
@@ -82,7 +86,7 @@ impl Detector for AprilgridDetector {
         if !(range > 0.0) {
             return Ok(None);
         }
-        let dark = threshold(&s, range);
+        let dark = erode(&threshold(&s, range), s.width as usize, s.height as usize);
         let ntags = (tag_rows * tag_cols) as usize;
         // tag index → (hamming, corners k = 0..3)
         let mut found: HashMap<usize, (u32, [[f64; 2]; 4])> = HashMap::new();
@@ -199,6 +203,21 @@ fn threshold(s: &GrayImage, range: f32) -> Vec<bool> {
         }
     }
     dark
+}
+
+/// One-pixel erosion (4-neighbourhood): cuts the thin neck where a tag's corner touches its
+/// crossing square, which the threshold bias alone does not always open under blur. Tag
+/// borders (2 cells) and crossing squares (3 cells) survive; the edge search starts from the
+/// shrunken outline and looks outward.
+fn erode(dark: &[bool], w: usize, h: usize) -> Vec<bool> {
+    let mut out = vec![false; w * h];
+    for y in 1..h.saturating_sub(1) {
+        for x in 1..w - 1 {
+            let i = y * w + x;
+            out[i] = dark[i] && dark[i - 1] && dark[i + 1] && dark[i - w] && dark[i + w];
+        }
+    }
+    out
 }
 
 /// 4-connected dark components (pixel indices), at least `MIN_COMPONENT_PX` large and not
@@ -359,7 +378,18 @@ fn refine_quad(s: &GrayImage, quad: [[f64; 2]; 4]) -> Option<[[f64; 2]; 4]> {
         if pts.len() < 4 {
             return None;
         }
-        lines[k] = fit_line(&pts);
+        let line = fit_line(&pts);
+        let (p, d) = line;
+        let rms = (pts
+            .iter()
+            .map(|q| ((q[0] - p[0]) * d[1] - (q[1] - p[1]) * d[0]).powi(2))
+            .sum::<f64>()
+            / pts.len() as f64)
+            .sqrt();
+        if rms > MAX_EDGE_RMS_PX {
+            return None;
+        }
+        lines[k] = line;
     }
     let mut out = [[0.0; 2]; 4];
     for k in 0..4 {

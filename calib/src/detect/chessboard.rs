@@ -16,7 +16,8 @@
 //!   grid starts at the board's first row/column and the observation has `anchored = false`.
 
 use super::saddle::{
-    gradients, local_maxima, refine_gradient, ring_test, saddle_response, Candidate, SaddleFit,
+    gradient_images, gradients, local_maxima, refine_gradient, ring_test, saddle_response,
+    Candidate, SaddleFit, SymmetryFit,
 };
 use super::{check_size, target_name, DetectError, Detector, GrayImage, Observation, PointObservation};
 use crate::target::Target;
@@ -32,18 +33,25 @@ pub enum ChessboardOrientation {
     Colour,
 }
 
-/// The chessboard detector.
-#[derive(Clone, Debug)]
-pub struct ChessboardDetector {
-    pub orientation: ChessboardOrientation,
+/// The sub-pixel corner refinement.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum CornerRefinement {
+    /// Gradient orthogonality (cornerSubPix's principle) over a window sized to the squares:
+    /// insensitive to shading. The default: on the real Bouguet set the symmetry fit departs
+    /// from OpenCV's corners by 0.19 px RMS in a polarity-alternating pattern, more than
+    /// OpenCV's whole calibration residual (0.127 px), so that pattern is the fit's error.
+    #[default]
+    Gradient,
+    /// Point symmetry with a shading term: best on clean renders (0.011 px at 1 px blur,
+    /// 0.02 px at 55° tilt with distortion, where Gradient gives 0.026 / 0.08).
+    Symmetry,
 }
 
-impl Default for ChessboardDetector {
-    fn default() -> Self {
-        ChessboardDetector {
-            orientation: ChessboardOrientation::TopLeft,
-        }
-    }
+/// The chessboard detector.
+#[derive(Clone, Debug, Default)]
+pub struct ChessboardDetector {
+    pub orientation: ChessboardOrientation,
+    pub refinement: CornerRefinement,
 }
 
 /// Smoothing before the saddle response (px): suppresses pixel noise and JPEG blocking while
@@ -134,7 +142,7 @@ impl Detector for ChessboardDetector {
         let Some(grid) = best else {
             return Ok(None);
         };
-        let refined = refine(image, &grid, &cands);
+        let refined = refine(image, &grid, &cands, self.refinement);
         if refined.len() < MIN_CORNERS {
             return Ok(None);
         }
@@ -480,10 +488,17 @@ fn predict(grid: &HashMap<Cell, usize>, cands: &[Candidate], cell: Cell) -> Opti
 
 /// Sub-pixel refinement of every grid corner with a window sized to its squares. Corners
 /// whose refinement fails are dropped.
-fn refine(image: &GrayImage, grid: &HashMap<Cell, usize>, cands: &[Candidate]) -> HashMap<Cell, [f64; 2]> {
+fn refine(
+    image: &GrayImage,
+    grid: &HashMap<Cell, usize>,
+    cands: &[Candidate],
+    method: CornerRefinement,
+) -> HashMap<Cell, [f64; 2]> {
     let s = image.gaussian(REFINE_SIGMA_PX);
+    let (gx, gy) = gradient_images(&s);
     let grad = gradients(&s);
     let (w, h) = (s.width as usize, s.height as usize);
+    let mut fits: HashMap<u32, SymmetryFit> = HashMap::new();
     let mut out = HashMap::new();
     for (&cell, &k) in grid {
         let q = cands[k].q;
@@ -493,7 +508,17 @@ fn refine(image: &GrayImage, grid: &HashMap<Cell, usize>, cands: &[Candidate]) -
             .map(|&n| norm(sub(cands[n].q, q)))
             .fold(f64::INFINITY, f64::min);
         let r = (REFINE_WINDOW_FRAC * step).clamp(REFINE_WINDOW_MIN_PX, REFINE_WINDOW_MAX_PX);
-        if let Some(qr) = refine_gradient(&grad, w, h, q, r) {
+        let refined = match method {
+            CornerRefinement::Gradient => refine_gradient(&grad, w, h, q, r),
+            CornerRefinement::Symmetry => {
+                // Quantise the radius to quarter pixels so fits are shared.
+                let key = (r * 4.0).round() as u32;
+                fits.entry(key)
+                    .or_insert_with(|| SymmetryFit::new(key as f64 / 4.0))
+                    .refine(&s, &gx, &gy, q)
+            }
+        };
+        if let Some(qr) = refined {
             out.insert(cell, qr);
         }
     }
@@ -689,7 +714,3 @@ fn is_board_edge(
         && far_mean > lo + 0.5 * (hi - lo)
 }
 
-#[doc(hidden)]
-pub fn debug_candidates(image: &GrayImage) -> Vec<[f64; 2]> {
-    candidates(&image.gaussian(RESPONSE_SIGMA_PX)).iter().map(|c| c.q).collect()
-}

@@ -25,7 +25,7 @@ mod saddle;
 pub mod synth;
 
 pub use aprilgrid::AprilgridDetector;
-pub use chessboard::{debug_candidates, ChessboardDetector, ChessboardOrientation};
+pub use chessboard::{ChessboardDetector, ChessboardOrientation, CornerRefinement};
 pub use filter::GrayImage;
 
 use crate::target::Target;

@@ -380,3 +380,129 @@ pub fn gradients(s: &GrayImage) -> Vec<[f32; 2]> {
     }
     g
 }
+
+/// Point-symmetry refinement: a chessboard corner c satisfies I(c + d) = I(c − d) for every
+/// offset d, whatever the blur and the angle between the edges (an affine view keeps this).
+/// Gauss–Newton on c and an illumination gradient g minimises
+/// Σ w(d) [I(c+d) − I(c−d) − 2 g·d]² over a disc of `radius`: a linear shading is odd in d
+/// and goes into g instead of biasing c (the quadratic saddle fit shifts by H⁻¹·∇shading,
+/// alternating with corner polarity, ~0.5 px on real boards), and the window is symmetric
+/// about c by construction (gradient-orthogonality, as in cornerSubPix, is not: it is biased
+/// by strong foreshortening).
+pub struct SymmetryFit {
+    /// Half the disc: one offset of each ±d pair, with its weight.
+    pairs: Vec<([f64; 2], f64)>,
+    radius: f64,
+}
+
+impl SymmetryFit {
+    pub fn new(radius: f64) -> Self {
+        let n = radius.ceil() as i32;
+        let sigma = (0.5 * radius).max(0.5);
+        let mut pairs = Vec::new();
+        // Half-pixel lattice: twice the samples of integer offsets, still cheap.
+        for y in 0..=2 * n {
+            for x in -2 * n..=2 * n {
+                let (dx, dy) = (0.5 * x as f64, 0.5 * y as f64);
+                if y == 0 && x <= 0 {
+                    continue;
+                }
+                let d2 = dx * dx + dy * dy;
+                if d2 <= radius * radius {
+                    pairs.push(([dx, dy], (-d2 / (2.0 * sigma * sigma)).exp()));
+                }
+            }
+        }
+        SymmetryFit { pairs, radius }
+    }
+
+    /// Refines near `q0`. `gx`, `gy` are the gradients of `s`. `None` when the fit is
+    /// degenerate, leaves the image or drifts away.
+    pub fn refine(
+        &self,
+        s: &GrayImage,
+        gx: &GrayImage,
+        gy: &GrayImage,
+        q0: [f64; 2],
+    ) -> Option<[f64; 2]> {
+        let (mut c, mut g) = (q0, [0.0f64; 2]);
+        let margin = self.radius.ceil() + 2.0;
+        for _ in 0..REFINE_MAX_ITERS {
+            if !s.inside(c[0], c[1], margin) {
+                return None;
+            }
+            let mut a = [[0.0f64; 4]; 4];
+            let mut b = [0.0f64; 4];
+            for &(d, w) in &self.pairs {
+                let (p, m) = ([c[0] + d[0], c[1] + d[1]], [c[0] - d[0], c[1] - d[1]]);
+                let r = (s.sample_cubic(p[0], p[1]) - s.sample_cubic(m[0], m[1])) as f64
+                    - 2.0 * (g[0] * d[0] + g[1] * d[1]);
+                let j = [
+                    (gx.sample(p[0], p[1]) - gx.sample(m[0], m[1])) as f64,
+                    (gy.sample(p[0], p[1]) - gy.sample(m[0], m[1])) as f64,
+                    -2.0 * d[0],
+                    -2.0 * d[1],
+                ];
+                for k in 0..4 {
+                    b[k] -= w * j[k] * r;
+                    for l in 0..4 {
+                        a[k][l] += w * j[k] * j[l];
+                    }
+                }
+            }
+            let delta = solve4(a, b)?;
+            let len = delta[0].hypot(delta[1]);
+            let scale = if len > 0.5 * self.radius {
+                0.5 * self.radius / len
+            } else {
+                1.0
+            };
+            c = [c[0] + scale * delta[0], c[1] + scale * delta[1]];
+            g = [g[0] + scale * delta[2], g[1] + scale * delta[3]];
+            if (c[0] - q0[0]).hypot(c[1] - q0[1]) > REFINE_MAX_DRIFT_FRAC * self.radius.max(2.0) {
+                return None;
+            }
+            if len < REFINE_CONVERGED_PX {
+                break;
+            }
+        }
+        Some(c)
+    }
+}
+
+/// Gradient images (central differences) of `s`.
+pub fn gradient_images(s: &GrayImage) -> (GrayImage, GrayImage) {
+    let g = gradients(s);
+    let mut gx = GrayImage::new(s.width, s.height);
+    let mut gy = GrayImage::new(s.width, s.height);
+    for (i, v) in g.iter().enumerate() {
+        gx.data[i] = v[0];
+        gy.data[i] = v[1];
+    }
+    (gx, gy)
+}
+
+/// Solves a 4×4 system by Gaussian elimination with partial pivoting.
+fn solve4(mut a: [[f64; 4]; 4], mut b: [f64; 4]) -> Option<[f64; 4]> {
+    for col in 0..4 {
+        let piv = (col..4).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        if !(a[piv][col].abs() > 1e-15) {
+            return None;
+        }
+        a.swap(col, piv);
+        b.swap(col, piv);
+        for i in col + 1..4 {
+            let f = a[i][col] / a[col][col];
+            for j in col..4 {
+                a[i][j] -= f * a[col][j];
+            }
+            b[i] -= f * b[col];
+        }
+    }
+    let mut x = [0.0; 4];
+    for i in (0..4).rev() {
+        let s: f64 = (i + 1..4).map(|j| a[i][j] * x[j]).sum();
+        x[i] = (b[i] - s) / a[i][i];
+    }
+    Some(x)
+}
