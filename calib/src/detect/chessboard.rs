@@ -174,7 +174,6 @@ fn candidates(s: &GrayImage) -> Vec<Candidate> {
                         q,
                         response: resp[i],
                         edges,
-                        contrast,
                     });
                     break;
                 }

@@ -29,8 +29,6 @@ pub struct Candidate {
     pub response: f32,
     /// The two edge directions through the point, radians in [0, π).
     pub edges: [f64; 2],
-    /// Contrast seen on the ring (max − min).
-    pub contrast: f32,
 }
 
 /// −det(Hessian) at every pixel of `s` (a smoothed image); 0 on the one-pixel border.
@@ -146,7 +144,7 @@ const REFINE_MAX_DRIFT_FRAC: f64 = 0.75;
 const REFINE_MAX_ITERS: usize = 20;
 
 impl SaddleFit {
-    /// A window of radius `r` px (sampled at 0.5·spacing... integer steps) with Gaussian
+    /// A window of radius `r` px (integer offsets) with Gaussian
     /// weights of σ = r/2 so the fit is dominated by the saddle's core.
     pub fn new(r: f64) -> Self {
         let n = r.ceil() as i32;
@@ -265,8 +263,11 @@ fn invert6(mut a: [[f64; 6]; 6]) -> Option<[[f64; 6]; 6]> {
 mod tests {
     use super::*;
 
-    /// An ideal blurred X-junction is refined to this accuracy (bilinear resampling error).
-    const IDEAL_TOL_PX: f64 = 0.01;
+    /// An ideal blurred X-junction (4x4 supersampled, so edges are quantised to ~1/8 px) is
+    /// refined to the goal by every refiner.
+    const IDEAL_TOL_PX: f64 = 0.03;
+    /// Gradient orthogonality is biased where the edges meet at 65° (measured 0.038 px).
+    const GRADIENT_TOL_PX: f64 = 0.06;
 
     #[test]
     fn refines_a_skewed_blurred_x_junction() {
@@ -293,8 +294,20 @@ mod tests {
         let s = img.gaussian(1.0);
         let fit = SaddleFit::new(4.0);
         let q = fit.refine(&s, [21.0, 19.0], 4.0).unwrap();
-        let err = ((q[0] - cx).powi(2) + (q[1] - cy).powi(2)).sqrt();
-        assert!(err < IDEAL_TOL_PX, "refined={q:?} truth=({cx},{cy}) err={err:e} tol={IDEAL_TOL_PX:e}");
+        let (gx, gy) = gradient_images(&s);
+        let qs = SymmetryFit::new(4.0).refine(&s, &gx, &gy, [21.0, 19.0]).unwrap();
+        let qg = refine_gradient(&gradients(&s), 40, 40, [21.0, 19.0], 4.0).unwrap();
+        for (name, r, tol) in [
+            ("saddle", q, IDEAL_TOL_PX),
+            ("symmetry", qs, IDEAL_TOL_PX),
+            ("gradient", qg, GRADIENT_TOL_PX),
+        ] {
+            let err = ((r[0] - cx).powi(2) + (r[1] - cy).powi(2)).sqrt();
+            assert!(
+                err < tol,
+                "{name}: refined={r:?} truth=({cx},{cy}) err={err:e} tol={tol:e}"
+            );
+        }
         let (edges, _) = ring_test(&s, q, 4.0).unwrap();
         let mut e = edges.map(|a| a.to_degrees());
         e.sort_by(f64::total_cmp);
