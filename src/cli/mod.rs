@@ -2,6 +2,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_detect;
+
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
 #[derive(Parser, Debug)]
 #[command(name = "parallax", version, about, long_about = None)]
@@ -18,6 +20,8 @@ pub struct Cli {
 pub enum Command {
     /// Print the lens models Parallax knows, with their parameters.
     LensModels,
+    /// Benchmarks (`bench detect`: chessboard detection vs OpenCV on synthetic renders).
+    Bench(bench_detect::BenchArgs),
 }
 
 /// Runs a parsed command line.
@@ -29,5 +33,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Bench(args) => bench_detect::run(args),
     }
 }

@@ -494,8 +494,11 @@ fn refine(
     method: CornerRefinement,
 ) -> HashMap<Cell, [f64; 2]> {
     let s = image.gaussian(REFINE_SIGMA_PX);
-    let (gx, gy) = gradient_images(&s);
     let grad = gradients(&s);
+    let (gx, gy) = match method {
+        CornerRefinement::Symmetry => gradient_images(&s),
+        CornerRefinement::Gradient => (GrayImage::new(1, 1), GrayImage::new(1, 1)),
+    };
     let (w, h) = (s.width as usize, s.height as usize);
     let mut fits: HashMap<u32, SymmetryFit> = HashMap::new();
     let mut out = HashMap::new();
