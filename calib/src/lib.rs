@@ -7,4 +7,8 @@ pub use lens::{Lens, LensError, LensModelKind, Projection, MAX_PARAMS};
 pub mod target;
 
 pub use target::{Target, TargetError};
+pub mod camera;
 pub mod detect;
+pub mod export;
+
+pub use camera::CalibratedCamera;

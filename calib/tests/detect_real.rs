@@ -107,7 +107,11 @@ fn chessboard_set(file: &str, image_of: impl Fn(i64, i64) -> String) {
         found += 1;
         let direct = compare(&det, &reference, false);
         let flipped = compare(&det, &reference, true);
-        let best = if direct.0 <= flipped.0 { direct } else { flipped };
+        let best = if direct.0 <= flipped.0 {
+            direct
+        } else {
+            flipped
+        };
         if direct.0 > flipped.0 {
             topleft_mismatch.push((cam, frame));
         }
@@ -129,7 +133,10 @@ fn chessboard_set(file: &str, image_of: impl Fn(i64, i64) -> String) {
         colour_flips.len()
     );
     assert_eq!(found, total, "{file}: boards detected {found}/{total}");
-    assert!(rms <= CHESS_RMS_TOL_PX, "{file}: rms={rms:.4} tol={CHESS_RMS_TOL_PX}");
+    assert!(
+        rms <= CHESS_RMS_TOL_PX,
+        "{file}: rms={rms:.4} tol={CHESS_RMS_TOL_PX}"
+    );
     // Reference numbering is TopLeft in camera 0; camera 1 follows camera 0 physically.
     assert!(
         topleft_mismatch.iter().all(|&(cam, _)| cam != 0),
@@ -186,8 +193,12 @@ fn real_tumvi_aprilgrid() {
         let found = det.detect(&img, &target).unwrap().unwrap_or_default();
         let dense = found.dense(&target);
         let tags = o["tags"].as_array().unwrap();
-        let ref_ids: Vec<usize> = tags.iter().map(|t| t["id"].as_u64().unwrap() as usize).collect();
-        let ours: std::collections::BTreeSet<usize> = found.points.iter().map(|p| p.id / 4).collect();
+        let ref_ids: Vec<usize> = tags
+            .iter()
+            .map(|t| t["id"].as_u64().unwrap() as usize)
+            .collect();
+        let ours: std::collections::BTreeSet<usize> =
+            found.points.iter().map(|p| p.id / 4).collect();
         extra += ours.iter().filter(|id| !ref_ids.contains(id)).count();
         for tag in tags {
             ref_tags += 1;
@@ -208,7 +219,11 @@ fn real_tumvi_aprilgrid() {
                 n += 1;
             }
         }
-        eprintln!("{name}: reference {} tags, ours {}", ref_ids.len(), ours.len());
+        eprintln!(
+            "{name}: reference {} tags, ours {}",
+            ref_ids.len(),
+            ours.len()
+        );
     }
     let rms = (ss / n.max(1) as f64).sqrt();
     eprintln!(
@@ -216,7 +231,10 @@ fn real_tumvi_aprilgrid() {
          {rms:.4} px over {n} corners, {outliers} corners > {TAG_OUTLIER_PX} px apart"
     );
     assert!(ref_tags > 0, "no reference images found");
-    assert!(both * 10 >= ref_tags * 9, "found {both} of {ref_tags} reference tags");
+    assert!(
+        both * 10 >= ref_tags * 9,
+        "found {both} of {ref_tags} reference tags"
+    );
     assert!(rms <= TAG_RMS_TOL_PX, "rms={rms:.4} tol={TAG_RMS_TOL_PX}");
     assert!(outliers * 50 <= n, "{outliers} outlier corners of {n}");
 }

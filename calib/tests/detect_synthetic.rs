@@ -67,7 +67,10 @@ fn chessboard_tilted_blur1_meets_rms_goal() {
     v.blur_px = 1.0;
     v.noise = 0.01;
     let (img, truth) = render(&t, &v);
-    for (name, detector) in [("gradient", ChessboardDetector::default()), ("symmetry", symmetry())] {
+    for (name, detector) in [
+        ("gradient", ChessboardDetector::default()),
+        ("symmetry", symmetry()),
+    ] {
         let det = detector.detect(&img, &t).unwrap().expect("board found");
         let (n, rms, worst, wrong) = score(&det, &truth);
         eprintln!("{name}: n={n} rms={rms:.4} worst={worst:.4} wrong={wrong}");
@@ -92,7 +95,11 @@ fn chessboard_strong_tilt_and_barrel_distortion() {
     v.seed = 3;
     let (img, truth) = render(&t, &v);
     for (name, detector, tol) in [
-        ("gradient", ChessboardDetector::default(), RMS_HARD_GRADIENT_PX),
+        (
+            "gradient",
+            ChessboardDetector::default(),
+            RMS_HARD_GRADIENT_PX,
+        ),
         ("symmetry", symmetry(), RMS_HARD_PX),
     ] {
         let det = detector.detect(&img, &t).unwrap().expect("board found");
@@ -100,7 +107,10 @@ fn chessboard_strong_tilt_and_barrel_distortion() {
         eprintln!("{name}: n={n} rms={rms:.4} worst={worst:.4} wrong={wrong}");
         assert_eq!(wrong, 0, "{name}: wrong ids: {wrong}");
         assert_eq!(n, 54, "{name}: detected {n}/54");
-        assert!(rms <= tol, "{name}: rms={rms:.4} worst={worst:.4} tol={tol}");
+        assert!(
+            rms <= tol,
+            "{name}: rms={rms:.4} worst={worst:.4} tol={tol}"
+        );
     }
 }
 
@@ -116,8 +126,14 @@ fn chessboard_partial_view_is_anchored_by_the_visible_board_edge() {
     v.c_px[0] += 300.0;
     let (img, truth) = render(&t, &v);
     let visible = truth.iter().filter(|q| q.is_some()).count();
-    assert!(visible < 100 && visible > 30, "test setup: {visible} visible");
-    let det = ChessboardDetector::default().detect(&img, &t).unwrap().expect("board found");
+    assert!(
+        visible < 100 && visible > 30,
+        "test setup: {visible} visible"
+    );
+    let det = ChessboardDetector::default()
+        .detect(&img, &t)
+        .unwrap()
+        .expect("board found");
     let (n, rms, worst, wrong) = score(&det, &truth);
     eprintln!("n={n} rms={rms:.4} worst={worst:.4} wrong={wrong}");
     assert_eq!(wrong, 0, "wrong ids: {wrong} (anchored={})", det.anchored);
@@ -141,7 +157,10 @@ fn chessboard_orientation_rules() {
     let det = colour.detect(&img, &t).unwrap().expect("found");
     let (n, _, _, wrong) = score(&det, &truth);
     assert_eq!((n, wrong), (54, 0), "colour rule must give the printed ids");
-    let det = ChessboardDetector::default().detect(&img, &t).unwrap().expect("found");
+    let det = ChessboardDetector::default()
+        .detect(&img, &t)
+        .unwrap()
+        .expect("found");
     let c0 = det.points[0].q;
     let c53 = det.points[53].q;
     assert!(
@@ -158,7 +177,10 @@ fn nothing_found_in_noise() {
     v.cam_from_board_t.z = -1.0;
     v.noise = 0.05;
     let img = v.render(&t);
-    assert!(ChessboardDetector::default().detect(&img, &t).unwrap().is_none());
+    assert!(ChessboardDetector::default()
+        .detect(&img, &t)
+        .unwrap()
+        .is_none());
     let ag = Target::Aprilgrid {
         tag_rows: 6,
         tag_cols: 6,
@@ -166,7 +188,10 @@ fn nothing_found_in_noise() {
         spacing_ratio: 0.3,
         first_id: 0,
     };
-    assert!(AprilgridDetector::default().detect(&img, &ag).unwrap().is_none());
+    assert!(AprilgridDetector::default()
+        .detect(&img, &ag)
+        .unwrap()
+        .is_none());
 }
 
 #[test]
@@ -182,12 +207,18 @@ fn aprilgrid_tilted_blur1() {
     v.blur_px = 1.0;
     v.noise = 0.01;
     let (img, truth) = render(&t, &v);
-    let det = AprilgridDetector::default().detect(&img, &t).unwrap().expect("grid found");
+    let det = AprilgridDetector::default()
+        .detect(&img, &t)
+        .unwrap()
+        .expect("grid found");
     let (n, rms, worst, wrong) = score(&det, &truth);
     eprintln!("n={n} rms={rms:.4} worst={worst:.4} wrong={wrong}");
     assert_eq!(wrong, 0, "wrong ids: {wrong}");
     assert_eq!(n, 144, "detected {n}/144 corners");
-    assert!(rms <= RMS_GOAL_PX, "rms={rms:.4} worst={worst:.4} goal={RMS_GOAL_PX}");
+    assert!(
+        rms <= RMS_GOAL_PX,
+        "rms={rms:.4} worst={worst:.4} goal={RMS_GOAL_PX}"
+    );
 }
 
 #[test]
@@ -203,10 +234,16 @@ fn aprilgrid_partial_view_keeps_visible_tags() {
     v.c_px[1] += 170.0;
     v.k1 = -0.15;
     let (img, truth) = render(&t, &v);
-    let det = AprilgridDetector::default().detect(&img, &t).unwrap().expect("grid found");
+    let det = AprilgridDetector::default()
+        .detect(&img, &t)
+        .unwrap()
+        .expect("grid found");
     let (n, rms, worst, wrong) = score(&det, &truth);
     eprintln!("n={n} rms={rms:.4} worst={worst:.4} wrong={wrong}");
     assert_eq!(wrong, 0, "wrong ids: {wrong}");
-    assert!(n >= 48 && n < 144, "detected {n} corners of a partly visible grid");
+    assert!(
+        n >= 48 && n < 144,
+        "detected {n} corners of a partly visible grid"
+    );
     assert!(rms <= RMS_HARD_PX, "rms={rms:.4}");
 }

@@ -187,7 +187,12 @@ fn corners_of(v: &Value) -> Option<Vec<[f64; 2]>> {
     }
     v["corners"].as_array().map(|a| {
         a.iter()
-            .map(|c| [c[0].as_f64().unwrap_or(f64::NAN), c[1].as_f64().unwrap_or(f64::NAN)])
+            .map(|c| {
+                [
+                    c[0].as_f64().unwrap_or(f64::NAN),
+                    c[1].as_f64().unwrap_or(f64::NAN),
+                ]
+            })
             .collect()
     })
 }
@@ -221,7 +226,11 @@ pub fn run(args: BenchArgs) -> Result<()> {
         args.height,
         args.views,
         args.seed,
-        if use_cv { "yes" } else { "no (python3 cv2 not available)" }
+        if use_cv {
+            "yes"
+        } else {
+            "no (python3 cv2 not available)"
+        }
     );
     println!(
         "{:<16} {:>22} {:>22} {:>22} {:>22} {:>8}",
@@ -292,7 +301,10 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
         };
         let ratio = if tallies[3].boards > 0 {
-            format!("{:.0}x", tallies[3].ms_per_image() / tallies[0].ms_per_image())
+            format!(
+                "{:.0}x",
+                tallies[3].ms_per_image() / tallies[0].ms_per_image()
+            )
         } else {
             "-".into()
         };
@@ -305,11 +317,13 @@ pub fn run(args: BenchArgs) -> Result<()> {
             cell(&tallies[3]),
             ratio
         );
-        results.push(json!({"condition": cond.name, "blur_px": cond.blur_px, "noise": cond.noise,
+        results.push(
+            json!({"condition": cond.name, "blur_px": cond.blur_px, "noise": cond.noise,
             "tilt_deg": cond.tilt_deg, "k1": cond.k1, "ours": tallies[0].json(),
             "ours_symmetry": tallies[1].json(),
             "opencv_classic": if use_cv { tallies[2].json() } else { Value::Null },
-            "opencv_sb": if use_cv { tallies[3].json() } else { Value::Null }}));
+            "opencv_sb": if use_cv { tallies[3].json() } else { Value::Null }}),
+        );
         for (tot, t) in totals.iter_mut().zip(&tallies) {
             tot.boards += t.boards;
             tot.found_boards += t.found_boards;
@@ -322,10 +336,30 @@ pub fn run(args: BenchArgs) -> Result<()> {
     println!(
         "{:<16} {:>22} {:>22} {:>22} {:>22}",
         "all",
-        format!("{:.3}/{:.4}/{:.1}", totals[0].recall(), totals[0].rms(), totals[0].ms_per_image()),
-        format!("{:.3}/{:.4}/{:.1}", totals[1].recall(), totals[1].rms(), totals[1].ms_per_image()),
-        format!("{:.3}/{:.4}/{:.1}", totals[2].recall(), totals[2].rms(), totals[2].ms_per_image()),
-        format!("{:.3}/{:.4}/{:.1}", totals[3].recall(), totals[3].rms(), totals[3].ms_per_image()),
+        format!(
+            "{:.3}/{:.4}/{:.1}",
+            totals[0].recall(),
+            totals[0].rms(),
+            totals[0].ms_per_image()
+        ),
+        format!(
+            "{:.3}/{:.4}/{:.1}",
+            totals[1].recall(),
+            totals[1].rms(),
+            totals[1].ms_per_image()
+        ),
+        format!(
+            "{:.3}/{:.4}/{:.1}",
+            totals[2].recall(),
+            totals[2].rms(),
+            totals[2].ms_per_image()
+        ),
+        format!(
+            "{:.3}/{:.4}/{:.1}",
+            totals[3].recall(),
+            totals[3].rms(),
+            totals[3].ms_per_image()
+        ),
     );
     println!("recall = corners within {MATCH_PX} px of truth / visible corners; rms per coordinate over those; ms per image (OpenCV timed inside python)");
     if let Some(out) = &args.out {

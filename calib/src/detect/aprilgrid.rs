@@ -14,7 +14,9 @@
 //! unmirrored, so k runs clockwise on screen.
 
 use super::saddle::SaddleFit;
-use super::{check_size, target_name, DetectError, Detector, GrayImage, Observation, PointObservation};
+use super::{
+    check_size, target_name, DetectError, Detector, GrayImage, Observation, PointObservation,
+};
 use crate::target::{Target, TAG36H11_CODES};
 use std::collections::HashMap;
 
@@ -114,7 +116,10 @@ impl Detector for AprilgridDetector {
         let mut fits: HashMap<u32, SaddleFit> = HashMap::new();
         let mut points = Vec::new();
         for (&tag, (_, corners)) in &found {
-            let (r, c) = ((tag as u32 / tag_cols) as i32, (tag as u32 % tag_cols) as i32);
+            let (r, c) = (
+                (tag as u32 / tag_cols) as i32,
+                (tag as u32 % tag_cols) as i32,
+            );
             let side = (0..4)
                 .map(|k| dist(corners[k], corners[(k + 1) % 4]))
                 .fold(f64::INFINITY, f64::min);
@@ -303,7 +308,11 @@ fn quad_from_component(comp: &[usize], w: usize) -> Option<[[f64; 2]; 4]> {
     let set: std::collections::HashSet<usize> = comp.iter().copied().collect();
     let boundary: Vec<[i64; 2]> = comp
         .iter()
-        .filter(|&&i| [i - 1, i + 1, i - w, i + w].iter().any(|j| !set.contains(j)))
+        .filter(|&&i| {
+            [i - 1, i + 1, i - w, i + w]
+                .iter()
+                .any(|j| !set.contains(j))
+        })
         .map(|&i| [(i % w) as i64, (i / w) as i64])
         .collect();
     let hp: Vec<[f64; 2]> = hull(boundary)
@@ -328,7 +337,8 @@ fn quad_from_component(comp: &[usize], w: usize) -> Option<[[f64; 2]; 4]> {
         ((p1[0] - p0[0]) * (q[1] - p0[1]) - (p1[1] - p0[1]) * (q[0] - p0[0])) / best
     };
     // Farthest points on each side of the diagonal a–b (hull order keeps them between).
-    let c = (a + 1..b).max_by(|&x, &y| line_dist(hp[x]).abs().total_cmp(&line_dist(hp[y]).abs()))?;
+    let c =
+        (a + 1..b).max_by(|&x, &y| line_dist(hp[x]).abs().total_cmp(&line_dist(hp[y]).abs()))?;
     let d = (b + 1..n)
         .chain(0..a)
         .max_by(|&x, &y| line_dist(hp[x]).abs().total_cmp(&line_dist(hp[y]).abs()))?;
@@ -410,13 +420,7 @@ const PROFILE_STEP_PX: f64 = 0.25;
 /// biased by shading and blur). A blurred step passes its midpoint at the edge, and there the
 /// image's curvature vanishes, so linear interpolation between samples is nearly exact (the
 /// derivative's peak is not: it is flat between bilinear samples).
-fn edge_offset(
-    s: &GrayImage,
-    base: [f64; 2],
-    n: [f64; 2],
-    lo: f64,
-    hi: f64,
-) -> Option<f64> {
+fn edge_offset(s: &GrayImage, base: [f64; 2], n: [f64; 2], lo: f64, hi: f64) -> Option<f64> {
     let m = ((hi - lo) / PROFILE_STEP_PX) as usize + 1;
     let v: Vec<f32> = (0..m)
         .map(|i| {
@@ -424,7 +428,11 @@ fn edge_offset(
             s.sample(base[0] + o * n[0], base[1] + o * n[1])
         })
         .collect();
-    let (lo_v, hi_v) = v.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+    let (lo_v, hi_v) = v
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &x| {
+            (a.min(x), b.max(x))
+        });
     let mid = 0.5 * (lo_v + hi_v);
     // The steepest rising crossing of `mid` (noise can add spurious shallow ones).
     let mut best: Option<(f64, f32)> = None;

@@ -19,7 +19,9 @@ use super::saddle::{
     gradient_images, gradients, local_maxima, refine_gradient, ring_test, saddle_response,
     Candidate, SaddleFit, SymmetryFit,
 };
-use super::{check_size, target_name, DetectError, Detector, GrayImage, Observation, PointObservation};
+use super::{
+    check_size, target_name, DetectError, Detector, GrayImage, Observation, PointObservation,
+};
 use crate::target::Target;
 use std::collections::{BTreeSet, HashMap};
 
@@ -441,7 +443,11 @@ fn fits(grid: &HashMap<Cell, usize>, cell: Cell, rows: i32, cols: i32) -> bool {
 /// Predicted position of `cell` from assigned neighbours: extrapolation along rows/columns
 /// (quadratic with three points, so lens distortion's curvature is followed) and
 /// parallelograms. Returns the mean prediction and the local square size.
-fn predict(grid: &HashMap<Cell, usize>, cands: &[Candidate], cell: Cell) -> Option<([f64; 2], f64)> {
+fn predict(
+    grid: &HashMap<Cell, usize>,
+    cands: &[Candidate],
+    cell: Cell,
+) -> Option<([f64; 2], f64)> {
     let p = |c: Cell| grid.get(&c).map(|&k| cands[k].q);
     let mut preds: Vec<[f64; 2]> = Vec::new();
     let mut steps: Vec<f64> = Vec::new();
@@ -548,8 +554,10 @@ impl ChessboardDetector {
     ) -> Observation {
         let (i0, i1, j0, j1) = extents(grid.keys());
         let (na, nb) = (i1 - i0 + 1, j1 - j0 + 1);
-        let local: HashMap<Cell, [f64; 2]> =
-            grid.iter().map(|(&(i, j), &q)| ((i - i0, j - j0), q)).collect();
+        let local: HashMap<Cell, [f64; 2]> = grid
+            .iter()
+            .map(|(&(i, j), &q)| ((i - i0, j - j0), q))
+            .collect();
         let dims = |rot: u8| if rot % 2 == 0 { (na, nb) } else { (nb, na) };
         let valid: Vec<u8> = (0..4u8)
             .filter(|&r| {
@@ -704,9 +712,8 @@ fn is_board_edge(
     if near.len() < 2 {
         return false;
     }
-    let alternation = |v: &[f32]| {
-        v.windows(2).map(|w| (w[1] - w[0]).abs()).sum::<f32>() / (v.len() - 1) as f32
-    };
+    let alternation =
+        |v: &[f32]| v.windows(2).map(|w| (w[1] - w[0]).abs()).sum::<f32>() / (v.len() - 1) as f32;
     let contrast = alternation(&near);
     let hi = near.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
     let lo = near.iter().cloned().fold(f32::INFINITY, f32::min);
@@ -715,4 +722,3 @@ fn is_board_edge(
         && alternation(&far) < EDGE_ALTERNATION_FRAC * contrast
         && far_mean > lo + 0.5 * (hi - lo)
 }
-

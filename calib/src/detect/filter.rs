@@ -30,7 +30,13 @@ impl GrayImage {
 
     /// Grey from 16-bit (channels averaged), scaled to [0, 1].
     pub fn from_u16(img: &Image<u16>) -> Self {
-        Self::from_samples(img.width, img.height, img.channels, &img.data, 1.0 / 65535.0)
+        Self::from_samples(
+            img.width,
+            img.height,
+            img.channels,
+            &img.data,
+            1.0 / 65535.0,
+        )
     }
 
     /// Grey from float (channels averaged), unscaled.

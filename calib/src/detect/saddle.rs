@@ -92,7 +92,8 @@ pub fn ring_test(s: &GrayImage, q: [f64; 2], r: f64) -> Option<([f64; 2], f32)> 
         if sign[k] != sign[k1] {
             // Sub-sample crossing angle by linear interpolation.
             let t = ((mid - v[k]) / (v[k1] - v[k])) as f64;
-            changes.push((k as f64 + t.clamp(0.0, 1.0)) * std::f64::consts::TAU / RING_SAMPLES as f64);
+            changes
+                .push((k as f64 + t.clamp(0.0, 1.0)) * std::f64::consts::TAU / RING_SAMPLES as f64);
         }
     }
     if changes.len() != 4 {
@@ -118,8 +119,14 @@ pub fn ring_test(s: &GrayImage, q: [f64; 2], r: f64) -> Option<([f64; 2], f32)> 
     }
     // Opposite crossings lie on one edge line: average their directions (mod π).
     let line = |a: f64, b: f64| {
-        let (a, b) = (a.rem_euclid(std::f64::consts::PI), b.rem_euclid(std::f64::consts::PI));
-        let (ca, sa) = ((2.0 * a).cos() + (2.0 * b).cos(), (2.0 * a).sin() + (2.0 * b).sin());
+        let (a, b) = (
+            a.rem_euclid(std::f64::consts::PI),
+            b.rem_euclid(std::f64::consts::PI),
+        );
+        let (ca, sa) = (
+            (2.0 * a).cos() + (2.0 * b).cos(),
+            (2.0 * a).sin() + (2.0 * b).sin(),
+        );
         (0.5 * sa.atan2(ca)).rem_euclid(std::f64::consts::PI)
     };
     Some((
@@ -212,7 +219,11 @@ impl SaddleFit {
             let dy = (-cc * 2.0 * d + b * e) / det;
             // Damp steps larger than half the window: far from the centre the fit is poor.
             let len = (dx * dx + dy * dy).sqrt();
-            let scale = if len > 0.5 * radius { 0.5 * radius / len } else { 1.0 };
+            let scale = if len > 0.5 * radius {
+                0.5 * radius / len
+            } else {
+                1.0
+            };
             q = [q[0] + dx * scale, q[1] + dy * scale];
             let drift = ((q[0] - q0[0]).powi(2) + (q[1] - q0[1]).powi(2)).sqrt();
             if drift > REFINE_MAX_DRIFT_FRAC * radius.max(2.0) {
@@ -295,7 +306,9 @@ mod tests {
         let fit = SaddleFit::new(4.0);
         let q = fit.refine(&s, [21.0, 19.0], 4.0).unwrap();
         let (gx, gy) = gradient_images(&s);
-        let qs = SymmetryFit::new(4.0).refine(&s, &gx, &gy, [21.0, 19.0]).unwrap();
+        let qs = SymmetryFit::new(4.0)
+            .refine(&s, &gx, &gy, [21.0, 19.0])
+            .unwrap();
         let qg = refine_gradient(&gradients(&s), 40, 40, [21.0, 19.0], 4.0).unwrap();
         for (name, r, tol) in [
             ("saddle", q, IDEAL_TOL_PX),
@@ -311,7 +324,10 @@ mod tests {
         let (edges, _) = ring_test(&s, q, 4.0).unwrap();
         let mut e = edges.map(|a| a.to_degrees());
         e.sort_by(f64::total_cmp);
-        assert!((e[0] - 10.0).abs() < 5.0 && (e[1] - 75.0).abs() < 5.0, "edges={e:?}");
+        assert!(
+            (e[0] - 10.0).abs() < 5.0 && (e[1] - 75.0).abs() < 5.0,
+            "edges={e:?}"
+        );
     }
 }
 

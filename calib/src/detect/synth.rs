@@ -66,7 +66,11 @@ impl SynthView {
         } else {
             DMat3::IDENTITY
         };
-        let axis = DVec3::new(axis_deg.to_radians().cos(), axis_deg.to_radians().sin(), 0.0);
+        let axis = DVec3::new(
+            axis_deg.to_radians().cos(),
+            axis_deg.to_radians().sin(),
+            0.0,
+        );
         let r = DMat3::from_rotation_z(roll_deg.to_radians())
             * DMat3::from_axis_angle(axis, tilt_deg.to_radians())
             * flip;
@@ -147,7 +151,10 @@ impl SynthView {
                 for &(ox, oy) in &offsets {
                     {
                         let (u, v) = (x as f64 + ox, y as f64 + oy);
-                        let (xd, yd) = ((u - self.c_px[0]) / self.f_px, (v - self.c_px[1]) / self.f_px);
+                        let (xd, yd) = (
+                            (u - self.c_px[0]) / self.f_px,
+                            (v - self.c_px[1]) / self.f_px,
+                        );
                         let (mut xu, mut yu) = (xd, yd);
                         for _ in 0..UNDISTORT_ITERS {
                             let r2 = xu * xu + yu * yu;
