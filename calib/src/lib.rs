@@ -12,3 +12,4 @@ pub mod detect;
 pub mod export;
 
 pub use camera::CalibratedCamera;
+pub mod rectify;

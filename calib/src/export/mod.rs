@@ -49,8 +49,8 @@ pub(crate) fn read_file(path: &std::path::Path) -> Result<String, ExportError> {
     })
 }
 
-/// Row-major 3×3 of a rotation.
-pub(crate) fn rot_rows(r: glam::DMat3) -> [[f64; 3]; 3] {
+/// Row-major 3×3 of a rotation (shared by the formats and rectification).
+pub fn rot_rows(r: glam::DMat3) -> [[f64; 3]; 3] {
     let mut m = [[0.0; 3]; 3];
     for (i, row) in m.iter_mut().enumerate() {
         for (j, v) in row.iter_mut().enumerate() {
@@ -61,7 +61,7 @@ pub(crate) fn rot_rows(r: glam::DMat3) -> [[f64; 3]; 3] {
 }
 
 /// Rotation from row-major rows.
-pub(crate) fn rot_from_rows(m: [[f64; 3]; 3]) -> glam::DMat3 {
+pub fn rot_from_rows(m: [[f64; 3]; 3]) -> glam::DMat3 {
     glam::DMat3::from_cols(
         glam::DVec3::new(m[0][0], m[1][0], m[2][0]),
         glam::DVec3::new(m[0][1], m[1][1], m[2][1]),
