@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod bench_detect;
+mod rectify;
 
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
 #[derive(Parser, Debug)]
@@ -22,6 +23,8 @@ pub enum Command {
     LensModels,
     /// Benchmarks (`bench detect`: chessboard detection vs OpenCV on synthetic renders).
     Bench(bench_detect::BenchArgs),
+    /// Rectify one frameset of a planar array with a common rectification.
+    Rectify(rectify::RectifyArgs),
 }
 
 /// Runs a parsed command line.
@@ -34,5 +37,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench(args) => bench_detect::run(args),
+        Command::Rectify(args) => rectify::run(args),
     }
 }
