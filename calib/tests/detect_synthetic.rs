@@ -242,7 +242,7 @@ fn aprilgrid_partial_view_keeps_visible_tags() {
     eprintln!("n={n} rms={rms:.4} worst={worst:.4} wrong={wrong}");
     assert_eq!(wrong, 0, "wrong ids: {wrong}");
     assert!(
-        n >= 48 && n < 144,
+        (48..144).contains(&n),
         "detected {n} corners of a partly visible grid"
     );
     assert!(rms <= RMS_HARD_PX, "rms={rms:.4}");

@@ -106,7 +106,7 @@ impl Detector for AprilgridDetector {
                 continue;
             };
             let corners: [[f64; 2]; 4] = std::array::from_fn(|k| quad[(k + rot) % 4]);
-            if found.get(&tag).map_or(true, |(h, _)| ham < *h) {
+            if found.get(&tag).is_none_or(|(h, _)| ham < *h) {
                 found.insert(tag, (ham, corners));
             }
         }
@@ -440,7 +440,7 @@ fn edge_offset(s: &GrayImage, base: [f64; 2], n: [f64; 2], lo: f64, hi: f64) -> 
         if v[i] < mid && v[i + 1] >= mid {
             let slope = v[i + 1] - v[i];
             let t = ((mid - v[i]) / slope) as f64;
-            if best.map_or(true, |(_, bs)| slope > bs) {
+            if best.is_none_or(|(_, bs)| slope > bs) {
                 best = Some((lo + (i as f64 + t) * PROFILE_STEP_PX, slope));
             }
         }
@@ -478,6 +478,7 @@ fn intersect(l1: ([f64; 2], [f64; 2]), l2: ([f64; 2], [f64; 2])) -> Option<[f64;
 }
 
 /// Homography (row-major 3×3, h22 = 1) mapping `src[i]` to `dst[i]`.
+#[allow(clippy::needless_range_loop)] // index loops mirror the maths
 pub(crate) fn homography(src: [[f64; 2]; 4], dst: [[f64; 2]; 4]) -> Option<[f64; 9]> {
     let mut a = [[0.0f64; 9]; 8];
     for i in 0..4 {
@@ -578,7 +579,7 @@ fn decode(s: &GrayImage, quad: &[[f64; 2]; 4], range: f32) -> Option<(usize, usi
         }
         for (id, &code) in TAG36H11_CODES.iter().enumerate() {
             let d = (code ^ word).count_ones();
-            if d <= MAX_HAMMING && best.map_or(true, |b| d < b.2) {
+            if d <= MAX_HAMMING && best.is_none_or(|b| d < b.2) {
                 best = Some((id, rot, d));
             }
         }

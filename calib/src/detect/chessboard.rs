@@ -98,6 +98,8 @@ const MIN_CORNERS: usize = 8;
 const EDGE_ALTERNATION_FRAC: f32 = 0.35;
 
 type Cell = (i32, i32);
+/// Selects the cells of one outer grid line.
+type LinePredicate = Box<dyn Fn(&Cell) -> bool>;
 
 impl Detector for ChessboardDetector {
     fn detect(
@@ -133,7 +135,7 @@ impl Detector for ChessboardDetector {
             for &c in grid.values() {
                 used[c] = true;
             }
-            if best.as_ref().map_or(true, |b| grid.len() > b.len()) {
+            if best.as_ref().is_none_or(|b| grid.len() > b.len()) {
                 let full = grid.len() == (rows * cols) as usize;
                 best = Some(grid);
                 if full {
@@ -281,7 +283,7 @@ fn neighbour_along(
         if edge_misalignment(&cands[k], d) > EDGE_ANGLE_TOL_RAD {
             return;
         }
-        if best.map_or(true, |(_, bd)| dist < bd) {
+        if best.is_none_or(|(_, bd)| dist < bd) {
             best = Some((k, dist));
         }
     });
@@ -346,14 +348,14 @@ fn grow(
                     return;
                 }
                 let d = norm(sub(cands[k].q, pred));
-                if d <= radius && best.map_or(true, |(_, bd)| d < bd) {
+                if d <= radius && best.is_none_or(|(_, bd)| d < bd) {
                     best = Some((k, d));
                 }
             });
             let Some((k, _)) = best else { continue };
             // The new corner must sit on the edge lines to its grid neighbours.
             let aligned = [(1, 0), (-1, 0), (0, 1), (0, -1)].iter().all(|&(di, dj)| {
-                grid.get(&(cell.0 + di, cell.1 + dj)).map_or(true, |&n| {
+                grid.get(&(cell.0 + di, cell.1 + dj)).is_none_or(|&n| {
                     edge_misalignment(&cands[k], sub(cands[n].q, cands[k].q)) <= EDGE_ANGLE_TOL_RAD
                 })
             });
@@ -403,15 +405,15 @@ fn trim_to_board(grid: &mut HashMap<Cell, usize>, rows: i32, cols: i32) {
             break;
         }
         let count = |f: &dyn Fn(&Cell) -> bool| grid.keys().filter(|c| f(c)).count();
-        let lines: [(usize, Box<dyn Fn(&Cell) -> bool>); 4] = [
+        let lines: [(usize, LinePredicate); 4] = [
             (count(&|c| c.0 == i0), Box::new(move |c: &Cell| c.0 == i0)),
             (count(&|c| c.0 == i1), Box::new(move |c: &Cell| c.0 == i1)),
             (count(&|c| c.1 == j0), Box::new(move |c: &Cell| c.1 == j0)),
             (count(&|c| c.1 == j1), Box::new(move |c: &Cell| c.1 == j1)),
         ];
         // Only lines along an axis that is too long for either board orientation qualify.
-        let too_long_i = !(ni <= cols.max(rows)) || (nj > cols.min(rows) && ni > cols.min(rows));
-        let too_long_j = !(nj <= cols.max(rows)) || (ni > cols.min(rows) && nj > cols.min(rows));
+        let too_long_i = (ni > cols.max(rows)) || (nj > cols.min(rows) && ni > cols.min(rows));
+        let too_long_j = (nj > cols.max(rows)) || (ni > cols.min(rows) && nj > cols.min(rows));
         let Some((_, f)) = lines
             .iter()
             .enumerate()
@@ -558,7 +560,13 @@ impl ChessboardDetector {
             .iter()
             .map(|(&(i, j), &q)| ((i - i0, j - j0), q))
             .collect();
-        let dims = |rot: u8| if rot % 2 == 0 { (na, nb) } else { (nb, na) };
+        let dims = |rot: u8| {
+            if rot.is_multiple_of(2) {
+                (na, nb)
+            } else {
+                (nb, na)
+            }
+        };
         let valid: Vec<u8> = (0..4u8)
             .filter(|&r| {
                 let (nc, nr) = dims(r);

@@ -270,67 +270,6 @@ fn invert6(mut a: [[f64; 6]; 6]) -> Option<[[f64; 6]; 6]> {
     Some(inv)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// An ideal blurred X-junction (4x4 supersampled, so edges are quantised to ~1/8 px) is
-    /// refined to the goal by every refiner.
-    const IDEAL_TOL_PX: f64 = 0.03;
-    /// Gradient orthogonality is biased where the edges meet at 65° (measured 0.038 px).
-    const GRADIENT_TOL_PX: f64 = 0.06;
-
-    #[test]
-    fn refines_a_skewed_blurred_x_junction() {
-        // Edges at 10° and 75° through (20.3, 19.6), 4x supersampled then blurred.
-        let (cx, cy) = (20.3, 19.6);
-        let (a1, a2) = (10f64.to_radians(), 75f64.to_radians());
-        let mut img = GrayImage::new(40, 40);
-        let ss = 4;
-        for y in 0..40 {
-            for x in 0..40 {
-                let mut acc = 0.0;
-                for sy in 0..ss {
-                    for sx in 0..ss {
-                        let px = x as f64 + (sx as f64 + 0.5) / ss as f64 - 0.5 - cx;
-                        let py = y as f64 + (sy as f64 + 0.5) / ss as f64 - 0.5 - cy;
-                        let s1 = px * a1.sin() - py * a1.cos();
-                        let s2 = px * a2.sin() - py * a2.cos();
-                        acc += if (s1 > 0.0) == (s2 > 0.0) { 1.0 } else { 0.0 };
-                    }
-                }
-                img.data[y * 40 + x] = acc / (ss * ss) as f32;
-            }
-        }
-        let s = img.gaussian(1.0);
-        let fit = SaddleFit::new(4.0);
-        let q = fit.refine(&s, [21.0, 19.0], 4.0).unwrap();
-        let (gx, gy) = gradient_images(&s);
-        let qs = SymmetryFit::new(4.0)
-            .refine(&s, &gx, &gy, [21.0, 19.0])
-            .unwrap();
-        let qg = refine_gradient(&gradients(&s), 40, 40, [21.0, 19.0], 4.0).unwrap();
-        for (name, r, tol) in [
-            ("saddle", q, IDEAL_TOL_PX),
-            ("symmetry", qs, IDEAL_TOL_PX),
-            ("gradient", qg, GRADIENT_TOL_PX),
-        ] {
-            let err = ((r[0] - cx).powi(2) + (r[1] - cy).powi(2)).sqrt();
-            assert!(
-                err < tol,
-                "{name}: refined={r:?} truth=({cx},{cy}) err={err:e} tol={tol:e}"
-            );
-        }
-        let (edges, _) = ring_test(&s, q, 4.0).unwrap();
-        let mut e = edges.map(|a| a.to_degrees());
-        e.sort_by(f64::total_cmp);
-        assert!(
-            (e[0] - 10.0).abs() < 5.0 && (e[1] - 75.0).abs() < 5.0,
-            "edges={e:?}"
-        );
-    }
-}
-
 /// Gradient-orthogonality refinement (the principle of OpenCV's `cornerSubPix`): at the true
 /// corner c every edge pixel's gradient g is perpendicular to (p − c), so c solves
 /// Σ w g gᵀ (p − c) = 0 over a window around c. Samples are pixel centres (no interpolation),
@@ -512,6 +451,7 @@ pub fn gradient_images(s: &GrayImage) -> (GrayImage, GrayImage) {
 }
 
 /// Solves a 4×4 system by Gaussian elimination with partial pivoting.
+#[allow(clippy::needless_range_loop)] // index loops mirror the maths
 fn solve4(mut a: [[f64; 4]; 4], mut b: [f64; 4]) -> Option<[f64; 4]> {
     for col in 0..4 {
         let piv = (col..4).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
@@ -534,4 +474,65 @@ fn solve4(mut a: [[f64; 4]; 4], mut b: [f64; 4]) -> Option<[f64; 4]> {
         x[i] = (b[i] - s) / a[i][i];
     }
     Some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An ideal blurred X-junction (4x4 supersampled, so edges are quantised to ~1/8 px) is
+    /// refined to the goal by every refiner.
+    const IDEAL_TOL_PX: f64 = 0.03;
+    /// Gradient orthogonality is biased where the edges meet at 65° (measured 0.038 px).
+    const GRADIENT_TOL_PX: f64 = 0.06;
+
+    #[test]
+    fn refines_a_skewed_blurred_x_junction() {
+        // Edges at 10° and 75° through (20.3, 19.6), 4x supersampled then blurred.
+        let (cx, cy) = (20.3, 19.6);
+        let (a1, a2) = (10f64.to_radians(), 75f64.to_radians());
+        let mut img = GrayImage::new(40, 40);
+        let ss = 4;
+        for y in 0..40 {
+            for x in 0..40 {
+                let mut acc = 0.0;
+                for sy in 0..ss {
+                    for sx in 0..ss {
+                        let px = x as f64 + (sx as f64 + 0.5) / ss as f64 - 0.5 - cx;
+                        let py = y as f64 + (sy as f64 + 0.5) / ss as f64 - 0.5 - cy;
+                        let s1 = px * a1.sin() - py * a1.cos();
+                        let s2 = px * a2.sin() - py * a2.cos();
+                        acc += if (s1 > 0.0) == (s2 > 0.0) { 1.0 } else { 0.0 };
+                    }
+                }
+                img.data[y * 40 + x] = acc / (ss * ss) as f32;
+            }
+        }
+        let s = img.gaussian(1.0);
+        let fit = SaddleFit::new(4.0);
+        let q = fit.refine(&s, [21.0, 19.0], 4.0).unwrap();
+        let (gx, gy) = gradient_images(&s);
+        let qs = SymmetryFit::new(4.0)
+            .refine(&s, &gx, &gy, [21.0, 19.0])
+            .unwrap();
+        let qg = refine_gradient(&gradients(&s), 40, 40, [21.0, 19.0], 4.0).unwrap();
+        for (name, r, tol) in [
+            ("saddle", q, IDEAL_TOL_PX),
+            ("symmetry", qs, IDEAL_TOL_PX),
+            ("gradient", qg, GRADIENT_TOL_PX),
+        ] {
+            let err = ((r[0] - cx).powi(2) + (r[1] - cy).powi(2)).sqrt();
+            assert!(
+                err < tol,
+                "{name}: refined={r:?} truth=({cx},{cy}) err={err:e} tol={tol:e}"
+            );
+        }
+        let (edges, _) = ring_test(&s, q, 4.0).unwrap();
+        let mut e = edges.map(|a| a.to_degrees());
+        e.sort_by(f64::total_cmp);
+        assert!(
+            (e[0] - 10.0).abs() < 5.0 && (e[1] - 75.0).abs() < 5.0,
+            "edges={e:?}"
+        );
+    }
 }

@@ -92,6 +92,7 @@ pub fn read(path: &Path) -> Result<Vec<CalibratedCamera>, ExportError> {
 }
 
 /// Parses a transforms.json value.
+#[allow(clippy::needless_range_loop)] // index loops mirror the maths
 pub fn from_value(v: &Value, origin: &str) -> Result<Vec<CalibratedCamera>, ExportError> {
     let err = |m: String| ExportError::Parse {
         path: origin.to_string(),

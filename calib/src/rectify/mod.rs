@@ -50,6 +50,7 @@ fn from_rows(r: &[[f64; 3]; 3]) -> DMat3 {
 }
 
 /// Eigenvectors of a symmetric 3×3 (Jacobi), sorted by ascending eigenvalue.
+#[allow(clippy::needless_range_loop)] // index loops mirror the maths
 fn sym_eigen(a: DMat3) -> [DVec3; 3] {
     let mut m = [[0.0f64; 3]; 3];
     for (i, row) in m.iter_mut().enumerate() {
