@@ -374,8 +374,8 @@ fn refine_quad(s: &GrayImage, quad: [[f64; 2]; 4]) -> Option<[[f64; 2]; 4]> {
             nrm = [-nrm[0], -nrm[1]];
         }
         let reach = (EDGE_SEARCH_FRAC * len).clamp(EDGE_SEARCH_MIN_PX, EDGE_SEARCH_MAX_PX);
-        // The hull of thresholded pixels lies up to ~1 px inside the edge: search outward more.
-        let (o_lo, o_hi) = (-reach, reach + 1.0);
+        // The hull of the thresholded, eroded pixels lies ~2 px inside the edge: centre the search outward.
+        let (o_lo, o_hi) = (-reach + 1.0, reach + 2.0);
         let nsamp = ((len / 1.5) as usize).max(6);
         let mut pts = Vec::new();
         for i in 0..nsamp {
