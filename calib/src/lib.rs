@@ -7,3 +7,9 @@ pub use lens::{Lens, LensError, LensModelKind, ParamGroups, Projection, MAX_PARA
 pub mod target;
 
 pub use target::{Target, TargetError};
+pub mod camera;
+pub mod detect;
+pub mod export;
+
+pub use camera::CalibratedCamera;
+pub mod rectify;

@@ -3,13 +3,15 @@
 
 use clap::Subcommand;
 
-use super::{bench_capture, recon};
+use super::{bench_capture, bench_detect, recon};
 
 /// Benchmarks.
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
     /// Capture pipeline on simulated cameras (framesets/s, drops, latency, vs `dd`).
     Capture(bench_capture::BenchCaptureArgs),
+    /// Chessboard detection on synthetic renders, beside OpenCV when python3-opencv is present.
+    Detect(bench_detect::DetectArgs),
     /// Radiance-field PSNR vs time, object removal, lego_100.
     Recon(recon::BenchReconArgs),
 }
@@ -18,6 +20,7 @@ pub enum BenchCommand {
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Capture(a) => bench_capture::run(a),
+        BenchCommand::Detect(a) => bench_detect::run(a),
         BenchCommand::Recon(a) => recon::run_bench_recon(&a),
     }
 }

@@ -4,9 +4,11 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod bench_capture;
+mod bench_detect;
 mod ctl;
 mod daemon;
 mod recon;
+mod rectify;
 mod session;
 
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
@@ -36,6 +38,8 @@ pub enum Command {
     /// Benchmarks: each prints what it measured beside a reference run.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Rectify one frameset of a planar array with a common rectification.
+    Rectify(rectify::RectifyArgs),
 }
 
 /// Runs a parsed command line.
@@ -52,5 +56,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Ctl(a) => ctl::run(a),
         Command::Session(a) => session::run(a),
         Command::Bench(b) => bench::run(b),
+        Command::Rectify(args) => rectify::run(args),
     }
 }
