@@ -7,8 +7,14 @@
 //! ladder) → [`uncertainty`] (projection σ) → [`calibration`] (the whole recipe and its
 //! report) → [`cameramodel`] (mrcal's file format).
 
+pub mod calibration;
 pub mod cameramodel;
 pub mod dataset;
 pub mod lens;
+pub mod model_select;
+pub mod problem;
+pub mod seed;
+pub mod solve;
+pub mod uncertainty;
 
 pub use lens::{Lens, LensError, LensModelKind, Projection, MAX_PARAMS};

@@ -1,0 +1,613 @@
+//! Fitting one lens model: the recipe (seed → geometry-only pre-solve → + intrinsics core →
+//! expand to the target model → full solve with outlier rejection → optional board warp),
+//! with mis-seeded views detected and re-seeded rather than discarded.
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::CalibrateOptions;
+use crate::dataset::Dataset;
+use crate::lens::{Lens, LensModelKind};
+use crate::problem::{self, Config, ExtrinsicPrior, IntrinsicPrior, Measurements, State};
+use crate::seed::{self, PoseView};
+use crate::solve::{self, LmOptions, SolveReport};
+
+/// A view whose pre-solve RMS exceeds this multiple of the median view RMS (and
+/// [`MISSEED_MIN_PX`]) is treated as mis-seeded: mrcal's recipe keeps such a view at a wrong
+/// local minimum (a board 128° off in mono_opencv8) and later throws its corners away.
+const MISSEED_RMS_FACTOR: f64 = 5.0;
+
+/// ... and only if its RMS is above this many pixels (noise-level views are never re-seeded).
+const MISSEED_MIN_PX: f64 = 2.0;
+
+/// Huber threshold (px) during the pre-solves and the first full solve: gross outliers
+/// (±20 px) get linear, not quadratic, influence while 0.3 px noise stays quadratic.
+const PRESOLVE_HUBER_PX: f64 = 2.0;
+
+/// For a 2-D Gaussian residual, |r|²/σ² ~ χ²(2); median(χ²₂) = 2 ln 2. Used to estimate σ
+/// robustly from the median squared residual norm.
+const CHI2_2_MEDIAN: f64 = 2.0 * std::f64::consts::LN_2;
+
+/// Rejection threshold on |r|²/σ²: the χ²(2) quantile at 1 − 1e-6, `−2 ln(1e-6)` = 27.6
+/// (|r| > 5.3σ). With ~10⁴ clean corners it rejects one clean corner in ~100 datasets.
+pub const OUTLIER_CHI2_2: f64 = 27.631021115928547;
+
+/// Floor of the σ used for rejection (px): the best corner detectors measured here reach
+/// 0.015 px RMS, so residuals below ~5×0.01 px are never evidence of an outlier (noise-free
+/// data would otherwise reject round-off).
+const OUTLIER_MIN_SIGMA_PX: f64 = 0.01;
+
+/// A view may lose at most this fraction of its corners to rejection: more means the view,
+/// not its corners, is wrong (mis-seeded) and it is re-seeded instead.
+const VIEW_MAX_REJECT_FRAC: f64 = 0.3;
+
+/// Rejection passes (each followed by a re-solve) before giving up on a stable inlier set.
+const MAX_OUTLIER_PASSES: usize = 6;
+
+/// Likelihood-ratio threshold for keeping the 2-parameter board warp: χ²(2) at 1 − 1e-3.
+const WARP_CHI2_2: f64 = 13.815510557964274;
+
+/// σ of the weak prior on the rational denominator terms k4..k6 (OPENCV8/12). Negligible
+/// against the data (~10⁴ corners constrain them to ~1e-3) but it keeps the normal
+/// equations definite when the data cannot separate numerator from denominator.
+const RATIONAL_PRIOR_SIGMA: f64 = 1.0;
+
+/// The stronger prior used when a fit lands on the 0/0 degeneracy (see [`rational_ok`]).
+const RATIONAL_GUARD_SIGMA: f64 = 0.05;
+
+/// The rational model is degenerate when numerator or denominator of the radial factor comes
+/// closer to zero than this anywhere up to [`RATIONAL_CHECK_RADIUS_FACTOR`] × the largest
+/// observed radius (OpenCV's fit on mono_pinhole reached 0 at r ≈ 0.6).
+const RATIONAL_MIN_FACTOR: f64 = 0.2;
+
+/// How far beyond the observed field the rational factor is checked.
+const RATIONAL_CHECK_RADIUS_FACTOR: f64 = 1.2;
+
+/// Floor of the pixel noise σ that priors are expressed against (px): the datasets store
+/// corners to 0.001 px, i.e. 0.0003 px RMS quantisation.
+const MIN_PRIOR_PIXEL_SIGMA: f64 = 1e-3;
+
+/// One stage of a fit.
+#[derive(Clone, Debug, Serialize)]
+pub struct StageReport {
+    pub stage: String,
+    #[serde(flatten)]
+    pub solve: SolveReport,
+    pub rms_px: f64,
+}
+
+/// The outcome of fitting one model.
+#[derive(Clone, Debug)]
+pub struct Fit {
+    pub kind: LensModelKind,
+    pub state: State,
+    pub cfg: Config,
+    pub meas: Measurements,
+    pub stages: Vec<StageReport>,
+    /// Views re-seeded after the pre-solve (observation indices).
+    pub reseeded_views: Vec<usize>,
+    /// Rejected corners.
+    pub n_outliers: usize,
+    /// Views that kept their corners because rejection would have emptied them.
+    pub protected_views: Vec<usize>,
+    pub warp_used: bool,
+    /// The χ² statistic of the warp test (None when not tested).
+    pub warp_chi2: Option<f64>,
+    /// The rational-denominator guard fired.
+    pub rational_guarded: bool,
+    pub seconds: f64,
+}
+
+impl Fit {
+    /// Per-coordinate RMS of inlier residuals (px).
+    pub fn rms_px(&self) -> f64 {
+        rms(&self.state, &self.cfg, &self.meas)
+    }
+
+    /// Noise variance per coordinate from the residuals, `cost / (m − n)`.
+    pub fn sigma2(&self) -> f64 {
+        let m = 2 * self.meas.num_inliers();
+        let layout = problem::Layout::new(&self.state, &self.cfg);
+        let n_free = layout.free.iter().filter(|&&f| f).count()
+            + if self.cfg.optimize_frames {
+                6 * self.state.rt_rig_from_board.len()
+            } else {
+                0
+            };
+        let data_cost = data_cost(&self.state, &self.cfg, &self.meas);
+        data_cost / (m.saturating_sub(n_free).max(1)) as f64
+    }
+}
+
+/// Σ|r|² over inliers (no priors, no robust loss).
+pub fn data_cost(state: &State, cfg: &Config, meas: &Measurements) -> f64 {
+    let plain = Config {
+        huber_px: None,
+        extrinsic_priors: vec![None; cfg.extrinsic_priors.len()],
+        intrinsic_priors: Vec::new(),
+        ..cfg.clone()
+    };
+    problem::cost(state, &plain, meas)
+}
+
+fn rms(state: &State, cfg: &Config, meas: &Measurements) -> f64 {
+    let n = meas.num_inliers().max(1);
+    (data_cost(state, cfg, meas) / (2 * n) as f64).sqrt()
+}
+
+/// Per-observation RMS (px) over its inlier corners; points that fail to project count as
+/// 1e4 px.
+fn view_rms(state: &State, cfg: &Config, meas: &Measurements) -> Vec<f64> {
+    meas.obs
+        .iter()
+        .map(|o| {
+            let mut s = 0.0;
+            let mut n = 0;
+            for k in 0..o.points.len() {
+                if !o.inlier[k] {
+                    continue;
+                }
+                n += 1;
+                s += match problem::corner_residual(state, cfg, &meas.board, o, k) {
+                    Some(r) => r[0] * r[0] + r[1] * r[1],
+                    None => 1e8,
+                };
+            }
+            (s / (2 * n.max(1)) as f64).sqrt()
+        })
+        .collect()
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// The model-independent start: seed + pre-solves + re-seeding. Shared by every candidate
+/// of the model ladder.
+#[derive(Clone, Debug)]
+pub struct Presolved {
+    pub state: State,
+    pub meas: Measurements,
+    pub stages: Vec<StageReport>,
+    pub reseeded_views: Vec<usize>,
+    pub seed_kind: LensModelKind,
+    pub prior_pixel_sigma: f64,
+    pub seconds: f64,
+}
+
+fn base_config(ds: &Dataset, state: &State, opts: &CalibrateOptions) -> Config {
+    let mut cfg = Config::all_free(state);
+    cfg.intrinsics_group = intrinsics_groups(ds, opts);
+    cfg.free_intrinsics = state
+        .lenses
+        .iter()
+        .map(|l| vec![true; l.params.len()])
+        .collect();
+    if opts.use_rig_prior {
+        if let Some(tol) = ds.rig_tolerance {
+            for (c, spec) in ds.cameras.iter().enumerate().skip(1) {
+                if let Some(nominal) = spec.nominal_rt_cam_from_rig {
+                    // Uniform ±a has σ = a/√3 (FORMAT.md: the displacement is uniform).
+                    cfg.extrinsic_priors[c] = Some(ExtrinsicPrior {
+                        nominal,
+                        sigma_rot_rad: tol.rot_deg.to_radians() / 3f64.sqrt(),
+                        sigma_centre_m: tol.trans_mm * 1e-3 / 3f64.sqrt(),
+                    });
+                }
+            }
+        }
+    }
+    cfg
+}
+
+/// Camera → intrinsics group. With `share_intrinsics`, cameras with the same imager size and
+/// focal estimate share one lens.
+pub fn intrinsics_groups(ds: &Dataset, opts: &CalibrateOptions) -> Vec<usize> {
+    if !opts.share_intrinsics {
+        return (0..ds.cameras.len()).collect();
+    }
+    let mut keys: Vec<(u32, u32, u64)> = Vec::new();
+    ds.cameras
+        .iter()
+        .map(|c| {
+            let key = (c.image_width, c.image_height, c.focal_estimate_px.to_bits());
+            match keys.iter().position(|k| *k == key) {
+                Some(g) => g,
+                None => {
+                    keys.push(key);
+                    keys.len() - 1
+                }
+            }
+        })
+        .collect()
+}
+
+fn stage(
+    name: &str,
+    state: &State,
+    cfg: &Config,
+    meas: &Measurements,
+    lm: &LmOptions,
+    stages: &mut Vec<StageReport>,
+) -> State {
+    let (s, rep) = solve::solve(state, cfg, meas, lm);
+    stages.push(StageReport {
+        stage: name.to_string(),
+        rms_px: rms(&s, cfg, meas),
+        solve: rep,
+    });
+    s
+}
+
+/// Re-seeds views whose RMS is far above the rest: tries the mirrored pose, the pose from
+/// another camera of the same frame, and a fresh homography through the current lens; keeps
+/// whichever refines best. Returns the re-seeded observation indices.
+fn reseed_bad_views(state: &mut State, cfg: &Config, meas: &Measurements) -> Vec<usize> {
+    let rms_v = view_rms(state, cfg, meas);
+    let mut sorted = rms_v.clone();
+    let med = median(&mut sorted);
+    let limit = (MISSEED_RMS_FACTOR * med).max(MISSEED_MIN_PX);
+    let mut out = Vec::new();
+    for (k, o) in meas.obs.iter().enumerate() {
+        if rms_v[k] <= limit {
+            continue;
+        }
+        let c = o.camera;
+        let lens = state.lenses[cfg.intrinsics_group[c]].clone();
+        let cam_from_rig = state.rt_cam_from_rig[c];
+        let views = [PoseView {
+            lens: &lens,
+            cam_from_rig,
+            points: o.points.clone(),
+        }];
+        let current = state.rt_rig_from_board[o.frame];
+        let cam_from_board = cam_from_rig.compose(&current);
+        let mut cands = vec![
+            current,
+            cam_from_rig
+                .inverse()
+                .compose(&seed::mirror_pose(&cam_from_board, &meas.board)),
+        ];
+        if let Some((p, _)) = seed::seed_view_pose(&lens, &meas.board, &o.points) {
+            cands.push(cam_from_rig.inverse().compose(&p));
+        }
+        let best = cands
+            .into_iter()
+            .map(|init| seed::refine_board_pose(&meas.board, state.warp, &views, init))
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((pose, r)) = best {
+            if r < rms_v[k] {
+                state.rt_rig_from_board[o.frame] = pose;
+                out.push(k);
+            }
+        }
+    }
+    out
+}
+
+/// Seeds and pre-solves (geometry only, then + intrinsics core) with the seed lens.
+pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
+    let t0 = Instant::now();
+    let groups = intrinsics_groups(ds, opts);
+    let ngroups = groups.iter().max().map_or(0, |m| m + 1);
+    let cam_lenses: Vec<Lens> = ds
+        .cameras
+        .iter()
+        .map(|c| seed::seed_lens(c.image_width, c.image_height, c.focal_estimate_px))
+        .collect();
+    let seed_kind = cam_lenses[0].kind;
+    // All cameras seed through the same model kind, so groups stay consistent.
+    let cam_lenses: Vec<Lens> = cam_lenses
+        .into_iter()
+        .map(|mut l| {
+            l.kind = seed_kind;
+            l
+        })
+        .collect();
+    let views = seed::seed_all_views(ds, &cam_lenses);
+    let mut group_lenses = vec![cam_lenses[0].clone(); ngroups];
+    for (c, &g) in groups.iter().enumerate() {
+        group_lenses[g] = cam_lenses[c].clone();
+    }
+    let mut state = seed::seed_state(ds, &group_lenses, &views);
+    let meas = Measurements::from_dataset(ds);
+    let mut cfg = base_config(ds, &state, opts);
+    cfg.huber_px = Some(PRESOLVE_HUBER_PX);
+    cfg.free_intrinsics = state
+        .lenses
+        .iter()
+        .map(|l| vec![false; l.params.len()])
+        .collect();
+    let mut stages = Vec::new();
+    let lm = LmOptions {
+        max_iterations: opts.lm.max_iterations.min(50),
+        cost_rtol: 1e-6,
+        ..opts.lm.clone()
+    };
+    state = stage("presolve_geometry", &state, &cfg, &meas, &lm, &mut stages);
+    let mut reseeded = reseed_bad_views(&mut state, &cfg, &meas);
+    if !reseeded.is_empty() {
+        state = stage("presolve_geometry_reseeded", &state, &cfg, &meas, &lm, &mut stages);
+    }
+    cfg.free_intrinsics = state
+        .lenses
+        .iter()
+        .map(|l| vec![!opts.lock_intrinsics_core; l.params.len()])
+        .collect();
+    state = stage("presolve_core", &state, &cfg, &meas, &lm, &mut stages);
+    let again = reseed_bad_views(&mut state, &cfg, &meas);
+    if !again.is_empty() {
+        state = stage("presolve_core_reseeded", &state, &cfg, &meas, &lm, &mut stages);
+        reseeded.extend(again);
+    }
+    let prior_pixel_sigma = match ds.noise_px_stdev {
+        Some(s) if s > 0.0 => s,
+        _ => robust_sigma(&state, &cfg, &meas),
+    }
+    .max(MIN_PRIOR_PIXEL_SIGMA);
+    Presolved {
+        state,
+        meas,
+        stages,
+        reseeded_views: reseeded,
+        seed_kind,
+        prior_pixel_sigma,
+        seconds: t0.elapsed().as_secs_f64(),
+    }
+}
+
+/// σ per coordinate from the median squared residual norm over all corners (robust to a
+/// minority of outliers).
+fn robust_sigma(state: &State, cfg: &Config, meas: &Measurements) -> f64 {
+    let mut s2: Vec<f64> = Vec::with_capacity(meas.num_inliers());
+    for o in &meas.obs {
+        for k in 0..o.points.len() {
+            if let Some(r) = problem::corner_residual(state, cfg, &meas.board, o, k) {
+                s2.push(r[0] * r[0] + r[1] * r[1]);
+            }
+        }
+    }
+    (median(&mut s2) / CHI2_2_MEDIAN).sqrt()
+}
+
+/// Converts a lens to another model: core copied, distortion zero.
+pub fn expand_lens(lens: &Lens, kind: LensModelKind) -> Lens {
+    let mut params = vec![0.0; kind.num_params()];
+    params[..4].copy_from_slice(&lens.params[..4]);
+    if lens.kind == kind {
+        params.copy_from_slice(&lens.params);
+    }
+    Lens { kind, params }
+}
+
+fn rational_indices(kind: LensModelKind) -> &'static [usize] {
+    match kind {
+        LensModelKind::OpenCv8 | LensModelKind::OpenCv12 => &[9, 10, 11],
+        _ => &[],
+    }
+}
+
+/// `false` when a rational lens's numerator or denominator approaches zero inside the
+/// checked field (the 0/0 degeneracy).
+pub fn rational_ok(lens: &Lens, max_r2: f64) -> bool {
+    if rational_indices(lens.kind).is_empty() {
+        return true;
+    }
+    let p = &lens.params;
+    let steps = 64;
+    let rmax2 = max_r2 * RATIONAL_CHECK_RADIUS_FACTOR * RATIONAL_CHECK_RADIUS_FACTOR;
+    (0..=steps).all(|i| {
+        let r2 = rmax2 * i as f64 / steps as f64;
+        let num = 1.0 + p[4] * r2 + p[5] * r2 * r2 + p[8] * r2 * r2 * r2;
+        let den = 1.0 + p[9] * r2 + p[10] * r2 * r2 + p[11] * r2 * r2 * r2;
+        num > RATIONAL_MIN_FACTOR && den > RATIONAL_MIN_FACTOR
+    })
+}
+
+/// Largest observed normalised radius² (x/z)² + (y/z)² per camera (inliers).
+fn max_r2_per_group(state: &State, cfg: &Config, meas: &Measurements) -> Vec<f64> {
+    let mut out = vec![0.0f64; state.lenses.len()];
+    for o in &meas.obs {
+        let g = cfg.intrinsics_group[o.camera];
+        let cf = state.rt_cam_from_rig[o.camera].compose(&state.rt_rig_from_board[o.frame]);
+        for &(j, _) in &o.points {
+            let p = cf.transform(glam::DVec3::from(meas.board.point(j, state.warp)));
+            if p.z > 0.0 {
+                out[g] = out[g].max((p.x * p.x + p.y * p.y) / (p.z * p.z));
+            }
+        }
+    }
+    out
+}
+
+/// Rejects outliers by the χ² threshold (σ estimated robustly each pass), protecting whole
+/// views; returns (n rejected, protected views).
+fn reject_outliers(state: &State, cfg: &Config, meas: &mut Measurements) -> (usize, Vec<usize>) {
+    let sigma = robust_sigma(state, cfg, meas).max(OUTLIER_MIN_SIGMA_PX);
+    let thr = OUTLIER_CHI2_2 * sigma * sigma;
+    let mut n = 0;
+    let mut protected = Vec::new();
+    let board = meas.board;
+    for (k, o) in meas.obs.iter_mut().enumerate() {
+        let flags: Vec<bool> = (0..o.points.len())
+            .map(|i| match problem::corner_residual(state, cfg, &board, o, i) {
+                Some(r) => r[0] * r[0] + r[1] * r[1] <= thr,
+                None => false,
+            })
+            .collect();
+        let rejected = flags.iter().filter(|&&f| !f).count();
+        if rejected as f64 > VIEW_MAX_REJECT_FRAC * o.points.len() as f64 {
+            protected.push(k);
+            o.inlier = vec![true; o.points.len()];
+        } else {
+            n += rejected;
+            o.inlier = flags;
+        }
+    }
+    (n, protected)
+}
+
+/// Fits `kind` starting from a pre-solve.
+pub fn fit_model(
+    ds: &Dataset,
+    pre: &Presolved,
+    kind: LensModelKind,
+    opts: &CalibrateOptions,
+) -> Fit {
+    let t0 = Instant::now();
+    let mut stages = Vec::new();
+    let mut meas = pre.meas.clone();
+    let mut state = pre.state.clone();
+    state.lenses = state.lenses.iter().map(|l| expand_lens(l, kind)).collect();
+    let mut cfg = base_config(ds, &state, opts);
+    cfg.prior_pixel_sigma = pre.prior_pixel_sigma;
+    let lens_lens: Vec<usize> = state.lenses.iter().map(|l| l.params.len()).collect();
+    let free_for = |core: bool, dist: bool| -> Vec<Vec<bool>> {
+        lens_lens
+            .iter()
+            .map(|&n| (0..n).map(|i| if i < 4 { core } else { dist }).collect())
+            .collect()
+    };
+    let core_free = !opts.lock_intrinsics_core;
+    let dist_free = !opts.lock_distortion;
+    cfg.intrinsic_priors = (0..state.lenses.len())
+        .flat_map(|g| {
+            rational_indices(kind).iter().map(move |&param| IntrinsicPrior {
+                group: g,
+                param,
+                value: 0.0,
+                sigma: RATIONAL_PRIOR_SIGMA,
+            })
+        })
+        .collect();
+    let lm = opts.lm.clone();
+    if kind != pre.seed_kind && kind.num_params() > 4 && dist_free {
+        // Intrinsics only, poses held: moves the new distortion terms to where the data
+        // puts them before anything else can drift.
+        let mut c = cfg.clone();
+        c.free_intrinsics = free_for(core_free, true);
+        c.optimize_extrinsics = false;
+        c.optimize_frames = false;
+        c.huber_px = Some(PRESOLVE_HUBER_PX);
+        state = stage("expand_intrinsics", &state, &c, &meas, &lm, &mut stages);
+    }
+    cfg.free_intrinsics = free_for(core_free, dist_free);
+    cfg.optimize_extrinsics = !opts.lock_extrinsics;
+    if opts.outlier_rejection {
+        cfg.huber_px = Some(PRESOLVE_HUBER_PX);
+        state = stage("full_robust", &state, &cfg, &meas, &lm, &mut stages);
+    }
+    cfg.huber_px = None;
+    let mut n_outliers = 0;
+    let mut protected = Vec::new();
+    if opts.outlier_rejection {
+        for pass in 0..opts.max_outlier_passes.min(MAX_OUTLIER_PASSES) {
+            let before: Vec<Vec<bool>> = meas.obs.iter().map(|o| o.inlier.clone()).collect();
+            let (n, p) = reject_outliers(&state, &cfg, &mut meas);
+            n_outliers = n;
+            if !p.is_empty() {
+                // Views that would lose most corners are wrong as a whole: re-seed them.
+                let _ = reseed_bad_views(&mut state, &cfg, &meas);
+            }
+            protected = p;
+            let changed = meas
+                .obs
+                .iter()
+                .zip(&before)
+                .any(|(o, b)| o.inlier != *b);
+            state = stage(
+                &format!("full_outlier_pass{}", pass + 1),
+                &state,
+                &cfg,
+                &meas,
+                &lm,
+                &mut stages,
+            );
+            if !changed {
+                break;
+            }
+        }
+    } else {
+        state = stage("full", &state, &cfg, &meas, &lm, &mut stages);
+    }
+    // Guard the rational terms.
+    let mut rational_guarded = false;
+    let r2 = max_r2_per_group(&state, &cfg, &meas);
+    if state
+        .lenses
+        .iter()
+        .zip(&r2)
+        .any(|(l, &r)| !rational_ok(l, r))
+    {
+        rational_guarded = true;
+        for p in cfg.intrinsic_priors.iter_mut() {
+            p.sigma = RATIONAL_GUARD_SIGMA;
+        }
+        let mut restart = state.clone();
+        for l in restart.lenses.iter_mut() {
+            for &i in rational_indices(kind) {
+                l.params[i] = 0.0;
+            }
+        }
+        state = stage("full_rational_guard", &restart, &cfg, &meas, &lm, &mut stages);
+    }
+    // Board warp.
+    let mut warp_used = false;
+    let mut warp_chi2 = None;
+    if opts.warp != WarpMode::Off {
+        let mut cw = cfg.clone();
+        cw.optimize_warp = true;
+        let sw = stage("warp", &state, &cw, &meas, &lm, &mut stages);
+        let fit0 = Fit {
+            kind,
+            state: state.clone(),
+            cfg: cfg.clone(),
+            meas: meas.clone(),
+            stages: Vec::new(),
+            reseeded_views: Vec::new(),
+            n_outliers,
+            protected_views: Vec::new(),
+            warp_used: false,
+            warp_chi2: None,
+            rational_guarded,
+            seconds: 0.0,
+        };
+        let s2 = fit0.sigma2().max(f64::MIN_POSITIVE);
+        let chi2 = (data_cost(&state, &cfg, &meas) - data_cost(&sw, &cw, &meas)) / s2;
+        warp_chi2 = Some(chi2);
+        if opts.warp == WarpMode::On || chi2 > WARP_CHI2_2 {
+            warp_used = true;
+            state = sw;
+            cfg = cw;
+        }
+    }
+    Fit {
+        kind,
+        state,
+        cfg,
+        meas,
+        stages,
+        reseeded_views: pre.reseeded_views.clone(),
+        n_outliers,
+        protected_views: protected,
+        warp_used,
+        warp_chi2,
+        rational_guarded,
+        seconds: t0.elapsed().as_secs_f64() + pre.seconds,
+    }
+}
+
+/// Whether to estimate the board warp.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WarpMode {
+    /// Estimate it and keep it when the likelihood-ratio test says the data supports it.
+    Auto,
+    On,
+    Off,
+}

@@ -1,0 +1,539 @@
+//! The calibration recipe end to end: model ladder with cross-validated selection, outlier
+//! rejection, board warp, rig priors, uncertainty, the `calibration.json` report and the
+//! per-camera `.cameramodel` files.
+//!
+//! Rig files: the dataset's `nominal_rt_cam_from_rig` / `rig_tolerance` are the prior today.
+//! [`RigPrior`] is the hook for a rig file (`--rig RIG.toml`, parser on branch `rig`): when
+//! given, it replaces the dataset's nominal poses and tolerance camera by camera.
+
+pub mod fit;
+pub mod projection_diff;
+pub mod truth;
+
+use std::path::Path;
+use std::time::Instant;
+
+use parallax_core::pose::RtJson;
+use parallax_core::Rt;
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::cameramodel::{CameraModel, CameraModelError};
+use crate::dataset::{Dataset, DatasetError, RigTolerance};
+use crate::lens::LensModelKind;
+use crate::model_select::{self, CvResult};
+use crate::solve::LmOptions;
+use crate::uncertainty::{self, UncertaintyMap};
+pub use fit::{Fit, WarpMode};
+
+/// Relative σ of the focal length above which focal is reported unobservable. A good
+/// 40-view dance gives ~0.02 %; fronto-parallel boards give percent-level σ.
+pub const FOCAL_UNOBSERVABLE_REL_SIGMA: f64 = 0.005;
+
+/// Every board within this tilt (deg) of fronto-parallel: focal and distance trade off.
+pub const FRONTOPARALLEL_TILT_DEG: f64 = 5.0;
+
+/// Away from observed areas a σ this many times the observed-area worst deserves a warning.
+pub const UNOBSERVED_SIGMA_FACTOR: f64 = 5.0;
+
+/// Half-diagonal field of view (deg, stereographic estimate from the focal guess) above
+/// which the ladder also tries fisheye models (STEREOGRAPHIC, KB4).
+pub const FISHEYE_LADDER_HALF_FOV_DEG: f64 = 60.0;
+
+/// Default cross-validation folds over frames.
+pub const DEFAULT_CV_FOLDS: usize = 5;
+
+/// Options of [`calibrate`].
+#[derive(Clone, Debug)]
+pub struct CalibrateOptions {
+    /// `None` = choose by cross-validation over the ladder.
+    pub lens_model: Option<LensModelKind>,
+    /// Override the ladder for `auto`.
+    pub ladder: Option<Vec<LensModelKind>>,
+    /// Cameras with identical imager and focal estimate share one set of intrinsics.
+    pub share_intrinsics: bool,
+    pub lock_intrinsics_core: bool,
+    pub lock_distortion: bool,
+    pub lock_extrinsics: bool,
+    pub warp: WarpMode,
+    /// Use nominal rig poses with tolerances as Gaussian priors.
+    pub use_rig_prior: bool,
+    pub outlier_rejection: bool,
+    pub max_outlier_passes: usize,
+    pub lm: LmOptions,
+    pub cv_folds: usize,
+    /// Compute the uncertainty maps (costly for big rigs).
+    pub uncertainty: bool,
+    /// Overrides the dataset's rig prior (the `--rig` hook).
+    pub rig_prior: Option<RigPrior>,
+}
+
+impl Default for CalibrateOptions {
+    fn default() -> Self {
+        CalibrateOptions {
+            lens_model: None,
+            ladder: None,
+            share_intrinsics: false,
+            lock_intrinsics_core: false,
+            lock_distortion: false,
+            lock_extrinsics: false,
+            warp: WarpMode::Auto,
+            use_rig_prior: true,
+            outlier_rejection: true,
+            max_outlier_passes: 6,
+            lm: LmOptions::default(),
+            cv_folds: DEFAULT_CV_FOLDS,
+            uncertainty: true,
+            rig_prior: None,
+        }
+    }
+}
+
+/// Nominal `cam_from_rig` per camera id and the tolerance: what a rig file provides.
+#[derive(Clone, Debug)]
+pub struct RigPrior {
+    pub nominal: Vec<(i64, Rt)>,
+    pub tolerance: RigTolerance,
+}
+
+/// Errors of [`calibrate`].
+#[derive(Debug, Error)]
+pub enum CalibError {
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error(transparent)]
+    CameraModel(#[from] CameraModelError),
+    #[error("{path}: cannot write: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("rig prior names camera {0}, which is not in the dataset")]
+    RigCamera(i64),
+    #[error("{0}")]
+    Failed(String),
+}
+
+/// One camera's entry in `calibration.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct CameraReport {
+    pub id: i64,
+    pub lensmodel: &'static str,
+    pub intrinsics: Vec<f64>,
+    pub intrinsics_names: Vec<&'static str>,
+    pub rt_cam_from_rig: RtJson,
+    pub image_width: u32,
+    pub image_height: u32,
+    pub rms_px: f64,
+    pub n_corners: usize,
+    pub n_outliers: usize,
+    pub focal_rel_sigma: Option<f64>,
+    pub uncertainty: Option<UncertaintyMap>,
+    /// Solved pose vs the nominal one (rig cameras with a prior).
+    pub tolerance_check: Option<ToleranceCheck>,
+}
+
+/// Solved vs nominal pose of a rig camera.
+#[derive(Clone, Debug, Serialize)]
+pub struct ToleranceCheck {
+    /// Rodrigues components of `R · R_nomᵀ`, degrees.
+    pub rot_err_deg: [f64; 3],
+    /// Camera-centre displacement, millimetres.
+    pub centre_err_mm: [f64; 3],
+    pub within_tolerance: bool,
+}
+
+/// `calibration.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct CalibrationReport {
+    pub format: &'static str,
+    pub format_version: u32,
+    pub dataset: String,
+    pub lensmodel: &'static str,
+    pub selection: Selection,
+    pub cameras: Vec<CameraReport>,
+    pub board_warp: WarpReport,
+    pub noise_sigma_px: f64,
+    pub rms_px: f64,
+    pub n_outliers: usize,
+    pub reseeded_views: Vec<ViewRef>,
+    pub protected_views: Vec<ViewRef>,
+    pub rational_guarded: bool,
+    pub stages: Vec<fit::StageReport>,
+    pub warnings: Vec<String>,
+    pub seconds: f64,
+}
+
+/// An observation by camera id and frame id.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct ViewRef {
+    pub camera: i64,
+    pub frame: i64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct WarpReport {
+    pub used: bool,
+    pub kx_m: f64,
+    pub ky_m: f64,
+    /// Likelihood-ratio χ² of warp vs flat (2 dof).
+    pub chi2: Option<f64>,
+}
+
+/// How the model was chosen.
+#[derive(Clone, Debug, Serialize)]
+pub struct Selection {
+    /// `cross_validation` or `fixed`.
+    pub method: &'static str,
+    pub folds: usize,
+    pub candidates: Vec<CvResult>,
+}
+
+/// A finished calibration.
+pub struct Calibration {
+    pub report: CalibrationReport,
+    pub fit: Fit,
+    pub models: Vec<CameraModel>,
+}
+
+/// The ladder for a dataset: pinhole family always, fisheye models for wide fields.
+pub fn default_ladder(ds: &Dataset) -> Vec<LensModelKind> {
+    use LensModelKind::*;
+    let mut l = vec![Pinhole, OpenCv4, OpenCv5, OpenCv8, OpenCv12];
+    let wide = ds.cameras.iter().any(|c| {
+        let half_diag = 0.5 * ((c.image_width as f64).powi(2) + (c.image_height as f64).powi(2)).sqrt();
+        (2.0 * (half_diag / (2.0 * c.focal_estimate_px)).atan()).to_degrees() > FISHEYE_LADDER_HALF_FOV_DEG
+    });
+    if wide {
+        l.extend([Stereographic, Kb4]);
+    }
+    l
+}
+
+fn apply_rig_prior(ds: &Dataset, opts: &CalibrateOptions) -> Result<Dataset, CalibError> {
+    let mut ds = ds.clone();
+    if let Some(rp) = &opts.rig_prior {
+        for &(id, rt) in &rp.nominal {
+            let cam = ds
+                .cameras
+                .iter_mut()
+                .find(|c| c.id == id)
+                .ok_or(CalibError::RigCamera(id))?;
+            cam.nominal_rt_cam_from_rig = Some(rt);
+        }
+        ds.rig_tolerance = Some(rp.tolerance);
+    }
+    Ok(ds)
+}
+
+/// Per-observation inlier masks of a fit.
+fn masks(fit: &Fit) -> Vec<Vec<bool>> {
+    fit.meas.obs.iter().map(|o| o.inlier.clone()).collect()
+}
+
+/// Runs the whole recipe.
+pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, CalibError> {
+    let t0 = Instant::now();
+    let ds = apply_rig_prior(ds, opts)?;
+    let kinds: Vec<LensModelKind> = match (opts.lens_model, &opts.ladder) {
+        (Some(k), _) => vec![k],
+        (None, Some(l)) => l.clone(),
+        (None, None) => default_ladder(&ds),
+    };
+    // Too little data for a model is an error when asked for it, a skipped rung otherwise.
+    let kinds: Vec<LensModelKind> = if opts.lens_model.is_some() {
+        ds.check_enough_for(kinds[0])?;
+        kinds
+    } else {
+        let ok: Vec<LensModelKind> = kinds
+            .into_iter()
+            .filter(|&k| ds.check_enough_for(k).is_ok())
+            .collect();
+        if ok.is_empty() {
+            ds.check_enough_for(LensModelKind::Pinhole)?;
+        }
+        ok
+    };
+    let pre = fit::presolve(&ds, opts);
+    let fits: Vec<Fit> = kinds
+        .iter()
+        .map(|&k| fit::fit_model(&ds, &pre, k, opts))
+        .collect();
+    let (chosen, selection) = if fits.len() == 1 {
+        (
+            0,
+            Selection {
+                method: "fixed",
+                folds: 0,
+                candidates: Vec::new(),
+            },
+        )
+    } else {
+        // Score every candidate on the corners the best-fitting one (smallest σ) keeps.
+        let ref_fit = (0..fits.len())
+            .min_by(|&a, &b| fits[a].sigma2().total_cmp(&fits[b].sigma2()))
+            .unwrap_or(0);
+        let mask = masks(&fits[ref_fit]);
+        let mut results: Vec<CvResult> = fits
+            .iter()
+            .map(|f| {
+                let (rms, per_frame, secs) =
+                    model_select::cross_validate(f, &mask, opts.cv_folds, &opts.lm);
+                CvResult {
+                    lensmodel: f.kind.mrcal_name(),
+                    n_params: f.kind.num_params(),
+                    heldout_rms_px: rms,
+                    per_frame_mse: per_frame,
+                    train_rms_px: f.rms_px(),
+                    n_outliers: f.n_outliers,
+                    fit_seconds: f.seconds,
+                    cv_seconds: secs,
+                    delta_mse_vs_best: 0.0,
+                    delta_mse_se: 0.0,
+                    within_noise: false,
+                    chosen: false,
+                }
+            })
+            .collect();
+        let c = model_select::choose(&mut results, &kinds);
+        (
+            c,
+            Selection {
+                method: "cross_validation",
+                folds: opts.cv_folds,
+                candidates: results,
+            },
+        )
+    };
+    let fit = fits
+        .into_iter()
+        .nth(chosen)
+        .ok_or_else(|| CalibError::Failed("no candidate model could be fitted".into()))?;
+    Ok(finish(&ds, fit, selection, opts, t0))
+}
+
+fn finish(ds: &Dataset, fit: Fit, selection: Selection, opts: &CalibrateOptions, t0: Instant) -> Calibration {
+    let mut warnings = Vec::new();
+    let cov = if opts.uncertainty {
+        let c = uncertainty::covariance(&fit);
+        if c.is_none() {
+            warnings.push(
+                "JᵀJ is singular at the solution: some parameter is unobservable; no uncertainty computed".into(),
+            );
+        }
+        c
+    } else {
+        None
+    };
+    let focal_sig = cov.as_ref().map(|c| uncertainty::focal_rel_sigma(&fit, c));
+    // Board tilt relative to the line of sight, per view.
+    let max_tilt_deg = fit
+        .meas
+        .obs
+        .iter()
+        .map(|o| {
+            let cb = fit.state.rt_cam_from_rig[o.camera].compose(&fit.state.rt_rig_from_board[o.frame]);
+            let n = cb.rotation().col(2);
+            let centre = cb.transform(glam::DVec3::new(
+                (ds.board.cols - 1) as f64 * ds.board.spacing_m / 2.0,
+                (ds.board.rows - 1) as f64 * ds.board.spacing_m / 2.0,
+                0.0,
+            ));
+            n.dot(centre.normalize()).abs().clamp(0.0, 1.0).acos().to_degrees()
+        })
+        .fold(0.0, f64::max);
+    if max_tilt_deg < FRONTOPARALLEL_TILT_DEG {
+        warnings.push(format!(
+            "every board view is within {max_tilt_deg:.1}° of fronto-parallel: focal length is \
+             unobservable (it trades off against board distance); tilt the board ±30–45°"
+        ));
+    }
+    let mut cameras = Vec::new();
+    let mut models = Vec::new();
+    let tol = ds.rig_tolerance;
+    for (c, spec) in ds.cameras.iter().enumerate() {
+        let g = fit.cfg.intrinsics_group[c];
+        let lens = fit.state.lenses[g].clone();
+        let rt = fit.state.rt_cam_from_rig[c];
+        let (mut s2, mut n, mut nout) = (0.0, 0, 0);
+        for o in fit.meas.obs.iter().filter(|o| o.camera == c) {
+            for k in 0..o.points.len() {
+                if !o.inlier[k] {
+                    nout += 1;
+                    continue;
+                }
+                if let Some(r) = crate::problem::corner_residual(&fit.state, &fit.cfg, &fit.meas.board, o, k) {
+                    s2 += r[0] * r[0] + r[1] * r[1];
+                    n += 1;
+                }
+            }
+        }
+        let unc = cov
+            .as_ref()
+            .map(|cv| uncertainty::uncertainty_map(&fit, cv, c, spec.image_width, spec.image_height));
+        let fsig = focal_sig.as_ref().map(|v| v[g]);
+        if let Some(fs) = fsig {
+            if fs > FOCAL_UNOBSERVABLE_REL_SIGMA {
+                warnings.push(format!(
+                    "camera {}: focal length is poorly observable (σ_f/f = {:.2} %)",
+                    spec.id,
+                    fs * 100.0
+                ));
+            }
+        }
+        if let Some(u) = &unc {
+            if u.sigma_median_unobserved_px > UNOBSERVED_SIGMA_FACTOR * u.sigma_worst_observed_px {
+                warnings.push(format!(
+                    "camera {}: projection σ away from observed areas is {:.2} px (median) vs \
+                     {:.2} px worst where boards were seen: cover more of the image",
+                    spec.id, u.sigma_median_unobserved_px, u.sigma_worst_observed_px
+                ));
+            }
+        }
+        let tolerance_check = match (spec.nominal_rt_cam_from_rig, tol) {
+            (Some(nom), Some(tol)) if c > 0 => {
+                let err = rt.compose(&Rt::from_rotation_translation(nom.rotation(), glam::DVec3::ZERO).inverse());
+                let centre = -(rt.rotation().transpose() * rt.translation());
+                let nom_centre = -(nom.rotation().transpose() * nom.translation());
+                let d = (centre - nom_centre) * 1e3;
+                let rot_err_deg = err.r.map(|v| v.to_degrees());
+                let within = rot_err_deg.iter().all(|v| v.abs() <= tol.rot_deg)
+                    && d.to_array().iter().all(|v| v.abs() <= tol.trans_mm);
+                if !within {
+                    warnings.push(format!(
+                        "camera {}: outside mechanical tolerance (rotation error {:?}°, centre \
+                         error {:?} mm; tolerance ±{}° / ±{} mm)",
+                        spec.id, rot_err_deg, d.to_array(), tol.rot_deg, tol.trans_mm
+                    ));
+                }
+                Some(ToleranceCheck {
+                    rot_err_deg,
+                    centre_err_mm: d.to_array(),
+                    within_tolerance: within,
+                })
+            }
+            _ => None,
+        };
+        models.push(CameraModel {
+            lens: lens.clone(),
+            rt_cam_from_rig: rt,
+            image_width: spec.image_width,
+            image_height: spec.image_height,
+        });
+        cameras.push(CameraReport {
+            id: spec.id,
+            lensmodel: lens.kind.mrcal_name(),
+            intrinsics_names: lens.kind.param_names().to_vec(),
+            intrinsics: lens.params.clone(),
+            rt_cam_from_rig: RtJson::from(rt),
+            image_width: spec.image_width,
+            image_height: spec.image_height,
+            rms_px: (s2 / (2 * n.max(1)) as f64).sqrt(),
+            n_corners: n,
+            n_outliers: nout,
+            focal_rel_sigma: fsig,
+            uncertainty: unc,
+            tolerance_check,
+        });
+    }
+    if fit.rational_guarded {
+        warnings.push(
+            "the rational distortion terms reached the 0/0 degeneracy; refitted with k4..k6 held near 0".into(),
+        );
+    }
+    let view_ref = |k: usize| ViewRef {
+        camera: ds.cameras[fit.meas.obs[k].camera].id,
+        frame: ds.frame_ids[fit.meas.obs[k].frame],
+    };
+    let report = CalibrationReport {
+        format: "parallax-calibration",
+        format_version: 1,
+        dataset: ds.name.clone(),
+        lensmodel: fit.kind.mrcal_name(),
+        selection,
+        cameras,
+        board_warp: WarpReport {
+            used: fit.warp_used,
+            kx_m: fit.state.warp[0],
+            ky_m: fit.state.warp[1],
+            chi2: fit.warp_chi2,
+        },
+        noise_sigma_px: fit.sigma2().sqrt(),
+        rms_px: fit.rms_px(),
+        n_outliers: fit.n_outliers,
+        reseeded_views: fit.reseeded_views.iter().map(|&k| view_ref(k)).collect(),
+        protected_views: fit.protected_views.iter().map(|&k| view_ref(k)).collect(),
+        rational_guarded: fit.rational_guarded,
+        stages: fit.stages.clone(),
+        warnings,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    Calibration { report, fit, models }
+}
+
+impl Calibration {
+    /// Writes `camera-<id>.cameramodel` per camera and `calibration.json` into `dir`.
+    pub fn write(&self, dir: &Path) -> Result<(), CalibError> {
+        std::fs::create_dir_all(dir).map_err(|source| CalibError::Io {
+            path: dir.display().to_string(),
+            source,
+        })?;
+        for (m, c) in self.models.iter().zip(&self.report.cameras) {
+            m.write(&dir.join(format!("camera-{}.cameramodel", c.id)))?;
+        }
+        let p = dir.join("calibration.json");
+        let text = serde_json::to_string_pretty(&self.report)
+            .map_err(|e| CalibError::Failed(format!("serialising the report: {e}")))?;
+        std::fs::write(&p, text).map_err(|source| CalibError::Io {
+            path: p.display().to_string(),
+            source,
+        })
+    }
+
+    /// A short human summary.
+    pub fn summary(&self) -> String {
+        let r = &self.report;
+        let mut s = format!(
+            "{}: {} ({} cameras), RMS {:.3} px, noise σ {:.3} px, {} outliers rejected, warp {}\n",
+            r.dataset,
+            r.lensmodel,
+            r.cameras.len(),
+            r.rms_px,
+            r.noise_sigma_px,
+            r.n_outliers,
+            if r.board_warp.used {
+                format!("[{:.2}, {:.2}] mm", r.board_warp.kx_m * 1e3, r.board_warp.ky_m * 1e3)
+            } else {
+                "not used".into()
+            }
+        );
+        for c in &r.selection.candidates {
+            s += &format!(
+                "  {:<24} {:>2} params  held-out {:.4} px  train {:.4} px  {:.2}+{:.2} s{}{}\n",
+                c.lensmodel,
+                c.n_params,
+                c.heldout_rms_px,
+                c.train_rms_px,
+                c.fit_seconds,
+                c.cv_seconds,
+                if c.within_noise { "  within noise" } else { "" },
+                if c.chosen { "  <- chosen" } else { "" }
+            );
+        }
+        for c in &r.cameras {
+            let (sc, sw) = c
+                .uncertainty
+                .as_ref()
+                .map_or((f64::NAN, f64::NAN), |u| (u.sigma_center_px, u.sigma_worst_px));
+            s += &format!(
+                "  camera {}: f = [{:.2}, {:.2}] c = [{:.2}, {:.2}]  RMS {:.3} px  σ centre {:.3} px worst {:.3} px\n",
+                c.id, c.intrinsics[0], c.intrinsics[1], c.intrinsics[2], c.intrinsics[3], c.rms_px, sc, sw
+            );
+        }
+        for w in &r.warnings {
+            s += &format!("  warning: {w}\n");
+        }
+        s
+    }
+}

@@ -1,0 +1,65 @@
+//! Rotation with its analytic Jacobian in the Rodrigues parameterisation (mrcal's `r`).
+
+use glam::{DMat3, DVec3};
+use parallax_core::pose::rodrigues_to_matrix;
+
+/// Below this angle (rad) `R ≈ I + [r]×` and `d(Rv)/dr ≈ −[v]×` to f64 precision of the
+/// Jacobian (the exact form divides by θ²).
+const SMALL_ANGLE_RAD: f64 = 1e-7;
+
+/// Skew matrix `[v]×` (so `[v]× w = v × w`).
+pub fn skew(v: DVec3) -> DMat3 {
+    DMat3::from_cols(
+        DVec3::new(0.0, v.z, -v.y),
+        DVec3::new(-v.z, 0.0, v.x),
+        DVec3::new(v.y, -v.x, 0.0),
+    )
+}
+
+/// `R(r) v` and `d(R(r) v)/dr` (columns = derivative w.r.t. r_x, r_y, r_z), given `R = R(r)`.
+///
+/// Closed form (Gallego & Yezzi 2015): `d(Rv)/dr = −R [v]× (r rᵀ + (Rᵀ − I)[r]×) / θ²`.
+pub fn rotate_jac(r: [f64; 3], rot: &DMat3, v: DVec3) -> (DVec3, DMat3) {
+    let rv = *rot * v;
+    let rr = DVec3::from(r);
+    let th2 = rr.length_squared();
+    if th2 < SMALL_ANGLE_RAD * SMALL_ANGLE_RAD {
+        return (rv, -skew(v));
+    }
+    let outer = DMat3::from_cols(rr * rr.x, rr * rr.y, rr * rr.z);
+    let m = outer + (rot.transpose() - DMat3::IDENTITY) * skew(rr);
+    let d = -(*rot * skew(v) * m) * (1.0 / th2);
+    (rv, d)
+}
+
+/// Convenience: rotation matrix of `r`.
+pub fn rot(r: [f64; 3]) -> DMat3 {
+    rodrigues_to_matrix(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Central differences with h = 1e-6 rad: truncation ~h² ≈ 1e-12, rounding ~ε/h ≈ 1e-10.
+    const FD_TOL: f64 = 1e-8;
+
+    #[test]
+    fn rotation_jacobian_matches_central_differences() {
+        let v = DVec3::new(0.3, -1.2, 2.5);
+        for r in [[0.1, -0.2, 0.3], [2.5, 0.4, -1.0], [1e-9, 0.0, 2e-9], [0.0; 3]] {
+            let (_, d) = rotate_jac(r, &rot(r), v);
+            for k in 0..3 {
+                let h = 1e-6;
+                let mut rp = r;
+                let mut rm = r;
+                rp[k] += h;
+                rm[k] -= h;
+                let fd = (rot(rp) * v - rot(rm) * v) / (2.0 * h);
+                let an = d.col(k);
+                let err = (fd - an).length();
+                assert!(err < FD_TOL, "r={r:?} k={k}: analytic={an} fd={fd} |d|={err:e} tol={FD_TOL:e}");
+            }
+        }
+    }
+}

@@ -1,0 +1,722 @@
+//! The calibration least-squares problem: parameters, residuals, analytic Jacobians and the
+//! normal equations in the block form the solver's Schur complement needs.
+//!
+//! Unknowns: per intrinsics group the lens parameters; per camera `c ≥ 1` its
+//! `rt_cam_from_rig` (camera 0 *is* the rig frame); per frame the board pose
+//! `rt_rig_from_board`; optionally the 2-parameter board warp. The *camera block* holds
+//! everything but the board poses. A corner residual is `project(lens, cam_from_rig ·
+//! rig_from_board · P_board) − q_observed` (px). Priors (rig design poses, distortion
+//! regularisation) are extra residuals on the camera block, in units of the pixel noise.
+
+pub mod geometry;
+
+use glam::{DMat3, DVec3};
+use parallax_core::Rt;
+
+use crate::dataset::{Board, Dataset};
+use crate::lens::{Lens, MAX_PARAMS};
+use geometry::{rot, rotate_jac};
+
+/// Largest local camera block of one observation: intrinsics + extrinsics + warp.
+pub const MAX_LOCAL: usize = MAX_PARAMS + 6 + 2;
+
+/// A corner whose projection fails (behind the camera, outside the model's domain) costs
+/// as much as a residual of this many pixels, so steps that push points there are rejected.
+const INVALID_PROJECTION_PX: f64 = 1e4;
+
+/// The values being estimated.
+#[derive(Clone, Debug)]
+pub struct State {
+    /// One lens per intrinsics group.
+    pub lenses: Vec<Lens>,
+    /// Per camera; `[0]` is the identity (the rig frame is camera 0).
+    pub rt_cam_from_rig: Vec<Rt>,
+    /// Per frame index.
+    pub rt_rig_from_board: Vec<Rt>,
+    /// Board warp `[kx, ky]`, metres.
+    pub warp: [f64; 2],
+}
+
+/// A Gaussian prior on a camera's pose: rotation (Rodrigues vector of `R · R_nomᵀ`, which is
+/// `r` itself when `R_nom = I`) and camera centre, per axis.
+#[derive(Clone, Copy, Debug)]
+pub struct ExtrinsicPrior {
+    pub nominal: Rt,
+    /// Per-component σ of the rotation error, rad.
+    pub sigma_rot_rad: f64,
+    /// Per-axis σ of the camera-centre displacement, metres.
+    pub sigma_centre_m: f64,
+}
+
+/// A Gaussian prior pulling one intrinsic parameter toward a value.
+#[derive(Clone, Copy, Debug)]
+pub struct IntrinsicPrior {
+    pub group: usize,
+    pub param: usize,
+    pub value: f64,
+    pub sigma: f64,
+}
+
+/// What is optimised and how residuals are weighted.
+#[derive(Clone, Debug)]
+pub struct Config {
+    /// Camera index → intrinsics group (cameras sharing a lens share a group).
+    pub intrinsics_group: Vec<usize>,
+    /// Per group, per parameter: free (true) or locked.
+    pub free_intrinsics: Vec<Vec<bool>>,
+    pub optimize_extrinsics: bool,
+    pub optimize_frames: bool,
+    pub optimize_warp: bool,
+    /// Per camera (index 0 ignored).
+    pub extrinsic_priors: Vec<Option<ExtrinsicPrior>>,
+    pub intrinsic_priors: Vec<IntrinsicPrior>,
+    /// Huber threshold on the 2-D residual norm (px), `None` = plain least squares.
+    pub huber_px: Option<f64>,
+    /// The pixel noise σ priors are expressed against (px).
+    pub prior_pixel_sigma: f64,
+}
+
+impl Config {
+    /// Everything free, one intrinsics group per camera, no priors.
+    pub fn all_free(state: &State) -> Config {
+        let ncam = state.rt_cam_from_rig.len();
+        Config {
+            intrinsics_group: (0..ncam).collect(),
+            free_intrinsics: state
+                .lenses
+                .iter()
+                .map(|l| vec![true; l.params.len()])
+                .collect(),
+            optimize_extrinsics: true,
+            optimize_frames: true,
+            optimize_warp: false,
+            extrinsic_priors: vec![None; ncam],
+            intrinsic_priors: Vec::new(),
+            huber_px: None,
+            prior_pixel_sigma: 1.0,
+        }
+    }
+}
+
+/// Where each camera-block parameter lives in the dense camera vector.
+#[derive(Clone, Debug)]
+pub struct Layout {
+    pub group_offset: Vec<usize>,
+    pub group_len: Vec<usize>,
+    /// Per camera: offset of its 6 extrinsic parameters, `None` for camera 0 / when locked.
+    pub ext_offset: Vec<Option<usize>>,
+    pub warp_offset: Option<usize>,
+    /// Camera-block size.
+    pub n: usize,
+    /// Per camera-block parameter: free.
+    pub free: Vec<bool>,
+}
+
+impl Layout {
+    pub fn new(state: &State, cfg: &Config) -> Layout {
+        let mut n = 0;
+        let mut group_offset = Vec::new();
+        let mut group_len = Vec::new();
+        let mut free = Vec::new();
+        for (g, lens) in state.lenses.iter().enumerate() {
+            group_offset.push(n);
+            group_len.push(lens.params.len());
+            n += lens.params.len();
+            free.extend(
+                (0..lens.params.len())
+                    .map(|k| cfg.free_intrinsics.get(g).and_then(|f| f.get(k)) == Some(&true)),
+            );
+        }
+        let mut ext_offset = Vec::new();
+        for c in 0..state.rt_cam_from_rig.len() {
+            if c > 0 && cfg.optimize_extrinsics {
+                ext_offset.push(Some(n));
+                n += 6;
+                free.extend([true; 6]);
+            } else {
+                ext_offset.push(None);
+            }
+        }
+        let warp_offset = if cfg.optimize_warp {
+            let o = n;
+            n += 2;
+            free.extend([true; 2]);
+            Some(o)
+        } else {
+            None
+        };
+        Layout {
+            group_offset,
+            group_len,
+            ext_offset,
+            warp_offset,
+            n,
+            free,
+        }
+    }
+
+    /// Global camera-block indices of an observation's local parameters
+    /// `[intrinsics of its group, its extrinsics, warp]`.
+    pub fn local_indices(&self, cfg: &Config, camera: usize) -> ([usize; MAX_LOCAL], usize) {
+        let mut idx = [0usize; MAX_LOCAL];
+        let g = cfg.intrinsics_group[camera];
+        let mut k = 0;
+        for i in 0..self.group_len[g] {
+            idx[k] = self.group_offset[g] + i;
+            k += 1;
+        }
+        if let Some(o) = self.ext_offset[camera] {
+            for i in 0..6 {
+                idx[k] = o + i;
+                k += 1;
+            }
+        }
+        if let Some(o) = self.warp_offset {
+            idx[k] = o;
+            idx[k + 1] = o + 1;
+            k += 2;
+        }
+        (idx, k)
+    }
+}
+
+/// The observations in solver form, with per-corner inlier flags.
+#[derive(Clone, Debug)]
+pub struct Measurements {
+    pub board: Board,
+    /// Per observation: camera, frame, visible `(point index, q)`.
+    pub obs: Vec<ObsData>,
+}
+
+#[derive(Clone, Debug)]
+pub struct ObsData {
+    pub camera: usize,
+    pub frame: usize,
+    pub points: Vec<(usize, [f64; 2])>,
+    /// Parallel to `points`: used in the fit.
+    pub inlier: Vec<bool>,
+}
+
+impl Measurements {
+    pub fn from_dataset(ds: &Dataset) -> Measurements {
+        let obs = ds
+            .observations
+            .iter()
+            .map(|o| {
+                let points: Vec<(usize, [f64; 2])> = o
+                    .corners
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(j, c)| c.map(|q| (j, q)))
+                    .collect();
+                ObsData {
+                    camera: o.camera,
+                    frame: o.frame,
+                    inlier: vec![true; points.len()],
+                    points,
+                }
+            })
+            .collect();
+        Measurements {
+            board: ds.board,
+            obs,
+        }
+    }
+
+    pub fn num_inliers(&self) -> usize {
+        self.obs
+            .iter()
+            .map(|o| o.inlier.iter().filter(|&&b| b).count())
+            .sum()
+    }
+}
+
+/// Precomputed rotation matrices of a state.
+struct Rots {
+    cam: Vec<DMat3>,
+    frame: Vec<DMat3>,
+}
+
+impl Rots {
+    fn new(s: &State) -> Rots {
+        Rots {
+            cam: s.rt_cam_from_rig.iter().map(|rt| rot(rt.r)).collect(),
+            frame: s.rt_rig_from_board.iter().map(|rt| rot(rt.r)).collect(),
+        }
+    }
+}
+
+/// Residual of one corner (px), or `None` when the projection fails.
+pub fn corner_residual(
+    state: &State,
+    cfg: &Config,
+    board: &Board,
+    o: &ObsData,
+    k: usize,
+) -> Option<[f64; 2]> {
+    let (j, q) = o.points[k];
+    let p_b = DVec3::from(board.point(j, state.warp));
+    let p_rig = state.rt_rig_from_board[o.frame].transform(p_b);
+    let p_cam = state.rt_cam_from_rig[o.camera].transform(p_rig);
+    let lens = &state.lenses[cfg.intrinsics_group[o.camera]];
+    lens.project(p_cam.to_array())
+        .map(|p| [p[0] - q[0], p[1] - q[1]])
+}
+
+/// One corner's residual and Jacobian blocks.
+pub struct CornerJac {
+    pub r: [f64; 2],
+    /// Columns: the observation's local camera parameters (see [`Layout::local_indices`]).
+    pub jc: [[f64; MAX_LOCAL]; 2],
+    /// Columns: the frame pose `[r, t]`.
+    pub jf: [[f64; 6]; 2],
+}
+
+fn corner_jac(
+    state: &State,
+    rots: &Rots,
+    cfg: &Config,
+    layout: &Layout,
+    board: &Board,
+    o: &ObsData,
+    k: usize,
+) -> Option<CornerJac> {
+    let (j, q) = o.points[k];
+    let rf = &rots.frame[o.frame];
+    let rc = &rots.cam[o.camera];
+    let frame = &state.rt_rig_from_board[o.frame];
+    let cam = &state.rt_cam_from_rig[o.camera];
+    let p_b = DVec3::from(board.point(j, state.warp));
+    let (rp_b, d_rig_drf) = rotate_jac(frame.r, rf, p_b);
+    let p_rig = rp_b + DVec3::from(frame.t);
+    let (rp_rig, d_cam_drc) = rotate_jac(cam.r, rc, p_rig);
+    let p_cam = rp_rig + DVec3::from(cam.t);
+    let g = cfg.intrinsics_group[o.camera];
+    let pr = state.lenses[g].project_jac(p_cam.to_array())?;
+    let mut out = CornerJac {
+        r: [pr.q[0] - q[0], pr.q[1] - q[1]],
+        jc: [[0.0; MAX_LOCAL]; 2],
+        jf: [[0.0; 6]; 2],
+    };
+    let ng = layout.group_len[g];
+    for row in 0..2 {
+        let dq_dp = DVec3::from(pr.dq_dp[row]);
+        out.jc[row][..ng].copy_from_slice(&pr.dq_dparams[row][..ng]);
+        let mut k2 = ng;
+        if layout.ext_offset[o.camera].is_some() {
+            let dr = d_cam_drc.transpose() * dq_dp;
+            out.jc[row][k2..k2 + 3].copy_from_slice(&dr.to_array());
+            out.jc[row][k2 + 3..k2 + 6].copy_from_slice(&dq_dp.to_array());
+            k2 += 6;
+        }
+        // dq/dp_rig = dq/dp_cam · R_c
+        let dq_drig = rc.transpose() * dq_dp;
+        if layout.warp_offset.is_some() {
+            let basis = board.warp_basis(j);
+            let dz = dq_drig.dot(rf.col(2));
+            out.jc[row][k2] = dz * basis[0];
+            out.jc[row][k2 + 1] = dz * basis[1];
+        }
+        let dfr = d_rig_drf.transpose() * dq_drig;
+        out.jf[row][..3].copy_from_slice(&dfr.to_array());
+        out.jf[row][3..].copy_from_slice(&dq_drig.to_array());
+    }
+    Some(out)
+}
+
+/// Public access to one corner's Jacobian (tests, uncertainty).
+pub fn corner_jacobian(
+    state: &State,
+    cfg: &Config,
+    layout: &Layout,
+    board: &Board,
+    o: &ObsData,
+    k: usize,
+) -> Option<CornerJac> {
+    corner_jac(state, &Rots::new(state), cfg, layout, board, o, k)
+}
+
+/// Huber weight and cost for a squared residual norm `s`.
+fn robust(s: f64, huber: Option<f64>) -> (f64, f64) {
+    match huber {
+        Some(d) if s > d * d => {
+            let n = s.sqrt();
+            (2.0 * d * n - d * d, d / n)
+        }
+        _ => (s, 1.0),
+    }
+}
+
+/// A prior residual row: value and its sparse camera-block Jacobian.
+struct PriorRow {
+    r: f64,
+    j: Vec<(usize, f64)>,
+}
+
+fn prior_rows(state: &State, cfg: &Config, layout: &Layout) -> Vec<PriorRow> {
+    let mut rows = Vec::new();
+    let s = cfg.prior_pixel_sigma;
+    for p in &cfg.intrinsic_priors {
+        let v = state.lenses[p.group].params[p.param];
+        rows.push(PriorRow {
+            r: (v - p.value) / p.sigma * s,
+            j: vec![(layout.group_offset[p.group] + p.param, s / p.sigma)],
+        });
+    }
+    for (c, prior) in cfg.extrinsic_priors.iter().enumerate() {
+        let (Some(p), Some(o)) = (prior, layout.ext_offset.get(c).copied().flatten()) else {
+            continue;
+        };
+        let rt = &state.rt_cam_from_rig[c];
+        // Rotation error vector: r − r_nom (exact for R_nom = I; first order otherwise).
+        let wr = s / p.sigma_rot_rad;
+        for a in 0..3 {
+            rows.push(PriorRow {
+                r: (rt.r[a] - p.nominal.r[a]) * wr,
+                j: vec![(o + a, wr)],
+            });
+        }
+        // Camera centre c = −Rᵀ t = −R(−r) t.
+        let neg_r = [-rt.r[0], -rt.r[1], -rt.r[2]];
+        let rinv = rot(neg_r);
+        let t = DVec3::from(rt.t);
+        let (rt_t, d_dnegr) = rotate_jac(neg_r, &rinv, t);
+        let centre = -rt_t;
+        let nominal_centre = -(rot(p.nominal.r).transpose() * DVec3::from(p.nominal.t));
+        // dc/dr = −d(R(u) t)/du · du/dr = +d_dnegr ; dc/dt = −R(−r)
+        let wc = s / p.sigma_centre_m;
+        for a in 0..3 {
+            let mut j = Vec::with_capacity(6);
+            for b in 0..3 {
+                j.push((o + b, d_dnegr.col(b)[a] * wc));
+            }
+            for b in 0..3 {
+                j.push((o + 3 + b, -rinv.col(b)[a] * wc));
+            }
+            rows.push(PriorRow {
+                r: (centre[a] - nominal_centre[a]) * wc,
+                j,
+            });
+        }
+    }
+    rows
+}
+
+/// Total cost `Σ ρ(|r|²) + Σ prior²` (the ½ is left out everywhere).
+pub fn cost(state: &State, cfg: &Config, meas: &Measurements) -> f64 {
+    let layout = Layout::new(state, cfg);
+    let rots = Rots::new(state);
+    let mut total = 0.0;
+    for o in &meas.obs {
+        let rf = &rots.frame[o.frame];
+        let rc = &rots.cam[o.camera];
+        let tf = DVec3::from(state.rt_rig_from_board[o.frame].t);
+        let tc = DVec3::from(state.rt_cam_from_rig[o.camera].t);
+        let lens = &state.lenses[cfg.intrinsics_group[o.camera]];
+        for (k, &(j, q)) in o.points.iter().enumerate() {
+            if !o.inlier[k] {
+                continue;
+            }
+            let p_b = DVec3::from(meas.board.point(j, state.warp));
+            let p_cam = *rc * (*rf * p_b + tf) + tc;
+            let s = match lens.project(p_cam.to_array()) {
+                Some(p) => (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2),
+                None => INVALID_PROJECTION_PX * INVALID_PROJECTION_PX,
+            };
+            total += robust(s, cfg.huber_px).0;
+        }
+    }
+    for row in prior_rows(state, cfg, &layout) {
+        total += row.r * row.r;
+    }
+    total
+}
+
+/// The Gauss–Newton normal equations `JᵀJ δ = −Jᵀr` in block form.
+#[derive(Clone, Debug)]
+pub struct Normal {
+    pub layout: Layout,
+    /// Camera block `U = J_cᵀ J_c` (n × n, row-major), priors included.
+    pub u: Vec<f64>,
+    pub g_cam: Vec<f64>,
+    /// Per frame `V_f = J_fᵀ J_f` (6×6 row-major) and gradient.
+    pub v: Vec<[f64; 36]>,
+    pub g_frame: Vec<[f64; 6]>,
+    /// Per observation: `W_o = J_cᵀ J_f` (local × 6, row-major), its local→global map and size.
+    pub w: Vec<Vec<f64>>,
+    pub local: Vec<([usize; MAX_LOCAL], usize)>,
+    /// Cost at the linearisation point.
+    pub cost: f64,
+    /// Inlier corners whose projection failed.
+    pub n_invalid: usize,
+}
+
+/// Linearises the problem at `state`.
+pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
+    let layout = Layout::new(state, cfg);
+    let rots = Rots::new(state);
+    let n = layout.n;
+    let nf = state.rt_rig_from_board.len();
+    let mut u = vec![0.0; n * n];
+    let mut g_cam = vec![0.0; n];
+    let mut v = vec![[0.0; 36]; nf];
+    let mut g_frame = vec![[0.0; 6]; nf];
+    let mut w = Vec::with_capacity(meas.obs.len());
+    let mut local = Vec::with_capacity(meas.obs.len());
+    let mut total = 0.0;
+    let mut n_invalid = 0;
+    for o in &meas.obs {
+        let (idx, nl) = layout.local_indices(cfg, o.camera);
+        let mut ul = [0.0; MAX_LOCAL * MAX_LOCAL];
+        let mut gl = [0.0; MAX_LOCAL];
+        let mut wl = vec![0.0; nl * 6];
+        let vf = &mut v[o.frame];
+        let gf = &mut g_frame[o.frame];
+        for k in 0..o.points.len() {
+            if !o.inlier[k] {
+                continue;
+            }
+            let Some(cj) = corner_jac(state, &rots, cfg, &layout, &meas.board, o, k) else {
+                n_invalid += 1;
+                total += INVALID_PROJECTION_PX * INVALID_PROJECTION_PX;
+                continue;
+            };
+            let s = cj.r[0] * cj.r[0] + cj.r[1] * cj.r[1];
+            let (rho, wgt) = robust(s, cfg.huber_px);
+            total += rho;
+            for row in 0..2 {
+                let jc = &cj.jc[row];
+                let jf = &cj.jf[row];
+                for a in 0..nl {
+                    let ja = jc[a] * wgt;
+                    if ja == 0.0 {
+                        continue;
+                    }
+                    gl[a] += ja * cj.r[row];
+                    let urow = &mut ul[a * MAX_LOCAL..a * MAX_LOCAL + nl];
+                    for (b, ub) in urow.iter_mut().enumerate().skip(a) {
+                        *ub += ja * jc[b];
+                    }
+                    for (b, &jfb) in jf.iter().enumerate() {
+                        wl[a * 6 + b] += ja * jfb;
+                    }
+                }
+                for a in 0..6 {
+                    let ja = jf[a] * wgt;
+                    gf[a] += ja * cj.r[row];
+                    for b in a..6 {
+                        vf[a * 6 + b] += ja * jf[b];
+                    }
+                }
+            }
+        }
+        for a in 0..nl {
+            g_cam[idx[a]] += gl[a];
+            for b in a..nl {
+                let val = ul[a * MAX_LOCAL + b];
+                let (ia, ib) = (idx[a], idx[b]);
+                u[ia * n + ib] += val;
+                if ia != ib {
+                    u[ib * n + ia] += val;
+                }
+            }
+        }
+        w.push(wl);
+        local.push((idx, nl));
+    }
+    for vf in v.iter_mut() {
+        for a in 0..6 {
+            for b in 0..a {
+                vf[a * 6 + b] = vf[b * 6 + a];
+            }
+        }
+    }
+    for row in prior_rows(state, cfg, &layout) {
+        total += row.r * row.r;
+        for &(a, ja) in &row.j {
+            g_cam[a] += ja * row.r;
+            for &(b, jb) in &row.j {
+                u[a * n + b] += ja * jb;
+            }
+        }
+    }
+    Normal {
+        layout,
+        u,
+        g_cam,
+        v,
+        g_frame,
+        w,
+        local,
+        cost: total,
+        n_invalid,
+    }
+}
+
+/// Applies a step: camera block `dc` (layout order) and per-frame `df`.
+pub fn apply_step(
+    state: &State,
+    cfg: &Config,
+    layout: &Layout,
+    dc: &[f64],
+    df: &[[f64; 6]],
+) -> State {
+    let mut s = state.clone();
+    for (g, lens) in s.lenses.iter_mut().enumerate() {
+        for (i, p) in lens.params.iter_mut().enumerate() {
+            *p += dc[layout.group_offset[g] + i];
+        }
+    }
+    for (c, rt) in s.rt_cam_from_rig.iter_mut().enumerate() {
+        if let Some(o) = layout.ext_offset[c] {
+            for a in 0..3 {
+                rt.r[a] += dc[o + a];
+                rt.t[a] += dc[o + 3 + a];
+            }
+        }
+    }
+    if let Some(o) = layout.warp_offset {
+        s.warp[0] += dc[o];
+        s.warp[1] += dc[o + 1];
+    }
+    if cfg.optimize_frames {
+        for (f, rt) in s.rt_rig_from_board.iter_mut().enumerate() {
+            for a in 0..3 {
+                rt.r[a] += df[f][a];
+                rt.t[a] += df[f][3 + a];
+            }
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::lens::LensModelKind;
+
+    /// Central differences, h scaled per parameter: relative agreement this good means the
+    /// analytic Jacobian has no missing term (a missing term is O(1) relative).
+    const JAC_REL_TOL: f64 = 1e-5;
+
+    fn test_state() -> (State, Measurements, Config) {
+        let board = Board {
+            rows: 3,
+            cols: 4,
+            spacing_m: 0.05,
+        };
+        let lens = Lens::new(LensModelKind::Pinhole, vec![800.0, 810.0, 320.0, 240.0]).unwrap();
+        let state = State {
+            lenses: vec![lens.clone(), lens],
+            rt_cam_from_rig: vec![
+                Rt::IDENTITY,
+                Rt {
+                    r: [0.02, -0.03, 0.01],
+                    t: [-0.1, 0.01, 0.002],
+                },
+            ],
+            rt_rig_from_board: vec![Rt {
+                r: [0.3, -0.2, 0.1],
+                t: [-0.05, -0.04, 1.0],
+            }],
+            warp: [0.002, -0.001],
+        };
+        let obs = (0..2)
+            .map(|c| ObsData {
+                camera: c,
+                frame: 0,
+                points: (0..12).map(|j| (j, [300.0 + j as f64, 200.0])).collect(),
+                inlier: vec![true; 12],
+            })
+            .collect();
+        let mut cfg = Config::all_free(&state);
+        cfg.optimize_warp = true;
+        (state, Measurements { board, obs }, cfg)
+    }
+
+    #[test]
+    fn corner_jacobian_matches_central_differences() {
+        let (state, meas, cfg) = test_state();
+        let layout = Layout::new(&state, &cfg);
+        for o in &meas.obs {
+            let (idx, nl) = layout.local_indices(&cfg, o.camera);
+            for k in [0, 5, 11] {
+                let cj = corner_jacobian(&state, &cfg, &layout, &meas.board, o, k).unwrap();
+                // camera block
+                for (a, &gi) in idx.iter().enumerate().take(nl) {
+                    let h = if gi < 8 { 1e-3 } else { 1e-6 };
+                    let mut dc = vec![0.0; layout.n];
+                    dc[gi] = h;
+                    let df = vec![[0.0; 6]];
+                    let sp = apply_step(&state, &cfg, &layout, &dc, &df);
+                    dc[gi] = -h;
+                    let sm = apply_step(&state, &cfg, &layout, &dc, &df);
+                    let rp = corner_residual(&sp, &cfg, &meas.board, o, k).unwrap();
+                    let rm = corner_residual(&sm, &cfg, &meas.board, o, k).unwrap();
+                    for row in 0..2 {
+                        let fd = (rp[row] - rm[row]) / (2.0 * h);
+                        let an = cj.jc[row][a];
+                        let tol = JAC_REL_TOL * (1.0 + an.abs().max(fd.abs()));
+                        assert!(
+                            (fd - an).abs() <= tol,
+                            "cam {} param {gi} row {row}: analytic={an} fd={fd} tol={tol:e}",
+                            o.camera
+                        );
+                    }
+                }
+                // frame block
+                for a in 0..6 {
+                    let h = 1e-6;
+                    let dc = vec![0.0; layout.n];
+                    let mut df = vec![[0.0; 6]];
+                    df[0][a] = h;
+                    let sp = apply_step(&state, &cfg, &layout, &dc, &df);
+                    df[0][a] = -h;
+                    let sm = apply_step(&state, &cfg, &layout, &dc, &df);
+                    let rp = corner_residual(&sp, &cfg, &meas.board, o, k).unwrap();
+                    let rm = corner_residual(&sm, &cfg, &meas.board, o, k).unwrap();
+                    for row in 0..2 {
+                        let fd = (rp[row] - rm[row]) / (2.0 * h);
+                        let an = cj.jf[row][a];
+                        let tol = JAC_REL_TOL * (1.0 + an.abs().max(fd.abs()));
+                        assert!(
+                            (fd - an).abs() <= tol,
+                            "frame param {a} row {row}: analytic={an} fd={fd} tol={tol:e}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn prior_jacobian_matches_central_differences() {
+        let (state, _, mut cfg) = test_state();
+        cfg.extrinsic_priors[1] = Some(ExtrinsicPrior {
+            nominal: Rt {
+                r: [0.0; 3],
+                t: [-0.12, 0.0, 0.0],
+            },
+            sigma_rot_rad: 0.01,
+            sigma_centre_m: 0.002,
+        });
+        let layout = Layout::new(&state, &cfg);
+        let rows = prior_rows(&state, &cfg, &layout);
+        assert_eq!(rows.len(), 6);
+        let o = layout.ext_offset[1].unwrap();
+        for b in 0..6 {
+            let h = 1e-7;
+            let mut dc = vec![0.0; layout.n];
+            dc[o + b] = h;
+            let rp = prior_rows(&apply_step(&state, &cfg, &layout, &dc, &[[0.0; 6]]), &cfg, &layout);
+            dc[o + b] = -h;
+            let rm = prior_rows(&apply_step(&state, &cfg, &layout, &dc, &[[0.0; 6]]), &cfg, &layout);
+            for (i, row) in rows.iter().enumerate() {
+                let fd = (rp[i].r - rm[i].r) / (2.0 * h);
+                let an: f64 = row.j.iter().filter(|(k, _)| *k == o + b).map(|(_, v)| v).sum();
+                let tol = JAC_REL_TOL * (1.0 + an.abs().max(fd.abs()));
+                assert!((fd - an).abs() <= tol, "row {i} col {b}: analytic={an} fd={fd} tol={tol:e}");
+            }
+        }
+    }
+}

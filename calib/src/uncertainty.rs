@@ -1,0 +1,268 @@
+//! Projection uncertainty from the solution covariance, like `mrcal.projection_uncertainty`
+//! (worst-direction σ, at infinity).
+//!
+//! Covariance: `σ² (JᵀJ)⁻¹` with σ² the residual noise variance. The camera block of the
+//! inverse is `S⁻¹`, the inverse of the Schur complement the solver already forms; the board
+//! poses enter through the same elimination. A direction `v` of camera c is mapped the way
+//! mrcal does it: to the rig, through every board frame and back with the *perturbed* board
+//! poses averaged (a perturbation of the intrinsics that all boards absorb by rotating is not
+//! an uncertainty of where a world point lands), then through the perturbed extrinsics and
+//! intrinsics. `Σ_q = A S⁻¹ Aᵀ + Σ_f J_f V_f⁻¹ J_fᵀ`, `A = J_c − Σ_f J_f V_f⁻¹ W_fᵀ`.
+
+use glam::{DMat3, DVec3};
+use serde::Serialize;
+
+use crate::calibration::fit::Fit;
+use crate::problem::geometry::{rot, rotate_jac};
+use crate::problem::{self, Config, Layout};
+use crate::solve::{self, dense};
+
+/// Above this camera-block size the board-pose terms are left out (they make `A` dense: the
+/// cost per query grows as n²); the σ is then the marginal of the camera parameters alone,
+/// which is larger (conservative) by the part the boards would absorb.
+pub const FULL_PROPAGATION_MAX_N: usize = 400;
+
+/// Grid width for the uncertainty and coverage maps (mrcal's tools use 16 for uncertainty).
+pub const UNCERTAINTY_GRID_WIDTH: usize = 16;
+
+/// The solution covariance in Schur form.
+pub struct Covariance {
+    pub sigma2: f64,
+    pub layout: Layout,
+    pub cfg: Config,
+    /// `(JᵀJ)⁻¹` camera block (n × n), zero for locked parameters.
+    pub s_inv: Vec<f64>,
+    pub vinv: Vec<[f64; 36]>,
+    pub w: Vec<Vec<f64>>,
+    pub local: Vec<([usize; problem::MAX_LOCAL], usize)>,
+    pub frames_obs: Vec<Vec<usize>>,
+}
+
+/// Builds the covariance at a fit's solution; `None` if `JᵀJ` is singular there.
+pub fn covariance(fit: &Fit) -> Option<Covariance> {
+    let mut cfg = fit.cfg.clone();
+    cfg.huber_px = None;
+    let normal = problem::linearize(&fit.state, &cfg, &fit.meas);
+    let fo = solve::frames_obs(&fit.meas, fit.state.rt_rig_from_board.len());
+    let red = solve::reduce(&normal, &cfg, &fo, 0.0)?;
+    let n = normal.layout.n;
+    let mut s = red.s;
+    for i in 0..n {
+        if !normal.layout.free[i] {
+            for j in 0..n {
+                s[i * n + j] = 0.0;
+                s[j * n + i] = 0.0;
+            }
+            s[i * n + i] = 1.0;
+        }
+    }
+    dense::cholesky_in_place(&mut s, n).ok()?;
+    let mut s_inv = dense::cholesky_inverse(&s, n);
+    for i in 0..n {
+        if !normal.layout.free[i] {
+            s_inv[i * n + i] = 0.0;
+        }
+    }
+    Some(Covariance {
+        sigma2: fit.sigma2(),
+        layout: normal.layout,
+        cfg,
+        s_inv,
+        vinv: red.vinv,
+        w: normal.w,
+        local: normal.local,
+        frames_obs: fo,
+    })
+}
+
+/// Worst-direction σ (px) of projecting direction `v_in_cam` (unit) of camera `c`.
+pub fn projection_sigma(fit: &Fit, cov: &Covariance, c: usize, v_in_cam: DVec3) -> f64 {
+    let st = &fit.state;
+    let g = cov.cfg.intrinsics_group[c];
+    let lens = &st.lenses[g];
+    let Some(pr) = lens.project_jac(v_in_cam.to_array()) else {
+        return f64::NAN;
+    };
+    let n = cov.layout.n;
+    let rc = rot(st.rt_cam_from_rig[c].r);
+    let p_ref = rc.transpose() * v_in_cam;
+    let mut a = vec![[0.0; 2]; n];
+    let ng = cov.layout.group_len[g];
+    for row in 0..2 {
+        for i in 0..ng {
+            a[cov.layout.group_offset[g] + i][row] = pr.dq_dparams[row][i];
+        }
+    }
+    if let Some(o) = cov.layout.ext_offset[c] {
+        let (_, d) = rotate_jac(st.rt_cam_from_rig[c].r, &rc, p_ref);
+        for row in 0..2 {
+            let dr = d.transpose() * DVec3::from(pr.dq_dp[row]);
+            for k in 0..3 {
+                a[o + k][row] = dr[k];
+            }
+        }
+    }
+    let mut frame_term = [0.0; 3];
+    let nf = st.rt_rig_from_board.len();
+    if cov.cfg.optimize_frames && n <= FULL_PROPAGATION_MAX_N && nf > 0 {
+        let inv_n = 1.0 / nf as f64;
+        for f in 0..nf {
+            let rf: DMat3 = rot(st.rt_rig_from_board[f].r);
+            let x_f = rf.transpose() * p_ref;
+            let (_, d) = rotate_jac(st.rt_rig_from_board[f].r, &rf, x_f);
+            // J_f rows (rotation part only; translation has no effect at infinity).
+            let mut jf = [[0.0; 6]; 2];
+            for (row, jrow) in jf.iter_mut().enumerate() {
+                let dq_dref = rc.transpose() * DVec3::from(pr.dq_dp[row]);
+                let dr = d.transpose() * dq_dref * inv_n;
+                jrow[..3].copy_from_slice(&dr.to_array());
+            }
+            let vinv = &cov.vinv[f];
+            // u = V⁻¹ J_fᵀ (6 × 2)
+            let mut u = [[0.0; 2]; 6];
+            for (i, ui) in u.iter_mut().enumerate() {
+                for (row, uir) in ui.iter_mut().enumerate() {
+                    *uir = (0..6).map(|k| vinv[i * 6 + k] * jf[row][k]).sum();
+                }
+            }
+            // J_f V⁻¹ J_fᵀ
+            for (r1, r2, slot) in [(0, 0, 0), (0, 1, 1), (1, 1, 2)] {
+                frame_term[slot] += (0..6).map(|k| jf[r1][k] * u[k][r2]).sum::<f64>();
+            }
+            for &o in &cov.frames_obs[f] {
+                let (idx, nl) = cov.local[o];
+                let w = &cov.w[o];
+                for aa in 0..nl {
+                    for row in 0..2 {
+                        let s: f64 = (0..6).map(|k| w[aa * 6 + k] * u[k][row]).sum();
+                        a[idx[aa]][row] -= s;
+                    }
+                }
+            }
+        }
+    }
+    let nz: Vec<usize> = (0..n).filter(|&i| a[i] != [0.0, 0.0]).collect();
+    let (mut sxx, mut sxy, mut syy) = (frame_term[0], frame_term[1], frame_term[2]);
+    for &i in &nz {
+        let mut t = [0.0; 2];
+        for &j in &nz {
+            let v = cov.s_inv[i * n + j];
+            t[0] += v * a[j][0];
+            t[1] += v * a[j][1];
+        }
+        sxx += a[i][0] * t[0];
+        sxy += a[i][0] * t[1];
+        syy += a[i][1] * t[1];
+    }
+    let (sxx, sxy, syy) = (sxx * cov.sigma2, sxy * cov.sigma2, syy * cov.sigma2);
+    let half = 0.5 * (sxx + syy);
+    let disc = (0.25 * (sxx - syy).powi(2) + sxy * sxy).sqrt();
+    (half + disc).max(0.0).sqrt()
+}
+
+/// Per-camera uncertainty and coverage maps on a grid.
+#[derive(Clone, Debug, Serialize)]
+pub struct UncertaintyMap {
+    pub grid_width: usize,
+    pub grid_height: usize,
+    /// Pixel coordinates of the grid columns / rows (`linspace(0, W−1)`, like mrcal).
+    pub grid_u: Vec<f64>,
+    pub grid_v: Vec<f64>,
+    /// Worst-direction σ at infinity (px), `[row][col]`; `null` where unprojection fails.
+    pub sigma_px: Vec<Vec<Option<f64>>>,
+    /// Observed (inlier) corners nearest to each grid point, `[row][col]`.
+    pub coverage: Vec<Vec<u32>>,
+    pub sigma_center_px: f64,
+    pub sigma_worst_px: f64,
+    /// Worst σ over cells with observed corners.
+    pub sigma_worst_observed_px: f64,
+    /// Median σ over cells without corners (NaN when every cell is covered).
+    pub sigma_median_unobserved_px: f64,
+}
+
+fn finite_max(it: impl Iterator<Item = f64>) -> f64 {
+    it.filter(|v| v.is_finite()).fold(f64::NAN, |a, b| if a.is_nan() || b > a { b } else { a })
+}
+
+/// Computes the map for camera `c`.
+pub fn uncertainty_map(fit: &Fit, cov: &Covariance, c: usize, width: u32, height: u32) -> UncertaintyMap {
+    let gw = UNCERTAINTY_GRID_WIDTH;
+    let gh = ((height as f64 / width as f64 * gw as f64).round() as usize).max(2);
+    let lin = |n: usize, hi: f64| -> Vec<f64> {
+        (0..n).map(|i| hi * i as f64 / (n - 1) as f64).collect()
+    };
+    let gu = lin(gw, width as f64 - 1.0);
+    let gv = lin(gh, height as f64 - 1.0);
+    let lens = &fit.state.lenses[cov.cfg.intrinsics_group[c]];
+    let sigma_at = |q: [f64; 2]| -> Option<f64> {
+        let v = crate::seed::unproject_for_seed(lens, q)?;
+        let s = projection_sigma(fit, cov, c, v.normalize());
+        s.is_finite().then_some(s)
+    };
+    let sigma: Vec<Vec<Option<f64>>> = gv
+        .iter()
+        .map(|&v| gu.iter().map(|&u| sigma_at([u, v])).collect())
+        .collect();
+    let mut coverage = vec![vec![0u32; gw]; gh];
+    let (du, dv) = (gu[1] - gu[0], gv[1] - gv[0]);
+    for o in fit.meas.obs.iter().filter(|o| o.camera == c) {
+        for (k, &(_, q)) in o.points.iter().enumerate() {
+            if !o.inlier[k] {
+                continue;
+            }
+            let i = ((q[0] / du).round().max(0.0) as usize).min(gw - 1);
+            let j = ((q[1] / dv).round().max(0.0) as usize).min(gh - 1);
+            coverage[j][i] += 1;
+        }
+    }
+    let center = sigma_at([(width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0]).unwrap_or(f64::NAN);
+    let all = sigma.iter().flatten().map(|s| s.unwrap_or(f64::NAN));
+    let worst = finite_max(all);
+    let worst_obs = finite_max(
+        sigma
+            .iter()
+            .flatten()
+            .zip(coverage.iter().flatten())
+            .filter(|(_, &n)| n > 0)
+            .map(|(s, _)| s.unwrap_or(f64::NAN)),
+    );
+    let mut unobs: Vec<f64> = sigma
+        .iter()
+        .flatten()
+        .zip(coverage.iter().flatten())
+        .filter(|(_, &n)| n == 0)
+        .filter_map(|(s, _)| *s)
+        .collect();
+    unobs.sort_by(|a, b| a.total_cmp(b));
+    let med_unobs = if unobs.is_empty() {
+        f64::NAN
+    } else {
+        unobs[unobs.len() / 2]
+    };
+    UncertaintyMap {
+        grid_width: gw,
+        grid_height: gh,
+        grid_u: gu,
+        grid_v: gv,
+        sigma_px: sigma,
+        coverage,
+        sigma_center_px: center,
+        sigma_worst_px: worst,
+        sigma_worst_observed_px: worst_obs,
+        sigma_median_unobserved_px: med_unobs,
+    }
+}
+
+/// Relative σ of each intrinsics group's fx (σ_fx / fx).
+pub fn focal_rel_sigma(fit: &Fit, cov: &Covariance) -> Vec<f64> {
+    let n = cov.layout.n;
+    fit.state
+        .lenses
+        .iter()
+        .enumerate()
+        .map(|(g, l)| {
+            let i = cov.layout.group_offset[g];
+            (cov.s_inv[i * n + i] * cov.sigma2).sqrt() / l.params[0].abs()
+        })
+        .collect()
+}
