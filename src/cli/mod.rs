@@ -2,6 +2,9 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_calib;
+mod calibrate;
+
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
 #[derive(Parser, Debug)]
 #[command(name = "parallax", version, about, long_about = None)]
@@ -18,11 +21,25 @@ pub struct Cli {
 pub enum Command {
     /// Print the lens models Parallax knows, with their parameters.
     LensModels,
+    /// Calibrate cameras from board observations (FORMAT.md JSON).
+    Calibrate(calibrate::CalibrateArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+/// `parallax bench …`
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Calibration: our solver vs mrcal's recipe, scaling, trade curves.
+    Calib(bench_calib::BenchCalibArgs),
 }
 
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Calibrate(a) => calibrate::run(a),
+        Command::Bench(BenchCommand::Calib(a)) => bench_calib::run(a),
         Command::LensModels => {
             for kind in parallax_calib::LensModelKind::ALL {
                 println!("{:<26} {}", kind.mrcal_name(), kind.param_names().join(" "));
