@@ -27,8 +27,36 @@ pub const CV_REL_MARGIN: f64 = 0.005;
 /// Paired standard errors a simpler model may be behind the best.
 pub const CV_SE_FACTOR: f64 = 1.0;
 
+/// A candidate that had to reject more corners than the least-rejecting one by more than
+/// this many (or [`OUTLIER_EXCESS_FRAC`] of the corners) does not fit the data: it is not
+/// "within noise" whatever its held-out error.
+pub const OUTLIER_EXCESS_ABS: usize = 5;
+pub const OUTLIER_EXCESS_FRAC: f64 = 0.002;
+
 /// Iterations for a fold's warm-started refit (it starts at the full-data optimum).
 const FOLD_MAX_ITERATIONS: usize = 30;
+
+/// A held-out corner's squared error is capped at this residual (px): a corner further off
+/// is an unambiguous miss, and one miss (or a point outside the trained model's valid
+/// region) must not outweigh a frame of good corners.
+pub const HELDOUT_CAP_PX: f64 = 10.0;
+
+/// Σ min(|r|², cap²) over the views' points at `pose` (failed projections count as cap²).
+fn heldout_sse(board: &crate::dataset::Board, warp: [f64; 2], views: &[PoseView], pose: &parallax_core::Rt) -> f64 {
+    let cap2 = HELDOUT_CAP_PX * HELDOUT_CAP_PX;
+    let mut s = 0.0;
+    for v in views {
+        let cb = v.cam_from_rig.compose(pose);
+        for &(j, q) in &v.points {
+            let p = cb.transform(glam::DVec3::from(board.point(j, warp)));
+            s += match v.lens.project(p.to_array()) {
+                Some(u) => ((u[0] - q[0]).powi(2) + (u[1] - q[1]).powi(2)).min(cap2),
+                None => cap2,
+            };
+        }
+    }
+    s
+}
 
 /// One candidate's cross-validation result.
 #[derive(Clone, Debug, Serialize)]
@@ -125,14 +153,15 @@ pub fn cross_validate(fit: &Fit, score_mask: &[Vec<bool>], folds: usize, lm: &Lm
             if n == 0 {
                 continue;
             }
-            let (_, rms) = seed::refine_board_pose(
+            let (pose, _) = seed::refine_board_pose(
                 &fit.meas.board,
                 trained.warp,
                 &views,
                 fit.state.rt_rig_from_board[f],
             );
-            per_frame[f] = rms * rms;
-            sse += rms * rms * (2 * n) as f64;
+            let s = heldout_sse(&fit.meas.board, trained.warp, &views, &pose);
+            per_frame[f] = s / (2 * n) as f64;
+            sse += s;
             cnt += 2 * n;
         }
     }
@@ -142,7 +171,9 @@ pub fn cross_validate(fit: &Fit, score_mask: &[Vec<bool>], folds: usize, lm: &Lm
 
 /// Picks the simplest candidate within noise of the best; fills the comparison fields.
 /// Returns the chosen index.
-pub fn choose(results: &mut [CvResult], kinds: &[LensModelKind]) -> usize {
+pub fn choose(results: &mut [CvResult], kinds: &[LensModelKind], n_corners: usize) -> usize {
+    let min_out = results.iter().map(|r| r.n_outliers).min().unwrap_or(0);
+    let max_out = min_out + OUTLIER_EXCESS_ABS.max((OUTLIER_EXCESS_FRAC * n_corners as f64) as usize);
     let best = (0..results.len())
         .filter(|&i| results[i].heldout_rms_px.is_finite())
         .min_by(|&a, &b| results[a].heldout_rms_px.total_cmp(&results[b].heldout_rms_px))
@@ -163,6 +194,7 @@ pub fn choose(results: &mut [CvResult], kinds: &[LensModelKind]) -> usize {
         results[i].delta_mse_vs_best = mean;
         results[i].delta_mse_se = se;
         results[i].within_noise = results[i].heldout_rms_px.is_finite()
+            && results[i].n_outliers <= max_out
             && mean <= (CV_SE_FACTOR * se).max(CV_REL_MARGIN * best_mse);
     }
     let chosen = (0..results.len())

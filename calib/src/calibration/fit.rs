@@ -48,6 +48,10 @@ const MAX_OUTLIER_PASSES: usize = 6;
 /// Likelihood-ratio threshold for keeping the 2-parameter board warp: χ²(2) at 1 − 1e-3.
 const WARP_CHI2_2: f64 = 13.815510557964274;
 
+/// The warp is only tried with at least this many frames: with fewer, a bowed board and
+/// lens distortion are confounded (ext_3frames "finds" a 0.25 mm bow that is not there).
+const MIN_FRAMES_FOR_WARP: usize = 10;
+
 /// σ of the weak prior on the rational denominator terms k4..k6 (OPENCV8/12). Negligible
 /// against the data (~10⁴ corners constrain them to ~1e-3) but it keeps the normal
 /// equations definite when the data cannot separate numerator from denominator.
@@ -559,7 +563,9 @@ pub fn fit_model(
     // Board warp.
     let mut warp_used = false;
     let mut warp_chi2 = None;
-    if opts.warp != WarpMode::Off {
+    if opts.warp == WarpMode::On
+        || (opts.warp == WarpMode::Auto && state.rt_rig_from_board.len() >= MIN_FRAMES_FOR_WARP)
+    {
         let mut cw = cfg.clone();
         cw.optimize_warp = true;
         let sw = stage("warp", &state, &cw, &meas, &lm, &mut stages);
@@ -584,6 +590,20 @@ pub fn fit_model(
             warp_used = true;
             state = sw;
             cfg = cw;
+            if opts.outlier_rejection {
+                // Corners rejected under the flat-board model may be fine with the warp.
+                for pass in 0..opts.max_outlier_passes.min(MAX_OUTLIER_PASSES) {
+                    let before: Vec<Vec<bool>> = meas.obs.iter().map(|o| o.inlier.clone()).collect();
+                    let (n, p) = reject_outliers(&state, &cfg, &mut meas);
+                    n_outliers = n;
+                    protected = p;
+                    let changed = meas.obs.iter().zip(&before).any(|(o, b)| o.inlier != *b);
+                    if !changed {
+                        break;
+                    }
+                    state = stage(&format!("warp_outlier_pass{}", pass + 1), &state, &cfg, &meas, &lm, &mut stages);
+                }
+            }
         }
     }
     Fit {

@@ -296,7 +296,7 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
                 }
             })
             .collect();
-        let c = model_select::choose(&mut results, &kinds);
+        let c = model_select::choose(&mut results, &kinds, ds.num_corners());
         (
             c,
             Selection {
