@@ -52,10 +52,15 @@ const WARP_CHI2_2: f64 = 13.815510557964274;
 /// lens distortion are confounded (ext_3frames "finds" a 0.25 mm bow that is not there).
 const MIN_FRAMES_FOR_WARP: usize = 10;
 
+/// Relative cost change that ends the intermediate (pre-final) stages.
+const INTERMEDIATE_COST_RTOL: f64 = 1e-5;
+
 /// σ of the weak prior on the rational denominator terms k4..k6 (OPENCV8/12). Negligible
-/// against the data (~10⁴ corners constrain them to ~1e-3) but it keeps the normal
-/// equations definite when the data cannot separate numerator from denominator.
-const RATIONAL_PRIOR_SIGMA: f64 = 1.0;
+/// against well-constrained data (hugedistortion's k4 = 0.7 is pinned by its corners to
+/// ~1e-3, so the bias is < 1e-6) but it stops the drift along the 0/0 valley where the data
+/// cannot separate numerator from denominator (array8_4x2 camera 4 drifted to k1 ≈ k4 ≈ −1.2
+/// with σ = 1).
+const RATIONAL_PRIOR_SIGMA: f64 = 0.1;
 
 /// The stronger prior used when a fit lands on the 0/0 degeneracy (see [`rational_ok`]).
 const RATIONAL_GUARD_SIGMA: f64 = 0.05;
@@ -181,6 +186,8 @@ pub struct Presolved {
     pub reseeded_views: Vec<usize>,
     pub seed_kind: LensModelKind,
     pub prior_pixel_sigma: f64,
+    /// The dataset states its noise (then priors use it as is).
+    pub noise_given: bool,
     pub seconds: f64,
 }
 
@@ -330,7 +337,7 @@ pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
     let mut stages = Vec::new();
     let lm = LmOptions {
         max_iterations: opts.lm.max_iterations.min(50),
-        cost_rtol: 1e-6,
+        cost_rtol: INTERMEDIATE_COST_RTOL,
         ..opts.lm.clone()
     };
     state = stage("presolve_geometry", &state, &cfg, &meas, &lm, &mut stages);
@@ -350,8 +357,8 @@ pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
         reseeded.extend(again);
     }
     let prior_pixel_sigma = match ds.noise_px_stdev {
-        Some(s) if s > 0.0 => s,
-        _ => robust_sigma(&state, &cfg, &meas),
+        Some(s) => s,
+        None => robust_sigma(&state, &cfg, &meas),
     }
     .max(MIN_PRIOR_PIXEL_SIGMA);
     Presolved {
@@ -361,6 +368,7 @@ pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
         reseeded_views: reseeded,
         seed_kind,
         prior_pixel_sigma,
+        noise_given: ds.noise_px_stdev.is_some(),
         seconds: t0.elapsed().as_secs_f64(),
     }
 }
@@ -456,6 +464,72 @@ fn reject_outliers(state: &State, cfg: &Config, meas: &mut Measurements) -> (usi
     (n, protected)
 }
 
+/// Rejection passes to a stable inlier set (each re-solves), or one plain solve when
+/// rejection is off. Returns (rejected corners, protected views).
+fn outlier_passes(
+    state: &mut State,
+    cfg: &Config,
+    meas: &mut Measurements,
+    opts: &CalibrateOptions,
+    lm: &LmOptions,
+    stages: &mut Vec<StageReport>,
+    label: &str,
+) -> (usize, Vec<usize>) {
+    if !opts.outlier_rejection {
+        *state = stage(&format!("{label}_plain"), state, cfg, meas, lm, stages);
+        return (0, Vec::new());
+    }
+    let (mut n_out, mut protected) = (0, Vec::new());
+    for pass in 0..opts.max_outlier_passes.min(MAX_OUTLIER_PASSES).max(1) {
+        let before: Vec<Vec<bool>> = meas.obs.iter().map(|o| o.inlier.clone()).collect();
+        let (n, p) = reject_outliers(state, cfg, meas);
+        n_out = n;
+        if !p.is_empty() {
+            // Views that would lose most corners are wrong as a whole: re-seed them.
+            let _ = reseed_bad_views(state, cfg, meas);
+        }
+        protected = p;
+        let changed = meas.obs.iter().zip(&before).any(|(o, b)| o.inlier != *b);
+        *state = stage(&format!("{label}_outlier_pass{}", pass + 1), state, cfg, meas, lm, stages);
+        if !changed {
+            break;
+        }
+    }
+    (n_out, protected)
+}
+
+/// If a rational lens sits on the 0/0 degeneracy, restarts it from `expanded` under the
+/// stronger prior (robust solve). Returns whether it fired.
+fn guard_rational(
+    state: &mut State,
+    cfg: &mut Config,
+    meas: &Measurements,
+    expanded: &State,
+    lm: &LmOptions,
+    stages: &mut Vec<StageReport>,
+) -> bool {
+    let r2 = max_r2_per_group(state, cfg, meas);
+    let bad: Vec<usize> = (0..state.lenses.len())
+        .filter(|&g| !rational_ok(&state.lenses[g], r2[g]))
+        .collect();
+    if bad.is_empty() {
+        return false;
+    }
+    for p in cfg.intrinsic_priors.iter_mut() {
+        if bad.contains(&p.group) {
+            p.sigma = RATIONAL_GUARD_SIGMA;
+        }
+    }
+    // Distortion near zero is always inside the valid region: restart the bad lenses there.
+    for &g in &bad {
+        state.lenses[g] = expanded.lenses[g].clone();
+    }
+    let mut c = cfg.clone();
+    c.huber_px = Some(PRESOLVE_HUBER_PX);
+    *state = stage("rational_guard_robust", state, &c, meas, lm, stages);
+    true
+}
+
 /// Fits `kind` starting from a pre-solve.
 pub fn fit_model(
     ds: &Dataset,
@@ -464,7 +538,7 @@ pub fn fit_model(
     opts: &CalibrateOptions,
 ) -> Fit {
     let t0 = Instant::now();
-    let mut stages = Vec::new();
+    let mut stages = pre.stages.clone();
     let mut meas = pre.meas.clone();
     let mut state = pre.state.clone();
     state.lenses = state.lenses.iter().map(|l| expand_lens(l, kind)).collect();
@@ -490,6 +564,12 @@ pub fn fit_model(
         })
         .collect();
     let lm = opts.lm.clone();
+    // Intermediate stages only need to get close; the final plain least-squares passes run
+    // to `opts.lm.cost_rtol`.
+    let lm_rough = LmOptions {
+        cost_rtol: INTERMEDIATE_COST_RTOL.max(opts.lm.cost_rtol),
+        ..opts.lm.clone()
+    };
     if kind != pre.seed_kind && kind.num_params() > 4 && dist_free {
         // Intrinsics only, poses held: moves the new distortion terms to where the data
         // puts them before anything else can drift.
@@ -498,67 +578,26 @@ pub fn fit_model(
         c.optimize_extrinsics = false;
         c.optimize_frames = false;
         c.huber_px = Some(PRESOLVE_HUBER_PX);
-        state = stage("expand_intrinsics", &state, &c, &meas, &lm, &mut stages);
+        state = stage("expand_intrinsics", &state, &c, &meas, &lm_rough, &mut stages);
     }
+    let expanded = state.clone();
     cfg.free_intrinsics = free_for(core_free, dist_free);
     cfg.optimize_extrinsics = !opts.lock_extrinsics;
-    if opts.outlier_rejection {
-        cfg.huber_px = Some(PRESOLVE_HUBER_PX);
-        state = stage("full_robust", &state, &cfg, &meas, &lm, &mut stages);
+    cfg.huber_px = Some(PRESOLVE_HUBER_PX);
+    state = stage("full_robust", &state, &cfg, &meas, &lm_rough, &mut stages);
+    if !pre.noise_given {
+        cfg.prior_pixel_sigma = robust_sigma(&state, &cfg, &meas).max(MIN_PRIOR_PIXEL_SIGMA);
+    }
+    let mut rational_guarded = false;
+    if guard_rational(&mut state, &mut cfg, &meas, &expanded, &lm_rough, &mut stages) {
+        rational_guarded = true;
     }
     cfg.huber_px = None;
-    let mut n_outliers = 0;
-    let mut protected = Vec::new();
-    if opts.outlier_rejection {
-        for pass in 0..opts.max_outlier_passes.min(MAX_OUTLIER_PASSES) {
-            let before: Vec<Vec<bool>> = meas.obs.iter().map(|o| o.inlier.clone()).collect();
-            let (n, p) = reject_outliers(&state, &cfg, &mut meas);
-            n_outliers = n;
-            if !p.is_empty() {
-                // Views that would lose most corners are wrong as a whole: re-seed them.
-                let _ = reseed_bad_views(&mut state, &cfg, &meas);
-            }
-            protected = p;
-            let changed = meas
-                .obs
-                .iter()
-                .zip(&before)
-                .any(|(o, b)| o.inlier != *b);
-            state = stage(
-                &format!("full_outlier_pass{}", pass + 1),
-                &state,
-                &cfg,
-                &meas,
-                &lm,
-                &mut stages,
-            );
-            if !changed {
-                break;
-            }
-        }
-    } else {
-        state = stage("full", &state, &cfg, &meas, &lm, &mut stages);
-    }
-    // Guard the rational terms.
-    let mut rational_guarded = false;
-    let r2 = max_r2_per_group(&state, &cfg, &meas);
-    if state
-        .lenses
-        .iter()
-        .zip(&r2)
-        .any(|(l, &r)| !rational_ok(l, r))
-    {
+    let (mut n_outliers, mut protected) = outlier_passes(&mut state, &cfg, &mut meas, opts, &lm, &mut stages, "full");
+    if guard_rational(&mut state, &mut cfg, &meas, &expanded, &lm_rough, &mut stages) {
         rational_guarded = true;
-        for p in cfg.intrinsic_priors.iter_mut() {
-            p.sigma = RATIONAL_GUARD_SIGMA;
-        }
-        let mut restart = state.clone();
-        for l in restart.lenses.iter_mut() {
-            for &i in rational_indices(kind) {
-                l.params[i] = 0.0;
-            }
-        }
-        state = stage("full_rational_guard", &restart, &cfg, &meas, &lm, &mut stages);
+        cfg.huber_px = None;
+        (n_outliers, protected) = outlier_passes(&mut state, &cfg, &mut meas, opts, &lm, &mut stages, "guarded");
     }
     // Board warp.
     let mut warp_used = false;
@@ -590,20 +629,8 @@ pub fn fit_model(
             warp_used = true;
             state = sw;
             cfg = cw;
-            if opts.outlier_rejection {
-                // Corners rejected under the flat-board model may be fine with the warp.
-                for pass in 0..opts.max_outlier_passes.min(MAX_OUTLIER_PASSES) {
-                    let before: Vec<Vec<bool>> = meas.obs.iter().map(|o| o.inlier.clone()).collect();
-                    let (n, p) = reject_outliers(&state, &cfg, &mut meas);
-                    n_outliers = n;
-                    protected = p;
-                    let changed = meas.obs.iter().zip(&before).any(|(o, b)| o.inlier != *b);
-                    if !changed {
-                        break;
-                    }
-                    state = stage(&format!("warp_outlier_pass{}", pass + 1), &state, &cfg, &meas, &lm, &mut stages);
-                }
-            }
+            // Corners rejected under the flat-board model may be fine with the warp.
+            (n_outliers, protected) = outlier_passes(&mut state, &cfg, &mut meas, opts, &lm, &mut stages, "warp");
         }
     }
     Fit {

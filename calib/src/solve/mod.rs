@@ -39,9 +39,9 @@ impl Default for LmOptions {
     fn default() -> Self {
         LmOptions {
             max_iterations: 100,
-            // 1e-10 relative: the noise-free dataset needs the optimum to ~1e-5 px, far
-            // below what this leaves (the cost is a sum of squares of ~1e4 terms).
-            cost_rtol: 1e-10,
+            // 1e-8 relative: a remaining cost decrease of 1e-8·χ² means the parameters sit
+            // within ~0.01σ of the optimum (noise-free data: its quantisation floor sets χ²).
+            cost_rtol: 1e-8,
             initial_lambda: 1e-4,
         }
     }
