@@ -134,10 +134,14 @@ fn mrcal_reference(bench_dir: &Path, dataset: &str, lensmodel: &str) -> Option<s
     v["datasets"]
         .as_array()?
         .iter()
-        .find(|d| d["name"] == dataset)?["rows"]
+        .find(|d| d["name"].as_str() == Some(dataset))?["rows"]
         .as_array()?
         .iter()
-        .find(|r| r["solver"] == "mrcal" && r["lensmodel"] == lensmodel && !r["fit"].as_str().unwrap_or("").contains("no-"))
+        .find(|r| {
+            r["solver"] == "mrcal"
+                && r["lensmodel"].as_str() == Some(lensmodel)
+                && !r["fit"].as_str().unwrap_or("").contains("no-")
+        })
         .cloned()
 }
 

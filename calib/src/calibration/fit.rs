@@ -21,6 +21,9 @@ const MISSEED_RMS_FACTOR: f64 = 5.0;
 /// ... and only if its RMS is above this many pixels (noise-level views are never re-seeded).
 const MISSEED_MIN_PX: f64 = 2.0;
 
+/// A re-seeded pose must cut the view's RMS to this fraction to be taken.
+const RESEED_GAIN: f64 = 0.5;
+
 /// Huber threshold (px) during the pre-solves and the first full solve: gross outliers
 /// (±20 px) get linear, not quadratic, influence while 0.3 px noise stays quadratic.
 const PRESOLVE_HUBER_PX: f64 = 2.0;
@@ -51,6 +54,10 @@ const WARP_CHI2_2: f64 = 13.815510557964274;
 /// The warp is only tried with at least this many frames: with fewer, a bowed board and
 /// lens distortion are confounded (ext_3frames "finds" a 0.25 mm bow that is not there).
 const MIN_FRAMES_FOR_WARP: usize = 10;
+
+/// Field over which a KB4 seed is fitted to a stereographic pre-solve (rad, ≈ 75°: the
+/// widest field in the benchmark, mono_fisheye's 150° HFOV).
+const KB4_SEED_THETA_MAX_RAD: f64 = 1.3;
 
 /// Relative cost change that ends the intermediate (pre-final) stages.
 const INTERMEDIATE_COST_RTOL: f64 = 1e-5;
@@ -292,7 +299,9 @@ fn reseed_bad_views(state: &mut State, cfg: &Config, meas: &Measurements) -> Vec
             .map(|init| seed::refine_board_pose(&meas.board, state.warp, &views, init))
             .min_by(|a, b| a.1.total_cmp(&b.1));
         if let Some((pose, r)) = best {
-            if r < rms_v[k] {
+            // Refining one view alone always lowers its own RMS a little; only a new basin
+            // (a different pose, not a polish of the same one) counts as a re-seed.
+            if r < RESEED_GAIN * rms_v[k] {
                 state.rt_rig_from_board[o.frame] = pose;
                 out.push(k);
             }
@@ -389,6 +398,12 @@ fn robust_sigma(state: &State, cfg: &Config, meas: &Measurements) -> f64 {
 
 /// Converts a lens to another model: core copied, distortion zero.
 pub fn expand_lens(lens: &Lens, kind: LensModelKind) -> Lens {
+    if kind == LensModelKind::Kb4 && lens.kind == LensModelKind::Stereographic {
+        // KB4's θ_d fitted to the stereographic 2·tan(θ/2) over a 75° field.
+        if let Ok(l) = lens.to_kb4_seed(KB4_SEED_THETA_MAX_RAD) {
+            return l;
+        }
+    }
     let mut params = vec![0.0; kind.num_params()];
     params[..4].copy_from_slice(&lens.params[..4]);
     if lens.kind == kind {
@@ -570,9 +585,11 @@ pub fn fit_model(
         cost_rtol: INTERMEDIATE_COST_RTOL.max(opts.lm.cost_rtol),
         ..opts.lm.clone()
     };
-    if kind != pre.seed_kind && kind.num_params() > 4 && dist_free {
-        // Intrinsics only, poses held: moves the new distortion terms to where the data
-        // puts them before anything else can drift.
+    if kind.is_wide() && kind != pre.seed_kind && kind.num_params() > 4 && dist_free {
+        // Fisheye targets: intrinsics only, poses held, moves the new distortion terms to
+        // where the data puts them first. (Not for the OPENCV family: with poses held at
+        // the biased pre-solve, array8_4x2 then slid into a 2 %-focal local minimum; mrcal's
+        // recipe goes straight to the full solve too.)
         let mut c = cfg.clone();
         c.free_intrinsics = free_for(core_free, true);
         c.optimize_extrinsics = false;
@@ -584,6 +601,18 @@ pub fn fit_model(
     cfg.free_intrinsics = free_for(core_free, dist_free);
     cfg.optimize_extrinsics = !opts.lock_extrinsics;
     cfg.huber_px = Some(PRESOLVE_HUBER_PX);
+    if !rational_indices(kind).is_empty() && dist_free {
+        // Rational terms held at 0 first: the polynomial model gets close to the optimum
+        // before the denominator can wander along the 0/0 valley (without this step
+        // array8_4x2 took 79 iterations into a degenerate local minimum).
+        let mut c = cfg.clone();
+        for f in c.free_intrinsics.iter_mut() {
+            for &i in rational_indices(kind) {
+                f[i] = false;
+            }
+        }
+        state = stage("full_robust_polynomial", &state, &c, &meas, &lm_rough, &mut stages);
+    }
     state = stage("full_robust", &state, &cfg, &meas, &lm_rough, &mut stages);
     if !pre.noise_given {
         cfg.prior_pixel_sigma = robust_sigma(&state, &cfg, &meas).max(MIN_PRIOR_PIXEL_SIGMA);
