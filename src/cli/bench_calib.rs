@@ -129,7 +129,12 @@ fn mrcal_available() -> bool {
 
 /// mrcal's committed row for (dataset, lensmodel) from results.json.
 fn mrcal_reference(bench_dir: &Path, dataset: &str, lensmodel: &str) -> Option<serde_json::Value> {
-    let text = std::fs::read_to_string(bench_dir.join("results.json")).ok()?;
+    // Python's json writes inf/nan as bare `Infinity` / `NaN`, which RFC 8259 lacks.
+    let text = std::fs::read_to_string(bench_dir.join("results.json"))
+        .ok()?
+        .replace("-Infinity", "null")
+        .replace("Infinity", "null")
+        .replace("NaN", "null");
     let v: serde_json::Value = serde_json::from_str(&text).ok()?;
     v["datasets"]
         .as_array()?

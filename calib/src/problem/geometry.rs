@@ -32,6 +32,38 @@ pub fn rotate_jac(r: [f64; 3], rot: &DMat3, v: DVec3) -> (DVec3, DMat3) {
     (rv, d)
 }
 
+/// `R(r)` with `d(R v)/dr` factored per rotation: `d(Rv)/dr = Σ_k v_k G_k` where
+/// `G_k = −R [e_k]× (r rᵀ + (Rᵀ − I)[r]×)/θ²` depends only on r (27 FMAs per point instead of
+/// the 3×3 products of [`rotate_jac`]).
+#[derive(Clone, Copy, Debug)]
+pub struct RotJac {
+    pub r: DMat3,
+    g: [DMat3; 3],
+}
+
+impl RotJac {
+    pub fn new(r: [f64; 3]) -> RotJac {
+        let m = rot(r);
+        let rr = DVec3::from(r);
+        let th2 = rr.length_squared();
+        let e = [DVec3::X, DVec3::Y, DVec3::Z];
+        let g = if th2 < SMALL_ANGLE_RAD * SMALL_ANGLE_RAD {
+            e.map(|ek| -skew(ek))
+        } else {
+            let outer = DMat3::from_cols(rr * rr.x, rr * rr.y, rr * rr.z);
+            let mm = (outer + (m.transpose() - DMat3::IDENTITY) * skew(rr)) * (1.0 / th2);
+            e.map(|ek| -(m * skew(ek) * mm))
+        };
+        RotJac { r: m, g }
+    }
+
+    /// `(R v, d(R v)/dr)`.
+    #[inline]
+    pub fn apply(&self, v: DVec3) -> (DVec3, DMat3) {
+        (self.r * v, self.g[0] * v.x + self.g[1] * v.y + self.g[2] * v.z)
+    }
+}
+
 /// Convenience: rotation matrix of `r`.
 pub fn rot(r: [f64; 3]) -> DMat3 {
     rodrigues_to_matrix(r)
@@ -49,6 +81,8 @@ mod tests {
         let v = DVec3::new(0.3, -1.2, 2.5);
         for r in [[0.1, -0.2, 0.3], [2.5, 0.4, -1.0], [1e-9, 0.0, 2e-9], [0.0; 3]] {
             let (_, d) = rotate_jac(r, &rot(r), v);
+            let (_, d2) = RotJac::new(r).apply(v);
+            assert!((d - d2).to_cols_array().iter().map(|x| x.abs()).fold(0.0, f64::max) < 1e-12, "RotJac {r:?}");
             for k in 0..3 {
                 let h = 1e-6;
                 let mut rp = r;

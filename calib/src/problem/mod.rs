@@ -15,7 +15,7 @@ use parallax_core::Rt;
 
 use crate::dataset::{Board, Dataset};
 use crate::lens::{Lens, MAX_PARAMS};
-use geometry::{rot, rotate_jac};
+use geometry::{rot, rotate_jac, RotJac};
 
 /// Largest local camera block of one observation: intrinsics + extrinsics + warp.
 pub const MAX_LOCAL: usize = MAX_PARAMS + 6 + 2;
@@ -233,15 +233,15 @@ impl Measurements {
 
 /// Precomputed rotation matrices of a state.
 struct Rots {
-    cam: Vec<DMat3>,
-    frame: Vec<DMat3>,
+    cam: Vec<RotJac>,
+    frame: Vec<RotJac>,
 }
 
 impl Rots {
     fn new(s: &State) -> Rots {
         Rots {
-            cam: s.rt_cam_from_rig.iter().map(|rt| rot(rt.r)).collect(),
-            frame: s.rt_rig_from_board.iter().map(|rt| rot(rt.r)).collect(),
+            cam: s.rt_cam_from_rig.iter().map(|rt| RotJac::new(rt.r)).collect(),
+            frame: s.rt_rig_from_board.iter().map(|rt| RotJac::new(rt.r)).collect(),
         }
     }
 }
@@ -282,14 +282,19 @@ fn corner_jac(
     k: usize,
 ) -> Option<CornerJac> {
     let (j, q) = o.points[k];
-    let rf = &rots.frame[o.frame];
-    let rc = &rots.cam[o.camera];
+    let rjf = &rots.frame[o.frame];
+    let rjc = &rots.cam[o.camera];
+    let (rf, rc) = (&rjf.r, &rjc.r);
     let frame = &state.rt_rig_from_board[o.frame];
     let cam = &state.rt_cam_from_rig[o.camera];
     let p_b = DVec3::from(board.point(j, state.warp));
-    let (rp_b, d_rig_drf) = rotate_jac(frame.r, rf, p_b);
+    let (rp_b, d_rig_drf) = rjf.apply(p_b);
     let p_rig = rp_b + DVec3::from(frame.t);
-    let (rp_rig, d_cam_drc) = rotate_jac(cam.r, rc, p_rig);
+    let (rp_rig, d_cam_drc) = if layout.ext_offset[o.camera].is_some() {
+        rjc.apply(p_rig)
+    } else {
+        (*rc * p_rig, DMat3::ZERO)
+    };
     let p_cam = rp_rig + DVec3::from(cam.t);
     let g = cfg.intrinsics_group[o.camera];
     let pr = state.lenses[g].project_jac(p_cam.to_array())?;
@@ -408,8 +413,8 @@ pub fn cost(state: &State, cfg: &Config, meas: &Measurements) -> f64 {
     let rots = Rots::new(state);
     let mut total = 0.0;
     for o in &meas.obs {
-        let rf = &rots.frame[o.frame];
-        let rc = &rots.cam[o.camera];
+        let rf = &rots.frame[o.frame].r;
+        let rc = &rots.cam[o.camera].r;
         let tf = DVec3::from(state.rt_rig_from_board[o.frame].t);
         let tc = DVec3::from(state.rt_cam_from_rig[o.camera].t);
         let lens = &state.lenses[cfg.intrinsics_group[o.camera]];
@@ -484,29 +489,28 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
             let s = cj.r[0] * cj.r[0] + cj.r[1] * cj.r[1];
             let (rho, wgt) = robust(s, cfg.huber_px);
             total += rho;
-            for row in 0..2 {
-                let jc = &cj.jc[row];
-                let jf = &cj.jf[row];
-                for a in 0..nl {
-                    let ja = jc[a] * wgt;
-                    if ja == 0.0 {
-                        continue;
-                    }
-                    gl[a] += ja * cj.r[row];
-                    let urow = &mut ul[a * MAX_LOCAL..a * MAX_LOCAL + nl];
-                    for (b, ub) in urow.iter_mut().enumerate().skip(a) {
-                        *ub += ja * jc[b];
-                    }
-                    for (b, &jfb) in jf.iter().enumerate() {
-                        wl[a * 6 + b] += ja * jfb;
-                    }
+            // Both residual rows at once (one pass over the accumulators); IRLS weight
+            // applied to one factor of each product.
+            let (j0, j1) = (&cj.jc[0], &cj.jc[1]);
+            let (f0, f1) = (&cj.jf[0], &cj.jf[1]);
+            let (r0, r1) = (cj.r[0], cj.r[1]);
+            for a in 0..nl {
+                let (x0, x1) = (j0[a] * wgt, j1[a] * wgt);
+                gl[a] += x0 * r0 + x1 * r1;
+                let urow = &mut ul[a * MAX_LOCAL..a * MAX_LOCAL + nl];
+                for b in a..nl {
+                    urow[b] += x0 * j0[b] + x1 * j1[b];
                 }
-                for a in 0..6 {
-                    let ja = jf[a] * wgt;
-                    gf[a] += ja * cj.r[row];
-                    for b in a..6 {
-                        vf[a * 6 + b] += ja * jf[b];
-                    }
+                let wrow = &mut wl[a * 6..a * 6 + 6];
+                for b in 0..6 {
+                    wrow[b] += x0 * f0[b] + x1 * f1[b];
+                }
+            }
+            for a in 0..6 {
+                let (x0, x1) = (f0[a] * wgt, f1[a] * wgt);
+                gf[a] += x0 * r0 + x1 * r1;
+                for b in a..6 {
+                    vf[a * 6 + b] += x0 * f0[b] + x1 * f1[b];
                 }
             }
         }
