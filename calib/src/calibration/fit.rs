@@ -21,6 +21,10 @@ const MISSEED_RMS_FACTOR: f64 = 5.0;
 /// ... and only if its RMS is above this many pixels (noise-level views are never re-seeded).
 const MISSEED_MIN_PX: f64 = 2.0;
 
+/// The datasheet focal is 3–10 % off (FORMAT.md); a pre-solve that moves it by more than
+/// this is sliding along the focal–distance degeneracy (ext_frontoparallel: f → 62 px).
+const FOCAL_SLIDE_FRAC: f64 = 0.3;
+
 /// A re-seeded pose must cut the view's RMS to this fraction to be taken.
 const RESEED_GAIN: f64 = 0.5;
 
@@ -359,7 +363,22 @@ pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
         .iter()
         .map(|l| vec![!opts.lock_intrinsics_core; l.params.len()])
         .collect();
+    let before_core = state.clone();
     state = stage("presolve_core", &state, &cfg, &meas, &lm, &mut stages);
+    let slid = state.lenses.iter().zip(&before_core.lenses).any(|(a, b)| {
+        (a.params[0] / b.params[0] - 1.0).abs() > FOCAL_SLIDE_FRAC
+            || (a.params[1] / b.params[1] - 1.0).abs() > FOCAL_SLIDE_FRAC
+    });
+    if slid {
+        // The focal slid down the focal–distance degeneracy (fronto-parallel boards):
+        // keep the datasheet focal for the pre-solve, let the full model decide.
+        state = before_core;
+        for f in cfg.free_intrinsics.iter_mut() {
+            f[0] = false;
+            f[1] = false;
+        }
+        state = stage("presolve_core_focal_locked", &state, &cfg, &meas, &lm, &mut stages);
+    }
     let again = reseed_bad_views(&mut state, &cfg, &meas);
     if !again.is_empty() {
         state = stage("presolve_core_reseeded", &state, &cfg, &meas, &lm, &mut stages);

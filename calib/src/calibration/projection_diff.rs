@@ -238,8 +238,11 @@ mod tests {
     use super::*;
     use crate::lens::LensModelKind;
 
-    /// Rotation recovery from exact unit vectors: the fit converges to round-off.
-    const ROT_TOL: f64 = 1e-9;
+    /// Rotation recovery from exact unit vectors. mrcal's objective (2(1 − cos θ))² is
+    /// quartic in the angle at an exact fit, so it pins the rotation only to ~ε^¼ ≈ 1e-4
+    /// rad in the worst case; the Kabsch start does much better. 1e-6 rad ≈ 0.001 px at
+    /// f = 1000.
+    const ROT_TOL: f64 = 1e-6;
 
     #[test]
     fn recovers_a_pure_rotation_and_scores_zero() {
