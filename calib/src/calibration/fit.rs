@@ -63,6 +63,10 @@ const MIN_FRAMES_FOR_WARP: usize = 10;
 /// widest field in the benchmark, mono_fisheye's 150° HFOV).
 const KB4_SEED_THETA_MAX_RAD: f64 = 1.3;
 
+/// The pre-solves only position the poses for the full model (their lens is the wrong
+/// model anyway): stop at a 0.1 % cost change.
+const PRESOLVE_COST_RTOL: f64 = 1e-3;
+
 /// Relative cost change that ends the intermediate (pre-final) stages.
 const INTERMEDIATE_COST_RTOL: f64 = 1e-5;
 
@@ -314,6 +318,19 @@ fn reseed_bad_views(state: &mut State, cfg: &Config, meas: &Measurements) -> Vec
     out
 }
 
+/// [`reseed_bad_views`], kept only when it lowers the joint cost (a view refined alone
+/// can move away from what the other views of its frame say).
+fn reseed_checked(state: &mut State, cfg: &Config, meas: &Measurements) -> Vec<usize> {
+    let before = state.clone();
+    let c0 = problem::cost(state, cfg, meas);
+    let r = reseed_bad_views(state, cfg, meas);
+    if r.is_empty() || problem::cost(state, cfg, meas) >= c0 {
+        *state = before;
+        return Vec::new();
+    }
+    r
+}
+
 /// Seeds and pre-solves (geometry only, then + intrinsics core) with the seed lens.
 pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
     let t0 = Instant::now();
@@ -350,11 +367,11 @@ pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
     let mut stages = Vec::new();
     let lm = LmOptions {
         max_iterations: opts.lm.max_iterations.min(50),
-        cost_rtol: INTERMEDIATE_COST_RTOL,
+        cost_rtol: PRESOLVE_COST_RTOL,
         ..opts.lm.clone()
     };
     state = stage("presolve_geometry", &state, &cfg, &meas, &lm, &mut stages);
-    let mut reseeded = reseed_bad_views(&mut state, &cfg, &meas);
+    let mut reseeded = reseed_checked(&mut state, &cfg, &meas);
     if !reseeded.is_empty() {
         state = stage("presolve_geometry_reseeded", &state, &cfg, &meas, &lm, &mut stages);
     }
@@ -379,7 +396,7 @@ pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
         }
         state = stage("presolve_core_focal_locked", &state, &cfg, &meas, &lm, &mut stages);
     }
-    let again = reseed_bad_views(&mut state, &cfg, &meas);
+    let again = reseed_checked(&mut state, &cfg, &meas);
     if !again.is_empty() {
         state = stage("presolve_core_reseeded", &state, &cfg, &meas, &lm, &mut stages);
         reseeded.extend(again);

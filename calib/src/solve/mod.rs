@@ -42,7 +42,7 @@ impl Default for LmOptions {
             // 1e-8 relative: a remaining cost decrease of 1e-8·χ² means the parameters sit
             // within ~0.01σ of the optimum (noise-free data: its quantisation floor sets χ²).
             cost_rtol: 1e-8,
-            initial_lambda: 1e-4,
+            initial_lambda: 1e-6,
         }
     }
 }
