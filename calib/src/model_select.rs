@@ -10,6 +10,10 @@
 //! frame is within noise of the best — one paired standard error over the held-out frames,
 //! or [`CV_REL_MARGIN`] of the best, whichever is larger.
 
+// Index loops mirror the matrix formulas (rows, columns, parameter blocks);
+// `!(x > 0.0)` deliberately rejects NaN with the non-positive values.
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
 use std::time::Instant;
 
 use serde::Serialize;
@@ -42,7 +46,12 @@ const FOLD_MAX_ITERATIONS: usize = 30;
 pub const HELDOUT_CAP_PX: f64 = 10.0;
 
 /// Σ min(|r|², cap²) over the views' points at `pose` (failed projections count as cap²).
-fn heldout_sse(board: &crate::dataset::Board, warp: [f64; 2], views: &[PoseView], pose: &parallax_core::Rt) -> f64 {
+fn heldout_sse(
+    board: &crate::dataset::Board,
+    warp: [f64; 2],
+    views: &[PoseView],
+    pose: &parallax_core::Rt,
+) -> f64 {
     let cap2 = HELDOUT_CAP_PX * HELDOUT_CAP_PX;
     let mut s = 0.0;
     for v in views {
@@ -81,7 +90,11 @@ pub struct CvResult {
 }
 
 /// Restricts measurements and state to the frames with `keep(f)`; frames renumbered.
-pub fn subset(meas: &Measurements, state: &State, keep: &dyn Fn(usize) -> bool) -> (Measurements, State) {
+pub fn subset(
+    meas: &Measurements,
+    state: &State,
+    keep: &dyn Fn(usize) -> bool,
+) -> (Measurements, State) {
     let nf = state.rt_rig_from_board.len();
     let kept: Vec<usize> = (0..nf).filter(|&f| keep(f)).collect();
     let mut new_of = vec![usize::MAX; nf];
@@ -110,7 +123,12 @@ pub fn subset(meas: &Measurements, state: &State, keep: &dyn Fn(usize) -> bool) 
 
 /// Cross-validates one fit. `score_mask[obs][k]` selects the corners that are scored
 /// (the same for every candidate, so no model gains by rejecting more).
-pub fn cross_validate(fit: &Fit, score_mask: &[Vec<bool>], folds: usize, lm: &LmOptions) -> (f64, Vec<f64>, f64) {
+pub fn cross_validate(
+    fit: &Fit,
+    score_mask: &[Vec<bool>],
+    folds: usize,
+    lm: &LmOptions,
+) -> (f64, Vec<f64>, f64) {
     let t0 = Instant::now();
     let nf = fit.state.rt_rig_from_board.len();
     let folds = folds.clamp(2, nf.max(2));
@@ -173,10 +191,15 @@ pub fn cross_validate(fit: &Fit, score_mask: &[Vec<bool>], folds: usize, lm: &Lm
 /// Returns the chosen index.
 pub fn choose(results: &mut [CvResult], kinds: &[LensModelKind], n_corners: usize) -> usize {
     let min_out = results.iter().map(|r| r.n_outliers).min().unwrap_or(0);
-    let max_out = min_out + OUTLIER_EXCESS_ABS.max((OUTLIER_EXCESS_FRAC * n_corners as f64) as usize);
+    let max_out =
+        min_out + OUTLIER_EXCESS_ABS.max((OUTLIER_EXCESS_FRAC * n_corners as f64) as usize);
     let best = (0..results.len())
         .filter(|&i| results[i].heldout_rms_px.is_finite())
-        .min_by(|&a, &b| results[a].heldout_rms_px.total_cmp(&results[b].heldout_rms_px))
+        .min_by(|&a, &b| {
+            results[a]
+                .heldout_rms_px
+                .total_cmp(&results[b].heldout_rms_px)
+        })
         .unwrap_or(0);
     let best_mse = results[best].heldout_rms_px.powi(2);
     for i in 0..results.len() {

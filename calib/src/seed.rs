@@ -7,6 +7,10 @@
 //! consensus over the shared frames), and each frame's board pose is taken from the camera
 //! that saw it best.
 
+// Index loops mirror the matrix formulas (rows, columns, parameter blocks);
+// `!(x > 0.0)` deliberately rejects NaN with the non-positive values.
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
 use glam::{DMat3, DVec3};
 use parallax_core::Rt;
 
@@ -88,7 +92,11 @@ fn homography(src: &[[f64; 2]], dst: &[[f64; 2]]) -> Option<DMat3> {
             .map(|p| ((p[0] - mx).powi(2) + (p[1] - my).powi(2)).sqrt())
             .sum::<f64>()
             / n;
-        let s = if d > 0.0 { std::f64::consts::SQRT_2 / d } else { 1.0 };
+        let s = if d > 0.0 {
+            std::f64::consts::SQRT_2 / d
+        } else {
+            1.0
+        };
         // T maps p → s(p − m)
         DMat3::from_cols(
             DVec3::new(s, 0.0, 0.0),
@@ -190,11 +198,13 @@ pub fn refine_board_pose(board: &Board, warp: [f64; 2], views: &[PoseView], init
                 let Some(pr) = (if with_jac {
                     v.lens.project_jac(p_cam.to_array())
                 } else {
-                    v.lens.project(p_cam.to_array()).map(|q| crate::lens::Projection {
-                        q,
-                        dq_dp: [[0.0; 3]; 2],
-                        dq_dparams: [[0.0; crate::lens::MAX_PARAMS]; 2],
-                    })
+                    v.lens
+                        .project(p_cam.to_array())
+                        .map(|q| crate::lens::Projection {
+                            q,
+                            dq_dp: [[0.0; 3]; 2],
+                            dq_dparams: [[0.0; crate::lens::MAX_PARAMS]; 2],
+                        })
                 }) else {
                     cost += 1e8;
                     continue;
@@ -262,7 +272,11 @@ pub fn refine_board_pose(board: &Board, warp: [f64; 2], views: &[PoseView], init
 
 /// Seeds `cam_from_board` for one observation through `lens`. Tries the homography pose and
 /// its planar-ambiguity mirror, returning the better refined one and its RMS (px).
-pub fn seed_view_pose(lens: &Lens, board: &Board, points: &[(usize, [f64; 2])]) -> Option<(Rt, f64)> {
+pub fn seed_view_pose(
+    lens: &Lens,
+    board: &Board,
+    points: &[(usize, [f64; 2])],
+) -> Option<(Rt, f64)> {
     let mut src = Vec::new();
     let mut dst = Vec::new();
     for &(j, q) in points {
@@ -350,7 +364,10 @@ fn medoid(cands: &[Rt], scale_m: f64) -> Option<Rt> {
         .iter()
         .map(|c| {
             (
-                cands.iter().map(|o| pose_distance(c, o, scale_m)).sum::<f64>(),
+                cands
+                    .iter()
+                    .map(|o| pose_distance(c, o, scale_m))
+                    .sum::<f64>(),
                 *c,
             )
         })
@@ -468,8 +485,14 @@ mod tests {
         );
         assert!(rms < 1e-6, "rms={rms}");
         for k in 0..3 {
-            assert!((pose.r[k] - truth.r[k]).abs() < POSE_TOL, "{pose:?} vs {truth:?}");
-            assert!((pose.t[k] - truth.t[k]).abs() < POSE_TOL, "{pose:?} vs {truth:?}");
+            assert!(
+                (pose.r[k] - truth.r[k]).abs() < POSE_TOL,
+                "{pose:?} vs {truth:?}"
+            );
+            assert!(
+                (pose.t[k] - truth.t[k]).abs() < POSE_TOL,
+                "{pose:?} vs {truth:?}"
+            );
         }
         // The mirror of the mirror is the pose itself.
         let back = mirror_pose(&mirror_pose(&truth, &board), &board);

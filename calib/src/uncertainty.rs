@@ -9,6 +9,10 @@
 //! an uncertainty of where a world point lands), then through the perturbed extrinsics and
 //! intrinsics. `Σ_q = A S⁻¹ Aᵀ + Σ_f J_f V_f⁻¹ J_fᵀ`, `A = J_c − Σ_f J_f V_f⁻¹ W_fᵀ`.
 
+// Index loops mirror the matrix formulas (rows, columns, parameter blocks);
+// `!(x > 0.0)` deliberately rejects NaN with the non-positive values.
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
 use glam::{DMat3, DVec3};
 use serde::Serialize;
 
@@ -181,11 +185,18 @@ pub struct UncertaintyMap {
 }
 
 fn finite_max(it: impl Iterator<Item = f64>) -> f64 {
-    it.filter(|v| v.is_finite()).fold(f64::NAN, |a, b| if a.is_nan() || b > a { b } else { a })
+    it.filter(|v| v.is_finite())
+        .fold(f64::NAN, |a, b| if a.is_nan() || b > a { b } else { a })
 }
 
 /// Computes the map for camera `c`.
-pub fn uncertainty_map(fit: &Fit, cov: &Covariance, c: usize, width: u32, height: u32) -> UncertaintyMap {
+pub fn uncertainty_map(
+    fit: &Fit,
+    cov: &Covariance,
+    c: usize,
+    width: u32,
+    height: u32,
+) -> UncertaintyMap {
     let gw = UNCERTAINTY_GRID_WIDTH;
     let gh = ((height as f64 / width as f64 * gw as f64).round() as usize).max(2);
     let lin = |n: usize, hi: f64| -> Vec<f64> {
@@ -215,7 +226,8 @@ pub fn uncertainty_map(fit: &Fit, cov: &Covariance, c: usize, width: u32, height
             coverage[j][i] += 1;
         }
     }
-    let center = sigma_at([(width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0]).unwrap_or(f64::NAN);
+    let center =
+        sigma_at([(width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0]).unwrap_or(f64::NAN);
     let all = sigma.iter().flatten().map(|s| s.unwrap_or(f64::NAN));
     let worst = finite_max(all);
     let worst_obs = finite_max(

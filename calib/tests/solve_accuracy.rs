@@ -39,7 +39,10 @@ fn require() -> bool {
 
 fn load(name: &str) -> Option<(Dataset, Truth, PathBuf)> {
     let Some(dir) = bench_dir() else {
-        assert!(!require(), "PARALLAX_REQUIRE_TOOLS=1 but shared/bench/calib/data was not found");
+        assert!(
+            !require(),
+            "PARALLAX_REQUIRE_TOOLS=1 but shared/bench/calib/data was not found"
+        );
         eprintln!("skipping {name}: shared/bench/calib/data not found (set PARALLAX_CALIB_BENCH)");
         return None;
     };
@@ -49,7 +52,7 @@ fn load(name: &str) -> Option<(Dataset, Truth, PathBuf)> {
 }
 
 /// mrcal's row (dataset, fit label) from results.json.
-fn mrcal_row(dir: &PathBuf, name: &str, fit: &str) -> serde_json::Value {
+fn mrcal_row(dir: &std::path::Path, name: &str, fit: &str) -> serde_json::Value {
     let text = std::fs::read_to_string(dir.join("results.json"))
         .unwrap()
         .replace("-Infinity", "null")
@@ -86,18 +89,32 @@ fn check_diff(name: &str, s: &Score, mrcal: &serde_json::Value) {
     let m = mrcal["diff_fit_worst_observed_px"].as_f64().unwrap();
     let tol = DIFF_REL * m + DIFF_ABS_PX;
     let ours = s.diff_fit_worst_observed_px;
-    assert!(ours <= tol, "{name}: diff_fit_worst_observed ours={ours:.4} mrcal={m:.4} tol={tol:.4}");
+    assert!(
+        ours <= tol,
+        "{name}: diff_fit_worst_observed ours={ours:.4} mrcal={m:.4} tol={tol:.4}"
+    );
 }
 
 fn check_rig(name: &str, s: &Score, mrcal: &serde_json::Value) {
-    for (key, ours) in [("rot_err_deg", s.rot_err_deg.unwrap()), ("trans_err_mm", s.trans_err_mm.unwrap())] {
+    for (key, ours) in [
+        ("rot_err_deg", s.rot_err_deg.unwrap()),
+        ("trans_err_mm", s.trans_err_mm.unwrap()),
+    ] {
         let m = mrcal[key].as_f64().unwrap();
         let tol = RIG_REL * m;
-        assert!(ours <= tol, "{name}: {key} ours={ours:.5} mrcal={m:.5} tol={tol:.5}");
+        assert!(
+            ours <= tol,
+            "{name}: {key} ours={ours:.5} mrcal={m:.5} tol={tol:.5}"
+        );
     }
 }
 
-fn fixed(name: &str, kind: LensModelKind, fit: &str, warp: WarpMode) -> Option<(Calibration, Score)> {
+fn fixed(
+    name: &str,
+    kind: LensModelKind,
+    fit: &str,
+    warp: WarpMode,
+) -> Option<(Calibration, Score)> {
     let (ds, truth, dir) = load(name)?;
     let cal = solve(&ds, kind, warp, false);
     let s = score(&ds, &truth, &cal.models);
@@ -108,34 +125,62 @@ fn fixed(name: &str, kind: LensModelKind, fit: &str, warp: WarpMode) -> Option<(
 
 #[test]
 fn mono_pinhole_pinhole() {
-    fixed("mono_pinhole", LensModelKind::Pinhole, "PINHOLE", WarpMode::Off);
+    fixed(
+        "mono_pinhole",
+        LensModelKind::Pinhole,
+        "PINHOLE",
+        WarpMode::Off,
+    );
 }
 
 #[test]
 fn mono_opencv8_opencv8() {
-    fixed("mono_opencv8", LensModelKind::OpenCv8, "OPENCV8", WarpMode::Off);
+    fixed(
+        "mono_opencv8",
+        LensModelKind::OpenCv8,
+        "OPENCV8",
+        WarpMode::Off,
+    );
 }
 
 #[test]
 fn mono_fisheye_stereographic() {
-    fixed("mono_fisheye", LensModelKind::Stereographic, "STEREOGRAPHIC", WarpMode::Off);
+    fixed(
+        "mono_fisheye",
+        LensModelKind::Stereographic,
+        "STEREOGRAPHIC",
+        WarpMode::Off,
+    );
 }
 
 #[test]
 fn mono_warp_opencv4_with_warp() {
-    let Some((cal, _)) = fixed("mono_warp", LensModelKind::OpenCv4, "OPENCV4+warp", WarpMode::Auto) else {
+    let Some((cal, _)) = fixed(
+        "mono_warp",
+        LensModelKind::OpenCv4,
+        "OPENCV4+warp",
+        WarpMode::Auto,
+    ) else {
         return;
     };
     // Truth: kx = 1.5 mm, ky = −1.0 mm; 0.1 mm is several σ of a 40-view estimate.
     const WARP_TOL_M: f64 = 1e-4;
     let w = &cal.report.board_warp;
     assert!(w.used, "warp must be kept on mono_warp (χ² = {:?})", w.chi2);
-    assert!((w.kx_m - 0.0015).abs() < WARP_TOL_M && (w.ky_m + 0.001).abs() < WARP_TOL_M, "warp {w:?} tol {WARP_TOL_M}");
+    assert!(
+        (w.kx_m - 0.0015).abs() < WARP_TOL_M && (w.ky_m + 0.001).abs() < WARP_TOL_M,
+        "warp {w:?} tol {WARP_TOL_M}"
+    );
 }
 
 #[test]
 fn mono_outliers_rejects_the_injected_ones() {
-    let Some((cal, _)) = fixed("mono_outliers", LensModelKind::OpenCv8, "OPENCV8", WarpMode::Off) else {
+    let Some((cal, _)) = fixed(
+        "mono_outliers",
+        LensModelKind::OpenCv8,
+        "OPENCV8",
+        WarpMode::Off,
+    ) else {
         return;
     };
     // 39 injected (±20 px uniform per coordinate; ~0.6 % of them land within 5σ and are
@@ -143,22 +188,36 @@ fn mono_outliers_rejects_the_injected_ones() {
     const MIN_REJECTED: usize = 36;
     const MAX_REJECTED: usize = 45;
     let n = cal.report.n_outliers;
-    assert!((MIN_REJECTED..=MAX_REJECTED).contains(&n), "rejected {n}, want {MIN_REJECTED}..={MAX_REJECTED}");
-    assert!(cal.report.protected_views.is_empty(), "no clean view may be emptied: {:?}", cal.report.protected_views);
+    assert!(
+        (MIN_REJECTED..=MAX_REJECTED).contains(&n),
+        "rejected {n}, want {MIN_REJECTED}..={MAX_REJECTED}"
+    );
+    assert!(
+        cal.report.protected_views.is_empty(),
+        "no clean view may be emptied: {:?}",
+        cal.report.protected_views
+    );
 }
 
 #[test]
 fn mono_noisefree_reaches_storage_precision() {
-    let Some((ds, truth, _)) = load("mono_noisefree") else { return };
+    let Some((ds, truth, _)) = load("mono_noisefree") else {
+        return;
+    };
     let cal = solve(&ds, LensModelKind::OpenCv8, WarpMode::Off, false);
     let s = score(&ds, &truth, &cal.models);
     let d = s.diff_fit_worst_observed_px;
-    assert!(d <= NOISEFREE_DIFF_PX, "mono_noisefree: diff obs {d:e} tol {NOISEFREE_DIFF_PX:e}");
+    assert!(
+        d <= NOISEFREE_DIFF_PX,
+        "mono_noisefree: diff obs {d:e} tol {NOISEFREE_DIFF_PX:e}"
+    );
 }
 
 #[test]
 fn array4_opencv8_and_extrinsics() {
-    let Some((ds, truth, dir)) = load("array4_2x2") else { return };
+    let Some((ds, truth, dir)) = load("array4_2x2") else {
+        return;
+    };
     let cal = solve(&ds, LensModelKind::OpenCv8, WarpMode::Off, false);
     let s = score(&ds, &truth, &cal.models);
     let m = mrcal_row(&dir, "array4_2x2", "OPENCV8");
@@ -169,7 +228,9 @@ fn array4_opencv8_and_extrinsics() {
 #[test]
 #[ignore = "8-camera solve: ~10 s in debug; run with --release -- --ignored"]
 fn array8_opencv8_and_extrinsics() {
-    let Some((ds, truth, dir)) = load("array8_4x2") else { return };
+    let Some((ds, truth, dir)) = load("array8_4x2") else {
+        return;
+    };
     let cal = solve(&ds, LensModelKind::OpenCv8, WarpMode::Off, false);
     let s = score(&ds, &truth, &cal.models);
     let m = mrcal_row(&dir, "array8_4x2", "OPENCV8");
@@ -181,37 +242,66 @@ fn array8_opencv8_and_extrinsics() {
 
 #[test]
 fn ext_longfocal_f20000() {
-    fixed("ext_longfocal", LensModelKind::Pinhole, "PINHOLE", WarpMode::Off);
+    fixed(
+        "ext_longfocal",
+        LensModelKind::Pinhole,
+        "PINHOLE",
+        WarpMode::Off,
+    );
 }
 
 #[test]
 fn ext_hugedistortion_59pct() {
-    fixed("ext_hugedistortion", LensModelKind::OpenCv8, "OPENCV8", WarpMode::Off);
+    fixed(
+        "ext_hugedistortion",
+        LensModelKind::OpenCv8,
+        "OPENCV8",
+        WarpMode::Off,
+    );
 }
 
 #[test]
 fn ext_frontoparallel_warns_focal_unobservable() {
-    let Some((ds, truth, dir)) = load("ext_frontoparallel") else { return };
+    let Some((ds, truth, dir)) = load("ext_frontoparallel") else {
+        return;
+    };
     let cal = solve(&ds, LensModelKind::OpenCv4, WarpMode::Off, true);
     let s = score(&ds, &truth, &cal.models);
-    check_diff("ext_frontoparallel", &s, &mrcal_row(&dir, "ext_frontoparallel", "OPENCV4"));
+    check_diff(
+        "ext_frontoparallel",
+        &s,
+        &mrcal_row(&dir, "ext_frontoparallel", "OPENCV4"),
+    );
     assert!(
-        cal.report.warnings.iter().any(|w| w.contains("focal length")),
+        cal.report
+            .warnings
+            .iter()
+            .any(|w| w.contains("focal length")),
         "no focal warning: {:?}",
         cal.report.warnings
     );
     // mrcal predicts σ 2.2 px at the centre here (0.14 px for a good dance); ours must flag it.
     const DEGENERATE_CENTER_SIGMA_PX: f64 = 1.0;
     let u = cal.report.cameras[0].uncertainty.as_ref().unwrap();
-    assert!(u.sigma_center_px > DEGENERATE_CENTER_SIGMA_PX, "σ centre {} tol {DEGENERATE_CENTER_SIGMA_PX}", u.sigma_center_px);
+    assert!(
+        u.sigma_center_px > DEGENERATE_CENTER_SIGMA_PX,
+        "σ centre {} tol {DEGENERATE_CENTER_SIGMA_PX}",
+        u.sigma_center_px
+    );
 }
 
 #[test]
 fn ext_3frames_uncertainty_grows_away_from_data() {
-    let Some((ds, truth, dir)) = load("ext_3frames") else { return };
+    let Some((ds, truth, dir)) = load("ext_3frames") else {
+        return;
+    };
     let cal = solve(&ds, LensModelKind::OpenCv8, WarpMode::Off, true);
     let s = score(&ds, &truth, &cal.models);
-    check_diff("ext_3frames", &s, &mrcal_row(&dir, "ext_3frames", "OPENCV8"));
+    check_diff(
+        "ext_3frames",
+        &s,
+        &mrcal_row(&dir, "ext_3frames", "OPENCV8"),
+    );
     let u = cal.report.cameras[0].uncertainty.as_ref().unwrap();
     // mrcal: σ worst 26 px vs 1.8 px at the centre. Require ≥ 5× between the unobserved
     // median and the observed worst, and the coverage map to have empty cells.
@@ -222,7 +312,10 @@ fn ext_3frames_uncertainty_grows_away_from_data() {
         u.sigma_worst_px,
         u.sigma_center_px
     );
-    assert!(u.coverage.iter().flatten().any(|&n| n == 0), "3 frames cannot cover the imager");
+    assert!(
+        u.coverage.iter().flatten().any(|&n| n == 0),
+        "3 frames cannot cover the imager"
+    );
 }
 
 // ---- model selection (step 6) ----
@@ -252,8 +345,13 @@ fn auto_picks_opencv8_or_equivalent_for_mono_opencv8() {
     if let Some(cal) = auto("mono_opencv8") {
         let c = &cal.report.selection.candidates;
         let ok = cal.report.lensmodel == "LENSMODEL_OPENCV8"
-            || c.iter().any(|c| c.lensmodel == "LENSMODEL_OPENCV8" && c.within_noise);
-        assert!(ok, "chose {} and OPENCV8 is not within noise: {c:?}", cal.report.lensmodel);
+            || c.iter()
+                .any(|c| c.lensmodel == "LENSMODEL_OPENCV8" && c.within_noise);
+        assert!(
+            ok,
+            "chose {} and OPENCV8 is not within noise: {c:?}",
+            cal.report.lensmodel
+        );
     }
 }
 
@@ -261,7 +359,10 @@ fn auto_picks_opencv8_or_equivalent_for_mono_opencv8() {
 fn auto_picks_a_fisheye_model_for_mono_fisheye() {
     if let Some(cal) = auto("mono_fisheye") {
         let l = cal.report.lensmodel;
-        assert!(l == "LENSMODEL_STEREOGRAPHIC" || l == "LENSMODEL_KB4", "chose {l}");
+        assert!(
+            l == "LENSMODEL_STEREOGRAPHIC" || l == "LENSMODEL_KB4",
+            "chose {l}"
+        );
     }
 }
 
@@ -272,8 +373,13 @@ fn auto_picks_opencv8_or_equivalent_for_arrays() {
         if let Some(cal) = auto(name) {
             let c = &cal.report.selection.candidates;
             let ok = cal.report.lensmodel == "LENSMODEL_OPENCV8"
-                || c.iter().any(|c| c.lensmodel == "LENSMODEL_OPENCV8" && c.within_noise);
-            assert!(ok, "{name}: chose {} and OPENCV8 is not within noise", cal.report.lensmodel);
+                || c.iter()
+                    .any(|c| c.lensmodel == "LENSMODEL_OPENCV8" && c.within_noise);
+            assert!(
+                ok,
+                "{name}: chose {} and OPENCV8 is not within noise",
+                cal.report.lensmodel
+            );
         }
     }
 }

@@ -17,7 +17,10 @@ fn pinhole_opts(cameras: usize, frames: usize, noise: f64) -> SynthOptions {
     }
 }
 
-fn truth_of(t: &parallax_calib::dataset::synth::SynthTruth, ds: &parallax_calib::dataset::Dataset) -> truth::Truth {
+fn truth_of(
+    t: &parallax_calib::dataset::synth::SynthTruth,
+    ds: &parallax_calib::dataset::Dataset,
+) -> truth::Truth {
     truth::Truth {
         cameras: ds
             .cameras
@@ -47,9 +50,16 @@ fn noisefree_rig_is_recovered_exactly() {
     let cal = calibrate(&ds, &opts).unwrap();
     let s = truth::score(&ds, &truth_of(&t, &ds), &cal.models);
     eprintln!("{}", cal.summary());
-    assert!(s.diff_fit_worst_px < NOISEFREE_DIFF_PX, "diff worst {} tol {NOISEFREE_DIFF_PX:e}", s.diff_fit_worst_px);
+    assert!(
+        s.diff_fit_worst_px < NOISEFREE_DIFF_PX,
+        "diff worst {} tol {NOISEFREE_DIFF_PX:e}",
+        s.diff_fit_worst_px
+    );
     let rot = s.rot_err_deg.unwrap();
-    assert!(rot < NOISEFREE_ROT_DEG, "rot err {rot} tol {NOISEFREE_ROT_DEG:e}");
+    assert!(
+        rot < NOISEFREE_ROT_DEG,
+        "rot err {rot} tol {NOISEFREE_ROT_DEG:e}"
+    );
     assert_eq!(cal.report.n_outliers, 0, "no outliers in noise-free data");
 }
 
@@ -80,7 +90,11 @@ fn noisy_rig_with_outliers() {
     let cal = calibrate(&ds, &opts).unwrap();
     eprintln!("{}", cal.summary());
     let s = truth::score(&ds, &truth_of(&t, &ds), &cal.models);
-    assert!(s.focal_err_pct < NOISY_FOCAL_PCT, "focal {} tol {NOISY_FOCAL_PCT}", s.focal_err_pct);
+    assert!(
+        s.focal_err_pct < NOISY_FOCAL_PCT,
+        "focal {} tol {NOISY_FOCAL_PCT}",
+        s.focal_err_pct
+    );
     let (r, tr) = (s.rot_err_deg.unwrap(), s.trans_err_mm.unwrap());
     assert!(r < NOISY_ROT_DEG, "rot {r} tol {NOISY_ROT_DEG}");
     assert!(tr < NOISY_TRANS_MM, "trans {tr} tol {NOISY_TRANS_MM}");

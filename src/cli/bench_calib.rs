@@ -53,7 +53,11 @@ pub struct BenchCalibArgs {
 fn thread_cpu_s() -> f64 {
     std::fs::read_to_string("/proc/thread-self/schedstat")
         .ok()
-        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.split_whitespace()
+                .next()
+                .and_then(|v| v.parse::<f64>().ok())
+        })
         .map_or(f64::NAN, |ns| ns * 1e-9)
 }
 
@@ -62,14 +66,20 @@ fn vm_hwm_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()))
+            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| {
+                l.split_whitespace()
+                    .nth(1)
+                    .and_then(|v| v.parse::<f64>().ok())
+            })
         })
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
-fn timed(ds: &Dataset, opts: &CalibrateOptions, repeats: usize) -> anyhow::Result<(Calibration, f64, f64)> {
+fn timed(
+    ds: &Dataset,
+    opts: &CalibrateOptions,
+    repeats: usize,
+) -> anyhow::Result<(Calibration, f64, f64)> {
     let mut best: Option<(Calibration, f64, f64)> = None;
     for _ in 0..repeats.max(1) {
         let (c0, t0) = (thread_cpu_s(), Instant::now());
@@ -84,7 +94,13 @@ fn timed(ds: &Dataset, opts: &CalibrateOptions, repeats: usize) -> anyhow::Resul
 
 /// mrcal's recipe (gen_and_solve.mrcal_solve) on `dataset`, single-threaded; CPU seconds
 /// (min over repeats), or `None` when mrcal is not importable.
-fn mrcal_cpu_s(bench_dir: &Path, dataset: &Path, lensmodel: &str, warp: bool, repeats: usize) -> Option<f64> {
+fn mrcal_cpu_s(
+    bench_dir: &Path,
+    dataset: &Path,
+    lensmodel: &str,
+    warp: bool,
+    repeats: usize,
+) -> Option<f64> {
     let script = format!(
         r#"
 import sys, json
@@ -112,10 +128,17 @@ print(json.dumps(dict(cpu_s=best)))
         .output()
         .ok()?;
     if !out.status.success() {
-        eprintln!("mrcal run failed: {}", String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or(""));
+        eprintln!(
+            "mrcal run failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        );
         return None;
     }
-    let v: serde_json::Value = serde_json::from_slice(out.stdout.rsplit(|&b| b == b'\n').find(|l| !l.is_empty())?).ok()?;
+    let v: serde_json::Value =
+        serde_json::from_slice(out.stdout.rsplit(|&b| b == b'\n').find(|l| !l.is_empty())?).ok()?;
     v["cpu_s"].as_f64()
 }
 
@@ -156,10 +179,19 @@ pub fn run(a: BenchCalibArgs) -> anyhow::Result<()> {
     if !a.no_mrcal && !with_mrcal {
         println!("mrcal not importable by /usr/bin/python3: mrcal columns skipped");
     }
-    println!("# parallax bench calib — {} single-threaded, min of {} runs (thread CPU s)", kind.mrcal_name(), a.repeats);
+    println!(
+        "# parallax bench calib — {} single-threaded, min of {} runs (thread CPU s)",
+        kind.mrcal_name(),
+        a.repeats
+    );
     println!("| dataset | model | ours cpu s | mrcal cpu s | ours/mrcal | ours diff obs px | mrcal diff obs px | ours rot deg | mrcal rot deg | ours trans mm | mrcal trans mm | outliers |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
-    for name in a.datasets.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+    for name in a
+        .datasets
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+    {
         let path = a.bench_dir.join("data").join(format!("{name}.json"));
         let ds = Dataset::load(&path)?;
         let warp = name == "mono_warp";
@@ -172,7 +204,11 @@ pub fn run(a: BenchCalibArgs) -> anyhow::Result<()> {
         let (cal, cpu, _) = timed(&ds, &opts, a.repeats)?;
         let truth = Truth::load(&a.bench_dir.join("data").join(format!("{name}.truth.json"))).ok();
         let sc = truth.as_ref().map(|t| score(&ds, t, &cal.models));
-        let m_cpu = if with_mrcal { mrcal_cpu_s(&a.bench_dir, &path, kind.mrcal_name(), warp, a.repeats) } else { None };
+        let m_cpu = if with_mrcal {
+            mrcal_cpu_s(&a.bench_dir, &path, kind.mrcal_name(), warp, a.repeats)
+        } else {
+            None
+        };
         let r = mrcal_reference(&a.bench_dir, name, kind.mrcal_name());
         let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
         println!(
@@ -181,7 +217,8 @@ pub fn run(a: BenchCalibArgs) -> anyhow::Result<()> {
             f(m_cpu),
             f(m_cpu.map(|m| cpu / m)),
             f(sc.as_ref().map(|s| s.diff_fit_worst_observed_px)),
-            f(r.as_ref().and_then(|r| r["diff_fit_worst_observed_px"].as_f64())),
+            f(r.as_ref()
+                .and_then(|r| r["diff_fit_worst_observed_px"].as_f64())),
             f(sc.as_ref().and_then(|s| s.rot_err_deg)),
             f(r.as_ref().and_then(|r| r["rot_err_deg"].as_f64())),
             f(sc.as_ref().and_then(|s| s.trans_err_mm)),
@@ -199,34 +236,70 @@ pub fn run(a: BenchCalibArgs) -> anyhow::Result<()> {
 }
 
 fn trade(a: &BenchCalibArgs) -> anyhow::Result<()> {
-    println!("\n# trade curves: held-out error per ladder model, and reduced budgets (fixed model)");
-    for name in a.datasets.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+    println!(
+        "\n# trade curves: held-out error per ladder model, and reduced budgets (fixed model)"
+    );
+    for name in a
+        .datasets
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+    {
         let path = a.bench_dir.join("data").join(format!("{name}.json"));
         let ds = Dataset::load(&path)?;
         let truth = Truth::load(&a.bench_dir.join("data").join(format!("{name}.truth.json"))).ok();
-        let (cal, cpu, _) = timed(&ds, &CalibrateOptions { uncertainty: false, ..Default::default() }, 1)?;
-        println!("\n## {name} (auto: {} chosen, {cpu:.2} s total)", cal.report.lensmodel);
+        let (cal, cpu, _) = timed(
+            &ds,
+            &CalibrateOptions {
+                uncertainty: false,
+                ..Default::default()
+            },
+            1,
+        )?;
+        println!(
+            "\n## {name} (auto: {} chosen, {cpu:.2} s total)",
+            cal.report.lensmodel
+        );
         println!("| model | params | held-out px | train px | fit s | cv s | within noise |");
         println!("|---|---|---|---|---|---|---|");
         for c in &cal.report.selection.candidates {
             println!(
                 "| {} | {} | {:.4} | {:.4} | {:.3} | {:.3} | {} |",
-                c.lensmodel, c.n_params, c.heldout_rms_px, c.train_rms_px, c.fit_seconds, c.cv_seconds, c.within_noise
+                c.lensmodel,
+                c.n_params,
+                c.heldout_rms_px,
+                c.train_rms_px,
+                c.fit_seconds,
+                c.cv_seconds,
+                c.within_noise
             );
         }
         println!("| budget | cpu s | diff obs px | RMS px | outliers |");
         println!("|---|---|---|---|---|");
-        for (label, iters, passes) in [("iters 5", 5, 6), ("iters 10", 10, 6), ("iters 100", 100, 6), ("outlier passes 1", 100, 1), ("outlier passes 0 (no rejection)", 100, 0)] {
+        for (label, iters, passes) in [
+            ("iters 5", 5, 6),
+            ("iters 10", 10, 6),
+            ("iters 100", 100, 6),
+            ("outlier passes 1", 100, 1),
+            ("outlier passes 0 (no rejection)", 100, 0),
+        ] {
             let opts = CalibrateOptions {
-                lens_model: Some(parallax_calib::LensModelKind::from_name(cal.report.lensmodel)?),
-                lm: LmOptions { max_iterations: iters, ..Default::default() },
+                lens_model: Some(parallax_calib::LensModelKind::from_name(
+                    cal.report.lensmodel,
+                )?),
+                lm: LmOptions {
+                    max_iterations: iters,
+                    ..Default::default()
+                },
                 max_outlier_passes: passes,
                 outlier_rejection: passes > 0,
                 uncertainty: false,
                 ..Default::default()
             };
             let (c2, cpu2, _) = timed(&ds, &opts, 1)?;
-            let d = truth.as_ref().map(|t| score(&ds, t, &c2.models).diff_fit_worst_observed_px);
+            let d = truth
+                .as_ref()
+                .map(|t| score(&ds, t, &c2.models).diff_fit_worst_observed_px);
             println!(
                 "| {label} | {cpu2:.3} | {} | {:.4} | {} |",
                 d.map_or("-".into(), |d| format!("{d:.4}")),
@@ -242,13 +315,19 @@ fn scaling(max_cameras: usize) -> anyhow::Result<()> {
     println!("\n# scaling: synthetic planar rigs, OPENCV4 truth and fit, 0.3 px noise, no uncertainty maps");
     println!("| cameras | frames | observations | corners | cpu s | wall s | peak RSS MiB | RMS px | focal err % |");
     println!("|---|---|---|---|---|---|---|---|---|");
-    for cams in [8usize, 16, 32, 64].into_iter().filter(|&c| c <= max_cameras) {
+    for cams in [8usize, 16, 32, 64]
+        .into_iter()
+        .filter(|&c| c <= max_cameras)
+    {
         for frames in [40usize, 200] {
             let opt = SynthOptions {
                 cameras: cams,
                 grid_cols: 8.min(cams),
                 frames,
-                lens: Lens::new(LensModelKind::OpenCv4, vec![1400.0, 1400.0, 639.5, 479.5, -0.05, 0.01, 0.0, 0.0])?,
+                lens: Lens::new(
+                    LensModelKind::OpenCv4,
+                    vec![1400.0, 1400.0, 639.5, 479.5, -0.05, 0.01, 0.0, 0.0],
+                )?,
                 seed: cams as u64 * 1000 + frames as u64,
                 ..Default::default()
             };

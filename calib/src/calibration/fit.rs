@@ -373,7 +373,14 @@ pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
     state = stage("presolve_geometry", &state, &cfg, &meas, &lm, &mut stages);
     let mut reseeded = reseed_checked(&mut state, &cfg, &meas);
     if !reseeded.is_empty() {
-        state = stage("presolve_geometry_reseeded", &state, &cfg, &meas, &lm, &mut stages);
+        state = stage(
+            "presolve_geometry_reseeded",
+            &state,
+            &cfg,
+            &meas,
+            &lm,
+            &mut stages,
+        );
     }
     cfg.free_intrinsics = state
         .lenses
@@ -394,11 +401,25 @@ pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
             f[0] = false;
             f[1] = false;
         }
-        state = stage("presolve_core_focal_locked", &state, &cfg, &meas, &lm, &mut stages);
+        state = stage(
+            "presolve_core_focal_locked",
+            &state,
+            &cfg,
+            &meas,
+            &lm,
+            &mut stages,
+        );
     }
     let again = reseed_checked(&mut state, &cfg, &meas);
     if !again.is_empty() {
-        state = stage("presolve_core_reseeded", &state, &cfg, &meas, &lm, &mut stages);
+        state = stage(
+            "presolve_core_reseeded",
+            &state,
+            &cfg,
+            &meas,
+            &lm,
+            &mut stages,
+        );
         reseeded.extend(again);
     }
     let prior_pixel_sigma = match ds.noise_px_stdev {
@@ -498,10 +519,12 @@ fn reject_outliers(state: &State, cfg: &Config, meas: &mut Measurements) -> (usi
     let board = meas.board;
     for (k, o) in meas.obs.iter_mut().enumerate() {
         let flags: Vec<bool> = (0..o.points.len())
-            .map(|i| match problem::corner_residual(state, cfg, &board, o, i) {
-                Some(r) => r[0] * r[0] + r[1] * r[1] <= thr,
-                None => false,
-            })
+            .map(
+                |i| match problem::corner_residual(state, cfg, &board, o, i) {
+                    Some(r) => r[0] * r[0] + r[1] * r[1] <= thr,
+                    None => false,
+                },
+            )
             .collect();
         let rejected = flags.iter().filter(|&&f| !f).count();
         if rejected as f64 > VIEW_MAX_REJECT_FRAC * o.points.len() as f64 {
@@ -531,7 +554,7 @@ fn outlier_passes(
         return (0, Vec::new());
     }
     let (mut n_out, mut protected) = (0, Vec::new());
-    for pass in 0..opts.max_outlier_passes.min(MAX_OUTLIER_PASSES).max(1) {
+    for pass in 0..opts.max_outlier_passes.clamp(1, MAX_OUTLIER_PASSES) {
         let before: Vec<Vec<bool>> = meas.obs.iter().map(|o| o.inlier.clone()).collect();
         let (n, p) = reject_outliers(state, cfg, meas);
         n_out = n;
@@ -541,7 +564,14 @@ fn outlier_passes(
         }
         protected = p;
         let changed = meas.obs.iter().zip(&before).any(|(o, b)| o.inlier != *b);
-        *state = stage(&format!("{label}_outlier_pass{}", pass + 1), state, cfg, meas, lm, stages);
+        *state = stage(
+            &format!("{label}_outlier_pass{}", pass + 1),
+            state,
+            cfg,
+            meas,
+            lm,
+            stages,
+        );
         if !changed {
             break;
         }
@@ -606,12 +636,14 @@ pub fn fit_model(
     let dist_free = !opts.lock_distortion;
     cfg.intrinsic_priors = (0..state.lenses.len())
         .flat_map(|g| {
-            rational_indices(kind).iter().map(move |&param| IntrinsicPrior {
-                group: g,
-                param,
-                value: 0.0,
-                sigma: RATIONAL_PRIOR_SIGMA,
-            })
+            rational_indices(kind)
+                .iter()
+                .map(move |&param| IntrinsicPrior {
+                    group: g,
+                    param,
+                    value: 0.0,
+                    sigma: RATIONAL_PRIOR_SIGMA,
+                })
         })
         .collect();
     let lm = opts.lm.clone();
@@ -631,7 +663,14 @@ pub fn fit_model(
         c.optimize_extrinsics = false;
         c.optimize_frames = false;
         c.huber_px = Some(PRESOLVE_HUBER_PX);
-        state = stage("expand_intrinsics", &state, &c, &meas, &lm_rough, &mut stages);
+        state = stage(
+            "expand_intrinsics",
+            &state,
+            &c,
+            &meas,
+            &lm_rough,
+            &mut stages,
+        );
     }
     let expanded = state.clone();
     cfg.free_intrinsics = free_for(core_free, dist_free);
@@ -647,22 +686,52 @@ pub fn fit_model(
                 f[i] = false;
             }
         }
-        state = stage("full_robust_polynomial", &state, &c, &meas, &lm_rough, &mut stages);
+        state = stage(
+            "full_robust_polynomial",
+            &state,
+            &c,
+            &meas,
+            &lm_rough,
+            &mut stages,
+        );
     }
     state = stage("full_robust", &state, &cfg, &meas, &lm_rough, &mut stages);
     if !pre.noise_given {
         cfg.prior_pixel_sigma = robust_sigma(&state, &cfg, &meas).max(MIN_PRIOR_PIXEL_SIGMA);
     }
     let mut rational_guarded = false;
-    if guard_rational(&mut state, &mut cfg, &meas, &expanded, &lm_rough, &mut stages) {
+    if guard_rational(
+        &mut state,
+        &mut cfg,
+        &meas,
+        &expanded,
+        &lm_rough,
+        &mut stages,
+    ) {
         rational_guarded = true;
     }
     cfg.huber_px = None;
-    let (mut n_outliers, mut protected) = outlier_passes(&mut state, &cfg, &mut meas, opts, &lm, &mut stages, "full");
-    if guard_rational(&mut state, &mut cfg, &meas, &expanded, &lm_rough, &mut stages) {
+    let (mut n_outliers, mut protected) =
+        outlier_passes(&mut state, &cfg, &mut meas, opts, &lm, &mut stages, "full");
+    if guard_rational(
+        &mut state,
+        &mut cfg,
+        &meas,
+        &expanded,
+        &lm_rough,
+        &mut stages,
+    ) {
         rational_guarded = true;
         cfg.huber_px = None;
-        (n_outliers, protected) = outlier_passes(&mut state, &cfg, &mut meas, opts, &lm, &mut stages, "guarded");
+        (n_outliers, protected) = outlier_passes(
+            &mut state,
+            &cfg,
+            &mut meas,
+            opts,
+            &lm,
+            &mut stages,
+            "guarded",
+        );
     }
     // Board warp.
     let mut warp_used = false;
@@ -695,7 +764,8 @@ pub fn fit_model(
             state = sw;
             cfg = cw;
             // Corners rejected under the flat-board model may be fine with the warp.
-            (n_outliers, protected) = outlier_passes(&mut state, &cfg, &mut meas, opts, &lm, &mut stages, "warp");
+            (n_outliers, protected) =
+                outlier_passes(&mut state, &cfg, &mut meas, opts, &lm, &mut stages, "warp");
         }
     }
     Fit {

@@ -202,8 +202,10 @@ pub fn default_ladder(ds: &Dataset) -> Vec<LensModelKind> {
     use LensModelKind::*;
     let mut l = vec![Pinhole, OpenCv4, OpenCv5, OpenCv8, OpenCv12];
     let wide = ds.cameras.iter().any(|c| {
-        let half_diag = 0.5 * ((c.image_width as f64).powi(2) + (c.image_height as f64).powi(2)).sqrt();
-        (2.0 * (half_diag / (2.0 * c.focal_estimate_px)).atan()).to_degrees() > FISHEYE_LADDER_HALF_FOV_DEG
+        let half_diag =
+            0.5 * ((c.image_width as f64).powi(2) + (c.image_height as f64).powi(2)).sqrt();
+        (2.0 * (half_diag / (2.0 * c.focal_estimate_px)).atan()).to_degrees()
+            > FISHEYE_LADDER_HALF_FOV_DEG
     });
     if wide {
         l.extend([Stereographic, Kb4]);
@@ -313,7 +315,13 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
     Ok(finish(&ds, fit, selection, opts, t0))
 }
 
-fn finish(ds: &Dataset, fit: Fit, selection: Selection, opts: &CalibrateOptions, t0: Instant) -> Calibration {
+fn finish(
+    ds: &Dataset,
+    fit: Fit,
+    selection: Selection,
+    opts: &CalibrateOptions,
+    t0: Instant,
+) -> Calibration {
     let mut warnings = Vec::new();
     let cov = if opts.uncertainty {
         let c = uncertainty::covariance(&fit);
@@ -333,14 +341,19 @@ fn finish(ds: &Dataset, fit: Fit, selection: Selection, opts: &CalibrateOptions,
         .obs
         .iter()
         .map(|o| {
-            let cb = fit.state.rt_cam_from_rig[o.camera].compose(&fit.state.rt_rig_from_board[o.frame]);
+            let cb =
+                fit.state.rt_cam_from_rig[o.camera].compose(&fit.state.rt_rig_from_board[o.frame]);
             let n = cb.rotation().col(2);
             let centre = cb.transform(glam::DVec3::new(
                 (ds.board.cols - 1) as f64 * ds.board.spacing_m / 2.0,
                 (ds.board.rows - 1) as f64 * ds.board.spacing_m / 2.0,
                 0.0,
             ));
-            n.dot(centre.normalize()).abs().clamp(0.0, 1.0).acos().to_degrees()
+            n.dot(centre.normalize())
+                .abs()
+                .clamp(0.0, 1.0)
+                .acos()
+                .to_degrees()
         })
         .fold(0.0, f64::max);
     if max_tilt_deg < FRONTOPARALLEL_TILT_DEG {
@@ -363,15 +376,17 @@ fn finish(ds: &Dataset, fit: Fit, selection: Selection, opts: &CalibrateOptions,
                     nout += 1;
                     continue;
                 }
-                if let Some(r) = crate::problem::corner_residual(&fit.state, &fit.cfg, &fit.meas.board, o, k) {
+                if let Some(r) =
+                    crate::problem::corner_residual(&fit.state, &fit.cfg, &fit.meas.board, o, k)
+                {
                     s2 += r[0] * r[0] + r[1] * r[1];
                     n += 1;
                 }
             }
         }
-        let unc = cov
-            .as_ref()
-            .map(|cv| uncertainty::uncertainty_map(&fit, cv, c, spec.image_width, spec.image_height));
+        let unc = cov.as_ref().map(|cv| {
+            uncertainty::uncertainty_map(&fit, cv, c, spec.image_width, spec.image_height)
+        });
         let fsig = focal_sig.as_ref().map(|v| v[g]);
         if let Some(fs) = fsig {
             if fs > FOCAL_UNOBSERVABLE_REL_SIGMA {
@@ -391,30 +406,33 @@ fn finish(ds: &Dataset, fit: Fit, selection: Selection, opts: &CalibrateOptions,
                 ));
             }
         }
-        let tolerance_check = match (spec.nominal_rt_cam_from_rig, tol) {
-            (Some(nom), Some(tol)) if c > 0 => {
-                let err = rt.compose(&Rt::from_rotation_translation(nom.rotation(), glam::DVec3::ZERO).inverse());
-                let centre = -(rt.rotation().transpose() * rt.translation());
-                let nom_centre = -(nom.rotation().transpose() * nom.translation());
-                let d = (centre - nom_centre) * 1e3;
-                let rot_err_deg = err.r.map(|v| v.to_degrees());
-                let within = rot_err_deg.iter().all(|v| v.abs() <= tol.rot_deg)
-                    && d.to_array().iter().all(|v| v.abs() <= tol.trans_mm);
-                if !within {
-                    warnings.push(format!(
+        let tolerance_check =
+            match (spec.nominal_rt_cam_from_rig, tol) {
+                (Some(nom), Some(tol)) if c > 0 => {
+                    let err = rt.compose(
+                        &Rt::from_rotation_translation(nom.rotation(), glam::DVec3::ZERO).inverse(),
+                    );
+                    let centre = -(rt.rotation().transpose() * rt.translation());
+                    let nom_centre = -(nom.rotation().transpose() * nom.translation());
+                    let d = (centre - nom_centre) * 1e3;
+                    let rot_err_deg = err.r.map(|v| v.to_degrees());
+                    let within = rot_err_deg.iter().all(|v| v.abs() <= tol.rot_deg)
+                        && d.to_array().iter().all(|v| v.abs() <= tol.trans_mm);
+                    if !within {
+                        warnings.push(format!(
                         "camera {}: outside mechanical tolerance (rotation error {:?}°, centre \
                          error {:?} mm; tolerance ±{}° / ±{} mm)",
                         spec.id, rot_err_deg, d.to_array(), tol.rot_deg, tol.trans_mm
                     ));
+                    }
+                    Some(ToleranceCheck {
+                        rot_err_deg,
+                        centre_err_mm: d.to_array(),
+                        within_tolerance: within,
+                    })
                 }
-                Some(ToleranceCheck {
-                    rot_err_deg,
-                    centre_err_mm: d.to_array(),
-                    within_tolerance: within,
-                })
-            }
-            _ => None,
-        };
+                _ => None,
+            };
         models.push(CameraModel {
             lens: lens.clone(),
             rt_cam_from_rig: rt,
@@ -469,7 +487,11 @@ fn finish(ds: &Dataset, fit: Fit, selection: Selection, opts: &CalibrateOptions,
         warnings,
         seconds: t0.elapsed().as_secs_f64(),
     };
-    Calibration { report, fit, models }
+    Calibration {
+        report,
+        fit,
+        models,
+    }
 }
 
 impl Calibration {
@@ -494,7 +516,8 @@ impl Calibration {
     /// A short human summary.
     pub fn summary(&self) -> String {
         let r = &self.report;
-        let mut s = format!(
+        let mut s =
+            format!(
             "{}: {} ({} cameras), RMS {:.3} px, noise σ {:.3} px, {} outliers rejected, warp {}\n",
             r.dataset,
             r.lensmodel,
@@ -522,10 +545,9 @@ impl Calibration {
             );
         }
         for c in &r.cameras {
-            let (sc, sw) = c
-                .uncertainty
-                .as_ref()
-                .map_or((f64::NAN, f64::NAN), |u| (u.sigma_center_px, u.sigma_worst_px));
+            let (sc, sw) = c.uncertainty.as_ref().map_or((f64::NAN, f64::NAN), |u| {
+                (u.sigma_center_px, u.sigma_worst_px)
+            });
             s += &format!(
                 "  camera {}: f = [{:.2}, {:.2}] c = [{:.2}, {:.2}]  RMS {:.3} px  σ centre {:.3} px worst {:.3} px\n",
                 c.id, c.intrinsics[0], c.intrinsics[1], c.intrinsics[2], c.intrinsics[3], c.rms_px, sc, sw

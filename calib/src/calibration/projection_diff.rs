@@ -4,6 +4,10 @@
 //! fitted over a disc of radius min(W, H)/6 at the imager centre, projected through the
 //! second (solved) model; the pixel distance to the grid point is the difference.
 
+// Index loops mirror the matrix formulas (rows, columns, parameter blocks);
+// `!(x > 0.0)` deliberately rejects NaN with the non-positive values.
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
 use glam::{DMat3, DVec3};
 use serde::Serialize;
 
@@ -132,10 +136,19 @@ pub fn diff_grid(width: u32, height: u32) -> (Vec<f64>, Vec<f64>) {
     let gh = (height as f64 / width as f64 * gw as f64).round() as usize;
     let lin = |n: usize, hi: f64| -> Vec<f64> {
         (0..n)
-            .map(|i| if n > 1 { hi * i as f64 / (n - 1) as f64 } else { 0.0 })
+            .map(|i| {
+                if n > 1 {
+                    hi * i as f64 / (n - 1) as f64
+                } else {
+                    0.0
+                }
+            })
             .collect()
     };
-    (lin(gw, width as f64 - 1.0), lin(gh.max(1), height as f64 - 1.0))
+    (
+        lin(gw, width as f64 - 1.0),
+        lin(gh.max(1), height as f64 - 1.0),
+    )
 }
 
 /// Grid cells within one cell (4-neighbourhood) of an observed corner, `[row][col]`.
@@ -174,7 +187,13 @@ pub fn observed_mask(width: u32, height: u32, corners: &[[f64; 2]]) -> Vec<Vec<b
 
 /// Compares `solved` against `truth` for an imager of `width × height` with the observed
 /// corners `corners` (for the observed-cells figure).
-pub fn projection_diff(truth: &Lens, solved: &Lens, width: u32, height: u32, corners: &[[f64; 2]]) -> ProjectionDiff {
+pub fn projection_diff(
+    truth: &Lens,
+    solved: &Lens,
+    width: u32,
+    height: u32,
+    corners: &[[f64; 2]],
+) -> ProjectionDiff {
     let (gu, gv) = diff_grid(width, height);
     let (w, h) = (width as f64, height as f64);
     let (fcx, fcy) = ((w - 1.0) / 2.0, (h - 1.0) / 2.0);
@@ -252,16 +271,27 @@ mod tests {
         let r_true = [0.01, -0.02, 0.005];
         let m = rot(r_true);
         let v0: Vec<DVec3> = (0..50)
-            .map(|i| DVec3::new((i as f64 * 0.37).sin() * 0.3, (i as f64 * 0.71).cos() * 0.3, 1.0).normalize())
+            .map(|i| {
+                DVec3::new(
+                    (i as f64 * 0.37).sin() * 0.3,
+                    (i as f64 * 0.71).cos() * 0.3,
+                    1.0,
+                )
+                .normalize()
+            })
             .collect();
         let v1: Vec<DVec3> = v0.iter().map(|v| m * *v).collect();
         let r = implied_rotation(&v0, &v1);
         for k in 0..3 {
-            assert!((r[k] - r_true[k]).abs() < ROT_TOL, "got {r:?} want {r_true:?} tol {ROT_TOL:e}");
+            assert!(
+                (r[k] - r_true[k]).abs() < ROT_TOL,
+                "got {r:?} want {r_true:?} tol {ROT_TOL:e}"
+            );
         }
         // A principal-point shift shows up away from the fitted centre disc only partly:
         // the difference must be positive but bounded by the shift.
-        let shifted = Lens::new(LensModelKind::Pinhole, vec![1000.0, 1000.0, 641.5, 479.5]).unwrap();
+        let shifted =
+            Lens::new(LensModelKind::Pinhole, vec![1000.0, 1000.0, 641.5, 479.5]).unwrap();
         let d = projection_diff(&lens, &shifted, 1280, 960, &[[640.0, 480.0]]);
         assert!(d.worst_px > 0.0 && d.worst_px < 2.0, "{d:?}");
     }

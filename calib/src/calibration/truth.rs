@@ -63,7 +63,10 @@ impl Truth {
             hint: String::new(),
         })?;
         if raw.format != "calib-bench-truth" {
-            return Err(DatasetError::Format { path: p, got: raw.format });
+            return Err(DatasetError::Format {
+                path: p,
+                got: raw.format,
+            });
         }
         let mut cameras = Vec::new();
         for c in raw.cameras {
@@ -135,7 +138,13 @@ pub fn score(ds: &Dataset, truth: &Truth, solved: &[CameraModel]) -> Score {
             .filter(|o| o.camera == c)
             .flat_map(|o| o.corners.iter().flatten().copied())
             .collect();
-        let diff = projection_diff(&t.lens, &s.lens, spec.image_width, spec.image_height, &corners);
+        let diff = projection_diff(
+            &t.lens,
+            &s.lens,
+            spec.image_width,
+            spec.image_height,
+            &corners,
+        );
         cams.push(CameraScore {
             id: spec.id,
             focal_err_pct: focal,
@@ -146,7 +155,10 @@ pub fn score(ds: &Dataset, truth: &Truth, solved: &[CameraModel]) -> Score {
         });
     }
     let worst = |f: &dyn Fn(&CameraScore) -> f64, skip: usize| {
-        cams.iter().skip(skip).map(f).fold(f64::NAN, |a, b| if a.is_nan() || b > a { b } else { a })
+        cams.iter()
+            .skip(skip)
+            .map(f)
+            .fold(f64::NAN, |a, b| if a.is_nan() || b > a { b } else { a })
     };
     let multi = cams.len() > 1;
     Score {

@@ -146,7 +146,7 @@ pub fn generate(opt: &SynthOptions) -> (Dataset, SynthTruth) {
     }
     // Boards in front of the array's centre, spread so each camera sees most of them.
     let array_w = (ncols.min(opt.cameras) - 1) as f64 * opt.pitch_m;
-    let array_h = ((opt.cameras + ncols - 1) / ncols - 1) as f64 * opt.pitch_m;
+    let array_h = (opt.cameras.div_ceil(ncols) - 1) as f64 * opt.pitch_m;
     let board_w = (opt.board.cols - 1) as f64 * opt.board.spacing_m;
     let board_h = (opt.board.rows - 1) as f64 * opt.board.spacing_m;
     let hfov_half = (opt.image_width as f64 / 2.0 / opt.lens.params[0]).atan();

@@ -60,7 +60,10 @@ impl RotJac {
     /// `(R v, d(R v)/dr)`.
     #[inline]
     pub fn apply(&self, v: DVec3) -> (DVec3, DMat3) {
-        (self.r * v, self.g[0] * v.x + self.g[1] * v.y + self.g[2] * v.z)
+        (
+            self.r * v,
+            self.g[0] * v.x + self.g[1] * v.y + self.g[2] * v.z,
+        )
     }
 }
 
@@ -79,10 +82,23 @@ mod tests {
     #[test]
     fn rotation_jacobian_matches_central_differences() {
         let v = DVec3::new(0.3, -1.2, 2.5);
-        for r in [[0.1, -0.2, 0.3], [2.5, 0.4, -1.0], [1e-9, 0.0, 2e-9], [0.0; 3]] {
+        for r in [
+            [0.1, -0.2, 0.3],
+            [2.5, 0.4, -1.0],
+            [1e-9, 0.0, 2e-9],
+            [0.0; 3],
+        ] {
             let (_, d) = rotate_jac(r, &rot(r), v);
             let (_, d2) = RotJac::new(r).apply(v);
-            assert!((d - d2).to_cols_array().iter().map(|x| x.abs()).fold(0.0, f64::max) < 1e-12, "RotJac {r:?}");
+            assert!(
+                (d - d2)
+                    .to_cols_array()
+                    .iter()
+                    .map(|x| x.abs())
+                    .fold(0.0, f64::max)
+                    < 1e-12,
+                "RotJac {r:?}"
+            );
             for k in 0..3 {
                 let h = 1e-6;
                 let mut rp = r;
@@ -92,7 +108,10 @@ mod tests {
                 let fd = (rot(rp) * v - rot(rm) * v) / (2.0 * h);
                 let an = d.col(k);
                 let err = (fd - an).length();
-                assert!(err < FD_TOL, "r={r:?} k={k}: analytic={an} fd={fd} |d|={err:e} tol={FD_TOL:e}");
+                assert!(
+                    err < FD_TOL,
+                    "r={r:?} k={k}: analytic={an} fd={fd} |d|={err:e} tol={FD_TOL:e}"
+                );
             }
         }
     }

@@ -8,6 +8,10 @@
 //! rig_from_board · P_board) − q_observed` (px). Priors (rig design poses, distortion
 //! regularisation) are extra residuals on the camera block, in units of the pixel noise.
 
+// Index loops mirror the matrix formulas (rows, columns, parameter blocks);
+// `!(x > 0.0)` deliberately rejects NaN with the non-positive values.
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod geometry;
 
 use glam::{DMat3, DVec3};
@@ -240,8 +244,16 @@ struct Rots {
 impl Rots {
     fn new(s: &State) -> Rots {
         Rots {
-            cam: s.rt_cam_from_rig.iter().map(|rt| RotJac::new(rt.r)).collect(),
-            frame: s.rt_rig_from_board.iter().map(|rt| RotJac::new(rt.r)).collect(),
+            cam: s
+                .rt_cam_from_rig
+                .iter()
+                .map(|rt| RotJac::new(rt.r))
+                .collect(),
+            frame: s
+                .rt_rig_from_board
+                .iter()
+                .map(|rt| RotJac::new(rt.r))
+                .collect(),
         }
     }
 }
@@ -712,14 +724,30 @@ mod tests {
             let h = 1e-7;
             let mut dc = vec![0.0; layout.n];
             dc[o + b] = h;
-            let rp = prior_rows(&apply_step(&state, &cfg, &layout, &dc, &[[0.0; 6]]), &cfg, &layout);
+            let rp = prior_rows(
+                &apply_step(&state, &cfg, &layout, &dc, &[[0.0; 6]]),
+                &cfg,
+                &layout,
+            );
             dc[o + b] = -h;
-            let rm = prior_rows(&apply_step(&state, &cfg, &layout, &dc, &[[0.0; 6]]), &cfg, &layout);
+            let rm = prior_rows(
+                &apply_step(&state, &cfg, &layout, &dc, &[[0.0; 6]]),
+                &cfg,
+                &layout,
+            );
             for (i, row) in rows.iter().enumerate() {
                 let fd = (rp[i].r - rm[i].r) / (2.0 * h);
-                let an: f64 = row.j.iter().filter(|(k, _)| *k == o + b).map(|(_, v)| v).sum();
+                let an: f64 = row
+                    .j
+                    .iter()
+                    .filter(|(k, _)| *k == o + b)
+                    .map(|(_, v)| v)
+                    .sum();
                 let tol = JAC_REL_TOL * (1.0 + an.abs().max(fd.abs()));
-                assert!((fd - an).abs() <= tol, "row {i} col {b}: analytic={an} fd={fd} tol={tol:e}");
+                assert!(
+                    (fd - an).abs() <= tol,
+                    "row {i} col {b}: analytic={an} fd={fd} tol={tol:e}"
+                );
             }
         }
     }

@@ -3,6 +3,10 @@
 //! thousand parameters, where a plain cache-friendly loop is fast enough and avoids a heavy
 //! dependency.
 
+// Index loops mirror the matrix formulas (rows, columns, parameter blocks);
+// `!(x > 0.0)` deliberately rejects NaN with the non-positive values.
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
 /// `A = L Lᵀ` in place (lower triangle holds L; the upper triangle is left as is).
 /// Returns the failing pivot index when A is not positive definite.
 pub fn cholesky_in_place(a: &mut [f64], n: usize) -> Result<(), usize> {
@@ -100,23 +104,34 @@ mod tests {
         let mut a = vec![0.0; n * n];
         for i in 0..n {
             for j in 0..n {
-                a[i * n + j] = 1.0 / (1.0 + (i as f64 - j as f64).abs()) + if i == j { 2.0 } else { 0.0 };
+                a[i * n + j] =
+                    1.0 / (1.0 + (i as f64 - j as f64).abs()) + if i == j { 2.0 } else { 0.0 };
             }
         }
         let x: Vec<f64> = (0..n).map(|i| i as f64 - 1.5).collect();
-        let mut b: Vec<f64> = (0..n).map(|i| (0..n).map(|j| a[i * n + j] * x[j]).sum()).collect();
+        let mut b: Vec<f64> = (0..n)
+            .map(|i| (0..n).map(|j| a[i * n + j] * x[j]).sum())
+            .collect();
         let mut l = a.clone();
         cholesky_in_place(&mut l, n).unwrap();
         cholesky_solve(&l, n, &mut b);
         for i in 0..n {
-            assert!((b[i] - x[i]).abs() < TOL, "x[{i}]: got {} want {} tol {TOL:e}", b[i], x[i]);
+            assert!(
+                (b[i] - x[i]).abs() < TOL,
+                "x[{i}]: got {} want {} tol {TOL:e}",
+                b[i],
+                x[i]
+            );
         }
         let inv = cholesky_inverse(&l, n);
         for i in 0..n {
             for j in 0..n {
                 let s: f64 = (0..n).map(|k| a[i * n + k] * inv[k * n + j]).sum();
                 let want = if i == j { 1.0 } else { 0.0 };
-                assert!((s - want).abs() < TOL, "(A·A⁻¹)[{i}][{j}] = {s} want {want} tol {TOL:e}");
+                assert!(
+                    (s - want).abs() < TOL,
+                    "(A·A⁻¹)[{i}][{j}] = {s} want {want} tol {TOL:e}"
+                );
             }
         }
         let mut neg = a.clone();

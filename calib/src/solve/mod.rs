@@ -7,6 +7,10 @@
 //! scaling (focal lengths in px and rotations in rad need no hand-tuned units); λ follows
 //! Nielsen's gain-ratio rule.
 
+// Index loops mirror the matrix formulas (rows, columns, parameter blocks);
+// `!(x > 0.0)` deliberately rejects NaN with the non-positive values.
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod dense;
 
 use serde::Serialize;
@@ -83,7 +87,12 @@ pub struct Reduced {
 }
 
 /// Builds [`Reduced`]; `None` when a board block is not positive definite.
-pub fn reduce(normal: &Normal, cfg: &Config, frames_obs: &[Vec<usize>], lambda: f64) -> Option<Reduced> {
+pub fn reduce(
+    normal: &Normal,
+    cfg: &Config,
+    frames_obs: &[Vec<usize>],
+    lambda: f64,
+) -> Option<Reduced> {
     let n = normal.layout.n;
     let nf = normal.v.len();
     let mut s = normal.u.clone();
@@ -290,8 +299,8 @@ pub fn solve(
                 } else {
                     1.0
                 };
-                lambda = (lambda * (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3)))
-                    .max(LAMBDA_MIN);
+                lambda =
+                    (lambda * (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3))).max(LAMBDA_MIN);
                 nu = 2.0;
                 let rel = (cost - new_cost) / cost.max(f64::MIN_POSITIVE);
                 state = cand;
