@@ -615,13 +615,45 @@ mod tests {
     /// analytic Jacobian has no missing term (a missing term is O(1) relative).
     const JAC_REL_TOL: f64 = 1e-5;
 
+    /// One lens per model family, parameters mild enough to stay in the valid region.
+    fn test_lenses() -> Vec<Lens> {
+        let core = [800.0, 810.0, 320.0, 240.0];
+        let with = |kind, extra: &[f64]| {
+            let mut p = core.to_vec();
+            p.extend_from_slice(extra);
+            Lens::new(kind, p).unwrap()
+        };
+        vec![
+            with(LensModelKind::Pinhole, &[]),
+            with(LensModelKind::OpenCv4, &[-0.1, 0.02, 1e-3, -2e-3]),
+            with(LensModelKind::OpenCv5, &[-0.1, 0.02, 1e-3, -2e-3, 0.01]),
+            with(
+                LensModelKind::OpenCv8,
+                &[-0.1, 0.02, 1e-3, -2e-3, 0.01, 0.05, 0.01, 0.002],
+            ),
+            with(
+                LensModelKind::OpenCv12,
+                &[
+                    -0.1, 0.02, 1e-3, -2e-3, 0.01, 0.05, 0.01, 0.002, 1e-3, -1e-3, 2e-3, 5e-4,
+                ],
+            ),
+            with(LensModelKind::Stereographic, &[]),
+            with(LensModelKind::Kb4, &[0.05, -0.01, 0.002, -1e-4]),
+        ]
+    }
+
     fn test_state() -> (State, Measurements, Config) {
+        test_state_with(
+            Lens::new(LensModelKind::Pinhole, vec![800.0, 810.0, 320.0, 240.0]).unwrap(),
+        )
+    }
+
+    fn test_state_with(lens: Lens) -> (State, Measurements, Config) {
         let board = Board {
             rows: 3,
             cols: 4,
             spacing_m: 0.05,
         };
-        let lens = Lens::new(LensModelKind::Pinhole, vec![800.0, 810.0, 320.0, 240.0]).unwrap();
         let state = State {
             lenses: vec![lens.clone(), lens],
             rt_cam_from_rig: vec![
@@ -652,7 +684,14 @@ mod tests {
 
     #[test]
     fn corner_jacobian_matches_central_differences() {
-        let (state, meas, cfg) = test_state();
+        for lens in test_lenses() {
+            corner_jacobian_check(lens);
+        }
+    }
+
+    fn corner_jacobian_check(lens: Lens) {
+        let kind = lens.kind;
+        let (state, meas, cfg) = test_state_with(lens);
         let layout = Layout::new(&state, &cfg);
         for o in &meas.obs {
             let (idx, nl) = layout.local_indices(&cfg, o.camera);
@@ -675,7 +714,7 @@ mod tests {
                         let tol = JAC_REL_TOL * (1.0 + an.abs().max(fd.abs()));
                         assert!(
                             (fd - an).abs() <= tol,
-                            "cam {} param {gi} row {row}: analytic={an} fd={fd} tol={tol:e}",
+                            "{kind:?} cam {} param {gi} row {row}: analytic={an} fd={fd} tol={tol:e}",
                             o.camera
                         );
                     }
@@ -697,7 +736,7 @@ mod tests {
                         let tol = JAC_REL_TOL * (1.0 + an.abs().max(fd.abs()));
                         assert!(
                             (fd - an).abs() <= tol,
-                            "frame param {a} row {row}: analytic={an} fd={fd} tol={tol:e}"
+                            "{kind:?} frame param {a} row {row}: analytic={an} fd={fd} tol={tol:e}"
                         );
                     }
                 }
