@@ -280,6 +280,8 @@ pub fn solve(
     let mut iterations = 0;
     'outer: for it in 1..=opt.max_iterations {
         iterations = it;
+        let mut first_try = true;
+        let mut relinearized = false;
         loop {
             let Some((dc, df, pred)) = schur_step(&normal, cfg, &fo, lambda) else {
                 lambda *= nu;
@@ -291,7 +293,16 @@ pub fn solve(
                 continue;
             };
             let cand = problem::apply_step(&state, cfg, &normal.layout, &dc, &df);
-            let new_cost = problem::cost(&cand, cfg, meas);
+            // The first try of an iteration is usually accepted: evaluate it by linearising
+            // (its cost comes with it, and the next iteration needs the linearisation);
+            // retries after a rejection only need the cost.
+            let (new_cost, cand_normal) = if first_try {
+                let nn = problem::linearize(&cand, cfg, meas);
+                (nn.cost, Some(nn))
+            } else {
+                (problem::cost(&cand, cfg, meas), None)
+            };
+            first_try = false;
             evals += 1;
             if new_cost.is_finite() && new_cost < cost {
                 let rho = if pred > 0.0 {
@@ -305,6 +316,10 @@ pub fn solve(
                 let rel = (cost - new_cost) / cost.max(f64::MIN_POSITIVE);
                 state = cand;
                 cost = new_cost;
+                if let Some(nn) = cand_normal {
+                    normal = nn;
+                    relinearized = true;
+                }
                 if rel < opt.cost_rtol {
                     termination = Termination::CostConverged;
                     break 'outer;
@@ -318,7 +333,9 @@ pub fn solve(
                 break 'outer;
             }
         }
-        normal = problem::linearize(&state, cfg, meas);
+        if !relinearized {
+            normal = problem::linearize(&state, cfg, meas);
+        }
         cost = normal.cost;
     }
     (
