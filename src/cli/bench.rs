@@ -3,11 +3,13 @@
 
 use clap::Subcommand;
 
-use super::{bench_capture, bench_detect, recon};
+use super::{bench_calib, bench_capture, bench_detect, recon};
 
 /// Benchmarks.
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
+    /// Calibration solver vs mrcal on the bench datasets (CPU-time ratio), scaling, trade curves.
+    Calib(bench_calib::BenchCalibArgs),
     /// Capture pipeline on simulated cameras (framesets/s, drops, latency, vs `dd`).
     Capture(bench_capture::BenchCaptureArgs),
     /// Chessboard detection on synthetic renders, beside OpenCV when python3-opencv is present.
@@ -19,6 +21,7 @@ pub enum BenchCommand {
 /// Runs one benchmark.
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
+        BenchCommand::Calib(a) => bench_calib::run(a),
         BenchCommand::Capture(a) => bench_capture::run(a),
         BenchCommand::Detect(a) => bench_detect::run(a),
         BenchCommand::Recon(a) => recon::run_bench_recon(&a),

@@ -3,8 +3,10 @@
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod bench_calib;
 mod bench_capture;
 mod bench_detect;
+mod calibrate;
 mod ctl;
 mod daemon;
 mod recon;
@@ -27,6 +29,8 @@ pub struct Cli {
 pub enum Command {
     /// Print the lens models Parallax knows, with their parameters.
     LensModels,
+    /// Calibrate cameras from board observations (FORMAT.md JSON).
+    Calibrate(calibrate::CalibrateArgs),
     /// Train a radiance field on a dataset; optionally remove an object (`--remove-box`).
     Recon(recon::ReconArgs),
     /// Run the capture daemon (HTTP API on 127.0.0.1 by default).
@@ -45,6 +49,7 @@ pub enum Command {
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Calibrate(a) => calibrate::run(a),
         Command::LensModels => {
             for kind in parallax_calib::LensModelKind::ALL {
                 println!("{:<26} {}", kind.mrcal_name(), kind.param_names().join(" "));
