@@ -1,0 +1,171 @@
+//! The imaging chain from linear radiance to sensor values: exposure gain and vignetting
+//! (applied by the renderers per pixel, see [`Imaging::vignette`]), then Gaussian optical blur,
+//! shot + read noise and 8-bit quantisation ([`Imaging::develop`]).
+
+use parallax_core::{ImageF32, ImageU8, Rng};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Gaussian kernel half-width in standard deviations: the tail beyond 3σ holds 0.27 % of the
+/// weight, below one 8-bit step for any contrast.
+const BLUR_RADIUS_SIGMAS: f64 = 3.0;
+/// Below this σ (px) blur is skipped: the kernel would be a delta to within f32 precision.
+const MIN_BLUR_SIGMA_PX: f64 = 1e-3;
+
+/// Sensor and optics settings. All intensities are linear, 1.0 = full scale (255).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Imaging {
+    /// Radiance → signal gain (exposure time × gain); 1.0 maps white paper to `paper` level.
+    pub exposure_gain: f64,
+    /// Strength of the natural cos⁴θ falloff, 0 = none, 1 = full cos⁴.
+    pub vignetting: f64,
+    /// Standard deviation of the Gaussian point-spread function, pixels.
+    pub blur_sigma_px: f64,
+    /// Read noise σ, full-scale units.
+    pub read_noise: f64,
+    /// Shot noise: variance per unit signal (σ² = shot_noise · signal), full-scale units.
+    pub shot_noise: f64,
+}
+
+impl Default for Imaging {
+    fn default() -> Self {
+        Imaging {
+            exposure_gain: 1.0,
+            vignetting: 0.3,
+            blur_sigma_px: 0.7,
+            read_noise: 0.004,
+            shot_noise: 0.0004,
+        }
+    }
+}
+
+impl Imaging {
+    /// No blur, no noise, no vignetting: the ideal pixel-integrated image.
+    pub fn ideal() -> Self {
+        Imaging {
+            exposure_gain: 1.0,
+            vignetting: 0.0,
+            blur_sigma_px: 0.0,
+            read_noise: 0.0,
+            shot_noise: 0.0,
+        }
+    }
+
+    /// Exposure × vignetting factor for a ray whose unit direction has z component `cos_theta`.
+    #[inline]
+    pub fn vignette(&self, cos_theta: f64) -> f32 {
+        let c = cos_theta.clamp(0.0, 1.0);
+        let c2 = c * c;
+        (self.exposure_gain * (1.0 - self.vignetting + self.vignetting * c2 * c2)) as f32
+    }
+
+    /// Blurs, adds noise from the stream `(seed, stream)` and quantises to 8 bits.
+    /// Deterministic: noise of row `y` comes from its own derived generator.
+    pub fn develop(&self, radiance: &mut ImageF32, seed: u64, stream: u64) -> ImageU8 {
+        gaussian_blur(radiance, self.blur_sigma_px);
+        self.add_noise(radiance, seed, stream);
+        radiance.to_u8()
+    }
+
+    /// Adds shot + read noise in place.
+    pub fn add_noise(&self, img: &mut ImageF32, seed: u64, stream: u64) {
+        if self.read_noise <= 0.0 && self.shot_noise <= 0.0 {
+            return;
+        }
+        let row_len = (img.width * img.channels) as usize;
+        let base = Rng::derive(seed, stream).next_u64();
+        let (read2, shot) = (self.read_noise * self.read_noise, self.shot_noise);
+        img.data
+            .par_chunks_mut(row_len)
+            .enumerate()
+            .for_each(|(y, row)| {
+                let mut rng = Rng::derive(base, y as u64);
+                for v in row.iter_mut() {
+                    let var = read2 + shot * (*v as f64).max(0.0);
+                    *v += (var.sqrt() * rng.normal()) as f32;
+                }
+            });
+    }
+}
+
+/// Normalised 1-D Gaussian taps for σ (px), length 2r + 1.
+fn gaussian_taps(sigma_px: f64) -> Vec<f32> {
+    let r = (BLUR_RADIUS_SIGMAS * sigma_px).ceil() as i64;
+    let w: Vec<f64> = (-r..=r)
+        .map(|i| (-0.5 * (i as f64 / sigma_px).powi(2)).exp())
+        .collect();
+    let s: f64 = w.iter().sum();
+    w.iter().map(|v| (v / s) as f32).collect()
+}
+
+/// Separable Gaussian blur in place, edges clamped (the scene continues beyond the border).
+pub fn gaussian_blur(img: &mut ImageF32, sigma_px: f64) {
+    if !(sigma_px > MIN_BLUR_SIGMA_PX) || img.width == 0 || img.height == 0 {
+        return;
+    }
+    let taps = gaussian_taps(sigma_px);
+    let r = (taps.len() / 2) as i64;
+    let (w, h, ch) = (img.width as i64, img.height as i64, img.channels as usize);
+    let row_len = w as usize * ch;
+    // Horizontal pass.
+    let src = img.data.clone();
+    img.data
+        .par_chunks_mut(row_len)
+        .enumerate()
+        .for_each(|(y, out)| {
+            let row = &src[y * row_len..(y + 1) * row_len];
+            for x in 0..w {
+                for c in 0..ch {
+                    let mut acc = 0.0f32;
+                    for (k, &t) in taps.iter().enumerate() {
+                        let xx = (x + k as i64 - r).clamp(0, w - 1) as usize;
+                        acc += t * row[xx * ch + c];
+                    }
+                    out[x as usize * ch + c] = acc;
+                }
+            }
+        });
+    // Vertical pass.
+    let src = img.data.clone();
+    img.data
+        .par_chunks_mut(row_len)
+        .enumerate()
+        .for_each(|(y, out)| {
+            out.iter_mut().for_each(|v| *v = 0.0);
+            for (k, &t) in taps.iter().enumerate() {
+                let yy = (y as i64 + k as i64 - r).clamp(0, h - 1) as usize;
+                let row = &src[yy * row_len..(yy + 1) * row_len];
+                for (o, s) in out.iter_mut().zip(row) {
+                    *o += t * s;
+                }
+            }
+        });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Blur must preserve the mean of an image to f32 rounding (normalised kernel).
+    const MEAN_TOL: f64 = 1e-5;
+
+    #[test]
+    fn blur_preserves_constant_and_mean() {
+        let mut img = ImageF32::filled(17, 9, 1, 0.25);
+        gaussian_blur(&mut img, 1.3);
+        for v in &img.data {
+            assert!((v - 0.25).abs() < 1e-6, "constant changed: {v}");
+        }
+        let mut img = ImageF32::new(31, 31, 1);
+        img.set(15, 15, 0, 1.0);
+        gaussian_blur(&mut img, 1.0);
+        let s: f64 = img.data.iter().map(|&v| v as f64).sum();
+        assert!((s - 1.0).abs() < MEAN_TOL, "sum={s} tol={MEAN_TOL}");
+        // Second moment = σ² per axis.
+        let var: f64 = (0..31)
+            .flat_map(|y| (0..31).map(move |x| (x, y)))
+            .map(|(x, _y)| img.get(x, _y, 0) as f64 * ((x as f64 - 15.0).powi(2)))
+            .sum();
+        assert!((var - 1.0).abs() < 0.01, "var={var} want 1 tol=0.01");
+    }
+}
