@@ -12,6 +12,7 @@ pub mod dance;
 pub mod error;
 pub mod phone;
 pub mod render;
+pub mod rig;
 pub mod session;
 
 pub use error::SimError;
