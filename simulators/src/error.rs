@@ -24,6 +24,8 @@ pub enum SimError {
     },
     #[error("option `{field}`: {reason}")]
     InvalidOption { field: &'static str, reason: String },
+    #[error("cameramodel: {0}")]
+    CameraModel(String),
     #[error("dance: {0}")]
     Dance(String),
 }

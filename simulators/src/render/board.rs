@@ -257,7 +257,7 @@ impl BoardRenderer {
                     }
                     let c = [top[x], top[x + 1], bot[x], bot[x + 1]];
                     let v = self.pixel_value(c, ray, full_supersampling, facing);
-                    out[x] = v * imaging.vignette(ray[2]);
+                    out[x] = v * imaging.vignette(x as f64, y as f64, w, h);
                 }
             });
         img

@@ -17,7 +17,8 @@ const MIN_BLUR_SIGMA_PX: f64 = 1e-3;
 pub struct Imaging {
     /// Radiance → signal gain (exposure time × gain); 1.0 maps white paper to `paper` level.
     pub exposure_gain: f64,
-    /// Strength of the natural cos⁴θ falloff, 0 = none, 1 = full cos⁴.
+    /// Relative brightness loss at the image corner (the rig file's `vignetting`):
+    /// gain = 1 − v·(r / r_corner)², r = distance from the image centre.
     pub vignetting: f64,
     /// Standard deviation of the Gaussian point-spread function, pixels.
     pub blur_sigma_px: f64,
@@ -51,12 +52,13 @@ impl Imaging {
         }
     }
 
-    /// Exposure × vignetting factor for a ray whose unit direction has z component `cos_theta`.
+    /// Exposure × vignetting factor at pixel (x, y) of a `width × height` image.
     #[inline]
-    pub fn vignette(&self, cos_theta: f64) -> f32 {
-        let c = cos_theta.clamp(0.0, 1.0);
-        let c2 = c * c;
-        (self.exposure_gain * (1.0 - self.vignetting + self.vignetting * c2 * c2)) as f32
+    pub fn vignette(&self, x: f64, y: f64, width: u32, height: u32) -> f32 {
+        let (cx, cy) = (0.5 * (width as f64 - 1.0), 0.5 * (height as f64 - 1.0));
+        let r2_corner = (cx * cx + cy * cy).max(1.0);
+        let r2 = (x - cx).powi(2) + (y - cy).powi(2);
+        (self.exposure_gain * (1.0 - self.vignetting * r2 / r2_corner)) as f32
     }
 
     /// Blurs, adds noise from the stream `(seed, stream)` and quantises to 8 bits.

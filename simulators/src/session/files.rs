@@ -4,9 +4,8 @@
 //! them when they do.)
 
 use crate::SimError;
-use parallax_calib::Lens;
 use parallax_core::pose::RtJson;
-use parallax_core::{ImageU16, ImageU8, Rt};
+use parallax_core::{ImageU16, ImageU8};
 use serde::Serialize;
 use serde_json::Value;
 use std::fmt::Write as _;
@@ -170,32 +169,6 @@ pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), SimError> 
         source,
     })?;
     std::fs::write(path, compact_json(&v)).map_err(|e| SimError::io(path, e))
-}
-
-/// mrcal `.cameramodel` text for a lens, image size and `cam_from_rig` (mrcal's extrinsics are
-/// `rt_fromref`, the reference being the rig frame).
-pub fn cameramodel_text(lens: &Lens, width: u32, height: u32, cam_from_rig: &Rt) -> String {
-    let list = |v: &[f64]| {
-        v.iter()
-            .map(|x| format!("{:?}", x + 0.0))
-            .collect::<Vec<_>>()
-            .join(", ")
-    };
-    let extrinsics: Vec<f64> = cam_from_rig.r.iter().chain(&cam_from_rig.t).copied().collect();
-    format!(
-        "# Written by parallax-sim (ground truth)\n\
-         {{\n    'lensmodel':  '{}',\n\n    \
-         # intrinsics are fx,fy,cx,cy,distortion0,distortion1,....\n    \
-         'intrinsics': [ {} ],\n\n    \
-         # extrinsics are rt_fromref\n    \
-         'extrinsics': [ {} ],\n\n    \
-         'imagersize': [ {}, {} ],\n}}\n",
-        lens.kind.mrcal_name(),
-        list(&lens.params),
-        list(&extrinsics),
-        width,
-        height
-    )
 }
 
 fn png_err(path: &Path, e: impl std::fmt::Display) -> SimError {

@@ -15,6 +15,7 @@ use crate::render::{BoardLook, BoardRenderer, BoardWarp, Imaging, RayMap};
 use crate::SimError;
 use files::*;
 use glam::DMat3;
+use parallax_calib::cameramodel::CameraModel;
 use parallax_calib::{Lens, LensModelKind, Target};
 use parallax_core::pose::RtJson;
 use parallax_core::{ImageU8, Rng, Rt};
@@ -368,8 +369,14 @@ impl SimSession {
         write_json(&dir.join("truth.json"), &self.truth_file())?;
         for c in &self.options.cameras {
             let p = dir.join("truth").join(format!("camera-{}.cameramodel", c.id));
-            std::fs::write(&p, cameramodel_text(&c.lens, c.width, c.height, &c.cam_from_rig))
-                .map_err(|e| SimError::io(&p, e))?;
+            CameraModel {
+                lens: c.lens.clone(),
+                rt_cam_from_rig: c.cam_from_rig,
+                image_width: c.width,
+                image_height: c.height,
+            }
+            .write(&p)
+            .map_err(|e| SimError::CameraModel(e.to_string()))?;
         }
         Ok(())
     }
