@@ -8,10 +8,10 @@
 pub mod board;
 pub mod imaging;
 pub mod raymap;
-// pub mod scene;
-// pub mod texture;
+pub mod scene;
+pub mod texture;
 
 pub use board::{BoardLook, BoardRenderer, BoardWarp};
 pub use imaging::Imaging;
 pub use raymap::RayMap;
-// pub use scene::{Scene, SceneHit};
+pub use scene::{Scene, SceneFrame, SceneHit};

@@ -8,7 +8,8 @@
 //! `DIR/truth/camera-<id>.cameramodel` (mrcal).
 
 pub mod files;
-// pub mod scene;
+pub mod rig;
+pub mod scene;
 
 use crate::dance::{self, BoardPose, DanceCamera, DanceOptions};
 use crate::render::{BoardLook, BoardRenderer, BoardWarp, Imaging, RayMap};
