@@ -118,7 +118,9 @@ pub fn project_points(
                 return None;
             }
             let p = board.point(id)?;
-            let q = cam.lens.project(cam_from_board.transform(DVec3::from(p)).to_array())?;
+            let q = cam
+                .lens
+                .project(cam_from_board.transform(DVec3::from(p)).to_array())?;
             (q[0] >= 0.0 && q[1] >= 0.0 && q[0] <= w - 1.0 && q[1] <= h - 1.0).then_some(q)
         })
         .collect()
@@ -139,14 +141,23 @@ pub fn dance(
     opts: &DanceOptions,
 ) -> Result<Vec<BoardPose>, SimError> {
     if cameras.is_empty() {
-        return Err(SimError::invalid("cameras", "the dance needs at least one camera"));
+        return Err(SimError::invalid(
+            "cameras",
+            "the dance needs at least one camera",
+        ));
     }
     if !(opts.tilt_deg[0] >= 0.0 && opts.tilt_deg[0] <= opts.tilt_deg[1] && opts.tilt_deg[1] < 85.0)
     {
-        return Err(SimError::invalid("tilt_deg", format!("{:?} is not 0 ≤ lo ≤ hi < 85", opts.tilt_deg)));
+        return Err(SimError::invalid(
+            "tilt_deg",
+            format!("{:?} is not 0 ≤ lo ≤ hi < 85", opts.tilt_deg),
+        ));
     }
     if !(opts.fill[0] > 0.0 && opts.fill[0] <= opts.fill[1] && opts.fill[1] < 1.0) {
-        return Err(SimError::invalid("fill", format!("{:?} is not 0 < lo ≤ hi < 1", opts.fill)));
+        return Err(SimError::invalid(
+            "fill",
+            format!("{:?} is not 0 < lo ≤ hi < 1", opts.fill),
+        ));
     }
     let pts: Vec<DVec3> = (0..board.target.num_points())
         .filter_map(|i| board.point(i).map(DVec3::from))
@@ -165,7 +176,9 @@ pub fn dance(
         let anchor = ANCHORS[(k / cameras.len()) % ANCHORS.len()];
         let cam = &cameras[owner];
         let hfov = hfov_rad(cam).ok_or_else(|| {
-            SimError::Dance(format!("camera {owner}: lens cannot unproject the image edges"))
+            SimError::Dance(format!(
+                "camera {owner}: lens cannot unproject the image edges"
+            ))
         })?;
         let mut rng = Rng::derive(opts.seed, k as u64);
         let (w, h) = (cam.width as f64, cam.height as f64);
@@ -206,8 +219,14 @@ pub fn dance(
                 }
                 let us = proj.iter().flatten().map(|p| p[0]);
                 let vs = proj.iter().flatten().map(|p| p[1]);
-                let (u0, u1) = (us.clone().fold(f64::MAX, f64::min), us.fold(f64::MIN, f64::max));
-                let (v0, v1) = (vs.clone().fold(f64::MAX, f64::min), vs.fold(f64::MIN, f64::max));
+                let (u0, u1) = (
+                    us.clone().fold(f64::MAX, f64::min),
+                    us.fold(f64::MIN, f64::max),
+                );
+                let (v0, v1) = (
+                    vs.clone().fold(f64::MAX, f64::min),
+                    vs.fold(f64::MIN, f64::max),
+                );
                 let shift = |a: f64, lo: f64, hi: f64, size: f64| -> f64 {
                     if a == 0.0 {
                         margin - lo

@@ -58,7 +58,12 @@ impl Default for PhoneOptions {
             fps: 30.0,
             rgb_lens: Lens {
                 kind: LensModelKind::Pinhole,
-                params: vec![1450.0 * s, 1450.0 * s, 959.5 * s + 0.5 * s - 0.5, 719.5 * s + 0.5 * s - 0.5],
+                params: vec![
+                    1450.0 * s,
+                    1450.0 * s,
+                    959.5 * s + 0.5 * s - 0.5,
+                    719.5 * s + 0.5 * s - 0.5,
+                ],
             },
             rgb_width: 640,
             rgb_height: 480,
@@ -87,7 +92,10 @@ impl PhoneOptions {
         p[1] *= s;
         p[2] = (p[2] + 0.5) * s - 0.5;
         p[3] = (p[3] + 0.5) * s - 0.5;
-        Lens { kind: self.rgb_lens.kind, params: p }
+        Lens {
+            kind: self.rgb_lens.kind,
+            params: p,
+        }
     }
 
     /// Timestamp of frame `i`, ns of the simulation clock.
@@ -100,7 +108,9 @@ impl PhoneOptions {
 /// height bobbing, plus smooth hand shake (sums of sinusoids with seeded phases: C∞, no jumps).
 pub fn trajectory(opts: &PhoneOptions, i: usize) -> Rt {
     let mut rng = Rng::derive(opts.seed, 0x9403);
-    let ph: Vec<f64> = (0..8).map(|_| rng.range(0.0, std::f64::consts::TAU)).collect();
+    let ph: Vec<f64> = (0..8)
+        .map(|_| rng.range(0.0, std::f64::consts::TAU))
+        .collect();
     let t = i as f64 / opts.fps;
     let tau = std::f64::consts::TAU;
     let az = (-90.0 + 35.0 * (tau * t / 12.0 + ph[0]).sin()).to_radians();
@@ -110,7 +120,11 @@ pub fn trajectory(opts: &PhoneOptions, i: usize) -> Rt {
         (tau * 1.7 * t + ph[3]).sin(),
         (tau * 2.1 * t + ph[4]).sin(),
     ) * 0.006;
-    let pos = DVec3::new(r * az.cos(), 0.45 + r * az.sin(), 1.4 + 0.05 * (tau * t / 3.0 + ph[5]).sin()) + shake;
+    let pos = DVec3::new(
+        r * az.cos(),
+        0.45 + r * az.sin(),
+        1.4 + 0.05 * (tau * t / 3.0 + ph[5]).sin(),
+    ) + shake;
     let target = DVec3::new(
         0.3 * (tau * t / 9.0 + ph[6]).sin(),
         0.5,
@@ -133,9 +147,19 @@ pub struct PhoneFrame {
 }
 
 /// Renders frame `i` of the stream.
-pub fn render_frame(opts: &PhoneOptions, scene: &Scene, rgb_rays: &RayMap, depth_rays: &RayMap, i: usize) -> PhoneFrame {
+pub fn render_frame(
+    opts: &PhoneOptions,
+    scene: &Scene,
+    rgb_rays: &RayMap,
+    depth_rays: &RayMap,
+    i: usize,
+) -> PhoneFrame {
     let world_from_cam = trajectory(opts, i);
-    let t = if opts.frames > 1 { i as f64 / (opts.frames - 1) as f64 } else { 0.0 };
+    let t = if opts.frames > 1 {
+        i as f64 / (opts.frames - 1) as f64
+    } else {
+        0.0
+    };
     let scene = scene.at(t);
     let mut f = scene.render(rgb_rays, &world_from_cam, 2);
     let rgb = opts.imaging.develop(&mut f.rgb, opts.seed, 2 * i as u64);
@@ -154,7 +178,12 @@ pub fn render_frame(opts: &PhoneOptions, scene: &Scene, rgb_rays: &RayMap, depth
             let dw = rot * d;
             if let Some(hit) = scene.intersect(o, dw, &all) {
                 truth.set(x, y, 0, (hit.t * d.z) as f32);
-                incidence_deg.set(x, y, 0, hit.n.dot(-dw).clamp(-1.0, 1.0).acos().to_degrees() as f32);
+                incidence_deg.set(
+                    x,
+                    y,
+                    0,
+                    hit.n.dot(-dw).clamp(-1.0, 1.0).acos().to_degrees() as f32,
+                );
             }
         }
     }
@@ -180,7 +209,9 @@ pub fn render_frame(opts: &PhoneOptions, scene: &Scene, rgb_rays: &RayMap, depth
             let sigma = DEPTH_NOISE_BASE_M + DEPTH_NOISE_QUAD_PER_M * z * z;
             depth.set(x, y, 0, (z + rng.gauss(sigma)) as f32);
             let inc = incidence_deg.get(x, y, 0) as f64;
-            let c = if inc <= HIGH_CONFIDENCE_MAX_DEG && z <= HIGH_CONFIDENCE_RANGE_FRAC * opts.range_m[1] {
+            let c = if inc <= HIGH_CONFIDENCE_MAX_DEG
+                && z <= HIGH_CONFIDENCE_RANGE_FRAC * opts.range_m[1]
+            {
                 2
             } else if inc <= MEDIUM_CONFIDENCE_MAX_DEG {
                 1
@@ -190,7 +221,14 @@ pub fn render_frame(opts: &PhoneOptions, scene: &Scene, rgb_rays: &RayMap, depth
             conf.set(x, y, 0, c);
         }
     }
-    PhoneFrame { timestamp_ns: opts.timestamp_ns(i), world_from_cam, rgb, depth_m: depth, depth_truth_m: truth, confidence: conf }
+    PhoneFrame {
+        timestamp_ns: opts.timestamp_ns(i),
+        world_from_cam,
+        rgb,
+        depth_m: depth,
+        depth_truth_m: truth,
+        confidence: conf,
+    }
 }
 
 fn intrinsics(lens: &Lens, w: u32, h: u32) -> serde_json::Value {
@@ -202,8 +240,14 @@ fn intrinsics(lens: &Lens, w: u32, h: u32) -> serde_json::Value {
 
 /// Renders and writes the stream; returns the number of frames.
 pub fn write_phone(opts: &PhoneOptions, dir: &Path) -> Result<usize, SimError> {
-    if !matches!(opts.rgb_lens.kind, LensModelKind::Pinhole | LensModelKind::OpenCv4) {
-        return Err(SimError::invalid("rgb_lens", "the phone simulator writes PINHOLE or OPENCV4 intrinsics"));
+    if !matches!(
+        opts.rgb_lens.kind,
+        LensModelKind::Pinhole | LensModelKind::OpenCv4
+    ) {
+        return Err(SimError::invalid(
+            "rgb_lens",
+            "the phone simulator writes PINHOLE or OPENCV4 intrinsics",
+        ));
     }
     for sub in ["rgb", "depth", "confidence", "depth_truth"] {
         create_dir(&dir.join(sub))?;
@@ -218,7 +262,10 @@ pub fn write_phone(opts: &PhoneOptions, dir: &Path) -> Result<usize, SimError> {
         let name = format!("{i:06}.png");
         write_png_u8(&dir.join("rgb").join(&name), &f.rgb)?;
         write_png_u16(&dir.join("depth").join(&name), &depth_to_mm(&f.depth_m))?;
-        write_png_u16(&dir.join("depth_truth").join(&name), &depth_to_mm(&f.depth_truth_m))?;
+        write_png_u16(
+            &dir.join("depth_truth").join(&name),
+            &depth_to_mm(&f.depth_truth_m),
+        )?;
         write_png_u8(&dir.join("confidence").join(&name), &f.confidence)?;
         frames_phone.push(json!({
             "index": i, "timestamp_ns": f.timestamp_ns,
@@ -252,11 +299,15 @@ pub fn write_phone(opts: &PhoneOptions, dir: &Path) -> Result<usize, SimError> {
     let mut ns = intrinsics(&opts.rgb_lens, opts.rgb_width, opts.rgb_height);
     ns["camera_model"] = json!("OPENCV");
     ns["depth_unit_scale_factor"] = json!(0.001);
-    ns["parallax_pixel_convention"] = json!("nerfstudio: the top-left pixel's centre is (0.5, 0.5); cx = parallax cx + 0.5");
+    ns["parallax_pixel_convention"] =
+        json!("nerfstudio: the top-left pixel's centre is (0.5, 0.5); cx = parallax cx + 0.5");
     ns["frames"] = json!(frames_ns);
     for (file, v) in [("phone.json", phone), ("transforms.json", ns)] {
         let path = dir.join(file);
-        let text = serde_json::to_string_pretty(&v).map_err(|source| SimError::Json { path: path.display().to_string(), source })?;
+        let text = serde_json::to_string_pretty(&v).map_err(|source| SimError::Json {
+            path: path.display().to_string(),
+            source,
+        })?;
         std::fs::write(&path, text + "\n").map_err(|e| SimError::io(&path, e))?;
     }
     Ok(opts.frames)

@@ -4,8 +4,8 @@
 
 use parallax_calib::{Lens, LensModelKind, Target};
 use parallax_core::{ImageF32, ImageU8, Rt};
-use parallax_sim::render::imaging::gaussian_blur;
 use parallax_sim::dance::{project_points, DanceCamera};
+use parallax_sim::render::imaging::gaussian_blur;
 use parallax_sim::render::{BoardLook, BoardRenderer, BoardWarp, Imaging, RayMap};
 use parallax_sim::session::{SimSession, SimSessionOptions};
 
@@ -173,14 +173,15 @@ fn check_corners(lens: Lens, name: &str, poses: &[Rt]) {
         let img = imaging.develop(&mut radiance, 0, 0);
         let img = smoothed(&img, &imaging);
         for q in project_points(&board, &cam, pose).into_iter().flatten() {
-            if q[0] < BORDER_PX || q[1] < BORDER_PX || q[0] > w as f64 - 1.0 - BORDER_PX
+            if q[0] < BORDER_PX
+                || q[1] < BORDER_PX
+                || q[0] > w as f64 - 1.0 - BORDER_PX
                 || q[1] > h as f64 - 1.0 - BORDER_PX
             {
                 continue;
             }
             let start = [q[0].round(), q[1].round()];
-            let s = saddle(&img, start)
-                .unwrap_or_else(|| panic!("{name}: no saddle near {q:?}"));
+            let s = saddle(&img, start).unwrap_or_else(|| panic!("{name}: no saddle near {q:?}"));
             let d = (s[0] - q[0]).hypot(s[1] - q[1]);
             worst = worst.max(d);
             sum2 += d * d;
@@ -191,7 +192,10 @@ fn check_corners(lens: Lens, name: &str, poses: &[Rt]) {
         }
     }
     assert!(n >= 40, "{name}: only {n} corners fitted");
-    assert!(worst <= CORNER_TOL_PX, "{name}: worst {worst} tol {CORNER_TOL_PX}");
+    assert!(
+        worst <= CORNER_TOL_PX,
+        "{name}: worst {worst} tol {CORNER_TOL_PX}"
+    );
     eprintln!(
         "{name}: {n} corners, rms {:.4} px, worst {worst:.4} px (tol {CORNER_TOL_PX})",
         (sum2 / n as f64).sqrt()
@@ -303,4 +307,3 @@ fn same_seed_same_bytes_different_seed_different_noise() {
     d.options.imaging.shot_noise = 0.0;
     assert_eq!(c.render(0, 1, &rays).data, d.render(0, 1, &rays).data);
 }
-

@@ -2,8 +2,8 @@
 //! with confidence 0, the trajectory is smooth, files have the promised sizes.
 
 use parallax_sim::phone::{
-    render_frame, trajectory, write_phone, PhoneOptions, DEPTH_NOISE_BASE_M, DEPTH_NOISE_QUAD_PER_M,
-    FLYING_PIXEL_REL,
+    render_frame, trajectory, write_phone, PhoneOptions, DEPTH_NOISE_BASE_M,
+    DEPTH_NOISE_QUAD_PER_M, FLYING_PIXEL_REL,
 };
 use parallax_sim::render::{RayMap, Scene};
 use parallax_sim::session::files::read_png;
@@ -20,7 +20,13 @@ fn small_opts() -> PhoneOptions {
     let s = 160.0 / 640.0;
     o.rgb_width = 160;
     o.rgb_height = 120;
-    o.rgb_lens.params = o.rgb_lens.params.iter().enumerate().map(|(i, &p)| if i < 2 { p * s } else { (p + 0.5) * s - 0.5 }).collect();
+    o.rgb_lens.params = o
+        .rgb_lens
+        .params
+        .iter()
+        .enumerate()
+        .map(|(i, &p)| if i < 2 { p * s } else { (p + 0.5) * s - 0.5 })
+        .collect();
     o.frames = 6;
     o
 }
@@ -45,14 +51,23 @@ fn depth_noise_edges_and_confidence() {
                     .fold(0.0, f64::max);
                 let d = f.depth_m.get(x, y, 0) as f64;
                 if span > FLYING_PIXEL_REL * z {
-                    assert!(d == 0.0 && f.confidence.get(x, y, 0) == 0, "flying pixel kept at ({x},{y})");
+                    assert!(
+                        d == 0.0 && f.confidence.get(x, y, 0) == 0,
+                        "flying pixel kept at ({x},{y})"
+                    );
                     n_flying += 1;
                     continue;
                 }
                 if d == 0.0 {
                     continue;
                 }
-                let k = if z < 2.2 { 0 } else if z > 2.8 && z < 3.6 { 1 } else { continue };
+                let k = if z < 2.2 {
+                    0
+                } else if z > 2.8 && z < 3.6 {
+                    1
+                } else {
+                    continue;
+                };
                 let sigma = DEPTH_NOISE_BASE_M + DEPTH_NOISE_QUAD_PER_M * z * z;
                 bins[k].0 += ((d - z) / sigma).powi(2);
                 bins[k].2 += 1;
@@ -64,7 +79,10 @@ fn depth_noise_edges_and_confidence() {
     for (k, (normalised, _, n)) in bins.iter().enumerate() {
         assert!(*n > 2000, "bin {k}: only {n} samples");
         let ratio = (normalised / *n as f64).sqrt();
-        assert!((ratio - 1.0).abs() < SIGMA_REL_TOL, "bin {k}: σ_measured/σ_model = {ratio}, tol {SIGMA_REL_TOL}");
+        assert!(
+            (ratio - 1.0).abs() < SIGMA_REL_TOL,
+            "bin {k}: σ_measured/σ_model = {ratio}, tol {SIGMA_REL_TOL}"
+        );
     }
     // Noise grows with depth: the far bin's absolute σ is larger.
     let s0 = (bins[0].1 / bins[0].2 as f64).sqrt();
@@ -78,7 +96,10 @@ fn trajectory_is_smooth_and_files_are_written() {
     let p: Vec<_> = (0..90).map(|i| trajectory(&o, i).translation()).collect();
     for i in 1..p.len() - 1 {
         let a = (p[i + 1] - 2.0 * p[i] + p[i - 1]).length();
-        assert!(a < MAX_ACCEL_STEP_M, "frame {i}: |Δ²p| = {a} m, tol {MAX_ACCEL_STEP_M}");
+        assert!(
+            a < MAX_ACCEL_STEP_M,
+            "frame {i}: |Δ²p| = {a} m, tol {MAX_ACCEL_STEP_M}"
+        );
     }
     let dir = std::env::temp_dir().join(format!("parallax-render-phone-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -89,7 +110,8 @@ fn trajectory_is_smooth_and_files_are_written() {
     assert_eq!((w, h, ch), (160, 120, 3));
     let (_, _, _, conf) = read_png(&dir.join("confidence/000003.png")).unwrap();
     assert!(conf.iter().all(|&c| c <= 2) && conf.iter().any(|&c| c == 2));
-    let pj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("phone.json")).unwrap()).unwrap();
+    let pj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("phone.json")).unwrap()).unwrap();
     assert_eq!(pj["frames"].as_array().unwrap().len(), 6);
     assert_eq!(pj["depth_intrinsics"]["w"], 256);
     let _ = std::fs::remove_dir_all(&dir);

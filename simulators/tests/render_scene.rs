@@ -7,9 +7,9 @@ use glam::DVec3;
 use parallax_calib::{Lens, LensModelKind};
 use parallax_core::Rt;
 use parallax_sim::render::scene::{Role, Shape};
-use parallax_sim::session::scene::look_at;
 use parallax_sim::render::{RayMap, Scene};
 use parallax_sim::session::files::read_png;
+use parallax_sim::session::scene::look_at;
 use parallax_sim::session::scene::{write_scene, SceneCamera, SimSceneOptions};
 
 /// Depth is stored as f32 metres: 3 m has a 2.4e-7 m ulp; the two casters differ only in
@@ -72,7 +72,16 @@ fn test_lens(w: u32, h: u32) -> Lens {
     let f = 0.9 * w as f64;
     Lens::new(
         LensModelKind::OpenCv4,
-        vec![f, f * 1.01, 0.5 * (w as f64 - 1.0) + 1.3, 0.5 * (h as f64 - 1.0) - 0.7, -0.08, 0.02, 1e-3, -5e-4],
+        vec![
+            f,
+            f * 1.01,
+            0.5 * (w as f64 - 1.0) + 1.3,
+            0.5 * (h as f64 - 1.0) - 0.7,
+            -0.08,
+            0.02,
+            1e-3,
+            -5e-4,
+        ],
     )
     .unwrap()
 }
@@ -104,8 +113,16 @@ fn depth_and_masks_match_independent_ray_casting() {
                     (got - want).abs()
                 );
                 let role = scene.objects[i].role;
-                assert_eq!(f.object_mask.get(x, y, 0) == 255, role == Role::Removable, "mask at ({x},{y})");
-                assert_eq!(f.dynamic_mask.get(x, y, 0) == 255, role == Role::Dynamic, "dynamic mask at ({x},{y})");
+                assert_eq!(
+                    f.object_mask.get(x, y, 0) == 255,
+                    role == Role::Removable,
+                    "mask at ({x},{y})"
+                );
+                assert_eq!(
+                    f.dynamic_mask.get(x, y, 0) == 255,
+                    role == Role::Dynamic,
+                    "dynamic mask at ({x},{y})"
+                );
                 let (tc, _) = cast(&scene, pos, d, |r| r == Role::Static).unwrap();
                 let want_clean = tc * d_cam.z;
                 let got_clean = f.clean_depth_m.get(x, y, 0) as f64;
@@ -113,14 +130,22 @@ fn depth_and_masks_match_independent_ray_casting() {
                     (got_clean - want_clean).abs() <= DEPTH_TOL_M * want_clean.max(1.0),
                     "pixel ({x},{y}): clean depth ours={got_clean} ref={want_clean}"
                 );
-                assert!(got_clean + DEPTH_TOL_M >= got, "removal brought a surface closer at ({x},{y})");
+                assert!(
+                    got_clean + DEPTH_TOL_M >= got,
+                    "removal brought a surface closer at ({x},{y})"
+                );
                 n += 1;
                 n_obj += (role == Role::Removable) as usize;
                 n_dyn += (role == Role::Dynamic) as usize;
             }
         }
-        assert!(n > 500 && n_obj > 10, "samples {n}, on the removable object {n_obj}");
-        eprintln!("view from {pos:?}: {n} depth samples, {n_obj} on the crate, {n_dyn} on the ball");
+        assert!(
+            n > 500 && n_obj > 10,
+            "samples {n}, on the removable object {n_obj}"
+        );
+        eprintln!(
+            "view from {pos:?}: {n} depth samples, {n_obj} on the crate, {n_dyn} on the ball"
+        );
     }
 }
 
@@ -150,8 +175,18 @@ fn dataset_conventions_put_the_object_under_its_mask() {
         .iter()
         .enumerate()
         .map(|(i, &(tx, ty))| {
-            SceneCamera::from_lens(&format!("cam{i}"), &lens, Rt { r: [0.0; 3], t: [tx, ty, 0.0] }, 128, 96, Some(64))
-                .unwrap()
+            SceneCamera::from_lens(
+                &format!("cam{i}"),
+                &lens,
+                Rt {
+                    r: [0.0; 3],
+                    t: [tx, ty, 0.0],
+                },
+                128,
+                96,
+                Some(64),
+            )
+            .unwrap()
         })
         .collect();
     let opts = SimSceneOptions {
@@ -167,16 +202,24 @@ fn dataset_conventions_put_the_object_under_its_mask() {
     let _ = std::fs::remove_dir_all(&dir);
     assert_eq!(write_scene(&opts, &dir).unwrap(), 9);
     let tj: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("transforms.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.join("transforms.json")).unwrap())
+            .unwrap();
     assert_eq!(tj["camera_model"], "OPENCV");
     assert_eq!(tj["depth_unit_scale_factor"], 0.001);
     let bx = &tj["parallax_removable_box"];
-    let centre = DVec3::from([0, 1, 2].map(|k| {
-        0.5 * (bx["min"][k].as_f64().unwrap() + bx["max"][k].as_f64().unwrap())
-    }));
+    let centre = DVec3::from(
+        [0, 1, 2].map(|k| 0.5 * (bx["min"][k].as_f64().unwrap() + bx["max"][k].as_f64().unwrap())),
+    );
     let frames = tj["frames"].as_array().unwrap();
-    let n_test = frames.iter().filter(|f| f["parallax_split"] == "test").count();
-    assert!(n_test >= 1 && n_test * 3 <= frames.len(), "test split {n_test} of {}", frames.len());
+    let n_test = frames
+        .iter()
+        .filter(|f| f["parallax_split"] == "test")
+        .count();
+    assert!(
+        n_test >= 1 && n_test * 3 <= frames.len(),
+        "test split {n_test} of {}",
+        frames.len()
+    );
     let [fx, fy, cx, cy] = ["fl_x", "fl_y", "cx", "cy"].map(|k| tj[k].as_f64().unwrap());
     for fr in frames {
         // OpenGL c2w → world_from_cam (flip y, z), then a pinhole projection with nerfstudio's
@@ -189,15 +232,37 @@ fn dataset_conventions_put_the_object_under_its_mask() {
         let u_ns = fx * pc_x / pc_z + cx;
         let v_ns = fy * pc_y / pc_z + cy;
         let (u, v) = ((u_ns - 0.5).round() as u32, (v_ns - 0.5).round() as u32);
-        let (mw, mh, _, mask) = read_png(&dir.join(fr["parallax_object_mask_path"].as_str().unwrap())).unwrap();
-        assert!(u < mw && v < mh, "crate centre projects outside the image: ({u_ns}, {v_ns})");
-        assert_eq!(mask[(v * mw + u) as usize], 255, "{}: mask not set at the crate's projection ({u},{v})", fr["file_path"]);
-        for key in ["file_path", "depth_file_path", "parallax_clean_file_path", "parallax_clean_depth_file_path", "parallax_dynamic_mask_path"] {
-            assert!(dir.join(fr[key].as_str().unwrap()).exists(), "{key} missing");
+        let (mw, mh, _, mask) =
+            read_png(&dir.join(fr["parallax_object_mask_path"].as_str().unwrap())).unwrap();
+        assert!(
+            u < mw && v < mh,
+            "crate centre projects outside the image: ({u_ns}, {v_ns})"
+        );
+        assert_eq!(
+            mask[(v * mw + u) as usize],
+            255,
+            "{}: mask not set at the crate's projection ({u},{v})",
+            fr["file_path"]
+        );
+        for key in [
+            "file_path",
+            "depth_file_path",
+            "parallax_clean_file_path",
+            "parallax_clean_depth_file_path",
+            "parallax_dynamic_mask_path",
+        ] {
+            assert!(
+                dir.join(fr[key].as_str().unwrap()).exists(),
+                "{key} missing"
+            );
         }
-        let (_, _, ch, depth) = read_png(&dir.join(fr["depth_file_path"].as_str().unwrap())).unwrap();
+        let (_, _, ch, depth) =
+            read_png(&dir.join(fr["depth_file_path"].as_str().unwrap())).unwrap();
         assert_eq!(ch, 1);
-        assert!(depth.iter().all(|&d| d > 200 && d < 8000), "depth (mm) outside the room");
+        assert!(
+            depth.iter().all(|&d| d > 200 && d < 8000),
+            "depth (mm) outside the room"
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

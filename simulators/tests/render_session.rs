@@ -112,7 +112,10 @@ fn dance_covers_every_camera_and_chains_the_array() {
             }
         }
     }
-    assert!(reach.iter().all(|&r| r), "co-visibility not connected: {reach:?}");
+    assert!(
+        reach.iter().all(|&r| r),
+        "co-visibility not connected: {reach:?}"
+    );
     let shared = s
         .poses
         .iter()

@@ -2,6 +2,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod sim;
+
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
 #[derive(Parser, Debug)]
 #[command(name = "parallax", version, about, long_about = None)]
@@ -18,6 +20,8 @@ pub struct Cli {
 pub enum Command {
     /// Print the lens models Parallax knows, with their parameters.
     LensModels,
+    /// Simulators: calibration sessions, scene datasets, RGB-D phone streams, render benchmark.
+    Sim(sim::SimArgs),
 }
 
 /// Runs a parsed command line.
@@ -29,5 +33,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Sim(args) => sim::run(args),
     }
 }

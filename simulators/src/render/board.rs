@@ -148,8 +148,16 @@ impl BoardRenderer {
         if self.warp.is_flat() {
             return 0.0;
         }
-        let xr = if self.span[0] > 0.0 { x / self.span[0] } else { 0.0 };
-        let yr = if self.span[1] > 0.0 { y / self.span[1] } else { 0.0 };
+        let xr = if self.span[0] > 0.0 {
+            x / self.span[0]
+        } else {
+            0.0
+        };
+        let yr = if self.span[1] > 0.0 {
+            y / self.span[1]
+        } else {
+            0.0
+        };
         4.0 * self.warp.kx_m * xr * (1.0 - xr) + 4.0 * self.warp.ky_m * yr * (1.0 - yr)
     }
 
@@ -247,16 +255,18 @@ impl BoardRenderer {
             .for_each(|(y, out)| {
                 let top = &coords[y * cw..(y + 1) * cw];
                 let bot = &coords[(y + 1) * cw..(y + 2) * cw];
-                let rtop = &rays.corners()[y * cw..(y + 1) * cw];
-                let rbot = &rays.corners()[(y + 1) * cw..(y + 2) * cw];
                 for x in 0..w as usize {
-                    let ray = mean_ray([rtop[x], rtop[x + 1], rbot[x], rbot[x + 1]]);
-                    if ray[0].is_nan() {
-                        out[x] = 0.0;
-                        continue;
-                    }
                     let c = [top[x], top[x + 1], bot[x], bot[x + 1]];
-                    let v = self.pixel_value(c, ray, full_supersampling, facing);
+                    // The background needs the pixel's ray; only pixels off the board pay for it.
+                    let bg = || {
+                        let d = rays.interpolate(x as u32, y as u32, 0.5, 0.5);
+                        if d[0].is_nan() {
+                            0.0
+                        } else {
+                            self.background(d)
+                        }
+                    };
+                    let v = self.pixel_value(c, &bg, full_supersampling, facing);
                     out[x] = v * imaging.vignette(x as f64, y as f64, w, h);
                 }
             });
@@ -265,9 +275,9 @@ impl BoardRenderer {
 
     /// Mean albedo over a pixel whose corners map to board coordinates `c` (TL, TR, BL, BR).
     #[inline]
-    fn pixel_value(&self, c: [[f32; 2]; 4], ray: [f64; 3], full: bool, facing: bool) -> f32 {
+    fn pixel_value(&self, c: [[f32; 2]; 4], bg: &dyn Fn() -> f32, full: bool, facing: bool) -> f32 {
         if c.iter().any(|p| p[0].is_nan()) {
-            return self.background(ray);
+            return bg();
         }
         let (mut x0, mut x1, mut y0, mut y1) = (c[0][0], c[0][0], c[0][1], c[0][1]);
         for p in &c[1..] {
@@ -284,7 +294,7 @@ impl BoardRenderer {
             match self.target.reflectance(x as f64, y as f64) {
                 Some(r) if facing => self.albedo(r),
                 Some(_) => self.look.back,
-                None => self.background(ray),
+                None => bg(),
             }
         };
         let edge = crosses(&self.edges_x, x0 as f64, x1 as f64)
@@ -295,18 +305,6 @@ impl BoardRenderer {
         let sum: f32 = self.lattice.iter().map(|s| sample(s[0], s[1])).sum();
         sum / self.lattice.len() as f32
     }
-}
-
-#[inline]
-fn mean_ray(r: [[f32; 3]; 4]) -> [f64; 3] {
-    let mut d = [0.0f64; 3];
-    for ray in &r {
-        for k in 0..3 {
-            d[k] += ray[k] as f64;
-        }
-    }
-    let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-    [d[0] / n, d[1] / n, d[2] / n]
 }
 
 #[cfg(test)]
@@ -365,7 +363,10 @@ mod tests {
                     n_edge += 1;
                 }
             }
-            assert!(n_edge > 100, "{t:?}: too few edge pixels ({n_edge}): board not in view?");
+            assert!(
+                n_edge > 100,
+                "{t:?}: too few edge pixels ({n_edge}): board not in view?"
+            );
         }
     }
 }

@@ -18,10 +18,19 @@ const SHADOW_EPS_M: f64 = 1e-6;
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Shape {
     /// Infinite plane through `point` with unit `normal` (facing the visible side).
-    Plane { point: [f64; 3], normal: [f64; 3] },
+    Plane {
+        point: [f64; 3],
+        normal: [f64; 3],
+    },
     /// Axis-aligned box.
-    Box { min: [f64; 3], max: [f64; 3] },
-    Sphere { centre: [f64; 3], radius: f64 },
+    Box {
+        min: [f64; 3],
+        max: [f64; 3],
+    },
+    Sphere {
+        centre: [f64; 3],
+        radius: f64,
+    },
 }
 
 /// What an object is, for masks and removal ground truth.
@@ -154,37 +163,184 @@ impl Scene {
     /// brick and plaster walls, tiled ceiling, a marble plinth, striped and blotched spheres, a
     /// tiled cabinet and the removable object — a painted crate on the floor at the centre.
     pub fn room(seed: u64, moving_object: bool) -> Scene {
-        let plane = |p: [f64; 3], n: [f64; 3]| Shape::Plane { point: p, normal: n };
+        let plane = |p: [f64; 3], n: [f64; 3]| Shape::Plane {
+            point: p,
+            normal: n,
+        };
         let mut objects = vec![
-            Object { name: "floor".into(), shape: plane([0.0, 0.0, 0.0], [0.0, 0.0, 1.0]),
-                texture: tex(Pattern::Planks, 0.18, [0.55, 0.38, 0.22], [0.70, 0.52, 0.33], seed ^ 1), role: Role::Static },
-            Object { name: "ceiling".into(), shape: plane([0.0, 0.0, 3.0], [0.0, 0.0, -1.0]),
-                texture: tex(Pattern::Tiles, 0.5, [0.85, 0.85, 0.82], [0.75, 0.76, 0.80], seed ^ 2), role: Role::Static },
-            Object { name: "wall_north".into(), shape: plane([0.0, 2.5, 0.0], [0.0, -1.0, 0.0]),
-                texture: tex(Pattern::Bricks, 0.09, [0.62, 0.25, 0.18], [0.78, 0.42, 0.30], seed ^ 3), role: Role::Static },
-            Object { name: "wall_south".into(), shape: plane([0.0, -2.5, 0.0], [0.0, 1.0, 0.0]),
-                texture: tex(Pattern::Blotches, 0.4, [0.70, 0.72, 0.62], [0.50, 0.58, 0.55], seed ^ 4), role: Role::Static },
-            Object { name: "wall_east".into(), shape: plane([3.0, 0.0, 0.0], [-1.0, 0.0, 0.0]),
-                texture: tex(Pattern::Stripes, 0.25, [0.30, 0.45, 0.65], [0.80, 0.78, 0.70], seed ^ 5), role: Role::Static },
-            Object { name: "wall_west".into(), shape: plane([-3.0, 0.0, 0.0], [1.0, 0.0, 0.0]),
-                texture: tex(Pattern::Bricks, 0.12, [0.55, 0.55, 0.52], [0.70, 0.66, 0.58], seed ^ 6), role: Role::Static },
-            Object { name: "plinth".into(), shape: Shape::Box { min: [-1.6, 1.0, 0.0], max: [-0.9, 1.7, 0.8] },
-                texture: tex(Pattern::Marble, 0.3, [0.92, 0.90, 0.86], [0.35, 0.35, 0.40], seed ^ 7), role: Role::Static },
-            Object { name: "ball_on_plinth".into(), shape: Shape::Sphere { centre: [-1.25, 1.35, 1.05], radius: 0.25 },
-                texture: tex(Pattern::Stripes, 0.08, [0.85, 0.60, 0.10], [0.15, 0.30, 0.60], seed ^ 8), role: Role::Static },
-            Object { name: "cabinet".into(), shape: Shape::Box { min: [1.0, 1.2, 0.0], max: [2.2, 2.0, 1.1] },
-                texture: tex(Pattern::Tiles, 0.2, [0.25, 0.50, 0.35], [0.60, 0.75, 0.50], seed ^ 9), role: Role::Static },
-            Object { name: "boulder".into(), shape: Shape::Sphere { centre: [1.4, -0.6, 0.45], radius: 0.45 },
-                texture: tex(Pattern::Blotches, 0.12, [0.45, 0.40, 0.38], [0.75, 0.70, 0.62], seed ^ 10), role: Role::Static },
-            Object { name: "crate".into(), shape: Shape::Box { min: [-0.35, 0.15, 0.0], max: [0.35, 0.75, 0.6] },
-                texture: tex(Pattern::Stripes, 0.07, [0.80, 0.15, 0.15], [0.95, 0.85, 0.30], seed ^ 11), role: Role::Removable },
+            Object {
+                name: "floor".into(),
+                shape: plane([0.0, 0.0, 0.0], [0.0, 0.0, 1.0]),
+                texture: tex(
+                    Pattern::Planks,
+                    0.18,
+                    [0.55, 0.38, 0.22],
+                    [0.70, 0.52, 0.33],
+                    seed ^ 1,
+                ),
+                role: Role::Static,
+            },
+            Object {
+                name: "ceiling".into(),
+                shape: plane([0.0, 0.0, 3.0], [0.0, 0.0, -1.0]),
+                texture: tex(
+                    Pattern::Tiles,
+                    0.5,
+                    [0.85, 0.85, 0.82],
+                    [0.75, 0.76, 0.80],
+                    seed ^ 2,
+                ),
+                role: Role::Static,
+            },
+            Object {
+                name: "wall_north".into(),
+                shape: plane([0.0, 2.5, 0.0], [0.0, -1.0, 0.0]),
+                texture: tex(
+                    Pattern::Bricks,
+                    0.09,
+                    [0.62, 0.25, 0.18],
+                    [0.78, 0.42, 0.30],
+                    seed ^ 3,
+                ),
+                role: Role::Static,
+            },
+            Object {
+                name: "wall_south".into(),
+                shape: plane([0.0, -2.5, 0.0], [0.0, 1.0, 0.0]),
+                texture: tex(
+                    Pattern::Blotches,
+                    0.4,
+                    [0.70, 0.72, 0.62],
+                    [0.50, 0.58, 0.55],
+                    seed ^ 4,
+                ),
+                role: Role::Static,
+            },
+            Object {
+                name: "wall_east".into(),
+                shape: plane([3.0, 0.0, 0.0], [-1.0, 0.0, 0.0]),
+                texture: tex(
+                    Pattern::Stripes,
+                    0.25,
+                    [0.30, 0.45, 0.65],
+                    [0.80, 0.78, 0.70],
+                    seed ^ 5,
+                ),
+                role: Role::Static,
+            },
+            Object {
+                name: "wall_west".into(),
+                shape: plane([-3.0, 0.0, 0.0], [1.0, 0.0, 0.0]),
+                texture: tex(
+                    Pattern::Bricks,
+                    0.12,
+                    [0.55, 0.55, 0.52],
+                    [0.70, 0.66, 0.58],
+                    seed ^ 6,
+                ),
+                role: Role::Static,
+            },
+            Object {
+                name: "plinth".into(),
+                shape: Shape::Box {
+                    min: [-1.6, 1.0, 0.0],
+                    max: [-0.9, 1.7, 0.8],
+                },
+                texture: tex(
+                    Pattern::Marble,
+                    0.3,
+                    [0.92, 0.90, 0.86],
+                    [0.35, 0.35, 0.40],
+                    seed ^ 7,
+                ),
+                role: Role::Static,
+            },
+            Object {
+                name: "ball_on_plinth".into(),
+                shape: Shape::Sphere {
+                    centre: [-1.25, 1.35, 1.05],
+                    radius: 0.25,
+                },
+                texture: tex(
+                    Pattern::Stripes,
+                    0.08,
+                    [0.85, 0.60, 0.10],
+                    [0.15, 0.30, 0.60],
+                    seed ^ 8,
+                ),
+                role: Role::Static,
+            },
+            Object {
+                name: "cabinet".into(),
+                shape: Shape::Box {
+                    min: [1.0, 1.2, 0.0],
+                    max: [2.2, 2.0, 1.1],
+                },
+                texture: tex(
+                    Pattern::Tiles,
+                    0.2,
+                    [0.25, 0.50, 0.35],
+                    [0.60, 0.75, 0.50],
+                    seed ^ 9,
+                ),
+                role: Role::Static,
+            },
+            Object {
+                name: "boulder".into(),
+                shape: Shape::Sphere {
+                    centre: [1.4, -0.6, 0.45],
+                    radius: 0.45,
+                },
+                texture: tex(
+                    Pattern::Blotches,
+                    0.12,
+                    [0.45, 0.40, 0.38],
+                    [0.75, 0.70, 0.62],
+                    seed ^ 10,
+                ),
+                role: Role::Static,
+            },
+            Object {
+                name: "crate".into(),
+                shape: Shape::Box {
+                    min: [-0.35, 0.15, 0.0],
+                    max: [0.35, 0.75, 0.6],
+                },
+                texture: tex(
+                    Pattern::Stripes,
+                    0.07,
+                    [0.80, 0.15, 0.15],
+                    [0.95, 0.85, 0.30],
+                    seed ^ 11,
+                ),
+                role: Role::Removable,
+            },
         ];
         let dynamic_path = moving_object.then_some([[-1.8, -0.8, 0.3], [0.2, -1.2, 0.3]]);
         if moving_object {
-            objects.push(Object { name: "rolling_ball".into(), shape: Shape::Sphere { centre: [-1.8, -0.8, 0.3], radius: 0.3 },
-                texture: tex(Pattern::Tiles, 0.1, [0.2, 0.2, 0.8], [0.9, 0.9, 0.9], seed ^ 12), role: Role::Dynamic });
+            objects.push(Object {
+                name: "rolling_ball".into(),
+                shape: Shape::Sphere {
+                    centre: [-1.8, -0.8, 0.3],
+                    radius: 0.3,
+                },
+                texture: tex(
+                    Pattern::Tiles,
+                    0.1,
+                    [0.2, 0.2, 0.8],
+                    [0.9, 0.9, 0.9],
+                    seed ^ 12,
+                ),
+                role: Role::Dynamic,
+            });
         }
-        Scene { objects, light_m: [0.5, -0.8, 2.8], light_power: 5.0, ambient: 0.3, dynamic_path }
+        Scene {
+            objects,
+            light_m: [0.5, -0.8, 2.8],
+            light_power: 5.0,
+            ambient: 0.3,
+            dynamic_path,
+        }
     }
 
     /// The scene at time `t` ∈ [0, 1] (the moving object placed on its path).
@@ -207,19 +363,29 @@ impl Scene {
         for o in self.objects.iter().filter(|o| o.role == Role::Removable) {
             let (lo, hi) = match o.shape {
                 Shape::Box { min, max } => (min, max),
-                Shape::Sphere { centre, radius } => (centre.map(|c| c - radius), centre.map(|c| c + radius)),
+                Shape::Sphere { centre, radius } => {
+                    (centre.map(|c| c - radius), centre.map(|c| c + radius))
+                }
                 Shape::Plane { .. } => continue,
             };
             out = Some(match out {
                 None => (lo, hi),
-                Some((a, b)) => ([0, 1, 2].map(|k| a[k].min(lo[k])), [0, 1, 2].map(|k| b[k].max(hi[k]))),
+                Some((a, b)) => (
+                    [0, 1, 2].map(|k| a[k].min(lo[k])),
+                    [0, 1, 2].map(|k| b[k].max(hi[k])),
+                ),
             });
         }
         out
     }
 
     /// Nearest hit of the ray, ignoring objects for which `skip` is true.
-    pub fn intersect(&self, o: DVec3, d: DVec3, skip: &dyn Fn(&Object) -> bool) -> Option<SceneHit> {
+    pub fn intersect(
+        &self,
+        o: DVec3,
+        d: DVec3,
+        skip: &dyn Fn(&Object) -> bool,
+    ) -> Option<SceneHit> {
         let mut best: Option<SceneHit> = None;
         for (i, obj) in self.objects.iter().enumerate() {
             if skip(obj) {
@@ -227,7 +393,12 @@ impl Scene {
             }
             if let Some((t, n)) = intersect_shape(&obj.shape, o, d) {
                 if best.as_ref().map_or(true, |b| t < b.t) {
-                    best = Some(SceneHit { t, p: o + t * d, n, object: i });
+                    best = Some(SceneHit {
+                        t,
+                        p: o + t * d,
+                        n,
+                        object: i,
+                    });
                 }
             }
         }
@@ -348,7 +519,13 @@ pub fn depth_to_mm(depth_m: &ImageF32) -> parallax_core::ImageU16 {
         data: depth_m
             .data
             .iter()
-            .map(|&z| if z > 0.0 { (z as f64 * 1000.0).round().min(65535.0) as u16 } else { 0 })
+            .map(|&z| {
+                if z > 0.0 {
+                    (z as f64 * 1000.0).round().min(65535.0) as u16
+                } else {
+                    0
+                }
+            })
             .collect(),
     }
 }

@@ -128,12 +128,18 @@ impl Texture {
                 let plank = (u / s).floor();
                 let tint = hash3(plank as i64, 0, 0, self.seed);
                 let along = v + 3.7 * tint;
-                let rings = (along * 9.0 / s + 6.0 * fbm(DVec3::new(u * 4.0 / s, along / s, 0.0), 3, self.seed)).sin();
+                let rings = (along * 9.0 / s
+                    + 6.0 * fbm(DVec3::new(u * 4.0 / s, along / s, 0.0), 3, self.seed))
+                .sin();
                 let seam = (u / s - plank) < 0.03;
                 if seam {
                     [0.12, 0.08, 0.05]
                 } else {
-                    mix(mix(self.a, self.b, tint), [0.25, 0.15, 0.08], 0.25 * (rings + 1.0) * 0.5 + 0.2 * grain)
+                    mix(
+                        mix(self.a, self.b, tint),
+                        [0.25, 0.15, 0.08],
+                        0.25 * (rings + 1.0) * 0.5 + 0.2 * grain,
+                    )
                 }
             }
             Pattern::Tiles => {
@@ -148,7 +154,11 @@ impl Texture {
             }
             Pattern::Stripes => {
                 let band = ((u + 0.3 * v) / s).floor();
-                let t = if band.rem_euclid(2.0) == 0.0 { 0.1 } else { 0.9 };
+                let t = if band.rem_euclid(2.0) == 0.0 {
+                    0.1
+                } else {
+                    0.9
+                };
                 mix(mix(self.a, self.b, t), [1.0, 1.0, 1.0], 0.3 * grain)
             }
             Pattern::Marble => {

@@ -192,7 +192,9 @@ pub fn encode_png_u8(img: &ImageU8, path_for_errors: &Path) -> Result<Vec<u8>, S
         enc.set_color(color);
         enc.set_depth(png::BitDepth::Eight);
         enc.set_compression(png::Compression::Fast);
-        let mut w = enc.write_header().map_err(|e| png_err(path_for_errors, e))?;
+        let mut w = enc
+            .write_header()
+            .map_err(|e| png_err(path_for_errors, e))?;
         w.write_image_data(&img.data)
             .map_err(|e| png_err(path_for_errors, e))?;
     }
@@ -232,7 +234,10 @@ pub fn read_png(path: &Path) -> Result<(u32, u32, u32, Vec<u16>), SimError> {
     let info = reader.next_frame(&mut buf).map_err(|e| png_err(path, e))?;
     let ch = info.color_type.samples() as u32;
     let data = match info.bit_depth {
-        png::BitDepth::Eight => buf[..info.buffer_size()].iter().map(|&v| v as u16).collect(),
+        png::BitDepth::Eight => buf[..info.buffer_size()]
+            .iter()
+            .map(|&v| v as u16)
+            .collect(),
         png::BitDepth::Sixteen => buf[..info.buffer_size()]
             .chunks_exact(2)
             .map(|b| u16::from_be_bytes([b[0], b[1]]))

@@ -7,6 +7,7 @@
 //! plus the rig's pixel noise), `DIR/truth.json` (calib-bench-truth) and
 //! `DIR/truth/camera-<id>.cameramodel` (mrcal).
 
+pub mod bench;
 pub mod files;
 pub mod rig;
 pub mod scene;
@@ -100,7 +101,14 @@ impl SimSessionOptions {
     }
 
     /// A planar `ncols × nrows` array with `pitch_m`, the bench's array lens scaled to `width`.
-    pub fn planar_grid(ncols: u32, nrows: u32, pitch_m: f64, width: u32, height: u32, seed: u64) -> Self {
+    pub fn planar_grid(
+        ncols: u32,
+        nrows: u32,
+        pitch_m: f64,
+        width: u32,
+        height: u32,
+        seed: u64,
+    ) -> Self {
         const ROT_TOL_DEG: f64 = 1.0;
         const TRANS_TOL_MM: f64 = 2.0;
         const FOCAL_JITTER: f64 = 0.01;
@@ -198,10 +206,15 @@ impl SimSession {
             return Err(SimError::invalid("cameras", "at least one camera"));
         }
         for c in &options.cameras {
-            Lens::new(c.lens.kind, c.lens.params.clone())
-                .map_err(|source| SimError::Lens { camera: c.id, source })?;
+            Lens::new(c.lens.kind, c.lens.params.clone()).map_err(|source| SimError::Lens {
+                camera: c.id,
+                source,
+            })?;
             if c.width < 2 || c.height < 2 {
-                return Err(SimError::invalid("width/height", format!("camera {}: {}x{}", c.id, c.width, c.height)));
+                return Err(SimError::invalid(
+                    "width/height",
+                    format!("camera {}: {}x{}", c.id, c.width, c.height),
+                ));
             }
         }
         if !(options.noise_px >= 0.0) {
@@ -283,7 +296,9 @@ impl SimSession {
                 .render_radiance(rays, &cam_from_board, &self.options.imaging, false);
         let img_seed = Rng::derive(self.options.seed, STREAM_IMAGES).next_u64();
         let stream = ((ci as u64) << 32) | self.poses[k].frame as u64;
-        self.options.imaging.develop(&mut radiance, img_seed, stream)
+        self.options
+            .imaging
+            .develop(&mut radiance, img_seed, stream)
     }
 
     /// The `calib-bench-dataset` file.
@@ -312,7 +327,9 @@ impl SimSession {
                     nominal_rt_cam_from_rig: c.nominal_cam_from_rig.map(RtJson::from),
                 })
                 .collect(),
-            rig_tolerance: o.rig_tolerance.map(|(rot_deg, trans_mm)| RigTolerance { rot_deg, trans_mm }),
+            rig_tolerance: o
+                .rig_tolerance
+                .map(|(rot_deg, trans_mm)| RigTolerance { rot_deg, trans_mm }),
             board: board_json(&o.target),
             noise_px_stdev: o.noise_px,
             observations: self.observations.clone(),
@@ -369,7 +386,9 @@ impl SimSession {
         write_json(&dir.join("observations.json"), &self.dataset_file())?;
         write_json(&dir.join("truth.json"), &self.truth_file())?;
         for c in &self.options.cameras {
-            let p = dir.join("truth").join(format!("camera-{}.cameramodel", c.id));
+            let p = dir
+                .join("truth")
+                .join(format!("camera-{}.cameramodel", c.id));
             CameraModel {
                 lens: c.lens.clone(),
                 rt_cam_from_rig: c.cam_from_rig,
@@ -404,12 +423,22 @@ impl SimSession {
 /// FORMAT.md `board` object (chessboard as the bench writes it; AprilGrid with its fields).
 pub fn board_json(target: &Target) -> BoardJson {
     let (kind, v) = match *target {
-        Target::Chessboard { rows, cols, square_m } => (
+        Target::Chessboard {
+            rows,
+            cols,
+            square_m,
+        } => (
             "chessboard",
             json!({"rows": rows, "cols": cols, "spacing_m": square_m,
                    "point_order": "row-major: index = row*cols + col; board point = (col*spacing, row*spacing, 0)"}),
         ),
-        Target::Aprilgrid { tag_rows, tag_cols, tag_size_m, spacing_ratio, first_id } => (
+        Target::Aprilgrid {
+            tag_rows,
+            tag_cols,
+            tag_size_m,
+            spacing_ratio,
+            first_id,
+        } => (
             "aprilgrid",
             json!({"tag_rows": tag_rows, "tag_cols": tag_cols, "tag_size_m": tag_size_m,
                    "spacing_ratio": spacing_ratio, "first_id": first_id,

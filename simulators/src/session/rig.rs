@@ -46,7 +46,9 @@ pub fn rig_cameras(rig: &Rig) -> Result<Vec<RigCamera>, SimError> {
         let cam_from_rig = sim
             .and_then(|s| s.true_cam_from_rig)
             .or(nominal)
-            .ok_or_else(|| SimError::invalid("cam_from_rig", format!("rig camera `{}` has no pose", c.id)))?;
+            .ok_or_else(|| {
+                SimError::invalid("cam_from_rig", format!("rig camera `{}` has no pose", c.id))
+            })?;
         let imaging = match sim {
             Some(s) => Imaging {
                 exposure_gain: 1.0,

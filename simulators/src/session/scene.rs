@@ -40,26 +40,45 @@ impl SceneCamera {
 
     /// A camera from any PINHOLE or OPENCV* lens, resampled to `width` (keeps k1 k2 p1 p2 and
     /// drops higher terms: the scene is rendered through exactly the OPENCV model it writes).
-    pub fn from_lens(id: &str, lens: &Lens, cam_from_rig: Rt, w: u32, h: u32, width: Option<u32>) -> Result<Self, SimError> {
+    pub fn from_lens(
+        id: &str,
+        lens: &Lens,
+        cam_from_rig: Rt,
+        w: u32,
+        h: u32,
+        width: Option<u32>,
+    ) -> Result<Self, SimError> {
         let p = &lens.params;
-        let dist = match lens.kind {
-            LensModelKind::Pinhole => [0.0; 4],
-            LensModelKind::OpenCv4 | LensModelKind::OpenCv5 | LensModelKind::OpenCv8 | LensModelKind::OpenCv12 => {
-                [p[4], p[5], p[6], p[7]]
-            }
-            k => {
-                return Err(SimError::invalid(
+        let dist =
+            match lens.kind {
+                LensModelKind::Pinhole => [0.0; 4],
+                LensModelKind::OpenCv4
+                | LensModelKind::OpenCv5
+                | LensModelKind::OpenCv8
+                | LensModelKind::OpenCv12 => [p[4], p[5], p[6], p[7]],
+                k => return Err(SimError::invalid(
                     "lens",
-                    format!("camera `{id}`: the scene writer needs a PINHOLE or OPENCV* lens, not {}", k.mrcal_name()),
-                ))
-            }
-        };
+                    format!(
+                        "camera `{id}`: the scene writer needs a PINHOLE or OPENCV* lens, not {}",
+                        k.mrcal_name()
+                    ),
+                )),
+            };
         let out_w = width.unwrap_or(w).max(2);
         let s = out_w as f64 / w as f64;
         let out_h = ((h as f64 * s).round() as u32).max(2);
         Ok(SceneCamera {
             id: id.to_string(),
-            opencv: [p[0] * s, p[1] * s, (p[2] + 0.5) * s - 0.5, (p[3] + 0.5) * s - 0.5, dist[0], dist[1], dist[2], dist[3]],
+            opencv: [
+                p[0] * s,
+                p[1] * s,
+                (p[2] + 0.5) * s - 0.5,
+                (p[3] + 0.5) * s - 0.5,
+                dist[0],
+                dist[1],
+                dist[2],
+                dist[3],
+            ],
             cam_from_rig,
             width: out_w,
             height: out_h,
@@ -91,7 +110,9 @@ impl SimSceneOptions {
     pub fn from_rig(rig: &Rig, width: Option<u32>) -> Result<Self, SimError> {
         let cams = rig_cameras(rig)?
             .iter()
-            .map(|c| SceneCamera::from_lens(&c.id, &c.lens, c.cam_from_rig, c.width, c.height, width))
+            .map(|c| {
+                SceneCamera::from_lens(&c.id, &c.lens, c.cam_from_rig, c.width, c.height, width)
+            })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(SimSceneOptions {
             cameras: cams,
@@ -122,11 +143,21 @@ pub fn look_at(pos: DVec3, target: DVec3) -> Rt {
 /// look-at point with its mean viewing direction aimed at it (a rig whose cameras face every
 /// way, like a dome, is placed with its own origin at the look-at point, y down).
 pub fn rig_pose(cameras: &[SceneCamera], k: usize, n: usize, sweep_deg: f64) -> Rt {
-    let centres: Vec<DVec3> = cameras.iter().map(|c| c.cam_from_rig.inverse().translation()).collect();
-    let dirs: Vec<DVec3> = cameras.iter().map(|c| c.cam_from_rig.rotation().transpose() * DVec3::Z).collect();
+    let centres: Vec<DVec3> = cameras
+        .iter()
+        .map(|c| c.cam_from_rig.inverse().translation())
+        .collect();
+    let dirs: Vec<DVec3> = cameras
+        .iter()
+        .map(|c| c.cam_from_rig.rotation().transpose() * DVec3::Z)
+        .collect();
     let centroid = centres.iter().copied().sum::<DVec3>() / centres.len().max(1) as f64;
     let mean_dir = dirs.iter().copied().sum::<DVec3>() / dirs.len().max(1) as f64;
-    let u = if n > 1 { k as f64 / (n - 1) as f64 - 0.5 } else { 0.0 };
+    let u = if n > 1 {
+        k as f64 / (n - 1) as f64 - 0.5
+    } else {
+        0.0
+    };
     let az = (-90.0 + sweep_deg * u).to_radians();
     let target = DVec3::from(LOOK_AT_M);
     if mean_dir.length() < 0.5 {
@@ -135,7 +166,12 @@ pub fn rig_pose(cameras: &[SceneCamera], k: usize, n: usize, sweep_deg: f64) -> 
             * DMat3::from_cols(DVec3::X, -DVec3::Z, DVec3::Y);
         return Rt::from_rotation_translation(rot, target);
     }
-    let pos = target + DVec3::new(PATH_RADIUS_M * az.cos(), PATH_RADIUS_M * az.sin(), PATH_HEIGHT_M - target.z);
+    let pos = target
+        + DVec3::new(
+            PATH_RADIUS_M * az.cos(),
+            PATH_RADIUS_M * az.sin(),
+            PATH_HEIGHT_M - target.z,
+        );
     let world_from_view = look_at(pos, target);
     let rig_from_view = Rt::from_rotation_translation(
         DMat3::from_quat(DQuat::from_rotation_arc(DVec3::Z, mean_dir.normalize())),
@@ -171,22 +207,42 @@ fn intrinsics_json(c: &SceneCamera) -> serde_json::Map<String, Value> {
 /// Renders and writes the dataset; returns the number of views.
 pub fn write_scene(opts: &SimSceneOptions, dir: &Path) -> Result<usize, SimError> {
     if opts.cameras.is_empty() || opts.framesets == 0 {
-        return Err(SimError::invalid("cameras/framesets", "need at least one of each"));
+        return Err(SimError::invalid(
+            "cameras/framesets",
+            "need at least one of each",
+        ));
     }
-    for sub in ["images", "depth", "masks", "clean", "clean_depth", "dynamic_masks"] {
+    for sub in [
+        "images",
+        "depth",
+        "masks",
+        "clean",
+        "clean_depth",
+        "dynamic_masks",
+    ] {
         if sub != "dynamic_masks" || opts.moving_object {
             create_dir(&dir.join(sub))?;
         }
     }
     let base = Scene::room(opts.seed, opts.moving_object);
     let same_intrinsics = opts.cameras.iter().all(|c| {
-        c.opencv == opts.cameras[0].opencv && c.width == opts.cameras[0].width && c.height == opts.cameras[0].height
+        c.opencv == opts.cameras[0].opencv
+            && c.width == opts.cameras[0].width
+            && c.height == opts.cameras[0].height
     });
-    let rays: Vec<RayMap> = opts.cameras.iter().map(|c| RayMap::new(&c.lens(), c.width, c.height, true)).collect();
+    let rays: Vec<RayMap> = opts
+        .cameras
+        .iter()
+        .map(|c| RayMap::new(&c.lens(), c.width, c.height, true))
+        .collect();
     let mut frames = Vec::new();
     let mut index = 0usize;
     for fs in 0..opts.framesets {
-        let t = if opts.framesets > 1 { fs as f64 / (opts.framesets - 1) as f64 } else { 0.0 };
+        let t = if opts.framesets > 1 {
+            fs as f64 / (opts.framesets - 1) as f64
+        } else {
+            0.0
+        };
         let scene = base.at(t);
         let world_from_rig = rig_pose(&opts.cameras, fs, opts.framesets, opts.sweep_deg);
         for (ci, cam) in opts.cameras.iter().enumerate() {
@@ -197,9 +253,16 @@ pub fn write_scene(opts: &SimSceneOptions, dir: &Path) -> Result<usize, SimError
             write_png_u8(&dir.join(rel("images")), &to_u8_rgb(&f.rgb))?;
             write_png_u8(&dir.join(rel("clean")), &to_u8_rgb(&f.clean_rgb))?;
             write_png_u16(&dir.join(rel("depth")), &depth_to_mm(&f.depth_m))?;
-            write_png_u16(&dir.join(rel("clean_depth")), &depth_to_mm(&f.clean_depth_m))?;
+            write_png_u16(
+                &dir.join(rel("clean_depth")),
+                &depth_to_mm(&f.clean_depth_m),
+            )?;
             write_png_u8(&dir.join(rel("masks")), &f.object_mask)?;
-            let split = if index % opts.test_every.max(1) == opts.test_every.max(1) - 1 { "test" } else { "train" };
+            let split = if index % opts.test_every.max(1) == opts.test_every.max(1) - 1 {
+                "test"
+            } else {
+                "train"
+            };
             let mut fr = json!({
                 "file_path": rel("images"),
                 "transform_matrix": opengl_c2w(&world_from_cam),
@@ -235,7 +298,10 @@ pub fn write_scene(opts: &SimSceneOptions, dir: &Path) -> Result<usize, SimError
     if let Value::Object(m) = &mut top {
         m.extend(intrinsics_json(&opts.cameras[0]));
         if let Some((lo, hi)) = base.removable_box() {
-            m.insert("parallax_removable_box".into(), json!({"min": lo, "max": hi}));
+            m.insert(
+                "parallax_removable_box".into(),
+                json!({"min": lo, "max": hi}),
+            );
         }
         m.insert("frames".into(), Value::Array(frames));
     }

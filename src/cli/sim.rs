@@ -1,0 +1,304 @@
+//! `parallax sim session|scene|phone|bench`: simulated calibration sessions, scene datasets and
+//! RGB-D phone streams with exact ground truth, and the renderer's throughput benchmark.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use parallax_calib::Target;
+use parallax_core::rig::Rig;
+use parallax_sim::phone::{write_phone, PhoneOptions};
+use parallax_sim::render::BoardWarp;
+use parallax_sim::session::bench::bench_session;
+use parallax_sim::session::rig::rig_cameras;
+use parallax_sim::session::scene::{write_scene, SimSceneOptions};
+use parallax_sim::session::{SimSession, SimSessionOptions};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Args, Debug)]
+pub struct SimArgs {
+    #[command(subcommand)]
+    pub command: SimCommand,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum SimCommand {
+    /// A calibration session: the board dance rendered by every camera of a rig, with truth.
+    Session(SessionArgs),
+    /// A textured-room scene dataset (nerfstudio transforms.json + removal ground truth).
+    Scene(SceneArgs),
+    /// An RGB-D phone stream (RGB, 256x192 depth, confidence, poses).
+    Phone(PhoneArgs),
+    /// Renderer throughput: an N-camera, P-pose session in memory; prints frames/s.
+    Bench(BenchArgs),
+}
+
+/// `--rig`: a rig file, or `planar_4x2` for the bench's array8_4x2 preset.
+const PRESET_PLANAR_4X2: &str = "planar_4x2";
+
+#[derive(Args, Debug)]
+pub struct SessionArgs {
+    /// Rig file (rigs/*.toml) or the preset `planar_4x2` (the bench's array8_4x2).
+    #[arg(long)]
+    pub rig: String,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Target file (calib/targets/*.toml); default: the bench's 10x10 4 cm chessboard.
+    #[arg(long)]
+    pub target: Option<PathBuf>,
+    /// Board poses.
+    #[arg(long, default_value_t = 40)]
+    pub poses: usize,
+    /// Seed (default: the rig's `[sim] seed`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Corner noise σ in observations.json, px.
+    #[arg(long, default_value_t = 0.3)]
+    pub noise_px: f64,
+    /// Board warp (mrcal calobject_warp) kx,ky in millimetres.
+    #[arg(long, value_delimiter = ',', num_args = 2)]
+    pub warp_mm: Option<Vec<f64>>,
+    /// Write only the JSON and cameramodel files.
+    #[arg(long)]
+    pub no_images: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct SceneArgs {
+    /// Rig file (rigs/*.toml) or `planar_4x2`.
+    #[arg(long)]
+    pub rig: String,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Output width in pixels (height follows the aspect ratio); default: the rig's.
+    #[arg(long)]
+    pub width: Option<u32>,
+    /// Rig poses along the path.
+    #[arg(long, default_value_t = 5)]
+    pub framesets: usize,
+    /// Add an object that moves across framesets (dynamic mask per frame).
+    #[arg(long)]
+    pub moving_object: bool,
+    /// RGB supersampling per axis.
+    #[arg(long, default_value_t = 2)]
+    pub supersample: u32,
+    #[arg(long)]
+    pub seed: Option<u64>,
+}
+
+#[derive(Args, Debug)]
+pub struct PhoneArgs {
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Phone rig file (takes the first camera's lens, size and depth stream); default: an
+    /// iPhone-like 640x480 camera with 256x192 depth.
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
+    #[arg(long, default_value_t = 60)]
+    pub frames: usize,
+    /// RGB width in pixels (the lens is scaled).
+    #[arg(long)]
+    pub width: Option<u32>,
+    #[arg(long)]
+    pub moving_object: bool,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// Rig file or `planar_4x2`.
+    #[arg(long, default_value = PRESET_PLANAR_4X2)]
+    pub rig: String,
+    #[arg(long, default_value_t = 40)]
+    pub poses: usize,
+    /// Also PNG-encode every frame (timed separately).
+    #[arg(long)]
+    pub encode: bool,
+}
+
+fn session_options(rig: &str) -> Result<SimSessionOptions> {
+    if rig == PRESET_PLANAR_4X2 {
+        return Ok(SimSessionOptions::planar_4x2());
+    }
+    let r = Rig::load(rig).with_context(|| format!("loading rig {rig}"))?;
+    Ok(SimSessionOptions::from_rig(&r)?)
+}
+
+fn scene_options(rig: &str, width: Option<u32>) -> Result<SimSceneOptions> {
+    if rig == PRESET_PLANAR_4X2 {
+        let s = SimSessionOptions::planar_4x2();
+        let cams = s
+            .cameras
+            .iter()
+            .map(|c| {
+                parallax_sim::session::scene::SceneCamera::from_lens(
+                    &format!("cam{}", c.id),
+                    &c.lens,
+                    c.cam_from_rig,
+                    c.width,
+                    c.height,
+                    width,
+                )
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        return Ok(SimSceneOptions {
+            cameras: cams,
+            framesets: 5,
+            moving_object: false,
+            supersample: 2,
+            test_every: parallax_sim::session::scene::DEFAULT_TEST_EVERY,
+            sweep_deg: 40.0,
+            seed: 0,
+        });
+    }
+    let r = Rig::load(rig).with_context(|| format!("loading rig {rig}"))?;
+    Ok(SimSceneOptions::from_rig(&r, width)?)
+}
+
+fn phone_options(a: &PhoneArgs) -> Result<PhoneOptions> {
+    let mut o = PhoneOptions::default();
+    if let Some(path) = &a.rig {
+        let rig = Rig::load(path).with_context(|| format!("loading rig {}", path.display()))?;
+        let cams = rig_cameras(&rig)?;
+        let Some(c) = cams.first() else {
+            bail!("{}: no cameras", path.display())
+        };
+        o.rgb_lens = c.lens.clone();
+        o.rgb_width = c.width;
+        o.rgb_height = c.height;
+        o.imaging = c.imaging.clone();
+        if let Some(d) = rig.cameras[0].depth.as_ref() {
+            o.depth_width = d.width;
+            o.depth_height = d.height;
+            o.range_m = d.range_m;
+        }
+        o.seed = rig.sim.as_ref().map_or(0, |s| s.seed);
+    }
+    if let Some(w) = a.width {
+        let s = w as f64 / o.rgb_width as f64;
+        for (i, p) in o.rgb_lens.params.iter_mut().enumerate().take(4) {
+            *p = if i < 2 { *p * s } else { (*p + 0.5) * s - 0.5 };
+        }
+        o.rgb_height = (o.rgb_height as f64 * s).round() as u32;
+        o.rgb_width = w;
+    }
+    o.frames = a.frames;
+    o.moving_object = a.moving_object;
+    if a.seed != 0 {
+        o.seed = a.seed;
+    }
+    Ok(o)
+}
+
+fn ensure_dir(p: &Path) -> Result<()> {
+    std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))
+}
+
+pub fn run(args: SimArgs) -> Result<()> {
+    match args.command {
+        SimCommand::Session(a) => {
+            let mut o = session_options(&a.rig)?;
+            if let Some(t) = &a.target {
+                o.target = Target::load(t)?;
+            }
+            if let Some(w) = &a.warp_mm {
+                o.warp = BoardWarp {
+                    kx_m: w[0] * 1e-3,
+                    ky_m: w[1] * 1e-3,
+                };
+            }
+            o.noise_px = a.noise_px;
+            o.dance.n_poses = a.poses;
+            if let Some(s) = a.seed {
+                o.seed = s;
+            }
+            ensure_dir(&a.out)?;
+            let t = Instant::now();
+            let s = SimSession::new(o)?;
+            let n = if a.no_images {
+                s.write_files(&a.out)?;
+                0
+            } else {
+                s.write(&a.out)?
+            };
+            println!(
+                "{}: {} cameras, {} poses, {} observations, {n} images in {:.1} s",
+                a.out.display(),
+                s.options.cameras.len(),
+                s.poses.len(),
+                s.observations.len(),
+                t.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
+        SimCommand::Scene(a) => {
+            let mut o = scene_options(&a.rig, a.width)?;
+            o.framesets = a.framesets;
+            o.moving_object = a.moving_object;
+            o.supersample = a.supersample;
+            if let Some(s) = a.seed {
+                o.seed = s;
+            }
+            ensure_dir(&a.out)?;
+            let t = Instant::now();
+            let n = write_scene(&o, &a.out)?;
+            println!(
+                "{}: {n} views in {:.1} s",
+                a.out.join("transforms.json").display(),
+                t.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
+        SimCommand::Phone(a) => {
+            let o = phone_options(&a)?;
+            ensure_dir(&a.out)?;
+            let t = Instant::now();
+            let n = write_phone(&o, &a.out)?;
+            println!(
+                "{}: {n} frames in {:.1} s",
+                a.out.display(),
+                t.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
+        SimCommand::Bench(a) => {
+            let mut o = session_options(&a.rig)?;
+            o.dance.n_poses = a.poses;
+            let r = bench_session(o, a.encode)?;
+            let mpx = r.width as f64 * r.height as f64 * 1e-6;
+            println!(
+                "parallax sim bench --rig {} --poses {}{}",
+                a.rig,
+                a.poses,
+                if a.encode { " --encode" } else { "" }
+            );
+            println!(
+                "{} cameras x {} poses = {} frames of {}x{} ({mpx:.2} Mpx), {} threads",
+                r.cameras,
+                r.frames / r.cameras.max(1),
+                r.frames,
+                r.width,
+                r.height,
+                r.threads
+            );
+            println!(
+                "dance+observations {:.2} s, ray maps {:.2} s, render {:.2} s, png {:.2} s",
+                r.setup_s, r.raymap_s, r.render_s, r.encode_s
+            );
+            println!(
+                "frames/s (ray maps + render): {:.2}   ({:.1} Mpx/s)",
+                r.frames_per_s(),
+                r.mpx_per_s()
+            );
+            if a.encode {
+                let total = r.raymap_s + r.render_s + r.encode_s;
+                println!(
+                    "frames/s including PNG encoding: {:.2}",
+                    r.frames as f64 / total
+                );
+            }
+            Ok(())
+        }
+    }
+}
