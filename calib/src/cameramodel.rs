@@ -170,11 +170,10 @@ impl CameraModel {
             Some(Py::Str(s)) => s.clone(),
             _ => return Err(content("missing or non-string `lensmodel`".into())),
         };
-        let kind =
-            LensModelKind::from_name(&lensname).map_err(|source| CameraModelError::Lens {
-                path: path.to_string(),
-                source,
-            })?;
+        let kind = LensModelKind::from_name(&lensname).map_err(|source| CameraModelError::Lens {
+            path: path.to_string(),
+            source,
+        })?;
         let lens =
             Lens::new(kind, nums("intrinsics")?).map_err(|source| CameraModelError::Lens {
                 path: path.to_string(),
@@ -344,19 +343,15 @@ mod tests {
 
     #[test]
     fn reads_mrcal_written_extras_and_rejects_garbage() {
-        let text =
-            "# c\n{\n 'lensmodel': 'LENSMODEL_PINHOLE',\n 'intrinsics': [ 1.0, 2, 3e2, -4.5 ],\n\
+        let text = "# c\n{\n 'lensmodel': 'LENSMODEL_PINHOLE',\n 'intrinsics': [ 1.0, 2, 3e2, -4.5 ],\n\
                     'valid_intrinsics_region': None, 'x': (1, [2, 'a']),\n\
                     'extrinsics': [0,0,0,0,0,0], 'imagersize': [640, 480],\n}\n";
         let m = CameraModel::from_text(text, "x").unwrap();
         assert_eq!(m.lens.params, vec![1.0, 2.0, 300.0, -4.5]);
         let e = CameraModel::from_text("{'lensmodel': 'LENSMODEL_NOPE'}", "x").unwrap_err();
         assert!(e.to_string().contains("unknown lens model"), "{e}");
-        let e = CameraModel::from_text(
-            "{'lensmodel': 'LENSMODEL_PINHOLE', 'intrinsics': [1,2,",
-            "x",
-        )
-        .unwrap_err();
+        let e = CameraModel::from_text("{'lensmodel': 'LENSMODEL_PINHOLE', 'intrinsics': [1,2,", "x")
+            .unwrap_err();
         assert!(e.to_string().contains("end of file"), "{e}");
     }
 }

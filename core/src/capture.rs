@@ -71,10 +71,7 @@ pub enum CaptureError {
     },
     /// No enumerated device matches the rig file's device match.
     #[error("camera `{camera}`: no device matches {matcher:?}")]
-    NotFound {
-        camera: String,
-        matcher: DeviceMatch,
-    },
+    NotFound { camera: String, matcher: DeviceMatch },
     /// The device refused a setting (resolution, format, rate, exposure…).
     #[error("camera `{camera}`: unsupported setting: {what}")]
     Unsupported { camera: String, what: String },

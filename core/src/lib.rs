@@ -19,8 +19,8 @@ pub mod rig;
 pub mod rng;
 pub mod time;
 
-pub use frame::{Frame, FrameFlags, Payload, PixelFormat};
 pub use image::{Image, ImageF32, ImageU16, ImageU8};
 pub use pose::Rt;
-pub use rig::{CameraSpec, Rig, RigError};
 pub use rng::Rng;
+pub use frame::{Frame, FrameFlags, Payload, PixelFormat};
+pub use rig::{CameraSpec, Rig, RigError};

@@ -57,10 +57,7 @@ fn expect_error(text: &str, line: usize, field: &str) -> RigError {
     println!("{msg}");
     let want = format!("{FILE}:{line}");
     assert!(msg.contains(&want), "message lacks `{want}`: {msg}");
-    assert!(
-        msg.contains(&format!("`{field}`")),
-        "message lacks field `{field}`: {msg}"
-    );
+    assert!(msg.contains(&format!("`{field}`")), "message lacks field `{field}`: {msg}");
     err
 }
 
@@ -77,16 +74,10 @@ fn base_is_valid() {
 
 #[test]
 fn unknown_key() {
-    let text = replace(
-        "fps = 30.0\nexposure_us = 1000.0\ncam_from",
-        "fps = 30.0\nfocus_mm = 3.0\nexposure_us = 1000.0\ncam_from",
-    );
+    let text = replace("fps = 30.0\nexposure_us = 1000.0\ncam_from", "fps = 30.0\nfocus_mm = 3.0\nexposure_us = 1000.0\ncam_from");
     let err = expect_error(&text, line_of(&text, "focus_mm"), "focus_mm");
     assert!(matches!(err, RigError::UnknownField { .. }), "{err:?}");
-    assert!(
-        err.to_string().contains("[[camera]] #2"),
-        "names the table: {err}"
-    );
+    assert!(err.to_string().contains("[[camera]] #2"), "names the table: {err}");
 }
 
 #[test]
@@ -94,10 +85,7 @@ fn wrong_unit_in_key() {
     let text = replace("translation_mm = [-120.0", "translation_cm = [-12.0");
     let err = expect_error(&text, line_of(&text, "translation_cm"), "translation_cm");
     assert!(matches!(err, RigError::WrongUnit { .. }), "{err:?}");
-    assert!(
-        err.to_string().contains("`translation_mm`"),
-        "suggests the right key: {err}"
-    );
+    assert!(err.to_string().contains("`translation_mm`"), "suggests the right key: {err}");
 }
 
 #[test]
@@ -117,12 +105,7 @@ fn wrong_unit_in_inline_table_value() {
 #[test]
 fn duplicate_camera_id() {
     let text = replace("id = \"b\"", "id = \"a\"");
-    let second = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| *l == "id = \"a\"")
-        .nth(1)
-        .map(|(i, _)| i + 1);
+    let second = text.lines().enumerate().filter(|(_, l)| *l == "id = \"a\"").nth(1).map(|(i, _)| i + 1);
     let err = expect_error(&text, second.expect("two ids"), "id");
     match err {
         RigError::DuplicateCameraId { first_line, .. } => {
@@ -139,10 +122,7 @@ fn tolerance_without_pose() {
         "",
     );
     let err = expect_error(&text, line_of(&text, "tolerance = "), "tolerance");
-    assert!(
-        matches!(err, RigError::ToleranceWithoutPose { .. }),
-        "{err:?}"
-    );
+    assert!(matches!(err, RigError::ToleranceWithoutPose { .. }), "{err:?}");
 }
 
 #[test]
@@ -150,10 +130,7 @@ fn dev_video_match() {
     let text = replace("serial = \"S-B\"", "by_id = \"/dev/video2\"");
     let err = expect_error(&text, line_of(&text, "/dev/video2"), "by_id");
     assert!(matches!(err, RigError::DevVideo { .. }), "{err:?}");
-    assert!(
-        err.to_string().contains("/dev/v4l/by-id/"),
-        "says what to use: {err}"
-    );
+    assert!(err.to_string().contains("/dev/v4l/by-id/"), "says what to use: {err}");
 }
 
 #[test]
@@ -166,16 +143,8 @@ fn dev_video_in_serial_match() {
 #[test]
 fn missing_required_field() {
     // Camera b without `fps`: reported at its [[camera]] header.
-    let text = replace(
-        "fps = 30.0\nexposure_us = 1000.0\ncam_from",
-        "exposure_us = 1000.0\ncam_from",
-    );
-    let header = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| *l == "[[camera]]")
-        .nth(1)
-        .map(|(i, _)| i + 1);
+    let text = replace("fps = 30.0\nexposure_us = 1000.0\ncam_from", "exposure_us = 1000.0\ncam_from");
+    let header = text.lines().enumerate().filter(|(_, l)| *l == "[[camera]]").nth(1).map(|(i, _)| i + 1);
     let err = expect_error(&text, header.expect("two cameras"), "fps");
     assert!(matches!(err, RigError::MissingField { .. }), "{err:?}");
 }
@@ -191,10 +160,7 @@ fn missing_device_match() {
 fn unknown_lens_model() {
     let text = replace("LENSMODEL_PINHOLE", "LENSMODEL_FANCY");
     let err = expect_error(&text, line_of(&text, "FANCY"), "lens");
-    assert!(
-        err.to_string().contains("LENSMODEL_OPENCV8"),
-        "lists known models: {err}"
-    );
+    assert!(err.to_string().contains("LENSMODEL_OPENCV8"), "lists known models: {err}");
 }
 
 #[test]
@@ -230,10 +196,7 @@ fn exposure_longer_than_frame() {
 
 #[test]
 fn syntax_error() {
-    let text = replace(
-        "fps = 30.0\nexposure_us = 1000.0\nlens",
-        "fps = = 30.0\nexposure_us = 1000.0\nlens",
-    );
+    let text = replace("fps = 30.0\nexposure_us = 1000.0\nlens", "fps = = 30.0\nexposure_us = 1000.0\nlens");
     let err = Rig::parse(&text, FILE).expect_err("syntax");
     assert!(matches!(err, RigError::Syntax { .. }), "{err:?}");
     let want = format!("{FILE}:{}", line_of(&text, "fps = ="));
@@ -245,18 +208,12 @@ fn load_names_the_file() {
     let dir = std::env::temp_dir().join(format!("parallax-rig-errors-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     let path = dir.join("bad.toml");
-    let text = replace(
-        "fps = 30.0\nexposure_us = 1000.0\ncam_from",
-        "fpz = 30.0\nexposure_us = 1000.0\ncam_from",
-    );
+    let text = replace("fps = 30.0\nexposure_us = 1000.0\ncam_from", "fpz = 30.0\nexposure_us = 1000.0\ncam_from");
     std::fs::write(&path, &text).expect("write");
     let err = Rig::load(&path).expect_err("bad file");
     let msg = err.to_string();
     let want = format!("{}:{}", path.display(), line_of(&text, "fpz"));
-    assert!(
-        msg.contains(&want) && msg.contains("`fpz`"),
-        "want `{want}` and `fpz`: {msg}"
-    );
+    assert!(msg.contains(&want) && msg.contains("`fpz`"), "want `{want}` and `fpz`: {msg}");
     std::fs::remove_dir_all(&dir).ok();
     let missing = Rig::load(dir.join("nope.toml")).expect_err("missing file");
     assert!(matches!(missing, RigError::Io { .. }), "{missing:?}");

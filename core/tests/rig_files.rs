@@ -57,10 +57,7 @@ fn planar_4x2_layout() {
         let centre = -(rt.rotation().transpose() * rt.translation());
         let want = DVec3::new((i % 4) as f64 * PITCH_M, (i / 4) as f64 * PITCH_M, 0.0);
         let d = (centre - want).length();
-        assert!(
-            d < POSE_TEXT_TOL,
-            "cam{i}: centre={centre} want={want} |d|={d:e}"
-        );
+        assert!(d < POSE_TEXT_TOL, "cam{i}: centre={centre} want={want} |d|={d:e}");
         if i > 0 {
             let tol = c.tolerance.expect("tolerance");
             assert!((tol.rot_rad - 1f64.to_radians()).abs() < 1e-12, "{tol:?}");
@@ -79,32 +76,18 @@ fn planar_true_poses_within_tolerance() {
     let rig = load("sim-planar-4x2.toml");
     for (i, c) in rig.cameras.iter().enumerate().skip(1) {
         let nominal = rig.nominal_cam_from_rig(i).expect("pose");
-        let truth = rig
-            .sim_camera(i)
-            .and_then(|s| s.true_cam_from_rig)
-            .expect("truth");
+        let truth = rig.sim_camera(i).and_then(|s| s.true_cam_from_rig).expect("truth");
         let delta = truth.compose(&nominal.inverse());
         let tol = c.tolerance.expect("tol");
         // delta's translation is in the camera frame after rotation; compare camera centres.
         let c_true = -(truth.rotation().transpose() * truth.translation());
         let c_nom = -(nominal.rotation().transpose() * nominal.translation());
         let dt = (c_true - c_nom).length();
-        assert!(
-            delta.angle_rad() <= tol.rot_rad,
-            "cam{i}: rot {} > {}",
-            delta.angle_rad(),
-            tol.rot_rad
-        );
+        assert!(delta.angle_rad() <= tol.rot_rad, "cam{i}: rot {} > {}", delta.angle_rad(), tol.rot_rad);
         assert!(dt <= tol.trans_m, "cam{i}: trans {dt} > {}", tol.trans_m);
-        assert!(
-            delta.angle_rad() > 0.0,
-            "cam{i}: jitter must perturb the pose"
-        );
+        assert!(delta.angle_rad() > 0.0, "cam{i}: jitter must perturb the pose");
     }
-    assert_eq!(
-        rig.sim_camera(0).and_then(|s| s.true_cam_from_rig),
-        Some(parallax_core::Rt::IDENTITY)
-    );
+    assert_eq!(rig.sim_camera(0).and_then(|s| s.true_cam_from_rig), Some(parallax_core::Rt::IDENTITY));
 }
 
 #[test]
@@ -118,24 +101,11 @@ fn dome_converges_on_volume_centre() {
         // The volume centre (rig origin) must sit on the optical axis, 3 m ahead.
         let p_in_cam = rt.transform(DVec3::ZERO);
         let off_axis = (p_in_cam.x.powi(2) + p_in_cam.y.powi(2)).sqrt();
-        assert!(
-            off_axis < POSE_TEXT_TOL,
-            "{}: centre off axis by {off_axis:e} m",
-            c.id
-        );
-        assert!(
-            (p_in_cam.z - RADIUS_M).abs() < POSE_TEXT_TOL,
-            "{}: depth {}",
-            c.id,
-            p_in_cam.z
-        );
+        assert!(off_axis < POSE_TEXT_TOL, "{}: centre off axis by {off_axis:e} m", c.id);
+        assert!((p_in_cam.z - RADIUS_M).abs() < POSE_TEXT_TOL, "{}: depth {}", c.id, p_in_cam.z);
         // Camera y axis points down-ish (gravity is +y in the rig frame).
         let y_in_rig = rt.rotation().transpose() * DVec3::Y;
-        assert!(
-            y_in_rig.y > 0.0,
-            "{}: camera upside down: y={y_in_rig}",
-            c.id
-        );
+        assert!(y_in_rig.y > 0.0, "{}: camera upside down: y={y_in_rig}", c.id);
     }
 }
 
@@ -151,10 +121,7 @@ fn fisheye_field_of_view() {
     assert!((hfov_deg - 150.0).abs() < 1.0, "HFOV {hfov_deg} deg");
     assert_eq!(rig.trigger.kind, TriggerKind::FreeRun);
     let sim = rig.sim_camera(0).expect("sim");
-    assert!(
-        (sim.drift_ppm + 35.0).abs() < 1e-12 && sim.clock_offset_ns == 1_250_000_000,
-        "{sim:?}"
-    );
+    assert!((sim.drift_ppm + 35.0).abs() < 1e-12 && sim.clock_offset_ns == 1_250_000_000, "{sim:?}");
 }
 
 #[test]
@@ -165,26 +132,17 @@ fn phone_has_registered_depth() {
     let d = c.depth.as_ref().expect("depth");
     assert_eq!((d.width, d.height), (256, 192));
     assert!(d.pixel_format.is_depth());
-    assert!(matches!(
-        rig.sim.as_ref().map(|s| s.motion),
-        Some(parallax_core::rig::SimMotion::Orbit { .. })
-    ));
+    assert!(matches!(rig.sim.as_ref().map(|s| s.motion), Some(parallax_core::rig::SimMotion::Orbit { .. })));
 }
 
 #[test]
 fn hardware_rigs_match_by_stable_ids() {
     let uvc = load("uvc-planar-2x2.toml");
     assert_eq!(uvc.trigger.kind, TriggerKind::Serial);
-    assert!(uvc
-        .cameras
-        .iter()
-        .all(|c| matches!(&c.device, DeviceMatch::ById(p) if p.starts_with("/dev/v4l/by-id/"))));
+    assert!(uvc.cameras.iter().all(|c| matches!(&c.device, DeviceMatch::ById(p) if p.starts_with("/dev/v4l/by-id/"))));
     let gige = load("genicam-4.toml");
     assert_eq!(gige.trigger.kind, TriggerKind::GenicamAction);
-    assert!(gige
-        .cameras
-        .iter()
-        .all(|c| matches!(c.device, DeviceMatch::Ip(_))));
+    assert!(gige.cameras.iter().all(|c| matches!(c.device, DeviceMatch::Ip(_))));
     assert!(gige.sim.is_none() && uvc.sim.is_none());
 }
 

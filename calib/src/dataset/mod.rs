@@ -158,11 +158,7 @@ impl Board {
     /// Flat-board point `index = row*cols + col` in the board frame, metres.
     pub fn point_flat(&self, index: usize) -> [f64; 3] {
         let (row, col) = (index / self.cols, index % self.cols);
-        [
-            col as f64 * self.spacing_m,
-            row as f64 * self.spacing_m,
-            0.0,
-        ]
+        [col as f64 * self.spacing_m, row as f64 * self.spacing_m, 0.0]
     }
 
     /// `d z / d (kx, ky)` of mrcal's `calobject_warp` at point `index` (FORMAT.md):
@@ -278,7 +274,8 @@ impl Dataset {
                 raw.board.kind
             )));
         }
-        if raw.board.rows < 2 || raw.board.cols < 2 || raw.board.rows * raw.board.cols > 100_000 {
+        if raw.board.rows < 2 || raw.board.cols < 2 || raw.board.rows * raw.board.cols > 100_000
+        {
             return Err(invalid(format!(
                 "board is {}x{}: need at least 2x2 corners",
                 raw.board.rows, raw.board.cols
@@ -572,7 +569,8 @@ impl Dataset {
     /// renumbered densely. Returns the dataset and, per new frame index, the old one.
     pub fn subset_frames(&self, keep: impl Fn(usize) -> bool) -> (Dataset, Vec<usize>) {
         let kept: Vec<usize> = (0..self.frame_ids.len()).filter(|&f| keep(f)).collect();
-        let new_of: HashMap<usize, usize> = kept.iter().enumerate().map(|(n, &o)| (o, n)).collect();
+        let new_of: HashMap<usize, usize> =
+            kept.iter().enumerate().map(|(n, &o)| (o, n)).collect();
         let observations = self
             .observations
             .iter()
@@ -605,7 +603,8 @@ mod tests {
             "noise_px_stdev":0.3,"observations":[{obs}]}}"#
         )
     }
-    const CAM0: &str = r#"{"id":0,"image_width":640,"image_height":480,"focal_estimate_px":500.0}"#;
+    const CAM0: &str =
+        r#"{"id":0,"image_width":640,"image_height":480,"focal_estimate_px":500.0}"#;
     const GOOD_CORNERS: &str = "[[1,2],[3,4],[5,6],[7,8],[9,10],[11,12]]";
 
     #[test]

@@ -72,9 +72,7 @@ pub enum RigError {
         first_line: usize,
     },
     /// A pose tolerance without a nominal pose to be tolerant about.
-    #[error(
-        "{loc} `tolerance`: camera `{camera}` gives a tolerance but no nominal `cam_from_rig`"
-    )]
+    #[error("{loc} `tolerance`: camera `{camera}` gives a tolerance but no nominal `cam_from_rig`")]
     ToleranceWithoutPose { loc: Loc, camera: String },
     /// A device match by `/dev/videoN`, which changes with plug order.
     #[error(

@@ -162,7 +162,8 @@ fn is_number_with_unit(s: &str) -> bool {
         .find(|c: char| !(c.is_ascii_digit() || "+-.eE".contains(c)))
         .unwrap_or(s.len());
     let (num, unit) = s.split_at(split);
-    num.parse::<f64>().is_ok() && UNIT_WORDS.contains(&unit.trim().to_ascii_lowercase().as_str())
+    num.parse::<f64>().is_ok()
+        && UNIT_WORDS.contains(&unit.trim().to_ascii_lowercase().as_str())
 }
 
 fn map_de_error(src: &Src<'_>, e: &toml::de::Error) -> RigError {
@@ -207,11 +208,7 @@ fn map_de_error(src: &Src<'_>, e: &toml::de::Error) -> RigError {
     }
     let field = src.key_before(span.start);
     if let Some(rest) = msg.strip_prefix("invalid type: string ") {
-        let value = rest
-            .split(", expected")
-            .next()
-            .unwrap_or("")
-            .trim_matches('"');
+        let value = rest.split(", expected").next().unwrap_or("").trim_matches('"');
         if is_number_with_unit(value) {
             let hint = format!(
                 "value \"{value}\" carries a unit; write a bare number in the unit of the key \
@@ -548,10 +545,7 @@ fn build(src: &Src<'_>, raw: RawFile, path: PathBuf) -> Result<Rig, RigError> {
         }
 
         let nominal_lens = c.lens.as_ref().map(|l| lens(src, "lens", l)).transpose()?;
-        let cam_from_rig = c
-            .cam_from_rig
-            .as_ref()
-            .map(|p| sim::pose_to_rt(p.get_ref()));
+        let cam_from_rig = c.cam_from_rig.as_ref().map(|p| sim::pose_to_rt(p.get_ref()));
         let tolerance = match &c.tolerance {
             None => None,
             Some(tol) => {
@@ -662,10 +656,7 @@ fn build(src: &Src<'_>, raw: RawFile, path: PathBuf) -> Result<Rig, RigError> {
     if let RigFrame::Camera(i) = rig_frame {
         let c = &cameras[i];
         if let Some(rt) = c.cam_from_rig {
-            let off =
-                rt.r.iter()
-                    .chain(rt.t.iter())
-                    .fold(0.0f64, |m, v| m.max(v.abs()));
+            let off = rt.r.iter().chain(rt.t.iter()).fold(0.0f64, |m, v| m.max(v.abs()));
             if off > IDENTITY_TOL {
                 return Err(invalid(
                     src.loc_span(&raw.camera[i].span()),
@@ -714,10 +705,7 @@ fn build(src: &Src<'_>, raw: RawFile, path: PathBuf) -> Result<Rig, RigError> {
                     ("drift_spread_ppm", Some(s.drift_spread_ppm)),
                     ("lens_jitter.focal_rel", Some(s.lens_jitter.focal_rel)),
                     ("lens_jitter.center_px", Some(s.lens_jitter.center_px)),
-                    (
-                        "lens_jitter.distortion_abs",
-                        Some(s.lens_jitter.distortion_abs),
-                    ),
+                    ("lens_jitter.distortion_abs", Some(s.lens_jitter.distortion_abs)),
                     ("pose_jitter.rot_deg", Some(s.pose_jitter.rot_deg)),
                     ("pose_jitter.trans_mm", Some(s.pose_jitter.trans_mm)),
                     ("reference_exposure_us", s.reference_exposure_us),
