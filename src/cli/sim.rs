@@ -286,6 +286,14 @@ pub fn run(args: SimArgs) -> Result<()> {
                 "dance+observations {:.2} s, ray maps {:.2} s, render {:.2} s, png {:.2} s",
                 r.setup_s, r.raymap_s, r.render_s, r.encode_s
             );
+            let b = r.frame_breakdown_s;
+            println!(
+                "one frame on one thread: radiance {:.0} ms, blur {:.0} ms, noise {:.0} ms, 8-bit {:.0} ms",
+                b[0] * 1e3,
+                b[1] * 1e3,
+                b[2] * 1e3,
+                b[3] * 1e3
+            );
             println!(
                 "frames/s (ray maps + render): {:.2}   ({:.1} Mpx/s)",
                 r.frames_per_s(),

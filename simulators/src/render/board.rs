@@ -69,6 +69,7 @@ pub struct BoardRenderer {
     pub warp: BoardWarp,
     pub look: BoardLook,
     span: [f64; 2],
+    extent: ([f64; 2], [f64; 2]),
     edges_x: Vec<f64>,
     edges_y: Vec<f64>,
     lattice: Vec<[f32; 2]>,
@@ -136,6 +137,7 @@ impl BoardRenderer {
             warp,
             look,
             span,
+            extent: (lo, hi),
             edges_x: sorted(xs),
             edges_y: sorted(ys),
             lattice,
@@ -193,13 +195,6 @@ impl BoardRenderer {
         Some([o[0] + s * e[0], o[1] + s * e[1]])
     }
 
-    /// Radiance behind the board along camera ray `d`: smooth, no corners or edges.
-    #[inline]
-    fn background(&self, d: [f64; 3]) -> f32 {
-        let v = 1.0 + 0.25 * (2.1 * d[0] + 0.7).sin() * (1.7 * d[1] - 0.3).cos();
-        self.look.background * v as f32
-    }
-
     #[inline]
     fn albedo(&self, refl: f32) -> f32 {
         self.look.ink + (self.look.paper - self.look.ink) * refl
@@ -248,6 +243,14 @@ impl BoardRenderer {
             cam_z_in_board < 0.0
         };
         let cw = w as usize + 1;
+        // Background radiance: a smooth separable pattern in image coordinates (tables per
+        // column and row: the background must be cheap, it covers most of most frames).
+        let bx: Vec<f32> = (0..w)
+            .map(|x| (6.0 * x as f64 / w as f64 + 0.7).sin() as f32)
+            .collect();
+        let by: Vec<f32> = (0..h)
+            .map(|y| (4.0 * y as f64 / h as f64 - 0.3).cos() as f32)
+            .collect();
         let mut img = ImageF32::new(w, h, 1);
         img.data
             .par_chunks_mut(w as usize)
@@ -255,15 +258,15 @@ impl BoardRenderer {
             .for_each(|(y, out)| {
                 let top = &coords[y * cw..(y + 1) * cw];
                 let bot = &coords[(y + 1) * cw..(y + 2) * cw];
+                let rtop = &rays.corners()[y * cw..(y + 1) * cw];
                 for x in 0..w as usize {
                     let c = [top[x], top[x + 1], bot[x], bot[x + 1]];
                     // The background needs the pixel's ray; only pixels off the board pay for it.
                     let bg = || {
-                        let d = rays.interpolate(x as u32, y as u32, 0.5, 0.5);
-                        if d[0].is_nan() {
+                        if rtop[x][0].is_nan() {
                             0.0
                         } else {
-                            self.background(d)
+                            self.look.background * (1.0 + 0.25 * bx[x] * by[y])
                         }
                     };
                     let v = self.pixel_value(c, &bg, full_supersampling, facing);
@@ -297,6 +300,11 @@ impl BoardRenderer {
                 None => bg(),
             }
         };
+        let (lo, hi) = (self.extent.0, self.extent.1);
+        if (x1 as f64) < lo[0] || (x0 as f64) > hi[0] || (y1 as f64) < lo[1] || (y0 as f64) > hi[1]
+        {
+            return bg();
+        }
         let edge = crosses(&self.edges_x, x0 as f64, x1 as f64)
             || crosses(&self.edges_y, y0 as f64, y1 as f64);
         if !edge && !full {

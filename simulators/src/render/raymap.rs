@@ -13,87 +13,107 @@ use rayon::prelude::*;
 pub struct RayMap {
     pub width: u32,
     pub height: u32,
+    /// Fraction of corner cells filled by (checked) interpolation rather than unprojected.
+    pub interpolated_frac: f64,
     corners: Vec<[f32; 3]>,
     centres: Option<Vec<[f64; 3]>>,
 }
 
 const NAN_RAY: [f32; 3] = [f32::NAN; 3];
-/// Corners unprojected exactly on a grid of this step; the rest start from a bilinear guess in
-/// the normalised plane and are refined by Newton on `project` (2–3 `project_jac` calls instead
-/// of a full iterative unproject, ~3x cheaper for OPENCV8).
-const COARSE_STEP: usize = 8;
-/// Newton stops when the reprojection is this close to the corner (px): f32 ray storage rounds
-/// at ~1e-4 px anyway.
-const NEWTON_TOL_PX: f64 = 1e-7;
-const NEWTON_MAX_ITERS: usize = 6;
-/// Coarse rays with a smaller z (beyond ~78° off-axis) skip the normalised-plane guess.
-const MIN_GUESS_Z: f64 = 0.2;
+/// Corners are unprojected exactly on a grid of this step; a cell whose exact centre ray agrees
+/// with the bilinear interpolation of its four nodes (in the normalised plane) to within
+/// [`INTERP_TOL_PX`] is filled by interpolation, any other cell exactly. Bilinear error peaks at
+/// the cell centre for smooth maps, so the check bounds it; typical lenses pass everywhere and
+/// cost 1/8 of a full per-corner unproject.
+const CELL: usize = 4;
+/// Interpolation accepted below this error, in pixels (normalised-plane error × fx): 10x below
+/// the renders' 0.02 px corner-accuracy budget.
+const INTERP_TOL_PX: f64 = 2e-3;
+/// Cells with a node ray beyond ~78° off-axis (z below this) are computed exactly.
+const MIN_INTERP_Z: f64 = 0.2;
 
-/// Ray through pixel `q` by Newton on the normalised plane from the guess `(a, b)`;
-/// `None` if it does not converge (the caller falls back to `Lens::unproject`).
-fn refine(lens: &Lens, q: [f64; 2], mut a: f64, mut b: f64) -> Option<[f64; 3]> {
-    for _ in 0..NEWTON_MAX_ITERS {
-        let pr = lens.project_jac([a, b, 1.0])?;
-        let (ru, rv) = (pr.q[0] - q[0], pr.q[1] - q[1]);
-        if ru.hypot(rv) < NEWTON_TOL_PX {
-            let n = (a * a + b * b + 1.0).sqrt();
-            return Some([a / n, b / n, 1.0 / n]);
-        }
-        let j = pr.dq_dp;
-        let det = j[0][0] * j[1][1] - j[0][1] * j[1][0];
-        if !(det.abs() > 1e-12) {
-            return None;
-        }
-        a -= (j[1][1] * ru - j[0][1] * rv) / det;
-        b -= (-j[1][0] * ru + j[0][0] * rv) / det;
-    }
-    None
+fn to_f32(d: [f64; 3]) -> [f32; 3] {
+    [d[0] as f32, d[1] as f32, d[2] as f32]
+}
+
+fn normalise_ab(a: f64, b: f64) -> [f64; 3] {
+    let n = (a * a + b * b + 1.0).sqrt();
+    [a / n, b / n, 1.0 / n]
 }
 
 /// Unit rays at the pixel corners `(i − 0.5, j − 0.5)`, i in 0..cw, j in 0..ch.
-fn corner_rays(lens: &Lens, cw: usize, ch: usize) -> Vec<[f32; 3]> {
+fn corner_rays(lens: &Lens, cw: usize, ch: usize) -> (Vec<[f32; 3]>, f64) {
     let q_of = |i: usize, j: usize| [i as f64 - 0.5, j as f64 - 0.5];
-    let (gw, gh) = (
-        (cw - 1).div_ceil(COARSE_STEP) + 1,
-        (ch - 1).div_ceil(COARSE_STEP) + 1,
-    );
-    let gi = |k: usize, n: usize| (k * COARSE_STEP).min(n - 1);
-    let coarse: Vec<Option<[f64; 3]>> = (0..gw * gh)
+    let focal_px = lens.params.first().copied().unwrap_or(1.0).abs();
+    let (ncx, ncy) = ((cw - 1).div_ceil(CELL), (ch - 1).div_ceil(CELL));
+    let node = |k: usize, n: usize| (k * CELL).min(n - 1);
+    let nodes: Vec<Option<[f64; 3]>> = (0..(ncx + 1) * (ncy + 1))
         .into_par_iter()
-        .map(|k| lens.unproject(q_of(gi(k % gw, cw), gi(k / gw, ch))))
+        .map(|k| lens.unproject(q_of(node(k % (ncx + 1), cw), node(k / (ncx + 1), ch))))
         .collect();
+    // Per cell: interpolate (true) or compute exactly (false).
+    let interp: Vec<bool> = (0..ncx * ncy)
+        .into_par_iter()
+        .map(|k| {
+            let (cx, cy) = (k % ncx, k / ncx);
+            let (i0, i1, j0, j1) = (
+                node(cx, cw),
+                node(cx + 1, cw),
+                node(cy, ch),
+                node(cy + 1, ch),
+            );
+            let n4 = [
+                nodes[cy * (ncx + 1) + cx],
+                nodes[cy * (ncx + 1) + cx + 1],
+                nodes[(cy + 1) * (ncx + 1) + cx],
+                nodes[(cy + 1) * (ncx + 1) + cx + 1],
+            ];
+            if !n4.iter().all(|n| n.is_some_and(|d| d[2] > MIN_INTERP_Z)) {
+                return false;
+            }
+            let ab = n4.map(|n| n.map_or([0.0; 2], |d| [d[0] / d[2], d[1] / d[2]]));
+            let (mi, mj) = ((i0 + i1) as f64 * 0.5, (j0 + j1) as f64 * 0.5);
+            let Some(exact) = lens.unproject([mi - 0.5, mj - 0.5]) else {
+                return false;
+            };
+            if !(exact[2] > MIN_INTERP_Z) {
+                return false;
+            }
+            let a = 0.25 * (ab[0][0] + ab[1][0] + ab[2][0] + ab[3][0]);
+            let b = 0.25 * (ab[0][1] + ab[1][1] + ab[2][1] + ab[3][1]);
+            let err = (a - exact[0] / exact[2]).hypot(b - exact[1] / exact[2]) * focal_px;
+            err < INTERP_TOL_PX
+        })
+        .collect();
+    let frac = interp.iter().filter(|&&b| b).count() as f64 / interp.len().max(1) as f64;
     let mut out = vec![NAN_RAY; cw * ch];
     out.par_chunks_mut(cw).enumerate().for_each(|(j, row)| {
-        let gj0 = (j / COARSE_STEP).min(gh - 2);
-        let (j0, j1) = (gi(gj0, ch), gi(gj0 + 1, ch));
+        let cy = (j / CELL).min(ncy - 1);
+        let (j0, j1) = (node(cy, ch), node(cy + 1, ch));
         let fy = if j1 > j0 {
             (j - j0) as f64 / (j1 - j0) as f64
         } else {
             0.0
         };
         for (i, out) in row.iter_mut().enumerate() {
-            let gi0 = (i / COARSE_STEP).min(gw - 2);
-            let (i0, i1) = (gi(gi0, cw), gi(gi0 + 1, cw));
-            let fx = if i1 > i0 {
-                (i - i0) as f64 / (i1 - i0) as f64
-            } else {
-                0.0
-            };
-            let corners = [
-                coarse[gj0 * gw + gi0],
-                coarse[gj0 * gw + gi0 + 1],
-                coarse[(gj0 + 1) * gw + gi0],
-                coarse[(gj0 + 1) * gw + gi0 + 1],
-            ];
-            let q = q_of(i, j);
-            let exact_node = (i == i0 || i == i1) && (j == j0 || j == j1);
-            let guess = if exact_node {
-                None
-            } else if corners
-                .iter()
-                .all(|c| c.is_some_and(|d| d[2] > MIN_GUESS_Z))
-            {
-                let ab = corners.map(|c| c.map_or([0.0; 2], |d| [d[0] / d[2], d[1] / d[2]]));
+            let cx = (i / CELL).min(ncx - 1);
+            let (i0, i1) = (node(cx, cw), node(cx + 1, cw));
+            let at_node = (i == i0 || i == i1) && (j == j0 || j == j1);
+            let ray = if at_node {
+                let (nx, ny) = (
+                    if i == i0 { cx } else { cx + 1 },
+                    if j == j0 { cy } else { cy + 1 },
+                );
+                nodes[ny * (ncx + 1) + nx]
+            } else if interp[cy * ncx + cx] {
+                let fx = (i - i0) as f64 / (i1 - i0) as f64;
+                let n4 = [
+                    nodes[cy * (ncx + 1) + cx],
+                    nodes[cy * (ncx + 1) + cx + 1],
+                    nodes[(cy + 1) * (ncx + 1) + cx],
+                    nodes[(cy + 1) * (ncx + 1) + cx + 1],
+                ];
+                let ab = n4.map(|n| n.map_or([0.0; 2], |d| [d[0] / d[2], d[1] / d[2]]));
                 let w = [
                     (1.0 - fx) * (1.0 - fy),
                     fx * (1.0 - fy),
@@ -102,23 +122,24 @@ fn corner_rays(lens: &Lens, cw: usize, ch: usize) -> Vec<[f32; 3]> {
                 ];
                 let a: f64 = (0..4).map(|k| w[k] * ab[k][0]).sum();
                 let b: f64 = (0..4).map(|k| w[k] * ab[k][1]).sum();
-                refine(lens, q, a, b)
+                Some(normalise_ab(a, b))
             } else {
-                None
+                lens.unproject(q_of(i, j))
             };
-            if let Some(d) = guess.or_else(|| lens.unproject(q)) {
-                *out = [d[0] as f32, d[1] as f32, d[2] as f32];
+            if let Some(d) = ray {
+                *out = to_f32(d);
             }
         }
     });
-    out
+    (out, frac)
 }
 
 impl RayMap {
     /// Rays at every pixel corner of a `width × height` image (parallel over rows).
     /// With `with_centres`, also exact f64 rays at pixel centres (for depth ground truth).
     pub fn new(lens: &Lens, width: u32, height: u32, with_centres: bool) -> Self {
-        let corners = corner_rays(lens, width as usize + 1, height as usize + 1);
+        let (corners, interpolated_frac) =
+            corner_rays(lens, width as usize + 1, height as usize + 1);
         let centres = with_centres.then(|| {
             let mut c = vec![[f64::NAN; 3]; width as usize * height as usize];
             c.par_chunks_mut(width as usize)
@@ -135,6 +156,7 @@ impl RayMap {
         RayMap {
             width,
             height,
+            interpolated_frac,
             corners,
             centres,
         }
@@ -183,31 +205,41 @@ mod tests {
     use super::*;
     use parallax_calib::LensModelKind;
 
-    /// f32 storage of a unit vector: 6e-8 relative per component.
-    const RAY_TOL: f64 = 2e-7;
+    /// Interpolation tolerance (2e-3 px at f = 1450 px ≈ 1.4e-6 rad at the checked cell centre,
+    /// where bilinear error peaks) with 1.5x margin, plus f32 storage.
+    const RAY_TOL: f64 = 2.2e-6;
 
     #[test]
-    fn refined_rays_equal_exact_unproject() {
-        let lens = Lens::new(
-            LensModelKind::OpenCv8,
-            vec![
-                300.0, 300.0, 160.0, 120.0, -0.12, 0.05, 2e-4, -1e-4, -0.005, 0.02, 0.004, 0.0005,
-            ],
-        )
-        .unwrap();
-        let m = RayMap::new(&lens, 321, 241, false);
-        for j in 0..=241 {
-            for i in 0..=321 {
-                let want = lens.unproject([i as f64 - 0.5, j as f64 - 0.5]).unwrap();
-                let got = m.corner(i, j);
-                for k in 0..3 {
-                    let d = (got[k] as f64 - want[k]).abs();
-                    assert!(
-                        d < RAY_TOL,
-                        "corner ({i},{j})[{k}]: map={} unproject={} |d|={d:e} tol={RAY_TOL:e}",
-                        got[k],
-                        want[k]
-                    );
+    fn interpolated_rays_equal_exact_unproject() {
+        // The bench's array lens: the image centre (principal point inside the map) and its
+        // top-left corner (strongest distortion); 321x241 maps keep the test fast in debug.
+        for (cx, cy, min_frac) in [(160.0, 120.0, 0.9), (1024.0, 768.0, 0.0)] {
+            let lens = Lens::new(
+                LensModelKind::OpenCv8,
+                vec![
+                    1450.0, 1450.0, cx, cy, -0.12, 0.05, 2e-4, -1e-4, -0.005, 0.02, 0.004, 0.0005,
+                ],
+            )
+            .unwrap();
+            let m = RayMap::new(&lens, 321, 241, false);
+            assert!(
+                m.interpolated_frac >= min_frac,
+                "pp ({cx},{cy}): only {} of the cells interpolated, want ≥ {min_frac}",
+                m.interpolated_frac
+            );
+            for j in 0..=241 {
+                for i in 0..=321 {
+                    let want = lens.unproject([i as f64 - 0.5, j as f64 - 0.5]).unwrap();
+                    let got = m.corner(i, j);
+                    for k in 0..3 {
+                        let d = (got[k] as f64 - want[k]).abs();
+                        assert!(
+                            d < RAY_TOL,
+                            "corner ({i},{j})[{k}]: map={} unproject={} |d|={d:e} tol={RAY_TOL:e}",
+                            got[k],
+                            want[k]
+                        );
+                    }
                 }
             }
         }

@@ -22,6 +22,8 @@ pub struct BenchReport {
     pub raymap_s: f64,
     /// Rendering every frame (radiance, blur, noise, 8-bit).
     pub render_s: f64,
+    /// Single-thread breakdown of one frame: radiance, blur, noise, 8-bit conversion (s).
+    pub frame_breakdown_s: [f64; 4],
     /// PNG encoding of every frame (0 when not requested).
     pub encode_s: f64,
 }
@@ -61,6 +63,7 @@ pub fn bench_session(options: SimSessionOptions, encode: bool) -> Result<BenchRe
             encode_s += t.elapsed().as_secs_f64();
         }
     }
+    let frame_breakdown_s = breakdown(&s);
     let c = &s.options.cameras[0];
     Ok(BenchReport {
         cameras: s.options.cameras.len(),
@@ -69,8 +72,35 @@ pub fn bench_session(options: SimSessionOptions, encode: bool) -> Result<BenchRe
         height: c.height,
         threads: rayon::current_num_threads(),
         setup_s,
+        frame_breakdown_s,
         raymap_s,
         render_s,
         encode_s,
+    })
+}
+
+/// Times the stages of frame 0 of camera 0 on one thread.
+fn breakdown(s: &SimSession) -> [f64; 4] {
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build();
+    let Ok(pool) = pool else {
+        return [f64::NAN; 4];
+    };
+    pool.install(|| {
+        let rays = s.ray_map(0);
+        let cam = &s.options.cameras[0];
+        let cam_from_board = cam.cam_from_rig.compose(&s.poses[0].rig_from_board);
+        let im = &s.options.imaging;
+        let t = Instant::now();
+        let mut r = s.board.render_radiance(&rays, &cam_from_board, im, false);
+        let a = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        crate::render::imaging::gaussian_blur(&mut r, im.blur_sigma_px);
+        let b = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        im.add_noise(&mut r, 1, 1);
+        let c = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let _ = r.to_u8();
+        [a, b, c, t.elapsed().as_secs_f64()]
     })
 }

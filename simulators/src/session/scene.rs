@@ -49,21 +49,22 @@ impl SceneCamera {
         width: Option<u32>,
     ) -> Result<Self, SimError> {
         let p = &lens.params;
-        let dist =
-            match lens.kind {
-                LensModelKind::Pinhole => [0.0; 4],
-                LensModelKind::OpenCv4
-                | LensModelKind::OpenCv5
-                | LensModelKind::OpenCv8
-                | LensModelKind::OpenCv12 => [p[4], p[5], p[6], p[7]],
-                k => return Err(SimError::invalid(
+        let dist = match lens.kind {
+            LensModelKind::Pinhole => [0.0; 4],
+            LensModelKind::OpenCv4
+            | LensModelKind::OpenCv5
+            | LensModelKind::OpenCv8
+            | LensModelKind::OpenCv12 => [p[4], p[5], p[6], p[7]],
+            k => {
+                return Err(SimError::invalid(
                     "lens",
                     format!(
                         "camera `{id}`: the scene writer needs a PINHOLE or OPENCV* lens, not {}",
                         k.mrcal_name()
                     ),
-                )),
-            };
+                ))
+            }
+        };
         let out_w = width.unwrap_or(w).max(2);
         let s = out_w as f64 / w as f64;
         let out_h = ((h as f64 * s).round() as u32).max(2);
