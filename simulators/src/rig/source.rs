@@ -87,11 +87,7 @@ impl TestPattern {
             let cell = req.width / CODE_BITS;
             let y0 = req.height / 2 - 1;
             for bit in 0..CODE_BITS {
-                let v = if code >> bit & 1 == 1 {
-                    CODE_HIGH
-                } else {
-                    CODE_LOW
-                };
+                let v = if code >> bit & 1 == 1 { CODE_HIGH } else { CODE_LOW };
                 for x in bit * cell..(bit + 1) * cell {
                     for y in y0..y0 + 3 {
                         for c in 0..channels {

@@ -76,7 +76,8 @@ impl CamState {
 
     /// True start time of free-run slot `k`.
     pub fn free_slot_start_ns(&self, k: u64) -> i64 {
-        let period_ns = NS_PER_SEC as f64 / self.settings.fps / (1.0 + self.truth.drift_ppm * 1e-6);
+        let period_ns =
+            NS_PER_SEC as f64 / self.settings.fps / (1.0 + self.truth.drift_ppm * 1e-6);
         self.free_phase_ns + (k as f64 * period_ns).round() as i64
     }
 }
@@ -167,9 +168,10 @@ impl World {
     /// plugged for that slot.
     fn update_plug(&mut self, ci: usize, slot: u64) -> bool {
         let rig_index = self.cams[ci].spec.index;
-        let down = self.unplug.iter().any(|u| {
-            u.camera == rig_index && slot >= u.at_frame && slot < u.at_frame + u.down_frames
-        });
+        let down = self
+            .unplug
+            .iter()
+            .any(|u| u.camera == rig_index && slot >= u.at_frame && slot < u.at_frame + u.down_frames);
         let cam = &mut self.cams[ci];
         if down && cam.plugged {
             cam.plugged = false;
@@ -242,8 +244,7 @@ impl World {
         if let Payload::U8(img) = &mut payload {
             let mut rng = Rng::derive(
                 seed,
-                (cam.spec.index as u64 * STREAMS + STREAM_PIXELS) << 32
-                    | (frame_index & 0xFFFF_FFFF),
+                (cam.spec.index as u64 * STREAMS + STREAM_PIXELS) << 32 | (frame_index & 0xFFFF_FFFF),
             );
             apply_sensor(img, &cam.truth, s.exposure_us, s.gain_db, &mut rng);
         }
@@ -286,8 +287,7 @@ impl World {
                 continue;
             }
             let cam = &mut self.cams[ci];
-            let delay =
-                cam.truth.trigger_latency_ns + cam.rng_timing.gauss(cam.truth.trigger_jitter_ns);
+            let delay = cam.truth.trigger_latency_ns + cam.rng_timing.gauss(cam.truth.trigger_jitter_ns);
             let start = t_fire + delay.max(0.0).round() as i64;
             self.expose(ci, start, Some(seq));
         }
@@ -320,16 +320,9 @@ impl World {
 }
 
 /// Exposure scaling, gain, vignetting and gaussian noise on an 8-bit image, in place.
-fn apply_sensor(
-    img: &mut ImageU8,
-    truth: &SimCamera,
-    exposure_us: f64,
-    gain_db: f64,
-    rng: &mut Rng,
-) {
+fn apply_sensor(img: &mut ImageU8, truth: &SimCamera, exposure_us: f64, gain_db: f64, rng: &mut Rng) {
     let scale = exposure_us / truth.reference_exposure_us * 10f64.powf(gain_db / 20.0);
-    let identity =
-        (scale - 1.0).abs() < 1e-12 && truth.vignetting == 0.0 && truth.pixel_noise_dn == 0.0;
+    let identity = (scale - 1.0).abs() < 1e-12 && truth.vignetting == 0.0 && truth.pixel_noise_dn == 0.0;
     if identity {
         return;
     }
