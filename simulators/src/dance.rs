@@ -267,7 +267,7 @@ pub fn dance(
                     project_points(board, c, &cfb).iter().flatten().count() >= opts.min_corners
                 })
                 .count();
-            if best.as_ref().map_or(true, |b| seen_by > b.0) {
+            if best.as_ref().is_none_or(|b| seen_by > b.0) {
                 best = Some((seen_by, rig_from_board, tilt_deg));
             }
             n_valid += 1;

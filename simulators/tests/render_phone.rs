@@ -109,7 +109,7 @@ fn trajectory_is_smooth_and_files_are_written() {
     let (w, h, ch, _) = read_png(&dir.join("rgb/000003.png")).unwrap();
     assert_eq!((w, h, ch), (160, 120, 3));
     let (_, _, _, conf) = read_png(&dir.join("confidence/000003.png")).unwrap();
-    assert!(conf.iter().all(|&c| c <= 2) && conf.iter().any(|&c| c == 2));
+    assert!(conf.iter().all(|&c| c <= 2) && conf.contains(&2));
     let pj: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("phone.json")).unwrap()).unwrap();
     assert_eq!(pj["frames"].as_array().unwrap().len(), 6);

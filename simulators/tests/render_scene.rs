@@ -51,7 +51,7 @@ fn cast(scene: &Scene, o: DVec3, d: DVec3, keep: impl Fn(Role) -> bool) -> Optio
                         let inside = (0..3)
                             .filter(|&j| j != k)
                             .all(|j| p[j] >= min[j] - 1e-12 && p[j] <= max[j] + 1e-12);
-                        if inside && tbest.map_or(true, |b| t < b) {
+                        if inside && tbest.is_none_or(|b| t < b) {
                             tbest = Some(t);
                         }
                     }
@@ -60,7 +60,7 @@ fn cast(scene: &Scene, o: DVec3, d: DVec3, keep: impl Fn(Role) -> bool) -> Optio
             }
         };
         if let Some(t) = t {
-            if best.map_or(true, |b| t < b.0) {
+            if best.is_none_or(|b| t < b.0) {
                 best = Some((t, i));
             }
         }

@@ -392,7 +392,7 @@ impl Scene {
                 continue;
             }
             if let Some((t, n)) = intersect_shape(&obj.shape, o, d) {
-                if best.as_ref().map_or(true, |b| t < b.t) {
+                if best.as_ref().is_none_or(|b| t < b.t) {
                     best = Some(SceneHit {
                         t,
                         p: o + t * d,
