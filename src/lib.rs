@@ -2,3 +2,4 @@
 //! only place that names concrete capture backends) and the pipeline that chains the stages.
 
 pub mod cli;
+pub mod ingest;

@@ -1,5 +1,7 @@
 //! Command-line interface. One module per command family; each owns its `Args` struct.
 
+pub mod ingest;
+
 use clap::{Parser, Subcommand};
 
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
@@ -18,6 +20,8 @@ pub struct Cli {
 pub enum Command {
     /// Print the lens models Parallax knows, with their parameters.
     LensModels,
+    /// Import an RGB-D phone capture (Record3D export or .r3d, Stray Scanner) as a session.
+    Ingest(ingest::IngestArgs),
 }
 
 /// Runs a parsed command line.
@@ -29,5 +33,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Ingest(args) => ingest::run(args),
     }
 }

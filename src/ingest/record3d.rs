@@ -1,0 +1,352 @@
+//! Record3D: folder export (`metadata.json`, `rgb/{i}.jpg`, `depth/{i}.exr`) and `.r3d` zip
+//! (`metadata`, `rgbd/{i}.jpg`, `rgbd/{i}.depth`, `rgbd/{i}.conf`). Both store ARKit
+//! camera-to-world poses with ARKit's camera axes (x right, y up, z backward) and `K`
+//! column-major at the RGB size.
+
+use std::fs::File;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use glam::{DQuat, DVec3};
+use parallax_core::image::{ImageF32, ImageU8};
+use serde::Deserialize;
+
+use super::decode;
+use super::{
+    read_frame_file, read_required, secs_to_ns, unit_quat, Depth, Format, FrameData, FrameError,
+    Header, IngestError, RgbStatus, Source, APP_PRINCIPAL_POINT_SHIFT_PX,
+};
+
+/// The metadata fields the importer uses (export and `.r3d` share them).
+#[derive(Deserialize)]
+struct Metadata {
+    #[serde(rename = "K")]
+    k: Vec<f64>,
+    w: u32,
+    h: u32,
+    dw: Option<u32>,
+    dh: Option<u32>,
+    fps: Option<f64>,
+    poses: Vec<Vec<f64>>,
+    #[serde(rename = "frameTimestamps")]
+    frame_timestamps: Option<Vec<f64>>,
+}
+
+/// Parsed, checked metadata.
+struct Parsed {
+    header: Header,
+    /// `world_from_cam` in Parallax camera axes.
+    poses: Vec<(DQuat, DVec3)>,
+    /// Per-frame phone time, ns.
+    times_ns: Vec<i64>,
+}
+
+/// ARKit camera (y up, z back) → Parallax camera (y down, z forward): 180° about x, applied on
+/// the camera side: `world_from_cam = world_from_arkit_cam · arkit_cam_from_cam`.
+fn arkit_cam_from_cam() -> DQuat {
+    DQuat::from_xyzw(1.0, 0.0, 0.0, 0.0)
+}
+
+fn parse_metadata(
+    bytes: &[u8],
+    path: &str,
+    format: Format,
+    source: &Path,
+) -> Result<Parsed, IngestError> {
+    let invalid = |what: String| IngestError::Invalid {
+        path: path.to_string(),
+        what,
+    };
+    let m: Metadata =
+        serde_json::from_slice(bytes).map_err(|e| invalid(format!("metadata JSON: {e}")))?;
+    if m.k.len() != 9 {
+        return Err(invalid(format!(
+            "K has {} numbers, want 9 (3x3 column-major)",
+            m.k.len()
+        )));
+    }
+    // Column-major: K[0] = fx, K[4] = fy, K[6] = cx, K[7] = cy.
+    let (fx, fy, cx, cy) = (m.k[0], m.k[4], m.k[6], m.k[7]);
+    if !(fx > 0.0 && fy > 0.0 && cx.is_finite() && cy.is_finite()) || m.k[8] != 1.0 {
+        return Err(invalid(format!(
+            "K {:?} is not a column-major pinhole matrix (want fx, fy > 0 at [0], [4], cx, cy at [6], [7], 1 at [8])",
+            m.k
+        )));
+    }
+    if m.w == 0 || m.h == 0 {
+        return Err(invalid(format!("image size {}x{}", m.w, m.h)));
+    }
+    let mut poses = Vec::with_capacity(m.poses.len());
+    for (i, p) in m.poses.iter().enumerate() {
+        if p.len() != 7 {
+            return Err(invalid(format!(
+                "pose {i} has {} numbers, want 7 (qx qy qz qw tx ty tz)",
+                p.len()
+            )));
+        }
+        let q = unit_quat(p[0], p[1], p[2], p[3]).map_err(|e| invalid(format!("pose {i}: {e}")))?;
+        poses.push((q * arkit_cam_from_cam(), DVec3::new(p[4], p[5], p[6])));
+    }
+    if poses.is_empty() {
+        return Err(invalid("no poses: the capture has no frames".into()));
+    }
+    let mut warnings = Vec::new();
+    let n = poses.len();
+    let (times_ns, timestamps) = match (&m.frame_timestamps, m.fps) {
+        (Some(ts), _) if ts.len() >= n => (
+            ts[..n].iter().map(|&s| secs_to_ns(s)).collect(),
+            "phone clock (metadata frameTimestamps)".to_string(),
+        ),
+        (ts, Some(fps)) if fps > 0.0 => {
+            if let Some(ts) = ts {
+                warnings.push(format!(
+                    "{path}: frameTimestamps has {} entries for {n} poses; timestamps synthesised from fps",
+                    ts.len()
+                ));
+            }
+            (
+                (0..n).map(|i| secs_to_ns(i as f64 / fps)).collect(),
+                format!("synthesised: frame index / fps ({fps} Hz) from metadata; no per-frame timestamps"),
+            )
+        }
+        _ => {
+            warnings.push(format!(
+                "{path}: no frameTimestamps and no fps; device_ns is 0"
+            ));
+            (
+                vec![0; n],
+                "none: the metadata has neither frameTimestamps nor fps".to_string(),
+            )
+        }
+    };
+    let depth_size = match (m.dw, m.dh) {
+        (Some(w), Some(h)) => Some((w, h)),
+        _ => None,
+    };
+    Ok(Parsed {
+        header: Header {
+            format,
+            source: source.to_path_buf(),
+            frames: n,
+            rgb_size: Some((m.w, m.h)),
+            k_rgb: Some([
+                fx,
+                fy,
+                cx - APP_PRINCIPAL_POINT_SHIFT_PX,
+                cy - APP_PRINCIPAL_POINT_SHIFT_PX,
+            ]),
+            rgb: RgbStatus::Ingested,
+            depth_size,
+            timestamps,
+            intrinsics_source: path.to_string(),
+            warnings,
+        },
+        poses,
+        times_ns,
+    })
+}
+
+/// A Record3D folder export.
+pub struct ExportSource {
+    dir: PathBuf,
+    parsed: Parsed,
+}
+
+impl ExportSource {
+    pub fn open(dir: &Path) -> Result<ExportSource, IngestError> {
+        let meta = dir.join("metadata.json");
+        let bytes = read_required(
+            &meta,
+            "a Record3D export has metadata.json with K, w, h, poses",
+        )?;
+        let parsed = parse_metadata(&bytes, &meta.display().to_string(), Format::Record3d, dir)?;
+        Ok(ExportSource {
+            dir: dir.to_path_buf(),
+            parsed,
+        })
+    }
+}
+
+fn frame_err(path: impl std::fmt::Display) -> impl FnOnce(String) -> FrameError {
+    move |what| FrameError {
+        path: path.to_string(),
+        what,
+    }
+}
+
+impl Source for ExportSource {
+    fn header(&self) -> &Header {
+        &self.parsed.header
+    }
+
+    fn frame(&mut self, i: usize) -> Result<FrameData, FrameError> {
+        let rgb_path = self.dir.join(format!("rgb/{i}.jpg"));
+        let rgb = decode::jpeg_rgb(&read_frame_file(&rgb_path)?)
+            .map_err(frame_err(rgb_path.display()))?;
+        let depth_path = self.dir.join(format!("depth/{i}.exr"));
+        if !depth_path.exists() {
+            return Err(FrameError {
+                path: depth_path.display().to_string(),
+                what: "file missing".into(),
+            });
+        }
+        let depth = decode::exr_depth(&depth_path).map_err(frame_err(depth_path.display()))?;
+        Ok(FrameData {
+            index: i as u64,
+            device_ns: self.parsed.times_ns[i],
+            world_from_cam: Some(self.parsed.poses[i]),
+            rgb: Some(rgb),
+            depth: Depth::MetresF32(depth),
+            confidence: None,
+            rgb_file: rgb_path.display().to_string(),
+            depth_file: depth_path.display().to_string(),
+            confidence_file: String::new(),
+        })
+    }
+}
+
+/// A Record3D `.r3d` archive.
+pub struct R3dSource {
+    path: PathBuf,
+    zip: zip::ZipArchive<File>,
+    parsed: Parsed,
+    has_conf: bool,
+}
+
+/// Reads a whole zip entry; `Ok(None)` when it is absent.
+fn entry(zip: &mut zip::ZipArchive<File>, name: &str) -> Result<Option<Vec<u8>>, String> {
+    match zip.by_name(name) {
+        Ok(mut f) => {
+            let mut buf = Vec::with_capacity(f.size() as usize);
+            f.read_to_end(&mut buf)
+                .map_err(|e| format!("read failed: {e}"))?;
+            Ok(Some(buf))
+        }
+        Err(zip::result::ZipError::FileNotFound) => Ok(None),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
+impl R3dSource {
+    pub fn open(path: &Path) -> Result<R3dSource, IngestError> {
+        let file = File::open(path).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::NotFound {
+                IngestError::Missing {
+                    path: path.display().to_string(),
+                    what: "the .r3d file".into(),
+                }
+            } else {
+                IngestError::Io {
+                    path: path.display().to_string(),
+                    source: e,
+                }
+            }
+        })?;
+        let mut zip = zip::ZipArchive::new(file).map_err(|e| IngestError::Invalid {
+            path: path.display().to_string(),
+            what: format!("not a readable zip archive: {e}"),
+        })?;
+        let meta_name = format!("{}:metadata", path.display());
+        let bytes = entry(&mut zip, "metadata")
+            .map_err(|what| IngestError::Invalid {
+                path: meta_name.clone(),
+                what,
+            })?
+            .ok_or_else(|| IngestError::Missing {
+                path: meta_name.clone(),
+                what: "a .r3d archive has a `metadata` entry with w, h, dw, dh, K, poses".into(),
+            })?;
+        let parsed = parse_metadata(&bytes, &meta_name, Format::R3d, path)?;
+        if parsed.header.depth_size.is_none() {
+            return Err(IngestError::Invalid {
+                path: meta_name,
+                what: "no dw/dh: the depth size is needed to decode rgbd/*.depth".into(),
+            });
+        }
+        let has_conf = zip.index_for_name("rgbd/0.conf").is_some();
+        Ok(R3dSource {
+            path: path.to_path_buf(),
+            zip,
+            parsed,
+            has_conf,
+        })
+    }
+
+    fn required(&mut self, name: &str) -> Result<Vec<u8>, FrameError> {
+        let at = format!("{}:{name}", self.path.display());
+        entry(&mut self.zip, name)
+            .map_err(frame_err(&at))?
+            .ok_or_else(|| FrameError {
+                path: at,
+                what: "entry missing".into(),
+            })
+    }
+}
+
+impl Source for R3dSource {
+    fn header(&self) -> &Header {
+        &self.parsed.header
+    }
+
+    fn frame(&mut self, i: usize) -> Result<FrameData, FrameError> {
+        let (dw, dh) = self.parsed.header.depth_size.unwrap_or((0, 0));
+        let n = dw as usize * dh as usize;
+        let jpg = format!("rgbd/{i}.jpg");
+        let base = self.path.display().to_string();
+        let at = |name: &str| format!("{base}:{name}");
+        let rgb = decode::jpeg_rgb(&self.required(&jpg)?).map_err(frame_err(at(&jpg)))?;
+        let dname = format!("rgbd/{i}.depth");
+        let raw = decode::lzfse(&self.required(&dname)?).map_err(frame_err(at(&dname)))?;
+        if raw.len() != 4 * n {
+            return Err(FrameError {
+                path: at(&dname),
+                what: format!(
+                    "truncated or wrong-size depth: {} bytes decoded, want {dw}x{dh} f32 = {}",
+                    raw.len(),
+                    4 * n
+                ),
+            });
+        }
+        let depth = ImageF32 {
+            width: dw,
+            height: dh,
+            channels: 1,
+            data: raw
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+        };
+        let cname = format!("rgbd/{i}.conf");
+        let confidence = if self.has_conf {
+            let c = decode::lzfse(&self.required(&cname)?).map_err(frame_err(at(&cname)))?;
+            if c.len() != n {
+                return Err(FrameError {
+                    path: at(&cname),
+                    what: format!(
+                        "truncated or wrong-size confidence: {} bytes decoded, want {dw}x{dh} = {n}",
+                        c.len()
+                    ),
+                });
+            }
+            Some(ImageU8 {
+                width: dw,
+                height: dh,
+                channels: 1,
+                data: c,
+            })
+        } else {
+            None
+        };
+        Ok(FrameData {
+            index: i as u64,
+            device_ns: self.parsed.times_ns[i],
+            world_from_cam: Some(self.parsed.poses[i]),
+            rgb: Some(rgb),
+            depth: Depth::MetresF32(depth),
+            confidence,
+            rgb_file: at(&jpg),
+            depth_file: at(&dname),
+            confidence_file: at(&cname),
+        })
+    }
+}
