@@ -1,6 +1,7 @@
 //! The `parallax` binary's library half: CLI commands, the daemon, the backend registry (the
 //! only place that names concrete capture backends) and the pipeline that chains the stages.
 
+pub mod backends;
 pub mod cli;
 pub mod ingest;
 pub mod trigger;
