@@ -9,8 +9,10 @@
 //! * `nokhwa` (feature `nokhwa`) — cross-platform preview capture.
 //!
 //! Construction (for the registry in `src/capture/`): `V4lBackend::new()`,
-//! `GenicamBackend::new()?`, `NokhwaBackend::new()`; each is a `CaptureBackend` whose `open`
-//! takes the rig's `CameraSpec`.
+//! `GenicamBackend::new()`, `NokhwaBackend::new()`; each is a `CaptureBackend` whose `open`
+//! takes the rig's `CameraSpec`. `V4lBackend::open_camera` / `GenicamBackend::open_camera`
+//! return the concrete camera for backend-specific calls (drop statistics, readout time,
+//! action-command keys, software trigger).
 
 #[cfg(feature = "genicam")]
 pub mod genicam;

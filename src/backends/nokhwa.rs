@@ -7,6 +7,7 @@
 //! Construction: `NokhwaBackend::new()`; devices are matched by serial (nokhwa's `misc`
 //! field, which on V4L2 holds the bus info) or by path as `by_id`.
 
+use std::sync::mpsc;
 use std::time::Duration;
 
 use nokhwa::utils::{
@@ -65,19 +66,94 @@ impl CaptureBackend for NokhwaBackend {
             Err(_) => CameraIndex::String(info.path.clone()),
         };
         let fmt = camera_format(&spec.id, &spec.settings)?;
-        let req = RequestedFormat::with_formats(RequestedFormatType::Exact(fmt), &[fmt.format()]);
-        let cam = nokhwa::Camera::new(index, req).map_err(|e| CaptureError::Unsupported {
-            camera: spec.id.clone(),
-            what: e.to_string(),
-        })?;
+        // nokhwa's camera is not Send: it lives on its own thread, driven over a channel.
+        let (tx, rx) = mpsc::channel::<Cmd>();
+        let (ready_tx, ready_rx) = mpsc::channel::<Result<(), String>>();
+        let worker = std::thread::Builder::new()
+            .name(format!("nokhwa-{}", spec.id))
+            .spawn(move || worker(index, fmt, rx, ready_tx))
+            .map_err(|source| CaptureError::Io {
+                camera: spec.id.clone(),
+                source,
+            })?;
+        ready_rx
+            .recv()
+            .unwrap_or_else(|_| Err("nokhwa worker exited".into()))
+            .map_err(|what| CaptureError::Unsupported {
+                camera: spec.id.clone(),
+                what,
+            })?;
         Ok(Box::new(NokhwaCamera {
             id: spec.id.clone(),
             info,
-            cam,
+            tx,
+            _worker: worker,
             settings: spec.settings.clone(),
             next_seq: 0,
             streaming: false,
         }))
+    }
+}
+
+type Reply<T> = mpsc::Sender<Result<T, String>>;
+
+enum Cmd {
+    Configure(CameraFormat, Reply<()>),
+    Start(Reply<()>),
+    Stop(Reply<()>),
+    /// Bytes, width, height.
+    Frame(Reply<(Vec<u8>, u32, u32)>),
+}
+
+fn request(fmt: CameraFormat) -> RequestedFormat<'static> {
+    let formats: &'static [FrameFormat] = match fmt.format() {
+        FrameFormat::MJPEG => &[FrameFormat::MJPEG],
+        FrameFormat::YUYV => &[FrameFormat::YUYV],
+        _ => &[FrameFormat::GRAY],
+    };
+    RequestedFormat::with_formats(RequestedFormatType::Exact(fmt), formats)
+}
+
+fn worker(
+    index: CameraIndex,
+    fmt: CameraFormat,
+    rx: mpsc::Receiver<Cmd>,
+    ready: mpsc::Sender<Result<(), String>>,
+) {
+    let mut cam = match nokhwa::Camera::new(index, request(fmt)) {
+        Ok(c) => {
+            let _ = ready.send(Ok(()));
+            c
+        }
+        Err(e) => {
+            let _ = ready.send(Err(e.to_string()));
+            return;
+        }
+    };
+    // Replies to a caller that gave up (timeout) are dropped with their channel.
+    for cmd in rx {
+        match cmd {
+            Cmd::Configure(f, r) => {
+                let _ = r.send(
+                    cam.set_camera_requset(request(f))
+                        .map(|_| ())
+                        .map_err(|e| e.to_string()),
+                );
+            }
+            Cmd::Start(r) => {
+                let _ = r.send(cam.open_stream().map_err(|e| e.to_string()));
+            }
+            Cmd::Stop(r) => {
+                let _ = r.send(cam.stop_stream().map_err(|e| e.to_string()));
+            }
+            Cmd::Frame(r) => {
+                let out = cam.frame().map_err(|e| e.to_string()).map(|b| {
+                    let res = b.resolution();
+                    (b.buffer().to_vec(), res.width(), res.height())
+                });
+                let _ = r.send(out);
+            }
+        }
     }
 }
 
@@ -100,14 +176,51 @@ fn camera_format(id: &str, s: &CameraSettings) -> Result<CameraFormat, CaptureEr
     ))
 }
 
-/// One open nokhwa camera.
+/// One open nokhwa camera (a handle to its worker thread).
 pub struct NokhwaCamera {
     id: String,
     info: DeviceInfo,
-    cam: nokhwa::Camera,
+    tx: mpsc::Sender<Cmd>,
+    _worker: std::thread::JoinHandle<()>,
     settings: CameraSettings,
     next_seq: u64,
     streaming: bool,
+}
+
+/// How long configure / start / stop wait for the worker (opening a V4L2 stream takes
+/// ~100 ms; margin for a loaded host).
+const CONTROL_TIMEOUT: Duration = Duration::from_secs(5);
+
+impl NokhwaCamera {
+    fn call<T>(
+        &self,
+        make: impl FnOnce(Reply<T>) -> Cmd,
+        timeout: Duration,
+    ) -> Result<Result<T, String>, CaptureError> {
+        let (rtx, rrx) = mpsc::channel();
+        self.tx
+            .send(make(rtx))
+            .map_err(|_| CaptureError::Disconnected {
+                camera: self.id.clone(),
+            })?;
+        match rrx.recv_timeout(timeout) {
+            Ok(r) => Ok(r),
+            Err(mpsc::RecvTimeoutError::Timeout) => Err(CaptureError::Timeout {
+                camera: self.id.clone(),
+                timeout,
+            }),
+            Err(mpsc::RecvTimeoutError::Disconnected) => Err(CaptureError::Disconnected {
+                camera: self.id.clone(),
+            }),
+        }
+    }
+
+    fn state(&self, what: String) -> CaptureError {
+        CaptureError::State {
+            camera: self.id.clone(),
+            what,
+        }
+    }
 }
 
 impl Camera for NokhwaCamera {
@@ -121,54 +234,43 @@ impl Camera for NokhwaCamera {
 
     fn configure(&mut self, settings: &CameraSettings) -> Result<(), CaptureError> {
         let fmt = camera_format(&self.id, settings)?;
-        self.cam
-            .set_camera_requset(RequestedFormat::with_formats(
-                RequestedFormatType::Exact(fmt),
-                &[fmt.format()],
-            ))
-            .map_err(|e| CaptureError::Unsupported {
+        self.call(|r| Cmd::Configure(fmt, r), CONTROL_TIMEOUT)?
+            .map_err(|what| CaptureError::Unsupported {
                 camera: self.id.clone(),
-                what: e.to_string(),
+                what,
             })?;
         self.settings = settings.clone();
         Ok(())
     }
 
     fn start(&mut self) -> Result<(), CaptureError> {
-        self.cam.open_stream().map_err(|e| CaptureError::State {
-            camera: self.id.clone(),
-            what: e.to_string(),
-        })?;
+        self.call(Cmd::Start, CONTROL_TIMEOUT)?
+            .map_err(|w| self.state(w))?;
         self.streaming = true;
         Ok(())
     }
 
     fn stop(&mut self) -> Result<(), CaptureError> {
         self.streaming = false;
-        self.cam.stop_stream().map_err(|e| CaptureError::State {
-            camera: self.id.clone(),
-            what: e.to_string(),
-        })
+        self.call(Cmd::Stop, CONTROL_TIMEOUT)?
+            .map_err(|w| self.state(w))
     }
 
-    /// Blocks until nokhwa delivers a frame (nokhwa has no timeout; `timeout` is unused).
-    fn next_frame(&mut self, _timeout: Duration) -> Result<Frame, CaptureError> {
+    fn next_frame(&mut self, timeout: Duration) -> Result<Frame, CaptureError> {
         if !self.streaming {
-            return Err(CaptureError::State {
-                camera: self.id.clone(),
-                what: "next_frame before start".into(),
-            });
+            return Err(self.state("next_frame before start".into()));
         }
-        let buf = self.cam.frame().map_err(|e| CaptureError::Io {
-            camera: self.id.clone(),
-            source: std::io::Error::other(e.to_string()),
-        })?;
+        let (data, width, height) =
+            self.call(Cmd::Frame, timeout)?
+                .map_err(|e| CaptureError::Io {
+                    camera: self.id.clone(),
+                    source: std::io::Error::other(e),
+                })?;
         let host_mono_ns = crate::trigger::host_mono_ns();
         let realtime_ns = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_nanos() as i64)
             .unwrap_or(0);
-        let res = buf.resolution();
         let seq = self.next_seq;
         self.next_seq += 1;
         let mut flags = FrameFlags::NONE;
@@ -186,9 +288,9 @@ impl Camera for NokhwaCamera {
             gain_db: self.settings.gain_db,
             flags,
             pixel_format: self.settings.pixel_format,
-            width: res.width(),
-            height: res.height(),
-            payload: Payload::Bytes(buf.buffer().to_vec()),
+            width,
+            height,
+            payload: Payload::Bytes(data),
         })
     }
 }
