@@ -1,7 +1,10 @@
 //! The `parallax` binary's library half: CLI commands, the daemon, the backend registry (the
 //! only place that names concrete capture backends) and the pipeline that chains the stages.
 
+pub mod backends;
 pub mod capture;
 pub mod cli;
 pub mod daemon;
+pub mod ingest;
 pub mod record;
+pub mod trigger;

@@ -11,6 +11,7 @@
 pub mod dance;
 pub mod error;
 pub mod phone;
+pub mod phone_export;
 pub mod render;
 pub mod rig;
 pub mod session;

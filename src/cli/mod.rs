@@ -1,5 +1,7 @@
 //! Command-line interface. One module per command family; each owns its `Args` struct.
 
+pub mod ingest;
+
 use clap::{Parser, Subcommand};
 
 mod bench;
@@ -47,6 +49,8 @@ pub enum Command {
     Rectify(rectify::RectifyArgs),
     /// Simulators: calibration sessions, scene datasets, RGB-D phone streams, render benchmark.
     Sim(sim::SimArgs),
+    /// Import an RGB-D phone capture (Record3D export or .r3d, Stray Scanner) as a session.
+    Ingest(ingest::IngestArgs),
 }
 
 /// Runs a parsed command line.
@@ -66,5 +70,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(b) => bench::run(b),
         Command::Rectify(args) => rectify::run(args),
         Command::Sim(args) => sim::run(args),
+        Command::Ingest(args) => ingest::run(args),
     }
 }
