@@ -11,6 +11,7 @@ mod bench_detect;
 mod calibrate;
 mod ctl;
 mod daemon;
+mod demo;
 mod recon;
 mod rectify;
 mod session;
@@ -30,6 +31,8 @@ pub struct Cli {
 /// Top-level commands.
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// The main job end to end on a simulated rig: capture → calibrate → rectify → reconstruct.
+    Demo(demo::DemoArgs),
     /// Print the lens models Parallax knows, with their parameters.
     LensModels,
     /// Calibrate cameras from board observations (FORMAT.md JSON).
@@ -57,6 +60,7 @@ pub enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Calibrate(a) => calibrate::run(a),
+        Command::Demo(a) => demo::run_demo(a),
         Command::LensModels => {
             for kind in parallax_calib::LensModelKind::ALL {
                 println!("{:<26} {}", kind.mrcal_name(), kind.param_names().join(" "));
