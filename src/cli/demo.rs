@@ -171,6 +171,35 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
         println!("  {name:<30} {secs:>7.1} s");
     }
     summarize(&calib, &rectified, &recon);
+    score_against_truth(&session, &calib)?;
+    Ok(())
+}
+
+/// Scores the calibrated models against the simulator's exact truth (score.py's metrics).
+fn score_against_truth(session: &Path, calib: &Path) -> Result<()> {
+    use parallax_calib::calibration::truth::{score, Truth};
+    use parallax_calib::cameramodel::CameraModel;
+    use parallax_calib::dataset::Dataset;
+    let observations = calib.join("observations.json");
+    let ds = Dataset::load(&observations).with_context(|| s(&observations))?;
+    let truth =
+        Truth::load(&session.join("truth.json")).with_context(|| s(&session.join("truth.json")))?;
+    let mut solved = Vec::new();
+    for cam in &ds.cameras {
+        let path = calib.join(format!("camera-{}.cameramodel", cam.id));
+        solved.push(CameraModel::read(&path).with_context(|| s(&path))?);
+    }
+    let sc = score(&ds, &truth, &solved);
+    println!("calibration vs simulator truth (worst camera):");
+    println!("  focal error                 {:.4} %", sc.focal_err_pct);
+    println!("  principal point error       {:.3} px", sc.pp_err_px);
+    if let (Some(r), Some(t)) = (sc.rot_err_deg, sc.trans_err_mm) {
+        println!("  extrinsics error            {r:.4} deg, {t:.3} mm");
+    }
+    println!(
+        "  projection diff (observed)  {:.3} px worst, {:.3} px median over the imager",
+        sc.diff_fit_worst_observed_px, sc.diff_fit_median_px
+    );
     Ok(())
 }
 
