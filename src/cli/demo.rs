@@ -28,7 +28,7 @@ pub struct DemoArgs {
     #[arg(long, default_value = "out/demo")]
     pub out: PathBuf,
     /// Calibration target file.
-    #[arg(long, default_value = "calib/targets/checkerboard-10x10-40mm.toml")]
+    #[arg(long, default_value = "calib/targets/checkerboard-11x8-40mm.toml")]
     pub target: PathBuf,
     /// Board poses in the calibration dance (fewer is faster and less accurate).
     #[arg(long, default_value_t = 40)]
