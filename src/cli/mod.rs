@@ -12,6 +12,7 @@ mod daemon;
 mod recon;
 mod rectify;
 mod session;
+mod sim;
 
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
 #[derive(Parser, Debug)]
@@ -44,6 +45,8 @@ pub enum Command {
     Bench(bench::BenchCommand),
     /// Rectify one frameset of a planar array with a common rectification.
     Rectify(rectify::RectifyArgs),
+    /// Simulators: calibration sessions, scene datasets, RGB-D phone streams, render benchmark.
+    Sim(sim::SimArgs),
 }
 
 /// Runs a parsed command line.
@@ -62,5 +65,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Session(a) => session::run(a),
         Command::Bench(b) => bench::run(b),
         Command::Rectify(args) => rectify::run(args),
+        Command::Sim(args) => sim::run(args),
     }
 }
