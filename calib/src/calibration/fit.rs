@@ -214,7 +214,11 @@ fn base_config(ds: &Dataset, state: &State, opts: &CalibrateOptions) -> Config {
         .iter()
         .map(|l| vec![true; l.params.len()])
         .collect();
-    if opts.use_rig_prior {
+    if let (true, Some(rp)) = (opts.use_rig_prior, &opts.rig_prior) {
+        for c in 1..ds.cameras.len() {
+            cfg.extrinsic_priors[c] = super::rig_prior::extrinsic_prior(ds, rp, c);
+        }
+    } else if opts.use_rig_prior {
         if let Some(tol) = ds.rig_tolerance {
             for (c, spec) in ds.cameras.iter().enumerate().skip(1) {
                 if let Some(nominal) = spec.nominal_rt_cam_from_rig {

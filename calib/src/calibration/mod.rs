@@ -2,12 +2,13 @@
 //! rejection, board warp, rig priors, uncertainty, the `calibration.json` report and the
 //! per-camera `.cameramodel` files.
 //!
-//! Rig files: the dataset's `nominal_rt_cam_from_rig` / `rig_tolerance` are the prior today.
-//! [`RigPrior`] is the hook for a rig file (`--rig RIG.toml`, parser on branch `rig`): when
-//! given, it replaces the dataset's nominal poses and tolerance camera by camera.
+//! Rig priors: the dataset's `nominal_rt_cam_from_rig` / `rig_tolerance` (FORMAT.md), or a
+//! [`RigPrior`] built from a rig file (`--rig RIG.toml`): nominal poses with each camera's own
+//! tolerance, in the rig file's frame (see [`rig_prior`]).
 
 pub mod fit;
 pub mod projection_diff;
+pub mod rig_prior;
 pub mod truth;
 
 use std::path::Path;
@@ -19,12 +20,13 @@ use serde::Serialize;
 use thiserror::Error;
 
 use crate::cameramodel::{CameraModel, CameraModelError};
-use crate::dataset::{Dataset, DatasetError, RigTolerance};
+use crate::dataset::{Dataset, DatasetError};
 use crate::lens::LensModelKind;
 use crate::model_select::{self, CvResult};
 use crate::solve::LmOptions;
 use crate::uncertainty::{self, UncertaintyMap};
 pub use fit::{Fit, WarpMode};
+pub use rig_prior::{CameraPrior, RigPrior, ToleranceBound};
 
 /// Relative σ of the focal length above which focal is reported unobservable. A good
 /// 40-view dance gives ~0.02 %; fronto-parallel boards give percent-level σ.
@@ -89,13 +91,6 @@ impl Default for CalibrateOptions {
     }
 }
 
-/// Nominal `cam_from_rig` per camera id and the tolerance: what a rig file provides.
-#[derive(Clone, Debug)]
-pub struct RigPrior {
-    pub nominal: Vec<(i64, Rt)>,
-    pub tolerance: RigTolerance,
-}
-
 /// Errors of [`calibrate`].
 #[derive(Debug, Error)]
 pub enum CalibError {
@@ -141,6 +136,13 @@ pub struct ToleranceCheck {
     pub rot_err_deg: [f64; 3],
     /// Camera-centre displacement, millimetres.
     pub centre_err_mm: [f64; 3],
+    /// Rotation-error angle, degrees.
+    pub rot_angle_deg: f64,
+    /// Camera-centre distance, millimetres.
+    pub centre_dist_mm: f64,
+    pub tolerance_rot_deg: f64,
+    pub tolerance_trans_mm: f64,
+    pub bound: ToleranceBound,
     pub within_tolerance: bool,
 }
 
@@ -216,15 +218,13 @@ pub fn default_ladder(ds: &Dataset) -> Vec<LensModelKind> {
 fn apply_rig_prior(ds: &Dataset, opts: &CalibrateOptions) -> Result<Dataset, CalibError> {
     let mut ds = ds.clone();
     if let Some(rp) = &opts.rig_prior {
-        for &(id, rt) in &rp.nominal {
-            let cam = ds
-                .cameras
-                .iter_mut()
-                .find(|c| c.id == id)
-                .ok_or(CalibError::RigCamera(id))?;
-            cam.nominal_rt_cam_from_rig = Some(rt);
+        rig_prior::validate(&ds, rp)?;
+        let nominal: Vec<Option<Rt>> = (0..ds.cameras.len())
+            .map(|c| rig_prior::nominal_in_cam0(&ds, rp, c))
+            .collect();
+        for (cam, n) in ds.cameras.iter_mut().zip(nominal) {
+            cam.nominal_rt_cam_from_rig = n;
         }
-        ds.rig_tolerance = Some(rp.tolerance);
     }
     Ok(ds)
 }
@@ -365,6 +365,10 @@ fn finish(
     let mut cameras = Vec::new();
     let mut models = Vec::new();
     let tol = ds.rig_tolerance;
+    let rig_checks = opts
+        .rig_prior
+        .as_ref()
+        .map(|rp| rig_prior::tolerance_checks(ds, rp, &fit.state.rt_cam_from_rig));
     for (c, spec) in ds.cameras.iter().enumerate() {
         let g = fit.cfg.intrinsics_group[c];
         let lens = fit.state.lenses[g].clone();
@@ -406,33 +410,48 @@ fn finish(
                 ));
             }
         }
-        let tolerance_check =
-            match (spec.nominal_rt_cam_from_rig, tol) {
-                (Some(nom), Some(tol)) if c > 0 => {
-                    let err = rt.compose(
-                        &Rt::from_rotation_translation(nom.rotation(), glam::DVec3::ZERO).inverse(),
-                    );
-                    let centre = -(rt.rotation().transpose() * rt.translation());
-                    let nom_centre = -(nom.rotation().transpose() * nom.translation());
-                    let d = (centre - nom_centre) * 1e3;
-                    let rot_err_deg = err.r.map(|v| v.to_degrees());
-                    let within = rot_err_deg.iter().all(|v| v.abs() <= tol.rot_deg)
-                        && d.to_array().iter().all(|v| v.abs() <= tol.trans_mm);
-                    if !within {
-                        warnings.push(format!(
-                        "camera {}: outside mechanical tolerance (rotation error {:?}°, centre \
-                         error {:?} mm; tolerance ±{}° / ±{} mm)",
-                        spec.id, rot_err_deg, d.to_array(), tol.rot_deg, tol.trans_mm
-                    ));
-                    }
-                    Some(ToleranceCheck {
-                        rot_err_deg,
-                        centre_err_mm: d.to_array(),
-                        within_tolerance: within,
-                    })
-                }
-                _ => None,
+        let tolerance_check = match (&rig_checks, spec.nominal_rt_cam_from_rig, tol) {
+            (Some(checks), _, _) => checks[c].clone(),
+            (None, Some(nom), Some(tol)) if c > 0 => {
+                let err = rt.compose(
+                    &Rt::from_rotation_translation(nom.rotation(), glam::DVec3::ZERO).inverse(),
+                );
+                let centre = -(rt.rotation().transpose() * rt.translation());
+                let nom_centre = -(nom.rotation().transpose() * nom.translation());
+                let d = (centre - nom_centre) * 1e3;
+                let rot_err_deg = err.r.map(|v| v.to_degrees());
+                let within = rot_err_deg.iter().all(|v| v.abs() <= tol.rot_deg)
+                    && d.to_array().iter().all(|v| v.abs() <= tol.trans_mm);
+                Some(ToleranceCheck {
+                    rot_err_deg,
+                    centre_err_mm: d.to_array(),
+                    rot_angle_deg: glam::DVec3::from(rot_err_deg).length(),
+                    centre_dist_mm: d.length(),
+                    tolerance_rot_deg: tol.rot_deg,
+                    tolerance_trans_mm: tol.trans_mm,
+                    bound: ToleranceBound::PerComponent,
+                    within_tolerance: within,
+                })
+            }
+            _ => None,
+        };
+        if let Some(tc) = tolerance_check.as_ref().filter(|t| !t.within_tolerance) {
+            let (rot, trans) = match tc.bound {
+                ToleranceBound::PerComponent => ("per Rodrigues component", "per axis"),
+                ToleranceBound::Norm => ("angle", "distance"),
             };
+            warnings.push(format!(
+                "camera {}: outside mechanical tolerance (rotation error {:.3?}° = {:.3}°, centre \
+                 error {:.2?} mm = {:.2} mm; tolerance ±{}° {rot} / ±{} mm {trans})",
+                spec.id,
+                tc.rot_err_deg,
+                tc.rot_angle_deg,
+                tc.centre_err_mm,
+                tc.centre_dist_mm,
+                tc.tolerance_rot_deg,
+                tc.tolerance_trans_mm
+            ));
+        }
         models.push(CameraModel {
             lens: lens.clone(),
             rt_cam_from_rig: rt,

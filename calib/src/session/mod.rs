@@ -1,0 +1,714 @@
+//! Calibration from a folder of images (`parallax calibrate --session DIR`): find every
+//! camera's images, detect the target in all of them in parallel, write the observations as a
+//! FORMAT.md dataset, calibrate, and write the exports and the report.
+//!
+//! **Layout.** `DIR/cams/<camera>/<frame>.{png,jpg,jpeg,tif,tiff}`. The frame id is the last
+//! run of digits in the file name (`000012.png`, `frame_12.png` → 12); images of one trigger
+//! share it across cameras.
+//!
+//! **Camera ids.** A dataset camera id is an integer, and with a rig file it is the camera's
+//! index in the rig (`[[camera]]` order, as the simulator writes them). A camera folder is
+//! named either by that integer (`cams/3/`) or by the rig camera's `id` (`cams/cam3/`, mapped
+//! to its index; needs `--rig`).
+//!
+//! **Target points in FORMAT.md.** A dataset board is a `rows × cols` lattice of pitch
+//! `spacing_m` and every observation lists `rows*cols` entries, `null` where unseen. A
+//! chessboard is its own lattice. An AprilGrid's `4·N` tag corners lie on a finer lattice:
+//! with tag size `s` and gap `s·ratio`, every corner coordinate is a multiple of `s/n` for the
+//! smallest `n` making `n·ratio` whole (`ratio = 0.3` → `n = 10`, a 6x6 grid → 76x76 lattice).
+//! The file then names each tag corner by its lattice index, the other entries are `null`,
+//! and the board geometry (and mrcal's board warp, normalised over the lattice extent = the
+//! outermost corners) is exact. `board.target` keeps the target's own description.
+//!
+//! **Partial chessboards** whose position on the board cannot be pinned down
+//! (`anchored = false`) are dropped: their ids are a guess that is consistent within one
+//! image but not across the cameras sharing the board pose.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use parallax_core::rig::Rig;
+use rayon::prelude::*;
+use serde::Serialize;
+use serde_json::{json, Value};
+use thiserror::Error;
+
+use crate::calibration::{
+    calibrate, CalibError, CalibrateOptions, Calibration, CameraPrior, RigPrior, ToleranceBound,
+};
+use crate::dataset::{Dataset, DatasetError};
+use crate::detect::{detector_for, imageio, DetectError, Observation};
+use crate::export::{self, ExportError};
+use crate::report::{self, CameraMaps};
+use crate::target::Target;
+use crate::CalibratedCamera;
+
+/// FORMAT.md's generator omits (camera, frame) pairs with fewer corners: a view with so few
+/// corners constrains its board pose poorly and mostly adds outlier risk.
+pub const MIN_CORNERS_PER_VIEW: usize = 12;
+
+/// Largest lattice subdivision tried for an AprilGrid (`spacing_ratio` = k/n): Kalibr's grids
+/// use ratios like 0.3 or 0.25; beyond 100 the lattice (and every observation) gets huge.
+pub const MAX_LATTICE_DIVISIONS: usize = 100;
+
+/// Lattice coordinates are integers to this fraction of the pitch (float round-off only).
+const LATTICE_SNAP_FRAC: f64 = 1e-6;
+
+/// Image extensions read from a camera folder.
+const IMAGE_EXTENSIONS: [&str; 5] = ["png", "jpg", "jpeg", "tif", "tiff"];
+
+/// Errors of a session calibration.
+#[derive(Debug, Error)]
+pub enum SessionError {
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {what}")]
+    Layout { path: String, what: String },
+    #[error(transparent)]
+    Image(#[from] imageio::ImageIoError),
+    #[error("{path}: {source}")]
+    Detect {
+        path: String,
+        #[source]
+        source: DetectError,
+    },
+    #[error("target: {0}")]
+    Target(String),
+    #[error("rig: {0}")]
+    Rig(String),
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error(transparent)]
+    Calib(#[from] CalibError),
+    #[error(transparent)]
+    Export(#[from] ExportError),
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SessionError + '_ {
+    move |source| SessionError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// One camera folder of a session.
+#[derive(Clone, Debug)]
+pub struct SessionCamera {
+    /// Folder name under `cams/`.
+    pub name: String,
+    /// Dataset camera id (see the module docs).
+    pub id: i64,
+    /// `(frame id, image path)`, sorted by frame.
+    pub images: Vec<(i64, PathBuf)>,
+}
+
+/// The frame id of an image file: the last run of digits in its stem.
+pub fn frame_id_of(path: &Path) -> Option<i64> {
+    let stem = path.file_stem()?.to_str()?;
+    let digits: String = stem
+        .chars()
+        .rev()
+        .skip_while(|c| !c.is_ascii_digit())
+        .take_while(|c| c.is_ascii_digit())
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .collect();
+    digits.parse().ok()
+}
+
+/// Camera folder name → dataset id: an integer, or a rig camera id (its rig index).
+pub fn camera_id_of(name: &str, rig: Option<&Rig>) -> Option<i64> {
+    if let Ok(id) = name.parse::<i64>() {
+        return Some(id);
+    }
+    rig?.cameras
+        .iter()
+        .position(|c| c.id == name)
+        .map(|i| i as i64)
+}
+
+/// Lists `dir/cams/*/` and their images, sorted by camera id.
+pub fn scan(dir: &Path, rig: Option<&Rig>) -> Result<Vec<SessionCamera>, SessionError> {
+    let cams_dir = dir.join("cams");
+    let mut cams = Vec::new();
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(&cams_dir)
+        .map_err(io_err(&cams_dir))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    entries.sort();
+    for cdir in entries {
+        let name = cdir
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or_default()
+            .to_string();
+        let id = camera_id_of(&name, rig).ok_or_else(|| SessionError::Layout {
+            path: cdir.display().to_string(),
+            what: format!(
+                "camera folder `{name}` is neither an integer id nor a camera id of the rig{}",
+                if rig.is_none() { " (no --rig given)" } else { "" }
+            ),
+        })?;
+        let mut images: Vec<(i64, PathBuf)> = Vec::new();
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&cdir)
+            .map_err(io_err(&cdir))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.extension()
+                    .and_then(|e| e.to_str())
+                    .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+            })
+            .collect();
+        files.sort();
+        for f in files {
+            let frame = frame_id_of(&f).ok_or_else(|| SessionError::Layout {
+                path: f.display().to_string(),
+                what: "no frame number in the file name".into(),
+            })?;
+            if let Some((_, other)) = images.iter().find(|(fr, _)| *fr == frame) {
+                return Err(SessionError::Layout {
+                    path: f.display().to_string(),
+                    what: format!("frame {frame} also in {}", other.display()),
+                });
+            }
+            images.push((frame, f));
+        }
+        images.sort_by_key(|(f, _)| *f);
+        if cams.iter().any(|c: &SessionCamera| c.id == id) {
+            return Err(SessionError::Layout {
+                path: cdir.display().to_string(),
+                what: format!("two camera folders map to camera id {id}"),
+            });
+        }
+        cams.push(SessionCamera { name, id, images });
+    }
+    cams.sort_by_key(|c| c.id);
+    if cams.is_empty() {
+        return Err(SessionError::Layout {
+            path: cams_dir.display().to_string(),
+            what: "no camera folders".into(),
+        });
+    }
+    Ok(cams)
+}
+
+/// A target's points on a FORMAT.md lattice (see the module docs).
+#[derive(Clone, Debug)]
+pub struct Lattice {
+    pub rows: usize,
+    pub cols: usize,
+    pub spacing_m: f64,
+    /// Target point id → lattice index `row*cols + col`.
+    pub index_of_id: Vec<usize>,
+}
+
+impl Lattice {
+    /// The lattice of `target`.
+    pub fn of(target: &Target) -> Result<Lattice, SessionError> {
+        let (spacing_m, _) = match *target {
+            Target::Chessboard { square_m, .. } => (square_m, 1),
+            Target::Aprilgrid {
+                tag_size_m,
+                spacing_ratio,
+                ..
+            } => {
+                let n = (1..=MAX_LATTICE_DIVISIONS)
+                    .find(|&n| {
+                        let k = n as f64 * spacing_ratio;
+                        (k - k.round()).abs() < LATTICE_SNAP_FRAC * n as f64
+                    })
+                    .ok_or_else(|| {
+                        SessionError::Target(format!(
+                            "AprilGrid spacing_ratio {spacing_ratio} is not k/n with n ≤ \
+                             {MAX_LATTICE_DIVISIONS}: its corners do not fit a FORMAT.md lattice"
+                        ))
+                    })?;
+                (tag_size_m / n as f64, n)
+            }
+        };
+        let pts = target.points();
+        let mut rc = Vec::with_capacity(pts.len());
+        for (id, p) in pts.iter().enumerate() {
+            let (c, r) = (p[0] / spacing_m, p[1] / spacing_m);
+            let (ci, ri) = (c.round(), r.round());
+            if (c - ci).abs() > LATTICE_SNAP_FRAC
+                || (r - ri).abs() > LATTICE_SNAP_FRAC
+                || ci < 0.0
+                || ri < 0.0
+            {
+                return Err(SessionError::Target(format!(
+                    "point {id} at {p:?} m is off the {spacing_m} m lattice"
+                )));
+            }
+            rc.push((ri as usize, ci as usize));
+        }
+        let rows = rc.iter().map(|p| p.0).max().unwrap_or(0) + 1;
+        let cols = rc.iter().map(|p| p.1).max().unwrap_or(0) + 1;
+        Ok(Lattice {
+            rows,
+            cols,
+            spacing_m,
+            index_of_id: rc.iter().map(|&(r, c)| r * cols + c).collect(),
+        })
+    }
+
+    /// An observation as FORMAT.md corners (`rows*cols`, `None` where unseen).
+    pub fn corners(&self, obs: &Observation) -> Vec<Option<[f64; 2]>> {
+        let mut out = vec![None; self.rows * self.cols];
+        for p in &obs.points {
+            if let Some(&i) = self.index_of_id.get(p.id) {
+                out[i] = Some(p.q);
+            }
+        }
+        out
+    }
+}
+
+/// What detection found in one image.
+#[derive(Clone, Debug)]
+pub struct ImageDetection {
+    /// Index into the scanned cameras.
+    pub camera: usize,
+    pub frame: i64,
+    pub width: u32,
+    pub height: u32,
+    /// `None`: target not found, or too few anchored corners.
+    pub observation: Option<Observation>,
+}
+
+/// Detects `target` in every image of every camera (rayon, all images in parallel); calls
+/// `progress` once per image done.
+pub fn detect_all(
+    cams: &[SessionCamera],
+    target: &Target,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<ImageDetection>, SessionError> {
+    let jobs: Vec<(usize, i64, &Path)> = cams
+        .iter()
+        .enumerate()
+        .flat_map(|(c, cam)| cam.images.iter().map(move |(f, p)| (c, *f, p.as_path())))
+        .collect();
+    let detector = detector_for(target);
+    jobs.par_iter()
+        .map(|&(camera, frame, path)| {
+            let img = imageio::load_gray(path)?;
+            let obs = detector
+                .detect(&img, target)
+                .map_err(|source| SessionError::Detect {
+                    path: path.display().to_string(),
+                    source,
+                })?
+                .filter(|o| o.anchored && o.points.len() >= MIN_CORNERS_PER_VIEW);
+            progress();
+            Ok(ImageDetection {
+                camera,
+                frame,
+                width: img.width,
+                height: img.height,
+                observation: obs,
+            })
+        })
+        .collect()
+}
+
+/// Per-camera inputs the dataset needs beyond the images.
+#[derive(Clone, Debug)]
+pub struct CameraInfo {
+    pub width: u32,
+    pub height: u32,
+    pub focal_estimate_px: f64,
+}
+
+/// Image size of every camera (all its images must agree).
+pub fn image_sizes(
+    cams: &[SessionCamera],
+    dets: &[ImageDetection],
+) -> Result<Vec<(u32, u32)>, SessionError> {
+    let mut sizes: Vec<Option<(u32, u32)>> = vec![None; cams.len()];
+    for d in dets {
+        let s = (d.width, d.height);
+        match sizes[d.camera] {
+            None => sizes[d.camera] = Some(s),
+            Some(o) if o != s => {
+                return Err(SessionError::Layout {
+                    path: cams[d.camera].name.clone(),
+                    what: format!(
+                        "frame {} is {}x{}, other images are {}x{}",
+                        d.frame, s.0, s.1, o.0, o.1
+                    ),
+                })
+            }
+            _ => {}
+        }
+    }
+    sizes
+        .into_iter()
+        .zip(cams)
+        .map(|(s, c)| {
+            s.ok_or_else(|| SessionError::Layout {
+                path: c.name.clone(),
+                what: "no images".into(),
+            })
+        })
+        .collect()
+}
+
+/// The rig camera of dataset id `id` (its rig index).
+fn rig_camera(rig: &Rig, id: i64) -> Option<&parallax_core::rig::CameraSpec> {
+    usize::try_from(id).ok().and_then(|i| rig.cameras.get(i))
+}
+
+/// Focal estimates from a rig's nominal lenses. Images at another resolution than the rig
+/// file states are taken as scaled (binned) versions of the same optics: the focal scales by
+/// the width ratio.
+pub fn rig_focal_estimates(
+    rig: &Rig,
+    cams: &[SessionCamera],
+    sizes: &[(u32, u32)],
+) -> Result<Vec<f64>, SessionError> {
+    cams.iter()
+        .zip(sizes)
+        .map(|(c, &(w, _))| {
+            let rc = rig_camera(rig, c.id).ok_or_else(|| {
+                SessionError::Rig(format!(
+                    "camera {} (folder `{}`) is not in the rig ({} cameras)",
+                    c.id,
+                    c.name,
+                    rig.cameras.len()
+                ))
+            })?;
+            let lens = rc.lens.as_ref().ok_or_else(|| {
+                SessionError::Rig(format!(
+                    "rig camera `{}` has no nominal lens: give --focal-px",
+                    rc.id
+                ))
+            })?;
+            let f = lens.intrinsics.first().copied().unwrap_or(f64::NAN);
+            Ok(f * w as f64 / rc.settings.width.max(1) as f64)
+        })
+        .collect()
+}
+
+/// The prior a rig file gives for the dataset's cameras (`ids` = dataset camera ids = rig
+/// indices): nominal `cam_from_rig` and each camera's own tolerance (angle / distance bounds).
+/// Cameras without a nominal pose or tolerance get no prior; `None` when camera 0 (the
+/// solver's rig frame) has none, since every other prior is relative to it.
+pub fn rig_prior(rig: &Rig, ids: &[i64]) -> Result<Option<RigPrior>, SessionError> {
+    let mut cameras = Vec::new();
+    for &id in ids {
+        let rc = rig_camera(rig, id).ok_or_else(|| {
+            SessionError::Rig(format!(
+                "camera {id} is not in the rig ({} cameras)",
+                rig.cameras.len()
+            ))
+        })?;
+        let (Some(nominal), Some(tol)) = (rig.nominal_cam_from_rig(rc.index), rc.tolerance)
+        else {
+            continue;
+        };
+        cameras.push(CameraPrior {
+            id,
+            cam_from_rig: nominal,
+            rot_deg: tol.rot_rad.to_degrees(),
+            trans_mm: tol.trans_m * 1e3,
+            bound: ToleranceBound::Norm,
+        });
+    }
+    let has_first = ids
+        .first()
+        .is_some_and(|id0| cameras.iter().any(|c| c.id == *id0));
+    Ok((has_first && cameras.len() > 1).then_some(RigPrior { cameras }))
+}
+
+/// The FORMAT.md dataset of a detected session.
+pub fn dataset_json(
+    name: &str,
+    cams: &[SessionCamera],
+    info: &[CameraInfo],
+    target: &Target,
+    lattice: &Lattice,
+    dets: &[ImageDetection],
+) -> Value {
+    let cameras: Vec<Value> = cams
+        .iter()
+        .zip(info)
+        .map(|(c, i)| {
+            json!({"id": c.id, "image_width": i.width, "image_height": i.height,
+                   "focal_estimate_px": i.focal_estimate_px})
+        })
+        .collect();
+    let mut obs: Vec<&ImageDetection> = dets.iter().filter(|d| d.observation.is_some()).collect();
+    obs.sort_by_key(|d| (d.frame, cams[d.camera].id));
+    let observations: Vec<Value> = obs
+        .iter()
+        .filter_map(|d| {
+            let o = d.observation.as_ref()?;
+            Some(json!({"camera": cams[d.camera].id, "frame": d.frame,
+                        "corners": lattice.corners(o)}))
+        })
+        .collect();
+    let point_order = match target {
+        Target::Chessboard { .. } => "row-major: index = row*cols + col; board point = (col*spacing, row*spacing, 0)".to_string(),
+        Target::Aprilgrid { .. } => format!(
+            "AprilGrid tag corners on a {}x{} lattice of pitch spacing_m (index = row*cols + col, \
+             point = (col*spacing, row*spacing, 0)); entries that are no tag corner are null",
+            lattice.rows, lattice.cols
+        ),
+    };
+    json!({
+        "format": crate::dataset::DATASET_FORMAT,
+        "format_version": 1,
+        "name": name,
+        "description": "parallax calibrate --session: detected target points",
+        "pixel_convention": "pixel centres at integer coordinates; (0,0) = centre of the top-left pixel",
+        "cameras": cameras,
+        "rig_tolerance": null,
+        "board": {"type": "chessboard", "rows": lattice.rows, "cols": lattice.cols,
+                  "spacing_m": lattice.spacing_m, "point_order": point_order,
+                  "target": serde_json::to_value(target).unwrap_or(Value::Null)},
+        "observations": observations,
+    })
+}
+
+/// Per-camera detection counts.
+#[derive(Clone, Debug, Serialize)]
+pub struct DetectionCount {
+    pub id: i64,
+    pub folder: String,
+    pub images: usize,
+    pub detected: usize,
+}
+
+/// `report.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct SessionReport {
+    pub format: &'static str,
+    pub lensmodel: &'static str,
+    /// Cross-validation evidence for the chosen model (`calibration.json` has the same).
+    pub selection: crate::calibration::Selection,
+    pub detection: Vec<DetectionCount>,
+    pub cameras: Vec<CameraEntry>,
+    /// Dataset ids of cameras outside their mechanical tolerance.
+    pub outside_tolerance: Vec<i64>,
+    /// Exports that this lens model cannot be written to.
+    pub skipped_exports: Vec<String>,
+    pub warnings: Vec<String>,
+}
+
+/// One camera in `report.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct CameraEntry {
+    pub id: i64,
+    pub rms_px: f64,
+    pub n_corners: usize,
+    pub n_outliers: usize,
+    pub maps: CameraMaps,
+    pub tolerance_check: Option<crate::calibration::ToleranceCheck>,
+}
+
+/// Everything a finished session run produced.
+pub struct SessionOutput {
+    pub calibration: Calibration,
+    pub report: SessionReport,
+    pub dataset: Dataset,
+}
+
+/// Options of [`run`].
+pub struct SessionOptions<'a> {
+    pub target: Target,
+    pub rig: Option<&'a Rig>,
+    /// Focal estimate (px) for cameras the rig has no lens for (or without a rig).
+    pub focal_px: Option<f64>,
+    pub calibrate: CalibrateOptions,
+}
+
+/// Writes `OUT/observations.json` for a detected session and returns the dataset.
+pub fn write_dataset(
+    out: &Path,
+    name: &str,
+    cams: &[SessionCamera],
+    dets: &[ImageDetection],
+    opts: &SessionOptions,
+) -> Result<Dataset, SessionError> {
+    let sizes = image_sizes(cams, dets)?;
+    let focal: Vec<f64> = match (opts.rig, opts.focal_px) {
+        (_, Some(f)) => vec![f; cams.len()],
+        (Some(rig), None) => rig_focal_estimates(rig, cams, &sizes)?,
+        (None, None) => {
+            return Err(SessionError::Rig(
+                "no focal estimate: give --rig (nominal lenses) or --focal-px".into(),
+            ))
+        }
+    };
+    let info: Vec<CameraInfo> = sizes
+        .iter()
+        .zip(&focal)
+        .map(|(&(width, height), &focal_estimate_px)| CameraInfo {
+            width,
+            height,
+            focal_estimate_px,
+        })
+        .collect();
+    let lattice = Lattice::of(&opts.target)?;
+    let v = dataset_json(name, cams, &info, &opts.target, &lattice, dets);
+    std::fs::create_dir_all(out).map_err(io_err(out))?;
+    let p = out.join("observations.json");
+    let text = serde_json::to_string(&v).map_err(|e| SessionError::Io {
+        path: p.display().to_string(),
+        source: std::io::Error::other(e),
+    })?;
+    std::fs::write(&p, &text).map_err(io_err(&p))?;
+    Ok(Dataset::from_json_str(&text, &p.display().to_string())?)
+}
+
+/// Calibrates a detected session and writes every output into `out` (see the module docs).
+pub fn calibrate_and_write(
+    out: &Path,
+    cams: &[SessionCamera],
+    dets: &[ImageDetection],
+    ds: Dataset,
+    opts: &SessionOptions,
+) -> Result<SessionOutput, SessionError> {
+    let mut copts = opts.calibrate.clone();
+    if let (Some(rig), true) = (opts.rig, copts.use_rig_prior) {
+        let ids: Vec<i64> = ds.cameras.iter().map(|c| c.id).collect();
+        copts.rig_prior = rig_prior(rig, &ids)?;
+    }
+    let cal = calibrate(&ds, &copts)?;
+    cal.write(out)?;
+    let calibrated: Vec<CalibratedCamera> = cal
+        .models
+        .iter()
+        .zip(&cal.report.cameras)
+        .map(|(m, c)| CalibratedCamera {
+            id: c.id as u32,
+            lens: m.lens.clone(),
+            cam_from_rig: m.rt_cam_from_rig,
+            width: m.image_width,
+            height: m.image_height,
+        })
+        .collect();
+    let mut skipped = Vec::new();
+    let mut skip = |what: &str, r: Result<(), ExportError>| -> Result<(), SessionError> {
+        match r {
+            Ok(()) => Ok(()),
+            Err(e @ ExportError::Unsupported { .. }) => {
+                skipped.push(format!("{what}: {e}"));
+                Ok(())
+            }
+            Err(e) => Err(e.into()),
+        }
+    };
+    let cv_dir = out.join("opencv");
+    std::fs::create_dir_all(&cv_dir).map_err(io_err(&cv_dir))?;
+    for c in &calibrated {
+        let p = cv_dir.join(format!("camera-{}.yaml", c.id));
+        skip("opencv", export::opencv::write(&p, c))?;
+    }
+    let colmap_dir = out.join("colmap");
+    std::fs::create_dir_all(&colmap_dir).map_err(io_err(&colmap_dir))?;
+    skip("colmap", export::colmap::write(&colmap_dir, &calibrated))?;
+    skip(
+        "nerfstudio",
+        export::nerfstudio::write(&out.join("transforms.json"), &calibrated),
+    )?;
+    skip(
+        "kalibr",
+        export::kalibr::write(&out.join("camchain.yaml"), &calibrated),
+    )?;
+    let rdir = out.join("report");
+    std::fs::create_dir_all(&rdir).map_err(io_err(&rdir))?;
+    let mut cameras = Vec::new();
+    for (c, cr) in cal.report.cameras.iter().enumerate() {
+        let maps = report::write_camera_maps(
+            &rdir,
+            cr.id,
+            &cal.fit,
+            c,
+            cr.image_width,
+            cr.image_height,
+            cr.uncertainty.as_ref(),
+        )?;
+        cameras.push(CameraEntry {
+            id: cr.id,
+            rms_px: cr.rms_px,
+            n_corners: cr.n_corners,
+            n_outliers: cr.n_outliers,
+            maps,
+            tolerance_check: cr.tolerance_check.clone(),
+        });
+    }
+    let mut counts: BTreeMap<usize, (usize, usize)> = BTreeMap::new();
+    for d in dets {
+        let e = counts.entry(d.camera).or_default();
+        e.0 += 1;
+        e.1 += usize::from(d.observation.is_some());
+    }
+    let detection = cams
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            let (images, detected) = counts.get(&i).copied().unwrap_or_default();
+            DetectionCount {
+                id: c.id,
+                folder: c.name.clone(),
+                images,
+                detected,
+            }
+        })
+        .collect();
+    let report = SessionReport {
+        format: "parallax-calibration-report",
+        lensmodel: cal.report.lensmodel,
+        selection: cal.report.selection.clone(),
+        detection,
+        outside_tolerance: cal
+            .report
+            .cameras
+            .iter()
+            .filter(|c| c.tolerance_check.as_ref().is_some_and(|t| !t.within_tolerance))
+            .map(|c| c.id)
+            .collect(),
+        cameras,
+        skipped_exports: skipped,
+        warnings: cal.report.warnings.clone(),
+    };
+    let p = rdir.join("report.json");
+    let text = serde_json::to_string_pretty(&report).map_err(|e| SessionError::Io {
+        path: p.display().to_string(),
+        source: std::io::Error::other(e),
+    })?;
+    std::fs::write(&p, text).map_err(io_err(&p))?;
+    Ok(SessionOutput {
+        calibration: cal,
+        report,
+        dataset: ds,
+    })
+}
+
+/// The whole run without progress reporting: scan, detect, write observations, calibrate,
+/// write exports and report.
+pub fn run(dir: &Path, out: &Path, opts: &SessionOptions) -> Result<SessionOutput, SessionError> {
+    let cams = scan(dir, opts.rig)?;
+    let dets = detect_all(&cams, &opts.target, &|| {})?;
+    let name = opts.rig.map_or_else(
+        || {
+            dir.file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or("session")
+                .to_string()
+        },
+        |r| r.id.clone(),
+    );
+    let ds = write_dataset(out, &name, &cams, &dets, opts)?;
+    calibrate_and_write(out, &cams, &dets, ds, opts)
+}
+
+#[cfg(test)]
+mod tests;
