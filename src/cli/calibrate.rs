@@ -1,28 +1,47 @@
-//! `parallax calibrate`: solve a calibration from a FORMAT.md observations file.
+//! `parallax calibrate`: solve a calibration from a FORMAT.md observations file, or from a
+//! folder of images (`--session DIR --target T.toml`: detection, observations.json, exports
+//! and report; see `parallax_calib::session`).
+//!
+//! `--rig`: dataset camera ids are rig camera indices (`[[camera]]` order); each camera's
+//! nominal `cam_from_rig` and its own tolerance become the prior, and every camera outside its
+//! tolerance is reported.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
 use parallax_calib::calibration::{calibrate, CalibrateOptions, WarpMode};
 use parallax_calib::dataset::Dataset;
-use parallax_calib::LensModelKind;
+use parallax_calib::session::{self, SessionOptions};
+use parallax_calib::{LensModelKind, Target};
+use parallax_core::rig::Rig;
 
 /// Arguments of `parallax calibrate`.
 #[derive(Args, Debug)]
 pub struct CalibrateArgs {
     /// Observations (`calib-bench-dataset` JSON, shared/bench/calib/FORMAT.md).
+    #[arg(long, required_unless_present = "session", conflicts_with = "session")]
+    pub observations: Option<PathBuf>,
+    /// Session folder with `cams/<camera>/<frame>.png` (camera = integer id or rig camera id).
+    #[arg(long, requires = "target")]
+    pub session: Option<PathBuf>,
+    /// Target file (calib/targets/*.toml) for `--session`.
     #[arg(long)]
-    pub observations: PathBuf,
-    /// Output folder: camera-<id>.cameramodel per camera and calibration.json.
+    pub target: Option<PathBuf>,
+    /// Focal estimate (px) for `--session` cameras without a nominal lens in the rig.
+    #[arg(long)]
+    pub focal_px: Option<f64>,
+    /// Output folder: camera-<id>.cameramodel per camera and calibration.json (with
+    /// `--session` also observations.json, opencv/, colmap/, transforms.json, camchain.yaml,
+    /// report/).
     #[arg(long)]
     pub out: PathBuf,
     /// `auto` (cross-validated ladder) or a model name (`LENSMODEL_OPENCV8`, `opencv8`, …).
     #[arg(long, default_value = "auto")]
     pub lens_model: String,
-    /// Rig file with nominal poses and tolerances. Not read yet (the parser is on branch
-    /// `rig`): the dataset's nominal_rt_cam_from_rig / rig_tolerance are used; the hook is
-    /// `CalibrateOptions::rig_prior`.
+    /// Rig file: nominal poses with per-camera tolerances as the prior (replacing the
+    /// dataset's), nominal lenses as focal estimates for `--session`.
     #[arg(long)]
     pub rig: Option<PathBuf>,
     /// Board warp: auto (kept when statistically supported), on, off.
@@ -71,13 +90,11 @@ fn parse_warp(s: &str) -> anyhow::Result<WarpMode> {
 }
 
 pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
-    let ds = Dataset::load(&a.observations)?;
-    if let Some(rig) = &a.rig {
-        tracing::warn!(
-            "--rig {}: rig files are not parsed yet; using the dataset's nominal poses and tolerance",
-            rig.display()
-        );
-    }
+    let rig = a
+        .rig
+        .as_ref()
+        .map(|p| Rig::load(p).with_context(|| format!("loading rig {}", p.display())))
+        .transpose()?;
     let opts = CalibrateOptions {
         lens_model: parse_model(&a.lens_model)?,
         share_intrinsics: a.share_intrinsics,
@@ -90,9 +107,104 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         cv_folds: a.folds,
         ..Default::default()
     };
+    if let Some(dir) = &a.session {
+        return run_session(&a, dir, rig.as_ref(), opts);
+    }
+    let obs = a
+        .observations
+        .as_ref()
+        .context("--observations or --session is required")?;
+    let ds = Dataset::load(obs)?;
+    let mut opts = opts;
+    if let (Some(rig), true) = (&rig, opts.use_rig_prior) {
+        let ids: Vec<i64> = ds.cameras.iter().map(|c| c.id).collect();
+        opts.rig_prior = session::rig_prior(rig, &ids)?;
+        if opts.rig_prior.is_none() {
+            tracing::warn!("--rig: camera 0 has no nominal pose and tolerance; no rig prior");
+        }
+    }
     let cal = calibrate(&ds, &opts)?;
     cal.write(&a.out)?;
     print!("{}", cal.summary());
+    print_tolerance(&cal.report);
+    println!("  wrote {}", a.out.display());
+    Ok(())
+}
+
+fn print_tolerance(r: &parallax_calib::calibration::CalibrationReport) {
+    let outside: Vec<String> = r
+        .cameras
+        .iter()
+        .filter(|c| {
+            c.tolerance_check
+                .as_ref()
+                .is_some_and(|t| !t.within_tolerance)
+        })
+        .map(|c| c.id.to_string())
+        .collect();
+    if r.cameras.iter().any(|c| c.tolerance_check.is_some()) {
+        if outside.is_empty() {
+            println!("  every camera is within its mechanical tolerance");
+        } else {
+            println!(
+                "  OUTSIDE mechanical tolerance: camera(s) {}",
+                outside.join(", ")
+            );
+        }
+    }
+}
+
+fn run_session(
+    a: &CalibrateArgs,
+    dir: &std::path::Path,
+    rig: Option<&Rig>,
+    calibrate: CalibrateOptions,
+) -> anyhow::Result<()> {
+    let tpath = a.target.as_ref().context("--session needs --target")?;
+    let target = Target::load(tpath).with_context(|| format!("loading {}", tpath.display()))?;
+    let opts = SessionOptions {
+        target,
+        rig,
+        focal_px: a.focal_px,
+        calibrate,
+    };
+    let cams = session::scan(dir, rig)?;
+    let n: usize = cams.iter().map(|c| c.images.len()).sum();
+    let bar = ProgressBar::new(n as u64);
+    bar.set_style(
+        ProgressStyle::with_template("detect {bar:40} {pos}/{len} images {per_sec} eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let dets = session::detect_all(&cams, &opts.target, &|| bar.inc(1))?;
+    bar.finish();
+    for c in &cams {
+        let found = dets
+            .iter()
+            .filter(|d| cams[d.camera].id == c.id && d.observation.is_some())
+            .count();
+        println!(
+            "  camera {} ({}): target in {found}/{} images",
+            c.id,
+            c.name,
+            c.images.len()
+        );
+    }
+    let name = session::session_name(dir, rig);
+    let ds = session::write_dataset(&a.out, &name, &cams, &dets, &opts)?;
+    let spinner = ProgressBar::new_spinner();
+    spinner.set_message(format!(
+        "calibrating {} cameras, {} observations",
+        ds.cameras.len(),
+        ds.observations.len()
+    ));
+    spinner.enable_steady_tick(std::time::Duration::from_millis(200));
+    let out = session::calibrate_and_write(&a.out, &cams, &dets, ds, &opts)?;
+    spinner.finish_and_clear();
+    print!("{}", out.calibration.summary());
+    print_tolerance(&out.calibration.report);
+    for s in &out.report.skipped_exports {
+        println!("  skipped export: {s}");
+    }
     println!("  wrote {}", a.out.display());
     Ok(())
 }

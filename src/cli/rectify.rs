@@ -1,17 +1,22 @@
-//! `parallax rectify --calibration OUT --images DIR --out RDIR`: reads
-//! `OUT/camera-<id>.cameramodel` (mrcal format), rectifies the whole array with one common
-//! rectification, warps `DIR/camera-<id>.png` (8-bit grey or RGB) and writes
-//! `RDIR/camera-<id>.png` and `RDIR/rectification.json`.
+//! `parallax rectify --calibration OUT --images DIR --out RDIR [--target T.toml]`: reads
+//! `OUT/camera-<id>.cameramodel` (mrcal format, `parallax_calib::cameramodel`), rectifies the
+//! whole array with one common rectification and warps every frameset: `DIR/camera-<id>.png`
+//! (one frameset) or a session `DIR/cams/<id>/<frame>.png` → `RDIR/<frame>/camera-<id>.png`.
 //!
-//! The `.cameramodel` reader here is a minimal one (the keys `lensmodel`, `intrinsics`,
-//! `extrinsics`, `imagersize` of mrcal's Python-literal dict); the solver branch has the full
-//! reader (`parallax_calib::cameramodel`) — switch to it when both are merged.
+//! `RDIR/rectification.json` holds the rectification and, with `--target`, the residual
+//! disparity per adjacent pair measured on the target's corners detected in these images
+//! (held-out: frames the calibration did not see): `vertical_disparity_px {median, p99}` is the
+//! disparity across the baseline, rows for side-by-side pairs, columns for stacked pairs.
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use parallax_calib::rectify::{apply_remap_u8, rectify_array};
-use parallax_calib::{CalibratedCamera, Lens, LensModelKind};
-use parallax_core::Rt;
+use parallax_calib::cameramodel::CameraModel;
+use parallax_calib::detect::{detector_for, imageio};
+use parallax_calib::rectify::{apply_remap_u8, rectify_array, Rectification};
+use parallax_calib::session;
+use parallax_calib::{CalibratedCamera, Target};
+use serde::Serialize;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 #[derive(Args, Debug)]
@@ -19,68 +24,155 @@ pub struct RectifyArgs {
     /// Calibration folder with `camera-<id>.cameramodel` files.
     #[arg(long)]
     pub calibration: PathBuf,
-    /// Folder with `camera-<id>.png` images (one frameset).
+    /// `camera-<id>.png` images (one frameset) or a session folder (`cams/<id>/<frame>.png`).
     #[arg(long)]
     pub images: PathBuf,
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
+    /// Target seen in the images: measure the residual disparity on its detected corners.
+    #[arg(long)]
+    pub target: Option<PathBuf>,
 }
 
-fn list_after<'a>(text: &'a str, key: &str) -> Option<&'a str> {
-    let k = text.find(&format!("'{key}'"))?;
-    let rest = &text[k..];
-    let open = rest.find('[')?;
-    let close = rest[open..].find(']')?;
-    Some(&rest[open + 1..open + close])
-}
-
-fn numbers(s: &str) -> Result<Vec<f64>> {
-    s.split(',')
-        .map(str::trim)
-        .filter(|x| !x.is_empty())
-        .map(|x| {
-            x.parse::<f64>()
-                .with_context(|| format!("bad number `{x}`"))
-        })
-        .collect()
-}
-
-/// Reads the keys Parallax needs from a mrcal `.cameramodel`.
-pub fn read_cameramodel(path: &Path, id: u32) -> Result<CalibratedCamera> {
-    let raw =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let text: String = raw
-        .lines()
-        .map(|l| l.split('#').next().unwrap_or(""))
-        .collect::<Vec<_>>()
-        .join("\n");
-    let model = text
-        .find("'lensmodel'")
-        .and_then(|k| {
-            let rest = &text[k + 11..];
-            let a = rest.find('\'')? + 1;
-            let b = rest[a..].find('\'')?;
-            Some(rest[a..a + b].to_string())
-        })
-        .with_context(|| format!("{}: no lensmodel", path.display()))?;
-    let kind = LensModelKind::from_name(&model)?;
-    let intr = numbers(list_after(&text, "intrinsics").context("no intrinsics")?)?;
-    let ext = numbers(list_after(&text, "extrinsics").context("no extrinsics")?)?;
-    let size = numbers(list_after(&text, "imagersize").context("no imagersize")?)?;
-    if ext.len() != 6 || size.len() != 2 {
-        bail!("{}: extrinsics need 6 values, imagersize 2", path.display());
+/// Reads every `camera-<id>.cameramodel` of a calibration folder, sorted by id.
+pub fn read_calibration(dir: &Path) -> Result<Vec<CalibratedCamera>> {
+    let mut cams = Vec::new();
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let path = entry?.path();
+        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        if let Some(id) = name
+            .strip_prefix("camera-")
+            .and_then(|r| r.strip_suffix(".cameramodel"))
+            .and_then(|r| r.parse::<u32>().ok())
+        {
+            let m = CameraModel::read(&path)?;
+            cams.push(CalibratedCamera {
+                id,
+                lens: m.lens,
+                cam_from_rig: m.rt_cam_from_rig,
+                width: m.image_width,
+                height: m.image_height,
+            });
+        }
     }
-    Ok(CalibratedCamera {
-        id,
-        lens: Lens::new(kind, intr)?,
-        cam_from_rig: Rt {
-            r: [ext[0], ext[1], ext[2]],
-            t: [ext[3], ext[4], ext[5]],
-        },
-        width: size[0] as u32,
-        height: size[1] as u32,
-    })
+    cams.sort_by_key(|c| c.id);
+    Ok(cams)
+}
+
+/// Residual disparity of one adjacent pair.
+#[derive(Clone, Debug, Serialize)]
+pub struct PairResidual {
+    pub a: u32,
+    pub b: u32,
+    /// `row` (side by side: vertical disparity) or `column` (stacked: horizontal).
+    pub kind: &'static str,
+    pub vertical_disparity_px: Percentiles,
+    pub points: usize,
+}
+
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Percentiles {
+    pub median: f64,
+    pub p99: f64,
+}
+
+impl Percentiles {
+    /// Median and 99th percentile (nearest rank) of `d`; NaN when empty.
+    pub fn of(mut d: Vec<f64>) -> Percentiles {
+        if d.is_empty() {
+            return Percentiles {
+                median: f64::NAN,
+                p99: f64::NAN,
+            };
+        }
+        d.sort_by(f64::total_cmp);
+        let pct = |p: f64| d[((p * (d.len() - 1) as f64).round() as usize).min(d.len() - 1)];
+        Percentiles {
+            median: pct(0.5),
+            p99: pct(0.99),
+        }
+    }
+}
+
+/// Cross-baseline disparity of matched points per adjacent pair. `points[k]` = camera k's
+/// observations: (frameset, point id) → real pixel.
+pub fn pair_residuals(
+    rect: &Rectification,
+    cams: &[CalibratedCamera],
+    points: &[BTreeMap<(i64, usize), [f64; 2]>],
+) -> Vec<PairResidual> {
+    let mut out = Vec::new();
+    let n = rect.cameras.len();
+    for i in 0..n {
+        for j in 0..n {
+            let (a, b) = (&rect.cameras[i], &rect.cameras[j]);
+            let kind = if a.row == b.row && b.col == a.col + 1 {
+                "row"
+            } else if a.col == b.col && b.row == a.row + 1 {
+                "column"
+            } else {
+                continue;
+            };
+            let d: Vec<f64> = points[i]
+                .iter()
+                .filter_map(|(key, &qa)| {
+                    let qb = *points[j].get(key)?;
+                    let ra = rect.rectify_point(i, &cams[i].lens, qa)?;
+                    let rb = rect.rectify_point(j, &cams[j].lens, qb)?;
+                    Some(if kind == "row" {
+                        (ra[1] - rb[1]).abs()
+                    } else {
+                        (ra[0] - rb[0]).abs()
+                    })
+                })
+                .collect();
+            let points = d.len();
+            out.push(PairResidual {
+                a: a.id,
+                b: b.id,
+                kind,
+                vertical_disparity_px: Percentiles::of(d),
+                points,
+            });
+        }
+    }
+    out
+}
+
+#[derive(Serialize)]
+struct RectificationFile<'a> {
+    #[serde(flatten)]
+    rectification: &'a Rectification,
+    framesets: usize,
+    /// With `--target`: per adjacent pair, on the detected corners.
+    pairs: Vec<PairResidual>,
+}
+
+/// Framesets of the images folder: frameset id → camera id → image path.
+fn framesets(dir: &Path) -> Result<BTreeMap<i64, BTreeMap<u32, PathBuf>>> {
+    let mut out: BTreeMap<i64, BTreeMap<u32, PathBuf>> = BTreeMap::new();
+    if dir.join("cams").is_dir() {
+        for c in session::scan(dir, None)? {
+            let id = u32::try_from(c.id).with_context(|| format!("camera id {}", c.id))?;
+            for (f, p) in c.images {
+                out.entry(f).or_default().insert(id, p);
+            }
+        }
+        return Ok(out);
+    }
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let path = entry?.path();
+        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        if let Some(id) = name
+            .strip_prefix("camera-")
+            .and_then(|r| r.strip_suffix(".png"))
+            .and_then(|r| r.parse::<u32>().ok())
+        {
+            out.entry(0).or_default().insert(id, path);
+        }
+    }
+    Ok(out)
 }
 
 fn read_png_u8(path: &Path) -> Result<(u32, u32, u32, Vec<u8>)> {
@@ -102,21 +194,7 @@ fn read_png_u8(path: &Path) -> Result<(u32, u32, u32, Vec<u8>)> {
 }
 
 pub fn run(args: RectifyArgs) -> Result<()> {
-    let mut cams = Vec::new();
-    for entry in std::fs::read_dir(&args.calibration)
-        .with_context(|| format!("reading {}", args.calibration.display()))?
-    {
-        let path = entry?.path();
-        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-        if let Some(id) = name
-            .strip_prefix("camera-")
-            .and_then(|r| r.strip_suffix(".cameramodel"))
-            .and_then(|r| r.parse::<u32>().ok())
-        {
-            cams.push(read_cameramodel(&path, id)?);
-        }
-    }
-    cams.sort_by_key(|c| c.id);
+    let cams = read_calibration(&args.calibration)?;
     if cams.len() < 2 {
         bail!(
             "{}: need at least 2 camera-<id>.cameramodel files",
@@ -124,38 +202,85 @@ pub fn run(args: RectifyArgs) -> Result<()> {
         );
     }
     let rect = rectify_array(&cams).context("rectification failed")?;
-    std::fs::create_dir_all(&args.out)?;
-    for (k, cam) in cams.iter().enumerate() {
-        let src = args.images.join(format!("camera-{}.png", cam.id));
-        if !src.exists() {
-            tracing::warn!("{}: missing, skipped", src.display());
-            continue;
-        }
-        let (w, h, ch, data) = read_png_u8(&src)?;
-        if (w, h) != (cam.width, cam.height) {
-            bail!(
-                "{}: {w}x{h}, calibration says {}x{}",
-                src.display(),
-                cam.width,
-                cam.height
-            );
-        }
-        let map = rect.remap(k, cam);
-        let out = apply_remap_u8(&data, w, h, ch, &map);
-        let dst = args.out.join(format!("camera-{}.png", cam.id));
-        parallax_calib::detect::imageio::save_png_u8(&dst, rect.width, rect.height, ch, &out)?;
+    let target = args
+        .target
+        .as_ref()
+        .map(|p| Target::load(p).with_context(|| format!("loading {}", p.display())))
+        .transpose()?;
+    let detector = target.as_ref().map(detector_for);
+    let sets = framesets(&args.images)?;
+    if sets.is_empty() {
+        bail!("{}: no images", args.images.display());
     }
+    std::fs::create_dir_all(&args.out)?;
+    let single = sets.len() == 1 && !args.images.join("cams").is_dir();
+    let mut points: Vec<BTreeMap<(i64, usize), [f64; 2]>> = vec![BTreeMap::new(); cams.len()];
+    let maps: Vec<Vec<[f32; 2]>> = cams
+        .iter()
+        .enumerate()
+        .map(|(k, c)| rect.remap(k, c))
+        .collect();
+    for (&frame, images) in &sets {
+        let odir = if single {
+            args.out.clone()
+        } else {
+            args.out.join(format!("{frame:06}"))
+        };
+        std::fs::create_dir_all(&odir)?;
+        for (k, cam) in cams.iter().enumerate() {
+            let Some(src) = images.get(&cam.id) else {
+                tracing::warn!("frameset {frame}: no image of camera {}, skipped", cam.id);
+                continue;
+            };
+            let (w, h, ch, data) = read_png_u8(src)?;
+            if (w, h) != (cam.width, cam.height) {
+                bail!(
+                    "{}: {w}x{h}, calibration says {}x{}",
+                    src.display(),
+                    cam.width,
+                    cam.height
+                );
+            }
+            let out = apply_remap_u8(&data, w, h, ch, &maps[k]);
+            let dst = odir.join(format!("camera-{}.png", cam.id));
+            imageio::save_png_u8(&dst, rect.width, rect.height, ch, &out)?;
+            if let (Some(t), Some(d)) = (&target, &detector) {
+                let img = imageio::load_gray(src)?;
+                if let Some(o) = d.detect(&img, t)?.filter(|o| o.anchored) {
+                    for p in o.points {
+                        points[k].insert((frame, p.id), p.q);
+                    }
+                }
+            }
+        }
+    }
+    let pairs = if target.is_some() {
+        pair_residuals(&rect, &cams, &points)
+    } else {
+        Vec::new()
+    };
     std::fs::write(
         args.out.join("rectification.json"),
-        serde_json::to_string_pretty(&rect)?,
+        serde_json::to_string_pretty(&RectificationFile {
+            rectification: &rect,
+            framesets: sets.len(),
+            pairs: pairs.clone(),
+        })?,
     )?;
     println!(
-        "rectified {} cameras to {}x{} f={:.2} px → {}",
+        "rectified {} cameras x {} framesets to {}x{} f={:.2} px → {}",
         cams.len(),
+        sets.len(),
         rect.width,
         rect.height,
         rect.f_px,
         args.out.display()
     );
+    for p in &pairs {
+        println!(
+            "  {} pair {}-{}: disparity across the baseline median {:.4} px p99 {:.4} px ({} points)",
+            p.kind, p.a, p.b, p.vertical_disparity_px.median, p.vertical_disparity_px.p99, p.points
+        );
+    }
     Ok(())
 }

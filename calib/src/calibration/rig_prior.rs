@@ -170,7 +170,9 @@ pub(super) fn tolerance_checks(
         // rig_from_cam0: R = mean over cameras of R_nomᵀ·R_solved; centre offsets averaged.
         let rots: Vec<DMat3> = used
             .iter()
-            .map(|(c, p)| p.cam_from_rig.rotation().transpose() * solved_cam_from_cam0[*c].rotation())
+            .map(|(c, p)| {
+                p.cam_from_rig.rotation().transpose() * solved_cam_from_cam0[*c].rotation()
+            })
             .collect();
         let r = mean_rotation(&rots);
         let n = used.len().max(1) as f64;

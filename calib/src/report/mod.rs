@@ -44,7 +44,11 @@ pub struct MapScale {
 
 /// The ramp colour of `t` in [0, 1].
 pub fn ramp_rgb(t: f64) -> [u8; 3] {
-    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 };
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let x = t * (RAMP.len() - 1) as f64;
     let i = (x.floor() as usize).min(RAMP.len() - 2);
     let f = x - i as f64;

@@ -152,7 +152,11 @@ pub fn scan(dir: &Path, rig: Option<&Rig>) -> Result<Vec<SessionCamera>, Session
             path: cdir.display().to_string(),
             what: format!(
                 "camera folder `{name}` is neither an integer id nor a camera id of the rig{}",
-                if rig.is_none() { " (no --rig given)" } else { "" }
+                if rig.is_none() {
+                    " (no --rig given)"
+                } else {
+                    ""
+                }
             ),
         })?;
         let mut images: Vec<(i64, PathBuf)> = Vec::new();
@@ -408,8 +412,7 @@ pub fn rig_prior(rig: &Rig, ids: &[i64]) -> Result<Option<RigPrior>, SessionErro
                 rig.cameras.len()
             ))
         })?;
-        let (Some(nominal), Some(tol)) = (rig.nominal_cam_from_rig(rc.index), rc.tolerance)
-        else {
+        let (Some(nominal), Some(tol)) = (rig.nominal_cam_from_rig(rc.index), rc.tolerance) else {
             continue;
         };
         cameras.push(CameraPrior {
@@ -454,7 +457,10 @@ pub fn dataset_json(
         })
         .collect();
     let point_order = match target {
-        Target::Chessboard { .. } => "row-major: index = row*cols + col; board point = (col*spacing, row*spacing, 0)".to_string(),
+        Target::Chessboard { .. } => {
+            "row-major: index = row*cols + col; board point = (col*spacing, row*spacing, 0)"
+                .to_string()
+        }
         Target::Aprilgrid { .. } => format!(
             "AprilGrid tag corners on a {}x{} lattice of pitch spacing_m (index = row*cols + col, \
              point = (col*spacing, row*spacing, 0)); entries that are no tag corner are null",
@@ -672,7 +678,11 @@ pub fn calibrate_and_write(
             .report
             .cameras
             .iter()
-            .filter(|c| c.tolerance_check.as_ref().is_some_and(|t| !t.within_tolerance))
+            .filter(|c| {
+                c.tolerance_check
+                    .as_ref()
+                    .is_some_and(|t| !t.within_tolerance)
+            })
             .map(|c| c.id)
             .collect(),
         cameras,
@@ -692,12 +702,9 @@ pub fn calibrate_and_write(
     })
 }
 
-/// The whole run without progress reporting: scan, detect, write observations, calibrate,
-/// write exports and report.
-pub fn run(dir: &Path, out: &Path, opts: &SessionOptions) -> Result<SessionOutput, SessionError> {
-    let cams = scan(dir, opts.rig)?;
-    let dets = detect_all(&cams, &opts.target, &|| {})?;
-    let name = opts.rig.map_or_else(
+/// The dataset name: the rig's id, else the session folder's name.
+pub fn session_name(dir: &Path, rig: Option<&Rig>) -> String {
+    rig.map_or_else(
         || {
             dir.file_name()
                 .and_then(|n| n.to_str())
@@ -705,8 +712,15 @@ pub fn run(dir: &Path, out: &Path, opts: &SessionOptions) -> Result<SessionOutpu
                 .to_string()
         },
         |r| r.id.clone(),
-    );
-    let ds = write_dataset(out, &name, &cams, &dets, opts)?;
+    )
+}
+
+/// The whole run without progress reporting: scan, detect, write observations, calibrate,
+/// write exports and report.
+pub fn run(dir: &Path, out: &Path, opts: &SessionOptions) -> Result<SessionOutput, SessionError> {
+    let cams = scan(dir, opts.rig)?;
+    let dets = detect_all(&cams, &opts.target, &|| {})?;
+    let ds = write_dataset(out, &session_name(dir, opts.rig), &cams, &dets, opts)?;
     calibrate_and_write(out, &cams, &dets, ds, opts)
 }
 

@@ -42,7 +42,10 @@ fn check_lattice(target: &Target) -> Lattice {
     }
     // An observation maps onto rows*cols entries with its points at their lattice slots.
     let obs = Observation {
-        points: vec![PointObservation { id: 1, q: [3.0, 4.0] }],
+        points: vec![PointObservation {
+            id: 1,
+            q: [3.0, 4.0],
+        }],
         anchored: true,
     };
     let c = l.corners(&obs);
