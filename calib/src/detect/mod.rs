@@ -87,10 +87,14 @@ pub trait Detector: Send + Sync {
     ) -> Result<Option<Observation>, DetectError>;
 }
 
-/// The default detector for a target.
+/// The default detector for a target. Chessboards are numbered by their printed colours where
+/// those decide (rows + cols odd), so every camera of an array gives a corner the same id.
 pub fn detector_for(target: &Target) -> Box<dyn Detector> {
     match target {
-        Target::Chessboard { .. } => Box::new(ChessboardDetector::default()),
+        Target::Chessboard { .. } => Box::new(ChessboardDetector {
+            orientation: ChessboardOrientation::Colour,
+            ..Default::default()
+        }),
         Target::Aprilgrid { .. } => Box::new(AprilgridDetector::default()),
     }
 }
