@@ -1,6 +1,7 @@
 //! `parallax bench recon`: held-out PSNR/SSIM against training wall time and steps on the
 //! procedural scene (several grid resolutions and sample spacings, 64² and 128² views), the
-//! object-removal comparison (inpaint-only vs all views vs view selection), and
+//! object-removal comparison (inpaint-only vs all views vs view selection), the dynamic-object
+//! comparison (naive vs masked, exclusion vs inpainting, mask IoU), and
 //! bench/nerf/lego_100 when present. Training time excludes evaluation renders.
 
 use std::path::PathBuf;
@@ -9,6 +10,9 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::{load_dataset, Dataset};
+use crate::dynamic::{
+    detect_dynamic, mean_iou, run_dynamic, DynamicFill, DynamicOptions, DynamicReport, MaskMethod,
+};
 use crate::error::Result;
 use crate::field::ShDegree;
 use crate::inpaint::PatchMatchInpainter;
@@ -90,7 +94,30 @@ pub struct BenchReport {
     pub steps: Option<usize>,
     pub runs: Vec<RunReport>,
     pub removal: Option<RemovalReport>,
+    pub dynamic: Option<DynamicBench>,
     pub lego: Option<RunReport>,
+}
+
+/// The dynamic-object comparison on the procedural scene with a moving cube (static array of
+/// cameras, several framesets, some shaken frames).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct DynamicBench {
+    /// Masked PSNR (dB, held-out views, swept region) training on every frame as captured.
+    pub naive_db: Option<f64>,
+    /// Same with temporal-median masks, quality selection and masked pixels excluded.
+    pub masked_db: Option<f64>,
+    /// Same with the masked pixels inpainted and confidence-based view selection.
+    pub inpaint_db: Option<f64>,
+    /// Mean IoU of the temporal masks (before growth) against the true moving-object masks.
+    pub iou: Option<f64>,
+    /// Mean IoU of field-residual masks (robust field, no temporal stacks used).
+    pub iou_field_residual: Option<f64>,
+    pub width: u32,
+    pub cameras: usize,
+    pub framesets: usize,
+    pub exclude: DynamicReport,
+    pub inpaint: DynamicReport,
+    pub field_residual_secs: f64,
 }
 
 /// What to run.
@@ -101,7 +128,7 @@ pub struct BenchOptions {
     pub lego_dir: Option<PathBuf>,
     /// Held-out evaluation every this many steps.
     pub eval_every: usize,
-    /// Run only these parts (`grid`, `removal`, `lego`); empty = all.
+    /// Run only these parts (`grid`, `removal`, `dynamic`, `lego`); empty = all.
     pub only: Vec<String>,
 }
 
@@ -289,6 +316,62 @@ pub fn run_removal(quick: bool, log: &dyn Fn(&str)) -> Result<RemovalReport> {
     })
 }
 
+/// The dynamic-object comparison (see [`DynamicBench`]).
+pub fn run_dynamic_bench(quick: bool, log: &dyn Fn(&str)) -> Result<DynamicBench> {
+    let scene = ProceduralScene::new(0);
+    let size = if quick { 32 } else { 64 };
+    let (cams, times) = if quick { (6, 5) } else { (12, 6) };
+    let opts = SceneOptions {
+        width: size,
+        height: size,
+        train_views: cams,
+        test_views: if quick { 3 } else { 6 },
+        times,
+        with_moving: true,
+        blur_every: 7,
+        ..Default::default()
+    };
+    let ds = scene.dataset(&opts)?;
+    let train = TrainConfig {
+        grid_res: if quick { 32 } else { 48 },
+        coarse_res: if quick { 16 } else { 24 },
+        steps: if quick { 200 } else { 900 },
+        upsample_steps: vec![if quick { 30 } else { 100 }],
+        ..Default::default()
+    };
+    let inp = PatchMatchInpainter::default();
+    let excl_opts = DynamicOptions::default();
+    let exclude = run_dynamic(&ds, &train, &excl_opts, &inp, true, log)?.report;
+    let inp_opts = DynamicOptions {
+        fill: DynamicFill::Inpaint,
+        ..Default::default()
+    };
+    let mut inpaint = run_dynamic(&ds, &train, &inp_opts, &inp, false, log)?.report;
+    inpaint.naive = exclude.naive.clone();
+    inpaint.naive_db = exclude.naive_db;
+    log("dynamic: field-residual masks");
+    let t0 = Instant::now();
+    let fr_opts = DynamicOptions {
+        method: MaskMethod::FieldResidual,
+        ..Default::default()
+    };
+    let fr = detect_dynamic(&ds, &fr_opts);
+    let field_residual_secs = t0.elapsed().as_secs_f64();
+    Ok(DynamicBench {
+        naive_db: exclude.naive_db,
+        masked_db: exclude.masked_db,
+        inpaint_db: inpaint.masked_db,
+        iou: exclude.iou,
+        iou_field_residual: mean_iou(&ds.train, &fr.detected),
+        width: size,
+        cameras: cams,
+        framesets: times,
+        exclude,
+        inpaint,
+        field_residual_secs,
+    })
+}
+
 /// Runs the whole benchmark; `log` receives progress lines.
 pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport> {
     let scene = ProceduralScene::new(0);
@@ -336,6 +419,16 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
     } else {
         None
     };
+    let dynamic = if want("dynamic") {
+        let d = run_dynamic_bench(opts.quick, log)?;
+        log(&format!(
+            "  dynamic: naive {:?} dB, masked {:?} dB, inpaint {:?} dB, IoU {:?} (field residual {:?})",
+            d.naive_db, d.masked_db, d.inpaint_db, d.iou, d.iou_field_residual
+        ));
+        Some(d)
+    } else {
+        None
+    };
     let lego = match &opts.lego_dir {
         Some(dir) if want("lego") && dir.join("transforms_train.json").is_file() => {
             log("run lego_100");
@@ -377,6 +470,7 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
         steps: head.as_ref().map(|r| r.steps),
         runs,
         removal,
+        dynamic,
         lego,
     })
 }

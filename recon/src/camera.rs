@@ -202,6 +202,65 @@ mod tests {
         assert!(miss < TOL, "principal ray misses target by {miss}");
     }
 
+    /// Directions are normalised in f64, then stored as f32 for the kernels.
+    const RAY_F32_TOL: f64 = 1e-6;
+    /// `Lens::unproject` of OPENCV* iterates to a pixel residual far below this.
+    const REPROJ_TOL_PX: f64 = 1e-6;
+
+    #[test]
+    fn distorted_rays_follow_lens_unproject() {
+        // A strongly distorted OPENCV8 lens (rational radial + tangential), pixel centres at
+        // integers: every pixel's world ray, rotated back into the camera, is the lens's own
+        // unprojection, and reprojects onto the pixel.
+        let lens = Lens::new(
+            LensModelKind::OpenCv8,
+            vec![
+                40.0, 41.0, 31.7, 23.2, -0.28, 0.09, 0.0012, -0.0008, -0.01, 0.05, -0.02, 0.004,
+            ],
+        )
+        .unwrap();
+        let pose = look_at(DVec3::new(0.4, -2.0, 1.2), DVec3::ZERO, DVec3::Z);
+        let cam = Camera {
+            lens: lens.clone(),
+            width: 64,
+            height: 48,
+            world_from_cam: pose,
+        };
+        let rays = cam.rays();
+        let cam_from_world = pose.inverse();
+        let mut checked = 0;
+        for y in 0..cam.height {
+            for x in 0..cam.width {
+                let i = (y * cam.width + x) as usize;
+                let want = DVec3::from(lens.unproject([x as f64, y as f64]).unwrap()).normalize();
+                let d = DVec3::from(rays.dirs[i].map(|v| v as f64));
+                let got = cam_from_world.transform_vector3(d);
+                assert!(
+                    (got - want).length() < RAY_F32_TOL,
+                    "pixel ({x},{y}): ray {got} vs unproject {want}"
+                );
+                assert!(
+                    (rays.z_per_t[i] as f64 - want.z).abs() < RAY_F32_TOL,
+                    "pixel ({x},{y}): z_per_t {} vs {}",
+                    rays.z_per_t[i],
+                    want.z
+                );
+                let r = cam.ray(x as f64, y as f64).unwrap();
+                let (q, _) = cam.project(r.origin + 1.7 * r.dir).unwrap();
+                assert!(
+                    (q[0] - x as f64).abs() < REPROJ_TOL_PX && (q[1] - y as f64).abs() < REPROJ_TOL_PX,
+                    "pixel ({x},{y}) reprojects to {q:?}"
+                );
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, 64 * 48);
+        // The distortion is real: corner rays differ from a pinhole's by more than a pixel's angle.
+        let pin = Camera::pinhole([40.0, 41.0, 31.7, 23.2], 64, 48, pose).unwrap();
+        let (a, b) = (cam.ray(0.0, 0.0).unwrap().dir, pin.ray(0.0, 0.0).unwrap().dir);
+        assert!(a.angle_between(b) > 1.0 / 40.0, "corner rays agree: no distortion");
+    }
+
     #[test]
     fn opengl_round_trip() {
         let pose = look_at(

@@ -17,6 +17,13 @@
 //! * frame `parallax_object_mask_path`: user mask of the object to remove (nonzero = object).
 //! * frame `parallax_split`: `"train"` or `"test"`. Without it every 8th frame is a test frame
 //!   (the protocol of Weder et al.'s synthetic set).
+//! * frame `parallax_dynamic_mask_path`: ground-truth mask of moving objects in this frame
+//!   (nonzero = moving object); used only to score dynamic-object masks.
+//! * frame `parallax_camera_id`: which physical camera took the frame (frames of one camera
+//!   at several times form a temporal stack; without it, frames with identical intrinsics and
+//!   pose are grouped).
+//! * frame `parallax_timestamp_ns` (capture clock, ns) and `parallax_frameset` (index of the
+//!   synchronised capture).
 //! * top level `parallax_removable_box: {"min": [x,y,z], "max": [x,y,z]}`: world-frame
 //!   axis-aligned box around the object to remove (metres).
 //! * top level `parallax_scene_box: {"min": .., "max": ..}`: world-frame bounds of the scene
@@ -170,6 +177,14 @@ pub struct FrameJson {
     pub parallax_object_mask_path: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub parallax_split: Option<Split>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parallax_dynamic_mask_path: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parallax_camera_id: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parallax_timestamp_ns: Option<i64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parallax_frameset: Option<u32>,
 }
 
 /// A whole `transforms.json` (nerfstudio or Blender), with Parallax's extensions.
@@ -209,6 +224,14 @@ pub struct View {
     pub clean_rgb: Option<ImageF32>,
     /// Object-free z-depth, metres, 0 = invalid.
     pub clean_depth_m: Option<ImageF32>,
+    /// Ground-truth mask of moving objects in this frame (1 = moving object); scoring only.
+    pub dynamic_mask: Option<ImageF32>,
+    /// Physical camera that took the frame (temporal stacks of a static array).
+    pub camera_id: Option<String>,
+    /// Capture time (capture clock), ns.
+    pub timestamp_ns: Option<i64>,
+    /// Index of the synchronised capture the frame belongs to.
+    pub frameset: Option<u32>,
 }
 
 impl View {
@@ -485,18 +508,20 @@ fn load_frames(
                 read_png(&resolve_image_path(base, p)).map(|i| composite_on(&i.to_unit_f32(), bg))
             })
             .transpose()?;
-        let object_mask = f
-            .parallax_object_mask_path
-            .as_ref()
-            .map(|p| {
-                read_mask(&resolve_image_path(base, p)).map(|mut m| {
-                    m.data
-                        .iter_mut()
-                        .for_each(|v| *v = if *v > 0.0 { 1.0 } else { 0.0 });
-                    m
+        let binary_mask = |p: &Option<String>| -> Result<Option<ImageF32>> {
+            p.as_ref()
+                .map(|p| {
+                    read_mask(&resolve_image_path(base, p)).map(|mut m| {
+                        m.data
+                            .iter_mut()
+                            .for_each(|v| *v = if *v > 0.0 { 1.0 } else { 0.0 });
+                        m
+                    })
                 })
-            })
-            .transpose()?;
+                .transpose()
+        };
+        let object_mask = binary_mask(&f.parallax_object_mask_path)?;
+        let dynamic_mask = binary_mask(&f.parallax_dynamic_mask_path)?;
         let name = Path::new(&f.file_path)
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
@@ -512,6 +537,10 @@ fn load_frames(
                 object_mask,
                 clean_rgb,
                 clean_depth_m: opt_depth(&f.parallax_clean_depth_file_path)?,
+                dynamic_mask,
+                camera_id: f.parallax_camera_id.clone(),
+                timestamp_ns: f.parallax_timestamp_ns,
+                frameset: f.parallax_frameset,
             },
             f.parallax_split,
         ));
@@ -727,6 +756,14 @@ pub fn write_nerfstudio(dir: &Path, ds: &Dataset) -> Result<()> {
                 write_png_unit(&dir.join(&r), m)?;
                 f.parallax_object_mask_path = Some(r);
             }
+            if let Some(m) = &v.dynamic_mask {
+                let r = rel("dynamic_masks");
+                write_png_unit(&dir.join(&r), m)?;
+                f.parallax_dynamic_mask_path = Some(r);
+            }
+            f.parallax_camera_id = v.camera_id.clone();
+            f.parallax_timestamp_ns = v.timestamp_ns;
+            f.parallax_frameset = v.frameset;
             frames.push(f);
         }
     }

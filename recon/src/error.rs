@@ -28,6 +28,11 @@ pub enum ReconError {
     Lens(#[from] parallax_calib::LensError),
     #[error("invalid configuration: {0}")]
     Config(String),
+    /// No Vulkan adapter (no loader, no ICD, or no device): GPU paths are unavailable.
+    #[error("no GPU adapter: {0}")]
+    NoGpuAdapter(String),
+    #[error("GPU: {0}")]
+    Gpu(String),
 }
 
 impl ReconError {

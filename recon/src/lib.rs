@@ -6,10 +6,13 @@
 //! * [`scene`] — an analytic procedural scene with exact ground truth (benchmarks, tests).
 //! * [`field`], [`render`], [`train`] — the dense voxel radiance field, its fused per-ray
 //!   forward/backward kernels, and the trainer (Adam, occupancy skipping, coarse-to-fine).
+//! * `gpu` (feature `gpu`) — the forward kernel in WGSL on wgpu/Vulkan, with CPU parity tests.
 //! * [`metrics`] — PSNR, SSIM, depth errors, full-frame and inside a mask.
 //! * [`masks`], [`inpaint`], [`removal`] — object removal after Weder et al.: box masks refined
 //!   by depth, the `Inpainter` trait with a CPU PatchMatch inpainter, confidence-based view
 //!   selection.
+//! * [`dynamic`] — moving objects of a calibrated array: masks from temporal and multi-view
+//!   inconsistency, quality-scored frame selection, removal by exclusion or inpainting.
 //! * [`bench`] — the `parallax bench recon` measurements.
 
 // Numeric kernels index several parallel arrays by the same counter; iterator chains there
@@ -19,8 +22,11 @@
 pub mod bench;
 pub mod camera;
 pub mod dataset;
+pub mod dynamic;
 pub mod error;
 pub mod field;
+#[cfg(feature = "gpu")]
+pub mod gpu;
 pub mod inpaint;
 pub mod io;
 pub mod masks;

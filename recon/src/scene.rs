@@ -3,6 +3,12 @@
 //! sphere, and a removable box standing on the ground (the object-removal target). Shading is
 //! Lambertian with a fixed light, so colour is view-independent and an SH-0 field can fit it.
 //!
+//! Dynamic scenes: with `times > 1` the training cameras form a static array that captures
+//! `times` synchronised framesets while a cube (the moving object) slides across the floor
+//! along [`MOVING_PATH_M`]; every frame knows its true moving-object mask, and the clean
+//! renders show the static scene only. `blur_every` adds camera shake (horizontal motion blur)
+//! to some training frames, for quality-based view selection.
+//!
 //! World frame: z up, metres; the ground is the square `|x|, |y| <= GROUND_HALF_M` at z = 0.
 
 use glam::{DAffine3, DVec3};
@@ -32,6 +38,13 @@ pub struct SceneOptions {
     /// Camera distance from the scene centre.
     pub radius_m: f64,
     pub seed: u64,
+    /// Framesets captured by the static training array (1 = a static scene); test cameras
+    /// capture one frame each, at time `i % times`.
+    pub times: usize,
+    /// Include the moving cube (it moves only when `times > 1`; clean renders never have it).
+    pub with_moving: bool,
+    /// Every `blur_every`-th training frame (0 = none) is smeared by camera shake.
+    pub blur_every: usize,
 }
 
 impl Default for SceneOptions {
@@ -46,6 +59,9 @@ impl Default for SceneOptions {
             fov_x_deg: 50.0,
             radius_m: 2.3,
             seed: 0,
+            times: 1,
+            with_moving: false,
+            blur_every: 0,
         }
     }
 }
@@ -83,7 +99,21 @@ pub struct ProceduralScene {
     objects: Vec<Object>,
     light_dir: DVec3,
     removable_box: Aabb,
+    /// Texture of the moving cube.
+    moving_texture: Texture,
 }
+
+/// Floor positions (x, y) of the moving cube's centre at the first and the last frameset: a
+/// straight run through the open floor between the static objects, 1.1 m long, so that with 5
+/// or more framesets consecutive footprints do not overlap and every floor pixel is free in
+/// most frames (a temporal median then sees the background).
+pub const MOVING_PATH_M: [[f64; 2]; 2] = [[-0.85, 0.0], [0.25, 0.0]];
+/// Half the moving cube's edge.
+pub const MOVING_HALF_M: f64 = 0.1;
+/// Capture period of the simulated array (10 Hz).
+pub const FRAME_PERIOD_NS: i64 = 100_000_000;
+/// Length of the camera-shake smear, pixels (a 64² view; scaled with the width).
+const SHAKE_PX_AT_64: f64 = 5.0;
 
 /// Ambient share of the Lambertian shading (keeps faces turned from the light textured).
 const AMBIENT: f64 = 0.45;
@@ -166,6 +196,41 @@ pub struct Hit {
     pub t: f64,
     pub rgb: [f64; 3],
     pub removable: bool,
+    pub moving: bool,
+}
+
+/// One rendered view of the procedural scene.
+#[derive(Clone, Debug)]
+pub struct SceneRender {
+    /// Colour premultiplied by alpha.
+    pub rgb_premul: ImageF32,
+    pub alpha: ImageF32,
+    /// z-depth, metres (0 where the centre ray misses).
+    pub depth_m: ImageF32,
+    /// Centre ray hits the removable object.
+    pub removable_mask: ImageF32,
+    /// Centre ray hits the moving object.
+    pub moving_mask: ImageF32,
+}
+
+/// Horizontal box blur of `len` pixels (camera shake), each channel, edges clamped.
+fn shake(img: &ImageF32, len: usize) -> ImageF32 {
+    let (w, c) = (img.width as usize, img.channels as usize);
+    let mut out = img.clone();
+    let half = (len / 2) as i64;
+    for y in 0..img.height as usize {
+        for x in 0..w {
+            for ch in 0..c {
+                let mut acc = 0.0;
+                for dx in -half..=half {
+                    let xx = (x as i64 + dx).clamp(0, w as i64 - 1) as usize;
+                    acc += img.data[(y * w + xx) * c + ch];
+                }
+                out.data[(y * w + x) * c + ch] = acc / (2 * half + 1) as f32;
+            }
+        }
+    }
+    out
 }
 
 impl ProceduralScene {
@@ -244,6 +309,32 @@ impl ProceduralScene {
             objects: vec![ground, tall_box, sphere, low_box, removable],
             light_dir: DVec3::new(0.4, -0.3, 1.0).normalize(),
             removable_box,
+            moving_texture: Texture::Checker {
+                a: [0.95, 0.15, 0.85],
+                b: [0.15, 0.85, 0.25],
+                cell: 0.1,
+            },
+        }
+    }
+
+    /// World box of the moving cube at path position `s` ∈ [0, 1].
+    pub fn moving_box(&self, s: f64) -> Aabb {
+        let [a, b] = MOVING_PATH_M;
+        let s = s.clamp(0.0, 1.0);
+        let (x, y) = (a[0] + (b[0] - a[0]) * s, a[1] + (b[1] - a[1]) * s);
+        let h = MOVING_HALF_M;
+        Aabb {
+            min: [x - h, y - h, 0.0],
+            max: [x + h, y + h, 2.0 * h],
+        }
+    }
+
+    /// Path position of frameset `k` of `n`.
+    pub fn moving_s(k: usize, n: usize) -> f64 {
+        if n > 1 {
+            k as f64 / (n - 1) as f64
+        } else {
+            0.5
         }
     }
 
@@ -264,24 +355,52 @@ impl ProceduralScene {
 
     /// Nearest hit along `o + t d` (unit `d`), optionally ignoring the removable object.
     pub fn cast(&self, o: DVec3, d: DVec3, with_removable: bool) -> Option<Hit> {
-        let mut best: Option<(f64, DVec3, &Object)> = None;
+        self.cast_at(o, d, with_removable, None)
+    }
+
+    /// As [`Self::cast`], with the moving cube at path position `moving` (`None` = absent).
+    pub fn cast_at(
+        &self,
+        o: DVec3,
+        d: DVec3,
+        with_removable: bool,
+        moving: Option<f64>,
+    ) -> Option<Hit> {
+        let cube = moving.map(|s| {
+            let b = self.moving_box(s);
+            Object {
+                shape: Shape::Box {
+                    min: b.min_v(),
+                    max: b.max_v(),
+                },
+                texture: self.moving_texture,
+                removable: false,
+            }
+        });
+        let mut best: Option<(f64, DVec3, &Object, bool)> = None;
+        if let Some(obj) = &cube {
+            if let Some((t, n)) = obj.shape.intersect(o, d) {
+                best = Some((t, n, obj, true));
+            }
+        }
         for obj in &self.objects {
             if obj.removable && !with_removable {
                 continue;
             }
             if let Some((t, n)) = obj.shape.intersect(o, d) {
                 if best.is_none_or(|b| t < b.0) {
-                    best = Some((t, n, obj));
+                    best = Some((t, n, obj, false));
                 }
             }
         }
-        let (t, n, obj) = best?;
+        let (t, n, obj, moving) = best?;
         let p = o + d * t;
         let shade = AMBIENT + (1.0 - AMBIENT) * n.dot(self.light_dir).max(0.0);
         Some(Hit {
             t,
             rgb: obj.texture.eval(p).map(|v| (v * shade).clamp(0.0, 1.0)),
             removable: obj.removable,
+            moving,
         })
     }
 
@@ -294,9 +413,21 @@ impl ProceduralScene {
         with_removable: bool,
         ss: u32,
     ) -> (ImageF32, ImageF32, ImageF32, ImageF32) {
+        let r = self.render_at(cam, with_removable, None, ss);
+        (r.rgb_premul, r.alpha, r.depth_m, r.removable_mask)
+    }
+
+    /// Renders a view with the moving cube at path position `moving` (`None` = absent).
+    pub fn render_at(
+        &self,
+        cam: &Camera,
+        with_removable: bool,
+        moving: Option<f64>,
+        ss: u32,
+    ) -> SceneRender {
         let (w, h) = (cam.width, cam.height);
         let ss = ss.max(1);
-        let rows: Vec<Vec<[f32; 6]>> = (0..h)
+        let rows: Vec<Vec<[f32; 7]>> = (0..h)
             .into_par_iter()
             .map(|y| {
                 (0..w)
@@ -309,7 +440,9 @@ impl ProceduralScene {
                                 let Some(r) = cam.ray(x as f64 + ox, y as f64 + oy) else {
                                     continue;
                                 };
-                                if let Some(hit) = self.cast(r.origin, r.dir, with_removable) {
+                                if let Some(hit) =
+                                    self.cast_at(r.origin, r.dir, with_removable, moving)
+                                {
                                     for c in 0..3 {
                                         acc[c] += hit.rgb[c];
                                     }
@@ -318,12 +451,17 @@ impl ProceduralScene {
                             }
                         }
                         let n = (ss * ss) as f64;
-                        let (depth, obj) = match cam.ray(x as f64, y as f64) {
-                            Some(r) => match self.cast(r.origin, r.dir, with_removable) {
-                                Some(hit) => (hit.t * r.z_per_t, hit.removable as u8 as f64),
-                                None => (0.0, 0.0),
+                        let (depth, obj, mov) = match cam.ray(x as f64, y as f64) {
+                            Some(r) => match self.cast_at(r.origin, r.dir, with_removable, moving)
+                            {
+                                Some(hit) => (
+                                    hit.t * r.z_per_t,
+                                    hit.removable as u8 as f64,
+                                    hit.moving as u8 as f64,
+                                ),
+                                None => (0.0, 0.0, 0.0),
                             },
-                            None => (0.0, 0.0),
+                            None => (0.0, 0.0, 0.0),
                         };
                         [
                             (acc[0] / n) as f32,
@@ -332,6 +470,7 @@ impl ProceduralScene {
                             (acc[3] / n) as f32,
                             depth as f32,
                             obj as f32,
+                            mov as f32,
                         ]
                     })
                     .collect()
@@ -341,6 +480,7 @@ impl ProceduralScene {
         let mut alpha = ImageF32::new(w, h, 1);
         let mut depth = ImageF32::new(w, h, 1);
         let mut mask = ImageF32::new(w, h, 1);
+        let mut mov = ImageF32::new(w, h, 1);
         for (y, row) in rows.iter().enumerate() {
             for (x, px) in row.iter().enumerate() {
                 let i = y * w as usize + x;
@@ -348,9 +488,16 @@ impl ProceduralScene {
                 alpha.data[i] = px[3];
                 depth.data[i] = px[4];
                 mask.data[i] = px[5];
+                mov.data[i] = px[6];
             }
         }
-        (rgb, alpha, depth, mask)
+        SceneRender {
+            rgb_premul: rgb,
+            alpha,
+            depth_m: depth,
+            removable_mask: mask,
+            moving_mask: mov,
+        }
     }
 
     /// Camera poses: a ring around the scene with elevations between 25° and 55°; train and
@@ -389,44 +536,79 @@ impl ProceduralScene {
         Ok((train, test))
     }
 
-    fn view(&self, name: String, cam: Camera, opts: &SceneOptions) -> View {
-        let (rgb, alpha, depth, mask) = self.render(&cam, opts.with_removable, opts.supersample);
-        let (clean_rgb, clean_depth) = if opts.with_removable {
-            let (crgb, calpha, cdepth, _) = self.render(&cam, false, opts.supersample);
+    /// One frame of `cam` at frameset `k` (of `opts.times`); `shaken` smears it.
+    fn view(
+        &self,
+        name: String,
+        cam: Camera,
+        opts: &SceneOptions,
+        k: usize,
+        camera_id: String,
+        shaken: bool,
+    ) -> View {
+        let moving = opts
+            .with_moving
+            .then(|| Self::moving_s(k, opts.times.max(1)));
+        let mut r = self.render_at(&cam, opts.with_removable, moving, opts.supersample);
+        if shaken {
+            let len = (SHAKE_PX_AT_64 * cam.width as f64 / 64.0).round().max(3.0) as usize;
+            r.rgb_premul = shake(&r.rgb_premul, len);
+            r.alpha = shake(&r.alpha, len);
+        }
+        let has_gt = opts.with_removable || opts.with_moving;
+        let (clean_rgb, clean_depth) = if has_gt {
+            let c = self.render_at(&cam, false, None, opts.supersample);
             // Clean ground truth composited on the white dataset background.
-            let mut c = crgb;
-            for (px, a) in c.data.chunks_exact_mut(3).zip(&calpha.data) {
+            let mut rgb = c.rgb_premul;
+            for (px, a) in rgb.data.chunks_exact_mut(3).zip(&c.alpha.data) {
                 px.iter_mut().for_each(|v| *v += 1.0 - a);
             }
-            (Some(c), Some(cdepth))
+            (Some(rgb), Some(c.depth_m))
         } else {
             (None, None)
         };
+        let dynamic = opts.times > 1 || opts.with_moving;
         View {
             name,
             camera: cam,
-            rgb_premul: rgb,
-            alpha: Some(alpha),
-            depth_m: Some(depth),
+            rgb_premul: r.rgb_premul,
+            alpha: Some(r.alpha),
+            depth_m: Some(r.depth_m),
             valid: None,
-            object_mask: opts.with_removable.then_some(mask),
+            object_mask: opts.with_removable.then_some(r.removable_mask),
             clean_rgb,
             clean_depth_m: clean_depth,
+            dynamic_mask: opts.with_moving.then_some(r.moving_mask),
+            camera_id: dynamic.then_some(camera_id),
+            timestamp_ns: dynamic.then_some(k as i64 * FRAME_PERIOD_NS),
+            frameset: dynamic.then_some(k as u32),
         }
     }
 
     /// Renders the whole dataset (white background).
     pub fn dataset(&self, opts: &SceneOptions) -> Result<Dataset> {
         let (train_cams, test_cams) = self.cameras(opts)?;
-        let train = train_cams
-            .into_iter()
-            .enumerate()
-            .map(|(i, c)| self.view(format!("train_{i:03}"), c, opts))
-            .collect();
+        let times = opts.times.max(1);
+        let mut train = Vec::new();
+        for k in 0..times {
+            for (i, c) in train_cams.iter().enumerate() {
+                let name = if times > 1 {
+                    format!("train_{i:03}_t{k}")
+                } else {
+                    format!("train_{i:03}")
+                };
+                let j = train.len();
+                let shaken = opts.blur_every > 0 && j % opts.blur_every == opts.blur_every / 2;
+                train.push(self.view(name, c.clone(), opts, k, format!("cam{i:03}"), shaken));
+            }
+        }
         let test = test_cams
             .into_iter()
             .enumerate()
-            .map(|(i, c)| self.view(format!("test_{i:03}"), c, opts))
+            .map(|(i, c)| {
+                let id = format!("test{i:03}");
+                self.view(format!("test_{i:03}"), c, opts, i % times, id, false)
+            })
             .collect();
         Ok(Dataset {
             train,

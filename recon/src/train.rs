@@ -9,7 +9,10 @@
 //! vertices. For object removal (Weder et al.), pixels flagged as inpainted supervise only
 //! while their view is in the set P, weighted by the view's confidence `e^{-u_n}`, and train the
 //! view-independent MV colour with `e^{-u_n} mean_c (C_mv - Î)² + λ_reg u_n` (observed pixels
-//! train it at weight 1; its gradient never reaches density).
+//! train it at weight 1; its gradient never reaches density). With `robust_c > 0` the
+//! photometric loss is Cauchy, `c² ln(1 + e / c²)` of the per-ray mean squared error `e`, so
+//! rays that disagree with the consensus (moving objects) lose weight `1 / (1 + e / c²)`; the
+//! ray's depth gradient gets the same weight.
 
 use parallax_core::{ImageF32, Rng};
 use rayon::prelude::*;
@@ -17,7 +20,7 @@ use rayon::prelude::*;
 use crate::camera::{Camera, Rays};
 use crate::dataset::{Aabb, View};
 use crate::field::{res_for_box, Field, Occupancy, ShDegree};
-use crate::render::{backward, forward, GradSink, March, RayGrads, Sample};
+use crate::render::{backward, forward, GradSink, March, RayGrads, RayOutput, Sample};
 
 /// How depth supervises the field.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -67,6 +70,8 @@ pub struct TrainConfig {
     /// Weight of the uncertainty regulariser `λ_reg u_n`.
     pub lambda_reg: f32,
     pub lr_uncertainty: f32,
+    /// Scale of the Cauchy photometric loss (RMS colour error per ray); 0 = squared error.
+    pub robust_c: f32,
     pub seed: u64,
 }
 
@@ -96,6 +101,7 @@ impl Default for TrainConfig {
             mv_branch: false,
             lambda_reg: 1e-3,
             lr_uncertainty: 0.05,
+            robust_c: 0.0,
             seed: 0,
         }
     }
@@ -559,49 +565,50 @@ pub fn render_field(
     cam: &Camera,
     march: &March,
 ) -> Rendered {
-    let (w, h) = (cam.width, cam.height);
-    let px: Vec<[f32; 8]> = (0..rays.len())
+    let outs: Vec<RayOutput> = (0..rays.len())
         .into_par_iter()
         .map_init(Vec::new, |samples, i| {
             if rays.z_per_t[i] == 0.0 {
-                return [
-                    march.bg[0],
-                    march.bg[1],
-                    march.bg[2],
-                    0.0,
-                    0.0,
-                    0.0,
-                    0.0,
-                    0.0,
-                ];
+                return RayOutput {
+                    rgb: march.bg,
+                    mv_rgb: march.bg,
+                    ..Default::default()
+                };
             }
-            let out = forward(field, occ, rays.origins[i], rays.dirs[i], march, samples);
-            let depth = if out.opacity > DEPTH_MIN_OPACITY {
-                out.depth_t / out.opacity * rays.z_per_t[i]
-            } else {
-                0.0
-            };
-            [
-                out.rgb[0],
-                out.rgb[1],
-                out.rgb[2],
-                depth,
-                out.opacity,
-                out.mv_rgb[0],
-                out.mv_rgb[1],
-                out.mv_rgb[2],
-            ]
+            forward(field, occ, rays.origins[i], rays.dirs[i], march, samples)
         })
         .collect();
+    rendered_from_outputs(field, rays, cam, march, &outs)
+}
+
+/// Images from per-pixel ray outputs (row-major): colour, z-depth (0 where opacity < ½ or the
+/// pixel has no ray), opacity, MV colour.
+pub fn rendered_from_outputs(
+    field: &Field,
+    rays: &Rays,
+    cam: &Camera,
+    march: &March,
+    outs: &[RayOutput],
+) -> Rendered {
+    let (w, h) = (cam.width, cam.height);
     let mut rgb = ImageF32::new(w, h, 3);
     let mut depth = ImageF32::new(w, h, 1);
     let mut opacity = ImageF32::new(w, h, 1);
     let mut mv = ImageF32::new(w, h, 3);
-    for (i, p) in px.iter().enumerate() {
-        rgb.data[3 * i..3 * i + 3].copy_from_slice(&p[..3]);
-        depth.data[i] = p[3];
-        opacity.data[i] = p[4];
-        mv.data[3 * i..3 * i + 3].copy_from_slice(&p[5..8]);
+    for (i, out) in outs.iter().enumerate() {
+        if rays.z_per_t[i] == 0.0 {
+            rgb.data[3 * i..3 * i + 3].copy_from_slice(&march.bg);
+            mv.data[3 * i..3 * i + 3].copy_from_slice(&march.bg);
+            continue;
+        }
+        rgb.data[3 * i..3 * i + 3].copy_from_slice(&out.rgb);
+        depth.data[i] = if out.opacity > DEPTH_MIN_OPACITY {
+            out.depth_t / out.opacity * rays.z_per_t[i]
+        } else {
+            0.0
+        };
+        opacity.data[i] = out.opacity;
+        mv.data[3 * i..3 * i + 3].copy_from_slice(&out.mv_rgb);
     }
     Rendered {
         rgb,
@@ -696,6 +703,13 @@ impl StepCtx<'_> {
                 se += r * r;
                 g.d_rgb[c] = conf * 2.0 * r / 3.0 * self.inv_b;
             }
+            // Cauchy weight of this ray (1 for the squared loss).
+            let rw = if cfg.robust_c > 0.0 {
+                1.0 / (1.0 + se / 3.0 / (cfg.robust_c * cfg.robust_c))
+            } else {
+                1.0
+            };
+            g.d_rgb.iter_mut().for_each(|v| *v *= rw);
             if cfg.lambda_depth > 0.0 && a >= DEPTH_MIN_ALPHA {
                 if let Some(dz) = &v.depth_z {
                     let zgt = dz[pi];
@@ -713,7 +727,7 @@ impl StepCtx<'_> {
                         let nrm = 1.0 / self.march.dist_norm_m;
                         let r = (s * z - zgt) * nrm;
                         g.d_depth_t =
-                            conf * cfg.lambda_depth * 2.0 * r * s * nrm * zpt * self.inv_b;
+                            rw * conf * cfg.lambda_depth * 2.0 * r * s * nrm * zpt * self.inv_b;
                     }
                 }
             }

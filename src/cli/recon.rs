@@ -8,6 +8,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use parallax_recon::bench::{run_bench, BenchOptions};
 use parallax_recon::dataset::{load_dataset, write_nerfstudio, Aabb, Dataset};
+use parallax_recon::dynamic::{run_dynamic, DynamicFill, DynamicOptions, MaskMethod};
 use parallax_recon::field::ShDegree;
 use parallax_recon::inpaint::PatchMatchInpainter;
 use parallax_recon::io::{write_depth_png, write_png_unit};
@@ -22,7 +23,8 @@ use parallax_recon::train::{TrainConfig, TrainView, Trainer};
 #[derive(Args, Debug)]
 pub struct ReconArgs {
     /// Dataset folder (nerfstudio transforms.json or Blender transforms_{train,test}.json), or
-    /// `procedural` / `procedural-removal` for the built-in analytic scene.
+    /// `procedural` / `procedural-removal` / `procedural-dynamic` (moving cube, static array of
+    /// 12 cameras × `--times` framesets) for the built-in analytic scene.
     #[arg(long)]
     pub dataset: String,
     /// World box of the object to remove: "x0,y0,z0,x1,y1,z1" (metres). Without it, the
@@ -35,6 +37,24 @@ pub struct ReconArgs {
     /// Train on all inpainted views (ablation) instead of confidence-based view selection.
     #[arg(long)]
     pub no_view_selection: bool,
+    /// Remove moving objects: masks from temporal/multi-view inconsistency, quality-scored
+    /// frame selection, then training with the masks excluded or inpainted.
+    #[arg(long)]
+    pub remove_dynamic: bool,
+    /// What fills dynamic masks: `exclude` (masked pixels do not supervise) or `inpaint`
+    /// (inpainted, trained with confidence-based view selection).
+    #[arg(long, default_value = "exclude")]
+    pub dynamic_fill: String,
+    /// How dynamic masks are found: `auto` (temporal median for static cameras, field residual
+    /// otherwise), `temporal`, `field`.
+    #[arg(long, default_value = "auto")]
+    pub dynamic_method: String,
+    /// Also train on every frame as captured and report its scores (`naive_db`).
+    #[arg(long)]
+    pub dynamic_naive: bool,
+    /// Framesets of `procedural-dynamic`.
+    #[arg(long, default_value_t = 6)]
+    pub times: usize,
     #[arg(long, default_value = "out/recon")]
     pub out: PathBuf,
     #[arg(long, default_value_t = 900)]
@@ -76,7 +96,7 @@ pub struct BenchReconArgs {
     pub lego: PathBuf,
     #[arg(long, default_value_t = 100)]
     pub eval_every: usize,
-    /// Run only these parts: grid, removal, lego (repeatable; default all).
+    /// Run only these parts: grid, removal, dynamic, lego (repeatable; default all).
     #[arg(long)]
     pub only: Vec<String>,
 }
@@ -99,14 +119,29 @@ fn parse_box(s: &str) -> Result<Aabb> {
 
 fn load(args: &ReconArgs) -> Result<Dataset> {
     let removal = args.dataset == "procedural-removal";
-    if args.dataset == "procedural" || removal {
+    let dynamic = args.dataset == "procedural-dynamic";
+    if args.dataset == "procedural" || removal || dynamic {
         let scene = ProceduralScene::new(0);
-        let ds = scene.dataset(&SceneOptions {
-            width: args.size,
-            height: args.size,
-            with_removable: removal,
-            ..Default::default()
-        })?;
+        let opts = if dynamic {
+            SceneOptions {
+                width: args.size,
+                height: args.size,
+                train_views: 12,
+                test_views: 6,
+                times: args.times,
+                with_moving: true,
+                blur_every: 7,
+                ..Default::default()
+            }
+        } else {
+            SceneOptions {
+                width: args.size,
+                height: args.size,
+                with_removable: removal,
+                ..Default::default()
+            }
+        };
+        let ds = scene.dataset(&opts)?;
         if args.write_dataset {
             write_nerfstudio(&args.out.join("dataset"), &ds)?;
         }
@@ -145,6 +180,12 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         None => None,
     };
     let removing = bx.is_some() || args.remove;
+    if args.remove_dynamic {
+        if removing {
+            bail!("--remove-dynamic cannot be combined with --remove / --remove-box");
+        }
+        return run_recon_dynamic(args, &ds, train);
+    }
     tracing::info!(
         "dataset: {} train / {} test views, scene box {:?}",
         ds.train.len(),
@@ -253,6 +294,72 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     Ok(())
 }
 
+fn run_recon_dynamic(args: &ReconArgs, ds: &Dataset, train: TrainConfig) -> Result<()> {
+    let fill = match args.dynamic_fill.as_str() {
+        "exclude" => DynamicFill::Exclude,
+        "inpaint" => DynamicFill::Inpaint,
+        other => bail!("--dynamic-fill `{other}`: expected exclude or inpaint"),
+    };
+    let method = match args.dynamic_method.as_str() {
+        "auto" => MaskMethod::Auto,
+        "temporal" => MaskMethod::Temporal,
+        "field" => MaskMethod::FieldResidual,
+        other => bail!("--dynamic-method `{other}`: expected auto, temporal or field"),
+    };
+    let opts = DynamicOptions {
+        fill,
+        method,
+        ..Default::default()
+    };
+    let t0 = Instant::now();
+    let inp = PatchMatchInpainter::default();
+    let run = run_dynamic(ds, &train, &opts, &inp, args.dynamic_naive, &|s| {
+        tracing::info!("{s}")
+    })?;
+    let secs = t0.elapsed().as_secs_f64();
+    let masks_dir = args.out.join("dynamic_masks");
+    for (v, m) in ds.train.iter().zip(&run.masks.masks) {
+        write_png_unit(&masks_dir.join(format!("{}.png", v.name)), m)?;
+    }
+    let renders_dir = args.out.join("renders");
+    for (v, r) in ds.test.iter().zip(&run.renders) {
+        write_png_unit(&renders_dir.join(format!("{}.png", v.name)), &r.rgb)?;
+        write_depth_png(
+            &renders_dir.join(format!("{}_depth.png", v.name)),
+            &r.depth_m,
+            1e-3,
+        )?;
+    }
+    for (v, m) in ds.test.iter().zip(&run.eval_masks) {
+        write_png_unit(&args.out.join("eval_masks").join(format!("{}.png", v.name)), m)?;
+    }
+    let metrics = serde_json::json!({
+        "mode": "remove_dynamic",
+        "train_secs": secs,
+        "steps": args.steps,
+        "dynamic": run.report,
+    });
+    write_json(&args.out.join("metrics.json"), &metrics)?;
+    let r = &run.report;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "naive_db": r.naive_db,
+            "masked_db": r.masked_db,
+            "iou": r.iou,
+            "iou_grown": r.iou_grown,
+            "frames_kept": r.frames_kept,
+            "frames_total": r.frames_total,
+            "dropped": r.dropped,
+            "temporal_frames": r.temporal_frames,
+            "field_residual_frames": r.field_residual_frames,
+            "psnr_full_db": r.masked.psnr_full_db,
+            "metrics": args.out.join("metrics.json"),
+        }))?
+    );
+    Ok(())
+}
+
 /// Runs `parallax bench recon`.
 pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
     let opts = BenchOptions {
@@ -277,6 +384,12 @@ pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
                 r.heldout_ssim,
                 r.train_secs,
                 r.steps
+            );
+        }
+        if let Some(d) = &report.dynamic {
+            println!(
+                "dynamic (masked PSNR): naive {:?} dB, masked {:?} dB, inpaint {:?} dB, IoU {:?}, field-residual IoU {:?}",
+                d.naive_db, d.masked_db, d.inpaint_db, d.iou, d.iou_field_residual
             );
         }
         if let Some(rm) = &report.removal {
