@@ -248,7 +248,8 @@ mod tests {
                 let r = cam.ray(x as f64, y as f64).unwrap();
                 let (q, _) = cam.project(r.origin + 1.7 * r.dir).unwrap();
                 assert!(
-                    (q[0] - x as f64).abs() < REPROJ_TOL_PX && (q[1] - y as f64).abs() < REPROJ_TOL_PX,
+                    (q[0] - x as f64).abs() < REPROJ_TOL_PX
+                        && (q[1] - y as f64).abs() < REPROJ_TOL_PX,
                     "pixel ({x},{y}) reprojects to {q:?}"
                 );
                 checked += 1;
@@ -257,8 +258,14 @@ mod tests {
         assert_eq!(checked, 64 * 48);
         // The distortion is real: corner rays differ from a pinhole's by more than a pixel's angle.
         let pin = Camera::pinhole([40.0, 41.0, 31.7, 23.2], 64, 48, pose).unwrap();
-        let (a, b) = (cam.ray(0.0, 0.0).unwrap().dir, pin.ray(0.0, 0.0).unwrap().dir);
-        assert!(a.angle_between(b) > 1.0 / 40.0, "corner rays agree: no distortion");
+        let (a, b) = (
+            cam.ray(0.0, 0.0).unwrap().dir,
+            pin.ray(0.0, 0.0).unwrap().dir,
+        );
+        assert!(
+            a.angle_between(b) > 1.0 / 40.0,
+            "corner rays agree: no distortion"
+        );
     }
 
     #[test]

@@ -330,8 +330,10 @@ pub fn detect_dynamic(ds: &Dataset, opts: &DynamicOptions) -> DynamicMasks {
     let need_field = opts.method != MaskMethod::Temporal && residuals.iter().any(|r| r.is_none());
     let mut robust_steps = 0;
     if need_field {
-        let exclude: Vec<Option<ImageF32>> =
-            out.iter().map(|m| m.as_ref().map(|m| m.1.clone())).collect();
+        let exclude: Vec<Option<ImageF32>> = out
+            .iter()
+            .map(|m| m.as_ref().map(|m| m.1.clone()))
+            .collect();
         let tr = robust_field(ds, &exclude, &opts.robust_train);
         robust_steps = opts.robust_train.steps;
         for i in 0..n {
@@ -635,7 +637,9 @@ pub fn train_dynamic_removal(
                 .train
                 .par_iter()
                 .zip(&masks)
-                .map(|(v, m)| inpainter.inpaint(&v.composited(sel.background), v.depth_m.as_ref(), m))
+                .map(|(v, m)| {
+                    inpainter.inpaint(&v.composited(sel.background), v.depth_m.as_ref(), m)
+                })
                 .collect::<Result<Vec<_>>>()?;
             let prep = Prepared {
                 train_masks: masks,
@@ -819,6 +823,10 @@ mod tests {
     /// 1-px disagreement along part of its border costs ~20 %.
     const MIN_TEMPORAL_IOU: f64 = 0.7;
 
+    /// Field-residual masks at 32² (cube ~4 px): the field's own errors along texture edges
+    /// and the cube's soft border keep the overlap lower than the temporal median's.
+    const MIN_FIELD_IOU: f64 = 0.4;
+
     #[test]
     fn temporal_masks_find_the_moving_cube() {
         let ds = dynamic_ds(48, 4, 5, 0);
@@ -840,13 +848,21 @@ mod tests {
                 .zip(&near.data)
                 .filter(|(m, n)| **m > 0.5 && **n < 0.5)
                 .count();
-            assert_eq!(stray, 0, "{}: {stray} mask pixels far from the object", v.name);
+            assert_eq!(
+                stray, 0,
+                "{}: {stray} mask pixels far from the object",
+                v.name
+            );
         }
     }
 
-    /// Excluding the detected moving object must beat training on the frames as captured
-    /// inside the region the object sweeps (where the naive field keeps ghosts of it).
-    const MIN_GAIN_OVER_NAIVE_DB: f64 = 2.0;
+    /// The moving cube must cost a field trained on the frames as captured at least this much
+    /// inside the swept region, against a field trained on object-free frames (measured 1.5 dB
+    /// at 32², 3 framesets: the cube is in a third of the frames) ...
+    const MIN_GHOST_COST_DB: f64 = 1.0;
+    /// ... and the dynamic handling must win back at least this share of it (measured 70 %;
+    /// the detected masks reach 97 % of what the true masks give).
+    const MIN_RECOVERED_SHARE: f64 = 0.5;
 
     #[test]
     fn dynamic_removal_beats_naive_training() {
@@ -854,31 +870,77 @@ mod tests {
         let train = TrainConfig {
             grid_res: 32,
             coarse_res: 16,
-            upsample_steps: vec![40],
-            steps: 200,
-            batch_rays: 1024,
+            upsample_steps: vec![60],
+            steps: 400,
+            batch_rays: 2048,
             ..Default::default()
         };
         let inp = crate::inpaint::PatchMatchInpainter::default();
-        let run = run_dynamic(&ds, &train, &DynamicOptions::default(), &inp, true, &|_| {}).unwrap();
+        let run =
+            run_dynamic(&ds, &train, &DynamicOptions::default(), &inp, true, &|_| {}).unwrap();
         let r = &run.report;
-        eprintln!(
-            "naive {:?} / masked {:?} dB (full {:?} / {:?}), IoU {:?}, kept {} of {}",
-            r.naive_db,
-            r.masked_db,
-            r.naive.psnr_full_db,
-            r.masked.psnr_full_db,
-            r.iou,
-            r.frames_kept,
-            r.frames_total
-        );
+        // The same cameras without the moving object: the ceiling of any removal.
+        let clean = ProceduralScene::new(0)
+            .dataset(&SceneOptions {
+                width: 32,
+                height: 32,
+                train_views: 12,
+                test_views: 2,
+                supersample: 1,
+                times: 3,
+                ..Default::default()
+            })
+            .unwrap();
+        let mut clean_test = ds.clone();
+        clean_test.train = clean.train;
+        let ceiling = score_field(&train_naive(&clean_test, &train), &ds, &run.eval_masks)
+            .unwrap()
+            .psnr_masked_db
+            .unwrap();
         let (naive, masked) = (r.naive_db.unwrap(), r.masked_db.unwrap());
+        eprintln!(
+            "naive {naive:.2} / masked {masked:.2} / object-free {ceiling:.2} dB, IoU {:?}",
+            r.iou
+        );
         assert!(
-            masked >= naive + MIN_GAIN_OVER_NAIVE_DB,
-            "masked {masked:.2} dB vs naive {naive:.2} dB (gain < {MIN_GAIN_OVER_NAIVE_DB})"
+            ceiling - naive >= MIN_GHOST_COST_DB,
+            "the moving object costs the naive field only {:.2} dB",
+            ceiling - naive
+        );
+        let share = (masked - naive) / (ceiling - naive);
+        assert!(
+            share >= MIN_RECOVERED_SHARE,
+            "masked {masked:.2} dB vs naive {naive:.2} dB, object-free {ceiling:.2} dB: recovered {share:.2} < {MIN_RECOVERED_SHARE}"
         );
         assert_eq!(r.temporal_frames, 36);
-        assert!(run.eval_masks.iter().all(|m| m.data.iter().any(|&x| x > 0.5)));
+        assert!(run
+            .eval_masks
+            .iter()
+            .all(|m| m.data.iter().any(|&x| x > 0.5)));
+    }
+
+    #[test]
+    fn field_residual_masks_find_the_moving_cube() {
+        // No temporal stacks used: a robust (Cauchy) field is the background estimate.
+        let ds = dynamic_ds(32, 12, 3, 0);
+        let opts = DynamicOptions {
+            method: MaskMethod::FieldResidual,
+            robust_train: TrainConfig {
+                grid_res: 32,
+                coarse_res: 16,
+                upsample_steps: vec![60],
+                steps: 300,
+                batch_rays: 2048,
+                robust_c: ROBUST_C,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let dm = detect_dynamic(&ds, &opts);
+        assert!(dm.method.iter().all(|m| *m == MaskMethod::FieldResidual));
+        let iou = mean_iou(&ds.train, &dm.detected).unwrap();
+        eprintln!("field-residual IoU {iou:.3}");
+        assert!(iou >= MIN_FIELD_IOU, "IoU {iou} < {MIN_FIELD_IOU}");
     }
 
     #[test]
@@ -894,7 +956,12 @@ mod tests {
         );
         let q = score_frames(&ds, &dm, &DynamicOptions::default());
         let dropped: Vec<usize> = (0..q.len()).filter(|&i| !q[i].kept).collect();
-        assert_eq!(dropped, vec![2, 6, 10], "scores {:?}", q.iter().map(|f| f.score).collect::<Vec<_>>());
+        assert_eq!(
+            dropped,
+            vec![2, 6, 10],
+            "scores {:?}",
+            q.iter().map(|f| f.score).collect::<Vec<_>>()
+        );
     }
 
     /// Immerkær's estimator on 38 × 28 interior pixels: ~4 % standard error.
@@ -908,7 +975,11 @@ mod tests {
             let (x, y) = ((i / 3) % 40, (i / 3) / 40);
             *v = 0.2 + 0.01 * x as f32 + 0.005 * y as f32;
         }
-        assert!(noise_sigma(&ramp) < 1e-5, "ramp noise {}", noise_sigma(&ramp));
+        assert!(
+            noise_sigma(&ramp) < 1e-5,
+            "ramp noise {}",
+            noise_sigma(&ramp)
+        );
         let mut rng = parallax_core::Rng::new(7);
         let sigma = 0.05;
         let mut noisy = ramp.clone();

@@ -452,15 +452,16 @@ impl ProceduralScene {
                         }
                         let n = (ss * ss) as f64;
                         let (depth, obj, mov) = match cam.ray(x as f64, y as f64) {
-                            Some(r) => match self.cast_at(r.origin, r.dir, with_removable, moving)
-                            {
-                                Some(hit) => (
-                                    hit.t * r.z_per_t,
-                                    hit.removable as u8 as f64,
-                                    hit.moving as u8 as f64,
-                                ),
-                                None => (0.0, 0.0, 0.0),
-                            },
+                            Some(r) => {
+                                match self.cast_at(r.origin, r.dir, with_removable, moving) {
+                                    Some(hit) => (
+                                        hit.t * r.z_per_t,
+                                        hit.removable as u8 as f64,
+                                        hit.moving as u8 as f64,
+                                    ),
+                                    None => (0.0, 0.0, 0.0),
+                                }
+                            }
                             None => (0.0, 0.0, 0.0),
                         };
                         [

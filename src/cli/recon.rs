@@ -331,7 +331,10 @@ fn run_recon_dynamic(args: &ReconArgs, ds: &Dataset, train: TrainConfig) -> Resu
         )?;
     }
     for (v, m) in ds.test.iter().zip(&run.eval_masks) {
-        write_png_unit(&args.out.join("eval_masks").join(format!("{}.png", v.name)), m)?;
+        write_png_unit(
+            &args.out.join("eval_masks").join(format!("{}.png", v.name)),
+            m,
+        )?;
     }
     let metrics = serde_json::json!({
         "mode": "remove_dynamic",
