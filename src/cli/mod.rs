@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod recon;
+mod sim;
 
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
 #[derive(Parser, Debug)]
@@ -25,6 +26,8 @@ pub enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(recon::BenchCommand),
+    /// Simulators: calibration sessions, scene datasets, RGB-D phone streams, render benchmark.
+    Sim(sim::SimArgs),
 }
 
 /// Runs a parsed command line.
@@ -38,5 +41,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Recon(args) => recon::run_recon(&args),
         Command::Bench(recon::BenchCommand::Recon(args)) => recon::run_bench_recon(&args),
+        Command::Sim(args) => sim::run(args),
     }
 }
