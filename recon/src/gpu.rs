@@ -18,7 +18,7 @@ use crate::render::{March, RayOutput};
 use crate::train::{rendered_from_outputs, Rendered};
 
 /// The WGSL source of the forward kernel.
-pub const FORWARD_WGSL: &str = include_str!("../shaders/forward.wgsl");
+pub const FORWARD_WGSL: &str = include_str!("../../shaders/forward.wgsl");
 /// Invocations per workgroup (must match `@workgroup_size` in the shader).
 const WORKGROUP: u32 = 64;
 /// Workgroups per dispatch row (WebGPU's guaranteed `maxComputeWorkgroupsPerDimension`).
