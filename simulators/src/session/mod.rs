@@ -11,6 +11,7 @@ pub mod bench;
 pub mod files;
 pub mod rig;
 pub mod scene;
+pub mod source;
 
 use crate::dance::{self, BoardPose, DanceCamera, DanceOptions};
 use crate::render::{BoardLook, BoardRenderer, BoardWarp, Imaging, RayMap};

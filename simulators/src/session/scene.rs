@@ -195,7 +195,7 @@ fn to_u8_rgb(img: &ImageF32) -> parallax_core::ImageU8 {
     img.to_u8()
 }
 
-fn intrinsics_json(c: &SceneCamera) -> serde_json::Map<String, Value> {
+pub(crate) fn intrinsics_json(c: &SceneCamera) -> serde_json::Map<String, Value> {
     let p = c.opencv;
     let v = json!({"fl_x": p[0], "fl_y": p[1], "cx": p[2] + 0.5, "cy": p[3] + 0.5,
                    "w": c.width, "h": c.height, "k1": p[4], "k2": p[5], "p1": p[6], "p2": p[7]});
