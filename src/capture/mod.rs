@@ -5,6 +5,7 @@ pub mod clock;
 pub mod frameset;
 pub mod pipeline;
 pub mod registry;
+pub mod simrec;
 pub mod skew;
 
 pub use clock::{ClockEstimate, ClockTracker};

@@ -13,6 +13,7 @@ mod recon;
 mod rectify;
 mod session;
 mod sim;
+mod sim_capture;
 
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
 #[derive(Parser, Debug)]

@@ -61,6 +61,12 @@ pub struct SessionArgs {
     /// Write only the JSON and cameramodel files.
     #[arg(long)]
     pub no_images: bool,
+    /// Record the images through the capture path (sim backend → pipeline → recorder): OUT
+    /// becomes a recorded session (manifest.json, frames.csv, events.jsonl,
+    /// cams/<rig camera id>/<frameset:08>.png) plus the truth files, keyed by frameset.
+    /// Needs a software-triggered rig file.
+    #[arg(long, conflicts_with = "no_images")]
+    pub via_capture: bool,
 }
 
 #[derive(Args, Debug)]
@@ -84,6 +90,11 @@ pub struct SceneArgs {
     pub supersample: u32,
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Record the RGB frames through the capture path (OUT becomes a recorded session with
+    /// cams/<rig camera id>/<frameset:08>.png); depth, masks and clean frames and
+    /// transforms.json are written by the simulator beside it. Needs a software-triggered rig.
+    #[arg(long)]
+    pub via_capture: bool,
 }
 
 #[derive(Args, Debug)]
@@ -213,6 +224,9 @@ pub fn run(args: SimArgs) -> Result<()> {
             if let Some(s) = a.seed {
                 o.seed = s;
             }
+            if a.via_capture {
+                return super::sim_capture::session(&a.rig, o, &a.out);
+            }
             ensure_dir(&a.out)?;
             let t = Instant::now();
             let s = SimSession::new(o)?;
@@ -239,6 +253,9 @@ pub fn run(args: SimArgs) -> Result<()> {
             o.supersample = a.supersample;
             if let Some(s) = a.seed {
                 o.seed = s;
+            }
+            if a.via_capture {
+                return super::sim_capture::scene(&a.rig, o, &a.out);
             }
             ensure_dir(&a.out)?;
             let t = Instant::now();
