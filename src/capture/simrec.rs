@@ -93,7 +93,10 @@ pub fn record_sim(
         bail!("rig `{}`: not a simulated rig (no virtual clock)", rig.id);
     };
     if clock.now_ns() != 0 {
-        bail!("the simulated clock must start at 0 (it reads {})", clock.now_ns());
+        bail!(
+            "the simulated clock must start at 0 (it reads {})",
+            clock.now_ns()
+        );
     }
     let mut cfg = PipelineConfig::new(rig, root);
     cfg.continuous_trigger = false;

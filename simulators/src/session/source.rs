@@ -229,7 +229,8 @@ impl SimSession {
         out.true_corners.clear();
         out.observations.clear();
         for r in recorded {
-            let (Some(pose), Some(corners)) = (self.poses.get(r.pose), self.true_corners.get(r.pose))
+            let (Some(pose), Some(corners)) =
+                (self.poses.get(r.pose), self.true_corners.get(r.pose))
             else {
                 continue;
             };
