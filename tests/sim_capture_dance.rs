@@ -87,7 +87,7 @@ fn check_recording(rig: &Rig, rec: &SimRecording) {
         assert!(rec.dir.join(f).is_file(), "{f} missing");
     }
     let period = rec.period_ns as f64;
-    let mut last_host = vec![i64::MIN; CAMERAS];
+    let mut last_host = [i64::MIN; CAMERAS];
     for r in &rec.rows {
         let ci = rig
             .cameras
@@ -246,7 +246,7 @@ fn dance_through_capture_noise_is_the_backends() {
                     let r2 = (x as f64 - cx).powi(2) + (y as f64 - cy).powi(2);
                     let i = (y * w + x) as usize;
                     let e = optical.data[i] as f64 * (1.0 - VIGNETTING * r2 / r2c);
-                    if e < CLIP_MARGIN_DN || e > 255.0 - CLIP_MARGIN_DN {
+                    if !(CLIP_MARGIN_DN..=255.0 - CLIP_MARGIN_DN).contains(&e) {
                         continue;
                     }
                     let d = got[i] as f64 - e;

@@ -6,6 +6,11 @@
 //! `DIR/cams/<id>/<frame:06>.png`, `DIR/observations.json` (calib-bench-dataset: true corners
 //! plus the rig's pixel noise), `DIR/truth.json` (calib-bench-truth) and
 //! `DIR/truth/camera-<id>.cameramodel` (mrcal).
+//!
+//! [`source`] turns a session (or a scene) into a `FrameSource` for the sim backend, so it can
+//! be recorded through the capture path instead (`parallax sim session --via-capture`): images
+//! then live at `DIR/cams/<rig camera id>/<frameset:08>.png` and the truth files are keyed by
+//! frameset index ([`SimSession::recorded_as`]).
 
 pub mod bench;
 pub mod files;
