@@ -49,6 +49,16 @@ const OUTLIER_MIN_SIGMA_PX: f64 = 0.01;
 /// not its corners, is wrong (mis-seeded) and it is re-seeded instead.
 const VIEW_MAX_REJECT_FRAC: f64 = 0.3;
 
+/// After the pre-solve and re-seeding, a view of a frame that other cameras also saw, whose RMS
+/// is still above this multiple of the median view RMS and [`INCONSISTENT_MIN_PX`], contradicts
+/// them: its corner ids are shifted (a partial board numbered from the wrong edge) or its
+/// image belongs to another frame. Re-seeding cannot fix that, and keeping it wrecks the shared
+/// board pose, so the view is excluded and reported.
+const INCONSISTENT_RMS_FACTOR: f64 = 20.0;
+
+/// ... and only above this RMS (px): a whole-square id shift gives tens of pixels.
+const INCONSISTENT_MIN_PX: f64 = 10.0;
+
 /// Rejection passes (each followed by a re-solve) before giving up on a stable inlier set.
 const MAX_OUTLIER_PASSES: usize = 6;
 
@@ -111,6 +121,8 @@ pub struct Fit {
     pub stages: Vec<StageReport>,
     /// Views re-seeded after the pre-solve (observation indices).
     pub reseeded_views: Vec<usize>,
+    /// Views excluded as inconsistent with the other cameras (observation indices).
+    pub dropped_views: Vec<usize>,
     /// Rejected corners.
     pub n_outliers: usize,
     /// Views that kept their corners because rejection would have emptied them.
@@ -199,6 +211,8 @@ pub struct Presolved {
     pub meas: Measurements,
     pub stages: Vec<StageReport>,
     pub reseeded_views: Vec<usize>,
+    /// Views excluded as inconsistent with the other cameras (observation indices).
+    pub dropped_views: Vec<usize>,
     pub seed_kind: LensModelKind,
     pub prior_pixel_sigma: f64,
     /// The dataset states its noise (then priors use it as is).
@@ -360,7 +374,7 @@ pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
         group_lenses[g] = cam_lenses[c].clone();
     }
     let mut state = seed::seed_state(ds, &group_lenses, &views);
-    let meas = Measurements::from_dataset(ds);
+    let mut meas = Measurements::from_dataset(ds);
     let mut cfg = base_config(ds, &state, opts);
     cfg.huber_px = Some(PRESOLVE_HUBER_PX);
     cfg.free_intrinsics = state
@@ -426,6 +440,17 @@ pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
         );
         reseeded.extend(again);
     }
+    let dropped = exclude_inconsistent_views(&state, &cfg, &mut meas);
+    if !dropped.is_empty() {
+        state = stage(
+            "presolve_inconsistent_views_excluded",
+            &state,
+            &cfg,
+            &meas,
+            &lm,
+            &mut stages,
+        );
+    }
     let prior_pixel_sigma = match ds.noise_px_stdev {
         Some(s) => s,
         None => robust_sigma(&state, &cfg, &meas),
@@ -436,11 +461,38 @@ pub fn presolve(ds: &Dataset, opts: &CalibrateOptions) -> Presolved {
         meas,
         stages,
         reseeded_views: reseeded,
+        dropped_views: dropped,
         seed_kind,
         prior_pixel_sigma,
         noise_given: ds.noise_px_stdev.is_some(),
         seconds: t0.elapsed().as_secs_f64(),
     }
+}
+
+/// Excludes views whose residuals contradict the other views of their frame (see
+/// [`INCONSISTENT_RMS_FACTOR`]); returns their observation indices.
+fn exclude_inconsistent_views(state: &State, cfg: &Config, meas: &mut Measurements) -> Vec<usize> {
+    let rms = view_rms(state, cfg, meas);
+    let mut sorted = rms.clone();
+    let med = median(&mut sorted);
+    let limit = (INCONSISTENT_RMS_FACTOR * med).max(INCONSISTENT_MIN_PX);
+    let mut views_per_frame = std::collections::HashMap::new();
+    for o in &meas.obs {
+        *views_per_frame.entry(o.frame).or_insert(0usize) += 1;
+    }
+    let mut dropped = Vec::new();
+    for (k, o) in meas.obs.iter_mut().enumerate() {
+        // A view alone in its frame has its own board pose: nothing to contradict.
+        if rms[k] > limit && views_per_frame.get(&o.frame).copied().unwrap_or(0) > 1 {
+            o.excluded = true;
+            o.inlier = vec![false; o.points.len()];
+            if let Some(n) = views_per_frame.get_mut(&o.frame) {
+                *n -= 1;
+            }
+            dropped.push(k);
+        }
+    }
+    dropped
 }
 
 /// σ per coordinate from the median squared residual norm over all corners (robust to a
@@ -522,6 +574,9 @@ fn reject_outliers(state: &State, cfg: &Config, meas: &mut Measurements) -> (usi
     let mut protected = Vec::new();
     let board = meas.board;
     for (k, o) in meas.obs.iter_mut().enumerate() {
+        if o.excluded {
+            continue;
+        }
         let flags: Vec<bool> = (0..o.points.len())
             .map(
                 |i| match problem::corner_residual(state, cfg, &board, o, i) {
@@ -753,6 +808,7 @@ pub fn fit_model(
             meas: meas.clone(),
             stages: Vec::new(),
             reseeded_views: Vec::new(),
+            dropped_views: Vec::new(),
             n_outliers,
             protected_views: Vec::new(),
             warp_used: false,
@@ -779,6 +835,7 @@ pub fn fit_model(
         meas,
         stages,
         reseeded_views: pre.reseeded_views.clone(),
+        dropped_views: pre.dropped_views.clone(),
         n_outliers,
         protected_views: protected,
         warp_used,

@@ -160,6 +160,8 @@ pub struct CalibrationReport {
     pub rms_px: f64,
     pub n_outliers: usize,
     pub reseeded_views: Vec<ViewRef>,
+    /// Views left out because their corners contradict the other cameras of the same frame.
+    pub dropped_views: Vec<ViewRef>,
     pub protected_views: Vec<ViewRef>,
     pub rational_guarded: bool,
     pub stages: Vec<fit::StageReport>,
@@ -483,6 +485,14 @@ fn finish(
         camera: ds.cameras[fit.meas.obs[k].camera].id,
         frame: ds.frame_ids[fit.meas.obs[k].frame],
     };
+    for &k in &fit.dropped_views {
+        let v = view_ref(k);
+        warnings.push(format!(
+            "camera {} frame {}: view excluded: its corners contradict the other cameras' views \
+             of the same frame (mis-numbered board or wrong frame)",
+            v.camera, v.frame
+        ));
+    }
     let report = CalibrationReport {
         format: "parallax-calibration",
         format_version: 1,
@@ -500,6 +510,7 @@ fn finish(
         rms_px: fit.rms_px(),
         n_outliers: fit.n_outliers,
         reseeded_views: fit.reseeded_views.iter().map(|&k| view_ref(k)).collect(),
+        dropped_views: fit.dropped_views.iter().map(|&k| view_ref(k)).collect(),
         protected_views: fit.protected_views.iter().map(|&k| view_ref(k)).collect(),
         rational_guarded: fit.rational_guarded,
         stages: fit.stages.clone(),

@@ -199,6 +199,9 @@ pub struct ObsData {
     pub points: Vec<(usize, [f64; 2])>,
     /// Parallel to `points`: used in the fit.
     pub inlier: Vec<bool>,
+    /// The whole view is left out (its corner ids contradict the other cameras' views of the
+    /// same frame); outlier passes never bring it back.
+    pub excluded: bool,
 }
 
 impl Measurements {
@@ -217,6 +220,7 @@ impl Measurements {
                     camera: o.camera,
                     frame: o.frame,
                     inlier: vec![true; points.len()],
+                    excluded: false,
                     points,
                 }
             })
@@ -675,6 +679,7 @@ mod tests {
                 frame: 0,
                 points: (0..12).map(|j| (j, [300.0 + j as f64, 200.0])).collect(),
                 inlier: vec![true; 12],
+                excluded: false,
             })
             .collect();
         let mut cfg = Config::all_free(&state);
