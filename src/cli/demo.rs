@@ -2,11 +2,12 @@
 //! commands a user runs by hand (each printed before it runs), then the figures that say how
 //! well each stage did:
 //!
-//! 1. `sim session` — the calibration dance rendered through the rig's true lenses;
+//! 1. `sim session --via-capture` — the calibration dance rendered through the rig's true
+//!    lenses and recorded through the capture path (sim backend, framesets, recorder);
 //! 2. `calibrate --session` — target detection in every image, bundle adjustment with the rig
 //!    file's priors, lens-model selection, uncertainty, exports;
-//! 3. `rectify` — one frameset of the array through the common rectification, with the residual
-//!    vertical disparity;
+//! 3. `rectify` — held-out views (a second dance, another seed) through the common
+//!    rectification, with the residual vertical disparity of corresponding corners;
 //! 4. `sim scene` + `recon --remove` — the textured room seen by the moving array, a radiance
 //!    field trained on it with the flagged object removed, scored against the object-free truth.
 
@@ -36,10 +37,21 @@ pub struct DemoArgs {
     /// Image width of the reconstruction views, px.
     #[arg(long, default_value_t = 64)]
     pub recon_width: u32,
+    /// Write the calibration session directly from the simulator instead of recording it
+    /// through the capture path (sim backend → framesets → recorder).
+    #[arg(long)]
+    pub direct: bool,
     /// Training steps of the radiance field.
     #[arg(long, default_value_t = 900)]
     pub recon_steps: usize,
 }
+
+/// Board poses of the held-out session the rectification is measured on.
+const HELDOUT_POSES: usize = 2;
+/// Held-out 3-D points for the disparity figure: in front of the array, 0.8–6 m.
+const HELDOUT_POINTS: usize = 4000;
+/// Its seed: any other than the rig's, so no view repeats the calibration's.
+const HELDOUT_SEED: u64 = 4242;
 
 fn step(argv: &[String]) -> Result<f64> {
     println!("\n$ parallax {}", argv.join(" "));
@@ -60,28 +72,6 @@ fn read_json(path: &Path) -> Result<Value> {
     serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
 }
 
-/// Copies frame `frame` of every camera of a session (cams/<id>/<frame>.png) into one folder as
-/// camera-<id>.png, the layout `parallax rectify` reads.
-fn frameset_folder(session: &Path, frame: &str, out: &Path) -> Result<usize> {
-    std::fs::create_dir_all(out).with_context(|| s(out))?;
-    let mut n = 0;
-    let cams = session.join("cams");
-    let mut ids: Vec<_> = std::fs::read_dir(&cams)
-        .with_context(|| s(&cams))?
-        .filter_map(|e| e.ok())
-        .map(|e| e.file_name().to_string_lossy().to_string())
-        .collect();
-    ids.sort();
-    for id in ids {
-        let src = cams.join(&id).join(frame);
-        if src.exists() {
-            std::fs::copy(&src, out.join(format!("camera-{id}.png"))).with_context(|| s(&src))?;
-            n += 1;
-        }
-    }
-    Ok(n)
-}
-
 /// Runs the whole chain.
 pub fn run_demo(a: DemoArgs) -> Result<()> {
     if !a.rig.exists() {
@@ -89,28 +79,35 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     }
     let rig = s(&a.rig);
     let session = a.out.join("session");
+    let session_dir = s(&session);
+    let target = s(&a.target);
     let calib = a.out.join("calibration");
-    let frameset = a.out.join("frameset-000000");
+    let heldout = a.out.join("heldout");
     let rectified = a.out.join("rectified");
     let scene = a.out.join("scene");
     let recon = a.out.join("recon");
     let mut times = Vec::new();
 
     let argv = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+    let poses = a.poses.to_string();
+    let mut session_argv = vec![
+        "sim",
+        "session",
+        "--rig",
+        &rig,
+        "--out",
+        &session_dir,
+        "--target",
+        &target,
+        "--poses",
+        &poses,
+    ];
+    if !a.direct {
+        session_argv.push("--via-capture");
+    }
     times.push((
-        "simulate calibration session",
-        step(&argv(&[
-            "sim",
-            "session",
-            "--rig",
-            &rig,
-            "--out",
-            &s(&session),
-            "--target",
-            &s(&a.target),
-            "--poses",
-            &a.poses.to_string(),
-        ]))?,
+        "simulate + record calibration session",
+        step(&argv(&session_argv))?,
     ));
     times.push((
         "detect + calibrate",
@@ -126,7 +123,24 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
             &s(&calib),
         ]))?,
     ));
-    frameset_folder(&session, "000000.png", &frameset)?;
+    // Held-out views for the rectification figures: a second dance with another seed.
+    times.push((
+        "simulate held-out views",
+        step(&argv(&[
+            "sim",
+            "session",
+            "--rig",
+            &rig,
+            "--out",
+            &s(&heldout),
+            "--target",
+            &s(&a.target),
+            "--poses",
+            &HELDOUT_POSES.to_string(),
+            "--seed",
+            &HELDOUT_SEED.to_string(),
+        ]))?,
+    ));
     times.push((
         "rectify",
         step(&argv(&[
@@ -134,7 +148,7 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
             "--calibration",
             &s(&calib),
             "--images",
-            &s(&frameset),
+            &s(&heldout),
             "--out",
             &s(&rectified),
         ]))?,
@@ -172,6 +186,86 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     }
     summarize(&calib, &rectified, &recon);
     score_against_truth(&session, &calib)?;
+    heldout_disparity(&session, &calib, &rectified)?;
+    Ok(())
+}
+
+/// Residual disparity across the baseline of every adjacent pair after the common
+/// rectification built from the *calibrated* models, on held-out 3-D points projected through
+/// the simulator's *true* cameras; written to RDIR/heldout_disparity.json.
+fn heldout_disparity(session: &Path, calib: &Path, rectified: &Path) -> Result<()> {
+    use parallax_calib::calibration::truth::Truth;
+    use parallax_calib::cameramodel::CameraModel;
+    use parallax_calib::rectify::{disparity_residuals, rectify_array};
+    use parallax_calib::CalibratedCamera;
+    let truth =
+        Truth::load(&session.join("truth.json")).with_context(|| s(&session.join("truth.json")))?;
+    let mut true_cams = Vec::new();
+    let mut cal_cams = Vec::new();
+    for t in &truth.cameras {
+        let path = calib.join(format!("camera-{}.cameramodel", t.id));
+        let m = CameraModel::read(&path).with_context(|| s(&path))?;
+        let id = u32::try_from(t.id).context("camera id")?;
+        true_cams.push(CalibratedCamera {
+            id,
+            lens: t.lens.clone(),
+            cam_from_rig: t.rt_cam_from_rig,
+            width: m.image_width,
+            height: m.image_height,
+        });
+        cal_cams.push(CalibratedCamera {
+            id,
+            lens: m.lens,
+            cam_from_rig: m.rt_cam_from_rig,
+            width: m.image_width,
+            height: m.image_height,
+        });
+    }
+    let Some(rect) = rectify_array(&cal_cams) else {
+        bail!(
+            "{}: the calibrated cameras do not form a planar array",
+            calib.display()
+        );
+    };
+    let centre = cal_cams
+        .iter()
+        .map(|c| c.cam_from_rig.inverse().transform(glam::DVec3::ZERO))
+        .sum::<glam::DVec3>()
+        / cal_cams.len() as f64;
+    let mut rng = parallax_core::Rng::new(HELDOUT_SEED);
+    let points: Vec<[f64; 3]> = (0..HELDOUT_POINTS)
+        .map(|_| {
+            let z = rng.range(0.8, 6.0);
+            [
+                centre.x + rng.range(-0.6, 0.6) * z,
+                centre.y + rng.range(-0.4, 0.4) * z,
+                z,
+            ]
+        })
+        .collect();
+    let res = disparity_residuals(&rect, &true_cams, &cal_cams, &points);
+    println!("rectification on held-out points (calibrated models, true cameras):");
+    let mut worst = (0.0f64, 0.0f64);
+    let mut pairs = Vec::new();
+    for p in &res {
+        worst = (worst.0.max(p.median_px), worst.1.max(p.p99_px));
+        pairs.push(serde_json::json!({
+            "a": p.a, "b": p.b, "kind": p.kind, "points": p.points,
+            "vertical_disparity_px": {"median": p.median_px, "p99": p.p99_px},
+        }));
+    }
+    println!(
+        "  worst adjacent pair: median {:.4} px, p99 {:.4} px over {} pairs",
+        worst.0,
+        worst.1,
+        res.len()
+    );
+    let out = rectified.join("heldout_disparity.json");
+    std::fs::write(
+        &out,
+        serde_json::to_string_pretty(&serde_json::json!({ "pairs": pairs }))?,
+    )
+    .with_context(|| s(&out))?;
     Ok(())
 }
 
@@ -215,27 +309,18 @@ fn summarize(calib: &Path, rectified: &Path, recon: &Path) {
             "calibration ({}):",
             calib.join("calibration.json").display()
         );
-        show(
-            "lens model",
-            c.pointer("/lens_model").or(c.pointer("/chosen_model")),
-        );
-        show(
-            "residual RMS px",
-            c.pointer("/rms_px").or(c.pointer("/residual_rms_px")),
-        );
-        show(
-            "error vs truth",
-            c.pointer("/truth_errors").or(c.pointer("/vs_truth")),
-        );
-        show("cameras outside tolerance", c.pointer("/outside_tolerance"));
+        show("lens model", c.pointer("/lensmodel"));
+        show("residual RMS px", c.pointer("/rms_px"));
+        show("outliers rejected", c.pointer("/n_outliers"));
+        show("views excluded", c.pointer("/dropped_views"));
+        show("warnings", c.pointer("/warnings"));
     }
     if let Ok(r) = read_json(&rectified.join("rectification.json")) {
         println!(
             "rectification ({}):",
             rectified.join("rectification.json").display()
         );
-        show("vertical disparity px", r.pointer("/vertical_disparity_px"));
-        show("pairs", r.pointer("/pairs"));
+        show("rectified focal px", r.pointer("/f_px"));
     }
     if let Ok(m) = read_json(&recon.join("metrics.json")) {
         println!("reconstruction ({}):", recon.join("metrics.json").display());
