@@ -232,40 +232,58 @@ fn heldout_disparity(session: &Path, calib: &Path, rectified: &Path) -> Result<(
         .map(|c| c.cam_from_rig.inverse().transform(glam::DVec3::ZERO))
         .sum::<glam::DVec3>()
         / cal_cams.len() as f64;
-    let mut rng = parallax_core::Rng::new(HELDOUT_SEED);
-    let points: Vec<[f64; 3]> = (0..HELDOUT_POINTS)
-        .map(|_| {
-            let z = rng.range(0.8, 6.0);
-            [
-                centre.x + rng.range(-0.6, 0.6) * z,
-                centre.y + rng.range(-0.4, 0.4) * z,
-                z,
-            ]
-        })
-        .collect();
-    let res = disparity_residuals(&rect, &true_cams, &cal_cams, &points);
-    println!("rectification on held-out points (calibrated models, true cameras):");
-    let mut worst = (0.0f64, 0.0f64);
-    let mut pairs = Vec::new();
-    for p in &res {
-        worst = (worst.0.max(p.median_px), worst.1.max(p.p99_px));
-        pairs.push(serde_json::json!({
-            "a": p.a, "b": p.b, "kind": p.kind, "points": p.points,
-            "vertical_disparity_px": {"median": p.median_px, "p99": p.p99_px},
-        }));
+    // Near points (0.8–6 m) and points at 1 km: at finite depth the rig's true off-plane
+    // centre offsets (mm) leave a vertical disparity no rectification removes, so the same
+    // figure with the TRUE models is printed beside it; at 1 km only rotation and intrinsics
+    // errors remain.
+    let cloud = |z_lo: f64, z_hi: f64| {
+        let mut rng = parallax_core::Rng::new(HELDOUT_SEED);
+        (0..HELDOUT_POINTS)
+            .map(|_| {
+                let z = rng.range(z_lo, z_hi);
+                [
+                    centre.x + rng.range(-0.6, 0.6) * z,
+                    centre.y + rng.range(-0.4, 0.4) * z,
+                    z,
+                ]
+            })
+            .collect::<Vec<[f64; 3]>>()
+    };
+    let Some(true_rect) = rectify_array(&true_cams) else {
+        bail!("the true cameras do not form a planar array");
+    };
+    println!("rectification on held-out points (worst adjacent pair, median / p99 px):");
+    let mut report = serde_json::Map::new();
+    for (label, z_lo, z_hi) in [("near_0.8_6m", 0.8, 6.0), ("far_1km", 1000.0, 1001.0)] {
+        let points = cloud(z_lo, z_hi);
+        let cal = disparity_residuals(&rect, &true_cams, &cal_cams, &points);
+        let ideal = disparity_residuals(&true_rect, &true_cams, &true_cams, &points);
+        let worst = |r: &[parallax_calib::rectify::PairDisparity]| {
+            r.iter().fold((0.0f64, 0.0f64), |w, p| {
+                (w.0.max(p.median_px), w.1.max(p.p99_px))
+            })
+        };
+        let (wc, wi) = (worst(&cal), worst(&ideal));
+        println!(
+            "  {label:<12} calibrated {:.4} / {:.4}   true models {:.4} / {:.4}",
+            wc.0, wc.1, wi.0, wi.1
+        );
+        let pairs: Vec<Value> = cal
+            .iter()
+            .zip(&ideal)
+            .map(|(p, q)| {
+                serde_json::json!({
+                    "a": p.a, "b": p.b, "kind": p.kind, "points": p.points,
+                    "vertical_disparity_px": {"median": p.median_px, "p99": p.p99_px},
+                    "true_models_px": {"median": q.median_px, "p99": q.p99_px},
+                })
+            })
+            .collect();
+        report.insert(label.to_string(), Value::Array(pairs));
     }
-    println!(
-        "  worst adjacent pair: median {:.4} px, p99 {:.4} px over {} pairs",
-        worst.0,
-        worst.1,
-        res.len()
-    );
     let out = rectified.join("heldout_disparity.json");
-    std::fs::write(
-        &out,
-        serde_json::to_string_pretty(&serde_json::json!({ "pairs": pairs }))?,
-    )
-    .with_context(|| s(&out))?;
+    std::fs::write(&out, serde_json::to_string_pretty(&Value::Object(report))?)
+        .with_context(|| s(&out))?;
     Ok(())
 }
 
