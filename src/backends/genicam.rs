@@ -327,7 +327,7 @@ impl Camera for GenicamCamera {
             camera: id.clone(),
             timeout,
         })?;
-        let host_mono_ns = crate::trigger::host_mono_ns();
+        let host_mono_ns = crate::capture::host_mono_now_ns();
         let status = buf.status();
         let data = buf.image_data();
         let frame_id = buf.frame_id();

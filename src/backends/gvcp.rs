@@ -333,7 +333,7 @@ impl TriggerSource for ActionTrigger {
         }
         let mut cmd = self.cmd;
         cmd.action_time = self.schedule.map(|(now, lead)| now().saturating_add(lead));
-        let host_mono_ns = crate::trigger::host_mono_ns();
+        let host_mono_ns = crate::capture::host_mono_now_ns();
         let wait = (self.expect_acks > 0).then_some(self.ack_wait);
         let (_, acks) =
             self.sender

@@ -367,7 +367,7 @@ impl Camera for V4lCamera {
             }
             Err(e) => return Err(io_error(&id, e)),
         };
-        let host_mono_ns = crate::trigger::host_mono_ns();
+        let host_mono_ns = crate::capture::host_mono_now_ns();
         let realtime_ns = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_nanos() as i64)

@@ -82,6 +82,33 @@ pub struct PipelineConfig {
     pub frame_queue: usize,
     pub writer_queue: usize,
     pub grouper_max_pending: usize,
+    /// Where recorded framesets go (default: the session directory).
+    pub sink: RecordSink,
+    /// Frames the pipeline is done with (written, dropped by a full queue, or seen while not
+    /// recording) go here instead of being freed; `None` frees them.
+    pub recycle: Option<FrameRecycler>,
+}
+
+/// Where the writer thread puts framesets.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum RecordSink {
+    /// Frame files, `frames.csv` and the manifest counts under the session directory.
+    #[default]
+    Disk,
+    /// Framesets are taken off the writer queue and discarded (the session directory holds
+    /// only its manifest, rig copy and events): the capture path measured without storage.
+    Null,
+}
+
+/// Takes back the frames the pipeline has finished with, as a capture backend re-queues its
+/// buffers (V4L2 `QBUF`): a source that hands out pooled buffers costs no allocation or copy.
+#[derive(Clone)]
+pub struct FrameRecycler(pub Arc<dyn Fn(Frame) + Send + Sync>);
+
+impl std::fmt::Debug for FrameRecycler {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("FrameRecycler")
+    }
 }
 
 /// Memory each of the three buffers (capture queue, open framesets, writer queue) may hold
@@ -115,6 +142,8 @@ impl PipelineConfig {
             frame_queue: fit(FRAME_QUEUE_PER_CAMERA) * n,
             writer_queue: fit(WRITER_QUEUE_FRAMESETS),
             grouper_max_pending: fit(GROUPER_MAX_PENDING),
+            sink: RecordSink::Disk,
+            recycle: None,
         }
     }
 }
@@ -329,6 +358,22 @@ impl Shared {
         if let Some(r) = recording.as_ref() {
             if r.events_tx.try_send(event).is_err() {
                 self.count_drop("event_queue_full", 1);
+            }
+        }
+    }
+
+    /// Hands `frame` back to the recycler, if any (otherwise it is freed here).
+    fn recycle(&self, frame: Frame) {
+        if let Some(r) = &self.cfg.recycle {
+            (r.0)(frame);
+        }
+    }
+
+    /// [`Self::recycle`] for every frame of a frameset.
+    fn recycle_set(&self, set: Frameset<Frame>) {
+        if self.cfg.recycle.is_some() {
+            for m in set.members.into_iter().flatten() {
+                self.recycle(m.item);
             }
         }
     }
@@ -813,7 +858,10 @@ fn camera_loop(
                 }
                 match tx.try_send((c, frame)) {
                     Ok(()) => {}
-                    Err(TrySendError::Full(_)) => sh.count_drop("queue_full", 1),
+                    Err(TrySendError::Full((_, frame))) => {
+                        sh.count_drop("queue_full", 1);
+                        sh.recycle(frame);
+                    }
                     Err(TrySendError::Disconnected(_)) => break,
                 }
             }
@@ -1055,14 +1103,23 @@ fn drain(sh: &Shared, grouper: &mut Grouper<Frame>, fired_real: &mut HashMap<u64
         }
         update_previews(sh, &set);
         let rec = lock(&sh.recording);
-        if let Some(r) = rec.as_ref() {
-            let n = set.present() as u64;
-            match r.tx.try_send(WriterMsg::Set(Box::new(set))) {
-                Ok(()) => lock(&r.status).framesets_queued += 1,
-                Err(_) => {
-                    drop(rec);
-                    sh.count_drop("writer_queue_full", n);
+        match rec.as_ref() {
+            Some(r) => {
+                let n = set.present() as u64;
+                match r.tx.try_send(WriterMsg::Set(Box::new(set))) {
+                    Ok(()) => lock(&r.status).framesets_queued += 1,
+                    Err(e) => {
+                        drop(rec);
+                        sh.count_drop("writer_queue_full", n);
+                        if let WriterMsg::Set(set) = e.into_inner() {
+                            sh.recycle_set(*set);
+                        }
+                    }
                 }
+            }
+            None => {
+                drop(rec);
+                sh.recycle_set(set);
             }
         }
     }
@@ -1225,8 +1282,16 @@ fn writer_loop(
             },
         };
         match msg {
+            WriterMsg::Set(set) if sh.cfg.sink == RecordSink::Null => {
+                let mut st = lock(&status);
+                st.framesets_written += 1;
+                st.frames_written += set.present() as u64;
+                drop(st);
+                sh.recycle_set(*set);
+            }
             WriterMsg::Set(set) => match writer.write_frameset(&set) {
                 Ok(()) => {
+                    sh.recycle_set(*set);
                     let c = &writer.manifest().counts;
                     let mut st = lock(&status);
                     st.framesets_written = c.framesets_written;

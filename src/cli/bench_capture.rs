@@ -1,27 +1,45 @@
 //! `parallax bench capture`: the live pipeline on N simulated cameras (default 16 x 1920x1080
-//! GREY8 at 30 fps, software trigger).
+//! GREY8 at 30 fps, software trigger), in four phases:
 //!
-//! Phase 1 (real time, recording raw to `--storage`): sustained framesets/s, drops by reason,
-//! trigger-to-complete-frameset latency p50/p99, process CPU per camera, recording throughput,
-//! and beside it a `dd` write of the same number of bytes to the same directory.
-//! Phase 2 (virtual run, not recording): `--virtual-minutes` of rig-clock time at
-//! `--virtual-speed` x real time; peak resident memory (VmHWM) over the whole process.
+//! 1. **Capture path, null sink** (real time, `--seconds`): cameras → grouping → writer queue →
+//!    a writer that discards. Sustained framesets/s, drops by reason, trigger-to-complete
+//!    latency p50/p99, process CPU per camera: what the pipeline sustains without a disk.
+//! 2. **Recorder vs `dd`, like for like**: the session writer stores `--compare-mb` of raw
+//!    framesets as fast as it can, through the page cache, and flushes them to stable storage
+//!    at the end (its own periodic `syncfs` included); `dd conv=fdatasync` writes the same
+//!    bytes in frame-sized blocks through the page cache and flushes at the end. Both times run
+//!    from the first write to data on disk. Alternated `--repeats` times (the disk is shared).
+//!    A `dd oflag=direct` run (page cache bypassed) is printed for what the device takes.
+//! 3. **Recording at the offered rate** (real time, `--seconds`, raw to `--storage`): when the
+//!    offered rate exceeds the disk, the backpressure policy drops whole framesets at the writer
+//!    queue and counts them; triggering and capture must not drop anything.
+//! 4. **Virtual run** (`--virtual-minutes` of rig-clock time at `--virtual-speed` x real time,
+//!    recording to the null sink): resident memory sampled once per virtual minute, and the
+//!    peak over the phase (VmHWM reset before it).
 //!
-//! Frames come from a cached-pattern source (one memcpy per frame), so the numbers measure the
-//! pipeline, not the simulator's renderer.
+//! Frames come from a pool of pre-filled buffers that the pipeline hands back when it is done
+//! with them (as a camera driver re-queues its DMA buffers), so the simulated cameras cost no
+//! copy or allocation once the pool is warm; the pool's copies are counted and printed.
 
-use std::path::PathBuf;
-use std::process::Command;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use anyhow::Context;
 use clap::Args;
 use parallax_core::frame::{Payload, PixelFormat};
-use parallax_core::Rig;
+use parallax_core::{Frame, FrameFlags, Rig};
 use parallax_sim::rig::{FrameSource, RenderRequest};
 
-use crate::capture::pipeline::{Pipeline, PipelineConfig, PipelineStatus};
+use crate::capture::pipeline::{
+    FrameRecycler, Pipeline, PipelineConfig, PipelineStatus, RecordSink,
+};
 use crate::capture::registry::open_rig;
-use crate::record::{ImageEncoding, SessionOptions};
+use crate::capture::{CloseReason, FrameTiming, Frameset, Member};
+use crate::record::{ImageEncoding, SessionOptions, SessionWriter};
 
 #[derive(Args, Debug)]
 pub struct BenchCaptureArgs {
@@ -33,31 +51,104 @@ pub struct BenchCaptureArgs {
     pub height: u32,
     #[arg(long, default_value_t = 30.0)]
     pub fps: f64,
-    /// Real-time recording phase, seconds.
+    /// Length of each real-time phase (1 and 3), seconds.
     #[arg(long, default_value_t = 10.0)]
     pub seconds: f64,
-    /// Virtual run length, minutes of rig-clock time (0 skips phase 2).
+    /// Bytes per recorder-vs-dd run (phase 2), MB (0 skips phase 2).
+    #[arg(long, default_value_t = 1000.0)]
+    pub compare_mb: f64,
+    /// Recorder/dd pairs in phase 2.
+    #[arg(long, default_value_t = 2)]
+    pub repeats: usize,
+    /// Virtual run length, minutes of rig-clock time (0 skips phase 4).
     #[arg(long, default_value_t = 10.0)]
     pub virtual_minutes: f64,
     /// Virtual run speed, multiples of real time.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 10.0)]
     pub virtual_speed: f64,
-    /// Where the recording and the dd file go (removed afterwards).
+    /// Where the recordings and the dd files go (removed afterwards).
     #[arg(long, default_value = "/tmp/parallax-bench")]
     pub storage: PathBuf,
 }
 
-/// One cached GREY8 image per camera, cloned for every frame.
-struct CachedSource {
-    frames: Vec<Vec<u8>>,
+/// Free buffers kept per camera. The pool holds at most what was in flight at once, which the
+/// pipeline's bounded queues already cap (~3 x 256 MB); this only guards against a bug there.
+const POOL_MAX_PER_CAMERA: usize = 128;
+
+/// Pre-filled GREY8 buffers, one pattern per camera; buffers come back through the
+/// pipeline's recycler and are handed out again without being touched.
+struct FramePool {
+    patterns: Vec<Vec<u8>>,
+    free: Vec<Mutex<Vec<Vec<u8>>>>,
+    camera_index: HashMap<String, usize>,
+    /// Buffers filled by copying a pattern (pool misses).
+    copies: AtomicU64,
+    /// Buffers handed out.
+    taken: AtomicU64,
 }
 
-impl FrameSource for CachedSource {
+impl FramePool {
+    fn new(rig: &Rig, width: u32, height: u32) -> FramePool {
+        let n = (width * height) as usize;
+        FramePool {
+            patterns: (0..rig.cameras.len())
+                .map(|c| (0..n).map(|i| ((i + c * 17) % 251) as u8).collect())
+                .collect(),
+            free: rig.cameras.iter().map(|_| Mutex::new(Vec::new())).collect(),
+            camera_index: rig
+                .cameras
+                .iter()
+                .enumerate()
+                .map(|(i, c)| (c.id.clone(), i))
+                .collect(),
+            copies: AtomicU64::new(0),
+            taken: AtomicU64::new(0),
+        }
+    }
+
+    fn take(&self, camera: usize) -> Vec<u8> {
+        let c = camera % self.patterns.len();
+        self.taken.fetch_add(1, Ordering::Relaxed);
+        let reused = self.free[c].lock().ok().and_then(|mut f| f.pop());
+        reused.unwrap_or_else(|| {
+            self.copies.fetch_add(1, Ordering::Relaxed);
+            self.patterns[c].clone()
+        })
+    }
+
+    fn give(&self, frame: Frame) {
+        let Payload::Bytes(b) = frame.payload else {
+            return;
+        };
+        let Some(&c) = self.camera_index.get(&frame.camera_id) else {
+            return;
+        };
+        // Only untouched buffers go back (a damaged frame would be truncated).
+        if b.len() == self.patterns[c].len() && !frame.flags.is_bad() {
+            if let Ok(mut f) = self.free[c].lock() {
+                if f.len() < POOL_MAX_PER_CAMERA {
+                    f.push(b);
+                }
+            }
+        }
+    }
+
+    fn counts(&self) -> (u64, u64) {
+        (
+            self.taken.load(Ordering::Relaxed),
+            self.copies.load(Ordering::Relaxed),
+        )
+    }
+}
+
+struct PooledSource(Arc<FramePool>);
+
+impl FrameSource for PooledSource {
     fn supports(&self, f: PixelFormat) -> bool {
         f == PixelFormat::Grey8
     }
     fn render(&mut self, req: &RenderRequest<'_>) -> Payload {
-        Payload::Bytes(self.frames[req.camera_index % self.frames.len()].clone())
+        Payload::Bytes(self.0.take(req.camera_index))
     }
 }
 
@@ -79,15 +170,6 @@ fn bench_rig(a: &BenchCaptureArgs) -> anyhow::Result<Rig> {
     Ok(Rig::parse(&t, "bench-rig.toml")?)
 }
 
-fn source(a: &BenchCaptureArgs) -> Box<dyn FrameSource> {
-    let n = (a.width * a.height) as usize;
-    Box::new(CachedSource {
-        frames: (0..a.cameras)
-            .map(|c| (0..n).map(|i| ((i + c * 17) % 251) as u8).collect())
-            .collect(),
-    })
-}
-
 /// Process user + system CPU time, seconds.
 fn cpu_secs() -> f64 {
     let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
@@ -97,52 +179,89 @@ fn cpu_secs() -> f64 {
     tv(ru.ru_utime) + tv(ru.ru_stime)
 }
 
-/// Peak resident set size, bytes (VmHWM).
-fn peak_rss_bytes() -> Option<u64> {
+/// A `/proc/self/status` field in bytes (`VmRSS`, `VmHWM`).
+fn proc_status_bytes(field: &str) -> Option<u64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let line = s.lines().find(|l| l.starts_with(field))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb * 1024)
+}
+
+/// Resets VmHWM to the current RSS (Linux `clear_refs` value 5).
+fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
+fn mb(b: Option<u64>) -> String {
+    b.map_or("-".into(), |b| format!("{:.0} MB", b as f64 / 1e6))
 }
 
 fn ms(ns: Option<i64>) -> String {
     ns.map_or("-".into(), |v| format!("{:.2} ms", v as f64 * 1e-6))
 }
 
-fn drop_diff(a: &PipelineStatus, b: &PipelineStatus) -> String {
+fn drop_diff(a: &PipelineStatus, b: &PipelineStatus) -> (u64, String) {
     let mut parts = Vec::new();
+    let mut total = 0;
     for (k, v) in &b.frames_dropped {
         let d = v - a.frames_dropped.get(k).copied().unwrap_or(0);
         if d > 0 {
+            total += d;
             parts.push(format!("{k}={d}"));
         }
     }
-    if parts.is_empty() {
+    let text = if parts.is_empty() {
         "none".into()
     } else {
         parts.join(" ")
-    }
+    };
+    (total, text)
 }
 
-pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
-    let rig = bench_rig(&a)?;
-    let frame_bytes = (a.width * a.height) as f64;
-    println!(
-        "bench capture: {} cameras {}x{} GREY8 @ {} fps ({:.0} MB/s offered), storage {}",
-        a.cameras,
-        a.width,
-        a.height,
-        a.fps,
-        frame_bytes * a.cameras as f64 * a.fps / 1e6,
-        a.storage.display()
-    );
-    std::fs::create_dir_all(&a.storage)?;
+fn dropped(a: &PipelineStatus, b: &PipelineStatus, reason: &str) -> u64 {
+    b.frames_dropped.get(reason).copied().unwrap_or(0)
+        - a.frames_dropped.get(reason).copied().unwrap_or(0)
+}
 
-    // Phase 1: real time, recording raw.
-    let cfg = PipelineConfig::new(&rig, a.storage.clone());
-    let p = Pipeline::start(rig.clone(), open_rig(&rig, Some(source(&a)))?, cfg)?;
-    std::thread::sleep(Duration::from_secs(1)); // let clocks and queues settle
-    let id = format!("bench-{}", std::process::id());
+fn start_pipeline(
+    a: &BenchCaptureArgs,
+    rig: &Rig,
+    pool: &Arc<FramePool>,
+    sink: RecordSink,
+    speed: f64,
+) -> anyhow::Result<Pipeline> {
+    let mut cfg = PipelineConfig::new(rig, a.storage.clone());
+    cfg.sink = sink;
+    cfg.speed = speed;
+    let p2 = pool.clone();
+    cfg.recycle = Some(FrameRecycler(Arc::new(move |f| p2.give(f))));
+    let source = Box::new(PooledSource(pool.clone()));
+    Pipeline::start(rig.clone(), open_rig(rig, Some(source))?, cfg)
+}
+
+/// What one real-time phase measured.
+struct Phase {
+    wall_s: f64,
+    s0: PipelineStatus,
+    s1: PipelineStatus,
+    cpu_s: f64,
+    /// Stop (queue drain + final flush), seconds.
+    stop_s: f64,
+    bytes: u64,
+    framesets_written: u64,
+    session_dir: PathBuf,
+}
+
+fn real_time_phase(
+    a: &BenchCaptureArgs,
+    rig: &Rig,
+    pool: &Arc<FramePool>,
+    sink: RecordSink,
+    name: &str,
+) -> anyhow::Result<Phase> {
+    let p = start_pipeline(a, rig, pool, sink, 1.0)?;
+    std::thread::sleep(Duration::from_secs(1)); // clocks, queues and the pool settle
+    let id = format!("bench-{}-{name}", std::process::id());
     p.start_recording(&SessionOptions {
         id: Some(id.clone()),
         encoding: ImageEncoding::Raw,
@@ -150,23 +269,39 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
     })?;
     let (s0, c0, t0) = (p.status(), cpu_secs(), Instant::now());
     std::thread::sleep(Duration::from_secs_f64(a.seconds));
-    let (s1, c1, wall) = (p.status(), cpu_secs(), t0.elapsed().as_secs_f64());
-    let rec = s1.recording.clone();
+    let (s1, c1, wall_s) = (p.status(), cpu_secs(), t0.elapsed().as_secs_f64());
+    let t_stop = Instant::now();
     let summary = p.stop_recording()?;
+    let stop_s = t_stop.elapsed().as_secs_f64();
+    let rec = s1.recording.clone();
     p.shutdown();
+    Ok(Phase {
+        wall_s,
+        cpu_s: c1 - c0,
+        stop_s,
+        bytes: rec.as_ref().map_or(0, |r| r.bytes_written),
+        framesets_written: match sink {
+            RecordSink::Disk => summary.framesets_written,
+            RecordSink::Null => rec.map_or(0, |r| r.framesets_written),
+        },
+        session_dir: a.storage.join(&id),
+        s0,
+        s1,
+    })
+}
+
+fn print_capture_figures(a: &BenchCaptureArgs, ph: &Phase) {
+    let (s0, s1) = (&ph.s0, &ph.s1);
     let sets = (s1.framesets_complete - s0.framesets_complete) as f64;
     let incomplete = s1.framesets_incomplete - s0.framesets_incomplete;
     let frames = (s1.frames_total - s0.frames_total) as f64;
-    let bytes = rec.map_or(0, |r| r.bytes_written);
-    let rec_mb_s = bytes as f64 / wall / 1e6;
-    println!("phase 1: {wall:.1} s real time, recording raw");
     println!(
-        "  framesets/s complete {:.2} (target {}), incomplete {incomplete}, frames/s {:.1}",
-        sets / wall,
+        "  framesets/s complete {:.2} (trigger rate {}), incomplete {incomplete}, frames/s {:.1}",
+        sets / ph.wall_s,
         a.fps,
-        frames / wall
+        frames / ph.wall_s
     );
-    println!("  drops: {}", drop_diff(&s0, &s1));
+    println!("  drops: {}", drop_diff(s0, s1).1);
     println!(
         "  trigger -> frameset complete latency p50 {} p99 {}",
         ms(s1.latency_p50_ns),
@@ -174,95 +309,307 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
     );
     println!(
         "  CPU: process {:.0}% of one core, {:.1}% per camera",
-        (c1 - c0) / wall * 100.0,
-        (c1 - c0) / wall * 100.0 / a.cameras as f64
+        ph.cpu_s / ph.wall_s * 100.0,
+        ph.cpu_s / ph.wall_s * 100.0 / a.cameras as f64
     );
-    println!(
-        "  recording: {} framesets, {:.1} MB written, {rec_mb_s:.1} MB/s",
-        summary.framesets_written,
-        bytes as f64 / 1e6
-    );
-    let session_dir = a.storage.join(&id);
-    let _ = std::fs::remove_dir_all(&session_dir);
+}
 
-    // dd of the same size, same directory, flushed like our periodic syncs.
-    if bytes > 0 {
+/// Runs `dd` writing `count` blocks of `bs` bytes to `path` with `flags`; MB/s.
+fn dd(path: &Path, bs: u64, count: u64, flags: &str) -> anyhow::Result<f64> {
+    let t = Instant::now();
+    let st = Command::new("dd")
+        .arg("if=/dev/zero")
+        .arg(format!("of={}", path.display()))
+        .arg(format!("bs={bs}"))
+        .arg(format!("count={count}"))
+        .arg(flags)
+        .stderr(Stdio::null())
+        .status()
+        .context("running dd")?;
+    let secs = t.elapsed().as_secs_f64();
+    let _ = std::fs::remove_file(path);
+    anyhow::ensure!(st.success(), "dd {flags} failed: {st}");
+    Ok((bs * count) as f64 / secs / 1e6)
+}
+
+/// The session writer alone storing `framesets` raw framesets as fast as it can, from the
+/// first write to the final flush; MB/s.
+fn recorder_max(rig: &Rig, pool: &FramePool, root: &Path, framesets: u64) -> anyhow::Result<f64> {
+    let id = format!("bench-{}-max", std::process::id());
+    let opts = SessionOptions {
+        id: Some(id.clone()),
+        encoding: ImageEncoding::Raw,
+        ..Default::default()
+    };
+    let mut writer = SessionWriter::create(root, rig, &opts)?;
+    let spec0 = &rig.cameras[0].settings;
+    // The frames are built before the clock starts: this times storage, not the pool.
+    let mut sets: Vec<Frameset<Frame>> = (0..framesets)
+        .map(|k| Frameset {
+            index: k,
+            trigger_seq: Some(k),
+            ref_ns: k as i64,
+            members: (0..rig.cameras.len())
+                .map(|c| {
+                    let timing = FrameTiming {
+                        sequence: k,
+                        trigger_seq: Some(k),
+                        device_ns: k as i64,
+                        host_mono_ns: k as i64,
+                        bad: false,
+                        restarted: false,
+                    };
+                    Some(Member {
+                        time_ns: k as i64,
+                        from_device_clock: false,
+                        timing,
+                        item: Frame {
+                            camera_id: rig.cameras[c].id.clone(),
+                            sequence: k,
+                            trigger_seq: Some(k),
+                            device_ns: k as i64,
+                            host_mono_ns: k as i64,
+                            realtime_ns: k as i64,
+                            exposure_us: spec0.exposure_us,
+                            gain_db: 0.0,
+                            flags: FrameFlags::TS_MID_EXPOSURE,
+                            pixel_format: PixelFormat::Grey8,
+                            width: spec0.width,
+                            height: spec0.height,
+                            payload: Payload::Bytes(pool.take(c)),
+                        },
+                    })
+                })
+                .collect(),
+            skew_ns: 0,
+            closed_by: CloseReason::Complete,
+        })
+        .collect();
+    let t = Instant::now();
+    for set in &sets {
+        writer.write_frameset(set)?;
+    }
+    let bytes = writer.manifest().counts.bytes_written;
+    writer.finish("benchmark")?;
+    let secs = t.elapsed().as_secs_f64();
+    for set in sets.drain(..) {
+        for m in set.members.into_iter().flatten() {
+            pool.give(m.item);
+        }
+    }
+    let _ = std::fs::remove_dir_all(root.join(&id));
+    Ok(bytes as f64 / secs / 1e6)
+}
+
+pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
+    let rig = bench_rig(&a)?;
+    let frame_bytes = u64::from(a.width) * u64::from(a.height);
+    let offered_mb_s = frame_bytes as f64 * a.cameras as f64 * a.fps / 1e6;
+    println!(
+        "bench capture: {} cameras {}x{} GREY8 @ {} fps = {offered_mb_s:.0} MB/s offered, storage {}",
+        a.cameras,
+        a.width,
+        a.height,
+        a.fps,
+        a.storage.display()
+    );
+    std::fs::create_dir_all(&a.storage)?;
+    let pool = Arc::new(FramePool::new(&rig, a.width, a.height));
+
+    // Phase 1: the capture path without storage.
+    let ph = real_time_phase(&a, &rig, &pool, RecordSink::Null, "null")?;
+    println!(
+        "phase 1: capture path, null sink, {:.1} s real time",
+        ph.wall_s
+    );
+    print_capture_figures(&a, &ph);
+    println!(
+        "  writer (null sink): {:.2} framesets/s taken off its queue",
+        ph.framesets_written as f64 / ph.wall_s
+    );
+    let _ = std::fs::remove_dir_all(&ph.session_dir);
+    let (taken, copies) = pool.counts();
+    println!("  frame pool: {taken} frames handed out, {copies} buffers filled by copying (warm-up and refills)");
+
+    // Phase 2: recorder vs dd, the same bytes the same way.
+    let mut dd_mb_s = None;
+    if a.compare_mb > 0.0 && a.repeats > 0 {
+        let set_bytes = frame_bytes * a.cameras as u64;
+        let framesets = ((a.compare_mb * 1e6) / set_bytes as f64).ceil().max(1.0) as u64;
+        let blocks = framesets * a.cameras as u64;
+        println!(
+            "phase 2: recorder vs dd, {framesets} framesets = {:.0} MB per run, buffered writes flushed to disk at the end",
+            (framesets * set_bytes) as f64 / 1e6
+        );
         let dd_path = a.storage.join("dd.bin");
-        let bs = 4 << 20;
-        let count = bytes.div_ceil(bs);
-        let t = Instant::now();
-        let st = Command::new("dd")
-            .arg("if=/dev/zero")
-            .arg(format!("of={}", dd_path.display()))
-            .arg(format!("bs={bs}"))
-            .arg(format!("count={count}"))
-            .arg("conv=fdatasync")
-            .stderr(std::process::Stdio::null())
-            .status();
-        let dd_s = t.elapsed().as_secs_f64();
-        let _ = std::fs::remove_file(&dd_path);
-        match st {
-            Ok(s) if s.success() => {
-                let dd_mb_s = (count * bs) as f64 / dd_s / 1e6;
-                println!(
-                    "  dd same size: {:.1} MB in {dd_s:.2} s = {dd_mb_s:.1} MB/s; recorder/dd = {:.2}",
-                    (count * bs) as f64 / 1e6,
-                    rec_mb_s / dd_mb_s
-                );
-            }
-            _ => println!("  dd: could not run"),
+        let (mut rec_sum, mut dd_sum) = (0.0, 0.0);
+        for r in 0..a.repeats {
+            let rec = recorder_max(&rig, &pool, &a.storage, framesets)?;
+            let d = dd(&dd_path, frame_bytes, blocks, "conv=fdatasync")?;
+            println!(
+                "  run {}: recorder {rec:.0} MB/s, dd bs={frame_bytes} conv=fdatasync {d:.0} MB/s, recorder/dd {:.2}",
+                r + 1,
+                rec / d
+            );
+            rec_sum += rec;
+            dd_sum += d;
         }
+        let n = a.repeats as f64;
+        println!(
+            "  mean: recorder {:.0} MB/s, dd {:.0} MB/s, recorder/dd {:.2}",
+            rec_sum / n,
+            dd_sum / n,
+            rec_sum / dd_sum
+        );
+        let direct_bs = 4u64 << 20;
+        let direct = dd(
+            &dd_path,
+            direct_bs,
+            (framesets * set_bytes).div_ceil(direct_bs),
+            "oflag=direct",
+        )?;
+        println!(
+            "  for reference, dd bs=4M oflag=direct (no page cache): {direct:.0} MB/s"
+        );
+        dd_mb_s = Some(dd_sum / n);
     }
 
-    // Phase 2: virtual run for peak memory.
-    if a.virtual_minutes > 0.0 {
-        let mut cfg = PipelineConfig::new(&rig, a.storage.clone());
-        cfg.speed = a.virtual_speed;
-        let p = Pipeline::start(rig.clone(), open_rig(&rig, Some(source(&a)))?, cfg)?;
-        let s0 = p.status();
-        let t = Instant::now();
-        let target_ns = (a.virtual_minutes * 60e9) as i64;
-        let mut peak_queue = 0;
-        loop {
-            std::thread::sleep(Duration::from_millis(200));
-            let s = p.status();
-            peak_queue = peak_queue.max(s.frame_queue_depth);
-            if s.clock_ns - s0.clock_ns >= target_ns {
-                break;
-            }
+    // Phase 3: recording at the offered rate.
+    let ph = real_time_phase(&a, &rig, &pool, RecordSink::Disk, "disk")?;
+    let durable_mb_s = ph.bytes as f64 / (ph.wall_s + ph.stop_s) / 1e6;
+    println!(
+        "phase 3: recording raw at the offered rate, {:.1} s real time",
+        ph.wall_s
+    );
+    print_capture_figures(&a, &ph);
+    let writer_drops = dropped(&ph.s0, &ph.s1, "writer_queue_full");
+    let (all_drops, _) = drop_diff(&ph.s0, &ph.s1);
+    println!(
+        "  recording: {} framesets ({:.2}/s), {:.0} MB, {durable_mb_s:.0} MB/s to stable storage \
+         (stop + final flush {:.1} s included)",
+        ph.framesets_written,
+        ph.framesets_written as f64 / ph.wall_s,
+        ph.bytes as f64 / 1e6,
+        ph.stop_s
+    );
+    println!(
+        "  backpressure: {writer_drops} frames dropped at the full writer queue, {} elsewhere",
+        all_drops - writer_drops
+    );
+    if let Some(d) = dd_mb_s {
+        if offered_mb_s > d {
+            println!(
+                "  the offered {offered_mb_s:.0} MB/s exceeds this disk ({d:.0} MB/s by dd above): 30 \
+                 framesets/s cannot all be stored here; the recorder kept {:.0}% of them and \
+                 sustained {:.2} of dd",
+                ph.framesets_written as f64 / (ph.wall_s * a.fps) * 100.0,
+                durable_mb_s / d
+            );
         }
-        let s1 = p.status();
-        p.shutdown();
-        println!(
-            "phase 2: {:.1} virtual minutes in {:.1} s real ({:.1}x)",
-            (s1.clock_ns - s0.clock_ns) as f64 / 60e9,
-            t.elapsed().as_secs_f64(),
-            (s1.clock_ns - s0.clock_ns) as f64 * 1e-9 / t.elapsed().as_secs_f64()
-        );
-        println!(
-            "  framesets complete {} incomplete {}, drops: {}, peak frame queue {peak_queue}",
-            s1.framesets_complete - s0.framesets_complete,
-            s1.framesets_incomplete - s0.framesets_incomplete,
-            drop_diff(&s0, &s1)
-        );
     }
-    match peak_rss_bytes() {
-        Some(b) => println!(
-            "peak resident memory (VmHWM, whole run): {:.0} MB",
-            b as f64 / 1e6
-        ),
-        None => println!("peak resident memory: unavailable"),
+    let _ = std::fs::remove_dir_all(&ph.session_dir);
+
+    // Phase 4: virtual run, resident memory per virtual minute.
+    if a.virtual_minutes > 0.0 {
+        virtual_run(&a, &rig, &pool)?;
     }
     println!(
-        "reproduce: parallax bench capture --cameras {} --width {} --height {} --fps {} --seconds {} --virtual-minutes {} --virtual-speed {} --storage {}",
+        "reproduce: parallax bench capture --cameras {} --width {} --height {} --fps {} --seconds {} --compare-mb {} --repeats {} --virtual-minutes {} --virtual-speed {} --storage {}",
         a.cameras,
         a.width,
         a.height,
         a.fps,
         a.seconds,
+        a.compare_mb,
+        a.repeats,
         a.virtual_minutes,
         a.virtual_speed,
         a.storage.display()
     );
+    Ok(())
+}
+
+fn virtual_run(a: &BenchCaptureArgs, rig: &Rig, pool: &Arc<FramePool>) -> anyhow::Result<()> {
+    let reset = reset_peak_rss();
+    let p = start_pipeline(a, rig, pool, RecordSink::Null, a.virtual_speed)?;
+    let id = format!("bench-{}-virtual", std::process::id());
+    p.start_recording(&SessionOptions {
+        id: Some(id.clone()),
+        encoding: ImageEncoding::Raw,
+        ..Default::default()
+    })?;
+    let s0 = p.status();
+    let t = Instant::now();
+    let target_ns = (a.virtual_minutes * 60e9) as i64;
+    let (mut peak_frame_q, mut peak_writer_q) = (0, 0);
+    let mut samples: Vec<(f64, f64, Option<u64>)> = Vec::new();
+    let mut next_minute = 1i64;
+    println!(
+        "phase 4: virtual run, {} minutes at {}x, recording to the null sink",
+        a.virtual_minutes, a.virtual_speed
+    );
+    println!("  virtual min   real s   RSS        complete framesets");
+    loop {
+        std::thread::sleep(Duration::from_millis(100));
+        let s = p.status();
+        peak_frame_q = peak_frame_q.max(s.frame_queue_depth);
+        peak_writer_q = peak_writer_q.max(s.writer_queue_depth);
+        let elapsed = s.clock_ns - s0.clock_ns;
+        if elapsed >= next_minute * 60_000_000_000 || elapsed >= target_ns {
+            let rss = proc_status_bytes("VmRSS:");
+            let vmin = elapsed as f64 / 60e9;
+            println!(
+                "  {vmin:>11.2}   {:>6.1}   {:>9}  {}",
+                t.elapsed().as_secs_f64(),
+                mb(rss),
+                s.framesets_complete - s0.framesets_complete
+            );
+            samples.push((vmin, t.elapsed().as_secs_f64(), rss));
+            next_minute = elapsed / 60_000_000_000 + 1;
+        }
+        if elapsed >= target_ns {
+            break;
+        }
+    }
+    let s1 = p.status();
+    let _ = p.stop_recording();
+    p.shutdown();
+    let _ = std::fs::remove_dir_all(a.storage.join(&id));
+    let virt_s = (s1.clock_ns - s0.clock_ns) as f64 * 1e-9;
+    let real_s = t.elapsed().as_secs_f64();
+    println!(
+        "  {:.1} virtual minutes in {real_s:.1} s real ({:.1}x)",
+        virt_s / 60.0,
+        virt_s / real_s
+    );
+    println!(
+        "  framesets complete {} incomplete {}, drops: {}, peak frame queue {peak_frame_q}, peak writer queue {peak_writer_q}",
+        s1.framesets_complete - s0.framesets_complete,
+        s1.framesets_incomplete - s0.framesets_incomplete,
+        drop_diff(&s0, &s1).1
+    );
+    let rss: Vec<u64> = samples.iter().filter_map(|s| s.2).collect();
+    if let (Some(first), Some(min), Some(max)) =
+        (rss.first(), rss.iter().min(), rss.iter().max())
+    {
+        println!(
+            "  RSS over the run: first sample {}, min {}, max {}, spread {:.1}% of the first",
+            mb(Some(*first)),
+            mb(Some(*min)),
+            mb(Some(*max)),
+            (max - min) as f64 / *first as f64 * 100.0
+        );
+    }
+    println!(
+        "  peak resident memory (VmHWM{}): {}",
+        if reset {
+            ", reset before this phase"
+        } else {
+            ", whole process: reset refused"
+        },
+        mb(proc_status_bytes("VmHWM:"))
+    );
+    let (taken, copies) = pool.counts();
+    println!("  frame pool over the whole bench: {taken} frames handed out, {copies} buffers filled by copying");
     Ok(())
 }

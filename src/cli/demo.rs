@@ -8,8 +8,9 @@
 //!    file's priors, lens-model selection, uncertainty, exports;
 //! 3. `rectify` — held-out views (a second dance, another seed) through the common
 //!    rectification, with the residual vertical disparity of corresponding corners;
-//! 4. `sim scene` + `recon --remove` — the textured room seen by the moving array, a radiance
-//!    field trained on it with the flagged object removed, scored against the object-free truth.
+//! 4. `sim scene --via-capture` + `recon --remove` — the textured room seen by the moving array,
+//!    recorded through the capture path like the dance, a radiance field trained on it with the
+//!    flagged object removed, scored against the object-free truth.
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser};
@@ -37,8 +38,8 @@ pub struct DemoArgs {
     /// Image width of the reconstruction views, px.
     #[arg(long, default_value_t = 64)]
     pub recon_width: u32,
-    /// Write the calibration session directly from the simulator instead of recording it
-    /// through the capture path (sim backend → framesets → recorder).
+    /// Write the calibration session and the scene directly from the simulator instead of
+    /// recording them through the capture path (sim backend → framesets → recorder).
     #[arg(long)]
     pub direct: bool,
     /// Training steps of the radiance field.
@@ -153,19 +154,22 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
             &s(&rectified),
         ]))?,
     ));
-    times.push((
-        "simulate scene",
-        step(&argv(&[
-            "sim",
-            "scene",
-            "--rig",
-            &rig,
-            "--out",
-            &s(&scene),
-            "--width",
-            &a.recon_width.to_string(),
-        ]))?,
-    ));
+    let recon_width = a.recon_width.to_string();
+    let scene_dir = s(&scene);
+    let mut scene_argv = vec![
+        "sim",
+        "scene",
+        "--rig",
+        &rig,
+        "--out",
+        &scene_dir,
+        "--width",
+        &recon_width,
+    ];
+    if !a.direct {
+        scene_argv.push("--via-capture");
+    }
+    times.push(("simulate + record scene", step(&argv(&scene_argv))?));
     times.push((
         "reconstruct + remove object",
         step(&argv(&[

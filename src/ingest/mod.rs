@@ -49,7 +49,8 @@ use glam::{DQuat, DVec3};
 use parallax_core::image::{ImageF32, ImageU16, ImageU8};
 use thiserror::Error;
 
-pub use out::{CONFIDENCE_CAMERA, DEPTH_CAMERA, FRAMES_HEADER, POSES_HEADER, RGB_CAMERA};
+pub use crate::record::rows::FRAMES_HEADER;
+pub use out::{CONFIDENCE_CAMERA, DEPTH_CAMERA, POSES_HEADER, RGB_CAMERA};
 
 /// Phone-app layouts `parallax ingest` reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -234,7 +235,6 @@ pub fn ingest(format: Format, input: &Path, out: &Path) -> Result<IngestReport, 
         Format::Stray => Box::new(stray::StraySource::open(input)?),
     };
     let header = src.header().clone();
-    let mut session = out::SessionOut::create(out)?;
     let mut report = IngestReport {
         format,
         frames_in_source: header.frames,
@@ -247,11 +247,21 @@ pub fn ingest(format: Format, input: &Path, out: &Path) -> Result<IngestReport, 
         confidence: false,
         warnings: header.warnings.clone(),
     };
+    // Frame 0 is read first: it says which streams (confidence) and sizes the session has.
+    let mut first = (header.frames > 0).then(|| {
+        src.frame(0)
+            .and_then(|f| check_frame(&header, &report, 0, f))
+    });
+    let first_ok = first.as_ref().and_then(|r| r.as_ref().ok());
+    let mut session = out::SessionOut::create(out, &header, first_ok)?;
     let mut failure: Option<IngestError> = None;
     for i in 0..header.frames {
-        let frame = src
-            .frame(i)
-            .and_then(|f| check_frame(&header, &report, i, f));
+        let frame = match first.take() {
+            Some(f) => f,
+            None => src
+                .frame(i)
+                .and_then(|f| check_frame(&header, &report, i, f)),
+        };
         match frame {
             Ok(f) => {
                 if i == 0 {
@@ -267,7 +277,7 @@ pub fn ingest(format: Format, input: &Path, out: &Path) -> Result<IngestReport, 
                         _ => None,
                     };
                 }
-                if let Err(e) = session.write_frame(i as u64, &f) {
+                if let Err(e) = session.write_frame(i as u64, f) {
                     failure = Some(e);
                     break;
                 }

@@ -1,19 +1,24 @@
-//! Writes an ingested capture as a session folder (layout in [`super`]'s docs). Frame files are
-//! written before their `frames.csv` rows, so an interrupted ingest leaves rows that all point at
-//! complete files; `manifest.json`, `ingest.json` and `intrinsics.json` are replaced atomically
-//! (temporary file, fsync, rename).
+//! Writes an ingested capture as a session folder (layout in [`super`]'s docs) through the
+//! recorder's [`SessionWriter`]: frame files before their `frames.csv` rows, the manifest
+//! replaced atomically, so an ingested session reads (and `session check`s) like a recording.
+//! Ingest adds `poses.csv`, `intrinsics.json` and `ingest.json` beside it.
 
-use std::fs::{self, File};
+use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use parallax_core::image::{ImageF32, ImageU16, ImageU8};
+use parallax_core::{Frame, FrameFlags, Payload, PixelFormat};
 use serde::Serialize;
 
-use super::{Depth, FrameData, Header, IngestError, IngestReport, RgbStatus};
+use super::{Depth, FrameData, Format, Header, IngestError, IngestReport, RgbStatus};
+use crate::capture::{CloseReason, FrameTiming, Frameset, Member};
+use crate::record::atomic::write_atomic;
+use crate::record::encode::format_name;
+use crate::record::{
+    ImageEncoding, ManifestCamera, RecordError, SessionKind, SessionLayout, SessionOptions,
+    SessionWriter,
+};
 
-/// `frames.csv` header, the same columns the daemon's recorder writes.
-pub const FRAMES_HEADER: &str = "frameset,camera,seq,trigger_seq,device_ns,host_mono_ns,realtime_ns,exposure_us,gain_db,flags,width,height,pixel_format,file";
 /// `poses.csv` header: `world_from_cam` per frameset (see the module docs for the convention).
 pub const POSES_HEADER: &str = "frameset,device_ns,qw,qx,qy,qz,tx_m,ty_m,tz_m";
 /// Camera ids of the three streams.
@@ -28,15 +33,6 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> IngestError + '_ {
     }
 }
 
-/// Writes `bytes` to `path` via a temporary file, fsync and rename.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), IngestError> {
-    let tmp = path.with_extension("tmp");
-    let mut f = File::create(&tmp).map_err(io_err(&tmp))?;
-    f.write_all(bytes).map_err(io_err(&tmp))?;
-    f.sync_all().map_err(io_err(&tmp))?;
-    fs::rename(&tmp, path).map_err(io_err(path))
-}
-
 fn json_bytes(value: &impl Serialize, path: &Path) -> Result<Vec<u8>, IngestError> {
     serde_json::to_vec_pretty(value).map_err(|e| IngestError::Invalid {
         path: path.display().to_string(),
@@ -44,294 +40,228 @@ fn json_bytes(value: &impl Serialize, path: &Path) -> Result<Vec<u8>, IngestErro
     })
 }
 
-fn png_bytes(
-    width: u32,
-    height: u32,
-    color: png::ColorType,
-    depth: png::BitDepth,
-    data: &[u8],
-    path: &Path,
-) -> Result<Vec<u8>, IngestError> {
-    let mut out = Vec::new();
-    let fail = |e: png::EncodingError| IngestError::Invalid {
-        path: path.display().to_string(),
-        what: format!("PNG encode: {e}"),
-    };
-    {
-        let mut enc = png::Encoder::new(&mut out, width, height);
-        enc.set_color(color);
-        enc.set_depth(depth);
-        let mut w = enc.write_header().map_err(fail)?;
-        w.write_image_data(data).map_err(fail)?;
+/// A recorder error in ingest's terms; `dir` names the session where the recorder does not.
+fn record_err(dir: &Path, e: RecordError) -> IngestError {
+    match e {
+        RecordError::Io { path, source } => IngestError::Io { path, source },
+        RecordError::DiskFull { path } => IngestError::Invalid {
+            path,
+            what: "disk full".into(),
+        },
+        RecordError::Format { path, what } => IngestError::Invalid { path, what },
+        RecordError::Invalid(what) => IngestError::Invalid {
+            path: dir.display().to_string(),
+            what,
+        },
     }
-    Ok(out)
 }
 
-/// What was written for one stream, for the manifest.
-#[derive(Clone, Debug, Default)]
-struct StreamInfo {
-    width: u32,
-    height: u32,
-    pixel_format: &'static str,
-    frames: u64,
+/// The stream a source's depth comes in.
+fn depth_format(format: Format) -> PixelFormat {
+    match format {
+        Format::Record3d | Format::R3d => PixelFormat::DepthF32M,
+        Format::Stray => PixelFormat::Depth16Mm,
+    }
+}
+
+/// The session's cameras: RGB when the source has it, depth always, confidence when frame 0
+/// has it. Sizes from frame 0 where it was read, else from the header.
+fn layout(header: &Header, first: Option<&FrameData>) -> SessionLayout {
+    let cam = |id: &str, (width, height): (u32, u32), f: PixelFormat| ManifestCamera {
+        id: id.to_string(),
+        serial: None,
+        width,
+        height,
+        pixel_format: format_name(f).to_string(),
+    };
+    let mut cameras = Vec::new();
+    if header.rgb == RgbStatus::Ingested {
+        let size = first
+            .and_then(|f| f.rgb.as_ref().map(|i| (i.width, i.height)))
+            .or(header.rgb_size)
+            .unwrap_or((0, 0));
+        cameras.push(cam(RGB_CAMERA, size, PixelFormat::Rgb8));
+    }
+    let depth_size = first
+        .map(|f| f.depth.size())
+        .or(header.depth_size)
+        .unwrap_or((0, 0));
+    cameras.push(cam(DEPTH_CAMERA, depth_size, depth_format(header.format)));
+    if let Some(c) = first.and_then(|f| f.confidence.as_ref()) {
+        cameras.push(cam(
+            CONFIDENCE_CAMERA,
+            (c.width, c.height),
+            PixelFormat::Grey8,
+        ));
+    }
+    SessionLayout {
+        rig_id: format!("phone-ingest-{}", header.format.name()),
+        rig_toml: None,
+        cameras,
+    }
 }
 
 /// An open output session.
 pub struct SessionOut {
     dir: PathBuf,
-    frames_csv: File,
+    writer: SessionWriter,
+    /// Camera ids in frameset member order.
+    cameras: Vec<String>,
     poses_csv: File,
-    rgb: StreamInfo,
-    depth: StreamInfo,
-    confidence: StreamInfo,
-    bytes_written: u64,
-    started_realtime_ns: i64,
-}
-
-fn now_realtime_ns() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX))
-        .unwrap_or(0)
 }
 
 impl SessionOut {
-    /// Creates the session folder; refuses one that exists and is not empty.
-    pub fn create(dir: &Path) -> Result<SessionOut, IngestError> {
-        if dir.exists() {
-            let mut entries = fs::read_dir(dir).map_err(io_err(dir))?;
+    /// Creates the session folder for `header`'s streams (`first`: frame 0, when it could be
+    /// read); refuses a folder that exists and is not empty.
+    pub fn create(
+        dir: &Path,
+        header: &Header,
+        first: Option<&FrameData>,
+    ) -> Result<SessionOut, IngestError> {
+        if let Ok(mut entries) = std::fs::read_dir(dir) {
             if entries.next().is_some() {
                 return Err(IngestError::OutputExists {
                     path: dir.display().to_string(),
                 });
             }
         }
-        for cam in [RGB_CAMERA, DEPTH_CAMERA, CONFIDENCE_CAMERA] {
-            let d = dir.join("cams").join(cam);
-            fs::create_dir_all(&d).map_err(io_err(&d))?;
-        }
-        let fp = dir.join("frames.csv");
-        let mut frames_csv = File::create(&fp).map_err(io_err(&fp))?;
-        writeln!(frames_csv, "{FRAMES_HEADER}").map_err(io_err(&fp))?;
+        let layout = layout(header, first);
+        let opts = SessionOptions {
+            id: None,
+            kind: SessionKind::Scene,
+            calibration_id: None,
+            encoding: ImageEncoding::Png,
+        };
+        let writer =
+            SessionWriter::create_at(dir, &layout, &opts).map_err(|e| record_err(dir, e))?;
         let pp = dir.join("poses.csv");
         let mut poses_csv = File::create(&pp).map_err(io_err(&pp))?;
         writeln!(poses_csv, "{POSES_HEADER}").map_err(io_err(&pp))?;
         Ok(SessionOut {
             dir: dir.to_path_buf(),
-            frames_csv,
+            writer,
+            cameras: layout.cameras.into_iter().map(|c| c.id).collect(),
             poses_csv,
-            rgb: StreamInfo::default(),
-            depth: StreamInfo::default(),
-            confidence: StreamInfo::default(),
-            bytes_written: 0,
-            started_realtime_ns: now_realtime_ns(),
         })
     }
 
-    fn put(&mut self, rel: &str, bytes: &[u8]) -> Result<(), IngestError> {
-        let path = self.dir.join(rel);
-        fs::write(&path, bytes).map_err(io_err(&path))?;
-        self.bytes_written += bytes.len() as u64;
-        Ok(())
-    }
-
-    /// Writes one frameset's files, then its rows.
-    pub fn write_frame(&mut self, frameset: u64, f: &FrameData) -> Result<(), IngestError> {
-        let mut rows = String::new();
-        let row = |rows: &mut String, cam: &str, w: u32, h: u32, fmt: &str, file: &str| {
-            // host_mono_ns carries the phone clock too: there is no host clock in an export.
-            rows.push_str(&format!(
-                "{frameset},{cam},{},,{},{},0,0,0,0,{w},{h},{fmt},{file}\n",
-                f.index, f.device_ns, f.device_ns
-            ));
+    /// Writes one frameset's files, then its rows (through the recorder), then its pose.
+    pub fn write_frame(&mut self, frameset: u64, f: FrameData) -> Result<(), IngestError> {
+        let (index, device_ns, world_from_cam) = (f.index, f.device_ns, f.world_from_cam);
+        let member = |payload: Payload, format: PixelFormat, (width, height): (u32, u32)| {
+            Some(Member {
+                time_ns: device_ns,
+                from_device_clock: true,
+                timing: FrameTiming {
+                    sequence: index,
+                    trigger_seq: None,
+                    device_ns,
+                    host_mono_ns: device_ns,
+                    bad: false,
+                    restarted: false,
+                },
+                item: Frame {
+                    camera_id: String::new(),
+                    sequence: index,
+                    trigger_seq: None,
+                    device_ns,
+                    // There is no host clock in an export: host_mono_ns carries the phone's.
+                    host_mono_ns: device_ns,
+                    realtime_ns: 0,
+                    exposure_us: 0.0,
+                    gain_db: 0.0,
+                    flags: FrameFlags::NONE,
+                    pixel_format: format,
+                    width,
+                    height,
+                    payload,
+                },
+            })
         };
-        if let Some(rgb) = &f.rgb {
-            let rel = format!("cams/{RGB_CAMERA}/{frameset:08}.png");
-            let path = self.dir.join(&rel);
-            let bytes = png_rgb(rgb, &path)?;
-            self.put(&rel, &bytes)?;
-            row(&mut rows, RGB_CAMERA, rgb.width, rgb.height, "RGB8", &rel);
-            self.rgb = StreamInfo {
-                width: rgb.width,
-                height: rgb.height,
-                pixel_format: "RGB8",
-                frames: self.rgb.frames + 1,
-            };
-        }
-        let (dw, dh, fmt, rel) = match &f.depth {
-            Depth::MetresF32(img) => {
-                let rel = format!("cams/{DEPTH_CAMERA}/{frameset:08}.raw");
-                self.put(&rel, &raw_f32(img))?;
-                (img.width, img.height, "DEPTH_F32_M", rel)
+        let mut rgb = f.rgb.map(|i| {
+            let size = (i.width, i.height);
+            member(Payload::U8(i), PixelFormat::Rgb8, size)
+        });
+        let mut depth = Some(match f.depth {
+            Depth::MetresF32(i) => {
+                let size = (i.width, i.height);
+                member(Payload::F32(i), PixelFormat::DepthF32M, size)
             }
-            Depth::MillimetresU16(img) => {
-                let rel = format!("cams/{DEPTH_CAMERA}/{frameset:08}.png");
-                let path = self.dir.join(&rel);
-                let bytes = png_u16(img, &path)?;
-                self.put(&rel, &bytes)?;
-                (img.width, img.height, "DEPTH16_MM", rel)
+            Depth::MillimetresU16(i) => {
+                let size = (i.width, i.height);
+                member(Payload::U16(i), PixelFormat::Depth16Mm, size)
             }
+        });
+        let mut confidence = f.confidence.map(|i| {
+            let size = (i.width, i.height);
+            member(Payload::U8(i), PixelFormat::Grey8, size)
+        });
+        let members = self
+            .cameras
+            .iter()
+            .map(|id| {
+                let slot = match id.as_str() {
+                    RGB_CAMERA => rgb.take(),
+                    DEPTH_CAMERA => depth.take(),
+                    _ => confidence.take(),
+                };
+                slot.flatten().map(|mut m| {
+                    m.item.camera_id = id.clone();
+                    m
+                })
+            })
+            .collect();
+        let set = Frameset {
+            index: frameset,
+            trigger_seq: None,
+            ref_ns: device_ns,
+            members,
+            skew_ns: 0,
+            closed_by: CloseReason::Complete,
         };
-        row(&mut rows, DEPTH_CAMERA, dw, dh, fmt, &rel);
-        self.depth = StreamInfo {
-            width: dw,
-            height: dh,
-            pixel_format: fmt,
-            frames: self.depth.frames + 1,
-        };
-        if let Some(conf) = &f.confidence {
-            let rel = format!("cams/{CONFIDENCE_CAMERA}/{frameset:08}.png");
-            let path = self.dir.join(&rel);
-            let bytes = png_bytes(
-                conf.width,
-                conf.height,
-                png::ColorType::Grayscale,
-                png::BitDepth::Eight,
-                &conf.data,
-                &path,
-            )?;
-            self.put(&rel, &bytes)?;
-            row(
-                &mut rows,
-                CONFIDENCE_CAMERA,
-                conf.width,
-                conf.height,
-                "GREY8",
-                &rel,
-            );
-            self.confidence = StreamInfo {
-                width: conf.width,
-                height: conf.height,
-                pixel_format: "GREY8",
-                frames: self.confidence.frames + 1,
-            };
-        }
-        let fp = self.dir.join("frames.csv");
-        self.frames_csv
-            .write_all(rows.as_bytes())
-            .map_err(io_err(&fp))?;
-        if let Some((q, t)) = f.world_from_cam {
+        self.writer
+            .write_frameset(&set)
+            .map_err(|e| record_err(&self.dir, e))?;
+        if let Some((q, t)) = world_from_cam {
             let pp = self.dir.join("poses.csv");
             writeln!(
                 self.poses_csv,
-                "{frameset},{},{},{},{},{},{},{},{}",
-                f.device_ns, q.w, q.x, q.y, q.z, t.x, t.y, t.z
+                "{frameset},{device_ns},{},{},{},{},{},{},{}",
+                q.w, q.x, q.y, q.z, t.x, t.y, t.z
             )
             .map_err(io_err(&pp))?;
         }
         Ok(())
     }
 
-    /// Flushes the row files and writes `intrinsics.json`, `ingest.json` and `manifest.json`.
-    /// `error` is the message of the failure that stopped the ingest, if one did.
+    /// Flushes `poses.csv`, writes `intrinsics.json` and `ingest.json`, then closes the session
+    /// (manifest `stopped`, or `failed` with `error` — the failure that stopped the ingest).
     pub fn finish(
         mut self,
         header: &Header,
         report: &IngestReport,
         error: Option<String>,
     ) -> Result<(), IngestError> {
-        let fp = self.dir.join("frames.csv");
-        self.frames_csv.sync_all().map_err(io_err(&fp))?;
         let pp = self.dir.join("poses.csv");
         self.poses_csv.flush().map_err(io_err(&pp))?;
         self.poses_csv.sync_all().map_err(io_err(&pp))?;
 
         let intr = self.dir.join("intrinsics.json");
         let bytes = json_bytes(&intrinsics_json(header, report), &intr)?;
-        write_atomic(&intr, &bytes)?;
+        write_atomic(&intr, &bytes).map_err(io_err(&intr))?;
 
         let ing = self.dir.join("ingest.json");
         let bytes = json_bytes(&ingest_json(header, report, error.as_deref()), &ing)?;
-        write_atomic(&ing, &bytes)?;
+        write_atomic(&ing, &bytes).map_err(io_err(&ing))?;
 
-        let man = self.dir.join("manifest.json");
-        let bytes = json_bytes(&self.manifest_json(header, report, error.as_deref()), &man)?;
-        write_atomic(&man, &bytes)?;
-        if let Ok(d) = File::open(&self.dir) {
-            // Makes the renames durable; failure to sync a directory is not worth failing for.
-            let _ = d.sync_all();
+        let dir = self.dir.clone();
+        match error {
+            Some(e) => self.writer.fail(&e),
+            None => self.writer.finish("ingest complete"),
         }
-        Ok(())
+        .map(|_| ())
+        .map_err(|e| record_err(&dir, e))
     }
-
-    /// `manifest.json` in the daemon's `parallax-session/1` shape, so session tools can read an
-    /// ingested capture like a recording.
-    fn manifest_json(
-        &self,
-        header: &Header,
-        report: &IngestReport,
-        error: Option<&str>,
-    ) -> serde_json::Value {
-        let cams: Vec<serde_json::Value> = [
-            (RGB_CAMERA, &self.rgb),
-            (DEPTH_CAMERA, &self.depth),
-            (CONFIDENCE_CAMERA, &self.confidence),
-        ]
-        .iter()
-        .filter(|(_, s)| s.frames > 0)
-        .map(|(id, s)| {
-            serde_json::json!({
-                "id": id, "serial": null, "width": s.width, "height": s.height,
-                "pixel_format": s.pixel_format,
-            })
-        })
-        .collect();
-        let frames = self.rgb.frames + self.depth.frames + self.confidence.frames;
-        let session_id = self
-            .dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        serde_json::json!({
-            "format": "parallax-session/1",
-            "session_id": session_id,
-            "kind": "scene",
-            "rig_id": format!("phone-ingest-{}", header.format.name()),
-            "rig_file": "",
-            "calibration_id": null,
-            "encoding": "png",
-            "started_realtime_ns": self.started_realtime_ns,
-            "stopped_realtime_ns": now_realtime_ns(),
-            "state": if error.is_some() { "failed" } else { "stopped" },
-            "stop_reason": error,
-            "cameras": cams,
-            "counts": {
-                "frames_written": frames,
-                "framesets_written": report.frames_ingested,
-                "framesets_complete": report.frames_ingested,
-                "framesets_incomplete": 0,
-                "bytes_written": self.bytes_written,
-                "frames_dropped": {},
-            },
-        })
-    }
-}
-
-fn png_rgb(img: &ImageU8, path: &Path) -> Result<Vec<u8>, IngestError> {
-    png_bytes(
-        img.width,
-        img.height,
-        png::ColorType::Rgb,
-        png::BitDepth::Eight,
-        &img.data,
-        path,
-    )
-}
-
-fn png_u16(img: &ImageU16, path: &Path) -> Result<Vec<u8>, IngestError> {
-    let bytes: Vec<u8> = img.data.iter().flat_map(|v| v.to_be_bytes()).collect();
-    png_bytes(
-        img.width,
-        img.height,
-        png::ColorType::Grayscale,
-        png::BitDepth::Sixteen,
-        &bytes,
-        path,
-    )
-}
-
-fn raw_f32(img: &ImageF32) -> Vec<u8> {
-    img.data.iter().flat_map(|v| v.to_le_bytes()).collect()
 }
 
 fn intrinsics_json(header: &Header, report: &IngestReport) -> serde_json::Value {

@@ -38,7 +38,7 @@ pub use events::{Event, EventRecord};
 pub use manifest::{Manifest, ManifestCamera, SessionCounts, SessionKind, SessionState};
 pub use reader::SessionReader;
 pub use rows::FrameRow;
-pub use writer::{ImageEncoding, SessionOptions, SessionWriter};
+pub use writer::{ImageEncoding, SessionLayout, SessionOptions, SessionWriter};
 
 /// Recording failures.
 #[derive(Debug, Error)]

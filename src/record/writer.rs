@@ -95,6 +95,42 @@ pub fn utc_stamp(realtime_ns: i64) -> String {
     )
 }
 
+/// What a session holds, whatever produced it: a rig file for the daemon, a phone export for
+/// `parallax ingest`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SessionLayout {
+    pub rig_id: String,
+    /// Rig file text, copied to `rig.toml`; `None` when the source has none (manifest
+    /// `rig_file` is then empty).
+    pub rig_toml: Option<String>,
+    /// One per camera, in frameset member order; ids name the `cams/` directories.
+    pub cameras: Vec<ManifestCamera>,
+}
+
+impl SessionLayout {
+    /// The layout of a recording of `rig`.
+    pub fn from_rig(rig: &Rig) -> SessionLayout {
+        SessionLayout {
+            rig_id: rig.id.clone(),
+            rig_toml: Some(rig.source_toml.clone()),
+            cameras: rig
+                .cameras
+                .iter()
+                .map(|c| ManifestCamera {
+                    id: c.id.clone(),
+                    serial: match &c.device {
+                        parallax_core::capture::DeviceMatch::Serial(s) => Some(s.clone()),
+                        _ => None,
+                    },
+                    width: c.settings.width,
+                    height: c.settings.height,
+                    pixel_format: format_name(c.settings.pixel_format).to_string(),
+                })
+                .collect(),
+        }
+    }
+}
+
 /// An open session being written.
 pub struct SessionWriter {
     dir: PathBuf,
@@ -136,12 +172,8 @@ impl SessionWriter {
                 id
             }
         };
-        if let Some(bad) = rig.cameras.iter().find(|c| !valid_id(&c.id)) {
-            return Err(RecordError::Invalid(format!(
-                "camera id `{}` cannot name a directory",
-                bad.id
-            )));
-        }
+        let layout = SessionLayout::from_rig(rig);
+        check_camera_ids(&layout)?;
         std::fs::create_dir_all(root).map_err(|e| RecordError::io(root, e))?;
         let dir = root.join(&id);
         std::fs::create_dir(&dir).map_err(|e| {
@@ -154,43 +186,78 @@ impl SessionWriter {
                 RecordError::io(&dir, e)
             }
         })?;
-        for cam in &rig.cameras {
+        Self::init(dir, id, started, &layout, opts)
+    }
+
+    /// Creates a session in `dir` itself (which may exist if it is empty), named after its last
+    /// path component; `opts.id` is ignored. For sessions not recorded from a rig (ingest).
+    pub fn create_at(
+        dir: &Path,
+        layout: &SessionLayout,
+        opts: &SessionOptions,
+    ) -> Result<SessionWriter, RecordError> {
+        let started = realtime_now_ns();
+        check_camera_ids(layout)?;
+        let id = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        match std::fs::read_dir(dir) {
+            Ok(mut entries) => {
+                if entries.next().is_some() {
+                    return Err(RecordError::Invalid(format!(
+                        "{}: exists and is not empty",
+                        dir.display()
+                    )));
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                std::fs::create_dir_all(dir).map_err(|e| RecordError::io(dir, e))?
+            }
+            Err(e) => return Err(RecordError::io(dir, e)),
+        }
+        Self::init(dir.to_path_buf(), id, started, layout, opts)
+    }
+
+    /// Fills the new, empty `dir`: camera directories, reserve, rig copy, initial manifest,
+    /// `frames.csv` header, `events.jsonl`.
+    fn init(
+        dir: PathBuf,
+        id: String,
+        started: i64,
+        layout: &SessionLayout,
+        opts: &SessionOptions,
+    ) -> Result<SessionWriter, RecordError> {
+        for cam in &layout.cameras {
             let p = dir.join(CAMS_DIR).join(&cam.id);
             std::fs::create_dir_all(&p).map_err(|e| RecordError::io(&p, e))?;
         }
         let reserve = dir.join(RESERVE_FILE);
         write_atomic(&reserve, &vec![0u8; RESERVE_BYTES])
             .map_err(|e| RecordError::io(&reserve, e))?;
-        let rig_path = dir.join(RIG_FILE);
-        write_atomic(&rig_path, rig.source_toml.as_bytes())
-            .map_err(|e| RecordError::io(&rig_path, e))?;
+        let rig_file = match &layout.rig_toml {
+            Some(text) => {
+                let rig_path = dir.join(RIG_FILE);
+                write_atomic(&rig_path, text.as_bytes())
+                    .map_err(|e| RecordError::io(&rig_path, e))?;
+                RIG_FILE.to_string()
+            }
+            None => String::new(),
+        };
 
         let manifest = Manifest {
             format: MANIFEST_FORMAT.to_string(),
             session_id: id,
             kind: opts.kind,
-            rig_id: rig.id.clone(),
-            rig_file: RIG_FILE.to_string(),
+            rig_id: layout.rig_id.clone(),
+            rig_file,
             calibration_id: opts.calibration_id.clone(),
             encoding: opts.encoding.name().to_string(),
             started_realtime_ns: started,
             stopped_realtime_ns: None,
             state: SessionState::Recording,
             stop_reason: None,
-            cameras: rig
-                .cameras
-                .iter()
-                .map(|c| ManifestCamera {
-                    id: c.id.clone(),
-                    serial: match &c.device {
-                        parallax_core::capture::DeviceMatch::Serial(s) => Some(s.clone()),
-                        _ => None,
-                    },
-                    width: c.settings.width,
-                    height: c.settings.height,
-                    pixel_format: format_name(c.settings.pixel_format).to_string(),
-                })
-                .collect(),
+            cameras: layout.cameras.clone(),
             counts: SessionCounts::default(),
         };
         manifest.store(&dir)?;
@@ -209,7 +276,7 @@ impl SessionWriter {
         let events = open_append(EVENTS_FILE)?;
         sync_dir(&dir).map_err(|e| RecordError::io(&dir, e))?;
         let mut w = SessionWriter {
-            cameras: rig.cameras.iter().map(|c| c.id.clone()).collect(),
+            cameras: layout.cameras.iter().map(|c| c.id.clone()).collect(),
             encoding: opts.encoding,
             csv,
             csv_len: header.len() as u64,
@@ -413,6 +480,21 @@ impl SessionWriter {
         Ok(())
     }
 
+    /// Ends the session as failed (state `failed`, `reason` in `stop_reason`): logs it, syncs,
+    /// writes the final manifest. Everything written so far stays listed and readable.
+    pub fn fail(mut self, reason: &str) -> Result<Manifest, RecordError> {
+        if !self.closed {
+            self.log(Event::Error {
+                camera: None,
+                message: reason.to_string(),
+            })?;
+            // SAFETY: the fd is open for the lifetime of `self.csv`.
+            unsafe { libc::syncfs(self.csv.as_raw_fd()) };
+            self.close(SessionState::Failed, Some(reason.to_string()))?;
+        }
+        Ok(self.manifest.clone())
+    }
+
     /// Stops the session: logs the stop, syncs, writes the final manifest. A session already
     /// closed by a full disk keeps its `disk_full` state.
     pub fn finish(mut self, reason: &str) -> Result<Manifest, RecordError> {
@@ -424,6 +506,17 @@ impl SessionWriter {
             self.close(SessionState::Stopped, None)?;
         }
         Ok(self.manifest.clone())
+    }
+}
+
+/// Camera ids become directory names and CSV fields.
+fn check_camera_ids(layout: &SessionLayout) -> Result<(), RecordError> {
+    match layout.cameras.iter().find(|c| !valid_id(&c.id)) {
+        Some(bad) => Err(RecordError::Invalid(format!(
+            "camera id `{}` cannot name a directory",
+            bad.id
+        ))),
+        None => Ok(()),
     }
 }
 

@@ -199,19 +199,6 @@ impl PulseTracker {
     }
 }
 
-/// Host `CLOCK_MONOTONIC`, ns.
-// `time_t` / `c_long` are i64 here but i32 on 32-bit targets: the casts are for those.
-#[allow(clippy::unnecessary_cast)]
-pub fn host_mono_ns() -> i64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as i64 * 1_000_000_000 + ts.tv_nsec as i64
-}
-
 /// A trigger box speaking the line protocol over `L`.
 pub struct TriggerBox<L: LineIo> {
     line: L,
@@ -294,7 +281,7 @@ impl<L: LineIo> TriggerBox<L> {
                 }
                 Err(e) => return Err(self.io_error(e)),
             };
-            let recv = host_mono_ns();
+            let recv = crate::capture::host_mono_now_ns();
             match parse_line(&line) {
                 Ok(parsed) => {
                     if let BoxLine::Pulse { seq, mcu_time_us } = parsed {
@@ -450,7 +437,7 @@ impl<L: LineIo> TriggerSource for TriggerBox<L> {
         }
         let periodic = matches!(self.rate_hz, Some(r) if r > 0.0);
         if !periodic {
-            let sent_ns = host_mono_ns();
+            let sent_ns = crate::capture::host_mono_now_ns();
             self.send("FIRE")?;
             self.wait_for(REPLY_TIMEOUT, false, |l| match l {
                 BoxLine::Pulse { .. } => Some(Ok(())),
