@@ -117,6 +117,7 @@ pub fn record_sim(
         kind,
         calibration_id: None,
         encoding: ImageEncoding::Png,
+        direct_io: false,
     };
     pipeline.start_recording(&opts)?;
     let written = |p: &Pipeline| -> Result<u64> {

@@ -4,13 +4,14 @@
 //! 1. **Capture path, null sink** (real time, `--seconds`): cameras → grouping → writer queue →
 //!    a writer that discards. Sustained framesets/s, drops by reason, trigger-to-complete
 //!    latency p50/p99, process CPU per camera: what the pipeline sustains without a disk.
-//! 2. **Recorder vs `dd`, like for like**: the session writer stores `--compare-mb` of raw
-//!    framesets as fast as it can, through the page cache, and flushes them to stable storage
-//!    at the end (its own periodic `syncfs` included); `dd conv=fdatasync` writes the same
-//!    bytes in frame-sized blocks through the page cache and flushes at the end. Both times run
-//!    from the first write to data on disk. Alternated `--repeats` times (the disk is shared).
-//!    A `dd oflag=direct` run (page cache bypassed) is printed for what the device takes.
-//! 3. **Recording at the offered rate** (real time, `--seconds`, raw to `--storage`): when the
+//! 2. **Recorder vs `dd`, like for like**, in both I/O modes: the session writer stores
+//!    `--compare-mb` of raw framesets as fast as it can and flushes them to stable storage at the
+//!    end (its own periodic `syncfs` included); `dd` writes the same bytes in frame-sized blocks
+//!    the same way — buffered: through the page cache, `conv=fdatasync`; direct: `O_DIRECT`
+//!    (`oflag=direct conv=fdatasync`). Both times run from the first write to data on disk.
+//!    Alternated `--repeats` times (the disk is shared with other jobs).
+//! 3. **Recording at the offered rate** (real time, `--seconds`, raw to `--storage`, direct I/O
+//!    unless `--buffered`): when the
 //!    offered rate exceeds the disk, the backpressure policy drops whole framesets at the writer
 //!    queue and counts them; triggering and capture must not drop anything.
 //! 4. **Virtual run** (`--virtual-minutes` of rig-clock time at `--virtual-speed` x real time,
@@ -66,6 +67,9 @@ pub struct BenchCaptureArgs {
     /// Virtual run speed, multiples of real time.
     #[arg(long, default_value_t = 10.0)]
     pub virtual_speed: f64,
+    /// Record phase 3 with buffered writes instead of direct I/O.
+    #[arg(long)]
+    pub buffered: bool,
     /// Where the recordings and the dd files go (removed afterwards).
     #[arg(long, default_value = "/tmp/parallax-bench")]
     pub storage: PathBuf,
@@ -257,6 +261,7 @@ fn real_time_phase(
     rig: &Rig,
     pool: &Arc<FramePool>,
     sink: RecordSink,
+    direct_io: bool,
     name: &str,
 ) -> anyhow::Result<Phase> {
     let p = start_pipeline(a, rig, pool, sink, 1.0)?;
@@ -265,6 +270,7 @@ fn real_time_phase(
     p.start_recording(&SessionOptions {
         id: Some(id.clone()),
         encoding: ImageEncoding::Raw,
+        direct_io,
         ..Default::default()
     })?;
     let (s0, c0, t0) = (p.status(), cpu_secs(), Instant::now());
@@ -315,30 +321,37 @@ fn print_capture_figures(a: &BenchCaptureArgs, ph: &Phase) {
 }
 
 /// Runs `dd` writing `count` blocks of `bs` bytes to `path` with `flags`; MB/s.
-fn dd(path: &Path, bs: u64, count: u64, flags: &str) -> anyhow::Result<f64> {
+fn dd(path: &Path, bs: u64, count: u64, flags: &[&str]) -> anyhow::Result<f64> {
     let t = Instant::now();
     let st = Command::new("dd")
         .arg("if=/dev/zero")
         .arg(format!("of={}", path.display()))
         .arg(format!("bs={bs}"))
         .arg(format!("count={count}"))
-        .arg(flags)
+        .args(flags)
         .stderr(Stdio::null())
         .status()
         .context("running dd")?;
     let secs = t.elapsed().as_secs_f64();
     let _ = std::fs::remove_file(path);
-    anyhow::ensure!(st.success(), "dd {flags} failed: {st}");
+    anyhow::ensure!(st.success(), "dd {} failed: {st}", flags.join(" "));
     Ok((bs * count) as f64 / secs / 1e6)
 }
 
 /// The session writer alone storing `framesets` raw framesets as fast as it can, from the
 /// first write to the final flush; MB/s.
-fn recorder_max(rig: &Rig, pool: &FramePool, root: &Path, framesets: u64) -> anyhow::Result<f64> {
+fn recorder_max(
+    rig: &Rig,
+    pool: &FramePool,
+    root: &Path,
+    framesets: u64,
+    direct_io: bool,
+) -> anyhow::Result<f64> {
     let id = format!("bench-{}-max", std::process::id());
     let opts = SessionOptions {
         id: Some(id.clone()),
         encoding: ImageEncoding::Raw,
+        direct_io,
         ..Default::default()
     };
     let mut writer = SessionWriter::create(root, rig, &opts)?;
@@ -417,7 +430,7 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
     let pool = Arc::new(FramePool::new(&rig, a.width, a.height));
 
     // Phase 1: the capture path without storage.
-    let ph = real_time_phase(&a, &rig, &pool, RecordSink::Null, "null")?;
+    let ph = real_time_phase(&a, &rig, &pool, RecordSink::Null, false, "null")?;
     println!(
         "phase 1: capture path, null sink, {:.1} s real time",
         ph.wall_s
@@ -431,54 +444,57 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
     let (taken, copies) = pool.counts();
     println!("  frame pool: {taken} frames handed out, {copies} buffers filled by copying (warm-up and refills)");
 
-    // Phase 2: recorder vs dd, the same bytes the same way.
-    let mut dd_mb_s = None;
+    // Phase 2: recorder vs dd, the same bytes the same way, in both I/O modes.
+    let direct = !a.buffered;
+    let mut dd_same_mode = None;
     if a.compare_mb > 0.0 && a.repeats > 0 {
         let set_bytes = frame_bytes * a.cameras as u64;
         let framesets = ((a.compare_mb * 1e6) / set_bytes as f64).ceil().max(1.0) as u64;
         let blocks = framesets * a.cameras as u64;
         println!(
-            "phase 2: recorder vs dd, {framesets} framesets = {:.0} MB per run, buffered writes flushed to disk at the end",
+            "phase 2: recorder vs dd, {framesets} framesets = {:.0} MB per run, flushed to disk at the end",
             (framesets * set_bytes) as f64 / 1e6
         );
         let dd_path = a.storage.join("dd.bin");
-        let (mut rec_sum, mut dd_sum) = (0.0, 0.0);
+        // (mode, dd flags, recorder sum, dd sum)
+        let mut modes = [
+            ("buffered", vec!["conv=fdatasync"], false, 0.0, 0.0),
+            ("direct", vec!["oflag=direct", "conv=fdatasync"], true, 0.0, 0.0),
+        ];
         for r in 0..a.repeats {
-            let rec = recorder_max(&rig, &pool, &a.storage, framesets)?;
-            let d = dd(&dd_path, frame_bytes, blocks, "conv=fdatasync")?;
-            println!(
-                "  run {}: recorder {rec:.0} MB/s, dd bs={frame_bytes} conv=fdatasync {d:.0} MB/s, recorder/dd {:.2}",
-                r + 1,
-                rec / d
-            );
-            rec_sum += rec;
-            dd_sum += d;
+            for (name, flags, direct_io, rec_sum, dd_sum) in modes.iter_mut() {
+                let rec = recorder_max(&rig, &pool, &a.storage, framesets, *direct_io)?;
+                let d = dd(&dd_path, frame_bytes, blocks, flags)?;
+                println!(
+                    "  run {} {name:<8}: recorder {rec:>5.0} MB/s   dd bs={frame_bytes} {:<28} {d:>5.0} MB/s   recorder/dd {:.2}",
+                    r + 1,
+                    flags.join(" "),
+                    rec / d
+                );
+                *rec_sum += rec;
+                *dd_sum += d;
+            }
         }
         let n = a.repeats as f64;
-        println!(
-            "  mean: recorder {:.0} MB/s, dd {:.0} MB/s, recorder/dd {:.2}",
-            rec_sum / n,
-            dd_sum / n,
-            rec_sum / dd_sum
-        );
-        let direct_bs = 4u64 << 20;
-        let direct = dd(
-            &dd_path,
-            direct_bs,
-            (framesets * set_bytes).div_ceil(direct_bs),
-            "oflag=direct",
-        )?;
-        println!(
-            "  for reference, dd bs=4M oflag=direct (no page cache): {direct:.0} MB/s"
-        );
-        dd_mb_s = Some(dd_sum / n);
+        for (name, _, direct_io, rec_sum, dd_sum) in &modes {
+            println!(
+                "  mean {name:<8}: recorder {:.0} MB/s, dd {:.0} MB/s, recorder/dd {:.2}",
+                rec_sum / n,
+                dd_sum / n,
+                rec_sum / dd_sum
+            );
+            if *direct_io == direct {
+                dd_same_mode = Some(dd_sum / n);
+            }
+        }
     }
 
     // Phase 3: recording at the offered rate.
-    let ph = real_time_phase(&a, &rig, &pool, RecordSink::Disk, "disk")?;
+    let mode = if direct { "direct I/O" } else { "buffered" };
+    let ph = real_time_phase(&a, &rig, &pool, RecordSink::Disk, direct, "disk")?;
     let durable_mb_s = ph.bytes as f64 / (ph.wall_s + ph.stop_s) / 1e6;
     println!(
-        "phase 3: recording raw at the offered rate, {:.1} s real time",
+        "phase 3: recording raw ({mode}) at the offered rate, {:.1} s real time",
         ph.wall_s
     );
     print_capture_figures(&a, &ph);
@@ -496,16 +512,20 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
         "  backpressure: {writer_drops} frames dropped at the full writer queue, {} elsewhere",
         all_drops - writer_drops
     );
-    if let Some(d) = dd_mb_s {
-        if offered_mb_s > d {
-            println!(
-                "  the offered {offered_mb_s:.0} MB/s exceeds this disk ({d:.0} MB/s by dd above): 30 \
-                 framesets/s cannot all be stored here; the recorder kept {:.0}% of them and \
-                 sustained {:.2} of dd",
-                ph.framesets_written as f64 / (ph.wall_s * a.fps) * 100.0,
-                durable_mb_s / d
-            );
-        }
+    if let Some(d) = dd_same_mode {
+        let verdict = if offered_mb_s > d {
+            format!(
+                "the offered {offered_mb_s:.0} MB/s exceeds this disk ({d:.0} MB/s by dd, {mode}): \
+                 not every frameset can be stored here"
+            )
+        } else {
+            format!("this disk takes the offered {offered_mb_s:.0} MB/s (dd {mode}: {d:.0} MB/s)")
+        };
+        println!(
+            "  {verdict}; the recorder kept {:.0}% of the framesets and sustained {:.2} of dd",
+            ph.framesets_written as f64 / (ph.wall_s * a.fps) * 100.0,
+            durable_mb_s / d
+        );
     }
     let _ = std::fs::remove_dir_all(&ph.session_dir);
 
@@ -514,7 +534,7 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
         virtual_run(&a, &rig, &pool)?;
     }
     println!(
-        "reproduce: parallax bench capture --cameras {} --width {} --height {} --fps {} --seconds {} --compare-mb {} --repeats {} --virtual-minutes {} --virtual-speed {} --storage {}",
+        "reproduce: parallax bench capture --cameras {} --width {} --height {} --fps {} --seconds {} --compare-mb {} --repeats {} --virtual-minutes {} --virtual-speed {}{} --storage {}",
         a.cameras,
         a.width,
         a.height,
@@ -524,6 +544,7 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
         a.repeats,
         a.virtual_minutes,
         a.virtual_speed,
+        if a.buffered { " --buffered" } else { "" },
         a.storage.display()
     );
     Ok(())

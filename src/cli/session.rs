@@ -46,6 +46,9 @@ pub struct RecordArgs {
     /// Store uncompressed frames as raw bytes instead of PNG.
     #[arg(long)]
     pub raw: bool,
+    /// Write frame files with direct I/O (O_DIRECT), bypassing the page cache.
+    #[arg(long)]
+    pub direct_io: bool,
     /// Record as a calibration session.
     #[arg(long)]
     pub calibration: bool,
@@ -90,6 +93,7 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
         } else {
             ImageEncoding::Png
         },
+        direct_io: a.direct_io,
     };
     let rec = pipeline.start_recording(&opts)?;
     println!("recording {}", rec.dir);

@@ -131,6 +131,7 @@ impl SessionOut {
             kind: SessionKind::Scene,
             calibration_id: None,
             encoding: ImageEncoding::Png,
+            direct_io: false,
         };
         let writer =
             SessionWriter::create_at(dir, &layout, &opts).map_err(|e| record_err(dir, e))?;

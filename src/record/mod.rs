@@ -27,6 +27,7 @@ pub mod events;
 pub mod manifest;
 pub mod reader;
 pub mod rows;
+pub mod store;
 pub mod writer;
 
 use std::path::Path;

@@ -11,10 +11,11 @@ use parallax_core::{Frame, Rig};
 use serde::{Deserialize, Serialize};
 
 use super::atomic::{free_bytes, sync_dir, write_atomic};
-use super::encode::{encode_frame, format_name};
+use super::encode::format_name;
 use super::events::{Event, EventRecord};
 use super::manifest::*;
 use super::rows::{FrameRow, FRAMES_HEADER};
+use super::store::{store_frames, Scratch, StoreJob};
 use super::RecordError;
 use crate::capture::{host_mono_now_ns, realtime_now_ns, Frameset};
 
@@ -60,6 +61,10 @@ pub struct SessionOptions {
     pub calibration_id: Option<String>,
     #[serde(default)]
     pub encoding: ImageEncoding,
+    /// Write the block-aligned bulk of each frame file with `O_DIRECT`, bypassing the page
+    /// cache (see [`super::store`]); buffered where the file system refuses it.
+    #[serde(default)]
+    pub direct_io: bool,
 }
 
 /// Whether `id` is safe as a single path component and a CSV field.
@@ -137,6 +142,8 @@ pub struct SessionWriter {
     manifest: Manifest,
     cameras: Vec<String>,
     encoding: ImageEncoding,
+    direct_io: bool,
+    scratch: Scratch,
     csv: File,
     csv_len: u64,
     events: File,
@@ -278,6 +285,8 @@ impl SessionWriter {
         let mut w = SessionWriter {
             cameras: layout.cameras.iter().map(|c| c.id.clone()).collect(),
             encoding: opts.encoding,
+            direct_io: opts.direct_io,
+            scratch: Scratch::default(),
             csv,
             csv_len: header.len() as u64,
             events,
@@ -359,30 +368,55 @@ impl SessionWriter {
         let mut missing = Vec::new();
         let mut bad = Vec::new();
         let mut corrupt_events = Vec::new();
-        for (c, slot) in set.members.iter().enumerate() {
-            let cam_id = self
-                .cameras
-                .get(c)
-                .cloned()
-                .unwrap_or_else(|| format!("cam{c}"));
-            let Some(m) = slot else {
-                missing.push(cam_id);
-                continue;
-            };
-            let frame = &m.item;
-            let (ext, data) = encode_frame(frame, self.encoding)
-                .map_err(|what| RecordError::Invalid(format!("camera `{cam_id}`: {what}")))?;
-            let rel = format!("{CAMS_DIR}/{cam_id}/{:08}.{ext}", set.index);
-            let path = self.dir.join(&rel);
-            if let Err(e) = std::fs::write(&path, &data) {
-                let _ = std::fs::remove_file(&path);
-                for p in &written {
-                    let _ = std::fs::remove_file(p);
-                }
-                return Err(RecordError::io(&path, e));
+        let cam_ids: Vec<String> = (0..set.members.len())
+            .map(|c| {
+                self.cameras
+                    .get(c)
+                    .cloned()
+                    .unwrap_or_else(|| format!("cam{c}"))
+            })
+            .collect();
+        let mut jobs = Vec::new();
+        for (slot, cam_id) in set.members.iter().zip(&cam_ids) {
+            match slot {
+                Some(m) => jobs.push(StoreJob {
+                    stem: format!("{CAMS_DIR}/{cam_id}/{:08}", set.index),
+                    frame: &m.item,
+                    camera: cam_id,
+                }),
+                None => missing.push(cam_id.clone()),
             }
-            written.push(path);
-            bytes += data.len() as u64;
+        }
+        let stored = store_frames(
+            &self.dir,
+            &jobs,
+            self.encoding,
+            self.direct_io,
+            &mut self.scratch,
+        );
+        let mut first_err = None;
+        let mut files = Vec::with_capacity(stored.len());
+        for r in stored {
+            match r {
+                Ok((rel, n)) => {
+                    written.push(self.dir.join(&rel));
+                    files.push((rel, n));
+                }
+                Err(e) => {
+                    first_err.get_or_insert(e);
+                }
+            }
+        }
+        if let Some(e) = first_err {
+            for p in &written {
+                let _ = std::fs::remove_file(p);
+            }
+            return Err(e);
+        }
+        for (job, (rel, n)) in jobs.iter().zip(files) {
+            let frame = job.frame;
+            let cam_id = job.camera.to_string();
+            bytes += n;
             if frame.flags.is_bad() {
                 bad.push(cam_id.clone());
                 corrupt_events.push(Event::CorruptFrame {

@@ -288,6 +288,19 @@ pub fn write_scene(opts: &SimSceneOptions, dir: &Path) -> Result<usize, SimError
             index += 1;
         }
     }
+    write_transforms(dir, &opts.cameras[0], &base, frames, None)?;
+    Ok(index)
+}
+
+/// Writes `dir/transforms.json`: the scene-wide keys, `first`'s intrinsics at the top level,
+/// the removable object's box, `frames`, and `recorded` (how the RGB frames were made) if given.
+pub(crate) fn write_transforms(
+    dir: &Path,
+    first: &SceneCamera,
+    base: &Scene,
+    frames: Vec<Value>,
+    recorded: Option<&str>,
+) -> Result<(), SimError> {
     let mut top = json!({
         "camera_model": "OPENCV",
         "depth_unit_scale_factor": 0.001,
@@ -297,7 +310,10 @@ pub fn write_scene(opts: &SimSceneOptions, dir: &Path) -> Result<usize, SimError
         "parallax_clean": "clean frames show the static scene: without the removable object and without the moving object",
     });
     if let Value::Object(m) = &mut top {
-        m.extend(intrinsics_json(&opts.cameras[0]));
+        if let Some(r) = recorded {
+            m.insert("parallax_recorded".into(), json!(r));
+        }
+        m.extend(intrinsics_json(first));
         if let Some((lo, hi)) = base.removable_box() {
             m.insert(
                 "parallax_removable_box".into(),
@@ -311,6 +327,5 @@ pub fn write_scene(opts: &SimSceneOptions, dir: &Path) -> Result<usize, SimError
         path: path.display().to_string(),
         source,
     })?;
-    std::fs::write(&path, text + "\n").map_err(|e| SimError::io(&path, e))?;
-    Ok(index)
+    std::fs::write(&path, text + "\n").map_err(|e| SimError::io(&path, e))
 }

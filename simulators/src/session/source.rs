@@ -432,31 +432,17 @@ pub fn write_recorded_transforms(
         frames.push(fr);
     }
     let n = frames.len();
-    let mut top = json!({
-        "camera_model": "OPENCV",
-        "depth_unit_scale_factor": 0.001,
-        "parallax_pixel_convention": "nerfstudio: the top-left pixel's centre is (0.5, 0.5); cx = parallax cx + 0.5",
-        "parallax_world_frame": "z up, metres; transform_matrix is OpenGL camera-to-world (x right, y up, z back)",
-        "parallax_depth": "z-depth along the optical axis, 16-bit PNG millimetres, 0 = no hit",
-        "parallax_clean": "clean frames show the static scene: without the removable object and without the moving object",
-        "parallax_recorded": "RGB frames recorded through the capture path (sim backend: sensor noise, vignetting); depth, masks and clean frames are the simulator's noise-free ground truth",
-    });
-    if let Value::Object(m) = &mut top {
-        m.extend(super::scene::intrinsics_json(first));
-        if let Some((lo, hi)) = base.removable_box() {
-            m.insert(
-                "parallax_removable_box".into(),
-                json!({"min": lo, "max": hi}),
-            );
-        }
-        m.insert("frames".into(), Value::Array(frames));
-    }
-    let path = dir.join("transforms.json");
-    let text = serde_json::to_string_pretty(&top).map_err(|source| SimError::Json {
-        path: path.display().to_string(),
-        source,
-    })?;
-    std::fs::write(&path, text + "\n").map_err(|e| SimError::io(&path, e))?;
+    super::scene::write_transforms(
+        dir,
+        first,
+        &base,
+        frames,
+        Some(
+            "RGB frames recorded through the capture path (sim backend: sensor noise, \
+             vignetting); depth, masks and clean frames are the simulator's noise-free ground \
+             truth",
+        ),
+    )?;
     Ok(n)
 }
 
