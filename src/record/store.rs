@@ -127,7 +127,7 @@ pub(crate) fn write_file(
 ) -> std::io::Result<()> {
     let bulk = data.len() / DIRECT_IO_ALIGN * DIRECT_IO_ALIGN;
     if !direct_io || bulk == 0 {
-        return std::fs::write(path, data);
+        return write_buffered(path, data);
     }
     let opened = OpenOptions::new()
         .write(true)
@@ -138,7 +138,7 @@ pub(crate) fn write_file(
     let mut f = match opened {
         Ok(f) => f,
         // The file system does not do direct I/O.
-        Err(e) if e.raw_os_error() == Some(libc::EINVAL) => return std::fs::write(path, data),
+        Err(e) if e.raw_os_error() == Some(libc::EINVAL) => return write_buffered(path, data),
         Err(e) => return Err(e),
     };
     if scratch.len() < bulk + DIRECT_IO_ALIGN {
@@ -157,6 +157,17 @@ pub(crate) fn write_file(
         }
         f.write_all(&data[bulk..])?;
     }
+    Ok(())
+}
+
+/// Writes through the page cache and starts writeback of the file at once, as `dd` streams:
+/// the disk stays busy between the writer's periodic syncs instead of receiving a second of
+/// dirty pages at each one.
+fn write_buffered(path: &Path, data: &[u8]) -> std::io::Result<()> {
+    let mut f = std::fs::File::create(path)?;
+    f.write_all(data)?;
+    // SAFETY: the fd is open for the lifetime of `f`. Failure only loses the early start.
+    unsafe { libc::sync_file_range(f.as_raw_fd(), 0, 0, libc::SYNC_FILE_RANGE_WRITE) };
     Ok(())
 }
 
