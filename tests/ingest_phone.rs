@@ -274,6 +274,10 @@ fn record3d_export_round_trip() {
     let m = manifest(&out);
     assert_eq!(m["state"], "stopped");
     assert_eq!(m["counts"]["framesets_written"], cap.frames.len() as u64);
+    // Written by the recorder's session writer: the session tools read it like a recording.
+    let check = parallax::record::check_session(&out, false).unwrap();
+    assert!(check.is_clean(), "{check:?}");
+    assert_eq!(check.rows_ok, rows.len() as u64);
 }
 
 #[test]

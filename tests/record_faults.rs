@@ -364,3 +364,109 @@ fn kill_9_mid_recording_then_session_check_repairs() {
     assert_eq!(complete as u64, m.counts.framesets_complete);
     assert!(complete > 60, "complete framesets: {complete}");
 }
+
+/// Counts the frames a pipeline hands back.
+fn counting_recycler() -> (
+    parallax::capture::pipeline::FrameRecycler,
+    std::sync::Arc<std::sync::atomic::AtomicU64>,
+) {
+    let n = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let n2 = n.clone();
+    let r = parallax::capture::pipeline::FrameRecycler(std::sync::Arc::new(move |_f| {
+        n2.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+    }));
+    (r, n)
+}
+
+fn start_with(
+    rig: &parallax_core::Rig,
+    storage: &Path,
+    sink: parallax::capture::pipeline::RecordSink,
+    recycle: parallax::capture::pipeline::FrameRecycler,
+) -> Pipeline {
+    let capture = open_rig(rig, None).unwrap();
+    let mut cfg = PipelineConfig::new(rig, storage.to_path_buf());
+    cfg.speed = 5.0;
+    cfg.sink = sink;
+    cfg.recycle = Some(recycle);
+    Pipeline::start(rig.clone(), capture, cfg).unwrap()
+}
+
+/// Virtual seconds each sink test records: 60 framesets at 30 Hz.
+const SINK_TEST_S: f64 = 2.0;
+/// Framesets at least written of the 60 triggered: a loaded test machine may drop a few at the
+/// start and end of the window, never many.
+const SINK_TEST_MIN_SETS: u64 = 50;
+
+#[test]
+fn null_sink_takes_framesets_and_returns_every_frame() {
+    let tmp = TempDir::new("nullsink");
+    let (_, rig) = write_rig(tmp.path(), &rig_text(4, 64, 48, 30.0, "seed = 3", ""));
+    let (recycle, returned) = counting_recycler();
+    let p = start_with(
+        &rig,
+        &tmp.path().join("sessions"),
+        parallax::capture::pipeline::RecordSink::Null,
+        recycle,
+    );
+    p.start_recording(&opts("n", ImageEncoding::Raw)).unwrap();
+    run_for(&p, SINK_TEST_S);
+    let taken = p.status().recording.unwrap();
+    let summary = p.stop_recording().unwrap();
+    assert_eq!(summary.state, SessionState::Stopped);
+    let frames_total = p.frames_total();
+    drop(p);
+    assert!(
+        taken.framesets_written >= SINK_TEST_MIN_SETS,
+        "null sink took {} framesets, want >= {SINK_TEST_MIN_SETS}",
+        taken.framesets_written
+    );
+    assert_eq!(taken.bytes_written, 0, "the null sink writes no frame bytes");
+    let back = returned.load(std::sync::atomic::Ordering::SeqCst);
+    assert!(
+        back >= taken.frames_written && back <= frames_total,
+        "returned {back} frames; null sink took {}, cameras delivered {frames_total}",
+        taken.frames_written
+    );
+    let files = std::fs::read_dir(tmp.path().join("sessions/n/cams/c0"))
+        .unwrap()
+        .count();
+    assert_eq!(files, 0, "null sink stored frame files");
+}
+
+#[test]
+fn direct_io_recording_reads_back_and_returns_written_frames() {
+    let tmp = TempDir::new("directio");
+    // 96 x 64 GREY8 = 6144 bytes: one aligned block through O_DIRECT and a 2048-byte tail.
+    let (_, rig) = write_rig(tmp.path(), &rig_text(4, 96, 64, 30.0, "seed = 4", ""));
+    let (recycle, returned) = counting_recycler();
+    let p = start_with(
+        &rig,
+        &tmp.path().join("sessions"),
+        parallax::capture::pipeline::RecordSink::Disk,
+        recycle,
+    );
+    let mut o = opts("d", ImageEncoding::Raw);
+    o.direct_io = true;
+    p.start_recording(&o).unwrap();
+    run_for(&p, SINK_TEST_S);
+    let summary = p.stop_recording().unwrap();
+    drop(p);
+    assert_eq!(summary.state, SessionState::Stopped);
+    assert!(
+        summary.framesets_complete >= SINK_TEST_MIN_SETS,
+        "{} complete framesets, want >= {SINK_TEST_MIN_SETS}",
+        summary.framesets_complete
+    );
+    let back = returned.load(std::sync::atomic::Ordering::SeqCst);
+    assert!(
+        back >= summary.frames_written,
+        "returned {back} frames, wrote {}",
+        summary.frames_written
+    );
+    let dir = tmp.path().join("sessions/d");
+    let report = check_session(&dir, false).unwrap();
+    assert!(report.is_clean(), "{report:?}");
+    let read = assert_complete_framesets_read_back(&dir) as u64;
+    assert_eq!(read, summary.framesets_complete);
+}
