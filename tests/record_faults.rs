@@ -421,7 +421,10 @@ fn null_sink_takes_framesets_and_returns_every_frame() {
         "null sink took {} framesets, want >= {SINK_TEST_MIN_SETS}",
         taken.framesets_written
     );
-    assert_eq!(taken.bytes_written, 0, "the null sink writes no frame bytes");
+    assert_eq!(
+        taken.bytes_written, 0,
+        "the null sink writes no frame bytes"
+    );
     let back = returned.load(std::sync::atomic::Ordering::SeqCst);
     assert!(
         back >= taken.frames_written && back <= frames_total,

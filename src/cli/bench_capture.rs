@@ -459,7 +459,13 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
         // (mode, dd flags, recorder sum, dd sum)
         let mut modes = [
             ("buffered", vec!["conv=fdatasync"], false, 0.0, 0.0),
-            ("direct", vec!["oflag=direct", "conv=fdatasync"], true, 0.0, 0.0),
+            (
+                "direct",
+                vec!["oflag=direct", "conv=fdatasync"],
+                true,
+                0.0,
+                0.0,
+            ),
         ];
         for r in 0..a.repeats {
             for (name, flags, direct_io, rec_sum, dd_sum) in modes.iter_mut() {
@@ -610,9 +616,7 @@ fn virtual_run(a: &BenchCaptureArgs, rig: &Rig, pool: &Arc<FramePool>) -> anyhow
         drop_diff(&s0, &s1).1
     );
     let rss: Vec<u64> = samples.iter().filter_map(|s| s.2).collect();
-    if let (Some(first), Some(min), Some(max)) =
-        (rss.first(), rss.iter().min(), rss.iter().max())
-    {
+    if let (Some(first), Some(min), Some(max)) = (rss.first(), rss.iter().min(), rss.iter().max()) {
         println!(
             "  RSS over the run: first sample {}, min {}, max {}, spread {:.1}% of the first",
             mb(Some(*first)),

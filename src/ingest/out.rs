@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use parallax_core::{Frame, FrameFlags, Payload, PixelFormat};
 use serde::Serialize;
 
-use super::{Depth, FrameData, Format, Header, IngestError, IngestReport, RgbStatus};
+use super::{Depth, Format, FrameData, Header, IngestError, IngestReport, RgbStatus};
 use crate::capture::{CloseReason, FrameTiming, Frameset, Member};
 use crate::record::atomic::write_atomic;
 use crate::record::encode::format_name;
