@@ -137,6 +137,15 @@ impl FramePool {
         }
     }
 
+    /// Bytes held in free buffers.
+    fn free_bytes(&self) -> u64 {
+        self.free
+            .iter()
+            .zip(&self.patterns)
+            .map(|(f, p)| f.lock().map_or(0, |f| f.len() * p.len()) as u64)
+            .sum()
+    }
+
     fn counts(&self) -> (u64, u64) {
         (
             self.taken.load(Ordering::Relaxed),
@@ -518,19 +527,28 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
         "  backpressure: {writer_drops} frames dropped at the full writer queue, {} elsewhere",
         all_drops - writer_drops
     );
-    if let Some(d) = dd_same_mode {
-        let verdict = if offered_mb_s > d {
-            format!(
-                "the offered {offered_mb_s:.0} MB/s exceeds this disk ({d:.0} MB/s by dd, {mode}): \
-                 not every frameset can be stored here"
-            )
+    let kept_pct = ph.framesets_written as f64 / (ph.wall_s * a.fps) * 100.0;
+    let vs_dd = dd_same_mode.map_or(String::new(), |d| {
+        format!(
+            "; {durable_mb_s:.0} MB/s is {:.2} x dd ({mode}, one request in flight: {d:.0} MB/s)",
+            durable_mb_s / d
+        )
+    });
+    if writer_drops == 0 {
+        println!(
+            "  every frameset stored: this disk took the offered {offered_mb_s:.0} MB/s{vs_dd}"
+        );
+    } else {
+        let overruns = dropped(&ph.s0, &ph.s1, "trigger_overrun");
+        let triggers = if overruns == 0 {
+            "no trigger delayed".to_string()
         } else {
-            format!("this disk takes the offered {offered_mb_s:.0} MB/s (dd {mode}: {d:.0} MB/s)")
+            format!("{overruns} triggers skipped by an overloaded host (not by the writer)")
         };
         println!(
-            "  {verdict}; the recorder kept {:.0}% of the framesets and sustained {:.2} of dd",
-            ph.framesets_written as f64 / (ph.wall_s * a.fps) * 100.0,
-            durable_mb_s / d
+            "  this disk did not take the offered {offered_mb_s:.0} MB/s: the recorder kept \
+             {kept_pct:.0}% of the framesets and dropped the rest whole at the writer queue, \
+             counted; {triggers}{vs_dd}"
         );
     }
     let _ = std::fs::remove_dir_all(&ph.session_dir);
@@ -575,7 +593,7 @@ fn virtual_run(a: &BenchCaptureArgs, rig: &Rig, pool: &Arc<FramePool>) -> anyhow
         "phase 4: virtual run, {} minutes at {}x, recording to the null sink",
         a.virtual_minutes, a.virtual_speed
     );
-    println!("  virtual min   real s   RSS        complete framesets");
+    println!("  virtual min   real s   RSS        of which free pool buffers   complete framesets");
     loop {
         std::thread::sleep(Duration::from_millis(100));
         let s = p.status();
@@ -586,9 +604,10 @@ fn virtual_run(a: &BenchCaptureArgs, rig: &Rig, pool: &Arc<FramePool>) -> anyhow
             let rss = proc_status_bytes("VmRSS:");
             let vmin = elapsed as f64 / 60e9;
             println!(
-                "  {vmin:>11.2}   {:>6.1}   {:>9}  {}",
+                "  {vmin:>11.2}   {:>6.1}   {:>9}  {:>26}   {}",
                 t.elapsed().as_secs_f64(),
                 mb(rss),
+                mb(Some(pool.free_bytes())),
                 s.framesets_complete - s0.framesets_complete
             );
             samples.push((vmin, t.elapsed().as_secs_f64(), rss));

@@ -16,6 +16,10 @@
 //! [`writer::SYNC_INTERVAL_NS`]) may point at missing or short files; `session check` finds and
 //! drops those.
 //!
+//! Frame files of a frameset are encoded and written by a few threads at once
+//! ([`store`]); with [`SessionOptions::direct_io`] their block-aligned bulk bypasses the page
+//! cache. The crash model above holds for both: durability still comes from the periodic sync.
+//!
 //! Corrupt-frame policy: frames the device or backend flagged (ERROR / CORRUPT / INCOMPLETE)
 //! are stored as received with their flags in `frames.csv`, logged in `events.jsonl`, and make
 //! their frameset incomplete: nothing is repaired, replaced or hidden.
