@@ -40,7 +40,8 @@ pub fn spec() -> Value {
                         "id": {"type": "string", "pattern": "^[A-Za-z0-9_.-]+$"},
                         "kind": {"enum": ["scene", "calibration"]},
                         "calibration_id": {"type": "string"},
-                        "encoding": {"enum": ["png", "raw"]}
+                        "encoding": {"enum": ["png", "raw"]},
+                        "direct_io": {"type": "boolean", "description": "write frame files with O_DIRECT (page cache bypassed)"}
                     }
                 }}}},
                 "responses": {"201": {"description": "recording status"}, "409": {"description": "already recording or session exists"}}
