@@ -15,7 +15,7 @@ use glam::{DMat3, DVec3};
 use parallax_core::Rt;
 
 use crate::dataset::{Board, Dataset};
-use crate::lens::{Lens, LensModelKind};
+use crate::lens::{Lens, LensModelKind, ValidMemo};
 use crate::problem::geometry::{rot, rotate_jac};
 use crate::problem::State;
 use crate::solve::dense;
@@ -189,41 +189,45 @@ pub fn refine_board_pose(board: &Board, warp: [f64; 2], views: &[PoseView], init
         let mut g = [0.0; 6];
         for v in views {
             let rc = rot(v.cam_from_rig.r);
+            let mut memo = ValidMemo::default();
             for &(j, q) in &v.points {
                 n += 1;
                 let p_b = DVec3::from(board.point(j, warp));
                 let (rp, drdr) = rotate_jac(pose.r, &rf, p_b);
                 let p_rig = rp + DVec3::from(pose.t);
                 let p_cam = rc * p_rig + DVec3::from(v.cam_from_rig.t);
-                let Some(pr) = (if with_jac {
-                    v.lens.project_jac(p_cam.to_array())
-                } else {
-                    v.lens
-                        .project(p_cam.to_array())
-                        .map(|q| crate::lens::Projection {
-                            q,
-                            dq_dp: [[0.0; 3]; 2],
-                            dq_dparams: [[0.0; crate::lens::MAX_PARAMS]; 2],
-                        })
-                }) else {
+                if !with_jac {
+                    match v.lens.project_memo(p_cam.to_array(), &mut memo) {
+                        Some(p) => {
+                            cost += (p[0] - q[0]) * (p[0] - q[0]);
+                            cost += (p[1] - q[1]) * (p[1] - q[1]);
+                        }
+                        None => cost += 1e8,
+                    }
+                    continue;
+                }
+                let Some(pr) = v.lens.project_jac_memo(p_cam.to_array(), &mut memo) else {
                     cost += 1e8;
                     continue;
                 };
                 for row in 0..2 {
                     let r = pr.q[row] - q[row];
                     cost += r * r;
-                    if with_jac {
-                        let dq_drig = rc.transpose() * DVec3::from(pr.dq_dp[row]);
-                        let dr = drdr.transpose() * dq_drig;
-                        let jrow = [dr.x, dr.y, dr.z, dq_drig.x, dq_drig.y, dq_drig.z];
-                        for a in 0..6 {
-                            g[a] += jrow[a] * r;
-                            for b in 0..6 {
-                                h[a * 6 + b] += jrow[a] * jrow[b];
-                            }
+                    let dq_drig = rc.transpose() * DVec3::from(pr.dq_dp[row]);
+                    let dr = drdr.transpose() * dq_drig;
+                    let jrow = [dr.x, dr.y, dr.z, dq_drig.x, dq_drig.y, dq_drig.z];
+                    for a in 0..6 {
+                        g[a] += jrow[a] * r;
+                        for b in a..6 {
+                            h[a * 6 + b] += jrow[a] * jrow[b];
                         }
                     }
                 }
+            }
+        }
+        for a in 0..6 {
+            for b in 0..a {
+                h[a * 6 + b] = h[b * 6 + a];
             }
         }
         (cost, n, h, g)

@@ -6,6 +6,7 @@
 // Index loops mirror the Jacobian layout (row, column).
 #![allow(clippy::needless_range_loop)]
 
+use parallax_calib::lens::ValidMemo;
 use parallax_calib::{Lens, LensModelKind, MAX_PARAMS};
 use parallax_core::Rng;
 
@@ -516,12 +517,47 @@ fn check_bad_input(c: &Case) {
     );
 }
 
+/// `project`, `project_memo` and `project_jac_memo` (one memo reused over all points, in
+/// an order that visits far points first and near ones later) give exactly the pixel and
+/// the validity of `project_jac`, also for points past the valid region and behind the
+/// camera. Exact equality: the projection-only path uses the same expressions.
+fn check_projection_paths(c: &Case, pts: &[[f64; 3]]) {
+    let mut all: Vec<[f64; 3]> = pts.to_vec();
+    // Points well outside the image (and the valid region of the folding models).
+    for k in 0..40 {
+        let a = 0.25 * k as f64;
+        all.push([a * (k as f64).cos(), a * (k as f64).sin(), 1.0]);
+        all.push([a, -0.5 * a, -1.0]);
+    }
+    all.reverse();
+    let mut memo = ValidMemo::default();
+    let mut memo_jac = ValidMemo::default();
+    for p in &all {
+        let want = c.lens.project_jac(*p).map(|pr| pr.q);
+        let plain = c.lens.project(*p);
+        let memo_q = c.lens.project_memo(*p, &mut memo);
+        let memo_jac_q = c.lens.project_jac_memo(*p, &mut memo_jac).map(|pr| pr.q);
+        for (what, got) in [
+            ("project", plain),
+            ("project_memo", memo_q),
+            ("project_jac_memo", memo_jac_q),
+        ] {
+            assert!(
+                got == want,
+                "{}: {what} at {p:?}: got {got:?} want (project_jac) {want:?} (tolerance: exact)",
+                c.name
+            );
+        }
+    }
+}
+
 /// The generic conformance suite for one lens and image size.
 fn conformance(c: &Case, seed: u64) {
     check_pixel_roundtrip(c);
     let pts = test_points(c, seed);
     check_ray_roundtrip(c, &pts);
     check_jacobians(c, &pts);
+    check_projection_paths(c, &pts);
     check_bad_input(c);
 }
 

@@ -175,17 +175,19 @@ fn rms(state: &State, cfg: &Config, meas: &Measurements) -> f64 {
 /// Per-observation RMS (px) over its inlier corners; points that fail to project count as
 /// 1e4 px.
 fn view_rms(state: &State, cfg: &Config, meas: &Measurements) -> Vec<f64> {
+    let res = problem::residuals(state, cfg, meas);
     meas.obs
         .iter()
-        .map(|o| {
+        .zip(&res)
+        .map(|(o, r)| {
             let mut s = 0.0;
             let mut n = 0;
-            for k in 0..o.points.len() {
+            for (k, rk) in r.iter().enumerate() {
                 if !o.inlier[k] {
                     continue;
                 }
                 n += 1;
-                s += match problem::corner_residual(state, cfg, &meas.board, o, k) {
+                s += match rk {
                     Some(r) => r[0] * r[0] + r[1] * r[1],
                     None => 1e8,
                 };
@@ -280,6 +282,40 @@ fn stage(
     stages: &mut Vec<StageReport>,
 ) -> State {
     let (s, rep) = solve::solve(state, cfg, meas, lm);
+    push_stage(name, s, rep, cfg, meas, stages)
+}
+
+/// [`stage`] for a solve that continues from the previous stage's optimum of a nearly equal
+/// problem (freed terms, a changed inlier set, the warp): LM starts at the damping the
+/// previous stage ended with (never above `lm.initial_lambda`). From the default start the
+/// damping shrinks by only 3× per accepted step, so a start that is already at the optimum
+/// spent 4–6 damping-limited iterations creeping the last 1e-7 of the cost.
+fn stage_warm(
+    name: &str,
+    state: &State,
+    cfg: &Config,
+    meas: &Measurements,
+    lm: &LmOptions,
+    stages: &mut Vec<StageReport>,
+) -> State {
+    let mut warm = lm.clone();
+    if let Some(prev) = stages.last() {
+        if prev.solve.final_lambda.is_finite() {
+            warm.initial_lambda = prev.solve.final_lambda.min(lm.initial_lambda);
+        }
+    }
+    let (s, rep) = solve::solve(state, cfg, meas, &warm);
+    push_stage(name, s, rep, cfg, meas, stages)
+}
+
+fn push_stage(
+    name: &str,
+    s: State,
+    rep: SolveReport,
+    cfg: &Config,
+    meas: &Measurements,
+    stages: &mut Vec<StageReport>,
+) -> State {
     stages.push(StageReport {
         stage: name.to_string(),
         rms_px: rms(&s, cfg, meas),
@@ -498,14 +534,12 @@ fn exclude_inconsistent_views(state: &State, cfg: &Config, meas: &mut Measuremen
 /// σ per coordinate from the median squared residual norm over all corners (robust to a
 /// minority of outliers).
 fn robust_sigma(state: &State, cfg: &Config, meas: &Measurements) -> f64 {
-    let mut s2: Vec<f64> = Vec::with_capacity(meas.num_inliers());
-    for o in &meas.obs {
-        for k in 0..o.points.len() {
-            if let Some(r) = problem::corner_residual(state, cfg, &meas.board, o, k) {
-                s2.push(r[0] * r[0] + r[1] * r[1]);
-            }
-        }
-    }
+    let mut s2: Vec<f64> = problem::residuals(state, cfg, meas)
+        .iter()
+        .flatten()
+        .flatten()
+        .map(|r| r[0] * r[0] + r[1] * r[1])
+        .collect();
     (median(&mut s2) / CHI2_2_MEDIAN).sqrt()
 }
 
@@ -572,18 +606,17 @@ fn reject_outliers(state: &State, cfg: &Config, meas: &mut Measurements) -> (usi
     let thr = OUTLIER_CHI2_2 * sigma * sigma;
     let mut n = 0;
     let mut protected = Vec::new();
-    let board = meas.board;
-    for (k, o) in meas.obs.iter_mut().enumerate() {
+    let res = problem::residuals(state, cfg, meas);
+    for (k, (o, r)) in meas.obs.iter_mut().zip(&res).enumerate() {
         if o.excluded {
             continue;
         }
-        let flags: Vec<bool> = (0..o.points.len())
-            .map(
-                |i| match problem::corner_residual(state, cfg, &board, o, i) {
-                    Some(r) => r[0] * r[0] + r[1] * r[1] <= thr,
-                    None => false,
-                },
-            )
+        let flags: Vec<bool> = r
+            .iter()
+            .map(|rk| match rk {
+                Some(r) => r[0] * r[0] + r[1] * r[1] <= thr,
+                None => false,
+            })
             .collect();
         let rejected = flags.iter().filter(|&&f| !f).count();
         if rejected as f64 > VIEW_MAX_REJECT_FRAC * o.points.len() as f64 {
@@ -623,7 +656,7 @@ fn outlier_passes(
         }
         protected = p;
         let changed = meas.obs.iter().zip(&before).any(|(o, b)| o.inlier != *b);
-        *state = stage(
+        *state = stage_warm(
             &format!("{label}_outlier_pass{}", pass + 1),
             state,
             cfg,
@@ -754,7 +787,11 @@ pub fn fit_model(
             &mut stages,
         );
     }
-    state = stage("full_robust", &state, &cfg, &meas, &lm_rough, &mut stages);
+    state = if !rational_indices(kind).is_empty() && dist_free {
+        stage_warm("full_robust", &state, &cfg, &meas, &lm_rough, &mut stages)
+    } else {
+        stage("full_robust", &state, &cfg, &meas, &lm_rough, &mut stages)
+    };
     if !pre.noise_given {
         cfg.prior_pixel_sigma = robust_sigma(&state, &cfg, &meas).max(MIN_PRIOR_PIXEL_SIGMA);
     }
@@ -800,7 +837,7 @@ pub fn fit_model(
     {
         let mut cw = cfg.clone();
         cw.optimize_warp = true;
-        let sw = stage("warp", &state, &cw, &meas, &lm, &mut stages);
+        let sw = stage_warm("warp", &state, &cw, &meas, &lm, &mut stages);
         let fit0 = Fit {
             kind,
             state: state.clone(),

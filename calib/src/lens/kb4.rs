@@ -13,7 +13,7 @@
 //! (checked exactly per point with `radial::positive_on` on `[0, θ²]`) and θ < π.
 
 use super::radial::{positive_on, solve_monotone, valid_limit};
-use super::{Projection, MAX_PARAMS};
+use super::{Projection, ValidMemo, MAX_PARAMS};
 use std::f64::consts::PI;
 
 /// Below `ρ/z` = 1e-4 the near-axis quantities `θ/ρ` and `(dF/dρ)/ρ` use their Taylor series
@@ -47,8 +47,24 @@ fn theta_ok(k: &[f64; 4], theta: f64) -> bool {
     theta < PI && positive_on(&dthetad_coeffs(k), theta * theta)
 }
 
+/// [`theta_ok`], answered from `memo` when θ is at or below an angle already verified
+/// (validity on `[0, θ]` only shrinks as θ grows).
+#[inline(always)]
+fn theta_ok_memo(k: &[f64; 4], theta: f64, memo: &mut ValidMemo) -> bool {
+    if theta <= memo.valid_upto {
+        return true;
+    }
+    let ok = theta_ok(k, theta);
+    if ok {
+        memo.valid_upto = theta;
+    }
+    ok
+}
+
+/// Projection only (no Jacobians): the same expressions as [`project_jac`], so the pixel is
+/// bit-identical.
 #[inline]
-pub(super) fn project_jac(params: &[f64], p: [f64; 3]) -> Option<Projection> {
+pub(super) fn project(params: &[f64], p: [f64; 3], memo: &mut ValidMemo) -> Option<[f64; 2]> {
     let [x, y, z] = p;
     if !x.is_finite() || !y.is_finite() || !z.is_finite() {
         return None;
@@ -62,7 +78,39 @@ pub(super) fn project_jac(params: &[f64], p: [f64; 3]) -> Option<Projection> {
         return None;
     }
     let theta = rho.atan2(z);
-    if !theta_ok(&k, theta) {
+    if !theta_ok_memo(&k, theta, memo) {
+        return None;
+    }
+    let t = theta * theta;
+    let pk = 1.0 + t * (k[0] + t * (k[1] + t * (k[2] + t * k[3])));
+    let ratio = if z > 0.0 && rho < AXIS_SERIES_RATIO * z {
+        let iz = 1.0 / z;
+        let w = rho2 * iz * iz;
+        (1.0 - w / 3.0) * iz
+    } else {
+        theta / rho
+    };
+    let big_f = ratio * pk;
+    let q = [fx * big_f * x + cx, fy * big_f * y + cy];
+    (q[0].is_finite() && q[1].is_finite()).then_some(q)
+}
+
+#[inline]
+pub(super) fn project_jac(params: &[f64], p: [f64; 3], memo: &mut ValidMemo) -> Option<Projection> {
+    let [x, y, z] = p;
+    if !x.is_finite() || !y.is_finite() || !z.is_finite() {
+        return None;
+    }
+    let (fx, fy, cx, cy) = (params[0], params[1], params[2], params[3]);
+    let k = ks(params);
+    let rho2 = x * x + y * y;
+    let rho = rho2.sqrt();
+    let n2 = rho2 + z * z;
+    if !(n2 > 0.0) || !n2.is_finite() {
+        return None;
+    }
+    let theta = rho.atan2(z);
+    if !theta_ok_memo(&k, theta, memo) {
         return None;
     }
     let t = theta * theta;

@@ -64,6 +64,24 @@ pub struct Projection {
     pub dq_dparams: [[f64; MAX_PARAMS]; 2],
 }
 
+/// How far out one lens's valid region has been verified for its current parameters: the
+/// largest value of the model's radial variable (r² = (x/z)² + (y/z)² for OPENCV*, θ for KB4)
+/// at which the exact check passed. Validity holds on an interval `[0, edge)`, so any point
+/// at or below it is valid without re-running the check; the answer is the same either way.
+#[derive(Clone, Copy, Debug)]
+pub struct ValidMemo {
+    valid_upto: f64,
+}
+
+impl Default for ValidMemo {
+    /// Nothing verified yet.
+    fn default() -> Self {
+        ValidMemo {
+            valid_upto: f64::NEG_INFINITY,
+        }
+    }
+}
+
 /// Errors building a lens.
 #[derive(Debug, Error, PartialEq)]
 pub enum LensError {
@@ -218,9 +236,34 @@ impl Lens {
     }
 
     /// Projects a camera-frame point to a pixel. `None` behind the camera or outside the
-    /// model's valid region.
+    /// model's valid region. Computes no Jacobians; the pixel is bit-identical to
+    /// [`Lens::project_jac`]'s.
+    #[inline]
     pub fn project(&self, p_in_cam: [f64; 3]) -> Option<[f64; 2]> {
-        self.project_jac(p_in_cam).map(|pr| pr.q)
+        self.project_memo(p_in_cam, &mut ValidMemo::default())
+    }
+
+    /// [`Lens::project`] for many points through the same parameters: `memo` remembers how
+    /// far out the valid region has been verified, so most points skip the exact check.
+    /// Start each batch with `ValidMemo::default()`; reuse a memo only while the parameters
+    /// stay the same.
+    #[inline]
+    pub fn project_memo(&self, p_in_cam: [f64; 3], memo: &mut ValidMemo) -> Option<[f64; 2]> {
+        let params = self.params.as_slice();
+        if params.len() != self.kind.num_params() {
+            return None;
+        }
+        match self.kind {
+            LensModelKind::Pinhole => pinhole::project_jac(params, p_in_cam).map(|p| p.q),
+            LensModelKind::OpenCv4 => opencv::project::<4>(params, p_in_cam, memo),
+            LensModelKind::OpenCv5 => opencv::project::<5>(params, p_in_cam, memo),
+            LensModelKind::OpenCv8 => opencv::project::<8>(params, p_in_cam, memo),
+            LensModelKind::OpenCv12 => opencv::project::<12>(params, p_in_cam, memo),
+            LensModelKind::Stereographic => {
+                stereographic::project_jac::<false>(params, p_in_cam).map(|p| p.q)
+            }
+            LensModelKind::Kb4 => kb4::project(params, p_in_cam, memo),
+        }
     }
 
     /// Projects with analytic Jacobians w.r.t. the point and the parameters. `None` for
@@ -228,18 +271,24 @@ impl Lens {
     /// or when `params` has the wrong length (the fields are public).
     #[inline]
     pub fn project_jac(&self, p_in_cam: [f64; 3]) -> Option<Projection> {
+        self.project_jac_memo(p_in_cam, &mut ValidMemo::default())
+    }
+
+    /// [`Lens::project_jac`] with a validity memo (see [`Lens::project_memo`]).
+    #[inline]
+    pub fn project_jac_memo(&self, p_in_cam: [f64; 3], memo: &mut ValidMemo) -> Option<Projection> {
         let params = self.params.as_slice();
         if params.len() != self.kind.num_params() {
             return None;
         }
         match self.kind {
             LensModelKind::Pinhole => pinhole::project_jac(params, p_in_cam),
-            LensModelKind::OpenCv4 => opencv::project_jac::<4>(params, p_in_cam),
-            LensModelKind::OpenCv5 => opencv::project_jac::<5>(params, p_in_cam),
-            LensModelKind::OpenCv8 => opencv::project_jac::<8>(params, p_in_cam),
-            LensModelKind::OpenCv12 => opencv::project_jac::<12>(params, p_in_cam),
-            LensModelKind::Stereographic => stereographic::project_jac(params, p_in_cam),
-            LensModelKind::Kb4 => kb4::project_jac(params, p_in_cam),
+            LensModelKind::OpenCv4 => opencv::project_jac::<4>(params, p_in_cam, memo),
+            LensModelKind::OpenCv5 => opencv::project_jac::<5>(params, p_in_cam, memo),
+            LensModelKind::OpenCv8 => opencv::project_jac::<8>(params, p_in_cam, memo),
+            LensModelKind::OpenCv12 => opencv::project_jac::<12>(params, p_in_cam, memo),
+            LensModelKind::Stereographic => stereographic::project_jac::<true>(params, p_in_cam),
+            LensModelKind::Kb4 => kb4::project_jac(params, p_in_cam, memo),
         }
     }
 

@@ -20,7 +20,7 @@
 //! unprojection still rejects pixels where the full 2-D map folds (Jacobian determinant ≤ 0).
 
 use super::radial::{positive_on, solve_monotone, valid_limit};
-use super::{Projection, MAX_PARAMS};
+use super::{Projection, ValidMemo, MAX_PARAMS};
 
 /// Newton iteration cap for the 2-D undistortion. Started from the exact radial solution it
 /// converges in 3-6 steps; 50 leaves room for strong tangential terms.
@@ -141,8 +141,61 @@ fn distort(c: &Coeffs, a: f64, b: f64) -> Distorted {
     }
 }
 
+/// The validity check of `project*`, answered from `memo` when `t` is at or below a radius²
+/// already verified (validity on `[0, t]` only shrinks as `t` grows).
+#[inline(always)]
+fn valid_t<const N: usize>(c: &Coeffs, t: f64, memo: &mut ValidMemo) -> bool {
+    if !t.is_finite() {
+        return false;
+    }
+    if t <= memo.valid_upto {
+        return true;
+    }
+    let ok = c.radial_ok::<N>(t);
+    if ok {
+        memo.valid_upto = t;
+    }
+    ok
+}
+
+/// Projection only (no Jacobians): the same expressions as [`project_jac`], so the pixel is
+/// bit-identical.
 #[inline]
-pub(super) fn project_jac<const N: usize>(params: &[f64], p: [f64; 3]) -> Option<Projection> {
+pub(super) fn project<const N: usize>(
+    params: &[f64],
+    p: [f64; 3],
+    memo: &mut ValidMemo,
+) -> Option<[f64; 2]> {
+    let [x, y, z] = p;
+    if !(z > 0.0) || !x.is_finite() || !y.is_finite() || !z.is_finite() {
+        return None;
+    }
+    let (fx, fy, cx, cy) = (params[0], params[1], params[2], params[3]);
+    let c = Coeffs::from_params::<N>(params);
+    let iz = 1.0 / z;
+    let (a, b) = (x * iz, y * iz);
+    let k = &c.k;
+    let t = a * a + b * b;
+    if !valid_t::<N>(&c, t, memo) {
+        return None;
+    }
+    let num = 1.0 + t * (k[0] + t * (k[1] + t * k[2]));
+    let den = 1.0 + t * (k[3] + t * (k[4] + t * k[5]));
+    let s = num * (1.0 / den);
+    let [s1, s2, s3, s4] = c.s;
+    let (p1, p2) = (c.p1, c.p2);
+    let ad = a * s + 2.0 * p1 * a * b + p2 * (t + 2.0 * a * a) + t * (s1 + s2 * t);
+    let bd = b * s + p1 * (t + 2.0 * b * b) + 2.0 * p2 * a * b + t * (s3 + s4 * t);
+    let q = [fx * ad + cx, fy * bd + cy];
+    (q[0].is_finite() && q[1].is_finite()).then_some(q)
+}
+
+#[inline]
+pub(super) fn project_jac<const N: usize>(
+    params: &[f64],
+    p: [f64; 3],
+    memo: &mut ValidMemo,
+) -> Option<Projection> {
     let [x, y, z] = p;
     if !(z > 0.0) || !x.is_finite() || !y.is_finite() || !z.is_finite() {
         return None;
@@ -152,7 +205,7 @@ pub(super) fn project_jac<const N: usize>(params: &[f64], p: [f64; 3]) -> Option
     let iz = 1.0 / z;
     let (a, b) = (x * iz, y * iz);
     let d = distort(&c, a, b);
-    if !d.t.is_finite() || !c.radial_ok::<N>(d.t) {
+    if !valid_t::<N>(&c, d.t, memo) {
         return None;
     }
     let q = [fx * d.ad + cx, fy * d.bd + cy];

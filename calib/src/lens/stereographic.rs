@@ -19,7 +19,8 @@ fn denom(rho2: f64, z: f64, n: f64) -> f64 {
 }
 
 #[inline]
-pub(super) fn project_jac(params: &[f64], p: [f64; 3]) -> Option<Projection> {
+/// With `JAC = false` only `q` is computed (the Jacobians are left zero).
+pub(super) fn project_jac<const JAC: bool>(params: &[f64], p: [f64; 3]) -> Option<Projection> {
     let [x, y, z] = p;
     if !x.is_finite() || !y.is_finite() || !z.is_finite() {
         return None;
@@ -39,6 +40,13 @@ pub(super) fn project_jac(params: &[f64], p: [f64; 3]) -> Option<Projection> {
     let q = [cx + fx * a, cy + fy * b];
     if !q[0].is_finite() || !q[1].is_finite() {
         return None;
+    }
+    if !JAC {
+        return Some(Projection {
+            q,
+            dq_dp: [[0.0; 3]; 2],
+            dq_dparams: [[0.0; MAX_PARAMS]; 2],
+        });
     }
     // dD/dp = (x/n, y/n, D/n) (z/n + 1 = D/n, stable for z < 0 too).
     let inn = 1.0 / n;

@@ -18,7 +18,7 @@ use glam::{DMat3, DVec3};
 use parallax_core::Rt;
 
 use crate::dataset::{Board, Dataset};
-use crate::lens::{Lens, MAX_PARAMS};
+use crate::lens::{Lens, ValidMemo, MAX_PARAMS};
 use geometry::{rot, rotate_jac, RotJac};
 
 /// Largest local camera block of one observation: intrinsics + extrinsics + warp.
@@ -279,6 +279,33 @@ pub fn corner_residual(
         .map(|p| [p[0] - q[0], p[1] - q[1]])
 }
 
+/// Every corner's residual (px) in observation order, inliers or not; `None` where the
+/// projection fails. The same values as [`corner_residual`], with each rotation built once.
+pub fn residuals(state: &State, cfg: &Config, meas: &Measurements) -> Vec<Vec<Option<[f64; 2]>>> {
+    let rots_cam: Vec<DMat3> = state.rt_cam_from_rig.iter().map(|rt| rot(rt.r)).collect();
+    let rots_frame: Vec<DMat3> = state.rt_rig_from_board.iter().map(|rt| rot(rt.r)).collect();
+    let mut memos = vec![ValidMemo::default(); state.lenses.len()];
+    meas.obs
+        .iter()
+        .map(|o| {
+            let (rf, rc) = (&rots_frame[o.frame], &rots_cam[o.camera]);
+            let tf = DVec3::from(state.rt_rig_from_board[o.frame].t);
+            let tc = DVec3::from(state.rt_cam_from_rig[o.camera].t);
+            let g = cfg.intrinsics_group[o.camera];
+            let (lens, memo) = (&state.lenses[g], &mut memos[g]);
+            o.points
+                .iter()
+                .map(|&(j, q)| {
+                    let p_b = DVec3::from(meas.board.point(j, state.warp));
+                    let p_cam = *rc * (*rf * p_b + tf) + tc;
+                    lens.project_memo(p_cam.to_array(), memo)
+                        .map(|p| [p[0] - q[0], p[1] - q[1]])
+                })
+                .collect()
+        })
+        .collect()
+}
+
 /// One corner's residual and Jacobian blocks.
 pub struct CornerJac {
     pub r: [f64; 2],
@@ -288,6 +315,8 @@ pub struct CornerJac {
     pub jf: [[f64; 6]; 2],
 }
 
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn corner_jac(
     state: &State,
     rots: &Rots,
@@ -296,6 +325,7 @@ fn corner_jac(
     board: &Board,
     o: &ObsData,
     k: usize,
+    memo: &mut ValidMemo,
 ) -> Option<CornerJac> {
     let (j, q) = o.points[k];
     let rjf = &rots.frame[o.frame];
@@ -313,7 +343,7 @@ fn corner_jac(
     };
     let p_cam = rp_rig + DVec3::from(cam.t);
     let g = cfg.intrinsics_group[o.camera];
-    let pr = state.lenses[g].project_jac(p_cam.to_array())?;
+    let pr = state.lenses[g].project_jac_memo(p_cam.to_array(), memo)?;
     let mut out = CornerJac {
         r: [pr.q[0] - q[0], pr.q[1] - q[1]],
         jc: [[0.0; MAX_LOCAL]; 2],
@@ -354,7 +384,16 @@ pub fn corner_jacobian(
     o: &ObsData,
     k: usize,
 ) -> Option<CornerJac> {
-    corner_jac(state, &Rots::new(state), cfg, layout, board, o, k)
+    corner_jac(
+        state,
+        &Rots::new(state),
+        cfg,
+        layout,
+        board,
+        o,
+        k,
+        &mut ValidMemo::default(),
+    )
 }
 
 /// Huber weight and cost for a squared residual norm `s`.
@@ -428,19 +467,22 @@ pub fn cost(state: &State, cfg: &Config, meas: &Measurements) -> f64 {
     let layout = Layout::new(state, cfg);
     let rots = Rots::new(state);
     let mut total = 0.0;
+    let mut memos = vec![ValidMemo::default(); state.lenses.len()];
     for o in &meas.obs {
         let rf = &rots.frame[o.frame].r;
         let rc = &rots.cam[o.camera].r;
         let tf = DVec3::from(state.rt_rig_from_board[o.frame].t);
         let tc = DVec3::from(state.rt_cam_from_rig[o.camera].t);
-        let lens = &state.lenses[cfg.intrinsics_group[o.camera]];
+        let g = cfg.intrinsics_group[o.camera];
+        let lens = &state.lenses[g];
+        let memo = &mut memos[g];
         for (k, &(j, q)) in o.points.iter().enumerate() {
             if !o.inlier[k] {
                 continue;
             }
             let p_b = DVec3::from(meas.board.point(j, state.warp));
             let p_cam = *rc * (*rf * p_b + tf) + tc;
-            let s = match lens.project(p_cam.to_array()) {
+            let s = match lens.project_memo(p_cam.to_array(), memo) {
                 Some(p) => (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2),
                 None => INVALID_PROJECTION_PX * INVALID_PROJECTION_PX,
             };
@@ -486,8 +528,10 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
     let mut local = Vec::with_capacity(meas.obs.len());
     let mut total = 0.0;
     let mut n_invalid = 0;
+    let mut memos = vec![ValidMemo::default(); state.lenses.len()];
     for o in &meas.obs {
         let (idx, nl) = layout.local_indices(cfg, o.camera);
+        let memo = &mut memos[cfg.intrinsics_group[o.camera]];
         let mut ul = [0.0; MAX_LOCAL * MAX_LOCAL];
         let mut gl = [0.0; MAX_LOCAL];
         let mut wl = vec![0.0; nl * 6];
@@ -497,7 +541,7 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
             if !o.inlier[k] {
                 continue;
             }
-            let Some(cj) = corner_jac(state, &rots, cfg, &layout, &meas.board, o, k) else {
+            let Some(cj) = corner_jac(state, &rots, cfg, &layout, &meas.board, o, k, memo) else {
                 n_invalid += 1;
                 total += INVALID_PROJECTION_PX * INVALID_PROJECTION_PX;
                 continue;

@@ -295,8 +295,11 @@ pub fn solve(
             let cand = problem::apply_step(&state, cfg, &normal.layout, &dc, &df);
             // The first try of an iteration is usually accepted: evaluate it by linearising
             // (its cost comes with it, and the next iteration needs the linearisation);
-            // retries after a rejection only need the cost.
-            let (new_cost, cand_normal) = if first_try {
+            // retries after a rejection only need the cost. So does a step predicted to end
+            // the run (its decrease below `cost_rtol`): when it does, the linearisation at
+            // the final state would go unused.
+            let predicted_last = pred < opt.cost_rtol * cost;
+            let (new_cost, cand_normal) = if first_try && !predicted_last {
                 let nn = problem::linearize(&cand, cfg, meas);
                 (nn.cost, Some(nn))
             } else {
