@@ -16,7 +16,7 @@ use parallax_core::Rt;
 
 use crate::dataset::{Board, Dataset};
 use crate::lens::{Lens, LensModelKind, ValidMemo};
-use crate::problem::geometry::{rot, rotate_jac};
+use crate::problem::geometry::{rot, RotJac};
 use crate::problem::State;
 use crate::solve::dense;
 
@@ -31,6 +31,16 @@ const HOMOGRAPHY_MIN_RAY_Z: f64 = 0.2;
 
 /// Single-pose refinement iterations (6 unknowns, converges in a handful from a homography).
 const POSE_REFINE_ITERATIONS: usize = 30;
+
+/// Single-pose refinement stops once an accepted step lowers the cost by less than this
+/// fraction: the pose is then within ~1e-5 σ of its optimum, far below what a seed, a
+/// re-seed or a held-out view's error can notice.
+const POSE_REFINE_COST_RTOL: f64 = 1e-10;
+
+/// Iterations each planar-ambiguity candidate gets before the better one is refined on: from
+/// a homography LM lands within a few percent of its basin's cost in 2–3 steps, while the two
+/// basins differ by far more whenever the ambiguity matters.
+const SEED_RACE_ITERATIONS: usize = 4;
 
 /// The seed lens for a camera.
 pub fn seed_lens(width: u32, height: u32, focal_px: f64) -> Lens {
@@ -181,8 +191,20 @@ pub struct PoseView<'a> {
 /// pose and the RMS residual per coordinate (px). Points that fail to project count as
 /// large residuals.
 pub fn refine_board_pose(board: &Board, warp: [f64; 2], views: &[PoseView], init: Rt) -> (Rt, f64) {
+    refine_board_pose_iters(board, warp, views, init, POSE_REFINE_ITERATIONS)
+}
+
+/// [`refine_board_pose`] with at most `max_iterations` LM iterations.
+fn refine_board_pose_iters(
+    board: &Board,
+    warp: [f64; 2],
+    views: &[PoseView],
+    init: Rt,
+    max_iterations: usize,
+) -> (Rt, f64) {
     let eval = |pose: &Rt, with_jac: bool| {
-        let rf = rot(pose.r);
+        let rj = RotJac::new(pose.r);
+        let rf = rj.r;
         let mut cost = 0.0;
         let mut n = 0usize;
         let mut h = [0.0; 36];
@@ -193,8 +215,7 @@ pub fn refine_board_pose(board: &Board, warp: [f64; 2], views: &[PoseView], init
             for &(j, q) in &v.points {
                 n += 1;
                 let p_b = DVec3::from(board.point(j, warp));
-                let (rp, drdr) = rotate_jac(pose.r, &rf, p_b);
-                let p_rig = rp + DVec3::from(pose.t);
+                let p_rig = rf * p_b + DVec3::from(pose.t);
                 let p_cam = rc * p_rig + DVec3::from(v.cam_from_rig.t);
                 if !with_jac {
                     match v.lens.project_memo(p_cam.to_array(), &mut memo) {
@@ -210,6 +231,7 @@ pub fn refine_board_pose(board: &Board, warp: [f64; 2], views: &[PoseView], init
                     cost += 1e8;
                     continue;
                 };
+                let (_, drdr) = rj.apply(p_b);
                 for row in 0..2 {
                     let r = pr.q[row] - q[row];
                     cost += r * r;
@@ -235,9 +257,9 @@ pub fn refine_board_pose(board: &Board, warp: [f64; 2], views: &[PoseView], init
     let mut pose = init;
     let (mut cost, n, mut h, mut g) = eval(&pose, true);
     let mut lambda = 1e-3;
-    for _ in 0..POSE_REFINE_ITERATIONS {
+    for _ in 0..max_iterations {
         let mut improved = false;
-        for _ in 0..12 {
+        for attempt in 0..12 {
             let mut a = h;
             for k in 0..6 {
                 a[k * 6 + k] += lambda * h[k * 6 + k].max(1e-9);
@@ -252,12 +274,22 @@ pub fn refine_board_pose(board: &Board, warp: [f64; 2], views: &[PoseView], init
                 r: [pose.r[0] + d[0], pose.r[1] + d[1], pose.r[2] + d[2]],
                 t: [pose.t[0] + d[3], pose.t[1] + d[4], pose.t[2] + d[5]],
             };
-            let (c2, _, _, _) = eval(&cand, false);
-            if c2 < cost {
-                let rel = (cost - c2) / cost.max(f64::MIN_POSITIVE);
+            // The first try is usually accepted: evaluate it with the Jacobian the next
+            // iteration needs; retries after a rejection only need the cost.
+            let e = eval(&cand, attempt == 0);
+            if e.0 < cost {
+                let rel = (cost - e.0) / cost.max(f64::MIN_POSITIVE);
                 pose = cand;
                 lambda = (lambda * 0.3).max(1e-12);
-                improved = rel > 1e-12;
+                improved = rel > POSE_REFINE_COST_RTOL;
+                if attempt == 0 {
+                    (cost, h, g) = (e.0, e.2, e.3);
+                } else if improved {
+                    let e = eval(&pose, true);
+                    (cost, h, g) = (e.0, e.2, e.3);
+                } else {
+                    cost = e.0;
+                }
                 break;
             }
             lambda *= 10.0;
@@ -265,10 +297,6 @@ pub fn refine_board_pose(board: &Board, warp: [f64; 2], views: &[PoseView], init
         if !improved {
             break;
         }
-        let e = eval(&pose, true);
-        cost = e.0;
-        h = e.2;
-        g = e.3;
     }
     let rms = (cost / (2 * n.max(1)) as f64).sqrt();
     (pose, rms)
@@ -296,21 +324,18 @@ pub fn seed_view_pose(
     }
     let h = homography(&src, &dst)?;
     let pose = pose_from_homography(h)?;
-    let view = |p: Rt| {
-        refine_board_pose(
-            board,
-            [0.0, 0.0],
-            &[PoseView {
-                lens,
-                cam_from_rig: Rt::IDENTITY,
-                points: points.to_vec(),
-            }],
-            p,
-        )
-    };
-    let best = view(pose);
-    let alt = view(mirror_pose(&pose, board));
-    Some(if alt.1 < best.1 { alt } else { best })
+    let views = [PoseView {
+        lens,
+        cam_from_rig: Rt::IDENTITY,
+        points: points.to_vec(),
+    }];
+    let view = |p: Rt, iters: usize| refine_board_pose_iters(board, [0.0, 0.0], &views, p, iters);
+    // Both solutions of the planar ambiguity race for a few iterations; only the winner is
+    // refined to convergence (the loser sits in another basin, far above it).
+    let best = view(pose, SEED_RACE_ITERATIONS);
+    let alt = view(mirror_pose(&pose, board), SEED_RACE_ITERATIONS);
+    let winner = if alt.1 < best.1 { alt } else { best };
+    Some(view(winner.0, POSE_REFINE_ITERATIONS))
 }
 
 /// The other solution of the planar pose ambiguity: the board normal reflected about the
