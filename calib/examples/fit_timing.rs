@@ -64,9 +64,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     for c in &cal.report.selection.candidates {
         println!(
-            "  cand {} heldout {:.5} fit {:.3}s cv {:.3}s within {}",
-            c.lensmodel, c.heldout_rms_px, c.fit_seconds, c.cv_seconds, c.within_noise
+            "  cand {:<20} heldout {:.5} extrap {:?} d {:?} se {:?} fit {:.3}s cv {:.3}s within {} chosen {}",
+            c.lensmodel, c.heldout_rms_px, c.extrapolation_rms_px, c.extrapolation_delta_mse_vs_best, c.extrapolation_delta_mse_se, c.fit_seconds, c.cv_seconds, c.within_noise, c.chosen
         );
+        for p in &c.projection {
+            println!(
+                "      vs {} z_worst {:.2} (|dq| {:.3} px, sigma {:.3} px at {:?} cam {}) worst obs {:.3} px all {:.3} px consistent {}",
+                p.reference, p.z_worst, p.diff_at_worst_px, p.sigma_at_worst_px, p.worst_at_px, p.worst_camera, p.diff_worst_observed_px, p.diff_worst_px, p.consistent
+            );
+        }
     }
     Ok(())
 }

@@ -340,18 +340,48 @@ fn auto_picks_pinhole_for_pinhole_data() {
     }
 }
 
+/// The chosen model is OPENCV8, or a simpler one that cross-validation puts within noise of
+/// it *and* that projects within `PROJECTION_Z_MAX` of OPENCV8's own σ everywhere on the
+/// imager (the check must have been run against OPENCV8 and recorded).
+fn assert_opencv8_or_equivalent(name: &str, cal: &Calibration) {
+    let c = &cal.report.selection.candidates;
+    if cal.report.lensmodel == "LENSMODEL_OPENCV8" {
+        return;
+    }
+    let o8 = c
+        .iter()
+        .find(|c| c.lensmodel == "LENSMODEL_OPENCV8")
+        .unwrap_or_else(|| panic!("{name}: OPENCV8 not among the candidates"));
+    assert!(
+        o8.within_noise,
+        "{name}: chose {} and OPENCV8 is not within noise: {c:?}",
+        cal.report.lensmodel
+    );
+    let chosen = c.iter().find(|c| c.chosen).expect("a chosen candidate");
+    let vs8 = chosen
+        .projection
+        .iter()
+        .find(|p| p.reference == "LENSMODEL_OPENCV8")
+        .unwrap_or_else(|| {
+            panic!(
+                "{name}: chose {} without a projection check against OPENCV8",
+                chosen.lensmodel
+            )
+        });
+    assert!(
+        vs8.consistent && vs8.z_worst <= parallax_calib::model_select::PROJECTION_Z_MAX,
+        "{name}: chose {} but it departs from OPENCV8 by {:.3} px = {:.2} σ (max {})",
+        chosen.lensmodel,
+        vs8.diff_at_worst_px,
+        vs8.z_worst,
+        parallax_calib::model_select::PROJECTION_Z_MAX
+    );
+}
+
 #[test]
 fn auto_picks_opencv8_or_equivalent_for_mono_opencv8() {
     if let Some(cal) = auto("mono_opencv8") {
-        let c = &cal.report.selection.candidates;
-        let ok = cal.report.lensmodel == "LENSMODEL_OPENCV8"
-            || c.iter()
-                .any(|c| c.lensmodel == "LENSMODEL_OPENCV8" && c.within_noise);
-        assert!(
-            ok,
-            "chose {} and OPENCV8 is not within noise: {c:?}",
-            cal.report.lensmodel
-        );
+        assert_opencv8_or_equivalent("mono_opencv8", &cal);
     }
 }
 
@@ -371,15 +401,10 @@ fn auto_picks_a_fisheye_model_for_mono_fisheye() {
 fn auto_picks_opencv8_or_equivalent_for_arrays() {
     for name in ["array4_2x2", "array8_4x2"] {
         if let Some(cal) = auto(name) {
-            let c = &cal.report.selection.candidates;
-            let ok = cal.report.lensmodel == "LENSMODEL_OPENCV8"
-                || c.iter()
-                    .any(|c| c.lensmodel == "LENSMODEL_OPENCV8" && c.within_noise);
-            assert!(
-                ok,
-                "{name}: chose {} and OPENCV8 is not within noise",
-                cal.report.lensmodel
-            );
+            // OPENCV4 is what cross-validation alone picked here; it departs from the richer
+            // fits by > 3σ at the image corners (the projection check must see that).
+            assert_ne!(cal.report.lensmodel, "LENSMODEL_OPENCV4", "{name}");
+            assert_opencv8_or_equivalent(name, &cal);
         }
     }
 }

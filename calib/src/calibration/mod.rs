@@ -279,11 +279,29 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
             .min_by(|&a, &b| fits[a].sigma2().total_cmp(&fits[b].sigma2()))
             .unwrap_or(0);
         let mask = masks(&fits[ref_fit]);
+        let sizes: Vec<(u32, u32)> = ds
+            .cameras
+            .iter()
+            .map(|c| (c.image_width, c.image_height))
+            .collect();
+        // The same peripheral frames for every candidate.
+        let nf = fits[ref_fit].state.rt_rig_from_board.len();
+        let n_held =
+            ((nf as f64 * model_select::EXTRAPOLATION_HOLDOUT_FRAC).round() as usize).max(1);
+        let periphery: Option<Vec<usize>> =
+            (nf >= model_select::EXTRAPOLATION_MIN_FRAMES).then(|| {
+                let mut p = model_select::periphery_frames(&fits[ref_fit], &mask, &sizes);
+                p.truncate(n_held);
+                p
+            });
         let mut results: Vec<CvResult> = fits
             .iter()
             .map(|f| {
                 let (rms, per_frame, secs) =
                     model_select::cross_validate(f, &mask, opts.cv_folds, &opts.lm);
+                let x = periphery
+                    .as_ref()
+                    .map(|p| model_select::extrapolation_validate(f, &mask, p, &opts.lm));
                 CvResult {
                     lensmodel: f.kind.mrcal_name(),
                     n_params: f.kind.num_params(),
@@ -292,19 +310,27 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
                     train_rms_px: f.rms_px(),
                     n_outliers: f.n_outliers,
                     fit_seconds: f.seconds,
-                    cv_seconds: secs,
+                    cv_seconds: secs + x.as_ref().map_or(0.0, |x| x.2),
                     delta_mse_vs_best: 0.0,
                     delta_mse_se: 0.0,
+                    extrapolation_rms_px: x.as_ref().map(|x| x.0),
+                    extrapolation_per_frame_mse: x.map(|x| x.1).unwrap_or_default(),
+                    extrapolation_delta_mse_vs_best: None,
+                    extrapolation_delta_mse_se: None,
+                    extrapolation_within_noise: None,
                     within_noise: false,
+                    projection: Vec::new(),
+                    projection_consistent: None,
                     chosen: false,
                 }
             })
             .collect();
-        let c = model_select::choose(&mut results, &kinds, ds.num_corners());
+        model_select::choose(&mut results, &kinds, ds.num_corners());
+        let c = model_select::choose_by_projection(&fits, &mut results, &kinds, &sizes);
         (
             c,
             Selection {
-                method: "cross_validation",
+                method: "cross_validation+extrapolation+projection_consistency",
                 folds: opts.cv_folds,
                 candidates: results,
             },
