@@ -247,7 +247,7 @@ impl Lens {
     /// far out the valid region has been verified, so most points skip the exact check.
     /// Start each batch with `ValidMemo::default()`; reuse a memo only while the parameters
     /// stay the same.
-    #[inline]
+    #[inline(always)]
     pub fn project_memo(&self, p_in_cam: [f64; 3], memo: &mut ValidMemo) -> Option<[f64; 2]> {
         let params = self.params.as_slice();
         if params.len() != self.kind.num_params() {
@@ -274,8 +274,10 @@ impl Lens {
         self.project_jac_memo(p_in_cam, &mut ValidMemo::default())
     }
 
-    /// [`Lens::project_jac`] with a validity memo (see [`Lens::project_memo`]).
-    #[inline]
+    /// [`Lens::project_jac`] with a validity memo (see [`Lens::project_memo`]). Always
+    /// inlined: returned by value, the 300-byte [`Projection`] was copied on every call of
+    /// the solver's inner loop (7 % of a solve in `memmove`).
+    #[inline(always)]
     pub fn project_jac_memo(&self, p_in_cam: [f64; 3], memo: &mut ValidMemo) -> Option<Projection> {
         let params = self.params.as_slice();
         if params.len() != self.kind.num_params() {

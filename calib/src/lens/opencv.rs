@@ -160,7 +160,7 @@ fn valid_t<const N: usize>(c: &Coeffs, t: f64, memo: &mut ValidMemo) -> bool {
 
 /// Projection only (no Jacobians): the same expressions as [`project_jac`], so the pixel is
 /// bit-identical.
-#[inline]
+#[inline(always)]
 pub(super) fn project<const N: usize>(
     params: &[f64],
     p: [f64; 3],
@@ -190,7 +190,7 @@ pub(super) fn project<const N: usize>(
     (q[0].is_finite() && q[1].is_finite()).then_some(q)
 }
 
-#[inline]
+#[inline(always)]
 pub(super) fn project_jac<const N: usize>(
     params: &[f64],
     p: [f64; 3],

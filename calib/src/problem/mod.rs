@@ -514,6 +514,105 @@ pub struct Normal {
     pub n_invalid: usize,
 }
 
+/// Up to two corners' residual rows awaiting accumulation: the Jacobian rows, the same
+/// rows times the IRLS weight, and the residuals.
+struct RowBuf {
+    jc: [[f64; MAX_LOCAL]; 4],
+    jf: [[f64; 6]; 4],
+    xc: [[f64; MAX_LOCAL]; 4],
+    xf: [[f64; 6]; 4],
+    r: [f64; 4],
+    n: usize,
+}
+
+impl Default for RowBuf {
+    fn default() -> Self {
+        RowBuf {
+            jc: [[0.0; MAX_LOCAL]; 4],
+            jf: [[0.0; 6]; 4],
+            xc: [[0.0; MAX_LOCAL]; 4],
+            xf: [[0.0; 6]; 4],
+            r: [0.0; 4],
+            n: 0,
+        }
+    }
+}
+
+impl RowBuf {
+    #[inline(always)]
+    fn push(&mut self, cj: &CornerJac, wgt: f64) {
+        for row in 0..2 {
+            let i = self.n + row;
+            self.jc[i] = cj.jc[row];
+            self.jf[i] = cj.jf[row];
+            for a in 0..MAX_LOCAL {
+                self.xc[i][a] = cj.jc[row][a] * wgt;
+            }
+            for a in 0..6 {
+                self.xf[i][a] = cj.jf[row][a] * wgt;
+            }
+            self.r[i] = cj.r[row];
+        }
+        self.n += 2;
+    }
+}
+
+/// Adds the first `R` rows of `rows` to an observation's local blocks: `U_l` (upper
+/// triangle), `g_l`, `W_l`, and its frame's `V_f` (upper triangle) and `g_f`. The IRLS weight
+/// sits on one factor of each product.
+#[inline(always)]
+fn accumulate<const R: usize>(
+    rows: &RowBuf,
+    nl: usize,
+    ul: &mut [f64; MAX_LOCAL * MAX_LOCAL],
+    gl: &mut [f64; MAX_LOCAL],
+    wl: &mut [f64],
+    vf: &mut [f64; 36],
+    gf: &mut [f64; 6],
+) {
+    for a in 0..nl {
+        let mut x = [0.0; R];
+        for i in 0..R {
+            x[i] = rows.xc[i][a];
+        }
+        let mut g = 0.0;
+        for i in 0..R {
+            g += x[i] * rows.r[i];
+        }
+        gl[a] += g;
+        let urow = &mut ul[a * MAX_LOCAL..a * MAX_LOCAL + nl];
+        for b in a..nl {
+            let mut acc = 0.0;
+            for i in 0..R {
+                acc += x[i] * rows.jc[i][b];
+            }
+            urow[b] += acc;
+        }
+        let wrow = &mut wl[a * 6..a * 6 + 6];
+        for b in 0..6 {
+            let mut acc = 0.0;
+            for i in 0..R {
+                acc += x[i] * rows.jf[i][b];
+            }
+            wrow[b] += acc;
+        }
+    }
+    for a in 0..6 {
+        let mut g = 0.0;
+        for i in 0..R {
+            g += rows.xf[i][a] * rows.r[i];
+        }
+        gf[a] += g;
+        for b in a..6 {
+            let mut acc = 0.0;
+            for i in 0..R {
+                acc += rows.xf[i][a] * rows.jf[i][b];
+            }
+            vf[a * 6 + b] += acc;
+        }
+    }
+}
+
 /// Linearises the problem at `state`.
 pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
     let layout = Layout::new(state, cfg);
@@ -537,6 +636,9 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
         let mut wl = vec![0.0; nl * 6];
         let vf = &mut v[o.frame];
         let gf = &mut g_frame[o.frame];
+        // Corners are accumulated two at a time (four residual rows per pass over the
+        // accumulators: half the loads and stores of the local blocks).
+        let mut rows = RowBuf::default();
         for k in 0..o.points.len() {
             if !o.inlier[k] {
                 continue;
@@ -549,30 +651,14 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
             let s = cj.r[0] * cj.r[0] + cj.r[1] * cj.r[1];
             let (rho, wgt) = robust(s, cfg.huber_px);
             total += rho;
-            // Both residual rows at once (one pass over the accumulators); IRLS weight
-            // applied to one factor of each product.
-            let (j0, j1) = (&cj.jc[0], &cj.jc[1]);
-            let (f0, f1) = (&cj.jf[0], &cj.jf[1]);
-            let (r0, r1) = (cj.r[0], cj.r[1]);
-            for a in 0..nl {
-                let (x0, x1) = (j0[a] * wgt, j1[a] * wgt);
-                gl[a] += x0 * r0 + x1 * r1;
-                let urow = &mut ul[a * MAX_LOCAL..a * MAX_LOCAL + nl];
-                for b in a..nl {
-                    urow[b] += x0 * j0[b] + x1 * j1[b];
-                }
-                let wrow = &mut wl[a * 6..a * 6 + 6];
-                for b in 0..6 {
-                    wrow[b] += x0 * f0[b] + x1 * f1[b];
-                }
+            rows.push(&cj, wgt);
+            if rows.n == 4 {
+                accumulate::<4>(&rows, nl, &mut ul, &mut gl, &mut wl, vf, gf);
+                rows.n = 0;
             }
-            for a in 0..6 {
-                let (x0, x1) = (f0[a] * wgt, f1[a] * wgt);
-                gf[a] += x0 * r0 + x1 * r1;
-                for b in a..6 {
-                    vf[a * 6 + b] += x0 * f0[b] + x1 * f1[b];
-                }
-            }
+        }
+        if rows.n == 2 {
+            accumulate::<2>(&rows, nl, &mut ul, &mut gl, &mut wl, vf, gf);
         }
         for a in 0..nl {
             g_cam[idx[a]] += gl[a];
