@@ -387,9 +387,10 @@ pub const PROJECTION_CHECK_GRID_WIDTH: usize = 20;
 /// the implied rotation). Under the simpler model's hypothesis the difference is noise whose
 /// spread is at most the richer model's σ (nested fits: var(Δ) ≈ var(rich) − var(simple)).
 /// Measured where the simpler model is the truth's family (mono_pinhole, ext_longfocal,
-/// mono_fisheye vs every richer candidate) the worst ratio is 1.31; a model of the wrong
-/// family reaches 3.45 (array4_2x2, OPENCV4 vs OPENCV5 at an image corner) and 4.35
-/// (array8_4x2). 3 keeps 2.3× margin over the first and rejects the second.
+/// mono_fisheye vs every richer candidate within noise) the worst ratio is 2.37
+/// (mono_fisheye, STEREOGRAPHIC vs OPENCV8; ≤ 1.31 against the models of its own family); a
+/// model of the wrong family reaches 3.45 (array4_2x2, OPENCV4 vs OPENCV5 at an image
+/// corner) and 4.35 (array8_4x2). 3 sits between them, with thin margins on both sides.
 pub const PROJECTION_Z_MAX: f64 = 3.0;
 
 /// ... plus this many pixels: below what any corner detector resolves (the best measured
