@@ -39,8 +39,19 @@ pub fn scale_cameras(o: &mut SimSessionOptions, width: u32) {
 
 /// Simulates `rig` at `width` px with `poses` board poses into `dir` (images + truth).
 pub fn simulate(rig: &Rig, width: u32, poses: usize, dir: &Path) -> SimSession {
+    simulate_with(rig, width, poses, dir, session_target())
+}
+
+/// [`simulate`] with another board.
+pub fn simulate_with(
+    rig: &Rig,
+    width: u32,
+    poses: usize,
+    dir: &Path,
+    target: parallax_calib::Target,
+) -> SimSession {
     let mut o = SimSessionOptions::from_rig(rig).unwrap();
-    o.target = session_target();
+    o.target = target;
     scale_cameras(&mut o, width);
     o.dance.n_poses = poses;
     let s = SimSession::new(o).unwrap();
@@ -60,13 +71,23 @@ pub fn calibrate_session(
     rig: &Rig,
     lens_model: Option<LensModelKind>,
 ) -> SessionOutput {
-    let target = session_target();
+    calibrate_session_with(dir, out, Some(rig), lens_model, session_target())
+}
+
+/// [`calibrate_session`] with another board, and optionally without the rig file's priors.
+pub fn calibrate_session_with(
+    dir: &Path,
+    out: &Path,
+    rig: Option<&Rig>,
+    lens_model: Option<LensModelKind>,
+    target: parallax_calib::Target,
+) -> SessionOutput {
     session::run(
         dir,
         out,
         &SessionOptions {
             target,
-            rig: Some(rig),
+            rig,
             focal_px: None,
             calibrate: CalibrateOptions {
                 lens_model,
@@ -118,6 +139,12 @@ pub fn assert_score(
         "{name}: focal {:.4} % pp {:.3} px rot {:?} deg trans {:?} mm diff worst-observed {:.4} px median {:.4} px",
         s.focal_err_pct, s.pp_err_px, s.rot_err_deg, s.trans_err_mm, s.diff_fit_worst_observed_px, s.diff_fit_median_px
     );
+    for c in &s.cams {
+        eprintln!(
+            "  camera {}: focal {:.4} % pp {:.3} px rot {:.4} deg trans {:.3} mm",
+            c.id, c.focal_err_pct, c.pp_err_px, c.rot_err_deg, c.trans_err_mm
+        );
+    }
     let check = |what: &str, v: f64, tol: f64| {
         assert!(v <= tol, "{name}: {what} = {v} > tol {tol}");
     };

@@ -7,6 +7,13 @@
 //! image touches the anchor (within a margin). Among valid candidates (whole board in the owner's
 //! image, printed side facing it) the one seen by the most cameras wins, so an array's poses are
 //! shared and the extrinsics chain.
+//!
+//! Converging rigs (a dome: neighbouring optical axes meet at an angle) get what a person
+//! walking the board around the dome does: each pose also has a partner, one of the owner's
+//! nearest cameras in turn, and the board stands between the owner and the point where the two
+//! optical axes pass closest, its normal along the pair's mean viewing direction, so both see
+//! it. A candidate the partner sees beats one it does not. Parallel rigs (a planar array) keep
+//! the plain placement: every camera already sees the owner's boards.
 
 use crate::render::BoardRenderer;
 use crate::SimError;
@@ -63,6 +70,19 @@ const MAX_TRIES: usize = 400;
 const CANDIDATES: usize = 6;
 /// Shift iterations that push the board's image onto its anchor (the mapping is close to linear).
 const ANCHOR_ITERATIONS: usize = 5;
+/// Optical axes closer to parallel than this do not converge within a room (at 12 cm apart,
+/// 10° meets at ~0.7 m behind the boards of a planar array, and its jitter is < 1°): the rig
+/// is treated as parallel and boards are placed for the owner alone.
+const CONVERGING_AXES_DEG: f64 = 10.0;
+/// A partner whose axis is further than this from the owner's sees the board edge-on.
+const MAX_PAIR_AXES_DEG: f64 = 100.0;
+/// Partners cycled per owner: its nearest cameras (a dome's ring neighbours and the camera
+/// above or below).
+const PARTNERS: usize = 3;
+/// Range of the board's distance from the owner, as a fraction of the distance along its
+/// line of sight to where the pair's axes pass closest: nearer than that the board grows in
+/// the owner's image but leaves the partner's field of view.
+const PAIR_DIST_FRAC: [f64; 2] = [0.55, 1.0];
 
 /// One board pose of the dance.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -134,6 +154,52 @@ fn hfov_rad(cam: &DanceCamera) -> Option<f64> {
     Some(a.angle_between(b))
 }
 
+/// For each camera of a converging rig, its nearest cameras (up to [`PARTNERS`]) whose optical
+/// axes meet its own at [`CONVERGING_AXES_DEG`]–[`MAX_PAIR_AXES_DEG`] in front of both, each
+/// with the point (owner's frame) midway between the axes where they pass closest. Empty lists
+/// for a parallel rig.
+fn converging_partners(cameras: &[DanceCamera]) -> Vec<Vec<(usize, DVec3)>> {
+    let pose = |c: &DanceCamera| {
+        let rig_from_cam = c.cam_from_rig.inverse();
+        (
+            rig_from_cam.transform(DVec3::ZERO),
+            rig_from_cam.rotation() * DVec3::Z,
+        )
+    };
+    let posed: Vec<(DVec3, DVec3)> = cameras.iter().map(pose).collect();
+    (0..cameras.len())
+        .map(|o| {
+            let (co, ao) = posed[o];
+            let mut near: Vec<(f64, usize, DVec3)> = (0..cameras.len())
+                .filter(|&p| p != o)
+                .filter_map(|p| {
+                    let (cp, ap) = posed[p];
+                    let angle = ao.angle_between(ap).to_degrees();
+                    if !(CONVERGING_AXES_DEG..=MAX_PAIR_AXES_DEG).contains(&angle) {
+                        return None;
+                    }
+                    // Closest approach of the lines co + s·ao and cp + t·ap.
+                    let w = co - cp;
+                    let (b, d, e) = (ao.dot(ap), ao.dot(w), ap.dot(w));
+                    let den = 1.0 - b * b;
+                    let (s, t) = ((b * e - d) / den, (e - b * d) / den);
+                    if !(s > 0.0 && t > 0.0) {
+                        return None;
+                    }
+                    let x_in_rig = 0.5 * ((co + ao * s) + (cp + ap * t));
+                    let x_in_owner = cameras[o].cam_from_rig.transform(x_in_rig);
+                    Some((co.distance(cp), p, x_in_owner))
+                })
+                .collect();
+            near.sort_by(|a, b| a.0.total_cmp(&b.0));
+            near.into_iter()
+                .take(PARTNERS)
+                .map(|(_, p, x)| (p, x))
+                .collect()
+        })
+        .collect()
+}
+
 /// Generates the dance for `cameras` (rig frame = camera 0 unless the poses say otherwise).
 pub fn dance(
     cameras: &[DanceCamera],
@@ -170,11 +236,24 @@ pub fn dance(
     } else {
         DMat3::IDENTITY
     };
+    let partners = converging_partners(cameras);
     let mut poses = Vec::with_capacity(opts.n_poses);
     for k in 0..opts.n_poses {
         let owner = k % cameras.len();
-        let anchor = ANCHORS[(k / cameras.len()) % ANCHORS.len()];
+        let round = k / cameras.len();
+        let anchor = ANCHORS[round % ANCHORS.len()];
         let cam = &cameras[owner];
+        // (partner index, point where the two optical axes pass closest, in the owner's frame,
+        // half the angle between the pair's viewing directions there).
+        let pair = partners[owner]
+            .get(round % partners[owner].len().max(1))
+            .map(|&(p, x_in_owner)| {
+                let p_centre = cam
+                    .cam_from_rig
+                    .transform(cameras[p].cam_from_rig.inverse().transform(DVec3::ZERO));
+                let half = 0.5 * x_in_owner.angle_between(x_in_owner - p_centre);
+                (p, x_in_owner, p_centre, half)
+            });
         let hfov = hfov_rad(cam).ok_or_else(|| {
             SimError::Dance(format!(
                 "camera {owner}: lens cannot unproject the image edges"
@@ -183,12 +262,18 @@ pub fn dance(
         let mut rng = Rng::derive(opts.seed, k as u64);
         let (w, h) = (cam.width as f64, cam.height as f64);
         let margin = opts.margin_frac * w;
-        let mut best: Option<(usize, Rt, f64)> = None;
+        let mut best: Option<((bool, usize), Rt, f64)> = None;
         let mut n_valid = 0;
         for _ in 0..MAX_TRIES {
             let fill = rng.range(opts.fill[0], opts.fill[1]);
-            let dist_m = board_size_m / (2.0 * (0.5 * fill * hfov).tan());
-            let tilt = rng.range(opts.tilt_deg[0], opts.tilt_deg[1]).to_radians();
+            let mut dist_m = board_size_m / (2.0 * (0.5 * fill * hfov).tan());
+            let mut tilt_hi = opts.tilt_deg[1];
+            if let Some((_, x, _, half)) = pair {
+                dist_m = x.length() * rng.range(PAIR_DIST_FRAC[0], PAIR_DIST_FRAC[1]);
+                // Each camera of the pair already sees the board `half` off its normal.
+                tilt_hi = (tilt_hi - half.to_degrees()).max(opts.tilt_deg[0]);
+            }
+            let tilt = rng.range(opts.tilt_deg[0], tilt_hi).to_radians();
             let axis_angle = rng.range(0.0, std::f64::consts::TAU);
             let roll = rng.range(-opts.roll_deg, opts.roll_deg).to_radians();
             let tilt_axis = DVec3::new(axis_angle.cos(), axis_angle.sin(), 0.0);
@@ -206,7 +291,13 @@ pub fn dance(
                 let Some(ray) = cam.lens.unproject(q).map(DVec3::from) else {
                     break;
                 };
-                let los = DMat3::from_quat(DQuat::from_rotation_arc(DVec3::Z, ray));
+                let mut los = DMat3::from_quat(DQuat::from_rotation_arc(DVec3::Z, ray));
+                if let Some((_, _, p_centre, _)) = pair {
+                    // Face the pair: normal along the mean of the two viewing directions.
+                    let at = ray * dist_m;
+                    let mean_dir = (ray + (at - p_centre).normalize()).normalize();
+                    los = DMat3::from_quat(DQuat::from_rotation_arc(DVec3::Z, mean_dir));
+                }
                 let rot = los * orient;
                 let t = ray * dist_m - rot * centre_in_board;
                 let cam_from_board = Rt::from_rotation_translation(rot, t);
@@ -260,15 +351,15 @@ pub fn dance(
             let normal = rot * DVec3::Z;
             let tilt_deg = normal.dot(ray).abs().clamp(0.0, 1.0).acos().to_degrees();
             let rig_from_board = cam.cam_from_rig.inverse().compose(&cam_from_board);
-            let seen_by = cameras
-                .iter()
-                .filter(|c| {
-                    let cfb = c.cam_from_rig.compose(&rig_from_board);
-                    project_points(board, c, &cfb).iter().flatten().count() >= opts.min_corners
-                })
-                .count();
-            if best.as_ref().is_none_or(|b| seen_by > b.0) {
-                best = Some((seen_by, rig_from_board, tilt_deg));
+            let sees = |c: &DanceCamera| {
+                let cfb = c.cam_from_rig.compose(&rig_from_board);
+                project_points(board, c, &cfb).iter().flatten().count() >= opts.min_corners
+            };
+            let seen_by = cameras.iter().filter(|c| sees(c)).count();
+            let partner_sees = pair.is_none_or(|(p, ..)| sees(&cameras[p]));
+            let score = (partner_sees, seen_by);
+            if best.as_ref().is_none_or(|b| score > b.0) {
+                best = Some((score, rig_from_board, tilt_deg));
             }
             n_valid += 1;
             if n_valid >= CANDIDATES {

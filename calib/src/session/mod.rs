@@ -54,6 +54,19 @@ pub const MAX_LATTICE_DIVISIONS: usize = 100;
 /// Lattice coordinates are integers to this fraction of the pitch (float round-off only).
 const LATTICE_SNAP_FRAC: f64 = 1e-6;
 
+/// Rounds of [`exclude_contradicted_views`]: each removes the views the last solve found
+/// wrong as a whole; on the dome session the second round finds none new.
+const MAX_EXCLUSION_ROUNDS: usize = 3;
+/// A correctly numbered view fits the solved model to its corner noise (0.05–0.3 px); one
+/// numbered a square off misses by the square's image size (≥ 8 px for boards the detector
+/// finds), so anything beyond 2 px is not noise.
+const CONTRADICTED_VIEW_MIN_PX: f64 = 0.5;
+/// Relative bound for sessions with large corner noise: 10× the median view's RMS.
+const CONTRADICTED_VIEW_FACTOR: f64 = 10.0;
+/// A camera keeps at least this many views: below it its intrinsics rest on too little, and a
+/// view that contradicts the rest is more likely the rest being wrong.
+const MIN_VIEWS_KEPT: usize = 3;
+
 /// Image extensions read from a camera folder.
 const IMAGE_EXTENSIONS: [&str; 5] = ["png", "jpg", "jpeg", "tif", "tiff"];
 
@@ -586,7 +599,20 @@ pub fn calibrate_and_write(
         let ids: Vec<i64> = ds.cameras.iter().map(|c| c.id).collect();
         copts.rig_prior = rig_prior(rig, &ids)?;
     }
-    let cal = calibrate(&ds, &copts)?;
+    let (cal, ds, excluded) = exclude_contradicted_views(ds, &copts)?;
+    let mut cal = cal;
+    if !excluded.is_empty() {
+        let list: Vec<String> = excluded
+            .iter()
+            .map(|v| format!("camera {} frame {}", v.camera, v.frame))
+            .collect();
+        cal.report.warnings.push(format!(
+            "{} views excluded and the calibration re-run: the solved model contradicts each \
+             as a whole (a partial board numbered from the wrong edge?): {}",
+            excluded.len(),
+            list.join(", ")
+        ));
+    }
     cal.write(out)?;
     let calibrated: Vec<CalibratedCamera> = cal
         .models
@@ -700,6 +726,91 @@ pub fn calibrate_and_write(
         report,
         dataset: ds,
     })
+}
+
+/// Calibrates, then removes the views the solved model contradicts as a whole and calibrates
+/// again without them, until none is new. Such a view is almost always a partial board the
+/// detector numbered from the wrong edge: its corners fit a board pose of its own perfectly,
+/// so only the other cameras of its frame expose it, and the solver keeps it whole (its
+/// `protected_views`) or leaves it out of one solve only (`dropped_views`) — while it is in,
+/// it drags the seed and the cameras that share its frame. A view counts as contradicted
+/// when its RMS over all corners under the solved model exceeds both
+/// [`CONTRADICTED_VIEW_MIN_PX`] and [`CONTRADICTED_VIEW_FACTOR`] × the median view's. A view
+/// is kept when it is alone in its frame (nothing to contradict) or when removing it would
+/// leave its camera with fewer than [`MIN_VIEWS_KEPT`]. Returns the last calibration, its
+/// dataset and what was removed.
+pub fn exclude_contradicted_views(
+    mut ds: Dataset,
+    copts: &CalibrateOptions,
+) -> Result<(Calibration, Dataset, Vec<crate::calibration::ViewRef>), SessionError> {
+    let mut cal = calibrate(&ds, copts)?;
+    let mut excluded = Vec::new();
+    for _ in 0..MAX_EXCLUSION_ROUNDS {
+        let fit = &cal.fit;
+        let rms: Vec<f64> = fit
+            .meas
+            .obs
+            .iter()
+            .map(|o| {
+                let (sum, n) = (0..o.points.len())
+                    .filter_map(|i| {
+                        crate::problem::corner_residual(&fit.state, &fit.cfg, &fit.meas.board, o, i)
+                    })
+                    .fold((0.0, 0usize), |(s, n), r| {
+                        (s + r[0] * r[0] + r[1] * r[1], n + 1)
+                    });
+                if n == 0 {
+                    f64::INFINITY
+                } else {
+                    (0.5 * sum / n as f64).sqrt()
+                }
+            })
+            .collect();
+        let mut sorted: Vec<f64> = rms.iter().copied().filter(|r| r.is_finite()).collect();
+        sorted.sort_by(f64::total_cmp);
+        let median = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0);
+        let limit = (CONTRADICTED_VIEW_FACTOR * median).max(CONTRADICTED_VIEW_MIN_PX);
+        let mut views_left: BTreeMap<usize, usize> = BTreeMap::new();
+        let mut views_in_frame: BTreeMap<usize, usize> = BTreeMap::new();
+        for o in &ds.observations {
+            *views_left.entry(o.camera).or_default() += 1;
+            *views_in_frame.entry(o.frame).or_default() += 1;
+        }
+        // Worst first, so the per-camera floor keeps the better views.
+        let mut order: Vec<usize> = (0..rms.len()).filter(|&k| rms[k] > limit).collect();
+        order.sort_by(|&a, &b| rms[b].total_cmp(&rms[a]));
+        let mut drop = vec![false; ds.observations.len()];
+        for k in order {
+            let o = &ds.observations[k];
+            let left = views_left.get(&o.camera).copied().unwrap_or(0);
+            let in_frame = views_in_frame.get(&o.frame).copied().unwrap_or(0);
+            if left > MIN_VIEWS_KEPT && in_frame > 1 {
+                views_left.insert(o.camera, left - 1);
+                views_in_frame.insert(o.frame, in_frame - 1);
+                drop[k] = true;
+                excluded.push(crate::calibration::ViewRef {
+                    camera: ds.cameras[o.camera].id,
+                    frame: ds.frame_ids[o.frame],
+                });
+            }
+        }
+        if !drop.iter().any(|&d| d) {
+            break;
+        }
+        let mut k = 0;
+        ds.observations.retain(|_| {
+            k += 1;
+            !drop[k - 1]
+        });
+        // A frame left with no view has no board pose to solve for.
+        let mut seen = vec![false; ds.frame_ids.len()];
+        for o in &ds.observations {
+            seen[o.frame] = true;
+        }
+        ds = ds.subset_frames(|f| seen[f]).0;
+        cal = calibrate(&ds, copts)?;
+    }
+    Ok((cal, ds, excluded))
 }
 
 /// The dataset name: the rig's id, else the session folder's name.
