@@ -168,3 +168,59 @@ fn remap_table_undistorts_through_the_lens() {
         "worst remap error {worst:.2} DN tol {REMAP_TOL_DN}+1 (rounding)"
     );
 }
+
+/// The floor is exactly what the common rectification of PERFECT models leaves (same
+/// rectified pinholes at the same centres): agreement to round-off.
+const FLOOR_MATCH_PX: f64 = 1e-6;
+
+/// A 4x2 array whose centres are off their rows and off the plane by ~1.5 mm, as a machined
+/// array within a 2 mm tolerance: with the true models, (a) the common rectification equals
+/// (c) the floor it predicts, the floor is far above the goal at 1 m and gone at 1 km, and
+/// (b) the pairwise rectification is exact at every depth.
+#[test]
+fn common_floor_explains_finite_depth_disparity_and_pairwise_removes_it() {
+    use parallax_calib::rectify::depth::{heldout_depth_report, DEPTH_BINS_M};
+    let mut cams = array(11);
+    let mut rng = Rng::new(99);
+    for c in &mut cams {
+        let rot = c.cam_from_rig.rotation();
+        let centre = -(rot.transpose() * glam::DVec3::from(c.cam_from_rig.t));
+        let moved = centre + glam::DVec3::new(0.0, rng.gauss(1.5e-3), rng.gauss(1.5e-3));
+        c.cam_from_rig.t = (-(rot * moved)).to_array();
+    }
+    let rect = rectify_array(&cams).unwrap();
+    let report = heldout_depth_report(&rect, &cams, &cams, &DEPTH_BINS_M, 800, 5);
+    assert_eq!(report.len(), 10, "adjacent pairs");
+    let mut near_floor_p99 = 0.0f64;
+    for p in &report {
+        for b in &p.bins {
+            let name = format!("{} {}-{} at {:?} m", p.kind, p.a, p.b, b.depth_m);
+            assert!(b.points >= 400, "{name}: {} points", b.points);
+            let d = b.common_beyond_floor;
+            assert!(
+                d.median <= FLOOR_MATCH_PX && d.p99 <= FLOOR_MATCH_PX,
+                "{name}: common − floor {d:?} tol {FLOOR_MATCH_PX:e}"
+            );
+            assert!(
+                b.pairwise.median <= FLOOR_MATCH_PX && b.pairwise.p99 <= FLOOR_MATCH_PX,
+                "{name}: pairwise {:?} tol {FLOOR_MATCH_PX:e}",
+                b.pairwise
+            );
+            if b.depth_m[0] >= 1000.0 {
+                assert!(
+                    b.common.meets_goal() && b.meets_goal.contains(&"common".to_string()),
+                    "{name}: common {:?} at 1 km",
+                    b.common
+                );
+            }
+            if b.depth_m[0] < 1.0 {
+                near_floor_p99 = near_floor_p99.max(b.common_floor.p99);
+            }
+        }
+    }
+    // f·d/z with f = 800 px, d ≈ 1.5 mm, z ≈ 1 m: about 1 px, far above the 0.2 px goal.
+    assert!(
+        near_floor_p99 > P99_GOAL_PX,
+        "floor at 0.8–1.5 m p99 {near_floor_p99} px, expected above the goal {P99_GOAL_PX}"
+    );
+}

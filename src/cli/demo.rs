@@ -151,6 +151,10 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
             &s(&heldout),
             "--out",
             &s(&rectified),
+            "--target",
+            &target,
+            "--truth",
+            &s(&session.join("truth.json")),
         ]))?,
     ));
     times.push((

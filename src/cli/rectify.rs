@@ -3,15 +3,30 @@
 //! whole array with one common rectification and warps every frameset: `DIR/camera-<id>.png`
 //! (one frameset) or a session `DIR/cams/<id>/<frame>.png` → `RDIR/<frame>/camera-<id>.png`.
 //!
-//! `RDIR/rectification.json` holds the rectification and, with `--target`, the residual
-//! disparity per adjacent pair measured on the target's corners detected in these images
-//! (held-out: frames the calibration did not see): `vertical_disparity_px {median, p99}` is the
-//! disparity across the baseline, rows for side-by-side pairs, columns for stacked pairs.
+//! `RDIR/rectification.json` holds the rectification and the residual disparity across the
+//! baseline per adjacent pair (rows for side-by-side pairs, columns for stacked pairs):
+//!
+//! - with `--truth truth.json` (a simulated session's exact cameras): on held-out points seen
+//!   through the TRUE cameras, by depth bin (`heldout_by_depth`), each bin with (a) the common
+//!   array rectification, (b) the pairwise rectification of the two cameras and (c) the floor
+//!   the calibrated centres predict for the common one (a centre off its row or off the array
+//!   plane by d leaves ≈ f·d/z at depth z, whatever the models); `pairs[].vertical_disparity_px`
+//!   is the common figure over the studio range (0.8–6 m), beside the pairwise one and the floor;
+//! - with `--target`: on the target's corners detected in these images (frames the calibration
+//!   did not see), matched by corner id, each triangulated with the calibrated models for its
+//!   depth and floor (`observed_by_depth`); `pairs` holds these when there is no `--truth`.
+//!
+//! Every bin says which rectification meets the goal (median ≤ 0.05 px, p99 ≤ 0.2 px).
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use parallax_calib::calibration::truth::Truth;
 use parallax_calib::cameramodel::CameraModel;
 use parallax_calib::detect::{detector_for, imageio};
+use parallax_calib::rectify::depth::{
+    heldout_depth_report, observed_depth_report, DepthBinFigures, PairDepthReport, Stats,
+    DEPTH_BINS_M, GOAL_MEDIAN_PX, GOAL_P99_PX,
+};
 use parallax_calib::rectify::{apply_remap_u8, rectify_array, Rectification};
 use parallax_calib::session;
 use parallax_calib::{CalibratedCamera, Target};
@@ -33,7 +48,18 @@ pub struct RectifyArgs {
     /// Target seen in the images: measure the residual disparity on its detected corners.
     #[arg(long)]
     pub target: Option<PathBuf>,
+    /// A simulated session's truth.json: measure on held-out points seen through the true
+    /// cameras.
+    #[arg(long)]
+    pub truth: Option<PathBuf>,
 }
+
+/// Held-out points per pair and depth bin.
+const HELDOUT_POINTS_PER_BIN: usize = 2000;
+/// Their seed: fixed, so reruns compare.
+const HELDOUT_SEED: u64 = 4242;
+/// The studio range that `pairs[].vertical_disparity_px` pools (metres).
+const STUDIO_RANGE_M: [f64; 2] = [0.8, 6.0];
 
 /// Reads every `camera-<id>.cameramodel` of a calibration folder, sorted by id.
 pub fn read_calibration(dir: &Path) -> Result<Vec<CalibratedCamera>> {
@@ -67,8 +93,17 @@ pub struct PairResidual {
     pub b: u32,
     /// `row` (side by side: vertical disparity) or `column` (stacked: horizontal).
     pub kind: &'static str,
+    /// The common array rectification.
     pub vertical_disparity_px: Percentiles,
+    /// The pairwise rectification of the two cameras (held-out or triangulated samples only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pairwise_vertical_disparity_px: Option<Percentiles>,
+    /// What the calibrated centres predict the common rectification must leave.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub common_floor_px: Option<Percentiles>,
     pub points: usize,
+    /// Where from: `heldout_0.8-6m` or `detected_corners`.
+    pub source: &'static str,
 }
 
 #[derive(Clone, Copy, Debug, Serialize)]
@@ -133,7 +168,10 @@ pub fn pair_residuals(
                 b: b.id,
                 kind,
                 vertical_disparity_px: Percentiles::of(d),
+                pairwise_vertical_disparity_px: None,
+                common_floor_px: None,
                 points,
+                source: "detected_corners",
             });
         }
     }
@@ -145,8 +183,102 @@ struct RectificationFile<'a> {
     #[serde(flatten)]
     rectification: &'a Rectification,
     framesets: usize,
-    /// With `--target`: per adjacent pair, on the detected corners.
+    /// Per adjacent pair: held-out points over the studio range with `--truth`, else the
+    /// detected corners with `--target`.
     pairs: Vec<PairResidual>,
+    /// With `--truth`: (a) common, (b) pairwise, (c) common floor per pair and depth bin.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    heldout_by_depth: Vec<PairDepthReport>,
+    /// With `--target`: the same on the detected corners, triangulated for depth and floor.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    observed_by_depth: Vec<PairDepthReport>,
+    goal_px: Percentiles,
+}
+
+/// Reads a simulator truth.json: the true camera of every calibrated one, in the same order.
+fn read_truth(path: &Path, cams: &[CalibratedCamera]) -> Result<Vec<CalibratedCamera>> {
+    let truth = Truth::load(path).with_context(|| format!("loading {}", path.display()))?;
+    cams.iter()
+        .map(|c| {
+            let t = truth
+                .cameras
+                .iter()
+                .find(|t| t.id == i64::from(c.id))
+                .with_context(|| format!("{}: no camera {}", path.display(), c.id))?;
+            Ok(CalibratedCamera {
+                id: c.id,
+                lens: t.lens.clone(),
+                cam_from_rig: t.rt_cam_from_rig,
+                width: c.width,
+                height: c.height,
+            })
+        })
+        .collect()
+}
+
+/// Pools the bins of `r` inside `range` into one pair line.
+fn pooled(r: &PairDepthReport, range: [f64; 2], source: &'static str) -> PairResidual {
+    let bins: Vec<_> = r
+        .bins
+        .iter()
+        .filter(|b| b.depth_m[0] >= range[0] && b.depth_m[1] <= range[1] && b.points > 0)
+        .collect();
+    // Pooling percentiles exactly needs the samples; the bins hold equal point counts, so the
+    // worst bin is the conservative pooled figure.
+    let worst = |f: &dyn Fn(&DepthBinFigures) -> Stats| {
+        bins.iter().fold(
+            Percentiles {
+                median: 0.0,
+                p99: 0.0,
+            },
+            |w, b| Percentiles {
+                median: w.median.max(f(b).median),
+                p99: w.p99.max(f(b).p99),
+            },
+        )
+    };
+    PairResidual {
+        a: r.a,
+        b: r.b,
+        kind: if r.kind == "row" { "row" } else { "column" },
+        vertical_disparity_px: worst(&|b| b.common),
+        pairwise_vertical_disparity_px: Some(worst(&|b| b.pairwise)),
+        common_floor_px: Some(worst(&|b| b.common_floor)),
+        points: bins.iter().map(|b| b.points).sum(),
+        source,
+    }
+}
+
+/// Prints one line per pair and bin, and which rectification meets the goal.
+fn print_depth_report(title: &str, report: &[PairDepthReport]) {
+    println!("  {title} (|disparity across the baseline| median / p99 px; goal {GOAL_MEDIAN_PX} / {GOAL_P99_PX}):");
+    for r in report {
+        println!(
+            "    {} pair {}-{} (centre offset {:.2}, {:.2}, {:.2} mm):",
+            r.kind, r.a, r.b, r.centre_offset_mm[0], r.centre_offset_mm[1], r.centre_offset_mm[2]
+        );
+        for b in r.bins.iter().filter(|b| b.points > 0) {
+            println!(
+                "      {:>6.1}-{:<6.1} m  common {:.4} / {:.4}  pairwise {:.4} / {:.4}  floor {:.4} / {:.4}  beyond floor {:.4} / {:.4}  ({} pts) meets: {}",
+                b.depth_m[0],
+                b.depth_m[1],
+                b.common.median,
+                b.common.p99,
+                b.pairwise.median,
+                b.pairwise.p99,
+                b.common_floor.median,
+                b.common_floor.p99,
+                b.common_beyond_floor.median,
+                b.common_beyond_floor.p99,
+                b.points,
+                if b.meets_goal.is_empty() {
+                    "none".to_string()
+                } else {
+                    b.meets_goal.join(", ")
+                }
+            );
+        }
+    }
 }
 
 /// Framesets of the images folder: frameset id → camera id → image path.
@@ -254,17 +386,58 @@ pub fn run(args: RectifyArgs) -> Result<()> {
             }
         }
     }
-    let pairs = if target.is_some() {
+    let mut pairs = if target.is_some() {
         pair_residuals(&rect, &cams, &points)
     } else {
         Vec::new()
     };
+    let observed_by_depth = if target.is_some() {
+        observed_depth_report(
+            &rect,
+            &cams,
+            |i, j| {
+                points[i]
+                    .iter()
+                    .filter_map(|(key, &qa)| points[j].get(key).map(|&qb| (qa, qb)))
+                    .collect()
+            },
+            &DEPTH_BINS_M,
+        )
+    } else {
+        Vec::new()
+    };
+    let heldout_by_depth = match &args.truth {
+        Some(path) => {
+            let truth = read_truth(path, &cams)?;
+            heldout_depth_report(
+                &rect,
+                &truth,
+                &cams,
+                &DEPTH_BINS_M,
+                HELDOUT_POINTS_PER_BIN,
+                HELDOUT_SEED,
+            )
+        }
+        None => Vec::new(),
+    };
+    if !heldout_by_depth.is_empty() {
+        pairs = heldout_by_depth
+            .iter()
+            .map(|r| pooled(r, STUDIO_RANGE_M, "heldout_0.8-6m"))
+            .collect();
+    }
     std::fs::write(
         args.out.join("rectification.json"),
         serde_json::to_string_pretty(&RectificationFile {
             rectification: &rect,
             framesets: sets.len(),
             pairs: pairs.clone(),
+            heldout_by_depth: heldout_by_depth.clone(),
+            observed_by_depth: observed_by_depth.clone(),
+            goal_px: Percentiles {
+                median: GOAL_MEDIAN_PX,
+                p99: GOAL_P99_PX,
+            },
         })?,
     )?;
     println!(
@@ -278,9 +451,18 @@ pub fn run(args: RectifyArgs) -> Result<()> {
     );
     for p in &pairs {
         println!(
-            "  {} pair {}-{}: disparity across the baseline median {:.4} px p99 {:.4} px ({} points)",
-            p.kind, p.a, p.b, p.vertical_disparity_px.median, p.vertical_disparity_px.p99, p.points
+            "  {} pair {}-{} ({}): disparity across the baseline median {:.4} px p99 {:.4} px ({} points)",
+            p.kind, p.a, p.b, p.source, p.vertical_disparity_px.median, p.vertical_disparity_px.p99, p.points
         );
+    }
+    if !heldout_by_depth.is_empty() {
+        print_depth_report(
+            "held-out points through the true cameras",
+            &heldout_by_depth,
+        );
+    }
+    if !observed_by_depth.is_empty() {
+        print_depth_report("detected corners, triangulated", &observed_by_depth);
     }
     Ok(())
 }

@@ -8,6 +8,8 @@
 //! the cameras' mean optical axis); x is the row direction, fitted from the centres by
 //! pooling the within-row scatter and the (90°-turned) within-column scatter; y = z × x.
 
+pub mod depth;
+
 use crate::CalibratedCamera;
 use glam::{DMat3, DVec3};
 use serde::{Deserialize, Serialize};
