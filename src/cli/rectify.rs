@@ -130,8 +130,50 @@ impl Percentiles {
     }
 }
 
+/// A frameset's corners of two cameras whose pairwise-rectified rows disagree by more than
+/// this (median over the frameset) are numbered differently by the two detections: corner
+/// noise leaves ≤ 0.1 px there and the array's geometric floor does not apply to a pairwise
+/// rectification, while a board numbered one square off moves by a square (≥ 8 px for any
+/// board the detector finds).
+const NUMBERING_MISMATCH_PX: f64 = 1.0;
+
+/// Matched corners of cameras `i` and `j` (same frameset, same corner id), without the
+/// framesets whose two detections number the board differently (see
+/// [`NUMBERING_MISMATCH_PX`]). Returns the matches and the framesets left out.
+pub fn consistent_matches(
+    cams: &[CalibratedCamera],
+    i: usize,
+    j: usize,
+    points: &[BTreeMap<(i64, usize), [f64; 2]>],
+) -> (Vec<((i64, usize), [f64; 2], [f64; 2])>, Vec<i64>) {
+    let all: Vec<((i64, usize), [f64; 2], [f64; 2])> = points[i]
+        .iter()
+        .filter_map(|(key, &qa)| points[j].get(key).map(|&qb| (*key, qa, qb)))
+        .collect();
+    let Some(pair) = parallax_calib::rectify::rectify_pair(&cams[i], &cams[j]) else {
+        return (all, Vec::new());
+    };
+    let mut by_frame: BTreeMap<i64, Vec<f64>> = BTreeMap::new();
+    for (key, qa, qb) in &all {
+        if let (Some(a), Some(b)) = (
+            pair.rectify_point(0, &cams[i].lens, *qa),
+            pair.rectify_point(1, &cams[j].lens, *qb),
+        ) {
+            by_frame.entry(key.0).or_default().push((a[1] - b[1]).abs());
+        }
+    }
+    let bad: Vec<i64> = by_frame
+        .into_iter()
+        .filter(|(_, d)| Percentiles::of(d.clone()).median > NUMBERING_MISMATCH_PX)
+        .map(|(f, _)| f)
+        .collect();
+    let kept = all.into_iter().filter(|m| !bad.contains(&m.0 .0)).collect();
+    (kept, bad)
+}
+
 /// Cross-baseline disparity of matched points per adjacent pair. `points[k]` = camera k's
-/// observations: (frameset, point id) → real pixel.
+/// observations: (frameset, point id) → real pixel; framesets whose two detections number the
+/// board differently are left out ([`consistent_matches`]) and counted in the warning log.
 pub fn pair_residuals(
     rect: &Rectification,
     cams: &[CalibratedCamera],
@@ -149,10 +191,17 @@ pub fn pair_residuals(
             } else {
                 continue;
             };
-            let d: Vec<f64> = points[i]
+            let (matches, bad) = consistent_matches(cams, i, j, points);
+            if !bad.is_empty() {
+                tracing::warn!(
+                    "pair {}-{}: framesets {bad:?} left out, the two detections number the board differently",
+                    a.id,
+                    b.id
+                );
+            }
+            let d: Vec<f64> = matches
                 .iter()
-                .filter_map(|(key, &qa)| {
-                    let qb = *points[j].get(key)?;
+                .filter_map(|&(_, qa, qb)| {
                     let ra = rect.rectify_point(i, &cams[i].lens, qa)?;
                     let rb = rect.rectify_point(j, &cams[j].lens, qb)?;
                     Some(if kind == "row" {
@@ -193,6 +242,10 @@ struct RectificationFile<'a> {
     #[serde(skip_serializing_if = "Vec::is_empty")]
     observed_by_depth: Vec<PairDepthReport>,
     goal_px: Percentiles,
+    /// With `--target`: per adjacent pair, framesets left out because the two cameras'
+    /// detections number the board differently (`[a, b, [framesets]]`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    corner_numbering_mismatches: Vec<(u32, u32, Vec<i64>)>,
 }
 
 /// Reads a simulator truth.json: the true camera of every calibrated one, in the same order.
@@ -396,13 +449,25 @@ pub fn run(args: RectifyArgs) -> Result<()> {
             &rect,
             &cams,
             |i, j| {
-                points[i]
-                    .iter()
-                    .filter_map(|(key, &qa)| points[j].get(key).map(|&qb| (qa, qb)))
+                consistent_matches(&cams, i, j, &points)
+                    .0
+                    .into_iter()
+                    .map(|(_, qa, qb)| (qa, qb))
                     .collect()
             },
             &DEPTH_BINS_M,
         )
+    } else {
+        Vec::new()
+    };
+    let corner_numbering_mismatches: Vec<(u32, u32, Vec<i64>)> = if target.is_some() {
+        parallax_calib::rectify::depth::adjacent_pairs(&rect)
+            .into_iter()
+            .filter_map(|(i, j, _, _)| {
+                let bad = consistent_matches(&cams, i, j, &points).1;
+                (!bad.is_empty()).then(|| (cams[i].id, cams[j].id, bad))
+            })
+            .collect()
     } else {
         Vec::new()
     };
@@ -438,6 +503,7 @@ pub fn run(args: RectifyArgs) -> Result<()> {
                 median: GOAL_MEDIAN_PX,
                 p99: GOAL_P99_PX,
             },
+            corner_numbering_mismatches: corner_numbering_mismatches.clone(),
         })?,
     )?;
     println!(
@@ -463,6 +529,9 @@ pub fn run(args: RectifyArgs) -> Result<()> {
     }
     if !observed_by_depth.is_empty() {
         print_depth_report("detected corners, triangulated", &observed_by_depth);
+    }
+    for (a, b, f) in &corner_numbering_mismatches {
+        println!("  pair {a}-{b}: framesets {f:?} left out (the two detections number the board differently)");
     }
     Ok(())
 }
