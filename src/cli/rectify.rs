@@ -137,6 +137,9 @@ impl Percentiles {
 /// board the detector finds).
 const NUMBERING_MISMATCH_PX: f64 = 1.0;
 
+/// A matched corner: (frameset, corner id), real pixel in camera a, in camera b.
+pub type Match = ((i64, usize), [f64; 2], [f64; 2]);
+
 /// Matched corners of cameras `i` and `j` (same frameset, same corner id), without the
 /// framesets whose two detections number the board differently (see
 /// [`NUMBERING_MISMATCH_PX`]). Returns the matches and the framesets left out.
@@ -145,8 +148,8 @@ pub fn consistent_matches(
     i: usize,
     j: usize,
     points: &[BTreeMap<(i64, usize), [f64; 2]>],
-) -> (Vec<((i64, usize), [f64; 2], [f64; 2])>, Vec<i64>) {
-    let all: Vec<((i64, usize), [f64; 2], [f64; 2])> = points[i]
+) -> (Vec<Match>, Vec<i64>) {
+    let all: Vec<Match> = points[i]
         .iter()
         .filter_map(|(key, &qa)| points[j].get(key).map(|&qb| (*key, qa, qb)))
         .collect();

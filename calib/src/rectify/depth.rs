@@ -106,6 +106,9 @@ pub struct PairSample {
     pub p_in_rig: [f64; 3],
 }
 
+/// One sample's (depth m, common, pairwise, floor), the last three signed px.
+type Signed = (f64, f64, f64, f64);
+
 /// Adjacent pairs of a rectification: (index a, index b, kind, axis across the baseline).
 pub fn adjacent_pairs(rect: &Rectification) -> Vec<(usize, usize, &'static str, usize)> {
     let mut out = Vec::new();
@@ -145,7 +148,7 @@ pub fn pair_depth_figures(
     let rect_from_rig = super::from_rows(&rect.rect_from_rig);
     let off = rect_from_rig * (DVec3::from(rb.centre_in_rig) - DVec3::from(ra.centre_in_rig));
     // Per sample: (depth, common, pairwise, floor), signed px.
-    let per: Vec<(f64, f64, f64, f64)> = samples
+    let per: Vec<Signed> = samples
         .iter()
         .filter_map(|s| {
             let ca = rect.rectify_point(i, &calibrated[i].lens, s.q_a)?;
@@ -161,9 +164,8 @@ pub fn pair_depth_figures(
     let bins = bins_m
         .iter()
         .map(|&[lo, hi]| {
-            let in_bin: Vec<&(f64, f64, f64, f64)> =
-                per.iter().filter(|s| s.0 >= lo && s.0 < hi).collect();
-            let col = |f: &dyn Fn(&(f64, f64, f64, f64)) -> f64| {
+            let in_bin: Vec<&Signed> = per.iter().filter(|s| s.0 >= lo && s.0 < hi).collect();
+            let col = |f: &dyn Fn(&Signed) -> f64| {
                 Stats::of(&in_bin.iter().map(|s| f(s)).collect::<Vec<_>>())
             };
             let common = col(&|s| s.1);
