@@ -304,6 +304,30 @@ impl GpuRenderer {
     }
 }
 
+/// Opens the first Vulkan adapter (high-performance preference) and a device with its full
+/// limits, for the other WGSL kernels of this crate; [`ReconError::NoGpuAdapter`] without one.
+pub(crate) fn acquire_device(
+    label: &'static str,
+) -> Result<(wgpu::Device, wgpu::Queue, wgpu::AdapterInfo, wgpu::Limits)> {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = wgpu::Backends::VULKAN;
+    let instance = wgpu::Instance::new(desc);
+    let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+        power_preference: wgpu::PowerPreference::HighPerformance,
+        ..Default::default()
+    }))
+    .map_err(|e| ReconError::NoGpuAdapter(e.to_string()))?;
+    let info = adapter.get_info();
+    let limits = adapter.limits();
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some(label),
+        required_limits: limits.clone(),
+        ..Default::default()
+    }))
+    .map_err(|e| gpu_err("request_device", e))?;
+    Ok((device, queue, info, limits))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

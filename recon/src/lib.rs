@@ -27,6 +27,8 @@ pub mod error;
 pub mod field;
 #[cfg(feature = "gpu")]
 pub mod gpu;
+#[cfg(feature = "gpu")]
+pub mod gpu_remap;
 pub mod inpaint;
 pub mod io;
 pub mod masks;
