@@ -152,6 +152,10 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
             &s(&heldout),
             "--out",
             &s(&rectified),
+            "--target",
+            &target,
+            "--truth",
+            &s(&session.join("truth.json")),
         ]))?,
     ));
     let recon_width = a.recon_width.to_string();
