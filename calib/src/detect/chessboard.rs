@@ -15,9 +15,10 @@
 //!   (one more row of squares, then white margin), the ids are absolute; otherwise the visible
 //!   grid starts at the board's first row/column and the observation has `anchored = false`.
 
+use super::filter::GAUSS_RADIUS_SIGMAS;
 use super::saddle::{
-    gradient_images, gradients, local_maxima, refine_gradient, ring_test, saddle_response,
-    Candidate, SaddleFit, SymmetryFit,
+    gradients, local_maxima, refine_gradient, ring_test, saddle_response, Candidate, SaddleFit,
+    SymmetryFit, REFINE_MAX_DRIFT_FRAC,
 };
 use super::{
     check_size, target_name, DetectError, Detector, GrayImage, Observation, PointObservation,
@@ -90,6 +91,22 @@ const REFINE_WINDOW_FRAC: f64 = 0.35;
 /// Refinement window radius bounds (px).
 const REFINE_WINDOW_MIN_PX: f64 = 2.0;
 const REFINE_WINDOW_MAX_PX: f64 = 7.0;
+/// Crop margin for interpolation taps (2), the derivatives (1) and a pixel of rounding.
+const CROP_TAPS_PX: isize = 4;
+/// A crop smaller than this (a corner at the image's very edge) cannot hold a window.
+const MIN_CROP_SIDE: u32 = 8;
+/// A grown corner farther than this fraction of the local square size from its neighbours'
+/// prediction is a wrong corner: growth accepted it within `GROW_RADIUS_FRAC` of a poorer
+/// prediction; a wrong one is a whole square off.
+const PRUNE_ERR_FRAC: f64 = 0.35;
+/// Fewer complete cells than this cannot show a sheared grid reliably.
+const MIN_CELLS_CHECKED: usize = 4;
+/// A square's centre lies this fraction of the dark–light difference beyond the midpoint
+/// (a sheared cell's centre sits on an edge, at the midpoint ± blur and noise).
+const CELL_COLOUR_MARGIN_FRAC: f32 = 0.25;
+/// Fraction of cells that must look like squares of the right colour: a few may be spoilt by
+/// glare, vignetting or a grazing angle; a sheared grid gets about half.
+const MIN_SQUARE_CELLS_FRAC: f64 = 0.9;
 /// Fewest corners of a (partial) detection: below this a view constrains little and a false
 /// grid in clutter becomes likely.
 const MIN_CORNERS: usize = 8;
@@ -129,7 +146,7 @@ impl Detector for ChessboardDetector {
             if used[seed] {
                 continue;
             }
-            let Some(grid) = grow(seed, &cands, &index, &used, rows, cols) else {
+            let Some(grid) = grow(seed, &cands, &index, &used, rows, cols, &s) else {
                 continue;
             };
             for &c in grid.values() {
@@ -166,8 +183,9 @@ fn candidates(s: &GrayImage) -> Vec<Candidate> {
     let fit = SaddleFit::new(2.0);
     let mut out = Vec::new();
     for i in local_maxima(&resp, w, h, NMS_RADIUS_PX, RESPONSE_FRAC * max) {
-        let q0 = [(i % w) as f64, (i / w) as f64];
-        let q = fit.refine(s, q0, 2.0).unwrap_or(q0);
+        let (x, y) = (i % w, i / w);
+        // Sub-pixel only to steer the ring test and growth: the final refinement starts here.
+        let q = fit.step_at_pixel(s, x, y).unwrap_or([x as f64, y as f64]);
         for r in RING_RADII_PX {
             if !s.inside(q[0], q[1], r + 1.0) {
                 continue;
@@ -291,6 +309,7 @@ fn neighbour_along(
 }
 
 /// Seeds a cross of five corners at `seed` and grows the grid from it.
+#[allow(clippy::too_many_arguments)]
 fn grow(
     seed: usize,
     cands: &[Candidate],
@@ -298,6 +317,7 @@ fn grow(
     used: &[bool],
     rows: i32,
     cols: i32,
+    s: &GrayImage,
 ) -> Option<HashMap<Cell, usize>> {
     let c = &cands[seed];
     // Seed neighbours are at most a few squares' worth away; bound the search cost.
@@ -371,7 +391,77 @@ fn grow(
         }
     }
     trim_to_board(&mut grid, rows, cols);
-    (grid.len() >= MIN_CORNERS).then_some(grid)
+    prune_inconsistent(&mut grid, cands);
+    trim_to_board(&mut grid, rows, cols);
+    (grid.len() >= MIN_CORNERS && cells_are_squares(&grid, cands, s)).then_some(grid)
+}
+
+/// Removes corners that disagree with what their grid neighbours predict, worst first.
+/// Growth accepts a corner on the prediction of the neighbours present at that moment; at a
+/// strongly foreshortened far end, where the real corner is too blurred to be a candidate,
+/// the next corner along the line can fall inside that radius, and later cells predicted
+/// from it inherit the error. Once grown, every corner has its full neighbourhood to be
+/// checked against.
+fn prune_inconsistent(grid: &mut HashMap<Cell, usize>, cands: &[Candidate]) {
+    loop {
+        let mut worst: Option<(Cell, f64)> = None;
+        let cells: Vec<(Cell, usize)> = grid.iter().map(|(&c, &k)| (c, k)).collect();
+        for (cell, k) in cells {
+            grid.remove(&cell);
+            if let Some((pred, step)) = predict(grid, cands, cell) {
+                let err = norm(sub(cands[k].q, pred)) / step.max(MIN_SPACING_PX);
+                if err > PRUNE_ERR_FRAC && worst.is_none_or(|(_, e)| err > e) {
+                    worst = Some((cell, err));
+                }
+            }
+            grid.insert(cell, k);
+        }
+        let Some((cell, _)) = worst else { break };
+        grid.remove(&cell);
+    }
+}
+
+/// Whether the grid's cells are the board's squares. Under strong foreshortening a square's
+/// short diagonal can be shorter than its long side and within the edge-angle tolerance of
+/// it, so growth can follow a sheared lattice basis (board steps (1, 0) and (−1, 1)): every
+/// corner is a real corner, the lattice is complete, but the ids are wrong. The centre of a
+/// true cell is a square's centre (clearly dark or light, alternating as on a chessboard);
+/// the centre of a sheared cell lies on a square edge (mid grey).
+fn cells_are_squares(grid: &HashMap<Cell, usize>, cands: &[Candidate], s: &GrayImage) -> bool {
+    let mut vals: Vec<(f32, bool)> = Vec::new();
+    for &(i, j) in grid.keys() {
+        let quad = [(i, j), (i + 1, j), (i, j + 1), (i + 1, j + 1)].map(|c| grid.get(&c));
+        if let [Some(&a), Some(&b), Some(&c), Some(&d)] = quad {
+            let q = [a, b, c, d].map(|k| cands[k].q);
+            let x = 0.25 * (q[0][0] + q[1][0] + q[2][0] + q[3][0]);
+            let y = 0.25 * (q[0][1] + q[1][1] + q[2][1] + q[3][1]);
+            vals.push((s.sample(x, y), (i + j).rem_euclid(2) == 0));
+        }
+    }
+    if vals.len() < MIN_CELLS_CHECKED {
+        // Too few complete cells to judge (a thin strip): the seed's arms were checked.
+        return true;
+    }
+    let mean = |even: bool| {
+        let v: Vec<f32> = vals.iter().filter(|c| c.1 == even).map(|c| c.0).collect();
+        v.iter().sum::<f32>() / v.len().max(1) as f32
+    };
+    let (m_even, m_odd) = (mean(true), mean(false));
+    let (dark_even, contrast) = (m_even < m_odd, (m_even - m_odd).abs());
+    let mid = 0.5 * (m_even + m_odd);
+    let margin = CELL_COLOUR_MARGIN_FRAC * contrast;
+    let good = vals
+        .iter()
+        .filter(|&&(v, even)| {
+            let dark = even == dark_even;
+            if dark {
+                v < mid - margin
+            } else {
+                v > mid + margin
+            }
+        })
+        .count();
+    contrast > 0.0 && good as f64 >= MIN_SQUARE_CELLS_FRAC * vals.len() as f64
 }
 
 /// Growth may pick up a stray X-like junction just outside the board (a thin white margin
@@ -495,19 +585,19 @@ fn predict(
 
 /// Sub-pixel refinement of every grid corner with a window sized to its squares. Corners
 /// whose refinement fails are dropped.
+///
+/// Each corner is refined on its own crop of the image, smoothed there: the crops of a board
+/// cover a small fraction of the image, so this is much cheaper than smoothing (and
+/// differentiating) the whole image, and exact: the crop's margin keeps every sample the
+/// refinement reads further than the blur's reach from a cut edge (at the image's own edges
+/// the crop's clamping is the whole image's).
 fn refine(
     image: &GrayImage,
     grid: &HashMap<Cell, usize>,
     cands: &[Candidate],
     method: CornerRefinement,
 ) -> HashMap<Cell, [f64; 2]> {
-    let s = image.gaussian(REFINE_SIGMA_PX);
-    let grad = gradients(&s);
-    let (gx, gy) = match method {
-        CornerRefinement::Symmetry => gradient_images(&s),
-        CornerRefinement::Gradient => (GrayImage::new(1, 1), GrayImage::new(1, 1)),
-    };
-    let (w, h) = (s.width as usize, s.height as usize);
+    let blur_reach = (GAUSS_RADIUS_SIGMAS * REFINE_SIGMA_PX).ceil() as isize;
     let mut fits: HashMap<u32, SymmetryFit> = HashMap::new();
     let mut out = HashMap::new();
     for (&cell, &k) in grid {
@@ -518,18 +608,36 @@ fn refine(
             .map(|&n| norm(sub(cands[n].q, q)))
             .fold(f64::INFINITY, f64::min);
         let r = (REFINE_WINDOW_FRAC * step).clamp(REFINE_WINDOW_MIN_PX, REFINE_WINDOW_MAX_PX);
+        // Window, the largest drift a refinement may make, interpolation taps and
+        // derivatives, then the blur's reach.
+        let reach = r.ceil() as isize
+            + (REFINE_MAX_DRIFT_FRAC * r.max(2.0)).ceil() as isize
+            + CROP_TAPS_PX
+            + blur_reach;
+        let (cx, cy) = (q[0].round() as isize, q[1].round() as isize);
+        let side = (2 * reach + 1) as usize;
+        let (crop, origin) = image.crop(cx - reach, cy - reach, side, side);
+        if crop.width < MIN_CROP_SIDE || crop.height < MIN_CROP_SIDE {
+            continue;
+        }
+        let s = crop.gaussian(REFINE_SIGMA_PX);
+        let (ox, oy) = (origin[0] as f64, origin[1] as f64);
+        let q_in_crop = [q[0] - ox, q[1] - oy];
         let refined = match method {
-            CornerRefinement::Gradient => refine_gradient(&grad, w, h, q, r),
+            CornerRefinement::Gradient => {
+                let grad = gradients(&s);
+                refine_gradient(&grad, s.width as usize, s.height as usize, q_in_crop, r)
+            }
             CornerRefinement::Symmetry => {
                 // Quantise the radius to quarter pixels so fits are shared.
                 let key = (r * 4.0).round() as u32;
                 fits.entry(key)
                     .or_insert_with(|| SymmetryFit::new(key as f64 / 4.0))
-                    .refine(&s, &gx, &gy, q)
+                    .refine(&s, q_in_crop)
             }
         };
         if let Some(qr) = refined {
-            out.insert(cell, qr);
+            out.insert(cell, [qr[0] + ox, qr[1] + oy]);
         }
     }
     out
@@ -628,13 +736,50 @@ impl ChessboardDetector {
                 rot = r;
             }
         }
-        let (nc, nr) = dims(rot);
-        let board: HashMap<Cell, [f64; 2]> = local
-            .iter()
-            .map(|(&(a, b), &q)| (rotate(rot, a, b, na, nb), q))
-            .collect();
-        let (off_c, anchored_c) = anchor(&board, nc, cols, true, s, image);
-        let (off_r, anchored_r) = anchor(&board, nr, rows, false, s, image);
+        // A placement: the rotation, then each axis's offset from a seen board edge. It
+        // must also match the print: the square whose top-left corner is board corner
+        // (c, r) is black iff c + r is even, so a placement one square off (or, on a board
+        // with rows + cols odd, 180° off) contradicts the colours.
+        let place = |rot: u8| {
+            let (nc, nr) = dims(rot);
+            let board: HashMap<Cell, [f64; 2]> = local
+                .iter()
+                .map(|(&(a, b), &q)| (rotate(rot, a, b, na, nb), q))
+                .collect();
+            let (off_c, anchored_c) = anchor(&board, nc, cols, true, s, image);
+            let (off_r, anchored_r) = anchor(&board, nr, rows, false, s, image);
+            let parity = colour_parity(&board, s);
+            // TopLeft numbers an odd board regardless of its colours (it may be the 180°
+            // turn of the print, whose parity is the opposite): only ask for clear colours.
+            let free_turn =
+                self.orientation == ChessboardOrientation::TopLeft && (rows + cols) % 2 == 1;
+            let colours_agree = parity
+                .is_some_and(|even_dark| free_turn || even_dark == ((off_c + off_r) % 2 == 0));
+            (
+                board,
+                off_c,
+                off_r,
+                anchored_c && anchored_r && colours_agree,
+            )
+        };
+        let mut placed = place(rot);
+        if !full && self.orientation == ChessboardOrientation::Colour && (rows + cols) % 2 == 1 {
+            // The colours decide a partial view's rotation too, once both axes are anchored:
+            // take the one placement the print agrees with, if there is exactly one.
+            // Which board axis runs along which grid axis stays TopLeft's choice (a partial
+            // view of a non-square board may fit either way); the colours pick the turn.
+            let agreeing: Vec<u8> = valid
+                .iter()
+                .copied()
+                .filter(|&r| r % 2 == rot % 2 && place(r).3)
+                .collect();
+            if let [r] = agreeing[..] {
+                placed = place(r);
+            } else {
+                placed.3 = false;
+            }
+        }
+        let (board, off_c, off_r, anchored) = placed;
         let mut points: Vec<PointObservation> = board
             .iter()
             .map(|(&(c, r), &q)| PointObservation {
@@ -643,11 +788,44 @@ impl ChessboardDetector {
             })
             .collect();
         points.sort_by_key(|p| p.id);
-        Observation {
-            points,
-            anchored: anchored_c && anchored_r,
+        Observation { points, anchored }
+    }
+}
+
+/// Whether the squares whose top-left corner (c, r) of the visible grid has c + r even are the
+/// dark ones: `None` when the cells' colours do not clearly say (too few cells, or the
+/// two classes too close for the print's contrast).
+fn colour_parity(board: &HashMap<Cell, [f64; 2]>, s: &GrayImage) -> Option<bool> {
+    let (mut sum, mut n) = ([0.0f32; 2], [0usize; 2]);
+    let mut vals = Vec::new();
+    for &(c, r) in board.keys() {
+        let quad = [(c, r), (c + 1, r), (c, r + 1), (c + 1, r + 1)].map(|k| board.get(&k));
+        if let [Some(a), Some(b), Some(d), Some(e)] = quad {
+            let x = 0.25 * (a[0] + b[0] + d[0] + e[0]);
+            let y = 0.25 * (a[1] + b[1] + d[1] + e[1]);
+            let v = s.sample(x, y);
+            let k = (c + r).rem_euclid(2) as usize;
+            sum[k] += v;
+            n[k] += 1;
+            vals.push((v, k));
         }
     }
+    if n[0] == 0 || n[1] == 0 {
+        return None;
+    }
+    let (m0, m1) = (sum[0] / n[0] as f32, sum[1] / n[1] as f32);
+    let mid = 0.5 * (m0 + m1);
+    let margin = CELL_COLOUR_MARGIN_FRAC * (m0 - m1).abs();
+    // Every cell must be on its class's side: a sheared or shifted grid mixes them.
+    let consistent = vals.iter().filter(|&&(v, k)| {
+        let dark = (k == 0) == (m0 < m1);
+        if dark {
+            v < mid - margin
+        } else {
+            v > mid + margin
+        }
+    });
+    (consistent.count() as f64 >= MIN_SQUARE_CELLS_FRAC * vals.len() as f64).then_some(m0 < m1)
 }
 
 /// Offset of the visible grid along one board axis (`along_cols`: the column index) and
@@ -663,13 +841,16 @@ fn anchor(
     if n_visible >= n_board {
         return (0, true);
     }
-    if is_board_edge(board, along_cols, true, s, image) {
-        return (0, true);
+    // Both ends looking like board edges while fewer lines than the board's are visible is
+    // a contradiction: neither is trusted.
+    match (
+        is_board_edge(board, along_cols, true, s, image),
+        is_board_edge(board, along_cols, false, s, image),
+    ) {
+        (true, false) => (0, true),
+        (false, true) => (n_board - n_visible, true),
+        _ => (0, false),
     }
-    if is_board_edge(board, along_cols, false, s, image) {
-        return (n_board - n_visible, true);
-    }
-    (0, false)
 }
 
 /// Whether the grid's first (`low`) or last line along an axis is the board's outer corner

@@ -11,7 +11,7 @@ pub struct GrayImage {
 }
 
 /// Gaussian kernels are cut at this many standard deviations (the tail beyond holds < 0.3 %).
-const GAUSS_RADIUS_SIGMAS: f64 = 3.0;
+pub(crate) const GAUSS_RADIUS_SIGMAS: f64 = 3.0;
 
 impl GrayImage {
     /// A zero image.
@@ -137,36 +137,23 @@ impl GrayImage {
 
     /// Separable Gaussian blur with standard deviation `sigma` px (edges clamped).
     pub fn gaussian(&self, sigma: f64) -> GrayImage {
-        if !(sigma > 0.0) {
+        if !(sigma > 0.0) || self.data.is_empty() {
             return self.clone();
         }
-        let r = (GAUSS_RADIUS_SIGMAS * sigma).ceil() as isize;
-        let mut k: Vec<f32> = (-r..=r)
-            .map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp() as f32)
-            .collect();
-        let s: f32 = k.iter().sum();
-        k.iter_mut().for_each(|v| *v /= s);
+        let k = gaussian_kernel(sigma);
         let (w, h) = (self.width as usize, self.height as usize);
         let mut tmp = vec![0.0f32; w * h];
-        for y in 0..h {
-            let row = &self.data[y * w..(y + 1) * w];
-            let out = &mut tmp[y * w..(y + 1) * w];
-            for (x, o) in out.iter_mut().enumerate() {
-                let mut acc = 0.0;
-                for (j, kv) in k.iter().enumerate() {
-                    let xx = (x as isize + j as isize - r).clamp(0, w as isize - 1) as usize;
-                    acc += kv * row[xx];
-                }
-                *o = acc;
-            }
+        let mut padded = Vec::with_capacity(w + k.len());
+        for (src, dst) in self.data.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
+            convolve_row_clamped(src, &k, &mut padded, dst);
         }
+        let r = k.len() / 2;
         let mut out = vec![0.0f32; w * h];
-        for y in 0..h {
-            for (j, kv) in k.iter().enumerate() {
-                let yy = (y as isize + j as isize - r).clamp(0, h as isize - 1) as usize;
+        for (y, dst) in out.chunks_exact_mut(w).enumerate() {
+            for (j, &kv) in k.iter().enumerate() {
+                let yy = (y + j).saturating_sub(r).min(h - 1);
                 let src = &tmp[yy * w..(yy + 1) * w];
-                let dst = &mut out[y * w..(y + 1) * w];
-                for (d, s) in dst.iter_mut().zip(src) {
+                for (d, &s) in dst.iter_mut().zip(src) {
                     *d += kv * s;
                 }
             }
@@ -178,6 +165,29 @@ impl GrayImage {
         }
     }
 
+    /// The rectangle `[x0, x0 + w) × [y0, y0 + h)` clipped to the image, and its top-left
+    /// corner (the offset to add to the crop's pixel coordinates).
+    pub fn crop(&self, x0: isize, y0: isize, w: usize, h: usize) -> (GrayImage, [usize; 2]) {
+        let (iw, ih) = (self.width as isize, self.height as isize);
+        let (xa, ya) = (x0.clamp(0, iw), y0.clamp(0, ih));
+        let xb = (x0 + w as isize).clamp(xa, iw);
+        let yb = (y0 + h as isize).clamp(ya, ih);
+        let (cw, ch) = ((xb - xa) as usize, (yb - ya) as usize);
+        let mut data = Vec::with_capacity(cw * ch);
+        for y in ya as usize..yb as usize {
+            let row = y * iw as usize;
+            data.extend_from_slice(&self.data[row + xa as usize..row + xb as usize]);
+        }
+        (
+            GrayImage {
+                width: cw as u32,
+                height: ch as u32,
+                data,
+            },
+            [xa as usize, ya as usize],
+        )
+    }
+
     /// (min, max) of the samples.
     pub fn min_max(&self) -> (f32, f32) {
         self.data
@@ -185,6 +195,35 @@ impl GrayImage {
             .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
                 (lo.min(v), hi.max(v))
             })
+    }
+}
+
+/// A normalised Gaussian kernel of `2·ceil(3σ) + 1` taps.
+fn gaussian_kernel(sigma: f64) -> Vec<f32> {
+    let r = (GAUSS_RADIUS_SIGMAS * sigma).ceil() as isize;
+    let mut k: Vec<f32> = (-r..=r)
+        .map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp() as f32)
+        .collect();
+    let s: f32 = k.iter().sum();
+    k.iter_mut().for_each(|v| *v /= s);
+    k
+}
+
+/// `dst = src ⊛ k` along one row with clamped edges. The row is copied once into `padded`
+/// (edge samples repeated), so the inner loop is a branch-free multiply-add over slices that
+/// the compiler vectorises.
+fn convolve_row_clamped(src: &[f32], k: &[f32], padded: &mut Vec<f32>, dst: &mut [f32]) {
+    let r = k.len() / 2;
+    let (first, last) = (src[0], src[src.len() - 1]);
+    padded.clear();
+    padded.extend(std::iter::repeat_n(first, r));
+    padded.extend_from_slice(src);
+    padded.extend(std::iter::repeat_n(last, r));
+    dst.iter_mut().for_each(|d| *d = 0.0);
+    for (j, &kv) in k.iter().enumerate() {
+        for (d, &s) in dst.iter_mut().zip(&padded[j..j + src.len()]) {
+            *d += kv * s;
+        }
     }
 }
 
@@ -207,6 +246,34 @@ mod tests {
                 ramp.data[y * 4 + x] = x as f32 + 10.0 * y as f32;
             }
         }
+        // The fast path equals the textbook clamped convolution.
+        let mut rng = parallax_core::Rng::new(3);
+        let mut img = GrayImage::new(23, 17);
+        img.data
+            .iter_mut()
+            .for_each(|v| *v = rng.range(0.0, 1.0) as f32);
+        let fast = img.gaussian(1.3);
+        let k = gaussian_kernel(1.3);
+        let r = (k.len() / 2) as isize;
+        let at = |x: isize, y: isize| img.at(x.clamp(0, 22) as usize, y.clamp(0, 16) as usize);
+        for y in 0..17isize {
+            for x in 0..23isize {
+                let mut acc = 0.0f32;
+                for (j, kj) in k.iter().enumerate() {
+                    for (i, ki) in k.iter().enumerate() {
+                        acc += kj * ki * at(x + i as isize - r, y + j as isize - r);
+                    }
+                }
+                let got = fast.at(x as usize, y as usize);
+                assert!(
+                    (got - acc).abs() < FLOAT_TOL,
+                    "({x},{y}): fast={got} direct={acc} tol={FLOAT_TOL}"
+                );
+            }
+        }
+        let (c, o) = img.crop(20, -2, 5, 6);
+        assert_eq!((c.width, c.height, o), (3, 4, [20, 0]));
+        assert_eq!(c.at(2, 3), img.at(22, 3));
         let v = ramp.sample(1.25, 2.5);
         assert!((v - 26.25).abs() < FLOAT_TOL, "sample={v} expect=26.25");
         assert_eq!(ramp.sample(3.0, 3.0), 33.0);

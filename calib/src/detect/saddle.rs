@@ -57,6 +57,16 @@ pub fn local_maxima(resp: &[f32], w: usize, h: usize, radius: usize, threshold: 
             if v <= threshold {
                 continue;
             }
+            // Most pixels above the threshold sit on a response ridge: the 3x3 test rejects
+            // them before the full window is read.
+            for yy in y - 1..=y + 1 {
+                for xx in x - 1..=x + 1 {
+                    let u = resp[yy * w + xx];
+                    if u > v || (u == v && (yy * w + xx) < y * w + x) {
+                        continue 'px;
+                    }
+                }
+            }
             for yy in y - radius..=y + radius {
                 for xx in x - radius..=x + radius {
                     let u = resp[yy * w + xx];
@@ -78,9 +88,8 @@ pub fn ring_test(s: &GrayImage, q: [f64; 2], r: f64) -> Option<([f64; 2], f32)> 
     let mut v = [0.0f32; RING_SAMPLES];
     let mut lo = f32::INFINITY;
     let mut hi = f32::NEG_INFINITY;
-    for (k, vk) in v.iter_mut().enumerate() {
-        let a = k as f64 * std::f64::consts::TAU / RING_SAMPLES as f64;
-        *vk = s.sample(q[0] + r * a.cos(), q[1] + r * a.sin());
+    for (vk, dir) in v.iter_mut().zip(ring_directions()) {
+        *vk = s.sample(q[0] + r * dir[0], q[1] + r * dir[1]);
         lo = lo.min(*vk);
         hi = hi.max(*vk);
     }
@@ -135,6 +144,17 @@ pub fn ring_test(s: &GrayImage, q: [f64; 2], r: f64) -> Option<([f64; 2], f32)> 
     ))
 }
 
+/// Unit vectors of the ring samples (computed once: the ring test runs on every candidate).
+fn ring_directions() -> &'static [[f64; 2]; RING_SAMPLES] {
+    static DIRS: std::sync::OnceLock<[[f64; 2]; RING_SAMPLES]> = std::sync::OnceLock::new();
+    DIRS.get_or_init(|| {
+        std::array::from_fn(|k| {
+            let a = k as f64 * std::f64::consts::TAU / RING_SAMPLES as f64;
+            [a.cos(), a.sin()]
+        })
+    })
+}
+
 /// A fixed sampling pattern for the iterated quadratic fit: offsets, and the 6×N matrix
 /// (AᵀWA)⁻¹AᵀW mapping samples to [a, b, c, d, e, f] of a + bx + cy + dx² + exy + fy².
 pub struct SaddleFit {
@@ -146,7 +166,7 @@ pub struct SaddleFit {
 const REFINE_CONVERGED_PX: f64 = 1e-4;
 /// A refinement that drifts further than this fraction of the window radius from its start
 /// has locked onto something else.
-const REFINE_MAX_DRIFT_FRAC: f64 = 0.75;
+pub(crate) const REFINE_MAX_DRIFT_FRAC: f64 = 0.75;
 /// Iterations of fit-and-resample; convergence is geometric, usually < 6.
 const REFINE_MAX_ITERS: usize = 20;
 
@@ -191,6 +211,30 @@ impl SaddleFit {
             })
             .collect();
         SaddleFit { offsets, solve }
+    }
+
+    /// One fit on the integer-offset window around pixel (x, y) (no interpolation: the
+    /// candidate search runs this on every response maximum): the stationary point of the
+    /// quadratic, `None` when it is not a saddle or lies more than a pixel away.
+    pub fn step_at_pixel(&self, s: &GrayImage, x: usize, y: usize) -> Option<[f64; 2]> {
+        let (w, h) = (s.width as isize, s.height as isize);
+        let mut c = [0.0f64; 6];
+        for (o, col) in self.offsets.iter().zip(&self.solve) {
+            let xx = (x as isize + o[0] as isize).clamp(0, w - 1) as usize;
+            let yy = (y as isize + o[1] as isize).clamp(0, h - 1) as usize;
+            let v = s.data[yy * w as usize + xx] as f64;
+            for k in 0..6 {
+                c[k] += col[k] * v;
+            }
+        }
+        let (b, cc, d, e, f) = (c[1], c[2], c[3], c[4], c[5]);
+        let det = 4.0 * d * f - e * e;
+        if !(det < 0.0) {
+            return None;
+        }
+        let dx = (-b * 2.0 * f + cc * e) / det;
+        let dy = (-cc * 2.0 * d + b * e) / det;
+        (dx.abs() <= 1.0 && dy.abs() <= 1.0).then_some([x as f64 + dx, y as f64 + dy])
     }
 
     /// Refines a saddle near `q0` in `s`. `None` when the fit is not a saddle, leaves the
@@ -358,9 +402,12 @@ pub fn gradients(s: &GrayImage) -> Vec<[f32; 2]> {
 /// about c by construction (gradient-orthogonality, as in cornerSubPix, is not: it is biased
 /// by strong foreshortening).
 pub struct SymmetryFit {
-    /// Half the disc: one offset of each ±d pair, with its weight.
-    pairs: Vec<([f64; 2], f64)>,
+    /// Half the disc on the half-pixel lattice: one offset `(i, j)` (in half pixels) of
+    /// each ±d pair, with its weight.
+    pairs: Vec<([i32; 2], f64)>,
     radius: f64,
+    /// Lattice half-extent in half pixels: the disc plus one sample for the derivatives.
+    half: i32,
 }
 
 impl SymmetryFit {
@@ -377,45 +424,58 @@ impl SymmetryFit {
                 }
                 let d2 = dx * dx + dy * dy;
                 if d2 <= radius * radius {
-                    pairs.push(([dx, dy], (-d2 / (2.0 * sigma * sigma)).exp()));
+                    pairs.push(([x, y], (-d2 / (2.0 * sigma * sigma)).exp()));
                 }
             }
         }
-        SymmetryFit { pairs, radius }
+        SymmetryFit {
+            pairs,
+            radius,
+            half: 2 * n + 1,
+        }
     }
 
-    /// Refines near `q0`. `gx`, `gy` are the gradients of `s`. `None` when the fit is
-    /// degenerate, leaves the image or drifts away.
-    pub fn refine(
-        &self,
-        s: &GrayImage,
-        gx: &GrayImage,
-        gy: &GrayImage,
-        q0: [f64; 2],
-    ) -> Option<[f64; 2]> {
+    /// Refines near `q0` in the smoothed image `s`. `None` when the fit is degenerate,
+    /// leaves the image or drifts away.
+    ///
+    /// Each iteration resamples `s` (Catmull-Rom, as [`GrayImage::sample_cubic`]) on the
+    /// half-pixel lattice around c, separably: every lattice point shares one of two
+    /// fractional phases per axis, so this costs a few multiply-adds per sample instead of a
+    /// 16-tap interpolation with its own weights. The Jacobian uses central differences on
+    /// that lattice; it steers Gauss–Newton only, the fixed point is set by the residual.
+    pub fn refine(&self, s: &GrayImage, q0: [f64; 2]) -> Option<[f64; 2]> {
         let (mut c, mut g) = (q0, [0.0f64; 2]);
-        let margin = self.radius.ceil() + 2.0;
+        let margin = self.radius.ceil() + 3.0;
+        let m = self.half;
+        let side = (2 * m + 1) as usize;
+        let mut lattice = vec![0.0f32; side * side];
+        let mut rows = Vec::new();
         for _ in 0..REFINE_MAX_ITERS {
             if !s.inside(c[0], c[1], margin) {
                 return None;
             }
+            resample_half_pixel(s, c, m, &mut rows, &mut lattice);
+            let at = |i: i32, j: i32| lattice[((j + m) as usize) * side + (i + m) as usize] as f64;
             let mut a = [[0.0f64; 4]; 4];
             let mut b = [0.0f64; 4];
-            for &(d, w) in &self.pairs {
-                let (p, m) = ([c[0] + d[0], c[1] + d[1]], [c[0] - d[0], c[1] - d[1]]);
-                let r = (s.sample_cubic(p[0], p[1]) - s.sample_cubic(m[0], m[1])) as f64
-                    - 2.0 * (g[0] * d[0] + g[1] * d[1]);
-                let j = [
-                    (gx.sample(p[0], p[1]) - gx.sample(m[0], m[1])) as f64,
-                    (gy.sample(p[0], p[1]) - gy.sample(m[0], m[1])) as f64,
-                    -2.0 * d[0],
-                    -2.0 * d[1],
-                ];
+            for &([i, j], w) in &self.pairs {
+                let d = [0.5 * i as f64, 0.5 * j as f64];
+                let r = at(i, j) - at(-i, -j) - 2.0 * (g[0] * d[0] + g[1] * d[1]);
+                // d/dc of I(c+d) − I(c−d); lattice spacing ½ px, so the central difference
+                // over two neighbours is already per pixel.
+                let jx = (at(i + 1, j) - at(i - 1, j)) - (at(1 - i, -j) - at(-1 - i, -j));
+                let jy = (at(i, j + 1) - at(i, j - 1)) - (at(-i, 1 - j) - at(-i, -1 - j));
+                let jac = [jx, jy, -2.0 * d[0], -2.0 * d[1]];
                 for k in 0..4 {
-                    b[k] -= w * j[k] * r;
-                    for l in 0..4 {
-                        a[k][l] += w * j[k] * j[l];
+                    b[k] -= w * jac[k] * r;
+                    for l in k..4 {
+                        a[k][l] += w * jac[k] * jac[l];
                     }
+                }
+            }
+            for k in 0..4 {
+                for l in 0..k {
+                    a[k][l] = a[l][k];
                 }
             }
             let delta = solve4(a, b)?;
@@ -438,16 +498,66 @@ impl SymmetryFit {
     }
 }
 
-/// Gradient images (central differences) of `s`.
-pub fn gradient_images(s: &GrayImage) -> (GrayImage, GrayImage) {
-    let g = gradients(s);
-    let mut gx = GrayImage::new(s.width, s.height);
-    let mut gy = GrayImage::new(s.width, s.height);
-    for (i, v) in g.iter().enumerate() {
-        gx.data[i] = v[0];
-        gy.data[i] = v[1];
+/// Catmull-Rom weights of the four taps around a sample at fraction `t` past its floor.
+#[inline]
+fn cubic_weights(t: f32) -> [f32; 4] {
+    let (t2, t3) = (t * t, t * t * t);
+    [
+        -0.5 * t3 + t2 - 0.5 * t,
+        1.5 * t3 - 2.5 * t2 + 1.0,
+        -1.5 * t3 + 2.0 * t2 + 0.5 * t,
+        0.5 * t3 - 0.5 * t2,
+    ]
+}
+
+/// `out[(j + m)·(2m+1) + i + m] = s.sample_cubic(c + (i/2, j/2))` for |i|, |j| ≤ m, computed
+/// separably (rows first into `rows`, then columns). Taps are clamped to the image.
+fn resample_half_pixel(s: &GrayImage, c: [f64; 2], m: i32, rows: &mut Vec<f32>, out: &mut [f32]) {
+    let (w, h) = (s.width as isize, s.height as isize);
+    let side = (2 * m + 1) as usize;
+    // Per lattice column: first tap and weights (two phases, but computing per column is
+    // as cheap as looking them up).
+    let taps = |c0: f64, i: i32| {
+        let x = c0 + 0.5 * i as f64;
+        let f = x.floor();
+        (f as isize - 1, cubic_weights((x - f) as f32))
+    };
+    let xs: Vec<(isize, [f32; 4])> = (-m..=m).map(|i| taps(c[0], i)).collect();
+    let ys: Vec<(isize, [f32; 4])> = (-m..=m).map(|j| taps(c[1], j)).collect();
+    let y_lo = ys[0].0;
+    let y_hi = ys[side - 1].0 + 3;
+    let nrows = (y_hi - y_lo + 1) as usize;
+    rows.clear();
+    rows.resize(nrows * side, 0.0);
+    for (r, yy) in (y_lo..=y_hi).enumerate() {
+        let src = &s.data[yy.clamp(0, h - 1) as usize * w as usize..][..w as usize];
+        let dst = &mut rows[r * side..(r + 1) * side];
+        for (d, &(x0, wx)) in dst.iter_mut().zip(&xs) {
+            let mut acc = 0.0;
+            if x0 >= 0 && x0 + 3 < w {
+                let px = &src[x0 as usize..x0 as usize + 4];
+                for t in 0..4 {
+                    acc += wx[t] * px[t];
+                }
+            } else {
+                for (t, wt) in wx.iter().enumerate() {
+                    acc += wt * src[(x0 + t as isize).clamp(0, w - 1) as usize];
+                }
+            }
+            *d = acc;
+        }
     }
-    (gx, gy)
+    for (j, &(y0, wy)) in ys.iter().enumerate() {
+        let base = (y0 - y_lo) as usize;
+        let dst = &mut out[j * side..(j + 1) * side];
+        dst.iter_mut().for_each(|d| *d = 0.0);
+        for (t, &wt) in wy.iter().enumerate() {
+            let src = &rows[(base + t) * side..(base + t + 1) * side];
+            for (d, &v) in dst.iter_mut().zip(src) {
+                *d += wt * v;
+            }
+        }
+    }
 }
 
 /// Solves a 4×4 system by Gaussian elimination with partial pivoting.
@@ -511,10 +621,21 @@ mod tests {
         let s = img.gaussian(1.0);
         let fit = SaddleFit::new(4.0);
         let q = fit.refine(&s, [21.0, 19.0], 4.0).unwrap();
-        let (gx, gy) = gradient_images(&s);
-        let qs = SymmetryFit::new(4.0)
-            .refine(&s, &gx, &gy, [21.0, 19.0])
-            .unwrap();
+        let qs = SymmetryFit::new(4.0).refine(&s, [21.0, 19.0]).unwrap();
+        // The separable half-pixel resampling is the bicubic sample.
+        let mut rows = Vec::new();
+        let mut lat = vec![0.0f32; 9 * 9];
+        resample_half_pixel(&s, [20.3, 19.6], 4, &mut rows, &mut lat);
+        for j in -4..=4 {
+            for i in -4..=4 {
+                let want = s.sample_cubic(20.3 + 0.5 * i as f64, 19.6 + 0.5 * j as f64);
+                let got = lat[((j + 4) * 9 + i + 4) as usize];
+                assert!(
+                    (got - want).abs() < 1e-5,
+                    "({i},{j}): lattice={got} cubic={want}"
+                );
+            }
+        }
         let qg = refine_gradient(&gradients(&s), 40, 40, [21.0, 19.0], 4.0).unwrap();
         for (name, r, tol) in [
             ("saddle", q, IDEAL_TOL_PX),

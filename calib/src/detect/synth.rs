@@ -11,6 +11,7 @@ use super::GrayImage;
 use crate::target::Target;
 use glam::{DMat3, DVec3};
 use parallax_core::Rng;
+use rayon::prelude::*;
 
 /// Scene and camera of one synthetic view.
 #[derive(Clone, Debug)]
@@ -129,7 +130,7 @@ impl SynthView {
 
     /// Renders the view.
     pub fn render(&self, target: &Target) -> GrayImage {
-        let (w, h) = (self.width as usize, self.height as usize);
+        let w = self.width as usize;
         // n-rooks lattice of ss² samples: every sample has its own row and column, so an
         // axis-aligned edge is resolved to 1/ss² px instead of a square grid's 1/ss.
         let ns = (self.supersample.max(1) * self.supersample.max(1)) as usize;
@@ -145,8 +146,9 @@ impl SynthView {
         let rt = self.cam_from_board_r.transpose();
         let o_b = -(rt * self.cam_from_board_t);
         let mut img = GrayImage::new(self.width, self.height);
-        for y in 0..h {
-            for x in 0..w {
+        let distorted = self.k1 != 0.0 || self.k2 != 0.0;
+        img.data.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            for (x, out) in row.iter_mut().enumerate() {
                 let mut acc = 0.0f32;
                 for &(ox, oy) in &offsets {
                     {
@@ -156,7 +158,7 @@ impl SynthView {
                             (v - self.c_px[1]) / self.f_px,
                         );
                         let (mut xu, mut yu) = (xd, yd);
-                        for _ in 0..UNDISTORT_ITERS {
+                        for _ in 0..if distorted { UNDISTORT_ITERS } else { 0 } {
                             let r2 = xu * xu + yu * yu;
                             let s = 1.0 + self.k1 * r2 + self.k2 * r2 * r2;
                             xu = xd / s;
@@ -175,9 +177,9 @@ impl SynthView {
                         acc += val;
                     }
                 }
-                img.data[y * w + x] = acc / ns as f32;
+                *out = acc / ns as f32;
             }
-        }
+        });
         let mut img = img.gaussian(self.blur_px);
         if self.noise > 0.0 {
             let mut rng = Rng::new(self.seed);
