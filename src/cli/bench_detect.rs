@@ -184,6 +184,21 @@ fn corners_of(v: &Value) -> Option<Vec<[f64; 2]>> {
     })
 }
 
+/// Time ratios: SB over ours (Gradient, Symmetry) and classic over ours (Gradient).
+fn ratios(t: &[Tally]) -> (String, String) {
+    if t[3].boards == 0 {
+        return ("-".into(), "-".into());
+    }
+    (
+        format!(
+            "{:.1}x,{:.1}x",
+            t[3].ms_per_image() / t[0].ms_per_image(),
+            t[3].ms_per_image() / t[1].ms_per_image()
+        ),
+        format!("{:.2}x", t[2].ms_per_image() / t[0].ms_per_image()),
+    )
+}
+
 pub fn run(args: DetectArgs) -> Result<()> {
     let target = Target::Chessboard {
         rows: 6,
@@ -219,13 +234,24 @@ pub fn run(args: DetectArgs) -> Result<()> {
         }
     );
     println!(
-        "{:<16} {:>22} {:>22} {:>22} {:>22} {:>8}",
+        "timing: wall time of one call per image, one thread for every detector (ours runs no \
+         threads inside a detection; a session detects its images in parallel instead); \
+         build: {}",
+        if cfg!(debug_assertions) {
+            "debug (use --release)"
+        } else {
+            "release"
+        }
+    );
+    println!(
+        "{:<16} {:>22} {:>22} {:>22} {:>22} {:>14} {:>14}",
         "condition",
         "ours recall/rms/ms",
         "ours-sym recall/rms/ms",
         "cv classic",
         "cv SB",
-        "SB/ours"
+        "SB/ours,sym",
+        "classic/ours"
     );
     let mut results = Vec::new();
     let mut totals: Vec<Tally> = vec![Tally::default(); 4];
@@ -286,22 +312,16 @@ pub fn run(args: DetectArgs) -> Result<()> {
                 format!("{:.3}/{:.4}/{:.1}", t.recall(), t.rms(), t.ms_per_image())
             }
         };
-        let ratio = if tallies[3].boards > 0 {
-            format!(
-                "{:.0}x",
-                tallies[3].ms_per_image() / tallies[0].ms_per_image()
-            )
-        } else {
-            "-".into()
-        };
+        let (ratio_sb, ratio_classic) = ratios(&tallies);
         println!(
-            "{:<16} {:>22} {:>22} {:>22} {:>22} {:>8}",
+            "{:<16} {:>22} {:>22} {:>22} {:>22} {:>14} {:>14}",
             cond.name,
             cell(&tallies[0]),
             cell(&tallies[1]),
             cell(&tallies[2]),
             cell(&tallies[3]),
-            ratio
+            ratio_sb,
+            ratio_classic
         );
         results.push(
             json!({"condition": cond.name, "blur_px": cond.blur_px, "noise": cond.noise,
@@ -319,8 +339,9 @@ pub fn run(args: DetectArgs) -> Result<()> {
             tot.ms += t.ms;
         }
     }
+    let (ratio_sb, ratio_classic) = ratios(&totals);
     println!(
-        "{:<16} {:>22} {:>22} {:>22} {:>22}",
+        "{:<16} {:>22} {:>22} {:>22} {:>22} {:>14} {:>14}",
         "all",
         format!(
             "{:.3}/{:.4}/{:.1}",
@@ -346,6 +367,8 @@ pub fn run(args: DetectArgs) -> Result<()> {
             totals[3].rms(),
             totals[3].ms_per_image()
         ),
+        ratio_sb,
+        ratio_classic
     );
     println!("recall = corners within {MATCH_PX} px of truth / visible corners; rms per coordinate over those; ms per image (OpenCV timed inside python)");
     if let Some(out) = &args.out {
