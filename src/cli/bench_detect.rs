@@ -38,6 +38,9 @@ pub struct DetectArgs {
     pub images: Option<PathBuf>,
 }
 
+/// Pause between rendering (multi-threaded) and timing (rayon's idle workers spin briefly).
+const RENDER_SETTLE_MS: u64 = 50;
+
 /// A corner counts as found when within this of its truth (px); a wrong id is a square off.
 const MATCH_PX: f64 = 1.0;
 
@@ -284,17 +287,22 @@ pub fn run(args: DetectArgs) -> Result<()> {
             let path = tmp.join(format!("c{ci:02}_v{v:02}.png"));
             let bytes = img.to_image().to_u8();
             save_png_u8(&path, bytes.width, bytes.height, 1, &bytes.data)?;
-            let loaded = load_gray(&path)?;
+            paths.push(path);
+            truths.push(truth);
+        }
+        // Detect only after all renders: the renderer's worker threads must have gone idle,
+        // or they compete with the timed detection.
+        std::thread::sleep(std::time::Duration::from_millis(RENDER_SETTLE_MS));
+        for (path, truth) in paths.iter().zip(&truths) {
+            let loaded = load_gray(path)?;
             for (k, (_, det)) in detectors.iter().enumerate() {
                 let t0 = Instant::now();
                 let found = det.detect(&loaded, &target)?;
                 let ms = 1000.0 * t0.elapsed().as_secs_f64();
                 let pts: Option<Vec<[f64; 2]>> =
                     found.map(|o| o.points.iter().map(|p| p.q).collect());
-                tallies[k].add(&truth, pts.as_deref(), ms);
+                tallies[k].add(truth, pts.as_deref(), ms);
             }
-            paths.push(path);
-            truths.push(truth);
         }
         if use_cv {
             let cv = run_opencv(&paths, 6, 9)?;
