@@ -14,6 +14,11 @@
 //!   on the board: along an axis where all corners are visible, or where a board edge is seen
 //!   (one more row of squares, then white margin), the ids are absolute; otherwise the visible
 //!   grid starts at the board's first row/column and the observation has `anchored = false`.
+//!   Both ends of an axis looking like board edges (a contradiction) also leaves it
+//!   unanchored, and so does a placement whose square colours contradict the print (the
+//!   square with top-left corner (c, r) is black iff c + r is even): a placement one square
+//!   off, or on an odd board 180° off, fails that. With [`ChessboardOrientation::Colour`]
+//!   on an odd board, the colours also pick a partial view's 180° turn.
 
 use super::filter::GAUSS_RADIUS_SIGMAS;
 use super::saddle::{
@@ -46,7 +51,8 @@ pub enum CornerRefinement {
     #[default]
     Gradient,
     /// Point symmetry with a shading term: best on clean renders (0.011 px at 1 px blur,
-    /// 0.02 px at 55° tilt with distortion, where Gradient gives 0.026 / 0.08).
+    /// 0.02 px at 55° tilt with distortion, where Gradient gives 0.026 / 0.08), and now as
+    /// cheap as Gradient (separable half-pixel resampling).
     Symmetry,
 }
 

@@ -9,8 +9,15 @@
 //! * [`ChessboardDetector`]: Hessian saddle response → ring test (exactly four colour changes
 //!   around the point, giving the two edge directions) → grid growth along the edges with
 //!   local (quadratic-aware) extrapolation, so strong distortion and partial views work →
-//!   sub-pixel saddle refinement (symmetric quadratic fit, iterated) → ids (see
-//!   [`ChessboardOrientation`] for the numbering rule).
+//!   pruning of grown corners that disagree with their neighbours, and rejection of grids
+//!   whose cells are not the board's squares (a sheared lattice basis under strong
+//!   foreshortening) → sub-pixel refinement on a smoothed crop around each corner → ids (see
+//!   [`ChessboardOrientation`] for the numbering rule; a placement on the board must agree
+//!   with the printed colours to count as anchored).
+//!
+//! Cost (800x600, 9x6 board, one thread): a separable blur and the saddle response over the
+//! whole image, then work per response maximum (a one-step quadratic fit on pixels, the ring
+//! test) and per corner (crop, blur, refinement); `tests/detect_speed.rs` times it.
 //! * [`AprilgridDetector`]: local-contrast threshold → dark connected components → quads →
 //!   tag36h11 decoding (4 rotations, Hamming ≤ 2) → edge-line refinement of the tag sides and
 //!   corners as line intersections → corner ids `tag·4 + k` as in [`Target::Aprilgrid`].
