@@ -443,6 +443,7 @@ impl SymmetryFit {
     /// fractional phases per axis, so this costs a few multiply-adds per sample instead of a
     /// 16-tap interpolation with its own weights. The Jacobian uses central differences on
     /// that lattice; it steers Gauss–Newton only, the fixed point is set by the residual.
+    #[allow(clippy::needless_range_loop)] // index loops mirror the normal equations
     pub fn refine(&self, s: &GrayImage, q0: [f64; 2]) -> Option<[f64; 2]> {
         let (mut c, mut g) = (q0, [0.0f64; 2]);
         let margin = self.radius.ceil() + 3.0;
