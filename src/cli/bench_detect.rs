@@ -38,6 +38,9 @@ pub struct DetectArgs {
     pub images: Option<PathBuf>,
 }
 
+/// Pause between rendering (multi-threaded) and timing (rayon's idle workers spin briefly).
+const RENDER_SETTLE_MS: u64 = 50;
+
 /// A corner counts as found when within this of its truth (px); a wrong id is a square off.
 const MATCH_PX: f64 = 1.0;
 
@@ -184,6 +187,21 @@ fn corners_of(v: &Value) -> Option<Vec<[f64; 2]>> {
     })
 }
 
+/// Time ratios: SB over ours (Gradient, Symmetry) and classic over ours (Gradient).
+fn ratios(t: &[Tally]) -> (String, String) {
+    if t[3].boards == 0 {
+        return ("-".into(), "-".into());
+    }
+    (
+        format!(
+            "{:.1}x,{:.1}x",
+            t[3].ms_per_image() / t[0].ms_per_image(),
+            t[3].ms_per_image() / t[1].ms_per_image()
+        ),
+        format!("{:.2}x", t[2].ms_per_image() / t[0].ms_per_image()),
+    )
+}
+
 pub fn run(args: DetectArgs) -> Result<()> {
     let target = Target::Chessboard {
         rows: 6,
@@ -219,13 +237,24 @@ pub fn run(args: DetectArgs) -> Result<()> {
         }
     );
     println!(
-        "{:<16} {:>22} {:>22} {:>22} {:>22} {:>8}",
+        "timing: wall time of one call per image, one thread for every detector (ours runs no \
+         threads inside a detection; a session detects its images in parallel instead); \
+         build: {}",
+        if cfg!(debug_assertions) {
+            "debug (use --release)"
+        } else {
+            "release"
+        }
+    );
+    println!(
+        "{:<16} {:>22} {:>22} {:>22} {:>22} {:>14} {:>14}",
         "condition",
         "ours recall/rms/ms",
         "ours-sym recall/rms/ms",
         "cv classic",
         "cv SB",
-        "SB/ours"
+        "SB/ours,sym",
+        "classic/ours"
     );
     let mut results = Vec::new();
     let mut totals: Vec<Tally> = vec![Tally::default(); 4];
@@ -258,17 +287,22 @@ pub fn run(args: DetectArgs) -> Result<()> {
             let path = tmp.join(format!("c{ci:02}_v{v:02}.png"));
             let bytes = img.to_image().to_u8();
             save_png_u8(&path, bytes.width, bytes.height, 1, &bytes.data)?;
-            let loaded = load_gray(&path)?;
+            paths.push(path);
+            truths.push(truth);
+        }
+        // Detect only after all renders: the renderer's worker threads must have gone idle,
+        // or they compete with the timed detection.
+        std::thread::sleep(std::time::Duration::from_millis(RENDER_SETTLE_MS));
+        for (path, truth) in paths.iter().zip(&truths) {
+            let loaded = load_gray(path)?;
             for (k, (_, det)) in detectors.iter().enumerate() {
                 let t0 = Instant::now();
                 let found = det.detect(&loaded, &target)?;
                 let ms = 1000.0 * t0.elapsed().as_secs_f64();
                 let pts: Option<Vec<[f64; 2]>> =
                     found.map(|o| o.points.iter().map(|p| p.q).collect());
-                tallies[k].add(&truth, pts.as_deref(), ms);
+                tallies[k].add(truth, pts.as_deref(), ms);
             }
-            paths.push(path);
-            truths.push(truth);
         }
         if use_cv {
             let cv = run_opencv(&paths, 6, 9)?;
@@ -286,22 +320,16 @@ pub fn run(args: DetectArgs) -> Result<()> {
                 format!("{:.3}/{:.4}/{:.1}", t.recall(), t.rms(), t.ms_per_image())
             }
         };
-        let ratio = if tallies[3].boards > 0 {
-            format!(
-                "{:.0}x",
-                tallies[3].ms_per_image() / tallies[0].ms_per_image()
-            )
-        } else {
-            "-".into()
-        };
+        let (ratio_sb, ratio_classic) = ratios(&tallies);
         println!(
-            "{:<16} {:>22} {:>22} {:>22} {:>22} {:>8}",
+            "{:<16} {:>22} {:>22} {:>22} {:>22} {:>14} {:>14}",
             cond.name,
             cell(&tallies[0]),
             cell(&tallies[1]),
             cell(&tallies[2]),
             cell(&tallies[3]),
-            ratio
+            ratio_sb,
+            ratio_classic
         );
         results.push(
             json!({"condition": cond.name, "blur_px": cond.blur_px, "noise": cond.noise,
@@ -319,8 +347,9 @@ pub fn run(args: DetectArgs) -> Result<()> {
             tot.ms += t.ms;
         }
     }
+    let (ratio_sb, ratio_classic) = ratios(&totals);
     println!(
-        "{:<16} {:>22} {:>22} {:>22} {:>22}",
+        "{:<16} {:>22} {:>22} {:>22} {:>22} {:>14} {:>14}",
         "all",
         format!(
             "{:.3}/{:.4}/{:.1}",
@@ -346,6 +375,8 @@ pub fn run(args: DetectArgs) -> Result<()> {
             totals[3].rms(),
             totals[3].ms_per_image()
         ),
+        ratio_sb,
+        ratio_classic
     );
     println!("recall = corners within {MATCH_PX} px of truth / visible corners; rms per coordinate over those; ms per image (OpenCV timed inside python)");
     if let Some(out) = &args.out {
