@@ -9,7 +9,9 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::dataset::{load_dataset, Dataset};
+use parallax_core::ImageF32;
+
+use crate::dataset::{load_dataset, Aabb, Dataset};
 use crate::dynamic::{
     detect_dynamic, mean_iou, run_dynamic, DynamicFill, DynamicOptions, DynamicReport, MaskMethod,
 };
@@ -18,8 +20,8 @@ use crate::field::ShDegree;
 use crate::inpaint::PatchMatchInpainter;
 use crate::metrics::{mean, psnr, ssim};
 use crate::removal::{
-    inpaint_only, prepare, render_test, score, train_removal, RemovalConfig, RemovalMetrics,
-    RemovalMode, SelectionLog,
+    inpaint_only, prepare, render_test, score, seen_from_other_views, train_removal, RemovalConfig,
+    RemovalMetrics, RemovalMode, SelectionLog,
 };
 use crate::scene::{ProceduralScene, SceneOptions};
 use crate::train::{TrainConfig, TrainView, Trainer};
@@ -65,12 +67,26 @@ pub struct RunReport {
 /// The removal comparison (masked PSNR on held-out views vs the object-free ground truth).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct RemovalReport {
+    /// Which scene (and capture) this was measured on.
+    pub scene: String,
+    pub width: u32,
+    pub height: u32,
+    pub train_views: usize,
+    pub test_views: usize,
+    pub grid_res: usize,
+    /// Share of the held-out views' masked pixels whose object-free surface point some training
+    /// view sees unoccluded (the background "seen from other views"; the rest, e.g. the floor
+    /// under the object, only an inpainter can fill).
+    pub seen_share: Option<f64>,
     pub inpaint_only_db: Option<f64>,
     pub all_views_db: Option<f64>,
     pub view_selection_db: Option<f64>,
     pub inpaint_only: RemovalMetrics,
     pub all_views: RemovalMetrics,
     pub view_selection: RemovalMetrics,
+    /// Masked PSNR of (a), (b), (c) over the pixels seen from other views / seen by none.
+    pub seen_db: [Option<f64>; 3],
+    pub unseen_db: [Option<f64>; 3],
     pub selection: SelectionLog,
     pub steps: usize,
     pub train_secs_all_views: f64,
@@ -93,7 +109,11 @@ pub struct BenchReport {
     pub train_secs: Option<f64>,
     pub steps: Option<usize>,
     pub runs: Vec<RunReport>,
+    /// Removal on [`BenchOptions::removal_scene`] (the simulator's room seen by a rig that
+    /// orbits the object) when given, else on the procedural scene.
     pub removal: Option<RemovalReport>,
+    /// Removal on the procedural scene when `removal` is another scene.
+    pub removal_procedural: Option<RemovalReport>,
     pub dynamic: Option<DynamicBench>,
     pub lego: Option<RunReport>,
 }
@@ -130,6 +150,20 @@ pub struct BenchOptions {
     pub eval_every: usize,
     /// Run only these parts (`grid`, `removal`, `dynamic`, `lego`); empty = all.
     pub only: Vec<String>,
+    /// The scene of the headline removal figures (the caller builds it: this crate does not
+    /// depend on the simulator); `None` = the procedural scene.
+    pub removal_scene: Option<RemovalScene>,
+}
+
+/// A removal benchmark scene: views with object-free ground truth and the object's box.
+#[derive(Clone, Debug)]
+pub struct RemovalScene {
+    pub name: String,
+    pub dataset: Dataset,
+    /// World box of the object to remove (padded as the user would draw it).
+    pub removal_box: Aabb,
+    /// Training options (grid over the scene box, steps).
+    pub config: RemovalConfig,
 }
 
 impl Default for BenchOptions {
@@ -139,6 +173,7 @@ impl Default for BenchOptions {
             lego_dir: Some(PathBuf::from("/work/shared/bench/nerf/lego_100")),
             eval_every: 100,
             only: Vec::new(),
+            removal_scene: None,
         }
     }
 }
@@ -260,8 +295,8 @@ fn grid_cfg(grid: usize, steps: usize, step_ratio: f32) -> TrainConfig {
     }
 }
 
-/// The removal comparison on the procedural scene with its removable box.
-pub fn run_removal(quick: bool, log: &dyn Fn(&str)) -> Result<RemovalReport> {
+/// The procedural scene with its removable box, as a removal benchmark scene.
+pub fn procedural_removal_scene(quick: bool) -> Result<RemovalScene> {
     let scene = ProceduralScene::new(0);
     let size = if quick { 32 } else { 64 };
     let opts = SceneOptions {
@@ -272,40 +307,118 @@ pub fn run_removal(quick: bool, log: &dyn Fn(&str)) -> Result<RemovalReport> {
         with_removable: true,
         ..Default::default()
     };
-    let ds = scene.dataset(&opts)?;
-    let bx = scene.removable_box().padded(0.01);
-    let inp = PatchMatchInpainter::default();
     let mut cfg = RemovalConfig::default();
     cfg.train.grid_res = if quick { 32 } else { 48 };
     cfg.train.coarse_res = cfg.train.grid_res / 2;
     cfg.train.steps = if quick { 200 } else { 900 };
     cfg.train.upsample_steps = vec![cfg.train.steps / 9];
-    log("removal: masks + inpainting");
-    let prep = prepare(&ds, Some(&bx), &inp, &cfg.mask)?;
-    let a = inpaint_only(&ds, &prep.test_masks, &inp)?;
+    Ok(RemovalScene {
+        name: format!("procedural {size}px"),
+        dataset: scene.dataset(&opts)?,
+        removal_box: scene.removable_box().padded(0.01),
+        config: cfg,
+    })
+}
+
+/// The removal comparison on the procedural scene with its removable box.
+pub fn run_removal(quick: bool, log: &dyn Fn(&str)) -> Result<RemovalReport> {
+    run_removal_on(&procedural_removal_scene(quick)?, log)
+}
+
+/// The removal comparison on `scene`: (a) inpainting each held-out view alone, (b) the field
+/// trained on all inpainted views, (c) the field with confidence-based view selection, scored
+/// inside the held-out masks against the object-free ground truth.
+pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<RemovalReport> {
+    let ds = &scene.dataset;
+    let cfg = &scene.config;
+    let inp = PatchMatchInpainter::default();
+    log(&format!("removal ({}): masks + inpainting", scene.name));
+    let prep = prepare(ds, Some(&scene.removal_box), &inp, &cfg.mask)?;
+    let seen = seen_from_other_views(ds, &prep.test_masks);
+    let split = |m: &[ImageF32], keep_seen: bool| -> Vec<ImageF32> {
+        m.iter()
+            .zip(&seen)
+            .map(|(m, s)| {
+                let mut o = m.clone();
+                for (x, &v) in o.data.iter_mut().zip(&s.data) {
+                    if (v > 0.5) != keep_seen {
+                        *x = 0.0;
+                    }
+                }
+                o
+            })
+            .collect()
+    };
+    let (seen_masks, unseen_masks) = (
+        split(&prep.test_masks, true),
+        split(&prep.test_masks, false),
+    );
+    let masked_px: f64 = prep.test_masks.iter().map(|m| count(m)).sum();
+    let seen_px: f64 = seen_masks.iter().map(|m| count(m)).sum();
+    let sub_scores =
+        |preds: &[(ImageF32, Option<ImageF32>)]| -> Result<(Option<f64>, Option<f64>)> {
+            Ok((
+                score(&ds.test, preds, &seen_masks)?.psnr_masked_db,
+                score(&ds.test, preds, &unseen_masks)?.psnr_masked_db,
+            ))
+        };
+    let a = inpaint_only(ds, &prep.test_masks, &inp)?;
     let m_a = score(&ds.test, &a, &prep.test_masks)?;
-    let run = |mode: RemovalMode| -> Result<(RemovalMetrics, SelectionLog, f64, Option<f64>)> {
-        log(&format!("removal: training {mode:?}"));
+    let sub_a = sub_scores(&a)?;
+    type Run = (
+        RemovalMetrics,
+        (Option<f64>, Option<f64>),
+        SelectionLog,
+        f64,
+        Option<f64>,
+    );
+    let run = |mode: RemovalMode| -> Result<Run> {
+        log(&format!("removal ({}): training {mode:?}", scene.name));
         let t0 = Instant::now();
         let c0 = process_cpu_secs();
-        let (tr, sel) = train_removal(&ds, &prep, &cfg, mode);
+        let (tr, sel) = train_removal(ds, &prep, cfg, mode);
         let secs = t0.elapsed().as_secs_f64();
         let cpu = c0.zip(process_cpu_secs()).map(|(a, b)| b - a);
-        let preds: Vec<_> = render_test(&tr, &ds)
+        let preds: Vec<_> = render_test(&tr, ds)
             .into_iter()
             .map(|r| (r.rgb, Some(r.depth_m)))
             .collect();
-        Ok((score(&ds.test, &preds, &prep.test_masks)?, sel, secs, cpu))
+        let sub = sub_scores(&preds)?;
+        Ok((
+            score(&ds.test, &preds, &prep.test_masks)?,
+            sub,
+            sel,
+            secs,
+            cpu,
+        ))
     };
-    let (m_b, _, secs_b, cpu_b) = run(RemovalMode::AllViews)?;
-    let (m_c, sel, secs_c, cpu_c) = run(RemovalMode::ViewSelection)?;
+    let (m_b, sub_b, _, secs_b, cpu_b) = run(RemovalMode::AllViews)?;
+    let (m_c, sub_c, sel, secs_c, cpu_c) = run(RemovalMode::ViewSelection)?;
+    log(&format!(
+        "  removal ({}): (a) {:?} (b) {:?} (c) {:?} dB masked; seen share {:.2}",
+        scene.name,
+        m_a.psnr_masked_db,
+        m_b.psnr_masked_db,
+        m_c.psnr_masked_db,
+        seen_px / masked_px.max(1.0)
+    ));
+    let cam = ds.test.first().or(ds.train.first()).map(|v| &v.camera);
     Ok(RemovalReport {
+        scene: scene.name.clone(),
+        width: cam.map_or(0, |c| c.width),
+        height: cam.map_or(0, |c| c.height),
+        train_views: ds.train.len(),
+        test_views: ds.test.len(),
+        grid_res: cfg.train.grid_res,
+        seen_share: (masked_px > 0.0).then(|| seen_px / masked_px),
         inpaint_only_db: m_a.psnr_masked_db,
         all_views_db: m_b.psnr_masked_db,
         view_selection_db: m_c.psnr_masked_db,
         inpaint_only: m_a,
         all_views: m_b,
         view_selection: m_c,
+        seen_db: [sub_a.0, sub_b.0, sub_c.0],
+        unseen_db: [sub_a.1, sub_b.1, sub_c.1],
         selection: sel,
         steps: cfg.train.steps,
         train_secs_all_views: secs_b,
@@ -314,6 +427,10 @@ pub fn run_removal(quick: bool, log: &dyn Fn(&str)) -> Result<RemovalReport> {
         train_cpu_secs_view_selection: cpu_c,
         inpainter: "patchmatch".into(),
     })
+}
+
+fn count(m: &ImageF32) -> f64 {
+    m.data.iter().filter(|&&x| x > 0.5).count() as f64
 }
 
 /// The dynamic-object comparison (see [`DynamicBench`]).
@@ -414,10 +531,13 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
         runs.push(r);
     }
     drop(cache);
-    let removal = if want("removal") {
-        Some(run_removal(opts.quick, log)?)
-    } else {
-        None
+    let (removal, removal_procedural) = match (&opts.removal_scene, want("removal")) {
+        (_, false) => (None, None),
+        (None, true) => (Some(run_removal(opts.quick, log)?), None),
+        (Some(sc), true) => (
+            Some(run_removal_on(sc, log)?),
+            Some(run_removal(opts.quick, log)?),
+        ),
     };
     let dynamic = if want("dynamic") {
         let d = run_dynamic_bench(opts.quick, log)?;
@@ -470,6 +590,7 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
         steps: head.as_ref().map(|r| r.steps),
         runs,
         removal,
+        removal_procedural,
         dynamic,
         lego,
     })

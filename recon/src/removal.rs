@@ -5,8 +5,11 @@
 //! inpainted pixels weighted by `e^{-u_n}`, and rounds that drop the views whose confidence is
 //! below the median from the inpainted set P (they keep supervising their unmasked pixels).
 //!
-//! Departure from the paper: after each round training continues from the current field
-//! instead of restarting (CPU budget); the optimiser state is kept.
+//! After each round the paper retrains from scratch on the updated P ([`RoundStart::Restart`]:
+//! each selection round trains a fresh field for `round_steps`, then the final field trains
+//! `steps` from scratch on the final P). [`RoundStart::Continue`] instead keeps training the
+//! same field (and optimiser state) across rounds: cheaper, but what the dropped inpaintings
+//! taught the field in the first round has to be unlearned.
 
 use parallax_core::ImageF32;
 use rayon::prelude::*;
@@ -29,12 +32,26 @@ pub enum RemovalMode {
     ViewSelection,
 }
 
+/// What training does after a selection round.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RoundStart {
+    /// Keep training the same field: `steps` in all, split evenly over the rounds.
+    Continue,
+    /// Retrain from scratch after every round (Weder et al.): `rounds` fields of
+    /// `round_steps` estimate the confidences, then the final field trains `steps`.
+    Restart,
+}
+
 /// Options of the removal pipeline.
 #[derive(Clone, Debug)]
 pub struct RemovalConfig {
     pub train: TrainConfig,
     /// Rounds that drop below-median-confidence views from P.
     pub rounds: usize,
+    pub round_start: RoundStart,
+    /// Steps of each selection round's field with [`RoundStart::Restart`].
+    pub round_steps: usize,
     pub mask: MaskOptions,
 }
 
@@ -47,6 +64,8 @@ impl Default for RemovalConfig {
                 ..Default::default()
             },
             rounds: 2,
+            round_start: RoundStart::Continue,
+            round_steps: 300,
             mask: MaskOptions::default(),
         }
     }
@@ -138,7 +157,26 @@ pub struct SelectionLog {
     pub confidence: Vec<f32>,
 }
 
-/// Trains a field for removal. `on_step` is called after every step (for curves).
+/// Drops the views of P whose confidence `e^{-u_n}` is below the median of those in P with a
+/// mask; returns the views left in P.
+fn select_round(tr: &mut Trainer, has_mask: &[bool]) -> Vec<usize> {
+    let mut conf: Vec<f32> = (0..tr.views.len())
+        .filter(|&n| tr.in_p[n] && has_mask[n])
+        .map(|n| (-tr.uncertainty[n]).exp())
+        .collect();
+    if !conf.is_empty() {
+        conf.sort_by(|a, b| a.total_cmp(b));
+        let median = conf[conf.len() / 2];
+        for n in 0..tr.views.len() {
+            if tr.in_p[n] && has_mask[n] && (-tr.uncertainty[n]).exp() < median {
+                tr.in_p[n] = false;
+            }
+        }
+    }
+    (0..tr.views.len()).filter(|&n| tr.in_p[n]).collect()
+}
+
+/// Trains a field for removal (see [`RoundStart`] for how rounds proceed).
 pub fn train_removal(
     ds: &Dataset,
     prep: &Prepared,
@@ -148,38 +186,53 @@ pub fn train_removal(
     let mut tcfg = cfg.train.clone();
     tcfg.mv_branch = mode == RemovalMode::ViewSelection;
     let views = removal_train_views(ds, prep);
-    let mut tr = Trainer::new(tcfg, ds.scene_box, views, ds.background);
-    tr.confidence_weighting = mode == RemovalMode::ViewSelection;
+    let select = mode == RemovalMode::ViewSelection;
+    let new_trainer = |tcfg: TrainConfig, in_p: Option<&[bool]>| {
+        let mut tr = Trainer::new(tcfg, ds.scene_box, views.clone(), ds.background);
+        tr.confidence_weighting = select;
+        if let Some(p) = in_p {
+            tr.in_p.copy_from_slice(p);
+        }
+        tr
+    };
     let has_mask: Vec<bool> = prep
         .train_masks
         .iter()
         .map(|m| m.data.iter().any(|&x| x > 0.5))
         .collect();
     let mut log = SelectionLog::default();
+    let rounds = if select { cfg.rounds } else { 0 };
+    if rounds > 0 && cfg.round_start == RoundStart::Restart {
+        let mut in_p = vec![true; views.len()];
+        let mut rcfg = tcfg.clone();
+        let scale = cfg.round_steps as f64 / tcfg.steps.max(1) as f64;
+        rcfg.steps = cfg.round_steps;
+        rcfg.upsample_steps = tcfg
+            .upsample_steps
+            .iter()
+            .map(|&s| (s as f64 * scale).round() as usize)
+            .collect();
+        for _ in 0..rounds {
+            let mut tr = new_trainer(rcfg.clone(), Some(&in_p));
+            for _ in 0..rcfg.steps {
+                tr.train_step();
+            }
+            log.kept.push(select_round(&mut tr, &has_mask));
+            in_p.copy_from_slice(&tr.in_p);
+        }
+        let mut tr = new_trainer(tcfg, Some(&in_p));
+        for _ in 0..tr.cfg.steps {
+            tr.train_step();
+        }
+        log.confidence = tr.uncertainty.iter().map(|u| (-u).exp()).collect();
+        return (tr, log);
+    }
+    let mut tr = new_trainer(tcfg, None);
     let steps = tr.cfg.steps;
-    let rounds = if mode == RemovalMode::ViewSelection {
-        cfg.rounds
-    } else {
-        0
-    };
     let round_len = steps / (rounds + 1);
     for s in 0..steps {
         if rounds > 0 && s > 0 && s % round_len == 0 && s / round_len <= rounds {
-            let mut conf: Vec<f32> = (0..tr.views.len())
-                .filter(|&n| tr.in_p[n] && has_mask[n])
-                .map(|n| (-tr.uncertainty[n]).exp())
-                .collect();
-            if !conf.is_empty() {
-                conf.sort_by(|a, b| a.total_cmp(b));
-                let median = conf[conf.len() / 2];
-                for n in 0..tr.views.len() {
-                    if tr.in_p[n] && has_mask[n] && (-tr.uncertainty[n]).exp() < median {
-                        tr.in_p[n] = false;
-                    }
-                }
-            }
-            log.kept
-                .push((0..tr.views.len()).filter(|&n| tr.in_p[n]).collect());
+            log.kept.push(select_round(&mut tr, &has_mask));
         }
         tr.train_step();
     }
@@ -255,6 +308,58 @@ pub fn render_test(tr: &Trainer, ds: &Dataset) -> Vec<Rendered> {
         .collect()
 }
 
+/// Depth agreement for "this training pixel sees that point": relative to the point's depth,
+/// wide enough for the nearest-pixel lookup on a floor seen at a grazing angle at 64 px, far
+/// tighter than the object's size (a point hidden by the object is ≥ 10 % nearer).
+const SEEN_DEPTH_REL_TOL: f64 = 0.04;
+
+/// Per test view: 1 where a masked pixel's object-free surface point (through the view's clean
+/// depth) is seen unoccluded by at least one training view — its observed depth there agrees
+/// with the point's. What a multi-view method can recover; the rest (the floor under the
+/// object, background hidden from every camera) only an inpainter can fill. Without clean or
+/// observed depth the view is all 0.
+pub fn seen_from_other_views(ds: &Dataset, test_masks: &[ImageF32]) -> Vec<ImageF32> {
+    ds.test
+        .par_iter()
+        .zip(test_masks)
+        .map(|(v, m)| {
+            let cam = &v.camera;
+            let mut out = ImageF32::new(cam.width, cam.height, 1);
+            let Some(clean) = &v.clean_depth_m else {
+                return out;
+            };
+            for y in 0..cam.height {
+                for x in 0..cam.width {
+                    let z = clean.get(x, y, 0) as f64;
+                    if m.get(x, y, 0) <= 0.5 || z <= 0.0 {
+                        continue;
+                    }
+                    let Some(r) = cam.ray(x as f64, y as f64) else {
+                        continue;
+                    };
+                    let p = r.origin + r.dir * (z / r.z_per_t);
+                    let seen = ds.train.iter().any(|t| {
+                        let Some(d) = &t.depth_m else { return false };
+                        let Some((q, zc)) = t.camera.project(p) else {
+                            return false;
+                        };
+                        if zc <= 0.0 || !t.camera.in_image(q) {
+                            return false;
+                        }
+                        let (qx, qy) = (q[0].round() as u32, q[1].round() as u32);
+                        let zo = d.get(qx, qy, 0) as f64;
+                        zo > 0.0 && (zo - zc).abs() <= SEEN_DEPTH_REL_TOL * zc
+                    });
+                    if seen {
+                        out.set(x, y, 0, 1.0);
+                    }
+                }
+            }
+            out
+        })
+        .collect()
+}
+
 /// Baseline (a): inpaint each test view's own image inside its mask (no 3-D at all).
 pub fn inpaint_only(
     ds: &Dataset,
@@ -305,7 +410,7 @@ mod tests {
                 ..Default::default()
             },
             rounds: 1,
-            mask: MaskOptions::default(),
+            ..Default::default()
         };
         let (tr, log) = train_removal(&ds, &prep, &cfg, RemovalMode::ViewSelection);
         assert_eq!(log.kept.len(), 1);

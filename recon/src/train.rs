@@ -537,6 +537,25 @@ impl Trainer {
     }
 }
 
+#[cfg(feature = "gpu")]
+impl Trainer {
+    /// [`Trainer::render`] on the GPU (the WGSL forward kernel, same sampling and outputs).
+    pub fn render_gpu(
+        &self,
+        gpu: &crate::gpu::GpuRenderer,
+        cam: &Camera,
+        bg: [f32; 3],
+    ) -> crate::Result<Rendered> {
+        gpu.render(
+            &self.field,
+            Some(&self.occupancy),
+            &cam.rays(),
+            cam,
+            &self.eval_march(bg),
+        )
+    }
+}
+
 /// Helper: Euclidean length of a 3-array.
 struct DVec3Len;
 impl DVec3Len {

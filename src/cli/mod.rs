@@ -12,7 +12,7 @@ mod calibrate;
 mod ctl;
 mod daemon;
 mod demo;
-mod recon;
+pub mod recon;
 mod rectify;
 mod session;
 mod sim;

@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use parallax_recon::bench::{run_bench, BenchOptions};
+use parallax_recon::camera::Camera;
 use parallax_recon::dataset::{load_dataset, write_nerfstudio, Aabb, Dataset};
 use parallax_recon::dynamic::{run_dynamic, DynamicFill, DynamicOptions, MaskMethod};
 use parallax_recon::field::ShDegree;
@@ -14,17 +15,107 @@ use parallax_recon::inpaint::PatchMatchInpainter;
 use parallax_recon::io::{write_depth_png, write_png_unit};
 use parallax_recon::metrics::{mean, psnr, ssim};
 use parallax_recon::removal::{
-    inpaint_only, prepare, render_test, score, train_removal, RemovalConfig, RemovalMode,
+    inpaint_only, prepare, score, train_removal, RemovalConfig, RemovalMode, RoundStart,
 };
 use parallax_recon::scene::{ProceduralScene, SceneOptions};
+use parallax_recon::train::Rendered;
 use parallax_recon::train::{TrainConfig, TrainView, Trainer};
+
+/// Framesets of the simulator-room removal benchmark: rig positions 45° apart around the object.
+pub const SIM_ROOM_FRAMESETS: usize = 8;
+/// Its image width (px; height 3/4 of it, the planar array's aspect).
+pub const SIM_ROOM_WIDTH: u32 = 64;
+/// RGB supersampling per axis of the simulator room: 4 × 4 samples approximate the pixel's area
+/// integral well enough that the 9–18 cm brick and plank patterns (about a pixel at 64 px)
+/// look alike from every view, as a real camera's would; with 2 × 2 their aliasing differs
+/// between views and caps any multi-view fit.
+const SIM_ROOM_SUPERSAMPLE: u32 = 4;
+/// `--dataset` name of the simulator-room removal scene.
+const SIM_ROOM: &str = "sim-room";
+/// Grid of the simulator room: 64 vertices along its 6.7 m box (10 cm voxels).
+const SIM_ROOM_GRID: usize = 64;
+
+/// The simulator's room (`Scene::room`, the removable crate at the centre) seen by the planar
+/// 4x2 array as it orbits the crate: `framesets` positions evenly spread over 360° of azimuth
+/// (closer where a wall is near), so the background behind the crate from any one view is
+/// seen from the far side — the removal goal's condition. Written as a nerfstudio dataset to
+/// `dir` (the same files `parallax sim scene` writes) and read back. Training options: a grid
+/// of 64 vertices along the room's 6.7 m (10 cm voxels, about a pixel at 2 m), 900 steps.
+pub fn sim_room_orbit_scene(
+    dir: &Path,
+    width: u32,
+    framesets: usize,
+) -> Result<parallax_recon::bench::RemovalScene> {
+    let n = framesets.max(1);
+    // The first and last positions would coincide at 360°.
+    sim_room_scene(dir, width, n, 360.0 * (n - 1) as f64 / n as f64)
+}
+
+/// The simulator's room seen by the planar 4x2 array at `framesets` positions spread over
+/// `sweep_deg` of azimuth around the crate, centred on the view from the south (40° is
+/// `parallax sim scene`'s default path, 360·(n−1)/n an orbit); see [`sim_room_orbit_scene`].
+pub fn sim_room_scene(
+    dir: &Path,
+    width: u32,
+    framesets: usize,
+    sweep_deg: f64,
+) -> Result<parallax_recon::bench::RemovalScene> {
+    use parallax_sim::session::scene::{write_scene, SceneCamera, SimSceneOptions};
+    let rig = parallax_sim::session::SimSessionOptions::planar_4x2();
+    let cameras = rig
+        .cameras
+        .iter()
+        .map(|c| {
+            SceneCamera::from_lens(
+                &format!("cam{}", c.id),
+                &c.lens,
+                c.cam_from_rig,
+                c.width,
+                c.height,
+                Some(width),
+            )
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let n = framesets.max(1);
+    let opts = SimSceneOptions {
+        cameras,
+        framesets: n,
+        moving_object: false,
+        supersample: SIM_ROOM_SUPERSAMPLE,
+        test_every: parallax_sim::session::scene::DEFAULT_TEST_EVERY,
+        sweep_deg,
+        seed: 0,
+    };
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    write_scene(&opts, dir)?;
+    let ds = load_dataset(dir).with_context(|| format!("loading {}", dir.display()))?;
+    let bx = ds
+        .removable_box
+        .map(|b| b.padded(0.01))
+        .context("the room dataset has no parallax_removable_box")?;
+    let mut cfg = RemovalConfig::default();
+    cfg.train.grid_res = SIM_ROOM_GRID;
+    cfg.train.coarse_res = SIM_ROOM_GRID / 2;
+    cfg.train.steps = 900;
+    cfg.train.upsample_steps = vec![100];
+    Ok(parallax_recon::bench::RemovalScene {
+        name: format!(
+            "sim room, planar 4x2 over {sweep_deg:.0} deg around the crate, {n} framesets, {width} px"
+        ),
+        dataset: ds,
+        removal_box: bx,
+        config: cfg,
+    })
+}
 
 /// `parallax recon`.
 #[derive(Args, Debug)]
 pub struct ReconArgs {
     /// Dataset folder (nerfstudio transforms.json or Blender transforms_{train,test}.json), or
     /// `procedural` / `procedural-removal` / `procedural-dynamic` (moving cube, static array of
-    /// 12 cameras × `--times` framesets) for the built-in analytic scene.
+    /// 12 cameras × `--times` framesets) for the built-in analytic scene, or `sim-room` (the
+    /// simulator's room seen by the planar 4x2 array orbiting the crate, written to
+    /// OUT/dataset; removes the crate).
     #[arg(long)]
     pub dataset: String,
     /// World box of the object to remove: "x0,y0,z0,x1,y1,z1" (metres). Without it, the
@@ -55,19 +146,32 @@ pub struct ReconArgs {
     /// Framesets of `procedural-dynamic`.
     #[arg(long, default_value_t = 6)]
     pub times: usize,
+    /// Framesets (rig positions around the crate) of `sim-room`.
+    #[arg(long, default_value_t = SIM_ROOM_FRAMESETS)]
+    pub framesets: usize,
+    /// Selection rounds of view selection (each drops the views below the median confidence).
+    #[arg(long, default_value_t = 2)]
+    pub rounds: usize,
+    /// Retrain from scratch after each selection round (Weder et al.) instead of continuing.
+    #[arg(long)]
+    pub restart_rounds: bool,
+    /// Render the output and held-out views with the wgpu kernel (binary built with
+    /// `--features gpu`; needs a Vulkan adapter, e.g. lavapipe from mesa-vulkan-drivers).
+    #[arg(long)]
+    pub gpu: bool,
     #[arg(long, default_value = "out/recon")]
     pub out: PathBuf,
     #[arg(long, default_value_t = 900)]
     pub steps: usize,
-    /// Vertices along the longest side of the scene box.
-    #[arg(long, default_value_t = 48)]
-    pub grid: usize,
+    /// Vertices along the longest side of the scene box (default 48; 64 for `sim-room`).
+    #[arg(long)]
+    pub grid: Option<usize>,
     /// Spherical-harmonics degree of colour (0 or 1).
     #[arg(long, default_value_t = 0)]
     pub sh: u8,
     #[arg(long, default_value_t = 4096)]
     pub batch: usize,
-    /// Image size of the procedural datasets.
+    /// Image size of the procedural datasets (width of `sim-room`).
     #[arg(long, default_value_t = 64)]
     pub size: u32,
     /// Also write the procedural dataset as nerfstudio transforms.json under OUT/dataset.
@@ -110,7 +214,56 @@ fn parse_box(s: &str) -> Result<Aabb> {
     })
 }
 
+/// Where the output and held-out views are rendered (`--gpu`: the wgpu forward kernel).
+enum ViewRenderer {
+    Cpu,
+    #[cfg(feature = "gpu")]
+    Gpu(parallax_recon::gpu::GpuRenderer),
+}
+
+impl ViewRenderer {
+    fn new(gpu: bool) -> Result<Self> {
+        if !gpu {
+            return Ok(ViewRenderer::Cpu);
+        }
+        #[cfg(feature = "gpu")]
+        {
+            let r = parallax_recon::gpu::GpuRenderer::new().map_err(|e| {
+                anyhow::anyhow!(
+                    "--gpu: {e}; install a Vulkan driver (`apt-get install mesa-vulkan-drivers \
+                     libvulkan1` gives lavapipe, a CPU Vulkan device) or drop --gpu"
+                )
+            })?;
+            tracing::info!("rendering views on {}", r.adapter_name());
+            Ok(ViewRenderer::Gpu(r))
+        }
+        #[cfg(not(feature = "gpu"))]
+        bail!("--gpu: this binary was built without the `gpu` feature (cargo build --release --features gpu)")
+    }
+
+    fn name(&self) -> String {
+        match self {
+            ViewRenderer::Cpu => "cpu".into(),
+            #[cfg(feature = "gpu")]
+            ViewRenderer::Gpu(r) => format!("gpu: {}", r.adapter_name()),
+        }
+    }
+
+    fn render(&self, tr: &Trainer, cam: &Camera, bg: [f32; 3]) -> Result<Rendered> {
+        match self {
+            ViewRenderer::Cpu => Ok(tr.render(cam, bg)),
+            #[cfg(feature = "gpu")]
+            ViewRenderer::Gpu(r) => Ok(tr.render_gpu(r, cam, bg)?),
+        }
+    }
+}
+
 fn load(args: &ReconArgs) -> Result<Dataset> {
+    if args.dataset == SIM_ROOM {
+        return Ok(
+            sim_room_orbit_scene(&args.out.join("dataset"), args.size, args.framesets)?.dataset,
+        );
+    }
     let removal = args.dataset == "procedural-removal";
     let dynamic = args.dataset == "procedural-dynamic";
     if args.dataset == "procedural" || removal || dynamic {
@@ -150,11 +303,17 @@ fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<()> {
 
 /// Runs `parallax recon`.
 pub fn run_recon(args: &ReconArgs) -> Result<()> {
+    let renderer = ViewRenderer::new(args.gpu)?;
     let ds = load(args)?;
     std::fs::create_dir_all(&args.out)?;
+    let grid = args.grid.unwrap_or(if args.dataset == SIM_ROOM {
+        SIM_ROOM_GRID
+    } else {
+        48
+    });
     let train = TrainConfig {
-        grid_res: args.grid,
-        coarse_res: args.grid / 2,
+        grid_res: grid,
+        coarse_res: grid / 2,
         upsample_steps: vec![args.steps / 9],
         steps: args.steps,
         batch_rays: args.batch,
@@ -167,7 +326,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     };
     let bx = match &args.remove_box {
         Some(s) => Some(parse_box(s)?),
-        None if args.remove || args.dataset == "procedural-removal" => {
+        None if args.remove || args.dataset == "procedural-removal" || args.dataset == SIM_ROOM => {
             ds.removable_box.map(|b| b.padded(0.01))
         }
         None => None,
@@ -196,7 +355,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         let secs = t0.elapsed().as_secs_f64();
         let (mut ps, mut ss) = (Vec::new(), Vec::new());
         for v in &ds.test {
-            let r = tr.render(&v.camera, ds.background);
+            let r = renderer.render(&tr, &v.camera, ds.background)?;
             let gt = v.composited(ds.background);
             ps.push(psnr(&r.rgb, &gt, None));
             ss.push(ssim(&r.rgb, &gt, None));
@@ -213,6 +372,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             "train_secs": secs,
             "steps": args.steps,
             "test_views": ds.test.len(),
+            "renderer": renderer.name(),
         });
         write_json(&args.out.join("metrics.json"), &metrics)?;
         println!("{}", serde_json::to_string_pretty(&metrics)?);
@@ -223,6 +383,12 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             lambda_depth: RemovalConfig::default().train.lambda_depth,
             lambda_dist: RemovalConfig::default().train.lambda_dist,
             ..train
+        },
+        rounds: args.rounds,
+        round_start: if args.restart_rounds {
+            RoundStart::Restart
+        } else {
+            RoundStart::Continue
         },
         ..Default::default()
     };
@@ -250,7 +416,11 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     };
     let (tr, sel) = train_removal(&ds, &prep, &cfg, mode);
     let secs = t0.elapsed().as_secs_f64();
-    let renders = render_test(&tr, &ds);
+    let renders = ds
+        .test
+        .iter()
+        .map(|v| renderer.render(&tr, &v.camera, ds.background))
+        .collect::<Result<Vec<_>>>()?;
     for (v, r) in ds.test.iter().zip(&renders) {
         write_png_unit(&renders_dir.join(format!("{}.png", v.name)), &r.rgb)?;
         write_depth_png(
@@ -281,6 +451,9 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         "removal": field_metrics,
         "inpaint_only": baseline,
         "selection": sel,
+        "rounds": cfg.rounds,
+        "round_start": cfg.round_start,
+        "renderer": renderer.name(),
     });
     write_json(&args.out.join("metrics.json"), &metrics)?;
     println!("{}", serde_json::to_string_pretty(&metrics)?);
@@ -358,11 +531,23 @@ fn run_recon_dynamic(args: &ReconArgs, ds: &Dataset, train: TrainConfig) -> Resu
 
 /// Runs `parallax bench recon`.
 pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
+    let want_removal = args.only.is_empty() || args.only.iter().any(|p| p == "removal");
+    let removal_scene = if want_removal && !args.quick {
+        let dir =
+            std::env::temp_dir().join(format!("parallax_bench_sim_room_{}", std::process::id()));
+        eprintln!("removal: rendering the simulator room to {}", dir.display());
+        let sc = sim_room_orbit_scene(&dir, SIM_ROOM_WIDTH, SIM_ROOM_FRAMESETS)?;
+        let _ = std::fs::remove_dir_all(&dir);
+        Some(sc)
+    } else {
+        None
+    };
     let opts = BenchOptions {
         quick: args.quick,
         lego_dir: Some(args.lego.clone()),
         eval_every: args.eval_every,
         only: args.only.clone(),
+        removal_scene,
     };
     let report = run_bench(&opts, &|s| eprintln!("{s}"))?;
     if args.json {

@@ -98,7 +98,9 @@ pub struct SimSceneOptions {
     pub supersample: u32,
     /// Every `test_every`-th view (by global index) is held out for testing.
     pub test_every: usize,
-    /// Sweep of the rig's path around the removable object, degrees of azimuth.
+    /// Sweep of the rig's path around the removable object, degrees of azimuth, centred on
+    /// the view from the south (−y). Up to 360° (an orbit: the background behind the object
+    /// is seen from the far side); the path comes closer where a wall would be in the way.
     pub sweep_deg: f64,
     pub seed: u64,
 }
@@ -131,6 +133,27 @@ impl SimSceneOptions {
 const LOOK_AT_M: [f64; 3] = [0.0, 0.45, 0.4];
 const PATH_RADIUS_M: f64 = 2.6;
 const PATH_HEIGHT_M: f64 = 1.3;
+/// Inner half-extents (x, y) of [`crate::render::scene::Scene::room`]'s walls about the origin.
+const ROOM_HALF_XY_M: [f64; 2] = [3.0, 2.5];
+/// How far the path keeps from the walls: a wide sweep (an orbit of the object) comes closer
+/// to the look-at point where the room is short instead of leaving the room. The default
+/// 40° sweep is 0.35 m from the south wall, so it is unchanged.
+const WALL_CLEARANCE_M: f64 = 0.35;
+
+/// Distance from the look-at point along azimuth `az` (radians) that keeps the rig inside the
+/// room: [`PATH_RADIUS_M`], or less where a wall is nearer.
+fn path_radius_m(az: f64, target: DVec3) -> f64 {
+    let dir = [az.cos(), az.sin()];
+    let mut r = PATH_RADIUS_M;
+    for k in 0..2 {
+        let lim = ROOM_HALF_XY_M[k] - WALL_CLEARANCE_M;
+        if dir[k].abs() > 1e-9 {
+            let wall = if dir[k] > 0.0 { lim } else { -lim };
+            r = r.min((wall - target[k]) / dir[k]);
+        }
+    }
+    r
+}
 
 /// `world_from_cam` of a look-at camera at `pos` aimed at `target` (z up in the world).
 pub fn look_at(pos: DVec3, target: DVec3) -> Rt {
@@ -167,10 +190,11 @@ pub fn rig_pose(cameras: &[SceneCamera], k: usize, n: usize, sweep_deg: f64) -> 
             * DMat3::from_cols(DVec3::X, -DVec3::Z, DVec3::Y);
         return Rt::from_rotation_translation(rot, target);
     }
+    let radius = path_radius_m(az, target);
     let pos = target
         + DVec3::new(
-            PATH_RADIUS_M * az.cos(),
-            PATH_RADIUS_M * az.sin(),
+            radius * az.cos(),
+            radius * az.sin(),
             PATH_HEIGHT_M - target.z,
         );
     let world_from_view = look_at(pos, target);
