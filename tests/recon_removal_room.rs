@@ -13,7 +13,8 @@ use parallax_recon::removal::{object_masks, seen_from_other_views};
 /// The removal goal of issue 6: view selection beats per-frame inpainting by this much.
 const MIN_GAIN_OVER_INPAINT_DB: f64 = 2.0;
 /// Orbiting the crate, nearly all of what it hides in a held-out view (all but the floor
-/// under it and slivers at its foot) is seen by some training view: measured 0.89.
+/// under it and slivers at its foot) is seen by some training view: measured 0.87 (the 40°
+/// arc: 0.63).
 const ORBIT_MIN_SEEN_SHARE: f64 = 0.8;
 /// `parallax sim scene`'s default path: 5 positions over 40° in front of the crate.
 const ARC_SWEEP_DEG: f64 = 40.0;

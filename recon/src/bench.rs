@@ -353,8 +353,8 @@ pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<Remova
         split(&prep.test_masks, true),
         split(&prep.test_masks, false),
     );
-    let masked_px: f64 = prep.test_masks.iter().map(|m| count(m)).sum();
-    let seen_px: f64 = seen_masks.iter().map(|m| count(m)).sum();
+    let masked_px: f64 = prep.test_masks.iter().map(count).sum();
+    let seen_px: f64 = seen_masks.iter().map(count).sum();
     let sub_scores =
         |preds: &[(ImageF32, Option<ImageF32>)]| -> Result<(Option<f64>, Option<f64>)> {
             Ok((

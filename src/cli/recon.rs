@@ -218,7 +218,7 @@ fn parse_box(s: &str) -> Result<Aabb> {
 enum ViewRenderer {
     Cpu,
     #[cfg(feature = "gpu")]
-    Gpu(parallax_recon::gpu::GpuRenderer),
+    Gpu(Box<parallax_recon::gpu::GpuRenderer>),
 }
 
 impl ViewRenderer {
@@ -235,7 +235,7 @@ impl ViewRenderer {
                 )
             })?;
             tracing::info!("rendering views on {}", r.adapter_name());
-            Ok(ViewRenderer::Gpu(r))
+            Ok(ViewRenderer::Gpu(Box::new(r)))
         }
         #[cfg(not(feature = "gpu"))]
         bail!("--gpu: this binary was built without the `gpu` feature (cargo build --release --features gpu)")
