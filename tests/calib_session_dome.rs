@@ -9,8 +9,11 @@ use parallax_core::rig::Rig;
 
 /// A fifth of the dome's 2448 px: rendering and detection of 12 cameras stay fast in debug.
 const WIDTH: u32 = 480;
-/// Two poses per camera, each shared with one of its nearest neighbours in turn.
-const POSES: usize = 24;
+/// Three poses per camera, each shared with one of its nearest neighbours in turn. With two
+/// (24 poses) each camera keeps only ~9 views once the detector declines ambiguous partial
+/// boards, and one detector change moved the worst principal point from 0.9 to 2.3 px: too
+/// few views to test anything but luck.
+const POSES: usize = 36;
 /// A dome calibrates with a large board: 11x8 inner corners at 10 cm (1.2 m × 0.9 m) spans
 /// 13–20 px squares at 2–3 m in these images; the asymmetric corner count orients it.
 fn dome_board() -> Target {
@@ -25,16 +28,16 @@ fn dome_board() -> Target {
 const MIN_PARTNERS: usize = 2;
 /// Boards a pair must share to count as partners: one view fixes a relative pose, two check it.
 const MIN_SHARED_VIEWS: usize = 2;
-/// Measured 0.077 % worst camera (2 own poses per camera at a fifth of the resolution); ~3x.
+/// Measured 0.058 % worst camera (3 own poses per camera at a fifth of the resolution); ~4x.
 const FOCAL_TOL_PCT: f64 = 0.25;
-/// Principal point trades with rotation on few views: measured 0.91 px worst; ~2x.
+/// Principal point trades with rotation on few views: measured 0.57 px worst; ~3.5x.
 const PP_TOL_PX: f64 = 2.0;
-/// Relative rotations chained through the shared boards: measured 0.12° worst; 2.5x, far
+/// Relative rotations chained through the shared boards: measured 0.092° worst; ~3x, far
 /// inside the rig's 2° tolerance.
 const ROT_TOL_DEG: f64 = 0.3;
-/// Centres 3 m from the volume centre: measured 1.6 mm worst; 3x, inside the 10 mm tolerance.
+/// Centres 3 m from the volume centre: measured 2.2 mm worst; ~2.3x, inside the 10 mm tolerance.
 const TRANS_TOL_MM: f64 = 5.0;
-/// mrcal-style projection difference over observed areas: measured 0.19 px worst; 2.5x.
+/// mrcal-style projection difference over observed areas: measured 0.14 px worst; ~3.5x.
 const DIFF_TOL_PX: f64 = 0.5;
 
 #[test]
