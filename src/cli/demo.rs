@@ -8,9 +8,11 @@
 //!    file's priors, lens-model selection, uncertainty, exports;
 //! 3. `rectify` — held-out views (a second dance, another seed) through the common
 //!    rectification, with the residual vertical disparity of corresponding corners;
-//! 4. `sim scene --via-capture` + `recon --remove` — the textured room seen by the moving array,
-//!    recorded through the capture path like the dance, a radiance field trained on it with the
-//!    flagged object removed, scored against the object-free truth.
+//! 4. `sim scene --via-capture` + `recon --remove --calibration` — the textured room seen by the
+//!    moving array, recorded through the capture path like the dance, a radiance field trained
+//!    on it through the CALIBRATED cameras of step 2 (lenses and cam_from_rig; only the rig's
+//!    pose per frameset comes from the scene, as odometry would) with the flagged object
+//!    removed, scored against the object-free truth.
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser};
@@ -181,6 +183,10 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
             "--dataset",
             &s(&scene),
             "--remove",
+            "--calibration",
+            &s(&calib),
+            "--rig",
+            &rig,
             "--out",
             &s(&recon),
             "--steps",

@@ -13,6 +13,7 @@ mod ctl;
 mod daemon;
 mod demo;
 pub mod recon;
+mod recon_calib;
 mod rectify;
 mod session;
 mod sim;

@@ -155,6 +155,15 @@ pub struct ReconArgs {
     /// Retrain from scratch after each selection round (Weder et al.) instead of continuing.
     #[arg(long)]
     pub restart_rounds: bool,
+    /// Calibration folder (`parallax calibrate --out`): each view's lens and pose come from the
+    /// calibrated cameras (matched by parallax_camera_id), the rig's pose per frameset from the
+    /// dataset's view of the reference camera; see recon_calib.rs.
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+    /// Rig file mapping the dataset's camera names to calibrated ids (default: the recording's
+    /// rig.toml copy).
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
     /// Render the output and held-out views with the wgpu kernel (binary built with
     /// `--features gpu`; needs a Vulkan adapter, e.g. lavapipe from mesa-vulkan-drivers).
     #[arg(long)]
@@ -304,7 +313,24 @@ fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<()> {
 /// Runs `parallax recon`.
 pub fn run_recon(args: &ReconArgs) -> Result<()> {
     let renderer = ViewRenderer::new(args.gpu)?;
-    let ds = load(args)?;
+    let mut ds = load(args)?;
+    let cameras = match &args.calibration {
+        Some(dir) => {
+            let cams = super::rectify::read_calibration(dir)?;
+            let rig =
+                super::recon_calib::dataset_rig(Path::new(&args.dataset), args.rig.as_deref())?;
+            let applied = super::recon_calib::apply_calibration(&mut ds, &cams, rig.as_ref(), dir)?;
+            tracing::info!(
+                "cameras from {}: {} views, largest pose change {:.4} deg / {:.3} mm",
+                dir.display(),
+                applied.views_updated,
+                applied.max_pose_change_deg,
+                applied.max_pose_change_mm
+            );
+            serde_json::to_value(&applied)?
+        }
+        None => serde_json::json!("dataset"),
+    };
     std::fs::create_dir_all(&args.out)?;
     let grid = args.grid.unwrap_or(if args.dataset == SIM_ROOM {
         SIM_ROOM_GRID
@@ -336,7 +362,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         if removing {
             bail!("--remove-dynamic cannot be combined with --remove / --remove-box");
         }
-        return run_recon_dynamic(args, &ds, train);
+        return run_recon_dynamic(args, &ds, train, cameras);
     }
     tracing::info!(
         "dataset: {} train / {} test views, scene box {:?}",
@@ -373,6 +399,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             "steps": args.steps,
             "test_views": ds.test.len(),
             "renderer": renderer.name(),
+            "cameras": cameras,
         });
         write_json(&args.out.join("metrics.json"), &metrics)?;
         println!("{}", serde_json::to_string_pretty(&metrics)?);
@@ -454,13 +481,19 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         "rounds": cfg.rounds,
         "round_start": cfg.round_start,
         "renderer": renderer.name(),
+            "cameras": cameras,
     });
     write_json(&args.out.join("metrics.json"), &metrics)?;
     println!("{}", serde_json::to_string_pretty(&metrics)?);
     Ok(())
 }
 
-fn run_recon_dynamic(args: &ReconArgs, ds: &Dataset, train: TrainConfig) -> Result<()> {
+fn run_recon_dynamic(
+    args: &ReconArgs,
+    ds: &Dataset,
+    train: TrainConfig,
+    cameras: serde_json::Value,
+) -> Result<()> {
     let fill = match args.dynamic_fill.as_str() {
         "exclude" => DynamicFill::Exclude,
         "inpaint" => DynamicFill::Inpaint,
@@ -504,6 +537,7 @@ fn run_recon_dynamic(args: &ReconArgs, ds: &Dataset, train: TrainConfig) -> Resu
     }
     let metrics = serde_json::json!({
         "mode": "remove_dynamic",
+        "cameras": cameras,
         "train_secs": secs,
         "steps": args.steps,
         "dynamic": run.report,

@@ -1,0 +1,255 @@
+//! `parallax recon --calibration DIR`: the reconstruction sees the cameras the calibration
+//! solved, not the ones the dataset's transforms.json states.
+//!
+//! A recording's transforms.json gives, per view, a physical camera id and a pose. The
+//! calibration gives each camera's lens and `cam_from_rig`, with the rig frame fixed to a
+//! reference camera (camera 0 in Parallax's calibrations). What the calibration cannot know is
+//! where the rig stood in the world for each frameset: that comes from the dataset as the pose
+//! of the reference camera in that frameset (a static array: the same pose every time; a moving
+//! rig: its odometry). Every other camera of the frameset is then placed by the calibration:
+//! `world_from_cam_i = world_from_ref · ref_from_rig · rig_from_cam_i`, and its lens is the
+//! calibrated one, scaled to the view's resolution.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use glam::DAffine3;
+use parallax_calib::{CalibratedCamera, Lens};
+use parallax_core::rig::Rig;
+use parallax_core::Rt;
+use parallax_recon::dataset::{Dataset, View};
+use serde::Serialize;
+
+/// Relative difference of the view's aspect ratio from the calibrated image's above which the
+/// view is not a scaled copy of the calibrated image (a crop): 1 px in 1000.
+const ASPECT_TOL: f64 = 1e-3;
+
+/// What applying the calibration changed, for metrics.json.
+#[derive(Clone, Debug, Serialize)]
+pub struct AppliedCalibration {
+    pub calibration_dir: String,
+    /// Calibrated camera id the rig frame's pose is taken from, per frameset.
+    pub reference_camera: u32,
+    pub views_updated: usize,
+    /// Views dropped because their frameset has no view of the reference camera.
+    pub views_without_reference: usize,
+    /// Largest pose change against the dataset's own poses (the simulator's truth for a
+    /// simulated scene): rotation (degrees) and position (millimetres).
+    pub max_pose_change_deg: f64,
+    pub max_pose_change_mm: f64,
+}
+
+fn rt_from_affine(a: &DAffine3) -> Rt {
+    Rt::from_rotation_translation(a.matrix3, a.translation)
+}
+
+fn affine_from_rt(rt: &Rt) -> DAffine3 {
+    DAffine3::from_mat3_translation(rt.rotation(), rt.translation())
+}
+
+/// The calibrated lens for an image of `width`×`height` taken by the camera calibrated at
+/// `cam.width`×`cam.height`. mrcal's models (all here) are fx fy cx cy followed by unitless
+/// distortion terms, so scaling the image scales the first four; with pixel centres at integers
+/// a centre maps as `c' = s·(c + 0.5) − 0.5`.
+pub fn scaled_lens(cam: &CalibratedCamera, width: u32, height: u32) -> Result<Lens> {
+    let sx = width as f64 / cam.width as f64;
+    let sy = height as f64 / cam.height as f64;
+    if ((sx - sy) / sx).abs() > ASPECT_TOL {
+        bail!(
+            "camera {}: view is {width}x{height} but the calibration is {}x{}: not the same \
+             aspect ratio (a crop?), cannot scale the intrinsics",
+            cam.id,
+            cam.width,
+            cam.height
+        );
+    }
+    let mut p = cam.lens.params.clone();
+    p[0] *= sx;
+    p[1] *= sy;
+    p[2] = sx * (p[2] + 0.5) - 0.5;
+    p[3] = sy * (p[3] + 0.5) - 0.5;
+    Ok(Lens::new(cam.lens.kind, p)?)
+}
+
+/// Maps a view's `parallax_camera_id` to a calibrated camera id: a number is the id itself,
+/// a name is looked up in the rig file (calibrated id = the camera's index there).
+fn calibrated_id(view: &View, rig: Option<&Rig>) -> Result<u32> {
+    let Some(name) = view.camera_id.as_deref() else {
+        bail!(
+            "view `{}`: no parallax_camera_id, so it cannot be matched to a calibrated camera",
+            view.name
+        );
+    };
+    if let Ok(id) = name.parse::<u32>() {
+        return Ok(id);
+    }
+    let Some(rig) = rig else {
+        bail!(
+            "view `{}`: camera `{name}` is a name; give --rig (or keep the rig copy in the \
+             dataset folder) to map it to a calibrated camera",
+            view.name
+        );
+    };
+    rig.cameras
+        .iter()
+        .position(|c| c.id == name)
+        .map(|i| i as u32)
+        .with_context(|| {
+            format!(
+                "view `{}`: camera `{name}` is not in rig `{}`",
+                view.name, rig.id
+            )
+        })
+}
+
+/// The rig file for a dataset folder: `rig` if given, else the copy a recording keeps
+/// (`rig.toml` beside transforms.json), else none.
+pub fn dataset_rig(dataset_dir: &Path, rig: Option<&Path>) -> Result<Option<Rig>> {
+    if let Some(p) = rig {
+        return Ok(Some(
+            Rig::load(p).with_context(|| format!("--rig {}", p.display()))?,
+        ));
+    }
+    let copy = dataset_dir.join("rig.toml");
+    if copy.exists() {
+        return Ok(Some(
+            Rig::load(&copy).with_context(|| format!("{}", copy.display()))?,
+        ));
+    }
+    Ok(None)
+}
+
+/// Replaces every view's camera by the calibrated one (see the module doc). Views of a
+/// frameset without a view of the reference camera are dropped (counted).
+pub fn apply_calibration(
+    ds: &mut Dataset,
+    cams: &[CalibratedCamera],
+    rig: Option<&Rig>,
+    calibration_dir: &Path,
+) -> Result<AppliedCalibration> {
+    let by_id: BTreeMap<u32, &CalibratedCamera> = cams.iter().map(|c| (c.id, c)).collect();
+    let Some(reference) = cams.first() else {
+        bail!(
+            "{}: no camera-<id>.cameramodel files",
+            calibration_dir.display()
+        );
+    };
+    // The reference camera's pose in each frameset, from the dataset.
+    let mut world_from_ref: BTreeMap<u32, DAffine3> = BTreeMap::new();
+    for v in ds.train.iter().chain(&ds.test) {
+        if calibrated_id(v, rig)? == reference.id {
+            let Some(fs) = v.frameset else {
+                bail!(
+                    "view `{}`: no parallax_frameset, so its rig pose cannot be found",
+                    v.name
+                );
+            };
+            world_from_ref.insert(fs, v.camera.world_from_cam);
+        }
+    }
+    let ref_from_rig = reference.cam_from_rig;
+    let mut report = AppliedCalibration {
+        calibration_dir: calibration_dir.display().to_string(),
+        reference_camera: reference.id,
+        views_updated: 0,
+        views_without_reference: 0,
+        max_pose_change_deg: 0.0,
+        max_pose_change_mm: 0.0,
+    };
+    for views in [&mut ds.train, &mut ds.test] {
+        let mut kept = Vec::with_capacity(views.len());
+        for mut v in views.drain(..) {
+            let id = calibrated_id(&v, rig)?;
+            let cam = by_id.get(&id).with_context(|| {
+                format!(
+                    "view `{}`: camera {id} is not in the calibration {}",
+                    v.name,
+                    calibration_dir.display()
+                )
+            })?;
+            let Some(w_ref) = v.frameset.and_then(|fs| world_from_ref.get(&fs)) else {
+                report.views_without_reference += 1;
+                continue;
+            };
+            let world_from_cam = rt_from_affine(w_ref)
+                .compose(&ref_from_rig)
+                .compose(&cam.cam_from_rig.inverse());
+            let old = rt_from_affine(&v.camera.world_from_cam);
+            let change = old.inverse().compose(&world_from_cam);
+            report.max_pose_change_deg = report
+                .max_pose_change_deg
+                .max(change.angle_rad().to_degrees());
+            report.max_pose_change_mm = report
+                .max_pose_change_mm
+                .max((world_from_cam.translation() - old.translation()).length() * 1e3);
+            v.camera.lens = scaled_lens(cam, v.camera.width, v.camera.height)
+                .with_context(|| format!("view `{}`", v.name))?;
+            v.camera.world_from_cam = affine_from_rt(&world_from_cam);
+            report.views_updated += 1;
+            kept.push(v);
+        }
+        *views = kept;
+    }
+    if ds.train.is_empty() {
+        bail!(
+            "no training view left after applying {}: no frameset has a view of reference \
+             camera {}",
+            calibration_dir.display(),
+            reference.id
+        );
+    }
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use parallax_calib::LensModelKind;
+
+    fn cam(w: u32, h: u32) -> CalibratedCamera {
+        CalibratedCamera {
+            id: 0,
+            lens: Lens::new(
+                LensModelKind::OpenCv4,
+                vec![1000.0, 1001.0, 1023.5, 767.5, -0.1, 0.01, 1e-4, -2e-4],
+            )
+            .unwrap(),
+            cam_from_rig: Rt::IDENTITY,
+            width: w,
+            height: h,
+        }
+    }
+
+    /// A ray through a pixel of the full image and through the same image point of a 1/32
+    /// copy must agree: pixel (x, y) of the full image is (x+0.5)/32−0.5 in the small one.
+    #[test]
+    fn scaled_lens_keeps_rays() {
+        let c = cam(2048, 1536);
+        let small = scaled_lens(&c, 64, 48).unwrap();
+        for q in [
+            [0.0, 0.0],
+            [1023.5, 767.5],
+            [2047.0, 1535.0],
+            [300.0, 1200.0],
+        ] {
+            let r_full = c.lens.unproject(q).unwrap();
+            let qs = [(q[0] + 0.5) / 32.0 - 0.5, (q[1] + 0.5) / 32.0 - 0.5];
+            let r_small = small.unproject(qs).unwrap();
+            let d: f64 = (0..3)
+                .map(|k| (r_full[k] - r_small[k]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            // Unproject is an iterative inverse converged to ~1e-12; scaling is exact.
+            assert!(d < 1e-9, "pixel {q:?}: rays differ by {d} (tol 1e-9)");
+        }
+    }
+
+    #[test]
+    fn scaled_lens_rejects_crops() {
+        let e = scaled_lens(&cam(2048, 1536), 64, 64)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("aspect"), "{e}");
+    }
+}
