@@ -245,6 +245,89 @@ mod tests {
         }
     }
 
+    fn view(name: &str, cam_id: &str, fs: u32, world_from_cam: Rt) -> View {
+        View {
+            name: name.into(),
+            camera: parallax_recon::camera::Camera {
+                lens: Lens::new(LensModelKind::Pinhole, vec![30.0, 30.0, 31.5, 23.5]).unwrap(),
+                width: 64,
+                height: 48,
+                world_from_cam: affine_from_rt(&world_from_cam),
+            },
+            rgb_premul: parallax_core::image::ImageF32::new(64, 48, 3),
+            alpha: None,
+            depth_m: None,
+            valid: None,
+            object_mask: None,
+            clean_rgb: None,
+            clean_depth_m: None,
+            dynamic_mask: None,
+            camera_id: Some(cam_id.into()),
+            timestamp_ns: None,
+            frameset: Some(fs),
+        }
+    }
+
+    /// Camera 1 must land where the reference camera's pose of its frameset and the
+    /// calibrated cam_from_rig put it, whatever the dataset said; a frameset without the
+    /// reference camera is dropped and counted.
+    #[test]
+    fn views_take_the_calibrated_geometry() {
+        let mut c0 = cam(2048, 1536);
+        c0.id = 0;
+        let mut c1 = cam(2048, 1536);
+        c1.id = 1;
+        // Camera 1 sits 0.1 m to the right of camera 0 (rig = camera 0), turned 2°.
+        c1.cam_from_rig = Rt::from_rotation_translation(
+            glam::DMat3::from_rotation_y(2f64.to_radians()),
+            glam::DVec3::new(-0.1, 0.0, 0.0),
+        )
+        .inverse();
+        let world_from_ref = [
+            Rt::from_rotation_translation(glam::DMat3::IDENTITY, glam::DVec3::new(0.0, 0.0, -3.0)),
+            Rt::from_rotation_translation(
+                glam::DMat3::from_rotation_y(0.5),
+                glam::DVec3::new(1.0, 0.0, -2.0),
+            ),
+        ];
+        let wrong =
+            Rt::from_rotation_translation(glam::DMat3::IDENTITY, glam::DVec3::new(5.0, 5.0, 5.0));
+        let mut ds = Dataset {
+            train: vec![
+                view("a0", "0", 0, world_from_ref[0]),
+                view("a1", "1", 0, wrong),
+                view("b0", "0", 1, world_from_ref[1]),
+            ],
+            test: vec![view("b1", "1", 1, wrong), view("c1", "1", 2, wrong)],
+            background: [1.0; 3],
+            scene_box: parallax_recon::dataset::Aabb {
+                min: [-1.0; 3],
+                max: [1.0; 3],
+            },
+            removable_box: None,
+        };
+        let r = apply_calibration(&mut ds, &[c0, c1.clone()], None, Path::new("calib")).unwrap();
+        assert_eq!((r.views_updated, r.views_without_reference), (4, 1));
+        for (v, w_ref) in [
+            (&ds.train[1], world_from_ref[0]),
+            (&ds.test[0], world_from_ref[1]),
+        ] {
+            let want = w_ref.compose(&c1.cam_from_rig.inverse());
+            let got = rt_from_affine(&v.camera.world_from_cam);
+            let d = got.inverse().compose(&want);
+            // Composition of three rigid transforms in f64: exact to rounding.
+            assert!(
+                d.angle_rad() < 1e-12 && d.translation().length() < 1e-12,
+                "view {}: pose off by {} rad / {} m (tol 1e-12)",
+                v.name,
+                d.angle_rad(),
+                d.translation().length()
+            );
+            assert_eq!(v.camera.lens.kind, LensModelKind::OpenCv4);
+            assert!((v.camera.lens.params[0] - 1000.0 / 32.0).abs() < 1e-12);
+        }
+    }
+
     #[test]
     fn scaled_lens_rejects_crops() {
         let e = scaled_lens(&cam(2048, 1536), 64, 64)
