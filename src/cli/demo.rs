@@ -76,6 +76,11 @@ fn read_json(path: &Path) -> Result<Value> {
 }
 
 /// Runs the whole chain.
+/// Rig positions around the room for the reconstruction scene (45° apart).
+const DEMO_SCENE_FRAMESETS: usize = 8;
+/// Field vertices along the room's 6.7 m: ~10 cm voxels, about a pixel at 2 m at 64 px.
+const DEMO_RECON_GRID: usize = 64;
+
 pub fn run_demo(a: DemoArgs) -> Result<()> {
     if !a.rig.exists() {
         bail!("{}: rig file not found", a.rig.display());
@@ -161,6 +166,7 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
         ]))?,
     ));
     let recon_width = a.recon_width.to_string();
+    let scene_framesets = DEMO_SCENE_FRAMESETS.to_string();
     let scene_dir = s(&scene);
     let mut scene_argv = vec![
         "sim",
@@ -171,6 +177,14 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
         &scene_dir,
         "--width",
         &recon_width,
+        // The array orbits the crate so the background behind it is seen from the far side
+        // (the removal goal's condition); 4×4 area sampling keeps pixel-wide textures from
+        // aliasing differently in each view.
+        "--framesets",
+        &scene_framesets,
+        "--orbit",
+        "--supersample",
+        "4",
     ];
     if !a.direct {
         scene_argv.push("--via-capture");
@@ -191,6 +205,8 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
             &s(&recon),
             "--steps",
             &a.recon_steps.to_string(),
+            "--grid",
+            &DEMO_RECON_GRID.to_string(),
         ]))?,
     ));
 

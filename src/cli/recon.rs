@@ -111,7 +111,8 @@ pub fn sim_room_scene(
 /// `parallax recon`.
 #[derive(Args, Debug)]
 pub struct ReconArgs {
-    /// Dataset folder (nerfstudio transforms.json or Blender transforms_{train,test}.json), or
+    /// Dataset folder (nerfstudio transforms.json, Blender transforms_{train,test}.json, or an
+    /// RGB-D phone session written by `parallax ingest`: RGB, depth, confidence, poses), or
     /// `procedural` / `procedural-removal` / `procedural-dynamic` (moving cube, static array of
     /// 12 cameras × `--times` framesets) for the built-in analytic scene, or `sim-room` (the
     /// simulator's room seen by the planar 4x2 array orbiting the crate, written to
@@ -302,7 +303,11 @@ fn load(args: &ReconArgs) -> Result<Dataset> {
         }
         return Ok(ds);
     }
-    load_dataset(Path::new(&args.dataset)).with_context(|| format!("loading {}", args.dataset))
+    let dir = Path::new(&args.dataset);
+    if crate::ingest::dataset::is_phone_session(dir) {
+        return crate::ingest::dataset::load_phone_session(dir);
+    }
+    load_dataset(dir).with_context(|| format!("loading {}", args.dataset))
 }
 
 fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<()> {

@@ -85,6 +85,14 @@ pub struct SceneArgs {
     /// Add an object that moves across framesets (dynamic mask per frame).
     #[arg(long)]
     pub moving_object: bool,
+    /// Azimuth the rig's path sweeps around the room's centre (degrees; 40 = a short pan in
+    /// front of the crate).
+    #[arg(long, default_value_t = 40.0)]
+    pub sweep_deg: f64,
+    /// Orbit the crate: the framesets spread evenly over the full circle (overrides
+    /// --sweep-deg with 360·(n−1)/n), so the background behind it is seen from the far side.
+    #[arg(long)]
+    pub orbit: bool,
     /// RGB supersampling per axis.
     #[arg(long, default_value_t = 2)]
     pub supersample: u32,
@@ -251,6 +259,11 @@ pub fn run(args: SimArgs) -> Result<()> {
             o.framesets = a.framesets;
             o.moving_object = a.moving_object;
             o.supersample = a.supersample;
+            o.sweep_deg = if a.orbit {
+                360.0 * (a.framesets.max(1) - 1) as f64 / a.framesets.max(1) as f64
+            } else {
+                a.sweep_deg
+            };
             if let Some(s) = a.seed {
                 o.seed = s;
             }

@@ -38,6 +38,7 @@
 //! file, truncated depth, wrong size) stops the ingest with an error naming the file and frame;
 //! the frames before it stay in the session and the manifest says `failed`.
 
+pub mod dataset;
 mod decode;
 mod out;
 mod record3d;
