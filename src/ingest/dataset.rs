@@ -149,15 +149,15 @@ fn area_downsample(src: &ImageF32, w: u32, h: u32) -> ImageF32 {
             for yy in y0..y1 {
                 for xx in x0..x1 {
                     let i = ((yy * src.width + xx) * 3) as usize;
-                    for c in 0..3 {
-                        acc[c] += src.data[i + c] as f64;
+                    for (a, &v) in acc.iter_mut().zip(&src.data[i..i + 3]) {
+                        *a += v as f64;
                     }
                 }
             }
             let n = ((y1 - y0) * (x1 - x0)) as f64;
             let o = ((y * w + x) * 3) as usize;
-            for c in 0..3 {
-                out.data[o + c] = (acc[c] / n) as f32;
+            for (dst, a) in out.data[o..o + 3].iter_mut().zip(acc) {
+                *dst = (a / n) as f32;
             }
         }
     }
