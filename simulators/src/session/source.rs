@@ -314,11 +314,19 @@ impl SceneSource {
         self.errors.clone()
     }
 
-    fn write_truth(&self, fs: usize, ci: usize, f: &crate::render::scene::SceneFrame) {
+    /// Writes the view's ground truth; the object-free image in the camera's `format` (a mono
+    /// camera's truth is grey, converted as its frames are), so it scores what that camera sees.
+    fn write_truth(
+        &self,
+        fs: usize,
+        ci: usize,
+        f: &crate::render::scene::SceneFrame,
+        format: PixelFormat,
+    ) {
         let stem = scene_stem(fs, &self.opts.cameras[ci].id);
         let p = |d: &str| self.truth_dir.join(d).join(format!("{stem}.png"));
         let mut results = vec![
-            write_png_u8(&p("clean"), &f.clean_rgb.to_u8()),
+            write_png_u8(&p("clean"), &to_format(f.clean_rgb.to_u8(), format)),
             write_png_u16(&p("depth"), &depth_to_mm(&f.depth_m)),
             write_png_u16(&p("clean_depth"), &depth_to_mm(&f.clean_depth_m)),
             write_png_u8(&p("masks"), &f.object_mask),
@@ -367,7 +375,7 @@ impl FrameSource for SceneSource {
         let world_from_rig = rig_pose(&self.opts.cameras, fs, n, self.opts.sweep_deg);
         let world_from_cam = world_from_rig.compose(&cam.cam_from_rig.inverse());
         let mut f = scene.render(&self.rays[ci], &world_from_cam, self.opts.supersample);
-        self.write_truth(fs, ci, &f);
+        self.write_truth(fs, ci, &f, req.pixel_format);
         let mut rgb = std::mem::replace(&mut f.rgb, ImageF32::new(0, 0, 3));
         crate::render::imaging::gaussian_blur(&mut rgb, req.blur_px);
         Payload::U8(to_format(rgb.to_u8(), req.pixel_format))
