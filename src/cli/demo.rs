@@ -369,6 +369,7 @@ fn summarize(calib: &Path, rectified: &Path, recon: &Path) {
             rectified.join("rectification.json").display()
         );
         show("rectified focal px", r.pointer("/f_px"));
+        print_depth_bins(&r);
     }
     if let Ok(m) = read_json(&recon.join("metrics.json")) {
         println!("reconstruction ({}):", recon.join("metrics.json").display());
@@ -382,6 +383,50 @@ fn summarize(calib: &Path, rectified: &Path, recon: &Path) {
             m.pointer("/removal/psnr_masked_db"),
         );
         show("train s", m.pointer("/train_secs"));
+    }
+}
+
+/// Worst adjacent pair per depth bin of `heldout_by_depth` (medians / p99, px): the common
+/// array rectification, the pairwise one, and the floor the calibrated centres predict.
+fn print_depth_bins(r: &Value) {
+    let Some(pairs) = r.pointer("/heldout_by_depth").and_then(Value::as_array) else {
+        return;
+    };
+    let Some(n_bins) = pairs
+        .first()
+        .and_then(|p| p.pointer("/bins"))
+        .and_then(Value::as_array)
+        .map(|b| b.len())
+    else {
+        return;
+    };
+    println!(
+        "  vertical disparity by depth, worst pair (median / p99 px): common | pairwise | floor"
+    );
+    let get = |b: &Value, k: &str, q: &str| b.pointer(&format!("/{k}/{q}")).and_then(Value::as_f64);
+    for i in 0..n_bins {
+        let bins: Vec<&Value> = pairs
+            .iter()
+            .filter_map(|p| p.pointer(&format!("/bins/{i}")))
+            .collect();
+        let Some(range) = bins.first().and_then(|b| b.pointer("/depth_m")) else {
+            continue;
+        };
+        let worst = |k: &str, q: &str| {
+            bins.iter()
+                .filter_map(|b| get(b, k, q))
+                .fold(f64::NAN, f64::max)
+        };
+        println!(
+            "    {:<14} {:.4} / {:.4} | {:.4} / {:.4} | {:.4} / {:.4}",
+            format!("{} m", compact(range)),
+            worst("common", "median"),
+            worst("common", "p99"),
+            worst("pairwise", "median"),
+            worst("pairwise", "p99"),
+            worst("common_floor", "median"),
+            worst("common_floor", "p99"),
+        );
     }
 }
 
