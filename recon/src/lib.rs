@@ -30,6 +30,8 @@ pub mod gpu;
 #[cfg(feature = "gpu")]
 pub mod gpu_remap;
 pub mod inpaint;
+#[cfg(feature = "opencv")]
+pub mod inpaint_opencv;
 pub mod io;
 pub mod masks;
 pub mod metrics;

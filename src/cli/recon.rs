@@ -165,6 +165,10 @@ pub struct ReconArgs {
     /// rig.toml copy).
     #[arg(long)]
     pub rig: Option<PathBuf>,
+    /// 2D inpainter for removed regions: `patchmatch` (built in, textured backgrounds), or
+    /// OpenCV's `telea` / `ns` (binary built with `--features opencv`; python3-opencv).
+    #[arg(long, default_value = "patchmatch")]
+    pub inpainter: String,
     /// Render the output and held-out views with the wgpu kernel (binary built with
     /// `--features gpu`; needs a Vulkan adapter, e.g. lavapipe from mesa-vulkan-drivers).
     #[arg(long)]
@@ -206,6 +210,35 @@ pub struct BenchReconArgs {
     /// Run only these parts: grid, removal, dynamic, lego (repeatable; default all).
     #[arg(long)]
     pub only: Vec<String>,
+}
+
+fn make_inpainter(name: &str) -> Result<Box<dyn parallax_recon::inpaint::Inpainter>> {
+    match name {
+        "patchmatch" => Ok(Box::new(PatchMatchInpainter::default())),
+        #[cfg(feature = "opencv")]
+        "telea" | "ns" => {
+            use parallax_recon::inpaint_opencv::{OpenCvInpainter, OpenCvMethod};
+            let inp = OpenCvInpainter::new(if name == "telea" {
+                OpenCvMethod::Telea
+            } else {
+                OpenCvMethod::NavierStokes
+            });
+            if !inp.available() {
+                bail!(
+                    "--inpainter {name}: {} cannot import cv2 (apt-get install python3-opencv, or \
+                     set PARALLAX_PYTHON)",
+                    inp.python.display()
+                );
+            }
+            Ok(Box::new(inp))
+        }
+        #[cfg(not(feature = "opencv"))]
+        "telea" | "ns" => bail!(
+            "--inpainter {name}: this binary was built without the `opencv` feature \
+             (cargo build --release --features opencv)"
+        ),
+        other => bail!("--inpainter `{other}`: expected patchmatch, telea or ns"),
+    }
 }
 
 fn parse_box(s: &str) -> Result<Aabb> {
@@ -424,8 +457,8 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         },
         ..Default::default()
     };
-    let inp = PatchMatchInpainter::default();
-    let prep = prepare(&ds, bx.as_ref(), &inp, &cfg.mask)?;
+    let inp = make_inpainter(&args.inpainter)?;
+    let prep = prepare(&ds, bx.as_ref(), inp.as_ref(), &cfg.mask)?;
     let masks_dir = args.out.join("masks");
     for (v, m) in ds
         .train
@@ -467,7 +500,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             .iter()
             .map(|r| (r.rgb.clone(), Some(r.depth_m.clone())))
             .collect();
-        let a = inpaint_only(&ds, &prep.test_masks, &inp)?;
+        let a = inpaint_only(&ds, &prep.test_masks, inp.as_ref())?;
         (
             Some(score(&ds.test, &preds, &prep.test_masks)?),
             Some(score(&ds.test, &a, &prep.test_masks)?),
@@ -516,8 +549,8 @@ fn run_recon_dynamic(
         ..Default::default()
     };
     let t0 = Instant::now();
-    let inp = PatchMatchInpainter::default();
-    let run = run_dynamic(ds, &train, &opts, &inp, args.dynamic_naive, &|s| {
+    let inp = make_inpainter(&args.inpainter)?;
+    let run = run_dynamic(ds, &train, &opts, inp.as_ref(), args.dynamic_naive, &|s| {
         tracing::info!("{s}")
     })?;
     let secs = t0.elapsed().as_secs_f64();
