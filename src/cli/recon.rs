@@ -510,6 +510,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     };
     let metrics = serde_json::json!({
         "mode": mode,
+        "inpainter": inp.name(),
         "removal_box": bx,
         "train_secs": secs,
         "steps": args.steps,
@@ -575,6 +576,7 @@ fn run_recon_dynamic(
     }
     let metrics = serde_json::json!({
         "mode": "remove_dynamic",
+        "inpainter": inp.name(),
         "cameras": cameras,
         "train_secs": secs,
         "steps": args.steps,
