@@ -30,11 +30,15 @@ pub mod gpu;
 #[cfg(feature = "gpu")]
 pub mod gpu_remap;
 pub mod inpaint;
+#[cfg(feature = "onnx")]
+pub mod inpaint_onnx;
 #[cfg(feature = "opencv")]
 pub mod inpaint_opencv;
 pub mod io;
 pub mod masks;
 pub mod metrics;
+#[cfg(feature = "onnx")]
+pub mod onnx_proto;
 pub mod removal;
 pub mod render;
 pub mod scene;

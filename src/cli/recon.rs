@@ -165,10 +165,19 @@ pub struct ReconArgs {
     /// rig.toml copy).
     #[arg(long)]
     pub rig: Option<PathBuf>,
-    /// 2D inpainter for removed regions: `patchmatch` (built in, textured backgrounds), or
-    /// OpenCV's `telea` / `ns` (binary built with `--features opencv`; python3-opencv).
+    /// 2D inpainter for removed regions: `patchmatch` (built in, textured backgrounds),
+    /// OpenCV's `telea` / `ns` (binary built with `--features opencv`; python3-opencv), or
+    /// `onnx` with `--onnx-model` (binary built with `--features onnx`; ONNX Runtime).
     #[arg(long, default_value = "patchmatch")]
     pub inpainter: String,
+    /// ONNX inpainting model for `--inpainter onnx` (LaMa's interface: image [1,3,H,W] in [0,1],
+    /// mask [1,1,H,W], 1 = fill; output [1,3,H,W] in [0,1] or [0,255]).
+    #[arg(long)]
+    pub onnx_model: Option<PathBuf>,
+    /// ONNX Runtime shared library (default: ORT_DYLIB_PATH, ~/.cache/parallax-ort from
+    /// tools/install-onnxruntime.sh, a Python onnxruntime package, the system library).
+    #[arg(long)]
+    pub onnx_runtime: Option<PathBuf>,
     /// Render the output and held-out views with the wgpu kernel (binary built with
     /// `--features gpu`; needs a Vulkan adapter, e.g. lavapipe from mesa-vulkan-drivers).
     #[arg(long)]
@@ -212,9 +221,29 @@ pub struct BenchReconArgs {
     pub only: Vec<String>,
 }
 
-fn make_inpainter(name: &str) -> Result<Box<dyn parallax_recon::inpaint::Inpainter>> {
+fn make_inpainter(args: &ReconArgs) -> Result<Box<dyn parallax_recon::inpaint::Inpainter>> {
+    let name = args.inpainter.as_str();
+    if name != "onnx" && args.onnx_model.is_some() {
+        bail!("--onnx-model needs --inpainter onnx (got --inpainter {name})");
+    }
     match name {
         "patchmatch" => Ok(Box::new(PatchMatchInpainter::default())),
+        #[cfg(feature = "onnx")]
+        "onnx" => {
+            use parallax_recon::inpaint_onnx::{OnnxInpainter, OnnxOptions};
+            let Some(model) = &args.onnx_model else {
+                bail!("--inpainter onnx needs --onnx-model M.onnx");
+            };
+            let inp =
+                OnnxInpainter::load(model, args.onnx_runtime.as_deref(), OnnxOptions::default())
+                    .map_err(|e| anyhow::anyhow!("--inpainter onnx: {e}"))?;
+            Ok(Box::new(inp))
+        }
+        #[cfg(not(feature = "onnx"))]
+        "onnx" => bail!(
+            "--inpainter onnx: this binary was built without the `onnx` feature \
+             (cargo build --release --features onnx)"
+        ),
         #[cfg(feature = "opencv")]
         "telea" | "ns" => {
             use parallax_recon::inpaint_opencv::{OpenCvInpainter, OpenCvMethod};
@@ -237,7 +266,7 @@ fn make_inpainter(name: &str) -> Result<Box<dyn parallax_recon::inpaint::Inpaint
             "--inpainter {name}: this binary was built without the `opencv` feature \
              (cargo build --release --features opencv)"
         ),
-        other => bail!("--inpainter `{other}`: expected patchmatch, telea or ns"),
+        other => bail!("--inpainter `{other}`: expected patchmatch, telea, ns or onnx"),
     }
 }
 
@@ -457,7 +486,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         },
         ..Default::default()
     };
-    let inp = make_inpainter(&args.inpainter)?;
+    let inp = make_inpainter(args)?;
     let prep = prepare(&ds, bx.as_ref(), inp.as_ref(), &cfg.mask)?;
     let masks_dir = args.out.join("masks");
     for (v, m) in ds
@@ -550,7 +579,7 @@ fn run_recon_dynamic(
         ..Default::default()
     };
     let t0 = Instant::now();
-    let inp = make_inpainter(&args.inpainter)?;
+    let inp = make_inpainter(args)?;
     let run = run_dynamic(ds, &train, &opts, inp.as_ref(), args.dynamic_naive, &|s| {
         tracing::info!("{s}")
     })?;
