@@ -3,7 +3,7 @@
 
 use clap::Subcommand;
 
-use super::{bench_calib, bench_capture, bench_detect, recon};
+use super::{bench_calib, bench_capture, bench_detect, bench_inpaint, recon};
 
 /// Benchmarks.
 #[derive(Subcommand, Debug)]
@@ -16,6 +16,8 @@ pub enum BenchCommand {
     Detect(bench_detect::DetectArgs),
     /// Radiance-field PSNR vs time, object removal, lego_100.
     Recon(recon::BenchReconArgs),
+    /// Object-removal inpainters on the simulator's room: masked PSNR vs time per view.
+    Inpaint(bench_inpaint::BenchInpaintArgs),
 }
 
 /// Runs one benchmark.
@@ -25,5 +27,6 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Capture(a) => bench_capture::run(a),
         BenchCommand::Detect(a) => bench_detect::run(a),
         BenchCommand::Recon(a) => recon::run_bench_recon(&a),
+        BenchCommand::Inpaint(a) => bench_inpaint::run(a),
     }
 }
