@@ -2,7 +2,7 @@
 //! is undone by generating each pixel's ray through `Lens::unproject`) plus a pose
 //! `world_from_cam` (camera frame x right, y down, z forward; metres).
 
-use glam::{DAffine3, DMat3, DVec3};
+use glam::{DAffine3, DMat3, DQuat, DVec3};
 use parallax_calib::{Lens, LensModelKind};
 
 use crate::error::Result;
@@ -85,6 +85,70 @@ pub fn look_at(eye: DVec3, target: DVec3, up: DVec3) -> DAffine3 {
     let y = z.cross(x);
     DAffine3::from_mat3_translation(DMat3::from_cols(x, y, z), eye)
 }
+
+/// Cameras along a path through `keys`: `n` poses spaced evenly by distance travelled (by
+/// rotation angle where the keys share a centre), centres interpolated linearly and
+/// orientations by spherical linear interpolation between consecutive keys; each pose takes the
+/// lens and size of the key nearest to it along the path. The first and last poses are the
+/// first and last keys exactly. `n` = 1 gives the first key; no keys give no cameras.
+pub fn interpolate_path(keys: &[Camera], n: usize) -> Vec<Camera> {
+    if keys.is_empty() || n == 0 {
+        return Vec::new();
+    }
+    if keys.len() == 1 {
+        return vec![keys[0].clone(); n];
+    }
+    if n == 1 {
+        return vec![keys[0].clone()];
+    }
+    let rot = |c: &Camera| DQuat::from_mat3(&c.world_from_cam.matrix3).normalize();
+    // Segment lengths: metres of travel, or radians of turn where a segment does not move.
+    let seg: Vec<f64> = keys
+        .windows(2)
+        .map(|w| {
+            let d = w[0].centre().distance(w[1].centre());
+            if d > PATH_MIN_TRAVEL_M {
+                d
+            } else {
+                rot(&w[0]).angle_between(rot(&w[1])).max(PATH_MIN_TRAVEL_M)
+            }
+        })
+        .collect();
+    let total: f64 = seg.iter().sum();
+    (0..n)
+        .map(|i| {
+            let mut s = total * i as f64 / (n - 1) as f64;
+            let mut k = 0;
+            while k + 1 < seg.len() && s > seg[k] {
+                s -= seg[k];
+                k += 1;
+            }
+            let t = (s / seg[k]).clamp(0.0, 1.0);
+            let (a, b) = (&keys[k], &keys[k + 1]);
+            let (qa, mut qb) = (rot(a), rot(b));
+            if qa.dot(qb) < 0.0 {
+                qb = -qb;
+            }
+            let q = qa.slerp(qb, t);
+            let centre = a.centre().lerp(b.centre(), t);
+            let base = if t < 0.5 { a } else { b };
+            let world_from_cam = if i + 1 == n {
+                b.world_from_cam
+            } else if i == 0 {
+                a.world_from_cam
+            } else {
+                DAffine3::from_mat3_translation(DMat3::from_quat(q), centre)
+            };
+            Camera {
+                world_from_cam,
+                ..base.clone()
+            }
+        })
+        .collect()
+}
+
+/// Below this, consecutive path keys count as the same place (a rotation-only segment).
+const PATH_MIN_TRAVEL_M: f64 = 1e-9;
 
 impl Camera {
     /// A pinhole camera (`fx fy cx cy` in pixels, pixel centres at integers).
@@ -173,6 +237,53 @@ impl Camera {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn path_ends_on_the_keys_and_halves_rotation_and_travel() {
+        let lens = [50.0, 50.0, 15.5, 11.5];
+        let a = Camera::pinhole(lens, 32, 24, DAffine3::from_translation(DVec3::ZERO)).unwrap();
+        let rb = DMat3::from_rotation_y(0.8);
+        let b = Camera::pinhole(
+            lens,
+            32,
+            24,
+            DAffine3::from_mat3_translation(rb, DVec3::new(2.0, 0.0, 0.0)),
+        )
+        .unwrap();
+        let c = Camera::pinhole(
+            lens,
+            32,
+            24,
+            DAffine3::from_mat3_translation(rb, DVec3::new(2.0, 0.0, 2.0)),
+        )
+        .unwrap();
+        let path = interpolate_path(&[a.clone(), b.clone(), c.clone()], 9);
+        assert_eq!(path.len(), 9);
+        assert_eq!(path[0].world_from_cam, a.world_from_cam);
+        assert_eq!(path[8].world_from_cam, c.world_from_cam);
+        // 4 m of travel in 8 steps: step 2 is halfway along the first segment, step 4 is b.
+        let mid = &path[2];
+        assert!(
+            (mid.centre() - DVec3::new(1.0, 0.0, 0.0)).length() < 1e-12,
+            "{:?}",
+            mid.centre()
+        );
+        let (axis, angle) = DQuat::from_mat3(&mid.world_from_cam.matrix3).to_axis_angle();
+        assert!(
+            (angle - 0.4).abs() < 1e-9 && (axis - DVec3::Y).length() < 1e-9,
+            "{axis:?} {angle}"
+        );
+        assert!((path[4].centre() - b.centre()).length() < 1e-12);
+        assert!((path[4].world_from_cam.matrix3 - rb).abs_diff_eq(DMat3::ZERO, 1e-12));
+        // Orientations stay rotations.
+        for p in &path {
+            let m = p.world_from_cam.matrix3;
+            assert!((m.transpose() * m).abs_diff_eq(DMat3::IDENTITY, 1e-12));
+        }
+        assert!(interpolate_path(&[], 4).is_empty());
+        assert_eq!(interpolate_path(&[a.clone()], 3).len(), 3);
+        assert_eq!(interpolate_path(&[a, b], 1).len(), 1);
+    }
+
     use super::*;
 
     /// Round trips through f64 trigonometry and a 3x3 inverse.

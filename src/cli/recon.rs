@@ -182,6 +182,14 @@ pub struct ReconArgs {
     /// `--features gpu`; needs a Vulkan adapter, e.g. lavapipe from mesa-vulkan-drivers).
     #[arg(long)]
     pub gpu: bool,
+    /// Also render this many cameras along a path through the training views named by
+    /// `--path-views` (default: the first, middle and last training views): OUT/path/NNNN.png,
+    /// _depth.png (mm) and _opacity.png. Not with --remove-dynamic.
+    #[arg(long, default_value_t = 0)]
+    pub render_path: usize,
+    /// Comma-separated view names (train or test) the path passes through, in order.
+    #[arg(long)]
+    pub path_views: Option<String>,
     #[arg(long, default_value = "out/recon")]
     pub out: PathBuf,
     #[arg(long, default_value_t = 900)]
@@ -330,6 +338,68 @@ impl ViewRenderer {
     }
 }
 
+/// Writes one render: colour, depth (16-bit mm) and opacity PNGs.
+fn write_render(dir: &Path, name: &str, r: &Rendered) -> Result<()> {
+    write_png_unit(&dir.join(format!("{name}.png")), &r.rgb)?;
+    write_depth_png(&dir.join(format!("{name}_depth.png")), &r.depth_m, 1e-3)?;
+    write_png_unit(&dir.join(format!("{name}_opacity.png")), &r.opacity)?;
+    Ok(())
+}
+
+/// The views `--render-path` passes through (validated before training).
+fn path_keys<'a>(
+    args: &ReconArgs,
+    ds: &'a Dataset,
+) -> Result<Vec<&'a parallax_recon::dataset::View>> {
+    Ok(match &args.path_views {
+        Some(list) => list
+            .split(',')
+            .map(|n| {
+                let n = n.trim();
+                ds.train
+                    .iter()
+                    .chain(&ds.test)
+                    .find(|v| v.name == n)
+                    .with_context(|| format!("--path-views: no view named `{n}` in the dataset"))
+            })
+            .collect::<Result<_>>()?,
+        None => {
+            let t = &ds.train;
+            if t.is_empty() {
+                bail!("--render-path: the dataset has no training views");
+            }
+            let mut k = vec![&t[0], &t[t.len() / 2], &t[t.len() - 1]];
+            k.dedup_by(|a, b| a.name == b.name);
+            k
+        }
+    })
+}
+
+/// `--render-path`: cameras interpolated through the named views, rendered to OUT/path.
+fn render_path(
+    args: &ReconArgs,
+    ds: &Dataset,
+    tr: &Trainer,
+    renderer: &ViewRenderer,
+) -> Result<serde_json::Value> {
+    if args.render_path == 0 {
+        return Ok(serde_json::Value::Null);
+    }
+    let keys = path_keys(args, ds)?;
+    let cams: Vec<Camera> = keys.iter().map(|v| v.camera.clone()).collect();
+    let dir = args.out.join("path");
+    let path = parallax_recon::camera::interpolate_path(&cams, args.render_path);
+    for (i, cam) in path.iter().enumerate() {
+        let r = renderer.render(tr, cam, ds.background)?;
+        write_render(&dir, &format!("{i:04}"), &r)?;
+    }
+    Ok(serde_json::json!({
+        "frames": path.len(),
+        "through": keys.iter().map(|v| v.name.clone()).collect::<Vec<_>>(),
+        "dir": dir,
+    }))
+}
+
 fn load(args: &ReconArgs) -> Result<Dataset> {
     if args.dataset == SIM_ROOM {
         return Ok(
@@ -398,6 +468,9 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         }
         None => serde_json::json!("dataset"),
     };
+    if args.render_path > 0 {
+        path_keys(args, &ds)?;
+    }
     std::fs::create_dir_all(&args.out)?;
     let grid = args.grid.unwrap_or(if args.dataset == SIM_ROOM {
         SIM_ROOM_GRID
@@ -429,6 +502,9 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         if removing {
             bail!("--remove-dynamic cannot be combined with --remove / --remove-box");
         }
+        if args.render_path > 0 {
+            bail!("--render-path is not available with --remove-dynamic");
+        }
         return run_recon_dynamic(args, &ds, train, cameras);
     }
     tracing::info!(
@@ -452,12 +528,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             let gt = v.composited(ds.background);
             ps.push(psnr(&r.rgb, &gt, None));
             ss.push(ssim(&r.rgb, &gt, None));
-            write_png_unit(&renders_dir.join(format!("{}.png", v.name)), &r.rgb)?;
-            write_depth_png(
-                &renders_dir.join(format!("{}_depth.png", v.name)),
-                &r.depth_m,
-                1e-3,
-            )?;
+            write_render(&renders_dir, &v.name, &r)?;
         }
         let metrics = serde_json::json!({
             "heldout_psnr_db": mean(ps),
@@ -467,6 +538,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             "test_views": ds.test.len(),
             "renderer": renderer.name(),
             "cameras": cameras,
+            "path": render_path(args, &ds, &tr, &renderer)?,
         });
         write_json(&args.out.join("metrics.json"), &metrics)?;
         println!("{}", serde_json::to_string_pretty(&metrics)?);
@@ -516,12 +588,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         .map(|v| renderer.render(&tr, &v.camera, ds.background))
         .collect::<Result<Vec<_>>>()?;
     for (v, r) in ds.test.iter().zip(&renders) {
-        write_png_unit(&renders_dir.join(format!("{}.png", v.name)), &r.rgb)?;
-        write_depth_png(
-            &renders_dir.join(format!("{}_depth.png", v.name)),
-            &r.depth_m,
-            1e-3,
-        )?;
+        write_render(&renders_dir, &v.name, r)?;
     }
     let has_gt = ds.test.iter().all(|v| v.clean_rgb.is_some()) && !ds.test.is_empty();
     let (field_metrics, baseline) = if has_gt {
@@ -549,7 +616,8 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         "rounds": cfg.rounds,
         "round_start": cfg.round_start,
         "renderer": renderer.name(),
-            "cameras": cameras,
+        "cameras": cameras,
+        "path": render_path(args, &ds, &tr, &renderer)?,
     });
     write_json(&args.out.join("metrics.json"), &metrics)?;
     println!("{}", serde_json::to_string_pretty(&metrics)?);
@@ -590,12 +658,7 @@ fn run_recon_dynamic(
     }
     let renders_dir = args.out.join("renders");
     for (v, r) in ds.test.iter().zip(&run.renders) {
-        write_png_unit(&renders_dir.join(format!("{}.png", v.name)), &r.rgb)?;
-        write_depth_png(
-            &renders_dir.join(format!("{}_depth.png", v.name)),
-            &r.depth_m,
-            1e-3,
-        )?;
+        write_render(&renders_dir, &v.name, r)?;
     }
     for (v, m) in ds.test.iter().zip(&run.eval_masks) {
         write_png_unit(
