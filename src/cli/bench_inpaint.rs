@@ -4,6 +4,8 @@
 //! knobs, beside OpenCV's Telea / Navier–Stokes (feature `opencv`) and ONNX models (feature
 //! `onnx`: `--onnx-model`, and the reference diffusion model recon::onnx_proto builds).
 //!
+//! OpenCV's time includes starting its Python process per view (~0.5 s here).
+//!
 //! This scores per-frame inpainting alone, the removal benchmark's (a); `bench recon --only
 //! removal` trains the fields (b) and (c) on top of one inpainter.
 
@@ -40,6 +42,9 @@ struct Row {
     #[serde(flatten)]
     metrics: RemovalMetrics,
 }
+
+/// Every inpainter is deterministic, so repeated passes differ only in time.
+const TIMING_PASSES: usize = 2;
 
 /// PatchMatch settings of the curve, cheapest first: (patch radius, EM iterations, PatchMatch
 /// sweeps). The default (3, 4, 4) is among them.
@@ -124,9 +129,15 @@ pub fn run(args: BenchInpaintArgs) -> Result<()> {
     let masks = object_masks(&ds.test, Some(&sc.removal_box), &sc.config.mask)?;
     let mut rows = Vec::new();
     for (settings, inp) in candidates(&args)? {
-        let t0 = Instant::now();
-        let preds = inpaint_only(ds, &masks, inp.as_ref())?;
-        let ms = t0.elapsed().as_secs_f64() * 1e3 / ds.test.len().max(1) as f64;
+        // Best of TIMING_PASSES (the first pass also pays thread-pool and page-fault warm-up).
+        let mut best = f64::INFINITY;
+        let mut preds = Vec::new();
+        for _ in 0..TIMING_PASSES {
+            let t0 = Instant::now();
+            preds = inpaint_only(ds, &masks, inp.as_ref())?;
+            best = best.min(t0.elapsed().as_secs_f64());
+        }
+        let ms = best * 1e3 / ds.test.len().max(1) as f64;
         let metrics = score(&ds.test, &preds, &masks)?;
         if !args.json {
             println!(
