@@ -5,14 +5,22 @@
 //! for it with [`GenicamCamera::use_action_trigger`].
 //!
 //! Construction: `GenicamBackend::new()`; devices are matched by IP address (GigE), serial
-//! number (read from the opened camera), or aravis device id given as `by_id`.
+//! number (read from the opened camera), or aravis device id given as `by_id`. An IP address
+//! that discovery does not list (a camera on a routed subnet, or on loopback, which has no
+//! broadcast) is opened directly. [`GenicamBackend::software_trigger`] is the rig trigger for
+//! `source = "software"`: one `TriggerSoftware` to every camera the backend opened.
+//! [`GenicamBackend::with_action_keys`] arms cameras for GVCP action commands as they open.
+//! A rig may name aravis' in-process fake camera (`by_id = "Aravis-Fake-…"`): the registry then
+//! enables aravis' `Fake` interface ([`GenicamBackend::with_fake_camera`]).
 
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex, Weak};
 use std::time::Duration;
 
 use aravis::prelude::*;
 use aravis::{Buffer, BufferStatus, Camera as ArvCamera, PixelFormat as ArvPixelFormat, Stream};
-use parallax_core::capture::{Camera, CaptureBackend, CaptureError, DeviceInfo};
+use parallax_core::capture::{
+    Camera, CaptureBackend, CaptureError, DeviceInfo, TriggerId, TriggerSource,
+};
 use parallax_core::frame::{Frame, FrameFlags, Payload, PixelFormat};
 use parallax_core::rig::{CameraSettings, CameraSpec, CameraTrigger, DeviceMatch};
 
@@ -40,14 +48,25 @@ fn glib_err(camera: &str, what: &str, e: aravis::glib::Error) -> CaptureError {
     }
 }
 
+/// The aravis action-command selector cameras are armed on (`TriggerSource = Action1`).
+pub const ACTION_SELECTOR: u32 = 1;
+
+/// Cameras a software trigger reaches: a handle to each opened camera's device, alive while
+/// that camera is (the token is the camera's).
+type TriggerTargets = Arc<Mutex<Vec<(String, Weak<()>, ArvCamera)>>>;
+
 /// The aravis backend.
 pub struct GenicamBackend {
-    _private: (),
+    targets: TriggerTargets,
+    action_keys: Option<(u32, u32, u32)>,
 }
 
 impl GenicamBackend {
     pub fn new() -> GenicamBackend {
-        GenicamBackend { _private: () }
+        GenicamBackend {
+            targets: Arc::new(Mutex::new(Vec::new())),
+            action_keys: None,
+        }
     }
 
     /// A backend that also sees aravis' in-process fake camera (no network needed).
@@ -55,7 +74,67 @@ impl GenicamBackend {
         let _g = DEVICE_LIST.lock().unwrap_or_else(|p| p.into_inner());
         // SAFETY: a NUL-terminated literal; aravis copies the name.
         unsafe { aravis_sys::arv_enable_interface(c"Fake".as_ptr()) };
-        GenicamBackend { _private: () }
+        GenicamBackend::new()
+    }
+
+    /// Rig-triggered cameras are armed for action commands with these keys as they open
+    /// (`TriggerSource = Action1`, see [`GenicamCamera::use_action_trigger`]).
+    pub fn with_action_keys(mut self, device_key: u32, group_key: u32, group_mask: u32) -> Self {
+        self.action_keys = Some((device_key, group_key, group_mask));
+        self
+    }
+
+    /// The rig trigger for software-triggered GenICam rigs: each `fire` sends
+    /// `TriggerSoftware` to every camera this backend has open (including cameras opened
+    /// again after a replug), stamped with the host time just before the first command.
+    pub fn software_trigger(&self) -> GenicamSoftwareTrigger {
+        GenicamSoftwareTrigger {
+            targets: self.targets.clone(),
+            seq: 0,
+            armed: false,
+        }
+    }
+}
+
+/// See [`GenicamBackend::software_trigger`].
+pub struct GenicamSoftwareTrigger {
+    targets: TriggerTargets,
+    seq: u64,
+    armed: bool,
+}
+
+impl TriggerSource for GenicamSoftwareTrigger {
+    fn arm(&mut self) -> Result<(), CaptureError> {
+        self.seq = 0;
+        self.armed = true;
+        Ok(())
+    }
+
+    fn fire(&mut self) -> Result<TriggerId, CaptureError> {
+        if !self.armed {
+            return Err(CaptureError::State {
+                camera: "genicam software trigger".into(),
+                what: "fire before arm".into(),
+            });
+        }
+        let mut targets = self.targets.lock().unwrap_or_else(|p| p.into_inner());
+        targets.retain(|(_, alive, _)| alive.strong_count() > 0);
+        let host_mono_ns = crate::capture::host_mono_now_ns();
+        // Every camera gets its command even if one fails; the first failure is reported. A
+        // camera that missed the trigger shows as a missing frame in that frameset.
+        let mut first_err = None;
+        for (id, _, cam) in targets.iter() {
+            if let Err(e) = cam.software_trigger() {
+                first_err.get_or_insert_with(|| glib_err(id, "TriggerSoftware", e));
+            }
+        }
+        drop(targets);
+        let seq = self.seq;
+        self.seq += 1;
+        match first_err {
+            Some(e) => Err(e),
+            None => Ok(TriggerId { seq, host_mono_ns }),
+        }
     }
 }
 
@@ -107,12 +186,42 @@ impl GenicamBackend {
             camera: spec.id.clone(),
             matcher: spec.device.clone(),
         };
-        let info = self
+        let listed = self
             .enumerate()
             .into_iter()
-            .find(|d| spec.device.matches(d))
-            .ok_or_else(not_found)?;
-        let cam = ArvCamera::new(Some(&info.path)).map_err(|_| not_found())?;
+            .find(|d| spec.device.matches(d));
+        let (cam, info) = match (listed, &spec.device) {
+            (Some(info), _) => (
+                ArvCamera::new(Some(&info.path)).map_err(|_| not_found())?,
+                info,
+            ),
+            // Discovery broadcasts; a camera on another subnet or on loopback answers a
+            // discovery sent to its own address, which aravis does for an IP name.
+            (None, DeviceMatch::Ip(ip)) => {
+                let cam = {
+                    let _g = DEVICE_LIST.lock().unwrap_or_else(|p| p.into_inner());
+                    ArvCamera::new(Some(ip)).map_err(|_| not_found())?
+                };
+                let s = |r: Result<aravis::glib::GString, _>| r.ok().map(|g| g.to_string());
+                let (vendor, model) = (s(cam.vendor_name()), s(cam.model_name()));
+                let serial = s(cam.device_serial_number());
+                let info = DeviceInfo {
+                    backend: BACKEND.into(),
+                    index: 0,
+                    path: ip.clone(),
+                    name: format!(
+                        "{} {}",
+                        vendor.unwrap_or_default(),
+                        model.unwrap_or_default()
+                    ),
+                    serial,
+                    by_id: None,
+                    ip: Some(ip.clone()),
+                };
+                (cam, info)
+            }
+            (None, _) => return Err(not_found()),
+        };
         if let DeviceMatch::Serial(want) = &spec.device {
             // The id-derived serial is a guess; the device's own register decides.
             if let Ok(sn) = cam.device_serial_number() {
@@ -131,8 +240,16 @@ impl GenicamBackend {
             ts_source: TimestampSource::StartOfExposure,
             readout_ns: 0,
             first_after_start: false,
+            alive: Arc::new(()),
         };
         c.apply(&spec.settings)?;
+        if let (Some((dk, gk, gm)), CameraTrigger::Rig) = (self.action_keys, spec.settings.trigger)
+        {
+            c.use_action_trigger(ACTION_SELECTOR, dk, gk, gm)?;
+        }
+        let mut targets = self.targets.lock().unwrap_or_else(|p| p.into_inner());
+        targets.retain(|(id, alive, _)| alive.strong_count() > 0 && *id != spec.id);
+        targets.push((spec.id.clone(), Arc::downgrade(&c.alive), c.cam.clone()));
         Ok(c)
     }
 }
@@ -157,6 +274,8 @@ pub struct GenicamCamera {
     ts_source: TimestampSource,
     readout_ns: i64,
     first_after_start: bool,
+    /// Held while this camera is open: the backend's software trigger reaches it until then.
+    alive: Arc<()>,
 }
 
 impl GenicamCamera {

@@ -13,6 +13,10 @@
 //! * Every frame's exposure time is mapped onto the host monotonic clock with a per-camera
 //!   [`ClockTracker`] (fitted against the trigger's host time when triggers are known, else
 //!   against the dequeue time); a frameset's skew is the spread of those times.
+//! * In trigger mode, a frame that arrives without a trigger sequence (hardware cameras: V4L2,
+//!   GenICam software or line triggers, a trigger box pulsing trigger inputs) is assigned to a
+//!   noted trigger by timing, see [`Grouper::push`]: its device-clock distance from the
+//!   camera's previous frame picks the trigger at the same distance from that frame's trigger.
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
 
@@ -31,6 +35,12 @@ pub const DEFAULT_MAX_PENDING: usize = 64;
 
 /// Closed framesets remembered to recognise late frames. Must exceed `DEFAULT_MAX_PENDING`.
 const CLOSED_MEMORY: usize = 1024;
+
+/// A frame may seem to arrive up to this long before its trigger's noted host time: a trigger
+/// box's pulse time is mapped from the MCU clock (offset error ~0.1 ms on USB CDC), and a
+/// software trigger is stamped just before its command is sent. 2 ms covers both with margin
+/// while staying far below any trigger period (≥ 5 ms at 200 Hz).
+pub const TRIGGER_ARRIVAL_SLACK_NS: i64 = 2_000_000;
 
 /// The timing part of a frame, which is all grouping needs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -212,8 +222,11 @@ pub struct GrouperStats {
     pub late: u64,
     /// Frames dropped as duplicates.
     pub duplicates: u64,
-    /// Frames dropped for lacking a trigger sequence in trigger mode.
+    /// Frames dropped for lacking a trigger sequence in trigger mode (none given and none of
+    /// the noted triggers could have exposed them).
     pub untriggered: u64,
+    /// Frames without a trigger sequence assigned to a noted trigger by timing.
+    pub trigger_inferred: u64,
     /// Framesets closed by eviction.
     pub evicted: u64,
     /// Skew of framesets with two or more frames.
@@ -237,6 +250,11 @@ pub struct Grouper<T> {
     cam_high: Vec<Option<i64>>,
     /// Host times of noted triggers, by seq (pruned with the pending sets).
     trigger_host_ns: BTreeMap<u64, i64>,
+    /// Per camera, the trigger last assigned by timing and that frame's device time (`None`
+    /// before the first frame and after a restart).
+    inferred_last: Vec<Option<(u64, i64)>>,
+    /// Per camera, the highest trigger assigned by timing: later frames answer later triggers.
+    inferred_floor: Vec<Option<u64>>,
     uses_trigger_times: bool,
     /// Open sets keyed by trigger seq (trigger mode) or by anchor time (timestamp mode).
     pending: BTreeMap<i64, Pending<T>>,
@@ -259,6 +277,8 @@ impl<T> Grouper<T> {
             last_seq: vec![None; n],
             cam_high: vec![None; n],
             trigger_host_ns: BTreeMap::new(),
+            inferred_last: vec![None; n],
+            inferred_floor: vec![None; n],
             uses_trigger_times: false,
             pending: BTreeMap::new(),
             closed_keys: HashSet::new(),
@@ -318,13 +338,33 @@ impl<T> Grouper<T> {
     }
 
     /// Adds one frame from camera `camera` (< `config.cameras`; others are ignored).
-    pub fn push(&mut self, camera: usize, timing: FrameTiming, item: T) {
+    ///
+    /// In trigger mode a frame without `trigger_seq` is assigned to a trigger noted with
+    /// [`Self::note_trigger`] (the frameset member's `timing.trigger_seq` then holds it, and
+    /// `stats().trigger_inferred` counts it). Only triggers later than the camera's previous
+    /// frame's and noted no later than the frame's arrival (+ [`TRIGGER_ARRIVAL_SLACK_NS`])
+    /// qualify. After a previous frame, the one whose host time is closest to that frame's
+    /// trigger time plus the device-clock time between the two frames wins, so a trigger the
+    /// camera missed is skipped, not shifted onto every later frame. The first frame after a
+    /// (re)start takes the latest qualifying trigger: this assumes trigger-to-delivery latency
+    /// below one trigger period for that frame only. A frame no trigger qualifies for is
+    /// dropped as untriggered.
+    pub fn push(&mut self, camera: usize, mut timing: FrameTiming, item: T) {
         if camera >= self.config.cameras {
             return;
         }
         self.stats.frames_in += 1;
         self.now_host_ns = self.now_host_ns.max(timing.host_mono_ns);
         self.track_sequence(camera, &timing);
+        if timing.restarted {
+            self.inferred_last[camera] = None;
+        }
+        if self.config.mode == GroupingMode::Trigger && timing.trigger_seq.is_none() {
+            if let Some(seq) = self.infer_trigger(camera, &timing) {
+                timing.trigger_seq = Some(seq);
+                self.stats.trigger_inferred += 1;
+            }
+        }
 
         // Reference time for the clock fit and the fallback member time.
         let trigger_ref = timing
@@ -383,6 +423,28 @@ impl<T> Grouper<T> {
         for k in keys {
             self.close(k, CloseReason::Flushed);
         }
+    }
+
+    fn infer_trigger(&mut self, camera: usize, timing: &FrameTiming) -> Option<u64> {
+        let lo = self.inferred_floor[camera].map_or(0, |s| s + 1);
+        let latest_ok = timing.host_mono_ns + TRIGGER_ARRIVAL_SLACK_NS;
+        let mut qualifying = self
+            .trigger_host_ns
+            .range(lo..)
+            .filter(|(_, &t)| t <= latest_ok)
+            .map(|(&s, &t)| (s, t));
+        let predicted = self.inferred_last[camera].and_then(|(prev_seq, prev_device_ns)| {
+            let prev_trigger_ns = self.trigger_host_ns.get(&prev_seq)?;
+            Some(prev_trigger_ns + (timing.device_ns - prev_device_ns))
+        });
+        let chosen = match predicted {
+            Some(p) => qualifying.min_by_key(|&(_, t)| (t - p).abs()),
+            None => qualifying.next_back(),
+        };
+        let (seq, _) = chosen?;
+        self.inferred_last[camera] = Some((seq, timing.device_ns));
+        self.inferred_floor[camera] = Some(seq);
+        Some(seq)
     }
 
     fn track_sequence(&mut self, camera: usize, timing: &FrameTiming) {
@@ -662,6 +724,104 @@ mod tests {
         assert_eq!(sets.len(), 1);
         assert_eq!(sets[0].closed_by, CloseReason::Flushed);
         assert_eq!(sets[0].present(), 1);
+    }
+
+    /// Hardware cameras deliver frames without trigger sequence numbers: each is assigned to
+    /// the trigger that exposed it, through jittered trigger stamps, varying delivery latency,
+    /// device clocks with offset and drift, delivery slower than a trigger period, triggers a
+    /// camera missed, a frame lost in transport and a camera restart with a new clock.
+    #[test]
+    fn frames_without_trigger_seq_are_assigned_by_timing() {
+        let mut rng = parallax_core::Rng::new(7);
+        let period_ns = 33_333_333_i64;
+        let triggers = 40u64;
+        // (camera, trigger) pairs that never produce a frame: camera 1 misses two triggers,
+        // camera 0's frame for trigger 20 is lost in transport, camera 1 is replugged around 30.
+        let absent = [(1, 7), (1, 8), (0, 20), (1, 30)];
+        let restart_at = 31u64;
+        enum Ev {
+            Trigger(u64, i64),
+            Frame(usize, FrameTiming, u64),
+        }
+        let mut evs: Vec<(i64, Ev)> = Vec::new();
+        let mut seqs = [0u64; 2];
+        for k in 0..triggers {
+            let fired_ns = 1_000_000_000 + k as i64 * period_ns;
+            // Stamp jitter: host scheduling between the stamp and the command.
+            let stamped_ns = fired_ns - rng.range(0.0, 1.0e6) as i64;
+            evs.push((stamped_ns, Ev::Trigger(k, stamped_ns)));
+            for cam in 0..2usize {
+                let restarted = cam == 1 && k == restart_at;
+                if restarted {
+                    seqs[1] = 0;
+                }
+                if absent.contains(&(cam, k)) {
+                    if cam == 0 {
+                        seqs[0] += 1; // lost in transport: the device counted it
+                    }
+                    continue;
+                }
+                let exposed_ns = fired_ns + rng.range(0.1e6, 1.5e6) as i64;
+                // Camera 0's delivery slows past a trigger period from trigger 5 on (a shared
+                // link): only the device-clock spacing, not "the latest trigger", still works.
+                let latency_ns = match (cam, k >= 5) {
+                    (0, true) => 45.0e6,
+                    (0, false) => 20.0e6,
+                    _ => 12.0e6,
+                } + rng.range(-2.0e6, 2.0e6);
+                let arrival_ns = exposed_ns + latency_ns as i64;
+                let (offset_ns, ppm) = match (cam, k >= restart_at) {
+                    (0, _) => (-5_000_000_000, 50.0),
+                    (_, false) => (123_456_789, -30.0),
+                    (_, true) => (9_000_000, -30.0),
+                };
+                let device_ns = offset_ns + (exposed_ns as f64 * (1.0 + ppm * 1e-6)) as i64;
+                let t = FrameTiming {
+                    sequence: seqs[cam],
+                    trigger_seq: None,
+                    device_ns,
+                    host_mono_ns: arrival_ns,
+                    bad: false,
+                    restarted,
+                };
+                seqs[cam] += 1;
+                evs.push((arrival_ns, Ev::Frame(cam, t, k)));
+            }
+        }
+        evs.sort_by_key(|(t, _)| *t);
+        let mut g = Grouper::new(GrouperConfig::trigger(2));
+        for (_, ev) in evs {
+            match ev {
+                Ev::Trigger(seq, t) => g.note_trigger(seq, t),
+                Ev::Frame(cam, t, truth) => g.push(cam, t, truth),
+            }
+        }
+        g.flush();
+        let sets: Vec<_> = g.drain_ready().collect();
+        let present: usize = sets.iter().map(|s| s.present()).sum();
+        let want_frames = 2 * triggers as usize - absent.len();
+        assert_eq!(present, want_frames, "every frame grouped");
+        assert_eq!(g.stats().trigger_inferred as usize, want_frames);
+        assert_eq!(g.stats().untriggered, 0);
+        for s in &sets {
+            for m in s.members.iter().flatten() {
+                assert_eq!(
+                    s.trigger_seq,
+                    Some(m.item),
+                    "frame of trigger {} grouped under trigger {:?}",
+                    m.item,
+                    s.trigger_seq
+                );
+            }
+            let k = s.trigger_seq.unwrap_or(u64::MAX);
+            let want_missing: Vec<usize> = absent
+                .iter()
+                .filter(|(_, t)| *t == k)
+                .map(|(c, _)| *c)
+                .collect();
+            assert_eq!(s.missing(), want_missing, "trigger {k}");
+        }
+        assert_eq!(sets.len(), triggers as usize);
     }
 
     #[test]

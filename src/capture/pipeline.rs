@@ -1080,7 +1080,14 @@ fn drain(sh: &Shared, grouper: &mut Grouper<Frame>, fired_real: &mut HashMap<u64
     *lock(&sh.clocks) = (0..sh.rig.cameras.len())
         .map(|c| grouper.clock(c))
         .collect();
-    for set in sets {
+    for mut set in sets {
+        // A trigger the grouper assigned by timing (hardware cameras do not number their
+        // frames by trigger) is the frame's trigger from here on: frames.csv records it.
+        for m in set.members.iter_mut().flatten() {
+            if m.item.trigger_seq.is_none() {
+                m.item.trigger_seq = m.timing.trigger_seq;
+            }
+        }
         let complete = set.is_complete();
         {
             let mut g = lock(&sh.group);

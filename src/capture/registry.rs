@@ -1,9 +1,16 @@
 //! The backend registry: the only place in Parallax that names concrete capture backends.
 //! Everything else sees `dyn CaptureBackend` / `dyn TriggerSource` and a [`RigClock`].
 //!
-//! Built in: `sim` (always). Not built yet: `v4l` (needs libclang-dev), `genicam` (aravis,
-//! needs libaravis-dev), `nokhwa`, `phone` — a rig naming them is refused with a message saying
-//! so.
+//! Built in: `sim` (always); `v4l`, `genicam` (aravis) and `nokhwa` behind the cargo features
+//! of the same names. A rig naming a backend this binary lacks (or `phone`, which is ingested
+//! with `parallax ingest`, not captured live) is refused with a message saying so.
+//!
+//! Triggers of hardware rigs: `serial` is the trigger box ([`crate::trigger::TriggerBox`]);
+//! `usb-hid` the same protocol over USB (feature `usb-trigger`); `genicam-action` GVCP action
+//! commands ([`crate::backends::gvcp::ActionTrigger`], cameras armed with the rig's keys);
+//! `software` is `TriggerSoftware` to every GenICam camera (UVC cameras have no software
+//! trigger: such rigs are refused). Hardware frames do not carry the trigger sequence; the
+//! grouper assigns them to triggers by timing (see `Grouper::push`).
 
 use std::sync::Arc;
 
@@ -13,6 +20,11 @@ use parallax_core::Rig;
 use parallax_sim::rig::{FrameSource, SimBackend};
 
 use super::host_mono_now_ns;
+
+/// aravis' in-process fake camera's device ids start with this; a rig naming one (`by_id`)
+/// gets aravis' `Fake` interface enabled.
+#[cfg_attr(not(feature = "genicam"), allow(dead_code))]
+pub const GENICAM_FAKE_PREFIX: &str = "Aravis-Fake";
 
 /// Which clock frames' `host_mono_ns` are on, and who moves it.
 #[derive(Clone)]
@@ -54,7 +66,83 @@ pub struct CaptureRig {
 
 /// Backends compiled into this binary, as rig files spell them.
 pub fn built_backends() -> Vec<&'static str> {
-    vec![Backend::Sim.name()]
+    #[allow(unused_mut)] // pushed to only with hardware features
+    let mut b = vec![Backend::Sim.name()];
+    #[cfg(feature = "v4l")]
+    b.push(Backend::V4l.name());
+    #[cfg(feature = "genicam")]
+    b.push(Backend::Genicam.name());
+    #[cfg(feature = "nokhwa")]
+    b.push(Backend::Nokhwa.name());
+    b
+}
+
+/// The rig's trigger period, ns (`None` for free-run or no rate).
+fn trigger_period_ns(rig: &Rig) -> Option<i64> {
+    rig.trigger
+        .rate_hz
+        .filter(|_| rig.trigger.kind != TriggerKind::FreeRun)
+        .map(|hz| (1e9 / hz).round() as i64)
+}
+
+/// The trigger of a hardware rig whose kind is not backend-specific (`software` is), or
+/// `Ok(None)` for free-run.
+#[cfg_attr(
+    not(any(feature = "v4l", feature = "genicam", feature = "nokhwa")),
+    allow(dead_code)
+)]
+fn hardware_trigger(rig: &Rig) -> anyhow::Result<Option<Box<dyn TriggerSource>>> {
+    use crate::trigger::TriggerBox;
+    let t = &rig.trigger;
+    Ok(match t.kind {
+        TriggerKind::FreeRun => None,
+        TriggerKind::Serial => Some(Box::new(TriggerBox::open_serial(t)?)),
+        TriggerKind::UsbHid => {
+            #[cfg(feature = "usb-trigger")]
+            {
+                let [vid, pid] = t.usb_vid_pid.ok_or_else(|| {
+                    anyhow::anyhow!("rig `{}`: usb-hid trigger without usb_vid_pid", rig.id)
+                })?;
+                let serial = match &t.device {
+                    Some(parallax_core::rig::DeviceMatch::Serial(s)) => Some(s.as_str()),
+                    _ => None,
+                };
+                let line = crate::trigger::usb::UsbLine::open(vid, pid, serial)?;
+                Some(Box::new(TriggerBox::new(
+                    line,
+                    format!("usb:{vid:04x}:{pid:04x}"),
+                    t.rate_hz,
+                )))
+            }
+            #[cfg(not(feature = "usb-trigger"))]
+            anyhow::bail!(
+                "rig `{}`: trigger `usb-hid` needs a binary built with feature `usb-trigger`",
+                rig.id
+            )
+        }
+        TriggerKind::GenicamAction => {
+            use crate::backends::gvcp::{ActionSender, ActionTrigger, GVCP_PORT};
+            let keys = t.action.ok_or_else(|| {
+                anyhow::anyhow!("rig `{}`: genicam-action trigger without `action` keys", rig.id)
+            })?;
+            // One datagram to the camera subnet's broadcast, or to the address the rig names.
+            let dest_ip = match &t.device {
+                Some(parallax_core::rig::DeviceMatch::Ip(ip)) => ip.parse()?,
+                _ => std::net::Ipv4Addr::BROADCAST,
+            };
+            let sender = ActionSender::bind((std::net::Ipv4Addr::UNSPECIFIED, 0).into())?;
+            Some(Box::new(ActionTrigger::new(
+                sender,
+                (dest_ip, GVCP_PORT).into(),
+                keys.into(),
+            )))
+        }
+        TriggerKind::Software => anyhow::bail!(
+            "rig `{}`: a software trigger reaches GenICam cameras only; use free-run or a \
+             trigger box for these cameras",
+            rig.id
+        ),
+    })
 }
 
 /// Opens the backend for every camera of `rig`. All cameras must share one backend (mixing is
@@ -88,23 +176,66 @@ pub fn open_rig(rig: &Rig, source: Option<Box<dyn FrameSource>>) -> anyhow::Resu
             Ok(CaptureRig {
                 backend: Box::new(sim),
                 trigger,
-                trigger_period_ns: rig
-                    .trigger
-                    .rate_hz
-                    .filter(|_| rig.trigger.kind != TriggerKind::FreeRun)
-                    .map(|hz| (1e9 / hz).round() as i64),
+                trigger_period_ns: trigger_period_ns(rig),
                 clock: RigClock::Virtual {
                     now: Arc::new(move || a.now_ns()),
                     advance: Arc::new(move |dt| b.advance_ns(dt)),
                 },
             })
         }
+        #[cfg(feature = "genicam")]
+        Backend::Genicam => {
+            use crate::backends::genicam::GenicamBackend;
+            let wants_fake = rig.cameras.iter().any(|c| {
+                matches!(&c.device, parallax_core::rig::DeviceMatch::ById(id)
+                    if id.starts_with(GENICAM_FAKE_PREFIX))
+            });
+            let mut backend = if wants_fake {
+                GenicamBackend::with_fake_camera()
+            } else {
+                GenicamBackend::new()
+            };
+            if let (TriggerKind::GenicamAction, Some(a)) = (rig.trigger.kind, rig.trigger.action) {
+                backend = backend.with_action_keys(a.device_key, a.group_key, a.group_mask);
+            }
+            let trigger: Option<Box<dyn TriggerSource>> = match rig.trigger.kind {
+                TriggerKind::Software => Some(Box::new(backend.software_trigger())),
+                _ => hardware_trigger(rig)?,
+            };
+            Ok(CaptureRig {
+                backend: Box::new(backend),
+                trigger,
+                trigger_period_ns: trigger_period_ns(rig),
+                clock: RigClock::Host,
+            })
+        }
+        #[cfg(feature = "v4l")]
+        Backend::V4l => Ok(CaptureRig {
+            backend: Box::new(crate::backends::v4l::V4lBackend::new()),
+            trigger: hardware_trigger(rig)?,
+            trigger_period_ns: trigger_period_ns(rig),
+            clock: RigClock::Host,
+        }),
+        #[cfg(feature = "nokhwa")]
+        Backend::Nokhwa => Ok(CaptureRig {
+            backend: Box::new(crate::backends::nokhwa::NokhwaBackend::new()),
+            trigger: hardware_trigger(rig)?,
+            trigger_period_ns: trigger_period_ns(rig),
+            clock: RigClock::Host,
+        }),
+        Backend::Phone => anyhow::bail!(
+            "rig `{}`: phones are not captured live; record on the phone and import with \
+             `parallax ingest`",
+            rig.id
+        ),
+        #[allow(unreachable_patterns)] // every backend built in: nothing left
         other => anyhow::bail!(
-            "rig `{}`: backend `{}` is not built into this binary (built: {}); hardware \
-             backends are not implemented yet",
+            "rig `{}`: backend `{}` is not built into this binary (built: {}); rebuild with \
+             `--features {}`",
             rig.id,
             other.name(),
-            built_backends().join(", ")
+            built_backends().join(", "),
+            other.name()
         ),
     }
 }
