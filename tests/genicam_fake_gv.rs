@@ -22,29 +22,33 @@ use std::time::{Duration, Instant};
 
 use parallax::backends::genicam::GenicamBackend;
 use parallax::capture::pipeline::{Pipeline, PipelineConfig};
-use parallax::capture::registry::open_rig;
+use parallax::capture::registry::{open_rig, GENICAM_FAKE_ENV};
 use parallax::record::encode::StoredImage;
 use parallax::record::{SessionOptions, SessionReader, SessionState};
-use parallax_core::capture::{Camera, CaptureBackend};
+use parallax_core::capture::Camera;
 use parallax_core::rig::{Backend, CameraSettings, CameraSpec, CameraTrigger, DeviceMatch};
 use parallax_core::{FrameFlags, PixelFormat};
 use record_support::{wait_until, write_rig, TempDir};
 
 const FAKE_GV: &str = "arv-fake-gv-camera-0.8";
-/// Serial the fake GigE camera is started with (the in-process fake camera is `GV01`).
+/// Serial the fake GigE camera is started with (aravis lists its in-process fake camera with serial `1`).
 const GV_SERIAL: &str = "PLX01";
 /// How long the fake camera may take to answer GVCP after it was spawned.
 const START_LIMIT: Duration = Duration::from_secs(10);
 /// A software-triggered frame arrives within this on loopback (a loaded 2-core host included).
 const FRAME_TIMEOUT: Duration = Duration::from_secs(2);
-/// Consecutive frames' device-clock spacing agrees with the host's spacing of their triggers
-/// within this: the fake camera stamps a frame when it handles the trigger, so the difference
-/// is loopback and scheduling jitter. 20 ms is below half of the 50 ms trigger period used
-/// here, the bound within which assigning frames to triggers by timing is unambiguous.
-const SPACING_TOL_NS: i64 = 20_000_000;
+/// The fake camera polls for a software trigger on its 40 ms frame tick (25 Hz, whatever
+/// `AcquisitionFrameRate` says in trigger mode), stamps the frame with the tick and sends it;
+/// on a loaded host it sometimes serves a trigger 100 ms late, stamp and delivery alike. So
+/// device-clock spacing is compared with delivery spacing on the host: equal within one tick
+/// plus 10 ms of scheduling jitter.
+const SPACING_TOL_NS: i64 = 50_000_000;
 /// Fraction of fired triggers that must yield a complete frameset on a loaded host. The fake
 /// GigE camera drops a frame when its GVSP packets are late; those sets are flagged incomplete.
 const MIN_COMPLETE_FRACTION: f64 = 0.8;
+
+/// aravis' in-process fake camera's default free-run rate.
+const FAKE_FREE_RUN_HZ: f64 = 25.0;
 
 /// Only one fake GigE camera can listen on 127.0.0.1:3956: the tests take turns.
 static GV_PORT: Mutex<()> = Mutex::new(());
@@ -144,7 +148,7 @@ fn gv_spec(width: u32, height: u32) -> CameraSpec {
 
 /// Opened by IP (loopback has no broadcast, so discovery cannot list it), configured,
 /// software-triggered: one frame per trigger at the configured size, consecutive frame ids,
-/// device timestamps spaced like the triggers; reconfigured between streams.
+/// device timestamps advancing with host time; reconfigured between streams.
 #[test]
 fn fake_gige_camera_over_loopback() {
     let Some(bin) = fake_gv_binary() else { return };
@@ -158,17 +162,15 @@ fn fake_gige_camera_over_loopback() {
     assert_eq!(cam.info().serial.as_deref(), Some(GV_SERIAL));
     assert_eq!(cam.info().ip.as_deref(), Some("127.0.0.1"));
 
-    for (w, h) in [(128u32, 96u32), (64, 48)] {
+    for (pass, (w, h)) in [(128u32, 96u32), (64, 48)].into_iter().enumerate() {
         let mut spec = gv_spec(w, h);
         spec.settings.exposure_us = 1500.0;
         cam.configure(&spec.settings)
             .unwrap_or_else(|e| panic!("configure {w}x{h}: {e}"));
         cam.start().unwrap();
-        let trigger_period = Duration::from_millis(50);
+        let trigger_period = Duration::from_millis(100);
         let mut frames = Vec::new();
-        let mut fired_ns = Vec::new();
         for _ in 0..10 {
-            fired_ns.push(parallax::capture::host_mono_now_ns());
             cam.software_trigger().unwrap();
             let f = cam
                 .next_frame(FRAME_TIMEOUT)
@@ -181,7 +183,11 @@ fn fake_gige_camera_over_loopback() {
         for f in &frames {
             assert!(!f.flags.is_bad(), "{w}x{h}: flags {:?}", f.flags);
             assert_eq!((f.width, f.height), (w, h), "frame size");
-            assert_eq!(f.payload.byte_len(), (w * h) as usize, "GREY8 payload bytes");
+            assert_eq!(
+                f.payload.byte_len(),
+                (w * h) as usize,
+                "GREY8 payload bytes"
+            );
             assert_eq!(f.exposure_us, 1500.0);
         }
         for (i, pair) in frames.windows(2).enumerate() {
@@ -190,40 +196,52 @@ fn fake_gige_camera_over_loopback() {
                 pair[0].sequence + 1,
                 "{w}x{h}: one frame per trigger"
             );
+            assert!(pair[1].host_mono_ns > pair[0].host_mono_ns + trigger_period.as_nanos() as i64);
+            // The device clock advances as the host's does between deliveries.
             let device_dt = pair[1].device_ns - pair[0].device_ns;
-            let host_dt = fired_ns[i + 1] - fired_ns[i];
+            let host_dt = pair[1].host_mono_ns - pair[0].host_mono_ns;
             assert!(
                 (device_dt - host_dt).abs() <= SPACING_TOL_NS,
-                "{w}x{h}: frames {i},{}: device spacing {device_dt} ns, trigger spacing \
+                "{w}x{h}: frames {i},{}: device spacing {device_dt} ns, delivery spacing \
                  {host_dt} ns, tol {SPACING_TOL_NS}",
                 i + 1
             );
         }
         let (n, dropped, errors, _) = cam.stats();
-        assert_eq!((n, dropped, errors), (10, 0, 0), "frames, drops, errors");
+        let want = 10 * (pass as u64 + 1);
+        assert_eq!(
+            (n, dropped, errors),
+            (want, 0, 0),
+            "frames, drops, errors so far"
+        );
     }
 }
 
-/// Two GenICam cameras — the fake GigE camera over loopback UDP and aravis' in-process fake —
-/// fired by the rig's software trigger through the registry, grouped and recorded by the
-/// pipeline: each frameset holds one frame of each camera for the same trigger.
+/// Two GenICam cameras through the registry, grouped and recorded by the pipeline: the fake
+/// GigE camera over loopback UDP, fired by the rig's software trigger, and aravis' in-process
+/// fake camera free-running beside it (aravis 0.8's in-process fake ignores trigger mode, so
+/// the rig says `trigger = "free-run"` for it). Each frameset holds one frame per camera, all
+/// assigned to the same trigger; the free-running camera's frames between triggers are dropped
+/// as untriggered, never merged into a set.
 #[test]
 fn genicam_rig_records_framesets() {
     let Some(bin) = fake_gv_binary() else { return };
     let _port = GV_PORT.lock().unwrap_or_else(|p| p.into_inner());
     let _fake = FakeGv::start(&bin);
     let dir = TempDir::new("genicam-rig");
-    let rate_hz = 20.0;
+    let rate_hz = 5.0;
     let (w, h) = (96u32, 64u32);
     let text = format!(
         "[rig]\nid = \"gv-loopback\"\nsync_tolerance_us = 20000.0\n\n\
          [trigger]\nsource = \"software\"\nrate_hz = {rate_hz}\n\n\
          [[camera]]\nid = \"gige\"\nbackend = \"genicam\"\nip = \"127.0.0.1\"\n\
          resolution = [{w}, {h}]\npixel_format = \"GREY8\"\nfps = {rate_hz}\nexposure_us = 1000.0\n\n\
-         [[camera]]\nid = \"inproc\"\nbackend = \"genicam\"\nby_id = \"Aravis-Fake-GV01\"\n\
-         resolution = [{w}, {h}]\npixel_format = \"GREY8\"\nfps = {rate_hz}\nexposure_us = 1000.0\n"
+         [[camera]]\nid = \"inproc\"\nbackend = \"genicam\"\nserial = \"1\"\ntrigger = \"free-run\"\n\
+         resolution = [{w}, {h}]\npixel_format = \"GREY8\"\nfps = {FAKE_FREE_RUN_HZ}\nexposure_us = 1000.0\n"
     );
     let (_, rig) = write_rig(dir.path(), &text);
+    // The in-process fake camera is on aravis' `Fake` interface, off unless asked for.
+    std::env::set_var(GENICAM_FAKE_ENV, "1");
     let capture = open_rig(&rig, None).unwrap_or_else(|e| panic!("open rig: {e:#}"));
     let storage = dir.path().join("sessions");
     let cfg = PipelineConfig::new(&rig, storage.clone());
@@ -236,7 +254,7 @@ fn genicam_rig_records_framesets() {
         ..Default::default()
     };
     p.start_recording(&opts).unwrap();
-    let record_for = Duration::from_secs(3);
+    let record_for = Duration::from_secs(4);
     std::thread::sleep(record_for);
     let summary = p.stop_recording().unwrap();
     let status = p.status();
@@ -255,13 +273,7 @@ fn genicam_rig_records_framesets() {
         status.frames_dropped
     );
     let mut last_trigger = None;
-    let mut last_device: std::collections::HashMap<String, (u64, i64, u64)> = Default::default();
-    let period_ns = (1e9 / rate_hz) as i64;
-    let overrun = status
-        .frames_dropped
-        .get("trigger_overrun")
-        .copied()
-        .unwrap_or(0);
+    let mut last_device: std::collections::HashMap<String, (u64, i64, i64)> = Default::default();
     for (index, rows) in &sets {
         let triggers: Vec<Option<u64>> = rows.iter().map(|r| r.trigger_seq).collect();
         let t = triggers[0].unwrap_or_else(|| panic!("frameset {index}: no trigger_seq"));
@@ -277,7 +289,11 @@ fn genicam_rig_records_framesets() {
         let mut cams: Vec<&str> = rows.iter().map(|r| r.camera.as_str()).collect();
         cams.sort_unstable();
         cams.dedup();
-        assert_eq!(cams.len(), rows.len(), "frameset {index}: one frame per camera");
+        assert_eq!(
+            cams.len(),
+            rows.len(),
+            "frameset {index}: one frame per camera"
+        );
         for r in rows {
             assert_eq!((r.width, r.height), (w, h));
             let img = reader
@@ -289,26 +305,45 @@ fn genicam_rig_records_framesets() {
                 }
                 other => panic!("frameset {index} {}: stored as {other:?}", r.camera),
             }
-            if let Some(&(seq, device_ns, trig)) = last_device.get(&r.camera) {
+            if let Some(&(seq, device_ns, host_ns)) = last_device.get(&r.camera) {
                 assert!(r.seq > seq, "{}: seq {} after {seq}", r.camera, r.seq);
-                // The device clock moved as far as the triggers did (triggers are numbered
-                // one period apart unless the host fell behind and skipped some).
-                let want = (t - trig) as i64 * period_ns;
-                let got = r.device_ns - device_ns;
+                let device_dt = r.device_ns - device_ns;
+                let host_dt = r.host_mono_ns - host_ns;
                 assert!(
-                    overrun > 0 || (got - want).abs() <= SPACING_TOL_NS,
-                    "{}: triggers {trig}->{t}: device spacing {got} ns, trigger spacing \
-                     {want} ns, tol {SPACING_TOL_NS}",
+                    (device_dt - host_dt).abs() <= SPACING_TOL_NS,
+                    "{} frameset {index}: device spacing {device_dt} ns, delivery spacing \
+                     {host_dt} ns, tol {SPACING_TOL_NS}",
                     r.camera
                 );
             }
-            last_device.insert(r.camera.clone(), (r.seq, r.device_ns, t));
+            last_device.insert(r.camera.clone(), (r.seq, r.device_ns, r.host_mono_ns));
         }
     }
     assert_eq!(last_device.len(), 2, "both cameras recorded");
-    assert_eq!(
-        status.frames_dropped.get("untriggered").copied().unwrap_or(0),
-        0,
-        "every frame assigned to a trigger"
+    // The free-running camera's frames between triggers have no trigger to answer: dropped
+    // and counted as untriggered. The triggered GigE camera loses none that way.
+    let untriggered = status
+        .frames_dropped
+        .get("untriggered")
+        .copied()
+        .unwrap_or(0);
+    let frames_of = |id: &str| {
+        status
+            .cameras
+            .iter()
+            .find(|c| c.id == id)
+            .map_or(0, |c| c.frames)
+    };
+    assert!(
+        untriggered <= frames_of("inproc"),
+        "untriggered {untriggered} > frames of the free-running camera {}; gige {}",
+        frames_of("inproc"),
+        frames_of("gige")
+    );
+    let fired_total = fired as u64;
+    assert!(
+        frames_of("inproc") > 2 * fired_total,
+        "the in-process camera free-runs at {FAKE_FREE_RUN_HZ} Hz: {} frames",
+        frames_of("inproc")
     );
 }

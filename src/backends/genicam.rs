@@ -10,8 +10,9 @@
 //! broadcast) is opened directly. [`GenicamBackend::software_trigger`] is the rig trigger for
 //! `source = "software"`: one `TriggerSoftware` to every camera the backend opened.
 //! [`GenicamBackend::with_action_keys`] arms cameras for GVCP action commands as they open.
-//! A rig may name aravis' in-process fake camera (`by_id = "Aravis-Fake-…"`): the registry then
-//! enables aravis' `Fake` interface ([`GenicamBackend::with_fake_camera`]).
+//! With `PARALLAX_GENICAM_FAKE=1` the registry enables aravis' `Fake` interface
+//! ([`GenicamBackend::with_fake_camera`]): a rig can then name its in-process fake camera
+//! (aravis lists it with `serial = "1"`).
 
 use std::sync::{Arc, Mutex, Weak};
 use std::time::Duration;
@@ -35,10 +36,47 @@ const FRAME_ID_BITS: u32 = 64;
 /// aravis keeps a global device list; serialise our access to it.
 static DEVICE_LIST: Mutex<()> = Mutex::new(());
 
-fn list_devices() -> Vec<aravis::DeviceInfo> {
+/// One entry of aravis' device list.
+struct Listed {
+    id: String,
+    vendor: String,
+    model: String,
+    serial: String,
+    address: String,
+}
+
+/// A string aravis returned (`NULL` → empty).
+///
+/// # Safety
+/// `p` is NULL or a NUL-terminated string valid for the call.
+unsafe fn c_string(p: *const std::ffi::c_char) -> String {
+    if p.is_null() {
+        String::new()
+    } else {
+        // SAFETY: non-NULL and NUL-terminated by the caller's contract.
+        unsafe { std::ffi::CStr::from_ptr(p) }
+            .to_string_lossy()
+            .into_owned()
+    }
+}
+
+fn list_devices() -> Vec<Listed> {
     let _g = DEVICE_LIST.lock().unwrap_or_else(|p| p.into_inner());
-    // SAFETY: every call into aravis' global device list in this crate holds DEVICE_LIST.
-    unsafe { aravis::get_device_list() }
+    // SAFETY: every call into aravis' global device list in this crate holds DEVICE_LIST;
+    // indices are below the count just read, and the strings are copied before the lock ends.
+    // (The aravis crate's `get_device_list` omits the serial number, hence the direct calls.)
+    unsafe {
+        aravis_sys::arv_update_device_list();
+        (0..aravis_sys::arv_get_n_devices())
+            .map(|i| Listed {
+                id: c_string(aravis_sys::arv_get_device_id(i)),
+                vendor: c_string(aravis_sys::arv_get_device_vendor(i)),
+                model: c_string(aravis_sys::arv_get_device_model(i)),
+                serial: c_string(aravis_sys::arv_get_device_serial_nbr(i)),
+                address: c_string(aravis_sys::arv_get_device_address(i)),
+            })
+            .collect()
+    }
 }
 
 fn glib_err(camera: &str, what: &str, e: aravis::glib::Error) -> CaptureError {
@@ -144,19 +182,15 @@ impl Default for GenicamBackend {
     }
 }
 
-fn to_info(i: usize, d: &aravis::DeviceInfo) -> DeviceInfo {
-    let s = |c: &std::ffi::CString| c.to_string_lossy().into_owned();
-    let id = s(&d.id);
-    let address = s(&d.address);
+fn to_info(i: usize, d: &Listed) -> DeviceInfo {
     DeviceInfo {
         backend: BACKEND.into(),
         index: i as u32,
-        path: id.clone(),
-        name: format!("{} {}", s(&d.vendor), s(&d.model)),
-        // aravis ids are `vendor-model-serial` (GigE) or `vendor-serial` (U3V).
-        serial: id.rsplit('-').next().map(str::to_string),
-        by_id: Some(id),
-        ip: (!address.is_empty()).then_some(address),
+        path: d.id.clone(),
+        name: format!("{} {}", d.vendor, d.model),
+        serial: (!d.serial.is_empty()).then(|| d.serial.clone()),
+        by_id: Some(d.id.clone()),
+        ip: (!d.address.is_empty() && d.address != "0.0.0.0").then(|| d.address.clone()),
     }
 }
 

@@ -21,10 +21,9 @@ use parallax_sim::rig::{FrameSource, SimBackend};
 
 use super::host_mono_now_ns;
 
-/// aravis' in-process fake camera's device ids start with this; a rig naming one (`by_id`)
-/// gets aravis' `Fake` interface enabled.
-#[cfg_attr(not(feature = "genicam"), allow(dead_code))]
-pub const GENICAM_FAKE_PREFIX: &str = "Aravis-Fake";
+/// With this environment variable set to `1`, GenICam rigs also see aravis' in-process fake
+/// camera (listed with serial `1`): a rig can be tried, and the backend tested, without hardware.
+pub const GENICAM_FAKE_ENV: &str = "PARALLAX_GENICAM_FAKE";
 
 /// Which clock frames' `host_mono_ns` are on, and who moves it.
 #[derive(Clone)]
@@ -123,7 +122,10 @@ fn hardware_trigger(rig: &Rig) -> anyhow::Result<Option<Box<dyn TriggerSource>>>
         TriggerKind::GenicamAction => {
             use crate::backends::gvcp::{ActionSender, ActionTrigger, GVCP_PORT};
             let keys = t.action.ok_or_else(|| {
-                anyhow::anyhow!("rig `{}`: genicam-action trigger without `action` keys", rig.id)
+                anyhow::anyhow!(
+                    "rig `{}`: genicam-action trigger without `action` keys",
+                    rig.id
+                )
             })?;
             // One datagram to the camera subnet's broadcast, or to the address the rig names.
             let dest_ip = match &t.device {
@@ -186,10 +188,7 @@ pub fn open_rig(rig: &Rig, source: Option<Box<dyn FrameSource>>) -> anyhow::Resu
         #[cfg(feature = "genicam")]
         Backend::Genicam => {
             use crate::backends::genicam::GenicamBackend;
-            let wants_fake = rig.cameras.iter().any(|c| {
-                matches!(&c.device, parallax_core::rig::DeviceMatch::ById(id)
-                    if id.starts_with(GENICAM_FAKE_PREFIX))
-            });
+            let wants_fake = std::env::var(GENICAM_FAKE_ENV).is_ok_and(|v| v == "1");
             let mut backend = if wants_fake {
                 GenicamBackend::with_fake_camera()
             } else {
