@@ -9,7 +9,10 @@
 //!    end (its own periodic `syncfs` included); `dd` writes the same bytes in frame-sized blocks
 //!    the same way — buffered: through the page cache, `conv=fdatasync`; direct: `O_DIRECT`
 //!    (`oflag=direct conv=fdatasync`). Both times run from the first write to data on disk.
-//!    Alternated `--repeats` times (the disk is shared with other jobs).
+//!    `--repeats` pairs per mode, run back to back with the order inside a pair alternating;
+//!    the disk is shared with other jobs and its speed swings 2x within a minute, so the
+//!    figure reported is the **median of the per-pair ratios** (each ratio compares two runs
+//!    seconds apart), beside the ratio of the medians and the range.
 //! 3. **Recording at the offered rate** (real time, `--seconds`, raw to `--storage`, direct I/O
 //!    unless `--buffered`): when the
 //!    offered rate exceeds the disk, the backpressure policy drops whole framesets at the writer
@@ -58,8 +61,9 @@ pub struct BenchCaptureArgs {
     /// Bytes per recorder-vs-dd run (phase 2), MB (0 skips phase 2).
     #[arg(long, default_value_t = 1000.0)]
     pub compare_mb: f64,
-    /// Recorder/dd pairs in phase 2.
-    #[arg(long, default_value_t = 2)]
+    /// Recorder/dd pairs per I/O mode in phase 2 (the disk is noisy: the headline is the
+    /// median of the per-pair ratios).
+    #[arg(long, default_value_t = 5)]
     pub repeats: usize,
     /// Virtual run length, minutes of rig-clock time (0 skips phase 4).
     #[arg(long, default_value_t = 10.0)]
@@ -329,6 +333,17 @@ fn print_capture_figures(a: &BenchCaptureArgs, ph: &Phase) {
     );
 }
 
+/// The median (mean of the middle two for an even count); NaN for none.
+fn median(xs: &[f64]) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
 /// Runs `dd` writing `count` blocks of `bs` bytes to `path` with `flags`; MB/s.
 fn dd(path: &Path, bs: u64, count: u64, flags: &[&str]) -> anyhow::Result<f64> {
     let t = Instant::now();
@@ -465,41 +480,60 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
             (framesets * set_bytes) as f64 / 1e6
         );
         let dd_path = a.storage.join("dd.bin");
-        // (mode, dd flags, recorder sum, dd sum)
-        let mut modes = [
-            ("buffered", vec!["conv=fdatasync"], false, 0.0, 0.0),
+        // (mode, dd flags, direct, [(recorder, dd)] MB/s)
+        type Pairs = Vec<(f64, f64)>;
+        let mut modes: [(&str, Vec<&str>, bool, Pairs); 2] = [
+            ("buffered", vec!["conv=fdatasync"], false, Vec::new()),
             (
                 "direct",
                 vec!["oflag=direct", "conv=fdatasync"],
                 true,
-                0.0,
-                0.0,
+                Vec::new(),
             ),
         ];
         for r in 0..a.repeats {
-            for (name, flags, direct_io, rec_sum, dd_sum) in modes.iter_mut() {
+            for (name, flags, direct_io, pairs) in modes.iter_mut() {
+                // Alternate which of the pair goes first, so a disk that speeds up or slows
+                // down over the run favours neither.
+                let dd_first = r % 2 == 1;
+                let mut d = 0.0;
+                if dd_first {
+                    d = dd(&dd_path, frame_bytes, blocks, flags)?;
+                }
                 let rec = recorder_max(&rig, &pool, &a.storage, framesets, *direct_io)?;
-                let d = dd(&dd_path, frame_bytes, blocks, flags)?;
+                if !dd_first {
+                    d = dd(&dd_path, frame_bytes, blocks, flags)?;
+                }
                 println!(
-                    "  run {} {name:<8}: recorder {rec:>5.0} MB/s   dd bs={frame_bytes} {:<28} {d:>5.0} MB/s   recorder/dd {:.2}",
+                    "  pair {} {name:<8}: recorder {rec:>5.0} MB/s   dd bs={frame_bytes} {:<28} {d:>5.0} MB/s   recorder/dd {:.2}{}",
                     r + 1,
                     flags.join(" "),
-                    rec / d
+                    rec / d,
+                    if dd_first { "  (dd first)" } else { "" }
                 );
-                *rec_sum += rec;
-                *dd_sum += d;
+                pairs.push((rec, d));
             }
         }
-        let n = a.repeats as f64;
-        for (name, _, direct_io, rec_sum, dd_sum) in &modes {
+        for (name, _, direct_io, pairs) in &modes {
+            let ratios: Vec<f64> = pairs.iter().map(|(r, d)| r / d).collect();
+            let recs: Vec<f64> = pairs.iter().map(|p| p.0).collect();
+            let dds: Vec<f64> = pairs.iter().map(|p| p.1).collect();
+            let (lo, hi) = ratios
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
+                    (lo.min(x), hi.max(x))
+                });
             println!(
-                "  mean {name:<8}: recorder {:.0} MB/s, dd {:.0} MB/s, recorder/dd {:.2}",
-                rec_sum / n,
-                dd_sum / n,
-                rec_sum / dd_sum
+                "  {name:<8}: recorder/dd median of {} per-pair ratios {:.2} (range {lo:.2}-{hi:.2}); \
+                 medians: recorder {:.0} MB/s, dd {:.0} MB/s, ratio of medians {:.2}",
+                ratios.len(),
+                median(&ratios),
+                median(&recs),
+                median(&dds),
+                median(&recs) / median(&dds)
             );
             if *direct_io == direct {
-                dd_same_mode = Some(dd_sum / n);
+                dd_same_mode = Some(median(&dds));
             }
         }
     }
@@ -530,7 +564,7 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
     let kept_pct = ph.framesets_written as f64 / (ph.wall_s * a.fps) * 100.0;
     let vs_dd = dd_same_mode.map_or(String::new(), |d| {
         format!(
-            "; {durable_mb_s:.0} MB/s is {:.2} x dd ({mode}, one request in flight: {d:.0} MB/s)",
+            "; {durable_mb_s:.0} MB/s is {:.2} x dd's median in phase 2 ({mode}, one request in flight: {d:.0} MB/s)",
             durable_mb_s / d
         )
     });

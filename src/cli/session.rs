@@ -46,9 +46,10 @@ pub struct RecordArgs {
     /// Store uncompressed frames as raw bytes instead of PNG.
     #[arg(long)]
     pub raw: bool,
-    /// Write frame files with direct I/O (O_DIRECT), bypassing the page cache.
+    /// Write frame files through the page cache instead of with direct I/O (O_DIRECT, the
+    /// default).
     #[arg(long)]
-    pub direct_io: bool,
+    pub buffered: bool,
     /// Record as a calibration session.
     #[arg(long)]
     pub calibration: bool,
@@ -93,7 +94,7 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
         } else {
             ImageEncoding::Png
         },
-        direct_io: a.direct_io,
+        direct_io: !a.buffered,
     };
     let rec = pipeline.start_recording(&opts)?;
     println!("recording {}", rec.dir);

@@ -41,7 +41,7 @@ pub fn spec() -> Value {
                         "kind": {"enum": ["scene", "calibration"]},
                         "calibration_id": {"type": "string"},
                         "encoding": {"enum": ["png", "raw"]},
-                        "direct_io": {"type": "boolean", "description": "write frame files with O_DIRECT (page cache bypassed)"}
+                        "direct_io": {"type": "boolean", "default": true, "description": "write frame files with O_DIRECT (page cache bypassed); false: buffered. Buffered anyway where the file system refuses O_DIRECT"}
                     }
                 }}}},
                 "responses": {"201": {"description": "recording status"}, "409": {"description": "already recording or session exists"}}

@@ -5,7 +5,9 @@
 //! `direct_io` the block-aligned bulk of each file bypasses the page cache (`O_DIRECT`) from an
 //! aligned scratch buffer and the remainder is written through the cache: on a virtual disk
 //! whose buffered writeback is slower than the device, this is what sustains a multi-camera
-//! rig. File systems that refuse `O_DIRECT` (tmpfs on older kernels) get buffered writes.
+//! rig. File systems that refuse `O_DIRECT` (tmpfs on older kernels), at open or at the first
+//! transfer, get buffered writes. Direct I/O is the sessions' default
+//! ([`super::writer::DIRECT_IO_DEFAULT`]).
 
 use std::borrow::Cow;
 use std::fs::OpenOptions;
@@ -147,7 +149,16 @@ pub(crate) fn write_file(
     let off = scratch.as_ptr().align_offset(DIRECT_IO_ALIGN);
     let buf = &mut scratch[off..off + bulk];
     buf.copy_from_slice(&data[..bulk]);
-    f.write_all(buf)?;
+    match f.write_all(buf) {
+        Ok(()) => {}
+        // Opened with O_DIRECT but the first transfer refused (a stacked or network file
+        // system, a device with larger blocks): nothing was written; store it buffered.
+        Err(e) if e.raw_os_error() == Some(libc::EINVAL) => {
+            drop(f);
+            return write_buffered(path, data);
+        }
+        Err(e) => return Err(e),
+    }
     if bulk < data.len() {
         let fd = f.as_raw_fd();
         // SAFETY: `fd` is open for the lifetime of `f`; F_GETFL/F_SETFL take and return ints.

@@ -52,7 +52,7 @@ impl ImageEncoding {
 }
 
 /// How to start a session.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SessionOptions {
     /// Directory name under the storage root; generated from the UTC time when `None`.
     pub id: Option<String>,
@@ -62,9 +62,31 @@ pub struct SessionOptions {
     #[serde(default)]
     pub encoding: ImageEncoding,
     /// Write the block-aligned bulk of each frame file with `O_DIRECT`, bypassing the page
-    /// cache (see [`super::store`]); buffered where the file system refuses it.
-    #[serde(default)]
+    /// cache (see [`super::store`]); buffered where the file system refuses it. On by default
+    /// (JSON: omitted = `true`): a camera rig streams far more than the page cache can hold,
+    /// and measured here direct writes kept up with the rig and with `dd` where buffered ones
+    /// reached about half of `dd` (README, "Recording throughput").
+    #[serde(default = "direct_io_default")]
     pub direct_io: bool,
+}
+
+/// [`SessionOptions::direct_io`] when not given.
+pub const DIRECT_IO_DEFAULT: bool = true;
+
+fn direct_io_default() -> bool {
+    DIRECT_IO_DEFAULT
+}
+
+impl Default for SessionOptions {
+    fn default() -> Self {
+        SessionOptions {
+            id: None,
+            kind: SessionKind::default(),
+            calibration_id: None,
+            encoding: ImageEncoding::default(),
+            direct_io: DIRECT_IO_DEFAULT,
+        }
+    }
 }
 
 /// Whether `id` is safe as a single path component and a CSV field.
