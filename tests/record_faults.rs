@@ -437,9 +437,19 @@ fn null_sink_takes_framesets_and_returns_every_frame() {
     assert_eq!(files, 0, "null sink stored frame files");
 }
 
+/// Direct I/O (the default) and buffered writes each record framesets that read back.
 #[test]
 fn direct_io_recording_reads_back_and_returns_written_frames() {
-    let tmp = TempDir::new("directio");
+    recording_reads_back_and_returns_written_frames(true);
+}
+
+#[test]
+fn buffered_recording_reads_back_and_returns_written_frames() {
+    recording_reads_back_and_returns_written_frames(false);
+}
+
+fn recording_reads_back_and_returns_written_frames(direct_io: bool) {
+    let tmp = TempDir::new(if direct_io { "directio" } else { "buffered" });
     // 96 x 64 GREY8 = 6144 bytes: one aligned block through O_DIRECT and a 2048-byte tail.
     let (_, rig) = write_rig(tmp.path(), &rig_text(4, 96, 64, 30.0, "seed = 4", ""));
     let (recycle, returned) = counting_recycler();
@@ -450,7 +460,8 @@ fn direct_io_recording_reads_back_and_returns_written_frames() {
         recycle,
     );
     let mut o = opts("d", ImageEncoding::Raw);
-    o.direct_io = true;
+    assert!(o.direct_io, "direct I/O is the default");
+    o.direct_io = direct_io;
     p.start_recording(&o).unwrap();
     run_for(&p, SINK_TEST_S);
     let summary = p.stop_recording().unwrap();

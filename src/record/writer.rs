@@ -65,7 +65,7 @@ pub struct SessionOptions {
     /// cache (see [`super::store`]); buffered where the file system refuses it. On by default
     /// (JSON: omitted = `true`): a camera rig streams far more than the page cache can hold,
     /// and measured here direct writes kept up with the rig and with `dd` where buffered ones
-    /// reached about half of `dd` (README, "Recording throughput").
+    /// reached about half of `dd` (`parallax bench capture`, phase 2).
     #[serde(default = "direct_io_default")]
     pub direct_io: bool,
 }
