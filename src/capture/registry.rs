@@ -238,3 +238,51 @@ pub fn open_rig(rig: &Rig, source: Option<Box<dyn FrameSource>>) -> anyhow::Resu
         ),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rig(backend: &str, device: &str, trigger: &str) -> Rig {
+        let text = format!(
+            "[rig]\nid = \"r\"\nsync_tolerance_us = 100.0\n\n[trigger]\nsource = \"{trigger}\"\n\
+             rate_hz = 10.0\n\n[[camera]]\nid = \"c0\"\nbackend = \"{backend}\"\n{device}\n\
+             resolution = [64, 48]\npixel_format = \"GREY8\"\nfps = 10.0\nexposure_us = 1000.0\n"
+        );
+        Rig::parse(&text, "test.toml").unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    fn refusal(r: &Rig) -> String {
+        match open_rig(r, None) {
+            Ok(_) => panic!("rig `{}` opened; want a refusal", r.id),
+            Err(e) => format!("{e:#}"),
+        }
+    }
+
+    /// A backend this binary lacks is refused naming the feature that builds it.
+    #[cfg(not(feature = "v4l"))]
+    #[test]
+    fn missing_backend_names_its_feature() {
+        let r = rig(
+            "v4l",
+            "by_id = \"/dev/v4l/by-id/usb-cam0-video-index0\"",
+            "free-run",
+        );
+        let msg = refusal(&r);
+        assert!(msg.contains("--features v4l"), "{msg}");
+        assert!(!built_backends().contains(&"v4l"));
+    }
+
+    /// UVC cameras have no software trigger: such a rig is refused, not silently free-run.
+    #[cfg(feature = "v4l")]
+    #[test]
+    fn v4l_software_trigger_is_refused() {
+        let r = rig(
+            "v4l",
+            "by_id = \"/dev/v4l/by-id/usb-cam0-video-index0\"",
+            "software",
+        );
+        let msg = refusal(&r);
+        assert!(msg.contains("software trigger"), "{msg}");
+    }
+}
