@@ -280,7 +280,7 @@ mod tests {
             assert!((m.transpose() * m).abs_diff_eq(DMat3::IDENTITY, 1e-12));
         }
         assert!(interpolate_path(&[], 4).is_empty());
-        assert_eq!(interpolate_path(&[a.clone()], 3).len(), 3);
+        assert_eq!(interpolate_path(std::slice::from_ref(&a), 3).len(), 3);
         assert_eq!(interpolate_path(&[a, b], 1).len(), 1);
     }
 
