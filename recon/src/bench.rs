@@ -20,8 +20,8 @@ use crate::field::ShDegree;
 use crate::inpaint::PatchMatchInpainter;
 use crate::metrics::{mean, psnr, ssim};
 use crate::removal::{
-    inpaint_only, prepare, render_test, score, seen_from_other_views, train_removal, RemovalConfig,
-    RemovalMetrics, RemovalMode, SelectionLog,
+    inpaint_only, prepare, render_test, score, seen_from_other_views, shadowed_in_other_views,
+    train_removal, RemovalConfig, RemovalMetrics, RemovalMode, SelectionLog,
 };
 use crate::scene::{ProceduralScene, SceneOptions};
 use crate::train::{TrainConfig, TrainView, Trainer};
@@ -87,6 +87,13 @@ pub struct RemovalReport {
     /// Masked PSNR of (a), (b), (c) over the pixels seen from other views / seen by none.
     pub seen_db: [Option<f64>; 3],
     pub unseen_db: [Option<f64>; 3],
+    /// Share of the masked pixels whose surface the training views see only inside the
+    /// removed object's cast shadow ([`shadowed_in_other_views`]): what the captures show there
+    /// is not the object-free truth, for any method.
+    pub shadowed_share: Option<f64>,
+    /// Masked PSNR of (a), (b), (c) over the seen pixels outside / inside that shadow.
+    pub seen_unshadowed_db: [Option<f64>; 3],
+    pub shadowed_db: [Option<f64>; 3],
     pub selection: SelectionLog,
     pub steps: usize,
     pub train_secs_all_views: f64,
@@ -335,9 +342,10 @@ pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<Remova
     log(&format!("removal ({}): masks + inpainting", scene.name));
     let prep = prepare(ds, Some(&scene.removal_box), &inp, &cfg.mask)?;
     let seen = seen_from_other_views(ds, &prep.test_masks);
-    let split = |m: &[ImageF32], keep_seen: bool| -> Vec<ImageF32> {
+    let shadowed = shadowed_in_other_views(ds, &prep.test_masks);
+    let split_by = |m: &[ImageF32], by: &[ImageF32], keep_seen: bool| -> Vec<ImageF32> {
         m.iter()
-            .zip(&seen)
+            .zip(by)
             .map(|(m, s)| {
                 let mut o = m.clone();
                 for (x, &v) in o.data.iter_mut().zip(&s.data) {
@@ -350,24 +358,30 @@ pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<Remova
             .collect()
     };
     let (seen_masks, unseen_masks) = (
-        split(&prep.test_masks, true),
-        split(&prep.test_masks, false),
+        split_by(&prep.test_masks, &seen, true),
+        split_by(&prep.test_masks, &seen, false),
+    );
+    let (shadow_masks, lit_masks) = (
+        split_by(&seen_masks, &shadowed, true),
+        split_by(&seen_masks, &shadowed, false),
     );
     let masked_px: f64 = prep.test_masks.iter().map(count).sum();
     let seen_px: f64 = seen_masks.iter().map(count).sum();
-    let sub_scores =
-        |preds: &[(ImageF32, Option<ImageF32>)]| -> Result<(Option<f64>, Option<f64>)> {
-            Ok((
-                score(&ds.test, preds, &seen_masks)?.psnr_masked_db,
-                score(&ds.test, preds, &unseen_masks)?.psnr_masked_db,
-            ))
-        };
+    let shadow_px: f64 = shadow_masks.iter().map(count).sum();
+    let sub_scores = |preds: &[(ImageF32, Option<ImageF32>)]| -> Result<[Option<f64>; 4]> {
+        Ok([
+            score(&ds.test, preds, &seen_masks)?.psnr_masked_db,
+            score(&ds.test, preds, &unseen_masks)?.psnr_masked_db,
+            score(&ds.test, preds, &lit_masks)?.psnr_masked_db,
+            score(&ds.test, preds, &shadow_masks)?.psnr_masked_db,
+        ])
+    };
     let a = inpaint_only(ds, &prep.test_masks, &inp)?;
     let m_a = score(&ds.test, &a, &prep.test_masks)?;
     let sub_a = sub_scores(&a)?;
     type Run = (
         RemovalMetrics,
-        (Option<f64>, Option<f64>),
+        [Option<f64>; 4],
         SelectionLog,
         f64,
         Option<f64>,
@@ -395,12 +409,13 @@ pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<Remova
     let (m_b, sub_b, _, secs_b, cpu_b) = run(RemovalMode::AllViews)?;
     let (m_c, sub_c, sel, secs_c, cpu_c) = run(RemovalMode::ViewSelection)?;
     log(&format!(
-        "  removal ({}): (a) {:?} (b) {:?} (c) {:?} dB masked; seen share {:.2}",
+        "  removal ({}): (a) {:?} (b) {:?} (c) {:?} dB masked; seen share {:.2}, in shadow {:.2}",
         scene.name,
         m_a.psnr_masked_db,
         m_b.psnr_masked_db,
         m_c.psnr_masked_db,
-        seen_px / masked_px.max(1.0)
+        seen_px / masked_px.max(1.0),
+        shadow_px / masked_px.max(1.0)
     ));
     let cam = ds.test.first().or(ds.train.first()).map(|v| &v.camera);
     Ok(RemovalReport {
@@ -417,8 +432,11 @@ pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<Remova
         inpaint_only: m_a,
         all_views: m_b,
         view_selection: m_c,
-        seen_db: [sub_a.0, sub_b.0, sub_c.0],
-        unseen_db: [sub_a.1, sub_b.1, sub_c.1],
+        seen_db: [sub_a[0], sub_b[0], sub_c[0]],
+        unseen_db: [sub_a[1], sub_b[1], sub_c[1]],
+        shadowed_share: (masked_px > 0.0).then(|| shadow_px / masked_px),
+        seen_unshadowed_db: [sub_a[2], sub_b[2], sub_c[2]],
+        shadowed_db: [sub_a[3], sub_b[3], sub_c[3]],
         selection: sel,
         steps: cfg.train.steps,
         train_secs_all_views: secs_b,

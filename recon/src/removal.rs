@@ -53,6 +53,16 @@ pub struct RemovalConfig {
     /// Steps of each selection round's field with [`RoundStart::Restart`].
     pub round_steps: usize,
     pub mask: MaskOptions,
+    /// With view selection: check every inpainted pixel's surface point (through its inpainted
+    /// depth) against the other training views' observed depth (see [`multiview_check`]).
+    pub multiview_check: bool,
+    /// With the check: `Seen` pixels take the seeing views' colour (else they stay inpainted).
+    pub multiview_colour: bool,
+    /// With the check: `Contradicted` pixels stop supervising.
+    pub multiview_drop_contradicted: bool,
+    /// With the check: `Unseen` pixels supervise in every round, whatever their view's
+    /// confidence.
+    pub multiview_unseen_always: bool,
 }
 
 impl Default for RemovalConfig {
@@ -67,6 +77,10 @@ impl Default for RemovalConfig {
             round_start: RoundStart::Continue,
             round_steps: 300,
             mask: MaskOptions::default(),
+            multiview_check: false,
+            multiview_colour: true,
+            multiview_drop_contradicted: true,
+            multiview_unseen_always: false,
         }
     }
 }
@@ -148,6 +162,169 @@ pub fn removal_train_views(ds: &Dataset, prep: &Prepared) -> Vec<TrainView> {
         .collect()
 }
 
+/// What the other training views say about an inpainted pixel's surface point.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FillEvidence {
+    /// No other view sees the point (it is hidden or masked everywhere else): only the
+    /// inpainter knows what is there.
+    Unseen,
+    /// Another view observes a surface at the point's depth: the inpainted depth is confirmed
+    /// and that view's observed colour replaces the inpainted one.
+    Seen,
+    /// Another view sees through the point (its observed surface lies well behind it): the
+    /// inpainted depth is wrong.
+    Contradicted,
+}
+
+/// Per training view and pixel: the multi-view evidence on its inpainting (`None` outside the
+/// mask or without inpainted depth), and for `Seen` pixels the mean observed colour of the
+/// views that see the point.
+pub struct MultiviewEvidence {
+    pub evidence: Vec<Vec<Option<FillEvidence>>>,
+    pub observed_rgb: Vec<Vec<[f32; 3]>>,
+}
+
+/// Bilinear colour of a composited image at `q`, if its four taps are outside `mask`.
+fn sample_unmasked(img: &ImageF32, mask: &ImageF32, q: [f64; 2]) -> Option<[f32; 3]> {
+    let (w, h) = (img.width as i64, img.height as i64);
+    let (x0, y0) = (q[0].floor() as i64, q[1].floor() as i64);
+    let (fx, fy) = ((q[0] - x0 as f64) as f32, (q[1] - y0 as f64) as f32);
+    let mut out = [0f32; 3];
+    for (dx, dy, wt) in [
+        (0, 0, (1.0 - fx) * (1.0 - fy)),
+        (1, 0, fx * (1.0 - fy)),
+        (0, 1, (1.0 - fx) * fy),
+        (1, 1, fx * fy),
+    ] {
+        let (x, y) = ((x0 + dx).clamp(0, w - 1) as u32, (y0 + dy).clamp(0, h - 1) as u32);
+        if mask.get(x, y, 0) > 0.5 {
+            return None;
+        }
+        for (c, o) in out.iter_mut().enumerate() {
+            *o += wt * img.get(x, y, c as u32);
+        }
+    }
+    Some(out)
+}
+
+/// Checks every inpainted pixel of every training view against the other views (Weder et al.
+/// select whole views by confidence; this refines that per pixel where depth allows): its
+/// surface point, through the inpainted depth, is projected into each other training view
+/// with observed depth; where it lands outside that view's mask, the observed depth there
+/// either agrees with the point's (within [`SEEN_DEPTH_REL_TOL`]: `Seen`), lies beyond it
+/// (the view sees through the point: `Contradicted`, which wins), or in front (occluded: no
+/// evidence).
+pub fn multiview_check(ds: &Dataset, prep: &Prepared) -> MultiviewEvidence {
+    let composited: Vec<ImageF32> = ds
+        .train
+        .iter()
+        .map(|v| v.composited(ds.background))
+        .collect();
+    let rows: Vec<(Vec<Option<FillEvidence>>, Vec<[f32; 3]>)> = ds
+        .train
+        .par_iter()
+        .enumerate()
+        .map(|(n, v)| {
+            let cam = &v.camera;
+            let npx = (cam.width * cam.height) as usize;
+            let mut ev = vec![None; npx];
+            let mut rgb = vec![[0f32; 3]; npx];
+            let (m, Some(depth)) = (&prep.train_masks[n], &prep.inpainted[n].1) else {
+                return (ev, rgb);
+            };
+            for y in 0..cam.height {
+                for x in 0..cam.width {
+                    let i = (y * cam.width + x) as usize;
+                    let z = depth.get(x, y, 0) as f64;
+                    if m.data[i] <= 0.5 || z <= 0.0 {
+                        continue;
+                    }
+                    let Some(r) = cam.ray(x as f64, y as f64) else {
+                        continue;
+                    };
+                    let p = r.origin + r.dir * (z / r.z_per_t);
+                    let (mut seen, mut acc, mut contradicted) = (0u32, [0f32; 3], false);
+                    for (k, t) in ds.train.iter().enumerate() {
+                        if k == n {
+                            continue;
+                        }
+                        let Some(d) = &t.depth_m else { continue };
+                        let Some((q, zc)) = t.camera.project(p) else {
+                            continue;
+                        };
+                        if zc <= 0.0 || !t.camera.in_image(q) {
+                            continue;
+                        }
+                        let (qx, qy) = (q[0].round() as u32, q[1].round() as u32);
+                        let mk = &prep.train_masks[k];
+                        let zo = d.get(qx, qy, 0) as f64;
+                        if mk.get(qx, qy, 0) > 0.5 || zo <= 0.0 {
+                            continue;
+                        }
+                        if zo > zc * (1.0 + SEEN_DEPTH_REL_TOL) {
+                            contradicted = true;
+                            break;
+                        }
+                        if zo >= zc * (1.0 - SEEN_DEPTH_REL_TOL) {
+                            if let Some(c) = sample_unmasked(&composited[k], mk, q) {
+                                seen += 1;
+                                acc.iter_mut().zip(c).for_each(|(a, c)| *a += c);
+                            }
+                        }
+                    }
+                    ev[i] = Some(if contradicted {
+                        FillEvidence::Contradicted
+                    } else if seen > 0 {
+                        rgb[i] = acc.map(|a| a / seen as f32);
+                        FillEvidence::Seen
+                    } else {
+                        FillEvidence::Unseen
+                    });
+                }
+            }
+            (ev, rgb)
+        })
+        .collect();
+    let (evidence, observed_rgb) = rows.into_iter().unzip();
+    MultiviewEvidence {
+        evidence,
+        observed_rgb,
+    }
+}
+
+/// Applies [`multiview_check`] to removal training views: `Seen` pixels become observed ones
+/// (the seeing views' colour, the confirmed inpainted depth, full weight, in every round),
+/// `Contradicted` ones stop supervising, `Unseen` ones stay inpainted.
+pub fn apply_multiview_evidence(views: &mut [TrainView], mv: &MultiviewEvidence, cfg: &RemovalConfig) {
+    for (n, tv) in views.iter_mut().enumerate() {
+        let Some(flags) = &mut tv.inpainted else {
+            continue;
+        };
+        let npx = flags.len();
+        for (i, e) in mv.evidence[n].iter().enumerate() {
+            match e {
+                Some(FillEvidence::Seen) if cfg.multiview_colour => {
+                    flags[i] = false;
+                    tv.rgb_premul[3 * i..3 * i + 3].copy_from_slice(&mv.observed_rgb[n][i]);
+                    if let Some(a) = &mut tv.alpha {
+                        a[i] = 1.0;
+                    }
+                }
+                Some(FillEvidence::Contradicted) if cfg.multiview_drop_contradicted => {
+                    let valid = tv.valid.get_or_insert_with(|| vec![1.0; npx]);
+                    valid[i] = 0.0;
+                }
+                Some(FillEvidence::Unseen) if cfg.multiview_unseen_always => {
+                    let always = tv.fill_always.get_or_insert_with(|| vec![false; npx]);
+                    always[i] = true;
+                }
+                _ => {}
+            }
+        }
+    }
+}
+
 /// What happened during view selection.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct SelectionLog {
@@ -185,8 +362,11 @@ pub fn train_removal(
 ) -> (Trainer, SelectionLog) {
     let mut tcfg = cfg.train.clone();
     tcfg.mv_branch = mode == RemovalMode::ViewSelection;
-    let views = removal_train_views(ds, prep);
+    let mut views = removal_train_views(ds, prep);
     let select = mode == RemovalMode::ViewSelection;
+    if select && cfg.multiview_check {
+        apply_multiview_evidence(&mut views, &multiview_check(ds, prep), cfg);
+    }
     let new_trainer = |tcfg: TrainConfig, in_p: Option<&[bool]>| {
         let mut tr = Trainer::new(tcfg, ds.scene_box, views.clone(), ds.background);
         tr.confidence_weighting = select;
@@ -195,10 +375,10 @@ pub fn train_removal(
         }
         tr
     };
-    let has_mask: Vec<bool> = prep
-        .train_masks
+    // Views with inpainted pixels left (after the multi-view check) take part in selection.
+    let has_mask: Vec<bool> = views
         .iter()
-        .map(|m| m.data.iter().any(|&x| x > 0.5))
+        .map(|v| v.inpainted.as_ref().is_some_and(|f| f.iter().any(|&x| x)))
         .collect();
     let mut log = SelectionLog::default();
     let rounds = if select { cfg.rounds } else { 0 };
@@ -351,6 +531,77 @@ pub fn seen_from_other_views(ds: &Dataset, test_masks: &[ImageF32]) -> Vec<Image
                         zo > 0.0 && (zo - zc).abs() <= SEEN_DEPTH_REL_TOL * zc
                     });
                     if seen {
+                        out.set(x, y, 0, 1.0);
+                    }
+                }
+            }
+            out
+        })
+        .collect()
+}
+
+/// A captured pixel darker than its object-free truth by more than this (mean over channels)
+/// is in the removed object's shadow: well above the renderer's sampling noise at 4×4
+/// supersampling (≲ 0.005 on a static surface), well below the shadow's depth in the room
+/// (ambient vs lit: ≳ 0.05).
+const SHADOW_MIN_DARKENING: f32 = 0.02;
+
+/// Per test view: 1 where a masked pixel's object-free surface point is seen by some training
+/// view (as in [`seen_from_other_views`]) but darker there than in that view's object-free
+/// truth, in most of the views that see it: the removed object's cast shadow, which every
+/// capture shows and no multi-view method can undo (the truth has no shadow). A diagnostic
+/// of the ground truth; needs the training views' clean images.
+pub fn shadowed_in_other_views(ds: &Dataset, test_masks: &[ImageF32]) -> Vec<ImageF32> {
+    let captured: Vec<ImageF32> = ds
+        .train
+        .iter()
+        .map(|v| v.composited(ds.background))
+        .collect();
+    ds.test
+        .par_iter()
+        .zip(test_masks)
+        .map(|(v, m)| {
+            let cam = &v.camera;
+            let mut out = ImageF32::new(cam.width, cam.height, 1);
+            let Some(clean) = &v.clean_depth_m else {
+                return out;
+            };
+            for y in 0..cam.height {
+                for x in 0..cam.width {
+                    let z = clean.get(x, y, 0) as f64;
+                    if m.get(x, y, 0) <= 0.5 || z <= 0.0 {
+                        continue;
+                    }
+                    let Some(r) = cam.ray(x as f64, y as f64) else {
+                        continue;
+                    };
+                    let p = r.origin + r.dir * (z / r.z_per_t);
+                    let (mut seen, mut dark) = (0u32, 0u32);
+                    for (t, img) in ds.train.iter().zip(&captured) {
+                        let (Some(d), Some(gt)) = (&t.depth_m, &t.clean_rgb) else {
+                            continue;
+                        };
+                        let Some((q, zc)) = t.camera.project(p) else {
+                            continue;
+                        };
+                        if zc <= 0.0 || !t.camera.in_image(q) {
+                            continue;
+                        }
+                        let (qx, qy) = (q[0].round() as u32, q[1].round() as u32);
+                        let zo = d.get(qx, qy, 0) as f64;
+                        if zo <= 0.0 || (zo - zc).abs() > SEEN_DEPTH_REL_TOL * zc {
+                            continue;
+                        }
+                        seen += 1;
+                        let darkening: f32 = (0..3)
+                            .map(|c| gt.get(qx, qy, c) - img.get(qx, qy, c))
+                            .sum::<f32>()
+                            / 3.0;
+                        if darkening > SHADOW_MIN_DARKENING {
+                            dark += 1;
+                        }
+                    }
+                    if seen > 0 && 2 * dark > seen {
                         out.set(x, y, 0, 1.0);
                     }
                 }

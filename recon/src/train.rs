@@ -1,5 +1,7 @@
 //! Training the voxel radiance field: random rays over all training pixels, fused per-ray
-//! forward/backward on every core (one gradient buffer per rayon thread, merged sparsely),
+//! forward/backward on every core (the batch split into a fixed number of lanes, each with its
+//! own random stream and gradient buffer, merged sparsely in lane order, so the result does not
+//! depend on the thread count),
 //! lazy Adam over the touched vertices, occupancy-grid empty-space skipping, coarse-to-fine
 //! upsampling, random background colours.
 //!
@@ -73,6 +75,10 @@ pub struct TrainConfig {
     /// Scale of the Cauchy photometric loss (RMS colour error per ray); 0 = squared error.
     pub robust_c: f32,
     pub seed: u64,
+    /// Independent lanes the batch is split into, each with its own random stream and
+    /// gradient buffer, merged in lane order: training is bit-identical for any thread count
+    /// (parallelism is capped at this many threads).
+    pub lanes: usize,
 }
 
 impl Default for TrainConfig {
@@ -103,6 +109,7 @@ impl Default for TrainConfig {
             lr_uncertainty: 0.05,
             robust_c: 0.0,
             seed: 0,
+            lanes: DEFAULT_LANES,
         }
     }
 }
@@ -120,6 +127,9 @@ pub struct TrainView {
     pub valid: Option<Vec<f32>>,
     /// Pixels whose targets come from an inpainter.
     pub inpainted: Option<Vec<bool>>,
+    /// Inpainted pixels that supervise whether or not their view is in P (no other view sees
+    /// their surface, so dropping them only leaves fewer inpaintings to average).
+    pub fill_always: Option<Vec<bool>>,
 }
 
 impl TrainView {
@@ -131,6 +141,7 @@ impl TrainView {
             depth_z: v.depth_m.as_ref().map(|d| d.data.clone()),
             valid: v.valid.as_ref().map(|m| m.data.clone()),
             inpainted: None,
+            fill_always: None,
         }
     }
 }
@@ -161,6 +172,10 @@ struct Adam {
     v: Vec<f32>,
     t: i32,
 }
+
+/// Lanes of a training step: more than the cores this targets (2 to 8), few enough that
+/// their gradient buffers (one grid each) stay small next to the field and Adam's moments.
+pub const DEFAULT_LANES: usize = 8;
 
 const ADAM_B1: f32 = 0.9;
 /// DVGO's β2 for grids (faster adaptation than 0.999 on sparse, lazily updated vertices).
@@ -231,9 +246,8 @@ impl Trainer {
             cfg.step_ratio as f64 * final_voxel,
         );
         let occupancy = Occupancy::full(&field);
-        let nthreads = rayon::current_num_threads().max(1);
         let nv = views.len();
-        let workers = (0..nthreads)
+        let workers = (0..cfg.lanes.max(1))
             .map(|_| Worker {
                 sink: GradSink::new(&field),
                 samples: Vec::new(),
@@ -337,8 +351,8 @@ impl Trainer {
             bg: self.background,
             dist_norm_m: self.dist_norm_m,
         };
-        let nthreads = self.workers.len();
-        let per_thread = self.cfg.batch_rays.div_ceil(nthreads);
+        let lanes = self.workers.len();
+        let per_lane = self.cfg.batch_rays.div_ceil(lanes);
         let inv_b = 1.0 / self.cfg.batch_rays as f32;
         let total_px = self.cum_pixels.last().copied().unwrap_or(0) as u64;
         let ctx = StepCtx {
@@ -359,7 +373,7 @@ impl Trainer {
         self.workers
             .par_iter_mut()
             .enumerate()
-            .for_each(|(ti, w)| ctx.run(ti, per_thread, w));
+            .for_each(|(ti, w)| ctx.run(ti, per_lane, w));
         let mut stats = StepStats::default();
         for w in &mut self.workers {
             stats.rgb_mse += w.stats.rgb_mse;
@@ -666,7 +680,10 @@ impl StepCtx<'_> {
             if v.valid.as_ref().is_some_and(|m| m[pi] <= 0.0) {
                 continue;
             }
-            if v.inpainted.as_ref().is_some_and(|m| m[pi]) && !self.in_p[vi] {
+            if v.inpainted.as_ref().is_some_and(|m| m[pi])
+                && !self.in_p[vi]
+                && !v.fill_always.as_ref().is_some_and(|m| m[pi])
+            {
                 continue;
             }
             return Some((vi, pi));
@@ -783,6 +800,49 @@ mod tests {
     /// A tiny grid and tiny images reach this held-out PSNR within 150 steps; a broken
     /// gradient or optimiser stays near the ~11 dB of a grey prediction.
     const TINY_MIN_PSNR_DB: f64 = 19.0;
+
+    #[test]
+    fn training_is_identical_for_any_thread_count() {
+        let scene = ProceduralScene::new(0);
+        let opts = SceneOptions {
+            width: 16,
+            height: 16,
+            train_views: 6,
+            test_views: 1,
+            supersample: 1,
+            ..Default::default()
+        };
+        let ds = scene.dataset(&opts).unwrap();
+        let cfg = TrainConfig {
+            grid_res: 16,
+            coarse_res: 8,
+            upsample_steps: vec![10],
+            steps: 30,
+            batch_rays: 512,
+            lambda_dist: 1e-3,
+            occupancy_warmup: 12,
+            occupancy_every: 4,
+            ..Default::default()
+        };
+        let train = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let views = ds.train.iter().map(TrainView::from_view).collect();
+                let mut tr = Trainer::new(cfg.clone(), ds.scene_box, views, ds.background);
+                for _ in 0..cfg.steps {
+                    tr.train_step();
+                }
+                tr.field.data
+            })
+        };
+        let (one, three) = (train(1), train(3));
+        assert_eq!(one.len(), three.len());
+        let diffs = one.iter().zip(&three).filter(|(a, b)| a != b).count();
+        assert_eq!(diffs, 0, "{diffs} of {} values differ between 1 and 3 threads", one.len());
+    }
 
     #[test]
     fn tiny_scene_trains_above_floor() {
