@@ -1,7 +1,12 @@
-//! Development harness (temporary): trains removal variants on a *tuning* capture of the room
-//! (an orbit with a different number of positions than the goal's, so other camera poses and
-//! other held-out views) and prints masked PSNR, seen/unseen split and depth error.
-//! `TUNE=1 cargo test --release --test recon_removal_tune -- --ignored --nocapture`
+//! The removal options' tuning capture: the simulator room seen from an orbit of 7 rig
+//! positions (other camera poses and other held-out views than the 8-position orbit the removal
+//! goal is measured on, tests/recon_removal_room.rs). The removal defaults were chosen here
+//! (recon/src/removal.rs). The test asserts the goal on this capture too and prints the
+//! masked PSNR split into seen / unseen / seen-in-shadow pixels; the `TUNE_*` variables
+//! override options (`TUNE_LDEPTH`, `TUNE_LDIST`, `TUNE_LREG`, `TUNE_ROUNDS`,
+//! `TUNE_MVCHECK`, `TUNE_MVCOLOUR`, `TUNE_MVDROP`, `TUNE_MVUNSEEN`, `TUNE_SEED`, `TUNE_STEPS`,
+//! `TUNE_FRAMESETS`, `TUNE_MODES=c|b|bc`, `TUNE_DUMP=DIR` for PNGs).
+//! `cargo test --release --test recon_removal_tune -- --ignored --nocapture` (~1–3 min).
 
 use std::path::PathBuf;
 
@@ -34,9 +39,12 @@ fn split(masks: &[ImageF32], seen: &[ImageF32], keep_seen: bool) -> Vec<ImageF32
         .collect()
 }
 
+/// The removal goal of issue 6, as in tests/recon_removal_room.rs.
+const MIN_GAIN_OVER_INPAINT_DB: f64 = 2.0;
+
 #[test]
 #[ignore]
-fn tune() {
+fn view_selection_beats_all_views_and_inpainting_on_the_tuning_orbit() {
     let fs = env_f("TUNE_FRAMESETS").unwrap_or(7.0) as usize;
     let dir = std::env::temp_dir().join(format!("parallax_tune_{fs}"));
     let _ = std::fs::remove_dir_all(&dir);
@@ -66,6 +74,9 @@ fn tune() {
     if let Some(v) = env_f("TUNE_MVUNSEEN") {
         cfg.multiview_unseen_always = v > 0.5;
     }
+    if let Some(v) = env_f("TUNE_SEED") {
+        cfg.train.seed = v as u64;
+    }
     if let Some(v) = env_f("TUNE_STEPS") {
         cfg.train.steps = v as usize;
     }
@@ -79,7 +90,11 @@ fn tune() {
     );
     let shadow = shadowed_in_other_views(ds, &prep.test_masks);
     let (shm, litm) = (split(&sm, &shadow, true), split(&sm, &shadow, false));
-    let cnt = |v: &[ImageF32]| v.iter().map(|m| m.data.iter().filter(|&&x| x > 0.5).count()).sum::<usize>();
+    let cnt = |v: &[ImageF32]| {
+        v.iter()
+            .map(|m| m.data.iter().filter(|&&x| x > 0.5).count())
+            .sum::<usize>()
+    };
     eprintln!(
         "TUNE masked px {} seen {} shadowed {}",
         cnt(&prep.test_masks),
@@ -87,7 +102,7 @@ fn tune() {
         cnt(&shm)
     );
     let dump: Option<PathBuf> = std::env::var("TUNE_DUMP").ok().map(PathBuf::from);
-    let report = |tag: &str, preds: &[(ImageF32, Option<ImageF32>)]| {
+    let report = |tag: &str, preds: &[(ImageF32, Option<ImageF32>)]| -> f64 {
         let m = score(&ds.test, preds, &prep.test_masks).unwrap();
         let s = score(&ds.test, preds, &sm).unwrap();
         let u = score(&ds.test, preds, &um).unwrap();
@@ -115,14 +130,16 @@ fn tune() {
                 }
             }
         }
+        m.psnr_masked_db.unwrap()
     };
     let a = inpaint_only(ds, &prep.test_masks, &inp).unwrap();
-    report("a", &a);
+    let a_db = report("a", &a);
     let modes: Vec<RemovalMode> = match std::env::var("TUNE_MODES").as_deref() {
-        Ok("bc") => vec![RemovalMode::AllViews, RemovalMode::ViewSelection],
+        Ok("c") => vec![RemovalMode::ViewSelection],
         Ok("b") => vec![RemovalMode::AllViews],
-        _ => vec![RemovalMode::ViewSelection],
+        _ => vec![RemovalMode::AllViews, RemovalMode::ViewSelection],
     };
+    let mut got = Vec::new();
     for mode in modes {
         let t0 = std::time::Instant::now();
         let (tr, log) = train_removal(ds, &prep, cfg, mode);
@@ -135,6 +152,19 @@ fn tune() {
             "{mode:?}: {secs:.1} s, kept {:?}",
             log.kept.iter().map(|k| k.len()).collect::<Vec<_>>()
         );
-        report(&format!("{mode:?}"), &preds);
+        got.push((mode, report(&format!("{mode:?}"), &preds)));
+    }
+    let db = |m: RemovalMode| got.iter().find(|g| g.0 == m).map(|g| g.1);
+    if let Some(c) = db(RemovalMode::ViewSelection) {
+        assert!(
+            c >= a_db + MIN_GAIN_OVER_INPAINT_DB,
+            "(c) view selection {c:.2} dB < (a) inpaint-only {a_db:.2} dB + {MIN_GAIN_OVER_INPAINT_DB} dB"
+        );
+        if let Some(b) = db(RemovalMode::AllViews) {
+            assert!(
+                c >= b,
+                "(c) view selection {c:.2} dB < (b) all views {b:.2} dB"
+            );
+        }
     }
 }

@@ -81,6 +81,13 @@ pub struct RemovalReport {
     pub inpaint_only_db: Option<f64>,
     pub all_views_db: Option<f64>,
     pub view_selection_db: Option<f64>,
+    /// (c) with the per-pixel multi-view check toggled (on when (c) runs without it).
+    pub check_ablation: CheckAblation,
+    /// Loss weights and multi-view options of (b) and (c).
+    pub lambda_depth: f32,
+    pub lambda_dist: f32,
+    pub multiview_check: bool,
+    pub multiview_unseen_always: bool,
     pub inpaint_only: RemovalMetrics,
     pub all_views: RemovalMetrics,
     pub view_selection: RemovalMetrics,
@@ -101,6 +108,20 @@ pub struct RemovalReport {
     pub train_cpu_secs_all_views: Option<f64>,
     pub train_cpu_secs_view_selection: Option<f64>,
     pub inpainter: String,
+}
+
+/// Method (c) with [`RemovalConfig::multiview_check`] toggled.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CheckAblation {
+    pub multiview_check: bool,
+    pub view_selection_db: Option<f64>,
+    /// Masked PSNR over the pixels seen from other views, seen by none, seen outside and
+    /// inside the object's shadow.
+    pub seen_db: Option<f64>,
+    pub unseen_db: Option<f64>,
+    pub seen_unshadowed_db: Option<f64>,
+    pub shadowed_db: Option<f64>,
+    pub metrics: RemovalMetrics,
 }
 
 /// Everything the bench measured. The top-level figures are those of the headline run
@@ -386,8 +407,16 @@ pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<Remova
         f64,
         Option<f64>,
     );
-    let run = |mode: RemovalMode| -> Result<Run> {
-        log(&format!("removal ({}): training {mode:?}", scene.name));
+    let run = |mode: RemovalMode, cfg: &RemovalConfig| -> Result<Run> {
+        log(&format!(
+            "removal ({}): training {mode:?}{}",
+            scene.name,
+            if cfg.multiview_check {
+                " (multi-view check)"
+            } else {
+                ""
+            }
+        ));
         let t0 = Instant::now();
         let c0 = process_cpu_secs();
         let (tr, sel) = train_removal(ds, &prep, cfg, mode);
@@ -406,8 +435,22 @@ pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<Remova
             cpu,
         ))
     };
-    let (m_b, sub_b, _, secs_b, cpu_b) = run(RemovalMode::AllViews)?;
-    let (m_c, sub_c, sel, secs_c, cpu_c) = run(RemovalMode::ViewSelection)?;
+    let (m_b, sub_b, _, secs_b, cpu_b) = run(RemovalMode::AllViews, cfg)?;
+    let (m_c, sub_c, sel, secs_c, cpu_c) = run(RemovalMode::ViewSelection, cfg)?;
+    let toggled = RemovalConfig {
+        multiview_check: !cfg.multiview_check,
+        ..cfg.clone()
+    };
+    let (m_t, sub_t, ..) = run(RemovalMode::ViewSelection, &toggled)?;
+    let check_ablation = CheckAblation {
+        multiview_check: toggled.multiview_check,
+        view_selection_db: m_t.psnr_masked_db,
+        seen_db: sub_t[0],
+        unseen_db: sub_t[1],
+        seen_unshadowed_db: sub_t[2],
+        shadowed_db: sub_t[3],
+        metrics: m_t,
+    };
     log(&format!(
         "  removal ({}): (a) {:?} (b) {:?} (c) {:?} dB masked; seen share {:.2}, in shadow {:.2}",
         scene.name,
@@ -429,6 +472,11 @@ pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<Remova
         inpaint_only_db: m_a.psnr_masked_db,
         all_views_db: m_b.psnr_masked_db,
         view_selection_db: m_c.psnr_masked_db,
+        check_ablation,
+        lambda_depth: cfg.train.lambda_depth,
+        lambda_dist: cfg.train.lambda_dist,
+        multiview_check: cfg.multiview_check,
+        multiview_unseen_always: cfg.multiview_unseen_always,
         inpaint_only: m_a,
         all_views: m_b,
         view_selection: m_c,

@@ -648,6 +648,9 @@ pub fn train_dynamic_removal(
             };
             let cfg = RemovalConfig {
                 train: train.clone(),
+                // The dynamic bench's figures were measured with per-view selection alone; the
+                // per-pixel check is tuned and measured on static-object removal only.
+                multiview_check: false,
                 ..Default::default()
             };
             Ok(train_removal(&sel, &prep, &cfg, RemovalMode::ViewSelection).0)

@@ -5,6 +5,12 @@
 //! inpainted pixels weighted by `e^{-u_n}`, and rounds that drop the views whose confidence is
 //! below the median from the inpainted set P (they keep supervising their unmasked pixels).
 //!
+//! Optionally, beyond the paper ([`RemovalConfig::multiview_check`], off by default): every
+//! inpainted pixel's surface point is checked against the other training views
+//! ([`multiview_check`]). Pixels no other view sees (the floor under the object) are exempt
+//! from the median drops — selection exists to let real observations win over inconsistent
+//! inpaintings, and there are none there, so all inpaintings are averaged.
+//!
 //! After each round the paper retrains from scratch on the updated P ([`RoundStart::Restart`]:
 //! each selection round trains a fresh field for `round_steps`, then the final field trains
 //! `steps` from scratch on the final P). [`RoundStart::Continue`] instead keeps training the
@@ -43,6 +49,26 @@ pub enum RoundStart {
     Restart,
 }
 
+// Loss weights and multi-view options below were chosen on a tuning capture of the simulator
+// room (the orbit with 7 rig positions: other poses and other held-out views than the 8-position
+// orbit the removal goal is measured on), never on the goal's test views. Masked PSNR of (c)
+// there (`cargo test --release --test recon_removal_tune -- --ignored --nocapture` with its
+// `TUNE_*` overrides; (a) 30.34 dB). Without the check: λ_depth 0.1 / λ_dist 1e-3 (the earlier
+// defaults) 33.29 (seed 1: 32.62); λ_depth 0.3: 33.51; λ_dist 1e-2: 33.73; both: 34.41 (seed 1:
+// 34.23); 3 rounds (earlier λ): 33.33. With the check, unseen pixels in every round, both λ:
+// 34.45 (seeds 1, 2: 34.23, 34.03; (b) 33.20); λ_depth 1.0: 33.59; one round: 34.26; dropping
+// contradicted pixels too: 33.47; observed colour on seen pixels too: 32.30 (it reproduces the
+// removed object's cast shadow, which the object-free truth lacks, most faithfully). The check
+// ties overall (unseen part +1.0 dB, seen part −0.1 to −0.8 dB), so it stays an option and the
+// published per-view selection is the default.
+
+/// Depth-loss weight of removal: the inpainted depth carves the object's volume, which no
+/// observed ray crosses (0.1 left floaters there: masked depth L1 0.23 vs 0.14 m).
+pub const REMOVAL_LAMBDA_DEPTH: f32 = 0.3;
+/// Distortion-loss weight of removal: concentrates each ray's weight on one surface, so the
+/// inpainted rays through the object's volume do not smear colour over it.
+pub const REMOVAL_LAMBDA_DIST: f32 = 1e-2;
+
 /// Options of the removal pipeline.
 #[derive(Clone, Debug)]
 pub struct RemovalConfig {
@@ -56,12 +82,14 @@ pub struct RemovalConfig {
     /// With view selection: check every inpainted pixel's surface point (through its inpainted
     /// depth) against the other training views' observed depth (see [`multiview_check`]).
     pub multiview_check: bool,
-    /// With the check: `Seen` pixels take the seeing views' colour (else they stay inpainted).
+    /// With the check: `Seen` pixels take the seeing views' colour (else they stay inpainted
+    /// and selectable). Off by default (see the tuning note above).
     pub multiview_colour: bool,
-    /// With the check: `Contradicted` pixels stop supervising.
+    /// With the check: `Contradicted` pixels stop supervising. Off by default.
     pub multiview_drop_contradicted: bool,
     /// With the check: `Unseen` pixels supervise in every round, whatever their view's
-    /// confidence.
+    /// confidence: no view can contradict them, and dropping them only leaves fewer
+    /// inpaintings to average where nothing else is known (the floor under the object).
     pub multiview_unseen_always: bool,
 }
 
@@ -69,8 +97,8 @@ impl Default for RemovalConfig {
     fn default() -> Self {
         RemovalConfig {
             train: TrainConfig {
-                lambda_depth: 0.1,
-                lambda_dist: 1e-3,
+                lambda_depth: REMOVAL_LAMBDA_DEPTH,
+                lambda_dist: REMOVAL_LAMBDA_DIST,
                 ..Default::default()
             },
             rounds: 2,
@@ -78,9 +106,9 @@ impl Default for RemovalConfig {
             round_steps: 300,
             mask: MaskOptions::default(),
             multiview_check: false,
-            multiview_colour: true,
-            multiview_drop_contradicted: true,
-            multiview_unseen_always: false,
+            multiview_colour: false,
+            multiview_drop_contradicted: false,
+            multiview_unseen_always: true,
         }
     }
 }
@@ -197,7 +225,10 @@ fn sample_unmasked(img: &ImageF32, mask: &ImageF32, q: [f64; 2]) -> Option<[f32;
         (0, 1, (1.0 - fx) * fy),
         (1, 1, fx * fy),
     ] {
-        let (x, y) = ((x0 + dx).clamp(0, w - 1) as u32, (y0 + dy).clamp(0, h - 1) as u32);
+        let (x, y) = (
+            (x0 + dx).clamp(0, w - 1) as u32,
+            (y0 + dy).clamp(0, h - 1) as u32,
+        );
         if mask.get(x, y, 0) > 0.5 {
             return None;
         }
@@ -296,7 +327,11 @@ pub fn multiview_check(ds: &Dataset, prep: &Prepared) -> MultiviewEvidence {
 /// Applies [`multiview_check`] to removal training views: `Seen` pixels become observed ones
 /// (the seeing views' colour, the confirmed inpainted depth, full weight, in every round),
 /// `Contradicted` ones stop supervising, `Unseen` ones stay inpainted.
-pub fn apply_multiview_evidence(views: &mut [TrainView], mv: &MultiviewEvidence, cfg: &RemovalConfig) {
+pub fn apply_multiview_evidence(
+    views: &mut [TrainView],
+    mv: &MultiviewEvidence,
+    cfg: &RemovalConfig,
+) {
     for (n, tv) in views.iter_mut().enumerate() {
         let Some(flags) = &mut tv.inpainted else {
             continue;
@@ -546,6 +581,10 @@ pub fn seen_from_other_views(ds: &Dataset, test_masks: &[ImageF32]) -> Vec<Image
 /// (ambient vs lit: ≳ 0.05).
 const SHADOW_MIN_DARKENING: f32 = 0.02;
 
+/// Captured and object-free depth of a pixel showing the same surface agree to rounding (the
+/// renderer's depth is exact); any part of the object in the pixel moves it by far more.
+const SAME_SURFACE_REL_TOL: f64 = 1e-3;
+
 /// Per test view: 1 where a masked pixel's object-free surface point is seen by some training
 /// view (as in [`seen_from_other_views`]) but darker there than in that view's object-free
 /// truth, in most of the views that see it: the removed object's cast shadow, which every
@@ -578,7 +617,9 @@ pub fn shadowed_in_other_views(ds: &Dataset, test_masks: &[ImageF32]) -> Vec<Ima
                     let p = r.origin + r.dir * (z / r.z_per_t);
                     let (mut seen, mut dark) = (0u32, 0u32);
                     for (t, img) in ds.train.iter().zip(&captured) {
-                        let (Some(d), Some(gt)) = (&t.depth_m, &t.clean_rgb) else {
+                        let (Some(d), Some(gt), Some(gd)) =
+                            (&t.depth_m, &t.clean_rgb, &t.clean_depth_m)
+                        else {
                             continue;
                         };
                         let Some((q, zc)) = t.camera.project(p) else {
@@ -590,6 +631,12 @@ pub fn shadowed_in_other_views(ds: &Dataset, test_masks: &[ImageF32]) -> Vec<Ima
                         let (qx, qy) = (q[0].round() as u32, q[1].round() as u32);
                         let zo = d.get(qx, qy, 0) as f64;
                         if zo <= 0.0 || (zo - zc).abs() > SEEN_DEPTH_REL_TOL * zc {
+                            continue;
+                        }
+                        // The captured pixel must show the object-free surface itself, not the
+                        // object's edge where it meets that surface at about the same depth.
+                        let zg = gd.get(qx, qy, 0) as f64;
+                        if (zo - zg).abs() > SAME_SURFACE_REL_TOL * zg {
                             continue;
                         }
                         seen += 1;
@@ -633,6 +680,101 @@ mod tests {
     /// On the tiny scene, removal renders must beat the "object still there" image inside the
     /// mask by a wide margin (the object's colours are far from the floor's).
     const MIN_GAIN_OVER_OBJECT_DB: f64 = 3.0;
+
+    /// Counts of (seen, contradicted, unseen) pixels and the mean absolute colour error of the
+    /// seen pixels' observed colour against the object-free truth.
+    fn evidence_counts(ds: &Dataset, prep: &Prepared) -> ([usize; 3], f64) {
+        let mv = multiview_check(ds, prep);
+        let (mut n, mut err, mut m) = ([0usize; 3], 0.0f64, 0usize);
+        for (k, (ev, rgb)) in mv.evidence.iter().zip(&mv.observed_rgb).enumerate() {
+            let gt = ds.train[k].clean_rgb.as_ref().unwrap();
+            for (i, e) in ev.iter().enumerate() {
+                match e {
+                    Some(FillEvidence::Seen) => {
+                        n[0] += 1;
+                        for c in 0..3 {
+                            err += (rgb[i][c] - gt.data[3 * i + c]).abs() as f64;
+                            m += 1;
+                        }
+                    }
+                    Some(FillEvidence::Contradicted) => n[1] += 1,
+                    Some(FillEvidence::Unseen) => n[2] += 1,
+                    None => {}
+                }
+            }
+        }
+        (n, err / m.max(1) as f64)
+    }
+
+    /// With the true background depth as the "inpainting", at most this share of the checked
+    /// pixels may be contradicted (nearest-pixel depth lookups at silhouettes and grazing
+    /// floor; measured 0.04 on this scene).
+    const TRUE_DEPTH_MAX_CONTRADICTED: f64 = 0.08;
+    /// Share of the checked pixels some other view sees in the 12-view ring (measured 0.58).
+    const TRUE_DEPTH_MIN_SEEN: f64 = 0.5;
+    /// Mean |colour error| of the seen pixels' reprojected colour: bilinear lookups of 32 px
+    /// views of a textured, unshadowed scene (measured 0.035).
+    const SEEN_COLOUR_MAX_ERR: f64 = 0.06;
+    /// With depth 25 % too near, the point floats in front of what other views see: most
+    /// checked pixels must be contradicted (measured 0.87).
+    const NEAR_DEPTH_MIN_CONTRADICTED: f64 = 0.6;
+
+    #[test]
+    fn multiview_check_confirms_true_depth_and_rejects_wrong_depth() {
+        let scene = ProceduralScene::new(0);
+        let opts = SceneOptions {
+            width: 32,
+            height: 32,
+            train_views: 12,
+            test_views: 1,
+            with_removable: true,
+            supersample: 1,
+            ..Default::default()
+        };
+        let ds = scene.dataset(&opts).unwrap();
+        let bx = scene.removable_box().padded(0.01);
+        let train_masks = object_masks(&ds.train, Some(&bx), &MaskOptions::default()).unwrap();
+        let truth: Vec<_> = ds
+            .train
+            .iter()
+            .map(|v| (v.clean_rgb.clone().unwrap(), v.clean_depth_m.clone()))
+            .collect();
+        let mut prep = Prepared {
+            train_masks,
+            test_masks: Vec::new(),
+            inpainted: truth,
+        };
+        let (n, colour_err) = evidence_counts(&ds, &prep);
+        let total = (n[0] + n[1] + n[2]).max(1) as f64;
+        eprintln!("true depth: seen/contradicted/unseen {n:?}, seen colour error {colour_err:.4}");
+        let contra = n[1] as f64 / total;
+        assert!(
+            contra <= TRUE_DEPTH_MAX_CONTRADICTED,
+            "true depth contradicted in {contra:.3} of pixels > {TRUE_DEPTH_MAX_CONTRADICTED}"
+        );
+        let seen = n[0] as f64 / total;
+        assert!(
+            seen >= TRUE_DEPTH_MIN_SEEN,
+            "seen share {seen:.3} < {TRUE_DEPTH_MIN_SEEN}"
+        );
+        assert!(
+            colour_err <= SEEN_COLOUR_MAX_ERR,
+            "seen colour error {colour_err:.4} > {SEEN_COLOUR_MAX_ERR}"
+        );
+        for (_, d) in prep.inpainted.iter_mut() {
+            if let Some(d) = d {
+                d.data.iter_mut().for_each(|z| *z *= 0.75);
+            }
+        }
+        let (n, _) = evidence_counts(&ds, &prep);
+        let total = (n[0] + n[1] + n[2]).max(1) as f64;
+        eprintln!("near depth: seen/contradicted/unseen {n:?}");
+        let contra = n[1] as f64 / total;
+        assert!(
+            contra >= NEAR_DEPTH_MIN_CONTRADICTED,
+            "25 % near depth contradicted in only {contra:.3} of pixels < {NEAR_DEPTH_MIN_CONTRADICTED}"
+        );
+    }
 
     #[test]
     fn tiny_removal_pipeline_removes_the_object() {

@@ -841,7 +841,12 @@ mod tests {
         let (one, three) = (train(1), train(3));
         assert_eq!(one.len(), three.len());
         let diffs = one.iter().zip(&three).filter(|(a, b)| a != b).count();
-        assert_eq!(diffs, 0, "{diffs} of {} values differ between 1 and 3 threads", one.len());
+        assert_eq!(
+            diffs,
+            0,
+            "{diffs} of {} values differ between 1 and 3 threads",
+            one.len()
+        );
     }
 
     #[test]
