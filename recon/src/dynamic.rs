@@ -860,28 +860,21 @@ mod tests {
     }
 
     /// The moving cube must cost a field trained on the frames as captured at least this much
-    /// inside the swept region, against a field trained on object-free frames (measured 1.5 dB
-    /// at 32², 3 framesets: the cube is in a third of the frames) ...
+    /// inside the swept region, against a field trained on object-free frames (measured 1.4 dB,
+    /// mean of 3 seeds, at 32², 3 framesets: the cube is in a third of the frames) ...
     const MIN_GHOST_COST_DB: f64 = 1.0;
-    /// ... and the dynamic handling must win back at least this share of it (measured 70 %;
-    /// the detected masks reach 97 % of what the true masks give).
+    /// ... and the dynamic handling must win back at least this share of it (measured 61 %,
+    /// mean of 3 seeds; the detected masks reach 97 % of what the true masks give).
     const MIN_RECOVERED_SHARE: f64 = 0.5;
+
+    /// Training seeds whose figures are averaged: one 400-step run on 32² views varies by
+    /// ±0.5 dB inside the swept region from its random rays alone (seeds 0, 1, 2: masked 20.35,
+    /// 21.53, 21.34 dB), more than the gain being tested.
+    const SEEDS: [u64; 3] = [0, 1, 2];
 
     #[test]
     fn dynamic_removal_beats_naive_training() {
         let ds = dynamic_ds(32, 12, 3, 0);
-        let train = TrainConfig {
-            grid_res: 32,
-            coarse_res: 16,
-            upsample_steps: vec![60],
-            steps: 400,
-            batch_rays: 2048,
-            ..Default::default()
-        };
-        let inp = crate::inpaint::PatchMatchInpainter::default();
-        let run =
-            run_dynamic(&ds, &train, &DynamicOptions::default(), &inp, true, &|_| {}).unwrap();
-        let r = &run.report;
         // The same cameras without the moving object: the ceiling of any removal.
         let clean = ProceduralScene::new(0)
             .dataset(&SceneOptions {
@@ -896,13 +889,36 @@ mod tests {
             .unwrap();
         let mut clean_test = ds.clone();
         clean_test.train = clean.train;
-        let ceiling = score_field(&train_naive(&clean_test, &train), &ds, &run.eval_masks)
-            .unwrap()
-            .psnr_masked_db
-            .unwrap();
-        let (naive, masked) = (r.naive_db.unwrap(), r.masked_db.unwrap());
+        let inp = crate::inpaint::PatchMatchInpainter::default();
+        let (mut naive, mut masked, mut ceiling) = (0.0, 0.0, 0.0);
+        let mut last = None;
+        for seed in SEEDS {
+            let train = TrainConfig {
+                grid_res: 32,
+                coarse_res: 16,
+                upsample_steps: vec![60],
+                steps: 400,
+                batch_rays: 2048,
+                seed,
+                ..Default::default()
+            };
+            let run = run_dynamic(&ds, &train, &DynamicOptions::default(), &inp, true, &|_| {})
+                .unwrap();
+            let c = score_field(&train_naive(&clean_test, &train), &ds, &run.eval_masks)
+                .unwrap()
+                .psnr_masked_db
+                .unwrap();
+            let (n, m) = (run.report.naive_db.unwrap(), run.report.masked_db.unwrap());
+            eprintln!("seed {seed}: naive {n:.2} / masked {m:.2} / object-free {c:.2} dB");
+            naive += n / SEEDS.len() as f64;
+            masked += m / SEEDS.len() as f64;
+            ceiling += c / SEEDS.len() as f64;
+            last = Some(run);
+        }
+        let run = last.unwrap();
+        let r = &run.report;
         eprintln!(
-            "naive {naive:.2} / masked {masked:.2} / object-free {ceiling:.2} dB, IoU {:?}",
+            "mean: naive {naive:.2} / masked {masked:.2} / object-free {ceiling:.2} dB, IoU {:?}",
             r.iou
         );
         assert!(
