@@ -252,7 +252,8 @@ pub fn multiview_check(ds: &Dataset, prep: &Prepared) -> MultiviewEvidence {
         .iter()
         .map(|v| v.composited(ds.background))
         .collect();
-    let rows: Vec<(Vec<Option<FillEvidence>>, Vec<[f32; 3]>)> = ds
+    type Row = (Vec<Option<FillEvidence>>, Vec<[f32; 3]>);
+    let rows: Vec<Row> = ds
         .train
         .par_iter()
         .enumerate()
