@@ -558,26 +558,31 @@ pub fn run_dynamic_bench(quick: bool, log: &dyn Fn(&str)) -> Result<DynamicBench
 /// Runs the whole benchmark; `log` receives progress lines.
 pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport> {
     let scene = ProceduralScene::new(0);
+    // The same scene with hard-edged, area-sampled checkers (see `ProceduralScene::area_sampled`).
+    let mut area_scene = ProceduralScene::new(0);
+    area_scene.area_sampled = true;
     let ev = opts.eval_every.max(1);
     let mut runs = Vec::new();
     let want = |part: &str| opts.only.is_empty() || opts.only.iter().any(|p| p == part);
-    let configs: Vec<(&str, u32, TrainConfig)> = if !want("grid") {
+    let configs: Vec<(&str, u32, bool, TrainConfig)> = if !want("grid") {
         Vec::new()
     } else if opts.quick {
-        vec![("32px_g32", 32, grid_cfg(32, 200, 0.5))]
+        vec![("32px_g32", 32, false, grid_cfg(32, 200, 0.5))]
     } else {
         vec![
-            ("64px_g48", 64, grid_cfg(48, 600, 0.5)),
-            ("64px_g32", 64, grid_cfg(32, 600, 0.5)),
-            ("64px_g48_step1", 64, grid_cfg(48, 600, 1.0)),
-            ("64px_g64", 64, grid_cfg(64, 600, 0.5)),
-            ("128px_g64", 128, grid_cfg(64, 800, 0.5)),
-            ("128px_g96", 128, grid_cfg(96, 800, 0.5)),
+            ("64px_g48", 64, false, grid_cfg(48, 600, 0.5)),
+            ("64px_g32", 64, false, grid_cfg(32, 600, 0.5)),
+            ("64px_g48_step1", 64, false, grid_cfg(48, 600, 1.0)),
+            ("64px_g64", 64, false, grid_cfg(64, 600, 0.5)),
+            ("128px_g64", 128, false, grid_cfg(64, 800, 0.5)),
+            ("128px_g96", 128, false, grid_cfg(96, 800, 0.5)),
+            ("64px_g48_area_sampled", 64, true, grid_cfg(48, 600, 0.5)),
+            ("128px_g64_area_sampled", 128, true, grid_cfg(64, 800, 0.5)),
         ]
     };
-    let mut cache: Option<(u32, Dataset)> = None;
-    for (name, size, cfg) in configs {
-        if cache.as_ref().map(|c| c.0) != Some(size) {
+    let mut cache: Option<(u32, bool, Dataset)> = None;
+    for (name, size, area, cfg) in configs {
+        if cache.as_ref().map(|c| (c.0, c.1)) != Some((size, area)) {
             let so = SceneOptions {
                 width: size,
                 height: size,
@@ -585,11 +590,17 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
                 test_views: 10,
                 ..Default::default()
             };
-            cache = Some((size, scene.dataset(&so)?));
+            let sc = if area { &area_scene } else { &scene };
+            cache = Some((size, area, sc.dataset(&so)?));
         }
-        let Some((_, ds)) = &cache else { continue };
+        let Some((_, _, ds)) = &cache else { continue };
         log(&format!("run {name}"));
-        let r = run_one(name, "procedural", ds, cfg, ev);
+        let dataset = if area {
+            "procedural, area-sampled textures"
+        } else {
+            "procedural"
+        };
+        let r = run_one(name, dataset, ds, cfg, ev);
         log(&format!(
             "  {name}: {:.2} dB, SSIM {:.4}, {:.1} s, {} steps",
             r.heldout_psnr_db, r.heldout_ssim, r.train_secs, r.steps

@@ -74,8 +74,10 @@ enum Shape {
 
 #[derive(Clone, Copy, Debug)]
 enum Texture {
-    /// Soft 3-D checker of cell size `cell` between two colours (edges smoothed by a tanh of
-    /// a product of cosines, so the pattern is band-limited), plus a low-frequency tint.
+    /// 3-D checker of cell size `cell` between two colours, plus a low-frequency tint. By
+    /// default its edges are smoothed by a tanh of a product of cosines (band-limited);
+    /// with [`ProceduralScene::area_sampled`] the edges are hard and the checker is box
+    /// filtered over each sample's footprint (see [`filtered_square_wave`]).
     Checker { a: [f64; 3], b: [f64; 3], cell: f64 },
     /// Sinusoidal stripes along `axis` (world direction), period `period`.
     Stripes {
@@ -96,6 +98,9 @@ struct Object {
 /// The analytic scene.
 #[derive(Clone, Debug)]
 pub struct ProceduralScene {
+    /// Hard-edged checkers, area-sampled over each sample's footprint, instead of the default
+    /// tanh-smoothed ones.
+    pub area_sampled: bool,
     objects: Vec<Object>,
     light_dir: DVec3,
     removable_box: Aabb,
@@ -117,7 +122,7 @@ const SHAKE_PX_AT_64: f64 = 5.0;
 
 /// Ambient share of the Lambertian shading (keeps faces turned from the light textured).
 const AMBIENT: f64 = 0.45;
-/// Edge sharpness of the soft checker: tanh(3 x) spends about a fifth of each cell in
+/// Edge sharpness of the default soft checker: tanh(3 x) spends about a fifth of each cell in
 /// transition, so a cell of 4 px or more is resolved without aliasing.
 const CHECKER_SHARPNESS: f64 = 3.0;
 /// Ray offset against self-intersection.
@@ -127,12 +132,47 @@ fn mix(a: [f64; 3], b: [f64; 3], s: f64) -> [f64; 3] {
     [0, 1, 2].map(|c| a[c] + (b[c] - a[c]) * s)
 }
 
+/// The square wave `sign(cos(π x / cell))` averaged over `[x - w/2, x + w/2]`: the difference
+/// of its antiderivative (a triangle wave of period `2 cell`) across the box, so a sample whose
+/// footprint straddles an edge gets the edge's coverage instead of one side's colour.
+/// `w = 0` is the point sample.
+fn filtered_square_wave(x: f64, cell: f64, w: f64) -> f64 {
+    let tri = |x: f64| {
+        let phase = (x + 0.5 * cell).rem_euclid(2.0 * cell);
+        if phase < cell {
+            phase
+        } else {
+            2.0 * cell - phase
+        }
+    };
+    if w <= 1e-9 * cell {
+        return if (std::f64::consts::PI * x / cell).cos() >= 0.0 {
+            1.0
+        } else {
+            -1.0
+        };
+    }
+    (tri(x + 0.5 * w) - tri(x - 0.5 * w)) / w
+}
+
 impl Texture {
-    fn eval(&self, p: DVec3) -> [f64; 3] {
+    /// Colour at `p`: with `footprint_m`, the hard checker averaged over a cube of that edge
+    /// around `p` (separable, so exact for the axis-aligned cells); without, the soft checker.
+    fn eval(&self, p: DVec3, footprint_m: Option<f64>) -> [f64; 3] {
         match *self {
             Texture::Checker { a, b, cell } => {
-                let q = p * (std::f64::consts::PI / cell);
-                let s = 0.5 + 0.5 * (CHECKER_SHARPNESS * q.x.cos() * q.y.cos() * q.z.cos()).tanh();
+                let s = match footprint_m {
+                    Some(w) => {
+                        0.5 + 0.5
+                            * filtered_square_wave(p.x, cell, w)
+                            * filtered_square_wave(p.y, cell, w)
+                            * filtered_square_wave(p.z, cell, w)
+                    }
+                    None => {
+                        let q = p * (std::f64::consts::PI / cell);
+                        0.5 + 0.5 * (CHECKER_SHARPNESS * q.x.cos() * q.y.cos() * q.z.cos()).tanh()
+                    }
+                };
                 let tint = 0.85 + 0.15 * (2.1 * p.x + 1.3).sin() * (1.7 * p.y - 0.4).cos();
                 mix(a, b, s).map(|v| (v * tint).clamp(0.0, 1.0))
             }
@@ -309,6 +349,7 @@ impl ProceduralScene {
             objects: vec![ground, tall_box, sphere, low_box, removable],
             light_dir: DVec3::new(0.4, -0.3, 1.0).normalize(),
             removable_box,
+            area_sampled: false,
             moving_texture: Texture::Checker {
                 a: [0.95, 0.15, 0.85],
                 b: [0.15, 0.85, 0.25],
@@ -366,6 +407,19 @@ impl ProceduralScene {
         with_removable: bool,
         moving: Option<f64>,
     ) -> Option<Hit> {
+        self.cast_filtered(o, d, with_removable, moving, 0.0)
+    }
+
+    /// As [`Self::cast_at`], with textures averaged over a footprint of `footprint_per_m`
+    /// metres per metre of ray length (the sample's angular size).
+    fn cast_filtered(
+        &self,
+        o: DVec3,
+        d: DVec3,
+        with_removable: bool,
+        moving: Option<f64>,
+        footprint_per_m: f64,
+    ) -> Option<Hit> {
         let cube = moving.map(|s| {
             let b = self.moving_box(s);
             Object {
@@ -398,7 +452,10 @@ impl ProceduralScene {
         let shade = AMBIENT + (1.0 - AMBIENT) * n.dot(self.light_dir).max(0.0);
         Some(Hit {
             t,
-            rgb: obj.texture.eval(p).map(|v| (v * shade).clamp(0.0, 1.0)),
+            rgb: obj
+                .texture
+                .eval(p, self.area_sampled.then_some(t * footprint_per_m))
+                .map(|v| (v * shade).clamp(0.0, 1.0)),
             removable: obj.removable,
             moving,
         })
@@ -427,6 +484,12 @@ impl ProceduralScene {
     ) -> SceneRender {
         let (w, h) = (cam.width, cam.height);
         let ss = ss.max(1);
+        // Angular size of a sub-sample at the image centre (footprint per metre of range).
+        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+        let footprint_per_m = match (cam.ray(cx, cy), cam.ray(cx + 1.0, cy)) {
+            (Some(a), Some(b)) => a.dir.angle_between(b.dir) / ss as f64,
+            _ => 0.0,
+        };
         let rows: Vec<Vec<[f32; 7]>> = (0..h)
             .into_par_iter()
             .map(|y| {
@@ -440,9 +503,13 @@ impl ProceduralScene {
                                 let Some(r) = cam.ray(x as f64 + ox, y as f64 + oy) else {
                                     continue;
                                 };
-                                if let Some(hit) =
-                                    self.cast_at(r.origin, r.dir, with_removable, moving)
-                                {
+                                if let Some(hit) = self.cast_filtered(
+                                    r.origin,
+                                    r.dir,
+                                    with_removable,
+                                    moving,
+                                    footprint_per_m,
+                                ) {
                                     for c in 0..3 {
                                         acc[c] += hit.rgb[c];
                                     }
@@ -624,6 +691,36 @@ impl ProceduralScene {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Midpoint sums of 20 000 point samples over the box: error ≤ 2 / 20 000 from the one or
+    /// two edges inside it.
+    const BOX_AVERAGE_TOL: f64 = 2e-4;
+
+    #[test]
+    fn filtered_square_wave_is_the_box_average_of_the_point_samples() {
+        let mut rng = parallax_core::Rng::new(7);
+        for _ in 0..50 {
+            let (x, cell) = (rng.range(-3.0, 3.0), rng.range(0.05, 0.5));
+            let w = rng.range(0.0, 1.5) * cell;
+            let n = 20_000;
+            let numeric: f64 = (0..n)
+                .map(|i| {
+                    let xi = x - 0.5 * w + (i as f64 + 0.5) / n as f64 * w;
+                    filtered_square_wave(xi, cell, 0.0)
+                })
+                .sum::<f64>()
+                / n as f64;
+            let got = filtered_square_wave(x, cell, w);
+            assert!(
+                (got - numeric).abs() <= BOX_AVERAGE_TOL,
+                "x {x} cell {cell} w {w}: filtered {got} vs box average {numeric} tol {BOX_AVERAGE_TOL}"
+            );
+        }
+        // A whole period averages to zero; a vanishing box is the point sample.
+        assert!(filtered_square_wave(0.3, 0.2, 0.4).abs() < 1e-12);
+        assert_eq!(filtered_square_wave(0.05, 0.2, 0.0), 1.0);
+        assert_eq!(filtered_square_wave(0.15, 0.2, 0.0), -1.0);
+    }
     use crate::dataset::{load_dataset, write_nerfstudio};
 
     #[test]
