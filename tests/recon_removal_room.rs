@@ -54,8 +54,10 @@ fn orbit_sees_behind_the_crate_and_the_front_arc_does_not() {
     let _ = std::fs::remove_dir_all(&d2);
 }
 
-/// Two 900-step trainings at 64 px (~1.5 min in release on 2 cores, far longer in debug):
-/// `cargo test --release --test recon_removal_room -- --ignored`.
+/// Three 900-step trainings at 64 px ((b), (c), and (c) with the multi-view check toggled;
+/// ~2.5 min in release on 2 contended cores, far longer in debug):
+/// `cargo test --release --test recon_removal_room -- --ignored`. Measured (a) 30.83,
+/// (b) 33.16, (c) 34.04 dB, bit-identical with RAYON_NUM_THREADS=1 and 2.
 #[test]
 #[ignore]
 fn view_selection_beats_all_views_and_inpainting_on_the_room() {
