@@ -902,8 +902,8 @@ mod tests {
                 seed,
                 ..Default::default()
             };
-            let run = run_dynamic(&ds, &train, &DynamicOptions::default(), &inp, true, &|_| {})
-                .unwrap();
+            let run =
+                run_dynamic(&ds, &train, &DynamicOptions::default(), &inp, true, &|_| {}).unwrap();
             let c = score_field(&train_naive(&clean_test, &train), &ds, &run.eval_masks)
                 .unwrap()
                 .psnr_masked_db
