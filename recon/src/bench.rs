@@ -20,8 +20,8 @@ use crate::field::ShDegree;
 use crate::inpaint::PatchMatchInpainter;
 use crate::metrics::{mean, psnr, ssim};
 use crate::removal::{
-    inpaint_only, prepare, render_test, score, seen_from_other_views, train_removal, RemovalConfig,
-    RemovalMetrics, RemovalMode, SelectionLog,
+    inpaint_only, prepare, render_test, score, seen_from_other_views, shadowed_in_other_views,
+    train_removal, RemovalConfig, RemovalMetrics, RemovalMode, SelectionLog,
 };
 use crate::scene::{ProceduralScene, SceneOptions};
 use crate::train::{TrainConfig, TrainView, Trainer};
@@ -81,12 +81,26 @@ pub struct RemovalReport {
     pub inpaint_only_db: Option<f64>,
     pub all_views_db: Option<f64>,
     pub view_selection_db: Option<f64>,
+    /// (c) with the per-pixel multi-view check toggled (on when (c) runs without it).
+    pub check_ablation: CheckAblation,
+    /// Loss weights and multi-view options of (b) and (c).
+    pub lambda_depth: f32,
+    pub lambda_dist: f32,
+    pub multiview_check: bool,
+    pub multiview_unseen_always: bool,
     pub inpaint_only: RemovalMetrics,
     pub all_views: RemovalMetrics,
     pub view_selection: RemovalMetrics,
     /// Masked PSNR of (a), (b), (c) over the pixels seen from other views / seen by none.
     pub seen_db: [Option<f64>; 3],
     pub unseen_db: [Option<f64>; 3],
+    /// Share of the masked pixels whose surface the training views see only inside the
+    /// removed object's cast shadow ([`shadowed_in_other_views`]): what the captures show there
+    /// is not the object-free truth, for any method.
+    pub shadowed_share: Option<f64>,
+    /// Masked PSNR of (a), (b), (c) over the seen pixels outside / inside that shadow.
+    pub seen_unshadowed_db: [Option<f64>; 3],
+    pub shadowed_db: [Option<f64>; 3],
     pub selection: SelectionLog,
     pub steps: usize,
     pub train_secs_all_views: f64,
@@ -94,6 +108,20 @@ pub struct RemovalReport {
     pub train_cpu_secs_all_views: Option<f64>,
     pub train_cpu_secs_view_selection: Option<f64>,
     pub inpainter: String,
+}
+
+/// Method (c) with [`RemovalConfig::multiview_check`] toggled.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CheckAblation {
+    pub multiview_check: bool,
+    pub view_selection_db: Option<f64>,
+    /// Masked PSNR over the pixels seen from other views, seen by none, seen outside and
+    /// inside the object's shadow.
+    pub seen_db: Option<f64>,
+    pub unseen_db: Option<f64>,
+    pub seen_unshadowed_db: Option<f64>,
+    pub shadowed_db: Option<f64>,
+    pub metrics: RemovalMetrics,
 }
 
 /// Everything the bench measured. The top-level figures are those of the headline run
@@ -335,9 +363,10 @@ pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<Remova
     log(&format!("removal ({}): masks + inpainting", scene.name));
     let prep = prepare(ds, Some(&scene.removal_box), &inp, &cfg.mask)?;
     let seen = seen_from_other_views(ds, &prep.test_masks);
-    let split = |m: &[ImageF32], keep_seen: bool| -> Vec<ImageF32> {
+    let shadowed = shadowed_in_other_views(ds, &prep.test_masks);
+    let split_by = |m: &[ImageF32], by: &[ImageF32], keep_seen: bool| -> Vec<ImageF32> {
         m.iter()
-            .zip(&seen)
+            .zip(by)
             .map(|(m, s)| {
                 let mut o = m.clone();
                 for (x, &v) in o.data.iter_mut().zip(&s.data) {
@@ -350,30 +379,44 @@ pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<Remova
             .collect()
     };
     let (seen_masks, unseen_masks) = (
-        split(&prep.test_masks, true),
-        split(&prep.test_masks, false),
+        split_by(&prep.test_masks, &seen, true),
+        split_by(&prep.test_masks, &seen, false),
+    );
+    let (shadow_masks, lit_masks) = (
+        split_by(&seen_masks, &shadowed, true),
+        split_by(&seen_masks, &shadowed, false),
     );
     let masked_px: f64 = prep.test_masks.iter().map(count).sum();
     let seen_px: f64 = seen_masks.iter().map(count).sum();
-    let sub_scores =
-        |preds: &[(ImageF32, Option<ImageF32>)]| -> Result<(Option<f64>, Option<f64>)> {
-            Ok((
-                score(&ds.test, preds, &seen_masks)?.psnr_masked_db,
-                score(&ds.test, preds, &unseen_masks)?.psnr_masked_db,
-            ))
-        };
+    let shadow_px: f64 = shadow_masks.iter().map(count).sum();
+    let sub_scores = |preds: &[(ImageF32, Option<ImageF32>)]| -> Result<[Option<f64>; 4]> {
+        Ok([
+            score(&ds.test, preds, &seen_masks)?.psnr_masked_db,
+            score(&ds.test, preds, &unseen_masks)?.psnr_masked_db,
+            score(&ds.test, preds, &lit_masks)?.psnr_masked_db,
+            score(&ds.test, preds, &shadow_masks)?.psnr_masked_db,
+        ])
+    };
     let a = inpaint_only(ds, &prep.test_masks, &inp)?;
     let m_a = score(&ds.test, &a, &prep.test_masks)?;
     let sub_a = sub_scores(&a)?;
     type Run = (
         RemovalMetrics,
-        (Option<f64>, Option<f64>),
+        [Option<f64>; 4],
         SelectionLog,
         f64,
         Option<f64>,
     );
-    let run = |mode: RemovalMode| -> Result<Run> {
-        log(&format!("removal ({}): training {mode:?}", scene.name));
+    let run = |mode: RemovalMode, cfg: &RemovalConfig| -> Result<Run> {
+        log(&format!(
+            "removal ({}): training {mode:?}{}",
+            scene.name,
+            if cfg.multiview_check {
+                " (multi-view check)"
+            } else {
+                ""
+            }
+        ));
         let t0 = Instant::now();
         let c0 = process_cpu_secs();
         let (tr, sel) = train_removal(ds, &prep, cfg, mode);
@@ -392,15 +435,30 @@ pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<Remova
             cpu,
         ))
     };
-    let (m_b, sub_b, _, secs_b, cpu_b) = run(RemovalMode::AllViews)?;
-    let (m_c, sub_c, sel, secs_c, cpu_c) = run(RemovalMode::ViewSelection)?;
+    let (m_b, sub_b, _, secs_b, cpu_b) = run(RemovalMode::AllViews, cfg)?;
+    let (m_c, sub_c, sel, secs_c, cpu_c) = run(RemovalMode::ViewSelection, cfg)?;
+    let toggled = RemovalConfig {
+        multiview_check: !cfg.multiview_check,
+        ..cfg.clone()
+    };
+    let (m_t, sub_t, ..) = run(RemovalMode::ViewSelection, &toggled)?;
+    let check_ablation = CheckAblation {
+        multiview_check: toggled.multiview_check,
+        view_selection_db: m_t.psnr_masked_db,
+        seen_db: sub_t[0],
+        unseen_db: sub_t[1],
+        seen_unshadowed_db: sub_t[2],
+        shadowed_db: sub_t[3],
+        metrics: m_t,
+    };
     log(&format!(
-        "  removal ({}): (a) {:?} (b) {:?} (c) {:?} dB masked; seen share {:.2}",
+        "  removal ({}): (a) {:?} (b) {:?} (c) {:?} dB masked; seen share {:.2}, in shadow {:.2}",
         scene.name,
         m_a.psnr_masked_db,
         m_b.psnr_masked_db,
         m_c.psnr_masked_db,
-        seen_px / masked_px.max(1.0)
+        seen_px / masked_px.max(1.0),
+        shadow_px / masked_px.max(1.0)
     ));
     let cam = ds.test.first().or(ds.train.first()).map(|v| &v.camera);
     Ok(RemovalReport {
@@ -414,11 +472,19 @@ pub fn run_removal_on(scene: &RemovalScene, log: &dyn Fn(&str)) -> Result<Remova
         inpaint_only_db: m_a.psnr_masked_db,
         all_views_db: m_b.psnr_masked_db,
         view_selection_db: m_c.psnr_masked_db,
+        check_ablation,
+        lambda_depth: cfg.train.lambda_depth,
+        lambda_dist: cfg.train.lambda_dist,
+        multiview_check: cfg.multiview_check,
+        multiview_unseen_always: cfg.multiview_unseen_always,
         inpaint_only: m_a,
         all_views: m_b,
         view_selection: m_c,
-        seen_db: [sub_a.0, sub_b.0, sub_c.0],
-        unseen_db: [sub_a.1, sub_b.1, sub_c.1],
+        seen_db: [sub_a[0], sub_b[0], sub_c[0]],
+        unseen_db: [sub_a[1], sub_b[1], sub_c[1]],
+        shadowed_share: (masked_px > 0.0).then(|| shadow_px / masked_px),
+        seen_unshadowed_db: [sub_a[2], sub_b[2], sub_c[2]],
+        shadowed_db: [sub_a[3], sub_b[3], sub_c[3]],
         selection: sel,
         steps: cfg.train.steps,
         train_secs_all_views: secs_b,
@@ -492,26 +558,31 @@ pub fn run_dynamic_bench(quick: bool, log: &dyn Fn(&str)) -> Result<DynamicBench
 /// Runs the whole benchmark; `log` receives progress lines.
 pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport> {
     let scene = ProceduralScene::new(0);
+    // The same scene with hard-edged, area-sampled checkers (see `ProceduralScene::area_sampled`).
+    let mut area_scene = ProceduralScene::new(0);
+    area_scene.area_sampled = true;
     let ev = opts.eval_every.max(1);
     let mut runs = Vec::new();
     let want = |part: &str| opts.only.is_empty() || opts.only.iter().any(|p| p == part);
-    let configs: Vec<(&str, u32, TrainConfig)> = if !want("grid") {
+    let configs: Vec<(&str, u32, bool, TrainConfig)> = if !want("grid") {
         Vec::new()
     } else if opts.quick {
-        vec![("32px_g32", 32, grid_cfg(32, 200, 0.5))]
+        vec![("32px_g32", 32, false, grid_cfg(32, 200, 0.5))]
     } else {
         vec![
-            ("64px_g48", 64, grid_cfg(48, 600, 0.5)),
-            ("64px_g32", 64, grid_cfg(32, 600, 0.5)),
-            ("64px_g48_step1", 64, grid_cfg(48, 600, 1.0)),
-            ("64px_g64", 64, grid_cfg(64, 600, 0.5)),
-            ("128px_g64", 128, grid_cfg(64, 800, 0.5)),
-            ("128px_g96", 128, grid_cfg(96, 800, 0.5)),
+            ("64px_g48", 64, false, grid_cfg(48, 600, 0.5)),
+            ("64px_g32", 64, false, grid_cfg(32, 600, 0.5)),
+            ("64px_g48_step1", 64, false, grid_cfg(48, 600, 1.0)),
+            ("64px_g64", 64, false, grid_cfg(64, 600, 0.5)),
+            ("128px_g64", 128, false, grid_cfg(64, 800, 0.5)),
+            ("128px_g96", 128, false, grid_cfg(96, 800, 0.5)),
+            ("64px_g48_area_sampled", 64, true, grid_cfg(48, 600, 0.5)),
+            ("128px_g64_area_sampled", 128, true, grid_cfg(64, 800, 0.5)),
         ]
     };
-    let mut cache: Option<(u32, Dataset)> = None;
-    for (name, size, cfg) in configs {
-        if cache.as_ref().map(|c| c.0) != Some(size) {
+    let mut cache: Option<(u32, bool, Dataset)> = None;
+    for (name, size, area, cfg) in configs {
+        if cache.as_ref().map(|c| (c.0, c.1)) != Some((size, area)) {
             let so = SceneOptions {
                 width: size,
                 height: size,
@@ -519,11 +590,17 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
                 test_views: 10,
                 ..Default::default()
             };
-            cache = Some((size, scene.dataset(&so)?));
+            let sc = if area { &area_scene } else { &scene };
+            cache = Some((size, area, sc.dataset(&so)?));
         }
-        let Some((_, ds)) = &cache else { continue };
+        let Some((_, _, ds)) = &cache else { continue };
         log(&format!("run {name}"));
-        let r = run_one(name, "procedural", ds, cfg, ev);
+        let dataset = if area {
+            "procedural, area-sampled textures"
+        } else {
+            "procedural"
+        };
+        let r = run_one(name, dataset, ds, cfg, ev);
         log(&format!(
             "  {name}: {:.2} dB, SSIM {:.4}, {:.1} s, {} steps",
             r.heldout_psnr_db, r.heldout_ssim, r.train_secs, r.steps
