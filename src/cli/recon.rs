@@ -129,6 +129,11 @@ pub struct ReconArgs {
     /// Train on all inpainted views (ablation) instead of confidence-based view selection.
     #[arg(long)]
     pub no_view_selection: bool,
+    /// Beyond the paper: check each inpainted pixel against the other views' depth; pixels no
+    /// other view sees keep their inpainting in every selection round (helps where the
+    /// background is never seen, costs where inpaintings are poor; off by default).
+    #[arg(long)]
+    pub multiview_check: bool,
     /// Remove moving objects: masks from temporal/multi-view inconsistency, quality-scored
     /// frame selection, then training with the masks excluded or inpainted.
     #[arg(long)]
@@ -551,6 +556,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             ..train
         },
         rounds: args.rounds,
+        multiview_check: args.multiview_check,
         round_start: if args.restart_rounds {
             RoundStart::Restart
         } else {
