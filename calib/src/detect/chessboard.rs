@@ -29,7 +29,7 @@ use super::{
     check_size, target_name, DetectError, Detector, GrayImage, Observation, PointObservation,
 };
 use crate::target::Target;
-use std::collections::{BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet};
 
 /// How to resolve the rotation ambiguity of a fully visible board (see the module docs).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -147,7 +147,7 @@ impl Detector for ChessboardDetector {
         let mut used = vec![false; cands.len()];
         let mut order: Vec<usize> = (0..cands.len()).collect();
         order.sort_by(|&a, &b| cands[b].response.total_cmp(&cands[a].response));
-        let mut best: Option<HashMap<Cell, usize>> = None;
+        let mut best: Option<BTreeMap<Cell, usize>> = None;
         for &seed in order.iter().take(MAX_SEEDS.min(order.len())) {
             if used[seed] {
                 continue;
@@ -324,7 +324,7 @@ fn grow(
     rows: i32,
     cols: i32,
     s: &GrayImage,
-) -> Option<HashMap<Cell, usize>> {
+) -> Option<BTreeMap<Cell, usize>> {
     let c = &cands[seed];
     // Seed neighbours are at most a few squares' worth away; bound the search cost.
     let max_dist = 120.0f64;
@@ -341,7 +341,7 @@ fn grow(
             return None;
         }
     }
-    let mut grid: HashMap<Cell, usize> = HashMap::new();
+    let mut grid: BTreeMap<Cell, usize> = BTreeMap::new();
     grid.insert((0, 0), seed);
     let (a, b) = (sub(cands[arms[0].0].q, c.q), sub(cands[arms[2].0].q, c.q));
     let flip = if cross(a, b) > 0.0 { 1 } else { -1 };
@@ -408,14 +408,29 @@ fn grow(
 /// the next corner along the line can fall inside that radius, and later cells predicted
 /// from it inherit the error. Once grown, every corner has its full neighbourhood to be
 /// checked against.
-fn prune_inconsistent(grid: &mut HashMap<Cell, usize>, cands: &[Candidate]) {
+///
+/// A corner's disagreement is the median of its single predictions' errors, not the error
+/// of their mean: two wrong corners side by side (a line that skipped the same missing
+/// corner in two adjacent rows) predict each other, and their mean pulls a wrong corner's
+/// prediction towards it by half a square, enough to pass; the predictions from the right
+/// corners still miss it by a square, and they are the majority. Cells are visited in
+/// order and ties go to the first.
+fn prune_inconsistent(grid: &mut BTreeMap<Cell, usize>, cands: &[Candidate]) {
     loop {
         let mut worst: Option<(Cell, f64)> = None;
         let cells: Vec<(Cell, usize)> = grid.iter().map(|(&c, &k)| (c, k)).collect();
         for (cell, k) in cells {
             grid.remove(&cell);
-            if let Some((pred, step)) = predict(grid, cands, cell) {
-                let err = norm(sub(cands[k].q, pred)) / step.max(MIN_SPACING_PX);
+            if let Some((preds, step)) = predictions(grid, cands, cell) {
+                let mut errs: Vec<f64> = preds.iter().map(|&p| norm(sub(cands[k].q, p))).collect();
+                errs.sort_unstable_by(f64::total_cmp);
+                let m = errs.len() / 2;
+                let median = if errs.len() % 2 == 1 {
+                    errs[m]
+                } else {
+                    0.5 * (errs[m - 1] + errs[m])
+                };
+                let err = median / step.max(MIN_SPACING_PX);
                 if err > PRUNE_ERR_FRAC && worst.is_none_or(|(_, e)| err > e) {
                     worst = Some((cell, err));
                 }
@@ -433,7 +448,7 @@ fn prune_inconsistent(grid: &mut HashMap<Cell, usize>, cands: &[Candidate]) {
 /// corner is a real corner, the lattice is complete, but the ids are wrong. The centre of a
 /// true cell is a square's centre (clearly dark or light, alternating as on a chessboard);
 /// the centre of a sheared cell lies on a square edge (mid grey).
-fn cells_are_squares(grid: &HashMap<Cell, usize>, cands: &[Candidate], s: &GrayImage) -> bool {
+fn cells_are_squares(grid: &BTreeMap<Cell, usize>, cands: &[Candidate], s: &GrayImage) -> bool {
     let mut vals: Vec<(f32, bool)> = Vec::new();
     for &(i, j) in grid.keys() {
         let quad = [(i, j), (i + 1, j), (i, j + 1), (i + 1, j + 1)].map(|c| grid.get(&c));
@@ -474,7 +489,7 @@ fn cells_are_squares(grid: &HashMap<Cell, usize>, cands: &[Candidate], s: &GrayI
 /// against a dark frame looks like one), which would block the board's real outer line by
 /// the size limit. So growth allows one extra line, then dangling cells (fewer than two grid
 /// neighbours) are pruned and, while the grid exceeds the board, its sparsest outer line goes.
-fn trim_to_board(grid: &mut HashMap<Cell, usize>, rows: i32, cols: i32) {
+fn trim_to_board(grid: &mut BTreeMap<Cell, usize>, rows: i32, cols: i32) {
     loop {
         let dangling: Vec<Cell> = grid
             .keys()
@@ -532,7 +547,7 @@ fn extents<'a>(cells: impl Iterator<Item = &'a Cell>) -> (i32, i32, i32, i32) {
 }
 
 /// Whether adding `cell` keeps the grid small enough to be (part of) the board.
-fn fits(grid: &HashMap<Cell, usize>, cell: Cell, rows: i32, cols: i32) -> bool {
+fn fits(grid: &BTreeMap<Cell, usize>, cell: Cell, rows: i32, cols: i32) -> bool {
     let (i0, i1, j0, j1) = extents(grid.keys().chain(std::iter::once(&cell)));
     let (ni, nj) = (i1 - i0 + 1, j1 - j0 + 1);
     (ni <= cols && nj <= rows) || (ni <= rows && nj <= cols)
@@ -542,10 +557,26 @@ fn fits(grid: &HashMap<Cell, usize>, cell: Cell, rows: i32, cols: i32) -> bool {
 /// (quadratic with three points, so lens distortion's curvature is followed) and
 /// parallelograms. Returns the mean prediction and the local square size.
 fn predict(
-    grid: &HashMap<Cell, usize>,
+    grid: &BTreeMap<Cell, usize>,
     cands: &[Candidate],
     cell: Cell,
 ) -> Option<([f64; 2], f64)> {
+    let (preds, step) = predictions(grid, cands, cell)?;
+    let n = preds.len() as f64;
+    let mean = [
+        preds.iter().map(|q| q[0]).sum::<f64>() / n,
+        preds.iter().map(|q| q[1]).sum::<f64>() / n,
+    ];
+    Some((mean, step))
+}
+
+/// Every single prediction of `cell` [`predict`] averages, and the local square size (the
+/// smallest step a prediction makes); `None` without any.
+fn predictions(
+    grid: &BTreeMap<Cell, usize>,
+    cands: &[Candidate],
+    cell: Cell,
+) -> Option<(Vec<[f64; 2]>, f64)> {
     let p = |c: Cell| grid.get(&c).map(|&k| cands[k].q);
     let mut preds: Vec<[f64; 2]> = Vec::new();
     let mut steps: Vec<f64> = Vec::new();
@@ -580,13 +611,8 @@ fn predict(
     if preds.is_empty() {
         return None;
     }
-    let n = preds.len() as f64;
-    let mean = [
-        preds.iter().map(|q| q[0]).sum::<f64>() / n,
-        preds.iter().map(|q| q[1]).sum::<f64>() / n,
-    ];
     let step = steps.iter().cloned().fold(f64::INFINITY, f64::min);
-    Some((mean, step))
+    Some((preds, step))
 }
 
 /// Sub-pixel refinement of every grid corner with a window sized to its squares. Corners
@@ -599,13 +625,13 @@ fn predict(
 /// the crop's clamping is the whole image's).
 fn refine(
     image: &GrayImage,
-    grid: &HashMap<Cell, usize>,
+    grid: &BTreeMap<Cell, usize>,
     cands: &[Candidate],
     method: CornerRefinement,
-) -> HashMap<Cell, [f64; 2]> {
+) -> BTreeMap<Cell, [f64; 2]> {
     let blur_reach = (GAUSS_RADIUS_SIGMAS * REFINE_SIGMA_PX).ceil() as isize;
-    let mut fits: HashMap<u32, SymmetryFit> = HashMap::new();
-    let mut out = HashMap::new();
+    let mut fits: BTreeMap<u32, SymmetryFit> = BTreeMap::new();
+    let mut out = BTreeMap::new();
     for (&cell, &k) in grid {
         let q = cands[k].q;
         let step = [(1, 0), (-1, 0), (0, 1), (0, -1)]
@@ -662,7 +688,7 @@ fn rotate(rot: u8, a: i32, b: i32, na: i32, nb: i32) -> (i32, i32) {
 impl ChessboardDetector {
     fn number(
         &self,
-        grid: &HashMap<Cell, [f64; 2]>,
+        grid: &BTreeMap<Cell, [f64; 2]>,
         s: &GrayImage,
         rows: i32,
         cols: i32,
@@ -670,7 +696,7 @@ impl ChessboardDetector {
     ) -> Observation {
         let (i0, i1, j0, j1) = extents(grid.keys());
         let (na, nb) = (i1 - i0 + 1, j1 - j0 + 1);
-        let local: HashMap<Cell, [f64; 2]> = grid
+        let local: BTreeMap<Cell, [f64; 2]> = grid
             .iter()
             .map(|(&(i, j), &q)| ((i - i0, j - j0), q))
             .collect();
@@ -746,19 +772,19 @@ impl ChessboardDetector {
         // must also match the print: the square whose top-left corner is board corner
         // (c, r) is black iff c + r is even, so a placement one square off (or, on a board
         // with rows + cols odd, 180° off) contradicts the colours.
-        let place = |rot: u8| {
+        // TopLeft numbers an odd board regardless of its colours (it may be the 180° turn of
+        // the print, whose parity is the opposite): only ask for clear colours.
+        let free_turn =
+            self.orientation == ChessboardOrientation::TopLeft && (rows + cols) % 2 == 1;
+        let place = |rot: u8| -> Placement {
             let (nc, nr) = dims(rot);
-            let board: HashMap<Cell, [f64; 2]> = local
+            let board: BTreeMap<Cell, [f64; 2]> = local
                 .iter()
                 .map(|(&(a, b), &q)| (rotate(rot, a, b, na, nb), q))
                 .collect();
             let (off_c, anchored_c) = anchor(&board, nc, cols, true, s, image);
             let (off_r, anchored_r) = anchor(&board, nr, rows, false, s, image);
             let parity = colour_parity(&board, s);
-            // TopLeft numbers an odd board regardless of its colours (it may be the 180°
-            // turn of the print, whose parity is the opposite): only ask for clear colours.
-            let free_turn =
-                self.orientation == ChessboardOrientation::TopLeft && (rows + cols) % 2 == 1;
             let colours_agree = parity
                 .is_some_and(|even_dark| free_turn || even_dark == ((off_c + off_r) % 2 == 0));
             (
@@ -769,18 +795,39 @@ impl ChessboardDetector {
             )
         };
         let mut placed = place(rot);
-        if !full && self.orientation == ChessboardOrientation::Colour && (rows + cols) % 2 == 1 {
-            // The colours decide a partial view's rotation too, once both axes are anchored:
-            // take the one placement the print agrees with, if there is exactly one.
-            // Which board axis runs along which grid axis stays TopLeft's choice (a partial
-            // view of a non-square board may fit either way); the colours pick the turn.
-            let agreeing: Vec<u8> = valid
+        if !full {
+            // Every rotation that fits is a candidate placement, both turns and (where the
+            // visible grid fits the board either way round) both axis assignments: a partial
+            // view whose far edges are cut by the image can pass the edge and colour tests
+            // under two of them. It is anchored only when every placement that passes gives
+            // each corner the same id, up to the board's symmetries; otherwise the evidence
+            // does not decide and the view is declined rather than guessed.
+            //
+            // Ids of the visible grid's cells, in the grid's own cell order.
+            let ids = |r: u8, p: &Placement| -> Vec<i32> {
+                local
+                    .keys()
+                    .map(|&(a, b)| {
+                        let (c, row) = rotate(r, a, b, na, nb);
+                        (row + p.2) * cols + c + p.1
+                    })
+                    .collect()
+            };
+            let mut passing: Vec<(u8, Placement)> = valid
                 .iter()
-                .copied()
-                .filter(|&r| r % 2 == rot % 2 && place(r).3)
+                .map(|&r| (r, place(r)))
+                .filter(|(_, p)| p.3)
                 .collect();
-            if let [r] = agreeing[..] {
-                placed = place(r);
+            let canon: Vec<Vec<i32>> = passing
+                .iter()
+                .map(|(r, p)| canonical_ids(ids(*r, p), rows, cols, free_turn))
+                .collect();
+            if canon.windows(2).all(|w| w[0] == w[1]) {
+                // TopLeft's rotation where it passes, so symmetric boards keep its numbering.
+                let k = passing.iter().position(|(r, _)| *r == rot).unwrap_or(0);
+                if k < passing.len() {
+                    placed = passing.swap_remove(k).1;
+                }
             } else {
                 placed.3 = false;
             }
@@ -798,10 +845,34 @@ impl ChessboardDetector {
     }
 }
 
+/// A placement of the visible grid on the board: corners by board cell, column and row
+/// offsets, whether anchored.
+type Placement = (BTreeMap<Cell, [f64; 2]>, i32, i32, bool);
+
+/// The least (lexicographically) of an id list's images under the board's symmetries that
+/// keep handedness: 180° where the print does not tell it apart (rows + cols even, or
+/// `free_turn`), ±90° on square boards. Two numberings are the same up to symmetry iff their
+/// canonical lists are equal.
+fn canonical_ids(ids: Vec<i32>, rows: i32, cols: i32, free_turn: bool) -> Vec<i32> {
+    let n = rows * cols;
+    let turn = |id: i32| n - 1 - id;
+    let quarter = |id: i32| (id % cols) * cols + (cols - 1 - id / cols);
+    let mut images: Vec<Vec<i32>> = Vec::new();
+    if (rows + cols) % 2 == 0 || free_turn {
+        images.push(ids.iter().map(|&i| turn(i)).collect());
+    }
+    if rows == cols {
+        let q: Vec<i32> = ids.iter().map(|&i| quarter(i)).collect();
+        images.push(q.iter().map(|&i| turn(i)).collect());
+        images.push(q);
+    }
+    images.into_iter().fold(ids, |best, v| best.min(v))
+}
+
 /// Whether the squares whose top-left corner (c, r) of the visible grid has c + r even are the
 /// dark ones: `None` when the cells' colours do not clearly say (too few cells, or the
 /// two classes too close for the print's contrast).
-fn colour_parity(board: &HashMap<Cell, [f64; 2]>, s: &GrayImage) -> Option<bool> {
+fn colour_parity(board: &BTreeMap<Cell, [f64; 2]>, s: &GrayImage) -> Option<bool> {
     let (mut sum, mut n) = ([0.0f32; 2], [0usize; 2]);
     let mut vals = Vec::new();
     for &(c, r) in board.keys() {
@@ -837,7 +908,7 @@ fn colour_parity(board: &HashMap<Cell, [f64; 2]>, s: &GrayImage) -> Option<bool>
 /// Offset of the visible grid along one board axis (`along_cols`: the column index) and
 /// whether it is certain.
 fn anchor(
-    board: &HashMap<Cell, [f64; 2]>,
+    board: &BTreeMap<Cell, [f64; 2]>,
     n_visible: i32,
     n_board: i32,
     along_cols: bool,
@@ -862,7 +933,7 @@ fn anchor(
 /// Whether the grid's first (`low`) or last line along an axis is the board's outer corner
 /// line: beyond it, one row of squares (alternating colours), then white margin (uniform).
 fn is_board_edge(
-    board: &HashMap<Cell, [f64; 2]>,
+    board: &BTreeMap<Cell, [f64; 2]>,
     along_cols: bool,
     low: bool,
     s: &GrayImage,
