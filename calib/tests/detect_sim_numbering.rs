@@ -4,17 +4,25 @@
 //! where the printed colours cannot decide it), never a shifted or rotated guess.
 //!
 //! Default: a 2x1 array at 1024x768, 12 poses, on the square 10x10 board and the asymmetric
-//! 11x8 one. The full-resolution 4x2 session (where mis-numbered anchored views were seen):
+//! 11x8 one; rigs/sim-planar-4x2.toml at 512 px (the held-out session of
+//! tests/rectify_calibrated.rs, where partial views fit the board either way round and were
+//! anchored transposed, in an order that depended on hashing), each view detected twice and
+//! required to come out identical; and the one full-resolution view that a column skipped at
+//! the far end of a grazing board mis-numbered (camera 4, pose 7). The whole full-resolution
+//! 4x2 session:
 //! `cargo test --release -p parallax-calib --test detect_sim_numbering -- --ignored --nocapture`.
 
 use parallax_calib::detect::{detector_for, GrayImage, Observation};
 use parallax_calib::Target;
 use parallax_sim::session::{SimSession, SimSessionOptions};
+use parallax_core::rig::Rig;
 use rayon::prelude::*;
+use std::collections::{BTreeMap, BTreeSet};
 
-/// A right id lies within this of its true corner (refinement errs by < 0.1 px); a wrong one
-/// is at least a square (≥ 10 px here) away.
-const ID_MATCH_PX: f64 = 1.0;
+/// A right id's true corner is the one nearest the detected point and lies within this of it:
+/// refinement errs by < 0.1 px at full resolution and by up to ~1.5 px on the 512 px array's
+/// most grazing boards (squares of 4–6 px there); a wrong id is a whole square away.
+const ID_MATCH_PX: f64 = 2.0;
 
 /// Counts of one session's views.
 #[derive(Debug, Default)]
@@ -28,6 +36,8 @@ struct Tally {
     misnumbered: Vec<(usize, usize, usize)>,
     /// Anchored corners matched to their true position.
     anchored_corners: usize,
+    /// Views whose second detection differed from the first (camera, pose).
+    unrepeatable: Vec<(usize, usize)>,
 }
 
 /// Board symmetries that keep handedness, as id maps: identity, 180° and (square boards)
@@ -54,29 +64,42 @@ fn symmetries(target: &Target) -> Vec<Box<dyn Fn(usize) -> usize>> {
     out
 }
 
+/// Id of the true corner nearest to `q`, with its distance.
+fn nearest_truth(truth: &[Option<[f64; 2]>], q: [f64; 2]) -> Option<(usize, f64)> {
+    truth
+        .iter()
+        .enumerate()
+        .filter_map(|(i, t)| t.map(|t| (i, (t[0] - q[0]).hypot(t[1] - q[1]))))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+}
+
 fn numbered_right(o: &Observation, truth: &[Option<[f64; 2]>], target: &Target) -> bool {
     symmetries(target).iter().any(|s| {
         o.points.iter().all(|p| {
-            truth
-                .get(s(p.id))
-                .copied()
-                .flatten()
-                .is_some_and(|t| (t[0] - p.q[0]).hypot(t[1] - p.q[1]) <= ID_MATCH_PX)
+            nearest_truth(truth, p.q).is_some_and(|(id, d)| id == s(p.id) && d <= ID_MATCH_PX)
         })
     })
 }
 
 fn run(target: Target, ncols: u32, nrows: u32, width: u32, height: u32, poses: usize) -> Tally {
     let mut opts = SimSessionOptions::planar_grid(ncols, nrows, 0.12, width, height, 0);
-    opts.target = target.clone();
+    opts.target = target;
     opts.dance.n_poses = poses;
-    let session = SimSession::new(opts).expect("session");
+    tally(&SimSession::new(opts).expect("session"), None)
+}
+
+/// Detects every view with ≥ 12 visible corners (or only `only`: (camera, pose)) and sorts the
+/// outcomes; each view is detected twice and must give the same observation both times.
+fn tally(session: &SimSession, only: Option<(usize, usize)>) -> Tally {
+    let target = session.options.target.clone();
     let ncams = session.options.cameras.len();
     let detector = detector_for(&target);
     let jobs: Vec<(usize, usize)> = (0..ncams)
         .flat_map(|ci| (0..session.poses.len()).map(move |k| (ci, k)))
+        .filter(|&job| only.is_none_or(|o| o == job))
         .collect();
-    let rays: Vec<_> = (0..ncams).map(|ci| session.ray_map(ci)).collect();
+    let cams: BTreeSet<usize> = jobs.iter().map(|j| j.0).collect();
+    let rays: BTreeMap<usize, _> = cams.iter().map(|&ci| (ci, session.ray_map(ci))).collect();
     let results: Vec<_> = jobs
         .par_iter()
         .filter_map(|&(ci, k)| {
@@ -84,14 +107,18 @@ fn run(target: Target, ncols: u32, nrows: u32, width: u32, height: u32, poses: u
             if truth.iter().flatten().count() < 12 {
                 return None;
             }
-            let img = GrayImage::from_u8(&session.render(ci, k, &rays[ci]));
+            let img = GrayImage::from_u8(&session.render(ci, k, &rays[&ci]));
             let det = detector.detect(&img, &target).expect("detect");
-            Some((ci, k, det, truth))
+            let again = detector.detect(&img, &target).expect("detect");
+            Some((ci, k, det, again, truth))
         })
         .collect();
     let mut t = Tally::default();
-    for (ci, k, det, truth) in results {
+    for (ci, k, det, again, truth) in results {
         t.views += 1;
+        if det != again {
+            t.unrepeatable.push((ci, k));
+        }
         match det {
             None => t.not_found += 1,
             Some(o) if !o.anchored => t.unanchored += 1,
@@ -110,6 +137,11 @@ fn run(target: Target, ncols: u32, nrows: u32, width: u32, height: u32, poses: u
 
 fn check(name: &str, t: &Tally) {
     eprintln!("{name}: {t:?}");
+    assert!(
+        t.unrepeatable.is_empty(),
+        "{name}: detecting the same image twice gave different observations (camera, pose): {:?}",
+        t.unrepeatable
+    );
     assert!(
         t.misnumbered.is_empty(),
         "{name}: {} anchored views mis-numbered (camera, pose, corners): {:?}; tally {t:?}",
@@ -141,6 +173,55 @@ fn sim_session_anchored_views_are_numbered_right() {
         let t = run(board(rows, cols), 2, 1, 1024, 768, 12);
         check(&format!("{cols}x{rows} 2x1 1024x768"), &t);
     }
+}
+
+/// rigs/sim-planar-4x2.toml at this width: the resolution of tests/rectify_calibrated.rs.
+const ARRAY_WIDTH_PX: u32 = 512;
+
+/// The rig file's session at `width` (intrinsics scaled as the root e2e tests do).
+fn rig_session(width: u32, poses: usize, seed: u64) -> SimSession {
+    let rig = Rig::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../rigs/sim-planar-4x2.toml"
+    )))
+    .expect("rig file");
+    let mut o = SimSessionOptions::from_rig(&rig).expect("rig");
+    o.target = board(8, 11);
+    for c in &mut o.cameras {
+        let s = width as f64 / c.width as f64;
+        for (i, p) in c.lens.params.iter_mut().enumerate().take(4) {
+            // fx, fy scale; cx, cy scale about the pixel corner (centres at integers).
+            *p = if i < 2 { *p * s } else { (*p + 0.5) * s - 0.5 };
+        }
+        c.focal_estimate_px *= s;
+        c.height = (c.height as f64 * s).round() as u32;
+        c.width = width;
+    }
+    o.dance.n_poses = poses;
+    o.seed = seed;
+    SimSession::new(o).expect("session")
+}
+
+#[test]
+fn planar_array_512px_partial_views_are_not_anchored_transposed() {
+    // The held-out session of tests/rectify_calibrated.rs: camera 3's poses 0 and 1 see all 8
+    // board rows and 8 of its 11 columns, a grid that fits the board either way round; the far
+    // edges are cut by the image, and both assignments passed the edge and colour tests.
+    let t = tally(&rig_session(ARRAY_WIDTH_PX, 6, 777), None);
+    check("11x8 sim-planar-4x2 512px seed 777", &t);
+}
+
+#[test]
+fn full_resolution_grazing_board_skipping_a_column_is_not_anchored_misnumbered() {
+    // At the far end of this grazing board, rows 2 and 3 missed their column-9 corner and grew
+    // onto column 10's; the two wrong corners predicted each other well enough for the mean
+    // prediction to keep them.
+    let mut opts = SimSessionOptions::planar_grid(4, 2, 0.12, 2048, 1536, 0);
+    opts.target = board(8, 11);
+    opts.dance.n_poses = 40;
+    let t = tally(&SimSession::new(opts).expect("session"), Some((4, 7)));
+    check("11x8 4x2 2048x1536 camera 4 pose 7", &t);
+    assert_eq!(t.anchored, 1, "the view must stay anchored: {t:?}");
 }
 
 #[test]
