@@ -73,25 +73,38 @@ fn calibrated_planar_array_rectification_by_depth() {
     );
 
     let s = |p: &std::path::Path| p.display().to_string();
-    let cli = parallax::cli::Cli::try_parse_from([
-        "parallax".to_string(),
-        "rectify".into(),
-        "--calibration".into(),
-        s(&out_dir),
-        "--images".into(),
-        s(&held_dir),
-        "--out".into(),
-        s(&rdir),
-        "--target".into(),
-        s(&repo("calib/targets/checkerboard-11x8-40mm.toml")),
-        "--truth".into(),
-        s(&sim_dir.join("truth.json")),
-    ])
-    .unwrap();
-    parallax::cli::run(cli).unwrap();
-    let r: Value =
+    let rectify = |rdir: &std::path::Path| -> Value {
+        let cli = parallax::cli::Cli::try_parse_from([
+            "parallax".to_string(),
+            "rectify".into(),
+            "--calibration".into(),
+            s(&out_dir),
+            "--images".into(),
+            s(&held_dir),
+            "--out".into(),
+            s(rdir),
+            "--target".into(),
+            s(&repo("calib/targets/checkerboard-11x8-40mm.toml")),
+            "--truth".into(),
+            s(&sim_dir.join("truth.json")),
+        ])
+        .unwrap();
+        parallax::cli::run(cli).unwrap();
         serde_json::from_str(&std::fs::read_to_string(rdir.join("rectification.json")).unwrap())
-            .unwrap();
+            .unwrap()
+    };
+    let r = rectify(&rdir);
+    // The same inputs must leave out the same framesets: the detector once chose between two
+    // placements of a partial board in hash order, so the list changed from run to run.
+    let again = rectify(&dir.join("rect-again"));
+    assert_eq!(
+        r["corner_numbering_mismatches"], again["corner_numbering_mismatches"],
+        "two runs of rectify on the same images left out different framesets"
+    );
+    assert_eq!(
+        r["observed_by_depth"], again["observed_by_depth"],
+        "two runs of rectify on the same images measured different corners"
+    );
     let (gm, gp) = (
         r["goal_px"]["median"].as_f64().unwrap(),
         r["goal_px"]["p99"].as_f64().unwrap(),
