@@ -7,7 +7,7 @@ writes JSON on stdout: {"opencv_version": v, "results": [{"image": path,
 "sb": {...}}]}. Classic = findChessboardCorners(ADAPTIVE_THRESH|NORMALIZE_IMAGE) +
 cornerSubPix with a window sized to the squares (half-size ~ square/4, 2..5 px; a fixed
 11x11 half-window pulls corners into neighbouring squares, see REFERENCE.md); SB =
-findChessboardCornersSB(EXHAUSTIVE|ACCURACY). Coordinates: OpenCV's, pixel centres at
+findChessboardCornersSB(EXHAUSTIVE|ACCURACY); both on one thread (cv2.setNumThreads(1)). Coordinates: OpenCV's, pixel centres at
 integers, as Parallax's.
 """
 import json
@@ -41,6 +41,9 @@ def sb(img, size):
 
 
 def main():
+    # One thread, as every detector in the bench: OpenCV's parallel_for would otherwise
+    # spread findChessboardCornersSB over all cores.
+    cv2.setNumThreads(1)
     job = json.load(sys.stdin)
     size = (int(job["cols"]), int(job["rows"]))
     out = []

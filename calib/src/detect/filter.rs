@@ -84,8 +84,10 @@ impl GrayImage {
         let (w, h) = (self.width as usize, self.height as usize);
         let xc = x.clamp(0.0, (w - 1) as f64);
         let yc = y.clamp(0.0, (h - 1) as f64);
-        let x0 = (xc.floor() as usize).min(w.saturating_sub(2));
-        let y0 = (yc.floor() as usize).min(h.saturating_sub(2));
+        // Truncation is the floor here (the coordinates are clamped to ≥ 0), and unlike
+        // `floor` it needs no libm call on a baseline x86-64 target.
+        let x0 = (xc as usize).min(w.saturating_sub(2));
+        let y0 = (yc as usize).min(h.saturating_sub(2));
         let fx = (xc - x0 as f64) as f32;
         let fy = (yc - y0 as f64) as f32;
         let i = y0 * w + x0;
@@ -149,12 +151,20 @@ impl GrayImage {
         }
         let r = k.len() / 2;
         let mut out = vec![0.0f32; w * h];
+        let row = |yy: isize| {
+            let yy = yy.clamp(0, h as isize - 1) as usize;
+            &tmp[yy * w..(yy + 1) * w]
+        };
         for (y, dst) in out.chunks_exact_mut(w).enumerate() {
-            for (j, &kv) in k.iter().enumerate() {
-                let yy = (y + j).saturating_sub(r).min(h - 1);
-                let src = &tmp[yy * w..(yy + 1) * w];
-                for (d, &s) in dst.iter_mut().zip(src) {
-                    *d += kv * s;
+            // The kernel is symmetric: pair the rows at ±j (half the multiplies).
+            let y = y as isize;
+            for (d, &s) in dst.iter_mut().zip(row(y)) {
+                *d = k[r] * s;
+            }
+            for (j, &kv) in k.iter().enumerate().take(r) {
+                let off = (r - j) as isize;
+                for ((d, &a), &b) in dst.iter_mut().zip(row(y - off)).zip(row(y + off)) {
+                    *d += kv * (a + b);
                 }
             }
         }
@@ -219,10 +229,15 @@ fn convolve_row_clamped(src: &[f32], k: &[f32], padded: &mut Vec<f32>, dst: &mut
     padded.extend(std::iter::repeat_n(first, r));
     padded.extend_from_slice(src);
     padded.extend(std::iter::repeat_n(last, r));
-    dst.iter_mut().for_each(|d| *d = 0.0);
-    for (j, &kv) in k.iter().enumerate() {
-        for (d, &s) in dst.iter_mut().zip(&padded[j..j + src.len()]) {
-            *d += kv * s;
+    let n = src.len();
+    for (d, &s) in dst.iter_mut().zip(&padded[r..r + n]) {
+        *d = k[r] * s;
+    }
+    // The kernel is symmetric: pair the taps at ±(r − j) (half the multiplies).
+    for (j, &kv) in k.iter().enumerate().take(r) {
+        let (lo, hi) = (&padded[j..j + n], &padded[2 * r - j..2 * r - j + n]);
+        for ((d, &a), &b) in dst.iter_mut().zip(lo).zip(hi) {
+            *d += kv * (a + b);
         }
     }
 }
