@@ -7,7 +7,8 @@ writes JSON on stdout: {"opencv_version": v, "results": [{"image": path,
 "sb": {...}}]}. Classic = findChessboardCorners(ADAPTIVE_THRESH|NORMALIZE_IMAGE) +
 cornerSubPix with a window sized to the squares (half-size ~ square/4, 2..5 px; a fixed
 11x11 half-window pulls corners into neighbouring squares, see REFERENCE.md); SB =
-findChessboardCornersSB(EXHAUSTIVE|ACCURACY); both on one thread (cv2.setNumThreads(1)). Coordinates: OpenCV's, pixel centres at
+findChessboardCornersSB(EXHAUSTIVE|ACCURACY); both on one thread (cv2.setNumThreads(1)),
+each timed as the fastest of the job's "reps" calls (default 1). Coordinates: OpenCV's, pixel centres at
 integers, as Parallax's.
 """
 import json
@@ -49,7 +50,16 @@ def main():
     out = []
     for path in job["images"]:
         img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
-        out.append({"image": path, "classic": classic(img, size), "sb": sb(img, size)})
+        # The fastest of `reps` calls counts, as for Parallax's detectors (a shared machine's
+        # load only ever adds time).
+        reps = max(1, int(job.get("reps", 1)))
+        res = {}
+        for key, fn in (("classic", classic), ("sb", sb)):
+            runs = [fn(img, size) for _ in range(reps)]
+            best = runs[0]
+            best["ms"] = min(r["ms"] for r in runs)
+            res[key] = best
+        out.append({"image": path, **res})
     json.dump({"opencv_version": cv2.__version__, "results": out}, sys.stdout)
 
 

@@ -3,10 +3,14 @@
 //! The reference is OpenCV (cornerSubPix 11x11 / aruco), not ground truth: the tolerances
 //! bound the disagreement between two sub-pixel extractors.
 
+use parallax_calib::calibration::{calibrate, CalibrateOptions, WarpMode};
+use parallax_calib::dataset::Dataset;
 use parallax_calib::detect::imageio::load_gray;
 use parallax_calib::detect::{
-    AprilgridDetector, ChessboardDetector, ChessboardOrientation, Detector, Observation,
+    AprilgridDetector, ChessboardDetector, ChessboardOrientation, CornerRefinement, Detector,
+    Observation,
 };
+use parallax_calib::LensModelKind;
 use parallax_calib::Target;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -82,10 +86,16 @@ fn chessboard_set(file: &str, image_of: impl Fn(i64, i64) -> String) {
         square_m: board["spacing_m"].as_f64().unwrap(),
     };
     let n_points = target.num_points();
-    let top_left = ChessboardDetector::default();
+    // Gradient shares cornerSubPix's principle, so the two agree closely; the default
+    // (Symmetry) departs from both by a bias of theirs, judged by calibration residual in
+    // `real_bouguet_refinements_by_calibration_residual`.
+    let top_left = ChessboardDetector {
+        refinement: CornerRefinement::Gradient,
+        ..Default::default()
+    };
     let colour = ChessboardDetector {
         orientation: ChessboardOrientation::Colour,
-        ..Default::default()
+        refinement: CornerRefinement::Gradient,
     };
     let (mut ss, mut count, mut worst, mut found, mut total) = (0.0, 0usize, 0.0f64, 0, 0);
     let mut colour_flips: Vec<(i64, bool)> = Vec::new();
@@ -167,6 +177,124 @@ fn real_bouguet_chessboard_13x12() {
     chessboard_set("real_bouguet_mono.json", |_, frame| {
         format!("bouguet_calib_example/Image{frame}.tif")
     });
+}
+
+/// Symmetry's OPENCV4 residual on the Bouguet set must undercut OpenCV's corners' by at least
+/// this fraction (measured 0.096 vs 0.127 px, 24 %): less would not show it more accurate.
+const SYMMETRY_RESIDUAL_GAIN_FRAC: f64 = 0.1;
+/// Bouguet's published focal lengths (px) and their quoted ≈3σ (REFERENCE.md table 1).
+const BOUGUET_FX_FY_PX: [f64; 2] = [657.463, 657.947];
+const BOUGUET_FOCAL_3SIGMA_PX: [f64; 2] = [0.32, 0.34];
+
+/// One OPENCV4 calibration (no warp, no outlier rejection: every corner counts alike) of the
+/// Bouguet dataset file with `corners` per observation, or the file's own (OpenCV's) corners.
+/// Returns (residual RMS per coordinate, the polarity-alternating residual's magnitude, fx, fy,
+/// cx, cy). The alternating part is half the difference of the mean residual vectors of the
+/// two corner classes (c + r even / odd): a camera model moves neighbouring corners alike, so
+/// it cannot absorb that, and it is the corner extractor's own error.
+fn bouguet_calibration(data: &Value, cols: usize) -> (f64, f64, [f64; 4]) {
+    let ds = Dataset::from_json_str(&data.to_string(), "bouguet").unwrap();
+    let opts = CalibrateOptions {
+        lens_model: Some(LensModelKind::OpenCv4),
+        uncertainty: false,
+        outlier_rejection: false,
+        warp: WarpMode::Off,
+        ..Default::default()
+    };
+    let c = calibrate(&ds, &opts).unwrap();
+    let res = parallax_calib::problem::residuals(&c.fit.state, &c.fit.cfg, &c.fit.meas);
+    let mut class = [[0.0f64; 3]; 2];
+    for (o, r) in c.fit.meas.obs.iter().zip(&res) {
+        for ((id, _), r) in o.points.iter().zip(r) {
+            if let Some(r) = r {
+                let k = (id % cols + id / cols) % 2;
+                class[k] = [class[k][0] + r[0], class[k][1] + r[1], class[k][2] + 1.0];
+            }
+        }
+    }
+    let mean = |k: usize| [class[k][0] / class[k][2], class[k][1] / class[k][2]];
+    let (a, b) = (mean(0), mean(1));
+    let alternating = 0.5 * (a[0] - b[0]).hypot(a[1] - b[1]);
+    let p = &c.models[0].lens.params;
+    (c.report.rms_px, alternating, [p[0], p[1], p[2], p[3]])
+}
+
+#[test]
+fn real_bouguet_refinements_by_calibration_residual() {
+    let Some(root) = require() else { return };
+    let data = load_json(&root.join("data/real_bouguet_mono.json"));
+    let (rows, cols) = (
+        data["board"]["rows"].as_u64().unwrap() as u32,
+        data["board"]["cols"].as_u64().unwrap() as u32,
+    );
+    let target = Target::Chessboard {
+        rows,
+        cols,
+        square_m: data["board"]["spacing_m"].as_f64().unwrap(),
+    };
+    let n = target.num_points();
+    let reference = bouguet_calibration(&data, cols as usize);
+    eprintln!(
+        "OpenCV corners: OPENCV4 rms {:.4} px, alternating {:.4} px, fx fy cx cy {:.3?}",
+        reference.0, reference.1, reference.2
+    );
+    let mut results = Vec::new();
+    for refinement in [CornerRefinement::Gradient, CornerRefinement::Symmetry] {
+        let det = ChessboardDetector {
+            refinement,
+            ..Default::default()
+        };
+        let mut d = data.clone();
+        for o in d["observations"].as_array_mut().unwrap() {
+            let frame = o["frame"].as_i64().unwrap();
+            let img = load_gray(
+                &root
+                    .join("images/bouguet_calib_example")
+                    .join(format!("Image{frame}.tif")),
+            )
+            .unwrap();
+            let found = det.detect(&img, &target).unwrap().expect("board found");
+            assert_eq!(found.points.len(), n, "frame {frame}: partial board");
+            // Our TopLeft numbering may be the reference's 180° turn.
+            let refs = corners(o);
+            let flip = compare(&found, &refs, true).0 < compare(&found, &refs, false).0;
+            let mut ours = vec![[0.0; 2]; n];
+            for p in &found.points {
+                ours[if flip { n - 1 - p.id } else { p.id }] = p.q;
+            }
+            o["corners"] = serde_json::json!(ours);
+        }
+        let r = bouguet_calibration(&d, cols as usize);
+        eprintln!(
+            "{refinement:?}: OPENCV4 rms {:.4} px, alternating {:.4} px, fx fy cx cy {:.3?}",
+            r.0, r.1, r.2
+        );
+        results.push((refinement, r));
+    }
+    for (refinement, (rms, alternating, k)) in &results {
+        assert!(
+            rms <= &reference.0 && alternating <= &reference.1,
+            "{refinement:?}: rms {rms:.4} alternating {alternating:.4} vs OpenCV's {:.4} / {:.4}",
+            reference.0,
+            reference.1
+        );
+        for i in 0..2 {
+            let d = (k[i] - BOUGUET_FX_FY_PX[i]).abs();
+            assert!(
+                d <= BOUGUET_FOCAL_3SIGMA_PX[i],
+                "{refinement:?}: focal {i} {:.3} vs published {} |d|={d:.3} tol={}",
+                k[i],
+                BOUGUET_FX_FY_PX[i],
+                BOUGUET_FOCAL_3SIGMA_PX[i]
+            );
+        }
+    }
+    let sym = results[1].1 .0;
+    assert!(
+        sym <= (1.0 - SYMMETRY_RESIDUAL_GAIN_FRAC) * reference.0,
+        "Symmetry rms {sym:.4} vs OpenCV {:.4}: gain below {SYMMETRY_RESIDUAL_GAIN_FRAC}",
+        reference.0
+    );
 }
 
 #[test]

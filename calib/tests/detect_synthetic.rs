@@ -21,6 +21,13 @@ fn symmetry() -> ChessboardDetector {
         ..Default::default()
     }
 }
+
+fn gradient() -> ChessboardDetector {
+    ChessboardDetector {
+        refinement: CornerRefinement::Gradient,
+        ..Default::default()
+    }
+}
 /// A wrong id puts a corner a whole square away; a right one is within this of its truth.
 const ID_MATCH_PX: f64 = 0.5;
 
@@ -67,10 +74,7 @@ fn chessboard_tilted_blur1_meets_rms_goal() {
     v.blur_px = 1.0;
     v.noise = 0.01;
     let (img, truth) = render(&t, &v);
-    for (name, detector) in [
-        ("gradient", ChessboardDetector::default()),
-        ("symmetry", symmetry()),
-    ] {
+    for (name, detector) in [("gradient", gradient()), ("symmetry", symmetry())] {
         let det = detector.detect(&img, &t).unwrap().expect("board found");
         let (n, rms, worst, wrong) = score(&det, &truth);
         eprintln!("{name}: n={n} rms={rms:.4} worst={worst:.4} wrong={wrong}");
@@ -95,11 +99,7 @@ fn chessboard_strong_tilt_and_barrel_distortion() {
     v.seed = 3;
     let (img, truth) = render(&t, &v);
     for (name, detector, tol) in [
-        (
-            "gradient",
-            ChessboardDetector::default(),
-            RMS_HARD_GRADIENT_PX,
-        ),
+        ("gradient", gradient(), RMS_HARD_GRADIENT_PX),
         ("symmetry", symmetry(), RMS_HARD_PX),
     ] {
         let det = detector.detect(&img, &t).unwrap().expect("board found");

@@ -27,6 +27,10 @@ pub struct DetectArgs {
     /// Seed of the view poses and noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Timed calls per image and detector; the fastest counts (the machine may be shared,
+    /// and a neighbour's load only ever adds time). OpenCV is timed the same way.
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
     /// Skip OpenCV even when available.
     #[arg(long)]
     pub no_opencv: bool,
@@ -150,9 +154,9 @@ fn helper_script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/opencv_detect.py")
 }
 
-fn run_opencv(images: &[PathBuf], rows: u32, cols: u32) -> Result<Value> {
+fn run_opencv(images: &[PathBuf], rows: u32, cols: u32, reps: usize) -> Result<Value> {
     use std::io::Write;
-    let job = json!({"rows": rows, "cols": cols, "images": images});
+    let job = json!({"rows": rows, "cols": cols, "images": images, "reps": reps});
     let mut child = std::process::Command::new("/usr/bin/python3")
         .arg(helper_script())
         .stdin(std::process::Stdio::piped())
@@ -215,9 +219,15 @@ pub fn run(args: DetectArgs) -> Result<()> {
     };
     std::fs::create_dir_all(&tmp)?;
     let detectors = [
-        ("ours", ChessboardDetector::default()),
         (
-            "ours-symmetry",
+            "ours-gradient",
+            ChessboardDetector {
+                refinement: CornerRefinement::Gradient,
+                ..Default::default()
+            },
+        ),
+        (
+            "ours-symmetry (default)",
             ChessboardDetector {
                 refinement: CornerRefinement::Symmetry,
                 ..Default::default()
@@ -237,9 +247,10 @@ pub fn run(args: DetectArgs) -> Result<()> {
         }
     );
     println!(
-        "timing: wall time of one call per image, one thread for every detector (ours runs no \
+        "timing: wall time of one call per image (fastest of {} calls), one thread for every detector (ours runs no \
          threads inside a detection; a session detects its images in parallel instead); \
          build: {}",
+        args.reps.max(1),
         if cfg!(debug_assertions) {
             "debug (use --release)"
         } else {
@@ -249,12 +260,12 @@ pub fn run(args: DetectArgs) -> Result<()> {
     println!(
         "{:<16} {:>22} {:>22} {:>22} {:>22} {:>14} {:>14}",
         "condition",
-        "ours recall/rms/ms",
+        "ours-grad recall/rms/ms",
         "ours-sym recall/rms/ms",
         "cv classic",
         "cv SB",
-        "SB/ours,sym",
-        "classic/ours"
+        "SB/grad,sym",
+        "classic/grad"
     );
     let mut results = Vec::new();
     let mut totals: Vec<Tally> = vec![Tally::default(); 4];
@@ -296,16 +307,20 @@ pub fn run(args: DetectArgs) -> Result<()> {
         for (path, truth) in paths.iter().zip(&truths) {
             let loaded = load_gray(path)?;
             for (k, (_, det)) in detectors.iter().enumerate() {
-                let t0 = Instant::now();
-                let found = det.detect(&loaded, &target)?;
-                let ms = 1000.0 * t0.elapsed().as_secs_f64();
+                let mut ms = f64::INFINITY;
+                let mut found = None;
+                for _ in 0..args.reps.max(1) {
+                    let t0 = Instant::now();
+                    found = det.detect(&loaded, &target)?;
+                    ms = ms.min(1000.0 * t0.elapsed().as_secs_f64());
+                }
                 let pts: Option<Vec<[f64; 2]>> =
                     found.map(|o| o.points.iter().map(|p| p.q).collect());
                 tallies[k].add(truth, pts.as_deref(), ms);
             }
         }
         if use_cv {
-            let cv = run_opencv(&paths, 6, 9)?;
+            let cv = run_opencv(&paths, 6, 9, args.reps.max(1))?;
             for (r, truth) in cv["results"].as_array().into_iter().flatten().zip(&truths) {
                 for (k, key) in [(2, "classic"), (3, "sb")] {
                     let c = corners_of(&r[key]);
@@ -333,7 +348,7 @@ pub fn run(args: DetectArgs) -> Result<()> {
         );
         results.push(
             json!({"condition": cond.name, "blur_px": cond.blur_px, "noise": cond.noise,
-            "tilt_deg": cond.tilt_deg, "k1": cond.k1, "ours": tallies[0].json(),
+            "tilt_deg": cond.tilt_deg, "k1": cond.k1, "ours_gradient": tallies[0].json(),
             "ours_symmetry": tallies[1].json(),
             "opencv_classic": if use_cv { tallies[2].json() } else { Value::Null },
             "opencv_sb": if use_cv { tallies[3].json() } else { Value::Null }}),
@@ -383,7 +398,7 @@ pub fn run(args: DetectArgs) -> Result<()> {
         std::fs::write(
             out,
             serde_json::to_string_pretty(&json!({"conditions": results,
-                "all": {"ours": totals[0].json(), "ours_symmetry": totals[1].json(),
+                "all": {"ours_gradient": totals[0].json(), "ours_symmetry": totals[1].json(),
                         "opencv_classic": totals[2].json(), "opencv_sb": totals[3].json()}}))?,
         )?;
     }

@@ -42,17 +42,26 @@ pub enum ChessboardOrientation {
 }
 
 /// The sub-pixel corner refinement.
+///
+/// Which is right on real images, where no truth exists, was settled on the Bouguet set
+/// (`tests/detect_real.rs`, `real_bouguet_refinements_by_calibration_residual`): the same
+/// OPENCV4 calibration fitted to each extractor's corners leaves a per-coordinate residual of
+/// 0.096 px with Symmetry, 0.122 px with Gradient and 0.127 px with OpenCV's cornerSubPix;
+/// the part of the residual that alternates with corner polarity (which no camera model can
+/// absorb, so it is the extractor's own error) is 0.017 px, 0.040 px and 0.058 px. The
+/// 0.19 px by which Symmetry departs from OpenCV's corners is therefore mostly OpenCV's
+/// (gradient-principle) bias, not Symmetry's; Gradient shares that principle, which is why
+/// it agrees with OpenCV to 0.05 px.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum CornerRefinement {
     /// Gradient orthogonality (cornerSubPix's principle) over a window sized to the squares:
-    /// insensitive to shading. The default: on the real Bouguet set the symmetry fit departs
-    /// from OpenCV's corners by 0.19 px RMS in a polarity-alternating pattern, more than
-    /// OpenCV's whole calibration residual (0.127 px), so that pattern is the fit's error.
-    #[default]
+    /// insensitive to shading, and closest to OpenCV's corners (0.05 px RMS on the real sets).
     Gradient,
-    /// Point symmetry with a shading term: best on clean renders (0.011 px at 1 px blur,
-    /// 0.02 px at 55° tilt with distortion, where Gradient gives 0.026 / 0.08), and now as
-    /// cheap as Gradient (separable half-pixel resampling).
+    /// Point symmetry with a shading term, the default: best on renders with exact truth
+    /// (0.016 px at 1 px blur, 0.02 px at 55° tilt with distortion, where Gradient gives
+    /// 0.029 / 0.08) and on real images by calibration residual (above); as cheap as Gradient
+    /// (separable half-pixel resampling).
+    #[default]
     Symmetry,
 }
 
