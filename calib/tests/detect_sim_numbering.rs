@@ -14,8 +14,8 @@
 
 use parallax_calib::detect::{detector_for, GrayImage, Observation};
 use parallax_calib::Target;
-use parallax_sim::session::{SimSession, SimSessionOptions};
 use parallax_core::rig::Rig;
+use parallax_sim::session::{SimSession, SimSessionOptions};
 use rayon::prelude::*;
 use std::collections::{BTreeMap, BTreeSet};
 
