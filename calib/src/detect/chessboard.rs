@@ -22,8 +22,8 @@
 
 use super::filter::GAUSS_RADIUS_SIGMAS;
 use super::saddle::{
-    gradients, local_maxima, refine_gradient, ring_test, saddle_response, Candidate, SaddleFit,
-    SymmetryFit, REFINE_MAX_DRIFT_FRAC,
+    gradients, local_maxima, refine_gradient, ring_test, saddle_response_into, Candidate,
+    SaddleFit, SymmetryFit, REFINE_MAX_DRIFT_FRAC,
 };
 use super::{
     check_size, target_name, DetectError, Detector, GrayImage, Observation, PointObservation,
@@ -186,9 +186,20 @@ impl Detector for ChessboardDetector {
     }
 }
 
+thread_local! {
+    /// The saddle response, kept per thread between images (see `saddle_response_into`).
+    static RESPONSE: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 fn candidates(s: &GrayImage) -> Vec<Candidate> {
+    RESPONSE.with_borrow_mut(|resp| {
+        saddle_response_into(s, resp);
+        candidates_from(s, resp)
+    })
+}
+
+fn candidates_from(s: &GrayImage, resp: &[f32]) -> Vec<Candidate> {
     let (w, h) = (s.width as usize, s.height as usize);
-    let resp = saddle_response(s);
     let max = resp.iter().cloned().fold(0.0f32, f32::max);
     if !(max > 0.0) {
         return Vec::new();
@@ -197,7 +208,7 @@ fn candidates(s: &GrayImage) -> Vec<Candidate> {
     let min_contrast = MIN_RING_CONTRAST_FRAC * (hi - lo);
     let fit = SaddleFit::new(2.0);
     let mut out = Vec::new();
-    for i in local_maxima(&resp, w, h, NMS_RADIUS_PX, RESPONSE_FRAC * max) {
+    for i in local_maxima(resp, w, h, NMS_RADIUS_PX, RESPONSE_FRAC * max) {
         let (x, y) = (i % w, i / w);
         // Sub-pixel only to steer the ring test and growth: the final refinement starts here.
         let q = fit.step_at_pixel(s, x, y).unwrap_or([x as f64, y as f64]);

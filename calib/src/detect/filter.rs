@@ -13,6 +13,12 @@ pub struct GrayImage {
 /// Gaussian kernels are cut at this many standard deviations (the tail beyond holds < 0.3 %).
 pub(crate) const GAUSS_RADIUS_SIGMAS: f64 = 3.0;
 
+thread_local! {
+    /// The blur's intermediate (horizontal pass), kept per thread between calls: a fresh
+    /// image-sized buffer costs a page fault per 4 KiB on every detection (~10 % of it).
+    static ROWS_PASS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 impl GrayImage {
     /// A zero image.
     pub fn new(width: u32, height: u32) -> Self {
@@ -144,10 +150,18 @@ impl GrayImage {
         }
         let k = gaussian_kernel(sigma);
         let (w, h) = (self.width as usize, self.height as usize);
-        let mut tmp = vec![0.0f32; w * h];
+        ROWS_PASS.with_borrow_mut(|tmp| self.gaussian_with(&k, w, h, tmp))
+    }
+
+    /// [`GrayImage::gaussian`] with the horizontal pass written to `tmp` (every sample of it
+    /// is overwritten, so stale contents do not matter).
+    fn gaussian_with(&self, k: &[f32], w: usize, h: usize, tmp: &mut Vec<f32>) -> GrayImage {
+        if tmp.len() != w * h {
+            tmp.resize(w * h, 0.0);
+        }
         let mut padded = Vec::with_capacity(w + k.len());
         for (src, dst) in self.data.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
-            convolve_row_clamped(src, &k, &mut padded, dst);
+            convolve_row_clamped(src, k, &mut padded, dst);
         }
         let r = k.len() / 2;
         let mut out = vec![0.0f32; w * h];

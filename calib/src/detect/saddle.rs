@@ -31,10 +31,12 @@ pub struct Candidate {
     pub edges: [f64; 2],
 }
 
-/// −det(Hessian) at every pixel of `s` (a smoothed image); 0 on the one-pixel border.
-pub fn saddle_response(s: &GrayImage) -> Vec<f32> {
+/// −det(Hessian) at every pixel of `s` (a smoothed image), 0 on the one-pixel border, into
+/// `r` (resized; a caller's buffer kept between images saves the page faults of a fresh one).
+pub fn saddle_response_into(s: &GrayImage, r: &mut Vec<f32>) {
     let (w, h) = (s.width as usize, s.height as usize);
-    let mut r = vec![0.0f32; w * h];
+    r.clear();
+    r.resize(w * h, 0.0);
     let d = &s.data;
     for y in 1..h.saturating_sub(1) {
         for x in 1..w - 1 {
@@ -45,7 +47,6 @@ pub fn saddle_response(s: &GrayImage) -> Vec<f32> {
             r[i] = ixy * ixy - ixx * iyy;
         }
     }
-    r
 }
 
 /// Local maxima of `resp` above `threshold` within a (2·radius+1)² window.
