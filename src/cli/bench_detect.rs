@@ -29,7 +29,7 @@ pub struct DetectArgs {
     pub seed: u64,
     /// Timed calls per image and detector; the fastest counts (the machine may be shared,
     /// and a neighbour's load only ever adds time). OpenCV is timed the same way.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 5)]
     pub reps: usize,
     /// Skip OpenCV even when available.
     #[arg(long)]
