@@ -18,7 +18,13 @@
 //!   unanchored, and so does a placement whose square colours contradict the print (the
 //!   square with top-left corner (c, r) is black iff c + r is even): a placement one square
 //!   off, or on an odd board 180° off, fails that. With [`ChessboardOrientation::Colour`]
-//!   on an odd board, the colours also pick a partial view's 180° turn.
+//!   on an odd board, the colours also pick a partial view's 180° turn. Every rotation the
+//!   visible grid fits is tried (both turns and, when it fits the board either way round,
+//!   both axis assignments); if placements that pass these tests give different ids (beyond
+//!   the board's own symmetries), the view is declined (`anchored = false`), not guessed.
+//! * Grids are `BTreeMap`s, so every pass over cells (colour sums, pruning order, fallbacks)
+//!   runs in cell order and a detection is the same on every run; with `HashMap`'s
+//!   per-process order the choice between two passing placements changed from run to run.
 
 use super::filter::GAUSS_RADIUS_SIGMAS;
 use super::saddle::{
