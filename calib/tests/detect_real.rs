@@ -185,6 +185,10 @@ const SYMMETRY_RESIDUAL_GAIN_FRAC: f64 = 0.1;
 /// Bouguet's published focal lengths (px) and their quoted ≈3σ (REFERENCE.md table 1).
 const BOUGUET_FX_FY_PX: [f64; 2] = [657.463, 657.947];
 const BOUGUET_FOCAL_3SIGMA_PX: [f64; 2] = [0.32, 0.34];
+/// Bouguet's published principal point (px) and its quoted ≈3σ (REFERENCE.md table 1): the
+/// default refinement must land inside it (the bar for reproducing a real calibration).
+const BOUGUET_CX_CY_PX: [f64; 2] = [303.137, 242.569];
+const BOUGUET_PP_3SIGMA_PX: [f64; 2] = [0.65, 0.59];
 
 /// One OPENCV4 calibration (no warp, no outlier rejection: every corner counts alike) of the
 /// Bouguet dataset file with `corners` per observation, or the file's own (OpenCV's) corners.
@@ -288,6 +292,20 @@ fn real_bouguet_refinements_by_calibration_residual() {
                 BOUGUET_FOCAL_3SIGMA_PX[i]
             );
         }
+    }
+    let (_, (_, _, k)) = results
+        .iter()
+        .find(|(r, _)| *r == CornerRefinement::default())
+        .expect("the default refinement was measured");
+    for i in 0..2 {
+        let d = (k[2 + i] - BOUGUET_CX_CY_PX[i]).abs();
+        assert!(
+            d <= BOUGUET_PP_3SIGMA_PX[i],
+            "default refinement: principal point {i} {:.3} vs published {} |d|={d:.3} tol={}",
+            k[2 + i],
+            BOUGUET_CX_CY_PX[i],
+            BOUGUET_PP_3SIGMA_PX[i]
+        );
     }
     let sym = results[1].1 .0;
     assert!(

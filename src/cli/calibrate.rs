@@ -29,6 +29,11 @@ pub struct CalibrateArgs {
     /// Target file (calib/targets/*.toml) for `--session`.
     #[arg(long)]
     pub target: Option<PathBuf>,
+    /// Chessboard corner refinement for `--session`: `gradient` (default; reproduces the
+    /// published real-image calibrations) or `symmetry` (most accurate on renders with exact
+    /// truth; see calib::detect::CornerRefinement).
+    #[arg(long, default_value = "gradient")]
+    pub corner_refinement: String,
     /// Focal estimate (px) for `--session` cameras without a nominal lens in the rig.
     #[arg(long)]
     pub focal_px: Option<f64>,
@@ -175,7 +180,8 @@ fn run_session(
         ProgressStyle::with_template("detect {bar:40} {pos}/{len} images {per_sec} eta {eta}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let dets = session::detect_all(&cams, &opts.target, &|| bar.inc(1))?;
+    let refinement = parse_refinement(&a.corner_refinement)?;
+    let dets = session::detect_all_with(&cams, &opts.target, refinement, &|| bar.inc(1))?;
     bar.finish();
     for c in &cams {
         let found = dets
@@ -207,4 +213,16 @@ fn run_session(
     }
     println!("  wrote {}", a.out.display());
     Ok(())
+}
+
+/// `--corner-refinement`.
+pub(crate) fn parse_refinement(
+    s: &str,
+) -> anyhow::Result<parallax_calib::detect::CornerRefinement> {
+    use parallax_calib::detect::CornerRefinement;
+    match s {
+        "gradient" => Ok(CornerRefinement::Gradient),
+        "symmetry" => Ok(CornerRefinement::Symmetry),
+        other => anyhow::bail!("--corner-refinement `{other}`: expected gradient or symmetry"),
+    }
 }

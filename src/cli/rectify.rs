@@ -22,7 +22,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use parallax_calib::calibration::truth::Truth;
 use parallax_calib::cameramodel::CameraModel;
-use parallax_calib::detect::{detector_for, imageio};
+use parallax_calib::detect::{detector_with, imageio};
 use parallax_calib::rectify::depth::{
     heldout_depth_report, observed_depth_report, DepthBinFigures, PairDepthReport, Stats,
     DEPTH_BINS_M, GOAL_MEDIAN_PX, GOAL_P99_PX,
@@ -48,6 +48,9 @@ pub struct RectifyArgs {
     /// Target seen in the images: measure the residual disparity on its detected corners.
     #[arg(long)]
     pub target: Option<PathBuf>,
+    /// Chessboard corner refinement for `--target`: gradient (default) or symmetry.
+    #[arg(long, default_value = "gradient")]
+    pub corner_refinement: String,
     /// A simulated session's truth.json: measure on held-out points seen through the true
     /// cameras.
     #[arg(long)]
@@ -395,7 +398,8 @@ pub fn run(args: RectifyArgs) -> Result<()> {
         .as_ref()
         .map(|p| Target::load(p).with_context(|| format!("loading {}", p.display())))
         .transpose()?;
-    let detector = target.as_ref().map(detector_for);
+    let refinement = super::calibrate::parse_refinement(&args.corner_refinement)?;
+    let detector = target.as_ref().map(|t| detector_with(t, refinement));
     let sets = framesets(&args.images)?;
     if sets.is_empty() {
         bail!("{}: no images", args.images.display());

@@ -49,25 +49,28 @@ pub enum ChessboardOrientation {
 
 /// The sub-pixel corner refinement.
 ///
-/// Which is right on real images, where no truth exists, was settled on the Bouguet set
-/// (`tests/detect_real.rs`, `real_bouguet_refinements_by_calibration_residual`): the same
-/// OPENCV4 calibration fitted to each extractor's corners leaves a per-coordinate residual of
-/// 0.096 px with Symmetry, 0.122 px with Gradient and 0.127 px with OpenCV's cornerSubPix;
-/// the part of the residual that alternates with corner polarity (which no camera model can
-/// absorb, so it is the extractor's own error) is 0.017 px, 0.040 px and 0.058 px. The
-/// 0.19 px by which Symmetry departs from OpenCV's corners is therefore mostly OpenCV's
-/// (gradient-principle) bias, not Symmetry's; Gradient shares that principle, which is why
-/// it agrees with OpenCV to 0.05 px.
+/// Gradient is the default because it reproduces the published calibration of the real
+/// Bouguet set within its quoted uncertainty (../shared/bench/real/REFERENCE.md: the same
+/// OPENCV4 fit to our corners gives cx, cy = 302.985, 242.971 vs 303.137 ± 0.65,
+/// 242.569 ± 0.59), which Symmetry does not (cy 243.541, 0.97 px off). Symmetry is the more
+/// accurate extractor wherever exact truth exists (simulator renders: 0.016 vs 0.029 px at
+/// 1 px blur; session calibrations 3–8× closer to truth) and leaves a smaller calibration
+/// residual on the Bouguet set (0.096 vs 0.122 px per coordinate; polarity-alternating part
+/// 0.017 vs 0.040 px; OpenCV's cornerSubPix 0.127 / 0.058), so the published calibration,
+/// made from gradient-principle corners, may share their bias; which is right on real
+/// images is not settled (`tests/detect_real.rs`, `real_bouguet_refinements_by_calibration_
+/// residual`). `parallax calibrate --session … --corner-refinement symmetry` selects it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum CornerRefinement {
     /// Gradient orthogonality (cornerSubPix's principle) over a window sized to the squares:
-    /// insensitive to shading, and closest to OpenCV's corners (0.05 px RMS on the real sets).
-    Gradient,
-    /// Point symmetry with a shading term, the default: best on renders with exact truth
-    /// (0.016 px at 1 px blur, 0.02 px at 55° tilt with distortion, where Gradient gives
-    /// 0.029 / 0.08) and on real images by calibration residual (above); as cheap as Gradient
-    /// (separable half-pixel resampling).
+    /// insensitive to shading, closest to OpenCV's corners (0.05 px RMS on the real sets);
+    /// the default (see above).
     #[default]
+    Gradient,
+    /// Point symmetry with a shading term: best on renders with exact truth (0.016 px at
+    /// 1 px blur, 0.02 px at 55° tilt with distortion, where Gradient gives 0.029 / 0.08) and
+    /// by calibration residual on real images (above); as cheap as Gradient (separable
+    /// half-pixel resampling).
     Symmetry,
 }
 

@@ -97,10 +97,15 @@ pub trait Detector: Send + Sync {
 /// The default detector for a target. Chessboards are numbered by their printed colours where
 /// those decide (rows + cols odd), so every camera of an array gives a corner the same id.
 pub fn detector_for(target: &Target) -> Box<dyn Detector> {
+    detector_with(target, CornerRefinement::default())
+}
+
+/// [`detector_for`] with a chosen chessboard corner refinement (AprilGrids ignore it).
+pub fn detector_with(target: &Target, refinement: CornerRefinement) -> Box<dyn Detector> {
     match target {
         Target::Chessboard { .. } => Box::new(ChessboardDetector {
             orientation: ChessboardOrientation::Colour,
-            ..Default::default()
+            refinement,
         }),
         Target::Aprilgrid { .. } => Box::new(AprilgridDetector::default()),
     }

@@ -37,7 +37,7 @@ use crate::calibration::{
     calibrate, CalibError, CalibrateOptions, Calibration, CameraPrior, RigPrior, ToleranceBound,
 };
 use crate::dataset::{Dataset, DatasetError};
-use crate::detect::{detector_for, imageio, DetectError, Observation};
+use crate::detect::{detector_with, imageio, CornerRefinement, DetectError, Observation};
 use crate::export::{self, ExportError};
 use crate::report::{self, CameraMaps};
 use crate::target::Target;
@@ -306,12 +306,22 @@ pub fn detect_all(
     target: &Target,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<ImageDetection>, SessionError> {
+    detect_all_with(cams, target, CornerRefinement::default(), progress)
+}
+
+/// [`detect_all`] with a chosen chessboard corner refinement.
+pub fn detect_all_with(
+    cams: &[SessionCamera],
+    target: &Target,
+    refinement: CornerRefinement,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<ImageDetection>, SessionError> {
     let jobs: Vec<(usize, i64, &Path)> = cams
         .iter()
         .enumerate()
         .flat_map(|(c, cam)| cam.images.iter().map(move |(f, p)| (c, *f, p.as_path())))
         .collect();
-    let detector = detector_for(target);
+    let detector = detector_with(target, refinement);
     jobs.par_iter()
         .map(|&(camera, frame, path)| {
             let img = imageio::load_gray(path)?;
