@@ -17,9 +17,10 @@
 //!
 //! ONNX Runtime is loaded at run time (ort's load-dynamic): nothing is linked at build time.
 //! [`find_runtime`] looks for the shared library in this order: an explicit path,
-//! `ORT_DYLIB_PATH`, `$HOME/.cache/parallax-ort` (where `tools/install-onnxruntime.sh` puts the
-//! PyPI wheel's library), the `onnxruntime` package of a Python interpreter (`PARALLAX_PYTHON`,
-//! `python3`, `/usr/bin/python3`), and finally the system loader's `libonnxruntime.so`.
+//! `ORT_DYLIB_PATH`, `$PARALLAX_ORT_DIR` or else `$HOME/.cache/parallax-ort` (where
+//! `tools/install-onnxruntime.sh` puts the PyPI wheel's library), the `onnxruntime` package of
+//! a Python interpreter (`PARALLAX_PYTHON`, `python3`, `/usr/bin/python3`), and finally the
+//! system loader's `libonnxruntime.so`.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -133,9 +134,11 @@ pub fn find_runtime(explicit: Option<&Path>) -> Result<PathBuf> {
             )))
         };
     }
-    if let Some(home) = std::env::var_os("HOME") {
-        let dir = PathBuf::from(home).join(".cache/parallax-ort/onnxruntime/capi");
-        if let Some(p) = library_in(&dir) {
+    let install_dir = std::env::var_os("PARALLAX_ORT_DIR")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/parallax-ort")));
+    if let Some(dir) = install_dir {
+        if let Some(p) = library_in(&dir.join("onnxruntime/capi")) {
             return Ok(p);
         }
     }
