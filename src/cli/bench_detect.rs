@@ -1,7 +1,8 @@
 //! `parallax bench detect`: chessboard detection recall, corner error and time per image on
 //! synthetic renders with exact truth, swept over blur, noise, tilt and distortion, side by
 //! side with OpenCV's findChessboardCorners+cornerSubPix and findChessboardCornersSB when
-//! `/usr/bin/python3 -c 'import cv2'` works (through `tools/opencv_detect.py`).
+//! `/usr/bin/python3 -c 'import cv2'` works (through `tools/opencv_detect.py`); then the same
+//! sweep for AprilGrids beside C AprilTag 3 (bench_detect_tags.rs).
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -31,9 +32,12 @@ pub struct DetectArgs {
     /// and a neighbour's load only ever adds time). OpenCV is timed the same way.
     #[arg(long, default_value_t = 5)]
     pub reps: usize,
-    /// Skip OpenCV even when available.
+    /// Skip OpenCV and C AprilTag even when available.
     #[arg(long)]
     pub no_opencv: bool,
+    /// Skip the AprilGrid part (ours beside C AprilTag 3).
+    #[arg(long)]
+    pub no_aprilgrid: bool,
     /// Write the per-condition results as JSON here.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -43,20 +47,20 @@ pub struct DetectArgs {
 }
 
 /// Pause between rendering (multi-threaded) and timing (rayon's idle workers spin briefly).
-const RENDER_SETTLE_MS: u64 = 50;
+pub(super) const RENDER_SETTLE_MS: u64 = 50;
 
 /// A corner counts as found when within this of its truth (px); a wrong id is a square off.
 const MATCH_PX: f64 = 1.0;
 
-struct Condition {
-    name: String,
-    blur_px: f64,
-    noise: f64,
-    tilt_deg: f64,
-    k1: f64,
+pub(super) struct Condition {
+    pub name: String,
+    pub blur_px: f64,
+    pub noise: f64,
+    pub tilt_deg: f64,
+    pub k1: f64,
 }
 
-fn conditions() -> Vec<Condition> {
+pub(super) fn conditions() -> Vec<Condition> {
     let base = |name: String| Condition {
         name,
         blur_px: 1.0,
@@ -220,14 +224,14 @@ pub fn run(args: DetectArgs) -> Result<()> {
     std::fs::create_dir_all(&tmp)?;
     let detectors = [
         (
-            "ours-gradient",
+            "ours-gradient (default)",
             ChessboardDetector {
                 refinement: CornerRefinement::Gradient,
                 ..Default::default()
             },
         ),
         (
-            "ours-symmetry (default)",
+            "ours-symmetry",
             ChessboardDetector {
                 refinement: CornerRefinement::Symmetry,
                 ..Default::default()
@@ -394,12 +398,18 @@ pub fn run(args: DetectArgs) -> Result<()> {
         ratio_classic
     );
     println!("recall = corners within {MATCH_PX} px of truth / visible corners; rms per coordinate over those; ms per image (OpenCV timed inside python)");
+    let aprilgrid = if args.no_aprilgrid {
+        Value::Null
+    } else {
+        super::bench_detect_tags::run(&args, &tmp)?
+    };
     if let Some(out) = &args.out {
         std::fs::write(
             out,
             serde_json::to_string_pretty(&json!({"conditions": results,
                 "all": {"ours_gradient": totals[0].json(), "ours_symmetry": totals[1].json(),
-                        "opencv_classic": totals[2].json(), "opencv_sb": totals[3].json()}}))?,
+                        "opencv_classic": totals[2].json(), "opencv_sb": totals[3].json()},
+                "aprilgrid": aprilgrid}))?,
         )?;
     }
     if args.images.is_none() {

@@ -8,6 +8,7 @@ mod bench;
 mod bench_calib;
 mod bench_capture;
 mod bench_detect;
+mod bench_detect_tags;
 mod bench_inpaint;
 mod calibrate;
 mod ctl;
