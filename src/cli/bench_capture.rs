@@ -83,6 +83,10 @@ pub struct BenchCaptureArgs {
 /// pipeline's bounded queues already cap (~3 x 256 MB); this only guards against a bug there.
 const POOL_MAX_PER_CAMERA: usize = 128;
 
+/// Share of the triggered framesets (percent) a recording phase must store to count as having
+/// stored every one (the last trigger's frameset may still be in flight when the phase ends).
+const STORED_ALL_PCT: f64 = 99.0;
+
 /// Pre-filled GREY8 buffers, one pattern per camera; buffers come back through the
 /// pipeline's recycler and are handed out again without being touched.
 struct FramePool {
@@ -568,9 +572,19 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
             durable_mb_s / d
         )
     });
-    if writer_drops == 0 {
+    if writer_drops == 0 && kept_pct >= STORED_ALL_PCT {
         println!(
             "  every frameset stored: this disk took the offered {offered_mb_s:.0} MB/s{vs_dd}"
+        );
+    } else if writer_drops == 0 {
+        // Nothing dropped at the queue but framesets missing: the recording itself stopped
+        // (disk full or a write error; the session's events.jsonl says which).
+        println!(
+            "  RECORDING STOPPED EARLY: only {kept_pct:.0}% of the framesets were stored and none \
+             was dropped at the writer queue; free disk now {}; these figures do not measure the disk",
+            ph.s1
+                .free_disk_bytes
+                .map_or("unknown".to_string(), |b| format!("{:.1} GB", b as f64 / 1e9))
         );
     } else {
         let overruns = dropped(&ph.s0, &ph.s1, "trigger_overrun");
