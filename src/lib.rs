@@ -6,5 +6,8 @@ pub mod capture;
 pub mod cli;
 pub mod daemon;
 pub mod ingest;
-pub mod record;
 pub mod trigger;
+
+/// Session recording lives in the `parallax-capture` library; re-exported so `parallax::record::…`
+/// paths keep working.
+pub use parallax_capture::record;

@@ -15,7 +15,7 @@ use super::manifest::*;
 use super::reader::{load_row, parse_rows, BAD_FLAGS};
 use super::rows::FRAMES_HEADER;
 use super::RecordError;
-use crate::capture::{host_mono_now_ns, realtime_now_ns};
+use parallax_core::time::{host_mono_now_ns, realtime_now_ns};
 
 /// What `session check` found (and did).
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]

@@ -17,7 +17,8 @@ use super::manifest::*;
 use super::rows::{FrameRow, FRAMES_HEADER};
 use super::store::{store_frames, Scratch, StoreJob};
 use super::RecordError;
-use crate::capture::{host_mono_now_ns, realtime_now_ns, Frameset};
+use crate::frameset::Frameset;
+use parallax_core::time::{host_mono_now_ns, realtime_now_ns};
 
 /// Data is flushed to stable storage (syncfs + frames.csv) and the manifest counts refreshed at
 /// least this often: bounds what a power cut can lose to one second.
