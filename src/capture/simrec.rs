@@ -75,6 +75,7 @@ pub fn record_sim(
     triggers: usize,
     dir: &Path,
     kind: SessionKind,
+    encoding: ImageEncoding,
 ) -> Result<SimRecording> {
     if rig.trigger.kind == TriggerKind::FreeRun {
         bail!(
@@ -116,7 +117,7 @@ pub fn record_sim(
         id: Some(id),
         kind,
         calibration_id: None,
-        encoding: ImageEncoding::Png,
+        encoding,
         direct_io: false,
     };
     pipeline.start_recording(&opts)?;
@@ -244,6 +245,16 @@ pub fn record_dance(
     options: SimSessionOptions,
     dir: &Path,
 ) -> Result<(SimRecording, SimSession)> {
+    record_dance_with(rig, options, dir, ImageEncoding::Png)
+}
+
+/// [`record_dance`] with the recorder's image encoding chosen (PNG or raw).
+pub fn record_dance_with(
+    rig: &Rig,
+    options: SimSessionOptions,
+    dir: &Path,
+    encoding: ImageEncoding,
+) -> Result<(SimRecording, SimSession)> {
     if options.cameras.len() != rig.cameras.len() {
         bail!(
             "the session has {} cameras, rig `{}` has {}",
@@ -256,7 +267,14 @@ pub fn record_dance(
     let n = session.poses.len();
     let slots = SlotClock::from_rig(rig, n)?;
     let source = DanceSource::new(session.clone(), slots);
-    let rec = record_sim(rig, Box::new(source), n, dir, SessionKind::Calibration)?;
+    let rec = record_sim(
+        rig,
+        Box::new(source),
+        n,
+        dir,
+        SessionKind::Calibration,
+        encoding,
+    )?;
     let recorded: Vec<RecordedPose> = recorded_slots(rig, &rec.rows, n)
         .iter()
         .map(|r| RecordedPose {
@@ -311,6 +329,7 @@ pub fn record_scene(
         options.framesets,
         dir,
         SessionKind::Scene,
+        ImageEncoding::Png,
     )?;
     let errors = errors.lock().map(|e| e.clone()).unwrap_or_default();
     if let Some(e) = errors.first() {

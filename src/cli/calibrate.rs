@@ -13,7 +13,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use parallax_calib::calibration::{calibrate, CalibrateOptions, WarpMode};
 use parallax_calib::dataset::Dataset;
-use parallax_calib::session::{self, SessionOptions};
+use parallax_calib::session::{self, Progress, SessionOptions};
 use parallax_calib::{LensModelKind, Target};
 use parallax_core::rig::Rig;
 
@@ -23,7 +23,9 @@ pub struct CalibrateArgs {
     /// Observations (`calib-bench-dataset` JSON, shared/bench/calib/FORMAT.md).
     #[arg(long, required_unless_present = "session", conflicts_with = "session")]
     pub observations: Option<PathBuf>,
-    /// Session folder with `cams/<camera>/<frame>.png` (camera = integer id or rig camera id).
+    /// A recording (`manifest.json`, `frames.csv`: frames associated by frameset, flagged and
+    /// incomplete framesets skipped; png/jpg/raw frames) or a folder with
+    /// `cams/<camera>/<frame>.png|jpg|tif` (camera = integer id or rig camera id).
     #[arg(long, requires = "target")]
     pub session: Option<PathBuf>,
     /// Target file (calib/targets/*.toml) for `--session`.
@@ -173,39 +175,48 @@ fn run_session(
         focal_px: a.focal_px,
         calibrate,
     };
-    let cams = session::scan(dir, rig)?;
-    let n: usize = cams.iter().map(|c| c.images.len()).sum();
-    let bar = ProgressBar::new(n as u64);
+    let refinement = parse_refinement(&a.corner_refinement)?;
+    let bar = ProgressBar::new(0);
     bar.set_style(
         ProgressStyle::with_template("detect {bar:40} {pos}/{len} images {per_sec} eta {eta}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let refinement = parse_refinement(&a.corner_refinement)?;
-    let dets = session::detect_all_with(&cams, &opts.target, refinement, &|| bar.inc(1))?;
-    bar.finish();
-    for c in &cams {
-        let found = dets
-            .iter()
-            .filter(|d| cams[d.camera].id == c.id && d.observation.is_some())
-            .count();
+    let spinner = ProgressBar::new_spinner();
+    let out = session::run_with(dir, &a.out, &opts, refinement, &|p| match p {
+        Progress::Detecting { images } => bar.set_length(images as u64),
+        Progress::Detected => bar.inc(1),
+        Progress::Calibrating {
+            cameras,
+            observations,
+        } => {
+            bar.finish();
+            spinner.set_message(format!(
+                "calibrating {cameras} cameras, {observations} observations"
+            ));
+            spinner.enable_steady_tick(std::time::Duration::from_millis(200));
+        }
+    })?;
+    spinner.finish_and_clear();
+    for d in &out.report.detection {
         println!(
-            "  camera {} ({}): target in {found}/{} images",
-            c.id,
-            c.name,
-            c.images.len()
+            "  camera {} ({}): target in {}/{} images",
+            d.id, d.folder, d.detected, d.images
         );
     }
-    let name = session::session_name(dir, rig);
-    let ds = session::write_dataset(&a.out, &name, &cams, &dets, &opts)?;
-    let spinner = ProgressBar::new_spinner();
-    spinner.set_message(format!(
-        "calibrating {} cameras, {} observations",
-        ds.cameras.len(),
-        ds.observations.len()
-    ));
-    spinner.enable_steady_tick(std::time::Duration::from_millis(200));
-    let out = session::calibrate_and_write(&a.out, &cams, &dets, ds, &opts)?;
-    spinner.finish_and_clear();
+    if let Some(r) = &out.report.recording {
+        println!(
+            "  recording {}: {} of {} framesets used; skipped {} incomplete framesets, {} corrupt frames, {} unreadable frames",
+            r.session_id,
+            r.framesets_used,
+            r.framesets,
+            r.incomplete_framesets_skipped,
+            r.corrupt_frames_skipped,
+            r.unreadable_frames_skipped
+        );
+        for w in &r.warnings {
+            tracing::warn!("{w}");
+        }
+    }
     print!("{}", out.calibration.summary());
     print_tolerance(&out.calibration.report);
     for s in &out.report.skipped_exports {

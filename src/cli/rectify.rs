@@ -20,14 +20,17 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use parallax_calib::calibration::folder::CalibrationFolder;
 use parallax_calib::calibration::truth::Truth;
-use parallax_calib::cameramodel::CameraModel;
-use parallax_calib::detect::{detector_with, imageio};
+use parallax_calib::detect::detector_with;
+use parallax_calib::detect::imageio::{self, ImageSource};
 use parallax_calib::rectify::depth::{
     heldout_depth_report, observed_depth_report, DepthBinFigures, PairDepthReport, Stats,
     DEPTH_BINS_M, GOAL_MEDIAN_PX, GOAL_P99_PX,
 };
-use parallax_calib::rectify::{apply_remap_u8, rectify_array, Rectification};
+use parallax_calib::rectify::{
+    apply_remap_u8, rectify_array, Rectification, HALF_NORMAL_MEDIAN, HALF_NORMAL_P99,
+};
 use parallax_calib::session;
 use parallax_calib::{CalibratedCamera, Target};
 use serde::Serialize;
@@ -66,27 +69,7 @@ const STUDIO_RANGE_M: [f64; 2] = [0.8, 6.0];
 
 /// Reads every `camera-<id>.cameramodel` of a calibration folder, sorted by id.
 pub fn read_calibration(dir: &Path) -> Result<Vec<CalibratedCamera>> {
-    let mut cams = Vec::new();
-    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
-        let path = entry?.path();
-        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-        if let Some(id) = name
-            .strip_prefix("camera-")
-            .and_then(|r| r.strip_suffix(".cameramodel"))
-            .and_then(|r| r.parse::<u32>().ok())
-        {
-            let m = CameraModel::read(&path)?;
-            cams.push(CalibratedCamera {
-                id,
-                lens: m.lens,
-                cam_from_rig: m.rt_cam_from_rig,
-                width: m.image_width,
-                height: m.image_height,
-            });
-        }
-    }
-    cams.sort_by_key(|c| c.id);
-    Ok(cams)
+    Ok(CalibrationFolder::read(dir)?.cameras)
 }
 
 /// Residual disparity of one adjacent pair.
@@ -104,6 +87,11 @@ pub struct PairResidual {
     /// What the calibrated centres predict the common rectification must leave.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub common_floor_px: Option<Percentiles>,
+    /// Detected corners: the disparity their own noise leaves (each camera's corner residual
+    /// RMS from `calibration.json`, mapped through lens and rectification; Gaussian), so a
+    /// figure near it is detection noise, not calibration error.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub noise_floor_px: Option<Percentiles>,
     pub points: usize,
     /// Where from: `heldout_0.8-6m` or `detected_corners`.
     pub source: &'static str,
@@ -184,6 +172,7 @@ pub fn pair_residuals(
     rect: &Rectification,
     cams: &[CalibratedCamera],
     points: &[BTreeMap<(i64, usize), [f64; 2]>],
+    noise_px: &BTreeMap<u32, f64>,
 ) -> Vec<PairResidual> {
     let mut out = Vec::new();
     let n = rect.cameras.len();
@@ -198,6 +187,27 @@ pub fn pair_residuals(
                 continue;
             };
             let (matches, bad) = consistent_matches(cams, i, j, points);
+            let axis = usize::from(kind == "row");
+            let noise_floor_px = match (noise_px.get(&a.id), noise_px.get(&b.id)) {
+                (Some(&sa), Some(&sb)) => {
+                    let var: Vec<f64> = matches
+                        .iter()
+                        .filter_map(|&(_, qa, qb)| {
+                            let da = rect.rectified_noise_px(i, &cams[i].lens, qa, sa, axis)?;
+                            let db = rect.rectified_noise_px(j, &cams[j].lens, qb, sb, axis)?;
+                            Some(da * da + db * db)
+                        })
+                        .collect();
+                    (!var.is_empty()).then(|| {
+                        let sd = (var.iter().sum::<f64>() / var.len() as f64).sqrt();
+                        Percentiles {
+                            median: HALF_NORMAL_MEDIAN * sd,
+                            p99: HALF_NORMAL_P99 * sd,
+                        }
+                    })
+                }
+                _ => None,
+            };
             if !bad.is_empty() {
                 tracing::warn!(
                     "pair {}-{}: framesets {bad:?} left out, the two detections number the board differently",
@@ -225,6 +235,7 @@ pub fn pair_residuals(
                 vertical_disparity_px: Percentiles::of(d),
                 pairwise_vertical_disparity_px: None,
                 common_floor_px: None,
+                noise_floor_px,
                 points,
                 source: "detected_corners",
             });
@@ -303,6 +314,7 @@ fn pooled(r: &PairDepthReport, range: [f64; 2], source: &'static str) -> PairRes
         vertical_disparity_px: worst(&|b| b.common),
         pairwise_vertical_disparity_px: Some(worst(&|b| b.pairwise)),
         common_floor_px: Some(worst(&|b| b.common_floor)),
+        noise_floor_px: None,
         points: bins.iter().map(|b| b.points).sum(),
         source,
     }
@@ -340,11 +352,25 @@ fn print_depth_report(title: &str, report: &[PairDepthReport]) {
     }
 }
 
-/// Framesets of the images folder: frameset id → camera id → image path.
-fn framesets(dir: &Path) -> Result<BTreeMap<i64, BTreeMap<u32, PathBuf>>> {
-    let mut out: BTreeMap<i64, BTreeMap<u32, PathBuf>> = BTreeMap::new();
-    if dir.join("cams").is_dir() {
-        for c in session::scan(dir, None)? {
+/// Framesets of the images folder: frameset id → camera id → image. A recording or a
+/// `cams/<id>/<frame>.*` folder is read as `parallax calibrate --session` reads it
+/// (`parallax_calib::session::Session`); else the folder's `camera-<id>.<ext>` files are one
+/// frameset.
+fn framesets(dir: &Path) -> Result<BTreeMap<i64, BTreeMap<u32, ImageSource>>> {
+    let mut out: BTreeMap<i64, BTreeMap<u32, ImageSource>> = BTreeMap::new();
+    if dir.join("cams").is_dir() || dir.join("manifest.json").is_file() {
+        let s = session::Session::open(dir, None)?;
+        if let Some(r) = &s.recording {
+            if r.corrupt_frames_skipped + r.incomplete_framesets_skipped > 0 {
+                tracing::warn!(
+                    "{}: skipped {} incomplete framesets and {} corrupt frames",
+                    dir.display(),
+                    r.incomplete_framesets_skipped,
+                    r.corrupt_frames_skipped
+                );
+            }
+        }
+        for c in s.cameras {
             let id = u32::try_from(c.id).with_context(|| format!("camera id {}", c.id))?;
             for (f, p) in c.images {
                 out.entry(f).or_default().insert(id, p);
@@ -354,38 +380,38 @@ fn framesets(dir: &Path) -> Result<BTreeMap<i64, BTreeMap<u32, PathBuf>>> {
     }
     for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
         let path = entry?.path();
-        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-        if let Some(id) = name
+        let (Some(stem), Some(ext)) = (
+            path.file_stem().and_then(|n| n.to_str()),
+            path.extension().and_then(|n| n.to_str()),
+        ) else {
+            continue;
+        };
+        if !IMAGE_EXTENSIONS.contains(&ext.to_ascii_lowercase().as_str()) {
+            continue;
+        }
+        if let Some(id) = stem
             .strip_prefix("camera-")
-            .and_then(|r| r.strip_suffix(".png"))
             .and_then(|r| r.parse::<u32>().ok())
         {
-            out.entry(0).or_default().insert(id, path);
+            if out
+                .entry(0)
+                .or_default()
+                .insert(id, path.clone().into())
+                .is_some()
+            {
+                bail!("{}: two images of camera {id}", dir.display());
+            }
         }
     }
     Ok(out)
 }
 
-fn read_png_u8(path: &Path) -> Result<(u32, u32, u32, Vec<u8>)> {
-    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let mut dec = png::Decoder::new(std::io::BufReader::new(file));
-    dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
-    let mut reader = dec.read_info()?;
-    let mut buf = vec![0; reader.output_buffer_size()];
-    let info = reader.next_frame(&mut buf)?;
-    let ch = info.color_type.samples() as u32;
-    buf.truncate(info.buffer_size());
-    // Drop alpha.
-    let keep = if ch >= 3 { 3 } else { 1 };
-    let data = buf
-        .chunks(ch as usize)
-        .flat_map(|px| px[..keep as usize].to_vec())
-        .collect();
-    Ok((info.width, info.height, keep, data))
-}
+/// Extensions of the single-frameset layout (`camera-<id>.<ext>`).
+const IMAGE_EXTENSIONS: [&str; 5] = ["png", "jpg", "jpeg", "tif", "tiff"];
 
 pub fn run(args: RectifyArgs) -> Result<()> {
-    let cams = read_calibration(&args.calibration)?;
+    let folder = CalibrationFolder::read(&args.calibration)?;
+    let cams = folder.cameras;
     if cams.len() < 2 {
         bail!(
             "{}: need at least 2 camera-<id>.cameramodel files",
@@ -424,21 +450,24 @@ pub fn run(args: RectifyArgs) -> Result<()> {
                 tracing::warn!("frameset {frame}: no image of camera {}, skipped", cam.id);
                 continue;
             };
-            let (w, h, ch, data) = read_png_u8(src)?;
+            let img = imageio::load(src)?;
+            let (w, h, ch) = (img.width, img.height, img.channels);
             if (w, h) != (cam.width, cam.height) {
                 bail!(
                     "{}: {w}x{h}, calibration says {}x{}",
-                    src.display(),
+                    src.path().display(),
                     cam.width,
                     cam.height
                 );
             }
-            let out = apply_remap_u8(&data, w, h, ch, &maps[k]);
+            let out = apply_remap_u8(&img.to_u8(), w, h, ch, &maps[k]);
             let dst = odir.join(format!("camera-{}.png", cam.id));
             imageio::save_png_u8(&dst, rect.width, rect.height, ch, &out)?;
             if let (Some(t), Some(d)) = (&target, &detector) {
-                let img = imageio::load_gray(src)?;
-                if let Some(o) = d.detect(&img, t)?.filter(|o| o.anchored) {
+                let found = d
+                    .detect(&img.to_gray(), t)
+                    .with_context(|| format!("detecting in {}", src.path().display()))?;
+                if let Some(o) = found.filter(|o| o.anchored) {
                     for p in o.points {
                         points[k].insert((frame, p.id), p.q);
                     }
@@ -447,7 +476,7 @@ pub fn run(args: RectifyArgs) -> Result<()> {
         }
     }
     let mut pairs = if target.is_some() {
-        pair_residuals(&rect, &cams, &points)
+        pair_residuals(&rect, &cams, &points, &folder.residual_rms_px)
     } else {
         Vec::new()
     };
@@ -523,8 +552,14 @@ pub fn run(args: RectifyArgs) -> Result<()> {
         args.out.display()
     );
     for p in &pairs {
+        let floor = p.noise_floor_px.map_or(String::new(), |f| {
+            format!(
+                "; corner-noise floor median {:.4} px p99 {:.4} px",
+                f.median, f.p99
+            )
+        });
         println!(
-            "  {} pair {}-{} ({}): disparity across the baseline median {:.4} px p99 {:.4} px ({} points)",
+            "  {} pair {}-{} ({}): disparity across the baseline median {:.4} px p99 {:.4} px ({} points){floor}",
             p.kind, p.a, p.b, p.source, p.vertical_disparity_px.median, p.vertical_disparity_px.p99, p.points
         );
     }

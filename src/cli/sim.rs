@@ -43,7 +43,8 @@ pub struct SessionArgs {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
-    /// Target file (calib/targets/*.toml); default: the bench's 10x10 4 cm chessboard.
+    /// Target file (calib/targets/*.toml); default: the asymmetric 11x8 4 cm chessboard
+    /// (calib/targets/checkerboard-11x8-40mm.toml), which every camera numbers alike.
     #[arg(long)]
     pub target: Option<PathBuf>,
     /// Board poses.
@@ -218,9 +219,10 @@ pub fn run(args: SimArgs) -> Result<()> {
     match args.command {
         SimCommand::Session(a) => {
             let mut o = session_options(&a.rig)?;
-            if let Some(t) = &a.target {
-                o.target = Target::load(t)?;
-            }
+            o.target = match &a.target {
+                Some(t) => Target::load(t)?,
+                None => parallax_sim::session::array_board(),
+            };
             if let Some(w) = &a.warp_mm {
                 o.warp = BoardWarp {
                     kx_m: w[0] * 1e-3,

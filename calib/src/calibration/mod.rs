@@ -7,6 +7,7 @@
 //! tolerance, in the rig file's frame (see [`rig_prior`]).
 
 pub mod fit;
+pub mod folder;
 pub mod projection_diff;
 pub mod rig_prior;
 pub mod truth;

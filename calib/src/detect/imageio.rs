@@ -1,10 +1,19 @@
-//! Reading calibration images as grey floats in [0, 1]: PNG (8/16-bit, via `png`), baseline
-//! JPEG (via `jpeg-decoder`, pure Rust) and uncompressed TIFF strips (our own reader: that is
-//! what camera toolboxes such as Bouguet's write, and a full TIFF crate is not worth its weight).
+//! Reading calibration images: PNG (8/16-bit, via `png`), baseline JPEG (via `jpeg-decoder`,
+//! pure Rust), uncompressed TIFF strips (our own reader: that is what camera toolboxes such as
+//! Bouguet's write, and a full TIFF crate is not worth its weight) and a recording's raw frames
+//! (pixel format and size from its `frames.csv` row). This is the one loading path of
+//! calibration and rectification: [`load`] keeps colour and bit depth (rectification warps
+//! the pixels), [`load_gray`] gives the detector's grey floats in [0, 1]. Every error names
+//! the file.
 
 use super::GrayImage;
-use std::path::Path;
+use parallax_core::PixelFormat;
+use std::path::{Path, PathBuf};
 use thiserror::Error;
+
+/// Images larger than this many pixels are refused before decoding: 64 Mpx is beyond any
+/// calibration camera (a 1080p frame is 2 Mpx), and it bounds a hostile header's allocation.
+pub const MAX_IMAGE_PIXELS: u64 = 64 << 20;
 
 /// Errors reading an image file.
 #[derive(Debug, Error)]
@@ -20,13 +29,91 @@ pub enum ImageIoError {
     Unsupported { path: String, message: String },
 }
 
+/// Where an image comes from: a file that says what it is (by extension), or a recording's raw
+/// frame, whose pixel format and size only the recording knows.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ImageSource {
+    File(PathBuf),
+    Raw {
+        path: PathBuf,
+        format: PixelFormat,
+        width: u32,
+        height: u32,
+    },
+}
+
+impl ImageSource {
+    /// The file.
+    pub fn path(&self) -> &Path {
+        match self {
+            ImageSource::File(p) | ImageSource::Raw { path: p, .. } => p,
+        }
+    }
+}
+
+impl From<PathBuf> for ImageSource {
+    fn from(p: PathBuf) -> Self {
+        ImageSource::File(p)
+    }
+}
+
+/// A decoded image: 1 (grey) or 3 (RGB) channels, alpha dropped, samples up to `max`
+/// (255 for 8-bit sources, 65535 for 16-bit ones).
+#[derive(Clone, Debug, PartialEq)]
+pub struct DecodedImage {
+    pub width: u32,
+    pub height: u32,
+    pub channels: u32,
+    pub max: u16,
+    /// Row-major, interleaved.
+    pub samples: Vec<u16>,
+}
+
+impl DecodedImage {
+    /// Grey in [0, 1]: the channels' mean over `max`.
+    pub fn to_gray(&self) -> GrayImage {
+        let ch = self.channels as usize;
+        // A division, not a reciprocal's product: the same floats the detector always saw.
+        let denom = ch as f32 * self.max as f32;
+        let mut out = GrayImage::new(self.width, self.height);
+        for (o, px) in out.data.iter_mut().zip(self.samples.chunks_exact(ch)) {
+            *o = px.iter().map(|&v| v as f32).sum::<f32>() / denom;
+        }
+        out
+    }
+
+    /// 8-bit samples (16-bit ones keep their high byte).
+    pub fn to_u8(&self) -> Vec<u8> {
+        if self.max <= 255 {
+            self.samples.iter().map(|&v| v as u8).collect()
+        } else {
+            self.samples.iter().map(|&v| (v >> 8) as u8).collect()
+        }
+    }
+}
+
 /// Reads `path` (by extension: .png, .jpg/.jpeg, .tif/.tiff) as a grey image in [0, 1].
 pub fn load_gray(path: &Path) -> Result<GrayImage, ImageIoError> {
+    Ok(load(&ImageSource::File(path.to_path_buf()))?.to_gray())
+}
+
+/// Reads an image of any supported source, keeping its channels and depth.
+pub fn load(src: &ImageSource) -> Result<DecodedImage, ImageIoError> {
+    let path = src.path();
     let p = path.display().to_string();
     let bytes = std::fs::read(path).map_err(|source| ImageIoError::Io {
         path: p.clone(),
         source,
     })?;
+    if let ImageSource::Raw {
+        format,
+        width,
+        height,
+        ..
+    } = *src
+    {
+        return decode_raw(&bytes, format, width, height, &p);
+    }
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
@@ -41,6 +128,64 @@ pub fn load_gray(path: &Path) -> Result<GrayImage, ImageIoError> {
             message: format!("unknown extension `{ext}` (png, jpg, tif)"),
         }),
     }
+}
+
+fn check_size(w: u32, h: u32, p: &str) -> Result<(), ImageIoError> {
+    if w == 0 || h == 0 || w as u64 * h as u64 > MAX_IMAGE_PIXELS {
+        return Err(ImageIoError::Unsupported {
+            path: p.to_string(),
+            message: format!("{w}x{h} pixels (limit {MAX_IMAGE_PIXELS})"),
+        });
+    }
+    Ok(())
+}
+
+/// A recording's raw frame: bytes as received, little-endian (see the recorder's `encode`).
+/// YUYV gives its luma; depth formats are not images of light and are refused.
+fn decode_raw(
+    b: &[u8],
+    format: PixelFormat,
+    w: u32,
+    h: u32,
+    p: &str,
+) -> Result<DecodedImage, ImageIoError> {
+    check_size(w, h, p)?;
+    let n = w as usize * h as usize;
+    let unsupported = |m: String| ImageIoError::Unsupported {
+        path: p.to_string(),
+        message: m,
+    };
+    let Some(bpp) = format.bytes_per_pixel() else {
+        return Err(unsupported(format!("raw {format:?} frame")));
+    };
+    if b.len() != n * bpp {
+        return Err(ImageIoError::Decode {
+            path: p.to_string(),
+            message: format!(
+                "raw {format:?} {w}x{h} needs {} bytes, the file has {}",
+                n * bpp,
+                b.len()
+            ),
+        });
+    }
+    let (channels, samples) = match format {
+        PixelFormat::Grey8 => (1, b.iter().map(|&v| v as u16).collect()),
+        PixelFormat::Rgb8 => (3, b.iter().map(|&v| v as u16).collect()),
+        // Y0 U Y1 V: every even byte is a pixel's luma.
+        PixelFormat::Yuyv => (1, b.iter().step_by(2).map(|&v| v as u16).collect()),
+        f => {
+            return Err(unsupported(format!(
+                "{f:?} is depth, not an image to detect in"
+            )))
+        }
+    };
+    Ok(DecodedImage {
+        width: w,
+        height: h,
+        channels,
+        max: 255,
+        samples,
+    })
 }
 
 /// Writes an 8-bit grey or RGB PNG.
@@ -77,7 +222,7 @@ pub fn save_png_u8(
     Ok(())
 }
 
-fn decode_png(bytes: &[u8], p: &str) -> Result<GrayImage, ImageIoError> {
+fn decode_png(bytes: &[u8], p: &str) -> Result<DecodedImage, ImageIoError> {
     let err = |e: png::DecodingError| ImageIoError::Decode {
         path: p.to_string(),
         message: e.to_string(),
@@ -85,6 +230,10 @@ fn decode_png(bytes: &[u8], p: &str) -> Result<GrayImage, ImageIoError> {
     let mut dec = png::Decoder::new(bytes);
     dec.set_transformations(png::Transformations::EXPAND);
     let mut reader = dec.read_info().map_err(err)?;
+    {
+        let info = reader.info();
+        check_size(info.width, info.height, p)?;
+    }
     let mut buf = vec![0; reader.output_buffer_size()];
     let info = reader.next_frame(&mut buf).map_err(err)?;
     let (w, h) = (info.width, info.height);
@@ -92,70 +241,90 @@ fn decode_png(bytes: &[u8], p: &str) -> Result<GrayImage, ImageIoError> {
     // Alpha is dropped: grey+alpha → grey, RGBA → RGB.
     let colour = if ch >= 3 { 3 } else { 1 };
     let n = w as usize * h as usize;
-    let mut out = GrayImage::new(w, h);
-    match info.bit_depth {
-        png::BitDepth::Sixteen => {
-            for i in 0..n {
-                let mut s = 0.0f32;
-                for c in 0..colour {
-                    let k = 2 * (i * ch + c);
-                    s += u16::from_be_bytes([buf[k], buf[k + 1]]) as f32;
-                }
-                out.data[i] = s / (colour as f32 * 65535.0);
-            }
-        }
-        _ => {
-            for i in 0..n {
-                let s: f32 = (0..colour).map(|c| buf[i * ch + c] as f32).sum();
-                out.data[i] = s / (colour as f32 * 255.0);
-            }
+    let sixteen = info.bit_depth == png::BitDepth::Sixteen;
+    let mut samples = Vec::with_capacity(n * colour);
+    for i in 0..n {
+        for c in 0..colour {
+            let k = i * ch + c;
+            samples.push(if sixteen {
+                u16::from_be_bytes([buf[2 * k], buf[2 * k + 1]])
+            } else {
+                buf[k] as u16
+            });
         }
     }
-    Ok(out)
+    Ok(DecodedImage {
+        width: w,
+        height: h,
+        channels: colour as u32,
+        max: if sixteen { 65535 } else { 255 },
+        samples,
+    })
 }
 
-fn decode_jpeg(bytes: &[u8], p: &str) -> Result<GrayImage, ImageIoError> {
+/// Whether a JPEG's entropy-coded data ends: the decoder fills a truncated scan with zeros
+/// without complaint, so a file cut short would decode as a half-grey image. The last
+/// end-of-image marker must follow the last start-of-scan (an EXIF thumbnail's own EOI comes
+/// before the main image's scan).
+fn jpeg_is_complete(b: &[u8]) -> bool {
+    let last = |m: u8| b.windows(2).rposition(|w| w == [0xFF, m]);
+    match (last(0xDA), last(0xD9)) {
+        (Some(sos), Some(eoi)) => eoi > sos,
+        _ => false,
+    }
+}
+
+fn decode_jpeg(bytes: &[u8], p: &str) -> Result<DecodedImage, ImageIoError> {
     let mut dec = jpeg_decoder::Decoder::new(bytes);
-    let pixels = dec.decode().map_err(|e| ImageIoError::Decode {
+    let derr = |message: String| ImageIoError::Decode {
         path: p.to_string(),
-        message: e.to_string(),
-    })?;
-    let info = dec.info().ok_or_else(|| ImageIoError::Decode {
-        path: p.to_string(),
-        message: "no image info".into(),
-    })?;
+        message,
+    };
+    dec.read_info().map_err(|e| derr(e.to_string()))?;
+    let info = dec.info().ok_or_else(|| derr("no image info".into()))?;
+    check_size(info.width as u32, info.height as u32, p)?;
+    if !jpeg_is_complete(bytes) {
+        return Err(derr(
+            "truncated JPEG (no end-of-image marker after the scan)".into(),
+        ));
+    }
+    let pixels = dec.decode().map_err(|e| derr(e.to_string()))?;
     let (w, h) = (info.width as u32, info.height as u32);
-    let n = w as usize * h as usize;
-    let mut out = GrayImage::new(w, h);
-    match info.pixel_format {
-        jpeg_decoder::PixelFormat::L8 => {
-            for (o, &v) in out.data.iter_mut().zip(&pixels) {
-                *o = v as f32 / 255.0;
-            }
-        }
-        jpeg_decoder::PixelFormat::L16 => {
-            for (i, o) in out.data.iter_mut().enumerate() {
-                *o = u16::from_be_bytes([pixels[2 * i], pixels[2 * i + 1]]) as f32 / 65535.0;
-            }
-        }
-        jpeg_decoder::PixelFormat::RGB24 => {
-            for i in 0..n {
-                let s: f32 = (0..3).map(|c| pixels[3 * i + c] as f32).sum();
-                out.data[i] = s / (3.0 * 255.0);
-            }
-        }
+    let (channels, max, samples): (u32, u16, Vec<u16>) = match info.pixel_format {
+        jpeg_decoder::PixelFormat::L8 => (1, 255, pixels.iter().map(|&v| v as u16).collect()),
+        jpeg_decoder::PixelFormat::L16 => (
+            1,
+            65535,
+            pixels
+                .chunks_exact(2)
+                .map(|c| u16::from_be_bytes([c[0], c[1]]))
+                .collect(),
+        ),
+        jpeg_decoder::PixelFormat::RGB24 => (3, 255, pixels.iter().map(|&v| v as u16).collect()),
         jpeg_decoder::PixelFormat::CMYK32 => {
             return Err(ImageIoError::Unsupported {
                 path: p.to_string(),
                 message: "CMYK JPEG".into(),
             })
         }
+    };
+    if samples.len() != w as usize * h as usize * channels as usize {
+        return Err(derr(format!(
+            "decoded {} samples for {w}x{h}x{channels}",
+            samples.len()
+        )));
     }
-    Ok(out)
+    Ok(DecodedImage {
+        width: w,
+        height: h,
+        channels,
+        max,
+        samples,
+    })
 }
 
 /// Baseline TIFF: one image, uncompressed, chunky, 8 or 16 bits, grey or RGB.
-fn decode_tiff(b: &[u8], p: &str) -> Result<GrayImage, ImageIoError> {
+fn decode_tiff(b: &[u8], p: &str) -> Result<DecodedImage, ImageIoError> {
     let bad = |m: &str| ImageIoError::Unsupported {
         path: p.to_string(),
         message: format!("TIFF: {m}"),
@@ -240,8 +409,9 @@ fn decode_tiff(b: &[u8], p: &str) -> Result<GrayImage, ImageIoError> {
     let row_bytes = w as usize * spp * bytes_ps;
     let rows_per_strip = rows_per_strip.min(h) as usize;
     let colour = if spp >= 3 { 3 } else { 1 };
-    let maxv = if bps == 8 { 255.0 } else { 65535.0 };
-    let mut out = GrayImage::new(w, h);
+    check_size(w, h, p)?;
+    let maxv: u16 = if bps == 8 { 255 } else { 65535 };
+    let mut samples = Vec::with_capacity(w as usize * h as usize * colour);
     for y in 0..h as usize {
         let strip = y / rows_per_strip;
         let start = offsets.get(strip).ok_or_else(|| bad("missing strip"))?
@@ -250,23 +420,27 @@ fn decode_tiff(b: &[u8], p: &str) -> Result<GrayImage, ImageIoError> {
             .get(start..start + row_bytes)
             .ok_or_else(|| bad("truncated pixel data"))?;
         for x in 0..w as usize {
-            let mut s = 0.0f32;
             for c in 0..colour {
                 let k = (x * spp + c) * bytes_ps;
-                s += if bytes_ps == 1 {
-                    row[k] as f32
+                let v = if bytes_ps == 1 {
+                    row[k] as u16
                 } else if le {
-                    u16::from_le_bytes([row[k], row[k + 1]]) as f32
+                    u16::from_le_bytes([row[k], row[k + 1]])
                 } else {
-                    u16::from_be_bytes([row[k], row[k + 1]]) as f32
+                    u16::from_be_bytes([row[k], row[k + 1]])
                 };
+                // Photometric 0 = WhiteIsZero.
+                samples.push(if photo == 0 { maxv - v.min(maxv) } else { v });
             }
-            let v = s / (colour as f32 * maxv);
-            // Photometric 0 = WhiteIsZero.
-            out.data[y * w as usize + x] = if photo == 0 { 1.0 - v } else { v };
         }
     }
-    Ok(out)
+    Ok(DecodedImage {
+        width: w,
+        height: h,
+        channels: colour as u32,
+        max: maxv,
+        samples,
+    })
 }
 
 #[cfg(test)]
@@ -304,9 +478,68 @@ mod tests {
             t.extend_from_slice(&val.to_le_bytes());
         }
         t.extend_from_slice(&0u32.to_le_bytes());
-        let g = decode_tiff(&t, "t.tif").unwrap();
+        let g = decode_tiff(&t, "t.tif").unwrap().to_gray();
         assert_eq!((g.width, g.height), (3, 2));
         assert_eq!(g.at(0, 1), 0.6);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// A recording's raw frames decode with the row's format and size; a short file is an
+    /// error naming it.
+    #[test]
+    fn raw_frames_decode_and_short_ones_name_the_file() {
+        let dir = std::env::temp_dir().join(format!("parallax-imageio-raw-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let grey: Vec<u8> = (0..12u8).map(|i| i * 20).collect();
+        let p = dir.join("1.raw");
+        std::fs::write(&p, &grey).unwrap();
+        let raw = |path: &Path, format| ImageSource::Raw {
+            path: path.to_path_buf(),
+            format,
+            width: 4,
+            height: 3,
+        };
+        let g = load(&raw(&p, PixelFormat::Grey8)).unwrap();
+        assert_eq!((g.width, g.height, g.channels), (4, 3, 1));
+        assert_eq!(g.to_gray().at(3, 2), 220.0 / 255.0);
+        // YUYV: luma in the even bytes.
+        let yuyv: Vec<u8> = grey.iter().flat_map(|&y| [y, 128]).collect();
+        let py = dir.join("2.raw");
+        std::fs::write(&py, &yuyv).unwrap();
+        assert_eq!(load(&raw(&py, PixelFormat::Yuyv)).unwrap().to_u8(), grey);
+        let e = load(&raw(&p, PixelFormat::Rgb8)).unwrap_err().to_string();
+        assert!(e.contains("1.raw") && e.contains("36 bytes"), "{e}");
+        let e = load(&raw(&py, PixelFormat::Depth16Mm))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("2.raw") && e.contains("depth"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// A JPEG cut short is an error naming the file, not a half-grey image.
+    #[test]
+    fn truncated_jpeg_names_the_file() {
+        let Some(src) = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .ancestors()
+            .map(|a| a.join("shared/bench/real/images/opencv_stereo/left01.jpg"))
+            .find(|p| p.is_file())
+        else {
+            assert!(
+                std::env::var("PARALLAX_REQUIRE_TOOLS").as_deref() != Ok("1"),
+                "shared/bench/real not found and PARALLAX_REQUIRE_TOOLS=1"
+            );
+            eprintln!("skipping: shared/bench/real not found");
+            return;
+        };
+        let bytes = std::fs::read(&src).unwrap();
+        let whole = load_gray(&src).unwrap();
+        assert_eq!((whole.width, whole.height), (640, 480));
+        let dir = std::env::temp_dir().join(format!("parallax-imageio-jpg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("07.jpg");
+        std::fs::write(&p, &bytes[..bytes.len() * 2 / 3]).unwrap();
+        let e = load_gray(&p).unwrap_err().to_string();
+        assert!(e.contains("07.jpg") && e.contains("truncated"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -40,6 +40,15 @@ pub struct Rectification {
     pub cameras: Vec<RectifiedCamera>,
 }
 
+/// Step of the central differences that map corner noise into rectified pixels: small against
+/// the lens' variation (distortion changes over tens of pixels), large against round-off.
+pub const NOISE_PROPAGATION_STEP_PX: f64 = 0.5;
+
+/// Median of |N(0, 1)|: the median |disparity| that Gaussian noise of unit σ leaves.
+pub const HALF_NORMAL_MEDIAN: f64 = 0.674_489_750_196_082;
+/// 99th percentile of |N(0, 1)|.
+pub const HALF_NORMAL_P99: f64 = 2.575_829_303_548_901;
+
 /// Cameras whose in-plane offsets differ by less than this fraction of the median
 /// neighbour spacing share a row (or column): mounting tolerance, not the next row.
 const SAME_LINE_FRAC: f64 = 0.3;
@@ -291,6 +300,31 @@ impl Rectification {
             self.f_px * p.x / p.z + self.cx,
             self.f_px * p.y / p.z + self.cy,
         ])
+    }
+
+    /// Standard deviation (px) of rectified coordinate `axis` (0 = x, 1 = y) of camera `k` at
+    /// real pixel `q` when `q` carries isotropic noise `sigma_px` per coordinate: the noise
+    /// mapped through the lens and the rectifying rotation (central differences over
+    /// [`NOISE_PROPAGATION_STEP_PX`]).
+    pub fn rectified_noise_px(
+        &self,
+        k: usize,
+        lens: &crate::Lens,
+        q: [f64; 2],
+        sigma_px: f64,
+        axis: usize,
+    ) -> Option<f64> {
+        let h = NOISE_PROPAGATION_STEP_PX;
+        let mut g2 = 0.0;
+        for d in 0..2 {
+            let (mut a, mut b) = (q, q);
+            a[d] += h;
+            b[d] -= h;
+            let g = (self.rectify_point(k, lens, a)?[axis] - self.rectify_point(k, lens, b)?[axis])
+                / (2.0 * h);
+            g2 += g * g;
+        }
+        Some(sigma_px * g2.sqrt())
     }
 
     /// Remap table for camera `k`: for each rectified pixel, the source pixel (NaN where the

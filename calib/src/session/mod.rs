@@ -1,10 +1,19 @@
-//! Calibration from a folder of images (`parallax calibrate --session DIR`): find every
-//! camera's images, detect the target in all of them in parallel, write the observations as a
-//! FORMAT.md dataset, calibrate, and write the exports and the report.
+//! Calibration from a recording or a folder of images (`parallax calibrate --session DIR`):
+//! find every camera's images, detect the target in all of them in parallel, write the
+//! observations as a FORMAT.md dataset, calibrate, and write the exports and the report.
 //!
-//! **Layout.** `DIR/cams/<camera>/<frame>.{png,jpg,jpeg,tif,tiff}`. The frame id is the last
-//! run of digits in the file name (`000012.png`, `frame_12.png` → 12); images of one trigger
-//! share it across cameras.
+//! **Recordings.** A folder with `manifest.json` is a recording (`parallax daemon`, `parallax
+//! session record`) and is read through `parallax_capture`'s reader: the frameset index of
+//! `frames.csv` associates the cameras' frames (file names are not consulted), frames the
+//! recorder flagged (ERROR / CORRUPT / INCOMPLETE) and framesets missing a camera are skipped,
+//! files that no longer decode (a power cut before `session check`) are skipped, and all three
+//! are counted in `report.json` (`recording`). PNG, JPEG and raw frames decode through
+//! [`imageio`] (raw with the row's pixel format and size). Without `--rig`, the recording's
+//! own `rig.toml` names the cameras and gives the focal estimates.
+//!
+//! **Loose folders.** `DIR/cams/<camera>/<frame>.{png,jpg,jpeg,tif,tiff}`. The frame id is the
+//! last run of digits in the file name (`000012.png`, `frame_12.png` → 12); images of one
+//! trigger share it across cameras.
 //!
 //! **Camera ids.** A dataset camera id is an integer, and with a rig file it is the camera's
 //! index in the rig (`[[camera]]` order, as the simulator writes them). A camera folder is
@@ -37,6 +46,7 @@ use crate::calibration::{
     calibrate, CalibError, CalibrateOptions, Calibration, CameraPrior, RigPrior, ToleranceBound,
 };
 use crate::dataset::{Dataset, DatasetError};
+use crate::detect::imageio::ImageSource;
 use crate::detect::{detector_with, imageio, CornerRefinement, DetectError, Observation};
 use crate::export::{self, ExportError};
 use crate::report::{self, CameraMaps};
@@ -99,6 +109,8 @@ pub enum SessionError {
     Calib(#[from] CalibError),
     #[error(transparent)]
     Export(#[from] ExportError),
+    #[error(transparent)]
+    Recording(#[from] parallax_capture::record::RecordError),
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SessionError + '_ {
@@ -115,8 +127,184 @@ pub struct SessionCamera {
     pub name: String,
     /// Dataset camera id (see the module docs).
     pub id: i64,
-    /// `(frame id, image path)`, sorted by frame.
-    pub images: Vec<(i64, PathBuf)>,
+    /// `(frame id, image)`, sorted by frame.
+    pub images: Vec<(i64, ImageSource)>,
+}
+
+/// A session opened for calibration: its cameras' images and, for a recording, what was
+/// skipped and the recording's own rig.
+#[derive(Clone, Debug)]
+pub struct Session {
+    pub cameras: Vec<SessionCamera>,
+    /// `Some` for a recording.
+    pub recording: Option<RecordingInput>,
+    /// The recording's `rig.toml`, when it has one that loads.
+    pub rig: Option<Rig>,
+}
+
+/// What a recording held and what calibration left out of it (`report.json` → `recording`).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct RecordingInput {
+    pub session_id: String,
+    /// Framesets in `frames.csv`.
+    pub framesets: usize,
+    /// Framesets whose frames were detected in.
+    pub framesets_used: usize,
+    /// Framesets skipped because a camera's frame is missing from them.
+    pub incomplete_framesets_skipped: usize,
+    /// Frames the recorder flagged ERROR / CORRUPT / INCOMPLETE; their framesets are skipped.
+    pub corrupt_frames_skipped: usize,
+    /// Frames of used framesets whose files did not decode (named in `warnings`).
+    pub unreadable_frames_skipped: usize,
+    pub warnings: Vec<String>,
+}
+
+impl Session {
+    /// Opens `dir`: a recording when it has `manifest.json`, else a loose image folder.
+    pub fn open(dir: &Path, rig: Option<&Rig>) -> Result<Session, SessionError> {
+        if dir
+            .join(parallax_capture::record::manifest::MANIFEST_FILE)
+            .is_file()
+        {
+            open_recording(dir, rig)
+        } else {
+            Ok(Session {
+                cameras: scan(dir, rig)?,
+                recording: None,
+                rig: None,
+            })
+        }
+    }
+
+    /// The rig that names the cameras: the one given, else the recording's.
+    pub fn rig<'a>(&'a self, given: Option<&'a Rig>) -> Option<&'a Rig> {
+        given.or(self.rig.as_ref())
+    }
+
+    /// Images over all cameras.
+    pub fn images(&self) -> usize {
+        self.cameras.iter().map(|c| c.images.len()).sum()
+    }
+}
+
+/// Opens a recording (see the module docs).
+pub fn open_recording(dir: &Path, rig: Option<&Rig>) -> Result<Session, SessionError> {
+    use parallax_capture::record::{encode::parse_format, reader::BAD_FLAGS, SessionReader};
+    let reader = SessionReader::open(dir)?;
+    let m = reader.manifest();
+    let own_rig = {
+        let p = dir.join(&m.rig_file);
+        if rig.is_none() && p.is_file() {
+            Some(Rig::load(&p).map_err(|e| SessionError::Rig(format!("{}: {e}", p.display())))?)
+        } else {
+            None
+        }
+    };
+    let naming = rig.or(own_rig.as_ref());
+    let mut cameras: Vec<SessionCamera> = Vec::with_capacity(m.cameras.len());
+    for (k, c) in m.cameras.iter().enumerate() {
+        let id = match naming {
+            Some(r) => camera_id_of(&c.id, Some(r)).ok_or_else(|| {
+                SessionError::Rig(format!(
+                    "recording camera `{}` is not a camera of rig `{}`",
+                    c.id, r.id
+                ))
+            })?,
+            None => camera_id_of(&c.id, None).unwrap_or(k as i64),
+        };
+        if cameras.iter().any(|o| o.id == id) {
+            return Err(SessionError::Layout {
+                path: dir.display().to_string(),
+                what: format!("two recording cameras map to camera id {id}"),
+            });
+        }
+        cameras.push(SessionCamera {
+            name: c.id.clone(),
+            id,
+            images: Vec::new(),
+        });
+    }
+    let mut input = RecordingInput {
+        session_id: m.session_id.clone(),
+        ..Default::default()
+    };
+    let sets = reader.framesets();
+    input.framesets = sets.len();
+    for (index, rows) in &sets {
+        let corrupt = rows.iter().filter(|r| r.flags & BAD_FLAGS != 0).count();
+        if corrupt > 0 {
+            input.corrupt_frames_skipped += corrupt;
+            continue;
+        }
+        let complete = m
+            .cameras
+            .iter()
+            .all(|c| rows.iter().any(|r| r.camera == c.id));
+        if !complete {
+            input.incomplete_framesets_skipped += 1;
+            continue;
+        }
+        let frame = i64::try_from(*index).map_err(|_| SessionError::Layout {
+            path: dir.display().to_string(),
+            what: format!("frameset index {index} out of range"),
+        })?;
+        input.framesets_used += 1;
+        for r in rows {
+            let Some(k) = m.cameras.iter().position(|c| c.id == r.camera) else {
+                continue;
+            };
+            if r.file.contains("..") || r.file.starts_with('/') {
+                return Err(SessionError::Layout {
+                    path: dir.display().to_string(),
+                    what: format!("frames.csv: file `{}` leaves the recording", r.file),
+                });
+            }
+            let path = dir.join(&r.file);
+            let ext = Path::new(&r.file)
+                .extension()
+                .and_then(|e| e.to_str())
+                .unwrap_or("");
+            let src = if ext == "raw" {
+                let format = parse_format(&r.pixel_format).ok_or_else(|| SessionError::Layout {
+                    path: path.display().to_string(),
+                    what: format!("unknown pixel format `{}`", r.pixel_format),
+                })?;
+                ImageSource::Raw {
+                    path,
+                    format,
+                    width: r.width,
+                    height: r.height,
+                }
+            } else {
+                ImageSource::File(path)
+            };
+            if cameras[k].images.iter().any(|(f, _)| *f == frame) {
+                return Err(SessionError::Layout {
+                    path: dir.display().to_string(),
+                    what: format!(
+                        "frames.csv: two frames of camera `{}` in frameset {frame}",
+                        r.camera
+                    ),
+                });
+            }
+            cameras[k].images.push((frame, src));
+        }
+    }
+    for c in &mut cameras {
+        c.images.sort_by_key(|(f, _)| *f);
+    }
+    cameras.sort_by_key(|c| c.id);
+    if cameras.is_empty() {
+        return Err(SessionError::Layout {
+            path: dir.display().to_string(),
+            what: "the manifest lists no cameras".into(),
+        });
+    }
+    Ok(Session {
+        cameras,
+        recording: Some(input),
+        rig: own_rig,
+    })
 }
 
 /// The frame id of an image file: the last run of digits in its stem.
@@ -172,7 +360,7 @@ pub fn scan(dir: &Path, rig: Option<&Rig>) -> Result<Vec<SessionCamera>, Session
                 }
             ),
         })?;
-        let mut images: Vec<(i64, PathBuf)> = Vec::new();
+        let mut images: Vec<(i64, ImageSource)> = Vec::new();
         let mut files: Vec<PathBuf> = std::fs::read_dir(&cdir)
             .map_err(io_err(&cdir))?
             .filter_map(|e| e.ok().map(|e| e.path()))
@@ -191,10 +379,10 @@ pub fn scan(dir: &Path, rig: Option<&Rig>) -> Result<Vec<SessionCamera>, Session
             if let Some((_, other)) = images.iter().find(|(fr, _)| *fr == frame) {
                 return Err(SessionError::Layout {
                     path: f.display().to_string(),
-                    what: format!("frame {frame} also in {}", other.display()),
+                    what: format!("frame {frame} also in {}", other.path().display()),
                 });
             }
-            images.push((frame, f));
+            images.push((frame, ImageSource::File(f)));
         }
         images.sort_by_key(|(f, _)| *f);
         if cams.iter().any(|c: &SessionCamera| c.id == id) {
@@ -297,6 +485,9 @@ pub struct ImageDetection {
     pub height: u32,
     /// `None`: target not found, or too few anchored corners.
     pub observation: Option<Observation>,
+    /// A recording's frame whose file did not decode: why (naming the file). Loose folders
+    /// fail on such a file instead.
+    pub unreadable: Option<String>,
 }
 
 /// Detects `target` in every image of every camera (rayon, all images in parallel); calls
@@ -309,26 +500,67 @@ pub fn detect_all(
     detect_all_with(cams, target, CornerRefinement::default(), progress)
 }
 
-/// [`detect_all`] with a chosen chessboard corner refinement.
+/// [`detect_all`] with a chosen chessboard corner refinement. Every image must decode.
 pub fn detect_all_with(
     cams: &[SessionCamera],
     target: &Target,
     refinement: CornerRefinement,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<ImageDetection>, SessionError> {
-    let jobs: Vec<(usize, i64, &Path)> = cams
+    detect_images(cams, target, refinement, false, progress)
+}
+
+/// Detection over a [`Session`]: a recording's undecodable frames are skipped (and reported),
+/// a loose folder's are errors naming the file.
+pub fn detect_session(
+    session: &Session,
+    target: &Target,
+    refinement: CornerRefinement,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<ImageDetection>, SessionError> {
+    detect_images(
+        &session.cameras,
+        target,
+        refinement,
+        session.recording.is_some(),
+        progress,
+    )
+}
+
+fn detect_images(
+    cams: &[SessionCamera],
+    target: &Target,
+    refinement: CornerRefinement,
+    skip_unreadable: bool,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<ImageDetection>, SessionError> {
+    let jobs: Vec<(usize, i64, &ImageSource)> = cams
         .iter()
         .enumerate()
-        .flat_map(|(c, cam)| cam.images.iter().map(move |(f, p)| (c, *f, p.as_path())))
+        .flat_map(|(c, cam)| cam.images.iter().map(move |(f, p)| (c, *f, p)))
         .collect();
     let detector = detector_with(target, refinement);
     jobs.par_iter()
-        .map(|&(camera, frame, path)| {
-            let img = imageio::load_gray(path)?;
+        .map(|&(camera, frame, src)| {
+            let img = match imageio::load(src) {
+                Ok(img) => img.to_gray(),
+                Err(e) if skip_unreadable => {
+                    progress();
+                    return Ok(ImageDetection {
+                        camera,
+                        frame,
+                        width: 0,
+                        height: 0,
+                        observation: None,
+                        unreadable: Some(e.to_string()),
+                    });
+                }
+                Err(e) => return Err(e.into()),
+            };
             let obs = detector
                 .detect(&img, target)
                 .map_err(|source| SessionError::Detect {
-                    path: path.display().to_string(),
+                    path: src.path().display().to_string(),
                     source,
                 })?
                 .filter(|o| o.anchored && o.points.len() >= MIN_CORNERS_PER_VIEW);
@@ -339,6 +571,7 @@ pub fn detect_all_with(
                 width: img.width,
                 height: img.height,
                 observation: obs,
+                unreadable: None,
             })
         })
         .collect()
@@ -358,7 +591,7 @@ pub fn image_sizes(
     dets: &[ImageDetection],
 ) -> Result<Vec<(u32, u32)>, SessionError> {
     let mut sizes: Vec<Option<(u32, u32)>> = vec![None; cams.len()];
-    for d in dets {
+    for d in dets.iter().filter(|d| d.unreadable.is_none()) {
         let s = (d.width, d.height);
         match sizes[d.camera] {
             None => sizes[d.camera] = Some(s),
@@ -527,7 +760,30 @@ pub struct SessionReport {
     pub outside_tolerance: Vec<i64>,
     /// Exports that this lens model cannot be written to.
     pub skipped_exports: Vec<String>,
+    /// For a recording: what it held and what was skipped.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recording: Option<RecordingInput>,
     pub warnings: Vec<String>,
+}
+
+/// Unreadable frames named one by one in the report; beyond it they are counted only.
+const MAX_NAMED_UNREADABLE: usize = 20;
+
+/// The recording's counts completed by detection (unreadable frames).
+fn recording_input(session: &Session, dets: &[ImageDetection]) -> Option<RecordingInput> {
+    let mut r = session.recording.clone()?;
+    let bad: Vec<&String> = dets.iter().filter_map(|d| d.unreadable.as_ref()).collect();
+    r.unreadable_frames_skipped = bad.len();
+    for b in bad.iter().take(MAX_NAMED_UNREADABLE) {
+        r.warnings.push(format!("skipped unreadable frame: {b}"));
+    }
+    if bad.len() > MAX_NAMED_UNREADABLE {
+        r.warnings.push(format!(
+            "… and {} more unreadable frames",
+            bad.len() - MAX_NAMED_UNREADABLE
+        ));
+    }
+    Some(r)
 }
 
 /// One camera in `report.json`.
@@ -561,12 +817,13 @@ pub struct SessionOptions<'a> {
 pub fn write_dataset(
     out: &Path,
     name: &str,
-    cams: &[SessionCamera],
+    session: &Session,
     dets: &[ImageDetection],
     opts: &SessionOptions,
 ) -> Result<Dataset, SessionError> {
+    let cams = &session.cameras;
     let sizes = image_sizes(cams, dets)?;
-    let focal: Vec<f64> = match (opts.rig, opts.focal_px) {
+    let focal: Vec<f64> = match (session.rig(opts.rig), opts.focal_px) {
         (_, Some(f)) => vec![f; cams.len()],
         (Some(rig), None) => rig_focal_estimates(rig, cams, &sizes)?,
         (None, None) => {
@@ -599,13 +856,14 @@ pub fn write_dataset(
 /// Calibrates a detected session and writes every output into `out` (see the module docs).
 pub fn calibrate_and_write(
     out: &Path,
-    cams: &[SessionCamera],
+    session: &Session,
     dets: &[ImageDetection],
     ds: Dataset,
     opts: &SessionOptions,
 ) -> Result<SessionOutput, SessionError> {
+    let cams = &session.cameras;
     let mut copts = opts.calibrate.clone();
-    if let (Some(rig), true) = (opts.rig, copts.use_rig_prior) {
+    if let (Some(rig), true) = (session.rig(opts.rig), copts.use_rig_prior) {
         let ids: Vec<i64> = ds.cameras.iter().map(|c| c.id).collect();
         copts.rig_prior = rig_prior(rig, &ids)?;
     }
@@ -687,7 +945,7 @@ pub fn calibrate_and_write(
         });
     }
     let mut counts: BTreeMap<usize, (usize, usize)> = BTreeMap::new();
-    for d in dets {
+    for d in dets.iter().filter(|d| d.unreadable.is_none()) {
         let e = counts.entry(d.camera).or_default();
         e.0 += 1;
         e.1 += usize::from(d.observation.is_some());
@@ -723,6 +981,7 @@ pub fn calibrate_and_write(
             .collect(),
         cameras,
         skipped_exports: skipped,
+        recording: recording_input(session, dets),
         warnings: cal.report.warnings.clone(),
     };
     let p = rdir.join("report.json");
@@ -836,13 +1095,45 @@ pub fn session_name(dir: &Path, rig: Option<&Rig>) -> String {
     )
 }
 
-/// The whole run without progress reporting: scan, detect, write observations, calibrate,
-/// write exports and report.
+/// The whole run without progress reporting: open (recording or folder), detect, write
+/// observations, calibrate, write exports and report.
 pub fn run(dir: &Path, out: &Path, opts: &SessionOptions) -> Result<SessionOutput, SessionError> {
-    let cams = scan(dir, opts.rig)?;
-    let dets = detect_all(&cams, &opts.target, &|| {})?;
-    let ds = write_dataset(out, &session_name(dir, opts.rig), &cams, &dets, opts)?;
-    calibrate_and_write(out, &cams, &dets, ds, opts)
+    run_with(dir, out, opts, CornerRefinement::default(), &|_| {})
+}
+
+/// Progress of [`run_with`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Progress {
+    /// Detection starts over this many images.
+    Detecting { images: usize },
+    /// One image done.
+    Detected,
+    /// The solve starts.
+    Calibrating { cameras: usize, observations: usize },
+}
+
+/// The calibration stage: [`run`] with a corner refinement and progress callbacks.
+pub fn run_with(
+    dir: &Path,
+    out: &Path,
+    opts: &SessionOptions,
+    refinement: CornerRefinement,
+    progress: &(dyn Fn(Progress) + Sync),
+) -> Result<SessionOutput, SessionError> {
+    let session = Session::open(dir, opts.rig)?;
+    progress(Progress::Detecting {
+        images: session.images(),
+    });
+    let dets = detect_session(&session, &opts.target, refinement, &|| {
+        progress(Progress::Detected)
+    })?;
+    let name = session_name(dir, session.rig(opts.rig));
+    let ds = write_dataset(out, &name, &session, &dets, opts)?;
+    progress(Progress::Calibrating {
+        cameras: ds.cameras.len(),
+        observations: ds.observations.len(),
+    });
+    calibrate_and_write(out, &session, &dets, ds, opts)
 }
 
 #[cfg(test)]

@@ -189,6 +189,18 @@ pub fn bench_board() -> Target {
     }
 }
 
+/// The asymmetric array board the demo uses (calib/targets/checkerboard-11x8-40mm.toml): 11x8
+/// inner corners, 4 cm squares. Rows + cols odd, so its square colours orient it and every
+/// camera of an array numbers the corners alike (a square board cannot be oriented from one
+/// image).
+pub fn array_board() -> Target {
+    Target::Chessboard {
+        rows: 8,
+        cols: 11,
+        square_m: 0.04,
+    }
+}
+
 /// A generated session: the dance, the truth corners and the noisy observations.
 #[derive(Clone, Debug)]
 pub struct SimSession {

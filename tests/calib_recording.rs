@@ -1,0 +1,170 @@
+//! Recording → calibration: a calibration dance recorded through the capture path (sim
+//! backend, pipeline, recorder) calibrates through the recording reader. The raw-encoded
+//! recording gives the PNG twin's calibration; frames the recorder flagged, framesets missing
+//! a camera and frames whose file no longer decodes are skipped and counted in report.json.
+
+use std::path::{Path, PathBuf};
+
+use parallax::capture::simrec::record_dance_with;
+use parallax::record::ImageEncoding;
+use parallax_calib::calibration::CalibrateOptions;
+use parallax_calib::session::{self, SessionOptions, SessionOutput};
+use parallax_calib::{LensModelKind, Target};
+use parallax_core::Rig;
+use parallax_sim::session::SimSessionOptions;
+
+const CAMERAS: usize = 4;
+/// Enough board poses for 4 cameras' OPENCV8 models with a few framesets to spare.
+const POSES: usize = 16;
+/// The PNG and raw twins hold the same pixels, so detection and the solve see the same
+/// numbers; only a parallel reduction's summation order may differ, far below this.
+const TWIN_PARAM_REL_TOL: f64 = 1e-9;
+
+fn tmp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("parallax-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+/// `CAMERAS` GREY8 cameras of 320x240 on a 2-column grid at 120 mm pitch, software trigger.
+fn rig() -> Rig {
+    let (w, h) = (320u32, 240u32);
+    let s = w as f64 / 2048.0;
+    let (f, cx, cy) = (1500.0 * s, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
+    let mut t = "[rig]\nid = \"simrec\"\nsync_tolerance_us = 200.0\n\n[trigger]\nsource = \"software\"\nrate_hz = 10.0\n\n".to_string();
+    for i in 0..CAMERAS {
+        let (col, row) = (i % 2, i / 2);
+        t += &format!(
+            "[[camera]]\nid = \"cam{i}\"\nbackend = \"sim\"\nserial = \"SR{i}\"\n\
+             resolution = [{w}, {h}]\npixel_format = \"GREY8\"\nfps = 10.0\n\
+             exposure_us = 2000.0\ngain_db = 0.0\n\
+             lens = {{ model = \"LENSMODEL_OPENCV8\", intrinsics = [{f}, {f}, {cx}, {cy}, -0.12, \
+             0.05, 0.0002, -0.0001, -0.005, 0.02, 0.004, 0.0005] }}\n\
+             cam_from_rig = {{ rotation_deg = [0.0, 0.0, 0.0], translation_mm = [{}, {}, 0.0] }}\n\n",
+            -120.0 * col as f64,
+            -120.0 * row as f64
+        );
+    }
+    t += "[sim]\nseed = 5\ndrop_rate = 0.0\ncorrupt_rate = 0.0\n";
+    Rig::parse(&t, "simrec.toml").unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn target() -> Target {
+    Target::load(&repo("calib/targets/checkerboard-11x8-40mm.toml")).unwrap()
+}
+
+fn record(rig: &Rig, dir: &Path, encoding: ImageEncoding) {
+    let mut o = SimSessionOptions::from_rig(rig).expect("session options");
+    o.target = target();
+    o.dance.n_poses = POSES;
+    let (rec, _) = record_dance_with(rig, o, dir, encoding).expect("record");
+    assert_eq!(rec.summary.framesets_complete, POSES as u64);
+}
+
+/// Calibrates a recording with the recording's own rig file (no --rig).
+fn calibrate(dir: &Path, out: &Path) -> SessionOutput {
+    session::run(
+        dir,
+        out,
+        &SessionOptions {
+            target: target(),
+            rig: None,
+            focal_px: None,
+            calibrate: CalibrateOptions {
+                lens_model: Some(LensModelKind::OpenCv8),
+                ..Default::default()
+            },
+        },
+    )
+    .unwrap_or_else(|e| panic!("calibrating {}: {e}", dir.display()))
+}
+
+#[test]
+fn raw_recording_calibrates_like_its_png_twin_and_bad_frames_are_counted() {
+    let tmp = tmp_dir("calib-recording");
+    let rig = rig();
+    let (png, raw) = (tmp.join("png"), tmp.join("raw"));
+    record(&rig, &png, ImageEncoding::Png);
+    record(&rig, &raw, ImageEncoding::Raw);
+    let csv = std::fs::read_to_string(raw.join("frames.csv")).unwrap();
+    assert!(
+        csv.lines().skip(1).all(|l| l.ends_with(".raw")),
+        "the raw twin stores raw frames"
+    );
+
+    let a = calibrate(&png, &tmp.join("cal-png"));
+    let b = calibrate(&raw, &tmp.join("cal-raw"));
+    let ra = a.report.recording.as_ref().expect("recording counts");
+    assert_eq!(ra.framesets, POSES);
+    assert_eq!(ra.framesets_used, POSES);
+    assert_eq!(
+        ra.corrupt_frames_skipped + ra.incomplete_framesets_skipped + ra.unreadable_frames_skipped,
+        0
+    );
+    assert_eq!(a.calibration.models.len(), CAMERAS);
+    for (ma, mb) in a.calibration.models.iter().zip(&b.calibration.models) {
+        let (ra, rb) = (&ma.rt_cam_from_rig, &mb.rt_cam_from_rig);
+        let pa = ma.lens.params.iter().chain(&ra.r).chain(&ra.t);
+        let pb = mb.lens.params.iter().chain(&rb.r).chain(&rb.t);
+        for (x, y) in pa.zip(pb) {
+            assert!(
+                (x - y).abs() <= TWIN_PARAM_REL_TOL * x.abs().max(1.0),
+                "raw twin differs: {x} vs {y}"
+            );
+        }
+    }
+    for (x, y) in a.report.detection.iter().zip(&b.report.detection) {
+        assert_eq!((x.images, x.detected), (y.images, y.detected));
+    }
+
+    // Damage the PNG recording: flag one frame corrupt, drop another frameset's row of
+    // camera 1, truncate a third frameset's file of camera 2.
+    let lines: Vec<String> = std::fs::read_to_string(png.join("frames.csv"))
+        .unwrap()
+        .lines()
+        .map(str::to_string)
+        .collect();
+    let field = |l: &str, k: usize| l.split(',').nth(k).unwrap().to_string();
+    let mut out = vec![lines[0].clone()];
+    let mut truncated = String::new();
+    for l in &lines[1..] {
+        let (fs, cam) = (field(l, 0), field(l, 1));
+        let mut f: Vec<String> = l.split(',').map(str::to_string).collect();
+        match (fs.as_str().parse::<u64>().unwrap(), cam.as_str()) {
+            (1, "cam0") => f[9] = (f[9].parse::<u32>().unwrap() | 2).to_string(),
+            (3, "cam1") => continue,
+            (5, "cam2") => {
+                let p = png.join(&f[13]);
+                let bytes = std::fs::read(&p).unwrap();
+                std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
+                truncated = f[13].clone();
+            }
+            _ => {}
+        }
+        out.push(f.join(","));
+    }
+    std::fs::write(png.join("frames.csv"), out.join("\n") + "\n").unwrap();
+    let c = calibrate(&png, &tmp.join("cal-damaged"));
+    let r = c.report.recording.as_ref().expect("recording counts");
+    assert_eq!(r.corrupt_frames_skipped, 1);
+    assert_eq!(r.incomplete_framesets_skipped, 1);
+    assert_eq!(r.unreadable_frames_skipped, 1);
+    assert_eq!(r.framesets_used, POSES - 2);
+    assert!(
+        r.warnings.iter().any(|w| w.contains(&truncated)),
+        "the unreadable frame is named: {:?}",
+        r.warnings
+    );
+    let cam2 = &c.report.detection[2];
+    assert_eq!(cam2.images, POSES - 3, "camera 2 lost its truncated frame");
+    let json = std::fs::read_to_string(tmp.join("cal-damaged/report/report.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(v["recording"]["corrupt_frames_skipped"], 1);
+    assert_eq!(v["recording"]["incomplete_framesets_skipped"], 1);
+    let _ = std::fs::remove_dir_all(&tmp);
+}
