@@ -39,6 +39,7 @@ pub mod masks;
 pub mod metrics;
 #[cfg(feature = "onnx")]
 pub mod onnx_proto;
+pub mod recording;
 pub mod removal;
 pub mod render;
 pub mod scene;

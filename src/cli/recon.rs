@@ -152,9 +152,18 @@ pub struct ReconArgs {
     /// Framesets of `procedural-dynamic`.
     #[arg(long, default_value_t = 6)]
     pub times: usize,
-    /// Framesets (rig positions around the crate) of `sim-room`.
-    #[arg(long, default_value_t = SIM_ROOM_FRAMESETS)]
-    pub framesets: usize,
+    /// `sim-room`: the number of framesets (rig positions around the crate; default 8). A
+    /// recording: the framesets to use, `A..B` (inclusive) or `A` (default: all).
+    #[arg(long)]
+    pub framesets: Option<String>,
+    /// A recording: the world (= calibration rig frame) box "x0,y0,z0,x1,y1,z1" (metres);
+    /// default: estimated from the cameras' fields of view over `--depth-range`.
+    #[arg(long)]
+    pub scene_box: Option<String>,
+    /// A recording without `--scene-box`: near and far depth "NEAR,FAR" (metres) the estimated
+    /// box spans in front of every camera.
+    #[arg(long)]
+    pub depth_range: Option<String>,
     /// Selection rounds of view selection (each drops the views below the median confidence).
     #[arg(long, default_value_t = 2)]
     pub rounds: usize,
@@ -407,9 +416,12 @@ fn render_path(
 
 fn load(args: &ReconArgs) -> Result<Dataset> {
     if args.dataset == SIM_ROOM {
-        return Ok(
-            sim_room_orbit_scene(&args.out.join("dataset"), args.size, args.framesets)?.dataset,
-        );
+        return Ok(sim_room_orbit_scene(
+            &args.out.join("dataset"),
+            args.size,
+            sim_room_framesets(args)?,
+        )?
+        .dataset);
     }
     let removal = args.dataset == "procedural-removal";
     let dynamic = args.dataset == "procedural-dynamic";
@@ -447,6 +459,92 @@ fn load(args: &ReconArgs) -> Result<Dataset> {
     load_dataset(dir).with_context(|| format!("loading {}", args.dataset))
 }
 
+/// `--framesets` of `sim-room`: a count.
+fn sim_room_framesets(args: &ReconArgs) -> Result<usize> {
+    match &args.framesets {
+        None => Ok(SIM_ROOM_FRAMESETS),
+        Some(s) => s
+            .parse()
+            .with_context(|| format!("--framesets {s}: sim-room takes a number of framesets")),
+    }
+}
+
+/// A recording (manifest.json, frames.csv) without a transforms.json: reconstructed from its
+/// frames and the calibration (parallax_recon::recording).
+fn is_recording(dir: &Path) -> bool {
+    dir.join("manifest.json").is_file()
+        && dir.join("frames.csv").is_file()
+        && !dir.join("transforms.json").is_file()
+        && !dir.join("transforms_train.json").is_file()
+}
+
+/// `--framesets A..B` / `A`.
+fn parse_frameset_range(s: &str) -> Result<(u64, u64)> {
+    let bad = || format!("--framesets {s}: expected A..B (inclusive) or A");
+    let (a, b) = match s.split_once("..") {
+        Some((a, b)) => (
+            a.trim().parse().with_context(bad)?,
+            b.trim().parse().with_context(bad)?,
+        ),
+        None => {
+            let a = s.trim().parse().with_context(bad)?;
+            (a, a)
+        }
+    };
+    if a > b {
+        bail!("{}: the range is empty", bad());
+    }
+    Ok((a, b))
+}
+
+/// Loads a recording with `--calibration` (see [`is_recording`]).
+fn load_recording(args: &ReconArgs, dir: &Path) -> Result<(Dataset, serde_json::Value)> {
+    let Some(cal) = &args.calibration else {
+        bail!(
+            "{}: a recording (no transforms.json) is reconstructed with --calibration CAL              (the calibrated lenses and rig poses)",
+            dir.display()
+        );
+    };
+    let cams = parallax_calib::calibration::folder::CalibrationFolder::read(cal)?.cameras;
+    let depth_range_m = match &args.depth_range {
+        Some(s) => {
+            let v: Vec<f64> = s
+                .split(',')
+                .map(|x| x.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .with_context(|| format!("--depth-range {s}: expected NEAR,FAR"))?;
+            match v[..] {
+                [n, f] if n > 0.0 && f > n => Some([n, f]),
+                _ => bail!("--depth-range {s}: expected NEAR,FAR with 0 < NEAR < FAR"),
+            }
+        }
+        None => None,
+    };
+    let opts = parallax_recon::recording::RecordingOptions {
+        framesets: args
+            .framesets
+            .as_deref()
+            .map(parse_frameset_range)
+            .transpose()?,
+        scene_box: args.scene_box.as_deref().map(parse_box).transpose()?,
+        depth_range_m,
+    };
+    let (ds, report) = parallax_recon::recording::load_recording(dir, &cams, &opts)
+        .with_context(|| format!("loading recording {}", dir.display()))?;
+    eprintln!(
+        "recording {}: {} of {} framesets used ({} incomplete, {} with flagged frames skipped), {} views; scene box {:?} ({})",
+        report.session_id,
+        report.framesets_used,
+        report.framesets,
+        report.incomplete_framesets_skipped,
+        report.corrupt_framesets_skipped,
+        report.views,
+        report.scene_box,
+        report.scene_box_source
+    );
+    Ok((ds, serde_json::to_value(&report)?))
+}
+
 fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<()> {
     std::fs::write(path, serde_json::to_string_pretty(v)?)
         .with_context(|| format!("writing {}", path.display()))
@@ -455,9 +553,16 @@ fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<()> {
 /// Runs `parallax recon`.
 pub fn run_recon(args: &ReconArgs) -> Result<()> {
     let renderer = ViewRenderer::new(args.gpu)?;
-    let mut ds = load(args)?;
-    let cameras = match &args.calibration {
-        Some(dir) => {
+    let recording = Path::new(&args.dataset);
+    let (mut ds, cameras) = if is_recording(recording) {
+        let (ds, report) = load_recording(args, recording)?;
+        (ds, Some(report))
+    } else {
+        (load(args)?, None)
+    };
+    let cameras = match (&args.calibration, cameras) {
+        (_, Some(report)) => serde_json::json!({ "recording": report }),
+        (Some(dir), None) => {
             let cams = super::rectify::read_calibration(dir)?;
             let rig =
                 super::recon_calib::dataset_rig(Path::new(&args.dataset), args.rig.as_deref())?;
@@ -471,7 +576,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             );
             serde_json::to_value(&applied)?
         }
-        None => serde_json::json!("dataset"),
+        (None, None) => serde_json::json!("dataset"),
     };
     if args.render_path > 0 {
         path_keys(args, &ds)?;

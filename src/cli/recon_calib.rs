@@ -21,10 +21,6 @@ use parallax_core::Rt;
 use parallax_recon::dataset::{Dataset, View};
 use serde::Serialize;
 
-/// Relative difference of the view's aspect ratio from the calibrated image's above which the
-/// view is not a scaled copy of the calibrated image (a crop): 1 px in 1000.
-const ASPECT_TOL: f64 = 1e-3;
-
 /// What applying the calibration changed, for metrics.json.
 #[derive(Clone, Debug, Serialize)]
 pub struct AppliedCalibration {
@@ -53,23 +49,7 @@ fn affine_from_rt(rt: &Rt) -> DAffine3 {
 /// distortion terms, so scaling the image scales the first four; with pixel centres at integers
 /// a centre maps as `c' = s·(c + 0.5) − 0.5`.
 pub fn scaled_lens(cam: &CalibratedCamera, width: u32, height: u32) -> Result<Lens> {
-    let sx = width as f64 / cam.width as f64;
-    let sy = height as f64 / cam.height as f64;
-    if ((sx - sy) / sx).abs() > ASPECT_TOL {
-        bail!(
-            "camera {}: view is {width}x{height} but the calibration is {}x{}: not the same \
-             aspect ratio (a crop?), cannot scale the intrinsics",
-            cam.id,
-            cam.width,
-            cam.height
-        );
-    }
-    let mut p = cam.lens.params.clone();
-    p[0] *= sx;
-    p[1] *= sy;
-    p[2] = sx * (p[2] + 0.5) - 0.5;
-    p[3] = sy * (p[3] + 0.5) - 0.5;
-    Ok(Lens::new(cam.lens.kind, p)?)
+    Ok(parallax_recon::recording::scaled_lens(cam, width, height)?)
 }
 
 /// Maps a view's `parallax_camera_id` to a calibrated camera id: a number is the id itself,
