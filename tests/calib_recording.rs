@@ -122,6 +122,37 @@ fn raw_recording_calibrates_like_its_png_twin_and_bad_frames_are_counted() {
         assert_eq!((x.images, x.detected), (y.images, y.detected));
     }
 
+    // The raw recording + its calibration reconstruct (a short run: the path, not quality).
+    let recon = tmp.join("recon");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_parallax"))
+        .args(["recon", "--dataset"])
+        .arg(&raw)
+        .arg("--calibration")
+        .arg(tmp.join("cal-raw"))
+        .args([
+            "--framesets",
+            "2..9",
+            "--steps",
+            "20",
+            "--grid",
+            "16",
+            "--out",
+        ])
+        .arg(&recon)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "recon failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(recon.join("metrics.json")).unwrap())
+            .unwrap();
+    let r = &m["cameras"]["recording"];
+    assert_eq!(r["framesets_used"], 8, "{m}");
+    assert_eq!(r["views"], 8 * CAMERAS, "{m}");
+
     // Damage the PNG recording: flag one frame corrupt, drop another frameset's row of
     // camera 1, truncate a third frameset's file of camera 2.
     let lines: Vec<String> = std::fs::read_to_string(png.join("frames.csv"))
