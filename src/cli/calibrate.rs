@@ -132,10 +132,18 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     }
     let cal = calibrate(&ds, &opts)?;
     cal.write(&a.out)?;
-    print!("{}", cal.summary());
+    print_summary(&cal);
     print_tolerance(&cal.report);
     println!("  wrote {}", a.out.display());
     Ok(())
+}
+
+/// Results on stdout, warnings on stderr.
+fn print_summary(cal: &parallax_calib::calibration::Calibration) {
+    print!("{}", cal.results_summary());
+    for w in &cal.report.warnings {
+        tracing::warn!("{w}");
+    }
 }
 
 fn print_tolerance(r: &parallax_calib::calibration::CalibrationReport) {
@@ -217,7 +225,7 @@ fn run_session(
             tracing::warn!("{w}");
         }
     }
-    print!("{}", out.calibration.summary());
+    print_summary(&out.calibration);
     print_tolerance(&out.calibration.report);
     for s in &out.report.skipped_exports {
         println!("  skipped export: {s}");

@@ -570,8 +570,18 @@ impl Calibration {
         })
     }
 
-    /// A short human summary.
+    /// A short human summary, warnings last.
     pub fn summary(&self) -> String {
+        let mut s = self.results_summary();
+        for w in &self.report.warnings {
+            s += &format!("  warning: {w}\n");
+        }
+        s
+    }
+
+    /// [`Self::summary`] without the warnings (a CLI prints results on stdout and warnings on
+    /// stderr).
+    pub fn results_summary(&self) -> String {
         let r = &self.report;
         let mut s =
             format!(
@@ -609,9 +619,6 @@ impl Calibration {
                 "  camera {}: f = [{:.2}, {:.2}] c = [{:.2}, {:.2}]  RMS {:.3} px  σ centre {:.3} px worst {:.3} px\n",
                 c.id, c.intrinsics[0], c.intrinsics[1], c.intrinsics[2], c.intrinsics[3], c.rms_px, sc, sw
             );
-        }
-        for w in &r.warnings {
-            s += &format!("  warning: {w}\n");
         }
         s
     }
