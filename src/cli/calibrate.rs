@@ -34,8 +34,8 @@ pub struct CalibrateArgs {
     /// Chessboard corner refinement for `--session`: `gradient` (default; reproduces the
     /// published real-image calibrations) or `symmetry` (most accurate on renders with exact
     /// truth; see calib::detect::CornerRefinement).
-    #[arg(long, default_value = "gradient")]
-    pub corner_refinement: String,
+    #[arg(long, value_enum, default_value_t = Refinement::Gradient)]
+    pub corner_refinement: Refinement,
     /// Focal estimate (px) for `--session` cameras without a nominal lens in the rig.
     #[arg(long)]
     pub focal_px: Option<f64>,
@@ -52,8 +52,8 @@ pub struct CalibrateArgs {
     #[arg(long)]
     pub rig: Option<PathBuf>,
     /// Board warp: auto (kept when statistically supported), on, off.
-    #[arg(long, default_value = "auto")]
-    pub warp: String,
+    #[arg(long, value_enum, default_value_t = Warp::Auto)]
+    pub warp: Warp,
     /// Share intrinsics between cameras with the same imager and focal estimate.
     #[arg(long)]
     pub share_intrinsics: bool,
@@ -87,12 +87,38 @@ pub fn parse_model(s: &str) -> anyhow::Result<Option<LensModelKind>> {
     })?))
 }
 
-fn parse_warp(s: &str) -> anyhow::Result<WarpMode> {
-    match s.to_ascii_lowercase().as_str() {
-        "auto" => Ok(WarpMode::Auto),
-        "on" => Ok(WarpMode::On),
-        "off" => Ok(WarpMode::Off),
-        _ => anyhow::bail!("--warp {s}: expected auto, on or off"),
+/// `--warp`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Warp {
+    Auto,
+    On,
+    Off,
+}
+
+impl From<Warp> for WarpMode {
+    fn from(w: Warp) -> WarpMode {
+        match w {
+            Warp::Auto => WarpMode::Auto,
+            Warp::On => WarpMode::On,
+            Warp::Off => WarpMode::Off,
+        }
+    }
+}
+
+/// `--corner-refinement` (see `parallax_calib::detect::CornerRefinement`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Refinement {
+    Gradient,
+    Symmetry,
+}
+
+impl From<Refinement> for parallax_calib::detect::CornerRefinement {
+    fn from(r: Refinement) -> Self {
+        use parallax_calib::detect::CornerRefinement;
+        match r {
+            Refinement::Gradient => CornerRefinement::Gradient,
+            Refinement::Symmetry => CornerRefinement::Symmetry,
+        }
     }
 }
 
@@ -108,7 +134,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         lock_intrinsics_core: a.lock_core,
         lock_distortion: a.lock_distortion,
         lock_extrinsics: a.lock_extrinsics,
-        warp: parse_warp(&a.warp)?,
+        warp: a.warp.into(),
         use_rig_prior: !a.no_rig_prior,
         outlier_rejection: !a.no_outlier_rejection,
         cv_folds: a.folds,
@@ -183,7 +209,7 @@ fn run_session(
         focal_px: a.focal_px,
         calibrate,
     };
-    let refinement = parse_refinement(&a.corner_refinement)?;
+    let refinement = a.corner_refinement.into();
     let bar = ProgressBar::new(0);
     bar.set_style(
         ProgressStyle::with_template("detect {bar:40} {pos}/{len} images {per_sec} eta {eta}")
@@ -232,16 +258,4 @@ fn run_session(
     }
     println!("  wrote {}", a.out.display());
     Ok(())
-}
-
-/// `--corner-refinement`.
-pub(crate) fn parse_refinement(
-    s: &str,
-) -> anyhow::Result<parallax_calib::detect::CornerRefinement> {
-    use parallax_calib::detect::CornerRefinement;
-    match s {
-        "gradient" => Ok(CornerRefinement::Gradient),
-        "symmetry" => Ok(CornerRefinement::Symmetry),
-        other => anyhow::bail!("--corner-refinement `{other}`: expected gradient or symmetry"),
-    }
 }

@@ -42,7 +42,8 @@ pub enum Command {
     /// Calibrate cameras from board observations (FORMAT.md JSON).
     Calibrate(calibrate::CalibrateArgs),
     /// Train a radiance field on a dataset; optionally remove an object (`--remove-box`).
-    Recon(recon::ReconArgs),
+    // Boxed: the largest argument set by far (clippy::large_enum_variant).
+    Recon(Box<recon::ReconArgs>),
     /// Run the capture daemon (HTTP API on 127.0.0.1 by default).
     Daemon(daemon::DaemonArgs),
     /// Talk to a running daemon.

@@ -52,8 +52,8 @@ pub struct RectifyArgs {
     #[arg(long)]
     pub target: Option<PathBuf>,
     /// Chessboard corner refinement for `--target`: gradient (default) or symmetry.
-    #[arg(long, default_value = "gradient")]
-    pub corner_refinement: String,
+    #[arg(long, value_enum, default_value_t = super::calibrate::Refinement::Gradient)]
+    pub corner_refinement: super::calibrate::Refinement,
     /// A simulated session's truth.json: measure on held-out points seen through the true
     /// cameras.
     #[arg(long)]
@@ -424,7 +424,7 @@ pub fn run(args: RectifyArgs) -> Result<()> {
         .as_ref()
         .map(|p| Target::load(p).with_context(|| format!("loading {}", p.display())))
         .transpose()?;
-    let refinement = super::calibrate::parse_refinement(&args.corner_refinement)?;
+    let refinement: parallax_calib::detect::CornerRefinement = args.corner_refinement.into();
     let detector = target.as_ref().map(|t| detector_with(t, refinement));
     let sets = framesets(&args.images)?;
     if sets.is_empty() {
