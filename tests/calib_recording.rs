@@ -122,6 +122,30 @@ fn raw_recording_calibrates_like_its_png_twin_and_bad_frames_are_counted() {
         assert_eq!((x.images, x.detected), (y.images, y.detected));
     }
 
+    // The raw recording rectifies through the same reader (raw frames decoded by the loader).
+    let rect = tmp.join("rect");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_parallax"))
+        .args(["rectify", "--calibration"])
+        .arg(tmp.join("cal-raw"))
+        .arg("--images")
+        .arg(&raw)
+        .arg("--target")
+        .arg(repo("calib/targets/checkerboard-11x8-40mm.toml"))
+        .arg("--out")
+        .arg(&rect)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "rectify failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rect.join("rectification.json")).unwrap())
+            .unwrap();
+    assert_eq!(v["framesets"], POSES, "{v}");
+    assert!(v["pairs"][0]["noise_floor_px"]["median"].as_f64().unwrap() > 0.0);
+
     // The raw recording + its calibration reconstruct (a short run: the path, not quality).
     let recon = tmp.join("recon");
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_parallax"))
