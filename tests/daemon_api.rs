@@ -35,7 +35,11 @@ impl Drop for Server {
 }
 
 fn serve_background(pipeline: Pipeline, token: Option<String>) -> Server {
-    let state = Arc::new(AppState { pipeline, token });
+    serve_state(AppState::new(pipeline, token))
+}
+
+fn serve_state(state: AppState) -> Server {
+    let state = Arc::new(state);
     let (addr_tx, addr_rx) = std::sync::mpsc::channel();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let thread = std::thread::spawn(move || {
@@ -379,6 +383,21 @@ fn binary_refuses_non_loopback_without_token_and_ctl_drives_it() {
         let v: serde_json::Value = serde_json::from_str(&t).unwrap();
         v["recording"]["framesets_written"].as_u64().unwrap_or(0) > 20
     });
+    // Case 11: `parallax ctl status | head -1` — the reader goes away; no panic.
+    let mut piped = Command::new(exe)
+        .args(["ctl", "--addr", &addr, "status"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(piped.stdout.take());
+    let out = piped.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success() && !err.contains("panicked"),
+        "{:?}: {err}",
+        out.status
+    );
     let (ok, text) = ctl(&["record", "stop"]);
     assert!(ok, "{text}");
     let (ok, text) = ctl(&["sessions"]);
@@ -407,4 +426,198 @@ fn binary_refuses_non_loopback_without_token_and_ctl_drives_it() {
             .state,
         SessionState::Stopped
     );
+}
+
+// ---- Issue 13: the browser next door ------------------------------------------------------
+
+/// Sends one raw HTTP/1.1 request (`head` without the final blank line) and returns the status.
+fn raw_status(addr: SocketAddr, head: &str, body: &str) -> u16 {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(WAIT_LIMIT)).unwrap();
+    let req = format!(
+        "{head}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    );
+    s.write_all(req.as_bytes()).unwrap();
+    let mut out = Vec::new();
+    let _ = s.read_to_end(&mut out);
+    let text = String::from_utf8_lossy(&out);
+    text.split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or_else(|| panic!("no status line in {text:?}"))
+}
+
+/// Case 1: a page on another site (foreign Origin), a rebound name (foreign Host), and a
+/// "simple" form/text POST all get refused before any handler runs, on every mutating endpoint;
+/// nothing is recorded or triggered. The same requests from `Client` (what `parallax ctl` uses)
+/// work, and `--allow-host` names are let through.
+#[test]
+fn cross_site_requests_are_refused_and_change_nothing() {
+    let tmp = TempDir::new("xsite");
+    let (_, rig) = write_rig(tmp.path(), &rig_text(1, 64, 48, 30.0, SIM, ""));
+    let storage = tmp.path().join("s");
+    let mut state = AppState::new(start(&rig, &storage, 2.0), None);
+    state.allow_hosts = vec!["rig.lab.example".into()];
+    let server = serve_state(state);
+    let a = server.addr;
+    let port = a.port();
+    let json = "Content-Type: application/json";
+    let start_body = r#"{"id":"evil"}"#;
+    for (path, body) in [
+        ("/record/start", start_body),
+        ("/record/stop", ""),
+        ("/trigger", r#"{"count":5}"#),
+    ] {
+        let cases = [
+            // fetch(…, {mode: 'no-cors'}) from a page elsewhere.
+            (
+                format!("POST {path} HTTP/1.1\r\nHost: {a}\r\nOrigin: http://attacker.example\r\n{json}"),
+                403,
+            ),
+            // A sandboxed frame or file:// page.
+            (format!("POST {path} HTTP/1.1\r\nHost: {a}\r\nOrigin: null\r\n{json}"), 403),
+            // Another server on localhost (another port) is another origin.
+            (
+                format!("POST {path} HTTP/1.1\r\nHost: {a}\r\nOrigin: http://127.0.0.1:1\r\n{json}"),
+                403,
+            ),
+            // DNS rebinding: the attacker's name resolving to 127.0.0.1.
+            (
+                format!("POST {path} HTTP/1.1\r\nHost: attacker.example:{port}\r\n{json}"),
+                403,
+            ),
+            (format!("POST {path} HTTP/1.1\r\nHost: {a}\r\nSec-Fetch-Site: cross-site\r\n{json}"), 403),
+            // A form post: no preflight, so it must not reach the handler.
+            (
+                format!("POST {path} HTTP/1.1\r\nHost: {a}\r\nContent-Type: text/plain"),
+                415,
+            ),
+            (format!("POST {path} HTTP/1.1\r\nHost: {a}"), 415),
+        ];
+        for (head, want) in cases {
+            assert_eq!(raw_status(a, &head, body), want, "{head}");
+        }
+    }
+    // Reads that leak data after rebinding are refused too.
+    for path in ["/status", "/preview/c0.jpg", "/sessions", "/metrics"] {
+        let head = format!("GET {path} HTTP/1.1\r\nHost: attacker.example:{port}");
+        assert_eq!(raw_status(a, &head, ""), 403, "{path}");
+    }
+    // The cross-site websocket upgrade is refused.
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+        let mut req = format!("ws://{a}/events").into_client_request().unwrap();
+        req.headers_mut()
+            .insert("Origin", "http://attacker.example".parse().unwrap());
+        let err = tokio_tungstenite::connect_async(req).await.unwrap_err();
+        assert!(err.to_string().contains("403"), "{err}");
+    });
+    // Nothing changed.
+    let c = Client::new(a.to_string(), None);
+    let st = c.get("/status").unwrap().json().unwrap();
+    assert!(st["recording"].is_null(), "{st}");
+    assert!(!storage.join("evil").exists());
+    // Same-origin, allow-listed and plain clients work.
+    let same = format!(
+        "GET /status HTTP/1.1\r\nHost: localhost:{port}\r\nOrigin: http://localhost:{port}"
+    );
+    assert_eq!(raw_status(a, &same, ""), 200);
+    let proxied = "GET /status HTTP/1.1\r\nHost: rig.lab.example\r\nOrigin: https://rig.lab.example";
+    assert_eq!(raw_status(a, proxied, ""), 200);
+    let r = c.post("/record/start", Some(&json!({"id": "ok"}))).unwrap();
+    assert_eq!(r.status, 201, "{}", r.text());
+    assert_eq!(c.post("/record/stop", None).unwrap().status, 200);
+    assert!(storage.join("ok").is_dir());
+}
+
+/// Case 11: `/status` and `/metrics` answer while the simulator's clock is held by capture
+/// work (here: a gate the test holds), instead of queueing behind it.
+#[test]
+fn status_does_not_wait_on_capture_work() {
+    use parallax::capture::pipeline::PipelineConfig;
+    use parallax::capture::registry::{open_rig, RigClock};
+    let tmp = TempDir::new("busy");
+    let (_, rig) = write_rig(tmp.path(), &rig_text(1, 64, 48, 30.0, SIM, ""));
+    let mut capture = open_rig(&rig, None).unwrap();
+    let gate = Arc::new(std::sync::Mutex::new(()));
+    if let RigClock::Virtual { now, advance } = capture.clock.clone() {
+        let g = gate.clone();
+        capture.clock = RigClock::Virtual {
+            now: Arc::new(move || {
+                let _held = g.lock().unwrap_or_else(|p| p.into_inner());
+                now()
+            }),
+            advance,
+        };
+    } else {
+        panic!("the sim rig has a virtual clock");
+    }
+    let cfg = PipelineConfig::new(&rig, tmp.path().join("s"));
+    let p = Pipeline::start(rig.clone(), capture, cfg).unwrap();
+    let server = serve_background(p, None);
+    let c = Client::new(server.addr.to_string(), None);
+    assert_eq!(c.get("/status").unwrap().status, 200);
+    let busy = gate.lock().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let c2 = c.clone();
+    std::thread::spawn(move || {
+        let _ = tx.send((
+            c2.get("/status").map(|r| r.status).ok(),
+            c2.get("/metrics").map(|r| r.status).ok(),
+        ));
+    });
+    // A hang detector, not a timing assertion: the answer needs no capture work at all.
+    let got = rx.recv_timeout(WAIT_LIMIT);
+    drop(busy);
+    assert_eq!(
+        got.ok(),
+        Some((Some(200), Some(200))),
+        "/status or /metrics waited on the capture clock"
+    );
+}
+
+/// Case 8: a token file others can read or write is refused, and so is one that never ends.
+#[test]
+fn token_file_must_be_owner_only_and_is_read_bounded() {
+    use std::os::unix::fs::PermissionsExt;
+    let tmp = TempDir::new("tok");
+    let f = tmp.path().join("token");
+    std::fs::write(&f, "correct-horse-battery-staple\n").unwrap();
+    for mode in [0o666, 0o644, 0o640, 0o620] {
+        std::fs::set_permissions(&f, std::fs::Permissions::from_mode(mode)).unwrap();
+        let e = parallax::daemon::read_token(&f).unwrap_err().to_string();
+        assert!(e.contains("chmod 600") && e.contains("token"), "{mode:o}: {e}");
+    }
+    std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o600)).unwrap();
+    assert_eq!(
+        parallax::daemon::read_token(&f).unwrap(),
+        "correct-horse-battery-staple"
+    );
+    let e = parallax::daemon::read_token(std::path::Path::new("/dev/zero"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("/dev/zero") && e.contains("device"), "{e}");
+    let big = tmp.path().join("big");
+    std::fs::write(&big, vec![b'a'; 1 << 20]).unwrap();
+    std::fs::set_permissions(&big, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let e = parallax::daemon::read_token(&big).unwrap_err().to_string();
+    assert!(e.contains("bytes"), "{e}");
+    // The binary refuses to start with a world-writable token.
+    std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o666)).unwrap();
+    let (rig_path, _) = write_rig(tmp.path(), &rig_text(1, 64, 48, 30.0, SIM, ""));
+    let out = Command::new(env!("CARGO_BIN_EXE_parallax"))
+        .args(["daemon", "--listen", "127.0.0.1:0", "--token-file"])
+        .arg(&f)
+        .arg("--rig")
+        .arg(&rig_path)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("chmod 600"));
 }

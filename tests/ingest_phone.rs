@@ -590,3 +590,110 @@ fn cli_ingest_prints_what_it_did() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("odometry.csv"));
 }
+
+// ---- Issue 13: hostile input -------------------------------------------------------------
+
+/// A grey PNG whose header declares `w` × `h` pixels and whose data is 4 KB of zero rows (a
+/// real zlib stream): a decoder that trusts the header allocates all of it.
+pub fn png_declaring(w: u32, h: u32) -> Vec<u8> {
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, w, h);
+        enc.set_color(png::ColorType::Grayscale);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut wr = enc.write_header().unwrap();
+        let data = vec![0u8; 4096];
+        // zlib, one stored block: header, block header, data, Adler-32 of zeros.
+        let n = data.len() as u16;
+        let mut z = vec![0x78, 0x01, 0x01];
+        z.extend_from_slice(&n.to_le_bytes());
+        z.extend_from_slice(&(!n).to_le_bytes());
+        z.extend_from_slice(&data);
+        let adler: u32 = (u32::from(n) % 65521) << 16 | 1;
+        z.extend_from_slice(&adler.to_be_bytes());
+        wr.write_chunk(png::chunk::IDAT, &z).unwrap();
+    }
+    out
+}
+
+/// Case 7: `nan` / `inf` in Stray's CSVs are refused, naming the file and line, and no output
+/// with null intrinsics or NaN poses is written.
+#[test]
+fn stray_refuses_nan_and_inf_in_csvs() {
+    let cap = capture();
+    for (file, bad) in [("odometry.csv", "nan"), ("camera_matrix.csv", "inf")] {
+        let input = tmp(&format!("stray-nan-{bad}"));
+        write_stray(&cap, &input).unwrap();
+        let p = input.join(file);
+        let text = std::fs::read_to_string(&p).unwrap();
+        let mut lines: Vec<String> = text.lines().map(String::from).collect();
+        // The second line: the first pose row, or the matrix's second row.
+        let mut fields: Vec<String> = lines[1].split(',').map(String::from).collect();
+        let k = fields.len() - 2;
+        fields[k] = bad.into();
+        lines[1] = fields.join(",");
+        std::fs::write(&p, lines.join("\n") + "\n").unwrap();
+        let out = tmp(&format!("stray-nan-{bad}-out"));
+        let err = ingest(Format::Stray, &input, &out).unwrap_err().to_string();
+        assert!(
+            err.contains(file) && err.contains("finite"),
+            "{file} with {bad}: {err}"
+        );
+        if let Ok(t) = std::fs::read_to_string(out.join("intrinsics.json")) {
+            assert!(!t.contains("null"), "{t}");
+        }
+    }
+}
+
+/// Case 3: a zip entry inflating 1000:1 (a bomb) is refused from its declared sizes, before it
+/// is read; the ingest fails naming the entry.
+#[test]
+fn r3d_zip_bomb_is_refused() {
+    let cap = capture();
+    let r3d = tmp("bomb.r3d");
+    write_r3d(&cap, &r3d).unwrap();
+    // 64 MB of zeros deflate to ~64 KB.
+    rewrite_zip(&r3d, |name, _| {
+        Some((name == "rgbd/0.depth").then(|| vec![0u8; 64 << 20]))
+    });
+    assert!(std::fs::metadata(&r3d).unwrap().len() < 10 << 20);
+    let err = ingest(Format::R3d, &r3d, &tmp("bomb-out")).unwrap_err().to_string();
+    assert!(
+        err.contains("rgbd/0.depth") && err.contains("ratio"),
+        "{err}"
+    );
+}
+
+/// Case 2 (ingest): a JPEG/PNG header declaring more pixels than the budget is refused
+/// before decoding.
+#[test]
+fn stray_png_declaring_20000_squared_is_refused() {
+    let cap = capture();
+    let input = tmp("stray-bomb");
+    write_stray(&cap, &input).unwrap();
+    std::fs::write(input.join("depth/000000.png"), png_declaring(20000, 20000)).unwrap();
+    let err = ingest(Format::Stray, &input, &tmp("stray-bomb-out"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("000000.png") && err.contains("pixel budget"),
+        "{err}"
+    );
+}
+
+/// Case 8: a FIFO given as a frame file is refused at once instead of hanging the reader.
+#[test]
+fn fifo_as_a_frame_is_refused() {
+    let cap = capture();
+    let input = tmp("stray-fifo");
+    write_stray(&cap, &input).unwrap();
+    let p = input.join("depth/000000.png");
+    std::fs::remove_file(&p).unwrap();
+    let c = std::ffi::CString::new(p.to_str().unwrap()).unwrap();
+    // SAFETY: a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+    let err = ingest(Format::Stray, &input, &tmp("stray-fifo-out"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("000000.png") && err.contains("FIFO"), "{err}");
+}

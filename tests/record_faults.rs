@@ -222,6 +222,122 @@ fn mjpeg_is_stored_exactly_as_received() {
     }
 }
 
+/// A `[storage]` table that turns the free-space floor off (tests on small tmpfs mounts).
+const NO_MIN_FREE: &str = "[storage]\nmin_free_mb = 0\n";
+
+/// Mounts a tmpfs of `size` on `dir/mnt`; `None` (test skipped) where mounting needs a
+/// privilege this machine does not give.
+fn tmpfs(tmp: &TempDir, size: &str) -> Option<(std::path::PathBuf, Mount)> {
+    let mnt = tmp.path().join("mnt");
+    std::fs::create_dir_all(&mnt).unwrap();
+    let ok = Command::new("mount")
+        .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+        .arg(&mnt)
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        assert!(
+            !parallax_core::require_tools(),
+            "cannot mount a tmpfs and PARALLAX_REQUIRE_TOOLS=1"
+        );
+        eprintln!("SKIP: cannot mount a tmpfs here (needs root)");
+        return None;
+    }
+    Some((mnt.clone(), Mount(mnt)))
+}
+
+/// Issue 13 case 9: a start on a disk too full for the session's first files leaves nothing
+/// `session check` cannot read (here: nothing at all).
+#[test]
+fn a_start_on_a_full_disk_leaves_nothing_unreadable() {
+    let tmp = TempDir::new("fullstart");
+    // Smaller than the session's reserve file: the start itself hits ENOSPC.
+    let Some((mnt, _guard)) = tmpfs(&tmp, "64k") else {
+        return;
+    };
+    let (_, rig) = write_rig(tmp.path(), &rig_text(2, 64, 48, 30.0, "seed = 4", NO_MIN_FREE));
+    let p = start(&rig, &mnt, 5.0);
+    let e = p
+        .start_recording(&opts("x", ImageEncoding::Raw))
+        .unwrap_err();
+    let dir = mnt.join("x");
+    assert!(
+        !dir.exists() || check_session(&dir, false).is_ok(),
+        "start failed ({e:#}) and left {} unreadable",
+        dir.display()
+    );
+}
+
+/// Issue 13 case 6: `[storage] min_free_mb` refuses a start below it ...
+#[test]
+fn min_free_mb_refuses_to_start() {
+    let tmp = TempDir::new("minfree");
+    // 1e12 MB (an exabyte) is more than any disk has free.
+    let extra = "[storage]\nmin_free_mb = 1000000000000\n";
+    let (_, rig) = write_rig(tmp.path(), &rig_text(1, 64, 48, 30.0, "seed = 4", extra));
+    let p = start(&rig, &tmp.path().join("s"), 5.0);
+    let e = format!(
+        "{:#}",
+        p.start_recording(&opts("m", ImageEncoding::Raw)).unwrap_err()
+    );
+    assert!(e.contains("min_free_mb"), "{e}");
+    assert!(!tmp.path().join("s/m").exists());
+}
+
+/// ... and stops a recording once free space falls below it, as a disk-full stop.
+#[test]
+fn min_free_mb_stops_a_recording() {
+    let tmp = TempDir::new("minfree2");
+    // 4 raw 160x120 cameras at 30 Hz write 2.3 MB/s: the floor is crossed after ~2 s, and
+    // checked every second, long before the 16 MB are used up.
+    let Some((mnt, _guard)) = tmpfs(&tmp, "16m") else {
+        return;
+    };
+    let extra = "[storage]\nmin_free_mb = 12\n";
+    let (_, rig) = write_rig(tmp.path(), &rig_text(4, 160, 120, 30.0, "seed = 4", extra));
+    let p = start(&rig, &mnt, 1.0);
+    p.start_recording(&opts("m", ImageEncoding::Raw)).unwrap();
+    wait_until("the recording to stop by itself", || {
+        p.status().recording.is_none()
+    });
+    let last = p.status().last_recording.unwrap();
+    assert_eq!(last.state, SessionState::DiskFull);
+    assert!(
+        last.stop_reason.as_deref().unwrap_or("").contains("min_free_mb"),
+        "{last:?}"
+    );
+    drop(p);
+    let dir = mnt.join("m");
+    assert!(check_session(&dir, false).unwrap().rows_unreadable.is_empty());
+    // Stopped at the floor, well before the disk was actually full.
+    let free = parallax::record::atomic::free_bytes(&mnt).unwrap();
+    assert!(free >= 4 << 20, "free {free}");
+}
+
+/// Issue 13 case 9: `session record` exits non-zero, with the reason, after a disk-full stop.
+#[test]
+fn session_record_exits_non_zero_after_a_fault_stop() {
+    let tmp = TempDir::new("fullexit");
+    let Some((mnt, _guard)) = tmpfs(&tmp, "2m") else {
+        return;
+    };
+    let (rig_path, _) = write_rig(
+        tmp.path(),
+        &rig_text(4, 160, 120, 30.0, "seed = 4", NO_MIN_FREE),
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_parallax"))
+        .args(["session", "record", "--speed", "5", "--seconds", "600", "--raw"])
+        .args(["--id", "f", "--rig"])
+        .arg(&rig_path)
+        .arg("--storage")
+        .arg(&mnt)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "exit 0 after a disk-full stop");
+    assert!(err.contains("disk full") || err.contains("DiskFull"), "{err}");
+}
+
 /// Unmounts on drop.
 struct Mount(std::path::PathBuf);
 impl Drop for Mount {
@@ -245,7 +361,10 @@ fn disk_full_stops_cleanly_and_everything_written_stays_readable() {
         return;
     }
     let _guard = Mount(mnt.clone());
-    let (_, rig) = write_rig(tmp.path(), &rig_text(4, 160, 120, 30.0, "seed = 4", ""));
+    let (_, rig) = write_rig(
+        tmp.path(),
+        &rig_text(4, 160, 120, 30.0, "seed = 4", NO_MIN_FREE),
+    );
     let p = start(&rig, &mnt, 5.0);
     p.start_recording(&opts("f", ImageEncoding::Raw)).unwrap();
     wait_until("the recording to stop by itself", || {
@@ -358,6 +477,13 @@ fn kill_9_mid_recording_then_session_check_repairs() {
     assert_eq!(report["state_after"], "recovered");
     let m = Manifest::load(&dir).unwrap();
     assert_eq!(m.state, SessionState::Recovered);
+    // Issue 13 case 9: the recovered end time is on the same clock as the start, not before it.
+    let stopped = m.stopped_realtime_ns.expect("recovered sessions have an end time");
+    assert!(
+        stopped >= m.started_realtime_ns,
+        "stopped {stopped} before started {}",
+        m.started_realtime_ns
+    );
     let again = check_session(&dir, false).unwrap();
     assert!(again.is_clean(), "after repair: {again:?}");
     let complete = assert_complete_framesets_read_back(&dir);

@@ -261,3 +261,59 @@ fn load_names_the_file() {
     let missing = Rig::load(dir.join("nope.toml")).expect_err("missing file");
     assert!(matches!(missing, RigError::Io { .. }), "{missing:?}");
 }
+
+// Issue 13 case 5: values that used to validate and then hang or panic `session record`.
+
+#[test]
+fn trigger_rate_out_of_physical_range() {
+    for bad in ["1e9", "1e-300", "nan", "inf"] {
+        let text = replace("rate_hz = 10.0", &format!("rate_hz = {bad}"));
+        expect_error(&text, line_of(&text, "rate_hz"), "rate_hz");
+    }
+}
+
+#[test]
+fn camera_fps_out_of_physical_range() {
+    let text = BASE.replacen("fps = 30.0", "fps = 1e9", 1);
+    expect_error(&text, line_of(&text, "fps = 1e9"), "fps");
+}
+
+#[test]
+fn huge_resolution_refused() {
+    for bad in ["[4000000000, 2]", "[20000, 20000]", "[16385, 1]"] {
+        let text = BASE.replacen("resolution = [640, 480]", &format!("resolution = {bad}"), 1);
+        expect_error(&text, line_of(&text, bad), "resolution");
+    }
+}
+
+#[test]
+fn non_finite_or_huge_pose_refused() {
+    for (old, new) in [
+        ("[-120.0, 0.0, 0.0]", "[nan, 0.0, 0.0]"),
+        ("[-120.0, 0.0, 0.0]", "[1e300, 0.0, 0.0]"),
+        ("rotation_deg = [0.0, 0.0, 0.0]", "rotation_deg = [0.0, inf, 0.0]"),
+    ] {
+        let text = replace(old, new);
+        expect_error(&text, line_of(&text, "cam_from_rig"), "cam_from_rig");
+    }
+}
+
+#[test]
+fn non_finite_gain_refused() {
+    for bad in ["nan", "inf", "1e6"] {
+        let text = BASE.replacen(
+            "exposure_us = 1000.0\ncam_from_rig",
+            &format!("exposure_us = 1000.0\ngain_db = {bad}\ncam_from_rig"),
+            1,
+        );
+        expect_error(&text, line_of(&text, "gain_db"), "gain_db");
+    }
+}
+
+#[test]
+fn duplicate_serial_refused() {
+    let text = replace("serial = \"S-B\"", "serial = \"S-A\"");
+    let second = text.lines().collect::<Vec<_>>().iter().rposition(|l| l.contains("serial = \"S-A\"")).unwrap() + 1;
+    let e = expect_error(&text, second, "serial");
+    assert!(e.to_string().contains("`a`"), "{e}");
+}

@@ -198,7 +198,7 @@ impl Default for BenchOptions {
     fn default() -> Self {
         BenchOptions {
             quick: false,
-            lego_dir: Some(PathBuf::from("/work/shared/bench/nerf/lego_100")),
+            lego_dir: Some(parallax_core::shared_dir().join("bench/nerf/lego_100")),
             eval_every: 100,
             only: Vec::new(),
             removal_scene: None,

@@ -54,7 +54,33 @@ pub struct Aabb {
     pub max: [f64; 3],
 }
 
+/// Largest coordinate a scene may use, metres (1000 km): far beyond any capture, and small
+/// enough that grid sizes derived from it stay finite.
+pub const MAX_SCENE_COORD_M: f64 = 1e6;
+/// How far `RᵀR` of a `transform_matrix` may be from identity (largest entry): poses written
+/// with 6 significant digits are within 1e-5; 1e-3 also admits float32 round trips.
+pub const ROTATION_ORTHONORMAL_TOL: f64 = 1e-3;
+
 impl Aabb {
+    /// Refuses a box with a non-finite or huge corner, or `min >= max` on some axis.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        for k in 0..3 {
+            let (lo, hi) = (self.min[k], self.max[k]);
+            if !(lo.is_finite() && hi.is_finite()) {
+                return Err(format!("axis {k}: min {lo} / max {hi} must be finite"));
+            }
+            if lo.abs() > MAX_SCENE_COORD_M || hi.abs() > MAX_SCENE_COORD_M {
+                return Err(format!(
+                    "axis {k}: min {lo} / max {hi} beyond ±{MAX_SCENE_COORD_M} m"
+                ));
+            }
+            if !(lo < hi) {
+                return Err(format!("axis {k}: min {lo} must be below max {hi}"));
+            }
+        }
+        Ok(())
+    }
+
     pub fn min_v(&self) -> DVec3 {
         DVec3::from(self.min)
     }
@@ -444,11 +470,130 @@ fn composite_on(img: &ImageF32, bg: [f32; 3]) -> ImageF32 {
 }
 
 fn read_json(path: &Path) -> Result<TransformsJson> {
-    let text = std::fs::read_to_string(path).map_err(|e| ReconError::io(path, e))?;
-    serde_json::from_str(&text).map_err(|source| ReconError::Json {
+    parse_transforms(&parallax_core::limits::read_text(path)?, path)
+}
+
+/// Parses and checks transforms.json text (`path` names it in errors): every matrix, focal
+/// length and box is checked before any image is read.
+pub fn parse_transforms(text: &str, path: &Path) -> Result<TransformsJson> {
+    let tj: TransformsJson = serde_json::from_str(text).map_err(|source| ReconError::Json {
         path: path.to_path_buf(),
         source,
-    })
+    })?;
+    check_transforms(path, &tj)?;
+    Ok(tj)
+}
+
+/// A camera-to-world matrix: finite, last row `[0 0 0 1]`, rotation part orthonormal with
+/// determinant +1 (within [`ROTATION_ORTHONORMAL_TOL`]), translation within
+/// ±[`MAX_SCENE_COORD_M`].
+pub fn check_transform_matrix(m: &[[f64; 4]; 4]) -> std::result::Result<(), String> {
+    if let Some(v) = m.iter().flatten().find(|v| !v.is_finite()) {
+        return Err(format!("transform_matrix holds {v}"));
+    }
+    let tol = ROTATION_ORTHONORMAL_TOL;
+    let last = m[3];
+    if (0..3).any(|k| last[k].abs() > tol) || (last[3] - 1.0).abs() > tol {
+        return Err(format!("transform_matrix last row {last:?} is not [0, 0, 0, 1]"));
+    }
+    for i in 0..3 {
+        for j in 0..3 {
+            let dot: f64 = (0..3).map(|r| m[r][i] * m[r][j]).sum();
+            let want = if i == j { 1.0 } else { 0.0 };
+            if (dot - want).abs() > tol {
+                return Err(format!(
+                    "transform_matrix rotation is not orthonormal (column {i}·column {j} = {dot:.6})"
+                ));
+            }
+        }
+    }
+    let r = glam::DMat3::from_cols_array_2d(&[
+        [m[0][0], m[1][0], m[2][0]],
+        [m[0][1], m[1][1], m[2][1]],
+        [m[0][2], m[1][2], m[2][2]],
+    ]);
+    if r.determinant() < 0.0 {
+        return Err("transform_matrix rotation is a reflection (determinant -1)".into());
+    }
+    if let Some(t) = (0..3).map(|k| m[k][3]).find(|t| t.abs() > MAX_SCENE_COORD_M) {
+        return Err(format!(
+            "transform_matrix translation {t} m is beyond ±{MAX_SCENE_COORD_M} m"
+        ));
+    }
+    Ok(())
+}
+
+fn check_intrinsics(intr: &IntrinsicsJson) -> std::result::Result<(), String> {
+    for (name, v) in [("fl_x", intr.fl_x), ("fl_y", intr.fl_y)] {
+        if let Some(v) = v {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("`{name}` = {v} must be a positive focal length"));
+            }
+        }
+    }
+    for (name, v) in [
+        ("cx", intr.cx),
+        ("cy", intr.cy),
+        ("k1", intr.k1),
+        ("k2", intr.k2),
+        ("k3", intr.k3),
+        ("k4", intr.k4),
+        ("p1", intr.p1),
+        ("p2", intr.p2),
+    ] {
+        if let Some(v) = v {
+            if !v.is_finite() {
+                return Err(format!("`{name}` = {v} must be finite"));
+            }
+        }
+    }
+    if let (Some(w), Some(h)) = (intr.w, intr.h) {
+        parallax_core::limits::check_pixels(Path::new("transforms.json"), w.into(), h.into())
+            .map_err(|e| format!("`w`, `h`: {e}"))?;
+        if w == 0 || h == 0 {
+            return Err(format!("`w` x `h` = {w}x{h} is empty"));
+        }
+    }
+    Ok(())
+}
+
+/// Every number of a transforms.json that later code trusts, checked before any image is read;
+/// errors name the file and the frame (its index and `file_path`).
+fn check_transforms(path: &Path, tj: &TransformsJson) -> Result<()> {
+    check_intrinsics(&tj.intrinsics).map_err(|m| ReconError::dataset(path, m))?;
+    if let Some(a) = tj.camera_angle_x {
+        if !(a.is_finite() && a > 0.0 && a < std::f64::consts::PI) {
+            return Err(ReconError::dataset(
+                path,
+                format!("`camera_angle_x` = {a} must be in (0, π) radians"),
+            ));
+        }
+    }
+    if let Some(d) = tj.depth_unit_scale_factor {
+        if !(d.is_finite() && d > 0.0) {
+            return Err(ReconError::dataset(
+                path,
+                format!("`depth_unit_scale_factor` = {d} must be > 0"),
+            ));
+        }
+    }
+    for (name, b) in [
+        ("parallax_scene_box", &tj.parallax_scene_box),
+        ("parallax_removable_box", &tj.parallax_removable_box),
+    ] {
+        if let Some(b) = b {
+            b.check()
+                .map_err(|m| ReconError::dataset(path, format!("`{name}`: {m}")))?;
+        }
+    }
+    for (i, f) in tj.frames.iter().enumerate() {
+        let frame = |m: String| {
+            ReconError::dataset(path, format!("frame {i} (`{}`): {m}", f.file_path))
+        };
+        check_transform_matrix(&f.transform_matrix).map_err(frame)?;
+        check_intrinsics(&f.intrinsics).map_err(frame)?;
+    }
+    Ok(())
 }
 
 fn load_frames(
@@ -675,6 +820,12 @@ pub fn load_dataset(path: &Path) -> Result<Dataset> {
     let scene_box = tj
         .parallax_scene_box
         .unwrap_or_else(|| estimate_scene_box(&train));
+    scene_box.check().map_err(|m| {
+        ReconError::dataset(
+            &json_path,
+            format!("scene box estimated from the cameras and depth: {m}; give `parallax_scene_box`"),
+        )
+    })?;
     Ok(Dataset {
         train,
         test,
@@ -821,6 +972,48 @@ mod tests {
         );
     }
 
+    /// Issue 13 cases 4 and 10: bad matrices, focal lengths and boxes are refused from the
+    /// JSON, naming the file and the frame, before any image is read.
+    #[test]
+    fn transforms_refuses_bad_matrices_focals_and_boxes() {
+        let doc = |top: &str, m: &str| {
+            format!(
+                r#"{{"fl_x": 100, "w": 64, "h": 48 {top},
+                    "frames": [{{"file_path": "ok.png", "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}},
+                               {{"file_path": "bad.png", "transform_matrix": {m}}}]}}"#
+            )
+        };
+        let id = "[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]";
+        let p = Path::new("scene/transforms.json");
+        assert!(parse_transforms(&doc("", id), p).is_ok());
+        for (m, want) in [
+            ("[[0,0,0,0],[0,0,0,0],[0,0,0,0],[0,0,0,0]]", "orthonormal"),
+            ("[[1,0,0,1e300],[0,1,0,0],[0,0,1,0],[0,0,0,1]]", "translation"),
+            ("[[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]", "orthonormal"),
+            ("[[-1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]", "reflection"),
+            ("[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,1,1]]", "last row"),
+        ] {
+            let e = parse_transforms(&doc("", m), p).unwrap_err().to_string();
+            assert!(
+                e.contains("scene/transforms.json") && e.contains("frame 1") && e.contains("bad.png") && e.contains(want),
+                "{m}: {e}"
+            );
+        }
+        for top in [
+            r#", "fl_y": -5"#,
+            r#", "fl_y": 0"#,
+            r#", "parallax_scene_box": {"min": [1,1,1], "max": [-1,-1,-1]}"#,
+            r#", "parallax_removable_box": {"min": [0,0,0], "max": [1e300,1,1]}"#,
+            r#", "w": 20000, "h": 20000"#,
+        ] {
+            let text = doc(top, id).replacen(r#", "w": 64, "h": 48"#, "", usize::from(top.contains("\"w\"")));
+            assert!(parse_transforms(&text, p).is_err(), "accepted {top}");
+        }
+        let neg = doc("", id).replacen(r#""fl_x": 100"#, r#""fl_x": -100"#, 1);
+        let e = parse_transforms(&neg, p).unwrap_err().to_string();
+        assert!(e.contains("fl_x"), "{e}");
+    }
+
     #[test]
     fn aabb_intersection() {
         let b = Aabb {
@@ -842,12 +1035,17 @@ mod tests {
 
     #[test]
     fn loads_bench_lego_when_present() {
-        let dir = Path::new("/work/shared/bench/nerf/lego_100");
+        let dir = parallax_core::shared_dir().join("bench/nerf/lego_100");
         if !dir.is_dir() {
+            assert!(
+                !parallax_core::require_tools(),
+                "{} not present and PARALLAX_REQUIRE_TOOLS=1",
+                dir.display()
+            );
             eprintln!("skipping: {} not present", dir.display());
             return;
         }
-        let ds = load_dataset(dir).unwrap();
+        let ds = load_dataset(&dir).unwrap();
         assert_eq!((ds.train.len(), ds.test.len()), (40, 10));
         let v = &ds.train[0];
         assert_eq!(v.camera.lens.params[2], 49.5);

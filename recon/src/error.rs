@@ -33,6 +33,9 @@ pub enum ReconError {
     NoGpuAdapter(String),
     #[error("GPU: {0}")]
     Gpu(String),
+    /// Refused before reading: not a regular file, too large, or over the pixel budget.
+    #[error(transparent)]
+    Limit(#[from] parallax_core::limits::LimitError),
     /// An external tool (e.g. Python OpenCV for the `opencv` inpainters) failed or is missing.
     #[error("external tool: {0}")]
     Tool(String),

@@ -56,7 +56,7 @@ impl PngImage {
 
 /// Reads a PNG of any colour type; palettes and sub-byte depths are expanded to 8 bits.
 pub fn read_png(path: &Path) -> Result<PngImage> {
-    let file = File::open(path).map_err(|e| ReconError::io(path, e))?;
+    let (file, _) = parallax_core::limits::open_regular(path)?;
     let mut decoder = png::Decoder::new(BufReader::new(file));
     decoder.set_transformations(png::Transformations::EXPAND);
     let err = |e: png::DecodingError| ReconError::PngDecode {
@@ -64,6 +64,12 @@ pub fn read_png(path: &Path) -> Result<PngImage> {
         message: e.to_string(),
     };
     let mut reader = decoder.read_info().map_err(err)?;
+    // From the header, before the pixel buffer exists.
+    parallax_core::limits::check_pixels(
+        path,
+        u64::from(reader.info().width),
+        u64::from(reader.info().height),
+    )?;
     let mut buf = vec![0u8; reader.output_buffer_size()];
     let info = reader.next_frame(&mut buf).map_err(err)?;
     buf.truncate(info.buffer_size());

@@ -11,7 +11,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 const PYTHON: &str = "/usr/bin/python3";
-const SCORE_PY: &str = "/work/shared/bench/calib/score.py";
+/// mrcal's scorer in the shared data beside the checkout (see `parallax_core::shared_dir`).
+fn score_py() -> std::path::PathBuf {
+    parallax_core::shared_dir().join("bench/calib/score.py")
+}
 /// score.py compares a model with itself: anything above float noise (its projection_diff
 /// works in f64 through unproject/project) means our files and mrcal disagree.
 const SCORE_ZERO_TOL: f64 = 1e-6;
@@ -47,13 +50,16 @@ fn have_mrcal(test: &str) -> bool {
         .output()
         .map(|o| o.status.success())
         .unwrap_or(false)
-        && Path::new(SCORE_PY).exists();
+        && score_py().exists();
     if !ok {
         assert!(
             std::env::var("PARALLAX_REQUIRE_TOOLS").as_deref() != Ok("1"),
             "{test}: mrcal / score.py missing and PARALLAX_REQUIRE_TOOLS=1"
         );
-        eprintln!("{test}: skipped (no mrcal at {PYTHON} or no {SCORE_PY})");
+        eprintln!(
+            "{test}: skipped (no mrcal at {PYTHON} or no {})",
+            score_py().display()
+        );
     }
     ok
 }
@@ -149,7 +155,7 @@ fn files_parse_and_mrcal_agrees() {
     // 1. score.py on the truth cameramodels: zero error by construction, if mrcal reads our
     //    files the way we wrote them.
     let out = Command::new(PYTHON)
-        .arg(SCORE_PY)
+        .arg(score_py())
         .arg(dir.join("observations.json"))
         .arg(dir.join("truth"))
         .arg("--truth")

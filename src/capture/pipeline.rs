@@ -16,7 +16,7 @@
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -306,6 +306,10 @@ struct Shared {
     rig: Rig,
     cfg: PipelineConfig,
     clock: RigClock,
+    /// The rig clock as the grouping thread last read it. `/status` and `/metrics` read this
+    /// instead of the clock: a simulator's clock is behind the lock its renderer holds, and a
+    /// status request must not wait on capture work.
+    clock_seen_ns: AtomicI64,
     running: AtomicBool,
     started: Instant,
     frames_total: AtomicU64,
@@ -413,6 +417,7 @@ impl Pipeline {
             clocks: Mutex::new(vec![None; n]),
             previews: Mutex::new(vec![None; n]),
             preview_due: Mutex::new(vec![Instant::now(); n]),
+            clock_seen_ns: AtomicI64::new(capture.clock.now_ns()),
             clock: capture.clock.clone(),
             rig,
             cfg,
@@ -622,7 +627,11 @@ impl Pipeline {
         PipelineStatus {
             rig_id: sh.rig.id.clone(),
             uptime_s: sh.started.elapsed().as_secs_f64(),
-            clock_ns: sh.clock.now_ns(),
+            clock_ns: if sh.clock.is_virtual() {
+                sh.clock_seen_ns.load(Ordering::Relaxed)
+            } else {
+                sh.clock.now_ns()
+            },
             virtual_clock: sh.clock.is_virtual(),
             cameras_connected: cameras.iter().filter(|c| c.connected).count(),
             cameras,
@@ -1033,7 +1042,9 @@ fn grouping_loop(
             },
             default(GROUPER_TICK) => {}
         }
-        grouper.advance(sh.clock.now_ns());
+        let now = sh.clock.now_ns();
+        sh.clock_seen_ns.store(now, Ordering::Relaxed);
+        grouper.advance(now);
         drain(&sh, &mut grouper, &mut fired_real);
     }
     grouper.flush();

@@ -83,13 +83,22 @@ pub fn run(a: CtlArgs) -> anyhow::Result<()> {
     };
     let body = resp
         .json()
-        .map(|v| serde_json::to_string_pretty(&v).unwrap_or_default());
-    match body {
-        Ok(text) => println!("{text}"),
-        Err(_) => println!("{}", resp.text()),
-    }
+        .map(|v| serde_json::to_string_pretty(&v).unwrap_or_default())
+        .unwrap_or_else(|_| resp.text());
+    write_stdout(&body)?;
     if resp.status >= 400 {
         anyhow::bail!("daemon answered HTTP {}", resp.status);
     }
     Ok(())
+}
+
+/// Prints `text` and a newline. A reader that went away (`parallax ctl status | head -1`) is
+/// not an error: the output was not wanted any more.
+fn write_stdout(text: &str) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match writeln!(out, "{text}").and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        _ => Ok(()),
+    }
 }

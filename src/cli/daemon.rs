@@ -32,6 +32,10 @@ pub struct DaemonArgs {
     /// Fire the trigger only on POST /trigger instead of at the rig's rate.
     #[arg(long)]
     pub manual_trigger: bool,
+    /// A host name (besides the bound address) that requests may name in `Host` and `Origin`,
+    /// e.g. a reverse proxy's; repeatable. Requests naming any other host get 403.
+    #[arg(long = "allow-host", value_parser = crate::daemon::parse_allow_host)]
+    pub allow_host: Vec<String>,
     /// Write the bound address here once listening (for --listen with port 0).
     #[arg(long)]
     pub port_file: Option<PathBuf>,
@@ -83,7 +87,11 @@ pub fn run(a: DaemonArgs) -> anyhow::Result<()> {
     cfg.speed = a.speed;
     cfg.continuous_trigger = !a.manual_trigger;
     let pipeline = Pipeline::start(rig, capture, cfg)?;
-    let state = Arc::new(AppState { pipeline, token });
+    let state = Arc::new(AppState {
+        pipeline,
+        token,
+        allow_hosts: a.allow_host,
+    });
     let stop = shutdown_flag()?;
 
     let rt = tokio::runtime::Builder::new_multi_thread()

@@ -225,8 +225,10 @@ pub struct BenchReconArgs {
     #[arg(long)]
     pub quick: bool,
     /// lego_100 folder (skipped when absent).
-    #[arg(long, default_value = "/work/shared/bench/nerf/lego_100")]
-    pub lego: PathBuf,
+    /// Default: `bench/nerf/lego_100` in the shared data beside the checkout
+    /// (`$PARALLAX_SHARED`, else `<workspace>/../shared`).
+    #[arg(long)]
+    pub lego: Option<PathBuf>,
     #[arg(long, default_value_t = 100)]
     pub eval_every: usize,
     /// Run only these parts: grid, removal, dynamic, lego (repeatable; default all).
@@ -292,11 +294,34 @@ fn parse_box(s: &str) -> Result<Aabb> {
     if v.len() != 6 {
         bail!("--remove-box `{s}`: expected 6 numbers, got {}", v.len());
     }
-    let (lo, hi) = ([v[0], v[1], v[2]], [v[3], v[4], v[5]]);
-    Ok(Aabb {
-        min: [0, 1, 2].map(|k| lo[k].min(hi[k])),
-        max: [0, 1, 2].map(|k| lo[k].max(hi[k])),
-    })
+    let b = Aabb {
+        min: [v[0], v[1], v[2]],
+        max: [v[3], v[4], v[5]],
+    };
+    b.check()
+        .map_err(|m| anyhow::anyhow!("--remove-box `{s}` (x0,y0,z0,x1,y1,z1): {m}"))?;
+    Ok(b)
+}
+
+#[cfg(test)]
+mod box_tests {
+    use super::parse_box;
+
+    /// Issue 13 case 10: NaN, infinite, inverted or empty boxes are refused, not reordered.
+    #[test]
+    fn remove_box_refuses_nan_inverted_and_huge() {
+        assert!(parse_box("-1,-1,-1,1,1,1").is_ok());
+        for bad in [
+            "nan,-1,-1,1,1,1",
+            "-1,-1,-1,inf,1,1",
+            "1,1,1,-1,-1,-1",
+            "0,0,0,0,1,1",
+            "-1e300,-1,-1,1,1,1",
+        ] {
+            let e = parse_box(bad).unwrap_err().to_string();
+            assert!(e.contains("--remove-box"), "{bad}: {e}");
+        }
+    }
 }
 
 /// Where the output and held-out views are rendered (`--gpu`: the wgpu forward kernel).
@@ -716,7 +741,11 @@ pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
     };
     let opts = BenchOptions {
         quick: args.quick,
-        lego_dir: Some(args.lego.clone()),
+        lego_dir: Some(
+            args.lego
+                .clone()
+                .unwrap_or_else(|| parallax_core::shared_dir().join("bench/nerf/lego_100")),
+        ),
         eval_every: args.eval_every,
         only: args.only.clone(),
         removal_scene,

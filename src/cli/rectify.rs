@@ -367,10 +367,17 @@ fn framesets(dir: &Path) -> Result<BTreeMap<i64, BTreeMap<u32, PathBuf>>> {
 }
 
 fn read_png_u8(path: &Path) -> Result<(u32, u32, u32, Vec<u8>)> {
-    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let (file, _) = parallax_core::limits::open_regular(path)?;
     let mut dec = png::Decoder::new(std::io::BufReader::new(file));
     dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
-    let mut reader = dec.read_info()?;
+    let mut reader = dec
+        .read_info()
+        .with_context(|| format!("{}: PNG header", path.display()))?;
+    parallax_core::limits::check_pixels(
+        path,
+        u64::from(reader.info().width),
+        u64::from(reader.info().height),
+    )?;
     let mut buf = vec![0; reader.output_buffer_size()];
     let info = reader.next_frame(&mut buf)?;
     let ch = info.color_type.samples() as u32;

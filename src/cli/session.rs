@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use crate::capture::pipeline::{Pipeline, PipelineConfig};
 use crate::capture::registry::open_rig;
-use crate::record::{check_session, ImageEncoding, SessionKind, SessionOptions};
+use crate::record::{check_session, ImageEncoding, SessionKind, SessionOptions, SessionState};
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use parallax_core::Rig;
@@ -120,6 +120,15 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
     let summary = pipeline.stop_recording()?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
     pipeline.shutdown();
+    // A script must be able to tell a recording that ended on a fault from one it stopped.
+    if summary.state != SessionState::Stopped {
+        anyhow::bail!(
+            "session {} ended {:?}: {}",
+            summary.session_id,
+            summary.state,
+            summary.stop_reason.as_deref().unwrap_or("no reason recorded")
+        );
+    }
     Ok(())
 }
 

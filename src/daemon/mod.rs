@@ -1,7 +1,28 @@
 //! The capture daemon's HTTP JSON API (tokio + axum).
 //!
-//! Security defaults: binds 127.0.0.1; a non-loopback address is refused unless a bearer token
-//! is configured, and with a token every request must carry `Authorization: Bearer <token>`.
+//! # Threat model
+//!
+//! Two kinds of client reach a daemon: programs on the machine or network (`parallax ctl`,
+//! scripts, Prometheus), and web browsers, which run code from any site the user visits.
+//! Loopback keeps the network out but not the browser: a page can send requests to
+//! `127.0.0.1`, and through DNS rebinding (a name of the attacker's that resolves to
+//! 127.0.0.1) even read the answers. So, on every request, before any handler runs:
+//!
+//! * **Host**: must name the bound address (its IP literal; `localhost` for a loopback or
+//!   wildcard bind) or a name given with `--allow-host`. A rebound name is refused with 403.
+//! * **Origin**: browsers send it on cross-site requests and on every websocket upgrade; when
+//!   present it must be `http(s)://` + an allowed host (+ the bound port for the bound
+//!   address names). Anything else, `null` included, is refused with 403, and so is a request
+//!   whose `Sec-Fetch-Site` says `cross-site`.
+//! * **POST** bodies must be declared `application/json` (415 otherwise), so no request a page
+//!   can send without a CORS preflight ("simple" requests: form or text bodies) reaches a
+//!   handler. The daemon answers no preflight, so a browser never sends the real request.
+//! * **Token**: binds 127.0.0.1 by default; a non-loopback address is refused unless a bearer
+//!   token is configured, and with a token every request must carry
+//!   `Authorization: Bearer <token>` (compared in constant time). The token file must be a
+//!   regular file of the daemon's user, readable and writable by nobody else; it is read
+//!   bounded.
+//!
 //! No request names a file path: sessions go under the storage root chosen at start-up, and
 //! session ids are restricted to `[A-Za-z0-9._-]`.
 
@@ -39,6 +60,164 @@ const MIN_TOKEN_LEN: usize = 16;
 pub struct AppState {
     pub pipeline: Pipeline,
     pub token: Option<String>,
+    /// Host names (besides the bound address) that requests may name in `Host` and `Origin`
+    /// (`--allow-host`, e.g. a reverse proxy's name). Lower case, no port.
+    pub allow_hosts: Vec<String>,
+}
+
+impl AppState {
+    /// A state with no extra allowed host names.
+    pub fn new(pipeline: Pipeline, token: Option<String>) -> Self {
+        AppState {
+            pipeline,
+            token,
+            allow_hosts: Vec::new(),
+        }
+    }
+}
+
+/// Normalises an `--allow-host` value: a DNS name or IP literal, without scheme or port.
+pub fn parse_allow_host(s: &str) -> anyhow::Result<String> {
+    let h = s.trim().to_ascii_lowercase();
+    let ok = !h.is_empty()
+        && h.len() <= 253
+        && h
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | ':' | '[' | ']'));
+    if !ok || h.contains("://") {
+        anyhow::bail!("--allow-host `{s}`: want a host name or IP address, without scheme");
+    }
+    Ok(h)
+}
+
+/// The Host/Origin rule for one bound address (see the module docs).
+#[derive(Clone, Debug)]
+pub struct HostGuard {
+    pub bound: SocketAddr,
+    pub allow_hosts: Vec<String>,
+}
+
+/// Splits `host[:port]` (IPv6 in brackets) into a lower-case host and the port, if any.
+fn split_host_port(s: &str) -> Option<(String, Option<u16>)> {
+    let s = s.trim();
+    if let Some(rest) = s.strip_prefix('[') {
+        let (h, tail) = rest.split_once(']')?;
+        let port = match tail {
+            "" => None,
+            t => Some(t.strip_prefix(':')?.parse().ok()?),
+        };
+        return Some((format!("[{}]", h.to_ascii_lowercase()), port));
+    }
+    match s.rsplit_once(':') {
+        Some((h, p)) if !h.contains(':') => Some((h.to_ascii_lowercase(), Some(p.parse().ok()?))),
+        Some(_) => None,
+        None => Some((s.to_ascii_lowercase(), None)),
+    }
+}
+
+impl HostGuard {
+    /// Whether `host` (no port) names the bound address.
+    fn is_bound_name(&self, host: &str) -> bool {
+        let ip = self.bound.ip();
+        let literal = host.trim_start_matches('[').trim_end_matches(']');
+        match literal.parse::<std::net::IpAddr>() {
+            Ok(a) => a == ip || ip.is_unspecified(),
+            Err(_) => host == "localhost" && (ip.is_loopback() || ip.is_unspecified()),
+        }
+    }
+
+    fn is_allowed_name(&self, host: &str) -> bool {
+        self.allow_hosts.iter().any(|h| h == host)
+    }
+
+    /// `Host` header check: the name must be the bound address or allow-listed.
+    pub fn host_ok(&self, value: &str) -> bool {
+        match split_host_port(value) {
+            Some((h, _)) => self.is_bound_name(&h) || self.is_allowed_name(&h),
+            None => false,
+        }
+    }
+
+    /// `Origin` header check: `http(s)://host[:port]`, the bound address at the bound port,
+    /// or an allow-listed name.
+    pub fn origin_ok(&self, value: &str) -> bool {
+        let (default_port, rest) = if let Some(r) = value.strip_prefix("http://") {
+            (80, r)
+        } else if let Some(r) = value.strip_prefix("https://") {
+            (443, r)
+        } else {
+            return false;
+        };
+        if rest.contains('/') || rest.contains('@') {
+            return false;
+        }
+        match split_host_port(rest) {
+            Some((h, port)) => {
+                self.is_allowed_name(&h)
+                    || (self.is_bound_name(&h)
+                        && port.unwrap_or(default_port) == self.bound.port())
+            }
+            None => false,
+        }
+    }
+
+    /// Why `headers` (of a `method` request) must not reach a handler, if they must not.
+    pub fn refuse(&self, method: &axum::http::Method, headers: &HeaderMap) -> Option<Response> {
+        let text = |name: header::HeaderName| {
+            headers
+                .get_all(name)
+                .iter()
+                .map(|v| v.to_str().unwrap_or("\u{fffd}").to_string())
+                .collect::<Vec<_>>()
+        };
+        let hosts = text(header::HOST);
+        if hosts.len() != 1 || !self.host_ok(&hosts[0]) {
+            return Some(error(
+                StatusCode::FORBIDDEN,
+                format!(
+                    "Host {:?} is not this daemon's address {} (pass --allow-host NAME to allow a name)",
+                    hosts, self.bound
+                ),
+            ));
+        }
+        let origins = text(header::ORIGIN);
+        if origins.len() > 1 || origins.first().is_some_and(|o| !self.origin_ok(o)) {
+            return Some(error(
+                StatusCode::FORBIDDEN,
+                format!("cross-site request refused: Origin {origins:?}"),
+            ));
+        }
+        let site = text(header::HeaderName::from_static("sec-fetch-site"));
+        if site.iter().any(|s| s.eq_ignore_ascii_case("cross-site")) {
+            return Some(error(
+                StatusCode::FORBIDDEN,
+                "cross-site request refused (Sec-Fetch-Site: cross-site)",
+            ));
+        }
+        if *method == axum::http::Method::POST {
+            let json = text(header::CONTENT_TYPE).first().is_some_and(|ct| {
+                ct.split(';')
+                    .next()
+                    .unwrap_or("")
+                    .trim()
+                    .eq_ignore_ascii_case("application/json")
+            });
+            if !json {
+                return Some(error(
+                    StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                    "POST bodies must be sent as Content-Type: application/json",
+                ));
+            }
+        }
+        None
+    }
+}
+
+async fn guard(State(g): State<Arc<HostGuard>>, req: Request, next: Next) -> Response {
+    if let Some(refusal) = g.refuse(req.method(), req.headers()) {
+        return refusal;
+    }
+    next.run(req).await
 }
 
 /// Refuses a non-loopback `addr` without a token.
@@ -51,10 +230,34 @@ pub fn check_listen(addr: &SocketAddr, token: Option<&str>) -> anyhow::Result<()
     Ok(())
 }
 
-/// Reads a token file: one line, at least 16 printable ASCII characters.
+/// Reads a token file: one line, at least 16 printable ASCII characters. The file must be a
+/// regular file owned by this user and neither readable nor writable by group or others (a
+/// token others can read is no secret; one others can write lets them choose it).
 pub fn read_token(path: &Path) -> anyhow::Result<String> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| anyhow::anyhow!("token file {}: {e}", path.display()))?;
+    use std::os::unix::fs::MetadataExt;
+    let (file, meta) = parallax_core::limits::open_regular(path)
+        .map_err(|e| anyhow::anyhow!("token file: {e}"))?;
+    let mode = meta.mode() & 0o777;
+    if mode & 0o077 != 0 {
+        anyhow::bail!(
+            "token file {} is accessible to group or others (mode {mode:03o}): run `chmod 600 {}`",
+            path.display(),
+            path.display()
+        );
+    }
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    if meta.uid() != me {
+        anyhow::bail!(
+            "token file {} is owned by uid {}, not by this user (uid {me})",
+            path.display(),
+            meta.uid()
+        );
+    }
+    let bytes = parallax_core::limits::read_bounded(file, path, MAX_TOKEN_LEN as u64 + 2)
+        .map_err(|e| anyhow::anyhow!("token file: {e}"))?;
+    let text = String::from_utf8(bytes)
+        .map_err(|_| anyhow::anyhow!("token file {}: not UTF-8 text", path.display()))?;
     let token = text.trim();
     if token.len() < MIN_TOKEN_LEN
         || token.len() > MAX_TOKEN_LEN
@@ -97,8 +300,12 @@ async fn auth(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Resp
     next.run(req).await
 }
 
-/// The API router.
-pub fn router(state: Arc<AppState>) -> Router {
+/// The API router for a daemon listening on `bound`.
+pub fn router(state: Arc<AppState>, bound: SocketAddr) -> Router {
+    let host_guard = Arc::new(HostGuard {
+        bound,
+        allow_hosts: state.allow_hosts.clone(),
+    });
     Router::new()
         .route("/healthz", get(|| async { "ok\n" }))
         .route("/readyz", get(readyz))
@@ -113,6 +320,8 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/metrics", get(metrics_handler))
         .route("/openapi.json", get(|| async { Json(openapi::spec()) }))
         .layer(middleware::from_fn_with_state(state.clone(), auth))
+        // Outermost: a cross-site request is refused before the token is even looked at.
+        .layer(middleware::from_fn_with_state(host_guard, guard))
         .with_state(state)
 }
 
@@ -122,7 +331,8 @@ pub async fn serve(
     state: Arc<AppState>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    axum::serve(listener, router(state))
+    let bound = listener.local_addr()?;
+    axum::serve(listener, router(state, bound))
         .with_graceful_shutdown(shutdown)
         .await
 }
@@ -400,6 +610,45 @@ mod tests {
         assert!(check_listen(&lo6, None).is_ok());
         assert!(check_listen(&any, None).is_err());
         assert!(check_listen(&any, Some("0123456789abcdef")).is_ok());
+    }
+
+    #[test]
+    fn host_and_origin_rule() {
+        let g = HostGuard {
+            bound: "127.0.0.1:7878".parse().unwrap(),
+            allow_hosts: vec!["rig.lab".into()],
+        };
+        for ok in ["127.0.0.1:7878", "127.0.0.1", "localhost:7878", "LOCALHOST", "rig.lab:443"] {
+            assert!(g.host_ok(ok), "{ok}");
+        }
+        for bad in ["attacker.example:7878", "127.0.0.2:7878", "", "localhost.attacker.example", "[::1]:7878", "127.0.0.1:x"] {
+            assert!(!g.host_ok(bad), "{bad}");
+        }
+        for ok in ["http://127.0.0.1:7878", "http://localhost:7878", "https://rig.lab", "http://rig.lab:8080"] {
+            assert!(g.origin_ok(ok), "{ok}");
+        }
+        for bad in [
+            "null",
+            "http://attacker.example",
+            "http://127.0.0.1",
+            "http://localhost:3000",
+            "file://",
+            "http://127.0.0.1:7878@attacker.example",
+            "ws://127.0.0.1:7878",
+        ] {
+            assert!(!g.origin_ok(bad), "{bad}");
+        }
+        let any = HostGuard {
+            bound: "0.0.0.0:7878".parse().unwrap(),
+            allow_hosts: vec![],
+        };
+        assert!(any.host_ok("192.168.1.20:7878") && !any.host_ok("rebind.example:7878"));
+        let v6 = HostGuard {
+            bound: "[::1]:7878".parse().unwrap(),
+            allow_hosts: vec![],
+        };
+        assert!(v6.host_ok("[::1]:7878") && v6.origin_ok("http://[::1]:7878"));
+        assert!(parse_allow_host("http://x").is_err() && parse_allow_host("Rig.Lab").unwrap() == "rig.lab");
     }
 
     #[test]

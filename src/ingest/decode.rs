@@ -3,14 +3,26 @@
 //! knows the file and frame and wraps them.
 
 use parallax_core::image::{ImageF32, ImageU16, ImageU8};
+use parallax_core::limits;
 use zune_jpeg::zune_core::colorspace::ColorSpace;
 use zune_jpeg::zune_core::options::DecoderOptions;
 use zune_jpeg::JpegDecoder;
+
+/// The pixel budget of [`limits::check_pixels`], for a decoder that knows no file name (the
+/// caller names the file and frame).
+fn check_budget(what: &str, width: u64, height: u64) -> Result<(), String> {
+    limits::check_pixels(std::path::Path::new(what), width, height).map_err(|e| e.to_string())
+}
 
 /// Decodes a JPEG to RGB8.
 pub fn jpeg_rgb(bytes: &[u8]) -> Result<ImageU8, String> {
     let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
     let mut dec = JpegDecoder::new_with_options(bytes, opts);
+    dec.decode_headers()
+        .map_err(|e| format!("JPEG header: {e:?}"))?;
+    if let Some(i) = dec.info() {
+        check_budget("JPEG header", u64::from(i.width), u64::from(i.height))?;
+    }
     let data = dec
         .decode()
         .map_err(|e| format!("JPEG decode failed: {e:?}"))?;
@@ -42,6 +54,11 @@ pub enum GreyPng {
 pub fn png_grey(bytes: &[u8]) -> Result<GreyPng, String> {
     let dec = png::Decoder::new(std::io::Cursor::new(bytes));
     let mut reader = dec.read_info().map_err(|e| format!("PNG header: {e}"))?;
+    check_budget(
+        "PNG header",
+        u64::from(reader.info().width),
+        u64::from(reader.info().height),
+    )?;
     let mut buf = vec![0u8; reader.output_buffer_size()];
     let info = reader
         .next_frame(&mut buf)
@@ -78,9 +95,23 @@ pub fn png_grey(bytes: &[u8]) -> Result<GreyPng, String> {
 /// channel of any name is also accepted.
 const EXR_DEPTH_CHANNELS: [&str; 4] = ["Z", "depth", "Y", "R"];
 
-/// Reads the depth channel of an EXR file (f16 or f32 samples) as f32.
+/// Reads the depth channel of an EXR file (f16 or f32 samples) as f32. The file is read
+/// bounded and every layer's size checked against the pixel budget before any is decoded.
 pub fn exr_depth(path: &std::path::Path) -> Result<ImageF32, String> {
-    let image = exr::prelude::read_first_flat_layer_from_file(path)
+    use exr::prelude::traits::{ReadChannels as _, ReadLayers as _, ReadSamples as _};
+    let bytes = limits::read_file(path, limits::MAX_IMAGE_FILE_BYTES).map_err(|e| e.to_string())?;
+    let meta = exr::meta::MetaData::read_from_buffered(std::io::Cursor::new(&bytes), false)
+        .map_err(|e| format!("EXR header: {e}"))?;
+    for h in meta.headers.iter() {
+        check_budget("EXR header", h.layer_size.x() as u64, h.layer_size.y() as u64)?;
+    }
+    let image = exr::prelude::read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .all_channels()
+        .first_valid_layer()
+        .all_attributes()
+        .from_buffered(std::io::Cursor::new(bytes))
         .map_err(|e| format!("EXR read failed: {e}"))?;
     let layer = &image.layer_data;
     let channels = &layer.channel_data.list;
@@ -117,11 +148,40 @@ pub fn exr_depth(path: &std::path::Path) -> Result<ImageF32, String> {
     })
 }
 
-/// Decompresses an LZFSE blob.
-pub fn lzfse(bytes: &[u8]) -> Result<Vec<u8>, String> {
-    let mut out = Vec::new();
-    lzfse_rust::decode_bytes(bytes, &mut out).map_err(|e| format!("LZFSE decode failed: {e}"))?;
-    Ok(out)
+/// A writer that refuses to grow past `max` bytes: decompression stops there.
+struct Bounded {
+    out: Vec<u8>,
+    max: usize,
+}
+
+impl std::io::Write for Bounded {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self.out.len() + buf.len() > self.max {
+            return Err(std::io::Error::other(format!(
+                "decompresses to more than the {} bytes expected",
+                self.max
+            )));
+        }
+        self.out.extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+/// Decompresses an LZFSE blob that should hold at most `max_out` bytes; a blob that would
+/// inflate further is refused while decoding, not after.
+pub fn lzfse(bytes: &[u8], max_out: usize) -> Result<Vec<u8>, String> {
+    let mut w = Bounded {
+        out: Vec::new(),
+        max: max_out,
+    };
+    let mut src = bytes;
+    lzfse_rust::LzfseRingDecoder::default()
+        .decode(&mut src, &mut w)
+        .map_err(|e| format!("LZFSE decode failed: {e}"))?;
+    Ok(w.out)
 }
 
 /// Boxes an MP4 parser descends into on the way to `tkhd`.
@@ -190,7 +250,10 @@ mod tests {
     fn lzfse_round_trip_and_truncation() {
         let data: Vec<u8> = (0..5000u32).map(|i| (i * 7 % 251) as u8).collect();
         let enc = parallax_sim::phone_export::lzfse_encode(&data).unwrap();
-        assert_eq!(lzfse(&enc).unwrap(), data);
-        assert!(lzfse(&enc[..enc.len() / 2]).is_err());
+        assert_eq!(lzfse(&enc, data.len()).unwrap(), data);
+        assert!(lzfse(&enc[..enc.len() / 2], data.len()).is_err());
+        // Issue 13 case 3: a blob inflating past what the frame needs is stopped.
+        let e = lzfse(&enc, data.len() - 1).unwrap_err();
+        assert!(e.contains("more than"), "{e}");
     }
 }

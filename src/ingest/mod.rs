@@ -369,7 +369,7 @@ fn check_frame(
 
 /// Reads a file, mapping absence to [`IngestError::Missing`].
 pub(crate) fn read_required(path: &Path, what: &str) -> Result<Vec<u8>, IngestError> {
-    std::fs::read(path).map_err(|e| {
+    bounded_read(path).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
             IngestError::Missing {
                 path: path.display().to_string(),
@@ -386,13 +386,23 @@ pub(crate) fn read_required(path: &Path, what: &str) -> Result<Vec<u8>, IngestEr
 
 /// Reads a frame's file, as a [`FrameError`] naming it.
 pub(crate) fn read_frame_file(path: &Path) -> Result<Vec<u8>, FrameError> {
-    std::fs::read(path).map_err(|e| FrameError {
+    bounded_read(path).map_err(|e| FrameError {
         path: path.display().to_string(),
         what: if e.kind() == std::io::ErrorKind::NotFound {
             "file missing".to_string()
         } else {
             e.to_string()
         },
+    })
+}
+
+/// Reads a user-named file through [`parallax_core::limits::read_file`] (regular files only, at
+/// most an image's worth of bytes), as an `io::Error` for the callers above.
+fn bounded_read(path: &Path) -> std::io::Result<Vec<u8>> {
+    use parallax_core::limits::{read_file, LimitError, MAX_IMAGE_FILE_BYTES};
+    read_file(path, MAX_IMAGE_FILE_BYTES).map_err(|e| match e {
+        LimitError::Io { source, .. } => source,
+        other => std::io::Error::other(other.to_string()),
     })
 }
 

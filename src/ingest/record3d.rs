@@ -213,13 +213,47 @@ pub struct R3dSource {
     has_conf: bool,
 }
 
-/// Reads a whole zip entry; `Ok(None)` when it is absent.
+/// Largest zip entry inflated: an entry is one JPEG or LZFSE blob of at most a
+/// [`parallax_core::limits::MAX_IMAGE_FILE_BYTES`] image, or the metadata JSON.
+const MAX_ZIP_ENTRY_BYTES: u64 = parallax_core::limits::MAX_IMAGE_FILE_BYTES;
+/// Most an entry may inflate (uncompressed / compressed): JPEG and LZFSE entries barely
+/// compress and JSON ~10:1, while deflate bombs reach its ceiling of 1032:1.
+const MAX_ZIP_RATIO: u64 = 100;
+/// Entries smaller than this are exempt from the ratio rule (a few KB of zeros compress
+/// 100:1 and cost nothing).
+const ZIP_RATIO_FLOOR_BYTES: u64 = 1 << 20;
+
+/// Reads a whole zip entry; `Ok(None)` when it is absent. The declared size is checked against
+/// [`MAX_ZIP_ENTRY_BYTES`] and [`MAX_ZIP_RATIO`] before reading, and the actual inflated size
+/// while reading (a header can lie); nothing is allocated from the declared size.
 fn entry(zip: &mut zip::ZipArchive<File>, name: &str) -> Result<Option<Vec<u8>>, String> {
     match zip.by_name(name) {
-        Ok(mut f) => {
-            let mut buf = Vec::with_capacity(f.size() as usize);
-            f.read_to_end(&mut buf)
+        Ok(f) => {
+            let (size, packed) = (f.size(), f.compressed_size());
+            if size > MAX_ZIP_ENTRY_BYTES {
+                return Err(format!(
+                    "entry declares {size} bytes, over the {MAX_ZIP_ENTRY_BYTES}-byte limit"
+                ));
+            }
+            let ratio_cap = packed
+                .saturating_mul(MAX_ZIP_RATIO)
+                .max(ZIP_RATIO_FLOOR_BYTES);
+            if size > ratio_cap {
+                return Err(format!(
+                    "entry declares {size} bytes from {packed} compressed: over the {MAX_ZIP_RATIO}:1 \
+                     ratio a real export reaches (a zip bomb?)"
+                ));
+            }
+            let cap = MAX_ZIP_ENTRY_BYTES.min(ratio_cap);
+            let mut buf = Vec::new();
+            f.take(cap + 1)
+                .read_to_end(&mut buf)
                 .map_err(|e| format!("read failed: {e}"))?;
+            if buf.len() as u64 > size || buf.len() as u64 > cap {
+                return Err(format!(
+                    "entry inflates past its declared {size} bytes (limit {cap}): refused"
+                ));
+            }
             Ok(Some(buf))
         }
         Err(zip::result::ZipError::FileNotFound) => Ok(None),
@@ -229,7 +263,13 @@ fn entry(zip: &mut zip::ZipArchive<File>, name: &str) -> Result<Option<Vec<u8>>,
 
 impl R3dSource {
     pub fn open(path: &Path) -> Result<R3dSource, IngestError> {
-        let file = File::open(path).map_err(|e| {
+        let file = parallax_core::limits::open_regular(path)
+            .map(|(f, _)| f)
+            .map_err(|e| match e {
+                parallax_core::limits::LimitError::Io { source, .. } => source,
+                other => std::io::Error::other(other.to_string()),
+            })
+            .map_err(|e| {
             if e.kind() == std::io::ErrorKind::NotFound {
                 IngestError::Missing {
                     path: path.display().to_string(),
@@ -296,7 +336,7 @@ impl Source for R3dSource {
         let at = |name: &str| format!("{base}:{name}");
         let rgb = decode::jpeg_rgb(&self.required(&jpg)?).map_err(frame_err(at(&jpg)))?;
         let dname = format!("rgbd/{i}.depth");
-        let raw = decode::lzfse(&self.required(&dname)?).map_err(frame_err(at(&dname)))?;
+        let raw = decode::lzfse(&self.required(&dname)?, 4 * n).map_err(frame_err(at(&dname)))?;
         if raw.len() != 4 * n {
             return Err(FrameError {
                 path: at(&dname),
@@ -318,7 +358,7 @@ impl Source for R3dSource {
         };
         let cname = format!("rgbd/{i}.conf");
         let confidence = if self.has_conf {
-            let c = decode::lzfse(&self.required(&cname)?).map_err(frame_err(at(&cname)))?;
+            let c = decode::lzfse(&self.required(&cname)?, n).map_err(frame_err(at(&cname)))?;
             if c.len() != n {
                 return Err(FrameError {
                     path: at(&cname),

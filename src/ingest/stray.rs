@@ -2,7 +2,6 @@
 //! `confidence/{frame:06}.png`, `rgb.mp4` (HEVC; not decoded: only its size is read).
 //! Stray writes ARKit's pose with the camera already turned to x right, y down, z forward.
 
-use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
@@ -36,8 +35,11 @@ fn parse_numbers(line: &str) -> Result<Vec<f64>, String> {
     line.split(',')
         .map(|f| {
             let f = f.trim();
-            f.parse::<f64>()
-                .map_err(|_| format!("`{f}` is not a number"))
+            match f.parse::<f64>() {
+                Ok(v) if v.is_finite() => Ok(v),
+                Ok(_) => Err(format!("`{f}` is not a finite number")),
+                Err(_) => Err(format!("`{f}` is not a number")),
+            }
         })
         .collect()
 }
@@ -107,8 +109,11 @@ fn parse_odometry(text: &str, path: &str) -> Result<Vec<OdometryRow>, IngestErro
 /// The video track size from an MP4's `moov` box, found by walking the top-level boxes (the
 /// `moov` of a phone recording is often at the end of the file).
 fn mp4_size(path: &Path) -> Result<Option<(u32, u32)>, std::io::Error> {
-    let mut f = File::open(path)?;
-    let len = f.metadata()?.len();
+    let (mut f, meta) = parallax_core::limits::open_regular(path).map_err(|e| match e {
+        parallax_core::limits::LimitError::Io { source, .. } => source,
+        other => std::io::Error::other(other.to_string()),
+    })?;
+    let len = meta.len();
     let mut pos = 0u64;
     while pos + 8 <= len {
         f.seek(SeekFrom::Start(pos))?;
@@ -125,7 +130,7 @@ fn mp4_size(path: &Path) -> Result<Option<(u32, u32)>, std::io::Error> {
             0 => len - pos,
             s => s,
         };
-        if size < 8 || pos + size > len {
+        if size < 8 || pos.checked_add(size).map_or(true, |end| end > len) {
             return Ok(None);
         }
         if &hdr[4..8] == b"moov" {

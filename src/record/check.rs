@@ -64,6 +64,11 @@ pub fn check_session(dir: &Path, repair: bool) -> Result<CheckReport, RecordErro
     report.state_before = manifest.as_ref().map(|m| m.state);
 
     let csv_path = dir.join(FRAMES_FILE);
+    let last_write = std::fs::metadata(&csv_path)
+        .and_then(|md| md.modified())
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .and_then(|d| i64::try_from(d.as_nanos()).ok());
     let csv_bytes = std::fs::read(&csv_path).map_err(|e| RecordError::io(&csv_path, e))?;
     let parsed = parse_rows(&csv_bytes, &csv_path.display().to_string())?;
     report.torn_csv_bytes = parsed.torn_bytes;
@@ -193,7 +198,10 @@ pub fn check_session(dir: &Path, repair: bool) -> Result<CheckReport, RecordErro
         m.stop_reason = Some(
             "the recorder stopped without closing the session; recovered by session check".into(),
         );
-        m.stopped_realtime_ns = good.iter().map(|r| r.realtime_ns).max();
+        // The last write to frames.csv (before any repair) is when recording stopped: rows'
+        // realtime_ns may come from a device clock. Never before the start.
+        let stopped = last_write.or_else(|| good.iter().map(|r| r.realtime_ns).max());
+        m.stopped_realtime_ns = Some(stopped.unwrap_or(m.started_realtime_ns).max(m.started_realtime_ns));
     }
     m.counts = counts;
     m.store(dir)?;

@@ -1,6 +1,7 @@
 //! Frame payload <-> file bytes. MJPEG is stored exactly as received; 8-bit grey/RGB and 16-bit
 //! depth become PNG (lossless) or raw; everything else is raw (as received, little-endian).
 
+use std::path::Path;
 use std::borrow::Cow;
 
 use parallax_core::{Frame, Image, Payload, PixelFormat};
@@ -176,6 +177,9 @@ pub fn decode_file(
 fn decode_png(bytes: &[u8]) -> Result<StoredImage, String> {
     let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
     let mut reader = decoder.read_info().map_err(|e| e.to_string())?;
+    let (w, h) = (reader.info().width, reader.info().height);
+    parallax_core::limits::check_pixels(Path::new("PNG header"), w.into(), h.into())
+        .map_err(|e| e.to_string())?;
     let mut buf = vec![0; reader.output_buffer_size()];
     let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
     buf.truncate(info.buffer_size());

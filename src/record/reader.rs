@@ -124,7 +124,11 @@ pub fn load_row(dir: &Path, row: &FrameRow) -> Result<StoredImage, String> {
     if row.file.contains("..") || row.file.starts_with('/') {
         return Err(format!("{}: path leaves the session", row.file));
     }
-    let bytes = std::fs::read(dir.join(&row.file)).map_err(|e| format!("{}: {e}", row.file))?;
+    let bytes = parallax_core::limits::read_file(
+        &dir.join(&row.file),
+        parallax_core::limits::MAX_IMAGE_FILE_BYTES,
+    )
+    .map_err(|e| e.to_string())?;
     let ext = Path::new(&row.file)
         .extension()
         .and_then(|e| e.to_str())

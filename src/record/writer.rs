@@ -172,7 +172,13 @@ pub struct SessionWriter {
     reserve: Option<PathBuf>,
     last_sync: Instant,
     closed: bool,
+    /// The rig's `[storage] min_free_mb` in bytes: refused below at start, stopped below at
+    /// every sync. 0 for sessions not recorded from a rig.
+    min_free_bytes: u64,
 }
+
+/// Bytes in the MB of `[storage] min_free_mb` (MiB).
+const BYTES_PER_MB: u64 = 1 << 20;
 
 impl SessionWriter {
     /// Creates `root/<id>/` with the rig copy, the reserve, an initial manifest and empty
@@ -204,6 +210,17 @@ impl SessionWriter {
         let layout = SessionLayout::from_rig(rig);
         check_camera_ids(&layout)?;
         std::fs::create_dir_all(root).map_err(|e| RecordError::io(root, e))?;
+        let min_free_bytes = rig.storage.min_free_mb.saturating_mul(BYTES_PER_MB);
+        if let Ok(free) = free_bytes(root) {
+            if free < min_free_bytes {
+                return Err(RecordError::Invalid(format!(
+                    "{}: {} MB free, below the rig's [storage] min_free_mb = {}: refusing to start",
+                    root.display(),
+                    free / BYTES_PER_MB,
+                    rig.storage.min_free_mb
+                )));
+            }
+        }
         let dir = root.join(&id);
         std::fs::create_dir(&dir).map_err(|e| {
             if e.kind() == std::io::ErrorKind::AlreadyExists {
@@ -215,7 +232,18 @@ impl SessionWriter {
                 RecordError::io(&dir, e)
             }
         })?;
-        Self::init(dir, id, started, &layout, opts)
+        match Self::init(dir.clone(), id, started, &layout, opts) {
+            Ok(mut w) => {
+                w.min_free_bytes = min_free_bytes;
+                Ok(w)
+            }
+            Err(e) => {
+                // The directory is ours and new: a start that failed half way (disk full)
+                // leaves nothing behind that `session check` could not read.
+                let _ = std::fs::remove_dir_all(&dir);
+                Err(e)
+            }
+        }
     }
 
     /// Creates a session in `dir` itself (which may exist if it is empty), named after its last
@@ -315,6 +343,7 @@ impl SessionWriter {
             reserve: Some(reserve),
             last_sync: Instant::now(),
             closed: false,
+            min_free_bytes: 0,
             manifest,
             dir,
         };
@@ -504,6 +533,24 @@ impl SessionWriter {
             .sync_data()
             .map_err(|e| RecordError::io(&self.dir.join(FRAMES_FILE), e))?;
         self.last_sync = Instant::now();
+        if self.min_free_bytes > 0 {
+            if let Ok(free) = free_bytes(&self.dir) {
+                if free < self.min_free_bytes {
+                    let reason = format!(
+                        "free space {} MB fell below [storage] min_free_mb = {}",
+                        free / BYTES_PER_MB,
+                        self.min_free_bytes / BYTES_PER_MB
+                    );
+                    let _ = self.log(Event::DiskFull {
+                        free_bytes: Some(free),
+                    });
+                    let _ = self.close(SessionState::DiskFull, Some(reason));
+                    return Err(RecordError::DiskFull {
+                        path: self.dir.display().to_string(),
+                    });
+                }
+            }
+        }
         match self.manifest.store(&self.dir) {
             Err(e @ RecordError::DiskFull { .. }) => {
                 self.close_disk_full();

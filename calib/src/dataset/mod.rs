@@ -230,9 +230,10 @@ impl Dataset {
     /// Reads and validates a dataset file.
     pub fn load(path: &Path) -> Result<Dataset, DatasetError> {
         let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| DatasetError::Io {
+        // Bounded, regular files only (a FIFO or /dev/zero is refused, not read forever).
+        let text = parallax_core::limits::read_text(path).map_err(|e| DatasetError::Io {
             path: p.clone(),
-            source,
+            source: std::io::Error::other(e.to_string()),
         })?;
         Dataset::from_json_str(&text, &p)
     }

@@ -18,15 +18,24 @@ pub enum ImageIoError {
     Decode { path: String, message: String },
     #[error("{path}: unsupported image: {message}")]
     Unsupported { path: String, message: String },
+    /// Refused before decoding: not a regular file, too large, or over the pixel budget.
+    #[error(transparent)]
+    Limit(#[from] parallax_core::limits::LimitError),
+}
+
+/// The pixel budget, checked from the header before any pixel buffer is allocated.
+fn check_pixels(p: &str, w: u32, h: u32) -> Result<(), ImageIoError> {
+    Ok(parallax_core::limits::check_pixels(
+        Path::new(p),
+        u64::from(w),
+        u64::from(h),
+    )?)
 }
 
 /// Reads `path` (by extension: .png, .jpg/.jpeg, .tif/.tiff) as a grey image in [0, 1].
 pub fn load_gray(path: &Path) -> Result<GrayImage, ImageIoError> {
     let p = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|source| ImageIoError::Io {
-        path: p.clone(),
-        source,
-    })?;
+    let bytes = parallax_core::limits::read_file(path, parallax_core::limits::MAX_IMAGE_FILE_BYTES)?;
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
@@ -85,6 +94,7 @@ fn decode_png(bytes: &[u8], p: &str) -> Result<GrayImage, ImageIoError> {
     let mut dec = png::Decoder::new(bytes);
     dec.set_transformations(png::Transformations::EXPAND);
     let mut reader = dec.read_info().map_err(err)?;
+    check_pixels(p, reader.info().width, reader.info().height)?;
     let mut buf = vec![0; reader.output_buffer_size()];
     let info = reader.next_frame(&mut buf).map_err(err)?;
     let (w, h) = (info.width, info.height);
@@ -116,6 +126,13 @@ fn decode_png(bytes: &[u8], p: &str) -> Result<GrayImage, ImageIoError> {
 
 fn decode_jpeg(bytes: &[u8], p: &str) -> Result<GrayImage, ImageIoError> {
     let mut dec = jpeg_decoder::Decoder::new(bytes);
+    dec.read_info().map_err(|e| ImageIoError::Decode {
+        path: p.to_string(),
+        message: e.to_string(),
+    })?;
+    if let Some(i) = dec.info() {
+        check_pixels(p, u32::from(i.width), u32::from(i.height))?;
+    }
     let pixels = dec.decode().map_err(|e| ImageIoError::Decode {
         path: p.to_string(),
         message: e.to_string(),
@@ -235,6 +252,7 @@ fn decode_tiff(b: &[u8], p: &str) -> Result<GrayImage, ImageIoError> {
     if !(bps == 8 || bps == 16) || w == 0 || h == 0 || offsets.is_empty() {
         return Err(bad(&format!("{w}x{h}, {bps} bits")));
     }
+    check_pixels(p, w, h)?;
     let bytes_ps = (bps / 8) as usize;
     let spp = spp.max(1) as usize;
     let row_bytes = w as usize * spp * bytes_ps;

@@ -86,6 +86,22 @@ pub const DEFAULT_STORAGE_ROOT: &str = "sessions";
 /// 8 GiB leaves headroom to finish the file and write the manifest.
 pub const DEFAULT_MIN_FREE_MB: u64 = 8192;
 
+/// Longest sensor side a rig file may declare, pixels: above the 14204-pixel side of the
+/// largest production sensors (150 MP medium-format backs).
+pub const MAX_SENSOR_SIDE: u64 = 16384;
+/// Most pixels a rig camera may declare: above the 151 MP of the largest production sensor.
+/// Also the default pixel budget of every image decoder ([`crate::limits`]).
+pub const MAX_SENSOR_PIXELS: u64 = 160_000_000;
+/// Trigger and frame rates a rig may ask for, Hz: from one frame every 1000 s (time lapse) to
+/// 100 kHz (the fastest high-speed cameras). Outside, the scheduler spins or never fires.
+pub const RATE_RANGE_HZ: (f64, f64) = (1e-3, 1e5);
+/// Analogue gain a rig may set, dB: machine-vision cameras span about 0..48 dB.
+pub const GAIN_RANGE_DB: (f64, f64) = (-20.0, 100.0);
+/// Largest camera offset from the rig origin, mm (10 km): any rig fits, 1e300 does not.
+pub const MAX_RIG_TRANSLATION_MM: f64 = 1e7;
+/// Largest rotation angle per axis written in a pose, degrees.
+pub const MAX_ROTATION_DEG: f64 = 720.0;
+
 /// `[trigger] source`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum TriggerKind {
@@ -274,9 +290,9 @@ impl Rig {
     /// Reads and validates a rig file.
     pub fn load(path: impl AsRef<Path>) -> Result<Rig, RigError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| RigError::Io {
+        let text = crate::limits::read_text(path).map_err(|e| RigError::Io {
             path: path.display().to_string(),
-            source,
+            source: std::io::Error::other(e.to_string()),
         })?;
         Rig::parse(&text, path)
     }

@@ -13,7 +13,8 @@ use super::sim::{self, CameraInput, SimConfig, SimMotion, UnplugEvent};
 use super::{
     ActionCommand, Backend, CameraSettings, CameraSpec, CameraTrigger, DepthStream, DeviceMatch,
     NominalLens, PoseTolerance, Rig, RigFrame, Storage, TriggerConfig, TriggerKind,
-    DEFAULT_MIN_FREE_MB, DEFAULT_STORAGE_ROOT, LENS_MODELS,
+    DEFAULT_MIN_FREE_MB, DEFAULT_STORAGE_ROOT, GAIN_RANGE_DB, LENS_MODELS, MAX_RIG_TRANSLATION_MM,
+    MAX_ROTATION_DEG, MAX_SENSOR_PIXELS, MAX_SENSOR_SIDE, RATE_RANGE_HZ,
 };
 
 const RAD_PER_DEG: f64 = std::f64::consts::PI / 180.0;
@@ -380,6 +381,49 @@ fn check_rate(src: &Src<'_>, offset: usize, field: &str, v: Option<f64>) -> Resu
     Ok(())
 }
 
+/// The location of `key = …` inside the table starting at `table_off` (the table header when
+/// the key is not written there).
+fn key_loc(src: &Src<'_>, table_off: usize, key: &str) -> Box<Loc> {
+    let start = table_off.min(src.text.len());
+    let mut pos = start;
+    for (i, line) in src.text[start..].split_inclusive('\n').enumerate() {
+        let body = line.trim_start();
+        if i > 0 && body.starts_with('[') {
+            break;
+        }
+        if let Some(rest) = body.strip_prefix(key) {
+            if rest.trim_start().starts_with('=') {
+                return src.loc(pos + (line.len() - body.len()));
+            }
+        }
+        pos += line.len();
+    }
+    src.loc(table_off)
+}
+
+/// A pose's numbers must be finite and physical: angles within ±[`MAX_ROTATION_DEG`],
+/// translations within ±[`MAX_RIG_TRANSLATION_MM`].
+fn check_pose(
+    src: &Src<'_>,
+    offset: usize,
+    field: &str,
+    p: &raw::RawPose,
+) -> Result<(), RigError> {
+    for (part, vals, max) in [
+        ("rotation_deg", p.rotation_deg, MAX_ROTATION_DEG),
+        ("translation_mm", p.translation_mm, MAX_RIG_TRANSLATION_MM),
+    ] {
+        if let Some(v) = vals.iter().find(|v| !(v.is_finite() && v.abs() <= max)) {
+            return Err(invalid(
+                src.loc(offset),
+                field,
+                format!("{part}: {v} must be finite and within ±{max}"),
+            ));
+        }
+    }
+    Ok(())
+}
+
 fn check_non_negative(
     src: &Src<'_>,
     offset: usize,
@@ -439,8 +483,15 @@ fn build(src: &Src<'_>, raw: RawFile, path: PathBuf) -> Result<Rig, RigError> {
     };
     let device = device_match(src, "trigger", &t.serial, &t.by_id, &t.ip)?;
     match t.rate_hz {
-        Some(r) if !(r.is_finite() && r > 0.0) => {
-            return Err(invalid(src.loc(t_off), "rate_hz", "must be > 0"))
+        Some(r) if !(r.is_finite() && r >= RATE_RANGE_HZ.0 && r <= RATE_RANGE_HZ.1) => {
+            return Err(invalid(
+                key_loc(src, t_off, "rate_hz"),
+                "rate_hz",
+                format!(
+                    "{r} must be in {}..={} Hz",
+                    RATE_RANGE_HZ.0, RATE_RANGE_HZ.1
+                ),
+            ))
         }
         None if kind != TriggerKind::FreeRun => {
             return Err(RigError::MissingField {
@@ -499,6 +550,8 @@ fn build(src: &Src<'_>, raw: RawFile, path: PathBuf) -> Result<Rig, RigError> {
         });
     }
     let mut first_line: HashMap<String, usize> = HashMap::new();
+    // (backend, serial) -> (camera id, line), for duplicate serials.
+    let mut serials: Vec<((RawBackend, String), String, usize)> = Vec::new();
     let mut cameras = Vec::with_capacity(raw.camera.len());
     let mut sim_inputs = Vec::with_capacity(raw.camera.len());
     for (index, c_sp) in raw.camera.iter().enumerate() {
@@ -525,17 +578,60 @@ fn build(src: &Src<'_>, raw: RawFile, path: PathBuf) -> Result<Rig, RigError> {
             }
         })?;
 
+        if let DeviceMatch::Serial(serial) = &device {
+            let key = (c.backend, serial.clone());
+            if let Some(first) = serials.iter().find(|(k, _, _)| *k == key) {
+                return Err(invalid(
+                    key_loc(src, c_off, "serial"),
+                    "serial",
+                    format!(
+                        "serial `{serial}` is also camera `{}`'s (line {}): one device cannot \
+                         be two cameras",
+                        first.1, first.2
+                    ),
+                ));
+            }
+            serials.push((key, id.clone(), id_loc.line));
+        }
+
         let [w, h] = *c.resolution.get_ref();
-        if w == 0 || h == 0 {
+        let (w64, h64) = (u64::from(w), u64::from(h));
+        if w == 0
+            || h == 0
+            || w64 > MAX_SENSOR_SIDE
+            || h64 > MAX_SENSOR_SIDE
+            || w64 * h64 > MAX_SENSOR_PIXELS
+        {
             return Err(invalid(
                 src.loc_span(&c.resolution.span()),
                 "resolution",
-                "width and height must be > 0",
+                format!(
+                    "{w}x{h}: width and height must be 1..={MAX_SENSOR_SIDE} and at most \
+                     {MAX_SENSOR_PIXELS} pixels in all"
+                ),
             ));
         }
         let fps = *c.fps.get_ref();
-        if !(fps.is_finite() && fps > 0.0) {
-            return Err(invalid(src.loc_span(&c.fps.span()), "fps", "must be > 0"));
+        if !(fps.is_finite() && fps >= RATE_RANGE_HZ.0 && fps <= RATE_RANGE_HZ.1) {
+            return Err(invalid(
+                src.loc_span(&c.fps.span()),
+                "fps",
+                format!("{fps} must be in {}..={} Hz", RATE_RANGE_HZ.0, RATE_RANGE_HZ.1),
+            ));
+        }
+        if !(c.gain_db.is_finite() && c.gain_db >= GAIN_RANGE_DB.0 && c.gain_db <= GAIN_RANGE_DB.1)
+        {
+            return Err(invalid(
+                key_loc(src, c_off, "gain_db"),
+                "gain_db",
+                format!(
+                    "{} must be in {}..={} dB",
+                    c.gain_db, GAIN_RANGE_DB.0, GAIN_RANGE_DB.1
+                ),
+            ));
+        }
+        if let Some(p) = &c.cam_from_rig {
+            check_pose(src, p.span().start, "cam_from_rig", p.get_ref())?;
         }
         let exposure_us = *c.exposure_us.get_ref();
         let period_us = 1e6 / fps;
