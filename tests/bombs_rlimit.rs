@@ -149,7 +149,8 @@ fn r3d_ingest_refuses_a_zip_bomb() {
     let cap = parallax_sim::phone_export::PhoneCapture::synthetic(&Default::default());
     let good = d.join("good.r3d");
     parallax_sim::phone_export::write_r3d(&cap, &good).unwrap();
-    // The same archive with a 1 GB entry of zeros (~1 MB deflated) in place of frame 0's depth.
+    // The same archive with a 256 MB entry of zeros (~250 KB deflated, 1000:1) in place of
+    // frame 0's depth.
     let mut src = zip::ZipArchive::new(std::fs::File::open(&good).unwrap()).unwrap();
     let bomb = d.join("bomb.r3d");
     let mut dst = zip::ZipWriter::new(std::fs::File::create(&bomb).unwrap());
@@ -160,7 +161,7 @@ fn r3d_ingest_refuses_a_zip_bomb() {
             .unwrap();
         if name == "rgbd/0.depth" {
             let chunk = vec![0u8; 1 << 20];
-            for _ in 0..1024 {
+            for _ in 0..256 {
                 dst.write_all(&chunk).unwrap();
             }
         } else {

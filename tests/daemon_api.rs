@@ -528,7 +528,8 @@ fn cross_site_requests_are_refused_and_change_nothing() {
         "GET /status HTTP/1.1\r\nHost: localhost:{port}\r\nOrigin: http://localhost:{port}"
     );
     assert_eq!(raw_status(a, &same, ""), 200);
-    let proxied = "GET /status HTTP/1.1\r\nHost: rig.lab.example\r\nOrigin: https://rig.lab.example";
+    let proxied =
+        "GET /status HTTP/1.1\r\nHost: rig.lab.example\r\nOrigin: https://rig.lab.example";
     assert_eq!(raw_status(a, proxied, ""), 200);
     let r = c.post("/record/start", Some(&json!({"id": "ok"}))).unwrap();
     assert_eq!(r.status, 201, "{}", r.text());
@@ -592,7 +593,10 @@ fn token_file_must_be_owner_only_and_is_read_bounded() {
     for mode in [0o666, 0o644, 0o640, 0o620] {
         std::fs::set_permissions(&f, std::fs::Permissions::from_mode(mode)).unwrap();
         let e = parallax::daemon::read_token(&f).unwrap_err().to_string();
-        assert!(e.contains("chmod 600") && e.contains("token"), "{mode:o}: {e}");
+        assert!(
+            e.contains("chmod 600") && e.contains("token"),
+            "{mode:o}: {e}"
+        );
     }
     std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o600)).unwrap();
     assert_eq!(

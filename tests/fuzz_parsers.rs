@@ -44,7 +44,8 @@ fn number_spans(text: &str) -> Vec<(usize, usize)> {
         if b[i].is_ascii_digit() && (i == 0 || !b[i - 1].is_ascii_alphanumeric()) {
             let s = if i > 0 && b[i - 1] == b'-' { i - 1 } else { i };
             let mut e = i;
-            while e < b.len() && (b[e].is_ascii_digit() || matches!(b[e], b'.' | b'e' | b'-' | b'+'))
+            while e < b.len()
+                && (b[e].is_ascii_digit() || matches!(b[e], b'.' | b'e' | b'-' | b'+'))
             {
                 e += 1;
             }

@@ -657,7 +657,9 @@ fn r3d_zip_bomb_is_refused() {
         Some((name == "rgbd/0.depth").then(|| vec![0u8; 64 << 20]))
     });
     assert!(std::fs::metadata(&r3d).unwrap().len() < 10 << 20);
-    let err = ingest(Format::R3d, &r3d, &tmp("bomb-out")).unwrap_err().to_string();
+    let err = ingest(Format::R3d, &r3d, &tmp("bomb-out"))
+        .unwrap_err()
+        .to_string();
     assert!(
         err.contains("rgbd/0.depth") && err.contains("ratio"),
         "{err}"

@@ -223,7 +223,7 @@ fn mjpeg_is_stored_exactly_as_received() {
 }
 
 /// A `[storage]` table that turns the free-space floor off (tests on small tmpfs mounts).
-const NO_MIN_FREE: &str = "[storage]\nmin_free_mb = 0\n";
+const NO_MIN_FREE: &str = "[storage]\nroot = \"sessions\"\nmin_free_mb = 0\n";
 
 /// Mounts a tmpfs of `size` on `dir/mnt`; `None` (test skipped) where mounting needs a
 /// privilege this machine does not give.
@@ -255,7 +255,10 @@ fn a_start_on_a_full_disk_leaves_nothing_unreadable() {
     let Some((mnt, _guard)) = tmpfs(&tmp, "64k") else {
         return;
     };
-    let (_, rig) = write_rig(tmp.path(), &rig_text(2, 64, 48, 30.0, "seed = 4", NO_MIN_FREE));
+    let (_, rig) = write_rig(
+        tmp.path(),
+        &rig_text(2, 64, 48, 30.0, "seed = 4", NO_MIN_FREE),
+    );
     let p = start(&rig, &mnt, 5.0);
     let e = p
         .start_recording(&opts("x", ImageEncoding::Raw))
@@ -273,12 +276,13 @@ fn a_start_on_a_full_disk_leaves_nothing_unreadable() {
 fn min_free_mb_refuses_to_start() {
     let tmp = TempDir::new("minfree");
     // 1e12 MB (an exabyte) is more than any disk has free.
-    let extra = "[storage]\nmin_free_mb = 1000000000000\n";
+    let extra = "[storage]\nroot = \"sessions\"\nmin_free_mb = 1000000000000\n";
     let (_, rig) = write_rig(tmp.path(), &rig_text(1, 64, 48, 30.0, "seed = 4", extra));
     let p = start(&rig, &tmp.path().join("s"), 5.0);
     let e = format!(
         "{:#}",
-        p.start_recording(&opts("m", ImageEncoding::Raw)).unwrap_err()
+        p.start_recording(&opts("m", ImageEncoding::Raw))
+            .unwrap_err()
     );
     assert!(e.contains("min_free_mb"), "{e}");
     assert!(!tmp.path().join("s/m").exists());
@@ -293,7 +297,7 @@ fn min_free_mb_stops_a_recording() {
     let Some((mnt, _guard)) = tmpfs(&tmp, "16m") else {
         return;
     };
-    let extra = "[storage]\nmin_free_mb = 12\n";
+    let extra = "[storage]\nroot = \"sessions\"\nmin_free_mb = 12\n";
     let (_, rig) = write_rig(tmp.path(), &rig_text(4, 160, 120, 30.0, "seed = 4", extra));
     let p = start(&rig, &mnt, 1.0);
     p.start_recording(&opts("m", ImageEncoding::Raw)).unwrap();
@@ -303,12 +307,18 @@ fn min_free_mb_stops_a_recording() {
     let last = p.status().last_recording.unwrap();
     assert_eq!(last.state, SessionState::DiskFull);
     assert!(
-        last.stop_reason.as_deref().unwrap_or("").contains("min_free_mb"),
+        last.stop_reason
+            .as_deref()
+            .unwrap_or("")
+            .contains("min_free_mb"),
         "{last:?}"
     );
     drop(p);
     let dir = mnt.join("m");
-    assert!(check_session(&dir, false).unwrap().rows_unreadable.is_empty());
+    assert!(check_session(&dir, false)
+        .unwrap()
+        .rows_unreadable
+        .is_empty());
     // Stopped at the floor, well before the disk was actually full.
     let free = parallax::record::atomic::free_bytes(&mnt).unwrap();
     assert!(free >= 4 << 20, "free {free}");
@@ -326,7 +336,15 @@ fn session_record_exits_non_zero_after_a_fault_stop() {
         &rig_text(4, 160, 120, 30.0, "seed = 4", NO_MIN_FREE),
     );
     let out = Command::new(env!("CARGO_BIN_EXE_parallax"))
-        .args(["session", "record", "--speed", "5", "--seconds", "600", "--raw"])
+        .args([
+            "session",
+            "record",
+            "--speed",
+            "5",
+            "--seconds",
+            "600",
+            "--raw",
+        ])
         .args(["--id", "f", "--rig"])
         .arg(&rig_path)
         .arg("--storage")
@@ -335,7 +353,10 @@ fn session_record_exits_non_zero_after_a_fault_stop() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "exit 0 after a disk-full stop");
-    assert!(err.contains("disk full") || err.contains("DiskFull"), "{err}");
+    assert!(
+        err.contains("disk full") || err.contains("DiskFull"),
+        "{err}"
+    );
 }
 
 /// Unmounts on drop.
@@ -478,7 +499,9 @@ fn kill_9_mid_recording_then_session_check_repairs() {
     let m = Manifest::load(&dir).unwrap();
     assert_eq!(m.state, SessionState::Recovered);
     // Issue 13 case 9: the recovered end time is on the same clock as the start, not before it.
-    let stopped = m.stopped_realtime_ns.expect("recovered sessions have an end time");
+    let stopped = m
+        .stopped_realtime_ns
+        .expect("recovered sessions have an end time");
     assert!(
         stopped >= m.started_realtime_ns,
         "stopped {stopped} before started {}",

@@ -190,8 +190,13 @@ mod tests {
         assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
         let e = read_file(&fifo, 100).unwrap_err().to_string();
         assert!(e.contains("FIFO") && e.contains("frame.png"), "{e}");
-        let e = read_file(Path::new("/dev/zero"), 100).unwrap_err().to_string();
-        assert!(e.contains("character device") && e.contains("/dev/zero"), "{e}");
+        let e = read_file(Path::new("/dev/zero"), 100)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("character device") && e.contains("/dev/zero"),
+            "{e}"
+        );
         let e = read_file(&d, 100).unwrap_err().to_string();
         assert!(e.contains("directory"), "{e}");
         let _ = std::fs::remove_dir_all(&d);
@@ -218,7 +223,10 @@ mod tests {
         assert!(check_pixels(p, 1 << 40, 1 << 40).is_err(), "no overflow");
         let side = (MAX_SENSOR_PIXELS as f64).sqrt() as u64;
         assert!(check_pixels(p, side, side).is_ok());
-        assert!(check_pixels(p, 14204, 10652).is_ok(), "a 151 MP medium-format back");
+        assert!(
+            check_pixels(p, 14204, 10652).is_ok(),
+            "a 151 MP medium-format back"
+        );
         let e = check_pixels(p, 20000, 20000).unwrap_err().to_string();
         assert!(e.contains("bomb.png") && e.contains("20000x20000"), "{e}");
     }

@@ -291,7 +291,10 @@ fn non_finite_or_huge_pose_refused() {
     for (old, new) in [
         ("[-120.0, 0.0, 0.0]", "[nan, 0.0, 0.0]"),
         ("[-120.0, 0.0, 0.0]", "[1e300, 0.0, 0.0]"),
-        ("rotation_deg = [0.0, 0.0, 0.0]", "rotation_deg = [0.0, inf, 0.0]"),
+        (
+            "rotation_deg = [0.0, 0.0, 0.0]",
+            "rotation_deg = [0.0, inf, 0.0]",
+        ),
     ] {
         let text = replace(old, new);
         expect_error(&text, line_of(&text, "cam_from_rig"), "cam_from_rig");
@@ -313,7 +316,13 @@ fn non_finite_gain_refused() {
 #[test]
 fn duplicate_serial_refused() {
     let text = replace("serial = \"S-B\"", "serial = \"S-A\"");
-    let second = text.lines().collect::<Vec<_>>().iter().rposition(|l| l.contains("serial = \"S-A\"")).unwrap() + 1;
+    let second = text
+        .lines()
+        .collect::<Vec<_>>()
+        .iter()
+        .rposition(|l| l.contains("serial = \"S-A\""))
+        .unwrap()
+        + 1;
     let e = expect_error(&text, second, "serial");
     assert!(e.to_string().contains("`a`"), "{e}");
 }

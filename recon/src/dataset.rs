@@ -494,7 +494,9 @@ pub fn check_transform_matrix(m: &[[f64; 4]; 4]) -> std::result::Result<(), Stri
     let tol = ROTATION_ORTHONORMAL_TOL;
     let last = m[3];
     if (0..3).any(|k| last[k].abs() > tol) || (last[3] - 1.0).abs() > tol {
-        return Err(format!("transform_matrix last row {last:?} is not [0, 0, 0, 1]"));
+        return Err(format!(
+            "transform_matrix last row {last:?} is not [0, 0, 0, 1]"
+        ));
     }
     for i in 0..3 {
         for j in 0..3 {
@@ -515,7 +517,10 @@ pub fn check_transform_matrix(m: &[[f64; 4]; 4]) -> std::result::Result<(), Stri
     if r.determinant() < 0.0 {
         return Err("transform_matrix rotation is a reflection (determinant -1)".into());
     }
-    if let Some(t) = (0..3).map(|k| m[k][3]).find(|t| t.abs() > MAX_SCENE_COORD_M) {
+    if let Some(t) = (0..3)
+        .map(|k| m[k][3])
+        .find(|t| t.abs() > MAX_SCENE_COORD_M)
+    {
         return Err(format!(
             "transform_matrix translation {t} m is beyond ±{MAX_SCENE_COORD_M} m"
         ));
@@ -587,9 +592,8 @@ fn check_transforms(path: &Path, tj: &TransformsJson) -> Result<()> {
         }
     }
     for (i, f) in tj.frames.iter().enumerate() {
-        let frame = |m: String| {
-            ReconError::dataset(path, format!("frame {i} (`{}`): {m}", f.file_path))
-        };
+        let frame =
+            |m: String| ReconError::dataset(path, format!("frame {i} (`{}`): {m}", f.file_path));
         check_transform_matrix(&f.transform_matrix).map_err(frame)?;
         check_intrinsics(&f.intrinsics).map_err(frame)?;
     }
@@ -823,7 +827,9 @@ pub fn load_dataset(path: &Path) -> Result<Dataset> {
     scene_box.check().map_err(|m| {
         ReconError::dataset(
             &json_path,
-            format!("scene box estimated from the cameras and depth: {m}; give `parallax_scene_box`"),
+            format!(
+                "scene box estimated from the cameras and depth: {m}; give `parallax_scene_box`"
+            ),
         )
     })?;
     Ok(Dataset {
@@ -988,14 +994,20 @@ mod tests {
         assert!(parse_transforms(&doc("", id), p).is_ok());
         for (m, want) in [
             ("[[0,0,0,0],[0,0,0,0],[0,0,0,0],[0,0,0,0]]", "orthonormal"),
-            ("[[1,0,0,1e300],[0,1,0,0],[0,0,1,0],[0,0,0,1]]", "translation"),
+            (
+                "[[1,0,0,1e300],[0,1,0,0],[0,0,1,0],[0,0,0,1]]",
+                "translation",
+            ),
             ("[[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]", "orthonormal"),
             ("[[-1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]", "reflection"),
             ("[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,1,1]]", "last row"),
         ] {
             let e = parse_transforms(&doc("", m), p).unwrap_err().to_string();
             assert!(
-                e.contains("scene/transforms.json") && e.contains("frame 1") && e.contains("bad.png") && e.contains(want),
+                e.contains("scene/transforms.json")
+                    && e.contains("frame 1")
+                    && e.contains("bad.png")
+                    && e.contains(want),
                 "{m}: {e}"
             );
         }
@@ -1006,7 +1018,11 @@ mod tests {
             r#", "parallax_removable_box": {"min": [0,0,0], "max": [1e300,1,1]}"#,
             r#", "w": 20000, "h": 20000"#,
         ] {
-            let text = doc(top, id).replacen(r#", "w": 64, "h": 48"#, "", usize::from(top.contains("\"w\"")));
+            let text = doc(top, id).replacen(
+                r#", "w": 64, "h": 48"#,
+                "",
+                usize::from(top.contains("\"w\"")),
+            );
             assert!(parse_transforms(&text, p).is_err(), "accepted {top}");
         }
         let neg = doc("", id).replacen(r#""fl_x": 100"#, r#""fl_x": -100"#, 1);

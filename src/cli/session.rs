@@ -126,7 +126,10 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
             "session {} ended {:?}: {}",
             summary.session_id,
             summary.state,
-            summary.stop_reason.as_deref().unwrap_or("no reason recorded")
+            summary
+                .stop_reason
+                .as_deref()
+                .unwrap_or("no reason recorded")
         );
     }
     Ok(())

@@ -81,8 +81,7 @@ pub fn parse_allow_host(s: &str) -> anyhow::Result<String> {
     let h = s.trim().to_ascii_lowercase();
     let ok = !h.is_empty()
         && h.len() <= 253
-        && h
-            .chars()
+        && h.chars()
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | ':' | '[' | ']'));
     if !ok || h.contains("://") {
         anyhow::bail!("--allow-host `{s}`: want a host name or IP address, without scheme");
@@ -154,8 +153,7 @@ impl HostGuard {
         match split_host_port(rest) {
             Some((h, port)) => {
                 self.is_allowed_name(&h)
-                    || (self.is_bound_name(&h)
-                        && port.unwrap_or(default_port) == self.bound.port())
+                    || (self.is_bound_name(&h) && port.unwrap_or(default_port) == self.bound.port())
             }
             None => false,
         }
@@ -618,13 +616,31 @@ mod tests {
             bound: "127.0.0.1:7878".parse().unwrap(),
             allow_hosts: vec!["rig.lab".into()],
         };
-        for ok in ["127.0.0.1:7878", "127.0.0.1", "localhost:7878", "LOCALHOST", "rig.lab:443"] {
+        for ok in [
+            "127.0.0.1:7878",
+            "127.0.0.1",
+            "localhost:7878",
+            "LOCALHOST",
+            "rig.lab:443",
+        ] {
             assert!(g.host_ok(ok), "{ok}");
         }
-        for bad in ["attacker.example:7878", "127.0.0.2:7878", "", "localhost.attacker.example", "[::1]:7878", "127.0.0.1:x"] {
+        for bad in [
+            "attacker.example:7878",
+            "127.0.0.2:7878",
+            "",
+            "localhost.attacker.example",
+            "[::1]:7878",
+            "127.0.0.1:x",
+        ] {
             assert!(!g.host_ok(bad), "{bad}");
         }
-        for ok in ["http://127.0.0.1:7878", "http://localhost:7878", "https://rig.lab", "http://rig.lab:8080"] {
+        for ok in [
+            "http://127.0.0.1:7878",
+            "http://localhost:7878",
+            "https://rig.lab",
+            "http://rig.lab:8080",
+        ] {
             assert!(g.origin_ok(ok), "{ok}");
         }
         for bad in [
@@ -648,7 +664,10 @@ mod tests {
             allow_hosts: vec![],
         };
         assert!(v6.host_ok("[::1]:7878") && v6.origin_ok("http://[::1]:7878"));
-        assert!(parse_allow_host("http://x").is_err() && parse_allow_host("Rig.Lab").unwrap() == "rig.lab");
+        assert!(
+            parse_allow_host("http://x").is_err()
+                && parse_allow_host("Rig.Lab").unwrap() == "rig.lab"
+        );
     }
 
     #[test]

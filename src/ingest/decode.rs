@@ -98,12 +98,16 @@ const EXR_DEPTH_CHANNELS: [&str; 4] = ["Z", "depth", "Y", "R"];
 /// Reads the depth channel of an EXR file (f16 or f32 samples) as f32. The file is read
 /// bounded and every layer's size checked against the pixel budget before any is decoded.
 pub fn exr_depth(path: &std::path::Path) -> Result<ImageF32, String> {
-    use exr::prelude::traits::{ReadChannels as _, ReadLayers as _, ReadSamples as _};
+    use exr::prelude::traits::{ReadChannels as _, ReadLayers as _};
     let bytes = limits::read_file(path, limits::MAX_IMAGE_FILE_BYTES).map_err(|e| e.to_string())?;
     let meta = exr::meta::MetaData::read_from_buffered(std::io::Cursor::new(&bytes), false)
         .map_err(|e| format!("EXR header: {e}"))?;
     for h in meta.headers.iter() {
-        check_budget("EXR header", h.layer_size.x() as u64, h.layer_size.y() as u64)?;
+        check_budget(
+            "EXR header",
+            h.layer_size.x() as u64,
+            h.layer_size.y() as u64,
+        )?;
     }
     let image = exr::prelude::read()
         .no_deep_data()

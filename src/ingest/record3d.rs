@@ -270,18 +270,18 @@ impl R3dSource {
                 other => std::io::Error::other(other.to_string()),
             })
             .map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
-                IngestError::Missing {
-                    path: path.display().to_string(),
-                    what: "the .r3d file".into(),
+                if e.kind() == std::io::ErrorKind::NotFound {
+                    IngestError::Missing {
+                        path: path.display().to_string(),
+                        what: "the .r3d file".into(),
+                    }
+                } else {
+                    IngestError::Io {
+                        path: path.display().to_string(),
+                        source: e,
+                    }
                 }
-            } else {
-                IngestError::Io {
-                    path: path.display().to_string(),
-                    source: e,
-                }
-            }
-        })?;
+            })?;
         let mut zip = zip::ZipArchive::new(file).map_err(|e| IngestError::Invalid {
             path: path.display().to_string(),
             what: format!("not a readable zip archive: {e}"),

@@ -201,7 +201,11 @@ pub fn check_session(dir: &Path, repair: bool) -> Result<CheckReport, RecordErro
         // The last write to frames.csv (before any repair) is when recording stopped: rows'
         // realtime_ns may come from a device clock. Never before the start.
         let stopped = last_write.or_else(|| good.iter().map(|r| r.realtime_ns).max());
-        m.stopped_realtime_ns = Some(stopped.unwrap_or(m.started_realtime_ns).max(m.started_realtime_ns));
+        m.stopped_realtime_ns = Some(
+            stopped
+                .unwrap_or(m.started_realtime_ns)
+                .max(m.started_realtime_ns),
+        );
     }
     m.counts = counts;
     m.store(dir)?;

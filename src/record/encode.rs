@@ -1,8 +1,8 @@
 //! Frame payload <-> file bytes. MJPEG is stored exactly as received; 8-bit grey/RGB and 16-bit
 //! depth become PNG (lossless) or raw; everything else is raw (as received, little-endian).
 
-use std::path::Path;
 use std::borrow::Cow;
+use std::path::Path;
 
 use parallax_core::{Frame, Image, Payload, PixelFormat};
 

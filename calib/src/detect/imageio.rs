@@ -35,7 +35,8 @@ fn check_pixels(p: &str, w: u32, h: u32) -> Result<(), ImageIoError> {
 /// Reads `path` (by extension: .png, .jpg/.jpeg, .tif/.tiff) as a grey image in [0, 1].
 pub fn load_gray(path: &Path) -> Result<GrayImage, ImageIoError> {
     let p = path.display().to_string();
-    let bytes = parallax_core::limits::read_file(path, parallax_core::limits::MAX_IMAGE_FILE_BYTES)?;
+    let bytes =
+        parallax_core::limits::read_file(path, parallax_core::limits::MAX_IMAGE_FILE_BYTES)?;
     let ext = path
         .extension()
         .and_then(|e| e.to_str())

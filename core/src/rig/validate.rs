@@ -403,12 +403,7 @@ fn key_loc(src: &Src<'_>, table_off: usize, key: &str) -> Box<Loc> {
 
 /// A pose's numbers must be finite and physical: angles within ±[`MAX_ROTATION_DEG`],
 /// translations within ±[`MAX_RIG_TRANSLATION_MM`].
-fn check_pose(
-    src: &Src<'_>,
-    offset: usize,
-    field: &str,
-    p: &raw::RawPose,
-) -> Result<(), RigError> {
+fn check_pose(src: &Src<'_>, offset: usize, field: &str, p: &raw::RawPose) -> Result<(), RigError> {
     for (part, vals, max) in [
         ("rotation_deg", p.rotation_deg, MAX_ROTATION_DEG),
         ("translation_mm", p.translation_mm, MAX_RIG_TRANSLATION_MM),
@@ -616,7 +611,10 @@ fn build(src: &Src<'_>, raw: RawFile, path: PathBuf) -> Result<Rig, RigError> {
             return Err(invalid(
                 src.loc_span(&c.fps.span()),
                 "fps",
-                format!("{fps} must be in {}..={} Hz", RATE_RANGE_HZ.0, RATE_RANGE_HZ.1),
+                format!(
+                    "{fps} must be in {}..={} Hz",
+                    RATE_RANGE_HZ.0, RATE_RANGE_HZ.1
+                ),
             ));
         }
         if !(c.gain_db.is_finite() && c.gain_db >= GAIN_RANGE_DB.0 && c.gain_db <= GAIN_RANGE_DB.1)
