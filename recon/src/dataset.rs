@@ -993,7 +993,8 @@ mod tests {
         let p = Path::new("scene/transforms.json");
         assert!(parse_transforms(&doc("", id), p).is_ok());
         for (m, want) in [
-            ("[[0,0,0,0],[0,0,0,0],[0,0,0,0],[0,0,0,0]]", "orthonormal"),
+            ("[[0,0,0,0],[0,0,0,0],[0,0,0,0],[0,0,0,0]]", "last row"),
+            ("[[0,0,0,0],[0,0,0,0],[0,0,0,0],[0,0,0,1]]", "orthonormal"),
             (
                 "[[1,0,0,1e300],[0,1,0,0],[0,0,1,0],[0,0,0,1]]",
                 "translation",
