@@ -7,7 +7,7 @@ use parallax_calib::dataset::Dataset;
 use parallax_calib::Target;
 use parallax_sim::render::BoardWarp;
 use parallax_sim::session::{SimSession, SimSessionOptions};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 
 const PYTHON: &str = "/usr/bin/python3";

@@ -303,26 +303,6 @@ fn parse_box(s: &str) -> Result<Aabb> {
     Ok(b)
 }
 
-#[cfg(test)]
-mod box_tests {
-    use super::parse_box;
-
-    /// Issue 13 case 10: NaN, infinite, inverted or empty boxes are refused, not reordered.
-    #[test]
-    fn remove_box_refuses_nan_inverted_and_huge() {
-        assert!(parse_box("-1,-1,-1,1,1,1").is_ok());
-        for bad in [
-            "nan,-1,-1,1,1,1",
-            "-1,-1,-1,inf,1,1",
-            "1,1,1,-1,-1,-1",
-            "0,0,0,0,1,1",
-            "-1e300,-1,-1,1,1,1",
-        ] {
-            let e = parse_box(bad).unwrap_err().to_string();
-            assert!(e.contains("--remove-box"), "{bad}: {e}");
-        }
-    }
-}
 
 /// Where the output and held-out views are rendered (`--gpu`: the wgpu forward kernel).
 enum ViewRenderer {
@@ -782,4 +762,25 @@ pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod box_tests {
+    use super::parse_box;
+
+    /// Issue 13 case 10: NaN, infinite, inverted or empty boxes are refused, not reordered.
+    #[test]
+    fn remove_box_refuses_nan_inverted_and_huge() {
+        assert!(parse_box("-1,-1,-1,1,1,1").is_ok());
+        for bad in [
+            "nan,-1,-1,1,1,1",
+            "-1,-1,-1,inf,1,1",
+            "1,1,1,-1,-1,-1",
+            "0,0,0,0,1,1",
+            "-1e300,-1,-1,1,1,1",
+        ] {
+            let e = parse_box(bad).unwrap_err().to_string();
+            assert!(e.contains("--remove-box"), "{bad}: {e}");
+        }
+    }
 }

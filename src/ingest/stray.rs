@@ -130,7 +130,8 @@ fn mp4_size(path: &Path) -> Result<Option<(u32, u32)>, std::io::Error> {
             0 => len - pos,
             s => s,
         };
-        if size < 8 || pos.checked_add(size).map_or(true, |end| end > len) {
+        let inside = pos.checked_add(size).is_some_and(|end| end <= len);
+        if size < 8 || !inside {
             return Ok(None);
         }
         if &hdr[4..8] == b"moov" {
