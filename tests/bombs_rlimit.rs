@@ -120,6 +120,7 @@ fn recon_refuses_a_png_declaring_20000_squared() {
         d.join("out").as_os_str(),
     ]);
     assert_refused("recon, 20000² PNG", &out, &["a.png", "pixel budget"]);
+    let _ = std::fs::remove_dir_all(&d);
 }
 
 #[test]
@@ -141,6 +142,7 @@ fn recon_refuses_an_all_zero_transform_matrix() {
         &out,
         &["transforms.json", "frame 0", "transform_matrix"],
     );
+    let _ = std::fs::remove_dir_all(&d);
 }
 
 #[test]
@@ -180,6 +182,7 @@ fn r3d_ingest_refuses_a_zip_bomb() {
         d.join("out").as_os_str(),
     ]);
     assert_refused("r3d zip bomb", &out, &["rgbd/0.depth", "ratio"]);
+    let _ = std::fs::remove_dir_all(&d);
 }
 
 #[test]
@@ -199,4 +202,5 @@ fn stray_ingest_refuses_a_png_declaring_20000_squared() {
         d.join("out").as_os_str(),
     ]);
     assert_refused("stray 20000² PNG", &out, &["000000.png", "pixel budget"]);
+    let _ = std::fs::remove_dir_all(&d);
 }

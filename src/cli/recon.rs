@@ -303,7 +303,6 @@ fn parse_box(s: &str) -> Result<Aabb> {
     Ok(b)
 }
 
-
 /// Where the output and held-out views are rendered (`--gpu`: the wgpu forward kernel).
 enum ViewRenderer {
     Cpu,
