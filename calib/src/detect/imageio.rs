@@ -11,10 +11,6 @@ use parallax_core::PixelFormat;
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
-/// Images larger than this many pixels are refused before decoding: 64 Mpx is beyond any
-/// calibration camera (a 1080p frame is 2 Mpx), and it bounds a hostile header's allocation.
-pub const MAX_IMAGE_PIXELS: u64 = 64 << 20;
-
 /// Errors reading an image file.
 #[derive(Debug, Error)]
 pub enum ImageIoError {
@@ -27,6 +23,18 @@ pub enum ImageIoError {
     Decode { path: String, message: String },
     #[error("{path}: unsupported image: {message}")]
     Unsupported { path: String, message: String },
+    /// Refused before decoding: not a regular file, too large, or over the pixel budget.
+    #[error(transparent)]
+    Limit(#[from] parallax_core::limits::LimitError),
+}
+
+/// The pixel budget, checked from the header before any pixel buffer is allocated.
+fn check_pixels(p: &str, w: u32, h: u32) -> Result<(), ImageIoError> {
+    Ok(parallax_core::limits::check_pixels(
+        Path::new(p),
+        u64::from(w),
+        u64::from(h),
+    )?)
 }
 
 /// Where an image comes from: a file that says what it is (by extension), or a recording's raw
@@ -101,10 +109,8 @@ pub fn load_gray(path: &Path) -> Result<GrayImage, ImageIoError> {
 pub fn load(src: &ImageSource) -> Result<DecodedImage, ImageIoError> {
     let path = src.path();
     let p = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|source| ImageIoError::Io {
-        path: p.clone(),
-        source,
-    })?;
+    let bytes =
+        parallax_core::limits::read_file(path, parallax_core::limits::MAX_IMAGE_FILE_BYTES)?;
     if let ImageSource::Raw {
         format,
         width,
@@ -131,13 +137,13 @@ pub fn load(src: &ImageSource) -> Result<DecodedImage, ImageIoError> {
 }
 
 fn check_size(w: u32, h: u32, p: &str) -> Result<(), ImageIoError> {
-    if w == 0 || h == 0 || w as u64 * h as u64 > MAX_IMAGE_PIXELS {
+    if w == 0 || h == 0 {
         return Err(ImageIoError::Unsupported {
             path: p.to_string(),
-            message: format!("{w}x{h} pixels (limit {MAX_IMAGE_PIXELS})"),
+            message: format!("{w}x{h} pixels"),
         });
     }
-    Ok(())
+    check_pixels(p, w, h)
 }
 
 /// A recording's raw frame: bytes as received, little-endian (see the recorder's `encode`).
@@ -404,6 +410,7 @@ fn decode_tiff(b: &[u8], p: &str) -> Result<DecodedImage, ImageIoError> {
     if !(bps == 8 || bps == 16) || w == 0 || h == 0 || offsets.is_empty() {
         return Err(bad(&format!("{w}x{h}, {bps} bits")));
     }
+    check_pixels(p, w, h)?;
     let bytes_ps = (bps / 8) as usize;
     let spp = spp.max(1) as usize;
     let row_bytes = w as usize * spp * bytes_ps;
