@@ -33,7 +33,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     let opts = CalibrateOptions {
         lens_model,
-        warp: WarpMode::Off,
+        // `FIT_TIMING_WARP=auto` for the default board-warp test (off: the solver alone).
+        warp: if std::env::var("FIT_TIMING_WARP").is_ok_and(|v| v == "auto") {
+            WarpMode::Auto
+        } else {
+            WarpMode::Off
+        },
         uncertainty: false,
         ..Default::default()
     };
@@ -50,6 +55,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "cpu_s(min of {n}) = {best:.4}  model {}  rms {:.5}  outliers {}",
         cal.report.lensmodel, cal.report.rms_px, cal.report.n_outliers
     );
+    for c in &cal.report.cameras {
+        println!("  camera {} intrinsics {:.3?}", c.id, c.intrinsics);
+    }
     for s in &cal.report.stages {
         println!(
             "  {:<36} it {:>3} evals {:>3} {:?} cost {:.6e} -> {:.6e} rms {:.5}",

@@ -6,15 +6,16 @@
 //! strong barrel lens fits to 0.302 px vs 0.295 px yet is 6 px off where there is data);
 //! held-out views do, because a wrong model cannot place a *new* board consistently.
 //!
-//! Choice, in two steps. (1) Cross-validation: the candidates whose mean held-out squared
-//! error per frame is within noise of the best — one paired standard error over the held-out
-//! frames, or [`CV_REL_MARGIN`] of the best, whichever is larger. (2) Projection consistency
-//! ([`choose_by_projection`]): held-out views seldom reach the image periphery, where a model
-//! of the wrong family bends away; so each of those candidates is compared, over a grid
-//! covering the whole imager, with every richer one relative to the richer model's own
-//! projection uncertainty, and the simplest candidate consistent with all of them is chosen.
-//! An extrapolation test (refit without the 20 % of frames reaching furthest out, score
-//! those) is recorded as evidence beside them.
+//! The choice ([`decide`]) is made by projection, not by mean residual: a mean held-out
+//! error is dominated by the image centre and cannot see what a simpler model gets wrong near
+//! the edges (issue 11: OPENCV4 for an OPENCV8 lens, held-out 0.2986 vs 0.2984 px, worst
+//! observed projection error 1.44 vs 0.76 px). Per lens family, rungs the data does not
+//! support (singular or ill-conditioned normal matrix, or a weakly observed group that moves
+//! the core intrinsics) are set aside with their numbers; of the rest, the simplest one that
+//! is neither significantly worse (likelihood-ratio χ² with the extra parameters as degrees of
+//! freedom) nor further than [`PROJECTION_K`] σ from any richer rung's projection over the
+//! observed region is chosen. The cross-validation and the extrapolation test (refit without
+//! the 20 % of frames reaching furthest out, score those) are recorded as evidence.
 
 // Index loops mirror the matrix formulas (rows, columns, parameter blocks);
 // `!(x > 0.0)` deliberately rejects NaN with the non-positive values.
@@ -104,11 +105,13 @@ pub struct CvResult {
     pub extrapolation_within_noise: Option<bool>,
     /// Within noise of the best in cross-validation.
     pub within_noise: bool,
-    /// Projection-consistency checks against every richer candidate within noise (see
-    /// [`choose_by_projection`]); empty for the richest and for candidates outside noise.
+    /// Projection checks against every richer supported rung of the family (see
+    /// [`decide`]); empty for the richest and for unsupported rungs.
     pub projection: Vec<ProjectionCheck>,
     /// All of them passed (`None`: not checked).
     pub projection_consistent: Option<bool>,
+    /// Support, significance and family evidence of [`decide`] (`None` until decided).
+    pub decision: Option<Decision>,
     pub chosen: bool,
 }
 
@@ -382,21 +385,16 @@ pub fn choose(results: &mut [CvResult], kinds: &[LensModelKind], n_corners: usiz
 /// cells on a 1280-wide imager resolve where a model's error grows past the observed area.
 pub const PROJECTION_CHECK_GRID_WIDTH: usize = 20;
 
-/// A simpler candidate is equivalent to a richer one when, at every grid point, the two
-/// project within this many of the richer model's worst-direction σ of each other (after
-/// the implied rotation). Under the simpler model's hypothesis the difference is noise whose
-/// spread is at most the richer model's σ (nested fits: var(Δ) ≈ var(rich) − var(simple)).
-/// Measured where the simpler model is the truth's family (mono_pinhole, ext_longfocal,
-/// mono_fisheye vs every richer candidate within noise) the worst ratio is 2.37
-/// (mono_fisheye, STEREOGRAPHIC vs OPENCV8; ≤ 1.31 against the models of its own family); a
-/// model of the wrong family reaches 3.45 (array4_2x2, OPENCV4 vs OPENCV5 at an image
-/// corner) and 4.35 (array8_4x2). 3 sits between them, with thin margins on both sides.
-pub const PROJECTION_Z_MAX: f64 = 3.0;
-
 /// ... plus this many pixels: below what any corner detector resolves (the best measured
 /// here reach 0.015 px RMS), so a noise-free fit's tiny σ does not turn round-off into a
 /// model difference.
 pub const PROJECTION_FLOOR_PX: f64 = 0.02;
+
+/// Radius of the central disc the implied rotation between two fits is fitted over, as a
+/// fraction of min(W, H): mrcal's `projection_diff` default focus (min(W, H)/6). The user
+/// compares models with the centre aligned; a rotation fitted over the whole observed region
+/// would spread a simpler model's edge error over the field and hide it.
+pub const PROJECTION_FOCUS_RADIUS_FRAC: f64 = 1.0 / 6.0;
 
 /// The projection-consistency evidence for one candidate against the reference model.
 #[derive(Clone, Debug, Serialize)]
@@ -414,7 +412,11 @@ pub struct ProjectionCheck {
     /// Worst `|Δq|` (px) over grid cells with observed corners, and over the whole grid.
     pub diff_worst_observed_px: f64,
     pub diff_worst_px: f64,
-    /// `|Δq| ≤ PROJECTION_Z_MAX · σ_ref + PROJECTION_FLOOR_PX` everywhere.
+    /// Worst `|Δq| / σ_ref` over the observed cells (decides) and over the unobserved ones
+    /// (reported only: there the richer model's σ is its extrapolation).
+    pub z_worst_observed: f64,
+    pub z_worst_unobserved: f64,
+    /// `|Δq| ≤ PROJECTION_K · σ_ref + PROJECTION_FLOOR_PX` at every observed cell.
     pub consistent: bool,
 }
 
@@ -422,6 +424,8 @@ pub struct ProjectionCheck {
 struct RefGrid {
     /// `(pixel, unit ray through the reference, σ_ref, observed cell)`.
     points: Vec<([f64; 2], glam::DVec3, f64, bool)>,
+    /// Per point: inside the central disc the implied rotation is fitted over.
+    central: Vec<bool>,
 }
 
 fn check_grid(width: u32, height: u32) -> (Vec<f64>, Vec<f64>) {
@@ -447,7 +451,10 @@ fn ref_grid(fit: &Fit, cov: &Covariance, c: usize, width: u32, height: u32) -> R
         }
     }
     let lens = &fit.state.lenses[fit.cfg.intrinsics_group[c]];
+    let (cx, cy) = ((width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0);
+    let radius = width.min(height) as f64 * PROJECTION_FOCUS_RADIUS_FRAC;
     let mut points = Vec::new();
+    let mut central = Vec::new();
     for (j, &v) in gv.iter().enumerate() {
         for (i, &u) in gu.iter().enumerate() {
             let Some(ray) = seed::unproject_for_seed(lens, [u, v]).map(|r| r.normalize()) else {
@@ -456,10 +463,11 @@ fn ref_grid(fit: &Fit, cov: &Covariance, c: usize, width: u32, height: u32) -> R
             let s = uncertainty::projection_sigma(fit, cov, c, ray);
             if s.is_finite() {
                 points.push(([u, v], ray, s, observed[j][i]));
+                central.push(((u - cx).powi(2) + (v - cy).powi(2)).sqrt() <= radius);
             }
         }
     }
-    RefGrid { points }
+    RefGrid { points, central }
 }
 
 /// Compares `cand` with the reference on every camera's grid.
@@ -473,17 +481,23 @@ fn projection_check(reference: &Fit, grids: &[RefGrid], cand: &Fit) -> Projectio
         worst_camera: 0,
         diff_worst_observed_px: 0.0,
         diff_worst_px: 0.0,
+        z_worst_observed: 0.0,
+        z_worst_unobserved: 0.0,
         consistent: true,
     };
     for (c, grid) in grids.iter().enumerate() {
         let lens = &cand.state.lenses[cand.cfg.intrinsics_group[c]];
         // The two fits may differ by a rotation of the camera frame that every board
-        // absorbs; fit it over the observed cells (all cells when too few are observed).
-        let pairs = |observed_only: bool| -> (Vec<glam::DVec3>, Vec<glam::DVec3>) {
+        // absorbs; fit it, as mrcal's projection_diff does, over a disc at the imager centre
+        // (over every cell when too few grid points fall in it).
+        let pairs = |central_only: bool| -> (Vec<glam::DVec3>, Vec<glam::DVec3>) {
             grid.points
                 .iter()
-                .filter(|p| p.3 || !observed_only)
-                .filter_map(|p| seed::unproject_for_seed(lens, p.0).map(|v| (p.1, v.normalize())))
+                .zip(&grid.central)
+                .filter(|(_, &c)| c || !central_only)
+                .filter_map(|(p, _)| {
+                    seed::unproject_for_seed(lens, p.0).map(|v| (p.1, v.normalize()))
+                })
                 .unzip()
         };
         let (mut v0, mut v1) = pairs(true);
@@ -502,13 +516,16 @@ fn projection_check(reference: &Fit, grids: &[RefGrid], cand: &Fit) -> Projectio
                 .filter(|d| d.is_finite())
                 .unwrap_or(f64::INFINITY);
             out.diff_worst_px = out.diff_worst_px.max(d);
+            let z = d / sigma;
             if observed {
                 out.diff_worst_observed_px = out.diff_worst_observed_px.max(d);
+                out.z_worst_observed = out.z_worst_observed.max(z);
+                if d > PROJECTION_K * sigma + PROJECTION_FLOOR_PX {
+                    out.consistent = false;
+                }
+            } else {
+                out.z_worst_unobserved = out.z_worst_unobserved.max(z);
             }
-            if d > PROJECTION_Z_MAX * sigma + PROJECTION_FLOOR_PX {
-                out.consistent = false;
-            }
-            let z = d / sigma;
             if z > out.z_worst || out.sigma_at_worst_px.is_nan() {
                 out.z_worst = z;
                 out.diff_at_worst_px = d;
@@ -521,70 +538,522 @@ fn projection_check(reference: &Fit, grids: &[RefGrid], cand: &Fit) -> Projectio
     out
 }
 
-/// Refines the cross-validation choice with what held-out views cannot see: a simpler model
-/// whose projection departs from a richer, well-determined one by more than that model's own
-/// uncertainty (typically toward the image periphery, where held-out boards seldom reach) is
-/// not "within noise" of it. Every candidate within noise by cross-validation is checked
-/// against each richer such candidate whose covariance exists (each with its own σ map: the
-/// richest model's σ alone is so wide where its extra terms are unconstrained that it hides
-/// what a mid-size model already pins down); the simplest candidate consistent with all of
-/// them is chosen. `sizes` are the cameras' imager sizes. Returns the chosen index (the
-/// cross-validation choice when fewer than two candidates are within noise).
-pub fn choose_by_projection(
+// ---------------------------------------------------------------------------------------
+// The decision: lens family, support, significance and projection.
+// ---------------------------------------------------------------------------------------
+
+/// Lens families of the ladder. Within a family each rung adds a group of terms to the
+/// previous one (nested: the LR test and the "intrinsics move" test apply); across families
+/// the models are not nested.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Family {
+    /// PINHOLE ⊂ OPENCV4 ⊂ OPENCV5 ⊂ OPENCV8 ⊂ OPENCV12: narrow and moderately wide lenses.
+    Perspective,
+    /// STEREOGRAPHIC, KB4 (equidistant polynomial): fisheye lenses.
+    Fisheye,
+}
+
+impl Family {
+    pub fn of(kind: LensModelKind) -> Family {
+        if kind.is_wide() {
+            Family::Fisheye
+        } else {
+            Family::Perspective
+        }
+    }
+}
+
+/// Significance level of the likelihood-ratio test "the richer rung's extra terms are zero".
+/// Each rung is tested against every richer supported rung of its family (up to four), so a
+/// ladder runs up to ten tests: at 0.1 % per test a correct simple model is rejected by chance
+/// in under 1 % of calibrations (at 1 % that was one held-out pinhole set in twelve: χ² 10.3 on
+/// 1 dof for OPENCV5's k3). A missing term of the size that matters is far beyond it (issue
+/// 11's array4_2x2: χ² ≈ 43 on 16 dof against a 0.1 % quantile of 39.3).
+pub const LR_ALPHA: f64 = 0.001;
+
+/// Standard-normal quantile at `1 − LR_ALPHA` (3.0902 for 0.1 %), for the χ² quantile.
+const LR_Z: f64 = 3.090_232_306_167_813_6;
+
+/// Standard-normal quantile at `1 − LR_ALPHA / 2`: χ²(1) is the square of a normal.
+const LR_Z_HALF: f64 = 3.290_526_731_491_925_5;
+
+/// χ²(ν) quantile at `1 − LR_ALPHA`: exact for ν = 1 (`z²`) and ν = 2 (`−2 ln α`),
+/// Wilson–Hilferty above (within 2 % of the tables for ν ≥ 3: 16.55 vs 16.27 at ν = 3,
+/// 39.39 vs 39.25 at ν = 16).
+pub fn chi2_quantile(dof: usize) -> f64 {
+    match dof {
+        0 | 1 => LR_Z_HALF * LR_Z_HALF,
+        2 => -2.0 * LR_ALPHA.ln(),
+        _ => {
+            let v = dof as f64;
+            let a = 2.0 / (9.0 * v);
+            v * (1.0 - a + LR_Z * a.sqrt()).powi(3)
+        }
+    }
+}
+
+/// A simpler rung is acceptable where its projection is within this many of the richer
+/// rung's worst-direction σ of the richer one's, at every observed grid cell. Under the
+/// hypothesis that the simpler model is right, the difference of two nested fits has
+/// covariance Σ_rich − Σ_simple ≤ Σ_rich, so `|Δq|/σ_rich` is at most a 2-D Gaussian norm in
+/// units of its worst-direction σ: P(> 3) ≤ e^(−9/2) = 1.1 % per point, and the grid points are
+/// strongly correlated (the difference is a smooth function of a few parameters), so 3 keeps
+/// the false rejections near the LR test's level while a 3σ systematic difference, which is
+/// what a user would see, is not accepted.
+pub const PROJECTION_K: f64 = 3.0;
+
+/// A rung whose covariance has, for any camera, a core parameter (fx fy cx cy) with a σ more
+/// than this many times that of the previous rung has added a weakly observed group: the new
+/// terms take (1 − 1/10²) = 99 % of that parameter's information (thin prism against the
+/// principal point, rational terms against focal). Such a rung must not move the core.
+pub const WEAK_GROUP_SIGMA_INFLATION: f64 = 10.0;
+
+/// ... by more than this many of the rung's own σ of that parameter (the issue's bar: "move by
+/// more than their own σ"): a move that large, in a parameter the new group can trade with,
+/// is the trade, not a correction.
+pub const WEAK_GROUP_MAX_SHIFT_SIGMAS: f64 = 1.0;
+
+/// Condition number of a camera's intrinsics correlation matrix (from the covariance) above
+/// which the normal matrix is ill-conditioned at the solution: at 1e12 f64's 16 digits leave
+/// four, and a σ computed from it means nothing.
+pub const MAX_INTRINSICS_CONDITION: f64 = 1e12;
+
+/// Why a rung is or is not supported by the data.
+#[derive(Clone, Debug, Serialize)]
+pub struct Support {
+    pub supported: bool,
+    /// Human-readable reason with the numbers (empty when supported).
+    pub reason: String,
+    /// Worst condition number of a camera's intrinsics correlation matrix (`inf`: singular).
+    pub intrinsics_condition: f64,
+    /// σ of fx fy cx cy of each camera group (px).
+    pub core_sigma_px: Vec<[f64; 4]>,
+    /// Rung compared against for the weak-group test (the previous rung of the family).
+    pub previous: Option<&'static str>,
+    /// Largest σ_core(this) / σ_core(previous) over cameras and fx fy cx cy.
+    pub core_sigma_inflation: Option<f64>,
+    /// Largest |core(this) − core(previous)| / σ_core(this) and its size (px).
+    pub core_shift_sigmas: Option<f64>,
+    pub core_shift_px: Option<f64>,
+}
+
+/// Likelihood-ratio test of a simpler rung against a richer one, on the common corner set.
+#[derive(Clone, Debug, Serialize)]
+pub struct SignificanceTest {
+    pub reference: &'static str,
+    /// `(C_simple − C_rich) / σ²_rich` over the common scored corners.
+    pub chi2: f64,
+    pub dof: usize,
+    /// χ²(dof) quantile at 1 − [`LR_ALPHA`].
+    pub critical: f64,
+    pub significant: bool,
+}
+
+/// Everything the decision used for one candidate.
+#[derive(Clone, Debug, Serialize)]
+pub struct Decision {
+    pub family: Family,
+    pub support: Support,
+    /// Σ|r|² over the corners scored for every candidate (px²) and their count.
+    pub cost_common_px2: f64,
+    pub n_common: usize,
+    /// Against every richer supported rung of the family.
+    pub significance: Vec<SignificanceTest>,
+    /// Acceptable as a stand-in for every richer supported rung: not significantly worse and
+    /// within `PROJECTION_K σ` over the observed region. `None` for the richest / unsupported.
+    pub acceptable: Option<bool>,
+    /// Chosen within its family.
+    pub family_choice: bool,
+}
+
+fn jacobi_eigenvalues(mut a: Vec<f64>, n: usize) -> Vec<f64> {
+    for _sweep in 0..60 {
+        let off: f64 = (0..n)
+            .flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j)))
+            .map(|(i, j)| a[i * n + j].powi(2))
+            .sum();
+        if off < 1e-30 {
+            break;
+        }
+        for p in 0..n {
+            for q in p + 1..n {
+                let apq = a[p * n + q];
+                if apq.abs() < 1e-300 {
+                    continue;
+                }
+                let theta = (a[q * n + q] - a[p * n + p]) / (2.0 * apq);
+                let sgn = if theta >= 0.0 { 1.0 } else { -1.0 };
+                let t = sgn / (theta.abs() + (theta * theta + 1.0).sqrt());
+                let c = 1.0 / (t * t + 1.0).sqrt();
+                let s = t * c;
+                for k in 0..n {
+                    let akp = a[k * n + p];
+                    let akq = a[k * n + q];
+                    a[k * n + p] = c * akp - s * akq;
+                    a[k * n + q] = s * akp + c * akq;
+                }
+                for k in 0..n {
+                    let apk = a[p * n + k];
+                    let aqk = a[q * n + k];
+                    a[p * n + k] = c * apk - s * aqk;
+                    a[q * n + k] = s * apk + c * aqk;
+                }
+            }
+        }
+    }
+    (0..n).map(|i| a[i * n + i]).collect()
+}
+
+/// Condition number of each camera group's intrinsics correlation matrix, and the core σ.
+pub fn intrinsics_stats(fit: &Fit, cov: &Covariance) -> (f64, Vec<[f64; 4]>) {
+    let n = cov.layout.n;
+    let mut worst = 0.0f64;
+    let mut core = Vec::new();
+    for g in 0..fit.state.lenses.len() {
+        let off = cov.layout.group_offset[g];
+        let idx: Vec<usize> = (off..off + cov.layout.group_len[g])
+            .filter(|&i| cov.layout.free[i])
+            .collect();
+        let sd: Vec<f64> = idx.iter().map(|&i| cov.s_inv[i * n + i].sqrt()).collect();
+        let m = idx.len();
+        let mut corr = vec![0.0; m * m];
+        for a in 0..m {
+            for b in 0..m {
+                corr[a * m + b] = cov.s_inv[idx[a] * n + idx[b]] / (sd[a] * sd[b]);
+            }
+        }
+        let cond = if m == 0 || sd.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+            f64::INFINITY
+        } else {
+            let ev = jacobi_eigenvalues(corr, m);
+            let (lo, hi) = ev
+                .iter()
+                .fold((f64::INFINITY, 0.0f64), |(lo, hi), &e| (lo.min(e), hi.max(e)));
+            if lo > 0.0 {
+                hi / lo
+            } else {
+                f64::INFINITY
+            }
+        };
+        worst = worst.max(cond);
+        let mut c = [f64::NAN; 4];
+        for (k, ck) in c.iter_mut().enumerate() {
+            let i = off + k;
+            if i < off + cov.layout.group_len[g] {
+                *ck = (cov.s_inv[i * n + i] * cov.sigma2).sqrt();
+            }
+        }
+        core.push(c);
+    }
+    (worst, core)
+}
+
+/// Σ|r|² of `fit` over the corners selected by `mask` (no priors, no robust loss), and their
+/// number. Corners that fail to project count as [`HELDOUT_CAP_PX`]².
+pub fn common_cost(fit: &Fit, mask: &[Vec<bool>]) -> (f64, usize) {
+    let mut s = 0.0;
+    let mut n = 0;
+    let cfg = crate::problem::Config {
+        huber_px: None,
+        ..fit.cfg.clone()
+    };
+    for (i, o) in fit.meas.obs.iter().enumerate() {
+        for k in 0..o.points.len() {
+            if !mask.get(i).and_then(|m| m.get(k)).copied().unwrap_or(false) {
+                continue;
+            }
+            n += 1;
+            s += match crate::problem::corner_residual(&fit.state, &cfg, &fit.meas.board, o, k) {
+                Some(r) => r[0] * r[0] + r[1] * r[1],
+                None => HELDOUT_CAP_PX * HELDOUT_CAP_PX,
+            };
+        }
+    }
+    (s, n)
+}
+
+fn free_intrinsics(fit: &Fit) -> usize {
+    fit.cfg
+        .free_intrinsics
+        .iter()
+        .map(|g| g.iter().filter(|&&b| b).count())
+        .sum()
+}
+
+/// The choice over the whole ladder; fills `decision` and `chosen` in `results` (whose CV
+/// fields are evidence). Per family, rungs in order of size:
+///
+/// 1. Support: a rung is not supported by the data when its covariance does not exist
+///    (JᵀJ singular), its intrinsics correlation is ill-conditioned
+///    ([`MAX_INTRINSICS_CONDITION`]), or it adds a weakly observed group (a core σ inflated
+///    more than [`WEAK_GROUP_SIGMA_INFLATION`]× over the previous rung) that moves the core
+///    by more than [`WEAK_GROUP_MAX_SHIFT_SIGMAS`] of its own σ. Rungs above an unsupported
+///    one contain its group and are not supported either.
+/// 2. Within the family: the simplest supported rung that is, against every richer supported
+///    rung, not significantly worse (LR χ², [`LR_ALPHA`]) and within [`PROJECTION_K`] σ of
+///    its projection at every observed grid cell ([`PROJECTION_FLOOR_PX`] floor).
+/// 3. Across families (wide ladders only): the fisheye family's choice unless it is
+///    significantly worse than the perspective family's (LR χ² with the parameter-count
+///    difference as dof, at least 1): a fisheye lens ends on a fisheye model unless the data
+///    says otherwise.
+pub fn decide(
     fits: &[Fit],
     results: &mut [CvResult],
     kinds: &[LensModelKind],
     sizes: &[(u32, u32)],
+    mask: &[Vec<bool>],
 ) -> usize {
-    let cv_choice = results.iter().position(|r| r.chosen).unwrap_or(0);
     let order = |i: usize| {
         (
             kinds[i].num_params(),
             LensModelKind::ALL.iter().position(|k| *k == kinds[i]),
         )
     };
-    let mut within: Vec<usize> = (0..results.len())
-        .filter(|&i| results[i].within_noise)
-        .collect();
-    within.sort_by_key(|&i| order(i));
-    if within.len() < 2 {
-        return cv_choice;
-    }
-    // σ maps of every candidate that can serve as a reference.
-    let grids: Vec<Option<Vec<RefGrid>>> = within
-        .iter()
-        .map(|&i| {
-            uncertainty::covariance(&fits[i]).map(|cov| {
-                sizes
-                    .iter()
-                    .enumerate()
-                    .map(|(c, &(w, h))| ref_grid(&fits[i], &cov, c, w, h))
-                    .collect()
-            })
-        })
-        .collect();
-    let mut chosen = None;
-    for (a, &i) in within.iter().enumerate() {
-        let checks: Vec<ProjectionCheck> = within
+    let covs: Vec<Option<Covariance>> = fits.iter().map(uncertainty::covariance).collect();
+    let costs: Vec<(f64, usize)> = fits.iter().map(|f| common_cost(f, mask)).collect();
+    let mut decisions: Vec<Option<Decision>> = vec![None; fits.len()];
+    let mut family_choice: Vec<(Family, usize)> = Vec::new();
+    for fam in [Family::Perspective, Family::Fisheye] {
+        let mut rungs: Vec<usize> = (0..fits.len())
+            .filter(|&i| Family::of(kinds[i]) == fam)
+            .collect();
+        if rungs.is_empty() {
+            continue;
+        }
+        rungs.sort_by_key(|&i| order(i));
+        // 1. Support.
+        let mut broken: Option<&'static str> = None;
+        let mut prev: Option<(usize, Vec<[f64; 4]>)> = None;
+        let mut supported = Vec::new();
+        for &i in &rungs {
+            let mut s = Support {
+                supported: true,
+                reason: String::new(),
+                intrinsics_condition: f64::INFINITY,
+                core_sigma_px: Vec::new(),
+                previous: prev.as_ref().map(|(p, _)| kinds[*p].mrcal_name()),
+                core_sigma_inflation: None,
+                core_shift_sigmas: None,
+                core_shift_px: None,
+            };
+            match &covs[i] {
+                None => {
+                    s.supported = false;
+                    s.reason = "JᵀJ is singular at the solution".into();
+                }
+                Some(cov) => {
+                    let (cond, core) = intrinsics_stats(&fits[i], cov);
+                    s.intrinsics_condition = cond;
+                    if let Some((p, pcore)) = &prev {
+                        let (mut infl, mut shift_z, mut shift_px) = (0.0f64, 0.0f64, 0.0f64);
+                        for g in 0..core.len().min(pcore.len()) {
+                            for k in 0..4 {
+                                let (sr, sp) = (core[g][k], pcore[g][k]);
+                                if sr.is_finite() && sp.is_finite() && sp > 0.0 {
+                                    infl = infl.max(sr / sp);
+                                }
+                                let d = (fits[i].state.lenses[g].params[k]
+                                    - fits[*p].state.lenses[g].params[k])
+                                    .abs();
+                                if sr > 0.0 && d / sr > shift_z {
+                                    shift_z = d / sr;
+                                    shift_px = d;
+                                }
+                            }
+                        }
+                        s.core_sigma_inflation = Some(infl);
+                        s.core_shift_sigmas = Some(shift_z);
+                        s.core_shift_px = Some(shift_px);
+                        if infl > WEAK_GROUP_SIGMA_INFLATION
+                            && shift_z > WEAK_GROUP_MAX_SHIFT_SIGMAS
+                        {
+                            s.supported = false;
+                            s.reason = format!(
+                                "its extra terms are weakly observed (core σ ×{infl:.1} over {}) \
+                                 and move the core by {shift_px:.3} px = {shift_z:.1} σ",
+                                kinds[*p].mrcal_name()
+                            );
+                        }
+                    }
+                    if s.supported && !(cond <= MAX_INTRINSICS_CONDITION) {
+                        s.supported = false;
+                        s.reason = format!(
+                            "ill-conditioned at the solution (intrinsics correlation condition {cond:.2e})"
+                        );
+                    }
+                    s.core_sigma_px = core.clone();
+                    if s.supported && broken.is_none() {
+                        prev = Some((i, core));
+                    }
+                }
+            }
+            if s.supported {
+                if let Some(b) = broken {
+                    s.supported = false;
+                    s.reason = format!("contains the terms of {b}, which the data does not support");
+                }
+            } else if broken.is_none() {
+                broken = Some(kinds[i].mrcal_name());
+            }
+            if s.supported {
+                supported.push(i);
+            }
+            decisions[i] = Some(Decision {
+                family: fam,
+                support: s,
+                cost_common_px2: costs[i].0,
+                n_common: costs[i].1,
+                significance: Vec::new(),
+                acceptable: None,
+                family_choice: false,
+            });
+        }
+        if supported.is_empty() {
+            continue;
+        }
+        // 2. Within the family.
+        let grids: Vec<Option<Vec<RefGrid>>> = supported
             .iter()
-            .enumerate()
-            .skip(a + 1)
-            .filter_map(|(b, &j)| {
-                grids[b]
-                    .as_ref()
-                    .map(|g| projection_check(&fits[j], g, &fits[i]))
+            .map(|&i| {
+                covs[i].as_ref().map(|cov| {
+                    sizes
+                        .iter()
+                        .enumerate()
+                        .map(|(c, &(w, h))| ref_grid(&fits[i], cov, c, w, h))
+                        .collect()
+                })
             })
             .collect();
-        let consistent = checks.iter().all(|c| c.consistent);
-        if consistent && chosen.is_none() {
-            chosen = Some(i);
+        let mut pick = None;
+        for (a, &i) in supported.iter().enumerate() {
+            let mut sig = Vec::new();
+            let mut proj = Vec::new();
+            for (b, &j) in supported.iter().enumerate().skip(a + 1) {
+                let s2 = fits[j].sigma2().max(f64::MIN_POSITIVE);
+                let chi2 = (costs[i].0 - costs[j].0) / s2;
+                let dof = free_intrinsics(&fits[j]).saturating_sub(free_intrinsics(&fits[i]));
+                let crit = chi2_quantile(dof);
+                sig.push(SignificanceTest {
+                    reference: kinds[j].mrcal_name(),
+                    chi2,
+                    dof,
+                    critical: crit,
+                    significant: chi2 > crit,
+                });
+                if let Some(g) = &grids[b] {
+                    proj.push(projection_check(&fits[j], g, &fits[i]));
+                }
+            }
+            let last = a + 1 == supported.len();
+            let ok = sig.iter().all(|s| !s.significant) && proj.iter().all(|p| p.consistent);
+            if let Some(d) = decisions[i].as_mut() {
+                d.significance = sig;
+                d.acceptable = (!last).then_some(ok);
+            }
+            results[i].projection_consistent = (!last).then(|| proj.iter().all(|p| p.consistent));
+            results[i].projection = proj;
+            if ok && pick.is_none() {
+                pick = Some(i);
+            }
         }
-        results[i].projection_consistent = Some(consistent);
-        results[i].projection = checks;
+        let pick = pick.unwrap_or(supported[supported.len() - 1]);
+        if let Some(d) = decisions[pick].as_mut() {
+            d.family_choice = true;
+        }
+        family_choice.push((fam, pick));
     }
-    let chosen = chosen.unwrap_or(cv_choice);
+    // 3. Across families.
+    let chosen = match family_choice.as_slice() {
+        [] => (0..fits.len())
+            .min_by(|&a, &b| costs[a].0.total_cmp(&costs[b].0))
+            .unwrap_or(0),
+        [(_, only)] => *only,
+        _ => {
+            let p = family_choice
+                .iter()
+                .find(|(f, _)| *f == Family::Perspective)
+                .map(|x| x.1)
+                .unwrap_or(0);
+            let f = family_choice
+                .iter()
+                .find(|(f, _)| *f == Family::Fisheye)
+                .map(|x| x.1)
+                .unwrap_or(0);
+            let s2 = fits[p].sigma2().max(f64::MIN_POSITIVE);
+            let chi2 = (costs[f].0 - costs[p].0) / s2;
+            let dof = free_intrinsics(&fits[p])
+                .abs_diff(free_intrinsics(&fits[f]))
+                .max(1);
+            let crit = chi2_quantile(dof);
+            if let Some(d) = decisions[f].as_mut() {
+                d.significance.push(SignificanceTest {
+                    reference: kinds[p].mrcal_name(),
+                    chi2,
+                    dof,
+                    critical: crit,
+                    significant: chi2 > crit,
+                });
+            }
+            if chi2 > crit {
+                p
+            } else {
+                f
+            }
+        }
+    };
     for (i, r) in results.iter_mut().enumerate() {
+        r.decision = decisions[i].take();
         r.chosen = i == chosen;
     }
     chosen
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chi2_quantile_matches_tables_at_a_tenth_of_a_percent() {
+        // χ²(ν) at 0.999 from the standard tables.
+        for (dof, exact) in [
+            (1, 10.828),
+            (2, 13.816),
+            (3, 16.266),
+            (4, 18.467),
+            (16, 39.252),
+            (64, 104.716),
+        ] {
+            let q = chi2_quantile(dof);
+            assert!((q / exact - 1.0).abs() < 0.02, "dof {dof}: {q} vs {exact}");
+        }
+        // The issue's array4_2x2 figure: χ² ≈ 43 on 16 extra parameters is significant.
+        assert!(43.0 > chi2_quantile(16));
+    }
+
+    #[test]
+    fn jacobi_eigenvalues_of_a_known_matrix() {
+        // [[2,1,0],[1,2,0],[0,0,5]]: eigenvalues 1, 3, 5.
+        let mut ev = jacobi_eigenvalues(vec![2.0, 1.0, 0.0, 1.0, 2.0, 0.0, 0.0, 0.0, 5.0], 3);
+        ev.sort_by(|a, b| a.total_cmp(b));
+        for (e, want) in ev.iter().zip([1.0, 3.0, 5.0]) {
+            assert!((e - want).abs() < 1e-12, "{ev:?}");
+        }
+        // Nearly singular correlation: condition ≈ (1 + ρ) / (1 − ρ).
+        let rho = 1.0 - 1e-9;
+        let ev = jacobi_eigenvalues(vec![1.0, rho, rho, 1.0], 2);
+        let cond = ev[0].max(ev[1]) / ev[0].min(ev[1]);
+        assert!((cond / ((1.0 + rho) / (1.0 - rho)) - 1.0).abs() < 1e-5, "{cond}");
+    }
+
+    #[test]
+    fn families_split_the_ladder() {
+        use LensModelKind::*;
+        for k in [Pinhole, OpenCv4, OpenCv5, OpenCv8, OpenCv12] {
+            assert_eq!(Family::of(k), Family::Perspective);
+        }
+        for k in [Stereographic, Kb4] {
+            assert_eq!(Family::of(k), Family::Fisheye);
+        }
+    }
 }

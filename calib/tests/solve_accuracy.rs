@@ -340,24 +340,22 @@ fn auto_picks_pinhole_for_pinhole_data() {
     }
 }
 
-/// The chosen model is OPENCV8, or a simpler one that cross-validation puts within noise of
-/// it *and* that projects within `PROJECTION_Z_MAX` of OPENCV8's own σ everywhere on the
-/// imager (the check must have been run against OPENCV8 and recorded).
+/// The chosen model is OPENCV8, or a simpler one that the decision accepted as a stand-in for
+/// it: not significantly worse (likelihood ratio) and within `PROJECTION_K` σ of OPENCV8's
+/// projection at every observed cell (both checks run against OPENCV8 and recorded).
 fn assert_opencv8_or_equivalent(name: &str, cal: &Calibration) {
     let c = &cal.report.selection.candidates;
     if cal.report.lensmodel == "LENSMODEL_OPENCV8" {
         return;
     }
-    let o8 = c
-        .iter()
-        .find(|c| c.lensmodel == "LENSMODEL_OPENCV8")
-        .unwrap_or_else(|| panic!("{name}: OPENCV8 not among the candidates"));
-    assert!(
-        o8.within_noise,
-        "{name}: chose {} and OPENCV8 is not within noise: {c:?}",
-        cal.report.lensmodel
-    );
     let chosen = c.iter().find(|c| c.chosen).expect("a chosen candidate");
+    let d = chosen.decision.as_ref().expect("decision evidence");
+    let lr = d
+        .significance
+        .iter()
+        .find(|t| t.reference == "LENSMODEL_OPENCV8")
+        .unwrap_or_else(|| panic!("{name}: chose {} without an LR test against OPENCV8", chosen.lensmodel));
+    assert!(!lr.significant, "{name}: {lr:?}");
     let vs8 = chosen
         .projection
         .iter()
@@ -369,12 +367,11 @@ fn assert_opencv8_or_equivalent(name: &str, cal: &Calibration) {
             )
         });
     assert!(
-        vs8.consistent && vs8.z_worst <= parallax_calib::model_select::PROJECTION_Z_MAX,
-        "{name}: chose {} but it departs from OPENCV8 by {:.3} px = {:.2} σ (max {})",
+        vs8.consistent,
+        "{name}: chose {} but it departs from OPENCV8 by {:.3} px = {:.2} σ over the observed region",
         chosen.lensmodel,
-        vs8.diff_at_worst_px,
-        vs8.z_worst,
-        parallax_calib::model_select::PROJECTION_Z_MAX
+        vs8.diff_worst_observed_px,
+        vs8.z_worst_observed,
     );
 }
 

@@ -131,6 +131,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     let cal = calibrate(&ds, &opts)?;
     cal.write(&a.out)?;
     print!("{}", cal.summary());
+    eprint!("{}", cal.warnings_text());
     print_tolerance(&cal.report);
     println!("  wrote {}", a.out.display());
     Ok(())
@@ -207,6 +208,7 @@ fn run_session(
     let out = session::calibrate_and_write(&a.out, &cams, &dets, ds, &opts)?;
     spinner.finish_and_clear();
     print!("{}", out.calibration.summary());
+    eprint!("{}", out.calibration.warnings_text());
     print_tolerance(&out.calibration.report);
     for s in &out.report.skipped_exports {
         println!("  skipped export: {s}");

@@ -38,8 +38,11 @@ pub const FRONTOPARALLEL_TILT_DEG: f64 = 5.0;
 /// Away from observed areas a σ this many times the observed-area worst deserves a warning.
 pub const UNOBSERVED_SIGMA_FACTOR: f64 = 5.0;
 
-/// Half-diagonal field of view (deg, stereographic estimate from the focal guess) above
-/// which the ladder also tries fisheye models (STEREOGRAPHIC, KB4).
+/// Half-diagonal field of view (deg, stereographic estimate from the focal guess, or the
+/// field a fitted perspective model sees at the imager corners) above which the ladder also
+/// tries fisheye models (STEREOGRAPHIC, KB4). 60° is where a rectilinear projection has
+/// stretched the image corner by tan 60°/60° ≈ 1.65× against an equidistant one: beyond it
+/// the perspective family needs its rational terms to bend that far.
 pub const FISHEYE_LADDER_HALF_FOV_DEG: f64 = 60.0;
 
 /// Default cross-validation folds over frames.
@@ -217,6 +220,24 @@ pub fn default_ladder(ds: &Dataset) -> Vec<LensModelKind> {
     l
 }
 
+/// Largest angle (deg) from the optical axis of an imager corner's ray through the fitted
+/// lens, over the cameras (rays that cannot be unprojected count as 90°).
+pub fn fitted_half_fov_deg(ds: &Dataset, fit: &Fit) -> f64 {
+    let mut worst = 0.0f64;
+    for (c, spec) in ds.cameras.iter().enumerate() {
+        let lens = &fit.state.lenses[fit.cfg.intrinsics_group[c]];
+        let (w, h) = (spec.image_width as f64 - 1.0, spec.image_height as f64 - 1.0);
+        for q in [[0.0, 0.0], [w, 0.0], [0.0, h], [w, h]] {
+            let deg = crate::seed::unproject_for_seed(lens, q)
+                .map(|v| v.normalize())
+                .filter(|v| v.is_finite())
+                .map_or(90.0, |v| v.z.clamp(-1.0, 1.0).acos().to_degrees());
+            worst = worst.max(deg);
+        }
+    }
+    worst
+}
+
 fn apply_rig_prior(ds: &Dataset, opts: &CalibrateOptions) -> Result<Dataset, CalibError> {
     let mut ds = ds.clone();
     if let Some(rp) = &opts.rig_prior {
@@ -260,10 +281,28 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
         ok
     };
     let pre = fit::presolve(&ds, opts);
-    let fits: Vec<Fit> = kinds
+    let mut fits: Vec<Fit> = kinds
         .iter()
         .map(|&k| fit::fit_model(&ds, &pre, k, opts))
         .collect();
+    let mut kinds = kinds;
+    // Strongly curved data behind a narrow focal estimate: the default ladder gets the
+    // fisheye rungs too when the fitted perspective models see a wide field.
+    if opts.lens_model.is_none() && opts.ladder.is_none() && !kinds.iter().any(|k| k.is_wide()) {
+        let half_fov = fits
+            .iter()
+            .filter(|f| f.kind.num_params() > 4)
+            .min_by(|a, b| a.sigma2().total_cmp(&b.sigma2()))
+            .map_or(0.0, |f| fitted_half_fov_deg(&ds, f));
+        if half_fov > FISHEYE_LADDER_HALF_FOV_DEG {
+            for k in [LensModelKind::Stereographic, LensModelKind::Kb4] {
+                if ds.check_enough_for(k).is_ok() {
+                    fits.push(fit::fit_model(&ds, &pre, k, opts));
+                    kinds.push(k);
+                }
+            }
+        }
+    }
     let (chosen, selection) = if fits.len() == 1 {
         (
             0,
@@ -321,16 +360,17 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
                     within_noise: false,
                     projection: Vec::new(),
                     projection_consistent: None,
+                    decision: None,
                     chosen: false,
                 }
             })
             .collect();
         model_select::choose(&mut results, &kinds, ds.num_corners());
-        let c = model_select::choose_by_projection(&fits, &mut results, &kinds, &sizes);
+        let c = model_select::decide(&fits, &mut results, &kinds, &sizes, &mask);
         (
             c,
             Selection {
-                method: "cross_validation+extrapolation+projection_consistency",
+                method: "support+likelihood_ratio+projection(cross_validation as evidence)",
                 folds: opts.cv_folds,
                 candidates: results,
             },
@@ -582,24 +622,17 @@ impl Calibration {
             r.noise_sigma_px,
             r.n_outliers,
             if r.board_warp.used {
-                format!("[{:.2}, {:.2}] mm", r.board_warp.kx_m * 1e3, r.board_warp.ky_m * 1e3)
+                format!(
+                    "[{:.2}, {:.2}] mm (χ² {:.1})",
+                    r.board_warp.kx_m * 1e3,
+                    r.board_warp.ky_m * 1e3,
+                    r.board_warp.chi2.unwrap_or(f64::NAN)
+                )
             } else {
                 "not used".into()
             }
         );
-        for c in &r.selection.candidates {
-            s += &format!(
-                "  {:<24} {:>2} params  held-out {:.4} px  train {:.4} px  {:.2}+{:.2} s{}{}\n",
-                c.lensmodel,
-                c.n_params,
-                c.heldout_rms_px,
-                c.train_rms_px,
-                c.fit_seconds,
-                c.cv_seconds,
-                if c.within_noise { "  within noise" } else { "" },
-                if c.chosen { "  <- chosen" } else { "" }
-            );
-        }
+        s += &self.selection_table();
         for c in &r.cameras {
             let (sc, sw) = c.uncertainty.as_ref().map_or((f64::NAN, f64::NAN), |u| {
                 (u.sigma_center_px, u.sigma_worst_px)
@@ -609,8 +642,80 @@ impl Calibration {
                 c.id, c.intrinsics[0], c.intrinsics[1], c.intrinsics[2], c.intrinsics[3], c.rms_px, sc, sw
             );
         }
-        for w in &r.warnings {
-            s += &format!("  warning: {w}\n");
+        s
+    }
+
+    /// The warnings, one `warning: …` line each (the CLI prints them to stderr).
+    pub fn warnings_text(&self) -> String {
+        self.report
+            .warnings
+            .iter()
+            .map(|w| format!("warning: {w}\n"))
+            .collect()
+    }
+
+    /// The model-selection table: per rung its support, the likelihood-ratio test and the
+    /// worst projection difference (in σ of the richer rung, observed / unobserved region)
+    /// against the richer rungs, the cross-validation evidence, and the verdict.
+    pub fn selection_table(&self) -> String {
+        let cands = &self.report.selection.candidates;
+        if cands.is_empty() {
+            return String::new();
+        }
+        let mut s = format!(
+            "  {:<24} {:>3} {:>9} {:>9} {:>12} {:>13} {:>11} {:>9}  verdict\n",
+            "model", "par", "train px", "held px", "cond", "LR χ²/crit", "z obs", "z unobs"
+        );
+        for c in cands {
+            let d = c.decision.as_ref();
+            let cond = d.map_or(f64::NAN, |d| d.support.intrinsics_condition);
+            let lr = d
+                .and_then(|d| {
+                    d.significance
+                        .iter()
+                        .max_by(|a, b| (a.chi2 / a.critical).total_cmp(&(b.chi2 / b.critical)))
+                })
+                .map_or("-".to_string(), |t| format!("{:.1}/{:.1}", t.chi2, t.critical));
+            let zo = c
+                .projection
+                .iter()
+                .map(|p| p.z_worst_observed)
+                .fold(f64::NAN, f64::max);
+            let zu = c
+                .projection
+                .iter()
+                .map(|p| p.z_worst_unobserved)
+                .fold(f64::NAN, f64::max);
+            let verdict = match d {
+                _ if c.chosen => "<- chosen".to_string(),
+                Some(d) if !d.support.supported => {
+                    format!("not supported by the data: {}", d.support.reason)
+                }
+                Some(d) if d.family_choice => "best of its family".to_string(),
+                Some(d) if d.acceptable == Some(false) => {
+                    let sig = d.significance.iter().any(|t| t.significant);
+                    let proj = c.projection_consistent == Some(false);
+                    match (sig, proj) {
+                        (true, true) => "significantly worse; projection differs".into(),
+                        (true, false) => "significantly worse".into(),
+                        _ => "projection differs".into(),
+                    }
+                }
+                _ => "richer rung not needed".to_string(),
+            };
+            s += &format!(
+                "  {:<24} {:>3} {:>9.4} {:>9.4} {:>12.3e} {:>13} {:>11.2} {:>9.2}  {}{}\n",
+                c.lensmodel,
+                c.n_params,
+                c.train_rms_px,
+                c.heldout_rms_px,
+                cond,
+                lr,
+                zo,
+                zu,
+                verdict,
+                if c.within_noise { "" } else { " (CV: outside noise)" }
+            );
         }
         s
     }
