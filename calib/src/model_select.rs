@@ -793,16 +793,19 @@ fn free_intrinsics(fit: &Fit) -> usize {
 /// 2. Within the family: the simplest supported rung that is, against every richer supported
 ///    rung, not significantly worse (LR χ², [`LR_ALPHA`]) and within [`PROJECTION_K`] σ of
 ///    its projection at every observed grid cell ([`PROJECTION_FLOOR_PX`] floor).
-/// 3. Across families (wide ladders only): the fisheye family's choice unless it is
-///    significantly worse than the perspective family's (LR χ² with the parameter-count
-///    difference as dof, at least 1): a fisheye lens ends on a fisheye model unless the data
-///    says otherwise.
+/// 3. Across families (wide ladders only): the `prefer`red family's choice unless it is
+///    significantly worse than the other family's (LR χ² with the parameter-count difference
+///    as dof, at least 1). The preference comes from the lens as specified (the field of view
+///    of the focal estimate): a fisheye lens ends on a fisheye model unless the data says
+///    otherwise, and a lens specified narrow whose fitted field turned out wide gets a fisheye
+///    model only when the data asks for it (with few views the two tie).
 pub fn decide(
     fits: &[Fit],
     results: &mut [CvResult],
     kinds: &[LensModelKind],
     sizes: &[(u32, u32)],
     mask: &[Vec<bool>],
+    prefer: Family,
 ) -> usize {
     let order = |i: usize| {
         (
@@ -970,16 +973,19 @@ pub fn decide(
             .unwrap_or(0),
         [(_, only)] => *only,
         _ => {
-            let p = family_choice
-                .iter()
-                .find(|(f, _)| *f == Family::Perspective)
-                .map(|x| x.1)
-                .unwrap_or(0);
-            let f = family_choice
-                .iter()
-                .find(|(f, _)| *f == Family::Fisheye)
-                .map(|x| x.1)
-                .unwrap_or(0);
+            let of = |fam: Family| {
+                family_choice
+                    .iter()
+                    .find(|(f, _)| *f == fam)
+                    .map(|x| x.1)
+                    .unwrap_or(0)
+            };
+            let other = match prefer {
+                Family::Fisheye => Family::Perspective,
+                Family::Perspective => Family::Fisheye,
+            };
+            let (f, p) = (of(prefer), of(other));
+            // Is the preferred family's choice `f` significantly worse than the other's `p`?
             let s2 = fits[p].sigma2().max(f64::MIN_POSITIVE);
             let chi2 = (costs[f].0 - costs[p].0) / s2;
             let dof = free_intrinsics(&fits[p])

@@ -95,6 +95,23 @@ fn parse_warp(s: &str) -> anyhow::Result<WarpMode> {
 }
 
 pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
+    // Everything that can be refused is refused before any detection starts.
+    if a.session.is_some() && a.rig.is_none() && a.focal_px.is_none() {
+        anyhow::bail!(
+            "--session needs a focal estimate: give --focal-px F (pixels) or --rig RIG.toml with nominal lenses"
+        );
+    }
+    if let Some(f) = a.focal_px {
+        // The dataset check (MAX_FOCAL_PER_IMAGER_SIDE × the imager) needs the image sizes;
+        // against the largest imager a dataset may declare it can be applied now.
+        let max_f = parallax_calib::dataset::MAX_FOCAL_PER_IMAGER_SIDE * (1u64 << 20) as f64;
+        anyhow::ensure!(
+            f.is_finite() && f > 0.0 && f <= max_f,
+            "--focal-px {f}: expected a positive number of pixels (at most {max_f:e})"
+        );
+    }
+    anyhow::ensure!(a.folds >= 2, "--folds {}: need at least 2", a.folds);
+    parse_refinement(&a.corner_refinement)?;
     let rig = a
         .rig
         .as_ref()
@@ -130,11 +147,26 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     }
     let cal = calibrate(&ds, &opts)?;
     cal.write(&a.out)?;
+    let exports = session::write_exports(&a.out, &cal)?;
     print!("{}", cal.summary());
     eprint!("{}", cal.warnings_text());
     print_tolerance(&cal.report);
+    print_exports(&exports);
     println!("  wrote {}", a.out.display());
     Ok(())
+}
+
+/// Exports written through a nearest model (with their cost) and skipped ones.
+fn print_exports(e: &session::ExportsReport) {
+    for x in e.entries.iter().filter(|x| x.written && x.worst_diff_px > 0.0) {
+        println!(
+            "  export {}: written as {} (worst projection difference {:.4} px)",
+            x.format, x.lensmodel, x.worst_diff_px
+        );
+    }
+    for s in &e.skipped {
+        eprintln!("skipped export: {s}");
+    }
 }
 
 fn print_tolerance(r: &parallax_calib::calibration::CalibrationReport) {
@@ -210,9 +242,7 @@ fn run_session(
     print!("{}", out.calibration.summary());
     eprint!("{}", out.calibration.warnings_text());
     print_tolerance(&out.calibration.report);
-    for s in &out.report.skipped_exports {
-        println!("  skipped export: {s}");
-    }
+    print_exports(&out.report.exports);
     println!("  wrote {}", a.out.display());
     Ok(())
 }

@@ -204,17 +204,22 @@ pub struct Calibration {
     pub models: Vec<CameraModel>,
 }
 
-/// The ladder for a dataset: pinhole family always, fisheye models for wide fields.
-pub fn default_ladder(ds: &Dataset) -> Vec<LensModelKind> {
-    use LensModelKind::*;
-    let mut l = vec![Pinhole, OpenCv4, OpenCv5, OpenCv8, OpenCv12];
-    let wide = ds.cameras.iter().any(|c| {
+/// Whether the lens as specified (the focal estimate, stereographic field at the imager's
+/// half-diagonal) is wide: some camera beyond [`FISHEYE_LADDER_HALF_FOV_DEG`].
+pub fn spec_is_wide(ds: &Dataset) -> bool {
+    ds.cameras.iter().any(|c| {
         let half_diag =
             0.5 * ((c.image_width as f64).powi(2) + (c.image_height as f64).powi(2)).sqrt();
         (2.0 * (half_diag / (2.0 * c.focal_estimate_px)).atan()).to_degrees()
             > FISHEYE_LADDER_HALF_FOV_DEG
-    });
-    if wide {
+    })
+}
+
+/// The ladder for a dataset: pinhole family always, fisheye models for wide fields.
+pub fn default_ladder(ds: &Dataset) -> Vec<LensModelKind> {
+    use LensModelKind::*;
+    let mut l = vec![Pinhole, OpenCv4, OpenCv5, OpenCv8, OpenCv12];
+    if spec_is_wide(ds) {
         l.extend([Stereographic, Kb4]);
     }
     l
@@ -366,7 +371,12 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
             })
             .collect();
         model_select::choose(&mut results, &kinds, ds.num_corners());
-        let c = model_select::decide(&fits, &mut results, &kinds, &sizes, &mask);
+        let prefer = if spec_is_wide(&ds) {
+            model_select::Family::Fisheye
+        } else {
+            model_select::Family::Perspective
+        };
+        let c = model_select::decide(&fits, &mut results, &kinds, &sizes, &mask, prefer);
         (
             c,
             Selection {

@@ -70,6 +70,22 @@ fn centre(rt: &Rt) -> DVec3 {
 /// Checks every prior names a dataset camera and that camera 0 (the solver's rig frame) has one.
 pub(super) fn validate(ds: &Dataset, rp: &RigPrior) -> Result<(), CalibError> {
     for c in &rp.cameras {
+        let pose = c.cam_from_rig.r.iter().chain(c.cam_from_rig.t.iter());
+        if pose.clone().any(|v| !v.is_finite()) {
+            return Err(CalibError::Failed(format!(
+                "rig prior: camera {}: nominal pose {:?} / {:?} is not finite",
+                c.id, c.cam_from_rig.r, c.cam_from_rig.t
+            )));
+        }
+        if !(c.rot_deg.is_finite() && c.rot_deg > 0.0 && c.trans_mm.is_finite() && c.trans_mm > 0.0)
+        {
+            return Err(CalibError::Failed(format!(
+                "rig prior: camera {}: tolerance ±{}° / ±{} mm must be positive finite numbers",
+                c.id, c.rot_deg, c.trans_mm
+            )));
+        }
+    }
+    for c in &rp.cameras {
         if !ds.cameras.iter().any(|s| s.id == c.id) {
             return Err(CalibError::RigCamera(c.id));
         }

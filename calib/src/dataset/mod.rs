@@ -333,6 +333,13 @@ impl Dataset {
                     c.id, c.focal_estimate_px
                 )));
             }
+            let max_f = MAX_FOCAL_PER_IMAGER_SIDE * c.image_width.max(c.image_height) as f64;
+            if c.focal_estimate_px > max_f {
+                return Err(invalid(format!(
+                    "camera {}: focal_estimate_px = {} is beyond {MAX_FOCAL_PER_IMAGER_SIDE} × the                      imager's longer side ({max_f} px): a field of view under 0.06°, which no                      board calibration can observe",
+                    c.id, c.focal_estimate_px
+                )));
+            }
             let nominal = match &c.nominal_rt_cam_from_rig {
                 Some(j) => {
                     let rt = Rt::from(j);
@@ -425,6 +432,12 @@ impl Dataset {
                 frame: frame_index[&o.frame],
                 corners: o.corners,
             };
+            if let Some(why) = degenerate_corners(&obs) {
+                return Err(invalid(format!(
+                    "observation {k} (camera {}, frame {}): {why}: its board pose is undetermined",
+                    o.camera, o.frame
+                )));
+            }
             if obs.num_visible() < MIN_CORNERS_PER_OBSERVATION {
                 return Err(invalid(format!(
                     "observation {k} (camera {}, frame {}): only {} visible corners (need ≥ {MIN_CORNERS_PER_OBSERVATION})",
@@ -592,6 +605,51 @@ impl Dataset {
     }
 }
 
+/// A focal estimate beyond this many times the imager's longer side is refused: 1000× is a
+/// field of view of 0.06° (the narrowest set here, ext_longfocal, is 5× its 4096-px side).
+pub const MAX_FOCAL_PER_IMAGER_SIDE: f64 = 1000.0;
+
+/// The visible corners of a view are degenerate when their image spread across the line
+/// they span is below this fraction of the spread along it: corners on one line to 0.1 % of
+/// their extent (a board seen 0.06° from edge-on) cannot fix a board pose.
+pub const DEGENERATE_SPREAD_RATIO: f64 = 1e-3;
+
+/// ... and below this absolute spread (px) all corners are one point.
+pub const DEGENERATE_SPREAD_MIN_PX: f64 = 1e-6;
+
+fn degenerate_corners(o: &Observation) -> Option<String> {
+    let pts: Vec<[f64; 2]> = o.corners.iter().flatten().copied().collect();
+    if pts.len() < 3 {
+        return None;
+    }
+    let n = pts.len() as f64;
+    let (mx, my) = (
+        pts.iter().map(|p| p[0]).sum::<f64>() / n,
+        pts.iter().map(|p| p[1]).sum::<f64>() / n,
+    );
+    let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
+    for p in &pts {
+        let (dx, dy) = (p[0] - mx, p[1] - my);
+        sxx += dx * dx;
+        sxy += dx * dy;
+        syy += dy * dy;
+    }
+    let (sxx, sxy, syy) = (sxx / n, sxy / n, syy / n);
+    let half = 0.5 * (sxx + syy);
+    let disc = (0.25 * (sxx - syy).powi(2) + sxy * sxy).sqrt();
+    let (major, minor) = ((half + disc).max(0.0).sqrt(), (half - disc).max(0.0).sqrt());
+    if major < DEGENERATE_SPREAD_MIN_PX {
+        return Some(format!("all {} visible corners are at one point", pts.len()));
+    }
+    if minor < DEGENERATE_SPREAD_RATIO * major {
+        return Some(format!(
+            "its {} visible corners lie on one line (spread {minor:.3e} px across it, {major:.1} px along)",
+            pts.len()
+        ));
+    }
+    None
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -605,7 +663,7 @@ mod tests {
         )
     }
     const CAM0: &str = r#"{"id":0,"image_width":640,"image_height":480,"focal_estimate_px":500.0}"#;
-    const GOOD_CORNERS: &str = "[[1,2],[3,4],[5,6],[7,8],[9,10],[11,12]]";
+    const GOOD_CORNERS: &str = "[[1,2],[3,4],[5,6],[1,8],[3,10],[5,12]]";
 
     #[test]
     fn reads_a_minimal_dataset() {
@@ -617,6 +675,28 @@ mod tests {
         assert_eq!(ds.frame_ids, vec![7]);
         assert_eq!(ds.observations[0].num_visible(), 6);
         assert_eq!(ds.board.point(5, [0.0, 0.0]), [0.08, 0.04, 0.0]);
+    }
+
+    #[test]
+    fn refuses_degenerate_inputs() {
+        let one_point = "[[5,5],[5,5],[5,5],[5,5],[5,5],[5,5]]";
+        let e = err_of(&minimal(
+            &format!(r#"{{"camera":0,"frame":0,"corners":{one_point}}}"#),
+            CAM0,
+        ));
+        assert!(e.contains("at one point") && e.contains("observation 0"), "{e}");
+        let colinear = "[[1,2],[3,4],[5,6],[7,8],[9,10],[11,12]]";
+        let e = err_of(&minimal(
+            &format!(r#"{{"camera":0,"frame":0,"corners":{colinear}}}"#),
+            CAM0,
+        ));
+        assert!(e.contains("one line"), "{e}");
+        let huge_f = r#"{"id":0,"image_width":640,"image_height":480,"focal_estimate_px":1e300}"#;
+        let e = err_of(&minimal(
+            &format!(r#"{{"camera":0,"frame":0,"corners":{GOOD_CORNERS}}}"#),
+            huge_f,
+        ));
+        assert!(e.contains("focal_estimate_px") && e.contains("0.06°"), "{e}");
     }
 
     fn err_of(text: &str) -> String {

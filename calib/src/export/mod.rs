@@ -9,6 +9,7 @@
 
 pub mod colmap;
 pub mod kalibr;
+pub mod nearest;
 pub mod nerfstudio;
 pub mod opencv;
 

@@ -525,8 +525,11 @@ pub struct SessionReport {
     pub cameras: Vec<CameraEntry>,
     /// Dataset ids of cameras outside their mechanical tolerance.
     pub outside_tolerance: Vec<i64>,
-    /// Exports that this lens model cannot be written to.
+    /// Exports that this lens model cannot be written to, even through a nearest model.
     pub skipped_exports: Vec<String>,
+    /// Every export: written as calibrated, through a fitted nearest model (with its worst
+    /// projection difference), or skipped.
+    pub exports: ExportsReport,
     pub warnings: Vec<String>,
 }
 
@@ -596,6 +599,169 @@ pub fn write_dataset(
     Ok(Dataset::from_json_str(&text, &p.display().to_string())?)
 }
 
+/// One export file (or one camera of a per-camera format).
+#[derive(Clone, Debug, Serialize)]
+pub struct ExportEntry {
+    pub format: &'static str,
+    /// Camera ids it holds.
+    pub cameras: Vec<i64>,
+    /// The lens model written (the calibrated one, or the nearest the format has).
+    pub lensmodel: &'static str,
+    /// Worst projection difference (px, whole imager) of the written model against the
+    /// calibrated one: 0 when written as calibrated.
+    pub worst_diff_px: f64,
+    pub written: bool,
+    /// Why it was not written (empty when written).
+    pub reason: String,
+}
+
+/// `exports.json` (and `report.json`'s `exports`).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ExportsReport {
+    /// The bound above which a nearest-model conversion is not written (px).
+    pub nearest_max_diff_px: f64,
+    pub entries: Vec<ExportEntry>,
+    /// One line per skipped export.
+    pub skipped: Vec<String>,
+}
+
+/// Writes the exports of a calibration into `out`: `opencv/camera-<id>.yaml`, `colmap/`,
+/// `transforms.json` (nerfstudio) and `camchain.yaml` (Kalibr, with `cam_overlaps` from the
+/// frames the cameras shared), and `exports.json`. When the calibrated model has no
+/// equivalent in a format, the richest model the format has is fitted to the calibrated
+/// projection ([`export::nearest`]) and written if its worst difference is within
+/// [`export::nearest::NEAREST_MAX_DIFF_PX`]; otherwise the export is skipped and says so.
+pub fn write_exports(out: &Path, cal: &Calibration) -> Result<ExportsReport, SessionError> {
+    use export::nearest::{fit_nearest, nearest_kinds, NEAREST_MAX_DIFF_PX};
+    let calibrated: Vec<CalibratedCamera> = cal
+        .models
+        .iter()
+        .zip(&cal.report.cameras)
+        .map(|(m, c)| CalibratedCamera {
+            id: c.id as u32,
+            lens: m.lens.clone(),
+            cam_from_rig: m.rt_cam_from_rig,
+            width: m.image_width,
+            height: m.image_height,
+        })
+        .collect();
+    let mut frames: Vec<Vec<i64>> = vec![Vec::new(); calibrated.len()];
+    for o in &cal.fit.meas.obs {
+        if o.camera < frames.len() && !o.excluded {
+            frames[o.camera].push(o.frame as i64);
+        }
+    }
+    let overlaps = export::kalibr::overlaps_from_frames(&frames);
+    let mut rep = ExportsReport {
+        nearest_max_diff_px: NEAREST_MAX_DIFF_PX,
+        ..Default::default()
+    };
+    // Writes `cams` with `write`; on `Unsupported`, retries with the nearest models.
+    let mut attempt = |format: &'static str,
+                       cams: &[CalibratedCamera],
+                       write: &dyn Fn(&[CalibratedCamera]) -> Result<(), ExportError>|
+     -> Result<(), SessionError> {
+        let ids: Vec<i64> = cams.iter().map(|c| c.id as i64).collect();
+        let kind = cams.first().map_or(crate::LensModelKind::Pinhole, |c| c.lens.kind);
+        match write(cams) {
+            Ok(()) => {
+                rep.entries.push(ExportEntry {
+                    format,
+                    cameras: ids,
+                    lensmodel: kind.mrcal_name(),
+                    worst_diff_px: 0.0,
+                    written: true,
+                    reason: String::new(),
+                });
+                return Ok(());
+            }
+            Err(ExportError::Unsupported { .. }) => {}
+            Err(e) => return Err(e.into()),
+        }
+        let mut why = format!("{} has no equivalent in {format}", kind.mrcal_name());
+        for &target in nearest_kinds(kind) {
+            let conv: Option<Vec<(CalibratedCamera, f64)>> = cams
+                .iter()
+                .map(|c| {
+                    fit_nearest(&c.lens, target, c.width, c.height).map(|(lens, d)| {
+                        (
+                            CalibratedCamera {
+                                lens,
+                                ..c.clone()
+                            },
+                            d,
+                        )
+                    })
+                })
+                .collect();
+            let Some(conv) = conv else { continue };
+            let worst = conv.iter().map(|c| c.1).fold(0.0, f64::max);
+            let conv: Vec<CalibratedCamera> = conv.into_iter().map(|c| c.0).collect();
+            if worst > NEAREST_MAX_DIFF_PX {
+                why = format!(
+                    "{} has no equivalent in {format}; the nearest it has, {}, departs by                      {worst:.3} px (bound {NEAREST_MAX_DIFF_PX} px)",
+                    kind.mrcal_name(),
+                    target.mrcal_name()
+                );
+                continue;
+            }
+            match write(&conv) {
+                Ok(()) => {
+                    rep.entries.push(ExportEntry {
+                        format,
+                        cameras: ids,
+                        lensmodel: target.mrcal_name(),
+                        worst_diff_px: worst,
+                        written: true,
+                        reason: String::new(),
+                    });
+                    return Ok(());
+                }
+                Err(ExportError::Unsupported { .. }) => continue,
+                Err(e) => return Err(e.into()),
+            }
+        }
+        rep.skipped.push(format!("{format}: {why}"));
+        rep.entries.push(ExportEntry {
+            format,
+            cameras: ids,
+            lensmodel: kind.mrcal_name(),
+            worst_diff_px: f64::NAN,
+            written: false,
+            reason: why,
+        });
+        Ok(())
+    };
+    let cv_dir = out.join("opencv");
+    std::fs::create_dir_all(&cv_dir).map_err(io_err(&cv_dir))?;
+    for c in &calibrated {
+        let p = cv_dir.join(format!("camera-{}.yaml", c.id));
+        attempt("opencv", std::slice::from_ref(c), &|cs| {
+            export::opencv::write(&p, &cs[0])
+        })?;
+    }
+    let colmap_dir = out.join("colmap");
+    std::fs::create_dir_all(&colmap_dir).map_err(io_err(&colmap_dir))?;
+    attempt("colmap", &calibrated, &|cs| {
+        export::colmap::write(&colmap_dir, cs)
+    })?;
+    let ns = out.join("transforms.json");
+    attempt("nerfstudio", &calibrated, &|cs| {
+        export::nerfstudio::write(&ns, cs)
+    })?;
+    let kp = out.join("camchain.yaml");
+    attempt("kalibr", &calibrated, &|cs| {
+        export::kalibr::write_with_overlaps(&kp, cs, &overlaps)
+    })?;
+    let p = out.join("exports.json");
+    let text = serde_json::to_string_pretty(&rep).map_err(|e| SessionError::Io {
+        path: p.display().to_string(),
+        source: std::io::Error::other(e),
+    })?;
+    std::fs::write(&p, text).map_err(io_err(&p))?;
+    Ok(rep)
+}
+
 /// Calibrates a detected session and writes every output into `out` (see the module docs).
 pub fn calibrate_and_write(
     out: &Path,
@@ -624,46 +790,7 @@ pub fn calibrate_and_write(
         ));
     }
     cal.write(out)?;
-    let calibrated: Vec<CalibratedCamera> = cal
-        .models
-        .iter()
-        .zip(&cal.report.cameras)
-        .map(|(m, c)| CalibratedCamera {
-            id: c.id as u32,
-            lens: m.lens.clone(),
-            cam_from_rig: m.rt_cam_from_rig,
-            width: m.image_width,
-            height: m.image_height,
-        })
-        .collect();
-    let mut skipped = Vec::new();
-    let mut skip = |what: &str, r: Result<(), ExportError>| -> Result<(), SessionError> {
-        match r {
-            Ok(()) => Ok(()),
-            Err(e @ ExportError::Unsupported { .. }) => {
-                skipped.push(format!("{what}: {e}"));
-                Ok(())
-            }
-            Err(e) => Err(e.into()),
-        }
-    };
-    let cv_dir = out.join("opencv");
-    std::fs::create_dir_all(&cv_dir).map_err(io_err(&cv_dir))?;
-    for c in &calibrated {
-        let p = cv_dir.join(format!("camera-{}.yaml", c.id));
-        skip("opencv", export::opencv::write(&p, c))?;
-    }
-    let colmap_dir = out.join("colmap");
-    std::fs::create_dir_all(&colmap_dir).map_err(io_err(&colmap_dir))?;
-    skip("colmap", export::colmap::write(&colmap_dir, &calibrated))?;
-    skip(
-        "nerfstudio",
-        export::nerfstudio::write(&out.join("transforms.json"), &calibrated),
-    )?;
-    skip(
-        "kalibr",
-        export::kalibr::write(&out.join("camchain.yaml"), &calibrated),
-    )?;
+    let exports = write_exports(out, &cal)?;
     let rdir = out.join("report");
     std::fs::create_dir_all(&rdir).map_err(io_err(&rdir))?;
     let mut cameras = Vec::new();
@@ -722,7 +849,8 @@ pub fn calibrate_and_write(
             .map(|c| c.id)
             .collect(),
         cameras,
-        skipped_exports: skipped,
+        skipped_exports: exports.skipped.clone(),
+        exports,
         warnings: cal.report.warnings.clone(),
     };
     let p = rdir.join("report.json");
