@@ -727,9 +727,9 @@ pub fn intrinsics_stats(fit: &Fit, cov: &Covariance) -> (f64, Vec<[f64; 4]>) {
             f64::INFINITY
         } else {
             let ev = jacobi_eigenvalues(corr, m);
-            let (lo, hi) = ev
-                .iter()
-                .fold((f64::INFINITY, 0.0f64), |(lo, hi), &e| (lo.min(e), hi.max(e)));
+            let (lo, hi) = ev.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &e| {
+                (lo.min(e), hi.max(e))
+            });
             if lo > 0.0 {
                 hi / lo
             } else {
@@ -894,7 +894,8 @@ pub fn decide(
             if s.supported {
                 if let Some(b) = broken {
                     s.supported = false;
-                    s.reason = format!("contains the terms of {b}, which the data does not support");
+                    s.reason =
+                        format!("contains the terms of {b}, which the data does not support");
                 }
             } else if broken.is_none() {
                 broken = Some(kinds[i].mrcal_name());
@@ -1049,7 +1050,10 @@ mod tests {
         let rho = 1.0 - 1e-9;
         let ev = jacobi_eigenvalues(vec![1.0, rho, rho, 1.0], 2);
         let cond = ev[0].max(ev[1]) / ev[0].min(ev[1]);
-        assert!((cond / ((1.0 + rho) / (1.0 - rho)) - 1.0).abs() < 1e-5, "{cond}");
+        assert!(
+            (cond / ((1.0 + rho) / (1.0 - rho)) - 1.0).abs() < 1e-5,
+            "{cond}"
+        );
     }
 
     #[test]

@@ -354,7 +354,12 @@ fn assert_opencv8_or_equivalent(name: &str, cal: &Calibration) {
         .significance
         .iter()
         .find(|t| t.reference == "LENSMODEL_OPENCV8")
-        .unwrap_or_else(|| panic!("{name}: chose {} without an LR test against OPENCV8", chosen.lensmodel));
+        .unwrap_or_else(|| {
+            panic!(
+                "{name}: chose {} without an LR test against OPENCV8",
+                chosen.lensmodel
+            )
+        });
     assert!(!lr.significant, "{name}: {lr:?}");
     let vs8 = chosen
         .projection

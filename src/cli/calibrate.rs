@@ -107,7 +107,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         let max_f = parallax_calib::dataset::MAX_FOCAL_PER_IMAGER_SIDE * (1u64 << 20) as f64;
         anyhow::ensure!(
             f.is_finite() && f > 0.0 && f <= max_f,
-            "--focal-px {f}: expected a positive number of pixels (at most {max_f:e})"
+            "--focal-px {f:?}: expected a positive number of pixels (at most {max_f:e})"
         );
     }
     anyhow::ensure!(a.folds >= 2, "--folds {}: need at least 2", a.folds);
@@ -158,7 +158,11 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
 
 /// Exports written through a nearest model (with their cost) and skipped ones.
 fn print_exports(e: &session::ExportsReport) {
-    for x in e.entries.iter().filter(|x| x.written && x.worst_diff_px > 0.0) {
+    for x in e
+        .entries
+        .iter()
+        .filter(|x| x.written && x.worst_diff_px > 0.0)
+    {
         println!(
             "  export {}: written as {} (worst projection difference {:.4} px)",
             x.format, x.lensmodel, x.worst_diff_px

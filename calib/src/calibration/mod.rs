@@ -231,7 +231,10 @@ pub fn fitted_half_fov_deg(ds: &Dataset, fit: &Fit) -> f64 {
     let mut worst = 0.0f64;
     for (c, spec) in ds.cameras.iter().enumerate() {
         let lens = &fit.state.lenses[fit.cfg.intrinsics_group[c]];
-        let (w, h) = (spec.image_width as f64 - 1.0, spec.image_height as f64 - 1.0);
+        let (w, h) = (
+            spec.image_width as f64 - 1.0,
+            spec.image_height as f64 - 1.0,
+        );
         for q in [[0.0, 0.0], [w, 0.0], [0.0, h], [w, h]] {
             let deg = crate::seed::unproject_for_seed(lens, q)
                 .map(|v| v.normalize())
@@ -622,8 +625,7 @@ impl Calibration {
     /// A short human summary.
     pub fn summary(&self) -> String {
         let r = &self.report;
-        let mut s =
-            format!(
+        let mut s = format!(
             "{}: {} ({} cameras), RMS {:.3} px, noise σ {:.3} px, {} outliers rejected, warp {}\n",
             r.dataset,
             r.lensmodel,
@@ -685,7 +687,9 @@ impl Calibration {
                         .iter()
                         .max_by(|a, b| (a.chi2 / a.critical).total_cmp(&(b.chi2 / b.critical)))
                 })
-                .map_or("-".to_string(), |t| format!("{:.1}/{:.1}", t.chi2, t.critical));
+                .map_or("-".to_string(), |t| {
+                    format!("{:.1}/{:.1}", t.chi2, t.critical)
+                });
             let zo = c
                 .projection
                 .iter()
@@ -724,7 +728,11 @@ impl Calibration {
                 zo,
                 zu,
                 verdict,
-                if c.within_noise { "" } else { " (CV: outside noise)" }
+                if c.within_noise {
+                    ""
+                } else {
+                    " (CV: outside noise)"
+                }
             );
         }
         s

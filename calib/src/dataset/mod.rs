@@ -336,7 +336,7 @@ impl Dataset {
             let max_f = MAX_FOCAL_PER_IMAGER_SIDE * c.image_width.max(c.image_height) as f64;
             if c.focal_estimate_px > max_f {
                 return Err(invalid(format!(
-                    "camera {}: focal_estimate_px = {} is beyond {MAX_FOCAL_PER_IMAGER_SIDE} × the                      imager's longer side ({max_f} px): a field of view under 0.06°, which no                      board calibration can observe",
+                    "camera {}: focal_estimate_px = {} is beyond {MAX_FOCAL_PER_IMAGER_SIDE} × the imager's longer side ({max_f} px): a field of view under 0.06°, which no board calibration can observe",
                     c.id, c.focal_estimate_px
                 )));
             }
@@ -639,7 +639,10 @@ fn degenerate_corners(o: &Observation) -> Option<String> {
     let disc = (0.25 * (sxx - syy).powi(2) + sxy * sxy).sqrt();
     let (major, minor) = ((half + disc).max(0.0).sqrt(), (half - disc).max(0.0).sqrt());
     if major < DEGENERATE_SPREAD_MIN_PX {
-        return Some(format!("all {} visible corners are at one point", pts.len()));
+        return Some(format!(
+            "all {} visible corners are at one point",
+            pts.len()
+        ));
     }
     if minor < DEGENERATE_SPREAD_RATIO * major {
         return Some(format!(
@@ -684,7 +687,10 @@ mod tests {
             &format!(r#"{{"camera":0,"frame":0,"corners":{one_point}}}"#),
             CAM0,
         ));
-        assert!(e.contains("at one point") && e.contains("observation 0"), "{e}");
+        assert!(
+            e.contains("at one point") && e.contains("observation 0"),
+            "{e}"
+        );
         let colinear = "[[1,2],[3,4],[5,6],[7,8],[9,10],[11,12]]";
         let e = err_of(&minimal(
             &format!(r#"{{"camera":0,"frame":0,"corners":{colinear}}}"#),
@@ -696,7 +702,10 @@ mod tests {
             &format!(r#"{{"camera":0,"frame":0,"corners":{GOOD_CORNERS}}}"#),
             huge_f,
         ));
-        assert!(e.contains("focal_estimate_px") && e.contains("0.06°"), "{e}");
+        assert!(
+            e.contains("focal_estimate_px") && e.contains("0.06°"),
+            "{e}"
+        );
     }
 
     fn err_of(text: &str) -> String {

@@ -23,7 +23,11 @@ pub fn yaml_float(x: f64) -> String {
         return ".nan".into();
     }
     if x.is_infinite() {
-        return if x > 0.0 { ".inf".into() } else { "-.inf".into() };
+        return if x > 0.0 {
+            ".inf".into()
+        } else {
+            "-.inf".into()
+        };
     }
     let a = x.abs();
     if a == 0.0 || (YAML_PLAIN_MIN..YAML_PLAIN_MAX).contains(&a) {
@@ -282,7 +286,7 @@ mod tests {
     #[test]
     fn numbers_are_yaml_1_1_floats_and_round_trip() {
         for x in [
-            1481.607_419_618_702_6,
+            1_481.607_419_618_702_6,
             0.0,
             -0.0,
             1.0,

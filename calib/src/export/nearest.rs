@@ -4,6 +4,9 @@
 //! imager, and its worst projection difference is reported; the export is skipped only when
 //! that difference is above [`NEAREST_MAX_DIFF_PX`].
 
+// Index loops mirror the normal-equation formulas (rows, parameters).
+#![allow(clippy::needless_range_loop)]
+
 use crate::lens::{Lens, LensModelKind};
 use crate::solve::dense;
 
@@ -34,7 +37,12 @@ pub fn nearest_kinds(kind: LensModelKind) -> &'static [LensModelKind] {
 
 /// `lens` re-expressed as `target`, fitted over a grid of the `width × height` imager; with
 /// the worst projection difference (px) over the grid points both models can project.
-pub fn fit_nearest(lens: &Lens, target: LensModelKind, width: u32, height: u32) -> Option<(Lens, f64)> {
+pub fn fit_nearest(
+    lens: &Lens,
+    target: LensModelKind,
+    width: u32,
+    height: u32,
+) -> Option<(Lens, f64)> {
     let gw = NEAREST_GRID_WIDTH;
     let gh = ((height as f64 / width as f64 * gw as f64).round() as usize).max(2);
     let mut pairs: Vec<([f64; 3], [f64; 2])> = Vec::new();
@@ -79,7 +87,9 @@ pub fn fit_nearest(lens: &Lens, target: LensModelKind, width: u32, height: u32) 
         let mut jtj = vec![0.0; n * n];
         let mut jtr = vec![0.0; n];
         for (v, q) in &pairs {
-            let Some(pr) = cur.project_jac(*v) else { continue };
+            let Some(pr) = cur.project_jac(*v) else {
+                continue;
+            };
             for row in 0..2 {
                 let r = pr.q[row] - q[row];
                 let jr = &pr.dq_dparams[row][..n];
@@ -166,7 +176,11 @@ mod tests {
 
     #[test]
     fn stereographic_to_equidistant() {
-        let l = Lens::new(LensModelKind::Stereographic, vec![300.0, 300.0, 640.0, 400.0]).unwrap();
+        let l = Lens::new(
+            LensModelKind::Stereographic,
+            vec![300.0, 300.0, 640.0, 400.0],
+        )
+        .unwrap();
         let (n, worst) = fit_nearest(&l, LensModelKind::Kb4, 1280, 800).unwrap();
         assert_eq!(n.kind, LensModelKind::Kb4);
         // KB4's odd polynomial in θ follows 2 tan(θ/2) to well under a pixel over ±70°.

@@ -662,7 +662,9 @@ pub fn write_exports(out: &Path, cal: &Calibration) -> Result<ExportsReport, Ses
                        write: &dyn Fn(&[CalibratedCamera]) -> Result<(), ExportError>|
      -> Result<(), SessionError> {
         let ids: Vec<i64> = cams.iter().map(|c| c.id as i64).collect();
-        let kind = cams.first().map_or(crate::LensModelKind::Pinhole, |c| c.lens.kind);
+        let kind = cams
+            .first()
+            .map_or(crate::LensModelKind::Pinhole, |c| c.lens.kind);
         match write(cams) {
             Ok(()) => {
                 rep.entries.push(ExportEntry {
@@ -683,15 +685,8 @@ pub fn write_exports(out: &Path, cal: &Calibration) -> Result<ExportsReport, Ses
             let conv: Option<Vec<(CalibratedCamera, f64)>> = cams
                 .iter()
                 .map(|c| {
-                    fit_nearest(&c.lens, target, c.width, c.height).map(|(lens, d)| {
-                        (
-                            CalibratedCamera {
-                                lens,
-                                ..c.clone()
-                            },
-                            d,
-                        )
-                    })
+                    fit_nearest(&c.lens, target, c.width, c.height)
+                        .map(|(lens, d)| (CalibratedCamera { lens, ..c.clone() }, d))
                 })
                 .collect();
             let Some(conv) = conv else { continue };
@@ -699,7 +694,7 @@ pub fn write_exports(out: &Path, cal: &Calibration) -> Result<ExportsReport, Ses
             let conv: Vec<CalibratedCamera> = conv.into_iter().map(|c| c.0).collect();
             if worst > NEAREST_MAX_DIFF_PX {
                 why = format!(
-                    "{} has no equivalent in {format}; the nearest it has, {}, departs by                      {worst:.3} px (bound {NEAREST_MAX_DIFF_PX} px)",
+                    "{} has no equivalent in {format}; the nearest it has, {}, departs by {worst:.3} px (bound {NEAREST_MAX_DIFF_PX} px)",
                     kind.mrcal_name(),
                     target.mrcal_name()
                 );
