@@ -41,14 +41,26 @@ fn planar_4x2_session_end_to_end() {
         &ids,
         &["opencv/camera-0.yaml", "colmap/cameras.txt"],
     );
-    // nerfstudio's camera models stop at 4 distortion terms: OPENCV8 is skipped and said so.
+    // nerfstudio's camera models stop at OPENCV5's terms: OPENCV8 goes out through the fitted
+    // nearest model within its bound, or is skipped and says why (never silently).
+    let ns = out
+        .report
+        .exports
+        .entries
+        .iter()
+        .find(|e| e.format == "nerfstudio")
+        .expect("a nerfstudio entry");
     assert!(
-        out.report
-            .skipped_exports
-            .iter()
-            .any(|e| e.starts_with("nerfstudio")),
-        "{:?}",
-        out.report.skipped_exports
+        (ns.written
+            && ns.lensmodel != "LENSMODEL_OPENCV8"
+            && ns.worst_diff_px <= parallax_calib::export::nearest::NEAREST_MAX_DIFF_PX)
+            || (!ns.written
+                && out
+                    .report
+                    .skipped_exports
+                    .iter()
+                    .any(|e| e.starts_with("nerfstudio"))),
+        "{ns:?}"
     );
     let s = score_against_truth(&sim_dir, &out);
     assert_score(
