@@ -123,6 +123,27 @@ impl From<Refinement> for parallax_calib::detect::CornerRefinement {
 }
 
 pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
+    // Everything that can be refused is refused before any detection starts.
+    // A recording carries its own rig.toml (nominal lenses); a loose image folder does not.
+    let session_has_rig = a
+        .session
+        .as_ref()
+        .is_some_and(|d| d.join("rig.toml").is_file());
+    if a.session.is_some() && a.rig.is_none() && a.focal_px.is_none() && !session_has_rig {
+        anyhow::bail!(
+            "--session needs a focal estimate: give --focal-px F (pixels) or --rig RIG.toml with nominal lenses (a recording's own rig.toml is used when present)"
+        );
+    }
+    if let Some(f) = a.focal_px {
+        // The dataset check (MAX_FOCAL_PER_IMAGER_SIDE × the imager) needs the image sizes;
+        // against the largest imager a dataset may declare it can be applied now.
+        let max_f = parallax_calib::dataset::MAX_FOCAL_PER_IMAGER_SIDE * (1u64 << 20) as f64;
+        anyhow::ensure!(
+            f.is_finite() && f > 0.0 && f <= max_f,
+            "--focal-px {f:?}: expected a positive number of pixels (at most {max_f:e})"
+        );
+    }
+    anyhow::ensure!(a.folds >= 2, "--folds {}: need at least 2", a.folds);
     let rig = a
         .rig
         .as_ref()
@@ -158,8 +179,10 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     }
     let cal = calibrate(&ds, &opts)?;
     cal.write(&a.out)?;
+    let exports = session::write_exports(&a.out, &cal)?;
     print_summary(&cal);
     print_tolerance(&cal.report);
+    print_exports(&exports);
     println!("  wrote {}", a.out.display());
     Ok(())
 }
@@ -167,8 +190,23 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
 /// Results on stdout, warnings on stderr.
 fn print_summary(cal: &parallax_calib::calibration::Calibration) {
     print!("{}", cal.results_summary());
-    for w in &cal.report.warnings {
-        tracing::warn!("{w}");
+    eprint!("{}", cal.warnings_text());
+}
+
+/// Exports written through a nearest model (with their cost) and skipped ones.
+fn print_exports(e: &session::ExportsReport) {
+    for x in e
+        .entries
+        .iter()
+        .filter(|x| x.written && x.worst_diff_px > 0.0)
+    {
+        println!(
+            "  export {}: written as {} (worst projection difference {:.4} px)",
+            x.format, x.lensmodel, x.worst_diff_px
+        );
+    }
+    for s in &e.skipped {
+        eprintln!("skipped export: {s}");
     }
 }
 
@@ -253,9 +291,7 @@ fn run_session(
     }
     print_summary(&out.calibration);
     print_tolerance(&out.calibration.report);
-    for s in &out.report.skipped_exports {
-        println!("  skipped export: {s}");
-    }
+    print_exports(&out.report.exports);
     println!("  wrote {}", a.out.display());
     Ok(())
 }
