@@ -144,6 +144,9 @@ pub struct BenchReport {
     pub removal_procedural: Option<RemovalReport>,
     pub dynamic: Option<DynamicBench>,
     pub lego: Option<RunReport>,
+    /// The NeuS surface rows (Chamfer against analytic geometry, lego PSNR).
+    #[serde(default)]
+    pub surface: Option<crate::surface::bench::SurfaceBench>,
 }
 
 /// The dynamic-object comparison on the procedural scene with a moving cube (static array of
@@ -176,7 +179,7 @@ pub struct BenchOptions {
     pub lego_dir: Option<PathBuf>,
     /// Held-out evaluation every this many steps.
     pub eval_every: usize,
-    /// Run only these parts (`grid`, `removal`, `dynamic`, `lego`); empty = all.
+    /// Run only these parts (`grid`, `removal`, `dynamic`, `lego`, `surface`); empty = all.
     pub only: Vec<String>,
     /// The scene of the headline removal figures (the caller builds it: this crate does not
     /// depend on the simulator); `None` = the procedural scene.
@@ -655,6 +658,13 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
         }
         _ => None,
     };
+    let surface = if want("surface") {
+        log("run surface");
+        let lego = opts.lego_dir.as_deref();
+        Some(crate::surface::bench::run_surface_bench(opts.quick, lego, ev, log)?)
+    } else {
+        None
+    };
     let head = runs.first().cloned();
     let pick = |f: fn(&RunReport) -> f64| head.as_ref().map(f);
     Ok(BenchReport {
@@ -670,5 +680,6 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
         removal_procedural,
         dynamic,
         lego,
+        surface,
     })
 }

@@ -13,6 +13,8 @@
 //!   selection.
 //! * [`dynamic`] — moving objects of a calibrated array: masks from temporal and multi-view
 //!   inconsistency, quality-scored frame selection, removal by exclusion or inpainting.
+//! * [`surface`] — a NeuS-style SDF on the same grid machinery, trained without masks, and
+//!   watertight meshes (PLY / OBJ) with Chamfer evaluation against analytic surfaces.
 //! * [`bench`] — the `parallax bench recon` measurements.
 
 // Numeric kernels index several parallel arrays by the same counter; iterator chains there
@@ -42,6 +44,7 @@ pub mod onnx_proto;
 pub mod removal;
 pub mod render;
 pub mod scene;
+pub mod surface;
 pub mod train;
 
 pub use error::{ReconError, Result};

@@ -230,6 +230,13 @@ impl Shape {
     }
 }
 
+/// A solid of the scene, world frame (geometry ground truth for surface reconstruction).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Solid {
+    Box { min: [f64; 3], max: [f64; 3] },
+    Sphere { centre: [f64; 3], radius: f64 },
+}
+
 /// What a ray sees.
 #[derive(Clone, Copy, Debug)]
 pub struct Hit {
@@ -392,6 +399,24 @@ impl ProceduralScene {
             max: [g, g, 0.62],
         }
         .padded(0.05)
+    }
+
+    /// The static solids (ground, boxes, sphere), and the removable box when asked.
+    pub fn solids(&self, with_removable: bool) -> Vec<Solid> {
+        self.objects
+            .iter()
+            .filter(|o| with_removable || !o.removable)
+            .map(|o| match o.shape {
+                Shape::Box { min, max } => Solid::Box {
+                    min: min.to_array(),
+                    max: max.to_array(),
+                },
+                Shape::Sphere { centre, radius } => Solid::Sphere {
+                    centre: centre.to_array(),
+                    radius,
+                },
+            })
+            .collect()
     }
 
     /// Nearest hit along `o + t d` (unit `d`), optionally ignoring the removable object.

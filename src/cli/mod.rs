@@ -16,6 +16,7 @@ mod daemon;
 mod demo;
 pub mod recon;
 mod recon_calib;
+mod recon_surface;
 mod rectify;
 mod session;
 mod sim;

@@ -213,6 +213,10 @@ pub struct ReconArgs {
     /// Also write the procedural dataset as nerfstudio transforms.json under OUT/dataset.
     #[arg(long)]
     pub write_dataset: bool,
+    /// Reconstruct a surface instead (NeuS-style SDF; see recon_surface.rs): OUT/mesh.ply,
+    /// OUT/mesh.obj, OUT/mesh.png, OUT/metrics.json. Grid default 64.
+    #[arg(long)]
+    pub surface: bool,
 }
 
 /// `parallax bench recon`.
@@ -229,12 +233,12 @@ pub struct BenchReconArgs {
     pub lego: PathBuf,
     #[arg(long, default_value_t = 100)]
     pub eval_every: usize,
-    /// Run only these parts: grid, removal, dynamic, lego (repeatable; default all).
+    /// Run only these parts: grid, removal, dynamic, lego, surface (repeatable; default all).
     #[arg(long)]
     pub only: Vec<String>,
 }
 
-fn make_inpainter(args: &ReconArgs) -> Result<Box<dyn parallax_recon::inpaint::Inpainter>> {
+pub(super) fn make_inpainter(args: &ReconArgs) -> Result<Box<dyn parallax_recon::inpaint::Inpainter>> {
     let name = args.inpainter.as_str();
     if name != "onnx" && args.onnx_model.is_some() {
         bail!("--onnx-model needs --inpainter onnx (got --inpainter {name})");
@@ -503,6 +507,9 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         None => None,
     };
     let removing = bx.is_some() || args.remove;
+    if args.surface {
+        return super::recon_surface::run_recon_surface(args, &ds, bx, cameras);
+    }
     if args.remove_dynamic {
         if removing {
             bail!("--remove-dynamic cannot be combined with --remove / --remove-box");
@@ -744,6 +751,9 @@ pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
                 "dynamic (masked PSNR): naive {:?} dB, masked {:?} dB, inpaint {:?} dB, IoU {:?}, field-residual IoU {:?}",
                 d.naive_db, d.masked_db, d.inpaint_db, d.iou, d.iou_field_residual
             );
+        }
+        if let Some(sf) = &report.surface {
+            super::recon_surface::print_surface_rows(sf);
         }
         if let Some(rm) = &report.removal {
             println!(
