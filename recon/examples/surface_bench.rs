@@ -28,7 +28,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let log = |s: &str| eprintln!("{s}");
     let mut rows = Vec::new();
     if what == "procedural" || what == "all" || what == "density" {
+        let t0 = std::time::Instant::now();
         let (ds, truth, voxel) = procedural_truth(64, grid)?;
+        eprintln!("truth in {:.1} s", t0.elapsed().as_secs_f64());
         eprintln!(
             "{} true points, {} concave, voxel {:.1} mm",
             truth.len(),

@@ -117,6 +117,8 @@ pub fn truth_points(
     concave_band_m: f64,
 ) -> Vec<TruthPoint> {
     let solids = scene.solids(with_removable);
+    let cam_from_world: Vec<glam::DAffine3> =
+        cameras.iter().map(|c| c.world_from_cam.inverse()).collect();
     let cand: Vec<(usize, DVec3, DVec3)> = solids
         .iter()
         .enumerate()
@@ -133,15 +135,19 @@ pub fn truth_points(
             {
                 return None;
             }
-            let seen = cameras.iter().any(|cam| {
+            let seen = cameras.iter().zip(&cam_from_world).any(|(cam, cfw)| {
                 let c = cam.centre();
                 let to = probe - c;
                 let dist = to.length();
                 if n.dot(-to) <= 0.0 {
                     return false;
                 }
-                match cam.project(probe) {
-                    Some((q, z)) if z > 0.0 && cam.in_image(q) => {}
+                let pc = cfw.transform_point3(probe);
+                if pc.z <= 0.0 {
+                    return false;
+                }
+                match cam.lens.project(pc.to_array()) {
+                    Some(q) if cam.in_image(q) => {}
                     _ => return false,
                 }
                 let dir = to / dist;
@@ -195,59 +201,64 @@ pub fn mesh_points(mesh: &Mesh, spacing_m: f64, seed: u64) -> Vec<([f64; 3], [f6
     out
 }
 
-/// Nearest-neighbour lookup in a uniform hash grid.
-struct PointGrid {
-    cell: f64,
-    map: std::collections::HashMap<(i64, i64, i64), Vec<u32>>,
+/// Nearest-neighbour lookup: a k-d tree stored implicitly (median splits over an index array,
+/// the split axis cycling with depth).
+struct KdTree {
     pts: Vec<[f64; 3]>,
+    /// Point indices, arranged so each subrange's median is its node.
+    idx: Vec<u32>,
 }
 
-impl PointGrid {
-    fn new(pts: Vec<[f64; 3]>, cell: f64) -> Self {
-        let mut map: std::collections::HashMap<(i64, i64, i64), Vec<u32>> = Default::default();
-        for (i, p) in pts.iter().enumerate() {
-            map.entry(Self::key(p, cell)).or_default().push(i as u32);
+impl KdTree {
+    fn new(pts: Vec<[f64; 3]>) -> Self {
+        let mut idx: Vec<u32> = (0..pts.len() as u32).collect();
+        Self::build(&pts, &mut idx, 0);
+        KdTree { pts, idx }
+    }
+
+    fn build(pts: &[[f64; 3]], idx: &mut [u32], depth: usize) {
+        if idx.len() <= 1 {
+            return;
         }
-        PointGrid { cell, map, pts }
+        let axis = depth % 3;
+        let mid = idx.len() / 2;
+        idx.select_nth_unstable_by(mid, |&a, &b| {
+            pts[a as usize][axis].total_cmp(&pts[b as usize][axis])
+        });
+        let (lo, hi) = idx.split_at_mut(mid);
+        Self::build(pts, lo, depth + 1);
+        Self::build(pts, &mut hi[1..], depth + 1);
     }
 
-    fn key(p: &[f64; 3], cell: f64) -> (i64, i64, i64) {
-        let k = p.map(|v| (v / cell).floor() as i64);
-        (k[0], k[1], k[2])
-    }
-
-    /// Nearest point within `max_rings` cells (distance capped at `max_rings · cell`).
-    fn nearest(&self, q: &[f64; 3], max_rings: i64) -> (f64, Option<usize>) {
-        let k = Self::key(q, self.cell);
+    /// Nearest point to `q` and its distance (`None` when empty).
+    fn nearest(&self, q: &[f64; 3]) -> (f64, Option<usize>) {
         let mut best = (f64::INFINITY, None);
-        for r in 0..=max_rings {
-            for dz in -r..=r {
-                for dy in -r..=r {
-                    for dx in -r..=r {
-                        if dx.abs().max(dy.abs()).max(dz.abs()) != r {
-                            continue;
-                        }
-                        if let Some(list) = self.map.get(&(k.0 + dx, k.1 + dy, k.2 + dz)) {
-                            for &i in list {
-                                let p = &self.pts[i as usize];
-                                let d = ((p[0] - q[0]).powi(2)
-                                    + (p[1] - q[1]).powi(2)
-                                    + (p[2] - q[2]).powi(2))
-                                .sqrt();
-                                if d < best.0 {
-                                    best = (d, Some(i as usize));
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-            // Every point in a ring beyond r is at least r cells away.
-            if best.0 <= r as f64 * self.cell {
-                break;
-            }
+        self.search(q, 0, self.idx.len(), 0, &mut best);
+        (best.0.sqrt(), best.1)
+    }
+
+    fn search(&self, q: &[f64; 3], lo: usize, hi: usize, depth: usize, best: &mut (f64, Option<usize>)) {
+        if lo >= hi {
+            return;
         }
-        (best.0.min((max_rings + 1) as f64 * self.cell), best.1)
+        let mid = lo + (hi - lo) / 2;
+        let i = self.idx[mid] as usize;
+        let p = &self.pts[i];
+        let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+        if d2 < best.0 {
+            *best = (d2, Some(i));
+        }
+        let axis = depth % 3;
+        let diff = q[axis] - p[axis];
+        let (near, far) = if diff < 0.0 {
+            ((lo, mid), (mid + 1, hi))
+        } else {
+            ((mid + 1, hi), (lo, mid))
+        };
+        self.search(q, near.0, near.1, depth + 1, best);
+        if diff * diff < best.0 {
+            self.search(q, far.0, far.1, depth + 1, best);
+        }
     }
 }
 
@@ -287,21 +298,25 @@ fn mean_p95(mut v: Vec<f64>) -> (f64, f64) {
     (m, v[i])
 }
 
-/// Distances are capped at this many voxels (bounded search; a cap this far means "missing").
+/// Distances are capped at this many voxels (one stray far-off fragment, or a mesh missing
+/// altogether, should not dominate the mean without bound).
 const MAX_DIST_VOX: f64 = 20.0;
+/// Mesh sample spacing, voxels: nearest-sample distances overestimate point-to-surface
+/// distances by at most about half of it.
+const MESH_SPACING_VOX: f64 = 0.1;
 
 /// Compares a mesh with true points. `voxel_m` is the final grid's voxel (report unit).
 pub fn geometry_report(mesh: &Mesh, truth: &[TruthPoint], voxel_m: f64, seed: u64) -> GeometryReport {
-    let spacing = 0.1 * voxel_m;
+    let spacing = MESH_SPACING_VOX * voxel_m;
     let mpts = mesh_points(mesh, spacing, seed);
-    let cell = voxel_m;
-    let rings = MAX_DIST_VOX as i64;
-    let tgrid = PointGrid::new(truth.iter().map(|t| t.p).collect(), cell);
-    let mgrid = PointGrid::new(mpts.iter().map(|m| m.0).collect(), cell);
+    let cap = MAX_DIST_VOX * voxel_m;
+    let tgrid = KdTree::new(truth.iter().map(|t| t.p).collect());
+    let mgrid = KdTree::new(mpts.iter().map(|m| m.0).collect());
     let acc: Vec<(f64, f64)> = mpts
         .par_iter()
         .map(|(p, n)| {
-            let (d, i) = tgrid.nearest(p, rings);
+            let (d, i) = tgrid.nearest(p);
+            let d = d.min(cap);
             let c = i.map_or(0.0, |i| {
                 let tn = truth[i].n;
                 n[0] * tn[0] + n[1] * tn[1] + n[2] * tn[2]
@@ -312,7 +327,8 @@ pub fn geometry_report(mesh: &Mesh, truth: &[TruthPoint], voxel_m: f64, seed: u6
     let comp: Vec<(f64, f64, bool)> = truth
         .par_iter()
         .map(|t| {
-            let (d, i) = mgrid.nearest(&t.p, rings);
+            let (d, i) = mgrid.nearest(&t.p);
+            let d = d.min(cap);
             let c = i.map_or(0.0, |i| {
                 let mn = mpts[i].1;
                 mn[0] * t.n[0] + mn[1] * t.n[1] + mn[2] * t.n[2]

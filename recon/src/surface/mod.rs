@@ -204,6 +204,11 @@ mod tests {
             worst = worst.max(e.abs());
             sum += e;
         }
+        eprintln!(
+            "sphere: radius error up to {worst:.3} voxel, mean {:.3}, s {:.2} / voxel",
+            sum / n as f64,
+            tr.field.ln_s.exp()
+        );
         assert!(
             worst <= SPHERE_RADIUS_TOL_VOX,
             "radius error up to {worst:.3} voxel (mean {:.3}), s = {} /m",

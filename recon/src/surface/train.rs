@@ -50,6 +50,9 @@ pub struct SurfaceConfig {
     pub lambda_curvature: f32,
     /// Initial sharpness, per final voxel (1 / width of the logistic density).
     pub s_init_vox: f32,
+    /// The sharpness floor reached after `s_anneal_share` of the steps (see `s_floor`).
+    pub s_floor_final_vox: f32,
+    pub s_anneal_share: f32,
     /// Radius of the initial sphere as a share of the box's smallest half-extent.
     pub init_radius_share: f64,
     pub random_background: bool,
@@ -66,7 +69,7 @@ impl Default for SurfaceConfig {
             sh: ShDegree::Zero,
             steps: 900,
             batch_rays: 4096,
-            lr_sdf_vox: 0.1,
+            lr_sdf_vox: 0.5,
             lr_colour: 0.2,
             lr_ln_s: 0.05,
             lr_final_ratio: 0.2,
@@ -75,7 +78,11 @@ impl Default for SurfaceConfig {
             min_transmittance: 1e-3,
             lambda_eikonal: 0.1,
             lambda_curvature: 0.02,
+            // NeuS starts at a width of about 1/40 of the scene, a voxel or two here.
             s_init_vox: 0.3,
+            // A quarter voxel: as sharp as the refined sections (a quarter voxel) resolve.
+            s_floor_final_vox: 4.0,
+            s_anneal_share: 0.5,
             init_radius_share: 0.5,
             random_background: true,
             seed: 0,
@@ -179,6 +186,13 @@ impl SurfaceTrainer {
             reg: vec![0.0; nv],
             field,
         }
+    }
+
+    /// The current floor of `ln(s · final voxel)`.
+    pub fn s_floor(&self) -> f32 {
+        let f = (self.step as f32 / (self.cfg.s_anneal_share * self.cfg.steps as f32).max(1.0)).min(1.0);
+        let (a, b) = (self.cfg.s_init_vox.ln(), self.cfg.s_floor_final_vox.ln());
+        a + (b - a).max(0.0) * f
     }
 
     /// Coarse sample spacing at the current resolution, metres.
@@ -383,6 +397,12 @@ impl SurfaceTrainer {
         *sv = ADAM_B2 * *sv + (1.0 - ADAM_B2) * d_ln_s * d_ln_s;
         let (b1, b2) = (1.0 - ADAM_B1.powi(*st), 1.0 - ADAM_B2.powi(*st));
         self.field.ln_s -= self.cfg.lr_ln_s * ls * (*sm / b1) / ((*sv / b2).sqrt() + ADAM_EPS);
+        // A rising floor on the sharpness: blurring the density is a shortcut the loss takes
+        // while the surface is still in the wrong place (more opacity everywhere at once),
+        // which stalls the geometry on a grid (NeuS's s rises monotonically when training
+        // works). The floor climbs geometrically from `s_init_vox` to `s_floor_final_vox`
+        // over the first `s_anneal_share` of training; above it `s` is learned.
+        self.field.ln_s = self.field.ln_s.max(self.s_floor());
     }
 
     /// Renders colour (on `bg`), z-depth and opacity of a camera.
