@@ -13,7 +13,7 @@ use crate::metrics::{mean, psnr, ssim};
 use crate::scene::{ProceduralScene, SceneOptions};
 use crate::train::{TrainConfig, TrainView, Trainer};
 
-use super::eval::{geometry_report, truth_points, GeometryReport, TruthPoint};
+use super::eval::{geometry_report, geometry_report_at, truth_points, GeometryReport, TruthPoint};
 use super::train::{SurfaceConfig, SurfaceTrainer};
 use super::{density_level_set, extract_mesh};
 
@@ -56,6 +56,16 @@ pub struct SurfaceBench {
 /// True-surface sample spacing, in final voxels (fine enough that nearest-point distances are
 /// within a few hundredths of a voxel of point-to-surface distances).
 pub const TRUTH_SPACING_VOX: f64 = 0.1;
+/// Curve checkpoints use every this-many-th true point and a mesh sampled this coarsely
+/// (voxels): a tenth of the work, a few hundredths of a voxel of bias.
+pub const CURVE_TRUTH_STRIDE: usize = 10;
+pub const CURVE_MESH_SPACING_VOX: f64 = 0.25;
+
+fn curve_chamfer(mesh: &super::mesh::Mesh, truth: &[TruthPoint], voxel: f64) -> f64 {
+    let sub: Vec<TruthPoint> = truth.iter().step_by(CURVE_TRUTH_STRIDE).copied().collect();
+    geometry_report_at(mesh, &sub, voxel, CURVE_MESH_SPACING_VOX, 0).chamfer_mean_vox
+}
+
 /// A true point is in a concave crease when a second solid is within this many voxels.
 pub const CONCAVE_BAND_VOX: f64 = 2.0;
 
@@ -94,7 +104,7 @@ pub fn run_sdf(
         secs += t0.elapsed().as_secs_f64();
         if (s + 1) % eval_every.max(1) == 0 || s + 1 == cfg.steps {
             let chamfer = match truth {
-                Some(t) => Some(geometry_report(&extract_mesh(&tr.field, 1)?, t, voxel, 0).chamfer_mean_vox),
+                Some(t) => Some(curve_chamfer(&extract_mesh(&tr.field, 1)?, t, voxel)),
                 None => None,
             };
             let psnr_now = if truth.is_none() {
@@ -155,7 +165,7 @@ pub fn run_density(
         tr.train_step();
         secs += t0.elapsed().as_secs_f64();
         if (s + 1) % eval_every.max(1) == 0 || s + 1 == cfg.steps {
-            let c = geometry_report(&density_level_set(&tr.field, 1)?, truth, voxel, 0).chamfer_mean_vox;
+            let c = curve_chamfer(&density_level_set(&tr.field, 1)?, truth, voxel);
             log(&format!("  {name} step {}: {secs:.1} s, Chamfer {c:.3} vox", s + 1));
             curve.push(SurfacePoint {
                 step: s + 1,

@@ -307,7 +307,19 @@ const MESH_SPACING_VOX: f64 = 0.1;
 
 /// Compares a mesh with true points. `voxel_m` is the final grid's voxel (report unit).
 pub fn geometry_report(mesh: &Mesh, truth: &[TruthPoint], voxel_m: f64, seed: u64) -> GeometryReport {
-    let spacing = MESH_SPACING_VOX * voxel_m;
+    geometry_report_at(mesh, truth, voxel_m, MESH_SPACING_VOX, seed)
+}
+
+/// As [`geometry_report`] with the mesh sampled every `spacing_vox` voxels (coarser = faster,
+/// for curves; distances then overestimate by up to about half of it).
+pub fn geometry_report_at(
+    mesh: &Mesh,
+    truth: &[TruthPoint],
+    voxel_m: f64,
+    spacing_vox: f64,
+    seed: u64,
+) -> GeometryReport {
+    let spacing = spacing_vox * voxel_m;
     let mpts = mesh_points(mesh, spacing, seed);
     let cap = MAX_DIST_VOX * voxel_m;
     let tgrid = KdTree::new(truth.iter().map(|t| t.p).collect());
