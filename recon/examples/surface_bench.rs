@@ -52,13 +52,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let big = parallax_recon::camera::Camera::pinhole(
                 {
                     let p = &cam.lens.params;
-                    [p[0] * 4.0, p[1] * 4.0, (p[2] + 0.5) * 4.0 - 0.5, (p[3] + 0.5) * 4.0 - 0.5]
+                    [
+                        p[0] * 4.0,
+                        p[1] * 4.0,
+                        (p[2] + 0.5) * 4.0 - 0.5,
+                        (p[3] + 0.5) * 4.0 - 0.5,
+                    ]
                 },
                 cam.width * 4,
                 cam.height * 4,
                 cam.world_from_cam,
             )?;
-            write_png_unit(&out.join("procedural_mesh.png"), &render_mesh(&mesh, &big, [1.0; 3]))?;
+            write_png_unit(
+                &out.join("procedural_mesh.png"),
+                &render_mesh(&mesh, &big, [1.0; 3]),
+            )?;
             rows.push(row);
         }
         if what != "procedural" {
@@ -71,11 +79,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             };
             let (row, tr) = run_density("procedural_density", &ds, cfg, &truth, ev, &log)?;
             rows.push(row);
-            write_ply(&out.join("procedural_density.ply"), &density_level_set(&tr.field, 1)?)?;
+            write_ply(
+                &out.join("procedural_density.ply"),
+                &density_level_set(&tr.field, 1)?,
+            )?;
         }
     }
     if what == "lego" || what == "all" {
-        let dir = PathBuf::from(std::env::var("LEGO").unwrap_or_else(|_| "../shared/bench/nerf/lego_100".into()));
+        let dir = PathBuf::from(
+            std::env::var("LEGO").unwrap_or_else(|_| "../shared/bench/nerf/lego_100".into()),
+        );
         let ds = load_dataset(&dir)?;
         let cfg = SurfaceConfig {
             grid_res: grid,
@@ -90,8 +103,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         write_ply(&out.join("lego_mesh.ply"), &mesh)?;
         write_obj(&out.join("lego_mesh.obj"), &mesh)?;
         let cam = &ds.test[0].camera;
-        write_png_unit(&out.join("lego_mesh.png"), &render_mesh(&mesh, cam, [1.0; 3]))?;
-        write_png_unit(&out.join("lego_sdf_render.png"), &tr.render(cam, ds.background).rgb)?;
+        write_png_unit(
+            &out.join("lego_mesh.png"),
+            &render_mesh(&mesh, cam, [1.0; 3]),
+        )?;
+        write_png_unit(
+            &out.join("lego_sdf_render.png"),
+            &tr.render(cam, ds.background).rgb,
+        )?;
         rows.push(row);
     }
     println!("{}", serde_json::to_string_pretty(&rows)?);

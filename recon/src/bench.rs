@@ -661,7 +661,9 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
     let surface = if want("surface") {
         log("run surface");
         let lego = opts.lego_dir.as_deref();
-        Some(crate::surface::bench::run_surface_bench(opts.quick, lego, ev, log)?)
+        Some(crate::surface::bench::run_surface_bench(
+            opts.quick, lego, ev, log,
+        )?)
     } else {
         None
     };

@@ -238,7 +238,9 @@ pub struct BenchReconArgs {
     pub only: Vec<String>,
 }
 
-pub(super) fn make_inpainter(args: &ReconArgs) -> Result<Box<dyn parallax_recon::inpaint::Inpainter>> {
+pub(super) fn make_inpainter(
+    args: &ReconArgs,
+) -> Result<Box<dyn parallax_recon::inpaint::Inpainter>> {
     let name = args.inpainter.as_str();
     if name != "onnx" && args.onnx_model.is_some() {
         bail!("--onnx-model needs --inpainter onnx (got --inpainter {name})");

@@ -17,10 +17,10 @@ use parallax_recon::removal::{prepare, removal_train_views};
 use parallax_recon::scene::ProceduralScene;
 use parallax_recon::surface::bench::{CONCAVE_BAND_VOX, TRUTH_SPACING_VOX};
 use parallax_recon::surface::eval::{geometry_report, truth_points};
+use parallax_recon::surface::extract_mesh;
 use parallax_recon::surface::mesh::{open_edges, write_obj, write_ply};
 use parallax_recon::surface::raster::render_mesh;
 use parallax_recon::surface::train::{SurfaceConfig, SurfaceTrainer};
-use parallax_recon::surface::extract_mesh;
 use parallax_recon::train::TrainView;
 
 use super::recon::ReconArgs;
@@ -38,7 +38,12 @@ fn scaled_pinhole(cam: &Camera, k: u32) -> Result<Camera> {
     }
     let s = k as f64;
     Ok(Camera::pinhole(
-        [p[0] * s, p[1] * s, (p[2] + 0.5) * s - 0.5, (p[3] + 0.5) * s - 0.5],
+        [
+            p[0] * s,
+            p[1] * s,
+            (p[2] + 0.5) * s - 0.5,
+            (p[3] + 0.5) * s - 0.5,
+        ],
         cam.width * k,
         cam.height * k,
         cam.world_from_cam,
@@ -125,7 +130,10 @@ pub fn run_recon_surface(
     if let Some(v) = ds.test.first().or(ds.train.first()) {
         let k = MESH_PNG_MIN_WIDTH.div_ceil(v.camera.width).max(1);
         let cam = scaled_pinhole(&v.camera, k)?;
-        write_png_unit(&args.out.join("mesh.png"), &render_mesh(&mesh, &cam, ds.background))?;
+        write_png_unit(
+            &args.out.join("mesh.png"),
+            &render_mesh(&mesh, &cam, ds.background),
+        )?;
     }
     let voxel = tr.field.final_voxel_m as f64;
     let geometry = if args.dataset == "procedural" || args.dataset == "procedural-removal" {

@@ -77,7 +77,10 @@ fn heldout<F: Fn(&crate::camera::Camera, [f32; 3]) -> crate::train::Rendered>(
     let mut s = Vec::new();
     for v in &ds.test {
         let r = render(&v.camera, ds.background);
-        let gt = v.clean_rgb.clone().unwrap_or_else(|| v.composited(ds.background));
+        let gt = v
+            .clean_rgb
+            .clone()
+            .unwrap_or_else(|| v.composited(ds.background));
         p.push(psnr(&r.rgb, &gt, None));
         s.push(ssim(&r.rgb, &gt, None));
     }
@@ -166,7 +169,10 @@ pub fn run_density(
         secs += t0.elapsed().as_secs_f64();
         if (s + 1) % eval_every.max(1) == 0 || s + 1 == cfg.steps {
             let c = curve_chamfer(&density_level_set(&tr.field, 1)?, truth, voxel);
-            log(&format!("  {name} step {}: {secs:.1} s, Chamfer {c:.3} vox", s + 1));
+            log(&format!(
+                "  {name} step {}: {secs:.1} s, Chamfer {c:.3} vox",
+                s + 1
+            ));
             curve.push(SurfacePoint {
                 step: s + 1,
                 train_secs: secs,
@@ -206,7 +212,13 @@ pub fn procedural_truth(size: u32, grid_res: usize) -> Result<(Dataset, Vec<Trut
     let res = crate::field::res_for_box(&ds.scene_box, grid_res);
     let voxel = (ds.scene_box.max[0] - ds.scene_box.min[0]) / (res[0] - 1) as f64;
     let cams: Vec<_> = ds.train.iter().map(|v| v.camera.clone()).collect();
-    let truth = truth_points(&scene, false, &cams, TRUTH_SPACING_VOX * voxel, CONCAVE_BAND_VOX * voxel);
+    let truth = truth_points(
+        &scene,
+        false,
+        &cams,
+        TRUTH_SPACING_VOX * voxel,
+        CONCAVE_BAND_VOX * voxel,
+    );
     Ok((ds, truth, voxel))
 }
 
@@ -220,7 +232,11 @@ pub fn run_surface_bench(
     let mut rows = Vec::new();
     let (size, grid, steps) = if quick { (32, 32, 200) } else { (64, 64, 900) };
     let (ds, truth, _) = procedural_truth(size, grid)?;
-    log(&format!("surface: {} true points ({} concave)", truth.len(), truth.iter().filter(|t| t.concave).count()));
+    log(&format!(
+        "surface: {} true points ({} concave)",
+        truth.len(),
+        truth.iter().filter(|t| t.concave).count()
+    ));
     let cfg = SurfaceConfig {
         grid_res: grid,
         coarse_res: grid / 2,
@@ -229,7 +245,14 @@ pub fn run_surface_bench(
         ..Default::default()
     };
     let ev = eval_every.max(1);
-    let (row, _) = run_sdf(&format!("{size}px_g{grid}_sdf"), &ds, cfg, Some(&truth), ev, log)?;
+    let (row, _) = run_sdf(
+        &format!("{size}px_g{grid}_sdf"),
+        &ds,
+        cfg,
+        Some(&truth),
+        ev,
+        log,
+    )?;
     rows.push(row);
     let rf = TrainConfig {
         grid_res: grid,
@@ -238,7 +261,17 @@ pub fn run_surface_bench(
         steps,
         ..Default::default()
     };
-    rows.push(run_density(&format!("{size}px_g{grid}_density"), &ds, rf, &truth, ev, log)?.0);
+    rows.push(
+        run_density(
+            &format!("{size}px_g{grid}_density"),
+            &ds,
+            rf,
+            &truth,
+            ev,
+            log,
+        )?
+        .0,
+    );
     if let Some(dir) = lego_dir.filter(|d| d.join("transforms_train.json").is_file()) {
         let ds = load_dataset(dir)?;
         let steps = if quick { 100 } else { 1500 };

@@ -122,7 +122,11 @@ pub fn truth_points(
     let cand: Vec<(usize, DVec3, DVec3)> = solids
         .iter()
         .enumerate()
-        .flat_map(|(i, s)| solid_samples(s, spacing_m).into_iter().map(move |(p, n)| (i, p, n)))
+        .flat_map(|(i, s)| {
+            solid_samples(s, spacing_m)
+                .into_iter()
+                .map(move |(p, n)| (i, p, n))
+        })
         .collect();
     cand.par_iter()
         .filter_map(|&(i, p, n)| {
@@ -237,7 +241,14 @@ impl KdTree {
         (best.0.sqrt(), best.1)
     }
 
-    fn search(&self, q: &[f64; 3], lo: usize, hi: usize, depth: usize, best: &mut (f64, Option<usize>)) {
+    fn search(
+        &self,
+        q: &[f64; 3],
+        lo: usize,
+        hi: usize,
+        depth: usize,
+        best: &mut (f64, Option<usize>),
+    ) {
         if lo >= hi {
             return;
         }
@@ -306,7 +317,12 @@ const MAX_DIST_VOX: f64 = 20.0;
 const MESH_SPACING_VOX: f64 = 0.1;
 
 /// Compares a mesh with true points. `voxel_m` is the final grid's voxel (report unit).
-pub fn geometry_report(mesh: &Mesh, truth: &[TruthPoint], voxel_m: f64, seed: u64) -> GeometryReport {
+pub fn geometry_report(
+    mesh: &Mesh,
+    truth: &[TruthPoint],
+    voxel_m: f64,
+    seed: u64,
+) -> GeometryReport {
     geometry_report_at(mesh, truth, voxel_m, MESH_SPACING_VOX, seed)
 }
 

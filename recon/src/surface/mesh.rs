@@ -124,7 +124,8 @@ pub fn iso_surface_refined(
                 }
                 t = 0.5 * (lo + hi);
             }
-            mesh.positions.push([0, 1, 2].map(|k| (pa[k] + t * (pb[k] - pa[k])) as f32));
+            mesh.positions
+                .push([0, 1, 2].map(|k| (pa[k] + t * (pb[k] - pa[k])) as f32));
             (mesh.positions.len() - 1) as u32
         })
     };
@@ -157,8 +158,14 @@ pub fn iso_surface_refined(
                     };
                     let outward = sub(centroid(&outs), centroid(&ins));
                     let polygon: Vec<u32> = match (ins.len(), outs.len()) {
-                        (1, 3) => outs.iter().map(|&o| vertex_on(ins[0], o, &mut mesh)).collect(),
-                        (3, 1) => ins.iter().map(|&i| vertex_on(i, outs[0], &mut mesh)).collect(),
+                        (1, 3) => outs
+                            .iter()
+                            .map(|&o| vertex_on(ins[0], o, &mut mesh))
+                            .collect(),
+                        (3, 1) => ins
+                            .iter()
+                            .map(|&i| vertex_on(i, outs[0], &mut mesh))
+                            .collect(),
                         _ => {
                             let (a, b, c, d) = (ins[0], ins[1], outs[0], outs[1]);
                             vec![
@@ -326,10 +333,12 @@ pub fn read_ply_positions(path: &Path) -> Result<Mesh> {
     if bytes.len() < at + nv * vsize + nf * 13 {
         return Err(bad("truncated"));
     }
-    let f32_at = |o: usize| f32::from_le_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]]);
+    let f32_at =
+        |o: usize| f32::from_le_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]]);
     let mut mesh = Mesh::default();
     for _ in 0..nv {
-        mesh.positions.push([f32_at(at), f32_at(at + 4), f32_at(at + 8)]);
+        mesh.positions
+            .push([f32_at(at), f32_at(at + 4), f32_at(at + 8)]);
         at += vsize;
     }
     for _ in 0..nf {
@@ -385,7 +394,11 @@ mod tests {
     fn check(name: &str, f: &dyn Fn([f64; 3]) -> f64, n: usize, want_area: f64, refine: bool) {
         let lat = lattice(n);
         let mesh = iso_surface_refined(&sample(&lat, f), &lat, 0.0, refine.then_some(f)).unwrap();
-        assert!(mesh.triangles.len() > 100, "{name}: {} triangles", mesh.triangles.len());
+        assert!(
+            mesh.triangles.len() > 100,
+            "{name}: {} triangles",
+            mesh.triangles.len()
+        );
         let (boundary, nonmanifold) = open_edges(&mesh);
         assert_eq!((boundary, nonmanifold), (0, 0), "{name}: not watertight");
         let voxel = lat.cell[0];
@@ -394,7 +407,10 @@ mod tests {
             .iter()
             .map(|p| f(p.map(|v| v as f64)).abs() / voxel)
             .fold(0.0, f64::max);
-        assert!(worst < MC_TOL_VOX, "{name}: vertex {worst} voxel off the surface");
+        assert!(
+            worst < MC_TOL_VOX,
+            "{name}: vertex {worst} voxel off the surface"
+        );
         // Orientation: outward normals give a positive enclosed volume (divergence theorem).
         let vol: f64 = mesh
             .triangles
@@ -406,7 +422,10 @@ mod tests {
             .sum();
         assert!(vol > 0.0, "{name}: faces point inwards (volume {vol})");
         let a = area(&mesh);
-        assert!((a - want_area).abs() / want_area < 0.03, "{name}: area {a} vs {want_area}");
+        assert!(
+            (a - want_area).abs() / want_area < 0.03,
+            "{name}: area {a} vs {want_area}"
+        );
     }
 
     #[test]
@@ -430,17 +449,27 @@ mod tests {
             let outside = len(d.map(|v| v.max(0.0)));
             outside + d[0].max(d[1]).max(d[2]).min(0.0)
         };
-        check("box", &cube, 45, 8.0 * (h[0] * h[1] + h[1] * h[2] + h[0] * h[2]), true);
+        check(
+            "box",
+            &cube,
+            45,
+            8.0 * (h[0] * h[1] + h[1] * h[2] + h[0] * h[2]),
+            true,
+        );
     }
 
     #[test]
     fn ply_round_trip_and_errors() {
         let lat = lattice(12);
         let mut mesh = iso_surface(&sample(&lat, &|p| len(p) - 0.5), &lat, 0.0).unwrap();
-        mesh.normals = mesh.positions.iter().map(|p| {
-            let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-            p.map(|v| v / l)
-        }).collect();
+        mesh.normals = mesh
+            .positions
+            .iter()
+            .map(|p| {
+                let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                p.map(|v| v / l)
+            })
+            .collect();
         mesh.colours = vec![[10, 200, 30]; mesh.positions.len()];
         let dir = crate::test_util::temp_dir("ply_rt");
         let path = dir.join("m.ply");
@@ -450,7 +479,10 @@ mod tests {
         assert_eq!(back.triangles, mesh.triangles);
         write_obj(&dir.join("m.obj"), &mesh).unwrap();
         let obj = std::fs::read_to_string(dir.join("m.obj")).unwrap();
-        assert_eq!(obj.lines().filter(|l| l.starts_with("f ")).count(), mesh.triangles.len());
+        assert_eq!(
+            obj.lines().filter(|l| l.starts_with("f ")).count(),
+            mesh.triangles.len()
+        );
         let err = iso_surface(&[0.0; 7], &lat, 0.0).unwrap_err();
         assert!(err.to_string().contains("12x12x12"), "{err}");
     }

@@ -69,7 +69,11 @@ pub fn extract_mesh(field: &SdfField, upsample: usize) -> Result<Mesh> {
     mesh.colours = mesh
         .positions
         .iter()
-        .map(|&p| field.colour_at(p).map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8))
+        .map(|&p| {
+            field
+                .colour_at(p)
+                .map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
+        })
         .collect();
     Ok(mesh)
 }
@@ -85,7 +89,11 @@ pub fn density_level_set(field: &Field, upsample: usize) -> Result<Mesh> {
     let tau = |p: [f32; 3]| {
         let g = [0, 1, 2].map(|k| (p[k] - field.aabb_min[k]) * inv[k]);
         let (b, w) = field.corners(g);
-        let raw: f32 = b.iter().zip(w.iter()).map(|(&b, &w)| w * field.data[b]).sum();
+        let raw: f32 = b
+            .iter()
+            .zip(w.iter())
+            .map(|(&b, &w)| w * field.data[b])
+            .sum();
         let x = raw + field.density_shift;
         let sp = if x > 15.0 { x } else { x.exp().ln_1p() };
         // σ is per final voxel: the thickness of one final voxel.
@@ -117,7 +125,8 @@ mod tests {
                 let az = std::f64::consts::TAU * i as f64 / n as f64;
                 let el = (-40.0 + 80.0 * (i as f64 * 0.618_034).fract()).to_radians();
                 let eye = 2.6 * DVec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
-                let cam = Camera::pinhole(intr, px, px, look_at(eye, DVec3::ZERO, DVec3::Z)).unwrap();
+                let cam =
+                    Camera::pinhole(intr, px, px, look_at(eye, DVec3::ZERO, DVec3::Z)).unwrap();
                 let rays = cam.rays();
                 let npx = rays.len();
                 let (mut rgb, mut alpha) = (vec![0f32; 3 * npx], vec![0f32; npx]);
@@ -198,7 +207,11 @@ mod tests {
         for i in 0..n {
             let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
             let a = golden * i as f64;
-            let d = DVec3::new((1.0 - z * z).sqrt() * a.cos(), (1.0 - z * z).sqrt() * a.sin(), z);
+            let d = DVec3::new(
+                (1.0 - z * z).sqrt() * a.cos(),
+                (1.0 - z * z).sqrt() * a.sin(),
+                z,
+            );
             let e = (radius_along(&tr.field, c, d, 0.85) - r) / voxel;
             assert!(e.is_finite(), "no surface along {d}");
             worst = worst.max(e.abs());

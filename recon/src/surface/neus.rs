@@ -120,7 +120,13 @@ fn march_points(
     let Some((t0, t1)) = box_span(field, o, d) else {
         return;
     };
-    let at = |t: f32| sdf(field, inv, [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]]);
+    let at = |t: f32| {
+        sdf(
+            field,
+            inv,
+            [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]],
+        )
+    };
     let mut t = t0 + m.jitter * m.step_m;
     if t >= t1 {
         return;
@@ -378,13 +384,23 @@ mod tests {
     }
 
     /// Forward over given point positions (tests).
-    fn forward_at(f: &SdfField, o: [f32; 3], d: [f32; 3], m: &NeusMarch, at: &[NeusPoint]) -> RayOutput {
+    fn forward_at(
+        f: &SdfField,
+        o: [f32; 3],
+        d: [f32; 3],
+        m: &NeusMarch,
+        at: &[NeusPoint],
+    ) -> RayOutput {
         let inv = inv_cell(&f.grid);
         let mut pts: Vec<NeusPoint> = at
             .iter()
             .map(|p| NeusPoint {
                 t: p.t,
-                f: sdf(&f.grid, inv, [o[0] + p.t * d[0], o[1] + p.t * d[1], o[2] + p.t * d[2]]),
+                f: sdf(
+                    &f.grid,
+                    inv,
+                    [o[0] + p.t * d[0], o[1] + p.t * d[1], o[2] + p.t * d[2]],
+                ),
                 ..Default::default()
             })
             .collect();
@@ -483,7 +499,9 @@ mod tests {
             min: [-1.0; 3],
             max: [1.0; 3],
         };
-        for &(x0, s_vox, angle_deg) in &[(0.13f32, 1.0, 0.0f32), (-0.2, 3.0, 40.0), (0.31, 2.0, 60.0)] {
+        for &(x0, s_vox, angle_deg) in
+            &[(0.13f32, 1.0, 0.0f32), (-0.2, 3.0, 40.0), (0.31, 2.0, 60.0)]
+        {
             let mut f = SdfField::sphere(&aabb, [21; 3], 0.1, ShDegree::Zero, [0.0; 3], 1.0, s_vox);
             let cell = f.grid.cell_m();
             for z in 0..21 {

@@ -23,7 +23,10 @@ pub fn render_mesh(mesh: &Mesh, cam: &Camera, bg: [f32; 3]) -> ImageF32 {
     let proj: Vec<Option<([f64; 2], f64)>> = mesh
         .positions
         .iter()
-        .map(|p| cam.project(DVec3::from_array(p.map(|v| v as f64))).filter(|(_, z)| *z > 0.0))
+        .map(|p| {
+            cam.project(DVec3::from_array(p.map(|v| v as f64)))
+                .filter(|(_, z)| *z > 0.0)
+        })
         .collect();
     let view = cam.forward();
     let has_n = mesh.normals.len() == mesh.positions.len();
@@ -66,8 +69,8 @@ pub fn render_mesh(mesh: &Mesh, cam: &Camera, bg: [f32; 3]) -> ImageF32 {
                         l1 * mesh.normals[a][k] + l2 * mesh.normals[b][k] + l3 * mesh.normals[c][k]
                     });
                     let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-12);
-                    let cosv = -(n[0] * view.x as f32 + n[1] * view.y as f32 + n[2] * view.z as f32)
-                        / len;
+                    let cosv =
+                        -(n[0] * view.x as f32 + n[1] * view.y as f32 + n[2] * view.z as f32) / len;
                     AMBIENT + (1.0 - AMBIENT) * cosv.max(0.0)
                 } else {
                     1.0

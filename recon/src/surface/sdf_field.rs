@@ -88,7 +88,8 @@ impl SdfField {
         }
         let v = |dx: usize, dy: usize, dz: usize| {
             let r = self.grid.res;
-            self.grid.data[(((i0[2] + dz) * r[1] + i0[1] + dy) * r[0] + i0[0] + dx) * self.grid.stride]
+            self.grid.data
+                [(((i0[2] + dz) * r[1] + i0[1] + dy) * r[0] + i0[0] + dx) * self.grid.stride]
         };
         let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
         let c = self.grid.cell_m();
@@ -127,7 +128,12 @@ impl SdfField {
 
     /// The SDF values of every vertex (x fastest), metres.
     pub fn sdf_values(&self) -> Vec<f32> {
-        self.grid.data.iter().step_by(self.grid.stride).copied().collect()
+        self.grid
+            .data
+            .iter()
+            .step_by(self.grid.stride)
+            .copied()
+            .collect()
     }
 
     /// Trilinear resampling onto a new resolution (coarse-to-fine).
@@ -154,14 +160,25 @@ mod tests {
             min: [-1.0; 3],
             max: [1.0; 3],
         };
-        let f = SdfField::sphere(&aabb, [33; 3], 1.0 / 16.0, ShDegree::Zero, [0.0; 3], 0.5, 0.3);
+        let f = SdfField::sphere(
+            &aabb,
+            [33; 3],
+            1.0 / 16.0,
+            ShDegree::Zero,
+            [0.0; 3],
+            0.5,
+            0.3,
+        );
         for p in [[0.3f32, 0.2, 0.1], [-0.6, 0.1, 0.4], [0.05, -0.7, -0.2]] {
             let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
             let got = f.sdf_at(p);
             assert!((got - (r - 0.5)).abs() < SPHERE_SDF_TOL_M, "{p:?}: {got}");
             let g = f.gradient_at(p);
             for k in 0..3 {
-                assert!((g[k] - p[k] / r).abs() < SPHERE_GRAD_TOL, "{p:?}: grad {g:?}");
+                assert!(
+                    (g[k] - p[k] / r).abs() < SPHERE_GRAD_TOL,
+                    "{p:?}: grad {g:?}"
+                );
             }
         }
         assert!((f.s_per_m() - 0.3 * 16.0).abs() < 1e-4);

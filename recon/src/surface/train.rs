@@ -137,7 +137,12 @@ fn res_schedule(cfg: &SurfaceConfig) -> Vec<(usize, usize)> {
 }
 
 impl SurfaceTrainer {
-    pub fn new(cfg: SurfaceConfig, aabb: Aabb, views: Vec<TrainView>, background: [f32; 3]) -> Self {
+    pub fn new(
+        cfg: SurfaceConfig,
+        aabb: Aabb,
+        views: Vec<TrainView>,
+        background: [f32; 3],
+    ) -> Self {
         let start = if cfg.upsample_steps.is_empty() {
             cfg.grid_res
         } else {
@@ -190,7 +195,8 @@ impl SurfaceTrainer {
 
     /// The current floor of `ln(s · final voxel)`.
     pub fn s_floor(&self) -> f32 {
-        let f = (self.step as f32 / (self.cfg.s_anneal_share * self.cfg.steps as f32).max(1.0)).min(1.0);
+        let f = (self.step as f32 / (self.cfg.s_anneal_share * self.cfg.steps as f32).max(1.0))
+            .min(1.0);
         let (a, b) = (self.cfg.s_init_vox.ln(), self.cfg.s_floor_final_vox.ln());
         a + (b - a).max(0.0) * f
     }
@@ -251,7 +257,8 @@ impl SurfaceTrainer {
         let per_lane = self.cfg.batch_rays.div_ceil(lanes);
         let inv_b = 1.0 / self.cfg.batch_rays as f32;
         let total_px = self.cum.last().copied().unwrap_or(0) as u64;
-        let (cfg, field, views, cum, step) = (&self.cfg, &self.field, &self.views, &self.cum, self.step);
+        let (cfg, field, views, cum, step) =
+            (&self.cfg, &self.field, &self.views, &self.cum, self.step);
         self.workers.par_iter_mut().enumerate().for_each(|(ti, w)| {
             let mut rng = Rng::derive(cfg.seed, (step as u64) << 8 | ti as u64);
             for _ in 0..per_lane {
@@ -336,13 +343,22 @@ impl SurfaceTrainer {
                     for v in 0..t.len() {
                         if t[v] {
                             t[v] = false;
-                            g[v * stride..(v + 1) * stride].iter_mut().for_each(|x| *x = 0.0);
+                            g[v * stride..(v + 1) * stride]
+                                .iter_mut()
+                                .for_each(|x| *x = 0.0);
                         }
                     }
                 });
         }
         // Regularisers on the cells with a touched corner.
-        let sdf: Vec<f32> = self.field.grid.data.iter().step_by(stride).copied().collect();
+        let sdf: Vec<f32> = self
+            .field
+            .grid
+            .data
+            .iter()
+            .step_by(stride)
+            .copied()
+            .collect();
         let h = self.field.grid.cell_m();
         regularise(
             &sdf,
@@ -472,7 +488,8 @@ pub fn regularise(
     for z in 0..rz - 1 {
         for y in 0..ry - 1 {
             for x in 0..rx - 1 {
-                let any = (0..8).any(|c| touched[idx(x + (c & 1), y + ((c >> 1) & 1), z + (c >> 2))]);
+                let any =
+                    (0..8).any(|c| touched[idx(x + (c & 1), y + ((c >> 1) & 1), z + (c >> 2))]);
                 if any {
                     cells.push((x, y, z));
                 }
@@ -530,7 +547,11 @@ pub fn regularise(
                 lo[k] -= 1;
                 let mut hi = c;
                 hi[k] += 1;
-                let (a, b, e) = (idx(lo[0], lo[1], lo[2]), idx(x, y, z), idx(hi[0], hi[1], hi[2]));
+                let (a, b, e) = (
+                    idx(lo[0], lo[1], lo[2]),
+                    idx(x, y, z),
+                    idx(hi[0], hi[1], hi[2]),
+                );
                 let r = (sdf[a] - 2.0 * sdf[b] + sdf[e]) / hmin;
                 lc += r * r * inv_n;
                 let gr = lambda_curv * inv_n * 2.0 * r / hmin;
@@ -586,7 +607,11 @@ mod tests {
                 };
                 let num = (4.0 * fd(5e-3) - fd(1e-2)) / 3.0;
                 let rel = (g[i] as f64 - num).abs() / num.abs().max(g[i].abs() as f64);
-                assert!(rel < GRAD_REL_TOL, "λ ({le},{lc}) vertex {i}: {} vs {num}", g[i]);
+                assert!(
+                    rel < GRAD_REL_TOL,
+                    "λ ({le},{lc}) vertex {i}: {} vs {num}",
+                    g[i]
+                );
                 checked += 1;
             }
             assert!(checked > 10, "only {checked} checked");
