@@ -175,7 +175,7 @@ pub fn truth_points(
         .collect()
 }
 
-/// Area-uniform samples on the mesh (about `spacing_m` apart) with their face normals.
+/// Area-uniform samples on the mesh (about `spacing_m` apart) with their normals.
 pub fn mesh_points(mesh: &Mesh, spacing_m: f64, seed: u64) -> Vec<([f64; 3], [f64; 3])> {
     let mut rng = Rng::derive(seed, 0x3E5);
     let mut out = Vec::new();
@@ -199,7 +199,20 @@ pub fn mesh_points(mesh: &Mesh, spacing_m: f64, seed: u64) -> Vec<([f64; 3], [f6
                 b = 1.0 - b;
             }
             let q = p[0] + a * (p[1] - p[0]) + b * (p[2] - p[0]);
-            out.push((q.to_array(), n.to_array()));
+            // Vertex normals (the SDF gradient) interpolated where the mesh has them; the
+            // face normal otherwise.
+            let nq = if mesh.normals.len() == mesh.positions.len() {
+                let vn = t.map(|i| DVec3::from_array(mesh.normals[i as usize].map(|v| v as f64)));
+                let m = vn[0] * (1.0 - a - b) + vn[1] * a + vn[2] * b;
+                if m.length() > 0.0 {
+                    m.normalize()
+                } else {
+                    n
+                }
+            } else {
+                n
+            };
+            out.push((q.to_array(), nq.to_array()));
         }
     }
     out

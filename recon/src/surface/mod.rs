@@ -193,6 +193,8 @@ mod tests {
             steps: 240,
             batch_rays: 1024,
             sh: ShDegree::Zero,
+            // The paper's initialisation: the test is of NeuS's optimisation alone.
+            init: train::SdfInit::Sphere,
             ..Default::default()
         };
         let mut tr = SurfaceTrainer::new(cfg, aabb, views, [1.0; 3]);

@@ -23,6 +23,18 @@ use crate::train::{rendered_from_outputs, Rendered, StepStats, TrainView};
 use super::neus::{backward, forward, NeusMarch, NeusPoint};
 use super::sdf_field::SdfField;
 
+/// Where the SDF starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SdfInit {
+    /// NeuS's geometric initialisation: a sphere at the box centre.
+    Sphere,
+    /// The signed distance to the density level set of a radiance field trained for `steps`
+    /// on the same views (the grid machinery's fast geometry; no masks either way). A local
+    /// grid moves a surface only about a voxel per few steps, so growing a floor-sized surface
+    /// out of a small sphere costs most of the budget; starting near the level set does not.
+    DensityField { steps: usize },
+}
+
 /// Surface training options.
 #[derive(Clone, Debug)]
 pub struct SurfaceConfig {
@@ -53,6 +65,7 @@ pub struct SurfaceConfig {
     /// The sharpness floor reached after `s_anneal_share` of the steps (see `s_floor`).
     pub s_floor_final_vox: f32,
     pub s_anneal_share: f32,
+    pub init: SdfInit,
     /// Radius of the initial sphere as a share of the box's smallest half-extent.
     pub init_radius_share: f64,
     pub random_background: bool,
@@ -83,6 +96,7 @@ impl Default for SurfaceConfig {
             // A quarter voxel: as sharp as the refined sections (a quarter voxel) resolve.
             s_floor_final_vox: 4.0,
             s_anneal_share: 0.5,
+            init: SdfInit::DensityField { steps: 300 },
             init_radius_share: 0.5,
             random_background: true,
             seed: 0,
@@ -162,6 +176,22 @@ impl SurfaceTrainer {
             cfg.init_radius_share * half_min,
             cfg.s_init_vox as f64,
         );
+        let mut field = field;
+        if let SdfInit::DensityField { steps } = cfg.init {
+            let rf = crate::train::TrainConfig {
+                grid_res: cfg.coarse_res,
+                coarse_res: (cfg.coarse_res / 2).max(4),
+                upsample_steps: vec![steps / 6],
+                steps,
+                seed: cfg.seed,
+                ..Default::default()
+            };
+            let mut tr = crate::train::Trainer::new(rf, aabb, views.clone(), background);
+            for _ in 0..steps {
+                tr.train_step();
+            }
+            init_from_density(&mut field, &tr.field);
+        }
         let workers = (0..cfg.lanes.max(1))
             .map(|_| Worker {
                 sink: GradSink::new(&field.grid),
@@ -452,6 +482,94 @@ pub fn render_surface(field: &SdfField, cam: &Camera, march: &NeusMarch) -> Rend
         dist_norm_m: 1.0,
     };
     rendered_from_outputs(&field.grid, &rays, cam, &m, &outs)
+}
+
+/// Sets the SDF channel of `field` to the signed distance (metres, chamfer distance
+/// transform over the 26-neighbourhood, within a few per cent of Euclidean) to the boundary
+/// of the radiance field's occupied region (one final voxel at least half opaque).
+pub fn init_from_density(field: &mut SdfField, density: &crate::field::Field) {
+    let res = field.grid.res;
+    let [rx, ry, rz] = res;
+    let n = rx * ry * rz;
+    let cell = field.grid.cell_m();
+    let origin = field.grid.aabb_min;
+    let inv = density.cell_m().map(|c| 1.0 / c);
+    let inside: Vec<bool> = (0..n)
+        .map(|i| {
+            let g = [i % rx, (i / rx) % ry, i / (rx * ry)];
+            let p = [0, 1, 2].map(|k| origin[k] + g[k] as f32 * cell[k]);
+            let gd = [0, 1, 2].map(|k| (p[k] - density.aabb_min[k]) * inv[k]);
+            let (b, w) = density.corners(gd);
+            let raw: f32 = b
+                .iter()
+                .zip(w.iter())
+                .map(|(&b, &w)| w * density.data[b])
+                .sum();
+            let x = raw + density.density_shift;
+            let sp = if x > 15.0 { x } else { x.exp().ln_1p() };
+            sp > super::DENSITY_LEVEL_TAU
+        })
+        .collect();
+    let dist_to = |target: bool| -> Vec<f32> {
+        // Distance from each vertex to the nearest vertex with `inside == target`.
+        let mut d: Vec<f32> = inside
+            .iter()
+            .map(|&v| if v == target { 0.0 } else { f32::INFINITY })
+            .collect();
+        let offs: Vec<([i64; 3], f32)> = (-1i64..=1)
+            .flat_map(|z| (-1i64..=1).flat_map(move |y| (-1i64..=1).map(move |x| [x, y, z])))
+            .filter(|o| *o != [0, 0, 0])
+            .map(|o| {
+                let l = [0, 1, 2].map(|k| o[k] as f32 * cell[k]);
+                (o, (l[0] * l[0] + l[1] * l[1] + l[2] * l[2]).sqrt())
+            })
+            .collect();
+        let before = |o: &[i64; 3]| (o[2], o[1], o[0]) < (0, 0, 0);
+        for pass in 0..2 {
+            let order: Box<dyn Iterator<Item = usize>> = if pass == 0 {
+                Box::new(0..n)
+            } else {
+                Box::new((0..n).rev())
+            };
+            for i in order {
+                let g = [
+                    (i % rx) as i64,
+                    ((i / rx) % ry) as i64,
+                    (i / (rx * ry)) as i64,
+                ];
+                let mut best = d[i];
+                for (o, l) in &offs {
+                    if before(o) != (pass == 0) {
+                        continue;
+                    }
+                    let q = [g[0] + o[0], g[1] + o[1], g[2] + o[2]];
+                    if q.iter()
+                        .zip(res.iter())
+                        .any(|(&c, &r)| c < 0 || c >= r as i64)
+                    {
+                        continue;
+                    }
+                    let j = ((q[2] as usize * ry) + q[1] as usize) * rx + q[0] as usize;
+                    best = best.min(d[j] + l);
+                }
+                d[i] = best;
+            }
+        }
+        d
+    };
+    let (to_in, to_out) = (dist_to(true), dist_to(false));
+    if to_in.iter().all(|v| !v.is_finite()) || to_out.iter().all(|v| !v.is_finite()) {
+        return; // Nothing (or everything) occupied: keep the sphere.
+    }
+    let half = 0.5 * cell[0].min(cell[1]).min(cell[2]);
+    let s = field.grid.stride;
+    for i in 0..n {
+        field.grid.data[i * s] = if inside[i] {
+            half - to_out[i]
+        } else {
+            to_in[i] - half
+        };
+    }
 }
 
 fn pick(views: &[TrainView], cum: &[usize], total: u64, rng: &mut Rng) -> Option<(usize, usize)> {
