@@ -35,6 +35,7 @@ pub mod inpaint_onnx;
 #[cfg(feature = "opencv")]
 pub mod inpaint_opencv;
 pub mod io;
+pub mod lightfield;
 pub mod masks;
 pub mod metrics;
 #[cfg(feature = "onnx")]
