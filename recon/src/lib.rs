@@ -13,6 +13,8 @@
 //!   selection.
 //! * [`dynamic`] — moving objects of a calibrated array: masks from temporal and multi-view
 //!   inconsistency, quality-scored frame selection, removal by exclusion or inpainting.
+//! * [`lightfield`] — planar-array light fields: disparity (BM/SGM), merging, refinement, DIBR,
+//!   admissible observation volume, HCI benchmark I/O.
 //! * [`bench`] — the `parallax bench recon` measurements.
 
 // Numeric kernels index several parallel arrays by the same counter; iterator chains there

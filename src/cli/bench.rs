@@ -3,7 +3,7 @@
 
 use clap::Subcommand;
 
-use super::{bench_calib, bench_capture, bench_detect, bench_inpaint, recon};
+use super::{bench_calib, bench_capture, bench_detect, bench_inpaint, bench_lightfield, recon};
 
 /// Benchmarks.
 #[derive(Subcommand, Debug)]
@@ -18,6 +18,8 @@ pub enum BenchCommand {
     Recon(recon::BenchReconArgs),
     /// Object-removal inpainters on the simulator's room: masked PSNR vs time per view.
     Inpaint(bench_inpaint::BenchInpaintArgs),
+    /// Light fields: HCI disparity (BadPix/MSE per rung, time), view synthesis, simulated array.
+    Lightfield(bench_lightfield::BenchLightfieldArgs),
 }
 
 /// Runs one benchmark.
@@ -28,5 +30,6 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Detect(a) => bench_detect::run(a),
         BenchCommand::Recon(a) => recon::run_bench_recon(&a),
         BenchCommand::Inpaint(a) => bench_inpaint::run(a),
+        BenchCommand::Lightfield(a) => bench_lightfield::run(a),
     }
 }

@@ -10,10 +10,12 @@ mod bench_capture;
 mod bench_detect;
 mod bench_detect_tags;
 mod bench_inpaint;
+mod bench_lightfield;
 mod calibrate;
 mod ctl;
 mod daemon;
 mod demo;
+mod lightfield;
 pub mod recon;
 mod recon_calib;
 mod rectify;
@@ -54,6 +56,9 @@ pub enum Command {
     Bench(bench::BenchCommand),
     /// Rectify one frameset of a planar array with a common rectification.
     Rectify(rectify::RectifyArgs),
+    /// Light fields of a rectified planar array: disparity, rendering, admissible volume.
+    #[command(subcommand)]
+    Lightfield(lightfield::LightfieldCommand),
     /// Simulators: calibration sessions, scene datasets, RGB-D phone streams, render benchmark.
     Sim(sim::SimArgs),
     /// Import an RGB-D phone capture (Record3D export or .r3d, Stray Scanner) as a session.
@@ -77,6 +82,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Session(a) => session::run(a),
         Command::Bench(b) => bench::run(b),
         Command::Rectify(args) => rectify::run(args),
+        Command::Lightfield(c) => lightfield::run(c),
         Command::Sim(args) => sim::run(args),
         Command::Ingest(args) => ingest::run(args),
     }

@@ -1,0 +1,286 @@
+//! `parallax bench lightfield`: light-field disparity and view synthesis.
+//!
+//! 1. HCI 4D light-field benchmark (`../shared/bench/lightfield`, CC BY-NC-SA, read in place,
+//!    never copied): centre-view disparity of backgammon (3×3) and antinous (5×5) per rung
+//!    (BM, SGM, SGM + refinement): BadPix0.07 / 0.03, MSE×100 over the 15-px-cropped frame
+//!    against the low-res GT, and the time; beside the trivial all-zero map.
+//! 2. View synthesis on backgammon: the centre view rendered from the other 8 with our
+//!    disparity, PSNR over the cropped frame, beside the plain mean of the 4 unwarped
+//!    neighbours (the reference geometry must beat).
+//! 3. The simulated studio array (sim-planar-4x2 geometry: 4 × 2 at 12 cm, f = 1500 px at
+//!    2048 px scaled to 512 × 384, centres jittered within the rig's 2-mm tolerance so the
+//!    common rectification leaves residual vertical disparity) in the simulator's room: a
+//!    held-out camera rendered from the other 7 with estimated disparity and with the true
+//!    one, PSNR and CPU render time per view.
+
+use anyhow::{Context, Result};
+use clap::Args;
+use glam::{DMat3, DVec3};
+use parallax_core::{ImageF32, Rt};
+use parallax_recon::lightfield::dibr::{render, RenderOptions};
+use parallax_recon::lightfield::hci::{self, read_pfm};
+use parallax_recon::lightfield::{
+    badpix_mse, crop_mask, view_disparity, ArrayGeometry, DisparityMap, LfView, LightField,
+};
+use parallax_recon::metrics::psnr;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use super::lightfield::{hci_render, refine_options, rung_options, MatchArgs, Rung};
+
+#[derive(Args, Debug)]
+pub struct BenchLightfieldArgs {
+    /// HCI data folder (holds backgammon/, antinous/); default ../shared/bench/lightfield
+    /// from the workspace root.
+    #[arg(long, env = "PARALLAX_LIGHTFIELD_BENCH")]
+    pub data: Option<PathBuf>,
+    /// Skip antinous (5×5: the slowest part).
+    #[arg(long)]
+    pub skip_antinous: bool,
+    /// Skip the simulated array.
+    #[arg(long)]
+    pub skip_sim: bool,
+    /// Renders timed per view on the simulated array (the median is reported).
+    #[arg(long, default_value_t = 9)]
+    pub render_repeats: usize,
+}
+
+/// Goals of issue 14.
+const GOAL_BACKGAMMON_BADPIX: f64 = 15.0;
+const GOAL_BACKGAMMON_MSE100: f64 = 8.0;
+const GOAL_ANTINOUS_BADPIX: f64 = 25.0;
+const GOAL_HCI_PSNR_DB: f64 = 36.0;
+const GOAL_SIM_PSNR_DB: f64 = 30.0;
+const GOAL_SIM_RENDER_MS: f64 = 50.0;
+
+pub fn run(a: BenchLightfieldArgs) -> Result<()> {
+    let data = a
+        .data
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/bench/lightfield"));
+    println!("parallax bench lightfield (threads: {})", std::thread::available_parallelism().map_or(1, usize::from));
+    if data.join("backgammon").is_dir() {
+        hci_disparity(&data, "backgammon", Some((GOAL_BACKGAMMON_BADPIX, GOAL_BACKGAMMON_MSE100)))?;
+        hci_synthesis(&data)?;
+    } else {
+        println!("HCI: {} not found, skipped", data.join("backgammon").display());
+    }
+    if !a.skip_antinous && data.join("antinous").is_dir() {
+        hci_disparity(&data, "antinous", Some((GOAL_ANTINOUS_BADPIX, f64::INFINITY)))?;
+    }
+    if !a.skip_sim {
+        sim_array(a.render_repeats.max(1))?;
+    }
+    Ok(())
+}
+
+fn match_args(rung: Rung, refine: bool) -> MatchArgs {
+    MatchArgs { method: rung, no_refine: !refine, disp_range: None, depth_range: (0.8, 6.0) }
+}
+
+fn hci_disparity(data: &std::path::Path, name: &str, goal: Option<(f64, f64)>) -> Result<()> {
+    let dir = data.join(name);
+    let scene = hci::read_scene(&dir)?;
+    let lf = &scene.light_field;
+    let (gw, gh, gt) = read_pfm(&dir.join("gt_disp_lowres.pfm"))?;
+    let (w, h) = (lf.width() as usize, lf.height() as usize);
+    anyhow::ensure!((gw as usize, gh as usize) == (w, h), "{name}: GT {gw}x{gh} vs views {w}x{h}");
+    let centre = lf.index_of(hci::CENTRE_VIEW).context("no centre view")?;
+    let range = scene.disparity_range();
+    let b = hci::EVAL_BORDER_PX;
+    println!(
+        "\nHCI {name}: {} views {w}x{h}, range [{:.2}, {:.2}] px/step, 15-px border, low-res GT",
+        lf.views.len(),
+        range.0,
+        range.1
+    );
+    let zero = vec![0.0f32; w * h];
+    let (zb, zm) = badpix_mse(&zero, &gt, w, h, b, 0.07).context("no pixels")?;
+    println!("  {:<14} BadPix0.07 {zb:>6.2} %   BadPix0.03     -      MSE×100 {zm:>7.3}", "all zero");
+    for (label, rung, refine) in [("BM", Rung::Bm, false), ("SGM", Rung::Sgm, false), ("SGM+refine", Rung::Sgm, true)] {
+        let opts = rung_options(rung, range);
+        let ropts = refine.then(|| refine_options(lf, &opts));
+        let t = Instant::now();
+        let map = view_disparity(lf, centre, &[], &opts, ropts.as_ref())?;
+        let secs = t.elapsed().as_secs_f64();
+        let (b7, mse) = badpix_mse(&map.disparity, &gt, w, h, b, 0.07).context("no pixels")?;
+        let (b3, _) = badpix_mse(&map.disparity, &gt, w, h, b, 0.03).context("no pixels")?;
+        // Missing pixels count as bad in the benchmark; report the coverage beside.
+        let cov = map.coverage();
+        let filled: Vec<f32> = map.disparity.iter().map(|d| if d.is_finite() { *d } else { 0.0 }).collect();
+        let (b7f, msef) = badpix_mse(&filled, &gt, w, h, b, 0.07).context("no pixels")?;
+        let goal_txt = match goal {
+            Some((gb, gm)) if refine => format!(
+                "  goal BadPix ≤ {gb} %{}: {}",
+                if gm.is_finite() { format!(", MSE×100 ≤ {gm}") } else { String::new() },
+                if b7f <= gb && msef <= gm { "met" } else { "NOT met" }
+            ),
+            _ => String::new(),
+        };
+        println!(
+            "  {label:<14} BadPix0.07 {b7f:>6.2} %   BadPix0.03 {b3:>6.2} %   MSE×100 {msef:>7.3}   {secs:>6.1} s   coverage {:.1} % (on covered: {b7:.2} % / {mse:.3}){goal_txt}",
+            100.0 * cov
+        );
+    }
+    Ok(())
+}
+
+fn hci_synthesis(data: &std::path::Path) -> Result<()> {
+    let scene = hci::read_scene(&data.join("backgammon"))?;
+    let lf = &scene.light_field;
+    let centre = lf.index_of(hci::CENTRE_VIEW).context("no centre view")?;
+    let mask = crop_mask(lf.width(), lf.height(), hci::EVAL_BORDER_PX);
+    let mut mean = ImageF32::new(lf.width(), lf.height(), 3);
+    let near: Vec<usize> = (0..lf.views.len())
+        .filter(|&k| {
+            let c = lf.views[k].centre;
+            (c[0].abs() + c[1].abs() - 1.0).abs() < 1e-9
+        })
+        .collect();
+    for &k in &near {
+        for (m, s) in mean.data.iter_mut().zip(&lf.views[k].rgb.data) {
+            *m += s / near.len() as f32;
+        }
+    }
+    let p_mean = psnr(&mean, &lf.views[centre].rgb, Some(&mask)).context("psnr")?;
+    println!("\nView synthesis, backgammon centre view from the other 8 (15-px crop):");
+    println!("  mean of the {} unwarped neighbours      PSNR {p_mean:.2} dB", near.len());
+    for (label, rung, refine) in [("BM", Rung::Bm, false), ("SGM+refine", Rung::Sgm, true)] {
+        let t = Instant::now();
+        let (out, p) = hci_render(&scene, hci::CENTRE_VIEW, &[], &match_args(rung, refine))?;
+        let p = p.context("psnr")?;
+        let holes = out.holes.iter().filter(|&&h| h).count() as f64 / out.holes.len() as f64;
+        println!(
+            "  DIBR, {label:<11} disparity of the 8 sources PSNR {p:.2} dB   ({:.1} s incl. disparity, holes {:.2} %)   goal ≥ {GOAL_HCI_PSNR_DB} dB: {}",
+            t.elapsed().as_secs_f64(),
+            100.0 * holes,
+            if p >= GOAL_HCI_PSNR_DB { "met" } else { "NOT met" }
+        );
+    }
+    Ok(())
+}
+
+/// Nominal sim-planar-4x2 geometry: 4 columns × 2 rows, 120 mm pitch, 1500 px focal at 2048 px.
+const SIM_COLS: usize = 4;
+const SIM_ROWS: usize = 2;
+const SIM_PITCH_M: f64 = 0.12;
+const SIM_F_AT_2048: f64 = 1500.0;
+const SIM_W: u32 = 512;
+const SIM_H: u32 = 384;
+/// The rig file's position tolerance (trans_mm = 2): what a common rectification leaves.
+const SIM_JITTER_M: f64 = 0.002;
+/// Held-out camera: row 0, column 1 (inside the outline of the others, on its edge).
+const SIM_HELD_OUT: usize = 1;
+
+fn sim_array(repeats: usize) -> Result<()> {
+    use parallax_sim::render::{RayMap, Scene};
+    let f = SIM_F_AT_2048 * SIM_W as f64 / 2048.0;
+    let (cx, cy) = ((SIM_W as f64 - 1.0) * 0.5, (SIM_H as f64 - 1.0) * 0.5);
+    let lens = parallax_calib::Lens::new(parallax_calib::LensModelKind::Pinhole, vec![f, f, cx, cy])?;
+    let rays = RayMap::new(&lens, SIM_W, SIM_H, true);
+    let room = Scene::room(7, false);
+    // Array 2.3 m in front of the room centre at 1.5 m height, looking along +y, level:
+    // camera x = world x, camera y = −world z (down), camera z = world y.
+    let rot = DMat3::from_cols(DVec3::X, -DVec3::Z, DVec3::Y);
+    let origin = DVec3::new(0.0, -2.3, 1.5);
+    let mut rng = parallax_core::rng::Rng::new(14);
+    let mut views = Vec::new();
+    let mut truth = Vec::new();
+    let t = Instant::now();
+    for r in 0..SIM_ROWS {
+        for c in 0..SIM_COLS {
+            let mut off = [
+                (c as f64 - 0.5 * (SIM_COLS as f64 - 1.0)) * SIM_PITCH_M,
+                (r as f64 - 0.5 * (SIM_ROWS as f64 - 1.0)) * SIM_PITCH_M,
+                0.0,
+            ];
+            for v in off.iter_mut() {
+                *v += SIM_JITTER_M * (2.0 * rng.uniform() - 1.0);
+            }
+            let pose = Rt::from_rotation_translation(rot, origin + rot * DVec3::from(off));
+            let frame = room.render(&rays, &pose, 2);
+            let mut rgb = frame.rgb;
+            rgb.data.iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
+            let mut map = DisparityMap::new(SIM_W, SIM_H);
+            for (d, z) in map.disparity.iter_mut().zip(&frame.depth_m.data) {
+                *d = if *z > 0.0 { (f * SIM_PITCH_M / *z as f64) as f32 } else { 0.0 };
+            }
+            map.confidence.fill(1.0);
+            views.push(LfView { id: (r * SIM_COLS + c) as u32, centre: off.map(|v| v / SIM_PITCH_M), rgb });
+            truth.push(map);
+        }
+    }
+    let geometry = ArrayGeometry { inv_f_px: 1.0 / f, cx, cy, pitch_m: Some(SIM_PITCH_M) };
+    let lf = LightField::new(geometry, views)?;
+    println!(
+        "\nSimulated sim-planar-4x2 array in the room, {SIM_W}x{SIM_H}, centres jittered ±{:.0} mm (rendered in {:.1} s); camera {SIM_HELD_OUT} held out:",
+        SIM_JITTER_M * 1e3,
+        t.elapsed().as_secs_f64()
+    );
+    // Residual vertical disparity the jitter leaves for the row pairs at 1 m and 6 m.
+    let vy: Vec<f64> = (0..lf.views.len() - 1)
+        .filter(|&k| (k + 1) % SIM_COLS != 0)
+        .map(|k| (lf.views[k + 1].centre[1] - lf.views[k].centre[1]).abs() * SIM_PITCH_M)
+        .collect();
+    let worst = vy.iter().copied().fold(0.0, f64::max);
+    println!(
+        "  residual vertical disparity of the common rectification (worst row pair): {:.2} px at 1 m, {:.2} px at 6 m — followed by the matcher's 2-D epipolar sampling",
+        f * worst / 1.0,
+        f * worst / 6.0
+    );
+    let sources: Vec<usize> = (0..lf.views.len()).filter(|&k| k != SIM_HELD_OUT).collect();
+    let target = lf.views[SIM_HELD_OUT].centre;
+    let mask = crop_mask(SIM_W, SIM_H, 0);
+    let ropt = RenderOptions::default();
+    let timed = |maps: &[&DisparityMap]| -> Result<(f64, f64, f64)> {
+        let pairs: Vec<(&LfView, &DisparityMap)> = sources.iter().zip(maps).map(|(&k, m)| (&lf.views[k], *m)).collect();
+        let mut ms = Vec::new();
+        let mut last = None;
+        for _ in 0..repeats {
+            let t = Instant::now();
+            let out = render(&lf.geometry, &pairs, target, &ropt)?;
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+            last = Some(out);
+        }
+        ms.sort_by(f64::total_cmp);
+        let out = last.context("no render")?;
+        let p = psnr(&out.rgb, &lf.views[SIM_HELD_OUT].rgb, Some(&mask)).context("psnr")?;
+        let holes = out.holes.iter().filter(|&&h| h).count() as f64 / out.holes.len() as f64;
+        Ok((p, ms[ms.len() / 2], 100.0 * holes))
+    };
+    let true_maps: Vec<&DisparityMap> = sources.iter().map(|&k| &truth[k]).collect();
+    let (p_true, ms_true, h_true) = timed(&true_maps)?;
+    println!("  DIBR with the true disparity:       PSNR {p_true:.2} dB, render {ms_true:.1} ms/view (median of {repeats}), holes {h_true:.2} %");
+    let range = (f * SIM_PITCH_M / 6.0, f * SIM_PITCH_M / 0.8);
+    let exclude = [SIM_HELD_OUT];
+    for (label, rung, refine) in [("BM", Rung::Bm, false), ("SGM+refine", Rung::Sgm, true)] {
+        let opts = rung_options(rung, range);
+        let ropts = refine.then(|| refine_options(&lf, &opts));
+        let t = Instant::now();
+        let mut est = Vec::new();
+        for &k in &sources {
+            est.push(view_disparity(&lf, k, &exclude, &opts, ropts.as_ref())?);
+        }
+        let dsecs = t.elapsed().as_secs_f64();
+        // Disparity error on the sources (px per 12-cm step), pixels the truth covers.
+        let mut errs: Vec<f64> = Vec::new();
+        for (e, &k) in est.iter().zip(&sources) {
+            for (a, b) in e.disparity.iter().zip(&truth[k].disparity) {
+                if a.is_finite() && *b > 0.0 {
+                    errs.push((a - b).abs() as f64);
+                }
+            }
+        }
+        errs.sort_by(f64::total_cmp);
+        let med = errs.get(errs.len() / 2).copied().unwrap_or(f64::NAN);
+        let bad1 = 100.0 * errs.iter().filter(|&&e| e > 1.0).count() as f64 / errs.len().max(1) as f64;
+        let refs: Vec<&DisparityMap> = est.iter().collect();
+        let (p, ms, holes) = timed(&refs)?;
+        println!(
+            "  DIBR, {label:<10} disparity:        PSNR {p:.2} dB, render {ms:.1} ms/view, holes {holes:.2} %   (disparity of 7 views {dsecs:.1} s, |err| median {med:.3} px, > 1 px {bad1:.1} %)   goals ≥ {GOAL_SIM_PSNR_DB} dB, ≤ {GOAL_SIM_RENDER_MS} ms: {}",
+            if p >= GOAL_SIM_PSNR_DB && ms <= GOAL_SIM_RENDER_MS { "met" } else { "NOT met" }
+        );
+    }
+    println!("\nreproduce: cargo run --release -- bench lightfield");
+    Ok(())
+}
