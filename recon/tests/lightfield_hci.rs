@@ -9,7 +9,8 @@ use parallax_recon::metrics::psnr;
 use std::path::PathBuf;
 
 fn data_dir() -> Option<PathBuf> {
-    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/bench/lightfield/backgammon");
+    let d =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/bench/lightfield/backgammon");
     if d.join("gt_disp_lowres.pfm").exists() {
         return Some(d);
     }
@@ -51,7 +52,10 @@ fn gt_warp_of_the_left_neighbour_matches_the_reference() {
     }
     let mask = crop_mask(w, h, EVAL_BORDER_PX);
     let p = psnr(&warped, &lf.views[c].rgb, Some(&mask)).unwrap();
-    assert!((p - GT_WARP_DB).abs() <= GT_WARP_TOL_DB, "GT warp {p:.2} dB vs reference {GT_WARP_DB} ± {GT_WARP_TOL_DB}");
+    assert!(
+        (p - GT_WARP_DB).abs() <= GT_WARP_TOL_DB,
+        "GT warp {p:.2} dB vs reference {GT_WARP_DB} ± {GT_WARP_TOL_DB}"
+    );
     let range = scene.disparity_range();
     assert_eq!(range, (-1.7, 0.7), "parameters.cfg disp range");
 }

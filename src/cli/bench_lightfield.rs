@@ -54,19 +54,32 @@ const GOAL_SIM_PSNR_DB: f64 = 30.0;
 const GOAL_SIM_RENDER_MS: f64 = 50.0;
 
 pub fn run(a: BenchLightfieldArgs) -> Result<()> {
-    let data = a
-        .data
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/bench/lightfield"));
-    println!("parallax bench lightfield (threads: {})", std::thread::available_parallelism().map_or(1, usize::from));
+    let data = a.data.clone().unwrap_or_else(|| {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/bench/lightfield")
+    });
+    println!(
+        "parallax bench lightfield (threads: {})",
+        std::thread::available_parallelism().map_or(1, usize::from)
+    );
     if data.join("backgammon").is_dir() {
-        hci_disparity(&data, "backgammon", Some((GOAL_BACKGAMMON_BADPIX, GOAL_BACKGAMMON_MSE100)))?;
+        hci_disparity(
+            &data,
+            "backgammon",
+            Some((GOAL_BACKGAMMON_BADPIX, GOAL_BACKGAMMON_MSE100)),
+        )?;
         hci_synthesis(&data)?;
     } else {
-        println!("HCI: {} not found, skipped", data.join("backgammon").display());
+        println!(
+            "HCI: {} not found, skipped",
+            data.join("backgammon").display()
+        );
     }
     if !a.skip_antinous && data.join("antinous").is_dir() {
-        hci_disparity(&data, "antinous", Some((GOAL_ANTINOUS_BADPIX, f64::INFINITY)))?;
+        hci_disparity(
+            &data,
+            "antinous",
+            Some((GOAL_ANTINOUS_BADPIX, f64::INFINITY)),
+        )?;
     }
     if !a.skip_sim {
         sim_array(a.render_repeats.max(1))?;
@@ -75,7 +88,12 @@ pub fn run(a: BenchLightfieldArgs) -> Result<()> {
 }
 
 fn match_args(rung: Rung, refine: bool) -> MatchArgs {
-    MatchArgs { method: rung, no_refine: !refine, disp_range: None, depth_range: (0.8, 6.0) }
+    MatchArgs {
+        method: rung,
+        no_refine: !refine,
+        disp_range: None,
+        depth_range: (0.8, 6.0),
+    }
 }
 
 fn hci_disparity(data: &std::path::Path, name: &str, goal: Option<(f64, f64)>) -> Result<()> {
@@ -84,7 +102,10 @@ fn hci_disparity(data: &std::path::Path, name: &str, goal: Option<(f64, f64)>) -
     let lf = &scene.light_field;
     let (gw, gh, gt) = read_pfm(&dir.join("gt_disp_lowres.pfm"))?;
     let (w, h) = (lf.width() as usize, lf.height() as usize);
-    anyhow::ensure!((gw as usize, gh as usize) == (w, h), "{name}: GT {gw}x{gh} vs views {w}x{h}");
+    anyhow::ensure!(
+        (gw as usize, gh as usize) == (w, h),
+        "{name}: GT {gw}x{gh} vs views {w}x{h}"
+    );
     let centre = lf.index_of(hci::CENTRE_VIEW).context("no centre view")?;
     let range = scene.disparity_range();
     let b = hci::EVAL_BORDER_PX;
@@ -96,8 +117,15 @@ fn hci_disparity(data: &std::path::Path, name: &str, goal: Option<(f64, f64)>) -
     );
     let zero = vec![0.0f32; w * h];
     let (zb, zm) = badpix_mse(&zero, &gt, w, h, b, 0.07).context("no pixels")?;
-    println!("  {:<14} BadPix0.07 {zb:>6.2} %   BadPix0.03     -      MSE×100 {zm:>7.3}", "all zero");
-    for (label, rung, refine) in [("BM", Rung::Bm, false), ("SGM", Rung::Sgm, false), ("SGM+refine", Rung::Sgm, true)] {
+    println!(
+        "  {:<14} BadPix0.07 {zb:>6.2} %   BadPix0.03     -      MSE×100 {zm:>7.3}",
+        "all zero"
+    );
+    for (label, rung, refine) in [
+        ("BM", Rung::Bm, false),
+        ("SGM", Rung::Sgm, false),
+        ("SGM+refine", Rung::Sgm, true),
+    ] {
         let opts = rung_options(rung, range);
         let ropts = refine.then(|| refine_options(lf, &opts));
         let t = Instant::now();
@@ -107,13 +135,25 @@ fn hci_disparity(data: &std::path::Path, name: &str, goal: Option<(f64, f64)>) -
         let (b3, _) = badpix_mse(&map.disparity, &gt, w, h, b, 0.03).context("no pixels")?;
         // Missing pixels count as bad in the benchmark; report the coverage beside.
         let cov = map.coverage();
-        let filled: Vec<f32> = map.disparity.iter().map(|d| if d.is_finite() { *d } else { 0.0 }).collect();
+        let filled: Vec<f32> = map
+            .disparity
+            .iter()
+            .map(|d| if d.is_finite() { *d } else { 0.0 })
+            .collect();
         let (b7f, msef) = badpix_mse(&filled, &gt, w, h, b, 0.07).context("no pixels")?;
         let goal_txt = match goal {
             Some((gb, gm)) if refine => format!(
                 "  goal BadPix ≤ {gb} %{}: {}",
-                if gm.is_finite() { format!(", MSE×100 ≤ {gm}") } else { String::new() },
-                if b7f <= gb && msef <= gm { "met" } else { "NOT met" }
+                if gm.is_finite() {
+                    format!(", MSE×100 ≤ {gm}")
+                } else {
+                    String::new()
+                },
+                if b7f <= gb && msef <= gm {
+                    "met"
+                } else {
+                    "NOT met"
+                }
             ),
             _ => String::new(),
         };
@@ -144,8 +184,13 @@ fn hci_synthesis(data: &std::path::Path) -> Result<()> {
     }
     let p_mean = psnr(&mean, &lf.views[centre].rgb, Some(&mask)).context("psnr")?;
     println!("\nView synthesis, backgammon centre view from the other 8 (15-px crop):");
-    println!("  mean of the {} unwarped neighbours      PSNR {p_mean:.2} dB", near.len());
-    for (label, rung, refine) in [("BM", Rung::Bm, false), ("SGM+refine", Rung::Sgm, true)] {
+    println!(
+        "  mean of the {} unwarped neighbours      PSNR {p_mean:.2} dB",
+        near.len()
+    );
+    // BM sources cost as much time as SGM ones here (the cost volume dominates) and render
+    // worse: only the accurate rung is rendered.
+    for (label, rung, refine) in [("SGM+refine", Rung::Sgm, true)] {
         let t = Instant::now();
         let (out, p) = hci_render(&scene, hci::CENTRE_VIEW, &[], &match_args(rung, refine))?;
         let p = p.context("psnr")?;
@@ -169,6 +214,9 @@ const SIM_W: u32 = 512;
 const SIM_H: u32 = 384;
 /// The rig file's position tolerance (trans_mm = 2): what a common rectification leaves.
 const SIM_JITTER_M: f64 = 0.002;
+/// The 0.8–6 m studio range spans 49 px per step: 96 levels (0.5 px) halve the time of the
+/// 192-level default; the sub-pixel fit interpolates between them.
+const SIM_MAX_LEVELS: usize = 96;
 /// Held-out camera: row 0, column 1 (inside the outline of the others, on its edge).
 const SIM_HELD_OUT: usize = 1;
 
@@ -176,7 +224,8 @@ fn sim_array(repeats: usize) -> Result<()> {
     use parallax_sim::render::{RayMap, Scene};
     let f = SIM_F_AT_2048 * SIM_W as f64 / 2048.0;
     let (cx, cy) = ((SIM_W as f64 - 1.0) * 0.5, (SIM_H as f64 - 1.0) * 0.5);
-    let lens = parallax_calib::Lens::new(parallax_calib::LensModelKind::Pinhole, vec![f, f, cx, cy])?;
+    let lens =
+        parallax_calib::Lens::new(parallax_calib::LensModelKind::Pinhole, vec![f, f, cx, cy])?;
     let rays = RayMap::new(&lens, SIM_W, SIM_H, true);
     let room = Scene::room(7, false);
     // Array 2.3 m in front of the room centre at 1.5 m height, looking along +y, level:
@@ -203,14 +252,27 @@ fn sim_array(repeats: usize) -> Result<()> {
             rgb.data.iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
             let mut map = DisparityMap::new(SIM_W, SIM_H);
             for (d, z) in map.disparity.iter_mut().zip(&frame.depth_m.data) {
-                *d = if *z > 0.0 { (f * SIM_PITCH_M / *z as f64) as f32 } else { 0.0 };
+                *d = if *z > 0.0 {
+                    (f * SIM_PITCH_M / *z as f64) as f32
+                } else {
+                    0.0
+                };
             }
             map.confidence.fill(1.0);
-            views.push(LfView { id: (r * SIM_COLS + c) as u32, centre: off.map(|v| v / SIM_PITCH_M), rgb });
+            views.push(LfView {
+                id: (r * SIM_COLS + c) as u32,
+                centre: off.map(|v| v / SIM_PITCH_M),
+                rgb,
+            });
             truth.push(map);
         }
     }
-    let geometry = ArrayGeometry { inv_f_px: 1.0 / f, cx, cy, pitch_m: Some(SIM_PITCH_M) };
+    let geometry = ArrayGeometry {
+        inv_f_px: 1.0 / f,
+        cx,
+        cy,
+        pitch_m: Some(SIM_PITCH_M),
+    };
     let lf = LightField::new(geometry, views)?;
     println!(
         "\nSimulated sim-planar-4x2 array in the room, {SIM_W}x{SIM_H}, centres jittered ±{:.0} mm (rendered in {:.1} s); camera {SIM_HELD_OUT} held out:",
@@ -233,7 +295,11 @@ fn sim_array(repeats: usize) -> Result<()> {
     let mask = crop_mask(SIM_W, SIM_H, 0);
     let ropt = RenderOptions::default();
     let timed = |maps: &[&DisparityMap]| -> Result<(f64, f64, f64)> {
-        let pairs: Vec<(&LfView, &DisparityMap)> = sources.iter().zip(maps).map(|(&k, m)| (&lf.views[k], *m)).collect();
+        let pairs: Vec<(&LfView, &DisparityMap)> = sources
+            .iter()
+            .zip(maps)
+            .map(|(&k, m)| (&lf.views[k], *m))
+            .collect();
         let mut ms = Vec::new();
         let mut last = None;
         for _ in 0..repeats {
@@ -253,8 +319,10 @@ fn sim_array(repeats: usize) -> Result<()> {
     println!("  DIBR with the true disparity:       PSNR {p_true:.2} dB, render {ms_true:.1} ms/view (median of {repeats}), holes {h_true:.2} %");
     let range = (f * SIM_PITCH_M / 6.0, f * SIM_PITCH_M / 0.8);
     let exclude = [SIM_HELD_OUT];
-    for (label, rung, refine) in [("BM", Rung::Bm, false), ("SGM+refine", Rung::Sgm, true)] {
-        let opts = rung_options(rung, range);
+    // One rung: 16 pairs of 512×384 views each way take minutes on two cores.
+    for (label, rung, refine) in [("SGM+refine", Rung::Sgm, true)] {
+        let mut opts = rung_options(rung, range);
+        opts.max_levels = SIM_MAX_LEVELS;
         let ropts = refine.then(|| refine_options(&lf, &opts));
         let t = Instant::now();
         let mut est = Vec::new();
@@ -273,7 +341,8 @@ fn sim_array(repeats: usize) -> Result<()> {
         }
         errs.sort_by(f64::total_cmp);
         let med = errs.get(errs.len() / 2).copied().unwrap_or(f64::NAN);
-        let bad1 = 100.0 * errs.iter().filter(|&&e| e > 1.0).count() as f64 / errs.len().max(1) as f64;
+        let bad1 =
+            100.0 * errs.iter().filter(|&&e| e > 1.0).count() as f64 / errs.len().max(1) as f64;
         let refs: Vec<&DisparityMap> = est.iter().collect();
         let (p, ms, holes) = timed(&refs)?;
         println!(

@@ -131,7 +131,7 @@ pub struct VolumeArgs {
     pub pitch: f64,
     /// Scene volume HEIGHT,DEPTH,FRONT_WIDTH,BACK_WIDTH,DISTANCE in metres (seed Fig. 9.5:
     /// standing on the floor, centred on the array, its front DISTANCE in front of it).
-    #[arg(long, value_delimiter = ',', num_args = 5)]
+    #[arg(long, value_delimiter = ',', required = true)]
     pub scene_box: Vec<f64>,
     /// Eye height (m above the floor): report how far behind the array it can go, with the
     /// array height chosen for it.
@@ -143,7 +143,11 @@ pub struct VolumeArgs {
 }
 
 fn parse_pair(s: &str) -> Result<(f64, f64), String> {
-    let v: Vec<f64> = s.split(',').map(|t| t.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| format!("`{s}`: {e}"))?;
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|t| t.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("`{s}`: {e}"))?;
     match v.as_slice() {
         [a, b] if a < b => Ok((*a, *b)),
         _ => Err(format!("`{s}`: need MIN,MAX with MIN < MAX")),
@@ -151,7 +155,11 @@ fn parse_pair(s: &str) -> Result<(f64, f64), String> {
 }
 
 fn parse_triple(s: &str) -> Result<[f64; 3], String> {
-    let v: Vec<f64> = s.split(',').map(|t| t.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| format!("`{s}`: {e}"))?;
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|t| t.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("`{s}`: {e}"))?;
     match v.as_slice() {
         [a, b, c] => Ok([*a, *b, *c]),
         _ => Err(format!("`{s}`: need X,Y,Z")),
@@ -180,7 +188,11 @@ pub fn refine_options(lf: &LightField, opts: &MatchOptions) -> RefineOptions {
     let longest = lf
         .views
         .iter()
-        .flat_map(|a| lf.views.iter().map(move |b| (a.centre[0] - b.centre[0]).hypot(a.centre[1] - b.centre[1])))
+        .flat_map(|a| {
+            lf.views
+                .iter()
+                .map(move |b| (a.centre[0] - b.centre[0]).hypot(a.centre[1] - b.centre[1]))
+        })
         .fold(1.0f64, f64::max);
     let levels = opts.levels(longest);
     RefineOptions::new((opts.d_max - opts.d_min) / (levels.len() - 1) as f64)
@@ -203,7 +215,10 @@ pub fn read_rectified(rdir: &Path, frame: Option<&str>) -> Result<(LightField, S
                 .filter_map(|e| e.file_name().to_str().map(str::to_string))
                 .collect();
             frames.sort();
-            frames.into_iter().next().with_context(|| format!("{}: no frameset folder", rdir.display()))?
+            frames
+                .into_iter()
+                .next()
+                .with_context(|| format!("{}: no frameset folder", rdir.display()))?
         }
     };
     let r = rect.rect_from_rig;
@@ -224,7 +239,10 @@ pub fn read_rectified(rdir: &Path, frame: Option<&str>) -> Result<(LightField, S
         }
     }
     if spacing.is_empty() {
-        bail!("{}: no adjacent camera pair in the rectification", rpath.display());
+        bail!(
+            "{}: no adjacent camera pair in the rectification",
+            rpath.display()
+        );
     }
     spacing.sort_by(f64::total_cmp);
     let pitch = spacing[spacing.len() / 2];
@@ -233,7 +251,9 @@ pub fn read_rectified(rdir: &Path, frame: Option<&str>) -> Result<(LightField, S
     let mut views = Vec::new();
     for (k, cam) in rect.cameras.iter().enumerate() {
         let path = rdir.join(&frame).join(format!("camera-{}.png", cam.id));
-        let img = read_png(&path).with_context(|| format!("reading {}", path.display()))?.to_unit_f32();
+        let img = read_png(&path)
+            .with_context(|| format!("reading {}", path.display()))?
+            .to_unit_f32();
         let rgb = if img.channels == 3 {
             img
         } else {
@@ -245,11 +265,27 @@ pub fn read_rectified(rdir: &Path, frame: Option<&str>) -> Result<(LightField, S
             out
         };
         if rgb.width != rect.width || rgb.height != rect.height {
-            bail!("{}: {}x{}, the rectification is {}x{}", path.display(), rgb.width, rgb.height, rect.width, rect.height);
+            bail!(
+                "{}: {}x{}, the rectification is {}x{}",
+                path.display(),
+                rgb.width,
+                rgb.height,
+                rect.width,
+                rect.height
+            );
         }
-        views.push(LfView { id: cam.id, centre: [0, 1, 2].map(|i| (in_rect[k][i] - mean[i]) / pitch), rgb });
+        views.push(LfView {
+            id: cam.id,
+            centre: [0, 1, 2].map(|i| (in_rect[k][i] - mean[i]) / pitch),
+            rgb,
+        });
     }
-    let geometry = ArrayGeometry { inv_f_px: 1.0 / rect.f_px, cx: rect.cx, cy: rect.cy, pitch_m: Some(pitch) };
+    let geometry = ArrayGeometry {
+        inv_f_px: 1.0 / rect.f_px,
+        cx: rect.cx,
+        cy: rect.cy,
+        pitch_m: Some(pitch),
+    };
     Ok((LightField::new(geometry, views)?, frame))
 }
 
@@ -296,7 +332,13 @@ pub fn rectified_disparity_stage(
         let map = view_disparity(&lf, k, &[], &opts, ropts.as_ref())?;
         let p = out.join(format!("disparity-{}.pfm", lf.views[k].id));
         write_pfm(&p, map.width, map.height, &map.disparity)?;
-        println!("camera {}: {} ({:.1} s, coverage {:.1} %)", lf.views[k].id, p.display(), t.elapsed().as_secs_f64(), 100.0 * map.coverage());
+        println!(
+            "camera {}: {} ({:.1} s, coverage {:.1} %)",
+            lf.views[k].id,
+            p.display(),
+            t.elapsed().as_secs_f64(),
+            100.0 * map.coverage()
+        );
         maps.push(map);
     }
     let file = LightfieldFile {
@@ -310,7 +352,10 @@ pub fn rectified_disparity_stage(
         refined: !m.no_refine,
         disparity_range: range,
     };
-    std::fs::write(out.join("lightfield.json"), serde_json::to_string_pretty(&file)?)?;
+    std::fs::write(
+        out.join("lightfield.json"),
+        serde_json::to_string_pretty(&file)?,
+    )?;
     Ok((lf, maps))
 }
 
@@ -319,25 +364,50 @@ fn run_disparity(a: &DisparityArgs) -> Result<()> {
         (Some(dir), None) => {
             let scene = hci::read_scene(dir)?;
             let lf = &scene.light_field;
-            let range = a.matching.disp_range.unwrap_or_else(|| scene.disparity_range());
+            let range = a
+                .matching
+                .disp_range
+                .unwrap_or_else(|| scene.disparity_range());
             let opts = rung_options(a.matching.method, range);
             let ropts = (!a.matching.no_refine).then(|| refine_options(lf, &opts));
             std::fs::create_dir_all(&a.out)?;
-            let centre = lf.index_of(hci::CENTRE_VIEW).with_context(|| format!("{}: no input_Cam040.png (the centre view)", dir.display()))?;
-            let ks: Vec<usize> = if a.all_views { (0..lf.views.len()).collect() } else { vec![centre] };
+            let centre = lf.index_of(hci::CENTRE_VIEW).with_context(|| {
+                format!("{}: no input_Cam040.png (the centre view)", dir.display())
+            })?;
+            let ks: Vec<usize> = if a.all_views {
+                (0..lf.views.len()).collect()
+            } else {
+                vec![centre]
+            };
             for k in ks {
                 let t = Instant::now();
                 let map = view_disparity(lf, k, &[], &opts, ropts.as_ref())?;
-                let name = if k == centre && !a.all_views { "disparity.pfm".to_string() } else { format!("disparity_Cam{:03}.pfm", lf.views[k].id) };
+                let name = if k == centre && !a.all_views {
+                    "disparity.pfm".to_string()
+                } else {
+                    format!("disparity_Cam{:03}.pfm", lf.views[k].id)
+                };
                 write_pfm(&a.out.join(&name), map.width, map.height, &map.disparity)?;
                 if k == centre && a.all_views {
-                    write_pfm(&a.out.join("disparity.pfm"), map.width, map.height, &map.disparity)?;
+                    write_pfm(
+                        &a.out.join("disparity.pfm"),
+                        map.width,
+                        map.height,
+                        &map.disparity,
+                    )?;
                 }
-                println!("view {:03}: {} ({:.1} s)", lf.views[k].id, a.out.join(&name).display(), t.elapsed().as_secs_f64());
+                println!(
+                    "view {:03}: {} ({:.1} s)",
+                    lf.views[k].id,
+                    a.out.join(&name).display(),
+                    t.elapsed().as_secs_f64()
+                );
             }
             Ok(())
         }
-        (None, Some(rdir)) => rectified_disparity_stage(rdir, a.frame.as_deref(), &a.matching, &a.out).map(|_| ()),
+        (None, Some(rdir)) => {
+            rectified_disparity_stage(rdir, a.frame.as_deref(), &a.matching, &a.out).map(|_| ())
+        }
         _ => bail!("give --hci SCENE_DIR or --rectified RDIR"),
     }
 }
@@ -369,9 +439,14 @@ pub fn hci_render(
         let d2 = (c[0] - target_centre[0]).powi(2) + (c[1] - target_centre[1]).powi(2);
         (-d2 / (2.0 * ropt.sigma_steps.powi(2))).exp()
     };
-    let candidates: Vec<usize> = (0..lf.views.len()).filter(|k| !excluded.contains(k)).collect();
+    let candidates: Vec<usize> = (0..lf.views.len())
+        .filter(|k| !excluded.contains(k))
+        .collect();
     let wmax = candidates.iter().map(|&k| weight(k)).fold(0.0, f64::max);
-    let sources: Vec<usize> = candidates.into_iter().filter(|&k| weight(k) >= ropt.min_weight_ratio * wmax).collect();
+    let sources: Vec<usize> = candidates
+        .into_iter()
+        .filter(|&k| weight(k) >= ropt.min_weight_ratio * wmax)
+        .collect();
     if sources.is_empty() {
         bail!("view {target:03}: no source view left to render it from");
     }
@@ -383,7 +458,11 @@ pub fn hci_render(
     for &k in &sources {
         maps.push(view_disparity(lf, k, &excluded, &opts, ropts.as_ref())?);
     }
-    let pairs: Vec<(&LfView, &DisparityMap)> = sources.iter().zip(&maps).map(|(&k, m)| (&lf.views[k], m)).collect();
+    let pairs: Vec<(&LfView, &DisparityMap)> = sources
+        .iter()
+        .zip(&maps)
+        .map(|(&k, m)| (&lf.views[k], m))
+        .collect();
     let out = render(&lf.geometry, &pairs, target_centre, &ropt)?;
     let psnr = lf.index_of(target).and_then(|t| {
         let mask = crop_mask(lf.width(), lf.height(), hci::EVAL_BORDER_PX);
@@ -435,8 +514,18 @@ fn run_render(a: &RenderArgs) -> Result<()> {
         write_png_unit(&p, &out.rgb)?;
         let holes = out.holes.iter().filter(|&&h| h).count() as f64 / out.holes.len() as f64;
         match psnr {
-            Some(db) => println!("{}: view {view:03} from {} sources, PSNR {db:.2} dB (15-px crop), holes {:.2} %", p.display(), out.weights.len(), 100.0 * holes),
-            None => println!("{}: view {view:03} from {} sources, holes {:.2} %", p.display(), out.weights.len(), 100.0 * holes),
+            Some(db) => println!(
+                "{}: view {view:03} from {} sources, PSNR {db:.2} dB (15-px crop), holes {:.2} %",
+                p.display(),
+                out.weights.len(),
+                100.0 * holes
+            ),
+            None => println!(
+                "{}: view {view:03} from {} sources, holes {:.2} %",
+                p.display(),
+                out.weights.len(),
+                100.0 * holes
+            ),
         }
         return Ok(());
     }
@@ -450,7 +539,12 @@ fn run_render(a: &RenderArgs) -> Result<()> {
         let p = ddir.join(format!("disparity-{}.pfm", v.id));
         let (w, h, d) = read_pfm(&p)?;
         if (w, h) != (lf.width(), lf.height()) {
-            bail!("{}: {w}x{h}, the views are {}x{}", p.display(), lf.width(), lf.height());
+            bail!(
+                "{}: {w}x{h}, the views are {}x{}",
+                p.display(),
+                lf.width(),
+                lf.height()
+            );
         }
         let mut m = DisparityMap::new(w, h);
         m.disparity = d;
@@ -461,10 +555,16 @@ fn run_render(a: &RenderArgs) -> Result<()> {
         (Some(p), None) => vec![p],
         (None, Some(n)) if n > 0 => {
             let xs = lf.views.iter().map(|v| v.centre[0]);
-            let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)));
+            let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+                (a.min(x), b.max(x))
+            });
             (0..n)
                 .map(|i| {
-                    let t = if n == 1 { 0.5 } else { i as f64 / (n - 1) as f64 };
+                    let t = if n == 1 {
+                        0.5
+                    } else {
+                        i as f64 / (n - 1) as f64
+                    };
                     [(x0 + t * (x1 - x0)) * pitch, 0.0, 0.0]
                 })
                 .collect()
@@ -475,21 +575,46 @@ fn run_render(a: &RenderArgs) -> Result<()> {
     let sources: Vec<(&LfView, &DisparityMap)> = lf.views.iter().zip(&maps).collect();
     let mut report = Vec::new();
     for (i, pose) in poses_m.iter().enumerate() {
-        let centres_m: Vec<[f64; 3]> = lf.views.iter().map(|v| v.centre.map(|c| c * pitch)).collect();
-        let admissible = if pose[2].abs() < 1e-12 { inside_hull_2d(&centres_m, *pose) } else { vol.as_ref().is_some_and(|v| v.contains(*pose)) };
+        let centres_m: Vec<[f64; 3]> = lf
+            .views
+            .iter()
+            .map(|v| v.centre.map(|c| c * pitch))
+            .collect();
+        let admissible = if pose[2].abs() < 1e-12 {
+            inside_hull_2d(&centres_m, *pose)
+        } else {
+            vol.as_ref().is_some_and(|v| v.contains(*pose))
+        };
         if !admissible && !a.allow_extrapolation {
             bail!("pose {pose:?} m lies outside the admissible observation volume (would extrapolate); pass --allow-extrapolation to render it flagged");
         }
         let t = Instant::now();
-        let out = render(&lf.geometry, &sources, pose.map(|c| c / pitch), &RenderOptions::default())?;
+        let out = render(
+            &lf.geometry,
+            &sources,
+            pose.map(|c| c / pitch),
+            &RenderOptions::default(),
+        )?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let file = format!("view-{i:03}.png");
         write_png_unit(&a.out.join(&file), &out.rgb)?;
         let holes = out.holes.iter().filter(|&&h| h).count() as f64 / out.holes.len() as f64;
-        println!("{file}: pose {pose:?} m, admissible {admissible}, holes {:.2} %, {ms:.1} ms", 100.0 * holes);
-        report.push(RenderedPose { file, pose_m: *pose, admissible, holes_percent: 100.0 * holes, render_ms: ms });
+        println!(
+            "{file}: pose {pose:?} m, admissible {admissible}, holes {:.2} %, {ms:.1} ms",
+            100.0 * holes
+        );
+        report.push(RenderedPose {
+            file,
+            pose_m: *pose,
+            admissible,
+            holes_percent: 100.0 * holes,
+            render_ms: ms,
+        });
     }
-    std::fs::write(a.out.join("render.json"), serde_json::to_string_pretty(&report)?)?;
+    std::fs::write(
+        a.out.join("render.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
     Ok(())
 }
 
@@ -498,7 +623,11 @@ fn run_render(a: &RenderArgs) -> Result<()> {
 /// nearest and farthest measured depth (1st / 99th percentile of disparity). `None` when the
 /// maps reach infinity (disparity ≤ 0): no finite scene, only in-plane poses are judged.
 fn scene_volume(lf: &LightField, maps: &[DisparityMap]) -> Result<Option<AdmissibleVolume>> {
-    let mut d: Vec<f32> = maps.iter().flat_map(|m| m.disparity.iter().copied()).filter(|v| v.is_finite()).collect();
+    let mut d: Vec<f32> = maps
+        .iter()
+        .flat_map(|m| m.disparity.iter().copied())
+        .filter(|v| v.is_finite())
+        .collect();
     if d.is_empty() {
         return Ok(None);
     }
@@ -512,11 +641,20 @@ fn scene_volume(lf: &LightField, maps: &[DisparityMap]) -> Result<Option<Admissi
     let (w, h) = (lf.width() as f64, lf.height() as f64);
     let mut pts = Vec::new();
     for z in [f * p / hi, f * p / lo] {
-        for (u, v) in [(0.0, 0.0), (w - 1.0, 0.0), (0.0, h - 1.0), (w - 1.0, h - 1.0)] {
+        for (u, v) in [
+            (0.0, 0.0),
+            (w - 1.0, 0.0),
+            (0.0, h - 1.0),
+            (w - 1.0, h - 1.0),
+        ] {
             pts.push([(u - g.cx) / f * z, (v - g.cy) / f * z, z]);
         }
     }
-    let centres: Vec<[f64; 3]> = lf.views.iter().map(|v| [v.centre[0] * p, v.centre[1] * p, 0.0]).collect();
+    let centres: Vec<[f64; 3]> = lf
+        .views
+        .iter()
+        .map(|v| [v.centre[0] * p, v.centre[1] * p, 0.0])
+        .collect();
     Ok(Some(AdmissibleVolume::new(&centres, &pts)?))
 }
 
@@ -527,28 +665,52 @@ fn run_volume(a: &VolumeArgs) -> Result<()> {
     let scene = volume::trapezoid_scene(*height, *depth, *front, *back, *distance);
     // The array: a grid, or a rig's nominal centres (x right, y up: the rig's y is down).
     let (rows, cols, centres_rel): (usize, usize, Vec<[f64; 2]>) = if let Some(g) = &a.grid {
-        let (r, c) = g.split_once('x').with_context(|| format!("--grid `{g}`: need ROWSxCOLS"))?;
+        let (r, c) = g
+            .split_once('x')
+            .with_context(|| format!("--grid `{g}`: need ROWSxCOLS"))?;
         let (r, c): (usize, usize) = (r.parse()?, c.parse()?);
-        let pts = volume::grid_centres(r, c, a.pitch, 0.0).into_iter().map(|p| [p[0], p[1]]).collect();
+        let pts = volume::grid_centres(r, c, a.pitch, 0.0)
+            .into_iter()
+            .map(|p| [p[0], p[1]])
+            .collect();
         (r, c, pts)
     } else if let Some(rp) = &a.rig {
-        let rig = parallax_core::rig::Rig::load(rp).with_context(|| format!("loading {}", rp.display()))?;
+        let rig = parallax_core::rig::Rig::load(rp)
+            .with_context(|| format!("loading {}", rp.display()))?;
         let mut pts = Vec::new();
         for k in 0..rig.cameras.len() {
-            let rt = rig.nominal_cam_from_rig(k).with_context(|| format!("{}: camera {} has no nominal pose", rp.display(), rig.cameras[k].id))?;
+            let rt = rig.nominal_cam_from_rig(k).with_context(|| {
+                format!(
+                    "{}: camera {} has no nominal pose",
+                    rp.display(),
+                    rig.cameras[k].id
+                )
+            })?;
             let c = rt.inverse().translation();
             pts.push([c.x, -c.y]);
         }
         let n = pts.len() as f64;
-        let m = [pts.iter().map(|p| p[0]).sum::<f64>() / n, pts.iter().map(|p| p[1]).sum::<f64>() / n];
-        (0, 0, pts.into_iter().map(|p| [p[0] - m[0], p[1] - m[1]]).collect())
+        let m = [
+            pts.iter().map(|p| p[0]).sum::<f64>() / n,
+            pts.iter().map(|p| p[1]).sum::<f64>() / n,
+        ];
+        (
+            0,
+            0,
+            pts.into_iter()
+                .map(|p| [p[0] - m[0], p[1] - m[1]])
+                .collect(),
+        )
     } else {
         bail!("give --rig R.toml or --grid ROWSxCOLS");
     };
-    let at = |hc: f64| -> Vec<[f64; 3]> { centres_rel.iter().map(|p| [p[0], p[1] + hc, 0.0]).collect() };
+    let at =
+        |hc: f64| -> Vec<[f64; 3]> { centres_rel.iter().map(|p| [p[0], p[1] + hc, 0.0]).collect() };
     let hc = match (a.array_height, a.eye_height) {
         (Some(h), _) => h,
-        (None, Some(eye)) if rows > 0 => volume::deepest_eye_position(rows, cols, a.pitch, &scene, [0.0, eye])?.1,
+        (None, Some(eye)) if rows > 0 => {
+            volume::deepest_eye_position(rows, cols, a.pitch, &scene, [0.0, eye])?.1
+        }
         (None, Some(eye)) => best_height(&at, &scene, eye)?,
         (None, None) => 0.5 * height,
     };
@@ -559,12 +721,17 @@ fn run_volume(a: &VolumeArgs) -> Result<()> {
     }
     if let Some(eye) = a.eye_height {
         match vol.line_interval([0.0, eye, 0.0], [0.0, 0.0, 1.0]) {
-            Some((t0, _)) if t0 <= 0.0 => println!("an eye at {eye:.2} m can go back to z = {t0:.3} m"),
+            Some((t0, _)) if t0 <= 0.0 => {
+                println!("an eye at {eye:.2} m can go back to z = {t0:.3} m")
+            }
             _ => println!("an eye at {eye:.2} m is not admissible at the array plane"),
         }
     }
     for hs in &vol.half_spaces {
-        println!("  {:+.5} x {:+.5} y {:+.5} z <= {:+.5}", hs.n[0], hs.n[1], hs.n[2], hs.c);
+        println!(
+            "  {:+.5} x {:+.5} y {:+.5} z <= {:+.5}",
+            hs.n[0], hs.n[1], hs.n[2], hs.c
+        );
     }
     Ok(())
 }

@@ -19,6 +19,9 @@ pub struct RenderOptions {
     /// A source whose warped disparity is this many pixels of its own shift behind the
     /// nearest surface at a target pixel sees something else there (occluded): it is dropped.
     pub conflict_tol_px: f64,
+    /// With three or more samples at a pixel, samples farther than this (RGB distance,
+    /// values in [0, 1]) from their weighted medoid are left out of the blend.
+    pub colour_tol: f32,
 }
 
 impl Default for RenderOptions {
@@ -30,6 +33,9 @@ impl Default for RenderOptions {
             min_weight_ratio: 0.02,
             // One pixel: two surfaces closer than that project to the same source pixel.
             conflict_tol_px: 1.0,
+            // ~20 grey levels of 255: beyond sensor noise and interpolation of one surface,
+            // below the contrast of an occluding edge.
+            colour_tol: 0.08,
         }
     }
 }
@@ -104,7 +110,11 @@ pub fn render(
     };
     let (w, h) = (first.rgb.width as usize, first.rgb.height as usize);
     for (v, m) in sources {
-        if v.rgb.width as usize != w || v.rgb.height as usize != h || m.width as usize != w || m.height as usize != h {
+        if v.rgb.width as usize != w
+            || v.rgb.height as usize != h
+            || m.width as usize != w
+            || m.height as usize != h
+        {
             return Err(ReconError::Config(format!(
                 "render: view {} or its disparity map is not {w}x{h}",
                 v.id
@@ -134,7 +144,10 @@ pub fn render(
         .par_iter()
         .map(|&k| forward_warp(g, sources[k].1, delta(sources[k].0.centre, target)))
         .collect();
-    let back: Vec<[f64; 3]> = used.iter().map(|&k| delta(target, sources[k].0.centre)).collect();
+    let back: Vec<[f64; 3]> = used
+        .iter()
+        .map(|&k| delta(target, sources[k].0.centre))
+        .collect();
     let inplane: Vec<f64> = back.iter().map(|b| b[0].hypot(b[1])).collect();
     let mut rgb = ImageF32::new(w as u32, h as u32, 3);
     let mut disp = vec![f32::NAN; w * h];
@@ -147,29 +160,42 @@ pub fn render(
         .for_each(|(y, ((crow, drow), hrow))| {
             for x in 0..w {
                 let i = y * w + x;
-                let dmax = warped.iter().map(|m| m[i]).filter(|d| d.is_finite()).fold(f32::NEG_INFINITY, f32::max);
+                let dmax = warped
+                    .iter()
+                    .map(|m| m[i])
+                    .filter(|d| d.is_finite())
+                    .fold(f32::NEG_INFINITY, f32::max);
                 if !dmax.is_finite() {
                     hrow[x] = true;
                     continue;
                 }
-                let (mut acc, mut sw, mut sd) = ([0.0f64; 3], 0.0, 0.0);
+                let mut cand: Vec<([f32; 3], f64, f32)> = Vec::with_capacity(used.len());
                 for (n, &k) in used.iter().enumerate() {
                     let dt = warped[n][i];
                     if !dt.is_finite() || ((dmax - dt) as f64) * inplane[n] > opts.conflict_tol_px {
                         continue;
                     }
-                    let Some((xs, ys, _)) = map_pixel(g, x as f64, y as f64, dt as f64, back[n]) else {
+                    let Some((xs, ys, _)) = map_pixel(g, x as f64, y as f64, dt as f64, back[n])
+                    else {
                         continue;
                     };
-                    let Some(c) = bilinear_rgb(&sources[k].0.rgb, xs, ys) else {
+                    if let Some(c) = bilinear_rgb(&sources[k].0.rgb, xs, ys) {
+                        cand.push((c, raw[k], dt));
+                    }
+                }
+                // Photo-consistency: with three or more samples, those far from the weighted
+                // medoid see an occluder or a disocclusion the disparity missed.
+                let keep = consistent(&cand, opts.colour_tol);
+                let (mut acc, mut sw, mut sd) = ([0.0f64; 3], 0.0, 0.0);
+                for (j, (c, wk, dt)) in cand.iter().enumerate() {
+                    if !keep[j] {
                         continue;
-                    };
-                    let wk = raw[k];
+                    }
                     for ch in 0..3 {
                         acc[ch] += wk * c[ch] as f64;
                     }
                     sw += wk;
-                    sd += wk * dt as f64;
+                    sd += wk * *dt as f64;
                 }
                 if sw > 0.0 {
                     for ch in 0..3 {
@@ -186,8 +212,35 @@ pub fn render(
         rgb,
         disparity: disp,
         holes,
-        weights: used.iter().map(|&k| (sources[k].0.id, raw[k] / wsum)).collect(),
+        weights: used
+            .iter()
+            .map(|&k| (sources[k].0.id, raw[k] / wsum))
+            .collect(),
     })
+}
+
+/// Which samples agree with the weighted medoid (the sample minimising the weighted sum of
+/// RGB distances to the others) within `tol`; all of them when fewer than three.
+fn consistent(cand: &[([f32; 3], f64, f32)], tol: f32) -> Vec<bool> {
+    if cand.len() < 3 {
+        return vec![true; cand.len()];
+    }
+    let dist = |a: &[f32; 3], b: &[f32; 3]| {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+    };
+    let medoid = (0..cand.len())
+        .min_by(|&i, &j| {
+            let cost = |m: usize| {
+                cand.iter()
+                    .map(|c| c.1 * dist(&cand[m].0, &c.0) as f64)
+                    .sum::<f64>()
+            };
+            cost(i).total_cmp(&cost(j))
+        })
+        .unwrap_or(0);
+    cand.iter()
+        .map(|c| dist(&c.0, &cand[medoid].0) <= tol)
+        .collect()
 }
 
 /// Most passes of hole diffusion; wider holes keep the last value reached.
@@ -247,16 +300,28 @@ mod tests {
 
     #[test]
     fn true_disparity_reproduces_a_held_out_view() {
-        let opts = synthetic::SyntheticArray { jitter_m: 0.002, ..Default::default() };
+        let opts = synthetic::SyntheticArray {
+            jitter_m: 0.002,
+            ..Default::default()
+        };
         let (lf, maps) = synthetic::render(&opts).unwrap();
         let held = 4; // centre of 3×3
         let sources: Vec<(&LfView, &DisparityMap)> = (0..lf.views.len())
             .filter(|&k| k != held)
             .map(|k| (&lf.views[k], &maps[k]))
             .collect();
-        let out = render(&lf.geometry, &sources, lf.views[held].centre, &RenderOptions::default()).unwrap();
+        let out = render(
+            &lf.geometry,
+            &sources,
+            lf.views[held].centre,
+            &RenderOptions::default(),
+        )
+        .unwrap();
         // Leave out the border a one-step shift uncovers (max disparity + the bilinear tap).
-        let dmax = maps.iter().flat_map(|m| m.disparity.iter()).fold(0.0f32, |a, &b| a.max(b));
+        let dmax = maps
+            .iter()
+            .flat_map(|m| m.disparity.iter())
+            .fold(0.0f32, |a, &b| a.max(b));
         let border = dmax.ceil() as usize + 1;
         let mask = crop_mask(lf.width(), lf.height(), border);
         let p = psnr(&out.rgb, &lf.views[held].rgb, Some(&mask)).unwrap();
@@ -278,8 +343,17 @@ mod tests {
 
     #[test]
     fn z_target_needs_metric_geometry() {
-        let g = ArrayGeometry { inv_f_px: 0.0, cx: 1.0, cy: 1.0, pitch_m: None };
-        let v = LfView { id: 0, centre: [0.0; 3], rgb: ImageF32::new(3, 3, 3) };
+        let g = ArrayGeometry {
+            inv_f_px: 0.0,
+            cx: 1.0,
+            cy: 1.0,
+            pitch_m: None,
+        };
+        let v = LfView {
+            id: 0,
+            centre: [0.0; 3],
+            rgb: ImageF32::new(3, 3, 3),
+        };
         let m = DisparityMap::new(3, 3);
         assert!(render(&g, &[(&v, &m)], [0.0, 0.0, 0.5], &RenderOptions::default()).is_err());
         assert!(render(&g, &[], [0.0; 3], &RenderOptions::default()).is_err());

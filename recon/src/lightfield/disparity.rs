@@ -137,7 +137,12 @@ pub struct PairDisparity {
 }
 
 /// Disparity of view `k` of `lf` against view `j`, with the left-right check of the options.
-pub fn pair_disparity(lf: &LightField, k: usize, j: usize, opts: &MatchOptions) -> Result<PairDisparity> {
+pub fn pair_disparity(
+    lf: &LightField,
+    k: usize,
+    j: usize,
+    opts: &MatchOptions,
+) -> Result<PairDisparity> {
     opts.validate()?;
     let (w, h) = (lf.width() as usize, lf.height() as usize);
     let g = &lf.geometry;
@@ -163,14 +168,15 @@ pub fn pair_disparity(lf: &LightField, k: usize, j: usize, opts: &MatchOptions) 
                 if !d.is_finite() {
                     continue;
                 }
-                let ok = map_pixel(g, x as f64, y as f64, d as f64, dkj).is_some_and(|(xj, yj, dj)| {
-                    let (xr, yr) = (xj.round(), yj.round());
-                    if xr < 0.0 || yr < 0.0 || xr > (w - 1) as f64 || yr > (h - 1) as f64 {
-                        return false;
-                    }
-                    let b = back[yr as usize * w + xr as usize];
-                    b.is_finite() && ((dj - b as f64).abs() * baseline) <= tol
-                });
+                let ok =
+                    map_pixel(g, x as f64, y as f64, d as f64, dkj).is_some_and(|(xj, yj, dj)| {
+                        let (xr, yr) = (xj.round(), yj.round());
+                        if xr < 0.0 || yr < 0.0 || xr > (w - 1) as f64 || yr > (h - 1) as f64 {
+                            return false;
+                        }
+                        let b = back[yr as usize * w + xr as usize];
+                        b.is_finite() && ((dj - b as f64).abs() * baseline) <= tol
+                    });
                 if !ok {
                     disp[i] = f32::NAN;
                     conf[i] = 0.0;
@@ -206,7 +212,10 @@ fn bicubic(img: &[f32], w: usize, h: usize, x: f64, y: f64) -> Option<f32> {
         return None;
     }
     let (x0, y0) = (x.floor() as i64, y.floor() as i64);
-    let (wx, wy) = (catmull_rom((x - x0 as f64) as f32), catmull_rom((y - y0 as f64) as f32));
+    let (wx, wy) = (
+        catmull_rom((x - x0 as f64) as f32),
+        catmull_rom((y - y0 as f64) as f32),
+    );
     let mut acc = 0.0f32;
     for (j, wyj) in wy.iter().enumerate() {
         let yy = (y0 - 1 + j as i64).clamp(0, h as i64 - 1) as usize;
@@ -393,7 +402,14 @@ fn sgm_step(c: &[f32], lprev: Option<&[f32]>, p1: f32, p2: f32, lcur: &mut [f32]
 }
 
 /// Sum over the SGM paths of the path costs, pixel-major.
-fn sgm_aggregate(cost: &[f32], img: &[f32], w: usize, h: usize, nl: usize, opts: &MatchOptions) -> Vec<f32> {
+fn sgm_aggregate(
+    cost: &[f32],
+    img: &[f32],
+    w: usize,
+    h: usize,
+    nl: usize,
+    opts: &MatchOptions,
+) -> Vec<f32> {
     let p2_at = |a: f32, b: f32| {
         let e = (-(a - b).abs() / opts.p2_intensity_scale).exp();
         opts.p1 + (opts.p2 - opts.p1) * e
@@ -406,30 +422,40 @@ fn sgm_aggregate(cost: &[f32], img: &[f32], w: usize, h: usize, nl: usize, opts:
     let mut sum = vec![0.0f32; cost.len()];
     for (dx, dy) in dirs {
         if dy == 0 {
-            sum.par_chunks_mut(stride).enumerate().for_each(|(y, srow)| {
-                let mut prev = vec![0.0f32; nl];
-                let mut cur = vec![0.0f32; nl];
-                let xs: Vec<usize> = if dx > 0 { (0..w).collect() } else { (0..w).rev().collect() };
-                for (n, &x) in xs.iter().enumerate() {
-                    let p = y * w + x;
-                    let c = &cost[p * nl..(p + 1) * nl];
-                    if n == 0 {
-                        sgm_step(c, None, 0.0, 0.0, &mut cur);
+            sum.par_chunks_mut(stride)
+                .enumerate()
+                .for_each(|(y, srow)| {
+                    let mut prev = vec![0.0f32; nl];
+                    let mut cur = vec![0.0f32; nl];
+                    let xs: Vec<usize> = if dx > 0 {
+                        (0..w).collect()
                     } else {
-                        let xp = (x as i64 - dx) as usize;
-                        let p2 = p2_at(img[p], img[y * w + xp]);
-                        sgm_step(c, Some(&prev), opts.p1, p2, &mut cur);
+                        (0..w).rev().collect()
+                    };
+                    for (n, &x) in xs.iter().enumerate() {
+                        let p = y * w + x;
+                        let c = &cost[p * nl..(p + 1) * nl];
+                        if n == 0 {
+                            sgm_step(c, None, 0.0, 0.0, &mut cur);
+                        } else {
+                            let xp = (x as i64 - dx) as usize;
+                            let p2 = p2_at(img[p], img[y * w + xp]);
+                            sgm_step(c, Some(&prev), opts.p1, p2, &mut cur);
+                        }
+                        for (s, v) in srow[x * nl..(x + 1) * nl].iter_mut().zip(&cur) {
+                            *s += v;
+                        }
+                        std::mem::swap(&mut prev, &mut cur);
                     }
-                    for (s, v) in srow[x * nl..(x + 1) * nl].iter_mut().zip(&cur) {
-                        *s += v;
-                    }
-                    std::mem::swap(&mut prev, &mut cur);
-                }
-            });
+                });
         } else {
             let mut prev = vec![0.0f32; stride];
             let mut cur = vec![0.0f32; stride];
-            let ys: Vec<usize> = if dy > 0 { (0..h).collect() } else { (0..h).rev().collect() };
+            let ys: Vec<usize> = if dy > 0 {
+                (0..h).collect()
+            } else {
+                (0..h).rev().collect()
+            };
             for (n, &y) in ys.iter().enumerate() {
                 let yp = (y as i64 - dy) as usize;
                 let srow = &mut sum[y * stride..(y + 1) * stride];
@@ -551,21 +577,33 @@ mod tests {
     /// A band-limited random texture: a sum of seeded sinusoids, so shifted views sample it
     /// exactly at sub-pixel offsets.
     pub(crate) fn texture(seed: u64) -> impl Fn(f64, f64) -> f32 {
-        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         let mut next = move || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (s >> 11) as f64 / (1u64 << 53) as f64
         };
         let waves: Vec<[f64; 4]> = (0..24)
             .map(|_| {
                 let f = 0.05 + 0.35 * next();
                 let a = next() * std::f64::consts::TAU;
-                [f * a.cos(), f * a.sin(), next() * std::f64::consts::TAU, 0.5 + next()]
+                [
+                    f * a.cos(),
+                    f * a.sin(),
+                    next() * std::f64::consts::TAU,
+                    0.5 + next(),
+                ]
             })
             .collect();
         let norm: f64 = waves.iter().map(|w| w[3]).sum();
         move |x, y| {
-            let v: f64 = waves.iter().map(|w| w[3] * (w[0] * x + w[1] * y + w[2]).sin()).sum();
+            let v: f64 = waves
+                .iter()
+                .map(|w| w[3] * (w[0] * x + w[1] * y + w[2]).sin())
+                .sum();
             (0.5 + 0.45 * v / norm) as f32
         }
     }
@@ -583,9 +621,18 @@ mod tests {
                     img.data[i..i + 3].copy_from_slice(&[v, v, v]);
                 }
             }
-            LfView { id, centre: [dx, 0.0, 0.0], rgb: img }
+            LfView {
+                id,
+                centre: [dx, 0.0, 0.0],
+                rgb: img,
+            }
         };
-        let geometry = ArrayGeometry { inv_f_px: 0.0, cx: 47.5, cy: 31.5, pitch_m: None };
+        let geometry = ArrayGeometry {
+            inv_f_px: 0.0,
+            cx: 47.5,
+            cy: 31.5,
+            pitch_m: None,
+        };
         LightField::new(geometry, vec![view(0.0, 0), view(1.0, 1)]).unwrap()
     }
 
@@ -620,7 +667,11 @@ mod tests {
             errs.sort_by(f64::total_cmp);
             let worst = errs.last().copied().unwrap_or(f64::NAN);
             let median = errs[errs.len() / 2];
-            let tol = if method == Method::Sgm { PLANE_TOL_PX } else { PLANE_TOL_BM_PX };
+            let tol = if method == Method::Sgm {
+                PLANE_TOL_PX
+            } else {
+                PLANE_TOL_BM_PX
+            };
             assert!(
                 worst <= tol && rejected == 0,
                 "{method:?}: median |d−{d_true}|={median:.4} max={worst:.4} tol={tol} rejected={rejected}"
@@ -641,14 +692,27 @@ mod tests {
             for y in 0..h {
                 for x in 0..w {
                     let (xf, yf) = (x as f64 + dx * near, y as f64);
-                    let v = if in_sq(xf, yf) { fg(xf, yf) } else { bg(x as f64 + dx * far, yf) };
+                    let v = if in_sq(xf, yf) {
+                        fg(xf, yf)
+                    } else {
+                        bg(x as f64 + dx * far, yf)
+                    };
                     let i = ((y * w + x) * 3) as usize;
                     img.data[i..i + 3].copy_from_slice(&[v, v, v]);
                 }
             }
-            LfView { id, centre: [dx, 0.0, 0.0], rgb: img }
+            LfView {
+                id,
+                centre: [dx, 0.0, 0.0],
+                rgb: img,
+            }
         };
-        let geometry = ArrayGeometry { inv_f_px: 0.0, cx: 47.5, cy: 31.5, pitch_m: None };
+        let geometry = ArrayGeometry {
+            inv_f_px: 0.0,
+            cx: 47.5,
+            cy: 31.5,
+            pitch_m: None,
+        };
         let lf = LightField::new(geometry, vec![view(0.0, 0), view(1.0, 1)]).unwrap();
         let opts = MatchOptions::new(Method::Sgm, 0.0, 6.0);
         let pd = pair_disparity(&lf, 0, 1, &opts).unwrap();
@@ -665,7 +729,10 @@ mod tests {
                 }
             }
         }
-        assert_eq!(wrong_accepted, 0, "occluded background accepted with a wrong disparity");
+        assert_eq!(
+            wrong_accepted, 0,
+            "occluded background accepted with a wrong disparity"
+        );
         // Visible pixels keep their disparity.
         let d = pd.disparity[30 * 96 + 50] as f64;
         assert!((d - near).abs() < 0.1, "square: {d} vs {near}");

@@ -39,7 +39,9 @@ pub fn read_parameters(path: &Path) -> Result<HciParameters> {
     let text = std::fs::read_to_string(path).map_err(|e| ReconError::io(path, e))?;
     let mut p = HciParameters::default();
     for (n, line) in text.lines().enumerate() {
-        let Some((k, v)) = line.split_once('=') else { continue };
+        let Some((k, v)) = line.split_once('=') else {
+            continue;
+        };
         let (k, v) = (k.trim(), v.trim());
         let slot = match k {
             "disp_min" => &mut p.disp_min,
@@ -51,7 +53,10 @@ pub fn read_parameters(path: &Path) -> Result<HciParameters> {
             _ => continue,
         };
         *slot = Some(v.parse::<f64>().map_err(|_| {
-            ReconError::dataset(path, format!("line {}: `{k}` = `{v}` is not a number", n + 1))
+            ReconError::dataset(
+                path,
+                format!("line {}: `{k}` = `{v}` is not a number", n + 1),
+            )
         })?);
     }
     Ok(p)
@@ -67,7 +72,11 @@ impl HciScene {
     /// Searched disparity range: `parameters.cfg`'s, else [`DEFAULT_DISP_RANGE`].
     pub fn disparity_range(&self) -> (f64, f64) {
         match &self.parameters {
-            Some(HciParameters { disp_min: Some(a), disp_max: Some(b), .. }) if a < b => (*a, *b),
+            Some(HciParameters {
+                disp_min: Some(a),
+                disp_max: Some(b),
+                ..
+            }) if a < b => (*a, *b),
             _ => DEFAULT_DISP_RANGE,
         }
     }
@@ -87,7 +96,10 @@ pub fn read_scene(dir: &Path) -> Result<HciScene> {
             .and_then(|r| r.parse::<u32>().ok())
         {
             if idx >= GRID * GRID {
-                return Err(ReconError::dataset(&path, format!("view index {idx} is beyond the 9x9 grid")));
+                return Err(ReconError::dataset(
+                    &path,
+                    format!("view index {idx} is beyond the 9x9 grid"),
+                ));
             }
             found.insert(idx, path);
         }
@@ -126,7 +138,10 @@ pub fn read_scene(dir: &Path) -> Result<HciScene> {
     if let Some(bad) = views.iter().find(|v| v.rgb.width != w || v.rgb.height != h) {
         return Err(ReconError::dataset(
             &found[&bad.id],
-            format!("{}x{} differs from the first view's {w}x{h}", bad.rgb.width, bad.rgb.height),
+            format!(
+                "{}x{} differs from the first view's {w}x{h}",
+                bad.rgb.width, bad.rgb.height
+            ),
         ));
     }
     let geometry = ArrayGeometry {
@@ -136,8 +151,15 @@ pub fn read_scene(dir: &Path) -> Result<HciScene> {
         pitch_m: None,
     };
     let cfg = dir.join("parameters.cfg");
-    let parameters = if cfg.exists() { Some(read_parameters(&cfg)?) } else { None };
-    Ok(HciScene { light_field: LightField::new(geometry, views)?, parameters })
+    let parameters = if cfg.exists() {
+        Some(read_parameters(&cfg)?)
+    } else {
+        None
+    };
+    Ok(HciScene {
+        light_field: LightField::new(geometry, views)?,
+        parameters,
+    })
 }
 
 /// Writes a single-channel float PFM (little-endian, bottom row first, header scale −1).
@@ -180,19 +202,30 @@ pub fn read_pfm(path: &Path) -> Result<(u32, u32, Vec<f32>)> {
         return Err(bad("truncated header"));
     }
     if tokens[0] != "Pf" {
-        return Err(bad(&format!("`{}`: only single-channel `Pf` is supported", tokens[0])));
+        return Err(bad(&format!(
+            "`{}`: only single-channel `Pf` is supported",
+            tokens[0]
+        )));
     }
     let w: u32 = tokens[1].parse().map_err(|_| bad("bad width"))?;
     let h: u32 = tokens[2].parse().map_err(|_| bad("bad height"))?;
     let scale: f64 = tokens[3].parse().map_err(|_| bad("bad scale"))?;
     let n = w as usize * h as usize;
     if w == 0 || h == 0 || bytes.len() < pos + 4 * n {
-        return Err(bad(&format!("{w}x{h} needs {} data bytes, file has {}", 4 * n, bytes.len().saturating_sub(pos))));
+        return Err(bad(&format!(
+            "{w}x{h} needs {} data bytes, file has {}",
+            4 * n,
+            bytes.len().saturating_sub(pos)
+        )));
     }
     let mut out = vec![0.0f32; n];
     for (i, c) in bytes[pos..pos + 4 * n].chunks_exact(4).enumerate() {
         let b = [c[0], c[1], c[2], c[3]];
-        let v = if scale < 0.0 { f32::from_le_bytes(b) } else { f32::from_be_bytes(b) };
+        let v = if scale < 0.0 {
+            f32::from_le_bytes(b)
+        } else {
+            f32::from_be_bytes(b)
+        };
         let (y, x) = (i / w as usize, i % w as usize);
         out[(h as usize - 1 - y) * w as usize + x] = v;
     }
@@ -215,8 +248,14 @@ mod tests {
         std::fs::write(&p, b"Pf\n4 3\n-1\n\0\0").unwrap();
         let e = read_pfm(&p).unwrap_err().to_string();
         assert!(e.contains("d.pfm") && e.contains("data bytes"), "{e}");
-        std::fs::write(dir.join("parameters.cfg"), "[meta]\ndisp_min = -1.5\ndisp_max = oops\n").unwrap();
-        let e = read_parameters(&dir.join("parameters.cfg")).unwrap_err().to_string();
+        std::fs::write(
+            dir.join("parameters.cfg"),
+            "[meta]\ndisp_min = -1.5\ndisp_max = oops\n",
+        )
+        .unwrap();
+        let e = read_parameters(&dir.join("parameters.cfg"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("line 3") && e.contains("disp_max"), "{e}");
     }
 }

@@ -61,7 +61,11 @@ mod tests {
     use super::*;
 
     fn est(d: &[f32], c: &[f32], baseline: f64) -> PairDisparity {
-        PairDisparity { disparity: d.to_vec(), confidence: c.to_vec(), baseline }
+        PairDisparity {
+            disparity: d.to_vec(),
+            confidence: c.to_vec(),
+            baseline,
+        }
     }
 
     #[test]
@@ -76,8 +80,16 @@ mod tests {
             est(&[2.05, nan, nan], &[0.5, 0.0, 0.0], 2.0),
         ];
         let m = merge(&e, 3, 1);
-        assert!((m.disparity[0] - 2.04).abs() < 0.03, "merged {}", m.disparity[0]);
-        assert!(m.confidence[0] > 0.0 && m.confidence[0] < 0.5, "conf {}", m.confidence[0]);
+        assert!(
+            (m.disparity[0] - 2.04).abs() < 0.03,
+            "merged {}",
+            m.disparity[0]
+        );
+        assert!(
+            m.confidence[0] > 0.0 && m.confidence[0] < 0.5,
+            "conf {}",
+            m.confidence[0]
+        );
         assert_eq!(m.disparity[1], 3.0);
         assert!(m.disparity[2].is_nan());
     }

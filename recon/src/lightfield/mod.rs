@@ -104,23 +104,40 @@ impl LightField {
 /// mounting tolerance of a few mm against a pitch of many cm.
 const SAME_LINE_PITCH: f64 = 0.3;
 
-/// Matching partners of view `k`: every view of the same row and of the same column.
-pub fn line_neighbours(views: &[LfView], k: usize) -> Vec<usize> {
+/// Matching partners of view `k`: the nearest view on each side along its row and along its
+/// column (at most four), among the views not in `exclude`.
+pub fn line_neighbours(views: &[LfView], k: usize, exclude: &[usize]) -> Vec<usize> {
     let c = views[k].centre;
-    (0..views.len())
-        .filter(|&j| j != k)
-        .filter(|&j| {
-            let d = views[j].centre;
-            (d[1] - c[1]).abs() < SAME_LINE_PITCH || (d[0] - c[0]).abs() < SAME_LINE_PITCH
-        })
-        .collect()
+    let mut best: [Option<(f64, usize)>; 4] = [None; 4];
+    for j in (0..views.len()).filter(|&j| j != k && !exclude.contains(&j)) {
+        let d = views[j].centre;
+        let (dx, dy) = (d[0] - c[0], d[1] - c[1]);
+        let slot = if dy.abs() < SAME_LINE_PITCH && dx.abs() >= SAME_LINE_PITCH {
+            usize::from(dx > 0.0)
+        } else if dx.abs() < SAME_LINE_PITCH && dy.abs() >= SAME_LINE_PITCH {
+            2 + usize::from(dy > 0.0)
+        } else {
+            continue;
+        };
+        let dist = dx.hypot(dy);
+        if best[slot].map_or(true, |(b, _)| dist < b) {
+            best[slot] = Some((dist, j));
+        }
+    }
+    best.iter().flatten().map(|&(_, j)| j).collect()
 }
 
 /// Maps pixel `(x, y)` of a view with disparity `d` to the view offset by `delta` (pitch
 /// units): the position there and the disparity it has there (see the module docs). `None`
 /// when the point would lie behind that view.
 #[inline]
-pub fn map_pixel(g: &ArrayGeometry, x: f64, y: f64, d: f64, delta: [f64; 3]) -> Option<(f64, f64, f64)> {
+pub fn map_pixel(
+    g: &ArrayGeometry,
+    x: f64,
+    y: f64,
+    d: f64,
+    delta: [f64; 3],
+) -> Option<(f64, f64, f64)> {
     let s = 1.0 - d * delta[2] * g.inv_f_px;
     if !(s > 1e-6) {
         return None;
@@ -203,14 +220,22 @@ pub fn bilinear_rgb(img: &ImageF32, x: f64, y: f64) -> Option<[f32; 3]> {
     let (a, b, c, d) = (px(x0, y0), px(x1, y0), px(x0, y1), px(x1, y1));
     let mut out = [0.0f32; 3];
     for k in 0..3 {
-        out[k] = (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy;
+        out[k] =
+            (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy;
     }
     Some(out)
 }
 
 /// BadPix(t) (%) and MSE×100 of `est` against `gt` over pixels at least `border` px from the
 /// edge where both are finite (HCI benchmark metrics); `None` when no pixel qualifies.
-pub fn badpix_mse(est: &[f32], gt: &[f32], w: usize, h: usize, border: usize, t: f64) -> Option<(f64, f64)> {
+pub fn badpix_mse(
+    est: &[f32],
+    gt: &[f32],
+    w: usize,
+    h: usize,
+    border: usize,
+    t: f64,
+) -> Option<(f64, f64)> {
     let (mut n, mut bad, mut se) = (0usize, 0usize, 0.0f64);
     for y in border..h.saturating_sub(border) {
         for x in border..w.saturating_sub(border) {
@@ -235,10 +260,7 @@ pub fn view_disparity(
     opts: &disparity::MatchOptions,
     refine_opts: Option<&refine::RefineOptions>,
 ) -> Result<DisparityMap> {
-    let partners: Vec<usize> = line_neighbours(&lf.views, k)
-        .into_iter()
-        .filter(|j| !exclude.contains(j))
-        .collect();
+    let partners = line_neighbours(&lf.views, k, exclude);
     if partners.is_empty() {
         return Err(ReconError::Config(format!(
             "view {}: no row or column neighbour to match against",
@@ -328,7 +350,10 @@ pub mod synthetic {
         let mut maps = Vec::new();
         for r in 0..o.rows {
             for c in 0..o.cols {
-                let grid = [c as f64 - 0.5 * (o.cols as f64 - 1.0), r as f64 - 0.5 * (o.rows as f64 - 1.0)];
+                let grid = [
+                    c as f64 - 0.5 * (o.cols as f64 - 1.0),
+                    r as f64 - 0.5 * (o.rows as f64 - 1.0),
+                ];
                 let mut off = [grid[0] * o.pitch_m, grid[1] * o.pitch_m, 0.0];
                 for v in off.iter_mut() {
                     *v += o.jitter_m * (2.0 * rng.uniform() - 1.0);
@@ -341,7 +366,11 @@ pub mod synthetic {
                 let (rgb, _alpha, depth, _) = scene.render(&cam, false, o.supersample);
                 let mut map = DisparityMap::new(o.width, o.height);
                 for (d, z) in map.disparity.iter_mut().zip(&depth.data) {
-                    *d = if *z > 0.0 { (f * o.pitch_m / *z as f64) as f32 } else { 0.0 };
+                    *d = if *z > 0.0 {
+                        (f * o.pitch_m / *z as f64) as f32
+                    } else {
+                        0.0
+                    };
                 }
                 map.confidence.fill(1.0);
                 views.push(LfView {
@@ -352,7 +381,12 @@ pub mod synthetic {
                 maps.push(map);
             }
         }
-        let geometry = ArrayGeometry { inv_f_px: 1.0 / f, cx, cy, pitch_m: Some(o.pitch_m) };
+        let geometry = ArrayGeometry {
+            inv_f_px: 1.0 / f,
+            cx,
+            cy,
+            pitch_m: Some(o.pitch_m),
+        };
         Ok((LightField::new(geometry, views)?, maps))
     }
 }

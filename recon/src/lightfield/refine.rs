@@ -75,7 +75,12 @@ pub fn fill_background(map: &mut DisparityMap) {
     // Rows with nothing at all: take the column's value.
     for x in 0..w {
         let col: Vec<f32> = (0..h).map(|y| map.disparity[y * w + x]).collect();
-        if let Some(v) = col.iter().copied().filter(|v| v.is_finite()).reduce(f32::min) {
+        if let Some(v) = col
+            .iter()
+            .copied()
+            .filter(|v| v.is_finite())
+            .reduce(f32::min)
+        {
             for y in 0..h {
                 if !map.disparity[y * w + x].is_finite() {
                     map.disparity[y * w + x] = v;
@@ -191,10 +196,26 @@ mod tests {
         map.disparity[8 * 32 + 15] = f32::NAN; // hole at the edge (left side)
         map.disparity[4 * 32 + 20] = f32::NAN; // hole inside the right surface
         let out = refine(&map, &guide, &RefineOptions::new(0.1));
-        assert!((out.disparity[8 * 32 + 5] - 1.0).abs() < 1e-4, "outlier {}", out.disparity[8 * 32 + 5]);
-        assert!((out.disparity[8 * 32 + 15] - 1.0).abs() < 1e-4, "edge hole {}", out.disparity[8 * 32 + 15]);
-        assert!((out.disparity[8 * 32 + 16] - 3.0).abs() < 1e-4, "edge {}", out.disparity[8 * 32 + 16]);
-        assert!((out.disparity[4 * 32 + 20] - 3.0).abs() < 1e-4, "hole {}", out.disparity[4 * 32 + 20]);
+        assert!(
+            (out.disparity[8 * 32 + 5] - 1.0).abs() < 1e-4,
+            "outlier {}",
+            out.disparity[8 * 32 + 5]
+        );
+        assert!(
+            (out.disparity[8 * 32 + 15] - 1.0).abs() < 1e-4,
+            "edge hole {}",
+            out.disparity[8 * 32 + 15]
+        );
+        assert!(
+            (out.disparity[8 * 32 + 16] - 3.0).abs() < 1e-4,
+            "edge {}",
+            out.disparity[8 * 32 + 16]
+        );
+        assert!(
+            (out.disparity[4 * 32 + 20] - 3.0).abs() < 1e-4,
+            "hole {}",
+            out.disparity[4 * 32 + 20]
+        );
         assert_eq!(out.coverage(), 1.0);
     }
 }

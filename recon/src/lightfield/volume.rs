@@ -76,23 +76,37 @@ impl AdmissibleVolume {
         }
         let span = c.iter().map(|p| (*p - mean).length()).fold(0.0, f64::max);
         if !(normal.length() > 1e-12 * span.max(1e-12).powi(2)) {
-            return Err(ReconError::Config("admissible volume: camera centres are collinear".into()));
+            return Err(ReconError::Config(
+                "admissible volume: camera centres are collinear".into(),
+            ));
         }
         let normal = normal.normalize();
-        let off_plane = c.iter().map(|p| (*p - mean).dot(normal).abs()).fold(0.0, f64::max);
+        let off_plane = c
+            .iter()
+            .map(|p| (*p - mean).dot(normal).abs())
+            .fold(0.0, f64::max);
         if off_plane > 1e-3 * span {
             return Err(ReconError::Config(format!(
                 "admissible volume: camera centres are not planar ({off_plane:.4} m off their plane)"
             )));
         }
-        let side: Vec<f64> = scene_points.iter().map(|&p| (DVec3::from(p) - mean).dot(normal)).collect();
+        let side: Vec<f64> = scene_points
+            .iter()
+            .map(|&p| (DVec3::from(p) - mean).dot(normal))
+            .collect();
         if !(side.iter().all(|&s| s > 0.0) || side.iter().all(|&s| s < 0.0)) {
             return Err(ReconError::Config(
                 "admissible volume: scene points must all lie on one side of the array plane, off it".into(),
             ));
         }
-        let u = (c.iter().map(|p| *p - mean).fold(DVec3::ZERO, |a, b| if b.length() > a.length() { b } else { a }))
-            .normalize();
+        let u = (c.iter().map(|p| *p - mean).fold(DVec3::ZERO, |a, b| {
+            if b.length() > a.length() {
+                b
+            } else {
+                a
+            }
+        }))
+        .normalize();
         let v = normal.cross(u);
         let outline = hull_2d(
             c.iter()
@@ -114,7 +128,10 @@ impl AdmissibleVolume {
                 if n.dot(mean - apex) > 0.0 {
                     n = -n;
                 }
-                half_spaces.push(HalfSpace { n: n.to_array(), c: n.dot(apex) });
+                half_spaces.push(HalfSpace {
+                    n: n.to_array(),
+                    c: n.dot(apex),
+                });
             }
         }
         Ok(AdmissibleVolume { half_spaces })
@@ -123,7 +140,9 @@ impl AdmissibleVolume {
     /// Whether `p` needs no extrapolation.
     pub fn contains(&self, p: [f64; 3]) -> bool {
         let p = DVec3::from(p);
-        self.half_spaces.iter().all(|h| DVec3::from(h.n).dot(p) <= h.c + INSIDE_EPS_M)
+        self.half_spaces
+            .iter()
+            .all(|h| DVec3::from(h.n).dot(p) <= h.c + INSIDE_EPS_M)
     }
 
     /// The parameter interval `[t0, t1]` of the line `origin + t·dir` inside the volume;
@@ -152,7 +171,13 @@ impl AdmissibleVolume {
 /// floor, `height` tall, `depth` deep, `front_width` wide at `distance` from the array plane
 /// and `back_width` wide at its back, centred on the array's vertical axis. Frame: x right,
 /// y up (floor at y = 0), z forward from the array plane. Its 8 extreme points.
-pub fn trapezoid_scene(height: f64, depth: f64, front_width: f64, back_width: f64, distance: f64) -> Vec<[f64; 3]> {
+pub fn trapezoid_scene(
+    height: f64,
+    depth: f64,
+    front_width: f64,
+    back_width: f64,
+    distance: f64,
+) -> Vec<[f64; 3]> {
     let mut p = Vec::with_capacity(8);
     for (z, wd) in [(distance, front_width), (distance + depth, back_width)] {
         for y in [0.0, height] {
@@ -194,13 +219,17 @@ pub fn deepest_eye_position(
 ) -> Result<(f64, f64)> {
     let (lo, hi) = scene
         .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p[1]), b.max(p[1])));
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+            (a.min(p[1]), b.max(p[1]))
+        });
     let depth_at = |hc: f64| -> Result<f64> {
         let vol = AdmissibleVolume::new(&grid_centres(rows, cols, pitch, hc), scene)?;
-        Ok(match vol.line_interval([eye[0], eye[1], 0.0], [0.0, 0.0, 1.0]) {
-            Some((t0, t1)) if t0 <= 0.0 && t1 >= 0.0 => t0,
-            _ => f64::INFINITY,
-        })
+        Ok(
+            match vol.line_interval([eye[0], eye[1], 0.0], [0.0, 0.0, 1.0]) {
+                Some((t0, t1)) if t0 <= 0.0 && t1 >= 0.0 => t0,
+                _ => f64::INFINITY,
+            },
+        )
     };
     // Coarse scan, then golden-section on the bracket (the depth is unimodal in the height:
     // the eye ray must pass inside the outline, whose slack peaks once).
@@ -214,7 +243,9 @@ pub fn deepest_eye_position(
         }
     }
     if !best.0.is_finite() {
-        return Err(ReconError::Config("admissible volume: the eye position is never admissible".into()));
+        return Err(ReconError::Config(
+            "admissible volume: the eye position is never admissible".into(),
+        ));
     }
     let step = (hi - lo) / SCAN as f64;
     let (mut a, mut b) = (best.1 - step, best.1 + step);
