@@ -190,7 +190,8 @@ fn hci_synthesis(data: &std::path::Path) -> Result<()> {
     );
     // BM sources cost as much time as SGM ones here (the cost volume dominates) and render
     // worse: only the accurate rung is rendered.
-    for (label, rung, refine) in [("SGM+refine", Rung::Sgm, true)] {
+    {
+        let (label, rung, refine) = ("SGM+refine", Rung::Sgm, true);
         let t = Instant::now();
         let (out, p) = hci_render(&scene, hci::CENTRE_VIEW, &[], &match_args(rung, refine))?;
         let p = p.context("psnr")?;
@@ -320,7 +321,8 @@ fn sim_array(repeats: usize) -> Result<()> {
     let range = (f * SIM_PITCH_M / 6.0, f * SIM_PITCH_M / 0.8);
     let exclude = [SIM_HELD_OUT];
     // One rung: 16 pairs of 512×384 views each way take minutes on two cores.
-    for (label, rung, refine) in [("SGM+refine", Rung::Sgm, true)] {
+    {
+        let (label, rung, refine) = ("SGM+refine", Rung::Sgm, true);
         let mut opts = rung_options(rung, range);
         opts.max_levels = SIM_MAX_LEVELS;
         let ropts = refine.then(|| refine_options(&lf, &opts));

@@ -120,7 +120,11 @@ pub fn line_neighbours(views: &[LfView], k: usize, exclude: &[usize]) -> Vec<usi
             continue;
         };
         let dist = dx.hypot(dy);
-        if best[slot].map_or(true, |(b, _)| dist < b) {
+        let closer = match best[slot] {
+            Some((b, _)) => dist < b,
+            None => true,
+        };
+        if closer {
             best[slot] = Some((dist, j));
         }
     }
