@@ -158,6 +158,8 @@ pub fn render(
         .zip(holes.par_chunks_mut(w))
         .enumerate()
         .for_each(|(y, ((crow, drow), hrow))| {
+            let mut cand: Vec<([f32; 3], f64, f32)> = Vec::with_capacity(used.len());
+            let mut keep: Vec<bool> = Vec::with_capacity(used.len());
             for x in 0..w {
                 let i = y * w + x;
                 let dmax = warped
@@ -169,7 +171,7 @@ pub fn render(
                     hrow[x] = true;
                     continue;
                 }
-                let mut cand: Vec<([f32; 3], f64, f32)> = Vec::with_capacity(used.len());
+                cand.clear();
                 for (n, &k) in used.iter().enumerate() {
                     let dt = warped[n][i];
                     if !dt.is_finite() || ((dmax - dt) as f64) * inplane[n] > opts.conflict_tol_px {
@@ -185,7 +187,7 @@ pub fn render(
                 }
                 // Photo-consistency: with three or more samples, those far from the weighted
                 // medoid see an occluder or a disocclusion the disparity missed.
-                let keep = consistent(&cand, opts.colour_tol);
+                consistent(&cand, opts.colour_tol, &mut keep);
                 let (mut acc, mut sw, mut sd) = ([0.0f64; 3], 0.0, 0.0);
                 for (j, (c, wk, dt)) in cand.iter().enumerate() {
                     if !keep[j] {
@@ -219,28 +221,27 @@ pub fn render(
     })
 }
 
-/// Which samples agree with the weighted medoid (the sample minimising the weighted sum of
-/// RGB distances to the others) within `tol`; all of them when fewer than three.
-fn consistent(cand: &[([f32; 3], f64, f32)], tol: f32) -> Vec<bool> {
+/// Marks in `keep` which samples agree with the weighted medoid (the sample minimising the
+/// weighted sum of RGB distances to the others) within `tol`; all of them when fewer than
+/// three.
+fn consistent(cand: &[([f32; 3], f64, f32)], tol: f32, keep: &mut Vec<bool>) {
+    keep.clear();
     if cand.len() < 3 {
-        return vec![true; cand.len()];
+        keep.resize(cand.len(), true);
+        return;
     }
     let dist = |a: &[f32; 3], b: &[f32; 3]| {
         ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
     };
-    let medoid = (0..cand.len())
-        .min_by(|&i, &j| {
-            let cost = |m: usize| {
-                cand.iter()
-                    .map(|c| c.1 * dist(&cand[m].0, &c.0) as f64)
-                    .sum::<f64>()
-            };
-            cost(i).total_cmp(&cost(j))
-        })
-        .unwrap_or(0);
-    cand.iter()
-        .map(|c| dist(&c.0, &cand[medoid].0) <= tol)
-        .collect()
+    let (mut medoid, mut best) = (0usize, f64::INFINITY);
+    for (m, cm) in cand.iter().enumerate() {
+        let cost: f64 = cand.iter().map(|c| c.1 * dist(&cm.0, &c.0) as f64).sum();
+        if cost < best {
+            best = cost;
+            medoid = m;
+        }
+    }
+    keep.extend(cand.iter().map(|c| dist(&c.0, &cand[medoid].0) <= tol));
 }
 
 /// Most passes of hole diffusion; wider holes keep the last value reached.
