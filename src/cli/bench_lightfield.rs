@@ -221,6 +221,21 @@ const SIM_MAX_LEVELS: usize = 96;
 /// Held-out camera: row 0, column 1 (inside the outline of the others, on its edge).
 const SIM_HELD_OUT: usize = 1;
 
+/// The render-time goal is for the CPU of the 2-core build machine: on a loaded machine the
+/// wall time says little, the process CPU time divided by 2 is what two idle cores would take.
+const THREADS_OF_THE_GOAL: f64 = 2.0;
+
+/// User + system CPU seconds of this process so far.
+fn process_cpu_secs() -> f64 {
+    // SAFETY: getrusage writes one rusage struct into the zeroed value we own.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
+        return f64::NAN;
+    }
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    tv(u.ru_utime) + tv(u.ru_stime)
+}
+
 fn sim_array(repeats: usize) -> Result<()> {
     use parallax_sim::render::{RayMap, Scene};
     let f = SIM_F_AT_2048 * SIM_W as f64 / 2048.0;
@@ -303,12 +318,21 @@ fn sim_array(repeats: usize) -> Result<()> {
             .collect();
         let mut ms = Vec::new();
         let mut last = None;
+        let mut cpu = Vec::new();
         for _ in 0..repeats {
-            let t = Instant::now();
+            let (t, c0) = (Instant::now(), process_cpu_secs());
             let out = render(&lf.geometry, &pairs, target, &ropt)?;
             ms.push(t.elapsed().as_secs_f64() * 1e3);
+            cpu.push((process_cpu_secs() - c0) * 1e3);
             last = Some(out);
         }
+        cpu.sort_by(f64::total_cmp);
+        println!(
+            "    render CPU time {:.1} ms/view (median): {:.1} ms on {} idle cores",
+            cpu[cpu.len() / 2],
+            cpu[cpu.len() / 2] / THREADS_OF_THE_GOAL,
+            THREADS_OF_THE_GOAL
+        );
         ms.sort_by(f64::total_cmp);
         let out = last.context("no render")?;
         let p = psnr(&out.rgb, &lf.views[SIM_HELD_OUT].rgb, Some(&mask)).context("psnr")?;
