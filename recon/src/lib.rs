@@ -15,6 +15,8 @@
 //!   inconsistency, quality-scored frame selection, removal by exclusion or inpainting.
 //! * [`surface`] — a NeuS-style SDF on the same grid machinery, trained without masks, and
 //!   watertight meshes (PLY / OBJ) with Chamfer evaluation against analytic surfaces.
+//! * [`lightfield`] — planar-array light fields: disparity (BM/SGM), merging, refinement, DIBR,
+//!   admissible observation volume, HCI benchmark I/O.
 //! * [`bench`] — the `parallax bench recon` measurements.
 
 // Numeric kernels index several parallel arrays by the same counter; iterator chains there
@@ -37,6 +39,7 @@ pub mod inpaint_onnx;
 #[cfg(feature = "opencv")]
 pub mod inpaint_opencv;
 pub mod io;
+pub mod lightfield;
 pub mod masks;
 pub mod metrics;
 #[cfg(feature = "onnx")]
