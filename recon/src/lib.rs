@@ -24,6 +24,7 @@ pub mod camera;
 pub mod dataset;
 pub mod dynamic;
 pub mod error;
+pub mod export;
 pub mod field;
 #[cfg(feature = "gpu")]
 pub mod gpu;

@@ -1,0 +1,497 @@
+//! Export of a recording joined with a calibration into other tools' formats (`parallax
+//! export`): nerfstudio `transforms.json`, a COLMAP text model, mrcal `.cameramodel`s, OpenCV
+//! YAML, Kalibr `camchain.yaml`, each beside the images it names.
+//!
+//! * Images: one per camera per used frameset, `images/<camera>/<frameset:08>.png` (PNG frames
+//!   copied byte for byte, JPEG and raw frames decoded through the calibration's image loader
+//!   and written as 8-bit PNG). Framesets with a flagged frame or missing a calibrated camera
+//!   are skipped and counted, as [`crate::recording`] does.
+//! * A static array: the world frame is the calibration's rig frame, so every frameset has the
+//!   same rig pose (identity) and an image's pose is its camera's `cam_from_rig`.
+//! * Lenses are the calibrated ones scaled to the recorded frame size
+//!   ([`crate::recording::scaled_lens`]).
+//! * nerfstudio: its loader (`nerfstudio_dataparser.py`) takes `fl_x`, `fl_y`, `cx`, `cy`, `w`,
+//!   `h` and the distortion keys (`k1`, `k2`, `k3`, `p1`, `p2`, `distortion_params`) from the
+//!   top level for every frame when present there, and reads a frame's own only when the top
+//!   level lacks the key. So when the cameras differ these go per frame only; when every frame
+//!   has the same intrinsics they go to the top level. `camera_model` is read from the top level
+//!   only (one per file; PINHOLE and OPENCV are both its perspective model, so a mix of the two
+//!   is written as OPENCV), and is repeated per frame for readers that look there.
+//!   `transform_matrix` is camera-to-world in OpenGL axes (x right, y up, z back).
+//! * COLMAP: cameras.txt from the calibration's COLMAP writer (models mapped exactly: PINHOLE,
+//!   OPENCV, FULL_OPENCV, OPENCV_FISHEYE; any other lens model is refused, naming the camera),
+//!   images.txt with one image per camera per frameset, an empty points3D.txt. Camera ids are
+//!   1.. in the order of the camera folder names and image ids 1.. in the order of the image
+//!   names, the order `colmap feature_extractor` (one camera per folder) assigns them, so the
+//!   model is a known-pose input for `colmap point_triangulator` on a database made from
+//!   `images/`.
+//! * mrcal / OpenCV / Kalibr: the calibration's own writers in `parallax_calib::export`
+//!   (`camera-<id>.cameramodel`, `camera-<id>.yaml`, `camchain.yaml`), for the scaled lenses.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use parallax_calib::cameramodel::CameraModel;
+use parallax_calib::detect::imageio::{self, ImageSource};
+use parallax_calib::export::{colmap, kalibr, nerfstudio, opencv};
+use parallax_calib::{CalibratedCamera, LensModelKind};
+use parallax_capture::record::encode::parse_format;
+use parallax_capture::record::reader::BAD_FLAGS;
+use parallax_capture::record::SessionReader;
+use parallax_core::pose::rodrigues_to_quat;
+use parallax_core::rig::Rig;
+use serde::Serialize;
+use serde_json::{json, Map, Value};
+
+use crate::error::{ReconError, Result};
+use crate::recording::scaled_lens;
+
+/// nerfstudio and COLMAP put the top-left pixel's centre at (0.5, 0.5); Parallax at (0, 0).
+const PIXEL_CENTRE_SHIFT: f64 = 0.5;
+
+/// Export formats.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ExportFormat {
+    Nerfstudio,
+    Colmap,
+    Mrcal,
+    Opencv,
+    Kalibr,
+}
+
+/// Options of [`export`].
+#[derive(Clone, Debug)]
+pub struct ExportOptions {
+    pub format: ExportFormat,
+    /// Inclusive range of frameset indices; all when `None`.
+    pub framesets: Option<(u64, u64)>,
+}
+
+/// What [`export`] wrote and skipped.
+#[derive(Clone, Debug, Serialize)]
+pub struct ExportReport {
+    pub format: ExportFormat,
+    pub session_id: String,
+    /// Framesets in the requested range.
+    pub framesets: usize,
+    pub framesets_exported: usize,
+    pub incomplete_framesets_skipped: usize,
+    pub corrupt_framesets_skipped: usize,
+    pub corrupt_frames: usize,
+    pub images: usize,
+    /// Images decoded and written as PNG (the rest were PNG files, copied).
+    pub images_converted: usize,
+    /// Files the export wrote besides the images, relative to the output folder.
+    pub files: Vec<String>,
+    /// Per camera: the format's lens model and whether it is the calibrated model exactly.
+    pub cameras: Vec<ExportedCamera>,
+}
+
+/// How one camera was exported.
+#[derive(Clone, Debug, Serialize)]
+pub struct ExportedCamera {
+    /// Recording camera id (image folder name).
+    pub camera: String,
+    pub calibrated_id: u32,
+    pub calibrated_model: String,
+    pub format_model: String,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// One exported image.
+struct Image {
+    /// Index into the camera list.
+    cam: usize,
+    frameset: u64,
+    /// Relative to the output folder.
+    name: String,
+}
+
+fn ds(path: &Path, m: impl Into<String>) -> ReconError {
+    ReconError::dataset(path, m)
+}
+
+fn calib_err(e: impl std::fmt::Display) -> ReconError {
+    ReconError::Config(e.to_string())
+}
+
+/// Exports recording `rec` with calibration `cams` into `out` (created; its content is
+/// overwritten where names collide: the CLI checks the folder is empty).
+pub fn export(
+    rec: &Path,
+    cams: &[CalibratedCamera],
+    out: &Path,
+    opts: &ExportOptions,
+) -> Result<ExportReport> {
+    let reader = SessionReader::open(rec).map_err(|e| ds(rec, e.to_string()))?;
+    let m = reader.manifest();
+    let rig_path = rec.join(&m.rig_file);
+    let rig = if rig_path.is_file() {
+        Some(Rig::load(&rig_path).map_err(|e| ds(&rig_path, e.to_string()))?)
+    } else {
+        None
+    };
+    let by_id: BTreeMap<u32, &CalibratedCamera> = cams.iter().map(|c| (c.id, c)).collect();
+    // Recording cameras sorted by id string (the image folders' order), with their calibration.
+    let mut rcams: Vec<(String, &CalibratedCamera)> = Vec::new();
+    for c in &m.cameras {
+        let id = match &rig {
+            Some(r) => r
+                .cameras
+                .iter()
+                .position(|rc| rc.id == c.id)
+                .map(|i| i as u32),
+            None => c.id.parse::<u32>().ok(),
+        };
+        let cal = id.and_then(|id| by_id.get(&id)).ok_or_else(|| {
+            ds(
+                rec,
+                format!(
+                    "recording camera `{}` has no calibrated camera (calibrated ids: {:?})",
+                    c.id,
+                    by_id.keys().collect::<Vec<_>>()
+                ),
+            )
+        })?;
+        if c.id.is_empty() || c.id.contains(['/', '\\']) || c.id.starts_with('.') {
+            return Err(ds(rec, format!("camera id `{}` is not a folder name", c.id)));
+        }
+        rcams.push((c.id.clone(), cal));
+    }
+    rcams.sort_by(|a, b| a.0.cmp(&b.0));
+    let index_of: BTreeMap<&str, usize> = rcams
+        .iter()
+        .enumerate()
+        .map(|(i, (id, _))| (id.as_str(), i))
+        .collect();
+
+    let mkdir = |d: &Path| std::fs::create_dir_all(d).map_err(|e| ReconError::io(d, e));
+    for (id, _) in &rcams {
+        mkdir(&out.join("images").join(id))?;
+    }
+    let mut report = ExportReport {
+        format: opts.format,
+        session_id: m.session_id.clone(),
+        framesets: 0,
+        framesets_exported: 0,
+        incomplete_framesets_skipped: 0,
+        corrupt_framesets_skipped: 0,
+        corrupt_frames: 0,
+        images: 0,
+        images_converted: 0,
+        files: Vec::new(),
+        cameras: Vec::new(),
+    };
+    // Frame size per camera (all of a camera's frames must share it: one lens per camera).
+    let mut size: Vec<Option<(u32, u32)>> = vec![None; rcams.len()];
+    let mut images: Vec<Image> = Vec::new();
+    for (index, rows) in reader.framesets() {
+        if let Some((a, b)) = opts.framesets {
+            if index < a || index > b {
+                continue;
+            }
+        }
+        report.framesets += 1;
+        let bad = rows.iter().filter(|r| r.flags & BAD_FLAGS != 0).count();
+        if bad > 0 {
+            report.corrupt_framesets_skipped += 1;
+            report.corrupt_frames += bad;
+            continue;
+        }
+        if !rcams
+            .iter()
+            .all(|(id, _)| rows.iter().any(|r| &r.camera == id))
+        {
+            report.incomplete_framesets_skipped += 1;
+            continue;
+        }
+        report.framesets_exported += 1;
+        for r in rows {
+            let Some(&ci) = index_of.get(r.camera.as_str()) else {
+                continue;
+            };
+            if r.file.contains("..") || r.file.starts_with('/') {
+                return Err(ds(
+                    rec,
+                    format!("frames.csv: file `{}` leaves the recording", r.file),
+                ));
+            }
+            let src_path = rec.join(&r.file);
+            let name = format!("images/{}/{index:08}.png", r.camera);
+            let dst = out.join(&name);
+            let (w, h) = if r.file.ends_with(".png") {
+                std::fs::copy(&src_path, &dst).map_err(|e| ReconError::io(&src_path, e))?;
+                png_size(&src_path)?
+            } else {
+                let src = if r.file.ends_with(".raw") {
+                    ImageSource::Raw {
+                        format: parse_format(&r.pixel_format).ok_or_else(|| {
+                            ds(&src_path, format!("unknown pixel format `{}`", r.pixel_format))
+                        })?,
+                        path: src_path.clone(),
+                        width: r.width,
+                        height: r.height,
+                    }
+                } else {
+                    ImageSource::File(src_path.clone())
+                };
+                let img = imageio::load(&src).map_err(|e| ds(&src_path, e.to_string()))?;
+                imageio::save_png_u8(&dst, img.width, img.height, img.channels, &img.to_u8())
+                    .map_err(|e| ds(&dst, e.to_string()))?;
+                report.images_converted += 1;
+                (img.width, img.height)
+            };
+            match size[ci] {
+                None => size[ci] = Some((w, h)),
+                Some(s) if s != (w, h) => {
+                    return Err(ds(
+                        &src_path,
+                        format!(
+                            "camera `{}`: frame is {w}x{h}, earlier frames {}x{}",
+                            r.camera, s.0, s.1
+                        ),
+                    ))
+                }
+                Some(_) => {}
+            }
+            images.push(Image {
+                cam: ci,
+                frameset: index,
+                name,
+            });
+        }
+    }
+    if images.is_empty() {
+        return Err(ds(
+            rec,
+            format!(
+                "no usable frameset ({} in range: {} incomplete, {} with flagged frames)",
+                report.framesets,
+                report.incomplete_framesets_skipped,
+                report.corrupt_framesets_skipped
+            ),
+        ));
+    }
+    report.images = images.len();
+    images.sort_by(|a, b| a.name.cmp(&b.name));
+    // The calibration at the recorded sizes, `id` = index in `rcams` (COLMAP camera id − 1).
+    let mut scaled: Vec<CalibratedCamera> = Vec::with_capacity(rcams.len());
+    for (i, (_, cal)) in rcams.iter().enumerate() {
+        let (w, h) = size[i].unwrap_or((cal.width, cal.height));
+        scaled.push(CalibratedCamera {
+            id: i as u32,
+            lens: scaled_lens(cal, w, h)?,
+            cam_from_rig: cal.cam_from_rig,
+            width: w,
+            height: h,
+        });
+    }
+    let with_cal_ids = || -> Vec<CalibratedCamera> {
+        scaled
+            .iter()
+            .zip(&rcams)
+            .map(|(s, (_, cal))| CalibratedCamera { id: cal.id, ..s.clone() })
+            .collect()
+    };
+    let write = |name: &str, text: &str| -> Result<String> {
+        let p = out.join(name);
+        std::fs::write(&p, text).map_err(|e| ReconError::io(&p, e))?;
+        Ok(name.to_string())
+    };
+    let mut models: Vec<String> = rcams
+        .iter()
+        .map(|(_, c)| c.lens.kind.mrcal_name().to_string())
+        .collect();
+    match opts.format {
+        ExportFormat::Nerfstudio => {
+            let (v, names) = transforms_json(&scaled, &rcams, &images)?;
+            models = names;
+            let text = serde_json::to_string_pretty(&v)
+                .map_err(|e| ReconError::Config(format!("transforms.json: {e}")))?;
+            report.files.push(write("transforms.json", &text)?);
+        }
+        ExportFormat::Colmap => {
+            let (cameras_txt, _) = colmap::to_strings(&scaled).map_err(calib_err)?;
+            models = cameras_txt
+                .lines()
+                .filter(|l| !l.starts_with('#'))
+                .filter_map(|l| l.split_whitespace().nth(1).map(str::to_string))
+                .collect();
+            let mut im = String::from(
+                "# Image list with two lines of data per image:\n\
+                 #   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n\
+                 #   POINTS2D[] as (X, Y, POINT3D_ID)\n",
+            );
+            im += &format!("# Number of images: {}\n", images.len());
+            for (k, img) in images.iter().enumerate() {
+                // Rig pose of every frameset: identity (static array, world = rig frame).
+                let cam_from_world = scaled[img.cam].cam_from_rig;
+                let q = rodrigues_to_quat(cam_from_world.r);
+                let t = cam_from_world.t;
+                let name = img.name.strip_prefix("images/").unwrap_or(&img.name);
+                im += &format!(
+                    "{} {:.17e} {:.17e} {:.17e} {:.17e} {:.17e} {:.17e} {:.17e} {} {name}\n\n",
+                    k + 1,
+                    q.w,
+                    q.x,
+                    q.y,
+                    q.z,
+                    t[0],
+                    t[1],
+                    t[2],
+                    img.cam + 1
+                );
+            }
+            mkdir(&out.join("sparse"))?;
+            report.files.push(write("sparse/cameras.txt", &cameras_txt)?);
+            report.files.push(write("sparse/images.txt", &im)?);
+            report.files.push(write(
+                "sparse/points3D.txt",
+                "# 3D point list with one line of data per point:\n\
+                 #   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n\
+                 # Number of points: 0\n",
+            )?);
+        }
+        ExportFormat::Mrcal => {
+            for c in with_cal_ids() {
+                let name = format!("camera-{}.cameramodel", c.id);
+                CameraModel {
+                    lens: c.lens.clone(),
+                    rt_cam_from_rig: c.cam_from_rig,
+                    image_width: c.width,
+                    image_height: c.height,
+                }
+                .write(&out.join(&name))
+                .map_err(calib_err)?;
+                report.files.push(name);
+            }
+        }
+        ExportFormat::Opencv => {
+            for c in with_cal_ids() {
+                let name = format!("camera-{}.yaml", c.id);
+                opencv::write(&out.join(&name), &c).map_err(calib_err)?;
+                report.files.push(name);
+            }
+        }
+        ExportFormat::Kalibr => {
+            kalibr::write(&out.join("camchain.yaml"), &with_cal_ids()).map_err(calib_err)?;
+            report.files.push("camchain.yaml".into());
+        }
+    }
+    report.cameras = rcams
+        .iter()
+        .zip(&scaled)
+        .zip(models)
+        .map(|(((id, cal), s), model)| ExportedCamera {
+            camera: id.clone(),
+            calibrated_id: cal.id,
+            calibrated_model: cal.lens.kind.mrcal_name().to_string(),
+            format_model: model,
+            width: s.width,
+            height: s.height,
+        })
+        .collect();
+    let p = out.join("export.json");
+    let text = serde_json::to_string_pretty(&report)
+        .map_err(|e| ReconError::Config(format!("export.json: {e}")))?;
+    std::fs::write(&p, text).map_err(|e| ReconError::io(&p, e))?;
+    Ok(report)
+}
+
+fn png_size(path: &Path) -> Result<(u32, u32)> {
+    let f = std::fs::File::open(path).map_err(|e| ReconError::io(path, e))?;
+    let r = png::Decoder::new(std::io::BufReader::new(f))
+        .read_info()
+        .map_err(|e| ReconError::PngDecode {
+            path: PathBuf::from(path),
+            message: e.to_string(),
+        })?;
+    let info = r.info();
+    Ok((info.width, info.height))
+}
+
+/// nerfstudio's keys for one camera: intrinsics (its pixel convention) and distortion.
+fn nerfstudio_intrinsics(c: &CalibratedCamera) -> Result<(&'static str, Map<String, Value>)> {
+    let p = &c.lens.params;
+    let d = |i: usize| p.get(i).copied().unwrap_or(0.0);
+    let (model, k) = match c.lens.kind {
+        LensModelKind::Pinhole => ("OPENCV", [0.0; 6]),
+        LensModelKind::OpenCv4 | LensModelKind::OpenCv5 => {
+            ("OPENCV", [d(4), d(5), d(8), 0.0, d(6), d(7)])
+        }
+        LensModelKind::Kb4 => ("OPENCV_FISHEYE", [d(4), d(5), d(6), d(7), 0.0, 0.0]),
+        k => {
+            return Err(ReconError::Config(format!(
+                "nerfstudio: camera {}: lens model {} has no nerfstudio equivalent \
+                 (PINHOLE, OPENCV4/5, KB4)",
+                c.id,
+                k.mrcal_name()
+            )))
+        }
+    };
+    let mut m = Map::new();
+    for (key, v) in [
+        ("fl_x", p[0]),
+        ("fl_y", p[1]),
+        ("cx", p[2] + PIXEL_CENTRE_SHIFT),
+        ("cy", p[3] + PIXEL_CENTRE_SHIFT),
+    ] {
+        m.insert(key.into(), json!(v));
+    }
+    m.insert("w".into(), json!(c.width));
+    m.insert("h".into(), json!(c.height));
+    for (key, v) in ["k1", "k2", "k3", "k4", "p1", "p2"].iter().zip(k) {
+        m.insert((*key).into(), json!(v));
+    }
+    Ok((model, m))
+}
+
+fn transforms_json(
+    scaled: &[CalibratedCamera],
+    rcams: &[(String, &CalibratedCamera)],
+    images: &[Image],
+) -> Result<(Value, Vec<String>)> {
+    let per_cam: Vec<(&'static str, Map<String, Value>)> = scaled
+        .iter()
+        .map(nerfstudio_intrinsics)
+        .collect::<Result<_>>()?;
+    let model = per_cam[0].0;
+    if let Some((i, _)) = per_cam.iter().enumerate().find(|(_, (m, _))| *m != model) {
+        return Err(ReconError::Config(format!(
+            "nerfstudio: one camera_model per file, but camera `{}` is {} and camera `{}` {}",
+            rcams[0].0, per_cam[0].0, rcams[i].0, per_cam[i].0
+        )));
+    }
+    let all_same = per_cam.iter().all(|(_, m)| *m == per_cam[0].1);
+    let mut top = Map::new();
+    top.insert("camera_model".into(), json!(model));
+    if all_same {
+        top.extend(per_cam[0].1.clone());
+    }
+    let frames: Vec<Value> = images
+        .iter()
+        .map(|img| {
+            let mut f = Map::new();
+            f.insert("file_path".into(), json!(img.name));
+            f.insert(
+                "transform_matrix".into(),
+                json!(nerfstudio::c2w_opengl(&scaled[img.cam].cam_from_rig)),
+            );
+            if !all_same {
+                f.extend(per_cam[img.cam].1.clone());
+            }
+            f.insert("camera_model".into(), json!(model));
+            f.insert("parallax_camera_id".into(), json!(rcams[img.cam].0));
+            f.insert("parallax_calibrated_id".into(), json!(rcams[img.cam].1.id));
+            f.insert("parallax_frameset".into(), json!(img.frameset));
+            Value::Object(f)
+        })
+        .collect();
+    top.insert("frames".into(), Value::Array(frames));
+    Ok((
+        Value::Object(top),
+        per_cam.iter().map(|(m, _)| m.to_string()).collect(),
+    ))
+}
