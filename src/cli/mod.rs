@@ -14,6 +14,7 @@ mod calibrate;
 mod ctl;
 mod daemon;
 mod demo;
+mod export;
 pub mod recon;
 mod recon_calib;
 mod rectify;
@@ -57,6 +58,8 @@ pub enum Command {
     Rectify(rectify::RectifyArgs),
     /// Simulators: calibration sessions, scene datasets, RGB-D phone streams, render benchmark.
     Sim(sim::SimArgs),
+    /// Export a recording with its calibration for nerfstudio, COLMAP, mrcal, OpenCV or Kalibr.
+    Export(export::ExportArgs),
     /// Import an RGB-D phone capture (Record3D export or .r3d, Stray Scanner) as a session.
     Ingest(ingest::IngestArgs),
 }
@@ -80,5 +83,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Rectify(args) => rectify::run(args),
         Command::Sim(args) => sim::run(args),
         Command::Ingest(args) => ingest::run(args),
+        Command::Export(args) => export::run(args),
     }
 }

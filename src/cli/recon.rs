@@ -479,7 +479,7 @@ fn is_recording(dir: &Path) -> bool {
 }
 
 /// `--framesets A..B` / `A`.
-fn parse_frameset_range(s: &str) -> Result<(u64, u64)> {
+pub(crate) fn parse_frameset_range(s: &str) -> Result<(u64, u64)> {
     let bad = || format!("--framesets {s}: expected A..B (inclusive) or A");
     let (a, b) = match s.split_once("..") {
         Some((a, b)) => (
