@@ -50,7 +50,12 @@ fn rig(n: usize, w: u32, h: u32) -> Rig {
 
 /// Records `framesets` framesets of the sim room and writes the scene's true cameras as a
 /// calibration folder (`camera-<i>.cameramodel`). Returns (recording, calibration, options).
-fn record(tmp: &Path, n: usize, w: u32, framesets: usize) -> (std::path::PathBuf, std::path::PathBuf, SimSceneOptions) {
+fn record(
+    tmp: &Path,
+    n: usize,
+    w: u32,
+    framesets: usize,
+) -> (std::path::PathBuf, std::path::PathBuf, SimSceneOptions) {
     let rig = rig(n, w, w * 3 / 4);
     let mut o = SimSceneOptions::from_rig(&rig, None).expect("scene options");
     o.framesets = framesets;
@@ -115,7 +120,8 @@ fn nerfstudio_cameras(meta: &Value, dir: &Path) -> Result<Vec<NsCamera>, String>
             }
             return a;
         }
-        ["k1", "k2", "k3", "k4", "p1", "p2"].map(|k| o.get(k).and_then(Value::as_f64).unwrap_or(0.0))
+        ["k1", "k2", "k3", "k4", "p1", "p2"]
+            .map(|k| o.get(k).and_then(Value::as_f64).unwrap_or(0.0))
     };
     let frames = meta["frames"].as_array().ok_or("no frames")?;
     let mut out = Vec::new();
@@ -129,7 +135,9 @@ fn nerfstudio_cameras(meta: &Value, dir: &Path) -> Result<Vec<NsCamera>, String>
                     .ok_or(format!("frame {i}: `{k}` not specified in frame")),
             }
         };
-        let m = f["transform_matrix"].as_array().ok_or("no transform_matrix")?;
+        let m = f["transform_matrix"]
+            .as_array()
+            .ok_or("no transform_matrix")?;
         let mut c2w = [[0.0; 4]; 3];
         for (r, row) in c2w.iter_mut().enumerate() {
             for (c, x) in row.iter_mut().enumerate() {
@@ -179,7 +187,11 @@ fn nerfstudio_export_gives_each_frame_its_camera() {
         .arg(&out)
         .output()
         .unwrap();
-    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
     let report: Value = serde_json::from_slice(&st.stdout).expect("--json report");
     assert_eq!(report["framesets_exported"], 2);
     assert_eq!(report["incomplete_framesets_skipped"], 1);
@@ -216,8 +228,16 @@ fn nerfstudio_export_gives_each_frame_its_camera() {
         let c = rig_from_cam.translation();
         let axis = rig_from_cam.rotation() * glam::DVec3::Z;
         for k in 0..3 {
-            assert!((ns.c2w[k][3] - c[k]).abs() < POSE_TOL, "{:?} vs {c:?}", ns.c2w);
-            assert!((ns.c2w[k][2] + axis[k]).abs() < POSE_TOL, "{:?} vs {axis:?}", ns.c2w);
+            assert!(
+                (ns.c2w[k][3] - c[k]).abs() < POSE_TOL,
+                "{:?} vs {c:?}",
+                ns.c2w
+            );
+            assert!(
+                (ns.c2w[k][2] + axis[k]).abs() < POSE_TOL,
+                "{:?} vs {axis:?}",
+                ns.c2w
+            );
         }
     }
     // The same rules on a file with cam0's intrinsics at the top level (what a writer that
@@ -253,7 +273,10 @@ fn calibration_formats_sit_beside_the_images() {
         .unwrap()
         .cameras;
     for (format, files) in [
-        (ExportFormat::Mrcal, vec!["camera-0.cameramodel", "camera-1.cameramodel"]),
+        (
+            ExportFormat::Mrcal,
+            vec!["camera-0.cameramodel", "camera-1.cameramodel"],
+        ),
         (ExportFormat::Opencv, vec!["camera-0.yaml", "camera-1.yaml"]),
         (ExportFormat::Kalibr, vec!["camchain.yaml"]),
     ] {
@@ -277,9 +300,11 @@ fn calibration_formats_sit_beside_the_images() {
             }
         }
         let back = match format {
-            ExportFormat::Mrcal => parallax_calib::calibration::folder::CalibrationFolder::read(&out)
-                .unwrap()
-                .cameras,
+            ExportFormat::Mrcal => {
+                parallax_calib::calibration::folder::CalibrationFolder::read(&out)
+                    .unwrap()
+                    .cameras
+            }
             ExportFormat::Opencv => (0..2)
                 .map(|i| {
                     parallax_calib::export::opencv::read(&out.join(format!("camera-{i}.yaml")))
@@ -290,7 +315,10 @@ fn calibration_formats_sit_beside_the_images() {
         };
         for (a, b) in cams.iter().zip(&back) {
             for (x, y) in a.lens.params.iter().zip(&b.lens.params) {
-                assert!((x - y).abs() < INTRINSICS_TOL_PX, "{format:?}: {a:?} vs {b:?}");
+                assert!(
+                    (x - y).abs() < INTRINSICS_TOL_PX,
+                    "{format:?}: {a:?} vs {b:?}"
+                );
             }
         }
     }
@@ -309,6 +337,12 @@ fn colmap_present() -> bool {
 }
 
 fn colmap(args: &[&str], what: &str) -> String {
+    let (ok, log) = colmap_run(args);
+    assert!(ok, "colmap {what} failed:\n{log}");
+    log
+}
+
+fn colmap_run(args: &[&str]) -> (bool, String) {
     let o = Command::new("colmap")
         .args(args)
         .env("QT_QPA_PLATFORM", "offscreen")
@@ -319,18 +353,93 @@ fn colmap(args: &[&str], what: &str) -> String {
         String::from_utf8_lossy(&o.stdout),
         String::from_utf8_lossy(&o.stderr)
     );
-    assert!(o.status.success(), "colmap {what} failed:\n{log}");
-    log
+    (o.status.success(), log)
 }
 
-/// Triangulated points: at least this many (four 320x240 views of a textured room give
-/// hundreds of SIFT matches; wrong poses leave almost none within the triangulator's
-/// reprojection and angle filters).
-const MIN_POINTS: usize = 50;
+/// Triangulated points: at least this many, so the mean error below is a statistic and the
+/// control comparison is not between two handfuls.
+const MIN_POINTS: usize = 20;
 /// Mean reprojection error of the triangulated points (px): SIFT keypoints on rendered images
 /// sit within a fraction of a pixel; poses in the wrong convention (world_from_cam, a
 /// transposed quaternion) reproject tens of pixels off or triangulate nothing.
 const MAX_MEAN_REPROJ_PX: f64 = 1.0;
+
+/// Our poses triangulate at least this many times more points than the inverted-pose
+/// control: wrong poses leave only chance matches inside the triangulator's filters.
+const CONTROL_RATIO: usize = 5;
+
+/// `colmap point_triangulator` on `model` with database `db`; returns each triangulated
+/// point's reprojection error, checking it lies in front of every camera of `cams`.
+fn triangulate(
+    tmp: &Path,
+    db: &str,
+    images: &str,
+    model: &Path,
+    tag: &str,
+    cams: &[parallax_calib::CalibratedCamera],
+) -> Vec<f64> {
+    let s = |p: &Path| p.display().to_string();
+    let tri = tmp.join(tag);
+    std::fs::create_dir_all(&tri).unwrap();
+    let (ok, log) = colmap_run(&[
+        "point_triangulator",
+        "--database_path",
+        db,
+        "--image_path",
+        images,
+        "--input_path",
+        &s(model),
+        "--output_path",
+        &s(&tri),
+    ]);
+    if !ok {
+        // COLMAP 3.8 aborts in its final bundle adjustment when nothing was triangulated.
+        assert!(
+            log.contains("Triangulated 0 points") && log.contains("bundle_adjuster.Solve"),
+            "colmap point_triangulator failed:\n{log}"
+        );
+        let n = log.matches("Triangulated 0 points").count();
+        let images_seen = log.matches("Image sees").count();
+        assert_eq!(
+            n, images_seen,
+            "aborted after triangulating some points:\n{log}"
+        );
+        return Vec::new();
+    }
+    let txt = tmp.join(format!("{tag}-txt"));
+    std::fs::create_dir_all(&txt).unwrap();
+    colmap(
+        &[
+            "model_converter",
+            "--input_path",
+            &s(&tri),
+            "--output_path",
+            &s(&txt),
+            "--output_type",
+            "TXT",
+        ],
+        "model_converter (triangulated)",
+    );
+    let pts = std::fs::read_to_string(txt.join("points3D.txt")).unwrap();
+    let mut errors = Vec::new();
+    for l in pts
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+    {
+        let f: Vec<f64> = l
+            .split_whitespace()
+            .take(8)
+            .map(|x| x.parse().unwrap())
+            .collect();
+        let p = glam::DVec3::new(f[1], f[2], f[3]);
+        for c in cams {
+            let z = c.cam_from_rig.transform(p).z;
+            assert!(z > 0.0, "point {p:?} behind camera {}", c.id);
+        }
+        errors.push(f[7]);
+    }
+    errors
+}
 
 /// COLMAP reads our model (model_converter) and triangulates the recording's SIFT matches with
 /// our poses as known (point_triangulator): enough points, small reprojection error, and in
@@ -382,14 +491,18 @@ fn colmap_triangulates_with_our_poses() {
             &db,
             "--image_path",
             &images,
+            "--image_list_path",
+            &s(&out.join("image_list.txt")),
             "--ImageReader.single_camera_per_folder",
             "1",
             "--ImageReader.camera_model",
             "OPENCV",
             "--SiftExtraction.use_gpu",
             "0",
+            // One extraction thread: COLMAP 3.8 numbers images as the extractors finish, so
+            // only a single one keeps the list's order (the model's image ids).
             "--SiftExtraction.num_threads",
-            "2",
+            "1",
         ],
         "feature_extractor",
     );
@@ -405,53 +518,54 @@ fn colmap_triangulates_with_our_poses() {
         ],
         "exhaustive_matcher",
     );
-    let tri = tmp.path().join("tri");
-    std::fs::create_dir_all(&tri).unwrap();
-    colmap(
-        &[
-            "point_triangulator",
-            "--database_path",
-            &db,
-            "--image_path",
-            &images,
-            "--input_path",
-            &s(&out.join("sparse")),
-            "--output_path",
-            &s(&tri),
-        ],
-        "point_triangulator",
+    let errors = triangulate(tmp.path(), &db, &images, &out.join("sparse"), "tri", &cams);
+    // Control: the same export with every camera's pose inverted (the world_from_cam /
+    // cam_from_world mix-up) triangulates (almost) nothing from the same matches.
+    let inverted: Vec<_> = cams
+        .iter()
+        .map(|c| parallax_calib::CalibratedCamera {
+            cam_from_rig: c.cam_from_rig.inverse(),
+            ..c.clone()
+        })
+        .collect();
+    let bad_out = tmp.path().join("colmap-inverted");
+    export(
+        &rec,
+        &inverted,
+        &bad_out,
+        &ExportOptions {
+            format: ExportFormat::Colmap,
+            framesets: Some((0, 0)),
+        },
+    )
+    .unwrap();
+    let control = triangulate(
+        tmp.path(),
+        &db,
+        &images,
+        &bad_out.join("sparse"),
+        "tri-inv",
+        &[],
     );
-    let txt = tmp.path().join("tri_txt");
-    std::fs::create_dir_all(&txt).unwrap();
-    colmap(
-        &[
-            "model_converter",
-            "--input_path",
-            &s(&tri),
-            "--output_path",
-            &s(&txt),
-            "--output_type",
-            "TXT",
-        ],
-        "model_converter (triangulated)",
+    eprintln!("control (inverted poses): {} points", control.len());
+    assert!(
+        control.len() * CONTROL_RATIO <= errors.len(),
+        "inverted poses triangulate {} points, ours {}",
+        control.len(),
+        errors.len()
     );
-    let pts = std::fs::read_to_string(txt.join("points3D.txt")).unwrap();
-    let mut errors = Vec::new();
-    for l in pts.lines().filter(|l| !l.starts_with('#') && !l.trim().is_empty()) {
-        let f: Vec<f64> = l
-            .split_whitespace()
-            .take(8)
-            .map(|x| x.parse().unwrap())
-            .collect();
-        let p = glam::DVec3::new(f[1], f[2], f[3]);
-        for c in &cams {
-            let z = c.cam_from_rig.transform(p).z;
-            assert!(z > 0.0, "point {p:?} behind camera {}", c.id);
-        }
-        errors.push(f[7]);
-    }
     let mean = errors.iter().sum::<f64>() / errors.len().max(1) as f64;
-    eprintln!("colmap point_triangulator: {} points, mean reprojection error {mean:.3} px", errors.len());
-    assert!(errors.len() >= MIN_POINTS, "{} points triangulated", errors.len());
-    assert!(mean <= MAX_MEAN_REPROJ_PX, "mean reprojection error {mean} px");
+    eprintln!(
+        "colmap point_triangulator: {} points, mean reprojection error {mean:.3} px",
+        errors.len()
+    );
+    assert!(
+        errors.len() >= MIN_POINTS,
+        "{} points triangulated",
+        errors.len()
+    );
+    assert!(
+        mean <= MAX_MEAN_REPROJ_PX,
+        "mean reprojection error {mean} px"
+    );
 }

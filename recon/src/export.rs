@@ -22,9 +22,11 @@
 //!   OPENCV, FULL_OPENCV, OPENCV_FISHEYE; any other lens model is refused, naming the camera),
 //!   images.txt with one image per camera per frameset, an empty points3D.txt. Camera ids are
 //!   1.. in the order of the camera folder names and image ids 1.. in the order of the image
-//!   names, the order `colmap feature_extractor` (one camera per folder) assigns them, so the
-//!   model is a known-pose input for `colmap point_triangulator` on a database made from
-//!   `images/`.
+//!   names; `image_list.txt` lists the names in image id order. `colmap feature_extractor
+//!   --image_path images --image_list_path image_list.txt
+//!   --ImageReader.single_camera_per_folder 1 --SiftExtraction.num_threads 1` (COLMAP 3.8
+//!   numbers images as its extraction threads finish) then gives the database the model's ids, so the
+//!   model is a known-pose input for `colmap point_triangulator` (which requires equal ids).
 //! * mrcal / OpenCV / Kalibr: the calibration's own writers in `parallax_calib::export`
 //!   (`camera-<id>.cameramodel`, `camera-<id>.yaml`, `camchain.yaml`), for the scaled lenses.
 
@@ -156,7 +158,10 @@ pub fn export(
             )
         })?;
         if c.id.is_empty() || c.id.contains(['/', '\\']) || c.id.starts_with('.') {
-            return Err(ds(rec, format!("camera id `{}` is not a folder name", c.id)));
+            return Err(ds(
+                rec,
+                format!("camera id `{}` is not a folder name", c.id),
+            ));
         }
         rcams.push((c.id.clone(), cal));
     }
@@ -228,7 +233,10 @@ pub fn export(
                 let src = if r.file.ends_with(".raw") {
                     ImageSource::Raw {
                         format: parse_format(&r.pixel_format).ok_or_else(|| {
-                            ds(&src_path, format!("unknown pixel format `{}`", r.pixel_format))
+                            ds(
+                                &src_path,
+                                format!("unknown pixel format `{}`", r.pixel_format),
+                            )
                         })?,
                         path: src_path.clone(),
                         width: r.width,
@@ -292,7 +300,10 @@ pub fn export(
         scaled
             .iter()
             .zip(&rcams)
-            .map(|(s, (_, cal))| CalibratedCamera { id: cal.id, ..s.clone() })
+            .map(|(s, (_, cal))| CalibratedCamera {
+                id: cal.id,
+                ..s.clone()
+            })
             .collect()
     };
     let write = |name: &str, text: &str| -> Result<String> {
@@ -345,8 +356,20 @@ pub fn export(
                 );
             }
             mkdir(&out.join("sparse"))?;
-            report.files.push(write("sparse/cameras.txt", &cameras_txt)?);
+            report
+                .files
+                .push(write("sparse/cameras.txt", &cameras_txt)?);
             report.files.push(write("sparse/images.txt", &im)?);
+            let list: String = images
+                .iter()
+                .map(|img| {
+                    format!(
+                        "{}\n",
+                        img.name.strip_prefix("images/").unwrap_or(&img.name)
+                    )
+                })
+                .collect();
+            report.files.push(write("image_list.txt", &list)?);
             report.files.push(write(
                 "sparse/points3D.txt",
                 "# 3D point list with one line of data per point:\n\
