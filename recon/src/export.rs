@@ -16,7 +16,9 @@
 //!   level lacks the key. So when the cameras differ these go per frame only; when every frame
 //!   has the same intrinsics they go to the top level. `camera_model` is read from the top level
 //!   only (one per file; PINHOLE and OPENCV are both its perspective model, so a mix of the two
-//!   is written as OPENCV), and is repeated per frame for readers that look there.
+//!   is written as OPENCV), and is repeated per frame for readers that look there. OPENCV8
+//!   (rational radial) has no nerfstudio equivalent: its nearest polynomial fit is written
+//!   ([`fit_polynomial_radial`]) and the report gives the fit's error; other models are refused.
 //!   `transform_matrix` is camera-to-world in OpenGL axes (x right, y up, z back).
 //! * COLMAP: cameras.txt from the calibration's COLMAP writer (models mapped exactly: PINHOLE,
 //!   OPENCV, FULL_OPENCV, OPENCV_FISHEYE; any other lens model is refused, naming the camera),
@@ -100,6 +102,9 @@ pub struct ExportedCamera {
     pub format_model: String,
     pub width: u32,
     pub height: u32,
+    /// Where the format's model is a nearest fit of the calibrated one (nerfstudio for
+    /// OPENCV8: [`fit_polynomial_radial`]): the fit's largest radial error, px; else `None`.
+    pub fit_max_error_px: Option<f64>,
 }
 
 /// One exported image.
@@ -407,15 +412,21 @@ pub fn export(
         .iter()
         .zip(&scaled)
         .zip(models)
-        .map(|(((id, cal), s), model)| ExportedCamera {
-            camera: id.clone(),
-            calibrated_id: cal.id,
-            calibrated_model: cal.lens.kind.mrcal_name().to_string(),
-            format_model: model,
-            width: s.width,
-            height: s.height,
+        .map(|(((id, cal), s), model)| -> Result<ExportedCamera> {
+            Ok(ExportedCamera {
+                camera: id.clone(),
+                calibrated_id: cal.id,
+                calibrated_model: cal.lens.kind.mrcal_name().to_string(),
+                format_model: model,
+                width: s.width,
+                height: s.height,
+                fit_max_error_px: (opts.format == ExportFormat::Nerfstudio
+                    && s.lens.kind == LensModelKind::OpenCv8)
+                    .then(|| fit_polynomial_radial(s).map(|f| f.1))
+                    .transpose()?,
+            })
         })
-        .collect();
+        .collect::<Result<_>>()?;
     let p = out.join("export.json");
     let text = serde_json::to_string_pretty(&report)
         .map_err(|e| ReconError::Config(format!("export.json: {e}")))?;
@@ -435,6 +446,81 @@ fn png_size(path: &Path) -> Result<(u32, u32)> {
     Ok((info.width, info.height))
 }
 
+/// Samples of the radial fit across the image's field.
+const FIT_SAMPLES: usize = 256;
+
+/// nerfstudio's perspective distortion (`camera_utils.radial_and_tangential_undistort`) is
+/// polynomial, `1 + k1 r² + k2 r⁴ + k3 r⁶ + k4 r⁸`, with OpenCV's tangential terms; OpenCV8's
+/// rational radial factor `(1 + k1 r² + k2 r⁴ + k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶)` has no
+/// exact equivalent. The nearest fit: least squares of the radial displacement in pixels
+/// (`f·r·Δfactor`) over r² uniform up to the image corners' (the field the images hold).
+/// Returns the polynomial's k1..k4 and the fit's largest radial error, px.
+pub fn fit_polynomial_radial(c: &CalibratedCamera) -> Result<([f64; 4], f64)> {
+    let p = &c.lens.params;
+    if c.lens.kind != LensModelKind::OpenCv8 || p.len() < 12 {
+        return Err(ReconError::Config(format!(
+            "camera {}: the polynomial fit is for OPENCV8 lenses",
+            c.id
+        )));
+    }
+    let (w, h) = (c.width as f64 - 1.0, c.height as f64 - 1.0);
+    let mut r2max: f64 = 0.0;
+    for (u, v) in [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)] {
+        if let Some(ray) = c.lens.unproject([u, v]) {
+            if ray[2] > 0.0 {
+                r2max = r2max.max((ray[0] * ray[0] + ray[1] * ray[1]) / (ray[2] * ray[2]));
+            }
+        }
+    }
+    if !(r2max.is_finite() && r2max > 0.0) {
+        return Err(ReconError::Config(format!(
+            "camera {}: the image corners do not unproject: no field to fit the lens over",
+            c.id
+        )));
+    }
+    let rational = |r2: f64| {
+        (1.0 + r2 * (p[4] + r2 * (p[5] + r2 * p[8])))
+            / (1.0 + r2 * (p[9] + r2 * (p[10] + r2 * p[11])))
+    };
+    let f = p[0].max(p[1]);
+    // Unknowns b_i = k_i · r2max^i (scaled for conditioning), rows weighted by f·r.
+    let mut ata = glam::DMat4::ZERO;
+    let mut atb = glam::DVec4::ZERO;
+    let rows: Vec<(glam::DVec4, f64)> = (1..=FIT_SAMPLES)
+        .map(|i| {
+            let s = i as f64 / FIT_SAMPLES as f64;
+            let r2 = s * r2max;
+            let wgt = f * r2.sqrt();
+            (
+                glam::DVec4::new(s, s * s, s * s * s, s * s * s * s) * wgt,
+                (rational(r2) - 1.0) * wgt,
+            )
+        })
+        .collect();
+    for (a, b) in &rows {
+        ata += glam::DMat4::from_cols(*a * a.x, *a * a.y, *a * a.z, *a * a.w);
+        atb += *a * *b;
+    }
+    if ata.determinant().abs() < f64::MIN_POSITIVE {
+        return Err(ReconError::Config(format!(
+            "camera {}: singular radial fit",
+            c.id
+        )));
+    }
+    let b = ata.inverse() * atb;
+    let k = [
+        b.x / r2max,
+        b.y / (r2max * r2max),
+        b.z / (r2max * r2max * r2max),
+        b.w / (r2max * r2max * r2max * r2max),
+    ];
+    let max_err = rows
+        .iter()
+        .map(|(a, y)| (a.dot(b) - y).abs())
+        .fold(0.0, f64::max);
+    Ok((k, max_err))
+}
+
 /// nerfstudio's keys for one camera: intrinsics (its pixel convention) and distortion.
 fn nerfstudio_intrinsics(c: &CalibratedCamera) -> Result<(&'static str, Map<String, Value>)> {
     let p = &c.lens.params;
@@ -445,6 +531,10 @@ fn nerfstudio_intrinsics(c: &CalibratedCamera) -> Result<(&'static str, Map<Stri
             ("OPENCV", [d(4), d(5), d(8), 0.0, d(6), d(7)])
         }
         LensModelKind::Kb4 => ("OPENCV_FISHEYE", [d(4), d(5), d(6), d(7), 0.0, 0.0]),
+        LensModelKind::OpenCv8 => {
+            let (a, _) = fit_polynomial_radial(c)?;
+            ("OPENCV", [a[0], a[1], a[2], a[3], d(6), d(7)])
+        }
         k => {
             return Err(ReconError::Config(format!(
                 "nerfstudio: camera {}: lens model {} has no nerfstudio equivalent \
@@ -517,4 +607,75 @@ fn transforms_json(
         Value::Object(top),
         per_cam.iter().map(|(m, _)| m.to_string()).collect(),
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use parallax_calib::Lens;
+    use parallax_core::Rt;
+
+    /// An exactly representable lens through the 4×4 normal equations (which square the
+    /// quartic basis' condition number): 1e-6 px, far below any pixel effect.
+    const EXACT_FIT_TOL_PX: f64 = 1e-6;
+
+    /// The fit reproduces an OPENCV8 lens through nerfstudio's polynomial model within the
+    /// error it reports, checked by projecting points independently of the fit's samples; a
+    /// lens whose rational terms are zero is fitted exactly.
+    #[test]
+    fn opencv8_polynomial_fit_is_within_its_reported_error() {
+        for (dist, exact) in [
+            (
+                [-0.28, 0.09, 0.001, -0.0005, 0.01, 0.02, -0.03, 0.004],
+                false,
+            ),
+            ([-0.2, 0.05, 0.001, -0.0005, 0.01, 0.0, 0.0, 0.0], true),
+        ] {
+            let mut p = vec![530.0, 531.0, 319.5, 239.5];
+            p.extend(dist);
+            let cam = CalibratedCamera {
+                id: 0,
+                lens: Lens::new(LensModelKind::OpenCv8, p.clone()).unwrap(),
+                cam_from_rig: Rt::IDENTITY,
+                width: 640,
+                height: 480,
+            };
+            let (k, max_err) = fit_polynomial_radial(&cam).unwrap();
+            if exact {
+                assert!(max_err < EXACT_FIT_TOL_PX, "max error {max_err}");
+                assert!(
+                    (k[0] - p[4]).abs() < 1e-6 && (k[2] - p[8]).abs() < 1e-6,
+                    "{k:?}"
+                );
+            }
+            // nerfstudio's model: polynomial radial + OpenCV tangential.
+            let ns = |x: f64, y: f64| {
+                let r2 = x * x + y * y;
+                let d = 1.0 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * k[3])));
+                let (p1, p2) = (p[6], p[7]);
+                let xd = x * d + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
+                let yd = y * d + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
+                [p[0] * xd + p[2], p[1] * yd + p[3]]
+            };
+            let mut worst: f64 = 0.0;
+            for (u, v) in [
+                (0.0, 0.0),
+                (639.0, 479.0),
+                (100.0, 300.0),
+                (320.0, 10.0),
+                (600.0, 240.0),
+            ] {
+                let ray = cam.lens.unproject([u, v]).unwrap();
+                let (x, y) = (ray[0] / ray[2], ray[1] / ray[2]);
+                let q = ns(x, y);
+                worst = worst.max(((q[0] - u).powi(2) + (q[1] - v).powi(2)).sqrt());
+            }
+            eprintln!("OPENCV8 → nerfstudio OPENCV fit: reported max {max_err:.3e} px, checked {worst:.3e} px");
+            // Radial error bound, plus the unprojection's own round-off.
+            assert!(
+                worst <= max_err + 1e-6,
+                "worst {worst} px, reported {max_err} px"
+            );
+        }
+    }
 }
