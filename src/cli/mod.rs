@@ -16,6 +16,7 @@ mod ctl;
 mod daemon;
 mod demo;
 mod lightfield;
+mod export;
 pub mod recon;
 mod recon_calib;
 mod recon_surface;
@@ -63,6 +64,8 @@ pub enum Command {
     Lightfield(lightfield::LightfieldCommand),
     /// Simulators: calibration sessions, scene datasets, RGB-D phone streams, render benchmark.
     Sim(sim::SimArgs),
+    /// Export a recording with its calibration for nerfstudio, COLMAP, mrcal, OpenCV or Kalibr.
+    Export(export::ExportArgs),
     /// Import an RGB-D phone capture (Record3D export or .r3d, Stray Scanner) as a session.
     Ingest(ingest::IngestArgs),
 }
@@ -87,5 +90,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Lightfield(c) => lightfield::run(c),
         Command::Sim(args) => sim::run(args),
         Command::Ingest(args) => ingest::run(args),
+        Command::Export(args) => export::run(args),
     }
 }
