@@ -39,8 +39,6 @@ use parallax_calib::cameramodel::CameraModel;
 use parallax_calib::detect::imageio::{self, ImageSource};
 use parallax_calib::export::{colmap, kalibr, nerfstudio, opencv};
 use parallax_calib::{CalibratedCamera, LensModelKind};
-use parallax_capture::record::encode::parse_format;
-use parallax_capture::record::reader::BAD_FLAGS;
 use parallax_capture::record::SessionReader;
 use parallax_core::pose::rodrigues_to_quat;
 use parallax_core::rig::Rig;
@@ -197,59 +195,26 @@ pub fn export(
     // Frame size per camera (all of a camera's frames must share it: one lens per camera).
     let mut size: Vec<Option<(u32, u32)>> = vec![None; rcams.len()];
     let mut images: Vec<Image> = Vec::new();
-    for (index, rows) in reader.framesets() {
-        if let Some((a, b)) = opts.framesets {
-            if index < a || index > b {
-                continue;
-            }
-        }
-        report.framesets += 1;
-        let bad = rows.iter().filter(|r| r.flags & BAD_FLAGS != 0).count();
-        if bad > 0 {
-            report.corrupt_framesets_skipped += 1;
-            report.corrupt_frames += bad;
-            continue;
-        }
-        if !rcams
-            .iter()
-            .all(|(id, _)| rows.iter().any(|r| &r.camera == id))
-        {
-            report.incomplete_framesets_skipped += 1;
-            continue;
-        }
-        report.framesets_exported += 1;
+    let ids: Vec<&str> = rcams.iter().map(|(id, _)| id.as_str()).collect();
+    let (sets, counts) = reader.usable_framesets(opts.framesets, &ids);
+    report.framesets = counts.framesets;
+    report.framesets_exported = counts.used;
+    report.incomplete_framesets_skipped = counts.incomplete_framesets_skipped;
+    report.corrupt_framesets_skipped = counts.corrupt_framesets_skipped;
+    report.corrupt_frames = counts.corrupt_frames;
+    for (index, rows) in sets {
         for r in rows {
             let Some(&ci) = index_of.get(r.camera.as_str()) else {
                 continue;
             };
-            if r.file.contains("..") || r.file.starts_with('/') {
-                return Err(ds(
-                    rec,
-                    format!("frames.csv: file `{}` leaves the recording", r.file),
-                ));
-            }
-            let src_path = rec.join(&r.file);
+            let src = ImageSource::of_row(rec, r).map_err(|e| ds(rec, e.to_string()))?;
+            let src_path = src.path().to_path_buf();
             let name = format!("images/{}/{index:08}.png", r.camera);
             let dst = out.join(&name);
             let (w, h) = if r.file.ends_with(".png") {
                 std::fs::copy(&src_path, &dst).map_err(|e| ReconError::io(&src_path, e))?;
                 png_size(&src_path)?
             } else {
-                let src = if r.file.ends_with(".raw") {
-                    ImageSource::Raw {
-                        format: parse_format(&r.pixel_format).ok_or_else(|| {
-                            ds(
-                                &src_path,
-                                format!("unknown pixel format `{}`", r.pixel_format),
-                            )
-                        })?,
-                        path: src_path.clone(),
-                        width: r.width,
-                        height: r.height,
-                    }
-                } else {
-                    ImageSource::File(src_path.clone())
-                };
                 let img = imageio::load(&src).map_err(|e| ds(&src_path, e.to_string()))?;
                 imageio::save_png_u8(&dst, img.width, img.height, img.channels, &img.to_u8())
                     .map_err(|e| ds(&dst, e.to_string()))?;

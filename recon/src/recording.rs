@@ -26,8 +26,6 @@ use std::path::Path;
 use glam::{DAffine3, DVec3};
 use parallax_calib::detect::imageio::{self, ImageSource};
 use parallax_calib::{CalibratedCamera, Lens};
-use parallax_capture::record::encode::parse_format;
-use parallax_capture::record::reader::BAD_FLAGS;
 use parallax_capture::record::SessionReader;
 use parallax_core::image::ImageF32;
 use parallax_core::rig::Rig;
@@ -188,55 +186,24 @@ pub fn load_recording(
         },
     };
     let mut views: Vec<View> = Vec::new();
-    for (index, rows) in reader.framesets() {
-        if let Some((a, b)) = opts.framesets {
-            if index < a || index > b {
-                continue;
-            }
-        }
-        report.framesets += 1;
-        let bad = rows.iter().filter(|r| r.flags & BAD_FLAGS != 0).count();
-        if bad > 0 {
-            report.corrupt_framesets_skipped += 1;
-            report.corrupt_frames += bad;
-            continue;
-        }
-        if !m
-            .cameras
-            .iter()
-            .all(|c| rows.iter().any(|r| r.camera == c.id))
-        {
-            report.incomplete_framesets_skipped += 1;
-            continue;
-        }
+    let ids: Vec<&str> = m.cameras.iter().map(|c| c.id.as_str()).collect();
+    let (sets, counts) = reader.usable_framesets(opts.framesets, &ids);
+    report.framesets = counts.framesets;
+    report.framesets_used = counts.used;
+    report.incomplete_framesets_skipped = counts.incomplete_framesets_skipped;
+    report.corrupt_framesets_skipped = counts.corrupt_framesets_skipped;
+    report.corrupt_frames = counts.corrupt_frames;
+    for (index, rows) in sets {
         let fs = u32::try_from(index)
             .map_err(|_| dataset_err(dir, format!("frameset index {index} out of range")))?;
-        report.framesets_used += 1;
         let mut rows = rows;
         rows.sort_by_key(|r| cal_of.get(&r.camera).map(|c| c.id));
         for r in rows {
             let Some(cal) = cal_of.get(&r.camera) else {
                 continue;
             };
-            if r.file.contains("..") || r.file.starts_with('/') {
-                return Err(dataset_err(
-                    dir,
-                    format!("frames.csv: file `{}` leaves the recording", r.file),
-                ));
-            }
-            let path = dir.join(&r.file);
-            let src = if r.file.ends_with(".raw") {
-                ImageSource::Raw {
-                    format: parse_format(&r.pixel_format).ok_or_else(|| {
-                        dataset_err(&path, format!("unknown pixel format `{}`", r.pixel_format))
-                    })?,
-                    path: path.clone(),
-                    width: r.width,
-                    height: r.height,
-                }
-            } else {
-                ImageSource::File(path.clone())
-            };
+            let src = ImageSource::of_row(dir, r).map_err(|e| dataset_err(dir, e.to_string()))?;
+            let path = src.path().to_path_buf();
             let img = imageio::load(&src).map_err(|e| dataset_err(&path, e.to_string()))?;
             let mut rgb = ImageF32::new(img.width, img.height, 3);
             let ch = img.channels as usize;

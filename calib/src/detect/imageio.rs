@@ -51,6 +51,33 @@ pub enum ImageSource {
 }
 
 impl ImageSource {
+    /// The frame of a recording's `frames.csv` row: a raw frame takes its pixel format and
+    /// size from the row, any other file says what it is by its extension. A path that leaves
+    /// the recording or an unknown pixel format is refused, naming the file.
+    pub fn of_row(
+        dir: &Path,
+        row: &parallax_capture::record::rows::FrameRow,
+    ) -> Result<ImageSource, ImageIoError> {
+        use parallax_capture::record::{encode::parse_format, reader::row_path};
+        let path = row_path(dir, row).map_err(|e| ImageIoError::Unsupported {
+            path: dir.display().to_string(),
+            message: e.to_string(),
+        })?;
+        if path.extension().and_then(|e| e.to_str()) != Some("raw") {
+            return Ok(ImageSource::File(path));
+        }
+        let format = parse_format(&row.pixel_format).ok_or_else(|| ImageIoError::Unsupported {
+            path: path.display().to_string(),
+            message: format!("unknown pixel format `{}`", row.pixel_format),
+        })?;
+        Ok(ImageSource::Raw {
+            path,
+            format,
+            width: row.width,
+            height: row.height,
+        })
+    }
+
     /// The file.
     pub fn path(&self) -> &Path {
         match self {

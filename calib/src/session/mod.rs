@@ -189,7 +189,7 @@ impl Session {
 
 /// Opens a recording (see the module docs).
 pub fn open_recording(dir: &Path, rig: Option<&Rig>) -> Result<Session, SessionError> {
-    use parallax_capture::record::{encode::parse_format, reader::BAD_FLAGS, SessionReader};
+    use parallax_capture::record::SessionReader;
     let reader = SessionReader::open(dir)?;
     let m = reader.manifest();
     let own_rig = {
@@ -228,56 +228,25 @@ pub fn open_recording(dir: &Path, rig: Option<&Rig>) -> Result<Session, SessionE
         session_id: m.session_id.clone(),
         ..Default::default()
     };
-    let sets = reader.framesets();
-    input.framesets = sets.len();
+    let ids: Vec<&str> = m.cameras.iter().map(|c| c.id.as_str()).collect();
+    let (sets, counts) = reader.usable_framesets(None, &ids);
+    input.framesets = counts.framesets;
+    input.framesets_used = counts.used;
+    input.incomplete_framesets_skipped = counts.incomplete_framesets_skipped;
+    input.corrupt_frames_skipped = counts.corrupt_frames;
     for (index, rows) in &sets {
-        let corrupt = rows.iter().filter(|r| r.flags & BAD_FLAGS != 0).count();
-        if corrupt > 0 {
-            input.corrupt_frames_skipped += corrupt;
-            continue;
-        }
-        let complete = m
-            .cameras
-            .iter()
-            .all(|c| rows.iter().any(|r| r.camera == c.id));
-        if !complete {
-            input.incomplete_framesets_skipped += 1;
-            continue;
-        }
         let frame = i64::try_from(*index).map_err(|_| SessionError::Layout {
             path: dir.display().to_string(),
             what: format!("frameset index {index} out of range"),
         })?;
-        input.framesets_used += 1;
         for r in rows {
             let Some(k) = m.cameras.iter().position(|c| c.id == r.camera) else {
                 continue;
             };
-            if r.file.contains("..") || r.file.starts_with('/') {
-                return Err(SessionError::Layout {
-                    path: dir.display().to_string(),
-                    what: format!("frames.csv: file `{}` leaves the recording", r.file),
-                });
-            }
-            let path = dir.join(&r.file);
-            let ext = Path::new(&r.file)
-                .extension()
-                .and_then(|e| e.to_str())
-                .unwrap_or("");
-            let src = if ext == "raw" {
-                let format = parse_format(&r.pixel_format).ok_or_else(|| SessionError::Layout {
-                    path: path.display().to_string(),
-                    what: format!("unknown pixel format `{}`", r.pixel_format),
-                })?;
-                ImageSource::Raw {
-                    path,
-                    format,
-                    width: r.width,
-                    height: r.height,
-                }
-            } else {
-                ImageSource::File(path)
-            };
+            let src = ImageSource::of_row(dir, r).map_err(|e| SessionError::Layout {
+                path: dir.display().to_string(),
+                what: e.to_string(),
+            })?;
             if cameras[k].images.iter().any(|(f, _)| *f == frame) {
                 return Err(SessionError::Layout {
                     path: dir.display().to_string(),

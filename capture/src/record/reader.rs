@@ -112,6 +112,70 @@ impl SessionReader {
     pub fn load(&self, row: &FrameRow) -> Result<StoredImage, String> {
         load_row(&self.dir, row)
     }
+
+    /// The framesets a consumer can use, in index order: within `range` (inclusive), no frame
+    /// flagged (ERROR / CORRUPT / INCOMPLETE), and a frame from every camera in `cameras`;
+    /// with counts of what was left out. Calibration, reconstruction and export all choose
+    /// framesets by this one rule.
+    pub fn usable_framesets(
+        &self,
+        range: Option<(u64, u64)>,
+        cameras: &[&str],
+    ) -> (Vec<(u64, Vec<&FrameRow>)>, FramesetCounts) {
+        let mut counts = FramesetCounts::default();
+        let mut used = Vec::new();
+        for (index, rows) in self.framesets() {
+            if range.is_some_and(|(a, b)| index < a || index > b) {
+                continue;
+            }
+            counts.framesets += 1;
+            let bad = rows.iter().filter(|r| r.flags & BAD_FLAGS != 0).count();
+            if bad > 0 {
+                counts.corrupt_framesets_skipped += 1;
+                counts.corrupt_frames += bad;
+                continue;
+            }
+            if !cameras.iter().all(|c| rows.iter().any(|r| r.camera == *c)) {
+                counts.incomplete_framesets_skipped += 1;
+                continue;
+            }
+            counts.used += 1;
+            used.push((index, rows));
+        }
+        (used, counts)
+    }
+
+    /// The file of `row` inside the recording; a path that leaves it is refused.
+    pub fn row_path(&self, row: &FrameRow) -> Result<PathBuf, RecordError> {
+        row_path(&self.dir, row)
+    }
+}
+
+/// What [`SessionReader::usable_framesets`] kept and left out.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FramesetCounts {
+    /// Framesets within the range.
+    pub framesets: usize,
+    /// Framesets kept.
+    pub used: usize,
+    /// Framesets missing a frame of one of the cameras.
+    pub incomplete_framesets_skipped: usize,
+    /// Framesets with a flagged frame.
+    pub corrupt_framesets_skipped: usize,
+    /// Flagged frames in those framesets.
+    pub corrupt_frames: usize,
+}
+
+/// The file of `row` in session `dir`; `..` or an absolute path (a hostile or hand-edited
+/// `frames.csv`) is refused.
+pub fn row_path(dir: &Path, row: &FrameRow) -> Result<PathBuf, RecordError> {
+    if row.file.contains("..") || row.file.starts_with('/') {
+        return Err(RecordError::Format {
+            path: dir.join(FRAMES_FILE).display().to_string(),
+            what: format!("file `{}` leaves the recording", row.file),
+        });
+    }
+    Ok(dir.join(&row.file))
 }
 
 /// `FrameFlags` bits that mark pixels as untrustworthy (ERROR | CORRUPT | INCOMPLETE).
@@ -121,14 +185,10 @@ pub const BAD_FLAGS: u32 = parallax_core::FrameFlags::ERROR.0
 
 /// Reads and decodes the file of `row` in session `dir`.
 pub fn load_row(dir: &Path, row: &FrameRow) -> Result<StoredImage, String> {
-    if row.file.contains("..") || row.file.starts_with('/') {
-        return Err(format!("{}: path leaves the session", row.file));
-    }
-    let bytes = parallax_core::limits::read_file(
-        &dir.join(&row.file),
-        parallax_core::limits::MAX_IMAGE_FILE_BYTES,
-    )
-    .map_err(|e| e.to_string())?;
+    let path = row_path(dir, row).map_err(|e| e.to_string())?;
+    let bytes =
+        parallax_core::limits::read_file(&path, parallax_core::limits::MAX_IMAGE_FILE_BYTES)
+            .map_err(|e| e.to_string())?;
     let ext = Path::new(&row.file)
         .extension()
         .and_then(|e| e.to_str())
