@@ -227,6 +227,10 @@ fn previews_metrics_openapi_and_events() {
     ] {
         assert!(api["paths"][p].is_object(), "openapi lacks {p}");
     }
+    // The browser guard's answers are documented on every operation.
+    assert!(api["paths"]["/record/start"]["post"]["responses"]["403"].is_object());
+    assert!(api["paths"]["/record/start"]["post"]["responses"]["415"].is_object());
+    assert!(api["paths"]["/status"]["get"]["responses"]["403"].is_object());
     assert_eq!(
         c.post("/trigger", Some(&json!({"count": 3})))
             .unwrap()

@@ -12,8 +12,38 @@ fn op(summary: &str, ok: &str) -> Value {
     })
 }
 
-/// The OpenAPI 3.1 document.
+/// The OpenAPI 3.1 document. Every operation can answer 403 (the browser guard in `mod.rs`:
+/// a Host or Origin that is not this daemon's), and every POST 415 (no JSON content type).
 pub fn spec() -> Value {
+    let mut doc = paths();
+    if let Some(paths) = doc.get_mut("paths").and_then(Value::as_object_mut) {
+        for (method, operation) in paths
+            .values_mut()
+            .filter_map(Value::as_object_mut)
+            .flat_map(|ops| ops.iter_mut())
+        {
+            let Some(responses) = operation
+                .get_mut("responses")
+                .and_then(Value::as_object_mut)
+            else {
+                continue;
+            };
+            responses.insert(
+                "403".into(),
+                json!({"description": "Cross-site request refused: Host is not the bound address or an --allow-host name, Origin is foreign or null, Sec-Fetch-Site is cross-site, or a cross-site websocket upgrade."}),
+            );
+            if method == "post" {
+                responses.insert(
+                    "415".into(),
+                    json!({"description": "A POST without `Content-Type: application/json` (so no form or text/plain request from a page reaches a handler)."}),
+                );
+            }
+        }
+    }
+    doc
+}
+
+fn paths() -> Value {
     json!({
         "openapi": "3.1.0",
         "info": {
