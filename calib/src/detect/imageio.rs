@@ -444,6 +444,15 @@ fn decode_tiff(b: &[u8], p: &str) -> Result<DecodedImage, ImageIoError> {
     let rows_per_strip = rows_per_strip.min(h) as usize;
     let colour = if spp >= 3 { 3 } else { 1 };
     check_size(w, h, p)?;
+    // Uncompressed strips: the file must hold every declared row before anything is
+    // allocated for them (a 100-byte file cannot declare a 100 MP image into memory).
+    if (row_bytes as u64).saturating_mul(u64::from(h)) > b.len() as u64 {
+        return Err(bad(&format!(
+            "{w}x{h} needs {} bytes of pixels, the file has {}",
+            row_bytes as u64 * u64::from(h),
+            b.len()
+        )));
+    }
     let maxv: u16 = if bps == 8 { 255 } else { 65535 };
     let mut samples = Vec::with_capacity(w as usize * h as usize * colour);
     for y in 0..h as usize {
@@ -516,6 +525,42 @@ mod tests {
         assert_eq!((g.width, g.height), (3, 2));
         assert_eq!(g.at(0, 1), 0.6);
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// TIFF headers declaring more pixels than the budget, or more than the file holds, are
+    /// refused before any pixel buffer is allocated, naming the file.
+    #[test]
+    fn tiff_header_bombs_are_refused() {
+        let tiff = |w: u32, h: u32| {
+            let mut t = b"II*\0".to_vec();
+            t.extend_from_slice(&8u32.to_le_bytes());
+            let entries: [(u16, u16, u32, u32); 7] = [
+                (256, 4, 1, w),
+                (257, 4, 1, h),
+                (258, 3, 1, 8),
+                (259, 3, 1, 1),
+                (262, 3, 1, 1),
+                (277, 3, 1, 3),
+                (273, 4, 1, 8),
+            ];
+            t.extend_from_slice(&(entries.len() as u16).to_le_bytes());
+            for (tag, typ, count, val) in entries {
+                t.extend_from_slice(&tag.to_le_bytes());
+                t.extend_from_slice(&typ.to_le_bytes());
+                t.extend_from_slice(&count.to_le_bytes());
+                t.extend_from_slice(&val.to_le_bytes());
+            }
+            t.extend_from_slice(&0u32.to_le_bytes());
+            t
+        };
+        // Over the pixel budget.
+        let e = decode_tiff(&tiff(20000, 20000), "bomb.tif").unwrap_err();
+        assert!(matches!(e, ImageIoError::Limit(_)), "{e}");
+        assert!(e.to_string().contains("bomb.tif"), "{e}");
+        // Within the budget, but the file holds a few bytes of the 300 MB it declares.
+        let e = decode_tiff(&tiff(10000, 10000), "short.tif").unwrap_err();
+        assert!(e.to_string().contains("short.tif"), "{e}");
+        assert!(e.to_string().contains("bytes of pixels"), "{e}");
     }
 
     /// A recording's raw frames decode with the row's format and size; a short file is an
