@@ -46,11 +46,14 @@ fn periodic_pulses_with_lost_reports_malformed_lines_and_clock_wrap() {
     while pulses.len() < 17 {
         pulses.push(tb.next_pulse(WAIT).unwrap());
     }
+    // The offset over exactly these 17 reports: fire()'s pulse (seq 20) also updates the
+    // least-delay estimate, and when its report happens to be the least delayed, the
+    // tightest of these 17 sits above it (a flake seen under load).
+    let tb_offset = tb.offset_ns().unwrap();
     // fire() in periodic mode is the next pulse.
     let id = tb.fire().unwrap();
     let sent = tb.stop().unwrap();
     let stats = tb.stats();
-    let tb_offset = tb.offset_ns().unwrap();
     let log = mcu.shutdown();
 
     let seqs: Vec<u64> = pulses.iter().map(|p| p.seq).collect();
