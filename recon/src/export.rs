@@ -41,7 +41,6 @@ use parallax_calib::export::{colmap, kalibr, nerfstudio, opencv};
 use parallax_calib::{CalibratedCamera, LensModelKind};
 use parallax_capture::record::SessionReader;
 use parallax_core::pose::rodrigues_to_quat;
-use parallax_core::rig::Rig;
 use serde::Serialize;
 use serde_json::{json, Map, Value};
 
@@ -132,43 +131,17 @@ pub fn export(
 ) -> Result<ExportReport> {
     let reader = SessionReader::open(rec).map_err(|e| ds(rec, e.to_string()))?;
     let m = reader.manifest();
-    let rig_path = rec.join(&m.rig_file);
-    let rig = if rig_path.is_file() {
-        Some(Rig::load(&rig_path).map_err(|e| ds(&rig_path, e.to_string()))?)
-    } else {
-        None
-    };
-    let by_id: BTreeMap<u32, &CalibratedCamera> = cams.iter().map(|c| (c.id, c)).collect();
     // Recording cameras sorted by id string (the image folders' order), with their calibration.
-    let mut rcams: Vec<(String, &CalibratedCamera)> = Vec::new();
-    for c in &m.cameras {
-        let id = match &rig {
-            Some(r) => r
-                .cameras
-                .iter()
-                .position(|rc| rc.id == c.id)
-                .map(|i| i as u32),
-            None => c.id.parse::<u32>().ok(),
-        };
-        let cal = id.and_then(|id| by_id.get(&id)).ok_or_else(|| {
-            ds(
-                rec,
-                format!(
-                    "recording camera `{}` has no calibrated camera (calibrated ids: {:?})",
-                    c.id,
-                    by_id.keys().collect::<Vec<_>>()
-                ),
-            )
-        })?;
-        if c.id.is_empty() || c.id.contains(['/', '\\']) || c.id.starts_with('.') {
-            return Err(ds(
-                rec,
-                format!("camera id `{}` is not a folder name", c.id),
-            ));
-        }
-        rcams.push((c.id.clone(), cal));
+    let rcams: Vec<(String, &CalibratedCamera)> =
+        crate::recording::calibrated_cameras(rec, m, cams)?
+            .into_iter()
+            .collect();
+    if let Some((id, _)) = rcams
+        .iter()
+        .find(|(id, _)| id.is_empty() || id.contains(['/', '\\']) || id.starts_with('.'))
+    {
+        return Err(ds(rec, format!("camera id `{id}` is not a folder name")));
     }
-    rcams.sort_by(|a, b| a.0.cmp(&b.0));
     let index_of: BTreeMap<&str, usize> = rcams
         .iter()
         .enumerate()

@@ -26,6 +26,7 @@ use std::path::Path;
 use glam::{DAffine3, DVec3};
 use parallax_calib::detect::imageio::{self, ImageSource};
 use parallax_calib::{CalibratedCamera, Lens};
+use parallax_capture::record::manifest::Manifest;
 use parallax_capture::record::SessionReader;
 use parallax_core::image::ImageF32;
 use parallax_core::rig::Rig;
@@ -126,21 +127,14 @@ pub fn estimate_scene_box(cameras: &[Camera], depth_m: [f64; 2]) -> Option<Aabb>
     })
 }
 
-fn dataset_err(path: &Path, message: impl Into<String>) -> ReconError {
-    ReconError::Dataset {
-        path: path.to_path_buf(),
-        message: message.into(),
-    }
-}
-
-/// Reads recording `dir` with calibration `cams` (see the module docs).
-pub fn load_recording(
+/// Recording camera id → its calibrated camera, by the camera's index in the recording's
+/// `rig.toml` (or, without one, its id read as a number); a recording camera without a
+/// calibration is an error naming it. Sorted by recording id (the export folders' order).
+pub(crate) fn calibrated_cameras<'a>(
     dir: &Path,
-    cams: &[CalibratedCamera],
-    opts: &RecordingOptions,
-) -> Result<(Dataset, RecordingReport)> {
-    let reader = SessionReader::open(dir).map_err(|e| dataset_err(dir, e.to_string()))?;
-    let m = reader.manifest();
+    m: &Manifest,
+    cams: &'a [CalibratedCamera],
+) -> Result<BTreeMap<String, &'a CalibratedCamera>> {
     let rig_path = dir.join(&m.rig_file);
     let rig = if rig_path.is_file() {
         Some(Rig::load(&rig_path).map_err(|e| dataset_err(&rig_path, e.to_string()))?)
@@ -148,8 +142,7 @@ pub fn load_recording(
         None
     };
     let by_id: BTreeMap<u32, &CalibratedCamera> = cams.iter().map(|c| (c.id, c)).collect();
-    // Recording camera id → calibrated camera.
-    let mut cal_of: BTreeMap<String, &CalibratedCamera> = BTreeMap::new();
+    let mut cal_of = BTreeMap::new();
     for c in &m.cameras {
         let id = match &rig {
             Some(r) => r
@@ -169,8 +162,27 @@ pub fn load_recording(
                 ),
             )
         })?;
-        cal_of.insert(c.id.clone(), cal);
+        cal_of.insert(c.id.clone(), *cal);
     }
+    Ok(cal_of)
+}
+
+fn dataset_err(path: &Path, message: impl Into<String>) -> ReconError {
+    ReconError::Dataset {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// Reads recording `dir` with calibration `cams` (see the module docs).
+pub fn load_recording(
+    dir: &Path,
+    cams: &[CalibratedCamera],
+    opts: &RecordingOptions,
+) -> Result<(Dataset, RecordingReport)> {
+    let reader = SessionReader::open(dir).map_err(|e| dataset_err(dir, e.to_string()))?;
+    let m = reader.manifest();
+    let cal_of = calibrated_cameras(dir, m, cams)?;
     let mut report = RecordingReport {
         session_id: m.session_id.clone(),
         framesets: 0,
