@@ -177,10 +177,10 @@ struct Adam {
 /// their gradient buffers (one grid each) stay small next to the field and Adam's moments.
 pub const DEFAULT_LANES: usize = 8;
 
-const ADAM_B1: f32 = 0.9;
+pub(crate) const ADAM_B1: f32 = 0.9;
 /// DVGO's β2 for grids (faster adaptation than 0.999 on sparse, lazily updated vertices).
-const ADAM_B2: f32 = 0.99;
-const ADAM_EPS: f32 = 1e-8;
+pub(crate) const ADAM_B2: f32 = 0.99;
+pub(crate) const ADAM_EPS: f32 = 1e-8;
 /// Exponential smoothing of the per-view depth-scale statistics.
 const SCALE_EMA: f64 = 0.9;
 /// Attempts per batch slot to find a pixel that supervises (rejection sampling).
@@ -508,35 +508,23 @@ impl Trainer {
         }
         self.adam.t += 1;
         let t = self.adam.t;
-        let bc1 = 1.0 - ADAM_B1.powi(t);
-        let bc2 = 1.0 - ADAM_B2.powi(t);
         let lr_d = self.cfg.lr_density * lr_scale;
         let lr_c = self.cfg.lr_colour * lr_scale;
         let Adam { m, v, .. } = &mut self.adam;
-        self.field
-            .data
-            .par_chunks_mut(slab * stride)
-            .zip(m.par_chunks_mut(slab * stride))
-            .zip(v.par_chunks_mut(slab * stride))
-            .zip(s0.grad.par_chunks_mut(slab * stride))
-            .zip(s0.touched.par_chunks_mut(slab))
-            .for_each(|((((x, m), v), g), touched)| {
-                for (vi, t) in touched.iter_mut().enumerate() {
-                    if !*t {
-                        continue;
-                    }
-                    *t = false;
-                    for c in 0..stride {
-                        let i = vi * stride + c;
-                        let gi = g[i];
-                        g[i] = 0.0;
-                        m[i] = ADAM_B1 * m[i] + (1.0 - ADAM_B1) * gi;
-                        v[i] = ADAM_B2 * v[i] + (1.0 - ADAM_B2) * gi * gi;
-                        let lr = if c == 0 { lr_d } else { lr_c };
-                        x[i] -= lr * (m[i] / bc1) / ((v[i] / bc2).sqrt() + ADAM_EPS);
-                    }
-                }
-            });
+        lazy_adam_step(
+            &mut self.field.data,
+            m,
+            v,
+            &mut s0.grad,
+            &mut s0.touched,
+            LazyAdam {
+                stride,
+                chunk_voxels: slab,
+                t,
+                lr_first: lr_d,
+                lr_rest: lr_c,
+            },
+        );
     }
 
     /// Renders colour (on `bg`), z-depth (metres; 0 where opacity < ½) and opacity.
@@ -789,6 +777,55 @@ impl StepCtx<'_> {
             w.stats.dist_loss += dl as f64;
         }
     }
+}
+
+/// One lazy Adam step over a grid of `stride` channels per voxel: only voxels marked in
+/// `touched` move (their marks and gradients are cleared); channel 0 takes `lr_first`, the
+/// others `lr_rest`. Shared by the radiance field and the SDF trainer.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct LazyAdam {
+    pub stride: usize,
+    /// Voxels per parallel chunk (results do not depend on it).
+    pub chunk_voxels: usize,
+    /// Step count, from 1 (bias correction).
+    pub t: i32,
+    pub lr_first: f32,
+    pub lr_rest: f32,
+}
+
+pub(crate) fn lazy_adam_step(
+    x: &mut [f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    grad: &mut [f32],
+    touched: &mut [bool],
+    p: LazyAdam,
+) {
+    let stride = p.stride;
+    let bc1 = 1.0 - ADAM_B1.powi(p.t);
+    let bc2 = 1.0 - ADAM_B2.powi(p.t);
+    x.par_chunks_mut(p.chunk_voxels * stride)
+        .zip(m.par_chunks_mut(p.chunk_voxels * stride))
+        .zip(v.par_chunks_mut(p.chunk_voxels * stride))
+        .zip(grad.par_chunks_mut(p.chunk_voxels * stride))
+        .zip(touched.par_chunks_mut(p.chunk_voxels))
+        .for_each(|((((x, m), v), g), touched)| {
+            for (vi, t) in touched.iter_mut().enumerate() {
+                if !*t {
+                    continue;
+                }
+                *t = false;
+                for c in 0..stride {
+                    let i = vi * stride + c;
+                    let gi = g[i];
+                    g[i] = 0.0;
+                    m[i] = ADAM_B1 * m[i] + (1.0 - ADAM_B1) * gi;
+                    v[i] = ADAM_B2 * v[i] + (1.0 - ADAM_B2) * gi * gi;
+                    let lr = if c == 0 { p.lr_first } else { p.lr_rest };
+                    x[i] -= lr * (m[i] / bc1) / ((v[i] / bc2).sqrt() + ADAM_EPS);
+                }
+            }
+        });
 }
 
 #[cfg(test)]

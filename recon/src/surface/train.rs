@@ -18,7 +18,10 @@ use crate::camera::Camera;
 use crate::dataset::Aabb;
 use crate::field::{res_for_box, ShDegree};
 use crate::render::{GradSink, RayGrads, RayOutput};
-use crate::train::{rendered_from_outputs, Rendered, StepStats, TrainView};
+use crate::train::{
+    lazy_adam_step, rendered_from_outputs, LazyAdam, Rendered, StepStats, TrainView, ADAM_B1,
+    ADAM_B2, ADAM_EPS,
+};
 
 use super::neus::{backward, forward, NeusMarch, NeusPoint};
 use super::sdf_field::SdfField;
@@ -105,10 +108,6 @@ impl Default for SurfaceConfig {
     }
 }
 
-const ADAM_B1: f32 = 0.9;
-/// As the radiance field: β2 for sparse, lazily updated grid vertices.
-const ADAM_B2: f32 = 0.99;
-const ADAM_EPS: f32 = 1e-8;
 /// Attempts per batch slot to find a pixel that supervises.
 const SAMPLE_TRIES: usize = 8;
 
@@ -409,34 +408,20 @@ impl SurfaceTrainer {
         // Lazy Adam.
         self.t += 1;
         let t = self.t;
-        let bc1 = 1.0 - ADAM_B1.powi(t);
-        let bc2 = 1.0 - ADAM_B2.powi(t);
-        let (m, v) = (&mut self.m, &mut self.v);
-        self.field
-            .grid
-            .data
-            .par_chunks_mut(CHUNK * stride)
-            .zip(m.par_chunks_mut(CHUNK * stride))
-            .zip(v.par_chunks_mut(CHUNK * stride))
-            .zip(s0.grad.par_chunks_mut(CHUNK * stride))
-            .zip(s0.touched.par_chunks_mut(CHUNK))
-            .for_each(|((((x, m), v), g), touched)| {
-                for (vi, tf) in touched.iter_mut().enumerate() {
-                    if !*tf {
-                        continue;
-                    }
-                    *tf = false;
-                    for c in 0..stride {
-                        let i = vi * stride + c;
-                        let gi = g[i];
-                        g[i] = 0.0;
-                        m[i] = ADAM_B1 * m[i] + (1.0 - ADAM_B1) * gi;
-                        v[i] = ADAM_B2 * v[i] + (1.0 - ADAM_B2) * gi * gi;
-                        let lr = if c == 0 { lr_f } else { lr_c };
-                        x[i] -= lr * (m[i] / bc1) / ((v[i] / bc2).sqrt() + ADAM_EPS);
-                    }
-                }
-            });
+        lazy_adam_step(
+            &mut self.field.grid.data,
+            &mut self.m,
+            &mut self.v,
+            &mut s0.grad,
+            &mut s0.touched,
+            LazyAdam {
+                stride,
+                chunk_voxels: CHUNK,
+                t,
+                lr_first: lr_f,
+                lr_rest: lr_c,
+            },
+        );
         let (sm, sv, st) = &mut self.s_adam;
         *st += 1;
         *sm = ADAM_B1 * *sm + (1.0 - ADAM_B1) * d_ln_s;
