@@ -1,12 +1,18 @@
-//! Capture: grouping frames into framesets, per-camera clock tracking, skew statistics, and the
-//! backend registry (the only place in Parallax that names concrete backends).
+//! Capture in the composition root: the backend registry (the only place in Parallax that names
+//! concrete backends) and simulated recordings through the live pipeline. Grouping, clocks,
+//! skew and the pipeline itself live in the `parallax-capture` library, re-exported here so
+//! `parallax::capture::…` paths keep working.
 
-pub mod clock;
-pub mod frameset;
-pub mod pipeline;
 pub mod registry;
 pub mod simrec;
-pub mod skew;
+
+pub use parallax_capture::{clock, pipeline, skew};
+
+/// Frameset types and grouping (`parallax_capture::frameset` and `parallax_capture::grouper`).
+pub mod frameset {
+    pub use parallax_capture::frameset::*;
+    pub use parallax_capture::grouper::*;
+}
 
 pub use clock::{ClockEstimate, ClockTracker};
 pub use frameset::{

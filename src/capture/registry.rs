@@ -14,54 +14,17 @@
 
 use std::sync::Arc;
 
-use parallax_core::capture::{CaptureBackend, TriggerSource};
+use parallax_core::capture::TriggerSource;
 use parallax_core::rig::{Backend, TriggerKind};
 use parallax_core::Rig;
 use parallax_sim::rig::{FrameSource, SimBackend};
 
-use super::host_mono_now_ns;
+/// The pipeline's view of a rig's devices (defined with the pipeline in `parallax-capture`).
+pub use parallax_capture::devices::{CaptureRig, RigClock};
 
 /// With this environment variable set to `1`, GenICam rigs also see aravis' in-process fake
 /// camera (listed with serial `1`): a rig can be tried, and the backend tested, without hardware.
 pub const GENICAM_FAKE_ENV: &str = "PARALLAX_GENICAM_FAKE";
-
-/// Which clock frames' `host_mono_ns` are on, and who moves it.
-#[derive(Clone)]
-pub enum RigClock {
-    /// Real host `CLOCK_MONOTONIC`; cameras block in `next_frame`.
-    Host,
-    /// A simulator's virtual clock: `now` reads it, `advance` lets time pass (free-run rigs),
-    /// a trigger `fire` moves it one trigger period. Cameras are polled with a zero timeout.
-    Virtual {
-        now: Arc<dyn Fn() -> i64 + Send + Sync>,
-        advance: Arc<dyn Fn(i64) + Send + Sync>,
-    },
-}
-
-impl RigClock {
-    /// The clock's current time, ns.
-    pub fn now_ns(&self) -> i64 {
-        match self {
-            RigClock::Host => host_mono_now_ns(),
-            RigClock::Virtual { now, .. } => now(),
-        }
-    }
-
-    /// Whether this is a simulator's clock.
-    pub fn is_virtual(&self) -> bool {
-        matches!(self, RigClock::Virtual { .. })
-    }
-}
-
-/// Devices of a rig, opened through their backend.
-pub struct CaptureRig {
-    pub backend: Box<dyn CaptureBackend>,
-    /// The rig trigger; `None` for free-run rigs.
-    pub trigger: Option<Box<dyn TriggerSource>>,
-    /// Trigger period from the rig file, ns (`None` for free-run).
-    pub trigger_period_ns: Option<i64>,
-    pub clock: RigClock,
-}
 
 /// Backends compiled into this binary, as rig files spell them.
 pub fn built_backends() -> Vec<&'static str> {

@@ -10,8 +10,8 @@ use nusb::descriptors::TransferType;
 use nusb::transfer::{Buffer, Bulk, In, Interrupt, Out, TransferError};
 use nusb::{Endpoint, MaybeFuture};
 
-use super::serial::take_line;
-use super::LineIo;
+use parallax_capture::trigger::serial::take_line;
+use parallax_capture::trigger::LineIo;
 
 /// How long a write may wait for the box to accept a report.
 const WRITE_TIMEOUT: Duration = Duration::from_millis(500);

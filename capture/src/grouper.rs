@@ -22,10 +22,10 @@ use std::collections::{BTreeMap, HashSet, VecDeque};
 
 use serde::Serialize;
 
-pub use parallax_capture::frameset::{CloseReason, FrameTiming, Frameset, Member};
+pub use crate::frameset::{CloseReason, FrameTiming, Frameset, Member};
 
-use super::clock::{ClockEstimate, ClockTracker};
-use super::skew::SkewHistogram;
+use crate::clock::{ClockEstimate, ClockTracker};
+use crate::skew::SkewHistogram;
 
 /// Framesets older than this (host time since the first frame arrived) close even if frames are
 /// missing: a camera that has not delivered in 2 s is gone, not late.
@@ -298,7 +298,7 @@ impl<T> Grouper<T> {
             None
         };
         if let Some(r) = ref_ns {
-            if clock.add_sample(timing.device_ns, r) == super::clock::SampleOutcome::Reset {
+            if clock.add_sample(timing.device_ns, r) == crate::clock::SampleOutcome::Reset {
                 self.events.push(GroupEvent::ClockReset { camera });
             }
         }

@@ -133,7 +133,7 @@ pub(crate) fn write_all_fd(fd: RawFd, mut bytes: &[u8], timeout: Duration) -> io
 }
 
 /// Splits the first line off `buf` (without `\n`), or the whole buffer once it is over-long.
-pub(crate) fn take_line(buf: &mut Vec<u8>) -> Option<Vec<u8>> {
+pub fn take_line(buf: &mut Vec<u8>) -> Option<Vec<u8>> {
     if let Some(i) = buf.iter().position(|&b| b == b'\n') {
         let mut line: Vec<u8> = buf.drain(..=i).collect();
         line.pop();

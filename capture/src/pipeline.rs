@@ -25,16 +25,17 @@ use crossbeam_channel::{bounded, select, Receiver, Sender, TrySendError};
 use parallax_core::capture::{Camera, CaptureBackend, CaptureError, TriggerSource};
 use parallax_core::rig::TriggerKind;
 use parallax_core::{Frame, FrameFlags, ImageU8, Payload, PixelFormat, Rig};
+use parallax_core::time::{host_mono_now_ns, realtime_now_ns};
 use serde::Serialize;
 
-use super::frameset::{FrameTiming, Frameset, GroupEvent, Grouper, GrouperConfig};
-use super::registry::{CaptureRig, RigClock};
-use super::skew::SkewHistogram;
-use super::{host_mono_now_ns, ClockEstimate};
+use crate::clock::ClockEstimate;
+use crate::devices::{CaptureRig, RigClock};
+use crate::grouper::{FrameTiming, Frameset, GroupEvent, Grouper, GrouperConfig};
 use crate::record::{
     atomic::free_bytes, Event, EventRecord, Manifest, RecordError, SessionKind, SessionOptions,
     SessionState, SessionWriter,
 };
+use crate::skew::SkewHistogram;
 
 /// Capture -> grouping queue, in frames per camera: a quarter second at 30 fps absorbs a
 /// grouping-thread hiccup without holding much memory (16 x 2 MB x 8 = 256 MB at 1080p).
@@ -349,7 +350,7 @@ impl Shared {
     fn emit_counted(&self, drop: Option<(&str, u64)>, event: Event) {
         let rec = EventRecord {
             host_mono_ns: host_mono_now_ns(),
-            realtime_ns: super::realtime_now_ns(),
+            realtime_ns: realtime_now_ns(),
             event: event.clone(),
         };
         if let Ok(text) = serde_json::to_string(&rec) {
