@@ -140,7 +140,7 @@ fn record_over_http_and_verify_the_session_on_disk() {
     let bad = c
         .post("/record/start", Some(&json!({"id": "../escape"})))
         .unwrap();
-    assert_eq!(bad.status, 409, "path-like ids are refused: {}", bad.text());
+    assert_eq!(bad.status, 400, "path-like ids are refused: {}", bad.text());
     assert!(!tmp.path().join("escape").exists());
 }
 
@@ -243,6 +243,41 @@ fn previews_metrics_openapi_and_events() {
             .status,
         400
     );
+}
+
+/// Each failed request answers the status of its error's reaction: 400 for an id that names
+/// a path, 507 below the rig's storage reserve, 409 for a stop with nothing recording; the
+/// OpenAPI document lists them.
+#[test]
+fn failed_requests_answer_their_reactions_status() {
+    let tmp = TempDir::new("reaction");
+    // 1e12 MB (an exabyte) is more than any disk has free.
+    let reserve = "[storage]\nroot = \"sessions\"\nmin_free_mb = 1000000000000\n";
+    let (_, rig) = write_rig(tmp.path(), &rig_text(1, 64, 48, 30.0, SIM, reserve));
+    let server = serve_background(start(&rig, &tmp.path().join("s"), 1.0), None);
+    let c = Client::new(server.addr.to_string(), None);
+    let bad_id = c
+        .post("/record/start", Some(&json!({"id": "a/b"})))
+        .unwrap();
+    assert_eq!(bad_id.status, 400, "{}", bad_id.text());
+    let full = c.post("/record/start", Some(&json!({"id": "m"}))).unwrap();
+    assert_eq!(full.status, 507, "{}", full.text());
+    assert!(full.text().contains("min_free_mb"), "{}", full.text());
+    assert!(!tmp.path().join("s/m").exists());
+    let stop = c.post("/record/stop", None).unwrap();
+    assert_eq!(stop.status, 409, "{}", stop.text());
+    let api = c.get("/openapi.json").unwrap().json().unwrap();
+    for (path, method, code) in [
+        ("/record/start", "post", "400"),
+        ("/record/start", "post", "507"),
+        ("/record/stop", "post", "409"),
+        ("/trigger", "post", "503"),
+    ] {
+        assert!(
+            api["paths"][path][method]["responses"][code].is_object(),
+            "openapi: {method} {path} lacks {code}"
+        );
+    }
 }
 
 #[test]

@@ -2,6 +2,7 @@
 //!
 //! * [`pipeline`] — camera, trigger, grouping and writer threads joined by bounded queues.
 //! * [`devices`] — what the pipeline captures from: a rig's opened backend, trigger and clock.
+//! * [`error`] — typed request failures, each with the caller's [`Reaction`].
 //! * [`grouper`] — frames from N cameras into framesets (by trigger or by timestamp).
 //! * [`clock`] — per-camera device → host clock tracking; [`skew`] — skew histograms.
 //! * [`trigger`] — the trigger-box line protocol, a serial transport and the simulated box.
@@ -15,6 +16,7 @@
 
 pub mod clock;
 pub mod devices;
+pub mod error;
 pub mod frameset;
 pub mod grouper;
 pub mod pipeline;
@@ -24,6 +26,7 @@ pub mod trigger;
 
 pub use clock::{ClockEstimate, ClockTracker};
 pub use devices::{CaptureRig, RigClock};
+pub use error::{PipelineError, Reaction};
 pub use frameset::{CloseReason, FrameTiming, Frameset, Member};
 pub use grouper::{GroupEvent, Grouper, GrouperConfig, GrouperStats, GroupingMode};
 pub use parallax_core::capture::{Camera, CaptureBackend, CaptureError, TriggerSource};

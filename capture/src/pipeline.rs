@@ -24,12 +24,13 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{bounded, select, Receiver, Sender, TrySendError};
 use parallax_core::capture::{Camera, CaptureBackend, CaptureError, TriggerSource};
 use parallax_core::rig::TriggerKind;
-use parallax_core::{Frame, FrameFlags, ImageU8, Payload, PixelFormat, Rig};
 use parallax_core::time::{host_mono_now_ns, realtime_now_ns};
+use parallax_core::{Frame, FrameFlags, ImageU8, Payload, PixelFormat, Rig};
 use serde::Serialize;
 
 use crate::clock::ClockEstimate;
 use crate::devices::{CaptureRig, RigClock};
+use crate::error::PipelineError;
 use crate::grouper::{FrameTiming, Frameset, GroupEvent, Grouper, GrouperConfig};
 use crate::record::{
     atomic::free_bytes, Event, EventRecord, Manifest, RecordError, SessionKind, SessionOptions,
@@ -401,7 +402,11 @@ pub struct Pipeline {
 impl Pipeline {
     /// Opens every camera of `rig` through `capture` and starts streaming. Cameras that cannot
     /// be opened now are looked for again continuously (`/readyz` stays false until found).
-    pub fn start(rig: Rig, capture: CaptureRig, cfg: PipelineConfig) -> anyhow::Result<Pipeline> {
+    pub fn start(
+        rig: Rig,
+        capture: CaptureRig,
+        cfg: PipelineConfig,
+    ) -> Result<Pipeline, PipelineError> {
         let n = rig.cameras.len();
         let (events, _) = tokio::sync::broadcast::channel(1024);
         let shared = Arc::new(Shared {
@@ -463,11 +468,9 @@ impl Pipeline {
                 }
             };
             let (sh, b, tx) = (shared.clone(), backend.clone(), frame_tx.clone());
-            threads.push(
-                std::thread::Builder::new()
-                    .name(format!("cam-{c}"))
-                    .spawn(move || camera_loop(sh, b, c, cam, tx))?,
-            );
+            threads.push(spawn(format!("cam-{c}"), move || {
+                camera_loop(sh, b, c, cam, tx)
+            })?);
         }
         drop(frame_tx);
 
@@ -478,30 +481,22 @@ impl Pipeline {
                 manual_fire = Some(mtx);
                 let period = capture.trigger_period_ns;
                 let sh = shared.clone();
-                threads.push(
-                    std::thread::Builder::new()
-                        .name("trigger".into())
-                        .spawn(move || trigger_loop(sh, trigger, period, trig_tx, mrx))?,
-                );
+                threads.push(spawn("trigger".into(), move || {
+                    trigger_loop(sh, trigger, period, trig_tx, mrx)
+                })?);
             }
             None => {
                 drop(trig_tx);
                 if let RigClock::Virtual { advance, .. } = capture.clock.clone() {
                     let sh = shared.clone();
-                    threads.push(
-                        std::thread::Builder::new()
-                            .name("pacer".into())
-                            .spawn(move || pacer_loop(sh, advance))?,
-                    );
+                    threads.push(spawn("pacer".into(), move || pacer_loop(sh, advance))?);
                 }
             }
         }
         let sh = shared.clone();
-        threads.push(
-            std::thread::Builder::new()
-                .name("grouping".into())
-                .spawn(move || grouping_loop(sh, frame_rx, trig_rx))?,
-        );
+        threads.push(spawn("grouping".into(), move || {
+            grouping_loop(sh, frame_rx, trig_rx)
+        })?);
         Ok(Pipeline {
             shared,
             threads,
@@ -530,15 +525,20 @@ impl Pipeline {
     }
 
     /// Fires `count` extra triggers (or the only ones, with `continuous_trigger = false`).
-    pub fn trigger(&self, count: u32) -> anyhow::Result<()> {
+    /// Fails with [`PipelineError::NoTrigger`] on a free-running rig,
+    /// [`PipelineError::TriggerBusy`] while earlier requests are still queued, and
+    /// [`PipelineError::TriggerStopped`] once the trigger thread has ended (arming failed).
+    pub fn trigger(&self, count: u32) -> Result<(), PipelineError> {
         match &self.manual_fire {
-            Some(tx) => tx
-                .try_send(count)
-                .map_err(|_| anyhow::anyhow!("trigger queue full; try again")),
-            None => anyhow::bail!(
-                "rig `{}` is free-running: there is no trigger",
-                self.shared.rig.id
-            ),
+            Some(tx) => tx.try_send(count).map_err(|e| match e {
+                TrySendError::Full(_) => PipelineError::TriggerBusy,
+                TrySendError::Disconnected(_) => PipelineError::TriggerStopped {
+                    rig: self.shared.rig.id.clone(),
+                },
+            }),
+            None => Err(PipelineError::NoTrigger {
+                rig: self.shared.rig.id.clone(),
+            }),
         }
     }
 
@@ -657,12 +657,17 @@ impl Pipeline {
         }
     }
 
-    /// Starts recording a session under the storage root.
-    pub fn start_recording(&self, opts: &SessionOptions) -> anyhow::Result<RecordingStatus> {
+    /// Starts recording a session under the storage root. Fails with
+    /// [`PipelineError::AlreadyRecording`], or the session writer's refusal
+    /// ([`PipelineError::Record`]: bad id, session exists, storage full or below the rig's
+    /// reserve).
+    pub fn start_recording(&self, opts: &SessionOptions) -> Result<RecordingStatus, PipelineError> {
         let sh = &self.shared;
         let mut rec = lock(&sh.recording);
         if let Some(r) = rec.as_ref() {
-            anyhow::bail!("already recording session `{}`", lock(&r.status).session_id);
+            return Err(PipelineError::AlreadyRecording {
+                session_id: lock(&r.status).session_id.clone(),
+            });
         }
         let writer = SessionWriter::create(&sh.cfg.storage_root, &sh.rig, opts)?;
         let dir = writer.dir().to_path_buf();
@@ -686,9 +691,9 @@ impl Pipeline {
         let (events_tx, events_rx) = bounded(EVENT_QUEUE);
         let (sh2, st2) = (self.shared.clone(), status.clone());
         let drops_at_start = self.drops();
-        let handle = std::thread::Builder::new()
-            .name("writer".into())
-            .spawn(move || writer_loop(sh2, writer, rx, events_rx, st2, drops_at_start))?;
+        let handle = spawn("writer".into(), move || {
+            writer_loop(sh2, writer, rx, events_rx, st2, drops_at_start)
+        })?;
         let out = lock(&status).clone();
         *rec = Some(ActiveRecording {
             tx,
@@ -702,8 +707,8 @@ impl Pipeline {
     }
 
     /// Stops the recording: queued framesets are written, the session is closed. Returns how
-    /// it ended; an error if nothing was recording.
-    pub fn stop_recording(&self) -> anyhow::Result<RecordingSummary> {
+    /// it ended; [`PipelineError::NotRecording`] if nothing was recording.
+    pub fn stop_recording(&self) -> Result<RecordingSummary, PipelineError> {
         let (active, drops_now) = {
             let mut rec = lock(&self.shared.recording);
             (rec.take(), self.drops())
@@ -715,7 +720,7 @@ impl Pipeline {
                     return Ok(last);
                 }
             }
-            anyhow::bail!("not recording");
+            return Err(PipelineError::NotRecording);
         };
         // Blocking is fine here: the writer is draining the queue.
         let _ = active.tx.send(WriterMsg::FinalDrops(drops_now));
@@ -724,10 +729,17 @@ impl Pipeline {
         let result = active
             .handle
             .join()
-            .map_err(|_| anyhow::anyhow!("writer thread panicked"))?;
+            .map_err(|_| PipelineError::WriterPanicked {
+                dir: active.dir.clone(),
+            })?;
         let summary = match result {
             Ok(m) => RecordingSummary::from_manifest(&m, &active.dir),
-            Err(e) => anyhow::bail!("closing session {}: {e}", active.dir.display()),
+            Err(source) => {
+                return Err(PipelineError::Closing {
+                    dir: active.dir,
+                    source,
+                })
+            }
         };
         *lock(&self.shared.last_recording) = Some(summary.clone());
         *lock(&self.shared.coverage) = None;
@@ -761,6 +773,17 @@ impl Drop for Pipeline {
     fn drop(&mut self) {
         self.stop_threads();
     }
+}
+
+/// Starts a named pipeline thread.
+fn spawn<T: Send + 'static>(
+    name: String,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<JoinHandle<T>, PipelineError> {
+    std::thread::Builder::new()
+        .name(name.clone())
+        .spawn(f)
+        .map_err(|source| PipelineError::Thread { name, source })
 }
 
 /// The nearest existing directory at or above `p` (free space of a root not yet created).

@@ -257,7 +257,11 @@ fn start_pipeline(
     let p2 = pool.clone();
     cfg.recycle = Some(FrameRecycler(Arc::new(move |f| p2.give(f))));
     let source = Box::new(PooledSource(pool.clone()));
-    Pipeline::start(rig.clone(), open_rig(rig, Some(source))?, cfg)
+    Ok(Pipeline::start(
+        rig.clone(),
+        open_rig(rig, Some(source))?,
+        cfg,
+    )?)
 }
 
 /// What one real-time phase measured.

@@ -47,6 +47,7 @@ use serde_json::json;
 
 use crate::capture::pipeline::Pipeline;
 use crate::record::{Manifest, SessionOptions, SessionState};
+use parallax_capture::{PipelineError, Reaction};
 
 /// Default listen address: loopback only.
 pub const DEFAULT_LISTEN: &str = "127.0.0.1:7878";
@@ -335,6 +336,22 @@ pub async fn serve(
         .await
 }
 
+/// The HTTP status of each reaction a pipeline error asks for.
+pub fn reaction_status(r: Reaction) -> StatusCode {
+    match r {
+        Reaction::FixRequest => StatusCode::BAD_REQUEST,
+        Reaction::Conflict => StatusCode::CONFLICT,
+        Reaction::RetryLater => StatusCode::SERVICE_UNAVAILABLE,
+        Reaction::FreeStorage => StatusCode::INSUFFICIENT_STORAGE,
+        Reaction::Internal => StatusCode::INTERNAL_SERVER_ERROR,
+    }
+}
+
+/// A failed pipeline request: its reaction's status, the error's message.
+fn pipeline_error(e: &PipelineError) -> Response {
+    error(reaction_status(e.reaction()), e)
+}
+
 fn error(code: StatusCode, msg: impl std::fmt::Display) -> Response {
     (code, Json(json!({"error": msg.to_string()}))).into_response()
 }
@@ -468,7 +485,7 @@ async fn record_start(
     let s = st.clone();
     match tokio::task::spawn_blocking(move || s.pipeline.start_recording(&opts)).await {
         Ok(Ok(rec)) => (StatusCode::CREATED, Json(rec)).into_response(),
-        Ok(Err(e)) => error(StatusCode::CONFLICT, format!("{e:#}")),
+        Ok(Err(e)) => pipeline_error(&e),
         Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, e),
     }
 }
@@ -477,7 +494,7 @@ async fn record_stop(State(st): State<Arc<AppState>>) -> Response {
     let s = st.clone();
     match tokio::task::spawn_blocking(move || s.pipeline.stop_recording()).await {
         Ok(Ok(summary)) => Json(summary).into_response(),
-        Ok(Err(e)) => error(StatusCode::CONFLICT, format!("{e:#}")),
+        Ok(Err(e)) => pipeline_error(&e),
         Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, e),
     }
 }
@@ -500,7 +517,7 @@ async fn trigger(State(st): State<Arc<AppState>>, body: Option<Json<TriggerBody>
     }
     match st.pipeline.trigger(count) {
         Ok(()) => Json(json!({"queued": count})).into_response(),
-        Err(e) => error(StatusCode::CONFLICT, e),
+        Err(e) => pipeline_error(&e),
     }
 }
 

@@ -12,7 +12,9 @@ fn op(summary: &str, ok: &str) -> Value {
     })
 }
 
-/// The OpenAPI 3.1 document. Every operation can answer 403 (the browser guard in `mod.rs`:
+/// The OpenAPI 3.1 document. Failed pipeline requests answer the status of their error's
+/// reaction (`parallax_capture::Reaction`: 400 fix the request, 409 conflict with the state,
+/// 503 device gone or busy, 507 storage full, 500 host failure). Every operation can answer 403 (the browser guard in `mod.rs`:
 /// a Host or Origin that is not this daemon's), and every POST 415 (no JSON content type).
 pub fn spec() -> Value {
     let mut doc = paths();
@@ -74,18 +76,34 @@ fn paths() -> Value {
                         "direct_io": {"type": "boolean", "default": true, "description": "write frame files with O_DIRECT (page cache bypassed); false: buffered. Buffered anyway where the file system refuses O_DIRECT"}
                     }
                 }}}},
-                "responses": {"201": {"description": "recording status"}, "409": {"description": "already recording or session exists"}}
+                "responses": {
+                    "201": {"description": "recording status"},
+                    "400": {"description": "bad request: the session id is not a plain name (letters, digits, - _ .)"},
+                    "409": {"description": "conflict: already recording, or a session of that id exists"},
+                    "507": {"description": "insufficient storage: the disk is full or below the rig's [storage] min_free_mb"},
+                    "500": {"description": "the host failed (I/O error, writer thread could not start)"}
+                }
             }},
             "/record/stop": {"post": {
                 "summary": "Stop the recording; returns how it ended.",
-                "responses": {"200": {"description": "recording summary"}, "409": {"description": "not recording"}}
+                "responses": {
+                    "200": {"description": "recording summary (also when the recording had already stopped by itself: disk full, I/O error)"},
+                    "409": {"description": "conflict: not recording"},
+                    "507": {"description": "insufficient storage: closing the session ran out of disk"},
+                    "500": {"description": "closing the session failed (I/O error, writer thread panicked)"}
+                }
             }},
             "/trigger": {"post": {
                 "summary": "Fire the rig trigger `count` times (default 1).",
                 "requestBody": {"required": false, "content": {"application/json": {"schema": {
                     "type": "object", "properties": {"count": {"type": "integer", "minimum": 1, "maximum": 1800}}
                 }}}},
-                "responses": {"200": {"description": "queued"}, "409": {"description": "free-running rig"}}
+                "responses": {
+                    "200": {"description": "queued"},
+                    "400": {"description": "count outside 1..=1800"},
+                    "409": {"description": "conflict: the rig is free-running (no trigger)"},
+                    "503": {"description": "unavailable: the trigger queue is full (retry), or the trigger device is gone (arming failed; see /events)"}
+                }
             }},
             "/preview/{camera}.jpg": {"get": {
                 "summary": "Low-rate JPEG thumbnail of a camera (MJPEG frames as received). `.png` also works for GREY8/RGB8 cameras.",

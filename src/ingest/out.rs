@@ -53,6 +53,13 @@ fn record_err(dir: &Path, e: RecordError) -> IngestError {
             path: dir.display().to_string(),
             what,
         },
+        other @ (RecordError::InvalidId { .. }
+        | RecordError::SessionExists { .. }
+        | RecordError::DirNotEmpty { .. }
+        | RecordError::BelowReserve { .. }) => IngestError::Invalid {
+            path: dir.display().to_string(),
+            what: other.to_string(),
+        },
     }
 }
 

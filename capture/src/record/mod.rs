@@ -57,10 +57,26 @@ pub enum RecordError {
         #[source]
         source: std::io::Error,
     },
+    /// A session id that is not a plain name (it would name a path).
+    #[error("session id `{id}`: use letters, digits, - _ .")]
+    InvalidId { id: String },
+    /// A session of that id is already in the storage root.
+    #[error("session `{id}` already exists in {root}")]
+    SessionExists { id: String, root: String },
+    /// A session directory to create in place holds files already.
+    #[error("{path}: exists and is not empty")]
+    DirNotEmpty { path: String },
+    /// Free space is below the rig's `[storage] min_free_mb`: the session is not started.
+    #[error("{root}: {free_mb} MB free, below the rig's [storage] min_free_mb = {min_free_mb}: refusing to start")]
+    BelowReserve {
+        root: String,
+        free_mb: u64,
+        min_free_mb: u64,
+    },
     /// A file of the session does not parse.
     #[error("{path}: {what}")]
     Format { path: String, what: String },
-    /// The request cannot be honoured (session exists, bad camera id, writer closed…).
+    /// The request cannot be honoured (bad camera id, writer closed…).
     #[error("{0}")]
     Invalid(String),
 }

@@ -192,11 +192,7 @@ impl SessionWriter {
         let started = realtime_now_ns();
         let id = match &opts.id {
             Some(id) if valid_id(id) => id.clone(),
-            Some(id) => {
-                return Err(RecordError::Invalid(format!(
-                    "session id `{id}`: use letters, digits, - _ ."
-                )))
-            }
+            Some(id) => return Err(RecordError::InvalidId { id: id.clone() }),
             None => {
                 let base = utc_stamp(started);
                 let mut id = base.clone();
@@ -214,21 +210,20 @@ impl SessionWriter {
         let min_free_bytes = rig.storage.min_free_mb.saturating_mul(BYTES_PER_MB);
         if let Ok(free) = free_bytes(root) {
             if free < min_free_bytes {
-                return Err(RecordError::Invalid(format!(
-                    "{}: {} MB free, below the rig's [storage] min_free_mb = {}: refusing to start",
-                    root.display(),
-                    free / BYTES_PER_MB,
-                    rig.storage.min_free_mb
-                )));
+                return Err(RecordError::BelowReserve {
+                    root: root.display().to_string(),
+                    free_mb: free / BYTES_PER_MB,
+                    min_free_mb: rig.storage.min_free_mb,
+                });
             }
         }
         let dir = root.join(&id);
         std::fs::create_dir(&dir).map_err(|e| {
             if e.kind() == std::io::ErrorKind::AlreadyExists {
-                RecordError::Invalid(format!(
-                    "session `{id}` already exists in {}",
-                    root.display()
-                ))
+                RecordError::SessionExists {
+                    id: id.clone(),
+                    root: root.display().to_string(),
+                }
             } else {
                 RecordError::io(&dir, e)
             }
@@ -263,10 +258,9 @@ impl SessionWriter {
         match std::fs::read_dir(dir) {
             Ok(mut entries) => {
                 if entries.next().is_some() {
-                    return Err(RecordError::Invalid(format!(
-                        "{}: exists and is not empty",
-                        dir.display()
-                    )));
+                    return Err(RecordError::DirNotEmpty {
+                        path: dir.display().to_string(),
+                    });
                 }
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
