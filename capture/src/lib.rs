@@ -6,6 +6,7 @@
 //! * [`grouper`] — frames from N cameras into framesets (by trigger or by timestamp).
 //! * [`clock`] — per-camera device → host clock tracking; [`skew`] — skew histograms.
 //! * [`trigger`] — the trigger-box line protocol, a serial transport and the simulated box.
+//! * [`sink`] — live events to subscribers' bounded crossbeam queues (no async runtime).
 //! * [`record`] — crash-safe session recording (writer, reader, check/repair, manifest, events).
 //! * [`frameset`] — the frameset type the pipeline emits and the recorder writes.
 //!
@@ -21,6 +22,7 @@ pub mod frameset;
 pub mod grouper;
 pub mod pipeline;
 pub mod record;
+pub mod sink;
 pub mod skew;
 pub mod trigger;
 
@@ -30,4 +32,5 @@ pub use error::{PipelineError, Reaction};
 pub use frameset::{CloseReason, FrameTiming, Frameset, Member};
 pub use grouper::{GroupEvent, Grouper, GrouperConfig, GrouperStats, GroupingMode};
 pub use parallax_core::capture::{Camera, CaptureBackend, CaptureError, TriggerSource};
+pub use sink::{EventSubscription, LiveEvent, Notice};
 pub use skew::SkewHistogram;

@@ -5,7 +5,7 @@
 //! trigger ──TriggerId──┐
 //! camera 0 ──Frame──┐  ▼
 //! camera 1 ──Frame──┼─► grouping ──Frameset──► writer (sessions/<id>/)
-//! camera N ──Frame──┘      └── previews, coverage, stats, events
+//! camera N ──Frame──┘      └── previews, coverage, stats, events (crate::sink)
 //! ```
 //!
 //! Backpressure policy: every queue is bounded and every send is `try_send`. A full queue drops
@@ -36,6 +36,7 @@ use crate::record::{
     atomic::free_bytes, Event, EventRecord, Manifest, RecordError, SessionKind, SessionOptions,
     SessionState, SessionWriter,
 };
+use crate::sink::{EventSink, EventSubscription, LiveEvent, Notice, SUBSCRIBER_QUEUE};
 use crate::skew::SkewHistogram;
 
 /// Capture -> grouping queue, in frames per camera: a quarter second at 30 fps absorbs a
@@ -325,7 +326,7 @@ struct Shared {
     preview_due: Mutex<Vec<Instant>>,
     coverage: Mutex<Option<Coverage>>,
     detector: Mutex<Option<Box<dyn FeatureDetector>>>,
-    events: tokio::sync::broadcast::Sender<String>,
+    events: EventSink,
     frame_queue_len: Mutex<Option<Sender<(usize, Frame)>>>,
 }
 
@@ -354,9 +355,7 @@ impl Shared {
             realtime_ns: realtime_now_ns(),
             event: event.clone(),
         };
-        if let Ok(text) = serde_json::to_string(&rec) {
-            let _ = self.events.send(text);
-        }
+        self.events.send(LiveEvent::Logged(rec));
         let recording = lock(&self.recording);
         if let Some((reason, n)) = drop {
             self.count_drop(reason, n);
@@ -408,7 +407,6 @@ impl Pipeline {
         cfg: PipelineConfig,
     ) -> Result<Pipeline, PipelineError> {
         let n = rig.cameras.len();
-        let (events, _) = tokio::sync::broadcast::channel(1024);
         let shared = Arc::new(Shared {
             cams: rig
                 .cameras
@@ -436,7 +434,7 @@ impl Pipeline {
             last_recording: Mutex::new(None),
             coverage: Mutex::new(None),
             detector: Mutex::new(None),
-            events,
+            events: EventSink::default(),
             frame_queue_len: Mutex::new(None),
         });
         let (frame_tx, frame_rx) = bounded::<(usize, Frame)>(shared.cfg.frame_queue.max(1));
@@ -519,9 +517,10 @@ impl Pipeline {
         *lock(&self.shared.detector) = Some(detector);
     }
 
-    /// A receiver of every event as a JSON line.
-    pub fn subscribe(&self) -> tokio::sync::broadcast::Receiver<String> {
-        self.shared.events.subscribe()
+    /// A subscription to every event from now on (see [`crate::sink`]: a bounded queue of
+    /// [`SUBSCRIBER_QUEUE`] events; what a slow subscriber misses is counted, never waited for).
+    pub fn subscribe(&self) -> EventSubscription {
+        self.shared.events.subscribe(SUBSCRIBER_QUEUE)
     }
 
     /// Fires `count` extra triggers (or the only ones, with `continuous_trigger = false`).
@@ -1345,10 +1344,10 @@ fn writer_loop(
                     let summary = RecordingSummary::from_manifest(writer.manifest(), &dir);
                     *lock(&sh.last_recording) = Some(summary);
                     let active = lock(&sh.recording).take();
-                    let _ = sh.events.send(
-                        serde_json::json!({"event": "disk_full", "path": path, "session": writer.manifest().session_id})
-                            .to_string(),
-                    );
+                    sh.events.send(LiveEvent::Notice(Notice::DiskFull {
+                        path,
+                        session: writer.manifest().session_id.clone(),
+                    }));
                     drop(active);
                     return Ok(writer.manifest().clone());
                 }

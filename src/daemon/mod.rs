@@ -47,7 +47,7 @@ use serde_json::json;
 
 use crate::capture::pipeline::Pipeline;
 use crate::record::{Manifest, SessionOptions, SessionState};
-use parallax_capture::{PipelineError, Reaction};
+use parallax_capture::{EventSubscription, PipelineError, Reaction};
 
 /// Default listen address: loopback only.
 pub const DEFAULT_LISTEN: &str = "127.0.0.1:7878";
@@ -560,30 +560,67 @@ async fn preview(State(st): State<Arc<AppState>>, UrlPath(file): UrlPath<String>
 }
 
 async fn events(State(st): State<Arc<AppState>>, ws: WebSocketUpgrade) -> Response {
-    let rx = st.pipeline.subscribe();
-    ws.on_upgrade(move |socket| forward_events(socket, rx))
+    let sub = st.pipeline.subscribe();
+    ws.on_upgrade(move |socket| forward_events(socket, sub))
 }
 
-async fn forward_events(mut socket: WebSocket, mut rx: tokio::sync::broadcast::Receiver<String>) {
+/// JSON lines between the event bridge thread and the websocket task; the pipeline's own
+/// subscriber queue is the buffer that counts losses, this only decouples the two.
+const EVENT_BRIDGE_QUEUE: usize = 64;
+/// How often the bridge thread, with no event to pass on, looks whether its websocket closed.
+const EVENT_BRIDGE_POLL: std::time::Duration = std::time::Duration::from_millis(100);
+
+/// Adapts a pipeline subscription (crossbeam, blocking) to the async websocket task: a thread
+/// passes events on as JSON text, and `{"event": "lagged", "missed": n}` when the
+/// subscription lost events. It ends when the websocket task drops the receiver or the
+/// pipeline goes away.
+fn bridge_events(sub: EventSubscription) -> tokio::sync::mpsc::Receiver<String> {
+    let (tx, rx) = tokio::sync::mpsc::channel(EVENT_BRIDGE_QUEUE);
+    let spawned = std::thread::Builder::new()
+        .name("events-ws".into())
+        .spawn(move || loop {
+            let missed = sub.take_missed();
+            if missed > 0 {
+                let t = json!({"event": "lagged", "missed": missed}).to_string();
+                if tx.blocking_send(t).is_err() {
+                    return;
+                }
+            }
+            match sub.recv_timeout(EVENT_BRIDGE_POLL) {
+                Ok(ev) => {
+                    let Ok(text) = serde_json::to_string(&ev) else {
+                        continue;
+                    };
+                    if tx.blocking_send(text).is_err() {
+                        return;
+                    }
+                }
+                Err(crossbeam_channel::RecvTimeoutError::Timeout) if !tx.is_closed() => {}
+                Err(_) => return,
+            }
+        });
+    if let Err(e) = spawned {
+        // The sender went with the closure: the websocket ends after its hello.
+        tracing::warn!("events websocket: cannot start its bridge thread: {e}");
+    }
+    rx
+}
+
+async fn forward_events(mut socket: WebSocket, sub: EventSubscription) {
     let hello = json!({"event": "hello", "version": env!("CARGO_PKG_VERSION")}).to_string();
     if socket.send(Message::Text(hello.into())).await.is_err() {
         return;
     }
+    let mut rx = bridge_events(sub);
     loop {
         tokio::select! {
             msg = rx.recv() => match msg {
-                Ok(text) => {
+                Some(text) => {
                     if socket.send(Message::Text(text.into())).await.is_err() {
                         return;
                     }
                 }
-                Err(tokio::sync::broadcast::error::RecvError::Lagged(n)) => {
-                    let t = json!({"event": "lagged", "missed": n}).to_string();
-                    if socket.send(Message::Text(t.into())).await.is_err() {
-                        return;
-                    }
-                }
-                Err(_) => return,
+                None => return,
             },
             incoming = socket.recv() => match incoming {
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,

@@ -111,7 +111,7 @@ fn paths() -> Value {
                 "responses": {"200": {"description": "image/jpeg"}, "404": {"description": "unknown camera"}, "503": {"description": "no frame yet"}}
             }},
             "/events": {"get": {
-                "summary": "WebSocket: one JSON text message per event (drops, unplug, replug, errors, disk full).",
+                "summary": "WebSocket: `hello` first, then one JSON text message per event (drops, unplug, replug, errors, disk full), and `{\"event\": \"lagged\", \"missed\": n}` where this socket fell behind and lost n events.",
                 "responses": {"101": {"description": "switching protocols"}}
             }},
             "/metrics": {"get": {
