@@ -39,6 +39,11 @@ use crate::record::{
 use crate::sink::{EventSink, EventSubscription, LiveEvent, Notice, SUBSCRIBER_QUEUE};
 use crate::skew::SkewHistogram;
 
+#[cfg(test)]
+mod testrig;
+#[cfg(test)]
+mod tests;
+
 /// Capture -> grouping queue, in frames per camera: a quarter second at 30 fps absorbs a
 /// grouping-thread hiccup without holding much memory (16 x 2 MB x 8 = 256 MB at 1080p).
 pub const FRAME_QUEUE_PER_CAMERA: usize = 8;
