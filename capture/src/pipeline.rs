@@ -5,7 +5,7 @@
 //! trigger ──TriggerId──┐
 //! camera 0 ──Frame──┐  ▼
 //! camera 1 ──Frame──┼─► grouping ──Frameset──► writer (sessions/<id>/)
-//! camera N ──Frame──┘      └── previews, coverage, stats, events
+//! camera N ──Frame──┘      └── previews, coverage, stats, events (crate::sink)
 //! ```
 //!
 //! Backpressure policy: every queue is bounded and every send is `try_send`. A full queue drops
@@ -24,17 +24,25 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{bounded, select, Receiver, Sender, TrySendError};
 use parallax_core::capture::{Camera, CaptureBackend, CaptureError, TriggerSource};
 use parallax_core::rig::TriggerKind;
+use parallax_core::time::{host_mono_now_ns, realtime_now_ns};
 use parallax_core::{Frame, FrameFlags, ImageU8, Payload, PixelFormat, Rig};
 use serde::Serialize;
 
-use super::frameset::{FrameTiming, Frameset, GroupEvent, Grouper, GrouperConfig};
-use super::registry::{CaptureRig, RigClock};
-use super::skew::SkewHistogram;
-use super::{host_mono_now_ns, ClockEstimate};
+use crate::clock::ClockEstimate;
+use crate::devices::{CaptureRig, RigClock};
+use crate::error::PipelineError;
+use crate::grouper::{FrameTiming, Frameset, GroupEvent, Grouper, GrouperConfig};
 use crate::record::{
     atomic::free_bytes, Event, EventRecord, Manifest, RecordError, SessionKind, SessionOptions,
     SessionState, SessionWriter,
 };
+use crate::sink::{EventSink, EventSubscription, LiveEvent, Notice, SUBSCRIBER_QUEUE};
+use crate::skew::SkewHistogram;
+
+#[cfg(test)]
+mod testrig;
+#[cfg(test)]
+mod tests;
 
 /// Capture -> grouping queue, in frames per camera: a quarter second at 30 fps absorbs a
 /// grouping-thread hiccup without holding much memory (16 x 2 MB x 8 = 256 MB at 1080p).
@@ -323,7 +331,7 @@ struct Shared {
     preview_due: Mutex<Vec<Instant>>,
     coverage: Mutex<Option<Coverage>>,
     detector: Mutex<Option<Box<dyn FeatureDetector>>>,
-    events: tokio::sync::broadcast::Sender<String>,
+    events: EventSink,
     frame_queue_len: Mutex<Option<Sender<(usize, Frame)>>>,
 }
 
@@ -349,12 +357,10 @@ impl Shared {
     fn emit_counted(&self, drop: Option<(&str, u64)>, event: Event) {
         let rec = EventRecord {
             host_mono_ns: host_mono_now_ns(),
-            realtime_ns: super::realtime_now_ns(),
+            realtime_ns: realtime_now_ns(),
             event: event.clone(),
         };
-        if let Ok(text) = serde_json::to_string(&rec) {
-            let _ = self.events.send(text);
-        }
+        self.events.send(LiveEvent::Logged(rec));
         let recording = lock(&self.recording);
         if let Some((reason, n)) = drop {
             self.count_drop(reason, n);
@@ -400,9 +406,12 @@ pub struct Pipeline {
 impl Pipeline {
     /// Opens every camera of `rig` through `capture` and starts streaming. Cameras that cannot
     /// be opened now are looked for again continuously (`/readyz` stays false until found).
-    pub fn start(rig: Rig, capture: CaptureRig, cfg: PipelineConfig) -> anyhow::Result<Pipeline> {
+    pub fn start(
+        rig: Rig,
+        capture: CaptureRig,
+        cfg: PipelineConfig,
+    ) -> Result<Pipeline, PipelineError> {
         let n = rig.cameras.len();
-        let (events, _) = tokio::sync::broadcast::channel(1024);
         let shared = Arc::new(Shared {
             cams: rig
                 .cameras
@@ -430,7 +439,7 @@ impl Pipeline {
             last_recording: Mutex::new(None),
             coverage: Mutex::new(None),
             detector: Mutex::new(None),
-            events,
+            events: EventSink::default(),
             frame_queue_len: Mutex::new(None),
         });
         let (frame_tx, frame_rx) = bounded::<(usize, Frame)>(shared.cfg.frame_queue.max(1));
@@ -462,11 +471,9 @@ impl Pipeline {
                 }
             };
             let (sh, b, tx) = (shared.clone(), backend.clone(), frame_tx.clone());
-            threads.push(
-                std::thread::Builder::new()
-                    .name(format!("cam-{c}"))
-                    .spawn(move || camera_loop(sh, b, c, cam, tx))?,
-            );
+            threads.push(spawn(format!("cam-{c}"), move || {
+                camera_loop(sh, b, c, cam, tx)
+            })?);
         }
         drop(frame_tx);
 
@@ -477,30 +484,22 @@ impl Pipeline {
                 manual_fire = Some(mtx);
                 let period = capture.trigger_period_ns;
                 let sh = shared.clone();
-                threads.push(
-                    std::thread::Builder::new()
-                        .name("trigger".into())
-                        .spawn(move || trigger_loop(sh, trigger, period, trig_tx, mrx))?,
-                );
+                threads.push(spawn("trigger".into(), move || {
+                    trigger_loop(sh, trigger, period, trig_tx, mrx)
+                })?);
             }
             None => {
                 drop(trig_tx);
                 if let RigClock::Virtual { advance, .. } = capture.clock.clone() {
                     let sh = shared.clone();
-                    threads.push(
-                        std::thread::Builder::new()
-                            .name("pacer".into())
-                            .spawn(move || pacer_loop(sh, advance))?,
-                    );
+                    threads.push(spawn("pacer".into(), move || pacer_loop(sh, advance))?);
                 }
             }
         }
         let sh = shared.clone();
-        threads.push(
-            std::thread::Builder::new()
-                .name("grouping".into())
-                .spawn(move || grouping_loop(sh, frame_rx, trig_rx))?,
-        );
+        threads.push(spawn("grouping".into(), move || {
+            grouping_loop(sh, frame_rx, trig_rx)
+        })?);
         Ok(Pipeline {
             shared,
             threads,
@@ -523,21 +522,27 @@ impl Pipeline {
         *lock(&self.shared.detector) = Some(detector);
     }
 
-    /// A receiver of every event as a JSON line.
-    pub fn subscribe(&self) -> tokio::sync::broadcast::Receiver<String> {
-        self.shared.events.subscribe()
+    /// A subscription to every event from now on (see [`crate::sink`]: a bounded queue of
+    /// [`SUBSCRIBER_QUEUE`] events; what a slow subscriber misses is counted, never waited for).
+    pub fn subscribe(&self) -> EventSubscription {
+        self.shared.events.subscribe(SUBSCRIBER_QUEUE)
     }
 
     /// Fires `count` extra triggers (or the only ones, with `continuous_trigger = false`).
-    pub fn trigger(&self, count: u32) -> anyhow::Result<()> {
+    /// Fails with [`PipelineError::NoTrigger`] on a free-running rig,
+    /// [`PipelineError::TriggerBusy`] while earlier requests are still queued, and
+    /// [`PipelineError::TriggerStopped`] once the trigger thread has ended (arming failed).
+    pub fn trigger(&self, count: u32) -> Result<(), PipelineError> {
         match &self.manual_fire {
-            Some(tx) => tx
-                .try_send(count)
-                .map_err(|_| anyhow::anyhow!("trigger queue full; try again")),
-            None => anyhow::bail!(
-                "rig `{}` is free-running: there is no trigger",
-                self.shared.rig.id
-            ),
+            Some(tx) => tx.try_send(count).map_err(|e| match e {
+                TrySendError::Full(_) => PipelineError::TriggerBusy,
+                TrySendError::Disconnected(_) => PipelineError::TriggerStopped {
+                    rig: self.shared.rig.id.clone(),
+                },
+            }),
+            None => Err(PipelineError::NoTrigger {
+                rig: self.shared.rig.id.clone(),
+            }),
         }
     }
 
@@ -656,12 +661,17 @@ impl Pipeline {
         }
     }
 
-    /// Starts recording a session under the storage root.
-    pub fn start_recording(&self, opts: &SessionOptions) -> anyhow::Result<RecordingStatus> {
+    /// Starts recording a session under the storage root. Fails with
+    /// [`PipelineError::AlreadyRecording`], or the session writer's refusal
+    /// ([`PipelineError::Record`]: bad id, session exists, storage full or below the rig's
+    /// reserve).
+    pub fn start_recording(&self, opts: &SessionOptions) -> Result<RecordingStatus, PipelineError> {
         let sh = &self.shared;
         let mut rec = lock(&sh.recording);
         if let Some(r) = rec.as_ref() {
-            anyhow::bail!("already recording session `{}`", lock(&r.status).session_id);
+            return Err(PipelineError::AlreadyRecording {
+                session_id: lock(&r.status).session_id.clone(),
+            });
         }
         let writer = SessionWriter::create(&sh.cfg.storage_root, &sh.rig, opts)?;
         let dir = writer.dir().to_path_buf();
@@ -685,9 +695,9 @@ impl Pipeline {
         let (events_tx, events_rx) = bounded(EVENT_QUEUE);
         let (sh2, st2) = (self.shared.clone(), status.clone());
         let drops_at_start = self.drops();
-        let handle = std::thread::Builder::new()
-            .name("writer".into())
-            .spawn(move || writer_loop(sh2, writer, rx, events_rx, st2, drops_at_start))?;
+        let handle = spawn("writer".into(), move || {
+            writer_loop(sh2, writer, rx, events_rx, st2, drops_at_start)
+        })?;
         let out = lock(&status).clone();
         *rec = Some(ActiveRecording {
             tx,
@@ -701,8 +711,8 @@ impl Pipeline {
     }
 
     /// Stops the recording: queued framesets are written, the session is closed. Returns how
-    /// it ended; an error if nothing was recording.
-    pub fn stop_recording(&self) -> anyhow::Result<RecordingSummary> {
+    /// it ended; [`PipelineError::NotRecording`] if nothing was recording.
+    pub fn stop_recording(&self) -> Result<RecordingSummary, PipelineError> {
         let (active, drops_now) = {
             let mut rec = lock(&self.shared.recording);
             (rec.take(), self.drops())
@@ -714,7 +724,7 @@ impl Pipeline {
                     return Ok(last);
                 }
             }
-            anyhow::bail!("not recording");
+            return Err(PipelineError::NotRecording);
         };
         // Blocking is fine here: the writer is draining the queue.
         let _ = active.tx.send(WriterMsg::FinalDrops(drops_now));
@@ -723,10 +733,17 @@ impl Pipeline {
         let result = active
             .handle
             .join()
-            .map_err(|_| anyhow::anyhow!("writer thread panicked"))?;
+            .map_err(|_| PipelineError::WriterPanicked {
+                dir: active.dir.clone(),
+            })?;
         let summary = match result {
             Ok(m) => RecordingSummary::from_manifest(&m, &active.dir),
-            Err(e) => anyhow::bail!("closing session {}: {e}", active.dir.display()),
+            Err(source) => {
+                return Err(PipelineError::Closing {
+                    dir: active.dir,
+                    source,
+                })
+            }
         };
         *lock(&self.shared.last_recording) = Some(summary.clone());
         *lock(&self.shared.coverage) = None;
@@ -760,6 +777,17 @@ impl Drop for Pipeline {
     fn drop(&mut self) {
         self.stop_threads();
     }
+}
+
+/// Starts a named pipeline thread.
+fn spawn<T: Send + 'static>(
+    name: String,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<JoinHandle<T>, PipelineError> {
+    std::thread::Builder::new()
+        .name(name.clone())
+        .spawn(f)
+        .map_err(|source| PipelineError::Thread { name, source })
 }
 
 /// The nearest existing directory at or above `p` (free space of a root not yet created).
@@ -1321,10 +1349,10 @@ fn writer_loop(
                     let summary = RecordingSummary::from_manifest(writer.manifest(), &dir);
                     *lock(&sh.last_recording) = Some(summary);
                     let active = lock(&sh.recording).take();
-                    let _ = sh.events.send(
-                        serde_json::json!({"event": "disk_full", "path": path, "session": writer.manifest().session_id})
-                            .to_string(),
-                    );
+                    sh.events.send(LiveEvent::Notice(Notice::DiskFull {
+                        path,
+                        session: writer.manifest().session_id.clone(),
+                    }));
                     drop(active);
                     return Ok(writer.manifest().clone());
                 }
