@@ -119,6 +119,7 @@ pub fn record_sim(
         calibration_id: None,
         encoding,
         direct_io: false,
+        write_limit_mb_s: None,
     };
     pipeline.start_recording(&opts)?;
     let written = |p: &Pipeline| -> Result<u64> {

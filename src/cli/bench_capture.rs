@@ -1,5 +1,5 @@
 //! `parallax bench capture`: the live pipeline on N simulated cameras (default 16 x 1920x1080
-//! GREY8 at 30 fps, software trigger), in four phases:
+//! GREY8 at 30 fps, software trigger), in six phases:
 //!
 //! 1. **Capture path, null sink** (real time, `--seconds`): cameras → grouping → writer queue →
 //!    a writer that discards. Sustained framesets/s, drops by reason, trigger-to-complete
@@ -20,6 +20,16 @@
 //! 4. **Virtual run** (`--virtual-minutes` of rig-clock time at `--virtual-speed` x real time,
 //!    recording to the null sink): resident memory sampled once per virtual minute, and the
 //!    peak over the phase (VmHWM reset before it).
+//!
+//! 5. **Codecs** (`--codec-repeats`, 0 skips): every lossless candidate on the simulator's and
+//!    on real images, GREY8 / GREY16 / Bayer: ratio, encode and decode MB/s per core measured
+//!    single-threaded (see [`super::bench_codec`]), with the load average.
+//! 6. **Rates beyond the disk** (`--disk-mb-s`, 0 skips): the recorder's writes capped at that
+//!    rate (a rate-limited writer: [`SessionOptions::write_limit_mb_s`]), and for each encoding
+//!    the largest rig (cameras at `--width` x `--height` x `--fps`, frames from the
+//!    simulator's noisy board renders or tiled real images, `--ladder-images`) recorded for
+//!    `--ladder-seconds` with zero drops while the writer keeps pace; then the goal rig
+//!    (`--cameras`) per encoding with what limited it (disk bytes or CPU).
 //!
 //! Frames come from a pool of pre-filled buffers that the pipeline hands back when it is done
 //! with them (as a camera driver re-queues its DMA buffers), so the simulated cameras cost no
@@ -45,7 +55,7 @@ use crate::capture::registry::open_rig;
 use crate::capture::{CloseReason, FrameTiming, Frameset, Member};
 use crate::record::{ImageEncoding, SessionOptions, SessionWriter};
 
-#[derive(Args, Debug)]
+#[derive(Args, Debug, Clone)]
 pub struct BenchCaptureArgs {
     #[arg(long, default_value_t = 16)]
     pub cameras: usize,
@@ -77,7 +87,48 @@ pub struct BenchCaptureArgs {
     /// Where the recordings and the dd files go (removed afterwards).
     #[arg(long, default_value = "/tmp/parallax-bench")]
     pub storage: PathBuf,
+    /// Timed repeats per cell of the codec table (phase 5; 0 skips it).
+    #[arg(long, default_value_t = 3)]
+    pub codec_repeats: usize,
+    /// Disk speed emulated in phase 6, MB/s (0 skips it).
+    #[arg(long, default_value_t = 300.0)]
+    pub disk_mb_s: f64,
+    /// Length of each recording of phase 6, seconds.
+    #[arg(long, default_value_t = 10.0)]
+    pub ladder_seconds: f64,
+    /// What the cameras show in phase 6.
+    #[arg(long, value_enum, default_value_t = LadderImages::Sim)]
+    pub ladder_images: LadderImages,
+    /// Largest camera count phase 6 tries.
+    #[arg(long, default_value_t = 32)]
+    pub max_cameras: usize,
+    /// Real images for phases 5 and 6 (default: `../shared/bench/real/images` from the
+    /// workspace root).
+    #[arg(long)]
+    pub real_images: Option<PathBuf>,
 }
+
+/// Frame content of phase 6.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum LadderImages {
+    /// The simulator's board, rendered with blur and sensor noise (a few poses).
+    Sim,
+    /// Real 8-bit camera frames (Bouguet's TIFFs), tiled to the frame size.
+    Real,
+}
+
+/// Camera counts phase 6 tries, in order, up to `--max-cameras`.
+const LADDER_CAMERAS: [usize; 9] = [1, 2, 4, 6, 8, 12, 16, 24, 32];
+
+/// Distinct frames the phase-6 pool renders (cameras share them round-robin): enough that the
+/// encoder does not see one image only, few enough to render in seconds.
+const LADDER_DISTINCT_FRAMES: usize = 4;
+
+/// Share of the framesets triggered inside a phase-6 window that the writer must have stored
+/// *within* the window (queued ones do not count). A writer that keeps up lags by the one or
+/// two framesets in flight (< 1 % of 300); one that falls 2 % behind would hide in the writer
+/// queue for a while without dropping, and this catches it.
+const KEPT_PACE_PCT: f64 = 98.0;
 
 /// Free buffers kept per camera. The pool holds at most what was in flight at once, which the
 /// pipeline's bounded queues already cap (~3 x 256 MB); this only guards against a bug there.
@@ -102,9 +153,17 @@ struct FramePool {
 impl FramePool {
     fn new(rig: &Rig, width: u32, height: u32) -> FramePool {
         let n = (width * height) as usize;
+        let ramps = (0..rig.cameras.len())
+            .map(|c| (0..n).map(|i| ((i + c * 17) % 251) as u8).collect())
+            .collect();
+        FramePool::with_patterns(rig, ramps)
+    }
+
+    /// A pool whose camera `c` shows `images[c % images.len()]` (each `width * height` bytes).
+    fn with_patterns(rig: &Rig, images: Vec<Vec<u8>>) -> FramePool {
         FramePool {
             patterns: (0..rig.cameras.len())
-                .map(|c| (0..n).map(|i| ((i + c * 17) % 251) as u8).collect())
+                .map(|c| images[c % images.len().max(1)].clone())
                 .collect(),
             free: rig.cameras.iter().map(|_| Mutex::new(Vec::new())).collect(),
             camera_index: rig
@@ -273,12 +332,20 @@ struct Phase {
     session_dir: PathBuf,
 }
 
+/// How a real-time phase records.
+struct Recording {
+    encoding: ImageEncoding,
+    direct_io: bool,
+    write_limit_mb_s: Option<f64>,
+    seconds: f64,
+}
+
 fn real_time_phase(
     a: &BenchCaptureArgs,
     rig: &Rig,
     pool: &Arc<FramePool>,
     sink: RecordSink,
-    direct_io: bool,
+    rec_opts: &Recording,
     name: &str,
 ) -> anyhow::Result<Phase> {
     let p = start_pipeline(a, rig, pool, sink, 1.0)?;
@@ -286,12 +353,13 @@ fn real_time_phase(
     let id = format!("bench-{}-{name}", std::process::id());
     p.start_recording(&SessionOptions {
         id: Some(id.clone()),
-        encoding: ImageEncoding::Raw,
-        direct_io,
+        encoding: rec_opts.encoding,
+        direct_io: rec_opts.direct_io,
+        write_limit_mb_s: rec_opts.write_limit_mb_s,
         ..Default::default()
     })?;
     let (s0, c0, t0) = (p.status(), cpu_secs(), Instant::now());
-    std::thread::sleep(Duration::from_secs_f64(a.seconds));
+    std::thread::sleep(Duration::from_secs_f64(rec_opts.seconds));
     let (s1, c1, wall_s) = (p.status(), cpu_secs(), t0.elapsed().as_secs_f64());
     let t_stop = Instant::now();
     let summary = p.stop_recording()?;
@@ -457,8 +525,15 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.storage)?;
     let pool = Arc::new(FramePool::new(&rig, a.width, a.height));
 
+    if a.seconds > 0.0 {
     // Phase 1: the capture path without storage.
-    let ph = real_time_phase(&a, &rig, &pool, RecordSink::Null, false, "null")?;
+    let raw_at = |direct_io| Recording {
+        encoding: ImageEncoding::Raw,
+        direct_io,
+        write_limit_mb_s: None,
+        seconds: a.seconds,
+    };
+    let ph = real_time_phase(&a, &rig, &pool, RecordSink::Null, &raw_at(false), "null")?;
     println!(
         "phase 1: capture path, null sink, {:.1} s real time",
         ph.wall_s
@@ -471,6 +546,8 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
     let _ = std::fs::remove_dir_all(&ph.session_dir);
     let (taken, copies) = pool.counts();
     println!("  frame pool: {taken} frames handed out, {copies} buffers filled by copying (warm-up and refills)");
+
+    }
 
     // Phase 2: recorder vs dd, the same bytes the same way, in both I/O modes.
     let direct = !a.buffered;
@@ -542,9 +619,10 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
         }
     }
 
+    if a.seconds > 0.0 {
     // Phase 3: recording at the offered rate.
     let mode = if direct { "direct I/O" } else { "buffered" };
-    let ph = real_time_phase(&a, &rig, &pool, RecordSink::Disk, direct, "disk")?;
+    let ph = real_time_phase(&a, &rig, &pool, RecordSink::Disk, &raw_at(direct), "disk")?;
     let durable_mb_s = ph.bytes as f64 / (ph.wall_s + ph.stop_s) / 1e6;
     println!(
         "phase 3: recording raw ({mode}) at the offered rate, {:.1} s real time",
@@ -601,12 +679,25 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
     }
     let _ = std::fs::remove_dir_all(&ph.session_dir);
 
+    }
+
     // Phase 4: virtual run, resident memory per virtual minute.
     if a.virtual_minutes > 0.0 {
         virtual_run(&a, &rig, &pool)?;
     }
+
+    // Phase 5: the codec table.
+    let real_root = super::bench_codec::real_images_dir(a.real_images.as_deref());
+    if a.codec_repeats > 0 {
+        codec_table(&a, real_root.as_deref())?;
+    }
+
+    // Phase 6: rates beyond the disk.
+    if a.disk_mb_s > 0.0 {
+        rates_beyond_disk(&a, real_root.as_deref())?;
+    }
     println!(
-        "reproduce: parallax bench capture --cameras {} --width {} --height {} --fps {} --seconds {} --compare-mb {} --repeats {} --virtual-minutes {} --virtual-speed {}{} --storage {}",
+        "reproduce: parallax bench capture --cameras {} --width {} --height {} --fps {} --seconds {} --compare-mb {} --repeats {} --virtual-minutes {} --virtual-speed {}{} --codec-repeats {} --disk-mb-s {} --ladder-seconds {} --ladder-images {:?} --max-cameras {} --storage {}",
         a.cameras,
         a.width,
         a.height,
@@ -617,8 +708,208 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
         a.virtual_minutes,
         a.virtual_speed,
         if a.buffered { " --buffered" } else { "" },
+        a.codec_repeats,
+        a.disk_mb_s,
+        a.ladder_seconds,
+        a.ladder_images,
+        a.max_cameras,
         a.storage.display()
     );
+    Ok(())
+}
+
+/// Phase 5: ratio and MB/s per core of every candidate on every image set.
+fn codec_table(a: &BenchCaptureArgs, real_root: Option<&Path>) -> anyhow::Result<()> {
+    use super::bench_codec as bc;
+    let load0 = bc::load_average();
+    let t = Instant::now();
+    let mut sets = vec![bc::ImageSet {
+        source: "sim board",
+        format: "GREY8",
+        images: bc::sim_board(a.width, a.height, 2)?,
+    }];
+    // The room is ray traced: half the frame size keeps it to seconds.
+    sets.extend(bc::sim_room_sets(a.width / 2, a.height / 2));
+    match real_root {
+        Some(root) => sets.extend(bc::real_sets(root)?),
+        None => {
+            anyhow::ensure!(
+                std::env::var("PARALLAX_REQUIRE_TOOLS").as_deref() != Ok("1"),
+                "real images not found (../shared/bench/real/images or --real-images) and \
+                 PARALLAX_REQUIRE_TOOLS=1"
+            );
+            println!("  (real images not found: ../shared/bench/real/images or --real-images)");
+        }
+    }
+    println!(
+        "phase 5: lossless codecs, single-threaded, median of {} repeats; images made in {:.1} s; \
+         load average {} (2 cores shared with other jobs: CPU-time rates are the per-core figures)",
+        a.codec_repeats,
+        t.elapsed().as_secs_f64(),
+        load0.map_or("-".into(), |l| format!("{l:.1}"))
+    );
+    bc::print_table(&sets, a.codec_repeats)?;
+    println!(
+        "  load average at the end {}",
+        bc::load_average().map_or("-".into(), |l| format!("{l:.1}"))
+    );
+    Ok(())
+}
+
+/// What one phase-6 recording did.
+struct Rung {
+    cameras: usize,
+    drops: u64,
+    kept_pct: f64,
+    cpu_pct: f64,
+    disk_mb_s: f64,
+    ratio: f64,
+}
+
+impl Rung {
+    fn ok(&self) -> bool {
+        self.drops == 0 && self.kept_pct >= KEPT_PACE_PCT
+    }
+}
+
+fn ladder_rung(
+    a: &BenchCaptureArgs,
+    images: &[Vec<u8>],
+    encoding: ImageEncoding,
+    cameras: usize,
+) -> anyhow::Result<Rung> {
+    let mut ra = a.clone();
+    ra.cameras = cameras;
+    let rig = bench_rig(&ra)?;
+    let pool = Arc::new(FramePool::with_patterns(&rig, images.to_vec()));
+    let rec = Recording {
+        encoding,
+        direct_io: !a.buffered,
+        write_limit_mb_s: Some(a.disk_mb_s),
+        seconds: a.ladder_seconds,
+    };
+    let ph = real_time_phase(&ra, &rig, &pool, RecordSink::Disk, &rec, encoding.name())?;
+    let _ = std::fs::remove_dir_all(&ph.session_dir);
+    let (drops, _) = drop_diff(&ph.s0, &ph.s1);
+    let written = |s: &PipelineStatus| s.recording.as_ref().map_or(0, |r| r.framesets_written);
+    let bytes = |s: &PipelineStatus| s.recording.as_ref().map_or(0, |r| r.bytes_written);
+    let sets = written(&ph.s1) - written(&ph.s0);
+    let raw = sets as f64 * cameras as f64 * f64::from(a.width) * f64::from(a.height);
+    let stored = (bytes(&ph.s1) - bytes(&ph.s0)) as f64;
+    Ok(Rung {
+        cameras,
+        drops,
+        kept_pct: sets as f64 / (ph.wall_s * a.fps) * 100.0,
+        cpu_pct: ph.cpu_s / ph.wall_s * 100.0,
+        disk_mb_s: stored / ph.wall_s / 1e6,
+        ratio: raw / stored.max(1.0),
+    })
+}
+
+fn print_rung(encoding: ImageEncoding, a: &BenchCaptureArgs, r: &Rung) {
+    println!(
+        "  {:<5} {:>2} x {}x{} @ {} fps = {:>5.0} MB/s raw: drops {:>5}, stored in pace {:>5.1}%, \
+         disk {:>4.0} MB/s (ratio {:.2}), process CPU {:>3.0}%  {}",
+        encoding.name(),
+        r.cameras,
+        a.width,
+        a.height,
+        a.fps,
+        r.cameras as f64 * f64::from(a.width) * f64::from(a.height) * a.fps / 1e6,
+        r.drops,
+        r.kept_pct,
+        r.disk_mb_s,
+        r.ratio,
+        r.cpu_pct,
+        if r.ok() { "ok" } else { "FAILS" }
+    );
+}
+
+/// Phase 6: per encoding, the largest rig a `--disk-mb-s` disk records without drops.
+fn rates_beyond_disk(a: &BenchCaptureArgs, real_root: Option<&Path>) -> anyhow::Result<()> {
+    let t = Instant::now();
+    let images = match a.ladder_images {
+        LadderImages::Sim => super::bench_codec::sim_board(a.width, a.height, LADDER_DISTINCT_FRAMES)?
+            .into_iter()
+            .filter_map(|img| match img.pixels {
+                super::bench_codec::Pixels::U8(v) => Some(v),
+                super::bench_codec::Pixels::U16(_) => None,
+            })
+            .collect::<Vec<_>>(),
+        LadderImages::Real => {
+            let root = real_root.context("--ladder-images real: real images not found")?;
+            let mut v = super::bench_codec::tile_real_grey8(root, a.width, a.height)?;
+            v.truncate(LADDER_DISTINCT_FRAMES);
+            v
+        }
+    };
+    anyhow::ensure!(!images.is_empty(), "no frames for phase 6");
+    println!(
+        "phase 6: rates beyond the disk: writes capped at {} MB/s ({}), {:?} frames ({} distinct, made in {:.1} s), \
+         {} s per recording, load average {}",
+        a.disk_mb_s,
+        if a.buffered { "buffered" } else { "direct I/O" },
+        a.ladder_images,
+        images.len(),
+        t.elapsed().as_secs_f64(),
+        a.ladder_seconds,
+        super::bench_codec::load_average().map_or("-".into(), |l| format!("{l:.1}"))
+    );
+    let mut best = Vec::new();
+    for encoding in ImageEncoding::ALL {
+        let mut results = Vec::new();
+        for &n in LADDER_CAMERAS.iter().filter(|&&n| n <= a.max_cameras) {
+            let r = ladder_rung(a, &images, encoding, n)?;
+            print_rung(encoding, a, &r);
+            let ok = r.ok();
+            results.push(r);
+            if !ok {
+                break;
+            }
+        }
+        let largest = results.iter().filter(|r| r.ok()).map(|r| r.cameras).last();
+        let goal = match results.iter().position(|r| r.cameras == a.cameras) {
+            Some(i) => results.swap_remove(i),
+            None => {
+                // The ladder stopped below the goal rig: record it once to see what limits it.
+                let r = ladder_rung(a, &images, encoding, a.cameras)?;
+                print_rung(encoding, a, &r);
+                r
+            }
+        };
+        best.push((encoding, largest, goal));
+    }
+    println!(
+        "  largest rig with zero drops at {} MB/s of disk ({}x{} @ {} fps per camera, load average now {}):",
+        a.disk_mb_s,
+        a.width,
+        a.height,
+        a.fps,
+        super::bench_codec::load_average().map_or("-".into(), |l| format!("{l:.1}"))
+    );
+    let per_cam = f64::from(a.width) * f64::from(a.height) * a.fps / 1e6;
+    for (encoding, largest, goal) in &best {
+        let l = largest.map_or("none".to_string(), |n| format!("{n} cameras"));
+        let why = match goal {
+            g if !g.ok() => {
+                let need_disk = a.cameras as f64 * per_cam / g.ratio;
+                if need_disk > a.disk_mb_s {
+                    format!(
+                        "; {} cameras need {need_disk:.0} MB/s of disk at ratio {:.2}: over the {} MB/s disk",
+                        a.cameras, g.ratio, a.disk_mb_s
+                    )
+                } else {
+                    format!(
+                        "; {} cameras need {need_disk:.0} MB/s of disk at ratio {:.2}, within the disk, \
+                         but the process used {:.0}% CPU (the 2 cores are the limit)",
+                        a.cameras, g.ratio, g.cpu_pct
+                    )
+                }
+            }
+            _ => format!("; the goal of {} cameras holds", a.cameras),
+        };
+        println!("    {:<5}: {l}{why}", encoding.name());
+    }
     Ok(())
 }
 

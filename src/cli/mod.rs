@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 mod bench;
 mod bench_calib;
 mod bench_capture;
+mod bench_codec;
 mod bench_detect;
 mod bench_detect_tags;
 mod bench_inpaint;

@@ -43,9 +43,13 @@ pub struct RecordArgs {
     /// Simulated rigs only: run the virtual clock this many times faster than real time.
     #[arg(long, default_value_t = 1.0)]
     pub speed: f64,
-    /// Store uncompressed frames as raw bytes instead of PNG.
-    #[arg(long)]
+    /// Store uncompressed frames as raw bytes instead of PNG (same as `--encoding raw`).
+    #[arg(long, conflicts_with = "encoding")]
     pub raw: bool,
+    /// How uncompressed frames are stored: png, raw, rice (prediction + Rice codes, `.pxc`),
+    /// lz4 (`.pxc`). Every reader reads all of them.
+    #[arg(long, value_enum)]
+    pub encoding: Option<EncodingArg>,
     /// Write frame files through the page cache instead of with direct I/O (O_DIRECT, the
     /// default).
     #[arg(long)]
@@ -53,6 +57,26 @@ pub struct RecordArgs {
     /// Record as a calibration session.
     #[arg(long)]
     pub calibration: bool,
+}
+
+/// `--encoding` spellings of [`ImageEncoding`].
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum EncodingArg {
+    Png,
+    Raw,
+    Rice,
+    Lz4,
+}
+
+impl From<EncodingArg> for ImageEncoding {
+    fn from(e: EncodingArg) -> Self {
+        match e {
+            EncodingArg::Png => ImageEncoding::Png,
+            EncodingArg::Raw => ImageEncoding::Raw,
+            EncodingArg::Rice => ImageEncoding::Rice,
+            EncodingArg::Lz4 => ImageEncoding::Lz4,
+        }
+    }
 }
 
 #[derive(Args, Debug)]
@@ -89,12 +113,13 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
             SessionKind::Scene
         },
         calibration_id: None,
-        encoding: if a.raw {
-            ImageEncoding::Raw
-        } else {
-            ImageEncoding::Png
+        encoding: match (a.raw, a.encoding) {
+            (true, _) => ImageEncoding::Raw,
+            (false, Some(e)) => e.into(),
+            (false, None) => ImageEncoding::default(),
         },
         direct_io: !a.buffered,
+        write_limit_mb_s: None,
     };
     let rec = pipeline.start_recording(&opts)?;
     println!("recording {}", rec.dir);

@@ -132,6 +132,7 @@ impl SessionOut {
             calibration_id: None,
             encoding: ImageEncoding::Png,
             direct_io: false,
+            write_limit_mb_s: None,
         };
         let writer =
             SessionWriter::create_at(dir, &layout, &opts).map_err(|e| record_err(dir, e))?;

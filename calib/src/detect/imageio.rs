@@ -1,7 +1,9 @@
 //! Reading calibration images: PNG (8/16-bit, via `png`), baseline JPEG (via `jpeg-decoder`,
 //! pure Rust), uncompressed TIFF strips (our own reader: that is what camera toolboxes such as
 //! Bouguet's write, and a full TIFF crate is not worth its weight) and a recording's raw frames
-//! (pixel format and size from its `frames.csv` row). This is the one loading path of
+//! (pixel format and size from its `frames.csv` row), and a recording's compressed `.pxc`
+//! frames (Rice or LZ4, decoded by `parallax_capture::record::codec`, which checks the header
+//! against the pixel budget and the payload size before allocating). This is the one loading path of
 //! calibration and rectification: [`load`] keeps colour and bit depth (rectification warps
 //! the pixels), [`load_gray`] gives the detector's grey floats in [0, 1]. Every error names
 //! the file.
@@ -156,9 +158,10 @@ pub fn load(src: &ImageSource) -> Result<DecodedImage, ImageIoError> {
         "png" => decode_png(&bytes, &p),
         "jpg" | "jpeg" => decode_jpeg(&bytes, &p),
         "tif" | "tiff" => decode_tiff(&bytes, &p),
+        parallax_capture::record::codec::EXTENSION => decode_pxc(&bytes, &p),
         _ => Err(ImageIoError::Unsupported {
             path: p,
-            message: format!("unknown extension `{ext}` (png, jpg, tif)"),
+            message: format!("unknown extension `{ext}` (png, jpg, tif, pxc)"),
         }),
     }
 }
@@ -217,6 +220,54 @@ fn decode_raw(
         height: h,
         channels,
         max: 255,
+        samples,
+    })
+}
+
+/// A recording's `.pxc` frame: grey or RGB, 8 or 16 bits (a mosaic decodes as its grey
+/// sensor values).
+fn decode_pxc(b: &[u8], p: &str) -> Result<DecodedImage, ImageIoError> {
+    use parallax_capture::record::codec::{decode, CodecError, Decoded};
+    let img = decode(b).map_err(|e| match e {
+        CodecError::Limit(parallax_core::limits::LimitError::Pixels {
+            width,
+            height,
+            pixels,
+            budget,
+            ..
+        }) => ImageIoError::Limit(parallax_core::limits::LimitError::Pixels {
+            path: PathBuf::from(p),
+            width,
+            height,
+            pixels,
+            budget,
+        }),
+        e => ImageIoError::Decode {
+            path: p.to_string(),
+            message: e.to_string(),
+        },
+    })?;
+    let (w, h, ch, max, samples): (u32, u32, u32, u16, Vec<u16>) = match img {
+        Decoded::U8(i) => (
+            i.width,
+            i.height,
+            i.channels,
+            255,
+            i.data.iter().map(|&v| u16::from(v)).collect(),
+        ),
+        Decoded::U16(i) => (i.width, i.height, i.channels, 65535, i.data),
+    };
+    if !matches!(ch, 1 | 3) {
+        return Err(ImageIoError::Unsupported {
+            path: p.to_string(),
+            message: format!("PXC frame with {ch} channels (grey or RGB)"),
+        });
+    }
+    Ok(DecodedImage {
+        width: w,
+        height: h,
+        channels: ch,
+        max,
         samples,
     })
 }

@@ -1,11 +1,14 @@
 //! Frame payload <-> file bytes. MJPEG is stored exactly as received; 8-bit grey/RGB and 16-bit
-//! depth become PNG (lossless) or raw; everything else is raw (as received, little-endian).
+//! single-channel images (depth, GREY16) become PNG, a `.pxc` container (Rice or LZ4, see
+//! [`super::codec`]) or raw, by [`ImageEncoding`]; everything else is raw (as received,
+//! little-endian).
 
 use std::borrow::Cow;
 use std::path::Path;
 
 use parallax_core::{Frame, Image, Payload, PixelFormat};
 
+use super::codec::{self, Codec, Layout, Samples};
 use super::writer::ImageEncoding;
 
 /// PNG zlib effort: the fastest level keeps a 1080p frame under ~10 ms on one core; storage
@@ -43,8 +46,34 @@ pub fn encode_frame(
     encoding: ImageEncoding,
 ) -> Result<(&'static str, Cow<'_, [u8]>), String> {
     let (w, h) = (frame.width, frame.height);
+    let pxc = match encoding {
+        ImageEncoding::Rice => Some(Codec::Rice),
+        ImageEncoding::Lz4 => Some(Codec::Lz4),
+        ImageEncoding::Png | ImageEncoding::Raw => None,
+    };
+    let container = |w: u32, h: u32, channels: u32, s: Samples<'_>| {
+        let mut out = Vec::new();
+        let layout = Layout::interleaved(channels as u8);
+        codec::encode(pxc.unwrap_or(Codec::Stored), w, h, layout, s, &mut out)
+            .map(|()| (codec::EXTENSION, Cow::Owned(out)))
+            .map_err(|e| e.to_string())
+    };
     match (&frame.payload, frame.pixel_format) {
         (Payload::Bytes(b), PixelFormat::Mjpeg) => Ok(("jpg", Cow::Borrowed(b))),
+        // A frame whose size disagrees with its header (truncated by the device) is stored
+        // raw, as received, below.
+        (Payload::Bytes(b), f @ (PixelFormat::Grey8 | PixelFormat::Rgb8))
+            if pxc.is_some()
+                && f.bytes_per_pixel().map(|n| n * w as usize * h as usize) == Some(b.len()) =>
+        {
+            container(w, h, if f == PixelFormat::Grey8 { 1 } else { 3 }, Samples::U8(b))
+        }
+        (Payload::U8(img), _) if pxc.is_some() && matches!(img.channels, 1 | 3) => {
+            container(img.width, img.height, img.channels, Samples::U8(&img.data))
+        }
+        (Payload::U16(img), _) if pxc.is_some() && img.channels == 1 => {
+            container(img.width, img.height, 1, Samples::U16(&img.data))
+        }
         (Payload::Bytes(b), f @ (PixelFormat::Grey8 | PixelFormat::Rgb8))
             if encoding == ImageEncoding::Png =>
         {
@@ -112,9 +141,9 @@ fn png_raw(
 /// A stored frame read back.
 #[derive(Clone, Debug, PartialEq)]
 pub enum StoredImage {
-    /// 8-bit image from PNG or raw GREY8/RGB8.
+    /// 8-bit image from PNG, PXC or raw GREY8/RGB8.
     U8(Image<u8>),
-    /// 16-bit image from PNG or raw DEPTH16.
+    /// 16-bit image from PNG, PXC or raw DEPTH16.
     U16(Image<u16>),
     /// JPEG bytes (checked for SOI/EOI markers only: no decoder in the default build).
     Jpeg(Vec<u8>),
@@ -132,6 +161,10 @@ pub fn decode_file(
 ) -> Result<StoredImage, String> {
     match ext {
         "png" => decode_png(bytes),
+        codec::EXTENSION => match codec::decode(bytes).map_err(|e| e.to_string())? {
+            codec::Decoded::U8(img) => Ok(StoredImage::U8(img)),
+            codec::Decoded::U16(img) => Ok(StoredImage::U16(img)),
+        },
         "jpg" => {
             if bytes.len() >= 4
                 && bytes[..2] == [0xFF, 0xD8]

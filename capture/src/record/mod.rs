@@ -26,8 +26,10 @@
 
 pub mod atomic;
 pub mod check;
+pub mod codec;
 pub mod encode;
 pub mod events;
+pub mod lz4;
 pub mod manifest;
 pub mod reader;
 pub mod rows;

@@ -53,6 +53,7 @@ pub(crate) fn store_frames(
     jobs: &[StoreJob<'_>],
     encoding: ImageEncoding,
     direct_io: bool,
+    throttle: Option<&Throttle>,
     scratch: &mut Scratch,
 ) -> Vec<Stored> {
     if jobs.is_empty() {
@@ -66,7 +67,7 @@ pub(crate) fn store_frames(
     let run = |chunk: &[StoreJob<'_>], buf: &mut Vec<u8>| -> Vec<Stored> {
         chunk
             .iter()
-            .map(|j| store_one(dir, j, encoding, direct_io, buf))
+            .map(|j| store_one(dir, j, encoding, direct_io, throttle, buf))
             .collect()
     };
     if chunks.len() == 1 {
@@ -106,17 +107,55 @@ fn store_one(
     job: &StoreJob<'_>,
     encoding: ImageEncoding,
     direct_io: bool,
+    throttle: Option<&Throttle>,
     scratch: &mut Vec<u8>,
 ) -> Stored {
     let (ext, data): (&str, Cow<'_, [u8]>) = encode_frame(job.frame, encoding)
         .map_err(|what| RecordError::Invalid(format!("camera `{}`: {what}", job.camera)))?;
     let rel = format!("{}.{ext}", job.stem);
     let path = dir.join(&rel);
+    if let Some(t) = throttle {
+        t.wait_for(data.len());
+    }
     if let Err(e) = write_file(&path, &data, direct_io, scratch) {
         let _ = std::fs::remove_file(&path);
         return Err(RecordError::io(&path, e));
     }
     Ok((rel, data.len() as u64))
+}
+
+/// A disk of a given speed, shared by the storing threads: each write waits until a device
+/// serving `bytes_per_s` one request after another would have finished it (no burst credit:
+/// a frame that arrives while the device is idle still takes its transfer time).
+pub(crate) struct Throttle {
+    bytes_per_s: f64,
+    /// When the emulated device is next idle.
+    busy_until: std::sync::Mutex<std::time::Instant>,
+}
+
+impl Throttle {
+    pub(crate) fn new(bytes_per_s: f64) -> Throttle {
+        Throttle {
+            bytes_per_s,
+            busy_until: std::sync::Mutex::new(std::time::Instant::now()),
+        }
+    }
+
+    /// Queues `bytes` on the emulated device and sleeps until they are through.
+    pub(crate) fn wait_for(&self, bytes: usize) {
+        let now = std::time::Instant::now();
+        let done = {
+            let Ok(mut busy) = self.busy_until.lock() else {
+                return;
+            };
+            let start = (*busy).max(now);
+            *busy = start + std::time::Duration::from_secs_f64(bytes as f64 / self.bytes_per_s);
+            *busy
+        };
+        if done > now {
+            std::thread::sleep(done - now);
+        }
+    }
 }
 
 /// Writes `data` to a new file at `path`: with `direct_io`, the aligned bulk with `O_DIRECT`

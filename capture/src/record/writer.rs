@@ -15,7 +15,7 @@ use super::encode::format_name;
 use super::events::{Event, EventRecord};
 use super::manifest::*;
 use super::rows::{FrameRow, FRAMES_HEADER};
-use super::store::{store_frames, Scratch, StoreJob};
+use super::store::{store_frames, Scratch, StoreJob, Throttle};
 use super::RecordError;
 use crate::frameset::Frameset;
 use parallax_core::time::{host_mono_now_ns, realtime_now_ns};
@@ -31,15 +31,22 @@ pub const RESERVE_BYTES: usize = 128 * 1024;
 
 const RESERVE_FILE: &str = ".reserve";
 
-/// How uncompressed 8/16-bit frames are stored.
+/// How uncompressed 8/16-bit frames are stored (MJPEG is always stored as received, float
+/// depth and YUYV raw). Lossless all; they trade writer CPU for disk bandwidth: `parallax
+/// bench capture` measures each (ratio, MB/s per core) and the rig each sustains on a slow disk.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ImageEncoding {
-    /// Lossless PNG (smaller; costs CPU).
+    /// Lossless PNG (zlib; the most CPU per byte saved; every image tool reads it).
     #[default]
     Png,
     /// Bytes as received (no CPU; largest).
     Raw,
+    /// Median-edge prediction + Rice codes in a `.pxc` container ([`super::codec`]): close
+    /// to PNG's ratio on camera images at a fraction of its CPU.
+    Rice,
+    /// LZ4 in a `.pxc` container: the fastest, and the least compression on noisy images.
+    Lz4,
 }
 
 impl ImageEncoding {
@@ -48,8 +55,18 @@ impl ImageEncoding {
         match self {
             ImageEncoding::Png => "png",
             ImageEncoding::Raw => "raw",
+            ImageEncoding::Rice => "rice",
+            ImageEncoding::Lz4 => "lz4",
         }
     }
+
+    /// Every encoding, for benchmarks and tests that cover them all.
+    pub const ALL: [ImageEncoding; 4] = [
+        ImageEncoding::Raw,
+        ImageEncoding::Png,
+        ImageEncoding::Rice,
+        ImageEncoding::Lz4,
+    ];
 }
 
 /// How to start a session.
@@ -69,6 +86,11 @@ pub struct SessionOptions {
     /// reached about half of `dd` (`parallax bench capture`, phase 2).
     #[serde(default = "direct_io_default")]
     pub direct_io: bool,
+    /// Caps the rate the recorder writes frame files at, MB/s (10^6 bytes), as a disk of
+    /// that speed would: leaves bandwidth to other work, and lets `parallax bench capture`
+    /// measure the rig a slower disk sustains. `None` (default): as fast as the disk takes.
+    #[serde(default)]
+    pub write_limit_mb_s: Option<f64>,
 }
 
 /// [`SessionOptions::direct_io`] when not given.
@@ -86,6 +108,7 @@ impl Default for SessionOptions {
             calibration_id: None,
             encoding: ImageEncoding::default(),
             direct_io: DIRECT_IO_DEFAULT,
+            write_limit_mb_s: None,
         }
     }
 }
@@ -166,6 +189,7 @@ pub struct SessionWriter {
     cameras: Vec<String>,
     encoding: ImageEncoding,
     direct_io: bool,
+    throttle: Option<Throttle>,
     scratch: Scratch,
     csv: File,
     csv_len: u64,
@@ -337,6 +361,15 @@ impl SessionWriter {
             cameras: layout.cameras.iter().map(|c| c.id.clone()).collect(),
             encoding: opts.encoding,
             direct_io: opts.direct_io,
+            throttle: match opts.write_limit_mb_s {
+                None => None,
+                Some(r) if r > 0.0 && r.is_finite() => Some(Throttle::new(r * 1e6)),
+                Some(r) => {
+                    return Err(RecordError::Invalid(format!(
+                        "write_limit_mb_s = {r}: want a positive number of MB/s"
+                    )))
+                }
+            },
             scratch: Scratch::default(),
             csv,
             csv_len: header.len() as u64,
@@ -444,6 +477,7 @@ impl SessionWriter {
             &jobs,
             self.encoding,
             self.direct_io,
+            self.throttle.as_ref(),
             &mut self.scratch,
         );
         let mut first_err = None;
