@@ -297,6 +297,54 @@ proptest! {
         let _ = std::fs::remove_dir_all(&d);
     }
 
+    /// `.pxc` recording frames (Rice, LZ4, stored; 8/16-bit; grey, RGB, mosaic): a declared
+    /// size over the budget is refused from the header by every reader; edited or truncated
+    /// files never panic, and whatever decodes is no larger than the codec's bound on its
+    /// file (so a bomb cannot allocate beyond it).
+    #[test]
+    fn pxc_frames(codec in 0u8..3, deep in any::<bool>(), layout in 0usize..3, w in 1u32..100_000, h in 1u32..100_000, flips in prop::collection::vec((any::<usize>(), any::<u8>()), 0..4), cut in prop::option::of(any::<usize>())) {
+        use parallax::record::codec::{self, Codec, Layout, Samples};
+        let codec = [Codec::Stored, Codec::Rice, Codec::Lz4][codec as usize];
+        let layout = [Layout::MONO, Layout::interleaved(3), Layout::MOSAIC][layout];
+        let (iw, ih) = (24u32, 10u32);
+        let n = (iw * ih) as usize * layout.channels as usize;
+        let mut bytes = Vec::new();
+        if deep {
+            let s: Vec<u16> = (0..n).map(|i| (i * 37 % 4096) as u16).collect();
+            codec::encode(codec, iw, ih, layout, Samples::U16(&s), &mut bytes).unwrap();
+        } else {
+            let s: Vec<u8> = (0..n).map(|i| (i * 7 % 251) as u8).collect();
+            codec::encode(codec, iw, ih, layout, Samples::U8(&s), &mut bytes).unwrap();
+        }
+        let d = tmp("pxc");
+        let p = d.join("x.pxc");
+        // The same file declaring w x h.
+        let mut big = bytes.clone();
+        big[8..12].copy_from_slice(&w.to_le_bytes());
+        big[12..16].copy_from_slice(&h.to_le_bytes());
+        std::fs::write(&p, &big).unwrap();
+        let calib = parallax_calib::detect::imageio::load(&parallax_calib::detect::imageio::ImageSource::File(p.clone()));
+        let rec = parallax::record::encode::decode_file(&big, "pxc", parallax_core::PixelFormat::Grey8, w, h);
+        if u64::from(w) * u64::from(h) > parallax_core::limits::DEFAULT_PIXEL_BUDGET {
+            prop_assert!(calib.as_ref().err().is_some_and(|e| e.to_string().contains("pixel budget") && e.to_string().contains("x.pxc")), "{:?}", calib.err());
+            prop_assert!(rec.as_ref().err().is_some_and(|e| e.contains("pixel budget")), "{:?}", rec.err());
+        }
+        for f in [&bytes, &big] {
+            let m = mangle(f, &flips, cut);
+            if let Ok(img) = codec::decode(&m) {
+                let out_bytes = match &img {
+                    codec::Decoded::U8(i) => i.data.len(),
+                    codec::Decoded::U16(i) => 2 * i.data.len(),
+                } as u64;
+                let file = m.len() as u64;
+                prop_assert!(out_bytes <= file.saturating_mul(codec::LZ4_MAX_EXPANSION), "{} bytes from a {}-byte file", out_bytes, file);
+            }
+            std::fs::write(&p, &m).unwrap();
+            let _ = parallax_calib::detect::imageio::load(&parallax_calib::detect::imageio::ImageSource::File(p.clone()));
+        }
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
     /// Stray CSVs: edits give an error naming the file, or an ingest whose poses and
     /// intrinsics are all finite.
     #[test]

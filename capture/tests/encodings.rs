@@ -64,12 +64,18 @@ fn frame(camera: &str, format: PixelFormat, payload: Payload, k: u64) -> Frame {
 
 fn frameset(k: u64) -> Frameset<Frame> {
     let n = (W * H) as usize;
-    let grey: Vec<u8> = smooth(n, 255.0, k).iter().map(|v| v.clamp(0.0, 255.0) as u8).collect();
+    let grey: Vec<u8> = smooth(n, 255.0, k)
+        .iter()
+        .map(|v| v.clamp(0.0, 255.0) as u8)
+        .collect();
     let rgb: Vec<u8> = smooth(3 * n, 255.0, k + 100)
         .iter()
         .map(|v| v.clamp(0.0, 255.0) as u8)
         .collect();
-    let deep: Vec<u16> = smooth(n, 4000.0, k + 200).iter().map(|v| v.max(0.0) as u16).collect();
+    let deep: Vec<u16> = smooth(n, 4000.0, k + 200)
+        .iter()
+        .map(|v| v.max(0.0) as u16)
+        .collect();
     let frames = [
         frame("c0", PixelFormat::Grey8, Payload::Bytes(grey), k),
         frame(

@@ -525,28 +525,27 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.storage)?;
     let pool = Arc::new(FramePool::new(&rig, a.width, a.height));
 
-    if a.seconds > 0.0 {
-    // Phase 1: the capture path without storage.
     let raw_at = |direct_io| Recording {
         encoding: ImageEncoding::Raw,
         direct_io,
         write_limit_mb_s: None,
         seconds: a.seconds,
     };
-    let ph = real_time_phase(&a, &rig, &pool, RecordSink::Null, &raw_at(false), "null")?;
-    println!(
-        "phase 1: capture path, null sink, {:.1} s real time",
-        ph.wall_s
-    );
-    print_capture_figures(&a, &ph);
-    println!(
-        "  writer (null sink): {:.2} framesets/s taken off its queue",
-        ph.framesets_written as f64 / ph.wall_s
-    );
-    let _ = std::fs::remove_dir_all(&ph.session_dir);
-    let (taken, copies) = pool.counts();
-    println!("  frame pool: {taken} frames handed out, {copies} buffers filled by copying (warm-up and refills)");
-
+    if a.seconds > 0.0 {
+        // Phase 1: the capture path without storage.
+        let ph = real_time_phase(&a, &rig, &pool, RecordSink::Null, &raw_at(false), "null")?;
+        println!(
+            "phase 1: capture path, null sink, {:.1} s real time",
+            ph.wall_s
+        );
+        print_capture_figures(&a, &ph);
+        println!(
+            "  writer (null sink): {:.2} framesets/s taken off its queue",
+            ph.framesets_written as f64 / ph.wall_s
+        );
+        let _ = std::fs::remove_dir_all(&ph.session_dir);
+        let (taken, copies) = pool.counts();
+        println!("  frame pool: {taken} frames handed out, {copies} buffers filled by copying (warm-up and refills)");
     }
 
     // Phase 2: recorder vs dd, the same bytes the same way, in both I/O modes.
@@ -620,18 +619,18 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
     }
 
     if a.seconds > 0.0 {
-    // Phase 3: recording at the offered rate.
-    let mode = if direct { "direct I/O" } else { "buffered" };
-    let ph = real_time_phase(&a, &rig, &pool, RecordSink::Disk, &raw_at(direct), "disk")?;
-    let durable_mb_s = ph.bytes as f64 / (ph.wall_s + ph.stop_s) / 1e6;
-    println!(
-        "phase 3: recording raw ({mode}) at the offered rate, {:.1} s real time",
-        ph.wall_s
-    );
-    print_capture_figures(&a, &ph);
-    let writer_drops = dropped(&ph.s0, &ph.s1, "writer_queue_full");
-    let (all_drops, _) = drop_diff(&ph.s0, &ph.s1);
-    println!(
+        // Phase 3: recording at the offered rate.
+        let mode = if direct { "direct I/O" } else { "buffered" };
+        let ph = real_time_phase(&a, &rig, &pool, RecordSink::Disk, &raw_at(direct), "disk")?;
+        let durable_mb_s = ph.bytes as f64 / (ph.wall_s + ph.stop_s) / 1e6;
+        println!(
+            "phase 3: recording raw ({mode}) at the offered rate, {:.1} s real time",
+            ph.wall_s
+        );
+        print_capture_figures(&a, &ph);
+        let writer_drops = dropped(&ph.s0, &ph.s1, "writer_queue_full");
+        let (all_drops, _) = drop_diff(&ph.s0, &ph.s1);
+        println!(
         "  recording: {} framesets ({:.2}/s), {:.0} MB, {durable_mb_s:.0} MB/s to stable storage \
          (stop + final flush {:.1} s included)",
         ph.framesets_written,
@@ -639,46 +638,45 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
         ph.bytes as f64 / 1e6,
         ph.stop_s
     );
-    println!(
-        "  backpressure: {writer_drops} frames dropped at the full writer queue, {} elsewhere",
-        all_drops - writer_drops
-    );
-    let kept_pct = ph.framesets_written as f64 / (ph.wall_s * a.fps) * 100.0;
-    let vs_dd = dd_same_mode.map_or(String::new(), |d| {
+        println!(
+            "  backpressure: {writer_drops} frames dropped at the full writer queue, {} elsewhere",
+            all_drops - writer_drops
+        );
+        let kept_pct = ph.framesets_written as f64 / (ph.wall_s * a.fps) * 100.0;
+        let vs_dd = dd_same_mode.map_or(String::new(), |d| {
         format!(
             "; {durable_mb_s:.0} MB/s is {:.2} x dd's median in phase 2 ({mode}, one request in flight: {d:.0} MB/s)",
             durable_mb_s / d
         )
     });
-    if writer_drops == 0 && kept_pct >= STORED_ALL_PCT {
-        println!(
-            "  every frameset stored: this disk took the offered {offered_mb_s:.0} MB/s{vs_dd}"
-        );
-    } else if writer_drops == 0 {
-        // Nothing dropped at the queue but framesets missing: the recording itself stopped
-        // (disk full or a write error; the session's events.jsonl says which).
-        println!(
+        if writer_drops == 0 && kept_pct >= STORED_ALL_PCT {
+            println!(
+                "  every frameset stored: this disk took the offered {offered_mb_s:.0} MB/s{vs_dd}"
+            );
+        } else if writer_drops == 0 {
+            // Nothing dropped at the queue but framesets missing: the recording itself stopped
+            // (disk full or a write error; the session's events.jsonl says which).
+            println!(
             "  RECORDING STOPPED EARLY: only {kept_pct:.0}% of the framesets were stored and none \
              was dropped at the writer queue; free disk now {}; these figures do not measure the disk",
             ph.s1
                 .free_disk_bytes
                 .map_or("unknown".to_string(), |b| format!("{:.1} GB", b as f64 / 1e9))
         );
-    } else {
-        let overruns = dropped(&ph.s0, &ph.s1, "trigger_overrun");
-        let triggers = if overruns == 0 {
-            "no trigger delayed".to_string()
         } else {
-            format!("{overruns} triggers skipped by an overloaded host (not by the writer)")
-        };
-        println!(
-            "  this disk did not take the offered {offered_mb_s:.0} MB/s: the recorder kept \
+            let overruns = dropped(&ph.s0, &ph.s1, "trigger_overrun");
+            let triggers = if overruns == 0 {
+                "no trigger delayed".to_string()
+            } else {
+                format!("{overruns} triggers skipped by an overloaded host (not by the writer)")
+            };
+            println!(
+                "  this disk did not take the offered {offered_mb_s:.0} MB/s: the recorder kept \
              {kept_pct:.0}% of the framesets and dropped the rest whole at the writer queue, \
              counted; {triggers}{vs_dd}"
-        );
-    }
-    let _ = std::fs::remove_dir_all(&ph.session_dir);
-
+            );
+        }
+        let _ = std::fs::remove_dir_all(&ph.session_dir);
     }
 
     // Phase 4: virtual run, resident memory per virtual minute.
@@ -829,13 +827,15 @@ fn print_rung(encoding: ImageEncoding, a: &BenchCaptureArgs, r: &Rung) {
 fn rates_beyond_disk(a: &BenchCaptureArgs, real_root: Option<&Path>) -> anyhow::Result<()> {
     let t = Instant::now();
     let images = match a.ladder_images {
-        LadderImages::Sim => super::bench_codec::sim_board(a.width, a.height, LADDER_DISTINCT_FRAMES)?
-            .into_iter()
-            .filter_map(|img| match img.pixels {
-                super::bench_codec::Pixels::U8(v) => Some(v),
-                super::bench_codec::Pixels::U16(_) => None,
-            })
-            .collect::<Vec<_>>(),
+        LadderImages::Sim => {
+            super::bench_codec::sim_board(a.width, a.height, LADDER_DISTINCT_FRAMES)?
+                .into_iter()
+                .filter_map(|img| match img.pixels {
+                    super::bench_codec::Pixels::U8(v) => Some(v),
+                    super::bench_codec::Pixels::U16(_) => None,
+                })
+                .collect::<Vec<_>>()
+        }
         LadderImages::Real => {
             let root = real_root.context("--ladder-images real: real images not found")?;
             let mut v = super::bench_codec::tile_real_grey8(root, a.width, a.height)?;
@@ -890,23 +890,20 @@ fn rates_beyond_disk(a: &BenchCaptureArgs, real_root: Option<&Path>) -> anyhow::
     let per_cam = f64::from(a.width) * f64::from(a.height) * a.fps / 1e6;
     for (encoding, largest, goal) in &best {
         let l = largest.map_or("none".to_string(), |n| format!("{n} cameras"));
-        let why = match goal {
-            g if !g.ok() => {
-                let need_disk = a.cameras as f64 * per_cam / g.ratio;
-                if need_disk > a.disk_mb_s {
-                    format!(
-                        "; {} cameras need {need_disk:.0} MB/s of disk at ratio {:.2}: over the {} MB/s disk",
-                        a.cameras, g.ratio, a.disk_mb_s
-                    )
-                } else {
-                    format!(
-                        "; {} cameras need {need_disk:.0} MB/s of disk at ratio {:.2}, within the disk, \
-                         but the process used {:.0}% CPU (the 2 cores are the limit)",
-                        a.cameras, g.ratio, g.cpu_pct
-                    )
-                }
-            }
-            _ => format!("; the goal of {} cameras holds", a.cameras),
+        let need_disk = a.cameras as f64 * per_cam / goal.ratio;
+        let why = if goal.ok() {
+            format!("; the goal of {} cameras holds", a.cameras)
+        } else {
+            format!(
+                "; {} cameras need {need_disk:.0} MB/s of disk at ratio {:.2} ({} the {} MB/s disk); \
+                 the process had {:.0}% CPU of the {:.0}% this machine's cores offer",
+                a.cameras,
+                goal.ratio,
+                if need_disk > a.disk_mb_s { "over" } else { "within" },
+                a.disk_mb_s,
+                goal.cpu_pct,
+                100.0 * std::thread::available_parallelism().map_or(1, |n| n.get()) as f64
+            )
         };
         println!("    {:<5}: {l}{why}", encoding.name());
     }

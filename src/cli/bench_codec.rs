@@ -19,11 +19,11 @@ use std::time::Instant;
 use anyhow::Context;
 use parallax_calib::detect::imageio::{self, ImageSource};
 use parallax_calib::lens::{Lens, LensModelKind};
+use parallax_capture::record::codec::{self, Codec, Layout, Samples};
 use parallax_core::{ImageF32, Rt};
 use parallax_sim::render::{imaging::gaussian_blur, Imaging, RayMap, Scene};
 use parallax_sim::session::scene::{rig_pose, SceneCamera};
 use parallax_sim::session::{SimSession, SimSessionOptions};
-use parallax_capture::record::codec::{self, Codec, Layout, Samples};
 
 /// Full scale of the 12-bit sensor the GREY16 and 16-bit Bayer images imitate (machine-vision
 /// Mono12 / BayerRG12, stored unpacked in 16 bits).
@@ -121,7 +121,9 @@ fn sim_room_rgb(width: u32, height: u32) -> ImageF32 {
     let mut rgb = Scene::room(1, false).render(&rays, &world_from_cam, 1).rgb;
     // The room is lit to ~0.5 of full scale at best; expose it to use the sensor's range.
     let peak = rgb.data.iter().copied().fold(0.0f32, f32::max).max(1e-6);
-    rgb.data.iter_mut().for_each(|v| *v = (*v / peak * 0.9).min(1.0));
+    rgb.data
+        .iter_mut()
+        .for_each(|v| *v = (*v / peak * 0.9).min(1.0));
     gaussian_blur(&mut rgb, Imaging::default().blur_sigma_px);
     rgb
 }
@@ -180,7 +182,10 @@ pub fn sim_room_sets(width: u32, height: u32) -> Vec<ImageSet> {
         ImageSet {
             source: "sim room",
             format: "BAYER_RGGB16 (12-bit)",
-            images: vec![img(Layout::MOSAIC, u16s(quantise(bayer, 4, TWELVE_BIT_MAX)))],
+            images: vec![img(
+                Layout::MOSAIC,
+                u16s(quantise(bayer, 4, TWELVE_BIT_MAX)),
+            )],
         },
     ]
 }
@@ -233,12 +238,7 @@ fn load_real(paths: &[PathBuf]) -> anyhow::Result<Vec<TestImage>> {
 pub fn real_sets(root: &Path) -> anyhow::Result<Vec<ImageSet>> {
     let mut out = Vec::new();
     for (sub, ext, source, format) in [
-        (
-            "bouguet_calib_example",
-            "tif",
-            "real Bouguet TIFF",
-            "GREY8",
-        ),
+        ("bouguet_calib_example", "tif", "real Bouguet TIFF", "GREY8"),
         (
             "opencv_stereo",
             "jpg",
@@ -343,7 +343,14 @@ fn le_bytes(img: &TestImage) -> Vec<u8> {
 fn encode(c: Candidate, img: &TestImage) -> anyhow::Result<Vec<u8>> {
     let pxc = |codec, layout| -> anyhow::Result<Vec<u8>> {
         let mut out = Vec::new();
-        codec::encode(codec, img.width, img.height, layout, img.samples(), &mut out)?;
+        codec::encode(
+            codec,
+            img.width,
+            img.height,
+            layout,
+            img.samples(),
+            &mut out,
+        )?;
         Ok(out)
     };
     Ok(match c {
@@ -351,8 +358,7 @@ fn encode(c: Candidate, img: &TestImage) -> anyhow::Result<Vec<u8>> {
         Candidate::RicePlain => pxc(Codec::Rice, Layout::interleaved(img.layout.channels))?,
         Candidate::Lz4 => pxc(Codec::Lz4, img.layout)?,
         Candidate::Deflate1 => {
-            let mut e =
-                flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::new(1));
+            let mut e = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::new(1));
             e.write_all(&le_bytes(img))?;
             e.finish()?
         }

@@ -221,9 +221,7 @@ pub fn read_header(bytes: &[u8]) -> Result<Header, CodecError> {
             return Err(short("at least one bit per sample".into()))
         }
         Codec::Lz4 if payload.saturating_mul(LZ4_MAX_EXPANSION) < h.raw_bytes() => {
-            return Err(short(format!(
-                "LZ4 expands at most {LZ4_MAX_EXPANSION}x"
-            )))
+            return Err(short(format!("LZ4 expands at most {LZ4_MAX_EXPANSION}x")))
         }
         _ => {}
     }
@@ -501,7 +499,10 @@ fn rice_decode<T: Sample>(
 ) -> Result<(), String> {
     let bits = T::BITS;
     let total_bits = payload.len() as u64 * 8;
-    let mut br = BitReader { data: payload, pos: 0 };
+    let mut br = BitReader {
+        data: payload,
+        pos: 0,
+    };
     let mut res = vec![0u32; row_len];
     let rows = data.len() / row_len;
     let first = sx.min(row_len);
@@ -512,7 +513,9 @@ fn rice_decode<T: Sample>(
             let k = (w >> (64 - K_BITS)) as u32;
             br.pos += u64::from(K_BITS);
             if k >= bits {
-                return Err(format!("row {y}: Rice parameter {k} for {bits}-bit samples"));
+                return Err(format!(
+                    "row {y}: Rice parameter {k} for {bits}-bit samples"
+                ));
             }
             let low = (1u64 << k) - 1;
             for r in block.iter_mut() {
@@ -642,12 +645,21 @@ mod tests {
         let back = decode(&out).unwrap();
         match (s, back) {
             (Samples::U8(a), Decoded::U8(b)) => {
-                assert_eq!((b.width, b.height, b.channels), (w, h, layout.channels as u32));
+                assert_eq!(
+                    (b.width, b.height, b.channels),
+                    (w, h, layout.channels as u32)
+                );
                 assert!(a == b.data.as_slice(), "{codec:?} {layout:?} 8-bit differs");
             }
             (Samples::U16(a), Decoded::U16(b)) => {
-                assert_eq!((b.width, b.height, b.channels), (w, h, layout.channels as u32));
-                assert!(a == b.data.as_slice(), "{codec:?} {layout:?} 16-bit differs");
+                assert_eq!(
+                    (b.width, b.height, b.channels),
+                    (w, h, layout.channels as u32)
+                );
+                assert!(
+                    a == b.data.as_slice(),
+                    "{codec:?} {layout:?} 16-bit differs"
+                );
             }
             (_, b) => panic!("{codec:?}: decoded the wrong sample type {b:?}"),
         }
@@ -672,11 +684,13 @@ mod tests {
                     let n = (w * h) as usize * ch as usize;
                     let smooth = noisy_u8(n, 1, 3);
                     let random: Vec<u8> = (0..n).map(|_| rng.next_u64() as u8).collect();
-                    let extremes: Vec<u8> = (0..n).map(|i| if i % 3 == 0 { 255 } else { 0 }).collect();
+                    let extremes: Vec<u8> =
+                        (0..n).map(|i| if i % 3 == 0 { 255 } else { 0 }).collect();
                     let deep: Vec<u16> = (0..n)
                         .map(|i| (i as u16).wrapping_mul(2731) ^ (rng.next_u64() as u16 & 0x3f))
                         .collect();
-                    let full16: Vec<u16> = (0..n).map(|i| if i % 2 == 0 { 65535 } else { 0 }).collect();
+                    let full16: Vec<u16> =
+                        (0..n).map(|i| if i % 2 == 0 { 65535 } else { 0 }).collect();
                     for codec in [Codec::Rice, Codec::Lz4, Codec::Stored] {
                         for s in [&smooth, &random, &extremes] {
                             round_trip(codec, w, h, layout, Samples::U8(s));
@@ -727,6 +741,55 @@ mod tests {
         assert!(mosaic < plain, "mosaic {mosaic} bytes >= plain {plain}");
     }
 
+    /// Seeded fuzz: valid frames of every codec with random bytes flipped and random cuts
+    /// never panic, and whatever decodes is within the codec's expansion bound of its file.
+    #[test]
+    fn mangled_frames_never_panic_and_stay_bounded() {
+        const CASES: usize = 400;
+        let mut rng = Rng::new(11);
+        let img = noisy_u8(48, 20, 9);
+        let deep: Vec<u16> = img.iter().map(|&v| u16::from(v) * 13).collect();
+        let mut files = Vec::new();
+        for codec in [Codec::Rice, Codec::Lz4, Codec::Stored] {
+            let mut a = Vec::new();
+            encode(codec, 48, 20, Layout::MONO, Samples::U8(&img), &mut a).unwrap();
+            let mut b = Vec::new();
+            encode(
+                codec,
+                24,
+                20,
+                Layout::interleaved(2),
+                Samples::U16(&deep),
+                &mut b,
+            )
+            .unwrap();
+            files.push(a);
+            files.push(b);
+        }
+        for case in 0..CASES {
+            let mut f = files[case % files.len()].clone();
+            for _ in 0..1 + rng.next_u64() % 4 {
+                let i = (rng.next_u64() as usize) % f.len();
+                f[i] ^= rng.next_u64() as u8 | 1;
+            }
+            if rng.next_u64() % 3 == 0 {
+                let cut = (rng.next_u64() as usize) % f.len();
+                f.truncate(cut);
+            }
+            if let Ok(d) = decode(&f) {
+                let out = match &d {
+                    Decoded::U8(i) => i.data.len(),
+                    Decoded::U16(i) => 2 * i.data.len(),
+                } as u64;
+                assert!(
+                    out <= (f.len() as u64).saturating_mul(LZ4_MAX_EXPANSION),
+                    "case {case}: {out} bytes from a {}-byte file",
+                    f.len()
+                );
+            }
+        }
+    }
+
     /// Headers that declare more pixels than the budget or than the payload can hold are
     /// refused before anything is allocated; truncated and corrupt payloads are errors.
     #[test]
@@ -761,7 +824,15 @@ mod tests {
         // A real frame cut short, and one with its parameter bits corrupted.
         let img = noisy_u8(64, 64, 5);
         let mut out = Vec::new();
-        encode(Codec::Rice, 64, 64, Layout::MONO, Samples::U8(&img), &mut out).unwrap();
+        encode(
+            Codec::Rice,
+            64,
+            64,
+            Layout::MONO,
+            Samples::U8(&img),
+            &mut out,
+        )
+        .unwrap();
         let cut = &out[..HEADER_BYTES + (out.len() - HEADER_BYTES) * 2 / 3];
         let e = decode(cut).unwrap_err().to_string();
         assert!(e.contains("truncated"), "{e}");

@@ -66,7 +66,12 @@ pub fn encode_frame(
             if pxc.is_some()
                 && f.bytes_per_pixel().map(|n| n * w as usize * h as usize) == Some(b.len()) =>
         {
-            container(w, h, if f == PixelFormat::Grey8 { 1 } else { 3 }, Samples::U8(b))
+            container(
+                w,
+                h,
+                if f == PixelFormat::Grey8 { 1 } else { 3 },
+                Samples::U8(b),
+            )
         }
         (Payload::U8(img), _) if pxc.is_some() && matches!(img.channels, 1 | 3) => {
             container(img.width, img.height, img.channels, Samples::U8(&img.data))

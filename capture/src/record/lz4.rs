@@ -201,7 +201,13 @@ mod tests {
             decompress_into(&[0x00, 0x05, 0x00], &mut [0; 16]),
             Err(Lz4Error::BadOffset)
         );
-        assert_eq!(decompress_into(&[0xF0, 255, 255], &mut [0; 16]), Err(Lz4Error::Truncated));
-        assert_eq!(decompress_into(&[0x50, 1, 2], &mut [0; 16]), Err(Lz4Error::Truncated));
+        assert_eq!(
+            decompress_into(&[0xF0, 255, 255], &mut [0; 16]),
+            Err(Lz4Error::Truncated)
+        );
+        assert_eq!(
+            decompress_into(&[0x50, 1, 2], &mut [0; 16]),
+            Err(Lz4Error::Truncated)
+        );
     }
 }

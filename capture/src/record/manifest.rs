@@ -80,7 +80,7 @@ pub struct Manifest {
     pub rig_file: String,
     /// Calibration the session was recorded with, if any.
     pub calibration_id: Option<String>,
-    /// Image encoding of uncompressed frames (`png` or `raw`).
+    /// Image encoding of uncompressed frames (`png`, `raw`, `rice` or `lz4`).
     pub encoding: String,
     pub started_realtime_ns: i64,
     pub stopped_realtime_ns: Option<i64>,

@@ -3,10 +3,11 @@
 //! Layout of `sessions/<id>/`:
 //! * `manifest.json` — [`Manifest`], replaced atomically (temp, fsync, rename, fsync dir);
 //! * `rig.toml` — the rig file as loaded;
-//! * `cams/<camera>/<frameset>.png|jpg|raw` — one file per frame; the number is the frameset
+//! * `cams/<camera>/<frameset>.png|jpg|raw|pxc` — one file per frame; the number is the frameset
 //!   index (unique in the session, shared by the frames of one frameset; the device sequence,
 //!   which restarts after a replug, is in `frames.csv`). MJPEG is stored as received (`.jpg`),
-//!   GREY8/RGB8/DEPTH16 as PNG or raw, everything else raw (bytes as received, little-endian);
+//!   GREY8/RGB8/DEPTH16 as PNG, raw or a `.pxc` container ([`codec`]: Rice or LZ4), everything
+//!   else raw (bytes as received, little-endian);
 //! * `frames.csv` — one row per stored frame, appended after the frame's file is complete;
 //! * `events.jsonl` — drops, unplug/replug, corrupt frames, errors, disk full.
 //!

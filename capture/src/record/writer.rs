@@ -32,20 +32,32 @@ pub const RESERVE_BYTES: usize = 128 * 1024;
 const RESERVE_FILE: &str = ".reserve";
 
 /// How uncompressed 8/16-bit frames are stored (MJPEG is always stored as received, float
-/// depth and YUYV raw). Lossless all; they trade writer CPU for disk bandwidth: `parallax
-/// bench capture` measures each (ratio, MB/s per core) and the rig each sustains on a slow disk.
+/// depth and YUYV raw). All lossless; they trade writer CPU for disk bandwidth. Measured by
+/// `parallax bench capture` phase 5 (ratio; encode MB/s per core, one thread):
+///
+/// | images | png | rice | lz4 |
+/// |---|---|---|---|
+/// | sim board 1080p GREY8 | 1.64, 568 | 1.77, 304 | 1.08, 150 |
+/// | real 8-bit TIFFs (Bouguet) | 1.78, 518 | 2.02, 284 | 1.11, 185 |
+/// | sim room GREY16 (12-bit) | 1.26, 402 | 1.91, 601 | 1.02, 263 |
+/// | real TUM VI GREY16 | 1.22, 430 | 1.38, 538 | 1.28, 145 |
+/// | sim room Bayer RGGB8 (as grey) | 1.00, 535 | 1.72, 288 | 1.01, 301 |
+///
+/// The default stays PNG: on GREY8, what rigs record, it costs half of Rice's CPU per MB
+/// for 90 % of its ratio, and every image tool reads it. Rice is the choice for 16-bit frames
+/// (best ratio and fastest) and where disk, not CPU, is short.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ImageEncoding {
-    /// Lossless PNG (zlib; the most CPU per byte saved; every image tool reads it).
+    /// Lossless PNG (`png` crate, fast zlib).
     #[default]
     Png,
     /// Bytes as received (no CPU; largest).
     Raw,
-    /// Median-edge prediction + Rice codes in a `.pxc` container ([`super::codec`]): close
-    /// to PNG's ratio on camera images at a fraction of its CPU.
+    /// Median-edge prediction + Rice codes in a `.pxc` container ([`super::codec`]): the best
+    /// ratio of the candidates on every format measured.
     Rice,
-    /// LZ4 in a `.pxc` container: the fastest, and the least compression on noisy images.
+    /// LZ4 in a `.pxc` container: cheap to decode, but noise leaves it little to find.
     Lz4,
 }
 
