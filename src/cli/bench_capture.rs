@@ -867,7 +867,11 @@ fn rates_beyond_disk(a: &BenchCaptureArgs, real_root: Option<&Path>) -> anyhow::
                 break;
             }
         }
-        let largest = results.iter().filter(|r| r.ok()).map(|r| r.cameras).last();
+        let largest = results
+            .iter()
+            .filter(|r| r.ok())
+            .map(|r| r.cameras)
+            .next_back();
         let goal = match results.iter().position(|r| r.cameras == a.cameras) {
             Some(i) => results.swap_remove(i),
             None => {

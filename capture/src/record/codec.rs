@@ -772,7 +772,7 @@ mod tests {
                 let i = (rng.next_u64() as usize) % f.len();
                 f[i] ^= rng.next_u64() as u8 | 1;
             }
-            if rng.next_u64() % 3 == 0 {
+            if rng.next_u64().is_multiple_of(3) {
                 let cut = (rng.next_u64() as usize) % f.len();
                 f.truncate(cut);
             }
