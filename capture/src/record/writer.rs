@@ -15,7 +15,7 @@ use super::encode::format_name;
 use super::events::{Event, EventRecord};
 use super::manifest::*;
 use super::rows::{FrameRow, FRAMES_HEADER};
-use super::store::{store_frames, Scratch, StoreJob};
+use super::store::{store_frames, Scratch, StoreJob, Throttle};
 use super::RecordError;
 use crate::frameset::Frameset;
 use parallax_core::time::{host_mono_now_ns, realtime_now_ns};
@@ -31,15 +31,34 @@ pub const RESERVE_BYTES: usize = 128 * 1024;
 
 const RESERVE_FILE: &str = ".reserve";
 
-/// How uncompressed 8/16-bit frames are stored.
+/// How uncompressed 8/16-bit frames are stored (MJPEG is always stored as received, float
+/// depth and YUYV raw). All lossless; they trade writer CPU for disk bandwidth. Measured by
+/// `parallax bench capture` phase 5 (ratio; encode MB/s per core, one thread):
+///
+/// | images | png | rice | lz4 |
+/// |---|---|---|---|
+/// | sim board 1080p GREY8 | 1.64, 568 | 1.77, 304 | 1.08, 150 |
+/// | real 8-bit TIFFs (Bouguet) | 1.78, 518 | 2.02, 284 | 1.11, 185 |
+/// | sim room GREY16 (12-bit) | 1.26, 402 | 1.91, 601 | 1.02, 263 |
+/// | real TUM VI GREY16 | 1.22, 430 | 1.38, 538 | 1.28, 145 |
+/// | sim room Bayer RGGB8 (as grey) | 1.00, 535 | 1.72, 288 | 1.01, 301 |
+///
+/// The default stays PNG: on GREY8, what rigs record, it costs half of Rice's CPU per MB
+/// for 90 % of its ratio, and every image tool reads it. Rice is the choice for 16-bit frames
+/// (best ratio and fastest) and where disk, not CPU, is short.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ImageEncoding {
-    /// Lossless PNG (smaller; costs CPU).
+    /// Lossless PNG (`png` crate, fast zlib).
     #[default]
     Png,
     /// Bytes as received (no CPU; largest).
     Raw,
+    /// Median-edge prediction + Rice codes in a `.pxc` container ([`super::codec`]): the best
+    /// ratio of the candidates on every format measured.
+    Rice,
+    /// LZ4 in a `.pxc` container: cheap to decode, but noise leaves it little to find.
+    Lz4,
 }
 
 impl ImageEncoding {
@@ -48,8 +67,18 @@ impl ImageEncoding {
         match self {
             ImageEncoding::Png => "png",
             ImageEncoding::Raw => "raw",
+            ImageEncoding::Rice => "rice",
+            ImageEncoding::Lz4 => "lz4",
         }
     }
+
+    /// Every encoding, for benchmarks and tests that cover them all.
+    pub const ALL: [ImageEncoding; 4] = [
+        ImageEncoding::Raw,
+        ImageEncoding::Png,
+        ImageEncoding::Rice,
+        ImageEncoding::Lz4,
+    ];
 }
 
 /// How to start a session.
@@ -69,6 +98,11 @@ pub struct SessionOptions {
     /// reached about half of `dd` (`parallax bench capture`, phase 2).
     #[serde(default = "direct_io_default")]
     pub direct_io: bool,
+    /// Caps the rate the recorder writes frame files at, MB/s (10^6 bytes), as a disk of
+    /// that speed would: leaves bandwidth to other work, and lets `parallax bench capture`
+    /// measure the rig a slower disk sustains. `None` (default): as fast as the disk takes.
+    #[serde(default)]
+    pub write_limit_mb_s: Option<f64>,
 }
 
 /// [`SessionOptions::direct_io`] when not given.
@@ -86,6 +120,7 @@ impl Default for SessionOptions {
             calibration_id: None,
             encoding: ImageEncoding::default(),
             direct_io: DIRECT_IO_DEFAULT,
+            write_limit_mb_s: None,
         }
     }
 }
@@ -166,6 +201,7 @@ pub struct SessionWriter {
     cameras: Vec<String>,
     encoding: ImageEncoding,
     direct_io: bool,
+    throttle: Option<Throttle>,
     scratch: Scratch,
     csv: File,
     csv_len: u64,
@@ -331,6 +367,15 @@ impl SessionWriter {
             cameras: layout.cameras.iter().map(|c| c.id.clone()).collect(),
             encoding: opts.encoding,
             direct_io: opts.direct_io,
+            throttle: match opts.write_limit_mb_s {
+                None => None,
+                Some(r) if r > 0.0 && r.is_finite() => Some(Throttle::new(r * 1e6)),
+                Some(r) => {
+                    return Err(RecordError::Invalid(format!(
+                        "write_limit_mb_s = {r}: want a positive number of MB/s"
+                    )))
+                }
+            },
             scratch: Scratch::default(),
             csv,
             csv_len: header.len() as u64,
@@ -438,6 +483,7 @@ impl SessionWriter {
             &jobs,
             self.encoding,
             self.direct_io,
+            self.throttle.as_ref(),
             &mut self.scratch,
         );
         let mut first_err = None;
