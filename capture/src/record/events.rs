@@ -75,4 +75,22 @@ pub enum Event {
     Repaired {
         what: String,
     },
+    /// Live calibration guidance after a newly accepted board pose.
+    CalibrationGuidance {
+        poses: usize,
+        done: bool,
+        /// Worst projection σ over every camera's useful region (px).
+        worst_sigma_px: Option<f64>,
+        /// The next pose to show, in words.
+        next: Option<String>,
+    },
+    /// A camera moved beyond its drift tolerance since calibration.
+    CameraDrift {
+        camera: String,
+        frameset: u64,
+        /// Estimated rotation, rig frame (Rodrigues, degrees).
+        rotation_deg: [f64; 3],
+        angle_deg: f64,
+        tolerance_deg: f64,
+    },
 }

@@ -27,7 +27,7 @@ use crate::SimError;
 use parallax_core::frame::{Payload, PixelFormat};
 use parallax_core::rig::{Rig, TriggerKind};
 use parallax_core::time::NS_PER_SEC;
-use parallax_core::{ImageF32, ImageU8};
+use parallax_core::{ImageF32, ImageU8, Rt};
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -273,6 +273,35 @@ pub struct SceneSource {
     slots: SlotClock,
     truth_dir: PathBuf,
     errors: Arc<Mutex<Vec<String>>>,
+    bumps: Vec<CameraBump>,
+}
+
+/// A camera knocked during a recording: from slot (frameset) `at_frameset` on, camera
+/// `camera` (index into the rig's cameras) is turned about its own centre by `rotation_deg`
+/// (Rodrigues vector in the camera frame, degrees). What a calibration taken before then no
+/// longer describes; drift detection must notice it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CameraBump {
+    pub camera: usize,
+    pub at_frameset: usize,
+    pub rotation_deg: [f64; 3],
+}
+
+impl CameraBump {
+    /// `cam_from_rig` of `camera` at frameset `fs` after every bump of `bumps` due by then.
+    pub fn apply(bumps: &[CameraBump], camera: usize, fs: usize, cam_from_rig: &Rt) -> Rt {
+        bumps
+            .iter()
+            .filter(|b| b.camera == camera && fs >= b.at_frameset)
+            .fold(*cam_from_rig, |rt, b| {
+                let r = b.rotation_deg.map(f64::to_radians);
+                Rt {
+                    r,
+                    t: [0.0; 3],
+                }
+                .compose(&rt)
+            })
+    }
 }
 
 impl SceneSource {
@@ -306,7 +335,14 @@ impl SceneSource {
             slots,
             truth_dir: truth_dir.to_path_buf(),
             errors: Arc::new(Mutex::new(Vec::new())),
+            bumps: Vec::new(),
         })
+    }
+
+    /// The same source with `bumps` applied (cameras knocked mid-recording).
+    pub fn with_bumps(mut self, bumps: Vec<CameraBump>) -> SceneSource {
+        self.bumps = bumps;
+        self
     }
 
     /// Ground-truth write failures so far (shared; read it after the recording).
@@ -373,7 +409,8 @@ impl FrameSource for SceneSource {
         let fs = self.slots.slot(req.time_ns).min(n - 1);
         let scene = self.base.at(scene_t(fs, n));
         let world_from_rig = rig_pose(&self.opts.cameras, fs, n, self.opts.sweep_deg);
-        let world_from_cam = world_from_rig.compose(&cam.cam_from_rig.inverse());
+        let cam_from_rig = CameraBump::apply(&self.bumps, ci, fs, &cam.cam_from_rig);
+        let world_from_cam = world_from_rig.compose(&cam_from_rig.inverse());
         let mut f = scene.render(&self.rays[ci], &world_from_cam, self.opts.supersample);
         self.write_truth(fs, ci, &f, req.pixel_format);
         let mut rgb = std::mem::replace(&mut f.rgb, ImageF32::new(0, 0, 3));
@@ -471,6 +508,27 @@ mod tests {
         assert_eq!(s.slot(100), 1);
         assert_eq!(s.slot(250), 2);
         assert_eq!(s.slot(10_000), 2);
+    }
+
+    #[test]
+    fn a_bump_turns_the_camera_from_its_frameset_on() {
+        let rt = Rt {
+            r: [0.0; 3],
+            t: [-0.12, 0.0, 0.0],
+        };
+        let b = [CameraBump {
+            camera: 1,
+            at_frameset: 5,
+            rotation_deg: [0.2, 0.0, 0.0],
+        }];
+        assert_eq!(CameraBump::apply(&b, 1, 4, &rt), rt);
+        assert_eq!(CameraBump::apply(&b, 0, 9, &rt), rt);
+        let moved = CameraBump::apply(&b, 1, 5, &rt);
+        let angle = moved.compose(&rt.inverse()).angle_rad().to_degrees();
+        assert!((angle - 0.2).abs() < 1e-9, "{angle}");
+        // About the camera's own centre: the centre stays where it was.
+        let centre = |r: &Rt| -(r.rotation().transpose() * r.translation());
+        assert!((centre(&moved) - centre(&rt)).length() < 1e-12);
     }
 
     #[test]
