@@ -28,6 +28,8 @@ const DROP_RATE: f64 = 0.02;
 const BURST: (u64, u64) = (30, 1000);
 /// The budget: a bump is flagged within this many framesets.
 const FLAG_WITHIN_FRAMESETS: u64 = 30;
+/// Mean grey level (DN) the optical images are exposed to.
+const EXPOSED_MEAN_DN: f64 = 110.0;
 /// Supersampling of the optical images.
 const SUPERSAMPLE: u32 = 2;
 
@@ -86,10 +88,16 @@ fn optical(a: &Array, k: usize, bumps: &[CameraBump], fs: usize) -> Vec<f64> {
     let cam_from_rig = CameraBump::apply(bumps, k, fs, &a.cams[k].cam_from_rig);
     let world_from_cam = world_from_rig.compose(&cam_from_rig.inverse());
     let f = a.scene.render(&a.rays[k], &world_from_cam, SUPERSAMPLE);
-    let rgb = f.rgb.to_u8();
-    rgb.data
+    let grey: Vec<f64> = f
+        .rgb
+        .data
         .chunks_exact(3)
         .map(|p| (p[0] as f64 + p[1] as f64 + p[2] as f64) / 3.0)
+        .collect();
+    // Exposure: the room's mean radiance to mid-grey (what auto-exposure does), clipped.
+    let mean = grey.iter().sum::<f64>() / grey.len().max(1) as f64;
+    grey.iter()
+        .map(|v| (v * EXPOSED_MEAN_DN / mean.max(1e-9)).min(255.0))
         .collect()
 }
 

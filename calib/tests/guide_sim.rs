@@ -32,7 +32,11 @@ fn frameset(s: &SimSession, ds: &Dataset, pose: usize) -> Frameset {
     let mut out = vec![None; ds.cameras.len()];
     for o in &s.observations {
         if o.frame as i64 == frame {
-            let c = ds.cameras.iter().position(|c| c.id == o.camera as i64).unwrap();
+            let c = ds
+                .cameras
+                .iter()
+                .position(|c| c.id == o.camera as i64)
+                .unwrap();
             out[c] = Some(o.corners.clone());
         }
     }
@@ -84,7 +88,11 @@ fn partial_dance_is_not_done_and_points_at_an_uncovered_cell() {
     let (s, ds) = session();
     let (mut g, r) = partial(&s, &ds);
     assert!(r.solved, "{}", r.status);
-    assert!(!r.done, "a top-left-only dance cannot be done: {}", r.status);
+    assert!(
+        !r.done,
+        "a top-left-only dance cannot be done: {}",
+        r.status
+    );
     let next = r.next_pose.clone().expect("a suggestion");
     let c = ds.cameras.iter().position(|c| c.id == next.camera).unwrap();
     let cov = &r.cameras[c].coverage;
@@ -114,7 +122,10 @@ fn partial_dance_is_not_done_and_points_at_an_uncovered_cell() {
     assert!(g.add_frameset(observe(&s, &ds, &rt, &mut rng)).unwrap());
     let after = g.update();
     let a = after.worst_sigma_px.unwrap();
-    assert!(a < before, "worst σ {a} px after the suggested pose vs {before} px before");
+    assert!(
+        a < before,
+        "worst σ {a} px after the suggested pose vs {before} px before"
+    );
 }
 
 /// How many guided poses reach the 0.1 px target, against the demo's fixed 40-pose dance.
@@ -135,7 +146,11 @@ fn guided_poses_reach_the_target_vs_the_fixed_dance() {
     let mut rng = Rng::new(7);
     let mut trace = vec![(g.poses(), r.worst_sigma_px)];
     while !r.done && g.poses() < MAX_GUIDED_POSES {
-        let Some(rt) = r.next_pose.as_ref().and_then(|p| p.rt_rig_from_board.as_ref()) else {
+        let Some(rt) = r
+            .next_pose
+            .as_ref()
+            .and_then(|p| p.rt_rig_from_board.as_ref())
+        else {
             panic!("no suggestion at {} poses: {}", g.poses(), r.status);
         };
         let rt = Rt::from(rt);
@@ -153,8 +168,15 @@ fn guided_poses_reach_the_target_vs_the_fixed_dance() {
         r.worst_sigma_px,
         r.done
     );
-    assert!(r.done, "guidance did not reach the target in {MAX_GUIDED_POSES} poses: {}", r.status);
+    assert!(
+        r.done,
+        "guidance did not reach the target in {MAX_GUIDED_POSES} poses: {}",
+        r.status
+    );
     let first = trace[0].1.unwrap();
     let last = r.worst_sigma_px.unwrap();
-    assert!(last < first, "worst σ {last} px at the end vs {first} px after the partial dance");
+    assert!(
+        last < first,
+        "worst σ {last} px at the end vs {first} px after the partial dance"
+    );
 }

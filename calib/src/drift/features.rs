@@ -193,6 +193,7 @@ fn ncc(pa: &[f32], na: f32, img: &GreyF32, x: i32, y: i32) -> Option<f32> {
 pub struct Match {
     pub a: [f64; 2],
     pub b: [f64; 2],
+    /// Normalised cross-correlation of the match (≥ the matcher's minimum).
     pub ncc: f32,
 }
 

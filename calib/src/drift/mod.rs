@@ -36,7 +36,7 @@ use thiserror::Error;
 use crate::lens::Lens;
 use crate::rectify::{self, depth::adjacent_pairs, Rectification};
 use crate::CalibratedCamera;
-pub use features::{box_downscale, GreyF32};
+pub use features::{box_downscale, match_pair, GreyF32, Match};
 pub use recording::{check_recording, RecordingDrift};
 
 /// Every this many framesets one is checked: with [`DEFAULT_CONSECUTIVE`] = 2 a bump is
@@ -87,9 +87,12 @@ const HUBER_PX: f64 = 0.5;
 const IRLS_PASSES: usize = 8;
 
 /// Weight of the group-L1 attribution penalty, relative to the strongest data term, at one
-/// tolerance of rotation: small enough that observable rotations are biased by < 1 % of the
-/// tolerance, large enough to choose among the unobservable ones.
-const ATTRIBUTION_WEIGHT: f64 = 1e-3;
+/// tolerance of rotation. Some directions are only weakly observable (a row's common nod moves
+/// a column pair's points by the second-order term −ω·x·y, ~1/20 of the first-order ones at a
+/// 70° field): 5 % outweighs those, so they cannot carry matcher bias as rotation (on the
+/// simulated room they did, 0.3°), and shrinks a strongly observed rotation at the tolerance
+/// by ~5 %, less for larger ones (the penalty falls as 1/‖ω‖).
+const ATTRIBUTION_WEIGHT: f64 = 0.05;
 
 /// ε of the reweighted L1 (fraction of the tolerance): keeps the weight of an unmoved camera
 /// finite.
@@ -277,7 +280,11 @@ impl DriftDetector {
         let f_full = rect.f_px * factor as f64;
         let tol_rad = match opts.tolerance_deg {
             Some(t) if t > 0.0 => t.to_radians(),
-            Some(t) => return Err(DriftError::Options(format!("tolerance {t}° must be positive"))),
+            Some(t) => {
+                return Err(DriftError::Options(format!(
+                    "tolerance {t}° must be positive"
+                )))
+            }
             None => DISPARITY_TOLERANCE_PX / f_full,
         };
         let n = cameras.len();
@@ -522,10 +529,14 @@ impl DriftDetector {
             // of cameras, the rotation about the axis across it) free; of those solutions the
             // one with the fewest moved cameras is taken: a group-L1 penalty Σ‖ω_i‖, as
             // reweighted least squares (weight μ / (‖ω_i‖ + ε) on camera i).
-            let scale = (0..dim).map(|i| h[i * dim + i]).fold(0.0, f64::max).max(1.0);
+            let scale = (0..dim)
+                .map(|i| h[i * dim + i])
+                .fold(0.0, f64::max)
+                .max(1.0);
             for i in 0..n {
                 let wi = DVec3::new(x[3 * i], x[3 * i + 1], x[3 * i + 2]).length();
-                let pen = ATTRIBUTION_WEIGHT * scale * self.tol_rad / (wi + ATTRIBUTION_EPS_FRAC * self.tol_rad)
+                let pen = ATTRIBUTION_WEIGHT * scale * self.tol_rad
+                    / (wi + ATTRIBUTION_EPS_FRAC * self.tol_rad)
                     + DAMPING * scale;
                 for ax in 0..3 {
                     h[(3 * i + ax) * dim + 3 * i + ax] += pen;

@@ -77,10 +77,8 @@ fn render(cam: &CalibratedCamera, rng: &mut Rng) -> ImageU8 {
 /// array cannot attribute a pure nod, see the module docs).
 fn bumped(cam: &CalibratedCamera, deg: f64) -> CalibratedCamera {
     let axis = DVec3::new(1.0, 0.6, 0.8).normalize();
-    let b = Rt::from_rotation_translation(
-        DMat3::from_axis_angle(axis, deg.to_radians()),
-        DVec3::ZERO,
-    );
+    let b =
+        Rt::from_rotation_translation(DMat3::from_axis_angle(axis, deg.to_radians()), DVec3::ZERO);
     CalibratedCamera {
         cam_from_rig: b.compose(&cam.cam_from_rig),
         ..cam.clone()
@@ -112,7 +110,9 @@ fn still_array_is_quiet_and_a_nodded_camera_is_named() {
     let mut det = DriftDetector::new(cams.clone(), DriftOptions::default()).unwrap();
     let mut rng = Rng::new(1);
     let still: Vec<ImageU8> = cams.iter().map(|c| render(c, &mut rng)).collect();
-    let s = det.process(0, &still.iter().map(Some).collect::<Vec<_>>()).unwrap();
+    let s = det
+        .process(0, &still.iter().map(Some).collect::<Vec<_>>())
+        .unwrap();
     assert!(s.alerts.is_empty(), "{:?}", s.alerts);
     for p in &s.pairs {
         assert!(p.matches >= MIN_MATCHES_PER_PAIR, "pair {p:?}");
@@ -122,7 +122,11 @@ fn still_array_is_quiet_and_a_nodded_camera_is_named() {
     let tol = det.tolerance_deg();
     for c in &s.cameras {
         let a = c.angle_deg.unwrap();
-        assert!(a < tol / 3.0, "camera {}: {a}° vs tolerance {tol}°", c.camera);
+        assert!(
+            a < tol / 3.0,
+            "camera {}: {a}° vs tolerance {tol}°",
+            c.camera
+        );
     }
     // Camera 3 is knocked by 0.2°: flagged on the second sample, with about that motion.
     let moved: Vec<CalibratedCamera> = cams

@@ -445,7 +445,10 @@ impl Guide {
             });
         }
         let worst_sigma_px = if cameras.iter().all(|c| c.sigma_worst_px.is_some()) {
-            cameras.iter().filter_map(|c| c.sigma_worst_px).reduce(f64::max)
+            cameras
+                .iter()
+                .filter_map(|c| c.sigma_worst_px)
+                .reduce(f64::max)
         } else {
             None
         };
@@ -542,7 +545,8 @@ impl Guide {
                 }
             }
         }
-        let frac = |pred: &dyn Fn(usize) -> bool| (0..n).filter(|&i| pred(i)).count() as f64 / n as f64;
+        let frac =
+            |pred: &dyn Fn(usize) -> bool| (0..n).filter(|&i| pred(i)).count() as f64 / n as f64;
         Coverage {
             grid,
             fraction: frac(&|i| corners[i] > 0),
@@ -733,7 +737,11 @@ impl Guide {
 
     /// Where every camera would see a board at `rig_from_board` (current solution), and the
     /// hypothetical observations (views with enough corners inside the image).
-    fn predicted_views(&self, fit: &Fit, rig_from_board: &Rt) -> (Vec<SuggestedView>, Vec<ObsData>) {
+    fn predicted_views(
+        &self,
+        fit: &Fit,
+        rig_from_board: &Rt,
+    ) -> (Vec<SuggestedView>, Vec<ObsData>) {
         let mut views = Vec::new();
         let mut obs = Vec::new();
         for (c, spec) in self.cameras.iter().enumerate() {

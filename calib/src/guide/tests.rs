@@ -124,8 +124,11 @@ fn a_board_held_still_is_one_pose() {
     let jittered: Vec<_> = fs
         .iter()
         .map(|v| {
-            v.as_ref()
-                .map(|v| v.iter().map(|q| q.map(|q| [q[0] + 0.4, q[1] - 0.3])).collect())
+            v.as_ref().map(|v| {
+                v.iter()
+                    .map(|q| q.map(|q| [q[0] + 0.4, q[1] - 0.3]))
+                    .collect()
+            })
         })
         .collect();
     assert!(!g.add_frameset(jittered).unwrap());
@@ -155,7 +158,10 @@ fn partial_dance_gets_a_suggestion_in_the_uncovered_half() {
             break;
         }
     }
-    assert!(used >= 6, "only {used} left-half frames in the synthetic dance");
+    assert!(
+        used >= 6,
+        "only {used} left-half frames in the synthetic dance"
+    );
     let r = g.update();
     assert!(r.solved, "{}", r.status);
     assert!(!r.done, "left-half dance must not be done: {}", r.status);

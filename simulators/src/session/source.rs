@@ -295,11 +295,7 @@ impl CameraBump {
             .filter(|b| b.camera == camera && fs >= b.at_frameset)
             .fold(*cam_from_rig, |rt, b| {
                 let r = b.rotation_deg.map(f64::to_radians);
-                Rt {
-                    r,
-                    t: [0.0; 3],
-                }
-                .compose(&rt)
+                Rt { r, t: [0.0; 3] }.compose(&rt)
             })
     }
 }
