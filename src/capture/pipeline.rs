@@ -155,6 +155,25 @@ pub trait FeatureDetector: Send {
     fn detect(&mut self, camera: usize, image: &ImageU8) -> Vec<[f64; 2]>;
 }
 
+/// Sees every frameset the grouping thread emits, with the recording in progress (session id
+/// and kind), for work beside the pipeline: live calibration guidance, drift checks. Called on
+/// the grouping thread, so an implementation only looks and hands off (clone into a bounded
+/// queue with `try_send`), never blocks.
+pub trait FramesetTap: Send {
+    fn offer(&mut self, recording: Option<(&str, SessionKind)>, set: &Frameset<Frame>);
+}
+
+/// Emits events into the pipeline's stream (websocket and the recording's `events.jsonl`) from
+/// outside its threads.
+#[derive(Clone)]
+pub struct EventEmitter(Arc<Shared>);
+
+impl EventEmitter {
+    pub fn emit(&self, event: Event) {
+        self.0.emit(event);
+    }
+}
+
 /// Per-camera state for `/status` and `/cameras`.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct CameraStatus {
@@ -323,6 +342,7 @@ struct Shared {
     preview_due: Mutex<Vec<Instant>>,
     coverage: Mutex<Option<Coverage>>,
     detector: Mutex<Option<Box<dyn FeatureDetector>>>,
+    tap: Mutex<Option<Box<dyn FramesetTap>>>,
     events: tokio::sync::broadcast::Sender<String>,
     frame_queue_len: Mutex<Option<Sender<(usize, Frame)>>>,
 }
@@ -430,6 +450,7 @@ impl Pipeline {
             last_recording: Mutex::new(None),
             coverage: Mutex::new(None),
             detector: Mutex::new(None),
+            tap: Mutex::new(None),
             events,
             frame_queue_len: Mutex::new(None),
         });
@@ -521,6 +542,16 @@ impl Pipeline {
     /// Installs the feature detector used for calibration coverage.
     pub fn set_detector(&self, detector: Box<dyn FeatureDetector>) {
         *lock(&self.shared.detector) = Some(detector);
+    }
+
+    /// Installs the frameset tap (see [`FramesetTap`]).
+    pub fn set_tap(&self, tap: Box<dyn FramesetTap>) {
+        *lock(&self.shared.tap) = Some(tap);
+    }
+
+    /// An emitter of events into this pipeline's stream.
+    pub fn event_emitter(&self) -> EventEmitter {
+        EventEmitter(self.shared.clone())
     }
 
     /// A receiver of every event as a JSON line.
@@ -1120,6 +1151,13 @@ fn drain(sh: &Shared, grouper: &mut Grouper<Frame>, fired_real: &mut HashMap<u64
             }
         }
         update_previews(sh, &set);
+        if let Some(tap) = lock(&sh.tap).as_mut() {
+            let rec = lock(&sh.recording).as_ref().map(|r| {
+                let st = lock(&r.status);
+                (st.session_id.clone(), st.kind)
+            });
+            tap.offer(rec.as_ref().map(|(id, k)| (id.as_str(), *k)), &set);
+        }
         let rec = lock(&sh.recording);
         match rec.as_ref() {
             Some(r) => {

@@ -39,6 +39,24 @@ pub struct DaemonArgs {
     /// Write the bound address here once listening (for --listen with port 0).
     #[arg(long)]
     pub port_file: Option<PathBuf>,
+    /// Calibration target (calib/targets/*.toml): during a calibration session the detector
+    /// runs on the previews and /status, /events and `parallax ctl guide` give the guidance.
+    #[arg(long)]
+    pub target: Option<PathBuf>,
+    /// Guidance says done when every camera's worst projection σ in its useful region is
+    /// below this (px).
+    #[arg(long, default_value_t = parallax_calib::guide::DEFAULT_TARGET_UNCERTAINTY_PX)]
+    pub target_uncertainty_px: f64,
+    /// Lens model the guidance solves for.
+    #[arg(long, default_value = "LENSMODEL_OPENCV8")]
+    pub guide_lens_model: String,
+    /// Calibration folder: scene sessions are checked for cameras that moved since (drift).
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+    /// Rotation (deg) beyond which a camera is flagged as moved (default: half a rectified
+    /// row at full resolution).
+    #[arg(long)]
+    pub drift_tolerance_deg: Option<f64>,
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -77,20 +95,65 @@ fn sd_notify(msg: &str) {
     }
 }
 
+/// The live work the flags ask for (`None`: neither guidance nor drift).
+fn live_options(
+    a: &DaemonArgs,
+    pipeline: &Pipeline,
+) -> anyhow::Result<Option<crate::daemon::live::LiveOptions>> {
+    use parallax_calib::calibration::folder::CalibrationFolder;
+    use parallax_calib::drift::DriftOptions;
+    use parallax_calib::guide::GuideOptions;
+    if a.target.is_none() && a.calibration.is_none() {
+        return Ok(None);
+    }
+    let target = a
+        .target
+        .as_deref()
+        .map(parallax_calib::Target::load)
+        .transpose()?;
+    let lens_model = parallax_calib::LensModelKind::from_name(&a.guide_lens_model)?;
+    let calibration = a
+        .calibration
+        .as_deref()
+        .map(|d| CalibrationFolder::read(d).map(|f| f.cameras))
+        .transpose()?;
+    Ok(Some(crate::daemon::live::LiveOptions {
+        target,
+        guide: GuideOptions {
+            target_uncertainty_px: a.target_uncertainty_px,
+            lens_model,
+            rig_tolerance: crate::daemon::live::rig_tolerance(pipeline.rig()),
+            ..Default::default()
+        },
+        calibration,
+        drift: DriftOptions {
+            tolerance_deg: a.drift_tolerance_deg,
+            ..Default::default()
+        },
+    }))
+}
+
 pub fn run(a: DaemonArgs) -> anyhow::Result<()> {
     let token = a.token_file.as_deref().map(read_token).transpose()?;
     check_listen(&a.listen, token.as_deref())?;
     let rig = Rig::load(&a.rig)?;
-    let storage = a.storage.unwrap_or_else(|| rig.storage.root.clone());
+    let storage = a
+        .storage
+        .clone()
+        .unwrap_or_else(|| rig.storage.root.clone());
     let capture = open_rig(&rig, None)?;
     let mut cfg = PipelineConfig::new(&rig, storage);
     cfg.speed = a.speed;
     cfg.continuous_trigger = !a.manual_trigger;
     let pipeline = Pipeline::start(rig, capture, cfg)?;
+    let live = live_options(&a, &pipeline)?
+        .map(|o| crate::daemon::live::Live::start(&pipeline, o))
+        .transpose()?;
     let state = Arc::new(AppState {
         pipeline,
         token,
         allow_hosts: a.allow_host,
+        live,
     });
     let stop = shutdown_flag()?;
 

@@ -24,6 +24,28 @@ pub enum SessionCommand {
     Record(RecordArgs),
     /// Verify a session directory and repair it (torn rows, unreadable frames, manifest).
     Check(CheckArgs),
+    /// Check a recording of a calibrated planar array for cameras that moved since the
+    /// calibration (the daemon's live drift check, offline).
+    Drift(DriftArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct DriftArgs {
+    /// Recording directory (`sessions/<id>`).
+    pub dir: PathBuf,
+    /// Calibration folder (`parallax calibrate --out`).
+    #[arg(long)]
+    pub calibration: PathBuf,
+    /// Check every Nth frameset.
+    #[arg(long, default_value_t = parallax_calib::drift::DEFAULT_SUBSAMPLE)]
+    pub every: u64,
+    /// Rotation (deg) beyond which a camera is flagged (default: the angle that shifts rows by
+    /// half a pixel in the full-resolution rectified images).
+    #[arg(long)]
+    pub tolerance_deg: Option<f64>,
+    /// Print the report as JSON (every checked frameset).
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -71,7 +93,41 @@ pub fn run(args: SessionArgs) -> anyhow::Result<()> {
     match args.command {
         SessionCommand::Record(a) => record(a),
         SessionCommand::Check(a) => check(a),
+        SessionCommand::Drift(a) => drift(a),
     }
+}
+
+fn drift(a: DriftArgs) -> anyhow::Result<()> {
+    use parallax_calib::calibration::folder::CalibrationFolder;
+    use parallax_calib::drift::{check_recording, DriftOptions};
+    let cal = CalibrationFolder::read(&a.calibration)?;
+    let opts = DriftOptions {
+        subsample: a.every,
+        tolerance_deg: a.tolerance_deg,
+        ..Default::default()
+    };
+    let r = check_recording(&a.dir, &cal.cameras, opts)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        println!(
+            "{}: {} framesets, {} checked (every {}), tolerance {:.3}°",
+            r.session_id, r.framesets, r.framesets_checked, r.subsample, r.tolerance_deg
+        );
+        if r.alerts.is_empty() {
+            println!("no camera moved beyond its tolerance");
+        }
+        for al in &r.alerts {
+            println!(
+                "camera {} moved: {:.3}° (rig-frame rotation {:.3?}°), confirmed at frameset {}",
+                al.camera, al.angle_deg, al.rotation_deg, al.frameset
+            );
+        }
+    }
+    if !r.alerts.is_empty() {
+        anyhow::bail!("{} camera(s) moved since the calibration", r.alerts.len());
+    }
+    Ok(())
 }
 
 fn record(a: RecordArgs) -> anyhow::Result<()> {

@@ -149,3 +149,67 @@ fn escape(s: &str) -> String {
         .replace('"', "\\\"")
         .replace('\n', "\\n")
 }
+
+/// Metrics of the live work: guidance (poses, worst σ, done) and drift (per-camera estimated
+/// rotation, alerts).
+pub fn render_live(st: &super::live::LiveStatus, rig: &parallax_core::Rig) -> String {
+    let mut o = String::new();
+    let mut metric = |name: &str, kind: &str, help: &str, lines: Vec<(String, f64)>| {
+        if lines.is_empty() {
+            return;
+        }
+        let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} {kind}");
+        for (labels, v) in lines {
+            let _ = writeln!(o, "{name}{labels} {v}");
+        }
+    };
+    let cam = |i: u32| -> String {
+        let id = rig
+            .cameras
+            .get(i as usize)
+            .map_or(i.to_string(), |c| c.id.clone());
+        format!("{{camera=\"{}\"}}", escape(&id))
+    };
+    if let Some(g) = &st.calibration_guide {
+        metric(
+            "parallax_calibration_guide_poses",
+            "gauge",
+            "Board poses accepted by the live calibration guidance.",
+            vec![(String::new(), g.poses as f64)],
+        );
+        metric(
+            "parallax_calibration_guide_done",
+            "gauge",
+            "1 when every camera's worst projection sigma is below the target.",
+            vec![(String::new(), if g.done { 1.0 } else { 0.0 })],
+        );
+        metric(
+            "parallax_calibration_sigma_worst_px",
+            "gauge",
+            "Worst projection sigma over a camera's useful region, px.",
+            g.cameras
+                .iter()
+                .filter_map(|c| Some((cam(c.camera as u32), c.sigma_worst_px?)))
+                .collect(),
+        );
+    }
+    if let Some(d) = &st.drift {
+        metric(
+            "parallax_drift_rotation_deg",
+            "gauge",
+            "Estimated rotation of a camera since its calibration (last checked frameset), deg.",
+            d.last
+                .iter()
+                .flat_map(|s| &s.cameras)
+                .filter_map(|c| Some((cam(c.camera), c.angle_deg?)))
+                .collect(),
+        );
+        metric(
+            "parallax_drift_alerts_total",
+            "counter",
+            "Cameras flagged as moved beyond their tolerance.",
+            vec![(String::new(), d.alerts.len() as f64)],
+        );
+    }
+    o
+}

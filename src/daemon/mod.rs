@@ -27,6 +27,7 @@
 //! session ids are restricted to `[A-Za-z0-9._-]`.
 
 pub mod client;
+pub mod live;
 pub mod metrics;
 pub mod openapi;
 pub mod preview;
@@ -63,6 +64,8 @@ pub struct AppState {
     /// Host names (besides the bound address) that requests may name in `Host` and `Origin`
     /// (`--allow-host`, e.g. a reverse proxy's name). Lower case, no port.
     pub allow_hosts: Vec<String>,
+    /// Live calibration guidance and drift checks, when started (`live::Live::start`).
+    pub live: Option<live::Live>,
 }
 
 impl AppState {
@@ -72,6 +75,7 @@ impl AppState {
             pipeline,
             token,
             allow_hosts: Vec::new(),
+            live: None,
         }
     }
 }
@@ -392,8 +396,23 @@ async fn cameras(State(st): State<Arc<AppState>>) -> Json<Vec<CameraInfo>> {
 
 async fn status(State(st): State<Arc<AppState>>) -> Response {
     let s = st.clone();
-    match tokio::task::spawn_blocking(move || s.pipeline.status()).await {
-        Ok(status) => Json(status).into_response(),
+    let status = tokio::task::spawn_blocking(move || {
+        let mut v = serde_json::to_value(s.pipeline.status())?;
+        if let (Some(live), serde_json::Value::Object(m)) = (&s.live, &mut v) {
+            let l = live.status();
+            m.insert(
+                "calibration_guide".into(),
+                serde_json::to_value(&l.calibration_guide)?,
+            );
+            m.insert("drift".into(), serde_json::to_value(&l.drift)?);
+            m.insert("live_error".into(), serde_json::to_value(&l.error)?);
+        }
+        serde_json::Result::Ok(v)
+    })
+    .await;
+    match status {
+        Ok(Ok(v)) => Json(v).into_response(),
+        Ok(Err(e)) => error(StatusCode::INTERNAL_SERVER_ERROR, e),
         Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, e),
     }
 }
@@ -579,7 +598,11 @@ async fn forward_events(mut socket: WebSocket, mut rx: tokio::sync::broadcast::R
 async fn metrics_handler(State(st): State<Arc<AppState>>) -> Response {
     let s = st.clone();
     let text = tokio::task::spawn_blocking(move || {
-        metrics::render(&s.pipeline.status(), &s.pipeline.skew())
+        let mut t = metrics::render(&s.pipeline.status(), &s.pipeline.skew());
+        if let Some(live) = &s.live {
+            t += &metrics::render_live(&live.status(), s.pipeline.rig());
+        }
+        t
     })
     .await;
     match text {
