@@ -76,7 +76,9 @@ impl FramesetTap for Tap {
         };
         let wanted = match kind {
             SessionKind::Calibration => self.guide && Instant::now() >= self.next_guide,
-            SessionKind::Scene => self.drift_every.is_some_and(|n| set.index % n == 0),
+            SessionKind::Scene => self
+                .drift_every
+                .is_some_and(|n| set.index.is_multiple_of(n)),
             #[allow(unreachable_patterns)]
             _ => false,
         };

@@ -306,7 +306,7 @@ impl DriftDetector {
 
     /// Whether frameset `index` is one of the checked ones.
     pub fn due(&self, index: u64) -> bool {
-        index % self.opts.subsample == 0
+        index.is_multiple_of(self.opts.subsample)
     }
 
     /// Camera ids in the order [`Self::process`] takes images.

@@ -199,13 +199,16 @@ pub struct GuideReport {
     pub status: String,
 }
 
+/// One camera's view of a pose: corners in board order (`None` unseen), or no view.
+pub type View = Option<Vec<Option<[f64; 2]>>>;
+
 /// Accumulates detections and answers with guidance.
 pub struct Guide {
     cameras: Vec<CameraSpec>,
     board: Board,
     opts: GuideOptions,
     /// Accepted framesets: per camera, the corners (board order) of a view, or none.
-    frames: Vec<Vec<Option<Vec<Option<[f64; 2]>>>>>,
+    frames: Vec<Vec<View>>,
     seen: usize,
     fit: Option<Fit>,
 }
