@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use parallax_core::ImageF32;
 
+use crate::budget::{train_budgeted, BudgetClock, BudgetPlan, BudgetRequest};
 use crate::dataset::{load_dataset, Aabb, Dataset};
 use crate::dynamic::{
     detect_dynamic, mean_iou, run_dynamic, DynamicFill, DynamicOptions, DynamicReport, MaskMethod,
@@ -62,6 +63,9 @@ pub struct RunReport {
     /// Process peak resident memory after this run (cumulative over the bench), MB.
     pub peak_rss_mb: Option<f64>,
     pub curve: Vec<CurvePoint>,
+    /// What the time-budget planner chose (budgeted runs).
+    #[serde(default)]
+    pub plan: Option<BudgetPlan>,
 }
 
 /// The removal comparison (masked PSNR on held-out views vs the object-free ground truth).
@@ -143,7 +147,11 @@ pub struct BenchReport {
     /// Removal on the procedural scene when `removal` is another scene.
     pub removal_procedural: Option<RemovalReport>,
     pub dynamic: Option<DynamicBench>,
+    /// lego_100 trained with the default time budget ([`LEGO_BUDGET_SECS`]).
     pub lego: Option<RunReport>,
+    /// lego_100 and lego_200 (when beside it) with their budgets.
+    #[serde(default)]
+    pub lego_runs: Vec<RunReport>,
     /// The NeuS surface rows (Chamfer against analytic geometry, lego PSNR).
     #[serde(default)]
     pub surface: Option<crate::surface::bench::SurfaceBench>,
@@ -184,6 +192,8 @@ pub struct BenchOptions {
     /// The scene of the headline removal figures (the caller builds it: this crate does not
     /// depend on the simulator); `None` = the procedural scene.
     pub removal_scene: Option<RemovalScene>,
+    /// The clock of the lego runs' time budgets.
+    pub budget_clock: BudgetClock,
 }
 
 /// A removal benchmark scene: views with object-free ground truth and the object's box.
@@ -205,7 +215,78 @@ impl Default for BenchOptions {
             eval_every: 100,
             only: Vec::new(),
             removal_scene: None,
+            budget_clock: BudgetClock::Wall,
         }
+    }
+}
+
+/// lego_100's budget: `parallax recon`'s default.
+pub const LEGO_BUDGET_SECS: f64 = 60.0;
+/// lego_200's budget (4x the pixels; the acceptance run).
+pub const LEGO_200_BUDGET_SECS: f64 = 120.0;
+
+/// Trains `ds` with a time budget as `parallax recon` does by default (the planner picks the
+/// configuration), held-out PSNR/SSIM at the curve points.
+pub fn run_budget(
+    name: &str,
+    dataset: &str,
+    ds: &Dataset,
+    budget_secs: f64,
+    clock: BudgetClock,
+    log: &dyn Fn(&str),
+) -> RunReport {
+    let req = BudgetRequest {
+        budget_secs: Some(budget_secs),
+        clock,
+        shrink: true,
+        ..Default::default()
+    };
+    let ssims = std::cell::RefCell::new(Vec::new());
+    let eval = |tr: &Trainer| {
+        let (p, q) = heldout(tr, ds);
+        ssims.borrow_mut().push(q);
+        p
+    };
+    let run = train_budgeted(ds, &TrainConfig::default(), &req, Some(&eval), log);
+    let ssims = ssims.into_inner();
+    let curve: Vec<CurvePoint> = run
+        .curve
+        .iter()
+        .zip(&ssims)
+        .map(|(c, &q)| CurvePoint {
+            step: c.step,
+            train_secs: c.t_s,
+            train_cpu_secs: None,
+            heldout_psnr_db: c.psnr,
+            heldout_ssim: q,
+        })
+        .collect();
+    let last = curve.last().cloned();
+    let v0 = &ds.train[0].camera;
+    RunReport {
+        name: name.to_string(),
+        dataset: dataset.to_string(),
+        width: v0.width,
+        height: v0.height,
+        train_views: ds.train.len(),
+        test_views: ds.test.len(),
+        grid_res: run.plan.grid_res,
+        sh_degree: run.plan.sh_degree,
+        step_ratio: run.plan.step_ratio,
+        batch_rays: run.plan.batch_rays,
+        steps: run.steps,
+        train_secs: run.train_secs,
+        train_cpu_secs: run.train_cpu_secs,
+        secs_to_27db: curve
+            .iter()
+            .find(|c| c.heldout_psnr_db >= 27.0)
+            .map(|c| c.train_secs),
+        heldout_psnr_db: last.as_ref().map_or(f64::NAN, |c| c.heldout_psnr_db),
+        heldout_ssim: last.as_ref().map_or(f64::NAN, |c| c.heldout_ssim),
+        samples_per_ray: run.plan.coarse_samples_per_ray.unwrap_or(f64::NAN),
+        peak_rss_mb: peak_rss_mb(),
+        curve,
+        plan: Some(run.plan),
     }
 }
 
@@ -312,6 +393,7 @@ pub fn run_one(
         samples_per_ray: spr,
         peak_rss_mb: peak_rss_mb(),
         curve,
+        plan: None,
     }
 }
 
@@ -629,35 +711,43 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
     } else {
         None
     };
-    let lego = match &opts.lego_dir {
-        Some(dir) if want("lego") && dir.join("transforms_train.json").is_file() => {
-            log("run lego_100");
-            let ds = load_dataset(dir)?;
-            let steps = if opts.quick { 100 } else { 1500 };
-            let cfg = TrainConfig {
-                grid_res: if opts.quick { 48 } else { 128 },
-                coarse_res: if opts.quick { 24 } else { 64 },
-                upsample_steps: vec![steps / 6],
-                steps,
-                sh: ShDegree::One,
-                lambda_dist: 1e-3,
-                ..Default::default()
-            };
-            let r = run_one(
-                "lego_100",
-                &dir.display().to_string(),
-                &ds,
-                cfg,
-                ev.max(steps / 6),
-            );
-            log(&format!(
-                "  lego_100: {:.2} dB, {:.1} s",
-                r.heldout_psnr_db, r.train_secs
-            ));
-            Some(r)
+    let mut lego_runs = Vec::new();
+    if want("lego") {
+        if let Some(dir) = &opts.lego_dir {
+            // lego_100 beside lego_200 in bench/nerf: the budget scales with the pixels.
+            let mut sets = vec![(dir.clone(), if opts.quick { 5.0 } else { LEGO_BUDGET_SECS })];
+            if let Some(parent) = dir.parent().filter(|_| !opts.quick) {
+                sets.push((parent.join("lego_200"), LEGO_200_BUDGET_SECS));
+            }
+            for (d, budget) in sets {
+                if !d.join("transforms_train.json").is_file() {
+                    continue;
+                }
+                let name = d
+                    .file_name()
+                    .map_or("lego".into(), |n| n.to_string_lossy().into_owned());
+                log(&format!(
+                    "run {name} (time budget {budget} s, {:?} clock)",
+                    opts.budget_clock
+                ));
+                let ds = load_dataset(&d)?;
+                let r = run_budget(
+                    &name,
+                    &d.display().to_string(),
+                    &ds,
+                    budget,
+                    opts.budget_clock,
+                    log,
+                );
+                log(&format!(
+                    "  {name}: {:.2} dB, {:.1} s, {} steps, grid {}, SH {}",
+                    r.heldout_psnr_db, r.train_secs, r.steps, r.grid_res, r.sh_degree
+                ));
+                lego_runs.push(r);
+            }
         }
-        _ => None,
-    };
+    }
+    let lego = lego_runs.first().cloned();
     let surface = if want("surface") {
         log("run surface");
         let lego = opts.lego_dir.as_deref();
@@ -682,6 +772,7 @@ pub fn run_bench(opts: &BenchOptions, log: &dyn Fn(&str)) -> Result<BenchReport>
         removal_procedural,
         dynamic,
         lego,
+        lego_runs,
         surface,
     })
 }

@@ -139,6 +139,39 @@ impl Field {
         out
     }
 
+    /// Trilinear resampling onto a grid of `res` vertices over another box `aabb` (inside
+    /// this one: vertices outside are clamped to the nearest boundary value).
+    pub fn resampled_into(&self, aabb: &Aabb, res: [usize; 3]) -> Field {
+        let mut out = Field {
+            res,
+            aabb_min: aabb.min.map(|v| v as f32),
+            aabb_max: aabb.max.map(|v| v as f32),
+            data: vec![0.0; res[0] * res[1] * res[2] * self.stride],
+            ..self.clone()
+        };
+        let s = self.stride;
+        let (cell_old, cell_new) = (self.cell_m(), out.cell_m());
+        for z in 0..res[2] {
+            for y in 0..res[1] {
+                for x in 0..res[0] {
+                    let g = [x, y, z];
+                    let gc: [f32; 3] = [0, 1, 2].map(|k| {
+                        let p = out.aabb_min[k] + g[k] as f32 * cell_new[k];
+                        (p - self.aabb_min[k]) / cell_old[k]
+                    });
+                    let (base, w) = self.corners(gc);
+                    let o = ((z * res[1] + y) * res[0] + x) * s;
+                    for (b, wc) in base.iter().zip(w.iter()) {
+                        for c in 0..s {
+                            out.data[o + c] += wc * self.data[b + c];
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
     /// Base offsets (into `data`) and weights of the 8 corners around grid coordinate `g`
     /// (vertex units, clamped into the grid).
     pub fn corners(&self, g: [f32; 3]) -> ([usize; 8], [f32; 8]) {
@@ -278,6 +311,39 @@ mod tests {
                     assert!(
                         (got - want).abs() < LIN_TOL,
                         "({x},{y},{z}) {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn resampling_into_a_sub_box_preserves_linear_fields() {
+        let mut f = Field::new(&unit_box(), [5; 3], 0.25, ShDegree::Zero, false, 0.01, 0.1);
+        let lin = |p: [f32; 3]| 0.3 * p[0] - 1.2 * p[1] + 2.0 * p[2];
+        for z in 0..5 {
+            for y in 0..5 {
+                for x in 0..5 {
+                    let p = [x, y, z].map(|i| i as f32 * 0.25);
+                    f.data[((z * 5 + y) * 5 + x) * f.stride] = lin(p);
+                }
+            }
+        }
+        let sub = Aabb {
+            min: [0.1, 0.3, 0.0],
+            max: [0.7, 0.9, 0.45],
+        };
+        let g = f.resampled_into(&sub, [7, 4, 3]);
+        let cell = g.cell_m();
+        for z in 0..3 {
+            for y in 0..4 {
+                for x in 0..7 {
+                    let p = [0, 1, 2].map(|k| g.aabb_min[k] + [x, y, z][k] as f32 * cell[k]);
+                    let got = g.data[((z * 4 + y) * 7 + x) * g.stride];
+                    assert!(
+                        (got - lin(p)).abs() < LIN_TOL,
+                        "({x},{y},{z}) {got} vs {} tol {LIN_TOL}",
+                        lin(p)
                     );
                 }
             }

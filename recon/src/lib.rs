@@ -17,6 +17,8 @@
 //!   watertight meshes (PLY / OBJ) with Chamfer evaluation against analytic surfaces.
 //! * [`lightfield`] — planar-array light fields: disparity (BM/SGM), merging, refinement, DIBR,
 //!   admissible observation volume, HCI benchmark I/O.
+//! * [`budget`] — training against a time budget: grid, colour degree and schedule from the
+//!   dataset and the measured step cost.
 //! * [`bench`] — the `parallax bench recon` measurements.
 
 // Numeric kernels index several parallel arrays by the same counter; iterator chains there
@@ -24,6 +26,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod bench;
+pub mod budget;
 pub mod camera;
 pub mod dataset;
 pub mod dynamic;

@@ -79,6 +79,13 @@ pub struct TrainConfig {
     /// gradient buffer, merged in lane order: training is bit-identical for any thread count
     /// (parallelism is capped at this many threads).
     pub lanes: usize,
+    /// Training rays start at a uniformly random point of their pixel (through the pixel's
+    /// ray differentials) instead of its centre: pixels record the light over their area, so
+    /// centre rays fit a field blurred differently in every view.
+    pub pixel_jitter: bool,
+    /// Rays per pixel side at evaluation (stratified over the pixel, averaged); 1 = the centre
+    /// ray only.
+    pub render_subpixels: u32,
 }
 
 impl Default for TrainConfig {
@@ -110,6 +117,8 @@ impl Default for TrainConfig {
             robust_c: 0.0,
             seed: 0,
             lanes: DEFAULT_LANES,
+            pixel_jitter: true,
+            render_subpixels: DEFAULT_RENDER_SUBPIXELS,
         }
     }
 }
@@ -130,12 +139,83 @@ pub struct TrainView {
     /// Inpainted pixels that supervise whether or not their view is in P (no other view sees
     /// their surface, so dropping them only leaves fewer inpaintings to average).
     pub fill_always: Option<Vec<bool>>,
+    /// Ray differentials per pixel (pixel jitter, subpixel renders); `None` = centre rays.
+    pub footprint: Option<Footprint>,
+}
+
+/// Change of a pixel's (unit) ray direction per pixel step along x and along y, from the
+/// neighbouring pixels' rays (central differences, one-sided at borders and next to pixels
+/// without a ray; zero where neither neighbour has one).
+#[derive(Clone, Debug, Default)]
+pub struct Footprint {
+    pub dx: Vec<[f32; 3]>,
+    pub dy: Vec<[f32; 3]>,
+}
+
+impl Footprint {
+    /// Differentials of row-major `rays` of an image `width` pixels wide.
+    pub fn from_rays(rays: &Rays, width: usize) -> Footprint {
+        let n = rays.len();
+        let width = width.max(1);
+        let height = n / width;
+        let valid = |i: usize| rays.z_per_t[i] != 0.0;
+        let diff = |a: usize, b: usize, span: f32| {
+            let (da, db) = (rays.dirs[a], rays.dirs[b]);
+            [0, 1, 2].map(|k| (db[k] - da[k]) / span)
+        };
+        let along = |i: usize, prev: Option<usize>, next: Option<usize>| {
+            let (p, q) = (prev.filter(|&j| valid(j)), next.filter(|&j| valid(j)));
+            match (p, q) {
+                (Some(p), Some(q)) => diff(p, q, 2.0),
+                (Some(p), None) => diff(p, i, 1.0),
+                (None, Some(q)) => diff(i, q, 1.0),
+                (None, None) => [0.0; 3],
+            }
+        };
+        let mut dx = vec![[0.0; 3]; n];
+        let mut dy = vec![[0.0; 3]; n];
+        for i in 0..n {
+            if !valid(i) {
+                continue;
+            }
+            let (x, y) = (i % width, i / width);
+            dx[i] = along(i, (x > 0).then(|| i - 1), (x + 1 < width).then_some(i + 1));
+            dy[i] = along(
+                i,
+                (y > 0).then(|| i - width),
+                (y + 1 < height).then_some(i + width),
+            );
+        }
+        Footprint { dx, dy }
+    }
+
+    /// Unit direction of the ray through offset `(ox, oy)` (pixels) from pixel `i`'s centre.
+    #[inline]
+    pub fn offset_dir(&self, d: [f32; 3], i: usize, ox: f32, oy: f32) -> [f32; 3] {
+        let (a, b) = (self.dx[i], self.dy[i]);
+        let v = [0, 1, 2].map(|k| d[k] + ox * a[k] + oy * b[k]);
+        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        if n > 0.0 {
+            v.map(|c| c / n)
+        } else {
+            d
+        }
+    }
+
+    /// Angle a pixel spans at pixel `i`, radians (the mean of its two differentials).
+    pub fn pixel_angle(&self, i: usize) -> f32 {
+        let len = |v: [f32; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        0.5 * (len(self.dx[i]) + len(self.dy[i]))
+    }
 }
 
 impl TrainView {
     pub fn from_view(v: &View) -> Self {
+        let rays = v.camera.rays();
+        let footprint = Some(Footprint::from_rays(&rays, v.camera.width as usize));
         TrainView {
-            rays: v.camera.rays(),
+            footprint,
+            rays,
             rgb_premul: v.rgb_premul.data.clone(),
             alpha: v.alpha.as_ref().map(|a| a.data.clone()),
             depth_z: v.depth_m.as_ref().map(|d| d.data.clone()),
@@ -173,6 +253,10 @@ struct Adam {
     t: i32,
 }
 
+/// Rays per pixel side of evaluation renders: 2 × 2 stratified rays average a pixel's area to
+/// well under the 8-bit step on edges a few pixels long, at 4× the (small) render cost.
+pub const DEFAULT_RENDER_SUBPIXELS: u32 = 2;
+
 /// Lanes of a training step: more than the cores this targets (2 to 8), few enough that
 /// their gradient buffers (one grid each) stay small next to the field and Adam's moments.
 pub const DEFAULT_LANES: usize = 8;
@@ -207,6 +291,9 @@ pub struct Trainer {
     pub background: [f32; 3],
     pub step: usize,
     pub dist_norm_m: f32,
+    /// Share of a time budget spent, [0, 1], set by a caller that trains against the clock:
+    /// the learning-rate decay follows whichever of it and `step / steps` is further along.
+    pub time_progress: Option<f32>,
     adam: Adam,
     workers: Vec<Worker>,
     cum_pixels: Vec<usize>,
@@ -281,6 +368,7 @@ impl Trainer {
             background,
             step: 0,
             dist_norm_m: diag,
+            time_progress: None,
             workers,
             cum_pixels: cum,
             aabb,
@@ -294,7 +382,24 @@ impl Trainer {
 
     fn lr_scale(&self) -> f32 {
         let f = self.step as f32 / self.cfg.steps.max(1) as f32;
+        let f = f.max(self.time_progress.unwrap_or(0.0));
         self.cfg.lr_final_ratio.powf(f.min(1.0))
+    }
+
+    /// The scene box the field covers.
+    pub fn aabb(&self) -> Aabb {
+        self.aabb
+    }
+
+    /// Resamples the field to `longest` vertices along the box's longest side now (what the
+    /// upsampling schedule does at its steps); Adam's moments restart.
+    pub fn upsample_to(&mut self, longest: usize) {
+        let res = res_for_box(&self.aabb, longest);
+        if res == self.field.res {
+            return;
+        }
+        self.field = self.field.resampled(res);
+        self.reset_optimiser();
     }
 
     /// March parameters for evaluation renders.
@@ -312,24 +417,74 @@ impl Trainer {
     fn maybe_upsample(&mut self) {
         for (s, r) in res_schedule(&self.cfg) {
             if s == self.step {
-                let res = res_for_box(&self.aabb, r);
-                if res == self.field.res {
-                    continue;
-                }
-                self.field = self.field.resampled(res);
-                self.adam = Adam {
-                    m: vec![0.0; self.field.data.len()],
-                    v: vec![0.0; self.field.data.len()],
-                    t: 0,
-                };
-                for w in &mut self.workers {
-                    w.sink = GradSink::new(&self.field);
-                }
-                self.occupancy = Occupancy::full(&self.field);
-                if self.step >= self.cfg.occupancy_warmup {
-                    self.update_occupancy();
+                self.upsample_to(r);
+            }
+        }
+    }
+
+    /// Shrinks the scene box to the cells whose largest possible step opacity exceeds
+    /// `alpha_threshold`, padded by `pad_cells` cells and kept inside the current box, at the
+    /// current voxel size (the field is resampled; Adam restarts). Nothing changes and `None`
+    /// comes back when no cell is occupied or the box would keep more than `max_volume_share`
+    /// of its volume. Space cut away renders empty.
+    pub fn shrink_to_occupied(
+        &mut self,
+        alpha_threshold: f32,
+        pad_cells: usize,
+        max_volume_share: f64,
+    ) -> Option<Aabb> {
+        let mut occ = Occupancy::full(&self.field);
+        occ.update(&self.field, self.step_m(), alpha_threshold);
+        let cells = occ.cells;
+        let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+        for z in 0..cells[2] {
+            for y in 0..cells[1] {
+                for x in 0..cells[0] {
+                    if occ.occupied[(z * cells[1] + y) * cells[0] + x] {
+                        for (k, i) in [x, y, z].into_iter().enumerate() {
+                            lo[k] = lo[k].min(i);
+                            hi[k] = hi[k].max(i);
+                        }
+                    }
                 }
             }
+        }
+        if lo[0] == usize::MAX {
+            return None;
+        }
+        let cell = self.field.cell_m();
+        let mut bx = self.aabb;
+        for k in 0..3 {
+            let i0 = lo[k].saturating_sub(pad_cells);
+            let i1 = (hi[k] + 1 + pad_cells).min(cells[k]);
+            bx.min[k] = self.aabb.min[k] + i0 as f64 * cell[k] as f64;
+            bx.max[k] = self.aabb.min[k] + i1 as f64 * cell[k] as f64;
+        }
+        let vol = |b: &Aabb| (0..3).map(|k| b.max[k] - b.min[k]).product::<f64>();
+        if vol(&bx) > max_volume_share * vol(&self.aabb) {
+            return None;
+        }
+        let ext = [0, 1, 2].map(|k| bx.max[k] - bx.min[k]);
+        let longest = ext.iter().cloned().fold(0.0, f64::max);
+        let n = (longest / self.field.min_cell_m() as f64).round() as usize + 1;
+        self.field = self.field.resampled_into(&bx, res_for_box(&bx, n.max(2)));
+        self.aabb = bx;
+        self.reset_optimiser();
+        Some(bx)
+    }
+
+    fn reset_optimiser(&mut self) {
+        self.adam = Adam {
+            m: vec![0.0; self.field.data.len()],
+            v: vec![0.0; self.field.data.len()],
+            t: 0,
+        };
+        for w in &mut self.workers {
+            w.sink = GradSink::new(&self.field);
+        }
+        self.occupancy = Occupancy::full(&self.field);
+        if self.step >= self.cfg.occupancy_warmup {
+            self.update_occupancy();
         }
     }
 
@@ -528,15 +683,75 @@ impl Trainer {
     }
 
     /// Renders colour (on `bg`), z-depth (metres; 0 where opacity < ½) and opacity.
+    /// With `cfg.render_subpixels` n > 1 each pixel averages n × n stratified rays over its
+    /// area (depth from the averaged weights).
     pub fn render(&self, cam: &Camera, bg: [f32; 3]) -> Rendered {
-        render_field(
+        let rays = cam.rays();
+        let n = self.cfg.render_subpixels.max(1);
+        if n == 1 {
+            return render_field(
+                &self.field,
+                Some(&self.occupancy),
+                &rays,
+                cam,
+                &self.eval_march(bg),
+            );
+        }
+        let fp = Footprint::from_rays(&rays, cam.width as usize);
+        render_field_subpixel(
             &self.field,
             Some(&self.occupancy),
-            &cam.rays(),
+            &rays,
+            &fp,
+            n,
             cam,
             &self.eval_march(bg),
         )
     }
+}
+
+/// [`render_field`] with `n × n` stratified rays per pixel through the ray differentials
+/// `fp`, their outputs averaged.
+pub fn render_field_subpixel(
+    field: &Field,
+    occ: Option<&Occupancy>,
+    rays: &Rays,
+    fp: &Footprint,
+    n: u32,
+    cam: &Camera,
+    march: &March,
+) -> Rendered {
+    let inv = 1.0 / (n * n) as f32;
+    let outs: Vec<RayOutput> = (0..rays.len())
+        .into_par_iter()
+        .map_init(Vec::new, |samples, i| {
+            if rays.z_per_t[i] == 0.0 {
+                return RayOutput {
+                    rgb: march.bg,
+                    mv_rgb: march.bg,
+                    ..Default::default()
+                };
+            }
+            let mut acc = RayOutput::default();
+            for sy in 0..n {
+                for sx in 0..n {
+                    let ox = (sx as f32 + 0.5) / n as f32 - 0.5;
+                    let oy = (sy as f32 + 0.5) / n as f32 - 0.5;
+                    let d = fp.offset_dir(rays.dirs[i], i, ox, oy);
+                    let o = forward(field, occ, rays.origins[i], d, march, samples);
+                    for c in 0..3 {
+                        acc.rgb[c] += inv * o.rgb[c];
+                        acc.mv_rgb[c] += inv * o.mv_rgb[c];
+                    }
+                    acc.depth_t += inv * o.depth_t;
+                    acc.opacity += inv * o.opacity;
+                    acc.samples += o.samples;
+                }
+            }
+            acc
+        })
+        .collect();
+    rendered_from_outputs(field, rays, cam, march, &outs)
 }
 
 #[cfg(feature = "gpu")]
@@ -710,7 +925,13 @@ impl StepCtx<'_> {
             for c in 0..3 {
                 target[c] += (1.0 - a) * march.bg[c];
             }
-            let (o, d) = (v.rays.origins[pi], v.rays.dirs[pi]);
+            let (o, mut d) = (v.rays.origins[pi], v.rays.dirs[pi]);
+            if cfg.pixel_jitter {
+                if let Some(fp) = &v.footprint {
+                    let (ox, oy) = (rng.uniform() as f32 - 0.5, rng.uniform() as f32 - 0.5);
+                    d = fp.offset_dir(d, pi, ox, oy);
+                }
+            }
             let out = forward(self.field, self.occ, o, d, &march, &mut w.samples);
             let conf = if inpainted && self.conf_weight {
                 (-self.u[vi]).exp()
@@ -831,6 +1052,7 @@ pub(crate) fn lazy_adam_step(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dataset::Aabb;
     use crate::metrics::psnr;
     use crate::scene::{ProceduralScene, SceneOptions};
 
@@ -884,6 +1106,156 @@ mod tests {
             "{diffs} of {} values differ between 1 and 3 threads",
             one.len()
         );
+    }
+
+    /// Linear ray differentials against exact rays, relative to the offset's angle: at the
+    /// border of a 20 px, 50° pinhole the angle per pixel changes by ~4 % per pixel and the
+    /// differences there are one-sided (f32 rounding is ~1e-5 of a pixel's angle).
+    const FOOTPRINT_REL_TOL: f32 = 3e-2;
+
+    #[test]
+    fn footprint_matches_the_rays_through_pixel_offsets() {
+        let ds = ProceduralScene::new(0)
+            .dataset(&SceneOptions {
+                width: 20,
+                height: 14,
+                train_views: 1,
+                test_views: 0,
+                supersample: 1,
+                ..Default::default()
+            })
+            .unwrap();
+        let cam = &ds.train[0].camera;
+        let rays = cam.rays();
+        let fp = Footprint::from_rays(&rays, cam.width as usize);
+        for (x, y) in [(0u32, 0u32), (10, 7), (19, 13), (3, 12)] {
+            let i = (y * cam.width + x) as usize;
+            for (ox, oy) in [(0.5f32, 0.0f32), (-0.5, 0.5), (0.3, -0.4)] {
+                let got = fp.offset_dir(rays.dirs[i], i, ox, oy);
+                let want = cam
+                    .ray(x as f64 + ox as f64, y as f64 + oy as f64)
+                    .unwrap()
+                    .dir
+                    .as_vec3()
+                    .to_array();
+                let err = (0..3)
+                    .map(|k| (got[k] - want[k]).abs())
+                    .fold(0f32, f32::max);
+                let step = fp.pixel_angle(i) * (ox.abs() + oy.abs());
+                assert!(
+                    err <= FOOTPRINT_REL_TOL * step,
+                    "pixel ({x},{y}) offset ({ox},{oy}): |d| {err:e} vs step {step:e} tol {FOOTPRINT_REL_TOL}"
+                );
+            }
+        }
+        // A pinhole pixel at the centre spans 1 / fx radians.
+        let fx = cam.lens.params[0] as f32;
+        let c = (7 * cam.width + 10) as usize;
+        let a = fp.pixel_angle(c);
+        assert!(
+            (a * fx - 1.0).abs() < FOOTPRINT_REL_TOL,
+            "centre pixel angle {a} vs 1/fx {}",
+            1.0 / fx
+        );
+    }
+
+    #[test]
+    fn subpixel_render_of_one_ray_per_pixel_is_the_centre_render() {
+        let ds = ProceduralScene::new(0)
+            .dataset(&SceneOptions {
+                width: 12,
+                height: 12,
+                train_views: 4,
+                test_views: 1,
+                supersample: 1,
+                ..Default::default()
+            })
+            .unwrap();
+        let views = ds.train.iter().map(TrainView::from_view).collect();
+        let cfg = TrainConfig {
+            grid_res: 12,
+            coarse_res: 12,
+            upsample_steps: vec![],
+            steps: 20,
+            batch_rays: 256,
+            ..Default::default()
+        };
+        let mut tr = Trainer::new(cfg, ds.scene_box, views, ds.background);
+        for _ in 0..20 {
+            tr.train_step();
+        }
+        let cam = &ds.test[0].camera;
+        let rays = cam.rays();
+        let fp = Footprint::from_rays(&rays, cam.width as usize);
+        let m = tr.eval_march(ds.background);
+        let one = render_field_subpixel(&tr.field, Some(&tr.occupancy), &rays, &fp, 1, cam, &m);
+        let centre = render_field(&tr.field, Some(&tr.occupancy), &rays, cam, &m);
+        assert_eq!(one.rgb.data, centre.rgb.data);
+        // Four rays per pixel stay close to the centre ray on a smooth 12-vertex field.
+        let four = render_field_subpixel(&tr.field, Some(&tr.occupancy), &rays, &fp, 2, cam, &m);
+        let p = psnr(&four.rgb, &centre.rgb, None).unwrap();
+        assert!(p > 20.0, "2x2 vs centre render {p} dB");
+    }
+
+    #[test]
+    fn shrinking_keeps_the_occupied_cells_and_what_they_render() {
+        let ds = ProceduralScene::new(0)
+            .dataset(&SceneOptions {
+                width: 16,
+                height: 16,
+                train_views: 2,
+                test_views: 1,
+                supersample: 1,
+                ..Default::default()
+            })
+            .unwrap();
+        let views = ds.train.iter().map(TrainView::from_view).collect();
+        let cfg = TrainConfig {
+            grid_res: 21,
+            upsample_steps: vec![],
+            ..Default::default()
+        };
+        let bx = Aabb {
+            min: [-1.0; 3],
+            max: [1.0; 3],
+        };
+        let mut tr = Trainer::new(cfg, bx, views, ds.background);
+        // A dense blob around vertex (12, 8, 10) of the 21³ grid (0.1 m voxels).
+        let s = tr.field.stride;
+        for z in 0..21 {
+            for y in 0..21 {
+                for x in 0..21 {
+                    let d2 =
+                        (x as i32 - 12).pow(2) + (y as i32 - 8).pow(2) + (z as i32 - 10).pow(2);
+                    let v = ((z * 21 + y) * 21 + x) * s;
+                    tr.field.data[v] = if d2 <= 4 { 10.0 } else { -20.0 };
+                    tr.field.data[v + 1] = x as f32 * 0.1 - 1.0;
+                }
+            }
+        }
+        let cam = &ds.test[0].camera;
+        let before = tr.render(cam, ds.background);
+        let got = tr
+            .shrink_to_occupied(1e-3, 2, 0.8)
+            .expect("box should shrink");
+        for k in 0..3 {
+            let centre = [1.2f64, 0.8, 1.0][k] - 1.0;
+            assert!(
+                got.min[k] <= centre - 0.2 && got.max[k] >= centre + 0.2,
+                "axis {k}: blob at {centre} +- 0.2 outside {got:?}"
+            );
+            assert!(
+                got.max[k] - got.min[k] < 1.2,
+                "axis {k} barely shrank: {got:?}"
+            );
+        }
+        assert!(
+            (tr.field.min_cell_m() - 0.1).abs() < 1e-4,
+            "voxel size changed"
+        );
+        let after = tr.render(cam, ds.background);
+        let p = psnr(&after.rgb, &before.rgb, None).unwrap();
+        assert!(p > 40.0, "render changed by shrinking: {p} dB");
     }
 
     #[test]

@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use parallax_recon::bench::{run_bench, BenchOptions};
+use parallax_recon::budget::{train_budgeted, BudgetClock, BudgetRequest};
 use parallax_recon::camera::Camera;
 use parallax_recon::dataset::{load_dataset, write_nerfstudio, Aabb, Dataset};
 use parallax_recon::dynamic::{run_dynamic, DynamicFill, DynamicOptions, MaskMethod};
@@ -19,7 +20,7 @@ use parallax_recon::removal::{
 };
 use parallax_recon::scene::{ProceduralScene, SceneOptions};
 use parallax_recon::train::Rendered;
-use parallax_recon::train::{TrainConfig, TrainView, Trainer};
+use parallax_recon::train::{TrainConfig, Trainer};
 
 /// Framesets of the simulator-room removal benchmark: rig positions 45° apart around the object.
 pub const SIM_ROOM_FRAMESETS: usize = 8;
@@ -206,16 +207,50 @@ pub struct ReconArgs {
     pub path_views: Option<String>,
     #[arg(long, default_value = "out/recon")]
     pub out: PathBuf,
-    #[arg(long, default_value_t = 900)]
-    pub steps: usize,
-    /// Vertices along the longest side of the scene box (default 48; 64 for `sim-room`).
+    /// Seconds of training (a radiance field without removal): grid resolution, colour degree
+    /// and schedule are chosen from the dataset and the measured step cost, and training stops
+    /// at the budget (see parallax_recon::budget). Default 60, or none when `--steps` is given.
+    /// `--grid`, `--sh`, `--steps`, `--batch` override its choices.
+    #[arg(long)]
+    pub time_budget: Option<f64>,
+    /// The clock of `--time-budget`: `wall`, or `cpu` (process CPU seconds / threads: on a
+    /// machine shared with other jobs, about what the wall clock would read alone).
+    #[arg(long, value_enum, default_value = "wall")]
+    pub budget_clock: BudgetClockArg,
+    /// Training steps (default: as many as `--time-budget` allows; 900 for removal, dynamic
+    /// removal and surfaces).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Vertices along the longest side of the scene box (default: from the time budget; 48 for
+    /// removal and dynamic removal, 64 for `sim-room`).
     #[arg(long)]
     pub grid: Option<usize>,
-    /// Spherical-harmonics degree of colour (0 or 1).
-    #[arg(long, default_value_t = 0)]
-    pub sh: u8,
+    /// Spherical-harmonics degree of colour (0 or 1; default: from the number of views with a
+    /// time budget, else 0).
+    #[arg(long)]
+    pub sh: Option<u8>,
+    /// Rays per training step.
     #[arg(long, default_value_t = 4096)]
     pub batch: usize,
+    /// Train on pixel-centre rays instead of rays spread over each pixel's area.
+    #[arg(long)]
+    pub no_pixel_jitter: bool,
+    /// Rays per pixel side of the output and held-out renders (stratified, averaged).
+    #[arg(long, default_value_t = parallax_recon::train::DEFAULT_RENDER_SUBPIXELS)]
+    pub render_subpixels: u32,
+    /// Weight of the Mip-NeRF 360 distortion loss (default: 0; removal sets its own).
+    #[arg(long)]
+    pub lambda_dist: Option<f32>,
+    /// Weight of the density total-variation term on touched vertices.
+    #[arg(long)]
+    pub lambda_tv: Option<f32>,
+    /// Sample spacing along rays, voxels.
+    #[arg(long)]
+    pub step_ratio: Option<f32>,
+    /// With a time budget: keep the dataset's scene box instead of shrinking it to what the
+    /// coarse grid finds occupied.
+    #[arg(long)]
+    pub no_shrink: bool,
     /// Image size of the procedural datasets (width of `sim-room`).
     #[arg(long, default_value_t = 64)]
     pub size: u32,
@@ -226,6 +261,57 @@ pub struct ReconArgs {
     /// OUT/mesh.obj, OUT/mesh.png, OUT/metrics.json. Grid default 64.
     #[arg(long)]
     pub surface: bool,
+}
+
+/// `--budget-clock`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum BudgetClockArg {
+    Wall,
+    Cpu,
+}
+
+impl From<BudgetClockArg> for BudgetClock {
+    fn from(c: BudgetClockArg) -> Self {
+        match c {
+            BudgetClockArg::Wall => BudgetClock::Wall,
+            BudgetClockArg::Cpu => BudgetClock::Cpu,
+        }
+    }
+}
+
+/// Steps of removal, dynamic removal and surfaces when `--steps` is not given.
+pub const DEFAULT_STEPS: usize = 900;
+/// `--time-budget` of a plain reconstruction when neither it nor `--steps` is given.
+pub const DEFAULT_TIME_BUDGET_SECS: f64 = 60.0;
+
+impl ReconArgs {
+    /// `--steps`, or [`DEFAULT_STEPS`].
+    pub fn steps(&self) -> usize {
+        self.steps.unwrap_or(DEFAULT_STEPS)
+    }
+
+    /// `--sh` as a degree (`None` when not given).
+    pub fn sh_degree(&self) -> Result<Option<ShDegree>> {
+        match self.sh {
+            None => Ok(None),
+            Some(0) => Ok(Some(ShDegree::Zero)),
+            Some(1) => Ok(Some(ShDegree::One)),
+            Some(d) => bail!("--sh {d}: expected 0 or 1"),
+        }
+    }
+
+    /// The time budget of a plain reconstruction: `--time-budget`, else
+    /// [`DEFAULT_TIME_BUDGET_SECS`] unless `--steps` asks for a step count.
+    pub fn time_budget_secs(&self) -> Result<Option<f64>> {
+        match (self.time_budget, self.steps) {
+            (Some(b), _) if !(b.is_finite() && b > 0.0) => {
+                bail!("--time-budget {b}: expected a positive number of seconds")
+            }
+            (Some(b), _) => Ok(Some(b)),
+            (None, Some(_)) => Ok(None),
+            (None, None) => Ok(Some(DEFAULT_TIME_BUDGET_SECS)),
+        }
+    }
 }
 
 /// `parallax bench recon`.
@@ -247,6 +333,9 @@ pub struct BenchReconArgs {
     /// Run only these parts: grid, removal, dynamic, lego, surface (repeatable; default all).
     #[arg(long)]
     pub only: Vec<String>,
+    /// The clock of the lego runs' time budgets (`cpu` on a machine shared with other jobs).
+    #[arg(long, value_enum, default_value = "wall")]
+    pub budget_clock: BudgetClockArg,
 }
 
 pub(super) fn make_inpainter(
@@ -597,18 +686,23 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     } else {
         48
     });
+    let steps = args.steps();
     let train = TrainConfig {
         grid_res: grid,
         coarse_res: grid / 2,
-        upsample_steps: vec![args.steps / 9],
-        steps: args.steps,
+        upsample_steps: vec![steps / 9],
+        steps,
         batch_rays: args.batch,
-        sh: if args.sh >= 1 {
-            ShDegree::One
-        } else {
-            ShDegree::Zero
-        },
+        sh: args.sh_degree()?.unwrap_or(ShDegree::Zero),
+        pixel_jitter: !args.no_pixel_jitter,
+        render_subpixels: args.render_subpixels.max(1),
         ..Default::default()
+    };
+    let train = TrainConfig {
+        lambda_dist: args.lambda_dist.unwrap_or(train.lambda_dist),
+        lambda_tv: args.lambda_tv.unwrap_or(train.lambda_tv),
+        step_ratio: args.step_ratio.unwrap_or(train.step_ratio),
+        ..train
     };
     let bx = match &args.remove_box {
         Some(s) => Some(parse_box(s)?),
@@ -639,11 +733,32 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     let t0 = Instant::now();
     let renders_dir = args.out.join("renders");
     if !removing {
-        let views = ds.train.iter().map(TrainView::from_view).collect();
-        let mut tr = Trainer::new(train, ds.scene_box, views, ds.background);
-        for _ in 0..args.steps {
-            tr.train_step();
-        }
+        let req = BudgetRequest {
+            budget_secs: args.time_budget_secs()?,
+            clock: args.budget_clock.into(),
+            grid: args.grid,
+            sh: args.sh_degree()?,
+            steps: args.steps,
+            batch: Some(args.batch),
+            shrink: !args.no_shrink,
+        };
+        let heldout = |tr: &Trainer| -> f64 {
+            let ps = ds.test.iter().map(|v| {
+                psnr(
+                    &tr.render(&v.camera, ds.background).rgb,
+                    &v.composited(ds.background),
+                    None,
+                )
+            });
+            mean(ps.collect::<Vec<_>>()).unwrap_or(f64::NAN)
+        };
+        let eval: Option<&dyn Fn(&Trainer) -> f64> = if ds.test.is_empty() {
+            None
+        } else {
+            Some(&heldout)
+        };
+        let run = train_budgeted(&ds, &train, &req, eval, &|s| tracing::info!("{s}"));
+        let tr = run.trainer;
         let secs = t0.elapsed().as_secs_f64();
         let (mut ps, mut ss) = (Vec::new(), Vec::new());
         for v in &ds.test {
@@ -657,7 +772,12 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             "heldout_psnr_db": mean(ps),
             "heldout_ssim": mean(ss),
             "train_secs": secs,
-            "steps": args.steps,
+            "train_step_secs": run.train_secs,
+            "train_cpu_secs": run.train_cpu_secs,
+            "steps": run.steps,
+            "stopped_by": run.stopped_by,
+            "plan": run.plan,
+            "psnr_curve": run.curve,
             "test_views": ds.test.len(),
             "renderer": renderer.name(),
             "cameras": cameras,
@@ -733,7 +853,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         "inpainter": inp.name(),
         "removal_box": bx,
         "train_secs": secs,
-        "steps": args.steps,
+        "steps": args.steps(),
         "removal": field_metrics,
         "inpaint_only": baseline,
         "selection": sel,
@@ -795,7 +915,7 @@ fn run_recon_dynamic(
         "inpainter": inp.name(),
         "cameras": cameras,
         "train_secs": secs,
-        "steps": args.steps,
+        "steps": args.steps(),
         "dynamic": run.report,
     });
     write_json(&args.out.join("metrics.json"), &metrics)?;
@@ -842,12 +962,13 @@ pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
         eval_every: args.eval_every,
         only: args.only.clone(),
         removal_scene,
+        budget_clock: args.budget_clock.into(),
     };
     let report = run_bench(&opts, &|s| eprintln!("{s}"))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        for r in report.runs.iter().chain(report.lego.iter()) {
+        for r in report.runs.iter().chain(report.lego_runs.iter()) {
             println!(
                 "{:<16} {}x{} grid {:>3} step {:.1}: {:6.2} dB  SSIM {:.4}  {:6.1} s  {} steps",
                 r.name,

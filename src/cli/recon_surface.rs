@@ -67,14 +67,10 @@ pub fn run_recon_surface(
     let cfg = SurfaceConfig {
         grid_res: grid,
         coarse_res: (grid / 2).max(4),
-        upsample_steps: vec![args.steps / 6],
-        steps: args.steps,
+        upsample_steps: vec![args.steps() / 6],
+        steps: args.steps(),
         batch_rays: args.batch,
-        sh: if args.sh >= 1 {
-            ShDegree::One
-        } else {
-            ShDegree::Zero
-        },
+        sh: args.sh_degree()?.unwrap_or(ShDegree::Zero),
         ..Default::default()
     };
     let removing = bx.is_some() || args.remove;
@@ -97,7 +93,7 @@ pub fn run_recon_surface(
         .with_context(|| format!("creating {}", args.out.display()))?;
     let t0 = Instant::now();
     let mut tr = SurfaceTrainer::new(cfg, ds.scene_box, views, ds.background);
-    for s in 0..args.steps {
+    for s in 0..args.steps() {
         let st = tr.train_step();
         if (s + 1) % 100 == 0 {
             tracing::info!(
@@ -155,7 +151,7 @@ pub fn run_recon_surface(
         "heldout_psnr_db": mean(ps),
         "heldout_ssim": mean(ss),
         "train_secs": secs,
-        "steps": args.steps,
+        "steps": args.steps(),
         "grid_res": grid,
         "final_voxel_m": voxel,
         "sharpness_per_voxel": tr.field.ln_s.exp(),

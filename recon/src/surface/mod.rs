@@ -155,6 +155,7 @@ mod tests {
                     valid: None,
                     inpainted: None,
                     fill_always: None,
+                    footprint: None,
                 }
             })
             .collect()

@@ -1,0 +1,92 @@
+//! One time-budgeted radiance-field run without building the CLI (what `parallax recon
+//! --dataset D --time-budget S` trains), printing the plan, the held-out curve and the final
+//! PSNR as JSON: for comparing trainer changes quickly.
+//!
+//! `cargo run --release -p parallax-recon --example budget_run -- DATASET SECS [wall|cpu]
+//! [key=value ...]` with keys `grid`, `sh`, `steps`, `jitter` (0/1), `subpixels`, `shrink`
+//! (0/1), `lambda_dist`, `lambda_tv`, `step_ratio`.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use parallax_recon::budget::{train_budgeted, BudgetClock, BudgetRequest};
+use parallax_recon::dataset::load_dataset;
+use parallax_recon::field::ShDegree;
+use parallax_recon::metrics::{mean, psnr, ssim};
+use parallax_recon::train::{TrainConfig, Trainer};
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let t0 = Instant::now();
+    let args: Vec<String> = std::env::args().collect();
+    let dir = PathBuf::from(
+        args.get(1)
+            .ok_or("usage: budget_run DATASET SECS [wall|cpu] [k=v ...]")?,
+    );
+    let secs: f64 = args.get(2).map_or(Ok(60.0), |s| s.parse())?;
+    let clock = match args.get(3).map(String::as_str) {
+        Some("cpu") => BudgetClock::Cpu,
+        _ => BudgetClock::Wall,
+    };
+    let mut req = BudgetRequest {
+        budget_secs: Some(secs),
+        clock,
+        shrink: true,
+        ..Default::default()
+    };
+    let mut cfg = TrainConfig::default();
+    for kv in args.iter().skip(4) {
+        let (k, v) = kv
+            .split_once('=')
+            .ok_or_else(|| format!("`{kv}`: expected key=value"))?;
+        match k {
+            "grid" => req.grid = Some(v.parse()?),
+            "sh" => {
+                req.sh = Some(if v == "1" {
+                    ShDegree::One
+                } else {
+                    ShDegree::Zero
+                })
+            }
+            "steps" => req.steps = Some(v.parse()?),
+            "jitter" => cfg.pixel_jitter = v == "1",
+            "subpixels" => cfg.render_subpixels = v.parse()?,
+            "shrink" => req.shrink = v == "1",
+            "lambda_dist" => cfg.lambda_dist = v.parse()?,
+            "lambda_tv" => cfg.lambda_tv = v.parse()?,
+            "step_ratio" => cfg.step_ratio = v.parse()?,
+            "nobudget" => req.budget_secs = None,
+            other => return Err(format!("unknown key `{other}`").into()),
+        }
+    }
+    let ds = load_dataset(&dir)?;
+    let load_secs = t0.elapsed().as_secs_f64();
+    let heldout = |tr: &Trainer| -> (f64, f64) {
+        let (mut p, mut q) = (Vec::new(), Vec::new());
+        for v in &ds.test {
+            let r = tr.render(&v.camera, ds.background);
+            let gt = v.composited(ds.background);
+            p.push(psnr(&r.rgb, &gt, None));
+            q.push(ssim(&r.rgb, &gt, None));
+        }
+        (mean(p).unwrap_or(f64::NAN), mean(q).unwrap_or(f64::NAN))
+    };
+    let eval = |tr: &Trainer| heldout(tr).0;
+    let run = train_budgeted(&ds, &cfg, &req, Some(&eval), &|s| eprintln!("{s}"));
+    let (p, q) = heldout(&run.trainer);
+    let out = serde_json::json!({
+        "dataset": dir.display().to_string(),
+        "args": args[2..].to_vec(),
+        "heldout_psnr_db": p,
+        "heldout_ssim": q,
+        "steps": run.steps,
+        "stopped_by": run.stopped_by,
+        "train_secs": run.train_secs,
+        "train_cpu_secs": run.train_cpu_secs,
+        "load_secs": load_secs,
+        "total_wall_secs": t0.elapsed().as_secs_f64(),
+        "plan": run.plan,
+        "psnr_curve": run.curve,
+    });
+    println!("{}", serde_json::to_string_pretty(&out)?);
+    Ok(())
+}
