@@ -30,6 +30,11 @@ use crate::train::{TrainConfig, TrainView, Trainer};
 /// step cost): the coarse grid fixes the geometry's layout and the occupancy grid before the
 /// fine grid adds detail.
 pub const COARSE_SHARE: f64 = 0.15;
+/// The coarse stage lasts until the occupancy grid has skipped empty space for this many
+/// steps (the pilot measurement of the step cost)...
+pub const PILOT_STEPS: usize = 16;
+/// ...but no longer than this share of the budget.
+pub const COARSE_MAX_SHARE: f64 = 0.35;
 /// Fewest steps the final grid must get: at the default learning rates Adam needs about this
 /// many steps after an upsampling for the new vertices' colours to settle (the held-out curve
 /// flattens after ~600 steps at any resolution of the procedural bench).
@@ -301,7 +306,10 @@ pub fn train_budgeted(
                 break;
             }
             tr.time_progress = Some((secs / b) as f32);
-            if !upsampled && secs >= COARSE_SHARE * b {
+            let pilot_done = tr.step >= cfg.occupancy_warmup + PILOT_STEPS;
+            if !upsampled
+                && ((secs >= COARSE_SHARE * b && pilot_done) || secs >= COARSE_MAX_SHARE * b)
+            {
                 upsampled = true;
                 // Cut the box down to what the coarse grid found, at the same voxel sizes.
                 if req.shrink && tr.step > cfg.occupancy_warmup {

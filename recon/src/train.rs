@@ -80,8 +80,8 @@ pub struct TrainConfig {
     /// (parallelism is capped at this many threads).
     pub lanes: usize,
     /// Training rays start at a uniformly random point of their pixel (through the pixel's
-    /// ray differentials) instead of its centre: pixels record the light over their area, so
-    /// centre rays fit a field blurred differently in every view.
+    /// ray differentials) instead of its centre (off by default: see
+    /// [`DEFAULT_RENDER_SUBPIXELS`]).
     pub pixel_jitter: bool,
     /// Rays per pixel side at evaluation (stratified over the pixel, averaged); 1 = the centre
     /// ray only.
@@ -117,7 +117,7 @@ impl Default for TrainConfig {
             robust_c: 0.0,
             seed: 0,
             lanes: DEFAULT_LANES,
-            pixel_jitter: true,
+            pixel_jitter: false,
             render_subpixels: DEFAULT_RENDER_SUBPIXELS,
         }
     }
@@ -253,9 +253,12 @@ struct Adam {
     t: i32,
 }
 
-/// Rays per pixel side of evaluation renders: 2 × 2 stratified rays average a pixel's area to
-/// well under the 8-bit step on edges a few pixels long, at 4× the (small) render cost.
-pub const DEFAULT_RENDER_SUBPIXELS: u32 = 2;
+/// Rays per pixel side of evaluation renders (1 = the centre ray). Pixel jitter with 2 × 2
+/// subpixel renders measured 28.08 dB on lego_100 (grid 96, SH 1, 900 steps) against 29.8 dB
+/// with centre rays: with voxels as large as the pixel footprint the field is already
+/// band-limited at the pixel, and averaging over the pixel blurs it a second time. Both stay
+/// options (`TrainConfig::pixel_jitter`) for grids finer than the footprint.
+pub const DEFAULT_RENDER_SUBPIXELS: u32 = 1;
 
 /// Lanes of a training step: more than the cores this targets (2 to 8), few enough that
 /// their gradient buffers (one grid each) stay small next to the field and Adam's moments.

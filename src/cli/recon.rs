@@ -232,9 +232,9 @@ pub struct ReconArgs {
     /// Rays per training step.
     #[arg(long, default_value_t = 4096)]
     pub batch: usize,
-    /// Train on pixel-centre rays instead of rays spread over each pixel's area.
+    /// Train on rays spread over each pixel's area instead of its centre ray.
     #[arg(long)]
-    pub no_pixel_jitter: bool,
+    pub pixel_jitter: bool,
     /// Rays per pixel side of the output and held-out renders (stratified, averaged).
     #[arg(long, default_value_t = parallax_recon::train::DEFAULT_RENDER_SUBPIXELS)]
     pub render_subpixels: u32,
@@ -694,7 +694,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         steps,
         batch_rays: args.batch,
         sh: args.sh_degree()?.unwrap_or(ShDegree::Zero),
-        pixel_jitter: !args.no_pixel_jitter,
+        pixel_jitter: args.pixel_jitter,
         render_subpixels: args.render_subpixels.max(1),
         ..Default::default()
     };
