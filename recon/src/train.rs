@@ -1200,6 +1200,11 @@ mod tests {
         assert!(p > 20.0, "2x2 vs centre render {p} dB");
     }
 
+    /// The vertices are copied exactly, but samples start at the new box's entry, so their
+    /// phase along each ray changes and the blob's one-voxel edge composites a little
+    /// differently; a lost blob (background instead) scores below 15 dB.
+    const SHRUNK_RENDER_MIN_DB: f64 = 25.0;
+
     #[test]
     fn shrinking_keeps_the_occupied_cells_and_what_they_render() {
         let ds = ProceduralScene::new(0)
@@ -1258,7 +1263,10 @@ mod tests {
         );
         let after = tr.render(cam, ds.background);
         let p = psnr(&after.rgb, &before.rgb, None).unwrap();
-        assert!(p > 40.0, "render changed by shrinking: {p} dB");
+        assert!(
+            p > SHRUNK_RENDER_MIN_DB,
+            "render changed by shrinking: {p} dB <= {SHRUNK_RENDER_MIN_DB}"
+        );
     }
 
     #[test]
