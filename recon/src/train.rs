@@ -1162,6 +1162,10 @@ mod tests {
         );
     }
 
+    /// The 1 × 1 subpixel ray is the centre ray renormalised: an ulp of direction moves
+    /// samples by ~1e-7 m and colours by a few ulps.
+    const RENORMALISED_RAY_TOL: f32 = 1e-5;
+
     #[test]
     fn subpixel_render_of_one_ray_per_pixel_is_the_centre_render() {
         let ds = ProceduralScene::new(0)
@@ -1193,7 +1197,17 @@ mod tests {
         let m = tr.eval_march(ds.background);
         let one = render_field_subpixel(&tr.field, Some(&tr.occupancy), &rays, &fp, 1, cam, &m);
         let centre = render_field(&tr.field, Some(&tr.occupancy), &rays, cam, &m);
-        assert_eq!(one.rgb.data, centre.rgb.data);
+        let d = one
+            .rgb
+            .data
+            .iter()
+            .zip(&centre.rgb.data)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            d <= RENORMALISED_RAY_TOL,
+            "1x1 subpixel vs centre render: max |d| {d:e} tol {RENORMALISED_RAY_TOL:e}"
+        );
         // Four rays per pixel stay close to the centre ray on a smooth 12-vertex field.
         let four = render_field_subpixel(&tr.field, Some(&tr.occupancy), &rays, &fp, 2, cam, &m);
         let p = psnr(&four.rgb, &centre.rgb, None).unwrap();
