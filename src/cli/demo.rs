@@ -217,6 +217,10 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     summarize(&calib, &rectified, &recon);
     score_against_truth(&session, &calib)?;
     heldout_disparity(&session, &calib, &rectified)?;
+    super::report::run(super::report::ReportArgs {
+        run_dir: a.out.clone(),
+        out: None,
+    })?;
     Ok(())
 }
 

@@ -21,6 +21,7 @@ pub mod recon;
 mod recon_calib;
 mod recon_surface;
 mod rectify;
+pub mod report;
 mod session;
 mod sim;
 mod sim_capture;
@@ -57,6 +58,8 @@ pub enum Command {
     /// Benchmarks: each prints what it measured beside a reference run.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// One self-contained HTML report over a run's output folders (any subset of the stages).
+    Report(report::ReportArgs),
     /// Rectify one frameset of a planar array with a common rectification.
     Rectify(rectify::RectifyArgs),
     /// Light fields of a rectified planar array: disparity, rendering, admissible volume.
@@ -87,6 +90,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Session(a) => session::run(a),
         Command::Bench(b) => bench::run(b),
         Command::Rectify(args) => rectify::run(args),
+        Command::Report(a) => report::run(a).map(|_| ()),
         Command::Lightfield(c) => lightfield::run(c),
         Command::Sim(args) => sim::run(args),
         Command::Ingest(args) => ingest::run(args),

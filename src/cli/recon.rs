@@ -32,6 +32,11 @@ pub const SIM_ROOM_WIDTH: u32 = 64;
 const SIM_ROOM_SUPERSAMPLE: u32 = 4;
 /// `--dataset` name of the simulator-room removal scene.
 const SIM_ROOM: &str = "sim-room";
+/// Points of the PSNR-vs-time log (`metrics.json` → `psnr_log`) over a training run.
+const PSNR_LOG_POINTS: usize = 10;
+/// Held-out views rendered per log point: enough for a mean, few enough that logging costs
+/// little beside training on large test sets.
+const PSNR_LOG_VIEWS: usize = 3;
 /// Grid of the simulator room: 64 vertices along its 6.7 m box (10 cm voxels).
 const SIM_ROOM_GRID: usize = 64;
 
@@ -641,10 +646,25 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     if !removing {
         let views = ds.train.iter().map(TrainView::from_view).collect();
         let mut tr = Trainer::new(train, ds.scene_box, views, ds.background);
-        for _ in 0..args.steps {
+        // PSNR against training time on the first few held-out views; the evaluation is
+        // not counted in the time.
+        let every = (args.steps / PSNR_LOG_POINTS).max(1);
+        let mut psnr_log = Vec::new();
+        let mut secs = 0.0;
+        let mut t = Instant::now();
+        for s in 0..args.steps {
             tr.train_step();
+            if (s + 1) % every == 0 || s + 1 == args.steps {
+                secs += t.elapsed().as_secs_f64();
+                let mut ps = Vec::new();
+                for v in ds.test.iter().take(PSNR_LOG_VIEWS) {
+                    let r = renderer.render(&tr, &v.camera, ds.background)?;
+                    ps.push(psnr(&r.rgb, &v.composited(ds.background), None));
+                }
+                psnr_log.push(serde_json::json!({"step": s + 1, "secs": secs, "psnr_db": mean(ps)}));
+                t = Instant::now();
+            }
         }
-        let secs = t0.elapsed().as_secs_f64();
         let (mut ps, mut ss) = (Vec::new(), Vec::new());
         for v in &ds.test {
             let r = renderer.render(&tr, &v.camera, ds.background)?;
@@ -652,8 +672,11 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             ps.push(psnr(&r.rgb, &gt, None));
             ss.push(ssim(&r.rgb, &gt, None));
             write_render(&renders_dir, &v.name, &r)?;
+            write_png_unit(&args.out.join("heldout").join(format!("{}.png", v.name)), &gt)?;
         }
         let metrics = serde_json::json!({
+            "psnr_log": psnr_log,
+            "psnr_log_views": ds.test.len().min(PSNR_LOG_VIEWS),
             "heldout_psnr_db": mean(ps),
             "heldout_ssim": mean(ss),
             "train_secs": secs,
@@ -713,6 +736,10 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         .collect::<Result<Vec<_>>>()?;
     for (v, r) in ds.test.iter().zip(&renders) {
         write_render(&renders_dir, &v.name, r)?;
+        write_png_unit(
+            &args.out.join("heldout").join(format!("{}.png", v.name)),
+            &v.composited(ds.background),
+        )?;
     }
     let has_gt = ds.test.iter().all(|v| v.clean_rgb.is_some()) && !ds.test.is_empty();
     let (field_metrics, baseline) = if has_gt {

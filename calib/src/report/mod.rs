@@ -206,6 +206,74 @@ pub fn write_camera_maps(
     })
 }
 
+/// Residuals of one camera in `report/residuals.json`: every corner of the final solve at its
+/// observed position, inliers and rejected outliers apart (the vector-field figure).
+#[derive(Clone, Debug, Serialize)]
+pub struct CameraResiduals {
+    pub id: i64,
+    pub image_width: u32,
+    pub image_height: u32,
+    /// `[u, v, du, dv]`: observed corner (px) and residual, predicted − observed (px).
+    pub inliers: Vec<[f64; 4]>,
+    pub outliers: Vec<[f64; 4]>,
+    /// `[frame id, RMS px per coordinate over the view's inliers, inliers]` per view.
+    pub views: Vec<[f64; 3]>,
+}
+
+/// Positions are written to 0.01 px, residuals to 1e-5 px: finer than any corner noise and
+/// small enough for tens of thousands of corners.
+fn round_to(x: f64, step: f64) -> f64 {
+    (x / step).round() * step
+}
+
+/// The residuals of camera index `c` (dataset id `id`) under the final solve; `frame_ids`
+/// maps the solver's frame index to the dataset's frame id.
+pub fn camera_residuals(
+    fit: &Fit,
+    c: usize,
+    id: i64,
+    frame_ids: &[i64],
+    width: u32,
+    height: u32,
+) -> CameraResiduals {
+    let mut out = CameraResiduals {
+        id,
+        image_width: width,
+        image_height: height,
+        inliers: Vec::new(),
+        outliers: Vec::new(),
+        views: Vec::new(),
+    };
+    for o in fit.meas.obs.iter().filter(|o| o.camera == c && !o.excluded) {
+        let (mut s2, mut n) = (0.0, 0usize);
+        for k in 0..o.points.len() {
+            let Some(r) =
+                crate::problem::corner_residual(&fit.state, &fit.cfg, &fit.meas.board, o, k)
+            else {
+                continue;
+            };
+            let q = o.points[k].1;
+            let row = [
+                round_to(q[0], 0.01),
+                round_to(q[1], 0.01),
+                round_to(r[0], 1e-5),
+                round_to(r[1], 1e-5),
+            ];
+            if o.inlier[k] {
+                s2 += r[0] * r[0] + r[1] * r[1];
+                n += 1;
+                out.inliers.push(row);
+            } else {
+                out.outliers.push(row);
+            }
+        }
+        let frame = frame_ids.get(o.frame).copied().unwrap_or(o.frame as i64);
+        let rms = if n > 0 { (s2 / (2 * n) as f64).sqrt() } else { f64::NAN };
+        out.views.push([frame as f64, round_to(rms, 1e-6), n as f64]);
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -724,6 +724,8 @@ pub struct SessionReport {
     /// Cross-validation evidence for the chosen model (`calibration.json` has the same).
     pub selection: crate::calibration::Selection,
     pub detection: Vec<DetectionCount>,
+    /// Views left out of the final solve, with the reason.
+    pub excluded_views: Vec<ExcludedView>,
     pub cameras: Vec<CameraEntry>,
     /// Dataset ids of cameras outside their mechanical tolerance.
     pub outside_tolerance: Vec<i64>,
@@ -736,6 +738,14 @@ pub struct SessionReport {
     /// projection difference), or skipped.
     pub exports: ExportsReport,
     pub warnings: Vec<String>,
+}
+
+/// A view left out of the calibration (`report.json` → `excluded_views`).
+#[derive(Clone, Debug, Serialize)]
+pub struct ExcludedView {
+    pub camera: i64,
+    pub frame: i64,
+    pub reason: &'static str,
 }
 
 /// Unreadable frames named one by one in the report; beyond it they are counted only.
@@ -1016,7 +1026,16 @@ pub fn calibrate_and_write(
     let rdir = out.join("report");
     std::fs::create_dir_all(&rdir).map_err(io_err(&rdir))?;
     let mut cameras = Vec::new();
+    let mut residuals = Vec::new();
     for (c, cr) in cal.report.cameras.iter().enumerate() {
+        residuals.push(report::camera_residuals(
+            &cal.fit,
+            c,
+            cr.id,
+            &ds.frame_ids,
+            cr.image_width,
+            cr.image_height,
+        ));
         let maps = report::write_camera_maps(
             &rdir,
             cr.id,
@@ -1054,8 +1073,32 @@ pub fn calibrate_and_write(
             }
         })
         .collect();
+    let p = rdir.join("residuals.json");
+    let text = serde_json::to_string(&json!({ "cameras": residuals })).map_err(|e| {
+        SessionError::Io {
+            path: p.display().to_string(),
+            source: std::io::Error::other(e),
+        }
+    })?;
+    std::fs::write(&p, text).map_err(io_err(&p))?;
+    let mut excluded_views: Vec<ExcludedView> = excluded
+        .iter()
+        .map(|v| ExcludedView {
+            camera: v.camera,
+            frame: v.frame,
+            reason: "contradicted: the solved model misses the whole view (a partial board \
+                     numbered from the wrong edge?); calibration re-run without it",
+        })
+        .collect();
+    excluded_views.extend(cal.report.dropped_views.iter().map(|v| ExcludedView {
+        camera: v.camera,
+        frame: v.frame,
+        reason: "dropped by the solver: its corners contradict the other cameras' views of \
+                 the same frame",
+    }));
     let report = SessionReport {
         format: "parallax-calibration-report",
+        excluded_views,
         lensmodel: cal.report.lensmodel,
         selection: cal.report.selection.clone(),
         detection,

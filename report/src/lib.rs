@@ -1,0 +1,154 @@
+//! One self-contained HTML report of a Parallax run (`parallax report RUN_DIR`): the output
+//! folders of `calibrate`, `session record` / `sim … --via-capture`, `rectify`, `recon`,
+//! `lightfield` and `demo`, any subset, found under RUN_DIR. Every figure is drawn here from the
+//! files the stages wrote (plots by plotters as inline SVG, images as PNG data URIs), with the
+//! file and the numbers behind it and the command that made it. No network, no JavaScript.
+//!
+//! A folder is recognised by what it holds (see [`discover`]); a stage file that exists but does
+//! not parse is an error naming the file, a file that is missing only leaves its figure out
+//! with a note saying which file would have drawn it.
+
+pub mod calib;
+pub mod capture;
+pub mod discover;
+pub mod html;
+pub mod img;
+pub mod lightfield;
+pub mod plot;
+pub mod recon;
+pub mod rectify;
+
+use std::path::{Path, PathBuf};
+
+use thiserror::Error;
+
+pub use discover::{discover, Stage, StageKind};
+
+/// Errors of the report. Each names the file it is about.
+#[derive(Debug, Error)]
+pub enum ReportError {
+    #[error(transparent)]
+    Limit(#[from] parallax_core::limits::LimitError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: not valid JSON: {source}")]
+    Json {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{path}: {what}")]
+    Format { path: PathBuf, what: String },
+    #[error("{path}: {what}")]
+    Image { path: PathBuf, what: String },
+    #[error("plot `{title}`: {what}")]
+    Plot { title: String, what: String },
+    #[error(
+        "{0}: no Parallax output found (looked for calibration.json, manifest.json, \
+         rectification.json, metrics.json, lightfield.json up to {depth} folders down)",
+        depth = discover::MAX_DEPTH
+    )]
+    NothingFound(PathBuf),
+}
+
+/// Reads a JSON file (bounded, [`parallax_core::limits::MAX_TEXT_FILE_BYTES`]).
+pub fn read_json(path: &Path) -> Result<serde_json::Value, ReportError> {
+    let text = parallax_core::limits::read_text(path)?;
+    serde_json::from_str(&text).map_err(|source| ReportError::Json {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// What [`write_report`] wrote.
+#[derive(Clone, Debug)]
+pub struct ReportSummary {
+    pub path: PathBuf,
+    /// Stage folders found, relative to the run folder.
+    pub stages: Vec<(StageKind, String)>,
+    pub figures: usize,
+    pub bytes: usize,
+}
+
+/// Builds the HTML of the report on `run_dir`.
+pub fn build_report(run_dir: &Path) -> Result<(String, ReportSummary), ReportError> {
+    let stages = discover(run_dir)?;
+    if stages.is_empty() {
+        return Err(ReportError::NothingFound(run_dir.to_path_buf()));
+    }
+    let mut page = html::Page::new(run_dir);
+    for st in &stages {
+        match st.kind {
+            StageKind::Calibration => calib::section(&mut page, st, &stages)?,
+            StageKind::Recording => capture::section(&mut page, st, &stages)?,
+            StageKind::Rectification => rectify::section(&mut page, st, &stages)?,
+            StageKind::Reconstruction => recon::section(&mut page, st, &stages)?,
+            StageKind::Lightfield => lightfield::section(&mut page, st, &stages)?,
+        }
+    }
+    let figures = page.figures();
+    let text = page.finish();
+    let summary = ReportSummary {
+        path: PathBuf::new(),
+        stages: stages.iter().map(|s| (s.kind, s.rel.clone())).collect(),
+        figures,
+        bytes: text.len(),
+    };
+    Ok((text, summary))
+}
+
+/// Writes the report on `run_dir` to `out` (default `RUN_DIR/report.html`).
+pub fn write_report(run_dir: &Path, out: Option<&Path>) -> Result<ReportSummary, ReportError> {
+    let (text, mut summary) = build_report(run_dir)?;
+    let path = out.map_or_else(|| run_dir.join("report.html"), Path::to_path_buf);
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(|source| ReportError::Io {
+            path: parent.to_path_buf(),
+            source,
+        })?;
+    }
+    std::fs::write(&path, &text).map_err(|source| ReportError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    summary.path = path;
+    Ok(summary)
+}
+
+/// `v[pointer]` as a number (NaN when absent or not a number).
+pub fn num(v: &serde_json::Value, pointer: &str) -> f64 {
+    v.pointer(pointer)
+        .and_then(serde_json::Value::as_f64)
+        .unwrap_or(f64::NAN)
+}
+
+/// `v[pointer]` as text (numbers and booleans printed, absent = "").
+pub fn text(v: &serde_json::Value, pointer: &str) -> String {
+    match v.pointer(pointer) {
+        Some(serde_json::Value::String(s)) => s.clone(),
+        Some(serde_json::Value::Null) | None => String::new(),
+        Some(x) => x.to_string(),
+    }
+}
+
+/// `x` with `digits` decimals, `–` for NaN.
+pub fn fmt(x: f64, digits: usize) -> String {
+    if x.is_finite() {
+        format!("{x:.digits$}")
+    } else {
+        "–".into()
+    }
+}
+
+/// The path of `file` relative to the run folder, for captions.
+pub fn rel(stage: &Stage, file: &str) -> String {
+    if stage.rel == "." {
+        file.to_string()
+    } else {
+        format!("{}/{file}", stage.rel)
+    }
+}

@@ -1,0 +1,784 @@
+//! Plots as SVG strings, drawn by plotters' SVG backend (its text is SVG `<text>`, laid out by
+//! the browser; no font library is linked). Colours of value maps follow the calibration
+//! report's ramp ([`parallax_calib::report::ramp_rgb`]), so a map here and its PNG in
+//! `report/` read the same.
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::ReportError;
+
+/// Font of every label (the browser picks the first it has).
+const FONT: &str = "sans-serif";
+
+pub const BLUE_C: RGBColor = RGBColor(31, 111, 235);
+pub const ORANGE_C: RGBColor = RGBColor(230, 126, 34);
+pub const GREEN_C: RGBColor = RGBColor(46, 160, 67);
+pub const RED_C: RGBColor = RGBColor(207, 34, 46);
+pub const GREY_C: RGBColor = RGBColor(130, 138, 148);
+pub const PURPLE_C: RGBColor = RGBColor(130, 80, 223);
+/// Series colours in order.
+pub const PALETTE: [RGBColor; 8] = [
+    BLUE_C,
+    ORANGE_C,
+    GREEN_C,
+    RED_C,
+    PURPLE_C,
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    GREY_C,
+];
+
+fn perr<E: std::fmt::Display>(title: &str) -> impl Fn(E) -> ReportError + '_ {
+    move |e| ReportError::Plot {
+        title: title.to_string(),
+        what: e.to_string(),
+    }
+}
+
+fn ramp(t: f64) -> RGBColor {
+    let c = parallax_calib::report::ramp_rgb(t);
+    RGBColor(c[0], c[1], c[2])
+}
+
+/// Finite (min, max) of `v`, widened when flat; `None` when nothing is finite.
+pub fn extent(v: impl IntoIterator<Item = f64>) -> Option<(f64, f64)> {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for x in v.into_iter().filter(|x| x.is_finite()) {
+        lo = lo.min(x);
+        hi = hi.max(x);
+    }
+    if lo > hi {
+        return None;
+    }
+    if hi - lo <= f64::EPSILON * hi.abs().max(1.0) {
+        let pad = if hi == 0.0 { 1.0 } else { hi.abs() * 0.1 };
+        return Some((lo - pad, hi + pad));
+    }
+    Some((lo, hi))
+}
+
+fn padded(r: (f64, f64), frac: f64) -> std::ops::Range<f64> {
+    let p = (r.1 - r.0) * frac;
+    (r.0 - p)..(r.1 + p)
+}
+
+/// One line of a [`line_chart`].
+#[derive(Clone, Debug)]
+pub struct Series {
+    pub label: String,
+    pub points: Vec<(f64, f64)>,
+    pub color: RGBColor,
+    pub markers: bool,
+}
+
+/// A line chart.
+#[derive(Clone, Debug)]
+pub struct LineChart {
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    pub series: Vec<Series>,
+    /// Logarithmic y axis (non-positive values are left out).
+    pub log_y: bool,
+    /// Horizontal reference lines: (value, label).
+    pub hlines: Vec<(f64, String)>,
+    pub size: (u32, u32),
+}
+
+/// Draws a [`LineChart`].
+pub fn line_chart(c: &LineChart) -> Result<String, ReportError> {
+    let e = perr(&c.title);
+    let keep = |y: f64| y.is_finite() && (!c.log_y || y > 0.0);
+    let xs = extent(c.series.iter().flat_map(|s| s.points.iter().map(|p| p.0)));
+    let ys = extent(
+        c.series
+            .iter()
+            .flat_map(|s| s.points.iter().map(|p| p.1))
+            .chain(c.hlines.iter().map(|h| h.0))
+            .filter(|&y| keep(y)),
+    );
+    let (Some(xr), Some(yr)) = (xs, ys) else {
+        return Err(ReportError::Plot {
+            title: c.title.clone(),
+            what: "no finite points".into(),
+        });
+    };
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, c.size).into_drawing_area();
+        root.fill(&WHITE).map_err(&e)?;
+        let mut b = ChartBuilder::on(&root);
+        b.caption(&c.title, (FONT, 16))
+            .margin(10)
+            .x_label_area_size(38)
+            .y_label_area_size(62);
+        let x_range = padded(xr, 0.02);
+        if c.log_y {
+            let y_range = (yr.0 / 1.5)..(yr.1 * 1.5);
+            let mut ch = b
+                .build_cartesian_2d(x_range.clone(), y_range.log_scale())
+                .map_err(&e)?;
+            ch.configure_mesh()
+                .x_desc(&c.x_label)
+                .y_desc(&c.y_label)
+                .y_label_formatter(&|v| format!("{v:.3}"))
+                .light_line_style(RGBColor(235, 238, 242))
+                .draw()
+                .map_err(&e)?;
+            draw_lines(&mut ch, c, &keep, &e, x_range)?;
+        } else {
+            let mut ch = b
+                .build_cartesian_2d(x_range.clone(), padded(yr, 0.06))
+                .map_err(&e)?;
+            ch.configure_mesh()
+                .x_desc(&c.x_label)
+                .y_desc(&c.y_label)
+                .light_line_style(RGBColor(235, 238, 242))
+                .draw()
+                .map_err(&e)?;
+            draw_lines(&mut ch, c, &keep, &e, x_range)?;
+        }
+        root.present().map_err(&e)?;
+    }
+    Ok(svg)
+}
+
+fn draw_lines<'a, DB, Y>(
+    ch: &mut ChartContext<'a, DB, Cartesian2d<plotters::coord::types::RangedCoordf64, Y>>,
+    c: &LineChart,
+    keep: &dyn Fn(f64) -> bool,
+    e: &dyn Fn(DrawingAreaErrorKind<DB::ErrorType>) -> ReportError,
+    x_range: std::ops::Range<f64>,
+) -> Result<(), ReportError>
+where
+    DB: DrawingBackend + 'a,
+    Y: Ranged<ValueType = f64>,
+{
+    for (v, label) in &c.hlines {
+        let col = GREY_C;
+        ch.draw_series(LineSeries::new(
+            vec![(x_range.start, *v), (x_range.end, *v)],
+            col.stroke_width(1),
+        ))
+        .map_err(e)?
+        .label(label.clone())
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(1)));
+    }
+    for s in &c.series {
+        let pts: Vec<(f64, f64)> = s
+            .points
+            .iter()
+            .copied()
+            .filter(|p| p.0.is_finite() && keep(p.1))
+            .collect();
+        let col = s.color;
+        ch.draw_series(LineSeries::new(pts.clone(), col.stroke_width(2)))
+            .map_err(e)?
+            .label(s.label.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+        if s.markers {
+            ch.draw_series(pts.iter().map(|&p| Circle::new(p, 3, col.filled())))
+                .map_err(e)?;
+        }
+    }
+    ch.configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(200, 205, 210))
+        .label_font((FONT, 12))
+        .draw()
+        .map_err(e)?;
+    Ok(())
+}
+
+/// A histogram of `values` over `bins` equal bins.
+pub fn histogram(
+    title: &str,
+    x_label: &str,
+    values: &[f64],
+    bins: usize,
+    color: RGBColor,
+    size: (u32, u32),
+) -> Result<String, ReportError> {
+    let e = perr(title);
+    let Some((lo, hi)) = extent(values.iter().copied()) else {
+        return Err(ReportError::Plot {
+            title: title.into(),
+            what: "no finite values".into(),
+        });
+    };
+    let bins = bins.max(1);
+    let w = (hi - lo) / bins as f64;
+    let mut counts = vec![0usize; bins];
+    for &v in values.iter().filter(|v| v.is_finite()) {
+        counts[(((v - lo) / w) as usize).min(bins - 1)] += 1;
+    }
+    let top = counts.iter().copied().max().unwrap_or(1) as f64;
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
+        root.fill(&WHITE).map_err(&e)?;
+        let mut ch = ChartBuilder::on(&root)
+            .caption(title, (FONT, 16))
+            .margin(10)
+            .x_label_area_size(38)
+            .y_label_area_size(50)
+            .build_cartesian_2d(lo..hi, 0.0..top * 1.08)
+            .map_err(&e)?;
+        ch.configure_mesh()
+            .x_desc(x_label)
+            .y_desc("count")
+            .light_line_style(RGBColor(235, 238, 242))
+            .draw()
+            .map_err(&e)?;
+        ch.draw_series(counts.iter().enumerate().map(|(i, &n)| {
+            let x0 = lo + i as f64 * w;
+            Rectangle::new([(x0, 0.0), (x0 + w, n as f64)], color.mix(0.85).filled())
+        }))
+        .map_err(&e)?;
+        root.present().map_err(&e)?;
+    }
+    Ok(svg)
+}
+
+/// A value map over an image (grid cells centred on `linspace(0, W−1)` × `linspace(0, H−1)`,
+/// as the calibration maps are), with its colour scale and unit. `None` cells are grey.
+pub struct HeatMap<'a> {
+    pub title: &'a str,
+    pub grid: &'a [Vec<Option<f64>>],
+    pub image_w: f64,
+    pub image_h: f64,
+    pub min: f64,
+    pub max: f64,
+    pub unit: &'a str,
+    pub width_px: u32,
+}
+
+/// Draws a [`HeatMap`] with a colour bar.
+pub fn heat_map(h: &HeatMap) -> Result<String, ReportError> {
+    let e = perr(h.title);
+    let gh = h.grid.len();
+    let gw = h.grid.first().map_or(0, |r| r.len());
+    if gw < 2 || gh < 2 {
+        return Err(ReportError::Plot {
+            title: h.title.into(),
+            what: format!("grid {gw}x{gh} is smaller than 2x2"),
+        });
+    }
+    let bar_w = 96;
+    let plot_w = h.width_px.saturating_sub(bar_w).max(120);
+    let plot_h = ((plot_w - 60) as f64 * h.image_h / h.image_w) as u32 + 70;
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (plot_w + bar_w, plot_h)).into_drawing_area();
+        root.fill(&WHITE).map_err(&e)?;
+        let (left, right) = root.split_horizontally(plot_w);
+        let mut ch = ChartBuilder::on(&left)
+            .caption(h.title, (FONT, 15))
+            .margin(6)
+            .x_label_area_size(24)
+            .y_label_area_size(44)
+            .build_cartesian_2d(0.0..h.image_w, h.image_h..0.0)
+            .map_err(&e)?;
+        ch.configure_mesh()
+            .disable_mesh()
+            .x_labels(5)
+            .y_labels(5)
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_label_formatter(&|v| format!("{v:.0}"))
+            .draw()
+            .map_err(&e)?;
+        let du = (h.image_w - 1.0) / (gw - 1) as f64;
+        let dv = (h.image_h - 1.0) / (gh - 1) as f64;
+        let span = if h.max > h.min { h.max - h.min } else { 1.0 };
+        let mut rects = Vec::with_capacity(gw * gh);
+        for (j, row) in h.grid.iter().enumerate() {
+            for (i, v) in row.iter().enumerate() {
+                let x0 = ((i as f64 - 0.5) * du).max(0.0);
+                let x1 = ((i as f64 + 0.5) * du).min(h.image_w);
+                let y0 = ((j as f64 - 0.5) * dv).max(0.0);
+                let y1 = ((j as f64 + 0.5) * dv).min(h.image_h);
+                let col = match v {
+                    Some(v) if v.is_finite() => ramp((v - h.min) / span),
+                    _ => RGBColor(96, 96, 96),
+                };
+                rects.push(Rectangle::new([(x0, y0), (x1, y1)], col.filled()));
+            }
+        }
+        ch.draw_series(rects).map_err(&e)?;
+        colour_bar(&right, h.min, h.max, h.unit, &e)?;
+        root.present().map_err(&e)?;
+    }
+    Ok(svg)
+}
+
+fn colour_bar<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    min: f64,
+    max: f64,
+    unit: &str,
+    e: &dyn Fn(DrawingAreaErrorKind<DB::ErrorType>) -> ReportError,
+) -> Result<(), ReportError> {
+    let hi = if max > min { max } else { min + 1.0 };
+    let mut ch = ChartBuilder::on(area)
+        .margin_top(30)
+        .margin_bottom(30)
+        .margin_right(4)
+        .y_label_area_size(56)
+        .build_cartesian_2d(0.0..1.0, min..hi)
+        .map_err(e)?;
+    ch.configure_mesh()
+        .disable_mesh()
+        .disable_x_axis()
+        .y_labels(6)
+        .y_label_formatter(&|v| format_sig(*v))
+        .y_desc(unit)
+        .axis_desc_style((FONT, 11))
+        .draw()
+        .map_err(e)?;
+    const STEPS: usize = 64;
+    let d = (hi - min) / STEPS as f64;
+    ch.draw_series((0..STEPS).map(|k| {
+        let y0 = min + k as f64 * d;
+        Rectangle::new(
+            [(0.0, y0), (1.0, y0 + d)],
+            ramp((k as f64 + 0.5) / STEPS as f64).filled(),
+        )
+    }))
+    .map_err(e)?;
+    Ok(())
+}
+
+/// A number with 3 significant digits, scientific when tiny or huge.
+pub fn format_sig(v: f64) -> String {
+    let a = v.abs();
+    if v == 0.0 {
+        "0".into()
+    } else if !(1e-3..1e5).contains(&a) {
+        format!("{v:.2e}")
+    } else if a >= 100.0 {
+        format!("{v:.0}")
+    } else if a >= 10.0 {
+        format!("{v:.1}")
+    } else if a >= 1.0 {
+        format!("{v:.2}")
+    } else {
+        format!("{v:.3}")
+    }
+}
+
+/// One residual arrow: image position (px) and residual (px).
+#[derive(Clone, Copy, Debug)]
+pub struct Arrow {
+    pub u: f64,
+    pub v: f64,
+    pub du: f64,
+    pub dv: f64,
+}
+
+/// Residual vectors over the image, each drawn `scale` times its length and coloured by its
+/// length on [0, `max_px`]; `outliers` (rejected corners) as red crosses.
+pub fn vector_field(
+    title: &str,
+    image_w: f64,
+    image_h: f64,
+    arrows: &[Arrow],
+    outliers: &[(f64, f64)],
+    scale: f64,
+    max_px: f64,
+    width_px: u32,
+) -> Result<String, ReportError> {
+    let e = perr(title);
+    let bar_w = 96;
+    let plot_w = width_px.saturating_sub(bar_w).max(120);
+    let plot_h = ((plot_w - 60) as f64 * image_h / image_w) as u32 + 70;
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (plot_w + bar_w, plot_h)).into_drawing_area();
+        root.fill(&WHITE).map_err(&e)?;
+        let (left, right) = root.split_horizontally(plot_w);
+        let mut ch = ChartBuilder::on(&left)
+            .caption(title, (FONT, 15))
+            .margin(6)
+            .x_label_area_size(24)
+            .y_label_area_size(44)
+            .build_cartesian_2d(0.0..image_w, image_h..0.0)
+            .map_err(&e)?;
+        ch.configure_mesh()
+            .light_line_style(RGBColor(240, 242, 245))
+            .x_labels(5)
+            .y_labels(5)
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_label_formatter(&|v| format!("{v:.0}"))
+            .draw()
+            .map_err(&e)?;
+        let mx = if max_px > 0.0 { max_px } else { 1.0 };
+        ch.draw_series(arrows.iter().map(|a| {
+            let len = a.du.hypot(a.dv);
+            let col = ramp(len / mx);
+            PathElement::new(
+                vec![(a.u, a.v), (a.u + scale * a.du, a.v + scale * a.dv)],
+                col.stroke_width(1),
+            )
+        }))
+        .map_err(&e)?;
+        ch.draw_series(
+            arrows
+                .iter()
+                .map(|a| Circle::new((a.u, a.v), 1, ramp(a.du.hypot(a.dv) / mx).filled())),
+        )
+        .map_err(&e)?;
+        ch.draw_series(
+            outliers
+                .iter()
+                .map(|&(u, v)| Cross::new((u, v), 4, RED_C.stroke_width(2))),
+        )
+        .map_err(&e)?;
+        colour_bar(&right, 0.0, mx, "|residual| px", &e)?;
+        root.present().map_err(&e)?;
+    }
+    Ok(svg)
+}
+
+/// Frame status in a [`timeline`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum FrameStatus {
+    Ok = 0,
+    /// Stored but flagged (corrupt, error, incomplete).
+    Flagged = 1,
+    /// Not in the frameset (dropped).
+    Missing = 2,
+}
+
+/// Framesets over time per camera: one cell per (time bin, camera), coloured by the worst
+/// status in it.
+pub fn timeline(
+    title: &str,
+    cameras: &[String],
+    times_s: &[f64],
+    status: &[Vec<FrameStatus>],
+    width_px: u32,
+) -> Result<String, ReportError> {
+    let e = perr(title);
+    let Some((t0, t1)) = extent(times_s.iter().copied()) else {
+        return Err(ReportError::Plot {
+            title: title.into(),
+            what: "no framesets".into(),
+        });
+    };
+    // At most this many cells per camera: beyond, a cell is a time bin of several framesets.
+    const MAX_BINS: usize = 400;
+    let n = times_s.len();
+    let bins = n.min(MAX_BINS).max(1);
+    let dt = (t1 - t0) / bins as f64;
+    let mut cell = vec![vec![None::<FrameStatus>; bins]; cameras.len()];
+    for (k, &t) in times_s.iter().enumerate() {
+        let b = (((t - t0) / dt) as usize).min(bins - 1);
+        for (c, s) in status[k].iter().enumerate().take(cameras.len()) {
+            let old = cell[c][b];
+            cell[c][b] = Some(old.map_or(*s, |o| o.max(*s)));
+        }
+    }
+    let height = 70 + 22 * cameras.len() as u32 + 40;
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (width_px, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(&e)?;
+        let names = cameras.to_vec();
+        let mut ch = ChartBuilder::on(&root)
+            .caption(title, (FONT, 16))
+            .margin(10)
+            .x_label_area_size(34)
+            .y_label_area_size(70)
+            .build_cartesian_2d(t0..t1 + dt, -0.5..cameras.len() as f64 - 0.5)
+            .map_err(&e)?;
+        ch.configure_mesh()
+            .disable_y_mesh()
+            .y_labels(cameras.len().max(1))
+            .y_label_formatter(&|v| {
+                let i = v.round();
+                if (v - i).abs() < 1e-6 && i >= 0.0 {
+                    names.get(i as usize).cloned().unwrap_or_default()
+                } else {
+                    String::new()
+                }
+            })
+            .x_desc("time since the first frameset, s")
+            .light_line_style(RGBColor(240, 242, 245))
+            .draw()
+            .map_err(&e)?;
+        let mut rects = Vec::new();
+        for (c, row) in cell.iter().enumerate() {
+            for (b, s) in row.iter().enumerate() {
+                let Some(s) = s else { continue };
+                let col = match s {
+                    FrameStatus::Ok => GREEN_C,
+                    FrameStatus::Flagged => ORANGE_C,
+                    FrameStatus::Missing => RED_C,
+                };
+                let x0 = t0 + b as f64 * dt;
+                rects.push(Rectangle::new(
+                    [(x0, c as f64 - 0.38), (x0 + dt * 0.92, c as f64 + 0.38)],
+                    col.filled(),
+                ));
+            }
+        }
+        ch.draw_series(rects).map_err(&e)?;
+        for (k, (label, col)) in [
+            ("complete", GREEN_C),
+            ("stored, flagged", ORANGE_C),
+            ("dropped (missing)", RED_C),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            ch.draw_series(std::iter::once(Rectangle::new(
+                [(t0, -10.0), (t0, -10.0)],
+                col.filled(),
+            )))
+            .map_err(&e)?
+            .label(label)
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], col.filled()));
+            let _ = k;
+        }
+        ch.configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.9))
+            .border_style(RGBColor(200, 205, 210))
+            .label_font((FONT, 11))
+            .draw()
+            .map_err(&e)?;
+        root.present().map_err(&e)?;
+    }
+    Ok(svg)
+}
+
+/// A camera in the rig frame for [`poses_3d`].
+#[derive(Clone, Debug)]
+pub struct CameraGlyph {
+    pub label: String,
+    /// Centre and the four far corners of its frustum, rig frame, metres.
+    pub centre: [f64; 3],
+    pub corners: [[f64; 3]; 4],
+    /// The nominal centre (rig file), when known.
+    pub nominal: Option<[f64; 3]>,
+    pub within_tolerance: Option<bool>,
+}
+
+/// Camera frusta in 3-D (a fixed oblique projection; rig frame, y down as in the cameras),
+/// nominal centres as grey crosses, cameras outside tolerance in red.
+pub fn poses_3d(title: &str, cams: &[CameraGlyph], size: (u32, u32)) -> Result<String, ReportError> {
+    let e = perr(title);
+    let all = || {
+        cams.iter()
+            .flat_map(|c| std::iter::once(c.centre).chain(c.corners).chain(c.nominal))
+    };
+    let r = |k: usize| extent(all().map(|p| p[k])).unwrap_or((-1.0, 1.0));
+    let (xr, yr, zr) = (r(0), r(1), r(2));
+    let half = [xr, yr, zr]
+        .iter()
+        .map(|r| 0.5 * (r.1 - r.0))
+        .fold(0.0, f64::max)
+        * 1.1;
+    let mid = |r: (f64, f64)| 0.5 * (r.0 + r.1);
+    let (mx, my, mz) = (mid(xr), mid(yr), mid(zr));
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
+        root.fill(&WHITE).map_err(&e)?;
+        // Plotters' 3-D y axis points up; the rig's y points down: plot (x, z, −y).
+        let mut ch = ChartBuilder::on(&root)
+            .caption(title, (FONT, 16))
+            .margin(10)
+            .build_cartesian_3d(
+                (mx - half)..(mx + half),
+                (-my - half)..(-my + half),
+                (mz - half)..(mz + half),
+            )
+            .map_err(&e)?;
+        ch.with_projection(|mut pb| {
+            pb.yaw = 0.55;
+            pb.pitch = 0.35;
+            pb.scale = 0.85;
+            pb.into_matrix()
+        });
+        ch.configure_axes()
+            .light_grid_style(RGBColor(235, 238, 242))
+            .max_light_lines(3)
+            .label_style((FONT, 10))
+            .x_formatter(&|v| format!("x {v:.2}"))
+            .y_formatter(&|v| format!("−y {v:.2}"))
+            .z_formatter(&|v| format!("z {v:.2}"))
+            .draw()
+            .map_err(&e)?;
+        let p = |q: [f64; 3]| (q[0], -q[1], q[2]);
+        for c in cams {
+            let col = match c.within_tolerance {
+                Some(false) => RED_C,
+                _ => BLUE_C,
+            };
+            let mut lines = Vec::new();
+            for k in 0..4 {
+                lines.push(vec![p(c.centre), p(c.corners[k])]);
+                lines.push(vec![p(c.corners[k]), p(c.corners[(k + 1) % 4])]);
+            }
+            ch.draw_series(
+                lines
+                    .into_iter()
+                    .map(|l| PathElement::new(l, col.stroke_width(1))),
+            )
+            .map_err(&e)?;
+            // Image top edge (corners 0→1) thicker: which way is up.
+            ch.draw_series(std::iter::once(PathElement::new(
+                vec![p(c.corners[0]), p(c.corners[1])],
+                col.stroke_width(3),
+            )))
+            .map_err(&e)?;
+            if let Some(n) = c.nominal {
+                ch.draw_series(std::iter::once(Cross::new(p(n), 5, GREY_C.stroke_width(2))))
+                    .map_err(&e)?;
+            }
+            ch.draw_series(std::iter::once(Text::new(
+                c.label.clone(),
+                p(c.centre),
+                (FONT, 12).into_font().color(&col),
+            )))
+            .map_err(&e)?;
+        }
+        root.present().map_err(&e)?;
+    }
+    Ok(svg)
+}
+
+/// Grouped bars per category, with an optional horizontal limit line (e.g. tolerance = 1).
+pub fn bars(
+    title: &str,
+    y_label: &str,
+    categories: &[String],
+    groups: &[(String, Vec<f64>, RGBColor)],
+    limit: Option<(f64, &str)>,
+    size: (u32, u32),
+) -> Result<String, ReportError> {
+    let e = perr(title);
+    let top = groups
+        .iter()
+        .flat_map(|g| g.1.iter().copied())
+        .chain(limit.map(|l| l.0))
+        .filter(|v| v.is_finite())
+        .fold(0.0f64, f64::max)
+        .max(f64::MIN_POSITIVE)
+        * 1.12;
+    let n = categories.len().max(1);
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
+        root.fill(&WHITE).map_err(&e)?;
+        let cats = categories.to_vec();
+        let mut ch = ChartBuilder::on(&root)
+            .caption(title, (FONT, 16))
+            .margin(10)
+            .x_label_area_size(34)
+            .y_label_area_size(56)
+            .build_cartesian_2d(-0.5..n as f64 - 0.5, 0.0..top)
+            .map_err(&e)?;
+        ch.configure_mesh()
+            .disable_x_mesh()
+            .x_labels(n)
+            .x_label_formatter(&|v| {
+                let i = v.round();
+                if (v - i).abs() < 1e-6 && i >= 0.0 {
+                    cats.get(i as usize).cloned().unwrap_or_default()
+                } else {
+                    String::new()
+                }
+            })
+            .y_desc(y_label)
+            .light_line_style(RGBColor(235, 238, 242))
+            .draw()
+            .map_err(&e)?;
+        let gw = 0.8 / groups.len().max(1) as f64;
+        for (g, (label, vals, col)) in groups.iter().enumerate() {
+            let col = *col;
+            ch.draw_series(vals.iter().enumerate().filter(|(_, v)| v.is_finite()).map(
+                |(i, &v)| {
+                    let x0 = i as f64 - 0.4 + g as f64 * gw;
+                    Rectangle::new([(x0, 0.0), (x0 + gw * 0.92, v)], col.filled())
+                },
+            ))
+            .map_err(&e)?
+            .label(label.clone())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], col.filled()));
+        }
+        if let Some((v, label)) = limit {
+            ch.draw_series(LineSeries::new(
+                vec![(-0.5, v), (n as f64 - 0.5, v)],
+                RED_C.stroke_width(1),
+            ))
+            .map_err(&e)?
+            .label(label)
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], RED_C.stroke_width(1)));
+        }
+        ch.configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(200, 205, 210))
+            .label_font((FONT, 11))
+            .draw()
+            .map_err(&e)?;
+        root.present().map_err(&e)?;
+    }
+    Ok(svg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn charts_are_svg_with_their_titles_and_reject_empty_data() {
+        let s = line_chart(&LineChart {
+            title: "PSNR & time".into(),
+            x_label: "s".into(),
+            y_label: "dB".into(),
+            series: vec![Series {
+                label: "held-out".into(),
+                points: vec![(0.0, 10.0), (1.0, 20.0), (2.0, f64::NAN)],
+                color: BLUE_C,
+                markers: true,
+            }],
+            log_y: true,
+            hlines: vec![(15.0, "goal".into())],
+            size: (400, 300),
+        })
+        .unwrap();
+        assert!(s.starts_with("<svg") && s.contains("PSNR &amp; time"), "{}", &s[..200]);
+        let empty = line_chart(&LineChart {
+            title: "e".into(),
+            x_label: String::new(),
+            y_label: String::new(),
+            series: vec![],
+            log_y: false,
+            hlines: vec![],
+            size: (100, 100),
+        });
+        assert!(empty.unwrap_err().to_string().contains("no finite points"));
+        let g = vec![vec![Some(0.0), Some(1.0)], vec![None, Some(0.5)]];
+        let h = heat_map(&HeatMap {
+            title: "σ",
+            grid: &g,
+            image_w: 640.0,
+            image_h: 480.0,
+            min: 0.0,
+            max: 1.0,
+            unit: "px",
+            width_px: 400,
+        })
+        .unwrap();
+        // The lowest cell is the ramp's low end, the grey one has no value.
+        let lo = parallax_calib::report::ramp_rgb(0.0);
+        assert!(h.contains(&format!("#{:02X}{:02X}{:02X}", lo[0], lo[1], lo[2])), "low colour");
+        assert!(h.contains("#606060"), "no-value grey");
+        assert!(histogram("h", "x", &[f64::NAN], 4, BLUE_C, (100, 100)).is_err());
+    }
+}

@@ -1,0 +1,33 @@
+//! `parallax report RUN_DIR [--out report.html]`: one self-contained HTML page over the output
+//! folders of a run (calibrate, session record, rectify, recon, lightfield, demo; any subset).
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+
+/// `parallax report`.
+#[derive(Args, Debug)]
+pub struct ReportArgs {
+    /// Run folder: a stage's output folder or a folder holding several (e.g. the demo's --out).
+    pub run_dir: PathBuf,
+    /// Where to write the page (default RUN_DIR/report.html).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Writes the report and prints its path last.
+pub fn run(a: ReportArgs) -> Result<PathBuf> {
+    let s = parallax_report::write_report(&a.run_dir, a.out.as_deref())
+        .with_context(|| format!("report on {}", a.run_dir.display()))?;
+    for (kind, dir) in &s.stages {
+        println!("  {:<15} {dir}", kind.title());
+    }
+    println!(
+        "report: {} figures, {:.1} MB",
+        s.figures,
+        s.bytes as f64 / 1e6
+    );
+    println!("{}", s.path.display());
+    Ok(s.path)
+}
