@@ -154,7 +154,10 @@ fn demo_report_loads_in_chromium() -> Result<()> {
         "the report must need no script and no network"
     );
     let checked = tmp.join("checked.html");
-    std::fs::write(&checked, html.replacen("<head>", &format!("<head>{CHECKER}"), 1))?;
+    std::fs::write(
+        &checked,
+        html.replacen("<head>", &format!("<head>{CHECKER}"), 1),
+    )?;
     let profile = tmp.join("profile");
     let dump = chrome_cmd(&chrome, &profile)
         .arg(format!("--virtual-time-budget={VIRTUAL_TIME_BUDGET_MS}"))
@@ -167,7 +170,12 @@ fn demo_report_loads_in_chromium() -> Result<()> {
     let verdict = dom
         .split("<pre id=\"parallax-test\">")
         .nth(1)
-        .with_context(|| format!("the checker wrote no verdict (run {}); stderr:\n{stderr}", run.display()))?;
+        .with_context(|| {
+            format!(
+                "the checker wrote no verdict (run {}); stderr:\n{stderr}",
+                run.display()
+            )
+        })?;
     let (images, broken, svgs, errors) = (
         field(verdict, "IMAGES"),
         field(verdict, "BROKEN"),
@@ -185,7 +193,10 @@ fn demo_report_loads_in_chromium() -> Result<()> {
         .collect();
     assert!(console_errors.is_empty(), "console: {console_errors:?}");
     for id in KEY_IDS {
-        assert!(dom.contains(&format!("id=\"{id}\"")), "figure `{id}` missing from the DOM");
+        assert!(
+            dom.contains(&format!("id=\"{id}\"")),
+            "figure `{id}` missing from the DOM"
+        );
     }
     let shot = tmp.join("report-screenshot.png");
     let st = chrome_cmd(&chrome, &profile)

@@ -184,7 +184,10 @@ pub fn section(page: &mut Page, st: &Stage, all: &[Stage]) -> Result<(), ReportE
         ),
     );
     for w in cal["warnings"].as_array().into_iter().flatten() {
-        page.note(&format!("warning: {}", w.as_str().unwrap_or_default()), true);
+        page.note(
+            &format!("warning: {}", w.as_str().unwrap_or_default()),
+            true,
+        );
     }
     camera_table(page, &cal, rep.as_ref());
     page.heading("Residuals, coverage and projection uncertainty per camera");
@@ -215,7 +218,12 @@ fn camera_table(page: &mut Page, cal: &Value, rep: Option<&Value>) {
         .and_then(|r| r["detection"].as_array())
         .into_iter()
         .flatten()
-        .filter_map(|d| Some((d["id"].as_i64()?, (text(d, "/images"), text(d, "/detected")))))
+        .filter_map(|d| {
+            Some((
+                d["id"].as_i64()?,
+                (text(d, "/images"), text(d, "/detected")),
+            ))
+        })
         .collect();
     let rows: Vec<Vec<String>> = cal["cameras"]
         .as_array()
@@ -231,7 +239,9 @@ fn camera_table(page: &mut Page, cal: &Value, rep: Option<&Value>) {
             };
             vec![
                 id.to_string(),
-                text(c, "/lensmodel").trim_start_matches("LENSMODEL_").to_string(),
+                text(c, "/lensmodel")
+                    .trim_start_matches("LENSMODEL_")
+                    .to_string(),
                 format!(
                     "{} / {}",
                     fmt(num(c, "/intrinsics/0"), 2),
@@ -293,7 +303,10 @@ fn camera_maps(
     let unc = c.get("uncertainty").filter(|u| !u.is_null());
     let mut items = Vec::new();
     let mut numbers = vec![
-        ("RMS".to_string(), format!("{} px", fmt(num(c, "/rms_px"), 4))),
+        (
+            "RMS".to_string(),
+            format!("{} px", fmt(num(c, "/rms_px"), 4)),
+        ),
         (
             "corners / outliers".to_string(),
             format!("{} / {}", text(c, "/n_corners"), text(c, "/n_outliers")),
@@ -324,7 +337,10 @@ fn camera_maps(
             .collect();
         let outl: Vec<(f64, f64)> = d.outliers.iter().map(|r| (r[0], r[1])).collect();
         let svg = plot::vector_field(
-            &format!("camera {id}: residual vectors (×{})", plot::format_sig(scale)),
+            &format!(
+                "camera {id}: residual vectors (×{})",
+                plot::format_sig(scale)
+            ),
             w,
             h,
             &arrows,
@@ -333,7 +349,10 @@ fn camera_maps(
             percentile(mags, 0.99),
             MAP_W,
         )?;
-        items.push(("residual vectors; red ×: rejected outliers".to_string(), Content::Svg(svg)));
+        items.push((
+            "residual vectors; red ×: rejected outliers".to_string(),
+            Content::Svg(svg),
+        ));
         numbers.push((
             "vectors".into(),
             format!(
@@ -348,7 +367,12 @@ fn camera_maps(
         ));
     }
     let (gw, gh) = unc
-        .map(|u| (num(u, "/grid_width") as usize, num(u, "/grid_height") as usize))
+        .map(|u| {
+            (
+                num(u, "/grid_width") as usize,
+                num(u, "/grid_height") as usize,
+            )
+        })
         .filter(|g| g.0 >= 2 && g.1 >= 2)
         .unwrap_or((16, ((h / w * 16.0).round() as usize).max(2)));
     if let Some(d) = data {
@@ -463,7 +487,10 @@ fn map_png(
     id: i64,
     kind: &str,
 ) -> Result<Option<(String, Content)>, ReportError> {
-    let p = st.dir.join("report").join(format!("camera-{id}-{kind}.png"));
+    let p = st
+        .dir
+        .join("report")
+        .join(format!("camera-{id}-{kind}.png"));
     if !p.is_file() {
         return Ok(None);
     }
@@ -536,18 +563,25 @@ fn selection(page: &mut Page, st: &Stage, cal: &Value, cmd: &str) -> Result<(), 
                     .map(|p| num(p, &format!("/{k}")))
                     .fold(f64::NAN, f64::max)
             };
-            let supported = d.and_then(|d| d.pointer("/support/supported")).and_then(Value::as_bool);
+            let supported = d
+                .and_then(|d| d.pointer("/support/supported"))
+                .and_then(Value::as_bool);
             let verdict = if c["chosen"].as_bool() == Some(true) {
                 "✓ chosen".to_string()
             } else if supported == Some(false) {
-                format!("not supported: {}", text(d.unwrap_or(&Value::Null), "/support/reason"))
+                format!(
+                    "not supported: {}",
+                    text(d.unwrap_or(&Value::Null), "/support/reason")
+                )
             } else if d.and_then(|d| d["acceptable"].as_bool()) == Some(false) {
                 "worse (significant or projection differs)".to_string()
             } else {
                 "richer rung not needed".to_string()
             };
             vec![
-                text(c, "/lensmodel").trim_start_matches("LENSMODEL_").to_string(),
+                text(c, "/lensmodel")
+                    .trim_start_matches("LENSMODEL_")
+                    .to_string(),
                 text(c, "/n_params"),
                 fmt(num(c, "/train_rms_px"), 4),
                 fmt(num(c, "/heldout_rms_px"), 4),
@@ -558,9 +592,18 @@ fn selection(page: &mut Page, st: &Stage, cal: &Value, cmd: &str) -> Result<(), 
                     plot::format_sig(num(c, "/delta_mse_se"))
                 ),
                 lr,
-                format!("{} / {}", fmt(zmax("z_worst_observed"), 1), fmt(zmax("z_worst_unobserved"), 1)),
+                format!(
+                    "{} / {}",
+                    fmt(zmax("z_worst_observed"), 1),
+                    fmt(zmax("z_worst_unobserved"), 1)
+                ),
                 fmt(num(c, "/decision/support/intrinsics_condition"), 1),
-                if c["within_noise"].as_bool() == Some(true) { "yes" } else { "no" }.into(),
+                if c["within_noise"].as_bool() == Some(true) {
+                    "yes"
+                } else {
+                    "no"
+                }
+                .into(),
                 verdict,
             ]
         })
@@ -605,11 +648,22 @@ fn selection(page: &mut Page, st: &Stage, cal: &Value, cmd: &str) -> Result<(), 
         y_label: "RMS px".into(),
         series: vec![
             series("train", "/train_rms_px", plot::GREY_C),
-            series("cross-validated (held-out frames)", "/heldout_rms_px", plot::BLUE_C),
-            series("extrapolation (peripheral frames)", "/extrapolation_rms_px", plot::ORANGE_C),
+            series(
+                "cross-validated (held-out frames)",
+                "/heldout_rms_px",
+                plot::BLUE_C,
+            ),
+            series(
+                "extrapolation (peripheral frames)",
+                "/extrapolation_rms_px",
+                plot::ORANGE_C,
+            ),
         ],
         log_y: true,
-        hlines: vec![(num(cal, "/noise_sigma_px"), "noise σ of the chosen fit".into())],
+        hlines: vec![(
+            num(cal, "/noise_sigma_px"),
+            "noise σ of the chosen fit".into(),
+        )],
         size: (560, 340),
     })?;
     let chosen = cands
@@ -628,7 +682,10 @@ fn selection(page: &mut Page, st: &Stage, cal: &Value, cmd: &str) -> Result<(), 
         command: cmd.to_string(),
         numbers: vec![
             ("chosen".into(), chosen),
-            ("noise σ".into(), format!("{} px", fmt(num(cal, "/noise_sigma_px"), 4))),
+            (
+                "noise σ".into(),
+                format!("{} px", fmt(num(cal, "/noise_sigma_px"), 4)),
+            ),
         ],
     });
     Ok(())
@@ -683,7 +740,12 @@ fn poses(page: &mut Page, st: &Stage, cams: &[Value], cmd: &str) -> Result<(), R
         glyphs.push(plot::CameraGlyph {
             label: format!("{}", c["id"]),
             centre: [centre.x, centre.y, centre.z],
-            corners: [corner(0.0, 0.0), corner(w, 0.0), corner(w, h), corner(0.0, h)],
+            corners: [
+                corner(0.0, 0.0),
+                corner(w, 0.0),
+                corner(w, h),
+                corner(0.0, h),
+            ],
             nominal,
             within_tolerance: tc.and_then(|t| t["within_tolerance"].as_bool()),
         });
@@ -696,7 +758,10 @@ fn poses(page: &mut Page, st: &Stage, cams: &[Value], cmd: &str) -> Result<(), R
         .iter()
         .filter_map(|c| c.get("tolerance_check").filter(|t| !t.is_null()))
         .collect();
-    let mut items = vec![("solved frusta (thick edge = image top); grey ×: nominal centre".to_string(), Content::Svg(svg))];
+    let mut items = vec![(
+        "solved frusta (thick edge = image top); grey ×: nominal centre".to_string(),
+        Content::Svg(svg),
+    )];
     let mut numbers = Vec::new();
     if !checks.is_empty() {
         let labels: Vec<String> = cams
@@ -715,13 +780,24 @@ fn poses(page: &mut Page, st: &Stage, cams: &[Value], cmd: &str) -> Result<(), R
             "fraction of the tolerance",
             &labels,
             &[
-                ("rotation".into(), ratio("rot_angle_deg", "tolerance_rot_deg"), plot::BLUE_C),
-                ("centre".into(), ratio("centre_dist_mm", "tolerance_trans_mm"), plot::ORANGE_C),
+                (
+                    "rotation".into(),
+                    ratio("rot_angle_deg", "tolerance_rot_deg"),
+                    plot::BLUE_C,
+                ),
+                (
+                    "centre".into(),
+                    ratio("centre_dist_mm", "tolerance_trans_mm"),
+                    plot::ORANGE_C,
+                ),
             ],
             Some((1.0, "tolerance")),
             (520, 320),
         )?;
-        items.push(("solved vs nominal, in units of each camera's tolerance".into(), Content::Svg(svg)));
+        items.push((
+            "solved vs nominal, in units of each camera's tolerance".into(),
+            Content::Svg(svg),
+        ));
         for (l, t) in labels.iter().zip(&checks) {
             numbers.push((
                 format!("camera {l}"),
@@ -783,11 +859,22 @@ fn outliers(page: &mut Page, cal: &Value, rep: Option<&Value>, res: Option<&Vec<
         }
     }
     for (key, what) in [
-        ("reseeded_views", "its board pose was re-seeded (the first seed disagreed)"),
-        ("protected_views", "kept whole although it disagrees (the only view of its frame, or its camera needs it)"),
+        (
+            "reseeded_views",
+            "its board pose was re-seeded (the first seed disagreed)",
+        ),
+        (
+            "protected_views",
+            "kept whole although it disagrees (the only view of its frame, or its camera needs it)",
+        ),
     ] {
         for v in cal[key].as_array().into_iter().flatten() {
-            rows.push(vec![text(v, "/camera"), text(v, "/frame"), key.replace('_', " "), what.into()]);
+            rows.push(vec![
+                text(v, "/camera"),
+                text(v, "/frame"),
+                key.replace('_', " "),
+                what.into(),
+            ]);
         }
     }
     for c in cal["cameras"].as_array().into_iter().flatten() {
@@ -822,7 +909,10 @@ fn outliers(page: &mut Page, cal: &Value, rep: Option<&Value>, res: Option<&Vec<
             ]);
         }
     }
-    if let Some(r) = rep.and_then(|r| r.get("recording")).filter(|r| !r.is_null()) {
+    if let Some(r) = rep
+        .and_then(|r| r.get("recording"))
+        .filter(|r| !r.is_null())
+    {
         rows.push(vec![
             "all".into(),
             "–".into(),

@@ -137,8 +137,17 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
     if !times.is_empty() {
         let svg = plot::timeline("framesets over time", &cams, &times, &status, 900)?;
         let mut numbers = vec![
-            ("framesets".into(), format!("{} ({complete} complete, {incomplete} incomplete)", sets.len())),
-            ("whole framesets absent from frames.csv".into(), whole_gaps.to_string()),
+            (
+                "framesets".into(),
+                format!(
+                    "{} ({complete} complete, {incomplete} incomplete)",
+                    sets.len()
+                ),
+            ),
+            (
+                "whole framesets absent from frames.csv".into(),
+                whole_gaps.to_string(),
+            ),
         ];
         for (k, c) in cams.iter().enumerate() {
             let dropped = m.counts.frames_dropped.get(c).copied().unwrap_or(0);
@@ -187,7 +196,12 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
                 ("framesets".into(), skews_ms.len().to_string()),
                 (
                     "median / p95 / max".into(),
-                    format!("{} / {} / {} ms", fmt(q(0.5), 3), fmt(q(0.95), 3), fmt(q(1.0), 3)),
+                    format!(
+                        "{} / {} / {} ms",
+                        fmt(q(0.5), 3),
+                        fmt(q(0.95), 3),
+                        fmt(q(1.0), 3)
+                    ),
                 ),
             ],
         });
@@ -221,7 +235,10 @@ fn clock(
         };
         pairs.sort();
         let Some((offset_ns, slope, res)) = fit_line(&pairs) else {
-            numbers.push((c.clone(), format!("{} frames: too few for a fit", pairs.len())));
+            numbers.push((
+                c.clone(),
+                format!("{} frames: too few for a fit", pairs.len()),
+            ));
             continue;
         };
         let rms = (res.iter().map(|r| r * r).sum::<f64>() / res.len() as f64).sqrt();
@@ -344,7 +361,11 @@ mod tests {
         let (off, b, res) = fit_line(&pairs).unwrap();
         let want_off = 5_000_000.0 + 1e9 * 20e-6;
         assert!((off - want_off).abs() < 2.0, "offset {off} want {want_off}");
-        assert!(((b - 1.0) * 1e6 - 20.0).abs() < 1e-3, "drift {} ppm", (b - 1.0) * 1e6);
+        assert!(
+            ((b - 1.0) * 1e6 - 20.0).abs() < 1e-3,
+            "drift {} ppm",
+            (b - 1.0) * 1e6
+        );
         assert!(res.iter().all(|r| r.abs() < 2.0));
         assert!(fit_line(&pairs[..2]).is_none());
     }

@@ -138,7 +138,8 @@ mod tests {
 
     #[test]
     fn finds_stages_by_their_files_and_orders_them() {
-        let root = std::env::temp_dir().join(format!("parallax-report-disc-{}", std::process::id()));
+        let root =
+            std::env::temp_dir().join(format!("parallax-report-disc-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
         for (d, f) in [
             ("b_cal", "calibration.json"),

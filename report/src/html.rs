@@ -202,12 +202,9 @@ impl Page {
             esc(&f.caption),
             Self::content_html(&f.content)
         );
-        self.body.push_str("<details class=\"behind\" open><summary>command and numbers</summary>");
-        let _ = write!(
-            self.body,
-            "<pre class=\"cmd\">$ {}</pre>",
-            esc(&f.command)
-        );
+        self.body
+            .push_str("<details class=\"behind\" open><summary>command and numbers</summary>");
+        let _ = write!(self.body, "<pre class=\"cmd\">$ {}</pre>", esc(&f.command));
         if !f.sources.is_empty() {
             let files: Vec<String> = f
                 .sources
@@ -299,7 +296,10 @@ mod tests {
 
     #[test]
     fn escapes_and_builds_one_document() {
-        assert_eq!(esc("<a href=\"x\">&'"), "&lt;a href=&quot;x&quot;&gt;&amp;&#39;");
+        assert_eq!(
+            esc("<a href=\"x\">&'"),
+            "&lt;a href=&quot;x&quot;&gt;&amp;&#39;"
+        );
         assert_eq!(slug("Calibration — cam 3/x"), "calibration-cam-3-x");
         let mut p = Page::new(Path::new("/run"));
         p.section("Calibration", "calib", "2 cameras");
@@ -329,7 +329,10 @@ mod tests {
         assert!(html.contains("id=\"fig-one\"") && html.contains("id=\"fig-one-2\""));
         assert!(html.contains("data:image/png;base64,AQID"));
         assert!(html.contains("alt=\"a&lt;b\""));
-        assert_eq!(html.matches("<section").count(), html.matches("</section>").count());
+        assert_eq!(
+            html.matches("<section").count(),
+            html.matches("</section>").count()
+        );
         assert!(!html.contains("<script"));
     }
 }

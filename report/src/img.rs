@@ -206,10 +206,7 @@ impl Rgb {
     /// Box-filtered (down) or nearest (up) resize to `w × h`.
     pub fn resize(&self, w: u32, h: u32) -> Rgb {
         let mut out = Rgb::new(w, h, [0, 0, 0]);
-        let (sx, sy) = (
-            self.width as f64 / w as f64,
-            self.height as f64 / h as f64,
-        );
+        let (sx, sy) = (self.width as f64 / w as f64, self.height as f64 / h as f64);
         for y in 0..h {
             let y0 = (y as f64 * sy) as u32;
             let y1 = (((y + 1) as f64 * sy) as u32).clamp(y0 + 1, self.height);
@@ -286,7 +283,10 @@ impl Rgb {
         for y in 0..h {
             for x in 0..w {
                 if inside(x, y)
-                    && (!inside(x - 1, y) || !inside(x + 1, y) || !inside(x, y - 1) || !inside(x, y + 1))
+                    && (!inside(x - 1, y)
+                        || !inside(x + 1, y)
+                        || !inside(x, y - 1)
+                        || !inside(x, y + 1))
                 {
                     self.put(x, y, rgb);
                     self.put(x + 1, y, rgb);
@@ -320,7 +320,12 @@ impl Rgb {
 impl Plane {
     /// The 2nd and 98th percentile of the finite values (a robust colour range), or `None`.
     pub fn robust_range(&self) -> Option<(f32, f32)> {
-        let mut v: Vec<f32> = self.data.iter().copied().filter(|x| x.is_finite()).collect();
+        let mut v: Vec<f32> = self
+            .data
+            .iter()
+            .copied()
+            .filter(|x| x.is_finite())
+            .collect();
         if v.is_empty() {
             return None;
         }
@@ -373,11 +378,17 @@ mod tests {
         let mask = Plane {
             width: 8,
             height: 4,
-            data: (0..32).map(|i| if (2..6).contains(&(i % 8)) { 1.0 } else { 0.0 }).collect(),
+            data: (0..32)
+                .map(|i| if (2..6).contains(&(i % 8)) { 1.0 } else { 0.0 })
+                .collect(),
         };
         let mut o = Rgb::new(8, 4, [0, 0, 0]);
         o.outline(&mask, [0, 255, 0]);
-        assert_eq!(&o.data[3 * 2..3 * 2 + 3], &[0, 255, 0], "left edge of the mask");
+        assert_eq!(
+            &o.data[3 * 2..3 * 2 + 3],
+            &[0, 255, 0],
+            "left edge of the mask"
+        );
         assert_eq!(&o.data[0..3], &[0, 0, 0], "outside stays");
         let _ = std::fs::remove_dir_all(&dir);
     }

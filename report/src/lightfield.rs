@@ -73,9 +73,10 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
             id: "lightfield-disparity".into(),
             title: "Disparity per view".into(),
             content: Content::Row(items),
-            caption: "Disparity between adjacent views (px per unit baseline), blue small (far) to \
+            caption:
+                "Disparity between adjacent views (px per unit baseline), blue small (far) to \
                       red large (near); dark grey: no match."
-                .into(),
+                    .into(),
             sources,
             command: cmd.clone(),
             numbers,

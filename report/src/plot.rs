@@ -568,7 +568,11 @@ pub struct CameraGlyph {
 
 /// Camera frusta in 3-D (a fixed oblique projection; rig frame, y down as in the cameras),
 /// nominal centres as grey crosses, cameras outside tolerance in red.
-pub fn poses_3d(title: &str, cams: &[CameraGlyph], size: (u32, u32)) -> Result<String, ReportError> {
+pub fn poses_3d(
+    title: &str,
+    cams: &[CameraGlyph],
+    size: (u32, u32),
+) -> Result<String, ReportError> {
     let e = perr(title);
     let all = || {
         cams.iter()
@@ -752,7 +756,11 @@ mod tests {
             size: (400, 300),
         })
         .unwrap();
-        assert!(s.starts_with("<svg") && s.contains("PSNR &amp; time"), "{}", &s[..200]);
+        assert!(
+            s.starts_with("<svg") && s.contains("PSNR &amp; time"),
+            "{}",
+            &s[..200]
+        );
         let empty = line_chart(&LineChart {
             title: "e".into(),
             x_label: String::new(),
@@ -777,7 +785,10 @@ mod tests {
         .unwrap();
         // The lowest cell is the ramp's low end, the grey one has no value.
         let lo = parallax_calib::report::ramp_rgb(0.0);
-        assert!(h.contains(&format!("#{:02X}{:02X}{:02X}", lo[0], lo[1], lo[2])), "low colour");
+        assert!(
+            h.contains(&format!("#{:02X}{:02X}{:02X}", lo[0], lo[1], lo[2])),
+            "low colour"
+        );
         assert!(h.contains("#606060"), "no-value grey");
         assert!(histogram("h", "x", &[f64::NAN], 4, BLUE_C, (100, 100)).is_err());
     }

@@ -68,7 +68,11 @@ fn mask_of(dir: &Path, name: &str) -> Result<Option<img::Plane>, ReportError> {
     let m = img::load_plane(&p, 1.0 / 255.0)?;
     // load_plane marks 0 as no value; a mask's 0 is "outside".
     Ok(Some(img::Plane {
-        data: m.data.into_iter().map(|v| if v.is_finite() { v } else { 0.0 }).collect(),
+        data: m
+            .data
+            .into_iter()
+            .map(|v| if v.is_finite() { v } else { 0.0 })
+            .collect(),
         ..m
     }))
 }
@@ -168,7 +172,11 @@ fn psnr_curve(page: &mut Page, st: &Stage, m: &Value, cmd: &str) -> Result<(), R
         .map(|e| {
             (
                 format!("step {}", text(e, "/step")),
-                format!("{} s: {} dB", fmt(num(e, "/secs"), 2), fmt(num(e, "/psnr_db"), 2)),
+                format!(
+                    "{} s: {} dB",
+                    fmt(num(e, "/secs"), 2),
+                    fmt(num(e, "/psnr_db"), 2)
+                ),
             )
         })
         .collect();
@@ -186,7 +194,13 @@ fn psnr_curve(page: &mut Page, st: &Stage, m: &Value, cmd: &str) -> Result<(), R
     Ok(())
 }
 
-fn views(page: &mut Page, st: &Stage, m: &Value, removal: bool, cmd: &str) -> Result<(), ReportError> {
+fn views(
+    page: &mut Page,
+    st: &Stage,
+    m: &Value,
+    removal: bool,
+    cmd: &str,
+) -> Result<(), ReportError> {
     let names = render_names(&st.dir.join("renders"));
     if names.is_empty() {
         page.note(&format!("{}: no renders", rel(st, "renders/")), false);
@@ -194,7 +208,11 @@ fn views(page: &mut Page, st: &Stage, m: &Value, removal: bool, cmd: &str) -> Re
     }
     let mut items = Vec::new();
     for name in names.iter().take(MAX_VIEWS) {
-        let mask = if removal { mask_of(&st.dir, name)? } else { None };
+        let mask = if removal {
+            mask_of(&st.dir, name)?
+        } else {
+            None
+        };
         let gt = st.dir.join("heldout").join(format!("{name}.png"));
         if gt.is_file() {
             let im = with_outline(img::load_rgb(&gt)?, mask.as_ref());
@@ -222,7 +240,11 @@ fn views(page: &mut Page, st: &Stage, m: &Value, removal: bool, cmd: &str) -> Re
     }
     let mut numbers = vec![(
         "views".into(),
-        format!("{} of {} held-out views shown", names.len().min(MAX_VIEWS), names.len()),
+        format!(
+            "{} of {} held-out views shown",
+            names.len().min(MAX_VIEWS),
+            names.len()
+        ),
     )];
     for (k, label) in [
         ("/heldout_psnr_db", "held-out PSNR dB"),
@@ -283,7 +305,10 @@ fn removal_table(page: &mut Page, m: &Value) {
     ];
     let row = |k: &str, label: &str| -> Vec<String> {
         std::iter::once(label.to_string())
-            .chain(keys.iter().map(|(q, _)| fmt(num(m, &format!("/{k}/{q}")), 3)))
+            .chain(
+                keys.iter()
+                    .map(|(q, _)| fmt(num(m, &format!("/{k}/{q}")), 3)),
+            )
             .collect()
     };
     let head: Vec<&str> = std::iter::once("method")
@@ -310,7 +335,10 @@ fn inpainted(page: &mut Page, st: &Stage, cmd: &str) -> Result<(), ReportError> 
         let im = img::load_rgb(&st.dir.join("inpainted").join(format!("{name}.png")))?;
         let mask = mask_of(&st.dir, name)?;
         let label = format!("{name}: inpainted, mask outlined");
-        items.push((label.clone(), png(&with_outline(im, mask.as_ref()), &label)?));
+        items.push((
+            label.clone(),
+            png(&with_outline(im, mask.as_ref()), &label)?,
+        ));
     }
     page.figure(Figure {
         id: "recon-inpainted".into(),

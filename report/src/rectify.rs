@@ -75,13 +75,24 @@ fn mosaic(page: &mut Page, st: &Stage, r: &Value, cmd: &str) -> Result<(), Repor
             .is_some_and(|c| f.join(format!("camera-{}.png", c["id"])).is_file())
     }) else {
         page.note(
-            &format!("{}: no rectified frameset folder with camera-<id>.png", st.rel),
+            &format!(
+                "{}: no rectified frameset folder with camera-<id>.png",
+                st.rel
+            ),
             false,
         );
         return Ok(());
     };
-    let rows = cams.iter().map(|c| num(c, "/row") as u32 + 1).max().unwrap_or(1);
-    let cols = cams.iter().map(|c| num(c, "/col") as u32 + 1).max().unwrap_or(1);
+    let rows = cams
+        .iter()
+        .map(|c| num(c, "/row") as u32 + 1)
+        .max()
+        .unwrap_or(1);
+    let cols = cams
+        .iter()
+        .map(|c| num(c, "/col") as u32 + 1)
+        .max()
+        .unwrap_or(1);
     let (w, h) = (num(r, "/width"), num(r, "/height"));
     if !(w >= 1.0 && h >= 1.0) {
         return Err(ReportError::Format {
@@ -91,7 +102,11 @@ fn mosaic(page: &mut Page, st: &Stage, r: &Value, cmd: &str) -> Result<(), Repor
     }
     let tw = (MOSAIC_W - GAP * (cols - 1)) / cols;
     let th = ((tw as f64) * h / w).round().max(1.0) as u32;
-    let mut m = Rgb::new(cols * tw + GAP * (cols - 1), rows * th + GAP * (rows - 1), [255, 255, 255]);
+    let mut m = Rgb::new(
+        cols * tw + GAP * (cols - 1),
+        rows * th + GAP * (rows - 1),
+        [255, 255, 255],
+    );
     let mut files = Vec::new();
     for c in &cams {
         let p = frame.join(format!("camera-{}.png", c["id"]));
@@ -127,10 +142,16 @@ fn mosaic(page: &mut Page, st: &Stage, r: &Value, cmd: &str) -> Result<(), Repor
                   columns fall on the same image row / column in every tile, so a feature \
                   crosses them at the same place along a row / down a column of cameras."
             .into(),
-        sources: vec![rel(st, &format!("{frame_name}/camera-<id>.png")), rel(st, "rectification.json")],
+        sources: vec![
+            rel(st, &format!("{frame_name}/camera-<id>.png")),
+            rel(st, "rectification.json"),
+        ],
         command: cmd.to_string(),
         numbers: vec![
-            ("layout".into(), format!("{rows} rows × {cols} columns, {} images", files.len())),
+            (
+                "layout".into(),
+                format!("{rows} rows × {cols} columns, {} images", files.len()),
+            ),
             ("guides".into(), format!("every 1/{GUIDES} of the image")),
         ],
     });
@@ -260,7 +281,9 @@ fn pairs_table(page: &mut Page, r: &Value) {
     page.table(
         "rectify-pairs",
         "adjacent pairs: vertical disparity across the baseline (median / p99 px)",
-        &["pair", "kind", "common", "pairwise", "floor", "points", "from"],
+        &[
+            "pair", "kind", "common", "pairwise", "floor", "points", "from",
+        ],
         &rows,
     );
 }

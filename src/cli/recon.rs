@@ -661,7 +661,8 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
                     let r = renderer.render(&tr, &v.camera, ds.background)?;
                     ps.push(psnr(&r.rgb, &v.composited(ds.background), None));
                 }
-                psnr_log.push(serde_json::json!({"step": s + 1, "secs": secs, "psnr_db": mean(ps)}));
+                psnr_log
+                    .push(serde_json::json!({"step": s + 1, "secs": secs, "psnr_db": mean(ps)}));
                 t = Instant::now();
             }
         }
@@ -672,7 +673,10 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             ps.push(psnr(&r.rgb, &gt, None));
             ss.push(ssim(&r.rgb, &gt, None));
             write_render(&renders_dir, &v.name, &r)?;
-            write_png_unit(&args.out.join("heldout").join(format!("{}.png", v.name)), &gt)?;
+            write_png_unit(
+                &args.out.join("heldout").join(format!("{}.png", v.name)),
+                &gt,
+            )?;
         }
         let metrics = serde_json::json!({
             "psnr_log": psnr_log,

@@ -268,8 +268,13 @@ pub fn camera_residuals(
             }
         }
         let frame = frame_ids.get(o.frame).copied().unwrap_or(o.frame as i64);
-        let rms = if n > 0 { (s2 / (2 * n) as f64).sqrt() } else { f64::NAN };
-        out.views.push([frame as f64, round_to(rms, 1e-6), n as f64]);
+        let rms = if n > 0 {
+            (s2 / (2 * n) as f64).sqrt()
+        } else {
+            f64::NAN
+        };
+        out.views
+            .push([frame as f64, round_to(rms, 1e-6), n as f64]);
     }
     out
 }

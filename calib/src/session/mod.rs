@@ -1074,12 +1074,11 @@ pub fn calibrate_and_write(
         })
         .collect();
     let p = rdir.join("residuals.json");
-    let text = serde_json::to_string(&json!({ "cameras": residuals })).map_err(|e| {
-        SessionError::Io {
+    let text =
+        serde_json::to_string(&json!({ "cameras": residuals })).map_err(|e| SessionError::Io {
             path: p.display().to_string(),
             source: std::io::Error::other(e),
-        }
-    })?;
+        })?;
     std::fs::write(&p, text).map_err(io_err(&p))?;
     let mut excluded_views: Vec<ExcludedView> = excluded
         .iter()
