@@ -217,15 +217,15 @@ impl Rgb {
                 for yy in y0..y1 {
                     for xx in x0..x1 {
                         let o = ((yy * self.width + xx) * 3) as usize;
-                        for k in 0..3 {
-                            acc[k] += self.data[o + k] as u32;
+                        for (a, &v) in acc.iter_mut().zip(&self.data[o..o + 3]) {
+                            *a += v as u32;
                         }
                     }
                 }
                 let n = (y1 - y0) * (x1 - x0);
                 let o = ((y * w + x) * 3) as usize;
-                for k in 0..3 {
-                    out.data[o + k] = (acc[k] / n.max(1)) as u8;
+                for (d, a) in out.data[o..o + 3].iter_mut().zip(acc) {
+                    *d = (a / n.max(1)) as u8;
                 }
             }
         }

@@ -377,6 +377,7 @@ pub struct Arrow {
     pub dv: f64,
 }
 
+#[allow(clippy::too_many_arguments)] // one figure's parameters, each named at the call
 /// Residual vectors over the image, each drawn `scale` times its length and coloured by its
 /// length on [0, `max_px`]; `outliers` (rejected corners) as red crosses.
 pub fn vector_field(
@@ -470,7 +471,7 @@ pub fn timeline(
     // At most this many cells per camera: beyond, a cell is a time bin of several framesets.
     const MAX_BINS: usize = 400;
     let n = times_s.len();
-    let bins = n.min(MAX_BINS).max(1);
+    let bins = n.clamp(1, MAX_BINS);
     let dt = (t1 - t0) / bins as f64;
     let mut cell = vec![vec![None::<FrameStatus>; bins]; cameras.len()];
     for (k, &t) in times_s.iter().enumerate() {
