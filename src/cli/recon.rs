@@ -767,6 +767,10 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             ps.push(psnr(&r.rgb, &gt, None));
             ss.push(ssim(&r.rgb, &gt, None));
             write_render(&renders_dir, &v.name, &r)?;
+            write_png_unit(
+                &args.out.join("heldout").join(format!("{}.png", v.name)),
+                &gt,
+            )?;
         }
         let metrics = serde_json::json!({
             "heldout_psnr_db": mean(ps),
@@ -833,6 +837,10 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         .collect::<Result<Vec<_>>>()?;
     for (v, r) in ds.test.iter().zip(&renders) {
         write_render(&renders_dir, &v.name, r)?;
+        write_png_unit(
+            &args.out.join("heldout").join(format!("{}.png", v.name)),
+            &v.composited(ds.background),
+        )?;
     }
     let has_gt = ds.test.iter().all(|v| v.clean_rgb.is_some()) && !ds.test.is_empty();
     let (field_metrics, baseline) = if has_gt {
