@@ -4,6 +4,8 @@
 pub mod backends;
 pub mod capture;
 pub mod cli;
+#[cfg(feature = "cluster")]
+pub mod cluster;
 pub mod daemon;
 pub mod ingest;
 pub mod trigger;

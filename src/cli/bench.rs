@@ -20,6 +20,10 @@ pub enum BenchCommand {
     Inpaint(bench_inpaint::BenchInpaintArgs),
     /// Light fields: HCI disparity (BadPix/MSE per rung, time), view synthesis, simulated array.
     Lightfield(bench_lightfield::BenchLightfieldArgs),
+    /// Studio over NATS on loopback: control latency and trigger skew at 1/4/16 simulated
+    /// hosts, job-queue throughput with N workers (needs `nats-server`).
+    #[cfg(feature = "cluster")]
+    Studio(super::bench_studio::BenchStudioArgs),
 }
 
 /// Runs one benchmark.
@@ -31,5 +35,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Recon(a) => recon::run_bench_recon(&a),
         BenchCommand::Inpaint(a) => bench_inpaint::run(a),
         BenchCommand::Lightfield(a) => bench_lightfield::run(a),
+        #[cfg(feature = "cluster")]
+        BenchCommand::Studio(a) => super::bench_studio::run(a),
     }
 }

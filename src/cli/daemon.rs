@@ -39,6 +39,24 @@ pub struct DaemonArgs {
     /// Write the bound address here once listening (for --listen with port 0).
     #[arg(long)]
     pub port_file: Option<PathBuf>,
+    /// Join a studio over this engine (NATS) URL, e.g. nats://10.0.0.1:4222: the studio
+    /// coordinator then starts, triggers and stops this host's recordings.
+    #[cfg(feature = "cluster")]
+    #[arg(long, requires = "host_id")]
+    pub cluster: Option<String>,
+    /// This host's id in the studio file's `[[host]]` table.
+    #[cfg(feature = "cluster")]
+    #[arg(long, requires = "cluster")]
+    pub host_id: Option<String>,
+    /// The studio's id (`[studio] id` of the studio file).
+    #[cfg(feature = "cluster")]
+    #[arg(long, default_value = "studio")]
+    pub studio_id: String,
+    /// Simulated studios on one machine only: add this offset to the clock this host shows
+    /// the studio, ns.
+    #[cfg(feature = "cluster")]
+    #[arg(long, hide = true, default_value_t = 0, allow_negative_numbers = true)]
+    pub sim_clock_offset_ns: i64,
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -86,6 +104,11 @@ pub fn run(a: DaemonArgs) -> anyhow::Result<()> {
     let mut cfg = PipelineConfig::new(&rig, storage);
     cfg.speed = a.speed;
     cfg.continuous_trigger = !a.manual_trigger;
+    #[cfg(feature = "cluster")]
+    if a.cluster.is_some() {
+        // The studio fires this host's trigger.
+        cfg.continuous_trigger = false;
+    }
     let pipeline = Pipeline::start(rig, capture, cfg)?;
     let state = Arc::new(AppState {
         pipeline,
@@ -105,6 +128,22 @@ pub fn run(a: DaemonArgs) -> anyhow::Result<()> {
         if let Some(p) = &a.port_file {
             crate::record::atomic::write_atomic(p, bound.to_string().as_bytes())?;
         }
+        #[cfg(feature = "cluster")]
+        let agent = match (&a.cluster, &a.host_id) {
+            (Some(url), Some(host)) => Some(
+                crate::cluster::host::HostAgent::start(
+                    crate::cluster::host::HostConfig {
+                        url: url.clone(),
+                        studio: a.studio_id.clone(),
+                        host: host.clone(),
+                        clock: crate::cluster::host::HostClock::with_offset(a.sim_clock_offset_ns),
+                    },
+                    state.clone(),
+                )
+                .await?,
+            ),
+            _ => None,
+        };
         sd_notify("READY=1");
         let watchdog_us: Option<u64> = std::env::var("WATCHDOG_USEC")
             .ok()
@@ -128,6 +167,10 @@ pub fn run(a: DaemonArgs) -> anyhow::Result<()> {
             sd_notify("STOPPING=1");
         };
         serve(listener, state.clone(), shutdown).await?;
+        #[cfg(feature = "cluster")]
+        if let Some(agent) = agent {
+            agent.shutdown().await;
+        }
         anyhow::Ok(())
     });
     // Finish a recording in progress and stop the capture threads.

@@ -24,6 +24,11 @@ mod rectify;
 mod session;
 mod sim;
 mod sim_capture;
+mod studio;
+#[cfg(feature = "cluster")]
+mod worker;
+#[cfg(feature = "cluster")]
+mod bench_studio;
 
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
 #[derive(Parser, Debug)]
@@ -68,6 +73,12 @@ pub enum Command {
     Export(export::ExportArgs),
     /// Import an RGB-D phone capture (Record3D export or .r3d, Stray Scanner) as a session.
     Ingest(ingest::IngestArgs),
+    /// Several capture hosts as one studio: host rigs, gather; with the `cluster` feature the
+    /// coordinator and its session control.
+    Studio(studio::StudioArgs),
+    /// Run backend jobs (exports per frameset range) from the studio's work queue.
+    #[cfg(feature = "cluster")]
+    Worker(worker::WorkerArgs),
 }
 
 /// Runs a parsed command line.
@@ -91,5 +102,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Sim(args) => sim::run(args),
         Command::Ingest(args) => ingest::run(args),
         Command::Export(args) => export::run(args),
+        Command::Studio(a) => studio::run(a),
+        #[cfg(feature = "cluster")]
+        Command::Worker(a) => worker::run(a),
     }
 }

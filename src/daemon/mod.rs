@@ -211,7 +211,8 @@ impl HostGuard {
     }
 }
 
-async fn guard(State(g): State<Arc<HostGuard>>, req: Request, next: Next) -> Response {
+/// The [`HostGuard`] as middleware (the studio coordinator's API uses it too).
+pub async fn guard(State(g): State<Arc<HostGuard>>, req: Request, next: Next) -> Response {
     if let Some(refusal) = g.refuse(req.method(), req.headers()) {
         return refusal;
     }
@@ -270,7 +271,7 @@ pub fn read_token(path: &Path) -> anyhow::Result<String> {
 }
 
 /// Length-independent comparison, so response time does not leak the token prefix.
-fn token_eq(a: &[u8], b: &[u8]) -> bool {
+pub fn token_eq(a: &[u8], b: &[u8]) -> bool {
     let mut diff = a.len() ^ b.len();
     for i in 0..a.len().max(b.len()) {
         diff |= (a.get(i).copied().unwrap_or(0) ^ b.get(i).copied().unwrap_or(0)) as usize;

@@ -1,0 +1,607 @@
+//! A capture host in a studio: the daemon's pipeline, driven over the engine.
+//!
+//! Tasks: the clock estimator (round trips to the studio clock every [`PING_PERIOD`]), the
+//! command handler (start / fire / stop / ping), the heartbeat (status every [`HEARTBEAT`], the
+//! part into the key-value store), and one firing thread that fires each scheduled studio
+//! trigger when the host clock reads `studio time + offset`. The firing thread needs nothing
+//! from the engine once it has a schedule, so a recording goes on while the server is away.
+//!
+//! Every fired trigger is appended to the part's `studio-triggers.jsonl` (studio trigger ↔ the
+//! pipeline's trigger sequence); a detected clock step re-appends the triggers timed since the
+//! last good estimate, marked suspect. A host that starts while the key-value store says a
+//! session is active rejoins it as a new part and fires the triggers still ahead.
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use futures_util::StreamExt;
+use parallax_core::time::host_mono_now_ns;
+use parallax_studio::clock::{ClockStep, OffsetEstimator, RoundTrip};
+use parallax_studio::manifest::{
+    append_trigger, HostPart, PartState, TriggerRecord, TriggerSchedule, TRIGGERS_FILE,
+};
+
+use super::proto::{self, Active, Command, HostStatus, Reply};
+use crate::daemon::AppState;
+use crate::record::{SessionKind, SessionOptions};
+
+/// Round trips to the studio clock: 20 Hz fills the estimator's window in under a second
+/// and confirms a step within ~0.1 s, for ~100 bytes/s per host.
+pub const PING_PERIOD: Duration = Duration::from_millis(50);
+/// Heartbeats: 5 Hz, so the studio sees a dead host within its loss threshold (1 s).
+pub const HEARTBEAT: Duration = Duration::from_millis(200);
+/// The part is re-put into the key-value store every this many heartbeats (and on changes),
+/// so a restarted server gets it back within a second.
+const PART_PUT_EVERY: u64 = 5;
+/// The firing thread sleeps until this close to a trigger, then spins: OS sleeps overshoot by
+/// 50 µs–1 ms under load, well above a trigger's skew budget (the rig's sync tolerance).
+const SPIN_NS: i64 = 2_000_000;
+/// Longest sleep of the idle firing thread (how fast a new schedule or a stop is seen).
+const IDLE_POLL: Duration = Duration::from_millis(2);
+/// A rejoining host fires only triggers at least this far ahead: it needs a settled offset
+/// estimate and a started recording first.
+const REJOIN_LEAD_NS: i64 = 300_000_000;
+
+/// The host's clock as the studio sees it: `CLOCK_MONOTONIC` plus a simulated offset (0 on a
+/// real host; studio tests and the bench run several "hosts" on one machine and give each its
+/// own offset, and step it, through this).
+#[derive(Clone, Debug, Default)]
+pub struct HostClock(Arc<AtomicI64>);
+
+impl HostClock {
+    pub fn with_offset(offset_ns: i64) -> HostClock {
+        HostClock(Arc::new(AtomicI64::new(offset_ns)))
+    }
+    pub fn now_ns(&self) -> i64 {
+        host_mono_now_ns() + self.0.load(Ordering::Relaxed)
+    }
+    /// Steps the simulated clock by `ns`.
+    pub fn step(&self, ns: i64) {
+        self.0.fetch_add(ns, Ordering::Relaxed);
+    }
+    pub fn offset_ns(&self) -> i64 {
+        self.0.load(Ordering::Relaxed)
+    }
+}
+
+/// Who this host is.
+#[derive(Clone, Debug)]
+pub struct HostConfig {
+    pub url: String,
+    pub studio: String,
+    pub host: String,
+    pub clock: HostClock,
+}
+
+/// The running part.
+struct Part {
+    session_id: String,
+    part: u32,
+    kind: SessionKind,
+    dir: PathBuf,
+    log: std::fs::File,
+    records: Vec<TriggerRecord>,
+    pending: VecDeque<(u64, i64)>,
+    state: PartState,
+}
+
+impl Part {
+    fn host_part(&self, host: &str, cameras: &[String], framesets_written: u64) -> HostPart {
+        HostPart {
+            host: host.to_string(),
+            part: self.part,
+            cameras: cameras.to_vec(),
+            dir: self.dir.display().to_string(),
+            state: self.state,
+            framesets_written,
+        }
+    }
+}
+
+struct Shared {
+    cfg: HostConfig,
+    app: Arc<AppState>,
+    cameras: Vec<String>,
+    estimator: Mutex<OffsetEstimator>,
+    part: Mutex<Option<Part>>,
+    /// Triggers this process fired through the pipeline = the next trigger's sequence.
+    fired: AtomicU64,
+    stop: AtomicBool,
+    /// Bumped when the part changes, so the heartbeat re-puts it at once.
+    part_version: AtomicU64,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A running host agent.
+pub struct HostAgent {
+    shared: Arc<Shared>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+    firing: Option<std::thread::JoinHandle<()>>,
+    kv: async_nats::jetstream::kv::Store,
+}
+
+impl HostAgent {
+    /// Connects, starts the tasks, and rejoins a session the key-value store says is active.
+    /// The pipeline must be in manual-trigger mode (the studio fires it).
+    pub async fn start(cfg: HostConfig, app: Arc<AppState>) -> anyhow::Result<HostAgent> {
+        if !parallax_studio::valid_id(&cfg.host) || !parallax_studio::valid_id(&cfg.studio) {
+            bail!(
+                "host id `{}` / studio id `{}`: want 1-64 of [A-Za-z0-9_-]",
+                cfg.host,
+                cfg.studio
+            );
+        }
+        let client = super::connect(&cfg.url, &format!("parallax-host-{}", cfg.host)).await?;
+        let js = async_nats::jetstream::new(client.clone());
+        let kv = super::bucket(&js, &cfg.studio).await?;
+        let cameras = app.pipeline.rig().cameras.iter().map(|c| c.id.clone()).collect();
+        let shared = Arc::new(Shared {
+            cfg: cfg.clone(),
+            app,
+            cameras,
+            estimator: Mutex::new(OffsetEstimator::new()),
+            part: Mutex::new(None),
+            fired: AtomicU64::new(0),
+            stop: AtomicBool::new(false),
+            part_version: AtomicU64::new(0),
+        });
+        let mut tasks = Vec::new();
+        tasks.push(tokio::spawn(clock_task(shared.clone(), client.clone())));
+        let sub = client
+            .subscribe(proto::ctl_subject(&cfg.studio, &cfg.host))
+            .await
+            .context("subscribing to the host's control subject")?;
+        tasks.push(tokio::spawn(ctl_task(shared.clone(), client.clone(), sub)));
+        tasks.push(tokio::spawn(heartbeat_task(
+            shared.clone(),
+            client.clone(),
+            kv.clone(),
+        )));
+        let fs = shared.clone();
+        let firing = std::thread::Builder::new()
+            .name(format!("studio-fire-{}", cfg.host))
+            .spawn(move || firing_loop(fs))
+            .context("starting the firing thread")?;
+        let agent = HostAgent {
+            shared,
+            tasks,
+            firing: Some(firing),
+            kv,
+        };
+        agent.rejoin().await?;
+        Ok(agent)
+    }
+
+    /// Rejoins the active session, if any, as a new part.
+    async fn rejoin(&self) -> anyhow::Result<()> {
+        let Ok(Some(bytes)) = self.kv.get(proto::KV_ACTIVE).await else {
+            return Ok(());
+        };
+        let Ok(active) = serde_json::from_slice::<Active>(&bytes) else {
+            tracing::warn!("key-value `active` does not parse; not rejoining");
+            return Ok(());
+        };
+        let prefix = format!(
+            "{}{}.",
+            proto::kv_part_prefix(&active.session_id),
+            self.shared.cfg.host
+        );
+        let mut parts = 0u32;
+        if let Ok(mut keys) = self.kv.keys().await {
+            while let Some(Ok(k)) = keys.next().await {
+                if let Some(n) = k.strip_prefix(&prefix).and_then(|n| n.parse::<u32>().ok()) {
+                    parts = parts.max(n + 1);
+                }
+            }
+        }
+        // Wait for a settled clock (the triggers still ahead are timed by it).
+        let deadline = std::time::Instant::now() + Duration::from_secs(5);
+        while !lock(&self.shared.estimator)
+            .estimate()
+            .is_some_and(|e| e.settled)
+        {
+            if std::time::Instant::now() > deadline {
+                bail!("rejoining `{}`: no settled clock estimate after 5 s (is the studio running?)", active.session_id);
+            }
+            tokio::time::sleep(PING_PERIOD).await;
+        }
+        let est = lock(&self.shared.estimator).estimate().map_or(0, |e| e.offset_ns);
+        let studio_now = self.shared.cfg.clock.now_ns() - est;
+        let ahead: Vec<(u64, i64)> = active
+            .schedules
+            .iter()
+            .flat_map(|s| s.seqs().filter_map(|q| s.time_of(q).map(|t| (q, t))))
+            .filter(|&(_, t)| t > studio_now + REJOIN_LEAD_NS)
+            .collect();
+        tracing::info!(
+            "host {} rejoins session {} as part {parts}: {} triggers ahead",
+            self.shared.cfg.host,
+            active.session_id,
+            ahead.len()
+        );
+        let sh = self.shared.clone();
+        tokio::task::spawn_blocking(move || {
+            start_part(&sh, &active.session_id, active.kind, parts, ahead)
+        })
+        .await??;
+        Ok(())
+    }
+
+    /// Stops firing, finishes a running part (state stopped) and ends the tasks.
+    pub async fn shutdown(mut self) {
+        let sh = self.shared.clone();
+        let _ = tokio::task::spawn_blocking(move || stop_part(&sh)).await;
+        let _ = put_part(&self.shared, &self.kv).await;
+        self.shared.stop.store(true, Ordering::SeqCst);
+        for t in &self.tasks {
+            t.abort();
+        }
+        if let Some(f) = self.firing.take() {
+            let _ = f.join();
+        }
+    }
+
+    pub fn clock(&self) -> &HostClock {
+        &self.shared.cfg.clock
+    }
+}
+
+impl Drop for HostAgent {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, Ordering::SeqCst);
+        for t in &self.tasks {
+            t.abort();
+        }
+    }
+}
+
+fn part_dir_name(session_id: &str, part: u32) -> String {
+    if part == 0 {
+        session_id.to_string()
+    } else {
+        format!("{session_id}.p{part}")
+    }
+}
+
+/// Starts recording part `part` of `session_id` and queues `triggers`.
+fn start_part(
+    sh: &Shared,
+    session_id: &str,
+    kind: SessionKind,
+    part: u32,
+    triggers: Vec<(u64, i64)>,
+) -> anyhow::Result<HostPart> {
+    let mut cur = lock(&sh.part);
+    if let Some(p) = cur.as_ref().filter(|p| p.state == PartState::Recording) {
+        if p.session_id == session_id {
+            // A repeated start (the studio retried): same part.
+            return Ok(p.host_part(&sh.cfg.host, &sh.cameras, 0));
+        }
+        bail!("host `{}` is recording session `{}`", sh.cfg.host, p.session_id);
+    }
+    let opts = SessionOptions {
+        id: Some(part_dir_name(session_id, part)),
+        kind,
+        ..Default::default()
+    };
+    let rec = sh.app.pipeline.start_recording(&opts)?;
+    let dir = std::fs::canonicalize(&rec.dir).unwrap_or_else(|_| PathBuf::from(&rec.dir));
+    let log_path = dir.join(TRIGGERS_FILE);
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("creating {}", log_path.display()))?;
+    let p = Part {
+        session_id: session_id.to_string(),
+        part,
+        kind,
+        dir,
+        log,
+        records: Vec::new(),
+        pending: triggers.into_iter().collect(),
+        state: PartState::Recording,
+    };
+    let hp = p.host_part(&sh.cfg.host, &sh.cameras, 0);
+    *cur = Some(p);
+    sh.part_version.fetch_add(1, Ordering::SeqCst);
+    Ok(hp)
+}
+
+fn stop_part(sh: &Shared) -> anyhow::Result<Option<HostPart>> {
+    let mut cur = lock(&sh.part);
+    let Some(p) = cur.as_mut().filter(|p| p.state == PartState::Recording) else {
+        return Ok(None);
+    };
+    p.pending.clear();
+    p.state = PartState::Stopped;
+    let summary = sh.app.pipeline.stop_recording()?;
+    sh.part_version.fetch_add(1, Ordering::SeqCst);
+    Ok(Some(p.host_part(
+        &sh.cfg.host,
+        &sh.cameras,
+        summary.framesets_written,
+    )))
+}
+
+fn handle(sh: &Shared, cmd: Command) -> anyhow::Result<Option<HostPart>> {
+    match cmd {
+        Command::Ping => Ok(None),
+        Command::Start {
+            session_id,
+            kind,
+            schedule,
+        } => {
+            if !lock(&sh.estimator).estimate().is_some_and(|e| e.settled) {
+                bail!(
+                    "host `{}`: clock offset not settled yet (round trips to the studio clock)",
+                    sh.cfg.host
+                );
+            }
+            let triggers = schedule
+                .map(|s| schedule_times(&s))
+                .unwrap_or_default();
+            start_part(sh, &session_id, kind, 0, triggers).map(Some)
+        }
+        Command::Fire {
+            session_id,
+            schedule,
+        } => {
+            let mut cur = lock(&sh.part);
+            let Some(p) = cur
+                .as_mut()
+                .filter(|p| p.state == PartState::Recording && p.session_id == session_id)
+            else {
+                bail!("host `{}` is not recording `{session_id}`", sh.cfg.host);
+            };
+            p.pending.extend(schedule_times(&schedule));
+            Ok(None)
+        }
+        Command::Stop { session_id } => {
+            let same = lock(&sh.part)
+                .as_ref()
+                .is_some_and(|p| p.session_id == session_id);
+            if !same {
+                bail!("host `{}` has no part of `{session_id}`", sh.cfg.host);
+            }
+            stop_part(sh)
+        }
+    }
+}
+
+fn schedule_times(s: &TriggerSchedule) -> Vec<(u64, i64)> {
+    s.seqs().filter_map(|q| s.time_of(q).map(|t| (q, t))).collect()
+}
+
+async fn ctl_task(sh: Arc<Shared>, client: async_nats::Client, mut sub: async_nats::Subscriber) {
+    while let Some(msg) = sub.next().await {
+        let Some(reply_to) = msg.reply.clone() else {
+            continue;
+        };
+        let result = match serde_json::from_slice::<Command>(&msg.payload) {
+            Err(e) => Err(anyhow::anyhow!("bad command: {e}")),
+            Ok(Command::Ping) => Ok(None),
+            Ok(cmd) => {
+                let s = sh.clone();
+                match tokio::task::spawn_blocking(move || handle(&s, cmd)).await {
+                    Ok(r) => r,
+                    Err(e) => Err(anyhow::anyhow!("{e}")),
+                }
+            }
+        };
+        let reply = match result {
+            Ok(part) => Reply {
+                host: sh.cfg.host.clone(),
+                ok: true,
+                error: None,
+                host_ns: sh.cfg.clock.now_ns(),
+                part,
+            },
+            Err(e) => Reply {
+                host: sh.cfg.host.clone(),
+                ok: false,
+                error: Some(format!("{e:#}")),
+                host_ns: sh.cfg.clock.now_ns(),
+                part: None,
+            },
+        };
+        let body = serde_json::to_vec(&reply).unwrap_or_default();
+        if let Err(e) = client.publish(reply_to, body.into()).await {
+            tracing::warn!("host {}: reply not sent: {e}", sh.cfg.host);
+        }
+    }
+}
+
+async fn clock_task(sh: Arc<Shared>, client: async_nats::Client) {
+    let subject = proto::clock_subject(&sh.cfg.studio);
+    let mut tick = tokio::time::interval(PING_PERIOD);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        let local_send_ns = sh.cfg.clock.now_ns();
+        let Ok(msg) = client.request(subject.clone(), Vec::new().into()).await else {
+            continue;
+        };
+        let local_recv_ns = sh.cfg.clock.now_ns();
+        let Ok(remote_ns) = serde_json::from_slice::<i64>(&msg.payload) else {
+            continue;
+        };
+        let step = lock(&sh.estimator).add(RoundTrip {
+            local_send_ns,
+            remote_ns,
+            local_recv_ns,
+        });
+        if let Some(step) = step {
+            tracing::warn!(
+                "host {}: clock stepped by {} µs against the studio clock",
+                sh.cfg.host,
+                step.step_ns / 1000
+            );
+            mark_suspect(&sh, &step);
+        }
+    }
+}
+
+/// Re-logs the triggers timed by the offset the step invalidated, marked suspect.
+fn mark_suspect(sh: &Shared, step: &ClockStep) {
+    let mut cur = lock(&sh.part);
+    let Some(p) = cur.as_mut() else { return };
+    let why = format!(
+        "clock stepped by {} µs (detected by round trips); triggers fired after the last good \
+         estimate were timed by the old offset",
+        step.step_ns / 1000
+    );
+    let Part { records, log, .. } = p;
+    for r in records.iter_mut().filter(|r| r.fired_local_ns > step.after_local_ns) {
+        r.suspect = Some(why.clone());
+        if let Err(e) = append_trigger(log, r) {
+            tracing::error!("host {}: trigger log: {e}", sh.cfg.host);
+        }
+    }
+}
+
+async fn put_part(sh: &Shared, kv: &async_nats::jetstream::kv::Store) -> anyhow::Result<()> {
+    let hp = {
+        let cur = lock(&sh.part);
+        let Some(p) = cur.as_ref() else {
+            return Ok(());
+        };
+        (
+            proto::kv_part(&p.session_id, &sh.cfg.host, p.part),
+            p.host_part(&sh.cfg.host, &sh.cameras, 0),
+        )
+    };
+    let written = sh
+        .app
+        .pipeline
+        .status()
+        .recording
+        .map(|r| r.framesets_written);
+    let (key, mut part) = hp;
+    if let Some(w) = written {
+        part.framesets_written = w;
+    }
+    kv.put(key, serde_json::to_vec(&part)?.into()).await?;
+    Ok(())
+}
+
+async fn heartbeat_task(
+    sh: Arc<Shared>,
+    client: async_nats::Client,
+    kv: async_nats::jetstream::kv::Store,
+) {
+    let subject = proto::status_subject(&sh.cfg.studio, &sh.cfg.host);
+    let mut tick = tokio::time::interval(HEARTBEAT);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut beats = 0u64;
+    let mut put_version = u64::MAX;
+    loop {
+        tick.tick().await;
+        beats += 1;
+        let s = sh.clone();
+        let Ok(status) = tokio::task::spawn_blocking(move || host_status(&s)).await else {
+            continue;
+        };
+        if client
+            .publish(subject.clone(), serde_json::to_vec(&status).unwrap_or_default().into())
+            .await
+            .is_err()
+        {
+            continue;
+        }
+        let v = sh.part_version.load(Ordering::SeqCst);
+        if v != put_version || beats % PART_PUT_EVERY == 0 {
+            match put_part(&sh, &kv).await {
+                Ok(()) => put_version = v,
+                Err(e) => tracing::debug!("host {}: part not stored: {e:#}", sh.cfg.host),
+            }
+        }
+    }
+}
+
+fn host_status(sh: &Shared) -> HostStatus {
+    let (clock, steps) = {
+        let e = lock(&sh.estimator);
+        (e.estimate(), e.steps().to_vec())
+    };
+    let st = sh.app.pipeline.status();
+    let cur = lock(&sh.part);
+    HostStatus {
+        host: sh.cfg.host.clone(),
+        host_ns: sh.cfg.clock.now_ns(),
+        clock,
+        steps,
+        cameras: st.cameras.len(),
+        cameras_connected: st.cameras_connected,
+        session_id: cur.as_ref().map(|p| p.session_id.clone()),
+        part: cur.as_ref().map(|p| p.part),
+        framesets_written: st.recording.map_or(0, |r| r.framesets_written),
+        triggers_fired: cur.as_ref().map_or(0, |p| p.records.len() as u64),
+        last_studio_seq: cur
+            .as_ref()
+            .and_then(|p| p.records.last().map(|r| r.studio_seq)),
+        triggers_pending: cur.as_ref().map_or(0, |p| p.pending.len() as u64),
+    }
+}
+
+/// Fires the queued studio triggers on time (host clock = studio time + offset estimate).
+fn firing_loop(sh: Arc<Shared>) {
+    while !sh.stop.load(Ordering::SeqCst) {
+        let next = lock(&sh.part)
+            .as_ref()
+            .filter(|p| p.state == PartState::Recording)
+            .and_then(|p| p.pending.front().copied());
+        let Some((seq, studio_ns)) = next else {
+            std::thread::sleep(IDLE_POLL);
+            continue;
+        };
+        let Some(offset_ns) = lock(&sh.estimator).estimate().map(|e| e.offset_ns) else {
+            std::thread::sleep(IDLE_POLL);
+            continue;
+        };
+        let target = studio_ns + offset_ns;
+        let wait = target - sh.cfg.clock.now_ns();
+        if wait > SPIN_NS {
+            // Sleep in short steps: a stop, or a better estimate, is seen quickly.
+            let nap = (wait - SPIN_NS).min(IDLE_POLL.as_nanos() as i64 * 5);
+            std::thread::sleep(Duration::from_nanos(nap as u64));
+            continue;
+        }
+        while sh.cfg.clock.now_ns() < target {
+            std::hint::spin_loop();
+        }
+        let fired_local_ns = sh.cfg.clock.now_ns();
+        let fired = sh.app.pipeline.trigger(1);
+        let mut cur = lock(&sh.part);
+        let Some(p) = cur.as_mut() else { continue };
+        if p.pending.front() != Some(&(seq, studio_ns)) {
+            continue; // stopped or replaced meanwhile
+        }
+        p.pending.pop_front();
+        match fired {
+            Ok(()) => {
+                let local_seq = sh.fired.fetch_add(1, Ordering::SeqCst);
+                let r = TriggerRecord {
+                    studio_seq: seq,
+                    local_seq,
+                    studio_ns,
+                    fired_local_ns,
+                    offset_ns,
+                    suspect: None,
+                };
+                if let Err(e) = append_trigger(&mut p.log, &r) {
+                    tracing::error!("host {}: trigger log: {e}", sh.cfg.host);
+                }
+                p.records.push(r);
+            }
+            Err(e) => tracing::warn!("host {}: studio trigger {seq} not fired: {e:#}", sh.cfg.host),
+        }
+    }
+}

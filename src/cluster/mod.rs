@@ -1,0 +1,65 @@
+//! Scale-out over NATS/JetStream (`cluster` feature): each capture host's agent
+//! ([`host`]), the studio coordinator ([`studio`]) and the job-queue worker ([`worker`]).
+//! Every decision (clock offsets, the merge, gathering) is in `parallax-studio`; this module
+//! only moves its values over the engine.
+//!
+//! Engine use:
+//! * request/reply `px.<studio>.clock` — the studio clock, for each host's offset estimate;
+//! * request/reply `px.<studio>.host.<host>.ctl` — start / fire / stop / ping, one host each,
+//!   sent to all hosts at once;
+//! * publish `px.<studio>.status.<host>` — each host's heartbeat (status, clock estimate);
+//! * JetStream key-value bucket `px-<studio>` — `active` (the running session and its trigger
+//!   schedule, so a host that restarts rejoins it) and `part.<session>.<host>.<n>` (each host's
+//!   part, the studio manifest's rows);
+//! * JetStream work-queue stream `px-<studio>-jobs` — export/recon jobs per frameset range.
+
+pub mod host;
+pub mod server;
+pub mod simhost;
+pub mod proto;
+pub mod studio;
+pub mod worker;
+
+use std::time::Duration;
+
+use anyhow::Context;
+
+/// How long one request may wait for its reply before the host counts as not answering. A
+/// host answers in < 1 ms on a LAN; starting a recording creates files (tens of ms on a slow
+/// disk), so 2 s is a dead host, not a busy one.
+pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Connects to the engine, retrying in the background forever when the server goes away (a
+/// restarted server must not end a recording).
+pub async fn connect(url: &str, name: &str) -> anyhow::Result<async_nats::Client> {
+    async_nats::ConnectOptions::new()
+        .name(name)
+        .retry_on_initial_connect()
+        .request_timeout(Some(REQUEST_TIMEOUT))
+        // Reconnect quickly: a studio notices a missing heartbeat within a second.
+        .reconnect_delay_callback(|attempts| {
+            Duration::from_millis((50 * attempts as u64).min(500))
+        })
+        .connect(url)
+        .await
+        .with_context(|| format!("connecting to the engine at {url}"))
+}
+
+/// The studio's key-value bucket, created on first use.
+pub async fn bucket(
+    js: &async_nats::jetstream::Context,
+    studio: &str,
+) -> anyhow::Result<async_nats::jetstream::kv::Store> {
+    let name = proto::kv_bucket(studio);
+    if let Ok(kv) = js.get_key_value(&name).await {
+        return Ok(kv);
+    }
+    js.create_key_value(async_nats::jetstream::kv::Config {
+        bucket: name.clone(),
+        history: 1,
+        storage: async_nats::jetstream::stream::StorageType::File,
+        ..Default::default()
+    })
+    .await
+    .with_context(|| format!("creating key-value bucket {name}"))
+}

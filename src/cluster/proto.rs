@@ -1,0 +1,88 @@
+//! Subjects and messages (JSON) between the studio and its hosts.
+
+use parallax_capture::record::SessionKind;
+use parallax_studio::clock::{ClockEstimate, ClockStep};
+use parallax_studio::manifest::{HostPart, TriggerSchedule};
+use serde::{Deserialize, Serialize};
+
+pub fn clock_subject(studio: &str) -> String {
+    format!("px.{studio}.clock")
+}
+pub fn ctl_subject(studio: &str, host: &str) -> String {
+    format!("px.{studio}.host.{host}.ctl")
+}
+pub fn status_subject(studio: &str, host: &str) -> String {
+    format!("px.{studio}.status.{host}")
+}
+pub fn status_wildcard(studio: &str) -> String {
+    format!("px.{studio}.status.*")
+}
+pub fn kv_bucket(studio: &str) -> String {
+    format!("px-{studio}")
+}
+pub const KV_ACTIVE: &str = "active";
+pub fn kv_part(session: &str, host: &str, part: u32) -> String {
+    format!("part.{session}.{host}.{part}")
+}
+pub fn kv_part_prefix(session: &str) -> String {
+    format!("part.{session}.")
+}
+
+/// What the studio asks one host.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(tag = "cmd", rename_all = "snake_case")]
+pub enum Command {
+    /// Start recording part of `session_id`; fire the schedule if there is one.
+    Start {
+        session_id: String,
+        kind: SessionKind,
+        schedule: Option<TriggerSchedule>,
+    },
+    /// More software triggers for the running session ("fire at t").
+    Fire {
+        session_id: String,
+        schedule: TriggerSchedule,
+    },
+    Stop {
+        session_id: String,
+    },
+    /// Answer at once (control latency).
+    Ping,
+}
+
+/// A host's answer.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Reply {
+    pub host: String,
+    pub ok: bool,
+    pub error: Option<String>,
+    /// The host's clock when it answered, ns.
+    pub host_ns: i64,
+    pub part: Option<HostPart>,
+}
+
+/// The running session, in the key-value store: what a restarted host rejoins.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Active {
+    pub session_id: String,
+    pub kind: SessionKind,
+    pub schedules: Vec<TriggerSchedule>,
+}
+
+/// A host's heartbeat.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct HostStatus {
+    pub host: String,
+    pub host_ns: i64,
+    pub clock: Option<ClockEstimate>,
+    pub steps: Vec<ClockStep>,
+    pub cameras: usize,
+    pub cameras_connected: usize,
+    pub session_id: Option<String>,
+    pub part: Option<u32>,
+    pub framesets_written: u64,
+    pub triggers_fired: u64,
+    pub last_studio_seq: Option<u64>,
+    /// Scheduled triggers not fired yet.
+    pub triggers_pending: u64,
+}

@@ -1,0 +1,576 @@
+//! A studio over NATS on loopback (`cluster` feature): a `nats-server` started here, three
+//! simulated capture hosts with four cameras each (each its own pipeline, daemon HTTP API on
+//! its own port, host agent with its own clock offset), and the coordinator.
+//!
+//! * `studio_12_cameras_record_gather_calibrate`: a 12-camera calibration session (the
+//!   simulated dome, its calibration dance rendered by the hosts' sim cameras through the
+//!   library path: `SimHost` with a `DanceSource` per host) recorded on the three hosts,
+//!   gathered into one session folder, every frameset complete and holding the right frames,
+//!   then calibrated as one 12-camera rig and scored against the simulator's truth.
+//! * `studio_faults`: one host is a real `parallax daemon --cluster` process, killed with
+//!   SIGKILL mid-session and restarted (it rejoins as a new part); another host's clock is
+//!   stepped by 5 ms; the engine's server is killed and restarted mid-session.
+//!
+//! Both skip without `nats-server` and fail without it under `PARALLAX_REQUIRE_TOOLS=1`.
+#![cfg(feature = "cluster")]
+
+mod calib_session_common;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use calib_session_common::{assert_score, repo, tmp_dir};
+use parallax::cluster::server::{find_nats_server, NatsServer};
+use parallax::cluster::simhost::{SimHost, SimHostOptions};
+use parallax::cluster::studio::{Studio, StudioView};
+use parallax::record::{SessionKind, SessionReader};
+use parallax_calib::calibration::truth::{score, Truth};
+use parallax_calib::calibration::CalibrateOptions;
+use parallax_calib::{LensModelKind, Target};
+use parallax_core::frame::Payload;
+use parallax_core::Rig;
+use parallax_sim::rig::source::RenderRequest;
+use parallax_sim::rig::FrameSource;
+use parallax_sim::session::source::{DanceSource, RecordedPose, SlotClock};
+use parallax_sim::session::{SimSession, SimSessionOptions};
+use parallax_studio::{gather, StudioFile};
+
+/// The dome at a fifth of its 2448 px (as `calib_session_dome`): 12 cameras render and detect
+/// in reasonable time in a debug build.
+const WIDTH: u32 = 480;
+/// Three board poses per camera (`calib_session_dome` explains why fewer is luck).
+const POSES: usize = 36;
+/// Real time between studio triggers. The sim cameras run on a virtual clock that each
+/// trigger moves one rig period, so a frameset must be rendered, grouped and written before
+/// the next trigger moves the clock past the grouper's timeout: four 480 px dance images and
+/// their PNGs per host, three hosts on two loaded cores in a debug build, take a few hundred ms.
+const TRIGGER_PERIOD_NS: i64 = 1_500_000_000;
+/// Host clock offsets: tens of ms apart, one negative, as unsynchronised PCs are.
+const OFFSETS_NS: [i64; 3] = [0, 37_000_000, -120_000_000];
+/// Sync tolerance of the test studios' rigs (see `dome_rig_text`), µs. Below the 5 ms step,
+/// so the step is also seen as trigger spread.
+const TEST_SYNC_TOLERANCE_US: f64 = 4000.0;
+/// Longest wait for a host to do what the studio asked (no wall-time assertion: a bound so a
+/// broken studio fails instead of hanging).
+const PATIENCE: Duration = Duration::from_secs(600);
+
+// Calibration tolerances: `calib_session_dome`'s (same rig, same dance, same resolution),
+// whose measured values and margins are documented there.
+const FOCAL_TOL_PCT: f64 = 0.25;
+const PP_TOL_PX: f64 = 2.0;
+const ROT_TOL_DEG: f64 = 0.3;
+const TRANS_TOL_MM: f64 = 5.0;
+const DIFF_TOL_PX: f64 = 0.5;
+
+fn nats_or_skip(test: &str) -> Option<PathBuf> {
+    match find_nats_server() {
+        Some(p) => Some(p),
+        None if parallax_core::require_tools() => {
+            panic!("{test}: nats-server not found and PARALLAX_REQUIRE_TOOLS=1 (apt-get install nats-server)")
+        }
+        None => {
+            eprintln!("{test}: skipped, nats-server not found (apt-get install nats-server)");
+            None
+        }
+    }
+}
+
+fn dome_board() -> Target {
+    Target::Chessboard {
+        rows: 8,
+        cols: 11,
+        square_m: 0.10,
+    }
+}
+
+/// `rigs/sim-dome-12.toml` binned to `WIDTH` (focal and principal point scaled, pixel centres
+/// at integers: c' = (c + 0.5)·s − 0.5), with no simulated drops or corrupt frames: this
+/// test checks the studio, the fault test checks the faults.
+fn dome_rig_text() -> String {
+    let text = std::fs::read_to_string(repo("rigs/sim-dome-12.toml")).unwrap();
+    let mut doc: toml::Table = toml::from_str(&text).unwrap();
+    for cam in doc["camera"].as_array_mut().unwrap() {
+        let c = cam.as_table_mut().unwrap();
+        let res = c["resolution"].as_array().unwrap();
+        let (w, h) = (res[0].as_integer().unwrap(), res[1].as_integer().unwrap());
+        let s = WIDTH as f64 / w as f64;
+        c.insert(
+            "resolution".into(),
+            toml::Value::Array(vec![
+                (WIDTH as i64).into(),
+                ((h as f64 * s).round() as i64).into(),
+            ]),
+        );
+        let lens = c["lens"].as_table_mut().unwrap();
+        let k = lens["intrinsics"].as_array_mut().unwrap();
+        for (i, v) in k.iter_mut().enumerate().take(4) {
+            let x = v.as_float().unwrap();
+            *v = (if i < 2 { x * s } else { (x + 0.5) * s - 0.5 }).into();
+        }
+    }
+    // Software triggers on a loaded two-core test machine: a firing thread can wait
+    // milliseconds for a core, so the dome's 100 µs (a hardware-trigger figure) would flag
+    // framesets for scheduling, not for the studio; `parallax bench studio` measures the skew.
+    doc["rig"]
+        .as_table_mut()
+        .unwrap()
+        .insert("sync_tolerance_us".into(), TEST_SYNC_TOLERANCE_US.into());
+    let sim = doc["sim"].as_table_mut().unwrap();
+    sim.insert("drop_rate".into(), 0.0.into());
+    sim.insert("corrupt_rate".into(), 0.0.into());
+    toml::to_string(&doc).unwrap()
+}
+
+const DOME_STUDIO: &str = r#"
+[studio]
+id = "dome"
+rig = "dome-480.toml"
+[[host]]
+id = "h0"
+cameras = ["dome00", "dome01", "dome02", "dome03"]
+[[host]]
+id = "h1"
+cameras = ["dome04", "dome05", "dome06", "dome07"]
+[[host]]
+id = "h2"
+cameras = ["dome08", "dome09", "dome10", "dome11"]
+"#;
+
+/// A host's cameras drawing from the studio's dance: host camera `i` is studio camera `map[i]`.
+struct HostDance {
+    inner: DanceSource,
+    map: Vec<usize>,
+}
+
+impl FrameSource for HostDance {
+    fn supports(&self, format: parallax_core::frame::PixelFormat) -> bool {
+        self.inner.supports(format)
+    }
+    fn render(&mut self, req: &RenderRequest<'_>) -> Payload {
+        let mut r = req.clone();
+        r.camera_index = self.map[req.camera_index];
+        self.inner.render(&r)
+    }
+}
+
+async fn wait_for(studio: &Studio, what: &str, ok: impl Fn(&StudioView) -> bool) -> StudioView {
+    let t0 = Instant::now();
+    loop {
+        let v = studio.view();
+        if ok(&v) {
+            return v;
+        }
+        assert!(
+            t0.elapsed() < PATIENCE,
+            "{what}: not after {PATIENCE:?}: {}",
+            serde_json::to_string_pretty(&serde_json::to_value(&v.hosts).unwrap()).unwrap()
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+fn host_status<'a>(v: &'a StudioView, host: &str) -> Option<&'a parallax::cluster::proto::HostStatus> {
+    v.hosts.iter().find(|h| h.host == host)?.status.as_ref()
+}
+
+#[test]
+fn studio_12_cameras_record_gather_calibrate() {
+    let Some(bin) = nats_or_skip("studio_12_cameras_record_gather_calibrate") else {
+        return;
+    };
+    let dir = tmp_dir("studio12");
+    std::fs::write(dir.join("dome-480.toml"), dome_rig_text()).unwrap();
+    std::fs::write(dir.join("studio.toml"), DOME_STUDIO).unwrap();
+    let studio = StudioFile::load(&dir.join("studio.toml")).unwrap();
+    assert_eq!(studio.rig.cameras.len(), 12);
+    let mut o = SimSessionOptions::from_rig(&studio.rig).unwrap();
+    o.target = dome_board();
+    o.dance.n_poses = POSES;
+    let session = Arc::new(SimSession::new(o).unwrap());
+    assert_eq!(session.poses.len(), POSES);
+    let server = NatsServer::start(&bin, &dir.join("nats")).unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let gathered = dir.join("gathered");
+    let (manifest, host_dirs) = rt.block_on(async {
+        let coordinator = Studio::start(&server.url(), studio.clone()).await.unwrap();
+        let mut hosts = Vec::new();
+        for (h, offset) in studio.hosts.iter().zip(OFFSETS_NS) {
+            let rig = Rig::parse(&studio.host_rig_toml(&h.id).unwrap(), format!("{}.toml", h.id))
+                .unwrap();
+            let map = rig
+                .cameras
+                .iter()
+                .map(|c| studio.rig.cameras.iter().position(|s| s.id == c.id).unwrap())
+                .collect();
+            let source = HostDance {
+                inner: DanceSource::new(session.clone(), SlotClock::from_rig(&rig, POSES).unwrap()),
+                map,
+            };
+            hosts.push(
+                SimHost::start(SimHostOptions {
+                    url: server.url(),
+                    studio: studio.id.clone(),
+                    host: h.id.clone(),
+                    rig,
+                    source: Some(Box::new(source)),
+                    storage: dir.join("hosts").join(&h.id),
+                    clock_offset_ns: offset,
+                })
+                .await
+                .unwrap(),
+            );
+        }
+        // Three daemons' APIs on three ports.
+        let ports: std::collections::BTreeSet<u16> = hosts.iter().map(|h| h.http.port()).collect();
+        assert_eq!(ports.len(), 3);
+        coordinator.wait_settled(PATIENCE).await.unwrap();
+        // Each host's estimate finds its offset within its bound (+1 ms for the loaded machine).
+        let v = coordinator.view();
+        for (h, want) in studio.hosts.iter().zip(OFFSETS_NS) {
+            let c = host_status(&v, &h.id).unwrap().clock.unwrap();
+            assert!(
+                (c.offset_ns - want).abs() <= c.bound_ns + 1_000_000,
+                "{}: offset {} want {want} bound {}",
+                h.id,
+                c.offset_ns,
+                c.bound_ns
+            );
+        }
+        coordinator
+            .start_session("dance", SessionKind::Calibration, POSES as u64, TRIGGER_PERIOD_NS)
+            .await
+            .unwrap();
+        wait_for(&coordinator, "all framesets written", |v| {
+            studio.hosts.iter().all(|h| {
+                host_status(v, &h.id).is_some_and(|s| {
+                    s.triggers_fired == POSES as u64 && s.framesets_written == POSES as u64
+                })
+            })
+        })
+        .await;
+        let (manifest, answers) = coordinator.stop_session().await.unwrap();
+        assert!(answers.iter().all(|a| a.reply.as_ref().is_ok_and(|r| r.ok)), "{answers:?}");
+        let dirs: Vec<PathBuf> = manifest.parts.iter().map(|p| PathBuf::from(&p.dir)).collect();
+        for h in hosts {
+            h.shutdown().await;
+        }
+        (manifest, dirs)
+    });
+    assert_eq!(manifest.parts.len(), 3, "{manifest:?}");
+    let report = gather(&studio, &manifest, |p| PathBuf::from(&p.dir), &gathered).unwrap();
+    assert_eq!(report.framesets, POSES);
+    assert!(
+        report.incomplete.is_empty(),
+        "incomplete framesets: {}",
+        serde_json::to_string_pretty(&report.incomplete).unwrap()
+    );
+    // Correctly merged: the gathered frame of studio camera c at frameset k is, byte for byte,
+    // the frame its host stored for its k-th trigger (every host fired trigger k as its own
+    // k-th: one part each, from the pipeline's start).
+    let reader = SessionReader::open(&gathered).unwrap();
+    assert_eq!(reader.manifest().cameras.len(), 12);
+    assert_eq!(reader.complete_framesets().len(), POSES);
+    for part_dir in &host_dirs {
+        let host = SessionReader::open(part_dir).unwrap();
+        for row in host.rows() {
+            let k = row.trigger_seq.unwrap();
+            let g = reader
+                .rows()
+                .iter()
+                .find(|r| r.frameset == k && r.camera == row.camera)
+                .unwrap_or_else(|| panic!("{} trigger {k}: not gathered", row.camera));
+            let a = std::fs::read(part_dir.join(&row.file)).unwrap();
+            let b = std::fs::read(gathered.join(&g.file)).unwrap();
+            assert!(a == b, "{} frameset {k}: gathered frame differs from the host's", row.camera);
+        }
+    }
+    // One 12-camera rig.
+    let truth_dir = dir.join("truth");
+    std::fs::create_dir_all(&truth_dir).unwrap();
+    let recorded: Vec<RecordedPose> = (0..POSES)
+        .map(|k| RecordedPose {
+            pose: k,
+            frame: k as u32,
+            cameras: vec![true; 12],
+        })
+        .collect();
+    session.recorded_as(&recorded).write_files(&truth_dir).unwrap();
+    let out = parallax_calib::session::run(
+        &gathered,
+        &dir.join("calib"),
+        &parallax_calib::session::SessionOptions {
+            target: dome_board(),
+            rig: Some(&studio.rig),
+            focal_px: None,
+            calibrate: CalibrateOptions {
+                lens_model: Some(LensModelKind::OpenCv5),
+                ..Default::default()
+            },
+        },
+    )
+    .unwrap();
+    assert_eq!(out.calibration.models.len(), 12);
+    let truth = Truth::load(&truth_dir.join("truth.json")).unwrap();
+    let s = score(&out.dataset, &truth, &out.calibration.models);
+    assert_score(
+        "studio-dome-12",
+        &s,
+        FOCAL_TOL_PCT,
+        PP_TOL_PX,
+        ROT_TOL_DEG,
+        TRANS_TOL_MM,
+        DIFF_TOL_PX,
+    );
+    drop(server);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+// ---- faults --------------------------------------------------------------------------------
+
+/// Fault-test triggers: 10 Hz for 9 s — room for a kill, a rejoin and a server restart.
+const FAULT_TRIGGERS: u64 = 90;
+const FAULT_PERIOD_NS: i64 = 100_000_000;
+/// The clock step the issue names.
+const STEP_NS: i64 = 5_000_000;
+/// A detected step within this of 5 ms: the estimator's bound on loopback is tens of µs; a
+/// loaded machine's round trips can stretch to a few hundred µs.
+const STEP_TOL_NS: i64 = 1_000_000;
+
+/// 4 small GREY8 sim cameras per host (the test pattern, 96 px: the smallest that holds its
+/// code), 3 hosts, exact sim.
+fn fault_rig_text() -> String {
+    let mut t = format!(
+        "[rig]\nid = \"fault-12\"\nsync_tolerance_us = {TEST_SYNC_TOLERANCE_US:.1}\nrig_frame = \"free\"\n\
+         [storage]\nroot = \"sessions\"\nmin_free_mb = 64\n[trigger]\nsource = \"software\"\nrate_hz = 10.0\n\
+         [sim]\nseed = 5\ndrop_rate = 0.0\ncorrupt_rate = 0.0\n",
+    );
+    for i in 0..12 {
+        t.push_str(&format!(
+            "[[camera]]\nid = \"c{i:02}\"\nbackend = \"sim\"\nresolution = [96, 16]\npixel_format = \"GREY8\"\n\
+             fps = 10.0\nexposure_us = 1000.0\ncam_from_rig = {{ rotation_deg = [0.0, 0.0, 0.0], translation_mm = [{}.0, 0.0, 0.0] }}\n",
+            i * 100
+        ));
+    }
+    t
+}
+
+const FAULT_STUDIO: &str = r#"
+[studio]
+id = "faults"
+rig = "fault-12.toml"
+[[host]]
+id = "h0"
+cameras = ["c00", "c01", "c02", "c03"]
+[[host]]
+id = "h1"
+cameras = ["c04", "c05", "c06", "c07"]
+[[host]]
+id = "h2"
+cameras = ["c08", "c09", "c10", "c11"]
+"#;
+
+/// `parallax daemon --cluster` for host h1, as its own process.
+fn spawn_daemon(dir: &Path, url: &str, offset_ns: i64) -> std::process::Child {
+    std::process::Command::new(env!("CARGO_BIN_EXE_parallax"))
+        .args(["daemon", "--rig"])
+        .arg(dir.join("h1.toml"))
+        .args(["--listen", "127.0.0.1:0", "--storage"])
+        .arg(dir.join("hosts").join("h1"))
+        .args(["--cluster", url, "--host-id", "h1", "--studio-id", "faults"])
+        .arg(format!("--sim-clock-offset-ns={offset_ns}"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::inherit())
+        .spawn()
+        .unwrap()
+}
+
+async fn sleep_until_studio(t_ns: i64) {
+    let now = parallax::cluster::studio::studio_now_ns();
+    if t_ns > now {
+        tokio::time::sleep(Duration::from_nanos((t_ns - now) as u64)).await;
+    }
+}
+
+#[test]
+fn studio_faults() {
+    let Some(bin) = nats_or_skip("studio_faults") else {
+        return;
+    };
+    let dir = tmp_dir("studio-faults");
+    std::fs::write(dir.join("fault-12.toml"), fault_rig_text()).unwrap();
+    std::fs::write(dir.join("studio.toml"), FAULT_STUDIO).unwrap();
+    let studio = StudioFile::load(&dir.join("studio.toml")).unwrap();
+    std::fs::write(dir.join("h1.toml"), studio.host_rig_toml("h1").unwrap()).unwrap();
+    let mut server = NatsServer::start(&bin, &dir.join("nats")).unwrap();
+    let url = server.url();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let mut daemon = spawn_daemon(&dir, &url, 25_000_000);
+    let (manifest, t_kill, t_rejoin, server_down) = rt.block_on(async {
+        let coordinator = Studio::start(&url, studio.clone()).await.unwrap();
+        let mut hosts = Vec::new();
+        for (h, offset) in [("h0", -8_000_000), ("h2", 61_000_000)] {
+            let rig = Rig::parse(&studio.host_rig_toml(h).unwrap(), format!("{h}.toml")).unwrap();
+            hosts.push(
+                SimHost::start(SimHostOptions {
+                    url: url.clone(),
+                    studio: studio.id.clone(),
+                    host: h.into(),
+                    rig,
+                    source: None,
+                    storage: dir.join("hosts").join(h),
+                    clock_offset_ns: offset,
+                })
+                .await
+                .unwrap(),
+            );
+        }
+        coordinator.wait_settled(PATIENCE).await.unwrap();
+        let (active, _) = coordinator
+            .start_session("faulty", SessionKind::Scene, FAULT_TRIGGERS, FAULT_PERIOD_NS)
+            .await
+            .unwrap();
+        let t0 = active.schedules[0].t0_studio_ns;
+        let at = |k: i64| t0 + k * FAULT_PERIOD_NS;
+
+        // Host h1 killed at trigger ~15.
+        sleep_until_studio(at(15)).await;
+        daemon.kill().unwrap();
+        daemon.wait().unwrap();
+        let t_kill = parallax::cluster::studio::studio_now_ns();
+        let v = wait_for(&coordinator, "h1 seen away", |v| {
+            v.hosts.iter().any(|h| h.host == "h1" && !h.online && !h.outages.is_empty())
+        })
+        .await;
+        // The others keep recording meanwhile.
+        for h in ["h0", "h2"] {
+            assert!(v.hosts.iter().any(|x| x.host == h && x.online), "{h} offline");
+        }
+        // Host h0's clock stepped by 5 ms at trigger ~30.
+        sleep_until_studio(at(30)).await;
+        hosts[0].clock.step(STEP_NS);
+        // h1 restarts and rejoins at ~trigger 35.
+        sleep_until_studio(at(35)).await;
+        daemon = spawn_daemon(&dir, &url, 25_000_000);
+        let v = wait_for(&coordinator, "h1 rejoined", |v| {
+            host_status(v, "h1").is_some_and(|s| s.part == Some(1) && s.triggers_fired > 0)
+        })
+        .await;
+        let t_rejoin = host_status(&v, "h1").unwrap().last_studio_seq.unwrap();
+        // The engine's server killed at trigger ~60 and back at ~70.
+        sleep_until_studio(at(60)).await;
+        server.kill();
+        let down_from = parallax::cluster::studio::studio_now_ns();
+        sleep_until_studio(at(70)).await;
+        server.restart().unwrap();
+        let down_to = parallax::cluster::studio::studio_now_ns();
+        // Resync: every host heard again, every host still firing its schedule.
+        wait_for(&coordinator, "all hosts back after the server restart", |v| {
+            v.hosts.iter().all(|h| {
+                h.online
+                    && h.status
+                        .as_ref()
+                        .is_some_and(|s| s.last_studio_seq.is_some_and(|q| q >= 72))
+            })
+        })
+        .await;
+        sleep_until_studio(at(FAULT_TRIGGERS as i64) + 300_000_000).await;
+        let v = coordinator.view();
+        let steps = &host_status(&v, "h0").unwrap().steps;
+        assert_eq!(steps.len(), 1, "h0 clock steps: {steps:?}");
+        assert!(
+            (steps[0].step_ns - STEP_NS).abs() <= STEP_TOL_NS,
+            "h0 step {} ns, want {STEP_NS} ± {STEP_TOL_NS}",
+            steps[0].step_ns
+        );
+        for h in ["h1", "h2"] {
+            assert!(host_status(&v, h).unwrap().steps.is_empty(), "{h}: a step reported");
+        }
+        let (manifest, answers) = coordinator.stop_session().await.unwrap();
+        assert!(answers.iter().all(|a| a.reply.as_ref().is_ok_and(|r| r.ok)), "{answers:?}");
+        for h in hosts {
+            h.shutdown().await;
+        }
+        (manifest, t_kill, t_rejoin, (down_from, down_to))
+    });
+    let _ = daemon.kill();
+    let _ = daemon.wait();
+    // Parts: h0, h1 (killed), h1 (rejoined), h2.
+    let parts: Vec<(String, u32)> = manifest.parts.iter().map(|p| (p.host.clone(), p.part)).collect();
+    assert_eq!(
+        parts,
+        [("h0".into(), 0), ("h1".into(), 0), ("h1".into(), 1), ("h2".into(), 0)],
+        "{manifest:?}"
+    );
+    let gathered = dir.join("gathered");
+    let report = gather(&studio, &manifest, |p| PathBuf::from(&p.dir), &gathered).unwrap();
+    assert_eq!(report.framesets, FAULT_TRIGGERS as usize);
+    let schedule = manifest.schedule.unwrap();
+    let incomplete: std::collections::BTreeMap<u64, &parallax_studio::MergedFrameset> =
+        report.incomplete.iter().map(|f| (f.studio_seq, f)).collect();
+    let mut h1_away = 0;
+    for seq in schedule.seqs() {
+        let t = schedule.time_of(seq).unwrap();
+        let f = incomplete.get(&seq);
+        let missing: Vec<&parallax_studio::MissingFrame> =
+            f.map(|f| f.missing.iter().collect()).unwrap_or_default();
+        // h0 and h2 kept every frame, whatever happened to h1, the clock or the server; h1
+        // lost frames only between its kill and its rejoin.
+        for m in &missing {
+            assert_eq!(m.host, "h1", "frameset {seq}: {m:?}");
+            assert!(
+                t >= t_kill - 2 * FAULT_PERIOD_NS && seq <= t_rejoin,
+                "frameset {seq}: h1 frame missing outside its death: {m:?}"
+            );
+        }
+        if t > t_kill + 300_000_000 && seq + 1 < t_rejoin {
+            // h1 was dead: every h1 camera missing, with the reason naming it.
+            assert_eq!(missing.len(), 4, "frameset {seq}: {f:?}");
+            assert!(
+                missing.iter().all(|m| m.reason.contains("host `h1`")),
+                "frameset {seq}: {missing:?}"
+            );
+            h1_away += 1;
+        }
+        // Recorded locally through the server's outage: nothing missing.
+        if t > server_down.0 && t < server_down.1 {
+            assert!(missing.is_empty(), "frameset {seq} during the server outage: {f:?}");
+        }
+    }
+    assert!(h1_away >= 10, "only {h1_away} framesets marked for the dead host");
+    // The step: h0 re-logged the triggers it timed by the stale offset as suspect, and the
+    // merge flags exactly those framesets, all around trigger 30 (until the estimate settles
+    // on the new offset: a couple of ping periods).
+    let stepped: Vec<u64> = report
+        .incomplete
+        .iter()
+        .filter(|f| f.flags.iter().any(|x| x.contains("host `h0`: clock stepped")))
+        .map(|f| f.studio_seq)
+        .collect();
+    assert!(!stepped.is_empty(), "the 5 ms step left no flagged frameset");
+    assert!(
+        stepped.iter().all(|&s| (29..=45).contains(&s)),
+        "flagged framesets {stepped:?}, want them just after trigger 30"
+    );
+    let spread: Vec<(u64, i64)> = report
+        .incomplete
+        .iter()
+        .filter(|f| f.flags.iter().any(|x| x.contains("spread")))
+        .map(|f| (f.studio_seq, f.trigger_spread_ns))
+        .collect();
+    eprintln!("framesets flagged for trigger spread (seq, ns): {spread:?}");
+    // The gathered folder reads like a single-host recording.
+    let reader = SessionReader::open(&gathered).unwrap();
+    assert_eq!(reader.manifest().cameras.len(), 12);
+    assert_eq!(reader.complete_framesets().len(), report.framesets_complete);
+    drop(server);
+    let _ = std::fs::remove_dir_all(&dir);
+}
