@@ -170,6 +170,57 @@ async fn wait_for(studio: &Studio, what: &str, ok: impl Fn(&StudioView) -> bool)
     }
 }
 
+/// One raw HTTP/1.1 request to `addr`; the status code.
+async fn raw_http(addr: std::net::SocketAddr, request: String) -> u16 {
+    tokio::task::spawn_blocking(move || {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        s.write_all(request.as_bytes()).unwrap();
+        let mut buf = Vec::new();
+        let _ = s.read_to_end(&mut buf);
+        let text = String::from_utf8_lossy(&buf).to_string();
+        text.split_whitespace()
+            .nth(1)
+            .and_then(|c| c.parse().ok())
+            .unwrap_or(0)
+    })
+    .await
+    .unwrap()
+}
+
+/// The studio's HTTP API keeps the daemon's rules: a rebound Host, a cross-site Origin and a
+/// non-JSON POST are refused before any handler; a plain local GET is answered.
+async fn check_studio_api(studio: &Studio) {
+    use parallax::cluster::studio::{router, ApiState};
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let state = Arc::new(ApiState {
+        studio: studio.clone(),
+        token: None,
+    });
+    let app = router(state, addr, Vec::new());
+    let server = tokio::spawn(async move {
+        let _ = axum::serve(listener, app).await;
+    });
+    let host = format!("127.0.0.1:{}", addr.port());
+    let get = |h: &str, extra: &str| {
+        format!("GET /status HTTP/1.1\r\nHost: {h}\r\n{extra}Connection: close\r\n\r\n")
+    };
+    assert_eq!(raw_http(addr, get(&host, "")).await, 200);
+    assert_eq!(raw_http(addr, get("rebind.example:80", "")).await, 403);
+    assert_eq!(
+        raw_http(addr, get(&host, "Origin: http://evil.example\r\n")).await,
+        403
+    );
+    let post = format!(
+        "POST /session/stop HTTP/1.1\r\nHost: {host}\r\nContent-Type: text/plain\r\n\
+         Content-Length: 2\r\nConnection: close\r\n\r\n{{}}"
+    );
+    assert_eq!(raw_http(addr, post).await, 415);
+    server.abort();
+}
+
 fn host_status<'a>(v: &'a StudioView, host: &str) -> Option<&'a parallax::cluster::proto::HostStatus> {
     v.hosts.iter().find(|h| h.host == host)?.status.as_ref()
 }
@@ -229,6 +280,7 @@ fn studio_12_cameras_record_gather_calibrate() {
         let ports: std::collections::BTreeSet<u16> = hosts.iter().map(|h| h.http.port()).collect();
         assert_eq!(ports.len(), 3);
         coordinator.wait_settled(PATIENCE).await.unwrap();
+        check_studio_api(&coordinator).await;
         // Each host's estimate finds its offset within its bound (+1 ms for the loaded machine).
         let v = coordinator.view();
         for (h, want) in studio.hosts.iter().zip(OFFSETS_NS) {

@@ -189,14 +189,14 @@ async fn bench_hosts(a: &BenchStudioArgs, bin: &std::path::Path, n: usize, dir: 
     let echo = tokio::spawn(async move {
         while let Some(m) = sub.next().await {
             if let Some(r) = m.reply {
-                let _ = c2.publish(r, Vec::new().into()).await;
+                let _ = c2.publish(r, Vec::<u8>::new().into()).await;
             }
         }
     });
     let mut floor = Vec::new();
     for _ in 0..a.pings {
         let t0 = Instant::now();
-        client.request("bench.echo", Vec::new().into()).await?;
+        client.request("bench.echo", Vec::<u8>::new().into()).await?;
         floor.push(t0.elapsed().as_nanos() as i64);
     }
     echo.abort();

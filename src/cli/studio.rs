@@ -216,10 +216,7 @@ fn gather(g: GatherArgs) -> Result<()> {
             let rt = tokio::runtime::Builder::new_current_thread()
                 .enable_all()
                 .build()?;
-            rt.block_on(async {
-                let s = crate::cluster::studio::Studio::start(url, studio.clone()).await?;
-                s.manifest(&session).await
-            })?
+            rt.block_on(crate::cluster::studio::fetch_manifest(url, &studio, &session))?
         }
         #[cfg(not(feature = "cluster"))]
         (None, Some(_)) => bail!("--cluster needs a build with the `cluster` feature"),

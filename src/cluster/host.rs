@@ -175,7 +175,9 @@ impl HostAgent {
             firing: Some(firing),
             kv,
         };
-        agent.rejoin().await?;
+        if let Err(e) = agent.rejoin().await {
+            tracing::warn!("host {}: not rejoining the active session: {e:#}", cfg.host);
+        }
         Ok(agent)
     }
 
@@ -426,7 +428,7 @@ async fn clock_task(sh: Arc<Shared>, client: async_nats::Client) {
     loop {
         tick.tick().await;
         let local_send_ns = sh.cfg.clock.now_ns();
-        let Ok(msg) = client.request(subject.clone(), Vec::new().into()).await else {
+        let Ok(msg) = client.request(subject.clone(), Vec::<u8>::new().into()).await else {
             continue;
         };
         let local_recv_ns = sh.cfg.clock.now_ns();

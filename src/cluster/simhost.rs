@@ -42,7 +42,7 @@ impl SimHost {
         let mut cfg = PipelineConfig::new(&o.rig, o.storage);
         cfg.continuous_trigger = false;
         let rig = o.rig.clone();
-        let pipeline = tokio::task::spawn_blocking(move || Pipeline::start(rig, capture, cfg)).await??;
+        let pipeline = Pipeline::start(rig, capture, cfg)?;
         let app = Arc::new(AppState::new(pipeline, None));
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let http = listener.local_addr()?;

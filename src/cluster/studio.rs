@@ -368,28 +368,7 @@ impl Studio {
     /// The studio manifest of `session_id` from the key-value store: the stored one, every
     /// part the hosts put since, and the outages seen.
     pub async fn manifest(&self, session_id: &str) -> anyhow::Result<StudioManifest> {
-        let key = format!("session.{session_id}");
-        let mut m = match self.inner.kv.get(&key).await {
-            Ok(Some(b)) => StudioManifest::from_json(&b, &key)?,
-            _ => StudioManifest::new(&self.inner.studio.id, session_id, &self.inner.studio.rig.id),
-        };
-        let prefix = proto::kv_part_prefix(session_id);
-        let mut keys = self.inner.kv.keys().await.context("listing parts")?;
-        let mut names = Vec::new();
-        while let Some(k) = keys.next().await {
-            if let Ok(k) = k {
-                if k.starts_with(&prefix) {
-                    names.push(k);
-                }
-            }
-        }
-        for k in names {
-            if let Ok(Some(b)) = self.inner.kv.get(&k).await {
-                if let Ok(p) = serde_json::from_slice::<HostPart>(&b) {
-                    m.upsert_part(p);
-                }
-            }
-        }
+        let mut m = read_manifest(&self.inner.kv, &self.inner.studio, session_id).await?;
         for (h, t) in lock(&self.inner.hosts).iter() {
             if !t.outages.is_empty() {
                 m.outages.insert(h.clone(), t.outages.clone());
@@ -449,6 +428,53 @@ impl Studio {
             triggers_due,
         }
     }
+}
+
+/// The studio manifest of `session_id` as the key-value store holds it (the coordinator's
+/// last store, updated with every part the hosts put since).
+pub async fn read_manifest(
+    kv: &async_nats::jetstream::kv::Store,
+    studio: &StudioFile,
+    session_id: &str,
+) -> anyhow::Result<StudioManifest> {
+    let key = format!("session.{session_id}");
+    let mut m = match kv.get(&key).await {
+        Ok(Some(b)) => StudioManifest::from_json(&b, &key)?,
+        _ => StudioManifest::new(&studio.id, session_id, &studio.rig.id),
+    };
+    let prefix = proto::kv_part_prefix(session_id);
+    let mut keys = kv.keys().await.context("listing parts")?;
+    let mut names = Vec::new();
+    while let Some(k) = keys.next().await {
+        if let Ok(k) = k {
+            if k.starts_with(&prefix) {
+                names.push(k);
+            }
+        }
+    }
+    for k in names {
+        if let Ok(Some(b)) = kv.get(&k).await {
+            if let Ok(p) = serde_json::from_slice::<HostPart>(&b) {
+                m.upsert_part(p);
+            }
+        }
+    }
+    if m.parts.is_empty() && m.schedule.is_none() {
+        bail!("session `{session_id}`: nothing in the studio's key-value store");
+    }
+    Ok(m)
+}
+
+/// [`read_manifest`] over a fresh connection (no coordinator needed).
+pub async fn fetch_manifest(
+    url: &str,
+    studio: &StudioFile,
+    session_id: &str,
+) -> anyhow::Result<StudioManifest> {
+    let client = super::connect(url, "parallax-studio-gather").await?;
+    let js = async_nats::jetstream::new(client);
+    let kv = super::bucket(&js, &studio.id).await?;
+    read_manifest(&kv, studio, session_id).await
 }
 
 /// One schedule covering consecutive equal-period schedules, or the first one (the manifest

@@ -154,7 +154,7 @@ pub async fn run_worker(
         .context("creating the worker consumer")?;
     let mut done = 0u64;
     let mut msgs = c.messages().await.context("pulling jobs")?;
-    while max_jobs.is_none_or(|m| done < m) {
+    while !matches!(max_jobs, Some(m) if done >= m) {
         let Some(msg) = msgs.next().await else { break };
         let msg = match msg {
             Ok(m) => m,

@@ -196,8 +196,8 @@ mod tests {
         let est = e.estimate().unwrap();
         let err = (est.offset_ns - offset).abs();
         assert!(est.settled && err <= est.bound_ns, "err {err} bound {}", est.bound_ns);
-        // Asymmetric legs are what the bound covers; 20 µs base legs + the best jitter draw.
-        assert!(est.bound_ns < 100_000, "bound {}", est.bound_ns);
+        // The minimum filter beats the mean half round trip (20 µs legs + 200 µs mean jitter each).
+        assert!(est.bound_ns < 220_000, "bound {}", est.bound_ns);
     }
 
     #[test]

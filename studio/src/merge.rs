@@ -58,7 +58,7 @@ impl MergedFrameset {
 fn outage_at<'a>(outages: Option<&'a Vec<Outage>>, t: i64) -> Option<&'a Outage> {
     outages?
         .iter()
-        .find(|o| o.from_studio_ns <= t && o.to_studio_ns.is_none_or(|to| t <= to))
+        .find(|o| o.from_studio_ns <= t && o.to_studio_ns.map_or(true, |to| t <= to))
 }
 
 /// Merges `parts` over the studio triggers `seqs` (with their scheduled studio times).
