@@ -30,8 +30,8 @@ use parallax_calib::calibration::CalibrateOptions;
 use parallax_calib::{LensModelKind, Target};
 use parallax_core::frame::Payload;
 use parallax_core::Rig;
-use parallax_sim::rig::source::RenderRequest;
 use parallax_sim::rig::FrameSource;
+use parallax_sim::rig::RenderRequest;
 use parallax_sim::session::source::{DanceSource, RecordedPose, SlotClock};
 use parallax_sim::session::{SimSession, SimSessionOptions};
 use parallax_studio::{gather, StudioFile};
@@ -221,7 +221,10 @@ async fn check_studio_api(studio: &Studio) {
     server.abort();
 }
 
-fn host_status<'a>(v: &'a StudioView, host: &str) -> Option<&'a parallax::cluster::proto::HostStatus> {
+fn host_status<'a>(
+    v: &'a StudioView,
+    host: &str,
+) -> Option<&'a parallax::cluster::proto::HostStatus> {
     v.hosts.iter().find(|h| h.host == host)?.status.as_ref()
 }
 
@@ -251,12 +254,22 @@ fn studio_12_cameras_record_gather_calibrate() {
         let coordinator = Studio::start(&server.url(), studio.clone()).await.unwrap();
         let mut hosts = Vec::new();
         for (h, offset) in studio.hosts.iter().zip(OFFSETS_NS) {
-            let rig = Rig::parse(&studio.host_rig_toml(&h.id).unwrap(), format!("{}.toml", h.id))
-                .unwrap();
+            let rig = Rig::parse(
+                &studio.host_rig_toml(&h.id).unwrap(),
+                format!("{}.toml", h.id),
+            )
+            .unwrap();
             let map = rig
                 .cameras
                 .iter()
-                .map(|c| studio.rig.cameras.iter().position(|s| s.id == c.id).unwrap())
+                .map(|c| {
+                    studio
+                        .rig
+                        .cameras
+                        .iter()
+                        .position(|s| s.id == c.id)
+                        .unwrap()
+                })
                 .collect();
             let source = HostDance {
                 inner: DanceSource::new(session.clone(), SlotClock::from_rig(&rig, POSES).unwrap()),
@@ -294,7 +307,12 @@ fn studio_12_cameras_record_gather_calibrate() {
             );
         }
         coordinator
-            .start_session("dance", SessionKind::Calibration, POSES as u64, TRIGGER_PERIOD_NS)
+            .start_session(
+                "dance",
+                SessionKind::Calibration,
+                POSES as u64,
+                TRIGGER_PERIOD_NS,
+            )
             .await
             .unwrap();
         wait_for(&coordinator, "all framesets written", |v| {
@@ -306,8 +324,15 @@ fn studio_12_cameras_record_gather_calibrate() {
         })
         .await;
         let (manifest, answers) = coordinator.stop_session().await.unwrap();
-        assert!(answers.iter().all(|a| a.reply.as_ref().is_ok_and(|r| r.ok)), "{answers:?}");
-        let dirs: Vec<PathBuf> = manifest.parts.iter().map(|p| PathBuf::from(&p.dir)).collect();
+        assert!(
+            answers.iter().all(|a| a.reply.as_ref().is_ok_and(|r| r.ok)),
+            "{answers:?}"
+        );
+        let dirs: Vec<PathBuf> = manifest
+            .parts
+            .iter()
+            .map(|p| PathBuf::from(&p.dir))
+            .collect();
         for h in hosts {
             h.shutdown().await;
         }
@@ -338,7 +363,11 @@ fn studio_12_cameras_record_gather_calibrate() {
                 .unwrap_or_else(|| panic!("{} trigger {k}: not gathered", row.camera));
             let a = std::fs::read(part_dir.join(&row.file)).unwrap();
             let b = std::fs::read(gathered.join(&g.file)).unwrap();
-            assert!(a == b, "{} frameset {k}: gathered frame differs from the host's", row.camera);
+            assert!(
+                a == b,
+                "{} frameset {k}: gathered frame differs from the host's",
+                row.camera
+            );
         }
     }
     // One 12-camera rig.
@@ -351,7 +380,10 @@ fn studio_12_cameras_record_gather_calibrate() {
             cameras: vec![true; 12],
         })
         .collect();
-    session.recorded_as(&recorded).write_files(&truth_dir).unwrap();
+    session
+        .recorded_as(&recorded)
+        .write_files(&truth_dir)
+        .unwrap();
     let out = parallax_calib::session::run(
         &gathered,
         &dir.join("calib"),
@@ -387,6 +419,11 @@ fn studio_12_cameras_record_gather_calibrate() {
 /// Fault-test triggers: 10 Hz for 9 s — room for a kill, a rejoin and a server restart.
 const FAULT_TRIGGERS: u64 = 90;
 const FAULT_PERIOD_NS: i64 = 100_000_000;
+/// Host h0's clock offset before its step.
+const H0_OFFSET_NS: i64 = -8_000_000;
+/// Frames of the last triggers before a SIGKILL may still be in the host pipeline's queues
+/// (grouper, writer) and die with the process: a few framesets.
+const KILL_QUEUE_LOSS: u64 = 5;
 /// The clock step the issue names.
 const STEP_NS: i64 = 5_000_000;
 /// A detected step within this of 5 ms: the estimator's bound on loopback is tens of µs; a
@@ -466,10 +503,10 @@ fn studio_faults() {
         .build()
         .unwrap();
     let mut daemon = spawn_daemon(&dir, &url, 25_000_000);
-    let (manifest, t_kill, t_rejoin, server_down) = rt.block_on(async {
+    let (manifest, t_kill, step_mono_ns, server_down) = rt.block_on(async {
         let coordinator = Studio::start(&url, studio.clone()).await.unwrap();
         let mut hosts = Vec::new();
-        for (h, offset) in [("h0", -8_000_000), ("h2", 61_000_000)] {
+        for (h, offset) in [("h0", H0_OFFSET_NS), ("h2", 61_000_000)] {
             let rig = Rig::parse(&studio.host_rig_toml(h).unwrap(), format!("{h}.toml")).unwrap();
             hosts.push(
                 SimHost::start(SimHostOptions {
@@ -487,7 +524,12 @@ fn studio_faults() {
         }
         coordinator.wait_settled(PATIENCE).await.unwrap();
         let (active, _) = coordinator
-            .start_session("faulty", SessionKind::Scene, FAULT_TRIGGERS, FAULT_PERIOD_NS)
+            .start_session(
+                "faulty",
+                SessionKind::Scene,
+                FAULT_TRIGGERS,
+                FAULT_PERIOD_NS,
+            )
             .await
             .unwrap();
         let t0 = active.schedules[0].t0_studio_ns;
@@ -499,15 +541,22 @@ fn studio_faults() {
         daemon.wait().unwrap();
         let t_kill = parallax::cluster::studio::studio_now_ns();
         let v = wait_for(&coordinator, "h1 seen away", |v| {
-            v.hosts.iter().any(|h| h.host == "h1" && !h.online && !h.outages.is_empty())
+            v.hosts
+                .iter()
+                .any(|h| h.host == "h1" && !h.online && !h.outages.is_empty())
         })
         .await;
         // The others keep recording meanwhile.
         for h in ["h0", "h2"] {
-            assert!(v.hosts.iter().any(|x| x.host == h && x.online), "{h} offline");
+            assert!(
+                v.hosts.iter().any(|x| x.host == h && x.online),
+                "{h} offline"
+            );
         }
-        // Host h0's clock stepped by 5 ms at trigger ~30.
-        sleep_until_studio(at(30)).await;
+        // Host h0's clock stepped by 5 ms just after trigger 30 (so trigger 31 is likely timed
+        // by the stale offset before the step is confirmed).
+        sleep_until_studio(at(30) + 10_000_000).await;
+        let step_mono_ns = parallax_core::time::host_mono_now_ns();
         hosts[0].clock.step(STEP_NS);
         // h1 restarts and rejoins at ~trigger 35.
         sleep_until_studio(at(35)).await;
@@ -525,14 +574,18 @@ fn studio_faults() {
         server.restart().unwrap();
         let down_to = parallax::cluster::studio::studio_now_ns();
         // Resync: every host heard again, every host still firing its schedule.
-        wait_for(&coordinator, "all hosts back after the server restart", |v| {
-            v.hosts.iter().all(|h| {
-                h.online
-                    && h.status
-                        .as_ref()
-                        .is_some_and(|s| s.last_studio_seq.is_some_and(|q| q >= 72))
-            })
-        })
+        wait_for(
+            &coordinator,
+            "all hosts back after the server restart",
+            |v| {
+                v.hosts.iter().all(|h| {
+                    h.online
+                        && h.status
+                            .as_ref()
+                            .is_some_and(|s| s.last_studio_seq.is_some_and(|q| q >= 72))
+                })
+            },
+        )
         .await;
         sleep_until_studio(at(FAULT_TRIGGERS as i64) + 300_000_000).await;
         let v = coordinator.view();
@@ -544,30 +597,69 @@ fn studio_faults() {
             steps[0].step_ns
         );
         for h in ["h1", "h2"] {
-            assert!(host_status(&v, h).unwrap().steps.is_empty(), "{h}: a step reported");
+            assert!(
+                host_status(&v, h).unwrap().steps.is_empty(),
+                "{h}: a step reported"
+            );
         }
         let (manifest, answers) = coordinator.stop_session().await.unwrap();
-        assert!(answers.iter().all(|a| a.reply.as_ref().is_ok_and(|r| r.ok)), "{answers:?}");
+        assert!(
+            answers.iter().all(|a| a.reply.as_ref().is_ok_and(|r| r.ok)),
+            "{answers:?}"
+        );
         for h in hosts {
             h.shutdown().await;
         }
-        (manifest, t_kill, t_rejoin, (down_from, down_to))
+        let _ = t_rejoin;
+        (manifest, t_kill, step_mono_ns, (down_from, down_to))
     });
     let _ = daemon.kill();
     let _ = daemon.wait();
     // Parts: h0, h1 (killed), h1 (rejoined), h2.
-    let parts: Vec<(String, u32)> = manifest.parts.iter().map(|p| (p.host.clone(), p.part)).collect();
+    let parts: Vec<(String, u32)> = manifest
+        .parts
+        .iter()
+        .map(|p| (p.host.clone(), p.part))
+        .collect();
     assert_eq!(
         parts,
-        [("h0".into(), 0), ("h1".into(), 0), ("h1".into(), 1), ("h2".into(), 0)],
+        [
+            ("h0".into(), 0),
+            ("h1".into(), 0),
+            ("h1".into(), 1),
+            ("h2".into(), 0)
+        ],
         "{manifest:?}"
     );
     let gathered = dir.join("gathered");
     let report = gather(&studio, &manifest, |p| PathBuf::from(&p.dir), &gathered).unwrap();
     assert_eq!(report.framesets, FAULT_TRIGGERS as usize);
     let schedule = manifest.schedule.unwrap();
-    let incomplete: std::collections::BTreeMap<u64, &parallax_studio::MergedFrameset> =
-        report.incomplete.iter().map(|f| (f.studio_seq, f)).collect();
+    let incomplete: std::collections::BTreeMap<u64, &parallax_studio::MergedFrameset> = report
+        .incomplete
+        .iter()
+        .map(|f| (f.studio_seq, f))
+        .collect();
+    let part_dir = |host: &str, part: u32| {
+        let p = manifest
+            .parts
+            .iter()
+            .find(|p| p.host == host && p.part == part)
+            .unwrap();
+        PathBuf::from(&p.dir)
+    };
+    let logs = |host: &str, part: u32| {
+        parallax_studio::manifest::read_triggers(
+            &part_dir(host, part).join("studio-triggers.jsonl"),
+        )
+        .unwrap()
+    };
+    let last_before = logs("h1", 0).iter().map(|t| t.studio_seq).max().unwrap();
+    let first_back = logs("h1", 1).iter().map(|t| t.studio_seq).min().unwrap();
+    assert!(
+        first_back > last_before + 10,
+        "h1 fired {last_before} then {first_back}"
+    );
     let mut h1_away = 0;
     for seq in schedule.seqs() {
         let t = schedule.time_of(seq).unwrap();
@@ -575,43 +667,73 @@ fn studio_faults() {
         let missing: Vec<&parallax_studio::MissingFrame> =
             f.map(|f| f.missing.iter().collect()).unwrap_or_default();
         // h0 and h2 kept every frame, whatever happened to h1, the clock or the server; h1
-        // lost frames only between its kill and its rejoin.
+        // lost frames only while it was dead (and the last ones it had queued when killed).
         for m in &missing {
             assert_eq!(m.host, "h1", "frameset {seq}: {m:?}");
             assert!(
-                t >= t_kill - 2 * FAULT_PERIOD_NS && seq <= t_rejoin,
-                "frameset {seq}: h1 frame missing outside its death: {m:?}"
+                seq + KILL_QUEUE_LOSS >= last_before && seq < first_back,
+                "frameset {seq}: h1 frame missing outside its death ({last_before}..{first_back}): {m:?}"
             );
         }
-        if t > t_kill + 300_000_000 && seq + 1 < t_rejoin {
-            // h1 was dead: every h1 camera missing, with the reason naming it.
+        if seq > last_before && seq < first_back {
             assert_eq!(missing.len(), 4, "frameset {seq}: {f:?}");
-            assert!(
-                missing.iter().all(|m| m.reason.contains("host `h1`")),
-                "frameset {seq}: {missing:?}"
-            );
+            if t > t_kill + parallax::cluster::studio::HOST_LOST_AFTER_NS {
+                // Marked away by the studio, with the reason.
+                assert!(
+                    missing
+                        .iter()
+                        .all(|m| m.reason.contains("host `h1` away: no heartbeat")),
+                    "frameset {seq}: {missing:?}"
+                );
+            }
             h1_away += 1;
         }
         // Recorded locally through the server's outage: nothing missing.
         if t > server_down.0 && t < server_down.1 {
-            assert!(missing.is_empty(), "frameset {seq} during the server outage: {f:?}");
+            assert!(
+                missing.is_empty(),
+                "frameset {seq} during the server outage: {f:?}"
+            );
         }
     }
-    assert!(h1_away >= 10, "only {h1_away} framesets marked for the dead host");
-    // The step: h0 re-logged the triggers it timed by the stale offset as suspect, and the
-    // merge flags exactly those framesets, all around trigger 30 (until the estimate settles
-    // on the new offset: a couple of ping periods).
-    let stepped: Vec<u64> = report
+    assert!(
+        h1_away >= 10,
+        "only {h1_away} framesets marked for the dead host"
+    );
+    // The step: every h0 trigger it actually mis-timed by more than half the step (true
+    // firing time against the schedule, known here because the "hosts" share one clock) is
+    // flagged; flags name the step and sit just after trigger 30.
+    let flagged: std::collections::BTreeSet<u64> = report
         .incomplete
         .iter()
-        .filter(|f| f.flags.iter().any(|x| x.contains("host `h0`: clock stepped")))
+        .filter(|f| {
+            f.flags
+                .iter()
+                .any(|x| x.contains("host `h0`: clock stepped"))
+        })
         .map(|f| f.studio_seq)
         .collect();
-    assert!(!stepped.is_empty(), "the 5 ms step left no flagged frameset");
+    let (before_ns, after_ns) = (H0_OFFSET_NS, H0_OFFSET_NS + STEP_NS);
+    for r in logs("h0", 0) {
+        let true_offset = if r.fired_local_ns - before_ns < step_mono_ns {
+            before_ns
+        } else {
+            after_ns
+        };
+        let err = (r.fired_local_ns - true_offset) - r.studio_ns;
+        if err.abs() > STEP_NS / 2 {
+            assert!(
+                flagged.contains(&r.studio_seq),
+                "h0 trigger {} off by {err} ns, not flagged",
+                r.studio_seq
+            );
+        }
+    }
     assert!(
-        stepped.iter().all(|&s| (29..=45).contains(&s)),
-        "flagged framesets {stepped:?}, want them just after trigger 30"
+        flagged.iter().all(|&s| (29..=45).contains(&s)),
+        "flagged framesets {flagged:?}, want them just after trigger 30"
     );
+    eprintln!("framesets flagged for the clock step: {flagged:?}");
     let spread: Vec<(u64, i64)> = report
         .incomplete
         .iter()

@@ -78,7 +78,9 @@ fn bench_rig(n: usize) -> Result<Rig> {
 fn studio_text(n: usize) -> String {
     let mut t = String::from("[studio]\nid = \"bench\"\nrig = \"bench-studio.toml\"\n");
     for i in 0..n {
-        t.push_str(&format!("[[host]]\nid = \"h{i:02}\"\ncameras = [\"c{i:02}\"]\n"));
+        t.push_str(&format!(
+            "[[host]]\nid = \"h{i:02}\"\ncameras = [\"c{i:02}\"]\n"
+        ));
     }
     t
 }
@@ -99,11 +101,22 @@ pub fn run(a: BenchStudioArgs) -> Result<()> {
         .worker_threads(4)
         .enable_all()
         .build()?;
-    println!("# parallax bench studio (nats-server {}, loopback)", bin.display());
+    println!(
+        "# parallax bench studio (nats-server {}, loopback)",
+        bin.display()
+    );
     println!(
         "{:>5} | {:>12} {:>12} {:>12} {:>6} | {:>11} {:>11} {:>11} {:>11} {:>6}",
-        "hosts", "ctl p50 µs", "ctl p99 µs", "floor p50", "ratio", "skew p50 µs", "skew p99 µs",
-        "skew max", "claimed p99", "tol µs"
+        "hosts",
+        "ctl p50 µs",
+        "ctl p99 µs",
+        "floor p50",
+        "ratio",
+        "skew p50 µs",
+        "skew p99 µs",
+        "skew max",
+        "claimed p99",
+        "tol µs"
     );
     for &n in &a.hosts {
         let dir = scratch.join(format!("hosts-{n}"));
@@ -123,20 +136,42 @@ pub fn run(a: BenchStudioArgs) -> Result<()> {
             r.tolerance_ns as f64 / 1e3
         );
         if r.triggers_short > 0 {
-            println!("      ({} scheduled triggers not fired by every host)", r.triggers_short);
+            println!(
+                "      ({} scheduled triggers not fired by every host)",
+                r.triggers_short
+            );
         }
     }
     let dir = scratch.join("jobs");
     let _ = std::fs::remove_dir_all(&dir);
-    println!("\n{:>7} | {:>10} {:>14} {:>6}", "workers", "jobs/s", "publish-only/s", "ratio");
+    println!(
+        "\n{:>7} | {:>10} {:>14} {:>6}",
+        "workers", "jobs/s", "publish-only/s", "ratio"
+    );
     for &w in &a.workers {
         let (rate, floor) = rt.block_on(bench_jobs(&bin, &dir.join(format!("w{w}")), w, a.jobs))?;
-        println!("{:>7} | {:>10.0} {:>14.0} {:>6.2}", w, rate, floor, rate / floor);
+        println!(
+            "{:>7} | {:>10.0} {:>14.0} {:>6.2}",
+            w,
+            rate,
+            floor,
+            rate / floor
+        );
     }
-    println!("\nreproduce: parallax bench studio --hosts {} --workers {} --jobs {}",
-        a.hosts.iter().map(|h| h.to_string()).collect::<Vec<_>>().join(","),
-        a.workers.iter().map(|h| h.to_string()).collect::<Vec<_>>().join(","),
-        a.jobs);
+    println!(
+        "\nreproduce: parallax bench studio --hosts {} --workers {} --jobs {}",
+        a.hosts
+            .iter()
+            .map(|h| h.to_string())
+            .collect::<Vec<_>>()
+            .join(","),
+        a.workers
+            .iter()
+            .map(|h| h.to_string())
+            .collect::<Vec<_>>()
+            .join(","),
+        a.jobs
+    );
     if a.dir.is_none() {
         let _ = std::fs::remove_dir_all(&scratch);
     }
@@ -155,7 +190,12 @@ struct HostsResult {
     triggers_short: usize,
 }
 
-async fn bench_hosts(a: &BenchStudioArgs, bin: &std::path::Path, n: usize, dir: &std::path::Path) -> Result<HostsResult> {
+async fn bench_hosts(
+    a: &BenchStudioArgs,
+    bin: &std::path::Path,
+    n: usize,
+    dir: &std::path::Path,
+) -> Result<HostsResult> {
     let server = NatsServer::start(bin, &dir.join("nats"))?;
     let url = server.url();
     let rig = bench_rig(n)?;
@@ -196,7 +236,9 @@ async fn bench_hosts(a: &BenchStudioArgs, bin: &std::path::Path, n: usize, dir: 
     let mut floor = Vec::new();
     for _ in 0..a.pings {
         let t0 = Instant::now();
-        client.request("bench.echo", Vec::<u8>::new().into()).await?;
+        client
+            .request("bench.echo", Vec::<u8>::new().into())
+            .await?;
         floor.push(t0.elapsed().as_nanos() as i64);
     }
     echo.abort();
@@ -214,7 +256,9 @@ async fn bench_hosts(a: &BenchStudioArgs, bin: &std::path::Path, n: usize, dir: 
     coordinator
         .start_session("bench", SessionKind::Scene, a.triggers, period_ns)
         .await?;
-    let wait = Duration::from_nanos((crate::cluster::studio::START_LEAD_NS + period_ns * a.triggers as i64) as u64);
+    let wait = Duration::from_nanos(
+        (crate::cluster::studio::START_LEAD_NS + period_ns * a.triggers as i64) as u64,
+    );
     tokio::time::sleep(wait + Duration::from_millis(300)).await;
     let (manifest, _) = coordinator.stop_session().await?;
     let mut per_seq: std::collections::BTreeMap<u64, Vec<(i64, i64)>> = Default::default();
@@ -266,7 +310,12 @@ async fn bench_hosts(a: &BenchStudioArgs, bin: &std::path::Path, n: usize, dir: 
 }
 
 /// (jobs/s through `workers` workers, publish-only jobs/s).
-async fn bench_jobs(bin: &std::path::Path, dir: &std::path::Path, workers: usize, jobs: usize) -> Result<(f64, f64)> {
+async fn bench_jobs(
+    bin: &std::path::Path,
+    dir: &std::path::Path,
+    workers: usize,
+    jobs: usize,
+) -> Result<(f64, f64)> {
     let server = NatsServer::start(bin, &dir.join("nats"))?;
     let url = server.url();
     let client = crate::cluster::connect(&url, "bench-jobs").await?;
@@ -274,7 +323,15 @@ async fn bench_jobs(bin: &std::path::Path, dir: &std::path::Path, workers: usize
     let s = worker::jobs(&js, "bench").await?;
     let t0 = Instant::now();
     for i in 0..jobs {
-        worker::submit(&js, "bench", &Job::Sleep { id: format!("j{i}"), ms: 0 }).await?;
+        worker::submit(
+            &js,
+            "bench",
+            &Job::Sleep {
+                id: format!("j{i}"),
+                ms: 0,
+            },
+        )
+        .await?;
     }
     let publish_rate = jobs as f64 / t0.elapsed().as_secs_f64();
     let mut results = client.subscribe(worker::results_subject("bench")).await?;

@@ -11,6 +11,8 @@ mod bench_detect;
 mod bench_detect_tags;
 mod bench_inpaint;
 mod bench_lightfield;
+#[cfg(feature = "cluster")]
+mod bench_studio;
 mod calibrate;
 mod ctl;
 mod daemon;
@@ -27,8 +29,6 @@ mod sim_capture;
 mod studio;
 #[cfg(feature = "cluster")]
 mod worker;
-#[cfg(feature = "cluster")]
-mod bench_studio;
 
 /// Parallax: multi-camera capture, calibration and 3D reconstruction.
 #[derive(Parser, Debug)]

@@ -196,7 +196,8 @@ pub fn run(a: StudioArgs) -> Result<()> {
             period_ms,
             at_ns,
         } => {
-            let body = serde_json::json!({"count": count, "period_ms": period_ms, "t0_studio_ns": at_ns});
+            let body =
+                serde_json::json!({"count": count, "period_ms": period_ms, "t0_studio_ns": at_ns});
             call(&api, "POST", "/session/fire", Some(&body))
         }
         #[cfg(feature = "cluster")]
@@ -216,18 +217,15 @@ fn gather(g: GatherArgs) -> Result<()> {
             let rt = tokio::runtime::Builder::new_current_thread()
                 .enable_all()
                 .build()?;
-            rt.block_on(crate::cluster::studio::fetch_manifest(url, &studio, &session))?
+            rt.block_on(crate::cluster::studio::fetch_manifest(
+                url, &studio, &session,
+            ))?
         }
         #[cfg(not(feature = "cluster"))]
         (None, Some(_)) => bail!("--cluster needs a build with the `cluster` feature"),
         (None, None) => bail!("give --manifest FILE or --cluster URL --session ID"),
     };
-    let report = parallax_studio::gather(
-        &studio,
-        &manifest,
-        |p| part_dir(p, &g.host_dir),
-        &g.out,
-    )?;
+    let report = parallax_studio::gather(&studio, &manifest, |p| part_dir(p, &g.host_dir), &g.out)?;
     println!(
         "{}: {} framesets ({} complete), {} frames, {:.1} MB ({} hard-linked)",
         report.out.display(),
@@ -273,7 +271,11 @@ fn serve(a: ServeArgs) -> Result<()> {
     use crate::cluster::studio::{router, ApiState, Studio};
     use std::sync::atomic::Ordering;
     use std::sync::Arc;
-    let token = a.token_file.as_deref().map(crate::daemon::read_token).transpose()?;
+    let token = a
+        .token_file
+        .as_deref()
+        .map(crate::daemon::read_token)
+        .transpose()?;
     crate::daemon::check_listen(&a.listen, token.as_deref())?;
     let studio = StudioFile::load(&a.studio)?;
     let stop = super::daemon::shutdown_flag()?;

@@ -22,9 +22,8 @@ pub fn run(a: WorkerArgs) -> anyhow::Result<()> {
     if !parallax_studio::valid_id(&a.studio) {
         anyhow::bail!("--studio `{}`: want 1-64 of [A-Za-z0-9_-]", a.studio);
     }
-    let id = a
-        .id
-        .unwrap_or_else(|| format!("worker-{}", std::process::id()));
+    let id =
+        a.id.unwrap_or_else(|| format!("worker-{}", std::process::id()));
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()

@@ -81,7 +81,6 @@ pub struct HostConfig {
 struct Part {
     session_id: String,
     part: u32,
-    kind: SessionKind,
     dir: PathBuf,
     log: std::fs::File,
     records: Vec<TriggerRecord>,
@@ -141,7 +140,13 @@ impl HostAgent {
         let client = super::connect(&cfg.url, &format!("parallax-host-{}", cfg.host)).await?;
         let js = async_nats::jetstream::new(client.clone());
         let kv = super::bucket(&js, &cfg.studio).await?;
-        let cameras = app.pipeline.rig().cameras.iter().map(|c| c.id.clone()).collect();
+        let cameras = app
+            .pipeline
+            .rig()
+            .cameras
+            .iter()
+            .map(|c| c.id.clone())
+            .collect();
         let shared = Arc::new(Shared {
             cfg: cfg.clone(),
             app,
@@ -210,16 +215,21 @@ impl HostAgent {
             .is_some_and(|e| e.settled)
         {
             if std::time::Instant::now() > deadline {
-                bail!("rejoining `{}`: no settled clock estimate after 5 s (is the studio running?)", active.session_id);
+                bail!(
+                    "rejoining `{}`: no settled clock estimate after 5 s (is the studio running?)",
+                    active.session_id
+                );
             }
             tokio::time::sleep(PING_PERIOD).await;
         }
-        let est = lock(&self.shared.estimator).estimate().map_or(0, |e| e.offset_ns);
+        let est = lock(&self.shared.estimator)
+            .estimate()
+            .map_or(0, |e| e.offset_ns);
         let studio_now = self.shared.cfg.clock.now_ns() - est;
         let ahead: Vec<(u64, i64)> = active
             .schedules
             .iter()
-            .flat_map(|s| s.seqs().filter_map(|q| s.time_of(q).map(|t| (q, t))))
+            .flat_map(|s| s.seqs().filter_map(move |q| s.time_of(q).map(|t| (q, t))))
             .filter(|&(_, t)| t > studio_now + REJOIN_LEAD_NS)
             .collect();
         tracing::info!(
@@ -286,7 +296,11 @@ fn start_part(
             // A repeated start (the studio retried): same part.
             return Ok(p.host_part(&sh.cfg.host, &sh.cameras, 0));
         }
-        bail!("host `{}` is recording session `{}`", sh.cfg.host, p.session_id);
+        bail!(
+            "host `{}` is recording session `{}`",
+            sh.cfg.host,
+            p.session_id
+        );
     }
     let opts = SessionOptions {
         id: Some(part_dir_name(session_id, part)),
@@ -304,7 +318,6 @@ fn start_part(
     let p = Part {
         session_id: session_id.to_string(),
         part,
-        kind,
         dir,
         log,
         records: Vec::new(),
@@ -347,9 +360,7 @@ fn handle(sh: &Shared, cmd: Command) -> anyhow::Result<Option<HostPart>> {
                     sh.cfg.host
                 );
             }
-            let triggers = schedule
-                .map(|s| schedule_times(&s))
-                .unwrap_or_default();
+            let triggers = schedule.map(|s| schedule_times(&s)).unwrap_or_default();
             start_part(sh, &session_id, kind, 0, triggers).map(Some)
         }
         Command::Fire {
@@ -379,7 +390,9 @@ fn handle(sh: &Shared, cmd: Command) -> anyhow::Result<Option<HostPart>> {
 }
 
 fn schedule_times(s: &TriggerSchedule) -> Vec<(u64, i64)> {
-    s.seqs().filter_map(|q| s.time_of(q).map(|t| (q, t))).collect()
+    s.seqs()
+        .filter_map(|q| s.time_of(q).map(|t| (q, t)))
+        .collect()
 }
 
 async fn ctl_task(sh: Arc<Shared>, client: async_nats::Client, mut sub: async_nats::Subscriber) {
@@ -428,7 +441,10 @@ async fn clock_task(sh: Arc<Shared>, client: async_nats::Client) {
     loop {
         tick.tick().await;
         let local_send_ns = sh.cfg.clock.now_ns();
-        let Ok(msg) = client.request(subject.clone(), Vec::<u8>::new().into()).await else {
+        let Ok(msg) = client
+            .request(subject.clone(), Vec::<u8>::new().into())
+            .await
+        else {
             continue;
         };
         let local_recv_ns = sh.cfg.clock.now_ns();
@@ -461,7 +477,10 @@ fn mark_suspect(sh: &Shared, step: &ClockStep) {
         step.step_ns / 1000
     );
     let Part { records, log, .. } = p;
-    for r in records.iter_mut().filter(|r| r.fired_local_ns > step.after_local_ns) {
+    for r in records
+        .iter_mut()
+        .filter(|r| r.fired_local_ns > step.after_local_ns)
+    {
         r.suspect = Some(why.clone());
         if let Err(e) = append_trigger(log, r) {
             tracing::error!("host {}: trigger log: {e}", sh.cfg.host);
@@ -512,14 +531,17 @@ async fn heartbeat_task(
             continue;
         };
         if client
-            .publish(subject.clone(), serde_json::to_vec(&status).unwrap_or_default().into())
+            .publish(
+                subject.clone(),
+                serde_json::to_vec(&status).unwrap_or_default().into(),
+            )
             .await
             .is_err()
         {
             continue;
         }
         let v = sh.part_version.load(Ordering::SeqCst);
-        if v != put_version || beats % PART_PUT_EVERY == 0 {
+        if v != put_version || beats.is_multiple_of(PART_PUT_EVERY) {
             match put_part(&sh, &kv).await {
                 Ok(()) => put_version = v,
                 Err(e) => tracing::debug!("host {}: part not stored: {e:#}", sh.cfg.host),
@@ -603,7 +625,10 @@ fn firing_loop(sh: Arc<Shared>) {
                 }
                 p.records.push(r);
             }
-            Err(e) => tracing::warn!("host {}: studio trigger {seq} not fired: {e:#}", sh.cfg.host),
+            Err(e) => tracing::warn!(
+                "host {}: studio trigger {seq} not fired: {e:#}",
+                sh.cfg.host
+            ),
         }
     }
 }

@@ -14,9 +14,9 @@
 //! * JetStream work-queue stream `px-<studio>-jobs` — export/recon jobs per frameset range.
 
 pub mod host;
+pub mod proto;
 pub mod server;
 pub mod simhost;
-pub mod proto;
 pub mod studio;
 pub mod worker;
 
@@ -37,9 +37,7 @@ pub async fn connect(url: &str, name: &str) -> anyhow::Result<async_nats::Client
         .retry_on_initial_connect()
         .request_timeout(Some(REQUEST_TIMEOUT))
         // Reconnect quickly: a studio notices a missing heartbeat within a second.
-        .reconnect_delay_callback(|attempts| {
-            Duration::from_millis((50 * attempts as u64).min(500))
-        })
+        .reconnect_delay_callback(|attempts| Duration::from_millis((50 * attempts as u64).min(500)))
         .connect(url)
         .await
         .with_context(|| format!("connecting to the engine at {url}"))

@@ -53,10 +53,16 @@ impl NatsServer {
     }
 
     fn spawn(&mut self) -> anyhow::Result<()> {
-        std::fs::create_dir_all(&self.store)
-            .with_context(|| self.store.display().to_string())?;
+        std::fs::create_dir_all(&self.store).with_context(|| self.store.display().to_string())?;
         let child = Command::new(&self.bin)
-            .args(["-a", "127.0.0.1", "-p", &self.port.to_string(), "-js", "-sd"])
+            .args([
+                "-a",
+                "127.0.0.1",
+                "-p",
+                &self.port.to_string(),
+                "-js",
+                "-sd",
+            ])
             .arg(&self.store)
             .stdout(Stdio::null())
             .stderr(Stdio::null())
@@ -66,7 +72,10 @@ impl NatsServer {
         let t0 = Instant::now();
         while TcpStream::connect(("127.0.0.1", self.port)).is_err() {
             if t0.elapsed() > READY_TIMEOUT {
-                bail!("nats-server on port {} not accepting after {READY_TIMEOUT:?}", self.port);
+                bail!(
+                    "nats-server on port {} not accepting after {READY_TIMEOUT:?}",
+                    self.port
+                );
             }
             std::thread::sleep(Duration::from_millis(20));
         }

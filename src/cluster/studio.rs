@@ -281,7 +281,11 @@ impl Studio {
             .iter()
             .filter_map(|a| match &a.reply {
                 Ok(r) if r.ok => None,
-                Ok(r) => Some(format!("{}: {}", a.host, r.error.clone().unwrap_or_default())),
+                Ok(r) => Some(format!(
+                    "{}: {}",
+                    a.host,
+                    r.error.clone().unwrap_or_default()
+                )),
                 Err(e) => Some(format!("{}: {e}", a.host)),
             })
             .collect();
@@ -293,7 +297,8 @@ impl Studio {
                 .await;
             bail!("session `{session_id}` not started: {}", failed.join("; "));
         }
-        let mut m = StudioManifest::new(&self.inner.studio.id, session_id, &self.inner.studio.rig.id);
+        let mut m =
+            StudioManifest::new(&self.inner.studio.id, session_id, &self.inner.studio.rig.id);
         m.schedule = schedule;
         for a in &answers {
             if let Ok(Reply { part: Some(p), .. }) = &a.reply {
@@ -315,12 +320,22 @@ impl Studio {
 
     /// Adds software triggers to the running session: `count` every `period_ns` from studio
     /// time `t0_studio_ns` ("fire at t"; each host converts to its own clock).
-    pub async fn fire(&self, t0_studio_ns: i64, period_ns: i64, count: u64) -> anyhow::Result<Vec<HostAnswer>> {
+    pub async fn fire(
+        &self,
+        t0_studio_ns: i64,
+        period_ns: i64,
+        count: u64,
+    ) -> anyhow::Result<Vec<HostAnswer>> {
         let mut guard = lock(&self.inner.active).clone();
         let Some(active) = guard.as_mut() else {
             bail!("no session is running");
         };
-        let first_seq = active.schedules.iter().map(|s| s.first_seq + s.count).max().unwrap_or(0);
+        let first_seq = active
+            .schedules
+            .iter()
+            .map(|s| s.first_seq + s.count)
+            .max()
+            .unwrap_or(0);
         let schedule = TriggerSchedule {
             first_seq,
             t0_studio_ns,
@@ -394,7 +409,9 @@ impl Studio {
             .iter()
             .map(|(h, t)| HostView {
                 host: h.clone(),
-                online: t.last_seen_ns.is_some_and(|s| now - s <= HOST_LOST_AFTER_NS),
+                online: t
+                    .last_seen_ns
+                    .is_some_and(|s| now - s <= HOST_LOST_AFTER_NS),
                 last_seen_ms: t.last_seen_ns.map(|s| (now - s) as f64 * 1e-6),
                 status: t.last.clone(),
                 outages: t.outages.clone(),
@@ -549,7 +566,11 @@ async fn api_start(State(st): State<Arc<ApiState>>, Json(b): Json<StartBody>) ->
         Ok(p) => p,
         Err(e) => return api_error(StatusCode::BAD_REQUEST, e),
     };
-    match st.studio.start_session(&b.session_id, b.kind, b.triggers, p).await {
+    match st
+        .studio
+        .start_session(&b.session_id, b.kind, b.triggers, p)
+        .await
+    {
         Ok((active, answers)) => (
             StatusCode::CREATED,
             Json(json!({"session": active, "hosts": answers})),
@@ -564,7 +585,9 @@ async fn api_fire(State(st): State<Arc<ApiState>>, Json(b): Json<FireBody>) -> R
         Ok(p) => p,
         Err(e) => return api_error(StatusCode::BAD_REQUEST, e),
     };
-    let t0 = b.t0_studio_ns.unwrap_or_else(|| studio_now_ns() + START_LEAD_NS);
+    let t0 = b
+        .t0_studio_ns
+        .unwrap_or_else(|| studio_now_ns() + START_LEAD_NS);
     match st.studio.fire(t0, p, b.count).await {
         Ok(answers) => Json(json!({"hosts": answers})).into_response(),
         Err(e) => api_error(StatusCode::CONFLICT, format!("{e:#}")),
@@ -578,7 +601,11 @@ async fn api_stop(State(st): State<Arc<ApiState>>) -> Response {
     }
 }
 
-async fn api_auth(State(st): State<Arc<ApiState>>, req: axum::extract::Request, next: Next) -> Response {
+async fn api_auth(
+    State(st): State<Arc<ApiState>>,
+    req: axum::extract::Request,
+    next: Next,
+) -> Response {
     if let Some(token) = &st.token {
         let given = req
             .headers()

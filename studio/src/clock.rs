@@ -191,11 +191,17 @@ mod tests {
         let offset = -3_217_000_123;
         let mut e = OffsetEstimator::new();
         for k in 0..40 {
-            assert!(e.add(exchange(&mut rng, k * 50_000_000, offset, 400.0)).is_none());
+            assert!(e
+                .add(exchange(&mut rng, k * 50_000_000, offset, 400.0))
+                .is_none());
         }
         let est = e.estimate().unwrap();
         let err = (est.offset_ns - offset).abs();
-        assert!(est.settled && err <= est.bound_ns, "err {err} bound {}", est.bound_ns);
+        assert!(
+            est.settled && err <= est.bound_ns,
+            "err {err} bound {}",
+            est.bound_ns
+        );
         // The minimum filter beats the mean half round trip (20 µs legs + 200 µs mean jitter each).
         assert!(est.bound_ns < 220_000, "bound {}", est.bound_ns);
     }
@@ -218,7 +224,10 @@ mod tests {
         // The step is placed after the last pre-step sample.
         assert!(s.after_local_ns < 30 * 50_000_000 + 1_000_000, "{s:?}");
         let est = e.estimate().unwrap();
-        assert!(est.settled && (est.offset_ns - 6_000_000).abs() <= est.bound_ns, "{est:?}");
+        assert!(
+            est.settled && (est.offset_ns - 6_000_000).abs() <= est.bound_ns,
+            "{est:?}"
+        );
     }
 
     #[test]

@@ -144,8 +144,15 @@ impl StudioFile {
                 cameras,
             });
         }
-        if let Some(c) = rig.cameras.iter().find(|c| !owner.contains_key(c.id.as_str())) {
-            return Err(bad(format!("camera `{}` of rig `{}` is on no host", c.id, rig.id)));
+        if let Some(c) = rig
+            .cameras
+            .iter()
+            .find(|c| !owner.contains_key(c.id.as_str()))
+        {
+            return Err(bad(format!(
+                "camera `{}` of rig `{}` is on no host",
+                c.id, rig.id
+            )));
         }
         Ok(StudioFile {
             path: path.to_path_buf(),
@@ -161,21 +168,25 @@ impl StudioFile {
 
     /// Host owning camera `camera`.
     pub fn host_of(&self, camera: &str) -> Option<&HostSpec> {
-        self.hosts.iter().find(|h| h.cameras.iter().any(|c| c == camera))
+        self.hosts
+            .iter()
+            .find(|h| h.cameras.iter().any(|c| c == camera))
     }
 
     /// The rig file a host's daemon runs: the studio rig with only `host`'s cameras, rig id
     /// `<rig>@<host>`. Poses stay in the studio frame: when the camera defining the rig frame is
     /// on another host, the host rig's frame becomes `"free"` (defined by the poses).
     pub fn host_rig_toml(&self, host: &str) -> Result<String, StudioError> {
-        let spec = self
-            .host(host)
-            .ok_or_else(|| StudioError::Invalid(format!("studio `{}`: no host `{host}`", self.id)))?;
+        let spec = self.host(host).ok_or_else(|| {
+            StudioError::Invalid(format!("studio `{}`: no host `{host}`", self.id))
+        })?;
         let where_ = self.rig.path.display().to_string();
         let mut doc: toml::Table = toml::from_str(&self.rig.source_toml)
             .map_err(|e| StudioError::format(&where_, e.to_string()))?;
         let frame_camera = match self.rig.rig_frame {
-            parallax_core::rig::RigFrame::Camera(i) => self.rig.cameras.get(i).map(|c| c.id.clone()),
+            parallax_core::rig::RigFrame::Camera(i) => {
+                self.rig.cameras.get(i).map(|c| c.id.clone())
+            }
             parallax_core::rig::RigFrame::Free => None,
         };
         let cams = doc
@@ -200,7 +211,8 @@ impl StudioFile {
                 header.insert("rig_frame".into(), toml::Value::String("free".into()));
             }
         }
-        let text = toml::to_string(&doc).map_err(|e| StudioError::format(&where_, e.to_string()))?;
+        let text =
+            toml::to_string(&doc).map_err(|e| StudioError::format(&where_, e.to_string()))?;
         // The host rig must load like any rig file.
         Rig::parse(&text, format!("{where_}@{host}"))?;
         Ok(text)
@@ -253,9 +265,16 @@ cameras = ["dome11", "dome10", "dome09", "dome08"]
     fn loads_the_shipped_studio() {
         let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../rigs/studios/dome-3x4.toml");
         let s = StudioFile::load(&p).unwrap();
-        assert_eq!((s.id.as_str(), s.hosts.len(), s.rig.cameras.len()), ("dome", 3, 12));
+        assert_eq!(
+            (s.id.as_str(), s.hosts.len(), s.rig.cameras.len()),
+            ("dome", 3, 12)
+        );
         let bad = std::env::temp_dir().join(format!("pxstudio-bad-{}.toml", std::process::id()));
-        std::fs::write(&bad, "[studio]\nid = \"x\"\nrig = \"nope.toml\"\n[[host]]\nid = \"a\"\ncameras = [\"c\"]\n").unwrap();
+        std::fs::write(
+            &bad,
+            "[studio]\nid = \"x\"\nrig = \"nope.toml\"\n[[host]]\nid = \"a\"\ncameras = [\"c\"]\n",
+        )
+        .unwrap();
         let e = StudioFile::load(&bad).unwrap_err().to_string();
         assert!(e.contains("nope.toml"), "{e}");
         std::fs::remove_file(&bad).unwrap();
@@ -265,15 +284,29 @@ cameras = ["dome11", "dome10", "dome09", "dome08"]
     fn refuses_bad_studios() {
         let cases = [
             (STUDIO.replace("\"dome11\", ", ""), "on no host"),
-            (STUDIO.replace("dome11", "dome00"), "on host `h0` and on host `h2`"),
+            (
+                STUDIO.replace("dome11", "dome00"),
+                "on host `h0` and on host `h2`",
+            ),
             (STUDIO.replace("dome11", "nocam"), "not in rig"),
-            (STUDIO.replace("id = \"h2\"", "id = \"h1\""), "appears twice"),
+            (
+                STUDIO.replace("id = \"h2\"", "id = \"h1\""),
+                "appears twice",
+            ),
             (STUDIO.replace("id = \"h2\"", "id = \"h.2\""), "want 1-64"),
-            (STUDIO.replace("[[host]]\nid = \"h0\"", "[[host]]\nport = 1\nid = \"h0\""), "unknown field"),
+            (
+                STUDIO.replace("[[host]]\nid = \"h0\"", "[[host]]\nport = 1\nid = \"h0\""),
+                "unknown field",
+            ),
         ];
         for (text, want) in cases {
-            let e = StudioFile::parse(&text, Path::new("s.toml"), dome()).unwrap_err().to_string();
-            assert!(e.contains(want) && e.starts_with("s.toml"), "{e} (want {want})");
+            let e = StudioFile::parse(&text, Path::new("s.toml"), dome())
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(want) && e.starts_with("s.toml"),
+                "{e} (want {want})"
+            );
         }
     }
 }

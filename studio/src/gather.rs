@@ -50,7 +50,9 @@ struct StudioFileOut<'a> {
 
 fn link_or_copy(from: &Path, to: &Path) -> Result<(u64, bool), StudioError> {
     if std::fs::hard_link(from, to).is_ok() {
-        let len = std::fs::metadata(to).map_err(|e| StudioError::io(to, e))?.len();
+        let len = std::fs::metadata(to)
+            .map_err(|e| StudioError::io(to, e))?
+            .len();
         return Ok((len, true));
     }
     let len = std::fs::copy(from, to).map_err(|e| StudioError::io(from, e))?;
@@ -152,10 +154,12 @@ pub fn gather(
         for (ci, slot) in fs.frames.iter().enumerate() {
             let Some((pi, ri)) = *slot else { continue };
             let mut row = parts[pi].rows[ri].clone();
-            let from = readers[pi].row_path(&row).map_err(|source| StudioError::Record {
-                host: parts[pi].host.clone(),
-                source,
-            })?;
+            let from = readers[pi]
+                .row_path(&row)
+                .map_err(|source| StudioError::Record {
+                    host: parts[pi].host.clone(),
+                    source,
+                })?;
             let ext = Path::new(&row.file)
                 .extension()
                 .and_then(|e| e.to_str())

@@ -19,8 +19,8 @@ pub use clock::{ClockEstimate, OffsetEstimator, RoundTrip};
 pub use file::{HostSpec, StudioFile};
 pub use gather::{gather, GatherReport};
 pub use manifest::{HostPart, Outage, StudioManifest, TriggerRecord};
-pub use merge::{merge_parts, MergedFrameset, MissingFrame, PartRows};
 pub use manifest::{PartState, TriggerSchedule};
+pub use merge::{merge_parts, MergedFrameset, MissingFrame, PartRows};
 
 /// Studio failures.
 #[derive(Debug, Error)]
@@ -69,8 +69,7 @@ impl StudioError {
 pub fn valid_id(s: &str) -> bool {
     !s.is_empty()
         && s.len() <= 64
-        && s
-            .chars()
+        && s.chars()
             .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
 }
 

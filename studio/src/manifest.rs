@@ -91,8 +91,9 @@ pub fn read_triggers(path: &Path) -> Result<Vec<TriggerRecord>, StudioError> {
         if line.is_empty() {
             continue;
         }
-        let r: TriggerRecord = serde_json::from_slice(line)
-            .map_err(|e| StudioError::format(format!("{}:{}", path.display(), i + 1), e.to_string()))?;
+        let r: TriggerRecord = serde_json::from_slice(line).map_err(|e| {
+            StudioError::format(format!("{}:{}", path.display(), i + 1), e.to_string())
+        })?;
         by_seq.insert(r.studio_seq, r);
     }
     Ok(by_seq.into_values().collect())
@@ -167,14 +168,15 @@ impl StudioManifest {
             Some(q) => *q = p,
             None => {
                 self.parts.push(p);
-                self.parts.sort_by(|a, b| (&a.host, a.part).cmp(&(&b.host, b.part)));
+                self.parts
+                    .sort_by(|a, b| (&a.host, a.part).cmp(&(&b.host, b.part)));
             }
         }
     }
 
     pub fn from_json(bytes: &[u8], where_: &str) -> Result<StudioManifest, StudioError> {
-        let m: StudioManifest =
-            serde_json::from_slice(bytes).map_err(|e| StudioError::format(where_, e.to_string()))?;
+        let m: StudioManifest = serde_json::from_slice(bytes)
+            .map_err(|e| StudioError::format(where_, e.to_string()))?;
         if m.format != STUDIO_FORMAT {
             return Err(StudioError::format(
                 where_,

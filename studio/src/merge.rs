@@ -55,10 +55,10 @@ impl MergedFrameset {
     }
 }
 
-fn outage_at<'a>(outages: Option<&'a Vec<Outage>>, t: i64) -> Option<&'a Outage> {
+fn outage_at(outages: Option<&Vec<Outage>>, t: i64) -> Option<&Outage> {
     outages?
         .iter()
-        .find(|o| o.from_studio_ns <= t && o.to_studio_ns.map_or(true, |to| t <= to))
+        .find(|o| o.from_studio_ns <= t && o.to_studio_ns.is_none_or(|to| t <= to))
 }
 
 /// Merges `parts` over the studio triggers `seqs` (with their scheduled studio times).
@@ -229,13 +229,27 @@ mod tests {
         let seqs: Vec<(u64, i64)> = (0..4).map(|s| (s, s as i64 * 1000)).collect();
         let m = merge_parts(&cams, &[a, b0, b1], &seqs, &outages, 100_000);
         assert_eq!(m.len(), 4);
-        assert!(m[0].missing.is_empty() && m[0].flags.len() == 1, "{:?}", m[0]);
+        assert!(
+            m[0].missing.is_empty() && m[0].flags.len() == 1,
+            "{:?}",
+            m[0]
+        );
         assert!(m[0].flags[0].contains("spread 2000 µs"), "{:?}", m[0].flags);
         assert_eq!(m[0].frames, vec![Some((0, 0)), Some((0, 1)), Some((1, 0))]);
-        assert!(m[1].missing.is_empty() && m[1].flags == ["host `B`: clock step"], "{:?}", m[1]);
+        assert!(
+            m[1].missing.is_empty() && m[1].flags == ["host `B`: clock step"],
+            "{:?}",
+            m[1]
+        );
         assert_eq!(m[2].missing.len(), 2, "{:?}", m[2]);
-        assert!(m[2].missing[0].reason.contains("no frame stored for host trigger 2"));
-        assert!(m[2].missing[1].reason.contains("away: no heartbeat"), "{:?}", m[2]);
+        assert!(m[2].missing[0]
+            .reason
+            .contains("no frame stored for host trigger 2"));
+        assert!(
+            m[2].missing[1].reason.contains("away: no heartbeat"),
+            "{:?}",
+            m[2]
+        );
         assert_eq!(m[3].frames[2], Some((2, 0)));
         assert!(m[3].missing[0].reason.contains("flagged bad"), "{:?}", m[3]);
         assert!(!m.iter().any(MergedFrameset::complete));
