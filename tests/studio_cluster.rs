@@ -660,6 +660,12 @@ fn studio_faults() {
         first_back > last_before + 10,
         "h1 fired {last_before} then {first_back}"
     );
+    // When the studio heard from h1 again (its first outage closed).
+    let h1_back_ns = manifest.outages["h1"]
+        .iter()
+        .find(|o| o.from_studio_ns <= t_kill && o.to_studio_ns.is_some_and(|to| to > t_kill))
+        .and_then(|o| o.to_studio_ns)
+        .unwrap_or_else(|| panic!("no outage of h1 around its kill: {:?}", manifest.outages));
     let mut h1_away = 0;
     for seq in schedule.seqs() {
         let t = schedule.time_of(seq).unwrap();
@@ -677,7 +683,7 @@ fn studio_faults() {
         }
         if seq > last_before && seq < first_back {
             assert_eq!(missing.len(), 4, "frameset {seq}: {f:?}");
-            if t > t_kill + parallax::cluster::studio::HOST_LOST_AFTER_NS {
+            if t > t_kill + parallax::cluster::studio::HOST_LOST_AFTER_NS && t < h1_back_ns {
                 // Marked away by the studio, with the reason.
                 assert!(
                     missing
@@ -700,9 +706,9 @@ fn studio_faults() {
         h1_away >= 10,
         "only {h1_away} framesets marked for the dead host"
     );
-    // The step: every h0 trigger it actually mis-timed by more than half the step (true
-    // firing time against the schedule, known here because the "hosts" share one clock) is
-    // flagged; flags name the step and sit just after trigger 30.
+    // The step: every h0 trigger fired after the step but timed by the stale offset (the
+    // "hosts" share one clock, so the step's moment is known here) is flagged as suspect, and
+    // was indeed mis-timed by about the step; flags name the step and sit just after trigger 30.
     let flagged: std::collections::BTreeSet<u64> = report
         .incomplete
         .iter()
@@ -713,22 +719,27 @@ fn studio_faults() {
         })
         .map(|f| f.studio_seq)
         .collect();
-    let (before_ns, after_ns) = (H0_OFFSET_NS, H0_OFFSET_NS + STEP_NS);
+    let mut stale = 0;
     for r in logs("h0", 0) {
-        let true_offset = if r.fired_local_ns - before_ns < step_mono_ns {
-            before_ns
-        } else {
-            after_ns
-        };
-        let err = (r.fired_local_ns - true_offset) - r.studio_ns;
-        if err.abs() > STEP_NS / 2 {
+        let after_step = r.fired_local_ns - H0_OFFSET_NS >= step_mono_ns;
+        let stale_offset = (r.offset_ns - H0_OFFSET_NS).abs() < STEP_NS / 2;
+        if after_step && stale_offset {
+            stale += 1;
+            let true_fired_ns = r.fired_local_ns - (H0_OFFSET_NS + STEP_NS);
+            assert!(
+                (true_fired_ns - r.studio_ns + STEP_NS).abs() < STEP_NS / 2,
+                "h0 trigger {}: fired {} ns off schedule, want about -{STEP_NS}",
+                r.studio_seq,
+                true_fired_ns - r.studio_ns
+            );
             assert!(
                 flagged.contains(&r.studio_seq),
-                "h0 trigger {} off by {err} ns, not flagged",
+                "h0 trigger {} timed by the stale offset, not flagged",
                 r.studio_seq
             );
         }
     }
+    eprintln!("h0 triggers timed by the stale offset: {stale}");
     assert!(
         flagged.iter().all(|&s| (29..=45).contains(&s)),
         "flagged framesets {flagged:?}, want them just after trigger 30"
