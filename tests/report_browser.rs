@@ -30,6 +30,8 @@ const KEY_IDS: [&str; 14] = [
     "recon-removal",
     "recon-removal-metrics",
 ];
+/// The XML namespace URI every inline SVG declares (`xmlns`).
+const SVG_NAMESPACE: &str = "http://www.w3.org/2000/svg";
 /// Chromium waits this much virtual time for the page (images decode, load fires) before it
 /// dumps the DOM; virtual time runs as fast as the page lets it.
 const VIRTUAL_TIME_BUDGET_MS: u32 = 10_000;
@@ -149,8 +151,12 @@ fn demo_report_loads_in_chromium() -> Result<()> {
         }
     };
     let html = std::fs::read_to_string(tmp.join("report.html"))?;
+    // Inline SVG names its XML namespace by URI; that is an identifier, never fetched.
+    let fetchable = html.replace(SVG_NAMESPACE, "");
     assert!(
-        !html.contains("<script") && !html.contains("http://") && !html.contains("https://"),
+        !html.contains("<script")
+            && !fetchable.contains("http://")
+            && !fetchable.contains("https://"),
         "the report must need no script and no network"
     );
     let checked = tmp.join("checked.html");
