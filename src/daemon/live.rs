@@ -96,8 +96,11 @@ impl FramesetTap for Tap {
     }
 }
 
+/// Per camera, the corners the guide last detected (`None`: no target seen yet).
+type SharedCorners = Arc<Mutex<Vec<Option<Vec<[f64; 2]>>>>>;
+
 /// The guide's latest corners per camera, for the pipeline's coverage grid in `/status`.
-struct Corners(Arc<Mutex<Vec<Option<Vec<[f64; 2]>>>>>);
+struct Corners(SharedCorners);
 
 impl FeatureDetector for Corners {
     fn detect(&mut self, camera: usize, _image: &ImageU8) -> Vec<[f64; 2]> {
@@ -247,7 +250,7 @@ struct Worker {
     guide: Option<Guide>,
     drift: Option<DriftDetector>,
     session: String,
-    corners: Arc<Mutex<Vec<Option<Vec<[f64; 2]>>>>>,
+    corners: SharedCorners,
 }
 
 fn gray_of(img: &ImageU8) -> GrayImage {
