@@ -440,7 +440,7 @@ fn fault_rig_text() -> String {
     );
     for i in 0..12 {
         t.push_str(&format!(
-            "[[camera]]\nid = \"c{i:02}\"\nbackend = \"sim\"\nresolution = [96, 16]\npixel_format = \"GREY8\"\n\
+            "[[camera]]\nid = \"c{i:02}\"\nbackend = \"sim\"\nserial = \"SIM-FAULT-{i:02}\"\nresolution = [96, 16]\npixel_format = \"GREY8\"\n\
              fps = 10.0\nexposure_us = 1000.0\ncam_from_rig = {{ rotation_deg = [0.0, 0.0, 0.0], translation_mm = [{}.0, 0.0, 0.0] }}\n",
             i * 100
         ));
