@@ -611,8 +611,19 @@ impl Calibration {
             path: dir.display().to_string(),
             source,
         })?;
-        for (m, c) in self.models.iter().zip(&self.report.cameras) {
-            m.write(&dir.join(format!("camera-{}.cameramodel", c.id)))?;
+        // mrcal's optimization_inputs: the same solve for every camera's file.
+        let sizes: Vec<[u32; 2]> = self
+            .models
+            .iter()
+            .map(|m| [m.image_width, m.image_height])
+            .collect();
+        let inputs = crate::cameramodel::optimization_inputs::from_fit(&self.fit, &sizes)
+            .map_err(CameraModelError::OptimizationInputs)?;
+        for (i, (m, c)) in self.models.iter().zip(&self.report.cameras).enumerate() {
+            m.write_with(
+                &dir.join(format!("camera-{}.cameramodel", c.id)),
+                Some((&inputs, i)),
+            )?;
         }
         let p = dir.join("calibration.json");
         let text = serde_json::to_string_pretty(&self.report)
