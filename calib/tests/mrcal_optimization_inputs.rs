@@ -230,5 +230,61 @@ fn mrcal_reads_our_solve_and_agrees_on_uncertainty() {
             v[0]
         );
     }
+
+    // The tools users run on a calibration: the uncertainty map of camera 0, and the diff
+    // (with uncertainties) between this solve and an OPENCV5 solve of the same data.
+    let cal5 = calibrate(
+        &ds,
+        &CalibrateOptions {
+            lens_model: Some(LensModelKind::OpenCv5),
+            ..opts.clone()
+        },
+    )
+    .unwrap();
+    let dir5 = dir.join("opencv5");
+    cal5.write(&dir5).unwrap();
+    let other = dir5
+        .join(format!("camera-{}.cameramodel", cal5.report.cameras[0].id))
+        .display()
+        .to_string();
+    let png_u = dir.join("uncertainty.png").display().to_string();
+    let png_d = dir.join("diff.png").display().to_string();
+    for (tool, args) in [
+        (
+            "mrcal-show-projection-uncertainty",
+            vec!["--hardcopy", &png_u, &files[0]],
+        ),
+        (
+            "mrcal-show-projection-diff",
+            vec!["--hardcopy", &png_d, &files[0], &other],
+        ),
+    ] {
+        let Some(path) = find_tool(tool) else {
+            assert!(
+                !std::env::var("PARALLAX_REQUIRE_TOOLS").is_ok_and(|v| v == "1"),
+                "PARALLAX_REQUIRE_TOOLS=1 but {tool} is not on PATH (apt-get install mrcal)"
+            );
+            eprintln!("skipping {tool}: not on PATH");
+            continue;
+        };
+        let out = Command::new(&py).arg(&path).args(&args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "{tool} {args:?} failed:\n{}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let png = args[1];
+        let size = std::fs::metadata(png).map(|m| m.len()).unwrap_or(0);
+        assert!(size > 0, "{tool} wrote no plot to {png}");
+        eprintln!("{tool}: ok ({size} bytes of plot)");
+    }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `name` in a `PATH` directory.
+fn find_tool(name: &str) -> Option<PathBuf> {
+    std::env::split_paths(&std::env::var_os("PATH")?)
+        .map(|d| d.join(name))
+        .find(|p| p.is_file())
 }
