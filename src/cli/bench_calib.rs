@@ -61,6 +61,20 @@ fn thread_cpu_s() -> f64 {
         .map_or(f64::NAN, |ns| ns * 1e-9)
 }
 
+/// CPU time of the whole process, every thread (user + system).
+fn process_cpu_s() -> f64 {
+    let mut ru = std::mem::MaybeUninit::<libc::rusage>::zeroed();
+    // SAFETY: getrusage fills the struct it is given; RUSAGE_SELF is always valid.
+    let rc = unsafe { libc::getrusage(libc::RUSAGE_SELF, ru.as_mut_ptr()) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    // SAFETY: rc == 0, so the struct was written.
+    let ru = unsafe { ru.assume_init() };
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    tv(ru.ru_utime) + tv(ru.ru_stime)
+}
+
 /// Peak resident set (MiB) of this process so far.
 fn vm_hwm_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
@@ -184,8 +198,12 @@ pub fn run(a: BenchCalibArgs) -> anyhow::Result<()> {
         kind.mrcal_name(),
         a.repeats
     );
-    println!("| dataset | model | ours cpu s | mrcal cpu s | ours/mrcal | ours diff obs px | mrcal diff obs px | ours rot deg | mrcal rot deg | ours trans mm | mrcal trans mm | outliers |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!(
+        "(auto = the default `--lens-model auto`: the whole ladder with its cross-validation, \
+         process CPU s over all threads, min of the same runs; mrcal = one solve of the model above)"
+    );
+    println!("| dataset | model | ours cpu s | mrcal cpu s | ours/mrcal | auto chose | auto cpu s | auto/mrcal | ours diff obs px | mrcal diff obs px | ours rot deg | mrcal rot deg | ours trans mm | mrcal trans mm | outliers |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for name in a
         .datasets
         .split(',')
@@ -202,6 +220,22 @@ pub fn run(a: BenchCalibArgs) -> anyhow::Result<()> {
             ..Default::default()
         };
         let (cal, cpu, _) = timed(&ds, &opts, a.repeats)?;
+        // The default a user runs: the whole ladder (uncertainty maps off, like the timed
+        // single solve; mrcal's solve computes none either).
+        let auto_opts = CalibrateOptions {
+            uncertainty: false,
+            ..Default::default()
+        };
+        let mut auto: Option<(String, f64)> = None;
+        for _ in 0..a.repeats.max(1) {
+            let c0 = process_cpu_s();
+            let cal_auto = calibrate(&ds, &auto_opts)?;
+            let cpu_auto = process_cpu_s() - c0;
+            if auto.as_ref().is_none_or(|(_, best)| cpu_auto < *best) {
+                auto = Some((cal_auto.report.lensmodel.to_string(), cpu_auto));
+            }
+        }
+        let (auto_model, auto_cpu) = auto.context("no auto run")?;
         let truth = Truth::load(&a.bench_dir.join("data").join(format!("{name}.truth.json"))).ok();
         let sc = truth.as_ref().map(|t| score(&ds, t, &cal.models));
         let m_cpu = if with_mrcal {
@@ -212,10 +246,11 @@ pub fn run(a: BenchCalibArgs) -> anyhow::Result<()> {
         let r = mrcal_reference(&a.bench_dir, name, kind.mrcal_name());
         let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
         println!(
-            "| {name} | {} | {cpu:.3} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {name} | {} | {cpu:.3} | {} | {} | {auto_model} | {auto_cpu:.3} | {} | {} | {} | {} | {} | {} | {} | {} |",
             kind.mrcal_name(),
             f(m_cpu),
             f(m_cpu.map(|m| cpu / m)),
+            f(m_cpu.map(|m| auto_cpu / m)),
             f(sc.as_ref().map(|s| s.diff_fit_worst_observed_px)),
             f(r.as_ref()
                 .and_then(|r| r["diff_fit_worst_observed_px"].as_f64())),
