@@ -149,12 +149,7 @@ fn mrcal_reads_our_solve_and_agrees_on_uncertainty() {
                 }
             }
         }
-        let at = |fx: f64, fy: f64| {
-            [
-                lo[0] + (hi[0] - lo[0]) * fx,
-                lo[1] + (hi[1] - lo[1]) * fy,
-            ]
-        };
+        let at = |fx: f64, fy: f64| [lo[0] + (hi[0] - lo[0]) * fx, lo[1] + (hi[1] - lo[1]) * fy];
         let (a, b) = (INSET_FRAC, 1.0 - INSET_FRAC);
         let centre = [
             (spec.image_width as f64 - 1.0) / 2.0,
@@ -205,7 +200,10 @@ fn mrcal_reads_our_solve_and_agrees_on_uncertainty() {
          ({n_extra} non-board measurements)"
     );
     assert_eq!(mrcal_ninl, fit.meas.num_inliers(), "inlier corners");
-    assert_eq!(n_extra, 0, "mrcal sees regularisation terms we did not solve with");
+    assert_eq!(
+        n_extra, 0,
+        "mrcal sees regularisation terms we did not solve with"
+    );
     assert!(
         ((mrcal_rms - ours_rms) / ours_rms).abs() < RMS_REL_TOL,
         "mrcal's residual RMS {mrcal_rms} vs ours {ours_rms}: the inputs do not describe our problem"

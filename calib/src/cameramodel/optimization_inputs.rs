@@ -62,7 +62,10 @@ fn npy(v: &NpValue) -> Vec<u8> {
                 if chars.is_empty() {
                     vec![0; 4]
                 } else {
-                    chars.iter().flat_map(|&c| (c as u32).to_le_bytes()).collect()
+                    chars
+                        .iter()
+                        .flat_map(|&c| (c as u32).to_le_bytes())
+                        .collect()
                 },
             )
         }
@@ -99,7 +102,10 @@ fn npy(v: &NpValue) -> Vec<u8> {
 fn npz(entries: &[(&str, NpValue)]) -> Result<Vec<u8>, String> {
     let mut zip = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
     let opts = zip::write::SimpleFileOptions::default()
-        .compression_method(zip::CompressionMethod::Deflated);
+        .compression_method(zip::CompressionMethod::Deflated)
+        // The fastest level: the observations compress to about half either way, and the
+        // default level cost 8 % of a whole `parallax calibrate`.
+        .compression_level(Some(1));
     for (key, v) in entries {
         zip.start_file(format!("{key}.npy"), opts)
             .map_err(|e| format!("zip member {key}: {e}"))?;
