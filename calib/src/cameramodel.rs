@@ -395,6 +395,7 @@ mod tests {
         let text =
             "# c\n{\n 'lensmodel': 'LENSMODEL_PINHOLE',\n 'intrinsics': [ 1.0, 2, 3e2, -4.5 ],\n\
                     'valid_intrinsics_region': None, 'x': (1, [2, 'a']),\n\
+                    'icam_intrinsics': 0, 'optimization_inputs': b'P)h>@6aWAK',\n\
                     'extrinsics': [0,0,0,0,0,0], 'imagersize': [640, 480],\n}\n";
         let m = CameraModel::from_text(text, "x").unwrap();
         assert_eq!(m.lens.params, vec![1.0, 2.0, 300.0, -4.5]);
