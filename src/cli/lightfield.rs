@@ -89,7 +89,8 @@ pub struct DisparityArgs {
 pub struct RenderArgs {
     #[arg(long, conflicts_with = "rectified")]
     pub hci: Option<PathBuf>,
-    /// HCI: the view to render (index NNN = 9·row + col).
+    /// The view to render from the others, scored against it. HCI: index NNN = 9·row + col;
+    /// rectified: a camera id (its disparity and image take no part; `--disparity` not needed).
     #[arg(long)]
     pub view: Option<u32>,
     /// HCI: views not to use (repeatable; the rendered view is always left out).
@@ -215,10 +216,21 @@ pub fn read_rectified(rdir: &Path, frame: Option<&str>) -> Result<(LightField, S
                 .filter_map(|e| e.file_name().to_str().map(str::to_string))
                 .collect();
             frames.sort();
-            frames
-                .into_iter()
-                .next()
-                .with_context(|| format!("{}: no frameset folder", rdir.display()))?
+            match frames.into_iter().next() {
+                Some(f) => f,
+                // A single frameset: `rectify` writes its images into RDIR itself.
+                None if rect
+                    .cameras
+                    .first()
+                    .is_some_and(|c| rdir.join(format!("camera-{}.png", c.id)).is_file()) =>
+                {
+                    String::new()
+                }
+                None => bail!(
+                    "{}: no frameset folder and no camera-<id>.png images",
+                    rdir.display()
+                ),
+            }
         }
     };
     let r = rect.rect_from_rig;
@@ -423,8 +435,6 @@ pub fn hci_render(
 ) -> Result<(parallax_recon::lightfield::dibr::Rendered, Option<f64>)> {
     let lf = &scene.light_field;
     let range = m.disp_range.unwrap_or_else(|| scene.disparity_range());
-    let opts = rung_options(m.method, range);
-    let ropts = (!m.no_refine).then(|| refine_options(lf, &opts));
     let (row, col) = (target / hci::GRID, target % hci::GRID);
     let half = (hci::GRID / 2) as f64;
     let target_centre = [col as f64 - half, row as f64 - half, 0.0];
@@ -432,8 +442,38 @@ pub fn hci_render(
     if let Some(t) = lf.index_of(target) {
         excluded.push(t);
     }
+    let out = render_left_out(
+        lf,
+        target_centre,
+        &excluded,
+        range,
+        m,
+        &format!("view {target:03}"),
+    )?
+    .rendered;
+    let psnr = lf.index_of(target).and_then(|t| {
+        let mask = crop_mask(lf.width(), lf.height(), hci::EVAL_BORDER_PX);
+        parallax_recon::metrics::psnr(&out.rgb, &lf.views[t].rgb, Some(&mask))
+    });
+    Ok((out, psnr))
+}
+
+/// Renders the view at `target_centre` (grid units) from the views of `lf` not in `excluded`
+/// (indices), each source's disparity estimated here without the excluded views as matching
+/// partners: what a held-out camera would have seen, from the others alone. Only the sources
+/// the blend would weigh are matched (the renderer's own weight cut-off); a target outside
+/// their outline is refused (it would extrapolate).
+pub fn render_left_out(
+    lf: &LightField,
+    target_centre: [f64; 3],
+    excluded: &[usize],
+    range: (f64, f64),
+    m: &MatchArgs,
+    what: &str,
+) -> Result<LeftOut> {
+    let opts = rung_options(m.method, range);
+    let ropts = (!m.no_refine).then(|| refine_options(lf, &opts));
     let ropt = RenderOptions::default();
-    // Only the sources the blend would use (the renderer's own weight cut-off).
     let weight = |k: usize| {
         let c = lf.views[k].centre;
         let d2 = (c[0] - target_centre[0]).powi(2) + (c[1] - target_centre[1]).powi(2);
@@ -448,34 +488,60 @@ pub fn hci_render(
         .filter(|&k| weight(k) >= ropt.min_weight_ratio * wmax)
         .collect();
     if sources.is_empty() {
-        bail!("view {target:03}: no source view left to render it from");
+        bail!("{what}: no source view left to render it from");
     }
     let hull: Vec<[f64; 3]> = sources.iter().map(|&k| lf.views[k].centre).collect();
-    if !inside_hull_2d(&hull, target_centre) {
-        bail!("view {target:03} lies outside the outline of the source views: rendering it would extrapolate");
+    if !inside_hull_2d_within(&hull, target_centre, ON_OUTLINE_TOL_STEPS) {
+        bail!(
+            "{what} lies outside the outline of the source views: rendering it would extrapolate"
+        );
     }
     let mut maps = Vec::new();
     for &k in &sources {
-        maps.push(view_disparity(lf, k, &excluded, &opts, ropts.as_ref())?);
+        maps.push(view_disparity(lf, k, excluded, &opts, ropts.as_ref())?);
     }
     let pairs: Vec<(&LfView, &DisparityMap)> = sources
         .iter()
         .zip(&maps)
         .map(|(&k, m)| (&lf.views[k], m))
         .collect();
-    let out = render(&lf.geometry, &pairs, target_centre, &ropt)?;
-    let psnr = lf.index_of(target).and_then(|t| {
-        let mask = crop_mask(lf.width(), lf.height(), hci::EVAL_BORDER_PX);
-        parallax_recon::metrics::psnr(&out.rgb, &lf.views[t].rgb, Some(&mask))
-    });
-    Ok((out, psnr))
+    let started = Instant::now();
+    let rendered = render(&lf.geometry, &pairs, target_centre, &ropt)?;
+    Ok(LeftOut {
+        render_ms: started.elapsed().as_secs_f64() * 1e3,
+        rendered,
+        sources,
+        maps,
+    })
+}
+
+/// A left-out view this far outside its sources' outline (grid steps) still counts as on it:
+/// the edge views of a real array sit off their row by the mounting tolerance (2 mm of a
+/// 120 mm pitch is 0.017), which is no extrapolation.
+const ON_OUTLINE_TOL_STEPS: f64 = 0.05;
+
+/// A view rendered from the others ([`render_left_out`]).
+pub struct LeftOut {
+    pub rendered: parallax_recon::lightfield::dibr::Rendered,
+    /// Indices of the source views and their estimated disparity maps.
+    pub sources: Vec<usize>,
+    pub maps: Vec<DisparityMap>,
+    /// The blend alone (disparity estimation not counted).
+    pub render_ms: f64,
 }
 
 /// Whether `p` (x, y) lies inside or on the convex outline of `pts` (x, y): the admissible
 /// volume's slice in the array plane (seed §9.5.2) is exactly this outline.
 fn inside_hull_2d(pts: &[[f64; 3]], p: [f64; 3]) -> bool {
+    inside_hull_2d_within(pts, p, 1e-9)
+}
+
+/// [`inside_hull_2d`], counting `p` inside when it is at most `tol` outside the outline.
+fn inside_hull_2d_within(pts: &[[f64; 3]], p: [f64; 3], tol: f64) -> bool {
     if pts.len() < 3 {
-        return pts.iter().any(|q| (q[0] - p[0]).hypot(q[1] - p[1]) < 1e-9);
+        return pts
+            .iter()
+            .any(|q| (q[0] - p[0]).hypot(q[1] - p[1]) < tol.max(1e-9));
     }
     // p is inside iff no line through two source centres has p strictly on one side with all
     // the centres on the other.
@@ -485,9 +551,11 @@ fn inside_hull_2d(pts: &[[f64; 3]], p: [f64; 3]) -> bool {
             if ex.hypot(ey) < 1e-12 {
                 continue;
             }
-            let side = |q: &[f64; 3]| ex * (q[1] - a[1]) - ey * (q[0] - a[0]);
+            let len = ex.hypot(ey);
+            // Signed distance from the line a→b.
+            let side = |q: &[f64; 3]| (ex * (q[1] - a[1]) - ey * (q[0] - a[0])) / len;
             let sp = side(&p);
-            if pts.iter().all(|q| side(q) >= -1e-9) && sp < -1e-9 {
+            if pts.iter().all(|q| side(q) >= -1e-9) && sp < -tol {
                 return false;
             }
         }
@@ -529,10 +597,16 @@ fn run_render(a: &RenderArgs) -> Result<()> {
         }
         return Ok(());
     }
-    let (Some(rdir), Some(ddir)) = (&a.rectified, &a.disparity) else {
-        bail!("give --hci SCENE_DIR, or --rectified RDIR with --disparity D");
+    let Some(rdir) = &a.rectified else {
+        bail!("give --hci SCENE_DIR, or --rectified RDIR with --disparity D or --view ID");
     };
     let (lf, _) = read_rectified(rdir, a.frame.as_deref())?;
+    if let Some(id) = a.view {
+        return render_rectified_view(&lf, id, a);
+    }
+    let Some(ddir) = &a.disparity else {
+        bail!("--rectified needs --disparity D (the maps to render from), or --view ID to render a camera from the others");
+    };
     let pitch = lf.geometry.pitch_m.unwrap_or(1.0);
     let mut maps = Vec::new();
     for v in &lf.views {
@@ -615,6 +689,114 @@ fn run_render(a: &RenderArgs) -> Result<()> {
         a.out.join("render.json"),
         serde_json::to_string_pretty(&report)?,
     )?;
+    Ok(())
+}
+
+/// Border left out of the held-out score of a rectified view, as a fraction of its width: the
+/// rectified frame's edges hold pixels no source camera sees (unmapped, black) and warped
+/// sources that leave the frame.
+const RECT_EVAL_BORDER_FRAC: f64 = 0.04;
+
+/// What `render --rectified RDIR --view ID` writes to `O/render.json`.
+#[derive(Serialize)]
+struct HeldOutRender {
+    view: u32,
+    sources: Vec<u32>,
+    /// PSNR of the render against the camera's own rectified image (dB), over `eval_pixels`.
+    psnr_db: f64,
+    /// The same blend with every source's disparity replaced by its median (one fronto-parallel
+    /// plane): what the estimated disparity adds over a plane sweep at one depth.
+    flat_psnr_db: f64,
+    eval_pixels: usize,
+    holes_percent: f64,
+    /// The blend alone.
+    render_ms: f64,
+    /// Disparity estimation of the sources and the blend.
+    seconds: f64,
+}
+
+/// Renders camera `id` of a rectified frameset from the other cameras (their disparity
+/// estimated without it) and scores it against its own rectified image: the light field's
+/// held-out figure on a real array.
+fn render_rectified_view(lf: &LightField, id: u32, a: &RenderArgs) -> Result<()> {
+    let Some(t) = lf.index_of(id) else {
+        let ids: Vec<u32> = lf.views.iter().map(|v| v.id).collect();
+        bail!("--view {id}: no such camera in the rectified frameset (cameras {ids:?})");
+    };
+    let range = rectified_range(lf, &a.matching);
+    let what = format!("camera {id}");
+    let started = Instant::now();
+    let left = render_left_out(lf, lf.views[t].centre, &[t], range, &a.matching, &what)?;
+    let seconds = started.elapsed().as_secs_f64();
+    let out = &left.rendered;
+    let target = &lf.views[t].rgb;
+    let border = (RECT_EVAL_BORDER_FRAC * lf.width() as f64).ceil() as usize;
+    let mut mask = crop_mask(lf.width(), lf.height(), border);
+    // Rectified pixels the camera itself cannot see are written black: not scored.
+    for (m, p) in mask.data.iter_mut().zip(target.data.chunks_exact(3)) {
+        if p.iter().all(|&v| v <= 0.0) {
+            *m = 0.0;
+        }
+    }
+    let eval_pixels = mask.data.iter().filter(|&&m| m > 0.0).count();
+    let psnr = parallax_recon::metrics::psnr(&out.rgb, target, Some(&mask))
+        .with_context(|| format!("{what}: no pixel left to score"))?;
+    // The one-plane control: each source's disparity map replaced by its median.
+    let flat_maps: Vec<DisparityMap> = left
+        .maps
+        .iter()
+        .map(|map| {
+            let mut v: Vec<f32> = map
+                .disparity
+                .iter()
+                .copied()
+                .filter(|d| d.is_finite())
+                .collect();
+            v.sort_by(f32::total_cmp);
+            let mut flat = DisparityMap::new(map.width, map.height);
+            flat.disparity
+                .fill(v.get(v.len() / 2).copied().unwrap_or(0.0));
+            flat.confidence.fill(1.0);
+            flat
+        })
+        .collect();
+    let pairs: Vec<(&LfView, &DisparityMap)> = left
+        .sources
+        .iter()
+        .zip(&flat_maps)
+        .map(|(&k, m)| (&lf.views[k], m))
+        .collect();
+    let flat = render(
+        &lf.geometry,
+        &pairs,
+        lf.views[t].centre,
+        &RenderOptions::default(),
+    )?;
+    let flat_psnr =
+        parallax_recon::metrics::psnr(&flat.rgb, target, Some(&mask)).unwrap_or(f64::NAN);
+    std::fs::create_dir_all(&a.out)?;
+    write_png_unit(&a.out.join("view.png"), &out.rgb)?;
+    let holes = out.holes.iter().filter(|&&h| h).count() as f64 / out.holes.len() as f64;
+    let report = HeldOutRender {
+        view: id,
+        sources: left.sources.iter().map(|&k| lf.views[k].id).collect(),
+        psnr_db: psnr,
+        flat_psnr_db: flat_psnr,
+        eval_pixels,
+        holes_percent: 100.0 * holes,
+        render_ms: left.render_ms,
+        seconds,
+    };
+    std::fs::write(
+        a.out.join("render.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
+    println!(
+        "{}: camera {id} from {} others, PSNR {psnr:.2} dB (one-plane control {flat_psnr:.2} dB) over {eval_pixels} pixels, holes {:.2} %, {seconds:.1} s",
+        a.out.join("view.png").display(),
+        report.sources.len(),
+        100.0 * holes
+    );
     Ok(())
 }
 

@@ -29,7 +29,8 @@ use parallax_calib::rectify::depth::{
     DEPTH_BINS_M, GOAL_MEDIAN_PX, GOAL_P99_PX,
 };
 use parallax_calib::rectify::{
-    apply_remap_u8, rectify_array, Rectification, HALF_NORMAL_MEDIAN, HALF_NORMAL_P99,
+    apply_remap_u8, box_downsample_u8, rectify_array, Rectification, HALF_NORMAL_MEDIAN,
+    HALF_NORMAL_P99,
 };
 use parallax_calib::session;
 use parallax_calib::{CalibratedCamera, Target};
@@ -58,6 +59,10 @@ pub struct RectifyArgs {
     /// cameras.
     #[arg(long)]
     pub truth: Option<PathBuf>,
+    /// Write the rectified images at 1/N resolution (N×N block averages; the file's
+    /// `rectification` describes them). The disparity figures stay in full-resolution pixels.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub downsample: u32,
 }
 
 /// Held-out points per pair and depth bin.
@@ -248,6 +253,9 @@ pub fn pair_residuals(
 struct RectificationFile<'a> {
     #[serde(flatten)]
     rectification: &'a Rectification,
+    /// The images are 1/`downsample` of the rectification the figures below were measured at
+    /// (full-resolution rectified pixels).
+    downsample: u32,
     framesets: usize,
     /// Per adjacent pair: held-out points over the studio range with `--truth`, else the
     /// detected corners with `--target`.
@@ -462,7 +470,9 @@ pub fn run(args: RectifyArgs) -> Result<()> {
             }
             let out = apply_remap_u8(&img.to_u8(), w, h, ch, &maps[k]);
             let dst = odir.join(format!("camera-{}.png", cam.id));
-            imageio::save_png_u8(&dst, rect.width, rect.height, ch, &out)?;
+            let (out, ow, oh) =
+                box_downsample_u8(&out, rect.width, rect.height, ch, args.downsample);
+            imageio::save_png_u8(&dst, ow, oh, ch, &out)?;
             if let (Some(t), Some(d)) = (&target, &detector) {
                 let found = d
                     .detect(&img.to_gray(), t)
@@ -521,6 +531,7 @@ pub fn run(args: RectifyArgs) -> Result<()> {
         }
         None => Vec::new(),
     };
+    let written = rect.downsampled(args.downsample);
     if !heldout_by_depth.is_empty() {
         pairs = heldout_by_depth
             .iter()
@@ -530,7 +541,8 @@ pub fn run(args: RectifyArgs) -> Result<()> {
     std::fs::write(
         args.out.join("rectification.json"),
         serde_json::to_string_pretty(&RectificationFile {
-            rectification: &rect,
+            rectification: &written,
+            downsample: args.downsample,
             framesets: sets.len(),
             pairs: pairs.clone(),
             heldout_by_depth: heldout_by_depth.clone(),
@@ -546,9 +558,9 @@ pub fn run(args: RectifyArgs) -> Result<()> {
         "rectified {} cameras x {} framesets to {}x{} f={:.2} px → {}",
         cams.len(),
         sets.len(),
-        rect.width,
-        rect.height,
-        rect.f_px,
+        written.width,
+        written.height,
+        written.f_px,
         args.out.display()
     );
     for p in &pairs {

@@ -358,6 +358,55 @@ impl Rectification {
     }
 }
 
+impl Rectification {
+    /// The same rectification at 1/`n` of the resolution: what [`box_downsample_u8`] of an
+    /// image rectified by `self` shows (focal / n; pixel centres at integers, so
+    /// c' = (c + 0.5) / n − 0.5; the size rounded down to whole n×n blocks).
+    pub fn downsampled(&self, n: u32) -> Rectification {
+        let n = n.max(1);
+        let s = 1.0 / n as f64;
+        Rectification {
+            f_px: self.f_px * s,
+            cx: (self.cx + 0.5) * s - 0.5,
+            cy: (self.cy + 0.5) * s - 0.5,
+            width: self.width / n,
+            height: self.height / n,
+            ..self.clone()
+        }
+    }
+}
+
+/// Averages `n`×`n` blocks of an interleaved 8-bit image (`channels` samples per pixel);
+/// a partial last block column or row is dropped. Returns the image and its size.
+pub fn box_downsample_u8(
+    src: &[u8],
+    width: u32,
+    height: u32,
+    channels: u32,
+    n: u32,
+) -> (Vec<u8>, u32, u32) {
+    let n = n.max(1) as usize;
+    let (w, ch) = (width as usize, channels as usize);
+    let (ow, oh) = (width as usize / n, height as usize / n);
+    let mut out = vec![0u8; ow * oh * ch];
+    let area = (n * n) as u32;
+    for y in 0..oh {
+        for x in 0..ow {
+            for c in 0..ch {
+                let mut sum = 0u32;
+                for dy in 0..n {
+                    let row = (y * n + dy) * w;
+                    for dx in 0..n {
+                        sum += src[(row + x * n + dx) * ch + c] as u32;
+                    }
+                }
+                out[(y * ow + x) * ch + c] = ((sum + area / 2) / area) as u8;
+            }
+        }
+    }
+    (out, ow as u32, oh as u32)
+}
+
 /// Applies a remap table to an interleaved 8-bit image (`channels` samples per pixel) with
 /// bilinear sampling; unmapped pixels are 0.
 pub fn apply_remap_u8(
