@@ -840,7 +840,40 @@ fn scene_volume(lf: &LightField, maps: &[DisparityMap]) -> Result<Option<Admissi
     Ok(Some(AdmissibleVolume::new(&centres, &pts)?))
 }
 
+/// What `volume` computes: the array height used, the volume, its extent on the array axis
+/// and how far back an eye at `--eye-height` may go.
+struct VolumeFigures {
+    array_height: f64,
+    volume: AdmissibleVolume,
+    axis: Option<(f64, f64)>,
+    /// `Some(Some(z))`: the eye can go back to z ≤ 0; `Some(None)`: not admissible at the
+    /// array plane; `None`: no `--eye-height`.
+    eye_back: Option<Option<f64>>,
+}
+
 fn run_volume(a: &VolumeArgs) -> Result<()> {
+    let f = volume_figures(a)?;
+    let (hc, vol) = (f.array_height, &f.volume);
+    println!("array centre at {hc:.3} m; {} half-spaces (x right, y up from the floor, z forward from the array, metres)", vol.half_spaces.len());
+    if let Some((t0, t1)) = f.axis {
+        println!("on the array axis: z from {t0:.3} to {t1:.3} m");
+    }
+    if let (Some(eye), Some(back)) = (a.eye_height, f.eye_back) {
+        match back {
+            Some(t0) => println!("an eye at {eye:.2} m can go back to z = {t0:.3} m"),
+            None => println!("an eye at {eye:.2} m is not admissible at the array plane"),
+        }
+    }
+    for hs in &vol.half_spaces {
+        println!(
+            "  {:+.5} x {:+.5} y {:+.5} z <= {:+.5}",
+            hs.n[0], hs.n[1], hs.n[2], hs.c
+        );
+    }
+    Ok(())
+}
+
+fn volume_figures(a: &VolumeArgs) -> Result<VolumeFigures> {
     let [height, depth, front, back, distance] = a.scene_box.as_slice() else {
         bail!("--scene-box needs HEIGHT,DEPTH,FRONT_WIDTH,BACK_WIDTH,DISTANCE");
     };
@@ -897,25 +930,20 @@ fn run_volume(a: &VolumeArgs) -> Result<()> {
         (None, None) => 0.5 * height,
     };
     let vol = AdmissibleVolume::new(&at(hc), &scene)?;
-    println!("array centre at {hc:.3} m; {} half-spaces (x right, y up from the floor, z forward from the array, metres)", vol.half_spaces.len());
-    if let Some((t0, t1)) = vol.line_interval([0.0, hc, 0.0], [0.0, 0.0, 1.0]) {
-        println!("on the array axis: z from {t0:.3} to {t1:.3} m");
-    }
-    if let Some(eye) = a.eye_height {
-        match vol.line_interval([0.0, eye, 0.0], [0.0, 0.0, 1.0]) {
-            Some((t0, _)) if t0 <= 0.0 => {
-                println!("an eye at {eye:.2} m can go back to z = {t0:.3} m")
-            }
-            _ => println!("an eye at {eye:.2} m is not admissible at the array plane"),
-        }
-    }
-    for hs in &vol.half_spaces {
-        println!(
-            "  {:+.5} x {:+.5} y {:+.5} z <= {:+.5}",
-            hs.n[0], hs.n[1], hs.n[2], hs.c
+    let axis = vol.line_interval([0.0, hc, 0.0], [0.0, 0.0, 1.0]);
+    let eye_back =
+        a.eye_height.map(
+            |eye| match vol.line_interval([0.0, eye, 0.0], [0.0, 0.0, 1.0]) {
+                Some((t0, _)) if t0 <= 0.0 => Some(t0),
+                _ => None,
+            },
         );
-    }
-    Ok(())
+    Ok(VolumeFigures {
+        array_height: hc,
+        volume: vol,
+        axis,
+        eye_back,
+    })
 }
 
 /// The array height that lets an eye at `eye` go furthest back, for a rig's centres (scan).
@@ -936,4 +964,43 @@ fn best_height(at: &dyn Fn(f64) -> Vec<[f64; 3]>, scene: &[[f64; 3]], eye: f64) 
         bail!("an eye at {eye} m is admissible at no array height");
     }
     Ok(best.1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(rig: Option<PathBuf>, grid: Option<&str>) -> VolumeArgs {
+        VolumeArgs {
+            rig,
+            grid: grid.map(str::to_string),
+            pitch: 0.12,
+            // Seed 003 Fig. 9.5's scene box.
+            scene_box: vec![2.0, 3.0, 1.4, 3.0, 2.0],
+            eye_height: Some(1.8),
+            array_height: None,
+        }
+    }
+
+    /// `volume --rig` on a rig whose nominal centres form a 2x4 grid at 120 mm equals `volume
+    /// --grid 2x4 --pitch 0.12`: the rig's centres (y down) are read into the same frame (y up
+    /// about their mean), and the height scan finds the grid's analytic best height. The scan
+    /// steps 1 mm over the 2 m scene, so the eye's reach agrees to that order.
+    #[test]
+    fn volume_of_a_rig_matches_its_grid() {
+        let rig = Path::new(env!("CARGO_MANIFEST_DIR")).join("rigs/sim-planar-4x2.toml");
+        let from_rig = volume_figures(&args(Some(rig), None)).unwrap();
+        let from_grid = volume_figures(&args(None, Some("2x4"))).unwrap();
+        let (r, g) = (
+            from_rig.eye_back.flatten().unwrap(),
+            from_grid.eye_back.flatten().unwrap(),
+        );
+        assert!((r - g).abs() < 2e-3, "eye reach: rig {r} m vs grid {g} m");
+        let (ra, ga) = (from_rig.axis.unwrap(), from_grid.axis.unwrap());
+        assert!(
+            (ra.0 - ga.0).abs() < 5e-3 && (ra.1 - ga.1).abs() < 5e-3,
+            "axis: rig {ra:?} vs grid {ga:?}"
+        );
+        assert!(r < 0.0, "an eye at 1.8 m behind a 2x4 array: {r}");
+    }
 }
