@@ -149,5 +149,11 @@ fn rectified_array_renders_a_held_out_camera_from_estimated_disparity() {
         psnr >= MIN_HELD_OUT_PSNR_DB,
         "held-out camera {HELD_OUT_CAMERA}: {psnr:.2} dB < {MIN_HELD_OUT_PSNR_DB} dB"
     );
-    let _ = std::fs::remove_dir_all(&dir);
+    // PARALLAX_KEEP_TEST_DIR=1 keeps the calibration, room images and rectified frameset, e.g.
+    // to measure the full-resolution figure with a release binary.
+    if std::env::var_os("PARALLAX_KEEP_TEST_DIR").is_some() {
+        eprintln!("kept {}", dir.display());
+    } else {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
