@@ -27,5 +27,8 @@ pub mod target;
 pub mod uncertainty;
 
 pub use camera::CalibratedCamera;
-pub use lens::{Lens, LensError, LensModelKind, ParamGroups, Projection, MAX_PARAMS};
+pub use lens::{
+    Lens, LensError, LensModelKind, ParamGroups, Projection, SplinedConfig, SplinedProjection,
+    MAX_PARAMS,
+};
 pub use target::{Target, TargetError};

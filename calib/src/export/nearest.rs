@@ -27,7 +27,7 @@ const NEAREST_ITERATIONS: usize = 100;
 pub fn nearest_kinds(kind: LensModelKind) -> &'static [LensModelKind] {
     use LensModelKind::*;
     match kind {
-        Stereographic | Kb4 => &[Kb4],
+        Stereographic | Kb4 | SplinedStereographic(_) => &[Kb4],
         OpenCv12 => &[OpenCv8, OpenCv5, OpenCv4],
         OpenCv8 => &[OpenCv5, OpenCv4],
         OpenCv5 => &[OpenCv4],

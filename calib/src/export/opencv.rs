@@ -27,7 +27,7 @@ pub fn to_string(cam: &CalibratedCamera) -> Result<String, ExportError> {
         | LensModelKind::OpenCv8
         | LensModelKind::OpenCv12 => ("plumb_bob", &p[4..]),
         LensModelKind::Kb4 => ("fisheye", &p[4..]),
-        LensModelKind::Stereographic => {
+        LensModelKind::Stereographic | LensModelKind::SplinedStereographic(_) => {
             return Err(ExportError::Unsupported {
                 format: "OpenCV",
                 camera: cam.id,

@@ -29,7 +29,10 @@ pub mod kb4;
 pub mod opencv;
 mod pinhole;
 mod radial;
+pub mod splined;
 pub mod stereographic;
+
+pub use splined::{Config as SplinedConfig, SplinedProjection};
 
 /// The largest parameter vector of any model (OPENCV12: 4 core + 12 distortion).
 pub const MAX_PARAMS: usize = 16;
@@ -51,6 +54,9 @@ pub enum LensModelKind {
     Stereographic,
     /// Kannala–Brandt / OpenCV fisheye `[fx, fy, cx, cy, k1, k2, k3, k4]`
     Kb4,
+    /// mrcal's `LENSMODEL_SPLINED_STEREOGRAPHIC_…`: `[fx, fy, cx, cy]` then `Nx·Ny` knots of
+    /// `(Δu_x, Δu_y)` (see [`splined`]). Not in [`LensModelKind::ALL`] (it is configured).
+    SplinedStereographic(SplinedConfig),
 }
 
 /// A projection with its analytic Jacobians.
@@ -99,6 +105,8 @@ pub enum LensError {
         index: usize,
         name: &'static str,
     },
+    #[error("lens model `{name}`: {why}")]
+    BadConfig { name: String, why: String },
     #[error("cannot convert lens model {from} to {to}")]
     Conversion {
         from: &'static str,
@@ -139,11 +147,16 @@ impl LensModelKind {
             LensModelKind::OpenCv12 => "LENSMODEL_OPENCV12",
             LensModelKind::Stereographic => "LENSMODEL_STEREOGRAPHIC",
             LensModelKind::Kb4 => "LENSMODEL_KB4",
+            LensModelKind::SplinedStereographic(c) => c.interned_name(),
         }
     }
 
     /// Parses mrcal's name (with or without the `LENSMODEL_` prefix, any case).
+    /// A splined name needs its configuration (`…_order=3_Nx=16_Ny=12_fov_x_deg=120`).
     pub fn from_name(name: &str) -> Result<Self, LensError> {
+        if let Some(cfg) = splined::parse_name(name)? {
+            return Ok(LensModelKind::SplinedStereographic(cfg));
+        }
         let upper = name.trim().to_ascii_uppercase();
         let bare = upper.strip_prefix("LENSMODEL_").unwrap_or(&upper);
         LensModelKind::ALL
@@ -167,12 +180,24 @@ impl LensModelKind {
                 "s3", "s4",
             ],
             LensModelKind::Kb4 => &["fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"],
+            LensModelKind::SplinedStereographic(c) => c.interned_param_names(),
         }
     }
 
     /// Number of parameters.
     pub fn num_params(self) -> usize {
-        self.param_names().len()
+        match self {
+            LensModelKind::SplinedStereographic(c) => c.num_params(),
+            _ => self.param_names().len(),
+        }
+    }
+
+    /// The splined configuration, for the splined model.
+    pub fn splined(self) -> Option<SplinedConfig> {
+        match self {
+            LensModelKind::SplinedStereographic(c) => Some(c),
+            _ => None,
+        }
     }
 
     /// Index ranges of the focal, principal-point and distortion parameters.
@@ -184,10 +209,16 @@ impl LensModelKind {
         }
     }
 
-    /// True for the models meant for wide fields (fisheyes): STEREOGRAPHIC and KB4. Their
-    /// valid region is an angle θ off the axis and may extend past 90°.
+    /// True for the models meant for wide fields (fisheyes): STEREOGRAPHIC, KB4 and the
+    /// splined stereographic. Their valid region is an angle θ off the axis and may extend
+    /// past 90°.
     pub fn is_wide(self) -> bool {
-        matches!(self, LensModelKind::Stereographic | LensModelKind::Kb4)
+        matches!(
+            self,
+            LensModelKind::Stereographic
+                | LensModelKind::Kb4
+                | LensModelKind::SplinedStereographic(_)
+        )
     }
 
     /// True when `self`'s parameters are a prefix of `bigger`'s with the extra ones neutral at
@@ -201,7 +232,9 @@ impl LensModelKind {
                 LensModelKind::OpenCv5 => Some(2),
                 LensModelKind::OpenCv8 => Some(3),
                 LensModelKind::OpenCv12 => Some(4),
-                LensModelKind::Stereographic | LensModelKind::Kb4 => None,
+                LensModelKind::Stereographic
+                | LensModelKind::Kb4
+                | LensModelKind::SplinedStereographic(_) => None,
             }
         }
         self == bigger || matches!((rung(self), rung(bigger)), (Some(a), Some(b)) if a <= b)
@@ -263,6 +296,7 @@ impl Lens {
                 stereographic::project_jac::<false>(params, p_in_cam).map(|p| p.q)
             }
             LensModelKind::Kb4 => kb4::project(params, p_in_cam, memo),
+            LensModelKind::SplinedStereographic(c) => splined::project(&c, params, p_in_cam),
         }
     }
 
@@ -291,7 +325,45 @@ impl Lens {
             LensModelKind::OpenCv12 => opencv::project_jac::<12>(params, p_in_cam, memo),
             LensModelKind::Stereographic => stereographic::project_jac::<true>(params, p_in_cam),
             LensModelKind::Kb4 => kb4::project_jac(params, p_in_cam, memo),
+            // Only the core columns fit `Projection`; the spline's are in
+            // [`Lens::project_jac_splined`] / [`Lens::project_jac_sparse`].
+            LensModelKind::SplinedStereographic(c) => {
+                splined::project_jac(&c, params, p_in_cam).map(|s| s.proj)
+            }
         }
+    }
+
+    /// The splined model's projection with its sparse control-value Jacobian; `None` for
+    /// other models and where [`Lens::project_jac`] gives `None`.
+    #[inline]
+    pub fn project_jac_splined(&self, p_in_cam: [f64; 3]) -> Option<SplinedProjection> {
+        let c = self.kind.splined()?;
+        if self.params.len() != c.num_params() {
+            return None;
+        }
+        splined::project_jac(&c, &self.params, p_in_cam)
+    }
+
+    /// Projection with the intrinsics Jacobian as `(parameter index, [∂q_x, ∂q_y])` for
+    /// every column that can be non-zero: all `num_params()` columns for the dense models,
+    /// the core and the patch's control values for the splined one. Allocates; the solver's
+    /// inner loop uses [`Lens::project_jac_memo`] / [`Lens::project_jac_splined`].
+    pub fn project_jac_sparse(
+        &self,
+        p_in_cam: [f64; 3],
+    ) -> Option<(Projection, Vec<(usize, [f64; 2])>)> {
+        if self.kind.splined().is_some() {
+            let s = self.project_jac_splined(p_in_cam)?;
+            let cols = s
+                .intrinsic_columns(self.params[0], self.params[1])
+                .collect();
+            return Some((s.proj, cols));
+        }
+        let pr = self.project_jac(p_in_cam)?;
+        let cols = (0..self.params.len())
+            .map(|i| (i, [pr.dq_dparams[0][i], pr.dq_dparams[1][i]]))
+            .collect();
+        Some((pr, cols))
     }
 
     /// Unit ray in the camera frame for a pixel; `None` for non-finite input, a zero focal
@@ -312,6 +384,7 @@ impl Lens {
             LensModelKind::OpenCv12 => opencv::unproject::<12>(params, q),
             LensModelKind::Stereographic => stereographic::unproject(params, q),
             LensModelKind::Kb4 => kb4::unproject(params, q),
+            LensModelKind::SplinedStereographic(c) => splined::unproject(&c, params, q),
         }
     }
 
@@ -336,7 +409,9 @@ impl Lens {
             LensModelKind::OpenCv5 => opencv::valid_radius::<5>(params),
             LensModelKind::OpenCv8 => opencv::valid_radius::<8>(params),
             LensModelKind::OpenCv12 => opencv::valid_radius::<12>(params),
-            LensModelKind::Stereographic => std::f64::consts::PI,
+            LensModelKind::Stereographic | LensModelKind::SplinedStereographic(_) => {
+                std::f64::consts::PI
+            }
             LensModelKind::Kb4 => kb4::valid_theta(params),
         }
     }
