@@ -38,7 +38,7 @@ pub struct Covariance {
     pub s_inv: Vec<f64>,
     pub vinv: Vec<[f64; 36]>,
     pub w: Vec<Vec<f64>>,
-    pub local: Vec<([usize; problem::MAX_LOCAL], usize)>,
+    pub local: Vec<Vec<usize>>,
     pub frames_obs: Vec<Vec<usize>>,
 }
 
@@ -84,18 +84,15 @@ pub fn projection_sigma(fit: &Fit, cov: &Covariance, c: usize, v_in_cam: DVec3) 
     let st = &fit.state;
     let g = cov.cfg.intrinsics_group[c];
     let lens = &st.lenses[g];
-    let Some(pr) = lens.project_jac(v_in_cam.to_array()) else {
+    let Some((pr, cols)) = lens.project_jac_sparse(v_in_cam.to_array()) else {
         return f64::NAN;
     };
     let n = cov.layout.n;
     let rc = rot(st.rt_cam_from_rig[c].r);
     let p_ref = rc.transpose() * v_in_cam;
     let mut a = vec![[0.0; 2]; n];
-    let ng = cov.layout.group_len[g];
-    for row in 0..2 {
-        for i in 0..ng {
-            a[cov.layout.group_offset[g] + i][row] = pr.dq_dparams[row][i];
-        }
+    for (i, d) in cols {
+        a[cov.layout.group_offset[g] + i] = d;
     }
     if let Some(o) = cov.layout.ext_offset[c] {
         let (_, d) = rotate_jac(st.rt_cam_from_rig[c].r, &rc, p_ref);
@@ -134,7 +131,8 @@ pub fn projection_sigma(fit: &Fit, cov: &Covariance, c: usize, v_in_cam: DVec3) 
                 frame_term[slot] += (0..6).map(|k| jf[r1][k] * u[k][r2]).sum::<f64>();
             }
             for &o in &cov.frames_obs[f] {
-                let (idx, nl) = cov.local[o];
+                let idx = &cov.local[o];
+                let nl = idx.len();
                 let w = &cov.w[o];
                 for aa in 0..nl {
                     for row in 0..2 {

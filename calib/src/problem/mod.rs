@@ -18,7 +18,7 @@ use glam::{DMat3, DVec3};
 use parallax_core::Rt;
 
 use crate::dataset::{Board, Dataset};
-use crate::lens::{Lens, ValidMemo, MAX_PARAMS};
+use crate::lens::{Lens, SplinedConfig, ValidMemo, MAX_PARAMS};
 use geometry::{rot, rotate_jac, RotJac};
 
 /// Largest local camera block of one observation: intrinsics + extrinsics + warp.
@@ -107,6 +107,10 @@ impl Config {
 pub struct Layout {
     pub group_offset: Vec<usize>,
     pub group_len: Vec<usize>,
+    /// Per group: how many of its parameters sit in an observation's fixed local block
+    /// ([`Layout::local_indices`]): all of them for the dense models, the core four for the
+    /// splined model (its control values join per observation, see [`linearize`]).
+    pub group_local_len: Vec<usize>,
     /// Per camera: offset of its 6 extrinsic parameters, `None` for camera 0 / when locked.
     pub ext_offset: Vec<Option<usize>>,
     pub warp_offset: Option<usize>,
@@ -121,10 +125,16 @@ impl Layout {
         let mut n = 0;
         let mut group_offset = Vec::new();
         let mut group_len = Vec::new();
+        let mut group_local_len = Vec::new();
         let mut free = Vec::new();
         for (g, lens) in state.lenses.iter().enumerate() {
             group_offset.push(n);
             group_len.push(lens.params.len());
+            group_local_len.push(if lens.kind.splined().is_some() {
+                4
+            } else {
+                lens.params.len()
+            });
             n += lens.params.len();
             free.extend(
                 (0..lens.params.len())
@@ -152,6 +162,7 @@ impl Layout {
         Layout {
             group_offset,
             group_len,
+            group_local_len,
             ext_offset,
             warp_offset,
             n,
@@ -160,12 +171,13 @@ impl Layout {
     }
 
     /// Global camera-block indices of an observation's local parameters
-    /// `[intrinsics of its group, its extrinsics, warp]`.
+    /// `[intrinsics of its group, its extrinsics, warp]` (for the splined model only its
+    /// core: see [`Layout::group_local_len`]).
     pub fn local_indices(&self, cfg: &Config, camera: usize) -> ([usize; MAX_LOCAL], usize) {
         let mut idx = [0usize; MAX_LOCAL];
         let g = cfg.intrinsics_group[camera];
         let mut k = 0;
-        for i in 0..self.group_len[g] {
+        for i in 0..self.group_local_len[g] {
             idx[k] = self.group_offset[g] + i;
             k += 1;
         }
@@ -309,6 +321,9 @@ pub fn residuals(state: &State, cfg: &Config, meas: &Measurements) -> Vec<Vec<Op
 /// One corner's residual and Jacobian blocks.
 pub struct CornerJac {
     pub r: [f64; 2],
+    /// The corner in the camera frame (the splined model's control-value columns are
+    /// evaluated there).
+    pub p_cam: [f64; 3],
     /// Columns: the observation's local camera parameters (see [`Layout::local_indices`]).
     pub jc: [[f64; MAX_LOCAL]; 2],
     /// Columns: the frame pose `[r, t]`.
@@ -346,10 +361,11 @@ fn corner_jac(
     let pr = state.lenses[g].project_jac_memo(p_cam.to_array(), memo)?;
     let mut out = CornerJac {
         r: [pr.q[0] - q[0], pr.q[1] - q[1]],
+        p_cam: p_cam.to_array(),
         jc: [[0.0; MAX_LOCAL]; 2],
         jf: [[0.0; 6]; 2],
     };
-    let ng = layout.group_len[g];
+    let ng = layout.group_local_len[g];
     for row in 0..2 {
         let dq_dp = DVec3::from(pr.dq_dp[row]);
         out.jc[row][..ng].copy_from_slice(&pr.dq_dparams[row][..ng]);
@@ -413,8 +429,91 @@ struct PriorRow {
     j: Vec<(usize, f64)>,
 }
 
-fn prior_rows(state: &State, cfg: &Config, layout: &Layout) -> Vec<PriorRow> {
-    let mut rows = Vec::new();
+/// mrcal's share of the total cost that regularisation is sized to take, split evenly
+/// between its regularisation types (distortion, centre pixel): 0.5 % / 2 (mrcal 2.2's
+/// `optimizer_callback`; checked against `mrcal.optimizer_callback` on this machine).
+const SPLINE_REG_COST_SHARE: f64 = 0.005 / 2.0;
+
+/// The control value mrcal treats as "normal" for a splined model when sizing its
+/// regularisation (`u` units): 0.2, which its authors chose to suppress curl in the field.
+const SPLINE_REG_NORMAL_VALUE: f64 = 0.2;
+
+/// mrcal weights each knot's tangential correction this many times its radial one, so noise
+/// does not put curl into the vector field ("right" in the camera stays "right" in pixels).
+const SPLINE_REG_TANGENTIAL_FACTOR: f64 = 10.0;
+
+/// mrcal's regularisation of the splined models' control values, row for row: at each knot
+/// `(ix, iy)` with direction `û ∝ (2ix − Nx + 1, 2iy − Ny + 1)` (the knot's position from the
+/// centre; `(1, 0)` and isotropic at a centre knot) two rows `s·(Δu·û)` (radial) and
+/// `10·s·(Δu × û)` (tangential), with `s² = N_meas · 1 px² · 0.005/2 / (N_reg · 0.2²)`:
+/// `N_meas` the corner measurements (two per corner of every view, outliers included, as
+/// mrcal counts them), `N_reg` the rows over all splined groups. In px-equivalent units like
+/// mrcal's (not scaled by the prior σ): the same cost, so the same optimum. Only for groups
+/// whose control values are free; mrcal's centre-pixel term applies to a free core, which the
+/// splined fit locks (its recipe), so it is not added.
+fn spline_regularization_rows(state: &State, layout: &Layout, meas: &Measurements) -> Vec<PriorRow> {
+    let groups: Vec<(usize, SplinedConfig)> = state
+        .lenses
+        .iter()
+        .enumerate()
+        .filter_map(|(g, l)| l.kind.splined().map(|c| (g, c)))
+        .filter(|&(g, _)| {
+            let o = layout.group_offset[g];
+            (4..layout.group_len[g]).any(|i| layout.free[o + i])
+        })
+        .collect();
+    if groups.is_empty() {
+        return Vec::new();
+    }
+    let n_reg: usize = groups
+        .iter()
+        .map(|(_, c)| 2 * c.nx as usize * c.ny as usize)
+        .sum();
+    let n_meas: usize = 2 * meas.obs.iter().map(|o| o.points.len()).sum::<usize>();
+    let scale = (n_meas as f64 * SPLINE_REG_COST_SHARE
+        / (n_reg as f64 * SPLINE_REG_NORMAL_VALUE * SPLINE_REG_NORMAL_VALUE))
+        .sqrt();
+    let mut rows = Vec::with_capacity(n_reg);
+    for (g, c) in groups {
+        let params = &state.lenses[g].params;
+        let off = layout.group_offset[g];
+        let (nx, ny) = (c.nx as usize, c.ny as usize);
+        for iy in 0..ny {
+            for ix in 0..nx {
+                let mut u = [
+                    (2 * ix) as f64 - nx as f64 + 1.0,
+                    (2 * iy) as f64 - ny as f64 + 1.0,
+                ];
+                let centre = 2 * ix + 1 == nx && 2 * iy + 1 == ny;
+                if centre {
+                    u = [1.0, 0.0];
+                } else {
+                    let m = u[0].hypot(u[1]);
+                    u = [u[0] / m, u[1] / m];
+                }
+                let i = 4 + 2 * (iy * nx + ix);
+                let d = [params[i], params[i + 1]];
+                let st = if centre {
+                    scale
+                } else {
+                    scale * SPLINE_REG_TANGENTIAL_FACTOR
+                };
+                rows.push(PriorRow {
+                    r: scale * (d[0] * u[0] + d[1] * u[1]),
+                    j: vec![(off + i, scale * u[0]), (off + i + 1, scale * u[1])],
+                });
+                rows.push(PriorRow {
+                    r: st * (d[0] * u[1] - d[1] * u[0]),
+                    j: vec![(off + i, st * u[1]), (off + i + 1, -st * u[0])],
+                });
+            }
+        }
+    }
+    rows
+}
+
+fn prior_rows(state: &State, cfg: &Config, layout: &Layout, meas: &Measurements) -> Vec<PriorRow> {
+    let mut rows = spline_regularization_rows(state, layout, meas);
     let s = cfg.prior_pixel_sigma;
     for p in &cfg.intrinsic_priors {
         let v = state.lenses[p.group].params[p.param];
@@ -489,7 +588,7 @@ pub fn cost(state: &State, cfg: &Config, meas: &Measurements) -> f64 {
             total += robust(s, cfg.huber_px).0;
         }
     }
-    for row in prior_rows(state, cfg, &layout) {
+    for row in prior_rows(state, cfg, &layout, meas) {
         total += row.r * row.r;
     }
     total
@@ -505,9 +604,11 @@ pub struct Normal {
     /// Per frame `V_f = J_fᵀ J_f` (6×6 row-major) and gradient.
     pub v: Vec<[f64; 36]>,
     pub g_frame: Vec<[f64; 6]>,
-    /// Per observation: `W_o = J_cᵀ J_f` (local × 6, row-major), its local→global map and size.
+    /// Per observation: `W_o = J_cᵀ J_f` (local × 6, row-major) and its local→global map
+    /// (one entry per local row; longer than [`MAX_LOCAL`] for the splined model, whose
+    /// observation touches the control values of every patch its corners fall in).
     pub w: Vec<Vec<f64>>,
-    pub local: Vec<([usize; MAX_LOCAL], usize)>,
+    pub local: Vec<Vec<usize>>,
     /// Cost at the linearisation point.
     pub cost: f64,
     /// Inlier corners whose projection failed.
@@ -613,6 +714,117 @@ fn accumulate<const R: usize>(
     }
 }
 
+/// [`linearize`]'s accumulation for one observation through a splined lens: the local
+/// block is the observation's fixed columns (core, extrinsics, warp) plus the control values
+/// of every patch its inlier corners fall in (each corner touches `(order+1)²` knots, one
+/// component per residual row). Accumulates `U` (scattered into the global camera block),
+/// `g`, `W_o`, `V_f`, `g_f`; returns (cost, invalid corners).
+#[allow(clippy::too_many_arguments)]
+fn linearize_obs_splined(
+    state: &State,
+    rots: &Rots,
+    cfg: &Config,
+    layout: &Layout,
+    meas: &Measurements,
+    o: &ObsData,
+    u: &mut [f64],
+    g_cam: &mut [f64],
+    vf: &mut [f64; 36],
+    gf: &mut [f64; 6],
+    w_out: &mut Vec<Vec<f64>>,
+    local_out: &mut Vec<Vec<usize>>,
+) -> (f64, usize) {
+    let n = layout.n;
+    let g = cfg.intrinsics_group[o.camera];
+    let lens = &state.lenses[g];
+    let (fx, fy) = (lens.params[0], lens.params[1]);
+    let off = layout.group_offset[g];
+    let (base_idx, nb) = layout.local_indices(cfg, o.camera);
+    let mut total = 0.0;
+    let mut n_invalid = 0;
+    let mut memo = ValidMemo::default();
+    // Corner rows: (weight, residual, frame row, sparse camera row as (global index, value)).
+    let mut rows: Vec<(f64, f64, [f64; 6], Vec<(usize, f64)>)> = Vec::new();
+    for k in 0..o.points.len() {
+        if !o.inlier[k] {
+            continue;
+        }
+        let cj = corner_jac(state, rots, cfg, layout, &meas.board, o, k, &mut memo);
+        let sp = cj.as_ref().and_then(|c| lens.project_jac_splined(c.p_cam));
+        let (Some(cj), Some(sp)) = (cj, sp) else {
+            n_invalid += 1;
+            total += INVALID_PROJECTION_PX * INVALID_PROJECTION_PX;
+            continue;
+        };
+        let s2 = cj.r[0] * cj.r[0] + cj.r[1] * cj.r[1];
+        let (rho, wgt) = robust(s2, cfg.huber_px);
+        total += rho;
+        for row in 0..2 {
+            let mut j: Vec<(usize, f64)> = (0..nb).map(|a| (base_idx[a], cj.jc[row][a])).collect();
+            let f = if row == 0 { fx } else { fy };
+            for jy in 0..sp.run {
+                for jx in 0..sp.run {
+                    let i = sp.first + jy * sp.stride + 2 * jx + row;
+                    j.push((off + i, f * sp.w[jy][jx]));
+                }
+            }
+            rows.push((wgt, cj.r[row], cj.jf[row], j));
+        }
+    }
+    // Local map: the fixed columns, then the touched control values in index order.
+    let mut idx: Vec<usize> = base_idx[..nb].to_vec();
+    let mut ctrl: Vec<usize> = rows
+        .iter()
+        .flat_map(|(_, _, _, j)| j[nb..].iter().map(|&(i, _)| i))
+        .collect();
+    ctrl.sort_unstable();
+    ctrl.dedup();
+    idx.extend_from_slice(&ctrl);
+    let nl = idx.len();
+    let pos = |gi: usize, a: usize| -> usize {
+        if a < nb {
+            a
+        } else {
+            // Present by construction.
+            nb + ctrl.binary_search(&gi).unwrap_or(0)
+        }
+    };
+    let mut ul = vec![0.0; nl * nl];
+    let mut gl = vec![0.0; nl];
+    let mut wl = vec![0.0; nl * 6];
+    let mut loc: Vec<(usize, f64)> = Vec::new();
+    for (wgt, r, jf, j) in &rows {
+        loc.clear();
+        loc.extend(j.iter().enumerate().map(|(a, &(gi, v))| (pos(gi, a), v)));
+        for &(a, va) in &loc {
+            let x = va * wgt;
+            gl[a] += x * r;
+            for &(b, vb) in &loc {
+                ul[a * nl + b] += x * vb;
+            }
+            for c in 0..6 {
+                wl[a * 6 + c] += x * jf[c];
+            }
+        }
+        for a in 0..6 {
+            let x = jf[a] * wgt;
+            gf[a] += x * r;
+            for b in a..6 {
+                vf[a * 6 + b] += x * jf[b];
+            }
+        }
+    }
+    for a in 0..nl {
+        g_cam[idx[a]] += gl[a];
+        for b in 0..nl {
+            u[idx[a] * n + idx[b]] += ul[a * nl + b];
+        }
+    }
+    w_out.push(wl);
+    local_out.push(idx);
+    (total, n_invalid)
+}
+
 /// Linearises the problem at `state`.
 pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
     let layout = Layout::new(state, cfg);
@@ -629,6 +841,29 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
     let mut n_invalid = 0;
     let mut memos = vec![ValidMemo::default(); state.lenses.len()];
     for o in &meas.obs {
+        if state.lenses[cfg.intrinsics_group[o.camera]]
+            .kind
+            .splined()
+            .is_some()
+        {
+            let (cost_o, invalid_o) = linearize_obs_splined(
+                state,
+                &rots,
+                cfg,
+                &layout,
+                meas,
+                o,
+                &mut u,
+                &mut g_cam,
+                &mut v[o.frame],
+                &mut g_frame[o.frame],
+                &mut w,
+                &mut local,
+            );
+            total += cost_o;
+            n_invalid += invalid_o;
+            continue;
+        }
         let (idx, nl) = layout.local_indices(cfg, o.camera);
         let memo = &mut memos[cfg.intrinsics_group[o.camera]];
         let mut ul = [0.0; MAX_LOCAL * MAX_LOCAL];
@@ -672,7 +907,7 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
             }
         }
         w.push(wl);
-        local.push((idx, nl));
+        local.push(idx[..nl].to_vec());
     }
     for vf in v.iter_mut() {
         for a in 0..6 {
@@ -681,7 +916,7 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
             }
         }
     }
-    for row in prior_rows(state, cfg, &layout) {
+    for row in prior_rows(state, cfg, &layout, meas) {
         total += row.r * row.r;
         for &(a, ja) in &row.j {
             g_cam[a] += ja * row.r;
@@ -879,9 +1114,55 @@ mod tests {
         }
     }
 
+    /// A splined lens (cubic, 6×5 knots over 100°) with small seeded control values.
+    fn splined_lens() -> Lens {
+        let kind = LensModelKind::from_name(
+            "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=6_Ny=5_fov_x_deg=100",
+        )
+        .unwrap();
+        let mut p = vec![800.0, 810.0, 320.0, 240.0];
+        let mut x: u64 = 12345;
+        for _ in 4..kind.num_params() {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            p.push(((x >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.02);
+        }
+        Lens::new(kind, p).unwrap()
+    }
+
+    /// The splined observations' sparse blocks: `g = Jᵀr` must be half the central
+    /// difference of the cost (corners and mrcal's regularisation) in every camera-block
+    /// parameter (a wrong or missing control-value column changes it).
+    #[test]
+    fn splined_gradient_matches_central_differences() {
+        let (state, meas, cfg) = test_state_with(splined_lens());
+        let normal = linearize(&state, &cfg, &meas);
+        let layout = &normal.layout;
+        assert!(
+            normal.local.iter().any(|l| l.len() > MAX_LOCAL),
+            "the splined observations use wide local blocks"
+        );
+        let df = vec![[0.0; 6]];
+        for i in 0..layout.n {
+            // Intrinsics enter linearly or smoothly; poses in radians/metres.
+            let h = if i < 2 { 1e-3 } else { 1e-6 };
+            let mut dc = vec![0.0; layout.n];
+            dc[i] = h;
+            let cp = cost(&apply_step(&state, &cfg, layout, &dc, &df), &cfg, &meas);
+            dc[i] = -h;
+            let cm = cost(&apply_step(&state, &cfg, layout, &dc, &df), &cfg, &meas);
+            let fd = (cp - cm) / (4.0 * h);
+            let an = normal.g_cam[i];
+            let tol = JAC_REL_TOL * (1.0 + an.abs().max(fd.abs()));
+            assert!(
+                (fd - an).abs() <= tol,
+                "splined param {i}: analytic g={an} numeric={fd} tol={tol:e}"
+            );
+        }
+    }
+
     #[test]
     fn prior_jacobian_matches_central_differences() {
-        let (state, _, mut cfg) = test_state();
+        let (state, meas, mut cfg) = test_state();
         cfg.extrinsic_priors[1] = Some(ExtrinsicPrior {
             nominal: Rt {
                 r: [0.0; 3],
@@ -891,7 +1172,7 @@ mod tests {
             sigma_centre_m: 0.002,
         });
         let layout = Layout::new(&state, &cfg);
-        let rows = prior_rows(&state, &cfg, &layout);
+        let rows = prior_rows(&state, &cfg, &layout, &meas);
         assert_eq!(rows.len(), 6);
         let o = layout.ext_offset[1].unwrap();
         for b in 0..6 {
@@ -902,12 +1183,14 @@ mod tests {
                 &apply_step(&state, &cfg, &layout, &dc, &[[0.0; 6]]),
                 &cfg,
                 &layout,
+                &meas,
             );
             dc[o + b] = -h;
             let rm = prior_rows(
                 &apply_step(&state, &cfg, &layout, &dc, &[[0.0; 6]]),
                 &cfg,
                 &layout,
+                &meas,
             );
             for (i, row) in rows.iter().enumerate() {
                 let fd = (rp[i].r - rm[i].r) / (2.0 * h);

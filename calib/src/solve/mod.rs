@@ -119,7 +119,7 @@ pub fn reduce(
             let ys: Vec<Vec<f64>> = frames_obs[f]
                 .iter()
                 .map(|&o| {
-                    let nl = normal.local[o].1;
+                    let nl = normal.local[o].len();
                     let w = &normal.w[o];
                     let mut y = vec![0.0; nl * 6];
                     for a in 0..nl {
@@ -136,7 +136,8 @@ pub fn reduce(
                 .collect();
             let gf = &normal.g_frame[f];
             for (i1, &o1) in frames_obs[f].iter().enumerate() {
-                let (idx1, nl1) = normal.local[o1];
+                let idx1 = &normal.local[o1];
+                let nl1 = idx1.len();
                 let y1 = &ys[i1];
                 for a in 0..nl1 {
                     let mut acc = 0.0;
@@ -146,7 +147,8 @@ pub fn reduce(
                     rhs[idx1[a]] += acc;
                 }
                 for &o2 in frames_obs[f].iter() {
-                    let (idx2, nl2) = normal.local[o2];
+                    let idx2 = &normal.local[o2];
+                    let nl2 = idx2.len();
                     let w2 = &normal.w[o2];
                     for a in 0..nl1 {
                         let ya = &y1[a * 6..a * 6 + 6];
@@ -212,7 +214,8 @@ pub fn schur_step(
                 r[b] = -normal.g_frame[f][b];
             }
             for &o in &frames_obs[f] {
-                let (idx, nl) = normal.local[o];
+                let idx = &normal.local[o];
+                let nl = idx.len();
                 let w = &normal.w[o];
                 for a in 0..nl {
                     let d = dc[idx[a]];
