@@ -44,7 +44,8 @@ pub struct CalibrateArgs {
     /// report/).
     #[arg(long)]
     pub out: PathBuf,
-    /// `auto` (cross-validated ladder) or a model name (`LENSMODEL_OPENCV8`, `opencv8`, …).
+    /// `auto` (cross-validated ladder) or a model name (`LENSMODEL_OPENCV8`, `opencv8`,
+    /// `LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12_fov_x_deg=120`, …).
     #[arg(long, default_value = "auto")]
     pub lens_model: String,
     /// Rig file: nominal poses with per-camera tolerances as the prior (replacing the
@@ -83,7 +84,7 @@ pub fn parse_model(s: &str) -> anyhow::Result<Option<LensModelKind>> {
         return Ok(None);
     }
     Ok(Some(LensModelKind::from_name(s).with_context(|| {
-        format!("--lens-model {s}: expected `auto` or one of LENSMODEL_PINHOLE, OPENCV4/5/8/12, STEREOGRAPHIC, KB4")
+        format!("--lens-model {s}: expected `auto` or one of LENSMODEL_PINHOLE, OPENCV4/5/8/12, STEREOGRAPHIC, KB4, SPLINED_STEREOGRAPHIC_order=3_Nx=…_Ny=…_fov_x_deg=…")
     })?))
 }
 

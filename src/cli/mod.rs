@@ -94,6 +94,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             for kind in parallax_calib::LensModelKind::ALL {
                 println!("{:<26} {}", kind.mrcal_name(), kind.param_names().join(" "));
             }
+            println!(
+                "{:<26} fx fy cx cy, then dux duy per knot (Nx·Ny knots, x fastest); \
+                 order 2 or 3, e.g. LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12_fov_x_deg=120",
+                "LENSMODEL_SPLINED_STEREOGRAPHIC_order=…_Nx=…_Ny=…_fov_x_deg=…"
+            );
             Ok(())
         }
         Command::Recon(args) => recon::run_recon(&args),

@@ -8,7 +8,7 @@ use serde::Serialize;
 
 use super::CalibrateOptions;
 use crate::dataset::Dataset;
-use crate::lens::{Lens, LensModelKind};
+use crate::lens::{splined, Lens, LensModelKind, SplinedConfig};
 use crate::problem::{self, Config, ExtrinsicPrior, IntrinsicPrior, Measurements, State};
 use crate::seed::{self, PoseView};
 use crate::solve::{self, LmOptions, SolveReport};
@@ -703,6 +703,110 @@ fn guard_rational(
     true
 }
 
+/// Largest angle off the optical axis (radians) of any inlier corner, per intrinsics group.
+fn max_theta_per_group(state: &State, cfg: &Config, meas: &Measurements) -> Vec<f64> {
+    let mut out = vec![0.0f64; state.lenses.len()];
+    for o in &meas.obs {
+        let g = cfg.intrinsics_group[o.camera];
+        let cf = state.rt_cam_from_rig[o.camera].compose(&state.rt_rig_from_board[o.frame]);
+        for (k, &(j, _)) in o.points.iter().enumerate() {
+            if !o.inlier[k] {
+                continue;
+            }
+            let p = cf.transform(glam::DVec3::from(meas.board.point(j, state.warp)));
+            let theta = (p.x * p.x + p.y * p.y).sqrt().atan2(p.z);
+            if theta.is_finite() {
+                out[g] = out[g].max(theta);
+            }
+        }
+    }
+    out
+}
+
+/// A splined lens reproducing a fitted KB4 lens: its core, and control values interpolating
+/// KB4's `θ_d(θ) − 2 tan(θ/2)` radially, held constant past `theta_max_rad` (the observed
+/// field: beyond it KB4 itself is extrapolating). A non-KB4 lens keeps its core with a zero
+/// correction (exactly STEREOGRAPHIC).
+pub fn splined_seed(lens: &Lens, cfg: SplinedConfig, theta_max_rad: f64) -> Lens {
+    let kind = LensModelKind::SplinedStereographic(cfg);
+    let mut params = lens.params[..4].to_vec();
+    if lens.kind == LensModelKind::Kb4 {
+        let k = [
+            lens.params[4],
+            lens.params[5],
+            lens.params[6],
+            lens.params[7],
+        ];
+        let theta_d = |th: f64| {
+            let t = th * th;
+            th * (1.0 + t * (k[0] + t * (k[1] + t * (k[2] + t * k[3]))))
+        };
+        params.extend(splined::fit_radial(&cfg, theta_d, theta_max_rad));
+    } else {
+        params.resize(cfg.num_params(), 0.0);
+    }
+    Lens { kind, params }
+}
+
+/// Fits the splined model mrcal's way: a full KB4 fit first (poses, inliers, warp decision),
+/// its core kept and locked (the core is redundant with the spline: mrcal's docs and
+/// `mrcal-calibrate-cameras` lock it), the control values seeded from KB4's radial profile
+/// ([`splined_seed`]), then the control values and all poses solved with mrcal's
+/// regularisation and the usual outlier passes.
+fn fit_splined(ds: &Dataset, pre: &Presolved, sc: SplinedConfig, opts: &CalibrateOptions) -> Fit {
+    let t0 = Instant::now();
+    let base = fit_model(ds, pre, LensModelKind::Kb4, opts);
+    let kind = LensModelKind::SplinedStereographic(sc);
+    let theta_max = max_theta_per_group(&base.state, &base.cfg, &base.meas);
+    let mut state = base.state.clone();
+    state.lenses = state
+        .lenses
+        .iter()
+        .zip(&theta_max)
+        .map(|(l, &th)| splined_seed(l, sc, th))
+        .collect();
+    let mut cfg = base.cfg.clone();
+    cfg.intrinsic_priors.clear();
+    cfg.free_intrinsics = state
+        .lenses
+        .iter()
+        .map(|l| {
+            (0..l.params.len())
+                .map(|i| i >= 4 && !opts.lock_distortion)
+                .collect()
+        })
+        .collect();
+    let mut meas = base.meas.clone();
+    let mut stages = base.stages.clone();
+    let lm = opts.lm.clone();
+    cfg.huber_px = None;
+    state = stage("splined", &state, &cfg, &meas, &lm, &mut stages);
+    let (n_outliers, protected) = outlier_passes(
+        &mut state,
+        &cfg,
+        &mut meas,
+        opts,
+        &lm,
+        &mut stages,
+        "splined",
+    );
+    Fit {
+        kind,
+        state,
+        cfg,
+        meas,
+        stages,
+        reseeded_views: base.reseeded_views,
+        dropped_views: base.dropped_views,
+        n_outliers,
+        protected_views: protected,
+        warp_used: base.warp_used,
+        warp_chi2: base.warp_chi2,
+        rational_guarded: false,
+        seconds: t0.elapsed().as_secs_f64() + pre.seconds,
+    }
+}
+
 /// Fits `kind` starting from a pre-solve.
 pub fn fit_model(
     ds: &Dataset,
@@ -710,6 +814,9 @@ pub fn fit_model(
     kind: LensModelKind,
     opts: &CalibrateOptions,
 ) -> Fit {
+    if let Some(sc) = kind.splined() {
+        return fit_splined(ds, pre, sc, opts);
+    }
     let t0 = Instant::now();
     let mut stages = pre.stages.clone();
     let mut meas = pre.meas.clone();

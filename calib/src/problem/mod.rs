@@ -451,7 +451,11 @@ const SPLINE_REG_TANGENTIAL_FACTOR: f64 = 10.0;
 /// mrcal's (not scaled by the prior σ): the same cost, so the same optimum. Only for groups
 /// whose control values are free; mrcal's centre-pixel term applies to a free core, which the
 /// splined fit locks (its recipe), so it is not added.
-fn spline_regularization_rows(state: &State, layout: &Layout, meas: &Measurements) -> Vec<PriorRow> {
+fn spline_regularization_rows(
+    state: &State,
+    layout: &Layout,
+    meas: &Measurements,
+) -> Vec<PriorRow> {
     let groups: Vec<(usize, SplinedConfig)> = state
         .lenses
         .iter()
@@ -1123,7 +1127,9 @@ mod tests {
         let mut p = vec![800.0, 810.0, 320.0, 240.0];
         let mut x: u64 = 12345;
         for _ in 4..kind.num_params() {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             p.push(((x >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.02);
         }
         Lens::new(kind, p).unwrap()
