@@ -1016,6 +1016,114 @@ pub fn decide(
     chosen
 }
 
+// ---------------------------------------------------------------------------------------
+// The splined rung: configured from the fitted fisheye, gated on data density.
+// ---------------------------------------------------------------------------------------
+
+/// Knots across of the auto ladder's splined rung: mrcal's documentation example density
+/// (`Nx=16`); `Ny` follows the imager's aspect at the same spacing.
+pub const SPLINED_AUTO_NX: u16 = 16;
+
+/// Margin on the fitted horizontal field for the knots' `fov_x_deg`: corners at the imager's
+/// edge stay inside the spline's own patches (mrcal: "wide enough to cover the full viewable
+/// span, not so wide to waste knots").
+pub const SPLINED_AUTO_FOV_MARGIN: f64 = 1.1;
+
+/// Corners per free control value the splined rung needs over the whole data: an unbiased
+/// least-squares fit predicts its own data with an RMS error of σ·√(p/N) per coordinate
+/// (splined_solve.rs measures 1.5× that at the edges); at 20 corners (40 measurements) per
+/// control value that is ≤ σ/√40·1.5 ≈ 0.25 σ, below the noise the other rungs are judged
+/// by. With fewer the spline only adds variance (the bench's 4000-corner sets: 7.7 px error
+/// in observed cells for mrcal's own splined fit).
+pub const SPLINED_MIN_CORNERS_PER_PARAM: f64 = 20.0;
+
+/// Median corners per observed spline cell (knot interval holding ≥ 1 corner): each cell's
+/// correction is pinned by the corners inside it and its neighbours; below this the cell's
+/// ~2 effective unknowns (one knot, two components) are fixed by a handful of corners and by
+/// the regularisation, i.e. the field there is the prior, not the data.
+pub const SPLINED_MIN_CORNERS_PER_CELL: f64 = 50.0;
+
+/// The splined rung for the ladder, configured from a fitted fisheye `base` (KB4): `Nx =`
+/// [`SPLINED_AUTO_NX`], `Ny` by the imager aspect, `fov_x_deg` from the fitted horizontal
+/// field ×[`SPLINED_AUTO_FOV_MARGIN`]. `Err(reason)` (with the numbers) when the data does not
+/// support it: too few corners per control value ([`SPLINED_MIN_CORNERS_PER_PARAM`]) or too
+/// few per observed cell ([`SPLINED_MIN_CORNERS_PER_CELL`]), per camera group.
+pub fn splined_rung(base: &Fit, sizes: &[(u32, u32)]) -> Result<LensModelKind, String> {
+    let st = &base.state;
+    let cfg = &base.cfg;
+    // The field: horizontal edges of every group's imager through its fitted lens.
+    let mut half_x = 0.0f64;
+    let mut aspect = 0.0f64;
+    for (c, &(w, h)) in sizes.iter().enumerate() {
+        let lens = &st.lenses[cfg.intrinsics_group[c]];
+        let cy = lens.params[3];
+        for qx in [0.0, w as f64 - 1.0] {
+            let v = lens
+                .unproject([qx, cy])
+                .ok_or_else(|| format!("camera {c}: the imager edge does not unproject"))?;
+            half_x = half_x.max(v[0].abs().atan2(v[2]));
+        }
+        aspect = aspect.max(h as f64 / w as f64);
+    }
+    let fov = (2.0 * half_x * SPLINED_AUTO_FOV_MARGIN).to_degrees().ceil();
+    if !(fov > 0.0) || fov >= 360.0 {
+        return Err(format!("fitted horizontal field {fov:.0}° is out of range"));
+    }
+    let nx = SPLINED_AUTO_NX;
+    let ny = ((f64::from(nx) * aspect).round() as u16).max(4);
+    let sc = crate::lens::SplinedConfig::new(3, nx, ny, fov as u16)?;
+    let kind = LensModelKind::SplinedStereographic(sc);
+    let spu = sc.segments_per_u();
+    let ngroups = st.lenses.len();
+    let mut cells: Vec<std::collections::HashMap<(i64, i64), usize>> =
+        vec![std::collections::HashMap::new(); ngroups];
+    let mut corners = vec![0usize; ngroups];
+    for o in &base.meas.obs {
+        let g = cfg.intrinsics_group[o.camera];
+        let cf = st.rt_cam_from_rig[o.camera].compose(&st.rt_rig_from_board[o.frame]);
+        for (k, &(j, _)) in o.points.iter().enumerate() {
+            if !o.inlier[k] {
+                continue;
+            }
+            let p = cf.transform(glam::DVec3::from(base.meas.board.point(j, st.warp)));
+            let d = p.length() + p.z;
+            if !(d > 0.0) {
+                continue;
+            }
+            let (ux, uy) = (2.0 * p.x / d, 2.0 * p.y / d);
+            let ix = (ux * spu + 0.5 * (f64::from(sc.nx) - 1.0)).floor() as i64;
+            let iy = (uy * spu + 0.5 * (f64::from(sc.ny) - 1.0)).floor() as i64;
+            *cells[g].entry((ix, iy)).or_default() += 1;
+            corners[g] += 1;
+        }
+    }
+    let free = (sc.num_params() - 4) as f64;
+    for g in 0..ngroups {
+        let need = SPLINED_MIN_CORNERS_PER_PARAM * free;
+        if (corners[g] as f64) < need {
+            return Err(format!(
+                "{}: group {g} has {} corners, {:.0} needed ({SPLINED_MIN_CORNERS_PER_PARAM} per \
+                 control value)",
+                kind.mrcal_name(),
+                corners[g],
+                need
+            ));
+        }
+        let mut per: Vec<usize> = cells[g].values().copied().collect();
+        per.sort_unstable();
+        let median = per.get(per.len() / 2).copied().unwrap_or(0) as f64;
+        if median < SPLINED_MIN_CORNERS_PER_CELL {
+            return Err(format!(
+                "{}: group {g}: median {median:.0} corners per observed spline cell over {} \
+                 cells, {SPLINED_MIN_CORNERS_PER_CELL} needed",
+                kind.mrcal_name(),
+                per.len()
+            ));
+        }
+    }
+    Ok(kind)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -196,6 +196,10 @@ pub struct Selection {
     pub method: &'static str,
     pub folds: usize,
     pub candidates: Vec<CvResult>,
+    /// Why the auto ladder left out its splined rung (data density, with the numbers); absent
+    /// when the rung was fitted or the ladder was not the default one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub splined_not_supported: Option<String>,
 }
 
 /// A finished calibration.
@@ -312,6 +316,27 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
             }
         }
     }
+    // The richest fisheye rung: the splined model, configured from the fitted KB4 and only
+    // where the data is dense enough for it (model_select::splined_rung states the
+    // criterion); otherwise the reason is kept for the report.
+    let mut splined_skipped = None;
+    if opts.lens_model.is_none() && opts.ladder.is_none() {
+        if let Some(kb4) = fits.iter().find(|f| f.kind == LensModelKind::Kb4) {
+            let sizes: Vec<(u32, u32)> = ds
+                .cameras
+                .iter()
+                .map(|c| (c.image_width, c.image_height))
+                .collect();
+            match model_select::splined_rung(kb4, &sizes) {
+                Ok(k) if ds.check_enough_for(k).is_ok() => {
+                    fits.push(fit::fit_model(&ds, &pre, k, opts));
+                    kinds.push(k);
+                }
+                Ok(k) => splined_skipped = Some(format!("{}: too few corners", k.mrcal_name())),
+                Err(why) => splined_skipped = Some(why),
+            }
+        }
+    }
     let (chosen, selection) = if fits.len() == 1 {
         (
             0,
@@ -319,6 +344,7 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
                 method: "fixed",
                 folds: 0,
                 candidates: Vec::new(),
+                splined_not_supported: splined_skipped,
             },
         )
     } else {
@@ -387,6 +413,7 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
                 method: "support+likelihood_ratio+projection(cross_validation as evidence)",
                 folds: opts.cv_folds,
                 candidates: results,
+                splined_not_supported: splined_skipped,
             },
         )
     };
