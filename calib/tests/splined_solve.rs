@@ -6,7 +6,12 @@
 //! * a seeded synthetic KB4 fisheye (generated here, always runs);
 //! * `shared/bench/calib` `mono_fisheye` with the bench's own splined configuration, against
 //!   mrcal's splined fit of the same corners (`results.json`); skips without the bench data
-//!   (fails then under `PARALLAX_REQUIRE_TOOLS=1`).
+//!   (fails then under `PARALLAX_REQUIRE_TOOLS=1`);
+//! * the auto ladder's splined rung: left out of sparse data with its reason, fitted on dense
+//!   data where a KB4 lens still ends on KB4.
+//!
+//! The 50-view bench solve and the 140-view ladder are `#[ignore]`d: run them with
+//! `cargo test -p parallax-calib --release --test splined_solve -- --ignored`.
 
 use std::path::PathBuf;
 
@@ -41,11 +46,7 @@ fn splined(name: &str) -> LensModelKind {
 
 #[test]
 fn synthetic_kb4_fisheye_splined_matches_truth_where_observed() {
-    let truth_lens = Lens::new(
-        LensModelKind::Kb4,
-        vec![500.0, 500.0, 641.0, 478.0, 0.02, -0.01, 0.003, -0.0005],
-    )
-    .unwrap();
+    let truth_lens = kb4_truth();
     let (ds, truth) = generate(&SynthOptions {
         cameras: 1,
         grid_cols: 1,
@@ -189,5 +190,89 @@ fn mono_fisheye_splined_within_mrcal() {
         s.diff_fit_worst_observed_px <= tol,
         "mono_fisheye splined: ours={:.4} mrcal={m:.4} tol={tol:.4}",
         s.diff_fit_worst_observed_px
+    );
+}
+
+fn kb4_truth() -> Lens {
+    Lens::new(
+        LensModelKind::Kb4,
+        vec![500.0, 500.0, 641.0, 478.0, 0.02, -0.01, 0.003, -0.0005],
+    )
+    .unwrap()
+}
+
+fn kb4_views(frames: usize) -> Dataset {
+    generate(&SynthOptions {
+        cameras: 1,
+        grid_cols: 1,
+        frames,
+        lens: kb4_truth(),
+        distance_m: (0.35, 0.8),
+        tilt_deg: 35.0,
+        seed: 12,
+        ..Default::default()
+    })
+    .0
+}
+
+fn auto() -> CalibrateOptions {
+    CalibrateOptions {
+        warp: WarpMode::Off,
+        ..Default::default()
+    }
+}
+
+/// The auto ladder leaves its splined rung out of a 40-view fisheye set (4000 corners, too
+/// few per control value) and says why.
+#[test]
+fn auto_ladder_leaves_the_splined_rung_out_of_sparse_data() {
+    let cal = calibrate(&kb4_views(40), &auto()).unwrap();
+    let why = cal
+        .report
+        .selection
+        .splined_not_supported
+        .clone()
+        .expect("a 40-view set does not support the splined rung");
+    eprintln!("40 views: splined rung left out: {why}");
+    assert!(why.contains("corners") && why.contains("needed"), "{why}");
+    assert!(cal
+        .report
+        .selection
+        .candidates
+        .iter()
+        .all(|c| !c.lensmodel.starts_with("LENSMODEL_SPLINED")));
+    assert_eq!(cal.models[0].lens.kind, LensModelKind::Kb4);
+}
+
+/// On a dense set (140 views, 14 000 corners) the splined rung is fitted as the richest
+/// fisheye candidate, and a KB4 lens still ends on KB4 (the spline is not significantly
+/// better and projects within its σ).
+#[test]
+#[ignore = "140-view auto ladder with a splined rung: run with --release -- --ignored"]
+fn auto_ladder_fits_the_splined_rung_on_dense_data() {
+    let dense = kb4_views(140);
+    let cal = calibrate(&dense, &auto()).unwrap();
+    eprintln!(
+        "{} views, {} corners: {}",
+        dense.frame_ids.len(),
+        dense.num_corners(),
+        cal.summary()
+    );
+    let sel = &cal.report.selection;
+    assert!(
+        sel.splined_not_supported.is_none(),
+        "dense set: splined rung left out: {:?}",
+        sel.splined_not_supported
+    );
+    assert!(
+        sel.candidates
+            .iter()
+            .any(|c| c.lensmodel.starts_with("LENSMODEL_SPLINED")),
+        "the splined rung is a candidate"
+    );
+    assert_eq!(
+        cal.models[0].lens.kind,
+        LensModelKind::Kb4,
+        "a KB4 lens ends on KB4 with the splined rung in the ladder"
     );
 }
