@@ -16,7 +16,8 @@ of a realistic size), and camera-frame points:
 For every point: mrcal.project(..., get_gradients=True) gives q, dq/dp and dq/dintrinsics,
 stored sparse as [index, dqx/di, dqy/di] for every column mrcal left non-zero (the test
 checks that ours is zero everywhere else). Unprojection pairs come from mrcal.unproject of pixels inside the
-knot domain.
+knot domain. A last entry holds mrcal's regularisation terms of a small problem
+(mrcal.optimizer_callback), for the solver's copy of them.
 """
 
 import json
@@ -120,6 +121,46 @@ def case(rng, name, model, core):
     }
 
 
+def regularization_case(rng):
+    """mrcal's regularisation terms of a small splined problem (one camera, core locked as
+    mrcal's recipe does, 3 board views): mrcal.optimizer_callback's measurement vector from
+    measurement_index_regularization on, with the number of board measurements they are
+    scaled against."""
+    model = "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=6_Ny=5_fov_x_deg=150"
+    n = mrcal.lensmodel_num_params(model)
+    intrinsics = np.array([[300.0, 302.0, 320.0, 240.0] + list(rng.uniform(-0.05, 0.05, n - 4))])
+    w, h = 10, 8
+    frames = np.array([[0.1, 0.2, 0.0, -0.2, -0.1, 1.0],
+                       [0.0, -0.2, 0.1, 0.1, 0.0, 1.2],
+                       [0.2, 0.0, 0.0, 0.0, 0.1, 0.9]])
+    obj = mrcal.ref_calibration_object(w, h, 0.05)
+    obs = np.zeros((len(frames), h, w, 3))
+    for i, rt in enumerate(frames):
+        q = mrcal.project(mrcal.transform_point_rt(rt, obj), model, intrinsics[0])
+        obs[i, :, :, :2] = q + rng.normal(0.0, 0.3, q.shape)
+        obs[i, :, :, 2] = 1.0
+    inputs = dict(
+        intrinsics=intrinsics, extrinsics_rt_fromref=np.zeros((0, 6)), frames_rt_toref=frames,
+        points=None, observations_board=obs,
+        indices_frame_camintrinsics_camextrinsics=np.array(
+            [[i, 0, -1] for i in range(len(frames))], dtype=np.int32),
+        observations_point=None, indices_point_camintrinsics_camextrinsics=None,
+        lensmodel=model, imagersizes=np.array([[640, 480]], dtype=np.int32),
+        calibration_object_spacing=0.05, calobject_warp=None,
+        do_optimize_intrinsics_core=False, do_optimize_intrinsics_distortions=True,
+        do_optimize_extrinsics=False, do_optimize_frames=True, do_optimize_calobject_warp=False,
+        do_apply_regularization=True, do_apply_outlier_rejection=False)
+    x = mrcal.optimizer_callback(**inputs, no_jacobian=True, no_factorization=True)[1]
+    i0 = mrcal.measurement_index_regularization(**inputs)
+    nreg = mrcal.num_measurements_regularization(**inputs)
+    return {
+        "lensmodel": model,
+        "intrinsics": intrinsics[0].tolist(),
+        "board_measurements": int(i0),
+        "regularization": x[i0:i0 + nreg].tolist(),
+    }
+
+
 def main():
     rng = np.random.default_rng(SEED)
     out = {
@@ -127,6 +168,7 @@ def main():
         "generator": "tools/splined_vectors.py",
         "mrcal_version": getattr(mrcal, "__version__", "unknown"),
         "cases": [case(rng, *c) for c in CASES],
+        "regularization": regularization_case(np.random.default_rng(SEED + 1)),
     }
     here = os.path.dirname(os.path.abspath(__file__))
     path = os.path.join(here, "..", "calib", "tests", "data", "splined_vectors.json")

@@ -63,12 +63,18 @@ fn synthetic_kb4_fisheye_splined_matches_truth_where_observed() {
         &CalibrateOptions {
             lens_model: Some(kind),
             warp: WarpMode::Off,
-            uncertainty: false,
             ..Default::default()
         },
     )
     .unwrap();
     eprintln!("{}", cal.summary());
+    // The default uncertainty runs through the splined Jacobian too (regularised: JᵀJ is
+    // not singular even with unobserved knots).
+    let text = cal.summary();
+    assert!(
+        !text.contains("singular") && !text.contains("σ centre NaN"),
+        "uncertainty of the splined fit: {text}"
+    );
     assert_eq!(cal.models[0].lens.kind, kind);
     let t = Truth {
         cameras: vec![TruthCamera {

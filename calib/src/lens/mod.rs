@@ -6,7 +6,9 @@
 //! centres at integer coordinates.
 //!
 //! One file per model family: `pinhole`, [`opencv`] (OPENCV4/5/8/12, generic over the
-//! number of coefficients), [`stereographic`], [`kb4`]; `radial` holds the shared validity
+//! number of coefficients), [`stereographic`], [`kb4`], [`splined`] (mrcal's configured
+//! `LENSMODEL_SPLINED_STEREOGRAPHIC_…`, whose sparse control-value Jacobian does not fit
+//! [`Projection`]: see [`Lens::project_jac_splined`]); `radial` holds the shared validity
 //! check and 1-D solver. Dispatch is one `match` per call; the per-point math is
 //! monomorphized, allocation-free and never panics (bad input gives `None`).
 //!

@@ -508,13 +508,13 @@ pub(super) fn unproject(cfg: &Config, params: &[f64], q: [f64; 2]) -> Option<[f6
     (n > 0.0 && n.is_finite()).then(|| [ray[0] / n, ray[1] / n, ray[2] / n])
 }
 
-/// Least-squares control values whose correction makes the splined model reproduce
-/// `radius(θ)` (image radius in focal units, e.g. KB4's `θ_d`) at every knot: each knot's
-/// value is set so the spline interpolates the radial difference `radius(θ(u)) − |u|` along
-/// `u/|u|`. B-splines do not interpolate their control points, so one Jacobi-style
-/// correction pass is applied on the knot lattice (values at knots = target there to
-/// second order for smooth targets). Knots whose θ is past `theta_max_rad` get the value at
-/// `theta_max_rad` (the correction stays bounded outside the data).
+/// Control values whose correction makes the splined model approximate a radial profile
+/// `radius(θ)` (image radius in focal units, e.g. KB4's `θ_d`): the target at each knot is
+/// the radial difference `radius(θ(u)) − |u|` along `u/|u|`. B-splines do not interpolate
+/// their control points, so one correction pass on the knot lattice (`c = 2t − B t`, `B` the
+/// basis' value stencil at a knot) makes the spline's values at the knots match the targets
+/// to second order for smooth targets. A seed for the solver, not a fit: knots whose θ is
+/// past `theta_max_rad` get the value at `theta_max_rad` (bounded outside the data).
 pub fn fit_radial(cfg: &Config, radius: impl Fn(f64) -> f64, theta_max_rad: f64) -> Vec<f64> {
     let (kx, ky) = cfg.knots();
     let target = |ux: f64, uy: f64| -> [f64; 2] {

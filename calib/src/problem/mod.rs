@@ -1166,6 +1166,59 @@ mod tests {
         }
     }
 
+    /// mrcal's regularisation terms of a small splined problem (stored by
+    /// `tools/splined_vectors.py` from `mrcal.optimizer_callback`): ours, row for row, for
+    /// the same control values and number of board measurements. Same f64 formula: 1e-12.
+    #[test]
+    fn spline_regularization_matches_mrcal() {
+        const REG_REL_TOL: f64 = 1e-12;
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/splined_vectors.json");
+        let text = std::fs::read_to_string(path).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let reg = &v["regularization"];
+        let kind = LensModelKind::from_name(reg["lensmodel"].as_str().unwrap()).unwrap();
+        let params: Vec<f64> = serde_json::from_value(reg["intrinsics"].clone()).unwrap();
+        let want: Vec<f64> = serde_json::from_value(reg["regularization"].clone()).unwrap();
+        let n_board = reg["board_measurements"].as_u64().unwrap() as usize;
+        // One view holding n_board / 2 corners: the count mrcal scales against.
+        let board = Board {
+            rows: 1,
+            cols: n_board / 2,
+            spacing_m: 0.01,
+        };
+        let state = State {
+            lenses: vec![Lens::new(kind, params).unwrap()],
+            rt_cam_from_rig: vec![Rt::IDENTITY],
+            rt_rig_from_board: vec![Rt::IDENTITY],
+            warp: [0.0; 2],
+        };
+        let meas = Measurements {
+            board,
+            obs: vec![ObsData {
+                camera: 0,
+                frame: 0,
+                points: (0..n_board / 2).map(|j| (j, [0.0, 0.0])).collect(),
+                inlier: vec![true; n_board / 2],
+                excluded: false,
+            }],
+        };
+        let mut cfg = Config::all_free(&state);
+        for f in cfg.free_intrinsics[0].iter_mut().take(4) {
+            *f = false;
+        }
+        let layout = Layout::new(&state, &cfg);
+        let rows = spline_regularization_rows(&state, &layout, &meas);
+        assert_eq!(rows.len(), want.len());
+        for (i, (row, w)) in rows.iter().zip(&want).enumerate() {
+            let tol = REG_REL_TOL * w.abs().max(1e-3);
+            assert!(
+                (row.r - w).abs() <= tol,
+                "regularisation row {i}: ours={} mrcal={w} tol={tol:e}",
+                row.r
+            );
+        }
+    }
+
     #[test]
     fn prior_jacobian_matches_central_differences() {
         let (state, meas, mut cfg) = test_state();
