@@ -4,6 +4,9 @@
 //! (`PARALLAX_PYTHON`, else `python3` on PATH, else Debian's `/usr/bin/python3`); skips
 //! without one and fails then under `PARALLAX_REQUIRE_TOOLS=1`.
 
+// Index loops mirror the per-coordinate comparisons (pixel rows, Jacobian columns).
+#![allow(clippy::needless_range_loop)]
+
 use std::io::Write;
 use std::process::{Command, Stdio};
 

@@ -3,6 +3,9 @@
 //! `mrcal.project(..., get_gradients=True)`), plus central differences of our own Jacobians
 //! and the unprojection round trip. mrcal is not needed here.
 
+// Index loops mirror the per-coordinate comparisons (pixel rows, Jacobian columns).
+#![allow(clippy::needless_range_loop)]
+
 use parallax_calib::{Lens, LensModelKind, SplinedConfig};
 use serde::Deserialize;
 

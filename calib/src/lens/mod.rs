@@ -72,6 +72,9 @@ pub struct Projection {
     pub dq_dparams: [[f64; MAX_PARAMS]; 2],
 }
 
+/// One intrinsics column of a projection Jacobian: `(parameter index, [∂q_x, ∂q_y])`.
+pub type IntrinsicColumn = (usize, [f64; 2]);
+
 /// How far out one lens's valid region has been verified for its current parameters: the
 /// largest value of the model's radial variable (r² = (x/z)² + (y/z)² for OPENCV*, θ for KB4)
 /// at which the exact check passed. Validity holds on an interval `[0, edge)`, so any point
@@ -353,7 +356,7 @@ impl Lens {
     pub fn project_jac_sparse(
         &self,
         p_in_cam: [f64; 3],
-    ) -> Option<(Projection, Vec<(usize, [f64; 2])>)> {
+    ) -> Option<(Projection, Vec<IntrinsicColumn>)> {
         if self.kind.splined().is_some() {
             let s = self.project_jac_splined(p_in_cam)?;
             let cols = s

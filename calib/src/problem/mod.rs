@@ -718,6 +718,10 @@ fn accumulate<const R: usize>(
     }
 }
 
+/// One residual row of a splined observation: IRLS weight, residual, frame-pose row, and the
+/// camera-block row as (global index, value).
+type SparseRow = (f64, f64, [f64; 6], Vec<(usize, f64)>);
+
 /// [`linearize`]'s accumulation for one observation through a splined lens: the local
 /// block is the observation's fixed columns (core, extrinsics, warp) plus the control values
 /// of every patch its inlier corners fall in (each corner touches `(order+1)²` knots, one
@@ -747,8 +751,7 @@ fn linearize_obs_splined(
     let mut total = 0.0;
     let mut n_invalid = 0;
     let mut memo = ValidMemo::default();
-    // Corner rows: (weight, residual, frame row, sparse camera row as (global index, value)).
-    let mut rows: Vec<(f64, f64, [f64; 6], Vec<(usize, f64)>)> = Vec::new();
+    let mut rows: Vec<SparseRow> = Vec::new();
     for k in 0..o.points.len() {
         if !o.inlier[k] {
             continue;
@@ -1172,7 +1175,10 @@ mod tests {
     #[test]
     fn spline_regularization_matches_mrcal() {
         const REG_REL_TOL: f64 = 1e-12;
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/splined_vectors.json");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/splined_vectors.json"
+        );
         let text = std::fs::read_to_string(path).unwrap();
         let v: serde_json::Value = serde_json::from_str(&text).unwrap();
         let reg = &v["regularization"];
