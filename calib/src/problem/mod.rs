@@ -446,8 +446,9 @@ const SPLINE_REG_TANGENTIAL_FACTOR: f64 = 10.0;
 /// `(ix, iy)` with direction `û ∝ (2ix − Nx + 1, 2iy − Ny + 1)` (the knot's position from the
 /// centre; `(1, 0)` and isotropic at a centre knot) two rows `s·(Δu·û)` (radial) and
 /// `10·s·(Δu × û)` (tangential), with `s² = N_meas · 1 px² · 0.005/2 / (N_reg · 0.2²)`:
-/// `N_meas` the corner measurements (two per corner of every view, outliers included, as
-/// mrcal counts them), `N_reg` the rows over all splined groups. In px-equivalent units like
+/// `N_meas` the board measurements as mrcal counts them (two per board slot of every view
+/// used, missing and rejected corners included: the problem `.cameramodel`'s
+/// `optimization_inputs` hands mrcal), `N_reg` the rows over all splined groups. In px-equivalent units like
 /// mrcal's (not scaled by the prior σ): the same cost, so the same optimum. Only for groups
 /// whose control values are free; mrcal's centre-pixel term applies to a free core, which the
 /// splined fit locks (its recipe), so it is not added.
@@ -473,7 +474,10 @@ fn spline_regularization_rows(
         .iter()
         .map(|(_, c)| 2 * c.nx as usize * c.ny as usize)
         .sum();
-    let n_meas: usize = 2 * meas.obs.iter().map(|o| o.points.len()).sum::<usize>();
+    // mrcal counts every board slot of every view (missing and rejected corners carry
+    // weight −1 but stay in its measurement vector): rows·cols·2 per view used.
+    let n_views = meas.obs.iter().filter(|o| !o.excluded).count();
+    let n_meas = 2 * meas.board.rows * meas.board.cols * n_views;
     let scale = (n_meas as f64 * SPLINE_REG_COST_SHARE
         / (n_reg as f64 * SPLINE_REG_NORMAL_VALUE * SPLINE_REG_NORMAL_VALUE))
         .sqrt();
