@@ -17,7 +17,8 @@
 //!
 //! What mrcal cannot express: our weak priors (rational terms of OPENCV8/12 pulled toward 0,
 //! rig-design extrinsic priors) are not mrcal's regularisation, so `do_apply_regularization`
-//! is `False` and those priors are absent from mrcal's view of the problem; mrcal's
+//! is `False` and those priors are absent from mrcal's view of the problem (a splined model's
+//! regularisation is mrcal's, so there it is `True`); mrcal's
 //! intrinsics flags are all-or-nothing per core/distortion, so a partly locked group is
 //! written as optimised when any of its parameters was.
 
@@ -300,7 +301,12 @@ pub fn from_fit(fit: &Fit, imagersizes: &[[u32; 2]]) -> Result<OptimizationInput
         ),
         // Outliers are already marked (weight ≤ 0); a re-run should not reject more.
         ("do_apply_outlier_rejection", NpValue::Bool(false)),
-        ("do_apply_regularization", NpValue::Bool(false)),
+        // A splined fit carries mrcal's own spline regularisation, counted as mrcal counts it
+        // (calib/src/lens/splined.rs); every other model's priors are not mrcal's.
+        (
+            "do_apply_regularization",
+            NpValue::Bool(kind.splined().is_some()),
+        ),
     ];
     let bytes = npz(&entries)?;
     Ok(OptimizationInputs {
