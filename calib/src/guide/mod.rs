@@ -835,5 +835,11 @@ fn sigma_at(fit: &Fit, cov: &uncertainty::Covariance, c: usize, q: [f64; 2]) -> 
     s.is_finite().then_some(s)
 }
 
+mod run;
+pub use run::{
+    run_guided, GuidedRun, GuidedRunError, GuidedRunOptions, GuidedStep, DEFAULT_MAX_GUIDED_POSES,
+    MAX_REJECTED_IN_A_ROW,
+};
+
 #[cfg(test)]
 mod tests;
