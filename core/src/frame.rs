@@ -32,19 +32,115 @@ pub enum PixelFormat {
     /// 32-bit float depth in metres, NaN or 0 = no measurement.
     #[serde(rename = "DEPTH_F32_M")]
     DepthF32M,
+    /// 16-bit luminance, little-endian, 2 bytes per pixel (sensors of 10–16 bits keep their
+    /// values as they are: the format does not rescale).
+    #[serde(rename = "GREY16")]
+    Grey16,
+    /// 8-bit Bayer colour-filter mosaic, 1 byte per pixel; the 2×2 tile's top-left site is red
+    /// and its bottom-right blue (V4L2 SRGGB8, GenICam BayerRG8).
+    #[serde(rename = "BAYER_RGGB8")]
+    BayerRggb8,
+    /// 8-bit Bayer mosaic, tile `B G / G R` (V4L2 SBGGR8, GenICam BayerBG8).
+    #[serde(rename = "BAYER_BGGR8")]
+    BayerBggr8,
+    /// 8-bit Bayer mosaic, tile `G R / B G` (V4L2 SGRBG8, GenICam BayerGR8).
+    #[serde(rename = "BAYER_GRBG8")]
+    BayerGrbg8,
+    /// 8-bit Bayer mosaic, tile `G B / R G` (V4L2 SGBRG8, GenICam BayerGB8).
+    #[serde(rename = "BAYER_GBRG8")]
+    BayerGbrg8,
+}
+
+/// Colour of a colour-filter site.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum CfaColour {
+    Red,
+    Green,
+    Blue,
+}
+
+/// The 2×2 tile of a Bayer mosaic.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum BayerPattern {
+    Rggb,
+    Bggr,
+    Grbg,
+    Gbrg,
+}
+
+impl BayerPattern {
+    /// Every pattern, for tests and tables.
+    pub const ALL: [BayerPattern; 4] = [
+        BayerPattern::Rggb,
+        BayerPattern::Bggr,
+        BayerPattern::Grbg,
+        BayerPattern::Gbrg,
+    ];
+
+    /// Colour of pixel (x, y): the tile repeats every two columns and rows from (0, 0).
+    pub fn colour_at(self, x: u32, y: u32) -> CfaColour {
+        use CfaColour::*;
+        let tile = match self {
+            BayerPattern::Rggb => [[Red, Green], [Green, Blue]],
+            BayerPattern::Bggr => [[Blue, Green], [Green, Red]],
+            BayerPattern::Grbg => [[Green, Red], [Blue, Green]],
+            BayerPattern::Gbrg => [[Green, Blue], [Red, Green]],
+        };
+        tile[(y & 1) as usize][(x & 1) as usize]
+    }
+
+    /// The 8-bit pixel format of this pattern.
+    pub fn format8(self) -> PixelFormat {
+        match self {
+            BayerPattern::Rggb => PixelFormat::BayerRggb8,
+            BayerPattern::Bggr => PixelFormat::BayerBggr8,
+            BayerPattern::Grbg => PixelFormat::BayerGrbg8,
+            BayerPattern::Gbrg => PixelFormat::BayerGbrg8,
+        }
+    }
 }
 
 impl PixelFormat {
     /// Bytes per pixel for fixed-size formats; `None` for compressed ones (MJPEG).
     pub fn bytes_per_pixel(self) -> Option<usize> {
         match self {
-            PixelFormat::Grey8 => Some(1),
+            PixelFormat::Grey8
+            | PixelFormat::BayerRggb8
+            | PixelFormat::BayerBggr8
+            | PixelFormat::BayerGrbg8
+            | PixelFormat::BayerGbrg8 => Some(1),
             PixelFormat::Rgb8 => Some(3),
-            PixelFormat::Yuyv | PixelFormat::Depth16Mm => Some(2),
+            PixelFormat::Yuyv | PixelFormat::Depth16Mm | PixelFormat::Grey16 => Some(2),
             PixelFormat::DepthF32M => Some(4),
             PixelFormat::Mjpeg => None,
         }
     }
+
+    /// The mosaic of a Bayer format; `None` for every other format.
+    pub fn bayer_pattern(self) -> Option<BayerPattern> {
+        match self {
+            PixelFormat::BayerRggb8 => Some(BayerPattern::Rggb),
+            PixelFormat::BayerBggr8 => Some(BayerPattern::Bggr),
+            PixelFormat::BayerGrbg8 => Some(BayerPattern::Grbg),
+            PixelFormat::BayerGbrg8 => Some(BayerPattern::Gbrg),
+            _ => None,
+        }
+    }
+
+    /// Every format, in declaration order (rig-file spellings through serde).
+    pub const ALL: [PixelFormat; 11] = [
+        PixelFormat::Grey8,
+        PixelFormat::Rgb8,
+        PixelFormat::Yuyv,
+        PixelFormat::Mjpeg,
+        PixelFormat::Depth16Mm,
+        PixelFormat::DepthF32M,
+        PixelFormat::Grey16,
+        PixelFormat::BayerRggb8,
+        PixelFormat::BayerBggr8,
+        PixelFormat::BayerGrbg8,
+        PixelFormat::BayerGbrg8,
+    ];
 
     /// Whether the format holds depth rather than light.
     pub fn is_depth(self) -> bool {
@@ -105,9 +201,10 @@ impl std::ops::BitOrAssign for FrameFlags {
 pub enum Payload {
     /// Bytes in the frame's [`PixelFormat`].
     Bytes(Vec<u8>),
-    /// 8-bit image (GREY8 or RGB8 by `channels`).
+    /// 8-bit image (GREY8 or RGB8 by `channels`; one channel of mosaic samples for a Bayer
+    /// format).
     U8(ImageU8),
-    /// 16-bit image (DEPTH16_MM).
+    /// 16-bit image (DEPTH16_MM or GREY16).
     U16(ImageU16),
     /// Float image (DEPTH_F32_M, linear intensity).
     F32(ImageF32),

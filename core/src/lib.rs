@@ -12,6 +12,7 @@
 //! Conventions (see the README): pixel centres at integer coordinates, camera frame x right,
 //! y down, z forward, metres.
 
+pub mod bayer;
 pub mod capture;
 pub mod frame;
 pub mod image;
@@ -21,7 +22,7 @@ pub mod rig;
 pub mod rng;
 pub mod time;
 
-pub use frame::{Frame, FrameFlags, Payload, PixelFormat};
+pub use frame::{BayerPattern, CfaColour, Frame, FrameFlags, Payload, PixelFormat};
 pub use image::{Image, ImageF32, ImageU16, ImageU8};
 pub use pose::Rt;
 pub use rig::{CameraSpec, Rig, RigError};

@@ -327,6 +327,15 @@ pub fn decode(bytes: &[u8]) -> Result<Decoded, CodecError> {
             if got != raw.len() {
                 return Err(perr(format!("{got} bytes decoded, {} declared", raw.len())));
             }
+            if h.sample_bytes == 1 {
+                // The decoded buffer is the image: no second copy at the peak.
+                return Ok(Decoded::U8(Image {
+                    width: w,
+                    height: hh,
+                    channels: ch,
+                    data: raw,
+                }));
+            }
             Ok(bytes_le(&raw))
         }
         Codec::Rice if h.sample_bytes == 1 => {

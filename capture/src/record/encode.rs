@@ -24,20 +24,31 @@ pub fn format_name(f: PixelFormat) -> &'static str {
         PixelFormat::Mjpeg => "MJPEG",
         PixelFormat::Depth16Mm => "DEPTH16_MM",
         PixelFormat::DepthF32M => "DEPTH_F32_M",
+        PixelFormat::Grey16 => "GREY16",
+        PixelFormat::BayerRggb8 => "BAYER_RGGB8",
+        PixelFormat::BayerBggr8 => "BAYER_BGGR8",
+        PixelFormat::BayerGrbg8 => "BAYER_GRBG8",
+        PixelFormat::BayerGbrg8 => "BAYER_GBRG8",
     }
 }
 
 /// Inverse of [`format_name`].
 pub fn parse_format(name: &str) -> Option<PixelFormat> {
-    Some(match name {
-        "GREY8" => PixelFormat::Grey8,
-        "RGB8" => PixelFormat::Rgb8,
-        "YUYV" => PixelFormat::Yuyv,
-        "MJPEG" => PixelFormat::Mjpeg,
-        "DEPTH16_MM" => PixelFormat::Depth16Mm,
-        "DEPTH_F32_M" => PixelFormat::DepthF32M,
-        _ => return None,
-    })
+    PixelFormat::ALL
+        .into_iter()
+        .find(|&f| format_name(f) == name)
+}
+
+/// How a pixel format's samples sit in a `.pxc` container: (bytes per sample, layout);
+/// `None` for formats never stored as `.pxc` (YUYV, MJPEG, float depth).
+pub fn pxc_layout(f: PixelFormat) -> Option<(u8, Layout)> {
+    match f {
+        PixelFormat::Grey8 => Some((1, Layout::MONO)),
+        PixelFormat::Rgb8 => Some((1, Layout::interleaved(3))),
+        PixelFormat::Grey16 | PixelFormat::Depth16Mm => Some((2, Layout::MONO)),
+        f if f.bayer_pattern().is_some() => Some((1, Layout::MOSAIC)),
+        _ => None,
+    }
 }
 
 /// File extension and bytes for a frame.
@@ -51,27 +62,47 @@ pub fn encode_frame(
         ImageEncoding::Lz4 => Some(Codec::Lz4),
         ImageEncoding::Png | ImageEncoding::Raw => None,
     };
+    let format = frame.pixel_format;
+    // A Bayer frame is one channel of mosaic samples: same-colour prediction for Rice.
+    let mosaic = format.bayer_pattern().is_some();
     let container = |w: u32, h: u32, channels: u32, s: Samples<'_>| {
         let mut out = Vec::new();
-        let layout = Layout::interleaved(channels as u8);
+        let layout = if mosaic && channels == 1 {
+            Layout::MOSAIC
+        } else {
+            Layout::interleaved(channels as u8)
+        };
         codec::encode(pxc.unwrap_or(Codec::Stored), w, h, layout, s, &mut out)
             .map(|()| (codec::EXTENSION, Cow::Owned(out)))
             .map_err(|e| e.to_string())
     };
-    match (&frame.payload, frame.pixel_format) {
+    // Bytes of an 8-bit format (grey, RGB, Bayer) whose length matches the frame's size.
+    let whole = |b: &[u8]| {
+        format
+            .bytes_per_pixel()
+            .map(|n| n * w as usize * h as usize)
+            == Some(b.len())
+    };
+    let u8_channels = match format {
+        PixelFormat::Grey8 => Some(1),
+        PixelFormat::Rgb8 => Some(3),
+        f if f.bayer_pattern().is_some() => Some(1),
+        _ => None,
+    };
+    match (&frame.payload, format) {
         (Payload::Bytes(b), PixelFormat::Mjpeg) => Ok(("jpg", Cow::Borrowed(b))),
         // A frame whose size disagrees with its header (truncated by the device) is stored
         // raw, as received, below.
-        (Payload::Bytes(b), f @ (PixelFormat::Grey8 | PixelFormat::Rgb8))
-            if pxc.is_some()
-                && f.bytes_per_pixel().map(|n| n * w as usize * h as usize) == Some(b.len()) =>
-        {
-            container(
-                w,
-                h,
-                if f == PixelFormat::Grey8 { 1 } else { 3 },
-                Samples::U8(b),
-            )
+        (Payload::Bytes(b), _) if pxc.is_some() && u8_channels.is_some() && whole(b) => {
+            container(w, h, u8_channels.unwrap_or(1), Samples::U8(b))
+        }
+        // GREY16 as received: little-endian sample pairs.
+        (Payload::Bytes(b), PixelFormat::Grey16) if pxc.is_some() && whole(b) => {
+            let s: Vec<u16> = b
+                .chunks_exact(2)
+                .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                .collect();
+            container(w, h, 1, Samples::U16(&s))
         }
         (Payload::U8(img), _) if pxc.is_some() && matches!(img.channels, 1 | 3) => {
             container(img.width, img.height, img.channels, Samples::U8(&img.data))
@@ -79,11 +110,15 @@ pub fn encode_frame(
         (Payload::U16(img), _) if pxc.is_some() && img.channels == 1 => {
             container(img.width, img.height, 1, Samples::U16(&img.data))
         }
-        (Payload::Bytes(b), f @ (PixelFormat::Grey8 | PixelFormat::Rgb8))
-            if encoding == ImageEncoding::Png =>
+        (Payload::Bytes(b), _)
+            if encoding == ImageEncoding::Png && u8_channels.is_some() && whole(b) =>
         {
-            let channels = if f == PixelFormat::Grey8 { 1 } else { 3 };
-            png_u8(w, h, channels, b).map(|v| ("png", Cow::Owned(v)))
+            png_u8(w, h, u8_channels.unwrap_or(1), b).map(|v| ("png", Cow::Owned(v)))
+        }
+        (Payload::Bytes(b), PixelFormat::Grey16) if encoding == ImageEncoding::Png && whole(b) => {
+            let be: Vec<u8> = b.chunks_exact(2).flat_map(|c| [c[1], c[0]]).collect();
+            png_raw(w, h, png::ColorType::Grayscale, png::BitDepth::Sixteen, &be)
+                .map(|v| ("png", Cow::Owned(v)))
         }
         (Payload::U8(img), _)
             if encoding == ImageEncoding::Png && matches!(img.channels, 1 | 3) =>
@@ -166,10 +201,13 @@ pub fn decode_file(
 ) -> Result<StoredImage, String> {
     match ext {
         "png" => decode_png(bytes),
-        codec::EXTENSION => match codec::decode(bytes).map_err(|e| e.to_string())? {
-            codec::Decoded::U8(img) => Ok(StoredImage::U8(img)),
-            codec::Decoded::U16(img) => Ok(StoredImage::U16(img)),
-        },
+        codec::EXTENSION => {
+            check_pxc_header(bytes, format, w, h)?;
+            match codec::decode(bytes).map_err(|e| e.to_string())? {
+                codec::Decoded::U8(img) => Ok(StoredImage::U8(img)),
+                codec::Decoded::U16(img) => Ok(StoredImage::U16(img)),
+            }
+        }
         "jpg" => {
             if bytes.len() >= 4
                 && bytes[..2] == [0xFF, 0xD8]
@@ -190,13 +228,21 @@ pub fn decode_file(
                 }
             }
             Ok(match format {
-                PixelFormat::Grey8 | PixelFormat::Rgb8 => StoredImage::U8(Image {
+                PixelFormat::Rgb8 => StoredImage::U8(Image {
                     width: w,
                     height: h,
-                    channels: if format == PixelFormat::Grey8 { 1 } else { 3 },
+                    channels: 3,
                     data: bytes.to_vec(),
                 }),
-                PixelFormat::Depth16Mm => StoredImage::U16(Image {
+                f if f == PixelFormat::Grey8 || f.bayer_pattern().is_some() => {
+                    StoredImage::U8(Image {
+                        width: w,
+                        height: h,
+                        channels: 1,
+                        data: bytes.to_vec(),
+                    })
+                }
+                PixelFormat::Depth16Mm | PixelFormat::Grey16 => StoredImage::U16(Image {
                     width: w,
                     height: h,
                     channels: 1,
@@ -210,6 +256,34 @@ pub fn decode_file(
         }
         other => Err(format!("unknown file type `{other}`")),
     }
+}
+
+/// A `.pxc` frame's header must describe the frame its row declares (size, bytes per sample,
+/// channels, mosaic), checked before anything is decoded: the decoded image is then bounded by
+/// the row's own size, so a container claiming a bigger or deeper image than its recording
+/// (a decompression bomb within the codec's ratio bound) allocates nothing.
+pub fn check_pxc_header(bytes: &[u8], format: PixelFormat, w: u32, h: u32) -> Result<(), String> {
+    let hd = codec::read_header(bytes).map_err(|e| e.to_string())?;
+    let Some((sample_bytes, layout)) = pxc_layout(format) else {
+        return Err(format!(
+            "a {} frame is never stored as .{}",
+            format_name(format),
+            codec::EXTENSION
+        ));
+    };
+    if (hd.width, hd.height, hd.sample_bytes, hd.layout) != (w, h, sample_bytes, layout) {
+        return Err(format!(
+            "PXC header declares {}x{} with {} channel(s) of {} byte(s){}, the recording's row \
+             says {} {w}x{h}",
+            hd.width,
+            hd.height,
+            hd.layout.channels,
+            hd.sample_bytes,
+            if hd.layout.mosaic { " (mosaic)" } else { "" },
+            format_name(format)
+        ));
+    }
+    Ok(())
 }
 
 fn decode_png(bytes: &[u8]) -> Result<StoredImage, String> {
