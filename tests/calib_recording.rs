@@ -33,6 +33,11 @@ fn repo(p: &str) -> PathBuf {
 
 /// `CAMERAS` GREY8 cameras of 320x240 on a 2-column grid at 120 mm pitch, software trigger.
 fn rig() -> Rig {
+    rig_with("GREY8")
+}
+
+/// [`rig`] with every camera delivering `pixel_format`.
+fn rig_with(pixel_format: &str) -> Rig {
     let (w, h) = (320u32, 240u32);
     let s = w as f64 / 2048.0;
     let (f, cx, cy) = (1500.0 * s, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
@@ -41,7 +46,7 @@ fn rig() -> Rig {
         let (col, row) = (i % 2, i / 2);
         t += &format!(
             "[[camera]]\nid = \"cam{i}\"\nbackend = \"sim\"\nserial = \"SR{i}\"\n\
-             resolution = [{w}, {h}]\npixel_format = \"GREY8\"\nfps = 10.0\n\
+             resolution = [{w}, {h}]\npixel_format = \"{pixel_format}\"\nfps = 10.0\n\
              exposure_us = 2000.0\ngain_db = 0.0\n\
              lens = {{ model = \"LENSMODEL_OPENCV8\", intrinsics = [{f}, {f}, {cx}, {cy}, -0.12, \
              0.05, 0.0002, -0.0001, -0.005, 0.02, 0.004, 0.0005] }}\n\
@@ -221,5 +226,60 @@ fn raw_recording_calibrates_like_its_png_twin_and_bad_frames_are_counted() {
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert_eq!(v["recording"]["corrupt_frames_skipped"], 1);
     assert_eq!(v["recording"]["incomplete_framesets_skipped"], 1);
+    let _ = std::fs::remove_dir_all(&tmp);
+}
+
+/// A Bayer calibration dance beside the calibration of its GREY8 twin: focal lengths agree to
+/// this fraction. The mosaic's colour responses and the bilinear demosaic change the corner
+/// noise (not its mean), which moves a 320 px OPENCV8 fit by ~0.1 %; a reader that skipped
+/// the demosaic (detecting on the 2×2 response pattern) or mislabelled the colours misses by
+/// far more or finds no board.
+const BAYER_FOCAL_REL_TOL: f64 = 0.01;
+
+/// Issue 16: a rig of BAYER_RGGB8 sim cameras records the dance as Bayer (rows say so, Rice
+/// with same-colour prediction), and the recording calibrates through the reader (demosaiced)
+/// like the GREY8 recording of the same dance.
+#[test]
+fn bayer_recording_calibrates_like_its_grey_twin() {
+    let tmp = tmp_dir("calib-bayer");
+    let (grey, bayer) = (tmp.join("grey"), tmp.join("bayer"));
+    record(&rig(), &grey, ImageEncoding::Png);
+    record(&rig_with("BAYER_RGGB8"), &bayer, ImageEncoding::Rice);
+    let csv = std::fs::read_to_string(bayer.join("frames.csv")).unwrap();
+    assert!(
+        csv.lines()
+            .skip(1)
+            .all(|l| l.ends_with(".pxc") && l.contains(",BAYER_RGGB8,")),
+        "Bayer rows stored as .pxc: {}",
+        csv.lines().nth(1).unwrap_or("")
+    );
+    let first = csv.lines().nth(1).unwrap().rsplit(',').next().unwrap();
+    let h =
+        parallax::record::codec::read_header(&std::fs::read(bayer.join(first)).unwrap()).unwrap();
+    assert!(h.layout.mosaic, "{first}: {h:?}");
+    let g = calibrate(&grey, &tmp.join("cal-grey"));
+    let b = calibrate(&bayer, &tmp.join("cal-bayer"));
+    for (x, y) in g.report.detection.iter().zip(&b.report.detection) {
+        eprintln!(
+            "camera {}: grey {} / Bayer {} of {} views detected",
+            x.id, x.detected, y.detected, x.images
+        );
+        assert!(
+            y.detected + 1 >= x.detected,
+            "Bayer camera {}: {} vs grey {}",
+            y.id,
+            y.detected,
+            x.detected
+        );
+    }
+    for (mg, mb) in g.calibration.models.iter().zip(&b.calibration.models) {
+        let (fg, fb) = (mg.lens.params[0], mb.lens.params[0]);
+        let d = (fb - fg).abs() / fg;
+        eprintln!("fx grey {fg:.3} Bayer {fb:.3} |d|={d:.2e}");
+        assert!(
+            d <= BAYER_FOCAL_REL_TOL,
+            "fx: Bayer={fb} grey={fg} |d|={d:e} tol={BAYER_FOCAL_REL_TOL:e}"
+        );
+    }
     let _ = std::fs::remove_dir_all(&tmp);
 }

@@ -348,7 +348,12 @@ fn report_run(run: &GuidedRun) {
             )
         })
         .collect();
-    eprintln!("trace (poses:worst σ px): {}", trace.join(" "));
+    eprintln!(
+        "trace (poses:worst σ px): {}:{:.3} {}",
+        run.initial_poses,
+        run.initial_worst_sigma_px.unwrap_or(f64::NAN),
+        trace.join(" ")
+    );
     eprintln!(
         "guided: {} initial + {} shown = {} poses; {}",
         run.initial_poses, run.shown, run.poses, run.report.status
@@ -371,7 +376,11 @@ fn partial_dance_is_not_done_and_the_suggestion_helps() {
     }
     let r = g.update();
     assert!(r.solved, "{}", r.status);
-    assert!(!r.done, "a top-left-only dance cannot be done: {}", r.status);
+    assert!(
+        !r.done,
+        "a top-left-only dance cannot be done: {}",
+        r.status
+    );
     let next = r.next_pose.clone().expect("a suggestion");
     let c = ds.cameras.iter().position(|c| c.id == next.camera).unwrap();
     let cov = &r.cameras[c].coverage;
@@ -393,6 +402,10 @@ fn partial_dance_is_not_done_and_the_suggestion_helps() {
         "worst σ {after} px after the suggested pose vs {before} px before"
     );
 }
+
+/// A worst-case σ bounds the error of every point at about 3σ (a Gaussian's 99.7 %): the worst
+/// of a few hundred grid cells, correlated, lands inside it.
+const TARGET_SIGMAS: f64 = 3.0;
 
 /// Worst-σ target of the debug-build closed loop: 0.3 px is reached in a handful of guided
 /// poses at 512 px, so the loop, its stop and the calibration from its poses run in a debug
@@ -430,11 +443,13 @@ fn closed_loop_reaches_its_target_and_calibrates_as_well_as_the_dance() {
     let sf = solve_and_score(&dataset_from(&ds, &fixed), &truth);
     print_score("guided", kept.frame_ids.len(), &sg);
     print_score("fixed", fixed.len(), &sf);
-    // At 0.3 px the guided calibration is held to the projection figure only: the dance's 40
-    // poses are not the bar for a looser target.
+    // At 0.3 px the guided calibration is held to the target it was given, not to the dance's
+    // 40 poses: its projection error against the truth over the observed region stays within
+    // TARGET_SIGMAS × the target σ.
+    let tol = TARGET_SIGMAS * SMALL_TARGET_PX;
     assert!(
-        sg.diff_fit_worst_observed_px <= SMALL_TARGET_PX * 3.0,
-        "guided projection vs truth {:.3} px",
+        sg.diff_fit_worst_observed_px <= tol,
+        "guided projection vs truth (worst observed cell) {:.3} px tol {tol:.3} px",
         sg.diff_fit_worst_observed_px
     );
 }
@@ -499,8 +514,29 @@ fn guided_poses_reach_the_target_vs_the_fixed_dance() {
     let sf = solve_and_score(&dataset_from(&ds, &fixed), &truth);
     print_score("guided", kept.frame_ids.len(), &sg);
     print_score("fixed", fixed.len(), &sf);
+    // The dance cut to the guided count: what the same number of unguided poses gives.
+    let n = kept.frame_ids.len().min(fixed.len());
+    let cut = dataset_from(&ds, &fixed[..n]);
+    if let Ok(cal) = calibrate(
+        &cut,
+        &CalibrateOptions {
+            lens_model: Some(LensModelKind::OpenCv8),
+            uncertainty: false,
+            cv_folds: 0,
+            ..Default::default()
+        },
+    ) {
+        print_score("dance", n, &score(&cut, &truth, &cal.models));
+    } else {
+        eprintln!("  dance ({n:>2} poses): does not calibrate");
+    }
     assert!(run.report.done);
-    check_as_good("focal %", sg.focal_err_pct, sf.focal_err_pct, FOCAL_FLOOR_PCT);
+    check_as_good(
+        "focal %",
+        sg.focal_err_pct,
+        sf.focal_err_pct,
+        FOCAL_FLOOR_PCT,
+    );
     check_as_good("pp px", sg.pp_err_px, sf.pp_err_px, PP_FLOOR_PX);
     check_as_good(
         "rotation deg",

@@ -1209,8 +1209,22 @@ fn drain(sh: &Shared, grouper: &mut Grouper<Frame>, fired_real: &mut HashMap<u64
     }
 }
 
-/// 8-bit pixels of a frame, when it has them (GREY8 / RGB8).
+/// 8-bit pixels of a frame, when it has them (GREY8 / RGB8; a Bayer frame demosaiced to RGB,
+/// bilinear, so the detector sees the scene and not the mosaic's pattern).
 pub fn frame_image(f: &Frame) -> Option<ImageU8> {
+    if let Some(pattern) = f.pixel_format.bayer_pattern() {
+        let raw = match &f.payload {
+            Payload::U8(img) if img.channels == 1 => img.clone(),
+            Payload::Bytes(b) if b.len() == f.width as usize * f.height as usize => ImageU8 {
+                width: f.width,
+                height: f.height,
+                channels: 1,
+                data: b.clone(),
+            },
+            _ => return None,
+        };
+        return Some(parallax_core::bayer::demosaic_bilinear(&raw, pattern));
+    }
     match (&f.payload, f.pixel_format) {
         (Payload::U8(img), _) => Some(img.clone()),
         (Payload::Bytes(b), PixelFormat::Grey8 | PixelFormat::Rgb8) => {
@@ -1234,12 +1248,11 @@ pub fn frame_image(f: &Frame) -> Option<ImageU8> {
 fn frame_pixels(f: &Frame) -> Option<(u32, u32, u32, &[u8])> {
     match (&f.payload, f.pixel_format) {
         (Payload::U8(img), _) => Some((img.width, img.height, img.channels, &img.data)),
-        (Payload::Bytes(b), PixelFormat::Grey8 | PixelFormat::Rgb8) => {
-            let ch = if f.pixel_format == PixelFormat::Grey8 {
-                1
-            } else {
-                3
-            };
+        (Payload::Bytes(b), fmt)
+            if fmt == PixelFormat::Rgb8 || fmt.bytes_per_pixel() == Some(1) =>
+        {
+            // GREY8 and Bayer (previewed as its mosaic samples): one byte per pixel.
+            let ch = if fmt == PixelFormat::Rgb8 { 3 } else { 1 };
             (b.len() == (f.width * f.height * ch) as usize).then_some((
                 f.width,
                 f.height,

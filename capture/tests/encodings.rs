@@ -4,7 +4,8 @@
 
 use std::path::PathBuf;
 
-use parallax_capture::record::encode::StoredImage;
+use parallax_capture::record::codec::read_header;
+use parallax_capture::record::encode::{format_name, StoredImage};
 use parallax_capture::record::{
     check_session, ImageEncoding, SessionOptions, SessionReader, SessionWriter,
 };
@@ -22,12 +23,16 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
+/// Cameras c0..c4: every layout the recorder stores (8-bit grey, RGB, 16-bit depth, GREY16 as
+/// little-endian bytes, a Bayer mosaic as bytes).
+const CAMERA_FORMATS: [&str; 5] = ["GREY8", "RGB8", "DEPTH16_MM", "GREY16", "BAYER_RGGB8"];
+
 fn rig() -> Rig {
     let mut t = String::from(
         "[rig]\nid = \"enc\"\nsync_tolerance_us = 200.0\n\n[trigger]\nsource = \"software\"\nrate_hz = 10.0\n\n\
          [storage]\nroot = \"sessions\"\nmin_free_mb = 0\n\n",
     );
-    for (i, f) in ["GREY8", "RGB8", "DEPTH16_MM"].iter().enumerate() {
+    for (i, f) in CAMERA_FORMATS.iter().enumerate() {
         t += &format!(
             "[[camera]]\nid = \"c{i}\"\nbackend = \"sim\"\nserial = \"E{i}\"\nresolution = [{W}, {H}]\n\
              pixel_format = \"{f}\"\nfps = 10.0\nexposure_us = 1000.0\n\n"
@@ -76,6 +81,20 @@ fn frameset(k: u64) -> Frameset<Frame> {
         .iter()
         .map(|v| v.max(0.0) as u16)
         .collect();
+    let grey16: Vec<u8> = smooth(n, 4095.0, k + 300)
+        .iter()
+        .flat_map(|v| (v.max(0.0) as u16).to_le_bytes())
+        .collect();
+    // A mosaic: the colours' responses differ, so neighbouring samples jump every pixel.
+    let bayer: Vec<u8> = smooth(n, 200.0, k + 400)
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let (x, y) = (i as u32 % W, i as u32 / W);
+            let gain = [[0.55, 1.0], [1.0, 0.75]][(y & 1) as usize][(x & 1) as usize];
+            (v * gain).clamp(0.0, 255.0) as u8
+        })
+        .collect();
     let frames = [
         frame("c0", PixelFormat::Grey8, Payload::Bytes(grey), k),
         frame(
@@ -100,6 +119,8 @@ fn frameset(k: u64) -> Frameset<Frame> {
             }),
             k,
         ),
+        frame("c3", PixelFormat::Grey16, Payload::Bytes(grey16), k),
+        frame("c4", PixelFormat::BayerRggb8, Payload::Bytes(bayer), k),
     ];
     Frameset {
         index: k,
@@ -131,6 +152,15 @@ fn frameset(k: u64) -> Frameset<Frame> {
 /// What a frame should read back as.
 fn expected(f: &Frame) -> StoredImage {
     match &f.payload {
+        Payload::Bytes(b) if f.pixel_format == PixelFormat::Grey16 => StoredImage::U16(Image {
+            width: W,
+            height: H,
+            channels: 1,
+            data: b
+                .chunks_exact(2)
+                .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                .collect(),
+        }),
         Payload::Bytes(b) => StoredImage::U8(Image {
             width: W,
             height: H,
@@ -163,7 +193,11 @@ fn every_encoding_round_trips_through_writer_reader_and_check() {
         assert_eq!(m.encoding, encoding.name());
         let dir = root.join(encoding.name());
         let reader = SessionReader::open(&dir).unwrap();
-        assert_eq!(reader.rows().len(), 9, "{encoding:?}");
+        assert_eq!(
+            reader.rows().len(),
+            3 * CAMERA_FORMATS.len(),
+            "{encoding:?}"
+        );
         for row in reader.rows() {
             let set = &sets[row.frameset as usize];
             let f = set
@@ -186,6 +220,23 @@ fn every_encoding_round_trips_through_writer_reader_and_check() {
                 ImageEncoding::Rice | ImageEncoding::Lz4 => "pxc",
             };
             assert_eq!(ext, want_ext, "{encoding:?}: {}", row.file);
+            // The row carries the format; a Bayer frame's container says it is a mosaic
+            // (same-colour prediction), a GREY16 one holds 2-byte samples.
+            assert_eq!(
+                row.pixel_format,
+                format_name(f.pixel_format),
+                "{}",
+                row.file
+            );
+            if ext == "pxc" {
+                let bytes = std::fs::read(dir.join(&row.file)).unwrap();
+                let h = read_header(&bytes).unwrap();
+                let mosaic = f.pixel_format.bayer_pattern().is_some();
+                assert_eq!(h.layout.mosaic, mosaic, "{encoding:?}: {}", row.file);
+                if f.pixel_format == PixelFormat::Grey16 {
+                    assert_eq!(h.sample_bytes, 2, "{encoding:?}: {}", row.file);
+                }
+            }
         }
         let report = check_session(&dir, false).unwrap();
         assert!(report.is_clean(), "{encoding:?}: {report:?}");

@@ -39,12 +39,15 @@ fn check_pixels(p: &str, w: u32, h: u32) -> Result<(), ImageIoError> {
     )?)
 }
 
-/// Where an image comes from: a file that says what it is (by extension), or a recording's raw
+/// Where an image comes from: a file that says what it is (by extension), or a recording's
 /// frame, whose pixel format and size only the recording knows.
 #[derive(Clone, Debug, PartialEq)]
 pub enum ImageSource {
     File(PathBuf),
-    Raw {
+    /// A recording's frame: raw bytes decode by `format` and size; PNG and `.pxc` files by
+    /// their own headers, which must agree with the row (a `.pxc` header is checked before
+    /// decoding); a Bayer frame is demosaiced (bilinear, [`parallax_core::bayer`]) to RGB.
+    Recorded {
         path: PathBuf,
         format: PixelFormat,
         width: u32,
@@ -53,9 +56,8 @@ pub enum ImageSource {
 }
 
 impl ImageSource {
-    /// The frame of a recording's `frames.csv` row: a raw frame takes its pixel format and
-    /// size from the row, any other file says what it is by its extension. A path that leaves
-    /// the recording or an unknown pixel format is refused, naming the file.
+    /// The frame of a recording's `frames.csv` row, with the row's pixel format and size.
+    /// A path that leaves the recording or an unknown pixel format is refused, naming the file.
     pub fn of_row(
         dir: &Path,
         row: &parallax_capture::record::rows::FrameRow,
@@ -65,14 +67,11 @@ impl ImageSource {
             path: dir.display().to_string(),
             message: e.to_string(),
         })?;
-        if path.extension().and_then(|e| e.to_str()) != Some("raw") {
-            return Ok(ImageSource::File(path));
-        }
         let format = parse_format(&row.pixel_format).ok_or_else(|| ImageIoError::Unsupported {
             path: path.display().to_string(),
             message: format!("unknown pixel format `{}`", row.pixel_format),
         })?;
-        Ok(ImageSource::Raw {
+        Ok(ImageSource::Recorded {
             path,
             format,
             width: row.width,
@@ -83,7 +82,7 @@ impl ImageSource {
     /// The file.
     pub fn path(&self) -> &Path {
         match self {
-            ImageSource::File(p) | ImageSource::Raw { path: p, .. } => p,
+            ImageSource::File(p) | ImageSource::Recorded { path: p, .. } => p,
         }
     }
 }
@@ -140,25 +139,85 @@ pub fn load(src: &ImageSource) -> Result<DecodedImage, ImageIoError> {
     let p = path.display().to_string();
     let bytes =
         parallax_core::limits::read_file(path, parallax_core::limits::MAX_IMAGE_FILE_BYTES)?;
-    if let ImageSource::Raw {
-        format,
-        width,
-        height,
-        ..
-    } = *src
-    {
-        return decode_raw(&bytes, format, width, height, &p);
-    }
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
         .unwrap_or("")
         .to_ascii_lowercase();
-    match ext.as_str() {
-        "png" => decode_png(&bytes, &p),
-        "jpg" | "jpeg" => decode_jpeg(&bytes, &p),
-        "tif" | "tiff" => decode_tiff(&bytes, &p),
-        parallax_capture::record::codec::EXTENSION => decode_pxc(&bytes, &p),
+    let ImageSource::Recorded {
+        format,
+        width,
+        height,
+        ..
+    } = *src
+    else {
+        return decode_by_extension(&bytes, &ext, &p);
+    };
+    let img = match ext.as_str() {
+        "raw" => decode_raw(&bytes, format, width, height, &p)?,
+        parallax_capture::record::codec::EXTENSION => {
+            parallax_capture::record::encode::check_pxc_header(&bytes, format, width, height)
+                .map_err(|message| ImageIoError::Decode {
+                    path: p.clone(),
+                    message,
+                })?;
+            decode_pxc(&bytes, &p)?
+        }
+        _ => decode_by_extension(&bytes, &ext, &p)?,
+    };
+    if (img.width, img.height) != (width, height) {
+        return Err(ImageIoError::Decode {
+            path: p,
+            message: format!(
+                "{}x{} pixels, the recording's row says {width}x{height}",
+                img.width, img.height
+            ),
+        });
+    }
+    match format.bayer_pattern() {
+        Some(pattern) => demosaic(img, pattern, &p),
+        None => Ok(img),
+    }
+}
+
+/// A Bayer frame (one 8-bit channel of mosaic samples) demosaiced to RGB.
+fn demosaic(
+    img: DecodedImage,
+    pattern: parallax_core::BayerPattern,
+    p: &str,
+) -> Result<DecodedImage, ImageIoError> {
+    if img.channels != 1 || img.max != 255 {
+        return Err(ImageIoError::Unsupported {
+            path: p.to_string(),
+            message: format!(
+                "a Bayer frame must hold one 8-bit channel, this one has {} of max {}",
+                img.channels, img.max
+            ),
+        });
+    }
+    let mosaic = parallax_core::ImageU8 {
+        width: img.width,
+        height: img.height,
+        channels: 1,
+        data: img.samples.iter().map(|&v| v as u8).collect(),
+    };
+    let rgb = parallax_core::bayer::demosaic_bilinear(&mosaic, pattern);
+    Ok(DecodedImage {
+        width: rgb.width,
+        height: rgb.height,
+        channels: 3,
+        max: 255,
+        samples: rgb.data.iter().map(|&v| u16::from(v)).collect(),
+    })
+}
+
+fn decode_by_extension(bytes: &[u8], ext: &str, p: &str) -> Result<DecodedImage, ImageIoError> {
+    let (bytes, p) = (bytes, p.to_string());
+    match ext {
+        "png" => decode_png(bytes, &p),
+        "jpg" | "jpeg" => decode_jpeg(bytes, &p),
+        "tif" | "tiff" => decode_tiff(bytes, &p),
+        parallax_capture::record::codec::EXTENSION => decode_pxc(bytes, &p),
         _ => Err(ImageIoError::Unsupported {
             path: p,
             message: format!("unknown extension `{ext}` (png, jpg, tif, pxc)"),
@@ -204,11 +263,21 @@ fn decode_raw(
             ),
         });
     }
-    let (channels, samples) = match format {
-        PixelFormat::Grey8 => (1, b.iter().map(|&v| v as u16).collect()),
-        PixelFormat::Rgb8 => (3, b.iter().map(|&v| v as u16).collect()),
+    let (channels, max, samples) = match format {
+        // Bayer: the mosaic samples, demosaiced by the caller.
+        f if f == PixelFormat::Grey8 || f.bayer_pattern().is_some() => {
+            (1, 255, b.iter().map(|&v| v as u16).collect())
+        }
+        PixelFormat::Rgb8 => (3, 255, b.iter().map(|&v| v as u16).collect()),
         // Y0 U Y1 V: every even byte is a pixel's luma.
-        PixelFormat::Yuyv => (1, b.iter().step_by(2).map(|&v| v as u16).collect()),
+        PixelFormat::Yuyv => (1, 255, b.iter().step_by(2).map(|&v| v as u16).collect()),
+        PixelFormat::Grey16 => (
+            1,
+            u16::MAX,
+            b.chunks_exact(2)
+                .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                .collect(),
+        ),
         f => {
             return Err(unsupported(format!(
                 "{f:?} is depth, not an image to detect in"
@@ -219,13 +288,13 @@ fn decode_raw(
         width: w,
         height: h,
         channels,
-        max: 255,
+        max,
         samples,
     })
 }
 
-/// A recording's `.pxc` frame: grey or RGB, 8 or 16 bits (a mosaic decodes as its grey
-/// sensor values).
+/// A `.pxc` frame: grey or RGB, 8 or 16 bits (a mosaic decodes as its sensor values; a
+/// recording's Bayer row demosaics them, see [`ImageSource::Recorded`]).
 fn decode_pxc(b: &[u8], p: &str) -> Result<DecodedImage, ImageIoError> {
     use parallax_capture::record::codec::{decode, CodecError, Decoded};
     let img = decode(b).map_err(|e| match e {
@@ -623,7 +692,7 @@ mod tests {
         let grey: Vec<u8> = (0..12u8).map(|i| i * 20).collect();
         let p = dir.join("1.raw");
         std::fs::write(&p, &grey).unwrap();
-        let raw = |path: &Path, format| ImageSource::Raw {
+        let raw = |path: &Path, format| ImageSource::Recorded {
             path: path.to_path_buf(),
             format,
             width: 4,

@@ -56,6 +56,8 @@ pub struct GuidedStep {
 pub struct GuidedRun {
     /// Poses accepted before the first suggestion.
     pub initial_poses: usize,
+    /// The worst σ those poses gave (px; `None` when they did not solve).
+    pub initial_worst_sigma_px: Option<f64>,
     /// Poses accepted in all (initial + guided).
     pub poses: usize,
     /// Suggestions shown (accepted or not).
@@ -109,6 +111,7 @@ where
 {
     let initial_poses = guide.poses();
     let mut report = guide.update();
+    let initial_worst_sigma_px = report.worst_sigma_px;
     let mut steps = Vec::new();
     let mut shown = 0;
     let mut rejected = 0;
@@ -152,6 +155,7 @@ where
     }
     Ok(GuidedRun {
         initial_poses,
+        initial_worst_sigma_px,
         poses: guide.poses(),
         shown,
         steps,

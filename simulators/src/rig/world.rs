@@ -232,7 +232,7 @@ impl World {
             time_ns: mid_ns,
             width: s.width,
             height: s.height,
-            pixel_format: s.pixel_format,
+            pixel_format: drawn_format(s.pixel_format),
             exposure_us: s.exposure_us,
             gain_db: s.gain_db,
             blur_px: cam.truth.blur_px,
@@ -247,6 +247,7 @@ impl World {
             );
             apply_sensor(img, &cam.truth, s.exposure_us, s.gain_db, &mut rng);
         }
+        let mut payload = read_out(payload, s.pixel_format);
         let mut flags = FrameFlags::TS_MID_EXPOSURE;
         if corrupt {
             flags |= FrameFlags::ERROR | FrameFlags::CORRUPT;
@@ -365,7 +366,56 @@ fn damage(payload: &mut Payload) {
     }
 }
 
-/// Formats the sim can deliver when the source can draw them.
+/// Formats the sim can deliver when the source can draw them (see [`drawn_format`]).
 pub(crate) fn check_format(source: &dyn FrameSource, f: PixelFormat) -> bool {
-    source.supports(f)
+    source.supports(drawn_format(f))
+}
+
+/// What the frame source draws for a camera delivering `f`: a Bayer sensor sees the scene in
+/// colour (RGB8, sampled through its mosaic by [`read_out`]), a GREY16 sensor in GREY8
+/// (widened by [`read_out`]); every other format is drawn as itself.
+pub(crate) fn drawn_format(f: PixelFormat) -> PixelFormat {
+    match f {
+        f if f.bayer_pattern().is_some() => PixelFormat::Rgb8,
+        PixelFormat::Grey16 => PixelFormat::Grey8,
+        f => f,
+    }
+}
+
+/// Raw response (R, G, B) of a colour sensor's sites to the simulated scene's white, before any
+/// white balance: green filters pass most, red and blue less (daylight on typical CMOS
+/// sensors: R/G ≈ 0.5–0.6, B/G ≈ 0.7–0.8). So a simulated mosaic jumps from site to site as a
+/// real one does, and a reader that does not demosaic sees the 2×2 pattern.
+const CFA_RESPONSE: [f32; 3] = [0.55, 1.0, 0.75];
+
+/// The sensor's readout of a drawn (and noised) image in the camera's format `f`: a Bayer
+/// camera keeps each pixel's own colour (one channel, scaled by [`CFA_RESPONSE`]), a GREY16 camera spreads the 8-bit
+/// value over the full 16-bit range (`v · 257`, so 255 → 65535). Other payloads pass.
+pub(crate) fn read_out(payload: Payload, f: PixelFormat) -> Payload {
+    match (payload, f.bayer_pattern()) {
+        (Payload::U8(img), Some(pattern)) => {
+            let mut raw = parallax_core::bayer::mosaic(&img, pattern);
+            for y in 0..raw.height {
+                for x in 0..raw.width {
+                    let gain = match pattern.colour_at(x, y) {
+                        parallax_core::CfaColour::Red => CFA_RESPONSE[0],
+                        parallax_core::CfaColour::Green => CFA_RESPONSE[1],
+                        parallax_core::CfaColour::Blue => CFA_RESPONSE[2],
+                    };
+                    let i = (y * raw.width + x) as usize;
+                    raw.data[i] = (f32::from(raw.data[i]) * gain).round() as u8;
+                }
+            }
+            Payload::U8(raw)
+        }
+        (Payload::U8(img), None) if f == PixelFormat::Grey16 && img.channels == 1 => {
+            Payload::U16(parallax_core::Image {
+                width: img.width,
+                height: img.height,
+                channels: 1,
+                data: img.data.iter().map(|&v| u16::from(v) * 257).collect(),
+            })
+        }
+        (p, _) => p,
+    }
 }
