@@ -242,6 +242,8 @@ fn run_limited_rss(
             Ok(())
         });
     }
+    // Reaped by `wait4` below (for its rusage), not by `Child::wait`.
+    #[allow(clippy::zombie_processes)]
     let child = cmd.spawn().unwrap();
     let mut status = 0;
     // SAFETY: rusage is plain data; wait4 fills it for this child only.

@@ -341,6 +341,17 @@ proptest! {
             }
             std::fs::write(&p, &m).unwrap();
             let _ = parallax_calib::detect::imageio::load(&parallax_calib::detect::imageio::ImageSource::File(p.clone()));
+            // As a recording's frame, it decodes only to the image its row declares (issue 16:
+            // the header is checked against the row first), whatever the edits made of it.
+            for fmt in [parallax_core::PixelFormat::Grey8, parallax_core::PixelFormat::Grey16, parallax_core::PixelFormat::Rgb8, parallax_core::PixelFormat::BayerRggb8] {
+                let (sb, want) = parallax::record::encode::pxc_layout(fmt).unwrap();
+                match parallax::record::encode::decode_file(&m, "pxc", fmt, iw, ih) {
+                    Ok(parallax::record::encode::StoredImage::U8(i)) => prop_assert!(sb == 1 && (i.width, i.height, i.channels) == (iw, ih, u32::from(want.channels)), "{fmt:?}: {}x{}x{}", i.width, i.height, i.channels),
+                    Ok(parallax::record::encode::StoredImage::U16(i)) => prop_assert!(sb == 2 && (i.width, i.height, i.channels) == (iw, ih, 1), "{fmt:?}: {}x{}x{}", i.width, i.height, i.channels),
+                    Ok(other) => prop_assert!(false, "{fmt:?}: {other:?}"),
+                    Err(_) => {}
+                }
+            }
         }
         let _ = std::fs::remove_dir_all(&d);
     }

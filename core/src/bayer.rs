@@ -73,12 +73,10 @@ pub fn demosaic_bilinear(raw: &ImageU8, pattern: BayerPattern) -> ImageU8 {
             }
             let i = (y * w + x) as usize * 3;
             for c in 0..3 {
-                out.data[i + c] = if n[c] > 0 {
-                    ((sum[c] + n[c] / 2) / n[c]) as u8
-                } else {
-                    // A 1-pixel-wide image has no neighbour of that colour: the site's own value.
-                    at(x, y)
-                };
+                // A 1-pixel-wide image has no neighbour of that colour: the site's own value.
+                out.data[i + c] = (sum[c] + n[c] / 2)
+                    .checked_div(n[c])
+                    .map_or(at(x, y), |v| v as u8);
             }
         }
     }
