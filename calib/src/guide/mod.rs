@@ -17,12 +17,16 @@
 //! inset by half a cell. The outermost half cell is where no whole board square can be
 //! detected and what rectification crops first.
 //!
-//! **Next pose.** For the worst camera's worst cells and a few tilts, a board is placed on the
-//! camera's line of sight through the cell (at the median distance of the boards seen so far,
-//! shifted until its image stays inside that camera's image), projected through the current
-//! solution into every camera, and added to the problem as a hypothetical view; the candidate
-//! whose covariance has the smallest worst σ over all cameras is suggested. The residual noise
-//! σ stays the one the real views measured.
+//! **Next pose.** For the worst camera's worst cells, the worst cell of every other camera
+//! still above the target, and a few tilts, a board is placed on that camera's line of sight
+//! through the cell (at the median distance of the boards it saw, shifted until its image
+//! stays inside that camera's image), projected through the current solution into every
+//! camera, and added to the problem as a hypothetical view; the candidate whose covariance
+//! leaves the least excess over the target (Σ over all cameras' cells of `max(σ − target, 0)²`,
+//! ties by the worst σ) is suggested. The residual noise σ stays the one the real views
+//! measured. Scoring by the worst σ alone (before) needed 8 + 25 poses on the 4x2 array at
+//! 512 px for 0.3 px, the excess 8 + 12 (calib/tests/guide_sim.rs). [`run_guided`] runs the
+//! whole loop.
 
 use glam::{DMat3, DVec3};
 use parallax_core::pose::RtJson;
@@ -591,23 +595,39 @@ impl Guide {
                 views: Vec::new(),
             });
         };
-        // The camera with the worst σ; its worst cells.
-        let c = (0..cams.len()).max_by(|&a, &b| {
+        // Places: the worst camera's worst cells, and the worst cell of every other camera
+        // above the target (a pose aimed at one camera of an array is seen by its neighbours,
+        // and the one that helps most may be aimed at another).
+        let worst_first = |c: usize| {
+            let sig = &cams[c].sigma_px;
+            let mut cells: Vec<usize> = (0..grid.0 * grid.1).collect();
+            cells.sort_by(|&a, &b| {
+                sig[b]
+                    .unwrap_or(f64::INFINITY)
+                    .total_cmp(&sig[a].unwrap_or(f64::INFINITY))
+            });
+            cells
+        };
+        let c0 = (0..cams.len()).max_by(|&a, &b| {
             cams[a]
                 .sigma_worst_px
                 .unwrap_or(f64::INFINITY)
                 .total_cmp(&cams[b].sigma_worst_px.unwrap_or(f64::INFINITY))
         })?;
-        let mut cells: Vec<usize> = (0..grid.0 * grid.1).collect();
-        let sig = &cams[c].sigma_px;
-        cells.sort_by(|&a, &b| {
-            sig[b]
-                .unwrap_or(f64::INFINITY)
-                .total_cmp(&sig[a].unwrap_or(f64::INFINITY))
-        });
-        let distance = self.median_distance(fit, c);
-        let mut best: Option<(f64, PoseSuggestion)> = None;
-        for &cell in cells.iter().take(CANDIDATE_CELLS) {
+        let mut places: Vec<(usize, usize)> = worst_first(c0)
+            .into_iter()
+            .take(CANDIDATE_CELLS)
+            .map(|cell| (c0, cell))
+            .collect();
+        for (c, cam) in cams.iter().enumerate() {
+            if c != c0 && !cam.below_target {
+                places.extend(worst_first(c).into_iter().take(1).map(|cell| (c, cell)));
+            }
+        }
+        let target = self.opts.target_uncertainty_px;
+        let mut best: Option<((f64, f64), PoseSuggestion)> = None;
+        for (c, cell) in places {
+            let distance = self.median_distance(fit, c);
             for (axis, signed) in tilt_candidates() {
                 let Some((rig_from_board, centre_px)) =
                     self.place(fit, c, cell, axis, signed, distance)
@@ -618,10 +638,14 @@ impl Guide {
                 if obs.is_empty() {
                     continue;
                 }
-                let Some(pred) = self.predicted_worst(fit, cov, &rig_from_board, obs) else {
+                let Some(pred) = self.predicted_score(fit, cov, &rig_from_board, obs, target)
+                else {
                     continue;
                 };
-                if best.as_ref().is_some_and(|(b, _)| *b <= pred) {
+                if best
+                    .as_ref()
+                    .is_some_and(|(b, _)| b.0 < pred.0 || (b.0 == pred.0 && b.1 <= pred.1))
+                {
                     continue;
                 }
                 let spec = &self.cameras[c];
@@ -637,7 +661,7 @@ impl Guide {
                         tilt_signed_deg: signed,
                         distance_m: distance,
                         rt_rig_from_board: Some(RtJson::from(rig_from_board)),
-                        predicted_worst_sigma_px: Some(pred),
+                        predicted_worst_sigma_px: Some(pred.1),
                         views,
                     },
                 ));
@@ -785,28 +809,34 @@ impl Guide {
         (views, obs)
     }
 
-    /// Worst σ over every camera's useful region with the hypothetical view added (the
-    /// residual noise σ kept at the measured one).
-    fn predicted_worst(
+    /// With the hypothetical view added (the residual noise σ kept at the measured one): the
+    /// excess over the target, Σ over every camera's cells of `max(σ − target, 0)²`, and the
+    /// worst σ. The excess rewards a pose for every cell of every camera it brings toward the
+    /// target, so arrays get poses their cameras share; minimising the worst σ alone moves one
+    /// camera's worst cell per pose.
+    fn predicted_score(
         &self,
         fit: &Fit,
         cov: &uncertainty::Covariance,
         rig_from_board: &Rt,
         obs: Vec<ObsData>,
-    ) -> Option<f64> {
+        target: f64,
+    ) -> Option<(f64, f64)> {
         let mut f2 = fit.clone();
         f2.state.rt_rig_from_board.push(*rig_from_board);
         f2.meas.obs.extend(obs);
         let mut cov2 = uncertainty::covariance(&f2)?;
         cov2.sigma2 = cov.sigma2;
         let mut worst: Option<f64> = None;
+        let mut excess = 0.0;
         for c in 0..self.cameras.len() {
             for s in self.sigma_grid(&f2, &cov2, c) {
                 let s = s?;
                 worst = Some(worst.map_or(s, |w: f64| w.max(s)));
+                excess += (s - target).max(0.0).powi(2);
             }
         }
-        worst
+        worst.map(|w| (excess, w))
     }
 }
 
