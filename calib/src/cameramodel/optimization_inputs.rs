@@ -291,8 +291,10 @@ pub fn from_fit(fit: &Fit, imagersizes: &[[u32; 2]]) -> Result<OptimizationInput
             NpValue::Bool(free(4..nparams)),
         ),
         (
+            // One camera has no extrinsics, and mrcal's uncertainty refuses a problem whose
+            // flag says they are fixed: mrcal's own mono calibrations write True.
             "do_optimize_extrinsics",
-            NpValue::Bool(cfg.optimize_extrinsics && ncam > 1),
+            NpValue::Bool(cfg.optimize_extrinsics || ncam == 1),
         ),
         ("do_optimize_frames", NpValue::Bool(cfg.optimize_frames)),
         (
