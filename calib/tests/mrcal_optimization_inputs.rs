@@ -89,10 +89,26 @@ fn mrcal_reads_our_solve_and_agrees_on_uncertainty() {
     let Some(py) = python_with_mrcal() else {
         return;
     };
-    // A small two-camera rig with real distortion, noise, and a warped board estimated.
+    check_against_mrcal(&py, 2, 1101, true);
+}
+
+/// One camera has no extrinsics; mrcal's uncertainty refuses a problem whose flag says they are
+/// fixed, so the file must say what mrcal's own mono calibrations say.
+#[test]
+fn mrcal_agrees_on_a_mono_calibration() {
+    let Some(py) = python_with_mrcal() else {
+        return;
+    };
+    check_against_mrcal(&py, 1, 1102, false);
+}
+
+/// Solves a seeded synthetic rig of `cameras`, writes it, and checks mrcal's view of it (with
+/// `tools`: also mrcal's command-line tools on the files).
+fn check_against_mrcal(py: &std::path::Path, cameras: usize, seed: u64, tools: bool) {
+    // A small rig with real distortion, noise, and a warped board estimated.
     let (ds, _) = generate(&SynthOptions {
-        cameras: 2,
-        grid_cols: 2,
+        cameras,
+        grid_cols: cameras.min(2),
         frames: 14,
         lens: Lens::new(
             LensModelKind::OpenCv4,
@@ -104,7 +120,7 @@ fn mrcal_reads_our_solve_and_agrees_on_uncertainty() {
             cols: 10,
             spacing_m: 0.04,
         },
-        seed: 1101,
+        seed,
         ..SynthOptions::default()
     });
     // The rig-design extrinsic prior is not something mrcal can represent: leave it off so
@@ -116,7 +132,10 @@ fn mrcal_reads_our_solve_and_agrees_on_uncertainty() {
         ..CalibrateOptions::default()
     };
     let cal = calibrate(&ds, &opts).unwrap();
-    let dir = std::env::temp_dir().join(format!("parallax-mrcal-oi-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!(
+        "parallax-mrcal-oi-{cameras}-{}",
+        std::process::id()
+    ));
     cal.write(&dir).unwrap();
     let files: Vec<String> = cal
         .report
@@ -173,7 +192,7 @@ fn mrcal_reads_our_solve_and_agrees_on_uncertainty() {
         }
     }
 
-    let mut cmd = Command::new(&py);
+    let mut cmd = Command::new(py);
     cmd.args(["-c", CHECK]).args(&files).arg("--");
     for (c, _, _, v) in &queries {
         cmd.arg(c.to_string());
@@ -229,6 +248,10 @@ fn mrcal_reads_our_solve_and_agrees_on_uncertainty() {
         );
     }
 
+    if !tools {
+        let _ = std::fs::remove_dir_all(&dir);
+        return;
+    }
     // The tools users run on a calibration: the uncertainty map of camera 0, and the diff
     // (with uncertainties) between this solve and an OPENCV5 solve of the same data.
     let cal5 = calibrate(
@@ -265,7 +288,7 @@ fn mrcal_reads_our_solve_and_agrees_on_uncertainty() {
             eprintln!("skipping {tool}: not on PATH");
             continue;
         };
-        let out = Command::new(&py).arg(&path).args(&args).output().unwrap();
+        let out = Command::new(py).arg(&path).args(&args).output().unwrap();
         assert!(
             out.status.success(),
             "{tool} {args:?} failed:\n{}\n{}",
