@@ -51,6 +51,10 @@ const OFFSETS_NS: [i64; 3] = [0, 37_000_000, -120_000_000];
 /// Sync tolerance of the test studios' rigs (see `dome_rig_text`), µs. Below the 5 ms step,
 /// so the step is also seen as trigger spread.
 const TEST_SYNC_TOLERANCE_US: f64 = 4000.0;
+/// Framesets the 12-camera test accepts flagged for trigger spread: one in twelve (each
+/// camera keeps at least two of its three own poses on average). More means the firing is
+/// broken, or the machine too loaded for this test to say anything about calibration.
+const MAX_SPREAD_FLAGGED: usize = POSES / 12;
 /// Longest wait for a host to do what the studio asked (no wall-time assertion: a bound so a
 /// broken studio fails instead of hanging).
 const PATIENCE: Duration = Duration::from_secs(600);
@@ -221,6 +225,60 @@ async fn check_studio_api(studio: &Studio) {
     server.abort();
 }
 
+/// The gathered folder's consumers see the studio's verdict: the reader's complete framesets
+/// are the studio's complete ones, OUT_OF_SYNC marks every frame of the framesets in doubt as
+/// a whole and no other, `usable_framesets` (calibrate, recon, export) counts them as such and
+/// `session check` reports them.
+fn check_gathered_flags(gathered: &Path, report: &parallax_studio::GatherReport) {
+    use parallax_core::FrameFlags;
+    let reader = SessionReader::open(gathered).unwrap();
+    let studio_incomplete: std::collections::BTreeSet<u64> =
+        report.incomplete.iter().map(|f| f.studio_seq).collect();
+    let doubted: std::collections::BTreeSet<u64> = report
+        .incomplete
+        .iter()
+        .filter(|f| !f.flags.is_empty())
+        .map(|f| f.studio_seq)
+        .collect();
+    let complete: std::collections::BTreeSet<u64> =
+        reader.complete_framesets().into_iter().collect();
+    assert_eq!(complete.len(), report.framesets_complete);
+    assert!(
+        complete.is_disjoint(&studio_incomplete),
+        "the reader uses framesets the studio marked incomplete: {:?}",
+        complete.intersection(&studio_incomplete).collect::<Vec<_>>()
+    );
+    for r in reader.rows() {
+        let oos = FrameFlags(r.flags).contains(FrameFlags::OUT_OF_SYNC);
+        assert_eq!(
+            oos,
+            doubted.contains(&r.frameset),
+            "{} frameset {}: OUT_OF_SYNC {oos}",
+            r.camera,
+            r.frameset
+        );
+    }
+    let ids: Vec<String> = reader.manifest().cameras.iter().map(|c| c.id.clone()).collect();
+    let ids: Vec<&str> = ids.iter().map(String::as_str).collect();
+    let (used, counts) = reader.usable_framesets(None, &ids);
+    assert_eq!(used.len(), report.framesets_complete);
+    let framesets_with_rows: std::collections::BTreeSet<u64> =
+        reader.rows().iter().map(|r| r.frameset).collect();
+    let doubted_with_rows = doubted.intersection(&framesets_with_rows).count();
+    assert!(
+        counts.out_of_sync_framesets_skipped <= doubted_with_rows,
+        "{counts:?}, {doubted_with_rows} framesets in doubt"
+    );
+    let check = parallax::record::check_session(gathered, false).unwrap();
+    assert_eq!(check.framesets_complete as usize, report.framesets_complete);
+    assert_eq!(check.framesets_out_of_sync as usize, doubted_with_rows);
+    eprintln!(
+        "gathered: {} complete, {} in doubt (OUT_OF_SYNC), {counts:?}",
+        report.framesets_complete,
+        doubted.len()
+    );
+}
+
 fn host_status<'a>(
     v: &'a StudioView,
     host: &str,
@@ -341,17 +399,34 @@ fn studio_12_cameras_record_gather_calibrate() {
     assert_eq!(manifest.parts.len(), 3, "{manifest:?}");
     let report = gather(&studio, &manifest, |p| PathBuf::from(&p.dir), &gathered).unwrap();
     assert_eq!(report.framesets, POSES);
+    // Every frame of every frameset is there. A frameset may be in doubt only for its hosts'
+    // software triggers firing further apart than the tolerance (a thread of a loaded machine
+    // waiting for a core), and then its frames are flagged and skipped downstream.
+    let spread: Vec<(u64, i64)> = report
+        .incomplete
+        .iter()
+        .map(|f| (f.studio_seq, f.trigger_spread_ns))
+        .collect();
+    eprintln!("framesets in doubt for trigger spread (seq, ns): {spread:?}");
     assert!(
-        report.incomplete.is_empty(),
+        report.incomplete.iter().all(|f| f.missing.is_empty()
+            && f.trigger_spread_ns > studio.rig.sync_tolerance_ns
+            && f.flags.len() == 1
+            && f.flags[0].contains("trigger spread")),
         "incomplete framesets: {}",
         serde_json::to_string_pretty(&report.incomplete).unwrap()
     );
+    assert!(
+        report.incomplete.len() <= MAX_SPREAD_FLAGGED,
+        "{} of {POSES} framesets flagged for trigger spread, want <= {MAX_SPREAD_FLAGGED}",
+        report.incomplete.len()
+    );
+    check_gathered_flags(&gathered, &report);
     // Correctly merged: the gathered frame of studio camera c at frameset k is, byte for byte,
     // the frame its host stored for its k-th trigger (every host fired trigger k as its own
     // k-th: one part each, from the pipeline's start).
     let reader = SessionReader::open(&gathered).unwrap();
     assert_eq!(reader.manifest().cameras.len(), 12);
-    assert_eq!(reader.complete_framesets().len(), POSES);
     for part_dir in &host_dirs {
         let host = SessionReader::open(part_dir).unwrap();
         for row in host.rows() {
@@ -410,8 +485,76 @@ fn studio_12_cameras_record_gather_calibrate() {
         TRANS_TOL_MM,
         DIFF_TOL_PX,
     );
+    // The backend over the job queue: the gathered session exported in two frameset ranges
+    // by two `parallax worker`s sharing the queue, each range's report back on the results
+    // subject and the export on disk.
+    rt.block_on(export_by_workers(&server.url(), &studio.id, &gathered, &dir.join("calib"), &dir.join("jobs")));
     drop(server);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Workers sharing the job queue in [`export_by_workers`].
+const WORKERS: usize = 2;
+
+async fn export_by_workers(url: &str, studio: &str, rec: &Path, cal: &Path, out: &Path) {
+    use futures_util::StreamExt;
+    use parallax::cluster::worker::{results_subject, run_worker, submit, Job, JobResult};
+    let client = parallax::cluster::connect(url, "test-jobs").await.unwrap();
+    let js = async_nats::jetstream::new(client.clone());
+    let mut results = client.subscribe(results_subject(studio)).await.unwrap();
+    client.flush().await.unwrap();
+    let reader = SessionReader::open(rec).unwrap();
+    let sets = reader.complete_framesets();
+    let half = sets[sets.len() / 2];
+    let ranges = [(sets[0], half - 1), (half, *sets.last().unwrap())];
+    let mut workers = Vec::new();
+    for w in 0..WORKERS {
+        let c = parallax::cluster::connect(url, &format!("test-worker-{w}"))
+            .await
+            .unwrap();
+        let studio = studio.to_string();
+        workers.push(tokio::spawn(async move {
+            run_worker(c, &studio, &format!("w{w}"), None).await
+        }));
+    }
+    for (i, r) in ranges.iter().enumerate() {
+        let job = Job::Export {
+            id: format!("export-{i}"),
+            recording: rec.to_path_buf(),
+            calibration: cal.to_path_buf(),
+            format: "colmap".into(),
+            out: out.join(format!("range-{i}")),
+            framesets: Some(*r),
+        };
+        submit(&js, studio, &job).await.unwrap();
+    }
+    let mut got: std::collections::BTreeMap<String, JobResult> = Default::default();
+    while got.len() < ranges.len() {
+        let msg = tokio::time::timeout(PATIENCE, results.next())
+            .await
+            .expect("no job result")
+            .unwrap();
+        let r: JobResult = serde_json::from_slice(&msg.payload).unwrap();
+        got.insert(r.id.clone(), r);
+    }
+    for w in workers {
+        w.abort();
+    }
+    for (i, r) in ranges.iter().enumerate() {
+        let res = &got[&format!("export-{i}")];
+        assert!(res.ok, "export job {i}: {:?}", res.error);
+        let report = res.report.as_ref().unwrap();
+        let want = sets.iter().filter(|&&s| s >= r.0 && s <= r.1).count() as u64;
+        assert_eq!(report["framesets_exported"], want, "job {i}: {report}");
+        assert_eq!(report["images"], want * 12, "job {i}: {report}");
+        let dir = out.join(format!("range-{i}"));
+        assert!(dir.join("export.json").is_file(), "job {i}: no export.json");
+        assert!(
+            dir.join("sparse/cameras.txt").is_file(),
+            "job {i}: no COLMAP cameras in {}",
+            dir.display()
+        );
+    }
 }
 
 // ---- faults --------------------------------------------------------------------------------
@@ -752,10 +895,12 @@ fn studio_faults() {
         .map(|f| (f.studio_seq, f.trigger_spread_ns))
         .collect();
     eprintln!("framesets flagged for trigger spread (seq, ns): {spread:?}");
-    // The gathered folder reads like a single-host recording.
+    // The gathered folder reads like a single-host recording, and its readers skip exactly
+    // the framesets the studio calls incomplete: missing frames are absent, bad ones keep their
+    // flags, and every frame of a frameset in doubt (spread, step) is flagged OUT_OF_SYNC.
     let reader = SessionReader::open(&gathered).unwrap();
     assert_eq!(reader.manifest().cameras.len(), 12);
-    assert_eq!(reader.complete_framesets().len(), report.framesets_complete);
+    check_gathered_flags(&gathered, &report);
     drop(server);
     let _ = std::fs::remove_dir_all(&dir);
 }

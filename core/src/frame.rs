@@ -66,6 +66,10 @@ impl FrameFlags {
     pub const CORRUPT: FrameFlags = FrameFlags(1 << 1);
     /// Fewer bytes than the format needs arrived (lost packets, short USB transfer).
     pub const INCOMPLETE: FrameFlags = FrameFlags(1 << 2);
+    /// The pixels are fine but the frame's frameset is not one moment: a studio gather sets it
+    /// on every frame of a frameset whose hosts' triggers spread beyond the rig's sync
+    /// tolerance or were timed by a clock in doubt (a step). Consumers skip the frameset.
+    pub const OUT_OF_SYNC: FrameFlags = FrameFlags(1 << 3);
     /// `device_ns` marks the start of exposure (V4L2 TSTAMP_SRC_SOE).
     pub const TS_START_OF_EXPOSURE: FrameFlags = FrameFlags(1 << 8);
     /// `device_ns` marks the middle of exposure (simulator, some GenICam devices).
@@ -83,6 +87,12 @@ impl FrameFlags {
     /// Whether any of ERROR, CORRUPT or INCOMPLETE is set: the pixels must not be trusted.
     pub fn is_bad(self) -> bool {
         self.0 & (Self::ERROR.0 | Self::CORRUPT.0 | Self::INCOMPLETE.0) != 0
+    }
+
+    /// Whether a consumer must leave the frame's frameset out: bad pixels ([`Self::is_bad`])
+    /// or [`Self::OUT_OF_SYNC`].
+    pub fn is_unusable(self) -> bool {
+        self.is_bad() || self.contains(Self::OUT_OF_SYNC)
     }
 }
 

@@ -80,6 +80,8 @@ pub struct ExportReport {
     pub incomplete_framesets_skipped: usize,
     pub corrupt_framesets_skipped: usize,
     pub corrupt_frames: usize,
+    /// Framesets a studio gather flagged OUT_OF_SYNC (trigger spread, clock step).
+    pub out_of_sync_framesets_skipped: usize,
     pub images: usize,
     /// Images decoded and written as PNG (the rest were PNG files, copied).
     pub images_converted: usize,
@@ -160,6 +162,7 @@ pub fn export(
         incomplete_framesets_skipped: 0,
         corrupt_framesets_skipped: 0,
         corrupt_frames: 0,
+        out_of_sync_framesets_skipped: 0,
         images: 0,
         images_converted: 0,
         files: Vec::new(),
@@ -175,6 +178,7 @@ pub fn export(
     report.incomplete_framesets_skipped = counts.incomplete_framesets_skipped;
     report.corrupt_framesets_skipped = counts.corrupt_framesets_skipped;
     report.corrupt_frames = counts.corrupt_frames;
+    report.out_of_sync_framesets_skipped = counts.out_of_sync_framesets_skipped;
     for (index, rows) in sets {
         for r in rows {
             let Some(&ci) = index_of.get(r.camera.as_str()) else {
@@ -218,10 +222,11 @@ pub fn export(
         return Err(ds(
             rec,
             format!(
-                "no usable frameset ({} in range: {} incomplete, {} with flagged frames)",
+                "no usable frameset ({} in range: {} incomplete, {} with flagged frames, {} out of sync)",
                 report.framesets,
                 report.incomplete_framesets_skipped,
-                report.corrupt_framesets_skipped
+                report.corrupt_framesets_skipped,
+                report.out_of_sync_framesets_skipped
             ),
         ));
     }

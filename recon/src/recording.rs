@@ -67,6 +67,8 @@ pub struct RecordingReport {
     /// Framesets skipped because a frame was flagged bad; the flagged frames counted.
     pub corrupt_framesets_skipped: usize,
     pub corrupt_frames: usize,
+    /// Framesets a studio gather flagged OUT_OF_SYNC (trigger spread, clock step).
+    pub out_of_sync_framesets_skipped: usize,
     pub views: usize,
     /// `given`, or how it was estimated.
     pub scene_box_source: String,
@@ -190,6 +192,7 @@ pub fn load_recording(
         incomplete_framesets_skipped: 0,
         corrupt_framesets_skipped: 0,
         corrupt_frames: 0,
+        out_of_sync_framesets_skipped: 0,
         views: 0,
         scene_box_source: String::new(),
         scene_box: Aabb {
@@ -205,6 +208,7 @@ pub fn load_recording(
     report.incomplete_framesets_skipped = counts.incomplete_framesets_skipped;
     report.corrupt_framesets_skipped = counts.corrupt_framesets_skipped;
     report.corrupt_frames = counts.corrupt_frames;
+    report.out_of_sync_framesets_skipped = counts.out_of_sync_framesets_skipped;
     for (index, rows) in sets {
         let fs = u32::try_from(index)
             .map_err(|_| dataset_err(dir, format!("frameset index {index} out of range")))?;
@@ -259,10 +263,11 @@ pub fn load_recording(
         return Err(dataset_err(
             dir,
             format!(
-                "no usable frameset ({} in range: {} incomplete, {} with flagged frames)",
+                "no usable frameset ({} in range: {} incomplete, {} with flagged frames, {} out of sync)",
                 report.framesets,
                 report.incomplete_framesets_skipped,
-                report.corrupt_framesets_skipped
+                report.corrupt_framesets_skipped,
+                report.out_of_sync_framesets_skipped
             ),
         ));
     }

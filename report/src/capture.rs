@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use parallax_capture::record::reader::BAD_FLAGS;
+use parallax_capture::record::reader::SKIP_FLAGS;
 use parallax_capture::record::{EventRecord, FrameRow, SessionReader};
 
 use crate::html::{Content, Figure, Page};
@@ -86,7 +86,7 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
             .iter()
             .map(|c| match rows.iter().find(|r| &r.camera == c) {
                 None => FrameStatus::Missing,
-                Some(r) if r.flags & BAD_FLAGS != 0 => FrameStatus::Flagged,
+                Some(r) if r.flags & SKIP_FLAGS != 0 => FrameStatus::Flagged,
                 Some(_) => FrameStatus::Ok,
             })
             .collect();

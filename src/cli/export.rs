@@ -91,12 +91,15 @@ pub fn run(a: ExportArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(
-            "exported {} images of {} framesets ({} skipped: {} incomplete, {} with flagged frames) to {}",
+            "exported {} images of {} framesets ({} skipped: {} incomplete, {} with flagged frames, {} out of sync) to {}",
             report.images,
             report.framesets_exported,
-            report.incomplete_framesets_skipped + report.corrupt_framesets_skipped,
+            report.incomplete_framesets_skipped
+                + report.corrupt_framesets_skipped
+                + report.out_of_sync_framesets_skipped,
             report.incomplete_framesets_skipped,
             report.corrupt_framesets_skipped,
+            report.out_of_sync_framesets_skipped,
             a.out.display()
         );
         for c in &report.cameras {

@@ -631,12 +631,13 @@ fn load_recording(args: &ReconArgs, dir: &Path) -> Result<(Dataset, serde_json::
     let (ds, report) = parallax_recon::recording::load_recording(dir, &cams, &opts)
         .with_context(|| format!("loading recording {}", dir.display()))?;
     eprintln!(
-        "recording {}: {} of {} framesets used ({} incomplete, {} with flagged frames skipped), {} views; scene box {:?} ({})",
+        "recording {}: {} of {} framesets used ({} incomplete, {} with flagged frames, {} out of sync skipped), {} views; scene box {:?} ({})",
         report.session_id,
         report.framesets_used,
         report.framesets,
         report.incomplete_framesets_skipped,
         report.corrupt_framesets_skipped,
+        report.out_of_sync_framesets_skipped,
         report.views,
         report.scene_box,
         report.scene_box_source

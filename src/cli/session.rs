@@ -245,8 +245,8 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
             report.tmp_files.len()
         );
         println!(
-            "  framesets complete: {}, incomplete: {}",
-            report.framesets_complete, report.framesets_incomplete
+            "  framesets complete: {}, incomplete: {} (out of sync: {})",
+            report.framesets_complete, report.framesets_incomplete, report.framesets_out_of_sync
         );
         println!(
             "  {}",

@@ -19,6 +19,7 @@ use parallax_capture::record::rows::FRAMES_HEADER;
 use parallax_capture::record::{
     Manifest, ManifestCamera, SessionCounts, SessionReader, SessionState,
 };
+use parallax_core::FrameFlags;
 use serde::Serialize;
 
 use crate::file::StudioFile;
@@ -174,6 +175,12 @@ pub fn gather(
             row.frameset = fs.studio_seq;
             row.trigger_seq = Some(fs.studio_seq);
             row.file = rel;
+            // A frameset in doubt as a whole (trigger spread, clock step): every consumer of
+            // the gathered folder skips it, as the studio does. Missing and bad frames need
+            // no mark: the reader already sees them.
+            if !fs.flags.is_empty() {
+                row.flags |= FrameFlags::OUT_OF_SYNC.0;
+            }
             csv.push_str(&row.to_line());
         }
         framesets_with_frames += any as u64;

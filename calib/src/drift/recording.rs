@@ -93,7 +93,7 @@ pub fn check_recording(
             else {
                 continue;
             };
-            if parallax_core::FrameFlags(row.flags).is_bad() {
+            if parallax_core::FrameFlags(row.flags).is_unusable() {
                 continue;
             }
             let src = ImageSource::of_row(dir, row).map_err(|e| rec_err(dir, e))?;

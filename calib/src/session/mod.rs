@@ -154,6 +154,8 @@ pub struct RecordingInput {
     pub incomplete_framesets_skipped: usize,
     /// Frames the recorder flagged ERROR / CORRUPT / INCOMPLETE; their framesets are skipped.
     pub corrupt_frames_skipped: usize,
+    /// Framesets a studio gather flagged OUT_OF_SYNC (trigger spread, clock step): skipped.
+    pub out_of_sync_framesets_skipped: usize,
     /// Frames of used framesets whose files did not decode (named in `warnings`).
     pub unreadable_frames_skipped: usize,
     pub warnings: Vec<String>,
@@ -234,6 +236,7 @@ pub fn open_recording(dir: &Path, rig: Option<&Rig>) -> Result<Session, SessionE
     input.framesets_used = counts.used;
     input.incomplete_framesets_skipped = counts.incomplete_framesets_skipped;
     input.corrupt_frames_skipped = counts.corrupt_frames;
+    input.out_of_sync_framesets_skipped = counts.out_of_sync_framesets_skipped;
     for (index, rows) in &sets {
         let frame = i64::try_from(*index).map_err(|_| SessionError::Layout {
             path: dir.display().to_string(),

@@ -12,7 +12,7 @@ use serde::Serialize;
 use super::atomic::{write_atomic, TMP_SUFFIX};
 use super::events::{Event, EventRecord};
 use super::manifest::*;
-use super::reader::{load_row, parse_rows, BAD_FLAGS};
+use super::reader::{load_row, parse_rows, OUT_OF_SYNC, SKIP_FLAGS};
 use super::rows::FRAMES_HEADER;
 use super::RecordError;
 use parallax_core::time::{host_mono_now_ns, realtime_now_ns};
@@ -34,6 +34,9 @@ pub struct CheckReport {
     pub tmp_files: Vec<String>,
     pub framesets_complete: u64,
     pub framesets_incomplete: u64,
+    /// Of the incomplete: framesets flagged OUT_OF_SYNC (a studio gather's trigger spread or
+    /// clock step).
+    pub framesets_out_of_sync: u64,
     /// Whether the manifest counts disagreed with the disk.
     pub manifest_stale: bool,
     pub repaired: bool,
@@ -110,8 +113,11 @@ pub fn check_session(dir: &Path, repair: bool) -> Result<CheckReport, RecordErro
     }
     for rows in sets.values() {
         let complete = rows.len() == cameras.len()
-            && rows.iter().all(|(_, f)| f & BAD_FLAGS == 0)
+            && rows.iter().all(|(_, f)| f & SKIP_FLAGS == 0)
             && cameras.iter().all(|c| rows.iter().any(|(rc, _)| rc == c));
+        if rows.iter().any(|(_, f)| f & OUT_OF_SYNC != 0) {
+            report.framesets_out_of_sync += 1;
+        }
         if complete {
             report.framesets_complete += 1;
         } else {

@@ -97,7 +97,7 @@ impl SessionReader {
             .into_iter()
             .filter(|(_, rows)| {
                 rows.len() == n
-                    && rows.iter().all(|r| r.flags & BAD_FLAGS == 0)
+                    && rows.iter().all(|r| r.flags & SKIP_FLAGS == 0)
                     && self
                         .manifest
                         .cameras
@@ -114,7 +114,8 @@ impl SessionReader {
     }
 
     /// The framesets a consumer can use, in index order: within `range` (inclusive), no frame
-    /// flagged (ERROR / CORRUPT / INCOMPLETE), and a frame from every camera in `cameras`;
+    /// flagged (ERROR / CORRUPT / INCOMPLETE, or OUT_OF_SYNC: a studio frameset whose hosts
+    /// did not fire as one), and a frame from every camera in `cameras`;
     /// with counts of what was left out. Calibration, reconstruction and export all choose
     /// framesets by this one rule.
     pub fn usable_framesets(
@@ -133,6 +134,10 @@ impl SessionReader {
             if bad > 0 {
                 counts.corrupt_framesets_skipped += 1;
                 counts.corrupt_frames += bad;
+                continue;
+            }
+            if rows.iter().any(|r| r.flags & OUT_OF_SYNC != 0) {
+                counts.out_of_sync_framesets_skipped += 1;
                 continue;
             }
             if !cameras.iter().all(|c| rows.iter().any(|r| r.camera == *c)) {
@@ -164,6 +169,8 @@ pub struct FramesetCounts {
     pub corrupt_framesets_skipped: usize,
     /// Flagged frames in those framesets.
     pub corrupt_frames: usize,
+    /// Framesets flagged OUT_OF_SYNC (by a studio gather: trigger spread, clock step).
+    pub out_of_sync_framesets_skipped: usize,
 }
 
 /// The file of `row` in session `dir`; `..` or an absolute path (a hostile or hand-edited
@@ -182,6 +189,13 @@ pub fn row_path(dir: &Path, row: &FrameRow) -> Result<PathBuf, RecordError> {
 pub const BAD_FLAGS: u32 = parallax_core::FrameFlags::ERROR.0
     | parallax_core::FrameFlags::CORRUPT.0
     | parallax_core::FrameFlags::INCOMPLETE.0;
+
+/// `FrameFlags::OUT_OF_SYNC`: the pixels are fine, the frame's frameset is not one moment.
+pub const OUT_OF_SYNC: u32 = parallax_core::FrameFlags::OUT_OF_SYNC.0;
+
+/// Flags that take a frame's frameset out of every consumer's use: [`BAD_FLAGS`] and
+/// [`OUT_OF_SYNC`]. Recordings from before OUT_OF_SYNC never have the bit set.
+pub const SKIP_FLAGS: u32 = BAD_FLAGS | OUT_OF_SYNC;
 
 /// Reads and decodes the file of `row` in session `dir`.
 pub fn load_row(dir: &Path, row: &FrameRow) -> Result<StoredImage, String> {
