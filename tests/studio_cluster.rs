@@ -41,15 +41,26 @@ use parallax_studio::{gather, StudioFile};
 const WIDTH: u32 = 480;
 /// Three board poses per camera (`calib_session_dome` explains why fewer is luck).
 const POSES: usize = 36;
-/// Real time between studio triggers. The sim cameras run on a virtual clock that each
-/// trigger moves one rig period, so a frameset must be rendered, grouped and written before
-/// the next trigger moves the clock past the grouper's timeout: four 480 px dance images and
-/// their PNGs per host, three hosts on two loaded cores in a debug build, take a few hundred ms.
+/// Period of the studio's trigger schedules (the 12-camera test fires one trigger per
+/// schedule, each once the previous frameset is written everywhere: the sim cameras run on a
+/// virtual clock that each trigger moves one rig period, so a frameset must be rendered,
+/// grouped and written before the next trigger moves the clock past the grouper's timeout;
+/// at load 30 on two cores a host's four 480 px images took over 1.5 s).
 const TRIGGER_PERIOD_NS: i64 = 1_500_000_000;
-/// Host clock offsets: tens of ms apart, one negative, as unsynchronised PCs are.
-const OFFSETS_NS: [i64; 3] = [0, 37_000_000, -120_000_000];
-/// Sync tolerance of the test studios' rigs (see `dome_rig_text`), µs. Below the 5 ms step,
-/// so the step is also seen as trigger spread.
+/// Host clock offsets: hundreds of ms apart, one negative, as unsynchronised PCs are; far
+/// apart so that a host firing by its own clock instead of studio time is beyond any
+/// tolerance (see `DOME_SYNC_TOLERANCE_US`).
+const OFFSETS_NS: [i64; 3] = [0, 237_000_000, -420_000_000];
+/// Sync tolerance of the 12-camera test's studio rig, µs. Its sim cameras show the pose of
+/// their trigger's count (a virtual clock), so firing skew cannot blur its data, and software
+/// triggers of three "hosts" sharing two loaded cores spread by up to 18 ms (measured at load
+/// 19; 4 ms is exceeded by 14 of 36 triggers there): at the fault rig's 4 ms the test would
+/// calibrate on what the scheduler left. 60 ms is 3x that worst spread and 4x below the
+/// smallest offset difference between hosts (237 ms), so a host that fired by a wrong
+/// clock still flags every frameset and fails the test.
+const DOME_SYNC_TOLERANCE_US: f64 = 60_000.0;
+/// Sync tolerance of the fault test's rig, µs. Below the 5 ms step, so the step is also seen
+/// as trigger spread.
 const TEST_SYNC_TOLERANCE_US: f64 = 4000.0;
 /// Framesets the 12-camera test accepts flagged for trigger spread: one in twelve (each
 /// camera keeps at least two of its three own poses on average). More means the firing is
@@ -64,8 +75,20 @@ const PATIENCE: Duration = Duration::from_secs(600);
 const FOCAL_TOL_PCT: f64 = 0.25;
 const PP_TOL_PX: f64 = 2.0;
 const ROT_TOL_DEG: f64 = 0.3;
+/// Camera centres once the rig frame's tilt is removed (see `rig_tilt`).
 const TRANS_TOL_MM: f64 = 5.0;
 const DIFF_TOL_PX: f64 = 0.5;
+/// The score measures translations in camera 0's frame, so an error θ of camera 0's own
+/// orientation (its principal point trading with rotation on 14 views: δ px tilt it by δ/f)
+/// moves every other camera by its distance from camera 0 times θ. Measured on this dome,
+/// directly written without a studio, two noise realisations of the same truth: camera 0's
+/// principal point off 0.08 px (worst camera 1.4 mm) and 0.69 px (1.8 mrad: 9.4 mm at the
+/// cameras opposite). So the score's translations get the tilt the rotation tolerance allows
+/// at the dome's span (cameras 3 m from the centre: 6 m apart), and the centres are checked
+/// at `TRANS_TOL_MM` with the tilt removed.
+const DOME_SPAN_MM: f64 = 6000.0;
+const TRANS_TOL_CAM0_FRAME_MM: f64 =
+    TRANS_TOL_MM + DOME_SPAN_MM * ROT_TOL_DEG * (std::f64::consts::PI / 180.0);
 
 fn nats_or_skip(test: &str) -> Option<PathBuf> {
     match find_nats_server() {
@@ -89,16 +112,28 @@ fn dome_board() -> Target {
 }
 
 /// `rigs/sim-dome-12.toml` binned to `WIDTH` (focal and principal point scaled, pixel centres
-/// at integers: c' = (c + 0.5)·s − 0.5), with no simulated drops or corrupt frames: this
-/// test checks the studio, the fault test checks the faults.
+/// at integers: c' = (c + 0.5)·s − 0.5, and the simulator's principal-point jitter, in pixels,
+/// scaled too), with no simulated drops or corrupt frames: this test checks the studio, the
+/// fault test checks the faults. Binned so, its true cameras are `calib_session_dome`'s
+/// (which scales the simulated cameras after the jitter), whose tolerances this test uses.
+/// Left at full-resolution pixels, the jitter is 5x too large: camera 0's true principal point
+/// then lies ~5 px from its nominal, and calibrating that dome (directly written, no studio)
+/// gave camera 0 a 0.69 px principal-point error — a 1.8 mrad tilt of the rig frame, 9.4 mm at
+/// the cameras 6 m across the dome — against 0.08 px and 1.4 mm with the jitter binned.
 fn dome_rig_text() -> String {
     let text = std::fs::read_to_string(repo("rigs/sim-dome-12.toml")).unwrap();
     let mut doc: toml::Table = toml::from_str(&text).unwrap();
+    let mut scale = None;
     for cam in doc["camera"].as_array_mut().unwrap() {
         let c = cam.as_table_mut().unwrap();
         let res = c["resolution"].as_array().unwrap();
         let (w, h) = (res[0].as_integer().unwrap(), res[1].as_integer().unwrap());
         let s = WIDTH as f64 / w as f64;
+        assert!(
+            scale.is_none_or(|x| x == s),
+            "the dome's cameras differ in width"
+        );
+        scale = Some(s);
         c.insert(
             "resolution".into(),
             toml::Value::Array(vec![
@@ -119,8 +154,11 @@ fn dome_rig_text() -> String {
     doc["rig"]
         .as_table_mut()
         .unwrap()
-        .insert("sync_tolerance_us".into(), TEST_SYNC_TOLERANCE_US.into());
+        .insert("sync_tolerance_us".into(), DOME_SYNC_TOLERANCE_US.into());
     let sim = doc["sim"].as_table_mut().unwrap();
+    let jitter = sim["lens_jitter"].as_table_mut().unwrap();
+    let center_px = jitter["center_px"].as_float().unwrap() * scale.unwrap();
+    jitter.insert("center_px".into(), center_px.into());
     sim.insert("drop_rate".into(), 0.0.into());
     sim.insert("corrupt_rate".into(), 0.0.into());
     toml::to_string(&doc).unwrap()
@@ -246,7 +284,9 @@ fn check_gathered_flags(gathered: &Path, report: &parallax_studio::GatherReport)
     assert!(
         complete.is_disjoint(&studio_incomplete),
         "the reader uses framesets the studio marked incomplete: {:?}",
-        complete.intersection(&studio_incomplete).collect::<Vec<_>>()
+        complete
+            .intersection(&studio_incomplete)
+            .collect::<Vec<_>>()
     );
     for r in reader.rows() {
         let oos = FrameFlags(r.flags).contains(FrameFlags::OUT_OF_SYNC);
@@ -258,7 +298,12 @@ fn check_gathered_flags(gathered: &Path, report: &parallax_studio::GatherReport)
             r.frameset
         );
     }
-    let ids: Vec<String> = reader.manifest().cameras.iter().map(|c| c.id.clone()).collect();
+    let ids: Vec<String> = reader
+        .manifest()
+        .cameras
+        .iter()
+        .map(|c| c.id.clone())
+        .collect();
     let ids: Vec<&str> = ids.iter().map(String::as_str).collect();
     let (used, counts) = reader.usable_framesets(None, &ids);
     assert_eq!(used.len(), report.framesets_complete);
@@ -364,23 +409,30 @@ fn studio_12_cameras_record_gather_calibrate() {
                 c.bound_ns
             );
         }
+        // One pose per studio trigger, held until every host has written its frameset (a
+        // calibration dance's "hold still"): on a loaded machine a host renders its four
+        // images more slowly than any fixed trigger rate, and a frame still rendering when the
+        // next trigger moves its virtual clock on would be dropped by its grouper.
         coordinator
-            .start_session(
-                "dance",
-                SessionKind::Calibration,
-                POSES as u64,
-                TRIGGER_PERIOD_NS,
-            )
+            .start_session("dance", SessionKind::Calibration, 0, TRIGGER_PERIOD_NS)
             .await
             .unwrap();
-        wait_for(&coordinator, "all framesets written", |v| {
-            studio.hosts.iter().all(|h| {
-                host_status(v, &h.id).is_some_and(|s| {
-                    s.triggers_fired == POSES as u64 && s.framesets_written == POSES as u64
+        for k in 1..=POSES as u64 {
+            let t0 = parallax::cluster::studio::studio_now_ns()
+                + parallax::cluster::studio::START_LEAD_NS;
+            let answers = coordinator.fire(t0, TRIGGER_PERIOD_NS, 1).await.unwrap();
+            assert!(
+                answers.iter().all(|a| a.reply.as_ref().is_ok_and(|r| r.ok)),
+                "trigger {k}: {answers:?}"
+            );
+            wait_for(&coordinator, &format!("frameset {k} written"), |v| {
+                studio.hosts.iter().all(|h| {
+                    host_status(v, &h.id)
+                        .is_some_and(|s| s.triggers_fired == k && s.framesets_written == k)
                 })
             })
-        })
-        .await;
+            .await;
+        }
         let (manifest, answers) = coordinator.stop_session().await.unwrap();
         assert!(
             answers.iter().all(|a| a.reply.as_ref().is_ok_and(|r| r.ok)),
@@ -482,15 +534,108 @@ fn studio_12_cameras_record_gather_calibrate() {
         FOCAL_TOL_PCT,
         PP_TOL_PX,
         ROT_TOL_DEG,
-        TRANS_TOL_MM,
+        TRANS_TOL_CAM0_FRAME_MM,
         DIFF_TOL_PX,
     );
+    let (tilt, centres) = rig_tilt(&out.dataset, &truth, &out.calibration.models);
+    eprintln!(
+        "rig frame tilt {:.3} mrad; camera centres with it removed, mm: {centres:.2?}",
+        tilt * 1e3
+    );
+    assert!(
+        tilt.to_degrees() <= ROT_TOL_DEG,
+        "rig frame tilted {:.3}°",
+        tilt.to_degrees()
+    );
+    for (c, e) in centres.iter().enumerate() {
+        assert!(
+            *e <= TRANS_TOL_MM,
+            "camera {c}: centre {e:.2} mm from the truth once the rig frame's tilt is removed, tol {TRANS_TOL_MM}"
+        );
+    }
     // The backend over the job queue: the gathered session exported in two frameset ranges
     // by two `parallax worker`s sharing the queue, each range's report back on the results
     // subject and the export on disk.
-    rt.block_on(export_by_workers(&server.url(), &studio.id, &gathered, &dir.join("calib"), &dir.join("jobs")));
+    rt.block_on(export_by_workers(
+        &server.url(),
+        &studio.id,
+        &gathered,
+        &dir.join("calib"),
+        &dir.join("jobs"),
+    ));
     drop(server);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The rotation of the solved rig frame about its origin (camera 0) that best maps the solved
+/// camera centres onto the true ones (linearised: the tilt is milliradians), its angle (rad),
+/// and each camera's centre error after it (mm, dataset camera order).
+fn rig_tilt(
+    ds: &parallax_calib::dataset::Dataset,
+    truth: &Truth,
+    solved: &[parallax_calib::cameramodel::CameraModel],
+) -> (f64, Vec<f64>) {
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let mut pairs = Vec::new();
+    for (c, spec) in ds.cameras.iter().enumerate() {
+        let t = truth.cameras.iter().find(|t| t.id == spec.id).unwrap();
+        pairs.push((
+            solved[c].rt_cam_from_rig.inverse().t,
+            t.rt_cam_from_rig.inverse().t,
+        ));
+    }
+    // min_ω Σ |t − (s + ω × s)|²: (Σ |s|²I − s sᵀ) ω = Σ s × (t − s).
+    let mut a = [[0.0f64; 3]; 3];
+    let mut b = [0.0f64; 3];
+    for (s, t) in &pairs {
+        let n2: f64 = s.iter().map(|x| x * x).sum();
+        for i in 0..3 {
+            for j in 0..3 {
+                a[i][j] += if i == j { n2 } else { 0.0 } - s[i] * s[j];
+            }
+        }
+        let d = [t[0] - s[0], t[1] - s[1], t[2] - s[2]];
+        let sd = cross(*s, d);
+        for i in 0..3 {
+            b[i] += sd[i];
+        }
+    }
+    let det = |m: &[[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let d0 = det(&a);
+    assert!(
+        d0.abs() > 1e-9,
+        "camera centres are collinear: no tilt to remove"
+    );
+    let mut w = [0.0; 3];
+    for (k, wk) in w.iter_mut().enumerate() {
+        let mut m = a;
+        for i in 0..3 {
+            m[i][k] = b[i];
+        }
+        *wk = det(&m) / d0;
+    }
+    let errs = pairs
+        .iter()
+        .map(|(s, t)| {
+            let ws = cross(w, *s);
+            (0..3)
+                .map(|i| (t[i] - s[i] - ws[i]).powi(2))
+                .sum::<f64>()
+                .sqrt()
+                * 1e3
+        })
+        .collect();
+    ((w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt(), errs)
 }
 
 /// Workers sharing the job queue in [`export_by_workers`].

@@ -76,8 +76,10 @@ pub async fn jobs(js: &jetstream::Context, studio: &str) -> anyhow::Result<strea
     .context("creating the job stream")
 }
 
-/// Queues `job` (acknowledged by the server once stored).
+/// Queues `job` (acknowledged by the server once stored). Creates the job stream if no worker
+/// has yet: jobs may be queued before any worker starts.
 pub async fn submit(js: &jetstream::Context, studio: &str, job: &Job) -> anyhow::Result<()> {
+    jobs(js, studio).await?;
     js.publish(jobs_subject(studio), serde_json::to_vec(job)?.into())
         .await
         .context("queueing a job")?

@@ -4,6 +4,9 @@
 //! sequence = studio trigger number) and `cams/<camera>/<frameset:08>.<ext>` — plus
 //! `studio.json` (the studio manifest and every incomplete frameset with its reasons) and
 //! `hosts/<host>.<part>/` (each part's own manifest, events and trigger log, for the record).
+//! Every frame of a frameset the studio doubts as a whole (trigger spread, clock step) carries
+//! `FrameFlags::OUT_OF_SYNC`, so the folder's readers skip exactly the studio's incomplete
+//! framesets: missing frames are absent and bad ones keep their own flags.
 //!
 //! Frames are hard-linked when the part is on the same file system, copied otherwise. Parts on
 //! other machines are reached through whatever makes their folders readable here (a mount,
