@@ -118,19 +118,16 @@ pub fn gather(
         readers.push(reader);
         dirs.push(dir);
     }
-    let seqs: Vec<(u64, i64)> = match &manifest.schedule {
-        Some(s) => s
-            .seqs()
-            .filter_map(|q| s.time_of(q).map(|t| (q, t)))
-            .collect(),
-        None => {
-            let mut m: BTreeMap<u64, i64> = BTreeMap::new();
-            for t in parts.iter().flat_map(|p| &p.triggers) {
-                m.insert(t.studio_seq, t.studio_ns);
-            }
-            m.into_iter().collect()
-        }
-    };
+    // The studio triggers: the manifest's schedule (every trigger of it, fired or not) and
+    // every trigger a host logged (`fire` schedules after the first are only there).
+    let mut seq_times: BTreeMap<u64, i64> = BTreeMap::new();
+    if let Some(s) = &manifest.schedule {
+        seq_times.extend(s.seqs().filter_map(|q| s.time_of(q).map(|t| (q, t))));
+    }
+    for t in parts.iter().flat_map(|p| &p.triggers) {
+        seq_times.entry(t.studio_seq).or_insert(t.studio_ns);
+    }
+    let seqs: Vec<(u64, i64)> = seq_times.into_iter().collect();
     let cameras: Vec<(String, String)> = studio
         .rig
         .cameras
