@@ -62,6 +62,8 @@ const DOME_SYNC_TOLERANCE_US: f64 = 60_000.0;
 /// Sync tolerance of the fault test's rig, µs. Below the 5 ms step, so the step is also seen
 /// as trigger spread.
 const TEST_SYNC_TOLERANCE_US: f64 = 4000.0;
+/// Free-space floor of the test recordings, MB (the fault rig's too).
+const TEST_MIN_FREE_MB: i64 = 64;
 /// Framesets the 12-camera test accepts flagged for trigger spread: one in twelve (each
 /// camera keeps at least two of its three own poses on average). More means the firing is
 /// broken, or the machine too loaded for this test to say anything about calibration.
@@ -155,6 +157,12 @@ fn dome_rig_text() -> String {
         .as_table_mut()
         .unwrap()
         .insert("sync_tolerance_us".into(), DOME_SYNC_TOLERANCE_US.into());
+    // The dome's 16 GB free-space floor is a production figure; this session writes ~50 MB,
+    // and on a shared test machine the floor stopped a recording with 17 GB free.
+    doc["storage"]
+        .as_table_mut()
+        .unwrap()
+        .insert("min_free_mb".into(), TEST_MIN_FREE_MB.into());
     let sim = doc["sim"].as_table_mut().unwrap();
     let jitter = sim["lens_jitter"].as_table_mut().unwrap();
     let center_px = jitter["center_px"].as_float().unwrap() * scale.unwrap();
@@ -723,7 +731,7 @@ const STEP_TOL_NS: i64 = 1_000_000;
 fn fault_rig_text() -> String {
     let mut t = format!(
         "[rig]\nid = \"fault-12\"\nsync_tolerance_us = {TEST_SYNC_TOLERANCE_US:.1}\nrig_frame = \"free\"\n\
-         [storage]\nroot = \"sessions\"\nmin_free_mb = 64\n[trigger]\nsource = \"software\"\nrate_hz = 10.0\n\
+         [storage]\nroot = \"sessions\"\nmin_free_mb = {TEST_MIN_FREE_MB}\n[trigger]\nsource = \"software\"\nrate_hz = 10.0\n\
          [sim]\nseed = 5\ndrop_rate = 0.0\ncorrupt_rate = 0.0\n",
     );
     for i in 0..12 {
