@@ -67,7 +67,7 @@ fn bench_rig(n: usize) -> Result<Rig> {
     );
     for i in 0..n {
         t.push_str(&format!(
-            "[[camera]]\nid = \"c{i:02}\"\nbackend = \"sim\"\nresolution = [96, 8]\npixel_format = \"GREY8\"\n\
+            "[[camera]]\nid = \"c{i:02}\"\nbackend = \"sim\"\nserial = \"SIM-BENCH-{i:02}\"\nresolution = [96, 8]\npixel_format = \"GREY8\"\n\
              fps = 30.0\nexposure_us = 1000.0\ncam_from_rig = {{ rotation_deg = [0.0, 0.0, 0.0], translation_mm = [{}.0, 0.0, 0.0] }}\n",
             i * 100
         ));
