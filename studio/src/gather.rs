@@ -4,6 +4,9 @@
 //! sequence = studio trigger number) and `cams/<camera>/<frameset:08>.<ext>` — plus
 //! `studio.json` (the studio manifest and every incomplete frameset with its reasons) and
 //! `hosts/<host>.<part>/` (each part's own manifest, events and trigger log, for the record).
+//! Every frame of a frameset the studio doubts as a whole (trigger spread, clock step) carries
+//! `FrameFlags::OUT_OF_SYNC`, so the folder's readers skip exactly the studio's incomplete
+//! framesets: missing frames are absent and bad ones keep their own flags.
 //!
 //! Frames are hard-linked when the part is on the same file system, copied otherwise. Parts on
 //! other machines are reached through whatever makes their folders readable here (a mount,
@@ -19,6 +22,7 @@ use parallax_capture::record::rows::FRAMES_HEADER;
 use parallax_capture::record::{
     Manifest, ManifestCamera, SessionCounts, SessionReader, SessionState,
 };
+use parallax_core::FrameFlags;
 use serde::Serialize;
 
 use crate::file::StudioFile;
@@ -114,19 +118,16 @@ pub fn gather(
         readers.push(reader);
         dirs.push(dir);
     }
-    let seqs: Vec<(u64, i64)> = match &manifest.schedule {
-        Some(s) => s
-            .seqs()
-            .filter_map(|q| s.time_of(q).map(|t| (q, t)))
-            .collect(),
-        None => {
-            let mut m: BTreeMap<u64, i64> = BTreeMap::new();
-            for t in parts.iter().flat_map(|p| &p.triggers) {
-                m.insert(t.studio_seq, t.studio_ns);
-            }
-            m.into_iter().collect()
-        }
-    };
+    // The studio triggers: the manifest's schedule (every trigger of it, fired or not) and
+    // every trigger a host logged (`fire` schedules after the first are only there).
+    let mut seq_times: BTreeMap<u64, i64> = BTreeMap::new();
+    if let Some(s) = &manifest.schedule {
+        seq_times.extend(s.seqs().filter_map(|q| s.time_of(q).map(|t| (q, t))));
+    }
+    for t in parts.iter().flat_map(|p| &p.triggers) {
+        seq_times.entry(t.studio_seq).or_insert(t.studio_ns);
+    }
+    let seqs: Vec<(u64, i64)> = seq_times.into_iter().collect();
     let cameras: Vec<(String, String)> = studio
         .rig
         .cameras
@@ -174,6 +175,12 @@ pub fn gather(
             row.frameset = fs.studio_seq;
             row.trigger_seq = Some(fs.studio_seq);
             row.file = rel;
+            // A frameset in doubt as a whole (trigger spread, clock step): every consumer of
+            // the gathered folder skips it, as the studio does. Missing and bad frames need
+            // no mark: the reader already sees them.
+            if !fs.flags.is_empty() {
+                row.flags |= FrameFlags::OUT_OF_SYNC.0;
+            }
             csv.push_str(&row.to_line());
         }
         framesets_with_frames += any as u64;
