@@ -53,6 +53,38 @@ pub struct RecordingOptions {
     pub scene_box: Option<Aabb>,
     /// Near and far depth of the estimated box, m; [`DEFAULT_DEPTH_RANGE_M`] when `None`.
     pub depth_range_m: Option<[f64; 2]>,
+    /// View width, px: frames are area-averaged down by the integer factor `frame width /
+    /// width` (which must divide both sides); full size when `None`.
+    pub width: Option<u32>,
+}
+
+/// `img` area-averaged by `factor` along both axes (each output pixel the mean of a
+/// `factor`×`factor` block); with pixel centres at integers a block's centre maps as
+/// [`scaled_lens`] assumes. `None` when `factor` does not divide both sides.
+pub fn downsample_area(img: &ImageF32, factor: u32) -> Option<ImageF32> {
+    if factor == 0 || img.width % factor != 0 || img.height % factor != 0 {
+        return None;
+    }
+    if factor == 1 {
+        return Some(img.clone());
+    }
+    let (w, h, ch) = (img.width / factor, img.height / factor, img.channels);
+    let mut out = ImageF32::new(w, h, ch);
+    let norm = 1.0 / (factor * factor) as f32;
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..ch {
+                let mut sum = 0.0f32;
+                for dy in 0..factor {
+                    for dx in 0..factor {
+                        sum += img.get(x * factor + dx, y * factor + dy, c);
+                    }
+                }
+                out.set(x, y, c, sum * norm);
+            }
+        }
+    }
+    Some(out)
 }
 
 /// What [`load_recording`] used and skipped (metrics.json).
@@ -229,13 +261,28 @@ pub fn load_recording(
                     o[c] = px[c.min(ch - 1)] as f32 / max;
                 }
             }
+            let rgb = match opts.width {
+                Some(w) if w != img.width => {
+                    let factor = img.width / w.max(1);
+                    downsample_area(&rgb, factor).ok_or_else(|| {
+                        dataset_err(
+                            &path,
+                            format!(
+                                "view width {w}: the frame is {}x{}; the width must divide it                                  by an integer that divides the height too",
+                                img.width, img.height
+                            ),
+                        )
+                    })?
+                }
+                _ => rgb,
+            };
             let world_from_cam = cal.cam_from_rig.inverse();
             views.push(View {
                 name: format!("{}/{}", r.camera, index),
                 camera: Camera {
-                    lens: scaled_lens(cal, img.width, img.height)?,
-                    width: img.width,
-                    height: img.height,
+                    lens: scaled_lens(cal, rgb.width, rgb.height)?,
+                    width: rgb.width,
+                    height: rgb.height,
                     world_from_cam: DAffine3::from_mat3_translation(
                         world_from_cam.rotation(),
                         world_from_cam.translation(),

@@ -147,6 +147,24 @@ fn hardware_trigger(rig: &Rig) -> anyhow::Result<Option<Box<dyn TriggerSource>>>
     })
 }
 
+/// The rig opened for `parallax daemon`: a sim rig's cameras point at the simulated studio
+/// ([`parallax_sim::session::studio`]: the calibration dance during a calibration session, the
+/// room otherwise, the test pattern when `opts.pinned` asks for it), whose control is returned
+/// beside the devices; any other backend opens as [`open_rig`] opens it (no control).
+pub fn open_rig_studio(
+    rig: &Rig,
+    opts: &parallax_sim::session::studio::StudioOptions,
+) -> anyhow::Result<(CaptureRig, Option<parallax_sim::session::studio::StudioControl>)> {
+    let is_sim = rig.cameras.first().is_some_and(|c| c.backend == Backend::Sim);
+    if !is_sim || rig.trigger.kind == TriggerKind::FreeRun {
+        // The studio's shows are paced by the trigger; a free-running sim rig keeps the pattern.
+        return Ok((open_rig(rig, None)?, None));
+    }
+    let (source, control) = parallax_sim::session::studio::studio(rig, opts)
+        .map_err(|e| anyhow::anyhow!("rig `{}`: simulated studio: {e}", rig.id))?;
+    Ok((open_rig(rig, Some(Box::new(source)))?, Some(control)))
+}
+
 /// Opens the backend for every camera of `rig`. All cameras must share one backend (mixing is
 /// not supported yet). `source` replaces the simulator's test pattern (scene renderers,
 /// benchmarks).

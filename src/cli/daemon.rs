@@ -7,8 +7,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::capture::pipeline::{Pipeline, PipelineConfig};
-use crate::capture::registry::open_rig;
-use crate::daemon::{check_listen, read_token, serve, AppState, DEFAULT_LISTEN};
+use crate::capture::registry::open_rig_studio;
+use crate::daemon::{check_listen, read_token, serve, AppState, Studio, DEFAULT_LISTEN};
+use parallax_sim::session::studio::{StudioOptions, StudioShow};
 use clap::Args;
 use parallax_core::Rig;
 
@@ -39,6 +40,64 @@ pub struct DaemonArgs {
     /// Write the bound address here once listening (for --listen with port 0).
     #[arg(long)]
     pub port_file: Option<PathBuf>,
+    /// Simulated rigs: what the cameras show. `studio` (default): the calibration dance while a
+    /// calibration session records, the room with its removable crate otherwise, rendered
+    /// through the rig's true lenses from its `[sim]` section; `pattern`: the diagonal test
+    /// pattern with the camera / frame code, always.
+    #[arg(long, value_enum, default_value_t = SimFrames::Studio)]
+    pub sim_frames: SimFrames,
+    /// Simulated rigs: board poses of the calibration dance (trigger k shows pose k mod N).
+    #[arg(long, default_value_t = parallax_sim::dance::DanceOptions::default().n_poses)]
+    pub sim_dance_poses: usize,
+    /// Simulated rigs: the board the dance shows (default: the 11x8 4 cm chessboard,
+    /// calib/targets/checkerboard-11x8-40mm.toml).
+    #[arg(long)]
+    pub sim_target: Option<PathBuf>,
+}
+
+/// `--sim-frames`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SimFrames {
+    Studio,
+    Pattern,
+}
+
+/// The studio options of `--sim-frames`, `--sim-dance-poses`, `--sim-target`.
+pub fn studio_options(
+    frames: SimFrames,
+    dance_poses: usize,
+    target: Option<&std::path::Path>,
+) -> anyhow::Result<StudioOptions> {
+    let mut o = StudioOptions {
+        dance_poses,
+        pinned: (frames == SimFrames::Pattern).then_some(StudioShow::Pattern),
+        ..Default::default()
+    };
+    if let Some(t) = target {
+        o.target = parallax_calib::Target::load(t)
+            .map_err(|e| anyhow::anyhow!("--sim-target {}: {e}", t.display()))?;
+    }
+    Ok(o)
+}
+
+/// The daemon's state for `rig`: the rig opened (a sim rig with its studio), the pipeline
+/// started. `parallax daemon` and `parallax demo` build it alike.
+pub fn daemon_state(
+    rig: Rig,
+    storage: PathBuf,
+    speed: f64,
+    manual_trigger: bool,
+    studio: &StudioOptions,
+) -> anyhow::Result<AppState> {
+    let (capture, control) = open_rig_studio(&rig, studio)?;
+    let clock = capture.clock.clone();
+    let mut cfg = PipelineConfig::new(&rig, storage);
+    cfg.speed = speed;
+    cfg.continuous_trigger = !manual_trigger;
+    let pipeline = Pipeline::start(rig, capture, cfg)?;
+    let mut state = AppState::new(pipeline, None);
+    state.studio = control.map(|control| Studio { control, clock });
+    Ok(state)
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -82,16 +141,11 @@ pub fn run(a: DaemonArgs) -> anyhow::Result<()> {
     check_listen(&a.listen, token.as_deref())?;
     let rig = Rig::load(&a.rig)?;
     let storage = a.storage.unwrap_or_else(|| rig.storage.root.clone());
-    let capture = open_rig(&rig, None)?;
-    let mut cfg = PipelineConfig::new(&rig, storage);
-    cfg.speed = a.speed;
-    cfg.continuous_trigger = !a.manual_trigger;
-    let pipeline = Pipeline::start(rig, capture, cfg)?;
-    let state = Arc::new(AppState {
-        pipeline,
-        token,
-        allow_hosts: a.allow_host,
-    });
+    let studio = studio_options(a.sim_frames, a.sim_dance_poses, a.sim_target.as_deref())?;
+    let mut state = daemon_state(rig, storage, a.speed, a.manual_trigger, &studio)?;
+    state.token = token;
+    state.allow_hosts = a.allow_host;
+    let state = Arc::new(state);
     let stop = shutdown_flag()?;
 
     let rt = tokio::runtime::Builder::new_multi_thread()

@@ -1,26 +1,36 @@
-//! `parallax demo`: the main job end to end on a simulated rig, as the chain of the same
-//! commands a user runs by hand (each printed before it runs), then the figures that say how
-//! well each stage did:
+//! `parallax demo`: the main job end to end on a simulated rig, the way a studio runs it: a
+//! capture daemon (sim backend) driven through its HTTP API, then the same commands a user
+//! runs by hand (each printed before it runs), then the figures that say how well each stage
+//! did:
 //!
-//! 1. `sim session --via-capture` — the calibration dance rendered through the rig's true
-//!    lenses and recorded through the capture path (sim backend, framesets, recorder);
-//! 2. `calibrate --session` — target detection in every image, bundle adjustment with the rig
-//!    file's priors, lens-model selection, uncertainty, exports;
-//! 3. `rectify` — held-out views (a second dance, another seed) through the common
+//! 1. the daemon (`parallax daemon`'s state, in-process on a loopback port): its sim cameras
+//!    show the rig file's simulated studio — the calibration dance while a calibration session
+//!    records, the room with its removable crate otherwise (`--sim-frames studio`);
+//! 2. a calibration session recorded through the API (`POST /record/start` kind calibration,
+//!    one `POST /trigger` per board pose, `POST /record/stop`);
+//! 3. `calibrate --session REC` — the recording read through the recording reader, target
+//!    detection, bundle adjustment with the rig file's priors, lens-model selection;
+//! 4. `rectify` — held-out views (a second dance, another seed) through the common
 //!    rectification, with the residual vertical disparity of corresponding corners;
-//! 4. `sim scene --via-capture` + `recon --remove --calibration` — the textured room seen by the
-//!    moving array, recorded through the capture path like the dance, a radiance field trained
-//!    on it through the CALIBRATED cameras of step 2 (lenses and cam_from_rig; only the rig's
-//!    pose per frameset comes from the scene, as odometry would) with the flagged object
-//!    removed, scored against the object-free truth.
+//! 5. a scene session recorded through the API (the static array facing the crate), then
+//!    `recon --dataset REC --calibration CAL --remove-box B` — the recording joined with the
+//!    calibration (world = the calibrated rig frame), a radiance field trained on it with the
+//!    crate removed. The box is what a user would draw around the crate: its place on the
+//!    set's floor plan, in the rig's frame.
+//!
+//! The simulator's truth (written by the studio under each session's `sim-truth/`) is read
+//! only at the end, to score: calibration against the true lenses and poses, held-out
+//! disparity, and the PSNR of the removed region against the object-free room.
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use super::{run, Cli};
+use crate::daemon::client::Client;
 
 /// `parallax demo`.
 #[derive(Args, Debug)]
@@ -28,7 +38,7 @@ pub struct DemoArgs {
     /// Rig file of a simulated array.
     #[arg(long, default_value = "rigs/sim-planar-4x2.toml")]
     pub rig: PathBuf,
-    /// Output folder (one sub-folder per stage).
+    /// Output folder (one sub-folder per stage; the daemon's sessions under `sessions/`).
     #[arg(long, default_value = "out/demo")]
     pub out: PathBuf,
     /// Calibration target file.
@@ -37,13 +47,10 @@ pub struct DemoArgs {
     /// Board poses in the calibration dance (fewer is faster and less accurate).
     #[arg(long, default_value_t = 40)]
     pub poses: usize,
-    /// Image width of the reconstruction views, px.
+    /// Image width of the reconstruction views, px (the recorded frames are area-averaged
+    /// down to it: it must divide the rig's width by an integer).
     #[arg(long, default_value_t = 64)]
     pub recon_width: u32,
-    /// Write the calibration session and the scene directly from the simulator instead of
-    /// recording them through the capture path (sim backend → framesets → recorder).
-    #[arg(long)]
-    pub direct: bool,
     /// Training steps of the radiance field.
     #[arg(long, default_value_t = 900)]
     pub recon_steps: usize,
@@ -55,6 +62,21 @@ const HELDOUT_POSES: usize = 2;
 const HELDOUT_POINTS: usize = 4000;
 /// Its seed: any other than the rig's, so no view repeats the calibration's.
 const HELDOUT_SEED: u64 = 4242;
+/// Framesets of the scene session (the static array: the same views, new sensor noise).
+const DEMO_SCENE_FRAMESETS: usize = 8;
+/// Field vertices along the scene box's longest side.
+const DEMO_RECON_GRID: usize = 64;
+/// Depth range the scene box spans in front of the array: the studio room is about 6 m deep
+/// (what a user knows of their room; the default 0.5–5 m would cut off its far wall).
+const DEMO_DEPTH_RANGE_M: &str = "0.5,7";
+/// Margin a user's box keeps around the crate, m (a box drawn by hand is loose).
+const REMOVE_BOX_MARGIN_M: f64 = 0.05;
+/// Longest wait for one triggered frameset to be written before the next trigger is sent.
+/// Rendering 8 dance frames of 2048×1536 and encoding them takes a few seconds in release on
+/// 2 cores; a frameset missing a dropped frame never completes and costs this once.
+const LOCKSTEP_TIMEOUT: Duration = Duration::from_secs(60);
+/// Poll period of `GET /status` while waiting.
+const POLL: Duration = Duration::from_millis(50);
 
 fn step(argv: &[String]) -> Result<f64> {
     println!("\n$ parallax {}", argv.join(" "));
@@ -75,56 +97,212 @@ fn read_json(path: &Path) -> Result<Value> {
     serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
 }
 
-/// Runs the whole chain.
-/// Rig positions around the room for the reconstruction scene (45° apart).
-const DEMO_SCENE_FRAMESETS: usize = 8;
-/// Field vertices along the room's 6.7 m: ~10 cm voxels, about a pixel at 2 m at 64 px.
-const DEMO_RECON_GRID: usize = 64;
+/// A daemon serving on a loopback port of this process, stopped on drop.
+pub struct LocalDaemon {
+    pub client: Client,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<Result<()>>>,
+    state: Option<Arc<crate::daemon::AppState>>,
+}
 
+impl LocalDaemon {
+    /// Serves `state` on 127.0.0.1 at a free port.
+    pub fn start(state: crate::daemon::AppState) -> Result<LocalDaemon> {
+        let state = Arc::new(state);
+        let std_listener = std::net::TcpListener::bind("127.0.0.1:0")?;
+        std_listener.set_nonblocking(true)?;
+        let addr = std_listener.local_addr()?;
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let st = state.clone();
+        let thread = std::thread::Builder::new()
+            .name("daemon".into())
+            .spawn(move || -> Result<()> {
+                let rt = tokio::runtime::Builder::new_multi_thread()
+                    .worker_threads(2)
+                    .enable_all()
+                    .build()?;
+                rt.block_on(async move {
+                    let listener = tokio::net::TcpListener::from_std(std_listener)?;
+                    crate::daemon::serve(listener, st, async move {
+                        let _ = rx.await;
+                    })
+                    .await?;
+                    anyhow::Ok(())
+                })
+            })?;
+        Ok(LocalDaemon {
+            client: Client::new(addr.to_string(), None),
+            stop: Some(tx),
+            thread: Some(thread),
+            state: Some(state),
+        })
+    }
+
+    /// Stops serving and the capture threads.
+    pub fn shutdown(mut self) -> Result<()> {
+        self.stop_server()?;
+        if let Some(Ok(s)) = self.state.take().map(Arc::try_unwrap) {
+            s.pipeline.shutdown();
+        }
+        Ok(())
+    }
+
+    fn stop_server(&mut self) -> Result<()> {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        if let Some(t) = self.thread.take() {
+            t.join()
+                .map_err(|_| anyhow::anyhow!("the daemon thread panicked"))??;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for LocalDaemon {
+    fn drop(&mut self) {
+        let _ = self.stop_server();
+    }
+}
+/// One session recorded through the daemon's API, as a user records it: start, one trigger
+/// per frameset (each waited for, so nothing queues up), stop. Returns the session folder.
+pub fn record_session(client: &Client, id: &str, kind: &str, triggers: usize) -> Result<PathBuf> {
+    let ok = |r: crate::daemon::client::HttpResponse, what: &str| -> Result<Value> {
+        if !(200..300).contains(&r.status) {
+            bail!("{what}: HTTP {}: {}", r.status, r.text());
+        }
+        r.json()
+    };
+    let t0 = Instant::now();
+    let deadline = Instant::now() + LOCKSTEP_TIMEOUT;
+    while client.get("/readyz")?.status != 200 {
+        if Instant::now() > deadline {
+            bail!("the daemon's cameras did not connect: {}", client.get("/readyz")?.text());
+        }
+        std::thread::sleep(POLL);
+    }
+    let body = serde_json::json!({"id": id, "kind": kind});
+    println!("\n$ curl -X POST {}/record/start -d '{body}'", client.addr);
+    ok(client.post("/record/start", Some(&body))?, "POST /record/start")?;
+    let written = || -> Result<u64> {
+        let st = ok(client.get("/status")?, "GET /status")?;
+        Ok(st
+            .pointer("/recording/framesets_written")
+            .and_then(Value::as_u64)
+            .unwrap_or(0))
+    };
+    println!("$ curl -X POST {}/trigger -d '{{\"count\": 1}}'   # × {triggers}", client.addr);
+    let mut timed_out = 0;
+    for k in 0..triggers {
+        ok(
+            client.post("/trigger", Some(&serde_json::json!({"count": 1})))?,
+            "POST /trigger",
+        )?;
+        let deadline = Instant::now() + LOCKSTEP_TIMEOUT;
+        while written()? < k as u64 + 1 {
+            if Instant::now() > deadline {
+                timed_out += 1;
+                break;
+            }
+            std::thread::sleep(POLL);
+        }
+        eprint!("\r  {id}: {}/{triggers} framesets written", written()?);
+    }
+    eprintln!();
+    println!("$ curl -X POST {}/record/stop", client.addr);
+    let summary = ok(client.post("/record/stop", None)?, "POST /record/stop")?;
+    let dir = summary
+        .get("dir")
+        .and_then(Value::as_str)
+        .context("POST /record/stop: no `dir` in the answer")?;
+    println!(
+        "  session {id}: {} framesets written ({} complete), {timed_out} waits timed out, {:.1} s",
+        summary["framesets_written"],
+        summary["framesets_complete"],
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(PathBuf::from(dir))
+}
+
+/// The crate's box in the rig frame, as a user would draw it: its place on the set's floor
+/// plan (the simulator's room) seen from where the array stands, loosened by
+/// [`REMOVE_BOX_MARGIN_M`]. Axis-aligned in the rig frame, so it holds the turned crate.
+fn user_remove_box(rig: &parallax_core::Rig) -> Result<String> {
+    use parallax_sim::session::studio::{studio_room, studio_world_from_rig};
+    let world_from_rig = studio_world_from_rig(rig)?;
+    let Some((lo, hi)) = studio_room(rig).removable_box() else {
+        bail!("the studio's room has no removable object");
+    };
+    let rig_from_world = world_from_rig.inverse();
+    let (mut a, mut b) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for k in 0..8 {
+        let p = glam::DVec3::new(
+            if k & 1 == 0 { lo[0] } else { hi[0] },
+            if k & 2 == 0 { lo[1] } else { hi[1] },
+            if k & 4 == 0 { lo[2] } else { hi[2] },
+        );
+        let q = rig_from_world.transform(p);
+        for i in 0..3 {
+            a[i] = a[i].min(q[i] - REMOVE_BOX_MARGIN_M);
+            b[i] = b[i].max(q[i] + REMOVE_BOX_MARGIN_M);
+        }
+    }
+    Ok(format!(
+        "{:.3},{:.3},{:.3},{:.3},{:.3},{:.3}",
+        a[0], a[1], a[2], b[0], b[1], b[2]
+    ))
+}
+
+/// Runs the whole chain.
 pub fn run_demo(a: DemoArgs) -> Result<()> {
     if !a.rig.exists() {
         bail!("{}: rig file not found", a.rig.display());
     }
+    let rig_file = parallax_core::Rig::load(&a.rig)?;
     let rig = s(&a.rig);
-    let session = a.out.join("session");
-    let session_dir = s(&session);
     let target = s(&a.target);
+    let sessions = a.out.join("sessions");
     let calib = a.out.join("calibration");
     let heldout = a.out.join("heldout");
     let rectified = a.out.join("rectified");
-    let scene = a.out.join("scene");
     let recon = a.out.join("recon");
-    let mut times = Vec::new();
-
-    let argv = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
-    let poses = a.poses.to_string();
-    let mut session_argv = vec![
-        "sim",
-        "session",
-        "--rig",
-        &rig,
-        "--out",
-        &session_dir,
-        "--target",
-        &target,
-        "--poses",
-        &poses,
-    ];
-    if !a.direct {
-        session_argv.push("--via-capture");
+    if sessions.exists() {
+        std::fs::remove_dir_all(&sessions).with_context(|| s(&sessions))?;
     }
-    times.push((
-        "simulate + record calibration session",
-        step(&argv(&session_argv))?,
-    ));
+    let mut times = Vec::new();
+    let argv = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+
+    println!(
+        "$ parallax daemon --rig {rig} --storage {} --manual-trigger --sim-dance-poses {} --sim-target {target}   # in-process, loopback",
+        s(&sessions),
+        a.poses
+    );
+    let t0 = Instant::now();
+    let studio = super::daemon::studio_options(
+        super::daemon::SimFrames::Studio,
+        a.poses,
+        Some(&a.target),
+    )?;
+    let state = super::daemon::daemon_state(rig_file.clone(), sessions.clone(), 1.0, true, &studio)?;
+    if state.studio.is_none() {
+        bail!("{rig}: not a software-triggered simulated rig; the demo needs the sim studio");
+    }
+    let daemon = LocalDaemon::start(state)?;
+    let cal_session = record_session(&daemon.client, "calibration", "calibration", a.poses)?;
+    times.push(("record calibration session (daemon)", t0.elapsed().as_secs_f64()));
+    let t1 = Instant::now();
+    let scene = record_session(&daemon.client, "scene", "scene", DEMO_SCENE_FRAMESETS)?;
+    times.push(("record scene session (daemon)", t1.elapsed().as_secs_f64()));
+    daemon.shutdown()?;
+
     times.push((
         "detect + calibrate",
         step(&argv(&[
             "calibrate",
             "--session",
-            &s(&session),
+            &s(&cal_session),
             "--target",
-            &s(&a.target),
+            &target,
             "--rig",
             &rig,
             "--out",
@@ -142,13 +320,14 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
             "--out",
             &s(&heldout),
             "--target",
-            &s(&a.target),
+            &target,
             "--poses",
             &HELDOUT_POSES.to_string(),
             "--seed",
             &HELDOUT_SEED.to_string(),
         ]))?,
     ));
+    let truth_dir = cal_session.join(parallax_sim::session::studio::TRUTH_DIR);
     times.push((
         "rectify",
         step(&argv(&[
@@ -162,45 +341,24 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
             "--target",
             &target,
             "--truth",
-            &s(&session.join("truth.json")),
+            &s(&truth_dir.join("truth.json")),
         ]))?,
     ));
-    let recon_width = a.recon_width.to_string();
-    let scene_framesets = DEMO_SCENE_FRAMESETS.to_string();
-    let scene_dir = s(&scene);
-    let mut scene_argv = vec![
-        "sim",
-        "scene",
-        "--rig",
-        &rig,
-        "--out",
-        &scene_dir,
-        "--width",
-        &recon_width,
-        // The array orbits the crate so the background behind it is seen from the far side
-        // (the removal goal's condition); 4×4 area sampling keeps pixel-wide textures from
-        // aliasing differently in each view.
-        "--framesets",
-        &scene_framesets,
-        "--orbit",
-        "--supersample",
-        "4",
-    ];
-    if !a.direct {
-        scene_argv.push("--via-capture");
-    }
-    times.push(("simulate + record scene", step(&argv(&scene_argv))?));
+    let remove_box = user_remove_box(&rig_file)?;
     times.push((
         "reconstruct + remove object",
         step(&argv(&[
             "recon",
             "--dataset",
             &s(&scene),
-            "--remove",
             "--calibration",
             &s(&calib),
-            "--rig",
-            &rig,
+            "--remove-box",
+            &remove_box,
+            "--width",
+            &a.recon_width.to_string(),
+            "--depth-range",
+            DEMO_DEPTH_RANGE_M,
             "--out",
             &s(&recon),
             "--steps",
@@ -212,12 +370,111 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
 
     println!("\n== Parallax demo: {} → {}", rig, a.out.display());
     for (name, secs) in &times {
-        println!("  {name:<30} {secs:>7.1} s");
+        println!("  {name:<36} {secs:>7.1} s");
     }
     summarize(&calib, &rectified, &recon);
-    score_against_truth(&session, &calib)?;
-    heldout_disparity(&session, &calib, &rectified)?;
+    // The truth, from here on only.
+    score_against_truth(&truth_dir, &calib)?;
+    heldout_disparity(&truth_dir, &calib, &rectified)?;
+    let removal = score_removal(&scene, &recon)?;
+    println!("object removal vs the object-free room (simulator truth, {} test views):", removal.views);
+    println!("  PSNR in the removed region   {:.2} dB", removal.psnr_masked_db);
+    println!("  PSNR over the whole view     {:.2} dB", removal.psnr_full_db);
+    std::fs::write(
+        recon.join("truth_score.json"),
+        serde_json::to_string_pretty(&removal)?,
+    )
+    .with_context(|| s(&recon.join("truth_score.json")))?;
     Ok(())
+}
+
+/// Removal scored against the simulator's truth.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct RemovalScore {
+    pub views: usize,
+    /// Mean over test views of the PSNR inside the removal mask recon used.
+    pub psnr_masked_db: f64,
+    pub psnr_full_db: f64,
+}
+
+/// The renders `parallax recon` wrote for its test views (`renders/<camera>/<frameset>.png`)
+/// against the studio's object-free image of that camera (`sim-truth/clean/<camera>.png`,
+/// area-averaged to the render's size), inside the mask recon removed
+/// (`masks/<camera>/<frameset>.png`) and over the whole view.
+pub fn score_removal(session: &Path, recon: &Path) -> Result<RemovalScore> {
+    use parallax_recon::io::read_png;
+    use parallax_recon::metrics::psnr;
+    use parallax_recon::recording::downsample_area;
+    let truth = session.join(parallax_sim::session::studio::TRUTH_DIR);
+    let renders = recon.join("renders");
+    let (mut masked, mut full) = (Vec::new(), Vec::new());
+    for cam in std::fs::read_dir(&renders).with_context(|| s(&renders))? {
+        let cam = cam?.path();
+        let Some(id) = cam.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
+            continue;
+        };
+        if !cam.is_dir() {
+            continue;
+        }
+        let clean_path = truth.join("clean").join(format!("{id}.png"));
+        let clean = read_png(&clean_path)
+            .with_context(|| s(&clean_path))?
+            .to_unit_f32();
+        for f in std::fs::read_dir(&cam)? {
+            let f = f?.path();
+            let Some(stem) = f.file_stem().and_then(|n| n.to_str()) else {
+                continue;
+            };
+            if stem.contains('_') || f.extension().is_none_or(|e| e != "png") {
+                continue;
+            }
+            let render = read_png(&f).with_context(|| s(&f))?.to_unit_f32();
+            let mask_path = recon.join("masks").join(&id).join(format!("{stem}.png"));
+            let mask = read_png(&mask_path)
+                .with_context(|| s(&mask_path))?
+                .to_unit_f32();
+            let factor = clean.width / render.width.max(1);
+            let gt = downsample_area(&clean, factor).with_context(|| {
+                format!(
+                    "{}: {}x{} is not an integer multiple of the render's {}x{}",
+                    clean_path.display(),
+                    clean.width,
+                    clean.height,
+                    render.width,
+                    render.height
+                )
+            })?;
+            let gt = to_rgb(&gt);
+            let render = to_rgb(&render);
+            if let Some(p) = psnr(&render, &gt, Some(&mask)) {
+                masked.push(p);
+            }
+            if let Some(p) = psnr(&render, &gt, None) {
+                full.push(p);
+            }
+        }
+    }
+    if masked.is_empty() {
+        bail!("{}: no test render with a removal mask to score", renders.display());
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    Ok(RemovalScore {
+        views: masked.len(),
+        psnr_masked_db: mean(&masked),
+        psnr_full_db: mean(&full),
+    })
+}
+
+/// Grey (1 channel) replicated to RGB; RGB as is.
+fn to_rgb(img: &parallax_core::ImageF32) -> parallax_core::ImageF32 {
+    if img.channels == 3 {
+        return img.clone();
+    }
+    let mut out = parallax_core::ImageF32::new(img.width, img.height, 3);
+    for (o, &v) in out.data.chunks_exact_mut(3).zip(&img.data) {
+        o.fill(v);
+    }
+    out
 }
 
 /// Residual disparity across the baseline of every adjacent pair after the common

@@ -164,6 +164,10 @@ pub struct ReconArgs {
     /// box spans in front of every camera.
     #[arg(long)]
     pub depth_range: Option<String>,
+    /// A recording: view width in pixels; frames are area-averaged down by the integer factor
+    /// frame width / WIDTH, which must divide both sides (default: full size).
+    #[arg(long)]
+    pub width: Option<u32>,
     /// Selection rounds of view selection (each drops the views below the median confidence).
     #[arg(long, default_value_t = 2)]
     pub rounds: usize,
@@ -538,6 +542,7 @@ fn load_recording(args: &ReconArgs, dir: &Path) -> Result<(Dataset, serde_json::
             .transpose()?,
         scene_box: args.scene_box.as_deref().map(parse_box).transpose()?,
         depth_range_m,
+        width: args.width,
     };
     let (ds, report) = parallax_recon::recording::load_recording(dir, &cams, &opts)
         .with_context(|| format!("loading recording {}", dir.display()))?;

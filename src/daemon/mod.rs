@@ -63,15 +63,56 @@ pub struct AppState {
     /// Host names (besides the bound address) that requests may name in `Host` and `Origin`
     /// (`--allow-host`, e.g. a reverse proxy's name). Lower case, no port.
     pub allow_hosts: Vec<String>,
+    /// A simulated rig's studio: what its cameras show follows the session kind.
+    pub studio: Option<Studio>,
+}
+
+/// The simulated studio behind a sim rig ([`parallax_sim::session::studio`]) and the rig's
+/// clock, so a session's show starts at the next trigger.
+pub struct Studio {
+    pub control: parallax_sim::session::studio::StudioControl,
+    pub clock: crate::capture::registry::RigClock,
+}
+
+impl Studio {
+    /// Before `start_recording`: the dance for a calibration session, the room otherwise.
+    fn begin(&self, kind: crate::record::SessionKind) {
+        use parallax_sim::session::studio::StudioShow;
+        let show = match kind {
+            crate::record::SessionKind::Calibration => StudioShow::Dance,
+            crate::record::SessionKind::Scene => StudioShow::Room,
+        };
+        let shown = self.control.begin(show, self.clock.now_ns());
+        tracing::info!("studio: the cameras show {shown:?}");
+    }
+
+    /// After `stop_recording`: the truth of what the session showed, beside it (scoring only).
+    fn finish(&self, pipeline: &Pipeline, dir: &Path) -> anyhow::Result<()> {
+        let reader = crate::record::SessionReader::open(dir)?;
+        let rig = pipeline.rig();
+        let rows: Vec<(u64, usize, Option<u64>, bool)> = reader
+            .rows()
+            .iter()
+            .filter_map(|r| {
+                let ci = rig.cameras.iter().position(|c| c.id == r.camera)?;
+                let good = !parallax_core::FrameFlags(r.flags).is_bad();
+                Some((r.frameset, ci, r.trigger_seq, good))
+            })
+            .collect();
+        self.control
+            .finish(dir, &rows)
+            .map_err(|e| anyhow::anyhow!("{}: writing the studio's truth: {e}", dir.display()))
+    }
 }
 
 impl AppState {
-    /// A state with no extra allowed host names.
+    /// A state with no extra allowed host names and no studio.
     pub fn new(pipeline: Pipeline, token: Option<String>) -> Self {
         AppState {
             pipeline,
             token,
             allow_hosts: Vec::new(),
+            studio: None,
         }
     }
 }
@@ -466,7 +507,15 @@ async fn record_start(
 ) -> Response {
     let opts = body.map(|Json(o)| o).unwrap_or_default();
     let s = st.clone();
-    match tokio::task::spawn_blocking(move || s.pipeline.start_recording(&opts)).await {
+    let start = move || {
+        if let Some(studio) = &s.studio {
+            if s.pipeline.status().recording.is_none() {
+                studio.begin(opts.kind);
+            }
+        }
+        s.pipeline.start_recording(&opts)
+    };
+    match tokio::task::spawn_blocking(start).await {
         Ok(Ok(rec)) => (StatusCode::CREATED, Json(rec)).into_response(),
         Ok(Err(e)) => error(StatusCode::CONFLICT, format!("{e:#}")),
         Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, e),
@@ -475,7 +524,14 @@ async fn record_start(
 
 async fn record_stop(State(st): State<Arc<AppState>>) -> Response {
     let s = st.clone();
-    match tokio::task::spawn_blocking(move || s.pipeline.stop_recording()).await {
+    let stop = move || {
+        let summary = s.pipeline.stop_recording()?;
+        if let Some(studio) = &s.studio {
+            studio.finish(&s.pipeline, Path::new(&summary.dir))?;
+        }
+        Ok::<_, anyhow::Error>(summary)
+    };
+    match tokio::task::spawn_blocking(stop).await {
         Ok(Ok(summary)) => Json(summary).into_response(),
         Ok(Err(e)) => error(StatusCode::CONFLICT, format!("{e:#}")),
         Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, e),

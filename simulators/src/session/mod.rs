@@ -17,6 +17,7 @@ pub mod files;
 pub mod rig;
 pub mod scene;
 pub mod source;
+pub mod studio;
 
 use crate::dance::{self, BoardPose, DanceCamera, DanceOptions};
 use crate::render::{BoardLook, BoardRenderer, BoardWarp, Imaging, RayMap};

@@ -108,7 +108,7 @@ impl SlotClock {
 /// A black frame of the requested size: what a source returns for a request it cannot honour
 /// (a camera index or image size the session does not have). Such frames hold no target, so a
 /// misconfigured recording shows up as empty images, never as wrong geometry.
-fn blank(req: &RenderRequest<'_>) -> Payload {
+pub(crate) fn blank(req: &RenderRequest<'_>) -> Payload {
     let ch = if req.pixel_format == PixelFormat::Rgb8 {
         3
     } else {
@@ -118,7 +118,7 @@ fn blank(req: &RenderRequest<'_>) -> Payload {
 }
 
 /// Grey → RGB8 by replication, RGB → GREY8 by the channel mean, as the request asks.
-fn to_format(img: ImageU8, format: PixelFormat) -> ImageU8 {
+pub(crate) fn to_format(img: ImageU8, format: PixelFormat) -> ImageU8 {
     match (img.channels, format) {
         (1, PixelFormat::Rgb8) => ImageU8 {
             width: img.width,
