@@ -160,9 +160,18 @@ pub fn open_rig_studio(
         // The studio's shows are paced by the trigger; a free-running sim rig keeps the pattern.
         return Ok((open_rig(rig, None)?, None));
     }
-    let (source, control) = parallax_sim::session::studio::studio(rig, opts)
-        .map_err(|e| anyhow::anyhow!("rig `{}`: simulated studio: {e}", rig.id))?;
-    Ok((open_rig(rig, Some(Box::new(source)))?, Some(control)))
+    match parallax_sim::session::studio::studio(rig, opts) {
+        Ok((source, control)) => Ok((open_rig(rig, Some(Box::new(source)))?, Some(control))),
+        Err(e) => {
+            // A sim rig drawn without lenses or poses (timing tests) has nothing to render
+            // a studio through.
+            tracing::warn!(
+                "rig `{}`: no simulated studio ({e}); the cameras show the test pattern",
+                rig.id
+            );
+            Ok((open_rig(rig, None)?, None))
+        }
+    }
 }
 
 /// Opens the backend for every camera of `rig`. All cameras must share one backend (mixing is

@@ -1,0 +1,189 @@
+//! The real path end to end on a small simulated rig: a calibration session and a scene session
+//! recorded through the daemon's HTTP API (sim backend, studio shows chosen by the session
+//! kind), `calibrate --session` on the first recording, `recon --dataset REC --calibration CAL
+//! --remove-box B` on the second. No truth file is read before scoring; then the removal is
+//! scored against the studio's object-free room, and compared with the same reconstruction
+//! through the simulator's exact cameras (the truth cameramodels as the calibration): the
+//! capture → calibrate path must cost at most [`MAX_LOSS_VS_TRUE_CAMERAS_DB`].
+//!
+//! Small sizes (4 cameras of 320×240, 16 poses, 4 scene framesets, 64 px views, a short
+//! training) so it runs in a debug build.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use parallax::cli::daemon::{daemon_state, studio_options, SimFrames};
+use parallax::cli::demo::{record_session, score_removal, LocalDaemon};
+use parallax_calib::calibration::CalibrateOptions;
+use parallax_calib::session::{self, SessionOptions};
+use parallax_calib::{LensModelKind, Target};
+use parallax_core::Rig;
+
+const CAMERAS: usize = 4;
+/// Enough board poses for 4 cameras' OPENCV8 models with a few framesets to spare.
+const POSES: usize = 16;
+const SCENE_FRAMESETS: usize = 4;
+/// Reconstruction views: 320 / 5.
+const VIEW_WIDTH: u32 = 64;
+const STEPS: &str = "300";
+const GRID: &str = "32";
+/// Calibrated cameras instead of the exact ones move a 64 px view's rays by a few hundredths
+/// of a pixel (calibration error at 320 px, scaled by 1/5): far below what changes a removal.
+/// The rest of the difference is the training run's sensitivity to its inputs.
+const MAX_LOSS_VS_TRUE_CAMERAS_DB: f64 = 0.5;
+/// A removal that fills the crate's region with something like the room behind it: far above
+/// a blank or mean-colour fill of a textured background (measured below 15 dB).
+const MIN_MASKED_PSNR_DB: f64 = 18.0;
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+fn tmp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("parallax-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// `CAMERAS` GREY8 cameras of 320x240 on a 2-column grid at 120 mm pitch, software trigger,
+/// the planar rig's sensor (noise, blur, vignetting), no drops.
+fn rig() -> Rig {
+    let (w, h) = (320u32, 240u32);
+    let s = w as f64 / 2048.0;
+    let (f, cx, cy) = (1500.0 * s, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
+    let mut t = "[rig]\nid = \"daemonrec\"\nsync_tolerance_us = 200.0\n\n[trigger]\nsource = \"software\"\nrate_hz = 10.0\n\n".to_string();
+    for i in 0..CAMERAS {
+        let (col, row) = (i % 2, i / 2);
+        t += &format!(
+            "[[camera]]\nid = \"cam{i}\"\nbackend = \"sim\"\nserial = \"DR{i}\"\n\
+             resolution = [{w}, {h}]\npixel_format = \"GREY8\"\nfps = 10.0\n\
+             exposure_us = 2000.0\ngain_db = 0.0\n\
+             lens = {{ model = \"LENSMODEL_OPENCV8\", intrinsics = [{f}, {f}, {cx}, {cy}, -0.12, \
+             0.05, 0.0002, -0.0001, -0.005, 0.02, 0.004, 0.0005] }}\n\
+             cam_from_rig = {{ rotation_deg = [0.0, 0.0, 0.0], translation_mm = [{}, {}, 0.0] }}\n\
+             tolerance = {{ rot_deg = 1.0, trans_mm = 2.0 }}\n\n",
+            -120.0 * col as f64,
+            -120.0 * row as f64
+        );
+    }
+    t += "[sim]\nseed = 11\npixel_noise_dn = 1.0\nblur_px = 0.6\nvignetting = 0.25\n\
+          lens_jitter = { focal_rel = 0.01, center_px = 2.0, distortion_abs = 0.002 }\n\
+          pose_jitter = { rot_deg = 0.3, trans_mm = 0.6 }\n";
+    Rig::parse(&t, "daemonrec.toml").unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn target_path() -> PathBuf {
+    repo("calib/targets/checkerboard-11x8-40mm.toml")
+}
+
+/// The crate's box in the rig frame (the user's input, as the demo draws it).
+fn remove_box(rig: &Rig) -> String {
+    use parallax_sim::session::studio::{studio_room, studio_world_from_rig};
+    let rig_from_world = studio_world_from_rig(rig).unwrap().inverse();
+    let (lo, hi) = studio_room(rig).removable_box().unwrap();
+    let (mut a, mut b) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for k in 0..8 {
+        let p = glam::DVec3::new(
+            if k & 1 == 0 { lo[0] } else { hi[0] },
+            if k & 2 == 0 { lo[1] } else { hi[1] },
+            if k & 4 == 0 { lo[2] } else { hi[2] },
+        );
+        let q = rig_from_world.transform(p);
+        for i in 0..3 {
+            a[i] = a[i].min(q[i] - 0.05);
+            b[i] = b[i].max(q[i] + 0.05);
+        }
+    }
+    format!("{},{},{},{},{},{}", a[0], a[1], a[2], b[0], b[1], b[2])
+}
+
+fn recon(scene: &Path, calibration: &Path, bx: &str, out: &Path) {
+    let o = Command::new(env!("CARGO_BIN_EXE_parallax"))
+        .args(["recon", "--dataset"])
+        .arg(scene)
+        .arg("--calibration")
+        .arg(calibration)
+        .args(["--remove-box", bx, "--width", &VIEW_WIDTH.to_string()])
+        .args(["--depth-range", "0.5,7", "--steps", STEPS, "--grid", GRID, "--out"])
+        .arg(out)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "recon failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+#[test]
+fn daemon_recordings_calibrate_and_reconstruct_with_removal() {
+    let tmp = tmp_dir("daemon-rec-recon");
+    let rig = rig();
+    let studio = studio_options(SimFrames::Studio, POSES, Some(&target_path())).unwrap();
+    let state = daemon_state(rig.clone(), tmp.join("sessions"), 1.0, true, &studio).unwrap();
+    assert!(state.studio.is_some(), "a sim rig gets the studio");
+    let daemon = LocalDaemon::start(state).unwrap();
+    let cal_rec = record_session(&daemon.client, "cal", "calibration", POSES).unwrap();
+    let scene = record_session(&daemon.client, "scene", "scene", SCENE_FRAMESETS).unwrap();
+    daemon.shutdown().unwrap();
+
+    // Calibrate from the recording with its own rig copy.
+    let cal = tmp.join("cal");
+    let out = session::run(
+        &cal_rec,
+        &cal,
+        &SessionOptions {
+            target: Target::load(&target_path()).unwrap(),
+            rig: None,
+            focal_px: None,
+            calibrate: CalibrateOptions {
+                lens_model: Some(LensModelKind::OpenCv8),
+                ..Default::default()
+            },
+        },
+    )
+    .unwrap_or_else(|e| panic!("calibrating {}: {e}", cal_rec.display()));
+    let r = out.report.recording.as_ref().expect("recording counts");
+    assert_eq!(r.framesets_used, POSES, "every dance frameset calibrates");
+    assert_eq!(out.calibration.models.len(), CAMERAS);
+
+    let bx = remove_box(&rig);
+    let with_cal = tmp.join("recon-cal");
+    recon(&scene, &cal, &bx, &with_cal);
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(with_cal.join("metrics.json")).unwrap())
+            .unwrap();
+    let used = &m["cameras"]["recording"];
+    assert_eq!(used["framesets_used"], SCENE_FRAMESETS, "{m}");
+    assert_eq!(used["views"], SCENE_FRAMESETS * CAMERAS, "{m}");
+    assert!(
+        m["removal"].is_null(),
+        "no truth reaches the reconstruction of a recording: {m}"
+    );
+
+    // Scoring: the truth from here on only.
+    let truth_cams = cal_rec
+        .join(parallax_sim::session::studio::TRUTH_DIR)
+        .join("truth");
+    let with_truth = tmp.join("recon-truth");
+    recon(&scene, &truth_cams, &bx, &with_truth);
+    let a = score_removal(&scene, &with_cal).unwrap();
+    let b = score_removal(&scene, &with_truth).unwrap();
+    eprintln!(
+        "masked PSNR: calibrated cameras {:.2} dB, true cameras {:.2} dB ({} test views)",
+        a.psnr_masked_db, b.psnr_masked_db, a.views
+    );
+    assert!(
+        a.psnr_masked_db >= MIN_MASKED_PSNR_DB,
+        "calibrated: {:.2} dB < {MIN_MASKED_PSNR_DB} dB",
+        a.psnr_masked_db
+    );
+    assert!(
+        a.psnr_masked_db >= b.psnr_masked_db - MAX_LOSS_VS_TRUE_CAMERAS_DB,
+        "calibrated {:.2} dB vs true cameras {:.2} dB: loss > {MAX_LOSS_VS_TRUE_CAMERAS_DB} dB",
+        a.psnr_masked_db,
+        b.psnr_masked_db
+    );
+    let _ = std::fs::remove_dir_all(&tmp);
+}
