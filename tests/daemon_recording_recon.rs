@@ -105,7 +105,15 @@ fn recon(scene: &Path, calibration: &Path, bx: &str, out: &Path) {
         .arg("--calibration")
         .arg(calibration)
         .args(["--remove-box", bx, "--width", &VIEW_WIDTH.to_string()])
-        .args(["--depth-range", "0.5,7", "--steps", STEPS, "--grid", GRID, "--out"])
+        .args([
+            "--depth-range",
+            "0.5,7",
+            "--steps",
+            STEPS,
+            "--grid",
+            GRID,
+            "--out",
+        ])
         .arg(out)
         .output()
         .unwrap();

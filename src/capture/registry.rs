@@ -154,8 +154,14 @@ fn hardware_trigger(rig: &Rig) -> anyhow::Result<Option<Box<dyn TriggerSource>>>
 pub fn open_rig_studio(
     rig: &Rig,
     opts: &parallax_sim::session::studio::StudioOptions,
-) -> anyhow::Result<(CaptureRig, Option<parallax_sim::session::studio::StudioControl>)> {
-    let is_sim = rig.cameras.first().is_some_and(|c| c.backend == Backend::Sim);
+) -> anyhow::Result<(
+    CaptureRig,
+    Option<parallax_sim::session::studio::StudioControl>,
+)> {
+    let is_sim = rig
+        .cameras
+        .first()
+        .is_some_and(|c| c.backend == Backend::Sim);
     if !is_sim || rig.trigger.kind == TriggerKind::FreeRun {
         // The studio's shows are paced by the trigger; a free-running sim rig keeps the pattern.
         return Ok((open_rig(rig, None)?, None));

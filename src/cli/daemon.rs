@@ -9,9 +9,9 @@ use std::time::Duration;
 use crate::capture::pipeline::{Pipeline, PipelineConfig};
 use crate::capture::registry::open_rig_studio;
 use crate::daemon::{check_listen, read_token, serve, AppState, Studio, DEFAULT_LISTEN};
-use parallax_sim::session::studio::{StudioOptions, StudioShow};
 use clap::Args;
 use parallax_core::Rig;
+use parallax_sim::session::studio::{StudioOptions, StudioShow};
 
 #[derive(Args, Debug)]
 pub struct DaemonArgs {

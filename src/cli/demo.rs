@@ -114,22 +114,23 @@ impl LocalDaemon {
         let addr = std_listener.local_addr()?;
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let st = state.clone();
-        let thread = std::thread::Builder::new()
-            .name("daemon".into())
-            .spawn(move || -> Result<()> {
-                let rt = tokio::runtime::Builder::new_multi_thread()
-                    .worker_threads(2)
-                    .enable_all()
-                    .build()?;
-                rt.block_on(async move {
-                    let listener = tokio::net::TcpListener::from_std(std_listener)?;
-                    crate::daemon::serve(listener, st, async move {
-                        let _ = rx.await;
+        let thread =
+            std::thread::Builder::new()
+                .name("daemon".into())
+                .spawn(move || -> Result<()> {
+                    let rt = tokio::runtime::Builder::new_multi_thread()
+                        .worker_threads(2)
+                        .enable_all()
+                        .build()?;
+                    rt.block_on(async move {
+                        let listener = tokio::net::TcpListener::from_std(std_listener)?;
+                        crate::daemon::serve(listener, st, async move {
+                            let _ = rx.await;
+                        })
+                        .await?;
+                        anyhow::Ok(())
                     })
-                    .await?;
-                    anyhow::Ok(())
-                })
-            })?;
+                })?;
         Ok(LocalDaemon {
             client: Client::new(addr.to_string(), None),
             stop: Some(tx),
@@ -177,13 +178,19 @@ pub fn record_session(client: &Client, id: &str, kind: &str, triggers: usize) ->
     let deadline = Instant::now() + LOCKSTEP_TIMEOUT;
     while client.get("/readyz")?.status != 200 {
         if Instant::now() > deadline {
-            bail!("the daemon's cameras did not connect: {}", client.get("/readyz")?.text());
+            bail!(
+                "the daemon's cameras did not connect: {}",
+                client.get("/readyz")?.text()
+            );
         }
         std::thread::sleep(POLL);
     }
     let body = serde_json::json!({"id": id, "kind": kind});
     println!("\n$ curl -X POST {}/record/start -d '{body}'", client.addr);
-    ok(client.post("/record/start", Some(&body))?, "POST /record/start")?;
+    ok(
+        client.post("/record/start", Some(&body))?,
+        "POST /record/start",
+    )?;
     let written = || -> Result<u64> {
         let st = ok(client.get("/status")?, "GET /status")?;
         Ok(st
@@ -191,7 +198,10 @@ pub fn record_session(client: &Client, id: &str, kind: &str, triggers: usize) ->
             .and_then(Value::as_u64)
             .unwrap_or(0))
     };
-    println!("$ curl -X POST {}/trigger -d '{{\"count\": 1}}'   # × {triggers}", client.addr);
+    println!(
+        "$ curl -X POST {}/trigger -d '{{\"count\": 1}}'   # × {triggers}",
+        client.addr
+    );
     let mut timed_out = 0;
     for k in 0..triggers {
         ok(
@@ -278,18 +288,19 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
         a.poses
     );
     let t0 = Instant::now();
-    let studio = super::daemon::studio_options(
-        super::daemon::SimFrames::Studio,
-        a.poses,
-        Some(&a.target),
-    )?;
-    let state = super::daemon::daemon_state(rig_file.clone(), sessions.clone(), 1.0, true, &studio)?;
+    let studio =
+        super::daemon::studio_options(super::daemon::SimFrames::Studio, a.poses, Some(&a.target))?;
+    let state =
+        super::daemon::daemon_state(rig_file.clone(), sessions.clone(), 1.0, true, &studio)?;
     if state.studio.is_none() {
         bail!("{rig}: not a software-triggered simulated rig; the demo needs the sim studio");
     }
     let daemon = LocalDaemon::start(state)?;
     let cal_session = record_session(&daemon.client, "calibration", "calibration", a.poses)?;
-    times.push(("record calibration session (daemon)", t0.elapsed().as_secs_f64()));
+    times.push((
+        "record calibration session (daemon)",
+        t0.elapsed().as_secs_f64(),
+    ));
     let t1 = Instant::now();
     let scene = record_session(&daemon.client, "scene", "scene", DEMO_SCENE_FRAMESETS)?;
     times.push(("record scene session (daemon)", t1.elapsed().as_secs_f64()));
@@ -377,9 +388,18 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     score_against_truth(&truth_dir, &calib)?;
     heldout_disparity(&truth_dir, &calib, &rectified)?;
     let removal = score_removal(&scene, &recon)?;
-    println!("object removal vs the object-free room (simulator truth, {} test views):", removal.views);
-    println!("  PSNR in the removed region   {:.2} dB", removal.psnr_masked_db);
-    println!("  PSNR over the whole view     {:.2} dB", removal.psnr_full_db);
+    println!(
+        "object removal vs the object-free room (simulator truth, {} test views):",
+        removal.views
+    );
+    println!(
+        "  PSNR in the removed region   {:.2} dB",
+        removal.psnr_masked_db
+    );
+    println!(
+        "  PSNR over the whole view     {:.2} dB",
+        removal.psnr_full_db
+    );
     std::fs::write(
         recon.join("truth_score.json"),
         serde_json::to_string_pretty(&removal)?,
@@ -455,7 +475,10 @@ pub fn score_removal(session: &Path, recon: &Path) -> Result<RemovalScore> {
         }
     }
     if masked.is_empty() {
-        bail!("{}: no test render with a removal mask to score", renders.display());
+        bail!(
+            "{}: no test render with a removal mask to score",
+            renders.display()
+        );
     }
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     Ok(RemovalScore {

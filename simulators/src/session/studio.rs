@@ -323,7 +323,9 @@ impl StudioSource {
         if cam.width != req.width || cam.height != req.height {
             return super::source::blank(req);
         }
-        let slot = (req.time_ns - start_ns).div_euclid(self.period_ns.max(1)).max(0) as usize;
+        let slot = (req.time_ns - start_ns)
+            .div_euclid(self.period_ns.max(1))
+            .max(0) as usize;
         let k = slot % self.session.poses.len();
         let session = self.session.clone();
         let rays = self.dance_rays[ci].get_or_insert_with(|| session.ray_map(ci));
