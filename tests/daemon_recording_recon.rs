@@ -104,7 +104,8 @@ fn recon(scene: &Path, calibration: &Path, bx: &str, out: &Path) {
         .arg(scene)
         .arg("--calibration")
         .arg(calibration)
-        .args(["--remove-box", bx, "--width", &VIEW_WIDTH.to_string()])
+        .arg(format!("--remove-box={bx}"))
+        .args(["--width", &VIEW_WIDTH.to_string()])
         .args([
             "--depth-range",
             "0.5,7",

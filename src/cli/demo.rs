@@ -364,8 +364,8 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
             &s(&scene),
             "--calibration",
             &s(&calib),
-            "--remove-box",
-            &remove_box,
+            // One `=`-joined argument: the box starts with a minus sign.
+            &format!("--remove-box={remove_box}"),
             "--width",
             &a.recon_width.to_string(),
             "--depth-range",
