@@ -13,7 +13,7 @@ pub const MAX_DEPTH: usize = 3;
 const MAX_ENTRIES_PER_DIR: usize = 256;
 
 /// Folders never descended into: frame and image stores of the stages.
-const SKIP_DIRS: [&str; 10] = [
+const SKIP_DIRS: [&str; 12] = [
     "cams",
     "frames",
     "renders",
@@ -24,6 +24,9 @@ const SKIP_DIRS: [&str; 10] = [
     "clean",
     "clean_depth",
     "report",
+    // The sim studio's truth beside a recording (scoring only, never a stage of the run).
+    "sim-truth",
+    "inpaint_only",
 ];
 
 /// What wrote a folder.

@@ -77,9 +77,26 @@ fn mask_of(dir: &Path, name: &str) -> Result<Option<img::Plane>, ReportError> {
     }))
 }
 
+/// Removal scores written beside a reconstruction after it ran (`parallax demo` scores a
+/// recording's reconstruction against the simulator's truth into it).
+pub const TRUTH_SCORE_FILE: &str = "truth_score.json";
+
 /// Adds the reconstruction section of `st`.
 pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), ReportError> {
-    let m = read_json(&st.dir.join("metrics.json"))?;
+    let mut m = read_json(&st.dir.join("metrics.json"))?;
+    // A dataset without truth (a recording) leaves `removal` null; whoever holds the truth may
+    // score the run afterwards into TRUTH_SCORE_FILE, in the same shape.
+    if m.get("removal").is_some_and(Value::is_null) {
+        let scored = st.dir.join(TRUTH_SCORE_FILE);
+        if scored.is_file() {
+            let t = read_json(&scored)?;
+            for k in ["removal", "inpaint_only"] {
+                if let (Some(v), Some(o)) = (t.get(k), m.as_object_mut()) {
+                    o.insert(k.to_string(), v.clone());
+                }
+            }
+        }
+    }
     let removal = m.get("removal").is_some() || m.get("removal_box").is_some();
     let calib = text(&m, "/cameras/calibration_dir");
     let cmd = format!(

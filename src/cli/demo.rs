@@ -71,10 +71,18 @@ const DEMO_RECON_GRID: usize = 64;
 const DEMO_DEPTH_RANGE_M: &str = "0.5,7";
 /// Margin a user's box keeps around the crate, m (a box drawn by hand is loose).
 const REMOVE_BOX_MARGIN_M: f64 = 0.05;
-/// Longest wait for one triggered frameset to be written before the next trigger is sent.
-/// Rendering 8 dance frames of 2048×1536 and encoding them takes a few seconds in release on
-/// 2 cores; a frameset missing a dropped frame never completes and costs this once.
-const LOCKSTEP_TIMEOUT: Duration = Duration::from_secs(60);
+/// Triggers sent but not yet seen as written framesets, at most. A frame the sim drops never
+/// arrives, and its frameset closes (incomplete) only when that camera's next frame moves
+/// past it, i.e. after the next trigger: waiting for each frameset before the next trigger
+/// would stall on a drop. Two in flight let a drop close while bounding what queues up
+/// (the daemon's frame and writer queues hold far more than two framesets).
+const MAX_IN_FLIGHT: u64 = 2;
+/// A wait ends when nothing moved (frames received, framesets written) for this long: a
+/// trigger whose frames were all dropped never becomes a frameset, and the last framesets of
+/// a session, when one of their frames was dropped, close only when the recording stops.
+/// Far above the slowest frame a sim camera renders (the studio's first room image at
+/// 2048×1536, a few seconds in a release build on 2 cores).
+const NO_PROGRESS: Duration = Duration::from_secs(60);
 /// Poll period of `GET /status` while waiting.
 const POLL: Duration = Duration::from_millis(50);
 
@@ -165,8 +173,10 @@ impl Drop for LocalDaemon {
         let _ = self.stop_server();
     }
 }
+
 /// One session recorded through the daemon's API, as a user records it: start, one trigger
-/// per frameset (each waited for, so nothing queues up), stop. Returns the session folder.
+/// per frameset (at most [`MAX_IN_FLIGHT`] not yet written, so nothing queues up and a dropped
+/// frame is counted, not waited on), stop. Returns the session folder.
 pub fn record_session(client: &Client, id: &str, kind: &str, triggers: usize) -> Result<PathBuf> {
     let ok = |r: crate::daemon::client::HttpResponse, what: &str| -> Result<Value> {
         if !(200..300).contains(&r.status) {
@@ -175,7 +185,7 @@ pub fn record_session(client: &Client, id: &str, kind: &str, triggers: usize) ->
         r.json()
     };
     let t0 = Instant::now();
-    let deadline = Instant::now() + LOCKSTEP_TIMEOUT;
+    let deadline = Instant::now() + NO_PROGRESS;
     while client.get("/readyz")?.status != 200 {
         if Instant::now() > deadline {
             bail!(
@@ -191,32 +201,49 @@ pub fn record_session(client: &Client, id: &str, kind: &str, triggers: usize) ->
         client.post("/record/start", Some(&body))?,
         "POST /record/start",
     )?;
-    let written = || -> Result<u64> {
+    let progress = || -> Result<(u64, u64)> {
         let st = ok(client.get("/status")?, "GET /status")?;
-        Ok(st
+        let written = st
             .pointer("/recording/framesets_written")
             .and_then(Value::as_u64)
-            .unwrap_or(0))
+            .unwrap_or(0);
+        let frames = st.get("frames_total").and_then(Value::as_u64).unwrap_or(0);
+        Ok((written, frames))
+    };
+    // Waits until `done(written)` or nothing moved for NO_PROGRESS; false on the latter.
+    let wait = |done: &dyn Fn(u64) -> bool| -> Result<bool> {
+        let mut last = progress()?;
+        let mut since = Instant::now();
+        while !done(last.0) {
+            if since.elapsed() > NO_PROGRESS {
+                return Ok(false);
+            }
+            std::thread::sleep(POLL);
+            let now = progress()?;
+            if now != last {
+                last = now;
+                since = Instant::now();
+            }
+        }
+        Ok(true)
     };
     println!(
-        "$ curl -X POST {}/trigger -d '{{\"count\": 1}}'   # × {triggers}",
+        "$ curl -X POST {}/trigger -d '{{\"count\": 1}}'   # × {triggers}, at most {MAX_IN_FLIGHT} in flight",
         client.addr
     );
-    let mut timed_out = 0;
-    for k in 0..triggers {
+    let mut stalls = 0;
+    for k in 0..triggers as u64 {
+        if !wait(&|w| w + MAX_IN_FLIGHT > k)? {
+            stalls += 1;
+        }
         ok(
             client.post("/trigger", Some(&serde_json::json!({"count": 1})))?,
             "POST /trigger",
         )?;
-        let deadline = Instant::now() + LOCKSTEP_TIMEOUT;
-        while written()? < k as u64 + 1 {
-            if Instant::now() > deadline {
-                timed_out += 1;
-                break;
-            }
-            std::thread::sleep(POLL);
-        }
-        eprint!("\r  {id}: {}/{triggers} framesets written", written()?);
+        eprint!("\r  {id}: {}/{triggers} triggers sent", k + 1);
+    }
+    if !wait(&|w| w >= triggers as u64)? {
+        stalls += 1;
     }
     eprintln!();
     println!("$ curl -X POST {}/record/stop", client.addr);
@@ -226,7 +253,8 @@ pub fn record_session(client: &Client, id: &str, kind: &str, triggers: usize) ->
         .and_then(Value::as_str)
         .context("POST /record/stop: no `dir` in the answer")?;
     println!(
-        "  session {id}: {} framesets written ({} complete), {timed_out} waits timed out, {:.1} s",
+        "  session {id}: {triggers} triggers, {} framesets written ({} complete), {stalls} waits \
+         ended without progress, {:.1} s",
         summary["framesets_written"],
         summary["framesets_complete"],
         t0.elapsed().as_secs_f64()
@@ -395,18 +423,23 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
         removal.views
     );
     println!(
-        "  PSNR in the removed region   {:.2} dB",
-        removal.psnr_masked_db
+        "  PSNR in the removed region   {:.2} dB inpaint only → {:.2} dB field with view selection",
+        removal.inpaint_only_psnr_masked_db, removal.psnr_masked_db
     );
     println!(
         "  PSNR over the whole view     {:.2} dB",
         removal.psnr_full_db
     );
-    std::fs::write(
-        recon.join("truth_score.json"),
-        serde_json::to_string_pretty(&removal)?,
-    )
-    .with_context(|| s(&recon.join("truth_score.json")))?;
+    // In metrics.json's `removal` / `inpaint_only` shape, so `parallax report` shows it.
+    let scored = recon.join(parallax_report::recon::TRUTH_SCORE_FILE);
+    let json = serde_json::json!({
+        "scored_by": "parallax demo, against the sim studio's object-free room (sim-truth/clean)",
+        "removal": {"psnr_masked_db": removal.psnr_masked_db,
+                    "psnr_full_db": removal.psnr_full_db, "views": removal.views},
+        "inpaint_only": {"psnr_masked_db": removal.inpaint_only_psnr_masked_db,
+                         "views": removal.views},
+    });
+    std::fs::write(&scored, serde_json::to_string_pretty(&json)?).with_context(|| s(&scored))?;
     super::report::run(super::report::ReportArgs {
         run_dir: a.out.clone(),
         out: None,
@@ -421,6 +454,9 @@ pub struct RemovalScore {
     /// Mean over test views of the PSNR inside the removal mask recon used.
     pub psnr_masked_db: f64,
     pub psnr_full_db: f64,
+    /// The same masked PSNR of baseline (a), each test view inpainted alone
+    /// (`OUT/inpaint_only/`), over the same views.
+    pub inpaint_only_psnr_masked_db: f64,
 }
 
 /// The renders `parallax recon` wrote for its test views (`renders/<camera>/<frameset>.png`)
@@ -433,7 +469,7 @@ pub fn score_removal(session: &Path, recon: &Path) -> Result<RemovalScore> {
     use parallax_recon::recording::downsample_area;
     let truth = session.join(parallax_sim::session::studio::TRUTH_DIR);
     let renders = recon.join("renders");
-    let (mut masked, mut full) = (Vec::new(), Vec::new());
+    let (mut masked, mut full, mut baseline) = (Vec::new(), Vec::new(), Vec::new());
     for cam in std::fs::read_dir(&renders).with_context(|| s(&renders))? {
         let cam = cam?.path();
         let Some(id) = cam.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
@@ -472,8 +508,17 @@ pub fn score_removal(session: &Path, recon: &Path) -> Result<RemovalScore> {
             })?;
             let gt = to_rgb(&gt);
             let render = to_rgb(&render);
-            if let Some(p) = psnr(&render, &gt, Some(&mask)) {
+            let base_path = recon
+                .join("inpaint_only")
+                .join(&id)
+                .join(format!("{stem}.png"));
+            let base = to_rgb(&read_png(&base_path).with_context(|| s(&base_path))?.to_unit_f32());
+            if let (Some(p), Some(q)) = (
+                psnr(&render, &gt, Some(&mask)),
+                psnr(&base, &gt, Some(&mask)),
+            ) {
                 masked.push(p);
+                baseline.push(q);
             }
             if let Some(p) = psnr(&render, &gt, None) {
                 full.push(p);
@@ -491,6 +536,7 @@ pub fn score_removal(session: &Path, recon: &Path) -> Result<RemovalScore> {
         views: masked.len(),
         psnr_masked_db: mean(&masked),
         psnr_full_db: mean(&full),
+        inpaint_only_psnr_masked_db: mean(&baseline),
     })
 }
 
@@ -660,13 +706,11 @@ fn summarize(calib: &Path, rectified: &Path, recon: &Path) {
     if let Ok(m) = read_json(&recon.join("metrics.json")) {
         println!("reconstruction ({}):", recon.join("metrics.json").display());
         show("held-out PSNR dB", m.pointer("/heldout_psnr_db"));
+        // A recording carries no truth: the removal's PSNR is scored by the demo below.
+        show("views used", m.pointer("/cameras/recording/views"));
         show(
-            "inpaint only, PSNR in mask dB",
-            m.pointer("/inpaint_only/psnr_masked_db"),
-        );
-        show(
-            "field with view selection, PSNR in mask dB",
-            m.pointer("/removal/psnr_masked_db"),
+            "incomplete framesets skipped",
+            m.pointer("/cameras/recording/incomplete_framesets_skipped"),
         );
         show("train s", m.pointer("/train_secs"));
     }

@@ -847,13 +847,21 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             &v.composited(ds.background),
         )?;
     }
+    // Baseline (a), each test view inpainted in its own mask, written beside the field's
+    // renders so a dataset without truth (a recording) can be scored afterwards.
+    let a = inpaint_only(&ds, &prep.test_masks, inp.as_ref())?;
+    for (v, (rgb, _)) in ds.test.iter().zip(&a) {
+        write_png_unit(
+            &args.out.join("inpaint_only").join(format!("{}.png", v.name)),
+            rgb,
+        )?;
+    }
     let has_gt = ds.test.iter().all(|v| v.clean_rgb.is_some()) && !ds.test.is_empty();
     let (field_metrics, baseline) = if has_gt {
         let preds: Vec<_> = renders
             .iter()
             .map(|r| (r.rgb.clone(), Some(r.depth_m.clone())))
             .collect();
-        let a = inpaint_only(&ds, &prep.test_masks, inp.as_ref())?;
         (
             Some(score(&ds.test, &preds, &prep.test_masks)?),
             Some(score(&ds.test, &a, &prep.test_masks)?),
