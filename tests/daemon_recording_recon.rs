@@ -130,7 +130,15 @@ fn daemon_recordings_calibrate_and_reconstruct_with_removal() {
     let tmp = tmp_dir("daemon-rec-recon");
     let rig = rig();
     let studio = studio_options(SimFrames::Studio, POSES, Some(&target_path())).unwrap();
-    let state = daemon_state(rig.clone(), tmp.join("sessions"), 1.0, false, &studio, |_| Ok(None)).unwrap();
+    let state = daemon_state(
+        rig.clone(),
+        tmp.join("sessions"),
+        1.0,
+        false,
+        &studio,
+        |_| Ok(None),
+    )
+    .unwrap();
     assert!(state.studio.is_some(), "a sim rig gets the studio");
     let daemon = LocalDaemon::start(state).unwrap();
     let cal_rec = record_session(&daemon.client, "cal", "calibration", POSES).unwrap();

@@ -318,10 +318,14 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     let t0 = Instant::now();
     let studio =
         super::daemon::studio_options(super::daemon::SimFrames::Studio, a.poses, Some(&a.target))?;
-    let state =
-        super::daemon::daemon_state(rig_file.clone(), sessions.clone(), 1.0, false, &studio, |_| {
-            Ok(None)
-        })?;
+    let state = super::daemon::daemon_state(
+        rig_file.clone(),
+        sessions.clone(),
+        1.0,
+        false,
+        &studio,
+        |_| Ok(None),
+    )?;
     if state.studio.is_none() {
         bail!("{rig}: not a software-triggered simulated rig; the demo needs the sim studio");
     }
@@ -512,7 +516,11 @@ pub fn score_removal(session: &Path, recon: &Path) -> Result<RemovalScore> {
                 .join("inpaint_only")
                 .join(&id)
                 .join(format!("{stem}.png"));
-            let base = to_rgb(&read_png(&base_path).with_context(|| s(&base_path))?.to_unit_f32());
+            let base = to_rgb(
+                &read_png(&base_path)
+                    .with_context(|| s(&base_path))?
+                    .to_unit_f32(),
+            );
             if let (Some(p), Some(q)) = (
                 psnr(&render, &gt, Some(&mask)),
                 psnr(&base, &gt, Some(&mask)),

@@ -852,7 +852,10 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     let a = inpaint_only(&ds, &prep.test_masks, inp.as_ref())?;
     for (v, (rgb, _)) in ds.test.iter().zip(&a) {
         write_png_unit(
-            &args.out.join("inpaint_only").join(format!("{}.png", v.name)),
+            &args
+                .out
+                .join("inpaint_only")
+                .join(format!("{}.png", v.name)),
             rgb,
         )?;
     }

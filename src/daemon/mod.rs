@@ -562,7 +562,10 @@ async fn record_start(
 async fn record_stop(State(st): State<Arc<AppState>>) -> Response {
     let s = st.clone();
     let stop = move || {
-        let summary = s.pipeline.stop_recording().map_err(|e| pipeline_error(&e))?;
+        let summary = s
+            .pipeline
+            .stop_recording()
+            .map_err(|e| pipeline_error(&e))?;
         if let Some(studio) = &s.studio {
             studio
                 .finish(&s.pipeline, Path::new(&summary.dir))
