@@ -62,7 +62,7 @@ pub struct RecordingOptions {
 /// `factor`×`factor` block); with pixel centres at integers a block's centre maps as
 /// [`scaled_lens`] assumes. `None` when `factor` does not divide both sides.
 pub fn downsample_area(img: &ImageF32, factor: u32) -> Option<ImageF32> {
-    if factor == 0 || img.width % factor != 0 || img.height % factor != 0 {
+    if factor == 0 || !img.width.is_multiple_of(factor) || !img.height.is_multiple_of(factor) {
         return None;
     }
     if factor == 1 {
