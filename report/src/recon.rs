@@ -39,16 +39,37 @@ fn png(im: &Rgb, alt: &str) -> Result<Content, ReportError> {
 }
 
 /// Names of the rendered views: `renders/<name>.png` without the `_depth`/`_opacity` ones.
+/// Render names under `dir`: `NAME.png`, and `SUB/NAME.png` one folder down (views of a
+/// recording are named `<camera>/<frameset>`); depth and opacity companions left out.
 fn render_names(dir: &Path) -> Vec<String> {
-    let Ok(rd) = std::fs::read_dir(dir) else {
-        return Vec::new();
+    let list = |d: &Path| -> Vec<(String, bool)> {
+        let Ok(rd) = std::fs::read_dir(d) else {
+            return Vec::new();
+        };
+        rd.filter_map(|e| e.ok())
+            .filter_map(|e| {
+                let is_dir = e.file_type().is_ok_and(|t| t.is_dir());
+                e.file_name().to_str().map(|n| (n.to_string(), is_dir))
+            })
+            .collect()
     };
-    let mut names: Vec<String> = rd
-        .filter_map(|e| e.ok())
-        .filter_map(|e| e.file_name().to_str().map(str::to_string))
-        .filter_map(|n| n.strip_suffix(".png").map(str::to_string))
-        .filter(|n| !n.ends_with("_depth") && !n.ends_with("_opacity"))
-        .collect();
+    let png_name = |n: &str| {
+        n.strip_suffix(".png")
+            .filter(|n| !n.ends_with("_depth") && !n.ends_with("_opacity"))
+            .map(str::to_string)
+    };
+    let mut names = Vec::new();
+    for (n, is_dir) in list(dir) {
+        if is_dir {
+            for (m, sub_dir) in list(&dir.join(&n)) {
+                if let (false, Some(m)) = (sub_dir, png_name(&m)) {
+                    names.push(format!("{n}/{m}"));
+                }
+            }
+        } else if let Some(n) = png_name(&n) {
+            names.push(n);
+        }
+    }
     names.sort();
     names
 }
