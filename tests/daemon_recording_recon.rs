@@ -188,8 +188,9 @@ fn daemon_recordings_calibrate_and_reconstruct_with_removal() {
     let a = score_removal(&scene, &with_cal).unwrap();
     let b = score_removal(&scene, &with_truth).unwrap();
     eprintln!(
-        "masked PSNR: calibrated cameras {:.2} dB, true cameras {:.2} dB ({} test views)",
-        a.psnr_masked_db, b.psnr_masked_db, a.views
+        "masked PSNR: calibrated cameras {:.2} dB, true cameras {:.2} dB, inpainting alone \
+         {:.2} dB ({} test views)",
+        a.psnr_masked_db, b.psnr_masked_db, a.inpaint_only_psnr_masked_db, a.views
     );
     assert!(
         a.psnr_masked_db >= MIN_MASKED_PSNR_DB,
