@@ -80,9 +80,12 @@ const MAX_IN_FLIGHT: u64 = 2;
 /// A wait ends when nothing moved (frames received, framesets written) for this long: a
 /// trigger whose frames were all dropped never becomes a frameset, and the last framesets of
 /// a session, when one of their frames was dropped, close only when the recording stops.
-/// Far above the slowest frame a sim camera renders (the studio's first room image at
-/// 2048×1536, a few seconds in a release build on 2 cores).
-const NO_PROGRESS: Duration = Duration::from_secs(60);
+/// The sim renders a trigger's frames in one go, every camera in turn, before any arrives:
+/// the dance or the studio's first room image at 2048×1536 for 8 cameras took up to a minute
+/// per trigger here (release build, 2 cores shared with other builds; several in a debug
+/// build), so a shorter wait ends while frames are still coming and loses them at the stop.
+/// A wait that ends for a real loss costs this once.
+const NO_PROGRESS: Duration = Duration::from_secs(300);
 /// Poll period of `GET /status` while waiting.
 const POLL: Duration = Duration::from_millis(50);
 
