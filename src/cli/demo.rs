@@ -83,8 +83,10 @@ const MAX_IN_FLIGHT: u64 = 2;
 /// The sim renders a trigger's frames in one go, every camera in turn, before any arrives:
 /// the dance or the studio's first room image at 2048×1536 for 8 cameras took up to a minute
 /// per trigger here (release build, 2 cores shared with other builds; several in a debug
-/// build), so a shorter wait ends while frames are still coming and loses them at the stop.
-/// A wait that ends for a real loss costs this once.
+/// build), so a shorter wait ends while frames are still coming. A wait that ends for a real
+/// loss costs this once. (Open: on rigs/sim-planar-4x2.toml the frames of the last two
+/// triggers of a session arrive only after later triggers, i.e. in the next session; see
+/// the helper report of branch demo12b.)
 const NO_PROGRESS: Duration = Duration::from_secs(300);
 /// Poll period of `GET /status` while waiting.
 const POLL: Duration = Duration::from_millis(50);
