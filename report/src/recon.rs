@@ -39,16 +39,37 @@ fn png(im: &Rgb, alt: &str) -> Result<Content, ReportError> {
 }
 
 /// Names of the rendered views: `renders/<name>.png` without the `_depth`/`_opacity` ones.
+/// Render names under `dir`: `NAME.png`, and `SUB/NAME.png` one folder down (views of a
+/// recording are named `<camera>/<frameset>`); depth and opacity companions left out.
 fn render_names(dir: &Path) -> Vec<String> {
-    let Ok(rd) = std::fs::read_dir(dir) else {
-        return Vec::new();
+    let list = |d: &Path| -> Vec<(String, bool)> {
+        let Ok(rd) = std::fs::read_dir(d) else {
+            return Vec::new();
+        };
+        rd.filter_map(|e| e.ok())
+            .filter_map(|e| {
+                let is_dir = e.file_type().is_ok_and(|t| t.is_dir());
+                e.file_name().to_str().map(|n| (n.to_string(), is_dir))
+            })
+            .collect()
     };
-    let mut names: Vec<String> = rd
-        .filter_map(|e| e.ok())
-        .filter_map(|e| e.file_name().to_str().map(str::to_string))
-        .filter_map(|n| n.strip_suffix(".png").map(str::to_string))
-        .filter(|n| !n.ends_with("_depth") && !n.ends_with("_opacity"))
-        .collect();
+    let png_name = |n: &str| {
+        n.strip_suffix(".png")
+            .filter(|n| !n.ends_with("_depth") && !n.ends_with("_opacity"))
+            .map(str::to_string)
+    };
+    let mut names = Vec::new();
+    for (n, is_dir) in list(dir) {
+        if is_dir {
+            for (m, sub_dir) in list(&dir.join(&n)) {
+                if let (false, Some(m)) = (sub_dir, png_name(&m)) {
+                    names.push(format!("{n}/{m}"));
+                }
+            }
+        } else if let Some(n) = png_name(&n) {
+            names.push(n);
+        }
+    }
     names.sort();
     names
 }
@@ -77,9 +98,26 @@ fn mask_of(dir: &Path, name: &str) -> Result<Option<img::Plane>, ReportError> {
     }))
 }
 
+/// Removal scores written beside a reconstruction after it ran (`parallax demo` scores a
+/// recording's reconstruction against the simulator's truth into it).
+pub const TRUTH_SCORE_FILE: &str = "truth_score.json";
+
 /// Adds the reconstruction section of `st`.
 pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), ReportError> {
-    let m = read_json(&st.dir.join("metrics.json"))?;
+    let mut m = read_json(&st.dir.join("metrics.json"))?;
+    // A dataset without truth (a recording) leaves `removal` null; whoever holds the truth may
+    // score the run afterwards into TRUTH_SCORE_FILE, in the same shape.
+    if m.get("removal").is_some_and(Value::is_null) {
+        let scored = st.dir.join(TRUTH_SCORE_FILE);
+        if scored.is_file() {
+            let t = read_json(&scored)?;
+            for k in ["removal", "inpaint_only"] {
+                if let (Some(v), Some(o)) = (t.get(k), m.as_object_mut()) {
+                    o.insert(k.to_string(), v.clone());
+                }
+            }
+        }
+    }
     let removal = m.get("removal").is_some() || m.get("removal_box").is_some();
     let calib = text(&m, "/cameras/calibration_dir");
     let cmd = format!(

@@ -165,6 +165,10 @@ pub struct ReconArgs {
     /// box spans in front of every camera.
     #[arg(long)]
     pub depth_range: Option<String>,
+    /// A recording: view width in pixels; frames are area-averaged down by the integer factor
+    /// frame width / WIDTH, which must divide both sides (default: full size).
+    #[arg(long)]
+    pub width: Option<u32>,
     /// Selection rounds of view selection (each drops the views below the median confidence).
     #[arg(long, default_value_t = 2)]
     pub rounds: usize,
@@ -627,6 +631,7 @@ fn load_recording(args: &ReconArgs, dir: &Path) -> Result<(Dataset, serde_json::
             .transpose()?,
         scene_box: args.scene_box.as_deref().map(parse_box).transpose()?,
         depth_range_m,
+        width: args.width,
     };
     let (ds, report) = parallax_recon::recording::load_recording(dir, &cams, &opts)
         .with_context(|| format!("loading recording {}", dir.display()))?;
@@ -843,13 +848,24 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             &v.composited(ds.background),
         )?;
     }
+    // Baseline (a), each test view inpainted in its own mask, written beside the field's
+    // renders so a dataset without truth (a recording) can be scored afterwards.
+    let a = inpaint_only(&ds, &prep.test_masks, inp.as_ref())?;
+    for (v, (rgb, _)) in ds.test.iter().zip(&a) {
+        write_png_unit(
+            &args
+                .out
+                .join("inpaint_only")
+                .join(format!("{}.png", v.name)),
+            rgb,
+        )?;
+    }
     let has_gt = ds.test.iter().all(|v| v.clean_rgb.is_some()) && !ds.test.is_empty();
     let (field_metrics, baseline) = if has_gt {
         let preds: Vec<_> = renders
             .iter()
             .map(|r| (r.rgb.clone(), Some(r.depth_m.clone())))
             .collect();
-        let a = inpaint_only(&ds, &prep.test_masks, inp.as_ref())?;
         (
             Some(score(&ds.test, &preds, &prep.test_masks)?),
             Some(score(&ds.test, &a, &prep.test_masks)?),
