@@ -182,6 +182,35 @@ fn raw_recording_calibrates_like_its_png_twin_and_bad_frames_are_counted() {
     assert_eq!(r["framesets_used"], 8, "{m}");
     assert_eq!(r["views"], 8 * CAMERAS, "{m}");
 
+    // An mrcal export of the recording keeps the calibration's own models, mrcal's
+    // optimization_inputs with them (mrcal's uncertainty tools need the solve; the models'
+    // agreement with mrcal is calib/tests/mrcal_optimization_inputs.rs).
+    let exp = tmp.join("export-mrcal");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_parallax"))
+        .args(["export", "--format", "mrcal", "--json", "--recording"])
+        .arg(&raw)
+        .arg("--calibration")
+        .arg(tmp.join("cal-raw"))
+        .arg("--out")
+        .arg(&exp)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "export failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for c in v["cameras"].as_array().unwrap() {
+        assert_eq!(c["mrcal_optimization_inputs"], true, "{c}");
+        let name = format!("camera-{}.cameramodel", c["calibrated_id"]);
+        assert_eq!(
+            std::fs::read(exp.join(&name)).unwrap(),
+            std::fs::read(tmp.join("cal-raw").join(&name)).unwrap(),
+            "{name} is the calibration's file"
+        );
+    }
+
     // Damage the PNG recording: flag one frame corrupt, drop another frameset's row of
     // camera 1, truncate a third frameset's file of camera 2.
     let lines: Vec<String> = std::fs::read_to_string(png.join("frames.csv"))

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use parallax::cli::daemon::{daemon_state, studio_options, SimFrames};
-use parallax::cli::demo::{record_session, LocalDaemon};
+use parallax::cli::demo::{record_guided_session, LocalDaemon};
 use parallax::daemon::live::{rig_tolerance, LiveOptions};
 use parallax_calib::guide::GuideOptions;
 use parallax_calib::Target;
@@ -20,9 +20,10 @@ const POSES: usize = 12;
 /// The live worker detects on previews behind the recorder; it may still be working when the
 /// session stops. Bounded so a guide that never fills fails instead of hanging.
 const GUIDE_WAIT: Duration = Duration::from_secs(300);
-/// Accepted poses the guide must report: every dance pose is seen whole by at least one
-/// camera, but the live worker may skip framesets while busy, so a third of them.
-const MIN_POSES: usize = POSES / 3;
+/// Accepted poses the guide must report: the guided session waits for the guide before each
+/// pose, so it sees every frameset but the last one or two in flight when it stops (when it
+/// says done early) or the session ends.
+const MIN_POSES: usize = 4;
 
 fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
@@ -74,7 +75,12 @@ fn calibration_guide_fills_from_the_studio_dance() {
     .unwrap();
     assert!(state.live.is_some() && state.studio.is_some());
     let daemon = LocalDaemon::start(state).unwrap();
-    record_session(&daemon.client, "cal", "calibration", POSES).unwrap();
+    let (_, stop) = record_guided_session(&daemon.client, "cal", POSES).unwrap();
+    eprintln!(
+        "guided session: {} poses shown, done: {}",
+        stop.triggers,
+        stop.done.is_some()
+    );
 
     let t0 = Instant::now();
     let guide = loop {
@@ -101,9 +107,12 @@ fn calibration_guide_fills_from_the_studio_dance() {
         "{guide}"
     );
     assert!(guide["done"].is_boolean(), "{guide}");
+    // Every frameset but the last two in flight reached the guide (none skipped as busy).
+    let seen = guide["framesets_seen"].as_u64().unwrap_or(0) as usize;
     assert!(
-        guide["framesets_seen"].as_u64().unwrap_or(0) as usize >= MIN_POSES,
-        "{guide}"
+        seen + 2 >= stop.triggers && seen >= MIN_POSES,
+        "{seen} of {} framesets seen: {guide}",
+        stop.triggers
     );
     let _ = std::fs::remove_dir_all(&tmp);
 }

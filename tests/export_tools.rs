@@ -288,11 +288,24 @@ fn calibration_formats_sit_beside_the_images() {
             &ExportOptions {
                 format,
                 framesets: None,
+                calibration_dir: Some(cal.clone()),
             },
         )
         .unwrap();
         assert_eq!(r.files, files);
         assert_eq!(r.images, 4);
+        if format == ExportFormat::Mrcal {
+            // Frames at the calibrated size: the calibration's own files (these have no
+            // optimization_inputs: the true cameras, not a solve).
+            for (i, c) in r.cameras.iter().enumerate() {
+                assert_eq!(c.mrcal_optimization_inputs, Some(false));
+                let name = format!("camera-{i}.cameramodel");
+                assert_eq!(
+                    std::fs::read(out.join(&name)).unwrap(),
+                    std::fs::read(cal.join(&name)).unwrap()
+                );
+            }
+        }
         for c in &o.cameras {
             for fs in 0..2 {
                 let p = out.join(format!("images/{}/{fs:08}.png", c.id));
@@ -462,6 +475,7 @@ fn colmap_triangulates_with_our_poses() {
         &ExportOptions {
             format: ExportFormat::Colmap,
             framesets: Some((0, 0)),
+            calibration_dir: None,
         },
     )
     .unwrap();
@@ -536,6 +550,7 @@ fn colmap_triangulates_with_our_poses() {
         &ExportOptions {
             format: ExportFormat::Colmap,
             framesets: Some((0, 0)),
+            calibration_dir: None,
         },
     )
     .unwrap();

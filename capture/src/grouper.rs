@@ -333,6 +333,16 @@ impl<T> Grouper<T> {
         }
     }
 
+    /// Closes every open frameset keyed at or below `key` (in trigger mode the key is the
+    /// trigger sequence): a recording's end, when its last triggers' sets must close with
+    /// what arrived rather than wait for a later trigger to supersede them.
+    pub fn flush_through(&mut self, key: i64) {
+        let keys: Vec<i64> = self.pending.range(..=key).map(|(k, _)| *k).collect();
+        for k in keys {
+            self.close(k, CloseReason::Flushed);
+        }
+    }
+
     /// Closes every open frameset (end of stream).
     pub fn flush(&mut self) {
         let keys: Vec<i64> = self.pending.keys().copied().collect();

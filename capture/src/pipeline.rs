@@ -77,6 +77,16 @@ const LATENCY_WINDOW: usize = 4096;
 const MAX_TRIGGER_BACKLOG: u32 = 4;
 /// Calibration coverage grid, cells across x down.
 pub const COVERAGE_GRID: (u32, u32) = (8, 6);
+/// A recording's stop waits at most this long (real time) for the triggers requested before
+/// it to be fired. Hardware fires in microseconds; the simulator renders every camera's
+/// frame inside its fire, which at 2048 px on a loaded machine takes up to a minute.
+const STOP_TRIGGER_WAIT: Duration = Duration::from_secs(180);
+/// ... and then at most this long for the last fired trigger's frameset to close; after it,
+/// the open sets of triggers fired before the stop are closed with what arrived
+/// (incomplete), so no frame of this session's triggers lands in the next one.
+const STOP_FRAME_WAIT: Duration = Duration::from_secs(1);
+/// Poll period of those waits.
+const STOP_POLL: Duration = Duration::from_millis(5);
 
 /// Settings of a pipeline.
 #[derive(Clone, Debug)]
@@ -353,6 +363,14 @@ struct Shared {
     tap: Mutex<Option<Box<dyn FramesetTap>>>,
     events: EventSink,
     frame_queue_len: Mutex<Option<Sender<(usize, Frame)>>>,
+    /// Manual triggers accepted by [`Pipeline::trigger`], and those the trigger thread has
+    /// fired (or failed to fire) since: equal when none is queued.
+    manual_requested: AtomicU64,
+    manual_done: AtomicU64,
+    /// The latest trigger fired (−1: none yet), and the highest trigger a frameset was emitted
+    /// for.
+    last_fired_seq: AtomicI64,
+    emitted_seq: AtomicI64,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -421,6 +439,14 @@ pub struct Pipeline {
     shared: Arc<Shared>,
     threads: Vec<JoinHandle<()>>,
     manual_fire: Option<Sender<u32>>,
+    flush: Sender<FlushRequest>,
+}
+
+/// Asks the grouping thread to close every open frameset up to a trigger and to answer when
+/// done.
+struct FlushRequest {
+    through_seq: u64,
+    done: Sender<()>,
 }
 
 impl Pipeline {
@@ -462,9 +488,14 @@ impl Pipeline {
             tap: Mutex::new(None),
             events: EventSink::default(),
             frame_queue_len: Mutex::new(None),
+            manual_requested: AtomicU64::new(0),
+            manual_done: AtomicU64::new(0),
+            last_fired_seq: AtomicI64::new(-1),
+            emitted_seq: AtomicI64::new(-1),
         });
         let (frame_tx, frame_rx) = bounded::<(usize, Frame)>(shared.cfg.frame_queue.max(1));
         let (trig_tx, trig_rx) = bounded::<TriggerMsg>(1024);
+        let (flush_tx, flush_rx) = bounded::<FlushRequest>(1);
         *lock(&shared.frame_queue_len) = Some(frame_tx.clone());
         let backend = Arc::new(Mutex::new(capture.backend));
 
@@ -506,7 +537,9 @@ impl Pipeline {
                 let period = capture.trigger_period_ns;
                 let sh = shared.clone();
                 threads.push(spawn("trigger".into(), move || {
-                    trigger_loop(sh, trigger, period, trig_tx, mrx)
+                    trigger_loop(sh.clone(), trigger, period, trig_tx, mrx);
+                    // Whatever is still queued will never fire: a stop must not wait for it.
+                    sh.manual_done.store(u64::MAX, Ordering::SeqCst);
                 })?);
             }
             None => {
@@ -519,12 +552,13 @@ impl Pipeline {
         }
         let sh = shared.clone();
         threads.push(spawn("grouping".into(), move || {
-            grouping_loop(sh, frame_rx, trig_rx)
+            grouping_loop(sh, frame_rx, trig_rx, flush_rx)
         })?);
         Ok(Pipeline {
             shared,
             threads,
             manual_fire,
+            flush: flush_tx,
         })
     }
 
@@ -565,12 +599,22 @@ impl Pipeline {
     /// [`PipelineError::TriggerStopped`] once the trigger thread has ended (arming failed).
     pub fn trigger(&self, count: u32) -> Result<(), PipelineError> {
         match &self.manual_fire {
-            Some(tx) => tx.try_send(count).map_err(|e| match e {
-                TrySendError::Full(_) => PipelineError::TriggerBusy,
-                TrySendError::Disconnected(_) => PipelineError::TriggerStopped {
-                    rig: self.shared.rig.id.clone(),
-                },
-            }),
+            Some(tx) => {
+                // Counted first: the trigger thread may fire them before try_send returns.
+                let sh = &self.shared;
+                sh.manual_requested
+                    .fetch_add(u64::from(count), Ordering::SeqCst);
+                tx.try_send(count).map_err(|e| {
+                    sh.manual_requested
+                        .fetch_sub(u64::from(count), Ordering::SeqCst);
+                    match e {
+                        TrySendError::Full(_) => PipelineError::TriggerBusy,
+                        TrySendError::Disconnected(_) => PipelineError::TriggerStopped {
+                            rig: sh.rig.id.clone(),
+                        },
+                    }
+                })
+            }
             None => Err(PipelineError::NoTrigger {
                 rig: self.shared.rig.id.clone(),
             }),
@@ -741,9 +785,15 @@ impl Pipeline {
         Ok(out)
     }
 
-    /// Stops the recording: queued framesets are written, the session is closed. Returns how
-    /// it ended; [`PipelineError::NotRecording`] if nothing was recording.
+    /// Stops the recording: the triggers requested before the stop are fired and their
+    /// framesets closed (see [`STOP_TRIGGER_WAIT`], [`STOP_FRAME_WAIT`]), queued framesets are
+    /// written, the session is closed. Returns how it ended;
+    /// [`PipelineError::NotRecording`] if nothing was recording.
     pub fn stop_recording(&self) -> Result<RecordingSummary, PipelineError> {
+        let recording = lock(&self.shared.recording).is_some();
+        if recording {
+            self.finish_triggers();
+        }
         let (active, drops_now) = {
             let mut rec = lock(&self.shared.recording);
             (rec.take(), self.drops())
@@ -779,6 +829,41 @@ impl Pipeline {
         *lock(&self.shared.last_recording) = Some(summary.clone());
         *lock(&self.shared.coverage) = None;
         Ok(summary)
+    }
+
+    /// Waits (bounded) until every manual trigger requested so far has fired and the last
+    /// fired trigger's frameset was emitted, then has the grouping thread close the sets
+    /// still open up to that trigger, so they reach the recording being stopped.
+    fn finish_triggers(&self) {
+        let sh = &self.shared;
+        if self.manual_fire.is_some() {
+            let t0 = Instant::now();
+            while sh.manual_done.load(Ordering::SeqCst) < sh.manual_requested.load(Ordering::SeqCst)
+                && t0.elapsed() < STOP_TRIGGER_WAIT
+                && sh.running.load(Ordering::Relaxed)
+            {
+                std::thread::sleep(STOP_POLL);
+            }
+        }
+        let Ok(last) = u64::try_from(sh.last_fired_seq.load(Ordering::SeqCst)) else {
+            return;
+        };
+        let t0 = Instant::now();
+        while sh.emitted_seq.load(Ordering::SeqCst) < last as i64 && t0.elapsed() < STOP_FRAME_WAIT
+        {
+            std::thread::sleep(STOP_POLL);
+        }
+        let (done, wait) = bounded(1);
+        let asked = self.flush.send_timeout(
+            FlushRequest {
+                through_seq: last,
+                done,
+            },
+            STOP_FRAME_WAIT,
+        );
+        if asked.is_ok() {
+            let _ = wait.recv_timeout(STOP_FRAME_WAIT);
+        }
     }
 
     /// Stops every thread, finishing a recording in progress.
@@ -976,6 +1061,8 @@ fn trigger_loop(
     let mut next = Instant::now();
     let fire = |sh: &Shared, trigger: &mut Box<dyn TriggerSource>| match trigger.fire() {
         Ok(id) => {
+            sh.last_fired_seq
+                .fetch_max(i64::try_from(id.seq).unwrap_or(i64::MAX), Ordering::SeqCst);
             let msg = TriggerMsg {
                 seq: id.seq,
                 clock_ns: id.host_mono_ns,
@@ -999,6 +1086,7 @@ fn trigger_loop(
             Ok(n) => {
                 for _ in 0..n {
                     fire(&sh, &mut trigger);
+                    sh.manual_done.fetch_add(1, Ordering::SeqCst);
                 }
                 continue;
             }
@@ -1068,6 +1156,7 @@ fn grouping_loop(
     sh: Arc<Shared>,
     frames: Receiver<(usize, Frame)>,
     triggers: Receiver<TriggerMsg>,
+    flush: Receiver<FlushRequest>,
 ) {
     let mut grouper: Grouper<Frame> =
         Grouper::new(grouper_config(&sh.rig, sh.cfg.grouper_max_pending));
@@ -1098,6 +1187,11 @@ fn grouping_loop(
                     }
                 }
                 Err(_) => triggers_open = false,
+            },
+            recv(flush) -> msg => if let Ok(f) = msg {
+                grouper.flush_through(i64::try_from(f.through_seq).unwrap_or(i64::MAX));
+                drain(&sh, &mut grouper, &mut fired_real);
+                let _ = f.done.send(());
             },
             default(GROUPER_TICK) => {}
         }
@@ -1151,6 +1245,9 @@ fn drain(sh: &Shared, grouper: &mut Grouper<Frame>, fired_real: &mut HashMap<u64
         .map(|c| grouper.clock(c))
         .collect();
     for mut set in sets {
+        if let Some(seq) = set.trigger_seq.and_then(|s| i64::try_from(s).ok()) {
+            sh.emitted_seq.fetch_max(seq, Ordering::SeqCst);
+        }
         // A trigger the grouper assigned by timing (hardware cameras do not number their
         // frames by trigger) is the frame's trigger from here on: frames.csv records it.
         for m in set.members.iter_mut().flatten() {

@@ -31,6 +31,12 @@
 //!   model is a known-pose input for `colmap point_triangulator` (which requires equal ids).
 //! * mrcal / OpenCV / Kalibr: the calibration's own writers in `parallax_calib::export`
 //!   (`camera-<id>.cameramodel`, `camera-<id>.yaml`, `camchain.yaml`), for the scaled lenses.
+//!   mrcal: where a camera's frames are at the calibrated size and
+//!   [`ExportOptions::calibration_dir`] is given, its `.cameramodel` is the calibration's own
+//!   file, copied byte for byte, so mrcal's `optimization_inputs` (what
+//!   `mrcal-show-projection-uncertainty` and `mrcal.projection_uncertainty` need) stay with it;
+//!   a scaled lens has no solve behind it at that size and is written without them.
+//!   [`ExportedCamera::mrcal_optimization_inputs`] says which.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -67,6 +73,10 @@ pub struct ExportOptions {
     pub format: ExportFormat,
     /// Inclusive range of frameset indices; all when `None`.
     pub framesets: Option<(u64, u64)>,
+    /// The folder the calibration was read from (`camera-<id>.cameramodel`): mrcal exports copy
+    /// its files where the frames are at the calibrated size, keeping mrcal's
+    /// `optimization_inputs`. `None`: every model is rewritten from the lens.
+    pub calibration_dir: Option<PathBuf>,
 }
 
 /// What [`export`] wrote and skipped.
@@ -104,6 +114,11 @@ pub struct ExportedCamera {
     /// Where the format's model is a nearest fit of the calibrated one (nerfstudio for
     /// OPENCV8: [`fit_polynomial_radial`]): the fit's largest radial error, px; else `None`.
     pub fit_max_error_px: Option<f64>,
+    /// mrcal format only: whether the exported `.cameramodel` carries mrcal's
+    /// `optimization_inputs` (the calibration's own file, copied); `false` where the frames are
+    /// not at the calibrated size, the calibration folder was not given or its file has none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mrcal_optimization_inputs: Option<bool>,
 }
 
 /// One exported image.
@@ -263,6 +278,8 @@ pub fn export(
         .iter()
         .map(|(_, c)| c.lens.kind.mrcal_name().to_string())
         .collect();
+    // mrcal format: per camera, whether its file kept mrcal's optimization_inputs.
+    let mut mrcal_inputs: Vec<bool> = Vec::new();
     match opts.format {
         ExportFormat::Nerfstudio => {
             let (v, names) = transforms_json(&scaled, &rcams, &images)?;
@@ -326,16 +343,33 @@ pub fn export(
             )?);
         }
         ExportFormat::Mrcal => {
-            for c in with_cal_ids() {
+            for (c, (_, cal)) in with_cal_ids().into_iter().zip(&rcams) {
                 let name = format!("camera-{}.cameramodel", c.id);
-                CameraModel {
-                    lens: c.lens.clone(),
-                    rt_cam_from_rig: c.cam_from_rig,
-                    image_width: c.width,
-                    image_height: c.height,
-                }
-                .write(&out.join(&name))
-                .map_err(calib_err)?;
+                let dst = out.join(&name);
+                let own = opts
+                    .calibration_dir
+                    .as_ref()
+                    .map(|d| d.join(&name))
+                    .filter(|p| (c.width, c.height) == (cal.width, cal.height) && p.is_file());
+                let with_inputs = match own {
+                    Some(src) => {
+                        let text = std::fs::read(&src).map_err(|e| ReconError::io(&src, e))?;
+                        std::fs::write(&dst, &text).map_err(|e| ReconError::io(&dst, e))?;
+                        String::from_utf8_lossy(&text).contains("'optimization_inputs'")
+                    }
+                    None => {
+                        CameraModel {
+                            lens: c.lens.clone(),
+                            rt_cam_from_rig: c.cam_from_rig,
+                            image_width: c.width,
+                            image_height: c.height,
+                        }
+                        .write(&dst)
+                        .map_err(calib_err)?;
+                        false
+                    }
+                };
+                mrcal_inputs.push(with_inputs);
                 report.files.push(name);
             }
         }
@@ -351,6 +385,7 @@ pub fn export(
             report.files.push("camchain.yaml".into());
         }
     }
+    let mut mrcal_inputs = mrcal_inputs.into_iter();
     report.cameras = rcams
         .iter()
         .zip(&scaled)
@@ -367,6 +402,7 @@ pub fn export(
                     && s.lens.kind == LensModelKind::OpenCv8)
                     .then(|| fit_polynomial_radial(s).map(|f| f.1))
                     .transpose()?,
+                mrcal_optimization_inputs: mrcal_inputs.next(),
             })
         })
         .collect::<Result<_>>()?;

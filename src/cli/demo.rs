@@ -44,9 +44,13 @@ pub struct DemoArgs {
     /// Calibration target file.
     #[arg(long, default_value = "calib/targets/checkerboard-11x8-40mm.toml")]
     pub target: PathBuf,
-    /// Board poses in the calibration dance (fewer is faster and less accurate).
+    /// Board poses of the calibration dance: the most the session records (it stops when the
+    /// daemon's live guide says done), or all of them with `--no-guide`.
     #[arg(long, default_value_t = 40)]
     pub poses: usize,
+    /// Record every pose of the dance instead of stopping when the live guide says done.
+    #[arg(long)]
+    pub no_guide: bool,
     /// Image width of the reconstruction views, px (the recorded frames are area-averaged
     /// down to it: it must divide the rig's width by an integer).
     #[arg(long, default_value_t = 64)]
@@ -88,6 +92,10 @@ const MAX_IN_FLIGHT: u64 = 2;
 /// triggers of a session arrive only after later triggers, i.e. in the next session; see
 /// the helper report of branch demo12b.)
 const NO_PROGRESS: Duration = Duration::from_secs(300);
+/// Least time between two poses of a guided calibration session: the daemon's live worker
+/// takes at most one frameset per preview interval ([`crate::capture::pipeline::PREVIEW_INTERVAL`],
+/// 250 ms), plus a margin for frame delivery.
+pub const GUIDED_POSE_SPACING: Duration = Duration::from_millis(400);
 /// Poll period of `GET /status` while waiting.
 const POLL: Duration = Duration::from_millis(50);
 
@@ -183,6 +191,90 @@ impl Drop for LocalDaemon {
 /// per frameset (at most [`MAX_IN_FLIGHT`] not yet written, so nothing queues up and a dropped
 /// frame is counted, not waited on), stop. Returns the session folder.
 pub fn record_session(client: &Client, id: &str, kind: &str, triggers: usize) -> Result<PathBuf> {
+    record_session_until(client, id, kind, triggers, &|_| Ok(false)).map(|(dir, _)| dir)
+}
+
+/// When the guided calibration session stopped.
+#[derive(Clone, Debug)]
+pub struct GuidedStop {
+    /// Triggers sent (board poses shown).
+    pub triggers: usize,
+    /// The guide's report when it said done (`None`: it never did within the pose budget).
+    pub done: Option<Value>,
+    /// The guide's last report.
+    pub last: Value,
+}
+
+/// A calibration session recorded as the live guide directs, the way a user follows
+/// `parallax ctl guide`: one board pose per trigger, and before each next pose the guide is
+/// let catch up with every frameset it took (`/status` `live_jobs_pending` 0) and the poses
+/// are held at least [`GUIDED_POSE_SPACING`] apart (the daemon's live worker looks at most
+/// once per preview interval, so a faster dance would be partly unseen); the session stops
+/// when the guide says `done` (every camera's worst σ in its useful region below the daemon's
+/// target), or after `max_poses`.
+pub fn record_guided_session(
+    client: &Client,
+    id: &str,
+    max_poses: usize,
+) -> Result<(PathBuf, GuidedStop)> {
+    let report = std::cell::RefCell::new((None::<Value>, Value::Null));
+    let last_pose = std::cell::Cell::new(Instant::now());
+    let check = |written: u64| -> Result<bool> {
+        // Called just before each trigger after the first: hold the pose shown last.
+        let held = last_pose.get().elapsed();
+        if held < GUIDED_POSE_SPACING {
+            std::thread::sleep(GUIDED_POSE_SPACING - held);
+        }
+        last_pose.set(Instant::now());
+        if written == 0 {
+            return Ok(false);
+        }
+        let t0 = Instant::now();
+        let st = loop {
+            let r = client.get("/status")?;
+            if r.status != 200 {
+                bail!("GET /status: HTTP {}: {}", r.status, r.text());
+            }
+            let st = r.json()?;
+            let pending = st
+                .get("live_jobs_pending")
+                .and_then(Value::as_u64)
+                .context("GET /status: no `live_jobs_pending` (daemon without --target?)")?;
+            if pending == 0 || t0.elapsed() > NO_PROGRESS {
+                break st;
+            }
+            std::thread::sleep(POLL);
+        };
+        let g = st.get("calibration_guide").cloned().unwrap_or(Value::Null);
+        let done = g.get("done").and_then(Value::as_bool) == Some(true);
+        let mut r = report.borrow_mut();
+        if done && r.0.is_none() {
+            r.0 = Some(g.clone());
+        }
+        r.1 = g;
+        Ok(done)
+    };
+    let (dir, triggers) = record_session_until(client, id, "calibration", max_poses, &check)?;
+    let (done, last) = report.into_inner();
+    Ok((
+        dir,
+        GuidedStop {
+            triggers,
+            done,
+            last,
+        },
+    ))
+}
+
+/// [`record_session`], stopping early once `stop(framesets written)` says so (asked before
+/// each trigger after the first). Returns the session folder and the triggers sent.
+fn record_session_until(
+    client: &Client,
+    id: &str,
+    kind: &str,
+    triggers: usize,
+    stop: &dyn Fn(u64) -> Result<bool>,
+) -> Result<(PathBuf, usize)> {
     let ok = |r: crate::daemon::client::HttpResponse, what: &str| -> Result<Value> {
         if !(200..300).contains(&r.status) {
             bail!("{what}: HTTP {}: {}", r.status, r.text());
@@ -237,17 +329,22 @@ pub fn record_session(client: &Client, id: &str, kind: &str, triggers: usize) ->
         client.addr
     );
     let mut stalls = 0;
+    let mut sent = 0u64;
     for k in 0..triggers as u64 {
         if !wait(&|w| w + MAX_IN_FLIGHT > k)? {
             stalls += 1;
         }
+        if k > 0 && stop(progress()?.0)? {
+            break;
+        }
+        sent += 1;
         ok(
             client.post("/trigger", Some(&serde_json::json!({"count": 1})))?,
             "POST /trigger",
         )?;
         eprint!("\r  {id}: {}/{triggers} triggers sent", k + 1);
     }
-    if !wait(&|w| w >= triggers as u64)? {
+    if !wait(&|w| w >= sent)? {
         stalls += 1;
     }
     eprintln!();
@@ -258,13 +355,13 @@ pub fn record_session(client: &Client, id: &str, kind: &str, triggers: usize) ->
         .and_then(Value::as_str)
         .context("POST /record/stop: no `dir` in the answer")?;
     println!(
-        "  session {id}: {triggers} triggers, {} framesets written ({} complete), {stalls} waits \
+        "  session {id}: {sent} triggers, {} framesets written ({} complete), {stalls} waits \
          ended without progress, {:.1} s",
         summary["framesets_written"],
         summary["framesets_complete"],
         t0.elapsed().as_secs_f64()
     );
-    Ok(PathBuf::from(dir))
+    Ok((PathBuf::from(dir), sent as usize))
 }
 
 /// The crate's box in the rig frame, as a user would draw it: its place on the set's floor
@@ -316,9 +413,14 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     let argv = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
 
     println!(
-        "$ parallax daemon --rig {rig} --storage {} --manual-trigger --sim-dance-poses {} --sim-target {target}   # in-process, loopback",
+        "$ parallax daemon --rig {rig} --storage {} --manual-trigger --sim-dance-poses {} --sim-target {target}{}   # in-process, loopback",
         s(&sessions),
-        a.poses
+        a.poses,
+        if a.no_guide {
+            String::new()
+        } else {
+            format!(" --target {target}")
+        }
     );
     let t0 = Instant::now();
     let studio =
@@ -329,13 +431,60 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
         1.0,
         false,
         &studio,
-        |_| Ok(None),
+        |p| {
+            if a.no_guide {
+                return Ok(None);
+            }
+            Ok(Some(crate::daemon::live::LiveOptions {
+                target: Some(parallax_calib::Target::load(&a.target)?),
+                guide: parallax_calib::guide::GuideOptions {
+                    rig_tolerance: crate::daemon::live::rig_tolerance(p.rig()),
+                    ..Default::default()
+                },
+                calibration: None,
+                drift: Default::default(),
+            }))
+        },
     )?;
     if state.studio.is_none() {
         bail!("{rig}: not a software-triggered simulated rig; the demo needs the sim studio");
     }
     let daemon = LocalDaemon::start(state)?;
-    let cal_session = record_session(&daemon.client, "calibration", "calibration", a.poses)?;
+    let (cal_session, guided) = if a.no_guide {
+        let dir = record_session(&daemon.client, "calibration", "calibration", a.poses)?;
+        (dir, None)
+    } else {
+        let (dir, stop) = record_guided_session(&daemon.client, "calibration", a.poses)?;
+        (dir, Some(stop))
+    };
+    if let Some(g) = &guided {
+        let get = |v: &Value, k: &str| v.get(k).map_or("?".to_string(), compact);
+        match &g.done {
+            Some(d) => println!(
+                "  live guide: done after {} accepted poses (worst σ {} px ≤ target {} px); {} poses shown of at most {} (an unguided dance records all {})",
+                get(d, "poses"),
+                get(d, "worst_sigma_px"),
+                get(d, "target_uncertainty_px"),
+                g.triggers,
+                a.poses,
+                a.poses
+            ),
+            None => println!(
+                "  live guide: not done after {} poses (worst σ {} px, target {} px: {})",
+                g.triggers,
+                get(&g.last, "worst_sigma_px"),
+                get(&g.last, "target_uncertainty_px"),
+                get(&g.last, "status")
+            ),
+        }
+        std::fs::create_dir_all(&a.out).with_context(|| s(&a.out))?;
+        let p = a.out.join("guided.json");
+        let v = serde_json::json!({
+            "poses_shown": g.triggers, "max_poses": a.poses,
+            "done": g.done, "last": g.last,
+        });
+        std::fs::write(&p, serde_json::to_string_pretty(&v)?).with_context(|| s(&p))?;
+    }
     times.push((
         "record calibration session (daemon)",
         t0.elapsed().as_secs_f64(),

@@ -85,6 +85,7 @@ pub fn run(a: ExportArgs) -> Result<()> {
         &ExportOptions {
             format: a.format.into(),
             framesets,
+            calibration_dir: Some(a.calibration.clone()),
         },
     )?;
     if a.json {
@@ -107,6 +108,12 @@ pub fn run(a: ExportArgs) -> Result<()> {
                 "  camera {} (calibrated {}): {} as {} at {}x{}",
                 c.camera, c.calibrated_id, c.calibrated_model, c.format_model, c.width, c.height
             );
+            if c.mrcal_optimization_inputs == Some(false) {
+                eprintln!(
+                    "warning: camera {}: the .cameramodel has no optimization_inputs (frames not at the calibrated size, or the calibration has none): mrcal's uncertainty tools cannot use it",
+                    c.camera
+                );
+            }
         }
     }
     Ok(())

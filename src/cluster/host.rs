@@ -112,6 +112,9 @@ struct Shared {
     stop: AtomicBool,
     /// Bumped when the part changes, so the heartbeat re-puts it at once.
     part_version: AtomicU64,
+    /// The local ptp4l's last answer, and whether the last clock sample came from PTP.
+    ptp: Mutex<Option<parallax_studio::ptp::PtpStatus>>,
+    clock_from_ptp: AtomicBool,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -156,6 +159,8 @@ impl HostAgent {
             fired: AtomicU64::new(0),
             stop: AtomicBool::new(false),
             part_version: AtomicU64::new(0),
+            ptp: Mutex::new(None),
+            clock_from_ptp: AtomicBool::new(false),
         });
         let mut tasks = Vec::new();
         tasks.push(tokio::spawn(clock_task(shared.clone(), client.clone())));
@@ -436,6 +441,7 @@ async fn ctl_task(sh: Arc<Shared>, client: async_nats::Client, mut sub: async_na
 
 async fn clock_task(sh: Arc<Shared>, client: async_nats::Client) {
     let subject = proto::clock_subject(&sh.cfg.studio);
+    let ptp = super::spawn_ptp_reader();
     let mut tick = tokio::time::interval(PING_PERIOD);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
@@ -448,14 +454,35 @@ async fn clock_task(sh: Arc<Shared>, client: async_nats::Client) {
             continue;
         };
         let local_recv_ns = sh.cfg.clock.now_ns();
-        let Ok(remote_ns) = serde_json::from_slice::<i64>(&msg.payload) else {
+        let Some(reply) = proto::ClockReply::parse(&msg.payload) else {
             continue;
         };
-        let step = lock(&sh.estimator).add(RoundTrip {
-            local_send_ns,
-            remote_ns,
-            local_recv_ns,
+        *lock(&sh.ptp) = lock(&ptp).clone();
+        let from_ptp = reply.ptp.as_ref().and_then(|studio| {
+            let local = super::ptp_side(&ptp, local_recv_ns)?;
+            parallax_studio::ptp::ptp_offset(&local, studio)
         });
+        let step = {
+            let mut e = lock(&sh.estimator);
+            let mut step = e.add(RoundTrip {
+                local_send_ns,
+                remote_ns: reply.studio_ns,
+                local_recv_ns,
+            });
+            // Both sources in one minimum filter: PTP's bound (µs) wins over a round trip's
+            // whenever both follow one grandmaster.
+            if let Some((offset, bound)) = from_ptp {
+                let ptp_step = e.add(parallax_studio::ptp::as_round_trip(
+                    local_recv_ns,
+                    offset,
+                    bound,
+                ));
+                step = step.or(ptp_step);
+            }
+            step
+        };
+        sh.clock_from_ptp
+            .store(from_ptp.is_some(), Ordering::SeqCst);
         if let Some(step) = step {
             tracing::warn!(
                 "host {}: clock stepped by {} µs against the studio clock",
@@ -572,6 +599,13 @@ fn host_status(sh: &Shared) -> HostStatus {
             .as_ref()
             .and_then(|p| p.records.last().map(|r| r.studio_seq)),
         triggers_pending: cur.as_ref().map_or(0, |p| p.pending.len() as u64),
+        ptp: lock(&sh.ptp).clone(),
+        clock_source: if sh.clock_from_ptp.load(Ordering::SeqCst) {
+            "ptp"
+        } else {
+            "round_trip"
+        }
+        .into(),
     }
 }
 

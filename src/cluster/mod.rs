@@ -4,7 +4,8 @@
 //! only moves its values over the engine.
 //!
 //! Engine use:
-//! * request/reply `px.<studio>.clock` — the studio clock, for each host's offset estimate;
+//! * request/reply `px.<studio>.clock` — the studio clock (and its PTP side, where ptp4l
+//!   runs), for each host's offset estimate;
 //! * request/reply `px.<studio>.host.<host>.ctl` — start / fire / stop / ping, one host each,
 //!   sent to all hosts at once;
 //! * publish `px.<studio>.status.<host>` — each host's heartbeat (status, clock estimate);
@@ -28,6 +29,57 @@ use anyhow::Context;
 /// host answers in < 1 ms on a LAN; starting a recording creates files (tens of ms on a slow
 /// disk), so 2 s is a dead host, not a busy one.
 pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// How often the local ptp4l is asked for its state (`pmc`), where it runs.
+pub const PTP_POLL: Duration = Duration::from_secs(1);
+
+/// The local PTP state, refreshed every [`PTP_POLL`] by a background task that asks linuxptp
+/// (`parallax_studio::ptp::read_local`); `None` where no ptp4l answers.
+pub type PtpState = std::sync::Arc<std::sync::Mutex<Option<parallax_studio::ptp::PtpStatus>>>;
+
+/// Starts the [`PtpState`] reader (stops when the returned state is the last reference).
+pub fn spawn_ptp_reader() -> PtpState {
+    let state: PtpState = Default::default();
+    let weak = std::sync::Arc::downgrade(&state);
+    tokio::spawn(async move {
+        let mut logged = None;
+        loop {
+            let Some(state) = weak.upgrade() else { return };
+            let read = tokio::task::spawn_blocking(parallax_studio::ptp::read_local)
+                .await
+                .ok()
+                .flatten();
+            let found = read.is_some();
+            if logged != Some(found) {
+                match &read {
+                    Some(p) => tracing::info!(
+                        "PTP: ptp4l answers (grandmaster {}, master offset {} ns)",
+                        p.gm_identity,
+                        p.master_offset_ns
+                    ),
+                    None => tracing::info!(
+                        "PTP: no ptp4l answers through pmc; clock offsets from round trips"
+                    ),
+                }
+                logged = Some(found);
+            }
+            *state.lock().unwrap_or_else(|e| e.into_inner()) = read;
+            drop(state);
+            tokio::time::sleep(PTP_POLL).await;
+        }
+    });
+    state
+}
+
+/// This side of a PTP comparison for `clock_ns` (the clock the studio times triggers by),
+/// when the local ptp4l answered.
+pub fn ptp_side(state: &PtpState, clock_ns: i64) -> Option<parallax_studio::ptp::PtpSide> {
+    let ptp = state.lock().unwrap_or_else(|e| e.into_inner()).clone()?;
+    Some(parallax_studio::ptp::PtpSide {
+        real_minus_clock_ns: parallax_core::time::realtime_now_ns() - clock_ns,
+        ptp,
+    })
+}
 
 /// Connects to the engine, retrying in the background forever when the server goes away (a
 /// restarted server must not end a recording).

@@ -3,6 +3,7 @@
 use parallax_capture::record::SessionKind;
 use parallax_studio::clock::{ClockEstimate, ClockStep};
 use parallax_studio::manifest::{HostPart, TriggerSchedule};
+use parallax_studio::ptp::{PtpSide, PtpStatus};
 use serde::{Deserialize, Serialize};
 
 pub fn clock_subject(studio: &str) -> String {
@@ -26,6 +27,30 @@ pub fn kv_part(session: &str, host: &str, part: u32) -> String {
 }
 pub fn kv_part_prefix(session: &str) -> String {
     format!("part.{session}.")
+}
+
+/// The studio clock's answer to a host's round trip.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ClockReply {
+    /// The studio clock when it answered, ns.
+    pub studio_ns: i64,
+    /// The studio side of a PTP comparison, where the studio's ptp4l answers.
+    #[serde(default)]
+    pub ptp: Option<PtpSide>,
+}
+
+impl ClockReply {
+    /// Parses a reply (a bare number from a studio that predates PTP).
+    pub fn parse(payload: &[u8]) -> Option<ClockReply> {
+        serde_json::from_slice(payload).ok().or_else(|| {
+            serde_json::from_slice::<i64>(payload)
+                .ok()
+                .map(|studio_ns| ClockReply {
+                    studio_ns,
+                    ptp: None,
+                })
+        })
+    }
 }
 
 /// What the studio asks one host.
@@ -85,4 +110,11 @@ pub struct HostStatus {
     pub last_studio_seq: Option<u64>,
     /// Scheduled triggers not fired yet.
     pub triggers_pending: u64,
+    /// The host's ptp4l state, where it answers `pmc`.
+    #[serde(default)]
+    pub ptp: Option<PtpStatus>,
+    /// What the clock offset comes from: `ptp` (both sides follow one grandmaster) or
+    /// `round_trip` (engine round trips).
+    #[serde(default)]
+    pub clock_source: String,
 }

@@ -122,11 +122,17 @@ impl Studio {
             .await
             .context("subscribing to the clock subject")?;
         let c = client.clone();
+        let ptp = super::spawn_ptp_reader();
         tokio::spawn(async move {
             while let Some(msg) = clock.next().await {
                 if let Some(r) = msg.reply {
-                    let now = studio_now_ns().to_string();
-                    let _ = c.publish(r, now.into_bytes().into()).await;
+                    let studio_ns = studio_now_ns();
+                    let reply = proto::ClockReply {
+                        studio_ns,
+                        ptp: super::ptp_side(&ptp, studio_ns),
+                    };
+                    let body = serde_json::to_vec(&reply).unwrap_or_default();
+                    let _ = c.publish(r, body.into()).await;
                 }
             }
         });

@@ -121,6 +121,7 @@ fn run_job(job: &Job) -> anyhow::Result<serde_json::Value> {
                 &parallax_recon::export::ExportOptions {
                     format: f,
                     framesets: *framesets,
+                    calibration_dir: Some(calibration.to_path_buf()),
                 },
             )?;
             let v = serde_json::to_value(&report)?;

@@ -5,6 +5,7 @@
 //! clones of framesets through a queue of one (a frameset arriving while the worker is busy is
 //! skipped), so capture never waits for it.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -31,6 +32,9 @@ pub struct LiveStatus {
     pub drift: Option<DriftStatus>,
     /// The last error of the live work (a detector or solver failure), if any.
     pub error: Option<String>,
+    /// Framesets handed to the worker and not yet finished (0: what it shows is up to date
+    /// with every frameset it took; a frameset offered while it was busy was skipped).
+    pub jobs_pending: usize,
 }
 
 /// What the daemon was started with for the live work.
@@ -46,6 +50,7 @@ pub struct LiveOptions {
 /// The live worker's handle.
 pub struct Live {
     status: Arc<Mutex<LiveStatus>>,
+    pending: Arc<AtomicUsize>,
     handle: Option<JoinHandle<()>>,
     stop: Option<Sender<Job>>,
 }
@@ -63,6 +68,7 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 /// Hands framesets to the worker (see the module docs).
 struct Tap {
     tx: Sender<Job>,
+    pending: Arc<AtomicUsize>,
     guide: bool,
     drift_every: Option<u64>,
     /// Guidance looks at most once per preview interval.
@@ -88,11 +94,18 @@ impl FramesetTap for Tap {
         if kind == SessionKind::Calibration {
             self.next_guide = Instant::now() + PREVIEW_INTERVAL;
         }
-        let _ = self.tx.try_send(Job {
-            session: session.to_string(),
-            kind,
-            set: set.clone(),
-        });
+        self.pending.fetch_add(1, Ordering::SeqCst);
+        if self
+            .tx
+            .try_send(Job {
+                session: session.to_string(),
+                kind,
+                set: set.clone(),
+            })
+            .is_err()
+        {
+            self.pending.fetch_sub(1, Ordering::SeqCst);
+        }
     }
 }
 
@@ -194,8 +207,10 @@ impl Live {
         if guide_setup.is_some() {
             pipeline.set_detector(Box::new(Corners(corners.clone())));
         }
+        let pending = Arc::new(AtomicUsize::new(0));
         pipeline.set_tap(Box::new(Tap {
             tx: tx.clone(),
+            pending: pending.clone(),
             guide: guide_setup.is_some(),
             drift_every: drift.is_some().then_some(opts.drift.subsample),
             next_guide: Instant::now(),
@@ -210,19 +225,23 @@ impl Live {
             drift,
             session: String::new(),
             corners,
+            pending: pending.clone(),
         };
         let handle = std::thread::Builder::new()
             .name("live".into())
             .spawn(move || worker.run(rx))?;
         Ok(Live {
             status,
+            pending,
             handle: Some(handle),
             stop: Some(tx),
         })
     }
 
     pub fn status(&self) -> LiveStatus {
-        lock(&self.status).clone()
+        let mut s = lock(&self.status).clone();
+        s.jobs_pending = self.pending.load(Ordering::SeqCst);
+        s
     }
 }
 
@@ -251,6 +270,8 @@ struct Worker {
     drift: Option<DriftDetector>,
     session: String,
     corners: SharedCorners,
+    /// The tap's count of jobs handed over and not finished.
+    pending: Arc<AtomicUsize>,
 }
 
 fn gray_of(img: &ImageU8) -> GrayImage {
@@ -285,6 +306,7 @@ impl Worker {
                     if let Err(e) = r {
                         lock(&self.status).error = Some(format!("{e:#}"));
                     }
+                    self.pending.fetch_sub(1, Ordering::SeqCst);
                 }
                 Err(crossbeam_channel::RecvTimeoutError::Timeout) => continue,
                 Err(crossbeam_channel::RecvTimeoutError::Disconnected) => return,

@@ -465,6 +465,7 @@ async fn status(State(st): State<Arc<AppState>>) -> Response {
             );
             m.insert("drift".into(), serde_json::to_value(&l.drift)?);
             m.insert("live_error".into(), serde_json::to_value(&l.error)?);
+            m.insert("live_jobs_pending".into(), l.jobs_pending.into());
         }
         serde_json::Result::Ok(v)
     })

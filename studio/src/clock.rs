@@ -8,8 +8,9 @@
 //! trip. Of the last [`WINDOW`] samples the one with the shortest round trip has the tightest
 //! bound and gives the estimate.
 //!
-//! Where PTP (ptp4l/phc2sys) disciplines the host clocks, the offset is ~0 and its bound is
-//! what `pmc` reports; this estimator is the fallback the issue asks for when there is none.
+//! Where PTP (ptp4l/phc2sys) disciplines the host clocks, [`crate::ptp`] turns what `pmc`
+//! reports into an offset with a µs bound and feeds it to the same estimator as one more
+//! exchange; round trips alone are the fallback where there is no common grandmaster.
 
 use serde::{Deserialize, Serialize};
 

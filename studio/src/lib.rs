@@ -1,6 +1,6 @@
 //! Several capture hosts as one studio, without the messaging engine: the studio file (which
 //! cameras live on which host), clock-offset estimation from round trips, the cross-host
-//! frameset merge, the studio manifest (every host's part of a session) and `gather` (the parts
+//! frameset merge, PTP offsets read from linuxptp, the studio manifest (every host's part of a session) and `gather` (the parts
 //! copied into one session folder that calibration, reconstruction and export read like a
 //! single-host recording).
 //!
@@ -12,6 +12,7 @@ pub mod file;
 pub mod gather;
 pub mod manifest;
 pub mod merge;
+pub mod ptp;
 
 use thiserror::Error;
 

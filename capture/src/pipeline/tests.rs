@@ -170,6 +170,34 @@ fn concurrent_starts_and_stops_record_each_session_once() {
     assert_eq!(on_disk, starts.len(), "refused starts leave nothing behind");
 }
 
+/// A stop right after triggers were requested: they fire (a slow trigger device, as the
+/// simulator's render-inside-fire is), and their framesets go to the session being stopped,
+/// not to the next one.
+#[test]
+fn a_stop_keeps_the_framesets_of_triggers_requested_before_it() {
+    let tmp = TempDir::new("stopdrain");
+    let r = rig(3, "");
+    let t = TestRig::new(&r);
+    t.set_fire_delay(Duration::from_millis(150));
+    let p = start(&r, &t, tmp.path(), false, None);
+    wait_until("cameras connected", || p.ready());
+    p.start_recording(&raw(Some("a"))).unwrap();
+    p.trigger(3).unwrap();
+    let a = p.stop_recording().unwrap();
+    assert_eq!(
+        t.fired(),
+        3,
+        "every requested trigger fired before the stop returned"
+    );
+    assert_eq!((a.framesets_written, a.framesets_complete), (3, 3), "{a:?}");
+    p.start_recording(&raw(Some("b"))).unwrap();
+    let b = p.stop_recording().unwrap();
+    assert_eq!(
+        b.framesets_written, 0,
+        "nothing of session a's triggers in b: {b:?}"
+    );
+}
+
 #[test]
 fn dropping_the_pipeline_while_recording_closes_the_session() {
     let tmp = TempDir::new("dropwhile");
