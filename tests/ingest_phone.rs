@@ -170,7 +170,10 @@ fn assert_depth_on_plane(
     for row in rows.iter().filter(|r| r.camera == "depth") {
         let z = depth_of(&session.join(&row.file));
         assert_eq!(z.len(), (w * h) as usize);
-        let (_, _, q, t) = poses[row.frameset as usize];
+        let (_, _, q, t) = *poses
+            .iter()
+            .find(|p| p.0 == row.frameset)
+            .expect("a pose per frameset");
         for y in 0..h {
             for x in 0..w {
                 let zz = z[(y * w + x) as usize];
@@ -533,12 +536,82 @@ fn stray_truncated_and_missing_depth() {
     );
     assert_eq!(frames_csv(&out).len(), 2);
 
+    // A depth file that is absent is a gap (skipped and reported), not damage.
     std::fs::remove_file(&p).unwrap();
-    let err = ingest(Format::Stray, &input, &tmp("stray-bad-out2")).unwrap_err();
+    let out2 = tmp("stray-bad-out2");
+    let r = ingest(Format::Stray, &input, &out2).unwrap();
+    assert_eq!((r.frames_ingested, r.gaps.clone()), (3, vec![1]), "{r:?}");
+}
+
+/// Real Record3D exports have gaps (frames whose files are absent): the rest is ingested under
+/// their own frame numbers and the gaps are reported; nerfstudio reads the frames that exist.
+#[test]
+fn record3d_export_with_missing_frames_ingests_the_rest() {
+    let cap = capture();
+    let input = tmp("r3dgaps-in");
+    write_record3d_export(&cap, &input).unwrap();
+    // Frame 0 loses both files (the first frame ingested is then frame 1), frame 2 its depth.
+    std::fs::remove_file(input.join("rgb/0.jpg")).unwrap();
+    std::fs::remove_file(input.join("depth/0.exr")).unwrap();
+    std::fs::remove_file(input.join("depth/2.exr")).unwrap();
+    let out = tmp("r3dgaps-out");
+    let report = ingest(Format::Record3d, &input, &out).unwrap();
+    let n = cap.frames.len() as u64;
+    assert_eq!(report.frames_ingested, n - 2);
+    assert_eq!(report.gaps, vec![0, 2]);
     assert!(
-        matches!(&err, IngestError::Frame { what, frame: 1, .. } if what.contains("missing")),
-        "{err}"
+        report.warnings.iter().any(|w| w.contains("gaps: 0, 2")),
+        "{:?}",
+        report.warnings
     );
+    let sets: std::collections::BTreeSet<u64> =
+        frames_csv(&out).iter().map(|r| r.frameset).collect();
+    assert_eq!(sets, (0..n).filter(|i| *i != 0 && *i != 2).collect());
+    assert_eq!(poses_csv(&out).len() as u64, n - 2);
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("ingest.json")).unwrap()).unwrap();
+    assert_eq!(v["gaps"], serde_json::json!([0, 2]));
+    assert_eq!(manifest(&out)["state"], "stopped");
+    // The depth that is there still lands on the plane, frame by frame.
+    assert_depth_on_plane(
+        &cap,
+        &out,
+        &|p| read_raw_f32(p).into_iter().map(f64::from).collect(),
+        PLANE_TOL_F32_M,
+    );
+    // Every file gone: refused, naming the source.
+    for i in 0..n {
+        let _ = std::fs::remove_file(input.join(format!("rgb/{i}.jpg")));
+    }
+    let err = ingest(Format::Record3d, &input, &tmp("r3dgaps-out2")).unwrap_err();
+    assert!(err.to_string().contains("every one is missing"), "{err}");
+}
+
+/// Older `.r3d` files have no `dw`/`dh` in their metadata: the depth size comes from the data.
+#[test]
+fn r3d_without_depth_size_infers_it_from_the_data() {
+    let cap = capture();
+    let r3d = tmp("nodwdh.r3d");
+    write_r3d(&cap, &r3d).unwrap();
+    rewrite_zip(&r3d, |name, b| {
+        Some((name == "metadata").then(|| {
+            let mut m: serde_json::Value = serde_json::from_slice(b).unwrap();
+            let o = m.as_object_mut().unwrap();
+            assert!(o.remove("dw").is_some() && o.remove("dh").is_some());
+            serde_json::to_vec(&m).unwrap()
+        }))
+    });
+    let out = tmp("nodwdh-out");
+    let report = ingest(Format::R3d, &r3d, &out).unwrap();
+    assert_eq!(report.frames_ingested, cap.frames.len() as u64);
+    assert_eq!(report.depth_size, Some((cap.depth_width, cap.depth_height)));
+    assert!(
+        report.warnings.iter().any(|w| w.contains("inferred")),
+        "{:?}",
+        report.warnings
+    );
+    let (_, dsize, _) = intrinsics(&out, "depth").unwrap();
+    assert_eq!(dsize, (cap.depth_width, cap.depth_height));
 }
 
 #[test]

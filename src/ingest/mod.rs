@@ -34,9 +34,13 @@
 //! * `manifest.json` — the recorder's manifest shape (`state` `stopped`, or `failed` with the
 //!   error in `stop_reason`).
 //!
-//! Frames are written in order, each file before its `frames.csv` row. A bad frame (missing
-//! file, truncated depth, wrong size) stops the ingest with an error naming the file and frame;
-//! the frames before it stay in the session and the manifest says `failed`.
+//! Frames are written in order, each file before its `frames.csv` row, under their source
+//! frame number (the frameset id). A frame whose files are absent is a gap, as real exports
+//! have (an app that dropped a frame, a copy cut short): it is skipped, its number listed in
+//! `ingest.json` `gaps` and in a warning, and the rest is ingested (a source with no frame at
+//! all is refused). A frame that is there but bad (truncated depth, wrong size, undecodable)
+//! stops the ingest with an error naming the file and frame; the frames before it stay in the
+//! session and the manifest says `failed`.
 
 pub mod dataset;
 mod decode;
@@ -119,8 +123,10 @@ pub struct IngestReport {
     pub format: Format,
     /// Frames in the source (poses / odometry rows).
     pub frames_in_source: usize,
-    /// Framesets written (0..frames_ingested).
+    /// Framesets written (ids = source frame numbers, without the gaps).
     pub frames_ingested: u64,
+    /// Source frames skipped because their files are absent.
+    pub gaps: Vec<u64>,
     pub rgb: RgbStatus,
     /// Depth size, pixels (known once a frame was read).
     pub depth_size: Option<(u32, u32)>,
@@ -171,6 +177,17 @@ pub(crate) struct FrameData {
 pub(crate) struct FrameError {
     pub path: String,
     pub what: String,
+}
+
+/// [`FrameError::what`] of an absent frame file / archive entry: a gap, not damage.
+pub(crate) const FILE_MISSING: &str = "file missing";
+pub(crate) const ENTRY_MISSING: &str = "entry missing";
+
+impl FrameError {
+    /// The frame's file is absent (a gap in the export).
+    fn is_gap(&self) -> bool {
+        self.what == FILE_MISSING || self.what == ENTRY_MISSING
+    }
 }
 
 /// What a source knows before reading frames.
@@ -240,6 +257,7 @@ pub fn ingest(format: Format, input: &Path, out: &Path) -> Result<IngestReport, 
         format,
         frames_in_source: header.frames,
         frames_ingested: 0,
+        gaps: Vec::new(),
         rgb: header.rgb.clone(),
         depth_size: header.depth_size,
         k_depth: None,
@@ -248,24 +266,42 @@ pub fn ingest(format: Format, input: &Path, out: &Path) -> Result<IngestReport, 
         confidence: false,
         warnings: header.warnings.clone(),
     };
-    // Frame 0 is read first: it says which streams (confidence) and sizes the session has.
-    let mut first = (header.frames > 0).then(|| {
-        src.frame(0)
-            .and_then(|f| check_frame(&header, &report, 0, f))
-    });
-    let first_ok = first.as_ref().and_then(|r| r.as_ref().ok());
+    // The first frame that is there is read first: it says which streams (confidence) and
+    // sizes the session has. Frames before it with absent files are gaps.
+    let mut first = None;
+    for i in 0..header.frames {
+        match src.frame(i) {
+            Err(e) if e.is_gap() => report.gaps.push(i as u64),
+            r => {
+                first = Some((i, r.and_then(|f| check_frame(&header, &report, true, f))));
+                break;
+            }
+        }
+    }
+    if header.frames > 0 && first.is_none() {
+        return Err(IngestError::Invalid {
+            path: header.source.display().to_string(),
+            what: format!(
+                "none of its {} frames has its files (every one is missing)",
+                header.frames
+            ),
+        });
+    }
+    let first_index = first.as_ref().map_or(0, |(i, _)| *i);
+    let first_ok = first.as_ref().and_then(|(_, r)| r.as_ref().ok());
     let mut session = out::SessionOut::create(out, &header, first_ok)?;
     let mut failure: Option<IngestError> = None;
-    for i in 0..header.frames {
+    for i in first_index..header.frames {
         let frame = match first.take() {
-            Some(f) => f,
+            Some((_, f)) => f,
             None => src
                 .frame(i)
-                .and_then(|f| check_frame(&header, &report, i, f)),
+                .and_then(|f| check_frame(&header, &report, false, f)),
         };
         match frame {
+            Err(e) if e.is_gap() => report.gaps.push(i as u64),
             Ok(f) => {
-                if i == 0 {
+                if i == first_index {
                     let size = f.depth.size();
                     report.depth_size = Some(size);
                     report.confidence = f.confidence.is_some();
@@ -295,6 +331,14 @@ pub fn ingest(format: Format, input: &Path, out: &Path) -> Result<IngestReport, 
             }
         }
     }
+    if !report.gaps.is_empty() {
+        report.warnings.push(format!(
+            "{} of {} frames have no files and were skipped (gaps: {})",
+            report.gaps.len(),
+            header.frames,
+            gap_ranges(&report.gaps)
+        ));
+    }
     session.finish(&header, &report, failure.as_ref().map(|e| e.to_string()))?;
     match failure {
         Some(e) => Err(e),
@@ -302,11 +346,31 @@ pub fn ingest(format: Format, input: &Path, out: &Path) -> Result<IngestReport, 
     }
 }
 
-/// Checks a frame against the header and frame 0: sizes and which streams are present.
+/// `0-3, 7, 9-10`: frame numbers (sorted) as ranges.
+fn gap_ranges(gaps: &[u64]) -> String {
+    let mut out: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < gaps.len() {
+        let mut j = i;
+        while j + 1 < gaps.len() && gaps[j + 1] == gaps[j] + 1 {
+            j += 1;
+        }
+        out.push(if i == j {
+            gaps[i].to_string()
+        } else {
+            format!("{}-{}", gaps[i], gaps[j])
+        });
+        i = j + 1;
+    }
+    out.join(", ")
+}
+
+/// Checks a frame against the header and the first frame ingested (`first`: this is it):
+/// sizes and which streams are present.
 fn check_frame(
     header: &Header,
     report: &IngestReport,
-    i: usize,
+    first: bool,
     f: FrameData,
 ) -> Result<FrameData, FrameError> {
     let at = |path: &str, what: String| FrameError {
@@ -327,10 +391,10 @@ fn check_frame(
     let (dw, dh) = f.depth.size();
     if let Some((w, h)) = report.depth_size.or(header.depth_size) {
         if (dw, dh) != (w, h) {
-            let whose = if i == 0 {
+            let whose = if first {
                 "the metadata says"
             } else {
-                "frame 0 has"
+                "the first frame has"
             };
             return Err(at(
                 &f.depth_file,
@@ -346,11 +410,11 @@ fn check_frame(
             ));
         }
     }
-    if i > 0 && f.confidence.is_some() != report.confidence {
+    if !first && f.confidence.is_some() != report.confidence {
         return Err(at(
             &f.confidence_file,
             format!(
-                "confidence map {} here but {} in frame 0",
+                "confidence map {} here but {} in the first frame",
                 if f.confidence.is_some() {
                     "present"
                 } else {
@@ -389,7 +453,7 @@ pub(crate) fn read_frame_file(path: &Path) -> Result<Vec<u8>, FrameError> {
     bounded_read(path).map_err(|e| FrameError {
         path: path.display().to_string(),
         what: if e.kind() == std::io::ErrorKind::NotFound {
-            "file missing".to_string()
+            FILE_MISSING.to_string()
         } else {
             e.to_string()
         },

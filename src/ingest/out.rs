@@ -314,6 +314,7 @@ fn ingest_json(header: &Header, report: &IngestReport, error: Option<&str>) -> s
         "source": header.source.display().to_string(),
         "frames_in_source": header.frames,
         "frames_ingested": report.frames_ingested,
+        "gaps": report.gaps,
         "error": error,
         "rgb": rgb,
         "timestamps": header.timestamps,

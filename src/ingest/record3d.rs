@@ -187,7 +187,7 @@ impl Source for ExportSource {
         if !depth_path.exists() {
             return Err(FrameError {
                 path: depth_path.display().to_string(),
-                what: "file missing".into(),
+                what: super::FILE_MISSING.into(),
             });
         }
         let depth = decode::exr_depth(&depth_path).map_err(frame_err(depth_path.display()))?;
@@ -261,6 +261,50 @@ fn entry(zip: &mut zip::ZipArchive<File>, name: &str) -> Result<Option<Vec<u8>>,
     }
 }
 
+/// The depth size of a `.r3d` without `dw`/`dh`: the first depth entry present is decoded
+/// (at most the RGB's pixel count of f32: depth is never finer than RGB) and its sample count
+/// `n` split at the RGB's aspect, `dh = √(n·h/w)`, `dw = n/dh`, which must be exact. Returns the
+/// size and the entry it came from.
+fn infer_depth_size(
+    zip: &mut zip::ZipArchive<File>,
+    header: &Header,
+) -> Result<((u32, u32), String), String> {
+    let (w, h) = header
+        .rgb_size
+        .filter(|&(w, h)| w > 0 && h > 0)
+        .ok_or("the metadata has no RGB size either")?;
+    let max = 4 * w as usize * h as usize;
+    for i in 0..header.frames {
+        let name = format!("rgbd/{i}.depth");
+        let Some(blob) = entry(zip, &name)? else {
+            continue;
+        };
+        let raw = decode::lzfse(&blob, max).map_err(|e| format!("{name}: {e}"))?;
+        if raw.is_empty() || raw.len() % 4 != 0 {
+            return Err(format!(
+                "{name}: {} bytes is not a whole number of f32 samples",
+                raw.len()
+            ));
+        }
+        let n = (raw.len() / 4) as u64;
+        let dh = ((n as f64 * h as f64 / w as f64).sqrt()).round() as u64;
+        if dh == 0 || n % dh != 0 {
+            return Err(format!(
+                "{name}: {n} samples do not form an image at the RGB's aspect {w}:{h}"
+            ));
+        }
+        let dw = n / dh;
+        // The aspect must match to a pixel: dw·h = dh·w within one column's worth.
+        if (dw * h as u64).abs_diff(dh * w as u64) > h as u64 {
+            return Err(format!(
+                "{name}: {n} samples as {dw}x{dh} do not have the RGB's aspect {w}:{h}"
+            ));
+        }
+        return Ok(((dw as u32, dh as u32), name));
+    }
+    Err("no rgbd/<i>.depth entry".into())
+}
+
 impl R3dSource {
     pub fn open(path: &Path) -> Result<R3dSource, IngestError> {
         let file = parallax_core::limits::open_regular(path)
@@ -296,12 +340,21 @@ impl R3dSource {
                 path: meta_name.clone(),
                 what: "a .r3d archive has a `metadata` entry with w, h, dw, dh, K, poses".into(),
             })?;
-        let parsed = parse_metadata(&bytes, &meta_name, Format::R3d, path)?;
+        let mut parsed = parse_metadata(&bytes, &meta_name, Format::R3d, path)?;
         if parsed.header.depth_size.is_none() {
-            return Err(IngestError::Invalid {
-                path: meta_name,
-                what: "no dw/dh: the depth size is needed to decode rgbd/*.depth".into(),
-            });
+            // Older Record3D versions wrote no dw/dh: the size follows from the data.
+            let (size, from) = infer_depth_size(&mut zip, &parsed.header).map_err(|what| {
+                IngestError::Invalid {
+                    path: meta_name.clone(),
+                    what: format!("no dw/dh, and the depth size cannot be inferred: {what}"),
+                }
+            })?;
+            parsed.header.warnings.push(format!(
+                "{meta_name}: no dw/dh (an older Record3D file); depth size {}x{} inferred from \
+                 {from} (its sample count at the RGB's aspect)",
+                size.0, size.1
+            ));
+            parsed.header.depth_size = Some(size);
         }
         let has_conf = zip.index_for_name("rgbd/0.conf").is_some();
         Ok(R3dSource {
@@ -318,7 +371,7 @@ impl R3dSource {
             .map_err(frame_err(&at))?
             .ok_or_else(|| FrameError {
                 path: at,
-                what: "entry missing".into(),
+                what: super::ENTRY_MISSING.into(),
             })
     }
 }
