@@ -288,7 +288,7 @@ fn infer_depth_size(
         }
         let n = (raw.len() / 4) as u64;
         let dh = ((n as f64 * h as f64 / w as f64).sqrt()).round() as u64;
-        if dh == 0 || n % dh != 0 {
+        if dh == 0 || !n.is_multiple_of(dh) {
             return Err(format!(
                 "{name}: {n} samples do not form an image at the RGB's aspect {w}:{h}"
             ));
