@@ -20,10 +20,13 @@ const POSES: usize = 12;
 /// The live worker detects on previews behind the recorder; it may still be working when the
 /// session stops. Bounded so a guide that never fills fails instead of hanging.
 const GUIDE_WAIT: Duration = Duration::from_secs(300);
-/// Accepted poses the guide must report: the guided session waits for the guide before each
-/// pose, so it sees every frameset but the last one or two in flight when it stops (when it
-/// says done early) or the session ends.
+/// Accepted poses the guide must report at least.
 const MIN_POSES: usize = 4;
+/// Framesets the guide must have looked at, of those recorded: the guided session waits for
+/// the guide before each pose, but the live worker still skips a frameset that arrives
+/// within its preview interval of the one before (two in flight can arrive together), so
+/// not all; unguided on an idle machine it saw under a third.
+const MIN_SEEN_FRACTION: f64 = 0.5;
 
 fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
@@ -87,7 +90,8 @@ fn calibration_guide_fills_from_the_studio_dance() {
         let st = daemon.client.get("/status").unwrap().json().unwrap();
         let g = st["calibration_guide"].clone();
         let poses = g["poses"].as_u64().unwrap_or(0) as usize;
-        if poses >= MIN_POSES {
+        // The guide has caught up with every frameset it took.
+        if poses >= MIN_POSES && st["live_jobs_pending"].as_u64() == Some(0) {
             break g;
         }
         assert!(
@@ -107,10 +111,9 @@ fn calibration_guide_fills_from_the_studio_dance() {
         "{guide}"
     );
     assert!(guide["done"].is_boolean(), "{guide}");
-    // Every frameset but the last two in flight reached the guide (none skipped as busy).
     let seen = guide["framesets_seen"].as_u64().unwrap_or(0) as usize;
     assert!(
-        seen + 2 >= stop.triggers && seen >= MIN_POSES,
+        seen as f64 >= MIN_SEEN_FRACTION * stop.triggers as f64 && seen >= MIN_POSES,
         "{seen} of {} framesets seen: {guide}",
         stop.triggers
     );
