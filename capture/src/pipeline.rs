@@ -284,6 +284,8 @@ pub struct PipelineStatus {
     pub cameras: Vec<CameraStatus>,
     pub cameras_connected: usize,
     pub frames_total: u64,
+    /// Manual triggers requested and not fired yet (the simulator renders inside a fire).
+    pub triggers_queued: u64,
     pub frames_dropped: BTreeMap<String, u64>,
     pub framesets_complete: u64,
     pub framesets_incomplete: u64,
@@ -716,6 +718,10 @@ impl Pipeline {
             cameras_connected: cameras.iter().filter(|c| c.connected).count(),
             cameras,
             frames_total: sh.frames_total.load(Ordering::Relaxed),
+            triggers_queued: sh
+                .manual_requested
+                .load(Ordering::SeqCst)
+                .saturating_sub(sh.manual_done.load(Ordering::SeqCst)),
             frames_dropped: self.drops(),
             framesets_complete: complete,
             framesets_incomplete: incomplete,

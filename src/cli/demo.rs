@@ -82,20 +82,22 @@ const REMOVE_BOX_MARGIN_M: f64 = 0.05;
 /// (the daemon's frame and writer queues hold far more than two framesets).
 const MAX_IN_FLIGHT: u64 = 2;
 /// A wait ends when nothing moved (frames received, framesets written) for this long: a
-/// trigger whose frames were all dropped never becomes a frameset, and the last framesets of
-/// a session, when one of their frames was dropped, close only when the recording stops.
-/// The sim renders a trigger's frames in one go, every camera in turn, before any arrives:
-/// the dance or the studio's first room image at 2048×1536 for 8 cameras took up to a minute
-/// per trigger here (release build, 2 cores shared with other builds; several in a debug
+/// trigger whose frames were all dropped never becomes a frameset. The sim renders a
+/// trigger's frames in one go, every camera in turn, before any arrives: the dance or the
+/// studio's first room image at 2048×1536 for 8 cameras took up to a minute per trigger on a
+/// loaded machine (release build, 2 cores shared with other builds; several in a debug
 /// build), so a shorter wait ends while frames are still coming. A wait that ends for a real
-/// loss costs this once. (Open: on rigs/sim-planar-4x2.toml the frames of the last two
-/// triggers of a session arrive only after later triggers, i.e. in the next session; see
-/// the helper report of branch demo12b.)
+/// loss costs this once. (The last framesets of a session are not waited on this long: see
+/// [`FINAL_SETTLE`].)
 const NO_PROGRESS: Duration = Duration::from_secs(300);
 /// Least time between two poses of a guided calibration session: the daemon's live worker
 /// takes at most one frameset per preview interval ([`crate::capture::pipeline::PREVIEW_INTERVAL`],
 /// 250 ms), plus a margin for frame delivery.
 pub const GUIDED_POSE_SPACING: Duration = Duration::from_millis(400);
+/// After the last trigger fired, how long nothing may move before the session is stopped with
+/// a frameset still open (one of its frames was dropped): frames of a fired trigger arrive
+/// within milliseconds, the writer's PNG encoding of a 2048 px frameset within a second.
+const FINAL_SETTLE: Duration = Duration::from_secs(3);
 /// Poll period of `GET /status` while waiting.
 const POLL: Duration = Duration::from_millis(50);
 
@@ -344,7 +346,36 @@ fn record_session_until(
         )?;
         eprint!("\r  {id}: {}/{triggers} triggers sent", k + 1);
     }
-    if !wait(&|w| w >= sent)? {
+    // Until every trigger's frameset is written, or every trigger has fired and nothing has
+    // moved for FINAL_SETTLE: a frameset that lost a frame is complete only as far as it will
+    // ever be, and the stop closes it (it fires what is still queued and closes the sets open
+    // up to the last trigger), so the session keeps it instead of waiting NO_PROGRESS on it.
+    let settled = || -> Result<bool> {
+        let mut last = progress()?;
+        let mut since = Instant::now();
+        loop {
+            if last.0 >= sent {
+                return Ok(true);
+            }
+            let queued = ok(client.get("/status")?, "GET /status")?
+                .get("triggers_queued")
+                .and_then(Value::as_u64)
+                .unwrap_or(0);
+            if queued == 0 && since.elapsed() > FINAL_SETTLE {
+                return Ok(true);
+            }
+            if since.elapsed() > NO_PROGRESS {
+                return Ok(false);
+            }
+            std::thread::sleep(POLL);
+            let now = progress()?;
+            if now != last {
+                last = now;
+                since = Instant::now();
+            }
+        }
+    };
+    if !settled()? {
         stalls += 1;
     }
     eprintln!();
