@@ -79,22 +79,11 @@ fn target_path() -> PathBuf {
 
 /// The crate's box in the rig frame (the user's input, as the demo draws it).
 fn remove_box(rig: &Rig) -> String {
-    use parallax_sim::session::studio::{studio_room, studio_world_from_rig};
-    let rig_from_world = studio_world_from_rig(rig).unwrap().inverse();
-    let (lo, hi) = studio_room(rig).removable_box().unwrap();
-    let (mut a, mut b) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-    for k in 0..8 {
-        let p = glam::DVec3::new(
-            if k & 1 == 0 { lo[0] } else { hi[0] },
-            if k & 2 == 0 { lo[1] } else { hi[1] },
-            if k & 4 == 0 { lo[2] } else { hi[2] },
-        );
-        let q = rig_from_world.transform(p);
-        for i in 0..3 {
-            a[i] = a[i].min(q[i] - 0.05);
-            b[i] = b[i].max(q[i] + 0.05);
-        }
-    }
+    let (lo, hi) = parallax_sim::session::studio::removable_box_in_rig(rig)
+        .unwrap()
+        .expect("the room has a removable object");
+    let a = lo.map(|v| v - 0.05);
+    let b = hi.map(|v| v + 0.05);
     format!("{},{},{},{},{},{}", a[0], a[1], a[2], b[0], b[1], b[2])
 }
 

@@ -309,11 +309,12 @@ fn record_session_until(
         let frames = st.get("frames_total").and_then(Value::as_u64).unwrap_or(0);
         Ok((written, frames))
     };
-    // Waits until `done(written)` or nothing moved for NO_PROGRESS; false on the latter.
-    let wait = |done: &dyn Fn(u64) -> bool| -> Result<bool> {
+    // Waits until `done(written, time since anything moved)` or nothing moved for
+    // NO_PROGRESS; false on the latter.
+    let wait = |done: &dyn Fn(u64, Duration) -> Result<bool>| -> Result<bool> {
         let mut last = progress()?;
         let mut since = Instant::now();
-        while !done(last.0) {
+        while !done(last.0, since.elapsed())? {
             if since.elapsed() > NO_PROGRESS {
                 return Ok(false);
             }
@@ -333,7 +334,7 @@ fn record_session_until(
     let mut stalls = 0;
     let mut sent = 0u64;
     for k in 0..triggers as u64 {
-        if !wait(&|w| w + MAX_IN_FLIGHT > k)? {
+        if !wait(&|w, _| Ok(w + MAX_IN_FLIGHT > k))? {
             stalls += 1;
         }
         if k > 0 && stop(progress()?.0)? {
@@ -350,32 +351,17 @@ fn record_session_until(
     // moved for FINAL_SETTLE: a frameset that lost a frame is complete only as far as it will
     // ever be, and the stop closes it (it fires what is still queued and closes the sets open
     // up to the last trigger), so the session keeps it instead of waiting NO_PROGRESS on it.
-    let settled = || -> Result<bool> {
-        let mut last = progress()?;
-        let mut since = Instant::now();
-        loop {
-            if last.0 >= sent {
-                return Ok(true);
-            }
-            let queued = ok(client.get("/status")?, "GET /status")?
-                .get("triggers_queued")
-                .and_then(Value::as_u64)
-                .unwrap_or(0);
-            if queued == 0 && since.elapsed() > FINAL_SETTLE {
-                return Ok(true);
-            }
-            if since.elapsed() > NO_PROGRESS {
-                return Ok(false);
-            }
-            std::thread::sleep(POLL);
-            let now = progress()?;
-            if now != last {
-                last = now;
-                since = Instant::now();
-            }
+    let settled = |w: u64, quiet: Duration| -> Result<bool> {
+        if w >= sent {
+            return Ok(true);
         }
+        if quiet <= FINAL_SETTLE {
+            return Ok(false);
+        }
+        let st = ok(client.get("/status")?, "GET /status")?;
+        Ok(st.get("triggers_queued").and_then(Value::as_u64) == Some(0))
     };
-    if !settled()? {
+    if !wait(&settled)? {
         stalls += 1;
     }
     eprintln!();
@@ -399,25 +385,11 @@ fn record_session_until(
 /// plan (the simulator's room) seen from where the array stands, loosened by
 /// [`REMOVE_BOX_MARGIN_M`]. Axis-aligned in the rig frame, so it holds the turned crate.
 fn user_remove_box(rig: &parallax_core::Rig) -> Result<String> {
-    use parallax_sim::session::studio::{studio_room, studio_world_from_rig};
-    let world_from_rig = studio_world_from_rig(rig)?;
-    let Some((lo, hi)) = studio_room(rig).removable_box() else {
+    let Some((lo, hi)) = parallax_sim::session::studio::removable_box_in_rig(rig)? else {
         bail!("the studio's room has no removable object");
     };
-    let rig_from_world = world_from_rig.inverse();
-    let (mut a, mut b) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-    for k in 0..8 {
-        let p = glam::DVec3::new(
-            if k & 1 == 0 { lo[0] } else { hi[0] },
-            if k & 2 == 0 { lo[1] } else { hi[1] },
-            if k & 4 == 0 { lo[2] } else { hi[2] },
-        );
-        let q = rig_from_world.transform(p);
-        for i in 0..3 {
-            a[i] = a[i].min(q[i] - REMOVE_BOX_MARGIN_M);
-            b[i] = b[i].max(q[i] + REMOVE_BOX_MARGIN_M);
-        }
-    }
+    let a = lo.map(|v| v - REMOVE_BOX_MARGIN_M);
+    let b = hi.map(|v| v + REMOVE_BOX_MARGIN_M);
     Ok(format!(
         "{:.3},{:.3},{:.3},{:.3},{:.3},{:.3}",
         a[0], a[1], a[2], b[0], b[1], b[2]

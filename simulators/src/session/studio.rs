@@ -140,6 +140,31 @@ pub fn studio_room(rig: &Rig) -> Scene {
     Scene::room(rig.sim.as_ref().map_or(0, |s| s.seed), false)
 }
 
+/// An axis-aligned box: (lowest, highest) corner, metres.
+pub type Aabb = ([f64; 3], [f64; 3]);
+
+/// The room's removable object as an axis-aligned box in the rig frame: the bounds of its
+/// world box's 8 corners (it holds the turned crate). `None`: the room has none.
+pub fn removable_box_in_rig(rig: &Rig) -> Result<Option<Aabb>, SimError> {
+    let rig_from_world = studio_world_from_rig(rig)?.inverse();
+    Ok(studio_room(rig).removable_box().map(|(lo, hi)| {
+        let (mut rlo, mut rhi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for k in 0..8 {
+            let p = glam::DVec3::new(
+                if k & 1 == 0 { lo[0] } else { hi[0] },
+                if k & 2 == 0 { lo[1] } else { hi[1] },
+                if k & 4 == 0 { lo[2] } else { hi[2] },
+            );
+            let q = rig_from_world.transform(p);
+            for a in 0..3 {
+                rlo[a] = rlo[a].min(q[a]);
+                rhi[a] = rhi[a].max(q[a]);
+            }
+        }
+        (rlo, rhi)
+    }))
+}
+
 /// Poses only (`rig_pose` reads `cam_from_rig`); the lens fields are unused.
 fn scene_cameras(cams: &[RigCamera]) -> Vec<SceneCamera> {
     cams.iter()
@@ -276,24 +301,13 @@ impl StudioControl {
                     write_png_u8(&out.join("masks").join(format!("{id}.png")), mask)?;
                 }
                 let world_from_rig = studio_world_from_rig(&self.rig)?;
-                let room = studio_room(&self.rig);
-                let boxes = room.removable_box().map(|(lo, hi)| {
-                    let rig_from_world = world_from_rig.inverse();
-                    let (mut rlo, mut rhi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-                    for k in 0..8 {
-                        let p = glam::DVec3::new(
-                            if k & 1 == 0 { lo[0] } else { hi[0] },
-                            if k & 2 == 0 { lo[1] } else { hi[1] },
-                            if k & 4 == 0 { lo[2] } else { hi[2] },
-                        );
-                        let q = rig_from_world.transform(p);
-                        for a in 0..3 {
-                            rlo[a] = rlo[a].min(q[a]);
-                            rhi[a] = rhi[a].max(q[a]);
-                        }
-                    }
-                    json!({"world": [lo, hi], "rig_frame_aabb": [rlo, rhi]})
-                });
+                let in_rig = removable_box_in_rig(&self.rig)?;
+                let boxes = studio_room(&self.rig)
+                    .removable_box()
+                    .zip(in_rig)
+                    .map(|((lo, hi), (rlo, rhi))| {
+                        json!({"world": [lo, hi], "rig_frame_aabb": [rlo, rhi]})
+                    });
                 write_json(
                     &out.join("scene.json"),
                     &json!({
