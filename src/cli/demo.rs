@@ -79,7 +79,8 @@ const REMOVE_BOX_MARGIN_M: f64 = 0.05;
 /// arrives, and its frameset closes (incomplete) only when that camera's next frame moves
 /// past it, i.e. after the next trigger: waiting for each frameset before the next trigger
 /// would stall on a drop. Two in flight let a drop close while bounding what queues up
-/// (the daemon's frame and writer queues hold far more than two framesets).
+/// (the daemon's frame and writer queues hold far more than two framesets); a burst of drops
+/// is waited out by [`IDLE_SETTLE`].
 const MAX_IN_FLIGHT: u64 = 2;
 /// A wait ends when nothing moved (frames received, framesets written) for this long: a
 /// trigger whose frames were all dropped never becomes a frameset. The sim renders a
@@ -88,16 +89,17 @@ const MAX_IN_FLIGHT: u64 = 2;
 /// loaded machine (release build, 2 cores shared with other builds; several in a debug
 /// build), so a shorter wait ends while frames are still coming. A wait that ends for a real
 /// loss costs this once. (The last framesets of a session are not waited on this long: see
-/// [`FINAL_SETTLE`].)
+/// [`IDLE_SETTLE`].)
 const NO_PROGRESS: Duration = Duration::from_secs(300);
 /// Least time between two poses of a guided calibration session: the daemon's live worker
 /// takes at most one frameset per preview interval ([`crate::capture::pipeline::PREVIEW_INTERVAL`],
 /// 250 ms), plus a margin for frame delivery.
 pub const GUIDED_POSE_SPACING: Duration = Duration::from_millis(400);
-/// After the last trigger fired, how long nothing may move before the session is stopped with
-/// a frameset still open (one of its frames was dropped): frames of a fired trigger arrive
-/// within milliseconds, the writer's PNG encoding of a 2048 px frameset within a second.
-const FINAL_SETTLE: Duration = Duration::from_secs(3);
+/// Once every trigger sent has fired, how long nothing may move before the demo goes on
+/// with a frameset still open (one of its frames was dropped): the next trigger, or the stop.
+/// Frames of a fired trigger arrive within milliseconds, the writer's PNG encoding of a
+/// 2048 px frameset within a second.
+const IDLE_SETTLE: Duration = Duration::from_secs(3);
 /// Poll period of `GET /status` while waiting.
 const POLL: Duration = Duration::from_millis(50);
 
@@ -327,6 +329,17 @@ fn record_session_until(
         }
         Ok(true)
     };
+    // Every trigger sent has fired and nothing moved for IDLE_SETTLE: the framesets still open
+    // lost a frame (a burst of drops can take a camera's next frames too, so waiting for the
+    // next frameset would wait NO_PROGRESS); they close when that camera's next frame comes or
+    // at the stop.
+    let idle = |quiet: Duration| -> Result<bool> {
+        if quiet <= IDLE_SETTLE {
+            return Ok(false);
+        }
+        let st = ok(client.get("/status")?, "GET /status")?;
+        Ok(st.get("triggers_queued").and_then(Value::as_u64) == Some(0))
+    };
     println!(
         "$ curl -X POST {}/trigger -d '{{\"count\": 1}}'   # × {triggers}, at most {MAX_IN_FLIGHT} in flight",
         client.addr
@@ -334,7 +347,7 @@ fn record_session_until(
     let mut stalls = 0;
     let mut sent = 0u64;
     for k in 0..triggers as u64 {
-        if !wait(&|w, _| Ok(w + MAX_IN_FLIGHT > k))? {
+        if !wait(&|w, quiet| Ok(w + MAX_IN_FLIGHT > k || idle(quiet)?))? {
             stalls += 1;
         }
         if k > 0 && stop(progress()?.0)? {
@@ -347,21 +360,10 @@ fn record_session_until(
         )?;
         eprint!("\r  {id}: {}/{triggers} triggers sent", k + 1);
     }
-    // Until every trigger's frameset is written, or every trigger has fired and nothing has
-    // moved for FINAL_SETTLE: a frameset that lost a frame is complete only as far as it will
-    // ever be, and the stop closes it (it fires what is still queued and closes the sets open
-    // up to the last trigger), so the session keeps it instead of waiting NO_PROGRESS on it.
-    let settled = |w: u64, quiet: Duration| -> Result<bool> {
-        if w >= sent {
-            return Ok(true);
-        }
-        if quiet <= FINAL_SETTLE {
-            return Ok(false);
-        }
-        let st = ok(client.get("/status")?, "GET /status")?;
-        Ok(st.get("triggers_queued").and_then(Value::as_u64) == Some(0))
-    };
-    if !wait(&settled)? {
+    // Until every trigger's frameset is written, or the daemon is idle (above): the stop
+    // closes what is still open (it fires what is queued and closes the sets open up to the
+    // last trigger), so the session keeps it instead of waiting NO_PROGRESS on it.
+    if !wait(&|w, quiet| Ok(w >= sent || idle(quiet)?))? {
         stalls += 1;
     }
     eprintln!();
