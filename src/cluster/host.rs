@@ -494,15 +494,20 @@ async fn clock_task(sh: Arc<Shared>, client: async_nats::Client) {
     }
 }
 
+/// Why a trigger timed by the offset `step` invalidated is suspect.
+fn suspect_reason(step: &ClockStep) -> String {
+    format!(
+        "clock stepped by {} µs (detected by round trips); triggers fired after the last good \
+         estimate were timed by the old offset",
+        step.step_ns / 1000
+    )
+}
+
 /// Re-logs the triggers timed by the offset the step invalidated, marked suspect.
 fn mark_suspect(sh: &Shared, step: &ClockStep) {
     let mut cur = lock(&sh.part);
     let Some(p) = cur.as_mut() else { return };
-    let why = format!(
-        "clock stepped by {} µs (detected by round trips); triggers fired after the last good \
-         estimate were timed by the old offset",
-        step.step_ns / 1000
-    );
+    let why = suspect_reason(step);
     let Part { records, log, .. } = p;
     for r in records
         .iter_mut()
@@ -646,13 +651,26 @@ fn firing_loop(sh: Arc<Shared>) {
         match fired {
             Ok(()) => {
                 let local_seq = sh.fired.fetch_add(1, Ordering::SeqCst);
+                // A step confirmed while this trigger waited: its offset was read before it,
+                // and `mark_suspect` ran before this record existed, so flag it here. (A step
+                // confirmed after this point finds the record in `p.records`.)
+                let suspect = {
+                    let e = lock(&sh.estimator);
+                    let now = e.estimate().map_or(offset_ns, |est| est.offset_ns);
+                    e.steps()
+                        .iter()
+                        .rev()
+                        .find(|st| st.after_local_ns < fired_local_ns)
+                        .filter(|st| (now - offset_ns).abs() > st.step_ns.abs() / 2)
+                        .map(suspect_reason)
+                };
                 let r = TriggerRecord {
                     studio_seq: seq,
                     local_seq,
                     studio_ns,
                     fired_local_ns,
                     offset_ns,
-                    suspect: None,
+                    suspect,
                 };
                 if let Err(e) = append_trigger(&mut p.log, &r) {
                     tracing::error!("host {}: trigger log: {e}", sh.cfg.host);
