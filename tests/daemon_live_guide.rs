@@ -7,14 +7,15 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+mod daemon_support;
+
 use parallax::cli::daemon::{daemon_state, studio_options, SimFrames};
 use parallax::cli::demo::{record_guided_session, LocalDaemon};
 use parallax::daemon::live::{rig_tolerance, LiveOptions};
 use parallax_calib::guide::GuideOptions;
 use parallax_calib::Target;
-use parallax_core::Rig;
 
-const CAMERAS: usize = 4;
+use daemon_support::CAMERAS;
 /// Board poses the dance shows (one trigger each).
 const POSES: usize = 12;
 /// The live worker detects on previews behind the recorder; it may still be working when the
@@ -32,31 +33,6 @@ fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
 }
 
-/// `CAMERAS` GREY8 cameras of 320x240 on a 2-column grid at 120 mm pitch, software trigger,
-/// sensor noise and blur, no drops (as tests/daemon_recording_recon.rs).
-fn rig() -> Rig {
-    let (w, h) = (320u32, 240u32);
-    let s = w as f64 / 2048.0;
-    let (f, cx, cy) = (1500.0 * s, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
-    let mut t = "[rig]\nid = \"liveguide\"\nsync_tolerance_us = 200.0\n\n[trigger]\nsource = \"software\"\nrate_hz = 10.0\n\n".to_string();
-    for i in 0..CAMERAS {
-        let (col, row) = (i % 2, i / 2);
-        t += &format!(
-            "[[camera]]\nid = \"cam{i}\"\nbackend = \"sim\"\nserial = \"LG{i}\"\n\
-             resolution = [{w}, {h}]\npixel_format = \"GREY8\"\nfps = 10.0\n\
-             exposure_us = 2000.0\ngain_db = 0.0\n\
-             lens = {{ model = \"LENSMODEL_OPENCV8\", intrinsics = [{f}, {f}, {cx}, {cy}, -0.12, \
-             0.05, 0.0002, -0.0001, -0.005, 0.02, 0.004, 0.0005] }}\n\
-             cam_from_rig = {{ rotation_deg = [0.0, 0.0, 0.0], translation_mm = [{}, {}, 0.0] }}\n\
-             tolerance = {{ rot_deg = 1.0, trans_mm = 2.0 }}\n\n",
-            -120.0 * col as f64,
-            -120.0 * row as f64
-        );
-    }
-    t += "[sim]\nseed = 11\npixel_noise_dn = 1.0\nblur_px = 0.6\nvignetting = 0.25\n";
-    Rig::parse(&t, "liveguide.toml").unwrap_or_else(|e| panic!("{e}"))
-}
-
 #[test]
 fn calibration_guide_fills_from_the_studio_dance() {
     let tmp = std::env::temp_dir().join(format!("parallax-live-guide-{}", std::process::id()));
@@ -64,17 +40,24 @@ fn calibration_guide_fills_from_the_studio_dance() {
     let target_path = repo("calib/targets/checkerboard-11x8-40mm.toml");
     let target = Target::load(&target_path).unwrap();
     let studio = studio_options(SimFrames::Studio, POSES, Some(&target_path)).unwrap();
-    let state = daemon_state(rig(), tmp.join("sessions"), 1.0, false, &studio, |p| {
-        Ok(Some(LiveOptions {
-            target: Some(target.clone()),
-            guide: GuideOptions {
-                rig_tolerance: rig_tolerance(p.rig()),
-                ..Default::default()
-            },
-            calibration: None,
-            drift: Default::default(),
-        }))
-    })
+    let state = daemon_state(
+        daemon_support::small_array("liveguide", "LG", ""),
+        tmp.join("sessions"),
+        1.0,
+        false,
+        &studio,
+        |p| {
+            Ok(Some(LiveOptions {
+                target: Some(target.clone()),
+                guide: GuideOptions {
+                    rig_tolerance: rig_tolerance(p.rig()),
+                    ..Default::default()
+                },
+                calibration: None,
+                drift: Default::default(),
+            }))
+        },
+    )
     .unwrap();
     assert!(state.live.is_some() && state.studio.is_some());
     let daemon = LocalDaemon::start(state).unwrap();

@@ -12,6 +12,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+mod daemon_support;
+
 use parallax::cli::daemon::{daemon_state, studio_options, SimFrames};
 use parallax::cli::demo::{record_session, score_removal, LocalDaemon};
 use parallax_calib::calibration::CalibrateOptions;
@@ -19,7 +21,7 @@ use parallax_calib::session::{self, SessionOptions};
 use parallax_calib::{LensModelKind, Target};
 use parallax_core::Rig;
 
-const CAMERAS: usize = 4;
+use daemon_support::CAMERAS;
 /// Enough board poses for 4 cameras' OPENCV8 models with a few framesets to spare.
 const POSES: usize = 16;
 const SCENE_FRAMESETS: usize = 4;
@@ -44,33 +46,6 @@ fn tmp_dir(name: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
-}
-
-/// `CAMERAS` GREY8 cameras of 320x240 on a 2-column grid at 120 mm pitch, software trigger,
-/// the planar rig's sensor (noise, blur, vignetting), no drops.
-fn rig() -> Rig {
-    let (w, h) = (320u32, 240u32);
-    let s = w as f64 / 2048.0;
-    let (f, cx, cy) = (1500.0 * s, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
-    let mut t = "[rig]\nid = \"daemonrec\"\nsync_tolerance_us = 200.0\n\n[trigger]\nsource = \"software\"\nrate_hz = 10.0\n\n".to_string();
-    for i in 0..CAMERAS {
-        let (col, row) = (i % 2, i / 2);
-        t += &format!(
-            "[[camera]]\nid = \"cam{i}\"\nbackend = \"sim\"\nserial = \"DR{i}\"\n\
-             resolution = [{w}, {h}]\npixel_format = \"GREY8\"\nfps = 10.0\n\
-             exposure_us = 2000.0\ngain_db = 0.0\n\
-             lens = {{ model = \"LENSMODEL_OPENCV8\", intrinsics = [{f}, {f}, {cx}, {cy}, -0.12, \
-             0.05, 0.0002, -0.0001, -0.005, 0.02, 0.004, 0.0005] }}\n\
-             cam_from_rig = {{ rotation_deg = [0.0, 0.0, 0.0], translation_mm = [{}, {}, 0.0] }}\n\
-             tolerance = {{ rot_deg = 1.0, trans_mm = 2.0 }}\n\n",
-            -120.0 * col as f64,
-            -120.0 * row as f64
-        );
-    }
-    t += "[sim]\nseed = 11\npixel_noise_dn = 1.0\nblur_px = 0.6\nvignetting = 0.25\n\
-          lens_jitter = { focal_rel = 0.01, center_px = 2.0, distortion_abs = 0.002 }\n\
-          pose_jitter = { rot_deg = 0.3, trans_mm = 0.6 }\n";
-    Rig::parse(&t, "daemonrec.toml").unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn target_path() -> PathBuf {
@@ -117,7 +92,12 @@ fn recon(scene: &Path, calibration: &Path, bx: &str, out: &Path) {
 #[test]
 fn daemon_recordings_calibrate_and_reconstruct_with_removal() {
     let tmp = tmp_dir("daemon-rec-recon");
-    let rig = rig();
+    let rig = daemon_support::small_array(
+        "daemonrec",
+        "DR",
+        "lens_jitter = { focal_rel = 0.01, center_px = 2.0, distortion_abs = 0.002 }\n\
+         pose_jitter = { rot_deg = 0.3, trans_mm = 0.6 }\n",
+    );
     let studio = studio_options(SimFrames::Studio, POSES, Some(&target_path())).unwrap();
     let state = daemon_state(
         rig.clone(),
