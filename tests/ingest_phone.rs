@@ -164,7 +164,7 @@ fn assert_depth_on_plane(
 ) {
     let (k, (w, h), _) = intrinsics(session, "depth").unwrap();
     let poses = poses_csv(session);
-    let (n, d) = (DVec3::from(cap.plane.0), cap.plane.1);
+    let (n, d) = cap.plane.map(|(n, d)| (DVec3::from(n), d)).unwrap();
     let rows = frames_csv(session);
     let mut worst = 0.0f64;
     for row in rows.iter().filter(|r| r.camera == "depth") {

@@ -39,6 +39,8 @@ fn recon(out: &Path, model: &Path) -> anyhow::Result<()> {
         &model,
         "--out",
         &out,
+        // The model file lives in the output folder.
+        "--force",
     ];
     run(Cli::try_parse_from(argv)?)
 }

@@ -45,7 +45,7 @@ fn phone_session_reads_as_a_reconstruction_dataset() {
     assert_eq!((ds.train.len(), ds.test.len()), (8, 1));
 
     let k = cap.k_depth();
-    let (n, d_plane) = (DVec3::from(cap.plane.0), cap.plane.1);
+    let (n, d_plane) = cap.plane.map(|(n, d)| (DVec3::from(n), d)).unwrap();
     let mut checked = 0usize;
     for v in ds.train.iter().chain(&ds.test) {
         let fs = v.frameset.unwrap() as usize;

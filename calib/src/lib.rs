@@ -6,6 +6,10 @@
 //! [`problem`], board poses Schur-eliminated) → [`model_select`] (cross-validated lens-model
 //! ladder) → [`uncertainty`] (projection σ) → [`calibration`] (the whole recipe and its
 //! report) → [`cameramodel`] (mrcal's file format).
+//!
+//! Stage runners (typed options, serialisable reports; the CLI and the demo call them):
+//! [`stage`] calibrates a recording, an image folder or an observations file into a calibration
+//! folder; [`rectify::recording`] rectifies a recording with one.
 
 pub mod calibration;
 pub mod camera;
@@ -23,6 +27,7 @@ pub mod report;
 pub mod seed;
 pub mod session;
 pub mod solve;
+pub mod stage;
 pub mod target;
 pub mod uncertainty;
 

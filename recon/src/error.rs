@@ -36,6 +36,16 @@ pub enum ReconError {
     /// Refused before reading: not a regular file, too large, or over the pixel budget.
     #[error(transparent)]
     Limit(#[from] parallax_core::limits::LimitError),
+    /// A dataset's views cannot be joined with a calibration folder (a camera it lacks, no
+    /// view of the reference camera in a frameset, a crop instead of a scaled frame).
+    #[error("calibration {dir}: {message}")]
+    Join { dir: PathBuf, message: String },
+    /// A calibration folder that does not read.
+    #[error(transparent)]
+    Calibration(#[from] parallax_calib::calibration::CalibError),
+    /// A rig file that does not load.
+    #[error(transparent)]
+    Rig(#[from] parallax_core::RigError),
     /// An external tool (e.g. Python OpenCV for the `opencv` inpainters) failed or is missing.
     #[error("external tool: {0}")]
     Tool(String),

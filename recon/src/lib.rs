@@ -17,6 +17,9 @@
 //!   watertight meshes (PLY / OBJ) with Chamfer evaluation against analytic surfaces.
 //! * [`lightfield`] — planar-array light fields: disparity (BM/SGM), merging, refinement, DIBR,
 //!   admissible observation volume, HCI benchmark I/O.
+//! * [`calibrated`] — a dataset's cameras replaced by a calibration folder's (joined by camera
+//!   id and frameset); [`recording`] — a recording joined with a calibration into a dataset.
+//! * [`job`] — the reconstruction stage as one call (typed options, metrics.json report).
 //! * [`budget`] — training against a time budget: grid, colour degree and schedule from the
 //!   dataset and the measured step cost.
 //! * [`bench`] — the `parallax bench recon` measurements.
@@ -27,6 +30,7 @@
 
 pub mod bench;
 pub mod budget;
+pub mod calibrated;
 pub mod camera;
 pub mod dataset;
 pub mod dynamic;
@@ -43,6 +47,7 @@ pub mod inpaint_onnx;
 #[cfg(feature = "opencv")]
 pub mod inpaint_opencv;
 pub mod io;
+pub mod job;
 pub mod lightfield;
 pub mod masks;
 pub mod metrics;

@@ -2,10 +2,14 @@
 //! room, RGB frames, registered 256x192 metric depth with noise growing with depth², flying
 //! pixels at depth edges removed, per-pixel confidence 0/1/2, poses and intrinsics.
 //!
-//! Written as `DIR/rgb/<i:06>.png`, `DIR/depth/<i:06>.png` (16-bit mm, 0 = invalid),
-//! `DIR/confidence/<i:06>.png` (8-bit 0 low, 1 medium, 2 high), `DIR/depth_truth/<i:06>.png`
-//! (noise-free), `DIR/phone.json` (intrinsics, per-frame timestamp and `world_from_cam`) and a
-//! nerfstudio-style `DIR/transforms.json` (as the scene writer, with depth and confidence).
+//! Written the way a phone app exports it ([`write_phone_as`], [`PhoneFormat`]: Record3D `.r3d`
+//! by default, a Record3D folder export, or Stray Scanner), so `parallax ingest` reads it like a
+//! phone's, with the truth beside it under `DIR/sim-truth/` (read only to score); or in
+//! Parallax's own layout ([`write_phone`]): `DIR/rgb/<i:06>.png`, `DIR/depth/<i:06>.png`
+//! (16-bit mm, 0 = invalid), `DIR/confidence/<i:06>.png` (8-bit 0 low, 1 medium, 2 high),
+//! `DIR/depth_truth/<i:06>.png` (noise-free), `DIR/phone.json` (intrinsics, per-frame timestamp
+//! and `world_from_cam`) and a nerfstudio-style `DIR/transforms.json` (as the scene writer, with
+//! depth and confidence). The truth folder of an app format holds that layout.
 
 use crate::render::scene::{depth_to_mm, Object, Scene};
 use crate::render::{Imaging, RayMap};
@@ -17,7 +21,7 @@ use parallax_calib::{Lens, LensModelKind};
 use parallax_core::pose::RtJson;
 use parallax_core::{time, ImageF32, ImageU8, Rng, Rt};
 use serde_json::json;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// LiDAR-class depth noise: σ = base + quad · z² (1 cm at 1.5 m, 4 cm at 3 m).
 pub const DEPTH_NOISE_BASE_M: f64 = 0.002;
@@ -238,8 +242,43 @@ fn intrinsics(lens: &Lens, w: u32, h: u32) -> serde_json::Value {
            "k1": k(4), "k2": k(5), "p1": k(6), "p2": k(7)})
 }
 
-/// Renders and writes the stream; returns the number of frames.
-pub fn write_phone(opts: &PhoneOptions, dir: &Path) -> Result<usize, SimError> {
+/// The layout [`write_phone_as`] writes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PhoneFormat {
+    /// Record3D `.r3d` (RGB JPEG, f32 depth, confidence, timestamps): `DIR/capture.r3d`.
+    #[default]
+    R3d,
+    /// Record3D's folder export: `DIR/metadata.json`, `DIR/rgb/<i>.jpg`, `DIR/depth/<i>.exr`
+    /// (no confidence, no timestamps: what the app exports).
+    Record3d,
+    /// Stray Scanner: `DIR/camera_matrix.csv`, `odometry.csv`, `depth/`, `confidence/` and an
+    /// `rgb.mp4` holding only the video's size (the app's RGB is an HEVC video, which ingest
+    /// does not decode: a Stray capture reconstructs without colour).
+    Stray,
+    /// Parallax's own layout (see the module doc), truth included.
+    Parallax,
+}
+
+/// The `.r3d` file of [`PhoneFormat::R3d`], under the output folder.
+pub const R3D_FILE: &str = "capture.r3d";
+/// The truth beside an app format (Parallax's layout of the same frames: the rendered RGB,
+/// noisy and noise-free depth, confidence, poses and intrinsics in phone.json).
+pub const TRUTH_DIR: &str = "sim-truth";
+
+/// What [`write_phone_as`] wrote.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct PhoneWritten {
+    pub format: PhoneFormat,
+    pub frames: usize,
+    /// What `parallax ingest` reads: the export folder or the `.r3d` file.
+    pub input: PathBuf,
+    /// The truth folder (the output itself for [`PhoneFormat::Parallax`]).
+    pub truth: PathBuf,
+}
+
+/// Renders every frame of the stream.
+pub fn render_stream(opts: &PhoneOptions) -> Result<Vec<PhoneFrame>, SimError> {
     if !matches!(
         opts.rgb_lens.kind,
         LensModelKind::Pinhole | LensModelKind::OpenCv4
@@ -249,16 +288,116 @@ pub fn write_phone(opts: &PhoneOptions, dir: &Path) -> Result<usize, SimError> {
             "the phone simulator writes PINHOLE or OPENCV4 intrinsics",
         ));
     }
+    let scene = Scene::room(opts.seed, opts.moving_object);
+    let rgb_rays = RayMap::new(&opts.rgb_lens, opts.rgb_width, opts.rgb_height, true);
+    let depth_rays = RayMap::new(
+        &opts.depth_lens(),
+        opts.depth_width,
+        opts.depth_height,
+        true,
+    );
+    Ok((0..opts.frames)
+        .map(|i| render_frame(opts, &scene, &rgb_rays, &depth_rays, i))
+        .collect())
+}
+
+/// Renders and writes the stream in Parallax's layout; returns the number of frames.
+pub fn write_phone(opts: &PhoneOptions, dir: &Path) -> Result<usize, SimError> {
+    let frames = render_stream(opts)?;
+    write_parallax_layout(opts, &frames, dir)?;
+    Ok(frames.len())
+}
+
+/// Renders the stream and writes it as `format` into `dir` (with the truth under
+/// [`TRUTH_DIR`] for an app format). The apps store pinhole intrinsics only: a lens with
+/// distortion is refused for them.
+pub fn write_phone_as(
+    opts: &PhoneOptions,
+    dir: &Path,
+    format: PhoneFormat,
+) -> Result<PhoneWritten, SimError> {
+    if format != PhoneFormat::Parallax && opts.rgb_lens.params.iter().skip(4).any(|&k| k != 0.0) {
+        return Err(SimError::invalid(
+            "rgb_lens",
+            format!(
+                "{format:?} stores pinhole intrinsics only; this lens has distortion                  (write --format parallax)"
+            ),
+        ));
+    }
+    let frames = render_stream(opts)?;
+    if format == PhoneFormat::Parallax {
+        write_parallax_layout(opts, &frames, dir)?;
+        return Ok(PhoneWritten {
+            format,
+            frames: frames.len(),
+            input: dir.to_path_buf(),
+            truth: dir.to_path_buf(),
+        });
+    }
+    create_dir(dir)?;
+    let cap = app_capture(opts, &frames);
+    let (input, written) = match format {
+        PhoneFormat::R3d => {
+            let p = dir.join(R3D_FILE);
+            (p.clone(), crate::phone_export::write_r3d(&cap, &p))
+        }
+        PhoneFormat::Record3d => (
+            dir.to_path_buf(),
+            crate::phone_export::write_record3d_export(&cap, dir),
+        ),
+        PhoneFormat::Stray | PhoneFormat::Parallax => (
+            dir.to_path_buf(),
+            crate::phone_export::write_stray(&cap, dir),
+        ),
+    };
+    written.map_err(|e| SimError::io(&input, e))?;
+    let truth = dir.join(TRUTH_DIR);
+    write_parallax_layout(opts, &frames, &truth)?;
+    Ok(PhoneWritten {
+        format,
+        frames: frames.len(),
+        input,
+        truth,
+    })
+}
+
+/// The frames as the app-format writers take them (pinhole `K` of the RGB image, poses,
+/// noisy depth and confidence; timestamps in seconds of the simulation clock).
+fn app_capture(opts: &PhoneOptions, frames: &[PhoneFrame]) -> crate::phone_export::PhoneCapture {
+    let p = &opts.rgb_lens.params;
+    crate::phone_export::PhoneCapture {
+        fps: opts.fps,
+        rgb_width: opts.rgb_width,
+        rgb_height: opts.rgb_height,
+        depth_width: opts.depth_width,
+        depth_height: opts.depth_height,
+        k_rgb: [p[0], p[1], p[2], p[3]],
+        plane: None,
+        frames: frames
+            .iter()
+            .map(|f| crate::phone_export::PhoneFrame {
+                timestamp_s: time::ns_to_secs(f.timestamp_ns),
+                rgb: f.rgb.clone(),
+                depth_m: f.depth_m.clone(),
+                confidence: f.confidence.clone(),
+                world_from_cam: f.world_from_cam,
+            })
+            .collect(),
+    }
+}
+
+/// Writes rendered frames in Parallax's layout (see the module doc).
+fn write_parallax_layout(
+    opts: &PhoneOptions,
+    frames: &[PhoneFrame],
+    dir: &Path,
+) -> Result<(), SimError> {
     for sub in ["rgb", "depth", "confidence", "depth_truth"] {
         create_dir(&dir.join(sub))?;
     }
-    let scene = Scene::room(opts.seed, opts.moving_object);
-    let rgb_rays = RayMap::new(&opts.rgb_lens, opts.rgb_width, opts.rgb_height, true);
     let depth_lens = opts.depth_lens();
-    let depth_rays = RayMap::new(&depth_lens, opts.depth_width, opts.depth_height, true);
     let (mut frames_phone, mut frames_ns) = (Vec::new(), Vec::new());
-    for i in 0..opts.frames {
-        let f = render_frame(opts, &scene, &rgb_rays, &depth_rays, i);
+    for (i, f) in frames.iter().enumerate() {
         let name = format!("{i:06}.png");
         write_png_u8(&dir.join("rgb").join(&name), &f.rgb)?;
         write_png_u16(&dir.join("depth").join(&name), &depth_to_mm(&f.depth_m))?;
@@ -310,5 +449,5 @@ pub fn write_phone(opts: &PhoneOptions, dir: &Path) -> Result<usize, SimError> {
         })?;
         std::fs::write(&path, text + "\n").map_err(|e| SimError::io(&path, e))?;
     }
-    Ok(opts.frames)
+    Ok(())
 }

@@ -14,8 +14,9 @@
 //! * Both apps' principal points are measured from the top-left image *corner* (ARKit), i.e.
 //!   `cx_app = cx_parallax + 0.5`.
 //!
-//! The writers (behind the `phone-export` feature) only exist to make fixtures: they write what
-//! the importer reads, not every field an app writes.
+//! The writers are also what `parallax sim phone` writes its rendered room stream with
+//! ([`crate::phone::write_phone_as`]), so its output goes through `parallax ingest` like a
+//! phone's. They write what the importer reads, not every field an app writes.
 
 use glam::{DMat3, DQuat, DVec3};
 use parallax_core::image::{ImageF32, ImageU8};
@@ -76,8 +77,9 @@ pub struct PhoneCapture {
     pub depth_height: u32,
     /// Pinhole `fx fy cx cy` of the RGB image, pixels, Parallax convention.
     pub k_rgb: [f64; 4],
-    /// The world plane `n · p_in_world = d` every depth pixel sees: `(n, d)`, `n` unit.
-    pub plane: ([f64; 3], f64),
+    /// The world plane `n · p_in_world = d` every depth pixel sees: `(n, d)`, `n` unit
+    /// ([`PhoneCapture::synthetic`]; `None` for a rendered scene, `crate::phone`).
+    pub plane: Option<([f64; 3], f64)>,
     pub frames: Vec<PhoneFrame>,
 }
 
@@ -136,7 +138,7 @@ impl PhoneCapture {
             depth_width: opts.depth_width,
             depth_height: opts.depth_height,
             k_rgb,
-            plane: (plane_n.to_array(), PLANE_Z_M),
+            plane: Some((plane_n.to_array(), PLANE_Z_M)),
             frames,
         }
     }
@@ -213,10 +215,8 @@ pub fn to_arkit_pose(world_from_cam: &Rt) -> ([f64; 4], [f64; 3]) {
     ([q.x, q.y, q.z, q.w], world_from_cam.t)
 }
 
-#[cfg(feature = "phone-export")]
 pub use writers::*;
 
-#[cfg(feature = "phone-export")]
 mod writers {
     use std::fs;
     use std::io::{self, Write};

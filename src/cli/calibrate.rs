@@ -1,6 +1,6 @@
 //! `parallax calibrate`: solve a calibration from a FORMAT.md observations file, or from a
-//! folder of images (`--session DIR --target T.toml`: detection, observations.json, exports
-//! and report; see `parallax_calib::session`).
+//! recording or folder of images (`--session DIR --target T.toml`: detection,
+//! observations.json, exports and report). The stage is `parallax_calib::stage`.
 //!
 //! `--rig`: dataset camera ids are rig camera indices (`[[camera]]` order); each camera's
 //! nominal `cam_from_rig` and its own tolerance become the prior, and every camera outside its
@@ -11,11 +11,12 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use parallax_calib::calibration::{calibrate, CalibrateOptions, WarpMode};
-use parallax_calib::dataset::Dataset;
-use parallax_calib::session::{self, Progress, SessionOptions};
-use parallax_calib::{LensModelKind, Target};
-use parallax_core::rig::Rig;
+use parallax_calib::calibration::{CalibrateOptions, WarpMode};
+use parallax_calib::session::{self, Progress};
+use parallax_calib::stage::{
+    calibrate_stage, CalibrateStageOptions, CalibrateStageRun, CalibrationInput,
+};
+use parallax_calib::LensModelKind;
 
 /// Arguments of `parallax calibrate`.
 #[derive(Args, Debug)]
@@ -76,6 +77,12 @@ pub struct CalibrateArgs {
     /// Cross-validation folds for `--lens-model auto`.
     #[arg(long, default_value_t = parallax_calib::calibration::DEFAULT_CV_FOLDS)]
     pub folds: usize,
+    /// Write into a non-empty `--out`.
+    #[arg(long)]
+    pub force: bool,
+    /// Print the stage's report as JSON on stdout (warnings stay on stderr).
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Parses `auto` / a model name.
@@ -123,75 +130,119 @@ impl From<Refinement> for parallax_calib::detect::CornerRefinement {
     }
 }
 
-pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
-    // Everything that can be refused is refused before any detection starts.
-    // A recording carries its own rig.toml (nominal lenses); a loose image folder does not.
-    let session_has_rig = a
-        .session
-        .as_ref()
-        .is_some_and(|d| d.join("rig.toml").is_file());
-    if a.session.is_some() && a.rig.is_none() && a.focal_px.is_none() && !session_has_rig {
-        anyhow::bail!(
-            "--session needs a focal estimate: give --focal-px F (pixels) or --rig RIG.toml with nominal lenses (a recording's own rig.toml is used when present)"
-        );
-    }
-    if let Some(f) = a.focal_px {
-        // The dataset check (MAX_FOCAL_PER_IMAGER_SIDE × the imager) needs the image sizes;
-        // against the largest imager a dataset may declare it can be applied now.
-        let max_f = parallax_calib::dataset::MAX_FOCAL_PER_IMAGER_SIDE * (1u64 << 20) as f64;
-        anyhow::ensure!(
-            f.is_finite() && f > 0.0 && f <= max_f,
-            "--focal-px {f:?}: expected a positive number of pixels (at most {max_f:e})"
-        );
-    }
-    anyhow::ensure!(a.folds >= 2, "--folds {}: need at least 2", a.folds);
-    let rig = a
-        .rig
-        .as_ref()
-        .map(|p| Rig::load(p).with_context(|| format!("loading rig {}", p.display())))
-        .transpose()?;
-    let opts = CalibrateOptions {
-        lens_model: parse_model(&a.lens_model)?,
-        share_intrinsics: a.share_intrinsics,
-        lock_intrinsics_core: a.lock_core,
-        lock_distortion: a.lock_distortion,
-        lock_extrinsics: a.lock_extrinsics,
-        warp: a.warp.into(),
-        use_rig_prior: !a.no_rig_prior,
-        outlier_rejection: !a.no_outlier_rejection,
-        cv_folds: a.folds,
-        ..Default::default()
+/// The stage's options from the flags.
+pub fn stage_options(a: &CalibrateArgs) -> anyhow::Result<CalibrateStageOptions> {
+    let input = match (&a.session, &a.observations) {
+        (Some(dir), _) => CalibrationInput::Images {
+            dir: dir.clone(),
+            target: a.target.clone().context("--session needs --target")?,
+            corner_refinement: a.corner_refinement.into(),
+            focal_px: a.focal_px,
+        },
+        (None, Some(obs)) => CalibrationInput::Observations(obs.clone()),
+        (None, None) => anyhow::bail!("--observations or --session is required"),
     };
-    if let Some(dir) = &a.session {
-        return run_session(&a, dir, rig.as_ref(), opts);
+    Ok(CalibrateStageOptions {
+        input,
+        out: a.out.clone(),
+        rig: a.rig.clone(),
+        solve: CalibrateOptions {
+            lens_model: parse_model(&a.lens_model)?,
+            share_intrinsics: a.share_intrinsics,
+            lock_intrinsics_core: a.lock_core,
+            lock_distortion: a.lock_distortion,
+            lock_extrinsics: a.lock_extrinsics,
+            warp: a.warp.into(),
+            use_rig_prior: !a.no_rig_prior,
+            outlier_rejection: !a.no_outlier_rejection,
+            cv_folds: a.folds,
+            ..Default::default()
+        },
+    })
+}
+
+pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
+    let opts = stage_options(&a)?;
+    super::refuse_non_empty(&a.out, a.force)?;
+    let run = run_stage(&opts)?;
+    if a.json {
+        eprint!("{}", run.calibration.warnings_text());
+        println!("{}", serde_json::to_string_pretty(&run.report)?);
+        return Ok(());
     }
-    let obs = a
-        .observations
-        .as_ref()
-        .context("--observations or --session is required")?;
-    let ds = Dataset::load(obs)?;
-    let mut opts = opts;
-    if let (Some(rig), true) = (&rig, opts.use_rig_prior) {
-        let ids: Vec<i64> = ds.cameras.iter().map(|c| c.id).collect();
-        opts.rig_prior = session::rig_prior(rig, &ids)?;
-        if opts.rig_prior.is_none() {
-            tracing::warn!("--rig: camera 0 has no nominal pose and tolerance; no rig prior");
-        }
-    }
-    let cal = calibrate(&ds, &opts)?;
-    cal.write(&a.out)?;
-    let exports = session::write_exports(&a.out, &cal)?;
-    print_summary(&cal);
-    print_tolerance(&cal.report);
-    print_exports(&exports);
-    println!("  wrote {}", a.out.display());
+    print_run(&run, &a.out);
     Ok(())
 }
 
-/// Results on stdout, warnings on stderr.
-fn print_summary(cal: &parallax_calib::calibration::Calibration) {
-    print!("{}", cal.results_summary());
-    eprint!("{}", cal.warnings_text());
+/// [`calibrate_stage`] with detection and the solve shown on progress bars (stderr).
+pub fn run_stage(opts: &CalibrateStageOptions) -> anyhow::Result<CalibrateStageRun> {
+    if !matches!(opts.input, CalibrationInput::Images { .. }) {
+        return Ok(calibrate_stage(opts, &|_| {})?);
+    }
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template("detect {bar:40} {pos}/{len} images {per_sec} eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let spinner = ProgressBar::new_spinner();
+    let run = calibrate_stage(opts, &|p| match p {
+        Progress::Detecting { images } => bar.set_length(images as u64),
+        Progress::Detected => bar.inc(1),
+        Progress::Calibrating {
+            cameras,
+            observations,
+        } => {
+            bar.finish();
+            spinner.set_message(format!(
+                "calibrating {cameras} cameras, {observations} observations"
+            ));
+            spinner.enable_steady_tick(std::time::Duration::from_millis(200));
+        }
+    })?;
+    spinner.finish_and_clear();
+    Ok(run)
+}
+
+/// The stage's results on stdout, its warnings on stderr.
+pub fn print_run(run: &CalibrateStageRun, out: &std::path::Path) {
+    let r = &run.report;
+    if let Some(s) = &r.session {
+        for d in &s.detection {
+            println!(
+                "  camera {} ({}): target in {}/{} images",
+                d.id, d.folder, d.detected, d.images
+            );
+        }
+        if let Some(rec) = &s.recording {
+            println!(
+                "  recording {}: {} of {} framesets used; skipped {} incomplete framesets, {} corrupt frames, {} unreadable frames",
+                rec.session_id,
+                rec.framesets_used,
+                rec.framesets,
+                rec.incomplete_framesets_skipped,
+                rec.corrupt_frames_skipped,
+                rec.unreadable_frames_skipped
+            );
+            for w in &rec.warnings {
+                tracing::warn!("{w}");
+            }
+        }
+    }
+    print!("{}", run.calibration.results_summary());
+    eprint!("{}", run.calibration.warnings_text());
+    if r.tolerance_checked {
+        if r.outside_tolerance.is_empty() {
+            println!("  every camera is within its mechanical tolerance");
+        } else {
+            let ids: Vec<String> = r.outside_tolerance.iter().map(i64::to_string).collect();
+            println!(
+                "  OUTSIDE mechanical tolerance: camera(s) {}",
+                ids.join(", ")
+            );
+        }
+    }
+    print_exports(&r.exports);
+    println!("  wrote {}", out.display());
 }
 
 /// Exports written through a nearest model (with their cost) and skipped ones.
@@ -209,90 +260,4 @@ fn print_exports(e: &session::ExportsReport) {
     for s in &e.skipped {
         eprintln!("skipped export: {s}");
     }
-}
-
-fn print_tolerance(r: &parallax_calib::calibration::CalibrationReport) {
-    let outside: Vec<String> = r
-        .cameras
-        .iter()
-        .filter(|c| {
-            c.tolerance_check
-                .as_ref()
-                .is_some_and(|t| !t.within_tolerance)
-        })
-        .map(|c| c.id.to_string())
-        .collect();
-    if r.cameras.iter().any(|c| c.tolerance_check.is_some()) {
-        if outside.is_empty() {
-            println!("  every camera is within its mechanical tolerance");
-        } else {
-            println!(
-                "  OUTSIDE mechanical tolerance: camera(s) {}",
-                outside.join(", ")
-            );
-        }
-    }
-}
-
-fn run_session(
-    a: &CalibrateArgs,
-    dir: &std::path::Path,
-    rig: Option<&Rig>,
-    calibrate: CalibrateOptions,
-) -> anyhow::Result<()> {
-    let tpath = a.target.as_ref().context("--session needs --target")?;
-    let target = Target::load(tpath).with_context(|| format!("loading {}", tpath.display()))?;
-    let opts = SessionOptions {
-        target,
-        rig,
-        focal_px: a.focal_px,
-        calibrate,
-    };
-    let refinement = a.corner_refinement.into();
-    let bar = ProgressBar::new(0);
-    bar.set_style(
-        ProgressStyle::with_template("detect {bar:40} {pos}/{len} images {per_sec} eta {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let spinner = ProgressBar::new_spinner();
-    let out = session::run_with(dir, &a.out, &opts, refinement, &|p| match p {
-        Progress::Detecting { images } => bar.set_length(images as u64),
-        Progress::Detected => bar.inc(1),
-        Progress::Calibrating {
-            cameras,
-            observations,
-        } => {
-            bar.finish();
-            spinner.set_message(format!(
-                "calibrating {cameras} cameras, {observations} observations"
-            ));
-            spinner.enable_steady_tick(std::time::Duration::from_millis(200));
-        }
-    })?;
-    spinner.finish_and_clear();
-    for d in &out.report.detection {
-        println!(
-            "  camera {} ({}): target in {}/{} images",
-            d.id, d.folder, d.detected, d.images
-        );
-    }
-    if let Some(r) = &out.report.recording {
-        println!(
-            "  recording {}: {} of {} framesets used; skipped {} incomplete framesets, {} corrupt frames, {} unreadable frames",
-            r.session_id,
-            r.framesets_used,
-            r.framesets,
-            r.incomplete_framesets_skipped,
-            r.corrupt_frames_skipped,
-            r.unreadable_frames_skipped
-        );
-        for w in &r.warnings {
-            tracing::warn!("{w}");
-        }
-    }
-    print_summary(&out.calibration);
-    print_tolerance(&out.calibration.report);
-    print_exports(&out.report.exports);
-    println!("  wrote {}", a.out.display());
-    Ok(())
 }

@@ -23,14 +23,20 @@
 //! disparity, and the PSNR of the removed region against the object-free room.
 
 use anyhow::{bail, Context, Result};
-use clap::{Args, Parser};
+use clap::Args;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use super::{run, Cli};
 use crate::daemon::client::Client;
+use parallax_calib::rectify::depth::{DepthBinFigures, PairDepthReport};
+use parallax_calib::rectify::recording::{rectify_recording, RectificationReport, RectifyOptions};
+use parallax_calib::stage::{CalibrateStageOptions, CalibrateStageReport};
+use parallax_recon::job::{
+    reconstruct_recording, CamerasUsed, ReconJobOptions, ReconMode, ReconReport, RemovalOptions,
+};
+use parallax_recon::recording::RecordingOptions;
 
 /// `parallax demo`.
 #[derive(Args, Debug)]
@@ -72,7 +78,7 @@ const DEMO_SCENE_FRAMESETS: usize = 8;
 const DEMO_RECON_GRID: usize = 64;
 /// Depth range the scene box spans in front of the array: the studio room is about 6 m deep
 /// (what a user knows of their room; the default 0.5–5 m would cut off its far wall).
-const DEMO_DEPTH_RANGE_M: &str = "0.5,7";
+const DEMO_DEPTH_RANGE_M: [f64; 2] = [0.5, 7.0];
 /// Margin a user's box keeps around the crate, m (a box drawn by hand is loose).
 const REMOVE_BOX_MARGIN_M: f64 = 0.05;
 /// Triggers sent but not yet seen as written framesets, at most. A frame the sim drops never
@@ -103,23 +109,8 @@ const IDLE_SETTLE: Duration = Duration::from_secs(3);
 /// Poll period of `GET /status` while waiting.
 const POLL: Duration = Duration::from_millis(50);
 
-fn step(argv: &[String]) -> Result<f64> {
-    println!("\n$ parallax {}", argv.join(" "));
-    let cli =
-        Cli::try_parse_from(std::iter::once("parallax".to_string()).chain(argv.iter().cloned()))
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let t0 = Instant::now();
-    run(cli).with_context(|| format!("stage `parallax {}` failed", argv.join(" ")))?;
-    Ok(t0.elapsed().as_secs_f64())
-}
-
 fn s(p: &Path) -> String {
     p.display().to_string()
-}
-
-fn read_json(path: &Path) -> Result<Value> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
 }
 
 /// A daemon serving on a loopback port of this process, stopped on drop.
@@ -415,7 +406,6 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
         std::fs::remove_dir_all(&sessions).with_context(|| s(&sessions))?;
     }
     let mut times = Vec::new();
-    let argv = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
 
     println!(
         "$ parallax daemon --rig {rig} --storage {} --manual-trigger --sim-dance-poses {} --sim-target {target}{}   # in-process, loopback",
@@ -499,84 +489,98 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     times.push(("record scene session (daemon)", t1.elapsed().as_secs_f64()));
     daemon.shutdown()?;
 
-    times.push((
-        "detect + calibrate",
-        step(&argv(&[
-            "calibrate",
-            "--session",
-            &s(&cal_session),
-            "--target",
-            &target,
-            "--rig",
-            &rig,
-            "--out",
-            &s(&calib),
-        ]))?,
-    ));
+    // The stages, each as the library call its command makes (the command line printed first).
+    println!(
+        "\n$ parallax calibrate --session {} --target {target} --rig {rig} --out {}",
+        s(&cal_session),
+        s(&calib)
+    );
+    let t = Instant::now();
+    let mut cal_opts = CalibrateStageOptions::recording(&cal_session, &a.target, &calib);
+    cal_opts.rig = Some(a.rig.clone());
+    let cal_run = super::calibrate::run_stage(&cal_opts)?;
+    super::calibrate::print_run(&cal_run, &calib);
+    times.push(("detect + calibrate", t.elapsed().as_secs_f64()));
     // Held-out views for the rectification figures: a second dance with another seed.
-    times.push((
-        "simulate held-out views",
-        step(&argv(&[
-            "sim",
-            "session",
-            "--rig",
-            &rig,
-            "--out",
-            &s(&heldout),
-            "--target",
-            &target,
-            "--poses",
-            &HELDOUT_POSES.to_string(),
-            "--seed",
-            &HELDOUT_SEED.to_string(),
-        ]))?,
-    ));
+    println!(
+        "\n$ parallax sim session --rig {rig} --out {} --target {target} --poses {HELDOUT_POSES} --seed {HELDOUT_SEED}",
+        s(&heldout)
+    );
+    let t = Instant::now();
+    super::sim::simulate_session(&super::sim::SessionArgs {
+        rig: rig.clone(),
+        out: heldout.clone(),
+        target: Some(a.target.clone()),
+        poses: HELDOUT_POSES,
+        seed: Some(HELDOUT_SEED),
+        noise_px: super::sim::DEFAULT_NOISE_PX,
+        warp_mm: None,
+        no_images: false,
+        via_capture: false,
+        force: true,
+    })?;
+    times.push(("simulate held-out views", t.elapsed().as_secs_f64()));
     let truth_dir = cal_session.join(parallax_sim::session::studio::TRUTH_DIR);
-    times.push((
-        "rectify",
-        step(&argv(&[
-            "rectify",
-            "--calibration",
-            &s(&calib),
-            "--images",
-            &s(&heldout),
-            "--out",
-            &s(&rectified),
-            "--target",
-            &target,
-            "--truth",
-            &s(&truth_dir.join("truth.json")),
-        ]))?,
-    ));
+    let truth_file = truth_dir.join("truth.json");
+    println!(
+        "\n$ parallax rectify --calibration {} --images {} --out {} --target {target} --truth {}",
+        s(&calib),
+        s(&heldout),
+        s(&rectified),
+        s(&truth_file)
+    );
+    let t = Instant::now();
+    let rect_run = rectify_recording(&RectifyOptions {
+        target: Some(a.target.clone()),
+        truth: Some(truth_file.clone()),
+        ..RectifyOptions::new(&calib, &heldout, &rectified)
+    })?;
+    super::rectify::print_run(&rect_run, &rectified);
+    times.push(("rectify", t.elapsed().as_secs_f64()));
     let remove_box = user_remove_box(&rig_file)?;
-    times.push((
-        "reconstruct + remove object",
-        step(&argv(&[
-            "recon",
-            "--dataset",
-            &s(&scene),
-            "--calibration",
-            &s(&calib),
-            // One `=`-joined argument: the box starts with a minus sign.
-            &format!("--remove-box={remove_box}"),
-            "--width",
-            &a.recon_width.to_string(),
-            "--depth-range",
-            DEMO_DEPTH_RANGE_M,
-            "--out",
-            &s(&recon),
-            "--steps",
-            &a.recon_steps.to_string(),
-            "--grid",
-            &DEMO_RECON_GRID.to_string(),
-        ]))?,
-    ));
+    println!(
+        "\n$ parallax recon --dataset {} --calibration {} --remove-box={remove_box} --width {} \
+         --depth-range {DEMO_DEPTH_RANGE_M} --out {} --steps {} --grid {DEMO_RECON_GRID}",
+        s(&scene),
+        s(&calib),
+        a.recon_width,
+        s(&recon),
+        a.recon_steps
+    );
+    let t = Instant::now();
+    let mut job = ReconJobOptions::new(
+        &recon,
+        ReconMode::Removal(RemovalOptions {
+            remove_box: Some(super::recon::parse_box(&remove_box)?),
+            ..Default::default()
+        }),
+    );
+    job.train.steps = Some(a.recon_steps);
+    job.train.grid = Some(DEMO_RECON_GRID);
+    let recording_opts = RecordingOptions {
+        depth_range_m: Some(DEMO_DEPTH_RANGE_M),
+        width: Some(a.recon_width),
+        ..Default::default()
+    };
+    let recon_report = reconstruct_recording(&scene, &calib, &recording_opts, &job, &|m| {
+        tracing::info!("{m}")
+    })
+    .with_context(|| format!("reconstructing {}", scene.display()))?;
+    super::recon::print_report(&recon_report, &recon)?;
+    times.push(("reconstruct + remove object", t.elapsed().as_secs_f64()));
 
     println!("\n== Parallax demo: {} → {}", rig, a.out.display());
     for (name, secs) in &times {
         println!("  {name:<36} {secs:>7.1} s");
     }
-    summarize(&calib, &rectified, &recon);
+    summarize(
+        &cal_run.report,
+        &rect_run.report,
+        &recon_report,
+        &calib,
+        &rectified,
+        &recon,
+    );
     // The truth, from here on only.
     score_against_truth(&truth_dir, &calib)?;
     heldout_disparity(&truth_dir, &calib, &rectified)?;
@@ -844,85 +848,81 @@ fn score_against_truth(session: &Path, calib: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Prints the headline figures of each stage from the files the stages wrote.
-fn summarize(calib: &Path, rectified: &Path, recon: &Path) {
-    let show = |label: &str, v: Option<&Value>| {
-        if let Some(v) = v {
-            println!("  {label:<44} {}", compact(v));
-        }
-    };
-    if let Ok(c) = read_json(&calib.join("calibration.json")) {
-        println!(
-            "calibration ({}):",
-            calib.join("calibration.json").display()
-        );
-        show("lens model", c.pointer("/lensmodel"));
-        show("residual RMS px", c.pointer("/rms_px"));
-        show("outliers rejected", c.pointer("/n_outliers"));
-        show("views excluded", c.pointer("/dropped_views"));
-        show("warnings", c.pointer("/warnings"));
+/// Prints the headline figures of each stage from the reports the stages returned.
+fn summarize(
+    cal: &CalibrateStageReport,
+    rect: &RectificationReport,
+    recon: &ReconReport,
+    calib_dir: &Path,
+    rectified: &Path,
+    recon_dir: &Path,
+) {
+    let show = |label: &str, v: Value| println!("  {label:<44} {}", compact(&v));
+    let c = &cal.calibration;
+    println!(
+        "calibration ({}):",
+        calib_dir.join("calibration.json").display()
+    );
+    show("lens model", serde_json::json!(c.lensmodel));
+    show("residual RMS px", serde_json::json!(c.rms_px));
+    show("outliers rejected", serde_json::json!(c.n_outliers));
+    show("views excluded", serde_json::json!(c.dropped_views));
+    show("warnings", serde_json::json!(c.warnings));
+    println!(
+        "rectification ({}):",
+        rectified
+            .join(parallax_calib::rectify::recording::RECTIFICATION_FILE)
+            .display()
+    );
+    show(
+        "rectified focal px",
+        serde_json::json!(rect.rectification.f_px),
+    );
+    print_depth_bins(&rect.heldout_by_depth);
+    println!(
+        "reconstruction ({}):",
+        recon_dir.join(parallax_recon::job::METRICS_FILE).display()
+    );
+    if let ReconReport::Field(f) = recon {
+        show("held-out PSNR dB", serde_json::json!(f.heldout_psnr_db));
     }
-    if let Ok(r) = read_json(&rectified.join("rectification.json")) {
-        println!(
-            "rectification ({}):",
-            rectified.join("rectification.json").display()
-        );
-        show("rectified focal px", r.pointer("/f_px"));
-        print_depth_bins(&r);
-    }
-    if let Ok(m) = read_json(&recon.join("metrics.json")) {
-        println!("reconstruction ({}):", recon.join("metrics.json").display());
-        show("held-out PSNR dB", m.pointer("/heldout_psnr_db"));
-        // A recording carries no truth: the removal's PSNR is scored by the demo below.
-        show("views used", m.pointer("/cameras/recording/views"));
+    // A recording carries no truth: the removal's PSNR is scored by the demo below.
+    if let CamerasUsed::Recording(r) = recon.cameras() {
+        show("views used", serde_json::json!(r.views));
         show(
             "incomplete framesets skipped",
-            m.pointer("/cameras/recording/incomplete_framesets_skipped"),
+            serde_json::json!(r.incomplete_framesets_skipped),
         );
-        show("train s", m.pointer("/train_secs"));
     }
+    show("train s", serde_json::json!(recon.train_secs()));
 }
 
 /// Worst adjacent pair per depth bin of `heldout_by_depth` (medians / p99, px): the common
 /// array rectification, the pairwise one, and the floor the calibrated centres predict.
-fn print_depth_bins(r: &Value) {
-    let Some(pairs) = r.pointer("/heldout_by_depth").and_then(Value::as_array) else {
-        return;
-    };
-    let Some(n_bins) = pairs
-        .first()
-        .and_then(|p| p.pointer("/bins"))
-        .and_then(Value::as_array)
-        .map(|b| b.len())
-    else {
+fn print_depth_bins(pairs: &[PairDepthReport]) {
+    let Some(n_bins) = pairs.first().map(|p| p.bins.len()) else {
         return;
     };
     println!(
         "  vertical disparity by depth, worst pair (median / p99 px): common | pairwise | floor"
     );
-    let get = |b: &Value, k: &str, q: &str| b.pointer(&format!("/{k}/{q}")).and_then(Value::as_f64);
     for i in 0..n_bins {
-        let bins: Vec<&Value> = pairs
-            .iter()
-            .filter_map(|p| p.pointer(&format!("/bins/{i}")))
-            .collect();
-        let Some(range) = bins.first().and_then(|b| b.pointer("/depth_m")) else {
+        let bins: Vec<&DepthBinFigures> = pairs.iter().filter_map(|p| p.bins.get(i)).collect();
+        let Some(range) = bins.first().map(|b| b.depth_m) else {
             continue;
         };
-        let worst = |k: &str, q: &str| {
-            bins.iter()
-                .filter_map(|b| get(b, k, q))
-                .fold(f64::NAN, f64::max)
+        let worst = |f: &dyn Fn(&DepthBinFigures) -> f64| {
+            bins.iter().map(|b| f(b)).fold(f64::NAN, f64::max)
         };
         println!(
             "    {:<14} {:.4} / {:.4} | {:.4} / {:.4} | {:.4} / {:.4}",
-            format!("{} m", compact(range)),
-            worst("common", "median"),
-            worst("common", "p99"),
-            worst("pairwise", "median"),
-            worst("pairwise", "p99"),
-            worst("common_floor", "median"),
-            worst("common_floor", "p99"),
+            format!("{} m", compact(&serde_json::json!(range))),
+            worst(&|b| b.common.median),
+            worst(&|b| b.common.p99),
+            worst(&|b| b.pairwise.median),
+            worst(&|b| b.pairwise.p99),
+            worst(&|b| b.common_floor.median),
+            worst(&|b| b.common_floor.p99),
         );
     }
 }

@@ -2,7 +2,7 @@
 //! a recording with its calibration in another tool's format, beside the images it names
 //! (`parallax_recon::export`). The report goes to `DIR/export.json` and, with `--json`, stdout.
 
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use clap::{Args, ValueEnum};
 use parallax_calib::calibration::folder::CalibrationFolder;
 use parallax_recon::export::{export, ExportFormat, ExportOptions};
@@ -60,18 +60,7 @@ pub struct ExportArgs {
 }
 
 pub fn run(a: ExportArgs) -> Result<()> {
-    if !a.force
-        && a.out.is_dir()
-        && std::fs::read_dir(&a.out)
-            .with_context(|| a.out.display().to_string())?
-            .next()
-            .is_some()
-    {
-        bail!(
-            "{} is not empty (give --force to write into it)",
-            a.out.display()
-        );
-    }
+    super::refuse_non_empty(&a.out, a.force)?;
     let framesets = a
         .framesets
         .as_deref()

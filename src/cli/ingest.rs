@@ -19,6 +19,9 @@ pub struct IngestArgs {
     /// Session folder to create (must not exist or be empty).
     #[arg(long)]
     pub out: PathBuf,
+    /// Print the report as JSON on stdout (warnings stay on stderr).
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Runs the ingest and prints what it did.
@@ -31,6 +34,13 @@ pub fn run(args: IngestArgs) -> anyhow::Result<()> {
             args.out.display()
         )
     })?;
+    for w in &report.warnings {
+        tracing::warn!("{w}");
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
     println!(
         "{}: {} of {} frames ingested into {}",
         args.input.display(),
@@ -51,9 +61,6 @@ pub fn run(args: IngestArgs) -> anyhow::Result<()> {
     match &report.rgb {
         RgbStatus::Ingested => println!("rgb ingested"),
         RgbStatus::Unavailable { reason } => println!("rgb unavailable: {reason}"),
-    }
-    for w in &report.warnings {
-        tracing::warn!("{w}");
     }
     Ok(())
 }

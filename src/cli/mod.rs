@@ -21,7 +21,6 @@ pub mod demo;
 mod export;
 mod lightfield;
 pub mod recon;
-mod recon_calib;
 mod recon_surface;
 mod rectify;
 pub mod report;
@@ -83,6 +82,25 @@ pub enum Command {
     /// Run backend jobs (exports per frameset range) from the studio's work queue.
     #[cfg(feature = "cluster")]
     Worker(worker::WorkerArgs),
+}
+
+/// Refuses to write into `out` when it is a folder that is not empty, unless `force` (every
+/// command that writes a folder: a second run never mixes its files with a first's).
+pub(crate) fn refuse_non_empty(out: &std::path::Path, force: bool) -> anyhow::Result<()> {
+    use anyhow::Context;
+    if !force
+        && out.is_dir()
+        && std::fs::read_dir(out)
+            .with_context(|| out.display().to_string())?
+            .next()
+            .is_some()
+    {
+        anyhow::bail!(
+            "{} is not empty (give --force to write into it)",
+            out.display()
+        );
+    }
+    Ok(())
 }
 
 /// Runs a parsed command line.

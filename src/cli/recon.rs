@@ -2,25 +2,23 @@
 //! `parallax bench recon` (PSNR-vs-time and removal benchmark).
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use clap::Args;
+use clap::{Args, ValueEnum};
+use parallax_calib::calibration::folder::CalibrationFolder;
 use parallax_recon::bench::{run_bench, BenchOptions};
-use parallax_recon::budget::{train_budgeted, BudgetClock, BudgetRequest};
-use parallax_recon::camera::Camera;
+use parallax_recon::budget::BudgetClock;
+use parallax_recon::calibrated::{apply_calibration, dataset_rig};
 use parallax_recon::dataset::{load_dataset, write_nerfstudio, Aabb, Dataset};
-use parallax_recon::dynamic::{run_dynamic, DynamicFill, DynamicOptions, MaskMethod};
+use parallax_recon::dynamic::{DynamicFill, DynamicOptions, MaskMethod};
 use parallax_recon::field::ShDegree;
-use parallax_recon::inpaint::PatchMatchInpainter;
-use parallax_recon::io::{write_depth_png, write_png_unit};
-use parallax_recon::metrics::{mean, psnr, ssim};
-use parallax_recon::removal::{
-    inpaint_only, prepare, score, train_removal, RemovalConfig, RemovalMode, RoundStart,
+use parallax_recon::job::{
+    path_keys, run_job, CamerasUsed, InpainterChoice, ReconJobOptions, ReconMode, ReconReport,
+    RemovalOptions, RenderPathOptions, RendererChoice, TrainOptions,
 };
+use parallax_recon::recording::{RecordingOptions, RecordingReport};
+use parallax_recon::removal::{RemovalConfig, RemovalMode, RoundStart};
 use parallax_recon::scene::{ProceduralScene, SceneOptions};
-use parallax_recon::train::Rendered;
-use parallax_recon::train::{TrainConfig, Trainer};
 
 /// Framesets of the simulator-room removal benchmark: rig positions 45° apart around the object.
 pub const SIM_ROOM_FRAMESETS: usize = 8;
@@ -141,12 +139,12 @@ pub struct ReconArgs {
     pub remove_dynamic: bool,
     /// What fills dynamic masks: `exclude` (masked pixels do not supervise) or `inpaint`
     /// (inpainted, trained with confidence-based view selection).
-    #[arg(long, default_value = "exclude")]
-    pub dynamic_fill: String,
+    #[arg(long, value_enum, default_value_t = DynamicFillArg::Exclude)]
+    pub dynamic_fill: DynamicFillArg,
     /// How dynamic masks are found: `auto` (temporal median for static cameras, field residual
     /// otherwise), `temporal`, `field`.
-    #[arg(long, default_value = "auto")]
-    pub dynamic_method: String,
+    #[arg(long, value_enum, default_value_t = DynamicMethodArg::Auto)]
+    pub dynamic_method: DynamicMethodArg,
     /// Also train on every frame as captured and report its scores (`naive_db`).
     #[arg(long)]
     pub dynamic_naive: bool,
@@ -177,7 +175,7 @@ pub struct ReconArgs {
     pub restart_rounds: bool,
     /// Calibration folder (`parallax calibrate --out`): each view's lens and pose come from the
     /// calibrated cameras (matched by parallax_camera_id), the rig's pose per frameset from the
-    /// dataset's view of the reference camera; see recon_calib.rs.
+    /// dataset's view of the reference camera; see parallax_recon::calibrated.
     #[arg(long)]
     pub calibration: Option<PathBuf>,
     /// Rig file mapping the dataset's camera names to calibrated ids (default: the recording's
@@ -187,8 +185,8 @@ pub struct ReconArgs {
     /// 2D inpainter for removed regions: `patchmatch` (built in, textured backgrounds),
     /// OpenCV's `telea` / `ns` (binary built with `--features opencv`; python3-opencv), or
     /// `onnx` with `--onnx-model` (binary built with `--features onnx`; ONNX Runtime).
-    #[arg(long, default_value = "patchmatch")]
-    pub inpainter: String,
+    #[arg(long, value_enum, default_value_t = InpainterArg::Patchmatch)]
+    pub inpainter: InpainterArg,
     /// ONNX inpainting model for `--inpainter onnx` (LaMa's interface: image [1,3,H,W] in [0,1],
     /// mask [1,1,H,W], 1 = fill; output [1,3,H,W] in [0,1] or [0,255]).
     #[arg(long)]
@@ -209,8 +207,16 @@ pub struct ReconArgs {
     /// Comma-separated view names (train or test) the path passes through, in order.
     #[arg(long)]
     pub path_views: Option<String>,
+    /// Output folder; must be empty or absent unless `--force`.
     #[arg(long, default_value = "out/recon")]
     pub out: PathBuf,
+    /// Write into a non-empty `--out`.
+    #[arg(long)]
+    pub force: bool,
+    /// The report (metrics.json) on stdout as JSON: what `parallax recon` always prints; the
+    /// flag is accepted so that every chained command takes it.
+    #[arg(long)]
+    pub json: bool,
     /// Seconds of training (a radiance field without removal): grid resolution, colour degree
     /// and schedule are chosen from the dataset and the measured step cost, and training stops
     /// at the budget (see parallax_recon::budget). Default 60, or none when `--steps` is given.
@@ -283,39 +289,94 @@ impl From<BudgetClockArg> for BudgetClock {
     }
 }
 
-/// Steps of removal, dynamic removal and surfaces when `--steps` is not given.
-pub const DEFAULT_STEPS: usize = 900;
-/// `--time-budget` of a plain reconstruction when neither it nor `--steps` is given.
-pub const DEFAULT_TIME_BUDGET_SECS: f64 = 60.0;
+pub use parallax_recon::job::{DEFAULT_STEPS, DEFAULT_TIME_BUDGET_SECS};
 
 impl ReconArgs {
     /// `--steps`, or [`DEFAULT_STEPS`].
     pub fn steps(&self) -> usize {
-        self.steps.unwrap_or(DEFAULT_STEPS)
+        self.train_options().steps()
     }
 
     /// `--sh` as a degree (`None` when not given).
     pub fn sh_degree(&self) -> Result<Option<ShDegree>> {
-        match self.sh {
-            None => Ok(None),
-            Some(0) => Ok(Some(ShDegree::Zero)),
-            Some(1) => Ok(Some(ShDegree::One)),
-            Some(d) => bail!("--sh {d}: expected 0 or 1"),
+        Ok(self.train_options().sh_degree()?)
+    }
+
+    /// The training flags as the job's options.
+    pub fn train_options(&self) -> TrainOptions {
+        TrainOptions {
+            grid: self.grid,
+            steps: self.steps,
+            time_budget_secs: self.time_budget,
+            budget_clock: self.budget_clock.into(),
+            sh: self.sh,
+            batch: self.batch,
+            pixel_jitter: self.pixel_jitter,
+            render_subpixels: self.render_subpixels,
+            lambda_dist: self.lambda_dist,
+            lambda_tv: self.lambda_tv,
+            step_ratio: self.step_ratio,
+            no_shrink: self.no_shrink,
         }
     }
 
-    /// The time budget of a plain reconstruction: `--time-budget`, else
-    /// [`DEFAULT_TIME_BUDGET_SECS`] unless `--steps` asks for a step count.
-    pub fn time_budget_secs(&self) -> Result<Option<f64>> {
-        match (self.time_budget, self.steps) {
-            (Some(b), _) if !(b.is_finite() && b > 0.0) => {
-                bail!("--time-budget {b}: expected a positive number of seconds")
-            }
-            (Some(b), _) => Ok(Some(b)),
-            (None, Some(_)) => Ok(None),
-            (None, None) => Ok(Some(DEFAULT_TIME_BUDGET_SECS)),
+    /// `--inpainter` (with `--onnx-model`, `--onnx-runtime`).
+    pub fn inpainter_choice(&self) -> Result<InpainterChoice> {
+        if self.inpainter != InpainterArg::Onnx && self.onnx_model.is_some() {
+            bail!(
+                "--onnx-model needs --inpainter onnx (got --inpainter {})",
+                self.inpainter
+                    .to_possible_value()
+                    .map_or("?".into(), |v| v.get_name().to_string())
+            );
         }
+        Ok(match self.inpainter {
+            InpainterArg::Patchmatch => InpainterChoice::PatchMatch,
+            InpainterArg::Telea => InpainterChoice::Telea,
+            InpainterArg::Ns => InpainterChoice::NavierStokes,
+            InpainterArg::Onnx => {
+                let Some(model) = &self.onnx_model else {
+                    bail!("--inpainter onnx needs --onnx-model M.onnx");
+                };
+                InpainterChoice::Onnx {
+                    model: model.clone(),
+                    runtime: self.onnx_runtime.clone(),
+                }
+            }
+        })
     }
+}
+
+/// `--inpainter`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InpainterArg {
+    /// Built in (textured backgrounds).
+    Patchmatch,
+    /// OpenCV's Telea (binary built with `--features opencv`; python3-opencv).
+    Telea,
+    /// OpenCV's Navier-Stokes (`--features opencv`).
+    Ns,
+    /// An ONNX model, `--onnx-model` (`--features onnx`; ONNX Runtime).
+    Onnx,
+}
+
+/// `--dynamic-fill`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DynamicFillArg {
+    /// Masked pixels do not supervise.
+    Exclude,
+    /// Masked pixels are inpainted and trained with confidence-based view selection.
+    Inpaint,
+}
+
+/// `--dynamic-method`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DynamicMethodArg {
+    /// Temporal median for static cameras, field residual otherwise.
+    Auto,
+    Temporal,
+    /// Residual of a field trained on every frame.
+    Field,
 }
 
 /// `parallax bench recon`.
@@ -345,55 +406,10 @@ pub struct BenchReconArgs {
 pub(super) fn make_inpainter(
     args: &ReconArgs,
 ) -> Result<Box<dyn parallax_recon::inpaint::Inpainter>> {
-    let name = args.inpainter.as_str();
-    if name != "onnx" && args.onnx_model.is_some() {
-        bail!("--onnx-model needs --inpainter onnx (got --inpainter {name})");
-    }
-    match name {
-        "patchmatch" => Ok(Box::new(PatchMatchInpainter::default())),
-        #[cfg(feature = "onnx")]
-        "onnx" => {
-            use parallax_recon::inpaint_onnx::{OnnxInpainter, OnnxOptions};
-            let Some(model) = &args.onnx_model else {
-                bail!("--inpainter onnx needs --onnx-model M.onnx");
-            };
-            let inp =
-                OnnxInpainter::load(model, args.onnx_runtime.as_deref(), OnnxOptions::default())
-                    .map_err(|e| anyhow::anyhow!("--inpainter onnx: {e}"))?;
-            Ok(Box::new(inp))
-        }
-        #[cfg(not(feature = "onnx"))]
-        "onnx" => bail!(
-            "--inpainter onnx: this binary was built without the `onnx` feature \
-             (cargo build --release --features onnx)"
-        ),
-        #[cfg(feature = "opencv")]
-        "telea" | "ns" => {
-            use parallax_recon::inpaint_opencv::{OpenCvInpainter, OpenCvMethod};
-            let inp = OpenCvInpainter::new(if name == "telea" {
-                OpenCvMethod::Telea
-            } else {
-                OpenCvMethod::NavierStokes
-            });
-            if !inp.available() {
-                bail!(
-                    "--inpainter {name}: {} cannot import cv2 (apt-get install python3-opencv, or \
-                     set PARALLAX_PYTHON)",
-                    inp.python.display()
-                );
-            }
-            Ok(Box::new(inp))
-        }
-        #[cfg(not(feature = "opencv"))]
-        "telea" | "ns" => bail!(
-            "--inpainter {name}: this binary was built without the `opencv` feature \
-             (cargo build --release --features opencv)"
-        ),
-        other => bail!("--inpainter `{other}`: expected patchmatch, telea, ns or onnx"),
-    }
+    Ok(args.inpainter_choice()?.build()?)
 }
 
-fn parse_box(s: &str) -> Result<Aabb> {
+pub(crate) fn parse_box(s: &str) -> Result<Aabb> {
     let v: Vec<f64> = s
         .split(',')
         .map(|t| t.trim().parse::<f64>())
@@ -409,112 +425,6 @@ fn parse_box(s: &str) -> Result<Aabb> {
     b.check()
         .map_err(|m| anyhow::anyhow!("--remove-box `{s}` (x0,y0,z0,x1,y1,z1): {m}"))?;
     Ok(b)
-}
-
-/// Where the output and held-out views are rendered (`--gpu`: the wgpu forward kernel).
-enum ViewRenderer {
-    Cpu,
-    #[cfg(feature = "gpu")]
-    Gpu(Box<parallax_recon::gpu::GpuRenderer>),
-}
-
-impl ViewRenderer {
-    fn new(gpu: bool) -> Result<Self> {
-        if !gpu {
-            return Ok(ViewRenderer::Cpu);
-        }
-        #[cfg(feature = "gpu")]
-        {
-            let r = parallax_recon::gpu::GpuRenderer::new().map_err(|e| {
-                anyhow::anyhow!(
-                    "--gpu: {e}; install a Vulkan driver (`apt-get install mesa-vulkan-drivers \
-                     libvulkan1` gives lavapipe, a CPU Vulkan device) or drop --gpu"
-                )
-            })?;
-            tracing::info!("rendering views on {}", r.adapter_name());
-            Ok(ViewRenderer::Gpu(Box::new(r)))
-        }
-        #[cfg(not(feature = "gpu"))]
-        bail!("--gpu: this binary was built without the `gpu` feature (cargo build --release --features gpu)")
-    }
-
-    fn name(&self) -> String {
-        match self {
-            ViewRenderer::Cpu => "cpu".into(),
-            #[cfg(feature = "gpu")]
-            ViewRenderer::Gpu(r) => format!("gpu: {}", r.adapter_name()),
-        }
-    }
-
-    fn render(&self, tr: &Trainer, cam: &Camera, bg: [f32; 3]) -> Result<Rendered> {
-        match self {
-            ViewRenderer::Cpu => Ok(tr.render(cam, bg)),
-            #[cfg(feature = "gpu")]
-            ViewRenderer::Gpu(r) => Ok(tr.render_gpu(r, cam, bg)?),
-        }
-    }
-}
-
-/// Writes one render: colour, depth (16-bit mm) and opacity PNGs.
-fn write_render(dir: &Path, name: &str, r: &Rendered) -> Result<()> {
-    write_png_unit(&dir.join(format!("{name}.png")), &r.rgb)?;
-    write_depth_png(&dir.join(format!("{name}_depth.png")), &r.depth_m, 1e-3)?;
-    write_png_unit(&dir.join(format!("{name}_opacity.png")), &r.opacity)?;
-    Ok(())
-}
-
-/// The views `--render-path` passes through (validated before training).
-fn path_keys<'a>(
-    args: &ReconArgs,
-    ds: &'a Dataset,
-) -> Result<Vec<&'a parallax_recon::dataset::View>> {
-    Ok(match &args.path_views {
-        Some(list) => list
-            .split(',')
-            .map(|n| {
-                let n = n.trim();
-                ds.train
-                    .iter()
-                    .chain(&ds.test)
-                    .find(|v| v.name == n)
-                    .with_context(|| format!("--path-views: no view named `{n}` in the dataset"))
-            })
-            .collect::<Result<_>>()?,
-        None => {
-            let t = &ds.train;
-            if t.is_empty() {
-                bail!("--render-path: the dataset has no training views");
-            }
-            let mut k = vec![&t[0], &t[t.len() / 2], &t[t.len() - 1]];
-            k.dedup_by(|a, b| a.name == b.name);
-            k
-        }
-    })
-}
-
-/// `--render-path`: cameras interpolated through the named views, rendered to OUT/path.
-fn render_path(
-    args: &ReconArgs,
-    ds: &Dataset,
-    tr: &Trainer,
-    renderer: &ViewRenderer,
-) -> Result<serde_json::Value> {
-    if args.render_path == 0 {
-        return Ok(serde_json::Value::Null);
-    }
-    let keys = path_keys(args, ds)?;
-    let cams: Vec<Camera> = keys.iter().map(|v| v.camera.clone()).collect();
-    let dir = args.out.join("path");
-    let path = parallax_recon::camera::interpolate_path(&cams, args.render_path);
-    for (i, cam) in path.iter().enumerate() {
-        let r = renderer.render(tr, cam, ds.background)?;
-        write_render(&dir, &format!("{i:04}"), &r)?;
-    }
-    Ok(serde_json::json!({
-        "frames": path.len(),
-        "through": keys.iter().map(|v| v.name.clone()).collect::<Vec<_>>(),
-        "dir": dir,
-    }))
 }
 
 fn load(args: &ReconArgs) -> Result<Dataset> {
@@ -600,15 +510,8 @@ pub(crate) fn parse_frameset_range(s: &str) -> Result<(u64, u64)> {
     Ok((a, b))
 }
 
-/// Loads a recording with `--calibration` (see [`is_recording`]).
-fn load_recording(args: &ReconArgs, dir: &Path) -> Result<(Dataset, serde_json::Value)> {
-    let Some(cal) = &args.calibration else {
-        bail!(
-            "{}: a recording (no transforms.json) is reconstructed with --calibration CAL              (the calibrated lenses and rig poses)",
-            dir.display()
-        );
-    };
-    let cams = parallax_calib::calibration::folder::CalibrationFolder::read(cal)?.cameras;
+/// Recording options of `--framesets`, `--scene-box`, `--depth-range`, `--width`.
+fn recording_options(args: &ReconArgs) -> Result<RecordingOptions> {
     let depth_range_m = match &args.depth_range {
         Some(s) => {
             let v: Vec<f64> = s
@@ -623,7 +526,7 @@ fn load_recording(args: &ReconArgs, dir: &Path) -> Result<(Dataset, serde_json::
         }
         None => None,
     };
-    let opts = parallax_recon::recording::RecordingOptions {
+    Ok(RecordingOptions {
         framesets: args
             .framesets
             .as_deref()
@@ -632,9 +535,22 @@ fn load_recording(args: &ReconArgs, dir: &Path) -> Result<(Dataset, serde_json::
         scene_box: args.scene_box.as_deref().map(parse_box).transpose()?,
         depth_range_m,
         width: args.width,
+    })
+}
+
+/// Loads a recording with `--calibration` (see [`is_recording`]).
+fn load_recording(args: &ReconArgs, dir: &Path) -> Result<(Dataset, RecordingReport)> {
+    let Some(cal) = &args.calibration else {
+        bail!(
+            "{}: a recording (no transforms.json) is reconstructed with --calibration CAL \
+             (the calibrated lenses and rig poses)",
+            dir.display()
+        );
     };
-    let (ds, report) = parallax_recon::recording::load_recording(dir, &cams, &opts)
-        .with_context(|| format!("loading recording {}", dir.display()))?;
+    let cams = parallax_calib::calibration::folder::CalibrationFolder::read(cal)?.cameras;
+    let (ds, report) =
+        parallax_recon::recording::load_recording(dir, &cams, &recording_options(args)?)
+            .with_context(|| format!("loading recording {}", dir.display()))?;
     eprintln!(
         "recording {}: {} of {} framesets used ({} incomplete, {} with flagged frames, {} out of sync skipped), {} views; scene box {:?} ({})",
         report.session_id,
@@ -647,31 +563,29 @@ fn load_recording(args: &ReconArgs, dir: &Path) -> Result<(Dataset, serde_json::
         report.scene_box,
         report.scene_box_source
     );
-    Ok((ds, serde_json::to_value(&report)?))
+    Ok((ds, report))
 }
 
-fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<()> {
-    std::fs::write(path, serde_json::to_string_pretty(v)?)
-        .with_context(|| format!("writing {}", path.display()))
-}
-
-/// Runs `parallax recon`.
+/// Runs `parallax recon`: the dataset resolved here (recordings, phone sessions, datasets,
+/// the built-in scenes), the stage itself by [`parallax_recon::job::run_job`].
 pub fn run_recon(args: &ReconArgs) -> Result<()> {
-    let renderer = ViewRenderer::new(args.gpu)?;
+    super::refuse_non_empty(&args.out, args.force)?;
+    if args.gpu && !cfg!(feature = "gpu") {
+        bail!("--gpu: this binary was built without the `gpu` feature (cargo build --release --features gpu)");
+    }
     let recording = Path::new(&args.dataset);
     let (mut ds, cameras) = if is_recording(recording) {
         let (ds, report) = load_recording(args, recording)?;
-        (ds, Some(report))
+        (ds, Some(CamerasUsed::Recording(report)))
     } else {
         (load(args)?, None)
     };
     let cameras = match (&args.calibration, cameras) {
-        (_, Some(report)) => serde_json::json!({ "recording": report }),
+        (_, Some(c)) => c,
         (Some(dir), None) => {
-            let cams = super::rectify::read_calibration(dir)?;
-            let rig =
-                super::recon_calib::dataset_rig(Path::new(&args.dataset), args.rig.as_deref())?;
-            let applied = super::recon_calib::apply_calibration(&mut ds, &cams, rig.as_ref(), dir)?;
+            let cams = CalibrationFolder::read(dir)?.cameras;
+            let rig = dataset_rig(Path::new(&args.dataset), args.rig.as_deref())?;
+            let applied = apply_calibration(&mut ds, &cams, rig.as_ref(), dir)?;
             tracing::info!(
                 "cameras from {}: {} views, largest pose change {:.4} deg / {:.3} mm",
                 dir.display(),
@@ -679,37 +593,14 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
                 applied.max_pose_change_deg,
                 applied.max_pose_change_mm
             );
-            serde_json::to_value(&applied)?
+            CamerasUsed::Calibration(applied)
         }
-        (None, None) => serde_json::json!("dataset"),
+        (None, None) => CamerasUsed::Dataset,
     };
-    if args.render_path > 0 {
-        path_keys(args, &ds)?;
+    let mut train = args.train_options();
+    if args.dataset == SIM_ROOM {
+        train.grid = Some(args.grid.unwrap_or(SIM_ROOM_GRID));
     }
-    std::fs::create_dir_all(&args.out)?;
-    let grid = args.grid.unwrap_or(if args.dataset == SIM_ROOM {
-        SIM_ROOM_GRID
-    } else {
-        48
-    });
-    let steps = args.steps();
-    let train = TrainConfig {
-        grid_res: grid,
-        coarse_res: grid / 2,
-        upsample_steps: vec![steps / 9],
-        steps,
-        batch_rays: args.batch,
-        sh: args.sh_degree()?.unwrap_or(ShDegree::Zero),
-        pixel_jitter: args.pixel_jitter,
-        render_subpixels: args.render_subpixels.max(1),
-        ..Default::default()
-    };
-    let train = TrainConfig {
-        lambda_dist: args.lambda_dist.unwrap_or(train.lambda_dist),
-        lambda_tv: args.lambda_tv.unwrap_or(train.lambda_tv),
-        step_ratio: args.step_ratio.unwrap_or(train.step_ratio),
-        ..train
-    };
     let bx = match &args.remove_box {
         Some(s) => Some(parse_box(s)?),
         None if args.remove || args.dataset == "procedural-removal" || args.dataset == SIM_ROOM => {
@@ -719,249 +610,113 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     };
     let removing = bx.is_some() || args.remove;
     if args.surface {
-        return super::recon_surface::run_recon_surface(args, &ds, bx, cameras);
+        if args.render_path > 0 {
+            path_keys(&render_path_options(args), &ds)?;
+        }
+        std::fs::create_dir_all(&args.out)?;
+        return super::recon_surface::run_recon_surface(
+            args,
+            &ds,
+            bx,
+            serde_json::to_value(&cameras)?,
+        );
     }
-    if args.remove_dynamic {
+    let mode = if args.remove_dynamic {
         if removing {
             bail!("--remove-dynamic cannot be combined with --remove / --remove-box");
         }
-        if args.render_path > 0 {
-            bail!("--render-path is not available with --remove-dynamic");
+        ReconMode::Dynamic {
+            opts: DynamicOptions {
+                fill: match args.dynamic_fill {
+                    DynamicFillArg::Exclude => DynamicFill::Exclude,
+                    DynamicFillArg::Inpaint => DynamicFill::Inpaint,
+                },
+                method: match args.dynamic_method {
+                    DynamicMethodArg::Auto => MaskMethod::Auto,
+                    DynamicMethodArg::Temporal => MaskMethod::Temporal,
+                    DynamicMethodArg::Field => MaskMethod::FieldResidual,
+                },
+                ..Default::default()
+            },
+            naive: args.dynamic_naive,
         }
-        return run_recon_dynamic(args, &ds, train, cameras);
-    }
-    tracing::info!(
-        "dataset: {} train / {} test views, scene box {:?}",
-        ds.train.len(),
-        ds.test.len(),
-        ds.scene_box
-    );
-    let t0 = Instant::now();
-    let renders_dir = args.out.join("renders");
-    if !removing {
-        let req = BudgetRequest {
-            budget_secs: args.time_budget_secs()?,
-            clock: args.budget_clock.into(),
-            grid: args.grid,
-            sh: args.sh_degree()?,
-            steps: args.steps,
-            batch: Some(args.batch),
-            shrink: !args.no_shrink,
-        };
-        let heldout = |tr: &Trainer| -> f64 {
-            let ps = ds.test.iter().map(|v| {
-                psnr(
-                    &tr.render(&v.camera, ds.background).rgb,
-                    &v.composited(ds.background),
-                    None,
-                )
-            });
-            mean(ps.collect::<Vec<_>>()).unwrap_or(f64::NAN)
-        };
-        let eval: Option<&dyn Fn(&Trainer) -> f64> = if ds.test.is_empty() {
-            None
+    } else if removing {
+        ReconMode::Removal(RemovalOptions {
+            remove_box: bx,
+            rounds: args.rounds,
+            multiview_check: args.multiview_check,
+            round_start: if args.restart_rounds {
+                RoundStart::Restart
+            } else {
+                RoundStart::Continue
+            },
+            mode: if args.no_view_selection {
+                RemovalMode::AllViews
+            } else {
+                RemovalMode::ViewSelection
+            },
+        })
+    } else {
+        ReconMode::Field
+    };
+    // Checked before any training: a bad inpainter choice fails fast.
+    let inpainter = args.inpainter_choice()?;
+    let opts = ReconJobOptions {
+        out: args.out.clone(),
+        mode,
+        train,
+        inpainter,
+        renderer: if args.gpu {
+            RendererChoice::Gpu
         } else {
-            Some(&heldout)
-        };
-        let run = train_budgeted(&ds, &train, &req, eval, &|s| tracing::info!("{s}"));
-        let tr = run.trainer;
-        let secs = t0.elapsed().as_secs_f64();
-        let (mut ps, mut ss) = (Vec::new(), Vec::new());
-        for v in &ds.test {
-            let r = renderer.render(&tr, &v.camera, ds.background)?;
-            let gt = v.composited(ds.background);
-            ps.push(psnr(&r.rgb, &gt, None));
-            ss.push(ssim(&r.rgb, &gt, None));
-            write_render(&renders_dir, &v.name, &r)?;
-            write_png_unit(
-                &args.out.join("heldout").join(format!("{}.png", v.name)),
-                &gt,
-            )?;
+            RendererChoice::Cpu
+        },
+        render_path: (args.render_path > 0).then(|| render_path_options(args)),
+    };
+    let report = run_job(&ds, cameras, &opts, &|s| tracing::info!("{s}"))?;
+    print_report(&report, &args.out)
+}
+
+/// The job's report on stdout: metrics.json, or for dynamic removal its headline figures.
+pub fn print_report(report: &ReconReport, out: &Path) -> Result<()> {
+    let metrics = out.join(parallax_recon::job::METRICS_FILE);
+    match report {
+        ReconReport::Dynamic(d) => {
+            let r = &d.dynamic;
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&serde_json::json!({
+                    "naive_db": r.naive_db,
+                    "masked_db": r.masked_db,
+                    "iou": r.iou,
+                    "iou_grown": r.iou_grown,
+                    "frames_kept": r.frames_kept,
+                    "frames_total": r.frames_total,
+                    "dropped": r.dropped,
+                    "temporal_frames": r.temporal_frames,
+                    "field_residual_frames": r.field_residual_frames,
+                    "psnr_full_db": r.masked.psnr_full_db,
+                    "metrics": metrics,
+                }))?
+            );
         }
-        let metrics = serde_json::json!({
-            "heldout_psnr_db": mean(ps),
-            "heldout_ssim": mean(ss),
-            "train_secs": secs,
-            "train_step_secs": run.train_secs,
-            "train_cpu_secs": run.train_cpu_secs,
-            "steps": run.steps,
-            "stopped_by": run.stopped_by,
-            "plan": run.plan,
-            "psnr_curve": run.curve,
-            "test_views": ds.test.len(),
-            "renderer": renderer.name(),
-            "cameras": cameras,
-            "path": render_path(args, &ds, &tr, &renderer)?,
-        });
-        write_json(&args.out.join("metrics.json"), &metrics)?;
-        println!("{}", serde_json::to_string_pretty(&metrics)?);
-        return Ok(());
+        _ => println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::to_value(report)?)?
+        ),
     }
-    let cfg = RemovalConfig {
-        train: TrainConfig {
-            lambda_depth: RemovalConfig::default().train.lambda_depth,
-            lambda_dist: RemovalConfig::default().train.lambda_dist,
-            ..train
-        },
-        rounds: args.rounds,
-        multiview_check: args.multiview_check,
-        round_start: if args.restart_rounds {
-            RoundStart::Restart
-        } else {
-            RoundStart::Continue
-        },
-        ..Default::default()
-    };
-    let inp = make_inpainter(args)?;
-    let prep = prepare(&ds, bx.as_ref(), inp.as_ref(), &cfg.mask)?;
-    let masks_dir = args.out.join("masks");
-    for (v, m) in ds
-        .train
-        .iter()
-        .chain(&ds.test)
-        .zip(prep.train_masks.iter().chain(&prep.test_masks))
-    {
-        write_png_unit(&masks_dir.join(format!("{}.png", v.name)), m)?;
-    }
-    for (v, (rgb, _)) in ds.train.iter().zip(&prep.inpainted) {
-        write_png_unit(
-            &args.out.join("inpainted").join(format!("{}.png", v.name)),
-            rgb,
-        )?;
-    }
-    let mode = if args.no_view_selection {
-        RemovalMode::AllViews
-    } else {
-        RemovalMode::ViewSelection
-    };
-    let (tr, sel) = train_removal(&ds, &prep, &cfg, mode);
-    let secs = t0.elapsed().as_secs_f64();
-    let renders = ds
-        .test
-        .iter()
-        .map(|v| renderer.render(&tr, &v.camera, ds.background))
-        .collect::<Result<Vec<_>>>()?;
-    for (v, r) in ds.test.iter().zip(&renders) {
-        write_render(&renders_dir, &v.name, r)?;
-        write_png_unit(
-            &args.out.join("heldout").join(format!("{}.png", v.name)),
-            &v.composited(ds.background),
-        )?;
-    }
-    // Baseline (a), each test view inpainted in its own mask, written beside the field's
-    // renders so a dataset without truth (a recording) can be scored afterwards.
-    let a = inpaint_only(&ds, &prep.test_masks, inp.as_ref())?;
-    for (v, (rgb, _)) in ds.test.iter().zip(&a) {
-        write_png_unit(
-            &args
-                .out
-                .join("inpaint_only")
-                .join(format!("{}.png", v.name)),
-            rgb,
-        )?;
-    }
-    let has_gt = ds.test.iter().all(|v| v.clean_rgb.is_some()) && !ds.test.is_empty();
-    let (field_metrics, baseline) = if has_gt {
-        let preds: Vec<_> = renders
-            .iter()
-            .map(|r| (r.rgb.clone(), Some(r.depth_m.clone())))
-            .collect();
-        (
-            Some(score(&ds.test, &preds, &prep.test_masks)?),
-            Some(score(&ds.test, &a, &prep.test_masks)?),
-        )
-    } else {
-        (None, None)
-    };
-    let metrics = serde_json::json!({
-        "mode": mode,
-        "inpainter": inp.name(),
-        "removal_box": bx,
-        "train_secs": secs,
-        "steps": args.steps(),
-        "removal": field_metrics,
-        "inpaint_only": baseline,
-        "selection": sel,
-        "rounds": cfg.rounds,
-        "round_start": cfg.round_start,
-        "renderer": renderer.name(),
-        "cameras": cameras,
-        "path": render_path(args, &ds, &tr, &renderer)?,
-    });
-    write_json(&args.out.join("metrics.json"), &metrics)?;
-    println!("{}", serde_json::to_string_pretty(&metrics)?);
     Ok(())
 }
 
-fn run_recon_dynamic(
-    args: &ReconArgs,
-    ds: &Dataset,
-    train: TrainConfig,
-    cameras: serde_json::Value,
-) -> Result<()> {
-    let fill = match args.dynamic_fill.as_str() {
-        "exclude" => DynamicFill::Exclude,
-        "inpaint" => DynamicFill::Inpaint,
-        other => bail!("--dynamic-fill `{other}`: expected exclude or inpaint"),
-    };
-    let method = match args.dynamic_method.as_str() {
-        "auto" => MaskMethod::Auto,
-        "temporal" => MaskMethod::Temporal,
-        "field" => MaskMethod::FieldResidual,
-        other => bail!("--dynamic-method `{other}`: expected auto, temporal or field"),
-    };
-    let opts = DynamicOptions {
-        fill,
-        method,
-        ..Default::default()
-    };
-    let t0 = Instant::now();
-    let inp = make_inpainter(args)?;
-    let run = run_dynamic(ds, &train, &opts, inp.as_ref(), args.dynamic_naive, &|s| {
-        tracing::info!("{s}")
-    })?;
-    let secs = t0.elapsed().as_secs_f64();
-    let masks_dir = args.out.join("dynamic_masks");
-    for (v, m) in ds.train.iter().zip(&run.masks.masks) {
-        write_png_unit(&masks_dir.join(format!("{}.png", v.name)), m)?;
+/// `--render-path`, `--path-views`.
+fn render_path_options(args: &ReconArgs) -> RenderPathOptions {
+    RenderPathOptions {
+        frames: args.render_path,
+        through: args
+            .path_views
+            .as_ref()
+            .map(|l| l.split(',').map(|n| n.trim().to_string()).collect()),
     }
-    let renders_dir = args.out.join("renders");
-    for (v, r) in ds.test.iter().zip(&run.renders) {
-        write_render(&renders_dir, &v.name, r)?;
-    }
-    for (v, m) in ds.test.iter().zip(&run.eval_masks) {
-        write_png_unit(
-            &args.out.join("eval_masks").join(format!("{}.png", v.name)),
-            m,
-        )?;
-    }
-    let metrics = serde_json::json!({
-        "mode": "remove_dynamic",
-        "inpainter": inp.name(),
-        "cameras": cameras,
-        "train_secs": secs,
-        "steps": args.steps(),
-        "dynamic": run.report,
-    });
-    write_json(&args.out.join("metrics.json"), &metrics)?;
-    let r = &run.report;
-    println!(
-        "{}",
-        serde_json::to_string_pretty(&serde_json::json!({
-            "naive_db": r.naive_db,
-            "masked_db": r.masked_db,
-            "iou": r.iou,
-            "iou_grown": r.iou_grown,
-            "frames_kept": r.frames_kept,
-            "frames_total": r.frames_total,
-            "dropped": r.dropped,
-            "temporal_frames": r.temporal_frames,
-            "field_residual_frames": r.field_residual_frames,
-            "psnr_full_db": r.masked.psnr_full_db,
-            "metrics": args.out.join("metrics.json"),
-        }))?
-    );
-    Ok(())
 }
 
 /// Runs `parallax bench recon`.

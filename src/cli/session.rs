@@ -79,6 +79,9 @@ pub struct RecordArgs {
     /// Record as a calibration session.
     #[arg(long)]
     pub calibration: bool,
+    /// Only the stop summary (JSON) on stdout; the session folder is logged on stderr.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// `--encoding` spellings of [`ImageEncoding`].
@@ -178,7 +181,11 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
         write_limit_mb_s: None,
     };
     let rec = pipeline.start_recording(&opts)?;
-    println!("recording {}", rec.dir);
+    if a.json {
+        eprintln!("recording {}", rec.dir);
+    } else {
+        println!("recording {}", rec.dir);
+    }
     let stop = super::daemon::shutdown_flag()?;
     let t0 = pipeline.status().clock_ns;
     let start = Instant::now();

@@ -5,7 +5,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use parallax_calib::Target;
 use parallax_core::rig::Rig;
-use parallax_sim::phone::{write_phone, PhoneOptions};
+use parallax_sim::phone::{write_phone_as, PhoneFormat, PhoneOptions};
 use parallax_sim::render::BoardWarp;
 use parallax_sim::session::bench::bench_session;
 use parallax_sim::session::rig::rig_cameras;
@@ -54,7 +54,7 @@ pub struct SessionArgs {
     #[arg(long)]
     pub seed: Option<u64>,
     /// Corner noise σ in observations.json, px.
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(long, default_value_t = DEFAULT_NOISE_PX)]
     pub noise_px: f64,
     /// Board warp (mrcal calobject_warp) kx,ky in millimetres.
     #[arg(long, value_delimiter = ',', num_args = 2)]
@@ -68,7 +68,13 @@ pub struct SessionArgs {
     /// Needs a software-triggered rig file.
     #[arg(long, conflicts_with = "no_images")]
     pub via_capture: bool,
+    /// Write into a non-empty `--out`.
+    #[arg(long)]
+    pub force: bool,
 }
+
+/// `sim session --noise-px` default: the corner noise of a sharp render, px.
+pub const DEFAULT_NOISE_PX: f64 = 0.3;
 
 #[derive(Args, Debug)]
 pub struct SceneArgs {
@@ -104,12 +110,26 @@ pub struct SceneArgs {
     /// transforms.json are written by the simulator beside it. Needs a software-triggered rig.
     #[arg(long)]
     pub via_capture: bool,
+    /// Write into a non-empty `--out`.
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Args, Debug)]
 pub struct PhoneArgs {
+    /// Output folder (with an app format, the truth goes under OUT/sim-truth/).
     #[arg(long)]
     pub out: PathBuf,
+    /// What to write: a phone app's export, read back by `parallax ingest` like a phone's, or
+    /// Parallax's own layout.
+    #[arg(long, value_enum, default_value_t = PhoneFormatArg::R3d)]
+    pub format: PhoneFormatArg,
+    /// Write into a non-empty `--out`.
+    #[arg(long)]
+    pub force: bool,
+    /// Print what was written as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
     /// Phone rig file (takes the first camera's lens, size and depth stream); default: an
     /// iPhone-like 640x480 camera with 256x192 depth.
     #[arg(long)]
@@ -123,6 +143,32 @@ pub struct PhoneArgs {
     pub moving_object: bool,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+}
+
+/// `sim phone --format`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PhoneFormatArg {
+    /// Record3D `.r3d` (OUT/capture.r3d): RGB, depth, confidence, timestamps.
+    R3d,
+    /// Record3D folder export (metadata.json, rgb/, depth/).
+    Record3d,
+    /// Stray Scanner (camera_matrix.csv, odometry.csv, depth/, confidence/; RGB is a video
+    /// ingest does not decode).
+    Stray,
+    /// Parallax's own layout (rgb/, depth/, confidence/, depth_truth/, phone.json,
+    /// transforms.json).
+    Parallax,
+}
+
+impl From<PhoneFormatArg> for PhoneFormat {
+    fn from(f: PhoneFormatArg) -> Self {
+        match f {
+            PhoneFormatArg::R3d => PhoneFormat::R3d,
+            PhoneFormatArg::Record3d => PhoneFormat::Record3d,
+            PhoneFormatArg::Stray => PhoneFormat::Stray,
+            PhoneFormatArg::Parallax => PhoneFormat::Parallax,
+        }
+    }
 }
 
 #[derive(Args, Debug)]
@@ -211,52 +257,25 @@ fn phone_options(a: &PhoneArgs) -> Result<PhoneOptions> {
     Ok(o)
 }
 
+/// `parallax ingest --format` for a `sim phone --format`.
+fn ingest_format(f: PhoneFormatArg) -> Option<&'static str> {
+    match f {
+        PhoneFormatArg::R3d => Some("r3d"),
+        PhoneFormatArg::Record3d => Some("record3d"),
+        PhoneFormatArg::Stray => Some("stray"),
+        PhoneFormatArg::Parallax => None,
+    }
+}
+
 fn ensure_dir(p: &Path) -> Result<()> {
     std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))
 }
 
 pub fn run(args: SimArgs) -> Result<()> {
     match args.command {
-        SimCommand::Session(a) => {
-            let mut o = session_options(&a.rig)?;
-            o.target = match &a.target {
-                Some(t) => Target::load(t)?,
-                None => parallax_sim::session::array_board(),
-            };
-            if let Some(w) = &a.warp_mm {
-                o.warp = BoardWarp {
-                    kx_m: w[0] * 1e-3,
-                    ky_m: w[1] * 1e-3,
-                };
-            }
-            o.noise_px = a.noise_px;
-            o.dance.n_poses = a.poses;
-            if let Some(s) = a.seed {
-                o.seed = s;
-            }
-            if a.via_capture {
-                return super::sim_capture::session(&a.rig, o, &a.out);
-            }
-            ensure_dir(&a.out)?;
-            let t = Instant::now();
-            let s = SimSession::new(o)?;
-            let n = if a.no_images {
-                s.write_files(&a.out)?;
-                0
-            } else {
-                s.write(&a.out)?
-            };
-            println!(
-                "{}: {} cameras, {} poses, {} observations, {n} images in {:.1} s",
-                a.out.display(),
-                s.options.cameras.len(),
-                s.poses.len(),
-                s.observations.len(),
-                t.elapsed().as_secs_f64()
-            );
-            Ok(())
-        }
+        SimCommand::Session(a) => simulate_session(&a),
         SimCommand::Scene(a) => {
+            super::refuse_non_empty(&a.out, a.force)?;
             let mut o = scene_options(&a.rig, a.width)?;
             o.framesets = a.framesets;
             o.moving_object = a.moving_object;
@@ -283,15 +302,28 @@ pub fn run(args: SimArgs) -> Result<()> {
             Ok(())
         }
         SimCommand::Phone(a) => {
+            super::refuse_non_empty(&a.out, a.force)?;
             let o = phone_options(&a)?;
             ensure_dir(&a.out)?;
             let t = Instant::now();
-            let n = write_phone(&o, &a.out)?;
+            let w = write_phone_as(&o, &a.out, a.format.into())?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&w)?);
+                return Ok(());
+            }
             println!(
-                "{}: {n} frames in {:.1} s",
-                a.out.display(),
+                "{}: {} frames in {:.1} s",
+                w.input.display(),
+                w.frames,
                 t.elapsed().as_secs_f64()
             );
+            if let Some(f) = ingest_format(a.format) {
+                println!(
+                    "  ingest it: parallax ingest --format {f} --input {} --out SESSION (truth in {})",
+                    w.input.display(),
+                    w.truth.display()
+                );
+            }
             Ok(())
         }
         SimCommand::Bench(a) => {
@@ -341,4 +373,47 @@ pub fn run(args: SimArgs) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// `parallax sim session` (and the demo's held-out views): the dance rendered by every camera
+/// of the rig into `a.out`.
+pub fn simulate_session(a: &SessionArgs) -> Result<()> {
+    super::refuse_non_empty(&a.out, a.force)?;
+    let mut o = session_options(&a.rig)?;
+    o.target = match &a.target {
+        Some(t) => Target::load(t)?,
+        None => parallax_sim::session::array_board(),
+    };
+    if let Some(w) = &a.warp_mm {
+        o.warp = BoardWarp {
+            kx_m: w[0] * 1e-3,
+            ky_m: w[1] * 1e-3,
+        };
+    }
+    o.noise_px = a.noise_px;
+    o.dance.n_poses = a.poses;
+    if let Some(s) = a.seed {
+        o.seed = s;
+    }
+    if a.via_capture {
+        return super::sim_capture::session(&a.rig, o, &a.out);
+    }
+    ensure_dir(&a.out)?;
+    let t = Instant::now();
+    let s = SimSession::new(o)?;
+    let n = if a.no_images {
+        s.write_files(&a.out)?;
+        0
+    } else {
+        s.write(&a.out)?
+    };
+    println!(
+        "{}: {} cameras, {} poses, {} observations, {n} images in {:.1} s",
+        a.out.display(),
+        s.options.cameras.len(),
+        s.poses.len(),
+        s.observations.len(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(())
 }

@@ -58,7 +58,8 @@ pub use crate::record::rows::FRAMES_HEADER;
 pub use out::{CONFIDENCE_CAMERA, DEPTH_CAMERA, POSES_HEADER, RGB_CAMERA};
 
 /// Phone-app layouts `parallax ingest` reads.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Format {
     /// Record3D folder export (metadata.json, rgb/*.jpg, depth/*.exr).
     Record3d,
@@ -108,7 +109,8 @@ pub enum IngestError {
 }
 
 /// Whether RGB frames were ingested.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
 pub enum RgbStatus {
     Ingested,
     /// Not ingested, and why (no decoder for the app's video, file absent…).
@@ -117,8 +119,8 @@ pub enum RgbStatus {
     },
 }
 
-/// What an ingest did.
-#[derive(Clone, Debug, PartialEq)]
+/// What an ingest did (`parallax ingest --json`).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct IngestReport {
     pub format: Format,
     /// Frames in the source (poses / odometry rows).

@@ -10,6 +10,13 @@ pub const CAMERAS: usize = 4;
 /// vignetting), no drops. `id` names the rig and prefixes the serials; `sim_extra` is added
 /// to its `[sim]` section (lens or pose jitter).
 pub fn small_array(id: &str, serial_prefix: &str, sim_extra: &str) -> Rig {
+    let t = small_array_toml(id, serial_prefix, sim_extra);
+    Rig::parse(&t, format!("{id}.toml")).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// The rig file of [`small_array`] (for commands that take a rig path).
+#[allow(dead_code)]
+pub fn small_array_toml(id: &str, serial_prefix: &str, sim_extra: &str) -> String {
     let (w, h) = (320u32, 240u32);
     let s = w as f64 / 2048.0;
     let (f, cx, cy) = (1500.0 * s, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
@@ -32,5 +39,5 @@ pub fn small_array(id: &str, serial_prefix: &str, sim_extra: &str) -> Rig {
     }
     t += "[sim]\nseed = 11\npixel_noise_dn = 1.0\nblur_px = 0.6\nvignetting = 0.25\n";
     t += sim_extra;
-    Rig::parse(&t, format!("{id}.toml")).unwrap_or_else(|e| panic!("{e}"))
+    t
 }

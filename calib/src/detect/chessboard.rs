@@ -60,7 +60,8 @@ pub enum ChessboardOrientation {
 /// made from gradient-principle corners, may share their bias; which is right on real
 /// images is not settled (`tests/detect_real.rs`, `real_bouguet_refinements_by_calibration_
 /// residual`). `parallax calibrate --session … --corner-refinement symmetry` selects it.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
 pub enum CornerRefinement {
     /// Gradient orthogonality (cornerSubPix's principle) over a window sized to the squares:
     /// insensitive to shading, closest to OpenCV's corners (0.05 px RMS on the real sets);

@@ -9,6 +9,7 @@
 //! pooling the within-row scatter and the (90°-turned) within-column scatter; y = z × x.
 
 pub mod depth;
+pub mod recording;
 
 use crate::CalibratedCamera;
 use glam::{DMat3, DVec3};

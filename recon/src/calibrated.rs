@@ -1,5 +1,7 @@
-//! `parallax recon --calibration DIR`: the reconstruction sees the cameras the calibration
-//! solved, not the ones the dataset's transforms.json states.
+//! A dataset (transforms.json with `parallax_camera_id` / `parallax_frameset`) joined with a
+//! calibration folder: the reconstruction sees the cameras the calibration solved, not the ones
+//! the dataset's transforms.json states (`parallax recon --dataset D --calibration DIR`; a
+//! recording without transforms.json is joined by [`crate::recording`]).
 //!
 //! A recording's transforms.json gives, per view, a physical camera id and a pose. The
 //! calibration gives each camera's lens and `cam_from_rig`, with the rig frame fixed to a
@@ -13,16 +15,17 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
 use glam::DAffine3;
 use parallax_calib::{CalibratedCamera, Lens};
 use parallax_core::rig::Rig;
 use parallax_core::Rt;
-use parallax_recon::dataset::{Dataset, View};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::{Dataset, View};
+use crate::error::{ReconError, Result};
 
 /// What applying the calibration changed, for metrics.json.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct AppliedCalibration {
     pub calibration_dir: String,
     /// Calibrated camera id the rig frame's pose is taken from, per frameset.
@@ -49,33 +52,33 @@ fn affine_from_rt(rt: &Rt) -> DAffine3 {
 /// distortion terms, so scaling the image scales the first four; with pixel centres at integers
 /// a centre maps as `c' = s·(c + 0.5) − 0.5`.
 pub fn scaled_lens(cam: &CalibratedCamera, width: u32, height: u32) -> Result<Lens> {
-    Ok(parallax_recon::recording::scaled_lens(cam, width, height)?)
+    crate::recording::scaled_lens(cam, width, height)
 }
 
 /// Maps a view's `parallax_camera_id` to a calibrated camera id: a number is the id itself,
 /// a name is looked up in the rig file (calibrated id = the camera's index there).
-fn calibrated_id(view: &View, rig: Option<&Rig>) -> Result<u32> {
+fn calibrated_id(view: &View, rig: Option<&Rig>) -> Result<u32, String> {
     let Some(name) = view.camera_id.as_deref() else {
-        bail!(
+        return Err(format!(
             "view `{}`: no parallax_camera_id, so it cannot be matched to a calibrated camera",
             view.name
-        );
+        ));
     };
     if let Ok(id) = name.parse::<u32>() {
         return Ok(id);
     }
     let Some(rig) = rig else {
-        bail!(
+        return Err(format!(
             "view `{}`: camera `{name}` is a name; give --rig (or keep the rig copy in the \
              dataset folder) to map it to a calibrated camera",
             view.name
-        );
+        ));
     };
     rig.cameras
         .iter()
         .position(|c| c.id == name)
         .map(|i| i as u32)
-        .with_context(|| {
+        .ok_or_else(|| {
             format!(
                 "view `{}`: camera `{name}` is not in rig `{}`",
                 view.name, rig.id
@@ -87,15 +90,11 @@ fn calibrated_id(view: &View, rig: Option<&Rig>) -> Result<u32> {
 /// (`rig.toml` beside transforms.json), else none.
 pub fn dataset_rig(dataset_dir: &Path, rig: Option<&Path>) -> Result<Option<Rig>> {
     if let Some(p) = rig {
-        return Ok(Some(
-            Rig::load(p).with_context(|| format!("--rig {}", p.display()))?,
-        ));
+        return Ok(Some(Rig::load(p)?));
     }
     let copy = dataset_dir.join("rig.toml");
     if copy.exists() {
-        return Ok(Some(
-            Rig::load(&copy).with_context(|| format!("{}", copy.display()))?,
-        ));
+        return Ok(Some(Rig::load(&copy)?));
     }
     Ok(None)
 }
@@ -108,22 +107,23 @@ pub fn apply_calibration(
     rig: Option<&Rig>,
     calibration_dir: &Path,
 ) -> Result<AppliedCalibration> {
+    let join = |message: String| ReconError::Join {
+        dir: calibration_dir.to_path_buf(),
+        message,
+    };
     let by_id: BTreeMap<u32, &CalibratedCamera> = cams.iter().map(|c| (c.id, c)).collect();
     let Some(reference) = cams.first() else {
-        bail!(
-            "{}: no camera-<id>.cameramodel files",
-            calibration_dir.display()
-        );
+        return Err(join("no camera-<id>.cameramodel files".into()));
     };
     // The reference camera's pose in each frameset, from the dataset.
     let mut world_from_ref: BTreeMap<u32, DAffine3> = BTreeMap::new();
     for v in ds.train.iter().chain(&ds.test) {
-        if calibrated_id(v, rig)? == reference.id {
+        if calibrated_id(v, rig).map_err(join)? == reference.id {
             let Some(fs) = v.frameset else {
-                bail!(
+                return Err(join(format!(
                     "view `{}`: no parallax_frameset, so its rig pose cannot be found",
                     v.name
-                );
+                )));
             };
             world_from_ref.insert(fs, v.camera.world_from_cam);
         }
@@ -140,13 +140,12 @@ pub fn apply_calibration(
     for views in [&mut ds.train, &mut ds.test] {
         let mut kept = Vec::with_capacity(views.len());
         for mut v in views.drain(..) {
-            let id = calibrated_id(&v, rig)?;
-            let cam = by_id.get(&id).with_context(|| {
-                format!(
-                    "view `{}`: camera {id} is not in the calibration {}",
-                    v.name,
-                    calibration_dir.display()
-                )
+            let id = calibrated_id(&v, rig).map_err(join)?;
+            let cam = by_id.get(&id).ok_or_else(|| {
+                join(format!(
+                    "view `{}`: camera {id} is not in the calibration",
+                    v.name
+                ))
             })?;
             let Some(w_ref) = v.frameset.and_then(|fs| world_from_ref.get(&fs)) else {
                 report.views_without_reference += 1;
@@ -164,7 +163,7 @@ pub fn apply_calibration(
                 .max_pose_change_mm
                 .max((world_from_cam.translation() - old.translation()).length() * 1e3);
             v.camera.lens = scaled_lens(cam, v.camera.width, v.camera.height)
-                .with_context(|| format!("view `{}`", v.name))?;
+                .map_err(|e| join(format!("view `{}`: {e}", v.name)))?;
             v.camera.world_from_cam = affine_from_rt(&world_from_cam);
             report.views_updated += 1;
             kept.push(v);
@@ -172,12 +171,11 @@ pub fn apply_calibration(
         *views = kept;
     }
     if ds.train.is_empty() {
-        bail!(
-            "no training view left after applying {}: no frameset has a view of reference \
+        return Err(join(format!(
+            "no training view left after applying it: no frameset has a view of reference \
              camera {}",
-            calibration_dir.display(),
             reference.id
-        );
+        )));
     }
     Ok(report)
 }
@@ -228,7 +226,7 @@ mod tests {
     fn view(name: &str, cam_id: &str, fs: u32, world_from_cam: Rt) -> View {
         View {
             name: name.into(),
-            camera: parallax_recon::camera::Camera {
+            camera: crate::camera::Camera {
                 lens: Lens::new(LensModelKind::Pinhole, vec![30.0, 30.0, 31.5, 23.5]).unwrap(),
                 width: 64,
                 height: 48,
@@ -280,7 +278,7 @@ mod tests {
             ],
             test: vec![view("b1", "1", 1, wrong), view("c1", "1", 2, wrong)],
             background: [1.0; 3],
-            scene_box: parallax_recon::dataset::Aabb {
+            scene_box: crate::dataset::Aabb {
                 min: [-1.0; 3],
                 max: [1.0; 3],
             },

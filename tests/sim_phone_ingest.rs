@@ -1,0 +1,210 @@
+//! `parallax sim phone` writes what a phone app exports (Record3D `.r3d` by default), so its
+//! output goes through `parallax ingest` like a phone's; the session the reconstruction reads
+//! is scored against the simulator's truth (written beside it under `sim-truth/`, read only
+//! here): poses, depth intrinsics, confidence-filtered depth and RGB.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use glam::DVec3;
+use parallax::ingest::dataset::load_phone_session;
+use parallax_core::pose::RtJson;
+use serde_json::Value;
+
+/// Frames of the stream: with every 8th a test view, 9 frames give one held-out view.
+const FRAMES: usize = 9;
+/// RGB width: the depth stream's 256 px, so each depth pixel has one RGB pixel.
+const WIDTH: u32 = 256;
+/// Poses pass through ARKit's quaternion + translation (f64 text in the .r3d metadata and in
+/// poses.csv): ~1e-15, margin for the quaternion round trip.
+const POSE_TOL: f64 = 1e-9;
+/// Intrinsics pass through f64 text twice (sim-truth and the .r3d's K).
+const K_TOL_PX: f64 = 1e-9;
+/// Ingested depth is the app's f32 metres; the truth's depth_truth PNG is millimetres: the
+/// noisy sample against the noise-free one is the sensor noise (σ = 2 mm + 4 mm·z², ≤ 6 cm at
+/// 3.5 m) plus 0.5 mm of PNG rounding. A median over a frame's valid pixels far below that
+/// bounds any layout or scale slip (a one-pixel shift at a depth edge moves metres).
+const DEPTH_MEDIAN_TOL_M: f64 = 0.03;
+/// The view's RGB is the JPEG (quality 95) of the rendered frame area-averaged to the depth
+/// size: against the truth's PNG of the same frame, a JPEG of a noisy render keeps ≥ 30 dB.
+const RGB_MIN_PSNR_DB: f64 = 30.0;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("parallax-sim-phone-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn parallax(args: &[&str]) -> std::process::Output {
+    let out = Command::new(env!("CARGO_BIN_EXE_parallax"))
+        .args(args)
+        .output()
+        .expect("run parallax");
+    assert!(
+        out.status.success(),
+        "parallax {}: {}\n{}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn read_json(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+#[test]
+fn sim_phone_default_output_ingests_and_reconstructs_like_a_phone() {
+    let sim = tmp("sim");
+    let out = parallax(&[
+        "sim",
+        "phone",
+        "--out",
+        sim.to_str().unwrap(),
+        "--frames",
+        &FRAMES.to_string(),
+        "--width",
+        &WIDTH.to_string(),
+        "--json",
+    ]);
+    let written: Value = serde_json::from_slice(&out.stdout).expect("--json prints JSON");
+    assert_eq!(written["format"], "r3d", "the default is Record3D's .r3d");
+    let r3d = sim.join(parallax_sim::phone::R3D_FILE);
+    assert_eq!(written["input"], r3d.display().to_string());
+    // Nothing of the old layout beside the app's file: only the export and the truth folder.
+    let mut names: Vec<String> = std::fs::read_dir(&sim)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        [
+            parallax_sim::phone::R3D_FILE,
+            parallax_sim::phone::TRUTH_DIR
+        ]
+    );
+
+    let session = tmp("session");
+    let out = parallax(&[
+        "ingest",
+        "--format",
+        "r3d",
+        "--input",
+        r3d.to_str().unwrap(),
+        "--out",
+        session.to_str().unwrap(),
+        "--json",
+    ]);
+    let report: Value = serde_json::from_slice(&out.stdout).expect("ingest --json prints JSON");
+    assert_eq!(report["frames_ingested"], FRAMES as u64);
+    assert_eq!(report["rgb"], "ingested");
+    assert_eq!(report["confidence"], true);
+
+    // Scored against the truth from here on.
+    let truth_dir = sim.join(parallax_sim::phone::TRUTH_DIR);
+    let truth = read_json(&truth_dir.join("phone.json"));
+    let ds = load_phone_session(&session).unwrap();
+    assert_eq!(ds.train.len() + ds.test.len(), FRAMES);
+    assert!(!ds.test.is_empty(), "a held-out view");
+    let dk = &truth["depth_intrinsics"];
+    // phone.json's intrinsics are nerfstudio's (corner origin): Parallax's centre is −0.5.
+    let k_truth = [
+        dk["fl_x"].as_f64().unwrap(),
+        dk["fl_y"].as_f64().unwrap(),
+        dk["cx"].as_f64().unwrap() - 0.5,
+        dk["cy"].as_f64().unwrap() - 0.5,
+    ];
+    for v in ds.train.iter().chain(&ds.test) {
+        let fs = v.frameset.unwrap() as usize;
+        let tf = &truth["frames"][fs];
+        let c = &v.camera;
+        assert_eq!(
+            (c.width, c.height),
+            (
+                dk["w"].as_u64().unwrap() as u32,
+                dk["h"].as_u64().unwrap() as u32
+            )
+        );
+        for (i, (&got, want)) in c.lens.params.iter().zip(k_truth).enumerate() {
+            let d = (got - want).abs();
+            assert!(
+                d <= K_TOL_PX,
+                "frame {fs}: k[{i}] {got} vs truth {want} |d|={d:e} tol={K_TOL_PX:e}"
+            );
+        }
+        let rt: RtJson = serde_json::from_value(tf["world_from_cam"].clone()).unwrap();
+        let want = parallax_core::Rt::from(&rt);
+        let dr = (c.world_from_cam.matrix3 - want.rotation())
+            .abs()
+            .to_cols_array();
+        let dr = dr.iter().cloned().fold(0.0, f64::max);
+        let dt = (c.world_from_cam.translation - DVec3::from(want.t)).length();
+        assert!(
+            dr <= POSE_TOL && dt <= POSE_TOL,
+            "frame {fs}: pose off by {dr:e} (rotation) / {dt:e} m (tol {POSE_TOL:e})"
+        );
+
+        let depth = v.depth_m.as_ref().expect("depth");
+        let dt_path = truth_dir.join(tf["depth_truth"].as_str().unwrap());
+        let parallax_recon::io::PngImage::U16(dtruth) =
+            parallax_recon::io::read_png(&dt_path).unwrap()
+        else {
+            panic!("{}: not a 16-bit PNG", dt_path.display());
+        };
+        let mut err: Vec<f64> = Vec::new();
+        for y in 0..c.height {
+            for x in 0..c.width {
+                let z = depth.get(x, y, 0) as f64;
+                if z > 0.0 {
+                    let zt = dtruth.get(x, y, 0) as f64 * 1e-3;
+                    err.push((z - zt).abs());
+                }
+            }
+        }
+        assert!(
+            err.len() * 2 > (c.width * c.height) as usize,
+            "frame {fs}: only {} of {} depth pixels valid",
+            err.len(),
+            c.width * c.height
+        );
+        err.sort_by(f64::total_cmp);
+        let med = err[err.len() / 2];
+        assert!(
+            med <= DEPTH_MEDIAN_TOL_M,
+            "frame {fs}: median |depth − truth| {med} m (tol {DEPTH_MEDIAN_TOL_M})"
+        );
+
+        let rgb_path = truth_dir.join(tf["rgb"].as_str().unwrap());
+        let rgb_truth = parallax_recon::io::read_png(&rgb_path)
+            .unwrap()
+            .to_unit_f32();
+        let p = parallax_recon::metrics::psnr(&v.rgb_premul, &rgb_truth, None).unwrap();
+        assert!(
+            p >= RGB_MIN_PSNR_DB,
+            "frame {fs}: RGB PSNR {p:.2} dB against the rendered frame (min {RGB_MIN_PSNR_DB})"
+        );
+    }
+
+    // And `parallax recon` trains on the session.
+    let recon = tmp("recon");
+    parallax(&[
+        "recon",
+        "--dataset",
+        session.to_str().unwrap(),
+        "--steps",
+        "30",
+        "--grid",
+        "16",
+        "--out",
+        recon.to_str().unwrap(),
+    ]);
+    let m = read_json(&recon.join("metrics.json"));
+    let psnr = m["heldout_psnr_db"].as_f64().expect("held-out PSNR");
+    assert!(psnr.is_finite(), "held-out PSNR {psnr}");
+    assert_eq!(m["test_views"], ds.test.len());
+    for d in [sim, session, recon] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
