@@ -162,6 +162,7 @@ fn chained_commands_print_json_and_refuse_a_non_empty_out() {
     std::fs::write(&keep, "mine").unwrap();
     let f = s(&full);
     let obs = session.join("observations.json");
+    let recording = storage.join("j");
     let cases: Vec<(&str, Vec<&str>)> = vec![
         (
             "calibrate",
@@ -228,7 +229,7 @@ fn chained_commands_print_json_and_refuse_a_non_empty_out() {
             vec![
                 "export",
                 "--recording",
-                s(&storage.join("j")),
+                s(&recording),
                 "--calibration",
                 s(&cal),
                 "--format",

@@ -20,11 +20,12 @@ const WIDTH: u32 = 256;
 const POSE_TOL: f64 = 1e-9;
 /// Intrinsics pass through f64 text twice (sim-truth and the .r3d's K).
 const K_TOL_PX: f64 = 1e-9;
-/// Ingested depth is the app's f32 metres; the truth's depth_truth PNG is millimetres: the
-/// noisy sample against the noise-free one is the sensor noise (σ = 2 mm + 4 mm·z², ≤ 6 cm at
-/// 3.5 m) plus 0.5 mm of PNG rounding. A median over a frame's valid pixels far below that
-/// bounds any layout or scale slip (a one-pixel shift at a depth edge moves metres).
-const DEPTH_MEDIAN_TOL_M: f64 = 0.03;
+/// Ingested depth is the app's f32 metres (noisy); the truth's depth_truth PNG is the
+/// noise-free depth in millimetres. Their difference over the sensor's σ(z) (2 mm + 4 mm·z²)
+/// is half-normal, median 0.674; the margin covers the PNG's 0.5 mm rounding (≤ 0.2 σ at the
+/// nearest depths). A layout, scale or pose slip moves depths by decimetres to metres: a
+/// median of several σ.
+const DEPTH_NORMALISED_MEDIAN_MAX: f64 = 0.8;
 /// The view's RGB is the JPEG (quality 95) of the rendered frame area-averaged to the depth
 /// size: against the truth's PNG of the same frame, a JPEG of a noisy render keeps ≥ 30 dB.
 const RGB_MIN_PSNR_DB: f64 = 30.0;
@@ -159,7 +160,9 @@ fn sim_phone_default_output_ingests_and_reconstructs_like_a_phone() {
                 let z = depth.get(x, y, 0) as f64;
                 if z > 0.0 {
                     let zt = dtruth.get(x, y, 0) as f64 * 1e-3;
-                    err.push((z - zt).abs());
+                    let sigma = parallax_sim::phone::DEPTH_NOISE_BASE_M
+                        + parallax_sim::phone::DEPTH_NOISE_QUAD_PER_M * zt * zt;
+                    err.push((z - zt).abs() / sigma);
                 }
             }
         }
@@ -172,8 +175,8 @@ fn sim_phone_default_output_ingests_and_reconstructs_like_a_phone() {
         err.sort_by(f64::total_cmp);
         let med = err[err.len() / 2];
         assert!(
-            med <= DEPTH_MEDIAN_TOL_M,
-            "frame {fs}: median |depth − truth| {med} m (tol {DEPTH_MEDIAN_TOL_M})"
+            med <= DEPTH_NORMALISED_MEDIAN_MAX,
+            "frame {fs}: median |depth − truth| / σ(z) = {med} (max {DEPTH_NORMALISED_MEDIAN_MAX})"
         );
 
         let rgb_path = truth_dir.join(tf["rgb"].as_str().unwrap());

@@ -535,15 +535,20 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
         truth: Some(truth_file.clone()),
         ..RectifyOptions::new(&calib, &heldout, &rectified)
     })?;
+    for w in &rect_run.warnings {
+        tracing::warn!("{w}");
+    }
     super::rectify::print_run(&rect_run, &rectified);
     times.push(("rectify", t.elapsed().as_secs_f64()));
     let remove_box = user_remove_box(&rig_file)?;
     println!(
         "\n$ parallax recon --dataset {} --calibration {} --remove-box={remove_box} --width {} \
-         --depth-range {DEMO_DEPTH_RANGE_M} --out {} --steps {} --grid {DEMO_RECON_GRID}",
+         --depth-range {},{} --out {} --steps {} --grid {DEMO_RECON_GRID}",
         s(&scene),
         s(&calib),
         a.recon_width,
+        DEMO_DEPTH_RANGE_M[0],
+        DEMO_DEPTH_RANGE_M[1],
         s(&recon),
         a.recon_steps
     );

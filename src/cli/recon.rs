@@ -237,7 +237,7 @@ pub struct ReconArgs {
     pub grid: Option<usize>,
     /// Spherical-harmonics degree of colour (0 or 1; default: from the number of views with a
     /// time budget, else 0).
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u8).range(0..=1))]
     pub sh: Option<u8>,
     /// Rays per training step.
     #[arg(long, default_value_t = 4096)]

@@ -9,6 +9,7 @@ pub const CAMERAS: usize = 4;
 /// lens scaled to 320 px), software trigger at 10 Hz, the planar rig's sensor (noise, blur,
 /// vignetting), no drops. `id` names the rig and prefixes the serials; `sim_extra` is added
 /// to its `[sim]` section (lens or pose jitter).
+#[allow(dead_code)]
 pub fn small_array(id: &str, serial_prefix: &str, sim_extra: &str) -> Rig {
     let t = small_array_toml(id, serial_prefix, sim_extra);
     Rig::parse(&t, format!("{id}.toml")).unwrap_or_else(|e| panic!("{e}"))

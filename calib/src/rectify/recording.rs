@@ -214,7 +214,7 @@ pub fn consistent_matches(
         .iter()
         .filter_map(|(key, &qa)| points[j].get(key).map(|&qb| (*key, qa, qb)))
         .collect();
-    let Some(pair) = parallax_calib::rectify::rectify_pair(&cams[i], &cams[j]) else {
+    let Some(pair) = super::rectify_pair(&cams[i], &cams[j]) else {
         return (all, Vec::new());
     };
     let mut by_frame: BTreeMap<i64, Vec<f64>> = BTreeMap::new();
@@ -490,7 +490,7 @@ pub fn rectify_recording(opts: &RectifyOptions) -> Result<RectifyRun, RectifyErr
             opts.calibration.display()
         ))
     })?;
-    let target = args
+    let target = opts
         .target
         .as_ref()
         .map(|p| {
