@@ -48,6 +48,9 @@ fn without_times(mut v: Value) -> Value {
 
 /// Two solves of the same observations agree to rounding (rayon may sum in another order).
 const SAME_SOLVE_REL: f64 = 1e-9;
+/// A report against the file written from it: serde_json's default float parser may land one
+/// ulp off the shortest representation it printed (no `float_roundtrip` feature).
+const JSON_PARSE_REL: f64 = 4.0 * f64::EPSILON;
 
 /// `a` and `b` hold the same keys and values, numbers within `rel` (relative) of each other.
 fn assert_same(a: &Value, b: &Value, rel: f64, at: &str) {
@@ -136,15 +139,18 @@ fn calib_stages_report_what_they_write_and_the_cli_writes_the_same() {
     };
     let run = calibrate_stage(&opts, &|_| {}).unwrap();
     let report = serde_json::to_value(&run.report).unwrap();
-    assert_eq!(
-        without_times(report["calibration"].clone()),
-        without_times(read(&lib_cal.join("calibration.json"))),
-        "the stage's report is not calibration.json"
+    // The report is calibration.json and exports.json.
+    assert_same(
+        &report["calibration"],
+        &read(&lib_cal.join("calibration.json")),
+        JSON_PARSE_REL,
+        "calibration",
     );
-    assert_eq!(
-        report["exports"],
-        read(&lib_cal.join("exports.json")),
-        "the stage's report is not exports.json"
+    assert_same(
+        &report["exports"],
+        &read(&lib_cal.join("exports.json")),
+        JSON_PARSE_REL,
+        "exports",
     );
     assert_eq!(run.report.calibration.lensmodel, "LENSMODEL_OPENCV8");
 
@@ -182,10 +188,11 @@ fn calib_stages_report_what_they_write_and_the_cli_writes_the_same() {
     .unwrap();
     assert_eq!(r.cameras, daemon_support::CAMERAS);
     assert_eq!(r.report.framesets, POSES);
-    assert_eq!(
-        serde_json::to_value(&r.report).unwrap(),
-        read(&lib_rect.join(RECTIFICATION_FILE)),
-        "the stage's report is not rectification.json"
+    assert_same(
+        &serde_json::to_value(&r.report).unwrap(),
+        &read(&lib_rect.join(RECTIFICATION_FILE)),
+        JSON_PARSE_REL,
+        "rectification",
     );
     assert!(
         !r.report.heldout_by_depth.is_empty(),
@@ -230,10 +237,11 @@ fn recon_job_reports_what_it_writes_and_the_cli_writes_the_same() {
     job.train.grid = Some(12);
     let report = run_job(&ds, CamerasUsed::Dataset, &job, &|_| {}).unwrap();
     let metrics = read(&lib.join(METRICS_FILE));
-    assert_eq!(
-        serde_json::to_value(&report).unwrap(),
-        metrics,
-        "the job's report is not metrics.json"
+    assert_same(
+        &serde_json::to_value(&report).unwrap(),
+        &metrics,
+        JSON_PARSE_REL,
+        "metrics",
     );
     assert_eq!(metrics["cameras"], "dataset");
     assert_eq!(metrics["steps"], 20);
@@ -255,7 +263,7 @@ fn recon_job_reports_what_it_writes_and_the_cli_writes_the_same() {
     ]);
     let printed: Value = serde_json::from_slice(&out.stdout).expect("stdout is the JSON report");
     let written = read(&cli.join(METRICS_FILE));
-    assert_eq!(printed, written, "stdout is not metrics.json");
+    assert_same(&printed, &written, JSON_PARSE_REL, "stdout vs metrics.json");
     // The same file: same keys everywhere, same settings (training's parallel sums may
     // round differently, so the scores are not compared).
     assert_same_shape(&written, &metrics, "metrics.json");

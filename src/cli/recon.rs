@@ -483,9 +483,11 @@ fn sim_room_framesets(args: &ReconArgs) -> Result<usize> {
 }
 
 /// A recording (manifest.json, frames.csv) without a transforms.json: reconstructed from its
-/// frames and the calibration (parallax_recon::recording).
+/// frames and the calibration (parallax_recon::recording). An ingested phone session has a
+/// recording's files too, but carries its own poses and intrinsics.
 fn is_recording(dir: &Path) -> bool {
-    dir.join("manifest.json").is_file()
+    !crate::ingest::dataset::is_phone_session(dir)
+        && dir.join("manifest.json").is_file()
         && dir.join("frames.csv").is_file()
         && !dir.join("transforms.json").is_file()
         && !dir.join("transforms_train.json").is_file()
