@@ -72,6 +72,8 @@ fn path_ends_render_as_the_views_they_start_and_end_at() {
         "test_000,nope",
         "--out",
         &o,
+        // The first run's folder: the refusal to write into it is not what is tested here.
+        "--force",
     ];
     let err = run(Cli::try_parse_from(argv).unwrap())
         .unwrap_err()
