@@ -11,6 +11,12 @@
 //! cameras = ["dome00", "dome01", "dome02", "dome03"]
 //! ```
 //!
+//! `sync` (optional, in `[studio]`) says what ties the hosts' frames together: `"studio-triggers"`
+//! (the default: the studio fires every host's trigger at one studio time, and each host logs
+//! the studio trigger ↔ its own trigger sequence) or `"trigger-box"` (one hardware trigger box
+//! pulses every camera, and each host's rows carry the box's pulse sequence). Either way a host
+//! part with neither (free-running or externally triggered cameras) is merged by studio time.
+//!
 //! Every rig camera is on exactly one host. Each host's daemon runs the host rig
 //! ([`StudioFile::host_rig_toml`]): the studio rig restricted to its cameras, poses unchanged.
 
@@ -33,11 +39,25 @@ pub struct HostSpec {
     pub cameras: Vec<String>,
 }
 
+/// What ties the hosts' frames into one studio frameset.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StudioSync {
+    /// Studio software triggers: each host logs studio trigger ↔ its pipeline's trigger
+    /// sequence (`studio-triggers.jsonl`).
+    #[default]
+    StudioTriggers,
+    /// One trigger box for the studio: a row's `trigger_seq` is the box's pulse sequence,
+    /// the same number on every host.
+    TriggerBox,
+}
+
 /// A parsed, validated studio file.
 #[derive(Clone, Debug)]
 pub struct StudioFile {
     pub path: PathBuf,
     pub id: String,
+    pub sync: StudioSync,
     /// The studio rig (every camera, poses in the studio frame).
     pub rig: Rig,
     pub hosts: Vec<HostSpec>,
@@ -55,6 +75,8 @@ struct RawStudio {
 struct RawHeader {
     id: String,
     rig: PathBuf,
+    #[serde(default)]
+    sync: StudioSync,
 }
 
 #[derive(Deserialize)]
@@ -157,6 +179,7 @@ impl StudioFile {
         Ok(StudioFile {
             path: path.to_path_buf(),
             id: raw.studio.id,
+            sync: raw.studio.sync,
             rig,
             hosts,
         })

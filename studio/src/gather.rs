@@ -4,6 +4,8 @@
 //! sequence = studio trigger number) and `cams/<camera>/<frameset:08>.<ext>` — plus
 //! `studio.json` (the studio manifest and every incomplete frameset with its reasons) and
 //! `hosts/<host>.<part>/` (each part's own manifest, events and trigger log, for the record).
+//! Each part is merged by its trigger log, the studio trigger box's pulse sequence, or studio
+//! time through its clock log (`studio-clock.jsonl`; see [`crate::merge`]).
 //! Every frame of a frameset the studio doubts as a whole (trigger spread, clock step) carries
 //! `FrameFlags::OUT_OF_SYNC`, so the folder's readers skip exactly the studio's incomplete
 //! framesets: missing frames are absent and bad ones keep their own flags.
@@ -25,9 +27,10 @@ use parallax_capture::record::{
 use parallax_core::FrameFlags;
 use serde::Serialize;
 
-use crate::file::StudioFile;
+use crate::clocklog::{read_clock, ClockMap, CLOCK_FILE};
+use crate::file::{StudioFile, StudioSync};
 use crate::manifest::{read_triggers, HostPart, StudioManifest, STUDIO_FILE, TRIGGERS_FILE};
-use crate::merge::{merge_parts, MergedFrameset, PartRows};
+use crate::merge::{merge_parts, slots_without_triggers, MergedFrameset, PartKey, PartRows};
 use crate::StudioError;
 
 /// What [`gather`] did.
@@ -109,38 +112,57 @@ pub fn gather(
         } else {
             Vec::new()
         };
+        let clock_path = dir.join(CLOCK_FILE);
+        let clock = if clock_path.exists() {
+            read_clock(&clock_path)?
+        } else {
+            ClockMap::default()
+        };
+        let rows = reader.rows().to_vec();
         parts.push(PartRows {
             host: p.host.clone(),
             part: p.part,
-            rows: reader.rows().to_vec(),
+            key: PartKey::of(studio.sync, &triggers, &rows),
+            rows,
             triggers,
+            clock,
         });
         readers.push(reader);
         dirs.push(dir);
     }
-    // The studio triggers: the manifest's schedule (every trigger of it, fired or not) and
-    // every trigger a host logged (`fire` schedules after the first are only there).
-    let mut seq_times: BTreeMap<u64, i64> = BTreeMap::new();
-    if let Some(s) = &manifest.schedule {
-        seq_times.extend(s.seqs().filter_map(|q| s.time_of(q).map(|t| (q, t))));
-    }
-    for t in parts.iter().flat_map(|p| &p.triggers) {
-        seq_times.entry(t.studio_seq).or_insert(t.studio_ns);
-    }
-    let seqs: Vec<(u64, i64)> = seq_times.into_iter().collect();
+    // The studio framesets. Studio triggers: the manifest's schedule (every trigger of it,
+    // fired or not) and every trigger a host logged (`fire` schedules after the first are
+    // only there). One trigger box: every pulse a host saw. Neither: the studio-time parts'
+    // framesets clustered within the sync tolerance.
+    let tolerance_ns = studio.rig.sync_tolerance_ns;
+    let seqs: Vec<(u64, i64)> = match studio.sync {
+        StudioSync::StudioTriggers => {
+            let mut seq_times: BTreeMap<u64, i64> = BTreeMap::new();
+            if let Some(s) = &manifest.schedule {
+                seq_times.extend(s.seqs().filter_map(|q| s.time_of(q).map(|t| (q, t))));
+            }
+            for t in parts
+                .iter()
+                .filter(|p| p.key == PartKey::StudioTriggers)
+                .flat_map(|p| &p.triggers)
+            {
+                seq_times.entry(t.studio_seq).or_insert(t.studio_ns);
+            }
+            if seq_times.is_empty() {
+                slots_without_triggers(&parts, tolerance_ns)
+            } else {
+                seq_times.into_iter().collect()
+            }
+        }
+        StudioSync::TriggerBox => slots_without_triggers(&parts, tolerance_ns),
+    };
     let cameras: Vec<(String, String)> = studio
         .rig
         .cameras
         .iter()
         .filter_map(|c| studio.host_of(&c.id).map(|h| (c.id.clone(), h.id.clone())))
         .collect();
-    let merged = merge_parts(
-        &cameras,
-        &parts,
-        &seqs,
-        &manifest.outages,
-        studio.rig.sync_tolerance_ns,
-    );
+    let merged = merge_parts(&cameras, &parts, &seqs, &manifest.outages, tolerance_ns);
 
     std::fs::create_dir_all(out.join(CAMS_DIR)).map_err(|e| StudioError::io(out, e))?;
     for (c, _) in &cameras {
@@ -259,7 +281,7 @@ pub fn gather(
     for (p, dir) in manifest.parts.iter().zip(&dirs) {
         let d = out.join("hosts").join(format!("{}.{}", p.host, p.part));
         std::fs::create_dir_all(&d).map_err(|e| StudioError::io(&d, e))?;
-        for name in [MANIFEST_FILE, EVENTS_FILE, TRIGGERS_FILE] {
+        for name in [MANIFEST_FILE, EVENTS_FILE, TRIGGERS_FILE, CLOCK_FILE] {
             let from = dir.join(name);
             if from.exists() {
                 std::fs::copy(&from, d.join(name)).map_err(|e| StudioError::io(&from, e))?;

@@ -1,6 +1,6 @@
 //! Several capture hosts as one studio, without the messaging engine: the studio file (which
 //! cameras live on which host), clock-offset estimation from round trips, the cross-host
-//! frameset merge, PTP offsets read from linuxptp, the studio manifest (every host's part of a session) and `gather` (the parts
+//! frameset merge (by studio trigger, trigger-box pulse or studio time), PTP offsets read from linuxptp, per-part clock logs, the studio manifest (every host's part of a session) and `gather` (the parts
 //! copied into one session folder that calibration, reconstruction and export read like a
 //! single-host recording).
 //!
@@ -8,6 +8,7 @@
 //! decision it takes is a function here, so it is tested without a server.
 
 pub mod clock;
+pub mod clocklog;
 pub mod file;
 pub mod gather;
 pub mod manifest;
@@ -17,11 +18,13 @@ pub mod ptp;
 use thiserror::Error;
 
 pub use clock::{ClockEstimate, OffsetEstimator, RoundTrip};
-pub use file::{HostSpec, StudioFile};
+pub use file::{HostSpec, StudioFile, StudioSync};
 pub use gather::{gather, GatherReport};
 pub use manifest::{HostPart, Outage, StudioManifest, TriggerRecord};
 pub use manifest::{PartState, TriggerSchedule};
-pub use merge::{merge_parts, MergedFrameset, MissingFrame, PartRows};
+pub use merge::{
+    merge_parts, slots_without_triggers, MergedFrameset, MissingFrame, PartKey, PartRows,
+};
 
 /// Studio failures.
 #[derive(Debug, Error)]
