@@ -125,11 +125,13 @@ struct TimedFrameset {
     rows: BTreeMap<String, usize>,
 }
 
-/// Per host, its studio-time parts' framesets sorted by studio time; and per host the parts
-/// that could not be placed (no clock log).
-fn timed_framesets(
-    parts: &[PartRows],
-) -> (BTreeMap<&str, Vec<TimedFrameset>>, BTreeMap<&str, Vec<u32>>) {
+/// Per host: its studio-time parts' framesets, sorted by studio time.
+type TimedByHost<'a> = BTreeMap<&'a str, Vec<TimedFrameset>>;
+/// Per host: its studio-time parts that no clock log places.
+type UnplacedByHost<'a> = BTreeMap<&'a str, Vec<u32>>;
+
+/// The studio-time parts' framesets placed in studio time, and the parts that cannot be.
+fn timed_framesets(parts: &[PartRows]) -> (TimedByHost<'_>, UnplacedByHost<'_>) {
     let mut by_host: BTreeMap<&str, Vec<TimedFrameset>> = BTreeMap::new();
     let mut unplaced: BTreeMap<&str, Vec<u32>> = BTreeMap::new();
     for (pi, p) in parts.iter().enumerate() {

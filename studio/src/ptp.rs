@@ -89,11 +89,23 @@ pub fn parse_time_status(text: &str) -> Result<PtpStatus, String> {
 /// The local ptp4l's status through `pmc` (`None`: no pmc, no ptp4l answering, or an answer
 /// that does not parse — logged by the caller as "no PTP").
 pub fn read_local() -> Option<PtpStatus> {
+    read_pmc(None)
+}
+
+/// [`read_local`] for the ptp4l whose management socket is `uds` (ptp4l's `uds_address`;
+/// `None`: its default, `/var/run/ptp4l`).
+pub fn read_pmc(uds: Option<&std::path::Path>) -> Option<PtpStatus> {
     use std::io::Read;
+    let mut args: Vec<std::ffi::OsString> = vec!["-u".into(), "-b".into(), "0".into()];
+    if let Some(p) = uds {
+        args.push("-s".into());
+        args.push(p.into());
+    }
+    args.push("GET TIME_STATUS_NP".into());
     // Debian installs pmc in /usr/sbin, which a non-root PATH may lack.
     let spawn = |exe: &str| {
         std::process::Command::new(exe)
-            .args(["-u", "-b", "0", "GET TIME_STATUS_NP"])
+            .args(&args)
             .stdin(std::process::Stdio::null())
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::null())
