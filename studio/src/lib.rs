@@ -1,8 +1,9 @@
 //! Several capture hosts as one studio, without the messaging engine: the studio file (which
-//! cameras live on which host), clock-offset estimation from round trips, the cross-host
-//! frameset merge (by studio trigger, trigger-box pulse or studio time), PTP offsets read from linuxptp, per-part clock logs, the studio manifest (every host's part of a session) and `gather` (the parts
-//! copied into one session folder that calibration, reconstruction and export read like a
-//! single-host recording).
+//! cameras live on which host), clock-offset estimation from round trips, PTP offsets read
+//! from linuxptp, per-part clock logs, the cross-host frameset merge (by studio trigger,
+//! trigger-box pulse or studio time), the studio manifest (every host's part of a session)
+//! and `gather` (the parts copied into one session folder that calibration, reconstruction
+//! and export read like a single-host recording).
 //!
 //! The engine glue (NATS/JetStream) lives in the root crate behind its `cluster` feature; every
 //! decision it takes is a function here, so it is tested without a server.
