@@ -105,6 +105,11 @@ pub struct CvResult {
     pub extrapolation_within_noise: Option<bool>,
     /// Within noise of the best in cross-validation.
     pub within_noise: bool,
+    /// The rung was screened out before its full fit (see
+    /// [`crate::calibration::calibrate`]): fitted on the common corners only, not
+    /// cross-validated; the test that screened it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub screened: Option<SignificanceTest>,
     /// Projection checks against every richer supported rung of the family (see
     /// [`decide`]); empty for the richest and for unsupported rungs.
     pub projection: Vec<ProjectionCheck>,
@@ -256,10 +261,17 @@ fn holdout(
     if !(0..nf).any(held) || (0..nf).all(held) {
         return;
     }
-    let lm = LmOptions {
+    let mut lm = LmOptions {
         max_iterations: FOLD_MAX_ITERATIONS.min(lm.max_iterations),
         ..lm.clone()
     };
+    // The refit starts at the full-data optimum of a nearly equal problem: start at the
+    // damping the fit ended with, as the fit's own warm stages do.
+    if let Some(l) = fit.stages.last().map(|s| s.solve.final_lambda) {
+        if l.is_finite() && l > 0.0 {
+            lm.initial_lambda = l.min(lm.initial_lambda);
+        }
+    }
     let (m_train, s_train) = subset(&fit.meas, &fit.state, &|f| !held(f));
     let (trained, _) = solve::solve(&s_train, &fit.cfg, &m_train, &lm);
     for f in (0..nf).filter(|&f| held(f)) {
@@ -771,6 +783,22 @@ pub fn common_cost(fit: &Fit, mask: &[Vec<bool>]) -> (f64, usize) {
         }
     }
     (s, n)
+}
+
+/// The likelihood-ratio test of `simple` against the richer `rich` on the corners `mask`
+/// selects: the statistic [`decide`] uses.
+pub fn significance(simple: &Fit, rich: &Fit, mask: &[Vec<bool>]) -> SignificanceTest {
+    let s2 = rich.sigma2().max(f64::MIN_POSITIVE);
+    let chi2 = (common_cost(simple, mask).0 - common_cost(rich, mask).0) / s2;
+    let dof = free_intrinsics(rich).saturating_sub(free_intrinsics(simple));
+    let critical = chi2_quantile(dof);
+    SignificanceTest {
+        reference: rich.kind.mrcal_name(),
+        chi2,
+        dof,
+        critical,
+        significant: chi2 > critical,
+    }
 }
 
 fn free_intrinsics(fit: &Fit) -> usize {

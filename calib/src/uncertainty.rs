@@ -17,7 +17,7 @@ use glam::{DMat3, DVec3};
 use serde::Serialize;
 
 use crate::calibration::fit::Fit;
-use crate::problem::geometry::{rot, rotate_jac};
+use crate::problem::geometry::{rot, rotate_jac, rotate_jac_factor};
 use crate::problem::{self, Config, Layout};
 use crate::solve::{self, dense};
 
@@ -40,6 +40,68 @@ pub struct Covariance {
     pub w: Vec<Vec<f64>>,
     pub local: Vec<Vec<usize>>,
     pub frames_obs: Vec<Vec<usize>>,
+    /// The board-pose terms of [`projection_sigma`], formed once (`None` when they are left
+    /// out: see [`FULL_PROPAGATION_MAX_N`]).
+    pub frame_propagation: Option<FramePropagation>,
+}
+
+/// The averaged-board-pose propagation of [`projection_sigma`] reduced to what does not
+/// depend on the direction. For a point `p_ref` in the rig frame, frame `f`'s rotation
+/// columns of `J_f` are `J_l,fᵀ g` with `g = p_ref × ∂q/∂p_ref / n_f`, because
+/// `d(R_f x)/dr_f = −[R_f x]× J_l,f` with `R_f x = p_ref` for every frame
+/// ([`rotate_jac_factor`]). So `Σ_f J_f V_f⁻¹ J_fᵀ = gᵀ F g` and
+/// `Σ_f Σ_{o∈f} W_o V_f⁻¹ J_fᵀ = K g` with the sums below: per direction 3·n work instead of a
+/// pass over every observation.
+pub struct FramePropagation {
+    /// `F = Σ_f J_l,f (V_f⁻¹)_rr J_l,fᵀ` (3 × 3; `_rr` the rotation block).
+    pub f: DMat3,
+    /// `K = Σ_f Σ_{o∈f} W_o (V_f⁻¹)_{·r} J_l,fᵀ`, scattered into the camera block (n rows × 3).
+    pub k: Vec<[f64; 3]>,
+}
+
+impl FramePropagation {
+    fn new(
+        state: &crate::problem::State,
+        vinv: &[[f64; 36]],
+        w: &[Vec<f64>],
+        local: &[Vec<usize>],
+        frames_obs: &[Vec<usize>],
+        n: usize,
+    ) -> FramePropagation {
+        let mut f_sum = DMat3::ZERO;
+        let mut k = vec![[0.0; 3]; n];
+        for (f, rt) in state.rt_rig_from_board.iter().enumerate() {
+            let jl = rotate_jac_factor(rt.r, &rot(rt.r));
+            let vi = &vinv[f];
+            // B = (V_f⁻¹)_{·r} J_lᵀ (6 × 3).
+            let mut b = [[0.0; 3]; 6];
+            for (i, bi) in b.iter_mut().enumerate() {
+                let vr = DVec3::new(vi[i * 6], vi[i * 6 + 1], vi[i * 6 + 2]);
+                // Row i of (V⁻¹)_{·r} times J_lᵀ: (J_l · vr)ᵀ.
+                *bi = (jl * vr).to_array();
+            }
+            let vrr = DMat3::from_cols(
+                DVec3::new(vi[0], vi[6], vi[12]),
+                DVec3::new(vi[1], vi[7], vi[13]),
+                DVec3::new(vi[2], vi[8], vi[14]),
+            );
+            f_sum += jl * vrr * jl.transpose();
+            for &o in &frames_obs[f] {
+                let idx = &local[o];
+                let wo = &w[o];
+                for (aa, &gi) in idx.iter().enumerate() {
+                    for c in 0..3 {
+                        let mut s = 0.0;
+                        for m in 0..6 {
+                            s += wo[aa * 6 + m] * b[m][c];
+                        }
+                        k[gi][c] += s;
+                    }
+                }
+            }
+        }
+        FramePropagation { f: f_sum, k }
+    }
 }
 
 /// Builds the covariance at a fit's solution; `None` if `JᵀJ` is singular there.
@@ -67,7 +129,12 @@ pub fn covariance(fit: &Fit) -> Option<Covariance> {
             s_inv[i * n + i] = 0.0;
         }
     }
+    let frame_propagation = (cfg.optimize_frames
+        && n <= FULL_PROPAGATION_MAX_N
+        && !fit.state.rt_rig_from_board.is_empty())
+    .then(|| FramePropagation::new(&fit.state, &red.vinv, &normal.w, &normal.local, &fo, n));
     Some(Covariance {
+        frame_propagation,
         sigma2: fit.sigma2(),
         layout: normal.layout,
         cfg,
@@ -105,41 +172,25 @@ pub fn projection_sigma(fit: &Fit, cov: &Covariance, c: usize, v_in_cam: DVec3) 
     }
     let mut frame_term = [0.0; 3];
     let nf = st.rt_rig_from_board.len();
-    if cov.cfg.optimize_frames && n <= FULL_PROPAGATION_MAX_N && nf > 0 {
+    if let Some(fp) = &cov.frame_propagation {
+        // J_f's rotation columns for this direction: J_l,fᵀ g_row with g_row = p_ref × ∂q/∂p_ref
+        // / n_f the same for every frame (see [`FramePropagation`]); translation has no
+        // effect at infinity.
         let inv_n = 1.0 / nf as f64;
-        for f in 0..nf {
-            let rf: DMat3 = rot(st.rt_rig_from_board[f].r);
-            let x_f = rf.transpose() * p_ref;
-            let (_, d) = rotate_jac(st.rt_rig_from_board[f].r, &rf, x_f);
-            // J_f rows (rotation part only; translation has no effect at infinity).
-            let mut jf = [[0.0; 6]; 2];
-            for (row, jrow) in jf.iter_mut().enumerate() {
-                let dq_dref = rc.transpose() * DVec3::from(pr.dq_dp[row]);
-                let dr = d.transpose() * dq_dref * inv_n;
-                jrow[..3].copy_from_slice(&dr.to_array());
-            }
-            let vinv = &cov.vinv[f];
-            // u = V⁻¹ J_fᵀ (6 × 2)
-            let mut u = [[0.0; 2]; 6];
-            for (i, ui) in u.iter_mut().enumerate() {
-                for (row, uir) in ui.iter_mut().enumerate() {
-                    *uir = (0..6).map(|k| vinv[i * 6 + k] * jf[row][k]).sum();
-                }
-            }
-            // J_f V⁻¹ J_fᵀ
-            for (r1, r2, slot) in [(0, 0, 0), (0, 1, 1), (1, 1, 2)] {
-                frame_term[slot] += (0..6).map(|k| jf[r1][k] * u[k][r2]).sum::<f64>();
-            }
-            for &o in &cov.frames_obs[f] {
-                let idx = &cov.local[o];
-                let nl = idx.len();
-                let w = &cov.w[o];
-                for aa in 0..nl {
-                    for row in 0..2 {
-                        let s: f64 = (0..6).map(|k| w[aa * 6 + k] * u[k][row]).sum();
-                        a[idx[aa]][row] -= s;
-                    }
-                }
+        let g: [DVec3; 2] = [0, 1].map(|row| {
+            let dq_dref = rc.transpose() * DVec3::from(pr.dq_dp[row]);
+            p_ref.cross(dq_dref) * inv_n
+        });
+        // Σ_f J_f V_f⁻¹ J_fᵀ = gᵀ F g.
+        for (r1, r2, slot) in [(0, 0, 0), (0, 1, 1), (1, 1, 2)] {
+            frame_term[slot] = g[r1].dot(fp.f * g[r2]);
+        }
+        // A −= Σ_f Σ_o W_o V_f⁻¹ J_fᵀ = K g.
+        for (i, k) in fp.k.iter().enumerate() {
+            if *k != [0.0; 3] {
+                let kv = DVec3::from(*k);
+                a[i][0] -= kv.dot(g[0]);
+                a[i][1] -= kv.dot(g[1]);
             }
         }
     }

@@ -531,6 +531,11 @@ fn exclude_inconsistent_views(state: &State, cfg: &Config, meas: &mut Measuremen
     dropped
 }
 
+/// [`robust_sigma`] of a fit's state (all corners, inliers or not).
+pub fn robust_sigma_of(fit: &Fit) -> f64 {
+    robust_sigma(&fit.state, &fit.cfg, &fit.meas)
+}
+
 /// σ per coordinate from the median squared residual norm over all corners (robust to a
 /// minority of outliers).
 fn robust_sigma(state: &State, cfg: &Config, meas: &Measurements) -> f64 {
@@ -807,19 +812,28 @@ fn fit_splined(ds: &Dataset, pre: &Presolved, sc: SplinedConfig, opts: &Calibrat
     }
 }
 
-/// Fits `kind` starting from a pre-solve.
-pub fn fit_model(
+/// A dense model's fit through its robust full solve (the stages every later step of
+/// [`fit_model`] starts from).
+struct RobustStart {
+    state: State,
+    cfg: Config,
+    meas: Measurements,
+    stages: Vec<StageReport>,
+    /// The lens expanded to the target model, before the full solve (the rational guard's
+    /// restart point).
+    expanded: State,
+    lm: LmOptions,
+    lm_rough: LmOptions,
+}
+
+fn robust_start(
     ds: &Dataset,
     pre: &Presolved,
     kind: LensModelKind,
     opts: &CalibrateOptions,
-) -> Fit {
-    if let Some(sc) = kind.splined() {
-        return fit_splined(ds, pre, sc, opts);
-    }
-    let t0 = Instant::now();
+) -> RobustStart {
     let mut stages = pre.stages.clone();
-    let mut meas = pre.meas.clone();
+    let meas = pre.meas.clone();
     let mut state = pre.state.clone();
     state.lenses = state.lenses.iter().map(|l| expand_lens(l, kind)).collect();
     let mut cfg = base_config(ds, &state, opts);
@@ -902,6 +916,37 @@ pub fn fit_model(
     if !pre.noise_given {
         cfg.prior_pixel_sigma = robust_sigma(&state, &cfg, &meas).max(MIN_PRIOR_PIXEL_SIGMA);
     }
+    RobustStart {
+        state,
+        cfg,
+        meas,
+        stages,
+        expanded,
+        lm,
+        lm_rough,
+    }
+}
+
+/// Fits `kind` starting from a pre-solve.
+pub fn fit_model(
+    ds: &Dataset,
+    pre: &Presolved,
+    kind: LensModelKind,
+    opts: &CalibrateOptions,
+) -> Fit {
+    if let Some(sc) = kind.splined() {
+        return fit_splined(ds, pre, sc, opts);
+    }
+    let t0 = Instant::now();
+    let RobustStart {
+        mut state,
+        mut cfg,
+        mut meas,
+        mut stages,
+        expanded,
+        lm,
+        lm_rough,
+    } = robust_start(ds, pre, kind, opts);
     let mut rational_guarded = false;
     if guard_rational(
         &mut state,
@@ -986,6 +1031,61 @@ pub fn fit_model(
         warp_chi2,
         rational_guarded,
         seconds: t0.elapsed().as_secs_f64() + pre.seconds,
+    }
+}
+
+/// A dense rung fitted for the model-selection screen: [`fit_model`]'s stages through the
+/// robust full solve, then plain least squares on exactly the corners `mask` selects (views
+/// the pre-solve excluded stay out). Its cost there is the smallest the rung can reach on
+/// those corners, so a richer rung it is significantly worse than on them is one its full
+/// fit (its own inliers, its warp decision) is significantly worse than too: the full fit
+/// minimises a different cost, so on `mask` it can only do worse. No outlier passes and no
+/// warp test: the warp is free whenever the full fit might keep it (a screened-out rung
+/// reports the mask's rejections as its own).
+pub fn fit_model_on_mask(
+    ds: &Dataset,
+    pre: &Presolved,
+    kind: LensModelKind,
+    opts: &CalibrateOptions,
+    mask: &[Vec<bool>],
+) -> Fit {
+    let t0 = Instant::now();
+    let RobustStart {
+        state,
+        mut cfg,
+        mut meas,
+        mut stages,
+        lm,
+        ..
+    } = robust_start(ds, pre, kind, opts);
+    let mut n_outliers = 0;
+    for (o, m) in meas.obs.iter_mut().zip(mask) {
+        if o.excluded {
+            continue;
+        }
+        o.inlier = m.clone();
+        n_outliers += m.iter().filter(|&&b| !b).count();
+    }
+    cfg.huber_px = None;
+    // With the warp free whenever the full fit may use it: the minimum then bounds the full
+    // fit's cost whichever way its warp test goes.
+    cfg.optimize_warp = opts.warp == WarpMode::On
+        || (opts.warp == WarpMode::Auto && state.rt_rig_from_board.len() >= MIN_FRAMES_FOR_WARP);
+    let state = stage_warm("screen_common_mask", &state, &cfg, &meas, &lm, &mut stages);
+    Fit {
+        kind,
+        state,
+        meas,
+        stages,
+        reseeded_views: pre.reseeded_views.clone(),
+        dropped_views: pre.dropped_views.clone(),
+        n_outliers,
+        protected_views: Vec::new(),
+        warp_used: cfg.optimize_warp,
+        warp_chi2: None,
+        rational_guarded: false,
+        seconds: t0.elapsed().as_secs_f64() + pre.seconds,
+        cfg,
     }
 }
 

@@ -294,9 +294,18 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
         ok
     };
     let pre = fit::presolve(&ds, opts);
+    // PINHOLE is screened when OPENCV4 is on the ladder too (see [`screen_pinhole`]): it
+    // is fitted last, after the rungs that set the common corner set.
+    let screen_at = if opts.lens_model.is_none() && kinds.contains(&LensModelKind::OpenCv4) {
+        kinds.iter().position(|&k| k == LensModelKind::Pinhole)
+    } else {
+        None
+    };
     let mut fits: Vec<Fit> = kinds
         .iter()
-        .map(|&k| fit::fit_model(&ds, &pre, k, opts))
+        .enumerate()
+        .filter(|&(i, _)| Some(i) != screen_at)
+        .map(|(_, &k)| fit::fit_model(&ds, &pre, k, opts))
         .collect();
     let mut kinds = kinds;
     // Strongly curved data behind a narrow focal estimate: the default ladder gets the
@@ -337,6 +346,12 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
             }
         }
     }
+    let mut screened = None;
+    if let Some(p) = screen_at {
+        let (f, t) = screen_pinhole(&ds, &pre, &fits, opts);
+        fits.insert(p, f);
+        screened = t.map(|t| (p, t));
+    }
     let (chosen, selection) = if fits.len() == 1 {
         (
             0,
@@ -348,6 +363,79 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
             },
         )
     } else {
+        let mut sel = select(&ds, &fits, &kinds, screened.clone(), opts);
+        if let Some((p, _)) = screened.as_ref().filter(|(p, _)| sel.0 == *p) {
+            // The screened rung won after all (its richer rungs were not supported): the
+            // choice is made again with its full fit, as without the screen.
+            fits[*p] = fit::fit_model(&ds, &pre, kinds[*p], opts);
+            sel = select(&ds, &fits, &kinds, None, opts);
+        }
+        (
+            sel.0,
+            Selection {
+                splined_not_supported: splined_skipped,
+                ..sel.1
+            },
+        )
+    };
+    let fit = fits
+        .into_iter()
+        .nth(chosen)
+        .ok_or_else(|| CalibError::Failed("no candidate model could be fitted".into()))?;
+    Ok(finish(&ds, fit, selection, opts, t0))
+}
+
+/// A PINHOLE rung that cannot be chosen is not worth its full fit: fitted to a lens with
+/// distortion it rejects corners pass after pass (array8_4x2: 1017 corners, 12 outlier
+/// passes, half the ladder's CPU). It is fitted instead on the corners every candidate is
+/// scored on ([`fit::fit_model_on_mask`]: the smallest cost PINHOLE can reach there) and
+/// compared with OPENCV4 by the likelihood-ratio test [`model_select::decide`] applies. When
+/// that says significantly worse, the full fit would be too (on those corners it can only
+/// cost more), so the screened fit stands in for it: in the table, in the decision (it is
+/// not cross-validated). Otherwise, or when the screened fit's robust σ does not show that
+/// its full fit could not be the best-fitting candidate (whose corners everyone is scored
+/// on), PINHOLE gets its full fit. Returns the fit and the screening test when it screened.
+fn screen_pinhole(
+    ds: &Dataset,
+    pre: &fit::Presolved,
+    fits: &[Fit],
+    opts: &CalibrateOptions,
+) -> (Fit, Option<model_select::SignificanceTest>) {
+    let full = || fit::fit_model(ds, pre, LensModelKind::Pinhole, opts);
+    let (Some(rich), Some(best)) = (
+        fits.iter().find(|f| f.kind == LensModelKind::OpenCv4),
+        fits.iter().min_by(|a, b| a.sigma2().total_cmp(&b.sigma2())),
+    ) else {
+        return (full(), None);
+    };
+    let mask = masks(best);
+    let cand = fit::fit_model_on_mask(ds, pre, LensModelKind::Pinhole, opts, &mask);
+    let t = model_select::significance(&cand, rich, &mask);
+    // Rejection keeps corners within 5.3 σ of the robust σ, so the full fit's σ is not
+    // far below it: at a robust σ² SCREEN_SIGMA2_MARGIN× the best candidate's, the full fit
+    // is not the best-fitting one.
+    let not_best = fit::robust_sigma_of(&cand).powi(2) > SCREEN_SIGMA2_MARGIN * best.sigma2();
+    if t.significant && not_best {
+        (cand, Some(t))
+    } else {
+        (full(), None)
+    }
+}
+
+/// See [`screen_pinhole`]: a clean fit's σ² after χ²(2) rejection at 1 − 1e-6 is within
+/// 1 % of its median-based estimate; 4× (2× in σ) leaves room for any rejection pattern.
+const SCREEN_SIGMA2_MARGIN: f64 = 4.0;
+
+/// Cross-validation evidence and the decision over `fits` (`screened`: the index of a rung
+/// fitted by [`screen_pinhole`] and its test); returns the chosen index and the selection.
+fn select(
+    ds: &Dataset,
+    fits: &[Fit],
+    kinds: &[LensModelKind],
+    screened: Option<(usize, model_select::SignificanceTest)>,
+    opts: &CalibrateOptions,
+) -> (usize, Selection) {
+    {
         // Score every candidate on the corners the best-fitting one (smallest σ) keeps.
         let ref_fit = (0..fits.len())
             .min_by(|&a, &b| fits[a].sigma2().total_cmp(&fits[b].sigma2()))
@@ -370,13 +458,23 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
             });
         let mut results: Vec<CvResult> = fits
             .iter()
-            .map(|f| {
-                let (rms, per_frame, secs) =
-                    model_select::cross_validate(f, &mask, opts.cv_folds, &opts.lm);
+            .enumerate()
+            .map(|(i, f)| {
+                let screen = screened
+                    .as_ref()
+                    .filter(|(p, _)| *p == i)
+                    .map(|t| t.1.clone());
+                let (rms, per_frame, secs) = if screen.is_some() {
+                    (f64::NAN, Vec::new(), 0.0)
+                } else {
+                    model_select::cross_validate(f, &mask, opts.cv_folds, &opts.lm)
+                };
                 let x = periphery
                     .as_ref()
+                    .filter(|_| screen.is_none())
                     .map(|p| model_select::extrapolation_validate(f, &mask, p, &opts.lm));
                 CvResult {
+                    screened: screen,
                     lensmodel: f.kind.mrcal_name(),
                     n_params: f.kind.num_params(),
                     heldout_rms_px: rms,
@@ -400,28 +498,23 @@ pub fn calibrate(ds: &Dataset, opts: &CalibrateOptions) -> Result<Calibration, C
                 }
             })
             .collect();
-        model_select::choose(&mut results, &kinds, ds.num_corners());
-        let prefer = if spec_is_wide(&ds) {
+        model_select::choose(&mut results, kinds, ds.num_corners());
+        let prefer = if spec_is_wide(ds) {
             model_select::Family::Fisheye
         } else {
             model_select::Family::Perspective
         };
-        let c = model_select::decide(&fits, &mut results, &kinds, &sizes, &mask, prefer);
+        let c = model_select::decide(fits, &mut results, kinds, &sizes, &mask, prefer);
         (
             c,
             Selection {
                 method: "support+likelihood_ratio+projection(cross_validation as evidence)",
                 folds: opts.cv_folds,
                 candidates: results,
-                splined_not_supported: splined_skipped,
+                splined_not_supported: None,
             },
         )
-    };
-    let fit = fits
-        .into_iter()
-        .nth(chosen)
-        .ok_or_else(|| CalibError::Failed("no candidate model could be fitted".into()))?;
-    Ok(finish(&ds, fit, selection, opts, t0))
+    }
 }
 
 fn finish(
@@ -777,7 +870,9 @@ impl Calibration {
                 zo,
                 zu,
                 verdict,
-                if c.within_noise {
+                if c.screened.is_some() {
+                    " (screened: fitted on the common corners, not cross-validated)"
+                } else if c.within_noise {
                     ""
                 } else {
                     " (CV: outside noise)"

@@ -32,6 +32,21 @@ pub fn rotate_jac(r: [f64; 3], rot: &DMat3, v: DVec3) -> (DVec3, DMat3) {
     (rv, d)
 }
 
+/// The factor `J(r)` of `d(R(r) v)/dr = −[R v]× J(r)`, given `R = R(r)`: independent of `v`
+/// (from [`rotate_jac`], since `R [v]× = [R v]× R`, `J = R (r rᵀ + (Rᵀ − I)[r]×) / θ²`), so a
+/// sum over many rotations of terms linear in `d(R v)/dr` can be formed once for every `R v`.
+/// The identity below [`SMALL_ANGLE_RAD`] (there `R = I` to f64 precision of the Jacobian).
+pub fn rotate_jac_factor(r: [f64; 3], rot: &DMat3) -> DMat3 {
+    let rr = DVec3::from(r);
+    let th2 = rr.length_squared();
+    if th2 < SMALL_ANGLE_RAD * SMALL_ANGLE_RAD {
+        return DMat3::IDENTITY;
+    }
+    let outer = DMat3::from_cols(rr * rr.x, rr * rr.y, rr * rr.z);
+    let m = outer + (rot.transpose() - DMat3::IDENTITY) * skew(rr);
+    *rot * m * (1.0 / th2)
+}
+
 /// `R(r)` with `d(R v)/dr` factored per rotation: `d(Rv)/dr = Σ_k v_k G_k` where
 /// `G_k = −R [e_k]× (r rᵀ + (Rᵀ − I)[r]×)/θ²` depends only on r (27 FMAs per point instead of
 /// the 3×3 products of [`rotate_jac`]).
@@ -90,6 +105,19 @@ mod tests {
         ] {
             let (_, d) = rotate_jac(r, &rot(r), v);
             let (_, d2) = RotJac::new(r).apply(v);
+            let d3 = -skew(rot(r) * v) * rotate_jac_factor(r, &rot(r));
+            let small = DVec3::from(r).length() < SMALL_ANGLE_RAD;
+            let e3 = (d - d3)
+                .to_cols_array()
+                .iter()
+                .map(|x| x.abs())
+                .fold(0.0, f64::max);
+            // Below SMALL_ANGLE_RAD the factor is I and R = I only to O(θ).
+            let tol3 = if small { SMALL_ANGLE_RAD * 10.0 } else { 1e-12 };
+            assert!(
+                e3 < tol3,
+                "rotate_jac_factor {r:?}: |d|={e3:e} tol={tol3:e}"
+            );
             assert!(
                 (d - d2)
                     .to_cols_array()
