@@ -4,7 +4,8 @@
 //!
 //! `cargo run --release -p parallax-recon --example budget_run -- DATASET SECS [wall|cpu]
 //! [key=value ...]` with keys `grid`, `sh`, `steps`, `jitter` (0/1), `subpixels`, `shrink`
-//! (0/1), `lambda_dist`, `lambda_tv`, `step_ratio`.
+//! (0/1), `lambda_dist`, `lambda_tv`, `step_ratio`, `lanes`, `batch`, `lr_final`, `lr_density`,
+//! `lr_colour`.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -55,6 +56,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "lambda_tv" => cfg.lambda_tv = v.parse()?,
             "step_ratio" => cfg.step_ratio = v.parse()?,
             "nobudget" => req.budget_secs = None,
+            "lanes" => req.lanes = Some(v.parse()?),
+            "batch" => req.batch = Some(v.parse()?),
+            "lr_final" => req.lr_final_ratio = Some(v.parse()?),
+            "lr_density" => cfg.lr_density = v.parse()?,
+            "lr_colour" => cfg.lr_colour = v.parse()?,
             other => return Err(format!("unknown key `{other}`").into()),
         }
     }

@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use crate::bench::process_cpu_secs;
 use crate::dataset::Dataset;
 use crate::field::{res_for_box, ShDegree};
-use crate::train::{TrainConfig, TrainView, Trainer};
+use crate::train::{TrainConfig, TrainView, Trainer, DEFAULT_LANES};
 
 /// Share of the budget trained at the coarse resolution (also the pilot that measures the
 /// step cost): the coarse grid fixes the geometry's layout and the occupancy grid before the
@@ -61,6 +61,16 @@ pub const CURVE_POINTS: usize = 6;
 /// density of the images themselves.
 pub const VERTICES_PER_FOOTPRINT: f64 = 1.0;
 
+/// Gradient lanes per worker thread in a budgeted run: with one, a thread that the OS
+/// preempts leaves the other idle until the step's end; with two, work stealing evens it out.
+pub const LANES_PER_THREAD: usize = 2;
+
+/// Learning rates decay to this share by the end of a budget (DVGO decays to 0.1 over its
+/// run). On lego_100 (60 s CPU budget, both runs side by side, 4 lanes) 0.05 reached
+/// 30.59 dB against 30.19 dB with the step schedule's 0.2: the last steps refine instead of
+/// jittering.
+pub const BUDGET_LR_FINAL_RATIO: f32 = 0.05;
+
 /// The clock a budget is measured on.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -86,6 +96,11 @@ pub struct BudgetRequest {
     pub batch: Option<usize>,
     /// Shrink the scene box to the coarse grid's occupied cells.
     pub shrink: bool,
+    /// Gradient lanes; `None` = [`LANES_PER_THREAD`] per worker thread (see [`train_budgeted`]).
+    pub lanes: Option<usize>,
+    /// Share of the learning rates left at the end of the budget; `None` =
+    /// [`BUDGET_LR_FINAL_RATIO`] (with a budget) or `base.lr_final_ratio` (steps only).
+    pub lr_final_ratio: Option<f32>,
 }
 
 /// What the planner chose, and the figures it chose from.
@@ -229,7 +244,21 @@ pub fn train_budgeted(
     } else {
         base.grid_res
     };
-    let lanes = base.lanes.max(1);
+    // A budgeted run is not reproducible step for step anyway (where it stops depends on the
+    // clock), so its lane count may follow the thread count: each lane costs a gradient grid
+    // merged every step (one thread, lego_100 at grid 105: 8 lanes take 16 % more CPU than 2).
+    let lanes = req
+        .lanes
+        .unwrap_or_else(|| {
+            let threads = rayon::current_num_threads().max(1);
+            let n = (LANES_PER_THREAD * threads).min(DEFAULT_LANES.max(threads));
+            reasons.push(format!(
+                "{n} gradient lanes: {LANES_PER_THREAD} per worker thread ({threads}), at most {} unless threads need more",
+                DEFAULT_LANES
+            ));
+            n
+        })
+        .max(1);
     let mem_res = memory_res(ds, sh, lanes);
     let target = match req.grid {
         Some(g) => {
@@ -253,6 +282,12 @@ pub fn train_budgeted(
         coarse_res,
         sh,
         batch_rays: batch,
+        lanes,
+        lr_final_ratio: match (req.lr_final_ratio, budget) {
+            (Some(r), _) => r,
+            (None, Some(_)) => BUDGET_LR_FINAL_RATIO,
+            (None, None) => base.lr_final_ratio,
+        },
         ..base.clone()
     };
     match (budget, steps_cap) {
@@ -265,6 +300,12 @@ pub fn train_budgeted(
             cfg.steps = steps_cap.unwrap_or(usize::MAX);
             cfg.upsample_steps = vec![usize::MAX];
         }
+    }
+    if budget.is_some() {
+        reasons.push(format!(
+            "learning rates decay to {} of their start by the end of the budget",
+            cfg.lr_final_ratio
+        ));
     }
     let mut plan = BudgetPlan {
         budget_secs: budget,

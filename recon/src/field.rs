@@ -216,21 +216,97 @@ impl Field {
 /// Empty-space skipping: one flag per grid cell, set when any sample inside the cell could
 /// have opacity above a threshold. Because density is softplus of a trilinear raw value, the
 /// largest raw value in a cell is at one of its 8 corners, so the test is conservative.
+///
+/// A second level of flags covers blocks of [`OCC_BLOCK_CELLS`]³ cells (set when any cell in
+/// the block is): a ray in an empty block jumps to the block's exit instead of testing every
+/// sample in it (see [`Occupancy::empty_until`]). The blocks are derived from the cells by
+/// [`Occupancy::full`] and [`Occupancy::update`]; code that edits `occupied` directly calls
+/// [`Occupancy::refresh_blocks`].
 #[derive(Clone, Debug)]
 pub struct Occupancy {
     /// Cells per axis (`field.res - 1`).
     pub cells: [usize; 3],
     pub occupied: Vec<bool>,
+    /// Blocks per axis (`ceil(cells / OCC_BLOCK_CELLS)`).
+    pub blocks: [usize; 3],
+    pub block_occupied: Vec<bool>,
 }
+
+/// Cells per side of an occupancy block: at half-voxel sample steps a ray crosses an empty
+/// block in ~8 samples, and lego-like scenes leave most 4³ blocks of a footprint-sized grid
+/// empty (~10 % of cells occupied).
+pub const OCC_BLOCK_CELLS: usize = 4;
+
+/// How far before an empty region's exact exit a skip stops, in cells: f32 rounding of a
+/// sample position (~1e-6 m at a few metres) is far below this, so every skipped sample lies
+/// inside the empty region by the same test [`Occupancy::empty_until`]'s caller uses.
+const SKIP_MARGIN_CELLS: f32 = 1e-2;
 
 impl Occupancy {
     /// Every cell occupied.
     pub fn full(field: &Field) -> Occupancy {
         let cells = field.res.map(|r| r - 1);
+        let blocks = cells.map(|c| c.div_ceil(OCC_BLOCK_CELLS));
         Occupancy {
             cells,
             occupied: vec![true; cells[0] * cells[1] * cells[2]],
+            blocks,
+            block_occupied: vec![true; blocks[0] * blocks[1] * blocks[2]],
         }
+    }
+
+    /// Recomputes the block flags from the cell flags.
+    pub fn refresh_blocks(&mut self) {
+        let cells = self.cells;
+        let blocks = cells.map(|c| c.div_ceil(OCC_BLOCK_CELLS));
+        self.blocks = blocks;
+        self.block_occupied.clear();
+        self.block_occupied
+            .resize(blocks[0] * blocks[1] * blocks[2], false);
+        for z in 0..cells[2] {
+            for y in 0..cells[1] {
+                let row = &self.occupied[(z * cells[1] + y) * cells[0]..][..cells[0]];
+                let brow = ((z / OCC_BLOCK_CELLS) * blocks[1] + y / OCC_BLOCK_CELLS) * blocks[0];
+                for (x, &o) in row.iter().enumerate() {
+                    if o {
+                        self.block_occupied[brow + x / OCC_BLOCK_CELLS] = true;
+                    }
+                }
+            }
+        }
+    }
+
+    /// For a ray `o + t d` whose sample at parameter `t` lies in the empty cell `i0` (cell
+    /// indices as [`Field`]'s trilinear lookup clamps them): a parameter up to which every
+    /// sample stays in empty space (the exit of the empty block around the cell, else of the
+    /// cell), minus a margin for rounding. `inv_d` is `1 / d` per axis. A return value `≤ t`
+    /// means no skip.
+    #[inline]
+    pub fn empty_until(&self, field: &Field, o: [f32; 3], inv_d: [f32; 3], i0: [usize; 3]) -> f32 {
+        let b = i0.map(|i| i / OCC_BLOCK_CELLS);
+        let bi = (b[2] * self.blocks[1] + b[1]) * self.blocks[0] + b[0];
+        let (lo, hi) = if self.block_occupied[bi] {
+            (i0, i0.map(|i| i + 1))
+        } else {
+            (
+                b.map(|i| i * OCC_BLOCK_CELLS),
+                [0, 1, 2].map(|k| ((b[k] + 1) * OCC_BLOCK_CELLS).min(self.cells[k])),
+            )
+        };
+        let cell = field.cell_m();
+        let mut t_exit = f32::INFINITY;
+        for k in 0..3 {
+            let g = if inv_d[k] > 0.0 {
+                hi[k]
+            } else if inv_d[k] < 0.0 {
+                lo[k]
+            } else {
+                continue;
+            };
+            let plane = field.aabb_min[k] + g as f32 * cell[k];
+            t_exit = t_exit.min((plane - o[k]) * inv_d[k]);
+        }
+        t_exit - SKIP_MARGIN_CELLS * field.min_cell_m()
     }
 
     /// Marks cells whose largest possible opacity over one step of `step_m` exceeds
@@ -261,6 +337,7 @@ impl Occupancy {
                     *o = m > raw_thr;
                 }
             });
+        self.refresh_blocks();
     }
 
     /// Fraction of occupied cells.

@@ -132,6 +132,8 @@ struct Locate {
     base: [usize; 8],
     w: [f32; 8],
     cell: usize,
+    /// The cell's index per axis.
+    i0: [usize; 3],
 }
 
 #[inline]
@@ -173,6 +175,7 @@ fn locate(field: &Field, inv_cell: [f32; 3], p: [f32; 3]) -> Locate {
             fx * fy * fz,
         ],
         cell: i0[0] + (field.res[0] - 1) * (i0[1] + (field.res[1] - 1) * i0[2]),
+        i0,
     }
 }
 
@@ -182,7 +185,9 @@ fn inv_cell(field: &Field) -> [f32; 3] {
     [1.0 / c[0], 1.0 / c[1], 1.0 / c[2]]
 }
 
-fn forward_impl<const S: usize>(
+/// `SKIP`: jump over empty cells and blocks (see [`Occupancy::empty_until`]); without it every
+/// sample position is tested (the reference the skipping is checked against).
+fn forward_impl<const S: usize, const SKIP: bool>(
     field: &Field,
     occ: Option<&Occupancy>,
     o: [f32; 3],
@@ -205,6 +210,7 @@ fn forward_impl<const S: usize>(
     let mv_off = field.mv_offset();
     let inv = inv_cell(field);
     let delta = m.step_m * field.density_scale;
+    let inv_d = d.map(|c| 1.0 / c);
     let mut trans = 1.0f32;
     let (mut rgb, mut mv, mut depth) = ([0f32; 3], [0f32; 3], 0f32);
     let mut t = t0 + m.jitter * m.step_m;
@@ -214,7 +220,17 @@ fn forward_impl<const S: usize>(
         let loc = locate(field, inv, p);
         if let Some(occ) = occ {
             if !occ.occupied[loc.cell] {
+                // Step over the empty cell or block on the same sample lattice (the same
+                // additions as one sample at a time, so the samples taken are identical).
+                let t_skip = if SKIP {
+                    occ.empty_until(field, o, inv_d, loc.i0)
+                } else {
+                    t
+                };
                 t += m.step_m;
+                while t < t_skip {
+                    t += m.step_m;
+                }
                 continue;
             }
         }
@@ -279,11 +295,11 @@ pub fn forward(
     samples: &mut Vec<Sample>,
 ) -> RayOutput {
     match field.stride {
-        4 => forward_impl::<4>(field, occ, o, d, m, samples),
-        7 => forward_impl::<7>(field, occ, o, d, m, samples),
-        13 => forward_impl::<13>(field, occ, o, d, m, samples),
-        16 => forward_impl::<16>(field, occ, o, d, m, samples),
-        _ => forward_impl::<16>(field, occ, o, d, m, samples),
+        4 => forward_impl::<4, true>(field, occ, o, d, m, samples),
+        7 => forward_impl::<7, true>(field, occ, o, d, m, samples),
+        13 => forward_impl::<13, true>(field, occ, o, d, m, samples),
+        16 => forward_impl::<16, true>(field, occ, o, d, m, samples),
+        _ => forward_impl::<16, true>(field, occ, o, d, m, samples),
     }
 }
 
@@ -550,6 +566,101 @@ mod tests {
             .step_by(f.stride)
             .fold(0f32, |a, b| a.max(b.abs()));
         assert_eq!(dens, 0.0, "MV loss leaked into density");
+    }
+
+    #[test]
+    fn block_skipping_takes_exactly_the_samples_of_per_sample_testing() {
+        // Two dense blobs in an otherwise empty 23³ grid (blocks of 4 cells, the last block
+        // on each axis partial); rays from outside, from inside, and along the axes.
+        let aabb = Aabb {
+            min: [-1.0, -0.8, -1.1],
+            max: [1.0, 1.2, 0.9],
+        };
+        let n = 23;
+        let mut f = Field::new(&aabb, [n; 3], 2.0 / 22.0, ShDegree::One, false, 1e-3, 0.04);
+        let mut rng = Rng::new(7);
+        for z in 0..n {
+            for y in 0..n {
+                for x in 0..n {
+                    let v = ((z * n + y) * n + x) * f.stride;
+                    let d1 = (x as i32 - 6).pow(2) + (y as i32 - 15).pow(2) + (z as i32 - 9).pow(2);
+                    let d2 =
+                        (x as i32 - 17).pow(2) + (y as i32 - 5).pow(2) + (z as i32 - 14).pow(2);
+                    f.data[v] = if d1 <= 9 || d2 <= 4 {
+                        rng.range(10.0, 14.0) as f32
+                    } else {
+                        -30.0
+                    };
+                    for c in 1..f.stride {
+                        f.data[v + c] = rng.range(-1.0, 1.0) as f32;
+                    }
+                }
+            }
+        }
+        let m = March {
+            step_m: 0.037,
+            near_m: 0.0,
+            min_transmittance: 1e-3,
+            jitter: 0.0,
+            bg: [0.3, 0.5, 0.9],
+            dist_norm_m: 3.0,
+        };
+        let mut occ = Occupancy::full(&f);
+        occ.update(&f, m.step_m, 1e-2);
+        let empty_blocks = occ.block_occupied.iter().filter(|&&b| !b).count();
+        assert!(
+            occ.fill_ratio() < 0.2 && empty_blocks > 0,
+            "occupancy {} with {empty_blocks} empty blocks: nothing to skip",
+            occ.fill_ratio()
+        );
+        let unit = |v: [f32; 3]| {
+            let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            v.map(|c| c / l)
+        };
+        let mut rays = vec![
+            ([-2.0, 0.66, -0.35], [1.0, 0.0, 0.0]),
+            ([0.1, 0.2, 3.0], [0.0, 0.0, -1.0]),
+            ([0.55, -3.0, 0.41], [0.0, 1.0, 0.0]),
+            ([-0.45, 0.56, -0.2], unit([0.3, -0.5, 0.8])),
+        ];
+        // Blob centres (vertices (6, 15, 9) and (17, 5, 14)); a third of the rays aim anywhere.
+        let cell = f.cell_m();
+        let centre = |v: [usize; 3]| [0, 1, 2].map(|k| f.aabb_min[k] + v[k] as f32 * cell[k]);
+        let aims = [centre([6, 15, 9]), centre([17, 5, 14]), [0.0; 3]];
+        for i in 0..300 {
+            let o = [0, 1, 2].map(|_| rng.range(-3.0, 3.0) as f32);
+            let spread = if i % 3 == 2 { 0.9 } else { 0.15 };
+            let target = aims[i % 3].map(|c| c + rng.range(-spread, spread) as f32);
+            rays.push((o, unit([0, 1, 2].map(|k| target[k] - o[k]))));
+        }
+        let (mut with, mut without) = (Vec::new(), Vec::new());
+        let mut hit = 0;
+        for (i, &(o, d)) in rays.iter().enumerate() {
+            let mut mj = m;
+            mj.jitter = rng.uniform() as f32;
+            let a = forward_impl::<13, true>(&f, Some(&occ), o, d, &mj, &mut with);
+            let b = forward_impl::<13, false>(&f, Some(&occ), o, d, &mj, &mut without);
+            let ts = |s: &[Sample]| {
+                s.iter()
+                    .map(|s| (s.t, s.alpha, s.trans))
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(
+                ts(&with),
+                ts(&without),
+                "ray {i} o={o:?} d={d:?}: samples differ"
+            );
+            assert_eq!(
+                (a.rgb, a.depth_t, a.opacity, a.samples),
+                (b.rgb, b.depth_t, b.opacity, b.samples),
+                "ray {i}: outputs differ"
+            );
+            hit += usize::from(a.opacity > 0.5);
+        }
+        assert!(
+            hit >= 10,
+            "only {hit} rays hit a blob: the test checks little"
+        );
     }
 
     #[test]

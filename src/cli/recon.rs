@@ -747,6 +747,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             steps: args.steps,
             batch: Some(args.batch),
             shrink: !args.no_shrink,
+            ..Default::default()
         };
         let heldout = |tr: &Trainer| -> f64 {
             let ps = ds.test.iter().map(|v| {
