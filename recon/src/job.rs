@@ -624,6 +624,7 @@ fn run_field(
         steps: t.steps,
         batch: Some(t.batch),
         shrink: !t.no_shrink,
+        ..Default::default()
     };
     let heldout = |tr: &Trainer| -> f64 {
         let ps = ds.test.iter().map(|v| {
