@@ -149,6 +149,55 @@ fn rectified_array_renders_a_held_out_camera_from_estimated_disparity() {
         psnr >= MIN_HELD_OUT_PSNR_DB,
         "held-out camera {HELD_OUT_CAMERA}: {psnr:.2} dB < {MIN_HELD_OUT_PSNR_DB} dB"
     );
+    // The source maps written beside the render are read back by `--disparity`: the same
+    // render, bit for bit, with no disparity estimated (how the render alone is timed).
+    let odir2 = dir.join("render-again");
+    cli(&[
+        "lightfield".into(),
+        "render".into(),
+        "--rectified".into(),
+        s(&rdir),
+        "--view".into(),
+        HELD_OUT_CAMERA.to_string(),
+        "--disparity".into(),
+        s(&odir),
+        "--repeat".into(),
+        "3".into(),
+        "--out".into(),
+        s(&odir2),
+    ]);
+    let r2: Value =
+        serde_json::from_str(&std::fs::read_to_string(odir2.join("render.json")).unwrap()).unwrap();
+    assert_eq!(
+        r2["psnr_db"], r["psnr_db"],
+        "render from the maps read back: {} dB vs {} dB",
+        r2["psnr_db"], r["psnr_db"]
+    );
+    assert_eq!(r2["sources"], r["sources"]);
+    let cpu_ms = r2["render_cpu_ms"].as_f64().unwrap();
+    assert!(
+        cpu_ms.is_finite() && cpu_ms >= 0.0,
+        "render CPU time {cpu_ms}"
+    );
+    // Maps of a render of another camera may not render this one (they saw it).
+    let other = (HELD_OUT_CAMERA + 1).to_string();
+    let argv = [
+        "parallax",
+        "lightfield",
+        "render",
+        "--rectified",
+        &s(&rdir),
+        "--view",
+        &other,
+        "--disparity",
+        &s(&odir),
+        "--out",
+        &s(&odir2),
+    ];
+    assert!(
+        parallax::cli::run(parallax::cli::Cli::try_parse_from(argv).unwrap()).is_err(),
+        "camera {other} rendered from maps estimated without camera {HELD_OUT_CAMERA} only"
+    );
     // PARALLAX_KEEP_TEST_DIR=1 keeps the calibration, room images and rectified frameset, e.g.
     // to measure the full-resolution figure with a release binary.
     if std::env::var_os("PARALLAX_KEEP_TEST_DIR").is_some() {

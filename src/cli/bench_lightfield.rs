@@ -2,8 +2,10 @@
 //!
 //! 1. HCI 4D light-field benchmark (`../shared/bench/lightfield`, CC BY-NC-SA, read in place,
 //!    never copied): centre-view disparity of backgammon (3×3) and antinous (5×5) per rung
-//!    (BM, SGM, SGM + refinement): BadPix0.07 / 0.03, MSE×100 over the 15-px-cropped frame
-//!    against the low-res GT, and the time; beside the trivial all-zero map.
+//!    (BM, SGM, SGM + refinement, and where the array has more than one view per side, SGM +
+//!    refinement against every view on the row and column): BadPix0.07 / 0.03, MSE×100 over
+//!    the 15-px-cropped frame against the low-res GT, and the wall and CPU time (the curve of
+//!    BadPix against time); beside the trivial all-zero map. The goal is judged on the last rung.
 //! 2. View synthesis on backgammon: the centre view rendered from the other 8 with our
 //!    disparity, PSNR over the cropped frame, beside the plain mean of the 4 unwarped
 //!    neighbours (the reference geometry must beat).
@@ -18,15 +20,19 @@ use clap::Args;
 use glam::{DMat3, DVec3};
 use parallax_core::{ImageF32, Rt};
 use parallax_recon::lightfield::dibr::{render, RenderOptions};
+use parallax_recon::lightfield::disparity::Partners;
 use parallax_recon::lightfield::hci::{self, read_pfm};
 use parallax_recon::lightfield::{
-    badpix_mse, crop_mask, view_disparity, ArrayGeometry, DisparityMap, LfView, LightField,
+    badpix_mse, crop_mask, line_neighbours, line_views, view_disparity, ArrayGeometry,
+    DisparityMap, LfView, LightField,
 };
 use parallax_recon::metrics::psnr;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use super::lightfield::{hci_render, refine_options, rung_options, MatchArgs, Rung};
+use super::lightfield::{
+    hci_render, process_cpu_secs, refine_options, rung_options, MatchArgs, Rung,
+};
 
 #[derive(Args, Debug)]
 pub struct BenchLightfieldArgs {
@@ -91,6 +97,7 @@ fn match_args(rung: Rung, refine: bool) -> MatchArgs {
     MatchArgs {
         method: rung,
         no_refine: !refine,
+        partners: super::lightfield::PartnerSet::Nearest,
         disp_range: None,
         depth_range: (0.8, 6.0),
     }
@@ -121,16 +128,25 @@ fn hci_disparity(data: &std::path::Path, name: &str, goal: Option<(f64, f64)>) -
         "  {:<14} BadPix0.07 {zb:>6.2} %   BadPix0.03     -      MSE×100 {zm:>7.3}",
         "all zero"
     );
-    for (label, rung, refine) in [
-        ("BM", Rung::Bm, false),
-        ("SGM", Rung::Sgm, false),
-        ("SGM+refine", Rung::Sgm, true),
-    ] {
-        let opts = rung_options(rung, range);
+    // The rungs, fastest first. Matching against every view on the row and column is a rung
+    // of its own where it differs from the nearest neighbours (5×5 and larger).
+    let mut rungs = vec![
+        ("BM", Rung::Bm, false, Partners::Nearest),
+        ("SGM", Rung::Sgm, false, Partners::Nearest),
+        ("SGM+refine", Rung::Sgm, true, Partners::Nearest),
+    ];
+    if line_views(&lf.views, centre, &[]).len() > line_neighbours(&lf.views, centre, &[]).len() {
+        rungs.push(("SGM+ref, line", Rung::Sgm, true, Partners::Line));
+    }
+    let last = rungs.len() - 1;
+    for (i, (label, rung, refine, partners)) in rungs.into_iter().enumerate() {
+        let mut opts = rung_options(rung, range);
+        opts.partners = partners;
         let ropts = refine.then(|| refine_options(lf, &opts));
-        let t = Instant::now();
+        let (t, c0) = (Instant::now(), process_cpu_secs());
         let map = view_disparity(lf, centre, &[], &opts, ropts.as_ref())?;
         let secs = t.elapsed().as_secs_f64();
+        let cpu = process_cpu_secs() - c0;
         let (b7, mse) = badpix_mse(&map.disparity, &gt, w, h, b, 0.07).context("no pixels")?;
         let (b3, _) = badpix_mse(&map.disparity, &gt, w, h, b, 0.03).context("no pixels")?;
         // Missing pixels count as bad in the benchmark; report the coverage beside.
@@ -142,7 +158,7 @@ fn hci_disparity(data: &std::path::Path, name: &str, goal: Option<(f64, f64)>) -
             .collect();
         let (b7f, msef) = badpix_mse(&filled, &gt, w, h, b, 0.07).context("no pixels")?;
         let goal_txt = match goal {
-            Some((gb, gm)) if refine => format!(
+            Some((gb, gm)) if i == last => format!(
                 "  goal BadPix ≤ {gb} %{}: {}",
                 if gm.is_finite() {
                     format!(", MSE×100 ≤ {gm}")
@@ -158,7 +174,7 @@ fn hci_disparity(data: &std::path::Path, name: &str, goal: Option<(f64, f64)>) -
             _ => String::new(),
         };
         println!(
-            "  {label:<14} BadPix0.07 {b7f:>6.2} %   BadPix0.03 {b3:>6.2} %   MSE×100 {msef:>7.3}   {secs:>6.1} s   coverage {:.1} % (on covered: {b7:.2} % / {mse:.3}){goal_txt}",
+            "  {label:<14} BadPix0.07 {b7f:>6.2} %   BadPix0.03 {b3:>6.2} %   MSE×100 {msef:>7.3}   {secs:>6.1} s ({cpu:.1} s CPU)   coverage {:.1} % (on covered: {b7:.2} % / {mse:.3}){goal_txt}",
             100.0 * cov
         );
     }
@@ -224,17 +240,6 @@ const SIM_HELD_OUT: usize = 1;
 /// The render-time goal is for the CPU of the 2-core build machine: on a loaded machine the
 /// wall time says little, the process CPU time divided by 2 is what two idle cores would take.
 const THREADS_OF_THE_GOAL: f64 = 2.0;
-
-/// User + system CPU seconds of this process so far.
-fn process_cpu_secs() -> f64 {
-    // SAFETY: getrusage writes one rusage struct into the zeroed value we own.
-    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
-        return f64::NAN;
-    }
-    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    tv(u.ru_utime) + tv(u.ru_stime)
-}
 
 fn sim_array(repeats: usize) -> Result<()> {
     use parallax_sim::render::{RayMap, Scene};
@@ -327,11 +332,15 @@ fn sim_array(repeats: usize) -> Result<()> {
             last = Some(out);
         }
         cpu.sort_by(f64::total_cmp);
+        let tm = last.as_ref().map(|o| o.timing).unwrap_or_default();
         println!(
-            "    render CPU time {:.1} ms/view (median): {:.1} ms on {} idle cores",
+            "    render CPU time {:.1} ms/view (median): {:.1} ms on {} idle cores; last render: forward warp {:.1} ms, backward warp + blend {:.1} ms, hole fill {:.1} ms (wall)",
             cpu[cpu.len() / 2],
             cpu[cpu.len() / 2] / THREADS_OF_THE_GOAL,
-            THREADS_OF_THE_GOAL
+            THREADS_OF_THE_GOAL,
+            tm.forward_ms,
+            tm.blend_ms,
+            tm.fill_ms
         );
         ms.sort_by(f64::total_cmp);
         let out = last.context("no render")?;

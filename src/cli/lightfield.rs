@@ -17,17 +17,22 @@
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
-use parallax_calib::rectify::Rectification;
-use parallax_recon::io::{read_png, write_png_unit};
-use parallax_recon::lightfield::dibr::{render, RenderOptions};
-use parallax_recon::lightfield::disparity::{MatchOptions, Method};
+use parallax_recon::io::write_png_unit;
+use parallax_recon::lightfield::dibr::{render, RenderOptions, RenderTiming};
+use parallax_recon::lightfield::disparity::{MatchOptions, Method, Partners};
 use parallax_recon::lightfield::hci::{self, read_pfm, write_pfm};
-use parallax_recon::lightfield::refine::RefineOptions;
+use parallax_recon::lightfield::stage::{
+    self, disparity_range_for_depth, inside_hull_2d_within, run_rectified_stage, score_held_out,
+    HeldOutReport, LeftOut, StageOptions,
+};
 use parallax_recon::lightfield::volume::{self, AdmissibleVolume};
 use parallax_recon::lightfield::{
-    crop_mask, view_disparity, ArrayGeometry, DisparityMap, LfView, LightField,
+    badpix_mse, crop_mask, view_disparity, DisparityMap, LfView, LightField,
 };
-use serde::{Deserialize, Serialize};
+
+/// The HCI benchmark's ground truth of the centre view, where a scene folder ships it.
+const HCI_GT_FILE: &str = "gt_disp_lowres.pfm";
+use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -50,6 +55,24 @@ pub enum Rung {
     Sgm,
 }
 
+/// Matching partners of each view.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum PartnerSet {
+    /// The nearest view on each side along the row and the column.
+    Nearest,
+    /// Every view on the row and the column (longer baselines too).
+    Line,
+}
+
+impl From<PartnerSet> for Partners {
+    fn from(p: PartnerSet) -> Self {
+        match p {
+            PartnerSet::Nearest => Partners::Nearest,
+            PartnerSet::Line => Partners::Line,
+        }
+    }
+}
+
 #[derive(Args, Debug, Clone)]
 pub struct MatchArgs {
     #[arg(long, value_enum, default_value = "sgm")]
@@ -57,6 +80,9 @@ pub struct MatchArgs {
     /// Skip the colour-guided refinement and hole filling.
     #[arg(long)]
     pub no_refine: bool,
+    /// Matching partners of each view.
+    #[arg(long, value_enum, default_value = "nearest")]
+    pub partners: PartnerSet,
     /// Disparity range MIN,MAX in pixels per grid step (HCI: parameters.cfg's, else ±4).
     #[arg(long, value_parser = parse_pair)]
     pub disp_range: Option<(f64, f64)>,
@@ -113,6 +139,9 @@ pub struct RenderArgs {
     /// Render poses outside the admissible volume too (flagged in render.json).
     #[arg(long)]
     pub allow_extrapolation: bool,
+    /// Time the render this many times (median wall and CPU time in render.json).
+    #[arg(long, default_value_t = 1)]
+    pub repeat: usize,
     #[command(flatten)]
     pub matching: MatchArgs,
     #[arg(long)]
@@ -175,6 +204,13 @@ pub fn run(cmd: LightfieldCommand) -> Result<()> {
     }
 }
 
+/// The matching options of the arguments for a disparity range.
+pub fn match_options(m: &MatchArgs, range: (f64, f64)) -> MatchOptions {
+    let mut o = rung_options(m.method, range);
+    o.partners = m.partners.into();
+    o
+}
+
 /// The options of a rung for a disparity range.
 pub fn rung_options(rung: Rung, range: (f64, f64)) -> MatchOptions {
     let m = match rung {
@@ -184,191 +220,23 @@ pub fn rung_options(rung: Rung, range: (f64, f64)) -> MatchOptions {
     MatchOptions::new(m, range.0, range.1)
 }
 
-/// Refinement options matched to the finest hypothesis spacing of `opts` on `lf`.
-pub fn refine_options(lf: &LightField, opts: &MatchOptions) -> RefineOptions {
-    let longest = lf
-        .views
-        .iter()
-        .flat_map(|a| {
-            lf.views
-                .iter()
-                .map(move |b| (a.centre[0] - b.centre[0]).hypot(a.centre[1] - b.centre[1]))
-        })
-        .fold(1.0f64, f64::max);
-    let levels = opts.levels(longest);
-    RefineOptions::new((opts.d_max - opts.d_min) / (levels.len() - 1) as f64)
-}
+pub use parallax_recon::lightfield::stage::{read_rectified, refine_options};
 
-/// A rectified frameset as a light field: views, centres in pitch units about their mean,
-/// the pitch (median adjacent spacing) and the rectification's pinhole.
-pub fn read_rectified(rdir: &Path, frame: Option<&str>) -> Result<(LightField, String)> {
-    let rpath = rdir.join("rectification.json");
-    let rect: Rectification = serde_json::from_str(
-        &std::fs::read_to_string(&rpath).with_context(|| format!("reading {}", rpath.display()))?,
-    )
-    .with_context(|| format!("{}: not a rectification", rpath.display()))?;
-    let frame = match frame {
-        Some(f) => f.to_string(),
-        None => {
-            let mut frames: Vec<String> = std::fs::read_dir(rdir)?
-                .filter_map(|e| e.ok())
-                .filter(|e| e.path().is_dir())
-                .filter_map(|e| e.file_name().to_str().map(str::to_string))
-                .collect();
-            frames.sort();
-            match frames.into_iter().next() {
-                Some(f) => f,
-                // A single frameset: `rectify` writes its images into RDIR itself.
-                None if rect
-                    .cameras
-                    .first()
-                    .is_some_and(|c| rdir.join(format!("camera-{}.png", c.id)).is_file()) =>
-                {
-                    String::new()
-                }
-                None => bail!(
-                    "{}: no frameset folder and no camera-<id>.png images",
-                    rdir.display()
-                ),
-            }
-        }
-    };
-    let r = rect.rect_from_rig;
-    let in_rect: Vec<[f64; 3]> = rect
-        .cameras
-        .iter()
-        .map(|c| {
-            let p = c.centre_in_rig;
-            [0, 1, 2].map(|i| r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2])
-        })
-        .collect();
-    let mut spacing = Vec::new();
-    for (i, a) in rect.cameras.iter().enumerate() {
-        for (j, b) in rect.cameras.iter().enumerate() {
-            if (a.row == b.row && b.col == a.col + 1) || (a.col == b.col && b.row == a.row + 1) {
-                spacing.push((in_rect[i][0] - in_rect[j][0]).hypot(in_rect[i][1] - in_rect[j][1]));
-            }
-        }
+/// The stage options of matching arguments (no novel views, no held-out camera).
+pub fn stage_options(m: &MatchArgs) -> StageOptions {
+    StageOptions {
+        method: match m.method {
+            Rung::Bm => Method::Bm,
+            Rung::Sgm => Method::Sgm,
+        },
+        refine: !m.no_refine,
+        partners: m.partners.into(),
+        depth_range_m: m.depth_range,
+        disparity_range: m.disp_range,
+        max_levels: None,
+        path_views: 0,
+        held_out: None,
     }
-    if spacing.is_empty() {
-        bail!(
-            "{}: no adjacent camera pair in the rectification",
-            rpath.display()
-        );
-    }
-    spacing.sort_by(f64::total_cmp);
-    let pitch = spacing[spacing.len() / 2];
-    let n = in_rect.len() as f64;
-    let mean = [0, 1, 2].map(|i| in_rect.iter().map(|c| c[i]).sum::<f64>() / n);
-    let mut views = Vec::new();
-    for (k, cam) in rect.cameras.iter().enumerate() {
-        let path = rdir.join(&frame).join(format!("camera-{}.png", cam.id));
-        let img = read_png(&path)
-            .with_context(|| format!("reading {}", path.display()))?
-            .to_unit_f32();
-        let rgb = if img.channels == 3 {
-            img
-        } else {
-            let c = img.channels as usize;
-            let mut out = parallax_core::ImageF32::new(img.width, img.height, 3);
-            for (o, p) in out.data.chunks_exact_mut(3).zip(img.data.chunks_exact(c)) {
-                o.copy_from_slice(&[p[0]; 3]);
-            }
-            out
-        };
-        if rgb.width != rect.width || rgb.height != rect.height {
-            bail!(
-                "{}: {}x{}, the rectification is {}x{}",
-                path.display(),
-                rgb.width,
-                rgb.height,
-                rect.width,
-                rect.height
-            );
-        }
-        views.push(LfView {
-            id: cam.id,
-            centre: [0, 1, 2].map(|i| (in_rect[k][i] - mean[i]) / pitch),
-            rgb,
-        });
-    }
-    let geometry = ArrayGeometry {
-        inv_f_px: 1.0 / rect.f_px,
-        cx: rect.cx,
-        cy: rect.cy,
-        pitch_m: Some(pitch),
-    };
-    Ok((LightField::new(geometry, views)?, frame))
-}
-
-/// What `D/lightfield.json` records: the geometry the maps refer to.
-#[derive(Serialize, Deserialize)]
-struct LightfieldFile {
-    frame: String,
-    f_px: f64,
-    cx: f64,
-    cy: f64,
-    pitch_m: f64,
-    /// Camera id and centre (pitch units, about the mean centre).
-    views: Vec<(u32, [f64; 3])>,
-    method: String,
-    refined: bool,
-    disparity_range: (f64, f64),
-}
-
-fn rectified_range(lf: &LightField, m: &MatchArgs) -> (f64, f64) {
-    if let Some(r) = m.disp_range {
-        return r;
-    }
-    let f = 1.0 / lf.geometry.inv_f_px;
-    let p = lf.geometry.pitch_m.unwrap_or(1.0);
-    (f * p / m.depth_range.1, f * p / m.depth_range.0)
-}
-
-/// Disparity of every view of a rectified frameset into `out` (the stage the demo runs on
-/// its rectified recording); returns the light field and the maps.
-pub fn rectified_disparity_stage(
-    rdir: &Path,
-    frame: Option<&str>,
-    m: &MatchArgs,
-    out: &Path,
-) -> Result<(LightField, Vec<DisparityMap>)> {
-    let (lf, frame) = read_rectified(rdir, frame)?;
-    let range = rectified_range(&lf, m);
-    let opts = rung_options(m.method, range);
-    let ropts = (!m.no_refine).then(|| refine_options(&lf, &opts));
-    std::fs::create_dir_all(out)?;
-    let mut maps = Vec::new();
-    for k in 0..lf.views.len() {
-        let t = Instant::now();
-        let map = view_disparity(&lf, k, &[], &opts, ropts.as_ref())?;
-        let p = out.join(format!("disparity-{}.pfm", lf.views[k].id));
-        write_pfm(&p, map.width, map.height, &map.disparity)?;
-        println!(
-            "camera {}: {} ({:.1} s, coverage {:.1} %)",
-            lf.views[k].id,
-            p.display(),
-            t.elapsed().as_secs_f64(),
-            100.0 * map.coverage()
-        );
-        maps.push(map);
-    }
-    let file = LightfieldFile {
-        frame,
-        f_px: 1.0 / lf.geometry.inv_f_px,
-        cx: lf.geometry.cx,
-        cy: lf.geometry.cy,
-        pitch_m: lf.geometry.pitch_m.unwrap_or(f64::NAN),
-        views: lf.views.iter().map(|v| (v.id, v.centre)).collect(),
-        method: format!("{:?}", m.method).to_lowercase(),
-        refined: !m.no_refine,
-        disparity_range: range,
-    };
-    std::fs::write(
-        out.join("lightfield.json"),
-        serde_json::to_string_pretty(&file)?,
-    )?;
-    Ok((lf, maps))
 }
 
 fn run_disparity(a: &DisparityArgs) -> Result<()> {
@@ -380,7 +248,7 @@ fn run_disparity(a: &DisparityArgs) -> Result<()> {
                 .matching
                 .disp_range
                 .unwrap_or_else(|| scene.disparity_range());
-            let opts = rung_options(a.matching.method, range);
+            let opts = match_options(&a.matching, range);
             let ropts = (!a.matching.no_refine).then(|| refine_options(lf, &opts));
             std::fs::create_dir_all(&a.out)?;
             let centre = lf.index_of(hci::CENTRE_VIEW).with_context(|| {
@@ -414,11 +282,50 @@ fn run_disparity(a: &DisparityArgs) -> Result<()> {
                     a.out.join(&name).display(),
                     t.elapsed().as_secs_f64()
                 );
+                // The benchmark's own score where its ground truth lies beside the views.
+                let gt_path = dir.join(HCI_GT_FILE);
+                if k == centre && gt_path.is_file() {
+                    let (gw, gh, gt) = read_pfm(&gt_path)?;
+                    if (gw, gh) == (map.width, map.height) {
+                        let filled: Vec<f32> = map
+                            .disparity
+                            .iter()
+                            .map(|d| if d.is_finite() { *d } else { 0.0 })
+                            .collect();
+                        let (w, h) = (gw as usize, gh as usize);
+                        let b = hci::EVAL_BORDER_PX;
+                        if let (Some((b7, mse)), Some((b3, _))) = (
+                            badpix_mse(&filled, &gt, w, h, b, 0.07),
+                            badpix_mse(&filled, &gt, w, h, b, 0.03),
+                        ) {
+                            println!(
+                                "  against {}: BadPix0.07 {b7:.2} %, BadPix0.03 {b3:.2} %, MSE×100 {mse:.3} (15-px border, missing pixels as 0)",
+                                gt_path.display()
+                            );
+                        }
+                    }
+                }
             }
             Ok(())
         }
         (None, Some(rdir)) => {
-            rectified_disparity_stage(rdir, a.frame.as_deref(), &a.matching, &a.out).map(|_| ())
+            let r = run_rectified_stage(
+                rdir,
+                a.frame.as_deref(),
+                &stage_options(&a.matching),
+                &a.out,
+            )?;
+            for v in &r.disparity {
+                println!(
+                    "camera {}: {} ({:.1} s, coverage {:.1} %, median depth {:.2} m)",
+                    v.id,
+                    v.file.display(),
+                    v.seconds,
+                    v.coverage_percent,
+                    v.median_depth_m
+                );
+            }
+            Ok(())
         }
         _ => bail!("give --hci SCENE_DIR or --rectified RDIR"),
     }
@@ -458,11 +365,7 @@ pub fn hci_render(
     Ok((out, psnr))
 }
 
-/// Renders the view at `target_centre` (grid units) from the views of `lf` not in `excluded`
-/// (indices), each source's disparity estimated here without the excluded views as matching
-/// partners: what a held-out camera would have seen, from the others alone. Only the sources
-/// the blend would weigh are matched (the renderer's own weight cut-off); a target outside
-/// their outline is refused (it would extrapolate).
+/// [`stage::render_left_out`] with the options of the matching arguments.
 pub fn render_left_out(
     lf: &LightField,
     target_centre: [f64; 3],
@@ -471,96 +374,22 @@ pub fn render_left_out(
     m: &MatchArgs,
     what: &str,
 ) -> Result<LeftOut> {
-    let opts = rung_options(m.method, range);
+    let opts = match_options(m, range);
     let ropts = (!m.no_refine).then(|| refine_options(lf, &opts));
-    let ropt = RenderOptions::default();
-    let weight = |k: usize| {
-        let c = lf.views[k].centre;
-        let d2 = (c[0] - target_centre[0]).powi(2) + (c[1] - target_centre[1]).powi(2);
-        (-d2 / (2.0 * ropt.sigma_steps.powi(2))).exp()
-    };
-    let candidates: Vec<usize> = (0..lf.views.len())
-        .filter(|k| !excluded.contains(k))
-        .collect();
-    let wmax = candidates.iter().map(|&k| weight(k)).fold(0.0, f64::max);
-    let sources: Vec<usize> = candidates
-        .into_iter()
-        .filter(|&k| weight(k) >= ropt.min_weight_ratio * wmax)
-        .collect();
-    if sources.is_empty() {
-        bail!("{what}: no source view left to render it from");
-    }
-    let hull: Vec<[f64; 3]> = sources.iter().map(|&k| lf.views[k].centre).collect();
-    if !inside_hull_2d_within(&hull, target_centre, ON_OUTLINE_TOL_STEPS) {
-        bail!(
-            "{what} lies outside the outline of the source views: rendering it would extrapolate"
-        );
-    }
-    let mut maps = Vec::new();
-    for &k in &sources {
-        maps.push(view_disparity(lf, k, excluded, &opts, ropts.as_ref())?);
-    }
-    let pairs: Vec<(&LfView, &DisparityMap)> = sources
-        .iter()
-        .zip(&maps)
-        .map(|(&k, m)| (&lf.views[k], m))
-        .collect();
-    let started = Instant::now();
-    let rendered = render(&lf.geometry, &pairs, target_centre, &ropt)?;
-    Ok(LeftOut {
-        render_ms: started.elapsed().as_secs_f64() * 1e3,
-        rendered,
-        sources,
-        maps,
-    })
-}
-
-/// A left-out view this far outside its sources' outline (grid steps) still counts as on it:
-/// the edge views of a real array sit off their row by the mounting tolerance (2 mm of a
-/// 120 mm pitch is 0.017), which is no extrapolation.
-const ON_OUTLINE_TOL_STEPS: f64 = 0.05;
-
-/// A view rendered from the others ([`render_left_out`]).
-pub struct LeftOut {
-    pub rendered: parallax_recon::lightfield::dibr::Rendered,
-    /// Indices of the source views and their estimated disparity maps.
-    pub sources: Vec<usize>,
-    pub maps: Vec<DisparityMap>,
-    /// The blend alone (disparity estimation not counted).
-    pub render_ms: f64,
+    Ok(stage::render_left_out(
+        lf,
+        target_centre,
+        excluded,
+        &opts,
+        ropts.as_ref(),
+        what,
+    )?)
 }
 
 /// Whether `p` (x, y) lies inside or on the convex outline of `pts` (x, y): the admissible
 /// volume's slice in the array plane (seed §9.5.2) is exactly this outline.
 fn inside_hull_2d(pts: &[[f64; 3]], p: [f64; 3]) -> bool {
     inside_hull_2d_within(pts, p, 1e-9)
-}
-
-/// [`inside_hull_2d`], counting `p` inside when it is at most `tol` outside the outline.
-fn inside_hull_2d_within(pts: &[[f64; 3]], p: [f64; 3], tol: f64) -> bool {
-    if pts.len() < 3 {
-        return pts
-            .iter()
-            .any(|q| (q[0] - p[0]).hypot(q[1] - p[1]) < tol.max(1e-9));
-    }
-    // p is inside iff no line through two source centres has p strictly on one side with all
-    // the centres on the other.
-    for a in pts {
-        for b in pts {
-            let (ex, ey) = (b[0] - a[0], b[1] - a[1]);
-            if ex.hypot(ey) < 1e-12 {
-                continue;
-            }
-            let len = ex.hypot(ey);
-            // Signed distance from the line a→b.
-            let side = |q: &[f64; 3]| (ex * (q[1] - a[1]) - ey * (q[0] - a[0])) / len;
-            let sp = side(&p);
-            if pts.iter().all(|q| side(q) >= -1e-9) && sp < -tol {
-                return false;
-            }
-        }
-    }
-    true
 }
 
 #[derive(Serialize)]
@@ -692,110 +521,186 @@ fn run_render(a: &RenderArgs) -> Result<()> {
     Ok(())
 }
 
-/// Border left out of the held-out score of a rectified view, as a fraction of its width: the
-/// rectified frame's edges hold pixels no source camera sees (unmapped, black) and warped
-/// sources that leave the frame.
-const RECT_EVAL_BORDER_FRAC: f64 = 0.04;
-
 /// What `render --rectified RDIR --view ID` writes to `O/render.json`.
 #[derive(Serialize)]
-struct HeldOutRender {
-    view: u32,
-    sources: Vec<u32>,
-    /// PSNR of the render against the camera's own rectified image (dB), over `eval_pixels`.
-    psnr_db: f64,
-    /// The same blend with every source's disparity replaced by its median (one fronto-parallel
-    /// plane): what the estimated disparity adds over a plane sweep at one depth.
-    flat_psnr_db: f64,
-    eval_pixels: usize,
-    holes_percent: f64,
-    /// The blend alone.
-    render_ms: f64,
-    /// Disparity estimation of the sources and the blend.
-    seconds: f64,
+struct HeldOutFile {
+    #[serde(flatten)]
+    report: HeldOutReport,
+    /// Renders timed again after the first (`--repeat`): the median wall time of one and
+    /// the median process CPU time of one (user + system, all threads), ms. On a loaded
+    /// machine the CPU time is the figure to compare: wall time includes waiting for a core.
+    repeats: usize,
+    render_median_ms: f64,
+    render_cpu_ms: f64,
+    /// The source maps: estimated here without the held-out camera, or the folder of an
+    /// earlier such run they were read from.
+    maps_from: String,
+}
+
+/// User + system CPU seconds of this process so far (all threads).
+pub fn process_cpu_secs() -> f64 {
+    // SAFETY: getrusage writes one rusage struct into the zeroed value we own.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
+        return f64::NAN;
+    }
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    tv(u.ru_utime) + tv(u.ru_stime)
+}
+
+/// Renders `target` from `pairs` `repeats` times: median wall ms and median process CPU ms
+/// of one render, and the timing breakdown of the median one.
+pub fn time_renders(
+    g: &parallax_recon::lightfield::ArrayGeometry,
+    pairs: &[(&LfView, &DisparityMap)],
+    target: [f64; 3],
+    repeats: usize,
+) -> Result<(f64, f64, RenderTiming)> {
+    let mut runs = Vec::new();
+    for _ in 0..repeats.max(1) {
+        let (t, c0) = (Instant::now(), process_cpu_secs());
+        let out = render(g, pairs, target, &RenderOptions::default())?;
+        runs.push((
+            t.elapsed().as_secs_f64() * 1e3,
+            (process_cpu_secs() - c0) * 1e3,
+            out.timing,
+        ));
+    }
+    let mid = runs.len() / 2;
+    let mut cpu: Vec<f64> = runs.iter().map(|r| r.1).collect();
+    cpu.sort_by(f64::total_cmp);
+    runs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    Ok((runs[mid].0, cpu[mid], runs[mid].2))
+}
+
+/// The source maps an earlier `render --rectified --view ID --out D` wrote
+/// (`D/source-disparity-<id>.pfm`, estimated without camera ID), checked against `D/render.json`
+/// (same camera, same sources as this light field would use).
+fn reuse_held_out_maps(lf: &LightField, t: usize, d: &Path, what: &str) -> Result<LeftOut> {
+    let id = lf.views[t].id;
+    let jp = d.join("render.json");
+    let v: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&jp).with_context(|| format!("reading {}", jp.display()))?,
+    )
+    .with_context(|| format!("{}: bad JSON", jp.display()))?;
+    if v["view"].as_u64() != Some(id as u64) {
+        bail!(
+            "{}: maps of a render of camera {}, not {id}: only maps estimated without camera {id} may render it",
+            jp.display(),
+            v["view"]
+        );
+    }
+    let sources = stage::left_out_sources(lf, lf.views[t].centre, &[t], what)?;
+    let ids: Vec<u64> = sources.iter().map(|&k| lf.views[k].id as u64).collect();
+    let theirs: Vec<u64> = v["sources"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x.as_u64()).collect())
+        .unwrap_or_default();
+    if ids != theirs {
+        bail!(
+            "{}: sources {theirs:?}, this frameset renders camera {id} from {ids:?}",
+            jp.display()
+        );
+    }
+    let mut maps = Vec::new();
+    for &k in &sources {
+        let p = d.join(format!("source-disparity-{}.pfm", lf.views[k].id));
+        let (w, h, data) = read_pfm(&p)?;
+        if (w, h) != (lf.width(), lf.height()) {
+            bail!(
+                "{}: {w}x{h}, the views are {}x{}",
+                p.display(),
+                lf.width(),
+                lf.height()
+            );
+        }
+        let mut m = DisparityMap::new(w, h);
+        m.disparity = data;
+        m.confidence.fill(1.0);
+        maps.push(m);
+    }
+    Ok(stage::render_from_maps(
+        lf,
+        lf.views[t].centre,
+        sources,
+        maps,
+    )?)
 }
 
 /// Renders camera `id` of a rectified frameset from the other cameras (their disparity
-/// estimated without it) and scores it against its own rectified image: the light field's
-/// held-out figure on a real array.
+/// estimated without it, or read back with `--disparity D` from an earlier such run) and
+/// scores it against its own rectified image: the light field's held-out figure on a real
+/// array. Writes `O/view.png`, `O/source-disparity-<id>.pfm` and `O/render.json`.
 fn render_rectified_view(lf: &LightField, id: u32, a: &RenderArgs) -> Result<()> {
     let Some(t) = lf.index_of(id) else {
         let ids: Vec<u32> = lf.views.iter().map(|v| v.id).collect();
         bail!("--view {id}: no such camera in the rectified frameset (cameras {ids:?})");
     };
-    let range = rectified_range(lf, &a.matching);
     let what = format!("camera {id}");
     let started = Instant::now();
-    let left = render_left_out(lf, lf.views[t].centre, &[t], range, &a.matching, &what)?;
-    let seconds = started.elapsed().as_secs_f64();
-    let out = &left.rendered;
-    let target = &lf.views[t].rgb;
-    let border = (RECT_EVAL_BORDER_FRAC * lf.width() as f64).ceil() as usize;
-    let mut mask = crop_mask(lf.width(), lf.height(), border);
-    // Rectified pixels the camera itself cannot see are written black: not scored.
-    for (m, p) in mask.data.iter_mut().zip(target.data.chunks_exact(3)) {
-        if p.iter().all(|&v| v <= 0.0) {
-            *m = 0.0;
+    let (left, maps_from) = match &a.disparity {
+        Some(d) => (
+            reuse_held_out_maps(lf, t, d, &what)?,
+            d.display().to_string(),
+        ),
+        None => {
+            let range = a
+                .matching
+                .disp_range
+                .unwrap_or_else(|| disparity_range_for_depth(lf, a.matching.depth_range));
+            (
+                render_left_out(lf, lf.views[t].centre, &[t], range, &a.matching, &what)?,
+                "estimated without the held-out camera".to_string(),
+            )
         }
-    }
-    let eval_pixels = mask.data.iter().filter(|&&m| m > 0.0).count();
-    let psnr = parallax_recon::metrics::psnr(&out.rgb, target, Some(&mask))
-        .with_context(|| format!("{what}: no pixel left to score"))?;
-    // The one-plane control: each source's disparity map replaced by its median.
-    let flat_maps: Vec<DisparityMap> = left
-        .maps
-        .iter()
-        .map(|map| {
-            let mut v: Vec<f32> = map
-                .disparity
-                .iter()
-                .copied()
-                .filter(|d| d.is_finite())
-                .collect();
-            v.sort_by(f32::total_cmp);
-            let mut flat = DisparityMap::new(map.width, map.height);
-            flat.disparity
-                .fill(v.get(v.len() / 2).copied().unwrap_or(0.0));
-            flat.confidence.fill(1.0);
-            flat
-        })
-        .collect();
+    };
+    let seconds = started.elapsed().as_secs_f64();
+    let report = score_held_out(lf, t, &left, seconds)?;
     let pairs: Vec<(&LfView, &DisparityMap)> = left
         .sources
         .iter()
-        .zip(&flat_maps)
+        .zip(&left.maps)
         .map(|(&k, m)| (&lf.views[k], m))
         .collect();
-    let flat = render(
-        &lf.geometry,
-        &pairs,
-        lf.views[t].centre,
-        &RenderOptions::default(),
-    )?;
-    let flat_psnr =
-        parallax_recon::metrics::psnr(&flat.rgb, target, Some(&mask)).unwrap_or(f64::NAN);
+    let (render_median_ms, render_cpu_ms, timing) =
+        time_renders(&lf.geometry, &pairs, lf.views[t].centre, a.repeat)?;
     std::fs::create_dir_all(&a.out)?;
-    write_png_unit(&a.out.join("view.png"), &out.rgb)?;
-    let holes = out.holes.iter().filter(|&&h| h).count() as f64 / out.holes.len() as f64;
-    let report = HeldOutRender {
-        view: id,
-        sources: left.sources.iter().map(|&k| lf.views[k].id).collect(),
-        psnr_db: psnr,
-        flat_psnr_db: flat_psnr,
-        eval_pixels,
-        holes_percent: 100.0 * holes,
-        render_ms: left.render_ms,
-        seconds,
+    write_png_unit(&a.out.join("view.png"), &left.rendered.rgb)?;
+    for (&k, m) in left.sources.iter().zip(&left.maps) {
+        let p = a
+            .out
+            .join(format!("source-disparity-{}.pfm", lf.views[k].id));
+        write_pfm(&p, m.width, m.height, &m.disparity)?;
+    }
+    let file = HeldOutFile {
+        report,
+        repeats: a.repeat.max(1),
+        render_median_ms,
+        render_cpu_ms,
+        maps_from,
     };
     std::fs::write(
         a.out.join("render.json"),
-        serde_json::to_string_pretty(&report)?,
+        serde_json::to_string_pretty(&file)?,
     )?;
+    let r = &file.report;
     println!(
-        "{}: camera {id} from {} others, PSNR {psnr:.2} dB (one-plane control {flat_psnr:.2} dB) over {eval_pixels} pixels, holes {:.2} %, {seconds:.1} s",
+        "{}: camera {id} from {} others, PSNR {:.2} dB (one-plane control {:.2} dB) over {} pixels, holes {:.2} %, {seconds:.1} s",
         a.out.join("view.png").display(),
-        report.sources.len(),
-        100.0 * holes
+        r.sources.len(),
+        r.psnr_db,
+        r.flat_psnr_db,
+        r.eval_pixels,
+        r.holes_percent
+    );
+    println!(
+        "render {}x{} (median of {}): {render_median_ms:.1} ms wall, {render_cpu_ms:.1} ms CPU (forward warp {:.1} ms, backward warp + blend {:.1} ms, hole fill {:.1} ms)",
+        lf.width(),
+        lf.height(),
+        file.repeats,
+        timing.forward_ms,
+        timing.blend_ms,
+        timing.fill_ms
     );
     Ok(())
 }

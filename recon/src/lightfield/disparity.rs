@@ -16,10 +16,21 @@ pub enum Method {
     Sgm,
 }
 
+/// The views a view is matched against.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Partners {
+    /// The nearest view on each side along the row and the column (at most four).
+    Nearest,
+    /// Every view on the row and the column ([`super::line_views`]).
+    Line,
+}
+
 /// Matching options; [`MatchOptions::new`] gives the defaults for a disparity range.
 #[derive(Clone, Debug)]
 pub struct MatchOptions {
     pub method: Method,
+    /// Matching partners of each view.
+    pub partners: Partners,
     /// Searched disparity range, pixels per grid step (`min < max`).
     pub d_min: f64,
     pub d_max: f64,
@@ -63,6 +74,7 @@ impl MatchOptions {
     pub fn new(method: Method, d_min: f64, d_max: f64) -> Self {
         MatchOptions {
             method,
+            partners: Partners::Nearest,
             d_min,
             d_max,
             step_px: DEFAULT_STEP_PX,

@@ -12,6 +12,8 @@
 //!   blending with depth-conflict handling (seed §9.6.1).
 //! * [`volume`] — admissible observation volume as an H-polytope (seed §9.5.2).
 //! * [`hci`] — HCI 4D light-field benchmark I/O (`input_CamNNN.png`, `parameters.cfg`, PFM).
+//! * [`stage`] — the stage on a rectified recording (`parallax rectify` output): every
+//!   camera's disparity, novel views, a held-out camera scored; what the demo calls.
 //!
 //! ## Geometry and disparity convention
 //! Every view is a pinhole camera with the common rectified orientation (x right, y down,
@@ -37,6 +39,7 @@ pub mod disparity;
 pub mod hci;
 pub mod merge;
 pub mod refine;
+pub mod stage;
 pub mod volume;
 
 use crate::error::{ReconError, Result};
@@ -129,6 +132,25 @@ pub fn line_neighbours(views: &[LfView], k: usize, exclude: &[usize]) -> Vec<usi
         }
     }
     best.iter().flatten().map(|&(_, j)| j).collect()
+}
+
+/// Every view on the row and on the column of view `k` (not in `exclude`), nearest first:
+/// the longer baselines measure the same disparity more finely, and a pixel occluded from the
+/// near views on one side is often seen by the others.
+pub fn line_views(views: &[LfView], k: usize, exclude: &[usize]) -> Vec<usize> {
+    let c = views[k].centre;
+    let mut out: Vec<(f64, usize)> = (0..views.len())
+        .filter(|&j| j != k && !exclude.contains(&j))
+        .filter_map(|j| {
+            let d = views[j].centre;
+            let (dx, dy) = (d[0] - c[0], d[1] - c[1]);
+            let on_row = dy.abs() < SAME_LINE_PITCH && dx.abs() >= SAME_LINE_PITCH;
+            let on_col = dx.abs() < SAME_LINE_PITCH && dy.abs() >= SAME_LINE_PITCH;
+            (on_row || on_col).then(|| (dx.hypot(dy), j))
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.total_cmp(&b.0));
+    out.into_iter().map(|(_, j)| j).collect()
 }
 
 /// Maps pixel `(x, y)` of a view with disparity `d` to the view offset by `delta` (pitch
@@ -264,7 +286,10 @@ pub fn view_disparity(
     opts: &disparity::MatchOptions,
     refine_opts: Option<&refine::RefineOptions>,
 ) -> Result<DisparityMap> {
-    let partners = line_neighbours(&lf.views, k, exclude);
+    let partners = match opts.partners {
+        disparity::Partners::Nearest => line_neighbours(&lf.views, k, exclude),
+        disparity::Partners::Line => line_views(&lf.views, k, exclude),
+    };
     if partners.is_empty() {
         return Err(ReconError::Config(format!(
             "view {}: no row or column neighbour to match against",
