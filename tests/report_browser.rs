@@ -1,7 +1,9 @@
 //! `parallax report` in a real browser: a small demo run (`demo --poses 8 --recon-steps 200`,
-//! which writes the report itself), then headless Chromium loads the page, every image must
-//! have decoded (no broken image), no script error or console error may occur, the key figures
-//! must be in the DOM, and a full-page screenshot must show more than a blank page.
+//! which writes the report itself) and a small `bench --results DEMO/bench detect` beside it
+//! (the report is written again over both), then headless Chromium loads the page, every image
+//! must have decoded (no broken image), no script error or console error may occur, the key
+//! figures (the removal run's PSNR curve and the bench curves among them) must be in the DOM,
+//! and a full-page screenshot must show more than a blank page.
 //!
 //! Needs Chromium (Debian: `apt-get install chromium`; or `PARALLAX_CHROMIUM=/path`): skips
 //! without it, fails under `PARALLAX_REQUIRE_TOOLS=1`. `PARALLAX_REPORT_RUN=DIR` reuses a run
@@ -14,7 +16,7 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 
 /// Figures and tables every demo report has, by element id.
-const KEY_IDS: [&str; 14] = [
+const KEY_IDS: [&str; 15] = [
     "calib-cameras",
     "calib-camera-0",
     "calib-selection",
@@ -29,7 +31,12 @@ const KEY_IDS: [&str; 14] = [
     "rectify-depth-heldout-by-depth",
     "recon-removal",
     "recon-removal-metrics",
+    "recon-psnr-curve",
 ];
+/// The curves of `bench detect` (detect-rms, detect-recall), by element id.
+const BENCH_IDS: [&str; 2] = ["bench-detect-detect-rms", "bench-detect-detect-recall"];
+/// The reference series of `bench detect` when python3-opencv is importable (CI installs it).
+const BENCH_REFERENCE: &str = "OpenCV SB (reference)";
 /// The XML namespace URI every inline SVG declares (`xmlns`).
 const SVG_NAMESPACE: &str = "http://www.w3.org/2000/svg";
 /// Chromium waits this much virtual time for the page (images decode, load fires) before it
@@ -145,11 +152,35 @@ fn demo_report_loads_in_chromium() -> Result<()> {
                 s(&out),
             ])?;
             parallax::cli::run(cli)?;
-            std::fs::copy(out.join("report.html"), tmp.join("report.html"))
-                .context("the demo wrote no report.html")?;
+            anyhow::ensure!(
+                out.join("report.html").is_file(),
+                "the demo wrote no report.html"
+            );
+            // A small bench beside the demo's stages, recording its command the way the
+            // `parallax` binary would.
+            let argv = [
+                "parallax".to_string(),
+                "bench".into(),
+                "--results".into(),
+                s(&out.join("bench")),
+                "detect".into(),
+                "--views".into(),
+                "1".into(),
+                "--width".into(),
+                "400".into(),
+                "--height".into(),
+                "300".into(),
+                "--reps".into(),
+                "1".into(),
+                "--no-aprilgrid".into(),
+            ];
+            let _cmd = parallax_core::command::enter(argv.clone());
+            parallax::cli::run(parallax::cli::Cli::try_parse_from(argv)?)?;
+            parallax_report::write_report(&out, Some(&tmp.join("report.html")))?;
             out
         }
     };
+    let with_bench = !parallax_report::bench::results_files(&run.join("bench")).is_empty();
     let html = std::fs::read_to_string(tmp.join("report.html"))?;
     // Inline SVG names its XML namespace by URI; that is an identifier, never fetched.
     let fetchable = html.replace(SVG_NAMESPACE, "");
@@ -203,6 +234,28 @@ fn demo_report_loads_in_chromium() -> Result<()> {
             dom.contains(&format!("id=\"{id}\"")),
             "figure `{id}` missing from the DOM"
         );
+    }
+    if with_bench {
+        for id in BENCH_IDS {
+            assert!(
+                dom.contains(&format!("id=\"{id}\"")),
+                "bench figure `{id}` missing from the DOM"
+            );
+        }
+        assert!(
+            html.contains("$ parallax bench --results "),
+            "the bench figures show the command the bench recorded"
+        );
+        let cv = Command::new("/usr/bin/python3")
+            .args(["-c", "import cv2"])
+            .output()
+            .is_ok_and(|o| o.status.success());
+        if cv || parallax_core::require_tools() {
+            assert!(
+                html.contains(BENCH_REFERENCE),
+                "python3-opencv present (or required): the reference series `{BENCH_REFERENCE}` must be drawn"
+            );
+        }
     }
     let shot = tmp.join("report-screenshot.png");
     let st = chrome_cmd(&chrome, &profile)

@@ -5,6 +5,7 @@
 //! * [`time`] — integer-nanosecond timestamps named for their clock.
 //! * [`frame`] — one captured frame: ids, timestamps on every clock, flags, payload.
 //! * [`capture`] — the capture seams (`CaptureBackend`, `Camera`, `TriggerSource`).
+//! * [`command`] — the command line a stage records in its output.
 //! * [`rig`] — the rig-file schema (`rigs/*.toml`), validated into SI units.
 //! * [`limits`] — bounded reads of user-named files and the pixel budget of image decoders.
 //! * [`rng`] — a small seeded PRNG so every synthetic dataset is reproducible bit for bit.
@@ -14,6 +15,7 @@
 
 pub mod bayer;
 pub mod capture;
+pub mod command;
 pub mod frame;
 pub mod image;
 pub mod limits;

@@ -396,6 +396,84 @@ pub fn train_removal(
     cfg: &RemovalConfig,
     mode: RemovalMode,
 ) -> (Trainer, SelectionLog) {
+    let (tr, log, _) = train_removal_logged(ds, prep, cfg, mode, None);
+    (tr, log)
+}
+
+/// One point of a removal run's held-out curve.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RemovalCurvePoint {
+    /// Training seconds so far, every round included, evaluation excluded.
+    pub t_s: f64,
+    /// Training steps so far, every round's field included.
+    pub step: usize,
+    /// What the evaluation returned: mean held-out PSNR outside the masks against the
+    /// captured views (what the field reconstructs), dB.
+    pub psnr: f64,
+    /// Mean PSNR inside the masks against the object-free truth, when the dataset has it, dB.
+    pub psnr_masked: Option<f64>,
+}
+
+/// Held-out evaluation along a removal run: `eval` scores the field being trained as
+/// `(psnr, psnr_masked)` (see [`RemovalCurvePoint`]) every `every` steps and once at the end.
+pub struct RemovalEval<'a> {
+    pub every: usize,
+    pub eval: &'a dyn Fn(&Trainer) -> (f64, Option<f64>),
+}
+
+/// Training time with evaluation left out.
+struct TrainClock {
+    start: std::time::Instant,
+    paused_secs: f64,
+}
+
+impl TrainClock {
+    fn secs(&self) -> f64 {
+        self.start.elapsed().as_secs_f64() - self.paused_secs
+    }
+}
+
+/// Evaluates `tr` when `step` (cumulative over rounds) is due or `last`.
+fn log_point(
+    ev: Option<&RemovalEval>,
+    clock: &mut TrainClock,
+    curve: &mut Vec<RemovalCurvePoint>,
+    tr: &Trainer,
+    step: usize,
+    last: bool,
+) {
+    let Some(ev) = ev else { return };
+    let due = ev.every > 0 && step > 0 && step % ev.every == 0;
+    if !(due || last) || curve.last().is_some_and(|p| p.step == step) {
+        return;
+    }
+    let t_s = clock.secs();
+    let e0 = std::time::Instant::now();
+    let (psnr, psnr_masked) = (ev.eval)(tr);
+    clock.paused_secs += e0.elapsed().as_secs_f64();
+    curve.push(RemovalCurvePoint {
+        t_s,
+        step,
+        psnr,
+        psnr_masked,
+    });
+}
+
+/// [`train_removal`] with a held-out curve: `eval` is called along the run on whichever field
+/// is training (a selection round's or the final one), and returns the points in order.
+pub fn train_removal_logged(
+    ds: &Dataset,
+    prep: &Prepared,
+    cfg: &RemovalConfig,
+    mode: RemovalMode,
+    eval: Option<&RemovalEval>,
+) -> (Trainer, SelectionLog, Vec<RemovalCurvePoint>) {
+    let mut clock = TrainClock {
+        start: std::time::Instant::now(),
+        paused_secs: 0.0,
+    };
+    let mut curve = Vec::new();
+    let mut done = 0usize;
     let mut tcfg = cfg.train.clone();
     tcfg.mv_branch = mode == RemovalMode::ViewSelection;
     let mut views = removal_train_views(ds, prep);
@@ -432,6 +510,8 @@ pub fn train_removal(
             let mut tr = new_trainer(rcfg.clone(), Some(&in_p));
             for _ in 0..rcfg.steps {
                 tr.train_step();
+                done += 1;
+                log_point(eval, &mut clock, &mut curve, &tr, done, false);
             }
             log.kept.push(select_round(&mut tr, &has_mask));
             in_p.copy_from_slice(&tr.in_p);
@@ -439,9 +519,12 @@ pub fn train_removal(
         let mut tr = new_trainer(tcfg, Some(&in_p));
         for _ in 0..tr.cfg.steps {
             tr.train_step();
+            done += 1;
+            log_point(eval, &mut clock, &mut curve, &tr, done, false);
         }
+        log_point(eval, &mut clock, &mut curve, &tr, done, true);
         log.confidence = tr.uncertainty.iter().map(|u| (-u).exp()).collect();
-        return (tr, log);
+        return (tr, log, curve);
     }
     let mut tr = new_trainer(tcfg, None);
     let steps = tr.cfg.steps;
@@ -451,9 +534,12 @@ pub fn train_removal(
             log.kept.push(select_round(&mut tr, &has_mask));
         }
         tr.train_step();
+        done += 1;
+        log_point(eval, &mut clock, &mut curve, &tr, done, false);
     }
+    log_point(eval, &mut clock, &mut curve, &tr, done, true);
     log.confidence = tr.uncertainty.iter().map(|u| (-u).exp()).collect();
-    (tr, log)
+    (tr, log, curve)
 }
 
 /// Removal metrics against the object-free ground truth, averaged over views.
@@ -775,6 +861,86 @@ mod tests {
             contra >= NEAR_DEPTH_MIN_CONTRADICTED,
             "25 % near depth contradicted in only {contra:.3} of pixels < {NEAR_DEPTH_MIN_CONTRADICTED}"
         );
+    }
+
+    /// Each evaluation of the curve test sleeps this long; the curve's clock must leave it out.
+    const EVAL_SLEEP: std::time::Duration = std::time::Duration::from_millis(30);
+
+    #[test]
+    fn removal_curve_follows_every_round_and_leaves_evaluation_out() {
+        let scene = ProceduralScene::new(0);
+        let opts = SceneOptions {
+            width: 16,
+            height: 16,
+            train_views: 6,
+            test_views: 1,
+            with_removable: true,
+            supersample: 1,
+            ..Default::default()
+        };
+        let ds = scene.dataset(&opts).unwrap();
+        let bx = scene.removable_box().padded(0.01);
+        let prep = prepare(
+            &ds,
+            Some(&bx),
+            &PatchMatchInpainter::default(),
+            &MaskOptions::default(),
+        )
+        .unwrap();
+        let eval_fn = |tr: &Trainer| {
+            std::thread::sleep(EVAL_SLEEP);
+            (tr.step as f64, Some(-(tr.step as f64)))
+        };
+        let ev = RemovalEval {
+            every: 20,
+            eval: &eval_fn,
+        };
+        for (start, want_steps, want_field_steps) in [
+            (RoundStart::Continue, vec![20, 40, 60], vec![20, 40, 60]),
+            // One 20-step round field, then the final field's 60 steps.
+            (
+                RoundStart::Restart,
+                vec![20, 40, 60, 80],
+                vec![20, 20, 40, 60],
+            ),
+        ] {
+            let cfg = RemovalConfig {
+                train: TrainConfig {
+                    grid_res: 12,
+                    coarse_res: 6,
+                    upsample_steps: vec![30],
+                    steps: 60,
+                    batch_rays: 256,
+                    ..Default::default()
+                },
+                rounds: 1,
+                round_steps: 20,
+                round_start: start,
+                ..Default::default()
+            };
+            let t0 = std::time::Instant::now();
+            let (tr, log, curve) =
+                train_removal_logged(&ds, &prep, &cfg, RemovalMode::ViewSelection, Some(&ev));
+            let total = t0.elapsed().as_secs_f64();
+            assert_eq!(log.kept.len(), 1, "{start:?}");
+            assert_eq!(tr.step, 60, "{start:?}");
+            let steps: Vec<usize> = curve.iter().map(|p| p.step).collect();
+            let field: Vec<usize> = curve.iter().map(|p| p.psnr as usize).collect();
+            assert_eq!(steps, want_steps, "{start:?}: cumulative steps");
+            assert_eq!(field, want_field_steps, "{start:?}: the field evaluated");
+            assert!(curve.iter().all(|p| p.psnr_masked == Some(-p.psnr)));
+            assert!(
+                curve.windows(2).all(|w| w[0].t_s <= w[1].t_s),
+                "{start:?}: {curve:?}"
+            );
+            // Every evaluation slept EVAL_SLEEP: the last point's training time leaves them out.
+            let slept = curve.len() as f64 * EVAL_SLEEP.as_secs_f64();
+            let last = curve.last().unwrap().t_s;
+            assert!(
+                last >= 0.0 && last <= total - slept,
+                "{start:?}: t_s {last} vs run {total} - evaluations {slept}"
+            );
+        }
     }
 
     #[test]

@@ -168,7 +168,7 @@ pub fn section(page: &mut Page, st: &Stage, all: &[Stage]) -> Result<(), ReportE
         None
     };
     let res = residuals(st)?;
-    let cmd = command(st, rep.as_ref(), all);
+    let cmd = crate::command_or(&cal, || command(st, rep.as_ref(), all));
     let cams = cal["cameras"].as_array().cloned().unwrap_or_default();
     page.section(
         "Calibration",

@@ -42,6 +42,8 @@ pub enum StageKind {
     Reconstruction,
     /// `parallax lightfield disparity`: `lightfield.json`.
     Lightfield,
+    /// `parallax bench --results DIR …`: `bench-<name>.json`.
+    Bench,
 }
 
 impl StageKind {
@@ -52,6 +54,7 @@ impl StageKind {
             StageKind::Rectification => "Rectification",
             StageKind::Reconstruction => "Reconstruction",
             StageKind::Lightfield => "Light field",
+            StageKind::Bench => "Benchmarks",
         }
     }
 }
@@ -82,11 +85,14 @@ fn kinds_of(dir: &Path) -> Vec<StageKind> {
     if dir.join("lightfield.json").is_file() {
         k.push(StageKind::Lightfield);
     }
+    if !crate::bench::results_files(dir).is_empty() {
+        k.push(StageKind::Bench);
+    }
     k
 }
 
 /// Every stage folder at or below `run_dir` (to [`MAX_DEPTH`]), in pipeline order (capture,
-/// calibration, rectification, reconstruction, light field), by path within a kind.
+/// calibration, rectification, reconstruction, light field, benchmarks), by path within a kind.
 pub fn discover(run_dir: &Path) -> Result<Vec<Stage>, ReportError> {
     if !run_dir.is_dir() {
         return Err(ReportError::Io {

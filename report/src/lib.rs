@@ -1,6 +1,6 @@
 //! One self-contained HTML report of a Parallax run (`parallax report RUN_DIR`): the output
 //! folders of `calibrate`, `session record` / `sim … --via-capture`, `rectify`, `recon`,
-//! `lightfield` and `demo`, any subset, found under RUN_DIR. Every figure is drawn here from the
+//! `lightfield`, `demo` and `bench --results`, any subset, found under RUN_DIR. Every figure is drawn here from the
 //! files the stages wrote (plots by plotters as inline SVG, images as PNG data URIs), with the
 //! file and the numbers behind it and the command that made it. No network, no JavaScript.
 //!
@@ -8,6 +8,7 @@
 //! not parse is an error naming the file, a file that is missing only leaves its figure out
 //! with a note saying which file would have drawn it.
 
+pub mod bench;
 pub mod calib;
 pub mod capture;
 pub mod discover;
@@ -49,7 +50,8 @@ pub enum ReportError {
     Plot { title: String, what: String },
     #[error(
         "{0}: no Parallax output found (looked for calibration.json, manifest.json, \
-         rectification.json, metrics.json, lightfield.json up to {depth} folders down)",
+         rectification.json, metrics.json, lightfield.json, bench-*.json up to {depth} folders \
+         down)",
         depth = discover::MAX_DEPTH
     )]
     NothingFound(PathBuf),
@@ -88,6 +90,7 @@ pub fn build_report(run_dir: &Path) -> Result<(String, ReportSummary), ReportErr
             StageKind::Rectification => rectify::section(&mut page, st, &stages)?,
             StageKind::Reconstruction => recon::section(&mut page, st, &stages)?,
             StageKind::Lightfield => lightfield::section(&mut page, st, &stages)?,
+            StageKind::Bench => bench::section(&mut page, st, &stages)?,
         }
     }
     let figures = page.figures();
@@ -132,6 +135,18 @@ pub fn text(v: &serde_json::Value, pointer: &str) -> String {
         Some(serde_json::Value::String(s)) => s.clone(),
         Some(serde_json::Value::Null) | None => String::new(),
         Some(x) => x.to_string(),
+    }
+}
+
+/// The command a stage recorded in its file (`command`, see `parallax_core::command`), else
+/// `template` (a reconstruction with placeholders for what the files do not say), marked so.
+pub fn command_or(v: &serde_json::Value, template: impl FnOnce() -> String) -> String {
+    match v.get("command").and_then(serde_json::Value::as_str) {
+        Some(c) if !c.trim().is_empty() => c.to_string(),
+        _ => format!(
+            "{}   # reconstructed: the stage recorded no command",
+            template()
+        ),
     }
 }
 

@@ -13,16 +13,18 @@ const MAP_W: u32 = 300;
 /// Adds the light-field section of `st`.
 pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), ReportError> {
     let lf = read_json(&st.dir.join("lightfield.json"))?;
-    let cmd = format!(
-        "parallax lightfield disparity --rectified RECTIFIED_DIR --out {} --method {}{}",
-        st.dir.display(),
-        text(&lf, "/method"),
-        if lf["refined"].as_bool() == Some(false) {
-            " --no-refine"
-        } else {
-            ""
-        }
-    );
+    let cmd = crate::command_or(&lf, || {
+        format!(
+            "parallax lightfield disparity --rectified RECTIFIED_DIR --out {} --method {}{}",
+            st.dir.display(),
+            text(&lf, "/method"),
+            if lf["refined"].as_bool() == Some(false) {
+                " --no-refine"
+            } else {
+                ""
+            }
+        )
+    });
     let views = lf["views"].as_array().cloned().unwrap_or_default();
     page.section(
         "Light field",

@@ -736,6 +736,165 @@ pub fn bars(
     Ok(svg)
 }
 
+/// One series of a [`curve_chart`].
+#[derive(Clone, Debug)]
+pub struct CurveSeries {
+    pub label: String,
+    pub points: Vec<(f64, f64)>,
+    pub color: RGBColor,
+    /// A reference run: drawn dashed with hollow square markers, so it reads apart.
+    pub reference: bool,
+}
+
+/// A speed/accuracy chart: series of (cost, accuracy) points, either axis logarithmic,
+/// joined or as a scatter, reference series dashed.
+#[derive(Clone, Debug)]
+pub struct CurveChart {
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    pub series: Vec<CurveSeries>,
+    pub log_x: bool,
+    pub log_y: bool,
+    /// Points only (no lines joining them).
+    pub scatter: bool,
+    /// Horizontal lines: (value, label).
+    pub hlines: Vec<(f64, String)>,
+    pub size: (u32, u32),
+}
+
+/// Range of a log axis over `r` (positive), widened by half a decade-ish on each side.
+fn log_range(r: (f64, f64)) -> std::ops::Range<f64> {
+    (r.0 / 1.5)..(r.1 * 1.5)
+}
+
+/// Draws a [`CurveChart`]. Non-positive values on a log axis are left out; a chart with no
+/// point left is an error.
+pub fn curve_chart(c: &CurveChart) -> Result<String, ReportError> {
+    let e = perr(&c.title);
+    let keep_x = |x: f64| x.is_finite() && (!c.log_x || x > 0.0);
+    let keep_y = |y: f64| y.is_finite() && (!c.log_y || y > 0.0);
+    let pts = || {
+        c.series
+            .iter()
+            .flat_map(|s| s.points.iter().copied())
+            .filter(|p| keep_x(p.0) && keep_y(p.1))
+    };
+    let xs = extent(pts().map(|p| p.0));
+    let ys = extent(
+        pts()
+            .map(|p| p.1)
+            .chain(c.hlines.iter().map(|h| h.0).filter(|&y| keep_y(y))),
+    );
+    let (Some(xr), Some(yr)) = (xs, ys) else {
+        return Err(ReportError::Plot {
+            title: c.title.clone(),
+            what: "no finite points".into(),
+        });
+    };
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, c.size).into_drawing_area();
+        root.fill(&WHITE).map_err(&e)?;
+        let mut b = ChartBuilder::on(&root);
+        b.caption(&c.title, (FONT, 15))
+            .margin(10)
+            .x_label_area_size(38)
+            .y_label_area_size(62);
+        let (xl, xh) = if c.log_x {
+            let r = log_range(xr);
+            (r.start, r.end)
+        } else {
+            let r = padded(xr, 0.05);
+            (r.start, r.end)
+        };
+        let (yl, yh) = if c.log_y {
+            let r = log_range(yr);
+            (r.start, r.end)
+        } else {
+            let r = padded(yr, 0.08);
+            (r.start, r.end)
+        };
+        macro_rules! draw {
+            ($xr:expr, $yr:expr) => {{
+                let mut ch = b.build_cartesian_2d($xr, $yr).map_err(&e)?;
+                ch.configure_mesh()
+                    .x_desc(&c.x_label)
+                    .y_desc(&c.y_label)
+                    .x_label_formatter(&|v| format_sig(*v))
+                    .y_label_formatter(&|v| format_sig(*v))
+                    .light_line_style(RGBColor(235, 238, 242))
+                    .draw()
+                    .map_err(&e)?;
+                for (v, label) in c.hlines.iter().filter(|h| keep_y(h.0)) {
+                    ch.draw_series(LineSeries::new(
+                        vec![(xl, *v), (xh, *v)],
+                        GREY_C.stroke_width(1),
+                    ))
+                    .map_err(&e)?
+                    .label(label.clone())
+                    .legend(|(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 18, y)], GREY_C.stroke_width(1))
+                    });
+                }
+                for s in &c.series {
+                    let p: Vec<(f64, f64)> = s
+                        .points
+                        .iter()
+                        .copied()
+                        .filter(|p| keep_x(p.0) && keep_y(p.1))
+                        .collect();
+                    let col = s.color;
+                    if s.reference {
+                        if !c.scatter && p.len() > 1 {
+                            ch.draw_series(DashedLineSeries::new(
+                                p.clone(),
+                                6,
+                                4,
+                                col.stroke_width(2),
+                            ))
+                            .map_err(&e)?;
+                        }
+                        ch.draw_series(p.iter().map(|&q| {
+                            EmptyElement::at(q)
+                                + Rectangle::new([(-5, -5), (5, 5)], col.stroke_width(2))
+                        }))
+                        .map_err(&e)?
+                        .label(s.label.clone())
+                        .legend(move |(x, y)| {
+                            Rectangle::new([(x + 4, y - 5), (x + 14, y + 5)], col.stroke_width(2))
+                        });
+                    } else {
+                        if !c.scatter && p.len() > 1 {
+                            ch.draw_series(LineSeries::new(p.clone(), col.stroke_width(2)))
+                                .map_err(&e)?;
+                        }
+                        ch.draw_series(p.iter().map(|&q| Circle::new(q, 4, col.filled())))
+                            .map_err(&e)?
+                            .label(s.label.clone())
+                            .legend(move |(x, y)| Circle::new((x + 9, y), 4, col.filled()));
+                    }
+                }
+                ch.configure_series_labels()
+                    .position(SeriesLabelPosition::UpperRight)
+                    .background_style(WHITE.mix(0.85))
+                    .border_style(RGBColor(200, 205, 210))
+                    .label_font((FONT, 11))
+                    .draw()
+                    .map_err(&e)?;
+            }};
+        }
+        match (c.log_x, c.log_y) {
+            (false, false) => draw!(xl..xh, yl..yh),
+            (true, false) => draw!((xl..xh).log_scale(), yl..yh),
+            (false, true) => draw!(xl..xh, (yl..yh).log_scale()),
+            (true, true) => draw!((xl..xh).log_scale(), (yl..yh).log_scale()),
+        }
+        root.present().map_err(&e)?;
+    }
+    Ok(svg)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -792,5 +951,58 @@ mod tests {
         );
         assert!(h.contains("#606060"), "no-value grey");
         assert!(histogram("h", "x", &[f64::NAN], 4, BLUE_C, (100, 100)).is_err());
+    }
+
+    #[test]
+    fn curve_chart_draws_log_axes_and_reference_and_drops_non_positive() {
+        let chart = |log_x, log_y, pts: Vec<(f64, f64)>| CurveChart {
+            title: "trade".into(),
+            x_label: "s".into(),
+            y_label: "px".into(),
+            series: vec![
+                CurveSeries {
+                    label: "ours".into(),
+                    points: pts,
+                    color: BLUE_C,
+                    reference: false,
+                },
+                CurveSeries {
+                    label: "mrcal (reference)".into(),
+                    points: vec![(0.5, 0.2), (0.8, 0.1)],
+                    color: GREY_C,
+                    reference: true,
+                },
+            ],
+            log_x,
+            log_y,
+            scatter: false,
+            hlines: vec![(0.15, "goal".into())],
+            size: (400, 300),
+        };
+        for (lx, ly) in [(false, false), (true, false), (false, true), (true, true)] {
+            let s =
+                curve_chart(&chart(lx, ly, vec![(0.1, 0.3), (1.0, 0.05), (0.0, -1.0)])).unwrap();
+            assert!(
+                s.starts_with("<svg") && s.contains("mrcal (reference)"),
+                "log {lx} {ly}"
+            );
+            // The reference is dashed: plotters draws a dashed path as one short line per
+            // dash, many more than the one line of the plain series and the goal line.
+            let lines = s.matches("<polyline").count() + s.matches("<line").count();
+            assert!(
+                lines > 6,
+                "log {lx} {ly}: {lines} lines: no dashed reference?"
+            );
+        }
+        // Only non-positive points on a log axis and a log line out of range: nothing to draw
+        // for the series, the reference still is.
+        let s = curve_chart(&chart(true, true, vec![(0.0, 1.0), (-1.0, 2.0)])).unwrap();
+        assert!(s.contains("ours"));
+        let empty = CurveChart {
+            series: vec![],
+            hlines: vec![],
+            ..chart(false, false, vec![])
+        };
+        assert!(curve_chart(&empty).is_err());
     }
 }

@@ -120,17 +120,19 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
     }
     let removal = m.get("removal").is_some() || m.get("removal_box").is_some();
     let calib = text(&m, "/cameras/calibration_dir");
-    let cmd = format!(
-        "parallax recon --dataset DATASET{}{} --steps {} --out {}",
-        if calib.is_empty() {
-            String::new()
-        } else {
-            format!(" --calibration {calib}")
-        },
-        if removal { " --remove" } else { "" },
-        text(&m, "/steps"),
-        st.dir.display()
-    );
+    let cmd = crate::command_or(&m, || {
+        format!(
+            "parallax recon --dataset DATASET{}{} --steps {} --out {}",
+            if calib.is_empty() {
+                String::new()
+            } else {
+                format!(" --calibration {calib}")
+            },
+            if removal { " --remove" } else { "" },
+            text(&m, "/steps"),
+            st.dir.display()
+        )
+    });
     let mut summary = format!(
         "{} steps in {} s on the {} renderer",
         text(&m, "/steps"),
@@ -154,7 +156,7 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
         );
     }
     page.section("Reconstruction", &st.rel, &summary);
-    psnr_curve(page, st, &m, &cmd)?;
+    psnr_curve(page, st, &m, removal, &cmd)?;
     views(page, st, &m, removal, &cmd)?;
     if removal {
         removal_table(page, &m);
@@ -176,11 +178,17 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
     Ok(())
 }
 
-fn psnr_curve(page: &mut Page, st: &Stage, m: &Value, cmd: &str) -> Result<(), ReportError> {
+fn psnr_curve(
+    page: &mut Page,
+    st: &Stage,
+    m: &Value,
+    removal: bool,
+    cmd: &str,
+) -> Result<(), ReportError> {
     let Some(log) = m["psnr_curve"].as_array().filter(|l| !l.is_empty()) else {
         page.note(
             &format!(
-                "{}: no `psnr_curve` (written by `parallax recon` without removal): no PSNR-vs-time curve",
+                "{}: no `psnr_curve` (a run from before removal runs logged one, or no held-out views): no PSNR-vs-time curve",
                 rel(st, "metrics.json")
             ),
             false,
@@ -191,16 +199,38 @@ fn psnr_curve(page: &mut Page, st: &Stage, m: &Value, cmd: &str) -> Result<(), R
         .iter()
         .map(|e| (num(e, "/t_s"), num(e, "/psnr")))
         .collect();
+    let masked: Vec<(f64, f64)> = log
+        .iter()
+        .map(|e| (num(e, "/t_s"), num(e, "/psnr_masked")))
+        .filter(|p| p.1.is_finite())
+        .collect();
+    let mut series = vec![plot::Series {
+        label: if removal {
+            "outside the masks, against the captured views".into()
+        } else {
+            "mean over the held-out views".into()
+        },
+        points: pts.clone(),
+        color: plot::BLUE_C,
+        markers: true,
+    }];
+    if !masked.is_empty() {
+        series.push(plot::Series {
+            label: "inside the masks, against the object-free truth".into(),
+            points: masked,
+            color: plot::ORANGE_C,
+            markers: true,
+        });
+    }
     let svg = plot::line_chart(&plot::LineChart {
-        title: "held-out PSNR while training".into(),
+        title: if removal {
+            "removal run: held-out PSNR while training".into()
+        } else {
+            "held-out PSNR while training".into()
+        },
         x_label: "training time, s".into(),
         y_label: "PSNR dB".into(),
-        series: vec![plot::Series {
-            label: "mean over the held-out views".into(),
-            points: pts.clone(),
-            color: plot::BLUE_C,
-            markers: true,
-        }],
+        series,
         log_y: false,
         hlines: vec![],
         size: (620, 340),
@@ -211,9 +241,14 @@ fn psnr_curve(page: &mut Page, st: &Stage, m: &Value, cmd: &str) -> Result<(), R
             (
                 format!("step {}", text(e, "/step")),
                 format!(
-                    "{} s: {} dB",
+                    "{} s: {} dB{}",
                     fmt(num(e, "/t_s"), 2),
-                    fmt(num(e, "/psnr"), 2)
+                    fmt(num(e, "/psnr"), 2),
+                    if num(e, "/psnr_masked").is_finite() {
+                        format!(", in the masks {} dB", fmt(num(e, "/psnr_masked"), 2))
+                    } else {
+                        String::new()
+                    }
                 ),
             )
         })
@@ -222,9 +257,17 @@ fn psnr_curve(page: &mut Page, st: &Stage, m: &Value, cmd: &str) -> Result<(), R
         id: "recon-psnr-curve".into(),
         title: "PSNR against training time".into(),
         content: Content::Svg(svg),
-        caption: "Mean PSNR of the renders of the held-out views, evaluated during training (the \
-                  evaluation time is not counted)."
-            .into(),
+        caption: if removal {
+            "Object removal: mean PSNR of the held-out renders outside the object masks (what \
+             the field reconstructs) and, where the dataset has the object-free truth, inside \
+             them, evaluated during training, selection rounds included (evaluation time not \
+             counted)."
+                .into()
+        } else {
+            "Mean PSNR of the renders of the held-out views, evaluated during training (the \
+             evaluation time is not counted)."
+                .into()
+        },
         sources: vec![rel(st, "metrics.json")],
         command: cmd.to_string(),
         numbers,

@@ -20,10 +20,12 @@ const GAP: u32 = 4;
 /// Adds the rectification section of `st`.
 pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), ReportError> {
     let r = read_json(&st.dir.join("rectification.json"))?;
-    let cmd = format!(
-        "parallax rectify --calibration CALIBRATION_DIR --images FRAMESET_DIR --out {} [--target T.toml] [--truth truth.json]",
-        st.dir.display()
-    );
+    let cmd = crate::command_or(&r, || {
+        format!(
+            "parallax rectify --calibration CALIBRATION_DIR --images FRAMESET_DIR --out {} [--target T.toml] [--truth truth.json]",
+            st.dir.display()
+        )
+    });
     page.section(
         "Rectification",
         &st.rel,

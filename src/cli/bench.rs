@@ -1,9 +1,24 @@
 //! `parallax bench …`: one subcommand per stage. Each prints what it measured beside a
-//! reference run in the same process (ratios), with the command line that reproduces it.
+//! reference run in the same process (ratios), with the command line that reproduces it;
+//! with `--results DIR` it also writes its curves as JSON there (see [`super::bench_out`]).
 
-use clap::Subcommand;
+use std::path::PathBuf;
 
+use clap::{Args, Subcommand};
+
+use super::bench_out::BenchResults;
 use super::{bench_calib, bench_capture, bench_detect, bench_inpaint, bench_lightfield, recon};
+
+/// `parallax bench [--results DIR] <bench>`.
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// Also write the results as JSON into this folder (`bench-<bench>.json`), where
+    /// `parallax report DIR` finds them and draws the speed/accuracy curves.
+    #[arg(long, global = true)]
+    pub results: Option<PathBuf>,
+    #[command(subcommand)]
+    pub cmd: BenchCommand,
+}
 
 /// Benchmarks.
 #[derive(Subcommand, Debug)]
@@ -26,16 +41,32 @@ pub enum BenchCommand {
     Studio(super::bench_studio::BenchStudioArgs),
 }
 
-/// Runs one benchmark.
-pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
-    match cmd {
-        BenchCommand::Calib(a) => bench_calib::run(a),
-        BenchCommand::Capture(a) => bench_capture::run(a),
-        BenchCommand::Detect(a) => bench_detect::run(a),
-        BenchCommand::Recon(a) => recon::run_bench_recon(&a),
-        BenchCommand::Inpaint(a) => bench_inpaint::run(a),
-        BenchCommand::Lightfield(a) => bench_lightfield::run(a),
+/// Runs one benchmark; writes its results file when `--results` is given.
+pub fn run(b: BenchArgs) -> anyhow::Result<()> {
+    let name = match &b.cmd {
+        BenchCommand::Calib(_) => "calib",
+        BenchCommand::Capture(_) => "capture",
+        BenchCommand::Detect(_) => "detect",
+        BenchCommand::Recon(_) => "recon",
+        BenchCommand::Inpaint(_) => "inpaint",
+        BenchCommand::Lightfield(_) => "lightfield",
         #[cfg(feature = "cluster")]
-        BenchCommand::Studio(a) => super::bench_studio::run(a),
+        BenchCommand::Studio(_) => "studio",
+    };
+    let mut out = BenchResults::new(name);
+    match b.cmd {
+        BenchCommand::Calib(a) => bench_calib::run(a, &mut out)?,
+        BenchCommand::Capture(a) => bench_capture::run(a, &mut out)?,
+        BenchCommand::Detect(a) => bench_detect::run(a, &mut out)?,
+        BenchCommand::Recon(a) => recon::run_bench_recon(&a, &mut out)?,
+        BenchCommand::Inpaint(a) => bench_inpaint::run(a, &mut out)?,
+        BenchCommand::Lightfield(a) => bench_lightfield::run(a, &mut out)?,
+        #[cfg(feature = "cluster")]
+        BenchCommand::Studio(a) => super::bench_studio::run(a)?,
     }
+    if let Some(dir) = &b.results {
+        let path = out.write(dir)?;
+        println!("results: {}", path.display());
+    }
+    Ok(())
 }

@@ -17,6 +17,8 @@ use parallax_calib::dataset::Dataset;
 use parallax_calib::lens::{Lens, LensModelKind};
 use parallax_calib::solve::LmOptions;
 
+use super::bench_out::{pt, BenchResults, Curve};
+
 /// Default location of the reference benchmark (relative to the repository root).
 const DEFAULT_BENCH_DIR: &str = "../shared/bench/calib";
 
@@ -187,7 +189,7 @@ fn mrcal_reference(bench_dir: &Path, dataset: &str, lensmodel: &str) -> Option<s
         .cloned()
 }
 
-pub fn run(a: BenchCalibArgs) -> anyhow::Result<()> {
+pub fn run(a: BenchCalibArgs, out: &mut BenchResults) -> anyhow::Result<()> {
     let kind = LensModelKind::from_name(&a.lens_model)?;
     let with_mrcal = !a.no_mrcal && mrcal_available();
     if !a.no_mrcal && !with_mrcal {
@@ -204,6 +206,22 @@ pub fn run(a: BenchCalibArgs) -> anyhow::Result<()> {
     );
     println!("| dataset | model | ours cpu s | mrcal cpu s | ours/mrcal | auto chose | auto cpu s | auto/mrcal | ours diff obs px | mrcal diff obs px | ours rot deg | mrcal rot deg | ours trans mm | mrcal trans mm | outliers |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut solve = Curve::new(
+        "solve",
+        &format!("{} per dataset: ours beside mrcal", kind.mrcal_name()),
+        "solve CPU s (single thread)",
+        "worst observed-region projection difference to truth, px",
+        true,
+    );
+    solve.log_x = true;
+    solve.log_y = true;
+    solve.note =
+        "One point per dataset; mrcal's CPU time measured in this run, its error from the \
+                  committed results.json (the same recipe)."
+            .into();
+    let (mut ours_pts, mut mrcal_pts) = (Vec::new(), Vec::new());
+    let mut mrcal_by_ds = Vec::new();
+    let mut rows = Vec::new();
     for name in a
         .datasets
         .split(',')
@@ -245,6 +263,20 @@ pub fn run(a: BenchCalibArgs) -> anyhow::Result<()> {
         };
         let r = mrcal_reference(&a.bench_dir, name, kind.mrcal_name());
         let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
+        let ours_d = sc
+            .as_ref()
+            .map_or(f64::NAN, |s| s.diff_fit_worst_observed_px);
+        let mrcal_d = r
+            .as_ref()
+            .and_then(|r| r["diff_fit_worst_observed_px"].as_f64())
+            .unwrap_or(f64::NAN);
+        ours_pts.push(pt(cpu, ours_d, name));
+        mrcal_pts.push(pt(m_cpu.unwrap_or(f64::NAN), mrcal_d, name));
+        mrcal_by_ds.push((name.to_string(), m_cpu.unwrap_or(f64::NAN), mrcal_d));
+        rows.push(serde_json::json!({"dataset": name, "model": kind.mrcal_name(), "ours_cpu_s": cpu,
+            "mrcal_cpu_s": m_cpu, "auto_model": auto_model, "auto_cpu_s": auto_cpu,
+            "ours_diff_obs_px": sc.as_ref().map(|s| s.diff_fit_worst_observed_px), "mrcal_diff_obs_px": r.as_ref().and_then(|r| r["diff_fit_worst_observed_px"].as_f64()),
+            "outliers": cal.report.n_outliers}));
         println!(
             "| {name} | {} | {cpu:.3} | {} | {} | {auto_model} | {auto_cpu:.3} | {} | {} | {} | {} | {} | {} | {} | {} |",
             kind.mrcal_name(),
@@ -261,16 +293,24 @@ pub fn run(a: BenchCalibArgs) -> anyhow::Result<()> {
             cal.report.n_outliers,
         );
     }
+    solve.series(&format!("ours ({})", kind.mrcal_name()), false, ours_pts);
+    solve.series("mrcal (reference)", true, mrcal_pts);
+    out.curve(solve);
+    out.data = serde_json::json!({"datasets": rows});
     if a.trade {
-        trade(&a)?;
+        trade(&a, &mrcal_by_ds, out)?;
     }
     if a.scaling {
-        scaling(a.max_cameras)?;
+        scaling(a.max_cameras, out)?;
     }
     Ok(())
 }
 
-fn trade(a: &BenchCalibArgs) -> anyhow::Result<()> {
+fn trade(
+    a: &BenchCalibArgs,
+    mrcal_by_ds: &[(String, f64, f64)],
+    out: &mut BenchResults,
+) -> anyhow::Result<()> {
     println!(
         "\n# trade curves: held-out error per ladder model, and reduced budgets (fixed model)"
     );
@@ -297,6 +337,37 @@ fn trade(a: &BenchCalibArgs) -> anyhow::Result<()> {
         );
         println!("| model | params | held-out px | train px | fit s | cv s | within noise |");
         println!("|---|---|---|---|---|---|---|");
+        let mut ladder = Curve::new(
+            &format!("ladder-{name}"),
+            &format!(
+                "{name}: lens-model ladder (auto chose {})",
+                cal.report.lensmodel
+            ),
+            "fit + cross-validation s",
+            "held-out RMS px",
+            true,
+        );
+        ladder.note = "Each model of the ladder: its cross-validated held-out error against what \
+                       fitting and validating it cost; the train RMS beside (a gap = overfit)."
+            .into();
+        let cands = &cal.report.selection.candidates;
+        ladder.series(
+            "held-out",
+            false,
+            cands
+                .iter()
+                .map(|c| pt(c.fit_seconds + c.cv_seconds, c.heldout_rms_px, c.lensmodel))
+                .collect(),
+        );
+        ladder.series(
+            "train",
+            false,
+            cands
+                .iter()
+                .map(|c| pt(c.fit_seconds + c.cv_seconds, c.train_rms_px, c.lensmodel))
+                .collect(),
+        );
+        out.curve(ladder);
         for c in &cal.report.selection.candidates {
             println!(
                 "| {} | {} | {:.4} | {:.4} | {:.3} | {:.3} | {} |",
@@ -311,6 +382,18 @@ fn trade(a: &BenchCalibArgs) -> anyhow::Result<()> {
         }
         println!("| budget | cpu s | diff obs px | RMS px | outliers |");
         println!("|---|---|---|---|---|");
+        let mut budget = Curve::new(
+            &format!("budget-{name}"),
+            &format!("{name}: solver budgets ({})", cal.report.lensmodel),
+            "solve CPU s (single thread)",
+            "worst observed-region projection difference to truth, px",
+            true,
+        );
+        budget.log_y = true;
+        budget.note = "Reduced iteration and outlier-pass budgets of one fixed model; mrcal's \
+                       solve of the timed comparison's model as the reference point."
+            .into();
+        let mut budget_pts = Vec::new();
         for (label, iters, passes) in [
             ("iters 5", 5, 6),
             ("iters 10", 10, 6),
@@ -335,6 +418,7 @@ fn trade(a: &BenchCalibArgs) -> anyhow::Result<()> {
             let d = truth
                 .as_ref()
                 .map(|t| score(&ds, t, &c2.models).diff_fit_worst_observed_px);
+            budget_pts.push(pt(cpu2, d.unwrap_or(f64::NAN), label));
             println!(
                 "| {label} | {cpu2:.3} | {} | {:.4} | {} |",
                 d.map_or("-".into(), |d| format!("{d:.4}")),
@@ -342,14 +426,30 @@ fn trade(a: &BenchCalibArgs) -> anyhow::Result<()> {
                 c2.report.n_outliers
             );
         }
+        budget.series("ours", false, budget_pts);
+        if let Some((_, m_cpu, m_d)) = mrcal_by_ds.iter().find(|m| m.0 == name) {
+            budget.series("mrcal (reference)", true, vec![pt(*m_cpu, *m_d, "mrcal")]);
+        }
+        out.curve(budget);
     }
     Ok(())
 }
 
-fn scaling(max_cameras: usize) -> anyhow::Result<()> {
+fn scaling(max_cameras: usize, out: &mut BenchResults) -> anyhow::Result<()> {
     println!("\n# scaling: synthetic planar rigs, OPENCV4 truth and fit, 0.3 px noise, no uncertainty maps");
     println!("| cameras | frames | observations | corners | cpu s | wall s | peak RSS MiB | RMS px | focal err % |");
     println!("|---|---|---|---|---|---|---|---|---|");
+    let mut sc = Curve::new(
+        "scaling",
+        "solve time against problem size (synthetic planar rigs, OPENCV4)",
+        "observed corners",
+        "solve CPU s (single thread)",
+        true,
+    );
+    sc.log_x = true;
+    sc.log_y = true;
+    sc.note = "Time, not accuracy: how the solve grows with cameras × frames.".into();
+    let mut by_frames: Vec<(usize, Vec<(f64, f64, String)>)> = vec![(40, vec![]), (200, vec![])];
     for cams in [8usize, 16, 32, 64]
         .into_iter()
         .filter(|&c| c <= max_cameras)
@@ -382,6 +482,9 @@ fn scaling(max_cameras: usize) -> anyhow::Result<()> {
                 .zip(&truth.lenses)
                 .map(|(m, t)| (m.lens.params[0] / t.params[0] - 1.0).abs() * 100.0)
                 .fold(0.0, f64::max);
+            if let Some(s) = by_frames.iter_mut().find(|s| s.0 == frames) {
+                s.1.push(pt(ds.num_corners() as f64, cpu, format!("{cams} cameras")));
+            }
             println!(
                 "| {cams} | {} | {} | {} | {cpu:.2} | {wall:.2} | {:.0} | {:.4} | {ferr:.4} |",
                 ds.frame_ids.len(),
@@ -392,5 +495,9 @@ fn scaling(max_cameras: usize) -> anyhow::Result<()> {
             );
         }
     }
+    for (frames, pts) in by_frames {
+        sc.series(&format!("{frames} frames"), false, pts);
+    }
+    out.curve(sc);
     Ok(())
 }

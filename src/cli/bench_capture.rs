@@ -514,7 +514,7 @@ fn recorder_max(
     Ok(bytes as f64 / secs / 1e6)
 }
 
-pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
+pub fn run(a: BenchCaptureArgs, out: &mut super::bench_out::BenchResults) -> anyhow::Result<()> {
     let rig = bench_rig(&a)?;
     let frame_bytes = u64::from(a.width) * u64::from(a.height);
     let offered_mb_s = frame_bytes as f64 * a.cameras as f64 * a.fps / 1e6;
@@ -598,6 +598,34 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
                 pairs.push((rec, d));
             }
         }
+        let mut curve = super::bench_out::Curve::new(
+            "write-rate",
+            "recorder against dd, the same bytes the same way",
+            "pair",
+            "MB/s (flushed to disk)",
+            false,
+        );
+        curve.note = "Each pair runs the recorder and dd on the same bytes back to back (order \
+                      alternating); dd is the reference the recorder's writer is held to."
+            .into();
+        for (name, _, _, pairs) in &modes {
+            let pts = |k: usize| -> Vec<(f64, f64, String)> {
+                pairs
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| {
+                        super::bench_out::pt(
+                            (i + 1) as f64,
+                            if k == 0 { p.0 } else { p.1 },
+                            format!("pair {}", i + 1),
+                        )
+                    })
+                    .collect()
+            };
+            curve.series(&format!("recorder, {name}"), false, pts(0));
+            curve.series(&format!("dd, {name} (reference)"), true, pts(1));
+        }
+        out.curve(curve);
         for (name, _, direct_io, pairs) in &modes {
             let ratios: Vec<f64> = pairs.iter().map(|(r, d)| r / d).collect();
             let recs: Vec<f64> = pairs.iter().map(|p| p.0).collect();
@@ -691,7 +719,7 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
     // Phase 5: the codec table.
     let real_root = super::bench_codec::real_images_dir(a.real_images.as_deref());
     if a.codec_repeats > 0 {
-        codec_table(&a, real_root.as_deref())?;
+        codec_table(&a, real_root.as_deref(), out)?;
     }
 
     // Phase 6: rates beyond the disk.
@@ -721,7 +749,11 @@ pub fn run(a: BenchCaptureArgs) -> anyhow::Result<()> {
 }
 
 /// Phase 5: ratio and MB/s per core of every candidate on every image set.
-fn codec_table(a: &BenchCaptureArgs, real_root: Option<&Path>) -> anyhow::Result<()> {
+fn codec_table(
+    a: &BenchCaptureArgs,
+    real_root: Option<&Path>,
+    out: &mut super::bench_out::BenchResults,
+) -> anyhow::Result<()> {
     use super::bench_codec as bc;
     let load0 = bc::load_average();
     let t = Instant::now();
@@ -750,7 +782,29 @@ fn codec_table(a: &BenchCaptureArgs, real_root: Option<&Path>) -> anyhow::Result
         t.elapsed().as_secs_f64(),
         load0.map_or("-".into(), |l| format!("{l:.1}"))
     );
-    bc::print_table(&sets, a.codec_repeats)?;
+    let cells = bc::print_table(&sets, a.codec_repeats)?;
+    let mut curve = super::bench_out::Curve::new(
+        "codecs",
+        "lossless codecs: compression ratio against encoding speed",
+        "encode MB/s per core (raw pixels per CPU second)",
+        "compression ratio",
+        false,
+    );
+    curve.scatter = true;
+    curve.log_x = true;
+    curve.note = "One point per codec and image set; raw frames (ratio 1) are the reference line \
+                  a codec must rise above at a rate the rig can sustain."
+        .into();
+    curve.lines.push((1.0, "raw (ratio 1)".into()));
+    for c in super::bench_codec::Candidate::ALL {
+        let pts = cells
+            .iter()
+            .filter(|x| x.2 == c.name())
+            .map(|x| super::bench_out::pt(x.3.enc_mb_cpu_s, x.3.ratio, format!("{} {}", x.0, x.1)))
+            .collect();
+        curve.series(c.name(), false, pts);
+    }
+    out.curve(curve);
     println!(
         "  load average at the end {}",
         bc::load_average().map_or("-".into(), |l| format!("{l:.1}"))

@@ -499,8 +499,12 @@ pub fn measure(c: Candidate, set: &ImageSet, repeats: usize) -> anyhow::Result<C
     })
 }
 
-/// Prints the table over `sets`.
-pub fn print_table(sets: &[ImageSet], repeats: usize) -> anyhow::Result<()> {
+/// Prints the table over `sets`; returns its cells as (image set, format, codec, cell).
+pub fn print_table(
+    sets: &[ImageSet],
+    repeats: usize,
+) -> anyhow::Result<Vec<(String, String, &'static str, Cell)>> {
+    let mut cells = Vec::new();
     println!(
         "  {:<28} {:<22} {:<10} {:>6} {:>15} {:>15}",
         "images", "format", "codec", "ratio", "enc MB/s/core", "dec MB/s/core"
@@ -523,8 +527,14 @@ pub fn print_table(sets: &[ImageSet], repeats: usize) -> anyhow::Result<()> {
                 cell.dec_mb_cpu_s,
                 cell.dec_mb_wall_s
             );
+            cells.push((
+                set.source.to_string(),
+                set.format.to_string(),
+                c.name(),
+                cell,
+            ));
         }
     }
     println!("  (MB/s of raw pixels per CPU second of the one coding thread; wall-clock MB/s in brackets)");
-    Ok(())
+    Ok(cells)
 }

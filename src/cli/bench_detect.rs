@@ -12,6 +12,8 @@ use parallax_calib::detect::{ChessboardDetector, CornerRefinement, Detector};
 use parallax_calib::Target;
 use parallax_core::Rng;
 use serde_json::{json, Value};
+
+use super::bench_out::{pt, BenchResults, Curve};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -210,7 +212,7 @@ fn ratios(t: &[Tally]) -> (String, String) {
     )
 }
 
-pub fn run(args: DetectArgs) -> Result<()> {
+pub fn run(args: DetectArgs, out: &mut BenchResults) -> Result<()> {
     let target = Target::Chessboard {
         rows: 6,
         cols: 9,
@@ -273,6 +275,8 @@ pub fn run(args: DetectArgs) -> Result<()> {
     );
     let mut results = Vec::new();
     let mut totals: Vec<Tally> = vec![Tally::default(); 4];
+    // Per detector: (ms/image, corner RMS px, recall, condition).
+    let mut per_cond: Vec<Vec<(f64, f64, f64, String)>> = vec![Vec::new(); 4];
     for (ci, cond) in conditions().iter().enumerate() {
         let mut rng = Rng::derive(args.seed, ci as u64);
         let mut paths = Vec::new();
@@ -339,6 +343,9 @@ pub fn run(args: DetectArgs) -> Result<()> {
                 format!("{:.3}/{:.4}/{:.1}", t.recall(), t.rms(), t.ms_per_image())
             }
         };
+        for (k, t) in tallies.iter().enumerate().filter(|(_, t)| t.boards > 0) {
+            per_cond[k].push((t.ms_per_image(), t.rms(), t.recall(), cond.name.clone()));
+        }
         let (ratio_sb, ratio_classic) = ratios(&tallies);
         println!(
             "{:<16} {:>22} {:>22} {:>22} {:>22} {:>14} {:>14}",
@@ -403,6 +410,41 @@ pub fn run(args: DetectArgs) -> Result<()> {
     } else {
         super::bench_detect_tags::run(&args, &tmp)?
     };
+    let names = [
+        ("ours, gradient", false),
+        ("ours, symmetry", false),
+        ("OpenCV classic (reference)", true),
+        ("OpenCV SB (reference)", true),
+    ];
+    for (metric, ylabel, lower) in [
+        ("rms", "corner RMS px (found corners)", true),
+        ("recall", "corner recall", false),
+    ] {
+        let mut c = Curve::new(
+            &format!("detect-{metric}"),
+            &format!("chessboard detection: {metric} against time, per condition"),
+            "ms per image (fastest call, one thread)",
+            ylabel,
+            lower,
+        );
+        c.scatter = true;
+        c.log_x = true;
+        c.note = "One point per render condition (blur, noise, tilt, barrel) and detector; \
+                  OpenCV timed the same way inside python."
+            .into();
+        for (k, (name, reference)) in names.iter().enumerate() {
+            let pts = per_cond[k]
+                .iter()
+                .map(|p| pt(p.0, if metric == "rms" { p.1 } else { p.2 }, p.3.clone()))
+                .collect();
+            c.series(name, *reference, pts);
+        }
+        out.curve(c);
+    }
+    out.data = json!({"conditions": results,
+        "all": {"ours_gradient": totals[0].json(), "ours_symmetry": totals[1].json(),
+                "opencv_classic": totals[2].json(), "opencv_sb": totals[3].json()},
+        "aprilgrid": aprilgrid});
     if let Some(out) = &args.out {
         std::fs::write(
             out,

@@ -117,7 +117,7 @@ fn candidates(args: &BenchInpaintArgs) -> Result<Vec<(String, Box<dyn Inpainter>
     Ok(v)
 }
 
-pub fn run(args: BenchInpaintArgs) -> Result<()> {
+pub fn run(args: BenchInpaintArgs, out: &mut super::bench_out::BenchResults) -> Result<()> {
     let dir = std::env::temp_dir().join(format!("parallax_bench_inpaint_{}", std::process::id()));
     eprintln!(
         "rendering the simulator room ({} px wide, {} positions)",
@@ -157,6 +157,37 @@ pub fn run(args: BenchInpaintArgs) -> Result<()> {
             metrics,
         });
     }
+    let mut c = super::bench_out::Curve::new(
+        "inpaint",
+        &format!("inpainters on {}: masked PSNR against time", sc.name),
+        "ms per view (best of the timing passes)",
+        "PSNR in the mask dB",
+        false,
+    );
+    c.scatter = true;
+    c.log_x = true;
+    c.note = "One point per inpainter and setting; the reference diffusion (OpenCV's Telea \
+              or Navier–Stokes when present) as its own series."
+        .into();
+    let mut names: Vec<String> = rows.iter().map(|r| r.inpainter.clone()).collect();
+    names.dedup();
+    for n in names {
+        let pts = rows
+            .iter()
+            .filter(|r| r.inpainter == n)
+            .map(|r| {
+                super::bench_out::pt(
+                    r.ms_per_view,
+                    r.metrics.psnr_masked_db.unwrap_or(f64::NAN),
+                    r.settings.clone(),
+                )
+            })
+            .collect();
+        let reference = n.contains("opencv") || n.contains("reference");
+        c.series(&n, reference, pts);
+    }
+    out.curve(c);
+    out.data = serde_json::to_value(&rows)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {

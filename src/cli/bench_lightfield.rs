@@ -26,6 +26,7 @@ use parallax_recon::metrics::psnr;
 use std::path::PathBuf;
 use std::time::Instant;
 
+use super::bench_out::{pt, BenchResults, Curve};
 use super::lightfield::{hci_render, refine_options, rung_options, MatchArgs, Rung};
 
 #[derive(Args, Debug)]
@@ -53,7 +54,7 @@ const GOAL_HCI_PSNR_DB: f64 = 36.0;
 const GOAL_SIM_PSNR_DB: f64 = 30.0;
 const GOAL_SIM_RENDER_MS: f64 = 50.0;
 
-pub fn run(a: BenchLightfieldArgs) -> Result<()> {
+pub fn run(a: BenchLightfieldArgs, out: &mut BenchResults) -> Result<()> {
     let data = a.data.clone().unwrap_or_else(|| {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/bench/lightfield")
     });
@@ -66,8 +67,9 @@ pub fn run(a: BenchLightfieldArgs) -> Result<()> {
             &data,
             "backgammon",
             Some((GOAL_BACKGAMMON_BADPIX, GOAL_BACKGAMMON_MSE100)),
+            out,
         )?;
-        hci_synthesis(&data)?;
+        hci_synthesis(&data, out)?;
     } else {
         println!(
             "HCI: {} not found, skipped",
@@ -79,10 +81,11 @@ pub fn run(a: BenchLightfieldArgs) -> Result<()> {
             &data,
             "antinous",
             Some((GOAL_ANTINOUS_BADPIX, f64::INFINITY)),
+            out,
         )?;
     }
     if !a.skip_sim {
-        sim_array(a.render_repeats.max(1))?;
+        sim_array(a.render_repeats.max(1), out)?;
     }
     Ok(())
 }
@@ -96,7 +99,12 @@ fn match_args(rung: Rung, refine: bool) -> MatchArgs {
     }
 }
 
-fn hci_disparity(data: &std::path::Path, name: &str, goal: Option<(f64, f64)>) -> Result<()> {
+fn hci_disparity(
+    data: &std::path::Path,
+    name: &str,
+    goal: Option<(f64, f64)>,
+    out: &mut BenchResults,
+) -> Result<()> {
     let dir = data.join(name);
     let scene = hci::read_scene(&dir)?;
     let lf = &scene.light_field;
@@ -121,6 +129,17 @@ fn hci_disparity(data: &std::path::Path, name: &str, goal: Option<(f64, f64)>) -
         "  {:<14} BadPix0.07 {zb:>6.2} %   BadPix0.03     -      MSE×100 {zm:>7.3}",
         "all zero"
     );
+    let mut curve = Curve::new(
+        &format!("hci-{name}"),
+        &format!("HCI {name}: centre-view disparity per rung"),
+        "disparity time, s",
+        "BadPix0.07 %",
+        true,
+    );
+    curve.note = "Each rung of the matcher (missing pixels count as bad); the all-zero map is \
+                  the reference every rung must beat, the goal of issue 14 a line."
+        .into();
+    let mut rungs = Vec::new();
     for (label, rung, refine) in [
         ("BM", Rung::Bm, false),
         ("SGM", Rung::Sgm, false),
@@ -141,6 +160,7 @@ fn hci_disparity(data: &std::path::Path, name: &str, goal: Option<(f64, f64)>) -
             .map(|d| if d.is_finite() { *d } else { 0.0 })
             .collect();
         let (b7f, msef) = badpix_mse(&filled, &gt, w, h, b, 0.07).context("no pixels")?;
+        rungs.push(pt(secs, b7f, label));
         let goal_txt = match goal {
             Some((gb, gm)) if refine => format!(
                 "  goal BadPix ≤ {gb} %{}: {}",
@@ -162,10 +182,20 @@ fn hci_disparity(data: &std::path::Path, name: &str, goal: Option<(f64, f64)>) -
             100.0 * cov
         );
     }
+    curve.series("ours", false, rungs);
+    curve.series(
+        "all-zero map (reference)",
+        true,
+        vec![pt(0.0, zb, "all zero")],
+    );
+    if let Some((gb, _)) = goal {
+        curve.lines.push((gb, format!("goal ≤ {gb} %")));
+    }
+    out.curve(curve);
     Ok(())
 }
 
-fn hci_synthesis(data: &std::path::Path) -> Result<()> {
+fn hci_synthesis(data: &std::path::Path, out: &mut BenchResults) -> Result<()> {
     let scene = hci::read_scene(&data.join("backgammon"))?;
     let lf = &scene.light_field;
     let centre = lf.index_of(hci::CENTRE_VIEW).context("no centre view")?;
@@ -193,9 +223,31 @@ fn hci_synthesis(data: &std::path::Path) -> Result<()> {
     {
         let (label, rung, refine) = ("SGM+refine", Rung::Sgm, true);
         let t = Instant::now();
-        let (out, p) = hci_render(&scene, hci::CENTRE_VIEW, &[], &match_args(rung, refine))?;
+        let (rendered, p) = hci_render(&scene, hci::CENTRE_VIEW, &[], &match_args(rung, refine))?;
         let p = p.context("psnr")?;
-        let holes = out.holes.iter().filter(|&&h| h).count() as f64 / out.holes.len() as f64;
+        let holes =
+            rendered.holes.iter().filter(|&&h| h).count() as f64 / rendered.holes.len() as f64;
+        let mut curve = Curve::new(
+            "hci-synthesis",
+            "HCI backgammon: centre view rendered from the other 8",
+            "time incl. disparity, s",
+            "PSNR dB (15-px crop)",
+            false,
+        );
+        curve.note = "DIBR with our disparity beside the plain mean of the 4 unwarped \
+                      neighbours (the reference geometry must beat)."
+            .into();
+        curve.series(
+            "ours (DIBR)",
+            false,
+            vec![pt(t.elapsed().as_secs_f64(), p, label)],
+        );
+        curve.series(
+            "mean of neighbours (reference)",
+            true,
+            vec![pt(0.0, p_mean, "mean")],
+        );
+        out.curve(curve);
         println!(
             "  DIBR, {label:<11} disparity of the 8 sources PSNR {p:.2} dB   ({:.1} s incl. disparity, holes {:.2} %)   goal ≥ {GOAL_HCI_PSNR_DB} dB: {}",
             t.elapsed().as_secs_f64(),
@@ -236,7 +288,7 @@ fn process_cpu_secs() -> f64 {
     tv(u.ru_utime) + tv(u.ru_stime)
 }
 
-fn sim_array(repeats: usize) -> Result<()> {
+fn sim_array(repeats: usize, out: &mut BenchResults) -> Result<()> {
     use parallax_sim::render::{RayMap, Scene};
     let f = SIM_F_AT_2048 * SIM_W as f64 / 2048.0;
     let (cx, cy) = ((SIM_W as f64 - 1.0) * 0.5, (SIM_H as f64 - 1.0) * 0.5);
@@ -334,9 +386,10 @@ fn sim_array(repeats: usize) -> Result<()> {
             THREADS_OF_THE_GOAL
         );
         ms.sort_by(f64::total_cmp);
-        let out = last.context("no render")?;
-        let p = psnr(&out.rgb, &lf.views[SIM_HELD_OUT].rgb, Some(&mask)).context("psnr")?;
-        let holes = out.holes.iter().filter(|&&h| h).count() as f64 / out.holes.len() as f64;
+        let rendered = last.context("no render")?;
+        let p = psnr(&rendered.rgb, &lf.views[SIM_HELD_OUT].rgb, Some(&mask)).context("psnr")?;
+        let holes =
+            rendered.holes.iter().filter(|&&h| h).count() as f64 / rendered.holes.len() as f64;
         Ok((p, ms[ms.len() / 2], 100.0 * holes))
     };
     let true_maps: Vec<&DisparityMap> = sources.iter().map(|&k| &truth[k]).collect();
@@ -371,6 +424,23 @@ fn sim_array(repeats: usize) -> Result<()> {
             100.0 * errs.iter().filter(|&&e| e > 1.0).count() as f64 / errs.len().max(1) as f64;
         let refs: Vec<&DisparityMap> = est.iter().collect();
         let (p, ms, holes) = timed(&refs)?;
+        let mut curve = Curve::new(
+            "sim-array",
+            "simulated 4×2 array: held-out camera rendered from the other 7",
+            "render ms/view (median)",
+            "PSNR dB",
+            false,
+        );
+        curve.note = "DIBR with the estimated disparity beside DIBR with the true disparity (the \
+                      reference: what the renderer gives with perfect geometry)."
+            .into();
+        curve.series("estimated disparity", false, vec![pt(ms, p, label)]);
+        curve.series(
+            "true disparity (reference)",
+            true,
+            vec![pt(ms_true, p_true, "truth")],
+        );
+        out.curve(curve);
         println!(
             "  DIBR, {label:<10} disparity:        PSNR {p:.2} dB, render {ms:.1} ms/view, holes {holes:.2} %   (disparity of 7 views {dsecs:.1} s, |err| median {med:.3} px, > 1 px {bad1:.1} %)   goals ≥ {GOAL_SIM_PSNR_DB} dB, ≤ {GOAL_SIM_RENDER_MS} ms: {}",
             if p >= GOAL_SIM_PSNR_DB && ms <= GOAL_SIM_RENDER_MS { "met" } else { "NOT met" }

@@ -314,6 +314,9 @@ struct LightfieldFile {
     method: String,
     refined: bool,
     disparity_range: (f64, f64),
+    /// The command line that wrote this file (absent when not known).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    command: Option<String>,
 }
 
 fn rectified_range(lf: &LightField, m: &MatchArgs) -> (f64, f64) {
@@ -363,6 +366,7 @@ pub fn rectified_disparity_stage(
         method: format!("{:?}", m.method).to_lowercase(),
         refined: !m.no_refine,
         disparity_range: range,
+        command: parallax_core::command::current(),
     };
     std::fs::write(
         out.join("lightfield.json"),

@@ -12,6 +12,7 @@ mod bench_detect;
 mod bench_detect_tags;
 mod bench_inpaint;
 mod bench_lightfield;
+mod bench_out;
 #[cfg(feature = "cluster")]
 mod bench_studio;
 mod calibrate;
@@ -62,8 +63,7 @@ pub enum Command {
     /// Record a session in the foreground, or check/repair one.
     Session(session::SessionArgs),
     /// Benchmarks: each prints what it measured beside a reference run.
-    #[command(subcommand)]
-    Bench(bench::BenchCommand),
+    Bench(bench::BenchArgs),
     /// One self-contained HTML report over a run's output folders (any subset of the stages).
     Report(report::ReportArgs),
     /// Rectify one frameset of a planar array with a common rectification.

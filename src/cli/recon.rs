@@ -16,7 +16,8 @@ use parallax_recon::inpaint::PatchMatchInpainter;
 use parallax_recon::io::{write_depth_png, write_png_unit};
 use parallax_recon::metrics::{mean, psnr, ssim};
 use parallax_recon::removal::{
-    inpaint_only, prepare, score, train_removal, RemovalConfig, RemovalMode, RoundStart,
+    inpaint_only, prepare, score, train_removal_logged, RemovalConfig, RemovalEval, RemovalMode,
+    RoundStart,
 };
 use parallax_recon::scene::{ProceduralScene, SceneOptions};
 use parallax_recon::train::Rendered;
@@ -779,6 +780,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             )?;
         }
         let metrics = serde_json::json!({
+            "command": parallax_core::command::current(),
             "heldout_psnr_db": mean(ps),
             "heldout_ssim": mean(ss),
             "train_secs": secs,
@@ -834,7 +836,40 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     } else {
         RemovalMode::ViewSelection
     };
-    let (tr, sel) = train_removal(&ds, &prep, &cfg, mode);
+    // The held-out curve: PSNR outside the masks against the captured views (what the field
+    // reconstructs, available on every dataset) and inside them against the object-free
+    // truth where the dataset has one, as many points as a budgeted run's curve.
+    let outside: Vec<parallax_core::ImageF32> = prep
+        .test_masks
+        .iter()
+        .map(|m| {
+            let mut o = m.clone();
+            o.data.iter_mut().for_each(|x| *x = 1.0 - *x);
+            o
+        })
+        .collect();
+    let heldout = |tr: &Trainer| -> (f64, Option<f64>) {
+        let (mut out_db, mut in_db) = (Vec::new(), Vec::new());
+        for ((v, m), o) in ds.test.iter().zip(&prep.test_masks).zip(&outside) {
+            let r = tr.render(&v.camera, ds.background);
+            out_db.push(psnr(&r.rgb, &v.composited(ds.background), Some(o)));
+            if let Some(clean) = &v.clean_rgb {
+                in_db.push(psnr(&r.rgb, clean, Some(m)));
+            }
+        }
+        (mean(out_db).unwrap_or(f64::NAN), mean(in_db))
+    };
+    let total_steps = cfg.train.steps
+        + match (mode, cfg.round_start) {
+            (RemovalMode::ViewSelection, RoundStart::Restart) => cfg.rounds * cfg.round_steps,
+            _ => 0,
+        };
+    let ev = RemovalEval {
+        every: (total_steps / parallax_recon::budget::CURVE_POINTS).max(1),
+        eval: &heldout,
+    };
+    let (tr, sel, curve) =
+        train_removal_logged(&ds, &prep, &cfg, mode, (!ds.test.is_empty()).then_some(&ev));
     let secs = t0.elapsed().as_secs_f64();
     let renders = ds
         .test
@@ -874,6 +909,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         (None, None)
     };
     let metrics = serde_json::json!({
+        "command": parallax_core::command::current(),
         "mode": mode,
         "inpainter": inp.name(),
         "removal_box": bx,
@@ -884,6 +920,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         "selection": sel,
         "rounds": cfg.rounds,
         "round_start": cfg.round_start,
+        "psnr_curve": curve,
         "renderer": renderer.name(),
         "cameras": cameras,
         "path": render_path(args, &ds, &tr, &renderer)?,
@@ -936,6 +973,7 @@ fn run_recon_dynamic(
         )?;
     }
     let metrics = serde_json::json!({
+        "command": parallax_core::command::current(),
         "mode": "remove_dynamic",
         "inpainter": inp.name(),
         "cameras": cameras,
@@ -965,7 +1003,10 @@ fn run_recon_dynamic(
 }
 
 /// Runs `parallax bench recon`.
-pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
+pub fn run_bench_recon(
+    args: &BenchReconArgs,
+    out: &mut super::bench_out::BenchResults,
+) -> Result<()> {
     let want_removal = args.only.is_empty() || args.only.iter().any(|p| p == "removal");
     let removal_scene = if want_removal && !args.quick {
         let dir =
@@ -990,6 +1031,8 @@ pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
         budget_clock: args.budget_clock.into(),
     };
     let report = run_bench(&opts, &|s| eprintln!("{s}"))?;
+    bench_recon_curves(&report, out);
+    out.data = serde_json::to_value(&report)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -1024,6 +1067,106 @@ pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The curves of `parallax bench recon`: held-out PSNR against training time per run (grid
+/// runs, lego), and removal's masked PSNR per mode beside inpainting alone.
+fn bench_recon_curves(
+    report: &parallax_recon::bench::BenchReport,
+    out: &mut super::bench_out::BenchResults,
+) {
+    use super::bench_out::{pt, Curve};
+    for (id, title, runs) in [
+        (
+            "psnr-grid",
+            "radiance field: held-out PSNR while training, per configuration",
+            &report.runs,
+        ),
+        (
+            "psnr-lego",
+            "lego_100: held-out PSNR while training, per time budget",
+            &report.lego_runs,
+        ),
+    ] {
+        // CPU seconds when every point has them (a shared machine), else wall seconds.
+        let cpu = runs
+            .iter()
+            .all(|r| r.curve.iter().all(|p| p.train_cpu_secs.is_some()));
+        let mut c = Curve::new(
+            id,
+            title,
+            if cpu {
+                "training CPU s"
+            } else {
+                "training s (wall)"
+            },
+            "held-out PSNR dB",
+            false,
+        );
+        c.note = "Each run's evaluation points (evaluation time not counted); a configuration \
+                  is better where its curve lies up and to the left."
+            .into();
+        for r in runs {
+            let pts = r
+                .curve
+                .iter()
+                .map(|p| {
+                    let t = if cpu {
+                        p.train_cpu_secs.unwrap_or(f64::NAN)
+                    } else {
+                        p.train_secs
+                    };
+                    pt(t, p.heldout_psnr_db, format!("step {}", p.step))
+                })
+                .collect();
+            c.series(
+                &format!("{} ({}x{}, grid {})", r.name, r.width, r.height, r.grid_res),
+                false,
+                pts,
+            );
+        }
+        out.curve(c);
+    }
+    for (id, rm) in [
+        ("removal-room", &report.removal),
+        ("removal-procedural", &report.removal_procedural),
+    ] {
+        let Some(rm) = rm else { continue };
+        let mut c = Curve::new(
+            id,
+            &format!("object removal on {}: masked PSNR per mode", rm.scene),
+            "training s (wall)",
+            "PSNR in the mask against the object-free truth, dB",
+            false,
+        );
+        c.note =
+            "Inpainting each view alone (no training) is the reference the field must beat.".into();
+        let db = |v: Option<f64>| v.unwrap_or(f64::NAN);
+        c.series(
+            "inpaint only (reference)",
+            true,
+            vec![pt(0.0, db(rm.inpaint_only_db), rm.inpainter.clone())],
+        );
+        c.series(
+            "all views",
+            false,
+            vec![pt(
+                rm.train_secs_all_views,
+                db(rm.all_views_db),
+                "all views",
+            )],
+        );
+        c.series(
+            "view selection",
+            false,
+            vec![pt(
+                rm.train_secs_view_selection,
+                db(rm.view_selection_db),
+                "view selection",
+            )],
+        );
+        out.curve(c);
+    }
 }
 
 #[cfg(test)]

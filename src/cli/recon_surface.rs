@@ -147,6 +147,7 @@ pub fn run_recon_surface(
         None
     };
     let metrics = serde_json::json!({
+        "command": parallax_core::command::current(),
         "method": "neus_sdf_grid",
         "heldout_psnr_db": mean(ps),
         "heldout_ssim": mean(ss),

@@ -271,6 +271,9 @@ struct RectificationFile<'a> {
     /// detections number the board differently (`[a, b, [framesets]]`).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     corner_numbering_mismatches: Vec<(u32, u32, Vec<i64>)>,
+    /// The command line that wrote this file (absent when not known).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    command: Option<String>,
 }
 
 /// Reads a simulator truth.json: the true camera of every calibrated one, in the same order.
@@ -541,6 +544,7 @@ pub fn run(args: RectifyArgs) -> Result<()> {
     std::fs::write(
         args.out.join("rectification.json"),
         serde_json::to_string_pretty(&RectificationFile {
+            command: parallax_core::command::current(),
             rectification: &written,
             downsample: args.downsample,
             framesets: sets.len(),

@@ -171,6 +171,10 @@ pub struct CalibrationReport {
     pub stages: Vec<fit::StageReport>,
     pub warnings: Vec<String>,
     pub seconds: f64,
+    /// The command line that wrote this file ([`parallax_core::command::current`] when
+    /// [`Calibration::write`] ran), absent when not known.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub command: Option<String>,
 }
 
 /// An observation by camera id and frame id.
@@ -623,6 +627,7 @@ fn finish(
         stages: fit.stages.clone(),
         warnings,
         seconds: t0.elapsed().as_secs_f64(),
+        command: None,
     };
     Calibration {
         report,
@@ -653,7 +658,11 @@ impl Calibration {
             )?;
         }
         let p = dir.join("calibration.json");
-        let text = serde_json::to_string_pretty(&self.report)
+        let mut report = self.report.clone();
+        if report.command.is_none() {
+            report.command = parallax_core::command::current();
+        }
+        let text = serde_json::to_string_pretty(&report)
             .map_err(|e| CalibError::Failed(format!("serialising the report: {e}")))?;
         std::fs::write(&p, text).map_err(|source| CalibError::Io {
             path: p.display().to_string(),
