@@ -443,7 +443,7 @@ fn log_point(
     last: bool,
 ) {
     let Some(ev) = ev else { return };
-    let due = ev.every > 0 && step > 0 && step % ev.every == 0;
+    let due = ev.every > 0 && step > 0 && step.is_multiple_of(ev.every);
     if !(due || last) || curve.last().is_some_and(|p| p.step == step) {
         return;
     }

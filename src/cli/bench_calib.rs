@@ -449,7 +449,7 @@ fn scaling(max_cameras: usize, out: &mut BenchResults) -> anyhow::Result<()> {
     sc.log_x = true;
     sc.log_y = true;
     sc.note = "Time, not accuracy: how the solve grows with cameras × frames.".into();
-    let mut by_frames: Vec<(usize, Vec<(f64, f64, String)>)> = vec![(40, vec![]), (200, vec![])];
+    let mut by_frames: Vec<(usize, Vec<super::bench_out::Pt>)> = vec![(40, vec![]), (200, vec![])];
     for cams in [8usize, 16, 32, 64]
         .into_iter()
         .filter(|&c| c <= max_cameras)

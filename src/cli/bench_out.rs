@@ -74,7 +74,7 @@ impl Curve {
     }
 
     /// Adds a series of `(x, y, label)`; points with a non-finite coordinate are left out.
-    pub fn series(&mut self, label: &str, reference: bool, pts: Vec<(f64, f64, String)>) {
+    pub fn series(&mut self, label: &str, reference: bool, pts: Vec<Pt>) {
         let points: Vec<Point> = pts
             .into_iter()
             .filter(|p| p.0.is_finite() && p.1.is_finite())
@@ -134,7 +134,10 @@ impl BenchResults {
     }
 }
 
+/// A point before it is a [`Point`]: `(x, y, label)`.
+pub type Pt = (f64, f64, String);
+
 /// `(x, y, label)` shorthand.
-pub fn pt(x: f64, y: f64, label: impl Into<String>) -> (f64, f64, String) {
+pub fn pt(x: f64, y: f64, label: impl Into<String>) -> Pt {
     (x, y, label.into())
 }
