@@ -27,7 +27,8 @@ use crate::io::{write_depth_png, write_png_unit};
 use crate::metrics::{mean, psnr, ssim};
 use crate::recording::{RecordingOptions, RecordingReport};
 use crate::removal::{
-    inpaint_only, prepare, score, train_removal, RemovalConfig, RemovalMetrics, RemovalMode,
+    inpaint_only, prepare, score, train_removal_logged, RemovalConfig, RemovalCurvePoint, RemovalEval,
+    RemovalMetrics, RemovalMode,
     RoundStart, SelectionLog,
 };
 use crate::train::{Rendered, TrainConfig, Trainer};
@@ -344,6 +345,8 @@ pub struct FieldReport {
     pub renderer: String,
     pub cameras: CamerasUsed,
     pub path: Option<RenderPathReport>,
+    /// The command line that ran the job ([`parallax_core::command::current`]).
+    pub command: Option<String>,
 }
 
 /// metrics.json of object removal.
@@ -361,9 +364,13 @@ pub struct RemovalReport {
     pub selection: SelectionLog,
     pub rounds: usize,
     pub round_start: RoundStart,
+    /// Held-out PSNR while training: outside the masks against the captured views, inside
+    /// them against the object-free truth where the dataset has one.
+    pub psnr_curve: Vec<RemovalCurvePoint>,
     pub renderer: String,
     pub cameras: CamerasUsed,
     pub path: Option<RenderPathReport>,
+    pub command: Option<String>,
 }
 
 /// metrics.json of dynamic-object removal.
@@ -376,6 +383,7 @@ pub struct DynamicJobReport {
     pub train_secs: f64,
     pub steps: usize,
     pub dynamic: DynamicReport,
+    pub command: Option<String>,
 }
 
 /// What a job did: metrics.json.
@@ -672,6 +680,7 @@ fn run_field(
         renderer: renderer.name(),
         cameras,
         path,
+        command: parallax_core::command::current(),
     })
 }
 
@@ -711,7 +720,40 @@ fn run_removal(
     for (v, (rgb, _)) in ds.train.iter().zip(&prep.inpainted) {
         write_png_unit(&out.join("inpainted").join(format!("{}.png", v.name)), rgb)?;
     }
-    let (tr, sel) = train_removal(ds, &prep, &cfg, r.mode);
+    // The held-out curve: PSNR outside the masks against the captured views (what the field
+    // reconstructs, available on every dataset) and inside them against the object-free
+    // truth where the dataset has one, as many points as a budgeted run's curve.
+    let outside: Vec<parallax_core::ImageF32> = prep
+        .test_masks
+        .iter()
+        .map(|m| {
+            let mut o = m.clone();
+            o.data.iter_mut().for_each(|x| *x = 1.0 - *x);
+            o
+        })
+        .collect();
+    let heldout = |tr: &Trainer| -> (f64, Option<f64>) {
+        let (mut out_db, mut in_db) = (Vec::new(), Vec::new());
+        for ((v, m), o) in ds.test.iter().zip(&prep.test_masks).zip(&outside) {
+            let rd = tr.render(&v.camera, ds.background);
+            out_db.push(psnr(&rd.rgb, &v.composited(ds.background), Some(o)));
+            if let Some(clean) = &v.clean_rgb {
+                in_db.push(psnr(&rd.rgb, clean, Some(m)));
+            }
+        }
+        (mean(out_db).unwrap_or(f64::NAN), mean(in_db))
+    };
+    let total_steps = cfg.train.steps
+        + match (r.mode, cfg.round_start) {
+            (RemovalMode::ViewSelection, RoundStart::Restart) => cfg.rounds * cfg.round_steps,
+            _ => 0,
+        };
+    let ev = RemovalEval {
+        every: (total_steps / crate::budget::CURVE_POINTS).max(1),
+        eval: &heldout,
+    };
+    let (tr, sel, psnr_curve) =
+        train_removal_logged(ds, &prep, &cfg, r.mode, (!ds.test.is_empty()).then_some(&ev));
     let secs = t0.elapsed().as_secs_f64();
     let renders = ds
         .test
@@ -760,9 +802,11 @@ fn run_removal(
         selection: sel,
         rounds: cfg.rounds,
         round_start: cfg.round_start,
+        psnr_curve,
         renderer: renderer.name(),
         cameras,
         path,
+        command: parallax_core::command::current(),
     })
 }
 
@@ -798,5 +842,6 @@ fn run_dynamic_job(
         train_secs: secs,
         steps: opts.train.steps(),
         dynamic: run.report,
+        command: parallax_core::command::current(),
     })
 }

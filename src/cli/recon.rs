@@ -722,7 +722,10 @@ fn render_path_options(args: &ReconArgs) -> RenderPathOptions {
 }
 
 /// Runs `parallax bench recon`.
-pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
+pub fn run_bench_recon(
+    args: &BenchReconArgs,
+    out: &mut super::bench_out::BenchResults,
+) -> Result<()> {
     let want_removal = args.only.is_empty() || args.only.iter().any(|p| p == "removal");
     let removal_scene = if want_removal && !args.quick {
         let dir =
@@ -747,6 +750,8 @@ pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
         budget_clock: args.budget_clock.into(),
     };
     let report = run_bench(&opts, &|s| eprintln!("{s}"))?;
+    bench_recon_curves(&report, out);
+    out.data = serde_json::to_value(&report)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -781,6 +786,106 @@ pub fn run_bench_recon(args: &BenchReconArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The curves of `parallax bench recon`: held-out PSNR against training time per run (grid
+/// runs, lego), and removal's masked PSNR per mode beside inpainting alone.
+fn bench_recon_curves(
+    report: &parallax_recon::bench::BenchReport,
+    out: &mut super::bench_out::BenchResults,
+) {
+    use super::bench_out::{pt, Curve};
+    for (id, title, runs) in [
+        (
+            "psnr-grid",
+            "radiance field: held-out PSNR while training, per configuration",
+            &report.runs,
+        ),
+        (
+            "psnr-lego",
+            "lego_100: held-out PSNR while training, per time budget",
+            &report.lego_runs,
+        ),
+    ] {
+        // CPU seconds when every point has them (a shared machine), else wall seconds.
+        let cpu = runs
+            .iter()
+            .all(|r| r.curve.iter().all(|p| p.train_cpu_secs.is_some()));
+        let mut c = Curve::new(
+            id,
+            title,
+            if cpu {
+                "training CPU s"
+            } else {
+                "training s (wall)"
+            },
+            "held-out PSNR dB",
+            false,
+        );
+        c.note = "Each run's evaluation points (evaluation time not counted); a configuration \
+                  is better where its curve lies up and to the left."
+            .into();
+        for r in runs {
+            let pts = r
+                .curve
+                .iter()
+                .map(|p| {
+                    let t = if cpu {
+                        p.train_cpu_secs.unwrap_or(f64::NAN)
+                    } else {
+                        p.train_secs
+                    };
+                    pt(t, p.heldout_psnr_db, format!("step {}", p.step))
+                })
+                .collect();
+            c.series(
+                &format!("{} ({}x{}, grid {})", r.name, r.width, r.height, r.grid_res),
+                false,
+                pts,
+            );
+        }
+        out.curve(c);
+    }
+    for (id, rm) in [
+        ("removal-room", &report.removal),
+        ("removal-procedural", &report.removal_procedural),
+    ] {
+        let Some(rm) = rm else { continue };
+        let mut c = Curve::new(
+            id,
+            &format!("object removal on {}: masked PSNR per mode", rm.scene),
+            "training s (wall)",
+            "PSNR in the mask against the object-free truth, dB",
+            false,
+        );
+        c.note =
+            "Inpainting each view alone (no training) is the reference the field must beat.".into();
+        let db = |v: Option<f64>| v.unwrap_or(f64::NAN);
+        c.series(
+            "inpaint only (reference)",
+            true,
+            vec![pt(0.0, db(rm.inpaint_only_db), rm.inpainter.clone())],
+        );
+        c.series(
+            "all views",
+            false,
+            vec![pt(
+                rm.train_secs_all_views,
+                db(rm.all_views_db),
+                "all views",
+            )],
+        );
+        c.series(
+            "view selection",
+            false,
+            vec![pt(
+                rm.train_secs_view_selection,
+                db(rm.view_selection_db),
+                "view selection",
+            )],
+        );
+        out.curve(c);
+    }
 }
 
 #[cfg(test)]

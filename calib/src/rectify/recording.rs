@@ -339,6 +339,9 @@ pub struct RectificationReport {
     /// detections number the board differently (`[a, b, [framesets]]`).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub corner_numbering_mismatches: Vec<(u32, u32, Vec<i64>)>,
+    /// The command line that wrote this file (absent when not known).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub command: Option<String>,
 }
 
 /// Reads a simulator truth.json: the true camera of every calibrated one, in the same order.
@@ -638,6 +641,7 @@ pub fn rectify_recording(opts: &RectifyOptions) -> Result<RectifyRun, RectifyErr
             p99: GOAL_P99_PX,
         },
         corner_numbering_mismatches,
+        command: parallax_core::command::current(),
     };
     let path = opts.out.join(RECTIFICATION_FILE);
     let text = serde_json::to_string_pretty(&report).map_err(|e| RectifyError::Io {

@@ -452,6 +452,9 @@ pub struct StageReport {
     pub path: Vec<StagePathView>,
     pub held_out: Option<HeldOutReport>,
     pub seconds: f64,
+    /// The command line that ran the stage (absent when not known, e.g. in-process calls).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub command: Option<String>,
 }
 
 /// The matching options of a stage on `lf`.
@@ -594,6 +597,7 @@ pub fn run_rectified_stage(
         path,
         held_out,
         seconds: started.elapsed().as_secs_f64(),
+        command: parallax_core::command::current(),
     };
     let json = out.join("lightfield.json");
     let text = serde_json::to_string_pretty(&report).map_err(|e| ReconError::Json {
