@@ -482,6 +482,25 @@ fn studio_12_cameras_record_gather_calibrate() {
         report.incomplete.len()
     );
     check_gathered_flags(&gathered, &report);
+    // Every part logged its clocks each heartbeat (what a part without a trigger log merges
+    // by): the offsets in it are its host's own, within the estimator's bound (+1 ms for the
+    // loaded machine, as above).
+    for (part_dir, want) in host_dirs.iter().zip(OFFSETS_NS) {
+        let path = part_dir.join(parallax_studio::clocklog::CLOCK_FILE);
+        let log = std::fs::read_to_string(&path).unwrap();
+        let recs: Vec<parallax_studio::clocklog::ClockRecord> = log
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert!(!recs.is_empty(), "{}: no clock record", path.display());
+        for r in &recs {
+            assert!(
+                (r.offset_ns - want).abs() <= r.bound_ns + 1_000_000,
+                "{}: {r:?}, host offset {want}",
+                path.display()
+            );
+        }
+    }
     // Correctly merged: the gathered frame of studio camera c at frameset k is, byte for byte,
     // the frame its host stored for its k-th trigger (every host fired trigger k as its own
     // k-th: one part each, from the pipeline's start).

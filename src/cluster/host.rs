@@ -7,8 +7,10 @@
 //! from the engine once it has a schedule, so a recording goes on while the server is away.
 //!
 //! Every fired trigger is appended to the part's `studio-triggers.jsonl` (studio trigger ↔ the
-//! pipeline's trigger sequence); a detected clock step re-appends the triggers timed since the
-//! last good estimate, marked suspect. A host that starts while the key-value store says a
+//! pipeline's trigger sequence), and every heartbeat the rig clock, the host clock and the
+//! studio offset to its `studio-clock.jsonl` (parts without triggers merge by studio time); a
+//! detected clock step re-appends the triggers timed since the last good estimate, marked
+//! suspect. A host that starts while the key-value store says a
 //! session is active rejoins it as a new part and fires the triggers still ahead.
 
 use std::collections::VecDeque;
@@ -21,6 +23,7 @@ use anyhow::{bail, Context};
 use futures_util::StreamExt;
 use parallax_core::time::host_mono_now_ns;
 use parallax_studio::clock::{ClockStep, OffsetEstimator, RoundTrip};
+use parallax_studio::clocklog::{append_clock, ClockRecord, CLOCK_FILE};
 use parallax_studio::manifest::{
     append_trigger, HostPart, PartState, TriggerRecord, TriggerSchedule, TRIGGERS_FILE,
 };
@@ -83,6 +86,8 @@ struct Part {
     part: u32,
     dir: PathBuf,
     log: std::fs::File,
+    /// `studio-clock.jsonl`: rig clock ↔ host clock ↔ studio offset, for merging by time.
+    clock_log: std::fs::File,
     records: Vec<TriggerRecord>,
     pending: VecDeque<(u64, i64)>,
     state: PartState,
@@ -320,11 +325,18 @@ fn start_part(
         .append(true)
         .open(&log_path)
         .with_context(|| format!("creating {}", log_path.display()))?;
+    let clock_path = dir.join(CLOCK_FILE);
+    let clock_log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&clock_path)
+        .with_context(|| format!("creating {}", clock_path.display()))?;
     let p = Part {
         session_id: session_id.to_string(),
         part,
         dir,
         log,
+        clock_log,
         records: Vec::new(),
         pending: triggers.into_iter().collect(),
         state: PartState::Recording,
@@ -559,7 +571,12 @@ async fn heartbeat_task(
         tick.tick().await;
         beats += 1;
         let s = sh.clone();
-        let Ok(status) = tokio::task::spawn_blocking(move || host_status(&s)).await else {
+        let Ok(status) = tokio::task::spawn_blocking(move || {
+            log_clock(&s);
+            host_status(&s)
+        })
+        .await
+        else {
             continue;
         };
         if client
@@ -579,6 +596,30 @@ async fn heartbeat_task(
                 Err(e) => tracing::debug!("host {}: part not stored: {e:#}", sh.cfg.host),
             }
         }
+    }
+}
+
+/// Appends the rig clock, the host clock and the studio offset, read together, to the
+/// recording part's clock log: parts merged by studio time (no trigger log) need it, and it
+/// costs ~100 bytes per heartbeat.
+fn log_clock(sh: &Shared) {
+    let Some(est) = lock(&sh.estimator).estimate() else {
+        return;
+    };
+    // The pipeline's rig clock (the rows' `host_mono_ns`), then the host clock.
+    let rig_ns = sh.app.pipeline.status().clock_ns;
+    let r = ClockRecord {
+        rig_ns,
+        host_ns: sh.cfg.clock.now_ns(),
+        offset_ns: est.offset_ns,
+        bound_ns: est.bound_ns,
+    };
+    let mut cur = lock(&sh.part);
+    let Some(p) = cur.as_mut().filter(|p| p.state == PartState::Recording) else {
+        return;
+    };
+    if let Err(e) = append_clock(&mut p.clock_log, &r) {
+        tracing::error!("host {}: clock log: {e}", sh.cfg.host);
     }
 }
 
