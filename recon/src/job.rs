@@ -27,9 +27,8 @@ use crate::io::{write_depth_png, write_png_unit};
 use crate::metrics::{mean, psnr, ssim};
 use crate::recording::{RecordingOptions, RecordingReport};
 use crate::removal::{
-    inpaint_only, prepare, score, train_removal_logged, RemovalConfig, RemovalCurvePoint, RemovalEval,
-    RemovalMetrics, RemovalMode,
-    RoundStart, SelectionLog,
+    inpaint_only, prepare, score, train_removal_logged, RemovalConfig, RemovalCurvePoint,
+    RemovalEval, RemovalMetrics, RemovalMode, RoundStart, SelectionLog,
 };
 use crate::train::{Rendered, TrainConfig, Trainer};
 
@@ -752,8 +751,13 @@ fn run_removal(
         every: (total_steps / crate::budget::CURVE_POINTS).max(1),
         eval: &heldout,
     };
-    let (tr, sel, psnr_curve) =
-        train_removal_logged(ds, &prep, &cfg, r.mode, (!ds.test.is_empty()).then_some(&ev));
+    let (tr, sel, psnr_curve) = train_removal_logged(
+        ds,
+        &prep,
+        &cfg,
+        r.mode,
+        (!ds.test.is_empty()).then_some(&ev),
+    );
     let secs = t0.elapsed().as_secs_f64();
     let renders = ds
         .test

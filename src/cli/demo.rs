@@ -36,6 +36,7 @@ use parallax_calib::stage::{CalibrateStageOptions, CalibrateStageReport};
 use parallax_recon::job::{
     reconstruct_recording, CamerasUsed, ReconJobOptions, ReconMode, ReconReport, RemovalOptions,
 };
+use parallax_recon::lightfield::stage::{run_rectified_stage, StageOptions, StageReport};
 use parallax_recon::recording::RecordingOptions;
 
 /// `parallax demo`.
@@ -64,7 +65,20 @@ pub struct DemoArgs {
     /// Training steps of the radiance field.
     #[arg(long, default_value_t = 900)]
     pub recon_steps: usize,
+    /// The light-field stage on the scene recording: its framesets rectified at 1/N of the
+    /// recorded size, every camera's disparity, camera 1 rendered from the other seven
+    /// (0: skip the stage).
+    #[arg(long, default_value_t = DEMO_LF_DOWNSAMPLE)]
+    pub lightfield_downsample: u32,
 }
+
+/// Default of `--lightfield-downsample`: 2048×1536 frames matched at 256×192, where SGM over
+/// the demo's 0.5–7 m range takes seconds per view on two cores (the 512×384 figure of issue
+/// 14 is `parallax bench lightfield`'s).
+const DEMO_LF_DOWNSAMPLE: u32 = 8;
+/// The camera the light-field stage renders from the others: row 0, column 1 (inside the
+/// outline of the other seven, on its edge).
+const DEMO_LF_HELD_OUT: u32 = 1;
 
 /// Board poses of the held-out session the rectification is measured on.
 const HELDOUT_POSES: usize = 2;
@@ -573,6 +587,17 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     .with_context(|| format!("reconstructing {}", scene.display()))?;
     super::recon::print_report(&recon_report, &recon)?;
     times.push(("reconstruct + remove object", t.elapsed().as_secs_f64()));
+    let lightfield = if a.lightfield_downsample > 0 {
+        let t = Instant::now();
+        let r = lightfield_stage(&calib, &scene, &a.out, a.lightfield_downsample)?;
+        times.push((
+            "light field: rectify scene, disparity, render",
+            t.elapsed().as_secs_f64(),
+        ));
+        Some(r)
+    } else {
+        None
+    };
 
     println!("\n== Parallax demo: {} → {}", rig, a.out.display());
     for (name, secs) in &times {
@@ -590,6 +615,9 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     score_against_truth(&truth_dir, &calib)?;
     heldout_disparity(&truth_dir, &calib, &rectified)?;
     let removal = score_removal(&scene, &recon)?;
+    if let Some(lf) = &lightfield {
+        print_lightfield(lf, &a.out.join(DEMO_LF_DIR));
+    }
     println!(
         "object removal vs the object-free room (simulator truth, {} test views):",
         removal.views
@@ -617,6 +645,82 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
         out: None,
     })?;
     Ok(())
+}
+
+/// Where the demo's light-field stage writes: the rectified scene and the stage's output.
+const DEMO_LF_RECTIFIED_DIR: &str = "rectified-scene";
+const DEMO_LF_DIR: &str = "lightfield";
+
+/// The light-field stage on the scene recording `scene`: every frameset rectified with the
+/// calibration at 1/`downsample` resolution, then on the first frameset every camera's
+/// disparity and camera [`DEMO_LF_HELD_OUT`] rendered from the others (its own disparity
+/// estimated without it) and scored against its own rectified image.
+fn lightfield_stage(
+    calib: &Path,
+    scene: &Path,
+    out: &Path,
+    downsample: u32,
+) -> Result<StageReport> {
+    let rect = out.join(DEMO_LF_RECTIFIED_DIR);
+    let lf_out = out.join(DEMO_LF_DIR);
+    println!(
+        "\n$ parallax rectify --calibration {} --images {} --out {} --downsample {downsample}",
+        s(calib),
+        s(scene),
+        s(&rect)
+    );
+    let run = rectify_recording(&RectifyOptions {
+        downsample,
+        ..RectifyOptions::new(calib, scene, &rect)
+    })?;
+    for w in &run.warnings {
+        tracing::warn!("{w}");
+    }
+    println!(
+        "  {} cameras, {} framesets rectified to {}x{}",
+        run.cameras,
+        run.report.framesets,
+        run.report.rectification.width,
+        run.report.rectification.height
+    );
+    println!(
+        "\n$ parallax lightfield render --rectified {} --view {DEMO_LF_HELD_OUT} --depth-range {},{} --out {}",
+        s(&rect),
+        DEMO_DEPTH_RANGE_M[0],
+        DEMO_DEPTH_RANGE_M[1],
+        s(&lf_out)
+    );
+    std::fs::create_dir_all(&lf_out).with_context(|| s(&lf_out))?;
+    let opts = StageOptions {
+        held_out: Some(DEMO_LF_HELD_OUT),
+        depth_range_m: (DEMO_DEPTH_RANGE_M[0], DEMO_DEPTH_RANGE_M[1]),
+        ..Default::default()
+    };
+    run_rectified_stage(&rect, None, &opts, &lf_out)
+        .with_context(|| format!("light field of {}", rect.display()))
+}
+
+/// The light-field stage's figures: the held-out camera's PSNR beside the one-plane control.
+fn print_lightfield(r: &StageReport, dir: &Path) {
+    println!(
+        "light field ({}): {}x{}, {} views, frame {}",
+        dir.join("lightfield.json").display(),
+        r.width,
+        r.height,
+        r.views.len(),
+        r.frame
+    );
+    if let Some(h) = &r.held_out {
+        println!(
+            "  camera {} rendered from the other {}: PSNR {:.2} dB against its own image (one plane: {:.2} dB), holes {:.2} %, render {:.0} ms",
+            h.view,
+            h.sources.len(),
+            h.psnr_db,
+            h.flat_psnr_db,
+            h.holes_percent,
+            h.render_ms
+        );
+    }
 }
 
 /// Removal scored against the simulator's truth.
