@@ -16,7 +16,7 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 
 /// Figures and tables every demo report has, by element id.
-const KEY_IDS: [&str; 15] = [
+const KEY_IDS: [&str; 17] = [
     "calib-cameras",
     "calib-camera-0",
     "calib-selection",
@@ -32,6 +32,8 @@ const KEY_IDS: [&str; 15] = [
     "recon-removal",
     "recon-removal-metrics",
     "recon-psnr-curve",
+    "lightfield-disparity",
+    "lightfield-held-out",
 ];
 /// The curves of `bench detect` (detect-rms, detect-recall), by element id.
 const BENCH_IDS: [&str; 2] = ["bench-detect-detect-rms", "bench-detect-detect-recall"];
@@ -148,6 +150,9 @@ fn demo_report_loads_in_chromium() -> Result<()> {
                 "8".into(),
                 "--recon-steps".into(),
                 "200".into(),
+                // The light-field stage at 64×48: its figures, at a debug build's cost.
+                "--lightfield-downsample".into(),
+                "32".into(),
                 "--out".into(),
                 s(&out),
             ])?;

@@ -35,7 +35,9 @@ fn without_times(mut v: Value) -> Value {
     fn strip(v: &mut Value) {
         match v {
             Value::Object(m) => {
-                m.retain(|k, _| !k.ends_with("seconds") && !k.ends_with("_secs"));
+                // Run metadata: wall times, and the command line (recorded only when the
+                // `parallax` binary runs the stage, not a library call).
+                m.retain(|k, _| !k.ends_with("seconds") && !k.ends_with("_secs") && k != "command");
                 m.values_mut().for_each(strip);
             }
             Value::Array(a) => a.iter_mut().for_each(strip),
@@ -164,6 +166,13 @@ fn calib_stages_report_what_they_write_and_the_cli_writes_the_same() {
         "--out",
         cli_cal.to_str().unwrap(),
     ]);
+    let cli_command = read(&cli_cal.join("calibration.json"))["command"].clone();
+    assert!(
+        cli_command
+            .as_str()
+            .is_some_and(|c| c.starts_with("parallax calibrate --observations")),
+        "the CLI's calibration.json records its command: {cli_command}"
+    );
     for f in ["calibration.json", "exports.json"] {
         assert_same(
             &without_times(read(&cli_cal.join(f))),
@@ -210,8 +219,19 @@ fn calib_stages_report_what_they_write_and_the_cli_writes_the_same() {
         "--truth",
         session.join("truth.json").to_str().unwrap(),
     ]);
+    let mut cli_file = read(&cli_rect.join(RECTIFICATION_FILE));
+    let cli_cmd = cli_file
+        .as_object_mut()
+        .and_then(|m| m.remove("command"))
+        .unwrap_or_default();
+    assert!(
+        cli_cmd
+            .as_str()
+            .is_some_and(|c| c.starts_with("parallax rectify --calibration")),
+        "the CLI's rectification.json records its command: {cli_cmd}"
+    );
     assert_eq!(
-        read(&cli_rect.join(RECTIFICATION_FILE)),
+        cli_file,
         read(&lib_rect.join(RECTIFICATION_FILE)),
         "rectification.json: the command and the library call differ (same calibration)"
     );
@@ -267,6 +287,13 @@ fn recon_job_reports_what_it_writes_and_the_cli_writes_the_same() {
     // The same file: same keys everywhere, same settings (training's parallel sums may
     // round differently, so the scores are not compared).
     assert_same_shape(&written, &metrics, "metrics.json");
+    assert!(
+        written["command"]
+            .as_str()
+            .is_some_and(|c| c.starts_with("parallax recon --dataset procedural")),
+        "metrics.json records its command: {}",
+        written["command"]
+    );
     for k in ["steps", "stopped_by", "test_views", "renderer", "cameras"] {
         assert_eq!(written[k], metrics[k], "metrics.json `{k}`");
     }

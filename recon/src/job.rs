@@ -598,18 +598,7 @@ pub fn reconstruct_recording(
 ) -> Result<ReconReport> {
     let cams = parallax_calib::calibration::folder::CalibrationFolder::read(calibration)?.cameras;
     let (ds, report) = crate::recording::load_recording(recording, &cams, rec)?;
-    log(&format!(
-        "recording {}: {} of {} framesets used ({} incomplete, {} with flagged frames, {} out of sync skipped), {} views; scene box {:?} ({})",
-        report.session_id,
-        report.framesets_used,
-        report.framesets,
-        report.incomplete_framesets_skipped,
-        report.corrupt_framesets_skipped,
-        report.out_of_sync_framesets_skipped,
-        report.views,
-        report.scene_box,
-        report.scene_box_source
-    ));
+    log(&report.summary());
     run_job(&ds, CamerasUsed::Recording(report), opts, log)
 }
 

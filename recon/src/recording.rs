@@ -107,6 +107,24 @@ pub struct RecordingReport {
     pub scene_box: Aabb,
 }
 
+impl RecordingReport {
+    /// One line: the framesets used and skipped, the views and the scene box.
+    pub fn summary(&self) -> String {
+        format!(
+            "recording {}: {} of {} framesets used ({} incomplete, {} with flagged frames, {} out of sync skipped), {} views; scene box {:?} ({})",
+            self.session_id,
+            self.framesets_used,
+            self.framesets,
+            self.incomplete_framesets_skipped,
+            self.corrupt_framesets_skipped,
+            self.out_of_sync_framesets_skipped,
+            self.views,
+            self.scene_box,
+            self.scene_box_source
+        )
+    }
+}
+
 /// The calibrated lens for an image of `width`×`height` taken by the camera calibrated at
 /// `cam.width`×`cam.height`. mrcal's models (all here) are fx fy cx cy followed by unitless
 /// distortion terms, so scaling the image scales the first four; with pixel centres at integers

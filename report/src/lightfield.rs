@@ -116,5 +116,37 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
             numbers,
         });
     }
+    // The stage's held-out camera (`parallax demo`, `run_rectified_stage`): rendered from the
+    // others, scored against its own image.
+    let held = st.dir.join("held-out.png");
+    if held.is_file() && lf["held_out"].is_object() {
+        let h = &lf["held_out"];
+        let im = img::load_rgb(&held)?;
+        page.figure(Figure {
+            id: "lightfield-held-out".into(),
+            title: format!(
+                "Camera {} rendered from the others",
+                text(&lf, "/held_out/view")
+            ),
+            content: Content::Png {
+                png: im.fit_width(640).to_png()?,
+                alt: "held-out camera rendered from the other views".into(),
+            },
+            caption: "The held-out camera's view synthesised by DIBR from the other cameras, \
+                      their disparity estimated without it; scored against its own rectified \
+                      image, beside one fronto-parallel plane (every source warped at its \
+                      median disparity)."
+                .into(),
+            sources: vec![rel(st, "held-out.png"), rel(st, "lightfield.json")],
+            command: cmd.clone(),
+            numbers: vec![
+                ("PSNR dB".into(), fmt(num(h, "/psnr_db"), 2)),
+                ("one plane, PSNR dB".into(), fmt(num(h, "/flat_psnr_db"), 2)),
+                ("holes %".into(), fmt(num(h, "/holes_percent"), 2)),
+                ("render ms".into(), fmt(num(h, "/render_ms"), 1)),
+                ("pixels scored".into(), text(h, "/eval_pixels")),
+            ],
+        });
+    }
     Ok(())
 }

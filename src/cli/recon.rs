@@ -553,18 +553,7 @@ fn load_recording(args: &ReconArgs, dir: &Path) -> Result<(Dataset, RecordingRep
     let (ds, report) =
         parallax_recon::recording::load_recording(dir, &cams, &recording_options(args)?)
             .with_context(|| format!("loading recording {}", dir.display()))?;
-    eprintln!(
-        "recording {}: {} of {} framesets used ({} incomplete, {} with flagged frames, {} out of sync skipped), {} views; scene box {:?} ({})",
-        report.session_id,
-        report.framesets_used,
-        report.framesets,
-        report.incomplete_framesets_skipped,
-        report.corrupt_framesets_skipped,
-        report.out_of_sync_framesets_skipped,
-        report.views,
-        report.scene_box,
-        report.scene_box_source
-    );
+    eprintln!("{}", report.summary());
     Ok((ds, report))
 }
 
