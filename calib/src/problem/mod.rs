@@ -107,10 +107,14 @@ impl Config {
 pub struct Layout {
     pub group_offset: Vec<usize>,
     pub group_len: Vec<usize>,
-    /// Per group: how many of its parameters sit in an observation's fixed local block
-    /// ([`Layout::local_indices`]): all of them for the dense models, the core four for the
-    /// splined model (its control values join per observation, see [`linearize`]).
-    pub group_local_len: Vec<usize>,
+    /// Per group: which of its parameters (indices within the group) sit in an
+    /// observation's fixed local block ([`Layout::local_indices`]), in order: the *free*
+    /// ones among all of them for the dense models, among the core four for the splined
+    /// model (its control values join per observation, see [`linearize`]). A locked
+    /// parameter's step is zero, so its Jacobian column would only be formed and then
+    /// discarded: leaving it out changes nothing but the work (the pre-solve's geometry
+    /// stages lock every intrinsic, so their local block is the 6 extrinsics, not 10+).
+    pub group_local: Vec<Vec<usize>>,
     /// Per camera: offset of its 6 extrinsic parameters, `None` for camera 0 / when locked.
     pub ext_offset: Vec<Option<usize>>,
     pub warp_offset: Option<usize>,
@@ -125,21 +129,23 @@ impl Layout {
         let mut n = 0;
         let mut group_offset = Vec::new();
         let mut group_len = Vec::new();
-        let mut group_local_len = Vec::new();
+        let mut group_local = Vec::new();
         let mut free = Vec::new();
         for (g, lens) in state.lenses.iter().enumerate() {
             group_offset.push(n);
             group_len.push(lens.params.len());
-            group_local_len.push(if lens.kind.splined().is_some() {
-                4
-            } else {
-                lens.params.len()
-            });
-            n += lens.params.len();
+            let first = free.len();
             free.extend(
                 (0..lens.params.len())
                     .map(|k| cfg.free_intrinsics.get(g).and_then(|f| f.get(k)) == Some(&true)),
             );
+            let local_len = if lens.kind.splined().is_some() {
+                4
+            } else {
+                lens.params.len()
+            };
+            group_local.push((0..local_len).filter(|&i| free[first + i]).collect());
+            n += lens.params.len();
         }
         let mut ext_offset = Vec::new();
         for c in 0..state.rt_cam_from_rig.len() {
@@ -162,7 +168,7 @@ impl Layout {
         Layout {
             group_offset,
             group_len,
-            group_local_len,
+            group_local,
             ext_offset,
             warp_offset,
             n,
@@ -171,13 +177,13 @@ impl Layout {
     }
 
     /// Global camera-block indices of an observation's local parameters
-    /// `[intrinsics of its group, its extrinsics, warp]` (for the splined model only its
-    /// core: see [`Layout::group_local_len`]).
+    /// `[free intrinsics of its group, its extrinsics, warp]` (for the splined model only
+    /// its free core: see [`Layout::group_local`]).
     pub fn local_indices(&self, cfg: &Config, camera: usize) -> ([usize; MAX_LOCAL], usize) {
         let mut idx = [0usize; MAX_LOCAL];
         let g = cfg.intrinsics_group[camera];
         let mut k = 0;
-        for i in 0..self.group_local_len[g] {
+        for &i in &self.group_local[g] {
             idx[k] = self.group_offset[g] + i;
             k += 1;
         }
@@ -365,11 +371,13 @@ fn corner_jac(
         jc: [[0.0; MAX_LOCAL]; 2],
         jf: [[0.0; 6]; 2],
     };
-    let ng = layout.group_local_len[g];
+    let cols = &layout.group_local[g];
     for row in 0..2 {
         let dq_dp = DVec3::from(pr.dq_dp[row]);
-        out.jc[row][..ng].copy_from_slice(&pr.dq_dparams[row][..ng]);
-        let mut k2 = ng;
+        for (a, &i) in cols.iter().enumerate() {
+            out.jc[row][a] = pr.dq_dparams[row][i];
+        }
+        let mut k2 = cols.len();
         if layout.ext_offset[o.camera].is_some() {
             let dr = d_cam_drc.transpose() * dq_dp;
             out.jc[row][k2..k2 + 3].copy_from_slice(&dr.to_array());
@@ -667,13 +675,13 @@ impl RowBuf {
 }
 
 /// Adds the first `R` rows of `rows` to an observation's local blocks: `U_l` (upper
-/// triangle), `g_l`, `W_l`, and its frame's `V_f` (upper triangle) and `g_f`. The IRLS weight
-/// sits on one factor of each product.
+/// triangle, `nl × nl` row-major), `g_l`, `W_l`, and its frame's `V_f` (upper triangle) and
+/// `g_f`. The IRLS weight sits on one factor of each product.
 #[inline(always)]
 fn accumulate<const R: usize>(
     rows: &RowBuf,
     nl: usize,
-    ul: &mut [f64; MAX_LOCAL * MAX_LOCAL],
+    ul: &mut [f64],
     gl: &mut [f64; MAX_LOCAL],
     wl: &mut [f64],
     vf: &mut [f64; 36],
@@ -689,7 +697,7 @@ fn accumulate<const R: usize>(
             g += x[i] * rows.r[i];
         }
         gl[a] += g;
-        let urow = &mut ul[a * MAX_LOCAL..a * MAX_LOCAL + nl];
+        let urow = &mut ul[a * nl..a * nl + nl];
         for b in a..nl {
             let mut acc = 0.0;
             for i in 0..R {
@@ -851,6 +859,8 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
     let mut total = 0.0;
     let mut n_invalid = 0;
     let mut memos = vec![ValidMemo::default(); state.lenses.len()];
+    // The local `U_l`, reused: only its `nl × nl` head is cleared per observation.
+    let mut ul = [0.0; MAX_LOCAL * MAX_LOCAL];
     for o in &meas.obs {
         if state.lenses[cfg.intrinsics_group[o.camera]]
             .kind
@@ -877,7 +887,8 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
         }
         let (idx, nl) = layout.local_indices(cfg, o.camera);
         let memo = &mut memos[cfg.intrinsics_group[o.camera]];
-        let mut ul = [0.0; MAX_LOCAL * MAX_LOCAL];
+        let ul = &mut ul[..nl * nl];
+        ul.fill(0.0);
         let mut gl = [0.0; MAX_LOCAL];
         let mut wl = vec![0.0; nl * 6];
         let vf = &mut v[o.frame];
@@ -899,17 +910,17 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
             total += rho;
             rows.push(&cj, wgt);
             if rows.n == 4 {
-                accumulate::<4>(&rows, nl, &mut ul, &mut gl, &mut wl, vf, gf);
+                accumulate::<4>(&rows, nl, ul, &mut gl, &mut wl, vf, gf);
                 rows.n = 0;
             }
         }
         if rows.n == 2 {
-            accumulate::<2>(&rows, nl, &mut ul, &mut gl, &mut wl, vf, gf);
+            accumulate::<2>(&rows, nl, ul, &mut gl, &mut wl, vf, gf);
         }
         for a in 0..nl {
             g_cam[idx[a]] += gl[a];
             for b in a..nl {
-                let val = ul[a * MAX_LOCAL + b];
+                let val = ul[a * nl + b];
                 let (ia, ib) = (idx[a], idx[b]);
                 u[ia * n + ib] += val;
                 if ia != ib {
@@ -1122,6 +1133,82 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// Locked intrinsics are left out of the observations' local blocks. The normal
+    /// equations must be the full ones with those rows and columns zeroed (the same sums in
+    /// the same order, so bit for bit), and the damped step the one the full blocks give
+    /// once the solver drops the locked rows (as it did before they were left out).
+    #[test]
+    fn locked_intrinsics_leave_the_normal_equations_and_step_unchanged() {
+        /// Same products, same summation order: only the damping floor (a fraction of the
+        /// largest diagonal, which may be a locked one in the full system) can differ, and
+        /// it never binds here, so the steps agree to rounding.
+        const STEP_REL_TOL: f64 = 1e-9;
+        let lens = test_lenses().swap_remove(3);
+        assert_eq!(lens.kind, LensModelKind::OpenCv8);
+        let (state, meas, full_cfg) = test_state_with(lens);
+        let mut cfg = full_cfg.clone();
+        // Group 0: the core and two distortion terms locked; group 1: everything locked
+        // (the pre-solve's geometry stages).
+        for i in [0, 1, 2, 3, 6, 9] {
+            cfg.free_intrinsics[0][i] = false;
+        }
+        cfg.free_intrinsics[1].iter_mut().for_each(|f| *f = false);
+        let full = linearize(&state, &full_cfg, &meas);
+        let part = linearize(&state, &cfg, &meas);
+        let layout = &part.layout;
+        assert_eq!(layout.group_local[0], vec![4, 5, 7, 8, 10, 11]);
+        assert!(layout.group_local[1].is_empty());
+        assert_eq!(
+            part.local[1].len(),
+            6 + 2,
+            "camera 1: extrinsics and warp only"
+        );
+        let n = layout.n;
+        for i in 0..n {
+            let want = if layout.free[i] { full.g_cam[i] } else { 0.0 };
+            assert_eq!(part.g_cam[i], want, "g[{i}]");
+            for j in 0..n {
+                let want = if layout.free[i] && layout.free[j] {
+                    full.u[i * n + j]
+                } else {
+                    0.0
+                };
+                assert_eq!(part.u[i * n + j], want, "U[{i},{j}]");
+            }
+        }
+        assert_eq!(part.v, full.v);
+        assert_eq!(part.g_frame, full.g_frame);
+        assert_eq!(part.cost, full.cost);
+        let fo = crate::solve::frames_obs(&meas, state.rt_rig_from_board.len());
+        let mut old = full.clone();
+        old.layout.free = layout.free.clone();
+        for lambda in [0.0, 1e-3] {
+            let (dc0, df0, p0) = crate::solve::schur_step(&old, &cfg, &fo, lambda).unwrap();
+            let (dc1, df1, p1) = crate::solve::schur_step(&part, &cfg, &fo, lambda).unwrap();
+            let scale = dc0
+                .iter()
+                .chain(df0.iter().flatten())
+                .fold(0.0f64, |m, v| m.max(v.abs()));
+            for (a, b) in dc0
+                .iter()
+                .chain(df0.iter().flatten())
+                .zip(dc1.iter().chain(df1.iter().flatten()))
+            {
+                assert!(
+                    (a - b).abs() <= STEP_REL_TOL * scale,
+                    "λ={lambda}: step {a} vs {b}"
+                );
+            }
+            for i in (0..n).filter(|&i| !layout.free[i]) {
+                assert_eq!(dc1[i], 0.0, "locked parameter {i} moved");
+            }
+            assert!(
+                (p0 - p1).abs() <= STEP_REL_TOL * p0.abs(),
+                "λ={lambda}: {p0} vs {p1}"
+            );
         }
     }
 

@@ -78,6 +78,7 @@ pub struct SolveReport {
 /// The board-pose-eliminated (Schur complement) camera system of the damped normal
 /// equations: `S = U + D_c − Σ_f W_f (V_f + D_f)⁻¹ W_fᵀ`, its right-hand side, the per-frame
 /// `(V_f + D_f)⁻¹`, and the damping diagonals. Locked parameters are *not* yet removed.
+/// `S` is symmetric: its lower triangle is formed and mirrored into the upper one.
 pub struct Reduced {
     pub s: Vec<f64>,
     pub rhs: Vec<f64>,
@@ -152,8 +153,14 @@ pub fn reduce(
                     let w2 = &normal.w[o2];
                     for a in 0..nl1 {
                         let ya = &y1[a * 6..a * 6 + 6];
-                        let srow = idx1[a] * n;
+                        let ia = idx1[a];
+                        let srow = ia * n;
                         for b in 0..nl2 {
+                            // The lower triangle only, mirrored below: the upper one is its
+                            // transpose, and the Cholesky factor reads only the lower.
+                            if idx2[b] > ia {
+                                continue;
+                            }
                             let wb = &w2[b * 6..b * 6 + 6];
                             let mut acc = 0.0;
                             for k in 0..6 {
@@ -163,6 +170,11 @@ pub fn reduce(
                         }
                     }
                 }
+            }
+        }
+        for i in 0..n {
+            for j in i + 1..n {
+                s[i * n + j] = s[j * n + i];
             }
         }
     }
