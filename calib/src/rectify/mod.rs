@@ -460,58 +460,48 @@ pub fn disparity_residuals(
     points_in_rig: &[[f64; 3]],
 ) -> Vec<PairDisparity> {
     let mut out = Vec::new();
-    let n = rect.cameras.len();
-    for i in 0..n {
-        for j in 0..n {
-            let (a, b) = (&rect.cameras[i], &rect.cameras[j]);
-            let kind = if a.row == b.row && b.col == a.col + 1 {
-                "row"
-            } else if a.col == b.col && b.row == a.row + 1 {
-                "column"
-            } else {
-                continue;
-            };
-            let mut d: Vec<f64> = points_in_rig
-                .iter()
-                .filter_map(|&p| {
-                    let qa = truth[i]
-                        .lens
-                        .project(truth[i].cam_from_rig.transform(p.into()).to_array())?;
-                    let qb = truth[j]
-                        .lens
-                        .project(truth[j].cam_from_rig.transform(p.into()).to_array())?;
-                    let inside = |q: [f64; 2], c: &CalibratedCamera| {
-                        q[0] >= 0.0
-                            && q[1] >= 0.0
-                            && q[0] <= c.width as f64 - 1.0
-                            && q[1] <= c.height as f64 - 1.0
-                    };
-                    if !inside(qa, &truth[i]) || !inside(qb, &truth[j]) {
-                        return None;
-                    }
-                    let ra = rect.rectify_point(i, &calibrated[i].lens, qa)?;
-                    let rb = rect.rectify_point(j, &calibrated[j].lens, qb)?;
-                    Some(if kind == "row" {
-                        (ra[1] - rb[1]).abs()
-                    } else {
-                        (ra[0] - rb[0]).abs()
-                    })
+    for (i, j, kind, _) in depth::adjacent_pairs(rect) {
+        let (a, b) = (&rect.cameras[i], &rect.cameras[j]);
+        let mut d: Vec<f64> = points_in_rig
+            .iter()
+            .filter_map(|&p| {
+                let qa = truth[i]
+                    .lens
+                    .project(truth[i].cam_from_rig.transform(p.into()).to_array())?;
+                let qb = truth[j]
+                    .lens
+                    .project(truth[j].cam_from_rig.transform(p.into()).to_array())?;
+                let inside = |q: [f64; 2], c: &CalibratedCamera| {
+                    q[0] >= 0.0
+                        && q[1] >= 0.0
+                        && q[0] <= c.width as f64 - 1.0
+                        && q[1] <= c.height as f64 - 1.0
+                };
+                if !inside(qa, &truth[i]) || !inside(qb, &truth[j]) {
+                    return None;
+                }
+                let ra = rect.rectify_point(i, &calibrated[i].lens, qa)?;
+                let rb = rect.rectify_point(j, &calibrated[j].lens, qb)?;
+                Some(if kind == "row" {
+                    (ra[1] - rb[1]).abs()
+                } else {
+                    (ra[0] - rb[0]).abs()
                 })
-                .collect();
-            if d.is_empty() {
-                continue;
-            }
-            d.sort_by(f64::total_cmp);
-            let pct = |p: f64| d[((p * (d.len() - 1) as f64).round() as usize).min(d.len() - 1)];
-            out.push(PairDisparity {
-                a: a.id,
-                b: b.id,
-                kind: kind.to_string(),
-                median_px: pct(0.5),
-                p99_px: pct(0.99),
-                points: d.len(),
-            });
+            })
+            .collect();
+        if d.is_empty() {
+            continue;
         }
+        d.sort_by(f64::total_cmp);
+        let pct = |p: f64| d[((p * (d.len() - 1) as f64).round() as usize).min(d.len() - 1)];
+        out.push(PairDisparity {
+            a: a.id,
+            b: b.id,
+            kind: kind.to_string(),
+            median_px: pct(0.5),
+            p99_px: pct(0.99),
+            points: d.len(),
+        });
     }
     out
 }

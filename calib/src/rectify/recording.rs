@@ -246,71 +246,61 @@ pub fn pair_residuals(
     warnings: &mut Vec<String>,
 ) -> Vec<PairResidual> {
     let mut out = Vec::new();
-    let n = rect.cameras.len();
-    for i in 0..n {
-        for j in 0..n {
-            let (a, b) = (&rect.cameras[i], &rect.cameras[j]);
-            let kind = if a.row == b.row && b.col == a.col + 1 {
-                "row"
-            } else if a.col == b.col && b.row == a.row + 1 {
-                "column"
-            } else {
-                continue;
-            };
-            let (matches, bad) = consistent_matches(cams, i, j, points);
-            let axis = usize::from(kind == "row");
-            let noise_floor_px = match (noise_px.get(&a.id), noise_px.get(&b.id)) {
-                (Some(&sa), Some(&sb)) => {
-                    let var: Vec<f64> = matches
-                        .iter()
-                        .filter_map(|&(_, qa, qb)| {
-                            let da = rect.rectified_noise_px(i, &cams[i].lens, qa, sa, axis)?;
-                            let db = rect.rectified_noise_px(j, &cams[j].lens, qb, sb, axis)?;
-                            Some(da * da + db * db)
-                        })
-                        .collect();
-                    (!var.is_empty()).then(|| {
-                        let sd = (var.iter().sum::<f64>() / var.len() as f64).sqrt();
-                        Percentiles {
-                            median: HALF_NORMAL_MEDIAN * sd,
-                            p99: HALF_NORMAL_P99 * sd,
-                        }
+    for (i, j, kind, _) in crate::rectify::depth::adjacent_pairs(rect) {
+        let (a, b) = (&rect.cameras[i], &rect.cameras[j]);
+        let (matches, bad) = consistent_matches(cams, i, j, points);
+        let axis = usize::from(kind == "row");
+        let noise_floor_px = match (noise_px.get(&a.id), noise_px.get(&b.id)) {
+            (Some(&sa), Some(&sb)) => {
+                let var: Vec<f64> = matches
+                    .iter()
+                    .filter_map(|&(_, qa, qb)| {
+                        let da = rect.rectified_noise_px(i, &cams[i].lens, qa, sa, axis)?;
+                        let db = rect.rectified_noise_px(j, &cams[j].lens, qb, sb, axis)?;
+                        Some(da * da + db * db)
                     })
-                }
-                _ => None,
-            };
-            if !bad.is_empty() {
-                warnings.push(format!(
+                    .collect();
+                (!var.is_empty()).then(|| {
+                    let sd = (var.iter().sum::<f64>() / var.len() as f64).sqrt();
+                    Percentiles {
+                        median: HALF_NORMAL_MEDIAN * sd,
+                        p99: HALF_NORMAL_P99 * sd,
+                    }
+                })
+            }
+            _ => None,
+        };
+        if !bad.is_empty() {
+            warnings.push(format!(
                     "pair {}-{}: framesets {bad:?} left out, the two detections number the board differently",
                     a.id,
                     b.id
                 ));
-            }
-            let d: Vec<f64> = matches
-                .iter()
-                .filter_map(|&(_, qa, qb)| {
-                    let ra = rect.rectify_point(i, &cams[i].lens, qa)?;
-                    let rb = rect.rectify_point(j, &cams[j].lens, qb)?;
-                    Some(if kind == "row" {
-                        (ra[1] - rb[1]).abs()
-                    } else {
-                        (ra[0] - rb[0]).abs()
-                    })
-                })
-                .collect();
-            let points = d.len();
-            out.push(PairResidual {
-                a: a.id,
-                b: b.id,
-                kind,
-                vertical_disparity_px: Percentiles::of(d),
-                pairwise_vertical_disparity_px: None,
-                common_floor_px: None,
-                noise_floor_px,
-                points,
-                source: "detected_corners",
-            });
         }
+        let d: Vec<f64> = matches
+            .iter()
+            .filter_map(|&(_, qa, qb)| {
+                let ra = rect.rectify_point(i, &cams[i].lens, qa)?;
+                let rb = rect.rectify_point(j, &cams[j].lens, qb)?;
+                Some(if kind == "row" {
+                    (ra[1] - rb[1]).abs()
+                } else {
+                    (ra[0] - rb[0]).abs()
+                })
+            })
+            .collect();
+        let points = d.len();
+        out.push(PairResidual {
+            a: a.id,
+            b: b.id,
+            kind,
+            vertical_disparity_px: Percentiles::of(d),
+            pairwise_vertical_disparity_px: None,
+            common_floor_px: None,
+            noise_floor_px,
+            points,
+            source: "detected_corners",
+        });
     }
     out
 }
