@@ -342,6 +342,8 @@ pub struct FieldReport {
     pub psnr_curve: Vec<CurvePoint>,
     pub test_views: usize,
     pub renderer: String,
+    /// Where the training steps ran: `"cpu"`, or `"gpu: ADAPTER"` with `--gpu`.
+    pub trainer: String,
     pub cameras: CamerasUsed,
     pub path: Option<RenderPathReport>,
     /// The command line that ran the job ([`parallax_core::command::current`]).
@@ -611,6 +613,7 @@ fn run_field(
     log: &dyn Fn(&str),
 ) -> Result<FieldReport> {
     let t = &opts.train;
+    let (train, trainer) = gpu_training(train, renderer, log)?;
     let t0 = Instant::now();
     let req = BudgetRequest {
         budget_secs: t.time_budget_secs()?,
@@ -666,10 +669,38 @@ fn run_field(
         psnr_curve: run.curve,
         test_views: ds.test.len(),
         renderer: renderer.name(),
+        trainer,
         cameras,
         path,
         command: parallax_core::command::current(),
     })
+}
+
+/// With `--gpu` (the wgpu renderer chosen) a plain field also trains on the GPU
+/// ([`crate::gpu_train`]); returns the configuration and where it trains.
+#[cfg_attr(not(feature = "gpu"), allow(unused_variables))]
+fn gpu_training(
+    train: TrainConfig,
+    renderer: &ViewRenderer,
+    log: &dyn Fn(&str),
+) -> Result<(TrainConfig, String)> {
+    match renderer {
+        ViewRenderer::Cpu => Ok((train, "cpu".into())),
+        #[cfg(feature = "gpu")]
+        ViewRenderer::Gpu(_) => {
+            crate::gpu_train::GpuTraining::supports(&train)?;
+            let gpu = crate::gpu_train::GpuTraining::new()?;
+            let name = format!("gpu: {}", gpu.adapter_name());
+            log(&format!("training on {}", gpu.adapter_name()));
+            Ok((
+                TrainConfig {
+                    gpu: Some(gpu),
+                    ..train
+                },
+                name,
+            ))
+        }
+    }
 }
 
 fn run_removal(

@@ -41,6 +41,8 @@ pub mod field;
 pub mod gpu;
 #[cfg(feature = "gpu")]
 pub mod gpu_remap;
+#[cfg(feature = "gpu")]
+pub mod gpu_train;
 pub mod inpaint;
 #[cfg(feature = "onnx")]
 pub mod inpaint_onnx;

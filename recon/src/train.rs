@@ -86,6 +86,9 @@ pub struct TrainConfig {
     /// Rays per pixel side at evaluation (stratified over the pixel, averaged); 1 = the centre
     /// ray only.
     pub render_subpixels: u32,
+    /// Train on this GPU ([`crate::gpu_train`]) instead of the CPU lanes (the same batches).
+    #[cfg(feature = "gpu")]
+    pub gpu: Option<crate::gpu_train::GpuTraining>,
 }
 
 impl Default for TrainConfig {
@@ -119,6 +122,8 @@ impl Default for TrainConfig {
             lanes: DEFAULT_LANES,
             pixel_jitter: false,
             render_subpixels: DEFAULT_RENDER_SUBPIXELS,
+            #[cfg(feature = "gpu")]
+            gpu: None,
         }
     }
 }
@@ -271,9 +276,9 @@ pub(crate) const ADAM_EPS: f32 = 1e-8;
 /// Exponential smoothing of the per-view depth-scale statistics.
 const SCALE_EMA: f64 = 0.9;
 /// Attempts per batch slot to find a pixel that supervises (rejection sampling).
-const SAMPLE_TRIES: usize = 8;
+pub(crate) const SAMPLE_TRIES: usize = 8;
 /// Depth targets only on pixels at least this opaque (edge pixels mix depths).
-const DEPTH_MIN_ALPHA: f32 = 0.99;
+pub(crate) const DEPTH_MIN_ALPHA: f32 = 0.99;
 
 /// The trainer: field, optimiser, occupancy, removal state.
 pub struct Trainer {
@@ -299,8 +304,11 @@ pub struct Trainer {
     pub time_progress: Option<f32>,
     adam: Adam,
     workers: Vec<Worker>,
-    cum_pixels: Vec<usize>,
+    pub(crate) cum_pixels: Vec<usize>,
     aabb: Aabb,
+    /// The field's GPU buffers while `cfg.gpu` trains it (dropped when the optimiser restarts).
+    #[cfg(feature = "gpu")]
+    pub(crate) gpu_state: Option<crate::gpu_train::GpuFieldState>,
 }
 
 fn res_schedule(cfg: &TrainConfig) -> Vec<(usize, usize)> {
@@ -375,6 +383,8 @@ impl Trainer {
             workers,
             cum_pixels: cum,
             aabb,
+            #[cfg(feature = "gpu")]
+            gpu_state: None,
         }
     }
 
@@ -383,7 +393,7 @@ impl Trainer {
         self.cfg.step_ratio * self.field.min_cell_m()
     }
 
-    fn lr_scale(&self) -> f32 {
+    pub(crate) fn lr_scale(&self) -> f32 {
         let f = self.step as f32 / self.cfg.steps.max(1) as f32;
         let f = f.max(self.time_progress.unwrap_or(0.0));
         self.cfg.lr_final_ratio.powf(f.min(1.0))
@@ -417,7 +427,7 @@ impl Trainer {
         }
     }
 
-    fn maybe_upsample(&mut self) {
+    pub(crate) fn maybe_upsample(&mut self) {
         for (s, r) in res_schedule(&self.cfg) {
             if s == self.step {
                 self.upsample_to(r);
@@ -477,6 +487,10 @@ impl Trainer {
     }
 
     fn reset_optimiser(&mut self) {
+        #[cfg(feature = "gpu")]
+        {
+            self.gpu_state = None;
+        }
         self.adam = Adam {
             m: vec![0.0; self.field.data.len()],
             v: vec![0.0; self.field.data.len()],
@@ -500,6 +514,12 @@ impl Trainer {
 
     /// One optimisation step; returns the batch statistics.
     pub fn train_step(&mut self) -> StepStats {
+        #[cfg(feature = "gpu")]
+        if let Some(gpu) = self.cfg.gpu.clone() {
+            let step = self.step;
+            return crate::gpu_train::train_step(self, &gpu)
+                .unwrap_or_else(|e| panic!("GPU training step {step}: {e}"));
+        }
         self.maybe_upsample();
         let march = March {
             step_m: self.step_m(),

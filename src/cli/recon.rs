@@ -195,8 +195,10 @@ pub struct ReconArgs {
     /// tools/install-onnxruntime.sh, a Python onnxruntime package, the system library).
     #[arg(long)]
     pub onnx_runtime: Option<PathBuf>,
-    /// Render the output and held-out views with the wgpu kernel (binary built with
+    /// Train (plain reconstructions: the training step's forward, backward and Adam in WGSL)
+    /// and render the output and held-out views with the wgpu kernels (binary built with
     /// `--features gpu`; needs a Vulkan adapter, e.g. lavapipe from mesa-vulkan-drivers).
+    /// Removal and dynamic runs train on the CPU and render on the GPU.
     #[arg(long)]
     pub gpu: bool,
     /// Also render this many cameras along a path through the training views named by
