@@ -293,7 +293,11 @@ impl GpuTraining {
                 field.vertices() as u64 * 4,
                 storage | wgpu::BufferUsages::COPY_SRC,
             ),
-            occ: zeroed("occupancy", n_cells * 4, storage | wgpu::BufferUsages::COPY_DST),
+            occ: zeroed(
+                "occupancy",
+                n_cells * 4,
+                storage | wgpu::BufferUsages::COPY_DST,
+            ),
             field_read: zeroed(
                 "field_read",
                 n * 4,
@@ -356,7 +360,12 @@ impl GpuTraining {
         ])
     }
 
-    fn storage_init(&self, label: &str, contents: &[u8], extra: wgpu::BufferUsages) -> wgpu::Buffer {
+    fn storage_init(
+        &self,
+        label: &str,
+        contents: &[u8],
+        extra: wgpu::BufferUsages,
+    ) -> wgpu::Buffer {
         let four = [0u8; 4];
         self.k
             .device
@@ -385,13 +394,11 @@ impl GpuTraining {
                 resource: b.as_entire_binding(),
             })
             .collect();
-        self.k
-            .device
-            .create_bind_group(&wgpu::BindGroupDescriptor {
-                label: None,
-                layout: &k.layout,
-                entries: &entries,
-            })
+        self.k.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &k.layout,
+            entries: &entries,
+        })
     }
 
     /// Records the per-ray pass over `rays` into `enc`; returns the per-ray output buffer.
@@ -414,7 +421,10 @@ impl GpuTraining {
             data.extend_from_slice(&r.bg);
             data.extend_from_slice(&[r.jitter, r.weight, r.z_gt, r.z_per_t]);
         }
-        let params = self.uniform("train params", &self.rays_params(field, occ, rays.len(), m, l));
+        let params = self.uniform(
+            "train params",
+            &self.rays_params(field, occ, rays.len(), m, l),
+        );
         let b_rays = self.storage_init("rays", &bytes_f32(&data), wgpu::BufferUsages::empty());
         let b_out = self.k.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("ray_out"),
@@ -556,7 +566,9 @@ impl GpuTraining {
             .chunks_exact(4 * RAY_OUT)
             .take(rays.len())
             .map(|c| {
-                let f = |k: usize| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]]);
+                let f = |k: usize| {
+                    f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]])
+                };
                 [f(0), f(1), f(2), f(3)]
             })
             .collect();
@@ -671,7 +683,9 @@ impl GpuTraining {
             .chunks_exact(4 * RAY_OUT)
             .take(rays.len())
             .map(|c| {
-                let f = |k: usize| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]]);
+                let f = |k: usize| {
+                    f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]])
+                };
                 [f(0), f(1), f(2), f(3)]
             })
             .collect())
@@ -837,9 +851,23 @@ impl GpuTraining {
     /// Runs the accumulator's self-test kernels: adds each `(index, value)` into a zeroed
     /// gradient of `n_params` parameters, then decodes every parameter on the GPU. Returns the
     /// raw words (two per parameter) and the GPU-decoded values.
-    fn fixed_roundtrip(&self, pairs: &[(u32, f32)], n_params: usize) -> Result<(Vec<u32>, Vec<f32>)> {
-        let add = compile(&self.k.device, "train_rays.wgsl", TRAIN_RAYS_WGSL, "fixed_selftest")?;
-        let dec = compile(&self.k.device, "train_adam.wgsl", TRAIN_ADAM_WGSL, "fixed_decode")?;
+    fn fixed_roundtrip(
+        &self,
+        pairs: &[(u32, f32)],
+        n_params: usize,
+    ) -> Result<(Vec<u32>, Vec<f32>)> {
+        let add = compile(
+            &self.k.device,
+            "train_rays.wgsl",
+            TRAIN_RAYS_WGSL,
+            "fixed_selftest",
+        )?;
+        let dec = compile(
+            &self.k.device,
+            "train_adam.wgsl",
+            TRAIN_ADAM_WGSL,
+            "fixed_decode",
+        )?;
         let mut p = vec![0u8; 112];
         p[16..20].copy_from_slice(&(pairs.len() as u32).to_le_bytes());
         let p_add = self.uniform("selftest params", &p);
@@ -850,7 +878,11 @@ impl GpuTraining {
             .iter()
             .flat_map(|&(i, v)| [f32::from_bits(i), v])
             .collect();
-        let b_in = self.storage_init("selftest in", &bytes_f32(&input), wgpu::BufferUsages::empty());
+        let b_in = self.storage_init(
+            "selftest in",
+            &bytes_f32(&input),
+            wgpu::BufferUsages::empty(),
+        );
         let dev = &self.k.device;
         let zeroed = |size: u64| {
             dev.create_buffer(&wgpu::BufferDescriptor {
@@ -865,8 +897,16 @@ impl GpuTraining {
         let scope = dev.push_error_scope(wgpu::ErrorFilter::Validation);
         let mut enc = dev.create_command_encoder(&Default::default());
         for (k, bind, n) in [
-            (&add, self.bind(&add, &[(0, &p_add), (4, &b_grad), (7, &b_in)]), pairs.len()),
-            (&dec, self.bind(&dec, &[(0, &p_dec), (4, &b_grad), (6, &b_dec)]), n_params),
+            (
+                &add,
+                self.bind(&add, &[(0, &p_add), (4, &b_grad), (7, &b_in)]),
+                pairs.len(),
+            ),
+            (
+                &dec,
+                self.bind(&dec, &[(0, &p_dec), (4, &b_grad), (6, &b_dec)]),
+                n_params,
+            ),
         ] {
             let (gx, gy) = groups(n);
             let mut pass = enc.begin_compute_pass(&Default::default());
@@ -876,7 +916,10 @@ impl GpuTraining {
         }
         let got = self.submit_and_read(
             enc,
-            &[(&b_grad, n_params as u64 * 8), (&b_dec, n_params as u64 * 4)],
+            &[
+                (&b_grad, n_params as u64 * 8),
+                (&b_dec, n_params as u64 * 4),
+            ],
             scope,
         )?;
         let words = got[0]
@@ -940,7 +983,8 @@ mod tests {
         let mut rng = Rng::new(11);
         let mut pairs = Vec::new();
         for i in 0..20_000 {
-            let idx = (rng.below(n_params as u64)) as u32;
+            // Parameters 0..5 are kept for the extreme cases below.
+            let idx = 5 + rng.below(n_params as u64 - 5) as u32;
             // Magnitudes from 1e-13 to 1e3 (the low word alone, carries into the high word,
             // high words of their own), both signs.
             let mag = 10f64.powf(rng.range(-13.0, 3.0)) as f32;
@@ -980,7 +1024,10 @@ mod tests {
         assert_eq!(want[1], 0);
         assert_eq!(want[2], 1);
         assert_eq!(want[3], 0);
-        eprintln!("fixed point: {} additions exact over {n_params} parameters", pairs.len());
+        eprintln!(
+            "fixed point: {} additions exact over {n_params} parameters",
+            pairs.len()
+        );
     }
 
     fn random_field(sh: ShDegree, seed: u64) -> Field {
@@ -992,7 +1039,7 @@ mod tests {
         let mut rng = Rng::new(seed);
         for (i, v) in f.data.iter_mut().enumerate() {
             *v = if i % f.stride == 0 {
-                rng.range(-3.0, 4.0) as f32
+                rng.range(-3.0, 6.0) as f32
             } else {
                 rng.range(-2.0, 2.0) as f32
             };
@@ -1076,13 +1123,21 @@ mod tests {
     const RAY_OUT_TOL: f32 = 1e-5;
     /// Gradients: |gpu - cpu| ≤ GRAD_TOL_OF_MAX · max|cpu| + GRAD_TOL_REL · |cpu|. The GPU's
     /// exp/log differ from the CPU's in the last bits, and the backward pass's suffix sum
-    /// `total - prefix` is formed from the march-1 totals rather than the per-sample sum
-    /// (cancellation of a few ulps of the ray's total near its end); the fixed-point quantum
-    /// (1.4e-14) is below both.
-    const GRAD_TOL_OF_MAX: f64 = 1e-5;
+    /// `total - prefix` is formed from the march-1 totals rather than the per-sample sum:
+    /// f32 prefix sums over ~100 samples carry ~100 · 2⁻²⁴ ≈ 6e-6 of a ray's total, which
+    /// cancellation near the ray's end leaves in a density gradient (measured on lavapipe:
+    /// 5.0e-6 of the largest gradient, 6.7e-4 relative); the fixed-point quantum (1.4e-14) is
+    /// far below both.
+    const GRAD_TOL_OF_MAX: f64 = 3e-5;
     const GRAD_TOL_REL: f64 = 1e-4;
 
-    fn check_gradients(gpu: &GpuTraining, field: &Field, occ: Option<&Occupancy>, l: BatchLoss, what: &str) {
+    fn check_gradients(
+        gpu: &GpuTraining,
+        field: &Field,
+        occ: Option<&Occupancy>,
+        l: BatchLoss,
+        what: &str,
+    ) {
         let m = March {
             step_m: 0.037,
             near_m: 0.1,
@@ -1185,15 +1240,22 @@ mod tests {
             robust_c: 0.1,
             ..all
         };
-        check_gradients(&gpu, &f2, Some(&occ), robust, "SH1 occupancy+Cauchy+depth+distortion");
+        check_gradients(
+            &gpu,
+            &f2,
+            Some(&occ),
+            robust,
+            "SH1 occupancy+Cauchy+depth+distortion",
+        );
     }
 
     /// GPU and CPU steps see the same batches; their fields drift apart only by rounding,
     /// which Adam's normalised steps amplify where a vertex's gradient is near zero (its sign
-    /// decides a step of ±lr). The batch losses stay within this share of each other...
-    const LOSS_CURVE_REL_TOL: f64 = 0.05;
-    /// ...and the trained fields' held-out renders within this many dB.
-    const HELDOUT_PSNR_TOL_DB: f64 = 0.3;
+    /// decides a step of ±lr). The batch losses stay within this share of each other
+    /// (measured on lavapipe over 100 steps: 1.5e-6)...
+    const LOSS_CURVE_REL_TOL: f64 = 1e-3;
+    /// ...and the trained fields' held-out renders within this many dB (measured: < 1e-3).
+    const HELDOUT_PSNR_TOL_DB: f64 = 0.05;
 
     #[test]
     fn gpu_training_tracks_cpu_loss_curve() {
@@ -1208,18 +1270,18 @@ mod tests {
             ..Default::default()
         };
         let ds = scene.dataset(&opts).unwrap();
-        let steps = 40;
+        let steps = 100;
         let cfg = TrainConfig {
             grid_res: 16,
             coarse_res: 8,
-            upsample_steps: vec![12],
+            upsample_steps: vec![30],
             sh: ShDegree::One,
             steps,
             batch_rays: 512,
             lambda_dist: 1e-3,
             lambda_depth: 0.1,
             lambda_tv: 1e-4,
-            occupancy_warmup: 16,
+            occupancy_warmup: 32,
             occupancy_every: 4,
             ..Default::default()
         };
@@ -1254,24 +1316,26 @@ mod tests {
             );
             worst = worst.max(rel);
         }
+        // Batch losses are noisy: the mean of the last ten against the first step's.
+        let tail = |c: &[f64]| c[steps - 10..].iter().sum::<f64>() / 10.0;
         assert!(
-            cpu[steps - 1] < 0.5 * cpu[0],
+            tail(&cpu) < 0.5 * cpu[0],
             "the CPU loss barely fell ({} -> {}): nothing was compared",
             cpu[0],
-            cpu[steps - 1]
+            tail(&cpu)
         );
         assert!(
             (cpu_db - gpu_db).abs() <= HELDOUT_PSNR_TOL_DB,
             "held-out PSNR cpu {cpu_db:.3} gpu {gpu_db:.3} dB"
         );
         eprintln!(
-            "{steps} steps: loss {:.5} -> {:.5} (cpu) vs {:.5} -> {:.5} (gpu), max rel diff \
-             {worst:.2e}; held-out {cpu_db:.3} vs {gpu_db:.3} dB; process CPU s per step: \
-             cpu trainer {:.4}, gpu trainer {:.4} ({})",
+            "{steps} steps: loss {:.5} -> {:.5} (cpu) vs {:.5} -> {:.5} (gpu; last ten), max \
+             rel diff {worst:.2e}; held-out {cpu_db:.3} vs {gpu_db:.3} dB; process CPU s per \
+             step: cpu trainer {:.4}, gpu trainer {:.4} ({})",
             cpu[0],
-            cpu[steps - 1],
+            tail(&cpu),
             gpu_curve[0],
-            gpu_curve[steps - 1],
+            tail(&gpu_curve),
             cpu_s / steps as f64,
             gpu_s / steps as f64,
             gpu.adapter_name()
