@@ -1,6 +1,6 @@
-//! `parallax recon --gpu`: the output and held-out views rendered by the wgpu forward kernel
-//! score as the CPU renders do (same trained field: training is seeded and deterministic);
-//! without the `gpu` feature the flag fails with a clear error before any work.
+//! `parallax recon --gpu`: the field trained by the WGSL training step (the same seeded
+//! batches as the CPU trainer) and rendered by the wgpu forward kernel scores as the CPU run
+//! does; without the `gpu` feature the flag fails with a clear error before any work.
 
 use std::path::{Path, PathBuf};
 
@@ -52,10 +52,12 @@ fn gpu_flag_without_the_feature_says_so() {
     );
 }
 
-/// GPU and CPU renders agree to 1e-5 per output (the parity test), so the held-out PSNR of the
-/// same field agrees far tighter than this.
+/// GPU and CPU renders agree to 1e-5 per output, and GPU training follows the CPU's (same
+/// batches; gradients equal to f32 rounding, which Adam's normalised steps amplify only where a
+/// gradient is near zero): `gpu_train`'s parity test measured < 1e-3 dB after 100 steps and
+/// allows 0.05 dB, as here.
 #[cfg(feature = "gpu")]
-const PSNR_TOL_DB: f64 = 1e-3;
+const PSNR_TOL_DB: f64 = 0.05;
 
 #[cfg(feature = "gpu")]
 #[test]
@@ -76,7 +78,13 @@ fn gpu_renders_score_as_cpu_renders() {
     }
     recon(&cpu, false).unwrap();
     let (mc, mg) = (read(&cpu), read(&gpu));
-    eprintln!("renderer: {}", mg["renderer"]);
+    eprintln!("renderer: {}, trainer: {}", mg["renderer"], mg["trainer"]);
+    assert!(
+        mg["trainer"].as_str().unwrap().starts_with("gpu"),
+        "{}",
+        mg["trainer"]
+    );
+    assert_eq!(mc["trainer"].as_str(), Some("cpu"));
     assert!(
         mg["renderer"].as_str().unwrap().starts_with("gpu"),
         "{}",
