@@ -23,6 +23,10 @@
 //!   (recomputed on the CPU at the trainer's schedule and uploaded when it changes),
 //!   upsampling and shrinking.
 //!
+//! A step that fails (device lost, out of memory, a grid past the adapter's binding limit after
+//! upsampling) leaves the field at the last completed step; the trainer records why in
+//! [`Trainer::gpu_fallback`] and trains on on the CPU.
+//!
 //! Not on the GPU: the MV colour branch of view selection and the scale-invariant depth loss
 //! ([`GpuTraining::supports`] says so before training).
 
@@ -600,7 +604,9 @@ impl GpuTraining {
             *st = Some(self.new_state(field)?);
         }
         let Some(st) = st.as_mut() else {
-            unreachable!("state created above")
+            return Err(ReconError::Gpu(
+                "training state missing after creation".into(),
+            ));
         };
         self.upload_occupancy(st, occ);
         st.t += 1;

@@ -643,6 +643,16 @@ fn run_field(
     let run = train_budgeted(ds, &train, &req, eval, log);
     let tr = run.trainer;
     let secs = t0.elapsed().as_secs_f64();
+    #[cfg(feature = "gpu")]
+    let trainer = match &tr.gpu_fallback {
+        Some(why) => {
+            log(&format!(
+                "GPU training stopped at {why}; the CPU trained the rest"
+            ));
+            format!("{trainer}, then cpu from {why}")
+        }
+        None => trainer,
+    };
     let renders_dir = opts.out.join("renders");
     let (mut ps, mut ss) = (Vec::new(), Vec::new());
     for v in &ds.test {

@@ -309,6 +309,9 @@ pub struct Trainer {
     /// The field's GPU buffers while `cfg.gpu` trains it (dropped when the optimiser restarts).
     #[cfg(feature = "gpu")]
     pub(crate) gpu_state: Option<crate::gpu_train::GpuFieldState>,
+    /// Why GPU training stopped and the CPU took over, if it did.
+    #[cfg(feature = "gpu")]
+    pub gpu_fallback: Option<String>,
 }
 
 fn res_schedule(cfg: &TrainConfig) -> Vec<(usize, usize)> {
@@ -385,6 +388,8 @@ impl Trainer {
             aabb,
             #[cfg(feature = "gpu")]
             gpu_state: None,
+            #[cfg(feature = "gpu")]
+            gpu_fallback: None,
         }
     }
 
@@ -516,9 +521,15 @@ impl Trainer {
     pub fn train_step(&mut self) -> StepStats {
         #[cfg(feature = "gpu")]
         if let Some(gpu) = self.cfg.gpu.clone() {
-            let step = self.step;
-            return crate::gpu_train::train_step(self, &gpu)
-                .unwrap_or_else(|e| panic!("GPU training step {step}: {e}"));
+            match crate::gpu_train::train_step(self, &gpu) {
+                Ok(stats) => return stats,
+                // The field is the last completed step's: training goes on on the CPU (Adam's
+                // moments restart there, as after an upsampling).
+                Err(e) => {
+                    self.gpu_fallback = Some(format!("step {}: {e}", self.step));
+                    self.cfg.gpu = None;
+                }
+            }
         }
         self.maybe_upsample();
         let march = March {
