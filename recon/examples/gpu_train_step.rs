@@ -28,8 +28,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         coarse_res: 64,
         upsample_steps: vec![],
         sh: ShDegree::One,
-        occupancy_warmup: 8,
-        occupancy_every: 8,
         ..Default::default()
     };
     for kv in args.iter().skip(2) {
@@ -75,10 +73,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 })
                 .collect::<Vec<_>>(),
         );
-        (losses, cpu_s / steps as f64, wall_s / steps as f64, p)
+        (
+            losses,
+            cpu_s / steps as f64,
+            wall_s / steps as f64,
+            p,
+            tr.field.data,
+        )
     };
-    let (lc, cpu_c, cpu_w, cpu_db) = run(cfg.clone());
-    let (lg, gpu_c, gpu_w, gpu_db) = run(TrainConfig {
+    let (lc, cpu_c, cpu_w, cpu_db, fc) = run(cfg.clone());
+    let (lg, gpu_c, gpu_w, gpu_db, fg) = run(TrainConfig {
         gpu: Some(gpu.clone()),
         ..cfg.clone()
     });
@@ -87,6 +91,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .zip(&lg)
         .map(|(a, b)| (a - b).abs() / a)
         .fold(0f64, f64::max);
+    let field_max_abs_diff = fc
+        .iter()
+        .zip(&fg)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    let mut diffs: Vec<f32> = fc.iter().zip(&fg).map(|(a, b)| (a - b).abs()).collect();
+    diffs.sort_by(f32::total_cmp);
+    let pct = |q: f64| {
+        diffs
+            .get(((diffs.len() as f64 - 1.0) * q) as usize)
+            .copied()
+    };
+    let field_share_differing =
+        fc.iter().zip(&fg).filter(|(a, b)| a != b).count() as f64 / fc.len().max(1) as f64;
+    let moved = fc.iter().filter(|&&a| a != 0.0).count() as f64 / fc.len().max(1) as f64;
     let out = serde_json::json!({
         "dataset": dir.display().to_string(),
         "adapter": gpu.adapter_name(),
@@ -98,6 +117,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "cpu_trainer": {"cpu_s_per_step": cpu_c, "wall_s_per_step": cpu_w, "heldout_psnr_db": cpu_db, "last_loss": lc.last()},
         "gpu_trainer": {"cpu_s_per_step": gpu_c, "wall_s_per_step": gpu_w, "heldout_psnr_db": gpu_db, "last_loss": lg.last()},
         "loss_curve_max_rel_diff": max_rel,
+        "loss_curve_cpu": lc,
+        "loss_curve_gpu": lg,
+        "field_share_trained": moved,
+        "field_max_abs_diff": field_max_abs_diff,
+        "field_abs_diff_p50_p99": [pct(0.5), pct(0.99)],
+        "field_share_differing": field_share_differing,
     });
     println!("{}", serde_json::to_string_pretty(&out)?);
     Ok(())
