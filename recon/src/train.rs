@@ -307,6 +307,8 @@ pub struct Trainer {
     pub(crate) cum_pixels: Vec<usize>,
     aabb: Aabb,
     /// The field's GPU buffers while `cfg.gpu` trains it (dropped when the optimiser restarts).
+    /// The GPU copy is authoritative between steps (read back into `field` after each): an
+    /// outside edit of `field.data` without a reshape is not uploaded.
     #[cfg(feature = "gpu")]
     pub(crate) gpu_state: Option<crate::gpu_train::GpuFieldState>,
     /// Why GPU training stopped and the CPU took over, if it did.
