@@ -315,7 +315,7 @@ fn holdout(
 
 /// Paired comparison of per-frame held-out MSEs against the best: (mean difference, its
 /// standard error) over the frames both scored.
-fn paired(a: &[f64], best: &[f64]) -> (f64, f64) {
+pub fn paired(a: &[f64], best: &[f64]) -> (f64, f64) {
     let d: Vec<f64> = a
         .iter()
         .zip(best)

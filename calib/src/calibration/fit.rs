@@ -130,6 +130,9 @@ pub struct Fit {
     pub warp_used: bool,
     /// The χ² statistic of the warp test (None when not tested).
     pub warp_chi2: Option<f64>,
+    /// The warp's held-out test ([`warp_heldout`]; None when the χ² test already rejected
+    /// the warp or it was not tested).
+    pub warp_heldout: Option<WarpHeldout>,
     /// The rational-denominator guard fired.
     pub rational_guarded: bool,
     pub seconds: f64,
@@ -807,6 +810,7 @@ fn fit_splined(ds: &Dataset, pre: &Presolved, sc: SplinedConfig, opts: &Calibrat
         protected_views: protected,
         warp_used: base.warp_used,
         warp_chi2: base.warp_chi2,
+        warp_heldout: base.warp_heldout.clone(),
         rational_guarded: false,
         seconds: t0.elapsed().as_secs_f64() + pre.seconds,
     }
@@ -984,6 +988,7 @@ pub fn fit_model(
     // Board warp.
     let mut warp_used = false;
     let mut warp_chi2 = None;
+    let mut warp_heldout_test = None;
     if opts.warp == WarpMode::On
         || (opts.warp == WarpMode::Auto && state.rt_rig_from_board.len() >= MIN_FRAMES_FOR_WARP)
     {
@@ -1002,13 +1007,29 @@ pub fn fit_model(
             protected_views: Vec::new(),
             warp_used: false,
             warp_chi2: None,
+            warp_heldout: None,
             rational_guarded,
             seconds: 0.0,
         };
         let s2 = fit0.sigma2().max(f64::MIN_POSITIVE);
         let chi2 = (data_cost(&state, &cfg, &meas) - data_cost(&sw, &cw, &meas)) / s2;
         warp_chi2 = Some(chi2);
-        if opts.warp == WarpMode::On || chi2 > WARP_CHI2_2 {
+        // A significant χ² is necessary, not sufficient: the warp must also predict frames
+        // it was not fitted to (see [`warp_heldout`]).
+        let keep = opts.warp == WarpMode::On
+            || (chi2 > WARP_CHI2_2 && {
+                let fitw = Fit {
+                    state: sw.clone(),
+                    cfg: cw.clone(),
+                    warp_used: true,
+                    ..fit0.clone()
+                };
+                let h = warp_heldout(&fit0, &fitw, opts);
+                let k = h.supported;
+                warp_heldout_test = Some(h);
+                k
+            });
+        if keep {
             warp_used = true;
             state = sw;
             cfg = cw;
@@ -1029,8 +1050,54 @@ pub fn fit_model(
         protected_views: protected,
         warp_used,
         warp_chi2,
+        warp_heldout: warp_heldout_test,
         rational_guarded,
         seconds: t0.elapsed().as_secs_f64() + pre.seconds,
+    }
+}
+
+/// Folds of the warp's held-out test: the ladder's cross-validation folds.
+const WARP_HELDOUT_MIN_FOLDS: usize = 2;
+
+/// The warp is kept only when its held-out gain is this many paired standard errors above 0
+/// (one-sided 0.1 %, the level of every other test of the ladder, [`WARP_CHI2_2`] included).
+pub const WARP_HELDOUT_Z: f64 = 3.090_232_306_167_813_6;
+
+/// The board warp's held-out test: what keeping it gains on frames it was not fitted to.
+#[derive(Clone, Debug, Serialize)]
+pub struct WarpHeldout {
+    pub folds: usize,
+    /// Held-out RMS per coordinate (px), flat board and warped.
+    pub flat_rms_px: f64,
+    pub warp_rms_px: f64,
+    /// Mean over held-out frames of (flat − warped) per-frame MSE (px²) and its standard error.
+    pub gain_mse: f64,
+    pub gain_se: f64,
+    /// `gain_mse > WARP_HELDOUT_Z · gain_se`.
+    pub supported: bool,
+}
+
+/// Cross-validates the warp: `flat` and `warped` (the same fit with the warp free) are refitted
+/// on the other folds of frames and scored on each held-out frame (its board pose solved with
+/// the cameras and the warp as trained), on the same corners. The χ² test measures the warp
+/// against the residuals it was fitted to, with σ from the same fit; corner errors on real
+/// images are not independent Gaussians (a detector's bias repeats along a board edge), and a
+/// bow can then soak up what is a lens or detector error rather than the board's shape. A real
+/// bow is the same board in every frame, so it predicts held-out frames; a fitted-to-noise
+/// one does not.
+pub fn warp_heldout(flat: &Fit, warped: &Fit, opts: &CalibrateOptions) -> WarpHeldout {
+    let mask: Vec<Vec<bool>> = flat.meas.obs.iter().map(|o| o.inlier.clone()).collect();
+    let folds = opts.cv_folds.max(WARP_HELDOUT_MIN_FOLDS);
+    let (rf, pf, _) = crate::model_select::cross_validate(flat, &mask, folds, &opts.lm);
+    let (rw, pw, _) = crate::model_select::cross_validate(warped, &mask, folds, &opts.lm);
+    let (d, se) = crate::model_select::paired(&pf, &pw);
+    WarpHeldout {
+        folds,
+        flat_rms_px: rf,
+        warp_rms_px: rw,
+        gain_mse: d,
+        gain_se: se,
+        supported: d > WARP_HELDOUT_Z * se,
     }
 }
 
@@ -1083,6 +1150,7 @@ pub fn fit_model_on_mask(
         protected_views: Vec::new(),
         warp_used: cfg.optimize_warp,
         warp_chi2: None,
+        warp_heldout: None,
         rational_guarded: false,
         seconds: t0.elapsed().as_secs_f64() + pre.seconds,
         cfg,

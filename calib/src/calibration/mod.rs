@@ -191,6 +191,9 @@ pub struct WarpReport {
     pub ky_m: f64,
     /// Likelihood-ratio χ² of warp vs flat (2 dof).
     pub chi2: Option<f64>,
+    /// Held-out test of a warp the χ² test would keep ([`fit::warp_heldout`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heldout: Option<fit::WarpHeldout>,
 }
 
 /// How the model was chosen.
@@ -709,6 +712,7 @@ fn finish(
             kx_m: fit.state.warp[0],
             ky_m: fit.state.warp[1],
             chi2: fit.warp_chi2,
+            heldout: fit.warp_heldout.clone(),
         },
         noise_sigma_px: fit.sigma2().sqrt(),
         rms_px: fit.rms_px(),
@@ -776,7 +780,8 @@ impl Calibration {
     /// stderr).
     pub fn results_summary(&self) -> String {
         let r = &self.report;
-        let mut s = format!(
+        let mut s =
+            format!(
             "{}: {} ({} cameras), RMS {:.3} px, noise σ {:.3} px, {} outliers rejected, warp {}\n",
             r.dataset,
             r.lensmodel,
@@ -786,10 +791,21 @@ impl Calibration {
             r.n_outliers,
             if r.board_warp.used {
                 format!(
-                    "[{:.2}, {:.2}] mm (χ² {:.1})",
+                    "[{:.2}, {:.2}] mm (χ² {:.1}{})",
                     r.board_warp.kx_m * 1e3,
                     r.board_warp.ky_m * 1e3,
-                    r.board_warp.chi2.unwrap_or(f64::NAN)
+                    r.board_warp.chi2.unwrap_or(f64::NAN),
+                    r.board_warp.heldout.as_ref().map_or(String::new(), |h| format!(
+                        ", held-out frames gain {:.2e} ± {:.2e} px²",
+                        h.gain_mse, h.gain_se
+                    ))
+                )
+            } else if let Some(h) = &r.board_warp.heldout {
+                format!(
+                    "not used (χ² {:.1}, but held-out frames gain {:.2e} ± {:.2e} px²)",
+                    r.board_warp.chi2.unwrap_or(f64::NAN),
+                    h.gain_mse,
+                    h.gain_se
                 )
             } else {
                 "not used".into()
