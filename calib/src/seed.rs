@@ -37,6 +37,12 @@ const POSE_REFINE_ITERATIONS: usize = 30;
 /// re-seed or a held-out view's error can notice.
 const POSE_REFINE_COST_RTOL: f64 = 1e-10;
 
+/// A *seed* pose stops at this relative cost change instead: the pre-solve re-optimises every
+/// pose (with the other views) and stops itself at a 1 % cost change, so a seed's cost
+/// within 1e-6 of its basin's minimum (the pose within ~1e-3 σ) is as good as one at 1e-10;
+/// the planar-ambiguity race and the re-seed checks compare costs that differ by far more.
+const SEED_REFINE_COST_RTOL: f64 = 1e-6;
+
 /// Iterations each planar-ambiguity candidate gets before the better one is refined on: from
 /// a homography LM lands within a few percent of its basin's cost in 2–3 steps, while the two
 /// basins differ by far more whenever the ambiguity matters.
@@ -191,7 +197,14 @@ pub struct PoseView<'a> {
 /// pose and the RMS residual per coordinate (px). Points that fail to project count as
 /// large residuals.
 pub fn refine_board_pose(board: &Board, warp: [f64; 2], views: &[PoseView], init: Rt) -> (Rt, f64) {
-    refine_board_pose_iters(board, warp, views, init, POSE_REFINE_ITERATIONS)
+    refine_board_pose_iters(
+        board,
+        warp,
+        views,
+        init,
+        POSE_REFINE_ITERATIONS,
+        POSE_REFINE_COST_RTOL,
+    )
 }
 
 /// [`refine_board_pose`] with at most `max_iterations` LM iterations.
@@ -201,6 +214,7 @@ fn refine_board_pose_iters(
     views: &[PoseView],
     init: Rt,
     max_iterations: usize,
+    cost_rtol: f64,
 ) -> (Rt, f64) {
     let eval = |pose: &Rt, with_jac: bool| {
         let rj = RotJac::new(pose.r);
@@ -211,6 +225,7 @@ fn refine_board_pose_iters(
         let mut g = [0.0; 6];
         for v in views {
             let rc = rot(v.cam_from_rig.r);
+            let rct = rc.transpose();
             let mut memo = ValidMemo::default();
             for &(j, q) in &v.points {
                 n += 1;
@@ -232,11 +247,12 @@ fn refine_board_pose_iters(
                     continue;
                 };
                 let (_, drdr) = rj.apply(p_b);
+                let drdrt = drdr.transpose();
                 for row in 0..2 {
                     let r = pr.q[row] - q[row];
                     cost += r * r;
-                    let dq_drig = rc.transpose() * DVec3::from(pr.dq_dp[row]);
-                    let dr = drdr.transpose() * dq_drig;
+                    let dq_drig = rct * DVec3::from(pr.dq_dp[row]);
+                    let dr = drdrt * dq_drig;
                     let jrow = [dr.x, dr.y, dr.z, dq_drig.x, dq_drig.y, dq_drig.z];
                     for a in 0..6 {
                         g[a] += jrow[a] * r;
@@ -281,7 +297,7 @@ fn refine_board_pose_iters(
                 let rel = (cost - e.0) / cost.max(f64::MIN_POSITIVE);
                 pose = cand;
                 lambda = (lambda * 0.3).max(1e-12);
-                improved = rel > POSE_REFINE_COST_RTOL;
+                improved = rel > cost_rtol;
                 if attempt == 0 {
                     (cost, h, g) = (e.0, e.2, e.3);
                 } else if improved {
@@ -329,7 +345,9 @@ pub fn seed_view_pose(
         cam_from_rig: Rt::IDENTITY,
         points: points.to_vec(),
     }];
-    let view = |p: Rt, iters: usize| refine_board_pose_iters(board, [0.0, 0.0], &views, p, iters);
+    let view = |p: Rt, iters: usize| {
+        refine_board_pose_iters(board, [0.0, 0.0], &views, p, iters, SEED_REFINE_COST_RTOL)
+    };
     // Both solutions of the planar ambiguity race for a few iterations; only the winner is
     // refined to convergence (the loser sits in another basin, far above it).
     let best = view(pose, SEED_RACE_ITERATIONS);

@@ -75,7 +75,7 @@ const KB4_SEED_THETA_MAX_RAD: f64 = 1.3;
 
 /// The pre-solves only position the poses for the full model (their lens is the wrong
 /// model anyway): stop at a 0.1 % cost change.
-const PRESOLVE_COST_RTOL: f64 = 1e-3;
+const PRESOLVE_COST_RTOL: f64 = 1e-2;
 
 /// Relative cost change that ends the intermediate (pre-final) stages.
 const INTERMEDIATE_COST_RTOL: f64 = 1e-5;
