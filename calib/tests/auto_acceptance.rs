@@ -66,9 +66,9 @@ fn auto(ds: &Dataset) -> Calibration {
     cal
 }
 
-/// Default vs the true model on one synthetic set.
-fn synthetic(name: &str) {
-    let Some(dir) = shared("calib") else { return };
+/// Default vs the true model on one synthetic set; the default's calibration.
+fn synthetic(name: &str) -> Option<Calibration> {
+    let dir = shared("calib")?;
     let ds = Dataset::load(&dir.join(format!("{name}.json"))).unwrap();
     let truth = Truth::load(&dir.join(format!("{name}.truth.json"))).unwrap();
     let kind = truth.cameras[0].lens.kind;
@@ -107,6 +107,7 @@ fn synthetic(name: &str) {
         .candidates
         .iter()
         .all(|c| c.decision.is_some()));
+    Some(chosen)
 }
 
 #[test]
@@ -121,7 +122,13 @@ fn mono_fisheye() {
 
 #[test]
 fn mono_warp() {
-    synthetic("mono_warp");
+    let Some(cal) = synthetic("mono_warp") else {
+        return;
+    };
+    // The bowed board: the warp passes both the χ² test and the held-out test.
+    let w = &cal.report.board_warp;
+    let h = w.heldout.as_ref().expect("the warp's held-out test ran");
+    assert!(w.used && h.supported, "{w:?}");
 }
 
 #[test]
@@ -204,9 +211,10 @@ fn real_bouguet_focal_and_cx_within_published() {
 }
 
 #[test]
-#[ignore = "known miss: the default keeps the board warp (χ² 503 on 2 dof, [-0.24, -0.03] mm), \
-            which moves cy to 244.36 (published 242.57); mrcal with warp gives 244.32, without \
-            242.63 (ours without: 242.64)"]
+#[ignore = "known miss: the default keeps the board warp (χ² 503 on 2 dof, [-0.24, -0.03] mm; \
+            held-out frames gain 1.36e-3 ± 0.30e-3 px², 4.5 SE; σ_cy 0.22 px with and without \
+            it), which moves cy to 244.36 = 7.8 σ (published, without a warp, 242.57); mrcal \
+            with warp gives 244.32, without 242.63 (ours without: 242.64)"]
 fn real_bouguet_cy_within_published() {
     let Some(cal) = real("real_bouguet_mono") else {
         return;
