@@ -157,8 +157,8 @@ fn ext_hugedistortion() {
 }
 
 #[test]
-#[ignore = "known miss: OPENCV5 is chosen (χ² 3.0 on 3 dof and 0.56 σ from OPENCV8: no test on \
-            this data can tell them apart) and lands 0.48 px vs the true model's 0.40 px (bar \
+#[ignore = "known miss: OPENCV5 is chosen (LR χ² ≈ 1.4 on 3 dof against OPENCV8, 0.58 σ: no \
+            test on this data can tell them apart) and lands 0.48 px vs the true model's 0.40 px (bar \
             0.47); on held-out seeds of the recipe OPENCV5 vs OPENCV8 land 0.82/0.60, \
             0.21/0.21, 0.68/0.81 px: which is closer is the draw of the noise"]
 fn mono_opencv8() {
@@ -166,7 +166,7 @@ fn mono_opencv8() {
 }
 
 #[test]
-#[ignore = "known miss: 3 views; OPENCV5 and OPENCV8 are 0.3 σ apart (χ² 3.1 on 3 dof), OPENCV5 \
+#[ignore = "known miss: 3 views; OPENCV5 and OPENCV8 are 0.3 σ apart (LR χ² ≈ 0.2 on 3 dof), OPENCV5 \
             lands 1.11 px vs the true model's 0.79 px; on held-out seeds OPENCV5 vs OPENCV8 \
             land 0.71/0.69, 1.48/1.54, 1.20/1.58 px and auto passes all three"]
 fn ext_3frames() {
