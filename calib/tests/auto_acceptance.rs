@@ -66,9 +66,9 @@ fn auto(ds: &Dataset) -> Calibration {
     cal
 }
 
-/// Default vs the true model on one synthetic set.
-fn synthetic(name: &str) {
-    let Some(dir) = shared("calib") else { return };
+/// Default vs the true model on one synthetic set; the default's calibration.
+fn synthetic(name: &str) -> Option<Calibration> {
+    let dir = shared("calib")?;
     let ds = Dataset::load(&dir.join(format!("{name}.json"))).unwrap();
     let truth = Truth::load(&dir.join(format!("{name}.truth.json"))).unwrap();
     let kind = truth.cameras[0].lens.kind;
@@ -107,6 +107,7 @@ fn synthetic(name: &str) {
         .candidates
         .iter()
         .all(|c| c.decision.is_some()));
+    Some(chosen)
 }
 
 #[test]
@@ -121,7 +122,13 @@ fn mono_fisheye() {
 
 #[test]
 fn mono_warp() {
-    synthetic("mono_warp");
+    let Some(cal) = synthetic("mono_warp") else {
+        return;
+    };
+    // The bowed board: the warp passes both the χ² test and the held-out test.
+    let w = &cal.report.board_warp;
+    let h = w.heldout.as_ref().expect("the warp's held-out test ran");
+    assert!(w.used && h.supported, "{w:?}");
 }
 
 #[test]
@@ -150,15 +157,18 @@ fn ext_hugedistortion() {
 }
 
 #[test]
-#[ignore = "known miss: OPENCV5 is chosen (χ² 3.0 on 3 dof and 0.56 σ from OPENCV8: the data \
-            cannot tell them apart) and lands 0.48 px vs the true model's 0.40 px (bar 0.47)"]
+#[ignore = "known miss: OPENCV5 is chosen (LR χ² ≈ 1.4 on 3 dof against OPENCV8, 0.58 σ: no \
+            test on this data can tell them apart) and lands 0.48 px vs the true model's 0.40 px (bar \
+            0.47); on held-out seeds of the recipe OPENCV5 vs OPENCV8 land 0.82/0.60, \
+            0.21/0.21, 0.68/0.81 px: which is closer is the draw of the noise"]
 fn mono_opencv8() {
     synthetic("mono_opencv8");
 }
 
 #[test]
-#[ignore = "known miss: 3 views; OPENCV5 and OPENCV8 are 0.3 σ apart, OPENCV5 lands 1.11 px vs \
-            the true model's 0.79 px"]
+#[ignore = "known miss: 3 views; OPENCV5 and OPENCV8 are 0.3 σ apart (LR χ² ≈ 0.2 on 3 dof), OPENCV5 \
+            lands 1.11 px vs the true model's 0.79 px; on held-out seeds OPENCV5 vs OPENCV8 \
+            land 0.71/0.69, 1.48/1.54, 1.20/1.58 px and auto passes all three"]
 fn ext_3frames() {
     synthetic("ext_3frames");
 }
@@ -204,9 +214,10 @@ fn real_bouguet_focal_and_cx_within_published() {
 }
 
 #[test]
-#[ignore = "known miss: the default keeps the board warp (χ² 503 on 2 dof, [-0.24, -0.03] mm), \
-            which moves cy to 244.36 (published 242.57); mrcal with warp gives 244.32, without \
-            242.63 (ours without: 242.64)"]
+#[ignore = "known miss: the default keeps the board warp (χ² 503 on 2 dof, [-0.24, -0.03] mm; \
+            held-out frames gain 1.36e-3 ± 0.30e-3 px², 4.5 SE; σ_cy 0.22 px with and without \
+            it), which moves cy to 244.36 = 7.8 σ (published, without a warp, 242.57); mrcal \
+            with warp gives 244.32, without 242.63 (ours without: 242.64)"]
 fn real_bouguet_cy_within_published() {
     let Some(cal) = real("real_bouguet_mono") else {
         return;
