@@ -312,3 +312,105 @@ fn bayer_recording_calibrates_like_its_grey_twin() {
     }
     let _ = std::fs::remove_dir_all(&tmp);
 }
+
+/// JPEG quality of the MJPEG twin: what UVC cameras stream at their default setting.
+const MJPEG_QUALITY: u8 = 90;
+/// The MJPEG twin's focal lengths agree with the PNG recording's to this fraction. JPEG at
+/// quality 90 adds block noise along the board's edges (it does not move their mean), which
+/// moves a 320 px OPENCV8 fit by far less; a reader that paired a frame with another frameset
+/// or decoded it at the wrong size finds no board or misses by far more.
+const MJPEG_FOCAL_REL_TOL: f64 = 0.01;
+
+/// An MJPEG recording (what a UVC camera's stream is stored as: its JPEG bytes, `.jpg`, the
+/// manifest and rows saying MJPEG) calibrates through the recording reader like the PNG
+/// recording it was encoded from: png, jpg and raw frames all decode.
+#[test]
+fn mjpeg_recording_calibrates_like_its_png_twin() {
+    let tmp = tmp_dir("calib-mjpeg");
+    let (png_dir, jpg_dir) = (tmp.join("png"), tmp.join("mjpeg"));
+    record(&rig(), &png_dir, ImageEncoding::Png);
+    // The twin: every frame re-encoded as JPEG under its frameset's name, frames.csv and the
+    // manifest rewritten as an MJPEG camera's recorder writes them.
+    std::fs::create_dir_all(&jpg_dir).unwrap();
+    let csv = std::fs::read_to_string(png_dir.join("frames.csv")).unwrap();
+    let mut rows = Vec::new();
+    for (k, l) in csv.lines().enumerate() {
+        if k == 0 {
+            rows.push(l.to_string());
+            continue;
+        }
+        let mut f: Vec<String> = l.split(',').map(str::to_string).collect();
+        let file = f.last().unwrap().clone();
+        let dec = png::Decoder::new(std::io::BufReader::new(
+            std::fs::File::open(png_dir.join(&file)).unwrap(),
+        ));
+        let mut r = dec.read_info().unwrap();
+        let mut buf = vec![0u8; r.output_buffer_size()];
+        let info = r.next_frame(&mut buf).unwrap();
+        assert_eq!(info.color_type, png::ColorType::Grayscale, "{file}");
+        let jpg = file.replace(".png", ".jpg");
+        let p = jpg_dir.join(&jpg);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        jpeg_encoder::Encoder::new_file(&p, MJPEG_QUALITY)
+            .unwrap()
+            .encode(
+                &buf[..info.buffer_size()],
+                info.width as u16,
+                info.height as u16,
+                jpeg_encoder::ColorType::Luma,
+            )
+            .unwrap();
+        for x in f.iter_mut() {
+            if x == "GREY8" {
+                *x = "MJPEG".into();
+            }
+        }
+        *f.last_mut().unwrap() = jpg;
+        rows.push(f.join(","));
+    }
+    std::fs::write(jpg_dir.join("frames.csv"), rows.join("\n") + "\n").unwrap();
+    let rig_text = std::fs::read_to_string(png_dir.join("rig.toml")).unwrap();
+    std::fs::write(jpg_dir.join("rig.toml"), rig_text.replace("GREY8", "MJPEG")).unwrap();
+    let manifest = std::fs::read_to_string(png_dir.join("manifest.json")).unwrap();
+    std::fs::write(
+        jpg_dir.join("manifest.json"),
+        manifest.replace("\"GREY8\"", "\"MJPEG\""),
+    )
+    .unwrap();
+    assert!(
+        !std::fs::read_to_string(jpg_dir.join("frames.csv"))
+            .unwrap()
+            .contains(".png"),
+        "the twin has no PNG frame"
+    );
+
+    let p = calibrate(&png_dir, &tmp.join("cal-png"));
+    let j = calibrate(&jpg_dir, &tmp.join("cal-mjpeg"));
+    let r = j.report.recording.as_ref().expect("recording counts");
+    assert_eq!(
+        (r.framesets_used, r.unreadable_frames_skipped),
+        (POSES, 0),
+        "every MJPEG frameset decodes and is used"
+    );
+    for (x, y) in p.report.detection.iter().zip(&j.report.detection) {
+        assert!(
+            y.detected + 1 >= x.detected,
+            "MJPEG camera {}: {} vs PNG {} boards detected",
+            y.id,
+            y.detected,
+            x.detected
+        );
+    }
+    for (mp, mj) in p.calibration.models.iter().zip(&j.calibration.models) {
+        for k in [0, 1] {
+            let (a, b) = (mp.lens.params[k], mj.lens.params[k]);
+            let d = (b - a).abs() / a;
+            eprintln!("f[{k}] PNG {a:.3} MJPEG {b:.3} |d|={d:.2e}");
+            assert!(
+                d <= MJPEG_FOCAL_REL_TOL,
+                "f[{k}]: MJPEG={b} PNG={a} |d|={d:e} tol={MJPEG_FOCAL_REL_TOL:e}"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
+}

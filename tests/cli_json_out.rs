@@ -99,6 +99,82 @@ fn chained_commands_print_json_and_refuse_a_non_empty_out() {
         s(&rect),
     ]);
     assert_eq!(r["report"]["framesets"], 8, "{r}");
+    // The light field of the rectified frames (the fast rung, a coarse search: the flags and
+    // the report, not the maps, are what this test is about).
+    let lfd = d.join("lf");
+    let l = json(&[
+        "lightfield",
+        "disparity",
+        "--rectified",
+        s(&rect),
+        "--method",
+        "bm",
+        "--no-refine",
+        "--max-levels",
+        "8",
+        "--path-views",
+        "1",
+        "--out",
+        s(&lfd),
+    ]);
+    assert_eq!(
+        l["disparity"].as_array().map(Vec::len),
+        Some(daemon_support::CAMERAS),
+        "{l}"
+    );
+    assert_eq!(l["path"].as_array().map(Vec::len), Some(1), "{l}");
+    let lfr = d.join("lf-render");
+    let lr = json(&[
+        "lightfield",
+        "render",
+        "--rectified",
+        s(&rect),
+        "--disparity",
+        s(&lfd),
+        "--path",
+        "2",
+        "--out",
+        s(&lfr),
+    ]);
+    assert_eq!(lr["views"].as_array().map(Vec::len), Some(2), "{lr}");
+    assert!(
+        lr["command"]
+            .as_str()
+            .is_some_and(|c| c.starts_with("parallax lightfield render --rectified")),
+        "render.json records its command: {lr}"
+    );
+    // A scene dataset of the rig (one frameset at a quarter of its width).
+    let sc = json(&[
+        "sim",
+        "scene",
+        "--rig",
+        s(&rig),
+        "--framesets",
+        "1",
+        "--width",
+        "80",
+        "--out",
+        s(&d.join("scene")),
+    ]);
+    assert!(sc["views"].as_u64().is_some_and(|n| n >= 1), "{sc}");
+    assert!(
+        Path::new(sc["transforms"].as_str().unwrap()).is_file(),
+        "{sc}"
+    );
+    // One host's rig of a studio.
+    let studio = concat!(env!("CARGO_MANIFEST_DIR"), "/rigs/studios/dome-3x4.toml");
+    let host_rig = d.join("h0.toml");
+    let h = json(&[
+        "studio",
+        "rig",
+        "--studio",
+        studio,
+        "--host",
+        "h0",
+        "--out",
+        s(&host_rig),
+    ]);
+    assert_eq!(h["cameras"].as_array().map(Vec::len), Some(4), "{h}");
     let recon = d.join("recon");
     let m = json(&[
         "recon",
@@ -250,6 +326,47 @@ fn chained_commands_print_json_and_refuse_a_non_empty_out() {
                 f,
             ],
         ),
+        (
+            "lightfield disparity",
+            vec![
+                "lightfield",
+                "disparity",
+                "--rectified",
+                s(&rect),
+                "--method",
+                "bm",
+                "--out",
+                f,
+            ],
+        ),
+        (
+            "lightfield render",
+            vec![
+                "lightfield",
+                "render",
+                "--rectified",
+                s(&rect),
+                "--disparity",
+                s(&lfd),
+                "--path",
+                "1",
+                "--out",
+                f,
+            ],
+        ),
+        (
+            "studio gather",
+            vec![
+                "studio",
+                "gather",
+                "--studio",
+                studio,
+                "--manifest",
+                s(&d.join("no-such-studio.json")),
+                "--out",
+                f,
+            ],
+        ),
     ];
     for (name, args) in &cases {
         let o = run(args);
@@ -263,6 +380,37 @@ fn chained_commands_print_json_and_refuse_a_non_empty_out() {
         assert_eq!(names.len(), 1, "{name}: wrote into the refused folder");
         assert_eq!(std::fs::read_to_string(&keep).unwrap(), "mine", "{name}");
     }
+    // A command whose `--out` is one file keeps an existing one.
+    let o = run(&[
+        "studio",
+        "rig",
+        "--studio",
+        studio,
+        "--host",
+        "h1",
+        "--out",
+        s(&keep),
+    ]);
+    assert!(
+        !o.status.success() && String::from_utf8_lossy(&o.stderr).contains("not empty"),
+        "studio rig overwrote an existing --out: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert_eq!(std::fs::read_to_string(&keep).unwrap(), "mine");
+    ok(&[
+        "studio",
+        "rig",
+        "--studio",
+        studio,
+        "--host",
+        "h1",
+        "--out",
+        s(&host_rig),
+        "--force",
+    ]);
+    assert!(std::fs::read_to_string(&host_rig)
+        .unwrap()
+        .contains("dome04"));
     // `--force` writes into it.
     ok(&[
         "calibrate",

@@ -305,6 +305,7 @@ fn calibration_formats_sit_beside_the_images() {
                     std::fs::read(cal.join(&name)).unwrap()
                 );
             }
+            mrcal_reads_the_export(&out, &cams);
         }
         for c in &o.cameras {
             for fs in 0..2 {
@@ -333,6 +334,99 @@ fn calibration_formats_sit_beside_the_images() {
                     "{format:?}: {a:?} vs {b:?}"
                 );
             }
+        }
+    }
+}
+
+/// A Python with mrcal (`PARALLAX_PYTHON`, else `/usr/bin/python3`); `None` skips, and
+/// fails under `PARALLAX_REQUIRE_TOOLS=1`.
+fn mrcal_python() -> Option<String> {
+    let py = std::env::var("PARALLAX_PYTHON").unwrap_or_else(|_| "/usr/bin/python3".into());
+    let ok = Command::new(&py)
+        .args(["-c", "import mrcal"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !ok {
+        assert!(
+            !parallax_core::require_tools(),
+            "{py} cannot import mrcal and PARALLAX_REQUIRE_TOOLS=1"
+        );
+        eprintln!("skipped mrcal's reading of the export: {py} has no mrcal");
+        return None;
+    }
+    Some(py)
+}
+
+/// mrcal itself opens every `camera-<i>.cameramodel` of the export: the lens model, its
+/// intrinsics, the imager size and `rt_fromref` are the calibration's.
+fn mrcal_reads_the_export(out: &Path, cams: &[parallax_calib::CalibratedCamera]) {
+    let Some(py) = mrcal_python() else { return };
+    const SCRIPT: &str = r#"
+import json, sys, mrcal
+out = []
+for p in sys.argv[1:]:
+    m = mrcal.cameramodel(p)
+    lensmodel, intrinsics = m.intrinsics()
+    out.append({"lensmodel": lensmodel, "intrinsics": intrinsics.tolist(),
+                "imagersize": m.imagersize().tolist(),
+                "rt_fromref": m.extrinsics_rt_fromref().tolist()})
+print(json.dumps(out))
+"#;
+    let files: Vec<String> = (0..cams.len())
+        .map(|i| {
+            out.join(format!("camera-{i}.cameramodel"))
+                .display()
+                .to_string()
+        })
+        .collect();
+    let o = Command::new(&py)
+        .args(["-c", SCRIPT])
+        .args(&files)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "mrcal cannot read the export: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let read: Vec<Value> = serde_json::from_slice(&o.stdout).unwrap();
+    for (c, m) in cams.iter().zip(&read) {
+        assert_eq!(m["lensmodel"], c.lens.kind.mrcal_name(), "camera {}", c.id);
+        assert_eq!(
+            m["imagersize"],
+            serde_json::json!([c.width, c.height]),
+            "camera {}",
+            c.id
+        );
+        let theirs: Vec<f64> = m["intrinsics"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert_eq!(theirs.len(), c.lens.params.len(), "camera {}", c.id);
+        for (k, (x, y)) in c.lens.params.iter().zip(&theirs).enumerate() {
+            let d = (x - y).abs();
+            assert!(
+                d <= INTRINSICS_TOL_PX,
+                "camera {} intrinsic {k}: ours={x} mrcal={y} |d|={d:e} tol={INTRINSICS_TOL_PX:e}",
+                c.id
+            );
+        }
+        let rt = &c.cam_from_rig;
+        let ours = [rt.r[0], rt.r[1], rt.r[2], rt.t[0], rt.t[1], rt.t[2]];
+        for (k, (x, y)) in ours
+            .iter()
+            .zip(m["rt_fromref"].as_array().unwrap())
+            .enumerate()
+        {
+            let y = y.as_f64().unwrap();
+            let d = (x - y).abs();
+            assert!(
+                d <= POSE_TOL,
+                "camera {} rt_fromref[{k}]: ours={x} mrcal={y} |d|={d:e} tol={POSE_TOL:e}",
+                c.id
+            );
         }
     }
 }

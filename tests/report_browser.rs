@@ -187,6 +187,23 @@ fn demo_report_loads_in_chromium() -> Result<()> {
     };
     let with_bench = !parallax_report::bench::results_files(&run.join("bench")).is_empty();
     let html = std::fs::read_to_string(tmp.join("report.html"))?;
+    if std::env::var_os("PARALLAX_REPORT_RUN").is_none() {
+        // The demo's stages record the commands that reproduce them (built from their
+        // options), its recordings the `parallax ctl` requests: none is a template.
+        assert!(
+            !html.contains("# reconstructed"),
+            "a figure of the demo shows a reconstructed command"
+        );
+        for c in [
+            "$ parallax ctl --addr",
+            "$ parallax calibrate --session",
+            "$ parallax rectify --calibration",
+            "$ parallax recon --dataset",
+            "$ parallax lightfield disparity --rectified",
+        ] {
+            assert!(html.contains(c), "the demo's report shows no `{c} …`");
+        }
+    }
     // Inline SVG names its XML namespace by URI; that is an identifier, never fetched.
     let fetchable = html.replace(SVG_NAMESPACE, "");
     assert!(

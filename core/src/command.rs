@@ -99,6 +99,19 @@ fn process_command(mut args: Vec<String>) -> Option<Vec<String>> {
     Some(args)
 }
 
+/// This process's arguments when the program is `parallax` (its path shortened to the
+/// name), whatever its subcommand: for a command of [`RUNS_STAGES_INSIDE`] that is itself a
+/// stage (`studio gather`) to declare with [`enter`].
+pub fn process_argv() -> Option<Vec<String>> {
+    let mut args: Vec<String> = std::env::args().collect();
+    let name = std::path::Path::new(args.first()?).file_name()?.to_str()?;
+    if name != BINARY {
+        return None;
+    }
+    args[0] = BINARY.to_string();
+    Some(args)
+}
+
 /// [`current_argv`] as one shell-quoted line, the form stages record in their `command` field.
 pub fn current() -> Option<String> {
     current_argv().map(|a| {

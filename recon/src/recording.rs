@@ -456,6 +456,7 @@ mod tests {
                 })
                 .to_vec(),
             counts: SessionCounts::default(),
+            command: None,
         };
         m.store(dir).unwrap();
         let mut csv = format!("{FRAMES_HEADER}\n");

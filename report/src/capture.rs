@@ -64,10 +64,12 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
     let m = reader.manifest().clone();
     let cams: Vec<String> = m.cameras.iter().map(|c| c.id.clone()).collect();
     let sets = reader.framesets();
-    let cmd = format!(
-        "parallax session record --rig RIG.toml --out {}   (or `parallax ctl record start`, or `parallax sim … --via-capture`)",
-        st.dir.display()
-    );
+    let cmd = crate::command_or(&serde_json::json!({ "command": m.command }), || {
+        format!(
+            "parallax session record --rig RIG.toml --out {}   (or `parallax ctl record start`, or `parallax sim … --via-capture`)",
+            st.dir.display()
+        )
+    });
     let t_first = sets
         .values()
         .filter_map(|rows| rows.iter().map(|r| r.host_mono_ns).min())

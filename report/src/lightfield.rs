@@ -88,17 +88,24 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
     if view.is_file() {
         let im = img::load_rgb(&view)?;
         let render = st.dir.join("render.json");
-        let numbers = if render.is_file() {
-            let r = read_json(&render)?;
-            r.as_object()
-                .into_iter()
-                .flatten()
-                .filter(|(_, v)| !v.is_array() && !v.is_object())
-                .map(|(k, v)| (k.clone(), v.to_string()))
-                .collect()
+        let r = if render.is_file() {
+            read_json(&render)?
         } else {
-            Vec::new()
+            serde_json::Value::Null
         };
+        let numbers = r
+            .as_object()
+            .into_iter()
+            .flatten()
+            .filter(|(k, v)| !v.is_array() && !v.is_object() && *k != "command")
+            .map(|(k, v)| (k.clone(), v.to_string()))
+            .collect();
+        let render_cmd = crate::command_or(&r, || {
+            format!(
+                "parallax lightfield render --rectified RECTIFIED_DIR --view ID --out {}",
+                st.dir.display()
+            )
+        });
         page.figure(Figure {
             id: "lightfield-render".into(),
             title: "Rendered view".into(),
@@ -108,11 +115,7 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
             },
             caption: "A view synthesised from the disparity maps (DIBR).".into(),
             sources: vec![rel(st, "view.png"), rel(st, "render.json")],
-            command: format!(
-                "parallax lightfield render --rectified RECTIFIED_DIR --disparity {} --pose X,Y,Z --out {}",
-                st.dir.display(),
-                st.dir.display()
-            ),
+            command: render_cmd,
             numbers,
         });
     }

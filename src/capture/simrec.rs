@@ -120,6 +120,8 @@ pub fn record_sim(
         encoding,
         direct_io: false,
         write_limit_mb_s: None,
+        // `parallax sim session|scene --via-capture …`.
+        command: parallax_core::command::current(),
     };
     pipeline.start_recording(&opts)?;
     let written = |p: &Pipeline| -> Result<u64> {

@@ -161,6 +161,99 @@ pub fn stage_options(a: &CalibrateArgs) -> anyhow::Result<CalibrateStageOptions>
     })
 }
 
+/// The `parallax calibrate …` command that runs [`calibrate_stage`] with `o`, as argv
+/// (program name first): only flags that differ from the defaults. Fails for options no flag
+/// sets (a custom ladder, LM options, outlier passes, no uncertainty, a rig prior given
+/// directly rather than by `rig`): a wrong command is worse than none.
+pub fn command_line(o: &CalibrateStageOptions) -> anyhow::Result<Vec<String>> {
+    let CalibrateStageOptions {
+        input,
+        out,
+        rig,
+        solve,
+    } = o;
+    let CalibrateOptions {
+        lens_model,
+        ladder,
+        share_intrinsics,
+        lock_intrinsics_core,
+        lock_distortion,
+        lock_extrinsics,
+        warp,
+        use_rig_prior,
+        outlier_rejection,
+        max_outlier_passes,
+        lm,
+        cv_folds,
+        uncertainty,
+        rig_prior,
+    } = solve;
+    let d = CalibrateOptions::default();
+    let no_flag = |what: &str| anyhow::anyhow!("calibrate: {what} has no command-line flag");
+    if ladder.is_some() {
+        return Err(no_flag("a custom model ladder"));
+    }
+    if *max_outlier_passes != d.max_outlier_passes {
+        return Err(no_flag("max_outlier_passes"));
+    }
+    if format!("{lm:?}") != format!("{:?}", d.lm) {
+        return Err(no_flag("LM options"));
+    }
+    if *uncertainty != d.uncertainty {
+        return Err(no_flag("uncertainty off"));
+    }
+    if rig_prior.is_some() {
+        return Err(no_flag("a rig prior not given by --rig"));
+    }
+    let mut w = super::Argv::new(&["calibrate"]);
+    match input {
+        CalibrationInput::Images {
+            dir,
+            target,
+            corner_refinement,
+            focal_px,
+        } => {
+            w.path("--session", dir)?;
+            w.path("--target", target)?;
+            if *corner_refinement != parallax_calib::detect::CornerRefinement::Gradient {
+                w.opt("--corner-refinement", "symmetry");
+            }
+            if let Some(f) = focal_px {
+                w.opt("--focal-px", f);
+            }
+        }
+        CalibrationInput::Observations(p) => w.path("--observations", p)?,
+    }
+    if let Some(r) = rig {
+        w.path("--rig", r)?;
+    }
+    if let Some(k) = lens_model {
+        w.opt("--lens-model", k.mrcal_name());
+    }
+    match warp {
+        WarpMode::Auto => {}
+        WarpMode::On => w.opt("--warp", "on"),
+        WarpMode::Off => w.opt("--warp", "off"),
+    }
+    for (on, name) in [
+        (*share_intrinsics, "--share-intrinsics"),
+        (*lock_intrinsics_core, "--lock-core"),
+        (*lock_distortion, "--lock-distortion"),
+        (*lock_extrinsics, "--lock-extrinsics"),
+        (!use_rig_prior, "--no-rig-prior"),
+        (!outlier_rejection, "--no-outlier-rejection"),
+    ] {
+        if on {
+            w.flag(name);
+        }
+    }
+    if *cv_folds != d.cv_folds {
+        w.opt("--folds", cv_folds);
+    }
+    w.path("--out", out)?;
+    Ok(w.into_argv())
+}
+
 pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     let opts = stage_options(&a)?;
     super::refuse_non_empty(&a.out, a.force)?;

@@ -503,16 +503,15 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     times.push(("record scene session (daemon)", t1.elapsed().as_secs_f64()));
     daemon.shutdown()?;
 
-    // The stages, each as the library call its command makes (the command line printed first).
-    println!(
-        "\n$ parallax calibrate --session {} --target {target} --rig {rig} --out {}",
-        s(&cal_session),
-        s(&calib)
-    );
+    // The stages, each as the library call its command makes: the command is built from the
+    // stage's options, printed first and recorded in the stage's output.
     let t = Instant::now();
     let mut cal_opts = CalibrateStageOptions::recording(&cal_session, &a.target, &calib);
     cal_opts.rig = Some(a.rig.clone());
-    let cal_run = super::calibrate::run_stage(&cal_opts)?;
+    let cal_run = {
+        let _cmd = stage_command(super::calibrate::command_line(&cal_opts));
+        super::calibrate::run_stage(&cal_opts)?
+    };
     super::calibrate::print_run(&cal_run, &calib);
     times.push(("detect + calibrate", t.elapsed().as_secs_f64()));
     // Held-out views for the rectification figures: a second dance with another seed.
@@ -536,36 +535,22 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     times.push(("simulate held-out views", t.elapsed().as_secs_f64()));
     let truth_dir = cal_session.join(parallax_sim::session::studio::TRUTH_DIR);
     let truth_file = truth_dir.join("truth.json");
-    println!(
-        "\n$ parallax rectify --calibration {} --images {} --out {} --target {target} --truth {}",
-        s(&calib),
-        s(&heldout),
-        s(&rectified),
-        s(&truth_file)
-    );
     let t = Instant::now();
-    let rect_run = rectify_recording(&RectifyOptions {
+    let rect_opts = RectifyOptions {
         target: Some(a.target.clone()),
         truth: Some(truth_file.clone()),
         ..RectifyOptions::new(&calib, &heldout, &rectified)
-    })?;
+    };
+    let rect_run = {
+        let _cmd = stage_command(super::rectify::command_line(&rect_opts));
+        rectify_recording(&rect_opts)?
+    };
     for w in &rect_run.warnings {
         tracing::warn!("{w}");
     }
     super::rectify::print_run(&rect_run, &rectified);
     times.push(("rectify", t.elapsed().as_secs_f64()));
     let remove_box = user_remove_box(&rig_file)?;
-    println!(
-        "\n$ parallax recon --dataset {} --calibration {} --remove-box={remove_box} --width {} \
-         --depth-range {},{} --out {} --steps {} --grid {DEMO_RECON_GRID}",
-        s(&scene),
-        s(&calib),
-        a.recon_width,
-        DEMO_DEPTH_RANGE_M[0],
-        DEMO_DEPTH_RANGE_M[1],
-        s(&recon),
-        a.recon_steps
-    );
     let t = Instant::now();
     let mut job = ReconJobOptions::new(
         &recon,
@@ -581,10 +566,18 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
         width: Some(a.recon_width),
         ..Default::default()
     };
-    let recon_report = reconstruct_recording(&scene, &calib, &recording_opts, &job, &|m| {
-        tracing::info!("{m}")
-    })
-    .with_context(|| format!("reconstructing {}", scene.display()))?;
+    let recon_report = {
+        let _cmd = stage_command(super::recon::command_line(
+            &scene,
+            &calib,
+            &recording_opts,
+            &job,
+        ));
+        reconstruct_recording(&scene, &calib, &recording_opts, &job, &|m| {
+            tracing::info!("{m}")
+        })
+        .with_context(|| format!("reconstructing {}", scene.display()))?
+    };
     super::recon::print_report(&recon_report, &recon)?;
     times.push(("reconstruct + remove object", t.elapsed().as_secs_f64()));
     let lightfield = if a.lightfield_downsample > 0 {
@@ -663,16 +656,14 @@ fn lightfield_stage(
 ) -> Result<StageReport> {
     let rect = out.join(DEMO_LF_RECTIFIED_DIR);
     let lf_out = out.join(DEMO_LF_DIR);
-    println!(
-        "\n$ parallax rectify --calibration {} --images {} --out {} --downsample {downsample}",
-        s(calib),
-        s(scene),
-        s(&rect)
-    );
-    let run = rectify_recording(&RectifyOptions {
+    let rect_opts = RectifyOptions {
         downsample,
         ..RectifyOptions::new(calib, scene, &rect)
-    })?;
+    };
+    let run = {
+        let _cmd = stage_command(super::rectify::command_line(&rect_opts));
+        rectify_recording(&rect_opts)?
+    };
     for w in &run.warnings {
         tracing::warn!("{w}");
     }
@@ -683,21 +674,32 @@ fn lightfield_stage(
         run.report.rectification.width,
         run.report.rectification.height
     );
-    println!(
-        "\n$ parallax lightfield render --rectified {} --view {DEMO_LF_HELD_OUT} --depth-range {},{} --out {}",
-        s(&rect),
-        DEMO_DEPTH_RANGE_M[0],
-        DEMO_DEPTH_RANGE_M[1],
-        s(&lf_out)
-    );
-    std::fs::create_dir_all(&lf_out).with_context(|| s(&lf_out))?;
     let opts = StageOptions {
         held_out: Some(DEMO_LF_HELD_OUT),
         depth_range_m: (DEMO_DEPTH_RANGE_M[0], DEMO_DEPTH_RANGE_M[1]),
         ..Default::default()
     };
+    let _cmd = stage_command(super::lightfield::disparity_command_line(
+        &rect, None, &opts, &lf_out,
+    ));
     run_rectified_stage(&rect, None, &opts, &lf_out)
         .with_context(|| format!("light field of {}", rect.display()))
+}
+
+/// The command of the stage about to run (`argv`, built from its options): printed, and
+/// recorded by the stage in its output while the guard lives. A command that could not be
+/// built is reported and none is recorded.
+fn stage_command(argv: Result<Vec<String>>) -> Option<parallax_core::command::CommandGuard> {
+    match argv {
+        Ok(argv) => {
+            println!("\n$ {}", super::shell_line(&argv));
+            Some(parallax_core::command::enter(argv))
+        }
+        Err(e) => {
+            tracing::warn!("{e:#}: the stage records no command");
+            None
+        }
+    }
 }
 
 /// The light-field stage's figures: the held-out camera's PSNR beside the one-plane control.

@@ -87,7 +87,7 @@ pub struct MatchArgs {
     #[arg(long, value_parser = parse_pair)]
     pub disp_range: Option<(f64, f64)>,
     /// Rectified arrays: depth range NEAR,FAR in metres (the studio range by default).
-    #[arg(long, value_parser = parse_pair, default_value = "0.8,6.0")]
+    #[arg(long, value_parser = parse_pair, default_value = DEFAULT_DEPTH_RANGE_ARG)]
     pub depth_range: (f64, f64),
 }
 
@@ -105,10 +105,28 @@ pub struct DisparityArgs {
     /// HCI: write every view's map (`disparity_CamNNN.pfm`), not only the centre's.
     #[arg(long)]
     pub all_views: bool,
+    /// Rectified arrays: also render this camera from the others (its disparity estimated
+    /// without it) and score it against its own image (`OUT/held-out.png`).
+    #[arg(long)]
+    pub held_out: Option<u32>,
+    /// Rectified arrays: novel views rendered along the array's middle row, first to last
+    /// camera (`OUT/view-KKK.png`).
+    #[arg(long, default_value_t = 0)]
+    pub path_views: usize,
+    /// Fewer disparity hypotheses than the default (faster, coarser before the sub-pixel fit).
+    #[arg(long)]
+    pub max_levels: Option<usize>,
     #[command(flatten)]
     pub matching: MatchArgs,
     #[arg(long)]
     pub out: PathBuf,
+    /// Write into a non-empty `--out`.
+    #[arg(long)]
+    pub force: bool,
+    /// Print the report as JSON on stdout (rectified: `lightfield.json`; HCI: the maps
+    /// written and their scores).
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -146,6 +164,13 @@ pub struct RenderArgs {
     pub matching: MatchArgs,
     #[arg(long)]
     pub out: PathBuf,
+    /// Write into a non-empty `--out` (e.g. the `--disparity` folder, where `parallax report`
+    /// shows the render beside the maps).
+    #[arg(long)]
+    pub force: bool,
+    /// Print `render.json` on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -239,9 +264,95 @@ pub fn stage_options(m: &MatchArgs) -> StageOptions {
     }
 }
 
+/// The stage options of `lightfield disparity --rectified`.
+pub fn disparity_stage_options(a: &DisparityArgs) -> StageOptions {
+    StageOptions {
+        max_levels: a.max_levels,
+        path_views: a.path_views,
+        held_out: a.held_out,
+        ..stage_options(&a.matching)
+    }
+}
+
+/// The `parallax lightfield disparity --rectified …` command that runs
+/// [`run_rectified_stage`]`(rdir, frame, o, out)`, as argv (program name first). Every option
+/// has a flag, so the command reproduces the stage exactly.
+pub fn disparity_command_line(
+    rdir: &Path,
+    frame: Option<&str>,
+    o: &StageOptions,
+    out: &Path,
+) -> Result<Vec<String>> {
+    let StageOptions {
+        method,
+        refine,
+        partners,
+        depth_range_m,
+        disparity_range,
+        max_levels,
+        path_views,
+        held_out,
+    } = o;
+    let mut w = super::Argv::new(&["lightfield", "disparity"]);
+    w.path("--rectified", rdir)?;
+    if let Some(f) = frame {
+        w.opt("--frame", f);
+    }
+    if *method != Method::Sgm {
+        w.opt("--method", "bm");
+    }
+    if !refine {
+        w.flag("--no-refine");
+    }
+    if *partners == Partners::Line {
+        w.opt("--partners", "line");
+    }
+    if let Some((a, b)) = disparity_range {
+        w.opt_eq("--disp-range", format!("{a},{b}"));
+    }
+    if *depth_range_m != DEFAULT_DEPTH_RANGE_M {
+        w.opt(
+            "--depth-range",
+            format!("{},{}", depth_range_m.0, depth_range_m.1),
+        );
+    }
+    if let Some(n) = max_levels {
+        w.opt("--max-levels", n);
+    }
+    if *path_views != 0 {
+        w.opt("--path-views", path_views);
+    }
+    if let Some(id) = held_out {
+        w.opt("--held-out", id);
+    }
+    w.path("--out", out)?;
+    Ok(w.into_argv())
+}
+
+/// `--depth-range`'s default: the studio range the rig files are designed for.
+const DEFAULT_DEPTH_RANGE_M: (f64, f64) = (0.8, 6.0);
+/// [`DEFAULT_DEPTH_RANGE_M`] as the flag spells it.
+const DEFAULT_DEPTH_RANGE_ARG: &str = "0.8,6.0";
+
+/// One HCI map `lightfield disparity --hci` wrote (`--json`).
+#[derive(Serialize)]
+struct HciMap {
+    view: u32,
+    file: PathBuf,
+    seconds: f64,
+    /// Against the scene's ground truth, where it ships one (15-px border, missing as 0).
+    badpix_007_percent: Option<f64>,
+    badpix_003_percent: Option<f64>,
+    mse_x100: Option<f64>,
+}
+
 fn run_disparity(a: &DisparityArgs) -> Result<()> {
+    super::refuse_non_empty(&a.out, a.force)?;
     match (&a.hci, &a.rectified) {
         (Some(dir), None) => {
+            if a.held_out.is_some() || a.path_views > 0 {
+                bail!("--held-out and --path-views are for --rectified arrays (HCI: `lightfield render --hci`)");
+            }
             let scene = hci::read_scene(dir)?;
             let lf = &scene.light_field;
             let range = a
@@ -259,6 +370,7 @@ fn run_disparity(a: &DisparityArgs) -> Result<()> {
             } else {
                 vec![centre]
             };
+            let mut written = Vec::new();
             for k in ks {
                 let t = Instant::now();
                 let map = view_disparity(lf, k, &[], &opts, ropts.as_ref())?;
@@ -276,12 +388,22 @@ fn run_disparity(a: &DisparityArgs) -> Result<()> {
                         &map.disparity,
                     )?;
                 }
-                println!(
-                    "view {:03}: {} ({:.1} s)",
-                    lf.views[k].id,
-                    a.out.join(&name).display(),
-                    t.elapsed().as_secs_f64()
-                );
+                let mut entry = HciMap {
+                    view: lf.views[k].id,
+                    file: a.out.join(&name),
+                    seconds: t.elapsed().as_secs_f64(),
+                    badpix_007_percent: None,
+                    badpix_003_percent: None,
+                    mse_x100: None,
+                };
+                if !a.json {
+                    println!(
+                        "view {:03}: {} ({:.1} s)",
+                        entry.view,
+                        entry.file.display(),
+                        entry.seconds
+                    );
+                }
                 // The benchmark's own score where its ground truth lies beside the views.
                 let gt_path = dir.join(HCI_GT_FILE);
                 if k == centre && gt_path.is_file() {
@@ -298,13 +420,27 @@ fn run_disparity(a: &DisparityArgs) -> Result<()> {
                             badpix_mse(&filled, &gt, w, h, b, 0.07),
                             badpix_mse(&filled, &gt, w, h, b, 0.03),
                         ) {
-                            println!(
-                                "  against {}: BadPix0.07 {b7:.2} %, BadPix0.03 {b3:.2} %, MSE×100 {mse:.3} (15-px border, missing pixels as 0)",
-                                gt_path.display()
-                            );
+                            (
+                                entry.badpix_007_percent,
+                                entry.badpix_003_percent,
+                                entry.mse_x100,
+                            ) = (Some(b7), Some(b3), Some(mse));
+                            if !a.json {
+                                println!(
+                                    "  against {}: BadPix0.07 {b7:.2} %, BadPix0.03 {b3:.2} %, MSE×100 {mse:.3} (15-px border, missing pixels as 0)",
+                                    gt_path.display()
+                                );
+                            }
                         }
                     }
                 }
+                written.push(entry);
+            }
+            if a.json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&serde_json::json!({ "views": written }))?
+                );
             }
             Ok(())
         }
@@ -312,9 +448,13 @@ fn run_disparity(a: &DisparityArgs) -> Result<()> {
             let r = run_rectified_stage(
                 rdir,
                 a.frame.as_deref(),
-                &stage_options(&a.matching),
+                &disparity_stage_options(a),
                 &a.out,
             )?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+                return Ok(());
+            }
             for v in &r.disparity {
                 println!(
                     "camera {}: {} ({:.1} s, coverage {:.1} %, median depth {:.2} m)",
@@ -325,6 +465,17 @@ fn run_disparity(a: &DisparityArgs) -> Result<()> {
                     v.median_depth_m
                 );
             }
+            if let Some(h) = &r.held_out {
+                println!(
+                    "camera {} from {} others: PSNR {:.2} dB (one-plane control {:.2} dB), holes {:.2} %",
+                    h.view,
+                    h.sources.len(),
+                    h.psnr_db,
+                    h.flat_psnr_db,
+                    h.holes_percent
+                );
+            }
+            println!("  wrote {}", a.out.join("lightfield.json").display());
             Ok(())
         }
         _ => bail!("give --hci SCENE_DIR or --rectified RDIR"),
@@ -401,7 +552,28 @@ struct RenderedPose {
     render_ms: f64,
 }
 
+/// `render.json` of a render along poses (`--pose` / `--path`).
+#[derive(Serialize)]
+struct PosesFile {
+    /// The command line that rendered them (see `parallax_core::command`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    command: Option<String>,
+    views: Vec<RenderedPose>,
+}
+
+/// Writes `O/render.json` and, with `--json`, prints it.
+fn write_render_json(a: &RenderArgs, v: &impl Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(v)?;
+    let p = a.out.join("render.json");
+    std::fs::write(&p, &text).with_context(|| p.display().to_string())?;
+    if a.json {
+        println!("{text}");
+    }
+    Ok(())
+}
+
 fn run_render(a: &RenderArgs) -> Result<()> {
+    super::refuse_non_empty(&a.out, a.force)?;
     std::fs::create_dir_all(&a.out)?;
     if let Some(dir) = &a.hci {
         let scene = hci::read_scene(dir)?;
@@ -410,6 +582,18 @@ fn run_render(a: &RenderArgs) -> Result<()> {
         let p = a.out.join("view.png");
         write_png_unit(&p, &out.rgb)?;
         let holes = out.holes.iter().filter(|&&h| h).count() as f64 / out.holes.len() as f64;
+        let file = serde_json::json!({
+            "command": parallax_core::command::current(),
+            "view": view,
+            "exclude": a.exclude,
+            "sources": out.weights.len(),
+            "psnr_db": psnr,
+            "holes_percent": 100.0 * holes,
+        });
+        write_render_json(a, &file)?;
+        if a.json {
+            return Ok(());
+        }
         match psnr {
             Some(db) => println!(
                 "{}: view {view:03} from {} sources, PSNR {db:.2} dB (15-px crop), holes {:.2} %",
@@ -502,10 +686,12 @@ fn run_render(a: &RenderArgs) -> Result<()> {
         let file = format!("view-{i:03}.png");
         write_png_unit(&a.out.join(&file), &out.rgb)?;
         let holes = out.holes.iter().filter(|&&h| h).count() as f64 / out.holes.len() as f64;
-        println!(
-            "{file}: pose {pose:?} m, admissible {admissible}, holes {:.2} %, {ms:.1} ms",
-            100.0 * holes
-        );
+        if !a.json {
+            println!(
+                "{file}: pose {pose:?} m, admissible {admissible}, holes {:.2} %, {ms:.1} ms",
+                100.0 * holes
+            );
+        }
         report.push(RenderedPose {
             file,
             pose_m: *pose,
@@ -514,16 +700,21 @@ fn run_render(a: &RenderArgs) -> Result<()> {
             render_ms: ms,
         });
     }
-    std::fs::write(
-        a.out.join("render.json"),
-        serde_json::to_string_pretty(&report)?,
-    )?;
-    Ok(())
+    write_render_json(
+        a,
+        &PosesFile {
+            command: parallax_core::command::current(),
+            views: report,
+        },
+    )
 }
 
 /// What `render --rectified RDIR --view ID` writes to `O/render.json`.
 #[derive(Serialize)]
 struct HeldOutFile {
+    /// The command line that rendered it (see `parallax_core::command`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    command: Option<String>,
     #[serde(flatten)]
     report: HeldOutReport,
     /// Renders timed again after the first (`--repeat`): the median wall time of one and
@@ -673,16 +864,17 @@ fn render_rectified_view(lf: &LightField, id: u32, a: &RenderArgs) -> Result<()>
         write_pfm(&p, m.width, m.height, &m.disparity)?;
     }
     let file = HeldOutFile {
+        command: parallax_core::command::current(),
         report,
         repeats: a.repeat.max(1),
         render_median_ms,
         render_cpu_ms,
         maps_from,
     };
-    std::fs::write(
-        a.out.join("render.json"),
-        serde_json::to_string_pretty(&file)?,
-    )?;
+    write_render_json(a, &file)?;
+    if a.json {
+        return Ok(());
+    }
     let r = &file.report;
     println!(
         "{}: camera {id} from {} others, PSNR {:.2} dB (one-plane control {:.2} dB) over {} pixels, holes {:.2} %, {seconds:.1} s",

@@ -15,15 +15,15 @@ mod bench_lightfield;
 mod bench_out;
 #[cfg(feature = "cluster")]
 mod bench_studio;
-mod calibrate;
+pub mod calibrate;
 mod ctl;
 pub mod daemon;
 pub mod demo;
 mod export;
-mod lightfield;
+pub mod lightfield;
 pub mod recon;
 mod recon_surface;
-mod rectify;
+pub mod rectify;
 pub mod report;
 mod session;
 mod sim;
@@ -101,6 +101,68 @@ pub(crate) fn refuse_non_empty(out: &std::path::Path, force: bool) -> anyhow::Re
         );
     }
     Ok(())
+}
+
+/// Refuses to overwrite the file `out` unless `force` (commands whose `--out` is one file).
+pub(crate) fn refuse_existing_file(out: &std::path::Path, force: bool) -> anyhow::Result<()> {
+    if !force && out.exists() {
+        anyhow::bail!(
+            "{} exists and is not empty (give --force to overwrite it)",
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+/// A command line being built from a stage's options (program name first): what the demo
+/// records as each stage's command, so that running it reproduces the stage. Paths that are
+/// not UTF-8 cannot be written as an argument and fail the build of the command.
+pub struct Argv(Vec<String>);
+
+impl Argv {
+    /// `parallax` and the subcommand words.
+    pub fn new(words: &[&str]) -> Argv {
+        Argv(
+            std::iter::once("parallax")
+                .chain(words.iter().copied())
+                .map(str::to_string)
+                .collect(),
+        )
+    }
+
+    pub fn flag(&mut self, name: &str) {
+        self.0.push(name.to_string());
+    }
+
+    pub fn opt(&mut self, name: &str, value: impl std::fmt::Display) {
+        self.0.push(name.to_string());
+        self.0.push(value.to_string());
+    }
+
+    /// `name=value`: for values that may start with `-` (a box's negative corner).
+    pub fn opt_eq(&mut self, name: &str, value: impl std::fmt::Display) {
+        self.0.push(format!("{name}={value}"));
+    }
+
+    pub fn path(&mut self, name: &str, p: &std::path::Path) -> anyhow::Result<()> {
+        let s = p
+            .to_str()
+            .ok_or_else(|| anyhow::anyhow!("{name} {}: not UTF-8", p.display()))?;
+        self.opt(name, s);
+        Ok(())
+    }
+
+    pub fn into_argv(self) -> Vec<String> {
+        self.0
+    }
+}
+
+/// The argv as one shell line (`parallax_core::command`'s quoting).
+pub fn shell_line(argv: &[String]) -> String {
+    argv.iter()
+        .map(|w| parallax_core::command::shell_quote(w))
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// Runs a parsed command line.

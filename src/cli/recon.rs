@@ -513,7 +513,7 @@ pub(crate) fn parse_frameset_range(s: &str) -> Result<(u64, u64)> {
 }
 
 /// Recording options of `--framesets`, `--scene-box`, `--depth-range`, `--width`.
-fn recording_options(args: &ReconArgs) -> Result<RecordingOptions> {
+pub fn recording_options(args: &ReconArgs) -> Result<RecordingOptions> {
     let depth_range_m = match &args.depth_range {
         Some(s) => {
             let v: Vec<f64> = s
@@ -588,19 +588,8 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         }
         (None, None) => CamerasUsed::Dataset,
     };
-    let mut train = args.train_options();
-    if args.dataset == SIM_ROOM {
-        train.grid = Some(args.grid.unwrap_or(SIM_ROOM_GRID));
-    }
-    let bx = match &args.remove_box {
-        Some(s) => Some(parse_box(s)?),
-        None if args.remove || args.dataset == "procedural-removal" || args.dataset == SIM_ROOM => {
-            ds.removable_box.map(|b| b.padded(0.01))
-        }
-        None => None,
-    };
-    let removing = bx.is_some() || args.remove;
     if args.surface {
+        let bx = removal_box(args, ds.removable_box)?;
         if args.render_path > 0 {
             path_keys(&render_path_options(args), &ds)?;
         }
@@ -612,6 +601,31 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             serde_json::to_value(&cameras)?,
         );
     }
+    let opts = job_options(args, ds.removable_box)?;
+    let report = run_job(&ds, cameras, &opts, &|s| tracing::info!("{s}"))?;
+    print_report(&report, &args.out)
+}
+
+/// The box to remove: `--remove-box`, else the dataset's own (`dataset_box`, padded) with
+/// `--remove` and for the built-in removal scenes.
+fn removal_box(args: &ReconArgs, dataset_box: Option<Aabb>) -> Result<Option<Aabb>> {
+    Ok(match &args.remove_box {
+        Some(s) => Some(parse_box(s)?),
+        None if args.remove || args.dataset == "procedural-removal" || args.dataset == SIM_ROOM => {
+            dataset_box.map(|b| b.padded(0.01))
+        }
+        None => None,
+    })
+}
+
+/// The job's options from the flags, for a dataset whose own removable box is `dataset_box`.
+pub fn job_options(args: &ReconArgs, dataset_box: Option<Aabb>) -> Result<ReconJobOptions> {
+    let mut train = args.train_options();
+    if args.dataset == SIM_ROOM {
+        train.grid = Some(args.grid.unwrap_or(SIM_ROOM_GRID));
+    }
+    let bx = removal_box(args, dataset_box)?;
+    let removing = bx.is_some() || args.remove;
     let mode = if args.remove_dynamic {
         if removing {
             bail!("--remove-dynamic cannot be combined with --remove / --remove-box");
@@ -652,7 +666,7 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
     };
     // Checked before any training: a bad inpainter choice fails fast.
     let inpainter = args.inpainter_choice()?;
-    let opts = ReconJobOptions {
+    Ok(ReconJobOptions {
         out: args.out.clone(),
         mode,
         train,
@@ -663,9 +677,184 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
             RendererChoice::Cpu
         },
         render_path: (args.render_path > 0).then(|| render_path_options(args)),
+    })
+}
+
+/// The `parallax recon --dataset RECORDING --calibration CAL …` command that runs
+/// [`parallax_recon::job::reconstruct_recording`]`(recording, calibration, rec, job)`, as
+/// argv (program name first): only flags that differ from the defaults. Fails for options no
+/// flag sets (dynamic-removal thresholds other than the defaults, a path view whose name holds
+/// a comma): a wrong command is worse than none.
+pub fn command_line(
+    recording: &Path,
+    calibration: &Path,
+    rec: &RecordingOptions,
+    job: &ReconJobOptions,
+) -> Result<Vec<String>> {
+    let RecordingOptions {
+        framesets,
+        scene_box,
+        depth_range_m,
+        width,
+    } = rec;
+    let ReconJobOptions {
+        out,
+        mode,
+        train,
+        inpainter,
+        renderer,
+        render_path,
+    } = job;
+    let TrainOptions {
+        grid,
+        steps,
+        time_budget_secs,
+        budget_clock,
+        sh,
+        batch,
+        pixel_jitter,
+        render_subpixels,
+        lambda_dist,
+        lambda_tv,
+        step_ratio,
+        no_shrink,
+    } = train;
+    let boxed = |b: &Aabb| {
+        format!(
+            "{},{},{},{},{},{}",
+            b.min[0], b.min[1], b.min[2], b.max[0], b.max[1], b.max[2]
+        )
     };
-    let report = run_job(&ds, cameras, &opts, &|s| tracing::info!("{s}"))?;
-    print_report(&report, &args.out)
+    let mut w = super::Argv::new(&["recon"]);
+    w.path("--dataset", recording)?;
+    w.path("--calibration", calibration)?;
+    match framesets {
+        Some((a, b)) if a == b => w.opt("--framesets", a),
+        Some((a, b)) => w.opt("--framesets", format!("{a}..{b}")),
+        None => {}
+    }
+    if let Some(b) = scene_box {
+        w.opt_eq("--scene-box", boxed(b));
+    }
+    if let Some([n, f]) = depth_range_m {
+        w.opt("--depth-range", format!("{n},{f}"));
+    }
+    if let Some(px) = width {
+        w.opt("--width", px);
+    }
+    match mode {
+        ReconMode::Field => {}
+        ReconMode::Removal(RemovalOptions {
+            remove_box,
+            rounds,
+            multiview_check,
+            round_start,
+            mode,
+        }) => {
+            match remove_box {
+                Some(b) => w.opt_eq("--remove-box", boxed(b)),
+                None => w.flag("--remove"),
+            }
+            if *rounds != RemovalOptions::default().rounds {
+                w.opt("--rounds", rounds);
+            }
+            if *multiview_check {
+                w.flag("--multiview-check");
+            }
+            if *round_start == RoundStart::Restart {
+                w.flag("--restart-rounds");
+            }
+            if *mode == RemovalMode::AllViews {
+                w.flag("--no-view-selection");
+            }
+        }
+        ReconMode::Dynamic { opts, naive } => {
+            let mut rest = opts.clone();
+            rest.fill = DynamicOptions::default().fill;
+            rest.method = DynamicOptions::default().method;
+            if format!("{rest:?}") != format!("{:?}", DynamicOptions::default()) {
+                bail!("recon: dynamic-removal thresholds other than the defaults have no flag");
+            }
+            w.flag("--remove-dynamic");
+            if opts.fill == DynamicFill::Inpaint {
+                w.opt("--dynamic-fill", "inpaint");
+            }
+            match opts.method {
+                MaskMethod::Auto => {}
+                MaskMethod::Temporal => w.opt("--dynamic-method", "temporal"),
+                MaskMethod::FieldResidual => w.opt("--dynamic-method", "field"),
+            }
+            if *naive {
+                w.flag("--dynamic-naive");
+            }
+        }
+    }
+    let d = TrainOptions::default();
+    if let Some(n) = grid {
+        w.opt("--grid", n);
+    }
+    if let Some(n) = steps {
+        w.opt("--steps", n);
+    }
+    if let Some(b) = time_budget_secs {
+        w.opt("--time-budget", b);
+    }
+    if *budget_clock == BudgetClock::Cpu {
+        w.opt("--budget-clock", "cpu");
+    }
+    if let Some(n) = sh {
+        w.opt("--sh", n);
+    }
+    if *batch != d.batch {
+        w.opt("--batch", batch);
+    }
+    if *pixel_jitter {
+        w.flag("--pixel-jitter");
+    }
+    if *render_subpixels != d.render_subpixels {
+        w.opt("--render-subpixels", render_subpixels);
+    }
+    for (name, v) in [
+        ("--lambda-dist", lambda_dist),
+        ("--lambda-tv", lambda_tv),
+        ("--step-ratio", step_ratio),
+    ] {
+        if let Some(x) = v {
+            w.opt(name, x);
+        }
+    }
+    if *no_shrink {
+        w.flag("--no-shrink");
+    }
+    match inpainter {
+        InpainterChoice::PatchMatch => {}
+        InpainterChoice::Telea => w.opt("--inpainter", "telea"),
+        InpainterChoice::NavierStokes => w.opt("--inpainter", "ns"),
+        InpainterChoice::Onnx { model, runtime } => {
+            w.opt("--inpainter", "onnx");
+            w.path("--onnx-model", model)?;
+            if let Some(r) = runtime {
+                w.path("--onnx-runtime", r)?;
+            }
+        }
+    }
+    if *renderer == RendererChoice::Gpu {
+        w.flag("--gpu");
+    }
+    if let Some(p) = render_path {
+        if p.frames == 0 {
+            bail!("recon: a render path of 0 frames has no flag (give none)");
+        }
+        w.opt("--render-path", p.frames);
+        if let Some(names) = &p.through {
+            if names.iter().any(|n| n.contains(',') || n.trim() != n) {
+                bail!("recon: a path view name with a comma or outer spaces has no flag");
+            }
+            w.opt("--path-views", names.join(","));
+        }
+    }
+    w.path("--out", out)?;
+    Ok(w.into_argv())
 }
 
 /// The job's report on stdout: metrics.json, or for dynamic removal its headline figures.

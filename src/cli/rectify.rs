@@ -73,9 +73,9 @@ fn print_depth_report(title: &str, report: &[PairDepthReport]) {
     }
 }
 
-pub fn run(args: RectifyArgs) -> Result<()> {
-    super::refuse_non_empty(&args.out, args.force)?;
-    let run = rectify_recording(&RectifyOptions {
+/// The stage's options from the flags.
+pub fn options(args: &RectifyArgs) -> RectifyOptions {
+    RectifyOptions {
         calibration: args.calibration.clone(),
         images: args.images.clone(),
         out: args.out.clone(),
@@ -83,7 +83,43 @@ pub fn run(args: RectifyArgs) -> Result<()> {
         corner_refinement: args.corner_refinement.into(),
         truth: args.truth.clone(),
         downsample: args.downsample,
-    })?;
+    }
+}
+
+/// The `parallax rectify …` command that runs [`rectify_recording`] with `o`, as argv
+/// (program name first; every option has a flag).
+pub fn command_line(o: &RectifyOptions) -> Result<Vec<String>> {
+    let RectifyOptions {
+        calibration,
+        images,
+        out,
+        target,
+        corner_refinement,
+        truth,
+        downsample,
+    } = o;
+    let mut w = super::Argv::new(&["rectify"]);
+    w.path("--calibration", calibration)?;
+    w.path("--images", images)?;
+    w.path("--out", out)?;
+    if let Some(t) = target {
+        w.path("--target", t)?;
+    }
+    if *corner_refinement != parallax_calib::detect::CornerRefinement::Gradient {
+        w.opt("--corner-refinement", "symmetry");
+    }
+    if let Some(t) = truth {
+        w.path("--truth", t)?;
+    }
+    if *downsample != 1 {
+        w.opt("--downsample", downsample);
+    }
+    Ok(w.into_argv())
+}
+
+pub fn run(args: RectifyArgs) -> Result<()> {
+    super::refuse_non_empty(&args.out, args.force)?;
+    let run = rectify_recording(&options(&args))?;
     for w in &run.warnings {
         tracing::warn!("{w}");
     }

@@ -179,6 +179,7 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
         },
         direct_io: !a.buffered,
         write_limit_mb_s: None,
+        command: parallax_core::command::current(),
     };
     let rec = pipeline.start_recording(&opts)?;
     if a.json {

@@ -113,6 +113,10 @@ pub struct SceneArgs {
     /// Write into a non-empty `--out`.
     #[arg(long)]
     pub force: bool,
+    /// Print what was written as JSON on stdout (the dataset, its views, and with
+    /// `--via-capture` the recording's counts).
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -289,16 +293,22 @@ pub fn run(args: SimArgs) -> Result<()> {
                 o.seed = s;
             }
             if a.via_capture {
-                return super::sim_capture::scene(&a.rig, o, &a.out);
+                return super::sim_capture::scene(&a.rig, o, &a.out, a.json);
             }
             ensure_dir(&a.out)?;
             let t = Instant::now();
             let n = write_scene(&o, &a.out)?;
-            println!(
-                "{}: {n} views in {:.1} s",
-                a.out.join("transforms.json").display(),
-                t.elapsed().as_secs_f64()
-            );
+            let transforms = a.out.join("transforms.json");
+            let seconds = t.elapsed().as_secs_f64();
+            if a.json {
+                let v = serde_json::json!({
+                    "dataset": a.out, "transforms": transforms, "views": n,
+                    "framesets": o.framesets, "recording": null, "seconds": seconds,
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!("{}: {n} views in {seconds:.1} s", transforms.display());
+            }
             Ok(())
         }
         SimCommand::Phone(a) => {

@@ -51,10 +51,29 @@ pub fn session(rig: &str, options: SimSessionOptions, out: &Path) -> Result<()> 
     Ok(())
 }
 
-/// Records the scene of `options` through the capture path into `out`.
-pub fn scene(rig: &str, options: SimSceneOptions, out: &Path) -> Result<()> {
+/// Records the scene of `options` through the capture path into `out`; with `json` what
+/// was written is printed as JSON instead.
+pub fn scene(rig: &str, options: SimSceneOptions, out: &Path, json: bool) -> Result<()> {
     let rig = load_rig(rig)?;
+    let framesets = options.framesets;
     let (rec, views) = record_scene(&rig, options, out)?;
+    if json {
+        let v = serde_json::json!({
+            "dataset": rec.dir, "transforms": rec.dir.join("transforms.json"), "views": views,
+            "framesets": framesets,
+            "recording": {
+                "triggers": rec.triggers,
+                "framesets_written": rec.summary.framesets_written,
+                "framesets_complete": rec.summary.framesets_complete,
+                "frames_written": rec.summary.frames_written,
+                "state": rec.summary.state,
+                "waits_timed_out": rec.waits_timed_out,
+            },
+            "seconds": rec.wall_s,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
     print_recording(&rec);
     println!(
         "  {}: {views} views",

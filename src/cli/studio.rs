@@ -23,8 +23,15 @@ pub enum StudioCommand {
         studio: PathBuf,
         #[arg(long)]
         host: String,
+        /// The rig file written; an existing one is kept unless `--force`.
         #[arg(long)]
         out: PathBuf,
+        /// Overwrite an existing `--out`.
+        #[arg(long)]
+        force: bool,
+        /// Print what was written as JSON on stdout.
+        #[arg(long)]
+        json: bool,
     },
     /// Copy every host's part of a session into one session folder (a recording calibrate,
     /// recon and export read like a single-host one).
@@ -94,6 +101,13 @@ pub struct GatherArgs {
     /// session folders; default: the path the host reported). Repeatable.
     #[arg(long = "host-dir", value_parser = parse_host_dir)]
     pub host_dir: Vec<(String, PathBuf)>,
+    /// Write into a non-empty `--out` (an earlier gather of the session: its files are
+    /// rewritten, the hosts' frames linked or copied again).
+    #[arg(long)]
+    pub force: bool,
+    /// Print the gather's report as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 fn parse_host_dir(s: &str) -> Result<(String, PathBuf), String> {
@@ -162,12 +176,32 @@ fn load_manifest(path: &Path) -> Result<StudioManifest> {
 
 pub fn run(a: StudioArgs) -> Result<()> {
     match a.command {
-        StudioCommand::Rig { studio, host, out } => {
+        StudioCommand::Rig {
+            studio,
+            host,
+            out,
+            force,
+            json,
+        } => {
+            super::refuse_existing_file(&out, force)?;
             let s = StudioFile::load(&studio)?;
             let text = s.host_rig_toml(&host)?;
             crate::record::atomic::write_atomic(&out, text.as_bytes())
                 .with_context(|| out.display().to_string())?;
-            println!("{}: host `{host}` of studio `{}`", out.display(), s.id);
+            if json {
+                let cameras = parallax_core::Rig::load(&out)
+                    .with_context(|| out.display().to_string())?
+                    .cameras
+                    .iter()
+                    .map(|c| c.id.clone())
+                    .collect::<Vec<_>>();
+                let v = serde_json::json!({
+                    "out": out, "studio": s.id, "host": host, "cameras": cameras,
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!("{}: host `{host}` of studio `{}`", out.display(), s.id);
+            }
             Ok(())
         }
         StudioCommand::Gather(g) => gather(g),
@@ -208,6 +242,7 @@ pub fn run(a: StudioArgs) -> Result<()> {
 }
 
 fn gather(g: GatherArgs) -> Result<()> {
+    super::refuse_non_empty(&g.out, g.force)?;
     let studio = StudioFile::load(&g.studio)?;
     let manifest = match (&g.manifest, &g.cluster) {
         (Some(p), _) => load_manifest(p)?,
@@ -225,7 +260,19 @@ fn gather(g: GatherArgs) -> Result<()> {
         (None, Some(_)) => bail!("--cluster needs a build with the `cluster` feature"),
         (None, None) => bail!("give --manifest FILE or --cluster URL --session ID"),
     };
-    let report = parallax_studio::gather(&studio, &manifest, |p| part_dir(p, &g.host_dir), &g.out)?;
+    // `studio` runs stages inside it, so its process arguments are declared here.
+    let _cmd = parallax_core::command::process_argv().map(parallax_core::command::enter);
+    let report = parallax_studio::gather_into(
+        &studio,
+        &manifest,
+        |p| part_dir(p, &g.host_dir),
+        &g.out,
+        g.force,
+    )?;
+    if g.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
     println!(
         "{}: {} framesets ({} complete), {} frames, {:.1} MB ({} hard-linked)",
         report.out.display(),

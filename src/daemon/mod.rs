@@ -539,11 +539,54 @@ async fn sessions(State(st): State<Arc<AppState>>) -> Json<Vec<SessionEntry>> {
     )
 }
 
+/// The `parallax ctl` command a `POST /record/start` with `opts` amounts to, sent to the
+/// daemon at `host` (the request's `Host`): what a recording made through the API records as
+/// its command. `None` when the request asks for what `ctl` cannot say (an encoding other
+/// than PNG or raw, buffered I/O, a write limit): a wrong command is worse than none.
+pub fn ctl_record_command(opts: &SessionOptions, host: Option<&str>) -> Option<String> {
+    use crate::record::ImageEncoding;
+    use parallax_core::command::shell_quote;
+    if opts.direct_io != crate::record::writer::DIRECT_IO_DEFAULT || opts.write_limit_mb_s.is_some()
+    {
+        return None;
+    }
+    let mut w: Vec<String> = vec!["parallax".into(), "ctl".into()];
+    if let Some(h) = host.filter(|h| *h != DEFAULT_LISTEN) {
+        w.extend(["--addr".into(), h.to_string()]);
+    }
+    w.extend(["record".into(), "start".into()]);
+    if let Some(id) = &opts.id {
+        w.extend(["--id".into(), id.clone()]);
+    }
+    if opts.kind == crate::record::SessionKind::Calibration {
+        w.push("--calibration".into());
+    }
+    if let Some(c) = &opts.calibration_id {
+        w.extend(["--calibration-id".into(), c.clone()]);
+    }
+    match opts.encoding {
+        ImageEncoding::Png => {}
+        ImageEncoding::Raw => w.push("--raw".into()),
+        ImageEncoding::Rice | ImageEncoding::Lz4 => return None,
+    }
+    Some(
+        w.iter()
+            .map(|x| shell_quote(x))
+            .collect::<Vec<_>>()
+            .join(" "),
+    )
+}
+
 async fn record_start(
     State(st): State<Arc<AppState>>,
+    headers: HeaderMap,
     body: Option<Json<SessionOptions>>,
 ) -> Response {
-    let opts = body.map(|Json(o)| o).unwrap_or_default();
+    let mut opts = body.map(|Json(o)| o).unwrap_or_default();
+    if opts.command.is_none() {
+        let host = headers.get(header::HOST).and_then(|h| h.to_str().ok());
+        opts.command = ctl_record_command(&opts, host);
+    }
     let s = st.clone();
     let start = move || {
         if let Some(studio) = &s.studio {

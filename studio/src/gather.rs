@@ -56,6 +56,12 @@ struct StudioFileOut<'a> {
 }
 
 fn link_or_copy(from: &Path, to: &Path) -> Result<(u64, bool), StudioError> {
+    // Into a folder gathered before (`gather_into` with `force`): `to` may be a hard link of
+    // `from` itself, and copying onto it would truncate the host's frame. Unlinking it
+    // leaves the host's file alone.
+    if std::fs::symlink_metadata(to).is_ok() {
+        std::fs::remove_file(to).map_err(|e| StudioError::io(to, e))?;
+    }
     if std::fs::hard_link(from, to).is_ok() {
         let len = std::fs::metadata(to)
             .map_err(|e| StudioError::io(to, e))?
@@ -74,7 +80,21 @@ pub fn gather(
     dir_of: impl Fn(&HostPart) -> PathBuf,
     out: &Path,
 ) -> Result<GatherReport, StudioError> {
-    if out.exists()
+    gather_into(studio, manifest, dir_of, out, false)
+}
+
+/// [`gather`], into a folder that need not be empty when `force` (`parallax studio gather
+/// --force`): the session's files are rewritten, files of an earlier gather that this one
+/// does not name stay (no reader looks at frames `frames.csv` does not list).
+pub fn gather_into(
+    studio: &StudioFile,
+    manifest: &StudioManifest,
+    dir_of: impl Fn(&HostPart) -> PathBuf,
+    out: &Path,
+    force: bool,
+) -> Result<GatherReport, StudioError> {
+    if !force
+        && out.exists()
         && std::fs::read_dir(out)
             .map_err(|e| StudioError::io(out, e))?
             .next()
@@ -273,6 +293,8 @@ pub fn gather(
             bytes_written: bytes,
             frames_dropped: dropped,
         },
+        // `parallax studio gather …` (its CLI declares it: `studio` runs stages inside).
+        command: parallax_core::command::current(),
     };
     m.store(out).map_err(|source| StudioError::Record {
         host: "gathered".into(),

@@ -20,7 +20,7 @@ use thiserror::Error;
 
 pub use clock::{ClockEstimate, OffsetEstimator, RoundTrip};
 pub use file::{HostSpec, StudioFile, StudioSync};
-pub use gather::{gather, GatherReport};
+pub use gather::{gather, gather_into, GatherReport};
 pub use manifest::{HostPart, Outage, StudioManifest, TriggerRecord};
 pub use manifest::{PartState, TriggerSchedule};
 pub use merge::{

@@ -94,6 +94,7 @@ fn write_part(dir: &Path, cameras: &[String], frames: &[(u64, Option<u64>, i64, 
             })
             .collect(),
         counts: SessionCounts::default(),
+        command: None,
     }
     .store(dir)
     .unwrap();

@@ -279,6 +279,7 @@ fn rebuild_manifest(
             })
             .collect(),
         counts: SessionCounts::default(),
+        command: None,
     })
 }
 

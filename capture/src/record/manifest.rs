@@ -89,6 +89,10 @@ pub struct Manifest {
     pub stop_reason: Option<String>,
     pub cameras: Vec<ManifestCamera>,
     pub counts: SessionCounts,
+    /// The command line that started the session ([`super::SessionOptions::command`]);
+    /// absent when not known (older manifests, a rebuilt one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub command: Option<String>,
 }
 
 impl Manifest {

@@ -103,6 +103,11 @@ pub struct SessionOptions {
     /// measure the rig a slower disk sustains. `None` (default): as fast as the disk takes.
     #[serde(default)]
     pub write_limit_mb_s: Option<f64>,
+    /// The command line that started the session (recorded in the manifest; see
+    /// `parallax_core::command`): `parallax session record …`, or for a daemon the
+    /// `parallax ctl … record start …` its API request amounts to. `None`: not known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub command: Option<String>,
 }
 
 /// [`SessionOptions::direct_io`] when not given.
@@ -121,6 +126,7 @@ impl Default for SessionOptions {
             encoding: ImageEncoding::default(),
             direct_io: DIRECT_IO_DEFAULT,
             write_limit_mb_s: None,
+            command: None,
         }
     }
 }
@@ -347,6 +353,7 @@ impl SessionWriter {
             stop_reason: None,
             cameras: layout.cameras.clone(),
             counts: SessionCounts::default(),
+            command: opts.command.clone(),
         };
         manifest.store(&dir)?;
         let open_append = |name: &str| -> Result<File, RecordError> {
