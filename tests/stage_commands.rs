@@ -293,8 +293,9 @@ fn lightfield_commands_parse_back_into_their_options() {
 
 /// Board poses of the calibration session: enough for a fixed-model solve of 4 cameras.
 const POSES: usize = 8;
-/// Framesets of the scene session.
-const SCENE_FRAMESETS: usize = 2;
+/// Framesets of the scene session: with every 8th view held out, each of the 4 cameras keeps
+/// at least the 3 frames a temporal stack needs (`DynamicOptions::min_stack`).
+const SCENE_FRAMESETS: usize = 6;
 /// Two solves of the same detections agree to rounding (rayon may sum in another order).
 const SAME_SOLVE_REL: f64 = 1e-9;
 
@@ -492,7 +493,11 @@ fn demo_stages_record_the_commands_that_reproduce_them() {
     // figures and at 1/4 size (the demo's light-field input).
     let rect = dir.join("rectified");
     let rect_opts = RectifyOptions {
-        truth: Some(cal_rec.join("sim-truth/truth.json")),
+        truth: Some(
+            cal_rec
+                .join(parallax_sim::session::studio::TRUTH_DIR)
+                .join("truth.json"),
+        ),
         downsample: 4,
         ..RectifyOptions::new(&cal, &scene, &rect)
     };
@@ -550,6 +555,38 @@ fn demo_stages_record_the_commands_that_reproduce_them() {
         assert_eq!(m_cli.get(k), m_lib.get(k), "metrics.json `{k}`");
     }
     assert_command(&recon.join("metrics.json"), &argv);
+    // The dynamic-object path sees the static array's framesets as per-camera temporal
+    // stacks: every training frame of a camera in one stack, each masked by its median.
+    {
+        use parallax_recon::dynamic::{detect_dynamic, static_stacks, DynamicOptions, MaskMethod};
+        let cams = parallax_calib::calibration::folder::CalibrationFolder::read(&cal)
+            .unwrap()
+            .cameras;
+        let (ds, _) = parallax_recon::recording::load_recording(&scene, &cams, &rec_opts).unwrap();
+        let stacks = static_stacks(&ds.train);
+        assert_eq!(stacks.len(), daemon_support::CAMERAS, "one stack per camera");
+        for st in &stacks {
+            let id = &ds.train[st[0]].camera_id;
+            assert!(
+                st.iter().all(|&i| ds.train[i].camera_id == *id),
+                "a stack mixes cameras"
+            );
+            let of_camera = ds.train.iter().filter(|v| v.camera_id == *id).count();
+            assert_eq!(st.len(), of_camera, "camera {id:?}: not all its frames in one stack");
+        }
+        let dm = detect_dynamic(
+            &ds,
+            &DynamicOptions {
+                method: MaskMethod::Temporal,
+                ..Default::default()
+            },
+        );
+        assert!(
+            dm.method.iter().all(|m| *m == MaskMethod::Temporal),
+            "every frame masked from its camera's temporal stack: {:?}",
+            dm.method
+        );
+    }
 
     // 5. lightfield disparity --rectified RDIR … (the fast rung; two novel views).
     let lf = dir.join("lightfield");

@@ -395,12 +395,40 @@ pub struct BenchReconArgs {
     pub lego: Option<PathBuf>,
     #[arg(long, default_value_t = 100)]
     pub eval_every: usize,
-    /// Run only these parts: grid, removal, dynamic, lego, surface (repeatable; default all).
-    #[arg(long)]
-    pub only: Vec<String>,
+    /// Run only these parts (repeatable; default all).
+    #[arg(long, value_enum)]
+    pub only: Vec<BenchReconPart>,
     /// The clock of the lego runs' time budgets (`cpu` on a machine shared with other jobs).
     #[arg(long, value_enum, default_value = "wall")]
     pub budget_clock: BudgetClockArg,
+}
+
+/// A part of `parallax bench recon` (`--only`).
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BenchReconPart {
+    /// Radiance fields of the procedural scene per grid and step configuration.
+    Grid,
+    /// Object removal on the simulator room.
+    Removal,
+    /// Dynamic-object removal.
+    Dynamic,
+    /// lego_100 under time budgets.
+    Lego,
+    /// SDF surfaces.
+    Surface,
+}
+
+impl BenchReconPart {
+    /// The part's name in `parallax_recon::bench::BenchOptions::only`.
+    pub fn name(self) -> &'static str {
+        match self {
+            BenchReconPart::Grid => "grid",
+            BenchReconPart::Removal => "removal",
+            BenchReconPart::Dynamic => "dynamic",
+            BenchReconPart::Lego => "lego",
+            BenchReconPart::Surface => "surface",
+        }
+    }
 }
 
 pub(super) fn make_inpainter(
@@ -904,7 +932,7 @@ pub fn run_bench_recon(
     args: &BenchReconArgs,
     out: &mut super::bench_out::BenchResults,
 ) -> Result<()> {
-    let want_removal = args.only.is_empty() || args.only.iter().any(|p| p == "removal");
+    let want_removal = args.only.is_empty() || args.only.contains(&BenchReconPart::Removal);
     let removal_scene = if want_removal && !args.quick {
         let dir =
             std::env::temp_dir().join(format!("parallax_bench_sim_room_{}", std::process::id()));
@@ -923,7 +951,7 @@ pub fn run_bench_recon(
                 .unwrap_or_else(|| parallax_core::shared_dir().join("bench/nerf/lego_100")),
         ),
         eval_every: args.eval_every,
-        only: args.only.clone(),
+        only: args.only.iter().map(|p| p.name().to_string()).collect(),
         removal_scene,
         budget_clock: args.budget_clock.into(),
     };

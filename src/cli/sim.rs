@@ -9,7 +9,7 @@ use parallax_sim::phone::{write_phone_as, PhoneFormat, PhoneOptions};
 use parallax_sim::render::BoardWarp;
 use parallax_sim::session::bench::bench_session;
 use parallax_sim::session::rig::rig_cameras;
-use parallax_sim::session::scene::{write_scene, SimSceneOptions};
+use parallax_sim::session::scene::{write_scene_with, SimSceneOptions};
 use parallax_sim::session::{SimSession, SimSessionOptions};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -271,6 +271,18 @@ fn ingest_format(f: PhoneFormatArg) -> Option<&'static str> {
     }
 }
 
+/// A progress bar on stderr for a render of images (hidden when stderr is not a terminal).
+fn render_bar(what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{what} {{bar:40}} {{pos}}/{{len}} images {{per_sec}} eta {{eta}}"
+        ))
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar
+}
+
 fn ensure_dir(p: &Path) -> Result<()> {
     std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))
 }
@@ -297,7 +309,12 @@ pub fn run(args: SimArgs) -> Result<()> {
             }
             ensure_dir(&a.out)?;
             let t = Instant::now();
-            let n = write_scene(&o, &a.out)?;
+            let bar = render_bar("render");
+            let n = write_scene_with(&o, &a.out, &|d, total| {
+                bar.set_length(total as u64);
+                bar.set_position(d as u64);
+            })?;
+            bar.finish_and_clear();
             let transforms = a.out.join("transforms.json");
             let seconds = t.elapsed().as_secs_f64();
             if a.json {
@@ -415,7 +432,13 @@ pub fn simulate_session(a: &SessionArgs) -> Result<()> {
         s.write_files(&a.out)?;
         0
     } else {
-        s.write(&a.out)?
+        let bar = render_bar("render");
+        let n = s.write_with(&a.out, &|d, total| {
+            bar.set_length(total as u64);
+            bar.set_position(d as u64);
+        })?;
+        bar.finish_and_clear();
+        n
     };
     println!(
         "{}: {} cameras, {} poses, {} observations, {n} images in {:.1} s",

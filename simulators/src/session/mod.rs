@@ -423,7 +423,19 @@ impl SimSession {
     /// Writes everything: files, then `cams/<id>/<frame:06>.png` for every camera and pose
     /// (one ray map per camera, frames in parallel). Returns the number of images written.
     pub fn write(&self, dir: &Path) -> Result<usize, SimError> {
+        self.write_with(dir, &|_, _| {})
+    }
+
+    /// [`Self::write`], calling `progress(images written, images in all)` after each image
+    /// (from the rendering threads).
+    pub fn write_with(
+        &self,
+        dir: &Path,
+        progress: &(dyn Fn(usize, usize) + Sync),
+    ) -> Result<usize, SimError> {
         self.write_files(dir)?;
+        let total = self.options.cameras.len() * self.poses.len();
+        let done = std::sync::atomic::AtomicUsize::new(0);
         let mut n = 0;
         for (ci, cam) in self.options.cameras.iter().enumerate() {
             let cdir = dir.join("cams").join(cam.id.to_string());
@@ -431,7 +443,10 @@ impl SimSession {
             let rays = self.ray_map(ci);
             (0..self.poses.len()).into_par_iter().try_for_each(|k| {
                 let img = self.render(ci, k, &rays);
-                write_png_u8(&cdir.join(format!("{:06}.png", self.poses[k].frame)), &img)
+                write_png_u8(&cdir.join(format!("{:06}.png", self.poses[k].frame)), &img)?;
+                let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                progress(d, total);
+                Ok::<(), SimError>(())
             })?;
             n += self.poses.len();
         }

@@ -231,6 +231,16 @@ pub(crate) fn intrinsics_json(c: &SceneCamera) -> serde_json::Map<String, Value>
 
 /// Renders and writes the dataset; returns the number of views.
 pub fn write_scene(opts: &SimSceneOptions, dir: &Path) -> Result<usize, SimError> {
+    write_scene_with(opts, dir, &|_, _| {})
+}
+
+/// [`write_scene`], calling `progress(views written, views in all)` after each view (a long
+/// render shows how far it got).
+pub fn write_scene_with(
+    opts: &SimSceneOptions,
+    dir: &Path,
+    progress: &dyn Fn(usize, usize),
+) -> Result<usize, SimError> {
     if opts.cameras.is_empty() || opts.framesets == 0 {
         return Err(SimError::invalid(
             "cameras/framesets",
@@ -310,6 +320,7 @@ pub fn write_scene(opts: &SimSceneOptions, dir: &Path) -> Result<usize, SimError
             }
             frames.push(fr);
             index += 1;
+            progress(index, opts.framesets * opts.cameras.len());
         }
     }
     write_transforms(dir, &opts.cameras[0], &base, frames, None)?;
