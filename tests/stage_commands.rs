@@ -564,7 +564,11 @@ fn demo_stages_record_the_commands_that_reproduce_them() {
             .cameras;
         let (ds, _) = parallax_recon::recording::load_recording(&scene, &cams, &rec_opts).unwrap();
         let stacks = static_stacks(&ds.train);
-        assert_eq!(stacks.len(), daemon_support::CAMERAS, "one stack per camera");
+        assert_eq!(
+            stacks.len(),
+            daemon_support::CAMERAS,
+            "one stack per camera"
+        );
         for st in &stacks {
             let id = &ds.train[st[0]].camera_id;
             assert!(
@@ -572,7 +576,11 @@ fn demo_stages_record_the_commands_that_reproduce_them() {
                 "a stack mixes cameras"
             );
             let of_camera = ds.train.iter().filter(|v| v.camera_id == *id).count();
-            assert_eq!(st.len(), of_camera, "camera {id:?}: not all its frames in one stack");
+            assert_eq!(
+                st.len(),
+                of_camera,
+                "camera {id:?}: not all its frames in one stack"
+            );
         }
         let dm = detect_dynamic(
             &ds,
