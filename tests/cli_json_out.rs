@@ -239,6 +239,7 @@ fn chained_commands_print_json_and_refuse_a_non_empty_out() {
     let f = s(&full);
     let obs = session.join("observations.json");
     let recording = storage.join("j");
+    let missing_manifest = d.join("no-such-studio.json");
     let cases: Vec<(&str, Vec<&str>)> = vec![
         (
             "calibrate",
@@ -362,7 +363,7 @@ fn chained_commands_print_json_and_refuse_a_non_empty_out() {
                 "--studio",
                 studio,
                 "--manifest",
-                s(&d.join("no-such-studio.json")),
+                s(&missing_manifest),
                 "--out",
                 f,
             ],
@@ -392,7 +393,7 @@ fn chained_commands_print_json_and_refuse_a_non_empty_out() {
         s(&keep),
     ]);
     assert!(
-        !o.status.success() && String::from_utf8_lossy(&o.stderr).contains("not empty"),
+        !o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--force"),
         "studio rig overwrote an existing --out: {}",
         String::from_utf8_lossy(&o.stderr)
     );

@@ -106,10 +106,7 @@ pub(crate) fn refuse_non_empty(out: &std::path::Path, force: bool) -> anyhow::Re
 /// Refuses to overwrite the file `out` unless `force` (commands whose `--out` is one file).
 pub(crate) fn refuse_existing_file(out: &std::path::Path, force: bool) -> anyhow::Result<()> {
     if !force && out.exists() {
-        anyhow::bail!(
-            "{} exists and is not empty (give --force to overwrite it)",
-            out.display()
-        );
+        anyhow::bail!("{} exists (give --force to overwrite it)", out.display());
     }
     Ok(())
 }

@@ -140,6 +140,8 @@ impl SessionOut {
             encoding: ImageEncoding::Png,
             direct_io: false,
             write_limit_mb_s: None,
+            // `parallax ingest …`.
+            command: parallax_core::command::current(),
         };
         let writer =
             SessionWriter::create_at(dir, &layout, &opts).map_err(|e| record_err(dir, e))?;
