@@ -131,12 +131,14 @@ fn chained_commands_print_json_and_refuse_a_non_empty_out() {
         s(&rect),
         "--disparity",
         s(&lfd),
-        "--path",
-        "2",
+        // The array's centre: inside the cameras' outline (the ends of the middle row lie on
+        // the outline of calibrated centres, where rounding may put them outside).
+        "--pose",
+        "0,0,0",
         "--out",
         s(&lfr),
     ]);
-    assert_eq!(lr["views"].as_array().map(Vec::len), Some(2), "{lr}");
+    assert_eq!(lr["views"].as_array().map(Vec::len), Some(1), "{lr}");
     assert!(
         lr["command"]
             .as_str()
