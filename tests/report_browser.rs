@@ -16,7 +16,7 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 
 /// Figures and tables every demo report has, by element id.
-const KEY_IDS: [&str; 17] = [
+const KEY_IDS: [&str; 18] = [
     "calib-cameras",
     "calib-camera-0",
     "calib-selection",
@@ -32,6 +32,7 @@ const KEY_IDS: [&str; 17] = [
     "recon-removal",
     "recon-removal-metrics",
     "recon-psnr-curve",
+    "recon-mesh",
     "lightfield-disparity",
     "lightfield-held-out",
 ];
@@ -153,6 +154,9 @@ fn demo_report_loads_in_chromium() -> Result<()> {
                 // The light-field stage at 64×48: its figures, at a debug build's cost.
                 "--lightfield-downsample".into(),
                 "32".into(),
+                // The surface stage: a few steps give its mesh picture.
+                "--surface-steps".into(),
+                "30".into(),
                 "--out".into(),
                 s(&out),
             ])?;

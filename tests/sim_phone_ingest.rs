@@ -26,6 +26,16 @@ const K_TOL_PX: f64 = 1e-9;
 /// nearest depths). A layout, scale or pose slip moves depths by decimetres to metres: a
 /// median of several σ.
 const DEPTH_NORMALISED_MEDIAN_MAX: f64 = 0.8;
+/// `recon --surface` on the session: a short training on a coarse grid.
+const SURFACE_STEPS: &str = "90";
+const SURFACE_GRID: &str = "24";
+/// The phone's own depth, unprojected with its own poses (the ARKit world frame, metres), lies
+/// on the mesh to within a few voxels of this coarse, briefly trained SDF (its voxels are
+/// about 10 cm); a mesh in another frame or unit is metres off (distances are capped at 20
+/// voxels).
+const SURFACE_DEPTH_MEAN_MAX_VOX: f64 = 3.0;
+/// Depth pixels used for that, one in this many.
+const SURFACE_DEPTH_STRIDE: usize = 7;
 /// The view's RGB is the JPEG (quality 95) of the rendered frame area-averaged to the depth
 /// size: against the truth's PNG of the same frame, a JPEG of a noisy render keeps ≥ 30 dB.
 const RGB_MIN_PSNR_DB: f64 = 30.0;
@@ -207,7 +217,58 @@ fn sim_phone_default_output_ingests_and_reconstructs_like_a_phone() {
     let psnr = m["heldout_psnr_db"].as_f64().expect("held-out PSNR");
     assert!(psnr.is_finite(), "held-out PSNR {psnr}");
     assert_eq!(m["test_views"], ds.test.len());
-    for d in [sim, session, recon] {
+
+    // And `parallax recon --surface`: the mesh is in the session's world frame and units.
+    let surface = tmp("surface");
+    parallax(&[
+        "recon",
+        "--surface",
+        "--dataset",
+        session.to_str().unwrap(),
+        "--steps",
+        SURFACE_STEPS,
+        "--grid",
+        SURFACE_GRID,
+        "--out",
+        surface.to_str().unwrap(),
+    ]);
+    let m = read_json(&surface.join("metrics.json"));
+    assert_eq!(m["method"], "neus_sdf_grid", "{m}");
+    assert_eq!(m["test_views"], ds.test.len());
+    let mesh =
+        parallax_recon::surface::mesh::read_ply_positions(&surface.join("mesh.ply")).unwrap();
+    assert!(!mesh.triangles.is_empty(), "empty mesh: {m}");
+    let voxel = m["final_voxel_m"].as_f64().unwrap();
+    let mut depth_points = Vec::new();
+    for v in &ds.train {
+        let rays = v.camera.rays();
+        let depth = v.depth_m.as_ref().expect("depth");
+        for i in (0..rays.len()).step_by(SURFACE_DEPTH_STRIDE) {
+            let z = depth.data[i];
+            if z > 0.0 && rays.z_per_t[i] > 0.0 {
+                let t = z / rays.z_per_t[i];
+                let (o, d) = (rays.origins[i], rays.dirs[i]);
+                depth_points.push(parallax_recon::surface::eval::TruthPoint {
+                    p: [0, 1, 2].map(|k| (o[k] + t * d[k]) as f64),
+                    n: [0.0, 0.0, 1.0],
+                    concave: false,
+                });
+            }
+        }
+    }
+    let g = parallax_recon::surface::eval::geometry_report(&mesh, &depth_points, voxel, 0);
+    let d_vox = g.comp_mean_m / voxel;
+    eprintln!(
+        "phone surface: {} depth points → mesh mean {:.1} mm ({d_vox:.2} voxel), {} vertices",
+        depth_points.len(),
+        1e3 * g.comp_mean_m,
+        mesh.positions.len()
+    );
+    assert!(
+        d_vox <= SURFACE_DEPTH_MEAN_MAX_VOX,
+        "depth points lie {d_vox:.2} voxel from the mesh on average (max {SURFACE_DEPTH_MEAN_MAX_VOX})"
+    );
+    for d in [sim, session, recon, surface] {
         let _ = std::fs::remove_dir_all(d);
     }
 }

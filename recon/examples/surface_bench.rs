@@ -4,6 +4,10 @@
 //!
 //! `cargo run --release -p parallax-recon --example surface_bench -- OUT [procedural|lego|all]
 //! [grid] [steps] [eval_every]`
+//!
+//! Ablations without rebuilding: `SURFACE_LAMBDA_EIK`, `SURFACE_LAMBDA_CURV`,
+//! `SURFACE_S_FLOOR_VOX`, `SURFACE_REFINE`, `SURFACE_INIT_STEPS` (0 = sphere),
+//! `SURFACE_LR_SDF_VOX` override the SDF trainer's defaults.
 
 use std::path::PathBuf;
 
@@ -13,9 +17,36 @@ use parallax_recon::io::write_png_unit;
 use parallax_recon::surface::bench::{procedural_truth, run_density, run_sdf};
 use parallax_recon::surface::mesh::{write_obj, write_ply};
 use parallax_recon::surface::raster::render_mesh;
-use parallax_recon::surface::train::SurfaceConfig;
+use parallax_recon::surface::train::{SdfInit, SurfaceConfig};
 use parallax_recon::surface::{density_level_set, extract_mesh};
 use parallax_recon::train::TrainConfig;
+
+/// The trainer's defaults with the ablation variables of the module doc applied.
+fn with_overrides(mut c: SurfaceConfig) -> SurfaceConfig {
+    let var = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
+    if let Some(v) = var("SURFACE_LAMBDA_EIK") {
+        c.lambda_eikonal = v as f32;
+    }
+    if let Some(v) = var("SURFACE_LAMBDA_CURV") {
+        c.lambda_curvature = v as f32;
+    }
+    if let Some(v) = var("SURFACE_S_FLOOR_VOX") {
+        c.s_floor_final_vox = v as f32;
+    }
+    if let Some(v) = var("SURFACE_REFINE") {
+        c.refine = v as usize;
+    }
+    if let Some(v) = var("SURFACE_LR_SDF_VOX") {
+        c.lr_sdf_vox = v as f32;
+    }
+    if let Some(v) = var("SURFACE_INIT_STEPS") {
+        c.init = match v as usize {
+            0 => SdfInit::Sphere,
+            n => SdfInit::DensityField { steps: n },
+        };
+    }
+    c
+}
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
@@ -38,13 +69,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             voxel * 1e3
         );
         if what != "density" {
-            let cfg = SurfaceConfig {
+            let cfg = with_overrides(SurfaceConfig {
                 grid_res: grid,
                 coarse_res: grid / 2,
                 upsample_steps: vec![steps / 6],
                 steps,
                 ..Default::default()
-            };
+            });
+            eprintln!("{cfg:?}");
             let (row, tr) = run_sdf("procedural_sdf", &ds, cfg, Some(&truth), ev, &log)?;
             let mesh = extract_mesh(&tr.field, 1)?;
             write_ply(&out.join("procedural_mesh.ply"), &mesh)?;

@@ -1,6 +1,7 @@
 //! The reconstruction stage as one call: a radiance field trained on a dataset — plainly
-//! (against a time budget), removing an object in a box, or removing moving objects — its test
-//! views rendered, and `OUT/metrics.json` written. `parallax recon` parses its flags into
+//! (against a time budget), removing an object in a box, or removing moving objects — or a
+//! surface (an SDF meshed to `OUT/mesh.ply`, [`crate::surface::stage`]), its test views
+//! rendered, and `OUT/metrics.json` written. `parallax recon` parses its flags into
 //! [`ReconJobOptions`] and calls [`run_job`]; `parallax demo` calls [`reconstruct_recording`]
 //! on the recording it made. The returned [`ReconReport`] is what metrics.json holds.
 //!
@@ -29,6 +30,9 @@ use crate::recording::{RecordingOptions, RecordingReport};
 use crate::removal::{
     inpaint_only, prepare, score, train_removal_logged, RemovalConfig, RemovalCurvePoint,
     RemovalEval, RemovalMetrics, RemovalMode, RoundStart, SelectionLog,
+};
+use crate::surface::stage::{
+    run_surface, surface_config, SurfaceOptions, SurfaceReport, SURFACE_GRID,
 };
 use crate::train::{Rendered, TrainConfig, Trainer};
 
@@ -151,6 +155,9 @@ pub enum ReconMode {
         /// Also train on every frame as captured and score it (`naive_db`).
         naive: bool,
     },
+    /// A NeuS-style SDF meshed to `OUT/mesh.ply` ([`crate::surface::stage`]), optionally
+    /// without the object in a removal box.
+    Surface(SurfaceOptions),
 }
 
 /// Options of object removal.
@@ -385,6 +392,16 @@ pub struct DynamicJobReport {
     pub command: Option<String>,
 }
 
+/// metrics.json of a surface job.
+#[derive(Clone, Debug, Serialize)]
+pub struct SurfaceJobReport {
+    #[serde(flatten)]
+    pub surface: SurfaceReport,
+    pub cameras: CamerasUsed,
+    pub path: Option<RenderPathReport>,
+    pub command: Option<String>,
+}
+
 /// What a job did: metrics.json.
 #[derive(Clone, Debug, Serialize)]
 #[serde(untagged)]
@@ -392,6 +409,7 @@ pub enum ReconReport {
     Field(FieldReport),
     Removal(RemovalReport),
     Dynamic(DynamicJobReport),
+    Surface(SurfaceJobReport),
 }
 
 impl ReconReport {
@@ -401,6 +419,7 @@ impl ReconReport {
             ReconReport::Field(r) => &r.cameras,
             ReconReport::Removal(r) => &r.cameras,
             ReconReport::Dynamic(r) => &r.cameras,
+            ReconReport::Surface(r) => &r.cameras,
         }
     }
 
@@ -410,6 +429,7 @@ impl ReconReport {
             ReconReport::Field(r) => r.train_secs,
             ReconReport::Removal(r) => r.train_secs,
             ReconReport::Dynamic(r) => r.train_secs,
+            ReconReport::Surface(r) => r.surface.train_secs,
         }
     }
 }
@@ -514,6 +534,15 @@ fn render_path(
     tr: &Trainer,
     renderer: &ViewRenderer,
 ) -> Result<Option<RenderPathReport>> {
+    render_path_with(opts, ds, &|cam| renderer.render(tr, cam, ds.background))
+}
+
+/// `--render-path` with any renderer (the radiance field's, the SDF's).
+fn render_path_with(
+    opts: &ReconJobOptions,
+    ds: &Dataset,
+    render: &dyn Fn(&Camera) -> Result<Rendered>,
+) -> Result<Option<RenderPathReport>> {
     let Some(p) = opts.render_path.as_ref().filter(|p| p.frames > 0) else {
         return Ok(None);
     };
@@ -522,7 +551,7 @@ fn render_path(
     let dir = opts.out.join("path");
     let path = crate::camera::interpolate_path(&cams, p.frames);
     for (i, cam) in path.iter().enumerate() {
-        let r = renderer.render(tr, cam, ds.background)?;
+        let r = render(cam)?;
         write_render(&dir, &format!("{i:04}"), &r)?;
     }
     Ok(Some(RenderPathReport {
@@ -580,6 +609,14 @@ pub fn run_job(
         }
         ReconMode::Dynamic { opts: d, naive } => {
             ReconReport::Dynamic(run_dynamic_job(ds, cameras, opts, d, *naive, train, log)?)
+        }
+        ReconMode::Surface(s) => {
+            if opts.renderer != RendererChoice::Cpu {
+                return Err(ReconError::Config(
+                    "--gpu: the SDF renderer has no GPU kernel; drop --gpu with --surface".into(),
+                ));
+            }
+            ReconReport::Surface(run_surface_job(ds, cameras, opts, s, log)?)
         }
     };
     write_metrics(&opts.out, &report)?;
@@ -835,6 +872,32 @@ fn run_dynamic_job(
         train_secs: secs,
         steps: opts.train.steps(),
         dynamic: run.report,
+        command: parallax_core::command::current(),
+    })
+}
+
+fn run_surface_job(
+    ds: &Dataset,
+    cameras: CamerasUsed,
+    opts: &ReconJobOptions,
+    s: &SurfaceOptions,
+    log: &dyn Fn(&str),
+) -> Result<SurfaceJobReport> {
+    let t = &opts.train;
+    let cfg = surface_config(
+        t.grid.unwrap_or(SURFACE_GRID),
+        t.steps(),
+        t.batch,
+        t.sh_degree()?.unwrap_or(ShDegree::Zero),
+        s.init_steps,
+    )?;
+    let inp = opts.inpainter.build()?;
+    let (surface, tr) = run_surface(ds, cfg, s, inp.as_ref(), &opts.out, &write_render, log)?;
+    let path = render_path_with(opts, ds, &|cam| Ok(tr.render(cam, ds.background)))?;
+    Ok(SurfaceJobReport {
+        surface,
+        cameras,
+        path,
         command: parallax_core::command::current(),
     })
 }

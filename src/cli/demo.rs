@@ -16,7 +16,11 @@
 //!    `recon --dataset REC --calibration CAL --remove-box B` — the recording joined with the
 //!    calibration (world = the calibrated rig frame), a radiance field trained on it with the
 //!    crate removed. The box is what a user would draw around the crate: its place on the
-//!    set's floor plan, in the rig's frame.
+//!    set's floor plan, in the rig's frame;
+//! 6. `recon --surface` on the same recording and calibration: a NeuS-style SDF of the room
+//!    meshed to `surface/mesh.ply` in the calibrated rig frame (`--surface-steps 0` skips it);
+//! 7. the light-field stage (rectify the scene recording, disparity, a camera rendered from
+//!    the others).
 //!
 //! The simulator's truth (written by the studio under each session's `sim-truth/`) is read
 //! only at the end, to score: calibration against the true lenses and poses, held-out
@@ -38,6 +42,7 @@ use parallax_recon::job::{
 };
 use parallax_recon::lightfield::stage::{run_rectified_stage, StageOptions, StageReport};
 use parallax_recon::recording::RecordingOptions;
+use parallax_recon::surface::stage::SurfaceOptions;
 
 /// `parallax demo`.
 #[derive(Args, Debug)]
@@ -70,7 +75,20 @@ pub struct DemoArgs {
     /// (0: skip the stage).
     #[arg(long, default_value_t = DEMO_LF_DOWNSAMPLE)]
     pub lightfield_downsample: u32,
+    /// Training steps of the surface stage on the scene recording (a NeuS-style SDF meshed
+    /// to OUT/surface/mesh.ply in the calibrated rig frame; 0: skip the stage).
+    #[arg(long, default_value_t = DEMO_SURFACE_STEPS)]
+    pub surface_steps: usize,
 }
+
+/// Default of `--surface-steps`: the room's geometry at the demo's 64 px views settles within
+/// a few hundred steps from the radiance-field start; more buys little at 10 cm voxels.
+const DEMO_SURFACE_STEPS: usize = 300;
+/// SDF vertices along the scene box's longest side (about 14 cm voxels over the 6.7 m box,
+/// what a 64 px view resolves at a few metres).
+const DEMO_SURFACE_GRID: usize = 48;
+/// Where the surface stage writes.
+const DEMO_SURFACE_DIR: &str = "surface";
 
 /// Default of `--lightfield-downsample`: 2048×1536 frames matched at 256×192, where SGM over
 /// the demo's 0.5–7 m range takes seconds per view on two cores (the 512×384 figure of issue
@@ -587,6 +605,14 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     .with_context(|| format!("reconstructing {}", scene.display()))?;
     super::recon::print_report(&recon_report, &recon)?;
     times.push(("reconstruct + remove object", t.elapsed().as_secs_f64()));
+    let surface = if a.surface_steps > 0 {
+        let t = Instant::now();
+        let r = surface_stage(&scene, &calib, &a.out, &recording_opts, &a)?;
+        times.push(("surface: SDF + mesh", t.elapsed().as_secs_f64()));
+        Some(r)
+    } else {
+        None
+    };
     let lightfield = if a.lightfield_downsample > 0 {
         let t = Instant::now();
         let r = lightfield_stage(&calib, &scene, &a.out, a.lightfield_downsample)?;
@@ -618,6 +644,19 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
     if let Some(lf) = &lightfield {
         print_lightfield(lf, &a.out.join(DEMO_LF_DIR));
     }
+    if let Some(ReconReport::Surface(r)) = &surface {
+        let m = &r.surface.mesh;
+        println!(
+            "surface ({}): {} vertices, {} triangles, {} boundary edges (where it meets the scene box), held-out PSNR {} dB of the SDF renderer",
+            m.path.display(),
+            m.vertices,
+            m.triangles,
+            m.boundary_edges,
+            r.surface
+                .heldout_psnr_db
+                .map_or("-".into(), |p| format!("{p:.2}"))
+        );
+    }
     println!(
         "object removal vs the object-free room (simulator truth, {} test views):",
         removal.views
@@ -645,6 +684,34 @@ pub fn run_demo(a: DemoArgs) -> Result<()> {
         out: None,
     })?;
     Ok(())
+}
+
+/// The surface stage on the scene recording: the same recording and calibration as the
+/// reconstruction, an SDF meshed in the calibrated rig frame (the crate kept: the mesh is of
+/// the room as recorded).
+fn surface_stage(
+    scene: &Path,
+    calib: &Path,
+    out: &Path,
+    recording_opts: &RecordingOptions,
+    a: &DemoArgs,
+) -> Result<ReconReport> {
+    let dir = out.join(DEMO_SURFACE_DIR);
+    println!(
+        "\n$ parallax recon --surface --dataset {} --calibration {} --width {} --depth-range {},{} --out {} --steps {} --grid {DEMO_SURFACE_GRID}",
+        s(scene),
+        s(calib),
+        a.recon_width,
+        DEMO_DEPTH_RANGE_M[0],
+        DEMO_DEPTH_RANGE_M[1],
+        s(&dir),
+        a.surface_steps
+    );
+    let mut job = ReconJobOptions::new(&dir, ReconMode::Surface(SurfaceOptions::default()));
+    job.train.steps = Some(a.surface_steps);
+    job.train.grid = Some(DEMO_SURFACE_GRID);
+    reconstruct_recording(scene, calib, recording_opts, &job, &|m| tracing::info!("{m}"))
+        .with_context(|| format!("surface of {}", scene.display()))
 }
 
 /// Where the demo's light-field stage writes: the rectified scene and the stage's output.

@@ -19,6 +19,7 @@ use parallax_recon::job::{
 use parallax_recon::recording::{RecordingOptions, RecordingReport};
 use parallax_recon::removal::{RemovalConfig, RemovalMode, RoundStart};
 use parallax_recon::scene::{ProceduralScene, SceneOptions};
+use parallax_recon::surface::stage::{SurfaceOptions, SurfaceTruth};
 
 /// Framesets of the simulator-room removal benchmark: rig positions 45° apart around the object.
 pub const SIM_ROOM_FRAMESETS: usize = 8;
@@ -267,8 +268,10 @@ pub struct ReconArgs {
     /// Also write the procedural dataset as nerfstudio transforms.json under OUT/dataset.
     #[arg(long)]
     pub write_dataset: bool,
-    /// Reconstruct a surface instead (NeuS-style SDF; see recon_surface.rs): OUT/mesh.ply,
-    /// OUT/mesh.obj, OUT/mesh.png, OUT/metrics.json. Grid default 64.
+    /// Reconstruct a surface instead (NeuS-style SDF, parallax_recon::surface::stage):
+    /// OUT/mesh.ply, OUT/mesh.obj (the dataset's world frame and units), OUT/mesh.png,
+    /// OUT/metrics.json, for every dataset kind; with --remove-box / --remove, without the
+    /// object. Grid default 64, 900 steps.
     #[arg(long)]
     pub surface: bool,
 }
@@ -600,19 +603,22 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         None => None,
     };
     let removing = bx.is_some() || args.remove;
-    if args.surface {
-        if args.render_path > 0 {
-            path_keys(&render_path_options(args), &ds)?;
+    let mode = if args.surface {
+        if args.remove_dynamic {
+            bail!("--surface cannot be combined with --remove-dynamic");
         }
-        std::fs::create_dir_all(&args.out)?;
-        return super::recon_surface::run_recon_surface(
-            args,
-            &ds,
-            bx,
-            serde_json::to_value(&cameras)?,
-        );
-    }
-    let mode = if args.remove_dynamic {
+        let procedural = args.dataset == "procedural" || args.dataset == "procedural-removal";
+        ReconMode::Surface(SurfaceOptions {
+            remove_box: bx,
+            remove_masked: args.remove && bx.is_none(),
+            init_steps: None,
+            // The built-in scene's surfaces are analytic: the mesh is scored against them.
+            truth: procedural.then(|| SurfaceTruth {
+                scene: ProceduralScene::new(0),
+                with_removable: args.dataset == "procedural-removal" && !removing,
+            }),
+        })
+    } else if args.remove_dynamic {
         if removing {
             bail!("--remove-dynamic cannot be combined with --remove / --remove-box");
         }
@@ -830,6 +836,36 @@ fn bench_recon_curves(
             c.series(
                 &format!("{} ({}x{}, grid {})", r.name, r.width, r.height, r.grid_res),
                 false,
+                pts,
+            );
+        }
+        out.curve(c);
+    }
+    if let Some(sf) = &report.surface {
+        let mut c = Curve::new(
+            "surface-chamfer",
+            "surfaces on the procedural scene: Chamfer distance to the true surfaces while training",
+            "training s (wall)",
+            "mean Chamfer distance, voxels of the final grid",
+            true,
+        );
+        c.note = "The NeuS SDF's mesh and the radiance field's density level set, measured the \
+                  same way (both directions, against points on the analytic surfaces the \
+                  training views see); lower and to the left is better. The SDF's seconds \
+                  include its radiance-field start (`init_secs` in the row)."
+            .into();
+        for r in sf.rows.iter().filter(|r| r.geometry.is_some()) {
+            let pts = r
+                .curve
+                .iter()
+                .filter_map(|p| {
+                    p.chamfer_mean_vox
+                        .map(|v| pt(p.train_secs, v, format!("step {}", p.step)))
+                })
+                .collect();
+            c.series(
+                &format!("{} ({}, grid {})", r.name, r.method, r.grid_res),
+                r.method == "density",
                 pts,
             );
         }

@@ -35,7 +35,12 @@ pub struct SurfaceRow {
     pub width: u32,
     pub grid_res: usize,
     pub steps: usize,
+    /// Seconds of training, the SDF's radiance-field start ([`SurfaceRow::init_secs`])
+    /// included; every curve point's seconds include it too.
     pub train_secs: f64,
+    /// Seconds of the SDF's start (0 for the density rows).
+    #[serde(default)]
+    pub init_secs: f64,
     pub heldout_psnr_db: f64,
     pub heldout_ssim: f64,
     /// Learned sharpness, per final voxel (sdf only).
@@ -97,8 +102,10 @@ pub fn run_sdf(
     log: &dyn Fn(&str),
 ) -> Result<(SurfaceRow, SurfaceTrainer)> {
     let views = ds.train.iter().map(TrainView::from_view).collect();
+    let t_init = Instant::now();
     let mut tr = SurfaceTrainer::new(cfg.clone(), ds.scene_box, views, ds.background);
-    let mut secs = 0.0;
+    let init_secs = t_init.elapsed().as_secs_f64();
+    let mut secs = init_secs;
     let mut curve = Vec::new();
     let voxel = tr.field.final_voxel_m as f64;
     for s in 0..cfg.steps {
@@ -138,6 +145,7 @@ pub fn run_sdf(
         grid_res: cfg.grid_res,
         steps: cfg.steps,
         train_secs: secs,
+        init_secs,
         heldout_psnr_db: p,
         heldout_ssim: q,
         s_per_voxel: Some(tr.field.ln_s.exp() as f64),
@@ -190,6 +198,7 @@ pub fn run_density(
         grid_res: cfg.grid_res,
         steps: cfg.steps,
         train_secs: secs,
+        init_secs: 0.0,
         heldout_psnr_db: p,
         heldout_ssim: q,
         s_per_voxel: None,

@@ -9,6 +9,7 @@
 //! * [`mesh`] — ambiguity-free marching (tetrahedral marching cubes), PLY and OBJ writers.
 //! * [`eval`] — Chamfer distance and normal consistency against analytic surfaces.
 //! * [`bench`] — the surface rows of `parallax bench recon`.
+//! * [`stage`] — the surface stage of [`crate::job`]: train, mesh, render, score.
 
 pub mod bench;
 pub mod eval;
@@ -16,6 +17,7 @@ pub mod mesh;
 pub mod neus;
 pub mod raster;
 pub mod sdf_field;
+pub mod stage;
 pub mod train;
 
 use crate::error::Result;
