@@ -30,10 +30,12 @@ const DEPTH_NORMALISED_MEDIAN_MAX: f64 = 0.8;
 const SURFACE_STEPS: &str = "90";
 const SURFACE_GRID: &str = "24";
 /// The phone's own depth, unprojected with its own poses (the ARKit world frame, metres), lies
-/// on the mesh to within a few voxels of this coarse, briefly trained SDF (its voxels are
-/// about 10 cm); a mesh in another frame or unit is metres off (distances are capped at 20
-/// voxels).
-const SURFACE_DEPTH_MEAN_MAX_VOX: f64 = 3.0;
+/// on the mesh to within a few voxels of this coarse, briefly trained SDF (measured 2.5 voxels
+/// of 24 cm; margin for changes to the training it starts from).
+const SURFACE_DEPTH_MEAN_MAX_VOX: f64 = 4.0;
+/// The same points left in the first view's camera frame (what a frame slip would give) lie at
+/// least this many times farther from the mesh.
+const FRAME_SLIP_MIN_RATIO: f64 = 2.0;
 /// Depth pixels used for that, one in this many.
 const SURFACE_DEPTH_STRIDE: usize = 7;
 /// The view's RGB is the JPEG (quality 95) of the rendered frame area-averaged to the depth
@@ -258,8 +260,26 @@ fn sim_phone_default_output_ingests_and_reconstructs_like_a_phone() {
     }
     let g = parallax_recon::surface::eval::geometry_report(&mesh, &depth_points, voxel, 0);
     let d_vox = g.comp_mean_m / voxel;
+    let cam_from_world = ds.train[0].camera.world_from_cam.inverse();
+    let slipped: Vec<_> = depth_points
+        .iter()
+        .map(|t| parallax_recon::surface::eval::TruthPoint {
+            p: cam_from_world
+                .transform_point3(DVec3::from_array(t.p))
+                .to_array(),
+            ..*t
+        })
+        .collect();
+    let slip = parallax_recon::surface::eval::geometry_report(&mesh, &slipped, voxel, 0);
+    let slip_vox = slip.comp_mean_m / voxel;
+    assert!(
+        slip_vox >= FRAME_SLIP_MIN_RATIO * d_vox,
+        "the mesh is as close to the camera-frame points ({slip_vox:.2} voxel) as to the world \
+         ones ({d_vox:.2})"
+    );
     eprintln!(
-        "phone surface: {} depth points → mesh mean {:.1} mm ({d_vox:.2} voxel), {} vertices",
+        "phone surface: {} depth points → mesh mean {:.1} mm ({d_vox:.2} voxel; in the first \
+         camera's frame {slip_vox:.2} voxel), {} vertices",
         depth_points.len(),
         1e3 * g.comp_mean_m,
         mesh.positions.len()

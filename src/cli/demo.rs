@@ -710,8 +710,10 @@ fn surface_stage(
     let mut job = ReconJobOptions::new(&dir, ReconMode::Surface(SurfaceOptions::default()));
     job.train.steps = Some(a.surface_steps);
     job.train.grid = Some(DEMO_SURFACE_GRID);
-    reconstruct_recording(scene, calib, recording_opts, &job, &|m| tracing::info!("{m}"))
-        .with_context(|| format!("surface of {}", scene.display()))
+    reconstruct_recording(scene, calib, recording_opts, &job, &|m| {
+        tracing::info!("{m}")
+    })
+    .with_context(|| format!("surface of {}", scene.display()))
 }
 
 /// Where the demo's light-field stage writes: the rectified scene and the stage's output.

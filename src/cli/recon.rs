@@ -13,8 +13,8 @@ use parallax_recon::dataset::{load_dataset, write_nerfstudio, Aabb, Dataset};
 use parallax_recon::dynamic::{DynamicFill, DynamicOptions, MaskMethod};
 use parallax_recon::field::ShDegree;
 use parallax_recon::job::{
-    path_keys, run_job, CamerasUsed, InpainterChoice, ReconJobOptions, ReconMode, ReconReport,
-    RemovalOptions, RenderPathOptions, RendererChoice, TrainOptions,
+    run_job, CamerasUsed, InpainterChoice, ReconJobOptions, ReconMode, ReconReport, RemovalOptions,
+    RenderPathOptions, RendererChoice, TrainOptions,
 };
 use parallax_recon::recording::{RecordingOptions, RecordingReport};
 use parallax_recon::removal::{RemovalConfig, RemovalMode, RoundStart};
@@ -404,12 +404,6 @@ pub struct BenchReconArgs {
     /// The clock of the lego runs' time budgets (`cpu` on a machine shared with other jobs).
     #[arg(long, value_enum, default_value = "wall")]
     pub budget_clock: BudgetClockArg,
-}
-
-pub(super) fn make_inpainter(
-    args: &ReconArgs,
-) -> Result<Box<dyn parallax_recon::inpaint::Inpainter>> {
-    Ok(args.inpainter_choice()?.build()?)
 }
 
 pub(crate) fn parse_box(s: &str) -> Result<Aabb> {

@@ -141,9 +141,8 @@ pub fn surface_config(
             "--grid {grid}: a surface needs at least 4 vertices per side"
         )));
     }
-    let init = init_steps.unwrap_or(
-        ((steps as f64 * INIT_STEPS_SHARE).round() as usize).clamp(1, INIT_STEPS_MAX),
-    );
+    let init = init_steps
+        .unwrap_or(((steps as f64 * INIT_STEPS_SHARE).round() as usize).clamp(1, INIT_STEPS_MAX));
     Ok(SurfaceConfig {
         grid_res: grid,
         coarse_res: (grid / 2).max(4),
