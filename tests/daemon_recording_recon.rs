@@ -6,6 +6,10 @@
 //! through the simulator's exact cameras (the truth cameramodels as the calibration): the
 //! capture → calibrate path must cost at most [`MAX_LOSS_VS_TRUE_CAMERAS_DB`].
 //!
+//! The same recording and calibration then go through `recon --surface`, with and without the
+//! removal box: each writes a closed-where-it-can mesh (OUT/mesh.ply) inside the recording's
+//! box in the calibrated rig frame (metres), and the removal run its masks and inpaintings.
+//!
 //! Small sizes (4 cameras of 320×240, 16 poses, 4 scene framesets, 64 px views, a short
 //! training) so it runs in a debug build.
 
@@ -36,6 +40,13 @@ const MAX_LOSS_VS_TRUE_CAMERAS_DB: f64 = 0.5;
 /// A removal that fills the crate's region with something like the room behind it: far above
 /// a blank or mean-colour fill of a textured background (measured below 15 dB).
 const MIN_MASKED_PSNR_DB: f64 = 18.0;
+/// The surface runs: a short training on a coarse grid (34 cm voxels over the 10.7 m box the
+/// depth range gives; the 0.7 m crate is two voxels, too few to resolve: the crate's removal
+/// is not scored here).
+const SURFACE_STEPS: &str = "150";
+const SURFACE_GRID: &str = "32";
+/// The mesh's vertices lie in the recording's scene box (the SDF's grid) up to rounding.
+const BOX_TOL_M: f64 = 1e-3;
 
 fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
@@ -87,6 +98,71 @@ fn recon(scene: &Path, calibration: &Path, bx: &str, out: &Path) {
         "recon failed: {}",
         String::from_utf8_lossy(&o.stderr)
     );
+}
+
+fn recon_surface(
+    scene: &Path,
+    calibration: &Path,
+    bx: Option<&str>,
+    out: &Path,
+) -> serde_json::Value {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_parallax"));
+    c.args(["recon", "--surface", "--dataset"])
+        .arg(scene)
+        .arg("--calibration")
+        .arg(calibration)
+        .args(["--width", &VIEW_WIDTH.to_string()])
+        .args([
+            "--depth-range",
+            "0.5,7",
+            "--steps",
+            SURFACE_STEPS,
+            "--grid",
+            SURFACE_GRID,
+            "--out",
+        ])
+        .arg(out);
+    if let Some(b) = bx {
+        c.arg(format!("--remove-box={b}"));
+    }
+    let o = c.output().unwrap();
+    assert!(
+        o.status.success(),
+        "recon --surface failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap()
+}
+
+/// Checks a surface run's metrics.json and mesh.
+fn check_surface(m: &serde_json::Value, out: &Path) {
+    assert_eq!(m["method"], "neus_sdf_grid", "{m}");
+    let used = &m["cameras"]["recording"];
+    assert_eq!(used["framesets_used"], SCENE_FRAMESETS, "{m}");
+    let mesh = parallax_recon::surface::mesh::read_ply_positions(&out.join("mesh.ply")).unwrap();
+    assert!(!mesh.triangles.is_empty(), "empty mesh: {m}");
+    assert_eq!(m["mesh"]["vertices"], mesh.positions.len());
+    assert_eq!(m["mesh"]["nonmanifold_edges"], 0, "{m}");
+    assert!(out.join("mesh.obj").is_file() && out.join("mesh.png").is_file());
+    assert!(
+        m["heldout_psnr_db"].as_f64().is_some_and(f64::is_finite),
+        "{m}"
+    );
+    // World frame and units: the recording's box (the calibrated rig frame, metres).
+    let sb = &used["scene_box"];
+    for p in &mesh.positions {
+        for k in 0..3 {
+            let (lo, hi) = (
+                sb["min"][k].as_f64().unwrap(),
+                sb["max"][k].as_f64().unwrap(),
+            );
+            let v = p[k] as f64;
+            assert!(
+                v >= lo - BOX_TOL_M && v <= hi + BOX_TOL_M,
+                "vertex {p:?} outside the scene box {sb}"
+            );
+        }
+    }
 }
 
 #[test]
@@ -172,5 +248,19 @@ fn daemon_recordings_calibrate_and_reconstruct_with_removal() {
         a.psnr_masked_db,
         b.psnr_masked_db
     );
+
+    // Surfaces of the same recording and calibration, with and without the crate.
+    let whole = tmp.join("surface");
+    let m = recon_surface(&scene, &cal, None, &whole);
+    check_surface(&m, &whole);
+    assert!(m.get("removal_box").is_none(), "{m}");
+    let removed = tmp.join("surface-removed");
+    let m = recon_surface(&scene, &cal, Some(&bx), &removed);
+    check_surface(&m, &removed);
+    assert!(m["removal_box"].is_object(), "{m}");
+    assert_eq!(m["inpainter"], "patchmatch", "{m}");
+    for d in ["masks", "inpainted"] {
+        assert!(removed.join(d).is_dir(), "no {d}/ in {}", removed.display());
+    }
     let _ = std::fs::remove_dir_all(&tmp);
 }

@@ -13,12 +13,13 @@ use parallax_recon::dataset::{load_dataset, write_nerfstudio, Aabb, Dataset};
 use parallax_recon::dynamic::{DynamicFill, DynamicOptions, MaskMethod};
 use parallax_recon::field::ShDegree;
 use parallax_recon::job::{
-    path_keys, run_job, CamerasUsed, InpainterChoice, ReconJobOptions, ReconMode, ReconReport,
-    RemovalOptions, RenderPathOptions, RendererChoice, TrainOptions,
+    run_job, CamerasUsed, InpainterChoice, ReconJobOptions, ReconMode, ReconReport, RemovalOptions,
+    RenderPathOptions, RendererChoice, TrainOptions,
 };
 use parallax_recon::recording::{RecordingOptions, RecordingReport};
 use parallax_recon::removal::{RemovalConfig, RemovalMode, RoundStart};
 use parallax_recon::scene::{ProceduralScene, SceneOptions};
+use parallax_recon::surface::stage::{SurfaceOptions, SurfaceTruth};
 
 /// Framesets of the simulator-room removal benchmark: rig positions 45° apart around the object.
 pub const SIM_ROOM_FRAMESETS: usize = 8;
@@ -269,8 +270,10 @@ pub struct ReconArgs {
     /// Also write the procedural dataset as nerfstudio transforms.json under OUT/dataset.
     #[arg(long)]
     pub write_dataset: bool,
-    /// Reconstruct a surface instead (NeuS-style SDF; see recon_surface.rs): OUT/mesh.ply,
-    /// OUT/mesh.obj, OUT/mesh.png, OUT/metrics.json. Grid default 64.
+    /// Reconstruct a surface instead (NeuS-style SDF, parallax_recon::surface::stage):
+    /// OUT/mesh.ply, OUT/mesh.obj (the dataset's world frame and units), OUT/mesh.png,
+    /// OUT/metrics.json, for every dataset kind; with --remove-box / --remove, without the
+    /// object. Grid default 64, 900 steps.
     #[arg(long)]
     pub surface: bool,
 }
@@ -431,12 +434,6 @@ impl BenchReconPart {
             BenchReconPart::Surface => "surface",
         }
     }
-}
-
-pub(super) fn make_inpainter(
-    args: &ReconArgs,
-) -> Result<Box<dyn parallax_recon::inpaint::Inpainter>> {
-    Ok(args.inpainter_choice()?.build()?)
 }
 
 pub(crate) fn parse_box(s: &str) -> Result<Aabb> {
@@ -618,19 +615,6 @@ pub fn run_recon(args: &ReconArgs) -> Result<()> {
         }
         (None, None) => CamerasUsed::Dataset,
     };
-    if args.surface {
-        let bx = removal_box(args, ds.removable_box)?;
-        if args.render_path > 0 {
-            path_keys(&render_path_options(args), &ds)?;
-        }
-        std::fs::create_dir_all(&args.out)?;
-        return super::recon_surface::run_recon_surface(
-            args,
-            &ds,
-            bx,
-            serde_json::to_value(&cameras)?,
-        );
-    }
     let opts = job_options(args, ds.removable_box)?;
     let report = run_job(&ds, cameras, &opts, &|s| tracing::info!("{s}"))?;
     print_report(&report, &args.out)
@@ -656,7 +640,22 @@ pub fn job_options(args: &ReconArgs, dataset_box: Option<Aabb>) -> Result<ReconJ
     }
     let bx = removal_box(args, dataset_box)?;
     let removing = bx.is_some() || args.remove;
-    let mode = if args.remove_dynamic {
+    let mode = if args.surface {
+        if args.remove_dynamic {
+            bail!("--surface cannot be combined with --remove-dynamic");
+        }
+        let procedural = args.dataset == "procedural" || args.dataset == "procedural-removal";
+        ReconMode::Surface(SurfaceOptions {
+            remove_box: bx,
+            remove_masked: args.remove && bx.is_none(),
+            init_steps: None,
+            // The built-in scene's surfaces are analytic: the mesh is scored against them.
+            truth: procedural.then(|| SurfaceTruth {
+                scene: ProceduralScene::new(0),
+                with_removable: args.dataset == "procedural-removal" && !removing,
+            }),
+        })
+    } else if args.remove_dynamic {
         if removing {
             bail!("--remove-dynamic cannot be combined with --remove / --remove-box");
         }
@@ -774,6 +773,22 @@ pub fn command_line(
     }
     match mode {
         ReconMode::Field => {}
+        ReconMode::Surface(SurfaceOptions {
+            remove_box,
+            remove_masked,
+            init_steps,
+            truth,
+        }) => {
+            if init_steps.is_some() || truth.is_some() {
+                bail!("recon: the surface's start steps and analytic truth have no flag");
+            }
+            w.flag("--surface");
+            match remove_box {
+                Some(b) => w.opt_eq("--remove-box", boxed(b)),
+                None if *remove_masked => w.flag("--remove"),
+                None => {}
+            }
+        }
         ReconMode::Removal(RemovalOptions {
             remove_box,
             rounds,
@@ -1049,6 +1064,36 @@ fn bench_recon_curves(
             c.series(
                 &format!("{} ({}x{}, grid {})", r.name, r.width, r.height, r.grid_res),
                 false,
+                pts,
+            );
+        }
+        out.curve(c);
+    }
+    if let Some(sf) = &report.surface {
+        let mut c = Curve::new(
+            "surface-chamfer",
+            "surfaces on the procedural scene: Chamfer distance to the true surfaces while training",
+            "training s (wall)",
+            "mean Chamfer distance, voxels of the final grid",
+            true,
+        );
+        c.note = "The NeuS SDF's mesh and the radiance field's density level set, measured the \
+                  same way (both directions, against points on the analytic surfaces the \
+                  training views see); lower and to the left is better. The SDF's seconds \
+                  include its radiance-field start (`init_secs` in the row)."
+            .into();
+        for r in sf.rows.iter().filter(|r| r.geometry.is_some()) {
+            let pts = r
+                .curve
+                .iter()
+                .filter_map(|p| {
+                    p.chamfer_mean_vox
+                        .map(|v| pt(p.train_secs, v, format!("step {}", p.step)))
+                })
+                .collect();
+            c.series(
+                &format!("{} ({}, grid {})", r.name, r.method, r.grid_res),
+                r.method == "density",
                 pts,
             );
         }
