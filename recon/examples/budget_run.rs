@@ -5,7 +5,7 @@
 //! `cargo run --release -p parallax-recon --example budget_run -- DATASET SECS [wall|cpu]
 //! [key=value ...]` with keys `grid`, `sh`, `steps`, `jitter` (0/1), `subpixels`, `shrink`
 //! (0/1), `lambda_dist`, `lambda_tv`, `step_ratio`, `lanes`, `batch`, `lr_final`, `lr_density`,
-//! `lr_colour`.
+//! `lr_colour`, `lambda_tv_colour`, `ray_run`, `memory_after_shrink` (0/1).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -41,19 +41,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .ok_or_else(|| format!("`{kv}`: expected key=value"))?;
         match k {
             "grid" => req.grid = Some(v.parse()?),
-            "sh" => {
-                req.sh = Some(if v == "1" {
-                    ShDegree::One
-                } else {
-                    ShDegree::Zero
-                })
-            }
+            "sh" => req.sh = Some(ShDegree::from_degree(v.parse()?).ok_or("sh: 0, 1 or 2")?),
             "steps" => req.steps = Some(v.parse()?),
             "jitter" => cfg.pixel_jitter = v == "1",
             "subpixels" => cfg.render_subpixels = v.parse()?,
             "shrink" => req.shrink = v == "1",
             "lambda_dist" => cfg.lambda_dist = v.parse()?,
             "lambda_tv" => cfg.lambda_tv = v.parse()?,
+            "lambda_tv_colour" => cfg.lambda_tv_colour = v.parse()?,
+            "ray_run" => cfg.ray_run = v.parse()?,
+            "memory_after_shrink" => req.memory_after_shrink = v == "1",
             "step_ratio" => cfg.step_ratio = v.parse()?,
             "nobudget" => req.budget_secs = None,
             "lanes" => req.lanes = Some(v.parse()?),
@@ -79,11 +76,27 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let eval = |tr: &Trainer| heldout(tr).0;
     let run = train_budgeted(&ds, &cfg, &req, Some(&eval), &|s| eprintln!("{s}"));
     let (p, q) = heldout(&run.trainer);
+    // The same metric on (up to) 10 training views: the gap to held-out says whether the field
+    // overfits (a large gap) or underfits (a small one).
+    let train_psnr = {
+        let n = ds.train.len();
+        let picks: Vec<usize> = (0..n.min(10)).map(|i| i * n / n.min(10)).collect();
+        let p: Vec<Option<f64>> = picks
+            .iter()
+            .map(|&i| {
+                let v = &ds.train[i];
+                let r = run.trainer.render(&v.camera, ds.background);
+                psnr(&r.rgb, &v.composited(ds.background), None)
+            })
+            .collect();
+        mean(p).unwrap_or(f64::NAN)
+    };
     let out = serde_json::json!({
         "dataset": dir.display().to_string(),
         "args": args[2..].to_vec(),
         "heldout_psnr_db": p,
         "heldout_ssim": q,
+        "train_psnr_db": train_psnr,
         "steps": run.steps,
         "stopped_by": run.stopped_by,
         "train_secs": run.train_secs,

@@ -375,10 +375,7 @@ pub fn run_one(
         train_views: ds.train.len(),
         test_views: ds.test.len(),
         grid_res: cfg.grid_res,
-        sh_degree: match cfg.sh {
-            ShDegree::Zero => 0,
-            ShDegree::One => 1,
-        },
+        sh_degree: cfg.sh.degree(),
         step_ratio: cfg.step_ratio,
         batch_rays: cfg.batch_rays,
         steps: cfg.steps,

@@ -8,8 +8,8 @@
 //!   half that resolution and measures seconds per step; the final resolution is the largest
 //!   whose predicted step cost (samples per ray grow with resolution: the step is half a voxel)
 //!   leaves at least [`MIN_FINAL_STEPS`] steps in the rest of the budget.
-//! * **Colour degree.** The highest spherical-harmonics degree whose coefficients per channel
-//!   are each seen from [`VIEWS_PER_SH_COEFF`] training views.
+//! * **Colour degree.** The highest spherical-harmonics degree up to [`BUDGET_MAX_SH`] whose
+//!   coefficients per channel are each seen from [`VIEWS_PER_SH_COEFF`] training views.
 //! * **Schedule.** Learning rates decay with the share of the budget spent; training stops at
 //!   the budget. Explicit `grid`, `sh`, `steps`, `batch` override the choices (`steps` without
 //!   a budget trains exactly that many steps on the step schedule).
@@ -22,7 +22,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::bench::process_cpu_secs;
-use crate::dataset::Dataset;
+use crate::dataset::{Aabb, Dataset};
 use crate::field::{res_for_box, ShDegree};
 use crate::train::{TrainConfig, TrainView, Trainer, DEFAULT_LANES};
 
@@ -44,6 +44,10 @@ pub const MEMORY_BUDGET_BYTES: f64 = 2.0 * 1024.0 * 1024.0 * 1024.0;
 /// Observations per colour coefficient: a coefficient is fitted from this many views or the
 /// view-dependent terms fit noise (SH 1 = 4 coefficients needs 16 views).
 pub const VIEWS_PER_SH_COEFF: usize = 4;
+/// Highest colour degree the planner picks. SH 2 (`sh` given) has 28 floats per vertex
+/// against 13: on lego_100 (60 s CPU budget, 2 cores) it made 165 steps in the first 20 s
+/// against 455 with SH 1 and was 4.3 dB behind there, so the budget is better spent on steps.
+pub const BUDGET_MAX_SH: ShDegree = ShDegree::One;
 /// Coarsest grid the planner picks (below this the scene's layout does not form).
 pub const MIN_GRID_RES: usize = 16;
 /// Cells whose largest possible step opacity exceeds this stay inside the shrunk box: ten
@@ -101,6 +105,10 @@ pub struct BudgetRequest {
     /// Share of the learning rates left at the end of the budget; `None` =
     /// [`BUDGET_LR_FINAL_RATIO`] (with a budget) or `base.lr_final_ratio` (steps only).
     pub lr_final_ratio: Option<f32>,
+    /// When the whole box's memory cap set the grid below the pixel footprint's and the box
+    /// shrinks, refine the shrunk box's grid up to the footprint or its own memory cap
+    /// (off by default: not yet measured against the budget).
+    pub memory_after_shrink: bool,
 }
 
 /// What the planner chose, and the figures it chose from.
@@ -161,10 +169,7 @@ fn sh_coeffs(sh: ShDegree) -> usize {
 }
 
 fn sh_number(sh: ShDegree) -> u8 {
-    match sh {
-        ShDegree::Zero => 0,
-        ShDegree::One => 1,
-    }
+    sh.degree()
 }
 
 /// Median pixel footprint (metres) at the scene-box centre over the training views.
@@ -192,18 +197,19 @@ pub fn pixel_footprint_m(ds: &Dataset, views: &[TrainView]) -> f64 {
     f[f.len() / 2]
 }
 
-fn vertices(ds: &Dataset, longest: usize) -> usize {
-    res_for_box(&ds.scene_box, longest).iter().product()
+fn vertices(bx: &Aabb, longest: usize) -> usize {
+    res_for_box(bx, longest).iter().product()
 }
 
-/// Largest resolution whose field, Adam moments and lane gradients fit the memory budget.
-fn memory_res(ds: &Dataset, sh: ShDegree, lanes: usize) -> usize {
+/// Largest resolution (vertices along the longest side of `bx`) whose field, Adam moments and
+/// lane gradients fit the memory budget.
+fn memory_res(bx: &Aabb, sh: ShDegree, lanes: usize) -> usize {
     let stride = 1 + 3 * sh_coeffs(sh);
     // field + 2 moments + one gradient buffer per lane, f32; a touched flag per lane.
     let per_vertex = (stride * 4 * (3 + lanes) + lanes) as f64;
     let max_vertices = MEMORY_BUDGET_BYTES / per_vertex;
     let mut r = MIN_GRID_RES;
-    while vertices(ds, r + 1) as f64 <= max_vertices && r < 4096 {
+    while vertices(bx, r + 1) as f64 <= max_vertices && r < 4096 {
         r += 1;
     }
     r
@@ -226,11 +232,11 @@ pub fn train_budgeted(
     let longest = ext.iter().cloned().fold(0.0, f64::max);
     let mut reasons = Vec::new();
     let sh = req.sh.unwrap_or_else(|| {
-        let deg = if views.len() >= VIEWS_PER_SH_COEFF * ShDegree::One.coeffs() {
-            ShDegree::One
-        } else {
-            ShDegree::Zero
-        };
+        let deg = [ShDegree::Two, ShDegree::One, ShDegree::Zero]
+            .into_iter()
+            .filter(|d| d.degree() <= BUDGET_MAX_SH.degree())
+            .find(|d| views.len() >= VIEWS_PER_SH_COEFF * d.coeffs())
+            .unwrap_or(ShDegree::Zero);
         reasons.push(format!(
             "SH degree {}: {} training views, {} per colour coefficient",
             sh_number(deg),
@@ -259,7 +265,7 @@ pub fn train_budgeted(
             n
         })
         .max(1);
-    let mem_res = memory_res(ds, sh, lanes);
+    let mem_res = memory_res(&ds.scene_box, sh, lanes);
     let target = match req.grid {
         Some(g) => {
             reasons.push(format!("grid {g}: given"));
@@ -370,7 +376,25 @@ pub fn train_budgeted(
                     .into_iter()
                     .fold(0.0, f64::max);
                 let target_voxel = longest / (target.max(2) - 1) as f64;
-                let target_now = ((now_longest / target_voxel).round() as usize + 1).max(2);
+                let mut target_now = ((now_longest / target_voxel).round() as usize + 1).max(2);
+                // The memory cap was for the whole box: a shrunk box holds finer voxels, up
+                // to the pixel footprint's.
+                if req.memory_after_shrink
+                    && req.grid.is_none()
+                    && plan.shrunk_box.is_some()
+                    && target < detail_res
+                {
+                    let detail_voxel = longest / (detail_res.max(2) - 1) as f64;
+                    let detail_now = ((now_longest / detail_voxel).round() as usize + 1).max(2);
+                    let mem_now = memory_res(&bx, sh, lanes);
+                    let r = detail_now.min(mem_now).max(target_now);
+                    if r > target_now {
+                        plan.reasons.push(format!(
+                            "the shrunk box fits grid {r} in memory (the whole box only {target_now} at its voxel size)"
+                        ));
+                        target_now = r;
+                    }
+                }
                 let coarse_now = tr.field.res.iter().copied().max().unwrap_or(coarse_res);
                 let final_res = if pilot_steps > 0 && req.grid.is_none() {
                     let t_c = pilot_secs / pilot_steps as f64;
@@ -472,6 +496,39 @@ mod tests {
                 ..Default::default()
             })
             .unwrap()
+    }
+
+    #[test]
+    fn memory_res_is_the_largest_grid_within_the_budget() {
+        let per_vertex =
+            |sh: ShDegree, lanes: usize| ((1 + 3 * sh.coeffs()) * 4 * (3 + lanes) + lanes) as f64;
+        let whole = Aabb {
+            min: [-1.5; 3],
+            max: [1.5; 3],
+        };
+        let shrunk = Aabb {
+            min: [-0.6, -1.1, -0.4],
+            max: [0.7, 1.1, 1.0],
+        };
+        for (bx, sh, lanes) in [
+            (whole, ShDegree::One, 4),
+            (shrunk, ShDegree::One, 4),
+            (whole, ShDegree::Two, 2),
+        ] {
+            let r = memory_res(&bx, sh, lanes);
+            let bytes = |r: usize| vertices(&bx, r) as f64 * per_vertex(sh, lanes);
+            assert!(bytes(r) <= MEMORY_BUDGET_BYTES, "{r} over the budget");
+            assert!(bytes(r + 1) > MEMORY_BUDGET_BYTES, "{} still fits", r + 1);
+        }
+        // The lego-sized sub-box holds a finer grid along its longest side at the same memory.
+        let (rw, rs) = (
+            memory_res(&whole, ShDegree::One, 4),
+            memory_res(&shrunk, ShDegree::One, 4),
+        );
+        let voxel = |bx: &Aabb, r: usize| {
+            (0..3).map(|k| bx.max[k] - bx.min[k]).fold(0.0, f64::max) / (r - 1) as f64
+        };
+        assert!(voxel(&shrunk, rs) < 0.7 * voxel(&whole, rw));
     }
 
     #[test]

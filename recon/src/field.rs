@@ -13,7 +13,13 @@ pub enum ShDegree {
     Zero,
     /// Colour linear in the view direction (`1, dx, dy, dz` per channel): 12 features.
     One,
+    /// Colour quadratic in the view direction (degree 1 plus `dx dy, dy dz, dz dx,
+    /// dx² - dy², 3 dz² - 1` per channel): 27 features.
+    Two,
 }
+
+/// Basis functions per channel of the highest degree (the length of [`ShDegree::basis`]).
+pub const SH_MAX_COEFFS: usize = 9;
 
 impl ShDegree {
     /// Basis functions per colour channel.
@@ -21,6 +27,49 @@ impl ShDegree {
         match self {
             ShDegree::Zero => 1,
             ShDegree::One => 4,
+            ShDegree::Two => 9,
+        }
+    }
+
+    /// The degree as a number.
+    pub fn degree(self) -> u8 {
+        match self {
+            ShDegree::Zero => 0,
+            ShDegree::One => 1,
+            ShDegree::Two => 2,
+        }
+    }
+
+    /// The degree of a number (0, 1 or 2).
+    pub fn from_degree(d: u8) -> Option<ShDegree> {
+        match d {
+            0 => Some(ShDegree::Zero),
+            1 => Some(ShDegree::One),
+            2 => Some(ShDegree::Two),
+            _ => None,
+        }
+    }
+
+    /// Values of the basis functions for the unit view direction `d`: unnormalised real
+    /// spherical harmonics (each band's functions up to a constant factor, which the learned
+    /// coefficients absorb); entries past [`ShDegree::coeffs`] are zero.
+    #[inline]
+    pub fn basis(self, d: [f32; 3]) -> [f32; SH_MAX_COEFFS] {
+        let [x, y, z] = d;
+        match self {
+            ShDegree::Zero => [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            ShDegree::One => [1.0, x, y, z, 0.0, 0.0, 0.0, 0.0, 0.0],
+            ShDegree::Two => [
+                1.0,
+                x,
+                y,
+                z,
+                x * y,
+                y * z,
+                z * x,
+                x * x - y * y,
+                3.0 * z * z - 1.0,
+            ],
         }
     }
 }

@@ -95,9 +95,9 @@ impl TrainOptions {
     pub fn sh_degree(&self) -> Result<Option<ShDegree>> {
         match self.sh {
             None => Ok(None),
-            Some(0) => Ok(Some(ShDegree::Zero)),
-            Some(1) => Ok(Some(ShDegree::One)),
-            Some(d) => Err(ReconError::Config(format!("--sh {d}: expected 0 or 1"))),
+            Some(d) => ShDegree::from_degree(d)
+                .map(Some)
+                .ok_or_else(|| ReconError::Config(format!("--sh {d}: expected 0, 1 or 2"))),
         }
     }
 

@@ -120,11 +120,8 @@ fn box_span(field: &Field, o: [f32; 3], d: [f32; 3]) -> Option<(f32, f32)> {
 
 /// Basis values of the view direction.
 #[inline]
-fn sh_basis(sh: ShDegree, d: [f32; 3]) -> [f32; 4] {
-    match sh {
-        ShDegree::Zero => [1.0, 0.0, 0.0, 0.0],
-        ShDegree::One => [1.0, d[0], d[1], d[2]],
-    }
+fn sh_basis(sh: ShDegree, d: [f32; 3]) -> [f32; crate::field::SH_MAX_COEFFS] {
+    sh.basis(d)
 }
 
 /// Grid coordinate, cell index and corner offsets/weights of a sample.
@@ -299,7 +296,9 @@ pub fn forward(
         7 => forward_impl::<7, true>(field, occ, o, d, m, samples),
         13 => forward_impl::<13, true>(field, occ, o, d, m, samples),
         16 => forward_impl::<16, true>(field, occ, o, d, m, samples),
-        _ => forward_impl::<16, true>(field, occ, o, d, m, samples),
+        28 => forward_impl::<28, true>(field, occ, o, d, m, samples),
+        31 => forward_impl::<31, true>(field, occ, o, d, m, samples),
+        s => panic!("forward: no kernel for a vertex stride of {s}"),
     }
 }
 
@@ -414,7 +413,10 @@ pub fn backward(
         4 => backward_impl::<4>(field, o, d, m, samples, g, sink),
         7 => backward_impl::<7>(field, o, d, m, samples, g, sink),
         13 => backward_impl::<13>(field, o, d, m, samples, g, sink),
-        _ => backward_impl::<16>(field, o, d, m, samples, g, sink),
+        16 => backward_impl::<16>(field, o, d, m, samples, g, sink),
+        28 => backward_impl::<28>(field, o, d, m, samples, g, sink),
+        31 => backward_impl::<31>(field, o, d, m, samples, g, sink),
+        s => panic!("backward: no kernel for a vertex stride of {s}"),
     }
 }
 
@@ -535,6 +537,8 @@ mod tests {
         };
         check(ShDegree::Zero, false, g, true, true, 1);
         check(ShDegree::One, false, g, true, true, 2);
+        check(ShDegree::Two, false, g, true, true, 6);
+        check(ShDegree::Two, true, g, true, true, 7);
     }
 
     #[test]

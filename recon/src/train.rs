@@ -67,6 +67,8 @@ pub struct TrainConfig {
     pub depth_loss: DepthLoss,
     pub lambda_dist: f32,
     pub lambda_tv: f32,
+    /// Weight of the same TV on the colour features (SH and MV), touched vertices only.
+    pub lambda_tv_colour: f32,
     /// Train the view-independent MV colour (view selection).
     pub mv_branch: bool,
     /// Weight of the uncertainty regulariser `λ_reg u_n`.
@@ -86,6 +88,10 @@ pub struct TrainConfig {
     /// Rays per pixel side at evaluation (stratified over the pixel, averaged); 1 = the centre
     /// ray only.
     pub render_subpixels: u32,
+    /// Training rays come in runs of this many neighbouring pixels of a row (a random pixel
+    /// and the ones after it): neighbouring rays cross the same voxels, so the second and
+    /// later rays of a run find their vertices in cache. 1 = every ray at a random pixel.
+    pub ray_run: usize,
 }
 
 impl Default for TrainConfig {
@@ -111,6 +117,7 @@ impl Default for TrainConfig {
             depth_loss: DepthLoss::Metric,
             lambda_dist: 0.0,
             lambda_tv: 0.0,
+            lambda_tv_colour: 0.0,
             mv_branch: false,
             lambda_reg: 1e-3,
             lr_uncertainty: 0.05,
@@ -119,6 +126,7 @@ impl Default for TrainConfig {
             lanes: DEFAULT_LANES,
             pixel_jitter: false,
             render_subpixels: DEFAULT_RENDER_SUBPIXELS,
+            ray_run: 1,
         }
     }
 }
@@ -625,9 +633,9 @@ impl Trainer {
                     }
                 });
         }
-        if self.cfg.lambda_tv > 0.0 {
+        if self.cfg.lambda_tv > 0.0 || self.cfg.lambda_tv_colour > 0.0 {
             let field = &self.field;
-            let lam = self.cfg.lambda_tv;
+            let (lam, lam_c) = (self.cfg.lambda_tv, self.cfg.lambda_tv_colour);
             let [rx, ry, rz] = field.res;
             s0.grad
                 .par_chunks_mut(slab * stride)
@@ -640,27 +648,39 @@ impl Trainer {
                         }
                         let (x, y) = (v % rx, v / rx);
                         let idx = |x: usize, y: usize, z: usize| ((z * ry + y) * rx + x) * stride;
-                        let c = field.data[idx(x, y, z)];
-                        let mut acc = 0.0;
+                        let here = idx(x, y, z);
+                        // ∂/∂x_v of ½ Σ_edges (x_a - x_b)²: Σ over the neighbours of x_v - x_n.
+                        let mut nb = [usize::MAX; 6];
                         if x > 0 {
-                            acc += c - field.data[idx(x - 1, y, z)];
+                            nb[0] = idx(x - 1, y, z);
                         }
                         if x + 1 < rx {
-                            acc += c - field.data[idx(x + 1, y, z)];
+                            nb[1] = idx(x + 1, y, z);
                         }
                         if y > 0 {
-                            acc += c - field.data[idx(x, y - 1, z)];
+                            nb[2] = idx(x, y - 1, z);
                         }
                         if y + 1 < ry {
-                            acc += c - field.data[idx(x, y + 1, z)];
+                            nb[3] = idx(x, y + 1, z);
                         }
                         if z > 0 {
-                            acc += c - field.data[idx(x, y, z - 1)];
+                            nb[4] = idx(x, y, z - 1);
                         }
                         if z + 1 < rz {
-                            acc += c - field.data[idx(x, y, z + 1)];
+                            nb[5] = idx(x, y, z + 1);
                         }
-                        g[v * stride] += lam * acc;
+                        let (c0, c1) = (
+                            if lam > 0.0 { 0 } else { 1 },
+                            if lam_c > 0.0 { stride } else { 1 },
+                        );
+                        for ch in c0..c1 {
+                            let c = field.data[here + ch];
+                            let mut acc = 0.0;
+                            for &n in nb.iter().filter(|&&n| n != usize::MAX) {
+                                acc += c - field.data[n + ch];
+                            }
+                            g[v * stride + ch] += if ch == 0 { lam } else { lam_c } * acc;
+                        }
                     }
                 });
         }
@@ -874,36 +894,56 @@ struct StepCtx<'a> {
 }
 
 impl StepCtx<'_> {
+    /// Whether pixel `pi` of view `vi` supervises this step.
+    fn usable(&self, vi: usize, pi: usize) -> bool {
+        let v = &self.views[vi];
+        if pi >= v.rays.len() || v.rays.z_per_t[pi] == 0.0 {
+            return false;
+        }
+        if v.valid.as_ref().is_some_and(|m| m[pi] <= 0.0) {
+            return false;
+        }
+        !(v.inpainted.as_ref().is_some_and(|m| m[pi])
+            && !self.in_p[vi]
+            && !v.fill_always.as_ref().is_some_and(|m| m[pi]))
+    }
+
     fn pick(&self, rng: &mut Rng) -> Option<(usize, usize)> {
         for _ in 0..SAMPLE_TRIES {
             let flat = rng.below(self.total_px) as usize;
             let vi = self.cum.partition_point(|&c| c <= flat) - 1;
             let pi = flat - self.cum[vi];
-            let v = &self.views[vi];
-            if v.rays.z_per_t[pi] == 0.0 {
-                continue;
+            if self.usable(vi, pi) {
+                return Some((vi, pi));
             }
-            if v.valid.as_ref().is_some_and(|m| m[pi] <= 0.0) {
-                continue;
-            }
-            if v.inpainted.as_ref().is_some_and(|m| m[pi])
-                && !self.in_p[vi]
-                && !v.fill_always.as_ref().is_some_and(|m| m[pi])
-            {
-                continue;
-            }
-            return Some((vi, pi));
         }
         None
     }
 
+    /// `n` rays: random pixels, each followed by the next `ray_run - 1` pixels of its row
+    /// (row-major order) that supervise.
     fn run(&self, ti: usize, n: usize, w: &mut Worker) {
         let mut rng = Rng::derive(self.cfg.seed, (self.step as u64) << 8 | ti as u64);
-        let cfg = self.cfg;
-        for _ in 0..n {
-            let Some((vi, pi)) = self.pick(&mut rng) else {
+        let run = self.cfg.ray_run.max(1);
+        let mut done = 0;
+        while done < n {
+            let Some((vi, p0)) = self.pick(&mut rng) else {
+                done += 1;
                 continue;
             };
+            for j in 0..run.min(n - done) {
+                done += 1;
+                if j == 0 || self.usable(vi, p0 + j) {
+                    self.ray(vi, p0 + j, &mut rng, w);
+                }
+            }
+        }
+    }
+
+    /// Forward, loss and backward of the ray through pixel `pi` of view `vi`.
+    fn ray(&self, vi: usize, pi: usize, rng: &mut Rng, w: &mut Worker) {
+        let cfg = self.cfg;
+        {
             let v = &self.views[vi];
             let inpainted = v.inpainted.as_ref().is_some_and(|m| m[pi]);
             let mut march = self.march;
@@ -1285,6 +1325,15 @@ mod tests {
 
     #[test]
     fn tiny_scene_trains_above_floor() {
+        tiny_scene_trains(1);
+    }
+
+    #[test]
+    fn tiny_scene_trains_above_floor_with_runs_of_rays() {
+        tiny_scene_trains(4);
+    }
+
+    fn tiny_scene_trains(ray_run: usize) {
         let scene = ProceduralScene::new(0);
         let opts = SceneOptions {
             width: 24,
@@ -1303,6 +1352,7 @@ mod tests {
             steps: 150,
             batch_rays: 1024,
             lambda_dist: 1e-3,
+            ray_run,
             ..Default::default()
         };
         let mut tr = Trainer::new(cfg, ds.scene_box, views, ds.background);
@@ -1317,7 +1367,7 @@ mod tests {
             let p = psnr(&r.rgb, &v.composited(ds.background), None).unwrap();
             assert!(
                 p > TINY_MIN_PSNR_DB,
-                "held-out PSNR {p} <= {TINY_MIN_PSNR_DB}"
+                "ray_run {ray_run}: held-out PSNR {p} <= {TINY_MIN_PSNR_DB}"
             );
         }
     }

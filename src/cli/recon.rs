@@ -235,9 +235,9 @@ pub struct ReconArgs {
     /// removal and dynamic removal, 64 for `sim-room`).
     #[arg(long)]
     pub grid: Option<usize>,
-    /// Spherical-harmonics degree of colour (0 or 1; default: from the number of views with a
+    /// Spherical-harmonics degree of colour (0, 1 or 2; default: from the number of views with a
     /// time budget, else 0).
-    #[arg(long, value_parser = clap::value_parser!(u8).range(0..=1))]
+    #[arg(long, value_parser = clap::value_parser!(u8).range(0..=2))]
     pub sh: Option<u8>,
     /// Rays per training step.
     #[arg(long, default_value_t = 4096)]

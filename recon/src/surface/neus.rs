@@ -100,11 +100,8 @@ fn sdf(field: &Field, inv: [f32; 3], p: [f32; 3]) -> f32 {
 }
 
 #[inline]
-fn basis(sh: ShDegree, d: [f32; 3]) -> [f32; 4] {
-    match sh {
-        ShDegree::Zero => [1.0, 0.0, 0.0, 0.0],
-        ShDegree::One => [1.0, d[0], d[1], d[2]],
-    }
+fn basis(sh: ShDegree, d: [f32; 3]) -> [f32; crate::field::SH_MAX_COEFFS] {
+    sh.basis(d)
 }
 
 /// The ray's points: the coarse march with refinement near the zero crossing.
