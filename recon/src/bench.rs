@@ -17,7 +17,6 @@ use crate::dynamic::{
     detect_dynamic, mean_iou, run_dynamic, DynamicFill, DynamicOptions, DynamicReport, MaskMethod,
 };
 use crate::error::Result;
-use crate::field::ShDegree;
 use crate::inpaint::PatchMatchInpainter;
 use crate::metrics::{mean, psnr, ssim};
 use crate::removal::{
