@@ -17,7 +17,6 @@ use crate::dynamic::{
     detect_dynamic, mean_iou, run_dynamic, DynamicFill, DynamicOptions, DynamicReport, MaskMethod,
 };
 use crate::error::Result;
-use crate::field::ShDegree;
 use crate::inpaint::PatchMatchInpainter;
 use crate::metrics::{mean, psnr, ssim};
 use crate::removal::{
@@ -375,10 +374,7 @@ pub fn run_one(
         train_views: ds.train.len(),
         test_views: ds.test.len(),
         grid_res: cfg.grid_res,
-        sh_degree: match cfg.sh {
-            ShDegree::Zero => 0,
-            ShDegree::One => 1,
-        },
+        sh_degree: cfg.sh.degree(),
         step_ratio: cfg.step_ratio,
         batch_rays: cfg.batch_rays,
         steps: cfg.steps,

@@ -230,11 +230,21 @@ impl GpuTraining {
     }
 
     /// Whether a configuration trains on the GPU: not with the MV colour branch (view
-    /// selection) or the scale-invariant depth loss.
+    /// selection), runs of neighbouring rays, colour TV or the scale-invariant depth loss.
     pub fn supports(cfg: &TrainConfig) -> Result<()> {
         if cfg.mv_branch {
             return Err(ReconError::Config(
                 "GPU training: the MV colour branch (view selection) trains on the CPU only".into(),
+            ));
+        }
+        if cfg.ray_run > 1 {
+            return Err(ReconError::Config(
+                "GPU training: runs of neighbouring rays (ray_run > 1) are drawn on the CPU trainer only".into(),
+            ));
+        }
+        if cfg.lambda_tv_colour > 0.0 {
+            return Err(ReconError::Config(
+                "GPU training: colour TV trains on the CPU only".into(),
             ));
         }
         if cfg.lambda_depth > 0.0 && cfg.depth_loss == DepthLoss::ScaleInvariant {
