@@ -5,8 +5,14 @@
 //! with the nearest surface (occlusion and depth-conflict handling).
 //!
 //! Cost: the forward warps run in parallel over the sources, the blend in parallel over the
-//! target rows; each source's mapping is reduced once to four f32 terms ([`Warp`]), and the
-//! per-pixel work (gather, back-warp, photo-consistency, blend) touches no heap.
+//! target rows; each source's mapping is reduced once to f32 terms ([`Warp`]). Per row the
+//! blend runs source-major: the nearest surface over the row, then each source's conflict
+//! test, back-warp and bilinear tap (four lanes at once) along the row with its terms held
+//! fixed, then per pixel the photo-consistency and blend of the samples in source order (the
+//! same operations in the same order as a per-pixel loop: the same result). Scratch is
+//! reused across the rows of a task; nothing is allocated per pixel.
+//!
+//! The same render runs as WGSL kernels in `super::gpu` (feature `gpu`).
 
 use super::{delta, ArrayGeometry, DisparityMap, LfView};
 use crate::error::{ReconError, Result};
@@ -35,6 +41,11 @@ impl Warp {
             cx: g.cx as f32,
             cy: g.cy as f32,
         }
+    }
+
+    /// `(δx, δy, δz/f, cx, cy)`: the terms a GPU kernel evaluates the same mapping with.
+    pub fn terms(&self) -> [f32; 5] {
+        [self.dx, self.dy, self.dz_inv_f, self.cx, self.cy]
     }
 
     /// Position and disparity there of pixel `(x, y)` with disparity `d`; `None` behind the
@@ -177,6 +188,24 @@ fn bilinear_rgb_f32(img: &[f32], w: usize, h: usize, x: f32, y: f32) -> Option<[
     let dx = if x0 + 1 < w { 3 } else { 0 };
     let dy = if y0 + 1 < h { 3 * w } else { 0 };
     let i = 3 * (y0 * w + x0);
+    // Four lanes per tap where the image extends one float past the last one: the fourth
+    // lane (the next pixel's red) is computed and dropped, so the three kept lanes are the
+    // same arithmetic as below, in one vector operation each.
+    let last = i + dy + dx;
+    if last + 4 <= img.len() {
+        let tap = |o: usize| -> [f32; 4] {
+            let t = &img[o..o + 4];
+            [t[0], t[1], t[2], t[3]]
+        };
+        let (a, b, c, d) = (tap(i), tap(i + dx), tap(i + dy), tap(last));
+        let mut out = [0.0f32; 4];
+        for k in 0..4 {
+            let top = a[k] + (b[k] - a[k]) * fx;
+            let bot = c[k] + (d[k] - c[k]) * fx;
+            out[k] = top + (bot - top) * fy;
+        }
+        return Some([out[0], out[1], out[2]]);
+    }
     let mut out = [0.0f32; 3];
     for (k, o) in out.iter_mut().enumerate() {
         let (a, b) = (img[i + k], img[i + dx + k]);
@@ -196,14 +225,8 @@ struct Sample {
     disparity: f32,
 }
 
-/// Renders the view at `target` (pitch units, same frame as the view centres) from
-/// `sources` (view, its disparity map). Errors when no source is given or sizes differ.
-pub fn render(
-    g: &ArrayGeometry,
-    sources: &[(&LfView, &DisparityMap)],
-    target: [f64; 3],
-    opts: &RenderOptions,
-) -> Result<Rendered> {
+/// Checks that there are sources and that every view and map is `w × h` (RGB); `(w, h)`.
+pub(crate) fn check_sources(sources: &[(&LfView, &DisparityMap)]) -> Result<(usize, usize)> {
     let Some((first, _)) = sources.first() else {
         return Err(ReconError::Config("render: no source views".into()));
     };
@@ -221,25 +244,91 @@ pub fn render(
             )));
         }
     }
+    Ok((w, h))
+}
+
+/// A target off the array plane needs a focal length.
+pub(crate) fn check_target(g: &ArrayGeometry, target: [f64; 3]) -> Result<()> {
     if g.inv_f_px == 0.0 && target[2] != 0.0 {
         return Err(ReconError::Config(format!(
             "render: target z = {} needs metric geometry (a focal length); this light field has none",
             target[2]
         )));
     }
-    let raw: Vec<f64> = sources
+    Ok(())
+}
+
+/// The sources a render uses and their Gaussian weights.
+pub(crate) struct Selection {
+    /// Unnormalised weight of every source.
+    pub raw: Vec<f64>,
+    /// Indices of the sources above the weight floor.
+    pub used: Vec<usize>,
+    /// Sum of the used weights.
+    pub wsum: f64,
+}
+
+/// Gaussian weights of the source–target distance (`centres` in pitch units) and the sources
+/// above `min_weight_ratio` of the largest.
+pub(crate) fn select_sources(
+    centres: &[[f64; 3]],
+    target: [f64; 3],
+    opts: &RenderOptions,
+) -> Selection {
+    let raw: Vec<f64> = centres
         .iter()
-        .map(|(v, _)| {
-            let dl = delta(v.centre, target);
+        .map(|&c| {
+            let dl = delta(c, target);
             let d2 = dl.iter().map(|a| a * a).sum::<f64>();
             (-d2 / (2.0 * opts.sigma_steps.powi(2))).exp()
         })
         .collect();
     let wmax = raw.iter().copied().fold(0.0, f64::max);
-    let used: Vec<usize> = (0..sources.len())
+    let used: Vec<usize> = (0..centres.len())
         .filter(|&k| raw[k] >= opts.min_weight_ratio * wmax && raw[k] > 0.0)
         .collect();
     let wsum: f64 = used.iter().map(|&k| raw[k]).sum();
+    Selection { raw, used, wsum }
+}
+
+/// Scratch of one blend task, reused across the rows it renders: nothing is allocated per
+/// pixel, and only the row's source pointers per row.
+struct RowScratch {
+    /// Nearest warped disparity per pixel of the row.
+    dmax: Vec<f32>,
+    /// Per source (row-major `s * w + x`): its colour sample and whether it contributes.
+    rgb: Vec<[f32; 3]>,
+    ok: Vec<bool>,
+    cand: Vec<Sample>,
+    dist: Vec<f32>,
+    keep: Vec<bool>,
+}
+
+impl RowScratch {
+    fn new(n: usize, w: usize) -> Self {
+        RowScratch {
+            dmax: vec![0.0; w],
+            rgb: vec![[0.0; 3]; n * w],
+            ok: vec![false; n * w],
+            cand: Vec::with_capacity(n),
+            dist: vec![0.0; n * n],
+            keep: vec![false; n],
+        }
+    }
+}
+
+/// Renders the view at `target` (pitch units, same frame as the view centres) from
+/// `sources` (view, its disparity map). Errors when no source is given or sizes differ.
+pub fn render(
+    g: &ArrayGeometry,
+    sources: &[(&LfView, &DisparityMap)],
+    target: [f64; 3],
+    opts: &RenderOptions,
+) -> Result<Rendered> {
+    let (w, h) = check_sources(sources)?;
+    check_target(g, target)?;
+    let centres: Vec<[f64; 3]> = sources.iter().map(|(v, _)| v.centre).collect();
+    let Selection { raw, used, wsum } = select_sources(&centres, target, opts);
 
     let t0 = std::time::Instant::now();
     let warped: Vec<Vec<f32>> = used
@@ -277,69 +366,83 @@ pub fn render(
         .zip(disp.par_chunks_mut(w))
         .zip(holes.par_chunks_mut(w))
         .enumerate()
-        .for_each(|(y, ((crow, drow), hrow))| {
-            // Scratch for the row: nothing is allocated per pixel.
-            let mut dts = vec![0.0f32; n];
-            let mut cand: Vec<Sample> = Vec::with_capacity(n);
-            let mut dist = vec![0.0f32; n * n];
-            let mut keep = vec![false; n];
-            let rows: Vec<&[f32]> = warped.iter().map(|m| &m[y * w..(y + 1) * w]).collect();
-            let yf = y as f32;
-            for x in 0..w {
-                let mut dmax = f32::NEG_INFINITY;
-                for (d, r) in dts.iter_mut().zip(&rows) {
-                    *d = r[x];
-                    // NaN (nothing landed) never wins.
-                    if *d > dmax {
-                        dmax = *d;
+        .for_each_init(
+            || RowScratch::new(n, w),
+            |sc, (y, ((crow, drow), hrow))| {
+                let rows: Vec<&[f32]> = warped.iter().map(|m| &m[y * w..(y + 1) * w]).collect();
+                let yf = y as f32;
+                // The nearest surface per pixel, source by source (NaN never wins).
+                sc.dmax.fill(f32::NEG_INFINITY);
+                for r in &rows {
+                    for (m, &d) in sc.dmax.iter_mut().zip(*r) {
+                        if d > *m {
+                            *m = d;
+                        }
                     }
                 }
-                if dmax == f32::NEG_INFINITY {
-                    hrow[x] = true;
-                    continue;
-                }
-                cand.clear();
+                // Source-major: each source's samples along the row with its mapping, colours
+                // and conflict scale held fixed (`ok` marks the pixels it contributes to).
                 for s in 0..n {
-                    let dt = dts[s];
-                    if !dt.is_finite() || (dmax - dt) * inplane[s] > conflict_tol {
-                        continue;
-                    }
-                    let Some((xs, ys, _)) = back[s].map(x as f32, yf, dt) else {
-                        continue;
-                    };
-                    if let Some(c) = bilinear_rgb_f32(colours[s], w, h, xs, ys) {
-                        cand.push(Sample {
-                            rgb: c,
-                            weight: weight[s],
-                            disparity: dt,
-                        });
+                    let (bw, col, ip) = (&back[s], colours[s], inplane[s]);
+                    let r = rows[s];
+                    let samp = &mut sc.rgb[s * w..(s + 1) * w];
+                    let ok = &mut sc.ok[s * w..(s + 1) * w];
+                    for x in 0..w {
+                        let dt = r[x];
+                        ok[x] = false;
+                        if !dt.is_finite() || (sc.dmax[x] - dt) * ip > conflict_tol {
+                            continue;
+                        }
+                        let Some((xs, ys, _)) = bw.map(x as f32, yf, dt) else {
+                            continue;
+                        };
+                        if let Some(c) = bilinear_rgb_f32(col, w, h, xs, ys) {
+                            samp[x] = c;
+                            ok[x] = true;
+                        }
                     }
                 }
-                // Photo-consistency: with three or more samples, those far from the weighted
-                // medoid see an occluder or a disocclusion the disparity missed.
-                consistent(&cand, opts.colour_tol, &mut dist, &mut keep);
-                let (mut acc, mut sw, mut sd) = ([0.0f32; 3], 0.0f32, 0.0f32);
-                for (c, &k) in cand.iter().zip(&keep) {
-                    if !k {
+                for x in 0..w {
+                    if sc.dmax[x] == f32::NEG_INFINITY {
+                        hrow[x] = true;
                         continue;
                     }
-                    for ch in 0..3 {
-                        acc[ch] += c.weight * c.rgb[ch];
+                    sc.cand.clear();
+                    for s in 0..n {
+                        if sc.ok[s * w + x] {
+                            sc.cand.push(Sample {
+                                rgb: sc.rgb[s * w + x],
+                                weight: weight[s],
+                                disparity: rows[s][x],
+                            });
+                        }
                     }
-                    sw += c.weight;
-                    sd += c.weight * c.disparity;
-                }
-                if sw > 0.0 {
-                    let inv = 1.0 / sw;
-                    for ch in 0..3 {
-                        crow[3 * x + ch] = acc[ch] * inv;
+                    // Photo-consistency: with three or more samples, those far from the
+                    // weighted medoid see an occluder or a disocclusion the disparity missed.
+                    consistent(&sc.cand, opts.colour_tol, &mut sc.dist, &mut sc.keep);
+                    let (mut acc, mut sw, mut sd) = ([0.0f32; 3], 0.0f32, 0.0f32);
+                    for (c, &k) in sc.cand.iter().zip(&sc.keep) {
+                        if !k {
+                            continue;
+                        }
+                        for ch in 0..3 {
+                            acc[ch] += c.weight * c.rgb[ch];
+                        }
+                        sw += c.weight;
+                        sd += c.weight * c.disparity;
                     }
-                    drow[x] = sd * inv;
-                } else {
-                    hrow[x] = true;
+                    if sw > 0.0 {
+                        let inv = 1.0 / sw;
+                        for ch in 0..3 {
+                            crow[3 * x + ch] = acc[ch] * inv;
+                        }
+                        drow[x] = sd * inv;
+                    } else {
+                        hrow[x] = true;
+                    }
                 }
-            }
-        });
+            },
+        );
     let blend_ms = t1.elapsed().as_secs_f64() * 1e3;
     let t2 = std::time::Instant::now();
     fill_holes(&mut rgb, &holes);
@@ -413,7 +516,7 @@ const HOLE_FILL_PASSES: usize = 64;
 /// Fills hole pixels with the mean of their filled 4-neighbours, pass by pass inwards. Each
 /// pass reads the state before it (the fill does not depend on the scan order) and visits only
 /// the pixels still unfilled.
-fn fill_holes(rgb: &mut ImageF32, holes: &[bool]) {
+pub(crate) fn fill_holes(rgb: &mut ImageF32, holes: &[bool]) {
     let (w, h) = (rgb.width as usize, rgb.height as usize);
     let mut known: Vec<bool> = holes.iter().map(|&b| !b).collect();
     let mut todo: Vec<usize> = (0..w * h).filter(|&i| holes[i]).collect();

@@ -10,6 +10,8 @@
 //! * [`refine`] — colour-guided weighted median and background hole filling.
 //! * [`dibr`] — forward warp of disparity (z-buffer), backward warp of colour, Gaussian
 //!   blending with depth-conflict handling (seed §9.6.1).
+//! * `gpu` (feature `gpu`) — the same render as WGSL kernels on wgpu/Vulkan
+//!   (`shaders/dibr.wgsl`), parity-tested against [`dibr`].
 //! * [`volume`] — admissible observation volume as an H-polytope (seed §9.5.2).
 //! * [`hci`] — HCI 4D light-field benchmark I/O (`input_CamNNN.png`, `parameters.cfg`, PFM).
 //! * [`stage`] — the stage on a rectified recording (`parallax rectify` output): every
@@ -36,6 +38,8 @@
 
 pub mod dibr;
 pub mod disparity;
+#[cfg(feature = "gpu")]
+pub mod gpu;
 pub mod hci;
 pub mod merge;
 pub mod refine;
