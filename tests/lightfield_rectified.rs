@@ -120,6 +120,8 @@ fn rectified_array_renders_a_held_out_camera_from_estimated_disparity() {
         WIDTH / 2,
         "rectification.json describes the written images"
     );
+    // The nearest partners (the bars were measured with them; the CLI's default `line` matches
+    // every view on the row and column: more pairs, more time in a debug build).
     cli(&[
         "lightfield".into(),
         "render".into(),
@@ -127,6 +129,8 @@ fn rectified_array_renders_a_held_out_camera_from_estimated_disparity() {
         s(&rdir),
         "--view".into(),
         HELD_OUT_CAMERA.to_string(),
+        "--partners".into(),
+        "nearest".into(),
         "--out".into(),
         s(&odir),
     ]);

@@ -100,7 +100,8 @@ fn match_args(rung: Rung, refine: bool) -> MatchArgs {
     MatchArgs {
         method: rung,
         no_refine: !refine,
-        partners: super::lightfield::PartnerSet::Nearest,
+        // The CLI's default partners (`parallax lightfield render --hci` as a user runs it).
+        partners: super::lightfield::PartnerSet::Line,
         disp_range: None,
         depth_range: (0.8, 6.0),
     }

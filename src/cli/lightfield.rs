@@ -80,8 +80,10 @@ pub struct MatchArgs {
     /// Skip the colour-guided refinement and hole filling.
     #[arg(long)]
     pub no_refine: bool,
-    /// Matching partners of each view.
-    #[arg(long, value_enum, default_value = "nearest")]
+    /// Matching partners of each view. `line` by default: on HCI backgammon (3×3) it renders
+    /// the centre view at 36.51 dB against 36.09 dB with `nearest`, on antinous (5×5) the
+    /// centre disparity scores BadPix0.07 18.2 % against 31.9 %; it costs more matching time.
+    #[arg(long, value_enum, default_value = "line")]
     pub partners: PartnerSet,
     /// Disparity range MIN,MAX in pixels per grid step (HCI: parameters.cfg's, else ±4).
     #[arg(long, value_parser = parse_pair)]
