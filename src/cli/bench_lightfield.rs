@@ -19,7 +19,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use glam::{DMat3, DVec3};
 use parallax_core::{ImageF32, Rt};
-use parallax_recon::lightfield::dibr::{render, RenderOptions};
+use parallax_recon::lightfield::dibr::{render, RenderOptions, Rendered};
 use parallax_recon::lightfield::disparity::Partners;
 use parallax_recon::lightfield::hci::{self, read_pfm};
 use parallax_recon::lightfield::{
@@ -32,7 +32,8 @@ use std::time::Instant;
 
 use super::bench_out::{pt, BenchResults, Curve};
 use super::lightfield::{
-    hci_render, process_cpu_secs, refine_options, rung_options, MatchArgs, Rung,
+    hci_render, process_cpu_secs, refine_options, render_difference, rung_options, time_renders,
+    MatchArgs, Renderer, Rung, GPU_CPU_DIFF_TOL,
 };
 
 #[derive(Args, Debug)]
@@ -240,7 +241,13 @@ fn hci_synthesis(data: &std::path::Path, out: &mut BenchResults) -> Result<()> {
     {
         let (label, rung, refine) = ("SGM+refine", Rung::Sgm, true);
         let t = Instant::now();
-        let (rendered, p) = hci_render(&scene, hci::CENTRE_VIEW, &[], &match_args(rung, refine))?;
+        let (rendered, p) = hci_render(
+            &scene,
+            hci::CENTRE_VIEW,
+            &[],
+            &match_args(rung, refine),
+            false,
+        )?;
         let p = p.context("psnr")?;
         let holes =
             rendered.holes.iter().filter(|&&h| h).count() as f64 / rendered.holes.len() as f64;
@@ -368,7 +375,7 @@ fn sim_array(repeats: usize, out: &mut BenchResults) -> Result<()> {
     let target = lf.views[SIM_HELD_OUT].centre;
     let mask = crop_mask(SIM_W, SIM_H, 0);
     let ropt = RenderOptions::default();
-    let timed = |maps: &[&DisparityMap]| -> Result<(f64, f64, f64)> {
+    let timed = |maps: &[&DisparityMap]| -> Result<(f64, f64, f64, Option<(f64, f64)>)> {
         let pairs: Vec<(&LfView, &DisparityMap)> = sources
             .iter()
             .zip(maps)
@@ -400,10 +407,14 @@ fn sim_array(repeats: usize, out: &mut BenchResults) -> Result<()> {
         let p = psnr(&rendered.rgb, &lf.views[SIM_HELD_OUT].rgb, Some(&mask)).context("psnr")?;
         let holes =
             rendered.holes.iter().filter(|&&h| h).count() as f64 / rendered.holes.len() as f64;
-        Ok((p, ms[ms.len() / 2], 100.0 * holes))
+        let gpu = gpu_figure(&lf.geometry, &pairs, target, repeats, &rendered)?.map(|(ms, out)| {
+            let p = psnr(&out.rgb, &lf.views[SIM_HELD_OUT].rgb, Some(&mask));
+            (ms, p.unwrap_or(f64::NAN))
+        });
+        Ok((p, ms[ms.len() / 2], 100.0 * holes, gpu))
     };
     let true_maps: Vec<&DisparityMap> = sources.iter().map(|&k| &truth[k]).collect();
-    let (p_true, ms_true, h_true) = timed(&true_maps)?;
+    let (p_true, ms_true, h_true, _) = timed(&true_maps)?;
     println!("  DIBR with the true disparity:       PSNR {p_true:.2} dB, render {ms_true:.1} ms/view (median of {repeats}), holes {h_true:.2} %");
     let range = (f * SIM_PITCH_M / 6.0, f * SIM_PITCH_M / 0.8);
     let exclude = [SIM_HELD_OUT];
@@ -433,7 +444,7 @@ fn sim_array(repeats: usize, out: &mut BenchResults) -> Result<()> {
         let bad1 =
             100.0 * errs.iter().filter(|&&e| e > 1.0).count() as f64 / errs.len().max(1) as f64;
         let refs: Vec<&DisparityMap> = est.iter().collect();
-        let (p, ms, holes) = timed(&refs)?;
+        let (p, ms, holes, gpu) = timed(&refs)?;
         let mut curve = Curve::new(
             "sim-array",
             "simulated 4×2 array: held-out camera rendered from the other 7",
@@ -445,6 +456,13 @@ fn sim_array(repeats: usize, out: &mut BenchResults) -> Result<()> {
                       reference: what the renderer gives with perfect geometry)."
             .into();
         curve.series("estimated disparity", false, vec![pt(ms, p, label)]);
+        if let Some((gms, gp)) = gpu {
+            curve.series(
+                "estimated disparity, GPU kernels",
+                false,
+                vec![pt(gms, gp, "GPU")],
+            );
+        }
         curve.series(
             "true disparity (reference)",
             true,
@@ -458,4 +476,41 @@ fn sim_array(repeats: usize, out: &mut BenchResults) -> Result<()> {
     }
     println!("\nreproduce: cargo run --release -- bench lightfield");
     Ok(())
+}
+
+/// The GPU render's time per view beside the CPU figure: the wgpu kernels on the first Vulkan
+/// adapter (lavapipe on the build machine, whose "GPU" time is CPU time of this process: its
+/// worker threads are ours). `None` when the binary lacks the `gpu` feature or no adapter is
+/// found (printed). Returns the median wall ms and the last GPU render.
+fn gpu_figure(
+    g: &ArrayGeometry,
+    pairs: &[(&LfView, &DisparityMap)],
+    target: [f64; 3],
+    repeats: usize,
+    cpu: &Rendered,
+) -> Result<Option<(f64, Rendered)>> {
+    if !cfg!(feature = "gpu") {
+        println!(
+            "    GPU render: not built (cargo run --release --features gpu -- bench lightfield)"
+        );
+        return Ok(None);
+    }
+    let mut r = match Renderer::new(true, pairs) {
+        Ok(r) => r,
+        Err(e) => {
+            println!("    GPU render: skipped ({e})");
+            return Ok(None);
+        }
+    };
+    let (wall, cpu_ms, tm) = time_renders(&mut r, g, target, repeats)?;
+    let out = r.render(g, target)?;
+    let (worst, n) = render_difference(&out, cpu, GPU_CPU_DIFF_TOL);
+    println!(
+        "    render on the {}: {wall:.1} ms/view wall, {cpu_ms:.1} ms CPU (median of {repeats}; forward warp {:.1} ms, backward warp + blend + read-back {:.1} ms, hole fill {:.1} ms); {n} pixels differ from the CPU render by > {GPU_CPU_DIFF_TOL} (largest {worst:.1e})",
+        r.describe(),
+        tm.forward_ms,
+        tm.blend_ms,
+        tm.fill_ms
+    );
+    Ok(Some((wall, out)))
 }

@@ -18,7 +18,7 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use parallax_recon::io::write_png_unit;
-use parallax_recon::lightfield::dibr::{render, RenderOptions, RenderTiming};
+use parallax_recon::lightfield::dibr::{render, RenderOptions, RenderTiming, Rendered};
 use parallax_recon::lightfield::disparity::{MatchOptions, Method, Partners};
 use parallax_recon::lightfield::hci::{self, read_pfm, write_pfm};
 use parallax_recon::lightfield::stage::{
@@ -144,6 +144,11 @@ pub struct RenderArgs {
     /// Time the render this many times (median wall and CPU time in render.json).
     #[arg(long, default_value_t = 1)]
     pub repeat: usize,
+    /// Render with the wgpu DIBR kernels (binary built with `--features gpu`; needs a Vulkan
+    /// adapter, e.g. lavapipe from mesa-vulkan-drivers). With `--view`, the CPU render is
+    /// timed beside it and the two images compared.
+    #[arg(long)]
+    pub gpu: bool,
     #[command(flatten)]
     pub matching: MatchArgs,
     #[arg(long)]
@@ -341,7 +346,8 @@ pub fn hci_render(
     target: u32,
     exclude: &[u32],
     m: &MatchArgs,
-) -> Result<(parallax_recon::lightfield::dibr::Rendered, Option<f64>)> {
+    gpu: bool,
+) -> Result<(Rendered, Option<f64>)> {
     let lf = &scene.light_field;
     let range = m.disp_range.unwrap_or_else(|| scene.disparity_range());
     let (row, col) = (target / hci::GRID, target % hci::GRID);
@@ -351,15 +357,32 @@ pub fn hci_render(
     if let Some(t) = lf.index_of(target) {
         excluded.push(t);
     }
-    let out = render_left_out(
+    let left = render_left_out(
         lf,
         target_centre,
         &excluded,
         range,
         m,
         &format!("view {target:03}"),
-    )?
-    .rendered;
+    )?;
+    let out = if gpu {
+        let pairs: Vec<(&LfView, &DisparityMap)> = left
+            .sources
+            .iter()
+            .zip(&left.maps)
+            .map(|(&k, m)| (&lf.views[k], m))
+            .collect();
+        let mut r = Renderer::new(true, &pairs)?;
+        let g = r.render(&lf.geometry, target_centre)?;
+        let (worst, n) = render_difference(&g, &left.rendered, GPU_CPU_DIFF_TOL);
+        println!(
+            "{}: {n} pixels differ from the CPU render by > {GPU_CPU_DIFF_TOL} (largest {worst:.2e})",
+            r.describe()
+        );
+        g
+    } else {
+        left.rendered
+    };
     let psnr = lf.index_of(target).and_then(|t| {
         let mask = crop_mask(lf.width(), lf.height(), hci::EVAL_BORDER_PX);
         parallax_recon::metrics::psnr(&out.rgb, &lf.views[t].rgb, Some(&mask))
@@ -403,12 +426,108 @@ struct RenderedPose {
     render_ms: f64,
 }
 
+/// The DIBR renderer of a `render` command: the CPU reference, or (`--gpu`) the wgpu kernels
+/// with the sources uploaded once.
+pub enum Renderer<'a> {
+    Cpu(Vec<(&'a LfView, &'a DisparityMap)>),
+    #[cfg(feature = "gpu")]
+    Gpu(Box<GpuRender>),
+}
+
+/// The wgpu DIBR kernels with their sources on the device.
+#[cfg(feature = "gpu")]
+pub struct GpuRender {
+    dibr: parallax_recon::lightfield::gpu::GpuDibr,
+    sources: parallax_recon::lightfield::gpu::GpuSources,
+}
+
+/// The GPU renderer with `pairs` uploaded.
+#[cfg(feature = "gpu")]
+fn gpu_renderer<'a>(pairs: &[(&'a LfView, &'a DisparityMap)]) -> Result<Renderer<'a>> {
+    let dibr = parallax_recon::lightfield::gpu::GpuDibr::new()?;
+    let sources = dibr.upload(pairs)?;
+    Ok(Renderer::Gpu(Box::new(GpuRender { dibr, sources })))
+}
+
+/// Without the `gpu` feature there is no GPU renderer ([`check_gpu_flag`] says so first).
+#[cfg(not(feature = "gpu"))]
+fn gpu_renderer<'a>(_pairs: &[(&'a LfView, &'a DisparityMap)]) -> Result<Renderer<'a>> {
+    check_gpu_flag(true)?;
+    bail!("--gpu: no GPU renderer in this build")
+}
+
+/// Refuses `--gpu` in a binary built without the `gpu` feature, before any work.
+pub fn check_gpu_flag(gpu: bool) -> Result<()> {
+    if gpu && !cfg!(feature = "gpu") {
+        bail!("--gpu: this binary was built without the `gpu` feature (cargo build --release --features gpu)");
+    }
+    Ok(())
+}
+
+impl<'a> Renderer<'a> {
+    /// The CPU renderer, or with `gpu` the GPU one (the sources uploaded here).
+    pub fn new(gpu: bool, pairs: &[(&'a LfView, &'a DisparityMap)]) -> Result<Self> {
+        check_gpu_flag(gpu)?;
+        if gpu {
+            gpu_renderer(pairs)
+        } else {
+            Ok(Renderer::Cpu(pairs.to_vec()))
+        }
+    }
+
+    /// Renders the view at `target` (pitch units) with the default options.
+    pub fn render(
+        &mut self,
+        g: &parallax_recon::lightfield::ArrayGeometry,
+        target: [f64; 3],
+    ) -> Result<Rendered> {
+        let ro = RenderOptions::default();
+        Ok(match self {
+            Renderer::Cpu(pairs) => render(g, pairs, target, &ro)?,
+            #[cfg(feature = "gpu")]
+            Renderer::Gpu(r) => r.dibr.render(&mut r.sources, g, target, &ro)?,
+        })
+    }
+
+    /// "CPU", or the GPU adapter with the upload time.
+    pub fn describe(&self) -> String {
+        match self {
+            Renderer::Cpu(_) => "CPU".into(),
+            #[cfg(feature = "gpu")]
+            Renderer::Gpu(r) => format!(
+                "GPU {} (sources uploaded in {:.1} ms)",
+                r.dibr.adapter_name(),
+                r.sources.upload_ms
+            ),
+        }
+    }
+}
+
+/// Largest colour difference between two renders and the pixels differing by more than
+/// `tol` (or in hole status).
+pub fn render_difference(a: &Rendered, b: &Rendered, tol: f32) -> (f32, usize) {
+    let (mut worst, mut n) = (0f32, 0usize);
+    for p in 0..a.holes.len() {
+        let d = (0..3)
+            .map(|c| (a.rgb.data[3 * p + c] - b.rgb.data[3 * p + c]).abs())
+            .fold(0f32, f32::max);
+        worst = worst.max(d);
+        n += usize::from(d > tol || a.holes[p] != b.holes[p]);
+    }
+    (worst, n)
+}
+
+/// Colour difference (of [0, 1]) beyond which a GPU pixel counts as different from the CPU's
+/// in the printed comparison: a tenth of a grey level of 255.
+pub const GPU_CPU_DIFF_TOL: f32 = 4e-4;
+
 fn run_render(a: &RenderArgs) -> Result<()> {
+    check_gpu_flag(a.gpu)?;
     std::fs::create_dir_all(&a.out)?;
     if let Some(dir) = &a.hci {
         let scene = hci::read_scene(dir)?;
         let view = a.view.unwrap_or(hci::CENTRE_VIEW);
-        let (out, psnr) = hci_render(&scene, view, &a.exclude, &a.matching)?;
+        let (out, psnr) = hci_render(&scene, view, &a.exclude, &a.matching, a.gpu)?;
         let p = a.out.join("view.png");
         write_png_unit(&p, &out.rgb)?;
         let holes = out.holes.iter().filter(|&&h| h).count() as f64 / out.holes.len() as f64;
@@ -478,6 +597,8 @@ fn run_render(a: &RenderArgs) -> Result<()> {
     };
     let vol = scene_volume(&lf, &maps)?;
     let sources: Vec<(&LfView, &DisparityMap)> = lf.views.iter().zip(&maps).collect();
+    let mut renderer = Renderer::new(a.gpu, &sources)?;
+    println!("renderer: {}", renderer.describe());
     let mut report = Vec::new();
     for (i, pose) in poses_m.iter().enumerate() {
         let centres_m: Vec<[f64; 3]> = lf
@@ -494,12 +615,7 @@ fn run_render(a: &RenderArgs) -> Result<()> {
             bail!("pose {pose:?} m lies outside the admissible observation volume (would extrapolate); pass --allow-extrapolation to render it flagged");
         }
         let t = Instant::now();
-        let out = render(
-            &lf.geometry,
-            &sources,
-            pose.map(|c| c / pitch),
-            &RenderOptions::default(),
-        )?;
+        let out = renderer.render(&lf.geometry, pose.map(|c| c / pitch))?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let file = format!("view-{i:03}.png");
         write_png_unit(&a.out.join(&file), &out.rgb)?;
@@ -537,6 +653,22 @@ struct HeldOutFile {
     /// The source maps: estimated here without the held-out camera, or the folder of an
     /// earlier such run they were read from.
     maps_from: String,
+    /// With `--gpu`: the GPU render's figures (the PSNR above is then the GPU render's).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    gpu: Option<GpuFigures>,
+}
+
+/// The GPU render beside the CPU one (`render --view ID --gpu`).
+#[derive(Serialize)]
+struct GpuFigures {
+    adapter: String,
+    render_median_ms: f64,
+    render_cpu_ms: f64,
+    timing: RenderTiming,
+    /// Largest colour difference from the CPU render, and pixels differing by more than
+    /// [`GPU_CPU_DIFF_TOL`] (or in hole status).
+    max_abs_diff_vs_cpu: f32,
+    pixels_differing: usize,
 }
 
 /// User + system CPU seconds of this process so far (all threads).
@@ -550,18 +682,18 @@ pub fn process_cpu_secs() -> f64 {
     tv(u.ru_utime) + tv(u.ru_stime)
 }
 
-/// Renders `target` from `pairs` `repeats` times: median wall ms and median process CPU ms
-/// of one render, and the timing breakdown of the median one.
+/// Renders `target` with `r` `repeats` times: median wall ms and median process CPU ms of one
+/// render (all threads, the GPU driver's included), and the timing breakdown of the median one.
 pub fn time_renders(
+    r: &mut Renderer,
     g: &parallax_recon::lightfield::ArrayGeometry,
-    pairs: &[(&LfView, &DisparityMap)],
     target: [f64; 3],
     repeats: usize,
 ) -> Result<(f64, f64, RenderTiming)> {
     let mut runs = Vec::new();
     for _ in 0..repeats.max(1) {
         let (t, c0) = (Instant::now(), process_cpu_secs());
-        let out = render(g, pairs, target, &RenderOptions::default())?;
+        let out = r.render(g, target)?;
         runs.push((
             t.elapsed().as_secs_f64() * 1e3,
             (process_cpu_secs() - c0) * 1e3,
@@ -657,6 +789,41 @@ fn render_rectified_view(lf: &LightField, id: u32, a: &RenderArgs) -> Result<()>
         }
     };
     let seconds = started.elapsed().as_secs_f64();
+    let mut left = left;
+    let target = lf.views[t].centre;
+    let (gpu, gpu_line) = if a.gpu {
+        let pairs: Vec<(&LfView, &DisparityMap)> = left
+            .sources
+            .iter()
+            .zip(&left.maps)
+            .map(|(&k, m)| (&lf.views[k], m))
+            .collect();
+        let mut r = Renderer::new(true, &pairs)?;
+        let (wall, cpu, timing) = time_renders(&mut r, &lf.geometry, target, a.repeat)?;
+        let out = r.render(&lf.geometry, target)?;
+        let (worst, differ) = render_difference(&out, &left.rendered, GPU_CPU_DIFF_TOL);
+        let line = format!(
+            "render on the {} (median of {}): {wall:.1} ms wall, {cpu:.1} ms CPU (forward warp {:.1} ms, backward warp + blend + read-back {:.1} ms, hole fill {:.1} ms); {differ} pixels differ from the CPU render by > {GPU_CPU_DIFF_TOL} (largest {worst:.2e})",
+            r.describe(),
+            a.repeat.max(1),
+            timing.forward_ms,
+            timing.blend_ms,
+            timing.fill_ms
+        );
+        let fig = GpuFigures {
+            adapter: r.describe(),
+            render_median_ms: wall,
+            render_cpu_ms: cpu,
+            timing,
+            max_abs_diff_vs_cpu: worst,
+            pixels_differing: differ,
+        };
+        left.render_ms = wall;
+        left.rendered = out;
+        (Some(fig), Some(line))
+    } else {
+        (None, None)
+    };
     let report = score_held_out(lf, t, &left, seconds)?;
     let pairs: Vec<(&LfView, &DisparityMap)> = left
         .sources
@@ -664,8 +831,12 @@ fn render_rectified_view(lf: &LightField, id: u32, a: &RenderArgs) -> Result<()>
         .zip(&left.maps)
         .map(|(&k, m)| (&lf.views[k], m))
         .collect();
-    let (render_median_ms, render_cpu_ms, timing) =
-        time_renders(&lf.geometry, &pairs, lf.views[t].centre, a.repeat)?;
+    let (render_median_ms, render_cpu_ms, timing) = time_renders(
+        &mut Renderer::new(false, &pairs)?,
+        &lf.geometry,
+        target,
+        a.repeat,
+    )?;
     std::fs::create_dir_all(&a.out)?;
     write_png_unit(&a.out.join("view.png"), &left.rendered.rgb)?;
     for (&k, m) in left.sources.iter().zip(&left.maps) {
@@ -680,6 +851,7 @@ fn render_rectified_view(lf: &LightField, id: u32, a: &RenderArgs) -> Result<()>
         render_median_ms,
         render_cpu_ms,
         maps_from,
+        gpu,
     };
     std::fs::write(
         a.out.join("render.json"),
@@ -704,6 +876,9 @@ fn render_rectified_view(lf: &LightField, id: u32, a: &RenderArgs) -> Result<()>
         timing.blend_ms,
         timing.fill_ms
     );
+    if let Some(line) = gpu_line {
+        println!("{line}");
+    }
     Ok(())
 }
 
