@@ -301,6 +301,10 @@ const SIM_HELD_OUT: usize = 1;
 /// wall time says little, the process CPU time divided by 2 is what two idle cores would take.
 const THREADS_OF_THE_GOAL: f64 = 2.0;
 
+/// A timed render of the held-out camera: PSNR dB, median wall ms per view, holes %, and where
+/// the GPU kernels ran, their median wall ms and PSNR.
+type Timed = (f64, f64, f64, Option<(f64, f64)>);
+
 fn sim_array(repeats: usize, out: &mut BenchResults) -> Result<()> {
     use parallax_sim::render::{RayMap, Scene};
     let f = SIM_F_AT_2048 * SIM_W as f64 / 2048.0;
@@ -375,7 +379,7 @@ fn sim_array(repeats: usize, out: &mut BenchResults) -> Result<()> {
     let target = lf.views[SIM_HELD_OUT].centre;
     let mask = crop_mask(SIM_W, SIM_H, 0);
     let ropt = RenderOptions::default();
-    let timed = |maps: &[&DisparityMap]| -> Result<(f64, f64, f64, Option<(f64, f64)>)> {
+    let timed = |maps: &[&DisparityMap]| -> Result<Timed> {
         let pairs: Vec<(&LfView, &DisparityMap)> = sources
             .iter()
             .zip(maps)
