@@ -11,7 +11,14 @@
 //!   SIGKILL mid-session and restarted (it rejoins as a new part); another host's clock is
 //!   stepped by 5 ms; the engine's server is killed and restarted mid-session.
 //!
-//! Both skip without `nats-server` and fail without it under `PARALLAX_REQUIRE_TOOLS=1`.
+//! * `studio_trigger_box`: one simulated trigger box (the box's firmware on a pty) read by
+//!   `parallax studio box`, which publishes its pulses; three `parallax daemon --cluster
+//!   --studio-sync trigger-box` processes whose sim cameras expose on those pulses, one of
+//!   them missing 3 of every 16 pulses. Their heartbeats report the pulses seen and missed;
+//!   the gathered session merges by pulse number: every frameset complete but those pulses,
+//!   which lack that host's cameras with the reason, and no frame shifted onto another pulse.
+//!
+//! All skip without `nats-server` and fail without it under `PARALLAX_REQUIRE_TOOLS=1`.
 #![cfg(feature = "cluster")]
 
 mod calib_session_common;
@@ -1072,6 +1079,286 @@ fn studio_faults() {
     // flags, and every frame of a frameset in doubt (spread, step) is flagged OUT_OF_SYNC.
     let reader = SessionReader::open(&gathered).unwrap();
     assert_eq!(reader.manifest().cameras.len(), 12);
+    check_gathered_flags(&gathered, &report);
+    drop(server);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+// ---- one trigger box -----------------------------------------------------------------------
+
+/// The box's rate, Hz (the rig's `rate_hz`): 20 Hz keeps the session short.
+const BOX_RATE_HZ: f64 = 20.0;
+const BOX_PERIOD_NS: i64 = 50_000_000;
+/// Host h2's cameras miss `BOX_MISS_RUN` of every `BOX_MISS_EVERY` pulses (the daemon's
+/// `--sim-miss-pulses`): pulses with seq % 16 >= 13.
+const BOX_MISS_RUN: u64 = 3;
+const BOX_MISS_EVERY: u64 = 16;
+/// Pulses every host must have seen whole before the session stops: 3 s of pulses, 9 of them
+/// missed on h2.
+const BOX_MIN_SEEN: u64 = 60;
+/// Sync tolerance of the box rig, µs: the frames of one pulse spread by the sim cameras'
+/// delivery jitter and the hosts' offset estimates (tens of µs to a few ms on a loaded
+/// machine), while a frame merged onto the neighbouring pulse would be a period (50 ms) off,
+/// 5x beyond it.
+const BOX_SYNC_TOLERANCE_US: f64 = 10_000.0;
+/// A gathered frame lies within this of its pulse's edge (the box firmware's own log, on
+/// this machine's monotonic clock), ns: delivery (3 ms + jitter), exposure (1 ms) and the
+/// conversions box → box host → studio → host, far below the half period a shift would need.
+const BOX_FRAME_TOL_NS: i64 = BOX_PERIOD_NS / 2;
+
+fn box_rig_text() -> String {
+    let mut t = format!(
+        "[rig]\nid = \"box-12\"\nsync_tolerance_us = {BOX_SYNC_TOLERANCE_US:.1}\nrig_frame = \"free\"\n\
+         [storage]\nroot = \"sessions\"\nmin_free_mb = {TEST_MIN_FREE_MB}\n\
+         [trigger]\nsource = \"serial\"\nserial = \"SIM-BOX\"\nbaud = 115200\nrate_hz = {BOX_RATE_HZ:.1}\n\
+         [sim]\nseed = 7\ndrop_rate = 0.0\ncorrupt_rate = 0.0\nhost_latency_us = 3000.0\nhost_jitter_us = 500.0\n",
+    );
+    for i in 0..12 {
+        t.push_str(&format!(
+            "[[camera]]\nid = \"c{i:02}\"\nbackend = \"sim\"\nserial = \"SIM-BOX-{i:02}\"\nresolution = [96, 16]\npixel_format = \"GREY8\"\n\
+             fps = {BOX_RATE_HZ:.1}\nexposure_us = 1000.0\ncam_from_rig = {{ rotation_deg = [0.0, 0.0, 0.0], translation_mm = [{}.0, 0.0, 0.0] }}\n",
+            i * 100
+        ));
+    }
+    t
+}
+
+const BOX_STUDIO: &str = r#"
+[studio]
+id = "boxed"
+rig = "box-12.toml"
+sync = "trigger-box"
+[[host]]
+id = "h0"
+cameras = ["c00", "c01", "c02", "c03"]
+[[host]]
+id = "h1"
+cameras = ["c04", "c05", "c06", "c07"]
+[[host]]
+id = "h2"
+cameras = ["c08", "c09", "c10", "c11"]
+"#;
+
+fn box_missed(seq: u64) -> bool {
+    seq % BOX_MISS_EVERY >= BOX_MISS_EVERY - BOX_MISS_RUN
+}
+
+/// A child process killed (and reaped) when dropped, so a failing test leaves none behind.
+struct Child(std::process::Child);
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn_box_daemon(dir: &Path, url: &str, host: &str, offset_ns: i64, miss: bool) -> Child {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_parallax"));
+    c.args(["daemon", "--rig"])
+        .arg(dir.join(format!("{host}.toml")))
+        .args(["--listen", "127.0.0.1:0", "--storage"])
+        .arg(dir.join("hosts").join(host))
+        .args(["--cluster", url, "--host-id", host, "--studio-id", "boxed"])
+        .args(["--studio-sync", "trigger-box", "--sim-frames", "pattern"])
+        .arg(format!("--sim-clock-offset-ns={offset_ns}"));
+    if miss {
+        c.arg(format!("--sim-miss-pulses={BOX_MISS_RUN}/{BOX_MISS_EVERY}"));
+    }
+    Child(
+        c.stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::inherit())
+            .spawn()
+            .unwrap(),
+    )
+}
+
+#[test]
+fn studio_trigger_box() {
+    use parallax::trigger::{McuOptions, SimulatedMcu};
+    let Some(bin) = nats_or_skip("studio_trigger_box") else {
+        return;
+    };
+    let dir = tmp_dir("studio-box");
+    std::fs::write(dir.join("box-12.toml"), box_rig_text()).unwrap();
+    std::fs::write(dir.join("studio.toml"), BOX_STUDIO).unwrap();
+    let studio = StudioFile::load(&dir.join("studio.toml")).unwrap();
+    for h in ["h0", "h1", "h2"] {
+        std::fs::write(
+            dir.join(format!("{h}.toml")),
+            studio.host_rig_toml(h).unwrap(),
+        )
+        .unwrap();
+    }
+    let server = NatsServer::start(&bin, &dir.join("nats")).unwrap();
+    let url = server.url();
+    // The box: its firmware's clock starts at `spawn`, so its pulse edges are known on this
+    // machine's monotonic clock to within the spawn call.
+    let before = parallax_core::time::host_mono_now_ns();
+    let mcu = SimulatedMcu::spawn(McuOptions::default()).unwrap();
+    let after = parallax_core::time::host_mono_now_ns();
+    let mcu_t0_ns = (before + after) / 2;
+    let box_proc = Child(
+        std::process::Command::new(env!("CARGO_BIN_EXE_parallax"))
+            .args(["studio", "box", "--studio"])
+            .arg(dir.join("studio.toml"))
+            .args(["--cluster", &url, "--device"])
+            .arg(mcu.path())
+            .arg("--sim-clock-offset-ns=-3000000")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::inherit())
+            .spawn()
+            .unwrap(),
+    );
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let daemons = [
+        spawn_box_daemon(&dir, &url, "h0", 0, false),
+        spawn_box_daemon(&dir, &url, "h1", 31_000_000, false),
+        spawn_box_daemon(&dir, &url, "h2", -17_000_000, true),
+    ];
+    let (manifest, view) = rt.block_on(async {
+        let coordinator = Studio::start(&url, studio.clone()).await.unwrap();
+        coordinator.wait_settled(PATIENCE).await.unwrap();
+        wait_for(&coordinator, "every host hears the box", |v| {
+            v.hosts.iter().all(|h| {
+                h.status
+                    .as_ref()
+                    .and_then(|s| s.box_pulses.as_ref())
+                    .is_some_and(|b| b.last_heard.is_some())
+            })
+        })
+        .await;
+        // A box studio fires no software triggers.
+        assert!(coordinator
+            .start_session("refused", SessionKind::Scene, 5, BOX_PERIOD_NS)
+            .await
+            .is_err());
+        coordinator
+            .start_session("boxed-1", SessionKind::Scene, 0, BOX_PERIOD_NS)
+            .await
+            .unwrap();
+        let view = wait_for(&coordinator, "every host sees the box's pulses", |v| {
+            v.hosts.iter().all(|h| {
+                h.status
+                    .as_ref()
+                    .and_then(|s| s.box_pulses.as_ref())
+                    .is_some_and(|b| b.seen >= BOX_MIN_SEEN && (b.missed > 0) == (h.host == "h2"))
+            })
+        })
+        .await;
+        let (manifest, answers) = coordinator.stop_session().await.unwrap();
+        assert!(
+            answers.iter().all(|a| a.reply.as_ref().is_ok_and(|r| r.ok)),
+            "{answers:?}"
+        );
+        (manifest, view)
+    });
+    drop(daemons);
+    drop(box_proc);
+    let log = mcu.shutdown();
+    // The studio view: every host's last pulse; h2's misses are its faulty pulses, the
+    // others miss none.
+    for h in &view.hosts {
+        let b = h.status.as_ref().unwrap().box_pulses.clone().unwrap();
+        eprintln!(
+            "{}: last pulse {:?}, seen {}, missed {} {:?}",
+            h.host, h.last_pulse, b.seen, b.missed, b.missed_recent
+        );
+        assert!(h.last_pulse.is_some(), "{}: no last pulse", h.host);
+        assert_eq!(h.pulses_missed, Some(b.missed));
+        if h.host == "h2" {
+            assert!(!b.missed_recent.is_empty());
+            assert!(
+                b.missed_recent.iter().all(|&q| box_missed(q)),
+                "h2 missed {:?}, want only seq % {BOX_MISS_EVERY} >= {}",
+                b.missed_recent,
+                BOX_MISS_EVERY - BOX_MISS_RUN
+            );
+        } else {
+            assert_eq!(b.missed, 0, "{}: {:?}", h.host, b.missed_recent);
+        }
+    }
+    let gathered = dir.join("gathered");
+    let report = gather(&studio, &manifest, |p| PathBuf::from(&p.dir), &gathered).unwrap();
+    // The pulses each host's part covers (a start or stop reaches hosts at slightly different
+    // pulses): framesets inside every part's span are checked exactly.
+    let mut lo = 0u64;
+    let mut hi = u64::MAX;
+    for p in &manifest.parts {
+        let r = SessionReader::open(Path::new(&p.dir)).unwrap();
+        let seqs: Vec<u64> = r.rows().iter().filter_map(|x| x.trigger_seq).collect();
+        lo = lo.max(*seqs.iter().min().unwrap());
+        hi = hi.min(*seqs.iter().max().unwrap());
+    }
+    assert!(
+        hi >= lo + BOX_MIN_SEEN,
+        "parts overlap on pulses {lo}..={hi} only"
+    );
+    let incomplete: std::collections::BTreeMap<u64, &parallax_studio::MergedFrameset> = report
+        .incomplete
+        .iter()
+        .map(|f| (f.studio_seq, f))
+        .collect();
+    let h2_cams = ["c08", "c09", "c10", "c11"];
+    for seq in lo..=hi {
+        match incomplete.get(&seq) {
+            None => assert!(!box_missed(seq), "pulse {seq}: complete, but h2 missed it"),
+            Some(f) => {
+                assert!(box_missed(seq), "pulse {seq} incomplete: {f:?}");
+                assert!(f.flags.is_empty(), "pulse {seq}: {:?}", f.flags);
+                let cams: Vec<&str> = f.missing.iter().map(|m| m.camera.as_str()).collect();
+                assert_eq!(cams, h2_cams, "pulse {seq}: {f:?}");
+                for m in &f.missing {
+                    assert!(
+                        m.reason.contains(&format!(
+                            "no frame of trigger-box pulse {seq} stored on `h2`"
+                        )),
+                        "pulse {seq}: {m:?}"
+                    );
+                }
+            }
+        }
+    }
+    // Not shifted: every gathered frame lies at its own pulse's edge (the firmware's log).
+    let edge: std::collections::BTreeMap<u64, i64> = log
+        .pulses
+        .iter()
+        .map(|&(seq, t_us)| (seq, mcu_t0_ns + t_us as i64 * 1000))
+        .collect();
+    let reader = SessionReader::open(&gathered).unwrap();
+    assert_eq!(reader.manifest().cameras.len(), 12);
+    let framesets: std::collections::BTreeSet<u64> =
+        reader.rows().iter().map(|r| r.frameset).collect();
+    for seq in lo..=hi {
+        assert!(
+            framesets.contains(&seq),
+            "pulse {seq}: no gathered frameset"
+        );
+    }
+    let mut worst = 0i64;
+    for r in reader.rows() {
+        let t = edge[&r.frameset];
+        let off = r.host_mono_ns - t;
+        worst = worst.max(off.abs());
+        assert!(
+            off.abs() < BOX_FRAME_TOL_NS,
+            "{} frameset {}: frame {} µs from its pulse",
+            r.camera,
+            r.frameset,
+            off / 1000
+        );
+    }
+    eprintln!(
+        "trigger box: {} framesets ({} complete) over pulses {lo}..={hi}; worst frame {} µs \
+         from its pulse",
+        report.framesets,
+        report.framesets_complete,
+        worst / 1000
+    );
     check_gathered_flags(&gathered, &report);
     drop(server);
     let _ = std::fs::remove_dir_all(&dir);

@@ -97,6 +97,10 @@ pub struct PipelineConfig {
     pub speed: f64,
     /// Fire the rig trigger at its rate; `false` = only on [`Pipeline::trigger`].
     pub continuous_trigger: bool,
+    /// With `continuous_trigger`: the trigger's `fire` waits for the source's own next pulse
+    /// (a box elsewhere, [`crate::trigger::PulseFollower`]), so the trigger thread calls it
+    /// back to back instead of at the rig's rate.
+    pub trigger_paced_by_source: bool,
     pub frame_queue: usize,
     pub writer_queue: usize,
     pub grouper_max_pending: usize,
@@ -157,6 +161,7 @@ impl PipelineConfig {
             storage_root,
             speed: 1.0,
             continuous_trigger: true,
+            trigger_paced_by_source: false,
             frame_queue: fit(FRAME_QUEUE_PER_CAMERA) * n,
             writer_queue: fit(WRITER_QUEUE_FRAMESETS),
             grouper_max_pending: fit(GROUPER_MAX_PENDING),
@@ -373,6 +378,20 @@ struct Shared {
     /// for.
     last_fired_seq: AtomicI64,
     emitted_seq: AtomicI64,
+    /// The triggers of the latest emitted framesets (see [`Pipeline::emitted_triggers`]).
+    emitted_log: Mutex<EmittedLog>,
+}
+
+/// Framesets kept in [`Pipeline::emitted_triggers`]' log: 40 s at 100 Hz, far more than a
+/// reader polling every heartbeat falls behind.
+const EMITTED_LOG_LEN: usize = 4096;
+
+/// The trigger sequence and completeness of the latest emitted framesets.
+#[derive(Default)]
+struct EmittedLog {
+    /// Index of the next frameset emitted with a trigger sequence.
+    next: u64,
+    recent: VecDeque<(u64, bool)>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -494,6 +513,7 @@ impl Pipeline {
             manual_done: AtomicU64::new(0),
             last_fired_seq: AtomicI64::new(-1),
             emitted_seq: AtomicI64::new(-1),
+            emitted_log: Mutex::new(EmittedLog::default()),
         });
         let (frame_tx, frame_rx) = bounded::<(usize, Frame)>(shared.cfg.frame_queue.max(1));
         let (trig_tx, trig_rx) = bounded::<TriggerMsg>(1024);
@@ -621,6 +641,24 @@ impl Pipeline {
                 rig: self.shared.rig.id.clone(),
             }),
         }
+    }
+
+    /// The rig clock now (the clock of the frames' `host_mono_ns`), ns.
+    pub fn rig_clock_now_ns(&self) -> i64 {
+        self.shared.clock.now_ns()
+    }
+
+    /// The framesets emitted with a trigger sequence since `cursor` (0 at first; pass back the
+    /// returned cursor), each as (trigger sequence, complete), oldest first. Only the latest
+    /// [`EMITTED_LOG_LEN`] are kept: a reader further behind gets those, and the returned count
+    /// of framesets it missed.
+    pub fn emitted_triggers(&self, cursor: u64) -> (u64, Vec<(u64, bool)>, u64) {
+        let log = lock(&self.shared.emitted_log);
+        let first = log.next - log.recent.len() as u64;
+        let from = cursor.max(first);
+        let skip = (from - first) as usize;
+        let out = log.recent.iter().skip(skip).copied().collect();
+        (log.next, out, from - cursor.min(from))
     }
 
     /// Every rig camera is connected.
@@ -1061,8 +1099,9 @@ fn trigger_loop(
         });
         return;
     }
+    let paced_by_source = sh.cfg.continuous_trigger && sh.cfg.trigger_paced_by_source;
     let period_real = period_ns
-        .filter(|&p| p > 0 && sh.cfg.continuous_trigger)
+        .filter(|&p| p > 0 && sh.cfg.continuous_trigger && !paced_by_source)
         .map(|p| Duration::from_secs_f64(p as f64 * 1e-9 / sh.cfg.speed.max(1e-6)));
     let mut next = Instant::now();
     let fire = |sh: &Shared, trigger: &mut Box<dyn TriggerSource>| match trigger.fire() {
@@ -1085,6 +1124,7 @@ fn trigger_loop(
     };
     while sh.running.load(Ordering::Relaxed) {
         let wait = match period_real {
+            _ if paced_by_source => Duration::ZERO,
             Some(_) => next.saturating_duration_since(Instant::now()),
             None => GROUPER_TICK,
         };
@@ -1096,10 +1136,17 @@ fn trigger_loop(
                 }
                 continue;
             }
-            Err(crossbeam_channel::RecvTimeoutError::Disconnected) if period_real.is_none() => {
+            Err(crossbeam_channel::RecvTimeoutError::Disconnected)
+                if period_real.is_none() && !paced_by_source =>
+            {
                 break
             }
             Err(_) => {}
+        }
+        if paced_by_source {
+            // `fire` returns at the source's next pulse (or its timeout).
+            fire(&sh, &mut trigger);
+            continue;
         }
         if let Some(p) = period_real {
             if Instant::now() >= next {
@@ -1262,6 +1309,14 @@ fn drain(sh: &Shared, grouper: &mut Grouper<Frame>, fired_real: &mut HashMap<u64
             }
         }
         let complete = set.is_complete();
+        if let Some(seq) = set.trigger_seq {
+            let mut log = lock(&sh.emitted_log);
+            log.next += 1;
+            log.recent.push_back((seq, complete));
+            if log.recent.len() > EMITTED_LOG_LEN {
+                log.recent.pop_front();
+            }
+        }
         {
             let mut g = lock(&sh.group);
             if complete {

@@ -13,9 +13,12 @@
 //! grouper assigns them to triggers by timing (see `Grouper::push`).
 
 use std::sync::Arc;
+use std::time::Duration;
 
+use parallax_capture::trigger::{PulseFeed, PulseFollower, PulseTarget};
 use parallax_core::capture::TriggerSource;
 use parallax_core::rig::{Backend, TriggerKind};
+use parallax_core::time::host_mono_now_ns;
 use parallax_core::Rig;
 use parallax_sim::rig::{FrameSource, SimBackend};
 
@@ -49,10 +52,6 @@ fn trigger_period_ns(rig: &Rig) -> Option<i64> {
 
 /// The trigger of a hardware rig whose kind is not backend-specific (`software` is), or
 /// `Ok(None)` for free-run.
-#[cfg_attr(
-    not(any(feature = "v4l", feature = "genicam", feature = "nokhwa")),
-    allow(dead_code)
-)]
 fn hardware_trigger(rig: &Rig) -> anyhow::Result<Option<Box<dyn TriggerSource>>> {
     use crate::trigger::TriggerBox;
     let t = &rig.trigger;
@@ -110,6 +109,20 @@ fn hardware_trigger(rig: &Rig) -> anyhow::Result<Option<Box<dyn TriggerSource>>>
     })
 }
 
+/// The trigger box a rig file's `[trigger]` names (`serial`, or `usb-hid` with the
+/// `usb-trigger` feature), opened for `parallax studio box`.
+pub fn open_trigger_box(rig: &Rig) -> anyhow::Result<Box<dyn TriggerSource>> {
+    match rig.trigger.kind {
+        TriggerKind::Serial | TriggerKind::UsbHid => hardware_trigger(rig)?
+            .ok_or_else(|| anyhow::anyhow!("rig `{}`: no trigger box", rig.id)),
+        other => anyhow::bail!(
+            "rig `{}`: trigger `{}` is not a trigger box (want `serial` or `usb-hid`)",
+            rig.id,
+            other.name()
+        ),
+    }
+}
+
 /// The rig opened for `parallax daemon`: a sim rig's cameras point at the simulated studio
 /// ([`parallax_sim::session::studio`]: the calibration dance during a calibration session, the
 /// room otherwise, the test pattern when `opts.pinned` asks for it), whose control is returned
@@ -121,16 +134,35 @@ pub fn open_rig_studio(
     CaptureRig,
     Option<parallax_sim::session::studio::StudioControl>,
 )> {
+    let (capture, control, _) = open_rig_studio_following(rig, opts, None)?;
+    Ok((capture, control))
+}
+
+/// [`open_rig_studio`], the rig's trigger replaced by the studio's trigger box when `follow`
+/// is given (see [`BoxFollow`]); the feed its pulses go into is returned with it.
+pub fn open_rig_studio_following(
+    rig: &Rig,
+    opts: &parallax_sim::session::studio::StudioOptions,
+    follow: Option<&BoxFollow>,
+) -> anyhow::Result<(
+    CaptureRig,
+    Option<parallax_sim::session::studio::StudioControl>,
+    Option<PulseFeed>,
+)> {
     let is_sim = rig
         .cameras
         .first()
         .is_some_and(|c| c.backend == Backend::Sim);
     if !is_sim || rig.trigger.kind == TriggerKind::FreeRun {
         // The studio's shows are paced by the trigger; a free-running sim rig keeps the pattern.
-        return Ok((open_rig(rig, None)?, None));
+        let (capture, feed) = open_rig_following(rig, None, follow)?;
+        return Ok((capture, None, feed));
     }
     match parallax_sim::session::studio::studio(rig, opts) {
-        Ok((source, control)) => Ok((open_rig(rig, Some(Box::new(source)))?, Some(control))),
+        Ok((source, control)) => {
+            let (capture, feed) = open_rig_following(rig, Some(Box::new(source)), follow)?;
+            Ok((capture, Some(control), feed))
+        }
         Err(e) => {
             // A sim rig drawn without lenses or poses (timing tests) has nothing to render
             // a studio through.
@@ -138,15 +170,119 @@ pub fn open_rig_studio(
                 "rig `{}`: no simulated studio ({e}); the cameras show the test pattern",
                 rig.id
             );
-            Ok((open_rig(rig, None)?, None))
+            let (capture, feed) = open_rig_following(rig, None, follow)?;
+            Ok((capture, None, feed))
         }
     }
+}
+
+/// A rig whose cameras a studio's one trigger box pulses, the box's serial line on another
+/// host (or beside this daemon, read by `parallax studio box`): the rig's own `[trigger]` is
+/// not opened; its trigger is a [`PulseFollower`] fed the box's pulses (by the studio's
+/// engine), so frames are numbered by the box's sequence. Cameras wired to the box need no
+/// command per pulse; simulated cameras expose on each pulse at its time, their virtual clock
+/// kept on this host's monotonic clock.
+#[derive(Clone, Debug, Default)]
+pub struct BoxFollow {
+    /// Simulated rigs only, fault injection: the cameras miss the pulses with
+    /// `seq % every >= every - run` (`(run, every)`: a flaky trigger input; tests).
+    pub sim_miss: Option<(u64, u64)>,
+}
+
+/// How long a following rig's trigger waits for the box's next pulse before it reports a
+/// timeout event (the box stopped, or its publisher is gone): a second, many periods of any
+/// rig, and few events while the box is off.
+pub const FOLLOW_PULSE_WAIT: Duration = Duration::from_secs(1);
+
+/// A simulated rig's cameras on the studio box's pulses.
+struct SimPulses {
+    trigger: parallax_sim::rig::SimTrigger,
+    miss: Option<(u64, u64)>,
+}
+
+impl PulseTarget for SimPulses {
+    fn arm(&mut self) -> Result<(), parallax_core::capture::CaptureError> {
+        self.trigger.arm()
+    }
+    fn pulse(&mut self, seq: u64, t_ns: i64) -> Result<(), parallax_core::capture::CaptureError> {
+        if let Some((run, every)) = self.miss.filter(|&(_, e)| e > 0) {
+            if seq % every >= every.saturating_sub(run) {
+                return Ok(());
+            }
+        }
+        self.trigger.fire_pulse(seq, t_ns).map(|_| ())
+    }
+}
+
+/// [`open_rig`], following the studio's trigger box when `follow` is given.
+pub fn open_rig_following(
+    rig: &Rig,
+    source: Option<Box<dyn FrameSource>>,
+    follow: Option<&BoxFollow>,
+) -> anyhow::Result<(CaptureRig, Option<PulseFeed>)> {
+    let Some(f) = follow else {
+        return Ok((open_rig(rig, source)?, None));
+    };
+    if rig.trigger.kind == TriggerKind::FreeRun {
+        anyhow::bail!(
+            "rig `{}`: free-running cameras cannot follow a trigger box; give the rig the box's \
+             [trigger] (source and rate_hz)",
+            rig.id
+        );
+    }
+    let name = "studio-trigger-box";
+    let is_sim = rig
+        .cameras
+        .first()
+        .is_some_and(|c| c.backend == Backend::Sim);
+    if !is_sim {
+        let mut capture = open_rig_devices(rig, source, false)?;
+        let (feed, follower) = PulseFollower::new(name, FOLLOW_PULSE_WAIT, None);
+        capture.trigger = Some(Box::new(follower));
+        return Ok((capture, Some(feed)));
+    }
+    let sim = match source {
+        Some(s) => SimBackend::with_source(rig, s)?,
+        None => SimBackend::from_rig(rig)?,
+    };
+    let target = SimPulses {
+        trigger: sim.trigger(),
+        miss: f.sim_miss,
+    };
+    let (feed, follower) = PulseFollower::new(name, FOLLOW_PULSE_WAIT, Some(Box::new(target)));
+    let (a, b) = (sim.clone(), sim.clone());
+    let capture = CaptureRig {
+        backend: Box::new(sim),
+        trigger: Some(Box::new(follower)),
+        trigger_period_ns: trigger_period_ns(rig),
+        // Real time: reading the clock lets the world's time catch up with this host's
+        // monotonic clock, so frames land at their pulses' times and are delivered as they
+        // arrive (the grouping thread reads the clock every tick).
+        clock: RigClock::Virtual {
+            now: Arc::new(move || {
+                a.advance_to(host_mono_now_ns());
+                a.now_ns()
+            }),
+            advance: Arc::new(move |_| b.advance_to(host_mono_now_ns())),
+        },
+    };
+    Ok((capture, Some(feed)))
 }
 
 /// Opens the backend for every camera of `rig`. All cameras must share one backend (mixing is
 /// not supported yet). `source` replaces the simulator's test pattern (scene renderers,
 /// benchmarks).
 pub fn open_rig(rig: &Rig, source: Option<Box<dyn FrameSource>>) -> anyhow::Result<CaptureRig> {
+    open_rig_devices(rig, source, true)
+}
+
+/// [`open_rig`]; `with_trigger` false leaves a hardware rig's trigger device unopened (a
+/// follower replaces it).
+fn open_rig_devices(
+    rig: &Rig,
+    source: Option<Box<dyn FrameSource>>,
+    with_trigger: bool,
+) -> anyhow::Result<CaptureRig> {
     let Some(first) = rig.cameras.first() else {
         anyhow::bail!("rig `{}` has no cameras", rig.id);
     };
@@ -168,6 +304,7 @@ pub fn open_rig(rig: &Rig, source: Option<Box<dyn FrameSource>>) -> anyhow::Resu
             };
             let trigger: Option<Box<dyn TriggerSource>> = match rig.trigger.kind {
                 TriggerKind::FreeRun => None,
+                _ if !with_trigger => None,
                 _ => Some(Box::new(sim.trigger())),
             };
             let (a, b) = (sim.clone(), sim.clone());
@@ -195,7 +332,8 @@ pub fn open_rig(rig: &Rig, source: Option<Box<dyn FrameSource>>) -> anyhow::Resu
             }
             let trigger: Option<Box<dyn TriggerSource>> = match rig.trigger.kind {
                 TriggerKind::Software => Some(Box::new(backend.software_trigger())),
-                _ => hardware_trigger(rig)?,
+                _ if with_trigger => hardware_trigger(rig)?,
+                _ => None,
             };
             Ok(CaptureRig {
                 backend: Box::new(backend),
@@ -207,14 +345,22 @@ pub fn open_rig(rig: &Rig, source: Option<Box<dyn FrameSource>>) -> anyhow::Resu
         #[cfg(feature = "v4l")]
         Backend::V4l => Ok(CaptureRig {
             backend: Box::new(crate::backends::v4l::V4lBackend::new()),
-            trigger: hardware_trigger(rig)?,
+            trigger: if with_trigger {
+                hardware_trigger(rig)?
+            } else {
+                None
+            },
             trigger_period_ns: trigger_period_ns(rig),
             clock: RigClock::Host,
         }),
         #[cfg(feature = "nokhwa")]
         Backend::Nokhwa => Ok(CaptureRig {
             backend: Box::new(crate::backends::nokhwa::NokhwaBackend::new()),
-            trigger: hardware_trigger(rig)?,
+            trigger: if with_trigger {
+                hardware_trigger(rig)?
+            } else {
+                None
+            },
             trigger_period_ns: trigger_period_ns(rig),
             clock: RigClock::Host,
         }),

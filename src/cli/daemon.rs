@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::capture::pipeline::{Pipeline, PipelineConfig};
-use crate::capture::registry::open_rig_studio;
+use crate::capture::registry::{open_rig_studio_following, BoxFollow};
 use crate::daemon::live::LiveOptions;
 use crate::daemon::{check_listen, read_token, serve, AppState, Studio, DEFAULT_LISTEN};
 use clap::Args;
@@ -77,6 +77,18 @@ pub struct DaemonArgs {
     #[cfg(feature = "cluster")]
     #[arg(long, hide = true, default_value_t = 0, allow_negative_numbers = true)]
     pub sim_clock_offset_ns: i64,
+    /// What ties this host's frames to the studio's (the studio file's `[studio] sync`):
+    /// `studio-triggers` (the studio fires this host's trigger at studio times) or
+    /// `trigger-box` (the studio's one trigger box pulses the cameras; its host publishes the
+    /// pulses, `parallax studio box`, and frames are numbered by them).
+    #[cfg(feature = "cluster")]
+    #[arg(long, value_enum, default_value_t = SyncArg::StudioTriggers, requires = "cluster")]
+    pub studio_sync: SyncArg,
+    /// Simulated rigs following a trigger box, fault injection: the cameras miss RUN of every
+    /// EVERY pulses (`RUN/EVERY`: pulses with seq % EVERY >= EVERY - RUN; a flaky input).
+    #[cfg(feature = "cluster")]
+    #[arg(long, hide = true, value_parser = parse_miss)]
+    pub sim_miss_pulses: Option<(u64, u64)>,
     /// Simulated rigs: what the cameras show. `studio` (default): the calibration dance while a
     /// calibration session records, the room with its removable crate otherwise, rendered
     /// through the rig's true lenses from its `[sim]` section; `pattern`: the diagonal test
@@ -90,6 +102,24 @@ pub struct DaemonArgs {
     /// calib/targets/checkerboard-11x8-40mm.toml).
     #[arg(long)]
     pub sim_target: Option<PathBuf>,
+}
+
+/// `--studio-sync`: the studio file's `[studio] sync`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SyncArg {
+    StudioTriggers,
+    TriggerBox,
+}
+
+/// `--sim-miss-pulses RUN/EVERY`.
+pub fn parse_miss(s: &str) -> Result<(u64, u64), String> {
+    let bad = || format!("`{s}`: want RUN/EVERY with 0 < RUN < EVERY, e.g. 3/16");
+    let (r, e) = s.split_once('/').ok_or_else(bad)?;
+    let (r, e): (u64, u64) = (r.parse().map_err(|_| bad())?, e.parse().map_err(|_| bad())?);
+    if r == 0 || r >= e {
+        return Err(bad());
+    }
+    Ok((r, e))
 }
 
 /// `--sim-frames`.
@@ -128,11 +158,27 @@ pub fn daemon_state(
     studio: &StudioOptions,
     live: impl FnOnce(&Pipeline) -> anyhow::Result<Option<LiveOptions>>,
 ) -> anyhow::Result<AppState> {
-    let (capture, control) = open_rig_studio(&rig, studio)?;
+    daemon_state_following(rig, storage, speed, continuous_trigger, studio, None, live)
+        .map(|(state, _)| state)
+}
+
+/// [`daemon_state`] for a rig following a studio's trigger box (`follow`): its trigger is the
+/// box's pulses (fed through the returned feed), fired as they come.
+pub fn daemon_state_following(
+    rig: Rig,
+    storage: PathBuf,
+    speed: f64,
+    continuous_trigger: bool,
+    studio: &StudioOptions,
+    follow: Option<&BoxFollow>,
+    live: impl FnOnce(&Pipeline) -> anyhow::Result<Option<LiveOptions>>,
+) -> anyhow::Result<(AppState, Option<crate::trigger::PulseFeed>)> {
+    let (capture, control, feed) = open_rig_studio_following(&rig, studio, follow)?;
     let clock = capture.clock.clone();
     let mut cfg = PipelineConfig::new(&rig, storage);
     cfg.speed = speed;
-    cfg.continuous_trigger = continuous_trigger;
+    cfg.continuous_trigger = continuous_trigger || follow.is_some();
+    cfg.trigger_paced_by_source = follow.is_some();
     let pipeline = Pipeline::start(rig, capture, cfg)?;
     let live = live(&pipeline)?
         .map(|o| crate::daemon::live::Live::start(&pipeline, o))
@@ -140,7 +186,7 @@ pub fn daemon_state(
     let mut state = AppState::new(pipeline, None);
     state.live = live;
     state.studio = control.map(|control| Studio { control, clock });
-    Ok(state)
+    Ok((state, feed))
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -228,14 +274,30 @@ pub fn run(a: DaemonArgs) -> anyhow::Result<()> {
     let studio = studio_options(a.sim_frames, a.sim_dance_poses, a.sim_target.as_deref())?;
     #[allow(unused_mut)]
     let mut continuous_trigger = !a.manual_trigger;
+    #[allow(unused_mut)]
+    let mut follow: Option<BoxFollow> = None;
     #[cfg(feature = "cluster")]
     if a.cluster.is_some() {
-        // The studio fires this host's trigger.
-        continuous_trigger = false;
+        match a.studio_sync {
+            // The studio fires this host's trigger.
+            SyncArg::StudioTriggers => continuous_trigger = false,
+            // The studio's box pulses the cameras: its pulses are this host's triggers.
+            SyncArg::TriggerBox => {
+                follow = Some(BoxFollow {
+                    sim_miss: a.sim_miss_pulses,
+                })
+            }
+        }
     }
-    let mut state = daemon_state(rig, storage, a.speed, continuous_trigger, &studio, |p| {
-        live_options(&a, p)
-    })?;
+    let (mut state, _feed) = daemon_state_following(
+        rig,
+        storage,
+        a.speed,
+        continuous_trigger,
+        &studio,
+        follow.as_ref(),
+        |p| live_options(&a, p),
+    )?;
     state.token = token;
     state.allow_hosts = a.allow_host.clone();
     let state = Arc::new(state);
@@ -261,6 +323,7 @@ pub fn run(a: DaemonArgs) -> anyhow::Result<()> {
                         studio: a.studio_id.clone(),
                         host: host.clone(),
                         clock: crate::cluster::host::HostClock::with_offset(a.sim_clock_offset_ns),
+                        pulses: _feed.clone(),
                     },
                     state.clone(),
                 )

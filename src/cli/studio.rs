@@ -32,6 +32,13 @@ pub enum StudioCommand {
     /// Run the coordinator: studio clock, session control, the studio view over HTTP.
     #[cfg(feature = "cluster")]
     Serve(ServeArgs),
+    /// Publish the studio's trigger box: run on the host its serial line is plugged into
+    /// (`[trigger]` of the studio rig: `source = "serial"` or `"usb-hid"`, `rate_hz`). Arms the
+    /// box and publishes every pulse on the studio clock; every daemon started with
+    /// `--studio-sync trigger-box` numbers its frames by them.
+    #[cfg(feature = "cluster")]
+    #[command(name = "box")]
+    TriggerBox(BoxArgs),
     /// Start a session on every host (through a running coordinator).
     #[cfg(feature = "cluster")]
     Start {
@@ -136,6 +143,27 @@ pub struct ServeArgs {
     pub port_file: Option<PathBuf>,
 }
 
+#[cfg(feature = "cluster")]
+#[derive(Args, Debug)]
+pub struct BoxArgs {
+    #[arg(long)]
+    pub studio: PathBuf,
+    /// The engine (NATS) URL.
+    #[arg(long)]
+    pub cluster: String,
+    /// Simulated studios on one machine only: add this offset to the clock this host shows
+    /// the studio, ns.
+    #[arg(long, hide = true, default_value_t = 0, allow_negative_numbers = true)]
+    pub sim_clock_offset_ns: i64,
+    /// The box's serial device on this host, instead of the rig's `[trigger]` match (its baud
+    /// and rate still apply).
+    #[arg(long)]
+    pub device: Option<PathBuf>,
+    /// Write a line of counters (JSON) here every second (pulses read, published, unsettled).
+    #[arg(long)]
+    pub stats_file: Option<PathBuf>,
+}
+
 /// The folder of `part`: under `--host-dir` when given for its host, else where it reported.
 pub fn part_dir(part: &HostPart, host_dirs: &[(String, PathBuf)]) -> PathBuf {
     let reported = PathBuf::from(&part.dir);
@@ -173,6 +201,8 @@ pub fn run(a: StudioArgs) -> Result<()> {
         StudioCommand::Gather(g) => gather(g),
         #[cfg(feature = "cluster")]
         StudioCommand::Serve(s) => serve(s),
+        #[cfg(feature = "cluster")]
+        StudioCommand::TriggerBox(b) => publish_box(b),
         #[cfg(feature = "cluster")]
         StudioCommand::Start {
             api,
@@ -300,6 +330,69 @@ fn serve(a: ServeArgs) -> Result<()> {
         axum::serve(listener, router(state, bound, a.allow_host))
             .with_graceful_shutdown(shutdown)
             .await?;
+        anyhow::Ok(())
+    })
+}
+
+#[cfg(feature = "cluster")]
+fn publish_box(a: BoxArgs) -> Result<()> {
+    use crate::cluster::host::HostClock;
+    use crate::cluster::trigger_box::{BoxAgent, BoxConfig};
+    use std::sync::atomic::Ordering;
+    let studio = StudioFile::load(&a.studio)?;
+    if studio.sync != parallax_studio::StudioSync::TriggerBox {
+        bail!(
+            "studio `{}`: sync is not \"trigger-box\" (its hosts fire studio triggers)",
+            studio.id
+        );
+    }
+    let source: Box<dyn parallax_core::capture::TriggerSource> = match &a.device {
+        Some(dev) => {
+            use crate::trigger::{SerialLine, TriggerBox, DEFAULT_BAUD};
+            let t = &studio.rig.trigger;
+            let line = SerialLine::open(dev, t.baud.unwrap_or(DEFAULT_BAUD))
+                .with_context(|| format!("opening the trigger box at {}", dev.display()))?;
+            Box::new(TriggerBox::new(
+                line,
+                format!("trigger:{}", dev.display()),
+                t.rate_hz.filter(|r| *r > 0.0),
+            ))
+        }
+        None => crate::capture::registry::open_trigger_box(&studio.rig)?,
+    };
+    let stop = super::daemon::shutdown_flag()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    rt.block_on(async {
+        let agent = BoxAgent::start(
+            BoxConfig {
+                url: a.cluster.clone(),
+                studio: studio.id.clone(),
+                clock: HostClock::with_offset(a.sim_clock_offset_ns),
+            },
+            source,
+        )
+        .await?;
+        tracing::info!(
+            "studio `{}`: publishing the trigger box's pulses",
+            studio.id
+        );
+        let mut ticks = 0u64;
+        while !stop.load(Ordering::SeqCst) {
+            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+            ticks += 1;
+            if ticks.is_multiple_of(10) {
+                if let Some(p) = &a.stats_file {
+                    let line = serde_json::to_string(&agent.stats())?;
+                    crate::record::atomic::write_atomic(p, line.as_bytes())?;
+                }
+            }
+        }
+        let stats = agent.stats();
+        agent.shutdown().await;
+        println!("{}", serde_json::to_string(&stats)?);
         anyhow::Ok(())
     })
 }

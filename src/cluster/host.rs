@@ -12,8 +12,14 @@
 //! detected clock step re-appends the triggers timed since the last good estimate, marked
 //! suspect. A host that starts while the key-value store says a
 //! session is active rejoins it as a new part and fires the triggers still ahead.
+//!
+//! In a studio with one trigger box (`[studio] sync = "trigger-box"`) the host fires nothing:
+//! its pipeline follows the box ([`crate::capture::registry::BoxFollow`]), and the pulse task
+//! hands each pulse the box's host publishes ([`super::trigger_box`]) to the pipeline at its
+//! time on this host's clock. Each heartbeat then reports the pulses the host saw and missed
+//! ([`BoxPulses`]), from the framesets its pipeline emitted for them.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -28,9 +34,10 @@ use parallax_studio::manifest::{
     append_trigger, HostPart, PartState, TriggerRecord, TriggerSchedule, TRIGGERS_FILE,
 };
 
-use super::proto::{self, Active, Command, HostStatus, Reply};
+use super::proto::{self, Active, BoxPulse, BoxPulses, Command, HostStatus, Reply, RECENT_MISSES};
 use crate::daemon::AppState;
 use crate::record::{SessionKind, SessionOptions};
+use crate::trigger::{FollowedPulse, PulseFeed};
 
 /// Round trips to the studio clock: 20 Hz fills the estimator's window in under a second
 /// and confirms a step within ~0.1 s, for ~100 bytes/s per host.
@@ -45,6 +52,10 @@ const PART_PUT_EVERY: u64 = 5;
 const SPIN_NS: i64 = 2_000_000;
 /// Longest sleep of the idle firing thread (how fast a new schedule or a stop is seen).
 const IDLE_POLL: Duration = Duration::from_millis(2);
+/// A pulse heard from the box with no frameset of this host's after this long is missed:
+/// the pipeline's grouping timeout (a frameset's cameras all delivered or given up on) plus a
+/// second for the queues.
+const PULSE_MISS_AFTER_NS: i64 = parallax_capture::grouper::DEFAULT_TIMEOUT_NS + 1_000_000_000;
 /// A rejoining host fires only triggers at least this far ahead: it needs a settled offset
 /// estimate and a started recording first.
 const REJOIN_LEAD_NS: i64 = 300_000_000;
@@ -78,6 +89,9 @@ pub struct HostConfig {
     pub studio: String,
     pub host: String,
     pub clock: HostClock,
+    /// The studio's trigger box: where its pulses go (the pipeline follows the box, see
+    /// [`crate::capture::registry::BoxFollow`]); `None` for studio software triggers.
+    pub pulses: Option<PulseFeed>,
 }
 
 /// The running part.
@@ -120,6 +134,78 @@ struct Shared {
     /// The local ptp4l's last answer, and whether the last clock sample came from PTP.
     ptp: Mutex<Option<parallax_studio::ptp::PtpStatus>>,
     clock_from_ptp: AtomicBool,
+    /// Trigger-box studios: the box's pulses heard and accounted.
+    box_track: Mutex<BoxTrack>,
+}
+
+/// The box's pulses as this host heard them and what its pipeline made of them.
+#[derive(Default)]
+struct BoxTrack {
+    /// Cursor into [`crate::capture::pipeline::Pipeline::emitted_triggers`].
+    cursor: u64,
+    /// Pulses heard and not yet accounted: sequence → host monotonic time heard.
+    pending: BTreeMap<u64, i64>,
+    status: BoxPulses,
+}
+
+impl BoxTrack {
+    fn miss(&mut self, seq: u64) {
+        self.status.missed += 1;
+        self.status.missed_recent.push(seq);
+        if self.status.missed_recent.len() > RECENT_MISSES {
+            self.status.missed_recent.remove(0);
+        }
+    }
+
+    /// Pulse `seq` heard at `now_ns`; a gap since the last one heard is missed.
+    fn heard(&mut self, seq: u64, now_ns: i64) {
+        if let Some(last) = self.status.last_heard {
+            if seq > last + 1 {
+                // Never heard (the engine lost them, or this host was away): missed.
+                for s in last + 1..seq {
+                    self.miss(s);
+                }
+            }
+        }
+        self.status.last_heard = Some(seq);
+        self.pending.insert(seq, now_ns);
+    }
+
+    /// Accounts the framesets emitted since the last call, then the pulses heard too long
+    /// ago to still get one.
+    fn account(&mut self, emitted: &[(u64, bool)], now_ns: i64) {
+        for &(seq, complete) in emitted {
+            if self.pending.remove(&seq).is_none() {
+                continue; // from before this count, or already given up on
+            }
+            if complete {
+                self.status.seen += 1;
+                self.status.last_seen = self.status.last_seen.max(Some(seq));
+            } else {
+                self.miss(seq);
+            }
+        }
+        let expired: Vec<u64> = self
+            .pending
+            .iter()
+            .filter(|&(_, &t)| now_ns - t > PULSE_MISS_AFTER_NS)
+            .map(|(&q, _)| q)
+            .collect();
+        for q in expired {
+            self.pending.remove(&q);
+            self.miss(q);
+        }
+    }
+
+    /// A new count (a part starts): what was heard before belongs to no part.
+    fn restart(&mut self) {
+        self.pending.clear();
+        self.status = BoxPulses {
+            last_heard: self.status.last_heard,
+            last_seen: self.status.last_seen,
+            ..Default::default()
+        };
+    }
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -136,7 +222,8 @@ pub struct HostAgent {
 
 impl HostAgent {
     /// Connects, starts the tasks, and rejoins a session the key-value store says is active.
-    /// The pipeline must be in manual-trigger mode (the studio fires it).
+    /// The pipeline must be in manual-trigger mode (the studio fires it), or, with
+    /// `cfg.pulses`, follow the studio's trigger box.
     pub async fn start(cfg: HostConfig, app: Arc<AppState>) -> anyhow::Result<HostAgent> {
         if !parallax_studio::valid_id(&cfg.host) || !parallax_studio::valid_id(&cfg.studio) {
             bail!(
@@ -166,6 +253,7 @@ impl HostAgent {
             part_version: AtomicU64::new(0),
             ptp: Mutex::new(None),
             clock_from_ptp: AtomicBool::new(false),
+            box_track: Mutex::new(BoxTrack::default()),
         });
         let mut tasks = Vec::new();
         tasks.push(tokio::spawn(clock_task(shared.clone(), client.clone())));
@@ -174,6 +262,13 @@ impl HostAgent {
             .await
             .context("subscribing to the host's control subject")?;
         tasks.push(tokio::spawn(ctl_task(shared.clone(), client.clone(), sub)));
+        if cfg.pulses.is_some() {
+            let pulses = client
+                .subscribe(proto::pulse_subject(&cfg.studio))
+                .await
+                .context("subscribing to the trigger box's pulses")?;
+            tasks.push(tokio::spawn(pulse_task(shared.clone(), pulses)));
+        }
         tasks.push(tokio::spawn(heartbeat_task(
             shared.clone(),
             client.clone(),
@@ -239,6 +334,7 @@ impl HostAgent {
         let ahead: Vec<(u64, i64)> = active
             .schedules
             .iter()
+            .filter(|_| self.shared.cfg.pulses.is_none())
             .flat_map(|s| s.seqs().filter_map(move |q| s.time_of(q).map(|t| (q, t))))
             .filter(|&(_, t)| t > studio_now + REJOIN_LEAD_NS)
             .collect();
@@ -343,6 +439,7 @@ fn start_part(
     };
     let hp = p.host_part(&sh.cfg.host, &sh.cameras, 0);
     *cur = Some(p);
+    lock(&sh.box_track).restart();
     sh.part_version.fetch_add(1, Ordering::SeqCst);
     Ok(hp)
 }
@@ -377,6 +474,12 @@ fn handle(sh: &Shared, cmd: Command) -> anyhow::Result<Option<HostPart>> {
                     sh.cfg.host
                 );
             }
+            if schedule.is_some() && sh.cfg.pulses.is_some() {
+                bail!(
+                    "host `{}` follows the studio's trigger box: it fires no studio triggers",
+                    sh.cfg.host
+                );
+            }
             let triggers = schedule.map(|s| schedule_times(&s)).unwrap_or_default();
             start_part(sh, &session_id, kind, 0, triggers).map(Some)
         }
@@ -384,6 +487,12 @@ fn handle(sh: &Shared, cmd: Command) -> anyhow::Result<Option<HostPart>> {
             session_id,
             schedule,
         } => {
+            if sh.cfg.pulses.is_some() {
+                bail!(
+                    "host `{}` follows the studio's trigger box: it fires no studio triggers",
+                    sh.cfg.host
+                );
+            }
             let mut cur = lock(&sh.part);
             let Some(p) = cur
                 .as_mut()
@@ -458,17 +567,10 @@ async fn clock_task(sh: Arc<Shared>, client: async_nats::Client) {
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         tick.tick().await;
-        let local_send_ns = sh.cfg.clock.now_ns();
-        let Ok(msg) = client
-            .request(subject.clone(), Vec::<u8>::new().into())
-            .await
-        else {
+        let Some((rt, reply)) = round_trip(&client, &subject, &sh.cfg.clock).await else {
             continue;
         };
-        let local_recv_ns = sh.cfg.clock.now_ns();
-        let Some(reply) = proto::ClockReply::parse(&msg.payload) else {
-            continue;
-        };
+        let local_recv_ns = rt.local_recv_ns;
         *lock(&sh.ptp) = lock(&ptp).clone();
         let from_ptp = reply.ptp.as_ref().and_then(|studio| {
             let local = super::ptp_side(&ptp, local_recv_ns)?;
@@ -476,11 +578,7 @@ async fn clock_task(sh: Arc<Shared>, client: async_nats::Client) {
         });
         let step = {
             let mut e = lock(&sh.estimator);
-            let mut step = e.add(RoundTrip {
-                local_send_ns,
-                remote_ns: reply.studio_ns,
-                local_recv_ns,
-            });
+            let mut step = e.add(rt);
             // Both sources in one minimum filter: PTP's bound (µs) wins over a round trip's
             // whenever both follow one grandmaster.
             if let Some((offset, bound)) = from_ptp {
@@ -504,6 +602,29 @@ async fn clock_task(sh: Arc<Shared>, client: async_nats::Client) {
             mark_suspect(&sh, &step);
         }
     }
+}
+
+/// One round trip to the studio clock (`subject`), timed on `clock`; the studio's reply.
+pub(crate) async fn round_trip(
+    client: &async_nats::Client,
+    subject: &str,
+    clock: &HostClock,
+) -> Option<(RoundTrip, proto::ClockReply)> {
+    let local_send_ns = clock.now_ns();
+    let msg = client
+        .request(subject.to_string(), Vec::<u8>::new().into())
+        .await
+        .ok()?;
+    let local_recv_ns = clock.now_ns();
+    let reply = proto::ClockReply::parse(&msg.payload)?;
+    Some((
+        RoundTrip {
+            local_send_ns,
+            remote_ns: reply.studio_ns,
+            local_recv_ns,
+        },
+        reply,
+    ))
 }
 
 /// Why a trigger timed by the offset `step` invalidated is suspect.
@@ -573,6 +694,7 @@ async fn heartbeat_task(
         let s = sh.clone();
         let Ok(status) = tokio::task::spawn_blocking(move || {
             log_clock(&s);
+            account_pulses(&s);
             host_status(&s)
         })
         .await
@@ -607,7 +729,7 @@ fn log_clock(sh: &Shared) {
         return;
     };
     // The pipeline's rig clock (the rows' `host_mono_ns`), then the host clock.
-    let rig_ns = sh.app.pipeline.status().clock_ns;
+    let rig_ns = sh.app.pipeline.rig_clock_now_ns();
     let r = ClockRecord {
         rig_ns,
         host_ns: sh.cfg.clock.now_ns(),
@@ -652,6 +774,60 @@ fn host_status(sh: &Shared) -> HostStatus {
             "round_trip"
         }
         .into(),
+        box_pulses: sh
+            .cfg
+            .pulses
+            .as_ref()
+            .map(|_| lock(&sh.box_track).status.clone()),
+    }
+}
+
+/// Accounts the framesets the pipeline emitted for the box's pulses (trigger-box studios).
+fn account_pulses(sh: &Shared) {
+    if sh.cfg.pulses.is_none() {
+        return;
+    }
+    let mut t = lock(&sh.box_track);
+    let (next, emitted, _) = sh.app.pipeline.emitted_triggers(t.cursor);
+    t.cursor = next;
+    t.account(&emitted, host_mono_now_ns());
+}
+
+/// Hands each pulse of the studio's trigger box to the pipeline at its time on this host's
+/// clock (studio time + this host's offset estimate, less the simulated offset the host clock
+/// adds to `CLOCK_MONOTONIC`, which the rig clock runs on).
+async fn pulse_task(sh: Arc<Shared>, mut sub: async_nats::Subscriber) {
+    let Some(feed) = sh.cfg.pulses.clone() else {
+        return;
+    };
+    let mut unplaced = 0u64;
+    while let Some(msg) = sub.next().await {
+        let Ok(p) = serde_json::from_slice::<BoxPulse>(&msg.payload) else {
+            continue;
+        };
+        let Some(est) = lock(&sh.estimator).estimate() else {
+            // No clock offset yet: the pulse cannot be placed on this host's clock.
+            unplaced += 1;
+            if unplaced.is_power_of_two() {
+                tracing::warn!(
+                    "host {}: {unplaced} trigger-box pulses before a clock estimate",
+                    sh.cfg.host
+                );
+            }
+            continue;
+        };
+        let host_mono_ns = p.studio_ns + est.offset_ns - sh.cfg.clock.offset_ns();
+        lock(&sh.box_track).heard(p.seq, host_mono_now_ns());
+        if !feed.send(FollowedPulse {
+            seq: p.seq,
+            host_mono_ns,
+        }) {
+            tracing::warn!(
+                "host {}: trigger-box pulse {} not handed to the pipeline (its queue is full)",
+                sh.cfg.host,
+                p.seq
+            );
+        }
     }
 }
 

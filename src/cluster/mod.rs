@@ -12,6 +12,8 @@
 //! * JetStream key-value bucket `px-<studio>` — `active` (the running session and its trigger
 //!   schedule, so a host that restarts rejoins it) and `part.<session>.<host>.<n>` (each host's
 //!   part, the studio manifest's rows);
+//! * publish `px.<studio>.pulse` — the studio trigger box's pulses (sequence, studio time),
+//!   from the host its serial line is on ([`trigger_box`]), to every host following it;
 //! * JetStream work-queue stream `px-<studio>-jobs` — export/recon jobs per frameset range.
 
 pub mod host;
@@ -19,6 +21,7 @@ pub mod proto;
 pub mod server;
 pub mod simhost;
 pub mod studio;
+pub mod trigger_box;
 pub mod worker;
 
 use std::time::Duration;

@@ -18,6 +18,11 @@ pub fn status_subject(studio: &str, host: &str) -> String {
 pub fn status_wildcard(studio: &str) -> String {
     format!("px.{studio}.status.*")
 }
+/// The studio trigger box's pulses, published by `parallax studio box` (see
+/// [`super::trigger_box`]).
+pub fn pulse_subject(studio: &str) -> String {
+    format!("px.{studio}.pulse")
+}
 pub fn kv_bucket(studio: &str) -> String {
     format!("px-{studio}")
 }
@@ -28,6 +33,35 @@ pub fn kv_part(session: &str, host: &str, part: u32) -> String {
 pub fn kv_part_prefix(session: &str) -> String {
     format!("part.{session}.")
 }
+
+/// One pulse of the studio's trigger box.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BoxPulse {
+    /// The box's sequence number (from 0 at its `ARM`).
+    pub seq: u64,
+    /// The pulse edge on the studio clock, ns.
+    pub studio_ns: i64,
+}
+
+/// What a host following the studio's trigger box saw of its pulses, in its heartbeat.
+/// Counts are over the part being recorded (or, between sessions, since the last one).
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BoxPulses {
+    /// The last pulse the host heard of (published by the box's host).
+    pub last_heard: Option<u64>,
+    /// The last pulse of which every camera of the host delivered its frame.
+    pub last_seen: Option<u64>,
+    /// Pulses with a complete frameset on this host.
+    pub seen: u64,
+    /// Pulses this host missed: not heard (a gap in the box's sequence), no frame of any
+    /// camera within the grouping timeout, or frames of only some cameras.
+    pub missed: u64,
+    /// The latest missed pulses, oldest first (at most [`RECENT_MISSES`]).
+    pub missed_recent: Vec<u64>,
+}
+
+/// Missed pulse numbers a heartbeat lists.
+pub const RECENT_MISSES: usize = 32;
 
 /// The studio clock's answer to a host's round trip.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -117,4 +151,7 @@ pub struct HostStatus {
     /// `round_trip` (engine round trips).
     #[serde(default)]
     pub clock_source: String,
+    /// Hosts following the studio's trigger box: the pulses they saw and missed.
+    #[serde(default)]
+    pub box_pulses: Option<BoxPulses>,
 }

@@ -61,6 +61,7 @@ impl SimHost {
                 studio: o.studio,
                 host: o.host,
                 clock: clock.clone(),
+                pulses: None,
             },
             app.clone(),
         )

@@ -18,7 +18,7 @@ use axum::{Json, Router};
 use futures_util::StreamExt;
 use parallax_core::time::host_mono_now_ns;
 use parallax_studio::manifest::{HostPart, Outage, StudioManifest, TriggerSchedule};
-use parallax_studio::StudioFile;
+use parallax_studio::{StudioFile, StudioSync};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
@@ -48,6 +48,11 @@ pub struct HostView {
     pub last_seen_ms: Option<f64>,
     pub status: Option<HostStatus>,
     pub outages: Vec<Outage>,
+    /// Trigger-box studios: the last pulse of which the host has every camera's frame.
+    pub last_pulse: Option<u64>,
+    /// Trigger-box studios: pulses the host missed in the current part (see
+    /// [`super::proto::BoxPulses`]).
+    pub pulses_missed: Option<u64>,
 }
 
 /// The studio view (`GET /status`).
@@ -262,6 +267,13 @@ impl Studio {
         if period_ns <= 0 && triggers > 0 {
             bail!("trigger period must be positive");
         }
+        if triggers > 0 && self.inner.studio.sync == StudioSync::TriggerBox {
+            bail!(
+                "studio `{}` is paced by its trigger box (sync = \"trigger-box\"): start without \
+                 software triggers",
+                self.inner.studio.id
+            );
+        }
         if let Some(a) = lock(&self.inner.active).as_ref() {
             bail!("session `{}` is running; stop it first", a.session_id);
         }
@@ -332,6 +344,12 @@ impl Studio {
         period_ns: i64,
         count: u64,
     ) -> anyhow::Result<Vec<HostAnswer>> {
+        if self.inner.studio.sync == StudioSync::TriggerBox {
+            bail!(
+                "studio `{}` is paced by its trigger box: it fires no software triggers",
+                self.inner.studio.id
+            );
+        }
         let mut guard = lock(&self.inner.active).clone();
         let Some(active) = guard.as_mut() else {
             bail!("no session is running");
@@ -421,6 +439,16 @@ impl Studio {
                 last_seen_ms: t.last_seen_ns.map(|s| (now - s) as f64 * 1e-6),
                 status: t.last.clone(),
                 outages: t.outages.clone(),
+                last_pulse: t
+                    .last
+                    .as_ref()
+                    .and_then(|s| s.box_pulses.as_ref())
+                    .and_then(|b| b.last_seen),
+                pulses_missed: t
+                    .last
+                    .as_ref()
+                    .and_then(|s| s.box_pulses.as_ref())
+                    .map(|b| b.missed),
             })
             .collect();
         let hosts_recording = hosts

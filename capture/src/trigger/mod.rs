@@ -10,6 +10,7 @@
 //! frameset: armed with a rate it waits for the box's next periodic pulse; armed for single
 //! shots (`rate_hz` `None`) it sends `FIRE` and waits for that pulse's report.
 
+pub mod follow;
 pub mod mcu_sim;
 pub mod serial;
 
@@ -21,6 +22,7 @@ use parallax_core::capture::{CaptureError, TriggerId, TriggerSource};
 use parallax_core::rig::{TriggerConfig, TriggerKind};
 use parallax_core::time::host_mono_now_ns;
 
+pub use follow::{FollowedPulse, PulseFeed, PulseFollower, PulseTarget};
 pub use mcu_sim::{McuLog, McuOptions, SimulatedMcu};
 pub use serial::{open_pty_pair, SerialLine};
 

@@ -77,6 +77,12 @@ impl SimBackend {
         lock(&self.world).now_ns
     }
 
+    /// Moves virtual time to `t_ns` if that is later (a rig following real time: see
+    /// [`SimTrigger::fire_pulse`]).
+    pub fn advance_to(&self, t_ns: i64) {
+        lock(&self.world).advance_to(t_ns);
+    }
+
     /// Lets `dt_ns` of virtual time pass (free-run cameras expose meanwhile).
     pub fn advance_ns(&self, dt_ns: i64) {
         let mut w = lock(&self.world);
@@ -317,6 +323,27 @@ impl SimTrigger {
     /// Trigger period, ns (0 for a free-run rig).
     pub fn period_ns(&self) -> i64 {
         lock(&self.world).trigger_period_ns
+    }
+}
+
+impl SimTrigger {
+    /// A pulse of a trigger box outside the simulator reaching every streaming, triggered sim
+    /// camera: sequence `seq` (the box's), edge at virtual time `t_ns` (in the past when the
+    /// pulse is reported after its edge, as a box's are). The clock does not move: a rig that
+    /// follows a box keeps its virtual clock on real time ([`SimBackend::advance_to`]).
+    pub fn fire_pulse(&self, seq: u64, t_ns: i64) -> Result<TriggerId, CaptureError> {
+        let mut w = lock(&self.world);
+        if !w.armed {
+            return Err(CaptureError::State {
+                camera: "trigger".into(),
+                what: "pulse before arm".into(),
+            });
+        }
+        w.fire_at(seq, t_ns);
+        Ok(TriggerId {
+            seq,
+            host_mono_ns: t_ns,
+        })
     }
 }
 

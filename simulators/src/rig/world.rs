@@ -276,9 +276,16 @@ impl World {
 
     /// A trigger at the current time for every triggered camera.
     pub fn fire(&mut self) -> u64 {
-        let seq = self.trigger_seq;
-        self.trigger_seq += 1;
-        let t_fire = self.now_ns;
+        let (seq, now) = (self.trigger_seq, self.now_ns);
+        self.fire_at(seq, now);
+        seq
+    }
+
+    /// Trigger `seq` at true time `t_fire` (which may lie before the clock: a trigger box's
+    /// pulse is reported after its edge) for every triggered camera; the next [`Self::fire`]
+    /// is `seq + 1`.
+    pub fn fire_at(&mut self, seq: u64, t_fire: i64) {
+        self.trigger_seq = seq + 1;
         for ci in 0..self.cams.len() {
             if self.cams[ci].free_running(self.trigger_kind) {
                 continue;
@@ -292,7 +299,6 @@ impl World {
             let start = t_fire + delay.max(0.0).round() as i64;
             self.expose(ci, start, Some(seq));
         }
-        seq
     }
 
     /// Moves the clock to `t_ns` (never back), running free-run exposures that start by then.
