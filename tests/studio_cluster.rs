@@ -1202,7 +1202,7 @@ fn studio_trigger_box() {
         std::process::Command::new(env!("CARGO_BIN_EXE_parallax"))
             .args(["studio", "box", "--studio"])
             .arg(dir.join("studio.toml"))
-            .args(["--cluster", &url, "--device"])
+            .args(["--cluster", url.as_str(), "--device"])
             .arg(mcu.path())
             .arg("--sim-clock-offset-ns=-3000000")
             .stdout(std::process::Stdio::null())

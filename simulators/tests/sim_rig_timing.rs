@@ -290,3 +290,42 @@ fn free_run_period_is_on_the_device_clock() {
         "clock moved to the last arrival"
     );
 }
+
+/// A trigger box outside the simulator (`SimTrigger::fire_pulse`): each camera's frame carries
+/// the box's sequence number, including after pulses no camera saw, and is exposed at the
+/// pulse's edge even when the pulse is handed in after it (the virtual clock already past it).
+#[test]
+fn box_pulses_keep_their_numbers_and_edges() {
+    const LATENCY_NS: i64 = 2_000_000;
+    // Exposure (1 ms) plus delivery latency, no jitter: exact.
+    let rig = rig(2, 30.0, "seed = 3\nhost_latency_us = 2000.0", &[]);
+    let backend = SimBackend::from_rig(&rig).expect("sim backend");
+    let mut b = backend.clone();
+    let mut cams: Vec<Box<dyn Camera>> = rig
+        .cameras
+        .iter()
+        .map(|s| b.open(s).expect("open"))
+        .collect();
+    for c in &mut cams {
+        c.start().expect("start");
+    }
+    let mut trigger = backend.trigger();
+    trigger.arm().expect("arm");
+    // Pulses 40, 41, 45 (42-44 reached no camera); each handed in 5 ms after its edge.
+    let t0 = 7_000_000_000i64;
+    for seq in [40u64, 41, 45] {
+        let edge = t0 + (seq as i64 - 40) * 33_000_000;
+        backend.advance_to(edge + 5_000_000);
+        let id = trigger.fire_pulse(seq, edge).expect("pulse");
+        assert_eq!((id.seq, id.host_mono_ns), (seq, edge));
+        backend.advance_to(edge + 40_000_000);
+        for (i, c) in cams.iter_mut().enumerate() {
+            let f = c.next_frame(Duration::ZERO).expect("frame");
+            assert_eq!(f.trigger_seq, Some(seq), "camera {i}");
+            let want = edge + 1_000_000 + LATENCY_NS;
+            assert_eq!(f.host_mono_ns, want, "camera {i} pulse {seq}: frame time");
+        }
+    }
+    // The rig's own trigger goes on after the box's last pulse.
+    assert_eq!(trigger.fire().expect("fire").seq, 46);
+}

@@ -263,7 +263,7 @@ pub fn open_rig_following(
                 a.advance_to(host_mono_now_ns());
                 a.now_ns()
             }),
-            advance: Arc::new(move |_| b.advance_to(host_mono_now_ns())),
+            advance: Arc::new(move |_: i64| b.advance_to(host_mono_now_ns())),
         },
     };
     Ok((capture, Some(feed)))

@@ -80,9 +80,9 @@ pub struct DaemonArgs {
     /// What ties this host's frames to the studio's (the studio file's `[studio] sync`):
     /// `studio-triggers` (the studio fires this host's trigger at studio times) or
     /// `trigger-box` (the studio's one trigger box pulses the cameras; its host publishes the
-    /// pulses, `parallax studio box`, and frames are numbered by them).
+    /// pulses, `parallax studio box`, and frames are numbered by them). Only with --cluster.
     #[cfg(feature = "cluster")]
-    #[arg(long, value_enum, default_value_t = SyncArg::StudioTriggers, requires = "cluster")]
+    #[arg(long, value_enum, default_value_t = SyncArg::StudioTriggers)]
     pub studio_sync: SyncArg,
     /// Simulated rigs following a trigger box, fault injection: the cameras miss RUN of every
     /// EVERY pulses (`RUN/EVERY`: pulses with seq % EVERY >= EVERY - RUN; a flaky input).
