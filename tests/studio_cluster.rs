@@ -99,6 +99,11 @@ const DOME_SPAN_MM: f64 = 6000.0;
 const TRANS_TOL_CAM0_FRAME_MM: f64 =
     TRANS_TOL_MM + DOME_SPAN_MM * ROT_TOL_DEG * (std::f64::consts::PI / 180.0);
 
+/// The trigger-box test runs alone: its five processes on a loaded two-core machine delay
+/// the fault test's firing threads by milliseconds, beyond that test's half-step margin. The
+/// other two run side by side as before (read locks).
+static ALONE: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
 fn nats_or_skip(test: &str) -> Option<PathBuf> {
     match find_nats_server() {
         Some(p) => Some(p),
@@ -351,6 +356,7 @@ fn studio_12_cameras_record_gather_calibrate() {
     let Some(bin) = nats_or_skip("studio_12_cameras_record_gather_calibrate") else {
         return;
     };
+    let _shared = ALONE.read().unwrap_or_else(|e| e.into_inner());
     let dir = tmp_dir("studio12");
     std::fs::write(dir.join("dome-480.toml"), dome_rig_text()).unwrap();
     std::fs::write(dir.join("studio.toml"), DOME_STUDIO).unwrap();
@@ -812,6 +818,7 @@ fn studio_faults() {
     let Some(bin) = nats_or_skip("studio_faults") else {
         return;
     };
+    let _shared = ALONE.read().unwrap_or_else(|e| e.into_inner());
     let dir = tmp_dir("studio-faults");
     std::fs::write(dir.join("fault-12.toml"), fault_rig_text()).unwrap();
     std::fs::write(dir.join("studio.toml"), FAULT_STUDIO).unwrap();
@@ -1179,6 +1186,7 @@ fn studio_trigger_box() {
     let Some(bin) = nats_or_skip("studio_trigger_box") else {
         return;
     };
+    let _alone = ALONE.write().unwrap_or_else(|e| e.into_inner());
     let dir = tmp_dir("studio-box");
     std::fs::write(dir.join("box-12.toml"), box_rig_text()).unwrap();
     std::fs::write(dir.join("studio.toml"), BOX_STUDIO).unwrap();
