@@ -531,7 +531,8 @@ pub fn hci_render(
         let mut r = Renderer::new(true, &pairs)?;
         let g = r.render(&lf.geometry, target_centre)?;
         let (worst, n) = render_difference(&g, &left.rendered, GPU_CPU_DIFF_TOL);
-        println!(
+        // On stderr: with `--json` stdout holds the one JSON document.
+        eprintln!(
             "{}: {n} pixels differ from the CPU render by > {GPU_CPU_DIFF_TOL} (largest {worst:.2e})",
             r.describe()
         );
@@ -787,7 +788,9 @@ fn run_render(a: &RenderArgs) -> Result<()> {
     let vol = scene_volume(&lf, &maps)?;
     let sources: Vec<(&LfView, &DisparityMap)> = lf.views.iter().zip(&maps).collect();
     let mut renderer = Renderer::new(a.gpu, &sources)?;
-    println!("renderer: {}", renderer.describe());
+    if !a.json {
+        println!("renderer: {}", renderer.describe());
+    }
     let mut report = Vec::new();
     for (i, pose) in poses_m.iter().enumerate() {
         let centres_m: Vec<[f64; 3]> = lf
