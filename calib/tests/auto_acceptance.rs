@@ -4,7 +4,9 @@
 //! - synthetic: the worst observed projection error against the truth is within
 //!   `1.05 × + 0.05 px` of the same solver given the true model, and the family is right;
 //! - real: within the published uncertainty (Bouguet fx ±0.2 %, principal point ±1.5 px;
-//!   OpenCV stereo baseline 99.81 ± 0.5 mm), perspective family (these are narrow lenses).
+//!   OpenCV stereo baseline 99.81 ± 0.5 mm), perspective family for the narrow lenses; the
+//!   TUM VI AprilGrid frames (a fisheye, read from the bench's tag-observation format) get a
+//!   fisheye-family model near TUM VI's published cam0 calibration.
 //!
 //! The data is found by walking up from the crate to `shared/bench/{calib,real}`; without it
 //! the tests skip with a message, and fail under `PARALLAX_REQUIRE_TOOLS=1`. The 4- and
@@ -34,6 +36,17 @@ const BOUGUET_PP_PX: f64 = 1.5;
 /// Bouguet's stereo baseline after stereo optimisation (REFERENCE.md) and issue 11's bar.
 const STEREO_BASELINE_MM: f64 = 99.81;
 const STEREO_BASELINE_TOL_MM: f64 = 0.5;
+
+/// TUM VI cam0's published Kalibr equidistant calibration at 512², scaled to these 1024²
+/// frames as REFERENCE.md says (f₁₀₂₄ = 2 f₅₁₂, c₁₀₂₄ = 2 c₅₁₂ + 0.5).
+const TUMVI_FX: f64 = 381.957;
+const TUMVI_CX: f64 = 510.363;
+const TUMVI_CY: f64 = 514.295;
+/// Six views cannot pin a fisheye's focal length against its higher radial terms: OpenCV's
+/// KB4 fit of the same corners lands 0.6 % low (REFERENCE.md). Twice that is the bar.
+const TUMVI_FX_REL: f64 = 0.012;
+/// The principal point is well observed (OpenCV's fit: 0.03 px off); issue 11's ±1.5 px.
+const TUMVI_PP_PX: f64 = 1.5;
 
 fn shared(sub: &str) -> Option<PathBuf> {
     let here = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
@@ -224,6 +237,31 @@ fn real_bouguet_cy_within_published() {
     };
     let p = &cal.report.cameras[0].intrinsics;
     assert!((p[3] - BOUGUET_CY).abs() <= BOUGUET_PP_PX, "cy {}", p[3]);
+}
+
+#[test]
+fn real_tumvi_fisheye_near_published() {
+    let Some(dir) = shared("real") else {
+        return;
+    };
+    let ds = Dataset::load(&dir.join("real_tumvi_aprilgrid.json")).unwrap();
+    assert_eq!(ds.observations.len(), 6);
+    assert_eq!(ds.num_corners(), 540, "135 tags × 4 corners");
+    let cal = auto(&ds);
+    assert_eq!(
+        Family::of(cal.fit.kind),
+        Family::Fisheye,
+        "a fisheye got {}",
+        cal.report.lensmodel
+    );
+    let p = &cal.report.cameras[0].intrinsics;
+    assert!(
+        (p[0] / TUMVI_FX - 1.0).abs() <= TUMVI_FX_REL,
+        "fx {} vs {TUMVI_FX}",
+        p[0]
+    );
+    assert!((p[2] - TUMVI_CX).abs() <= TUMVI_PP_PX, "cx {}", p[2]);
+    assert!((p[3] - TUMVI_CY).abs() <= TUMVI_PP_PX, "cy {}", p[3]);
 }
 
 #[test]

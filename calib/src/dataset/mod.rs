@@ -15,6 +15,7 @@ use thiserror::Error;
 use crate::lens::LensModelKind;
 
 pub mod synth;
+pub mod tags;
 
 /// The format tag FORMAT.md puts in every dataset file.
 pub const DATASET_FORMAT: &str = "calib-bench-dataset";
@@ -31,6 +32,10 @@ pub const MIN_CORNERS_PER_OBSERVATION: usize = 6;
 /// Each board pose costs 6 unknowns; require this many measurements per unknown overall so
 /// the solve is over-determined with a margin (residual-based noise estimates need it).
 const MIN_MEASUREMENTS_PER_UNKNOWN: f64 = 1.5;
+
+/// Largest board (points per observation) a file may declare: bounds the memory of every
+/// observation before its corners are read.
+const MAX_BOARD_POINTS: i64 = 100_000;
 
 /// Errors reading or validating a dataset.
 #[derive(Debug, Error)]
@@ -238,8 +243,18 @@ impl Dataset {
         Dataset::from_json_str(&text, &p)
     }
 
-    /// Parses and validates dataset JSON; `source` names it in messages.
+    /// Parses and validates dataset JSON (FORMAT.md's `calib-bench-dataset`, or the bench's
+    /// AprilGrid `calib-bench-tag-observations`, see [`tags`]); `source` names it in messages.
     pub fn from_json_str(text: &str, source: &str) -> Result<Dataset, DatasetError> {
+        #[derive(Deserialize)]
+        struct FormatOnly {
+            format: String,
+        }
+        if let Ok(f) = serde_json::from_str::<FormatOnly>(text) {
+            if f.format == tags::TAG_DATASET_FORMAT {
+                return Dataset::from_raw(tags::to_raw(text, source)?, source);
+            }
+        }
         let raw: RawDataset = serde_json::from_str(text).map_err(|e| {
             let hint = if text.contains("NaN") || text.contains("Infinity") {
                 " (JSON has no NaN/Infinity: non-finite corners must be `null`)".to_string()
@@ -279,7 +294,10 @@ impl Dataset {
                 raw.board.kind
             )));
         }
-        if raw.board.rows < 2 || raw.board.cols < 2 || raw.board.rows * raw.board.cols > 100_000 {
+        if raw.board.rows < 2
+            || raw.board.cols < 2
+            || raw.board.rows * raw.board.cols > MAX_BOARD_POINTS
+        {
             return Err(invalid(format!(
                 "board is {}x{}: need at least 2x2 corners",
                 raw.board.rows, raw.board.cols

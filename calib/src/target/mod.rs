@@ -84,7 +84,8 @@ impl Target {
         Ok(file.target)
     }
 
-    fn validate(&self, origin: &str) -> Result<(), TargetError> {
+    /// Checks the numbers a target file (or a dataset's target table) gives; `origin` names it.
+    pub(crate) fn validate(&self, origin: &str) -> Result<(), TargetError> {
         let bad = |field, reason: &str| {
             Err(TargetError::Invalid {
                 path: origin.to_string(),
