@@ -57,6 +57,12 @@ pub struct FramePropagation {
     pub f: DMat3,
     /// `K = Σ_f Σ_{o∈f} W_o (V_f⁻¹)_{·r} J_l,fᵀ`, scattered into the camera block (n rows × 3).
     pub k: Vec<[f64; 3]>,
+    /// `S⁻¹ K` (n rows × 3) and `Kᵀ S⁻¹ K`: with `A = A_c − K g` (`A_c` the direction's own
+    /// camera's few columns), `A S⁻¹ Aᵀ = A_c S⁻¹ A_cᵀ − A_c (S⁻¹K) g − (…)ᵀ + gᵀ (KᵀS⁻¹K) g`,
+    /// so a query costs its own columns squared instead of n² (the projection check asks
+    /// hundreds of directions per camera of every rung).
+    pub s_inv_k: Vec<[f64; 3]>,
+    pub k_s_inv_k: DMat3,
 }
 
 impl FramePropagation {
@@ -100,7 +106,38 @@ impl FramePropagation {
                 }
             }
         }
-        FramePropagation { f: f_sum, k }
+        FramePropagation {
+            f: f_sum,
+            k,
+            s_inv_k: Vec::new(),
+            k_s_inv_k: DMat3::ZERO,
+        }
+    }
+
+    /// Fills [`FramePropagation::s_inv_k`] and [`FramePropagation::k_s_inv_k`].
+    fn with_s_inv(mut self, s_inv: &[f64], n: usize) -> FramePropagation {
+        let nz: Vec<usize> = (0..n).filter(|&j| self.k[j] != [0.0; 3]).collect();
+        let mut sk = vec![[0.0; 3]; n];
+        for (i, ski) in sk.iter_mut().enumerate() {
+            for &j in &nz {
+                let v = s_inv[i * n + j];
+                for c in 0..3 {
+                    ski[c] += v * self.k[j][c];
+                }
+            }
+        }
+        let mut ksk = [[0.0; 3]; 3];
+        for &i in &nz {
+            for c1 in 0..3 {
+                for c2 in 0..3 {
+                    ksk[c2][c1] += self.k[i][c1] * sk[i][c2];
+                }
+            }
+        }
+        // Column-major: ksk[c2] is column c2.
+        self.k_s_inv_k = DMat3::from_cols_array_2d(&ksk);
+        self.s_inv_k = sk;
+        self
     }
 }
 
@@ -132,7 +169,10 @@ pub fn covariance(fit: &Fit) -> Option<Covariance> {
     let frame_propagation = (cfg.optimize_frames
         && n <= FULL_PROPAGATION_MAX_N
         && !fit.state.rt_rig_from_board.is_empty())
-    .then(|| FramePropagation::new(&fit.state, &red.vinv, &normal.w, &normal.local, &fo, n));
+    .then(|| {
+        FramePropagation::new(&fit.state, &red.vinv, &normal.w, &normal.local, &fo, n)
+            .with_s_inv(&s_inv, n)
+    });
     Some(Covariance {
         frame_propagation,
         sigma2: fit.sigma2(),
@@ -157,56 +197,59 @@ pub fn projection_sigma(fit: &Fit, cov: &Covariance, c: usize, v_in_cam: DVec3) 
     let n = cov.layout.n;
     let rc = rot(st.rt_cam_from_rig[c].r);
     let p_ref = rc.transpose() * v_in_cam;
-    let mut a = vec![[0.0; 2]; n];
-    for (i, d) in cols {
-        a[cov.layout.group_offset[g] + i] = d;
-    }
+    // The direction's own columns of A (intrinsics, extrinsic rotation: translation has no
+    // effect at infinity), sparse.
+    let mut a: Vec<(usize, [f64; 2])> = cols
+        .into_iter()
+        .map(|(i, d)| (cov.layout.group_offset[g] + i, d))
+        .collect();
     if let Some(o) = cov.layout.ext_offset[c] {
         let (_, d) = rotate_jac(st.rt_cam_from_rig[c].r, &rc, p_ref);
-        for row in 0..2 {
-            let dr = d.transpose() * DVec3::from(pr.dq_dp[row]);
-            for k in 0..3 {
-                a[o + k][row] = dr[k];
-            }
-        }
+        let dr = [0, 1].map(|row| d.transpose() * DVec3::from(pr.dq_dp[row]));
+        a.extend((0..3).map(|k| (o + k, [dr[0][k], dr[1][k]])));
     }
-    let mut frame_term = [0.0; 3];
+    a.retain(|(_, d)| *d != [0.0, 0.0]);
+    // [xx, xy, yy] of A S⁻¹ Aᵀ + Σ_f J_f V_f⁻¹ J_fᵀ.
+    let mut sum = [0.0; 3];
+    for &(i, ai) in &a {
+        let mut t = [0.0; 2];
+        for &(j, aj) in &a {
+            let v = cov.s_inv[i * n + j];
+            t[0] += v * aj[0];
+            t[1] += v * aj[1];
+        }
+        sum[0] += ai[0] * t[0];
+        sum[1] += ai[0] * t[1];
+        sum[2] += ai[1] * t[1];
+    }
     let nf = st.rt_rig_from_board.len();
     if let Some(fp) = &cov.frame_propagation {
         // J_f's rotation columns for this direction: J_l,fᵀ g_row with g_row = p_ref × ∂q/∂p_ref
         // / n_f the same for every frame (see [`FramePropagation`]); translation has no
-        // effect at infinity.
+        // effect at infinity. A = A_c − K g.
         let inv_n = 1.0 / nf as f64;
         let g: [DVec3; 2] = [0, 1].map(|row| {
             let dq_dref = rc.transpose() * DVec3::from(pr.dq_dp[row]);
             p_ref.cross(dq_dref) * inv_n
         });
-        // Σ_f J_f V_f⁻¹ J_fᵀ = gᵀ F g.
+        // A_c S⁻¹ K g, per (row of A_c, row of g).
+        let mut cross = [[0.0; 2]; 2];
+        for &(i, ai) in &a {
+            let sk = DVec3::from(fp.s_inv_k[i]);
+            let (s0, s1) = (sk.dot(g[0]), sk.dot(g[1]));
+            cross[0][0] += ai[0] * s0;
+            cross[0][1] += ai[0] * s1;
+            cross[1][0] += ai[1] * s0;
+            cross[1][1] += ai[1] * s1;
+        }
         for (r1, r2, slot) in [(0, 0, 0), (0, 1, 1), (1, 1, 2)] {
-            frame_term[slot] = g[r1].dot(fp.f * g[r2]);
-        }
-        // A −= Σ_f Σ_o W_o V_f⁻¹ J_fᵀ = K g.
-        for (i, k) in fp.k.iter().enumerate() {
-            if *k != [0.0; 3] {
-                let kv = DVec3::from(*k);
-                a[i][0] -= kv.dot(g[0]);
-                a[i][1] -= kv.dot(g[1]);
-            }
+            // Σ_f J_f V_f⁻¹ J_fᵀ = gᵀ F g, and the K terms of A S⁻¹ Aᵀ.
+            sum[slot] += g[r1].dot(fp.f * g[r2]) + g[r1].dot(fp.k_s_inv_k * g[r2])
+                - cross[r1][r2]
+                - cross[r2][r1];
         }
     }
-    let nz: Vec<usize> = (0..n).filter(|&i| a[i] != [0.0, 0.0]).collect();
-    let (mut sxx, mut sxy, mut syy) = (frame_term[0], frame_term[1], frame_term[2]);
-    for &i in &nz {
-        let mut t = [0.0; 2];
-        for &j in &nz {
-            let v = cov.s_inv[i * n + j];
-            t[0] += v * a[j][0];
-            t[1] += v * a[j][1];
-        }
-        sxx += a[i][0] * t[0];
-        sxy += a[i][0] * t[1];
-        syy += a[i][1] * t[1];
-    }
+    let [sxx, sxy, syy] = sum;
     let (sxx, sxy, syy) = (sxx * cov.sigma2, sxy * cov.sigma2, syy * cov.sigma2);
     let half = 0.5 * (sxx + syy);
     let disc = (0.25 * (sxx - syy).powi(2) + sxy * sxy).sqrt();

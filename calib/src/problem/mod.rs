@@ -13,6 +13,7 @@
 #![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod geometry;
+mod reduced;
 
 use glam::{DMat3, DVec3};
 use parallax_core::Rt;
@@ -631,105 +632,6 @@ pub struct Normal {
     pub n_invalid: usize,
 }
 
-/// Up to two corners' residual rows awaiting accumulation: the Jacobian rows, the same
-/// rows times the IRLS weight, and the residuals.
-struct RowBuf {
-    jc: [[f64; MAX_LOCAL]; 4],
-    jf: [[f64; 6]; 4],
-    xc: [[f64; MAX_LOCAL]; 4],
-    xf: [[f64; 6]; 4],
-    r: [f64; 4],
-    n: usize,
-}
-
-impl Default for RowBuf {
-    fn default() -> Self {
-        RowBuf {
-            jc: [[0.0; MAX_LOCAL]; 4],
-            jf: [[0.0; 6]; 4],
-            xc: [[0.0; MAX_LOCAL]; 4],
-            xf: [[0.0; 6]; 4],
-            r: [0.0; 4],
-            n: 0,
-        }
-    }
-}
-
-impl RowBuf {
-    #[inline(always)]
-    fn push(&mut self, cj: &CornerJac, wgt: f64) {
-        for row in 0..2 {
-            let i = self.n + row;
-            self.jc[i] = cj.jc[row];
-            self.jf[i] = cj.jf[row];
-            for a in 0..MAX_LOCAL {
-                self.xc[i][a] = cj.jc[row][a] * wgt;
-            }
-            for a in 0..6 {
-                self.xf[i][a] = cj.jf[row][a] * wgt;
-            }
-            self.r[i] = cj.r[row];
-        }
-        self.n += 2;
-    }
-}
-
-/// Adds the first `R` rows of `rows` to an observation's local blocks: `U_l` (upper
-/// triangle, `nl × nl` row-major), `g_l`, `W_l`, and its frame's `V_f` (upper triangle) and
-/// `g_f`. The IRLS weight sits on one factor of each product.
-#[inline(always)]
-fn accumulate<const R: usize>(
-    rows: &RowBuf,
-    nl: usize,
-    ul: &mut [f64],
-    gl: &mut [f64; MAX_LOCAL],
-    wl: &mut [f64],
-    vf: &mut [f64; 36],
-    gf: &mut [f64; 6],
-) {
-    for a in 0..nl {
-        let mut x = [0.0; R];
-        for i in 0..R {
-            x[i] = rows.xc[i][a];
-        }
-        let mut g = 0.0;
-        for i in 0..R {
-            g += x[i] * rows.r[i];
-        }
-        gl[a] += g;
-        let urow = &mut ul[a * nl..a * nl + nl];
-        for b in a..nl {
-            let mut acc = 0.0;
-            for i in 0..R {
-                acc += x[i] * rows.jc[i][b];
-            }
-            urow[b] += acc;
-        }
-        let wrow = &mut wl[a * 6..a * 6 + 6];
-        for b in 0..6 {
-            let mut acc = 0.0;
-            for i in 0..R {
-                acc += x[i] * rows.jf[i][b];
-            }
-            wrow[b] += acc;
-        }
-    }
-    for a in 0..6 {
-        let mut g = 0.0;
-        for i in 0..R {
-            g += rows.xf[i][a] * rows.r[i];
-        }
-        gf[a] += g;
-        for b in a..6 {
-            let mut acc = 0.0;
-            for i in 0..R {
-                acc += rows.xf[i][a] * rows.jf[i][b];
-            }
-            vf[a * 6 + b] += acc;
-        }
-    }
-}
-
 /// One residual row of a splined observation: IRLS weight, residual, frame-pose row, and the
 /// camera-block row as (global index, value).
 type SparseRow = (f64, f64, [f64; 6], Vec<(usize, f64)>);
@@ -859,8 +761,8 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
     let mut total = 0.0;
     let mut n_invalid = 0;
     let mut memos = vec![ValidMemo::default(); state.lenses.len()];
-    // The local `U_l`, reused: only its `nl × nl` head is cleared per observation.
-    let mut ul = [0.0; MAX_LOCAL * MAX_LOCAL];
+    let poses = reduced::PoseFactors::new(state);
+    let table = reduced::board_table(&meas.board, state.warp);
     for o in &meas.obs {
         if state.lenses[cfg.intrinsics_group[o.camera]]
             .kind
@@ -885,51 +787,26 @@ pub fn linearize(state: &State, cfg: &Config, meas: &Measurements) -> Normal {
             n_invalid += invalid_o;
             continue;
         }
-        let (idx, nl) = layout.local_indices(cfg, o.camera);
-        let memo = &mut memos[cfg.intrinsics_group[o.camera]];
-        let ul = &mut ul[..nl * nl];
-        ul.fill(0.0);
-        let mut gl = [0.0; MAX_LOCAL];
-        let mut wl = vec![0.0; nl * 6];
-        let vf = &mut v[o.frame];
-        let gf = &mut g_frame[o.frame];
-        // Corners are accumulated two at a time (four residual rows per pass over the
-        // accumulators: half the loads and stores of the local blocks).
-        let mut rows = RowBuf::default();
-        for k in 0..o.points.len() {
-            if !o.inlier[k] {
-                continue;
-            }
-            let Some(cj) = corner_jac(state, &rots, cfg, &layout, &meas.board, o, k, memo) else {
-                n_invalid += 1;
-                total += INVALID_PROJECTION_PX * INVALID_PROJECTION_PX;
-                continue;
-            };
-            let s = cj.r[0] * cj.r[0] + cj.r[1] * cj.r[1];
-            let (rho, wgt) = robust(s, cfg.huber_px);
-            total += rho;
-            rows.push(&cj, wgt);
-            if rows.n == 4 {
-                accumulate::<4>(&rows, nl, ul, &mut gl, &mut wl, vf, gf);
-                rows.n = 0;
-            }
-        }
-        if rows.n == 2 {
-            accumulate::<2>(&rows, nl, ul, &mut gl, &mut wl, vf, gf);
-        }
-        for a in 0..nl {
-            g_cam[idx[a]] += gl[a];
-            for b in a..nl {
-                let val = ul[a * nl + b];
-                let (ia, ib) = (idx[a], idx[b]);
-                u[ia * n + ib] += val;
-                if ia != ib {
-                    u[ib * n + ia] += val;
-                }
-            }
-        }
+        let g = cfg.intrinsics_group[o.camera];
+        let (wl, idx, cost_o, invalid_o) = reduced::linearize_obs(
+            state,
+            &poses,
+            cfg,
+            &layout,
+            &table,
+            &meas.board,
+            o,
+            &state.lenses[g],
+            &mut memos[g],
+            &mut u,
+            &mut g_cam,
+            &mut v[o.frame],
+            &mut g_frame[o.frame],
+        );
+        total += cost_o;
+        n_invalid += invalid_o;
         w.push(wl);
-        local.push(idx[..nl].to_vec());
+        local.push(idx);
     }
     for vf in v.iter_mut() {
         for a in 0..6 {
@@ -1129,6 +1006,117 @@ mod tests {
                         assert!(
                             (fd - an).abs() <= tol,
                             "{kind:?} frame param {a} row {row}: analytic={an} fd={fd} tol={tol:e}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The dense observations' blocks are formed in a reduced basis (`reduced.rs`): they
+    /// must equal the sums of the per-corner Jacobian products of [`corner_jacobian`] (whose
+    /// columns the central-difference test checks), for every dense model, with the warp,
+    /// camera 1's extrinsics and Huber weights in play.
+    #[test]
+    fn dense_normal_equations_match_the_corner_jacobians() {
+        /// The same products summed in another basis: rounding of a few ulps of the largest
+        /// term, bounded per entry by Cauchy–Schwarz from the diagonals.
+        const BLOCK_REL_TOL: f64 = 1e-10;
+        for lens in test_lenses() {
+            let kind = lens.kind;
+            let (state, meas, mut cfg) = test_state_with(lens);
+            // The test corners sit tens of pixels from the projections: Huber weights < 1.
+            cfg.huber_px = Some(0.5);
+            let normal = linearize(&state, &cfg, &meas);
+            let layout = &normal.layout;
+            let n = layout.n;
+            let mut u = vec![0.0; n * n];
+            let mut g = vec![0.0; n];
+            let mut v = [0.0; 36];
+            let mut gf = [0.0; 6];
+            let (mut cost, mut wr2) = (0.0, 0.0);
+            let mut ws = Vec::new();
+            for o in &meas.obs {
+                let (idx, nl) = layout.local_indices(&cfg, o.camera);
+                let mut wo = vec![0.0; nl * 6];
+                for k in 0..o.points.len() {
+                    let cj = corner_jacobian(&state, &cfg, layout, &meas.board, o, k).unwrap();
+                    let (rho, wgt) = robust(cj.r[0] * cj.r[0] + cj.r[1] * cj.r[1], cfg.huber_px);
+                    cost += rho;
+                    for row in 0..2 {
+                        let (jc, jf, r) = (&cj.jc[row], &cj.jf[row], cj.r[row]);
+                        wr2 += wgt * r * r;
+                        for a in 0..nl {
+                            g[idx[a]] += wgt * jc[a] * r;
+                            for b in 0..nl {
+                                u[idx[a] * n + idx[b]] += wgt * jc[a] * jc[b];
+                            }
+                            for b in 0..6 {
+                                wo[a * 6 + b] += wgt * jc[a] * jf[b];
+                            }
+                        }
+                        for a in 0..6 {
+                            gf[a] += wgt * jf[a] * r;
+                            for b in 0..6 {
+                                v[a * 6 + b] += wgt * jf[a] * jf[b];
+                            }
+                        }
+                    }
+                }
+                ws.push((idx[..nl].to_vec(), wo));
+            }
+            let close = |what: &str, got: f64, want: f64, scale: f64| {
+                let tol = BLOCK_REL_TOL * scale;
+                assert!(
+                    (got - want).abs() <= tol,
+                    "{kind:?} {what}: linearize={got} corner sums={want} tol={tol:e}"
+                );
+            };
+            close("cost", normal.cost, cost, cost);
+            for i in 0..n {
+                close(
+                    &format!("g[{i}]"),
+                    normal.g_cam[i],
+                    g[i],
+                    (u[i * n + i] * wr2).sqrt(),
+                );
+                for j in 0..n {
+                    let scale = (u[i * n + i] * u[j * n + j]).sqrt();
+                    close(
+                        &format!("U[{i},{j}]"),
+                        normal.u[i * n + j],
+                        u[i * n + j],
+                        scale,
+                    );
+                }
+            }
+            for a in 0..6 {
+                close(
+                    &format!("g_f[{a}]"),
+                    normal.g_frame[0][a],
+                    gf[a],
+                    (v[a * 7] * wr2).sqrt(),
+                );
+                for b in 0..6 {
+                    let scale = (v[a * 7] * v[b * 7]).sqrt();
+                    close(
+                        &format!("V[{a},{b}]"),
+                        normal.v[0][a * 6 + b],
+                        v[a * 6 + b],
+                        scale,
+                    );
+                }
+            }
+            for (o, (idx, wo)) in ws.iter().enumerate() {
+                assert_eq!(&normal.local[o], idx, "{kind:?} obs {o}: local map");
+                for (a, &ia) in idx.iter().enumerate() {
+                    for b in 0..6 {
+                        let scale = (u[ia * n + ia] * v[b * 7]).sqrt();
+                        close(
+                            &format!("W[{o}][{a},{b}]"),
+                            normal.w[o][a * 6 + b],
+                            wo[a * 6 + b],
+                            scale,
                         );
                     }
                 }
