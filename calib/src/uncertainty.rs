@@ -370,3 +370,106 @@ pub fn focal_rel_sigma(fit: &Fit, cov: &Covariance) -> Vec<f64> {
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calibration::{calibrate, CalibrateOptions, WarpMode};
+    use crate::dataset::synth::{generate, SynthOptions};
+    use crate::lens::{Lens, LensModelKind};
+
+    /// [`projection_sigma`] expands `A S⁻¹ Aᵀ` around the direction's own columns: it must
+    /// equal the dense form `A = A_c − K g` over the whole camera block (the form it
+    /// replaced). Both are f64 sums of the same products in another order; the averaged board
+    /// poses cancel part of the intrinsics' σ, so allow rounding of the larger terms.
+    #[test]
+    fn projection_sigma_matches_the_dense_form() {
+        const SIGMA_REL_TOL: f64 = 1e-9;
+        let (ds, _) = generate(&SynthOptions {
+            cameras: 2,
+            grid_cols: 2,
+            frames: 12,
+            lens: Lens::new(
+                LensModelKind::OpenCv4,
+                vec![1000.0, 1000.0, 639.5, 479.5, -0.05, 0.01, 0.0, 0.0],
+            )
+            .unwrap(),
+            seed: 7,
+            ..Default::default()
+        });
+        let opts = CalibrateOptions {
+            lens_model: Some(LensModelKind::OpenCv4),
+            warp: WarpMode::Off,
+            uncertainty: false,
+            ..Default::default()
+        };
+        let fit = calibrate(&ds, &opts).unwrap().fit;
+        let cov = covariance(&fit).unwrap();
+        let fp = cov.frame_propagation.as_ref().unwrap();
+        let n = cov.layout.n;
+        let st = &fit.state;
+        let nf = st.rt_rig_from_board.len() as f64;
+        for c in 0..2 {
+            let lens = &st.lenses[cov.cfg.intrinsics_group[c]];
+            for q in [
+                [639.5, 479.5],
+                [50.0, 40.0],
+                [1200.0, 900.0],
+                [900.0, 100.0],
+            ] {
+                let v = crate::seed::unproject_for_seed(lens, q)
+                    .unwrap()
+                    .normalize();
+                let got = projection_sigma(&fit, &cov, c, v);
+                // The dense form.
+                let (pr, cols) = lens.project_jac_sparse(v.to_array()).unwrap();
+                let g0 = cov.layout.group_offset[cov.cfg.intrinsics_group[c]];
+                let mut a = vec![[0.0; 2]; n];
+                for (i, d) in cols {
+                    a[g0 + i] = d;
+                }
+                let rc = rot(st.rt_cam_from_rig[c].r);
+                let p_ref = rc.transpose() * v;
+                if let Some(o) = cov.layout.ext_offset[c] {
+                    let (_, d) = rotate_jac(st.rt_cam_from_rig[c].r, &rc, p_ref);
+                    for row in 0..2 {
+                        let dr = d.transpose() * DVec3::from(pr.dq_dp[row]);
+                        for k in 0..3 {
+                            a[o + k][row] = dr[k];
+                        }
+                    }
+                }
+                let g: [DVec3; 2] =
+                    [0, 1].map(|row| p_ref.cross(rc.transpose() * DVec3::from(pr.dq_dp[row])) / nf);
+                for (i, k) in fp.k.iter().enumerate() {
+                    let kv = DVec3::from(*k);
+                    a[i][0] -= kv.dot(g[0]);
+                    a[i][1] -= kv.dot(g[1]);
+                }
+                let mut s = [
+                    g[0].dot(fp.f * g[0]),
+                    g[0].dot(fp.f * g[1]),
+                    g[1].dot(fp.f * g[1]),
+                ];
+                for i in 0..n {
+                    for j in 0..n {
+                        let m = cov.s_inv[i * n + j];
+                        s[0] += a[i][0] * m * a[j][0];
+                        s[1] += a[i][0] * m * a[j][1];
+                        s[2] += a[i][1] * m * a[j][1];
+                    }
+                }
+                let s = s.map(|x| x * cov.sigma2);
+                let half = 0.5 * (s[0] + s[2]);
+                let want = (half + (0.25 * (s[0] - s[2]).powi(2) + s[1] * s[1]).sqrt())
+                    .max(0.0)
+                    .sqrt();
+                let tol = SIGMA_REL_TOL * want;
+                assert!(
+                    (got - want).abs() <= tol,
+                    "camera {c} pixel {q:?}: ours={got} dense={want} tol={tol:e}"
+                );
+            }
+        }
+    }
+}
