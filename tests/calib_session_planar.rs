@@ -41,15 +41,15 @@ fn planar_4x2_session_end_to_end() {
         &ids,
         &["opencv/camera-0.yaml", "colmap/cameras.txt"],
     );
-    // nerfstudio's camera models stop at OPENCV5's terms: OPENCV8 goes out through the fitted
+    // Kalibr's camera models stop at radtan (OPENCV4): OPENCV8 goes out through the fitted
     // nearest model within its bound, or is skipped and says why (never silently).
     let ns = out
         .report
         .exports
         .entries
         .iter()
-        .find(|e| e.format == "nerfstudio")
-        .expect("a nerfstudio entry");
+        .find(|e| e.format == "kalibr")
+        .expect("a kalibr entry");
     assert!(
         (ns.written
             && ns.lensmodel != "LENSMODEL_OPENCV8"
@@ -59,7 +59,7 @@ fn planar_4x2_session_end_to_end() {
                     .report
                     .skipped_exports
                     .iter()
-                    .any(|e| e.starts_with("nerfstudio"))),
+                    .any(|e| e.starts_with("kalibr"))),
         "{ns:?}"
     );
     let s = score_against_truth(&sim_dir, &out);

@@ -248,6 +248,7 @@ fn nerfstudio_export_gives_each_frame_its_camera() {
     }
     let wrong_cams = nerfstudio_cameras(&wrong, &out).unwrap();
     assert!(wrong_cams.iter().all(|c| c.fx == wrong_cams[0].fx));
+    assert!(every_named_file_exists(&out) >= 8, "the frames' images are checked");
 
     // --out refuses a non-empty folder without --force.
     let st = Command::new(env!("CARGO_BIN_EXE_parallax"))
@@ -294,6 +295,7 @@ fn calibration_formats_sit_beside_the_images() {
         .unwrap();
         assert_eq!(r.files, files);
         assert_eq!(r.images, 4);
+        every_named_file_exists(&out);
         if format == ExportFormat::Mrcal {
             // Frames at the calibrated size: the calibration's own files (these have no
             // optimization_inputs: the true cameras, not a solve).
@@ -575,6 +577,7 @@ fn colmap_triangulates_with_our_poses() {
     .unwrap();
     assert_eq!(r.images, 4);
     assert!(r.cameras.iter().all(|c| c.format_model == "OPENCV"));
+    assert_eq!(every_named_file_exists(&out), 4, "images.txt names the 4 images");
     let s = |p: &Path| p.display().to_string();
     let parsed = tmp.path().join("parsed");
     std::fs::create_dir_all(&parsed).unwrap();
@@ -677,4 +680,229 @@ fn colmap_triangulates_with_our_poses() {
         mean <= MAX_MEAN_REPROJ_PX,
         "mean reprojection error {mean} px"
     );
+}
+
+/// File extensions a folder's JSON strings are taken to name files by.
+const FILE_EXTENSIONS: [&str; 13] = [
+    "png",
+    "jpg",
+    "jpeg",
+    "tif",
+    "tiff",
+    "pxc",
+    "raw",
+    "cameramodel",
+    "yaml",
+    "yml",
+    "txt",
+    "json",
+    "ply",
+];
+
+/// Every file the folder `root` names exists, and returns how many names were checked: each
+/// whitespace-free JSON string (any `*.json` under `root`) ending in one of
+/// [`FILE_EXTENSIONS`], resolved against the naming file's folder (as nerfstudio resolves
+/// `file_path`) or `root` (or as is, when absolute); each image NAME of a COLMAP
+/// `images.txt`, under `images/` beside it or its parent's `images/`.
+fn every_named_file_exists(root: &Path) -> usize {
+    fn walk(dir: &Path, files: &mut Vec<std::path::PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(&p, files);
+            } else {
+                files.push(p);
+            }
+        }
+    }
+    fn strings<'a>(v: &'a Value, out: &mut Vec<&'a str>) {
+        match v {
+            Value::String(s) => out.push(s),
+            Value::Array(a) => a.iter().for_each(|x| strings(x, out)),
+            Value::Object(m) => m.values().for_each(|x| strings(x, out)),
+            _ => {}
+        }
+    }
+    let mut files = Vec::new();
+    walk(root, &mut files);
+    let mut checked = 0;
+    for f in &files {
+        let dir = f.parent().unwrap();
+        let names: Vec<String> = match f.file_name().and_then(|n| n.to_str()) {
+            Some(n) if n.ends_with(".json") => {
+                let v: Value = serde_json::from_str(&std::fs::read_to_string(f).unwrap())
+                    .unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+                let mut s = Vec::new();
+                strings(&v, &mut s);
+                s.into_iter()
+                    .filter(|s| !s.contains(char::is_whitespace))
+                    .filter(|s| {
+                        s.rsplit_once('.')
+                            .is_some_and(|(_, e)| FILE_EXTENSIONS.contains(&e))
+                    })
+                    .map(str::to_string)
+                    .collect()
+            }
+            Some("images.txt") => std::fs::read_to_string(f)
+                .unwrap()
+                .lines()
+                .filter(|l| !l.starts_with('#'))
+                .filter_map(|l| {
+                    let w: Vec<&str> = l.split_whitespace().collect();
+                    (w.len() == 10).then(|| format!("images/{}", w[9]))
+                })
+                .collect(),
+            _ => continue,
+        };
+        for n in names {
+            let p = Path::new(&n);
+            let found = if p.is_absolute() {
+                p.exists()
+            } else {
+                [dir, root, dir.parent().unwrap_or(dir)]
+                    .iter()
+                    .any(|d| d.join(p).exists())
+            };
+            assert!(
+                found,
+                "{} names `{n}`, which is not there",
+                f.strip_prefix(root).unwrap_or(f).display()
+            );
+            checked += 1;
+        }
+    }
+    checked
+}
+
+/// `calibrate --session` on a simulated session: the calibration folder names no file it
+/// lacks (no nerfstudio transforms.json and no COLMAP image, for a calibration has no scene
+/// images), its `exports.json` says so and gives the `parallax export` command that writes
+/// datasets; what it still writes opens in the tools it is for: COLMAP reads `colmap/` as a
+/// model of the cameras alone with our intrinsics, mrcal reads the `.cameramodel`s.
+#[test]
+fn calibration_folder_names_only_files_it_has() {
+    let tmp = TempDir::new("export-calfolder");
+    let rig = rig(2, 320, 240);
+    let rig_path = tmp.path().join("rig.toml");
+    std::fs::write(&rig_path, &rig.source_toml).unwrap();
+    let sim = tmp.path().join("sim");
+    let cal = tmp.path().join("cal");
+    let target = Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/targets/checkerboard-11x8-40mm.toml");
+    let run = |args: &[&std::ffi::OsStr]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_parallax"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "parallax {args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        String::from_utf8_lossy(&o.stdout).to_string()
+    };
+    run(&[
+        "sim".as_ref(),
+        "session".as_ref(),
+        "--rig".as_ref(),
+        rig_path.as_os_str(),
+        "--poses".as_ref(),
+        "10".as_ref(),
+        "--out".as_ref(),
+        sim.as_os_str(),
+    ]);
+    let stdout = run(&[
+        "calibrate".as_ref(),
+        "--session".as_ref(),
+        sim.as_os_str(),
+        "--target".as_ref(),
+        target.as_os_str(),
+        "--rig".as_ref(),
+        rig_path.as_os_str(),
+        "--lens-model".as_ref(),
+        "LENSMODEL_OPENCV4".as_ref(),
+        "--out".as_ref(),
+        cal.as_os_str(),
+    ]);
+    assert!(
+        stdout.contains("parallax export --recording"),
+        "calibrate points to `parallax export`: {stdout}"
+    );
+    for gone in ["transforms.json", "images"] {
+        assert!(!cal.join(gone).exists(), "{gone} in the calibration folder");
+    }
+    let checked = every_named_file_exists(&cal);
+    eprintln!("calibration folder: {checked} file names checked");
+    let exports: Value =
+        serde_json::from_str(&std::fs::read_to_string(cal.join("exports.json")).unwrap()).unwrap();
+    let d = &exports["datasets"];
+    assert!(
+        d["why"].as_str().is_some_and(|w| w.contains("parallax export")),
+        "{exports}"
+    );
+    let cmd = d["command"].as_str().unwrap_or_default();
+    assert!(
+        cmd.starts_with("parallax export --recording REC --calibration ")
+            && cmd.contains(&cal.display().to_string()),
+        "{cmd}"
+    );
+    let formats: Vec<&str> = exports["entries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["written"] == true)
+        .filter_map(|e| e["format"].as_str())
+        .collect();
+    assert_eq!(formats, ["opencv", "opencv", "colmap", "kalibr"], "{exports}");
+    let cams = parallax_calib::calibration::folder::CalibrationFolder::read(&cal)
+        .unwrap()
+        .cameras;
+    assert_eq!(cams.len(), 2);
+    let ours = parallax_calib::export::colmap::read(&cal.join("colmap")).unwrap();
+    for (a, b) in cams.iter().zip(&ours) {
+        assert_eq!((a.id, a.lens.kind), (b.id, b.lens.kind));
+    }
+    if colmap_present() {
+        let s = |p: &Path| p.display().to_string();
+        let parsed = tmp.path().join("parsed");
+        std::fs::create_dir_all(&parsed).unwrap();
+        colmap(
+            &[
+                "model_converter",
+                "--input_path",
+                &s(&cal.join("colmap")),
+                "--output_path",
+                &s(&parsed),
+                "--output_type",
+                "TXT",
+            ],
+            "model_converter (the calibration's cameras)",
+        );
+        let text = |n: &str| std::fs::read_to_string(parsed.join(n)).unwrap();
+        let theirs =
+            parallax_calib::export::colmap::parse(&text("cameras.txt"), &text("images.txt"), "colmap")
+                .unwrap();
+        assert_eq!(theirs.len(), cams.len(), "COLMAP's cameras: {theirs:?}");
+        assert!(
+            text("images.txt")
+                .lines()
+                .all(|l| l.starts_with('#') || l.trim().is_empty()),
+            "COLMAP reads no image"
+        );
+        for c in &cams {
+            let t = theirs
+                .iter()
+                .find(|t| t.id == c.id)
+                .unwrap_or_else(|| panic!("camera {} not in COLMAP's model", c.id));
+            assert_eq!((t.width, t.height, t.lens.kind), (c.width, c.height, c.lens.kind));
+            for (k, (x, y)) in c.lens.params.iter().zip(&t.lens.params).enumerate() {
+                let d = (x - y).abs();
+                assert!(
+                    d <= INTRINSICS_TOL_PX,
+                    "camera {} intrinsic {k}: ours={x} COLMAP={y} |d|={d:e} tol={INTRINSICS_TOL_PX:e}",
+                    c.id
+                );
+            }
+        }
+    }
+    mrcal_reads_the_export(&cal, &cams);
 }

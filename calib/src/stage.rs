@@ -1,7 +1,8 @@
 //! The calibration stage as one call: a recording (or a loose `cams/<camera>/<frame>.*` image
 //! folder) with its target, or a FORMAT.md observations file, calibrated into a calibration
-//! folder — `camera-<id>.cameramodel` per camera, `calibration.json`, the exports (opencv/,
-//! colmap/, transforms.json, camchain.yaml, exports.json) and, from images, observations.json
+//! folder — `camera-<id>.cameramodel` per camera, `calibration.json`, the camera exports
+//! (opencv/, colmap/ with cameras and no images, camchain.yaml, exports.json; datasets with
+//! images come from `parallax export`) and, from images, observations.json
 //! and report.json ([`crate::session`]). `parallax calibrate` and `parallax demo` call
 //! [`calibrate_stage`]; the rectification stage is [`crate::rectify::recording`].
 //!

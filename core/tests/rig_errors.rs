@@ -326,3 +326,37 @@ fn duplicate_serial_refused() {
     let e = expect_error(&text, second, "serial");
     assert!(e.to_string().contains("`a`"), "{e}");
 }
+
+#[test]
+fn moving_object_needs_two_framesets() {
+    let text = format!("{BASE}\n[sim.moving_object]\ncrossing_framesets = 1\n");
+    expect_error(
+        &text,
+        line_of(&text, "crossing_framesets = 1"),
+        "moving_object.crossing_framesets",
+    );
+}
+
+#[test]
+fn moving_object_unknown_key() {
+    let text = format!("{BASE}moving_object = {{ crossing_frames = 4 }}\n");
+    let err = expect_error(&text, line_of(&text, "crossing_frames"), "crossing_frames");
+    assert!(matches!(err, RigError::UnknownField { .. }), "{err:?}");
+    assert!(
+        err.to_string().contains("crossing_framesets"),
+        "names the key it takes: {err}"
+    );
+}
+
+#[test]
+fn moving_object_parses() {
+    let rig = Rig::parse(
+        &format!("{BASE}moving_object = {{ crossing_framesets = 6 }}\n"),
+        FILE,
+    )
+    .unwrap();
+    let m = rig.sim.as_ref().and_then(|s| s.moving_object);
+    assert_eq!(m.map(|m| m.crossing_framesets), Some(6));
+    let still = Rig::parse(BASE, FILE).unwrap();
+    assert_eq!(still.sim.as_ref().and_then(|s| s.moving_object), None);
+}

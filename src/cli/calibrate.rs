@@ -40,9 +40,10 @@ pub struct CalibrateArgs {
     /// Focal estimate (px) for `--session` cameras without a nominal lens in the rig.
     #[arg(long)]
     pub focal_px: Option<f64>,
-    /// Output folder: camera-<id>.cameramodel per camera and calibration.json (with
-    /// `--session` also observations.json, opencv/, colmap/, transforms.json, camchain.yaml,
-    /// report/).
+    /// Output folder: camera-<id>.cameramodel per camera, calibration.json, the camera exports
+    /// (opencv/, colmap/ with the cameras and no images, camchain.yaml, exports.json; datasets
+    /// with images: `parallax export --recording REC --calibration OUT`), with `--session`
+    /// also observations.json and report/.
     #[arg(long)]
     pub out: PathBuf,
     /// `auto` (cross-validated ladder) or a model name (`LENSMODEL_OPENCV8`, `opencv8`,
@@ -353,4 +354,8 @@ fn print_exports(e: &session::ExportsReport) {
     for s in &e.skipped {
         eprintln!("skipped export: {s}");
     }
+    println!(
+        "  cameras exported; for a dataset with images: {}",
+        e.datasets.command
+    );
 }

@@ -90,9 +90,10 @@ pub struct DaemonArgs {
     #[arg(long, hide = true, value_parser = parse_miss)]
     pub sim_miss_pulses: Option<(u64, u64)>,
     /// Simulated rigs: what the cameras show. `studio` (default): the calibration dance while a
-    /// calibration session records, the room with its removable crate otherwise, rendered
-    /// through the rig's true lenses from its `[sim]` section; `pattern`: the diagonal test
-    /// pattern with the camera / frame code, always.
+    /// calibration session records, the room with its removable crate otherwise (and, when
+    /// the rig's `[sim.moving_object]` asks for it, a ball rolling across it, one step per
+    /// frameset), rendered through the rig's true lenses from its `[sim]` section; `pattern`:
+    /// the diagonal test pattern with the camera / frame code, always.
     #[arg(long, value_enum, default_value_t = SimFrames::Studio)]
     pub sim_frames: SimFrames,
     /// Simulated rigs: board poses of the calibration dance (trigger k shows pose k mod N).

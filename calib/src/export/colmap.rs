@@ -2,6 +2,10 @@
 //! FULL_OPENCV or OPENCV_FISHEYE) and `images.txt` (one image per camera, pose
 //! `cam_from_world` with world = rig, quaternion w x y z and translation; empty 2-D point
 //! lines). COLMAP's principal point is ours + 0.5 (pixel centres at half-integers).
+//!
+//! On disk a calibration writes the cameras alone ([`write_cameras`]): its `images.txt`
+//! names no image, because a calibration has no scene images to name (`parallax export
+//! --recording REC --calibration CAL --format colmap` writes a model with its images).
 
 use super::{read_file, write_file, ExportError};
 use crate::{CalibratedCamera, Lens, LensModelKind};
@@ -79,19 +83,30 @@ pub fn to_strings(cams: &[CalibratedCamera]) -> Result<(String, String), ExportE
     Ok((c, i))
 }
 
-/// Writes `dir/cameras.txt` and `dir/images.txt` (and an empty `points3D.txt`).
-pub fn write(dir: &Path, cams: &[CalibratedCamera]) -> Result<(), ExportError> {
-    let (c, i) = to_strings(cams)?;
+/// `images.txt` of a model of cameras alone: the header, no image.
+pub const NO_IMAGES_TXT: &str = "# Image list with two lines of data per image:\n\
+#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n\
+#   POINTS2D[] as (X, Y, POINT3D_ID)\n\
+# Number of images: 0, mean observations per image: 0\n\
+# A calibration's cameras only: `parallax export --recording REC --calibration CAL \
+--format colmap --out DIR` writes a model with one image per camera per frameset.\n";
+
+/// Writes a COLMAP model of the cameras alone: `dir/cameras.txt`, an `images.txt` with no
+/// image ([`NO_IMAGES_TXT`]) and an empty `points3D.txt` (COLMAP reads a model only when
+/// all three are there). The rig poses are not in it (COLMAP keeps poses per image).
+pub fn write_cameras(dir: &Path, cams: &[CalibratedCamera]) -> Result<(), ExportError> {
+    let (c, _) = to_strings(cams)?;
     std::fs::create_dir_all(dir).map_err(|source| ExportError::Io {
         path: dir.display().to_string(),
         source,
     })?;
     write_file(&dir.join("cameras.txt"), &c)?;
-    write_file(&dir.join("images.txt"), &i)?;
+    write_file(&dir.join("images.txt"), NO_IMAGES_TXT)?;
     write_file(&dir.join("points3D.txt"), "# 3D point list (empty)\n")
 }
 
-/// Reads a model written by [`write`]: camera id = COLMAP camera id − 1.
+/// Reads a model written by [`write_cameras`] (identity poses: it has no image) or a model
+/// whose `images.txt` has one image per camera: camera id = COLMAP camera id − 1.
 pub fn read(dir: &Path) -> Result<Vec<CalibratedCamera>, ExportError> {
     let c = read_file(&dir.join("cameras.txt"))?;
     let i = read_file(&dir.join("images.txt"))?;

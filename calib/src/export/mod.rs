@@ -1,7 +1,9 @@
 //! Calibration exports and imports in other tools' formats (mrcal's `.cameramodel` lives in
-//! `cameramodel.rs`): OpenCV FileStorage YAML, COLMAP text models, nerfstudio
-//! `transforms.json`, Kalibr `camchain.yaml`. Each writer has a reader for its own output so
-//! the round trip is tested; the readers parse the subset these tools write, not all of YAML.
+//! `cameramodel.rs`): OpenCV FileStorage YAML, COLMAP text models, Kalibr `camchain.yaml`,
+//! and nerfstudio's pose convention. Each writer has a reader for its own output so the round
+//! trip is tested; the readers parse the subset these tools write, not all of YAML. A
+//! calibration folder writes cameras only, never a file naming images it lacks: datasets with
+//! images are `parallax_recon::export`'s.
 //!
 //! Pixel conventions: OpenCV and Kalibr put pixel centres at integers, as Parallax does;
 //! COLMAP and nerfstudio put the top-left pixel's centre at (0.5, 0.5), so their cx, cy are

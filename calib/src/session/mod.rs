@@ -862,11 +862,34 @@ pub struct ExportsReport {
     pub entries: Vec<ExportEntry>,
     /// One line per skipped export.
     pub skipped: Vec<String>,
+    /// Why the folder holds cameras only (no nerfstudio `transforms.json`, no COLMAP images)
+    /// and the command that writes datasets.
+    pub datasets: DatasetsNote,
 }
 
-/// Writes the exports of a calibration into `out`: `opencv/camera-<id>.yaml`, `colmap/`,
-/// `transforms.json` (nerfstudio) and `camchain.yaml` (Kalibr, with `cam_overlaps` from the
-/// frames the cameras shared), and `exports.json`. When the calibrated model has no
+/// `exports.json`'s `datasets`.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct DatasetsNote {
+    pub why: String,
+    /// `parallax export` with this folder as the calibration (REC and DIR to fill in).
+    pub command: String,
+}
+
+/// Why a calibration folder writes cameras and no dataset (README and `exports.json` say it).
+pub const CAMERAS_ONLY_WHY: &str = "a calibration holds cameras, not a dataset: every file an \
+    export names must exist, and the calibration's own images are of the target (none at all \
+    from --observations), so the folder has no nerfstudio transforms.json and its COLMAP model \
+    (colmap/) has cameras and no images; `parallax export --recording REC --calibration CAL` \
+    writes complete datasets of a recording: one PNG per camera per frameset, nerfstudio \
+    intrinsics per frame, COLMAP images with one rig pose per frameset";
+
+/// Writes the exports of a calibration into `out`: `opencv/camera-<id>.yaml`, `colmap/` (a
+/// COLMAP model of the cameras alone: `cameras.txt`, an `images.txt` with no image and an
+/// empty `points3D.txt`, which COLMAP reads as such), `camchain.yaml` (Kalibr, with
+/// `cam_overlaps` from the frames the cameras shared), and `exports.json`. No export names a
+/// file that is not there: datasets with images (nerfstudio `transforms.json`, COLMAP
+/// images) come from `parallax export --recording REC --calibration OUT`
+/// ([`CAMERAS_ONLY_WHY`], in `exports.json`'s `datasets`). When the calibrated model has no
 /// equivalent in a format, the richest model the format has is fitted to the calibrated
 /// projection ([`export::nearest`]) and written if its worst difference is within
 /// [`export::nearest::NEAREST_MAX_DIFF_PX`]; otherwise the export is skipped and says so.
@@ -893,6 +916,14 @@ pub fn write_exports(out: &Path, cal: &Calibration) -> Result<ExportsReport, Ses
     let overlaps = export::kalibr::overlaps_from_frames(&frames);
     let mut rep = ExportsReport {
         nearest_max_diff_px: NEAREST_MAX_DIFF_PX,
+        datasets: DatasetsNote {
+            why: CAMERAS_ONLY_WHY.to_string(),
+            command: format!(
+                "parallax export --recording REC --calibration {} \
+                 --format nerfstudio|colmap|mrcal|opencv|kalibr --out DIR",
+                out.display()
+            ),
+        },
         ..Default::default()
     };
     // Writes `cams` with `write`; on `Unsupported`, retries with the nearest models.
@@ -977,11 +1008,7 @@ pub fn write_exports(out: &Path, cal: &Calibration) -> Result<ExportsReport, Ses
     let colmap_dir = out.join("colmap");
     std::fs::create_dir_all(&colmap_dir).map_err(io_err(&colmap_dir))?;
     attempt("colmap", &calibrated, &|cs| {
-        export::colmap::write(&colmap_dir, cs)
-    })?;
-    let ns = out.join("transforms.json");
-    attempt("nerfstudio", &calibrated, &|cs| {
-        export::nerfstudio::write(&ns, cs)
+        export::colmap::write_cameras(&colmap_dir, cs)
     })?;
     let kp = out.join("camchain.yaml");
     attempt("kalibr", &calibrated, &|cs| {

@@ -19,7 +19,7 @@ mod validate;
 use std::path::{Path, PathBuf};
 
 pub use error::{Loc, RigError};
-pub use sim::{SimCamera, SimConfig, SimMotion, UnplugEvent};
+pub use sim::{SimCamera, SimConfig, SimMotion, SimMovingObject, UnplugEvent};
 
 use crate::frame::PixelFormat;
 use crate::pose::Rt;

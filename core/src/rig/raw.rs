@@ -224,6 +224,13 @@ pub(crate) struct RawMotion {
     pub look_at_m: [f64; 3],
 }
 
+/// `[sim.moving_object]`: the scene's moving object (the studio room's rolling ball).
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct RawMovingObject {
+    pub crossing_framesets: Spanned<u32>,
+}
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 pub(crate) struct RawSim {
@@ -242,6 +249,8 @@ pub(crate) struct RawSim {
     pub unplug: Vec<RawUnplug>,
     #[serde(default)]
     pub motion: Option<RawMotion>,
+    #[serde(default)]
+    pub moving_object: Option<RawMovingObject>,
     // Defaults for every camera; `[camera.sim]` overrides. Listed out (not flattened) because
     // serde's `flatten` cannot be combined with `deny_unknown_fields`.
     pub clock_offset_us: Option<f64>,

@@ -46,6 +46,16 @@ pub enum SimMotion {
     },
 }
 
+/// `[sim.moving_object]`: an object that moves through the scene while a scene session records
+/// (the daemon studio's room: a ball rolling across the floor between the array and the
+/// crate), so recordings exercise dynamic-object removal.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SimMovingObject {
+    /// Framesets the object takes to cross its path once: frameset `k` of a session shows it at
+    /// `k / (crossing_framesets − 1)` of the way, then it rolls back, and so on (≥ 2).
+    pub crossing_framesets: u32,
+}
+
 /// The true behaviour of one simulated camera, SI units.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SimCamera {
@@ -90,6 +100,8 @@ pub struct SimConfig {
     pub cameras: Vec<SimCamera>,
     pub unplug: Vec<UnplugEvent>,
     pub motion: SimMotion,
+    /// `None`: the scene holds still.
+    pub moving_object: Option<SimMovingObject>,
 }
 
 impl SimCamera {

@@ -9,7 +9,7 @@ use toml::Spanned;
 
 use super::error::{Loc, RigError};
 use super::raw::{self, RawBackend, RawCameraTrigger, RawFile, RawLens, RawMotionKind};
-use super::sim::{self, CameraInput, SimConfig, SimMotion, UnplugEvent};
+use super::sim::{self, CameraInput, SimConfig, SimMotion, SimMovingObject, UnplugEvent};
 use super::{
     ActionCommand, Backend, CameraSettings, CameraSpec, CameraTrigger, DepthStream, DeviceMatch,
     NominalLens, PoseTolerance, Rig, RigFrame, Storage, TriggerConfig, TriggerKind,
@@ -24,6 +24,9 @@ const NS_PER_US: f64 = 1e3;
 /// The rig-frame camera's nominal pose must be identity; written poses are rounded to µm and
 /// millidegrees in practice, so anything below 1e-9 (m or rad) is identity.
 const IDENTITY_TOL: f64 = 1e-9;
+
+/// A moving object's crossing takes at least two framesets: one at each end of its path.
+const MIN_CROSSING_FRAMESETS: u32 = 2;
 
 /// Unit suffixes recognised in key names and in unit-bearing strings, to tell a wrong unit
 /// from a plain typo.
@@ -860,6 +863,25 @@ fn build(src: &Src<'_>, raw: RawFile, path: PathBuf) -> Result<Rig, RigError> {
                     }
                 },
             };
+            let moving_object = match &s.moving_object {
+                None => None,
+                Some(m) => {
+                    let n = m.crossing_framesets.get_ref();
+                    if *n < MIN_CROSSING_FRAMESETS {
+                        return Err(invalid(
+                            src.loc_span(&m.crossing_framesets.span()),
+                            "moving_object.crossing_framesets",
+                            format!(
+                                "{n}: the object needs at least {MIN_CROSSING_FRAMESETS} \
+                                 framesets to cross its path (one end, the other)"
+                            ),
+                        ));
+                    }
+                    Some(SimMovingObject {
+                        crossing_framesets: *n,
+                    })
+                }
+            };
             let sim_cams = cameras
                 .iter()
                 .zip(sim_inputs)
@@ -883,6 +905,7 @@ fn build(src: &Src<'_>, raw: RawFile, path: PathBuf) -> Result<Rig, RigError> {
                 cameras: sim_cams,
                 unplug,
                 motion,
+                moving_object,
             })
         }
     };
