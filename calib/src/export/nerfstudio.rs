@@ -37,7 +37,11 @@ mod tests {
         for i in 0..3 {
             for (j, s) in [(0, 1.0), (1, -1.0), (2, -1.0)] {
                 let want = s * r.col(j)[i];
-                assert!((m[i][j] - want).abs() < 1e-12, "m[{i}][{j}] = {} vs {want}", m[i][j]);
+                assert!(
+                    (m[i][j] - want).abs() < 1e-12,
+                    "m[{i}][{j}] = {} vs {want}",
+                    m[i][j]
+                );
             }
         }
     }

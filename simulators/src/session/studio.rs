@@ -486,8 +486,7 @@ impl StudioControl {
             let Some(slot) = seq.and_then(|s| s.checked_sub(seq0.max(0) as u64)) else {
                 continue;
             };
-            let (Some(mask), Some(cam)) = (masks.get(&(slot, ci)), self.rig.cameras.get(ci))
-            else {
+            let (Some(mask), Some(cam)) = (masks.get(&(slot, ci)), self.rig.cameras.get(ci)) else {
                 continue;
             };
             let cam_dir = dir.join(&cam.id);
@@ -497,11 +496,8 @@ impl StudioControl {
             written += 1;
         }
         let rig_from_world = world_from_rig.inverse();
-        let in_rig = STUDIO_BALL_PATH_M.map(|p| {
-            rig_from_world
-                .transform(glam::DVec3::from(p))
-                .to_array()
-        });
+        let in_rig =
+            STUDIO_BALL_PATH_M.map(|p| rig_from_world.transform(glam::DVec3::from(p)).to_array());
         Ok(json!({
             "object": "rolling_ball",
             "radius_m": studio_moving_room(&self.rig)
@@ -695,7 +691,16 @@ mod tests {
 
     #[test]
     fn crossing_goes_there_and_back() {
-        let want = [0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0, 2.0 / 3.0, 1.0 / 3.0, 0.0, 1.0 / 3.0];
+        let want = [
+            0.0,
+            1.0 / 3.0,
+            2.0 / 3.0,
+            1.0,
+            2.0 / 3.0,
+            1.0 / 3.0,
+            0.0,
+            1.0 / 3.0,
+        ];
         for (k, w) in want.iter().enumerate() {
             let t = crossing_t(k as u64, 4);
             assert!((t - w).abs() < 1e-12, "slot {k}: t = {t}, want {w}");
@@ -726,7 +731,10 @@ mod tests {
     fn the_moving_object_moves_per_frameset_and_its_masks_are_written() {
         let rig = small_rig("moving_object = { crossing_framesets = 3 }\n");
         let (mut src, control) = studio(&rig, &StudioOptions::default()).unwrap();
-        assert_eq!(control.moving_object().map(|m| m.crossing_framesets), Some(3));
+        assert_eq!(
+            control.moving_object().map(|m| m.crossing_framesets),
+            Some(3)
+        );
         let period = src.period_ns;
         let start = 10 * period;
         assert_eq!(control.begin(StudioShow::Room, start), StudioShow::Room);
@@ -824,7 +832,8 @@ mod tests {
         let b = image(src.render(&request(&rig, 0, 5 * src.period_ns + 1000)));
         assert_eq!(a, b, "a still room looks the same in every slot");
         assert!(lock(&src.shared).dynamic_truth.is_empty());
-        let dir = std::env::temp_dir().join(format!("parallax-studio-still-{}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("parallax-studio-still-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         control.finish(&dir, &[(0, 0, Some(0), true)]).unwrap();
