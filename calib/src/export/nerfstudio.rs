@@ -34,13 +34,13 @@ mod tests {
         assert!(m[2][2] < -0.99, "OpenGL z must point backwards: {m:?}");
         // The rotation block is the camera's axes in the rig frame, y and z flipped.
         let r = cams[1].cam_from_rig.rotation().transpose();
-        for i in 0..3 {
+        for (i, row) in m.iter().take(3).enumerate() {
             for (j, s) in [(0, 1.0), (1, -1.0), (2, -1.0)] {
                 let want = s * r.col(j)[i];
                 assert!(
-                    (m[i][j] - want).abs() < 1e-12,
+                    (row[j] - want).abs() < 1e-12,
                     "m[{i}][{j}] = {} vs {want}",
-                    m[i][j]
+                    row[j]
                 );
             }
         }
