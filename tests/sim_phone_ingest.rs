@@ -254,6 +254,7 @@ fn sim_phone_default_output_ingests_and_reconstructs_like_a_phone() {
                     p: [0, 1, 2].map(|k| (o[k] + t * d[k]) as f64),
                     n: [0.0, 0.0, 1.0],
                     concave: false,
+                    dent: false,
                 });
             }
         }

@@ -7,7 +7,9 @@
 //!
 //! Ablations without rebuilding: `SURFACE_LAMBDA_EIK`, `SURFACE_LAMBDA_CURV`,
 //! `SURFACE_S_FLOOR_VOX`, `SURFACE_REFINE`, `SURFACE_INIT_STEPS` (0 = sphere),
-//! `SURFACE_LR_SDF_VOX` override the SDF trainer's defaults.
+//! `SURFACE_LR_SDF_VOX`, `SURFACE_CURV_ANNEAL`, `SURFACE_S_INIT_VOX`, `SURFACE_S_ANNEAL`,
+//! `SURFACE_STEP_RATIO`, `SURFACE_BATCH`, `SURFACE_LR_LN_S`, `SURFACE_INIT_RADIUS` override
+//! the SDF trainer's defaults. `SURFACE_BOWL=0` measures on the scene without the bowl.
 
 use std::path::PathBuf;
 
@@ -29,6 +31,27 @@ fn with_overrides(mut c: SurfaceConfig) -> SurfaceConfig {
     }
     if let Some(v) = var("SURFACE_LAMBDA_CURV") {
         c.lambda_curvature = v as f32;
+    }
+    if let Some(v) = var("SURFACE_CURV_ANNEAL") {
+        c.curvature_anneal_share = v as f32;
+    }
+    if let Some(v) = var("SURFACE_S_INIT_VOX") {
+        c.s_init_vox = v as f32;
+    }
+    if let Some(v) = var("SURFACE_S_ANNEAL") {
+        c.s_anneal_share = v as f32;
+    }
+    if let Some(v) = var("SURFACE_STEP_RATIO") {
+        c.step_ratio = v as f32;
+    }
+    if let Some(v) = var("SURFACE_BATCH") {
+        c.batch_rays = v as usize;
+    }
+    if let Some(v) = var("SURFACE_LR_LN_S") {
+        c.lr_ln_s = v as f32;
+    }
+    if let Some(v) = var("SURFACE_INIT_RADIUS") {
+        c.init_radius_share = v;
     }
     if let Some(v) = var("SURFACE_S_FLOOR_VOX") {
         c.s_floor_final_vox = v as f32;
@@ -60,12 +83,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut rows = Vec::new();
     if what == "procedural" || what == "all" || what == "density" {
         let t0 = std::time::Instant::now();
-        let (ds, truth, voxel) = procedural_truth(64, grid)?;
+        let bowl = std::env::var("SURFACE_BOWL").map_or(true, |v| v != "0");
+        let (ds, truth, voxel) = procedural_truth(64, grid, bowl)?;
         eprintln!("truth in {:.1} s", t0.elapsed().as_secs_f64());
         eprintln!(
-            "{} true points, {} concave, voxel {:.1} mm",
+            "{} true points, {} in creases, {} on the dent, voxel {:.1} mm",
             truth.len(),
             truth.iter().filter(|t| t.concave).count(),
+            truth.iter().filter(|t| t.dent).count(),
             voxel * 1e3
         );
         if what != "density" {

@@ -70,6 +70,13 @@ impl Default for SceneOptions {
 enum Shape {
     Box { min: DVec3, max: DVec3 },
     Sphere { centre: DVec3, radius: f64 },
+    /// A box with a spherical dent: the box minus the ball (`dent_centre`, `dent_radius`).
+    DentedBox {
+        min: DVec3,
+        max: DVec3,
+        dent_centre: DVec3,
+        dent_radius: f64,
+    },
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -115,6 +122,14 @@ pub struct ProceduralScene {
 pub const MOVING_PATH_M: [[f64; 2]; 2] = [[-0.85, 0.0], [0.25, 0.0]];
 /// Half the moving cube's edge.
 pub const MOVING_HALF_M: f64 = 0.1;
+/// The bowl block of [`ProceduralScene::with_bowl`]: a 0.5 m square block, 0.25 m tall, in the
+/// open floor corner away from the other objects, the removable box and the moving cube's path.
+pub const BOWL_BLOCK_M: [[f64; 3]; 2] = [[-0.9, -0.9, 0.0], [-0.4, -0.4, 0.25]];
+/// The ball cut out of the block's top: centre 5 cm above the top face, radius 20 cm, so the
+/// dent is 15 cm deep and 39 cm across, inside the block's outline (a 5.5 cm rim). No
+/// silhouette from the camera ring shows it: only the interior's shading and texture do.
+pub const BOWL_DENT_CENTRE_M: [f64; 3] = [-0.65, -0.65, 0.30];
+pub const BOWL_DENT_RADIUS_M: f64 = 0.20;
 /// Capture period of the simulated array (10 Hz).
 pub const FRAME_PERIOD_NS: i64 = 100_000_000;
 /// Length of the camera-shake smear, pixels (a 64² view; scaled with the width).
@@ -184,6 +199,23 @@ impl Texture {
     }
 }
 
+/// Outward normal of the box face nearest to `p` (a point on its surface).
+fn box_normal(min: DVec3, max: DVec3, p: DVec3) -> DVec3 {
+    let c = (min + max) * 0.5;
+    let h = (max - min) * 0.5;
+    let rel = (p - c) / h;
+    let k = if rel.x.abs() >= rel.y.abs() && rel.x.abs() >= rel.z.abs() {
+        0
+    } else if rel.y.abs() >= rel.z.abs() {
+        1
+    } else {
+        2
+    };
+    let mut n = DVec3::ZERO;
+    n[k] = rel[k].signum();
+    n
+}
+
 impl Shape {
     /// Nearest hit distance and outward normal.
     fn intersect(&self, o: DVec3, d: DVec3) -> Option<(f64, DVec3)> {
@@ -197,20 +229,41 @@ impl Shape {
                 if t0 <= EPS_T {
                     return None;
                 }
-                let p = o + d * t0;
-                let c = (min + max) * 0.5;
-                let h = (max - min) * 0.5;
-                let rel = (p - c) / h;
-                let k = if rel.x.abs() >= rel.y.abs() && rel.x.abs() >= rel.z.abs() {
-                    0
-                } else if rel.y.abs() >= rel.z.abs() {
-                    1
-                } else {
-                    2
+                Some((t0, box_normal(min, max, o + d * t0)))
+            }
+            Shape::DentedBox {
+                min,
+                max,
+                dent_centre,
+                dent_radius,
+            } => {
+                let b = Aabb {
+                    min: min.to_array(),
+                    max: max.to_array(),
                 };
-                let mut n = DVec3::ZERO;
-                n[k] = rel[k].signum();
-                Some((t0, n))
+                let (a0, a1) = b.intersect(o, d)?;
+                if a0 <= EPS_T {
+                    return None;
+                }
+                // The ball's interval along the ray (empty when it misses).
+                let oc = o - dent_centre;
+                let bq = oc.dot(d);
+                let disc = bq * bq - (oc.length_squared() - dent_radius * dent_radius);
+                let (s0, s1) = if disc > 0.0 {
+                    (-bq - disc.sqrt(), -bq + disc.sqrt())
+                } else {
+                    (f64::INFINITY, f64::NEG_INFINITY)
+                };
+                if !(a0 > s0 && a0 < s1) {
+                    // Enters through a box face outside the dent.
+                    Some((a0, box_normal(min, max, o + d * a0)))
+                } else if s1 < a1 {
+                    // Enters the box inside the dent's cavity, then meets the dent's wall; the
+                    // solid's outward normal there points into the ball.
+                    Some((s1, (dent_centre - (o + d * s1)) / dent_radius))
+                } else {
+                    None
+                }
             }
             Shape::Sphere { centre, radius } => {
                 let oc = o - centre;
@@ -233,8 +286,21 @@ impl Shape {
 /// A solid of the scene, world frame (geometry ground truth for surface reconstruction).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Solid {
-    Box { min: [f64; 3], max: [f64; 3] },
-    Sphere { centre: [f64; 3], radius: f64 },
+    Box {
+        min: [f64; 3],
+        max: [f64; 3],
+    },
+    Sphere {
+        centre: [f64; 3],
+        radius: f64,
+    },
+    /// The box minus the ball: a bowl-shaped dent in the box's top.
+    DentedBox {
+        min: [f64; 3],
+        max: [f64; 3],
+        dent_centre: [f64; 3],
+        dent_radius: f64,
+    },
 }
 
 /// What a ray sees.
@@ -365,6 +431,31 @@ impl ProceduralScene {
         }
     }
 
+    /// The scene with a bowl added: a block with a spherical dent in its top
+    /// ([`BOWL_BLOCK_M`], [`BOWL_DENT_CENTRE_M`]), a concave region no silhouette reveals, for
+    /// surface reconstruction. Its colours come from their own stream, so the other objects
+    /// look as in [`Self::new`].
+    pub fn with_bowl(mut self, seed: u64) -> Self {
+        let mut rng = Rng::derive(seed, 0xB0E1);
+        let mut colour = |lo: f64, hi: f64| [0; 3].map(|_| rng.range(lo, hi));
+        let [lo, hi] = BOWL_BLOCK_M;
+        self.objects.push(Object {
+            shape: Shape::DentedBox {
+                min: DVec3::from_array(lo),
+                max: DVec3::from_array(hi),
+                dent_centre: DVec3::from_array(BOWL_DENT_CENTRE_M),
+                dent_radius: BOWL_DENT_RADIUS_M,
+            },
+            texture: Texture::Checker {
+                a: colour(0.1, 0.45),
+                b: colour(0.55, 0.95),
+                cell: 0.08,
+            },
+            removable: false,
+        });
+        self
+    }
+
     /// World box of the moving cube at path position `s` ∈ [0, 1].
     pub fn moving_box(&self, s: f64) -> Aabb {
         let [a, b] = MOVING_PATH_M;
@@ -414,6 +505,17 @@ impl ProceduralScene {
                 Shape::Sphere { centre, radius } => Solid::Sphere {
                     centre: centre.to_array(),
                     radius,
+                },
+                Shape::DentedBox {
+                    min,
+                    max,
+                    dent_centre,
+                    dent_radius,
+                } => Solid::DentedBox {
+                    min: min.to_array(),
+                    max: max.to_array(),
+                    dent_centre: dent_centre.to_array(),
+                    dent_radius,
                 },
             })
             .collect()

@@ -210,9 +210,18 @@ pub fn run_density(
     Ok((row, tr))
 }
 
-/// The procedural dataset of the surface rows and its true visible surface points.
-pub fn procedural_truth(size: u32, grid_res: usize) -> Result<(Dataset, Vec<TruthPoint>, f64)> {
-    let scene = ProceduralScene::new(0);
+/// The procedural dataset of the surface rows and its true visible surface points; `bowl`
+/// adds the dented block ([`ProceduralScene::with_bowl`]), whose dent is reported apart.
+pub fn procedural_truth(
+    size: u32,
+    grid_res: usize,
+    bowl: bool,
+) -> Result<(Dataset, Vec<TruthPoint>, f64)> {
+    let scene = if bowl {
+        ProceduralScene::new(0).with_bowl(0)
+    } else {
+        ProceduralScene::new(0)
+    };
     let ds = scene.dataset(&SceneOptions {
         width: size,
         height: size,
@@ -240,11 +249,12 @@ pub fn run_surface_bench(
 ) -> Result<SurfaceBench> {
     let mut rows = Vec::new();
     let (size, grid, steps) = if quick { (32, 32, 200) } else { (64, 64, 900) };
-    let (ds, truth, _) = procedural_truth(size, grid)?;
+    let (ds, truth, _) = procedural_truth(size, grid, true)?;
     log(&format!(
-        "surface: {} true points ({} concave)",
+        "surface: {} true points ({} in creases, {} on the bowl's dent)",
         truth.len(),
-        truth.iter().filter(|t| t.concave).count()
+        truth.iter().filter(|t| t.concave).count(),
+        truth.iter().filter(|t| t.dent).count()
     ));
     let cfg = SurfaceConfig {
         grid_res: grid,

@@ -21,6 +21,9 @@ pub struct TruthPoint {
     pub n: [f64; 3],
     /// Near a second solid (a concave crease).
     pub concave: bool,
+    /// On the wall of a dent ([`Solid::DentedBox`]): a concave region of one solid that no
+    /// silhouette reveals.
+    pub dent: bool,
 }
 
 /// Signed distance of a solid (negative inside) and its gradient.
@@ -58,14 +61,59 @@ pub fn solid_sdf(s: &Solid, p: DVec3) -> (f64, DVec3) {
                 (d[k], g)
             }
         }
+        Solid::DentedBox {
+            min,
+            max,
+            dent_centre,
+            dent_radius,
+        } => {
+            // max(box, -ball): exact sign and zero set; a distance bound elsewhere.
+            let (b, gb) = solid_sdf(&Solid::Box { min, max }, p);
+            let (s, gs) = solid_sdf(
+                &Solid::Sphere {
+                    centre: dent_centre,
+                    radius: dent_radius,
+                },
+                p,
+            );
+            if -s > b {
+                (-s, -gs)
+            } else {
+                (b, gb)
+            }
+        }
     }
 }
 
 /// Surface samples of one solid about `spacing_m` apart (a lattice on each box face, a
-/// Fibonacci spiral on a sphere), with outward normals.
-fn solid_samples(s: &Solid, spacing_m: f64) -> Vec<(DVec3, DVec3)> {
+/// Fibonacci spiral on a sphere), with outward normals and whether each lies on a dent's wall.
+fn solid_samples(s: &Solid, spacing_m: f64) -> Vec<(DVec3, DVec3, bool)> {
     let mut out = Vec::new();
     match *s {
+        Solid::DentedBox {
+            min,
+            max,
+            dent_centre,
+            dent_radius,
+        } => {
+            let bx = Solid::Box { min, max };
+            let ball = Solid::Sphere {
+                centre: dent_centre,
+                radius: dent_radius,
+            };
+            // Box faces outside the ball, and the ball's surface inside the box (its outward
+            // normal flipped: the solid lies outside the ball).
+            for (p, n, _) in solid_samples(&bx, spacing_m) {
+                if solid_sdf(&ball, p).0 >= 0.0 {
+                    out.push((p, n, false));
+                }
+            }
+            for (p, n, _) in solid_samples(&ball, spacing_m) {
+                if solid_sdf(&bx, p).0 < 0.0 {
+                    out.push((p, -n, true));
+                }
+            }
+        }
         Solid::Sphere { centre, radius } => {
             let c = DVec3::from_array(centre);
             let n = ((4.0 * std::f64::consts::PI * radius * radius) / (spacing_m * spacing_m))
@@ -76,7 +124,7 @@ fn solid_samples(s: &Solid, spacing_m: f64) -> Vec<(DVec3, DVec3)> {
                 let r = (1.0 - z * z).sqrt();
                 let a = golden * i as f64;
                 let nrm = DVec3::new(r * a.cos(), r * a.sin(), z);
-                out.push((c + radius * nrm, nrm));
+                out.push((c + radius * nrm, nrm, false));
             }
         }
         Solid::Box { min, max } => {
@@ -93,7 +141,7 @@ fn solid_samples(s: &Solid, spacing_m: f64) -> Vec<(DVec3, DVec3)> {
                             p[k] = if side == 0 { min[k] } else { max[k] };
                             p[u] = min[u] + (i as f64 + 0.5) / nu as f64 * (max[u] - min[u]);
                             p[v] = min[v] + (j as f64 + 0.5) / nv as f64 * (max[v] - min[v]);
-                            out.push((p, nrm));
+                            out.push((p, nrm, false));
                         }
                     }
                 }
@@ -119,17 +167,17 @@ pub fn truth_points(
     let solids = scene.solids(with_removable);
     let cam_from_world: Vec<glam::DAffine3> =
         cameras.iter().map(|c| c.world_from_cam.inverse()).collect();
-    let cand: Vec<(usize, DVec3, DVec3)> = solids
+    let cand: Vec<(usize, DVec3, DVec3, bool)> = solids
         .iter()
         .enumerate()
         .flat_map(|(i, s)| {
             solid_samples(s, spacing_m)
                 .into_iter()
-                .map(move |(p, n)| (i, p, n))
+                .map(move |(p, n, dent)| (i, p, n, dent))
         })
         .collect();
     cand.par_iter()
-        .filter_map(|&(i, p, n)| {
+        .filter_map(|&(i, p, n, dent)| {
             let probe = p + PROBE_M * n;
             // On the union's surface only: not inside another solid.
             if solids
@@ -170,6 +218,7 @@ pub fn truth_points(
                 p: p.to_array(),
                 n: n.to_array(),
                 concave,
+                dent,
             })
         })
         .collect()
@@ -310,6 +359,21 @@ pub struct GeometryReport {
     pub truth_points: usize,
     pub concave_points: usize,
     pub mesh_points: usize,
+    /// Over the dents' walls (absent without a dent): truth → mesh over the dent points,
+    /// mesh → truth over the mesh points whose nearest true point is on a dent, and the mean
+    /// of the two in voxels.
+    #[serde(default)]
+    pub dent_comp_mean_m: Option<f64>,
+    #[serde(default)]
+    pub dent_comp_p95_m: Option<f64>,
+    #[serde(default)]
+    pub dent_acc_mean_m: Option<f64>,
+    #[serde(default)]
+    pub dent_chamfer_mean_vox: Option<f64>,
+    #[serde(default)]
+    pub dent_normal_consistency: Option<f64>,
+    #[serde(default)]
+    pub dent_points: usize,
 }
 
 fn mean_p95(mut v: Vec<f64>) -> (f64, f64) {
@@ -353,7 +417,7 @@ pub fn geometry_report_at(
     let cap = MAX_DIST_VOX * voxel_m;
     let tgrid = KdTree::new(truth.iter().map(|t| t.p).collect());
     let mgrid = KdTree::new(mpts.iter().map(|m| m.0).collect());
-    let acc: Vec<(f64, f64)> = mpts
+    let acc: Vec<(f64, f64, bool)> = mpts
         .par_iter()
         .map(|(p, n)| {
             let (d, i) = tgrid.nearest(p);
@@ -362,7 +426,7 @@ pub fn geometry_report_at(
                 let tn = truth[i].n;
                 n[0] * tn[0] + n[1] * tn[1] + n[2] * tn[2]
             });
-            (d, c)
+            (d, c, i.is_some_and(|i| truth[i].dent))
         })
         .collect();
     let comp: Vec<(f64, f64, bool)> = truth
@@ -377,6 +441,19 @@ pub fn geometry_report_at(
             (d, c, t.concave)
         })
         .collect();
+    let dent_comp: Vec<(f64, f64)> = comp
+        .iter()
+        .zip(truth)
+        .filter(|(_, t)| t.dent)
+        .map(|(c, _)| (c.0, c.1))
+        .collect();
+    let dent_acc: Vec<f64> = acc.iter().filter(|a| a.2).map(|a| a.0).collect();
+    let (dcm, dc95) = mean_p95(dent_comp.iter().map(|c| c.0).collect());
+    let (dam, _) = mean_p95(dent_acc);
+    let has_dent = !dent_comp.is_empty();
+    let dent_nc = dent_comp.iter().map(|c| c.1).sum::<f64>() / dent_comp.len().max(1) as f64;
+    // A mesh with no point near the dent is as far off as the dent's completeness says.
+    let dam = if dam.is_nan() { dcm } else { dam };
     let (am, a95) = mean_p95(acc.iter().map(|a| a.0).collect());
     let (cm, c95) = mean_p95(comp.iter().map(|c| c.0).collect());
     let (ccm, cc95) = mean_p95(comp.iter().filter(|c| c.2).map(|c| c.0).collect());
@@ -399,6 +476,12 @@ pub fn geometry_report_at(
         truth_points: truth.len(),
         concave_points: conc.len(),
         mesh_points: mpts.len(),
+        dent_comp_mean_m: has_dent.then_some(dcm),
+        dent_comp_p95_m: has_dent.then_some(dc95),
+        dent_acc_mean_m: has_dent.then_some(dam),
+        dent_chamfer_mean_vox: has_dent.then_some(0.5 * (dam + dcm) / voxel_m),
+        dent_normal_consistency: has_dent.then_some(dent_nc),
+        dent_points: dent_comp.len(),
     }
 }
 
@@ -438,10 +521,11 @@ mod tests {
         };
         let truth: Vec<TruthPoint> = solid_samples(&s, 0.1 * voxel)
             .into_iter()
-            .map(|(p, n)| TruthPoint {
+            .map(|(p, n, _)| TruthPoint {
                 p: p.to_array(),
                 n: n.to_array(),
                 concave: false,
+                dent: false,
             })
             .collect();
         let exact = iso_surface(&grid(0.0), &lat, 0.0).unwrap();

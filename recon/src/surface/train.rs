@@ -63,6 +63,9 @@ pub struct SurfaceConfig {
     pub min_transmittance: f32,
     pub lambda_eikonal: f32,
     pub lambda_curvature: f32,
+    /// The curvature weight falls linearly to 0 by this share of the steps (Neuralangelo's
+    /// schedule: smooth early, let creases and edges form late); 0 keeps it constant.
+    pub curvature_anneal_share: f32,
     /// Initial sharpness, per final voxel (1 / width of the logistic density).
     pub s_init_vox: f32,
     /// The sharpness floor reached after `s_anneal_share` of the steps (see `s_floor`).
@@ -94,6 +97,7 @@ impl Default for SurfaceConfig {
             min_transmittance: 1e-3,
             lambda_eikonal: 0.1,
             lambda_curvature: 0.02,
+            curvature_anneal_share: 0.0,
             // NeuS starts at a width of about 1/40 of the scene, a voxel or two here.
             s_init_vox: 0.3,
             // A quarter voxel: as sharp as the refined sections (a quarter voxel) resolve.
@@ -267,6 +271,16 @@ impl SurfaceTrainer {
         }
     }
 
+    /// The curvature weight at the current step (see `curvature_anneal_share`).
+    pub fn lambda_curvature_now(&self) -> f32 {
+        let share = self.cfg.curvature_anneal_share;
+        if share <= 0.0 {
+            return self.cfg.lambda_curvature;
+        }
+        let f = self.step as f32 / (share * self.cfg.steps as f32).max(1.0);
+        self.cfg.lambda_curvature * (1.0 - f).max(0.0)
+    }
+
     fn lr_scale(&self) -> f32 {
         let f = self.step as f32 / self.cfg.steps.max(1) as f32;
         self.cfg.lr_final_ratio.powf(f.min(1.0))
@@ -337,6 +351,7 @@ impl SurfaceTrainer {
 
     fn merge_and_update(&mut self, d_ln_s: f32) {
         let ls = self.lr_scale();
+        let lambda_curv = self.lambda_curvature_now();
         let lr_f = self.cfg.lr_sdf_vox * self.field.grid.min_cell_m() * ls;
         let lr_c = self.cfg.lr_colour * ls;
         let stride = self.field.grid.stride;
@@ -395,7 +410,7 @@ impl SurfaceTrainer {
             h,
             &s0.touched,
             self.cfg.lambda_eikonal,
-            self.cfg.lambda_curvature,
+            lambda_curv,
             &mut self.reg,
         );
         for v in 0..nv {
