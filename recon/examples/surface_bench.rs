@@ -30,7 +30,7 @@ fn with_overrides(mut c: SurfaceConfig) -> SurfaceConfig {
         c.lambda_eikonal = v as f32;
     }
     if let Some(v) = var("SURFACE_LAMBDA_CURV") {
-        c.lambda_curvature = v as f32;
+        c.lambda_curvature = Some(v as f32);
     }
     if let Some(v) = var("SURFACE_CURV_ANNEAL") {
         c.curvature_anneal_share = v as f32;

@@ -68,8 +68,14 @@ impl Default for SceneOptions {
 
 #[derive(Clone, Copy, Debug)]
 enum Shape {
-    Box { min: DVec3, max: DVec3 },
-    Sphere { centre: DVec3, radius: f64 },
+    Box {
+        min: DVec3,
+        max: DVec3,
+    },
+    Sphere {
+        centre: DVec3,
+        radius: f64,
+    },
     /// A box with a spherical dent: the box minus the ball (`dent_centre`, `dent_radius`).
     DentedBox {
         min: DVec3,
@@ -849,6 +855,67 @@ mod tests {
         assert_eq!(filtered_square_wave(0.15, 0.2, 0.0), -1.0);
     }
     use crate::dataset::{load_dataset, write_nerfstudio};
+
+    /// Ray-march step of the bowl test, metres: hits agree with the march within one step.
+    const MARCH_STEP_M: f64 = 1e-4;
+    /// Analytic hits lie on the solid's zero set up to f64 rounding of the quadratic.
+    const ON_SURFACE_TOL_M: f64 = 1e-9;
+
+    #[test]
+    fn bowl_hits_are_the_first_points_inside_the_dented_solid() {
+        use crate::surface::eval::solid_sdf;
+        let scene = ProceduralScene::new(0).with_bowl(0);
+        let obj = scene.objects.last().copied().unwrap();
+        let solid = scene.solids(false).last().copied().unwrap();
+        assert!(matches!(solid, Solid::DentedBox { .. }), "{solid:?}");
+        let [lo, hi] = BOWL_BLOCK_M;
+        let mut rng = parallax_core::Rng::new(5);
+        let (mut on_dent, mut on_faces, mut misses) = (0, 0, 0);
+        for _ in 0..400 {
+            // From above the block at camera-ring elevations, aimed at a point of its top.
+            let target = DVec3::new(
+                rng.range(lo[0] - 0.05, hi[0] + 0.05),
+                rng.range(lo[1] - 0.05, hi[1] + 0.05),
+                rng.range(0.0, hi[2]),
+            );
+            let (az, el) = (
+                rng.range(0.0, std::f64::consts::TAU),
+                rng.range(25f64, 60.0).to_radians(),
+            );
+            let o = target + 2.0 * DVec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
+            let d = (target - o).normalize();
+            let hit = obj.shape.intersect(o, d);
+            // The first march point inside the solid.
+            let marched = (0..40_000)
+                .map(|i| i as f64 * MARCH_STEP_M)
+                .find(|&t| solid_sdf(&solid, o + d * t).0 < 0.0);
+            match (hit, marched) {
+                (Some((t, n)), Some(tm)) => {
+                    assert!(
+                        (t - tm).abs() <= MARCH_STEP_M,
+                        "hit t {t} vs march {tm} step {MARCH_STEP_M}"
+                    );
+                    let p = o + d * t;
+                    let (f, g) = solid_sdf(&solid, p);
+                    assert!(f.abs() <= ON_SURFACE_TOL_M, "sdf {f} at the hit {p}");
+                    assert!(n.dot(g) > 0.999, "normal {n} vs sdf gradient {g} at {p}");
+                    assert!(n.dot(d) < 0.0, "normal {n} faces away from the ray {d}");
+                    let ball = (p - DVec3::from_array(BOWL_DENT_CENTRE_M)).length();
+                    if (ball - BOWL_DENT_RADIUS_M).abs() < ON_SURFACE_TOL_M {
+                        on_dent += 1;
+                    } else {
+                        on_faces += 1;
+                    }
+                }
+                (None, None) => misses += 1,
+                (h, m) => panic!("intersect {h:?} vs march {m:?} along {o} + t {d}"),
+            }
+        }
+        assert!(
+            on_dent > 50 && on_faces > 50 && misses > 5,
+            "dent {on_dent}, faces {on_faces}, misses {misses}"
+        );
+    }
 
     #[test]
     fn depth_reprojects_onto_surfaces() {

@@ -495,6 +495,34 @@ mod tests {
     const EXACT_CHAMFER_VOX: f64 = 0.25;
 
     #[test]
+    fn bowl_truth_points_lie_on_the_dent_and_are_seen() {
+        use crate::scene::{SceneOptions, BOWL_DENT_CENTRE_M, BOWL_DENT_RADIUS_M};
+        let scene = ProceduralScene::new(0).with_bowl(0);
+        let (cams, _) = scene.cameras(&SceneOptions::default()).unwrap();
+        let truth = truth_points(&scene, false, &cams, 0.02, 0.05);
+        let c = DVec3::from_array(BOWL_DENT_CENTRE_M);
+        let dent: Vec<_> = truth.iter().filter(|t| t.dent).collect();
+        // The dent is about 0.22 m² of which the ring of cameras sees most: hundreds of points
+        // at 2 cm spacing.
+        assert!(dent.len() > 200, "only {} dent points", dent.len());
+        for t in &dent {
+            let q = DVec3::from_array(t.p) - c;
+            assert!((q.length() - BOWL_DENT_RADIUS_M).abs() < 1e-9, "{t:?}");
+            // The solid's outward normal on the dent points into the ball, hence upward here.
+            assert!(
+                DVec3::from_array(t.n).dot(-q.normalize()) > 1.0 - 1e-9,
+                "{t:?}"
+            );
+            assert!(t.n[2] > 0.0, "{t:?}");
+        }
+        // Without the bowl nothing is a dent.
+        let plain = ProceduralScene::new(0);
+        assert!(truth_points(&plain, false, &cams, 0.05, 0.05)
+            .iter()
+            .all(|t| !t.dent));
+    }
+
+    #[test]
     fn exact_mesh_of_a_solid_scores_near_zero_and_a_shifted_one_does_not() {
         let s = Solid::Sphere {
             centre: [0.0; 3],

@@ -6,7 +6,13 @@
 //! * eikonal `λ_eik mean_cells (|∇f| - 1)²` (∇f of the trilinear cell at its centre), which
 //!   keeps `f` a distance so the zero level set is well defined;
 //! * curvature `λ_curv mean_vertices Σ_axes (Δ²f / h)²` (second differences in voxels), which
-//!   smooths the surface without fighting the eikonal term (a plane has none).
+//!   smooths the surface without fighting the eikonal term (a plane has none). Off from the
+//!   density start (the default): a true SDF has kinks on its medial surfaces, and where two
+//!   solids meet (a crease) the kink reaches the surface; smoothing that concave `min` of
+//!   distances lowers it, which moves the zero level out of the crease and fills it. On the
+//!   procedural scene at grid 32 even `λ_curv = 0.002` doubled the crease error. From NeuS's
+//!   sphere it stays on: there the surface has far to travel and needs it (see
+//!   [`SPHERE_START_LAMBDA_CURVATURE`]).
 //!
 //! The photometric loss is `mean_c (C - I)²` averaged over the batch; the sharpness `s` is
 //! learned by Adam on `ln s` (NeuS: it grows as the surface sharpens).
@@ -62,7 +68,8 @@ pub struct SurfaceConfig {
     pub refine: usize,
     pub min_transmittance: f32,
     pub lambda_eikonal: f32,
-    pub lambda_curvature: f32,
+    /// Curvature weight; `None` picks it by the start ([`SurfaceConfig::curvature_weight`]).
+    pub lambda_curvature: Option<f32>,
     /// The curvature weight falls linearly to 0 by this share of the steps (Neuralangelo's
     /// schedule: smooth early, let creases and edges form late); 0 keeps it constant.
     pub curvature_anneal_share: f32,
@@ -96,12 +103,16 @@ impl Default for SurfaceConfig {
             refine: 4,
             min_transmittance: 1e-3,
             lambda_eikonal: 0.1,
-            lambda_curvature: 0.02,
+            lambda_curvature: None,
             curvature_anneal_share: 0.0,
             // NeuS starts at a width of about 1/40 of the scene, a voxel or two here.
             s_init_vox: 0.3,
-            // A quarter voxel: as sharp as the refined sections (a quarter voxel) resolve.
-            s_floor_final_vox: 4.0,
+            // An eighth of a voxel, half a refined section (a quarter voxel). The photometric
+            // gradient pulls s down (partly-covered silhouette pixels favour a soft density),
+            // so the floor sets the final sharpness; measured at grid 32 without curvature:
+            // Chamfer 0.48 voxel at 2, 0.40 at 4, 0.34 at 8 (and fewer samples per ray: rays
+            // turn opaque sooner).
+            s_floor_final_vox: 8.0,
             s_anneal_share: 0.5,
             init: SdfInit::DensityField { steps: 300 },
             init_radius_share: 0.5,
@@ -109,6 +120,26 @@ impl Default for SurfaceConfig {
             seed: 0,
             lanes: crate::train::DEFAULT_LANES,
         }
+    }
+}
+
+/// Curvature weight from NeuS's sphere: the surface travels many voxels, and a grid vertex
+/// moves only where rays see it, so without smoothing it grows unevenly (the trained-sphere
+/// test: radius error up to 3.6 voxels at 0, 0.26 at 0.02).
+pub const SPHERE_START_LAMBDA_CURVATURE: f32 = 0.02;
+/// Curvature weight from the density start: the surface is already within a voxel or two,
+/// and smoothing only fills creases (procedural scene, 64² views, grid 32, 200 steps: mean
+/// Chamfer 0.93 voxel at 0.02, 0.65 at 0.002, 0.55 annealed from 0.02 to 0 over half the
+/// steps, 0.40 at 0; crease error 2.03 → 0.40 voxel).
+pub const DENSITY_START_LAMBDA_CURVATURE: f32 = 0.0;
+
+impl SurfaceConfig {
+    /// The curvature weight before annealing: `lambda_curvature`, or by the start.
+    pub fn curvature_weight(&self) -> f32 {
+        self.lambda_curvature.unwrap_or(match self.init {
+            SdfInit::Sphere => SPHERE_START_LAMBDA_CURVATURE,
+            SdfInit::DensityField { .. } => DENSITY_START_LAMBDA_CURVATURE,
+        })
     }
 }
 
@@ -274,11 +305,12 @@ impl SurfaceTrainer {
     /// The curvature weight at the current step (see `curvature_anneal_share`).
     pub fn lambda_curvature_now(&self) -> f32 {
         let share = self.cfg.curvature_anneal_share;
+        let w = self.cfg.curvature_weight();
         if share <= 0.0 {
-            return self.cfg.lambda_curvature;
+            return w;
         }
         let f = self.step as f32 / (share * self.cfg.steps as f32).max(1.0);
-        self.cfg.lambda_curvature * (1.0 - f).max(0.0)
+        w * (1.0 - f).max(0.0)
     }
 
     fn lr_scale(&self) -> f32 {
