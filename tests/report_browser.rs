@@ -1,19 +1,25 @@
 //! `parallax report` in a real browser: a small demo run (`demo --poses 8 --recon-steps 200`,
 //! which writes the report itself) and a small `bench --results DEMO/bench detect` beside it
 //! (the report is written again over both), then headless Chromium loads the page, every image
-//! must have decoded (no broken image), no script error or console error may occur, the key
-//! figures (the removal run's PSNR curve and the bench curves among them) must be in the DOM,
-//! and a full-page screenshot must show more than a blank page.
+//! must have decoded (no broken image), no script error or console error may occur, every plot
+//! file the page links (each plot as PNG and SVG in `report-plots/`) must load as an image, the
+//! key figures (the removal run's PSNR curve and the bench curves among them) must be in the
+//! DOM with what the issue asks of them (a camera's four maps with their colour scales, the
+//! poses against their nominal ones and tolerances, the mask outline of the removal, the
+//! mosaic's guide lines), and a full-page screenshot must show more than a blank page.
 //!
 //! Needs Chromium (Debian: `apt-get install chromium`; or `PARALLAX_CHROMIUM=/path`): skips
 //! without it, fails under `PARALLAX_REQUIRE_TOOLS=1`. `PARALLAX_REPORT_RUN=DIR` reuses a run
 //! folder instead of running the demo (e.g. one a release build wrote).
+
+mod report_support;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
+use report_support::{chrome_cmd, chromium, figure_html, inline_pngs};
 
 /// Figures and tables every demo report has, by element id.
 const KEY_IDS: [&str; 18] = [
@@ -42,81 +48,8 @@ const BENCH_IDS: [&str; 2] = ["bench-detect-detect-rms", "bench-detect-detect-re
 const BENCH_REFERENCE: &str = "OpenCV SB (reference)";
 /// The XML namespace URI every inline SVG declares (`xmlns`).
 const SVG_NAMESPACE: &str = "http://www.w3.org/2000/svg";
-/// Chromium waits this much virtual time for the page (images decode, load fires) before it
-/// dumps the DOM; virtual time runs as fast as the page lets it.
-const VIRTUAL_TIME_BUDGET_MS: u32 = 10_000;
 /// A rendered report has text, plots and images: far more colours than a blank or error page.
 const MIN_SCREENSHOT_COLOURS: usize = 200;
-
-fn chromium() -> Option<PathBuf> {
-    if let Some(p) = std::env::var_os("PARALLAX_CHROMIUM") {
-        return Some(PathBuf::from(p));
-    }
-    let path = std::env::var_os("PATH")?;
-    for dir in std::env::split_paths(&path) {
-        for name in ["chromium", "chromium-browser", "google-chrome"] {
-            let p = dir.join(name);
-            if p.is_file() {
-                return Some(p);
-            }
-        }
-    }
-    None
-}
-
-/// The checker injected into a copy of the page: records script errors, console errors and
-/// image load failures, and after `load` writes a verdict into `<pre id="parallax-test">`.
-const CHECKER: &str = r#"<script>
-(function(){
-  var errs = [];
-  window.addEventListener('error', function(e){
-    var t = e.target;
-    if (t && t.tagName === 'IMG') { errs.push('image failed: ' + (t.alt || t.src.slice(0, 40))); }
-    else { errs.push('script error: ' + e.message); }
-  }, true);
-  var ce = console.error;
-  console.error = function(){ errs.push('console.error: ' + Array.prototype.join.call(arguments, ' ')); ce.apply(console, arguments); };
-  window.addEventListener('load', function(){
-    var imgs = document.images, broken = 0;
-    for (var i = 0; i < imgs.length; i++) {
-      if (!imgs[i].complete || imgs[i].naturalWidth === 0) { broken++; errs.push('broken image: ' + imgs[i].alt); }
-    }
-    var pre = document.createElement('pre');
-    pre.id = 'parallax-test';
-    pre.textContent = 'IMAGES=' + imgs.length + ' BROKEN=' + broken + ' SVG=' + document.querySelectorAll('svg').length + ' ERRORS=' + errs.length + '\n' + errs.join('\n');
-    document.body.appendChild(pre);
-  });
-})();
-</script>"#;
-
-fn chrome_cmd(chrome: &Path, profile: &Path) -> Command {
-    let mut c = Command::new(chrome);
-    c.args([
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-        "--no-first-run",
-        "--disable-extensions",
-        "--hide-scrollbars",
-        "--enable-logging=stderr",
-        "--v=0",
-    ])
-    .arg(format!("--user-data-dir={}", profile.display()));
-    c
-}
-
-fn field(dump: &str, key: &str) -> Option<usize> {
-    let i = dump.find(&format!("{key}="))? + key.len() + 1;
-    dump[i..]
-        .chars()
-        .take_while(|c| c.is_ascii_digit())
-        .collect::<String>()
-        .parse()
-        .ok()
-}
 
 #[test]
 fn demo_report_loads_in_chromium() -> Result<()> {
@@ -216,45 +149,28 @@ fn demo_report_loads_in_chromium() -> Result<()> {
             && !fetchable.contains("https://"),
         "the report must need no script and no network"
     );
-    let checked = tmp.join("checked.html");
-    std::fs::write(
-        &checked,
-        html.replacen("<head>", &format!("<head>{CHECKER}"), 1),
-    )?;
-    let profile = tmp.join("profile");
-    let dump = chrome_cmd(&chrome, &profile)
-        .arg(format!("--virtual-time-budget={VIRTUAL_TIME_BUDGET_MS}"))
-        .arg("--dump-dom")
-        .arg(format!("file://{}", checked.display()))
-        .output()
-        .context("running chromium --dump-dom")?;
-    let dom = String::from_utf8_lossy(&dump.stdout);
-    let stderr = String::from_utf8_lossy(&dump.stderr);
-    let verdict = dom
-        .split("<pre id=\"parallax-test\">")
-        .nth(1)
-        .with_context(|| {
-            format!(
-                "the checker wrote no verdict (run {}); stderr:\n{stderr}",
-                run.display()
-            )
-        })?;
-    let (images, broken, svgs, errors) = (
-        field(verdict, "IMAGES"),
-        field(verdict, "BROKEN"),
-        field(verdict, "SVG"),
-        field(verdict, "ERRORS"),
+    let v = report_support::check_page(&chrome, &tmp.join("report.html"), &tmp)
+        .with_context(|| format!("run {}", run.display()))?;
+    let verdict_text = v.text.clone();
+    assert_eq!(v.broken, Some(0), "broken images: {verdict_text}");
+    assert_eq!(v.errors, Some(0), "errors in the page: {verdict_text}");
+    assert!(v.images.is_some_and(|n| n >= 3), "images: {verdict_text}");
+    assert!(v.svgs.is_some_and(|n| n >= 10), "plots: {verdict_text}");
+    assert!(
+        v.console_errors.is_empty(),
+        "console: {:?}",
+        v.console_errors
     );
-    let verdict_text = verdict.split("</pre>").next().unwrap_or_default();
-    assert_eq!(broken, Some(0), "broken images: {verdict_text}");
-    assert_eq!(errors, Some(0), "errors in the page: {verdict_text}");
-    assert!(images.is_some_and(|n| n >= 3), "images: {verdict_text}");
-    assert!(svgs.is_some_and(|n| n >= 10), "plots: {verdict_text}");
-    let console_errors: Vec<&str> = stderr
-        .lines()
-        .filter(|l| l.contains("CONSOLE") && (l.contains("ERROR") || l.contains("Uncaught")))
-        .collect();
-    assert!(console_errors.is_empty(), "console: {console_errors:?}");
+    // Every plot as a PNG and an SVG file beside the page, each loading as an image.
+    let plots = html.matches("<div class=\"plot\">").count();
+    assert_eq!(v.plot_files, Some(2 * plots), "{verdict_text}");
+    assert_eq!(
+        v.plot_files_loaded,
+        Some(2 * plots),
+        "plot files that load: {verdict_text}"
+    );
+    let dom = v.dom;
+    figure_contents(&html)?;
     for id in KEY_IDS {
         assert!(
             dom.contains(&format!("id=\"{id}\"")),
@@ -284,7 +200,7 @@ fn demo_report_loads_in_chromium() -> Result<()> {
         }
     }
     let shot = tmp.join("report-screenshot.png");
-    let st = chrome_cmd(&chrome, &profile)
+    let st = chrome_cmd(&chrome, &tmp.join("profile"))
         .arg(format!("--screenshot={}", shot.display()))
         .arg("--window-size=1400,2400")
         .arg(format!("file://{}", tmp.join("report.html").display()))
@@ -315,6 +231,66 @@ fn demo_report_loads_in_chromium() -> Result<()> {
         tmp.join("report.html").display(),
         html.len(),
         shot.display()
+    );
+    Ok(())
+}
+
+/// Colour of the removal's mask outline (`recon::OUTLINE_RGB`).
+const OUTLINE_RGB: [u8; 3] = [255, 0, 200];
+/// Colours of the rectified mosaic's row and column guides (`rectify::mosaic`).
+const GUIDE_ROW_RGB: [u8; 3] = [0, 200, 255];
+const GUIDE_COL_RGB: [u8; 3] = [255, 80, 200];
+
+fn has_colour(samples: &[u8], ch: usize, rgb: [u8; 3]) -> bool {
+    samples.chunks_exact(ch).any(|p| p[..3] == rgb)
+}
+
+/// What the issue asks each of the demo's key figures to show, read from the page.
+fn figure_contents(html: &str) -> Result<()> {
+    let fig = |id: &str| figure_html(html, id).with_context(|| format!("no figure `{id}`"));
+    // A camera: residual vectors, residual heat map, coverage and projection uncertainty, each
+    // map with its colour scale (the unit written beside the bar).
+    let cam = fig("calib-camera-0")?;
+    assert_eq!(
+        cam.matches("<div class=\"plot\">").count(),
+        4,
+        "calib-camera-0: vector field, residual map, coverage, uncertainty"
+    );
+    for label in [
+        "residual vectors",
+        "residual RMS per cell",
+        "coverage",
+        "projection σ",
+        "|residual| px",
+        "px RMS per coordinate",
+        "inlier corners per cell",
+        "σ px (worst direction)",
+    ] {
+        assert!(cam.contains(label), "calib-camera-0 shows no `{label}`");
+    }
+    // Poses: frusta with the nominal centres, and the errors against the tolerances.
+    let poses = fig("calib-poses")?;
+    for label in ["nominal centre", "pose error / tolerance", "(tol 1°)"] {
+        assert!(poses.contains(label), "calib-poses shows no `{label}`");
+    }
+    // Removal: before/after with the mask outlined in every image of the figure.
+    let removal = inline_pngs(fig("recon-removal")?)?;
+    assert!(!removal.is_empty(), "recon-removal has no image");
+    let outlined = removal
+        .iter()
+        .filter(|(_, _, px, ch)| has_colour(px, *ch, OUTLINE_RGB))
+        .count();
+    assert!(
+        outlined >= 2,
+        "recon-removal: {outlined} of {} images show the mask outline",
+        removal.len()
+    );
+    // The rectified mosaic with its row and column guides.
+    let mosaic = inline_pngs(fig("rectify-mosaic")?)?;
+    let (_, _, px, ch) = mosaic.first().context("rectify-mosaic has no image")?;
+    assert!(
+        has_colour(px, *ch, GUIDE_ROW_RGB) && has_colour(px, *ch, GUIDE_COL_RGB),
+        "rectify-mosaic: no row or column guide lines"
     );
     Ok(())
 }

@@ -186,7 +186,7 @@ fn curve_figure(
     page.figure(Figure {
         id: format!("bench-{bench}-{}", text(c, "/id")),
         title,
-        content: Content::Svg(svg),
+        content: Content::Plot(svg),
         caption: format!("{} (y: {better}.)", text(c, "/note")),
         sources: vec![rel(st, file)],
         command: command.to_string(),
@@ -242,7 +242,15 @@ mod tests {
                 .collect::<Vec<_>>(),
             vec![(crate::StageKind::Bench, "b")]
         );
-        let (html, summary) = crate::build_report(&root).unwrap();
+        let crate::Report {
+            html,
+            summary,
+            plot_files,
+        } = crate::build_report(&root, "plots/").unwrap();
+        assert_eq!(
+            plot_files.iter().map(|f| f.name.as_str()).collect::<Vec<_>>(),
+            ["bench-calib-budget-array8.png", "bench-calib-budget-array8.svg"]
+        );
         assert_eq!(
             summary.figures, 1,
             "the curve with no drawable point is a note"
@@ -260,7 +268,9 @@ mod tests {
         let mut other = file.clone();
         other["format"] = "parallax-bench/0".into();
         write(&root.join("b"), "bench-calib.json", &other);
-        let e = crate::build_report(&root).unwrap_err().to_string();
+        let e = crate::build_report(&root, "plots/")
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("bench-calib.json") && e.contains("parallax-bench/0"),
             "{e}"

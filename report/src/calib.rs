@@ -351,7 +351,7 @@ fn camera_maps(
         )?;
         items.push((
             "residual vectors; red ×: rejected outliers".to_string(),
-            Content::Svg(svg),
+            Content::Plot(svg),
         ));
         numbers.push((
             "vectors".into(),
@@ -380,7 +380,7 @@ fn camera_maps(
         let max = g.iter().flatten().flatten().copied().fold(0.0, f64::max);
         items.push((
             "residual RMS per cell".into(),
-            Content::Svg(plot::heat_map(&HeatMap {
+            Content::Plot(plot::heat_map(&HeatMap {
                 title: &format!("camera {id}: residual RMS"),
                 grid: &g,
                 image_w: w,
@@ -406,7 +406,7 @@ fn camera_maps(
                 let covered = g.iter().flatten().filter(|v| v.is_some()).count();
                 items.push((
                     "coverage: grey = no corner".into(),
-                    Content::Svg(plot::heat_map(&HeatMap {
+                    Content::Plot(plot::heat_map(&HeatMap {
                         title: &format!("camera {id}: coverage"),
                         grid: &g,
                         image_w: w,
@@ -435,7 +435,7 @@ fn camera_maps(
                 };
                 items.push((
                     "projection σ at infinity; red beyond the worst observed".into(),
-                    Content::Svg(plot::heat_map(&HeatMap {
+                    Content::Plot(plot::heat_map(&HeatMap {
                         title: &format!("camera {id}: projection uncertainty"),
                         grid: &sig,
                         image_w: w,
@@ -673,7 +673,7 @@ fn selection(page: &mut Page, st: &Stage, cal: &Value, cmd: &str) -> Result<(), 
     page.figure(Figure {
         id: "calib-selection-evidence".into(),
         title: "Model-selection evidence".into(),
-        content: Content::Svg(svg),
+        content: Content::Plot(svg),
         caption: "Residual RMS of each rung of the ladder on the frames it was fitted to, on \
                   held-out frames and on the outermost frames; a rung that does not lower the \
                   held-out curve is not needed."
@@ -760,7 +760,7 @@ fn poses(page: &mut Page, st: &Stage, cams: &[Value], cmd: &str) -> Result<(), R
         .collect();
     let mut items = vec![(
         "solved frusta (thick edge = image top); grey ×: nominal centre".to_string(),
-        Content::Svg(svg),
+        Content::Plot(svg),
     )];
     let mut numbers = Vec::new();
     if !checks.is_empty() {
@@ -796,7 +796,7 @@ fn poses(page: &mut Page, st: &Stage, cams: &[Value], cmd: &str) -> Result<(), R
         )?;
         items.push((
             "solved vs nominal, in units of each camera's tolerance".into(),
-            Content::Svg(svg),
+            Content::Plot(svg),
         ));
         for (l, t) in labels.iter().zip(&checks) {
             numbers.push((

@@ -164,7 +164,7 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
         page.figure(Figure {
             id: "capture-timeline".into(),
             title: "Framesets per camera".into(),
-            content: Content::Svg(svg),
+            content: Content::Plot(svg),
             caption: "One cell per frameset (or time bin) and camera: green a good frame, orange \
                       a frame stored with an error/corrupt/incomplete flag, red no frame."
                 .into(),
@@ -188,7 +188,7 @@ pub fn section(page: &mut Page, st: &Stage, _all: &[Stage]) -> Result<(), Report
         page.figure(Figure {
             id: "capture-skew".into(),
             title: "Skew between the cameras of a frameset".into(),
-            content: Content::Svg(svg),
+            content: Content::Plot(svg),
             caption: "Spread (latest − earliest) of the frames' host timestamps in each \
                       frameset with at least two frames."
                 .into(),
@@ -281,7 +281,7 @@ fn clock(
     page.figure(Figure {
         id: "capture-clock".into(),
         title: "Clock offset and drift per camera".into(),
-        content: Content::Svg(svg),
+        content: Content::Plot(svg),
         caption: "Each camera's host_mono_ns fitted as offset + (1 + drift)·device_ns; the \
                   curves are what the line leaves (arrival jitter, clock steps)."
             .into(),

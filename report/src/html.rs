@@ -1,6 +1,7 @@
 //! The HTML page: sections, figures (each with its source files, command and numbers),
-//! tables, notes. Everything inline: CSS in `<style>`, plots as `<svg>`, images as PNG data
-//! URIs; no script.
+//! tables, notes. Everything it shows is inline: CSS in `<style>`, plots as `<svg>`, images as
+//! PNG data URIs; no script. Each plot is also kept as a PNG and an SVG file for the folder
+//! beside the page ([`PlotFile`]), which the figure links.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -31,10 +32,18 @@ pub fn png_data_uri(png: &[u8]) -> String {
     )
 }
 
+/// A file of the plots folder beside the page.
+#[derive(Clone, Debug)]
+pub struct PlotFile {
+    /// File name inside the folder (`<figure id>[-k].png|svg`).
+    pub name: String,
+    pub bytes: Vec<u8>,
+}
+
 /// What a figure shows.
 pub enum Content {
-    /// An `<svg>` element (from [`crate::plot`]).
-    Svg(String),
+    /// A plot (from [`crate::plot`]): its SVG inline, its PNG and SVG linked as files.
+    Plot(crate::plot::Plot),
     /// PNG bytes, inlined as a data URI; `alt` text.
     Png { png: Vec<u8>, alt: String },
     /// Several of the above side by side, each with a small label.
@@ -64,6 +73,9 @@ pub struct Page {
     toc: Vec<(String, String)>,
     figures: usize,
     ids: Vec<String>,
+    /// URL of the plots folder relative to the page, ending in `/`.
+    plots_href: String,
+    plot_files: Vec<PlotFile>,
 }
 
 /// Slug of `s` for ids: lowercase ASCII alphanumerics and dashes.
@@ -79,14 +91,43 @@ pub fn slug(s: &str) -> String {
     o.trim_matches('-').to_string()
 }
 
+/// Percent-encodes `s` for a relative URL path (unreserved characters and `/` kept).
+pub fn url_path(s: &str) -> String {
+    let mut o = String::new();
+    for b in s.bytes() {
+        if b.is_ascii_alphanumeric() || b"-._~/".contains(&b) {
+            o.push(b as char);
+        } else {
+            o.push_str(&format!("%{b:02X}"));
+        }
+    }
+    o
+}
+
+fn count_plots(c: &Content) -> usize {
+    match c {
+        Content::Plot(_) => 1,
+        Content::Png { .. } => 0,
+        Content::Row(items) => items.iter().map(|(_, c)| count_plots(c)).sum(),
+    }
+}
+
 impl Page {
-    pub fn new(run_dir: &Path) -> Page {
+    /// A page on `run_dir` whose plot files will lie in the folder `plots_href` (a URL
+    /// relative to the page, e.g. `report-plots/`).
+    pub fn new(run_dir: &Path, plots_href: &str) -> Page {
+        let mut href = plots_href.to_string();
+        if !href.is_empty() && !href.ends_with('/') {
+            href.push('/');
+        }
         Page {
             title: format!("Parallax report — {}", run_dir.display()),
             body: String::new(),
             toc: Vec::new(),
             figures: 0,
             ids: Vec::new(),
+            plots_href: href,
+            plot_files: Vec::new(),
         }
     }
 
@@ -167,9 +208,35 @@ impl Page {
         self.body.push_str("</tbody></table></div>\n");
     }
 
-    fn content_html(c: &Content) -> String {
+    /// The HTML of `c`; its plots are kept as files named after the figure `fig_id` (`-k`
+    /// appended, counting from 1, when the figure holds several).
+    fn content_html(&mut self, c: &Content, fig_id: &str, plots: usize, k: &mut usize) -> String {
         match c {
-            Content::Svg(svg) => format!("<div class=\"plot\">{svg}</div>"),
+            Content::Plot(p) => {
+                *k += 1;
+                let name = if plots > 1 {
+                    format!("{fig_id}-{k}")
+                } else {
+                    fig_id.to_string()
+                };
+                let mut links = String::new();
+                for (ext, bytes) in [("png", p.png.clone()), ("svg", p.svg.clone().into_bytes())]
+                {
+                    let file = format!("{name}.{ext}");
+                    let _ = write!(
+                        links,
+                        " <a class=\"plotfile\" href=\"{}\" title=\"{}\">{}</a>",
+                        esc(&format!("{}{}", self.plots_href, url_path(&file))),
+                        esc(&format!("{} ({}×{} px)", p.title, p.size.0, p.size.1)),
+                        ext.to_uppercase()
+                    );
+                    self.plot_files.push(PlotFile { name: file, bytes });
+                }
+                format!(
+                    "<div class=\"plot\">{}<div class=\"plotfiles\">as a file:{links}</div></div>",
+                    p.svg
+                )
+            }
             Content::Png { png, alt } => format!(
                 "<img class=\"raster\" src=\"{}\" alt=\"{}\">",
                 png_data_uri(png),
@@ -178,10 +245,10 @@ impl Page {
             Content::Row(items) => {
                 let mut s = String::from("<div class=\"row\">");
                 for (label, c) in items {
+                    let inner = self.content_html(c, fig_id, plots, k);
                     let _ = write!(
                         s,
-                        "<div class=\"cell\">{}<div class=\"label\">{}</div></div>",
-                        Self::content_html(c),
+                        "<div class=\"cell\">{inner}<div class=\"label\">{}</div></div>",
                         esc(label)
                     );
                 }
@@ -195,12 +262,13 @@ impl Page {
     pub fn figure(&mut self, f: Figure) {
         self.figures += 1;
         let id = self.unique_id(&f.id);
+        let plots = count_plots(&f.content);
+        let content = self.content_html(&f.content, &id, plots, &mut 0);
         let _ = write!(
             self.body,
-            "<figure class=\"fig\" id=\"{id}\"><figcaption><b>{}</b> {}</figcaption>{}",
+            "<figure class=\"fig\" id=\"{id}\"><figcaption><b>{}</b> {}</figcaption>{content}",
             esc(&f.title),
             esc(&f.caption),
-            Self::content_html(&f.content)
         );
         self.body
             .push_str("<details class=\"behind\" open><summary>command and numbers</summary>");
@@ -223,8 +291,8 @@ impl Page {
         self.body.push_str("</details></figure>\n");
     }
 
-    /// The whole document.
-    pub fn finish(mut self) -> String {
+    /// The whole document, and the plot files it links.
+    pub fn finish(mut self) -> (String, Vec<PlotFile>) {
         if !self.toc.is_empty() {
             self.body.push_str("</section>\n");
         }
@@ -233,7 +301,7 @@ impl Page {
             let _ = write!(toc, "<li><a href=\"#{id}\">{}</a></li>", esc(t));
         }
         toc.push_str("</ul></nav>");
-        format!(
+        let html = format!(
             "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\
              <meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\
              <title>{title}</title><style>{CSS}</style></head>\n<body><header><h1>{title}</h1>\
@@ -241,7 +309,8 @@ impl Page {
              {toc}</header><main>\n{body}</main></body></html>\n",
             title = esc(&self.title),
             body = self.body,
-        )
+        );
+        (html, self.plot_files)
     }
 }
 
@@ -268,6 +337,8 @@ figure.fig{display:inline-block;vertical-align:top;background:var(--card);border
 figcaption{max-width:760px;margin-bottom:6px;color:#33404e}
 figcaption b{color:var(--fg)}
 .plot svg{display:block;max-width:100%;height:auto}
+.plotfiles{font-size:11px;color:var(--muted);text-align:right;margin-top:1px}
+.plotfiles a{color:var(--accent);text-decoration:none;margin-left:4px}
 img.raster{display:block;max-width:100%;image-rendering:auto;border:1px solid var(--line)}
 .row{display:flex;flex-wrap:wrap;gap:8px}
 .row .cell{flex:0 0 auto}
@@ -301,7 +372,14 @@ mod tests {
             "&lt;a href=&quot;x&quot;&gt;&amp;&#39;"
         );
         assert_eq!(slug("Calibration — cam 3/x"), "calibration-cam-3-x");
-        let mut p = Page::new(Path::new("/run"));
+        assert_eq!(url_path("my report-plots/a b#.png"), "my%20report-plots/a%20b%23.png");
+        let plot = |t: &str| crate::plot::Plot {
+            title: t.into(),
+            svg: format!("<svg><text>{t}</text></svg>"),
+            png: vec![0x89, b'P'],
+            size: (10, 20),
+        };
+        let mut p = Page::new(Path::new("/run"), &url_path("report plots"));
         p.section("Calibration", "calib", "2 cameras");
         p.figure(Figure {
             id: "fig one".into(),
@@ -318,14 +396,41 @@ mod tests {
         p.figure(Figure {
             id: "fig one".into(),
             title: "T2".into(),
-            content: Content::Svg("<svg></svg>".into()),
+            content: Content::Plot(plot("one")),
             caption: String::new(),
             sources: vec![],
             command: "x".into(),
             numbers: vec![],
         });
-        assert_eq!(p.figures(), 2);
-        let html = p.finish();
+        p.figure(Figure {
+            id: "two".into(),
+            title: "T3".into(),
+            content: Content::Row(vec![
+                ("a".into(), Content::Plot(plot("a"))),
+                ("b".into(), Content::Plot(plot("b"))),
+            ]),
+            caption: String::new(),
+            sources: vec![],
+            command: "x".into(),
+            numbers: vec![],
+        });
+        assert_eq!(p.figures(), 3);
+        let (html, files) = p.finish();
+        // Each plot inline once, and as a PNG and an SVG file named after its figure.
+        let names: Vec<&str> = files.iter().map(|f| f.name.as_str()).collect();
+        assert_eq!(
+            names,
+            ["fig-one-2.png", "fig-one-2.svg", "two-1.png", "two-1.svg", "two-2.png", "two-2.svg"]
+        );
+        assert_eq!(files[0].bytes, vec![0x89, b'P']);
+        assert_eq!(files[1].bytes, b"<svg><text>one</text></svg>");
+        assert_eq!(html.matches("<svg><text>").count(), 3);
+        for n in &names {
+            assert!(
+                html.contains(&format!("href=\"report%20plots/{n}\"")),
+                "no link to {n}"
+            );
+        }
         assert!(html.contains("id=\"fig-one\"") && html.contains("id=\"fig-one-2\""));
         assert!(html.contains("data:image/png;base64,AQID"));
         assert!(html.contains("alt=\"a&lt;b\""));

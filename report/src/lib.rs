@@ -1,8 +1,11 @@
 //! One self-contained HTML report of a Parallax run (`parallax report RUN_DIR`): the output
 //! folders of `calibrate`, `session record` / `sim … --via-capture`, `rectify`, `recon`,
-//! `lightfield`, `demo` and `bench --results`, any subset, found under RUN_DIR. Every figure is drawn here from the
-//! files the stages wrote (plots by plotters as inline SVG, images as PNG data URIs), with the
-//! file and the numbers behind it and the command that made it. No network, no JavaScript.
+//! `lightfield`, `demo` and `bench --results`, any subset, found under RUN_DIR. Every figure is
+//! drawn here from the files the stages wrote (plots by plotters as inline SVG, images as PNG
+//! data URIs), with the file and the numbers behind it and the command that made it. No
+//! network, no JavaScript. Every plot is also written as a PNG and an SVG file into a folder
+//! beside the page (`report-plots/` beside `report.html`), which its figure links; the page
+//! needs none of them to show.
 //!
 //! A folder is recognised by what it holds (see [`discover`]); a stage file that exists but does
 //! not parse is an error naming the file, a file that is missing only leaves its figure out
@@ -73,16 +76,40 @@ pub struct ReportSummary {
     /// Stage folders found, relative to the run folder.
     pub stages: Vec<(StageKind, String)>,
     pub figures: usize,
+    /// Size of the page, bytes.
     pub bytes: usize,
+    /// The folder of plot files beside the page ([`plots_dir`]).
+    pub plots_dir: PathBuf,
+    /// Plot files written there (a PNG and an SVG per plot) and their bytes.
+    pub plot_files: usize,
+    pub plot_bytes: usize,
 }
 
-/// Builds the HTML of the report on `run_dir`.
-pub fn build_report(run_dir: &Path) -> Result<(String, ReportSummary), ReportError> {
+/// A report in memory: the page and the plot files it links.
+#[derive(Clone, Debug)]
+pub struct Report {
+    pub html: String,
+    pub plot_files: Vec<html::PlotFile>,
+    pub summary: ReportSummary,
+}
+
+/// The folder of plot files beside the page `out`: `<stem>-plots` (`report-plots` beside
+/// `report.html`).
+pub fn plots_dir(out: &Path) -> PathBuf {
+    let stem = out
+        .file_stem()
+        .map_or_else(|| "report".into(), |s| s.to_string_lossy().into_owned());
+    out.with_file_name(format!("{stem}-plots"))
+}
+
+/// Builds the report on `run_dir`; its figures link their plot files under `plots_href` (a
+/// URL relative to the page).
+pub fn build_report(run_dir: &Path, plots_href: &str) -> Result<Report, ReportError> {
     let stages = discover(run_dir)?;
     if stages.is_empty() {
         return Err(ReportError::NothingFound(run_dir.to_path_buf()));
     }
-    let mut page = html::Page::new(run_dir);
+    let mut page = html::Page::new(run_dir, plots_href);
     for st in &stages {
         match st.kind {
             StageKind::Calibration => calib::section(&mut page, st, &stages)?,
@@ -94,31 +121,65 @@ pub fn build_report(run_dir: &Path) -> Result<(String, ReportSummary), ReportErr
         }
     }
     let figures = page.figures();
-    let text = page.finish();
+    let (html, plot_files) = page.finish();
     let summary = ReportSummary {
         path: PathBuf::new(),
         stages: stages.iter().map(|s| (s.kind, s.rel.clone())).collect(),
         figures,
-        bytes: text.len(),
+        bytes: html.len(),
+        plots_dir: PathBuf::new(),
+        plot_files: plot_files.len(),
+        plot_bytes: plot_files.iter().map(|f| f.bytes.len()).sum(),
     };
-    Ok((text, summary))
+    Ok(Report {
+        html,
+        plot_files,
+        summary,
+    })
 }
 
-/// Writes the report on `run_dir` to `out` (default `RUN_DIR/report.html`).
-pub fn write_report(run_dir: &Path, out: Option<&Path>) -> Result<ReportSummary, ReportError> {
-    let (text, mut summary) = build_report(run_dir)?;
-    let path = out.map_or_else(|| run_dir.join("report.html"), Path::to_path_buf);
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(|source| ReportError::Io {
-            path: parent.to_path_buf(),
-            source,
-        })?;
-    }
-    std::fs::write(&path, &text).map_err(|source| ReportError::Io {
-        path: path.clone(),
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
+    move |source| ReportError::Io {
+        path: path.to_path_buf(),
         source,
-    })?;
+    }
+}
+
+/// Writes the report on `run_dir` to `out` (default `RUN_DIR/report.html`) and its plot
+/// files to [`plots_dir`]`(out)`. PNG and SVG files already in that folder are removed first
+/// (a plot of an earlier report that this one lacks would otherwise look current); nothing
+/// else there is touched.
+pub fn write_report(run_dir: &Path, out: Option<&Path>) -> Result<ReportSummary, ReportError> {
+    let path = out.map_or_else(|| run_dir.join("report.html"), Path::to_path_buf);
+    let dir = plots_dir(&path);
+    let href = dir
+        .file_name()
+        .map_or_else(String::new, |n| html::url_path(&n.to_string_lossy()));
+    let Report {
+        html,
+        plot_files,
+        mut summary,
+    } = build_report(run_dir, &href)?;
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(io_err(parent))?;
+    }
+    std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+    for e in std::fs::read_dir(&dir).map_err(io_err(&dir))? {
+        let p = e.map_err(io_err(&dir))?.path();
+        let ours = p
+            .extension()
+            .is_some_and(|x| x == "png" || x == "svg");
+        if ours && p.is_file() {
+            std::fs::remove_file(&p).map_err(io_err(&p))?;
+        }
+    }
+    for f in &plot_files {
+        let p = dir.join(&f.name);
+        std::fs::write(&p, &f.bytes).map_err(io_err(&p))?;
+    }
+    std::fs::write(&path, &html).map_err(io_err(&path))?;
     summary.path = path;
+    summary.plots_dir = dir;
     Ok(summary)
 }
 

@@ -1,15 +1,90 @@
-//! Plots as SVG strings, drawn by plotters' SVG backend (its text is SVG `<text>`, laid out by
-//! the browser; no font library is linked). Colours of value maps follow the calibration
+//! Plots drawn by plotters, each twice by the same drawing code: as SVG for the page (its text
+//! is SVG `<text>`, laid out by the browser) and as PNG for the file beside it (its text
+//! rasterised by ab_glyph from Noto Sans, embedded in the binary by `ttf-noto-sans`, so no
+//! system font or font library is needed). Colours of value maps follow the calibration
 //! report's ramp ([`parallax_calib::report::ramp_rgb`]), so a map here and its PNG in
 //! `report/` read the same.
+
+use std::sync::OnceLock;
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::ReportError;
 
-/// Font of every label (the browser picks the first it has).
+/// Font family of every label: the browser picks its own sans-serif for the SVG; the PNG
+/// uses the embedded font registered under this name ([`ensure_font`]).
 const FONT: &str = "sans-serif";
+
+/// One plot in both formats.
+#[derive(Clone, Debug)]
+pub struct Plot {
+    pub title: String,
+    /// An `<svg>` element (with its `xmlns`, so it is also a standalone `.svg` file).
+    pub svg: String,
+    /// The same plot as an 8-bit RGB PNG of `size`.
+    pub png: Vec<u8>,
+    /// Width and height, px.
+    pub size: (u32, u32),
+}
+
+/// A plot's drawing code, run once per backend by [`render`].
+trait Draw {
+    fn title(&self) -> &str;
+    fn size(&self) -> (u32, u32);
+    /// Draws on `root` (already white); `present` is [`render`]'s.
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), ReportError>;
+}
+
+/// Registers the embedded font under [`FONT`] once. Plotters' ab_glyph text layer looks fonts
+/// up by family name for both backends (the SVG's label areas are sized from its metrics), so
+/// every plot needs it.
+fn ensure_font() -> Result<(), ReportError> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| {
+        plotters::style::register_font(FONT, FontStyle::Normal, ttf_noto_sans::REGULAR).is_ok()
+    });
+    if ok {
+        Ok(())
+    } else {
+        Err(ReportError::Plot {
+            title: String::new(),
+            what: "the embedded Noto Sans font does not parse".into(),
+        })
+    }
+}
+
+/// Draws `d` as SVG and as PNG.
+fn render(d: &impl Draw) -> Result<Plot, ReportError> {
+    ensure_font()?;
+    let size = d.size();
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
+        root.fill(&WHITE).map_err(perr(d.title()))?;
+        d.draw(&root)?;
+        root.present().map_err(perr(d.title()))?;
+    }
+    let mut rgb = vec![255u8; size.0 as usize * size.1 as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        root.fill(&WHITE).map_err(perr(d.title()))?;
+        d.draw(&root)?;
+        root.present().map_err(perr(d.title()))?;
+    }
+    let png = crate::img::Rgb {
+        width: size.0,
+        height: size.1,
+        data: rgb,
+    }
+    .to_png()?;
+    Ok(Plot {
+        title: d.title().to_string(),
+        svg,
+        png,
+        size,
+    })
+}
 
 pub const BLUE_C: RGBColor = RGBColor(31, 111, 235);
 pub const ORANGE_C: RGBColor = RGBColor(230, 126, 34);
@@ -87,28 +162,38 @@ pub struct LineChart {
 }
 
 /// Draws a [`LineChart`].
-pub fn line_chart(c: &LineChart) -> Result<String, ReportError> {
-    let e = perr(&c.title);
-    let keep = |y: f64| y.is_finite() && (!c.log_y || y > 0.0);
-    let xs = extent(c.series.iter().flat_map(|s| s.points.iter().map(|p| p.0)));
-    let ys = extent(
-        c.series
-            .iter()
-            .flat_map(|s| s.points.iter().map(|p| p.1))
-            .chain(c.hlines.iter().map(|h| h.0))
-            .filter(|&y| keep(y)),
-    );
-    let (Some(xr), Some(yr)) = (xs, ys) else {
-        return Err(ReportError::Plot {
-            title: c.title.clone(),
-            what: "no finite points".into(),
-        });
-    };
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, c.size).into_drawing_area();
-        root.fill(&WHITE).map_err(&e)?;
-        let mut b = ChartBuilder::on(&root);
+pub fn line_chart(c: &LineChart) -> Result<Plot, ReportError> {
+    render(c)
+}
+
+impl Draw for LineChart {
+    fn title(&self) -> &str {
+        &self.title
+    }
+
+    fn size(&self) -> (u32, u32) {
+        self.size
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), ReportError> {
+        let c = self;
+        let e = perr(&c.title);
+        let keep = |y: f64| y.is_finite() && (!c.log_y || y > 0.0);
+        let xs = extent(c.series.iter().flat_map(|s| s.points.iter().map(|p| p.0)));
+        let ys = extent(
+            c.series
+                .iter()
+                .flat_map(|s| s.points.iter().map(|p| p.1))
+                .chain(c.hlines.iter().map(|h| h.0))
+                .filter(|&y| keep(y)),
+        );
+        let (Some(xr), Some(yr)) = (xs, ys) else {
+            return Err(ReportError::Plot {
+                title: c.title.clone(),
+                what: "no finite points".into(),
+            });
+        };
+        let mut b = ChartBuilder::on(root);
         b.caption(&c.title, (FONT, 16))
             .margin(10)
             .x_label_area_size(38)
@@ -139,9 +224,8 @@ pub fn line_chart(c: &LineChart) -> Result<String, ReportError> {
                 .map_err(&e)?;
             draw_lines(&mut ch, c, &keep, &e, x_range)?;
         }
-        root.present().map_err(&e)?;
+        Ok(())
     }
-    Ok(svg)
 }
 
 fn draw_lines<'a, DB, Y>(
@@ -200,26 +284,52 @@ pub fn histogram(
     bins: usize,
     color: RGBColor,
     size: (u32, u32),
-) -> Result<String, ReportError> {
-    let e = perr(title);
-    let Some((lo, hi)) = extent(values.iter().copied()) else {
-        return Err(ReportError::Plot {
-            title: title.into(),
-            what: "no finite values".into(),
-        });
-    };
-    let bins = bins.max(1);
-    let w = (hi - lo) / bins as f64;
-    let mut counts = vec![0usize; bins];
-    for &v in values.iter().filter(|v| v.is_finite()) {
-        counts[(((v - lo) / w) as usize).min(bins - 1)] += 1;
+) -> Result<Plot, ReportError> {
+    render(&Histogram {
+        title,
+        x_label,
+        values,
+        bins,
+        color,
+        size,
+    })
+}
+
+struct Histogram<'a> {
+    title: &'a str,
+    x_label: &'a str,
+    values: &'a [f64],
+    bins: usize,
+    color: RGBColor,
+    size: (u32, u32),
+}
+
+impl Draw for Histogram<'_> {
+    fn title(&self) -> &str {
+        self.title
     }
-    let top = counts.iter().copied().max().unwrap_or(1) as f64;
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
-        root.fill(&WHITE).map_err(&e)?;
-        let mut ch = ChartBuilder::on(&root)
+
+    fn size(&self) -> (u32, u32) {
+        self.size
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), ReportError> {
+        let Histogram { title, x_label, values, bins, color, .. } = *self;
+        let e = perr(title);
+        let Some((lo, hi)) = extent(values.iter().copied()) else {
+            return Err(ReportError::Plot {
+                title: title.into(),
+                what: "no finite values".into(),
+            });
+        };
+        let bins = bins.max(1);
+        let w = (hi - lo) / bins as f64;
+        let mut counts = vec![0usize; bins];
+        for &v in values.iter().filter(|v| v.is_finite()) {
+            counts[(((v - lo) / w) as usize).min(bins - 1)] += 1;
+        }
+        let top = counts.iter().copied().max().unwrap_or(1) as f64;
+        let mut ch = ChartBuilder::on(root)
             .caption(title, (FONT, 16))
             .margin(10)
             .x_label_area_size(38)
@@ -237,9 +347,8 @@ pub fn histogram(
             Rectangle::new([(x0, 0.0), (x0 + w, n as f64)], color.mix(0.85).filled())
         }))
         .map_err(&e)?;
-        root.present().map_err(&e)?;
+        Ok(())
     }
-    Ok(svg)
 }
 
 /// A value map over an image (grid cells centred on `linspace(0, W−1)` × `linspace(0, H−1)`,
@@ -255,25 +364,43 @@ pub struct HeatMap<'a> {
     pub width_px: u32,
 }
 
+/// Width of the colour bar beside a map, px.
+const COLOUR_BAR_W: u32 = 96;
+
+/// Size of a map of an image `image_w × image_h` with its colour bar, `width_px` wide in all
+/// (the map's axes keep the image's aspect).
+fn map_size(width_px: u32, image_w: f64, image_h: f64) -> (u32, u32) {
+    let plot_w = width_px.saturating_sub(COLOUR_BAR_W).max(120);
+    let plot_h = ((plot_w - 60) as f64 * image_h / image_w) as u32 + 70;
+    (plot_w + COLOUR_BAR_W, plot_h)
+}
+
 /// Draws a [`HeatMap`] with a colour bar.
-pub fn heat_map(h: &HeatMap) -> Result<String, ReportError> {
-    let e = perr(h.title);
-    let gh = h.grid.len();
-    let gw = h.grid.first().map_or(0, |r| r.len());
-    if gw < 2 || gh < 2 {
-        return Err(ReportError::Plot {
-            title: h.title.into(),
-            what: format!("grid {gw}x{gh} is smaller than 2x2"),
-        });
+pub fn heat_map(h: &HeatMap) -> Result<Plot, ReportError> {
+    render(h)
+}
+
+impl Draw for HeatMap<'_> {
+    fn title(&self) -> &str {
+        self.title
     }
-    let bar_w = 96;
-    let plot_w = h.width_px.saturating_sub(bar_w).max(120);
-    let plot_h = ((plot_w - 60) as f64 * h.image_h / h.image_w) as u32 + 70;
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (plot_w + bar_w, plot_h)).into_drawing_area();
-        root.fill(&WHITE).map_err(&e)?;
-        let (left, right) = root.split_horizontally(plot_w);
+
+    fn size(&self) -> (u32, u32) {
+        map_size(self.width_px, self.image_w, self.image_h)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), ReportError> {
+        let h = self;
+        let e = perr(h.title);
+        let gh = h.grid.len();
+        let gw = h.grid.first().map_or(0, |r| r.len());
+        if gw < 2 || gh < 2 {
+            return Err(ReportError::Plot {
+                title: h.title.into(),
+                what: format!("grid {gw}x{gh} is smaller than 2x2"),
+            });
+        }
+        let (left, right) = root.split_horizontally(self.size().0 - COLOUR_BAR_W);
         let mut ch = ChartBuilder::on(&left)
             .caption(h.title, (FONT, 15))
             .margin(6)
@@ -308,9 +435,8 @@ pub fn heat_map(h: &HeatMap) -> Result<String, ReportError> {
         }
         ch.draw_series(rects).map_err(&e)?;
         colour_bar(&right, h.min, h.max, h.unit, &e)?;
-        root.present().map_err(&e)?;
+        Ok(())
     }
-    Ok(svg)
 }
 
 fn colour_bar<DB: DrawingBackend>(
@@ -389,16 +515,52 @@ pub fn vector_field(
     scale: f64,
     max_px: f64,
     width_px: u32,
-) -> Result<String, ReportError> {
-    let e = perr(title);
-    let bar_w = 96;
-    let plot_w = width_px.saturating_sub(bar_w).max(120);
-    let plot_h = ((plot_w - 60) as f64 * image_h / image_w) as u32 + 70;
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (plot_w + bar_w, plot_h)).into_drawing_area();
-        root.fill(&WHITE).map_err(&e)?;
-        let (left, right) = root.split_horizontally(plot_w);
+) -> Result<Plot, ReportError> {
+    render(&VectorField {
+        title,
+        image_w,
+        image_h,
+        arrows,
+        outliers,
+        scale,
+        max_px,
+        width_px,
+    })
+}
+
+struct VectorField<'a> {
+    title: &'a str,
+    image_w: f64,
+    image_h: f64,
+    arrows: &'a [Arrow],
+    outliers: &'a [(f64, f64)],
+    scale: f64,
+    max_px: f64,
+    width_px: u32,
+}
+
+impl Draw for VectorField<'_> {
+    fn title(&self) -> &str {
+        self.title
+    }
+
+    fn size(&self) -> (u32, u32) {
+        map_size(self.width_px, self.image_w, self.image_h)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), ReportError> {
+        let VectorField {
+            title,
+            image_w,
+            image_h,
+            arrows,
+            outliers,
+            scale,
+            max_px,
+            ..
+        } = *self;
+        let e = perr(title);
+        let (left, right) = root.split_horizontally(self.size().0 - COLOUR_BAR_W);
         let mut ch = ChartBuilder::on(&left)
             .caption(title, (FONT, 15))
             .margin(6)
@@ -437,9 +599,8 @@ pub fn vector_field(
         )
         .map_err(&e)?;
         colour_bar(&right, 0.0, mx, "|residual| px", &e)?;
-        root.present().map_err(&e)?;
+        Ok(())
     }
-    Ok(svg)
 }
 
 /// Frame status in a [`timeline`].
@@ -452,6 +613,11 @@ pub enum FrameStatus {
     Missing = 2,
 }
 
+/// Height of a [`timeline`] of `cameras` rows, px.
+fn timeline_height(cameras: usize) -> u32 {
+    70 + 22 * cameras as u32 + 40
+}
+
 /// Framesets over time per camera: one cell per (time bin, camera), coloured by the worst
 /// status in it.
 pub fn timeline(
@@ -460,34 +626,57 @@ pub fn timeline(
     times_s: &[f64],
     status: &[Vec<FrameStatus>],
     width_px: u32,
-) -> Result<String, ReportError> {
-    let e = perr(title);
-    let Some((t0, t1)) = extent(times_s.iter().copied()) else {
-        return Err(ReportError::Plot {
-            title: title.into(),
-            what: "no framesets".into(),
-        });
-    };
-    // At most this many cells per camera: beyond, a cell is a time bin of several framesets.
-    const MAX_BINS: usize = 400;
-    let n = times_s.len();
-    let bins = n.clamp(1, MAX_BINS);
-    let dt = (t1 - t0) / bins as f64;
-    let mut cell = vec![vec![None::<FrameStatus>; bins]; cameras.len()];
-    for (k, &t) in times_s.iter().enumerate() {
-        let b = (((t - t0) / dt) as usize).min(bins - 1);
-        for (c, s) in status[k].iter().enumerate().take(cameras.len()) {
-            let old = cell[c][b];
-            cell[c][b] = Some(old.map_or(*s, |o| o.max(*s)));
-        }
+) -> Result<Plot, ReportError> {
+    render(&Timeline {
+        title,
+        cameras,
+        times_s,
+        status,
+        width_px,
+    })
+}
+
+struct Timeline<'a> {
+    title: &'a str,
+    cameras: &'a [String],
+    times_s: &'a [f64],
+    status: &'a [Vec<FrameStatus>],
+    width_px: u32,
+}
+
+impl Draw for Timeline<'_> {
+    fn title(&self) -> &str {
+        self.title
     }
-    let height = 70 + 22 * cameras.len() as u32 + 40;
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (width_px, height)).into_drawing_area();
-        root.fill(&WHITE).map_err(&e)?;
+
+    fn size(&self) -> (u32, u32) {
+        (self.width_px, timeline_height(self.cameras.len()))
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), ReportError> {
+        let Timeline { title, cameras, times_s, status, .. } = *self;
+        let e = perr(title);
+        let Some((t0, t1)) = extent(times_s.iter().copied()) else {
+            return Err(ReportError::Plot {
+                title: title.into(),
+                what: "no framesets".into(),
+            });
+        };
+        // At most this many cells per camera: beyond, a cell is a time bin of several framesets.
+        const MAX_BINS: usize = 400;
+        let n = times_s.len();
+        let bins = n.clamp(1, MAX_BINS);
+        let dt = (t1 - t0) / bins as f64;
+        let mut cell = vec![vec![None::<FrameStatus>; bins]; cameras.len()];
+        for (k, &t) in times_s.iter().enumerate() {
+            let b = (((t - t0) / dt) as usize).min(bins - 1);
+            for (c, s) in status[k].iter().enumerate().take(cameras.len()) {
+                let old = cell[c][b];
+                cell[c][b] = Some(old.map_or(*s, |o| o.max(*s)));
+            }
+        }
         let names = cameras.to_vec();
-        let mut ch = ChartBuilder::on(&root)
+        let mut ch = ChartBuilder::on(root)
             .caption(title, (FONT, 16))
             .margin(10)
             .x_label_area_size(34)
@@ -550,9 +739,8 @@ pub fn timeline(
             .label_font((FONT, 11))
             .draw()
             .map_err(&e)?;
-        root.present().map_err(&e)?;
+        Ok(())
     }
-    Ok(svg)
 }
 
 /// A camera in the rig frame for [`poses_3d`].
@@ -573,27 +761,43 @@ pub fn poses_3d(
     title: &str,
     cams: &[CameraGlyph],
     size: (u32, u32),
-) -> Result<String, ReportError> {
-    let e = perr(title);
-    let all = || {
-        cams.iter()
-            .flat_map(|c| std::iter::once(c.centre).chain(c.corners).chain(c.nominal))
-    };
-    let r = |k: usize| extent(all().map(|p| p[k])).unwrap_or((-1.0, 1.0));
-    let (xr, yr, zr) = (r(0), r(1), r(2));
-    let half = [xr, yr, zr]
-        .iter()
-        .map(|r| 0.5 * (r.1 - r.0))
-        .fold(0.0, f64::max)
-        * 1.1;
-    let mid = |r: (f64, f64)| 0.5 * (r.0 + r.1);
-    let (mx, my, mz) = (mid(xr), mid(yr), mid(zr));
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
-        root.fill(&WHITE).map_err(&e)?;
+) -> Result<Plot, ReportError> {
+    render(&Poses3d { title, cams, size })
+}
+
+struct Poses3d<'a> {
+    title: &'a str,
+    cams: &'a [CameraGlyph],
+    size: (u32, u32),
+}
+
+impl Draw for Poses3d<'_> {
+    fn title(&self) -> &str {
+        self.title
+    }
+
+    fn size(&self) -> (u32, u32) {
+        self.size
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), ReportError> {
+        let Poses3d { title, cams, .. } = *self;
+        let e = perr(title);
+        let all = || {
+            cams.iter()
+                .flat_map(|c| std::iter::once(c.centre).chain(c.corners).chain(c.nominal))
+        };
+        let r = |k: usize| extent(all().map(|p| p[k])).unwrap_or((-1.0, 1.0));
+        let (xr, yr, zr) = (r(0), r(1), r(2));
+        let half = [xr, yr, zr]
+            .iter()
+            .map(|r| 0.5 * (r.1 - r.0))
+            .fold(0.0, f64::max)
+            * 1.1;
+        let mid = |r: (f64, f64)| 0.5 * (r.0 + r.1);
+        let (mx, my, mz) = (mid(xr), mid(yr), mid(zr));
         // Plotters' 3-D y axis points up; the rig's y points down: plot (x, z, −y).
-        let mut ch = ChartBuilder::on(&root)
+        let mut ch = ChartBuilder::on(root)
             .caption(title, (FONT, 16))
             .margin(10)
             .build_cartesian_3d(
@@ -651,9 +855,8 @@ pub fn poses_3d(
             )))
             .map_err(&e)?;
         }
-        root.present().map_err(&e)?;
+        Ok(())
     }
-    Ok(svg)
 }
 
 /// Grouped bars per category, with an optional horizontal limit line (e.g. tolerance = 1).
@@ -664,23 +867,49 @@ pub fn bars(
     groups: &[(String, Vec<f64>, RGBColor)],
     limit: Option<(f64, &str)>,
     size: (u32, u32),
-) -> Result<String, ReportError> {
-    let e = perr(title);
-    let top = groups
-        .iter()
-        .flat_map(|g| g.1.iter().copied())
-        .chain(limit.map(|l| l.0))
-        .filter(|v| v.is_finite())
-        .fold(0.0f64, f64::max)
-        .max(f64::MIN_POSITIVE)
-        * 1.12;
-    let n = categories.len().max(1);
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
-        root.fill(&WHITE).map_err(&e)?;
+) -> Result<Plot, ReportError> {
+    render(&Bars {
+        title,
+        y_label,
+        categories,
+        groups,
+        limit,
+        size,
+    })
+}
+
+struct Bars<'a> {
+    title: &'a str,
+    y_label: &'a str,
+    categories: &'a [String],
+    groups: &'a [(String, Vec<f64>, RGBColor)],
+    limit: Option<(f64, &'a str)>,
+    size: (u32, u32),
+}
+
+impl Draw for Bars<'_> {
+    fn title(&self) -> &str {
+        self.title
+    }
+
+    fn size(&self) -> (u32, u32) {
+        self.size
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), ReportError> {
+        let Bars { title, y_label, categories, groups, limit, .. } = *self;
+        let e = perr(title);
+        let top = groups
+            .iter()
+            .flat_map(|g| g.1.iter().copied())
+            .chain(limit.map(|l| l.0))
+            .filter(|v| v.is_finite())
+            .fold(0.0f64, f64::max)
+            .max(f64::MIN_POSITIVE)
+            * 1.12;
+        let n = categories.len().max(1);
         let cats = categories.to_vec();
-        let mut ch = ChartBuilder::on(&root)
+        let mut ch = ChartBuilder::on(root)
             .caption(title, (FONT, 16))
             .margin(10)
             .x_label_area_size(34)
@@ -731,9 +960,8 @@ pub fn bars(
             .label_font((FONT, 11))
             .draw()
             .map_err(&e)?;
-        root.present().map_err(&e)?;
+        Ok(())
     }
-    Ok(svg)
 }
 
 /// One series of a [`curve_chart`].
@@ -770,33 +998,43 @@ fn log_range(r: (f64, f64)) -> std::ops::Range<f64> {
 
 /// Draws a [`CurveChart`]. Non-positive values on a log axis are left out; a chart with no
 /// point left is an error.
-pub fn curve_chart(c: &CurveChart) -> Result<String, ReportError> {
-    let e = perr(&c.title);
-    let keep_x = |x: f64| x.is_finite() && (!c.log_x || x > 0.0);
-    let keep_y = |y: f64| y.is_finite() && (!c.log_y || y > 0.0);
-    let pts = || {
-        c.series
-            .iter()
-            .flat_map(|s| s.points.iter().copied())
-            .filter(|p| keep_x(p.0) && keep_y(p.1))
-    };
-    let xs = extent(pts().map(|p| p.0));
-    let ys = extent(
-        pts()
-            .map(|p| p.1)
-            .chain(c.hlines.iter().map(|h| h.0).filter(|&y| keep_y(y))),
-    );
-    let (Some(xr), Some(yr)) = (xs, ys) else {
-        return Err(ReportError::Plot {
-            title: c.title.clone(),
-            what: "no finite points".into(),
-        });
-    };
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, c.size).into_drawing_area();
-        root.fill(&WHITE).map_err(&e)?;
-        let mut b = ChartBuilder::on(&root);
+pub fn curve_chart(c: &CurveChart) -> Result<Plot, ReportError> {
+    render(c)
+}
+
+impl Draw for CurveChart {
+    fn title(&self) -> &str {
+        &self.title
+    }
+
+    fn size(&self) -> (u32, u32) {
+        self.size
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), ReportError> {
+        let c = self;
+        let e = perr(&c.title);
+        let keep_x = |x: f64| x.is_finite() && (!c.log_x || x > 0.0);
+        let keep_y = |y: f64| y.is_finite() && (!c.log_y || y > 0.0);
+        let pts = || {
+            c.series
+                .iter()
+                .flat_map(|s| s.points.iter().copied())
+                .filter(|p| keep_x(p.0) && keep_y(p.1))
+        };
+        let xs = extent(pts().map(|p| p.0));
+        let ys = extent(
+            pts()
+                .map(|p| p.1)
+                .chain(c.hlines.iter().map(|h| h.0).filter(|&y| keep_y(y))),
+        );
+        let (Some(xr), Some(yr)) = (xs, ys) else {
+            return Err(ReportError::Plot {
+                title: c.title.clone(),
+                what: "no finite points".into(),
+            });
+        };
+        let mut b = ChartBuilder::on(root);
         b.caption(&c.title, (FONT, 15))
             .margin(10)
             .x_label_area_size(38)
@@ -890,9 +1128,8 @@ pub fn curve_chart(c: &CurveChart) -> Result<String, ReportError> {
             (false, true) => draw!(xl..xh, (yl..yh).log_scale()),
             (true, true) => draw!((xl..xh).log_scale(), (yl..yh).log_scale()),
         }
-        root.present().map_err(&e)?;
+        Ok(())
     }
-    Ok(svg)
 }
 
 #[cfg(test)]
@@ -915,7 +1152,8 @@ mod tests {
             hlines: vec![(15.0, "goal".into())],
             size: (400, 300),
         })
-        .unwrap();
+        .unwrap()
+        .svg;
         assert!(
             s.starts_with("<svg") && s.contains("PSNR &amp; time"),
             "{}",
@@ -942,7 +1180,8 @@ mod tests {
             unit: "px",
             width_px: 400,
         })
-        .unwrap();
+        .unwrap()
+        .svg;
         // The lowest cell is the ramp's low end, the grey one has no value.
         let lo = parallax_calib::report::ramp_rgb(0.0);
         assert!(
@@ -981,7 +1220,9 @@ mod tests {
         };
         for (lx, ly) in [(false, false), (true, false), (false, true), (true, true)] {
             let s =
-                curve_chart(&chart(lx, ly, vec![(0.1, 0.3), (1.0, 0.05), (0.0, -1.0)])).unwrap();
+                curve_chart(&chart(lx, ly, vec![(0.1, 0.3), (1.0, 0.05), (0.0, -1.0)]))
+                    .unwrap()
+                    .svg;
             assert!(
                 s.starts_with("<svg") && s.contains("mrcal (reference)"),
                 "log {lx} {ly}"
@@ -996,7 +1237,9 @@ mod tests {
         }
         // Only non-positive points on a log axis and a log line out of range: nothing to draw
         // for the series, the reference still is.
-        let s = curve_chart(&chart(true, true, vec![(0.0, 1.0), (-1.0, 2.0)])).unwrap();
+        let s = curve_chart(&chart(true, true, vec![(0.0, 1.0), (-1.0, 2.0)]))
+            .unwrap()
+            .svg;
         assert!(s.contains("ours"));
         let empty = CurveChart {
             series: vec![],
@@ -1005,4 +1248,86 @@ mod tests {
         };
         assert!(curve_chart(&empty).is_err());
     }
+
+    fn decode(png: &[u8]) -> (u32, u32, Vec<u8>) {
+        let mut r = png::Decoder::new(std::io::Cursor::new(png))
+            .read_info()
+            .unwrap();
+        let mut buf = vec![0u8; r.output_buffer_size()];
+        let info = r.next_frame(&mut buf).unwrap();
+        assert_eq!(info.color_type, png::ColorType::Rgb);
+        buf.truncate(info.buffer_size());
+        (info.width, info.height, buf)
+    }
+
+    /// A pixel of text: the labels are black on white, antialiased.
+    const DARK: u8 = 96;
+    /// Rows from the top that hold only the caption (margin 10 + 16 px font).
+    const CAPTION_ROWS: usize = 28;
+    /// A 16-px caption of ten characters covers far more than this many dark pixels.
+    const MIN_CAPTION_DARK_PX: usize = 40;
+
+    #[test]
+    fn png_is_the_same_plot_with_its_text_rasterised() {
+        let chart = |title: &str| LineChart {
+            title: title.into(),
+            x_label: "training time, s".into(),
+            y_label: "PSNR dB".into(),
+            series: vec![Series {
+                label: "held-out".into(),
+                points: vec![(0.0, 10.0), (1.0, 20.0), (2.0, 24.0)],
+                color: BLUE_C,
+                markers: true,
+            }],
+            log_y: false,
+            hlines: vec![],
+            size: (420, 300),
+        };
+        let a = line_chart(&chart("PSNR σ µs −y")).unwrap();
+        let b = line_chart(&chart("Other title")).unwrap();
+        let (w, h, pa) = decode(&a.png);
+        assert_eq!((w, h), a.size);
+        assert_eq!(a.size, (420, 300));
+        assert!(
+            a.svg.contains("width=\"420\"") && a.svg.contains("height=\"300\""),
+            "the SVG has the PNG's size"
+        );
+        let (_, _, pb) = decode(&b.png);
+        let row = 3 * w as usize;
+        let dark = |px: &[u8]| {
+            px.chunks_exact(3)
+                .filter(|p| p.iter().all(|&c| c < DARK))
+                .count()
+        };
+        let caption_a = &pa[..CAPTION_ROWS * row];
+        let caption_b = &pb[..CAPTION_ROWS * row];
+        let n = dark(caption_a);
+        assert!(
+            n >= MIN_CAPTION_DARK_PX,
+            "caption band has {n} dark pixels (< {MIN_CAPTION_DARK_PX}): no text in the PNG?"
+        );
+        // Only the caption differs: the two titles are drawn, the rest is the same plot.
+        assert_ne!(caption_a, caption_b, "two titles rasterise the same");
+        // Axis labels and tick numbers are text too.
+        assert!(
+            dark(&pa[CAPTION_ROWS * row..]) > MIN_CAPTION_DARK_PX,
+            "no axis text in the PNG"
+        );
+        // The series is drawn in its colour in the PNG as in the SVG.
+        assert!(pa.chunks_exact(3).any(|p| p == [BLUE_C.0, BLUE_C.1, BLUE_C.2]));
+        assert!(a.svg.contains("#1F6FEB"));
+    }
+
+    #[test]
+    fn the_embedded_font_has_every_character_the_plots_use() {
+        use ab_glyph::Font as _;
+        let font = ab_glyph::FontRef::try_from_slice(ttf_noto_sans::REGULAR).unwrap();
+        // Every non-ASCII character of the report's plot labels and titles and of the bench
+        // curves' labels (src/cli/bench*.rs), and what numbers use (a missing glyph would
+        // rasterise as an empty box).
+        for c in "σµ×−–—…→≤≥°±²·ΔχabcXYZ0123456789%()|/.,:;-+".chars() {
+            assert_ne!(font.glyph_id(c).0, 0, "no glyph for {c:?} (U+{:04X})", c as u32);
+        }
+    }
+
 }

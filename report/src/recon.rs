@@ -256,7 +256,7 @@ fn psnr_curve(
     page.figure(Figure {
         id: "recon-psnr-curve".into(),
         title: "PSNR against training time".into(),
-        content: Content::Svg(svg),
+        content: Content::Plot(svg),
         caption: if removal {
             "Object removal: mean PSNR of the held-out renders outside the object masks (what \
              the field reconstructs) and, where the dataset has the object-free truth, inside \

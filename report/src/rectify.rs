@@ -240,7 +240,7 @@ fn depth_bins(
     page.figure(Figure {
         id: format!("rectify-depth-{key}"),
         title: format!("Residual vertical disparity by depth ({label})"),
-        content: Content::Svg(svg),
+        content: Content::Plot(svg),
         caption: format!(
             "For {what}: the worst adjacent pair's 99th percentile of |Δv| after the common \
              rectification, after a rectification of that pair alone, and the part of the \

@@ -1,5 +1,6 @@
 //! `parallax report RUN_DIR [--out report.html]`: one self-contained HTML page over the output
-//! folders of a run (calibrate, session record, rectify, recon, lightfield, demo; any subset).
+//! folders of a run (calibrate, session record, rectify, recon, lightfield, demo; any subset),
+//! and its plots as PNG and SVG files in the folder beside it.
 
 use std::path::PathBuf;
 
@@ -11,7 +12,8 @@ use clap::Args;
 pub struct ReportArgs {
     /// Run folder: a stage's output folder or a folder holding several (e.g. the demo's --out).
     pub run_dir: PathBuf,
-    /// Where to write the page (default RUN_DIR/report.html).
+    /// Where to write the page (default RUN_DIR/report.html); every plot also goes as a PNG
+    /// and an SVG file into the folder `<name>-plots/` beside it.
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -24,9 +26,12 @@ pub fn run(a: ReportArgs) -> Result<PathBuf> {
         println!("  {:<15} {dir}", kind.title());
     }
     println!(
-        "report: {} figures, {:.1} MB",
+        "report: {} figures, {:.1} MB; {} plot files (PNG and SVG, {:.1} MB) in {}",
         s.figures,
-        s.bytes as f64 / 1e6
+        s.bytes as f64 / 1e6,
+        s.plot_files,
+        s.plot_bytes as f64 / 1e6,
+        s.plots_dir.display()
     );
     println!("{}", s.path.display());
     Ok(s.path)
