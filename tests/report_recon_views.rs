@@ -89,12 +89,8 @@ fn plain_field_run_report_shows_views_beside_renders_and_depth() -> Result<()> {
                 "view {name}: no `{what}` image"
             );
         }
-        let [(cw, ch, cap, cn), (rw, rh, ren, _), (dw, dh, depth, dn)] = [
-            &images[3 * k],
-            &images[3 * k + 1],
-            &images[3 * k + 2],
-        ]
-        .map(|i| i.clone());
+        let [(cw, ch, cap, cn), (rw, rh, ren, _), (dw, dh, depth, dn)] =
+            [&images[3 * k], &images[3 * k + 1], &images[3 * k + 2]].map(|i| i.clone());
         assert!(
             cw >= SHOWN_MIN_W && cw % VIEW_PX == 0,
             "{name}: captured {cw}x{ch} is not the {VIEW_PX}-px view enlarged to ≥ {SHOWN_MIN_W} px"
@@ -138,7 +134,10 @@ fn plain_field_run_report_shows_views_beside_renders_and_depth() -> Result<()> {
     );
     let linked = html.matches("class=\"plotfile\"").count();
     let on_disk = std::fs::read_dir(&plots)?.count();
-    assert_eq!(linked, on_disk, "every plot file is linked, every link a file");
+    assert_eq!(
+        linked, on_disk,
+        "every plot file is linked, every link a file"
+    );
 
     let Some(chrome) = report_support::chromium() else {
         if parallax_core::require_tools() {
@@ -150,7 +149,11 @@ fn plain_field_run_report_shows_views_beside_renders_and_depth() -> Result<()> {
     let v = report_support::check_page(&chrome, &page, &tmp)?;
     assert_eq!(v.broken, Some(0), "broken images: {}", v.text);
     assert_eq!(v.errors, Some(0), "errors in the page: {}", v.text);
-    assert!(v.console_errors.is_empty(), "console: {:?}", v.console_errors);
+    assert!(
+        v.console_errors.is_empty(),
+        "console: {:?}",
+        v.console_errors
+    );
     assert!(
         v.images.is_some_and(|n| n >= 3 * shown),
         "images: {}",

@@ -248,8 +248,14 @@ mod tests {
             plot_files,
         } = crate::build_report(&root, "plots/").unwrap();
         assert_eq!(
-            plot_files.iter().map(|f| f.name.as_str()).collect::<Vec<_>>(),
-            ["bench-calib-budget-array8.png", "bench-calib-budget-array8.svg"]
+            plot_files
+                .iter()
+                .map(|f| f.name.as_str())
+                .collect::<Vec<_>>(),
+            [
+                "bench-calib-budget-array8.png",
+                "bench-calib-budget-array8.svg"
+            ]
         );
         assert_eq!(
             summary.figures, 1,

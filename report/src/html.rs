@@ -220,8 +220,7 @@ impl Page {
                     fig_id.to_string()
                 };
                 let mut links = String::new();
-                for (ext, bytes) in [("png", p.png.clone()), ("svg", p.svg.clone().into_bytes())]
-                {
+                for (ext, bytes) in [("png", p.png.clone()), ("svg", p.svg.clone().into_bytes())] {
                     let file = format!("{name}.{ext}");
                     let _ = write!(
                         links,
@@ -372,7 +371,10 @@ mod tests {
             "&lt;a href=&quot;x&quot;&gt;&amp;&#39;"
         );
         assert_eq!(slug("Calibration — cam 3/x"), "calibration-cam-3-x");
-        assert_eq!(url_path("my report-plots/a b#.png"), "my%20report-plots/a%20b%23.png");
+        assert_eq!(
+            url_path("my report-plots/a b#.png"),
+            "my%20report-plots/a%20b%23.png"
+        );
         let plot = |t: &str| crate::plot::Plot {
             title: t.into(),
             svg: format!("<svg><text>{t}</text></svg>"),
@@ -420,7 +422,14 @@ mod tests {
         let names: Vec<&str> = files.iter().map(|f| f.name.as_str()).collect();
         assert_eq!(
             names,
-            ["fig-one-2.png", "fig-one-2.svg", "two-1.png", "two-1.svg", "two-2.png", "two-2.svg"]
+            [
+                "fig-one-2.png",
+                "fig-one-2.svg",
+                "two-1.png",
+                "two-1.svg",
+                "two-2.png",
+                "two-2.svg"
+            ]
         );
         assert_eq!(files[0].bytes, vec![0x89, b'P']);
         assert_eq!(files[1].bytes, b"<svg><text>one</text></svg>");

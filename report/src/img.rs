@@ -296,13 +296,17 @@ impl Rgb {
         }
     }
 
-    /// PNG bytes (8-bit RGB).
+    /// PNG bytes (8-bit RGB). Filters are chosen per row and deflate runs at its best
+    /// level: plots (flat colours, thin lines) come out about half the size of the default
+    /// settings', and every image of the report is encoded once.
     pub fn to_png(&self) -> Result<Vec<u8>, ReportError> {
         let mut out = Vec::new();
         {
             let mut enc = png::Encoder::new(&mut out, self.width, self.height);
             enc.set_color(png::ColorType::Rgb);
             enc.set_depth(png::BitDepth::Eight);
+            enc.set_compression(png::Compression::Best);
+            enc.set_adaptive_filter(png::AdaptiveFilterType::Adaptive);
             let mut wr = enc.write_header().map_err(|e| ReportError::Image {
                 path: "<encoded PNG>".into(),
                 what: e.to_string(),

@@ -166,9 +166,7 @@ pub fn write_report(run_dir: &Path, out: Option<&Path>) -> Result<ReportSummary,
     std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
     for e in std::fs::read_dir(&dir).map_err(io_err(&dir))? {
         let p = e.map_err(io_err(&dir))?.path();
-        let ours = p
-            .extension()
-            .is_some_and(|x| x == "png" || x == "svg");
+        let ours = p.extension().is_some_and(|x| x == "png" || x == "svg");
         if ours && p.is_file() {
             std::fs::remove_file(&p).map_err(io_err(&p))?;
         }

@@ -205,6 +205,8 @@ impl Draw for LineChart {
                 .build_cartesian_2d(x_range.clone(), y_range.log_scale())
                 .map_err(&e)?;
             ch.configure_mesh()
+                .label_style((FONT, LABEL_PX))
+                .axis_desc_style((FONT, LABEL_PX))
                 .x_desc(&c.x_label)
                 .y_desc(&c.y_label)
                 .y_label_formatter(&|v| format!("{v:.3}"))
@@ -217,6 +219,8 @@ impl Draw for LineChart {
                 .build_cartesian_2d(x_range.clone(), padded(yr, 0.06))
                 .map_err(&e)?;
             ch.configure_mesh()
+                .label_style((FONT, LABEL_PX))
+                .axis_desc_style((FONT, LABEL_PX))
                 .x_desc(&c.x_label)
                 .y_desc(&c.y_label)
                 .light_line_style(RGBColor(235, 238, 242))
@@ -314,7 +318,14 @@ impl Draw for Histogram<'_> {
     }
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), ReportError> {
-        let Histogram { title, x_label, values, bins, color, .. } = *self;
+        let Histogram {
+            title,
+            x_label,
+            values,
+            bins,
+            color,
+            ..
+        } = *self;
         let e = perr(title);
         let Some((lo, hi)) = extent(values.iter().copied()) else {
             return Err(ReportError::Plot {
@@ -337,6 +348,8 @@ impl Draw for Histogram<'_> {
             .build_cartesian_2d(lo..hi, 0.0..top * 1.08)
             .map_err(&e)?;
         ch.configure_mesh()
+            .label_style((FONT, LABEL_PX))
+            .axis_desc_style((FONT, LABEL_PX))
             .x_desc(x_label)
             .y_desc("count")
             .light_line_style(RGBColor(235, 238, 242))
@@ -363,6 +376,10 @@ pub struct HeatMap<'a> {
     pub unit: &'a str,
     pub width_px: u32,
 }
+
+/// Size of tick labels and axis descriptions where plotters' area-relative default would be
+/// too small to read, px.
+const LABEL_PX: u32 = 11;
 
 /// Width of the colour bar beside a map, px.
 const COLOUR_BAR_W: u32 = 96;
@@ -409,6 +426,8 @@ impl Draw for HeatMap<'_> {
             .build_cartesian_2d(0.0..h.image_w, h.image_h..0.0)
             .map_err(&e)?;
         ch.configure_mesh()
+            .label_style((FONT, LABEL_PX))
+            .axis_desc_style((FONT, LABEL_PX))
             .disable_mesh()
             .x_labels(5)
             .y_labels(5)
@@ -459,8 +478,11 @@ fn colour_bar<DB: DrawingBackend>(
         .disable_x_axis()
         .y_labels(6)
         .y_label_formatter(&|v| format_sig(*v))
+        // Explicit sizes: plotters' defaults scale with the area, and this one is narrow
+        // (its tick labels came out 3 px high).
+        .y_label_style((FONT, LABEL_PX))
         .y_desc(unit)
-        .axis_desc_style((FONT, 11))
+        .axis_desc_style((FONT, LABEL_PX))
         .draw()
         .map_err(e)?;
     const STEPS: usize = 64;
@@ -569,6 +591,8 @@ impl Draw for VectorField<'_> {
             .build_cartesian_2d(0.0..image_w, image_h..0.0)
             .map_err(&e)?;
         ch.configure_mesh()
+            .label_style((FONT, LABEL_PX))
+            .axis_desc_style((FONT, LABEL_PX))
             .light_line_style(RGBColor(240, 242, 245))
             .x_labels(5)
             .y_labels(5)
@@ -654,7 +678,13 @@ impl Draw for Timeline<'_> {
     }
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), ReportError> {
-        let Timeline { title, cameras, times_s, status, .. } = *self;
+        let Timeline {
+            title,
+            cameras,
+            times_s,
+            status,
+            ..
+        } = *self;
         let e = perr(title);
         let Some((t0, t1)) = extent(times_s.iter().copied()) else {
             return Err(ReportError::Plot {
@@ -684,6 +714,8 @@ impl Draw for Timeline<'_> {
             .build_cartesian_2d(t0..t1 + dt, -0.5..cameras.len() as f64 - 0.5)
             .map_err(&e)?;
         ch.configure_mesh()
+            .label_style((FONT, LABEL_PX))
+            .axis_desc_style((FONT, LABEL_PX))
             .disable_y_mesh()
             .y_labels(cameras.len().max(1))
             .y_label_formatter(&|v| {
@@ -757,11 +789,7 @@ pub struct CameraGlyph {
 
 /// Camera frusta in 3-D (a fixed oblique projection; rig frame, y down as in the cameras),
 /// nominal centres as grey crosses, cameras outside tolerance in red.
-pub fn poses_3d(
-    title: &str,
-    cams: &[CameraGlyph],
-    size: (u32, u32),
-) -> Result<Plot, ReportError> {
+pub fn poses_3d(title: &str, cams: &[CameraGlyph], size: (u32, u32)) -> Result<Plot, ReportError> {
     render(&Poses3d { title, cams, size })
 }
 
@@ -897,7 +925,14 @@ impl Draw for Bars<'_> {
     }
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), ReportError> {
-        let Bars { title, y_label, categories, groups, limit, .. } = *self;
+        let Bars {
+            title,
+            y_label,
+            categories,
+            groups,
+            limit,
+            ..
+        } = *self;
         let e = perr(title);
         let top = groups
             .iter()
@@ -917,6 +952,8 @@ impl Draw for Bars<'_> {
             .build_cartesian_2d(-0.5..n as f64 - 0.5, 0.0..top)
             .map_err(&e)?;
         ch.configure_mesh()
+            .label_style((FONT, LABEL_PX))
+            .axis_desc_style((FONT, LABEL_PX))
             .disable_x_mesh()
             .x_labels(n)
             .x_label_formatter(&|v| {
@@ -1057,6 +1094,8 @@ impl Draw for CurveChart {
             ($xr:expr, $yr:expr) => {{
                 let mut ch = b.build_cartesian_2d($xr, $yr).map_err(&e)?;
                 ch.configure_mesh()
+                    .label_style((FONT, LABEL_PX))
+                    .axis_desc_style((FONT, LABEL_PX))
                     .x_desc(&c.x_label)
                     .y_desc(&c.y_label)
                     .x_label_formatter(&|v| format_sig(*v))
@@ -1219,10 +1258,9 @@ mod tests {
             size: (400, 300),
         };
         for (lx, ly) in [(false, false), (true, false), (false, true), (true, true)] {
-            let s =
-                curve_chart(&chart(lx, ly, vec![(0.1, 0.3), (1.0, 0.05), (0.0, -1.0)]))
-                    .unwrap()
-                    .svg;
+            let s = curve_chart(&chart(lx, ly, vec![(0.1, 0.3), (1.0, 0.05), (0.0, -1.0)]))
+                .unwrap()
+                .svg;
             assert!(
                 s.starts_with("<svg") && s.contains("mrcal (reference)"),
                 "log {lx} {ly}"
@@ -1314,7 +1352,9 @@ mod tests {
             "no axis text in the PNG"
         );
         // The series is drawn in its colour in the PNG as in the SVG.
-        assert!(pa.chunks_exact(3).any(|p| p == [BLUE_C.0, BLUE_C.1, BLUE_C.2]));
+        assert!(pa
+            .chunks_exact(3)
+            .any(|p| p == [BLUE_C.0, BLUE_C.1, BLUE_C.2]));
         assert!(a.svg.contains("#1F6FEB"));
     }
 
@@ -1326,8 +1366,106 @@ mod tests {
         // curves' labels (src/cli/bench*.rs), and what numbers use (a missing glyph would
         // rasterise as an empty box).
         for c in "σµ×−–—…→≤≥°±²·ΔχabcXYZ0123456789%()|/.,:;-+".chars() {
-            assert_ne!(font.glyph_id(c).0, 0, "no glyph for {c:?} (U+{:04X})", c as u32);
+            assert_ne!(
+                font.glyph_id(c).0,
+                0,
+                "no glyph for {c:?} (U+{:04X})",
+                c as u32
+            );
         }
     }
 
+    /// Smallest readable label, px: plotters sizes unstyled labels by the area, which in a
+    /// narrow area (a colour bar) gives unreadable text.
+    const MIN_TEXT_PX: f64 = 8.0;
+
+    #[test]
+    fn every_chart_kind_draws_readable_text_in_both_formats() {
+        let grid = vec![vec![Some(0.0), Some(0.5), Some(1.0)]; 3];
+        let heat = HeatMap {
+            title: "σ map",
+            grid: &grid,
+            image_w: 640.0,
+            image_h: 480.0,
+            min: 0.0,
+            max: 0.03,
+            unit: "σ px",
+            width_px: 380,
+        };
+        let arrows = [Arrow {
+            u: 100.0,
+            v: 100.0,
+            du: 0.1,
+            dv: -0.2,
+        }];
+        let glyph = CameraGlyph {
+            label: "0".into(),
+            centre: [0.0; 3],
+            corners: [
+                [-0.1, -0.1, 0.2],
+                [0.1, -0.1, 0.2],
+                [0.1, 0.1, 0.2],
+                [-0.1, 0.1, 0.2],
+            ],
+            nominal: Some([0.001, 0.0, 0.0]),
+            within_tolerance: Some(true),
+        };
+        let cams = ["c0".to_string(), "c1".to_string()];
+        let status = vec![vec![FrameStatus::Ok, FrameStatus::Missing]; 3];
+        let plots = [
+            histogram("skew", "ms", &[0.1, 0.2, 0.2, 0.4], 4, BLUE_C, (400, 300)).unwrap(),
+            heat_map(&heat).unwrap(),
+            vector_field(
+                "vectors",
+                640.0,
+                480.0,
+                &arrows,
+                &[(5.0, 5.0)],
+                100.0,
+                0.3,
+                380,
+            )
+            .unwrap(),
+            timeline("framesets", &cams, &[0.0, 0.1, 0.2], &status, 600).unwrap(),
+            poses_3d("poses", &[glyph], (500, 400)).unwrap(),
+            bars(
+                "pose / tol",
+                "fraction",
+                &cams,
+                &[("rotation".into(), vec![0.2, 1.3], BLUE_C)],
+                Some((1.0, "tolerance")),
+                (400, 300),
+            )
+            .unwrap(),
+        ];
+        for p in &plots {
+            let (w, h, px) = decode(&p.png);
+            assert_eq!((w, h), p.size, "{}: PNG size", p.title);
+            assert!(
+                p.svg.contains(&format!("width=\"{w}\"")),
+                "{}: SVG size",
+                p.title
+            );
+            assert!(
+                px.chunks_exact(3).any(|q| q.iter().all(|&c| c < DARK)),
+                "{}: no text in the PNG",
+                p.title
+            );
+            let sizes: Vec<f64> = p
+                .svg
+                .split("font-size=\"")
+                .skip(1)
+                .filter_map(|t| t.split('"').next()?.parse().ok())
+                .collect();
+            assert!(!sizes.is_empty(), "{}: no text in the SVG", p.title);
+            let min = sizes.iter().copied().fold(f64::INFINITY, f64::min);
+            assert!(
+                min >= MIN_TEXT_PX,
+                "{}: a label {min} px high (< {MIN_TEXT_PX} px)",
+                p.title
+            );
+        }
+        // The colour bar's numbers are there, at a readable size.
+        assert!(plots[1].svg.contains(">0.030<") || plots[1].svg.contains("0.030"));
+    }
 }
