@@ -268,9 +268,16 @@ fn figure_contents(html: &str) -> Result<()> {
     ] {
         assert!(cam.contains(label), "calib-camera-0 shows no `{label}`");
     }
-    // Poses: frusta with the nominal centres, and the errors against the tolerances.
+    // Poses: frusta with the nominal centres, and each camera's error against its tolerance
+    // (the demo's rig file gives every camera one).
     let poses = fig("calib-poses")?;
-    for label in ["nominal centre", "pose error / tolerance", "(tol 1°)"] {
+    for label in [
+        "nominal centre",
+        "pose error / tolerance",
+        "<dt>camera 0</dt><dd>rotation ",
+        "°), centre ",
+        " mm (tol ",
+    ] {
         assert!(poses.contains(label), "calib-poses shows no `{label}`");
     }
     // Removal: before/after with the mask outlined in every image of the figure.
