@@ -180,9 +180,12 @@ pub fn figure_html<'a>(html: &'a str, id: &str) -> Option<&'a str> {
     Some(&html[start..start + len])
 }
 
+/// A decoded PNG: (width, height, samples, samples per pixel).
+pub type Decoded = (u32, u32, Vec<u8>, usize);
+
 /// Every inline PNG (`data:image/png;base64,…`) in `html`, decoded: (width, height, RGB(A)
 /// samples, samples per pixel).
-pub fn inline_pngs(html: &str) -> Result<Vec<(u32, u32, Vec<u8>, usize)>> {
+pub fn inline_pngs(html: &str) -> Result<Vec<Decoded>> {
     const PREFIX: &str = "data:image/png;base64,";
     let mut out = Vec::new();
     for (i, _) in html.match_indices(PREFIX) {
@@ -221,7 +224,7 @@ pub fn base64_decode(text: &str) -> Result<Vec<u8>> {
 }
 
 /// A PNG decoded: (width, height, samples, samples per pixel).
-pub fn decode_png(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>, usize)> {
+pub fn decode_png(bytes: &[u8]) -> Result<Decoded> {
     let dec = png::Decoder::new(std::io::Cursor::new(bytes));
     let mut r = dec.read_info()?;
     let mut buf = vec![0u8; r.output_buffer_size()];
