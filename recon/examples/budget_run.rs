@@ -3,17 +3,21 @@
 //! PSNR as JSON: for comparing trainer changes quickly.
 //!
 //! `cargo run --release -p parallax-recon --example budget_run -- DATASET SECS [wall|cpu]
-//! [key=value ...]` with keys `grid`, `sh`, `steps`, `jitter` (0/1), `subpixels`, `shrink`
+//! [key=value ...]`; DATASET is a directory or `procedural:SIZE` / `procedural-area:SIZE` (the
+//! procedural bench scene at SIZE² px, 40 training and 10 held-out views). With
+//! keys `grid`, `sh`, `steps`, `jitter` (0/1), `subpixels`, `shrink`
 //! (0/1), `lambda_dist`, `lambda_tv`, `step_ratio`, `lanes`, `batch`, `lr_final`, `lr_density`,
-//! `lr_colour`, `lambda_tv_colour`, `ray_run`, `memory_after_shrink` (0/1).
+//! `lr_colour`, `lambda_tv_colour`, `ray_run`, `memory_after_shrink` (0/1), `stages`.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
+use parallax_recon::bench::process_cpu_secs;
 use parallax_recon::budget::{train_budgeted, BudgetClock, BudgetRequest};
 use parallax_recon::dataset::load_dataset;
 use parallax_recon::field::ShDegree;
 use parallax_recon::metrics::{mean, psnr, ssim};
+use parallax_recon::scene::{ProceduralScene, SceneOptions};
 use parallax_recon::train::{TrainConfig, Trainer};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -46,10 +50,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "jitter" => cfg.pixel_jitter = v == "1",
             "subpixels" => cfg.render_subpixels = v.parse()?,
             "shrink" => req.shrink = v == "1",
-            "lambda_dist" => cfg.lambda_dist = v.parse()?,
+            "lambda_dist" => req.lambda_dist = Some(v.parse()?),
             "lambda_tv" => cfg.lambda_tv = v.parse()?,
             "lambda_tv_colour" => cfg.lambda_tv_colour = v.parse()?,
             "ray_run" => cfg.ray_run = v.parse()?,
+            "stages" => req.upsample_stages = v.parse()?,
             "memory_after_shrink" => req.memory_after_shrink = v == "1",
             "step_ratio" => cfg.step_ratio = v.parse()?,
             "nobudget" => req.budget_secs = None,
@@ -57,11 +62,29 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "batch" => req.batch = Some(v.parse()?),
             "lr_final" => req.lr_final_ratio = Some(v.parse()?),
             "lr_density" => cfg.lr_density = v.parse()?,
-            "lr_colour" => cfg.lr_colour = v.parse()?,
+            "lr_colour" => req.lr_colour = Some(v.parse()?),
             other => return Err(format!("unknown key `{other}`").into()),
         }
     }
-    let ds = load_dataset(&dir)?;
+    // `procedural[-area]:SIZE`: the procedural bench scene (40 training, 10 held-out views of
+    // SIZE² px; `-area`: its area-sampled textures), a scene outside ../shared.
+    let ds = match dir.to_str().and_then(|d| d.strip_prefix("procedural")) {
+        Some(rest) => {
+            let (area, size) = match rest.strip_prefix("-area") {
+                Some(r) => (true, r),
+                None => (false, rest),
+            };
+            let size: u32 = size.trim_start_matches(':').parse().unwrap_or(64);
+            let mut scene = ProceduralScene::new(0);
+            scene.area_sampled = area;
+            scene.dataset(&SceneOptions {
+                width: size,
+                height: size,
+                ..Default::default()
+            })?
+        }
+        None => load_dataset(&dir)?,
+    };
     let load_secs = t0.elapsed().as_secs_f64();
     let heldout = |tr: &Trainer| -> (f64, f64) {
         let (mut p, mut q) = (Vec::new(), Vec::new());
@@ -74,8 +97,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         (mean(p).unwrap_or(f64::NAN), mean(q).unwrap_or(f64::NAN))
     };
     let eval = |tr: &Trainer| heldout(tr).0;
-    let run = train_budgeted(&ds, &cfg, &req, Some(&eval), &|s| eprintln!("{s}"));
+    let mut run = train_budgeted(&ds, &cfg, &req, Some(&eval), &|s| eprintln!("{s}"));
     let (p, q) = heldout(&run.trainer);
+    // The final field rendered with 1, 2 and 3 rays per pixel side (each pixel of the images
+    // is the mean over its footprint), with the render's process CPU seconds.
+    let trained_subpixels = run.trainer.cfg.render_subpixels;
+    let subpixel_rows: Vec<serde_json::Value> = [1u32, 2, 3]
+        .iter()
+        .map(|&n| {
+            run.trainer.cfg.render_subpixels = n;
+            let c0 = process_cpu_secs();
+            let (p, q) = heldout(&run.trainer);
+            let cpu = c0.zip(process_cpu_secs()).map(|(a, b)| b - a);
+            serde_json::json!({"subpixels": n, "psnr_db": p, "ssim": q, "render_cpu_secs": cpu})
+        })
+        .collect();
+    run.trainer.cfg.render_subpixels = trained_subpixels;
     // The same metric on (up to) 10 training views: the gap to held-out says whether the field
     // overfits (a large gap) or underfits (a small one).
     let train_psnr = {
@@ -105,6 +142,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "total_wall_secs": t0.elapsed().as_secs_f64(),
         "plan": run.plan,
         "psnr_curve": run.curve,
+        "heldout_by_subpixels": subpixel_rows,
     });
     println!("{}", serde_json::to_string_pretty(&out)?);
     Ok(())

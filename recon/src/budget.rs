@@ -11,8 +11,10 @@
 //! * **Colour degree.** The highest spherical-harmonics degree up to [`BUDGET_MAX_SH`] whose
 //!   coefficients per channel are each seen from [`VIEWS_PER_SH_COEFF`] training views.
 //! * **Schedule.** Learning rates decay with the share of the budget spent; training stops at
-//!   the budget. Explicit `grid`, `sh`, `steps`, `batch` override the choices (`steps` without
-//!   a budget trains exactly that many steps on the step schedule).
+//!   the budget. The colour learning rate ([`BUDGET_LR_COLOUR`]) and the distortion loss
+//!   ([`BUDGET_LAMBDA_DIST`]) are the budget's own unless the caller sets them. Explicit
+//!   `grid`, `sh`, `steps`, `batch` override the choices (`steps` without a budget trains
+//!   exactly that many steps on the step schedule, with the base configuration's losses).
 //!
 //! The run records what it chose and why, and held-out PSNR at [`CURVE_POINTS`] evenly spaced
 //! times (evaluation time is excluded from the budget).
@@ -75,6 +77,17 @@ pub const LANES_PER_THREAD: usize = 2;
 /// jittering.
 pub const BUDGET_LR_FINAL_RATIO: f32 = 0.05;
 
+/// Weight of the Mip-NeRF 360 distortion loss of a budgeted plain field when the caller sets
+/// none (the step schedule's [`TrainConfig::lambda_dist`] is 0). LAMBDA_DIST_DOC
+pub const BUDGET_LAMBDA_DIST: f32 = 1e-2;
+
+/// Colour learning rate of a budgeted plain field when the caller sets none (the step
+/// schedule's [`TrainConfig::lr_colour`] is 0.2). LR_COLOUR_DOC
+pub const BUDGET_LR_COLOUR: f32 = 0.1;
+
+/// With several upsampling stages, the final grid starts at this share of the budget.
+pub const PROGRESSIVE_END_SHARE: f64 = 0.4;
+
 /// The clock a budget is measured on.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -109,6 +122,15 @@ pub struct BudgetRequest {
     /// shrinks, refine the shrunk box's grid up to the footprint or its own memory cap
     /// (off by default: not yet measured against the budget).
     pub memory_after_shrink: bool,
+    /// Upsamplings from the coarse grid to the final one (geometric in resolution, evenly
+    /// spaced in time up to [`PROGRESSIVE_END_SHARE`] of the budget); 0 or 1 = one jump.
+    pub upsample_stages: usize,
+    /// Colour learning rate; `None` = [`BUDGET_LR_COLOUR`] (with a budget) or
+    /// `base.lr_colour` (steps only).
+    pub lr_colour: Option<f32>,
+    /// Weight of the distortion loss; `None` = [`BUDGET_LAMBDA_DIST`] (with a budget) or
+    /// `base.lambda_dist` (steps only).
+    pub lambda_dist: Option<f32>,
 }
 
 /// What the planner chose, and the figures it chose from.
@@ -294,6 +316,16 @@ pub fn train_budgeted(
             (None, Some(_)) => BUDGET_LR_FINAL_RATIO,
             (None, None) => base.lr_final_ratio,
         },
+        lr_colour: match (req.lr_colour, budget) {
+            (Some(l), _) => l,
+            (None, Some(_)) => BUDGET_LR_COLOUR,
+            (None, None) => base.lr_colour,
+        },
+        lambda_dist: match (req.lambda_dist, budget) {
+            (Some(l), _) => l,
+            (None, Some(_)) => BUDGET_LAMBDA_DIST,
+            (None, None) => base.lambda_dist,
+        },
         ..base.clone()
     };
     match (budget, steps_cap) {
@@ -311,6 +343,12 @@ pub fn train_budgeted(
         reasons.push(format!(
             "learning rates decay to {} of their start by the end of the budget",
             cfg.lr_final_ratio
+        ));
+    }
+    if budget.is_some() {
+        reasons.push(format!(
+            "colour learning rate {}, distortion loss weight {}",
+            cfg.lr_colour, cfg.lambda_dist
         ));
     }
     let mut plan = BudgetPlan {
@@ -343,6 +381,8 @@ pub fn train_budgeted(
         (0.0, 0usize, 0u64, 0usize);
     let mut upsampled = budget.is_none();
     let mut stopped_by = "steps";
+    // Pending (seconds, resolution) upsamplings after the coarse stage.
+    let mut stage_plan: Vec<(f64, usize)> = Vec::new();
     loop {
         if steps_cap.is_some_and(|s| tr.step >= s) {
             break;
@@ -427,7 +467,38 @@ pub fn train_budgeted(
                     "budget: coarse {coarse_res} -> grid {final_res} at {secs:.1} s, step {}",
                     tr.step
                 ));
-                tr.upsample_to(final_res);
+                // Stage j of k trains resolution coarse·(final/coarse)^(j/k) from an evenly
+                // spaced time between now and PROGRESSIVE_END_SHARE of the budget.
+                let stages = req.upsample_stages.max(1);
+                let end = (PROGRESSIVE_END_SHARE * b).max(secs);
+                for j in 1..=stages {
+                    let f = j as f64 / stages as f64;
+                    let r = (coarse_now as f64 * (final_res as f64 / coarse_now as f64).powf(f))
+                        .round() as usize;
+                    let at = if stages == 1 {
+                        secs
+                    } else {
+                        secs + (end - secs) * (j - 1) as f64 / (stages - 1) as f64
+                    };
+                    stage_plan.push((at, r.max(coarse_now)));
+                }
+                if stages > 1 {
+                    plan.reasons.push(format!(
+                        "{stages} upsampling stages: {}",
+                        stage_plan
+                            .iter()
+                            .map(|(at, r)| format!("grid {r} from {at:.1} s"))
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ));
+                }
+            }
+            while let Some(&(at, r)) = stage_plan.first() {
+                if secs < at {
+                    break;
+                }
+                stage_plan.remove(0);
+                tr.upsample_to(r);
             }
         }
         let t0 = Instant::now();
@@ -543,6 +614,11 @@ mod tests {
         let run = train_budgeted(&ds, &TrainConfig::default(), &req, None, &|_| {});
         assert_eq!((run.steps, run.stopped_by), (12, "steps"));
         assert_eq!(run.plan.grid_res, 12);
+        // Without a budget the base configuration's losses stand.
+        assert_eq!(
+            run.trainer.cfg.lambda_dist,
+            TrainConfig::default().lambda_dist
+        );
         assert!(run.curve.is_empty());
     }
 
@@ -570,6 +646,8 @@ mod tests {
         assert!(run.plan.grid_res >= MIN_GRID_RES.min(run.plan.detail_res));
         assert!(run.plan.grid_res <= run.plan.detail_res.min(run.plan.memory_res));
         assert_eq!(run.plan.sh_degree, 0, "8 views are too few for SH 1");
+        assert_eq!(run.trainer.cfg.lambda_dist, BUDGET_LAMBDA_DIST);
+        assert_eq!(run.trainer.cfg.lr_colour, BUDGET_LR_COLOUR);
         assert!(!run.plan.reasons.is_empty());
         assert!(
             (2..=CURVE_POINTS + 1).contains(&run.curve.len()),

@@ -465,4 +465,57 @@ mod tests {
         };
         check(&gpu, &f0, None, &m_all, "SH0 no termination");
     }
+    /// Subpixel renders average n² GPU rays per pixel: a ray whose sample count flips (see
+    /// [`MAX_COUNT_FLIPS`]) moves its pixel by a share of its 1/n² weight, far below this.
+    const SUBPIXEL_RENDER_MIN_DB: f64 = 60.0;
+
+    #[test]
+    fn gpu_subpixel_render_matches_cpu() {
+        use crate::metrics::psnr;
+        use crate::scene::{ProceduralScene, SceneOptions};
+        use crate::train::{TrainConfig, TrainView, Trainer};
+        let Some(gpu) = renderer_or_skip() else {
+            return;
+        };
+        let ds = ProceduralScene::new(0)
+            .dataset(&SceneOptions {
+                width: 16,
+                height: 16,
+                train_views: 6,
+                test_views: 1,
+                supersample: 1,
+                ..Default::default()
+            })
+            .unwrap();
+        let views = ds.train.iter().map(TrainView::from_view).collect();
+        let cfg = TrainConfig {
+            grid_res: 16,
+            coarse_res: 16,
+            upsample_steps: vec![],
+            sh: ShDegree::One,
+            steps: 20,
+            batch_rays: 512,
+            render_subpixels: 2,
+            ..Default::default()
+        };
+        let mut tr = Trainer::new(cfg, ds.scene_box, views, ds.background);
+        for _ in 0..20 {
+            tr.train_step();
+        }
+        let cam = &ds.test[0].camera;
+        let cpu = tr.render(cam, ds.background);
+        let got = tr.render_gpu(&gpu, cam, ds.background).unwrap();
+        let p = psnr(&got.rgb, &cpu.rgb, None).unwrap();
+        assert!(
+            p >= SUBPIXEL_RENDER_MIN_DB,
+            "2x2 subpixel render: gpu vs cpu {p} dB < {SUBPIXEL_RENDER_MIN_DB} dB"
+        );
+        // And it is not the centre-ray render.
+        tr.cfg.render_subpixels = 1;
+        let centre = tr.render_gpu(&gpu, cam, ds.background).unwrap();
+        assert_ne!(
+            centre.rgb.data, got.rgb.data,
+            "subpixels ignored on the GPU"
+        );
+    }
 }

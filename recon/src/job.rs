@@ -660,6 +660,7 @@ fn run_field(
         steps: t.steps,
         batch: Some(t.batch),
         shrink: !t.no_shrink,
+        lambda_dist: t.lambda_dist,
         ..Default::default()
     };
     let heldout = |tr: &Trainer| -> f64 {

@@ -82,8 +82,8 @@ pub struct TrainConfig {
     /// (parallelism is capped at this many threads).
     pub lanes: usize,
     /// Training rays start at a uniformly random point of their pixel (through the pixel's
-    /// ray differentials) instead of its centre (off by default: see
-    /// [`DEFAULT_RENDER_SUBPIXELS`]).
+    /// ray differentials) instead of its centre (off by default: 1.4 dB worse on lego_100,
+    /// see [`DEFAULT_RENDER_SUBPIXELS`]).
     pub pixel_jitter: bool,
     /// Rays per pixel side at evaluation (stratified over the pixel, averaged); 1 = the centre
     /// ray only.
@@ -266,11 +266,14 @@ struct Adam {
     t: i32,
 }
 
-/// Rays per pixel side of evaluation renders (1 = the centre ray). Pixel jitter with 2 × 2
-/// subpixel renders measured 28.08 dB on lego_100 (grid 96, SH 1, 900 steps) against 29.8 dB
-/// with centre rays: with voxels as large as the pixel footprint the field is already
-/// band-limited at the pixel, and averaging over the pixel blurs it a second time. Both stay
-/// options (`TrainConfig::pixel_jitter`) for grids finer than the footprint.
+/// Rays per pixel side of evaluation renders (1 = the centre ray). The images are area
+/// averages over each pixel, but the planner's grid has at most one vertex per pixel footprint
+/// ([`crate::budget::VERTICES_PER_FOOTPRINT`]), so the trilinear field is already band-limited
+/// at the pixel and averaging over the pixel blurs it a second time. Measured on lego_100
+/// (30 s CPU budget, the two parts separately, each row beside a centre-ray default):
+/// 2 × 2 renders of the default field 28.77 dB against 28.98 dB (3 × 3: 28.69 dB), at 3.5×
+/// the render CPU; pixel jitter in training 27.62 dB (centre renders) and 27.32 dB (2 × 2).
+/// Both stay options (`TrainConfig::pixel_jitter`) for grids finer than the footprint.
 pub const DEFAULT_RENDER_SUBPIXELS: u32 = 1;
 
 /// Lanes of a training step: more than the cores this targets (2 to 8), few enough that
@@ -789,20 +792,11 @@ pub fn render_field_subpixel(
                 };
             }
             let mut acc = RayOutput::default();
-            for sy in 0..n {
-                for sx in 0..n {
-                    let ox = (sx as f32 + 0.5) / n as f32 - 0.5;
-                    let oy = (sy as f32 + 0.5) / n as f32 - 0.5;
-                    let d = fp.offset_dir(rays.dirs[i], i, ox, oy);
-                    let o = forward(field, occ, rays.origins[i], d, march, samples);
-                    for c in 0..3 {
-                        acc.rgb[c] += inv * o.rgb[c];
-                        acc.mv_rgb[c] += inv * o.mv_rgb[c];
-                    }
-                    acc.depth_t += inv * o.depth_t;
-                    acc.opacity += inv * o.opacity;
-                    acc.samples += o.samples;
-                }
+            for s in 0..n * n {
+                let (ox, oy) = subpixel_offset(n, s);
+                let d = fp.offset_dir(rays.dirs[i], i, ox, oy);
+                let o = forward(field, occ, rays.origins[i], d, march, samples);
+                accumulate_subpixel(&mut acc, &o, inv);
             }
             acc
         })
@@ -810,22 +804,79 @@ pub fn render_field_subpixel(
     rendered_from_outputs(field, rays, cam, march, &outs)
 }
 
+/// Offset (pixels from the centre) of subpixel ray `s` (row-major) of `n × n` strata.
+#[inline]
+fn subpixel_offset(n: u32, s: u32) -> (f32, f32) {
+    let (sx, sy) = (s % n, s / n);
+    (
+        (sx as f32 + 0.5) / n as f32 - 0.5,
+        (sy as f32 + 0.5) / n as f32 - 0.5,
+    )
+}
+
+/// Adds `weight` × one subpixel ray's output to a pixel's.
+#[inline]
+fn accumulate_subpixel(acc: &mut RayOutput, o: &RayOutput, weight: f32) {
+    for c in 0..3 {
+        acc.rgb[c] += weight * o.rgb[c];
+        acc.mv_rgb[c] += weight * o.mv_rgb[c];
+    }
+    acc.depth_t += weight * o.depth_t;
+    acc.opacity += weight * o.opacity;
+    acc.samples += o.samples;
+}
+
 #[cfg(feature = "gpu")]
 impl Trainer {
-    /// [`Trainer::render`] on the GPU (the WGSL forward kernel, same sampling and outputs).
+    /// [`Trainer::render`] on the GPU (the WGSL forward kernel, same sampling and outputs,
+    /// `cfg.render_subpixels` included).
     pub fn render_gpu(
         &self,
         gpu: &crate::gpu::GpuRenderer,
         cam: &Camera,
         bg: [f32; 3],
     ) -> crate::Result<Rendered> {
-        gpu.render(
+        let rays = cam.rays();
+        let march = self.eval_march(bg);
+        let n = self.cfg.render_subpixels.max(1);
+        if n == 1 {
+            return gpu.render(&self.field, Some(&self.occupancy), &rays, cam, &march);
+        }
+        // The n × n rays of every pixel in one dispatch, averaged here in the CPU's order.
+        let fp = Footprint::from_rays(&rays, cam.width as usize);
+        let per = (n * n) as usize;
+        let mut origins = Vec::with_capacity(rays.len() * per);
+        let mut dirs = Vec::with_capacity(rays.len() * per);
+        for i in 0..rays.len() {
+            for s in 0..n * n {
+                origins.push(rays.origins[i]);
+                dirs.push(if rays.z_per_t[i] == 0.0 {
+                    [0.0; 3]
+                } else {
+                    let (ox, oy) = subpixel_offset(n, s);
+                    fp.offset_dir(rays.dirs[i], i, ox, oy)
+                });
+            }
+        }
+        let sub = gpu.forward(&self.field, Some(&self.occupancy), &origins, &dirs, &march)?;
+        let inv = 1.0 / per as f32;
+        let outs: Vec<RayOutput> = sub
+            .chunks(per)
+            .map(|px| {
+                let mut acc = RayOutput::default();
+                for o in px {
+                    accumulate_subpixel(&mut acc, o, inv);
+                }
+                acc
+            })
+            .collect();
+        Ok(rendered_from_outputs(
             &self.field,
-            Some(&self.occupancy),
-            &cam.rays(),
+            &rays,
             cam,
-            &self.eval_march(bg),
-        )
+            &march,
+            &outs,
+        ))
     }
 }
 
