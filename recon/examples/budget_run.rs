@@ -74,7 +74,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 Some(r) => (true, r),
                 None => (false, rest),
             };
-            let size: u32 = size.trim_start_matches(':').parse().unwrap_or(64);
+            let size: u32 = match size.trim_start_matches(':') {
+                "" => 64,
+                s => s.parse()?,
+            };
             let mut scene = ProceduralScene::new(0);
             scene.area_sampled = area;
             scene.dataset(&SceneOptions {

@@ -78,11 +78,19 @@ pub const LANES_PER_THREAD: usize = 2;
 pub const BUDGET_LR_FINAL_RATIO: f32 = 0.05;
 
 /// Weight of the Mip-NeRF 360 distortion loss of a budgeted plain field when the caller sets
-/// none (the step schedule's [`TrainConfig::lambda_dist`] is 0). LAMBDA_DIST_DOC
+/// none (the step schedule's [`TrainConfig::lambda_dist`] is 0). On lego_100 (60 s CPU
+/// budget, beside a default run) it reached 30.85 dB against 30.64 dB without, ahead at every
+/// curve point; 3e-2 was no better at 30 s. (The loss pulls each ray's weights onto one
+/// surface, against semi-transparent haze that only the training views' sides constrain.)
 pub const BUDGET_LAMBDA_DIST: f32 = 1e-2;
 
 /// Colour learning rate of a budgeted plain field when the caller sets none (the step
-/// schedule's [`TrainConfig::lr_colour`] is 0.2). LR_COLOUR_DOC
+/// schedule's [`TrainConfig::lr_colour`] is 0.2). With the budget's short, decaying schedule
+/// a lower colour rate stops the colours from chasing each batch's few rays per vertex: on
+/// lego_100 (60 s CPU budget, same batch) 31.65 dB against 30.85 dB at 0.2 (both with
+/// [`BUDGET_LAMBDA_DIST`]), ahead from the first curve point (27.82 against 26.50 dB at 10 s);
+/// 0.05 was level with 0.1 at 15 s (28.56 against 28.44 dB); halving the density rate as well
+/// was 4 dB behind at 5 s.
 pub const BUDGET_LR_COLOUR: f32 = 0.1;
 
 /// With several upsampling stages, the final grid starts at this share of the budget.

@@ -251,7 +251,8 @@ pub struct ReconArgs {
     /// Rays per pixel side of the output and held-out renders (stratified, averaged).
     #[arg(long, default_value_t = parallax_recon::train::DEFAULT_RENDER_SUBPIXELS)]
     pub render_subpixels: u32,
-    /// Weight of the Mip-NeRF 360 distortion loss (default: 0; removal sets its own).
+    /// Weight of the Mip-NeRF 360 distortion loss (default: 1e-2 for a time-budgeted field,
+    /// else 0; removal sets its own).
     #[arg(long)]
     pub lambda_dist: Option<f32>,
     /// Weight of the density total-variation term on touched vertices.
