@@ -666,4 +666,27 @@ mod tests {
         assert_eq!((last.step, last.psnr), (run.steps, run.steps as f64));
         assert!(run.curve.windows(2).all(|w| w[0].t_s <= w[1].t_s));
     }
+    #[test]
+    fn upsampling_stages_reach_the_final_grid() {
+        let ds = tiny();
+        let req = BudgetRequest {
+            budget_secs: Some(3.0),
+            grid: Some(24),
+            batch: Some(256),
+            upsample_stages: 3,
+            ..Default::default()
+        };
+        let run = train_budgeted(&ds, &TrainConfig::default(), &req, None, &|_| {});
+        assert_eq!(run.trainer.field.res, res_for_box(&ds.scene_box, 24));
+        let stages = run
+            .plan
+            .reasons
+            .iter()
+            .find(|r| r.starts_with("3 upsampling stages"))
+            .expect("no stage plan among the reasons");
+        // The coarse grid (MIN_GRID_RES = 16) to 24 in three geometric steps.
+        for g in ["grid 18 ", "grid 21 ", "grid 24 "] {
+            assert!(stages.contains(g), "`{g}` missing from `{stages}`");
+        }
+    }
 }
