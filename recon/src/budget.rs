@@ -131,7 +131,9 @@ pub struct BudgetRequest {
     /// (off by default: not yet measured against the budget).
     pub memory_after_shrink: bool,
     /// Upsamplings from the coarse grid to the final one (geometric in resolution, evenly
-    /// spaced in time up to [`PROGRESSIVE_END_SHARE`] of the budget); 0 or 1 = one jump.
+    /// spaced in time up to [`PROGRESSIVE_END_SHARE`] of the budget); 0 or 1 = one jump. 3 on
+    /// lego_100: 31.85 dB against 31.61 dB at 60 s, 30.65 against 30.07 at 30 s (one run each);
+    /// off until checked on other scenes.
     pub upsample_stages: usize,
     /// Colour learning rate; `None` = [`BUDGET_LR_COLOUR`] (with a budget) or
     /// `base.lr_colour` (steps only).
