@@ -408,6 +408,7 @@ fn studio_12_cameras_record_gather_calibrate() {
                     source: Some(Box::new(source)),
                     storage: dir.join("hosts").join(&h.id),
                     clock_offset_ns: offset,
+                    follow: None,
                 })
                 .await
                 .unwrap(),
@@ -754,8 +755,9 @@ const H0_OFFSET_NS: i64 = -8_000_000;
 const KILL_QUEUE_LOSS: u64 = 5;
 /// The clock step the issue names.
 const STEP_NS: i64 = 5_000_000;
-/// A detected step within this of 5 ms: the estimator's bound on loopback is tens of µs; a
-/// loaded machine's round trips can stretch to a few hundred µs.
+/// A detected step within this of 5 ms, and an offset estimate within this of the truth
+/// before it: the estimator's bound on loopback is tens of µs; a loaded machine's round trips
+/// can stretch to a few hundred µs.
 const STEP_TOL_NS: i64 = 1_000_000;
 
 /// 4 small GREY8 sim cameras per host (the test pattern, 96 px: the smallest that holds its
@@ -846,6 +848,7 @@ fn studio_faults() {
                     source: None,
                     storage: dir.join("hosts").join(h),
                     clock_offset_ns: offset,
+                    follow: None,
                 })
                 .await
                 .unwrap(),
@@ -929,6 +932,15 @@ fn studio_faults() {
             assert!(
                 host_status(&v, h).unwrap().steps.is_empty(),
                 "{h}: a step reported"
+            );
+        }
+        // Heartbeats say how late each host fired (and at which priority).
+        for h in ["h0", "h1", "h2"] {
+            let t = host_status(&v, h).unwrap().fire_timing.clone().unwrap();
+            eprintln!("{h}: heartbeat fire timing {t:?}");
+            assert!(
+                t.fired > 0 && t.late_p50_ns >= 0 && t.late_max_ns >= t.late_p50_ns,
+                "{h}: {t:?}"
             );
         }
         let (manifest, answers) = coordinator.stop_session().await.unwrap();
@@ -1037,7 +1049,12 @@ fn studio_faults() {
     );
     // The step: every h0 trigger fired after the step but timed by the stale offset (the
     // "hosts" share one clock, so the step's moment is known here) is flagged as suspect, and
-    // was indeed mis-timed by about the step; flags name the step and sit just after trigger 30.
+    // was indeed mis-timed by the step; flags name the step and sit just after trigger 30.
+    // A trigger's error against its schedule is the lateness its host recorded (its firing
+    // thread woke late: the scheduler's, tens of µs idle, milliseconds under load) plus the
+    // error of the offset it was timed by. Only the second is the step's, so it is checked
+    // alone, within the estimator's accuracy; the lateness is never negative (the host never
+    // fires early), and whatever it is, the merge below judges the recorded firing times.
     let flagged: std::collections::BTreeSet<u64> = report
         .incomplete
         .iter()
@@ -1055,9 +1072,12 @@ fn studio_faults() {
         if after_step && stale_offset {
             stale += 1;
             let true_fired_ns = r.fired_local_ns - (H0_OFFSET_NS + STEP_NS);
+            let late_ns = r.fired_local_ns - (r.studio_ns + r.offset_ns);
+            let offset_error_ns = true_fired_ns - r.studio_ns - late_ns;
             assert!(
-                (true_fired_ns - r.studio_ns + STEP_NS).abs() < STEP_NS / 2,
-                "h0 trigger {}: fired {} ns off schedule, want about -{STEP_NS}",
+                (offset_error_ns + STEP_NS).abs() <= STEP_TOL_NS,
+                "h0 trigger {}: fired {} ns off schedule, {late_ns} ns of it late by the host's \
+                 record, so its offset was {offset_error_ns} ns off, want -{STEP_NS} ± {STEP_TOL_NS}",
                 r.studio_seq,
                 true_fired_ns - r.studio_ns
             );
@@ -1068,6 +1088,7 @@ fn studio_faults() {
             );
         }
     }
+    check_fire_times(&manifest.parts, &report, studio.rig.sync_tolerance_ns);
     eprintln!("h0 triggers timed by the stale offset: {stale}");
     assert!(
         flagged.iter().all(|&s| (29..=45).contains(&s)),
@@ -1089,6 +1110,86 @@ fn studio_faults() {
     check_gathered_flags(&gathered, &report);
     drop(server);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Firing lateness, and the merge's verdict on it. Each host's trigger log says when it
+/// fired every studio trigger (host clock) and by which offset it timed it, so its lateness
+/// (fired − (schedule + offset)) is its own record, never negative. Late triggers are what
+/// a loaded machine does (this test does not bound them: that would assert the scheduler's
+/// wall time); what the studio promises is that the recorded firing times judge every
+/// frameset: the spread gather reports is the spread of the hosts' logged times in studio
+/// time (the last record per host and trigger, as the merge takes it: a rejoined part's, a
+/// re-logged suspect one), and a frameset beyond the sync tolerance is flagged, never merged.
+fn check_fire_times(
+    parts: &[parallax_studio::HostPart],
+    report: &parallax_studio::GatherReport,
+    tolerance_ns: i64,
+) {
+    let mut fired: std::collections::BTreeMap<(String, u64), i64> = Default::default();
+    for p in parts {
+        let mut late: Vec<i64> = Vec::new();
+        let log = Path::new(&p.dir).join("studio-triggers.jsonl");
+        for r in parallax_studio::manifest::read_triggers(&log).unwrap() {
+            let late_ns = r.fired_local_ns - (r.studio_ns + r.offset_ns);
+            assert!(
+                late_ns >= 0,
+                "{} part {} trigger {}: fired {late_ns} ns before its target",
+                p.host,
+                p.part,
+                r.studio_seq
+            );
+            if r.suspect.is_none() {
+                late.push(late_ns);
+            }
+            fired.insert((p.host.clone(), r.studio_seq), r.fired_studio_ns());
+        }
+        let beyond = late.iter().filter(|&&l| l > tolerance_ns).count();
+        late.sort_unstable();
+        if !late.is_empty() {
+            eprintln!(
+                "{} part {}: {} triggers fired late by p50 {} µs, p99 {} µs, max {} µs; {beyond} \
+                 beyond the tolerance {} µs",
+                p.host,
+                p.part,
+                late.len(),
+                late[late.len() / 2] / 1000,
+                late[(late.len() - 1) * 99 / 100] / 1000,
+                late[late.len() - 1] / 1000,
+                tolerance_ns / 1000
+            );
+        }
+    }
+    let mut per_seq: std::collections::BTreeMap<u64, Vec<i64>> = Default::default();
+    for ((_, seq), t) in fired {
+        per_seq.entry(seq).or_default().push(t);
+    }
+    let incomplete: std::collections::BTreeMap<u64, &parallax_studio::MergedFrameset> = report
+        .incomplete
+        .iter()
+        .map(|f| (f.studio_seq, f))
+        .collect();
+    let mut beyond = 0;
+    for (seq, ts) in &per_seq {
+        let spread = ts.iter().max().unwrap() - ts.iter().min().unwrap();
+        let flagged = incomplete.get(seq).is_some_and(|f| {
+            assert_eq!(
+                f.trigger_spread_ns, spread,
+                "frameset {seq}: gather's spread against the hosts' logs"
+            );
+            f.flags.iter().any(|x| x.contains("trigger spread"))
+        });
+        assert_eq!(
+            flagged,
+            spread > tolerance_ns,
+            "frameset {seq}: spread {spread} ns of the logged firing times, tolerance \
+             {tolerance_ns} ns, flagged {flagged}"
+        );
+        beyond += usize::from(flagged);
+    }
+    eprintln!(
+        "firing times: {} studio triggers, {beyond} spread beyond the tolerance and flagged",
+        per_seq.len()
+    );
 }
 
 // ---- one trigger box -----------------------------------------------------------------------
@@ -1200,12 +1301,9 @@ fn studio_trigger_box() {
     }
     let server = NatsServer::start(&bin, &dir.join("nats")).unwrap();
     let url = server.url();
-    // The box: its firmware's clock starts at `spawn`, so its pulse edges are known on this
-    // machine's monotonic clock to within the spawn call.
-    let before = parallax_core::time::host_mono_now_ns();
+    // The box: its firmware's clock runs on this machine's monotonic clock, so its log gives
+    // every pulse's edge there exactly.
     let mcu = SimulatedMcu::spawn(McuOptions::default()).unwrap();
-    let after = parallax_core::time::host_mono_now_ns();
-    let mcu_t0_ns = (before + after) / 2;
     let box_proc = Child(
         std::process::Command::new(env!("CARGO_BIN_EXE_parallax"))
             .args(["studio", "box", "--studio"])
@@ -1332,11 +1430,7 @@ fn studio_trigger_box() {
         }
     }
     // Not shifted: every gathered frame lies at its own pulse's edge (the firmware's log).
-    let edge: std::collections::BTreeMap<u64, i64> = log
-        .pulses
-        .iter()
-        .map(|&(seq, t_us)| (seq, mcu_t0_ns + t_us as i64 * 1000))
-        .collect();
+    let edge: std::collections::BTreeMap<u64, i64> = log.edges_host_mono_ns().into_iter().collect();
     let reader = SessionReader::open(&gathered).unwrap();
     assert_eq!(reader.manifest().cameras.len(), 12);
     let framesets: std::collections::BTreeSet<u64> =

@@ -34,7 +34,9 @@ use parallax_studio::manifest::{
     append_trigger, HostPart, PartState, TriggerRecord, TriggerSchedule, TRIGGERS_FILE,
 };
 
-use super::proto::{self, Active, BoxPulse, BoxPulses, Command, HostStatus, Reply, RECENT_MISSES};
+use super::proto::{
+    self, Active, BoxPulse, BoxPulses, Command, FireTiming, HostStatus, Reply, RECENT_MISSES,
+};
 use crate::daemon::AppState;
 use crate::record::{SessionKind, SessionOptions};
 use crate::trigger::{FollowedPulse, PulseFeed};
@@ -47,11 +49,24 @@ pub const HEARTBEAT: Duration = Duration::from_millis(200);
 /// The part is re-put into the key-value store every this many heartbeats (and on changes),
 /// so a restarted server gets it back within a second.
 const PART_PUT_EVERY: u64 = 5;
-/// The firing thread sleeps until this close to a trigger, then spins: OS sleeps overshoot by
-/// 50 µs–1 ms under load, well above a trigger's skew budget (the rig's sync tolerance).
-const SPIN_NS: i64 = 2_000_000;
+/// The firing thread sleeps to this long before a trigger's deadline (an absolute
+/// `CLOCK_MONOTONIC` deadline, timer slack 1 ns), then spins to it. A thread woken by its
+/// timer runs within tens of µs on an idle machine; this covers that. It is short on
+/// purpose: a thread that spins through its scheduler slice loses the CPU to every other
+/// runnable thread at the next tick — with 2 ms of spin (session 9) under load 30 on two
+/// cores, triggers fired 8–9 ms late — while a thread that wakes and spins briefly still
+/// runs on the slice its sleep earned.
+const WAKE_MARGIN_NS: i64 = 300_000;
+/// Longest sleep of the firing thread while a trigger is far ahead (how fast a stop, a new
+/// schedule or a better estimate is seen).
+const MAX_NAP_NS: i64 = 10_000_000;
 /// Longest sleep of the idle firing thread (how fast a new schedule or a stop is seen).
 const IDLE_POLL: Duration = Duration::from_millis(2);
+/// The firing thread's real-time priority (SCHED_FIFO, where the process may raise it): low
+/// among real-time threads (kernel IRQ threads run at 50), above every normal thread, so a
+/// loaded machine does not delay its wake-ups. It spins at most [`WAKE_MARGIN_NS`] per
+/// trigger, which the kernel's real-time throttling bounds anyway.
+const FIRE_RT_PRIORITY: libc::c_int = 10;
 /// A pulse heard from the box with no frameset of this host's after this long is missed:
 /// the pipeline's grouping timeout (a frameset's cameras all delivered or given up on) plus a
 /// second for the queues.
@@ -105,6 +120,10 @@ struct Part {
     records: Vec<TriggerRecord>,
     pending: VecDeque<(u64, i64)>,
     state: PartState,
+    /// Lateness of the latest fired triggers (ns, at most [`proto::RECENT_LATENESS`]) and the
+    /// count of this part's triggers fired later than the rig's sync tolerance.
+    late_recent: VecDeque<i64>,
+    late_beyond_tolerance: u64,
 }
 
 impl Part {
@@ -136,6 +155,8 @@ struct Shared {
     clock_from_ptp: AtomicBool,
     /// Trigger-box studios: the box's pulses heard and accounted.
     box_track: Mutex<BoxTrack>,
+    /// The firing thread runs at real-time priority ([`FIRE_RT_PRIORITY`]).
+    fire_realtime: AtomicBool,
 }
 
 /// The box's pulses as this host heard them and what its pipeline made of them.
@@ -254,6 +275,7 @@ impl HostAgent {
             ptp: Mutex::new(None),
             clock_from_ptp: AtomicBool::new(false),
             box_track: Mutex::new(BoxTrack::default()),
+            fire_realtime: AtomicBool::new(false),
         });
         let mut tasks = Vec::new();
         tasks.push(tokio::spawn(clock_task(shared.clone(), client.clone())));
@@ -436,6 +458,8 @@ fn start_part(
         records: Vec::new(),
         pending: triggers.into_iter().collect(),
         state: PartState::Recording,
+        late_recent: VecDeque::new(),
+        late_beyond_tolerance: 0,
     };
     let hp = p.host_part(&sh.cfg.host, &sh.cameras, 0);
     *cur = Some(p);
@@ -779,6 +803,24 @@ fn host_status(sh: &Shared) -> HostStatus {
             .pulses
             .as_ref()
             .map(|_| lock(&sh.box_track).status.clone()),
+        fire_timing: sh.cfg.pulses.is_none().then(|| {
+            let mut late: Vec<i64> = cur
+                .as_ref()
+                .map(|p| p.late_recent.iter().copied().collect())
+                .unwrap_or_default();
+            FireTiming {
+                priority: if sh.fire_realtime.load(Ordering::SeqCst) {
+                    "realtime"
+                } else {
+                    "normal"
+                }
+                .into(),
+                fired: cur.as_ref().map_or(0, |p| p.records.len() as u64),
+                late_p50_ns: parallax_studio::quantile(&mut late, 0.5).unwrap_or(0),
+                late_max_ns: late.iter().copied().max().unwrap_or(0),
+                late_beyond_tolerance: cur.as_ref().map_or(0, |p| p.late_beyond_tolerance),
+            }
+        }),
     }
 }
 
@@ -831,8 +873,64 @@ async fn pulse_task(sh: Arc<Shared>, mut sub: async_nats::Subscriber) {
     }
 }
 
-/// Fires the queued studio triggers on time (host clock = studio time + offset estimate).
+/// Raises the calling thread to [`FIRE_RT_PRIORITY`] (SCHED_FIFO) where the process may,
+/// and sets its timer slack to 1 ns (the default 50 µs lets the kernel coalesce its wake-up
+/// that late). Whether it runs at real-time priority.
+fn firing_thread_scheduling() -> bool {
+    // SAFETY: both calls act on the calling thread only, with valid arguments.
+    unsafe {
+        libc::prctl(
+            libc::PR_SET_TIMERSLACK,
+            1 as libc::c_ulong,
+            0 as libc::c_ulong,
+            0 as libc::c_ulong,
+            0 as libc::c_ulong,
+        );
+        let param = libc::sched_param {
+            sched_priority: FIRE_RT_PRIORITY,
+        };
+        libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) == 0
+    }
+}
+
+/// Sleeps until `CLOCK_MONOTONIC` reads `deadline_ns` (an absolute deadline: time spent
+/// before the call is not slept twice, and a late wake-up is the kernel's alone).
+fn sleep_until_mono(deadline_ns: i64) {
+    let ts = libc::timespec {
+        tv_sec: deadline_ns.div_euclid(1_000_000_000) as libc::time_t,
+        tv_nsec: deadline_ns.rem_euclid(1_000_000_000) as libc::c_long,
+    };
+    // SAFETY: `ts` is a valid timespec; the remaining-time pointer may be null with
+    // TIMER_ABSTIME. An interrupted sleep (EINTR) returns early; the caller re-checks the time.
+    unsafe {
+        libc::clock_nanosleep(
+            libc::CLOCK_MONOTONIC,
+            libc::TIMER_ABSTIME,
+            &ts,
+            std::ptr::null_mut(),
+        );
+    }
+}
+
+/// Fires the queued studio triggers on time (host clock = studio time + offset estimate):
+/// sleeps to [`WAKE_MARGIN_NS`] before each, then spins to it without taking a lock (a
+/// lock holder preempted meanwhile cannot delay the trigger). A trigger whose wake-up came
+/// late anyway fires at once; its log records when it really fired.
 fn firing_loop(sh: Arc<Shared>) {
+    let realtime = firing_thread_scheduling();
+    sh.fire_realtime.store(realtime, Ordering::SeqCst);
+    if realtime {
+        tracing::info!(
+            "host {}: studio triggers fired by a real-time thread (SCHED_FIFO {FIRE_RT_PRIORITY})",
+            sh.cfg.host
+        );
+    } else {
+        tracing::info!(
+            "host {}: studio triggers fired at normal priority (no permission for SCHED_FIFO:              CAP_SYS_NICE); a loaded machine can make them late, which their log records",
+            sh.cfg.host
+        );
+    }
+    let tolerance_ns = sh.app.pipeline.rig().sync_tolerance_ns;
     while !sh.stop.load(Ordering::SeqCst) {
         let next = lock(&sh.part)
             .as_ref()
@@ -847,18 +945,23 @@ fn firing_loop(sh: Arc<Shared>) {
             continue;
         };
         let target = studio_ns + offset_ns;
-        let wait = target - sh.cfg.clock.now_ns();
-        if wait > SPIN_NS {
-            // Sleep in short steps: a stop, or a better estimate, is seen quickly.
-            let nap = (wait - SPIN_NS).min(IDLE_POLL.as_nanos() as i64 * 5);
-            std::thread::sleep(Duration::from_nanos(nap as u64));
+        // The host clock is CLOCK_MONOTONIC plus its (simulated) offset.
+        let deadline_mono_ns = target - sh.cfg.clock.offset_ns();
+        let wait = deadline_mono_ns - host_mono_now_ns();
+        if wait > MAX_NAP_NS + WAKE_MARGIN_NS {
+            // Far ahead: nap, then look again (a stop or a better estimate is seen).
+            sleep_until_mono(host_mono_now_ns() + MAX_NAP_NS);
             continue;
+        }
+        if wait > WAKE_MARGIN_NS {
+            sleep_until_mono(deadline_mono_ns - WAKE_MARGIN_NS);
         }
         while sh.cfg.clock.now_ns() < target {
             std::hint::spin_loop();
         }
         let fired_local_ns = sh.cfg.clock.now_ns();
         let fired = sh.app.pipeline.trigger(1);
+        let late_ns = fired_local_ns - target;
         let mut cur = lock(&sh.part);
         let Some(p) = cur.as_mut() else { continue };
         if p.pending.front() != Some(&(seq, studio_ns)) {
@@ -893,6 +996,24 @@ fn firing_loop(sh: Arc<Shared>) {
                     tracing::error!("host {}: trigger log: {e}", sh.cfg.host);
                 }
                 p.records.push(r);
+                if p.late_recent.len() == proto::RECENT_LATENESS {
+                    p.late_recent.pop_front();
+                }
+                p.late_recent.push_back(late_ns);
+                if late_ns > tolerance_ns {
+                    p.late_beyond_tolerance += 1;
+                    if p.late_beyond_tolerance.is_power_of_two() {
+                        tracing::warn!(
+                            "host {}: studio trigger {seq} fired {} µs late, beyond the sync \
+                             tolerance {} µs ({} so far in this part; the merge flags such \
+                             framesets when the hosts' spread exceeds it)",
+                            sh.cfg.host,
+                            late_ns / 1000,
+                            tolerance_ns / 1000,
+                            p.late_beyond_tolerance
+                        );
+                    }
+                }
             }
             Err(e) => tracing::warn!(
                 "host {}: studio trigger {seq} not fired: {e:#}",

@@ -60,6 +60,29 @@ pub struct BoxPulses {
     pub missed_recent: Vec<u64>,
 }
 
+/// How late a host's firing thread fired its studio triggers, in its heartbeat: lateness is
+/// the host clock when the trigger was handed to the pipeline less its target (studio time +
+/// the offset estimate), as the host recorded it in its trigger log. Never negative: the
+/// thread waits for the target. Counts are over the part being recorded.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FireTiming {
+    /// The firing thread's scheduling: `realtime` (SCHED_FIFO, the process may raise its
+    /// priority: CAP_SYS_NICE or root) or `normal` (a loaded machine can delay its wake-ups by
+    /// milliseconds; those triggers fire late, are logged with their real time and flagged
+    /// by the merge when the hosts' spread exceeds the rig's sync tolerance).
+    pub priority: String,
+    /// Triggers fired in this part.
+    pub fired: u64,
+    /// Median and worst lateness of the latest [`RECENT_LATENESS`] triggers, ns.
+    pub late_p50_ns: i64,
+    pub late_max_ns: i64,
+    /// Triggers of this part fired later than the rig's sync tolerance.
+    pub late_beyond_tolerance: u64,
+}
+
+/// Triggers a heartbeat's [`FireTiming`] quantiles are over.
+pub const RECENT_LATENESS: usize = 256;
+
 /// Missed pulse numbers a heartbeat lists.
 pub const RECENT_MISSES: usize = 32;
 
@@ -154,4 +177,7 @@ pub struct HostStatus {
     /// Hosts following the studio's trigger box: the pulses they saw and missed.
     #[serde(default)]
     pub box_pulses: Option<BoxPulses>,
+    /// Hosts firing studio triggers: how late they fired.
+    #[serde(default)]
+    pub fire_timing: Option<FireTiming>,
 }

@@ -1,6 +1,7 @@
-//! A simulated capture host in this process: a sim rig's pipeline (manual trigger), the
-//! daemon's HTTP API on its own loopback port, and the host agent with its own clock offset.
-//! The studio tests and `parallax bench studio` run several on one machine.
+//! A simulated capture host in this process: a sim rig's pipeline (manual trigger, or
+//! following the studio's trigger box), the daemon's HTTP API on its own loopback port, and
+//! the host agent with its own clock offset. The studio tests and `parallax bench studio` run
+//! several on one machine.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -11,7 +12,7 @@ use parallax_sim::rig::FrameSource;
 
 use super::host::{HostAgent, HostClock, HostConfig};
 use crate::capture::pipeline::{Pipeline, PipelineConfig};
-use crate::capture::registry::open_rig;
+use crate::capture::registry::{open_rig_following, BoxFollow};
 use crate::daemon::AppState;
 
 /// What a simulated host needs.
@@ -24,6 +25,10 @@ pub struct SimHostOptions {
     pub source: Option<Box<dyn FrameSource>>,
     pub storage: PathBuf,
     pub clock_offset_ns: i64,
+    /// Follow the studio's trigger box (its pulses expose the sim cameras, as
+    /// `parallax daemon --studio-sync trigger-box`); `None`: the studio fires software
+    /// triggers.
+    pub follow: Option<BoxFollow>,
 }
 
 /// A running simulated host.
@@ -38,9 +43,11 @@ pub struct SimHost {
 
 impl SimHost {
     pub async fn start(o: SimHostOptions) -> anyhow::Result<SimHost> {
-        let capture = open_rig(&o.rig, o.source)?;
+        let (capture, pulses) = open_rig_following(&o.rig, o.source, o.follow.as_ref())?;
         let mut cfg = PipelineConfig::new(&o.rig, o.storage);
-        cfg.continuous_trigger = false;
+        // As the daemon: the studio fires the trigger, or the box's pulses pace it.
+        cfg.continuous_trigger = pulses.is_some();
+        cfg.trigger_paced_by_source = pulses.is_some();
         let rig = o.rig.clone();
         let pipeline = Pipeline::start(rig, capture, cfg)?;
         let app = Arc::new(AppState::new(pipeline, None));
@@ -61,7 +68,7 @@ impl SimHost {
                 studio: o.studio,
                 host: o.host,
                 clock: clock.clone(),
-                pulses: None,
+                pulses,
             },
             app.clone(),
         )

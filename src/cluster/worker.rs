@@ -15,6 +15,13 @@ use serde::{Deserialize, Serialize};
 /// A job is redelivered to another worker when not acked within this long: an export of a
 /// frameset range takes seconds; a worker killed mid-job must not hold its range for long.
 pub const ACK_WAIT: Duration = Duration::from_secs(60);
+/// Jobs a worker holds at a time: the one it runs. A pull consumer's default batch (200 in
+/// async-nats) lets the first worker take a whole queue of long jobs while the others idle
+/// (`parallax bench studio` measures it: 20 ms jobs ran at one worker's rate with 1, 2 or 4
+/// workers); one at a time costs a pull round trip per job, well under a millisecond against
+/// jobs of seconds.
+pub const JOB_PREFETCH: usize = 1;
+
 /// Durable consumer all workers share.
 const CONSUMER: &str = "workers";
 
@@ -134,12 +141,24 @@ fn run_job(job: &Job) -> anyhow::Result<serde_json::Value> {
     }
 }
 
-/// Pulls and runs jobs until `max_jobs` are done (forever with `None`).
+/// Pulls and runs jobs until `max_jobs` are done (forever with `None`), [`JOB_PREFETCH`] at a
+/// time.
 pub async fn run_worker(
     client: async_nats::Client,
     studio: &str,
     worker: &str,
     max_jobs: Option<u64>,
+) -> anyhow::Result<u64> {
+    run_worker_prefetching(client, studio, worker, max_jobs, JOB_PREFETCH).await
+}
+
+/// [`run_worker`] holding up to `prefetch` jobs pulled ahead (the bench compares).
+pub async fn run_worker_prefetching(
+    client: async_nats::Client,
+    studio: &str,
+    worker: &str,
+    max_jobs: Option<u64>,
+    prefetch: usize,
 ) -> anyhow::Result<u64> {
     let js = jetstream::new(client.clone());
     let s = jobs(&js, studio).await?;
@@ -156,7 +175,12 @@ pub async fn run_worker(
         .await
         .context("creating the worker consumer")?;
     let mut done = 0u64;
-    let mut msgs = c.messages().await.context("pulling jobs")?;
+    let mut msgs = c
+        .stream()
+        .max_messages_per_batch(prefetch.max(1))
+        .messages()
+        .await
+        .context("pulling jobs")?;
     while !matches!(max_jobs, Some(m) if done >= m) {
         let Some(msg) = msgs.next().await else { break };
         let msg = match msg {

@@ -126,15 +126,26 @@ impl OffsetEstimator {
         if self.outliers.len() < STEP_CONFIRM {
             return None;
         }
+        let fresh = std::mem::take(&mut self.outliers);
+        let new_best = Self::best(&fresh).unwrap_or(s);
+        // The step happened after the last sample that rules the new offset out. A slow
+        // sample (half its round trip wider than the step) agrees with both offsets: it may
+        // have been taken after the step (a loaded host's round trips stretch to many ms), so
+        // it does not place the step; with none that rules it out, the step may be as old as
+        // the window.
         let after_local_ns = self
             .window
             .iter()
+            .filter(|w| {
+                (w.offset_ns() - new_best.offset_ns()).abs()
+                    > w.delay_ns() / 2 + new_best.delay_ns() / 2
+            })
             .map(|w| w.local_recv_ns)
             .max()
+            .or_else(|| self.window.iter().map(|w| w.local_send_ns).min())
             .unwrap_or(s.local_send_ns);
-        let fresh = std::mem::take(&mut self.outliers);
         let step = ClockStep {
-            step_ns: Self::best(&fresh).map_or(0, |b| b.offset_ns()) - best.offset_ns(),
+            step_ns: new_best.offset_ns() - best.offset_ns(),
             after_local_ns,
             detected_local_ns: s.local_recv_ns,
         };
@@ -229,6 +240,41 @@ mod tests {
             est.settled && (est.offset_ns - 6_000_000).abs() <= est.bound_ns,
             "{est:?}"
         );
+    }
+
+    /// Under load a round trip can take longer than twice the step: such a sample, taken
+    /// after the step, still agrees with the old offset within its bound and joins the
+    /// window. It must not move the step's "after" past triggers timed since the step
+    /// (their frames would merge unflagged).
+    #[test]
+    fn a_slow_sample_after_the_step_does_not_hide_it() {
+        let mut rng = Rng::new(5);
+        let mut e = OffsetEstimator::new();
+        let mut steps = Vec::new();
+        for k in 0..40i64 {
+            let offset = if k < 30 { 1_000_000 } else { 6_000_000 };
+            let mut s = exchange(&mut rng, k * 50_000_000, offset, 100.0);
+            if k == 30 {
+                // 12 ms round trip: bound 6 ms + 1 ms, wider than the 5 ms step.
+                s.local_send_ns -= 6_000_000;
+                s.local_recv_ns += 6_000_000;
+            }
+            if let Some(st) = e.add(s) {
+                steps.push((k, st));
+            }
+        }
+        assert_eq!(steps.len(), 1, "{steps:?}");
+        let (k, st) = steps[0];
+        assert_eq!(k, 32, "the slow sample agreed; two tight ones confirm");
+        // Sample 29 (local ≈ 29·50 ms + 1 ms) is the last that rules the new offset out.
+        let last_good_recv = 29 * 50_000_000 + 1_000_000 + 200_000;
+        assert!(
+            st.after_local_ns <= last_good_recv,
+            "after_local_ns {} > sample 29's receipt {last_good_recv}: triggers timed between \
+             the step and the slow sample would go unflagged",
+            st.after_local_ns
+        );
+        assert!(st.after_local_ns >= 29 * 50_000_000, "{st:?}");
     }
 
     #[test]

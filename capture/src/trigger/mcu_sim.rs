@@ -13,7 +13,9 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+use parallax_core::time::host_mono_now_ns;
 
 use super::serial::{open_pty_pair, poll_fd, read_some, take_line, write_all_fd, SerialLine};
 
@@ -48,6 +50,26 @@ pub struct McuLog {
     pub commands: Vec<String>,
     /// `(seq, mcu_time_us unwrapped)` of every pulse output, reported or not.
     pub pulses: Vec<(u64, u64)>,
+    /// The host's `CLOCK_MONOTONIC` when the MCU's counter read
+    /// [`McuLog::start_time_us`], ns. The firmware's counter runs on that clock, so a pulse's
+    /// edge on this host is exact ([`McuLog::edges_host_mono_ns`]): tests and benches score
+    /// frame times against the box's own edges.
+    pub t0_host_mono_ns: i64,
+    /// [`McuOptions::start_time_us`].
+    pub start_time_us: u64,
+}
+
+impl McuLog {
+    /// Every pulse output as `(seq, edge on this host's CLOCK_MONOTONIC in ns)`, in order.
+    pub fn edges_host_mono_ns(&self) -> Vec<(u64, i64)> {
+        self.pulses
+            .iter()
+            .map(|&(seq, t_us)| {
+                let since_us = t_us.saturating_sub(self.start_time_us) as i64;
+                (seq, self.t0_host_mono_ns + since_us * 1000)
+            })
+            .collect()
+    }
 }
 
 /// A running simulated trigger box.
@@ -106,7 +128,8 @@ struct Firmware {
     master: OwnedFd,
     _keepalive: SerialLine,
     opts: McuOptions,
-    t0: Instant,
+    /// The firmware's clock origin on the host's `CLOCK_MONOTONIC` (the counter runs on it).
+    t0_mono_ns: i64,
     inbuf: Vec<u8>,
     armed: bool,
     rate_hz: f64,
@@ -121,11 +144,13 @@ struct Firmware {
 
 impl Firmware {
     fn new(master: OwnedFd, keepalive: SerialLine, opts: McuOptions) -> Firmware {
+        let t0_mono_ns = host_mono_now_ns();
+        let start_time_us = opts.start_time_us;
         Firmware {
             master,
             _keepalive: keepalive,
             opts,
-            t0: Instant::now(),
+            t0_mono_ns,
             inbuf: Vec::new(),
             armed: false,
             rate_hz: 0.0,
@@ -134,12 +159,17 @@ impl Firmware {
             seq: 0,
             pulses_since_arm: 0,
             reset_done: false,
-            log: McuLog::default(),
+            log: McuLog {
+                t0_host_mono_ns: t0_mono_ns,
+                start_time_us,
+                ..Default::default()
+            },
         }
     }
 
     fn now_us(&self) -> u64 {
-        self.opts.start_time_us + self.t0.elapsed().as_micros() as u64
+        let since_ns = (host_mono_now_ns() - self.t0_mono_ns).max(0);
+        self.opts.start_time_us + (since_ns / 1000) as u64
     }
 
     fn raw(&self, us: u64) -> u64 {

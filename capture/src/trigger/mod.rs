@@ -551,4 +551,44 @@ mod tests {
         let p = t.observe(3, 30_000, 30_000_000 + true_off_ns + 4_000_000);
         assert_eq!(p.host_est_ns, 30_000_000 + est);
     }
+
+    /// The simulated box's log places every pulse on this host's monotonic clock exactly, so
+    /// benches and tests score frame times against it. Causality bounds the host's view of
+    /// it from both sides whatever the scheduler does: a report is read after its edge, and
+    /// the least-delayed-report offset places no pulse before its edge.
+    #[test]
+    fn the_simulated_box_log_gives_its_edges_on_this_clock() {
+        let mcu = SimulatedMcu::spawn(McuOptions::default()).unwrap();
+        let line = SerialLine::open(mcu.path(), DEFAULT_BAUD).unwrap();
+        let mut b = TriggerBox::new(line, "sim", Some(200.0));
+        b.arm().unwrap();
+        let pulses: Vec<Pulse> = (0..20)
+            .map(|_| b.next_pulse(Duration::from_secs(10)).unwrap())
+            .collect();
+        drop(b);
+        let log = mcu.shutdown();
+        let edges: std::collections::BTreeMap<u64, i64> =
+            log.edges_host_mono_ns().into_iter().collect();
+        assert!(log.t0_host_mono_ns > 0);
+        for p in &pulses {
+            let edge = edges[&p.seq];
+            assert!(
+                p.host_recv_ns >= edge,
+                "pulse {}: report read {} ns before its edge",
+                p.seq,
+                edge - p.host_recv_ns
+            );
+            assert!(
+                p.host_est_ns >= edge,
+                "pulse {}: placed {} ns before its edge",
+                p.seq,
+                edge - p.host_est_ns
+            );
+        }
+        // Consecutive edges one period (5 ms at 200 Hz) apart, to the MCU's microsecond.
+        let e: Vec<i64> = pulses.iter().map(|p| edges[&p.seq]).collect();
+        for w in e.windows(2) {
+            assert!((w[1] - w[0] - 5_000_000).abs() <= 1000, "edges {w:?}");
+        }
+    }
 }

@@ -6,10 +6,16 @@
 //! * trigger skew: a schedule of software triggers; per trigger, the spread of the hosts'
 //!   true firing times (all hosts share this machine's clock, so the truth is known), beside
 //!   the spread their offset estimates claim and the rig's sync tolerance;
-//! * job-queue throughput: empty jobs through the work-queue stream with 1..W workers, beside
-//!   the rate of publishing them alone.
+//! * trigger-box mode ([`trigger_box`]): one simulated box read by the box agent, the hosts
+//!   following its pulses; per pulse, the spread of the hosts' frame timestamps and each
+//!   frame's distance from the pulse's edge in the box's own log, beside the software rows;
+//! * job-queue throughput: jobs through the work-queue stream with 1..W workers, beside the
+//!   rate of publishing them alone: empty jobs (the queue's own cost) and jobs that take a
+//!   fixed time (sleeps: whether N workers split the queue, against N × 1/duration).
 //!
 //! Reproduce: `cargo run --release --features cluster -- bench studio`.
+
+mod trigger_box;
 
 use std::time::{Duration, Instant};
 
@@ -41,12 +47,28 @@ pub struct BenchStudioArgs {
     /// Trigger period, ms.
     #[arg(long, default_value_t = 33.333)]
     pub period_ms: f64,
+    /// Trigger-box mode: the box's rate, Hz.
+    #[arg(long, default_value_t = 30.0)]
+    pub box_rate_hz: f64,
+    /// Trigger-box mode: pulses every host must see whole before the session stops.
+    #[arg(long, default_value_t = 60)]
+    pub pulses: u64,
     /// Worker counts for the job queue, comma-separated.
-    #[arg(long, default_value = "1,4", value_delimiter = ',')]
+    #[arg(long, default_value = "1,2,4", value_delimiter = ',')]
     pub workers: Vec<usize>,
-    /// Jobs per worker count.
+    /// Empty jobs per worker count.
     #[arg(long, default_value_t = 500)]
     pub jobs: usize,
+    /// Durations of the timed jobs, ms, comma-separated (0: empty jobs only).
+    #[arg(long, default_value = "20", value_delimiter = ',')]
+    pub job_ms: Vec<u64>,
+    /// Timed jobs per worker count and duration.
+    #[arg(long, default_value_t = 100)]
+    pub timed_jobs: usize,
+    /// Jobs each worker pulls ahead, comma-separated: the worker's own
+    /// (`worker::JOB_PREFETCH`), and others to compare (200: async-nats's default batch).
+    #[arg(long, default_value = "1,200", value_delimiter = ',')]
+    pub prefetch: Vec<usize>,
     /// Spread of the simulated host clock offsets, ms (uniform ±).
     #[arg(long, default_value_t = 50.0)]
     pub offset_spread_ms: f64,
@@ -105,6 +127,20 @@ pub fn run(a: BenchStudioArgs) -> Result<()> {
         "# parallax bench studio (nats-server {}, loopback)",
         bin.display()
     );
+    let mut software = Vec::new();
+    let mut boxed = Vec::new();
+    for &n in &a.hosts {
+        let dir = scratch.join(format!("hosts-{n}"));
+        let _ = std::fs::remove_dir_all(&dir);
+        software.push(rt.block_on(bench_hosts(&a, &bin, n, &dir))?);
+        let dir = scratch.join(format!("box-{n}"));
+        let _ = std::fs::remove_dir_all(&dir);
+        boxed.push(rt.block_on(trigger_box::bench_box(&a, &bin, n, &dir))?);
+    }
+    println!(
+        "\ncontrol round trips and software triggers (skew: spread of the hosts' true firing \
+         times per trigger; claimed: the spread their offset estimates give)"
+    );
     println!(
         "{:>5} | {:>12} {:>12} {:>12} {:>6} | {:>11} {:>11} {:>11} {:>11} {:>6}",
         "hosts",
@@ -118,10 +154,7 @@ pub fn run(a: BenchStudioArgs) -> Result<()> {
         "claimed p99",
         "tol µs"
     );
-    for &n in &a.hosts {
-        let dir = scratch.join(format!("hosts-{n}"));
-        let _ = std::fs::remove_dir_all(&dir);
-        let r = rt.block_on(bench_hosts(&a, &bin, n, &dir))?;
+    for (&n, r) in a.hosts.iter().zip(&software) {
         println!(
             "{:>5} | {:>12} {:>12} {:>12} {:>6.2} | {:>11} {:>11} {:>11} {:>11} {:>6.0}",
             n,
@@ -142,35 +175,138 @@ pub fn run(a: BenchStudioArgs) -> Result<()> {
             );
         }
     }
-    let dir = scratch.join("jobs");
-    let _ = std::fs::remove_dir_all(&dir);
     println!(
-        "\n{:>7} | {:>10} {:>14} {:>6}",
-        "workers", "jobs/s", "publish-only/s", "ratio"
+        "\ntrigger box at {} Hz (frame timestamps against the box firmware's pulse log; skew: \
+         spread of the hosts' frames per pulse; frame − edge: ideal {} µs, mid-exposure; age: \
+         pulse heard by a subscriber after its edge)",
+        a.box_rate_hz,
+        boxed.first().map_or(0, |b| b.ideal_edge_ns / 1000)
     );
-    for &w in &a.workers {
-        let (rate, floor) = rt.block_on(bench_jobs(&bin, &dir.join(format!("w{w}")), w, a.jobs))?;
+    println!(
+        "{:>5} | {:>6} {:>8} | {:>11} {:>11} {:>11} | {:>10} {:>10} {:>10} | {:>11} {:>11}",
+        "hosts",
+        "pulses",
+        "complete",
+        "skew p50 µs",
+        "skew p99 µs",
+        "skew max",
+        "edge min",
+        "edge p50",
+        "edge p99",
+        "age p50 µs",
+        "age p99 µs"
+    );
+    for (&n, b) in a.hosts.iter().zip(&boxed) {
         println!(
-            "{:>7} | {:>10.0} {:>14.0} {:>6.2}",
-            w,
-            rate,
-            floor,
-            rate / floor
+            "{:>5} | {:>6} {:>8} | {:>11} {:>11} {:>11} | {:>10} {:>10} {:>10} | {:>11} {:>11}",
+            n,
+            b.pulses,
+            b.complete,
+            us(b.skew_p50),
+            us(b.skew_p99),
+            us(b.skew_max),
+            us(b.edge_min),
+            us(b.edge_p50),
+            us(b.edge_p99),
+            us(b.age_p50),
+            us(b.age_p99)
         );
     }
+    println!("\ntrigger skew side by side, µs (software: firing times; trigger box: frame stamps)");
     println!(
-        "\nreproduce: parallax bench studio --hosts {} --workers {} --jobs {}",
-        a.hosts
-            .iter()
+        "{:>5} | {:>12} {:>12} | {:>12} {:>12} | {:>13}",
+        "hosts", "sw p50", "sw p99", "box p50", "box p99", "p99 sw / box"
+    );
+    for ((&n, r), b) in a.hosts.iter().zip(&software).zip(&boxed) {
+        let ratio = match (r.skew_p99, b.skew_p99) {
+            (Some(s), Some(x)) if x > 0 => format!("{:.1}", s as f64 / x as f64),
+            _ => "-".into(),
+        };
+        println!(
+            "{:>5} | {:>12} {:>12} | {:>12} {:>12} | {:>13}",
+            n,
+            us(r.skew_p50),
+            us(r.skew_p99),
+            us(b.skew_p50),
+            us(b.skew_p99),
+            ratio
+        );
+    }
+    let dir = scratch.join("jobs");
+    let _ = std::fs::remove_dir_all(&dir);
+    println!("\njob queue (jobs/s through the work-queue stream; ideal: workers / job duration)");
+    println!(
+        "{:>8} {:>7} {:>7} {:>6} | {:>10} {:>14} {:>6} | {:>8} {:>8}",
+        "prefetch",
+        "workers",
+        "job ms",
+        "jobs",
+        "jobs/s",
+        "publish-only/s",
+        "ratio",
+        "ideal/s",
+        "of ideal"
+    );
+    let mut durations = vec![0u64];
+    durations.extend(a.job_ms.iter().copied().filter(|&m| m > 0));
+    for (&prefetch, &ms) in a
+        .prefetch
+        .iter()
+        .flat_map(|p| durations.iter().map(move |m| (p, m)))
+    {
+        let count = if ms == 0 { a.jobs } else { a.timed_jobs };
+        for &w in &a.workers {
+            let (rate, floor) = rt.block_on(bench_jobs(
+                &bin,
+                &dir.join(format!("p{prefetch}-w{w}-{ms}ms")),
+                JobRun {
+                    workers: w,
+                    jobs: count,
+                    job_ms: ms,
+                    prefetch,
+                },
+            ))?;
+            let (ideal, of_ideal) = if ms > 0 {
+                let ideal = w as f64 * 1000.0 / ms as f64;
+                (format!("{ideal:.0}"), format!("{:.2}", rate / ideal))
+            } else {
+                ("-".into(), "-".into())
+            };
+            println!(
+                "{:>8} {:>7} {:>7} {:>6} | {:>10.0} {:>14.0} {:>6.2} | {:>8} {:>8}",
+                prefetch,
+                w,
+                ms,
+                count,
+                rate,
+                floor,
+                rate / floor,
+                ideal,
+                of_ideal
+            );
+        }
+    }
+    let list = |v: &[usize]| {
+        v.iter()
             .map(|h| h.to_string())
             .collect::<Vec<_>>()
-            .join(","),
-        a.workers
+            .join(",")
+    };
+    println!(
+        "\nreproduce: parallax bench studio --hosts {} --pulses {} --box-rate-hz {} --workers {} \
+         --jobs {} --job-ms {} --timed-jobs {} --prefetch {}",
+        list(&a.hosts),
+        a.pulses,
+        a.box_rate_hz,
+        list(&a.workers),
+        a.jobs,
+        a.job_ms
             .iter()
-            .map(|h| h.to_string())
+            .map(|m| m.to_string())
             .collect::<Vec<_>>()
             .join(","),
-        a.jobs
+        a.timed_jobs,
+        list(&a.prefetch)
     );
     if a.dir.is_none() {
         let _ = std::fs::remove_dir_all(&scratch);
@@ -309,13 +445,28 @@ async fn bench_hosts(
     })
 }
 
-/// (jobs/s through `workers` workers, publish-only jobs/s).
+/// One job-queue measurement.
+struct JobRun {
+    workers: usize,
+    jobs: usize,
+    /// Each job sleeps this long (0: empty jobs).
+    job_ms: u64,
+    /// Jobs each worker pulls ahead.
+    prefetch: usize,
+}
+
+/// (jobs/s through the workers, publish-only jobs/s).
 async fn bench_jobs(
     bin: &std::path::Path,
     dir: &std::path::Path,
-    workers: usize,
-    jobs: usize,
+    run: JobRun,
 ) -> Result<(f64, f64)> {
+    let JobRun {
+        workers,
+        jobs,
+        job_ms,
+        prefetch,
+    } = run;
     let server = NatsServer::start(bin, &dir.join("nats"))?;
     let url = server.url();
     let client = crate::cluster::connect(&url, "bench-jobs").await?;
@@ -328,7 +479,7 @@ async fn bench_jobs(
             "bench",
             &Job::Sleep {
                 id: format!("j{i}"),
-                ms: 0,
+                ms: job_ms,
             },
         )
         .await?;
@@ -341,7 +492,8 @@ async fn bench_jobs(
     for w in 0..workers {
         let c = crate::cluster::connect(&url, &format!("bench-worker-{w}")).await?;
         tasks.push(tokio::spawn(async move {
-            let _ = worker::run_worker(c, "bench", &format!("w{w}"), None).await;
+            let _ =
+                worker::run_worker_prefetching(c, "bench", &format!("w{w}"), None, prefetch).await;
         }));
     }
     let mut done = 0;
