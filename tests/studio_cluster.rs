@@ -252,7 +252,8 @@ async fn raw_http(addr: std::net::SocketAddr, request: String) -> u16 {
 }
 
 /// The studio's HTTP API keeps the daemon's rules: a rebound Host, a cross-site Origin and a
-/// non-JSON POST are refused before any handler; a plain local GET is answered.
+/// non-JSON POST are refused before any handler; a plain local GET is answered; with a token,
+/// a request without it or with another is refused.
 async fn check_studio_api(studio: &Studio) {
     use parallax::cluster::studio::{router, ApiState};
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
@@ -280,6 +281,32 @@ async fn check_studio_api(studio: &Studio) {
          Content-Length: 2\r\nConnection: close\r\n\r\n{{}}"
     );
     assert_eq!(raw_http(addr, post).await, 415);
+    server.abort();
+    // With a token (`--token-file`): every route wants it, as the daemon's do.
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let state = Arc::new(ApiState {
+        studio: studio.clone(),
+        token: Some("studio-test-token".into()),
+    });
+    let app = router(state, addr, Vec::new());
+    let server = tokio::spawn(async move {
+        let _ = axum::serve(listener, app).await;
+    });
+    let host = format!("127.0.0.1:{}", addr.port());
+    assert_eq!(raw_http(addr, get(&host, "")).await, 401);
+    assert_eq!(
+        raw_http(addr, get(&host, "Authorization: Bearer wrong-token\r\n")).await,
+        401
+    );
+    assert_eq!(
+        raw_http(
+            addr,
+            get(&host, "Authorization: Bearer studio-test-token\r\n")
+        )
+        .await,
+        200
+    );
     server.abort();
 }
 
