@@ -352,6 +352,7 @@ async fn bench_hosts(
                 source: None,
                 storage: dir.join("storage").join(&h.id),
                 clock_offset_ns: offset,
+                follow: None,
             })
             .await?,
         );

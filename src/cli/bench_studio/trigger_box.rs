@@ -113,7 +113,7 @@ pub async fn bench_box(a: &BenchStudioArgs, bin: &Path, n: usize, dir: &Path) ->
     let ideal_edge_ns = rig
         .cameras
         .first()
-        .map_or(0, |c| (c.exposure_us * 1e3).round() as i64 / 2);
+        .map_or(0, |c| (c.settings.exposure_us * 1e3).round() as i64 / 2);
     let studio = StudioFile::parse(&box_studio_text(n), &dir.join("studio.toml"), rig)?;
     let coordinator = Studio::start(&url, studio.clone()).await?;
     let mut rng = Rng::new(a.seed ^ 0xb0c5);
