@@ -104,6 +104,19 @@ impl Gate {
     }
 }
 
+/// Opens its gate when dropped. Declared after the pipeline, it drops first: a test that
+/// panics while the gate is closed then reports its panic instead of hanging in the
+/// pipeline's drop, which waits for the stalled thread.
+struct OpenOnDrop(Gate);
+
+impl Drop for OpenOnDrop {
+    fn drop(&mut self) {
+        let (m, cv) = &*self.0.closed;
+        *m.lock().unwrap_or_else(|p| p.into_inner()) = false;
+        cv.notify_all();
+    }
+}
+
 /// Fires `n` triggers one at a time, each after the previous one's frames were dequeued, so
 /// the trailing framesets complete and close.
 fn fire_settled(p: &Pipeline, cameras: u64, n: u64) {
@@ -225,6 +238,7 @@ fn a_stalled_grouping_thread_costs_counted_queue_full_drops() {
     let t = TestRig::new(&r);
     let gate = Gate::new("grouping");
     let p = start(&r, &t, tmp.path(), false, Some(gate.recycler()));
+    let _open = OpenOnDrop(gate.clone());
     let burst = 200u64;
     p.trigger(burst as u32).unwrap();
     wait_until("every burst frame dequeued", || {
@@ -264,12 +278,18 @@ fn a_stalled_writer_costs_counted_writer_queue_drops() {
     let t = TestRig::new(&r);
     let gate = Gate::new("writer");
     let p = start(&r, &t, tmp.path(), false, Some(gate.recycler()));
+    let _open = OpenOnDrop(gate.clone());
     p.start_recording(&raw(Some("s"))).unwrap();
-    let burst = 200u64;
-    p.trigger(burst as u32).unwrap();
-    wait_until("every burst frame dequeued", || {
-        p.frames_total() == cams * burst
-    });
+    // Complete framesets one trigger at a time (a burst would overflow the frame queue first,
+    // by a count that depends on scheduling): the stalled writer holds its first frameset, the
+    // writer queue fills with the next ones, and the one after that is dropped there.
+    let capacity = p.status().writer_queue_capacity as u64;
+    for _ in 0..capacity + 4 {
+        fire_settled(&p, cams, 1);
+        if p.drops().get("writer_queue_full").copied().unwrap_or(0) > 0 {
+            break;
+        }
+    }
     wait_until("framesets dropped at the writer queue", || {
         p.drops().get("writer_queue_full").copied().unwrap_or(0) > 0
     });
