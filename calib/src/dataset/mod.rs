@@ -77,6 +77,17 @@ pub enum DatasetError {
     },
 }
 
+/// Both formats are at version 1; a file without `format_version` is read as 1.
+fn check_version(version: Option<i64>, path: &str) -> Result<(), DatasetError> {
+    match version {
+        Some(v) if v != 1 => Err(DatasetError::Invalid {
+            path: path.to_string(),
+            what: format!("format_version {v} is not supported (only 1)"),
+        }),
+        _ => Ok(()),
+    }
+}
+
 #[derive(Deserialize)]
 struct RawDataset {
     format: String,
@@ -281,13 +292,7 @@ impl Dataset {
                 got: raw.format,
             });
         }
-        if let Some(v) = raw.format_version {
-            if v != 1 {
-                return Err(invalid(format!(
-                    "format_version {v} is not supported (only 1)"
-                )));
-            }
-        }
+        check_version(raw.format_version, path)?;
         if raw.board.kind != "chessboard" {
             return Err(invalid(format!(
                 "board type `{}` is not supported (only `chessboard`)",

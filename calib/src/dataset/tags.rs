@@ -84,19 +84,9 @@ pub(super) fn to_raw(text: &str, path: &str) -> Result<RawDataset, DatasetError>
         path: path.to_string(),
         what,
     };
-    if raw.format != TAG_DATASET_FORMAT {
-        return Err(DatasetError::Format {
-            path: path.to_string(),
-            got: raw.format,
-        });
-    }
-    if let Some(v) = raw.format_version {
-        if v != 1 {
-            return Err(invalid(format!(
-                "format_version {v} is not supported (only 1)"
-            )));
-        }
-    }
+    // The caller dispatched on `format`.
+    debug_assert_eq!(raw.format, TAG_DATASET_FORMAT);
+    super::check_version(raw.format_version, path)?;
     let t = &raw.target;
     if t.kind != "aprilgrid" {
         return Err(invalid(format!(
